@@ -51,6 +51,24 @@ class DiscoveryParams:
     min_points: int = field(3, unit="readings", lo=1, hi=100_000,
                             doc="smallest snapshot that starts a new tracker; smaller ones are noise "
                                 "(ours; individuation still writes every snapshot)")
+    # --- object permanence for still objects (ours: the thesis's extension, §4.2.2, §4.3.1; stages.track)
+    permanence: bool = field(True, doc="a tracker that starts still where a still tracker ended continues it, "
+                                       "so a still object keeps its identity while out of view "
+                                       "(stages.track.link_still_trackers; ours)")
+    # s: ours
+    still_s: float = field(2.0, unit="s", lo=0.0, hi=1e6,
+                           doc="window at a tracker's end and at its start over which its object must be still "
+                               "for permanence (ours)")
+    # s: ours
+    still_min_s: float = field(1.0, unit="s", lo=0.0, hi=1e6,
+                               doc="the window must span at least this much tracking: a shorter tracker gives "
+                                   "no evidence of stillness (ours)")
+    # m: ours
+    still_margin: float = field(0.1, unit="m", lo=0.0, hi=100.0,
+                                doc="still: every centre of the window within the tracker's largest snapshot "
+                                    "radius plus this of the window's median centre (ours; discovery seeds 1-2: "
+                                    "still objects within 0.11 m at a tracker's end, 0.01 m at its start, "
+                                    "pedestrians beyond 0.13 m)")
     # --- the occupancy grid, §4.2.1 / §5.6
     # m: 0.1 m cells (§5.6)
     resolution: float = field(0.1, unit="m", lo=0.001, hi=10.0,

@@ -154,6 +154,12 @@ class ShapeParams:
                                            "both ways, min(d_D(S_t, S_t−1), d_D(S_t−1, S_t)); False: d_D(S_t, "
                                            "S_t−1) only (ours: a snapshot that grows or shrinks as the object "
                                            "enters the field of view or is occluded is not a move)")
+    # s, ours
+    successive_s: float = field(0.5, unit="s", lo=0.0, hi=1e6,
+                                doc="snapshots of a tracker further apart than this are not successive (the "
+                                    "object was out of view or ignored in between): the move test δ_M is not "
+                                    "applied across the break; the object moved while unseen when the current "
+                                    "scan contradicts more than incompat_fraction of the model's points (ours)")
     # m, ours
     max_view_range: float = field(3.0, unit="m", lo=0.0, hi=1000.0,
                                   doc="snapshots whose median range from the laser is beyond this are ignored: "
@@ -517,7 +523,7 @@ class ShapeModelBuilder:
         rng = np.hypot(pts[:, 0] - float(obs.scan.pose[0]), pts[:, 1] - float(obs.scan.pose[1]))
         if float(np.median(rng)) > p.max_view_range:
             return
-        self._last_ns = int(obs.time_ns)
+        prev_ns, self._last_ns = self._last_ns, int(obs.time_ns)
         obs = dataclasses.replace(obs, points=pts)
         m = self.current
         if m is None:
@@ -525,14 +531,23 @@ class ShapeModelBuilder:
             b, k = self._bearing(m, pts, obs.scan)
             self._add(m, obs, b, k, "first", math.nan)
         else:
-            moved = d_D(pts, self._prev, p.epsilon, tree=self._prev_tree)
-            if p.move_both_ways and moved > p.delta_M:
-                moved = min(moved, d_D(self._prev, None, p.epsilon, tree=cKDTree(pts)))
-            if moved > p.delta_M:
+            successive = prev_ns is None or obs.time_ns - prev_ns <= int(p.successive_s * 1e9)
+            if successive:
+                moved = d_D(pts, self._prev, p.epsilon, tree=self._prev_tree)
+                if p.move_both_ways and moved > p.delta_M:
+                    moved = min(moved, d_D(self._prev, None, p.epsilon, tree=cKDTree(pts)))
+                is_moved, how = moved > p.delta_M, ""
+            else:
+                # across a break the snapshots are not successive: the object moved while unseen
+                # when the current scan contradicts the model as a whole
+                bad = contradicted_points(m.points, obs.scan, p.incompat_lateral, p.incompat_depth)
+                moved = float(bad.mean()) if len(bad) else 0.0
+                is_moved, how = moved > p.incompat_fraction and int(bad.sum()) >= p.incompat_min_points, "unseen"
+            if is_moved:
                 m.end_reason = "moved"
                 m.end_ns = int(obs.time_ns)
                 self.events.append(ShapeEvent(self.tracker_id, m.model_id, int(obs.snapshot_id), int(obs.time_ns),
-                                              "discarded-moved", "", moved, -1, 0))
+                                              "discarded-moved", how, moved, -1, 0))
                 m = self._new_model(obs.time_ns)
                 b, k = self._bearing(m, pts, obs.scan)
                 self._add(m, obs, b, k, "first", math.nan)

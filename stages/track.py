@@ -65,6 +65,36 @@ Relation times are always scans at which the ``to_tracker`` holds a snapshot.
 Relations never cross a pose-jump reset: at a flagged scan every tracker ends and pending merges
 are dropped.
 
+Object permanence for still objects (ours; the thesis's "object permanence", §4.2.2, §4.3.1)
+-------------------------------------------------------------------------------------------
+The thesis calls object permanence "the ability of an object tracker to tolerate breaks in the
+sequence of frames" and tolerates two missing frames. A robot circling an object with a 180°
+laser loses it from the field of view every few seconds, and every break ends the tracker: the
+snapshots of one still object end up spread over many trackers, none of which sees it from every
+side. :func:`link_still_trackers` (applied by :func:`track` when ``permanence`` is on;
+:func:`track_snapshots` itself keeps the thesis's rule) lets a tracker tolerate a break of any
+length *while its object is still*: a tracker ``B`` that starts after tracker ``A`` ended
+continues ``A`` (takes its id) when
+
+* ``A`` was still over its last ``still_s`` seconds and ``B`` is still over its first ``still_s``
+  (each window spans at least ``still_min_s`` of tracking): every centre of the window lies within
+  ``r_max + still_margin`` of the window's median centre, ``r_max`` the largest snapshot radius of
+  the tracker (the object's extent as seen: the centre of mass of a partly seen still object slides
+  within it as the field of view sweeps over it, a walker's leaves it within a second);
+* the two windows' places — median centre μ, median radius r — are closer than δ_T by d_S, and
+  ``A`` is the clear nearest (by δ_R) of the ended, still trackers not yet continued, and ``B`` the
+  clear nearest to ``A`` of the still trackers starting at ``B``'s scan (the clear-successor rule
+  of §4.2.2 applied across the break).
+
+Trackers are taken in the order they start, so a chain ``A → B → C`` forms as the object is lost
+and found again; a chain's id is its first tracker's. Relations are renamed (a relation inside
+one chain is dropped) and the counts report ``reappearances``. On the discovery scenario (seeds 1,
+2), over 2 s windows the centres of still objects stay within r_max + 0.11 m at a tracker's end
+and r_max + 0.01 m at its start; those of pedestrians leave r_max + 0.13 m. An object moved while
+unseen by more than δ_T starts a new identity; a smaller unseen move keeps it, and the shape
+stage, which sees the break, tests the model against the current scan instead
+(:mod:`stages.perceive_shapes`).
+
 References
 ----------
 J. Modayil, *Robot Developmental Learning of an Object Ontology Grounded in Sensorimotor
@@ -180,11 +210,15 @@ class TrackResult:
     warnings: list[str] = dc_field(default_factory=list)
     n_trackers: int = 0
     resets: int = 0
+    reappearances: int | None = None   # links made by :func:`link_still_trackers`; None: not applied
 
     def counts(self) -> dict[str, int]:
         kinds = [r[0] for r in self.relations]
-        return {"trackers": self.n_trackers, "assignments": len(self.tracker_id),
-                "merges": kinds.count("merge"), "splits": kinds.count("split"), "resets": self.resets}
+        out = {"trackers": self.n_trackers, "assignments": len(self.tracker_id),
+               "merges": kinds.count("merge"), "splits": kinds.count("split"), "resets": self.resets}
+        if self.reappearances is not None:
+            out["reappearances"] = self.reappearances
+        return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -494,6 +528,97 @@ def track_snapshots(snaps: Snapshots, params: Any, *, resets: Any = (), n_scans:
                        relations=relations, warnings=warnings, n_trackers=next_id - 1, resets=n_resets)
 
 
+def _permanence_params(params: Any) -> tuple[bool, float, float, float]:
+    return (bool(getattr(params, "permanence", False)), float(getattr(params, "still_s", 2.0)),
+            float(getattr(params, "still_min_s", 1.0)), float(getattr(params, "still_margin", 0.1)))
+
+
+def link_still_trackers(result: TrackResult, snaps: Snapshots, params: Any, *, resets: Any = ()) -> TrackResult:
+    """Object permanence for still objects: a tracker that starts still at the place where a still
+    tracker ended continues it (see the module docstring). Returns a new :class:`TrackResult` with
+    the trackers of each chain under its first tracker's id and renamed relations; ``counts()``
+    gains ``reappearances`` (the links made). ``params`` supplies ``delta_T``, ``delta_R`` and the
+    permanence fields ``still_s`` (s), ``still_min_s`` (s), ``still_margin`` (m). No link crosses a
+    pose-jump reset (``resets``: scan indices, as for :func:`track_snapshots`)."""
+    delta_T, delta_R, _, _ = _params_tuple(params)
+    _, still_s, still_min_s, margin = _permanence_params(params)
+    tid = np.asarray(result.tracker_id, dtype=np.int64)
+    if len(tid) == 0:
+        return dataclasses.replace(result, relations=list(result.relations), warnings=list(result.warnings),
+                                   reappearances=0)
+    idx = np.argsort(snaps.snapshot_id, kind="stable")
+    pos = idx[np.searchsorted(snaps.snapshot_id[idx], result.snapshot_id)]
+    mu, rad = snaps.center[pos], snaps.radius[pos]
+    t = np.asarray(result.time_ns, dtype=np.int64)
+    scan = np.asarray(result.scan_index, dtype=np.int64)
+    order = np.lexsort((scan, tid))
+    cuts = np.flatnonzero(np.r_[True, tid[order][1:] != tid[order][:-1]])
+    bounds = np.r_[cuts, len(order)]
+    w_ns, min_ns = int(still_s * 1e9), int(still_min_s * 1e9)
+    reset_arr = np.unique(np.asarray(list(resets), dtype=np.int64))
+
+    def window(rows: np.ndarray, r_max: float) -> tuple[bool, np.ndarray, float]:
+        c = np.median(mu[rows], axis=0)
+        span = int(t[rows].max() - t[rows].min())
+        dev = float(np.max(np.hypot(*(mu[rows] - c).T)))
+        return span >= min_ns and dev <= r_max + margin, c, float(np.median(rad[rows]))
+
+    info = []   # (id, first scan, last scan, start still, start place, end still, end place)
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        rows = order[a:b]
+        tt = t[rows]
+        r_max = float(rad[rows].max())
+        s_ok, s_c, s_r = window(rows[tt <= tt[0] + w_ns], r_max)
+        e_ok, e_c, e_r = window(rows[tt >= tt[-1] - w_ns], r_max)
+        info.append((int(tid[rows[0]]), int(scan[rows[0]]), int(scan[rows[-1]]), s_ok, s_c, s_r, e_ok, e_c, e_r))
+    info.sort(key=lambda x: (x[1], x[0]))
+    chain: dict[int, int] = {}
+    # dormant chains: chain id -> (last scan, end still, end centre, end radius)
+    tail: dict[int, tuple[int, bool, np.ndarray, float]] = {}
+    by_start: dict[int, list[int]] = {}
+    for k, x in enumerate(info):
+        by_start.setdefault(x[1], []).append(k)
+
+    def d_s(c1: np.ndarray, r1: float, c2: np.ndarray, r2: float) -> float:
+        return float(math.hypot(c1[0] - c2[0], c1[1] - c2[1]) + abs(r1 - r2))
+
+    links = 0
+    for k, (i, first, last, s_ok, s_c, s_r, e_ok, e_c, e_r) in enumerate(info):
+        cid = i
+        if s_ok:
+            cands = sorted((d_s(c, r, s_c, s_r), ch) for ch, (end, ok, c, r) in tail.items()
+                           if ok and end < first and not _reset_between(reset_arr, end, first))
+            if cands and cands[0][0] < delta_T and (len(cands) < 2 or cands[1][0] > cands[0][0] + delta_R):
+                d, ch = cands[0]
+                _, _, c, r = tail[ch]
+                rivals = [d_s(c, r, info[j][4], info[j][5]) for j in by_start[first] if j != k and info[j][3]]
+                if all(v > d + delta_R for v in rivals):
+                    cid = ch
+                    links += 1
+        chain[i] = cid
+        prev = tail.get(cid)
+        if prev is None or last > prev[0]:
+            tail[cid] = (last, e_ok, e_c, e_r)
+    new_tid = np.array([chain[int(v)] for v in tid.tolist()], dtype=np.int64)
+    o = np.lexsort((new_tid, scan))
+    rel = []
+    for kind, fr, to, tn in result.relations:
+        a, b = chain.get(int(fr), int(fr)), chain.get(int(to), int(to))
+        if a != b:
+            rel.append((kind, a, b, tn))
+    return dataclasses.replace(result, tracker_id=new_tid[o], snapshot_id=np.asarray(result.snapshot_id)[o],
+                               scan_index=scan[o], time_ns=t[o], relations=rel, warnings=list(result.warnings),
+                               n_trackers=len(set(chain.values())), reappearances=links)
+
+
+def _reset_between(resets: np.ndarray, last: int, first: int) -> bool:
+    """Whether a reset scan lies in (last, first]."""
+    if len(resets) == 0:
+        return False
+    i = int(np.searchsorted(resets, last, side="right"))
+    return i < len(resets) and int(resets[i]) <= first
+
+
 def _slow_scan(live: dict[int, tuple[int, int]], tids: list[int], s: int, prev_scan: int, prev_lo: int,
                prev_hi: int, lo: int, hi: int, cx: list[float], cy: list[float], rad: list[float],
                delta_T: float, delta_R: float
@@ -623,6 +748,8 @@ def track(folder: str | Path, params: Any = None, force: bool = False) -> TrackR
     snaps, md = read_snapshots(src)
     resets = reset_scans(src, md)
     result = track_snapshots(snaps, params, resets=resets, n_scans=_n_scans(md))
+    if _permanence_params(params)[0]:
+        result = link_still_trackers(result, snaps, params, resets=resets)
     pd = to_dict(params) if dataclasses.is_dataclass(params) else dict(vars(params))
     extra = {"counts": result.counts(), "warnings": result.warnings, "reset_scans": resets}
     source = {"snapshots": str(src), "snapshots_source": md.get("source", {})}

@@ -412,3 +412,56 @@ def test_cli_track_overlay_and_figure(tmp_path: Path):
     r = runner.invoke(app, ["track", str(tmp_path), "--force", "--figure", str(tmp_path / "f2.png"),
                             "--from", "3", "--to", "1"])
     assert r.exit_code == 2 and "must be after" in r.output
+
+
+# ---------------------------------------------------------------------------------------------
+# object permanence for still objects (ours)
+
+
+def test_a_still_object_keeps_its_identity_across_a_break():
+    from stages.track import link_still_trackers
+
+    # a still object seen for 3 s, out of view for 5 s, seen again for 3 s (12 Hz)
+    frames = [[(2.0, 1.0, 0.2, 12)] if s < 36 or s >= 96 else [] for s in range(132)]
+    sn = build(frames)
+    res = track_snapshots(sn, params())
+    assert len(chains(res)) == 2                       # the thesis's rule: the break ends the tracker
+    linked = link_still_trackers(res, sn, params())
+    assert len(chains(linked)) == 1 and linked.n_trackers == 1
+    assert linked.counts()["reappearances"] == 1 and res.counts().get("reappearances") is None
+    # its centre of mass slides within its extent as the view changes: still
+    frames = [[(2.0 + 0.15 * np.sin(s / 5), 1.0, 0.2, 12)] if s < 36 or s >= 96 else [] for s in range(132)]
+    sn = build(frames)
+    assert len(chains(link_still_trackers(track_snapshots(sn, params()), sn, params()))) == 1
+    # too far from where it was lost (moved while unseen), or a pose jump in between: a new identity
+    frames = [[(2.0, 1.0, 0.2, 12)] if s < 36 else ([(3.2, 1.0, 0.2, 12)] if s >= 96 else []) for s in range(132)]
+    sn = build(frames)
+    assert len(chains(link_still_trackers(track_snapshots(sn, params()), sn, params()))) == 2
+    frames = [[(2.0, 1.0, 0.2, 12)] if s < 36 or s >= 96 else [] for s in range(132)]
+    sn = build(frames)
+    res = track_snapshots(sn, params(), resets=[60])
+    assert len(chains(link_still_trackers(res, sn, params(), resets=[60]))) == 2
+
+
+def test_walkers_and_short_trackers_are_not_linked():
+    from stages.track import link_still_trackers
+
+    # a walker (0.8 m/s) leaves, another walks off from where it was lost: not still, not linked
+    frames = [[(0.067 * s, 0.0, 0.15, 6)] if s < 30 else ([(2.0 + 0.067 * (s - 60), 0.0, 0.15, 6)] if s >= 60 else [])
+              for s in range(90)]
+    sn = build(frames)
+    assert len(chains(link_still_trackers(track_snapshots(sn, params()), sn, params()))) == 2
+    # a tracker shorter than still_min_s gives no evidence of stillness
+    frames = [[(2.0, 1.0, 0.2, 12)] if s < 6 or s >= 60 else [] for s in range(96)]
+    sn = build(frames)
+    assert len(chains(link_still_trackers(track_snapshots(sn, params()), sn, params()))) == 2
+
+
+def test_track_shell_applies_permanence_unless_off(tmp_path: Path):
+    frames = [[(2.0, 1.0, 0.2, 12)] if s < 36 or s >= 96 else [] for s in range(132)]
+    write_snapshots(tmp_path / "snapshots.parquet", build(frames))
+    res = track(tmp_path, params())
+    assert res.n_trackers == 1 and read_metadata(tmp_path / "tracks.parquet")["counts"]["reappearances"] == 1
+    assert np.all(np.diff(read_tracks(tmp_path)["scan_index"].to_numpy()) >= 0)
+    res = track(tmp_path, params(permanence=False), force=True)
+    assert res.n_trackers == 2 and "reappearances" not in read_metadata(tmp_path / "tracks.parquet")["counts"]

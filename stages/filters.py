@@ -455,16 +455,38 @@ def percepts_of_folder(folder: Path, log: Path, params: FilterParams | None = No
     return compute_percepts(scans, snaps, read_tracks(folder), commands, trials, mount, params)
 
 
-def extract_percepts(dir_or_log: str | Path, out: str | Path | None = None, params: FilterParams | None = None,
-                     *, work: str | Path | None = None, force: bool = False) -> Path:
-    """Run what a babbling log needs (ingest → individuate → track) and write its percepts table.
+def has_trials(log: str | Path) -> bool:
+    """Whether ``log`` is a simulated babbling log (an MCAP whose ``opal`` metadata names a scenario
+    with babbling trials, and which has ``/cmd`` and ``/events``): read from the summary, cheaply."""
+    p = Path(log)
+    if not p.is_file():
+        return False
+    try:
+        from mcap.reader import make_reader
 
-    ``dir_or_log``: a log (artifacts go to ``work``) or a folder of artifacts beside its log. ``out``
-    defaults to ``FOLDER/percepts.parquet``. Returns the path written.
-    """
+        with p.open("rb") as fh:
+            if fh.read(8) != b"\x89MCAP0\r\n":
+                return False
+            fh.seek(0)
+            reader = make_reader(fh)
+            summary = reader.get_summary()
+            topics = {c.topic for c in summary.channels.values()} if summary is not None else set()
+            if not {"/cmd", "/events"} <= topics:
+                return False
+            for rec in reader.iter_metadata():
+                if rec.name == "opal":
+                    babbling = json.loads(rec.metadata.get("params", "{}")).get("babbling", {})
+                    return int(babbling.get("trials", 0)) > 0
+    except Exception:  # noqa: BLE001 - a log we cannot read this way is no babbling log; ingest says why
+        return False
+    return False
+
+
+def write_percepts(folder: str | Path, log: str | Path, dest: str | Path, params: FilterParams | None = None
+                   ) -> Path:
+    """Compute the percepts of a prepared folder and write them to ``dest`` (atomically)."""
     p = params or FilterParams()
-    folder, log = prepare(dir_or_log, work, force=force)
-    dest = Path(out) if out is not None else folder / PERCEPTS_FILE
+    folder, log = Path(folder), Path(log)
     table = percepts_of_folder(folder, log, p)
     _, _, mount = read_log_inputs(log)
     write_table(table, dest, PERCEPTS_SCHEMA, "percepts", params=to_dict(p), source={"log": str(log)},
@@ -474,7 +496,19 @@ def extract_percepts(dir_or_log: str | Path, out: str | Path | None = None, para
                        "object_theta_source": OBJECT_THETA_SOURCE,
                        "steps": table.num_rows, "perceived": int(np.sum(table["valid"].to_numpy()))},
                 force=True)
-    return dest
+    return Path(dest)
+
+
+def extract_percepts(dir_or_log: str | Path, out: str | Path | None = None, params: FilterParams | None = None,
+                     *, work: str | Path | None = None, force: bool = False) -> Path:
+    """Run what a babbling log needs (ingest → individuate → track) and write its percepts table.
+
+    ``dir_or_log``: a log (artifacts go to ``work``) or a folder of artifacts beside its log. ``out``
+    defaults to ``FOLDER/percepts.parquet``. Returns the path written.
+    """
+    folder, log = prepare(dir_or_log, work, force=force)
+    dest = Path(out) if out is not None else folder / PERCEPTS_FILE
+    return write_percepts(folder, log, dest, params)
 
 
 def read_percepts(path: str | Path) -> pa.Table:
@@ -564,7 +598,7 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     :class:`InputError` (writing nothing) when no action at all can be learned, naming why for each.
     """
     from .artifacts import check_destination
-    from .learn_actions import ActionLearningParams, learn_actions, write_actions
+    from .learn_actions import ActionLearningParams
 
     dest = check_destination(out, force)
     p = params if params is not None else ActionLearningParams(utility=utility)
@@ -573,14 +607,26 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     base = Path(work) if work is not None else dest.parent / (dest.stem + "-work")
     if not logs:
         raise ParameterError("no logs given")
-    tables, notes, used = [], [], []
+    paths = []
     stems: dict[str, int] = {}
     for log in logs:
         lp = Path(log)
         name = lp.stem if lp.is_file() else lp.name
         stems[name] = stems.get(name, 0) + 1
         sub = base / (name if stems[name] == 1 else f"{name}-{stems[name]}")
-        pp = extract_percepts(lp, params=filter_params, work=sub if lp.is_file() else None, force=force)
+        paths.append(extract_percepts(lp, params=filter_params, work=sub if lp.is_file() else None, force=force))
+    return learn_from_percepts(paths, [Path(g) for g in logs], dest, p, force=force)
+
+
+def learn_from_percepts(percepts: Sequence[Path], logs: Sequence[Path], dest: str | Path, params: Any,
+                        force: bool = False) -> LearnResult:
+    """Learn the object's actions from percept tables (one per log, named by ``logs``) and write
+    them to ``dest``; the cross-log step of `opal learn-actions` and `opal run`."""
+    from .learn_actions import learn_actions, write_actions
+
+    p = params
+    tables, notes, used = [], [], []
+    for pp, lp in zip(percepts, logs):
         t = read_percepts(pp)
         n_valid = int(np.sum(t["valid"].to_numpy()))
         if t.num_rows == 0:

@@ -1,0 +1,70 @@
+"""``opal run LOG... --out DIR``: every stage each log needs, cached, on a process pool or Dask."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from .app import app, fail, handled
+
+
+@app.command()
+@handled
+def run(
+    logs: list[Path] = typer.Argument(..., help="logs (any format `opal ingest` reads), or folders of logs"),
+    out: Path = typer.Option(..., "--out", "-o", help="output folder: DIR/<log name>/ per log, fleet results in DIR"),
+    params: Path = typer.Option(None, "--params", help="TOML file: tables [ingest] [discovery] [shapes] "
+                                                       "[structural] [filters] [actions]"),
+    workers: int = typer.Option(1, "--workers", "-j", help="logs processed in parallel (local process pool)"),
+    scheduler: str = typer.Option(None, "--scheduler", help="a Dask distributed scheduler address "
+                                                            "(tcp://HOST:PORT) to run the graph on instead"),
+    dry_run: bool = typer.Option(False, "--dry-run", help="print the plan (what is cached, what would run, why)"),
+    force: bool = typer.Option(False, "--force", help="re-run every stage, overwriting what is there"),
+) -> None:
+    """Run ingest → individuate → track → shapes → models (→ percepts for babbling logs) on every
+    log, then the class set over all logs and the actions over the babbling logs. A stage re-runs
+    only when its inputs, its parameters or opal's version changed."""
+    import time
+
+    from stages.pipeline import dry_run as plan, find_logs, load_run_params, run_pipeline
+
+    p = load_run_params(params)
+    if dry_run:
+        found = find_logs(logs)
+        steps = plan(found, out, p, force)
+        n_run = sum(1 for s in steps if s.state != "cached")
+        for s in steps:
+            where = Path(s.log).name if s.log else str(out)
+            typer.echo(f"{'run ' if s.state != 'cached' else 'skip'}  {where:<28} {s.stage:<14} {s.state}"
+                       f"{'' if not s.key else '  ' + s.key[:12]}")
+        typer.echo(f"plan: {len(found)} logs, {len(steps)} steps, {n_run} to run, {len(steps) - n_run} cached")
+        return
+    t0 = time.perf_counter()
+    count = {"n": 0}
+    total = len(find_logs(logs))
+
+    def on_log(r) -> None:  # type: ignore[no-untyped-def]
+        count["n"] += 1
+        if r.error is not None:
+            typer.echo(f"[{count['n']}/{total}] {r.log}: FAILED: {r.error}", err=True)
+            return
+        ran = ", ".join(f"{n} {s:.1f} s" for n, s in r.ran) or "nothing to do"
+        typer.echo(f"[{count['n']}/{total}] {r.folder}: {ran}"
+                   + (f" ({len(r.cached)} cached)" if r.cached else "") + f"  [{time.perf_counter() - t0:.1f} s]")
+
+    def on_fleet(name: str, state: str) -> None:
+        typer.echo(f"      {out}: {name}: {state}")
+
+    rep = run_pipeline(logs, out, p, workers=workers, scheduler=scheduler, force=force, on_log=on_log,
+                       on_fleet=on_fleet)
+    n_ok = len(rep.logs) - len(rep.failed)
+    typer.echo(f"{out}: {n_ok} of {len(rep.logs)} logs done, {rep.work_done} stages run, in {rep.seconds:.1f} s")
+    errs = [s for _, s in rep.fleet if s.startswith("error")]
+    if rep.failed or errs:
+        for r in rep.failed:
+            typer.echo(f"  failed: {r.log}: {r.error}", err=True)
+        for e in errs:
+            typer.echo(f"  failed: {e}", err=True)
+        fail(f"{len(rep.failed)} of {len(rep.logs)} logs failed" + (f", {len(errs)} fleet steps failed" if errs else ""),
+             code=1)

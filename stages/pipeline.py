@@ -1,0 +1,773 @@
+"""The stage graph, declared in one place, and its runner with content-addressed caching.
+
+``opal run LOG... --out DIR`` runs every stage each log needs, in graph order, into
+``DIR/<log name>/``, then the cross-log (fleet) stages into ``DIR/``.
+
+Graph
+-----
+Per log (:data:`LOG_STAGES`, in order; ``inputs`` name artifacts of the same log folder, ``log`` is
+the source log itself):
+
+========== ========================================== ===================================== ===========
+stage      inputs                                     outputs                               parameters
+========== ========================================== ===================================== ===========
+ingest     log                                        scans                                 ``[ingest]``
+individuate scans                                     grid, snapshots, labels               ``[discovery]``
+track      snapshots                                  tracks, track_relations               ``[discovery]``
+shapes     scans, snapshots, tracks                   shapes, shape_events                  ``[shapes]``
+models     scans, snapshots, tracks                   models                                ``[structural]``
+percepts   log, scans, snapshots, tracks              percepts  (babbling logs only)        ``[filters]``
+========== ========================================== ===================================== ===========
+
+Across logs (:data:`FLEET_STAGES`): ``classify`` grows one class set over the logs in the order
+given (log *i* is classified against the classes after log *i − 1*; its folder keeps
+``classes.parquet`` and ``assignments.parquet``, and ``DIR/classes.parquet`` is the final set);
+``learn-actions`` learns the object's actions from the percepts of every babbling log
+(``DIR/actions.json``).
+
+Caching
+-------
+Every stage run has a *key*: the SHA-256 of the stage's name, opal's version, the parameters the
+stage reads, and the keys of its inputs (the key of the stage that made an artifact, or for the
+source log the SHA-256 of its content). Keys chain, so they are known before anything runs:
+``--dry-run`` prints the plan from them. After a stage succeeds its manifest
+``.opal/STAGE.json`` records the key and each output's size and modification time. A stage is
+*cached* when its manifest's key equals the key now and its outputs are still as recorded; else it
+runs. A changed parameter changes the key of the stages that read it and, through the chain, of
+every stage downstream, and of no other. Each artifact is written atomically by its stage and
+the manifest is written last, so a run killed mid-stage leaves no half artifact and the next run
+redoes only the unfinished stage (a ``running`` claim written before a stage starts marks its
+outputs as the pipeline's own, so a rerun may replace them). Outputs the pipeline did not make
+(no manifest) are never overwritten without ``--force``. The source log's content hash is
+remembered by (path, size, modification time), so re-running on unchanged inputs reads no log.
+
+Execution
+---------
+Logs are independent until the fleet stages: with ``workers > 1`` they run in a local process
+pool; with ``scheduler=ADDRESS`` on a Dask distributed cluster (per-log chains are
+``client.map``-ed over the logs, the classify chain and action learning are Dask tasks that
+depend on them). The same functions run either way, so the artifacts are identical. A log that
+fails (unreadable, no laser topic...) is reported with its error; the others finish.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import shutil
+import time
+import warnings
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field as dc_field
+from pathlib import Path
+from typing import Any
+
+from .artifacts import OPAL_VERSION, atomic_path
+from .errors import InputError, OpalError, OutputError, ParameterError
+from .params import from_dict, load_toml, to_dict
+
+MANIFEST_DIR = ".opal"
+SOURCE_FILE = "source.json"
+
+#: file name of every artifact the graph knows
+ARTIFACTS: dict[str, str] = {
+    "scans": "scans.parquet", "grid": "grid.parquet", "snapshots": "snapshots.parquet",
+    "labels": "labels.parquet", "tracks": "tracks.parquet", "track_relations": "track_relations.parquet",
+    "shapes": "shapes.parquet", "shape_events": "shape_events.parquet", "models": "models.parquet",
+    "percepts": "percepts.parquet", "classes": "classes.parquet", "assignments": "assignments.parquet",
+    "actions": "actions.json",
+}
+
+#: log suffixes a folder of logs is searched for (besides rosbag2 folders)
+LOG_SUFFIXES = (".mcap", ".bag", ".log", ".log.gz", ".clf", ".clf.gz")
+
+
+# ---------------------------------------------------------------------------------------------
+# parameters: one TOML file, one table per parameter class
+
+def _param_classes() -> dict[str, type]:
+    from .discovery_params import DiscoveryParams
+    from .filters import FilterParams
+    from .ingest import IngestParams
+    from .learn_actions import ActionLearningParams
+    from .perceive_shapes import ShapeParams
+    from .structural import StructuralParams
+
+    return {"ingest": IngestParams, "discovery": DiscoveryParams, "shapes": ShapeParams,
+            "structural": StructuralParams, "filters": FilterParams, "actions": ActionLearningParams}
+
+
+@dataclass(frozen=True)
+class RunParams:
+    """The parameters of every stage: one dataclass per TOML table (``[discovery]``, ...)."""
+
+    tables: dict[str, Any]
+
+    def __getitem__(self, name: str) -> Any:
+        return self.tables[name]
+
+
+def load_run_params(path: str | Path | None = None, overrides: dict[str, dict[str, Any]] | None = None
+                    ) -> RunParams:
+    """Defaults, overridden by the tables of a TOML file and then by ``overrides``
+    (``{"discovery": {"delta_I": 0.4}}``). An unknown table or parameter is an error."""
+    classes = _param_classes()
+    doc: dict[str, Any] = load_toml(path) if path is not None else {}
+    source = str(path) if path is not None else "parameters"
+    for k, v in (overrides or {}).items():
+        doc.setdefault(k, {}).update(v)
+    unknown = sorted(set(doc) - set(classes))
+    if unknown:
+        raise ParameterError(f"{source}: unknown table(s) {', '.join(unknown)}; valid: {', '.join(classes)}")
+    tables = {}
+    for name, cls in classes.items():
+        values = doc.get(name, {})
+        if not isinstance(values, dict):
+            raise ParameterError(f"{source}: {name} must be a table of parameters")
+        tables[name] = from_dict(cls, values, source=f"{source} [{name}]")
+    return RunParams(tables)
+
+
+# ---------------------------------------------------------------------------------------------
+# the graph
+
+@dataclass(frozen=True)
+class Stage:
+    """One transform: what it reads and writes, which parameters it reads, how it runs."""
+
+    name: str
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+    table: str | None                        # the parameter table it reads, or None
+    run: Callable[[Path, Path, RunParams], None]   # (log, folder, params) for a log stage
+    fields: tuple[str, ...] | None = None    # the fields of the table it reads (None: all)
+    exclude: tuple[str, ...] = ()            # fields it does not read
+    applies: Callable[[Path], bool] | None = None  # whether a log needs it (None: every log)
+    doc: str = ""
+
+    def params_used(self, params: RunParams) -> dict[str, Any]:
+        if self.table is None:
+            return {}
+        d = to_dict(params[self.table])
+        if self.fields is not None:
+            d = {k: d[k] for k in self.fields}
+        return {k: v for k, v in d.items() if k not in self.exclude}
+
+
+def _run_ingest(log: Path, folder: Path, params: RunParams) -> None:
+    from .ingest import ingest
+
+    ingest(log, folder / ARTIFACTS["scans"], params["ingest"], force=True)
+
+
+def _run_individuate(log: Path, folder: Path, params: RunParams) -> None:
+    from .individuate import individuate
+
+    individuate(folder / ARTIFACTS["scans"], folder, params["discovery"], force=True)
+
+
+def _run_track(log: Path, folder: Path, params: RunParams) -> None:
+    from .track import track
+
+    track(folder, params["discovery"], force=True)
+
+
+def _run_shapes(log: Path, folder: Path, params: RunParams) -> None:
+    from .perceive_shapes import learn_shapes
+
+    learn_shapes(folder, params["shapes"], force=True, scans=folder / ARTIFACTS["scans"])
+
+
+def _run_models(log: Path, folder: Path, params: RunParams) -> None:
+    from .structural import build_models
+
+    build_models(folder, params["structural"], force=True)
+
+
+def _run_percepts(log: Path, folder: Path, params: RunParams) -> None:
+    from .filters import write_percepts
+
+    write_percepts(folder, log, folder / ARTIFACTS["percepts"], params["filters"])
+
+
+def is_babbling_log(log: Path) -> bool:
+    """A simulated log with motor commands and numbered trials: the percepts stage applies."""
+    from .filters import has_trials
+
+    return has_trials(log)
+
+
+#: tracking reads these fields of [discovery]; individuation reads the others
+TRACK_ONLY = ("delta_T", "delta_R", "missing_frames")
+
+LOG_STAGES: tuple[Stage, ...] = (
+    Stage("ingest", ("log",), ("scans",), "ingest", _run_ingest, doc="the scan table"),
+    Stage("individuate", ("scans",), ("grid", "snapshots", "labels"), "discovery", _run_individuate,
+          exclude=TRACK_ONLY, doc="background model, snapshots (§4.2.1)"),
+    Stage("track", ("snapshots",), ("tracks", "track_relations"), "discovery", _run_track,
+          doc="trackers, merges and splits (§4.2.2)"),
+    Stage("shapes", ("scans", "snapshots", "tracks"), ("shapes", "shape_events"), "shapes", _run_shapes,
+          doc="perceptual shape models (§4.2.3)"),
+    Stage("models", ("scans", "snapshots", "tracks"), ("models",), "structural", _run_models,
+          doc="structural shape models (ch. 5)"),
+    Stage("percepts", ("log", "scans", "snapshots", "tracks"), ("percepts",), "filters", _run_percepts,
+          applies=is_babbling_log, doc="perceptual filters of the object (§6.3)"),
+)
+
+#: the cross-log stages, run after every log's chain (see the module docstring)
+FLEET_STAGES: tuple[tuple[str, tuple[str, ...], str], ...] = (
+    ("classify", ("shapes",), "shapes"),
+    ("learn-actions", ("percepts",), "actions"),
+)
+
+
+def stage(name: str) -> Stage:
+    for s in LOG_STAGES:
+        if s.name == name:
+            return s
+    raise ParameterError(f"unknown stage {name!r}; valid: {', '.join(s.name for s in LOG_STAGES)}")
+
+
+def graph_order() -> list[str]:
+    """Every stage name in the order they run (checking that each input is made upstream)."""
+    made = {"log"}
+    for s in LOG_STAGES:
+        missing = [i for i in s.inputs if i not in made]
+        if missing:
+            raise AssertionError(f"stage {s.name} reads {missing} before any stage makes it")
+        made.update(s.outputs)
+    for name, inputs, _ in FLEET_STAGES:
+        assert all(i in made for i in inputs), name
+    return [s.name for s in LOG_STAGES] + [f[0] for f in FLEET_STAGES]
+
+
+def producers() -> dict[str, str]:
+    return {o: s.name for s in LOG_STAGES for o in s.outputs}
+
+
+# ---------------------------------------------------------------------------------------------
+# keys and manifests
+
+def _digest(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _log_files(log: Path) -> list[Path]:
+    if log.is_dir():
+        return sorted(p for p in log.rglob("*") if p.is_file())
+    return [log]
+
+
+def log_hash(log: Path, folder: Path) -> str:
+    """SHA-256 of the log's content (a folder: of its files), remembered by (path, size, mtime)."""
+    files = _log_files(log)
+    if not files:
+        raise InputError(f"{log}: empty folder, not a log")
+    stamp = [[str(f), f.stat().st_size, f.stat().st_mtime_ns] for f in files]
+    memo = folder / MANIFEST_DIR / SOURCE_FILE
+    with contextlib.suppress(OSError, ValueError, KeyError):
+        d = json.loads(memo.read_text())
+        if d["stamp"] == stamp:
+            return str(d["sha256"])
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode())
+        with f.open("rb") as fh:
+            while chunk := fh.read(1 << 22):
+                h.update(chunk)
+    digest = h.hexdigest()
+    with contextlib.suppress(OSError):
+        memo.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(memo) as tmp:
+            tmp.write_text(json.dumps({"stamp": stamp, "sha256": digest}))
+    return digest
+
+
+def stage_key(name: str, params_used: dict[str, Any], input_keys: dict[str, str]) -> str:
+    return _digest({"stage": name, "version": OPAL_VERSION, "params": params_used, "inputs": input_keys})
+
+
+def _stat(p: Path) -> list[int] | None:
+    try:
+        st = p.stat()
+    except OSError:
+        return None
+    return [st.st_size, st.st_mtime_ns]
+
+
+def _manifest_path(folder: Path, name: str) -> Path:
+    return folder / MANIFEST_DIR / f"{name}.json"
+
+
+def read_manifest(folder: Path, name: str) -> dict[str, Any] | None:
+    with contextlib.suppress(OSError, ValueError):
+        d = json.loads(_manifest_path(folder, name).read_text())
+        if isinstance(d, dict):
+            return d
+    return None
+
+
+def _write_manifest(folder: Path, name: str, d: dict[str, Any]) -> None:
+    p = _manifest_path(folder, name)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(p) as tmp:
+        tmp.write_text(json.dumps(d, indent=1, sort_keys=True))
+
+
+def cache_state(folder: Path, name: str, key: str, outputs: Sequence[Path]) -> str:
+    """``cached``, or why the stage must run: ``new``, ``changed`` (key), ``outputs changed``,
+    ``interrupted``."""
+    m = read_manifest(folder, name)
+    if m is None:
+        return "new"
+    if m.get("state") != "done":
+        return "interrupted"
+    if m.get("key") != key:
+        return "changed"
+    recorded = m.get("outputs", {})
+    for p in outputs:
+        if recorded.get(p.name) != _stat(p):
+            return "outputs changed"
+    return "cached"
+
+
+def _claim(folder: Path, name: str, key: str, outputs: Sequence[Path], force: bool) -> None:
+    """Refuse outputs the pipeline did not make (unless ``force``); mark the stage as running."""
+    if not force and read_manifest(folder, name) is None:
+        mine = [p for p in outputs if p.exists()]
+        if mine:
+            raise OutputError(f"{mine[0]}: already exists and was not made by `opal run` "
+                              "(use --force to overwrite)")
+    _write_manifest(folder, name, {"key": key, "state": "running", "started": time.time()})
+
+
+def _done(folder: Path, name: str, key: str, outputs: Sequence[Path], seconds: float) -> None:
+    _write_manifest(folder, name, {"key": key, "state": "done", "seconds": round(seconds, 3),
+                                   "outputs": {p.name: _stat(p) for p in outputs}})
+
+
+# ---------------------------------------------------------------------------------------------
+# planning
+
+@dataclass
+class StepPlan:
+    """One stage of one log (or a fleet stage): its key and whether it runs."""
+
+    stage: str
+    key: str
+    state: str                 # "cached" or the reason it runs
+    log: str | None = None     # the log (None for fleet stages)
+
+
+@dataclass
+class LogPlan:
+    log: Path
+    folder: Path
+    steps: list[StepPlan]
+    keys: dict[str, str]       # artifact name -> key of the stage that makes it
+    error: str | None = None
+
+
+def log_folders(logs: Sequence[Path], out: Path) -> list[Path]:
+    """``out/<log name>`` for each log, a suffix ``-2``, ``-3`` for repeated names."""
+    seen: dict[str, int] = {}
+    folders = []
+    for log in logs:
+        name = log.name
+        for suf in (".gz", ".mcap", ".bag", ".log", ".clf"):
+            if name.endswith(suf) and name != suf:
+                name = name[: -len(suf)]
+        seen[name] = seen.get(name, 0) + 1
+        folders.append(out / (name if seen[name] == 1 else f"{name}-{seen[name]}"))
+    return folders
+
+
+def plan_log(log: Path, folder: Path, params: RunParams, force: bool = False) -> LogPlan:
+    """The keys and states of every stage ``log`` needs (nothing runs; the log is hashed)."""
+    keys: dict[str, str] = {}
+    steps: list[StepPlan] = []
+    try:
+        if not log.exists():
+            raise InputError(f"{log}: no such file")
+        keys["log"] = log_hash(log, folder)
+        for s in LOG_STAGES:
+            if s.applies is not None and not s.applies(log):
+                continue
+            key = stage_key(s.name, s.params_used(params), {i: keys[i] for i in s.inputs})
+            outs = [folder / ARTIFACTS[o] for o in s.outputs]
+            state = "forced" if force else cache_state(folder, s.name, key, outs)
+            steps.append(StepPlan(s.name, key, state, str(log)))
+            for o in s.outputs:
+                keys[o] = key
+    except OpalError as err:
+        return LogPlan(log, folder, steps, keys, error=str(err))
+    except OSError as err:
+        return LogPlan(log, folder, steps, keys, error=f"{log}: cannot read ({err.strerror or err})")
+    return LogPlan(log, folder, steps, keys)
+
+
+def _upstream_ran(steps: list[StepPlan]) -> None:
+    """A stage downstream of one that runs runs too (its key changes with its inputs' anyway;
+    this only matters for 'outputs changed' upstream, whose key is the same)."""
+    running: set[str] = set()
+    prod = producers()
+    for st in steps:
+        s = stage(st.stage)
+        if st.state == "cached" and any(prod.get(i) in running for i in s.inputs):
+            st.state = "upstream re-ran"
+        if st.state != "cached":
+            running.add(st.stage)
+
+
+def plan_fleet(plans: Sequence[LogPlan], out: Path, params: RunParams, force: bool = False) -> list[StepPlan]:
+    """Keys and states of the cross-log stages, from the per-log keys."""
+    steps: list[StepPlan] = []
+    ok = [p for p in plans if p.error is None]
+    prev = "none"
+    for p in ok:
+        if "shapes" not in p.keys:
+            continue
+        key = stage_key("classify", to_dict(params["shapes"]), {"shapes": p.keys["shapes"], "classes": prev})
+        outs = [p.folder / ARTIFACTS["classes"], p.folder / ARTIFACTS["assignments"]]
+        state = "forced" if force else cache_state(p.folder, "classify", key, outs)
+        steps.append(StepPlan("classify", key, state, str(p.log)))
+        prev = key
+    if steps:
+        state = "forced" if force else cache_state(out, "classes", prev, [out / ARTIFACTS["classes"]])
+        steps.append(StepPlan("classes", prev, state))
+    babbling = [p for p in ok if "percepts" in p.keys]
+    if babbling:
+        key = stage_key("learn-actions", to_dict(params["actions"]),
+                        {str(i): p.keys["percepts"] for i, p in enumerate(babbling)})
+        state = "forced" if force else cache_state(out, "learn-actions", key, [out / ARTIFACTS["actions"]])
+        steps.append(StepPlan("learn-actions", key, state))
+    # a classify step after one that runs runs too
+    running = False
+    for st in steps:
+        if st.stage in ("classify", "classes"):
+            if running and st.state == "cached":
+                st.state = "upstream re-ran"
+            running = running or st.state != "cached"
+    return steps
+
+
+# ---------------------------------------------------------------------------------------------
+# running
+
+@dataclass
+class LogResult:
+    log: str
+    folder: str
+    ran: list[tuple[str, float]] = dc_field(default_factory=list)    # (stage, seconds)
+    cached: list[str] = dc_field(default_factory=list)
+    warnings: list[str] = dc_field(default_factory=list)
+    error: str | None = None
+
+
+def run_log(log: str | Path, folder: str | Path, params: RunParams, force: bool = False) -> LogResult:
+    """Run the stages ``log`` needs into ``folder`` (cached ones are skipped). Never raises for
+    the log's own problems: the error is in the result."""
+    log, folder = Path(log), Path(folder)
+    res = LogResult(str(log), str(folder))
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        res.error = f"{folder}: cannot create folder ({err.strerror})"
+        return res
+    plan = plan_log(log, folder, params, force)
+    if plan.error is not None:
+        res.error = plan.error
+        return res
+    _upstream_ran(plan.steps)
+    for st in plan.steps:
+        s = stage(st.stage)
+        outs = [folder / ARTIFACTS[o] for o in s.outputs]
+        if st.state == "cached":
+            res.cached.append(s.name)
+            continue
+        try:
+            _claim(folder, s.name, st.key, outs, force)
+            t0 = time.perf_counter()
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                s.run(log, folder, params)
+            res.warnings.extend(f"{s.name}: {w.message}" for w in caught)
+            _done(folder, s.name, st.key, outs, time.perf_counter() - t0)
+            res.ran.append((s.name, time.perf_counter() - t0))
+        except OpalError as err:
+            res.error = f"{s.name}: {err}"
+            return res
+        except OSError as err:
+            res.error = f"{s.name}: {err.filename or log}: {err.strerror or err}"
+            return res
+    return res
+
+
+def run_classify_step(folder: str | Path, prev_classes: str | Path | None, key: str, params: RunParams,
+                      force: bool = False) -> str:
+    """Classify one log's shapes against the classes after the previous log; returns the class file."""
+    from .classify import classify
+
+    folder = Path(folder)
+    outs = [folder / ARTIFACTS["classes"], folder / ARTIFACTS["assignments"]]
+    if force or cache_state(folder, "classify", key, outs) != "cached":
+        _claim(folder, "classify", key, outs, force)
+        t0 = time.perf_counter()
+        classify(folder, params["shapes"], classes_file=prev_classes, force=True)
+        _done(folder, "classify", key, outs, time.perf_counter() - t0)
+    return str(outs[0])
+
+
+def publish_classes(src: str | Path, out: str | Path, key: str, force: bool = False) -> str:
+    out = Path(out)
+    dest = out / ARTIFACTS["classes"]
+    if not force and cache_state(out, "classes", key, [dest]) == "cached":
+        return str(dest)
+    _claim(out, "classes", key, [dest], force)
+    with atomic_path(dest) as tmp:
+        shutil.copyfile(src, tmp)
+    _done(out, "classes", key, [dest], 0.0)
+    return str(dest)
+
+
+def run_learn_actions(folders: Sequence[str | Path], logs: Sequence[str | Path], out: str | Path, key: str,
+                      params: RunParams, force: bool = False) -> str:
+    from .filters import learn_from_percepts
+
+    out = Path(out)
+    dest = out / ARTIFACTS["actions"]
+    if not force and cache_state(out, "learn-actions", key, [dest]) == "cached":
+        return str(dest)
+    _claim(out, "learn-actions", key, [dest], force)
+    t0 = time.perf_counter()
+    learn_from_percepts([Path(f) / ARTIFACTS["percepts"] for f in folders], [Path(g) for g in logs], dest,
+                        params["actions"], force=True)
+    _done(out, "learn-actions", key, [dest], time.perf_counter() - t0)
+    return str(dest)
+
+
+@dataclass
+class RunReport:
+    """What ``opal run`` did."""
+
+    logs: list[LogResult]
+    fleet: list[tuple[str, str]]          # (stage, "ran" | "cached" | error)
+    seconds: float
+
+    @property
+    def failed(self) -> list[LogResult]:
+        return [r for r in self.logs if r.error is not None]
+
+    @property
+    def work_done(self) -> int:
+        return sum(len(r.ran) for r in self.logs) + sum(1 for _, s in self.fleet if s == "ran")
+
+
+def find_logs(paths: Iterable[str | Path]) -> list[Path]:
+    """The logs named: files as they are; a rosbag2 folder (``metadata.yaml``) as one log; any other
+    folder searched (not recursively) for logs, in name order."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if not p.exists():
+            raise InputError(f"{p}: no such file or folder")
+        if p.is_dir() and not (p / "metadata.yaml").exists():
+            found = sorted(q for q in p.iterdir()
+                           if (q.is_file() and q.name.endswith(LOG_SUFFIXES) and not q.name.startswith("."))
+                           or (q.is_dir() and (q / "metadata.yaml").exists()))
+            if not found:
+                raise InputError(f"{p}: no logs in this folder (looked for {', '.join(LOG_SUFFIXES)} and "
+                                 "rosbag2 folders)")
+            out.extend(found)
+        else:
+            out.append(p)
+    if not out:
+        raise ParameterError("no logs given")
+    return out
+
+
+def dry_run(logs: Sequence[Path], out: Path, params: RunParams, force: bool = False) -> list[StepPlan]:
+    """The plan: every stage of every log and every fleet stage, with ``cached`` or why it runs."""
+    plans = [plan_log(log, f, params, force) for log, f in zip(logs, log_folders(logs, out))]
+    steps: list[StepPlan] = []
+    for p in plans:
+        _upstream_ran(p.steps)
+        steps.extend(p.steps)
+        if p.error is not None:
+            steps.append(StepPlan("(log)", "", f"error: {p.error}", str(p.log)))
+    return steps + plan_fleet(plans, out, params, force)
+
+
+def _connect(address: str) -> Any:
+    try:
+        from distributed import Client
+    except ImportError as err:  # pragma: no cover - a dependency
+        raise ParameterError("--scheduler needs dask.distributed (pip install 'dask[distributed]')") from err
+    try:
+        return Client(address, timeout="10s", set_as_default=False)
+    except (OSError, TimeoutError, ValueError) as err:
+        raise InputError(f"cannot reach the Dask scheduler at {address} within 10 s ({err})") from None
+
+
+def _log_results(logs: Sequence[Path], folders: Sequence[Path], params: RunParams, force: bool, workers: int,
+                 client: Any, on_log: Callable[[LogResult], None]) -> list[LogResult]:
+    args = [(str(lg), str(f)) for lg, f in zip(logs, folders)]
+    results: list[LogResult | None] = [None] * len(args)
+    if client is not None:
+        from distributed import as_completed
+
+        futs = client.map(run_log, [a[0] for a in args], [a[1] for a in args], params=params, force=force,
+                          pure=False)
+        index = {f.key: i for i, f in enumerate(futs)}
+        for fut in as_completed(futs, loop=client.loop):
+            r = fut.result()
+            results[index[fut.key]] = r
+            on_log(r)
+    elif workers > 1 and len(args) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed as done
+
+        with ProcessPoolExecutor(max_workers=min(workers, len(args)), mp_context=mp.get_context("spawn"),
+                                 initializer=_worker_init) as pool:
+            futs = {pool.submit(run_log, a[0], a[1], params, force): i for i, a in enumerate(args)}
+            for fut in done(futs):
+                r = fut.result()
+                results[futs[fut]] = r
+                on_log(r)
+    else:
+        for i, a in enumerate(args):
+            results[i] = run_log(a[0], a[1], params, force)
+            on_log(results[i])  # type: ignore[arg-type]
+    return [r for r in results if r is not None]
+
+
+def _worker_init() -> None:
+    """One thread of BLAS per worker process: the pool is the parallelism."""
+    for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(v, "1")
+
+
+def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams | None = None, *,
+                 workers: int = 1, scheduler: str | None = None, force: bool = False,
+                 on_log: Callable[[LogResult], None] | None = None,
+                 on_fleet: Callable[[str, str], None] | None = None) -> RunReport:
+    """Run the graph over the logs ``paths`` name into ``out`` (see the module docstring)."""
+    t0 = time.perf_counter()
+    params = params or load_run_params()
+    if workers < 1:
+        raise ParameterError(f"--workers must be at least 1, not {workers}")
+    logs = find_logs(paths)
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OutputError(f"{out}: cannot create folder ({err.strerror})") from err
+    folders = log_folders(logs, out)
+    client = _connect(scheduler) if scheduler else None
+    try:
+        results = _log_results(logs, folders, params, force, workers, client, on_log or (lambda r: None))
+        fleet = _run_fleet(logs, folders, results, out, params, force, client, on_fleet or (lambda s, m: None))
+    finally:
+        if client is not None:
+            client.close()
+    return RunReport(results, fleet, time.perf_counter() - t0)
+
+
+def _run_fleet(logs: Sequence[Path], folders: Sequence[Path], results: Sequence[LogResult], out: Path,
+               params: RunParams, force: bool, client: Any, on_fleet: Callable[[str, str], None]
+               ) -> list[tuple[str, str]]:
+    ok = [i for i, r in enumerate(results) if r.error is None]
+    plans = [plan_log(logs[i], folders[i], params) for i in ok]
+    steps = plan_fleet(plans, out, params, force)
+    done: list[tuple[str, str]] = []
+
+    def note(name: str, state: str) -> None:
+        done.append((name, state))
+        on_fleet(name, state)
+
+    submit = (lambda fn, *a, **k: client.submit(fn, *a, pure=False, **k)) if client is not None else None
+    # the class set, grown log after log (a chain of tasks on a cluster)
+    cls_steps = [s for s in steps if s.stage == "classify"]
+    by_log = {str(p.log): p for p in plans}
+    prev: Any = None
+    for st in cls_steps:
+        p = by_log[st.log]  # type: ignore[index]
+        if submit is not None:
+            prev = submit(run_classify_step, str(p.folder), prev, st.key, params, force)
+        else:
+            try:
+                prev = run_classify_step(p.folder, prev, st.key, params, force)
+            except OpalError as err:
+                note("classify", f"error: {p.log}: {err}")
+                prev = None
+                break
+        note(f"classify {p.folder.name}", "cached" if st.state == "cached" else "ran")
+    final = [s for s in steps if s.stage == "classes"]
+    tasks: list[tuple[str, Any, str]] = []
+    if final and prev is not None:
+        if submit is not None:
+            tasks.append(("classes", submit(publish_classes, prev, str(out), final[0].key, force), final[0].state))
+        else:
+            publish_classes(prev, out, final[0].key, force)
+            note("classes", "cached" if final[0].state == "cached" else "ran")
+    la = [s for s in steps if s.stage == "learn-actions"]
+    if la:
+        bab = [p for p in plans if "percepts" in p.keys]
+        args = ([str(p.folder) for p in bab], [str(p.log) for p in bab], str(out), la[0].key, params, force)
+        if submit is not None:
+            tasks.append(("learn-actions", submit(run_learn_actions, *args), la[0].state))
+        else:
+            try:
+                run_learn_actions(*args)
+                note("learn-actions", "cached" if la[0].state == "cached" else "ran")
+            except OpalError as err:
+                note("learn-actions", f"error: {err}")
+    for name, fut, state in tasks:
+        try:
+            fut.result()
+            note(name, "cached" if state == "cached" else "ran")
+        except OpalError as err:
+            note(name, f"error: {err}")
+    return done
+
+
+def artifact_digest(path: str | Path) -> str:
+    """SHA-256 of an artifact's content: a Parquet table's columns and its parameters (not the
+    paths it records, nor wall-clock columns ``*_seconds``), a JSON file's content less its
+    ``source``. Equal digests = the same result."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    p = Path(path)
+    if p.suffix == ".json":
+        d = json.loads(p.read_text())
+        if isinstance(d, dict):
+            d.pop("source", None)
+        return _digest(d)
+    t = pq.read_table(p)
+    md = t.schema.metadata or {}
+    t = t.drop_columns([c for c in t.column_names if c.endswith("_seconds")])
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, t.schema.remove_metadata()) as w:
+        w.write_table(t.replace_schema_metadata(None))
+    h = hashlib.sha256(sink.getvalue().to_pybytes())
+    h.update(md.get(b"opal:params", b""))
+    return h.hexdigest()
+
+
+def folder_digests(out: str | Path) -> dict[str, str]:
+    """``artifact_digest`` of every artifact under ``out`` (relative path → digest)."""
+    out = Path(out)
+    names = set(ARTIFACTS.values())
+    return {str(p.relative_to(out)): artifact_digest(p) for p in sorted(out.rglob("*"))
+            if p.is_file() and p.name in names and MANIFEST_DIR not in p.parts}
+
+
+def params_fingerprint(params: RunParams) -> dict[str, Any]:
+    """The parameters as plain tables (for reports)."""
+    return {k: to_dict(v) for k, v in params.tables.items()}
+
+
+__all__ = ["LOG_STAGES", "FLEET_STAGES", "Stage", "RunParams", "load_run_params", "run_pipeline", "dry_run",
+           "find_logs", "graph_order", "run_log", "RunReport", "LogResult", "artifact_digest", "folder_digests"]

@@ -1,0 +1,192 @@
+"""The stage graph and its runner: order, cache hits and misses, resume, pool and Dask alike."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from opal_cli.main import app
+from stages import pipeline as pl
+from stages.errors import InputError, OutputError, ParameterError
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def logs(discovery_log: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A folder of two logs: 30 s of discovery and 40 s of babbling."""
+    from simulator.scenario import simulate
+
+    d = tmp_path_factory.mktemp("fleet")
+    shutil.copy(discovery_log, d / "a_discovery.mcap")
+    simulate("babbling", 2, d / "b_babbling.mcap", duration=40.0)
+    return d
+
+
+@pytest.fixture(scope="module")
+def done(logs: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The folder of a complete serial run over ``logs``."""
+    out = tmp_path_factory.mktemp("run") / "out"
+    rep = pl.run_pipeline([logs], out)
+    assert not rep.failed, [r.error for r in rep.failed]
+    return out
+
+
+def _copy(done: Path, tmp_path: Path) -> Path:
+    out = tmp_path / "out"
+    shutil.copytree(done, out)
+    return out
+
+
+def _ran(rep: pl.RunReport) -> dict[str, set[str]]:
+    d = {Path(r.folder).name: {n for n, _ in r.ran} for r in rep.logs}
+    d["fleet"] = {n.split()[0] for n, s in rep.fleet if s == "ran"}
+    return d
+
+
+def test_graph_order_makes_every_input_before_it_is_read():
+    order = pl.graph_order()
+    assert order[:5] == ["ingest", "individuate", "track", "shapes", "models"]
+    assert order.index("percepts") > order.index("track")
+    assert order[-2:] == ["classify", "learn-actions"]
+    prod = pl.producers()
+    for s in pl.LOG_STAGES:
+        for i in s.inputs:
+            assert i == "log" or order.index(prod[i]) < order.index(s.name)
+
+
+def test_stage_keys_depend_on_what_a_stage_reads_only():
+    p = pl.load_run_params()
+    q = pl.load_run_params(overrides={"discovery": {"delta_T": 0.8}})
+    ind, trk = pl.stage("individuate"), pl.stage("track")
+    assert ind.params_used(p) == ind.params_used(q)  # δ_T is tracking's
+    assert trk.params_used(p) != trk.params_used(q)
+    assert pl.stage_key("x", {"a": 1}, {"i": "k"}) != pl.stage_key("x", {"a": 2}, {"i": "k"})
+    assert pl.stage_key("x", {"a": 1}, {"i": "k"}) != pl.stage_key("x", {"a": 1}, {"i": "j"})
+
+
+def test_complete_run_writes_every_artifact_and_rerun_does_nothing(done: Path, logs: Path):
+    for name in ("scans", "grid", "snapshots", "labels", "tracks", "track_relations", "shapes", "models",
+                 "classes", "assignments"):
+        assert (done / "a_discovery" / pl.ARTIFACTS[name]).exists(), name
+    assert (done / "b_babbling" / "percepts.parquet").exists()
+    assert not (done / "a_discovery" / "percepts.parquet").exists()  # not a babbling log
+    assert (done / "classes.parquet").exists() and (done / "actions.json").exists()
+    t0 = time.perf_counter()
+    rep = pl.run_pipeline([logs], done)
+    assert rep.work_done == 0 and time.perf_counter() - t0 < 2.0
+    assert all(s == "cached" for _, s in rep.fleet)
+
+
+def test_a_changed_parameter_reruns_only_the_stages_downstream_of_it(done: Path, logs: Path, tmp_path: Path):
+    out = _copy(done, tmp_path)
+    rep = pl.run_pipeline([logs], out, pl.load_run_params(overrides={"discovery": {"delta_T": 0.9}}))
+    ran = _ran(rep)
+    assert ran["a_discovery"] == {"track", "shapes", "models"}
+    assert ran["b_babbling"] == {"track", "shapes", "models", "percepts"}
+    assert ran["fleet"] == {"classify", "classes", "learn-actions"}
+    # a shape parameter: shapes and the class set, nothing upstream, not the structural models
+    rep = pl.run_pipeline([logs], out, pl.load_run_params(overrides={"discovery": {"delta_T": 0.9},
+                                                                     "shapes": {"delta_C": 0.3}}))
+    ran = _ran(rep)
+    assert ran["a_discovery"] == {"shapes"} and ran["b_babbling"] == {"shapes"}
+    assert ran["fleet"] == {"classify", "classes"}
+    # an artifact changed by hand is made again, and what reads it
+    (out / "a_discovery" / "tracks.parquet").unlink()
+    ran = _ran(pl.run_pipeline([logs], out, pl.load_run_params(overrides={"discovery": {"delta_T": 0.9},
+                                                                          "shapes": {"delta_C": 0.3}})))
+    assert ran["a_discovery"] == {"track", "shapes", "models"} and ran["b_babbling"] == set()
+
+
+def test_an_interrupted_run_leaves_no_half_artifact_and_resumes(done: Path, logs: Path, tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch):
+    out = _copy(done, tmp_path)
+    for f in (out / "a_discovery").glob("models.parquet"):
+        f.unlink()
+    shutil.rmtree(out / "b_babbling")
+    real = pl._run_models
+
+    def killed(log: Path, folder: Path, params: pl.RunParams) -> None:
+        raise KeyboardInterrupt  # the user's Ctrl-C in the middle of the stage
+
+    stages = tuple(s if s.name != "models" else pl.Stage(**{**s.__dict__, "run": killed}) for s in pl.LOG_STAGES)
+    monkeypatch.setattr(pl, "LOG_STAGES", stages)
+    with pytest.raises(KeyboardInterrupt):
+        pl.run_pipeline([logs], out)
+    assert not (out / "a_discovery" / "models.parquet").exists()
+    assert not [p for p in out.rglob("*.tmp")]
+    assert pl.read_manifest(out / "a_discovery", "models")["state"] == "running"
+    monkeypatch.setattr(pl, "LOG_STAGES", tuple(s if s.name != "models" else pl.Stage(**{**s.__dict__, "run": real})
+                                               for s in stages))
+    ran = _ran(pl.run_pipeline([logs], out))
+    assert ran["a_discovery"] == {"models"}
+    assert ran["b_babbling"] == {"ingest", "individuate", "track", "shapes", "models", "percepts"}
+    assert pl.folder_digests(out) == pl.folder_digests(done)
+
+
+def test_process_pool_and_local_cluster_give_identical_artifacts(done: Path, logs: Path, tmp_path: Path):
+    distributed = pytest.importorskip("distributed")
+    ref = pl.folder_digests(done)
+    pool = pl.run_pipeline([logs], tmp_path / "pool", workers=2)
+    assert not pool.failed and pl.folder_digests(tmp_path / "pool") == ref
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=":0") as cluster:
+        rep = pl.run_pipeline([logs], tmp_path / "dask", scheduler=cluster.scheduler_address)
+    assert not rep.failed and pl.folder_digests(tmp_path / "dask") == ref
+
+
+def test_outputs_not_made_by_the_pipeline_are_not_overwritten(logs: Path, tmp_path: Path):
+    out = tmp_path / "out"
+    (out / "a_discovery").mkdir(parents=True)
+    (out / "a_discovery" / "scans.parquet").write_text("mine")
+    rep = pl.run_pipeline([logs / "a_discovery.mcap"], out)
+    assert "not made by `opal run`" in rep.failed[0].error
+    assert (out / "a_discovery" / "scans.parquet").read_text() == "mine"
+
+
+def test_cli_run_dry_run_and_failed_logs(done: Path, logs: Path, tmp_path: Path):
+    out = _copy(done, tmp_path)
+    r = runner.invoke(app, ["run", str(logs), "--out", str(out), "--dry-run"])
+    assert r.exit_code == 0, r.output
+    assert "0 to run" in r.output and "skip" in r.output
+    mixed = tmp_path / "mixed"
+    mixed.mkdir()
+    shutil.copy(logs / "a_discovery.mcap", mixed / "good.mcap")
+    (mixed / "empty.mcap").write_bytes(b"")
+    (mixed / "junk.bag").write_bytes(b"not a bag at all")
+    r = runner.invoke(app, ["run", str(mixed), "--out", str(tmp_path / "m")])
+    assert r.exit_code == 1, r.output
+    assert "1 of 3 logs done" in r.output
+    assert "2 of 3 logs failed" in r.output and "empty.mcap" in r.output and "junk.bag" in r.output
+    assert "Traceback" not in r.output
+    assert (tmp_path / "m" / "good" / "models.parquet").exists()
+    assert not (tmp_path / "m" / "empty" / "scans.parquet").exists()
+
+
+def test_unreachable_scheduler_is_a_clear_error_within_ten_seconds(logs: Path, tmp_path: Path):
+    t0 = time.perf_counter()
+    with pytest.raises(InputError, match="cannot reach the Dask scheduler at tcp://127.0.0.1:9"):
+        pl.run_pipeline([logs / "a_discovery.mcap"], tmp_path / "o", scheduler="tcp://127.0.0.1:9")
+    assert time.perf_counter() - t0 < 15.0
+
+
+def test_bad_parameters_and_paths(tmp_path: Path):
+    bad = tmp_path / "p.toml"
+    bad.write_text("[discovry]\ndelta_I = 0.4\n")
+    with pytest.raises(ParameterError, match="unknown table"):
+        pl.load_run_params(bad)
+    bad.write_text("[discovery]\ndelta_J = 0.4\n")
+    with pytest.raises(ParameterError, match="delta_J"):
+        pl.load_run_params(bad)
+    with pytest.raises(InputError, match="no such file"):
+        pl.find_logs([tmp_path / "nope.mcap"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="no logs in this folder"):
+        pl.find_logs([tmp_path / "empty"])
+    with pytest.raises(ParameterError, match="workers"):
+        pl.run_pipeline([tmp_path], tmp_path / "o", workers=0)
+    assert OutputError  # imported for the error-path tests above

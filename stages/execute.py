@@ -67,10 +67,40 @@ class ExecParams:
     clearance: float = field(0.26, unit="m", lo=0.0, hi=2.0, doc="robot centre to obstacles on a path")
     lookahead: float = field(0.3, unit="m", lo=0.05, hi=3.0, doc="pure-pursuit lookahead")
     pose_tol: float = field(0.05, unit="m", lo=0.005, hi=1.0, doc="go-to-pose position tolerance")
-    heading_tol: float = field(4.0, unit="deg", lo=0.1, hi=90.0, doc="go-to-pose heading tolerance")
+    heading_tol: float = field(1.5, unit="deg", lo=0.1, hi=90.0, doc="go-to-pose heading tolerance")
     k_angle: float = field(1.2, unit="1/s", lo=0.0, hi=20.0, doc="closed law: turn rate per rad of angle error")
     k_goal: float = field(0.8, unit="1/s", lo=0.0, hi=20.0, doc="closed law: turn rate per rad of push heading error")
+    push_deadband: float = field(8.0, unit="deg", lo=0.0, hi=90.0,
+                                 doc="closed law, pushing: the angle is corrected towards 90 only beyond this "
+                                     "(a small offset on the bumper is harmless; steering at the goal wins)")
+    reverse_max: float = field(0.3, unit="m", lo=0.0, hi=2.0,
+                               doc="go-to-pose: a goal behind the robot and nearer than this is reached backwards")
     settle: float = field(2.5, unit="s", lo=0.0, hi=60.0, doc="after success, time run on to let the robot stop")
+    push_lookahead: float = field(0.5, unit="m", lo=0.05, hi=5.0,
+                                  doc="closed law: the push heading error is the bearing of the goal's "
+                                      "lateral offset seen from at least this far along the push")
+    finish_fraction: float = field(0.2, unit="", lo=0.0, hi=1.0,
+                                   doc="once a norm goal holds, its action runs on until the predicted "
+                                       "location is this fraction of the goal radius from the centre, or "
+                                       "stops nearing it")
+    near_pose: float = field(0.15, unit="m", lo=0.0, hi=2.0,
+                             doc="a searched pose this near is driven to directly (no A* detour behind it)")
+    localise_model: bool = field(True, doc="locate the object by localising its scans against its "
+                                           "structural shape model (ch. 5) instead of the centroid alone")
+    localise_every: int = field(6, unit="scans", lo=1, hi=1000,
+                                doc="localise one scan in this many (between them, the centroid plus the "
+                                    "last localisation's offset)")
+    localise_starts: int = field(8, unit="starts", lo=1, hi=360,
+                                 doc="object headings tried when the object is first localised")
+    localise_max_shift: float = field(0.2, unit="m", lo=0.01, hi=2.0,
+                                      doc="a localisation farther than this from the centroid estimate is rejected")
+    localise_max_exterior: float = field(0.03, unit="m", lo=0.001, hi=1.0,
+                                         doc="a localisation with a larger exterior error is rejected")
+    model_views: int = field(16, unit="scans", lo=2, hi=360,
+                             doc="scans of the shape model (the robot circling the object, ch. 5)")
+    model_radius: float = field(1.0, unit="m", lo=0.2, hi=8.0, doc="radius of the circle of the model's scans")
+    model_pose_sigma: float = field(0.04, unit="m", lo=0.0, hi=1.0,
+                                    doc="localisation error of the model's scan poses before alignment")
 
     def __post_init__(self) -> None:
         validate(self)
@@ -151,8 +181,12 @@ def build_map(poses: list[Pose], scans: list[np.ndarray], angles: np.ndarray, re
 
 def percepts_from_scan(ranges: np.ndarray, angles: np.ndarray, laser_pose: Pose, base_pose: Pose,
                        bmap: BeliefMap, prev_location: np.ndarray | None, params: ExecParams,
-                       beam_deg0: float = 0.0, beam_step_deg: float = 1.0) -> dict[str, Any]:
-    """The percepts of §6.3 from one scan (see the module docstring); ⊥ (NaN) when no object."""
+                       beam_deg0: float = 0.0, beam_step_deg: float = 1.0,
+                       offset: np.ndarray | None = None) -> dict[str, Any]:
+    """The percepts of §6.3 from one scan (see the module docstring); ⊥ (NaN) when no object.
+
+    ``location`` is the centroid of the object's readings (``centroid``) moved ``object_depth`` m
+    away from the laser, or, given ``offset`` (m, laser frame), moved by that vector."""
     lx, ly, lth = laser_pose
     r = np.asarray(ranges, dtype=np.float64)
     ok = np.isfinite(r)
@@ -181,14 +215,136 @@ def percepts_from_scan(ranges: np.ndarray, angles: np.ndarray, laser_pose: Pose,
     if best is None:
         return z
     g = best
-    c = np.array([px[g].mean(), py[g].mean()])
-    d = c - np.array([lx, ly])
-    c = c + params.object_depth * d / max(float(np.linalg.norm(d)), 1e-9)
-    if (g.min() <= 1 or g.max() >= len(r) - 2) and prev_location is not None:
+    raw = np.array([px[g].mean(), py[g].mean()])
+    d = raw - np.array([lx, ly])
+    if offset is None:
+        c = raw + params.object_depth * d / max(float(np.linalg.norm(d)), 1e-9)
+    else:
+        cth, sth = math.cos(lth), math.sin(lth)
+        c = raw + np.array([cth * offset[0] - sth * offset[1], sth * offset[0] + cth * offset[1]])
+    cut = bool(g.min() <= 1 or g.max() >= len(r) - 2)
+    if cut and prev_location is not None:
         c = np.asarray(prev_location, dtype=np.float64)   # cut by the edge of the view: keep the last centre
     z.update(distance=float(r[g].min()), angle=float(beam_deg0 + beam_step_deg * g.mean()), location=c,
-             support=g)
+             support=g, centroid=raw, cut=cut)
     return z
+
+
+# ---------------------------------------------------------------------------------------------
+# the object's location from its structural shape model (thesis §6.5: "Object localization,
+# described in the previous chapter, provides the position and heading of the object")
+
+
+_MODELS: dict[tuple[Any, ...], tuple[Any, np.ndarray]] = {}
+
+
+def object_model(name: str, params: ExecParams, laser: Any = None, seed: int = 0) -> tuple[Any, np.ndarray]:
+    """The structural shape model (ch. 5) of catalogue object ``name`` and its hull centroid (the
+    model-frame point reported as ``location``), cached per process.
+
+    Built the way chapter 5 builds one: ``model_views`` scans of the object from a circle of
+    ``model_radius`` m (the robot circling it, :func:`simulator.views.ring_views`), the object's
+    support being the beams with a return (nothing else is in view), scan poses perturbed by a
+    localisation error of ``model_pose_sigma`` m, then aligned (:func:`stages.align.align`). The robot
+    learns the model before the tasks (it is prior experience, as in the thesis); no ground truth of
+    the task is used.
+    """
+    from simulator.laser import LaserParams
+    from simulator.views import ring_views
+
+    from .align import Scan, ShapeModel, align
+    from .recognize import hull
+
+    lp = laser or LaserParams()
+    key = (name, params.model_views, params.model_radius, params.model_pose_sigma, seed, lp)
+    if key not in _MODELS:
+        rng = np.random.default_rng(seed)
+        T, ranges, _ = ring_views(name, params.model_views, params.model_radius, 0.0, rng, lp)
+        angles = lp.angles
+        scans = tuple(Scan(np.asarray(r, np.float64), np.flatnonzero(np.isfinite(r)), angles) for r in ranges)
+        noisy = np.array(T, dtype=np.float64)
+        noisy[:, :2] += params.model_pose_sigma * rng.standard_normal((len(T), 2))
+        model = align(ShapeModel(scans, noisy)).model
+        c = hull(model).centroid
+        _MODELS[key] = (model, np.array([c[0], c[1], 0.0]))
+    return _MODELS[key]
+
+
+class ObjectLocaliser:
+    """Refines the ``location`` percept by localising the object's scan against its shape model
+    (:func:`stages.recognize.localise`) one scan in ``localise_every``; in between, the location is
+    the centroid of the readings plus the offset (in the laser frame) that the last localisation
+    found between the centroid and the model's centre. Adds ``heading`` (rad) when localised."""
+
+    def __init__(self, model: Any, ref: np.ndarray, angles: np.ndarray, params: ExecParams) -> None:
+        self.model, self.ref, self.angles, self.p = model, np.asarray(ref, np.float64), angles, params
+        self.offset: np.ndarray | None = None      # laser-frame vector centroid → centre
+        self.frame: np.ndarray | None = None       # map pose of the model frame at the last fix
+        self.loc_at_fix: np.ndarray | None = None
+        self.k = 0
+        self.calls = 0
+        self.fixes = 0
+        self.wall_s = 0.0
+
+    def _try(self, ranges: np.ndarray, support: np.ndarray, laser: np.ndarray, loc_guess: np.ndarray) -> Any:
+        from .align import Scan, compose_pose, invert_pose
+        from .errors import InputError
+        from .recognize import localise, object_pose
+
+        scan = Scan(np.where(np.isfinite(ranges), ranges, np.inf), support, self.angles)
+        if self.frame is not None and self.loc_at_fix is not None:
+            fr = self.frame.copy()
+            fr[:2] += loc_guess - self.loc_at_fix
+            frames = [fr]
+        else:
+            frames = []
+            for h in np.linspace(0.0, 2 * math.pi, self.p.localise_starts, endpoint=False):
+                ch, sh = math.cos(h), math.sin(h)
+                rx, ry = ch * self.ref[0] - sh * self.ref[1], sh * self.ref[0] + ch * self.ref[1]
+                frames.append(np.array([loc_guess[0] - rx, loc_guess[1] - ry, h]))
+        best = None
+        for fr in frames:
+            est = compose_pose(invert_pose(fr), laser)
+            try:
+                L = localise(self.model, scan, est)
+            except InputError:
+                return None
+            if best is None or L.bv < best.bv:
+                best = L
+        if best is None:
+            return None
+        pose = object_pose(laser, best.pose, self.ref)
+        return best, pose, compose_pose(laser, invert_pose(best.pose))
+
+    def update(self, z: dict[str, Any], ranges: np.ndarray, laser_pose: Pose) -> None:
+        if "centroid" not in z or not math.isfinite(z["distance"]):
+            return
+        self.k += 1
+        due = self.offset is None or self.k % self.p.localise_every == 0
+        if due and not z.get("cut", False):
+            t0 = time.perf_counter()
+            laser = np.asarray(laser_pose, dtype=np.float64)
+            got = self._try(np.asarray(ranges, np.float64), np.asarray(z["support"]), laser,
+                            np.asarray(z["location"], np.float64))
+            self.calls += 1
+            self.wall_s += time.perf_counter() - t0
+            if got is not None:
+                L, pose, frame = got
+                shift = float(np.linalg.norm(pose[:2] - np.asarray(z["location"])))
+                if L.max_exterior <= self.p.localise_max_exterior and shift <= self.p.localise_max_shift:
+                    lth = float(laser[2])
+                    d = pose[:2] - np.asarray(z["centroid"])
+                    c, s_ = math.cos(-lth), math.sin(-lth)
+                    self.offset = np.array([c * d[0] - s_ * d[1], s_ * d[0] + c * d[1]])
+                    self.frame, self.loc_at_fix = np.asarray(frame, np.float64), pose[:2].copy()
+                    self.fixes += 1
+                else:
+                    self.frame = None          # start afresh from several headings next time
+        if self.offset is not None and not z.get("cut", False):
+            lth = float(laser_pose[2])
+            c, s_ = math.cos(lth), math.sin(lth)
+            o = self.offset
+            z["location"] = np.asarray(z["centroid"]) + np.array([c * o[0] - s_ * o[1], s_ * o[0] + c * o[1]])
 
 
 def predict_pose(pose: Pose, pending: list[tuple[float, float]], dt: float) -> Pose:
@@ -199,14 +355,23 @@ def predict_pose(pose: Pose, pending: list[tuple[float, float]], dt: float) -> P
     return p
 
 
-def predicted_change(z: dict[str, Any], pose: Pose, pred: Pose, mount: Pose, pushing: bool) -> dict[str, Any]:
-    """Change of distance, angle and location expected when the robot goes from ``pose`` to ``pred``
-    (the object still, or carried along when ``pushing``)."""
+def predicted_change(z: dict[str, Any], pose: Pose, pred: Pose, mount: Pose,
+                     contact_range: float | None = None) -> dict[str, Any]:
+    """Change of distance, angle and location expected when the robot goes from ``pose`` to ``pred``.
+
+    The object stays still, except that, ahead of the robot, it is carried along by the part of the
+    forward travel left once the gap ``distance − contact_range`` (the range at which the bumper
+    touches it, m) is closed. ``contact_range`` None: never carried."""
     loc = np.asarray(z["location"], dtype=np.float64)
     L0, L1 = compose(pose, mount), compose(pred, mount)
     fwd = np.array([math.cos(pose[2]), math.sin(pose[2])])
     step = np.array(pred[:2]) - np.array(pose[:2])
-    moved = loc + (float(np.dot(step, fwd)) * fwd if pushing else 0.0)
+    travel = float(np.dot(step, fwd))
+    carried = 0.0
+    ahead = abs(float(z.get("angle", math.nan)) - 90.0) < 45.0
+    if contact_range is not None and travel > 0.0 and ahead and math.isfinite(float(z["distance"])):
+        carried = max(0.0, travel - max(0.0, float(z["distance"]) - contact_range))
+    moved = loc + carried * fwd
 
     def bearing(L: Pose, c: np.ndarray) -> float:
         return math.degrees(float(wrap_angle(math.atan2(c[1] - L[1], c[0] - L[0]) - L[2])))
@@ -314,6 +479,11 @@ def pursue(pose: Pose, path: list[tuple[float, float]], heading: float | None, p
             tgt = path[j]
             break
     alpha = float(wrap_angle(math.atan2(tgt[1] - y, tgt[0] - x) - th))
+    if dgoal < params.reverse_max and abs(alpha) > math.radians(120):
+        # a little behind: back up to it, steering the tail
+        beta = float(wrap_angle(alpha - math.pi))
+        v = -min(v_max, 0.8 * dgoal + 0.02)
+        return (v, max(-w_max, min(w_max, -1.0 * beta))), False
     if abs(alpha) > math.radians(35):
         return (0.0, math.copysign(w_max, alpha) * min(1.0, abs(alpha) / 0.5)), False
     ld = max(math.hypot(tgt[0] - x, tgt[1] - y), 1e-3)
@@ -349,11 +519,17 @@ def law_command(step: PlanStep, z: dict[str, Any], change: dict[str, Any], law: 
     if a.filter == "distance" and v > 0:
         return v, max(-0.4, min(0.4, params.k_angle * e_ang))
     if a.direction is not None:
+        # steer the push at the goal: the goal's offset across the (predicted) heading seen from at
+        # least push_lookahead m along it, and keep the object centred on the bumper
         loc = np.asarray(z["location"]) + np.asarray(change["location"])
-        gx, gy = np.asarray(step.term.center, dtype=np.float64)
-        e_goal = float(wrap_angle(math.atan2(gy - loc[1], gx - loc[0]) - pred_heading))
-        v = max(v, 0.05) if np.linalg.norm(loc - np.array([gx, gy])) > 0.05 else v
-        return v, max(-0.4, min(0.4, params.k_angle * e_ang + params.k_goal * e_goal))
+        d = np.asarray(step.term.center, dtype=np.float64) - loc
+        hx, hy = math.cos(pred_heading), math.sin(pred_heading)
+        along, lateral = float(d[0] * hx + d[1] * hy), float(hx * d[1] - hy * d[0])
+        e_goal = math.atan2(lateral, max(along, params.push_lookahead))
+        v = float(a.control[0]) * min(1.0, max(0.0, along) / a.epsilon)
+        db = math.radians(params.push_deadband)
+        e_c = math.copysign(max(0.0, abs(e_ang) - db), e_ang)
+        return v, max(-0.4, min(0.4, params.k_angle * e_c + params.k_goal * e_goal))
     return v, w
 
 
@@ -373,6 +549,8 @@ class RunResult:
     trajectory: np.ndarray            # (T, 5): t, robot x, y (true), object x, y (true)
     log: list[tuple[float, str]]
     replans: int = 0
+    localise_s: float = 0.0           # wall-clock seconds spent localising the object's scans
+    localisations: int = 0            # scans localised against the shape model (accepted)
 
 
 class TaskWorld:
@@ -486,12 +664,18 @@ def run_task(goal: Goal, *, seed: int = 1, object_theta: float = 0.0, law: str =
     if p.law != law:
         p = ExecParams(**{**p.__dict__, "law": law})
     world = TaskWorld(seed, object_theta, object_pose)
+    if plan_params is None:   # a constant push must start on a line through the goal; a steering law
+        plan_params = PlanParams(dir_requirement="line" if law == "constant" else "cone")  # only near it
     planner = Planner(actions if actions is not None else thesis_actions(world.dt), plan_params)
+    localiser = None
+    if p.localise_model:
+        model, ref = object_model(world.obj.model.name, p, world.sc.laser)
+        localiser = ObjectLocaliser(model, ref, world.angles, p)
     logw = None
     if mcap is not None:
         logw = _open_log(mcap, world, goal, law)
     try:
-        return _run(goal, world, planner, p, bmap, logw, hide_object_after)
+        return _run(goal, world, planner, p, bmap, logw, hide_object_after, localiser)
     finally:
         if logw is not None:
             logw.close()
@@ -532,8 +716,30 @@ class _PlanLog:
         self.w.close()
 
 
+def _finishing(step: PlanStep, goal: Goal, z: dict[str, Any], zp: dict[str, Any], change: dict[str, Any],
+               p: ExecParams, pred: Pose) -> tuple[float, float] | None:
+    """Once the goal holds, the command that keeps improving on it, or None to stop.
+
+    A scalar action runs on until its scaled command dies out (eq. 6.11 reaches the goal value); a
+    dir[f_k] action on a norm goal runs on while its predicted location still nears the centre
+    along the heading and is farther than ``finish_fraction`` of the radius from it."""
+    if not any(step.term is t for t in goal.terms):
+        return None
+    c = law_command(step, z, change, p.law, p, pred[2])
+    if step.action.direction is not None and step.term.kind == "norm":
+        loc = np.asarray(zp["location"], dtype=np.float64)
+        d = np.asarray(step.term.center, dtype=np.float64) - loc
+        along = float(d[0] * math.cos(pred[2]) + d[1] * math.sin(pred[2]))
+        if along <= 0.005 or float(np.linalg.norm(d)) <= p.finish_fraction * step.term.bound or c[0] <= 0.005:
+            return None
+        return c
+    if abs(c[0]) < 0.02 and abs(c[1]) < 0.04:
+        return None
+    return c
+
+
 def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: BeliefMap | None,
-         logw: Any, hide_after: float | None) -> RunResult:
+         logw: Any, hide_after: float | None, localiser: ObjectLocaliser | None = None) -> RunResult:
     notes: list[tuple[float, str]] = []
 
     def note(text: str) -> None:
@@ -552,11 +758,12 @@ def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: Be
     lat_steps = int(round(world.sc.robot.latency / world.dt))
     issued: list[tuple[float, float]] = []
     mount = world.sim.mount
+    contact = world.sc.robot.bumper_front - mount[0]    # range at which the bumper touches (m)
     prev_loc: np.ndarray | None = None
     last_seen = world.t
     traj: list[tuple[float, ...]] = []
     mode: dict[str, Any] = {"kind": None}
-    search_s, searches, replans = 0.0, 0, 0
+    search_s, searches, replans, no_path = 0.0, 0, 0, 0
     progress: dict[str, Any] = {"key": None, "best": math.inf, "since": world.t}
     last_desc = ""
     z: dict[str, Any] = {}
@@ -577,6 +784,8 @@ def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: Be
         ox, oy, _ = world.sim.phys.pose(world.obj.entity_id) if world.obj.entity_id in world.sim.present else (math.nan,) * 3
         traj.append((world.t - t_start, tb[0], tb[1], ox, oy))
         z = percepts_from_scan(ranges, world.angles, lp, bel, bmap, prev_loc, p)
+        if localiser is not None:
+            localiser.update(z, ranges, lp)
         seen = math.isfinite(z["distance"])
         if seen:
             prev_loc = np.asarray(z["location"])
@@ -598,26 +807,25 @@ def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: Be
                     mode = {"kind": None}
             else:
                 mode = {"kind": None}
-                cmd = (0.0, 0.4)   # look for it
+                turn = 1.0
+                if prev_loc is not None:     # turn towards where it was last seen
+                    turn = math.copysign(1.0, float(wrap_angle(math.atan2(prev_loc[1] - pred[1], prev_loc[0] - pred[0])
+                                                               - pred[2])))
+                cmd = (0.0, 0.4 * turn)
         else:
-            pushing = z["distance"] <= 0.25   # the object at the bumper moves with the robot
-            change = predicted_change(z, bel, pred, mount, pushing)
+            change = predicted_change(z, bel, pred, mount, contact)
             zp = dict(z)
             for k in ("angle", "distance", "location"):
                 zp[k] = np.asarray(z[k]) + np.asarray(change[k]) if k == "location" else z[k] + change[k]
-            finishing = mode.get("kind") == "act" and goal.holds(z) and goal.holds(zp)
-            if finishing:
-                # keep the last action's law running until its scaled command dies out
-                c = law_command(mode["step"], z, change, p.law, p, pred[2])
-                if abs(c[0]) < 0.02 and abs(c[1]) < 0.04:
-                    finishing = False
-                else:
-                    cmd = c
-            if goal.holds(z) and goal.holds(zp) and not finishing:
-                success = True
-                note("goal achieved")
-                break
-            if mode.get("kind") == "goto":
+            finishing = False
+            if goal.holds(z) and goal.holds(zp):
+                c = _finishing(mode["step"], goal, z, zp, change, p, pred) if mode.get("kind") == "act" else None
+                if c is None:
+                    success = True
+                    note("goal achieved")
+                    break
+                cmd, finishing = c, True
+            if mode.get("kind") == "goto" and not finishing:
                 cmd, arrived = pursue(pred, mode["path"], mode["heading"], p)
                 if arrived and not pending_motion(pending):
                     note("reached the searched pose")
@@ -642,18 +850,20 @@ def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: Be
                     if replans > p.max_replans:
                         reason = f"gave up after {p.max_replans} pose searches"
                         break
-                    res, path = _search_and_path(step, z, bel, bmap, planner, p, world, prev_loc)
+                    res, path = _search_and_path(step, zp, pred, bmap, planner, p, world)
                     search_s += res.wall_s
                     searches += 1
                     note(f"pose search: {res.evaluations} observations, error {res.error:.3f}, "
                          f"pose ({res.pose[0]:.2f}, {res.pose[1]:.2f}, {math.degrees(res.pose[2]):.0f}°)"
                          + ("" if path else ": no path"))
                     if path is None:
-                        if replans > 3:
+                        no_path += 1
+                        if no_path > 3:
                             reason = "no reachable pose satisfies the context of " + str(step)
                             break
                         cmd = (-0.1, 0.0)
                     else:
+                        no_path = 0
                         d_path = sum(math.dist(a, b) for a, b in zip(path[:-1], path[1:]))
                         mode = {"kind": "goto", "path": path, "heading": res.pose[2], "t0": world.t,
                                 "budget": 20.0 + 2.0 * d_path / 0.2}
@@ -683,6 +893,8 @@ def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: Be
     for _ in range(int(round(p.settle / world.dt))):
         ranges, bel, lp, tb = world.sense()
         zz = percepts_from_scan(ranges, world.angles, lp, bel, bmap, prev_loc, p)
+        if localiser is not None:
+            localiser.update(zz, ranges, lp)
         if math.isfinite(zz["distance"]):
             final_z = zz
         world.act(0.0, 0.0)
@@ -691,6 +903,8 @@ def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: Be
         final["location_x"], final["location_y"] = (float(v) for v in final_z["location"])
     res = _finish(world, success, reason, t_start, search_s, searches, final, traj, notes, replans, p)
     res.time_s = t_done - t_start
+    if localiser is not None:
+        res.localise_s, res.localisations = localiser.wall_s, localiser.fixes
     return res
 
 
@@ -706,10 +920,13 @@ def _finish(world: TaskWorld, success: bool, reason: str, t_start: float | None,
                      np.array(traj, dtype=np.float64).reshape(-1, 5), notes, replans)
 
 
-def _search_and_path(step: PlanStep, z: dict[str, Any], bel: Pose, bmap: BeliefMap, planner: Planner,
-                     p: ExecParams, world: TaskWorld, loc: np.ndarray | None
-                     ) -> tuple[Any, list[tuple[float, float]] | None]:
-    """Pose search with simulated observations of the believed world, then an A* path there."""
+def _search_and_path(step: PlanStep, z: dict[str, Any], start: Pose, bmap: BeliefMap, planner: Planner,
+                     p: ExecParams, world: TaskWorld) -> tuple[Any, list[tuple[float, float]] | None]:
+    """Pose search with simulated observations of the believed world, then a path there.
+
+    ``z`` and ``start`` are the percepts and pose predicted for when the next command takes effect.
+    A pose within ``near_pose`` is driven to directly; a farther one by A* to a pre-pose behind it
+    (avoiding the object), then straight in along its heading."""
     loc = np.asarray(z["location"], dtype=np.float64)
     obs = make_observer(bmap, loc, p.object_radius, world.sim.mount, world.angles)
 
@@ -723,12 +940,13 @@ def _search_and_path(step: PlanStep, z: dict[str, Any], bel: Pose, bmap: BeliefM
             over += 0.3
         return over
 
-    res = search_pose(step.search_terms, obs, bel, around=loc, collision=collision, params=planner.params,
+    res = search_pose(step.search_terms, obs, start, around=loc, collision=collision, params=planner.params,
                       rng=np.random.default_rng(int(world.t * 1000) % 2**31), derive=derive)
-    # approach the final pose along its heading: a pre-pose behind it, then straight in
     gx, gy, gth = res.pose
+    if math.hypot(gx - start[0], gy - start[1]) <= p.near_pose:
+        return res, [(float(start[0]), float(start[1])), (gx, gy)]
     pre = (gx - 0.35 * math.cos(gth), gy - 0.35 * math.sin(gth))
-    path = astar(bmap, bel[:2], pre, p.path_res, p.clearance, [(float(loc[0]), float(loc[1]), p.object_radius)])
+    path = astar(bmap, start[:2], pre, p.path_res, p.clearance, [(float(loc[0]), float(loc[1]), p.object_radius)])
     if path is None:
         return res, None
     return res, path + [(gx, gy)]

@@ -19,14 +19,29 @@ Backward chaining (§6.6)
 ------------------------
 "The planner uses backward chaining with the constraints provided in an action's context": to
 satisfy a term, :meth:`Planner.decide` picks an action whose description changes the term's percept
-in the needed direction (``inc``/``dec`` on a scalar; ``dir[f_k]`` on a vector, which reduces
-:math:`\|f - c\|` only when :math:`f_k` points from ``f`` towards ``c``: that requirement, ours, is
-added to the action's context as the term ``misalignment ≤ acos(1 − ε')``). If the action's context
-holds, it runs; if one constraint fails, that constraint becomes the sub-goal, recursively; "when more
-than one precondition is not satisfied ... the robot simulates observations from possible robot
-poses to find a pose from which the perceptual context is satisfied" (:func:`search_pose`), goes
-there, then runs the action. The plan is reactive: it is recomputed from the current percepts at
-every step, so a broken context (an object that slid off the bumper) re-plans at once.
+in the needed direction (``inc``/``dec`` on a scalar; ``dir[f_k]`` on a vector). A ``dir[f_k]``
+action moves ``f`` along :math:`f_k`, so it brings ``f`` into ``‖f − c‖ < r`` only when :math:`f_k`
+points from ``f`` towards ``c``: that requirement, ours, is added to the action's context as a term on
+a derived percept, in one of two forms (:attr:`PlanParams.dir_requirement`):
+
+* ``line`` — ``miss ≤ β·r``: the line from ``f`` along :math:`f_k` passes within ``β·r`` of ``c``
+  (``miss`` is the perpendicular distance of ``c`` from that ray, m). Right for a law that holds its
+  command constant (eq. 6.10–6.12): a straight push ends no nearer to ``c`` than the line passes,
+  and the miss stays the same all along a straight push, however near ``c`` the object gets.
+* ``cone`` — ``misalignment ≤ min(tolerance, acos(1 − ε'))``: :math:`f_k` points at the disc of
+  radius ``β·r`` about ``c`` within the action's learned directional spread (``misalignment`` is
+  the angle between :math:`f_k` and the direction to ``c``, less the angle that disc subtends). Right for a law that keeps steering :math:`f_k` towards
+  ``c`` while it runs (the closed-loop law of §6.7.1).
+
+If the action's context holds, it runs; if one constraint fails, that constraint becomes the
+sub-goal, recursively; "when more than one precondition is not satisfied ... the robot simulates
+observations from possible robot poses to find a pose from which the perceptual context is
+satisfied" (:func:`search_pose`), goes there, then runs the action. Sequential satisfaction also
+fails, and the pose search is used, when a sub-goal would undo the constraint it serves (to reach
+``distance ≤ 0.22`` the approach needs ``distance ≥ 0.43`` first: backing off to approach again
+never gets inside 0.22) or when no chain satisfies the single failing constraint. The plan is
+reactive: it is recomputed from the current percepts at every step, so a broken context (an object
+that slid off the bumper) re-plans at once.
 
 Pose search
 -----------
@@ -63,6 +78,11 @@ Percepts = Mapping[str, Any]
 
 MISALIGNMENT = "misalignment"
 """Derived percept (deg): angle between ``f_k`` of a ``dir[f_k]`` action and the goal direction."""
+MISS = "miss"
+"""Derived percept (m): distance of the goal centre from the ray from ``f`` along ``f_k`` (the
+distance from ``f`` itself when the centre is behind)."""
+DERIVED = (MISALIGNMENT, MISS)
+DIR_REQUIREMENTS = ("line", "cone")
 
 
 class PlanningError(OpalError):
@@ -82,9 +102,20 @@ class PlanParams:
                                         doc="a sub-goal on angle aims this far inside its bound")
     subgoal_margin_distance: float = field(0.03, unit="m", lo=0.0, hi=5.0,
                                            doc="a sub-goal on distance aims this far inside its bound")
-    dir_tolerance: float = field(12.0, unit="deg", lo=0.5, hi=90.0,
-                                 doc="largest misalignment of f_k with the goal direction for a "
-                                     "dir[f_k] action to run (capped by acos(1 − ε'))")
+    dir_requirement: str = field("line", doc="how a dir[f_k] action must point at a norm goal: 'line' "
+                                             "(its line passes within dir_miss_fraction of the goal "
+                                             "radius: constant laws) or 'cone' (misalignment ≤ "
+                                             "dir_tolerance: laws that steer while they run)")
+    dir_miss_fraction: float = field(0.5, unit="", symbol="β", lo=0.01, hi=1.0,
+                                     doc="line requirement: largest miss of the push line, as a fraction "
+                                         "of the goal's radius r (miss ≤ β·r)")
+    dir_tolerance: float = field(25.0, unit="deg", lo=0.5, hi=90.0,
+                                 doc="cone requirement: largest misalignment of f_k with the direction "
+                                     "to the goal's inner disc (radius β·r) (capped by the learned "
+                                     "spread acos(1 − ε'))")
+    search_aim_dir: float = field(0.3, unit="", lo=0.0, hi=1.0,
+                                  doc="the pose search aims the alignment term at this fraction of its "
+                                      "bound (so the pose still satisfies it after the go-to-pose's errors)")
     search_restarts: int = field(12, unit="", lo=0, hi=200, doc="ring starts of the pose search")
     search_ring: float = field(0.6, unit="m", lo=0.1, hi=5.0, doc="radius of the ring of starts")
     search_step: float = field(0.2, unit="m", lo=0.001, hi=2.0, doc="first step of the compass search")
@@ -96,6 +127,9 @@ class PlanParams:
 
     def __post_init__(self) -> None:
         validate(self)
+        if self.dir_requirement not in DIR_REQUIREMENTS:
+            raise PlanningError(f"PlanParams.dir_requirement = {self.dir_requirement!r}; valid: "
+                                f"{', '.join(DIR_REQUIREMENTS)}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -320,9 +354,10 @@ class Decision:
         return " ⇐ ".join(str(s) for s in self.steps)
 
 
-def misalignment_deg(z: Percepts, k: str, center: Any) -> float:
+def misalignment_deg(z: Percepts, k: str, center: Any, radius: float = 0.0) -> float:
     """Angle (deg) between the vector percept ``z[k]`` and the direction from ``z['location']``
-    to ``center``; NaN when undefined."""
+    to ``center``, less the angle the disc of ``radius`` about ``center`` subtends (0 when ``z[k]``
+    points into the disc, or the location is inside it); NaN when undefined."""
     try:
         fk = np.asarray(z[k], dtype=np.float64)
         loc = np.asarray(z["location"], dtype=np.float64)
@@ -333,7 +368,29 @@ def misalignment_deg(z: Percepts, k: str, center: Any) -> float:
     if not (np.all(np.isfinite(fk)) and np.all(np.isfinite(d))) or n1 < 1e-12 or n2 < 1e-12:
         return math.nan
     c = float(np.clip(np.dot(fk, d) / (n1 * n2), -1.0, 1.0))
-    return math.degrees(math.acos(c))
+    if radius >= n2:
+        return 0.0
+    return max(0.0, math.degrees(math.acos(c) - math.asin(radius / n2)))
+
+
+def miss_distance(z: Percepts, k: str, center: Any) -> float:
+    """Distance (m) of ``center`` from the ray from ``z['location']`` along ``z[k]``: how near a
+    straight push along ``f_k`` brings the location to ``center`` (the distance from the location
+    itself when ``center`` is behind it); NaN when undefined."""
+    try:
+        fk = np.asarray(z[k], dtype=np.float64)
+        loc = np.asarray(z["location"], dtype=np.float64)
+    except KeyError:
+        return math.nan
+    d = np.asarray(center, dtype=np.float64) - loc
+    n1 = float(np.linalg.norm(fk))
+    if not (np.all(np.isfinite(fk)) and np.all(np.isfinite(d))) or n1 < 1e-12:
+        return math.nan
+    u = fk / n1
+    along = float(np.dot(d, u))
+    if along <= 0.0:
+        return float(np.linalg.norm(d))
+    return float(abs(d[0] * u[1] - d[1] * u[0]))
 
 
 class Planner:
@@ -368,53 +425,87 @@ class Planner:
         return p.subgoal_margin_angle if percept == "angle" else (
             p.subgoal_margin_distance if percept == "distance" else 0.0)
 
+    def alignment_term(self, a: Action, term: Term) -> Term | None:
+        """The requirement (ours) that a dir[f_k] action points at the centre of a norm goal term."""
+        if a.direction is None or term.kind != "norm":
+            return None
+        p = self.params
+        if p.dir_requirement == "line":
+            return Term(MISS, "value", "<=", p.dir_miss_fraction * term.bound)
+        cap = math.degrees(math.acos(max(-1.0, min(1.0, 1.0 - (a.epsilon_prime or 1.0)))))
+        return Term(MISALIGNMENT, "value", "<=", min(p.dir_tolerance, cap))
+
     def context_terms(self, a: Action, term: Term) -> list[Term]:
         """The action's context as terms, plus the alignment requirement of a dir[f_k] action."""
         ts = [term_of_constraint(c) for c in a.context]
-        if a.direction is not None and term.kind == "norm":
-            cap = math.degrees(math.acos(max(-1.0, min(1.0, 1.0 - (a.epsilon_prime or 1.0)))))
-            ts.append(Term(MISALIGNMENT, "value", "<=", min(self.params.dir_tolerance, cap)))
+        al = self.alignment_term(a, term)
+        if al is not None:
+            ts.append(al)
         return ts
 
     def evaluate(self, z: Percepts, a: Action, term: Term) -> dict[str, Any]:
-        """Percepts extended with the derived misalignment for (a, term)."""
+        """Percepts extended with the derived misalignment and miss for (a, term)."""
+        zz = dict(z)
         if a.direction is not None and term.kind == "norm":
-            zz = dict(z)
-            zz[MISALIGNMENT] = misalignment_deg(z, a.direction, term.center)
-            return zz
-        return dict(z)
+            zz[MISALIGNMENT] = misalignment_deg(z, a.direction, term.center,
+                                                self.params.dir_miss_fraction * term.bound)
+            zz[MISS] = miss_distance(z, a.direction, term.center)
+        return zz
 
-    def _chain(self, term: Term, z: Percepts, depth: int, seen: frozenset[tuple[str, str]]
-               ) -> tuple[list[PlanStep] | None, str]:
+    @staticmethod
+    def _opposes(sub: Term, ancestors: Sequence[Term], z: Percepts) -> Term | None:
+        """The ancestor term on the same percept that satisfying ``sub`` would undo (its need is the
+        opposite direction), if any."""
+        ns = sub.need(z)
+        for t in ancestors:
+            nt = t.need(z)
+            if t.percept == sub.percept and ns in ("inc", "dec") and nt in ("inc", "dec") and ns != nt:
+                return t
+        return None
+
+    def _chain(self, term: Term, z: Percepts, depth: int, seen: frozenset[tuple[str, str]],
+               ancestors: tuple[Term, ...] = ()) -> tuple[list[PlanStep] | None, str, Term | None]:
+        """Steps that achieve ``term``; or None, the reason and (when a sub-goal would undo an
+        ancestor term) that ancestor term, so the action whose context holds it searches a pose."""
         cands = [(i, a) for i, a in enumerate(self.actions) if self._reduces(a, term, z)]
         if not cands:
             if term.percept not in self.controllable():
-                return None, f"no action controls percept {term.percept!r}"
-            return None, f"no action changes {term.percept} the way {term} needs"
+                return None, f"no action controls percept {term.percept!r}", None
+            return None, f"no action changes {term.percept} the way {term} needs", None
         ranked = []
         for i, a in cands:
             zz = self.evaluate(z, a, term)
             fails = [c for c in self.context_terms(a, term) if not c.holds(zz)]
             ranked.append((i in self.blocked, len(fails), -a.utility, i, a, fails))
         ranked.sort(key=lambda r: r[:4])
-        reason = ""
+        reason, conflict = "", None
         target = term.target(self._margin(term.percept))
         for _, nf, _, i, a, fails in ranked:
+            pose_step = PlanStep(a, term, target, via_pose=True, search_terms=tuple(self.context_terms(a, term)))
             if nf == 0:
-                return [PlanStep(a, term, target)], ""
-            if nf == 1 and fails[0].percept != MISALIGNMENT and depth < self.params.max_depth:
-                key = (fails[0].percept, fails[0].op)
-                if key in seen:
-                    reason = f"cycle on {fails[0]}"
-                    continue
-                sub, why = self._chain(fails[0], z, depth + 1, seen | {key})
-                if sub is not None:
-                    return sub + [PlanStep(a, term, target)], ""
-                reason = why
-                continue
-            return [PlanStep(a, term, target, via_pose=True,
-                             search_terms=tuple(self.context_terms(a, term)))], ""
-        return None, reason or f"no plan for {term}"
+                return [PlanStep(a, term, target)], "", None
+            if nf > 1 or fails[0].percept in DERIVED:
+                return [pose_step], "", None
+            f = fails[0]
+            undone = self._opposes(f, ancestors + (term,), z)
+            if undone is not None:
+                # backing off to approach again never satisfies `undone`: the action whose context
+                # holds `undone` searches a pose (the caller's; here when `undone` is the goal term)
+                if undone is term and depth == 0:
+                    return [pose_step], "", None
+                return None, f"sub-goal {f} would undo {undone}", undone
+            key = (f.percept, f.op)
+            if key in seen or depth >= self.params.max_depth:
+                reason = f"cycle on {f}" if key in seen else f"chain deeper than {self.params.max_depth}"
+                return [pose_step], "", None
+            sub, why, clash = self._chain(f, z, depth + 1, seen | {key}, ancestors + (term,))
+            if sub is not None:
+                return sub + [PlanStep(a, term, target)], "", None
+            if clash is not None and clash is not f and not (clash is term and depth == 0):
+                return None, why, clash      # an ancestor's constraint: let its level decide
+            # sequential satisfaction failed: find a pose that satisfies the whole context
+            return [pose_step], "", None
+        return None, reason or f"no plan for {term}", conflict
 
     def decide(self, goal: Goal, z: Percepts) -> Decision:
         """The reactive plan for ``goal`` from percepts ``z`` (recomputed at every step)."""
@@ -424,7 +515,7 @@ class Planner:
             if not t.holds(z):
                 if not math.isfinite(t.measure(z)):
                     return Decision("fail", reason=f"percept {t.percept} is not perceived (⊥)")
-                steps, why = self._chain(t, z, 0, frozenset({(t.percept, t.op)}))
+                steps, why, _ = self._chain(t, z, 0, frozenset({(t.percept, t.op)}))
                 if steps is None:
                     return Decision("fail", reason=why)
                 return Decision("pose" if steps[0].via_pose else "act", steps)
@@ -467,8 +558,8 @@ def _tightened(terms: Sequence[Term], params: PlanParams) -> list[Term]:
         else:
             d = params.target_inside * (params.subgoal_margin_angle if t.percept in ("angle", MISALIGNMENT)
                                         else params.subgoal_margin_distance) * 2
-            if t.percept == MISALIGNMENT:
-                d = params.target_inside * t.bound
+            if t.percept in DERIVED:
+                d = (1.0 - params.search_aim_dir) * t.bound
         out.append(Term(t.percept, t.kind, t.op, t.bound - d if t.upper else t.bound + d, t.center))
     return out
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from stages.plan import (MISALIGNMENT, Planner, PlanningError, Term, parse_goal, search_pose,
+from stages.plan import (MISALIGNMENT, MISS, Planner, PlanningError, Term, parse_goal, search_pose,
                          thesis_actions)
 
 
@@ -46,7 +46,7 @@ def test_chain_face_approach_push():
     dec = pl.decide(goal, z)
     # two context constraints fail (distance and angle): pose search for the push
     assert dec.kind == "pose" and dec.steps[0].via_pose
-    assert {t.percept for t in dec.steps[0].search_terms} >= {"distance", "angle", MISALIGNMENT}
+    assert {t.percept for t in dec.steps[0].search_terms} >= {"distance", "angle", MISS}
     # the approach goal: face first (angle ≥ 69 fails), then distance dec
     dec = pl.decide(parse_goal("distance<1"), z_of(1.8, 45.0))
     assert dec.kind == "act"

@@ -1,4 +1,5 @@
-"""``opal evaluate SECTION LOG_OR_DIR``: measure a pipeline section against simulated ground truth."""
+"""``opal evaluate [SECTION LOG_OR_DIR]``: measure a pipeline section against ground truth, or with no
+section the whole thesis reproduction into a report folder."""
 
 from __future__ import annotations
 
@@ -6,30 +7,41 @@ from pathlib import Path
 
 import typer
 
-from .app import app, handled
+from .app import app, fail, handled
 
 
 @app.command()
 @handled
 def evaluate(
-    section: str = typer.Argument(..., help="what to evaluate: discovery, shapes (sections register in "
-                                            "stages.evaluate.SECTIONS)"),
-    log_or_dir: Path = typer.Argument(..., help="a simulated MCAP log (the stages run into a work folder), "
-                                                "or a folder of artifacts beside its log"),
+    section: str = typer.Argument(None, help="what to evaluate: discovery, classes, shapes, actions, tasks, real "
+                                             "(sections register in stages.evaluate.SECTIONS); none = the whole "
+                                             "reproduction"),
+    log_or_dir: Path = typer.Argument(None, help="a simulated MCAP log (the stages run into a work folder), "
+                                                 "or a folder of artifacts beside its log"),
     out: Path = typer.Option(None, "--out", "-o", help="report folder (default: beside the log, "
-                                                       "LOG-evaluation/; for a folder, the folder)"),
+                                                       "LOG-evaluation/; for a folder, the folder; with no "
+                                                       "section, report/)"),
     work: Path = typer.Option(None, "--work", help="folder for the stages' artifacts when given a log "
                                                   "(default: REPORT_DIR/SECTION/work)"),
     params: Path = typer.Option(None, "--params", help="TOML file overriding the stage parameters"),
+    quick: bool = typer.Option(False, "--quick", help="with no section: the quick reproduction (few seeds, "
+                                                      "short logs, every section present)"),
+    sections: str = typer.Option(None, "--sections", help="with no section: a comma-separated subset to run"),
     force: bool = typer.Option(False, help="overwrite an existing report"),
 ) -> None:
     """Run the pipeline on a simulated log (or read its artifacts), compare with the ground truth and
-    write REPORT_DIR/SECTION/report.md and results.json."""
-    from stages.evaluate import SECTIONS, run_section, target_status
+    write REPORT_DIR/SECTION/report.md and results.json. With no SECTION: simulate what is needed,
+    run every section and write REPORT/index.md, index.html and results.json."""
     from stages.errors import ParameterError
+    from stages.evaluate import SECTIONS, run_section, target_status
 
+    if section is None:
+        _reproduce(out or Path("report"), "quick" if quick else "full", sections, force)
+        return
     if section not in SECTIONS:
         raise ParameterError(f"unknown evaluation section {section!r}; valid: {', '.join(sorted(SECTIONS))}")
+    if log_or_dir is None:
+        raise ParameterError(f"opal evaluate {section} needs a LOG_OR_DIR")
     if out is None:
         out = log_or_dir if log_or_dir.is_dir() else log_or_dir.with_name(log_or_dir.stem + "-evaluation")
     options = {"work": work, "force": force}
@@ -43,3 +55,28 @@ def evaluate(
         for what, v, ok in target_status(res):
             mark = "ok  " if ok else ("FAIL" if ok is False else "n/a ")
             typer.echo(f"  {mark} {what}: {v:.4f}" if isinstance(v, float) else f"  {mark} {what}: {v}")
+
+
+def _reproduce(out: Path, profile: str, sections: str | None, force: bool) -> None:
+    import time
+
+    from stages.reproduce import SECTION_ORDER, reproduce
+
+    chosen = tuple(s.strip() for s in sections.split(",") if s.strip()) if sections else SECTION_ORDER
+    t0 = time.perf_counter()
+
+    def on_section(name: str, outcome) -> None:  # type: ignore[no-untyped-def]
+        if outcome is None:
+            typer.echo(f"[{time.perf_counter() - t0:6.0f} s] {name} ...")
+        elif outcome.error:
+            typer.echo(f"[{time.perf_counter() - t0:6.0f} s] {name}: FAILED: {outcome.error}", err=True)
+        else:
+            typer.echo(f"[{time.perf_counter() - t0:6.0f} s] {name}: done in {outcome.seconds:.0f} s")
+
+    flat, outcomes = reproduce(out, profile, sections=chosen, force=force, on_section=on_section)
+    typer.echo(f"{out}: index.md, index.html, results.json ({profile}, {flat['seconds_total'] / 60:.1f} min): "
+               f"targets {flat['targets_met']} met, {flat['targets_not_met']} not met, "
+               f"{flat['targets_unknown']} not measured")
+    failed = [o for o in outcomes if o.error]
+    if failed:
+        fail(f"{len(failed)} of {len(outcomes)} sections failed: {', '.join(o.name for o in failed)}", code=1)

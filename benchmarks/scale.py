@@ -1,0 +1,118 @@
+"""`opal run` over many logs: 1 vs N local workers, and a Dask LocalCluster of N workers.
+
+    .venv/bin/python benchmarks/scale.py [--logs 8] [--workers 2] [--duration 257] [--repeats 3]
+
+Simulates ``--logs`` discovery logs (seeds 1..N, the whole scenario by default), then runs the
+whole stage graph (:mod:`stages.pipeline`: ingest → individuate → track → shapes → models and the
+class set over all logs) into a fresh folder each time:
+
+* ``serial``: one worker, in this process;
+* ``pool``: a local process pool of ``--workers``;
+* ``dask``: a ``distributed.LocalCluster`` of ``--workers`` single-threaded worker processes
+  (started before the clock; a real cluster is started once and reused too).
+
+Each configuration runs ``--repeats`` times, interleaved (serial, pool, dask, serial, ...) so a
+change in the machine's load hits all three alike; the medians are printed with the speed-up
+serial / pool and the ratio dask / pool, and the run's total CPU seconds. The artifacts of the
+three are checked to be identical (:func:`stages.pipeline.folder_digests`). A final re-run on
+the finished folder measures the no-work time of a cached run. Targets (issue 9): speed-up
+≥ 1.7× on 2 workers, Dask within 15 % of the pool, a cached re-run under 2 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _simulate(folder: Path, n: int, duration: float | None) -> None:
+    from simulator.scenario import simulate
+
+    for seed in range(1, n + 1):
+        p = folder / f"discovery_{seed}.mcap"
+        if not p.exists():
+            simulate("discovery", seed, p, duration=duration)
+
+
+def _children_cpu() -> float:
+    r = os.times()
+    return r.user + r.system + r.children_user + r.children_system
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--logs", type=int, default=8)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--duration", type=float, default=None, help="seconds per log (default: the whole scenario)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--keep", type=Path, default=None, help="keep the logs here (default: a temporary folder)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    a = ap.parse_args()
+
+    from distributed import LocalCluster
+
+    from stages.pipeline import folder_digests, load_run_params, run_pipeline
+
+    tmp = Path(tempfile.mkdtemp(prefix="opal-scale-"))
+    logs = a.keep or tmp / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    _simulate(logs, a.logs, a.duration)
+    params = load_run_params()
+    times: dict[str, list[float]] = {"serial": [], "pool": [], "dask": []}
+    cpu: dict[str, list[float]] = {k: [] for k in times}
+    digests: dict[str, dict[str, str]] = {}
+    with LocalCluster(n_workers=a.workers, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
+        for rep in range(a.repeats):
+            for how in times:
+                out = tmp / f"{how}-{rep}"
+                kw = {"serial": {}, "pool": {"workers": a.workers},
+                      "dask": {"scheduler": cluster.scheduler_address}}[how]
+                c0 = _children_cpu()
+                t0 = time.perf_counter()
+                res = run_pipeline([logs], out, params, **kw)
+                times[how].append(time.perf_counter() - t0)
+                cpu[how].append(_children_cpu() - c0)
+                if res.failed:
+                    raise SystemExit(f"{how}: {[r.error for r in res.failed]}")
+                digests.setdefault(how, folder_digests(out))
+                print(f"  {how:<6} run {rep + 1}: {times[how][-1]:6.1f} s", flush=True)
+                if rep < a.repeats - 1:
+                    shutil.rmtree(out)
+    # a cached re-run, through the command line as a user runs it
+    t0 = time.perf_counter()
+    last = tmp / f"serial-{a.repeats - 1}"
+    subprocess.run([sys.executable, "-m", "opal_cli.main", "run", str(logs), "--out", str(last)],
+                   check=True, capture_output=True, cwd=ROOT)
+    cached = time.perf_counter() - t0
+    med = {k: statistics.median(v) for k, v in times.items()}
+    same = digests["serial"] == digests["pool"] == digests["dask"]
+    fig = {"logs": a.logs, "workers": a.workers, "repeats": a.repeats, "cpus": os.cpu_count(),
+           "serial_s": med["serial"], "pool_s": med["pool"], "dask_s": med["dask"],
+           "speedup_pool": med["serial"] / med["pool"], "dask_over_pool": med["dask"] / med["pool"],
+           "identical_artifacts": same, "artifacts": len(digests["serial"]), "cached_rerun_s": cached}
+    print(f"{a.logs} discovery logs, {a.workers} workers, medians of {a.repeats} (interleaved):")
+    print(f"  serial (1 worker)        {med['serial']:7.1f} s")
+    print(f"  process pool ({a.workers})         {med['pool']:7.1f} s   speed-up {fig['speedup_pool']:.2f}x "
+          "(target >= 1.7x)")
+    print(f"  Dask LocalCluster ({a.workers})    {med['dask']:7.1f} s   {fig['dask_over_pool']:.2f} of the pool "
+          "(target <= 1.15)")
+    print(f"  artifacts identical across the three: {same} ({fig['artifacts']} artifacts)")
+    print(f"  cached re-run through `opal run`: {cached:.2f} s (target < 2 s)")
+    if a.json:
+        a.json.write_text(json.dumps(fig, indent=1) + "\n")
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,444 @@
+"""The whole thesis reproduction: ``opal evaluate`` with no section.
+
+It simulates what it needs with fixed seeds into ``REPORT/logs/``, runs every evaluation section
+(discovery on several seeds, classes, shapes, actions, tasks, real logs), and writes
+
+* ``REPORT/<section>/report.md`` and ``results.json`` (each section's own tables and figures,
+  with the thesis's numbers beside ours where the thesis has them);
+* ``REPORT/index.md``: the environment (opal version, commit, Python and package versions, the
+  machine, seeds, every parameter), a summary table of every target of the issues with its
+  measured value and pass/fail (targets from ``data/reference/targets.toml``), then every
+  section's report with its figures;
+* ``REPORT/index.html``: the same as one self-contained page (figures embedded as data URIs);
+* ``REPORT/results.json``: a flat object of every section's figures as ``SECTION.FIGURE``, the
+  target verdicts as ``target.SECTION.FIGURE`` (1 met, 0 not met) and the seeds.
+
+Two profiles (:data:`PROFILES`): ``full`` (the thesis's experiment sizes: five seeds each, the
+whole circling experiment, ten runs per task) and ``quick`` (one or two seeds, shortened logs and
+two runs per task: every section present, for ``make demo`` and CI-sized checks). A section that
+fails is reported with its error in the summary; the others still run; the command's exit code
+says so.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import os
+import platform
+import re
+import subprocess
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field as dc_field, replace
+from pathlib import Path
+from typing import Any
+
+from .artifacts import OPAL_VERSION, atomic_path, check_destination
+from .errors import OpalError, ParameterError
+from .params import field, to_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+TARGETS_FILE = ROOT / "data" / "reference" / "targets.toml"
+SECTION_ORDER = ("discovery", "classes", "shapes", "actions", "tasks", "real")
+
+
+@dataclass(frozen=True)
+class ReproParams:
+    """What the reproduction simulates and runs (ours; the thesis's experiment sizes by default)."""
+
+    discovery_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), doc="seeds of the discovery scenario (ch. 4)")
+    discovery_duration: float = field(0.0, unit="s", lo=0.0, doc="length of each discovery log; 0 = the whole "
+                                                                 "scenario")
+    classes_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), doc="discovery seeds the classes section uses")
+    circling_scenario: str = field("circling", doc="the chapter-5 scenario: circling (ten objects) or "
+                                                   "circling_quick (four)")
+    circling_seed: int = field(1, doc="seed of the circling scenario (ch. 5)")
+    circling_duration: float = field(0.0, unit="s", lo=0.0, doc="length of the circling log; 0 = all ten "
+                                                                "objects × five observations")
+    babbling_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), doc="seeds of the babbling scenario (ch. 6)")
+    babbling_duration: float = field(0.0, unit="s", lo=0.0, doc="length of each babbling log; 0 = the whole "
+                                                                "scenario (about 10 min)")
+    task_runs: int = field(10, lo=1, hi=100, doc="runs of each task with each control law (Tables 6.1, 6.2)")
+    real_parts: tuple[str, ...] = field(("positive1", "demo", "freiburg", "intel"), doc="real-log parts")
+    workers: int = field(2, lo=1, hi=256, doc="worker processes the sections may use")
+
+
+PROFILES: dict[str, ReproParams] = {
+    "full": ReproParams(),
+    "quick": ReproParams(discovery_seeds=(1,), classes_seeds=(1,), circling_scenario="circling_quick",
+                         babbling_seeds=(1, 2),
+                         task_runs=2, real_parts=("positive1", "demo")),
+}
+
+#: what a profile's whole run may take (s): the issue's targets
+TIME_TARGETS = {"full": 45 * 60.0, "quick": 10 * 60.0}
+
+
+# ---------------------------------------------------------------------------------------------
+# targets
+
+_OPS = {"<": lambda v, t, _: v < t, "<=": lambda v, t, _: v <= t, ">=": lambda v, t, _: v >= t,
+        ">": lambda v, t, _: v > t, "==": lambda v, t, _: v == t,
+        "within": lambda v, t, tol: abs(v - t) <= tol * abs(t)}
+
+
+@dataclass(frozen=True)
+class Target:
+    section: str
+    figure: str
+    op: str
+    threshold: float
+    what: str
+    tolerance: float = 0.0
+
+    def judge(self, results: dict[str, Any]) -> tuple[float | None, bool | None]:
+        v = results.get(self.figure)
+        if isinstance(v, bool):
+            v = float(v)
+        if not isinstance(v, (int, float)) or not math.isfinite(v):
+            return None, None
+        return float(v), bool(_OPS[self.op](float(v), self.threshold, self.tolerance))
+
+
+def load_targets(path: str | Path = TARGETS_FILE) -> list[Target]:
+    with Path(path).open("rb") as fh:
+        doc = tomllib.load(fh)
+    out = []
+    for sec, entries in doc.items():
+        for e in entries:
+            if e["op"] not in _OPS:
+                raise ParameterError(f"{path}: [{sec}] {e['figure']}: unknown comparison {e['op']!r}")
+            out.append(Target(sec, e["figure"], e["op"], float(e["threshold"]), e["what"],
+                              float(e.get("tolerance", 0.0))))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# logs
+
+def simulate_log(scenario: str, seed: int, logs: Path, duration: float = 0.0) -> Path:
+    """``logs/SCENARIO_seedN[_Ds].mcap``, simulated unless it is already there (deterministic)."""
+    from simulator.scenario import simulate
+
+    name = f"{scenario}_seed{seed}" + (f"_{duration:g}s" if duration else "") + ".mcap"
+    p = logs / name
+    if not p.exists():
+        logs.mkdir(parents=True, exist_ok=True)
+        with atomic_path(p) as tmp:
+            simulate(scenario, seed, tmp, duration=duration or None)
+    return p
+
+
+# ---------------------------------------------------------------------------------------------
+# sections
+
+def _aggregate_seeds(per_seed: dict[int, dict[str, Any]], targets: list[Target], section: str) -> dict[str, Any]:
+    """Per-seed figures as FIGURE_seedN, and FIGURE_worst / FIGURE_mean over the seeds for every
+    target figure ending in ``_worst`` (the worst in the direction of its comparison)."""
+    out: dict[str, Any] = {"seeds": ",".join(str(s) for s in per_seed)}
+    for s, res in per_seed.items():
+        for k, v in res.items():
+            if not k.startswith(("params.", "eval.")) and isinstance(v, (int, float)) and not isinstance(v, bool):
+                out[f"{k}_seed{s}"] = v
+    for t in targets:
+        if t.section != section or not t.figure.endswith("_worst"):
+            continue
+        base = t.figure[: -len("_worst")]
+        vals = [float(r[base]) for r in per_seed.values()
+                if isinstance(r.get(base), (int, float)) and math.isfinite(float(r[base]))]
+        if vals:
+            out[t.figure] = min(vals) if t.op in (">=", ">") else max(vals)
+            out[base + "_mean"] = sum(vals) / len(vals)
+    return out
+
+
+def _discovery_extra(res: dict[str, Any]) -> dict[str, Any]:
+    m, s = res.get("merges_true", 0), res.get("splits_true", 0)
+    return {"merges_found_share": res.get("merges_true_found", 0) / m if m else math.nan,
+            "splits_found_share": res.get("splits_true_found", 0) / s if s else math.nan}
+
+
+def run_discovery(report: Path, logs: Path, rp: ReproParams, force: bool, targets: list[Target]) -> dict[str, Any]:
+    from .evaluate import evaluate_discovery
+
+    sec = report / "discovery"
+    per: dict[int, dict[str, Any]] = {}
+    for seed in rp.discovery_seeds:
+        log = simulate_log("discovery", seed, logs, rp.discovery_duration)
+        res = evaluate_discovery(log, sec / f"seed{seed}", force=force)
+        per[seed] = {**res, **_discovery_extra(res)}
+    agg = {"scenario": "discovery", **_aggregate_seeds(per, targets, "discovery")}
+    first = per[rp.discovery_seeds[0]]
+    agg.update({k: v for k, v in first.items() if k.startswith("params.")})
+    keys = ["false_dynamic_rate", "snapshot_purity_mean", "mota", "idf1", "object_tracked_share_min",
+            "merges_found_share", "splits_found_share"]
+    lines = ["# Discovery (chapter 4): individuation and tracking, over seeds", "",
+             f"The discovery scenario, seeds {', '.join(map(str, rp.discovery_seeds))}; each seed's own report is in "
+             "`seedN/discovery/report.md` (with the thesis's figures beside ours).", "",
+             "| figure | " + " | ".join(f"seed {s}" for s in per) + " | worst |",
+             "|---|" + "---|" * (len(per) + 1)]
+    for k in keys:
+        worst = agg.get(k + "_worst", "")
+        lines.append(f"| `{k}` | " + " | ".join(_fmt(per[s].get(k)) for s in per) + f" | {_fmt(worst)} |")
+    # each seed's report inline (the first seed's figures are the section's figures)
+    for s in per:
+        body = (sec / f"seed{s}" / "discovery" / "report.md").read_text()
+        lines += ["", _demote(_relink(body, f"seed{s}/discovery"))]
+    _write_section(sec, agg, lines, force=True)
+    return agg
+
+
+def run_classes(report: Path, logs: Path, rp: ReproParams, force: bool, targets: list[Target]) -> dict[str, Any]:
+    from .evaluate import SECTIONS
+
+    if "classes" not in SECTIONS:
+        raise OpalError("the classes section is not available in this version")
+    for s in rp.classes_seeds:
+        simulate_log("discovery", s, logs, rp.discovery_duration)
+    return SECTIONS["classes"](logs, report, force=force, seeds=rp.classes_seeds, workers=rp.workers,
+                               duration=rp.discovery_duration or None, quick=rp is PROFILES["quick"])
+
+
+def run_shapes(report: Path, logs: Path, rp: ReproParams, force: bool, targets: list[Target]) -> dict[str, Any]:
+    from .evaluate import SECTIONS
+
+    log = simulate_log(rp.circling_scenario, rp.circling_seed, logs, rp.circling_duration)
+    return SECTIONS["shapes"](log, report, force=force)
+
+
+def run_actions(report: Path, logs: Path, rp: ReproParams, force: bool, targets: list[Target]) -> dict[str, Any]:
+    from .evaluate import SECTIONS
+
+    folder = logs / ("babbling" + (f"_{rp.babbling_duration:g}s" if rp.babbling_duration else ""))
+    return SECTIONS["actions"](folder, report, force=force, seeds=rp.babbling_seeds,
+                               duration=rp.babbling_duration or None, workers=rp.workers)
+
+
+def run_tasks(report: Path, logs: Path, rp: ReproParams, force: bool, targets: list[Target]) -> dict[str, Any]:
+    from .evaluate import SECTIONS
+
+    return SECTIONS["tasks"](report, report, runs=rp.task_runs, workers=rp.workers, force=force)
+
+
+def run_real(report: Path, logs: Path, rp: ReproParams, force: bool, targets: list[Target]) -> dict[str, Any]:
+    from .evaluate import SECTIONS
+
+    from .evaluate_real import DEFAULT_DATA
+
+    return SECTIONS["real"](DEFAULT_DATA, report, force=force, parts=rp.real_parts)
+
+
+RUNNERS = {"discovery": run_discovery, "classes": run_classes, "shapes": run_shapes, "actions": run_actions,
+           "tasks": run_tasks, "real": run_real}
+
+
+# ---------------------------------------------------------------------------------------------
+# the report
+
+def _fmt(v: Any) -> str:
+    if v is None or v == "":
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            return "–"
+        return f"{v:.4g}" if abs(v) < 1e4 else f"{v:.0f}"
+    return str(v)
+
+
+_LINK = re.compile(r"(!?\[[^\]]*\]\()([^)\s]+)(\))")
+
+
+def _relink(md: str, prefix: str) -> str:
+    """Relative links and images of a section's report, made relative to the report folder."""
+    def fix(m: re.Match[str]) -> str:
+        target = m.group(2)
+        if re.match(r"^[a-z]+:|^/|^#", target):
+            return m.group(0)
+        return f"{m.group(1)}{prefix}/{target}{m.group(3)}"
+    return _LINK.sub(fix, md)
+
+
+def _demote(md: str) -> str:
+    """Headings one level down (a section's report becomes a part of the index)."""
+    return re.sub(r"^(#+) ", lambda m: "#" + m.group(1) + " ", md, flags=re.M)
+
+
+def _write_section(sec: Path, results: dict[str, Any], lines: list[str], force: bool) -> None:
+    sec.mkdir(parents=True, exist_ok=True)
+    check_destination(sec / "report.md", force)
+    with atomic_path(sec / "report.md") as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    _write_json(sec / "results.json", results)
+
+
+def _write_json(path: Path, d: dict[str, Any]) -> None:
+    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(clean, indent=1, sort_keys=True, default=str) + "\n")
+
+
+def environment(rp: ReproParams, profile: str) -> dict[str, Any]:
+    """opal's version and commit, Python, key packages, the machine."""
+    from importlib import metadata
+
+    env: dict[str, Any] = {"opal_version": OPAL_VERSION, "profile": profile, "python": sys.version.split()[0],
+                           "platform": platform.platform(), "machine": platform.machine(),
+                           "cpus": os.cpu_count() or 0}
+    try:
+        env["commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                                       text=True, timeout=5).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        env["commit"] = "unknown"
+    for pkg in ("numpy", "scipy", "pyarrow", "pymunk", "mcap", "motmetrics", "dask", "distributed"):
+        try:
+            env[f"package.{pkg}"] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            env[f"package.{pkg}"] = "not installed"
+    try:
+        with open("/proc/meminfo") as fh:
+            env["memory_gb"] = round(int(fh.readline().split()[1]) / 2**20, 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    return env
+
+
+@dataclass
+class SectionOutcome:
+    name: str
+    results: dict[str, Any] = dc_field(default_factory=dict)
+    seconds: float = 0.0
+    error: str | None = None
+
+
+def _figures(sec: Path, body: str) -> list[str]:
+    """PNG figures of a section folder that its report does not show already."""
+    shown = set(re.findall(r"!\[[^\]]*\]\(([^)\s]+)\)", body))
+    return [p.name for p in sorted(sec.glob("*.png")) if p.name not in shown]
+
+
+def write_index(report: Path, outcomes: list[SectionOutcome], targets: list[Target], env: dict[str, Any],
+                rp: ReproParams, seconds: float, profile: str) -> dict[str, Any]:
+    """``index.md``, ``index.html`` and ``results.json`` of the whole reproduction."""
+    from .pipeline import load_run_params, params_fingerprint
+
+    flat: dict[str, Any] = {"profile": profile, "seconds_total": seconds}
+    for k, v in to_dict(rp).items():
+        flat[f"repro.{k}"] = ",".join(map(str, v)) if isinstance(v, list) else v
+    rows: list[tuple[str, str, float | None, bool | None, str]] = []
+    for o in outcomes:
+        for k, v in o.results.items():
+            if isinstance(v, (int, float, str, bool)) or v is None:
+                flat[f"{o.name}.{k}"] = v
+        flat[f"{o.name}.section_seconds"] = o.seconds
+        for t in (t for t in targets if t.section == o.name):
+            v, ok = t.judge(o.results) if o.error is None else (None, None)
+            rows.append((o.name, t.what, v, ok, o.error or ""))
+            flat[f"target.{o.name}.{t.figure}"] = None if ok is None else int(ok)
+    limit = TIME_TARGETS[profile] if profile in TIME_TARGETS else math.inf
+    ok_time = seconds <= limit
+    rows.append(("reproduction", f"the {profile} reproduction within {limit / 60:.0f} minutes", seconds, ok_time, ""))
+    flat["target.reproduction.seconds_total"] = int(ok_time)
+    met = sum(1 for r in rows if r[3] is True)
+    failed = sum(1 for r in rows if r[3] is False)
+    unknown = sum(1 for r in rows if r[3] is None)
+    flat.update({"targets_met": met, "targets_not_met": failed, "targets_unknown": unknown})
+
+    L = [f"# opal: reproduction of the thesis ({profile})", "",
+         f"opal {env['opal_version']} (commit {env.get('commit', '?')}), {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
+         f"{seconds / 60:.1f} minutes on {env['cpus']} CPUs. Every figure below was measured by this run; the "
+         "thesis's numbers appear only as reference columns inside the sections.", "",
+         f"**Targets: {met} met, {failed} not met, {unknown} not measured** (of {len(rows)}).", "",
+         "## Summary of targets", "", "| section | target | measured | met |", "|---|---|---|---|"]
+    for sec, what, v, ok, err in rows:
+        mark = "yes" if ok else ("**no**" if ok is False else ("error" if err else "–"))
+        L.append(f"| {sec} | {what} | {_fmt(v) if not err else err.replace('|', '/')} | {mark} |")
+    L += ["", "## Sections", "", "| section | time (s) | status |", "|---|---|---|"]
+    for o in outcomes:
+        L.append(f"| [{o.name}](#{o.name}) | {o.seconds:.0f} | {'error: ' + o.error.replace('|', '/') if o.error else 'done'} |")
+    L += ["", "## Environment", "", "| | |", "|---|---|"]
+    L += [f"| {k} | {v} |" for k, v in env.items()]
+    L += ["", "### What was run", "", "| | |", "|---|---|"]
+    L += [f"| `{k}` | {', '.join(map(str, v)) if isinstance(v, (list, tuple)) else v} |" for k, v in to_dict(rp).items()]
+    L += ["", "### Parameters (defaults of every stage, unless a section says otherwise)", ""]
+    for table, values in params_fingerprint(load_run_params()).items():
+        L.append(f"- `[{table}]` " + ", ".join(f"{k} = {v}" for k, v in values.items()))
+    for o in outcomes:
+        L += ["", f"<a id=\"{o.name}\"></a>", ""]
+        sec = report / o.name
+        if o.error:
+            L += [f"## {o.name}", "", f"This section failed: {o.error}"]
+            continue
+        body = (sec / "report.md").read_text() if (sec / "report.md").exists() else f"## {o.name}\n\n(no report)"
+        L.append(_demote(_relink(body, o.name)))
+        figs = _figures(sec, body)
+        if figs:
+            L += ["", f"### Figures of {o.name}", ""] + [f"![{f}]({o.name}/{f})" for f in figs]
+    md = "\n".join(L) + "\n"
+    with atomic_path(report / "index.md") as tmp:
+        tmp.write_text(md)
+    with atomic_path(report / "index.html") as tmp:
+        tmp.write_text(to_html(md, report, title=f"opal reproduction ({profile})"))
+    _write_json(report / "results.json", flat)
+    return flat
+
+
+_CSS = """body{font-family:system-ui,sans-serif;max-width:70em;margin:2em auto;padding:0 1em;line-height:1.4}
+table{border-collapse:collapse;margin:1em 0;font-size:90%}td,th{border:1px solid #ccc;padding:.2em .5em}
+th{background:#f3f3f3}img{max-width:100%}code{background:#f6f6f6;padding:0 .2em}"""
+
+
+def to_html(md: str, base: Path, title: str = "opal") -> str:
+    """One self-contained HTML page of a Markdown report: images become data URIs."""
+    from markdown_it import MarkdownIt
+
+    def embed(m: re.Match[str]) -> str:
+        target = m.group(2)
+        p = base / target
+        if m.group(1).startswith("!") and p.suffix.lower() == ".png" and p.exists():
+            return f"{m.group(1)}data:image/png;base64,{base64.b64encode(p.read_bytes()).decode()}{m.group(3)}"
+        return m.group(0)
+
+    body = MarkdownIt("commonmark", {"html": True}).enable("table").render(_LINK.sub(embed, md))
+    return (f"<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{title}</title>"
+            f"<style>{_CSS}</style></head><body>\n{body}</body></html>\n")
+
+
+def reproduce(report: str | Path, profile: str = "full", *, sections: tuple[str, ...] = SECTION_ORDER,
+              force: bool = False, overrides: dict[str, Any] | None = None,
+              on_section: Any = None) -> tuple[dict[str, Any], list[SectionOutcome]]:
+    """Run the reproduction into ``report`` (see the module docstring). ``overrides`` replace
+    fields of the profile's :class:`ReproParams`."""
+    if profile not in PROFILES:
+        raise ParameterError(f"unknown profile {profile!r}; valid: {', '.join(PROFILES)}")
+    unknown = [s for s in sections if s not in RUNNERS]
+    if unknown:
+        raise ParameterError(f"unknown section(s) {', '.join(unknown)}; valid: {', '.join(RUNNERS)}")
+    rp = replace(PROFILES[profile], **(overrides or {}))
+    report = Path(report)
+    if (report / "index.md").exists() and not force:
+        raise OpalError(f"{report / 'index.md'}: already exists (use --force to overwrite)")
+    report.mkdir(parents=True, exist_ok=True)
+    targets = load_targets()
+    logs = report / "logs"
+    t0 = time.perf_counter()
+    outcomes = []
+    for name in sections:
+        if on_section is not None:
+            on_section(name, None)
+        t1 = time.perf_counter()
+        o = SectionOutcome(name)
+        try:
+            o.results = RUNNERS[name](report, logs, rp, force, targets)
+        except OpalError as err:
+            o.error = str(err)
+        o.seconds = time.perf_counter() - t1
+        outcomes.append(o)
+        if on_section is not None:
+            on_section(name, o)
+    flat = write_index(report, outcomes, targets, environment(rp, profile), rp, time.perf_counter() - t0, profile)
+    return flat, outcomes

@@ -13,7 +13,12 @@ Pure core
    snapshot whose centre ``μ`` lies farther than ``r_a + r + move_tolerance`` from the segment's
    anchor ``(μ_a, r_a)`` (its first snapshot): for a still object both centres of mass lie inside
    the object, so they are never farther apart than the two snapshots' radii (our rule). The
-   segment ends there and a new one starts, anchored at that snapshot.
+   segment ends there and a new one starts, anchored at that snapshot. A segment also ends where
+   the tracker went unseen for longer than ``merge_gap_s``: a tracker that tolerates breaks of any
+   length while its object is still (``stages.track``'s object permanence) cannot tell an object
+   from another put in its place while the robot looked away (the ``circling`` scenario swaps
+   objects at one spot), so a long break is treated like the end of a tracker, as the thesis's
+   tracker (two missing frames) would have it.
 2. *Merging trackers of one observation.* A tracker ends when the object leaves the field of view
    (the laser sees ±90°) and a new one starts when it comes back, so one observation is often
    covered by several trackers (and an object with separate parts, a chair's legs, by several at
@@ -23,8 +28,10 @@ Pure core
    ``merge_gap_s`` before the segment's first (the trackers overlap in location while the object is
    still, and follow one another in time). Otherwise it founds a new group. Two observations of
    objects placed at the same spot are kept apart by the time between them: the robot leaves, the
-   object is removed and the next one placed (about 10 s in the ``circling`` scenario, against
-   1–3 s between the trackers of one observation at the corners of the robot's path).
+   object is removed and the next one placed. In the ``circling`` scenario (a square path, seed 1)
+   the object is out of view for at most 6 s within an observation (the second half of each side,
+   where it is behind the robot's left) but for at least 10.7 s between two observations; three
+   breaks of 11–20 s within one (of 142) split that observation in two.
 3. *Support per scan.* The union of the beams of the group's snapshots in that scan.
 
 :func:`build_model` turns a group into a :class:`ShapeModel` and aligns it. Scans are checked first:
@@ -122,9 +129,9 @@ class StructuralParams:
     merge_distance: float = field(0.30, unit="m", lo=0.0, hi=10.0,
                                   doc="trackers of one observation: discs (median centre, median radius) "
                                       "closer than this")
-    merge_gap_s: float = field(5.0, unit="s", lo=0.0, hi=1e6,
-                               doc="trackers of one observation: at most this long between one's end and "
-                                   "the next one's start")
+    merge_gap_s: float = field(8.0, unit="s", lo=0.0, hi=1e6,
+                               doc="one observation: at most this long between a tracker's end and the next "
+                                   "one's start, or unseen within one tracker")
     min_support: int = field(3, unit="beams", lo=1, hi=100_000,
                              doc="a scan whose support has fewer beams is dropped")
     min_scans: int = field(8, unit="scans", lo=2, hi=100_000,
@@ -178,17 +185,21 @@ class _Segment:
 
 
 def still_segments(scan: np.ndarray, cx: np.ndarray, cy: np.ndarray, radius: np.ndarray,
-                   move_tolerance: float) -> list[np.ndarray]:
-    """Cut one tracker's snapshots (given in scan order) where the object moved (rule 1 of the module
-    docstring). Returns index arrays into the inputs."""
+                   move_tolerance: float, times_ns: np.ndarray | None = None,
+                   max_gap_s: float = math.inf) -> list[np.ndarray]:
+    """Cut one tracker's snapshots (given in scan order) where the object moved, or where the tracker
+    went unseen for longer than ``max_gap_s`` (``times_ns`` given; rule 1 of the module docstring).
+    Returns index arrays into the inputs."""
     n = len(scan)
     if n == 0:
         return []
     cuts = [0]
     a = 0
+    gap_ns = max_gap_s * 1e9
     for i in range(1, n):
         d = math.hypot(cx[i] - cx[a], cy[i] - cy[a])
-        if d > radius[a] + radius[i] + move_tolerance:
+        broke = times_ns is not None and float(times_ns[i] - times_ns[i - 1]) > gap_ns
+        if broke or d > radius[a] + radius[i] + move_tolerance:
             cuts.append(i)
             a = i
     cuts.append(n)
@@ -233,7 +244,7 @@ def observations(snapshots: pa.Table, tracks: pa.Table, params: StructuralParams
         r = row_o[a:b]
         ok = np.isfinite(cx[r]) & np.isfinite(cy[r]) & np.isfinite(rad[r])
         r = r[ok]
-        for s in still_segments(scan[r], cx[r], cy[r], rad[r], p.move_tolerance):
+        for s in still_segments(scan[r], cx[r], cy[r], rad[r], p.move_tolerance, tns[r], p.merge_gap_s):
             segs.append(r[s])
             seg_tracker.append(int(tid_o[a]))
     # 2. merge segments of one observation

@@ -1,5 +1,6 @@
 """The pipeline our users run in their CI, end to end through the CLI on a small scenario:
-simulate -> ingest -> individuate -> track -> evaluate. Later stages join as they land."""
+simulate -> ingest -> individuate -> track -> learn-shapes -> classify -> learn-actions ->
+evaluate, then the same logs through `opal run` (the stage graph, cached)."""
 
 from __future__ import annotations
 
@@ -28,6 +29,24 @@ def test_discovery_pipeline_end_to_end(tmp_path: Path):
     _ok(["track", str(work)])
     for name in ("grid.parquet", "snapshots.parquet", "tracks.parquet", "track_relations.parquet"):
         assert (work / name).exists(), name
+    out = _ok(["learn-shapes", str(work)])
+    assert "shape models" in out and (work / "shapes.parquet").exists()
+    out = _ok(["classify", str(work)])
+    assert "classes" in out and (work / "assignments.parquet").exists()
+    babbling = tmp_path / "babbling.mcap"
+    _ok(["simulate", "babbling", "--seed", "1", "--out", str(babbling), "--duration", "90"])
+    actions = tmp_path / "actions.json"
+    out = _ok(["learn-actions", str(babbling), "--out", str(actions)])
+    learned = json.loads(actions.read_text())
+    assert learned["actions"], out
+    # the same two logs through the stage graph; a second run finds everything cached
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    log.rename(logs / log.name)
+    babbling.rename(logs / babbling.name)
+    log = logs / log.name
+    _ok(["run", str(logs), "--out", str(tmp_path / "run")])
+    assert "0 stages run" in _ok(["run", str(logs), "--out", str(tmp_path / "run")])
     report = tmp_path / "report"
     _ok(["evaluate", "discovery", str(log), "--out", str(report), "--work", str(tmp_path / "eval-work")])
     res = json.loads((report / "discovery" / "results.json").read_text())

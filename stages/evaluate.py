@@ -813,6 +813,7 @@ def write_report(sec_dir: Path, results: dict[str, Any], tables: dict[str, Any],
 
 # the other sections live in their own modules and register themselves on import
 from . import evaluate_actions as _evaluate_actions  # noqa: E402,F401
+from . import evaluate_classes as _evaluate_classes  # noqa: E402,F401
 from . import evaluate_real as _evaluate_real  # noqa: E402,F401
 from . import evaluate_shapes as _evaluate_shapes  # noqa: E402,F401
 from . import evaluate_tasks as _evaluate_tasks  # noqa: E402,F401
@@ -820,7 +821,7 @@ from . import evaluate_tasks as _evaluate_tasks  # noqa: E402,F401
 
 def __getattr__(name: str) -> Any:
     """Names of the section modules stay importable from here (``stages.evaluate.ShapesEvalParams``)."""
-    for mod in (_evaluate_shapes, _evaluate_actions, _evaluate_tasks, _evaluate_real):
+    for mod in (_evaluate_shapes, _evaluate_actions, _evaluate_tasks, _evaluate_real, _evaluate_classes):
         if hasattr(mod, name):
             return getattr(mod, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -562,3 +562,43 @@ def test_learn_shapes_errors(tmp_path: Path, bin_views):
     pq.write_table(t.slice(0, 5), d / "short.parquet")
     with pytest.raises(InputError, match="names scan 5, but the scan table has 5 scans"):
         learn_shapes(d, scans=d / "short.parquet")
+
+
+def _ray_scan(laser, centre, radius: float, far: float = 6.0) -> ScanView:
+    """181 beams from ``laser`` facing the +x axis of the map, hitting a disc of ``radius`` about
+    ``centre`` (exact ray casting) and ``far`` elsewhere."""
+    a = -math.pi / 2 + math.pi / 180 * np.arange(181)
+    d = np.c_[np.cos(a), np.sin(a)]
+    oc = np.asarray(laser, float) - np.asarray(centre, float)
+    b = d @ oc
+    disc = b * b - (oc @ oc - radius * radius)
+    t = -b - np.sqrt(np.maximum(disc, 0.0))
+    r = np.where((disc >= 0) & (t > 0), t, far)
+    return ScanView((float(laser[0]), float(laser[1]), 0.0), -math.pi / 2, math.pi / 180, 8.0, r)
+
+
+def test_a_break_is_judged_by_the_current_scan_not_by_successive_snapshots():
+    p = ShapeParams()
+    c = np.array([2.0, 0.0])
+    laser = np.array([0.5, 0.0])
+    # seen from the laser's side, then after a 3 s break (> successive_s) from the far side only:
+    # the two snapshots barely overlap (d_D > δ_M both ways), but the scan still sees the object
+    before = [obs_from(k, k * 0.1, arc(c, math.pi, r=0.2), laser, _ray_scan(laser, c, 0.2)) for k in range(5)]
+    far_side = arc(c, 0.0, r=0.2)
+    after = [obs_from(10 + k, 3.4 + k * 0.1, far_side, laser, _ray_scan(laser, c, 0.2)) for k in range(3)]
+    assert min(d_D(far_side, before[-1].points, p.epsilon), d_D(before[-1].points, far_side, p.epsilon)) > p.delta_M
+    models, events = build_shape_models([(1, before + after)], p)
+    assert len(models) == 1 and not any(e.kind == "discarded-moved" for e in events)
+    assert 10 in models[0].snapshot_ids
+    # the same snapshots in successive scans: the move test fires
+    quick = [dataclasses.replace(o, time_ns=int((0.5 + 0.1 * k) * 1e9)) for k, o in enumerate(after)]
+    models, events = build_shape_models([(1, before + quick)], p)
+    assert any(e.kind == "discarded-moved" and e.detail == "" for e in events)
+    # after the break the scan sees through where the object was: it moved while unseen
+    c2 = c + [0.0, 0.7]
+    moved = [obs_from(10 + k, 3.4 + k * 0.1, arc(c2, math.pi, r=0.2), laser, _ray_scan(laser, c2, 0.2))
+             for k in range(3)]
+    models, events = build_shape_models([(1, before + moved)], p)
+    disc = [e for e in events if e.kind == "discarded-moved"]
+    assert len(disc) == 1 and disc[0].detail == "unseen" and disc[0].value > p.incompat_fraction
+    assert [m.end_reason for m in models] == ["moved", "track-ended"] and models[1].snapshot_ids[0] == 10

@@ -1,0 +1,678 @@
+"""The ``classes`` section of ``opal evaluate``: perceptual shape models and online shape classes
+(thesis §4.2.3, §4.2.4, §4.3) against the simulator's ground truth.
+
+Registered in :data:`stages.evaluate.SECTIONS` when :mod:`stages.evaluate` is imported.
+
+``opal evaluate classes LOG_OR_DIR``: ``LOG_OR_DIR`` is a discovery log (one log is evaluated),
+or a folder, into which the discovery scenario's seeds (``ClassesEvalParams.seeds``, 1–5) and
+the two-recycle-bin scenario ``discovery_twins`` (seed ``twins_seed``) are simulated as
+``discovery_seed<N>.mcap`` / ``discovery_twins_seed<N>.mcap`` when missing. Every log runs
+ingest → individuate → track (``stages.evaluate.prepare_discovery``) → shape models → classes;
+the artifacts go to ``WORK/<log stem>/`` (default ``OUT/classes/work``).
+
+Ground truth (ours: the thesis has no evaluation protocol)
+---------------------------------------------------------
+* *Identity* of a snapshot: the entity most of its beams hit (0 the static world), from the scan
+  table's ``beam_labels``; of a tracker or a model: the identity most of its snapshots have. The
+  *kind* of an identity: the catalogue name of an object (``recycle-bin``), ``pedestrian``, or
+  ``background``.
+* *Still periods* of an object: the intervals between its ground-truth moves (an update of
+  ``/ground_truth/objects`` that changes its position by more than ``move_m``).
+* *Circled*: a still period in which the object was visible (≥ ``visible_beams`` beams) from every
+  one of the ``n_buckets`` viewing-direction buckets within ``max_view_range`` of the laser's true
+  position (the shape parameters' values): what a complete model needs. A circled period *gets a
+  complete model* when some complete model has that identity and all its snapshots lie in the
+  period.
+* *Moves*: a model *spans* a move when it holds snapshots of the moved object from before and
+  after it; the move is *rebuilt* when a model of the object holds snapshots only from after it.
+
+Figures
+-------
+Per log: ``circled`` and ``circled_complete``; ``pedestrian_models_complete``; ``moves``,
+``moves_spanned`` and ``moves_rebuilt``; over the trackers with a class (``class_id`` ≥ 0):
+``class_purity`` = Σ_c max_k n_ck / Σ_c n_c (n_ck: trackers of kind k in class c),
+``classes_per_kind`` = the mean over object kinds with a classified tracker of the number of
+classes their trackers fall into, ``pedestrians_classified``; and ``second_instances`` /
+``second_instances_recognised``: entities of a kind whose earlier entity founded a class, and those
+of them classified into that class (``matched`` or ``matched-incomplete``) rather than given a new
+one. With several logs each figure appears as ``<log stem>.<figure>`` and the targets use the
+aggregates (``class_purity_min``, ``classes_per_kind_mean``, ...) over the discovery seeds.
+
+Parameter sensitivity (§4.3: "similar results arise when the parameters are varied by twenty
+percent"): every numeric shape parameter (:class:`~stages.perceive_shapes.ShapeParams`) and every
+tracking parameter (δ_I, δ_T, δ_R, missing frames, min points, the permanence windows) at 0.8× and
+1.2× its value (integers rounded; a value that rounds back to itself is not run), on the first
+discovery log, reporting the class purity of each run. The sweep reuses what the varied parameter
+does not change: δ_I re-runs individuation; the other tracking parameters re-track the stored
+snapshots; shape-model parameters rebuild the models from the stored tracks; image parameters
+(``entropy_bin``, rotation steps) recompute the standard images; classification parameters (δ_C,
+``image_rotations``, ``min_buckets_incomplete``, ``icp_iterations``, ``polish_iterations``) only
+re-classify. ``sweep_params`` restricts it (tests use two parameters).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .artifacts import atomic_path, check_destination
+from .errors import InputError, ParameterError
+from .evaluate import _fmt, check_targets, prepare_discovery, read_ground_truth, section
+
+
+@dataclass(frozen=True)
+class ClassesEvalParams:
+    """How the classes section judges and what it runs (ours)."""
+
+    visible_beams: int = 3                    # beams: an entity is visible when this many hit it
+    move_m: float = 0.05                      # m: a ground-truth update moving an object farther is a move
+    seeds: tuple[int, ...] = (1, 2, 3, 4, 5)  # discovery seeds simulated into a folder
+    twins_seed: int | None = 1                # discovery_twins seed (None: not run)
+    duration: float | None = None             # s: simulated duration (None: the scenario's)
+    sweep: bool = True                        # run the ±20 % sweep on the first discovery log
+    sweep_params: tuple[str, ...] | None = None   # only these parameters (None: all)
+    sweep_factors: tuple[float, ...] = (0.8, 1.2)
+
+
+#: tracking parameters the sweep varies (DiscoveryParams fields)
+TRACK_SWEEP = ("delta_I", "delta_T", "delta_R", "missing_frames", "min_points", "still_s", "still_min_s",
+               "still_margin")
+#: shape parameters that change only the classification / only the standard images
+CLASSIFY_ONLY = ("delta_C", "image_rotations", "min_buckets_incomplete", "icp_iterations", "polish_iterations")
+IMAGE_ONLY = ("entropy_bin", "rotation_step", "rotation_refine_step")
+
+TARGETS = [  # (figure, comparison, threshold, what)
+    ("class_purity_min", ">=", 0.9, "class purity ≥ 0.9 on every discovery seed"),
+    ("classes_per_kind_mean", "<=", 1.5, "≤ 1.5 classes per object kind on average"),
+    ("pedestrians_classified_total", "<=", 0, "no pedestrian classified"),
+    ("circled_complete_share", ">=", 1.0, "every still object circled gets a complete model"),
+    ("pedestrian_models_complete_total", "<=", 0, "no pedestrian model complete"),
+    ("moves_spanned_total", "<=", 0, "no model spans an object's move"),
+    ("moves_rebuilt_share", ">=", 1.0, "a moved object's model is rebuilt after the move"),
+    ("second_instances_recognised_share", ">=", 1.0, "a second instance of a known kind is recognised"),
+    ("sweep_purity_min", ">=", 0.8, "±20 % sweep: class purity ≥ 0.8 everywhere"),
+]
+
+
+# ---------------------------------------------------------------------------------------------
+# one log: the stages, in memory where the sweep needs it
+
+
+@dataclass
+class LogData:
+    """What the figures of one log need: the folder's tables (scans with beam labels, snapshots
+    with points and beams), the ground truth, and the pipeline's outputs."""
+
+    folder: Path
+    log: Path
+    scans: pa.Table
+    snapshots: pa.Table
+    truth: Any
+    tracks: pa.Table | None = None
+    models: list[Any] | None = None
+    images: list[Any] | None = None
+    classes: Any = None
+    derived: tuple[pa.Table, Any] | None = None    # (the snapshots it was derived from, Truth)
+
+
+def _read_folder(folder: Path, log: Path) -> LogData:
+    from .perceive_shapes import SCAN_INPUT_SCHEMA, scans_path
+
+    cols = SCAN_INPUT_SCHEMA.names + ["true_pose_x", "true_pose_y", "beam_labels"]
+    scans = pq.read_table(scans_path(folder), columns=cols)
+    if scans["beam_labels"].null_count:
+        raise InputError(f"{scans_path(folder)}: no beam labels: the classes evaluation needs a simulated log")
+    return LogData(folder, log, scans, _read_snapshots(folder), read_ground_truth(log))
+
+
+def _read_snapshots(folder: Path) -> pa.Table:
+    return pq.read_table(folder / "snapshots.parquet",
+                         columns=["snapshot_id", "scan_index", "time_ns", "center_x", "center_y", "radius",
+                                  "n_points", "beams", "xs", "ys"])
+
+
+def _track_in_memory(data: LogData, dparams: Any) -> pa.Table:
+    from .track import Snapshots, link_still_trackers, reset_scans, _n_scans, track_snapshots
+    from .artifacts import read_metadata
+
+    src = data.folder / "snapshots.parquet"
+    md = read_metadata(src)
+    sn = Snapshots.from_table(data.snapshots)
+    resets = reset_scans(src, md)
+    res = track_snapshots(sn, dparams, resets=resets, n_scans=_n_scans(md))
+    if getattr(dparams, "permanence", False):
+        res = link_still_trackers(res, sn, dparams, resets=resets)
+    return pa.table({"tracker_id": res.tracker_id, "snapshot_id": res.snapshot_id, "scan_index": res.scan_index,
+                     "time_ns": res.time_ns})
+
+
+def _build(data: LogData, sparams: Any) -> None:
+    from .perceive_shapes import build_shape_models, observations_from_tables
+
+    obs = observations_from_tables(data.snapshots, data.tracks, data.scans, where=f"{data.folder}: ")
+    data.models, _ = build_shape_models(obs, sparams)
+
+
+def _images(data: LogData, sparams: Any) -> None:
+    from .perceive_shapes import standard_image
+
+    data.images = [standard_image([s.points for s in m.snapshots], sparams) for m in data.models]
+
+
+def _classify(data: LogData, sparams: Any) -> None:
+    from .classify import ShapeImage, classify_images
+
+    ims = [ShapeImage(m.model_id, m.tracker_id, m.complete, int(m.buckets.sum()),
+                      int(m.complete_ns if m.complete and m.complete_ns >= 0 else m.end_ns),
+                      tuple(im.snapshots))
+           for m, im in zip(data.models, data.images) if m.snapshots]
+    data.classes = classify_images(ims, sparams)
+
+
+# ---------------------------------------------------------------------------------------------
+# ground truth
+
+
+def _flat(col: Any) -> tuple[np.ndarray, np.ndarray]:
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    offsets = np.asarray(arr.offsets.to_numpy(zero_copy_only=False), dtype=np.int64)
+    values = arr.values.to_numpy(zero_copy_only=False)
+    return values[offsets[0]:offsets[-1]], offsets - offsets[0]
+
+
+@dataclass
+class Truth:
+    """Identities and visibility derived once per log."""
+
+    snap_identity: dict[int, int]       # snapshot id -> entity (0 static, -1 none)
+    visible: np.ndarray                 # (scans, E + 1) bool
+    kind_of: dict[int, str]             # entity -> kind name
+    moves: dict[int, list[int]]         # object entity -> move times (ns)
+
+
+def derive_truth(data: LogData, ev: ClassesEvalParams) -> Truth:
+    scans, snaps, gt = data.scans, data.snapshots, data.truth
+    L, LO = _flat(scans["beam_labels"])
+    R, _ = _flat(scans["ranges"])
+    L = np.where(np.isfinite(R), L.astype(np.int64), -1)
+    n = scans.num_rows
+    E = int(L.max()) if len(L) else 0
+    scan_of = np.repeat(np.arange(n), np.diff(LO))
+    ent = L >= 1
+    cnt = np.bincount(scan_of[ent] * (E + 1) + L[ent], minlength=n * (E + 1)).reshape(n, E + 1)
+    visible = cnt >= ev.visible_beams
+    visible[:, 0] = False
+    B, BO = _flat(snaps["beams"])
+    s_scan = snaps["scan_index"].to_numpy().astype(np.int64)
+    nb = np.diff(BO)
+    rows = np.repeat(np.arange(snaps.num_rows), nb)
+    lab = L[LO[s_scan[rows]] + B.astype(np.int64)] if len(B) else np.zeros(0, np.int64)
+    ident = np.full(snaps.num_rows, -1, dtype=np.int64)
+    if len(lab):
+        M = E + 2
+        key, kc = np.unique(rows * M + (lab + 1), return_counts=True)
+        krow, klab = key // M, key % M - 1
+        o = np.lexsort((klab, -kc, krow))
+        first = np.r_[True, krow[o][1:] != krow[o][:-1]]
+        ident[krow[o][first]] = klab[o][first]
+    kind_of = {0: "background", -1: "none"}
+    catalogue = catalogue_names(data.log)
+    for e in gt.kind:
+        kind_of[e] = "pedestrian" if gt.kind[e] == "pedestrian" else catalogue.get(e, gt.name.get(e, str(e)))
+    moves: dict[int, list[int]] = {}
+    for e, (times, xy, _, _) in gt.updates.items():
+        if gt.kind.get(e) != "object" or len(times) < 2:
+            continue
+        ok = np.all(np.isfinite(xy), axis=1)
+        t_ok, xy_ok = times[ok], xy[ok]
+        step = np.hypot(*(np.diff(xy_ok, axis=0)).T) if len(xy_ok) > 1 else np.zeros(0)
+        moves[e] = [int(t) for t in t_ok[1:][step > ev.move_m]]
+    return Truth(dict(zip(snaps["snapshot_id"].to_numpy().tolist(), ident.tolist())), visible, kind_of, moves)
+
+
+def catalogue_names(log: Path) -> dict[int, str]:
+    """entity id -> catalogue name of every object, from the simulated log's ``opal`` metadata
+    (the ground-truth entities carry the scenario's label, which tells two instances apart)."""
+    from mcap.reader import make_reader
+
+    out: dict[int, str] = {}
+    try:
+        with open(log, "rb") as f:
+            for m in make_reader(f).iter_metadata():
+                if m.name == "opal" and "entities" in m.metadata:
+                    for e in json.loads(m.metadata["entities"]):
+                        if e.get("kind") == "object":
+                            out[int(e["entity_id"])] = str(e["name"])
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise InputError(f"{log}: unreadable opal metadata ({err})") from err
+    return out
+
+
+def _majority(values: list[int]) -> int:
+    if not values:
+        return -1
+    c = Counter(values)
+    best = max(c.values())
+    return min(v for v, k in c.items() if k == best)
+
+
+def circled_periods(data: LogData, truth: Truth, sparams: Any) -> list[tuple[int, int, int]]:
+    """(entity, start_ns, end_ns) of every still period in which the object was seen from every
+    viewing-direction bucket within ``max_view_range``."""
+    from .perceive_shapes import view_bucket
+
+    scans, gt = data.scans, data.truth
+    t = scans["time_ns"].to_numpy()
+    tx = scans["true_pose_x"].to_numpy(zero_copy_only=False).astype(np.float64)
+    ty = scans["true_pose_y"].to_numpy(zero_copy_only=False).astype(np.float64)
+    if np.any(~np.isfinite(tx)):
+        tx, ty = scans["pose_x"].to_numpy(), scans["pose_y"].to_numpy()
+    out = []
+    for e, kind in gt.kind.items():
+        if kind != "object" or e >= truth.visible.shape[1]:
+            continue
+        edges = [int(t[0]) - 1] + truth.moves.get(e, []) + [int(t[-1]) + 1]
+        pos = gt.positions(t, e)
+        for a, b in zip(edges[:-1], edges[1:]):
+            sel = (t >= a) & (t < b) & truth.visible[:, e] & np.all(np.isfinite(pos), axis=1)
+            if not sel.any():
+                continue
+            dx, dy = tx[sel] - pos[sel, 0], ty[sel] - pos[sel, 1]
+            near = np.hypot(dx, dy) <= sparams.max_view_range
+            buckets = {view_bucket(math.atan2(y, x), sparams.n_buckets) for x, y in zip(dx[near], dy[near])}
+            if len(buckets) == sparams.n_buckets:
+                out.append((int(e), int(a), int(b)))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the figures of one log
+
+
+def log_figures(data: LogData, truth: Truth, sparams: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(figures, tables) of one evaluated log (see the module docstring)."""
+    from .classify import NO_CLASS, UNCERTAIN
+
+    sid_ident = truth.snap_identity
+    res: dict[str, Any] = {}
+    tables: dict[str, Any] = {}
+    # trackers' identities
+    tr_snaps: dict[int, list[int]] = {}
+    for tid, sid in zip(data.tracks["tracker_id"].to_pylist(), data.tracks["snapshot_id"].to_pylist()):
+        tr_snaps.setdefault(int(tid), []).append(sid_ident.get(int(sid), -1))
+    tr_ident = {tid: _majority(v) for tid, v in tr_snaps.items()}
+    models = data.models
+    m_ident = [_majority([sid_ident.get(s.snapshot_id, -1) for s in m.snapshots]) for m in models]
+    # complete models, circled objects
+    complete = [(m, e) for m, e in zip(models, m_ident) if m.complete]
+    res["models"] = len(models)
+    res["models_complete"] = len(complete)
+    res["pedestrian_models"] = sum(truth.kind_of.get(e) == "pedestrian" for e in m_ident)
+    res["pedestrian_models_complete"] = sum(truth.kind_of.get(e) == "pedestrian" for _, e in complete)
+    circled = circled_periods(data, truth, sparams)
+    got = []
+    for e, a, b in circled:
+        ok = any(me == e and all(a <= s.time_ns < b for s in m.snapshots) for m, me in complete)
+        got.append(ok)
+        tables.setdefault("circled", []).append({"entity": e, "kind": truth.kind_of.get(e, "?"), "from_s": a / 1e9,
+                                                 "to_s": b / 1e9, "complete_model": ok})
+    res["circled"] = len(circled)
+    res["circled_complete"] = int(sum(got))
+    # moves
+    n_moves = spanned = rebuilt = 0
+    for e, times in truth.moves.items():
+        for tm in times:
+            mine = [m for m, me in zip(models, m_ident) if me == e and m.snapshots]
+            before_after = [m for m in mine if m.snapshots[0].time_ns < tm <= m.snapshots[-1].time_ns]
+            after = [m for m in mine if m.snapshots[0].time_ns >= tm]
+            n_moves += 1
+            spanned += bool(before_after)
+            rebuilt += bool(after)
+            tables.setdefault("moves", []).append({"entity": e, "kind": truth.kind_of.get(e, "?"), "time_s": tm / 1e9,
+                                                   "models_spanning": len(before_after), "models_after": len(after),
+                                                   "complete_after": sum(m.complete for m in after)})
+    res["moves"], res["moves_spanned"], res["moves_rebuilt"] = n_moves, spanned, rebuilt
+    # classes
+    asg = data.classes.assignments
+    classified = [a for a in asg if a.class_id >= 0]
+    res["trackers_with_model"] = len(asg)
+    res["classified"] = len(classified)
+    res["uncertain"] = sum(a.class_id == UNCERTAIN for a in asg)
+    res["amorphous"] = sum(a.class_id == NO_CLASS for a in asg)
+    res["classes"] = len(data.classes.classes)
+    per_class: dict[int, list[str]] = {}
+    for a in classified:
+        per_class.setdefault(a.class_id, []).append(truth.kind_of.get(tr_ident.get(a.tracker_id, -1), "none"))
+    if classified:
+        res["class_purity"] = sum(max(Counter(v).values()) for v in per_class.values()) / len(classified)
+    else:
+        res["class_purity"] = float("nan")
+    kinds: dict[str, set[int]] = {}
+    for a in classified:
+        k = truth.kind_of.get(tr_ident.get(a.tracker_id, -1), "none")
+        if k not in ("pedestrian", "background", "none"):
+            kinds.setdefault(k, set()).add(a.class_id)
+    res["object_kinds_classified"] = len(kinds)
+    res["classes_per_kind"] = float(np.mean([len(v) for v in kinds.values()])) if kinds else float("nan")
+    res["pedestrians_classified"] = sum(truth.kind_of.get(tr_ident.get(a.tracker_id, -1)) == "pedestrian"
+                                        for a in classified)
+    # second instances: entities of a kind after the first, in the order they were classified
+    founder = {c.class_id: tr_ident.get(c.prototype.tracker_id, -1) for c in data.classes.classes}
+    seen: dict[str, list[int]] = {}
+    n2 = rec2 = 0
+    for a in sorted(classified, key=lambda a: a.time_ns):
+        e = tr_ident.get(a.tracker_id, -1)
+        k = truth.kind_of.get(e, "none")
+        if k in ("pedestrian", "background", "none"):
+            continue
+        prev = seen.setdefault(k, [])
+        if e in prev:
+            continue
+        if prev:
+            n2 += 1
+            ok = a.decision in ("matched", "matched-incomplete") and founder.get(a.class_id) in prev
+            rec2 += ok
+            tables.setdefault("second", []).append({"entity": e, "kind": k, "decision": a.decision,
+                                                    "class_id": a.class_id, "recognised": ok,
+                                                    "distances": ", ".join(f"{d:.3f}" for d in a.distances)})
+        prev.append(e)
+    res["second_instances"], res["second_instances_recognised"] = n2, rec2
+    rows = []
+    for a in asg:
+        e = tr_ident.get(a.tracker_id, -1)
+        rows.append({"tracker": a.tracker_id, "entity": e, "kind": truth.kind_of.get(e, "none"), "decision": a.decision,
+                     "class_id": a.class_id, "complete": a.complete,
+                     "distances": ", ".join(f"{d:.3f}" for d in a.distances)})
+    tables["assignments"] = rows
+    return res, tables
+
+
+# ---------------------------------------------------------------------------------------------
+# the sweep
+
+
+def _scaled(value: Any, factor: float) -> Any:
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        v = int(round(value * factor))
+        return v if v != value else None
+    return float(value) * factor
+
+
+def sweep_items(dparams: Any, sparams: Any, ev: ClassesEvalParams) -> list[tuple[str, str, float, Any]]:
+    """(group, name, factor, value) of every run of the sweep: group ``track`` (DiscoveryParams) or
+    ``shape`` (ShapeParams); parameters whose scaled value rounds back are left out."""
+    out = []
+    wanted = set(ev.sweep_params) if ev.sweep_params is not None else None
+    for group, obj, names in (("track", dparams, TRACK_SWEEP),
+                              ("shape", sparams, [f.name for f in dataclasses.fields(sparams)])):
+        for name in names:
+            if wanted is not None and name not in wanted:
+                continue
+            base = getattr(obj, name)
+            for f in ev.sweep_factors:
+                v = _scaled(base, f)
+                if v is not None:
+                    out.append((group, name, f, v))
+    if wanted is not None:
+        known = set(TRACK_SWEEP) | {f.name for f in dataclasses.fields(sparams)}
+        unknown = wanted - known
+        if unknown:
+            raise ParameterError(f"sweep parameter(s) {', '.join(sorted(unknown))} unknown; valid: "
+                                 f"{', '.join(sorted(known))}")
+    return out
+
+
+def run_sweep(base: LogData, dparams: Any, sparams: Any, ev: ClassesEvalParams, work: Path
+              ) -> list[dict[str, Any]]:
+    """Purity (and the other per-log figures) of every sweep run on one log, reusing ``base``'s
+    upstream results where the varied parameter is downstream of them."""
+    from .errors import OpalError
+
+    rows = []
+    for group, name, f, v in sweep_items(dparams, sparams, ev):
+        t0 = time.process_time()
+        sp = dataclasses.replace(sparams, **{name: v}) if group == "shape" else sparams
+        data = dataclasses.replace(base)
+        try:
+            if group == "track":
+                dp = dataclasses.replace(dparams, **{name: v})
+                if name == "delta_I":
+                    from . import individuate as ind
+
+                    sub = work / f"sweep_{name}_{f:g}"
+                    sub.mkdir(parents=True, exist_ok=True)
+                    ind.individuate(base.folder / "scans.parquet", sub, dp, force=True)
+                    data = LogData(sub, base.log, base.scans, _read_snapshots(sub), base.truth)
+                data.tracks = _track_in_memory(data, dp)
+            if group == "track" or name not in CLASSIFY_ONLY:
+                if group == "track" or name not in IMAGE_ONLY:
+                    _build(data, sp)
+                _images(data, sp)
+            _classify(data, sp)
+            fig, _ = log_figures(data, derived_truth(data, ev), sp)
+            err = ""
+        except OpalError as e:  # a parameter combination the stages refuse: reported, not fatal
+            fig, err = {}, str(e)
+        rows.append({"group": group, "param": name, "factor": f, "value": v, "cpu_s": time.process_time() - t0,
+                     "error": err, **{k: fig.get(k, float("nan")) for k in
+                                      ("class_purity", "classes", "classified", "classes_per_kind",
+                                       "pedestrians_classified", "models_complete", "circled_complete", "circled")}})
+    return rows
+
+
+def derived_truth(data: LogData, ev: ClassesEvalParams) -> Truth:
+    """The log's :class:`Truth`, derived once per snapshots table."""
+    if data.derived is None or data.derived[0] is not data.snapshots:
+        data.derived = (data.snapshots, derive_truth(data, ev))
+    return data.derived[1]
+
+
+# ---------------------------------------------------------------------------------------------
+# the section
+
+
+def _simulate(scenario: str, seed: int, path: Path, duration: float | None) -> None:
+    from simulator.scenario import simulate
+
+    simulate(scenario, seed, path, duration=duration, force=True)
+
+
+def _logs(src: Path, ev: ClassesEvalParams) -> list[tuple[str, Path, bool]]:
+    """(name, log, is a discovery seed) of the logs to evaluate; simulates missing ones into a folder."""
+    if src.is_file():
+        return [(src.stem, src, True)]
+    if not src.exists():
+        raise InputError(f"{src}: no such file or folder")
+    out = [(f"discovery_seed{s}", src / f"discovery_seed{s}.mcap", True) for s in ev.seeds]
+    if ev.twins_seed is not None:
+        out.append((f"discovery_twins_seed{ev.twins_seed}", src / f"discovery_twins_seed{ev.twins_seed}.mcap", False))
+    for name, p, _ in out:
+        if not p.exists():
+            _simulate(name.rsplit("_seed", 1)[0], int(name.rsplit("_seed", 1)[1]), p, ev.duration)
+    return out
+
+
+def evaluate_log(log: Path, folder: Path, dparams: Any, sparams: Any, ev: ClassesEvalParams, *, write: bool = True
+                 ) -> tuple[LogData, dict[str, Any], dict[str, Any]]:
+    """Run the stages on one log into ``folder`` and compute its figures. With ``write`` the
+    shape and class artifacts are written there too (``opal learn-shapes`` / ``opal classify``
+    would make the same)."""
+    from .classify import classify
+    from .perceive_shapes import learn_shapes
+
+    folder.mkdir(parents=True, exist_ok=True)
+    prepare_discovery(log, folder, dparams, True)
+    data = _read_folder(folder, log)
+    data.tracks = pq.read_table(folder / "tracks.parquet", columns=["tracker_id", "snapshot_id", "scan_index",
+                                                                    "time_ns"])
+    if write:
+        res = learn_shapes(folder, sparams, force=True)
+        data.models, data.images = res.models, res.images
+        data.classes = classify(folder, sparams, force=True)
+    else:
+        _build(data, sparams)
+        _images(data, sparams)
+        _classify(data, sparams)
+    truth = derived_truth(data, ev)
+    fig, tables = log_figures(data, truth, sparams)
+    return data, fig, tables
+
+
+@section("classes")
+def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, work: str | Path | None = None,
+                     params: Any = None, shape_params: Any = None, ev: ClassesEvalParams | None = None,
+                     force: bool = False, **_: Any) -> dict[str, Any]:
+    """Shape models and classes on discovery logs against the ground truth, and the ±20 % sweep.
+    Writes ``OUT/classes/report.md`` and ``results.json``; returns the flat results."""
+    from .params import to_dict
+    from .perceive_shapes import ShapeParams
+    from .track import default_params
+
+    ev = ev or ClassesEvalParams()
+    dparams = params if params is not None else default_params()
+    sparams = shape_params if shape_params is not None else ShapeParams()
+    sec_dir = Path(out) / "classes" if out is not None else None
+    if sec_dir is not None:
+        check_destination(sec_dir / "results.json", force)
+        check_destination(sec_dir / "report.md", force)
+    if work is None:
+        if sec_dir is None:
+            raise ParameterError("the classes section needs an output folder (or a work folder)")
+        work = sec_dir / "work"
+    work = Path(work)
+    t_start = time.perf_counter()
+    logs = _logs(Path(log_or_dir), ev)
+    results: dict[str, Any] = {}
+    per: dict[str, dict[str, Any]] = {}
+    tables: dict[str, dict[str, Any]] = {}
+    first: LogData | None = None
+    for name, log, _ in logs:
+        data, fig, tab = evaluate_log(log, work / name, dparams, sparams, ev)
+        per[name], tables[name] = fig, tab
+        if first is None:
+            first = data
+        for k, v in fig.items():
+            results[f"{name}.{k}" if len(logs) > 1 else k] = v
+    disc = [n for n, _, d in logs if d]
+    gt0 = first.truth if first is not None else None
+    results["scenario"] = gt0.scenario if len(logs) == 1 and gt0 is not None else "discovery"
+    results["seed"] = gt0.seed if len(logs) == 1 and gt0 is not None else None
+    results["logs"] = ",".join(n for n, _, _ in logs)
+
+    def agg(key: str, fn: Any, names: list[str]) -> float:
+        vals = [per[n][key] for n in names if isinstance(per[n].get(key), (int, float)) and math.isfinite(per[n][key])]
+        return float(fn(vals)) if vals else float("nan")
+
+    results["class_purity_min"] = agg("class_purity", min, disc)
+    results["class_purity_mean"] = agg("class_purity", np.mean, disc)
+    results["classes_per_kind_mean"] = agg("classes_per_kind", np.mean, disc)
+    results["classes_per_kind_max"] = agg("classes_per_kind", max, disc)
+    every = list(per)
+    results["pedestrians_classified_total"] = int(sum(per[n]["pedestrians_classified"] for n in every))
+    results["pedestrian_models_complete_total"] = int(sum(per[n]["pedestrian_models_complete"] for n in every))
+    c, cc = sum(per[n]["circled"] for n in every), sum(per[n]["circled_complete"] for n in every)
+    results["circled_total"], results["circled_complete_total"] = int(c), int(cc)
+    results["circled_complete_share"] = cc / c if c else float("nan")
+    mv, ms, mr = (sum(per[n][k] for n in every) for k in ("moves", "moves_spanned", "moves_rebuilt"))
+    results["moves_total"], results["moves_spanned_total"], results["moves_rebuilt_total"] = int(mv), int(ms), int(mr)
+    results["moves_rebuilt_share"] = mr / mv if mv else float("nan")
+    s2, r2 = sum(per[n]["second_instances"] for n in every), sum(per[n]["second_instances_recognised"] for n in every)
+    results["second_instances_total"], results["second_instances_recognised_total"] = int(s2), int(r2)
+    results["second_instances_recognised_share"] = r2 / s2 if s2 else float("nan")
+    sweep_rows: list[dict[str, Any]] = []
+    if ev.sweep and first is not None and disc:
+        sweep_rows = run_sweep(first, dparams, sparams, ev, work / logs[0][0])
+        for r in sweep_rows:
+            results[f"sweep.{r['param']}.{r['factor']:g}.class_purity"] = r["class_purity"]
+        pur = [r["class_purity"] for r in sweep_rows if isinstance(r["class_purity"], float)
+               and math.isfinite(r["class_purity"])]
+        results["sweep_runs"] = len(sweep_rows)
+        results["sweep_purity_min"] = float(min(pur)) if pur else float("nan")
+        results["sweep_errors"] = sum(bool(r["error"]) for r in sweep_rows)
+    results["eval_s"] = time.perf_counter() - t_start
+    for k, v in to_dict(dparams).items():
+        results[f"params.{k}"] = v
+    for k, v in to_dict(sparams).items():
+        results[f"params.shapes.{k}"] = v
+    for k, v in dataclasses.asdict(ev).items():
+        results[f"eval.{k}"] = ",".join(map(str, v)) if isinstance(v, tuple) else v
+    if sec_dir is not None:
+        write_report(sec_dir, results, per, tables, sweep_rows, logs, work)
+    return results
+
+
+def target_status(results: dict[str, Any]) -> list[tuple[str, float, bool | None]]:
+    return check_targets(results, TARGETS)
+
+
+def write_report(sec_dir: Path, results: dict[str, Any], per: dict[str, dict[str, Any]],
+                 tables: dict[str, dict[str, Any]], sweep_rows: list[dict[str, Any]],
+                 logs: list[tuple[str, Path, bool]], work: Path) -> None:
+    """``report.md`` (tables) and ``results.json`` (flat), both written atomically."""
+    sec_dir.mkdir(parents=True, exist_ok=True)
+    L = ["# Shape models and classes (thesis §4.2.3–§4.2.4, §4.3)", "",
+         f"Logs: {', '.join(f'`{p}`' for _, p, _ in logs)}; artifacts in `{work}`; "
+         f"{results['eval_s']:.0f} s.", "",
+         "## Targets", "", "| target | measured | met |", "|---|---|---|"]
+    for what, v, ok in target_status(results):
+        L.append(f"| {what} | {_fmt(v)} | {'yes' if ok else ('no' if ok is False else '–')} |")
+    keys = ["models", "models_complete", "pedestrian_models", "pedestrian_models_complete", "circled",
+            "circled_complete", "moves", "moves_spanned", "moves_rebuilt", "trackers_with_model", "classified",
+            "uncertain", "amorphous", "classes", "class_purity", "object_kinds_classified", "classes_per_kind",
+            "pedestrians_classified", "second_instances", "second_instances_recognised"]
+    names = list(per)
+    L += ["", "## Per log", "", "| figure | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for k in keys:
+        L.append(f"| `{k}` | " + " | ".join(_fmt(per[n].get(k, float('nan'))) for n in names) + " |")
+    L += ["", "The thesis reports no such figures: it shows four learned classes (Fig. 4.4) and says "
+          "results were similar with every parameter varied by 20 % (§4.3)."]
+    for n in names:
+        t = tables[n]
+        L += ["", f"### {n}", "", "| tracker | entity | kind | decision | class | complete | distances to the prototypes |",
+              "|---|---|---|---|---|---|---|"]
+        for r in t.get("assignments", []):
+            if r["decision"] == "amorphous" and r["kind"] == "pedestrian":
+                continue
+            L.append(f"| {r['tracker']} | {r['entity']} | {r['kind']} | {r['decision']} | {r['class_id']} | "
+                     f"{r['complete']} | {r['distances']} |")
+        if t.get("circled"):
+            L += ["", "| circled entity | kind | still from (s) | to (s) | complete model |", "|---|---|---|---|---|"]
+            L += [f"| {r['entity']} | {r['kind']} | {r['from_s']:.1f} | {r['to_s']:.1f} | {r['complete_model']} |"
+                  for r in t["circled"]]
+        if t.get("moves"):
+            L += ["", "| moved entity | kind | at (s) | models spanning the move | models after | complete after |",
+                  "|---|---|---|---|---|---|"]
+            L += [f"| {r['entity']} | {r['kind']} | {r['time_s']:.1f} | {r['models_spanning']} | {r['models_after']} | "
+                  f"{r['complete_after']} |" for r in t["moves"]]
+        if t.get("second"):
+            L += ["", "| second instance | kind | decision | class | recognised | distances |", "|---|---|---|---|---|---|"]
+            L += [f"| {r['entity']} | {r['kind']} | {r['decision']} | {r['class_id']} | {r['recognised']} | "
+                  f"{r['distances']} |" for r in t["second"]]
+    if sweep_rows:
+        L += ["", f"## ±20 % sweep ({logs[0][0]})", "",
+              "| group | parameter | factor | value | class purity | classes | classified | classes per kind | "
+              "pedestrians classified | complete models | CPU s | error |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in sweep_rows:
+            L.append(f"| {r['group']} | `{r['param']}` | {r['factor']:g} | {_fmt(r['value'])} | {_fmt(r['class_purity'])} | "
+                     f"{r['classes']} | {r['classified']} | {_fmt(r['classes_per_kind'])} | "
+                     f"{r['pedestrians_classified']} | {r['models_complete']} | {r['cpu_s']:.1f} | {r['error']} |")
+    params = {k[7:]: v for k, v in results.items() if k.startswith("params.")}
+    L += ["", "## Parameters", "", "| parameter | value |", "|---|---|"]
+    L += [f"| `{k}` | {v} |" for k, v in params.items()]
+    with atomic_path(sec_dir / "report.md") as tmp:
+        tmp.write_text("\n".join(L) + "\n")
+    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in results.items()}
+    with atomic_path(sec_dir / "results.json") as tmp:
+        tmp.write_text(json.dumps(clean, indent=1, sort_keys=True, default=str) + "\n")

@@ -1,0 +1,143 @@
+"""The classes section of ``opal evaluate`` (issue 4): figures against the ground truth of a small
+simulated log (two recycle-bins circled in turn, a pedestrian walking by), the sweep's reuse and
+rounding, and its errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+
+from stages.discovery_params import DiscoveryParams
+from stages.errors import OutputError, ParameterError
+from stages.evaluate import SECTIONS, run_section
+from stages.evaluate_classes import (CLASSIFY_ONLY, TRACK_SWEEP, ClassesEvalParams, sweep_items, target_status)
+from stages.perceive_shapes import ShapeParams
+
+TINY = """
+[scenario]
+name = "tiny_twins"
+description = "test: two recycle-bins circled one after the other, a pedestrian walking by"
+duration = 200.0
+robot_start = [4.0, 1.0, 1.5708]
+
+[[wall]]
+points = [[0.0, 0.0], [8.0, 0.0], [8.0, 6.0], [0.0, 6.0]]
+closed = true
+
+[[object]]
+name = "recycle-bin"
+label = "bin-a"
+pose = [2.5, 3.2, 0.3]
+present = false
+[[object]]
+name = "recycle-bin"
+label = "bin-b"
+pose = [5.5, 3.2, 1.2]
+present = false
+
+[[pedestrian]]
+start = 18.0
+waypoints = [[0.5, 5.4, 1.0, 0.0], [7.5, 5.4, 1.0, 0.0]]
+
+[[step]]
+type = "spin"
+angle = 6.2832
+[[step]]
+type = "place"
+target = "bin-a"
+pose = [2.5, 3.2, 0.3]
+[[step]]
+type = "place"
+target = "bin-b"
+pose = [5.5, 3.2, 1.2]
+[[step]]
+type = "goto"
+waypoints = [[2.5, 2.05]]
+[[step]]
+type = "circle"
+target = "bin-a"
+radius = 1.15
+sides = 8
+laps = 1.0
+[[step]]
+type = "goto"
+waypoints = [[5.5, 2.05]]
+[[step]]
+type = "circle"
+target = "bin-b"
+radius = 1.15
+sides = 8
+laps = 1.0
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from simulator.scenario import simulate
+
+    d = tmp_path_factory.mktemp("tiny")
+    (d / "tiny.toml").write_text(TINY)
+    simulate(d / "tiny.toml", 1, d / "tiny.mcap")
+    return d / "tiny.mcap"
+
+
+def test_classes_section_on_two_circled_bins(tiny_log: Path, tmp_path: Path):
+    assert "classes" in SECTIONS
+    ev = ClassesEvalParams(sweep_params=("delta_C", "delta_T"))
+    r = run_section("classes", tiny_log, tmp_path, ev=ev)
+    # both bins were circled while still, and both got a complete model; the pedestrian none
+    assert r["circled"] == 2 and r["circled_complete"] == 2 and r["circled_complete_share"] == 1.0
+    assert r["pedestrian_models_complete"] == 0 and r["pedestrians_classified"] == 0
+    assert r["moves"] == 0 and r["moves_spanned"] == 0
+    # one kind: every class is pure; bin-b is a second instance, recognised when within δ_C
+    assert r["class_purity"] == 1.0 and r["object_kinds_classified"] == 1
+    assert r["second_instances"] == 1 and r["classes"] == 1 + (1 - r["second_instances_recognised"])
+    assert r["classes_per_kind"] == r["classes"]
+    # the sweep: δ_T re-tracks, δ_C only re-classifies; 0.8× and 1.2× each
+    assert r["sweep_runs"] == 4 and r["sweep_errors"] == 0
+    for name in ("delta_C", "delta_T"):
+        for f in ("0.8", "1.2"):
+            assert 0.0 <= r[f"sweep.{name}.{f}.class_purity"] <= 1.0
+    assert r["sweep_purity_min"] == min(r[k] for k in r if k.startswith("sweep.") and k.endswith("class_purity"))
+    # the flat results and the report
+    sec = tmp_path / "classes"
+    js = json.loads((sec / "results.json").read_text())
+    assert js["scenario"] == "tiny_twins" and js["seed"] == 1 and js["params.delta_T"] == 1.0
+    assert js["params.shapes.delta_C"] == 0.33 and js["class_purity"] == 1.0
+    md = (sec / "report.md").read_text()
+    assert "## Targets" in md and "±20 % sweep" in md and "| recycle-bin |" in md
+    assert {what for what, _, _ in target_status(r)} >= {"no pedestrian classified", "no pedestrian model complete"}
+    # the stages' artifacts are in the work folder
+    work = sec / "work" / "tiny"
+    assert all((work / f).exists() for f in ("tracks.parquet", "shapes.parquet", "classes.parquet",
+                                               "assignments.parquet"))
+    with pytest.raises(OutputError, match="already exists"):
+        run_section("classes", tiny_log, tmp_path, ev=ev)
+
+
+def test_sweep_items_round_integers_and_reject_unknown_names():
+    dp, sp = DiscoveryParams(), ShapeParams()
+    items = sweep_items(dp, sp, ClassesEvalParams())
+    names = {n for _, n, _, _ in items}
+    # two missing frames: ±20 % rounds back to 2, so it is not run; booleans never are
+    assert "missing_frames" not in names and "permanence" not in names and "move_both_ways" not in names
+    assert {"delta_I", "delta_T", "delta_R", "min_points"} <= names and set(CLASSIFY_ONLY) <= names
+    assert ("shape", "n_buckets", 0.8, 5) in items and ("shape", "n_buckets", 1.2, 7) in items
+    assert ("track", "delta_T", 1.2, pytest.approx(1.2)) in [(g, n, f, v) for g, n, f, v in items]
+    assert all(g == "track" for g, n, _, _ in items if n in TRACK_SWEEP)
+    with pytest.raises(ParameterError, match="sweep parameter.*delta_X.*unknown"):
+        sweep_items(dp, sp, ClassesEvalParams(sweep_params=("delta_X",)))
+    assert sweep_items(dp, sp, dataclasses.replace(ClassesEvalParams(), sweep_params=("delta_C",),
+                                                   sweep_factors=(0.5,))) == [("shape", "delta_C", 0.5, 0.165)]
+
+
+def test_classes_section_errors(tmp_path: Path, tiny_log: Path):
+    with pytest.raises(ParameterError, match="needs an output folder"):
+        run_section("classes", tiny_log, None)
+    from stages.errors import InputError
+
+    with pytest.raises(InputError, match="no such file or folder"):
+        run_section("classes", tmp_path / "nowhere.mcap", tmp_path / "rep")

@@ -69,8 +69,8 @@ class ExecParams:
     pose_tol: float = field(0.05, unit="m", lo=0.005, hi=1.0, doc="go-to-pose position tolerance")
     heading_tol: float = field(1.5, unit="deg", lo=0.1, hi=90.0, doc="go-to-pose heading tolerance")
     k_angle: float = field(1.2, unit="1/s", lo=0.0, hi=20.0, doc="closed law: turn rate per rad of angle error")
-    k_goal: float = field(0.8, unit="1/s", lo=0.0, hi=20.0, doc="closed law: turn rate per rad of push heading error")
-    push_deadband: float = field(8.0, unit="deg", lo=0.0, hi=90.0,
+    k_goal: float = field(1.2, unit="1/s", lo=0.0, hi=20.0, doc="closed law: turn rate per rad of push heading error")
+    push_deadband: float = field(15.0, unit="deg", lo=0.0, hi=90.0,
                                  doc="closed law, pushing: the angle is corrected towards 90 only beyond this "
                                      "(a small offset on the bumper is harmless; steering at the goal wins)")
     reverse_max: float = field(0.3, unit="m", lo=0.0, hi=2.0,
@@ -817,6 +817,8 @@ def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: Be
             zp = dict(z)
             for k in ("angle", "distance", "location"):
                 zp[k] = np.asarray(z[k]) + np.asarray(change[k]) if k == "location" else z[k] + change[k]
+            zp.update(robot_location=np.array(pred[:2]), robot_theta=float(pred[2]),
+                      robot_heading=np.array([math.cos(pred[2]), math.sin(pred[2])]))
             finishing = False
             if goal.holds(z) and goal.holds(zp):
                 c = _finishing(mode["step"], goal, z, zp, change, p, pred) if mode.get("kind") == "act" else None
@@ -827,7 +829,7 @@ def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: Be
                 cmd, finishing = c, True
             if mode.get("kind") == "goto" and not finishing:
                 cmd, arrived = pursue(pred, mode["path"], mode["heading"], p)
-                if arrived and not pending_motion(pending):
+                if arrived:   # the planner decides on the predicted percepts: no need to wait
                     note("reached the searched pose")
                     mode = {"kind": None}
                 elif world.t - mode["t0"] > mode["budget"]:
@@ -928,7 +930,18 @@ def _search_and_path(step: PlanStep, z: dict[str, Any], start: Pose, bmap: Belie
     A pose within ``near_pose`` is driven to directly; a farther one by A* to a pre-pose behind it
     (avoiding the object), then straight in along its heading."""
     loc = np.asarray(z["location"], dtype=np.float64)
-    obs = make_observer(bmap, loc, p.object_radius, world.sim.mount, world.angles)
+    sim = make_observer(bmap, loc, p.object_radius, world.sim.mount, world.angles)
+    # calibrate the simulated observations on the real ones at the start pose: the object is not
+    # the disc the simulation draws, so distance and angle get the offset measured here
+    z0 = sim(start)
+    corr = {k: float(z[k]) - float(z0[k]) for k in ("distance", "angle")
+            if math.isfinite(float(z.get(k, math.nan))) and math.isfinite(float(z0[k]))}
+
+    def obs(pose: Pose) -> dict[str, Any]:
+        zz = sim(pose)
+        for k, c in corr.items():
+            zz[k] = zz[k] + c
+        return zz
 
     def derive(zz: dict[str, Any]) -> dict[str, Any]:
         return planner.evaluate(zz, step.action, step.term)

@@ -45,3 +45,63 @@ def test_object_lost_for_good(bmap):
     r = run_task(parse_goal("distance<1"), seed=3, law="constant", bmap=bmap, params=p, hide_object_after=1.0)
     assert not r.success_robot and "lost" in r.reason
     assert r.time_s < 8.0
+
+
+def test_predicted_change_carries_the_object_only_after_contact():
+    import numpy as np
+
+    from stages.execute import predicted_change
+
+    z = {"location": np.array([1.0, 0.0]), "distance": 0.30, "angle": 90.0}
+    mount = (0.1, 0.0, 0.0)
+    # 0.4 m forward with the bumper touching at range 0.14: the gap of 0.16 m closes first
+    ch = predicted_change(z, (0.0, 0.0, 0.0), (0.4, 0.0, 0.0), mount, 0.14)
+    assert ch["location"][0] == pytest.approx(0.24)
+    assert ch["distance"] == pytest.approx(-0.16)
+    assert predicted_change(z, (0.0, 0.0, 0.0), (0.4, 0.0, 0.0), mount, None)["location"][0] == 0.0
+    # backing off never carries it
+    assert predicted_change(z, (0.0, 0.0, 0.0), (-0.2, 0.0, 0.0), mount, 0.14)["location"][0] == 0.0
+
+
+def test_shape_model_localisation_beats_the_centroid(bmap):
+    """The object's location from its ch. 5 shape model (recognize.localise) is nearer the truth,
+    in the robot's frame, than the centroid of its readings moved a fixed depth."""
+    import math
+
+    import numpy as np
+
+    from stages.execute import ObjectLocaliser, object_model, percepts_from_scan
+
+    p = ExecParams()
+    errs_loc, errs_cen = [], []
+    for k, (pose, theta) in enumerate([((3.0, -0.45, 1.571), 0.0), ((2.6, -0.6, 0.9), 0.5),
+                                       ((3.3, -0.5, 2.0), 0.9), ((2.0, 0.3, -0.2), 0.3)]):
+        w = TaskWorld(seed=20 + k, object_theta=theta)
+        w.place_object()
+        w.sim.phys.set_robot_pose(pose)
+        model, ref = object_model(w.obj.model.name, p, w.sc.laser)
+        lo = ObjectLocaliser(model, ref, w.angles, p)
+        ranges, bel, lp, tb = w.sense()
+        z = percepts_from_scan(ranges, w.angles, lp, bel, bmap, None, p)
+        cen = np.asarray(z["location"]).copy()
+        lo.update(z, ranges, lp)
+        ox, oy, _ = w.sim.phys.pose(w.obj.entity_id)
+        true_rel = np.array([ox - tb[0], oy - tb[1]])
+        errs_cen.append(float(np.linalg.norm((cen - np.array(bel[:2])) - true_rel)))
+        errs_loc.append(float(np.linalg.norm((np.asarray(z["location"]) - np.array(bel[:2])) - true_rel)))
+        assert lo.fixes == 1
+    assert max(errs_loc) < 0.03, errs_loc
+    assert np.mean(errs_loc) < 0.5 * np.mean(errs_cen), (errs_loc, errs_cen)
+    assert all(math.isfinite(e) for e in errs_cen)
+
+
+@pytest.mark.parametrize("law", ["closed", "constant"])
+def test_move_succeeds_in_closed_loop(bmap, law):
+    from stages.evaluate_tasks import TASK_GOALS
+
+    r = run_task(parse_goal(TASK_GOALS["move"]), seed=1000, law=law, bmap=bmap)
+    assert r.success_robot, r.reason
+    dx, dy = r.truth["x"] - 3.0, r.truth["y"] - 2.0
+    assert (dx * dx + dy * dy) ** 0.5 < 0.15            # the truth agrees
+    assert r.time_s < 120.0
+    assert r.localisations > 10

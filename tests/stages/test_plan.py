@@ -111,3 +111,54 @@ def test_replan_after_slip():
     # a small slip (only the angle out) turns back under the bumper instead
     dec = pl.decide(goal, z_of(0.18, 110.0, location=(3.0, 0.5), heading=(0.0, 1.0)))
     assert dec.kind == "act" and (dec.steps[0].action.filter, dec.steps[0].action.behaviour) == ("angle", "dec")
+
+
+def test_subgoal_that_undoes_its_parent_falls_back_to_pose_search():
+    """Between distance 0.22 and 0.43 the push needs distance ≤ 0.22, whose action (distance dec)
+    needs distance ≥ 0.43: backing off to approach again would undo the constraint, so the planner
+    searches a pose for the push instead of chaining distance inc (the old dithering)."""
+    pl = Planner(thesis_actions())
+    goal = parse_goal("norm(location-(3,2))<0.15")
+    z = z_of(0.30, 88.0, location=(3.0, 0.5), heading=(0.0, 1.0))
+    dec = pl.decide(goal, z)
+    assert dec.kind == "pose"
+    assert dec.steps[0].action.direction == "robot_heading"
+    assert {str(t) for t in dec.steps[0].search_terms} >= {"distance ≤ 0.22", "angle ≥ 68", "angle ≤ 103"}
+    # a goal term itself undone by the sub-goal: the approach to distance < 0.3 from 0.35 needs
+    # distance ≥ 0.43 first; the pose search is used, not a failure
+    dec = pl.decide(parse_goal("distance<0.3"), z_of(0.35, 90.0))
+    assert dec.kind == "pose"
+
+
+def test_miss_distance_and_misalignment_to_the_goal_disc():
+    from stages.plan import miss_distance, misalignment_deg
+
+    z = z_of(0.2, 90.0, location=(3.0, 0.0), heading=(0.0, 1.0))
+    assert miss_distance(z, "robot_heading", (3.0, 2.0)) == pytest.approx(0.0)
+    assert miss_distance(z, "robot_heading", (3.1, 2.0)) == pytest.approx(0.1)
+    assert miss_distance(z, "robot_heading", (3.0, -1.0)) == pytest.approx(1.0)    # behind: its distance
+    assert misalignment_deg(z, "robot_heading", (3.1, 1.0)) == pytest.approx(math.degrees(math.atan(0.1)))
+    # the disc of radius 0.1 about (3.1, 1) is seen within the heading: no misalignment left
+    assert misalignment_deg(z, "robot_heading", (3.1, 1.0), 0.1) == pytest.approx(0.0, abs=0.3)
+    assert misalignment_deg(z, "robot_heading", (3.0, 0.05), 0.1) == 0.0              # inside the disc
+
+
+def test_line_and_cone_requirements():
+    """A constant push must start on a line through the goal's inner disc; a steering law only
+    needs the goal within its cone."""
+    from stages.plan import PlanParams
+
+    goal = parse_goal("norm(location-(3,2))<0.15")
+    # heading 10° off the goal direction, 2 m away: the line misses by 0.35 m
+    h = (math.sin(math.radians(10)), math.cos(math.radians(10)))
+    z = z_of(0.15, 90.0, location=(3.0, 0.0), heading=h)
+    line = Planner(thesis_actions(), PlanParams(dir_requirement="line")).decide(goal, z)
+    cone = Planner(thesis_actions(), PlanParams(dir_requirement="cone")).decide(goal, z)
+    assert line.kind == "pose" and MISS in {t.percept for t in line.steps[0].search_terms}
+    assert cone.kind == "act" and cone.steps[0].action.direction == "robot_heading"
+    # the cone is capped by the learned spread acos(1 − ε') of action V (ε' = 0.13: 29.6°)
+    wide = Planner(thesis_actions(), PlanParams(dir_requirement="cone", dir_tolerance=80.0))
+    term = [t for t in wide.context_terms(thesis_actions()[4], goal.terms[0]) if t.percept == MISALIGNMENT][0]
+    assert term.bound == pytest.approx(math.degrees(math.acos(0.87)))
+    with pytest.raises(PlanningError, match="dir_requirement"):
+        PlanParams(dir_requirement="spiral")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +29,10 @@ TASK_TARGETS = {"face": (7.4, 5.0), "approach": (0.04, 15.0), "move": (0.09, 80.
 
 
 def _task_accuracy(task: str, final: dict[str, float]) -> float:
-    """Final distance to the target value (Table 6.1): |angle − 90|, |distance − 1|, ‖location − (3, 2)‖."""
+    """Final distance to the target value (Table 6.1): |angle − 90|, |distance − 1|, ‖location − (3, 2)‖
+    (NaN for a task outside the three)."""
+    if task not in THESIS_TASKS:
+        return math.nan
     if task == "face":
         return abs(final.get("angle", math.nan) - 90.0)
     if task == "approach":
@@ -44,21 +48,25 @@ def _task_run(job: tuple[str, str, int, float, str | None, str | None]) -> dict[
 
     task, law, k, theta, mcap, actions = job
     acts = read_actions(actions) if actions else None
-    t0 = __import__("time").perf_counter()
+    t0 = time.perf_counter()
     try:
-        r = run_task(parse_goal(TASK_GOALS[task]), seed=1000 + k, object_theta=theta, law=law, actions=acts,
-                     mcap=mcap, bmap=_shared_map())
+        goal = parse_goal(TASK_GOALS[task])
+        r = run_task(goal, seed=1000 + k, object_theta=theta, law=law, actions=acts, mcap=mcap, bmap=_shared_map())
     except OpalError as err:
-        return {"task": task, "law": law, "run": k, "success": False, "reason": str(err), "wall_s": 0.0}
+        return {"task": task, "law": law, "run": k, "success": False, "reason": str(err),
+                "wall_s": time.perf_counter() - t0}
     truth = r.truth
     acc_true = _task_accuracy(task, truth)
-    goal_true = {"face": acc_true < 10.0, "approach": truth.get("distance", math.inf) < 1.0,
-                 "move": acc_true < 0.15}[task]
+    # the goal judged on the true percepts (the object's true centre, bearing and nearest range)
+    z_true = {"distance": truth.get("distance", math.nan), "angle": truth.get("angle", math.nan),
+              "location": np.array([truth.get("x", math.nan), truth.get("y", math.nan)])}
+    goal_true = goal.holds(z_true)
     return {"task": task, "law": law, "run": k, "theta": theta, "robot_success": r.success_robot,
-            "success": bool(r.success_robot and goal_true), "reason": r.reason or ("" if goal_true else "truth: goal not met"),
-            "time_s": r.time_s, "search_s": r.search_s, "searches": r.searches,
-            "accuracy_robot": _task_accuracy(task, r.final), "accuracy_true": acc_true,
-            "wall_s": __import__("time").perf_counter() - t0,
+            "success": bool(r.success_robot and goal_true),
+            "reason": r.reason or ("" if goal_true else "truth: goal not met"),
+            "time_s": r.time_s, "search_s": r.search_s, "searches": r.searches, "replans": r.replans,
+            "localise_s": r.localise_s, "accuracy_robot": _task_accuracy(task, r.final), "accuracy_true": acc_true,
+            "wall_s": time.perf_counter() - t0,
             "trajectory": r.trajectory[::6].tolist() if task == "move" and k == 0 else None}
 
 
@@ -82,7 +90,6 @@ def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, run
     """Tables 6.1, 6.2 and Fig. 6.3: ``runs`` runs of each task from the thesis's start state (the
     object turned by a different angle each run) with each control law. ``log_or_dir``: the report
     folder (or an ``actions.json`` of learned actions, the report then goes to ``out``)."""
-    import time
     from concurrent.futures import ProcessPoolExecutor
 
     src = Path(log_or_dir)
@@ -111,7 +118,8 @@ def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, run
             res[n.format("success_rate")] = len(ok) / max(len(rs), 1)
             res[n.format("successes")] = len(ok)
             for key, name in (("accuracy_robot", "error_mean"), ("accuracy_true", "error_true_mean"),
-                              ("time_s", "time_mean_s"), ("search_s", "search_mean_s")):
+                              ("time_s", "time_mean_s"), ("search_s", "search_mean_s"),
+                              ("searches", "searches_mean"), ("localise_s", "localise_mean_s")):
                 vals = np.array([r.get(key, math.nan) for r in ok], dtype=np.float64)
                 unit = "_deg" if task == "face" and "error" in name else ("_m" if "error" in name else "")
                 res[n.format(name + unit)] = _mean(vals)
@@ -128,7 +136,8 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
          f"the object at (3, 0), target (3, 2), 2 s latency), the object turned by k·9° in run k. Actions: "
          f"{res['actions']}. Success is judged from ground truth at rest; accuracy as the robot measured it "
          f"(and the truth). Time is simulated seconds from the start to the robot's 'goal achieved'; pose-search "
-         f"time is wall-clock seconds of the simulated observations (the simulation pauses while it runs). "
+         f"and localisation times are wall-clock seconds (the simulation pauses while they run, so they are not "
+         f"part of the task time). "
          f"Wall time of the section: {res['wall_s']:.0f} s.", "",
          "## Table 6.1", "", "| task | goal | law | success | accuracy (robot) | accuracy (truth) | time (s) | thesis accuracy | thesis time (s) |",
          "|---|---|---|---|---|---|---|---|---|"]
@@ -141,14 +150,16 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
                      f"{g('error_mean' + unit):.3g}{u} (σ {g('error_std' + unit):.2g}) | "
                      f"{g('error_true_mean' + unit):.3g}{u} (σ {g('error_true_std' + unit):.2g}) | "
                      f"{g('time_mean_s'):.3g} (σ {g('time_std_s'):.2g}) | {ta}{u} (σ {ts}) | {tt} (σ {tts}) |")
-    L += ["", "## Table 6.2", "", "| task | law | time (s) | pose search (s) | thesis time (s) | lower bound (s) |",
-          "|---|---|---|---|---|---|"]
+    L += ["", "## Table 6.2", "", "| task | law | time (s) | pose searches | pose search (s, wall) | "
+          "shape-model localisation (s, wall) | thesis time (s) | lower bound (s) |",
+          "|---|---|---|---|---|---|---|---|"]
     for task in tasks:
         ta, ts, u, tt, tts, lb = THESIS_TASKS[task]
         for law in laws:
             g = lambda k: res.get(f"{task}_{k}_{law}", math.nan)  # noqa: E731
             L.append(f"| {task} | {law} | {g('time_mean_s'):.3g} (σ {g('time_std_s'):.2g}) | "
-                     f"{g('search_mean_s'):.2g} | {tt} (σ {tts}) | {lb} |")
+                     f"{g('searches_mean'):.2g} | {g('search_mean_s'):.2g} | {g('localise_mean_s'):.2g} | "
+                     f"{tt} (σ {tts}) | {lb} |")
     L += ["", "## Targets", "", "| target | measured | met |", "|---|---|---|"]
     for task in tasks:
         acc_t, time_t = TASK_TARGETS[task]

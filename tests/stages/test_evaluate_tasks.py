@@ -1,0 +1,38 @@
+"""The tasks section of ``opal evaluate`` (thesis §6.7, Tables 6.1–6.2): a small run end to end and
+the bad-input rows."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+import stages.evaluate  # noqa: F401  (registers the sections)
+from stages import evaluate_tasks as et
+
+
+def test_tasks_section_writes_tables_and_mcap(tmp_path):
+    res = et.evaluate_tasks(tmp_path, runs=1, laws=("closed",), tasks=("face",), workers=1)
+    sec = tmp_path / "tasks"
+    assert res["face_successes_closed"] == 1
+    assert res["face_error_mean_deg_closed"] < 10.0
+    assert 0.0 < res["face_time_mean_s_closed"] < 8.0
+    report = (sec / "report.md").read_text()
+    assert "## Table 6.1" in report and "## Table 6.2" in report and "| face | closed |" in report
+    assert "4.38" in report                                   # the thesis's figure beside ours
+    assert json.loads((sec / "results.json").read_text())["face_successes_closed"] == 1
+    assert (sec / "face_closed_0.mcap").stat().st_size > 1000
+    with pytest.raises(Exception, match="exists"):
+        et.evaluate_tasks(tmp_path, runs=1, laws=("closed",), tasks=("face",), workers=1)
+
+
+def test_bad_goals_are_recorded_as_failures_with_their_reason(monkeypatch):
+    """A goal on a percept no action controls and an unreachable goal give a failed row with the
+    reason, not an exception or a hang."""
+    monkeypatch.setitem(et.TASK_GOALS, "uncontrolled", "heading<0.5")
+    monkeypatch.setitem(et.TASK_GOALS, "unreachable", "norm(location-(8,2))<0.15")
+    row = et._task_run(("uncontrolled", "constant", 0, 0.0, None, None))
+    assert row["success"] is False and "no action controls" in row["reason"]
+    row = et._task_run(("unreachable", "closed", 0, 0.0, None, None))
+    assert row["success"] is False and "unreachable" in row["reason"]
+    assert row["time_s"] < 1.0

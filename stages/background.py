@@ -39,14 +39,27 @@ A cell is *unoccupied* while its occupancy probability is below ``p_free``, i.e.
   it also needs each of its neighbours to have been unoccupied at some time (our reading of "all
   of its neighbour cells are unoccupied": each cell has been seen empty, not all at the same
   moment), so a thin rim of unlabelled cells is left around permanent cells. The neighbours are
-  those within ``rim_width`` cells: 1 gives the footnote's 8 neighbours; our default is 2 (the 24
-  cells within 0.2 m), because the simulated localisation error moves wall readings by more than
-  one cell (on the 30 s discovery log: 1.2 % of static-world readings dynamic with 1, 0.01 % with
-  2; over 260 s: 17 % against 0.5 %);
+  those within ``rim_width`` cells: 1 gives the footnote's 8 neighbours; our default is 3 (see
+  :class:`~stages.discovery_params.DiscoveryParams`), because the simulated localisation error
+  moves wall readings by more than one cell;
 * *permanent* while it has never been unoccupied.
 
+Which neighbours hold the rim (``rim_of_hits``, ours, off by default): read literally (off), every
+neighbour must have been unoccupied, so a cell beside never-observed cells is never transient:
+every cell at the edge of the observed region (the edge of a shadow, of the field of view through
+a doorway) is a rim cell for good, and so is a person standing there. On, only a neighbour that a
+reading has ended in and that has not yet been unoccupied withholds the transient label: a cell no
+reading ever ended in shows no static world whose readings could have been displaced into it.
+Off is the default because the never-observed inside of a wall is what keeps the rim in front of
+the wall where a moving robot's localisation error has made the wall's own cells unoccupied (see
+:class:`~stages.discovery_params.DiscoveryParams` for the measured cost of each).
+``hit_since[c]`` is the first scan with a reading in ``c``; at scan ``t`` a neighbour ``n``
+withholds the label while ``hit_since[n] < t ≤ free_since[n]``.
+
 ``transient_since[c]`` (the latest ``free_since`` over the neighbourhood) is kept up to date as
-cells become unoccupied, so labelling a reading costs two look-ups.
+cells become unoccupied, so labelling a reading costs two look-ups; with ``rim_of_hits`` the
+readings that this literal test leaves in the rim (a small share) are checked against their
+neighbours' ``hit_since`` and ``free_since``.
 
 Grid label codes: :data:`UNKNOWN` (never unoccupied and not more likely occupied than free: never
 updated or barely seen), :data:`PERMANENT`, :data:`TRANSIENT`, :data:`RIM` (unoccupied once, but a
@@ -410,26 +423,51 @@ def transient_since(free_since: np.ndarray, rim: bool, width: int = 1) -> np.nda
     return out
 
 
+def _dilate(mask: np.ndarray, width: int) -> np.ndarray:
+    """Boolean (rows, cols) mask grown by ``width`` cells (Chebyshev distance; a separable max filter)."""
+    m = np.asarray(mask, dtype=bool)
+    R, C = m.shape
+    pad = np.zeros((R + 2 * width, C), dtype=bool)
+    pad[width:width + R] = m
+    a = m.copy()
+    for d in range(2 * width + 1):
+        a |= pad[d:d + R]
+    pad = np.zeros((R, C + 2 * width), dtype=bool)
+    pad[:, width:width + C] = a
+    out = a.copy()
+    for d in range(2 * width + 1):
+        out |= pad[:, d:d + C]
+    return out
+
+
 def cell_labels(free_since: np.ndarray, known: np.ndarray, rim: bool, width: int = 1, before: int = NEVER,
-                transient: np.ndarray | None = None) -> np.ndarray:
+                transient: np.ndarray | None = None, hit_since: np.ndarray | None = None) -> np.ndarray:
     """Grid labels (same shape as ``free_since``) as the grid stood before scan ``before``:
-    :data:`UNKNOWN` where not ``known``, else :data:`PERMANENT`, :data:`TRANSIENT` or :data:`RIM`."""
+    :data:`UNKNOWN` where not ``known``, else :data:`PERMANENT`, :data:`TRANSIENT` or :data:`RIM`.
+    With ``hit_since`` (``rim_of_hits``, see the module docstring) only neighbours hit and not yet
+    unoccupied before ``before`` hold the rim."""
     tf = np.asarray(free_since)
-    tt = transient_since(tf, rim, width) if transient is None else np.asarray(transient).reshape(tf.shape)
-    lab = np.where(tf >= before, PERMANENT, np.where(tt < before, TRANSIENT, RIM)).astype(np.int8)
+    if rim and hit_since is not None:
+        hs = np.asarray(hit_since).reshape(tf.shape)
+        held = _dilate((hs < before) & (tf >= before), width)
+        lab = np.where(tf >= before, PERMANENT, np.where(held, RIM, TRANSIENT)).astype(np.int8)
+    else:
+        tt = transient_since(tf, rim, width) if transient is None else np.asarray(transient).reshape(tf.shape)
+        lab = np.where(tf >= before, PERMANENT, np.where(tt < before, TRANSIENT, RIM)).astype(np.int8)
     lab[~np.asarray(known, dtype=bool)] = UNKNOWN
     return lab
 
 
 class OccupancyGrid:
     """The grid's state: ``log_odds`` (int16, units of :data:`LOG_ODDS_UNIT`), ``free_since`` (int32,
-    first scan after which the cell was unoccupied, :data:`NEVER`), ``seen`` (bool), all flat
-    (rows·cols,), row-major."""
+    first scan after which the cell was unoccupied, :data:`NEVER`), ``hit_since`` (int32, the first
+    scan with a reading in the cell, :data:`NEVER`), ``seen`` (bool), all flat (rows·cols,), row-major."""
 
     def __init__(self, spec: GridSpec) -> None:
         self.spec = spec
         self.log_odds = np.zeros(spec.n_cells, dtype=np.int16)
         self.free_since = np.full(spec.n_cells, NEVER, dtype=np.int32)
+        self.hit_since = np.full(spec.n_cells, NEVER, dtype=np.int32)
         self.seen = np.zeros(spec.n_cells, dtype=bool)
 
     def log_odds_float(self) -> np.ndarray:
@@ -446,9 +484,11 @@ class OccupancyGrid:
         return transient_since(f, rim, width).reshape(-1)
 
     def labels(self, rim: bool, before: int = NEVER, width: int = 1,
-               transient_since: np.ndarray | None = None) -> np.ndarray:
+               transient_since: np.ndarray | None = None, of_hits: bool = False) -> np.ndarray:
         """Cell labels (rows, cols) int8 of the grid as it stood before scan ``before`` (the final
         grid by default): :data:`UNKNOWN`, :data:`PERMANENT`, :data:`TRANSIENT`, :data:`RIM`.
+        ``of_hits``: only neighbours that readings have ended in hold the rim (``rim_of_hits``, see
+        the module docstring).
 
         A cell that has never been unoccupied is *unknown* unless it is now more likely occupied
         than free (``L > 0``): never updated, or only seen through a few times, too few to be
@@ -457,7 +497,7 @@ class OccupancyGrid:
         shape = (self.spec.rows, self.spec.cols)
         known = self.seen & ((self.log_odds > 0) | (self.free_since != NEVER))
         return cell_labels(self.free_since.reshape(shape), known.reshape(shape), rim, width, before,
-                           transient_since)
+                           transient_since, self.hit_since if of_hits else None)
 
 
 class BackgroundModel:
@@ -554,6 +594,11 @@ class BackgroundModel:
             np.maximum(x, q.l_min, out=x)
             np.minimum(x, q.l_max, out=x)
             prev = x
+        # the first scan with a reading in each end cell not hit before (few, once the grid has seen
+        # its surroundings)
+        fresh = np.flatnonzero(np.take(g.hit_since, end_cell) == NEVER)
+        if len(fresh):
+            np.minimum.at(g.hit_since, end_cell[fresh], (int(batch.scan_index[0]) + end_scan[fresh]).astype(np.int32))
         tf = g.free_since[uniq]
         new = np.flatnonzero(tf == NEVER)
         if len(new):
@@ -592,7 +637,23 @@ class BackgroundModel:
         tt = np.take(self.transient_since, cells)
         out = np.where(tf >= s, STATIC, NEITHER).astype(np.int8)
         out[tt < s] = DYNAMIC
+        if self.params.rim and self.params.rim_of_hits:
+            # the literal test left these in the rim: held only by a neighbour hit and not yet
+            # unoccupied before the reading's scan
+            k = np.flatnonzero(out == NEITHER)
+            if len(k):
+                nb = cells[k].astype(np.int64)[:, None] + self._nbr[None, :]
+                sk = np.broadcast_to(s, out.shape)[k][:, None]
+                held = ((np.take(self.grid.hit_since, nb) < sk) & (np.take(self.grid.free_since, nb) >= sk)).any(axis=1)
+                out[k[~held]] = DYNAMIC
         return out
+
+    def cell_labels(self, before: int = NEVER) -> np.ndarray:
+        """Cell labels (rows, cols) int8 of the grid as it stood before scan ``before`` (the final
+        grid by default), with this model's rim parameters (:meth:`OccupancyGrid.labels`)."""
+        p = self.params
+        return self.grid.labels(p.rim, before=before, width=p.rim_width, transient_since=self.transient_since,
+                                of_hits=p.rim_of_hits)
 
     def label(self, batch: ScanBatch, hindsight: bool = False) -> np.ndarray:
         """Labels (M,) int8 of the batch's readings (:data:`NO_RETURN` for beams without a usable

@@ -103,6 +103,19 @@ class DiscoveryParams:
                                "through doorways. Discovery seed 2: false-dynamic rate 1.27 % with 2 cells, "
                                "0.06 % with 3, the static readings labelled static unchanged (37.4 %), "
                                "beams on objects labelled dynamic unchanged (99.9 %)")
+    # ours: which neighbours hold the rim
+    rim_of_hits: bool = field(False, doc="with rim: only a neighbour that a reading has ended in and that has "
+                                         "not yet been unoccupied withholds the transient label, not one that no "
+                                         "reading ever ended in (ours; off, the default: every neighbour must have "
+                                         "been unoccupied, footnote 1 of §4.2.1 read literally). Off, a cell beside "
+                                         "never-observed ones (the shadow of what stands in front of the laser) is "
+                                         "never transient, so a person standing at a shadow's edge reads neither "
+                                         "(positive_1 scans 373-377); but for a moving robot the never-observed "
+                                         "inside of a wall keeps the rim in front of it where localisation error "
+                                         "has made the wall's own cells unoccupied (discovery seed 2 with it on: "
+                                         "false-dynamic rate 1.1 % against 0.06 %), and on a fixed laser a thin "
+                                         "static object seen in alternate scans turns dynamic (positive_1: false "
+                                         "tracked snapshots per scan 0.71 -> 1.48)")
     # the thesis's semantics are online; hindsight is our named extra
     hindsight: bool = field(False, doc="label every reading with the final grid instead of the grid "
                                        "as it stood at the reading's time (ours; the thesis is online)")

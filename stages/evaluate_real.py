@@ -1,27 +1,36 @@
 """The ``real`` evaluation section: the discovery stages on real laser logs (no simulator).
 
 ``opal evaluate real DIR`` (DIR = the real-data folder, ``/work/shared/data/real`` laid out as its
-README says; default ``REPO/../shared/data/real``) runs ingest → individuate → track with the
-given parameters (default: the thesis's, :class:`~stages.discovery_params.DiscoveryParams`) on
+README says; default ``REPO/../shared/data/real``) runs ingest → individuate → track on the logs
+below. Parameters: ``--params`` for every log if given; else the fixed-laser profile
+``data/params/stationary.toml`` (:func:`stationary_params`) for the leg_tracker logs, whose laser
+does not move, and the thesis's values (:func:`thesis_params`) for the moving robots' CARMEN logs.
 
 * ``leg_tracker/positive_1_sequence.bag`` (``right_scan``, stationary laser: ``static:0,0,0``),
   scored against the hand annotations of ``positive_1_annotated.bag``: each ``/training_scan``
   is an exact copy of a sequence scan (its timestamps were rewritten), so it is matched to the
   sequence scan with identical ranges; the ``/leg_cluster_positions`` PoseArray recorded just
   before it (the i-th PoseArray belongs to the i-th annotated scan) gives the legs in the laser
-  frame, which is the map frame of a laser at the identity pose. The *person* is the mean of the
-  annotated legs.
+  frame, which is the map frame of a laser at the identity pose. The legs of a scan are grouped
+  into *people* (:func:`people_of`: legs nearer than :data:`LEG_PAIRING_M`, 0.8 m, belong to one
+  person, leg_tracker's own pairing distance); a person is the mean of their legs. (Ten scans hold
+  a second person; the issue's "mean of the annotated legs" is this wherever one person is
+  annotated, and its literal reading is reported beside, ``recall_legs_mean``.)
 
-  - *recall*: the share of annotated scans with a *tracked* snapshot (one that belongs to a
-    tracker in ``tracks.parquet``) whose centre lies within ``gate`` (0.5 m) of the person;
+  - *recall*: the share of annotated people (one per person per annotated scan) with a *tracked*
+    snapshot (one that belongs to a tracker in ``tracks.parquet``) whose centre lies within
+    ``gate`` (0.5 m) of them;
   - *false tracked snapshots per scan*: the tracked snapshots of the annotated scans farther than
-    ``gate`` from the person, divided by the number of annotated scans;
-  - *person trackers*: the distinct trackers holding a snapshot within ``gate`` of the person.
+    ``gate`` from every person of their scan, divided by the number of annotated scans;
+  - *person trackers*: the distinct trackers holding a snapshot within ``gate`` of a person;
+  - *misses* by cause (:func:`miss_causes`): the legs' readings not dynamic, a snapshot but no
+    tracker, dynamic readings but no snapshot centre within the gate.
 
   The thesis's labelling is online: a reading is dynamic only where the grid has already seen the
   cell unoccupied, so a stationary laser can call the person dynamic only where the person has
   been seen through before. The hindsight labelling (``hindsight = true``: every reading labelled
-  with the final grid) is run as a named alternative and reported beside the online one.
+  with the final grid) is run as a named alternative and reported beside the online one, and so
+  are the thesis's values and the project's defaults.
 * ``leg_tracker/demo_stationary_simple_environment.bag`` and its rosbag2 twin
   ``ros2/demo_stationary_simple_environment/`` (``/scan``, ``static:0,0,0``): scans, snapshots,
   trackers and the dynamic share of each, and whether the scan, label, snapshot and track tables
@@ -56,6 +65,12 @@ from .evaluate import section
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = REPO / ".." / "shared" / "data" / "real"
 GATE_M = 0.5
+LEG_PAIRING_M = 0.8
+"""m: two annotated legs of one scan belong to one person when nearer than this (single linkage).
+It is leg_tracker's own ``max_leg_pairing_dist`` (default 0.8 m, "the maximum distance between a
+pair of legs for them to be considered as belonging to the same individual"), the package whose
+training annotations these are. In positive_1 the legs of one person lie at most 0.42 m apart; in
+sequence scans 368–377 a second person is annotated 1.2–3.0 m from the first."""
 WINDOW_S = 10.0
 
 POSITIVE_SEQ = "leg_tracker/positive_1_sequence.bag"
@@ -125,25 +140,49 @@ def match_scans(annotated: list[np.ndarray], sequence: list[np.ndarray]) -> np.n
                     dtype=np.int64)
 
 
-def person_scores(person: np.ndarray, scan_of: np.ndarray, snap_scan: np.ndarray, snap_xy: np.ndarray,
-                  snap_tracker: np.ndarray, gate: float = GATE_M) -> dict[str, Any]:
-    """Score tracked snapshots against a person's positions.
+def people_of(legs: np.ndarray, pairing: float = LEG_PAIRING_M) -> np.ndarray:
+    """The people (K, 2) of one scan's annotated legs (L, 2): the legs are grouped by single linkage
+    (two legs nearer than ``pairing`` belong to one person) and each person is the mean of its legs.
+    No legs: no people."""
+    legs = np.asarray(legs, dtype=np.float64).reshape(-1, 2)
+    n = len(legs)
+    group = np.arange(n)
+    for i in range(n):
+        for j in range(i + 1, n):
+            if math.hypot(*(legs[i] - legs[j])) < pairing and group[i] != group[j]:
+                group[group == group[j]] = group[i]
+    return np.array([legs[group == g].mean(axis=0) for g in np.unique(group)]).reshape(-1, 2)
 
-    ``person`` (A, 2): the person in annotated scan a (map frame), ``scan_of`` (A,): its scan index
-    (−1 unmatched: not scored); ``snap_scan`` (T,), ``snap_xy`` (T, 2), ``snap_tracker`` (T,): the
-    tracked snapshots (scan index, centre, tracker id). Returns recall (share of scored scans with
-    a tracked snapshot within ``gate``), false tracked snapshots per scored scan (farther than
-    ``gate``), the trackers covering the person and per-scan details.
-    """
-    person = np.asarray(person, dtype=np.float64).reshape(-1, 2)
+
+def person_scores(people: Any, scan_of: np.ndarray, snap_scan: np.ndarray, snap_xy: np.ndarray,
+                  snap_tracker: np.ndarray, gate: float = GATE_M) -> dict[str, Any]:
+    """Score tracked snapshots against the annotated people.
+
+    ``people``: per annotated scan ``a`` the (K_a, 2) people in it (map frame; an (A, 2) array means
+    one person per scan), ``scan_of`` (A,): its scan index (−1 unmatched: not scored; a scan with
+    no person is not scored either); ``snap_scan`` (T,), ``snap_xy`` (T, 2), ``snap_tracker`` (T,):
+    the tracked snapshots (scan index, centre, tracker id).
+
+    Returns ``recall`` (the share of the scored people, one per person per scored scan, with a
+    tracked snapshot within ``gate``), ``false_tracked_per_scan`` (tracked snapshots of the scored
+    scans farther than ``gate`` from every person of their scan, per scored scan), ``person_trackers``
+    (the distinct trackers holding a snapshot within ``gate`` of a person) and per-scan details:
+    ``hit`` (every person of the scan covered), ``false``, ``nearest`` (the largest, over the scan's
+    people, distance to the nearest tracked snapshot; inf when the scan has none)."""
+    if isinstance(people, np.ndarray) and people.ndim == 2:
+        people = [row[None, :] for row in people]
+    people = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in people]
+    people = [p[np.isfinite(p).all(axis=1)] for p in people]
     scan_of = np.asarray(scan_of, dtype=np.int64)
     snap_scan = np.asarray(snap_scan, dtype=np.int64)
     snap_xy = np.asarray(snap_xy, dtype=np.float64).reshape(-1, 2)
     snap_tracker = np.asarray(snap_tracker, dtype=np.int64)
-    scored = np.flatnonzero(scan_of >= 0)
-    hit = np.zeros(len(person), dtype=bool)
-    false = np.zeros(len(person), dtype=np.int64)
-    nearest = np.full(len(person), np.inf)
+    A = len(people)
+    scored = np.flatnonzero((scan_of >= 0) & (np.array([len(p) for p in people], dtype=np.int64) > 0))
+    hit = np.zeros(A, dtype=bool)
+    false = np.zeros(A, dtype=np.int64)
+    nearest = np.full(A, np.inf)
+    covered = 0
     trackers: set[int] = set()
     order = np.argsort(snap_scan, kind="stable")
     ss = snap_scan[order]
@@ -152,14 +191,19 @@ def person_scores(person: np.ndarray, scan_of: np.ndarray, snap_scan: np.ndarray
         k = order[lo:hi]
         if len(k) == 0:
             continue
-        d = np.hypot(snap_xy[k, 0] - person[a, 0], snap_xy[k, 1] - person[a, 1])
+        # d[i, j]: person i of the scan to tracked snapshot j
+        d = np.hypot(snap_xy[k, 0][None, :] - people[a][:, 0:1], snap_xy[k, 1][None, :] - people[a][:, 1:2])
         near = d <= gate
-        hit[a] = bool(near.any())
-        false[a] = int((~near).sum())
-        nearest[a] = float(d.min())
-        trackers.update(int(t) for t in snap_tracker[k[near]].tolist())
+        per_person = near.any(axis=1)
+        covered += int(per_person.sum())
+        hit[a] = bool(per_person.all())
+        false[a] = int((~near.any(axis=0)).sum())
+        nearest[a] = float(d.min(axis=1).max())
+        trackers.update(int(t) for t in snap_tracker[k[near.any(axis=0)]].tolist())
     n = len(scored)
-    return {"scored_scans": n, "recall": float(hit[scored].mean()) if n else math.nan,
+    n_people = int(sum(len(people[a]) for a in scored.tolist()))
+    return {"scored_scans": n, "scored_people": n_people,
+            "recall": covered / n_people if n_people else math.nan,
             "false_tracked_per_scan": float(false[scored].sum() / n) if n else math.nan,
             "person_trackers": len(trackers), "trackers": sorted(trackers), "hit": hit, "false": false,
             "nearest": nearest}
@@ -232,26 +276,107 @@ def evaluate_positive1(data: Path, work: Path, params: Any, gate: float = GATE_M
         raise InputError(f"{seq}: {len(seq_ranges)} scans in the bag, {res['scans']} in the scan table")
     a_ranges, legs = read_annotations(ann)
     scan_of = match_scans(a_ranges, seq_ranges)
-    person = np.array([lg.mean(axis=0) if len(lg) else (np.nan, np.nan) for lg in legs])
-    scan_of = np.where(np.isfinite(person).all(axis=1), scan_of, -1)
+    people = [people_of(lg) for lg in legs]
     s_scan, s_xy, s_tr, _n = tracked_snapshots(work)
-    sc = person_scores(person, scan_of, s_scan, s_xy, s_tr, gate)
+    sc = person_scores(people, scan_of, s_scan, s_xy, s_tr, gate)
+    # the issue's literal reading, one person per scan at the mean of all its annotated legs
+    # (wrong where two people are annotated: their mean lies between them); reported beside
+    legs_mean = np.array([lg.mean(axis=0) if len(lg) else (np.nan, np.nan) for lg in legs]).reshape(-1, 2)
+    lit = person_scores(legs_mean, scan_of, s_scan, s_xy, s_tr, gate)
     # why misses happen: the person's readings labelled dynamic at all (any snapshot, tracked or not)
     snaps = pq.read_table(work / "snapshots.parquet", columns=["scan_index", "center_x", "center_y"])
-    any_sc = person_scores(person, scan_of, snaps["scan_index"].to_numpy(),
-                           np.c_[snaps["center_x"].to_numpy(), snaps["center_y"].to_numpy()],
-                           np.zeros(snaps.num_rows, dtype=np.int64), gate)
+    sn_scan = snaps["scan_index"].to_numpy()
+    sn_xy = np.c_[snaps["center_x"].to_numpy(), snaps["center_y"].to_numpy()]
+    any_sc = person_scores(people, scan_of, sn_scan, sn_xy, np.zeros(snaps.num_rows, dtype=np.int64), gate)
+    causes = miss_causes(work, people, legs, scan_of, s_scan, s_xy, sn_scan, sn_xy, gate)
+    scored = (scan_of >= 0) & np.array([len(p) > 0 for p in people])
     matched = scan_of[scan_of >= 0]
-    hit_scans = scan_of[sc["hit"] & (scan_of >= 0)]
+    hit_scans = scan_of[sc["hit"] & scored]
     res.update({"annotated_scans": len(a_ranges), "matched_scans": int((scan_of >= 0).sum()),
                 "annotated_first_scan": int(matched.min()) if len(matched) else -1,
                 "annotated_last_scan": int(matched.max()) if len(matched) else -1,
                 "first_hit_scan": int(hit_scans.min()) if len(hit_scans) else -1,
+                "annotated_people": sc["scored_people"],
+                "two_person_scans": int(sum(len(p) >= 2 for p, ok in zip(people, scored) if ok)),
                 "recall": sc["recall"], "false_tracked_per_scan": sc["false_tracked_per_scan"],
                 "person_trackers": sc["person_trackers"], "person_tracker_ids": sc["trackers"],
                 "snapshot_recall": any_sc["recall"],
+                "recall_legs_mean": lit["recall"], "false_tracked_per_scan_legs_mean": lit["false_tracked_per_scan"],
+                "misses": causes,
                 "legs_per_scan_mean": float(np.mean([len(lg) for lg in legs])) if legs else math.nan})
+    for c in MISS_CAUSES:
+        res[f"misses_{c}"] = sum(1 for m in causes if m["cause"] == c)
     return res
+
+
+MISS_CAUSES = ("no_readings", "not_dynamic", "snapshot_off", "not_tracked")
+"""Why an annotated person has no tracked snapshot within the gate (:func:`miss_causes`)."""
+
+LEG_READINGS_M = 0.2
+"""m: the readings of an annotated leg are the endpoints within this of its annotated position (a
+leg's cross-section at the laser's height is 0.1–0.2 m across; the annotation is its cluster's
+centre). Only for telling the causes of misses apart."""
+
+
+def miss_causes(work: Path, people: list[np.ndarray], legs: list[np.ndarray], scan_of: np.ndarray,
+                s_scan: np.ndarray, s_xy: np.ndarray, sn_scan: np.ndarray, sn_xy: np.ndarray,
+                gate: float = GATE_M) -> list[dict[str, Any]]:
+    """One record per annotated person with no tracked snapshot within ``gate``: the sequence scan,
+    the person, the labels of the readings of its legs (within :data:`LEG_READINGS_M` of one of the
+    scan's annotated legs nearer to this person than to another), the nearest snapshot and tracked
+    snapshot, and the cause, the first that applies of
+
+    * ``no_readings``: no reading near its annotated legs;
+    * ``not_dynamic``: none of those readings is labelled dynamic (the background model explains
+      them: cells never seen unoccupied, or rim cells around permanent ones);
+    * ``snapshot_off``: some are dynamic but no snapshot's centre lies within the gate (the legs'
+      readings are clustered with other dynamic readings, or split);
+    * ``not_tracked``: a snapshot lies within the gate but no tracker holds it.
+    """
+    from .background import DYNAMIC, NEITHER, STATIC
+
+    sc = pq.read_table(work / "scans.parquet", columns=["pose_x", "pose_y", "pose_theta", "angle_min",
+                                                         "angle_increment", "ranges"])
+    lab = pq.read_table(work / "labels.parquet", columns=["labels"])["labels"]
+    out: list[dict[str, Any]] = []
+    for a, (pp, lg) in enumerate(zip(people, legs)):
+        s = int(scan_of[a])
+        if s < 0 or len(pp) == 0:
+            continue
+        ks = np.flatnonzero(s_scan == s)
+        kn = np.flatnonzero(sn_scan == s)
+        for q in pp:
+            dt = np.hypot(*(s_xy[ks] - q).T) if len(ks) else np.array([np.inf])
+            if dt.min() <= gate:
+                continue
+            dn = np.hypot(*(sn_xy[kn] - q).T) if len(kn) else np.array([np.inf])
+            r = np.asarray(sc["ranges"][s].as_py(), dtype=np.float64)
+            th = float(sc["pose_theta"][s].as_py())
+            ang = th + float(sc["angle_min"][s].as_py()) + float(sc["angle_increment"][s].as_py()) * np.arange(len(r))
+            with np.errstate(invalid="ignore"):
+                x = float(sc["pose_x"][s].as_py()) + r * np.cos(ang)
+                y = float(sc["pose_y"][s].as_py()) + r * np.sin(ang)
+            # this person's legs: the annotated legs nearer to it than to any other person of the scan
+            own = [leg for leg in lg if np.argmin(np.hypot(*(pp - leg).T)) == np.argmin(np.hypot(*(pp - q).T))]
+            near = np.zeros(len(r), dtype=bool)
+            for leg in own:
+                with np.errstate(invalid="ignore"):
+                    near |= np.hypot(x - leg[0], y - leg[1]) < LEG_READINGS_M
+            lb = np.asarray(lab[s].as_py(), dtype=np.int8)[near]
+            counts = {"static": int((lb == STATIC).sum()), "dynamic": int((lb == DYNAMIC).sum()),
+                      "neither": int((lb == NEITHER).sum())}
+            if not near.any():
+                cause = "no_readings"
+            elif counts["dynamic"] == 0:
+                cause = "not_dynamic"
+            elif dn.min() > gate:
+                cause = "snapshot_off"
+            else:
+                cause = "not_tracked"
+            out.append({"scan": s, "x": float(q[0]), "y": float(q[1]), "legs": len(own), **counts,
+                        "nearest_snapshot_m": float(dn.min()), "nearest_tracked_m": float(dt.min()),
+                        "cause": cause})
+    return out
 
 
 def evaluate_demo(data: Path, work: Path, params: Any) -> dict[str, Any]:
@@ -303,8 +428,12 @@ def evaluate_carmen(data: Path, work: Path, sec: Path, name: str, params: Any) -
 THESIS_OVERRIDES = {"rim_width": 1}
 """The thesis's values where the project's defaults differ: footnote 1 of §4.2.1 asks the 8
 neighbours of a transient cell to have been unoccupied (rim_width 1); the project's default 3 absorbs
-the *simulator's* localisation error, which a real stationary laser does not have. Chosen from the
-thesis, not from the annotations; the section also reports positive_1 with the project defaults."""
+the *simulator's* localisation error. The section runs the moving robots' CARMEN logs with these
+(and reports the project defaults beside); chosen from the thesis, not from the annotations."""
+
+STATIONARY_PARAMS = REPO / "data" / "params" / "stationary.toml"
+"""The profile for a laser that does not move (rim_width 1 and two passes to unoccupied; the file
+says why): the section runs the leg_tracker logs, all from a fixed laser, with it."""
 
 
 def thesis_params() -> Any:
@@ -313,11 +442,22 @@ def thesis_params() -> Any:
     return load_params(overrides=THESIS_OVERRIDES)
 
 
+def stationary_params() -> Any:
+    from .discovery_params import load_params
+
+    return load_params(STATIONARY_PARAMS)
+
 
 def _report_dir(data: Path, out: str | Path | None) -> Path:
     if out is None or Path(out).resolve() == data.resolve():
         return REPO / "reports" / "real"
     return Path(out) / "real"
+
+
+POSITIVE1_KEYS = ("recall", "false_tracked_per_scan", "person_trackers", "snapshot_recall", "recall_legs_mean",
+                  "false_tracked_per_scan_legs_mean", "annotated_people", "two_person_scans", "scans",
+                  "annotated_scans", "matched_scans", "snapshots", "trackers", "dynamic_share", "first_hit_scan",
+                  "annotated_first_scan", "annotated_last_scan") + tuple(f"misses_{c}" for c in MISS_CAUSES)
 
 
 @section("real")
@@ -326,60 +466,65 @@ def evaluate_real(log_or_dir: str | Path | None = None, out: str | Path | None =
                   parts: tuple[str, ...] = ("positive1", "demo", "freiburg", "intel"),
                   gate: float = GATE_M) -> dict[str, Any]:
     """Run the discovery stages on the real logs of ``log_or_dir`` and write the report (see the
-    module docstring). ``parts`` selects what runs (tests run ``("positive1",)``)."""
+    module docstring). ``params`` (e.g. ``--params``) serve every log; by default the fixed-laser
+    logs get :func:`stationary_params` and the CARMEN logs :func:`thesis_params`. ``parts`` selects
+    what runs (tests run ``("positive1",)``)."""
     from .params import to_dict
     from .track import default_params
 
     data = Path(log_or_dir) if log_or_dir is not None else DEFAULT_DATA
     if not data.is_dir():
         raise InputError(f"{data}: no such folder (the real-data folder, see its README.md)")
-    params = params if params is not None else thesis_params()
+    fixed = params if params is not None else stationary_params()
+    moving = params if params is not None else thesis_params()
     sec = _report_dir(data, out)
     check_destination(sec / "results.json", force)
     check_destination(sec / "report.md", force)
     sec.mkdir(parents=True, exist_ok=True)
     wk = Path(work) if work is not None else sec / "work"
     t0 = time.perf_counter()
-    results: dict[str, Any] = {"data": str(data), "gate_m": gate}
+    results: dict[str, Any] = {"data": str(data), "gate_m": gate, "leg_pairing_m": LEG_PAIRING_M,
+                               "params_given": int(params is not None)}
     detail: dict[str, Any] = {}
     if "positive1" in parts:
-        base = default_params()
-        runs = {"positive1": replace(params, hindsight=False),
-                "positive1_hindsight": replace(params, hindsight=True),
+        base, thesis = default_params(), thesis_params()
+        runs = {"positive1": replace(fixed, hindsight=False),
+                "positive1_hindsight": replace(fixed, hindsight=True),
+                "positive1_thesis": replace(thesis, hindsight=False),
+                "positive1_thesis_hindsight": replace(thesis, hindsight=True),
                 "positive1_project": replace(base, hindsight=False),
                 "positive1_project_hindsight": replace(base, hindsight=True)}
         for pre, pp in runs.items():
             detail[pre] = evaluate_positive1(data, wk / pre, pp, gate)
             detail[pre]["rim_width"] = pp.rim_width
+            detail[pre]["l_free"] = pp.l_free
         for pre in runs:
-            r = detail[pre]
-            for k in ("recall", "false_tracked_per_scan", "person_trackers", "snapshot_recall", "scans",
-                      "annotated_scans", "matched_scans", "snapshots", "trackers", "dynamic_share",
-                      "first_hit_scan", "annotated_first_scan", "annotated_last_scan"):
-                results[f"{pre}_{k}"] = r[k]
+            for k in POSITIVE1_KEYS:
+                results[f"{pre}_{k}"] = detail[pre][k]
     if "demo" in parts:
-        d = evaluate_demo(data, wk, params)
+        d = evaluate_demo(data, wk, fixed)
         detail["demo"] = d
         for tag in ("ros1", "ros2"):
-            for k in ("scans", "snapshots", "trackers", "dynamic_share"):
+            for k in ("scans", "snapshots", "tracked_snapshots", "trackers", "dynamic_share"):
                 results[f"demo_{tag}_{k}"] = d[tag][k]
         results["demo_tables_identical"] = int(d["identical"])
     for name in ("freiburg", "intel"):
         if name in parts:
-            r = evaluate_carmen(data, wk, sec, name, params)
+            r = evaluate_carmen(data, wk, sec, name, moving)
             detail[name] = r
-            for k in ("scans", "snapshots", "trackers", "dynamic_share", "fig_4_1_scan", "fig_4_6_from_s",
-                      "fig_4_6_to_s"):
+            for k in ("scans", "snapshots", "tracked_snapshots", "trackers", "dynamic_share", "fig_4_1_scan",
+                      "fig_4_6_from_s", "fig_4_6_to_s"):
                 results[f"{name}_{k}"] = r[k]
             # the project's defaults (rim_width 3: made for localisation error, which a moving robot's
             # corrected poses have), for comparison; no figures
             pr = run_stages(data / CARMEN[name], wk / f"{name}_project", default_params(), None)
             detail[f"{name}_project"] = pr
-            for k in ("snapshots", "trackers", "dynamic_share"):
+            for k in ("snapshots", "tracked_snapshots", "trackers", "dynamic_share"):
                 results[f"{name}_project_{k}"] = pr[k]
     results["seconds_total"] = time.perf_counter() - t0
-    for k, v in to_dict(params).items():
-        results[f"params.{k}"] = v
+    for tag, pp in (("fixed", fixed), ("moving", moving)):
+        for k, v in to_dict(pp).items():
+            results[f"params.{tag}.{k}"] = v
     write_real_report(sec, results, detail)
     return results
 
@@ -391,39 +536,77 @@ def _f(v: Any) -> str:
 
 
 def write_real_report(sec: Path, res: dict[str, Any], detail: dict[str, Any]) -> None:
-    L = ["# Discovery on real logs", "", f"Data folder `{res['data']}`; the thesis's discovery parameters "
-         "(below) unless `--params` says otherwise. Readings: beams with a return; dynamic share = the "
-         "readings the background model labels dynamic.", ""]
+    given = bool(res.get("params_given"))
+    L = ["# Discovery on real logs", "", f"Data folder `{res['data']}`. Parameters: "
+         + ("the `--params` file for every log." if given else
+            "the fixed-laser profile `data/params/stationary.toml` for the leg_tracker logs, the thesis's "
+            "values (rim_width 1) for the CARMEN logs; both listed at the end.")
+         + " Readings: beams with a return; dynamic share = the readings the background model labels dynamic.", ""]
     if "positive1" in detail:
         on, hs = detail["positive1"], detail["positive1_hindsight"]
-        po, ph = detail["positive1_project"], detail["positive1_project_hindsight"]
-        L += ["## positive_1 (leg_tracker): one person walking past a stationary laser", "",
+        cols = [("positive1", "online"), ("positive1_hindsight", "hindsight"),
+                ("positive1_thesis", "thesis, online"), ("positive1_thesis_hindsight", "thesis, hindsight"),
+                ("positive1_project", "project defaults, online"),
+                ("positive1_project_hindsight", "project defaults, hindsight")]
+        L += ["## positive_1 (leg_tracker): people walking past a stationary laser", "",
               f"{on['annotated_scans']} annotated scans, {on['matched_scans']} matched to sequence scans by identical "
-              f"ranges (sequence scans {on['annotated_first_scan']}–{on['annotated_last_scan']} of {on['scans']}); "
-              f"the person = the mean of the annotated legs ({on['legs_per_scan_mean']:.2f} legs per scan); gate "
-              f"{res['gate_m']} m.", "",
-              f"Columns: the section's parameters (rim_width {on['rim_width']}) online as in the thesis and "
-              f"with hindsight labelling (ours, a named alternative); the project's defaults (rim_width "
-              f"{po['rim_width']}) likewise.", "",
-              "| figure | online | hindsight | project defaults, online | project defaults, hindsight |",
-              "|---|---|---|---|---|"]
-        for k, what in (("recall", "recall: annotated scans with a tracked snapshot within the gate (target ≥ 0.9)"),
+              f"ranges (sequence scans {on['annotated_first_scan']}–{on['annotated_last_scan']} of {on['scans']}), "
+              f"{on['legs_per_scan_mean']:.2f} annotated legs per scan. The legs of one scan are grouped into people "
+              f"(legs nearer than {res['leg_pairing_m']} m belong to one person: leg_tracker's own "
+              f"`max_leg_pairing_dist`); a person is the mean of their legs. {on['annotated_people']} annotated "
+              f"people in all: {on['two_person_scans']} scans (sequence 368–377) hold a second person 1.2–3.0 m "
+              f"from the first, whom the mean of all the scan's legs would put between the two. "
+              f"Gate {res['gate_m']} m.",
+              "",
+              "Columns: " + ("the `--params` file" if given else "the fixed-laser profile") + f" (rim_width "
+              f"{on['rim_width']}, l_free {on['l_free']}) online as in the thesis and with hindsight labelling (ours, "
+              f"a named alternative); the thesis's values (rim_width {detail['positive1_thesis']['rim_width']}, "
+              f"l_free {detail['positive1_thesis']['l_free']}); the project's defaults (rim_width "
+              f"{detail['positive1_project']['rim_width']}).", "",
+              "| figure | " + " | ".join(c for _, c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
+        for k, what in (("recall", "recall: annotated people with a tracked snapshot within the gate (target ≥ 0.9)"),
                         ("snapshot_recall", "… with any snapshot (tracked or not) within the gate"),
-                        ("false_tracked_per_scan", "false tracked snapshots per annotated scan"),
-                        ("person_trackers", "trackers covering the person"),
-                        ("first_hit_scan", "first sequence scan with a hit"),
+                        ("recall_legs_mean", "recall with one person per scan at the mean of all its legs"),
+                        ("false_tracked_per_scan", "false tracked snapshots per annotated scan (farther than the "
+                                                   "gate from every person)"),
+                        ("false_tracked_per_scan_legs_mean", "… with one person per scan at the mean of its legs"),
+                        ("person_trackers", "trackers covering an annotated person"),
+                        ("first_hit_scan", "first sequence scan with every person covered"),
+                        ("misses_not_dynamic", "misses: no reading of the legs dynamic"),
+                        ("misses_not_tracked", "misses: a snapshot within the gate, not tracked"),
+                        ("misses_snapshot_off", "misses: dynamic legs, no snapshot centre within the gate"),
+                        ("misses_no_readings", "misses: no reading near the annotated legs"),
                         ("snapshots", "snapshots (all scans)"), ("trackers", "trackers (all scans)"),
                         ("dynamic_share", "dynamic share (all scans)")):
-            L.append(f"| {what} | {_f(on[k])} | {_f(hs[k])} | {_f(po[k])} | {_f(ph[k])} |")
+            L.append(f"| {what} | " + " | ".join(_f(detail[c][k]) for c, _ in cols) + " |")
         met = on["recall"] >= 0.9
         L += ["", f"Target recall ≥ 0.9 with the online labelling: **{'met' if met else 'not met'}** "
               f"({_f(on['recall'])}); with hindsight: {'met' if hs['recall'] >= 0.9 else 'not met'} "
               f"({_f(hs['recall'])}).", "",
-              "Online, a reading is dynamic only once the grid has seen its cell unoccupied (a beam passed "
-              "through it), so a stationary laser can only call the person dynamic where the room behind them "
-              "was seen empty earlier; the hindsight labelling uses the final grid and so also finds the "
-              "person where they stood before the laser saw through that place. No parameter was tuned on "
-              "the annotations.", ""]
+              "Misses (online, first column): the person's readings are those within "
+              f"{LEG_READINGS_M} m of their annotated legs.", "",
+              "| sequence scan | person x, y (m) | legs | readings static / dynamic / neither | nearest snapshot (m) | "
+              "nearest tracked snapshot (m) | cause |", "|---|---|---|---|---|---|---|"]
+        for m in on["misses"]:
+            L.append(f"| {m['scan']} | {m['x']:.2f}, {m['y']:.2f} | {m['legs']} | {m['static']} / {m['dynamic']} / "
+                     f"{m['neither']} | {_f(m['nearest_snapshot_m'])} | {_f(m['nearest_tracked_m'])} | {m['cause']} |")
+        L += ["", "Why people are missed, and what the profile changes:", "",
+              "* *Not yet seen free.* Online, a reading is dynamic only once the grid has seen its cell unoccupied. "
+              "The person walks into view at the log's third scan (sequence scan 2) onto floor the laser has "
+              "crossed twice; the default l_free (−0.4) needs four passes, so they read static until they move "
+              "on (the thesis column: sequence scans 2–9). The fixed-laser profile's l_free needs two. Hindsight "
+              "labelling finds them from the start with either.",
+              "* *Annotated door frame.* In sequence scans 352–357 the annotation puts a leg at (1.04, 0.1–0.2), "
+              "the end of the door frame, a static cluster cut off from its wall by the shadow of the person, who "
+              "is 0.3–0.6 m nearer the laser (tracked there); where that is the only annotated leg, the scan "
+              "counts as a miss whatever the labelling.",
+              "* *Rim at the edge of a shadow.* In sequence scans 373–377 the first person stands at (2.5, −0.67), "
+              "at the edge of what the laser sees through the doorway; the cells beyond were never observed, so "
+              "with footnote 1's rim their neighbours are never transient and the person reads *neither*. "
+              "`rim_of_hits = true` lets only cells readings have ended in hold the rim and finds them too, at "
+              "the price of a thin static object read dynamic (see `data/params/stationary.toml`).",
+              "", "No parameter was chosen on the annotations: the profile's values follow from the fixed "
+              "laser (see the file); the annotated people only measure the result.", ""]
     if "demo" in detail:
         d = detail["demo"]
         L += ["## demo_stationary_simple_environment: ROS 1 bag and its ROS 2 (MCAP) twin", "",
@@ -441,14 +624,17 @@ def write_real_report(sec: Path, res: dict[str, Any], detail: dict[str, Any]) ->
             for k in ("scans", "readings", "dynamic_share", "snapshots", "tracked_snapshots", "trackers", "seconds"):
                 L.append(f"| {k} | {_f(r[k])} | {_f(pr.get(k, math.nan))} |")
             L += ["", f"Fig. 4.1 (`{name}_fig_4_1.png`): scan {r['fig_4_1_scan']}, the scan with the most tracked "
-                  f"readings. Fig. 4.6 (`{name}_fig_4_6.png`): {r['fig_4_6_from_s']:g}–{r['fig_4_6_to_s']:g} s after the "
+                  f"readings. Fig. 4.6 (`{name}_fig_4_6.png`): {r['fig_4_6_from_s']:g}–{r['fig_4_6_to_s']:g} s "
+                  "after the "
                   f"first scan, the {WINDOW_S:g} s window with the most tracked snapshots "
                   f"({r['fig_4_6_trackers']} trackers drawn).", "",
                   "No ground truth: part of the dynamic share is static structure (walls) labelled dynamic "
                   "where the corrected poses err by more than the rim absorbs; the project-defaults column "
                   "(wider rim) shows how much.", ""]
-    L += [f"Wall time: {res['seconds_total']:.1f} s.", "", "## Parameters", "", "| parameter | value |", "|---|---|"]
-    L += [f"| `{k[7:]}` | {v} |" for k, v in res.items() if k.startswith("params.")]
+    L += [f"Wall time: {res['seconds_total']:.1f} s.", "", "## Parameters", "",
+          "| parameter | fixed-laser logs | CARMEN logs |", "|---|---|---|"]
+    L += [f"| `{k[13:]}` | {v} | {res.get('params.moving.' + k[13:])} |" for k, v in res.items()
+          if k.startswith("params.fixed.")]
     L += ["", "## All figures", "", "| figure | value |", "|---|---|"]
     L += [f"| `{k}` | {_f(v)} |" for k, v in sorted(res.items()) if not k.startswith("params.")]
     with atomic_path(sec / "report.md") as tmp:

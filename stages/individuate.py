@@ -33,9 +33,10 @@ atomically, into one folder:
     ``resolution``, ``origin_x``, ``origin_y`` (m, the lower-left corner of cell (0, 0)), ``rows``
     (along y), ``cols`` (along x), ``n_scans``, ``log_odds`` (list<float32>, rows·cols, row-major:
     index ``row · cols + col``), ``labels`` (list<int8>: 0 unknown, 1 permanent, 2 transient,
-    3 rim; :meth:`~stages.background.OccupancyGrid.labels`) and ``free_since`` (list<int32>: the
-    first scan after which the cell was unoccupied, −1 never; with it the online label of any
-    reading, and the grid's labels at any earlier time, can be recovered).
+    3 rim; :meth:`~stages.background.BackgroundModel.cell_labels`), ``free_since`` (list<int32>: the
+    first scan after which the cell was unoccupied, −1 never) and ``hit_since`` (list<int32>: the
+    first scan with a reading in it, −1 never); with these the online
+    label of any reading, and the grid's labels at any earlier time, can be recovered.
 
 Every artifact's metadata holds the resolved :class:`~stages.discovery_params.DiscoveryParams`,
 the source scan table, the counts, warnings, ``n_scans`` and ``reset_scans`` (the scans that
@@ -112,6 +113,7 @@ GRID_SCHEMA = pa.schema([
     pa.field("log_odds", pa.list_(pa.float32()), nullable=False),
     pa.field("labels", pa.list_(pa.int8()), nullable=False),
     pa.field("free_since", pa.list_(pa.int32()), nullable=False),
+    pa.field("hit_since", pa.list_(pa.int32()), nullable=False),
 ])
 
 #: the scan-table columns individuation reads
@@ -258,9 +260,9 @@ class Individuation:
     A batch may be large: the grid is updated ``params.batch_scans`` scans at a time, and
     ``on_update(model, sub_batch)`` (optional) is called after each of those updates.
 
-    Labelling a scan online needs only the cells' ``free_since`` (set once, to an exact scan
-    index), so labelling after a whole batch's updates gives exactly the labels of labelling each
-    scan just before its own update.
+    Labelling a scan online needs only the cells' ``free_since`` and ``hit_since`` (each set once,
+    to an exact scan index), so labelling after a whole batch's updates gives exactly the labels of
+    labelling each scan just before its own update.
     """
 
     def __init__(self, spec: GridSpec, params: DiscoveryParams,
@@ -578,18 +580,19 @@ def _write_batch(res: BatchResult, w_snap: TableWriter, w_lab: TableWriter, jump
 
 def grid_columns(model: BackgroundModel) -> dict[str, Any]:
     """``grid.parquet``'s one row for the model's grid as it stands."""
-    g, spec, p = model.grid, model.spec, model.params
+    g, spec = model.grid, model.spec
     n = spec.n_cells
     offs = np.array([0, n], dtype=np.int32)
     fs = np.where(g.free_since == NEVER, -1, g.free_since).astype(np.int32)
+    hs_ = np.where(g.hit_since == NEVER, -1, g.hit_since).astype(np.int32)
     return {
         "resolution": [spec.resolution], "origin_x": [spec.origin_x], "origin_y": [spec.origin_y],
         "rows": np.array([spec.rows], np.int32), "cols": np.array([spec.cols], np.int32),
         "n_scans": [model.scans_done],
         "log_odds": _list_column(g.log_odds_float().reshape(-1), offs, pa.float32()),
-        "labels": _list_column(g.labels(p.rim, width=p.rim_width, transient_since=model.transient_since).reshape(-1),
-                                offs, pa.int8()),
+        "labels": _list_column(model.cell_labels().reshape(-1), offs, pa.int8()),
         "free_since": _list_column(fs, offs, pa.int32()),
+        "hit_since": _list_column(hs_, offs, pa.int32()),
     }
 
 
@@ -599,8 +602,8 @@ def write_grid(model: BackgroundModel, path: Path, **kw: Any) -> None:
 
 @dataclass
 class GridArtifact:
-    """``grid.parquet`` read back: the spec, ``log_odds``, ``labels`` and ``free_since`` (rows, cols)
-    (``free_since`` with :data:`~stages.background.NEVER` for never), and the metadata."""
+    """``grid.parquet`` read back: the spec, ``log_odds``, ``labels``, ``free_since`` and ``hit_since``
+    (rows, cols) (the last two with :data:`~stages.background.NEVER` for never), and the metadata."""
 
     spec: GridSpec
     n_scans: int
@@ -608,6 +611,7 @@ class GridArtifact:
     labels: np.ndarray
     free_since: np.ndarray
     metadata: dict[str, Any]
+    hit_since: np.ndarray | None = None
 
 
 def read_grid(path: str | Path) -> GridArtifact:
@@ -627,7 +631,10 @@ def read_grid(path: str | Path) -> GridArtifact:
 
     fs = arr("free_since").astype(np.int32)
     fs = np.where(fs < 0, NEVER, fs).astype(np.int32)
-    return GridArtifact(spec, int(row["n_scans"].as_py()), arr("log_odds"), arr("labels"), fs, read_metadata(path))
+    hs = arr("hit_since").astype(np.int32)
+    hs = np.where(hs < 0, NEVER, hs).astype(np.int32)
+    return GridArtifact(spec, int(row["n_scans"].as_py()), arr("log_odds"), arr("labels"), fs, read_metadata(path),
+                        hs)
 
 
 def read_snapshots(path: str | Path) -> pa.Table:
@@ -710,7 +717,7 @@ class DiscoveryOverlay:
 
         spec, g = model.spec, model.grid
         occ = np.rint(100.0 * g.probability()).astype(np.uint8)
-        lab = g.labels(model.params.rim, before=before, transient_since=model.transient_since).astype(np.uint8)
+        lab = model.cell_labels(before=before).astype(np.uint8)
         data = np.stack([occ, lab], axis=-1).tobytes()
         u8 = PackedElementFieldNumericType.Uint8
         origin = self._pose(spec.origin_x, spec.origin_y, 0.0)

@@ -278,3 +278,74 @@ def test_parameters(tmp_path: Path):
     assert load_params(f).resolution == 0.05
     with pytest.raises(InputError, match="no such file"):
         load_params(tmp_path / "none.toml")
+
+
+# ---------------------------------------------------------------------------------------------
+# which neighbours hold the rim (rim_of_hits)
+
+
+def _doorway(n_scans: int = 12) -> np.ndarray:
+    """Ranges of a wall at x = 2.05 with a door-frame block at x = 1.05 hit by the beams between
+    +5° and +30°: the cells behind the block, beyond x = 1.1, are never observed."""
+    a = A0 + np.arange(N) * INC
+    r = wall_ranges()
+    blocked = np.degrees(a) >= 5 - 1e-9
+    r[blocked] = (1.05 - POSE[0]) / np.cos(a[blocked])
+    return np.stack([r] * n_scans)
+
+
+def test_hit_since_is_the_first_scan_with_a_reading():
+    m = BackgroundModel(SPEC, DiscoveryParams())
+    m.update(batch([wall_ranges()] * 3))
+    m.update(batch([wall_ranges(obj=1.05)] * 2, first=3))
+    assert m.grid.hit_since[cell(2.05, 0.05)] == 0
+    assert m.grid.hit_since[cell(1.05, 0.05)] == 3
+    assert m.grid.hit_since[cell(1.55, 0.05)] == NEVER            # only crossed by beams
+    assert m.grid.hit_since[cell(-2.5, -2.5)] == NEVER            # never observed
+
+
+@pytest.mark.parametrize("of_hits", [False, True])
+def test_rim_at_the_edge_of_a_shadow(of_hits: bool):
+    """A cell seen free beside never-observed cells (the shadow of a door frame) is a rim cell for
+    good with footnote 1 read literally, transient with ``rim_of_hits``; next to a wall that readings
+    end in it is a rim cell either way."""
+    p = DiscoveryParams(rim_width=1, rim_of_hits=of_hits)
+    m = BackgroundModel(SPEC, p)
+    rr = _doorway()
+    m.update(batch(list(rr)))
+    # the shadow edge: the beam at +4° crosses cell (1.55, 0.05..0.15); the cells above x > 1.1
+    # at +5°.. are never observed
+    a = math.radians(4.0)
+    edge = cell(POSE[0] + 1.5 * math.cos(a), POSE[1] + 1.5 * math.sin(a))
+    shadow = [c + d for d in (SPEC.cols - 1, SPEC.cols, SPEC.cols + 1) for c in (edge,)]
+    assert m.grid.free_since[edge] != NEVER
+    assert any(m.grid.hit_since[s] == NEVER and m.grid.free_since[s] == NEVER and not m.grid.seen[s]
+               for s in shadow)
+    front = cell(1.95, -0.15)                                     # in front of the wall
+    lab = m.cell_labels().reshape(-1)
+    assert lab[front] == RIM
+    assert lab[edge] == (TRANSIENT if of_hits else RIM)
+    got = m.label_cells(np.array([edge, front]), np.array([12, 12]))
+    assert got.tolist() == [DYNAMIC if of_hits else NEITHER, NEITHER]
+    # the online labels agree with the grid's labels as it stood (every scan, both cells)
+    for t in range(1, 13):
+        lt = m.cell_labels(before=t).reshape(-1)
+        for c in (edge, front):
+            want = {PERMANENT: STATIC, TRANSIENT: DYNAMIC, RIM: NEITHER, UNKNOWN: STATIC}[int(lt[c])]
+            assert m.label_cells(np.array([c]), np.array([t]))[0] == want
+
+
+def test_rim_of_hits_labels_are_batch_independent():
+    rng = np.random.default_rng(11)
+    rr = _doorway(30) + rng.normal(0, 0.03, (30, N))
+    rr[rng.random((30, N)) < 0.05] = np.inf
+    out = {}
+    for bs in (1, 7, 30):
+        m = BackgroundModel(SPEC, DiscoveryParams(rim_width=1, rim_of_hits=True, batch_scans=bs))
+        labs = []
+        for a in range(0, 30, bs):
+            b = batch(list(rr[a:a + bs]), first=a)
+            m.update(b)
+            labs.append(m.label(b))
+        out[bs] = (np.concatenate(labs), m.grid.hit_since.copy())
+    assert all(np.array_equal(out[1][0], out[k][0]) and np.array_equal(out[1][1], out[k][1]) for k in (7, 30))

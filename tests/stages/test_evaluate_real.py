@@ -57,14 +57,55 @@ def test_person_scores_hand_built() -> None:
     assert sc["nearest"][:3] == pytest.approx([0.3, 0.6, 0.5])
 
 
+def test_people_of_groups_legs_by_pairing_distance() -> None:
+    one = er.people_of(np.array([[1.0, 0.0], [1.3, 0.2]]))
+    assert one.shape == (1, 2) and one[0] == pytest.approx([1.15, 0.1])
+    two = er.people_of(np.array([[1.0, 0.0], [1.3, 0.0], [3.0, 0.0], [3.2, 0.1]]))
+    assert sorted(map(tuple, np.round(two, 3))) == [(1.15, 0.0), (3.1, 0.05)]
+    # single linkage: a chain of legs each within 0.8 m of the next is one person
+    assert len(er.people_of(np.array([[0.0, 0.0], [0.7, 0.0], [1.4, 0.0]]))) == 1
+    assert er.people_of(np.zeros((0, 2))).shape == (0, 2)
+
+
+def test_person_scores_with_two_people_in_a_scan() -> None:
+    people = [np.array([[1.0, 0.0], [4.0, 0.0]]), np.array([[1.0, 0.0]])]
+    scan_of = np.array([3, 4])
+    # scan 3: snapshots on both people and one between them (false); scan 4: on the person
+    sc = er.person_scores(people, scan_of, np.array([3, 3, 3, 4]),
+                          np.array([[1.1, 0.0], [4.2, 0.0], [2.5, 0.0], [1.0, 0.3]]), np.array([1, 2, 5, 1]))
+    assert sc["scored_scans"] == 2 and sc["scored_people"] == 3
+    assert sc["recall"] == pytest.approx(1.0) and sc["hit"].tolist() == [True, True]
+    assert sc["false_tracked_per_scan"] == pytest.approx(0.5)
+    assert sc["trackers"] == [1, 2]
+    # only the snapshot between them: neither person covered
+    sc = er.person_scores(people[:1], scan_of[:1], np.array([3]), np.array([[2.5, 0.0]]), np.array([5]))
+    assert sc["recall"] == 0.0 and sc["false_tracked_per_scan"] == 1.0 and sc["nearest"][0] == pytest.approx(1.5)
+    # a scan without people is not scored
+    sc = er.person_scores([np.zeros((0, 2))], np.array([3]), np.array([3]), np.array([[0.0, 0.0]]), np.array([1]))
+    assert sc["scored_scans"] == 0 and np.isnan(sc["recall"])
+
+
+def test_stationary_profile() -> None:
+    p = er.stationary_params()
+    assert p.rim and p.rim_width == 1 and p.l_free == pytest.approx(-0.75) and not p.hindsight
+    from stages.discovery_params import logit
+    # two passes make a cell unoccupied, and a cell hit as often as crossed stays occupied
+    assert 2 * p.l_free < logit(p.p_free) < p.l_free and -p.l_free < p.l_occ
+
+
 def test_positive1_part(tmp_path: Path) -> None:
     _need_data()
     res = er.evaluate_real(DATA, tmp_path, parts=("positive1",))
     for k in ("positive1_recall", "positive1_false_tracked_per_scan", "positive1_person_trackers",
-              "positive1_hindsight_recall"):
+              "positive1_hindsight_recall", "positive1_thesis_recall", "positive1_recall_legs_mean",
+              "positive1_misses_not_dynamic"):
         assert k in res
     assert res["positive1_matched_scans"] == 197
-    assert 0.0 <= res["positive1_recall"] <= 1.0
+    assert res["positive1_annotated_people"] == 207 and res["positive1_two_person_scans"] == 10
+    # the target, online, with the fixed-laser profile
+    assert res["positive1_recall"] >= 0.9
+    assert res["positive1_hindsight_recall"] >= 0.9
+    assert res["positive1_first_hit_scan"] == res["positive1_annotated_first_scan"] == 2
     out = json.loads((tmp_path / "real" / "results.json").read_text())
     assert out["positive1_recall"] == pytest.approx(res["positive1_recall"])
     assert (tmp_path / "real" / "report.md").read_text().startswith("# Discovery on real logs")

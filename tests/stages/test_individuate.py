@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from opal_cli.main import app
 from stages.artifacts import read_metadata, write_table
-from stages.background import DYNAMIC, NO_RETURN, STATIC
+from stages.background import DYNAMIC, NEVER, NO_RETURN, STATIC
 from stages.discovery_params import DiscoveryParams
 from stages.errors import InputError, OutputError, ParameterError
 from stages.individuate import (GRID_SCHEMA, LABELS_SCHEMA, SNAPSHOT_SCHEMA, individuate, read_grid, read_labels,
@@ -236,6 +236,7 @@ def test_hindsight_and_batch_size(discovery_scans: Path, discovered, tmp_path: P
     assert np.array_equal(a, _flat(read_labels(tmp_path / "b7" / "labels.parquet")["labels"]))
     g64, g7 = read_grid(out / "grid.parquet"), read_grid(tmp_path / "b7" / "grid.parquet")
     assert np.array_equal(g64.log_odds, g7.log_odds) and np.array_equal(g64.free_since, g7.free_since)
+    assert np.array_equal(g64.hit_since, g7.hit_since) and (g64.hit_since != NEVER).any()
     hs = individuate(discovery_scans, tmp_path / "hs", DiscoveryParams(hindsight=True))
     assert hs.mode == "hindsight" and read_metadata(tmp_path / "hs" / "labels.parquet")["params"]["hindsight"]
     h = _flat(read_labels(tmp_path / "hs" / "labels.parquet")["labels"])

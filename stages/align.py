@@ -107,6 +107,14 @@ class AlignParams:
         True, doc="ignore (and count) a scan whose bound beam returns nearer than the adjacent object "
         "beam: something in front may hide part of the object, so the ray bounds nothing (ours; the "
         "thesis only ignores missing bounds)")
+    # ours: the thesis only asks for the bound beams to exist; a porous object (a chair's legs, a
+    # wheelchair's tubes) cut off by the edge of the field of view has a "bound" that passes through
+    # a gap between its parts while more of it lies beyond the last beam
+    bound_margin: int = field(
+        0, unit="beams", lo=0, hi=10_000,
+        doc="a scan is ignored (counted as lacking a bound) unless this many beams exist beyond each "
+            "bound beam, so that the object's extent is seen to end inside the field of view (0 = the "
+            "thesis's rule: the bound beam exists; StructuralParams uses 10, ours)")
     # where the aligned model is put (BV is invariant to it)
     gauge: str = field("initial", doc="'initial': the solution is moved by the rigid motion that best "
                        "fits the initial poses; 'first': the first usable scan keeps its initial pose")
@@ -227,6 +235,19 @@ class Scan:
         """Beam index of ``RightBound_S = predecessor(RightObject_S, Θ)``, None at the edge of the fan."""
         i = self.right_object - self._sense
         return i if 0 <= i < self.ranges.size else None
+
+    def unusable(self, skip_occluded_bounds: bool = True, bound_margin: int = 0) -> str:
+        """Why BV ignores this scan: ``"no_bound"`` (a bound beam, or one of the ``bound_margin`` beams
+        beyond it, lies outside the fan), ``"occluded"`` (with ``skip_occluded_bounds``, see
+        :meth:`bounds_occluded`), or ``""`` if it is usable."""
+        n = self.ranges.size
+        for edge, step in ((self.left_object, self._sense), (self.right_object, -self._sense)):
+            i = edge + step * (1 + bound_margin)
+            if not 0 <= i < n:
+                return "no_bound"
+        if skip_occluded_bounds and self.bounds_occluded():
+            return "occluded"
+        return ""
 
     def bounds_occluded(self) -> bool:
         """Whether a bound beam returns nearer than its neighbouring object beam (something in front)."""
@@ -392,13 +413,16 @@ class PackedScans:
         return int(self.index.size)
 
 
-def pack(scans: tuple[Scan, ...] | list[Scan], skip_occluded_bounds: bool = True) -> PackedScans:
-    """Select the usable scans (both bounds present, optionally not occluded) and pad them."""
+def pack(scans: tuple[Scan, ...] | list[Scan], skip_occluded_bounds: bool = True, bound_margin: int = 0
+         ) -> PackedScans:
+    """Select the usable scans (:meth:`Scan.unusable`: both bounds present with ``bound_margin``
+    beams beyond them, optionally not occluded) and pad them."""
     keep, no_bound, occluded = [], 0, 0
     for i, s in enumerate(scans):
-        if s.left_bound is None or s.right_bound is None:
+        why = s.unusable(skip_occluded_bounds, bound_margin)
+        if why == "no_bound":
             no_bound += 1
-        elif skip_occluded_bounds and s.bounds_occluded():
+        elif why == "occluded":
             occluded += 1
         else:
             keep.append(i)
@@ -568,7 +592,7 @@ class ErrorVectors:
 def error_vectors(model: ShapeModel, params: AlignParams | None = None) -> ErrorVectors:
     """The error vectors of eq. 5.1–5.3 between every ordered pair of the model's usable scans."""
     p = params or AlignParams()
-    pk = pack(model.scans, p.skip_occluded_bounds)
+    pk = pack(model.scans, p.skip_occluded_bounds, p.bound_margin)
     m = pk.m
     eL, eR, eI = (np.zeros((m, m, 2)) for _ in range(3))
     if m >= 2:
@@ -799,7 +823,7 @@ def align(model: ShapeModel, params: AlignParams | None = None) -> AlignResult:
     """
     p = params or AlignParams()
     t0 = time.perf_counter()
-    pk = pack(model.scans, p.skip_occluded_bounds)
+    pk = pack(model.scans, p.skip_occluded_bounds, p.bound_margin)
     used = np.zeros(len(model), dtype=bool)
     used[pk.index] = True
     poses_all = model.poses.copy()

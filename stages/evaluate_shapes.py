@@ -48,10 +48,10 @@ def _thin(model: Any, used: np.ndarray, k: int) -> Any:
 
 
 def _fc_rows(args: tuple[list[Any], list[tuple[int, int]]]) -> list[float]:
-    from .recognize import shape_distance
+    from .recognize import batch_shape_distances
 
     models, pairs = args
-    return [shape_distance(models[i], models[j]) for i, j in pairs]
+    return [float(v) for v in batch_shape_distances(models, pairs)]
 
 
 def _fc_matrix(models: list[Any], jobs: int) -> np.ndarray:
@@ -61,7 +61,7 @@ def _fc_matrix(models: list[Any], jobs: int) -> np.ndarray:
     D = np.zeros((n, n))
     if not pairs:
         return D
-    chunks = [pairs[k::max(1, jobs)] for k in range(max(1, jobs))]
+    chunks = [pairs[k::max(1, jobs)] for k in range(max(1, jobs))]  # f_C in batches (recognize.distance_matrix)
     if jobs > 1 and len(pairs) > 8:
         from concurrent.futures import ProcessPoolExecutor
         import multiprocessing as mp

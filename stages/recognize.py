@@ -69,6 +69,8 @@ class RecognizeParams:
     localise_sigma_theta: float = field(0.1, unit="rad", lo=1e-6, hi=10.0,
                                         doc="localisation: expected error of the heading estimate")
     max_iterations: int = field(100, unit="iterations", lo=1, hi=100_000, doc="LM iterations per start")
+    fc_ftol: float = field(1e-6, lo=0.0, hi=1.0, doc="f_C: LM stops when a step lowers the cross terms by "
+                           "less than this fraction (ours; f_C is compared with thresholds of 0.01 m²)")
     # m²: "the sensor resolution of 0.01m for f_C function with aligned shape data" (§5.6)
     delta: float = field(0.01, unit="m²", symbol="δ", lo=0.0, hi=1e6,
                          doc="symbolic class threshold on f_C (0.01 aligned, 0.1 unaligned, §5.6)")
@@ -155,7 +157,7 @@ class _CrossObjective:
 
     def __init__(self, M: ShapeModel, N: ShapeModel, centre: FloatArray, ap: AlignParams) -> None:
         union = M.union(N)
-        self.pk: PackedScans = pack(union.scans, ap.skip_occluded_bounds)
+        self.pk: PackedScans = pack(union.scans, ap.skip_occluded_bounds, ap.bound_margin)
         self.rule = ap.interior_rule
         self.poses_all = union.poses[self.pk.index].copy()
         self.inN = self.pk.index >= len(M)                         # (m,) usable scans of N
@@ -241,7 +243,7 @@ def model_alignment(M: ShapeModel, N: ShapeModel, params: RecognizeParams | None
         scale = np.array([p.fc_sigma_xy, p.fc_sigma_xy, p.fc_sigma_theta])
         best, cross = starts[int(np.argmin(costs))], float(np.min(costs))
         for k in np.argsort(costs, kind="stable")[:p.refine]:
-            out = levenberg_marquardt(obj.normal, starts[k], scale, p.max_iterations)
+            out = levenberg_marquardt(obj.normal, starts[k], scale, p.max_iterations, p.fc_ftol)
             if out.cost < cross:
                 best, cross = out.x, out.cost
         motion = best
@@ -258,15 +260,246 @@ def shape_distance(M: ShapeModel, N: ShapeModel, params: RecognizeParams | None 
     return model_alignment(M, N, params).value
 
 
-def distance_matrix(models: Sequence[ShapeModel], params: RecognizeParams | None = None) -> FloatArray:
-    """(n, n) ``f_C`` between every pair of models, m². ``f_C`` is symmetric (``BV`` of a union does
-    not depend on which model moves), so each pair is aligned once; the diagonal is 0."""
+def distance_matrix(models: Sequence[ShapeModel], params: RecognizeParams | None = None,
+                    pairs: Sequence[tuple[int, int]] | None = None) -> FloatArray:
+    """(n, n) ``f_C`` between every pair of models, m² (or only ``pairs`` (i, j), the rest NaN).
+    ``f_C`` is symmetric (``BV`` of a union does not depend on which model moves), so each pair is
+    aligned once (``M = models[i]``, ``N = models[j]``, ``i < j``); the diagonal is 0.
+
+    Every pair is solved exactly as :func:`model_alignment` does (the same starts, the same LM), but
+    many pairs at once (:class:`_BatchCross`): the error vectors of all pairs' scan pairs in one call,
+    the 3 × 3 normal equations per pair summed with ``bincount``, and a Levenberg–Marquardt step per
+    pair with its own damping. Python overhead per evaluation is then shared by hundreds of pairs
+    instead of paid by each (the single-pair loop took 0.25 s per f_C of two 8-scan models)."""
     n = len(models)
-    D = np.zeros((n, n))
-    for i in range(n):
-        for j in range(i + 1, n):
-            D[i, j] = D[j, i] = shape_distance(models[i], models[j], params)
+    if pairs is None:
+        pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+        D = np.zeros((n, n))
+    else:
+        D = np.full((n, n), np.nan)
+        np.fill_diagonal(D, 0.0)
+    if not pairs:
+        return D
+    vals = batch_shape_distances(models, pairs, params)
+    for (i, j), v in zip(pairs, vals):
+        D[i, j] = D[j, i] = v
     return D
+
+
+class _BatchCross:
+    """The cross terms of ``BV(M_q ∪ t(N_q, p_q))`` for many problems ``q`` at once, as functions of
+    the motions ``x`` (B, 3) of each ``N_q`` about its ``centre`` (B, 2), with their normal equations.
+
+    Each problem has its own copy of its two models' packed scans (*slots*), so one call of
+    :func:`stages.align.block_errors` evaluates the scan pairs of every problem; ``qid`` names the
+    problem of each scan pair."""
+
+    def __init__(self, packs: list[PackedScans], poses: list[FloatArray], problems: Sequence[tuple[int, int]],
+                 centres: FloatArray, rule: str) -> None:
+        rows_r, rows_a, rows_v, lo, ro, lb, rb, base, inN, slot_q = [], [], [], [], [], [], [], [], [], []
+        A, Bv, Q = [], [], []
+        used = {i for pr in problems for i in pr}
+        K = max((int(packs[i].valid.sum(axis=1).max(initial=1)) for i in used), default=1)
+        off = 0
+        for q, (i, j) in enumerate(problems):
+            m_i, m_j = packs[i].m, packs[j].m
+            for pk, P, flag in ((packs[i], poses[i], False), (packs[j], poses[j], True)):
+                k = min(pk.r.shape[1], K)
+                rows_r.append(np.pad(pk.r[:, :k], ((0, 0), (0, K - k))))
+                rows_a.append(np.pad(pk.alpha[:, :k], ((0, 0), (0, K - k))))
+                rows_v.append(np.pad(pk.valid[:, :k], ((0, 0), (0, K - k))))
+                lo.append(pk.lo), ro.append(pk.ro), lb.append(pk.lb), rb.append(pk.rb)
+                base.append(P)
+                inN.append(np.full(pk.m, flag))
+                slot_q.append(np.full(pk.m, q))
+            iM = off + np.arange(m_i)
+            iN = off + m_i + np.arange(m_j)
+            a1, b1 = np.repeat(iM, m_j), np.tile(iN, m_i)
+            A += [a1, b1]
+            Bv += [b1, a1]
+            Q.append(np.full(2 * m_i * m_j, q))
+            off += m_i + m_j
+        cat = (lambda v, dt=np.float64: np.concatenate(v).astype(dt) if v else np.zeros(0, dt))  # noqa: E731
+        lo_, ro_ = cat(lo), cat(ro)
+        self.pk = PackedScans(np.arange(off, dtype=np.intp),
+                              np.concatenate(rows_r) if rows_r else np.zeros((0, K)),
+                              np.concatenate(rows_a) if rows_a else np.zeros((0, K)),
+                              np.concatenate(rows_v) if rows_v else np.zeros((0, K), bool),
+                              lo_, ro_, cat(lb), cat(rb), 0.5 * (lo_ + ro_), 0, 0)
+        self.base = np.concatenate(base).reshape(-1, 3) if base else np.zeros((0, 3))
+        self.inN = cat(inN, bool)
+        self.slot_q = cat(slot_q, np.intp)
+        self.a, self.b, self.qid = cat(A, np.intp), cat(Bv, np.intp), cat(Q, np.intp)
+        self.centres = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
+        self.B = len(problems)
+        self.rule = rule
+        self.nfev = 0
+
+    def poses(self, x: FloatArray) -> FloatArray:
+        """Every slot's pose with ``N_q``'s scans moved by ``x[q]`` about ``centres[q]``."""
+        P = self.base.copy()
+        n = self.inN
+        q = self.slot_q[n]
+        c = self.centres[q]
+        co, si = np.cos(x[q, 2]), np.sin(x[q, 2])
+        rel = self.base[n, :2] - c
+        P[n, 0] = co * rel[:, 0] - si * rel[:, 1] + c[:, 0] + x[q, 0]
+        P[n, 1] = si * rel[:, 0] + co * rel[:, 1] + c[:, 1] + x[q, 1]
+        P[n, 2] = self.base[n, 2] + x[q, 2]
+        return P
+
+    def _select(self, active: BoolArray | None) -> tuple[IntArray, IntArray, IntArray]:
+        if active is None:
+            return self.a, self.b, self.qid
+        keep = active[self.qid]
+        return self.a[keep], self.b[keep], self.qid[keep]
+
+    def cost(self, x: FloatArray, active: BoolArray | None = None) -> FloatArray:
+        """(B,) the cross terms of every problem (0 for inactive ones)."""
+        self.nfev += 1
+        a, b, q = self._select(active)
+        E, _, _ = block_errors(self.pk, self.poses(x), a, b, self.rule)
+        return np.bincount(q, np.sum(E * E, axis=(1, 2)), minlength=self.B)
+
+    def max_exterior(self, x: FloatArray) -> FloatArray:
+        """(B,) the largest exterior error between each problem's two models (m)."""
+        E, _, _ = block_errors(self.pk, self.poses(x), self.a, self.b, self.rule)
+        out = np.zeros(self.B)
+        np.maximum.at(out, self.qid, np.max(np.linalg.norm(E[:, :2], axis=-1), axis=1))
+        return out
+
+    def normal(self, x: FloatArray, active: BoolArray | None = None
+               ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``(F (B,), H (B, 3, 3), g (B, 3))`` of every problem (zeros for inactive ones)."""
+        self.nfev += 1
+        a, b, q = self._select(active)
+        P = self.poses(x)
+        E, Ja, Jb = block_errors(self.pk, P, a, b, self.rule, jacobian=True)
+        assert Ja is not None and Jb is not None
+        n = a.size
+        r = E.reshape(n, 6)
+        aN = self.inN[a]
+        J = np.where(aN[:, None, None], Ja.reshape(n, 6, 3), Jb.reshape(n, 6, 3))
+        own = np.where(aN, a, b)
+        rel = P[own, :2] - self.centres[q] - x[q, :2]              # R(dθ)(pos₀ − c)
+        Jp = J.copy()
+        Jp[:, :, 2] = J[:, :, 2] - J[:, :, 0] * rel[:, None, 1] + J[:, :, 1] * rel[:, None, 0]
+        Hb = np.einsum("pki,pkj->pij", Jp, Jp).reshape(n, 9)
+        gb = np.einsum("pki,pk->pi", Jp, r)
+        idx9 = (q[:, None] * 9 + np.arange(9)).ravel()
+        idx3 = (q[:, None] * 3 + np.arange(3)).ravel()
+        H = np.bincount(idx9, Hb.ravel(), minlength=9 * self.B).reshape(self.B, 3, 3)
+        g = np.bincount(idx3, gb.ravel(), minlength=3 * self.B).reshape(self.B, 3)
+        F = np.bincount(q, np.sum(r * r, axis=1), minlength=self.B)
+        return F, H, g
+
+
+def batch_levenberg_marquardt(obj: _BatchCross, x0: FloatArray, scale: FloatArray, max_iterations: int = 100,
+                              ftol: float = 1e-10, xtol: float = 1e-10, cost_floor: float = 1e-18
+                              ) -> tuple[FloatArray, FloatArray]:
+    """:func:`stages.align.levenberg_marquardt` run on every problem of ``obj`` at once: each
+    problem has its own ``λ``, ``ν`` and stopping test (the same rules, Nielsen's gain-ratio update),
+    and drops out of the evaluations once it has stopped. Returns ``(x (B, 3), F (B,))``."""
+    x = np.array(x0, dtype=np.float64).reshape(-1, 3)
+    B = x.shape[0]
+    D = 1.0 / np.asarray(scale, dtype=np.float64) ** 2
+    F, H, g = obj.normal(x)
+    lam = 1e-3 * np.maximum(np.max(np.diagonal(H, axis1=1, axis2=2) / D, axis=1), 1e-12)
+    nu = np.full(B, 2.0)
+    active = F > cost_floor
+    it = np.zeros(B, dtype=np.intp)
+    eye = np.diag(D)
+    while active.any():
+        it[active] += 1
+        ia = np.flatnonzero(active)
+        A = H[ia] + lam[ia, None, None] * eye
+        try:
+            delta_a = np.linalg.solve(A, -g[ia][:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:
+            delta_a = np.zeros((ia.size, 3))
+            for k, row in enumerate(ia):
+                try:
+                    delta_a[k] = np.linalg.solve(A[k], -g[row])
+                except np.linalg.LinAlgError:
+                    delta_a[k] = np.nan
+        bad = ~np.all(np.isfinite(delta_a), axis=1)
+        if bad.any():
+            lam[ia[bad]] *= nu[ia[bad]]
+            nu[ia[bad]] *= 2.0
+            delta_a[bad] = 0.0
+        small = (np.sqrt(np.sum(delta_a * delta_a * D, axis=1)) < xtol) & ~bad
+        active[ia[small]] = False
+        delta = np.zeros_like(x)
+        delta[ia] = delta_a
+        trial = active.copy()
+        trial[ia[bad]] = False
+        if trial.any():
+            F1, H1, g1 = obj.normal(x + delta, trial)
+            it_t = np.flatnonzero(trial)
+            d = delta[it_t]
+            predicted = -np.sum(g[it_t] * d, axis=1) + lam[it_t] * np.sum(D * d * d, axis=1)
+            rho = np.where(predicted > 0, (F[it_t] - F1[it_t]) / np.where(predicted > 0, predicted, 1.0), -1.0)
+            acc = rho > 0
+            ok, no = it_t[acc], it_t[~acc]
+            gain = F[ok] - F1[ok]
+            x[ok] += delta[ok]
+            F[ok], H[ok], g[ok] = F1[ok], H1[ok], g1[ok]
+            lam[ok] *= np.maximum(1.0 / 3.0, 1.0 - (2.0 * rho[acc] - 1.0) ** 3)
+            nu[ok] = 2.0
+            active[ok[gain <= ftol * (F[ok] + gain)]] = False
+            active[ok[F[ok] <= cost_floor]] = False
+            lam[no] *= nu[no]
+            nu[no] *= 2.0
+            active[no[lam[no] > 1e16]] = False
+        active &= it < max_iterations
+    return x, F
+
+
+def batch_shape_distances(models: Sequence[ShapeModel], pairs: Sequence[tuple[int, int]],
+                          params: RecognizeParams | None = None, chunk_pairs: int = 60_000) -> FloatArray:
+    """``f_C(models[i], models[j])`` (eq. 5.5), m², for every ``(i, j)`` of ``pairs``, each exactly as
+    :func:`model_alignment` finds it (its starts and its LM), solved in batches of problems holding
+    at most ``chunk_pairs`` scan pairs."""
+    p = params or RecognizeParams()
+    ap = p.align
+    packs = [pack(M.scans, ap.skip_occluded_bounds, ap.bound_margin) for M in models]
+    poses = [M.poses[pk.index] for M, pk in zip(models, packs)]
+    cents = [hull(M).centroid for M in models]
+    bvs = [boundary_violation(M, ap) for M in models]
+    out = np.zeros(len(pairs))
+    S = p.start_angles
+    scale = np.array([p.fc_sigma_xy, p.fc_sigma_xy, p.fc_sigma_theta])
+    # problems in order of their widest scan, so a batch pads its scans to a similar width
+    width = [int(pk.valid.sum(axis=1).max(initial=0)) for pk in packs]
+    todo = sorted((k for k, (i, j) in enumerate(pairs) if packs[i].m > 0 and packs[j].m > 0),
+                  key=lambda k: max(width[pairs[k][0]], width[pairs[k][1]]))
+    for k, (i, j) in enumerate(pairs):
+        out[k] = bvs[i] + bvs[j]
+    per = [2 * packs[pairs[k][0]].m * packs[pairs[k][1]].m for k in todo]
+    start = 0
+    while start < len(todo):
+        stop, tot = start, 0
+        while stop < len(todo) and (stop == start or tot + per[stop] * S <= chunk_pairs):
+            tot += per[stop] * S
+            stop += 1
+        ks = todo[start:stop]
+        start = stop
+        probs = [pairs[k] for k in ks]
+        # the starts: N's hull centre on M's, N turned by every start angle (as model_alignment)
+        sp = [pr for pr in probs for _ in range(S)]
+        cen = np.array([cents[j] for _, j in sp]).reshape(-1, 2)
+        x0 = np.array([[*(cents[i] - cents[j]), 2 * math.pi * s / S] for i, j in probs for s in range(S)])
+        obj = _BatchCross(packs, poses, sp, cen, ap.interior_rule)
+        costs = obj.cost(x0).reshape(len(probs), S)
+        best = np.min(costs, axis=1)
+        order = np.argsort(costs, axis=1, kind="stable")[:, :p.refine]
+        rsel = (np.arange(len(probs))[:, None] * S + order).ravel()
+        robj = _BatchCross(packs, poses, [sp[r] for r in rsel], cen[rsel], ap.interior_rule)
+        _, Fr = batch_levenberg_marquardt(robj, x0[rsel], scale, p.max_iterations, p.fc_ftol)
+        best = np.minimum(best, Fr.reshape(len(probs), -1).min(axis=1))
+        for k, v in zip(ks, best):
+            out[k] += v
+    return out
 
 
 # --- localisation ----------------------------------------------------------------------------------------
@@ -299,8 +532,7 @@ def localise(model: ShapeModel, scan: Scan, pose_estimate: Any, params: Recogniz
     """
     p = params or RecognizeParams()
     est = np.asarray(pose_estimate, dtype=np.float64).reshape(3)
-    if scan.left_bound is None or scan.right_bound is None or \
-            (p.align.skip_occluded_bounds and scan.bounds_occluded()):
+    if scan.unusable(p.align.skip_occluded_bounds, p.align.bound_margin):
         raise InputError("localise: the scan lacks a usable bound (object at the edge of the field of "
                          "view, or occluded)")
     N = ShapeModel((scan,), est.reshape(1, 3))

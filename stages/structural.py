@@ -145,12 +145,20 @@ class StructuralParams:
                                         "round of rejecting inconsistent scans")
     reject_rounds: int = field(4, unit="rounds", lo=0, hi=100,
                                doc="rounds of rejection; each drops the scans whose bound rays carry "
-                                   "exterior errors at least half the largest, then re-aligns")
+                                   "exterior errors at least reject_share of the largest, then re-aligns")
+    reject_share: float = field(0.5, lo=0.0, hi=1.0,
+                                doc="a round drops every scan whose bound rays carry an exterior error at "
+                                    "least this share of the largest (1: only the worst scan)")
     max_pose_shift: float = field(0.20, unit="m", lo=0.0, hi=100.0,
                                   doc="an aligned pose farther than this from its localisation pose (after "
                                       "the rigid fit) makes the model re-aligned with a weak prior")
     fallback_prior_weight: float = field(1e-2, lo=0.0, hi=1.0, doc="AlignParams.lm_prior_weight of that re-alignment")
-    align: AlignParams = field(AlignParams(), doc="BV alignment (solver, error vectors)")
+    # ours: 10 beams = 10°, wider than the gaps between a catalogue chair's parts seen from >= 0.9 m
+    # (except the office chair's 22 cm between column and arm posts); on circling seed 1 it brings the
+    # chairs' models with a largest exterior error < 1 cm from 10 of 20 to 16 of 20
+    align: AlignParams = field(AlignParams(bound_margin=10), doc="BV alignment (solver, error vectors, "
+                               "bound_margin 10 beams: a porous object cut off by the field of view's "
+                               "edge has a bound ray through a gap between its parts)")
 
     def __post_init__(self) -> None:
         validate(self)
@@ -329,6 +337,8 @@ class BuiltModel:
     hull_area_raw: float
     hull_perimeter_raw: float
     n_tracked: int
+    n_no_bound: int
+    n_occluded: int
     n_bad_pose: int
     n_thinned: int
     n_inconsistent: int
@@ -365,14 +375,10 @@ def build_model(obs: Observation, data: ScanData, params: StructuralParams | Non
         sc = Scan.from_fan(r, sup, float(data.angle_min[i]), float(data.angle_increment[i]))
         tp = data.true_pose[i] if data.true_pose is not None else None
         cand.append((int(s), sc, pose, tp))
-        ok = True
-        if sc.left_bound is None or sc.right_bound is None:
-            n_nb += 1
-            ok = False
-        elif p.align.skip_occluded_bounds and sc.bounds_occluded():
-            n_occ += 1
-            ok = False
-        usable.append(ok)
+        why = sc.unusable(p.align.skip_occluded_bounds, p.align.bound_margin)
+        n_nb += why == "no_bound"
+        n_occ += why == "occluded"
+        usable.append(not why)
     u = np.flatnonzero(np.array(usable, dtype=bool))
     if u.size < p.min_scans:
         return None, (f"{u.size} usable scans (< min_scans {p.min_scans}; {n_nb} without a bound, {n_occ} "
@@ -392,7 +398,7 @@ def build_model(obs: Observation, data: ScanData, params: StructuralParams | Non
         # the scan owning the bound ray that others' points cross (eq. 5.1-5.2: e_{L,S,T} is S's point
         # beyond T's ray): a scan that missed a thin part at its edge has a ray through the object
         worst = np.maximum(np.linalg.norm(ev.e_L, axis=-1), np.linalg.norm(ev.e_R, axis=-1)).max(axis=0)
-        bad = ev.index[worst >= 0.5 * float(worst.max())]
+        bad = ev.index[worst >= p.reject_share * float(worst.max())]
         if len(kept) - bad.size < p.min_scans:
             break
         keep_mask = np.ones(len(kept), dtype=bool)
@@ -429,7 +435,7 @@ def build_model(obs: Observation, data: ScanData, params: StructuralParams | Non
             purity = top / sum(cnt.values())
     return BuiltModel(obs, scans, [c[1].support.astype(np.int32) for c in kept], res.used, raw,
                       res.model.poses.copy(), true, res, h.area, h.perimeter, h0.area, h0.perimeter,
-                      len(obs.scans), n_bad, n_thin, n_incons, eid, purity), ""
+                      len(obs.scans), n_nb, n_occ, n_bad, n_thin, n_incons, eid, purity), ""
 
 
 @dataclass
@@ -535,8 +541,8 @@ def models_table(models: list[BuiltModel]) -> pa.Table:
         "align_seconds": pa.array(col(lambda m: float(m.result.seconds)), pa.float64()),
         "n_scans_tracked": pa.array(col(lambda m: m.n_tracked), pa.int32()),
         "n_scans_used": pa.array(col(lambda m: int(m.used.sum())), pa.int32()),
-        "n_scans_no_bound": pa.array(col(lambda m: m.result.n_no_bound), pa.int32()),
-        "n_scans_occluded": pa.array(col(lambda m: m.result.n_occluded), pa.int32()),
+        "n_scans_no_bound": pa.array(col(lambda m: m.n_no_bound), pa.int32()),
+        "n_scans_occluded": pa.array(col(lambda m: m.n_occluded), pa.int32()),
         "n_scans_bad_pose": pa.array(col(lambda m: m.n_bad_pose), pa.int32()),
         "n_scans_thinned": pa.array(col(lambda m: m.n_thinned), pa.int32()),
         "n_scans_inconsistent": pa.array(col(lambda m: m.n_inconsistent), pa.int32()),

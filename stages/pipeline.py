@@ -260,8 +260,9 @@ def _log_files(log: Path) -> list[Path]:
     return [log]
 
 
-def log_hash(log: Path, folder: Path) -> str:
-    """SHA-256 of the log's content (a folder: of its files), remembered by (path, size, mtime)."""
+def log_hash(log: Path, folder: Path, remember: bool = True) -> str:
+    """SHA-256 of the log's content (a folder: of its files), remembered by (path, size, mtime)
+    in ``folder/.opal/source.json`` (unless ``remember`` is false)."""
     files = _log_files(log)
     if not files:
         raise InputError(f"{log}: empty folder, not a log")
@@ -278,6 +279,8 @@ def log_hash(log: Path, folder: Path) -> str:
             while chunk := fh.read(1 << 22):
                 h.update(chunk)
     digest = h.hexdigest()
+    if not remember:
+        return digest
     with contextlib.suppress(OSError):
         memo.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(memo) as tmp:
@@ -384,14 +387,14 @@ def log_folders(logs: Sequence[Path], out: Path) -> list[Path]:
     return folders
 
 
-def plan_log(log: Path, folder: Path, params: RunParams, force: bool = False) -> LogPlan:
+def plan_log(log: Path, folder: Path, params: RunParams, force: bool = False, remember: bool = True) -> LogPlan:
     """The keys and states of every stage ``log`` needs (nothing runs; the log is hashed)."""
     keys: dict[str, str] = {}
     steps: list[StepPlan] = []
     try:
         if not log.exists():
             raise InputError(f"{log}: no such file")
-        keys["log"] = log_hash(log, folder)
+        keys["log"] = log_hash(log, folder, remember)
         for s in LOG_STAGES:
             if s.applies is not None and not s.applies(log):
                 continue
@@ -589,7 +592,7 @@ def find_logs(paths: Iterable[str | Path]) -> list[Path]:
 
 def dry_run(logs: Sequence[Path], out: Path, params: RunParams, force: bool = False) -> list[StepPlan]:
     """The plan: every stage of every log and every fleet stage, with ``cached`` or why it runs."""
-    plans = [plan_log(log, f, params, force) for log, f in zip(logs, log_folders(logs, out))]
+    plans = [plan_log(log, f, params, force, remember=False) for log, f in zip(logs, log_folders(logs, out))]
     steps: list[StepPlan] = []
     for p in plans:
         _upstream_ran(p.steps)

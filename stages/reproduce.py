@@ -32,6 +32,7 @@ import subprocess
 import sys
 import time
 import tomllib
+import warnings
 from dataclasses import dataclass, field as dc_field, replace
 from pathlib import Path
 from typing import Any
@@ -313,6 +314,7 @@ class SectionOutcome:
     results: dict[str, Any] = dc_field(default_factory=dict)
     seconds: float = 0.0
     error: str | None = None
+    warnings: list[str] = dc_field(default_factory=list)
 
 
 def _figures(sec: Path, body: str) -> list[str]:
@@ -375,6 +377,8 @@ def write_index(report: Path, outcomes: list[SectionOutcome], targets: list[Targ
             continue
         body = (sec / "report.md").read_text() if (sec / "report.md").exists() else f"## {o.name}\n\n(no report)"
         L.append(_demote(_relink(body, o.name)))
+        if o.warnings:
+            L += ["", f"Warnings raised while {o.name} ran:", ""] + [f"- {w}" for w in o.warnings]
         figs = _figures(sec, body)
         if figs:
             L += ["", f"### Figures of {o.name}", ""] + [f"![{f}]({o.name}/{f})" for f in figs]
@@ -433,9 +437,12 @@ def reproduce(report: str | Path, profile: str = "full", *, sections: tuple[str,
         t1 = time.perf_counter()
         o = SectionOutcome(name)
         try:
-            o.results = RUNNERS[name](report, logs, rp, force, targets)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                o.results = RUNNERS[name](report, logs, rp, force, targets)
         except OpalError as err:
             o.error = str(err)
+        o.warnings = sorted({f"{w.category.__name__}: {w.message}" for w in caught})
         o.seconds = time.perf_counter() - t1
         outcomes.append(o)
         if on_section is not None:

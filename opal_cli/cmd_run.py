@@ -19,6 +19,8 @@ def run(
     workers: int = typer.Option(1, "--workers", "-j", help="logs processed in parallel (local process pool)"),
     scheduler: str = typer.Option(None, "--scheduler", help="a Dask distributed scheduler address "
                                                             "(tcp://HOST:PORT) to run the graph on instead"),
+    distances: bool = typer.Option(False, "--distances", help="also the pairwise f_C matrix of every structural "
+                                                              "model of every log (DIR/shape_distances.parquet)"),
     dry_run: bool = typer.Option(False, "--dry-run", help="print the plan (what is cached, what would run, why)"),
     force: bool = typer.Option(False, "--force", help="re-run every stage, overwriting what is there"),
 ) -> None:
@@ -32,7 +34,7 @@ def run(
     p = load_run_params(params)
     if dry_run:
         found = find_logs(logs)
-        steps = plan(found, out, p, force)
+        steps = plan(found, out, p, force, distances)
         n_run = sum(1 for s in steps if s.state != "cached")
         for s in steps:
             where = Path(s.log).name if s.log else str(out)
@@ -56,7 +58,8 @@ def run(
     def on_fleet(name: str, state: str) -> None:
         typer.echo(f"      {out}: {name}: {state}")
 
-    rep = run_pipeline(logs, out, p, workers=workers, scheduler=scheduler, force=force, on_log=on_log,
+    rep = run_pipeline(logs, out, p, workers=workers, scheduler=scheduler, force=force, distances=distances,
+                       on_log=on_log,
                        on_fleet=on_fleet)
     n_ok = len(rep.logs) - len(rep.failed)
     typer.echo(f"{out}: {n_ok} of {len(rep.logs)} logs done, {rep.work_done} stages run, in {rep.seconds:.1f} s")

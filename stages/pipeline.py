@@ -77,7 +77,7 @@ ARTIFACTS: dict[str, str] = {
     "labels": "labels.parquet", "tracks": "tracks.parquet", "track_relations": "track_relations.parquet",
     "shapes": "shapes.parquet", "shape_events": "shape_events.parquet", "models": "models.parquet",
     "percepts": "percepts.parquet", "classes": "classes.parquet", "assignments": "assignments.parquet",
-    "actions": "actions.json",
+    "actions": "actions.json", "shape_distances": "shape_distances.parquet",
 }
 
 #: log suffixes a folder of logs is searched for (besides rosbag2 folders)
@@ -93,10 +93,12 @@ def _param_classes() -> dict[str, type]:
     from .ingest import IngestParams
     from .learn_actions import ActionLearningParams
     from .perceive_shapes import ShapeParams
+    from .recognize import RecognizeParams
     from .structural import StructuralParams
 
     return {"ingest": IngestParams, "discovery": DiscoveryParams, "shapes": ShapeParams,
-            "structural": StructuralParams, "filters": FilterParams, "actions": ActionLearningParams}
+            "structural": StructuralParams, "filters": FilterParams, "actions": ActionLearningParams,
+            "recognize": RecognizeParams}
 
 
 @dataclass(frozen=True)
@@ -216,10 +218,12 @@ LOG_STAGES: tuple[Stage, ...] = (
           applies=is_babbling_log, doc="perceptual filters of the object (§6.3)"),
 )
 
-#: the cross-log stages, run after every log's chain (see the module docstring)
+#: the cross-log stages, run after every log's chain (see the module docstring); ``distances``
+#: only when asked for (``opal run --distances``: its cost grows with the square of the models)
 FLEET_STAGES: tuple[tuple[str, tuple[str, ...], str], ...] = (
     ("classify", ("shapes",), "shapes"),
     ("learn-actions", ("percepts",), "actions"),
+    ("distances", ("models",), "recognize"),
 )
 
 
@@ -424,7 +428,8 @@ def _upstream_ran(steps: list[StepPlan]) -> None:
             running.add(st.stage)
 
 
-def plan_fleet(plans: Sequence[LogPlan], out: Path, params: RunParams, force: bool = False) -> list[StepPlan]:
+def plan_fleet(plans: Sequence[LogPlan], out: Path, params: RunParams, force: bool = False,
+               distances: bool = False) -> list[StepPlan]:
     """Keys and states of the cross-log stages, from the per-log keys."""
     steps: list[StepPlan] = []
     ok = [p for p in plans if p.error is None]
@@ -446,6 +451,12 @@ def plan_fleet(plans: Sequence[LogPlan], out: Path, params: RunParams, force: bo
                         {str(i): p.keys["percepts"] for i, p in enumerate(babbling)})
         state = "forced" if force else cache_state(out, "learn-actions", key, [out / ARTIFACTS["actions"]])
         steps.append(StepPlan("learn-actions", key, state))
+    with_models = [p for p in ok if "models" in p.keys]
+    if distances and with_models:
+        key = stage_key("distances", to_dict(params["recognize"]),
+                        {p.folder.name: p.keys["models"] for p in with_models})
+        state = "forced" if force else cache_state(out, "distances", key, [out / ARTIFACTS["shape_distances"]])
+        steps.append(StepPlan("distances", key, state))
     # a classify step after one that runs runs too
     running = False
     for st in steps:
@@ -590,7 +601,8 @@ def find_logs(paths: Iterable[str | Path]) -> list[Path]:
     return out
 
 
-def dry_run(logs: Sequence[Path], out: Path, params: RunParams, force: bool = False) -> list[StepPlan]:
+def dry_run(logs: Sequence[Path], out: Path, params: RunParams, force: bool = False,
+            distances: bool = False) -> list[StepPlan]:
     """The plan: every stage of every log and every fleet stage, with ``cached`` or why it runs."""
     plans = [plan_log(log, f, params, force, remember=False) for log, f in zip(logs, log_folders(logs, out))]
     steps: list[StepPlan] = []
@@ -599,7 +611,7 @@ def dry_run(logs: Sequence[Path], out: Path, params: RunParams, force: bool = Fa
         steps.extend(p.steps)
         if p.error is not None:
             steps.append(StepPlan("(log)", "", f"error: {p.error}", str(p.log)))
-    return steps + plan_fleet(plans, out, params, force)
+    return steps + plan_fleet(plans, out, params, force, distances)
 
 
 def _connect(address: str) -> Any:
@@ -652,7 +664,7 @@ def _worker_init() -> None:
 
 
 def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams | None = None, *,
-                 workers: int = 1, scheduler: str | None = None, force: bool = False,
+                 workers: int = 1, scheduler: str | None = None, force: bool = False, distances: bool = False,
                  on_log: Callable[[LogResult], None] | None = None,
                  on_fleet: Callable[[str, str], None] | None = None) -> RunReport:
     """Run the graph over the logs ``paths`` name into ``out`` (see the module docstring)."""
@@ -670,7 +682,8 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
     client = _connect(scheduler) if scheduler else None
     try:
         results = _log_results(logs, folders, params, force, workers, client, on_log or (lambda r: None))
-        fleet = _run_fleet(logs, folders, results, out, params, force, client, on_fleet or (lambda s, m: None))
+        fleet = _run_fleet(logs, folders, results, out, params, force, client, on_fleet or (lambda s, m: None),
+                           distances=distances, workers=workers)
     finally:
         if client is not None:
             client.close()
@@ -678,11 +691,11 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
 
 
 def _run_fleet(logs: Sequence[Path], folders: Sequence[Path], results: Sequence[LogResult], out: Path,
-               params: RunParams, force: bool, client: Any, on_fleet: Callable[[str, str], None]
-               ) -> list[tuple[str, str]]:
+               params: RunParams, force: bool, client: Any, on_fleet: Callable[[str, str], None], *,
+               distances: bool = False, workers: int = 1) -> list[tuple[str, str]]:
     ok = [i for i, r in enumerate(results) if r.error is None]
     plans = [plan_log(logs[i], folders[i], params) for i in ok]
-    steps = plan_fleet(plans, out, params, force)
+    steps = plan_fleet(plans, out, params, force, distances)
     done: list[tuple[str, str]] = []
 
     def note(name: str, state: str) -> None:
@@ -732,7 +745,80 @@ def _run_fleet(logs: Sequence[Path], folders: Sequence[Path], results: Sequence[
             note(name, "cached" if state == "cached" else "ran")
         except OpalError as err:
             note(name, f"error: {err}")
+    dist = [s for s in steps if s.stage == "distances"]
+    if dist:
+        folders_m = [str(p.folder) for p in plans if "models" in p.keys]
+        try:
+            run_distances(folders_m, out, dist[0].key, params, force, client=client, workers=workers)
+            note("distances", "cached" if dist[0].state == "cached" else "ran")
+        except OpalError as err:
+            note("distances", f"error: {err}")
     return done
+
+
+#: f_C pairs per task of the distance matrix (a task is then some seconds of work)
+DISTANCE_BLOCK = 32
+
+
+def distance_block(folders: Sequence[str], index: Sequence[tuple[int, int]], pairs: Sequence[tuple[int, int]],
+                   params: RunParams) -> list[float]:
+    """f_C (eq. 5.5) of ``pairs`` of the models ``index`` names ((folder number, model row)): one task."""
+    from .recognize import distance_matrix
+    from .structural import load_models
+
+    need = sorted({index[i][0] for pr in pairs for i in pr})
+    loaded = {f: load_models(folders[f])[1] for f in need}
+    local = sorted({i for pr in pairs for i in pr})
+    pos = {g: k for k, g in enumerate(local)}
+    models = [loaded[index[g][0]][index[g][1]] for g in local]
+    D = distance_matrix(models, params["recognize"], pairs=[(pos[a], pos[b]) for a, b in pairs])
+    return [float(D[pos[a], pos[b]]) for a, b in pairs]
+
+
+def run_distances(folders: Sequence[str], out: str | Path, key: str, params: RunParams, force: bool = False, *,
+                  client: Any = None, workers: int = 1) -> str:
+    """The pairwise f_C matrix of every structural model of every log (the cross-log shape
+    hierarchy's input), in blocks of :data:`DISTANCE_BLOCK` pairs: Dask tasks on a cluster, a
+    process pool with ``workers > 1``. Writes ``out/shape_distances.parquet`` (one row per pair)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from .artifacts import write_table
+
+    out = Path(out)
+    dest = out / ARTIFACTS["shape_distances"]
+    if not force and cache_state(out, "distances", key, [dest]) == "cached":
+        return str(dest)
+    _claim(out, "distances", key, [dest], force)
+    t0 = time.perf_counter()
+    index = [(f, int(m)) for f, folder in enumerate(folders)
+             for m in pq.read_table(Path(folder) / ARTIFACTS["models"], columns=["model_id"])["model_id"].to_pylist()]
+    rows = list(range(len(index)))
+    pairs = [(i, j) for i in rows for j in rows if i < j]
+    blocks = [pairs[k:k + DISTANCE_BLOCK] for k in range(0, len(pairs), DISTANCE_BLOCK)]
+    if client is not None:
+        futs = [client.submit(distance_block, list(folders), index, b, params, pure=False) for b in blocks]
+        vals = [v for f in futs for v in f.result()]
+    elif workers > 1 and len(blocks) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                 initializer=_worker_init) as pool:
+            vals = [v for r in pool.map(distance_block, [list(folders)] * len(blocks), [index] * len(blocks), blocks,
+                                        [params] * len(blocks)) for v in r]
+    else:
+        vals = [v for b in blocks for v in distance_block(list(folders), index, b, params)]
+    names = [Path(f).name for f in folders]
+    schema = pa.schema([("log_a", pa.string()), ("model_a", pa.int64()), ("log_b", pa.string()),
+                        ("model_b", pa.int64()), ("f_c", pa.float64())])
+    table = pa.table({"log_a": [names[index[a][0]] for a, _ in pairs], "model_a": [index[a][1] for a, _ in pairs],
+                      "log_b": [names[index[b][0]] for _, b in pairs], "model_b": [index[b][1] for _, b in pairs],
+                      "f_c": vals}, schema=schema)
+    write_table(table, dest, schema, "shape_distances", params=to_dict(params["recognize"]),
+                source={"logs": names}, extra={"models": len(index), "pairs": len(pairs)}, force=True)
+    _done(out, "distances", key, [dest], time.perf_counter() - t0)
+    return str(dest)
 
 
 def artifact_digest(path: str | Path) -> str:

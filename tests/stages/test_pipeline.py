@@ -31,7 +31,7 @@ def logs(discovery_log: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 def done(logs: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The folder of a complete serial run over ``logs``."""
     out = tmp_path_factory.mktemp("run") / "out"
-    rep = pl.run_pipeline([logs], out)
+    rep = pl.run_pipeline([logs], out, distances=True)
     assert not rep.failed, [r.error for r in rep.failed]
     return out
 
@@ -52,7 +52,7 @@ def test_graph_order_makes_every_input_before_it_is_read():
     order = pl.graph_order()
     assert order[:5] == ["ingest", "individuate", "track", "shapes", "models"]
     assert order.index("percepts") > order.index("track")
-    assert order[-2:] == ["classify", "learn-actions"]
+    assert order[-3:] == ["classify", "learn-actions", "distances"]
     prod = pl.producers()
     for s in pl.LOG_STAGES:
         for i in s.inputs:
@@ -76,8 +76,14 @@ def test_complete_run_writes_every_artifact_and_rerun_does_nothing(done: Path, l
     assert (done / "b_babbling" / "percepts.parquet").exists()
     assert not (done / "a_discovery" / "percepts.parquet").exists()  # not a babbling log
     assert (done / "classes.parquet").exists() and (done / "actions.json").exists()
+    import pyarrow.parquet as pq
+
+    models = sum(pq.read_metadata(done / f / "models.parquet").num_rows for f in ("a_discovery", "b_babbling"))
+    dist = pq.read_table(done / "shape_distances.parquet")
+    assert dist.num_rows == models * (models - 1) // 2 and models >= 2
+    assert (dist["f_c"].to_numpy() >= 0).all()
     t0 = time.perf_counter()
-    rep = pl.run_pipeline([logs], done)
+    rep = pl.run_pipeline([logs], done, distances=True)
     assert rep.work_done == 0 and time.perf_counter() - t0 < 2.0
     assert all(s == "cached" for _, s in rep.fleet)
 
@@ -131,11 +137,11 @@ def test_an_interrupted_run_leaves_no_half_artifact_and_resumes(done: Path, logs
 def test_process_pool_and_local_cluster_give_identical_artifacts(done: Path, logs: Path, tmp_path: Path):
     distributed = pytest.importorskip("distributed")
     ref = pl.folder_digests(done)
-    pool = pl.run_pipeline([logs], tmp_path / "pool", workers=2)
+    pool = pl.run_pipeline([logs], tmp_path / "pool", workers=2, distances=True)
     assert not pool.failed and pl.folder_digests(tmp_path / "pool") == ref
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=":0") as cluster:
-        rep = pl.run_pipeline([logs], tmp_path / "dask", scheduler=cluster.scheduler_address)
+        rep = pl.run_pipeline([logs], tmp_path / "dask", scheduler=cluster.scheduler_address, distances=True)
     assert not rep.failed and pl.folder_digests(tmp_path / "dask") == ref
 
 

@@ -143,7 +143,7 @@ class StructuralParams:
     reject_tolerance: float = field(0.01, unit="m", lo=0.0, hi=10.0,
                                     doc="after alignment, a largest exterior error above this starts a "
                                         "round of rejecting inconsistent scans")
-    reject_rounds: int = field(4, unit="rounds", lo=0, hi=100,
+    reject_rounds: int = field(8, unit="rounds", lo=0, hi=100,
                                doc="rounds of rejection; each drops the scans whose bound rays carry "
                                    "exterior errors at least reject_share of the largest, then re-aligns")
     reject_share: float = field(0.5, lo=0.0, hi=1.0,
@@ -153,9 +153,13 @@ class StructuralParams:
                                   doc="an aligned pose farther than this from its localisation pose (after "
                                       "the rigid fit) makes the model re-aligned with a weak prior")
     fallback_prior_weight: float = field(1e-2, lo=0.0, hi=1.0, doc="AlignParams.lm_prior_weight of that re-alignment")
+    porous_share: float = field(0.25, lo=0.0, hi=1.0,
+                                doc="an observation is porous when at least this share of its scans have a "
+                                    "gap inside the support; only porous ones get align.bound_margin (ours)")
     # ours: 10 beams = 10°, wider than the gaps between a catalogue chair's parts seen from >= 0.9 m
     # (except the office chair's 22 cm between column and arm posts); on circling seed 1 it brings the
-    # chairs' models with a largest exterior error < 1 cm from 10 of 20 to 16 of 20
+    # chairs' models with a largest exterior error < 1 cm from 10 of 20 to 16 of 20. Applied to porous
+    # observations only: on solid objects the margin costs the views that cover their far sides
     align: AlignParams = field(AlignParams(bound_margin=10), doc="BV alignment (solver, error vectors, "
                                "bound_margin 10 beams: a porous object cut off by the field of view's "
                                "edge has a bound ray through a gap between its parts)")
@@ -375,7 +379,13 @@ def build_model(obs: Observation, data: ScanData, params: StructuralParams | Non
         sc = Scan.from_fan(r, sup, float(data.angle_min[i]), float(data.angle_increment[i]))
         tp = data.true_pose[i] if data.true_pose is not None else None
         cand.append((int(s), sc, pose, tp))
-        why = sc.unusable(p.align.skip_occluded_bounds, p.align.bound_margin)
+    # porous (ours): a gap inside the support in at least porous_share of the scans; only then may a
+    # bound beam pass through a gap between parts, and only then is AlignParams.bound_margin applied
+    gaps = [bool(np.any(np.diff(c[1].support) > 1)) for c in cand]
+    porous = bool(cand) and float(np.mean(gaps)) >= p.porous_share
+    ap = p.align if porous else replace(p.align, bound_margin=0)
+    for c in cand:
+        why = c[1].unusable(ap.skip_occluded_bounds, ap.bound_margin)
         n_nb += why == "no_bound"
         n_occ += why == "occluded"
         usable.append(not why)
@@ -389,16 +399,18 @@ def build_model(obs: Observation, data: ScanData, params: StructuralParams | Non
     n_thin = int(u.size - keep.size)
     kept = [cand[k] for k in keep]
     model = ShapeModel(tuple(c[1] for c in kept), np.array([c[2] for c in kept], dtype=np.float64))
-    res = align(model, p.align)
+    res = align(model, ap)
     n_incons = 0
     for _ in range(p.reject_rounds):
         if res.max_exterior_after <= p.reject_tolerance:
             break
-        ev = error_vectors(res.model, p.align)
+        ev = error_vectors(res.model, ap)
         # the scan owning the bound ray that others' points cross (eq. 5.1-5.2: e_{L,S,T} is S's point
         # beyond T's ray): a scan that missed a thin part at its edge has a ray through the object
         worst = np.maximum(np.linalg.norm(ev.e_L, axis=-1), np.linalg.norm(ev.e_R, axis=-1)).max(axis=0)
         bad = ev.index[worst >= p.reject_share * float(worst.max())]
+        if len(kept) - bad.size < p.min_scans:   # too many to drop at once: the worst alone
+            bad = ev.index[[int(np.argmax(worst))]]
         if len(kept) - bad.size < p.min_scans:
             break
         keep_mask = np.ones(len(kept), dtype=bool)
@@ -406,11 +418,14 @@ def build_model(obs: Observation, data: ScanData, params: StructuralParams | Non
         n_incons += int(bad.size)
         kept = [c for c, k in zip(kept, keep_mask) if k]
         model = ShapeModel(tuple(c[1] for c in kept), np.array([c[2] for c in kept], dtype=np.float64))
-        res = align(model, p.align)
+        res = align(model, ap)
     if float(pose_errors(res.model.poses, model.poses)[0].max()) > p.max_pose_shift:
         # BV is flat in more than the gauge; with few scans left a zero-BV solution may fling scans
         # apart, so pull weakly towards the localisation poses (ours; counted as a fallback)
-        res = align(model, replace(p.align, lm_prior_weight=p.fallback_prior_weight))
+        # kept only if it stays consistent (the prior must not buy poses with exterior errors)
+        fb = align(model, replace(ap, lm_prior_weight=p.fallback_prior_weight))
+        if fb.max_exterior_after <= max(p.reject_tolerance, res.max_exterior_after):
+            res = fb
     scans = np.array([c[0] for c in kept], dtype=np.int64)
     raw = model.poses.copy()
     h, h0 = hull(res.model), hull(model)

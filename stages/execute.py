@@ -60,6 +60,18 @@ class ExecParams:
     max_replans: int = field(40, unit="", lo=1, hi=10_000, doc="pose searches before giving up")
     object_depth: float = field(0.10, unit="m", lo=0.0, hi=1.0,
                                 doc="centre of the object behind the centroid of its readings")
+    contact_slack: float = field(0.04, unit="m", lo=0.0, hi=1.0,
+                                 doc="the object counts as touching the bumper within this of the contact range")
+    sweep_tolerance: float = field(3.0, unit="deg", lo=0.0, hi=90.0,
+                                   doc="a queued turn larger than this while touching the object defers "
+                                       "'goal achieved' until the queue is clear")
+    background_margin: float = field(0.10, unit="m", lo=0.0, hi=1.0,
+                                     doc="a reading within this of an occupied cell of the background grid "
+                                         "is background (the grid and the pose each carry a few cm of "
+                                         "localisation error)")
+    max_object_extent: float = field(0.8, unit="m", lo=0.05, hi=10.0,
+                                     doc="a run of non-background readings longer than this end to end is "
+                                         "not the object")
     object_radius: float = field(0.16, unit="m", lo=0.01, hi=2.0,
                                  doc="radius of the object's perceived shape (pose search, A*)")
     grid_res: float = field(0.05, unit="m", lo=0.01, hi=1.0, doc="background grid cell")
@@ -70,7 +82,7 @@ class ExecParams:
     heading_tol: float = field(1.5, unit="deg", lo=0.1, hi=90.0, doc="go-to-pose heading tolerance")
     k_angle: float = field(1.2, unit="1/s", lo=0.0, hi=20.0, doc="closed law: turn rate per rad of angle error")
     k_goal: float = field(1.2, unit="1/s", lo=0.0, hi=20.0, doc="closed law: turn rate per rad of push heading error")
-    push_deadband: float = field(15.0, unit="deg", lo=0.0, hi=90.0,
+    push_deadband: float = field(10.0, unit="deg", lo=0.0, hi=90.0,
                                  doc="closed law, pushing: the angle is corrected towards 90 only beyond this "
                                      "(a small offset on the bumper is harmless; steering at the goal wins)")
     reverse_max: float = field(0.3, unit="m", lo=0.0, hi=2.0,
@@ -129,11 +141,26 @@ class BeliefMap:
         inside = (r >= 0) & (r < self.occ.shape[0]) & (c >= 0) & (c < self.occ.shape[1])
         return r, c, inside
 
-    def occupied(self, x: Any, y: Any) -> np.ndarray:
+    def occupied(self, x: Any, y: Any, margin: float = 0.0) -> np.ndarray:
+        """Whether (x, y) falls in an occupied cell, or within ``margin`` m of one; outside the grid
+        counts as occupied."""
         r, c, inside = self.cell(x, y)
         out = np.ones(np.shape(r), dtype=bool)
-        out[inside] = self.occ[r[inside], c[inside]]
+        out[inside] = self.near(margin)[r[inside], c[inside]]
         return out
+
+    def near(self, margin: float) -> np.ndarray:
+        """The occupied cells dilated by ``margin`` m (cached)."""
+        k = int(math.ceil(max(0.0, margin) / self.res - 1e-9))
+        cache = self.__dict__.setdefault("_near", {})
+        if k not in cache:
+            m = self.occ.copy()
+            for dr in range(-k, k + 1):
+                for dc in range(-k, k + 1):
+                    if dr * dr + dc * dc <= k * k:
+                        m |= np.roll(np.roll(self.occ, dr, 0), dc, 1)
+            cache[k] = m
+        return cache[k]
 
     def is_free(self, x: float, y: float) -> bool:
         r, c, inside = self.cell(np.array([x]), np.array([y]))
@@ -192,7 +219,7 @@ def percepts_from_scan(ranges: np.ndarray, angles: np.ndarray, laser_pose: Pose,
     ok = np.isfinite(r)
     a = angles + lth
     px, py = lx + np.where(ok, r, 0) * np.cos(a), ly + np.where(ok, r, 0) * np.sin(a)
-    cand = ok & ~bmap.occupied(px, py)
+    cand = ok & ~bmap.occupied(px, py, params.background_margin)
     z: dict[str, Any] = {"robot_location": np.array(base_pose[:2]), "robot_theta": float(base_pose[2]),
                          "robot_heading": np.array([math.cos(base_pose[2]), math.sin(base_pose[2])]),
                          "distance": math.nan, "angle": math.nan, "location": np.array([math.nan, math.nan]),
@@ -204,8 +231,8 @@ def percepts_from_scan(ranges: np.ndarray, angles: np.ndarray, laser_pose: Pose,
     groups = np.split(idx, cut + 1)
     best, best_key = None, None
     for g in groups:
-        if len(g) < 2:
-            continue
+        if len(g) < 2 or math.hypot(px[g[-1]] - px[g[0]], py[g[-1]] - py[g[0]]) > params.max_object_extent:
+            continue       # a single reading, or longer than an object (a stretch of wall the map missed)
         c = np.array([px[g].mean(), py[g].mean()])
         key = float(np.linalg.norm(c - prev_location)) if prev_location is not None else -len(g)
         if prev_location is not None and key > 0.8:
@@ -822,11 +849,15 @@ def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: Be
             finishing = False
             if goal.holds(z) and goal.holds(zp):
                 c = _finishing(mode["step"], goal, z, zp, change, p, pred) if mode.get("kind") == "act" else None
-                if c is None:
+                # a turn still queued while the bumper touches the object sweeps it (the prediction
+                # only carries it forward): hold still until the queue is clear, then judge again
+                sweeping = (float(z["distance"]) <= contact + p.contact_slack
+                            and abs(sum(w for _, w in pending)) * world.dt > math.radians(p.sweep_tolerance))
+                if c is None and not sweeping:
                     success = True
                     note("goal achieved")
                     break
-                cmd, finishing = c, True
+                cmd, finishing = (c if c is not None else (0.0, 0.0)), True
             if mode.get("kind") == "goto" and not finishing:
                 cmd, arrived = pursue(pred, mode["path"], mode["heading"], p)
                 if arrived:   # the planner decides on the predicted percepts: no need to wait

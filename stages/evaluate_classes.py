@@ -535,7 +535,9 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
                      params: Any = None, shape_params: Any = None, ev: ClassesEvalParams | None = None,
                      force: bool = False, **_: Any) -> dict[str, Any]:
     """Shape models and classes on discovery logs against the ground truth, and the ±20 % sweep.
-    Writes ``OUT/classes/report.md`` and ``results.json``; returns the flat results."""
+    Writes ``OUT/classes/report.md``, ``results.json`` and, per log, Fig. 4.4 (the learned classes)
+    and Fig. 4.5(d) (the scene when the last tracker was classified) as PNGs; returns the flat
+    results."""
     from .params import to_dict
     from .perceive_shapes import ShapeParams
     from .track import default_params
@@ -561,6 +563,12 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
     for name, log, _ in logs:
         data, fig, tab = evaluate_log(log, work / name, dparams, sparams, ev)
         per[name], tables[name] = fig, tab
+        if sec_dir is not None:
+            from .figures_shapes import fig_4_4, fig_4_5
+
+            sec_dir.mkdir(parents=True, exist_ok=True)
+            fig_4_4(work / name / "classes.parquet", sec_dir / f"fig_4_4_{name}.png")
+            fig_4_5(work / name, sec_dir / f"fig_4_5_{name}.png")
         if first is None:
             first = data
         for k, v in fig.items():

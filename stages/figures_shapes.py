@@ -7,6 +7,9 @@ drawn faint; the viewing direction of each added snapshot; and the model's stand
 :func:`fig_4_4` — Fig. 4.4, object classification: the standard shape image of every learned
 class's prototype, snapshots in different colours, with the class id and member count.
 
+:func:`fig_4_5` — Fig. 4.5(d), the scene description: static map, observer, amorphous moving
+objects with their paths, classified objects drawn by their model's convex hull and class name.
+
 Figures are drawn on a bare :class:`matplotlib.figure.Figure` (no pyplot state) and written
 atomically.
 """
@@ -187,3 +190,110 @@ def fig_4_4(classes_file: str | Path, path: str | Path, *, force: bool = True) -
     fig.tight_layout()
     _save(fig, out)
     return n
+
+
+def fig_4_5(folder: str | Path, path: str | Path, t_s: float | None = None, *, trail_s: float = 10.0,
+            window_s: float = 0.5, force: bool = True) -> dict[str, Any]:
+    """Draw Fig. 4.5(d), the scene description at ``t_s`` seconds into the log (default: when the
+    last tracker was classified, else the last tracked scan), from a folder holding the discovery
+    artifacts (``grid.parquet``, ``snapshots.parquet``, ``tracks.parquet``), ``shapes.parquet`` and
+    ``assignments.parquet``, and the scan table: the static map (the final grid's permanent cells),
+    the observer (▷ at the laser's pose), amorphous objects (their readings and their path over the
+    last ``trail_s`` s), and classified objects drawn by the convex hull of their classified model
+    with the class name. Trackers holding a snapshot within ``window_s`` of ``t_s`` are drawn.
+    Returns counts of what was drawn.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from .classify import ASSIGNMENTS_FILE, read_assignments
+    from .perceive_shapes import StandardImage, scans_path
+    from .track import read_tracks
+
+    d = Path(folder)
+    out = check_destination(path, force)
+    for f in ("grid.parquet", SNAPSHOTS_FILE, "tracks.parquet", SHAPES_FILE, ASSIGNMENTS_FILE):
+        if not (d / f).exists():
+            raise InputError(f"{d / f}: no such file (Fig. 4.5 needs the discovery, shape and class artifacts)")
+    gcols = ["resolution", "origin_x", "origin_y", "rows", "cols", "labels"]
+    try:
+        gt_ = pq.read_table(d / "grid.parquet", columns=gcols).to_pylist()[0]
+    except (KeyError, IndexError, pa.ArrowInvalid) as err:
+        raise InputError(f"{d / 'grid.parquet'}: not a grid table with {', '.join(gcols)} ({err})") from err
+    labels = np.asarray(gt_["labels"]).reshape(int(gt_["rows"]), int(gt_["cols"]))
+    res_m, ox, oy = float(gt_["resolution"]), float(gt_["origin_x"]), float(gt_["origin_y"])
+    scans = pq.read_table(scans_path(d), columns=["time_ns", "pose_x", "pose_y", "pose_theta"]).to_pydict()
+    tracks = read_tracks(d).to_pydict()
+    snaps = read_table(d / SNAPSHOTS_FILE, SNAPSHOT_INPUT_SCHEMA, "snapshots").to_pydict()
+    shapes = read_shapes(d / SHAPES_FILE).to_pydict()
+    asg = read_assignments(d / ASSIGNMENTS_FILE).to_pydict()
+    if not scans["time_ns"]:
+        raise InputError(f"{scans_path(d)}: no scans")
+    t0 = scans["time_ns"][0]
+    classified = {tid: (cid, mid, t) for tid, cid, mid, t in zip(asg["tracker_id"], asg["class_id"], asg["model_id"],
+                                                                  asg["time_ns"]) if cid >= 0}
+    if t_s is None:
+        t_ns = max((t for _, _, t in classified.values()), default=max(tracks["time_ns"], default=t0))
+    else:
+        t_ns = t0 + int(t_s * 1e9)
+    where = {sid: k for k, sid in enumerate(snaps["snapshot_id"])}
+    row_of_model = {mid: k for k, mid in enumerate(shapes["model_id"])}
+    by_tracker: dict[int, list[tuple[int, int]]] = {}
+    for tid, sid, t in zip(tracks["tracker_id"], tracks["snapshot_id"], tracks["time_ns"]):
+        if t_ns - int(trail_s * 1e9) <= t <= t_ns + int(window_s * 1e9):
+            by_tracker.setdefault(tid, []).append((t, sid))
+    fig = _figure(8, 6.5)
+    ax = fig.add_subplot(1, 1, 1)
+    perm = np.where(labels == 1, 1.0, np.nan)       # 1 = permanent (stages.individuate)
+    ax.imshow(perm, origin="lower", cmap="Greys", vmin=0, vmax=1.6, interpolation="nearest",
+              extent=(ox, ox + labels.shape[1] * res_m, oy, oy + labels.shape[0] * res_m))
+    k = int(np.argmin(np.abs(np.asarray(scans["time_ns"]) - t_ns)))
+    x, y, th = scans["pose_x"][k], scans["pose_y"][k], scans["pose_theta"][k]
+    ax.plot([x], [y], marker=(3, 0, math.degrees(th) - 90), ms=14, color="tab:blue", ls="none")
+    drawn = {"classified": 0, "amorphous": 0, "t_s": (t_ns - t0) / 1e9}
+    for tid, items in sorted(by_tracker.items()):
+        items.sort()
+        if abs(items[-1][0] - t_ns) > int(window_s * 1e9):
+            continue                                   # not seen at t
+        cls = classified.get(tid)
+        if cls is not None and cls[2] <= t_ns and cls[1] in row_of_model:
+            i = row_of_model[cls[1]]
+            im = StandardImage([], shapes["rotation"][i], shapes["tx"][i], shapes["ty"][i], shapes["radius"][i])
+            p = im.invert(np.c_[shapes["xs"][i], shapes["ys"][i]])
+            if len(p) >= 3:
+                from scipy.spatial import ConvexHull, QhullError
+
+                try:
+                    h = p[ConvexHull(p).vertices]
+                except QhullError:
+                    h = p
+                ax.fill(h[:, 0], h[:, 1], color="tab:green", alpha=0.35, ec="tab:green", lw=1.5)
+                c = p.mean(axis=0)
+                ax.annotate(f"class {cls[0]}", c, textcoords="offset points", xytext=(8, 8), fontsize=8)
+                drawn["classified"] += 1
+                continue
+        cen = []
+        for _, sid in items:
+            j = where.get(sid)
+            if j is not None:
+                cen.append(np.mean(np.c_[snaps["xs"][j], snaps["ys"][j]], axis=0))
+        j = where.get(items[-1][1])
+        if j is None or not cen:
+            continue
+        cen_a = np.asarray(cen)
+        ax.plot(cen_a[:, 0], cen_a[:, 1], "-", color="tab:orange", lw=1)
+        ax.plot(snaps["xs"][j], snaps["ys"][j], ".", color="tab:orange", ms=3)
+        ax.annotate(f"τ{tid}", cen_a[-1], textcoords="offset points", xytext=(6, -10), fontsize=7, color="tab:orange")
+        drawn["amorphous"] += 1
+    ii, jj = np.nonzero(labels == 1)
+    if len(ii):
+        ax.set_xlim(ox + jj.min() * res_m - 0.5, ox + (jj.max() + 1) * res_m + 0.5)
+        ax.set_ylim(oy + ii.min() * res_m - 0.5, oy + (ii.max() + 1) * res_m + 0.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"Fig. 4.5(d): scene at {drawn['t_s']:.1f} s — static map, observer ▷, amorphous objects "
+                 f"(paths), classified objects (model hull)", fontsize=8)
+    fig.tight_layout()
+    _save(fig, out)
+    return drawn

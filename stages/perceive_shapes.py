@@ -20,7 +20,18 @@ snapshot use the non-symmetric dissimilarity
    object enters the field of view or is partly occluded is then not a move (one direction stays
    small), while a real move makes both large. On the discovery scenario this halves the false
    moves of still objects within 3 m (1.1 → 0.4 % of scans at 1–2 m) and keeps nearly as many of
-   the pedestrians' steps as moves (47–77 % against 49–79 % one way);
+   the pedestrians' steps as moves (47–77 % against 49–79 % one way). A move must then be
+   *confirmed* by the scans (ours, ``move_confirm``): the current scan sees through more than
+   ``incompat_fraction`` of S_{t−1}'s points (the object left that place), or the previous scan
+   saw through as many of S_t's (it came to a place seen empty), judged by the two beams bracketing
+   each point (``confirm_lateral`` = 0.02 m). An unconfirmed move is logged (``move-unconfirmed``)
+   and the model kept. On discovery seeds 1 and 2, every one of the 9 and 13 moves d_D found for
+   still objects was unconfirmed (one of them discarded a dell-box model that covered five of the
+   six buckets), while 57 and 53 of the pedestrians' ~130 stayed confirmed, so their models are
+   still discarded every few steps. A *break* — successive snapshots of the tracker more than
+   ``successive_s`` apart (the object was out of view, or ignored) — is not judged by d_D: the
+   object moved while unseen when the current scan contradicts more than ``incompat_fraction`` of
+   the whole model (``discarded-moved`` with detail ``unseen``);
 2. **incompatible** — every model snapshot contradicted by the full current scan is removed
    (:func:`contradicted_points`: every current beam passing within ``incompat_lateral`` of a model
    point saw beyond it, so the space where the point lay is empty now; more than
@@ -59,7 +70,7 @@ removals and never completed; with 0.15 m, none did. An object that really left 
 snapshot that held something else) is contradicted once it is ~0.15 m away.
 
 Every change is logged as a :class:`ShapeEvent` (``added``, ``discarded-moved``,
-``removed-incompatible``) for the evaluation and Fig. 4.3.
+``removed-incompatible``, ``move-unconfirmed``) for the evaluation and Fig. 4.3.
 
 Standard shape image
 --------------------
@@ -118,7 +129,7 @@ SCANS_FILE = "scans.parquet"
 SHAPES_FILE = "shapes.parquet"
 SHAPE_EVENTS_FILE = "shape_events.parquet"
 
-EVENT_KINDS = ("added", "discarded-moved", "removed-incompatible")
+EVENT_KINDS = ("added", "discarded-moved", "removed-incompatible", "move-unconfirmed")
 ADD_REASONS = ("first", "distinct", "new-bucket")
 
 
@@ -154,6 +165,18 @@ class ShapeParams:
                                            "both ways, min(d_D(S_t, S_t−1), d_D(S_t−1, S_t)); False: d_D(S_t, "
                                            "S_t−1) only (ours: a snapshot that grows or shrinks as the object "
                                            "enters the field of view or is occluded is not a move)")
+    # ours
+    move_confirm: bool = field(True, doc="a move found by δ_M must be confirmed by the scans: the current scan sees "
+                                         "through the previous snapshot, or the previous scan saw through the "
+                                         "current one (incompat_* thresholds); else it is logged as "
+                                         "move-unconfirmed and the model kept (ours: d_D alone mistakes a partial "
+                                         "view's resampling for a move, and a false move discards a model that was "
+                                         "nearly complete)")
+    # m, ours
+    confirm_lateral: float = field(0.02, unit="m", lo=0.0, hi=1.0,
+                                   doc="lateral tolerance of the move confirmation (as incompat_lateral, for the "
+                                       "previous and current snapshots of a tracker, which share their "
+                                       "localisation error; ours)")
     # s, ours
     successive_s: float = field(0.5, unit="s", lo=0.0, hi=1e6,
                                 doc="snapshots of a tracker further apart than this are not successive (the "
@@ -390,8 +413,9 @@ class ShapeEvent:
     """One change of a shape model (``kind`` in :data:`EVENT_KINDS`).
 
     ``detail``: for ``added`` the reason (:data:`ADD_REASONS`), else empty. ``value``: the d_D that
-    decided (``added``: d_D(S, ⋃M), NaN for the first; ``discarded-moved``: d_D(S, S_prev)) or the
-    contradicted fraction (``removed-incompatible``). ``snapshot_id``: the snapshot added, the one
+    decided (``added``: d_D(S, ⋃M), NaN for the first; ``discarded-moved`` and
+    ``move-unconfirmed``: d_D(S, S_prev)) or the contradicted fraction (``removed-incompatible``;
+    ``discarded-moved`` with detail ``unseen``: of the whole model). ``snapshot_id``: the snapshot added, the one
     that revealed the move, or the one removed. ``n_snapshots``: the model's size afterwards (0 for
     a discarded model). ``bucket``: the snapshot's bucket (−1 for a discard).
     """
@@ -474,6 +498,7 @@ class ShapeModelBuilder:
         self.current: ShapeModel | None = None
         self._prev: FloatArray | None = None
         self._prev_tree: cKDTree | None = None
+        self._prev_scan: ScanView | None = None
         self._tree: cKDTree | None = None  # over the current model's points, rebuilt on change
         self._last_ns: int | None = None
 
@@ -537,6 +562,11 @@ class ShapeModelBuilder:
                 if p.move_both_ways and moved > p.delta_M:
                     moved = min(moved, d_D(self._prev, None, p.epsilon, tree=cKDTree(pts)))
                 is_moved, how = moved > p.delta_M, ""
+                if is_moved and p.move_confirm and not self._seen_through(pts, obs.scan):
+                    is_moved = False
+                    self.events.append(ShapeEvent(self.tracker_id, m.model_id, int(obs.snapshot_id),
+                                                  int(obs.time_ns), "move-unconfirmed", "", moved, -1,
+                                                  len(m.snapshots)))
             else:
                 # across a break the snapshots are not successive: the object moved while unseen
                 # when the current scan contradicts the model as a whole
@@ -567,6 +597,21 @@ class ShapeModelBuilder:
             m.complete_ns = int(obs.time_ns)
         self._prev = pts
         self._prev_tree = cKDTree(pts)
+        self._prev_scan = obs.scan
+
+    def _seen_through(self, pts: FloatArray, scan: ScanView) -> bool:
+        """Whether the scans confirm a move between the previous snapshot and ``pts``: the current
+        ``scan`` sees through more than ``incompat_fraction`` (and at least ``incompat_min_points``)
+        of the previous snapshot's points (the object left that place), or the previous scan saw
+        through as many of the current snapshot's (it came to a place seen empty)."""
+        p = self.params
+        for q, sc in ((self._prev, scan), (pts, self._prev_scan)):
+            if q is None or sc is None or len(q) == 0:
+                continue
+            bad = contradicted_points(q, sc, p.confirm_lateral, p.incompat_depth)
+            if bad.mean() > p.incompat_fraction and int(bad.sum()) >= p.incompat_min_points:
+                return True
+        return False
 
     def _remove_incompatible(self, m: ShapeModel, obs: Observation) -> None:
         p = self.params
@@ -860,7 +905,8 @@ class ShapesResult:
         return {"models": len(self.models), "complete": sum(m.complete for m in self.models),
                 "trackers": len({m.tracker_id for m in self.models}),
                 "added": kinds.count("added"), "discarded_moved": kinds.count("discarded-moved"),
-                "removed_incompatible": kinds.count("removed-incompatible")}
+                "removed_incompatible": kinds.count("removed-incompatible"),
+                "moves_unconfirmed": kinds.count("move-unconfirmed")}
 
 
 def learn_shapes_core(models: list[ShapeModel], events: list[ShapeEvent], params: ShapeParams) -> ShapesResult:

@@ -114,6 +114,11 @@ def test_classes_section_on_two_circled_bins(tiny_log: Path, tmp_path: Path):
     work = sec / "work" / "tiny"
     assert all((work / f).exists() for f in ("tracks.parquet", "shapes.parquet", "classes.parquet",
                                                "assignments.parquet"))
+    assert (sec / "fig_4_4_tiny.png").stat().st_size > 1000 and (sec / "fig_4_5_tiny.png").stat().st_size > 1000
+    from stages.figures_shapes import fig_4_5
+
+    drawn = fig_4_5(work, tmp_path / "scene.png")
+    assert 1 <= drawn["classified"] <= r["classified"] and drawn["t_s"] > 0
     with pytest.raises(OutputError, match="already exists"):
         run_section("classes", tiny_log, tmp_path, ev=ev)
 

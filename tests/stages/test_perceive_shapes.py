@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from stages.errors import InputError, OutputError, ParameterError
-from stages.perceive_shapes import (SHAPE_EVENTS_FILE, SHAPES_FILE, Observation, ScanView, ShapeModelBuilder,
+from stages.perceive_shapes import (EVENT_KINDS, SHAPE_EVENTS_FILE, SHAPES_FILE, Observation, ScanView, ShapeModelBuilder,
                                     ShapeParams, apply_transform, build_shape_models, contradicted_points, d_D,
                                     entropy_rotation, image_snapshots, learn_shapes, load_params,
                                     min_enclosing_circle, projection_entropy, read_shape_events, read_shapes,
@@ -256,9 +256,18 @@ def test_model_discarded_on_a_move_and_rebuilt():
     p = ShapeParams()
     c = np.array([0.0, 0.0])
     laser = np.array([1.5, 0.0])
-    obs = [obs_from(k, k * 0.1, arc(c, 0.0) + [0.0, 0.002 * k], laser) for k in range(5)]
     c2 = c + [0.0, 0.6]  # the object jumped 0.6 m
-    obs += [obs_from(5 + k, 0.5 + k * 0.1, arc(c2, math.radians(20 * k)), laser) for k in range(4)]
+    # without scan evidence (no beams) the move is not confirmed: the model is kept
+    blind = [obs_from(k, k * 0.1, arc(c, 0.0) + [0.0, 0.002 * k], laser) for k in range(5)]
+    blind += [obs_from(5 + k, 0.5 + k * 0.1, arc(c2, math.radians(20 * k)), laser) for k in range(4)]
+    models, events = build_shape_models([(3, blind)], p)
+    assert [m.end_reason for m in models] == ["track-ended"]
+    assert [e.snapshot_id for e in events if e.kind == "move-unconfirmed"][0] == 5
+    # the scans see through where the object was: confirmed
+    obs = [obs_from(k, k * 0.1, arc(c, 0.0) + [0.0, 0.002 * k], laser, _ray_scan(laser, c, 0.2, math.pi))
+           for k in range(5)]
+    obs += [obs_from(5 + k, 0.5 + k * 0.1, arc(c2, math.radians(20 * k)), laser, _ray_scan(laser, c2, 0.2, math.pi))
+            for k in range(4)]
     models, events = build_shape_models([(3, obs)], p)
     assert [m.end_reason for m in models] == ["moved", "track-ended"]
     assert models[0].snapshot_ids == [0] and models[0].end_ns == 5 * 10**8
@@ -279,7 +288,7 @@ def test_growing_snapshot_is_not_a_move():
     obs = [obs_from(0, 0.0, full[:4], laser), obs_from(1, 0.1, full, laser)]
     models, events = build_shape_models([(1, obs)], ShapeParams())
     assert len(models) == 1 and not any(e.kind == "discarded-moved" for e in events)
-    models, events = build_shape_models([(1, obs)], ShapeParams(move_both_ways=False))
+    models, events = build_shape_models([(1, obs)], ShapeParams(move_both_ways=False, move_confirm=False))
     assert len(models) == 2  # the thesis's one-way test calls it a move
 
 
@@ -507,7 +516,7 @@ def test_learn_shapes_round_trip(tmp_path: Path, bin_views):
     assert all(not x["complete"] for x in rows if x["tracker_id"] == 9)
     ev = read_shape_events(tmp_path / SHAPE_EVENTS_FILE).to_pylist()
     assert len(ev) == len(res.events)
-    assert {e["event"] for e in ev} <= {"added", "discarded-moved", "removed-incompatible"}
+    assert {e["event"] for e in ev} <= set(EVENT_KINDS)
     assert sum(e["event"] == "added" and e["tracker_id"] == 4 for e in ev) >= r["n_snapshots"]
     md = pq.ParquetFile(tmp_path / SHAPES_FILE).metadata.metadata
     assert b"opal:params" in md and b"epsilon" in md[b"opal:params"]
@@ -564,17 +573,17 @@ def test_learn_shapes_errors(tmp_path: Path, bin_views):
         learn_shapes(d, scans=d / "short.parquet")
 
 
-def _ray_scan(laser, centre, radius: float, far: float = 6.0) -> ScanView:
-    """181 beams from ``laser`` facing the +x axis of the map, hitting a disc of ``radius`` about
-    ``centre`` (exact ray casting) and ``far`` elsewhere."""
-    a = -math.pi / 2 + math.pi / 180 * np.arange(181)
+def _ray_scan(laser, centre, radius: float, heading: float = 0.0, far: float = 6.0) -> ScanView:
+    """181 beams from ``laser`` facing ``heading`` (rad, map frame), hitting a disc of ``radius``
+    about ``centre`` (exact ray casting) and ``far`` elsewhere."""
+    a = heading - math.pi / 2 + math.pi / 180 * np.arange(181)
     d = np.c_[np.cos(a), np.sin(a)]
     oc = np.asarray(laser, float) - np.asarray(centre, float)
     b = d @ oc
     disc = b * b - (oc @ oc - radius * radius)
     t = -b - np.sqrt(np.maximum(disc, 0.0))
     r = np.where((disc >= 0) & (t > 0), t, far)
-    return ScanView((float(laser[0]), float(laser[1]), 0.0), -math.pi / 2, math.pi / 180, 8.0, r)
+    return ScanView((float(laser[0]), float(laser[1]), heading), -math.pi / 2, math.pi / 180, 8.0, r)
 
 
 def test_a_break_is_judged_by_the_current_scan_not_by_successive_snapshots():
@@ -590,9 +599,11 @@ def test_a_break_is_judged_by_the_current_scan_not_by_successive_snapshots():
     models, events = build_shape_models([(1, before + after)], p)
     assert len(models) == 1 and not any(e.kind == "discarded-moved" for e in events)
     assert 10 in models[0].snapshot_ids
-    # the same snapshots in successive scans: the move test fires
+    # the same snapshots in successive scans: the move test fires, but the scans do not confirm it
     quick = [dataclasses.replace(o, time_ns=int((0.5 + 0.1 * k) * 1e9)) for k, o in enumerate(after)]
     models, events = build_shape_models([(1, before + quick)], p)
+    assert any(e.kind == "move-unconfirmed" for e in events) and len(models) == 1
+    models, events = build_shape_models([(1, before + quick)], dataclasses.replace(p, move_confirm=False))
     assert any(e.kind == "discarded-moved" and e.detail == "" for e in events)
     # after the break the scan sees through where the object was: it moved while unseen
     c2 = c + [0.0, 0.7]
@@ -602,3 +613,21 @@ def test_a_break_is_judged_by_the_current_scan_not_by_successive_snapshots():
     disc = [e for e in events if e.kind == "discarded-moved"]
     assert len(disc) == 1 and disc[0].detail == "unseen" and disc[0].value > p.incompat_fraction
     assert [m.end_reason for m in models] == ["moved", "track-ended"] and models[1].snapshot_ids[0] == 10
+
+
+def test_cli_bad_input_is_one_line_and_writes_nothing(tmp_path: Path, bin_views):
+    """The issue's bad input through the CLI: snapshots without tracks, tracks naming snapshots
+    that do not exist: exit code 2, one line naming the file, no traceback, no output."""
+    from typer.testing import CliRunner
+
+    from opal_cli.main import app
+
+    obs = bin_views[:10]
+    for name, kw, want in (("a", {"with_tracks": False}, "tracks.parquet: no such file"),
+                           ("b", {"bad_snapshot": True}, "snapshots table does not have: 1000003")):
+        d = tmp_path / name
+        write_folder(d, [(1, obs)], **kw)
+        r = CliRunner().invoke(app, ["learn-shapes", str(d)])
+        assert r.exit_code == 2 and want in r.output and "Traceback" not in r.output, r.output
+        assert len(r.output.strip().splitlines()) == 1 and r.output.startswith("opal: error:")
+        assert not (d / SHAPES_FILE).exists() and not (d / SHAPE_EVENTS_FILE).exists()

@@ -68,6 +68,36 @@ def simulator_adequacy(epsilon_distance: float, v: float = 0.2, step_s: float = 
     }
 
 
+def _step_diagnosis(table: Any, seq: Any) -> dict[str, float]:
+    """What one learning step is made of (the measurements behind the thresholds' report): the step
+    length (s), the robot's displacement per step while driving (|v| = 0.2 m/s), the distance change per
+    step driving straight forward (v > 0, ω = 0; median of −δ), the robot's turn per step while turning
+    (deg), and the Parzen ε of distance dec and angle inc as fractions of those full-step changes."""
+    from .learn_actions import ActionLearningParams, deltas, parzen_threshold
+
+    t_ns = table["time_ns"].to_numpy()
+    seg = table["segment"].to_numpy()
+    same = seg[1:] == seg[:-1]
+    step = float(np.median(np.diff(t_ns)[same]) / 1e9) if same.any() else math.nan
+    v, w = seq.motor[:, 0], seq.motor[:, 1]
+    t, d = deltas(seq, "robot_location")
+    drive = np.abs(v[t]) > 0
+    robot_step = float(np.median(np.linalg.norm(d[drive], axis=1))) if drive.any() else math.nan
+    t, th = deltas(seq, "robot_theta")
+    turn = np.abs(w[t]) > 0
+    turn_step = float(np.degrees(np.median(np.abs(th[turn])))) if turn.any() else math.nan
+    t, dd = deltas(seq, "distance")
+    fwd = (v[t] > 0) & (w[t] == 0)
+    approach = float(np.median(-dd[fwd])) if fwd.any() else math.nan
+    p = ActionLearningParams()
+    e_d = parzen_threshold(-dd, p).epsilon if dd.size else math.nan
+    t, da = deltas(seq, "angle")
+    e_a = parzen_threshold(da, p).epsilon if da.size else math.nan
+    return {"step_s": step, "robot_step_m": robot_step, "turn_step_deg": turn_step, "approach_step_m": approach,
+            "eps_distance_over_robot_step": e_d / robot_step if robot_step else math.nan,
+            "eps_angle_over_turn_step": e_a / turn_step if turn_step else math.nan}
+
+
 def _babbling_percepts(job: tuple[str, str, bool]) -> str:
     from .filters import extract_percepts
 
@@ -148,7 +178,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
         valid = table["valid"].to_numpy()
         cmd = np.column_stack([table["v"].to_numpy(), table["omega"].to_numpy()])
         dist = table["distance"].to_numpy()
-        stats[s] = {"steps": table.num_rows, "perceived": int(valid.sum()),
+        stats[s] = {"steps": table.num_rows, "perceived": int(valid.sum()), **_step_diagnosis(table, seq),
                     "contact_steps": int(np.sum(dist <= 0.25)),
                     "forward_contact_steps": int(np.sum((dist <= 0.25) & (cmd[:, 0] > 0) & (cmd[:, 1] == 0)))}
         per[s] = {}
@@ -196,7 +226,22 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     for s in per:
         st = stats[s]
         lines.append(f"| {s} | {st['steps']} | {st['perceived']} | {st['contact_steps']} | {st['forward_contact_steps']} |")
-    lines += ["", f"## Learned actions, seed {s1}, utility U (beside Fig. 6.2)", "", "```"]
+    lines += ["", "What one step is made of (medians; ε as a fraction of the full-step change):", "",
+              "| seed | step (s) | robot travel per step driving (m) | distance change per step, straight "
+              "forward (m) | turn per step (°) | ε(distance dec) / travel | ε(angle inc) / turn |",
+              "|---|---|---|---|---|---|---|"]
+    for s in per:
+        st = stats[s]
+        lines.append(f"| {s} | {st['step_s']:.2f} | {st['robot_step_m']:.3f} | {st['approach_step_m']:.3f} | "
+                     f"{st['turn_step_deg']:.1f} | {st['eps_distance_over_robot_step']:.2f} | "
+                     f"{st['eps_angle_over_turn_step']:.2f} |")
+    lines += ["", "The Parzen ε is the first local minimum above zero of the density of δ: the valley between the "
+              "mode of no change (commands that do not move the percept) and the mode of a full step of the "
+              "command that does. At one observation per second with 0.2 m/s and 0.4 rad/s a full step is about "
+              "0.2 m and 23°, so the valley, and ε, lie near half of it for both angle and distance. The thesis's "
+              "12° is half a 1 s turn, but its 0.19 m (distance) and 0.21 m (location) are a whole 1 s step at "
+              "0.2 m/s or more, which no valley below the full-step mode can reach at this rate.",
+              "", f"## Learned actions, seed {s1}, utility U (beside Fig. 6.2)", "", "```"]
     acts1 = [per[s1]["u"][n][0] for n in names if n in per[s1]["u"]]
     lines.append(render_actions(acts1, verdicts=[per[s1]["u"][n][1] for n in names if n in per[s1]["u"]],
                                 details=True).rstrip())

@@ -35,6 +35,13 @@ makes a wiggle of the density count as a minimum, are not given: see :class:`Act
     U = (\mu_0\mu_1\mu_2)^{1/3}.
 
 A constraint on a percept that is ⊥ (NaN) is not satisfied, so ⊥ at ``t+1`` counts against μ2.
+The thesis does not say what a step is when the object is perceived at ``t`` but ⊥ at ``t+1`` (it left
+the view, or the tracker lost it): with ``lost_as_negative`` (ours, the default) it is an example whose
+effect failed (q false: eq. 6.7's consequent :math:`q(\delta_t) \wedge z_{t+1} \in C` cannot hold) and
+whose :math:`z_{t+1}` lies in no context, the empty one included (an action on τ needs τ perceived).
+Measured on the babbling logs (seeds 1–5): without it the side views that are lost after a forward
+drive vanish from the examples, and the distance-dec action (IV) is learned with no context at all;
+with it IV gets angle constraints on every seed.
 §6.7.2 adds "U w/o repeatability" :math:`(\mu_0\mu_1)^{1/2}`, the F-measure
 :math:`2(\mu_0^{-1}+\mu_1^{-1})^{-1}`, accuracy :math:`(TP+TN)/N` and weighted accuracy
 :math:`\tfrac12(TP/(TP+FN) + TN/(TN+FP))` (:data:`UTILITIES`).
@@ -64,7 +71,8 @@ minimum" (the bottom of the first valley that ends in a bump holding ≥ 2 % of 
 "significant improvement" (ΔU ≥ 0.01) and "low" utility (U < 0.5); the recall in α × recall (the
 fraction of the q_mag-labelled examples still covered with cos > α); the statistics reported for a
 dir action (those of the full q_dir description); ties and the zero command in eq. 6.10; wrapping δ
-of angle-valued scalars; an optional motor lag; the goal-passed stop of the control law.
+of angle-valued scalars; an optional motor lag; the goal-passed stop of the control law; a percept lost
+at ``t+1`` (``lost_as_negative``, above).
 
 References
 ----------
@@ -155,6 +163,11 @@ class ActionLearningParams:
                               "(as written; Table 6.7's 'no motion' actions), exclude_if_ineffective (drop it "
                               "when the effect is rarer in C under u = 0 than under another command of M; "
                               "ours), exclude (ours). Equal norms are ranked by that rate (ours)")
+    lost_as_negative: bool = field(True, doc="a step at which the object is perceived but is ⊥ at the next "
+                                   "step (it left the view, or was lost) is an example whose effect q failed and "
+                                   "whose z_{t+1} is in no context (not repeatable); False: only steps with δ "
+                                   "defined at both ends are examples (ours: eq. 6.7's consequent "
+                                   "q(δ_t) ∧ z_{t+1} ∈ C cannot hold with f_{t+1} = ⊥)")
     direction_min_norm: float = field(1e-9, lo=0.0, hi=1e6, symbol="‖f_k‖",
                                       doc="a reference vector f_k shorter than this has no direction (ours)")
 
@@ -318,6 +331,11 @@ class _Examples:
     xt: dict[str, np.ndarray]          # scalar filters at t
     xn: dict[str, np.ndarray]          # scalar filters at t + 1
     u: dict[str, np.ndarray]           # motor components paired with δ_t
+    next_defined: np.ndarray | None = None   # (n,) the controlled filter is defined at t + 1 (None: all)
+
+    def next_ok(self) -> np.ndarray:
+        """z_{t+1} can be in any context: the object is perceived at t + 1 (lost_as_negative), else all."""
+        return np.ones(self.t.size, dtype=bool) if self.next_defined is None else self.next_defined.copy()
 
 
 def _pairs(seq: PerceptSequence, lag: int) -> np.ndarray:
@@ -335,12 +353,21 @@ def _pairs(seq: PerceptSequence, lag: int) -> np.ndarray:
     return t[ok]
 
 
-def _examples(seq: PerceptSequence, target: str, lag: int) -> _Examples:
+def _examples(seq: PerceptSequence, target: str, lag: int, lost_as_negative: bool = False) -> _Examples:
+    """The examples of ``target``: rows t with δ_t defined; with ``lost_as_negative`` also the rows
+    where f_t is defined but f_{t+1} is ⊥ (δ_t NaN: q is false there, see ActionLearningParams)."""
     t = _pairs(seq, lag)
     d = seq.delta(target, t)
-    fin = np.isfinite(d) if d.ndim == 1 else np.all(np.isfinite(d), axis=1)
+    if lost_as_negative:
+        f = seq.values(target)[t]
+        fin = np.isfinite(f) if f.ndim == 1 else np.all(np.isfinite(f), axis=1)
+    else:
+        fin = np.isfinite(d) if d.ndim == 1 else np.all(np.isfinite(d), axis=1)
     t, d = t[fin], d[fin]
-    return _Examples(t=t, delta=d,
+    nd = None
+    if lost_as_negative:
+        nd = np.isfinite(d) if d.ndim == 1 else np.all(np.isfinite(d), axis=1)
+    return _Examples(t=t, delta=d, next_defined=nd,
                      xt={n: a[t] for n, a in seq.scalars.items()},
                      xn={n: a[t + 1] for n, a in seq.scalars.items()},
                      u={n: seq.motor[t - lag, k] for k, n in enumerate(seq.motor_names)})
@@ -693,10 +720,10 @@ def _greedy_search(ex: _Examples, y: np.ndarray, params: ActionLearningParams,
     n = y.size
     n_pos = int(y.sum())
     c = np.ones(n, dtype=bool)
-    nxt = np.ones(n, dtype=bool)
+    nxt = ex.next_ok()
     constraints: dict[tuple[str, str], Constraint] = {}
     trace: list[SearchStep] = []
-    cur = float(utility_values(params.utility, n_pos, n - n_pos, 0, 0, n))
+    cur = float(utility_values(params.utility, n_pos, n - n_pos, 0, 0, int(nxt.sum())))
     motor = set(ex.u)
     for _ in range(params.max_constraints):
         best: tuple[float, str, str, float] | None = None
@@ -961,18 +988,18 @@ class Action:
 
 def rule_counts(seq: PerceptSequence, filter: str, behaviour: str, epsilon: float,
                 context: Sequence[Any] = (), motor: Sequence[Any] = (), *, epsilon_prime: float | None = None,
-                motor_lag: int = 0) -> Counts:
+                motor_lag: int = 0, lost_as_negative: bool = True) -> Counts:
     """Counts of the rule z_t ∈ C ∧ u_t ∈ M ⇒ q(δ_t) ∧ z_{t+1} ∈ C (eq. 6.7) on ``seq``.
 
     ``behaviour`` is ``inc``, ``dec``, ``mag`` or ``dir[f_k]`` (which needs ``epsilon_prime``).
     """
-    ex = _examples(seq, filter, motor_lag)
+    ex = _examples(seq, filter, motor_lag, lost_as_negative)
     y = _labels(seq, ex, behaviour, epsilon, epsilon_prime)
     ctx = [Constraint.from_any(c) for c in context]
     mot = [Constraint.from_any(c) for c in motor]
     n = ex.t.size
     c = _mask(ctx, ex.xt, n) & _mask(mot, ex.u, n)
-    return _counts(y, c, _mask(ctx, ex.xn, n))
+    return _counts(y, c, _mask(ctx, ex.xn, n) & ex.next_ok())
 
 
 def _labels(seq: PerceptSequence, ex: _Examples, behaviour: str, epsilon: float,
@@ -997,7 +1024,7 @@ def _finish(seq: PerceptSequence, ex: _Examples, y: np.ndarray, params: ActionLe
     n = y.size
     ctx_mask = _mask(context, ex.xt, n)
     c = ctx_mask & _mask(motor, ex.u, n)
-    counts = _counts(y, c, _mask(context, ex.xn, n))
+    counts = _counts(y, c, _mask(context, ex.xn, n) & ex.next_ok())
     cmds = seq.commands()
     u = np.column_stack([ex.u[k] for k in seq.motor_names])
     m = control_command(motor, cmds, seq.motor_names, zero_command=params.zero_command,
@@ -1034,8 +1061,9 @@ def learn_action(seq: PerceptSequence, filter: str, behaviour: str,
     """
     p = params or ActionLearningParams()
     vars_ = _variables(seq, variables)
-    ex = _examples(seq, filter, p.motor_lag)
-    if ex.t.size == 0:
+    ex = _examples(seq, filter, p.motor_lag, p.lost_as_negative)
+    fin = np.isfinite(ex.delta) if ex.delta.ndim == 1 else np.all(np.isfinite(ex.delta), axis=1)
+    if not fin.any():
         return None
     if filter in seq.scalars:
         if behaviour not in ("inc", "dec"):

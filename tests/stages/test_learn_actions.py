@@ -167,11 +167,20 @@ def test_precision_recall_repeatability_by_hand():
     assert c == Counts(n_examples=6, n_positive=4, n_context=3, n_true_positive=2, n_repeat=1)
     assert np.isclose(c.precision, 2 / 3) and np.isclose(c.recall, 1 / 2) and np.isclose(c.repeatability, 1 / 3)
     assert np.isclose(c.utility("u"), (2 / 3 * 1 / 2 * 1 / 3) ** (1 / 3))
-    # the object unseen at row 7: x7 = ⊥ removes example t = 6, a positive outside the context
+    # the object unseen at row 7: x7 = ⊥ makes t = 6 (outside the context) an example whose effect
+    # failed (lost_as_negative, the default) ...
     valid = np.ones(8, dtype=bool)
     valid[7] = False
     c2 = rule_counts(_hand_sequence(valid), "x", "dec", 0.1, [("a", ">=", 3)], [("v", ">=", 0.2)])
-    assert c2 == Counts(n_examples=5, n_positive=3, n_context=3, n_true_positive=2, n_repeat=1)
+    assert c2 == Counts(n_examples=6, n_positive=3, n_context=3, n_true_positive=2, n_repeat=1)
+    # ... or, with lost_as_negative False, removes the example
+    c2b = rule_counts(_hand_sequence(valid), "x", "dec", 0.1, [("a", ">=", 3)], [("v", ">=", 0.2)],
+                      lost_as_negative=False)
+    assert c2b == Counts(n_examples=5, n_positive=3, n_context=3, n_true_positive=2, n_repeat=1)
+    # an object lost at t + 1 leaves every context, the empty one too: with C = ∅ and M = v ≥ 0.2,
+    # t = 6 is classified (v6 = 0.2), a false positive, and not repeatable (TP: t = 0, 1)
+    c2c = rule_counts(_hand_sequence(valid), "x", "dec", 0.1, [], [("v", ">=", 0.2)])
+    assert c2c == Counts(n_examples=6, n_positive=3, n_context=5, n_true_positive=2, n_repeat=4)
     # one step of motor lag pairs δ_t with u_{t−1}: t = 0 and t = 5 have no earlier command in their
     # segment, so the examples are t = 1, 2, 3, 6 with u0, u1, u2, u5 = 0.2 → all four classified
     c3 = rule_counts(_hand_sequence(), "x", "dec", 0.1, [], [("v", ">=", 0.2)], motor_lag=1)

@@ -86,10 +86,12 @@ def _shared_map() -> Any:
 @section("tasks")
 def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, runs: int = 10,
                    laws: tuple[str, ...] = ("constant", "closed"), tasks: tuple[str, ...] = ("face", "approach", "move"),
-                   workers: int = 2, force: bool = False, **_: Any) -> dict[str, Any]:
+                   workers: int = 2, force: bool = False, record: bool = True, **_: Any) -> dict[str, Any]:
     """Tables 6.1, 6.2 and Fig. 6.3: ``runs`` runs of each task from the thesis's start state (the
     object turned by a different angle each run) with each control law. ``log_or_dir``: the report
-    folder (or an ``actions.json`` of learned actions, the report then goes to ``out``)."""
+    folder (or an ``actions.json`` of learned actions, the report then goes to ``out``). ``record``:
+    save every run as ``TASK_LAW_K.mcap`` beside the report (scans, poses, commands, truth, and the
+    plan and its steps on ``/plan``)."""
     from concurrent.futures import ProcessPoolExecutor
 
     src = Path(log_or_dir)
@@ -99,8 +101,13 @@ def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, run
     check_destination(sec / "results.json", force)
     check_destination(sec / "report.md", force)
     sec.mkdir(parents=True, exist_ok=True)
-    jobs = [(task, law, k, (math.pi / 2) * k / runs, str(sec / f"{task}_{law}_{k}.mcap") if k == 0 else None, actions)
+    jobs = [(task, law, k, (math.pi / 2) * k / runs, str(sec / f"{task}_{law}_{k}.mcap") if record else None, actions)
             for task in tasks for law in laws for k in range(runs)]
+    for j in jobs:            # --force: the runs' logs are rewritten too
+        if j[4] is not None and Path(j[4]).exists():
+            if not force:
+                raise OpalError(f"{j[4]} exists (use --force to overwrite)")
+            Path(j[4]).unlink()
     jobs.sort(key=lambda j: j[0] != "move")   # long runs first
     t0 = time.perf_counter()
     if workers > 1:
@@ -171,6 +178,11 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
             L.append(f"| {task} {law}: accuracy ≤ {acc_t} | {e:.3g} | {'yes' if e <= acc_t else 'no'} |")
         t = res.get(f"{task}_time_mean_s_closed", math.nan)
         L.append(f"| {task} closed: time ≤ {time_t} s | {t:.3g} | {'yes' if t <= time_t else 'no'} |")
+    for law in laws:
+        n_ok = sum(int(res.get(f"{task}_successes_{law}", 0)) for task in tasks)
+        n_all = res["runs"] * len(tasks)
+        L.append(f"| {law} law: {n_all}/{n_all} runs succeed | {n_ok} | {'yes' if n_ok == n_all else 'no'} |")
+    L.append(f"| section within 600 s (wall) | {res['wall_s']:.0f} s | {'yes' if res['wall_s'] <= 600 else 'no'} |")
     fails = [r for r in rows if not r["success"]]
     L += ["", "## Failures", ""] + ([f"- {r['task']} {r['law']} run {r['run']}: {r['reason']}" for r in fails] or ["none"])
     L += ["", "## Per run", "", "| task | law | run | success | reason | time (s) | search (s) | acc robot | acc truth |",
@@ -198,7 +210,8 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
         fig.savefig(sec / "fig_6_3.png", dpi=110)
         plt.close(fig)
         L += ["", "## Fig. 6.3", "", "![pushing trajectories](fig_6_3.png)"]
-    L += ["", "Run 0 of each task and law is recorded as an MCAP beside this report (plan on `/plan`)."]
+    L += ["", "Each run is recorded as `TASK_LAW_K.mcap` beside this report (scans, tf, commands, ground truth; "
+          "the plan and its steps as log messages on `/plan`)."]
     with atomic_path(sec / "report.md") as tmp:
         tmp.write_text("\n".join(L) + "\n")
     clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in res.items()}

@@ -8,20 +8,40 @@ issues a command. Ground truth is never used to decide; it is only recorded for 
 
 Percepts (as the filters of §6.3): ``distance`` the least range over the object's beams (m),
 ``angle`` their mean beam index in the thesis's degrees (90 ahead), ``location`` the object's
-centre (the centroid of its readings moved ``object_depth`` m away from the laser, ours),
-``robot_location``/``robot_heading``/``robot_theta`` from the believed pose.
+centre, ``robot_location``/``robot_heading``/``robot_theta`` from the believed pose. The object's
+readings are those farther than ``background_margin`` from the background grid's occupied cells,
+in a run no longer than ``max_object_extent``. ``location``: "object localization, described in the
+previous chapter, provides the position and heading of the object" (§6.5), so one scan in
+``localise_every`` is localised against the object's structural shape model (ch. 5, built by
+circling it before the tasks: :func:`object_model`) with :func:`stages.recognize.localise`, and the
+location is the model's hull centroid; in between, the centroid of the readings plus the offset
+that the last localisation found (:class:`ObjectLocaliser`). Without a model: the centroid moved
+``object_depth`` away from the laser.
 
 Latency: the executive keeps a copy of the commands it issued that have not yet taken effect and
 predicts the believed pose after them (:func:`predict_pose`); the change of the percepts over that
-motion is the ``latency_prediction`` of eq. 6.11 (for a push, the object moves with the robot).
+motion is the ``latency_prediction`` of eq. 6.11 (the object is carried along by the forward travel
+left once the gap to the bumper is closed, :func:`predicted_change`). The planner decides on these
+predicted percepts, and the pose search starts from the predicted pose.
 
 Control laws (:data:`LAWS`): ``constant`` — the thesis's H = s(g, τ)·m (eq. 6.10–6.12, via
-:class:`~stages.learn_actions.ControlLaw`); ``closed`` — the thesis's suggestion (§6.7.1): the same
-drive speed, and a turn rate that keeps correcting the angle towards 90 while approaching, and
-while pushing steers the object both under the bumper and towards the goal.
+:class:`~stages.learn_actions.ControlLaw`); its pushes must start on a line through the goal
+(:attr:`~stages.plan.PlanParams.dir_requirement` ``line``). ``closed`` — the thesis's suggestion
+(§6.7.1), "a closed loop correction on the angular constraints": turning, a proportional law on the
+predicted angle; approaching, the constant drive speed with a turn rate that keeps the object at
+90; pushing, a turn rate that steers the push at the goal (the goal's offset across the heading
+seen from ``push_lookahead`` ahead) and re-centres the object on the bumper beyond
+``push_deadband``, the speed scaled by the distance left along the heading; its pushes need the goal
+only within a cone (``cone``).
+
+Monitoring: the plan is re-decided every scan; an action that stops improving its term is blocked;
+once the goal holds, the last action runs on while it still improves (:func:`_finishing`); "goal
+achieved" waits while a queued turn would sweep the object touching the bumper.
 
 Go-to-pose: A* over the background grid (obstacles and the object inflated by the robot's radius)
-and a pure-pursuit follower on the predicted pose, within 0.2 m/s and 0.4 rad/s.
+to a pre-pose behind the searched pose, then straight in; a pose within ``near_pose`` is driven to
+directly (backwards when just behind); a pure-pursuit follower on the predicted pose, within
+0.2 m/s and 0.4 rad/s.
 """
 
 from __future__ import annotations

@@ -36,3 +36,10 @@ def test_bad_goals_are_recorded_as_failures_with_their_reason(monkeypatch):
     row = et._task_run(("unreachable", "closed", 0, 0.0, None, None))
     assert row["success"] is False and "unreachable" in row["reason"]
     assert row["time_s"] < 1.0
+
+
+def test_force_rewrites_the_report_and_the_run_logs(tmp_path):
+    et.evaluate_tasks(tmp_path, runs=1, laws=("constant",), tasks=("face",), workers=1)
+    res = et.evaluate_tasks(tmp_path, runs=1, laws=("constant",), tasks=("face",), workers=1, force=True)
+    assert res["face_successes_constant"] == 1
+    assert (tmp_path / "tasks" / "face_constant_0.mcap").stat().st_size > 1000

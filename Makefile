@@ -1,5 +1,5 @@
 # Two commands do everything on a fresh machine with nothing but python3:
-#   make demo   creates .venv, installs opal, runs the main job on the default scenario
+#   make demo   creates .venv, installs opal, runs the quick reproduction (every section) into out/report
 #   make test   creates .venv, installs opal with its test extras, runs the tests
 PYTHON ?= python3
 VENV := .venv
@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/opal demo --out out/demo --force
+	$(BIN)/opal evaluate --quick --out out/report --force
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -62,6 +62,7 @@ class ReproParams:
     babbling_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), doc="seeds of the babbling scenario (ch. 6)")
     babbling_duration: float = field(0.0, unit="s", lo=0.0, doc="length of each babbling log; 0 = the whole "
                                                                 "scenario (about 10 min)")
+    sweep_params: tuple[str, ...] = field((), doc="parameters of the classes section's ±20 % sweep (empty: all)")
     task_runs: int = field(10, lo=1, hi=100, doc="runs of each task with each control law (Tables 6.1, 6.2)")
     real_parts: tuple[str, ...] = field(("positive1", "demo", "freiburg", "intel"), doc="real-log parts")
     workers: int = field(2, lo=1, hi=256, doc="worker processes the sections may use")
@@ -70,7 +71,7 @@ class ReproParams:
 PROFILES: dict[str, ReproParams] = {
     "full": ReproParams(),
     "quick": ReproParams(discovery_seeds=(1,), classes_seeds=(1,), circling_scenario="circling_quick",
-                         babbling_seeds=(1, 2),
+                         babbling_seeds=(1, 2), sweep_params=("delta_C", "delta_I", "delta_T"),
                          task_runs=2, real_parts=("positive1", "demo")),
 }
 
@@ -193,14 +194,14 @@ def run_discovery(report: Path, logs: Path, rp: ReproParams, force: bool, target
 
 
 def run_classes(report: Path, logs: Path, rp: ReproParams, force: bool, targets: list[Target]) -> dict[str, Any]:
-    from .evaluate import SECTIONS
+    from .evaluate_classes import ClassesEvalParams, evaluate_classes
 
-    if "classes" not in SECTIONS:
-        raise OpalError("the classes section is not available in this version")
-    for s in rp.classes_seeds:
-        simulate_log("discovery", s, logs, rp.discovery_duration)
-    return SECTIONS["classes"](logs, report, force=force, seeds=rp.classes_seeds, workers=rp.workers,
-                               duration=rp.discovery_duration or None, quick=rp is PROFILES["quick"])
+    ev = ClassesEvalParams(seeds=tuple(rp.classes_seeds), duration=rp.discovery_duration or None,
+                           sweep_params=rp.sweep_params or None)
+    if rp.discovery_duration:  # the section names its logs by seed only: keep shortened ones apart
+        logs = logs / f"classes_{rp.discovery_duration:g}s"
+    logs.mkdir(parents=True, exist_ok=True)
+    return evaluate_classes(logs, report, ev=ev, force=force)
 
 
 def run_shapes(report: Path, logs: Path, rp: ReproParams, force: bool, targets: list[Target]) -> dict[str, Any]:

@@ -171,6 +171,30 @@ def _d_prime_of(M: FloatArray, sizes_cols: NDArray[np.int64]) -> float:
     return float(M[:, cols].min(axis=1).mean())
 
 
+def d_prime_points(pts_v: FloatArray, sizes_v: NDArray[np.int64], tree_w: cKDTree, snap_w: NDArray[np.int64],
+                   n_w: int, epsilon: float) -> float:
+    """d'(V, W) from V's points (N, 2) with its snapshot sizes (|V|,), a KD-tree over W's points
+    and the snapshot (0 … n_w − 1) of each: the same value as :func:`d_prime`, from the point
+    pairs closer than ε only (a sparse distance matrix), which is what the alignment's many
+    evaluations need."""
+    if len(sizes_v) == 0:
+        return 0.0
+    if tree_w.n == 0:
+        return 1.0
+    cost = np.ones((len(pts_v), n_w))
+    if len(pts_v):
+        pairs = cKDTree(pts_v).sparse_distance_matrix(tree_w, epsilon, output_type="ndarray")
+        if len(pairs):
+            np.minimum.at(cost, (pairs["i"], snap_w[pairs["j"]]), pairs["v"] / epsilon)
+    ne = sizes_v > 0
+    per = np.zeros((len(sizes_v), n_w))   # d_D(v_a, w_b); an empty v_a: 0
+    if ne.any():
+        starts = np.r_[0, np.cumsum(sizes_v)[:-1]][ne]
+        per[ne] = np.add.reduceat(cost, starts, axis=0) / sizes_v[ne][:, None]
+    has = np.bincount(snap_w, minlength=n_w) > 0
+    return float(per[:, has].min(axis=1).mean())
+
+
 def d_prime(V: Image, W: Image, epsilon: float) -> float:
     """The asymmetric image dissimilarity d'(V, W) = (1/|V|) Σ_v min_w d_D(v, w) (§4.2.4).
 
@@ -242,10 +266,13 @@ def align_partial(V: Image, W: Image, params: ShapeParams) -> tuple[float, float
                 break
         starts.append(np.array([math.atan2(R[1, 0], R[0, 0]), t[0], t[1]]))
 
+    sizes_v = np.array([len(v) for v in Vp], dtype=np.int64)
+    _, w_snap, _ = _flat(W)
+
     def cost(x: FloatArray) -> float:
         c, s = math.cos(x[0]), math.sin(x[0])
         R = np.array([[c, -s], [s, c]])
-        return _d_prime_of(d_D_matrices([v @ R.T + x[1:] for v in Vp], W, eps)[0], nw)
+        return d_prime_points(src_all @ R.T + x[1:], sizes_v, tree, w_snap, len(nw), eps)
 
     # ICP minimises squared distances; d' itself is then polished from the best start
     scored = sorted(((cost(x), i) for i, x in enumerate(starts)))

@@ -310,3 +310,19 @@ def test_cli_classify(tmp_path: Path):
     assert r.exit_code == 2 and "classes format 99" in r.output
     r = runner.invoke(app, ["learn-shapes", str(tmp_path), "--force"])
     assert r.exit_code == 2 and "snapshots.parquet: no such file" in r.output
+
+
+def test_sparse_d_prime_equals_the_dense_one():
+    """align_partial's d' from the point pairs within ε equals eq. 4.2's d' (empty snapshots too)."""
+    from scipy.spatial import cKDTree
+
+    from stages.classify import _flat, d_prime, d_prime_points
+
+    rng = np.random.default_rng(3)
+    for _ in range(100):
+        V = [rng.normal(size=(int(rng.integers(0, 25)), 2)) * 0.2 for _ in range(int(rng.integers(1, 7)))]
+        W = [rng.normal(size=(int(rng.integers(0, 25)), 2)) * 0.2 for _ in range(int(rng.integers(1, 7)))]
+        eps = float(rng.uniform(0.02, 0.2))
+        pv, _, sv = _flat(V)
+        pw, snw, nw = _flat(W)
+        assert d_prime_points(pv, sv, cKDTree(pw), snw, len(nw), eps) == pytest.approx(d_prime(V, W, eps), abs=1e-12)

@@ -8,7 +8,8 @@ drawn faint; the viewing direction of each added snapshot; and the model's stand
 class's prototype, snapshots in different colours, with the class id and member count.
 
 :func:`fig_4_5` — Fig. 4.5(d), the scene description: static map, observer, amorphous moving
-objects with their paths, classified objects drawn by their model's convex hull and class name.
+objects with their paths, classified objects drawn by their model's convex hull and class name;
+:func:`write_scene_overlay` writes the same scene as ``foxglove.SceneUpdate`` messages over the log.
 
 Figures are drawn on a bare :class:`matplotlib.figure.Figure` (no pyplot state) and written
 atomically.
@@ -192,103 +193,127 @@ def fig_4_4(classes_file: str | Path, path: str | Path, *, force: bool = True) -
     return n
 
 
+class SceneData:
+    """What the scene description (Fig. 4.5(d)) is made of, read once from a folder holding the
+    discovery artifacts (``grid.parquet``, ``snapshots.parquet``, ``tracks.parquet``),
+    ``shapes.parquet``, ``assignments.parquet`` and the scan table."""
+
+    def __init__(self, folder: str | Path) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        from .classify import ASSIGNMENTS_FILE, read_assignments
+        from .perceive_shapes import scans_path
+        from .track import read_tracks
+
+        d = Path(folder)
+        for f in ("grid.parquet", SNAPSHOTS_FILE, "tracks.parquet", SHAPES_FILE, ASSIGNMENTS_FILE):
+            if not (d / f).exists():
+                raise InputError(f"{d / f}: no such file (the scene needs the discovery, shape and class artifacts)")
+        gcols = ["resolution", "origin_x", "origin_y", "rows", "cols", "labels"]
+        try:
+            g = pq.read_table(d / "grid.parquet", columns=gcols).to_pylist()[0]
+        except (KeyError, IndexError, pa.ArrowInvalid) as err:
+            raise InputError(f"{d / 'grid.parquet'}: not a grid table with {', '.join(gcols)} ({err})") from err
+        self.labels = np.asarray(g["labels"]).reshape(int(g["rows"]), int(g["cols"]))
+        self.res, self.ox, self.oy = float(g["resolution"]), float(g["origin_x"]), float(g["origin_y"])
+        self.scans = pq.read_table(scans_path(d), columns=["time_ns", "pose_x", "pose_y", "pose_theta"]).to_pydict()
+        if not self.scans["time_ns"]:
+            raise InputError(f"{scans_path(d)}: no scans")
+        self.t0 = int(self.scans["time_ns"][0])
+        self.scan_t = np.asarray(self.scans["time_ns"], dtype=np.int64)
+        tracks = read_tracks(d).to_pydict()
+        snaps = read_table(d / SNAPSHOTS_FILE, SNAPSHOT_INPUT_SCHEMA, "snapshots").to_pydict()
+        self.shapes = read_shapes(d / SHAPES_FILE).to_pydict()
+        asg = read_assignments(d / ASSIGNMENTS_FILE).to_pydict()
+        self.classified = {tid: (cid, mid, t) for tid, cid, mid, t in zip(asg["tracker_id"], asg["class_id"],
+                                                                           asg["model_id"], asg["time_ns"]) if cid >= 0}
+        self.row_of_model = {mid: k for k, mid in enumerate(self.shapes["model_id"])}
+        where = {sid: k for k, sid in enumerate(snaps["snapshot_id"])}
+        self.track_t = np.asarray(tracks["time_ns"], dtype=np.int64)
+        self.track_id = np.asarray(tracks["tracker_id"], dtype=np.int64)
+        rows = [where.get(sid, -1) for sid in tracks["snapshot_id"]]
+        self.points = [np.c_[snaps["xs"][k], snaps["ys"][k]] if k >= 0 else np.zeros((0, 2)) for k in rows]
+        self._hulls: dict[int, np.ndarray] = {}
+
+    def hull(self, model_id: int) -> np.ndarray:
+        """The convex hull (K, 2, map frame, m) of a model's points."""
+        if model_id not in self._hulls:
+            from scipy.spatial import ConvexHull, QhullError
+
+            from .perceive_shapes import StandardImage
+
+            i = self.row_of_model[model_id]
+            sh = self.shapes
+            im = StandardImage([], sh["rotation"][i], sh["tx"][i], sh["ty"][i], sh["radius"][i])
+            p = im.invert(np.c_[sh["xs"][i], sh["ys"][i]])
+            try:
+                self._hulls[model_id] = p[ConvexHull(p).vertices] if len(p) >= 3 else p
+            except QhullError:
+                self._hulls[model_id] = p
+        return self._hulls[model_id]
+
+    def scene(self, t_ns: int, trail_s: float = 10.0, window_s: float = 0.5) -> dict[str, Any]:
+        """The scene at ``t_ns``: ``observer`` (x, y, θ of the laser at the nearest scan),
+        ``classified`` [(tracker, class, hull (K, 2))] and ``amorphous`` [(tracker, path (P, 2),
+        current points (N, 2))], of the trackers holding a snapshot within ``window_s`` of it."""
+        k = int(np.argmin(np.abs(self.scan_t - t_ns)))
+        out: dict[str, Any] = {"observer": (self.scans["pose_x"][k], self.scans["pose_y"][k],
+                                            self.scans["pose_theta"][k]), "classified": [], "amorphous": []}
+        sel = np.flatnonzero((self.track_t >= t_ns - int(trail_s * 1e9)) & (self.track_t <= t_ns + int(window_s * 1e9)))
+        for tid in np.unique(self.track_id[sel]).tolist():
+            rows = sel[self.track_id[sel] == tid]
+            rows = rows[np.argsort(self.track_t[rows])]
+            if abs(int(self.track_t[rows[-1]]) - t_ns) > int(window_s * 1e9):
+                continue
+            cls = self.classified.get(tid)
+            if cls is not None and cls[2] <= t_ns and cls[1] in self.row_of_model:
+                out["classified"].append((tid, cls[0], self.hull(cls[1])))
+                continue
+            path = np.array([self.points[r].mean(axis=0) for r in rows if len(self.points[r])])
+            if len(path):
+                out["amorphous"].append((tid, path, self.points[rows[-1]]))
+        return out
+
+
 def fig_4_5(folder: str | Path, path: str | Path, t_s: float | None = None, *, trail_s: float = 10.0,
             window_s: float = 0.5, force: bool = True) -> dict[str, Any]:
     """Draw Fig. 4.5(d), the scene description at ``t_s`` seconds into the log (default: when the
-    last tracker was classified, else the last tracked scan), from a folder holding the discovery
-    artifacts (``grid.parquet``, ``snapshots.parquet``, ``tracks.parquet``), ``shapes.parquet`` and
-    ``assignments.parquet``, and the scan table: the static map (the final grid's permanent cells),
-    the observer (▷ at the laser's pose), amorphous objects (their readings and their path over the
-    last ``trail_s`` s), and classified objects drawn by the convex hull of their classified model
-    with the class name. Trackers holding a snapshot within ``window_s`` of ``t_s`` are drawn.
-    Returns counts of what was drawn.
+    last tracker was classified, else the last tracked scan), from a folder holding the discovery,
+    shape and class artifacts (:class:`SceneData`): the static map (the final grid's permanent
+    cells), the observer (▷ at the laser's pose), amorphous objects (their readings and their path
+    over the last ``trail_s`` s), and classified objects drawn by the convex hull of their
+    classified model with the class name. Trackers holding a snapshot within ``window_s`` of
+    ``t_s`` are drawn. Returns counts of what was drawn.
     """
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    from .classify import ASSIGNMENTS_FILE, read_assignments
-    from .perceive_shapes import StandardImage, scans_path
-    from .track import read_tracks
-
-    d = Path(folder)
     out = check_destination(path, force)
-    for f in ("grid.parquet", SNAPSHOTS_FILE, "tracks.parquet", SHAPES_FILE, ASSIGNMENTS_FILE):
-        if not (d / f).exists():
-            raise InputError(f"{d / f}: no such file (Fig. 4.5 needs the discovery, shape and class artifacts)")
-    gcols = ["resolution", "origin_x", "origin_y", "rows", "cols", "labels"]
-    try:
-        gt_ = pq.read_table(d / "grid.parquet", columns=gcols).to_pylist()[0]
-    except (KeyError, IndexError, pa.ArrowInvalid) as err:
-        raise InputError(f"{d / 'grid.parquet'}: not a grid table with {', '.join(gcols)} ({err})") from err
-    labels = np.asarray(gt_["labels"]).reshape(int(gt_["rows"]), int(gt_["cols"]))
-    res_m, ox, oy = float(gt_["resolution"]), float(gt_["origin_x"]), float(gt_["origin_y"])
-    scans = pq.read_table(scans_path(d), columns=["time_ns", "pose_x", "pose_y", "pose_theta"]).to_pydict()
-    tracks = read_tracks(d).to_pydict()
-    snaps = read_table(d / SNAPSHOTS_FILE, SNAPSHOT_INPUT_SCHEMA, "snapshots").to_pydict()
-    shapes = read_shapes(d / SHAPES_FILE).to_pydict()
-    asg = read_assignments(d / ASSIGNMENTS_FILE).to_pydict()
-    if not scans["time_ns"]:
-        raise InputError(f"{scans_path(d)}: no scans")
-    t0 = scans["time_ns"][0]
-    classified = {tid: (cid, mid, t) for tid, cid, mid, t in zip(asg["tracker_id"], asg["class_id"], asg["model_id"],
-                                                                  asg["time_ns"]) if cid >= 0}
+    sd = SceneData(folder)
     if t_s is None:
-        t_ns = max((t for _, _, t in classified.values()), default=max(tracks["time_ns"], default=t0))
+        t_ns = max((t for _, _, t in sd.classified.values()), default=int(sd.track_t.max(initial=sd.t0)))
     else:
-        t_ns = t0 + int(t_s * 1e9)
-    where = {sid: k for k, sid in enumerate(snaps["snapshot_id"])}
-    row_of_model = {mid: k for k, mid in enumerate(shapes["model_id"])}
-    by_tracker: dict[int, list[tuple[int, int]]] = {}
-    for tid, sid, t in zip(tracks["tracker_id"], tracks["snapshot_id"], tracks["time_ns"]):
-        if t_ns - int(trail_s * 1e9) <= t <= t_ns + int(window_s * 1e9):
-            by_tracker.setdefault(tid, []).append((t, sid))
+        t_ns = sd.t0 + int(t_s * 1e9)
+    sc = sd.scene(int(t_ns), trail_s, window_s)
     fig = _figure(8, 6.5)
     ax = fig.add_subplot(1, 1, 1)
+    labels, res_m, ox, oy = sd.labels, sd.res, sd.ox, sd.oy
     perm = np.where(labels == 1, 1.0, np.nan)       # 1 = permanent (stages.individuate)
     ax.imshow(perm, origin="lower", cmap="Greys", vmin=0, vmax=1.6, interpolation="nearest",
               extent=(ox, ox + labels.shape[1] * res_m, oy, oy + labels.shape[0] * res_m))
-    k = int(np.argmin(np.abs(np.asarray(scans["time_ns"]) - t_ns)))
-    x, y, th = scans["pose_x"][k], scans["pose_y"][k], scans["pose_theta"][k]
+    x, y, th = sc["observer"]
     ax.plot([x], [y], marker=(3, 0, math.degrees(th) - 90), ms=14, color="tab:blue", ls="none")
-    drawn = {"classified": 0, "amorphous": 0, "t_s": (t_ns - t0) / 1e9}
-    for tid, items in sorted(by_tracker.items()):
-        items.sort()
-        if abs(items[-1][0] - t_ns) > int(window_s * 1e9):
-            continue                                   # not seen at t
-        cls = classified.get(tid)
-        if cls is not None and cls[2] <= t_ns and cls[1] in row_of_model:
-            i = row_of_model[cls[1]]
-            im = StandardImage([], shapes["rotation"][i], shapes["tx"][i], shapes["ty"][i], shapes["radius"][i])
-            p = im.invert(np.c_[shapes["xs"][i], shapes["ys"][i]])
-            if len(p) >= 3:
-                from scipy.spatial import ConvexHull, QhullError
-
-                try:
-                    h = p[ConvexHull(p).vertices]
-                except QhullError:
-                    h = p
-                ax.fill(h[:, 0], h[:, 1], color="tab:green", alpha=0.35, ec="tab:green", lw=1.5)
-                c = p.mean(axis=0)
-                ax.annotate(f"class {cls[0]}", c, textcoords="offset points", xytext=(8, 8), fontsize=8)
-                drawn["classified"] += 1
-                continue
-        cen = []
-        for _, sid in items:
-            j = where.get(sid)
-            if j is not None:
-                cen.append(np.mean(np.c_[snaps["xs"][j], snaps["ys"][j]], axis=0))
-        j = where.get(items[-1][1])
-        if j is None or not cen:
-            continue
-        cen_a = np.asarray(cen)
-        ax.plot(cen_a[:, 0], cen_a[:, 1], "-", color="tab:orange", lw=1)
-        ax.plot(snaps["xs"][j], snaps["ys"][j], ".", color="tab:orange", ms=3)
-        ax.annotate(f"τ{tid}", cen_a[-1], textcoords="offset points", xytext=(6, -10), fontsize=7, color="tab:orange")
-        drawn["amorphous"] += 1
+    for tid, cid, h in sc["classified"]:
+        ax.fill(h[:, 0], h[:, 1], color="tab:green", alpha=0.35, ec="tab:green", lw=1.5)
+        ax.annotate(f"class {cid}", h.mean(axis=0), textcoords="offset points", xytext=(8, 8), fontsize=8)
+    for tid, path_xy, pts in sc["amorphous"]:
+        ax.plot(path_xy[:, 0], path_xy[:, 1], "-", color="tab:orange", lw=1)
+        ax.plot(pts[:, 0], pts[:, 1], ".", color="tab:orange", ms=3)
+        ax.annotate(f"τ{tid}", path_xy[-1], textcoords="offset points", xytext=(6, -10), fontsize=7,
+                    color="tab:orange")
     ii, jj = np.nonzero(labels == 1)
     if len(ii):
         ax.set_xlim(ox + jj.min() * res_m - 0.5, ox + (jj.max() + 1) * res_m + 0.5)
         ax.set_ylim(oy + ii.min() * res_m - 0.5, oy + (ii.max() + 1) * res_m + 0.5)
+    drawn = {"classified": len(sc["classified"]), "amorphous": len(sc["amorphous"]), "t_s": (t_ns - sd.t0) / 1e9}
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
@@ -297,3 +322,62 @@ def fig_4_5(folder: str | Path, path: str | Path, t_s: float | None = None, *, t
     fig.tight_layout()
     _save(fig, out)
     return drawn
+
+
+def write_scene_overlay(folder: str | Path, out: str | Path, *, every_s: float = 0.5, trail_s: float = 10.0,
+                        force: bool = False) -> int:
+    """The scene description (Fig. 4.5(d)) as a Foxglove overlay MCAP; returns the messages written.
+
+    Topic ``/opal/scene`` (foxglove.SceneUpdate), one message every ``every_s`` s of the log, at
+    that time, frame ``map``: entity ``object-K`` per classified tracker (its model's convex hull,
+    a LineLoop, and the text ``class C``), ``amorphous-K`` per amorphous one (its path over the
+    last ``trail_s`` s, a LineStrip, and ``τK``); entities live until the next message. Open it
+    beside the log: times are the log's.
+    """
+    import foxglove
+    from foxglove import Context
+    from foxglove.channels import SceneUpdateChannel
+    from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+    from foxglove.messages import (Color, Duration, LinePrimitive, LinePrimitiveLineType, Point3, Pose, Quaternion,
+                                   SceneEntity, SceneUpdate, TextPrimitive, Timestamp, Vector3)
+
+    dest = check_destination(out, force)
+    sd = SceneData(folder)
+    step = int(every_s * 1e9)
+    life = Duration(sec=(step + step // 2) // 1_000_000_000, nsec=(step + step // 2) % 1_000_000_000)
+    ident = Pose(position=Vector3(x=0.0, y=0.0, z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
+    green, orange = Color(r=0.1, g=0.7, b=0.2, a=1.0), Color(r=0.95, g=0.5, b=0.1, a=1.0)
+
+    def text(xy: np.ndarray, s: str, col: Any) -> Any:
+        return TextPrimitive(pose=Pose(position=Vector3(x=float(xy[0]), y=float(xy[1]), z=0.9),
+                                       orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
+                             billboard=True, font_size=14.0, scale_invariant=True, color=col, text=s)
+
+    def line(p: np.ndarray, kind: Any, col: Any) -> Any:
+        return LinePrimitive(type=kind, pose=ident, thickness=0.03, scale_invariant=False,
+                             points=[Point3(x=float(a), y=float(b), z=0.4) for a, b in p], color=col)
+
+    n = 0
+    ctx = Context()
+    with atomic_path(dest) as tmp:
+        writer = foxglove.open_mcap(str(tmp), context=ctx,
+                                    writer_options=MCAPWriteOptions(compression=MCAPCompression.Zstd,
+                                                                    compression_threads=0))
+        try:
+            ch = SceneUpdateChannel("/opal/scene", context=ctx)
+            for t in range(int(sd.scan_t[0]), int(sd.scan_t[-1]) + 1, max(1, step)):
+                sc = sd.scene(t, trail_s, every_s)
+                ts = Timestamp(sec=t // 1_000_000_000, nsec=t % 1_000_000_000)
+                ents = [SceneEntity(timestamp=ts, frame_id="map", id=f"object-{tid}", lifetime=life,
+                                    lines=[line(h, LinePrimitiveLineType.LineLoop, green)],
+                                    texts=[text(h.mean(axis=0), f"class {cid}", green)])
+                        for tid, cid, h in sc["classified"]]
+                ents += [SceneEntity(timestamp=ts, frame_id="map", id=f"amorphous-{tid}", lifetime=life,
+                                     lines=[line(p, LinePrimitiveLineType.LineStrip, orange)] if len(p) > 1 else [],
+                                     texts=[text(p[-1], f"τ{tid}", orange)])
+                         for tid, p, _ in sc["amorphous"]]
+                ch.log(SceneUpdate(entities=ents), log_time=t)
+                n += 1
+        finally:
+            writer.close()
+    return n

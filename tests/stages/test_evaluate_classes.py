@@ -119,6 +119,13 @@ def test_classes_section_on_two_circled_bins(tiny_log: Path, tmp_path: Path):
 
     drawn = fig_4_5(work, tmp_path / "scene.png")
     assert 1 <= drawn["classified"] <= r["classified"] and drawn["t_s"] > 0
+    from stages import mcap_io
+    from stages.figures_shapes import write_scene_overlay
+
+    n = write_scene_overlay(work, tmp_path / "scene.mcap", every_s=5.0)
+    rd = mcap_io.McapReader(tmp_path / "scene.mcap")
+    assert n > 10 and sum(1 for _ in rd.messages({"/opal/scene"})) == n
+    assert rd.info.topics() == {"/opal/scene": "foxglove.SceneUpdate"}
     with pytest.raises(OutputError, match="already exists"):
         run_section("classes", tiny_log, tmp_path, ev=ev)
 

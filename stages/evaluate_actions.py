@@ -6,8 +6,10 @@ Registered in :data:`stages.evaluate.SECTIONS` when :mod:`stages.evaluate` is im
 
 from __future__ import annotations
 
+import functools
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -41,17 +43,81 @@ SIM_LASER_TO_BUMPER = 0.14  # m: bumper front face at x = 0.24 m of the base, la
 SIM_PUSH_HALF_ANGLE = 27.0  # deg: object centre (≈0.30 m from the laser at contact) within the 0.30 m bumper
 
 
-def simulator_adequacy(epsilon_distance: float, v: float = 0.2, step_s: float = 1.0) -> dict[tuple[str, str], Any]:
-    """Adequacy specs for actions I–V from the simulated robot's geometry (ours; cf. THESIS_ADEQUACY).
+PROBE_BEARINGS_DEG = tuple(range(0, 85, 5))
+PROBE_HEADINGS = 4
+
+
+@functools.lru_cache(maxsize=4)
+def push_probe(obj: str = "recycle-bin", v: float = 0.2, step_s: float = 1.0
+               ) -> tuple[tuple[int, float, float], ...]:
+    """What the simulator's physics does to ``obj`` touching the robot at each bearing (from the laser,
+    of the object's centre; 0 = ahead) when the robot drives ``v`` straight for one step: rows
+    ``(bearing°, median ‖δ‖ m, median cos(δ, heading))`` over ``PROBE_HEADINGS`` object headings.
+
+    The object is set down on the ray at the bearing, 5 mm beyond the nearest point where it overlaps
+    the robot (disc and bumper), then the pymunk world of the simulator is stepped. Symmetric in the
+    bearing's sign (the robot is). This is the experimenter's knowledge behind V's required angles.
+    """
+    from simulator.catalogue import load_catalogue
+    from simulator.laser import LaserParams
+    from simulator.physics import PhysicsWorld
+    from simulator.robot import RobotParams
+
+    model = load_catalogue()[obj]
+    rp, lx = RobotParams(), LaserParams().mount_x
+    rows = []
+    for b_deg in PROBE_BEARINGS_DEG:
+        b = math.radians(b_deg)
+        ns, cs = [], []
+        for th in np.linspace(0.0, math.pi / 2, PROBE_HEADINGS, endpoint=False):
+            for r in np.arange(0.05, 1.0, 0.005):
+                w = PhysicsWorld(dt=1 / 120)
+                w.add_robot(rp, (0.0, 0.0, 0.0))
+                before = set(w.space.shapes)
+                w.add_object(1, list(model.parts), model.mass, model.friction,
+                             (lx + r * math.cos(b), r * math.sin(b), float(th)))
+                mine = [sh for sh in w.space.shapes if sh not in before]
+                if not any(w.space.shape_query(sh) for sh in mine):
+                    break
+            p0 = np.array(w.pose(1)[:2])
+            w.set_robot_velocity(v, 0.0)
+            w.step(int(round(step_s * 120)))
+            d = np.array(w.pose(1)[:2]) - p0
+            n = float(np.linalg.norm(d))
+            ns.append(n)
+            cs.append(float(d[0] / n) if n > 1e-9 else -1.0)
+        rows.append((b_deg, float(np.median(ns)), float(np.median(cs))))
+    return tuple(rows)
+
+
+def push_half_angle(epsilon: float, epsilon_prime: float, probe: Sequence[tuple[int, float, float]]) -> float:
+    """The largest bearing (deg) up to which the probed push (median over headings) gives q_dir
+    (‖δ‖ > ε, cos > 1 − ε'); 0 if not even a push straight ahead does."""
+    half = 0.0
+    for b, n, c in probe:
+        if n > epsilon and c > 1.0 - epsilon_prime:
+            half = float(b)
+        else:
+            break
+    return half
+
+
+def simulator_adequacy(epsilon_distance: float, v: float = 0.2, step_s: float = 1.0,
+                       push: tuple[float, float] | None = None) -> dict[tuple[str, str], Any]:
+    """Adequacy specs for actions I–V from the simulated robot (ours; cf. THESIS_ADEQUACY).
 
     IV (approach): the object must be ahead within the bearing at which driving ``v`` for one step
     closes the distance by more than ε (|bearing| ≤ acos(ε / (v·step))), and farther than the bumper
     plus ε. V (push): the object must touch the bumper: distance ≤ laser-to-bumper + 0.11 m (0.25 m),
-    angle within ±27° of 90. Tolerances: 20° on angles, 0.15 m (IV) / 0.1 m (V) on distances.
+    and lie within the half-angle at which the simulator's physics pushes it along the heading by more
+    than the action's ε within its ε' (``push`` = (ε, ε') of the learned V: :func:`push_probe`,
+    :func:`push_half_angle`; without it, the bumper's ±27°). Tolerances: 20° on angles, 0.15 m (IV) /
+    0.1 m (V) on distances.
     """
     from .learn_actions import AdequacySpec, Requirement
 
     irr = frozenset({"robot_theta", "object_theta"})
+    push_half = SIM_PUSH_HALF_ANGLE if push is None else push_half_angle(push[0], push[1], push_probe(v=v, step_s=step_s))
     half = math.degrees(math.acos(min(1.0, max(0.0, epsilon_distance / (v * step_s)))))
     return {
         ("angle", "inc"): AdequacySpec(irrelevant=irr, control="turn"),
@@ -62,8 +128,8 @@ def simulator_adequacy(epsilon_distance: float, v: float = 0.2, step_s: float = 
                       Requirement("angle", ">=", 90.0 - half, 20.0), Requirement("angle", "<=", 90.0 + half, 20.0)),
             irrelevant=irr, control="drive"),
         ("location", "dir[robot_heading]"): AdequacySpec(
-            required=(Requirement("distance", "<=", 0.25, 0.1), Requirement("angle", ">=", 90 - SIM_PUSH_HALF_ANGLE, 20.0),
-                      Requirement("angle", "<=", 90 + SIM_PUSH_HALF_ANGLE, 20.0)),
+            required=(Requirement("distance", "<=", 0.25, 0.1), Requirement("angle", ">=", 90 - push_half, 20.0),
+                      Requirement("angle", "<=", 90 + push_half, 20.0)),
             irrelevant=irr, control="forward"),
     }
 
@@ -186,7 +252,12 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
             p = ActionLearningParams(utility=u)
             acts = learn_actions(seq, p, targets=["angle", "distance", "location", "heading"])
             e_d = next((a.epsilon for a in acts if a.filter == "distance" and a.behaviour == "dec"), 0.19)
-            per[s][u] = _verdicts(acts, simulator_adequacy(e_d))
+            v_act = next((a for a in acts if a.filter == "location" and a.epsilon_prime is not None), None)
+            push = (v_act.epsilon, v_act.epsilon_prime) if v_act is not None else None
+            per[s][u] = _verdicts(acts, simulator_adequacy(e_d, push=push))
+            if u == "u":
+                results[f"push_half_angle_seed{s}"] = (push_half_angle(push[0], push[1], push_probe())
+                                                        if push is not None else SIM_PUSH_HALF_ANGLE)
             if u == "u":
                 unlearned[s] = explain_unlearned(seq, acts, p)
                 for a in acts:
@@ -291,7 +362,16 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
               f"IV: distance ≥ {SIM_LASER_TO_BUMPER} m + ε (±0.15), angle within 90 ± acos(ε / 0.2 m) (±20°): "
               "driving 0.2 m/s for a step only closes the distance by more than ε for objects ahead and not yet "
               f"touching. V: distance ≤ 0.25 m (±0.1; the bumper is {SIM_LASER_TO_BUMPER} m in front of the laser), "
-              f"angle within 90 ± {SIM_PUSH_HALF_ANGLE}° (±20°; the object must meet the 0.30 m bumper), driving forward.",
+              "angle within 90 ± the push half-angle (±20°): the largest bearing of the object's centre at which "
+              "the simulator's physics, driving 0.2 m/s straight for one step from contact, moves it by more than "
+              "V's ε within V's ε' of the heading (median over four object headings; "
+              f"{SIM_PUSH_HALF_ANGLE:g}°, the bumper's width, when no V is learned); driving forward. Per seed: "
+              + ", ".join(f"seed {s}: {results.get(f'push_half_angle_seed{s}', math.nan):g}°" for s in per) + ".",
+              "", "The physics probe (recycle-bin touching the robot, one step straight at 0.2 m/s):", "",
+              "| bearing (°) | " + " | ".join(str(b) for b, _, _ in push_probe()) + " |",
+              "|---|" + "---|" * len(push_probe()),
+              "| ‖δ‖ (m) | " + " | ".join(f"{n:.3f}" for _, n, _ in push_probe()) + " |",
+              "| cos(δ, heading) | " + " | ".join(f"{c:.2f}" for _, _, c in push_probe()) + " |",
               "", "## The object's heading", "",
               "No action for heading(τ) is learned: heading is ⊥ here (no localisation against a model of the "
               "object), so it has no change to learn from. The thesis's own reason (§6.5) also holds in the "

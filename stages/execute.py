@@ -118,7 +118,9 @@ class ExecParams:
     near_pose: float = field(0.15, unit="m", lo=0.0, hi=2.0,
                              doc="a searched pose this near is driven to directly (no A* detour behind it)")
     localise_model: bool = field(True, doc="locate the object by localising its scans against its "
-                                           "structural shape model (ch. 5) instead of the centroid alone")
+                                           "structural shape model (ch. 5) instead of the centroid alone "
+                                           "(for goals on the object's location; the other goals and "
+                                           "their actions do not read it)")
     localise_every: int = field(6, unit="scans", lo=1, hi=1000,
                                 doc="localise one scan in this many (between them, the centroid plus the "
                                     "last localisation's offset)")
@@ -715,7 +717,7 @@ def run_task(goal: Goal, *, seed: int = 1, object_theta: float = 0.0, law: str =
         plan_params = PlanParams(dir_requirement="line" if law == "constant" else "cone")  # only near it
     planner = Planner(actions if actions is not None else thesis_actions(world.dt), plan_params)
     localiser = None
-    if p.localise_model:
+    if p.localise_model and any(t.percept == "location" for t in goal.terms):
         model, ref = object_model(world.obj.model.name, p, world.sc.laser)
         localiser = ObjectLocaliser(model, ref, world.angles, p)
     logw = None

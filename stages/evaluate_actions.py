@@ -164,6 +164,39 @@ def _step_diagnosis(table: Any, seq: Any) -> dict[str, float]:
             "eps_angle_over_turn_step": e_a / turn_step if turn_step else math.nan}
 
 
+def _babbling_hold(log: Path) -> float:
+    """The babbling hold (s) of a simulated log, from its ``opal`` metadata (NaN if absent)."""
+    try:
+        from mcap.reader import make_reader
+
+        with Path(log).open("rb") as fh:
+            for rec in make_reader(fh).iter_metadata():
+                if rec.name == "opal":
+                    return float(json.loads(rec.metadata.get("params", "{}")).get("babbling", {}).get("hold", math.nan))
+    except Exception:  # noqa: BLE001 - a diagnostic only
+        return math.nan
+    return math.nan
+
+
+def _thresholds_per_hold(folder: Path, log: Path) -> dict[str, float]:
+    """Counterfactual (a diagnosis, not the figure judged): the Parzen ε of angle inc, distance dec and
+    location ‖δ‖ when the same log is sampled once per command hold instead of once per second."""
+    from .filters import FilterParams, percept_sequence, percepts_of_folder
+    from .learn_actions import ActionLearningParams, deltas, parzen_threshold
+
+    hold = _babbling_hold(log)
+    if not math.isfinite(hold):
+        return {}
+    seq = percept_sequence(percepts_of_folder(folder, log, FilterParams(step_s=hold)))
+    p = ActionLearningParams()
+    out = {"hold_s": hold}
+    for name, f, sign in (("angle", "angle", 1.0), ("distance", "distance", -1.0), ("location", "location", 0.0)):
+        _, d = deltas(seq, f)
+        x = np.linalg.norm(d, axis=1) if d.ndim == 2 else sign * d
+        out[f"eps_{name}_per_hold"] = parzen_threshold(x, p).epsilon if x.size else math.nan
+    return out
+
+
 def _babbling_percepts(job: tuple[str, str, bool]) -> str:
     from .filters import extract_percepts
 
@@ -245,6 +278,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
         cmd = np.column_stack([table["v"].to_numpy(), table["omega"].to_numpy()])
         dist = table["distance"].to_numpy()
         stats[s] = {"steps": table.num_rows, "perceived": int(valid.sum()), **_step_diagnosis(table, seq),
+                    **_thresholds_per_hold(Path(pth).parent, Path(logs[s])),
                     "contact_steps": int(np.sum(dist <= 0.25)),
                     "forward_contact_steps": int(np.sum((dist <= 0.25) & (cmd[:, 0] > 0) & (cmd[:, 1] == 0)))}
         per[s] = {}
@@ -311,7 +345,15 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
               "command that does. At one observation per second with 0.2 m/s and 0.4 rad/s a full step is about "
               "0.2 m and 23°, so the valley, and ε, lie near half of it for both angle and distance. The thesis's "
               "12° is half a 1 s turn, but its 0.19 m (distance) and 0.21 m (location) are a whole 1 s step at "
-              "0.2 m/s or more, which no valley below the full-step mode can reach at this rate.",
+              "0.2 m/s or more, which no valley below the full-step mode can reach at this rate.", "",
+              "Counterfactual, the same logs sampled once per command hold (a diagnosis; the figures judged are "
+              "the 1 s ones): " + "; ".join(
+                  f"seed {s}: hold {stats[s].get('hold_s', math.nan):g} s, ε angle "
+                  f"{stats[s].get('eps_angle_per_hold', math.nan):.1f}°, distance "
+                  f"{stats[s].get('eps_distance_per_hold', math.nan):.3f} m, location "
+                  f"{stats[s].get('eps_location_per_hold', math.nan):.3f} m" for s in per) + ". "
+              "At one observation per 2 s hold, distance and location come near the thesis's 0.19 m and 0.21 m "
+              "but angle moves far above its 12°: no one sampling rate gives all three in our simulator.",
               "", f"## Learned actions, seed {s1}, utility U (beside Fig. 6.2)", "", "```"]
     acts1 = [per[s1]["u"][n][0] for n in names if n in per[s1]["u"]]
     lines.append(render_actions(acts1, verdicts=[per[s1]["u"][n][1] for n in names if n in per[s1]["u"]],

@@ -39,11 +39,14 @@ class ShapesEvalParams:
 
 
 def _thin(model: Any, used: np.ndarray, k: int) -> Any:
-    """The model restricted to at most ``k`` of its used scans, evenly spread."""
+    """The model restricted to at most ``k`` of its used scans, spread over the bearings of the laser
+    around the model's hull centre (:func:`stages.structural.spread_views`)."""
     from .align import ShapeModel
+    from .recognize import hull
+    from .structural import spread_views
 
     u = np.flatnonzero(used)
-    sel = u if u.size <= k else u[np.unique(np.round(np.linspace(0, u.size - 1, k)).astype(int))]
+    sel = u[spread_views(model.poses[u, :2], hull(model).centroid, k)]
     return ShapeModel(tuple(model.scans[i] for i in sel), model.poses[sel])
 
 

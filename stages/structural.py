@@ -37,7 +37,7 @@ Pure core
 :func:`build_model` turns a group into a :class:`ShapeModel` and aligns it. Scans are checked first:
 a scan with a NaN pose is dropped (counted), one whose support lacks a bound (the object at the edge
 of the field of view) or whose bound is occluded is *ignored* by BV (counted, §5.3). Of the usable
-scans at most ``max_scans``, evenly spread in time, are kept (BV has a term per ordered pair of scans,
+scans at most ``max_scans``, spread over the bearings of the laser around the object (:func:`spread_views`), are kept (BV has a term per ordered pair of scans,
 so its cost grows with the square of their number). A group with fewer than ``min_scans`` usable
 scans, or whose hull is degenerate, yields no model: it is counted among the skipped groups with a
 reason, never a crash or a NaN.
@@ -137,7 +137,8 @@ class StructuralParams:
     min_scans: int = field(8, unit="scans", lo=2, hi=100_000,
                            doc="a group with fewer usable scans yields no model")
     max_scans: int = field(16, unit="scans", lo=2, hi=100_000,
-                           doc="at most this many usable scans per model, evenly spread in time")
+                           doc="at most this many usable scans per model, spread over the bearings of "
+                               "the laser around the object (spread_views)")
     # ours: the simulator's thin rays miss thin parts (chair legs, 1.25-2.5 cm) between 1° beams; a scan
     # that missed one at its edge has a bound ray through the object, violated even at the true poses
     reject_tolerance: float = field(0.01, unit="m", lo=0.0, hi=10.0,
@@ -146,6 +147,8 @@ class StructuralParams:
     reject_rounds: int = field(8, unit="rounds", lo=0, hi=100,
                                doc="rounds of rejection; each drops the scans whose bound rays carry "
                                    "exterior errors at least reject_share of the largest, then re-aligns")
+    reject_replace: bool = field(False, doc="rejected scans are replaced by other usable scans of the "
+                                 "observation (spread_views again) instead of leaving the model smaller")
     reject_share: float = field(0.5, lo=0.0, hi=1.0,
                                 doc="a round drops every scan whose bound rays carry an exterior error at "
                                     "least this share of the largest (1: only the worst scan)")
@@ -194,6 +197,25 @@ class Observation:
 class _Segment:
     tracker: int
     rows: list[int] = dc_field(default_factory=list)
+
+
+def spread_views(positions: np.ndarray, centre: np.ndarray, k: int) -> np.ndarray:
+    """Indices (sorted) of at most ``k`` of the laser ``positions`` (n, 2) spread as evenly as possible
+    over the bearings around ``centre``: farthest-point sampling on the circle of bearings, starting
+    from the first (ours). A robot that turns in place in front of an object takes many scans from one
+    place; spreading in time would give that place most of a model's scans."""
+    n = len(positions)
+    if n <= k:
+        return np.arange(n)
+    b = np.arctan2(positions[:, 1] - centre[1], positions[:, 0] - centre[0])
+    sel = [0]
+    d = np.abs((b - b[0] + np.pi) % (2 * np.pi) - np.pi)
+    for _ in range(k - 1):
+        j = int(np.argmax(d))          # the first of the farthest (time order breaks ties)
+        sel.append(j)
+        d = np.minimum(d, np.abs((b - b[j] + np.pi) % (2 * np.pi) - np.pi))
+        d[j] = -1.0
+    return np.sort(np.asarray(sel, dtype=np.intp))
 
 
 def still_segments(scan: np.ndarray, cx: np.ndarray, cy: np.ndarray, radius: np.ndarray,
@@ -393,14 +415,13 @@ def build_model(obs: Observation, data: ScanData, params: StructuralParams | Non
     if u.size < p.min_scans:
         return None, (f"{u.size} usable scans (< min_scans {p.min_scans}; {n_nb} without a bound, {n_occ} "
                       f"occluded, {n_bad} with a NaN pose)")
-    keep = u
-    if u.size > p.max_scans:
-        keep = u[np.unique(np.round(np.linspace(0, u.size - 1, p.max_scans)).astype(int))]
+    keep = u[spread_views(np.array([cand[k][2][:2] for k in u]).reshape(-1, 2), obs.centre, p.max_scans)]
     n_thin = int(u.size - keep.size)
     kept = [cand[k] for k in keep]
     model = ShapeModel(tuple(c[1] for c in kept), np.array([c[2] for c in kept], dtype=np.float64))
     res = align(model, ap)
     n_incons = 0
+    rejected = np.zeros(len(cand), dtype=bool)
     for _ in range(p.reject_rounds):
         if res.max_exterior_after <= p.reject_tolerance:
             break
@@ -416,7 +437,14 @@ def build_model(obs: Observation, data: ScanData, params: StructuralParams | Non
         keep_mask = np.ones(len(kept), dtype=bool)
         keep_mask[bad] = False
         n_incons += int(bad.size)
-        kept = [c for c, k in zip(kept, keep_mask) if k]
+        rejected[keep[bad]] = True
+        if p.reject_replace:
+            pool = u[~rejected[u]]
+            keep = pool[spread_views(np.array([cand[k][2][:2] for k in pool]).reshape(-1, 2), obs.centre,
+                                     p.max_scans)]
+        else:
+            keep = keep[keep_mask]
+        kept = [cand[k] for k in keep]
         model = ShapeModel(tuple(c[1] for c in kept), np.array([c[2] for c in kept], dtype=np.float64))
         res = align(model, ap)
     if float(pose_errors(res.model.poses, model.poses)[0].max()) > p.max_pose_shift:

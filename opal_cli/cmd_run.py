@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from .app import app, fail, handled
+from .app import app, fail, handled, warn
 
 
 @app.command()
@@ -51,16 +51,20 @@ def run(
         if r.error is not None:
             typer.echo(f"[{count['n']}/{total}] {r.log}: FAILED: {r.error}", err=True)
             return
+        for w in r.warnings:
+            warn(f"{r.folder}: {w}")
         ran = ", ".join(f"{n} {s:.1f} s" for n, s in r.ran) or "nothing to do"
         typer.echo(f"[{count['n']}/{total}] {r.folder}: {ran}"
                    + (f" ({len(r.cached)} cached)" if r.cached else "") + f"  [{time.perf_counter() - t0:.1f} s]")
+
+    def on_stage(folder: str, stage: str) -> None:
+        typer.echo(f"      {folder}: {stage} ...  [{time.perf_counter() - t0:.1f} s]")
 
     def on_fleet(name: str, state: str) -> None:
         typer.echo(f"      {out}: {name}: {state}")
 
     rep = run_pipeline(logs, out, p, workers=workers, scheduler=scheduler, force=force, distances=distances,
-                       on_log=on_log,
-                       on_fleet=on_fleet)
+                       on_log=on_log, on_fleet=on_fleet, on_stage=on_stage)
     n_ok = len(rep.logs) - len(rep.failed)
     typer.echo(f"{out}: {n_ok} of {len(rep.logs)} logs done, {rep.work_done} stages run, in {rep.seconds:.1f} s")
     errs = [s for _, s in rep.fleet if s.startswith("error")]

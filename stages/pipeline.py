@@ -480,9 +480,11 @@ class LogResult:
     error: str | None = None
 
 
-def run_log(log: str | Path, folder: str | Path, params: RunParams, force: bool = False) -> LogResult:
+def run_log(log: str | Path, folder: str | Path, params: RunParams, force: bool = False,
+            on_stage: Callable[[str, str], None] | None = None) -> LogResult:
     """Run the stages ``log`` needs into ``folder`` (cached ones are skipped). Never raises for
-    the log's own problems: the error is in the result."""
+    the log's own problems: the error is in the result. ``on_stage(folder, stage)`` (in-process
+    runs only) hears of each stage as it starts."""
     log, folder = Path(log), Path(folder)
     res = LogResult(str(log), str(folder))
     try:
@@ -503,6 +505,8 @@ def run_log(log: str | Path, folder: str | Path, params: RunParams, force: bool 
             continue
         try:
             _claim(folder, s.name, st.key, outs, force)
+            if on_stage is not None:
+                on_stage(str(folder), s.name)
             t0 = time.perf_counter()
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
@@ -626,7 +630,8 @@ def _connect(address: str) -> Any:
 
 
 def _log_results(logs: Sequence[Path], folders: Sequence[Path], params: RunParams, force: bool, workers: int,
-                 client: Any, on_log: Callable[[LogResult], None]) -> list[LogResult]:
+                 client: Any, on_log: Callable[[LogResult], None],
+                 on_stage: Callable[[str, str], None] | None = None) -> list[LogResult]:
     args = [(str(lg), str(f)) for lg, f in zip(logs, folders)]
     results: list[LogResult | None] = [None] * len(args)
     if client is not None:
@@ -652,7 +657,7 @@ def _log_results(logs: Sequence[Path], folders: Sequence[Path], params: RunParam
                 on_log(r)
     else:
         for i, a in enumerate(args):
-            results[i] = run_log(a[0], a[1], params, force)
+            results[i] = run_log(a[0], a[1], params, force, on_stage=on_stage)
             on_log(results[i])  # type: ignore[arg-type]
     return [r for r in results if r is not None]
 
@@ -666,7 +671,8 @@ def _worker_init() -> None:
 def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams | None = None, *,
                  workers: int = 1, scheduler: str | None = None, force: bool = False, distances: bool = False,
                  on_log: Callable[[LogResult], None] | None = None,
-                 on_fleet: Callable[[str, str], None] | None = None) -> RunReport:
+                 on_fleet: Callable[[str, str], None] | None = None,
+                 on_stage: Callable[[str, str], None] | None = None) -> RunReport:
     """Run the graph over the logs ``paths`` name into ``out`` (see the module docstring)."""
     t0 = time.perf_counter()
     params = params or load_run_params()
@@ -681,7 +687,7 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
     folders = log_folders(logs, out)
     client = _connect(scheduler) if scheduler else None
     try:
-        results = _log_results(logs, folders, params, force, workers, client, on_log or (lambda r: None))
+        results = _log_results(logs, folders, params, force, workers, client, on_log or (lambda r: None), on_stage)
         fleet = _run_fleet(logs, folders, results, out, params, force, client, on_fleet or (lambda s, m: None),
                            distances=distances, workers=workers)
     finally:

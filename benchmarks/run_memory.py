@@ -69,7 +69,8 @@ def main() -> None:
         d = json.loads(m.read_text())
         if "seconds" in d:
             stages[m.stem] = d["seconds"]
-    print(f"{log.name}: {n} scans ({n / (a.minutes * 60):.1f} Hz, {a.minutes:g} min), log {log.stat().st_size / 2**20:.0f} MB")
+    size = log.stat().st_size / 2**20
+    print(f"{log.name}: {n} scans ({n / (a.minutes * 60):.1f} Hz, {a.minutes:g} min), log {size:.0f} MB")
     print(f"  discovery (ingest {w1:.1f} s, individuate {w2:.1f} s, track {w3:.1f} s): peak RSS {rss_disc:.0f} MB "
           "(target < 1024 MB)")
     print(f"  opal run, every stage ({w4:.1f} s: " + ", ".join(f"{k} {v:.1f} s" for k, v in stages.items())

@@ -73,5 +73,6 @@ def run(
             typer.echo(f"  failed: {r.log}: {r.error}", err=True)
         for e in errs:
             typer.echo(f"  failed: {e}", err=True)
-        fail(f"{len(rep.failed)} of {len(rep.logs)} logs failed" + (f", {len(errs)} fleet steps failed" if errs else ""),
+        more = f", {len(errs)} fleet steps failed" if errs else ""
+        fail(f"{len(rep.failed)} of {len(rep.logs)} logs failed{more}",
              code=1)

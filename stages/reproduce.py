@@ -352,7 +352,8 @@ def write_index(report: Path, outcomes: list[SectionOutcome], targets: list[Targ
     flat.update({"targets_met": met, "targets_not_met": failed, "targets_unknown": unknown})
 
     L = [f"# opal: reproduction of the thesis ({profile})", "",
-         f"opal {env['opal_version']} (commit {env.get('commit', '?')}), {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
+         f"opal {env['opal_version']} (commit {env.get('commit', '?')}), "
+         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
          f"{seconds / 60:.1f} minutes on {env['cpus']} CPUs. Every figure below was measured by this run; the "
          "thesis's numbers appear only as reference columns inside the sections.", "",
          f"**Targets: {met} met, {failed} not met, {unknown} not measured** (of {len(rows)}).", "",
@@ -362,11 +363,13 @@ def write_index(report: Path, outcomes: list[SectionOutcome], targets: list[Targ
         L.append(f"| {sec} | {what} | {_fmt(v) if not err else err.replace('|', '/')} | {mark} |")
     L += ["", "## Sections", "", "| section | time (s) | status |", "|---|---|---|"]
     for o in outcomes:
-        L.append(f"| [{o.name}](#{o.name}) | {o.seconds:.0f} | {'error: ' + o.error.replace('|', '/') if o.error else 'done'} |")
+        status = "error: " + o.error.replace("|", "/") if o.error else "done"
+        L.append(f"| [{o.name}](#{o.name}) | {o.seconds:.0f} | {status} |")
     L += ["", "## Environment", "", "| | |", "|---|---|"]
     L += [f"| {k} | {v} |" for k, v in env.items()]
     L += ["", "### What was run", "", "| | |", "|---|---|"]
-    L += [f"| `{k}` | {', '.join(map(str, v)) if isinstance(v, (list, tuple)) else v} |" for k, v in to_dict(rp).items()]
+    L += [f"| `{k}` | {', '.join(map(str, v)) if isinstance(v, (list, tuple)) else v} |"
+          for k, v in to_dict(rp).items()]
     L += ["", "### Parameters (defaults of every stage, unless a section says otherwise)", ""]
     for table, values in params_fingerprint(load_run_params()).items():
         L.append(f"- `[{table}]` " + ", ".join(f"{k} = {v}" for k, v in values.items()))

@@ -406,6 +406,10 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
                                                              "f_C unaligned": (syU.mean(), syU.std())},
                          "symbolic classes (5-fold CV)")
         dendrogram_figure(shape_hierarchy(DA), label, "shape hierarchy (f_C, aligned)", sec_dir / "fig_5_10_dendrogram_fc.png")
+        for name, D in (("fc_aligned.csv", DA), ("fc_unaligned.csv", DU)):  # the f_C matrices, m²
+            with atomic_path(sec_dir / name) as tmp:
+                tmp.write_text("model," + ",".join(label) + "\n" + "".join(
+                    lab + "," + ",".join(f"{v:.6g}" for v in row) + "\n" for lab, row in zip(label, D)))
     res["seconds_total"] = time.perf_counter() - t_start
     if sec_dir is not None:
         write_shapes_report(sec_dir, res, tables, log, folder)

@@ -340,6 +340,16 @@ def test_scans_without_a_bound_or_with_an_occluded_bound_are_ignored_and_counted
     assert A.pack(M.scans, skip_occluded_bounds=False).n_occluded == 0
 
 
+def test_bound_margin_ignores_objects_near_the_edge_of_the_fan() -> None:
+    ang = np.radians(np.arange(-90.0, 91.0))
+    r = np.full(181, np.inf)
+    r[160:175] = 1.0                                   # bound beam 175, then 5 more beams (176..180)
+    S = A.Scan(r, np.arange(160, 175), ang)
+    assert S.unusable() == "" and S.unusable(bound_margin=5) == ""
+    assert S.unusable(bound_margin=6) == "no_bound"
+    assert A.pack([S, S], bound_margin=6).n_no_bound == 2 and A.pack([S, S], bound_margin=5).m == 2
+
+
 def test_fewer_than_two_usable_scans_is_nothing_to_align() -> None:
     truth, _ = circle_model(n=1, sigma_xy=0.0)
     res = align(truth)

@@ -18,6 +18,7 @@ from stages.align import AlignParams, Scan, ShapeModel, align, compose_pose, max
 from stages.errors import InputError, ParameterError
 from stages.recognize import (
     RecognizeParams,
+    batch_shape_distances,
     classify_symbolic,
     dendrogram_figure,
     distance_matrix,
@@ -120,6 +121,18 @@ def test_fc_separates_objects_but_not_observations() -> None:
     assert shape_distance(bin1, box) > 0.5
     D = distance_matrix([bin1, bin2, box])
     assert np.allclose(D, D.T) and np.all(np.diag(D) == 0) and D[0, 1] == pytest.approx(same)
+
+
+def test_batched_fc_equals_the_single_pair_fc() -> None:
+    # distance_matrix solves many pairs at once; every value must be model_alignment's
+    models = [aligned("recycle-bin", seed=0), aligned("recycle-bin", seed=7, heading=1.3),
+              aligned("garbage-can", seed=3), aligned("red-chair", radius=1.6, seed=1)]
+    pairs = [(i, j) for i in range(4) for j in range(i + 1, 4)]
+    batch = batch_shape_distances(models, pairs, chunk_pairs=500)      # several batches
+    single = [model_alignment(models[i], models[j]).value for i, j in pairs]
+    assert np.allclose(batch, single, rtol=1e-9, atol=1e-15)
+    D = distance_matrix(models, pairs=[(0, 1)])
+    assert D[0, 1] == pytest.approx(single[0]) and np.isnan(D[2, 3]) and D[2, 2] == 0
 
 
 # --- localisation (§5.4, §5.5.3) ----------------------------------------------------------------------------

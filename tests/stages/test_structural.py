@@ -15,7 +15,7 @@ import pytest
 from stages.errors import OutputError, ParameterError
 from stages.structural import (MODELS_FILE, Observation, ScanData, StructuralParams, StructuralWarning,
                                build_all, build_model, build_models, load_models, observations, read_models,
-                               still_segments)
+                               spread_views, still_segments)
 
 SCENARIO = """
 [scenario]
@@ -70,6 +70,23 @@ def test_still_segments_cut_where_the_object_moved() -> None:
     segs = still_segments(np.arange(10), cx, np.zeros(10), np.full(10, 0.2), 0.1)
     assert [s.tolist() for s in segs] == [[0, 1, 2, 3, 4], [5, 6, 7, 8, 9]]
     assert still_segments(np.arange(0), np.zeros(0), np.zeros(0), np.zeros(0), 0.1) == []
+
+
+def test_still_segments_cut_at_a_long_break() -> None:
+    # a tracker that linked across a break (object permanence) may hold two objects put at one spot
+    t = np.r_[np.arange(5), 20 + np.arange(5)] * 1_000_000_000
+    segs = still_segments(np.arange(10), np.zeros(10), np.zeros(10), np.full(10, 0.2), 0.1, t, 8.0)
+    assert [s.tolist() for s in segs] == [[0, 1, 2, 3, 4], [5, 6, 7, 8, 9]]
+    assert len(still_segments(np.arange(10), np.zeros(10), np.zeros(10), np.full(10, 0.2), 0.1, t, 30.0)) == 1
+
+
+def test_spread_views_covers_the_bearings_not_the_time() -> None:
+    # 40 scans from one place (a turn in place), then one from each of three other sides
+    a = np.r_[np.full(40, 0.0), [math.pi / 2, math.pi, -math.pi / 2]]
+    pos = np.c_[np.cos(a), np.sin(a)] * 1.2
+    sel = spread_views(pos, np.zeros(2), 4)
+    assert sorted(np.round(a[sel], 3).tolist()) == sorted(np.round([0.0, math.pi / 2, math.pi, -math.pi / 2], 3).tolist())
+    assert spread_views(pos[:3], np.zeros(2), 4).tolist() == [0, 1, 2]
 
 
 def _tables(rows: list[tuple[int, int, float, float]]) -> tuple[pa.Table, pa.Table]:

@@ -12,7 +12,8 @@ laser poses ``p_S = (x, y, θ)`` they were taken from. For a pose ``p`` the scan
 The object's angular extent is bounded by ``LeftObject = max Supp``, ``RightObject = min Supp`` (beam
 *angles*; "left" is counter-clockwise, larger angle), ``LeftBound`` = the next beam counter-clockwise of
 ``LeftObject``, ``RightBound`` = the next beam clockwise of ``RightObject``. A scan lacking either bound
-(the object touches the edge of the field of view) is ignored and counted. Every point ``o`` of the
+(the object touches the edge of the field of view) is ignored and counted; ``bound_margin`` (ours,
+0 = the thesis's rule) asks for that many further beams beyond each bound. Every point ``o`` of the
 object satisfies ``LeftBound_S > ψ_{p_S}(o) > RightBound_S``, ``ψ_p(q)`` being the bearing of ``q`` seen
 from ``p`` in the laser frame. Violations of these constraints between scans are error vectors, each
 the shortest vector from a point of one scan to a ray of another:

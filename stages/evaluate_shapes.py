@@ -28,7 +28,7 @@ class ShapesEvalParams:
 
     folds: int = 5                 # folds of the stratified cross-validation (Figs. 5.8, 5.9)
     repeats: int = 10              # repetitions of it with other fold assignments (paired t-tests)
-    fc_scans: int = 8              # scans per model in f_C (evenly spread over the used ones); f_C's cost ∝ scans²
+    fc_scans: int = 8              # scans per model in f_C (spread over the laser bearings, _thin); cost ∝ scans²
     delta_aligned: float = 0.01    # m², δ on aligned f_C (§5.6)
     delta_unaligned: float = 0.1   # m², δ on unaligned f_C (§5.6)
     perturbation: tuple[float, float, float] = (0.1, 0.1, 0.1)  # m, m, rad: Table 5.3's start error

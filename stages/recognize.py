@@ -10,7 +10,8 @@
   models may be seen in unrelated frames, ``start_angles`` evenly spaced headings are tried, the best
   ``refine`` of them are refined by Levenberg–Marquardt over the whole motion, and the least BV wins.
   Only the cross terms between ``M`` and ``N`` depend on ``p``; ``BV(M)`` and ``BV(N)`` are added as
-  the constants they are.
+  the constants they are. :func:`distance_matrix` (:func:`batch_shape_distances`) solves many pairs
+  at once with exactly these starts and this LM, vectorised over pairs, starts and scan pairs.
 * :func:`localise`: a single scan's pose against a model, from an estimate (§5.4: "the optimization
   occurs over both the position and heading"), and :func:`object_pose` for the perceptual filters
   ``location(τ)``, ``heading(τ)``.

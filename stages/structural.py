@@ -36,11 +36,31 @@ Pure core
 
 :func:`build_model` turns a group into a :class:`ShapeModel` and aligns it. Scans are checked first:
 a scan with a NaN pose is dropped (counted), one whose support lacks a bound (the object at the edge
-of the field of view) or whose bound is occluded is *ignored* by BV (counted, §5.3). Of the usable
-scans at most ``max_scans``, spread over the bearings of the laser around the object (:func:`spread_views`), are kept (BV has a term per ordered pair of scans,
-so its cost grows with the square of their number). A group with fewer than ``min_scans`` usable
-scans, or whose hull is degenerate, yields no model: it is counted among the skipped groups with a
-reason, never a crash or a NaN.
+of the field of view) or whose bound is occluded is *ignored* by BV (counted, §5.3). Deviations from
+the thesis, all ours and all parameters:
+
+* *Porous objects.* When at least ``porous_share`` of the scans have a gap inside their support (a
+  chair's legs, a wheelchair's tubes), a scan is usable only if ``align.bound_margin`` (10) beams
+  exist beyond each bound beam: a porous object cut off by the field of view's edge has a "bound"
+  that passes through a gap between its parts while more of it lies beyond the last beam. Solid
+  objects keep the thesis's rule (the bound beam exists).
+* *Which scans.* Of the usable scans at most ``max_scans`` are kept, spread over the bearings of the
+  laser around the object (:func:`spread_views`; BV has a term per ordered pair of scans, so its cost
+  grows with the square of their number). Spread in time instead, the turns in place at the corners
+  of the robot's square gave most of a model's scans from one place.
+* *Inconsistent scans.* The simulated laser's rays are thin: a part narrower than the gap between
+  two beams (an office chair's 2 cm arm post end-on, a wheelchair's 2.5 cm tubes at 1.4 m) can be
+  missed, and the bound ray of that scan then passes through the object, violated even at the true
+  poses. After alignment, while the largest exterior error exceeds ``reject_tolerance``, up to
+  ``reject_rounds`` rounds drop the scans whose bound rays carry exterior errors of at least
+  ``reject_share`` of the largest (or the worst alone, if that would leave fewer than ``min_scans``)
+  and re-align.
+* *Flung scans.* An aligned pose more than ``max_pose_shift`` from its localisation pose (after the
+  rigid fit) makes the model re-aligned with a weak prior to the localisation poses, kept only if
+  it stays as consistent.
+
+A group with fewer than ``min_scans`` usable scans, or whose hull is degenerate, yields no model: it
+is counted among the skipped groups with a reason, never a crash or a NaN.
 
 Shell
 -----

@@ -557,11 +557,18 @@ def link_still_trackers(result: TrackResult, snaps: Snapshots, params: Any, *, r
     w_ns, min_ns = int(still_s * 1e9), int(still_min_s * 1e9)
     reset_arr = np.unique(np.asarray(list(resets), dtype=np.int64))
 
+    def median(a: np.ndarray) -> np.ndarray:   # np.median's value, without its per-call overhead
+        srt = np.sort(a, axis=0)
+        n = len(a)
+        return 0.5 * (srt[(n - 1) // 2] + srt[n // 2])
+
     def window(rows: np.ndarray, r_max: float) -> tuple[bool, np.ndarray, float]:
-        c = np.median(mu[rows], axis=0)
-        span = int(t[rows].max() - t[rows].min())
-        dev = float(np.max(np.hypot(*(mu[rows] - c).T)))
-        return span >= min_ns and dev <= r_max + margin, c, float(np.median(rad[rows]))
+        p = mu[rows]
+        c = median(p)
+        span = int(t[rows[-1]] - t[rows[0]])        # rows are in time order
+        d = p - c
+        dev = float(np.sqrt((d * d).sum(axis=1).max()))
+        return span >= min_ns and dev <= r_max + margin, c, float(median(rad[rows]))
 
     info = []   # (id, first scan, last scan, start still, start place, end still, end place)
     for a, b in zip(bounds[:-1], bounds[1:]):
@@ -599,7 +606,10 @@ def link_still_trackers(result: TrackResult, snaps: Snapshots, params: Any, *, r
         prev = tail.get(cid)
         if prev is None or last > prev[0]:
             tail[cid] = (last, e_ok, e_c, e_r)
-    new_tid = np.array([chain[int(v)] for v in tid.tolist()], dtype=np.int64)
+    keys = np.fromiter(chain.keys(), dtype=np.int64, count=len(chain))
+    vals = np.fromiter(chain.values(), dtype=np.int64, count=len(chain))
+    ko = np.argsort(keys)
+    new_tid = vals[ko][np.searchsorted(keys[ko], tid)]
     o = np.lexsort((new_tid, scan))
     rel = []
     for kind, fr, to, tn in result.relations:

@@ -52,9 +52,14 @@ def evaluate(
     res = run_section(section, log_or_dir, out, **options)
     typer.echo(f"{out / section}: report.md, results.json")
     if section == "discovery":
-        for what, v, ok in target_status(res):
-            mark = "ok  " if ok else ("FAIL" if ok is False else "n/a ")
-            typer.echo(f"  {mark} {what}: {v:.4f}" if isinstance(v, float) else f"  {mark} {what}: {v}")
+        status = target_status(res)
+    else:  # the issues' targets of this section (data/reference/targets.toml)
+        from stages.reproduce import load_targets
+
+        status = [(t.what, *t.judge(res)) for t in load_targets() if t.section == section]
+    for what, v, ok in status:
+        mark = "ok  " if ok else ("FAIL" if ok is False else "n/a ")
+        typer.echo(f"  {mark} {what}: {v:.4f}" if isinstance(v, float) else f"  {mark} {what}: {v}")
 
 
 def _reproduce(out: Path, profile: str, sections: str | None, force: bool) -> None:

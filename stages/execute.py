@@ -331,6 +331,7 @@ class ObjectLocaliser:
         self.frame: np.ndarray | None = None       # map pose of the model frame at the last fix
         self.loc_at_fix: np.ndarray | None = None
         self.k = 0
+        self.fresh_k = -1
         self.calls = 0
         self.fixes = 0
         self.wall_s = 0.0
@@ -365,11 +366,14 @@ class ObjectLocaliser:
         pose = object_pose(laser, best.pose, self.ref)
         return best, pose, compose_pose(laser, invert_pose(best.pose))
 
-    def update(self, z: dict[str, Any], ranges: np.ndarray, laser_pose: Pose) -> None:
+    def update(self, z: dict[str, Any], ranges: np.ndarray, laser_pose: Pose, force: bool = False) -> bool:
+        """Refine ``z['location']`` (in place) for this scan; ``force`` localises it now (again, for
+        the same scan). Returns whether the location comes from a localisation of this scan."""
         if "centroid" not in z or not math.isfinite(z["distance"]):
-            return
-        self.k += 1
-        due = self.offset is None or self.k % self.p.localise_every == 0
+            return False
+        if not force:
+            self.k += 1
+        due = force or self.offset is None or self.k % self.p.localise_every == 0
         if due and not z.get("cut", False):
             t0 = time.perf_counter()
             laser = np.asarray(laser_pose, dtype=np.float64)
@@ -387,6 +391,7 @@ class ObjectLocaliser:
                     self.offset = np.array([c * d[0] - s_ * d[1], s_ * d[0] + c * d[1]])
                     self.frame, self.loc_at_fix = np.asarray(frame, np.float64), pose[:2].copy()
                     self.fixes += 1
+                    self.fresh_k = self.k
                 else:
                     self.frame = None          # start afresh from several headings next time
         if self.offset is not None and not z.get("cut", False):
@@ -394,6 +399,12 @@ class ObjectLocaliser:
             c, s_ = math.cos(lth), math.sin(lth)
             o = self.offset
             z["location"] = np.asarray(z["centroid"]) + np.array([c * o[0] - s_ * o[1], s_ * o[0] + c * o[1]])
+        return self.fresh_k == self.k
+
+    @property
+    def fresh(self) -> bool:
+        """Whether the last scan's location came from its own localisation."""
+        return self.fresh_k == self.k
 
 
 def predict_pose(pose: Pose, pending: list[tuple[float, float]], dt: float) -> Pose:
@@ -869,6 +880,19 @@ def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: Be
             zp.update(robot_location=np.array(pred[:2]), robot_theta=float(pred[2]),
                       robot_heading=np.array([math.cos(pred[2]), math.sin(pred[2])]))
             finishing = False
+            verify = goal.holds(z) and goal.holds(zp) and localiser is not None and not localiser.fresh
+            if verify and not localiser.update(z, ranges, lp, force=True):
+                # the location is judged on a scan localised on its own, not on the offset carried
+                # over from an earlier view: turn the object fully into view and judge again
+                mode = {"kind": None} if mode.get("kind") == "goto" else mode
+                e = float(z["angle"]) - 90.0
+                cmd = (0.0, 0.4 * math.copysign(min(1.0, abs(e) / 30.0), e))
+                cmd = world.act(*cmd)
+                _record(logw, world, ranges, bel, tb, cmd)
+                issued.append(cmd)
+                continue
+            if verify:
+                zp["location"] = np.asarray(z["location"]) + np.asarray(change["location"])
             if goal.holds(z) and goal.holds(zp):
                 c = _finishing(mode["step"], goal, z, zp, change, p, pred) if mode.get("kind") == "act" else None
                 # a turn still queued while the bumper touches the object sweeps it (the prediction

@@ -89,7 +89,9 @@ def test_shape_model_localisation_beats_the_centroid(bmap):
         true_rel = np.array([ox - tb[0], oy - tb[1]])
         errs_cen.append(float(np.linalg.norm((cen - np.array(bel[:2])) - true_rel)))
         errs_loc.append(float(np.linalg.norm((np.asarray(z["location"]) - np.array(bel[:2])) - true_rel)))
-        assert lo.fixes == 1
+        assert lo.fixes == 1 and lo.fresh
+        # judging the goal: the same scan localised again on demand is still fresh
+        assert lo.update(z, ranges, lp, force=True) and lo.fixes == 2
     assert max(errs_loc) < 0.03, errs_loc
     assert np.mean(errs_loc) < 0.5 * np.mean(errs_cen), (errs_loc, errs_cen)
     assert all(math.isfinite(e) for e in errs_cen)

@@ -40,7 +40,7 @@ of the field of view) or whose bound is occluded is *ignored* by BV (counted, §
 the thesis, all ours and all parameters:
 
 * *Porous objects.* When at least ``porous_share`` of the scans have a gap inside their support (a
-  chair's legs, a wheelchair's tubes), a scan is usable only if ``align.bound_margin`` (10) beams
+  chair's legs, a wheelchair's tubes), a scan is usable only if ``align.bound_margin`` (7) beams
   exist beyond each bound beam: a porous object cut off by the field of view's edge has a "bound"
   that passes through a gap between its parts while more of it lies beyond the last beam. Solid
   objects keep the thesis's rule (the bound beam exists).
@@ -179,12 +179,14 @@ class StructuralParams:
     porous_share: float = field(0.25, lo=0.0, hi=1.0,
                                 doc="an observation is porous when at least this share of its scans have a "
                                     "gap inside the support; only porous ones get align.bound_margin (ours)")
-    # ours: 10 beams = 10°, wider than the gaps between a catalogue chair's parts seen from >= 0.9 m
-    # (except the office chair's 22 cm between column and arm posts); on circling seed 1 it brings the
-    # chairs' models with a largest exterior error < 1 cm from 10 of 20 to 16 of 20. Applied to porous
-    # observations only: on solid objects the margin costs the views that cover their far sides
-    align: AlignParams = field(AlignParams(bound_margin=10), doc="BV alignment (solver, error vectors, "
-                               "bound_margin 10 beams: a porous object cut off by the field of view's "
+    # ours: 7 beams = 7°, about the gaps between a big chair's legs and boards seen from ~1 m. On
+    # circling seeds 1 and 2 (chairs and wheelchair, 20 models each) margins of 0/5/6/7/10 beams give
+    # 10-16/19/18-20/20/20 models with a largest exterior error < 1 cm; the wider the margin the fewer
+    # sides a big porous object is seen from with both bounds (10: several models from one side, which
+    # f_C cannot tell from a bigger or smaller chair). Applied to porous observations only: on solid
+    # objects the margin costs the views that cover their far sides
+    align: AlignParams = field(AlignParams(bound_margin=7), doc="BV alignment (solver, error vectors, "
+                               "bound_margin 7 beams: a porous object cut off by the field of view's "
                                "edge has a bound ray through a gap between its parts)")
 
     def __post_init__(self) -> None:

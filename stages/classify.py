@@ -580,9 +580,10 @@ def read_classes(path: str | Path, params: ShapeParams | None = None) -> tuple[l
 
 
 def classify(folder: str | Path, params: ShapeParams | None = None, classes_file: str | Path | None = None,
-             force: bool = False) -> ClassifyResult:
+             force: bool = False, origin: str | None = None) -> ClassifyResult:
     """Read ``folder/shapes.parquet`` (and seed classes from ``classes_file``); write
-    ``folder/classes.parquet`` and ``folder/assignments.parquet`` atomically."""
+    ``folder/classes.parquet`` and ``folder/assignments.parquet`` atomically. New classes record
+    ``origin`` (default: the folder's path) as where they were founded."""
     d = Path(folder)
     if not d.is_dir():
         raise InputError(f"{d}: no such folder" if not d.exists() else f"{d}: not a folder")
@@ -598,7 +599,7 @@ def classify(folder: str | Path, params: ShapeParams | None = None, classes_file
         raise InputError(f"{src}: no such file (run `opal learn-shapes {d}` first)")
     shapes = read_table(src, SHAPES_SCHEMA, "shapes")
     images = images_from_shapes(shapes, where=str(src))
-    res = classify_images(images, params, seed, origin=str(d))
+    res = classify_images(images, params, seed, origin=str(d) if origin is None else origin)
     res.warnings.extend(warnings)
     source = {"shapes": str(src), "classes_seed": str(classes_file) if classes_file is not None else None,
               "shapes_source": read_metadata(src).get("source", {})}

@@ -524,16 +524,18 @@ def run_log(log: str | Path, folder: str | Path, params: RunParams, force: bool 
 
 
 def run_classify_step(folder: str | Path, prev_classes: str | Path | None, key: str, params: RunParams,
-                      force: bool = False) -> str:
-    """Classify one log's shapes against the classes after the previous log; returns the class file."""
+                      force: bool = False, rerun: bool = False) -> str:
+    """Classify one log's shapes against the classes after the previous log (unless cached and not
+    ``rerun``: the plan says a step re-runs after one upstream of it did); returns the class file."""
     from .classify import classify
 
     folder = Path(folder)
     outs = [folder / ARTIFACTS["classes"], folder / ARTIFACTS["assignments"]]
-    if force or cache_state(folder, "classify", key, outs) != "cached":
+    if force or rerun or cache_state(folder, "classify", key, outs) != "cached":
         _claim(folder, "classify", key, outs, force)
         t0 = time.perf_counter()
-        classify(folder, params["shapes"], classes_file=prev_classes, force=True)
+        # a class founded here names the log's folder, not its path: the same wherever DIR is
+        classify(folder, params["shapes"], classes_file=prev_classes, force=True, origin=folder.name)
         _done(folder, "classify", key, outs, time.perf_counter() - t0)
     return str(outs[0])
 
@@ -629,43 +631,28 @@ def _connect(address: str) -> Any:
         raise InputError(f"cannot reach the Dask scheduler at {address} within 10 s ({err})") from None
 
 
-def _log_results(logs: Sequence[Path], folders: Sequence[Path], params: RunParams, force: bool, workers: int,
-                 client: Any, on_log: Callable[[LogResult], None],
-                 on_stage: Callable[[str, str], None] | None = None) -> list[LogResult]:
-    args = [(str(lg), str(f)) for lg, f in zip(logs, folders)]
-    results: list[LogResult | None] = [None] * len(args)
-    if client is not None:
-        from distributed import as_completed
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
-        futs = client.map(run_log, [a[0] for a in args], [a[1] for a in args], params=params, force=force,
-                          pure=False)
-        index = {f.key: i for i, f in enumerate(futs)}
-        for fut in as_completed(futs, loop=client.loop):
-            r = fut.result()
-            results[index[fut.key]] = r
-            on_log(r)
-    elif workers > 1 and len(args) > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed as done
 
-        with ProcessPoolExecutor(max_workers=min(workers, len(args)), mp_context=mp.get_context("spawn"),
-                                 initializer=_worker_init) as pool:
-            futs = {pool.submit(run_log, a[0], a[1], params, force): i for i, a in enumerate(args)}
-            for fut in done(futs):
-                r = fut.result()
-                results[futs[fut]] = r
-                on_log(r)
-    else:
-        for i, a in enumerate(args):
-            results[i] = run_log(a[0], a[1], params, force, on_stage=on_stage)
-            on_log(results[i])  # type: ignore[arg-type]
-    return [r for r in results if r is not None]
+@contextlib.contextmanager
+def _one_thread_children() -> Any:
+    """Worker processes started inside inherit one BLAS thread each (unless the user set it):
+    the pool is the parallelism. Spawned children read these before importing numpy."""
+    saved = {v: os.environ.get(v) for v in _THREAD_VARS}
+    for v in _THREAD_VARS:
+        os.environ.setdefault(v, "1")
+    try:
+        yield
+    finally:
+        for v, old in saved.items():
+            if old is None:
+                os.environ.pop(v, None)
+            else:
+                os.environ[v] = old
 
 
 def _worker_init() -> None:
-    """One thread of BLAS per worker process: the pool is the parallelism."""
-    for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(v, "1")
+    """Kept for the pools' ``initializer``: nothing to do once the environment is inherited."""
 
 
 def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams | None = None, *,
@@ -687,79 +674,140 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
     folders = log_folders(logs, out)
     client = _connect(scheduler) if scheduler else None
     try:
-        results = _log_results(logs, folders, params, force, workers, client, on_log or (lambda r: None), on_stage)
-        fleet = _run_fleet(logs, folders, results, out, params, force, client, on_fleet or (lambda s, m: None),
-                           distances=distances, workers=workers)
+        results, fleet = _execute(logs, folders, out, params, force, workers, client, distances,
+                                  on_log or (lambda r: None), on_fleet or (lambda s, m: None), on_stage)
     finally:
         if client is not None:
             client.close()
     return RunReport(results, fleet, time.perf_counter() - t0)
 
 
-def _run_fleet(logs: Sequence[Path], folders: Sequence[Path], results: Sequence[LogResult], out: Path,
-               params: RunParams, force: bool, client: Any, on_fleet: Callable[[str, str], None], *,
-               distances: bool = False, workers: int = 1) -> list[tuple[str, str]]:
-    ok = [i for i, r in enumerate(results) if r.error is None]
-    plans = [plan_log(logs[i], folders[i], params) for i in ok]
-    steps = plan_fleet(plans, out, params, force, distances)
+def classify_after(result: LogResult, folder: str, prev: str | None, key: str, rerun: bool, params: RunParams,
+                   force: bool = False) -> str | None:
+    """One link of the class-set chain: classify ``folder`` against ``prev`` once its log is done;
+    a log that failed passes the previous classes on unchanged."""
+    if result.error is not None:
+        # recorded as done, so an unchanged failing log does not make the rest of the chain re-run
+        with contextlib.suppress(OSError):
+            _done(Path(folder), "classify", key, [Path(folder) / ARTIFACTS["classes"]], 0.0)
+        return prev
+    return run_classify_step(folder, prev, key, params, force, rerun=rerun)
+
+
+def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: RunParams, force: bool,
+             workers: int, client: Any, distances: bool, on_log: Callable[[LogResult], None],
+             on_fleet: Callable[[str, str], None], on_stage: Callable[[str, str], None] | None
+             ) -> tuple[list[LogResult], list[tuple[str, str]]]:
+    """Run every log's chain and the fleet stages. The class-set chain is pipelined: log *i* is
+    classified as soon as its chain and log *i − 1*'s classification are done, while other logs
+    are still running (a chain of tasks on a cluster; the parent process with a local pool)."""
+    plans = [plan_log(lg, f, params) for lg, f in zip(logs, folders)]
+    steps = plan_fleet([p for p in plans if p.error is None], out, params, force, distances)
+    cls_steps = [st for st in steps if st.stage == "classify"]
+    index = {str(lg): i for i, lg in enumerate(logs)}
     done: list[tuple[str, str]] = []
 
     def note(name: str, state: str) -> None:
         done.append((name, state))
         on_fleet(name, state)
 
-    submit = (lambda fn, *a, **k: client.submit(fn, *a, pure=False, **k)) if client is not None else None
-    # the class set, grown log after log (a chain of tasks on a cluster)
-    cls_steps = [s for s in steps if s.stage == "classify"]
-    by_log = {str(p.log): p for p in plans}
+    def ran(st: StepPlan) -> str:
+        return "cached" if st.state == "cached" else "ran"
+
+    results: list[LogResult | None] = [None] * len(logs)
+    args = [(str(lg), str(f)) for lg, f in zip(logs, folders)]
     prev: Any = None
-    for st in cls_steps:
-        p = by_log[st.log]  # type: ignore[index]
-        if submit is not None:
-            prev = submit(run_classify_step, str(p.folder), prev, st.key, params, force)
+    final = [st for st in steps if st.stage == "classes"]
+    tasks: list[tuple[str, Any, StepPlan]] = []
+    if client is not None:
+        from distributed import as_completed
+
+        futs = client.map(run_log, [a[0] for a in args], [a[1] for a in args], params=params, force=force,
+                          pure=False)
+        for st in cls_steps:
+            i = index[st.log]  # type: ignore[index]
+            prev = client.submit(classify_after, futs[i], args[i][1], prev, st.key, st.state != "cached", params,
+                                 force, pure=False)
+        if final and prev is not None:
+            tasks.append(("classes", client.submit(publish_classes, prev, str(out), final[0].key, force, pure=False),
+                          final[0]))
+        at = {f.key: i for i, f in enumerate(futs)}
+        for fut in as_completed(futs, loop=client.loop):
+            r = fut.result()
+            results[at[fut.key]] = r
+            on_log(r)
+    else:
+        pending = list(cls_steps)
+        failed_chain = False
+
+        def advance() -> None:
+            """Classify every log whose turn has come (its chain is done)."""
+            nonlocal prev, failed_chain
+            while pending and not failed_chain and results[index[pending[0].log]] is not None:  # type: ignore[index]
+                st = pending.pop(0)
+                i = index[st.log]  # type: ignore[index]
+                try:
+                    prev = classify_after(results[i], args[i][1], prev, st.key, st.state != "cached", params,
+                                          force)  # type: ignore[arg-type]
+                    note(f"classify {folders[i].name}", ran(st) if results[i].error is None else "skipped (log failed)")
+                except OpalError as err:
+                    note("classify", f"error: {logs[i]}: {err}")
+                    failed_chain, prev = True, None
+
+        if workers > 1 and len(args) > 1:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor, as_completed as completed
+
+            with _one_thread_children(), ProcessPoolExecutor(max_workers=min(workers, len(args)),
+                                                             mp_context=mp.get_context("spawn"),
+                                                             initializer=_worker_init) as pool:
+                pf = {pool.submit(run_log, a[0], a[1], params, force): i for i, a in enumerate(args)}
+                for fut in completed(pf):
+                    results[pf[fut]] = fut.result()
+                    on_log(results[pf[fut]])  # type: ignore[arg-type]
+                    advance()
         else:
-            try:
-                prev = run_classify_step(p.folder, prev, st.key, params, force)
-            except OpalError as err:
-                note("classify", f"error: {p.log}: {err}")
-                prev = None
-                break
-        note(f"classify {p.folder.name}", "cached" if st.state == "cached" else "ran")
-    final = [s for s in steps if s.stage == "classes"]
-    tasks: list[tuple[str, Any, str]] = []
-    if final and prev is not None:
-        if submit is not None:
-            tasks.append(("classes", submit(publish_classes, prev, str(out), final[0].key, force), final[0].state))
-        else:
+            for i, a in enumerate(args):
+                results[i] = run_log(a[0], a[1], params, force, on_stage=on_stage)
+                on_log(results[i])  # type: ignore[arg-type]
+                advance()
+        advance()
+        if final and prev is not None:
             publish_classes(prev, out, final[0].key, force)
-            note("classes", "cached" if final[0].state == "cached" else "ran")
-    la = [s for s in steps if s.stage == "learn-actions"]
+            note("classes", ran(final[0]))
+    res = [r for r in results if r is not None]
+    if client is not None:
+        for st in cls_steps:
+            i = index[st.log]  # type: ignore[index]
+            note(f"classify {folders[i].name}", ran(st) if res[i].error is None else "skipped (log failed)")
+    ok_folders = {r.folder for r in res if r.error is None}
+    la = [st for st in steps if st.stage == "learn-actions"]
     if la:
-        bab = [p for p in plans if "percepts" in p.keys]
-        args = ([str(p.folder) for p in bab], [str(p.log) for p in bab], str(out), la[0].key, params, force)
-        if submit is not None:
-            tasks.append(("learn-actions", submit(run_learn_actions, *args), la[0].state))
-        else:
+        bab = [p for p in plans if "percepts" in p.keys and str(p.folder) in ok_folders]
+        largs = ([str(p.folder) for p in bab], [str(p.log) for p in bab], str(out), la[0].key, params, force)
+        if client is not None:
+            tasks.append(("learn-actions", client.submit(run_learn_actions, *largs, pure=False), la[0]))
+        elif bab:
             try:
-                run_learn_actions(*args)
-                note("learn-actions", "cached" if la[0].state == "cached" else "ran")
+                run_learn_actions(*largs)
+                note("learn-actions", ran(la[0]))
             except OpalError as err:
                 note("learn-actions", f"error: {err}")
-    for name, fut, state in tasks:
+    for name, fut, st in tasks:
         try:
             fut.result()
-            note(name, "cached" if state == "cached" else "ran")
+            note(name, ran(st))
         except OpalError as err:
             note(name, f"error: {err}")
-    dist = [s for s in steps if s.stage == "distances"]
+    dist = [st for st in steps if st.stage == "distances"]
     if dist:
-        folders_m = [str(p.folder) for p in plans if "models" in p.keys]
+        folders_m = [str(p.folder) for p in plans if "models" in p.keys and str(p.folder) in ok_folders]
         try:
             run_distances(folders_m, out, dist[0].key, params, force, client=client, workers=workers)
-            note("distances", "cached" if dist[0].state == "cached" else "ran")
+            note("distances", ran(dist[0]))
         except OpalError as err:
             note("distances", f"error: {err}")
-    return done
+    return res, done
 
 
 #: f_C pairs per task of the distance matrix (a task is then some seconds of work)
@@ -809,8 +857,8 @@ def run_distances(folders: Sequence[str], out: str | Path, key: str, params: Run
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                 initializer=_worker_init) as pool:
+        with _one_thread_children(), ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                                         initializer=_worker_init) as pool:
             vals = [v for r in pool.map(distance_block, [list(folders)] * len(blocks), [index] * len(blocks), blocks,
                                         [params] * len(blocks)) for v in r]
     else:

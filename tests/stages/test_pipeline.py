@@ -171,6 +171,9 @@ def test_cli_run_dry_run_and_failed_logs(done: Path, logs: Path, tmp_path: Path)
     assert "Traceback" not in r.output
     assert (tmp_path / "m" / "good" / "models.parquet").exists()
     assert not (tmp_path / "m" / "empty" / "scans.parquet").exists()
+    # the same folder again: the good log is cached, the bad ones fail again, nothing else runs
+    r = runner.invoke(app, ["run", str(mixed), "--out", str(tmp_path / "m")])
+    assert r.exit_code == 1 and "0 stages run" in r.output, r.output
 
 
 def test_unreachable_scheduler_is_a_clear_error_within_ten_seconds(logs: Path, tmp_path: Path):

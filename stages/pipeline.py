@@ -726,11 +726,12 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
                           pure=False)
         for st in cls_steps:
             i = index[st.log]  # type: ignore[index]
+            # ahead of the logs still queued, so the chain keeps pace instead of trailing at the end
             prev = client.submit(classify_after, futs[i], args[i][1], prev, st.key, st.state != "cached", params,
-                                 force, pure=False)
+                                 force, pure=False, priority=10)
         if final and prev is not None:
-            tasks.append(("classes", client.submit(publish_classes, prev, str(out), final[0].key, force, pure=False),
-                          final[0]))
+            tasks.append(("classes", client.submit(publish_classes, prev, str(out), final[0].key, force, pure=False,
+                                                   priority=10), final[0]))
         at = {f.key: i for i, f in enumerate(futs)}
         for fut in as_completed(futs, loop=client.loop):
             r = fut.result()

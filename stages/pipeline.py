@@ -347,6 +347,13 @@ def _claim(folder: Path, name: str, key: str, outputs: Sequence[Path], force: bo
         if mine:
             raise OutputError(f"{mine[0]}: already exists and was not made by `opal run` "
                               "(use --force to overwrite)")
+    prior = read_manifest(folder, name)
+    if prior is not None and prior.get("state") == "running":
+        # a run killed outright (SIGKILL, power loss) could not remove its temporary files
+        for p in outputs:
+            for tmp in p.parent.glob(f".{p.name}.*.tmp"):
+                with contextlib.suppress(OSError):
+                    tmp.unlink()
     _write_manifest(folder, name, {"key": key, "state": "running", "started": time.time()})
 
 

@@ -134,6 +134,37 @@ def test_an_interrupted_run_leaves_no_half_artifact_and_resumes(done: Path, logs
     assert pl.folder_digests(out) == pl.folder_digests(done)
 
 
+def test_a_run_killed_outright_resumes_and_clears_its_temporary_files(done: Path, logs: Path, tmp_path: Path):
+    """SIGKILL in the middle of a stage: no artifact, a stale temporary file; the next run resumes."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    out = _copy(done, tmp_path)
+    (out / "a_discovery" / "models.parquet").unlink()
+    shutil.rmtree(out / "b_babbling")
+    proc = subprocess.Popen([sys.executable, "-m", "opal_cli.main", "run", str(logs / "a_discovery.mcap"),
+                             "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            cwd=Path(__file__).resolve().parents[2])
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        m = pl.read_manifest(out / "a_discovery", "models")
+        if m is not None and m.get("state") == "running":
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "a_discovery" / "models.parquet").exists()
+    # what the killed writer would have left (it cannot clean up after SIGKILL)
+    (out / "a_discovery" / ".models.parquet.abc123.tmp").write_bytes(b"half")
+    ran = _ran(pl.run_pipeline([logs / "a_discovery.mcap"], out))
+    assert ran["a_discovery"] == {"models"}
+    assert not list((out / "a_discovery").glob(".*.tmp"))
+    assert pl.artifact_digest(out / "a_discovery" / "models.parquet") == \
+        pl.artifact_digest(done / "a_discovery" / "models.parquet")
+
+
 def test_process_pool_and_local_cluster_give_identical_artifacts(done: Path, logs: Path, tmp_path: Path):
     distributed = pytest.importorskip("distributed")
     ref = pl.folder_digests(done)

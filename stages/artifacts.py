@@ -171,3 +171,13 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
         except json.JSONDecodeError:
             out[key[5:]] = v.decode()
     return out
+
+
+def write_results_json(path: str | Path, results: dict[str, Any]) -> None:
+    """An evaluation's flat ``results.json`` (figure name → value), atomically; NaN and ±inf
+    become null so any JSON reader opens it."""
+    import math
+
+    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in results.items()}
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(clean, indent=1, sort_keys=True, default=str) + "\n")

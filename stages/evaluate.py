@@ -46,7 +46,6 @@ pedestrians' leg circles).
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field as dc_field
@@ -57,7 +56,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .artifacts import atomic_path, check_destination, read_metadata
+from .artifacts import atomic_path, check_destination, read_metadata, write_results_json
 from .errors import InputError, OpalError, ParameterError
 
 SECTIONS: dict[str, Callable[..., dict[str, Any]]] = {}
@@ -69,6 +68,22 @@ def section(name: str) -> Callable[[Callable[..., dict[str, Any]]], Callable[...
         SECTIONS[name] = fn
         return fn
     return deco
+
+
+def section_folders(name: str, out: str | Path | None, work: str | Path | None, force: bool,
+                    needs_work: bool = True, what: str | None = None) -> tuple[Path | None, Path | None]:
+    """``REPORT/NAME`` (``None`` without ``out``), refusing to overwrite its report.md and
+    results.json without ``force``, and the work folder: ``work``, else ``REPORT/NAME/work`` when
+    ``needs_work`` (an error naming ``what`` needs it when there is no report folder either)."""
+    sec_dir = Path(out) / name if out is not None else None
+    if sec_dir is not None:
+        check_destination(sec_dir / "results.json", force)
+        check_destination(sec_dir / "report.md", force)
+    if work is None and needs_work:
+        if sec_dir is None:
+            raise ParameterError(f"{what or 'the ' + name + ' section'} needs an output folder (or a work folder)")
+        work = sec_dir / "work"
+    return sec_dir, Path(work) if work is not None else None
 
 
 def run_section(name: str, log_or_dir: str | Path, out: str | Path | None = None, **options: Any
@@ -699,14 +714,8 @@ def evaluate_discovery(log_or_dir: str | Path, out: str | Path | None = None, *,
     from .track import default_params
 
     params = params if params is not None else default_params()
-    sec_dir = Path(out) / "discovery" if out is not None else None
-    if sec_dir is not None:
-        check_destination(sec_dir / "results.json", force)
-        check_destination(sec_dir / "report.md", force)
-    if work is None and Path(log_or_dir).is_file():
-        if sec_dir is None:
-            raise ParameterError("evaluating a log needs an output folder (or a work folder)")
-        work = sec_dir / "work"
+    sec_dir, work = section_folders("discovery", out, work, force, needs_work=Path(log_or_dir).is_file(),
+                                    what="evaluating a log")
     folder, log = prepare_discovery(log_or_dir, work, params, force)
     # the parameters that made the tracks (a folder's artifacts may come from another run)
     used = read_metadata(folder / "tracks.parquet").get("params") or to_dict(params)
@@ -731,7 +740,8 @@ TARGETS = [  # (figure, comparison, threshold, what)
 ]
 
 
-_COMPARE = {"<": lambda v, t: v < t, "<=": lambda v, t: v <= t, ">=": lambda v, t: v >= t, ">": lambda v, t: v > t}
+_COMPARE = {"<": lambda v, t: v < t, "<=": lambda v, t: v <= t, ">=": lambda v, t: v >= t, ">": lambda v, t: v > t,
+            "==": lambda v, t: v == t}
 
 
 def check_targets(results: dict[str, Any], targets: list[tuple[str, str, float, str]]
@@ -806,9 +816,7 @@ def write_report(sec_dir: Path, results: dict[str, Any], tables: dict[str, Any],
     lines += [f"| `{k}` | {v} |" for k, v in params.items()]
     with atomic_path(sec_dir / "report.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
-    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in results.items()}
-    with atomic_path(sec_dir / "results.json") as tmp:
-        tmp.write_text(json.dumps(clean, indent=1, sort_keys=True, default=str) + "\n")
+    write_results_json(sec_dir / "results.json", results)
 
 
 # the other sections live in their own modules and register themselves on import

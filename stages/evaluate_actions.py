@@ -15,9 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from .artifacts import atomic_path, check_destination
-from .errors import ParameterError
-from .evaluate import section  # noqa: F401
+from .artifacts import atomic_path, write_results_json
+from .evaluate import section, section_folders  # noqa: F401
 
 # ---------------------------------------------------------------------------------------------
 # the actions section (thesis §6.5, Fig. 6.2, §6.7.2 Table 6.3)
@@ -244,15 +243,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
                           explain_unlearned)
     from .learn_actions import UTILITIES, ActionLearningParams, learn_actions, render_actions
 
-    sec_dir = Path(out) / "actions" if out is not None else None
-    if sec_dir is not None:
-        check_destination(sec_dir / "results.json", force)
-        check_destination(sec_dir / "report.md", force)
-    if work is None:
-        if sec_dir is None:
-            raise ParameterError("the actions section needs an output folder (or a work folder)")
-        work = sec_dir / "work"
-    work = Path(work)
+    sec_dir, work = section_folders("actions", out, work, force)
     src = Path(log_or_dir)
     if src.is_file():
         logs = {int(seeds[0]): src}
@@ -422,9 +413,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     sec_dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(sec_dir / "report.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
-    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in results.items()}
-    with atomic_path(sec_dir / "results.json") as tmp:
-        tmp.write_text(json.dumps(clean, indent=1, sort_keys=True, default=str) + "\n")
+    write_results_json(sec_dir / "results.json", results)
     return results
 
 

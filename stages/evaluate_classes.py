@@ -65,9 +65,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .artifacts import atomic_path, check_destination
+from .artifacts import atomic_path, write_results_json
 from .errors import InputError, ParameterError
-from .evaluate import _fmt, check_targets, prepare_discovery, read_ground_truth, section
+from .evaluate import _fmt, check_targets, prepare_discovery, read_ground_truth, section, section_folders
 
 
 @dataclass(frozen=True)
@@ -545,15 +545,7 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
     ev = ev or ClassesEvalParams()
     dparams = params if params is not None else default_params()
     sparams = shape_params if shape_params is not None else ShapeParams()
-    sec_dir = Path(out) / "classes" if out is not None else None
-    if sec_dir is not None:
-        check_destination(sec_dir / "results.json", force)
-        check_destination(sec_dir / "report.md", force)
-    if work is None:
-        if sec_dir is None:
-            raise ParameterError("the classes section needs an output folder (or a work folder)")
-        work = sec_dir / "work"
-    work = Path(work)
+    sec_dir, work = section_folders("classes", out, work, force)
     t_start = time.perf_counter()
     logs = _logs(Path(log_or_dir), ev)
     results: dict[str, Any] = {}
@@ -681,6 +673,4 @@ def write_report(sec_dir: Path, results: dict[str, Any], per: dict[str, dict[str
     L += [f"| `{k}` | {v} |" for k, v in params.items()]
     with atomic_path(sec_dir / "report.md") as tmp:
         tmp.write_text("\n".join(L) + "\n")
-    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in results.items()}
-    with atomic_path(sec_dir / "results.json") as tmp:
-        tmp.write_text(json.dumps(clean, indent=1, sort_keys=True, default=str) + "\n")
+    write_results_json(sec_dir / "results.json", results)

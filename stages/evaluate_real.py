@@ -48,7 +48,6 @@ the report goes to ``REPO/reports`` instead.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import replace
@@ -58,7 +57,7 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from .artifacts import atomic_path, check_destination
+from .artifacts import atomic_path, check_destination, write_results_json
 from .errors import InputError
 from .evaluate import section
 
@@ -639,6 +638,4 @@ def write_real_report(sec: Path, res: dict[str, Any], detail: dict[str, Any]) ->
     L += [f"| `{k}` | {_f(v)} |" for k, v in sorted(res.items()) if not k.startswith("params.")]
     with atomic_path(sec / "report.md") as tmp:
         tmp.write_text("\n".join(L) + "\n")
-    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in res.items()}
-    with atomic_path(sec / "results.json") as tmp:
-        tmp.write_text(json.dumps(clean, indent=1, sort_keys=True, default=str) + "\n")
+    write_results_json(sec / "results.json", res)

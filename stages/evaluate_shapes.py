@@ -7,16 +7,15 @@ Registered in :data:`stages.evaluate.SECTIONS` when :mod:`stages.evaluate` is im
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .artifacts import atomic_path, check_destination
-from .errors import InputError, OpalError, ParameterError
-from .evaluate import section, read_ground_truth, prepare_discovery, check_targets, _fmt  # noqa: F401
+from .artifacts import atomic_path, write_results_json
+from .errors import InputError, OpalError
+from .evaluate import section, read_ground_truth, prepare_discovery, check_targets, section_folders, _fmt  # noqa: F401
 
 # ---------------------------------------------------------------------------------------------
 # the shapes section (thesis chapter 5): structural shape models from a circling log
@@ -204,14 +203,8 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
     ev = ev or ShapesEvalParams()
     sp = structural or StructuralParams()
     params = params if params is not None else default_params()
-    sec_dir = Path(out) / "shapes" if out is not None else None
-    if sec_dir is not None:
-        check_destination(sec_dir / "results.json", force)
-        check_destination(sec_dir / "report.md", force)
-    if work is None and Path(log_or_dir).is_file():
-        if sec_dir is None:
-            raise ParameterError("evaluating a log needs an output folder (or a work folder)")
-        work = sec_dir / "work"
+    sec_dir, work = section_folders("shapes", out, work, force, needs_work=Path(log_or_dir).is_file(),
+                                    what="evaluating a log")
     t0 = time.perf_counter()
     folder, log = prepare_discovery(log_or_dir, work, params, force)
     t_disc = time.perf_counter() - t0
@@ -267,7 +260,7 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
                          "bv0": bv0[i], "bv1": bv1[i], "e0": e0[i], "e1": e1[i]} for i, k in enumerate(keep)]
     # pose accuracy (the thesis could not measure it) and the ICP peer
     pe_a, pe_r, pe_i, he_a, he_r = [], [], [], [], []
-    t_icp = bv_icp = 0.0
+    t_icp = 0.0
     bv_icp_list = []
     for M, N, u, tr in zip(A, R, used, truth):
         if tr is None:
@@ -499,7 +492,5 @@ def write_shapes_report(sec_dir: Path, res: dict[str, Any], tables: dict[str, An
     L += [f"| `{k}` | {f(v)} |" for k, v in sorted(res.items())]
     with atomic_path(sec_dir / "report.md") as tmp:
         tmp.write_text("\n".join(L) + "\n")
-    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in res.items()}
-    with atomic_path(sec_dir / "results.json") as tmp:
-        tmp.write_text(json.dumps(clean, indent=1, sort_keys=True, default=str) + "\n")
+    write_results_json(sec_dir / "results.json", res)
 

@@ -6,7 +6,6 @@ Registered in :data:`stages.evaluate.SECTIONS` when :mod:`stages.evaluate` is im
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from pathlib import Path
@@ -14,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .artifacts import atomic_path, check_destination
+from .artifacts import atomic_path, check_destination, write_results_json
 from .errors import OpalError
 from .evaluate import section, _mean  # noqa: F401
 
@@ -214,8 +213,6 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
           "the plan and its steps as log messages on `/plan`)."]
     with atomic_path(sec / "report.md") as tmp:
         tmp.write_text("\n".join(L) + "\n")
-    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in res.items()}
-    with atomic_path(sec / "results.json") as tmp:
-        tmp.write_text(json.dumps(clean, indent=1, sort_keys=True, default=str) + "\n")
+    write_results_json(sec / "results.json", res)
 
 

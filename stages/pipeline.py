@@ -144,8 +144,7 @@ class Stage:
     outputs: tuple[str, ...]
     table: str | None                        # the parameter table it reads, or None
     run: Callable[[Path, Path, RunParams], None]   # (log, folder, params) for a log stage
-    fields: tuple[str, ...] | None = None    # the fields of the table it reads (None: all)
-    exclude: tuple[str, ...] = ()            # fields it does not read
+    exclude: tuple[str, ...] = ()            # fields of its table it does not read
     applies: Callable[[Path], bool] | None = None  # whether a log needs it (None: every log)
     doc: str = ""
 
@@ -153,8 +152,6 @@ class Stage:
         if self.table is None:
             return {}
         d = to_dict(params[self.table])
-        if self.fields is not None:
-            d = {k: d[k] for k in self.fields}
         return {k: v for k, v in d.items() if k not in self.exclude}
 
 
@@ -658,10 +655,6 @@ def _one_thread_children() -> Any:
                 os.environ[v] = old
 
 
-def _worker_init() -> None:
-    """Kept for the pools' ``initializer``: nothing to do once the environment is inherited."""
-
-
 def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams | None = None, *,
                  workers: int = 1, scheduler: str | None = None, force: bool = False, distances: bool = False,
                  on_log: Callable[[LogResult], None] | None = None,
@@ -767,8 +760,7 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
             from concurrent.futures import ProcessPoolExecutor, as_completed as completed
 
             with _one_thread_children(), ProcessPoolExecutor(max_workers=min(workers, len(args)),
-                                                             mp_context=mp.get_context("spawn"),
-                                                             initializer=_worker_init) as pool:
+                                                             mp_context=mp.get_context("spawn")) as pool:
                 pf = {pool.submit(run_log, a[0], a[1], params, force): i for i, a in enumerate(args)}
                 for fut in completed(pf):
                     results[pf[fut]] = fut.result()
@@ -865,8 +857,8 @@ def run_distances(folders: Sequence[str], out: str | Path, key: str, params: Run
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        with _one_thread_children(), ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                                         initializer=_worker_init) as pool:
+        with _one_thread_children(), ProcessPoolExecutor(max_workers=workers,
+                                                         mp_context=mp.get_context("spawn")) as pool:
             vals = [v for r in pool.map(distance_block, [list(folders)] * len(blocks), [index] * len(blocks), blocks,
                                         [params] * len(blocks)) for v in r]
     else:

@@ -23,7 +23,6 @@ says so.
 from __future__ import annotations
 
 import base64
-import json
 import math
 import os
 import platform
@@ -37,8 +36,9 @@ from dataclasses import dataclass, field as dc_field, replace
 from pathlib import Path
 from typing import Any
 
-from .artifacts import OPAL_VERSION, atomic_path, check_destination
+from .artifacts import OPAL_VERSION, atomic_path, check_destination, write_results_json
 from .errors import OpalError, ParameterError
+from .evaluate import _COMPARE
 from .params import field, to_dict
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -82,9 +82,8 @@ TIME_TARGETS = {"full": 45 * 60.0, "quick": 10 * 60.0}
 # ---------------------------------------------------------------------------------------------
 # targets
 
-_OPS = {"<": lambda v, t, _: v < t, "<=": lambda v, t, _: v <= t, ">=": lambda v, t, _: v >= t,
-        ">": lambda v, t, _: v > t, "==": lambda v, t, _: v == t,
-        "within": lambda v, t, tol: abs(v - t) <= tol * abs(t)}
+#: the comparisons of :func:`stages.evaluate.check_targets`, and "within" (|v − t| ≤ tolerance × |t|)
+_OPS = (*_COMPARE, "within")
 
 
 @dataclass(frozen=True)
@@ -102,7 +101,10 @@ class Target:
             v = float(v)
         if not isinstance(v, (int, float)) or not math.isfinite(v):
             return None, None
-        return float(v), bool(_OPS[self.op](float(v), self.threshold, self.tolerance))
+        v = float(v)
+        if self.op == "within":
+            return v, abs(v - self.threshold) <= self.tolerance * abs(self.threshold)
+        return v, bool(_COMPARE[self.op](v, self.threshold))
 
 
 def load_targets(path: str | Path = TARGETS_FILE) -> list[Target]:
@@ -275,13 +277,7 @@ def _write_section(sec: Path, results: dict[str, Any], lines: list[str], force: 
     check_destination(sec / "report.md", force)
     with atomic_path(sec / "report.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
-    _write_json(sec / "results.json", results)
-
-
-def _write_json(path: Path, d: dict[str, Any]) -> None:
-    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(clean, indent=1, sort_keys=True, default=str) + "\n")
+    write_results_json(sec / "results.json", results)
 
 
 def environment(rp: ReproParams, profile: str) -> dict[str, Any]:
@@ -391,7 +387,7 @@ def write_index(report: Path, outcomes: list[SectionOutcome], targets: list[Targ
         tmp.write_text(md)
     with atomic_path(report / "index.html") as tmp:
         tmp.write_text(to_html(md, report, title=f"opal reproduction ({profile})"))
-    _write_json(report / "results.json", flat)
+    write_results_json(report / "results.json", flat)
     return flat
 
 

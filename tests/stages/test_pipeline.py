@@ -166,7 +166,7 @@ def test_a_run_killed_outright_resumes_and_clears_its_temporary_files(done: Path
 
 
 def test_process_pool_and_local_cluster_give_identical_artifacts(done: Path, logs: Path, tmp_path: Path):
-    distributed = pytest.importorskip("distributed")
+    import distributed  # a dependency of opal (pyproject): missing, this fails rather than skips
     ref = pl.folder_digests(done)
     pool = pl.run_pipeline([logs], tmp_path / "pool", workers=2, distances=True)
     assert not pool.failed and pl.folder_digests(tmp_path / "pool") == ref

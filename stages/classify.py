@@ -73,7 +73,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
-from scipy.spatial.distance import cdist
 
 from .artifacts import check_destination, read_metadata, read_table, write_table
 from .errors import InputError
@@ -113,15 +112,17 @@ def _flat(V: Image) -> tuple[FloatArray, NDArray[np.int64], NDArray[np.int64]]:
     return pts, np.repeat(np.arange(len(Vp)), sizes), sizes
 
 
-_CHUNK = 1 << 22  # distances computed at once (32 MiB of float64)
+_CHUNK = 1 << 22  # point pairs a block of d_D_matrices can have at most (64 MiB as a sparse matrix)
 
 
 def d_D_matrices(V: Image, W: Image, epsilon: float) -> tuple[FloatArray, FloatArray]:
     """``(A, B)`` with ``A[a, b] = d_D(V_a, W_b)`` (|V|, |W|) and ``B[b, a] = d_D(W_b, V_a)``.
 
-    Both come from one matrix of point distances (computed in chunks of V's snapshots), capped at
-    ε and reduced over the contiguous points of each snapshot with ``minimum.reduceat``. An empty
-    snapshot has d_D 0 against anything; anything has d_D 1 against an empty snapshot.
+    Only point pairs closer than ε cost less than 1, so both come from the sparse distance matrix
+    of those pairs (KD-trees; in blocks of V's snapshots that bound the pairs a block can have to
+    :data:`_CHUNK`): per point its least cost against each snapshot of the other image, then the
+    mean over the contiguous points of each snapshot with ``add.reduceat``. An empty snapshot has
+    d_D 0 against anything; anything has d_D 1 against an empty snapshot.
     """
     Vp = [_points(v) for v in V]
     Wp = [_points(w) for w in W]
@@ -139,7 +140,8 @@ def d_D_matrices(V: Image, W: Image, epsilon: float) -> tuple[FloatArray, FloatA
         return A, B
     pw = np.concatenate([Wp[k] for k in iw])
     nw = np.array([len(Wp[k]) for k in iw])
-    starts_w = np.r_[0, np.cumsum(nw)[:-1]]
+    snap_w = np.repeat(np.arange(len(iw)), nw)
+    tree_w = cKDTree(pw)
     cost_w = np.ones((len(pw), len(Vp)))  # per W point, its least cost against each V snapshot
     i = 0
     while i < len(iv):
@@ -150,13 +152,16 @@ def d_D_matrices(V: Image, W: Image, epsilon: float) -> tuple[FloatArray, FloatA
         block = iv[i:j]
         pv = np.concatenate([Vp[k] for k in block])
         nv = np.array([len(Vp[k]) for k in block])
-        starts_v = np.r_[0, np.cumsum(nv)[:-1]]
-        cost = np.minimum(1.0, cdist(pv, pw) / epsilon)
-        per_w = np.minimum.reduceat(cost, starts_w, axis=1)          # (points of block, |W'|)
-        A[np.ix_(block, iw)] = np.add.reduceat(per_w, starts_v, axis=0) / nv[:, None]
-        cost_w[:, block] = np.minimum.reduceat(cost, starts_v, axis=0).T  # (points of W, |block|)
+        snap_v = np.asarray(block)[np.repeat(np.arange(len(block)), nv)]
+        pairs = cKDTree(pv).sparse_distance_matrix(tree_w, epsilon, output_type="ndarray")
+        c = pairs["v"] / epsilon
+        cost_v = np.ones((len(pv), len(iw)))  # per point of the block, against each W snapshot
+        # on flat indices: numpy's fast path for ufunc.at takes one 1-D index
+        np.minimum.at(cost_v.reshape(-1), pairs["i"] * len(iw) + snap_w[pairs["j"]], c)
+        np.minimum.at(cost_w.reshape(-1), pairs["j"] * len(Vp) + snap_v[pairs["i"]], c)
+        A[np.ix_(block, iw)] = np.add.reduceat(cost_v, np.r_[0, np.cumsum(nv)[:-1]], axis=0) / nv[:, None]
         i = j
-    B[np.ix_(iw, iv)] = (np.add.reduceat(cost_w, starts_w, axis=0) / nw[:, None])[:, iv]
+    B[np.ix_(iw, iv)] = (np.add.reduceat(cost_w, np.r_[0, np.cumsum(nw)[:-1]], axis=0) / nw[:, None])[:, iv]
     return A, B
 
 
@@ -185,7 +190,8 @@ def d_prime_points(pts_v: FloatArray, sizes_v: NDArray[np.int64], tree_w: cKDTre
     if len(pts_v):
         pairs = cKDTree(pts_v).sparse_distance_matrix(tree_w, epsilon, output_type="ndarray")
         if len(pairs):
-            np.minimum.at(cost, (pairs["i"], snap_w[pairs["j"]]), pairs["v"] / epsilon)
+            # on the flat index: numpy's fast path for ufunc.at is one 1-D index (~6x the 2-D one)
+            np.minimum.at(cost.reshape(-1), pairs["i"] * n_w + snap_w[pairs["j"]], pairs["v"] / epsilon)
     ne = sizes_v > 0
     per = np.zeros((len(sizes_v), n_w))   # d_D(v_a, w_b); an empty v_a: 0
     if ne.any():

@@ -10,6 +10,8 @@ orientations, but ... visible errors in translation"). Each solver starts from t
 
   lm        ours, the default: LM on BV with the analytic Jacobian, positions first, then full poses
   lm+prior  the same with a weak pull to the localisation poses (lm_prior_weight 1e-3; not pure BV)
+  lm+head   the same with the pull on the headings only (heading_prior 0.01 m, the structural models'
+            default: StructuralParams.align; not pure BV)
   nm        the thesis's scipy Nelder–Mead over every pose (adaptive, maxfev = N·dims)
   icp       point-to-point ICP, each scan against the accumulated model, 2 refinement sweeps
   icp-xy    the same fitting translations only (headings trusted)
@@ -88,6 +90,7 @@ def main() -> None:
     solvers = {
         "lm": (lambda M: align(M).model, a.repeats),
         "lm+prior": (lambda M: align(M, AlignParams(lm_prior_weight=1e-3)).model, a.repeats),
+        "lm+head": (lambda M: align(M, AlignParams(heading_prior=0.01)).model, a.repeats),
         "nm": (lambda M: align(M, AlignParams(solver="nelder-mead",
                                               nm_maxfev_per_dim=a.nm_maxfev_per_dim)).model, 1),
         "icp": (lambda M: icp_align(M).model, a.repeats),

@@ -57,7 +57,12 @@ truth, about a beam gap (1°, ~2 cm at 1.2 m) wide, chiefly along a turn of one 
 Which point of it a solver returns depends on its path: ours first moves the positions with the
 headings held (localisation's headings are the accurate part, §5.5.1: "For fixed orientations, the
 objective function is a piecewise smooth quadratic function"), then frees every variable, damping
-steps in units of the expected pose error (``pose_sigma_xy``, ``pose_sigma_theta``).
+steps in units of the expected pose error (``pose_sigma_xy``, ``pose_sigma_theta``). On a porous object
+(a chair's legs) the flat region is wide: BV alone let the headings of a circled red chair drift by
+0.1–0.2 rad (5–10 cm pose errors). ``heading_prior`` (ours; 0 = the thesis's objective) adds
+``(w Δθ_S / σ_θ)²`` per scan, a pull towards the localisation's headings, which §5.5.1 calls accurate;
+``StructuralParams`` uses ``w = 0.01 m``, the sensor's precision: a heading one ``σ_θ`` off costs as
+much as a 1 cm error vector.
 
 References
 ----------
@@ -148,6 +153,13 @@ class AlignParams:
                                    doc="LM: adds (w·Δ/σ)² per pose variable to BV, a weak pull towards the "
                                        "localisation poses that resolves BV's flat directions (ours; 0 = "
                                        "pure BV, the thesis's objective)")
+    # ours: "This yields accurate orientations, but can suffer from visible errors in translation"
+    # (§5.5.1). BV is flat along a turn of one scan about the object (zero on a region about a beam gap
+    # wide); without a pull the solver stops wherever it first reaches the region's edge
+    heading_prior: float = field(0.0, unit="m", lo=0.0, hi=1.0,
+                                 doc="adds (w·Δθ/σ_θ)² per heading to BV: w is the error-vector length "
+                                     "(m) that costs as much as a heading one σ_θ from its localisation "
+                                     "value (0 = pure BV, the thesis's objective; both solvers)")
 
     def __post_init__(self) -> None:
         validate(self)
@@ -786,7 +798,7 @@ def _solve_lm(obj: _Objective, p: AlignParams) -> tuple[FloatArray, bool, str]:
     """
     m = obj.pk.m
     scale = np.tile([p.pose_sigma_xy, p.pose_sigma_xy, p.pose_sigma_theta], m - 1)
-    prior = 1.0 / scale * p.lm_prior_weight if p.lm_prior_weight > 0 else None
+    prior = _prior(p, m)
     x = np.zeros(3 * (m - 1))
     stages = [np.tile([True, True, False], m - 1)] if p.lm_translation_first else []
     stages.append(np.ones(3 * (m - 1), dtype=bool))
@@ -804,13 +816,27 @@ def _solve_lm(obj: _Objective, p: AlignParams) -> tuple[FloatArray, bool, str]:
     return x, ok, "; ".join(msgs)
 
 
+def _prior(p: AlignParams, m: int) -> FloatArray | None:
+    """(3(m−1),) the weights ``c`` of the prior term ``Σ (c_i x_i)²`` on the pose offsets, or None:
+    ``lm_prior_weight / σ`` on every variable, and ``heading_prior / σ_θ`` on the headings."""
+    if p.lm_prior_weight <= 0 and p.heading_prior <= 0:
+        return None
+    scale = np.tile([p.pose_sigma_xy, p.pose_sigma_xy, p.pose_sigma_theta], m - 1)
+    c2 = (p.lm_prior_weight / scale) ** 2
+    c2[2::3] += (p.heading_prior / p.pose_sigma_theta) ** 2
+    return np.sqrt(c2)
+
+
 def _solve_nm(obj: _Objective, p: AlignParams) -> tuple[FloatArray, bool, str]:
-    """The thesis's optimiser (§5.5): scipy's Nelder–Mead over every free pose offset."""
+    """The thesis's optimiser (§5.5): scipy's Nelder–Mead over every free pose offset (on BV plus the
+    same prior terms as LM when they are set)."""
     n = 3 * (obj.pk.m - 1)
     x0 = np.zeros(n)
     steps = np.tile([p.pose_sigma_xy, p.pose_sigma_xy, p.pose_sigma_theta], obj.pk.m - 1)
     simplex = np.vstack([x0, np.diag(steps)])
-    sol = optimize.minimize(obj.bv, x0, method="Nelder-Mead",
+    prior = _prior(p, obj.pk.m)
+    fun = obj.bv if prior is None else (lambda x: obj.bv(x) + float(np.sum((prior * x) ** 2)))
+    sol = optimize.minimize(fun, x0, method="Nelder-Mead",
                             options={"initial_simplex": simplex, "xatol": p.nm_xatol, "fatol": p.nm_fatol,
                                      "maxfev": p.nm_maxfev_per_dim * n, "maxiter": p.nm_maxfev_per_dim * n,
                                      "adaptive": p.nm_adaptive})

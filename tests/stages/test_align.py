@@ -408,3 +408,35 @@ def test_fast_solver_matches_or_beats_nelder_mead() -> None:
     assert lm.bv_after <= nm.bv_after + 1e-9
     assert lm.max_exterior_after < 0.01 and nm.max_exterior_after < 0.01
     assert lm.n_evaluations * 20 < nm.n_evaluations
+
+
+def test_heading_prior_keeps_a_porous_chair_from_turning_along_bvs_flat_direction() -> None:
+    # the red chair's legs and rim arcs leave BV zero over a wide region of poses: BV alone lets the
+    # headings drift (a turn of a scan about the chair); the heading prior pulls them to the
+    # localisation's accurate headings (§5.5.1) and the positions follow within about a centimetre
+    drift = []
+    for seed in (0, 1, 2):
+        truth, noisy = circle_model("red-chair", n=10, sigma_xy=0.04, sigma_theta=0.0087, seed=seed)
+        free = align(noisy)
+        held = align(noisy, AlignParams(heading_prior=0.01))
+        turn = np.abs(A._wrap(held.model.poses[:, 2] - noisy.poses[:, 2]))
+        assert held.max_exterior_after < 0.01 and held.bv_after < 0.01 * held.bv_before
+        assert np.max(turn) < 0.02
+        pos, head = pose_errors(held.model.poses, truth.poses)
+        assert np.median(pos) < 0.015 and np.median(head) < 0.01
+        drift.append(float(np.max(np.abs(A._wrap(free.model.poses[:, 2] - noisy.poses[:, 2])))))
+    assert max(drift) > 0.05      # the flat direction the prior resolves
+
+
+def test_heading_prior_is_the_same_objective_for_both_solvers() -> None:
+    truth, noisy = circle_model("red-chair", n=5, sigma_xy=0.04, sigma_theta=0.0087, seed=3)
+    p = AlignParams(heading_prior=0.01)
+    lm = align(noisy, p)
+    nm = align(noisy, AlignParams(heading_prior=0.01, solver="nelder-mead", nm_maxfev_per_dim=200))
+    prior = A._prior(p, 5)
+    assert prior is not None and prior.shape == (12,)
+    assert np.allclose(prior[2::3], 0.01 / p.pose_sigma_theta) and np.allclose(prior[0::3], 0.0)
+    assert A._prior(AlignParams(), 5) is None
+    for r in (lm, nm):
+        turn = np.abs(A._wrap(r.model.poses[:, 2] - noisy.poses[:, 2]))
+        assert np.max(turn) < 0.02 and r.bv_after < 0.1 * r.bv_before

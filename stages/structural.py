@@ -44,10 +44,18 @@ the thesis, all ours and all parameters:
   exist beyond each bound beam: a porous object cut off by the field of view's edge has a "bound"
   that passes through a gap between its parts while more of it lies beyond the last beam. Solid
   objects keep the thesis's rule (the bound beam exists).
-* *Which scans.* Of the usable scans at most ``max_scans`` are kept, spread over the bearings of the
-  laser around the object (:func:`spread_views`; BV has a term per ordered pair of scans, so its cost
-  grows with the square of their number). Spread in time instead, the turns in place at the corners
-  of the robot's square gave most of a model's scans from one place.
+* *Which scans.* Of the usable scans at most ``max_scans`` (32) are kept, spread over the bearings of
+  the laser around the object (:func:`spread_views`; BV has a term per ordered pair of scans, so its
+  cost grows with the square of their number), starting from the scan with the most beams on the
+  object and, of scans from nearly one bearing, preferring more beams (``view_quality_weight``).
+  Spread in time instead, the turns in place at the corners of the robot's square gave most of a
+  model's scans from one place; started from the first scan, the sampling took the robot's approach
+  from 2 m, where an office chair showed 4 beams and BV left that scan free to slide 8-10 cm into the
+  chair's hull (a porous object's points may lie anywhere inside the others' bounds). With 16 scans
+  instead of 32, the porous models saw fewer sides (big chair: perimeter σ 3.6 cm against 1.5 cm).
+* *Headings.* ``align.heading_prior`` (0.01 m) pulls each heading towards its localisation value
+  (:class:`stages.align.AlignParams`): BV is flat along a turn of a scan about the object, and on the
+  porous chairs the headings drifted (5-15 cm pose errors on circling seeds 1-2).
 * *Inconsistent scans.* The simulated laser's rays are thin: a part narrower than the gap between
   two beams (an office chair's 2 cm arm post end-on, a wheelchair's 2.5 cm tubes at 1.4 m) can be
   missed, and the bound ray of that scan then passes through the object, violated even at the true
@@ -156,9 +164,15 @@ class StructuralParams:
                              doc="a scan whose support has fewer beams is dropped")
     min_scans: int = field(8, unit="scans", lo=2, hi=100_000,
                            doc="a group with fewer usable scans yields no model")
-    max_scans: int = field(16, unit="scans", lo=2, hi=100_000,
+    max_scans: int = field(32, unit="scans", lo=2, hi=100_000,
                            doc="at most this many usable scans per model, spread over the bearings of "
                                "the laser around the object (spread_views)")
+    # ours: a radial approach gives many scans from one bearing, the first from far away with a few
+    # beams on the object (4 beams of an office chair at 2.2 m: weakly constrained by BV, flung 10 cm)
+    view_quality_weight: float = field(0.05, unit="rad", lo=0.0, hi=10.0,
+                                       doc="spread_views: the bearing distance (0.05 rad ≈ 3°) worth the "
+                                           "largest support (beams on the object); 0 = bearings alone, "
+                                           "from the first scan")
     # ours: the simulator's thin rays miss thin parts (chair legs, 1.25-2.5 cm) between 1° beams; a scan
     # that missed one at its edge has a bound ray through the object, violated even at the true poses
     reject_tolerance: float = field(0.01, unit="m", lo=0.0, hi=10.0,
@@ -185,9 +199,12 @@ class StructuralParams:
     # sides a big porous object is seen from with both bounds (10: several models from one side, which
     # f_C cannot tell from a bigger or smaller chair). Applied to porous observations only: on solid
     # objects the margin costs the views that cover their far sides
-    align: AlignParams = field(AlignParams(bound_margin=7), doc="BV alignment (solver, error vectors, "
-                               "bound_margin 7 beams: a porous object cut off by the field of view's "
-                               "edge has a bound ray through a gap between its parts)")
+    # ours: heading_prior 0.01 m (the sensor's precision) holds BV's flat direction, a turn of a scan
+    # about the object (porous chairs: 5-15 cm pose errors without it on circling seeds 1-2)
+    align: AlignParams = field(AlignParams(bound_margin=7, heading_prior=0.01), doc="BV alignment (solver, "
+                               "error vectors; bound_margin 7 beams: a porous object cut off by the field "
+                               "of view's edge has a bound ray through a gap between its parts; "
+                               "heading_prior 0.01 m: the localisation's headings are accurate, §5.5.1)")
 
     def __post_init__(self) -> None:
         validate(self)
@@ -221,22 +238,35 @@ class _Segment:
     rows: list[int] = dc_field(default_factory=list)
 
 
-def spread_views(positions: np.ndarray, centre: np.ndarray, k: int) -> np.ndarray:
+def spread_views(positions: np.ndarray, centre: np.ndarray, k: int, quality: np.ndarray | None = None,
+                 quality_weight: float = 0.0) -> np.ndarray:
     """Indices (sorted) of at most ``k`` of the laser ``positions`` (n, 2) spread as evenly as possible
-    over the bearings around ``centre``: farthest-point sampling on the circle of bearings, starting
-    from the first (ours). A robot that turns in place in front of an object takes many scans from one
-    place; spreading in time would give that place most of a model's scans."""
+    over the bearings around ``centre``: farthest-point sampling on the circle of bearings (ours). A
+    robot that turns in place in front of an object takes many scans from one place; spreading in time
+    would give that place most of a model's scans.
+
+    With ``quality`` (n,) (e.g. the support's size) the sampling starts from the best scan and scores
+    each candidate by its bearing distance (rad) plus ``quality_weight · quality / max(quality)``: of
+    scans from nearly one bearing (a radial approach) the better is taken. Without it, it starts from
+    the first and time order breaks ties."""
     n = len(positions)
     if n <= k:
         return np.arange(n)
     b = np.arctan2(positions[:, 1] - centre[1], positions[:, 0] - centre[0])
-    sel = [0]
-    d = np.abs((b - b[0] + np.pi) % (2 * np.pi) - np.pi)
+    bonus = np.zeros(n)
+    first = 0
+    if quality is not None and quality_weight > 0:
+        q = np.asarray(quality, dtype=np.float64)
+        bonus = quality_weight * q / max(float(q.max()), 1e-12)
+        first = int(np.argmax(q))
+    sel = [first]
+    d = np.abs((b - b[first] + np.pi) % (2 * np.pi) - np.pi)
+    d[first] = -np.inf
     for _ in range(k - 1):
-        j = int(np.argmax(d))          # the first of the farthest (time order breaks ties)
+        j = int(np.argmax(d + bonus))  # the first of the best (time order breaks ties)
         sel.append(j)
         d = np.minimum(d, np.abs((b - b[j] + np.pi) % (2 * np.pi) - np.pi))
-        d[j] = -1.0
+        d[j] = -np.inf
     return np.sort(np.asarray(sel, dtype=np.intp))
 
 
@@ -437,7 +467,8 @@ def build_model(obs: Observation, data: ScanData, params: StructuralParams | Non
     if u.size < p.min_scans:
         return None, (f"{u.size} usable scans (< min_scans {p.min_scans}; {n_nb} without a bound, {n_occ} "
                       f"occluded, {n_bad} with a NaN pose)")
-    keep = u[spread_views(np.array([cand[k][2][:2] for k in u]).reshape(-1, 2), obs.centre, p.max_scans)]
+    keep = u[spread_views(np.array([cand[k][2][:2] for k in u]).reshape(-1, 2), obs.centre, p.max_scans,
+                          np.array([cand[k][1].support.size for k in u]), p.view_quality_weight)]
     n_thin = int(u.size - keep.size)
     kept = [cand[k] for k in keep]
     model = ShapeModel(tuple(c[1] for c in kept), np.array([c[2] for c in kept], dtype=np.float64))
@@ -463,7 +494,8 @@ def build_model(obs: Observation, data: ScanData, params: StructuralParams | Non
         if p.reject_replace:
             pool = u[~rejected[u]]
             keep = pool[spread_views(np.array([cand[k][2][:2] for k in pool]).reshape(-1, 2), obs.centre,
-                                     p.max_scans)]
+                                     p.max_scans, np.array([cand[k][1].support.size for k in pool]),
+                                     p.view_quality_weight)]
         else:
             keep = keep[keep_mask]
         kept = [cand[k] for k in keep]

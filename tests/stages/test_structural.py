@@ -89,6 +89,20 @@ def test_spread_views_covers_the_bearings_not_the_time() -> None:
     assert spread_views(pos[:3], np.zeros(2), 4).tolist() == [0, 1, 2]
 
 
+def test_spread_views_prefers_scans_with_more_beams_on_the_object() -> None:
+    # a radial approach: five scans from (nearly) one bearing, the first far away with few beams, then
+    # three other sides; without quality the far first scan is taken, with it the nearest
+    a = np.r_[np.linspace(0.0, 0.01, 5), [math.pi / 2, math.pi, -math.pi / 2]]
+    r = np.r_[[2.2, 1.9, 1.6, 1.3, 1.1], [1.2, 1.2, 1.2]]
+    pos = np.c_[np.cos(a), np.sin(a)] * r[:, None]
+    beams = np.r_[[4, 8, 12, 16, 20], [15, 15, 15]]
+    plain = spread_views(pos, np.zeros(2), 4)
+    best = spread_views(pos, np.zeros(2), 4, beams, 0.05)
+    assert plain.tolist() == [0, 5, 6, 7]
+    assert best.tolist() == [4, 5, 6, 7]
+    assert spread_views(pos, np.zeros(2), 4, beams, 0.0).tolist() == plain.tolist()
+
+
 def _tables(rows: list[tuple[int, int, float, float]]) -> tuple[pa.Table, pa.Table]:
     """(tracker, scan, centre x, centre y) rows → snapshot and track tables (10 Hz scans, beams 40..49)."""
     snaps = pa.table({"snapshot_id": pa.array(range(len(rows)), pa.int64()),

@@ -722,21 +722,43 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
     if client is not None:
         from distributed import as_completed
 
-        futs = client.map(run_log, [a[0] for a in args], [a[1] for a in args], params=params, force=force,
-                          pure=False)
-        for st in cls_steps:
-            i = index[st.log]  # type: ignore[index]
-            # ahead of the logs still queued, so the chain keeps pace instead of trailing at the end
-            prev = client.submit(classify_after, futs[i], args[i][1], prev, st.key, st.state != "cached", params,
-                                 force, pure=False, priority=10)
+        # Logs go in no faster than the cluster has threads: a log queued on a busy worker would
+        # start before the chain's next link (ready only when the log before it is done), and the
+        # chain would trail to the end, each link then waiting for the last (measured: 6 of 8
+        # links run one after another after the last log). Each link is submitted as soon as
+        # its log is done, before the next log, and has priority over logs.
+        slots = max(1, sum(client.nthreads().values()))
+        pending_dask = list(cls_steps)
+        at: dict[str, int] = {}
+        ac = as_completed(loop=client.loop)
+
+        def submit_log(i: int) -> None:
+            fut = client.submit(run_log, args[i][0], args[i][1], params=params, force=force, pure=False)
+            at[fut.key] = i
+            ac.add(fut)
+
+        def link() -> None:
+            nonlocal prev
+            while pending_dask and results[index[pending_dask[0].log]] is not None:  # type: ignore[index]
+                st = pending_dask.pop(0)
+                i = index[st.log]  # type: ignore[index]
+                prev = client.submit(classify_after, results[i], args[i][1], prev, st.key, st.state != "cached",
+                                     params, force, pure=False, priority=10)
+
+        for i in range(min(slots, len(args))):
+            submit_log(i)
+        nxt = min(slots, len(args))
+        for fut in ac:
+            r = fut.result()
+            results[at.pop(fut.key)] = r
+            on_log(r)
+            link()
+            if nxt < len(args):
+                submit_log(nxt)
+                nxt += 1
         if final and prev is not None:
             tasks.append(("classes", client.submit(publish_classes, prev, str(out), final[0].key, force, pure=False,
                                                    priority=10), final[0]))
-        at = {f.key: i for i, f in enumerate(futs)}
-        for fut in as_completed(futs, loop=client.loop):
-            r = fut.result()
-            results[at[fut.key]] = r
-            on_log(r)
     else:
         pending = list(cls_steps)
         failed_chain = False

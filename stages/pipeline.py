@@ -59,7 +59,7 @@ import os
 import shutil
 import time
 import warnings
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field as dc_field
 from pathlib import Path
 from typing import Any
@@ -694,6 +694,15 @@ def classify_after(result: LogResult, folder: str, prev: str | None, key: str, r
     return run_classify_step(folder, prev, key, params, force, rerun=rerun)
 
 
+def _ready_links(pending: list[StepPlan], results: Sequence[LogResult | None], index: dict[str, int],
+                 stop: Callable[[], bool] = lambda: False) -> Iterator[tuple[StepPlan, int]]:
+    """Pop the class-set steps whose turn has come (their log is done, in log order) with their
+    log's number, until one is not ready or ``stop()``."""
+    while pending and not stop() and results[index[pending[0].log]] is not None:  # type: ignore[index]
+        st = pending.pop(0)
+        yield st, index[st.log]  # type: ignore[index]
+
+
 def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: RunParams, force: bool,
              workers: int, client: Any, distances: bool, on_log: Callable[[LogResult], None],
              on_fleet: Callable[[str, str], None], on_stage: Callable[[str, str], None] | None
@@ -739,9 +748,7 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
 
         def link() -> None:
             nonlocal prev
-            while pending_dask and results[index[pending_dask[0].log]] is not None:  # type: ignore[index]
-                st = pending_dask.pop(0)
-                i = index[st.log]  # type: ignore[index]
+            for st, i in _ready_links(pending_dask, results, index):
                 prev = client.submit(classify_after, results[i], args[i][1], prev, st.key, st.state != "cached",
                                      params, force, pure=False, priority=10)
 
@@ -766,9 +773,7 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
         def advance() -> None:
             """Classify every log whose turn has come (its chain is done)."""
             nonlocal prev, failed_chain
-            while pending and not failed_chain and results[index[pending[0].log]] is not None:  # type: ignore[index]
-                st = pending.pop(0)
-                i = index[st.log]  # type: ignore[index]
+            for st, i in _ready_links(pending, results, index, lambda: failed_chain):
                 try:
                     prev = classify_after(results[i], args[i][1], prev, st.key, st.state != "cached", params,
                                           force)  # type: ignore[arg-type]

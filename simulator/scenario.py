@@ -29,7 +29,9 @@ A scenario is a TOML file in ``data/scenarios/``. Its tables:
     radially onto that circle), ``circle`` (``target`` label,
     ``radius`` m, ``sides``, ``laps``, ``ccw``), ``babble`` (``duration``, ``hold`` s, ``v`` and ``w``
     command sets), and the instantaneous world edits ``place`` (``target``, ``pose`` or ``in_view``
-    ``= {distance = [lo, hi], bearing = [lo, hi]}`` relative to the robot), ``remove`` (``target``)
+    ``= {distance = [lo, hi], bearing = [lo, hi]}`` relative to the robot, or ``{gap = [lo, hi],
+    bearing = [lo, hi]}``: that much free space between the object and the robot's disc and bumper,
+    along the bearing), ``remove`` (``target``)
     and ``move`` (``target``, ``pose``, ``unseen = true`` to wait until no beam sees the object),
     and ``teleport_robot`` (``pose`` or ``region = [[xmin, ymin], [xmax, ymax]]``).
 ``[circling]`` / ``[babbling]``
@@ -266,21 +268,30 @@ def expand_circling(cfg: dict[str, Any], objects: list[ObjectSpec], steps: list[
     return {"observations": n_obs, "objects": names, "occasions": len(occasions)}
 
 
+def _babbling_view(cfg: dict[str, Any], k: int) -> dict[str, Any]:
+    """Where trial ``k`` (from 0) sets the object down: the ``placement`` tables in turn (each a ``gap``
+    [lo, hi] m between the object and the robot's outline, or a ``distance`` [lo, hi] m from the
+    robot's centre, and a ``bearing`` [lo, hi] rad), else the ``[babbling]`` table's own keys."""
+    places = cfg.get("placement") or [cfg]
+    pl = places[k % len(places)]
+    where = {"gap": pl["gap"]} if "gap" in pl else {"distance": pl.get("distance", [0.6, 2.0])}
+    return where | {"bearing": pl.get("bearing", [-0.7, 0.7])}
+
+
 def expand_babbling(cfg: dict[str, Any], objects: list[ObjectSpec], steps: list[dict[str, Any]],
                     catalogue: dict[str, ObjectModel], src: str) -> dict[str, Any]:
     """Motor babbling (thesis §6.5): ``trials`` of ``trial_duration`` s; at each trial's start the
-    robot is set down somewhere in ``region`` and the ``object`` is placed in its view
-    (``distance`` [lo, hi] m, ``bearing`` [lo, hi] rad); then it holds random commands from
-    ``v`` × ``w`` for ``hold`` s each."""
+    robot is set down somewhere in ``region`` and the ``object`` is placed in its view (``distance``
+    [lo, hi] m from the robot's centre or ``gap`` [lo, hi] m of free space to its outline, and
+    ``bearing`` [lo, hi] rad; or the ``placement`` tables in turn, trial after trial:
+    :func:`_babbling_view`); then it holds random commands from ``v`` × ``w`` for ``hold`` s each."""
     obj = str(cfg.get("object", "recycle-bin"))
     spec = _add_object(objects, catalogue, {"name": obj, "label": obj, "present": False}, src)
     trials = int(cfg.get("trials", 10))
     for k in range(trials):
         steps += [{"type": "remove", "target": spec.label} if k else {"type": "wait", "duration": 0.0},
                   {"type": "teleport_robot", "region": cfg.get("region", [[-1.0, -1.0], [1.0, 1.0]])},
-                  {"type": "place", "target": spec.label,
-                   "in_view": {"distance": cfg.get("distance", [0.6, 2.0]),
-                               "bearing": cfg.get("bearing", [-0.7, 0.7])}, "trial": k + 1},
+                  {"type": "place", "target": spec.label, "in_view": _babbling_view(cfg, k), "trial": k + 1},
                   {"type": "babble", "duration": float(cfg.get("trial_duration", 60.0)),
                    "hold": float(cfg.get("hold", 2.0)), "v": cfg.get("v", [-0.2, 0.0, 0.2]),
                    "w": cfg.get("w", [-0.4, 0.0, 0.4])}]
@@ -505,8 +516,9 @@ class Simulation:
             self.sent.pop(o.entity_id, None)
             self.removed.append(o.entity_id)
 
-    def _free_spot(self, pose: Pose, radius: float) -> bool:
-        """No wall, furniture, present object or the robot within ``radius`` + margin of ``pose``."""
+    def _free_spot(self, pose: Pose, radius: float, robot_clearance: float = 0.35) -> bool:
+        """No wall, furniture, present object or the robot within ``radius`` + margin of ``pose``
+        (``robot_clearance``: free space kept between the object's and the robot's bounding circles)."""
         p = np.array(pose[:2])
         sh = self.static_shapes
         if len(sh.seg_a):
@@ -515,13 +527,61 @@ class Simulation:
             if np.min(np.linalg.norm(sh.seg_a + t[:, None] * ab - p, axis=1)) < radius + 0.15:
                 return False
         rx, ry, _ = self.phys.robot_pose()
-        if math.hypot(rx - p[0], ry - p[1]) < radius + self.sc.robot.radius + 0.35:
+        if math.hypot(rx - p[0], ry - p[1]) < radius + self.sc.robot.radius + robot_clearance:
             return False
         for eid, o in self.present.items():
             q = self.phys.pose(eid)
             if math.hypot(q[0] - p[0], q[1] - p[1]) < radius + o.model.radius + 0.1:
                 return False
         return True
+
+    def _robot_gap(self, o: ObjectSpec, pose: Pose) -> float:
+        """Free space (m) between the object at ``pose`` and the robot's outline (disc and bumper);
+        negative when they overlap. From the object's outline sampled every 5 mm (babbling only)."""
+        rp = self.sc.robot
+        rx, ry, rth = self.phys.robot_pose()
+        c, sn = math.cos(pose[2]), math.sin(pose[2])
+        pts = []
+        for part in o.model.parts:
+            if part.kind == "circle":
+                n = max(8, int(math.ceil(2 * math.pi * part.radius / 0.005)))
+                a = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
+                pts.append(part.center + part.radius * np.column_stack([np.cos(a), np.sin(a)]))
+            else:
+                v = np.asarray(part.verts)
+                ends = np.roll(v, -1, axis=0) if part.kind == "poly" else v[1:]
+                for a, b in zip(v[: len(ends)], ends):
+                    n = max(1, int(math.ceil(float(np.hypot(*(b - a))) / 0.005)))
+                    f = np.linspace(0.0, 1.0, n, endpoint=False)[:, None]
+                    pts.append(a + f * (b - a))
+        p = np.vstack(pts)
+        p = np.column_stack([c * p[:, 0] - sn * p[:, 1] + pose[0] - rx, sn * p[:, 0] + c * p[:, 1] + pose[1] - ry])
+        cr, sr = math.cos(rth), math.sin(rth)
+        q = np.column_stack([cr * p[:, 0] + sr * p[:, 1], -sr * p[:, 0] + cr * p[:, 1]])  # robot frame
+        disc = np.hypot(q[:, 0], q[:, 1]) - rp.radius
+        x0, x1 = rp.bumper_x - 0.5 * rp.bumper_depth, rp.bumper_front
+        hw = 0.5 * rp.bumper_width
+        dx = np.maximum(np.maximum(x0 - q[:, 0], q[:, 0] - x1), 0.0)
+        dy = np.maximum(np.abs(q[:, 1]) - hw, 0.0)
+        inside = (q[:, 0] >= x0) & (q[:, 0] <= x1) & (np.abs(q[:, 1]) <= hw)
+        box = np.where(inside, -1.0, np.hypot(dx, dy))
+        return float(min(disc.min(), box.min()))
+
+    def _gap_spot(self, o: ObjectSpec, gap: list[float], bearing: list[float]) -> Pose:
+        """Babbling placement (thesis §6.5, the experimenter puts the object in view): a bearing and a
+        heading at random, then the object slid out along the ray from the robot's centre until
+        ``gap`` (a random draw in [lo, hi] m) separates it from the robot's disc and bumper."""
+        rx, ry, rth = self.phys.robot_pose()
+        for _ in range(200):
+            g, b = self.prog_rng.uniform(*map(float, gap)), self.prog_rng.uniform(*map(float, bearing))
+            th = float(self.prog_rng.uniform(-np.pi, np.pi))
+            for r in np.arange(0.0, 4.0, 0.002):
+                pose = (rx + r * math.cos(rth + b), ry + r * math.sin(rth + b), th)
+                if self._robot_gap(o, pose) >= g:
+                    break
+            if self._free_spot(pose, o.model.radius, robot_clearance=-math.inf):
+                return pose
+        raise InputError(f"{self.sc.source}: found no free spot in view for {o.label}")
 
     def _edit(self, s: dict[str, Any], t: float) -> bool:
         """Apply an instantaneous step; False when it must wait (``move ... unseen``)."""
@@ -543,7 +603,9 @@ class Simulation:
             return True
         if kind == "move" and s.get("unseen", False) and self.unseen.get(o.entity_id, 0) < self.sc.sim.unseen_scans:
             return False
-        if "in_view" in s:
+        if "in_view" in s and "gap" in s["in_view"]:
+            pose = self._gap_spot(o, s["in_view"]["gap"], s["in_view"]["bearing"])
+        elif "in_view" in s:
             d_lo, d_hi = s["in_view"]["distance"]
             b_lo, b_hi = s["in_view"]["bearing"]
             rx, ry, rth = self.phys.robot_pose()

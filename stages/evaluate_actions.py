@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 
 from .artifacts import atomic_path, write_results_json
 from .evaluate import section, section_folders  # noqa: F401
@@ -89,6 +90,62 @@ def push_probe(obj: str = "recycle-bin", v: float = 0.2, step_s: float = 1.0
     return tuple(rows)
 
 
+APPROACH_DISTANCES = (0.5, 0.75, 1.0, 1.5)
+
+
+@functools.lru_cache(maxsize=4)
+def approach_probe(obj: str = "recycle-bin", v: float = 0.2, step_s: float = 1.0
+                   ) -> tuple[tuple[int, float], ...]:
+    """What one straight step at ``v`` does to distance(τ) of ``obj`` standing free ahead of the robot:
+    rows ``(bearing°, median −δ m)`` over the object's centre at ``APPROACH_DISTANCES`` m from the
+    laser and ``PROBE_HEADINGS`` object headings. −δ is the change of the least exact range over the
+    beams that hit the object (eq. 6.14) between the simulator's laser before and after the step; the
+    robot's motion is the simulator's physics (acceleration included). The experimenter's knowledge
+    behind IV's required angles (the bearing beyond which the approach cannot close the distance by ε)."""
+    from simulator.catalogue import load_catalogue
+    from simulator.laser import Laser, LaserParams
+    from simulator.physics import PhysicsWorld
+    from simulator.robot import RobotParams
+
+    model = load_catalogue()[obj]
+    rp, lp = RobotParams(), LaserParams()
+    w = PhysicsWorld(dt=1 / 120)
+    w.add_robot(rp, (0.0, 0.0, 0.0))
+    w.set_robot_velocity(v, 0.0)
+    w.step(int(round(step_s * 120)))
+    x1, y1, th1 = w.robot_pose()
+    laser = Laser(lp)
+    rng = np.random.default_rng(0)
+    poses = [(lp.mount_x, 0.0, 0.0), (x1 + lp.mount_x * math.cos(th1), y1 + lp.mount_x * math.sin(th1), th1)]
+    rows = []
+    for b_deg in PROBE_BEARINGS_DEG:
+        b = math.radians(b_deg)
+        out = []
+        for d in APPROACH_DISTANCES:
+            for th in np.linspace(0.0, math.pi / 2, PROBE_HEADINGS, endpoint=False):
+                shapes = model.shapes((lp.mount_x + d * math.cos(b), d * math.sin(b), float(th)), 1)
+                near = []
+                for pose in poses:
+                    _, lab, true = laser.scan(pose, shapes, rng)
+                    hit = (lab == 1) & np.isfinite(true)
+                    near.append(float(true[hit].min()) if hit.any() else math.nan)
+                out.append(near[0] - near[1])
+        rows.append((b_deg, float(np.nanmedian(out)) if np.isfinite(out).any() else math.nan))
+    return tuple(rows)
+
+
+def approach_half_angle(epsilon: float, probe: Sequence[tuple[int, float]]) -> float:
+    """The largest bearing (deg) up to which the probed approach (median) closes distance(τ) by more
+    than ``epsilon`` in one step; 0 if not even straight ahead."""
+    half = 0.0
+    for b, n in probe:
+        if n > epsilon:
+            half = float(b)
+        else:
+            break
+    return half
+
+
 def push_half_angle(epsilon: float, epsilon_prime: float, probe: Sequence[tuple[int, float, float]]) -> float:
     """The largest bearing (deg) up to which the probed push (median over headings) gives q_dir
     (‖δ‖ > ε, cos > 1 − ε'); 0 if not even a push straight ahead does."""
@@ -106,8 +163,9 @@ def simulator_adequacy(epsilon_distance: float, v: float = 0.2, step_s: float = 
     """Adequacy specs for actions I–V from the simulated robot (ours; cf. THESIS_ADEQUACY).
 
     IV (approach): the object must be ahead within the bearing at which driving ``v`` for one step
-    closes the distance by more than ε (|bearing| ≤ acos(ε / (v·step))), and farther than the bumper
-    plus ε. V (push): the object must touch the bumper: distance ≤ laser-to-bumper + 0.11 m (0.25 m),
+    closes the distance by more than ε (:func:`approach_probe`, :func:`approach_half_angle`: the
+    simulator's laser and robot, the object free at 0.5–1.5 m), and farther than the bumper plus ε.
+    V (push): the object must touch the bumper: distance ≤ laser-to-bumper + 0.11 m (0.25 m),
     and lie within the half-angle at which the simulator's physics pushes it along the heading by more
     than the action's ε within its ε' (``push`` = (ε, ε') of the learned V: :func:`push_probe`,
     :func:`push_half_angle`; without it, the bumper's ±27°). Tolerances: 20° on angles, 0.15 m (IV) /
@@ -117,7 +175,7 @@ def simulator_adequacy(epsilon_distance: float, v: float = 0.2, step_s: float = 
 
     irr = frozenset({"robot_theta", "object_theta"})
     push_half = SIM_PUSH_HALF_ANGLE if push is None else push_half_angle(push[0], push[1], push_probe(v=v, step_s=step_s))
-    half = math.degrees(math.acos(min(1.0, max(0.0, epsilon_distance / (v * step_s)))))
+    half = approach_half_angle(epsilon_distance, approach_probe(v=v, step_s=step_s))
     return {
         ("angle", "inc"): AdequacySpec(irrelevant=irr, control="turn"),
         ("angle", "dec"): AdequacySpec(irrelevant=irr, control="turn"),
@@ -163,6 +221,33 @@ def _step_diagnosis(table: Any, seq: Any) -> dict[str, float]:
             "eps_angle_over_turn_step": e_a / turn_step if turn_step else math.nan}
 
 
+THRESHOLD_VARIANTS = (("ours (Silverman h, first valley)", {}),
+                      ("Scott h", {"parzen_bandwidth_rule": "scott"}),
+                      ("2 × h", {"parzen_bandwidth_scale": 2.0}),
+                      ("4 × h", {"parzen_bandwidth_scale": 4.0}))
+
+
+def _threshold_variants(seq: Any) -> dict[str, float]:
+    """Diagnosis of §6.4's threshold on one log: ε of angle inc, distance dec and location ‖δ‖ under
+    other kernel widths (:data:`THRESHOLD_VARIANTS`) and under the one-σ fallback alone (mean + σ),
+    so the report can say which reading, if any, gives the thesis's figures."""
+    from .learn_actions import ActionLearningParams, deltas, parzen_threshold
+
+    out: dict[str, float] = {}
+    for name, f, sign in (("angle", "angle", 1.0), ("distance", "distance", -1.0), ("location", "location", 0.0)):
+        _, d = deltas(seq, f)
+        x = np.linalg.norm(d, axis=1) if d.ndim == 2 else sign * d
+        x = x[np.isfinite(x)]
+        if x.size < 2:
+            continue
+        for k, (_, kw) in enumerate(THRESHOLD_VARIANTS):
+            thr = parzen_threshold(x, ActionLearningParams(**kw))
+            out[f"eps_{name}_variant{k}"] = thr.epsilon
+            out[f"eps_{name}_variant{k}_rule"] = thr.rule
+        out[f"eps_{name}_sigma"] = max(0.0, float(x.mean() + x.std(ddof=1)))
+    return out
+
+
 def _babbling_hold(log: Path) -> float:
     """The babbling hold (s) of a simulated log, from its ``opal`` metadata (NaN if absent)."""
     try:
@@ -177,23 +262,45 @@ def _babbling_hold(log: Path) -> float:
     return math.nan
 
 
-def _thresholds_per_hold(folder: Path, log: Path) -> dict[str, float]:
+def _thresholds_per_hold(table: Any, every_s: float = 2.0) -> dict[str, float]:
     """Counterfactual (a diagnosis, not the figure judged): the Parzen ε of angle inc, distance dec and
-    location ‖δ‖ when the same log is sampled once per command hold instead of once per second."""
-    from .filters import FilterParams, percept_sequence, percepts_of_folder
+    location ‖δ‖ when the same log is sampled once every ``every_s`` s instead of once per second: the
+    steps of the 1 s table that fall on a multiple of ``every_s`` from their trial's start (the same
+    scans such a sampling would take), so no percept is computed twice."""
+    from .filters import percept_sequence
     from .learn_actions import ActionLearningParams, deltas, parzen_threshold
 
-    hold = _babbling_hold(log)
-    if not math.isfinite(hold):
+    hold = every_s
+    if table.num_rows == 0:
         return {}
-    seq = percept_sequence(percepts_of_folder(folder, log, FilterParams(step_s=hold)))
+    t = table["time_ns"].to_numpy()
+    seg = table["segment"].to_numpy()
+    first = np.r_[True, seg[1:] != seg[:-1]]
+    start = np.maximum.accumulate(np.where(first, np.arange(t.size), 0))
+    hold_ns = int(round(hold * 1e9))
+    keep = ((t - t[start]) % hold_ns) == 0
+    seq = percept_sequence(table.filter(pa.array(keep)))
     p = ActionLearningParams()
-    out = {"hold_s": hold}
+    out = {}
     for name, f, sign in (("angle", "angle", 1.0), ("distance", "distance", -1.0), ("location", "location", 0.0)):
         _, d = deltas(seq, f)
         x = np.linalg.norm(d, axis=1) if d.ndim == 2 else sign * d
-        out[f"eps_{name}_per_hold"] = parzen_threshold(x, p).epsilon if x.size else math.nan
+        out[f"eps_{name}_per_2s"] = parzen_threshold(x, p).epsilon if x.size else math.nan
     return out
+
+
+def _heading_turns(table: Any, min_deg: float = 10.0) -> int:
+    """Steps at which the localised heading(τ) turned by more than ``min_deg`` while the robot drove
+    forward (v > 0) with the object at the bumper (distance ≤ 0.25 m): examples of turning the object."""
+    h = np.asarray(table["heading"].combine_chunks().flatten().to_numpy(zero_copy_only=False)).reshape(-1, 2)
+    if h.shape[0] < 2:
+        return 0
+    seg = table["segment"].to_numpy()
+    dist, v = table["distance"].to_numpy(), table["v"].to_numpy()
+    th = np.arctan2(h[:, 1], h[:, 0])
+    d = np.abs((th[1:] - th[:-1] + math.pi) % (2 * math.pi) - math.pi)
+    ok = (seg[1:] == seg[:-1]) & np.isfinite(d) & (dist[:-1] <= 0.25) & (v[:-1] > 0)
+    return int(np.sum(ok & (d > math.radians(min_deg))))
 
 
 def _babbling_percepts(job: tuple[str, str, bool]) -> str:
@@ -239,9 +346,9 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     """
     from concurrent.futures import ProcessPoolExecutor
 
-    from .filters import (LOCATION_SOURCE, HEADING_SOURCE, OBJECT_THETA_SOURCE, percept_sequence, read_percepts,
-                          explain_unlearned)
-    from .learn_actions import UTILITIES, ActionLearningParams, learn_actions, render_actions
+    from .filters import (LOCATION_SOURCE, HEADING_SOURCE, OBJECT_THETA_SOURCE, percept_sequence, percepts_metadata,
+                          read_percepts, explain_unlearned)
+    from .learn_actions import UTILITIES, ActionLearningParams, format_control, learn_actions, render_actions
 
     sec_dir, work = section_folders("actions", out, work, force)
     src = Path(log_or_dir)
@@ -262,14 +369,18 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     eps: dict[str, list[float]] = {"angle": [], "distance": [], "location": []}
     unlearned: dict[int, list[str]] = {}
     stats: dict[int, dict[str, Any]] = {}
+    heading_acts: dict[int, list[Any]] = {}
     for s, pth in paths.items():
         table = read_percepts(pth)
         seq = percept_sequence(table)
         valid = table["valid"].to_numpy()
         cmd = np.column_stack([table["v"].to_numpy(), table["omega"].to_numpy()])
         dist = table["distance"].to_numpy()
-        stats[s] = {"steps": table.num_rows, "perceived": int(valid.sum()), **_step_diagnosis(table, seq),
-                    **_thresholds_per_hold(Path(pth).parent, Path(logs[s])),
+        head = np.asarray(table["heading"].combine_chunks().flatten().to_numpy(zero_copy_only=False)).reshape(-1, 2)
+        stats[s] = {"steps": table.num_rows, "perceived": int(valid.sum()),
+                    "localised": int(np.sum(np.all(np.isfinite(head), axis=1))), **_step_diagnosis(table, seq),
+                    **_threshold_variants(seq), **_thresholds_per_hold(table), "hold_s": _babbling_hold(Path(logs[s])),
+                    "heading_turns": _heading_turns(table),
                     "contact_steps": int(np.sum(dist <= 0.25)),
                     "forward_contact_steps": int(np.sum((dist <= 0.25) & (cmd[:, 0] > 0) & (cmd[:, 1] == 0)))}
         per[s] = {}
@@ -283,6 +394,8 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
             if u == "u":
                 results[f"push_half_angle_seed{s}"] = (push_half_angle(push[0], push[1], push_probe())
                                                         if push is not None else SIM_PUSH_HALF_ANGLE)
+                results[f"approach_half_angle_seed{s}"] = approach_half_angle(e_d, approach_probe())
+                heading_acts[s] = [a for a in acts if a.filter == "heading"]
             if u == "u":
                 unlearned[s] = explain_unlearned(seq, acts, p)
                 for a in acts:
@@ -307,8 +420,11 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     results["seeds_all_adequate_u"] = sum(results[f"actions_adequate_u_seed{s}"] == 5 for s in per)
     results["u_at_least_as_adequate"] = all(results["u_adequate_count"] >= results[f"{u}_adequate_count"]
                                             for u in UTILITIES)
-    results["filters.location"] = LOCATION_SOURCE
-    results["filters.heading"] = HEADING_SOURCE
+    meta = [percepts_metadata(pth) for pth in paths.values()]
+    loc_src = "; ".join(dict.fromkeys(str(m.get("location_source", LOCATION_SOURCE)) for m in meta))
+    head_src = "; ".join(dict.fromkeys(str(m.get("heading_source", HEADING_SOURCE)) for m in meta))
+    results["filters.location"] = loc_src
+    results["filters.heading"] = head_src
     results["filters.object_theta"] = OBJECT_THETA_SOURCE
     if sec_dir is None:
         return results
@@ -316,12 +432,13 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     lines = ["# Actions learned from motor babbling (thesis §6.5, Fig. 6.2, §6.7.2)", "",
              f"Logs: babbling, seeds {results['seeds']} (one per seed, each learned alone). Percepts: one step per "
              "second, the command in effect over the step, segments = trials. "
-             f"location = {LOCATION_SOURCE}; heading = {HEADING_SOURCE}; object_theta = {OBJECT_THETA_SOURCE}.", "",
-             "| seed | steps | object perceived | steps with distance ≤ 0.25 m | of which forward drive |",
-             "|---|---|---|---|---|"]
+             f"location = {loc_src}; heading = {head_src}; object_theta = {OBJECT_THETA_SOURCE}.", "",
+             "| seed | steps | object perceived | object localised | steps with distance ≤ 0.25 m | of which forward "
+             "drive |", "|---|---|---|---|---|---|"]
     for s in per:
         st = stats[s]
-        lines.append(f"| {s} | {st['steps']} | {st['perceived']} | {st['contact_steps']} | {st['forward_contact_steps']} |")
+        lines.append(f"| {s} | {st['steps']} | {st['perceived']} | {st['localised']} | {st['contact_steps']} | "
+                     f"{st['forward_contact_steps']} |")
     lines += ["", "What one step is made of (medians; ε as a fraction of the full-step change):", "",
               "| seed | step (s) | robot travel per step driving (m) | distance change per step, straight "
               "forward (m) | turn per step (°) | ε(distance dec) / travel | ε(angle inc) / turn |",
@@ -331,21 +448,35 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
         lines.append(f"| {s} | {st['step_s']:.2f} | {st['robot_step_m']:.3f} | {st['approach_step_m']:.3f} | "
                      f"{st['turn_step_deg']:.1f} | {st['eps_distance_over_robot_step']:.2f} | "
                      f"{st['eps_angle_over_turn_step']:.2f} |")
+    thesis_eps = {"angle": 12.0, "distance": 0.19, "location": 0.21}
+    readings = [(f"Parzen, {name}", f"variant{k}") for k, (name, _) in enumerate(THRESHOLD_VARIANTS)]
+    readings += [("one σ from the mean (the fallback alone)", "sigma"),
+                 ("Parzen (ours), one observation per 2 s", "per_2s")]
     lines += ["", "The Parzen ε is the first local minimum above zero of the density of δ: the valley between the "
               "mode of no change (commands that do not move the percept) and the mode of a full step of the "
               "command that does. At one observation per second with 0.2 m/s and 0.4 rad/s a full step is about "
-              "0.2 m and 23°, so the valley, and ε, lie near half of it for both angle and distance. The thesis's "
-              "12° is half a 1 s turn, but its 0.19 m (distance) and 0.21 m (location) are a whole 1 s step at "
-              "0.2 m/s or more, which no valley below the full-step mode can reach at this rate.", "",
-              "Counterfactual, the same logs sampled once per command hold (a diagnosis; the figures judged are "
-              "the 1 s ones): " + "; ".join(
-                  f"seed {s}: hold {stats[s].get('hold_s', math.nan):g} s, ε angle "
-                  f"{stats[s].get('eps_angle_per_hold', math.nan):.1f}°, distance "
-                  f"{stats[s].get('eps_distance_per_hold', math.nan):.3f} m, location "
-                  f"{stats[s].get('eps_location_per_hold', math.nan):.3f} m" for s in per) + ". "
-              "At one observation per 2 s hold, distance and location come near the thesis's 0.19 m and 0.21 m "
-              "but angle moves far above its 12°: no one sampling rate gives all three in our simulator.",
-              "", f"## Learned actions, seed {s1}, utility U (beside Fig. 6.2)", "", "```"]
+              "0.2 m and 23°, so the valley lies near half of it. The thesis's 12° is about half a 1 s turn, but "
+              "its 0.19 m (distance) and 0.21 m (location) are a whole 1 s step at 0.2 m/s, which no valley "
+              "below the full-step mode can reach at this rate. Other readings of §6.4 on the same logs "
+              "(diagnosis only; the figures judged are the first row's; median over seeds, * within ±25 % of "
+              "the thesis):", "", "| reading | angle (°) | distance (m) | location (m) |", "|---|---|---|---|"]
+    for label, key in readings:
+        cells = []
+        for f in ("angle", "distance", "location"):
+            vals = [stats[s].get(f"eps_{f}_{key}", math.nan) for s in per]
+            med = float(np.nanmedian(vals)) if np.isfinite(vals).any() else math.nan
+            results[f"epsilon_{f}_{key}"] = med
+            star = " *" if math.isfinite(med) and abs(med - thesis_eps[f]) <= 0.25 * thesis_eps[f] else ""
+            cells.append((f"{med:.1f}" if f == "angle" else f"{med:.3f}") + star)
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines.append("| thesis (Fig. 6.2) | 12 | 0.19 | 0.21 |")
+    all_three = [label for label, key in readings
+                 if all(abs(results[f"epsilon_{f}_{key}"] - thesis_eps[f]) <= 0.25 * thesis_eps[f]
+                        for f in thesis_eps if math.isfinite(results[f"epsilon_{f}_{key}"]))
+                 and all(math.isfinite(results[f"epsilon_{f}_{key}"]) for f in thesis_eps)]
+    lines += ["", ("Readings that give all three thesis thresholds: " + ", ".join(all_three) + ".") if all_three else
+              "No reading gives all three thesis thresholds on these logs."]
+    lines += ["", f"## Learned actions, seed {s1}, utility U (beside Fig. 6.2)", "", "```"]
     acts1 = [per[s1]["u"][n][0] for n in names if n in per[s1]["u"]]
     lines.append(render_actions(acts1, verdicts=[per[s1]["u"][n][1] for n in names if n in per[s1]["u"]],
                                 details=True).rstrip())
@@ -356,7 +487,6 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
         if n in per[s1]["u"]:
             a = per[s1]["u"][n][0]
             ctx = " ∧ ".join(f"({c})" for c in a.context) or "∅"
-            from .learn_actions import format_control
             ours = (a.description(), ctx, format_control(a.control, a.motor_names), f"{a.utility * 100:.0f} %")
         else:
             ours = ("not learned", "", "", "")
@@ -392,24 +522,50 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
               f"* location: {results['epsilon_location_m']:.3f} m (thesis 0.21 m)", "",
               "## Required constraints (how Table 6.3's verdicts are set)", "",
               "Irrelevant everywhere: robot_theta, object_theta. I, II: turning only; III: driving only. "
-              f"IV: distance ≥ {SIM_LASER_TO_BUMPER} m + ε (±0.15), angle within 90 ± acos(ε / 0.2 m) (±20°): "
-              "driving 0.2 m/s for a step only closes the distance by more than ε for objects ahead and not yet "
-              f"touching. V: distance ≤ 0.25 m (±0.1; the bumper is {SIM_LASER_TO_BUMPER} m in front of the laser), "
+              f"IV: distance ≥ {SIM_LASER_TO_BUMPER} m + ε (±0.15), angle within 90 ± the approach half-angle "
+              "(±20°): the largest bearing of the object's centre at which one straight step at 0.2 m/s (the "
+              "simulator's robot and laser, the object free at 0.5–1.5 m) closes distance(τ) by more than IV's "
+              "ε; driving. Per seed: "
+              + ", ".join(f"seed {s}: {results.get(f'approach_half_angle_seed{s}', math.nan):g}°" for s in per) + ". "
+              f"V: distance ≤ 0.25 m (±0.1; the bumper is {SIM_LASER_TO_BUMPER} m in front of the laser), "
               "angle within 90 ± the push half-angle (±20°): the largest bearing of the object's centre at which "
               "the simulator's physics, driving 0.2 m/s straight for one step from contact, moves it by more than "
               "V's ε within V's ε' of the heading (median over four object headings; "
               f"{SIM_PUSH_HALF_ANGLE:g}°, the bumper's width, when no V is learned); driving forward. Per seed: "
               + ", ".join(f"seed {s}: {results.get(f'push_half_angle_seed{s}', math.nan):g}°" for s in per) + ".",
-              "", "The physics probe (recycle-bin touching the robot, one step straight at 0.2 m/s):", "",
+              "", "The approach probe (recycle-bin free ahead, one step straight at 0.2 m/s; median −δ of "
+              "distance(τ)):",
+              "", "| bearing (°) | " + " | ".join(str(b) for b, _ in approach_probe()) + " |",
+              "|---|" + "---|" * len(approach_probe()),
+              "| −δ (m) | " + " | ".join(f"{n:.3f}" for _, n in approach_probe()) + " |",
+              "", "The push probe (recycle-bin touching the robot, one step straight at 0.2 m/s):", "",
               "| bearing (°) | " + " | ".join(str(b) for b, _, _ in push_probe()) + " |",
               "|---|" + "---|" * len(push_probe()),
               "| ‖δ‖ (m) | " + " | ".join(f"{n:.3f}" for _, n, _ in push_probe()) + " |",
               "| cos(δ, heading) | " + " | ".join(f"{c:.2f}" for _, _, c in push_probe()) + " |",
-              "", "## The object's heading", "",
-              "No action for heading(τ) is learned: heading is ⊥ here (no localisation against a model of the "
-              "object), so it has no change to learn from. The thesis's own reason (§6.5) also holds in the "
-              "simulator: pushes off-centre slide the bin off the bumper, so there are few examples of turning it "
-              "(see the forward-drive contact steps above).", ""]
+              "", "## The object's heading", ""]
+    head_lines = []
+    for s in per:
+        acts_h = heading_acts.get(s, [])
+        if acts_h:
+            head_lines += [f"* seed {s}: " + "; ".join(
+                f"{a.description()}, context {' ∧ '.join(str(c) for c in a.context) or '∅'}, control "
+                f"{format_control(a.control, a.motor_names)}, U {a.utility * 100:.0f} % (precision {a.precision:.2f}, "
+                f"recall {a.recall:.2f}, {a.counts.n_true_positive} true positives)" for a in acts_h)]
+        else:
+            why = [u for u in unlearned.get(s, []) if u.startswith("heading")]
+            head_lines.append(f"* seed {s}: none learned" + (f" ({'; '.join(why)})" if why else ""))
+        results[f"heading_actions_seed{s}"] = len(acts_h)
+        results[f"heading_turns_seed{s}"] = stats[s].get("heading_turns", 0)
+    lines += [f"heading(τ) = {head_src}. Steps at which the localised heading turned by more than 10° while the "
+              "robot drove forward with the object at the bumper (distance ≤ 0.25 m): "
+              + ", ".join(f"seed {s}: {stats[s].get('heading_turns', 0)}" for s in per)
+              + ". Actions learned for heading(τ) with U:", ""] + head_lines + [
+              "", "The thesis (§6.5) found no reliable action for the object's heading: pushes off-centre slide the "
+              "bin off the bumper, so there are few examples of turning it. The bin's shape has a quarter-turn "
+              "symmetry, so its heading is known only modulo 90° and a fix from fresh starts can jump by a "
+              "quarter turn; a heading action, where one is listed, is not judged in Table 6.3 (the thesis has "
+              "none to compare with).", ""]
     sec_dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(sec_dir / "report.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")

@@ -20,13 +20,29 @@ Filters (Fig. 6.1, §6.5, §6.7.2)
   :math:`\mathrm{mean}\{i \mid i \in Supp_t(\tau)\}` (eq. 6.13), computed for any laser as
   :math:`90 + \deg(\theta_{min} + \bar{i}\,\Delta\theta)` — exactly the mean beam index for the
   thesis's 181-beam, 1° laser starting at −90°.
-* ``location`` (m, map): **the snapshot's centre** stands in for the localised position of §5.5.3
-  (no object model is localised here); ``heading`` is **⊥ throughout** (not computed). Both choices are
-  written into the artifact's metadata (``location_source``, ``heading_source``).
-* ``object_theta`` (rad, [−π, π)): as heading is ⊥, the distractor is drawn from the data: the doubled
-  direction in the map of the principal axis of the snapshot's points, :math:`2\varphi` wrapped
-  (the axis is defined modulo π; doubling makes it a continuous angle). Like the thesis's
-  object-theta it is irrelevant to every action.
+* ``location`` (m, map) and ``heading`` (unit vector): "Object localization, described in the previous
+  chapter, provides the position and heading of the object" (§6.5). Each step's scan of the object is
+  localised against the object's structural shape model (:func:`stages.recognize.localise`, §5.4): the
+  model the robot learned before babbling by circling the object (chapter 5;
+  :func:`stages.execute.object_model`, the one the tasks executive localises against), for the object
+  the log's metadata names (``babbling.object``: the experimenter's choice of object, not its pose).
+  location is the model's hull centroid in the map, heading the model frame's x axis. A trial's first
+  fix tries ``localise_starts`` headings about the snapshot's centre; later ones start from the last
+  fix's frame moved with the snapshot's centre (and fall back to the headings). A fix is accepted when
+  its exterior error is at most ``localise_max_exterior`` and its centre within ``localise_max_shift`` of
+  the snapshot's centre; otherwise, and when the scan has no usable bound (the object cut by the edge of
+  the view, or occluded), location and heading are ⊥ at that step. Why not the snapshot's centre: when
+  the robot drives past the bin at its side the visible part of the bin changes and the snapshot's
+  centre moves by 0.13–0.34 m while the bin stays still (measured on babbling logs against the
+  simulator's truth), so side passes looked like pushes and V could learn no angle constraint; the
+  localised centre's change is within 3 cm (median) of the true change. With ``location_from =
+  "snapshot_centre"`` (or a log that names no object) the snapshot's centre stands in and heading is ⊥.
+  The source is written into the artifact's metadata (``location_source``, ``heading_source``).
+* ``object_theta`` (rad, [−π, π)): the distractor is drawn from the snapshot, defined whenever the
+  object is perceived (a distractor that is ⊥ where localisation fails would tell where the object
+  is, at the edge of the view): the doubled direction in the map of the principal axis of the
+  snapshot's points, :math:`2\varphi` wrapped (the axis is defined modulo π; doubling makes it a
+  continuous angle). Like the thesis's object-theta it is irrelevant to every action.
 
 ⊥ (NaN) whenever the object is not perceived (``valid`` False).
 
@@ -72,6 +88,9 @@ ROBOT_POSE_BASE = "base pose: the laser pose with the base_link→laser mount of
 ROBOT_POSE_LASER = "laser pose taken as the robot's (the log has no base_link→laser transform)"
 LOCATION_SOURCE = "snapshot centre (no localisation against an object model)"
 HEADING_SOURCE = "⊥ throughout (not computed: no localisation)"
+LOCATION_MODEL = ("the {name}'s shape model (ch. 5, learned by circling it) localised in each step's scan: "
+                  "its hull centroid in the map; ⊥ when the scan has no usable bound or no fix")
+HEADING_MODEL = "the localised {name} shape model's heading (unit vector; the model frame's x axis)"
 OBJECT_THETA_SOURCE = "distractor: 2·(principal-axis direction of the snapshot's points in the map), wrapped"
 
 _VEC = pa.list_(pa.float64(), 2)
@@ -112,9 +131,46 @@ class FilterParams:
                               doc="a successor tracker starts within this of the chain's last seen centre")
     scan_tolerance_s: float = field(0.5, unit="s", lo=0.0, hi=60.0,
                                     doc="a step with no scan this close after its time is dropped")
+    location_from: str = field("shape_model", doc="location(τ), heading(τ): shape_model (each step's scan "
+                               "localised against the object's structural shape model, §5.4, §6.5) or "
+                               "snapshot_centre (the snapshot's centre; heading ⊥)")
+    localise_starts: int = field(8, unit="starts", lo=1, hi=360,
+                                 doc="object headings tried when a trial's object is first localised, or "
+                                     "when tracking the last fix fails (ours)")
+    localise_max_shift: float = field(0.2, unit="m", lo=0.01, hi=2.0,
+                                      doc="a localisation whose centre is farther than this from the snapshot's "
+                                          "centre is rejected (ours; the bin's centre is ≤ 0.16 m from any of its "
+                                          "visible faces)")
+    localise_max_exterior: float = field(0.03, unit="m", lo=0.001, hi=1.0,
+                                         doc="a localisation with a larger exterior error (scan points outside "
+                                             "the model) is rejected (ours)")
 
     def __post_init__(self) -> None:
         validate(self)
+        if self.location_from not in LOCATION_CHOICES:
+            raise ParameterError(f"unknown location_from {self.location_from!r}; valid: {', '.join(LOCATION_CHOICES)}")
+
+
+LOCATION_CHOICES = ("shape_model", "snapshot_centre")
+
+
+@dataclass(frozen=True)
+class ObjectShape:
+    """The object's structural shape model (``model``, a :class:`stages.align.ShapeModel`) and the
+    model-frame pose ``ref`` (3,) reported as location(τ)/heading(τ) (its hull centroid, heading 0)."""
+
+    name: str
+    model: Any
+    ref: np.ndarray
+
+
+def object_shape(name: str) -> ObjectShape:
+    """The shape model of catalogue object ``name`` the robot learned before babbling by circling it
+    (chapter 5): :func:`stages.execute.object_model`, the model the tasks executive localises against."""
+    from .execute import ExecParams, object_model
+
+    model, ref = object_model(name, ExecParams())
+    return ObjectShape(name, model, np.asarray(ref, dtype=np.float64))
 
 
 @dataclass
@@ -239,13 +295,87 @@ def step_times(trials: Trials, step_s: float) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(ts), np.concatenate(seg)
 
 
+class _Localiser:
+    """Localises one trial's scans of the object against its shape model, step after step: each scan
+    from the last fix's frame (moved by the change of the snapshot's centre since), else from
+    ``localise_starts`` headings about the snapshot's centre; a fix is accepted if its exterior error
+    and its distance from the snapshot's centre are small (:class:`FilterParams`)."""
+
+    def __init__(self, shape: ObjectShape, params: FilterParams) -> None:
+        self.shape, self.p = shape, params
+        self.frame: np.ndarray | None = None   # map pose of the model frame at the last fix
+        self.centre_at_fix: np.ndarray | None = None
+        self.tried = self.fixed = 0
+
+    def reset(self) -> None:
+        self.frame = self.centre_at_fix = None
+
+    def _starts(self, centre: np.ndarray) -> list[np.ndarray]:
+        ref = self.shape.ref
+        out = []
+        for h in np.linspace(0.0, 2 * math.pi, self.p.localise_starts, endpoint=False):
+            c, s = math.cos(h), math.sin(h)
+            out.append(np.array([centre[0] - (c * ref[0] - s * ref[1]), centre[1] - (s * ref[0] + c * ref[1]), h]))
+        return out
+
+    def _best(self, scan: Any, laser: np.ndarray, frames: list[np.ndarray]) -> tuple[Any, np.ndarray] | None:
+        from .align import compose_pose, invert_pose
+        from .recognize import localise
+
+        best = None
+        for fr in frames:
+            L = localise(self.shape.model, scan, compose_pose(invert_pose(fr), laser))
+            if best is None or L.bv < best.bv:
+                best = L
+        if best is None:
+            return None
+        return best, compose_pose(laser, invert_pose(best.pose))
+
+    def __call__(self, ranges: np.ndarray, beams: np.ndarray, angles: np.ndarray, laser: np.ndarray,
+                 centre: np.ndarray) -> np.ndarray | None:
+        """The object's pose (x, y, θ) in the map, or None (scan without usable bounds, or no fix)."""
+        from .align import Scan, compose_pose
+        from .errors import InputError as _IE
+
+        try:
+            scan = Scan(np.where(np.isfinite(ranges), ranges, np.inf), beams, angles)
+        except _IE:
+            return None
+        self.tried += 1
+        tries = []
+        if self.frame is not None and self.centre_at_fix is not None:
+            fr = self.frame.copy()
+            fr[:2] += centre - self.centre_at_fix
+            tries.append([fr])
+        tries.append(self._starts(centre))
+        for frames in tries:
+            try:
+                got = self._best(scan, laser, frames)
+            except _IE:
+                return None       # the scan lacks a usable bound (edge of the view, or occluded)
+            if got is None:
+                continue
+            L, frame = got
+            pose = compose_pose(frame, self.shape.ref)
+            if L.max_exterior <= self.p.localise_max_exterior and \
+                    float(np.hypot(*(pose[:2] - centre))) <= self.p.localise_max_shift:
+                self.frame, self.centre_at_fix = frame, centre.copy()
+                self.fixed += 1
+                return pose
+        return None
+
+
 def compute_percepts(scans: pa.Table, snaps: pa.Table, tracks: pa.Table, commands: Commands, trials: Trials,
-                     mount: Sequence[float] | None, params: FilterParams | None = None) -> pa.Table:
+                     mount: Sequence[float] | None, params: FilterParams | None = None,
+                     shape: ObjectShape | None = None) -> pa.Table:
     """The percepts table (:data:`PERCEPTS_SCHEMA`), one row per step.
 
     ``scans``: time_ns, pose_x/y/theta (the laser's), angle_min, angle_increment, ranges.
     ``snaps``: snapshot_id, scan_index, time_ns, center_x, center_y, radius, beams, xs, ys.
-    ``tracks``: tracker_id, snapshot_id. ``mount``: base→laser (x, y, θ), or None.
+    ``tracks``: tracker_id, snapshot_id. ``mount``: base→laser (x, y, θ), or None. ``shape``: the
+    object's shape model, for location(τ)/heading(τ) by localisation (``location_from =
+    "shape_model"``; without it, or with ``snapshot_centre``, location is the snapshot's centre and
+    heading ⊥).
     """
     p = params or FilterParams()
     t_scan = scans["time_ns"].to_numpy()
@@ -278,14 +408,20 @@ def compute_percepts(scans: pa.Table, snaps: pa.Table, tracks: pa.Table, command
     T = t_step.size
     # the object per trial
     chain: dict[int, int] = {}
-    for k, a, b in zip(trials.number, trials.start_ns, trials.end_ns):
+    for a, b in zip(trials.start_ns, trials.end_ns):
         chain.update(object_chain(s_scan, tr_of, s_time, s_xy, s_rad, int(a), int(b), p))
     nan2 = np.full((T, 2), np.nan)
     dist, ang, oth = np.full(T, np.nan), np.full(T, np.nan), np.full(T, np.nan)
     loc, valid, trk = nan2.copy(), np.zeros(T, bool), np.full(T, -1, np.int64)
     beams_col, xs_col, ys_col = snaps["beams"], snaps["xs"], snaps["ys"]
     ranges_col = scans["ranges"]
+    head = nan2.copy()
+    loc_by_model = shape is not None and p.location_from == "shape_model"
+    localiser = _Localiser(shape, p) if loc_by_model else None
+    laser_pose = np.column_stack([scans[c].to_numpy() for c in ("pose_x", "pose_y", "pose_theta")])
     for j in range(T):
+        if localiser is not None and (j == 0 or seg[j] != seg[j - 1]):
+            localiser.reset()
         r = chain.get(int(si[j]))
         if r is None:
             continue
@@ -297,14 +433,22 @@ def compute_percepts(scans: pa.Table, snaps: pa.Table, tracks: pa.Table, command
         valid[j], trk[j] = True, tr_of[r]
         dist[j] = d
         ang[j] = support_angle(beams, float(amin[si[j]]), float(ainc[si[j]]))
-        loc[j] = s_xy[r]
+        if localiser is None:
+            loc[j] = s_xy[r]
+        else:
+            k = int(si[j])
+            angles = float(amin[k]) + float(ainc[k]) * np.arange(rng.size, dtype=np.float64)
+            pose_j = localiser(rng, beams, angles, laser_pose[k], s_xy[r])
+            if pose_j is not None:
+                loc[j] = pose_j[:2]
+                head[j] = (math.cos(pose_j[2]), math.sin(pose_j[2]))
         oth[j] = axis_theta(xs_col[r].values.to_numpy(zero_copy_only=False),
                             ys_col[r].values.to_numpy(zero_copy_only=False))
     bp = pose[si] if T else np.zeros((0, 3))
     cols = {
         "time_ns": t_step, "scan_index": si.astype(np.int64), "segment": seg, "v": v, "omega": w,
         "valid": valid, "tracker_id": trk, "distance": dist, "angle": ang, "robot_theta": bp[:, 2],
-        "object_theta": oth, "location": loc, "heading": nan2,
+        "object_theta": oth, "location": loc, "heading": head,
         "robot_location": bp[:, :2], "robot_heading": np.column_stack([np.cos(bp[:, 2]), np.sin(bp[:, 2])]),
     }
     arrays = []
@@ -452,7 +596,36 @@ def percepts_of_folder(folder: Path, log: Path, params: FilterParams | None = No
         raise InputError(f"{path}: missing column(s) {', '.join(lack)}; found {', '.join(have)}")
     snaps = pq.read_table(path, columns=need)
     trials, commands, mount = read_log_inputs(log)
-    return compute_percepts(scans, snaps, read_tracks(folder), commands, trials, mount, params)
+    p = params or FilterParams()
+    name = babbling_object(log) if p.location_from == "shape_model" else None
+    shape = object_shape(name) if name else None
+    return compute_percepts(scans, snaps, read_tracks(folder), commands, trials, mount, p, shape)
+
+
+def babbling_object(log: str | Path) -> str | None:
+    """The catalogue name of the object babbled with (the log's ``opal`` metadata, ``babbling.object``),
+    or None: which object the experimenter set down, so that its shape model can be localised against."""
+    try:
+        from mcap.reader import make_reader
+
+        with Path(log).open("rb") as fh:
+            for rec in make_reader(fh).iter_metadata():
+                if rec.name == "opal":
+                    name = json.loads(rec.metadata.get("params", "{}")).get("babbling", {}).get("object")
+                    return str(name) if name else None
+    except Exception:  # noqa: BLE001 - no metadata: the snapshot's centre stands in (recorded)
+        return None
+    return None
+
+
+def location_sources(log: str | Path, params: FilterParams | None = None) -> tuple[str, str]:
+    """What location(τ) and heading(τ) are computed from for ``log`` (the artifact's metadata)."""
+    p = params or FilterParams()
+    name = babbling_object(log) if p.location_from == "shape_model" else None
+    if name:
+        src = LOCATION_MODEL.format(name=name)
+        return src, HEADING_MODEL.format(name=name)
+    return LOCATION_SOURCE, HEADING_SOURCE
 
 
 def has_trials(log: str | Path) -> bool:
@@ -489,10 +662,13 @@ def write_percepts(folder: str | Path, log: str | Path, dest: str | Path, params
     folder, log = Path(folder), Path(log)
     table = percepts_of_folder(folder, log, p)
     _, _, mount = read_log_inputs(log)
+    loc_src, head_src = location_sources(log, p)
     write_table(table, dest, PERCEPTS_SCHEMA, "percepts", params=to_dict(p), source={"log": str(log)},
                 extra={"robot_pose": ROBOT_POSE_BASE if mount is not None else ROBOT_POSE_LASER,
                        "mount": list(mount) if mount is not None else None,
-                       "location_source": LOCATION_SOURCE, "heading_source": HEADING_SOURCE,
+                       "location_source": loc_src, "heading_source": head_src,
+                       "localised": int(np.sum(np.isfinite(table["heading"].combine_chunks().flatten()
+                                                           .to_numpy(zero_copy_only=False))) // 2),
                        "object_theta_source": OBJECT_THETA_SOURCE,
                        "steps": table.num_rows, "perceived": int(np.sum(table["valid"].to_numpy()))},
                 force=True)
@@ -642,6 +818,9 @@ def learn_from_percepts(percepts: Sequence[Path], logs: Sequence[Path], dest: st
         used.append(str(lp))
     if not tables:
         raise InputError("no action can be learned: " + "; ".join(notes))
+    meta = [read_metadata(pp) for pp, t in zip(percepts, logs) if str(t) in used]
+    loc_src = "; ".join(dict.fromkeys(str(m.get("location_source", LOCATION_SOURCE)) for m in meta))
+    head_src = "; ".join(dict.fromkeys(str(m.get("heading_source", HEADING_SOURCE)) for m in meta))
     table = concat_percepts(tables)
     seq = percept_sequence(table)
     cmds = seq.commands()
@@ -655,7 +834,7 @@ def learn_from_percepts(percepts: Sequence[Path], logs: Sequence[Path], dest: st
     if not actions:
         raise InputError("no action could be learned; " + "; ".join(unlearned))
     write_actions(dest, actions, p, source={"logs": used, "steps": table.num_rows,
-                                            "filters": {"location": LOCATION_SOURCE, "heading": HEADING_SOURCE,
+                                            "filters": {"location": loc_src, "heading": head_src,
                                                         "object_theta": OBJECT_THETA_SOURCE}},
                   force=force)
     return LearnResult(actions, table, notes, unlearned, dest)

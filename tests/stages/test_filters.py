@@ -150,3 +150,71 @@ def test_extract_percepts_needs_a_babbling_log(tmp_path) -> None:
     simulate("tasks", 2, log, duration=2.0)
     with pytest.raises(InputError, match="no trials|not a babbling log"):
         extract_percepts(log, work=tmp_path / "w")
+
+
+def _bin_scans(obj_pose: tuple[float, float, float], laser_poses: list[tuple[float, float, float]]
+               ) -> tuple[pa.Table, pa.Table, pa.Table]:
+    """The simulator's laser scanning the recycle-bin at ``obj_pose`` from each laser pose, one scan a
+    second; every scan's object beams are one snapshot of tracker 1 (no noise in the poses)."""
+    from simulator.catalogue import load_catalogue
+    from simulator.laser import Laser, LaserParams
+
+    lp = LaserParams()
+    laser = Laser(lp)
+    shapes = load_catalogue()["recycle-bin"].shapes(obj_pose, 1)
+    rng = np.random.default_rng(0)
+    n = len(laser_poses)
+    ranges, beams, xs, ys = [], [], [], []
+    for pose in laser_poses:
+        r, lab, _ = laser.scan(pose, shapes, rng)
+        b = np.flatnonzero(lab == 1)
+        a = pose[2] + lp.angles[b]
+        ranges.append(np.asarray(r, np.float32).tolist())
+        beams.append(b.tolist())
+        xs.append((pose[0] + r[b] * np.cos(a)).tolist())
+        ys.append((pose[1] + r[b] * np.sin(a)).tolist())
+    t = np.arange(n, dtype=np.int64) * NS
+    P = np.asarray(laser_poses, dtype=np.float64)
+    scans = pa.table({"time_ns": t, "pose_x": P[:, 0], "pose_y": P[:, 1], "pose_theta": P[:, 2],
+                      "angle_min": np.full(n, lp.angle_min), "angle_increment": np.full(n, lp.angle_increment),
+                      "ranges": pa.array(ranges, type=pa.list_(pa.float32()))})
+    snaps = pa.table({"snapshot_id": np.arange(n), "scan_index": np.arange(n), "time_ns": t,
+                      "center_x": [float(np.mean(x)) for x in xs], "center_y": [float(np.mean(y)) for y in ys],
+                      "radius": np.full(n, 0.2), "beams": pa.array(beams, type=pa.list_(pa.int32())),
+                      "xs": pa.array(xs), "ys": pa.array(ys)})
+    tracks = pa.table({"tracker_id": np.ones(n, dtype=np.int64), "snapshot_id": np.arange(n)})
+    return scans, snaps, tracks
+
+
+def test_location_and_heading_by_localising_the_shape_model() -> None:
+    from stages.filters import object_shape
+
+    obj = (1.2, 0.3, 0.4)
+    # the laser drives past the bin: its visible faces change from step to step
+    poses = [(0.0 + 0.2 * k, -0.1, 0.05 * k) for k in range(7)]
+    scans, snaps, tracks = _bin_scans(obj, poses)
+    trials = Trials(np.array([1]), np.array([0]), np.array([7 * NS]))
+    cmds = Commands(np.array([0], dtype=np.int64), np.array([0.2]), np.array([0.0]))
+    shape = object_shape("recycle-bin")
+    tab = compute_percepts(scans, snaps, tracks, cmds, trials, None, FilterParams(), shape)
+    loc = np.asarray(tab["location"].to_pylist(), dtype=float)
+    head = np.asarray(tab["heading"].to_pylist(), dtype=float)
+    ok = np.all(np.isfinite(loc), axis=1)
+    assert ok.sum() >= 5
+    # the bin stands still: its localised centre stays on the truth (the model's hull centroid is
+    # within 2 cm of the bin's centre), and its heading agrees modulo the bin's quarter-turn symmetry
+    assert np.max(np.hypot(loc[ok, 0] - obj[0], loc[ok, 1] - obj[1])) < 0.03
+    th = np.arctan2(head[ok, 1], head[ok, 0])
+    off = (th - obj[2] + math.pi / 4) % (math.pi / 2) - math.pi / 4
+    assert np.max(np.abs(off)) < math.radians(4.0)
+    # the snapshot's centre (the visible faces' centroid) is biased towards the laser and moves with it
+    tab_c = compute_percepts(scans, snaps, tracks, cmds, trials, None, FilterParams(location_from="snapshot_centre"),
+                             shape)
+    centre = np.asarray(tab_c["location"].to_pylist(), dtype=float)
+    assert np.all(np.isnan(np.asarray(tab_c["heading"].to_pylist(), dtype=float)))
+    assert np.min(np.hypot(centre[:, 0] - obj[0], centre[:, 1] - obj[1])) > 0.05
+
+
+def test_location_from_must_be_known() -> None:
+    with pytest.raises(Exception, match="location_from"):
+        FilterParams(location_from="guess")

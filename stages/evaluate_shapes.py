@@ -91,10 +91,17 @@ def stratified_folds(labels: list[str], folds: int, rng: np.random.Generator) ->
     return out
 
 
-def cv_accuracies(D: np.ndarray, labels: list[str], delta: float, folds: int, repeats: int, seed: int
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Per fold (repeats·folds,) accuracy of nearest neighbour and of symbolic classes (§5.6)."""
+def cv_accuracies(D: np.ndarray, labels: list[str], delta: float, folds: int, repeats: int, seed: int,
+                  errors: dict[str, Any] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per fold (repeats·folds,) accuracy of nearest neighbour and of symbolic classes (§5.6). With
+    ``errors`` (a dict), ``errors["nn"]`` and ``errors["symbolic"]`` get a :class:`collections.Counter`
+    of the wrong predictions over every fold, keyed ``(true label, predicted label or None)``."""
+    from collections import Counter
+
     from .recognize import classify_symbolic, form_classes, nearest_neighbour
+
+    cnt_nn: Counter[tuple[str, Any]] = Counter()
+    cnt_sy: Counter[tuple[str, Any]] = Counter()
 
     rng = np.random.default_rng(seed)
     lab = np.array(labels, dtype=object)
@@ -111,6 +118,10 @@ def cv_accuracies(D: np.ndarray, labels: list[str], delta: float, folds: int, re
             cls = form_classes(D[np.ix_(tr, tr)], delta)
             ps = classify_symbolic(Dt, cls, list(lab[tr]), delta)
             sy.append(float(np.mean([p == t for p, t in zip(ps, lab[te])])))
+            cnt_nn.update((t, p) for p, t in zip(pred, lab[te]) if p != t)
+            cnt_sy.update((t, p) for p, t in zip(ps, lab[te]) if p != t)
+    if errors is not None:
+        errors["nn"], errors["symbolic"] = cnt_nn, cnt_sy
     return np.array(nn), np.array(sy)
 
 
@@ -356,7 +367,14 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
                     "localisation_heading_error_median_rad": float(np.median(loc_head)),
                     "localisation_heading_error_max_rad": float(np.max(loc_head)), "localisation_trials": len(loc_pos)})
     # Figs. 5.8, 5.9: cross-validated recognition
-    nnA, syA = cv_accuracies(DA, obj, ev.delta_aligned, ev.folds, ev.repeats, ev.seed)
+    errA: dict[str, Any] = {}
+    nnA, syA = cv_accuracies(DA, obj, ev.delta_aligned, ev.folds, ev.repeats, ev.seed, errA)
+    # which pairs the aligned classifiers confuse (the issue allows the two bins): share of test items
+    n_test = ev.repeats * len(obj)
+    bins = {("recycle-bin", "black-bin"), ("black-bin", "recycle-bin")}
+    for key in ("nn", "symbolic"):
+        tables[f"errors_{key}"] = [(t, p, c / n_test) for (t, p), c in errA[key].most_common()]
+        res[f"{key}_error_share_bins_fc_aligned"] = sum(c for tp, c in errA[key].items() if tp in bins) / n_test
     nnU, syU = cv_accuracies(DU, obj, ev.delta_unaligned, ev.folds, ev.repeats, ev.seed)
     res.update({"nn_accuracy_fc_aligned": float(nnA.mean()), "nn_accuracy_fc_unaligned": float(nnU.mean()),
                 "symbolic_accuracy_fc_aligned": float(syA.mean()), "symbolic_accuracy_fc_unaligned": float(syU.mean()),
@@ -488,7 +506,13 @@ def write_shapes_report(sec_dir: Path, res: dict[str, Any], tables: dict[str, An
           f"{f(res['nn_accuracy_fc_unaligned'])} ± {f(res['nn_accuracy_fc_unaligned_sd'])} | {res['ttest_p_nn']:.3g} |",
           f"| symbolic classes (δ 0.01 / 0.1 m²) | {f(res['symbolic_accuracy_fc_aligned'])} ± {f(res['symbolic_accuracy_fc_aligned_sd'])} | "
           f"{f(res['symbolic_accuracy_fc_unaligned'])} ± {f(res['symbolic_accuracy_fc_unaligned_sd'])} | {res['ttest_p_symbolic']:.3g} |",
-          "", "Fig. 5.10: `fig_5_10_dendrogram_fc.png`.", "", "## All figures", "", "| figure | value |", "|---|---|"]
+          ""]
+    for key, what in (("nn", "nearest neighbour"), ("symbolic", "symbolic classes")):
+        errs = tables.get(f"errors_{key}", [])
+        L.append(f"Wrong predictions of {what} (f_C aligned), share of all test items, true → predicted: "
+                 + (", ".join(f"{t} → {p if p is not None else 'a new class'} {100 * v:.1f} %" for t, p, v in errs)
+                    or "none") + ".")
+    L += ["", "Fig. 5.10: `fig_5_10_dendrogram_fc.png`.", "", "## All figures", "", "| figure | value |", "|---|---|"]
     L += [f"| `{k}` | {f(v)} |" for k, v in sorted(res.items())]
     with atomic_path(sec_dir / "report.md") as tmp:
         tmp.write_text("\n".join(L) + "\n")

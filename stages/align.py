@@ -120,7 +120,7 @@ class AlignParams:
         0, unit="beams", lo=0, hi=10_000,
         doc="a scan is ignored (counted as lacking a bound) unless this many beams exist beyond each "
             "bound beam, so that the object's extent is seen to end inside the field of view (0 = the "
-            "thesis's rule: the bound beam exists; StructuralParams uses 10, ours)")
+            "thesis's rule: the bound beam exists; StructuralParams uses 7 on porous objects, ours)")
     # where the aligned model is put (BV is invariant to it)
     gauge: str = field("initial", doc="'initial': the solution is moved by the rigid motion that best "
                        "fits the initial poses; 'first': the first usable scan keeps its initial pose")

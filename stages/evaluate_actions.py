@@ -289,6 +289,19 @@ def _thresholds_per_hold(table: Any, every_s: float = 2.0) -> dict[str, float]:
     return out
 
 
+def _repeat_failures(seq: Any, action: Any) -> tuple[int, int, int]:
+    """For a learned action on its log: (steps in its context, those whose next percept leaves the
+    context, those of them under a turning command ω ≠ 0), eq. 6.8's repeatability broken down."""
+    from .learn_actions import _examples, _mask
+
+    ex = _examples(seq, action.filter, 0, True)
+    n = ex.t.size
+    c = _mask(action.context, ex.xt, n) & _mask(action.motor, ex.u, n)
+    out = c & ~(_mask(action.context, ex.xn, n) & ex.next_ok())
+    turning = np.abs(ex.u.get("omega", np.zeros(n))) > 0
+    return int(c.sum()), int(out.sum()), int((out & turning).sum())
+
+
 def _heading_turns(table: Any, min_deg: float = 10.0) -> int:
     """Steps at which the localised heading(τ) turned by more than ``min_deg`` while the robot drove
     forward (v > 0) with the object at the bumper (distance ≤ 0.25 m): examples of turning the object."""
@@ -370,9 +383,11 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     unlearned: dict[int, list[str]] = {}
     stats: dict[int, dict[str, Any]] = {}
     heading_acts: dict[int, list[Any]] = {}
+    seqs: dict[int, Any] = {}
     for s, pth in paths.items():
         table = read_percepts(pth)
         seq = percept_sequence(table)
+        seqs[s] = seq
         valid = table["valid"].to_numpy()
         cmd = np.column_stack([table["v"].to_numpy(), table["omega"].to_numpy()])
         dist = table["distance"].to_numpy()
@@ -516,6 +531,29 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     lines += ["", "| action | learned rate (U) | adequate rate (U) |", "|---|---|---|"]
     for n in names:
         lines.append(f"| {n} | {results[f'action_{n}_learned_rate']:.1f} | {results[f'action_{n}_adequate_rate']:.1f} |")
+    lines += ["", "IV and V with U and with U without repeatability (context; precision, recall, repeatability):", "",
+              "| seed | action | U: context | U: P / R / Rep | U w/o rep.: context | U w/o rep.: P / R / Rep |",
+              "|---|---|---|---|---|---|"]
+    for s in per:
+        for n in ("IV", "V"):
+            cells = []
+            for u in ("u", "u_no_repeatability"):
+                if n in per[s][u]:
+                    a, v = per[s][u][n]
+                    k, out, arcs = _repeat_failures(seqs[s], a)
+                    cells += [(" ∧ ".join(str(c) for c in a.context) or "∅") + ("" if v.adequate else " (N)"),
+                              f"{a.precision:.2f} / {a.recall:.2f} / {a.repeatability:.2f} (leave: {out} of {k}, "
+                              f"{arcs} turning)"]
+                    results[f"{u}_{n}_leave_seed{s}"] = out
+                    results[f"{u}_{n}_leave_turning_seed{s}"] = arcs
+                else:
+                    cells += ["not learned", ""]
+            lines.append(f"| {s} | {n} | " + " | ".join(cells) + " |")
+    lines += ["", "(leave: steps in the context whose next percept is outside it, and how many of those were "
+              "under a turning command.) Where U's IV or V lacks the angle window that U without repeatability "
+              "finds, the window raises precision but lowers repeatability: the motor constraint v ≥ 0.2 keeps "
+              "the arcs (0.2 m/s, ±0.4 rad/s), which approach and push too but turn the view by about 23° a step, "
+              "so the object leaves an angle window at the next step.", ""]
     lines += ["", "## Thresholds ε (median over seeds, U)", "",
               f"* angle: {results['epsilon_angle_deg']:.1f}° (thesis 12°)",
               f"* distance: {results['epsilon_distance_m']:.3f} m (thesis 0.19 m)",

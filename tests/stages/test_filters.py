@@ -218,3 +218,27 @@ def test_location_and_heading_by_localising_the_shape_model() -> None:
 def test_location_from_must_be_known() -> None:
     with pytest.raises(Exception, match="location_from"):
         FilterParams(location_from="guess")
+
+
+def test_babbling_trials_set_the_bin_down_free_and_touching() -> None:
+    """The babbling scenario's placements: odd trials leave 0.3–2 m of free space between the bin and
+    the robot's outline, even trials 0.5–5 cm (touching the bumper, within ±0.5 rad of the heading)."""
+    from simulator.scenario import Simulation, load_scenario
+
+    sc = load_scenario("babbling", seed=2, duration=50.0)
+    sim = Simulation(sc)
+    o = sim.by_label["recycle-bin"]
+    got: dict[int, tuple[float, float]] = {}
+
+    def on_tick(tk) -> None:
+        for ev in tk.events:
+            if ev.get("event") == "place" and "trial" in ev:
+                pose = tuple(ev["pose"])
+                rx, ry, rth = sim.phys.robot_pose()
+                bearing = (math.atan2(pose[1] - ry, pose[0] - rx) - rth + math.pi) % (2 * math.pi) - math.pi
+                got[int(ev["trial"])] = (sim._robot_gap(o, pose), bearing)
+
+    sim.run(on_tick)
+    assert {1, 2} <= set(got)
+    assert 0.3 - 0.003 <= got[1][0] <= 2.0 + 0.003 and abs(got[1][1]) <= 0.8 + 1e-9
+    assert 0.005 - 0.003 <= got[2][0] <= 0.05 + 0.003 and abs(got[2][1]) <= 0.5 + 1e-9

@@ -23,6 +23,8 @@ def _scenario(tmp: Path, name: str, **babbling: object) -> Path:
     """babbling.toml with a shorter programme and the given [babbling] overrides."""
     text = SCENARIO.read_text()
     raw = tomllib.loads(text)
+    if {"bearing", "gap", "distance"} & set(babbling) and "[[babbling.placement]]" in text:
+        text = text[:text.index("[[babbling.placement]]")]   # the override places the object
     lines = [ln for ln in text.splitlines() if not any(ln.startswith(f"{k} ") or ln.startswith(f"{k}=")
                                                         for k in babbling)]
     out = "\n".join(lines).replace("[babbling]", "[babbling]\n" + "\n".join(

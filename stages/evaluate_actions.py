@@ -7,7 +7,6 @@ Registered in :data:`stages.evaluate.SECTIONS` when :mod:`stages.evaluate` is im
 from __future__ import annotations
 
 import functools
-import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -17,6 +16,7 @@ import numpy as np
 import pyarrow as pa
 
 from .artifacts import atomic_path, write_results_json
+from .errors import InputError
 from .evaluate import section, section_folders  # noqa: F401
 
 # ---------------------------------------------------------------------------------------------
@@ -250,16 +250,12 @@ def _threshold_variants(seq: Any) -> dict[str, float]:
 
 def _babbling_hold(log: Path) -> float:
     """The babbling hold (s) of a simulated log, from its ``opal`` metadata (NaN if absent)."""
-    try:
-        from mcap.reader import make_reader
+    from .filters import babbling_params
 
-        with Path(log).open("rb") as fh:
-            for rec in make_reader(fh).iter_metadata():
-                if rec.name == "opal":
-                    return float(json.loads(rec.metadata.get("params", "{}")).get("babbling", {}).get("hold", math.nan))
-    except Exception:  # noqa: BLE001 - a diagnostic only
+    try:
+        return float(babbling_params(log).get("hold", math.nan))
+    except (InputError, TypeError, ValueError):  # a diagnostic only
         return math.nan
-    return math.nan
 
 
 def _thresholds_per_hold(table: Any, every_s: float = 2.0) -> dict[str, float]:

@@ -243,19 +243,14 @@ def derive_truth(data: LogData, ev: ClassesEvalParams) -> Truth:
 def catalogue_names(log: Path) -> dict[int, str]:
     """entity id -> catalogue name of every object, from the simulated log's ``opal`` metadata
     (the ground-truth entities carry the scenario's label, which tells two instances apart)."""
-    from mcap.reader import make_reader
+    from .mcap_io import opal_metadata
 
-    out: dict[int, str] = {}
+    meta = opal_metadata(log)
     try:
-        with open(log, "rb") as f:
-            for m in make_reader(f).iter_metadata():
-                if m.name == "opal" and "entities" in m.metadata:
-                    for e in json.loads(m.metadata["entities"]):
-                        if e.get("kind") == "object":
-                            out[int(e["entity_id"])] = str(e["name"])
-    except (OSError, ValueError, KeyError, TypeError) as err:
+        return {int(e["entity_id"]): str(e["name"]) for e in json.loads(meta.get("entities", "[]"))
+                if e.get("kind") == "object"}
+    except (ValueError, KeyError, TypeError) as err:
         raise InputError(f"{log}: unreadable opal metadata ({err})") from err
-    return out
 
 
 def _majority(values: list[int]) -> int:

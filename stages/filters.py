@@ -579,6 +579,13 @@ def prepare(log_or_dir: str | Path, work: str | Path | None = None, *, force: bo
 
 def percepts_of_folder(folder: Path, log: Path, params: FilterParams | None = None) -> pa.Table:
     """Compute (not write) the percepts of a prepared folder."""
+    return _percepts(folder, log, params or FilterParams())[0]
+
+
+def _percepts(folder: Path, log: Path, p: FilterParams
+              ) -> tuple[pa.Table, tuple[float, float, float] | None, str | None]:
+    """The percepts of a prepared folder, the log's base→laser mount and the object localised
+    against (None: the snapshot's centre stands in), each log input read once."""
     import pyarrow.parquet as pq
 
     from .ingest import read_scans
@@ -596,35 +603,33 @@ def percepts_of_folder(folder: Path, log: Path, params: FilterParams | None = No
         raise InputError(f"{path}: missing column(s) {', '.join(lack)}; found {', '.join(have)}")
     snaps = pq.read_table(path, columns=need)
     trials, commands, mount = read_log_inputs(log)
-    p = params or FilterParams()
     name = babbling_object(log) if p.location_from == "shape_model" else None
     shape = object_shape(name) if name else None
-    return compute_percepts(scans, snaps, read_tracks(folder), commands, trials, mount, p, shape)
+    return compute_percepts(scans, snaps, read_tracks(folder), commands, trials, mount, p, shape), mount, name
+
+
+def babbling_params(log: str | Path) -> dict[str, Any]:
+    """The ``babbling`` table of a simulated log's scenario (its ``opal`` metadata), ``{}`` if none."""
+    from .mcap_io import opal_metadata
+
+    return dict(json.loads(opal_metadata(log).get("params", "{}")).get("babbling", {}))
 
 
 def babbling_object(log: str | Path) -> str | None:
     """The catalogue name of the object babbled with (the log's ``opal`` metadata, ``babbling.object``),
     or None: which object the experimenter set down, so that its shape model can be localised against."""
     try:
-        from mcap.reader import make_reader
-
-        with Path(log).open("rb") as fh:
-            for rec in make_reader(fh).iter_metadata():
-                if rec.name == "opal":
-                    name = json.loads(rec.metadata.get("params", "{}")).get("babbling", {}).get("object")
-                    return str(name) if name else None
-    except Exception:  # noqa: BLE001 - no metadata: the snapshot's centre stands in (recorded)
+        name = babbling_params(log).get("object")
+    except (InputError, ValueError, AttributeError):  # no metadata: the snapshot's centre stands in (recorded)
         return None
-    return None
+    return str(name) if name else None
 
 
-def location_sources(log: str | Path, params: FilterParams | None = None) -> tuple[str, str]:
-    """What location(τ) and heading(τ) are computed from for ``log`` (the artifact's metadata)."""
-    p = params or FilterParams()
-    name = babbling_object(log) if p.location_from == "shape_model" else None
+def location_sources(name: str | None) -> tuple[str, str]:
+    """What location(τ) and heading(τ) are computed from (the artifact's metadata), given the object
+    localised against (None: none, the snapshot's centre)."""
     if name:
-        src = LOCATION_MODEL.format(name=name)
-        return src, HEADING_MODEL.format(name=name)
+        return LOCATION_MODEL.format(name=name), HEADING_MODEL.format(name=name)
     return LOCATION_SOURCE, HEADING_SOURCE
 
 
@@ -660,9 +665,8 @@ def write_percepts(folder: str | Path, log: str | Path, dest: str | Path, params
     """Compute the percepts of a prepared folder and write them to ``dest`` (atomically)."""
     p = params or FilterParams()
     folder, log = Path(folder), Path(log)
-    table = percepts_of_folder(folder, log, p)
-    _, _, mount = read_log_inputs(log)
-    loc_src, head_src = location_sources(log, p)
+    table, mount, name = _percepts(folder, log, p)
+    loc_src, head_src = location_sources(name)
     write_table(table, dest, PERCEPTS_SCHEMA, "percepts", params=to_dict(p), source={"log": str(log)},
                 extra={"robot_pose": ROBOT_POSE_BASE if mount is not None else ROBOT_POSE_LASER,
                        "mount": list(mount) if mount is not None else None,

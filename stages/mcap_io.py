@@ -71,6 +71,22 @@ class McapScan:
                 for c in self.channels.values()}
 
 
+def opal_metadata(path: str | Path) -> dict[str, str]:
+    """The ``opal`` metadata record a simulated log carries (``params``, ``entities``, … as JSON
+    strings), ``{}`` when there is none; read through the ``mcap`` library's summary, without a
+    pass over the messages. Raises :class:`InputError` on a file it cannot read."""
+    from mcap.reader import make_reader
+
+    try:
+        with Path(path).open("rb") as fh:
+            for rec in make_reader(fh).iter_metadata():
+                if rec.name == "opal":
+                    return dict(rec.metadata)
+    except Exception as err:  # noqa: BLE001 - the mcap library raises several kinds on a bad file
+        raise InputError(f"{path}: unreadable MCAP metadata ({err})") from err
+    return {}
+
+
 def _str(buf: bytes | memoryview | mmap.mmap, off: int) -> tuple[str, int]:
     (n,) = _U32.unpack_from(buf, off)
     off += 4

@@ -467,8 +467,12 @@ def build_model(obs: Observation, data: ScanData, params: StructuralParams | Non
     if u.size < p.min_scans:
         return None, (f"{u.size} usable scans (< min_scans {p.min_scans}; {n_nb} without a bound, {n_occ} "
                       f"occluded, {n_bad} with a NaN pose)")
-    keep = u[spread_views(np.array([cand[k][2][:2] for k in u]).reshape(-1, 2), obs.centre, p.max_scans,
-                          np.array([cand[k][1].support.size for k in u]), p.view_quality_weight)]
+    def spread(idx: np.ndarray) -> np.ndarray:
+        """At most max_scans of the candidates ``idx``, spread over the bearings (spread_views)."""
+        return idx[spread_views(np.array([cand[k][2][:2] for k in idx]).reshape(-1, 2), obs.centre, p.max_scans,
+                                np.array([cand[k][1].support.size for k in idx]), p.view_quality_weight)]
+
+    keep = spread(u)
     n_thin = int(u.size - keep.size)
     kept = [cand[k] for k in keep]
     model = ShapeModel(tuple(c[1] for c in kept), np.array([c[2] for c in kept], dtype=np.float64))
@@ -492,10 +496,7 @@ def build_model(obs: Observation, data: ScanData, params: StructuralParams | Non
         n_incons += int(bad.size)
         rejected[keep[bad]] = True
         if p.reject_replace:
-            pool = u[~rejected[u]]
-            keep = pool[spread_views(np.array([cand[k][2][:2] for k in pool]).reshape(-1, 2), obs.centre,
-                                     p.max_scans, np.array([cand[k][1].support.size for k in pool]),
-                                     p.view_quality_weight)]
+            keep = spread(u[~rejected[u]])
         else:
             keep = keep[keep_mask]
         kept = [cand[k] for k in keep]

@@ -134,28 +134,27 @@ def approach_probe(obj: str = "recycle-bin", v: float = 0.2, step_s: float = 1.0
     return tuple(rows)
 
 
+def _half_angle(probe: Sequence[tuple[Any, ...]], ok: Any) -> float:
+    """The largest probed bearing (deg, the rows' first column, ascending) up to which every row
+    satisfies ``ok(row)``; 0 if not even the first does."""
+    half = 0.0
+    for row in probe:
+        if not ok(row):
+            break
+        half = float(row[0])
+    return half
+
+
 def approach_half_angle(epsilon: float, probe: Sequence[tuple[int, float]]) -> float:
     """The largest bearing (deg) up to which the probed approach (median) closes distance(τ) by more
     than ``epsilon`` in one step; 0 if not even straight ahead."""
-    half = 0.0
-    for b, n in probe:
-        if n > epsilon:
-            half = float(b)
-        else:
-            break
-    return half
+    return _half_angle(probe, lambda r: r[1] > epsilon)
 
 
 def push_half_angle(epsilon: float, epsilon_prime: float, probe: Sequence[tuple[int, float, float]]) -> float:
     """The largest bearing (deg) up to which the probed push (median over headings) gives q_dir
     (‖δ‖ > ε, cos > 1 − ε'); 0 if not even a push straight ahead does."""
-    half = 0.0
-    for b, n, c in probe:
-        if n > epsilon and c > 1.0 - epsilon_prime:
-            half = float(b)
-        else:
-            break
-    return half
+    return _half_angle(probe, lambda r: r[1] > epsilon and r[2] > 1.0 - epsilon_prime)
 
 
 def simulator_adequacy(epsilon_distance: float, v: float = 0.2, step_s: float = 1.0,

@@ -375,13 +375,22 @@ def test_rigid_motion_helpers() -> None:
 # --- alignment --------------------------------------------------------------------------------------------
 
 def test_alignment_removes_a_known_offset() -> None:
-    truth, _ = circle_model(n=8, sigma_xy=0.0, seed=1)
+    # a round object's boundary pins each laser's position: the 5.8 cm offset is removed to < 1 cm
+    truth, _ = circle_model(name="garbage-can", n=8, sigma_xy=0.0, seed=1)
     P = truth.poses.copy()
     P[3, :2] += (0.05, -0.03)
     res = align(truth.with_poses(P), AlignParams(gauge="first"))
     assert res.bv_before > 1e-3 and res.bv_after < 1e-8 and res.max_exterior_after < 1e-4
     assert np.array_equal(res.model.poses[0], P[0])           # the anchor did not move
     assert np.linalg.norm(res.model.poses[3, :2] - truth.poses[3, :2]) < 0.01
+    # flat faces (the rounded-rectangle recycle-bin) leave a slide along a face at zero BV: the
+    # violation is removed and the offset shrinks, but BV alone does not say where along the face
+    truth, _ = circle_model(n=8, sigma_xy=0.0, seed=1)
+    P = truth.poses.copy()
+    P[3, :2] += (0.05, -0.03)
+    res = align(truth.with_poses(P), AlignParams(gauge="first"))
+    assert res.bv_before > 1e-3 and res.bv_after < 1e-8 and res.max_exterior_after < 1e-4
+    assert np.linalg.norm(res.model.poses[3, :2] - truth.poses[3, :2]) < 0.5 * math.hypot(0.05, 0.03)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

@@ -391,13 +391,13 @@ def test_recycle_bin_circled_gives_a_complete_model():
     m = models[0]
     assert m.complete and m.complete_ns > 0 and 6 <= len(m.snapshots) < len(obs) / 2
     im = standard_image([s.points for s in m.snapshots])
-    # a 31.1 cm rounded square: its enclosing circle's radius is about half its diagonal
+    # a 37.2 x 26.8 cm rounded rectangle: its enclosing circle's radius is about half its diagonal
     assert 0.19 < im.radius < 0.25
     # its sides are aligned with the axes: the bin's heading 0.3 rad is undone, up to a quarter turn
     err = (im.rotation + 0.3) % (math.pi / 2)
     assert min(err, math.pi / 2 - err) < math.radians(3)
-    ext = im.points.max(axis=0) - im.points.min(axis=0)
-    assert np.all(np.abs(ext - 0.311) < 0.08)  # range noise and the localisation error widen it
+    ext = np.sort(im.points.max(axis=0) - im.points.min(axis=0))
+    assert np.all(np.abs(ext - [0.268, 0.372]) < 0.08), ext  # range noise and the localisation error widen it
 
 
 def test_object_creeping_away_loses_its_old_snapshots():

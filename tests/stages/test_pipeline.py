@@ -18,12 +18,12 @@ runner = CliRunner()
 
 @pytest.fixture(scope="module")
 def logs(discovery_log: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A folder of two logs: 30 s of discovery and 40 s of babbling."""
+    """A folder of two logs: 30 s of discovery and 60 s of babbling (40 s held too few steps for an action)."""
     from simulator.scenario import simulate
 
     d = tmp_path_factory.mktemp("fleet")
     shutil.copy(discovery_log, d / "a_discovery.mcap")
-    simulate("babbling", 2, d / "b_babbling.mcap", duration=40.0)
+    simulate("babbling", 2, d / "b_babbling.mcap", duration=60.0)
     return d
 
 

@@ -595,9 +595,9 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
               + ", ".join(f"seed {s}: {stats[s].get('heading_turns', 0)}" for s in per)
               + ". Actions learned for heading(τ) with U:", ""] + head_lines + [
               "", "The thesis (§6.5) found no reliable action for the object's heading: pushes off-centre slide the "
-              "bin off the bumper, so there are few examples of turning it. The bin's shape has a quarter-turn "
-              "symmetry, so its heading is known only modulo 90° and a fix from fresh starts can jump by a "
-              "quarter turn; a heading action, where one is listed, is not judged in Table 6.3 (the thesis has "
+              "bin off the bumper, so there are few examples of turning it. The bin's shape (a rounded rectangle) "
+              "has a half-turn symmetry, so its heading is known only modulo 180° and a fix from fresh starts "
+              "can jump by a half turn; a heading action, where one is listed, is not judged in Table 6.3 (the thesis has "
               "none to compare with).", ""]
     sec_dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(sec_dir / "report.md") as tmp:

@@ -28,7 +28,16 @@ Filters (Fig. 6.1, §6.5, §6.7.2)
   the log's metadata names (``babbling.object``: the experimenter's choice of object, not its pose).
   location is the model's hull centroid in the map, heading the model frame's x axis. A trial's first
   fix tries ``localise_starts`` headings about the snapshot's centre; later ones start from the last
-  fix's frame moved with the snapshot's centre (and fall back to the headings). A fix is accepted when
+  fix's frame moved with the snapshot's centre (and fall back to the headings). BV constrains only the
+  silhouette (every point within the other scans' bound rays), not the ranges, so a scan of one face and
+  its rounded corners (13–19 beams of the bin at 1.2 m) has BV = 0 over a quarter radian of headings
+  (measured: starts converged to fixes 0.25 rad apart, all with BV ≈ 1e-19), and the first start won.
+  The ranges do determine it: fitting the scan's points to the model's surface, point to plane (the
+  model's points smoothed over ``localise_surface_radius``, a normal from each neighbourhood), brings
+  every zero-BV start to within 2° of the true heading on the same scans; BV is then minimised again
+  from the fitted pose (it stays where BV is already zero). Among the fixes whose BV is within
+  ``localise_bv_tolerance`` of the least, the one whose points lie closest to the surface wins (ours,
+  an ICP-style step on top of §5.4's localisation). A fix is accepted when
   its exterior error is at most ``localise_max_exterior`` and its centre within ``localise_max_shift`` of
   the snapshot's centre; otherwise, and when the scan has no usable bound (the object cut by the edge of
   the view, or occluded), location and heading are ⊥ at that step. Why not the snapshot's centre: when
@@ -144,6 +153,13 @@ class FilterParams:
     localise_max_exterior: float = field(0.03, unit="m", lo=0.001, hi=1.0,
                                          doc="a localisation with a larger exterior error (scan points outside "
                                              "the model) is rejected (ours)")
+    localise_surface_radius: float = field(0.03, unit="m", lo=0.0, hi=0.5,
+                                           doc="the model's surface for the range fit: its points averaged over "
+                                               "this radius, with the neighbourhood's normal (ours; 0 = no range "
+                                               "fit, BV alone, the first start with the least BV wins)")
+    localise_bv_tolerance: float = field(1e-4, unit="m²", lo=0.0, hi=1.0,
+                                         doc="fixes whose BV is within this of the least are told apart by the "
+                                             "range fit (ours; one 1 cm error vector)")
 
     def __post_init__(self) -> None:
         validate(self)
@@ -295,17 +311,70 @@ def step_times(trials: Trials, step_s: float) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(ts), np.concatenate(seg)
 
 
+class _Surface:
+    """The model's surface for the range fit: its points (every scan's endpoints at its pose, model
+    frame) averaged over ``radius``, each with the unit normal of its neighbourhood (the eigenvector of
+    the least spread); points with fewer than three neighbours are left out."""
+
+    def __init__(self, model: Any, radius: float) -> None:
+        from scipy.spatial import cKDTree
+
+        M = model.endpoints()
+        tree = cKDTree(M)
+        C, N = [], []
+        for nb in tree.query_ball_point(M, radius):
+            if len(nb) < 3:
+                continue
+            P = M[nb]
+            c = P.mean(axis=0)
+            _, vec = np.linalg.eigh(np.cov((P - c).T))
+            C.append(c)
+            N.append(vec[:, 0])
+        self.ok = len(C) > 0
+        self.centres = np.asarray(C).reshape(-1, 2)
+        self.normals = np.asarray(N).reshape(-1, 2)
+        self.tree = cKDTree(self.centres) if self.ok else None
+
+    def residuals(self, q: np.ndarray) -> np.ndarray:
+        """(k,) signed distance of each point (model frame) to the nearest smoothed surface point's plane."""
+        _, j = self.tree.query(q)
+        return np.sum((q - self.centres[j]) * self.normals[j], axis=1)
+
+    def fit(self, scan: Any, laser_pose: np.ndarray) -> tuple[np.ndarray, float]:
+        """The laser pose (model frame) that puts the scan's points on the surface (robust least squares,
+        a rigid motion about the points' centroid), and the points' rms distance there (m)."""
+        from scipy.optimize import least_squares
+
+        from .align import apply_rigid_motion
+
+        cen = scan.endpoints(laser_pose).mean(axis=0)
+
+        def res(m: np.ndarray) -> np.ndarray:
+            return self.residuals(scan.endpoints(apply_rigid_motion(laser_pose, m, cen)[0]))
+
+        r = least_squares(res, np.zeros(3), x_scale=np.array([0.01, 0.01, 0.05]), loss="soft_l1", f_scale=0.01)
+        pose = apply_rigid_motion(laser_pose, r.x, cen)[0]
+        return pose, self.rms(scan, pose)
+
+    def rms(self, scan: Any, laser_pose: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(self.residuals(scan.endpoints(laser_pose)) ** 2)))
+
+
 class _Localiser:
     """Localises one trial's scans of the object against its shape model, step after step: each scan
     from the last fix's frame (moved by the change of the snapshot's centre since), else from
-    ``localise_starts`` headings about the snapshot's centre; a fix is accepted if its exterior error
-    and its distance from the snapshot's centre are small (:class:`FilterParams`)."""
+    ``localise_starts`` headings about the snapshot's centre; each start's BV fix is refined by the
+    range fit (:class:`_Surface`, see the module docstring) and re-localised; among the fixes within
+    ``localise_bv_tolerance`` of the least BV the closest to the surface wins; a fix is accepted if its
+    exterior error and its distance from the snapshot's centre are small (:class:`FilterParams`)."""
 
     def __init__(self, shape: ObjectShape, params: FilterParams) -> None:
         self.shape, self.p = shape, params
         self.frame: np.ndarray | None = None   # map pose of the model frame at the last fix
         self.centre_at_fix: np.ndarray | None = None
         self.tried = self.fixed = 0
+        surf = _Surface(shape.model, params.localise_surface_radius) if params.localise_surface_radius > 0 else None
+        self.surface = surf if surf is not None and surf.ok else None
 
     def reset(self) -> None:
         self.frame = self.centre_at_fix = None
@@ -322,13 +391,23 @@ class _Localiser:
         from .align import compose_pose, invert_pose
         from .recognize import localise
 
-        best = None
-        for fr in frames:
-            L = localise(self.shape.model, scan, compose_pose(invert_pose(fr), laser))
-            if best is None or L.bv < best.bv:
-                best = L
-        if best is None:
+        fixes = [localise(self.shape.model, scan, compose_pose(invert_pose(fr), laser)) for fr in frames]
+        if not fixes:
             return None
+        if self.surface is None:
+            best = min(fixes, key=lambda L: L.bv)      # the first of equal BVs
+        else:
+            tol = self.p.localise_bv_tolerance
+            least = min(L.bv for L in fixes)
+            cands = []
+            for L in fixes:
+                if L.bv > least + tol:
+                    continue
+                lp, _ = self.surface.fit(scan, L.pose)
+                L2 = localise(self.shape.model, scan, lp)
+                cands.append((L2, self.surface.rms(scan, L2.pose)))
+            least = min(L.bv for L, _ in cands)
+            best = min((c for c in cands if c[0].bv <= least + tol), key=lambda c: c[1])[0]
         return best, compose_pose(laser, invert_pose(best.pose))
 
     def __call__(self, ranges: np.ndarray, beams: np.ndarray, angles: np.ndarray, laser: np.ndarray,

@@ -202,10 +202,12 @@ def test_location_and_heading_by_localising_the_shape_model() -> None:
     ok = np.all(np.isfinite(loc), axis=1)
     assert ok.sum() >= 5
     # the bin stands still: its localised centre stays on the truth (the model's hull centroid is
-    # within 2 cm of the bin's centre), and its heading agrees modulo the bin's quarter-turn symmetry
+    # within 2 cm of the bin's centre), and its heading agrees modulo the bin's half-turn symmetry (a
+    # rounded rectangle), from the first step on: the first scans see one face and its corners, whose
+    # silhouette (BV) leaves the heading free over a quarter radian; the ranges fix it
     assert np.max(np.hypot(loc[ok, 0] - obj[0], loc[ok, 1] - obj[1])) < 0.03
     th = np.arctan2(head[ok, 1], head[ok, 0])
-    off = (th - obj[2] + math.pi / 4) % (math.pi / 2) - math.pi / 4
+    off = (th - obj[2] + math.pi / 2) % math.pi - math.pi / 2
     assert np.max(np.abs(off)) < math.radians(4.0)
     # the snapshot's centre (the visible faces' centroid) is biased towards the laser and moves with it
     tab_c = compute_percepts(scans, snaps, tracks, cmds, trials, None, FilterParams(location_from="snapshot_centre"),

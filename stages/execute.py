@@ -63,7 +63,7 @@ from simulator.robot import unicycle_step
 from .errors import ParameterError
 from .learn_actions import Action
 from .params import field, validate
-from .plan import Decision, Goal, Planner, PlanParams, PlanStep, Pose, search_pose, thesis_actions
+from .plan import Decision, Goal, Planner, PlanParams, PlanStep, Pose, Term, search_pose, thesis_actions
 
 LAWS = ("constant", "closed")
 
@@ -115,6 +115,16 @@ class ExecParams:
                                    doc="once a norm goal holds, its action runs on until the predicted "
                                        "location is this fraction of the goal radius from the centre, or "
                                        "stops nearing it")
+    location_margin: float = field(0.05, unit="m", lo=0.0, hi=1.0,
+                                   doc="a norm goal on the location is worked on, and judged achieved, "
+                                       "this much inside its bound (at most half the radius): the location "
+                                       "is in the map frame through the believed pose, whose error is a few "
+                                       "cm (the localisation's sigma 4 cm, slowly varying), so an object "
+                                       "believed just inside the radius is often truly outside it")
+    judge_en_route: bool = field(False, doc="judge the goal at every scan while driving to a searched pose "
+                                            "too (the object lies still then, and each scan is a new look "
+                                            "through a fluctuating pose error: the run stops at the first "
+                                            "that favours the goal); False: judged on arrival")
     near_pose: float = field(0.15, unit="m", lo=0.0, hi=2.0,
                              doc="a searched pose this near is driven to directly (no A* detour behind it)")
     localise_model: bool = field(True, doc="locate the object by localising its scans against its "
@@ -790,12 +800,25 @@ def _finishing(step: PlanStep, goal: Goal, z: dict[str, Any], zp: dict[str, Any]
         loc = np.asarray(zp["location"], dtype=np.float64)
         d = np.asarray(step.term.center, dtype=np.float64) - loc
         along = float(d[0] * math.cos(pred[2]) + d[1] * math.sin(pred[2]))
-        if along <= 0.005 or float(np.linalg.norm(d)) <= p.finish_fraction * step.term.bound or c[0] <= 0.005:
+        if along <= 0.005 or float(np.linalg.norm(d)) <= p.finish_fraction * Planner._radius(step.term) or c[0] <= 0.005:
             return None
         return c
     if abs(c[0]) < 0.02 and abs(c[1]) < 0.04:
         return None
     return c
+
+
+def working_goal(goal: Goal, p: ExecParams) -> Goal:
+    """The goal the executive works on: each norm term on ``location`` moved ``location_margin``
+    inside its bound (at most half the radius: ``< r`` becomes ``< r − m``, ``> r`` becomes
+    ``> r + m``); the other terms (robot-relative percepts, unaffected by the pose error) unchanged."""
+    terms = []
+    for t in goal.terms:
+        if t.kind == "norm" and t.percept == "location" and p.location_margin > 0.0:
+            m = min(p.location_margin, 0.5 * t.bound) if t.upper else p.location_margin
+            t = Term(t.percept, t.kind, t.op, t.bound - m if t.upper else t.bound + m, t.center, outer=t.bound)
+        terms.append(t)
+    return Goal(tuple(terms), goal.text)
 
 
 def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: BeliefMap | None,
@@ -837,6 +860,10 @@ def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: Be
                 return _finish(world, False, f"unreachable: goal location ({cx:g}, {cy:g}) is not free space",
                                t_start, 0.0, 0, {}, traj, notes, 0, p)
     note(f"goal {goal}")
+    work = working_goal(goal, p)
+    if work != goal:
+        note(f"working on {work} (location_margin {p.location_margin:g} m inside the goal)")
+    goal = work
     while True:
         if hide_after is not None and world.t - t_start >= hide_after and world.obj.entity_id in world.sim.present:
             world.sim._remove(world.obj)
@@ -880,7 +907,11 @@ def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: Be
             zp.update(robot_location=np.array(pred[:2]), robot_theta=float(pred[2]),
                       robot_heading=np.array([math.cos(pred[2]), math.sin(pred[2])]))
             finishing = False
-            verify = goal.holds(z) and goal.holds(zp) and localiser is not None and not localiser.fresh
+            # on the way to a searched pose the object lies still: judging it at every scan would stop
+            # at the first look whose pose error favours the goal; it is judged on arrival instead
+            judge = mode.get("kind") != "goto" or p.judge_en_route
+            verify = (judge and goal.holds(z) and goal.holds(zp) and localiser is not None
+                      and not localiser.fresh)
             if verify and not localiser.update(z, ranges, lp, force=True):
                 # the location is judged on a scan localised on its own, not on the offset carried
                 # over from an earlier view: turn the object fully into view and judge again
@@ -893,7 +924,7 @@ def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: Be
                 continue
             if verify:
                 zp["location"] = np.asarray(z["location"]) + np.asarray(change["location"])
-            if goal.holds(z) and goal.holds(zp):
+            if judge and goal.holds(z) and goal.holds(zp):
                 c = _finishing(mode["step"], goal, z, zp, change, p, pred) if mode.get("kind") == "act" else None
                 # a turn still queued while the bumper touches the object sweeps it (the prediction
                 # only carries it forward): hold still until the queue is clear, then judge again

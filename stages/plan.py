@@ -151,6 +151,10 @@ class Term:
     op: str
     bound: float
     center: tuple[float, ...] | None = None
+    outer: float | None = None
+    """The bound the goal was written with, when the executive works on it a margin inside it
+    (``bound``): the alignment requirement of a push (:meth:`Planner.alignment_term`) stays scaled
+    by the written radius, so a long push is not held to the tighter line."""
 
     def __post_init__(self) -> None:
         if self.kind not in ("value", "abs", "norm"):
@@ -431,7 +435,7 @@ class Planner:
             return None
         p = self.params
         if p.dir_requirement == "line":
-            return Term(MISS, "value", "<=", p.dir_miss_fraction * term.bound)
+            return Term(MISS, "value", "<=", p.dir_miss_fraction * self._radius(term))
         cap = math.degrees(math.acos(max(-1.0, min(1.0, 1.0 - (a.epsilon_prime or 1.0)))))
         return Term(MISALIGNMENT, "value", "<=", min(p.dir_tolerance, cap))
 
@@ -443,12 +447,17 @@ class Planner:
             ts.append(al)
         return ts
 
+    @staticmethod
+    def _radius(term: Term) -> float:
+        """The radius that scales a norm term's alignment requirement: the written one."""
+        return term.outer if term.outer is not None else term.bound
+
     def evaluate(self, z: Percepts, a: Action, term: Term) -> dict[str, Any]:
         """Percepts extended with the derived misalignment and miss for (a, term)."""
         zz = dict(z)
         if a.direction is not None and term.kind == "norm":
             zz[MISALIGNMENT] = misalignment_deg(z, a.direction, term.center,
-                                                self.params.dir_miss_fraction * term.bound)
+                                                self.params.dir_miss_fraction * self._radius(term))
             zz[MISS] = miss_distance(z, a.direction, term.center)
         return zz
 

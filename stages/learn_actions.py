@@ -68,7 +68,10 @@ Our choices where the thesis is silent
 Each is a named parameter of :class:`ActionLearningParams` or documented where it is made:
 the kernel width (Silverman's rule, floored at the data's quantum); what counts as "the first local
 minimum" (the bottom of the first valley that ends in a bump holding ≥ 2 % of the samples);
-"significant improvement" (ΔU ≥ 0.01) and "low" utility (U < 0.5); the recall in α × recall (the
+"significant improvement" (ΔU ≥ 0.01, and the examples the constraint takes out of the classified set
+satisfy the rule significantly less often than those it keeps: a one-sided Fisher exact test at
+``significance`` 0.05, so that with V's 12–26 steps in context a constraint on robot_theta that removes
+one failed push is not a gain) and "low" utility (U < 0.5); the recall in α × recall (the
 fraction of the q_mag-labelled examples still covered with cos > α); the statistics reported for a
 dir action (those of the full q_dir description); ties and the zero command in eq. 6.10; wrapping δ
 of angle-valued scalars; an optional motor lag; the goal-passed stop of the control law; a percept lost
@@ -148,6 +151,13 @@ class ActionLearningParams:
     min_gain: float = field(0.01, lo=0.0, hi=1.0, symbol="ΔU",
                             doc="a constraint is added only if it raises the utility by at least this "
                                 "('no significant improvement', §6.4; ours)")
+    significance: float = field(0.05, lo=0.0, hi=1.0, symbol="p",
+                                doc="a constraint is a significant improvement only if the examples it takes "
+                                    "out of the classified set satisfy the rule (q(δ_t) ∧ z_{t+1} ∈ C) less often "
+                                    "than those it keeps at this level: one-sided Fisher exact test, i.e. the "
+                                    "hypergeometric chance that a random subset of that size holds as few of "
+                                    "them ('no significant improvement', §6.4, read statistically; ours; "
+                                    "1 = no test, ΔU ≥ min_gain alone)")
     min_utility: float = field(0.5, lo=0.0, hi=1.0, symbol="U",
                                doc="actions whose final utility is below this are discarded "
                                    "('discarded if the final utility measure is low', §6.4; ours)")
@@ -674,13 +684,29 @@ def _count_le(sorted_vals: np.ndarray, thr: np.ndarray) -> np.ndarray:
     return np.searchsorted(sorted_vals, thr, side="right")
 
 
+def removal_p_value(n_classified: int, n_good: int, n_removed: Any, n_good_removed: Any) -> np.ndarray:
+    """One-sided Fisher exact test of a constraint (the ``significance`` of :class:`ActionLearningParams`):
+    of ``n_classified`` examples, ``n_good`` satisfy the rule; the constraint removes ``n_removed`` of
+    them, ``n_good_removed`` good. The p-value is the chance that a random subset of ``n_removed``
+    holds at most ``n_good_removed`` good examples (hypergeometric); 1 where nothing is removed."""
+    from scipy.stats import hypergeom
+
+    k = np.asarray(n_removed)
+    g = np.asarray(n_good_removed)
+    p = hypergeom.cdf(g, n_classified, n_good, k)
+    return np.where(k > 0, p, 1.0)
+
+
 def _best_threshold(a: np.ndarray, r: np.ndarray, y: np.ndarray, c: np.ndarray, nxt: np.ndarray,
-                    n_pos: int, n: int, utility: str, min_support: int) -> tuple[float, float] | None:
+                    n_pos: int, n: int, utility: str, min_support: int,
+                    significance: float = 1.0) -> tuple[float, float] | None:
     """Best ``a ≤ thr`` over every observed value ``thr`` of ``a`` among the classified examples.
 
     ``a`` are the variable's values at t (negated for ``≥``), ``r`` the values that decide the
     constraint at both t and t+1 (max of the two, NaN if either is ⊥; ``a`` itself for a motor
     component). All thresholds are scored at once from cumulative counts over sorted values.
+    With ``significance`` < 1 only thresholds whose removed examples satisfy the rule significantly
+    less often than the kept ones compete (:func:`removal_p_value`; good = q(δ_t) ∧ z_{t+1} ∈ C).
     Returns ``(thr, utility)``; on ties the loosest threshold wins.
     """
     sel = c & np.isfinite(a)
@@ -696,6 +722,12 @@ def _best_threshold(a: np.ndarray, r: np.ndarray, y: np.ndarray, c: np.ndarray, 
     tn = (n - n_pos) - fp
     u = utility_values(utility, tp, fp, fn, tn, rep)
     u = np.where(tp >= min_support, u, -np.inf)
+    if significance < 1.0:
+        good = c & y & nxt
+        kept_good = _count_le(np.sort(a[sel & good]), thr)
+        n_c, n_g = int(c.sum()), int(good.sum())
+        pv = removal_p_value(n_c, n_g, n_c - cp, n_g - kept_good)
+        u = np.where(pv <= significance, u, -np.inf)
     i = thr.size - 1 - int(np.argmax(u[::-1]))
     if not np.isfinite(u[i]):
         return None
@@ -733,7 +765,8 @@ def _greedy_search(ex: _Examples, y: np.ndarray, params: ActionLearningParams,
             for sign, op in ((1.0, "<="), (-1.0, ">=")):
                 a = sign * x_t
                 r = a if is_motor else np.maximum(a, sign * ex.xn[var])
-                got = _best_threshold(a, r, y, c, nxt, n_pos, n, params.utility, params.min_support)
+                got = _best_threshold(a, r, y, c, nxt, n_pos, n, params.utility, params.min_support,
+                                      params.significance)
                 if got is not None and (best is None or got[1] > best[0]):
                     best = (got[1], var, op, sign * got[0])
         if best is None or best[0] - cur < params.min_gain:

@@ -228,6 +228,40 @@ def test_greedy_search_is_robust_over_seeds():
     assert found == 10 and irrelevant <= 2
 
 
+def _few_examples(seed: int = 0) -> PerceptSequence:
+    """One example per two-step segment: 20 of 100 under v = 0.2, 18 of them closing the distance by
+    0.2 m; one of the two failures lies at the extreme of an irrelevant robot_theta."""
+    rng = np.random.default_rng(seed)
+    n_ex = 100
+    v = np.r_[np.full(20, 0.2), rng.choice([-0.2, 0.0], n_ex - 20)]
+    w = rng.choice([-0.4, 0.0, 0.4], n_ex)
+    eff = np.r_[np.full(18, -0.2), np.zeros(n_ex - 18)] + rng.normal(0, 0.005, n_ex)
+    d0 = rng.uniform(0.5, 2.0, n_ex)
+    rth = rng.uniform(-3.0, 3.0, n_ex)
+    rth[18] = 3.1
+    d0[18], d0[19] = 1.25, 1.3
+    dist, rt = np.empty(2 * n_ex), np.empty(2 * n_ex)
+    dist[0::2], dist[1::2] = d0, d0 + eff
+    rt[0::2] = rt[1::2] = rth
+    return PerceptSequence(scalars={"distance": dist, "robot_theta": rt}, vectors={},
+                           motor=np.repeat(np.c_[v, w], 2, axis=0), segment=np.arange(2 * n_ex) // 2)
+
+
+def test_a_constraint_that_removes_one_example_is_no_significant_improvement():
+    # removing the one failure at robot_theta's extreme raises U by 0.017 (≥ min_gain), but one example
+    # out of 20 with 2 failures is what a random removal gives 10 % of the time: not significant
+    seq = _few_examples()
+    loose = learn_action(seq, "distance", "dec", ActionLearningParams(significance=1.0))
+    assert {c.variable for c in loose.context + loose.motor} == {"v", "robot_theta"}
+    assert loose.trace[-1].utility - loose.trace[-2].utility >= 0.01
+    a = learn_action(seq, "distance", "dec")
+    assert [str(c) for c in a.context + a.motor] == ["v ≥ 0.2"]
+    from stages.learn_actions import removal_p_value
+    assert np.isclose(removal_p_value(20, 18, 1, 0), 2 / 20)
+    assert np.isclose(removal_p_value(20, 18, 2, 0), 1 / 190)
+    assert removal_p_value(20, 18, 0, 0) == 1.0
+
+
 def test_learn_actions_keeps_one_action_per_filter_and_behaviour():
     seq = planted(1)
     kept = learn_actions(seq, targets=["distance", "angle"])

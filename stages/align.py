@@ -25,7 +25,11 @@ the shortest vector from a point of one scan to a ray of another:
   RightBound_S``), ``T`` must see ``S``'s right silhouette: if no point of ``x_T`` lies at or clockwise
   of ``S``'s right *object* ray, ``e_{I,S,T}`` is the shortest vector taking some point of ``x_T`` onto
   that ray; otherwise it is ``(0, 0)``. The left side is symmetric (see :class:`AlignParams`.
-  ``interior_rule`` for the case where ``p_T`` lies between ``S``'s bound rays).
+  ``interior_rule`` for the case where ``p_T`` lies between ``S``'s bound rays). ``interior_min_angle``
+  (ours; 0 = the thesis) keeps ``e_{I,S,T}`` only where the lines of sight of ``S`` and ``T`` to
+  ``S``'s silhouette endpoint differ by at least that angle: the thesis calls a ``T`` without a point
+  between ``S``'s object and bound rays "improbable", but from nearly ``S``'s bearing ``T``'s beams
+  miss that one-beam sliver about half the time.
 
 The boundary-violation objective is
 
@@ -108,6 +112,19 @@ class AlignParams:
         "symmetric", symbol="e_I", doc="eq. 5.3 side rule: 'symmetric' = right side when ψ_S(p_T) < "
         "RightBound_S, left side when ψ_S(p_T) > LeftBound_S, no interior error in between (ours); "
         "'literal' = left side whenever not the right side (the thesis's 'Otherwise' read literally)")
+    # ours: the interior constraint is a likelihood argument ("Although this object shape is possible
+    # ..., it is improbable", §5.3). It holds when T sees S's silhouette from another direction; from
+    # nearly S's line of sight T's 1° beams land in S's one-beam sliver (between the object and bound
+    # rays) about half the time. At the true poses of circling seed 1, 38-48 % of the active e_I with
+    # lines of sight < 5° apart are nonzero (wheelchair, chairs and bins alike), 20-40 % at 5-10°,
+    # under 6 % at 60-180°; on the wheelchair's models (many scans from a few bearings) they carried
+    # 90-98 % of BV at the true poses, and minimising them moved scans 1-2 cm off
+    interior_min_angle: float = field(
+        0.0, unit="rad", lo=0.0, hi=math.pi,
+        doc="e_I (eq. 5.3) only where the lines of sight of S and T to S's silhouette point (its "
+            "RightObject or LeftObject endpoint) differ by at least this angle (0 = the thesis's e_I; "
+            "StructuralParams uses 10° = 0.1745 rad, ours): seen from nearly S's bearing, T's beams "
+            "miss S's one-beam sliver about half the time, so no point of T there is not improbable")
     # ours: a bound beam whose return is nearer than the object's edge beam may hide the object
     skip_occluded_bounds: bool = field(
         True, doc="ignore (and count) a scan whose bound beam returns nearer than the adjacent object "
@@ -504,7 +521,8 @@ def _along(phi: FloatArray, wx: FloatArray, wy: FloatArray) -> FloatArray:
 
 
 def block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, rule: str = "symmetric",
-                 jacobian: bool = False) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
+                 jacobian: bool = False, interior_min_angle: float = 0.0
+                 ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
     """Error vectors between the points of scans ``a`` and the rays of scans ``b`` (P pairs, ``a ≠ b``).
 
     Returns ``E`` (P, 3, 2), m: ``E[:, 0] = e_{L,a,b}`` and ``E[:, 1] = e_{R,a,b}`` (eq. 5.1–5.2: the
@@ -512,6 +530,9 @@ def block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, r
     ``E[:, 2] = e_{I,b,a}`` (eq. 5.3: the interior error of ``S = b``, ``T = a``). With ``jacobian``,
     also ``Ja``, ``Jb`` (P, 3, 2, 3): their derivatives with respect to ``poses[a]`` and ``poses[b]``
     (exact away from the kinks where the selected point or the active side changes).
+
+    ``interior_min_angle`` (rad, ours; 0 = eq. 5.3) drops ``e_I`` where the lines of sight from ``b``'s
+    and ``a``'s lasers to ``b``'s silhouette endpoint (at RightObject or LeftObject) differ by less.
 
     ``vec(q, ray)``, the shortest vector from ``q`` to a ray from ``o`` along ``d`` (left normal ``n``),
     is ``−(h n + min(t, 0) d)`` with ``t = (q − o)·d``, ``h = (q − o)·n``, and its squared length is
@@ -548,6 +569,14 @@ def block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, r
     rside = (cR < 0) & (cM < 0)                                 # ψ_{p_S}(p_T) < RightBound_S
     lside = ~rside if rule == "literal" else (cL > 0) & (cM > 0)
     active = (rside | lside) & (np.hypot(dab[:, 0], dab[:, 1]) > _COINCIDENT)
+    if interior_min_angle > 0:
+        # ours: the angle at b's silhouette endpoint between the lines of sight of b and a
+        al = np.where(pk.valid, pk.alpha, np.nan)
+        iro, ilo = np.nanargmin(al, axis=1), np.nanargmax(al, axis=1)
+        X_b = X[b, np.where(rside, iro[b], ilo[b])]               # (P, 2)
+        u1, u2 = ob - X_b, poses[a, :2] - X_b
+        gam = np.abs(np.arctan2(u1[:, 0] * u2[:, 1] - u1[:, 1] * u2[:, 0], np.einsum("pi,pi->p", u1, u2)))
+        active &= gam >= interior_min_angle
     phiI = thb + np.where(rside, pk.ro[b], pk.lo[b])
     hI = _cross(phiI, wx, wy)
     tI = np.minimum(_along(phiI, wx, wy), 0.0)
@@ -610,7 +639,8 @@ def error_vectors(model: ShapeModel, params: AlignParams | None = None) -> Error
     eL, eR, eI = (np.zeros((m, m, 2)) for _ in range(3))
     if m >= 2:
         a, b = all_pairs(m)
-        E, _, _ = block_errors(pk, model.poses[pk.index], a, b, p.interior_rule)
+        E, _, _ = block_errors(pk, model.poses[pk.index], a, b, p.interior_rule,
+                               interior_min_angle=p.interior_min_angle)
         eL[a, b], eR[a, b], eI[b, a] = E[:, 0], E[:, 1], E[:, 2]
     return ErrorVectors(eL, eR, eI, pk.index)
 
@@ -747,8 +777,9 @@ class _Objective:
     """BV (eq. 5.4) and its normal equations as functions of offsets ``x`` (3(m−1),) from the initial
     poses of every usable scan but the anchor (the first, held fixed: the gauge)."""
 
-    def __init__(self, pk: PackedScans, poses0: FloatArray, rule: str) -> None:
+    def __init__(self, pk: PackedScans, poses0: FloatArray, rule: str, interior_min_angle: float = 0.0) -> None:
         self.pk, self.poses0, self.rule = pk, poses0, rule
+        self.min_angle = interior_min_angle
         self.a, self.b = all_pairs(pk.m)
         self.nfev = 0
 
@@ -760,7 +791,8 @@ class _Objective:
     def residuals(self, x: FloatArray) -> FloatArray:
         """(6·m(m−1),) the stacked error vectors."""
         self.nfev += 1
-        E, _, _ = block_errors(self.pk, self.poses(x), self.a, self.b, self.rule)
+        E, _, _ = block_errors(self.pk, self.poses(x), self.a, self.b, self.rule,
+                               interior_min_angle=self.min_angle)
         return E.reshape(-1)
 
     def bv(self, x: FloatArray) -> float:
@@ -771,7 +803,8 @@ class _Objective:
                ) -> tuple[float, FloatArray, FloatArray]:
         """``(BV, H, g)`` over the free variables (mask over ``x``); ``prior`` adds ``Σ (prior_i x_i)²``."""
         self.nfev += 1
-        E, Ja, Jb = block_errors(self.pk, self.poses(x), self.a, self.b, self.rule, jacobian=True)
+        E, Ja, Jb = block_errors(self.pk, self.poses(x), self.a, self.b, self.rule, jacobian=True,
+                                 interior_min_angle=self.min_angle)
         assert Ja is not None and Jb is not None
         P = self.a.size
         r = E.reshape(P, 6)
@@ -860,7 +893,7 @@ def align(model: ShapeModel, params: AlignParams | None = None) -> AlignResult:
                            ev.max_exterior, p.solver, 0, time.perf_counter() - t0, True,
                            "fewer than two usable scans: nothing to align")
     poses0 = poses_all[pk.index]
-    obj = _Objective(pk, poses0, p.interior_rule)
+    obj = _Objective(pk, poses0, p.interior_rule, p.interior_min_angle)
     r0 = obj.residuals(np.zeros(3 * (pk.m - 1)))
     bv0, mx0 = float(r0 @ r0), _max_ext(r0)
     x, ok, msg = (_solve_lm if p.solver == "lm" else _solve_nm)(obj, p)

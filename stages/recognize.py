@@ -160,6 +160,7 @@ class _CrossObjective:
         union = M.union(N)
         self.pk: PackedScans = pack(union.scans, ap.skip_occluded_bounds, ap.bound_margin)
         self.rule = ap.interior_rule
+        self.min_angle = ap.interior_min_angle
         self.poses_all = union.poses[self.pk.index].copy()
         self.inN = self.pk.index >= len(M)                         # (m,) usable scans of N
         self.base = self.poses_all[self.inN]
@@ -181,7 +182,8 @@ class _CrossObjective:
 
     def errors(self, p: FloatArray) -> FloatArray:
         self.nfev += 1
-        E, _, _ = block_errors(self.pk, self.poses(p), self.a, self.b, self.rule)
+        E, _, _ = block_errors(self.pk, self.poses(p), self.a, self.b, self.rule,
+                               interior_min_angle=self.min_angle)
         return E
 
     def cost(self, p: FloatArray) -> float:
@@ -190,7 +192,8 @@ class _CrossObjective:
     def normal(self, p: FloatArray) -> tuple[float, FloatArray, FloatArray]:
         self.nfev += 1
         P = self.poses(p)
-        E, Ja, Jb = block_errors(self.pk, P, self.a, self.b, self.rule, jacobian=True)
+        E, Ja, Jb = block_errors(self.pk, P, self.a, self.b, self.rule, jacobian=True,
+                                 interior_min_angle=self.min_angle)
         assert Ja is not None and Jb is not None
         n = self.a.size
         r = E.reshape(n, 6)
@@ -296,7 +299,7 @@ class _BatchCross:
     problem of each scan pair."""
 
     def __init__(self, packs: list[PackedScans], poses: list[FloatArray], problems: Sequence[tuple[int, int]],
-                 centres: FloatArray, rule: str) -> None:
+                 centres: FloatArray, rule: str, interior_min_angle: float = 0.0) -> None:
         rows_r, rows_a, rows_v, lo, ro, lb, rb, base, inN, slot_q = [], [], [], [], [], [], [], [], [], []
         A, Bv, Q = [], [], []
         used = {i for pr in problems for i in pr}
@@ -334,6 +337,7 @@ class _BatchCross:
         self.centres = np.asarray(centres, dtype=np.float64).reshape(-1, 2)
         self.B = len(problems)
         self.rule = rule
+        self.min_angle = interior_min_angle
         self.nfev = 0
 
     def poses(self, x: FloatArray) -> FloatArray:
@@ -359,12 +363,13 @@ class _BatchCross:
         """(B,) the cross terms of every problem (0 for inactive ones)."""
         self.nfev += 1
         a, b, q = self._select(active)
-        E, _, _ = block_errors(self.pk, self.poses(x), a, b, self.rule)
+        E, _, _ = block_errors(self.pk, self.poses(x), a, b, self.rule, interior_min_angle=self.min_angle)
         return np.bincount(q, np.sum(E * E, axis=(1, 2)), minlength=self.B)
 
     def max_exterior(self, x: FloatArray) -> FloatArray:
         """(B,) the largest exterior error between each problem's two models (m)."""
-        E, _, _ = block_errors(self.pk, self.poses(x), self.a, self.b, self.rule)
+        E, _, _ = block_errors(self.pk, self.poses(x), self.a, self.b, self.rule,
+                               interior_min_angle=self.min_angle)
         out = np.zeros(self.B)
         np.maximum.at(out, self.qid, np.max(np.linalg.norm(E[:, :2], axis=-1), axis=1))
         return out
@@ -375,7 +380,7 @@ class _BatchCross:
         self.nfev += 1
         a, b, q = self._select(active)
         P = self.poses(x)
-        E, Ja, Jb = block_errors(self.pk, P, a, b, self.rule, jacobian=True)
+        E, Ja, Jb = block_errors(self.pk, P, a, b, self.rule, jacobian=True, interior_min_angle=self.min_angle)
         assert Ja is not None and Jb is not None
         n = a.size
         r = E.reshape(n, 6)
@@ -490,12 +495,12 @@ def batch_shape_distances(models: Sequence[ShapeModel], pairs: Sequence[tuple[in
         sp = [pr for pr in probs for _ in range(S)]
         cen = np.array([cents[j] for _, j in sp]).reshape(-1, 2)
         x0 = np.array([[*(cents[i] - cents[j]), 2 * math.pi * s / S] for i, j in probs for s in range(S)])
-        obj = _BatchCross(packs, poses, sp, cen, ap.interior_rule)
+        obj = _BatchCross(packs, poses, sp, cen, ap.interior_rule, ap.interior_min_angle)
         costs = obj.cost(x0).reshape(len(probs), S)
         best = np.min(costs, axis=1)
         order = np.argsort(costs, axis=1, kind="stable")[:, :p.refine]
         rsel = (np.arange(len(probs))[:, None] * S + order).ravel()
-        robj = _BatchCross(packs, poses, [sp[r] for r in rsel], cen[rsel], ap.interior_rule)
+        robj = _BatchCross(packs, poses, [sp[r] for r in rsel], cen[rsel], ap.interior_rule, ap.interior_min_angle)
         _, Fr = batch_levenberg_marquardt(robj, x0[rsel], scale, p.max_iterations, p.fc_ftol)
         best = np.minimum(best, Fr.reshape(len(probs), -1).min(axis=1))
         for k, v in zip(ks, best):

@@ -56,13 +56,21 @@ the thesis, all ours and all parameters:
 * *Headings.* ``align.heading_prior`` (0.01 m) pulls each heading towards its localisation value
   (:class:`stages.align.AlignParams`): BV is flat along a turn of a scan about the object, and on the
   porous chairs the headings drifted (5-15 cm pose errors on circling seeds 1-2).
+* *Interior errors from one line of sight.* ``align.interior_min_angle`` (10°) keeps e_I (eq. 5.3)
+  only between scans whose lines of sight to the silhouette differ by at least that much: from
+  nearly the same bearing the other scan's 1° beams miss the one-beam sliver between the object and
+  bound rays about half the time, so the thesis's "improbable" does not hold there. On the
+  wheelchair's models (most scans from a few bearings) such e_I carried 90-98 % of BV at the true
+  poses, and minimising them moved scans 1-2 cm off (perimeter σ 2.61 cm on circling seed 1).
 * *Inconsistent scans.* The simulated laser's rays are thin: a part narrower than the gap between
   two beams (an office chair's 2 cm arm post end-on, a wheelchair's 2.5 cm tubes at 1.4 m) can be
   missed, and the bound ray of that scan then passes through the object, violated even at the true
-  poses. After alignment, while the largest exterior error exceeds ``reject_tolerance``, up to
-  ``reject_rounds`` rounds drop the scans whose bound rays carry exterior errors of at least
-  ``reject_share`` of the largest (or the worst alone, if that would leave fewer than ``min_scans``)
-  and re-align.
+  poses; or, when the missed part forms another scan's silhouette, no point of that scan comes near
+  the other's silhouette ray. After alignment, while the largest exterior error exceeds
+  ``reject_tolerance`` or the largest interior error ``reject_interior_tolerance``, up to
+  ``reject_rounds`` rounds drop the scans whose bound rays carry exterior errors, or whose points
+  carry interior errors, of at least ``reject_share`` of the largest (in units of the two
+  tolerances; or the worst alone, if that would leave fewer than ``min_scans``) and re-align.
 * *Flung scans.* An aligned pose more than ``max_pose_shift`` from its localisation pose (after the
   rigid fit) makes the model re-aligned with a weak prior to the localisation poses, kept only if
   it stays as consistent.
@@ -178,6 +186,15 @@ class StructuralParams:
     reject_tolerance: float = field(0.01, unit="m", lo=0.0, hi=10.0,
                                     doc="after alignment, a largest exterior error above this starts a "
                                         "round of rejecting inconsistent scans")
+    # ours: a scan that missed a thin part (a 2.5 cm tube between 1° beams at 1.7 m) has no point near
+    # another scan's silhouette ray when that part forms the silhouette; its e_I stays long at the
+    # optimum. Circling seed 1: the first scan of wheelchair#2 (24 beams, 1.7 m; its neighbours 32-41)
+    # missed the left footrest tube, e_I 1.3 cm in its model (every other model ≤ 0.9 cm) and 7-9 cm
+    # against wheelchair#4's scans from the other side, f_C 0.015 m² (0.0009 without that scan)
+    reject_interior_tolerance: float = field(0.01, unit="m", lo=0.0, hi=10.0,
+                                             doc="after alignment, an interior error e_I,S,T longer than "
+                                                 "this also starts a round of rejection, charged to T "
+                                                 "(the scan whose points miss S's silhouette, ours)")
     reject_rounds: int = field(8, unit="rounds", lo=0, hi=100,
                                doc="rounds of rejection; each drops the scans whose bound rays carry "
                                    "exterior errors at least reject_share of the largest, then re-aligns")
@@ -201,10 +218,19 @@ class StructuralParams:
     # objects the margin costs the views that cover their far sides
     # ours: heading_prior 0.01 m (the sensor's precision) holds BV's flat direction, a turn of a scan
     # about the object (porous chairs: 5-15 cm pose errors without it on circling seeds 1-2)
-    align: AlignParams = field(AlignParams(bound_margin=7, heading_prior=0.01), doc="BV alignment (solver, "
-                               "error vectors; bound_margin 7 beams: a porous object cut off by the field "
-                               "of view's edge has a bound ray through a gap between its parts; "
-                               "heading_prior 0.01 m: the localisation's headings are accurate, §5.5.1)")
+    # ours: interior_min_angle 10° (every object): e_I only between scans whose lines of sight to the
+    # silhouette differ by 10° or more (AlignParams.interior_min_angle). Circling seed 1, the 50 models
+    # (harness runs of build_model): pose error median 1.005 -> 0.934 cm (15°: 0.950), wheelchair
+    # perimeter σ 2.61 -> 1.88 cm (15°: 1.95). On the 20 porous models alone 0° / 5° / 10° / 20° gave
+    # 1.00 / 0.95 / 0.92 / 0.90 cm and wheelchair σ 2.61 / 2.57 / 1.88 / 1.44 cm; on the 30 solid ones
+    # 0° / 10° / 20° / 30°: 1.006 / 0.949 / 0.987 / 0.987 cm
+    align: AlignParams = field(AlignParams(bound_margin=7, heading_prior=0.01,
+                                           interior_min_angle=math.radians(10.0)),
+                               doc="BV alignment (solver, error vectors; bound_margin 7 beams: a porous object "
+                                   "cut off by the field of view's edge has a bound ray through a gap between "
+                                   "its parts; heading_prior 0.01 m: the localisation's headings are accurate, "
+                                   "§5.5.1; interior_min_angle 10°: e_I only where S and T see S's silhouette "
+                                   "from lines of sight at least 10° apart)")
 
     def __post_init__(self) -> None:
         validate(self)
@@ -480,12 +506,15 @@ def build_model(obs: Observation, data: ScanData, params: StructuralParams | Non
     n_incons = 0
     rejected = np.zeros(len(cand), dtype=bool)
     for _ in range(p.reject_rounds):
-        if res.max_exterior_after <= p.reject_tolerance:
-            break
         ev = error_vectors(res.model, ap)
         # the scan owning the bound ray that others' points cross (eq. 5.1-5.2: e_{L,S,T} is S's point
-        # beyond T's ray): a scan that missed a thin part at its edge has a ray through the object
-        worst = np.maximum(np.linalg.norm(ev.e_L, axis=-1), np.linalg.norm(ev.e_R, axis=-1)).max(axis=0)
+        # beyond T's ray): a scan that missed a thin part at its edge has a ray through the object; and
+        # the scan T whose points miss S's silhouette ray (eq. 5.3: e_{I,S,T}), in units of the tolerances
+        ext = np.maximum(np.linalg.norm(ev.e_L, axis=-1), np.linalg.norm(ev.e_R, axis=-1)).max(axis=0)
+        inter = np.linalg.norm(ev.e_I, axis=-1).max(axis=0)
+        worst = np.maximum(ext / max(p.reject_tolerance, 1e-12), inter / max(p.reject_interior_tolerance, 1e-12))
+        if worst.size == 0 or float(worst.max()) <= 1.0:
+            break
         bad = ev.index[worst >= p.reject_share * float(worst.max())]
         if len(kept) - bad.size < p.min_scans:   # too many to drop at once: the worst alone
             bad = ev.index[[int(np.argmax(worst))]]

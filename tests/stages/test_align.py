@@ -161,6 +161,35 @@ def test_interior_error_left_side_mirrors_the_right() -> None:
     assert np.allclose(error_vectors(near).e_I[0, 1], 0.0)
 
 
+def test_interior_min_angle_drops_e_I_seen_from_nearly_s_line_of_sight() -> None:
+    # T stands 2 m behind S, 0.1 m to its right (clockwise of S's right bound), and sees the object at
+    # (1, 0.05), left of S's right object ray (0°): e_I = (0, −0.05). The lines of sight of S and T to
+    # S's silhouette endpoint (1, 0) are 2.9° apart: T's beams could have missed S's one-beam sliver.
+    S = one_beam(1.0)
+    th = math.atan2(0.15, 2.0)
+    M = ShapeModel((S, one_beam(math.hypot(2.0, 0.15))), [(0.0, 0.0, 0.0), (-1.0, -0.1, th)])
+    assert np.allclose(error_vectors(M).e_I[0, 1], [0.0, -0.05])
+    assert np.allclose(error_vectors(M, AlignParams(interior_min_angle=2.5 * DEG)).e_I[0, 1], [0.0, -0.05])
+    assert np.allclose(error_vectors(M, AlignParams(interior_min_angle=5 * DEG)).e_I[0, 1], 0.0)
+    # T 45° around (the right-side case above: lines of sight 90° apart) keeps its e_I under a 10° gate
+    far = ShapeModel((S, one_beam(1.3)), [(0.0, 0.0, 0.0), (1.0, -1.0, math.pi / 2)])
+    assert np.allclose(error_vectors(far, AlignParams(interior_min_angle=10 * DEG)).e_I[0, 1], [0.0, -0.3])
+    # the objective and its Jacobian use the same gate (LM and the error vectors agree)
+    ap = AlignParams(interior_min_angle=5 * DEG)
+    assert boundary_violation(M, ap) == pytest.approx(0.0)
+    assert align(M, ap).bv_before == pytest.approx(0.0) and align(M).bv_before == pytest.approx(0.05 ** 2)
+
+
+def test_interior_min_angle_lowers_bv_at_the_true_poses_of_a_ring() -> None:
+    # ring views of the recycle-bin 2π/24 apart: neighbours see each silhouette within 15°; at the true
+    # poses the gate removes interior errors without touching the exterior ones
+    truth, _ = circle_model(n=24, sigma_xy=0.0)
+    full, gated = error_vectors(truth), error_vectors(truth, AlignParams(interior_min_angle=20 * DEG))
+    assert np.array_equal(full.e_L, gated.e_L) and np.array_equal(full.e_R, gated.e_R)
+    assert 0 < np.sum(gated.e_I ** 2) < 0.8 * np.sum(full.e_I ** 2)
+    assert np.all((np.linalg.norm(gated.e_I, axis=-1) == 0) | np.isclose(gated.e_I, full.e_I).all(axis=-1))
+
+
 def test_interior_error_between_the_bounds_depends_on_the_rule() -> None:
     # T behind the object, inside S's bound wedge, facing S; its point (1, −0.05) is 2.9° right of S's
     # axis. Symmetric reading: T sees neither of S's silhouettes, no interior error. Literal reading

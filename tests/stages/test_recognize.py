@@ -133,6 +133,14 @@ def test_batched_fc_equals_the_single_pair_fc() -> None:
     assert np.allclose(batch, single, rtol=1e-9, atol=1e-15)
     D = distance_matrix(models, pairs=[(0, 1)])
     assert D[0, 1] == pytest.approx(single[0]) and np.isnan(D[2, 3]) and D[2, 2] == 0
+    # the interior gate (AlignParams.interior_min_angle) reaches both solvers alike; the default is the
+    # thesis's e_I (f_C and localise unchanged unless it is set)
+    assert RecognizeParams().align.interior_min_angle == 0.0
+    gp = RecognizeParams(align=AlignParams(interior_min_angle=math.radians(10)))
+    gb = batch_shape_distances(models, pairs, gp, chunk_pairs=500)
+    gs = [model_alignment(models[i], models[j], gp).value for i, j in pairs]
+    assert np.allclose(gb, gs, rtol=1e-9, atol=1e-15)
+    assert not np.allclose(gb, batch)
 
 
 # --- localisation (§5.4, §5.5.3) ----------------------------------------------------------------------------

@@ -174,6 +174,48 @@ def test_too_few_usable_scans_are_skipped_with_a_warning() -> None:
     assert rep.counts() == {"groups": 1, "models": 0, "skipped": 1}
 
 
+def _wheelchair_ring(n: int, radius: float, seed: int) -> tuple[ScanData, Observation]:
+    """The catalogue's wheelchair (two rims, six 1.25 cm tubes) at the origin, heading 0.3 rad, seen
+    from n poses on a circle; localisation errors of 2 cm."""
+    from simulator.catalogue import load_catalogue
+    from simulator.laser import Laser, LaserParams
+
+    lp = LaserParams()
+    laser = Laser(lp)
+    rng = np.random.default_rng(seed)
+    shapes = load_catalogue()["wheelchair"].shapes((0.0, 0.0, 0.3), 1)
+    ranges, sup, poses = [], [], []
+    for k in range(n):
+        phi = 2 * math.pi * k / n
+        pose = (radius * math.cos(phi), radius * math.sin(phi), phi + math.pi)
+        r, lab, _ = laser.scan(pose, shapes, rng)
+        ranges.append(np.asarray(r, dtype=np.float64))
+        sup.append(np.flatnonzero(np.asarray(lab) == 1).astype(np.int32))
+        poses.append(pose)
+    P = np.array(poses)
+    noisy = P + np.c_[rng.normal(0, 0.02, (n, 2)), np.zeros(n)]
+    data = ScanData(np.arange(n), ranges, np.full(n, lp.angles[0]), np.full(n, lp.angles[1] - lp.angles[0]),
+                    noisy, P, None)
+    return data, Observation([7], np.arange(n), sup, np.zeros(2), np.arange(n) * 100_000_000)
+
+
+def test_interior_errors_left_after_alignment_start_a_rejection_round() -> None:
+    # thin tubes missed between 1° beams leave scans whose points miss another's silhouette ray; with the
+    # interior rule off (a tolerance of 10 m) a 3.7 mm e_I stays, with a 2 mm tolerance it is rejected
+    from stages.align import error_vectors
+
+    data, obs = _wheelchair_ring(24, 1.8, 1)
+    out = {}
+    for tol in (10.0, 0.002):
+        p = StructuralParams(min_scans=4, reject_interior_tolerance=tol)
+        m, why = build_model(obs, data, p)
+        assert m is not None, why
+        ev = error_vectors(m.result.model, p.align)
+        out[tol] = (float(np.linalg.norm(ev.e_I, axis=-1).max()), ev.max_exterior, m.n_inconsistent)
+    assert out[10.0][0] > 0.003
+    assert out[0.002][0] <= 0.002 and out[0.002][1] <= 0.01 and out[0.002][2] >= 1
+
+
 def test_build_models_from_tracks(small_run: tuple[Path, Path]) -> None:
     folder, _ = small_run
     with warnings.catch_warnings():

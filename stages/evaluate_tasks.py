@@ -25,6 +25,10 @@ THESIS_TASKS = {  # Table 6.1 / 6.2: accuracy mean, σ, unit; time mean, σ; low
     "face": (7.4, 3.0, "°", 4.38, 0.51, 4.0), "approach": (0.04, 0.02, "m", 21.1, 5.7, 11.0),
     "move": (0.09, 0.04, "m", 258.0, 138.0, 27.0)}
 TASK_TARGETS = {"face": (7.4, 5.0), "approach": (0.04, 15.0), "move": (0.09, 80.0)}
+TURN_SPAN = math.pi
+"""The object is turned by ``TURN_SPAN·k/runs`` in run k ("the object was placed at different
+orientations", §6.7): a half turn spans every distinct placement of an object with a half-turn
+symmetry (the recycle-bin, a rounded rectangle); a quarter turn would cover only half of them."""
 
 
 def _task_accuracy(task: str, final: dict[str, float]) -> float:
@@ -100,7 +104,7 @@ def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, run
     check_destination(sec / "results.json", force)
     check_destination(sec / "report.md", force)
     sec.mkdir(parents=True, exist_ok=True)
-    jobs = [(task, law, k, (math.pi / 2) * k / runs, str(sec / f"{task}_{law}_{k}.mcap") if record else None, actions)
+    jobs = [(task, law, k, TURN_SPAN * k / runs, str(sec / f"{task}_{law}_{k}.mcap") if record else None, actions)
             for task in tasks for law in laws for k in range(runs)]
     for j in jobs:            # --force: the runs' logs are rewritten too
         if j[4] is not None and Path(j[4]).exists():
@@ -139,7 +143,8 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
                   laws: tuple[str, ...]) -> None:
     L = ["# Tasks evaluation (thesis §6.7): face, approach, move", "",
          f"{res['runs']} runs per task and control law from the thesis's start state (robot at the origin 45° off "
-         f"the object at (3, 0), target (3, 2), 2 s latency), the object turned by k·9° in run k. Actions: "
+         f"the object at (3, 0), target (3, 2), 2 s latency), the object turned by k·{math.degrees(TURN_SPAN) / res['runs']:.3g}° "
+         f"in run k. Actions: "
          f"{res['actions']}. Success is judged from ground truth at rest; accuracy as the robot measured it "
          f"(and the truth). Time is simulated seconds from the start to the robot's 'goal achieved'; pose-search "
          f"and localisation times are wall-clock seconds (the simulation pauses while they run, so they are not "

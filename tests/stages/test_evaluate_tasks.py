@@ -43,3 +43,23 @@ def test_force_rewrites_the_report_and_the_run_logs(tmp_path):
     res = et.evaluate_tasks(tmp_path, runs=1, laws=("constant",), tasks=("face",), workers=1, force=True)
     assert res["face_successes_constant"] == 1
     assert (tmp_path / "tasks" / "face_constant_0.mcap").stat().st_size > 1000
+
+
+def test_runs_turn_the_object_through_a_half_turn(tmp_path, monkeypatch):
+    """Run k turns the object by π·k/runs: a rectangle repeats every half turn, so the runs spread
+    over all its distinct placements (a quarter turn covered only half of them)."""
+    import math
+
+    seen = []
+
+    def fake(job):
+        task, law, k, theta, mcap, actions = job
+        seen.append(theta)
+        return {"task": task, "law": law, "run": k, "theta": theta, "success": True, "reason": "",
+                "time_s": 1.0, "search_s": 0.0, "searches": 0, "localise_s": 0.0, "accuracy_robot": 0.0,
+                "accuracy_true": 0.0, "trajectory": None}
+
+    monkeypatch.setattr(et, "_task_run", fake)
+    et.evaluate_tasks(tmp_path, runs=4, laws=("closed",), tasks=("move",), workers=1, record=False)
+    assert sorted(seen) == pytest.approx([0.0, math.pi / 4, math.pi / 2, 3 * math.pi / 4])
+    assert "turned by k·45°" in (tmp_path / "tasks" / "report.md").read_text()

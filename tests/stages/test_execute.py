@@ -97,6 +97,26 @@ def test_shape_model_localisation_beats_the_centroid(bmap):
     assert all(math.isfinite(e) for e in errs_cen)
 
 
+def test_working_goal_moves_location_terms_inside_by_the_margin():
+    """The executive works on a norm goal on the location location_margin inside its radius (the
+    believed location carries the pose error), at most half the radius; robot-relative terms and
+    a zero margin leave the goal as written."""
+    from stages.execute import working_goal
+
+    p = ExecParams()
+    g = working_goal(parse_goal("norm(location-(3,2))<0.15 and distance<1"), p)
+    t = g.terms[0]
+    assert t.bound == pytest.approx(0.15 - p.location_margin) and t.outer == 0.15 and t.center == (3.0, 2.0)
+    assert g.terms[1] == parse_goal("distance<1").terms[0]
+    assert working_goal(parse_goal("norm(location-(3,2))<0.06"), ExecParams(location_margin=0.05)).terms[0].bound \
+        == pytest.approx(0.03)
+    assert working_goal(parse_goal("norm(location-(3,2))>0.5"), ExecParams(location_margin=0.05)).terms[0].bound \
+        == pytest.approx(0.55)
+    same = parse_goal("norm(location-(3,2))<0.15")
+    assert working_goal(same, ExecParams(location_margin=0.0)) == same
+    assert working_goal(parse_goal("abs(angle-90)<10"), p) == parse_goal("abs(angle-90)<10")
+
+
 @pytest.mark.parametrize("law", ["closed", "constant"])
 def test_move_succeeds_in_closed_loop(bmap, law):
     from stages.evaluate_tasks import TASK_GOALS
@@ -107,3 +127,8 @@ def test_move_succeeds_in_closed_loop(bmap, law):
     assert (dx * dx + dy * dy) ** 0.5 < 0.15            # the truth agrees
     assert r.time_s < 120.0
     assert r.localisations > 10
+    # judged on arrival, not on the way to a searched pose (the bin lies still then and each scan
+    # is a new look through the drifting pose error)
+    marks = [n for _, n in r.log if n.startswith(("pose search", "reached the searched pose", "go-to-pose timed out",
+                                                  "goal achieved"))]
+    assert marks[-1] == "goal achieved" and (len(marks) == 1 or not marks[-2].startswith("pose search")), marks[-3:]

@@ -162,3 +162,25 @@ def test_line_and_cone_requirements():
     assert term.bound == pytest.approx(math.degrees(math.acos(0.87)))
     with pytest.raises(PlanningError, match="dir_requirement"):
         PlanParams(dir_requirement="spiral")
+
+
+def test_alignment_scaled_by_the_written_radius():
+    """A term worked on inside its written bound (Term.outer) keeps the push's alignment requirement
+    of the written radius: the line β·0.15 and the cone's disc β·0.15, not β·0.10."""
+    from stages.plan import PlanParams
+
+    push = thesis_actions()[4]
+    written = Term("location", "norm", "<", 0.15, (3.0, 2.0))
+    inner = Term("location", "norm", "<", 0.10, (3.0, 2.0), outer=0.15)
+    plain = Term("location", "norm", "<", 0.10, (3.0, 2.0))
+    line = Planner(thesis_actions(), PlanParams(dir_requirement="line"))
+    assert line.alignment_term(push, inner).bound == pytest.approx(0.5 * 0.15)
+    assert line.alignment_term(push, inner) == line.alignment_term(push, written)
+    assert line.alignment_term(push, plain).bound == pytest.approx(0.5 * 0.10)
+    # the cone: the misalignment to the disc of β·0.15 about the goal
+    z = z_of(0.15, 90.0, location=(3.0, 0.0), heading=(math.sin(math.radians(3)), math.cos(math.radians(3))))
+    cone = Planner(thesis_actions(), PlanParams(dir_requirement="cone"))
+    assert cone.evaluate(z, push, inner)[MISALIGNMENT] == pytest.approx(cone.evaluate(z, push, written)[MISALIGNMENT])
+    assert cone.evaluate(z, push, plain)[MISALIGNMENT] > cone.evaluate(z, push, inner)[MISALIGNMENT]
+    # the tighter bound is the one that must hold
+    assert not inner.holds(z_of(0.2, 90.0, location=(3.0, 1.88))) and written.holds(z_of(0.2, 90.0, location=(3.0, 1.88)))

@@ -123,7 +123,7 @@ class AlignParams:
         0.0, unit="rad", lo=0.0, hi=math.pi,
         doc="e_I (eq. 5.3) only where the lines of sight of S and T to S's silhouette point (its "
             "RightObject or LeftObject endpoint) differ by at least this angle (0 = the thesis's e_I; "
-            "StructuralParams uses 10° = 0.1745 rad, ours): seen from nearly S's bearing, T's beams "
+            "StructuralParams uses 20° = 0.349 rad, ours): seen from nearly S's bearing, T's beams "
             "miss S's one-beam sliver about half the time, so no point of T there is not improbable")
     # ours: a bound beam whose return is nearer than the object's edge beam may hide the object
     skip_occluded_bounds: bool = field(

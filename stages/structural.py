@@ -56,7 +56,7 @@ the thesis, all ours and all parameters:
 * *Headings.* ``align.heading_prior`` (0.01 m) pulls each heading towards its localisation value
   (:class:`stages.align.AlignParams`): BV is flat along a turn of a scan about the object, and on the
   porous chairs the headings drifted (5-15 cm pose errors on circling seeds 1-2).
-* *Interior errors from one line of sight.* ``align.interior_min_angle`` (10°) keeps e_I (eq. 5.3)
+* *Interior errors from one line of sight.* ``align.interior_min_angle`` (20°) keeps e_I (eq. 5.3)
   only between scans whose lines of sight to the silhouette differ by at least that much: from
   nearly the same bearing the other scan's 1° beams miss the one-beam sliver between the object and
   bound rays about half the time, so the thesis's "improbable" does not hold there. On the
@@ -218,19 +218,20 @@ class StructuralParams:
     # objects the margin costs the views that cover their far sides
     # ours: heading_prior 0.01 m (the sensor's precision) holds BV's flat direction, a turn of a scan
     # about the object (porous chairs: 5-15 cm pose errors without it on circling seeds 1-2)
-    # ours: interior_min_angle 10° (every object): e_I only between scans whose lines of sight to the
-    # silhouette differ by 10° or more (AlignParams.interior_min_angle). Circling seed 1, the 50 models
-    # (harness runs of build_model): pose error median 1.005 -> 0.934 cm (15°: 0.950), wheelchair
-    # perimeter σ 2.61 -> 1.88 cm (15°: 1.95). On the 20 porous models alone 0° / 5° / 10° / 20° gave
-    # 1.00 / 0.95 / 0.92 / 0.90 cm and wheelchair σ 2.61 / 2.57 / 1.88 / 1.44 cm; on the 30 solid ones
-    # 0° / 10° / 20° / 30°: 1.006 / 0.949 / 0.987 / 0.987 cm
+    # ours: interior_min_angle 20° (every object): e_I only between scans whose lines of sight to the
+    # silhouette differ by 20° or more (AlignParams.interior_min_angle). build_model on the 50 models of
+    # circling seeds 1 / 2 (with reject_interior_tolerance): 10° gave pose error medians 0.93 / 0.97 cm
+    # and wheelchair perimeter σ 2.03 / 2.44 cm, 20° gives 0.95 / 0.97 cm and σ 1.61 / 0.70 (largest
+    # σ of any object 1.61 / 1.39); the thesis's e_I (0°, without the interior rejection) gave 1.00 /
+    # 1.43 cm (wheelchairs alone on seed 2) and σ 2.61 / 10.3. Wheelchair σ at 15° / 20° / 30°: 2.10 /
+    # 1.61 / 1.81 (seed 1), 1.11 / 0.70 / 1.46 (seed 2)
     align: AlignParams = field(AlignParams(bound_margin=7, heading_prior=0.01,
-                                           interior_min_angle=math.radians(10.0)),
+                                           interior_min_angle=math.radians(20.0)),
                                doc="BV alignment (solver, error vectors; bound_margin 7 beams: a porous object "
                                    "cut off by the field of view's edge has a bound ray through a gap between "
                                    "its parts; heading_prior 0.01 m: the localisation's headings are accurate, "
-                                   "§5.5.1; interior_min_angle 10°: e_I only where S and T see S's silhouette "
-                                   "from lines of sight at least 10° apart)")
+                                   "§5.5.1; interior_min_angle 20°: e_I only where S and T see S's silhouette "
+                                   "from lines of sight at least 20° apart)")
 
     def __post_init__(self) -> None:
         validate(self)

@@ -200,14 +200,18 @@ def _wheelchair_ring(n: int, radius: float, seed: int) -> tuple[ScanData, Observ
 
 
 def test_interior_errors_left_after_alignment_start_a_rejection_round() -> None:
-    # thin tubes missed between 1° beams leave scans whose points miss another's silhouette ray; with the
-    # interior rule off (a tolerance of 10 m) a 3.7 mm e_I stays, with a 2 mm tolerance it is rejected
+    # thin tubes missed between 1° beams leave scans whose points miss another's silhouette ray; with
+    # e_I between lines of sight 10° apart and the interior rule off (a tolerance of 10 m) a 3.7 mm e_I
+    # stays, with a 2 mm tolerance it is rejected
+    from dataclasses import replace
+
     from stages.align import error_vectors
 
     data, obs = _wheelchair_ring(24, 1.8, 1)
+    ap = replace(StructuralParams().align, interior_min_angle=math.radians(10.0))
     out = {}
     for tol in (10.0, 0.002):
-        p = StructuralParams(min_scans=4, reject_interior_tolerance=tol)
+        p = StructuralParams(min_scans=4, reject_interior_tolerance=tol, align=ap)
         m, why = build_model(obs, data, p)
         assert m is not None, why
         ev = error_vectors(m.result.model, p.align)

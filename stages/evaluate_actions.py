@@ -356,7 +356,8 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
 
     from .filters import (LOCATION_SOURCE, HEADING_SOURCE, OBJECT_THETA_SOURCE, percept_sequence, percepts_metadata,
                           read_percepts, explain_unlearned)
-    from .learn_actions import UTILITIES, ActionLearningParams, format_control, learn_actions, render_actions
+    from .learn_actions import (UTILITIES, ActionLearningParams, check_adequacy, format_control, learn_action,
+                                learn_actions, render_actions)
 
     sec_dir, work = section_folders("actions", out, work, force)
     src = Path(log_or_dir)
@@ -439,9 +440,11 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     if sec_dir is None:
         return results
     s1 = min(per)
+    holds = sorted({stats[s]["hold_s"] for s in per if math.isfinite(stats[s]["hold_s"])})
+    hold_txt = (f"each babbling command held {', '.join(f'{h:g}' for h in holds)} s; ") if holds else ""
     lines = ["# Actions learned from motor babbling (thesis §6.5, Fig. 6.2, §6.7.2)", "",
              f"Logs: babbling, seeds {results['seeds']} (one per seed, each learned alone). Percepts: one step per "
-             "second, the command in effect over the step, segments = trials. "
+             f"second ({hold_txt}the command in effect over the step), segments = trials. "
              f"location = {loc_src}; heading = {head_src}; object_theta = {OBJECT_THETA_SOURCE}.", "",
              "| seed | steps | object perceived | object localised | steps with distance ≤ 0.25 m | of which forward "
              "drive |", "|---|---|---|---|---|---|"]
@@ -549,6 +552,25 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
               "finds, the window raises precision but lowers repeatability: the motor constraint v ≥ 0.2 keeps "
               "the arcs (0.2 m/s, ±0.4 rad/s), which approach and push too but turn the view by about 23° a step, "
               "so the object leaves an angle window at the next step.", ""]
+    lines += ["IV with U when its minimum effect is the thesis's ε = 0.19 m (a full 1 s step) instead of the Parzen "
+              "ε (diagnosis only; judged against the requirements that ε implies):", "",
+              "| seed | context | P / R / Rep | U | adequate |", "|---|---|---|---|---|"]
+    spec19 = simulator_adequacy(0.19)[("distance", "dec")]
+    for s in per:
+        a19 = learn_action(seqs[s], "distance", "dec", ActionLearningParams(), epsilon=0.19)
+        if a19 is None:
+            lines.append(f"| {s} | not learned | | | |")
+            continue
+        v19 = check_adequacy(a19, spec19)
+        results[f"iv_eps019_utility_seed{s}"] = a19.utility
+        results[f"iv_eps019_angle_window_seed{s}"] = int({("angle", ">="), ("angle", "<=")} <=
+                                                         {(c.variable, c.op) for c in a19.context})
+        lines.append(f"| {s} | {' ∧ '.join(str(c) for c in a19.context) or '∅'} | {a19.precision:.2f} / "
+                     f"{a19.recall:.2f} / {a19.repeatability:.2f} | {a19.utility * 100:.0f} % | {v19} |")
+    lines += ["", "With a minimum effect of a full step only the straight, head-on approaches are positives: v ≥ 0.2 "
+              "alone loses its precision, the search takes an angle window (and the utilities fall to the thesis's "
+              "magnitude, 61 % for its IV), but the same ε narrows the required window to the bearings at which one "
+              "straight step closes 0.19 m.", ""]
     lines += ["", "## Thresholds ε (median over seeds, U)", "",
               f"* angle: {results['epsilon_angle_deg']:.1f}° (thesis 12°)",
               f"* distance: {results['epsilon_distance_m']:.3f} m (thesis 0.19 m)",

@@ -1084,8 +1084,11 @@ def _variables(seq: PerceptSequence, variables: Sequence[str] | None) -> list[st
 
 def learn_action(seq: PerceptSequence, filter: str, behaviour: str,
                  params: ActionLearningParams | None = None, *, variables: Sequence[str] | None = None,
-                 directions: Sequence[str] | None = None) -> Action | None:
+                 directions: Sequence[str] | None = None, epsilon: float | None = None) -> Action | None:
     """Learn one action for ``filter`` and ``behaviour`` (§6.4), kept whatever its utility.
+
+    ``epsilon`` (optional) replaces the Parzen threshold (a diagnosis: what the search does with another
+    minimum effect, e.g. the thesis's).
 
     Scalar filters take ``inc`` or ``dec``; vector filters ``dir`` (the reference f_k among
     ``directions``, default every other vector filter, with the largest α × recall) or ``dir[f_k]``.
@@ -1101,7 +1104,8 @@ def learn_action(seq: PerceptSequence, filter: str, behaviour: str,
     if filter in seq.scalars:
         if behaviour not in ("inc", "dec"):
             raise ParameterError(f"behaviour {behaviour!r} of scalar filter {filter}; valid: inc, dec")
-        thr = parzen_threshold(ex.delta if behaviour == "inc" else -ex.delta, p)
+        thr = parzen_threshold(ex.delta if behaviour == "inc" else -ex.delta, p) if epsilon is None \
+            else ThresholdChoice(float(epsilon), "given", 0.0)
         y = _labels(seq, ex, behaviour, thr.epsilon, None)
         if y.sum() < p.min_support:
             return None
@@ -1118,7 +1122,8 @@ def learn_action(seq: PerceptSequence, filter: str, behaviour: str,
     bad = [k for k in refs if k not in seq.vectors]
     if bad:
         raise ParameterError(f"unknown direction filter(s) {', '.join(bad)}; valid: {', '.join(seq.vectors)}")
-    thr = parzen_threshold(np.linalg.norm(ex.delta, axis=1), p)
+    thr = parzen_threshold(np.linalg.norm(ex.delta, axis=1), p) if epsilon is None \
+        else ThresholdChoice(float(epsilon), "given", 0.0)
     y_mag = q_mag(ex.delta, thr.epsilon)
     if y_mag.sum() < p.min_support:
         return None

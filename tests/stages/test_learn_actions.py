@@ -262,6 +262,14 @@ def test_a_constraint_that_removes_one_example_is_no_significant_improvement():
     assert removal_p_value(20, 18, 0, 0) == 1.0
 
 
+def test_a_given_minimum_effect_replaces_the_parzen_threshold():
+    seq = planted(0)
+    a = learn_action(seq, "distance", "dec", epsilon=0.15)
+    assert a.epsilon == 0.15 and a.threshold_rule == "given"
+    assert a.counts.n_positive == rule_counts(seq, "distance", "dec", 0.15).n_positive
+    assert learn_action(seq, "distance", "dec").threshold_rule == "minimum"
+
+
 def test_learn_actions_keeps_one_action_per_filter_and_behaviour():
     seq = planted(1)
     kept = learn_actions(seq, targets=["distance", "angle"])

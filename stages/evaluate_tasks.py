@@ -143,8 +143,8 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
                   laws: tuple[str, ...]) -> None:
     L = ["# Tasks evaluation (thesis §6.7): face, approach, move", "",
          f"{res['runs']} runs per task and control law from the thesis's start state (robot at the origin 45° off "
-         f"the object at (3, 0), target (3, 2), 2 s latency), the object turned by k·{math.degrees(TURN_SPAN) / res['runs']:.3g}° "
-         f"in run k. Actions: "
+         f"the object at (3, 0), target (3, 2), 2 s latency), the object turned by "
+         f"k·{math.degrees(TURN_SPAN) / res['runs']:.3g}° in run k. Actions: "
          f"{res['actions']}. Success is judged from ground truth at rest; accuracy as the robot measured it "
          f"(and the truth). Time is simulated seconds from the start to the robot's 'goal achieved'; pose-search "
          f"and localisation times are wall-clock seconds (the simulation pauses while they run, so they are not "

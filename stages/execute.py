@@ -36,7 +36,11 @@ only within a cone (``cone``).
 
 Monitoring: the plan is re-decided every scan; an action that stops improving its term is blocked;
 once the goal holds, the last action runs on while it still improves (:func:`_finishing`); "goal
-achieved" waits while a queued turn would sweep the object touching the bumper.
+achieved" waits while a queued turn would sweep the object touching the bumper. A norm goal on the
+location is worked on ``location_margin`` inside its radius (:func:`working_goal`: the location is in
+the map frame through the believed pose, a few cm off), and it is not judged while the robot drives
+to a searched pose (the object lies still then; each scan would be a new look through the drifting
+pose error), only on arrival.
 
 Go-to-pose: A* over the background grid (obstacles and the object inflated by the robot's radius)
 to a pre-pose behind the searched pose, then straight in; a pose within ``near_pose`` is driven to
@@ -333,7 +337,8 @@ class ObjectLocaliser:
     """Refines the ``location`` percept by localising the object's scan against its shape model
     (:func:`stages.recognize.localise`) one scan in ``localise_every``; in between, the location is
     the centroid of the readings plus the offset (in the laser frame) that the last localisation
-    found between the centroid and the model's centre. Adds ``heading`` (rad) when localised."""
+    found between the centroid and the model's centre. The model's heading is only carried from
+    one fix to the next (it is not a percept: a rectangular bin's is ambiguous by a half turn)."""
 
     def __init__(self, model: Any, ref: np.ndarray, angles: np.ndarray, params: ExecParams) -> None:
         self.model, self.ref, self.angles, self.p = model, np.asarray(ref, np.float64), angles, params
@@ -800,7 +805,8 @@ def _finishing(step: PlanStep, goal: Goal, z: dict[str, Any], zp: dict[str, Any]
         loc = np.asarray(zp["location"], dtype=np.float64)
         d = np.asarray(step.term.center, dtype=np.float64) - loc
         along = float(d[0] * math.cos(pred[2]) + d[1] * math.sin(pred[2]))
-        if along <= 0.005 or float(np.linalg.norm(d)) <= p.finish_fraction * Planner._radius(step.term) or c[0] <= 0.005:
+        near = float(np.linalg.norm(d)) <= p.finish_fraction * Planner._radius(step.term)
+        if along <= 0.005 or near or c[0] <= 0.005:
             return None
         return c
     if abs(c[0]) < 0.02 and abs(c[1]) < 0.04:
@@ -1103,5 +1109,5 @@ def result_json(r: RunResult) -> str:
                        "search_s": r.search_s, "final": r.final, "truth": r.truth}, default=float)
 
 
-__all__ = ["ExecParams", "LAWS", "RunResult", "run_task", "percepts_from_scan", "build_map", "astar",
-           "pursue", "make_observer", "TaskWorld", "spin_map", "time"]
+__all__ = ["ExecParams", "LAWS", "RunResult", "run_task", "working_goal", "percepts_from_scan", "build_map",
+           "astar", "pursue", "make_observer", "TaskWorld", "spin_map", "time"]

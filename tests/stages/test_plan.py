@@ -183,4 +183,5 @@ def test_alignment_scaled_by_the_written_radius():
     assert cone.evaluate(z, push, inner)[MISALIGNMENT] == pytest.approx(cone.evaluate(z, push, written)[MISALIGNMENT])
     assert cone.evaluate(z, push, plain)[MISALIGNMENT] > cone.evaluate(z, push, inner)[MISALIGNMENT]
     # the tighter bound is the one that must hold
-    assert not inner.holds(z_of(0.2, 90.0, location=(3.0, 1.88))) and written.holds(z_of(0.2, 90.0, location=(3.0, 1.88)))
+    near = z_of(0.2, 90.0, location=(3.0, 1.88))
+    assert not inner.holds(near) and written.holds(near)

@@ -347,12 +347,27 @@ class _Surface:
 
         from .align import apply_rigid_motion
 
-        cen = scan.endpoints(laser_pose).mean(axis=0)
+        q0 = scan.endpoints(laser_pose)
+        cen = q0.mean(axis=0)
+
+        def moved(m: np.ndarray) -> np.ndarray:
+            c, s = math.cos(m[2]), math.sin(m[2])
+            d = q0 - cen
+            return np.column_stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]]) + cen + m[:2]
 
         def res(m: np.ndarray) -> np.ndarray:
-            return self.residuals(scan.endpoints(apply_rigid_motion(laser_pose, m, cen)[0]))
+            return self.residuals(moved(m))
 
-        r = least_squares(res, np.zeros(3), x_scale=np.array([0.01, 0.01, 0.05]), loss="soft_l1", f_scale=0.01)
+        def jac(m: np.ndarray) -> np.ndarray:
+            # the nearest surface point held: d r / d(dx, dy, dθ) = (n, n · perp(q − centroid))
+            q = moved(m)
+            _, j = self.tree.query(q)
+            n = self.normals[j]
+            rel = q - cen - m[:2]
+            return np.column_stack([n[:, 0], n[:, 1], n[:, 1] * rel[:, 0] - n[:, 0] * rel[:, 1]])
+
+        r = least_squares(res, np.zeros(3), jac=jac, x_scale=np.array([0.01, 0.01, 0.05]), loss="soft_l1",
+                          f_scale=0.01)
         pose = apply_rigid_motion(laser_pose, r.x, cen)[0]
         return pose, self.rms(scan, pose)
 

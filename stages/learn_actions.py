@@ -699,14 +699,15 @@ def removal_p_value(n_classified: int, n_good: int, n_removed: Any, n_good_remov
 
 def _best_threshold(a: np.ndarray, r: np.ndarray, y: np.ndarray, c: np.ndarray, nxt: np.ndarray,
                     n_pos: int, n: int, utility: str, min_support: int,
-                    significance: float = 1.0) -> tuple[float, float] | None:
+                    significance: float = 1.0, floor: float = -math.inf) -> tuple[float, float] | None:
     """Best ``a ≤ thr`` over every observed value ``thr`` of ``a`` among the classified examples.
 
     ``a`` are the variable's values at t (negated for ``≥``), ``r`` the values that decide the
     constraint at both t and t+1 (max of the two, NaN if either is ⊥; ``a`` itself for a motor
     component). All thresholds are scored at once from cumulative counts over sorted values.
     With ``significance`` < 1 only thresholds whose removed examples satisfy the rule significantly
-    less often than the kept ones compete (:func:`removal_p_value`; good = q(δ_t) ∧ z_{t+1} ∈ C).
+    less often than the kept ones compete (:func:`removal_p_value`; good = q(δ_t) ∧ z_{t+1} ∈ C),
+    tested only where the utility reaches ``floor`` (the search would not take a lower one anyway).
     Returns ``(thr, utility)``; on ties the loosest threshold wins.
     """
     sel = c & np.isfinite(a)
@@ -722,12 +723,15 @@ def _best_threshold(a: np.ndarray, r: np.ndarray, y: np.ndarray, c: np.ndarray, 
     tn = (n - n_pos) - fp
     u = utility_values(utility, tp, fp, fn, tn, rep)
     u = np.where(tp >= min_support, u, -np.inf)
+    u = np.where(u >= floor, u, -np.inf)
     if significance < 1.0:
-        good = c & y & nxt
-        kept_good = _count_le(np.sort(a[sel & good]), thr)
-        n_c, n_g = int(c.sum()), int(good.sum())
-        pv = removal_p_value(n_c, n_g, n_c - cp, n_g - kept_good)
-        u = np.where(pv <= significance, u, -np.inf)
+        test = np.flatnonzero(np.isfinite(u))
+        if test.size:
+            good = c & y & nxt
+            kept_good = _count_le(np.sort(a[sel & good]), thr[test])
+            n_c, n_g = int(c.sum()), int(good.sum())
+            pv = removal_p_value(n_c, n_g, n_c - cp[test], n_g - kept_good)
+            u[test[pv > significance]] = -np.inf
     i = thr.size - 1 - int(np.argmax(u[::-1]))
     if not np.isfinite(u[i]):
         return None
@@ -766,7 +770,7 @@ def _greedy_search(ex: _Examples, y: np.ndarray, params: ActionLearningParams,
                 a = sign * x_t
                 r = a if is_motor else np.maximum(a, sign * ex.xn[var])
                 got = _best_threshold(a, r, y, c, nxt, n_pos, n, params.utility, params.min_support,
-                                      params.significance)
+                                      params.significance, cur + params.min_gain)
                 if got is not None and (best is None or got[1] > best[0]):
                     best = (got[1], var, op, sign * got[0])
         if best is None or best[0] - cur < params.min_gain:

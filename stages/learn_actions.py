@@ -70,7 +70,7 @@ the kernel width (Silverman's rule, floored at the data's quantum); what counts 
 minimum" (the bottom of the first valley that ends in a bump holding ≥ 2 % of the samples);
 "significant improvement" (ΔU ≥ 0.01, and the examples the constraint takes out of the classified set
 satisfy the rule significantly less often than those it keeps: a one-sided Fisher exact test at
-``significance`` 0.05, so that with V's 12–26 steps in context a constraint on robot_theta that removes
+``significance`` 0.05 family-wise over the round's (variable, operator) candidates, so that with V's 12–26 steps in context a constraint on robot_theta that removes
 one failed push is not a gain) and "low" utility (U < 0.5); the recall in α × recall (the
 fraction of the q_mag-labelled examples still covered with cos > α); the statistics reported for a
 dir action (those of the full q_dir description); ties and the zero command in eq. 6.10; wrapping δ
@@ -154,10 +154,11 @@ class ActionLearningParams:
     significance: float = field(0.05, lo=0.0, hi=1.0, symbol="p",
                                 doc="a constraint is a significant improvement only if the examples it takes "
                                     "out of the classified set satisfy the rule (q(δ_t) ∧ z_{t+1} ∈ C) less often "
-                                    "than those it keeps at this level: one-sided Fisher exact test, i.e. the "
-                                    "hypergeometric chance that a random subset of that size holds as few of "
-                                    "them ('no significant improvement', §6.4, read statistically; ours; "
-                                    "1 = no test, ΔU ≥ min_gain alone)")
+                                    "than those it keeps: one-sided Fisher exact test, i.e. the hypergeometric "
+                                    "chance that a random subset of that size holds as few of them, at this "
+                                    "family-wise level over the round's candidates (Bonferroni: this / (2 × the "
+                                    "variables searched) each) ('no significant improvement', §6.4, read "
+                                    "statistically; ours; 1 = no test, ΔU ≥ min_gain alone)")
     min_utility: float = field(0.5, lo=0.0, hi=1.0, symbol="U",
                                doc="actions whose final utility is below this are discarded "
                                    "('discarded if the final utility measure is low', §6.4; ours)")
@@ -761,6 +762,9 @@ def _greedy_search(ex: _Examples, y: np.ndarray, params: ActionLearningParams,
     trace: list[SearchStep] = []
     cur = float(utility_values(params.utility, n_pos, n - n_pos, 0, 0, int(nxt.sum())))
     motor = set(ex.u)
+    # the search takes the best of 2·len(variables) candidates (a variable and an operator) each round:
+    # Bonferroni's share of the family-wise level for each
+    level = 1.0 if params.significance >= 1.0 else params.significance / max(1, 2 * len(variables))
     for _ in range(params.max_constraints):
         best: tuple[float, str, str, float] | None = None
         for var in variables:
@@ -770,7 +774,7 @@ def _greedy_search(ex: _Examples, y: np.ndarray, params: ActionLearningParams,
                 a = sign * x_t
                 r = a if is_motor else np.maximum(a, sign * ex.xn[var])
                 got = _best_threshold(a, r, y, c, nxt, n_pos, n, params.utility, params.min_support,
-                                      params.significance, cur + params.min_gain)
+                                      level, cur + params.min_gain)
                 if got is not None and (best is None or got[1] > best[0]):
                     best = (got[1], var, op, sign * got[0])
         if best is None or best[0] - cur < params.min_gain:

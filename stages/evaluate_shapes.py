@@ -30,6 +30,7 @@ class ShapesEvalParams:
     fc_scans: int = 8              # scans per model in f_C (spread over the laser bearings, _thin); cost ∝ scans²
     delta_aligned: float = 0.01    # m², δ on aligned f_C (§5.6)
     delta_unaligned: float = 0.1   # m², δ on unaligned f_C (§5.6)
+    delta_dc: float = 0.33         # δ on d_C, the chapter-4 class distance (§5.6, eq. 4.2; unitless)
     perturbation: tuple[float, float, float] = (0.1, 0.1, 0.1)  # m, m, rad: Table 5.3's start error
     nm_models: int = 3             # models timed with Nelder–Mead for the speed ratio
     nm_scans: int = 8              # scans of those models
@@ -72,6 +73,43 @@ def _fc_matrix(models: list[Any], jobs: int) -> np.ndarray:
             vals = list(ex.map(_fc_rows, [(models, c) for c in chunks]))
     else:
         vals = [_fc_rows((models, c)) for c in chunks]
+    for c, v in zip(chunks, vals):
+        for (i, j), d in zip(c, v):
+            D[i, j] = D[j, i] = d
+    return D
+
+
+def _dc_row(args: tuple[list[Any], float, int, list[tuple[int, int]]]) -> list[float]:
+    from .classify import d_C
+
+    images, epsilon, rotations, pairs = args
+    return [d_C(images[i], images[j], epsilon, rotations) for i, j in pairs]
+
+
+def dc_matrix(models: list[Any], used: list[np.ndarray], jobs: int, params: Any = None) -> np.ndarray:
+    """d_C (eq. 4.2, chapter 4's class distance) between every pair of models, each taken as the
+    standard shape image (§4.2.3) of its used scans' object endpoints at the model's poses — the
+    snapshots of chapter 4 — with the classes stage's ε and image rotations (:class:`ShapeParams`)."""
+    from .perceive_shapes import ShapeParams, standard_image
+
+    p = params or ShapeParams()
+    images = [standard_image([M.scans[i].endpoints(M.poses[i]) for i in np.flatnonzero(u)], p).snapshots
+              for M, u in zip(models, used)]
+    n = len(images)
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    D = np.zeros((n, n))
+    if not pairs:
+        return D
+    chunks = [pairs[k::max(1, jobs)] for k in range(max(1, jobs))]
+    args = [(images, p.epsilon, p.image_rotations, c) for c in chunks]
+    if jobs > 1 and len(pairs) > 8:
+        from concurrent.futures import ProcessPoolExecutor
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("fork")) as ex:
+            vals = list(ex.map(_dc_row, args))
+    else:
+        vals = [_dc_row(a) for a in args]
     for c, v in zip(chunks, vals):
         for (i, j), d in zip(c, v):
             D[i, j] = D[j, i] = d
@@ -318,6 +356,10 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
     DA = _fc_matrix(FA, ev.jobs)
     DU = _fc_matrix(FR, ev.jobs)
     t_fc = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    DCA = dc_matrix(A, used, ev.jobs)   # d_C of the aligned models' images, and of the raw ones
+    DCU = dc_matrix(R, used, ev.jobs)
+    t_dc = time.perf_counter() - t0
     oi = np.array([names.index(o) for o in obj])
     rows52 = []
     same_max = max((float(DA[np.ix_(oi == a, oi == a)][np.triu_indices(int((oi == a).sum()), 1)].max())
@@ -383,7 +425,15 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
                 "symbolic_accuracy_fc_aligned_sd": float(syA.std(ddof=1)) if syA.size > 1 else 0.0,
                 "symbolic_accuracy_fc_unaligned_sd": float(syU.std(ddof=1)) if syU.size > 1 else 0.0,
                 "ttest_p_nn": _ttest(nnA, nnU), "ttest_p_symbolic": _ttest(syA, syU),
-                "cv_folds_total": int(nnA.size), "d_C_available": 0})
+                "cv_folds_total": int(nnA.size), "d_C_available": 1})
+    nnCA, syCA = cv_accuracies(DCA, obj, ev.delta_dc, ev.folds, ev.repeats, ev.seed)
+    nnCU, syCU = cv_accuracies(DCU, obj, ev.delta_dc, ev.folds, ev.repeats, ev.seed)
+    for key, v in (("nn_accuracy_dc_aligned", nnCA), ("nn_accuracy_dc_unaligned", nnCU),
+                   ("symbolic_accuracy_dc_aligned", syCA), ("symbolic_accuracy_dc_unaligned", syCU)):
+        res[key] = float(v.mean())
+        res[key + "_sd"] = float(v.std(ddof=1)) if v.size > 1 else 0.0
+    res["ttest_p_nn_fc_vs_dc_aligned"] = _ttest(nnA, nnCA)
+    res["ttest_p_symbolic_fc_vs_dc_aligned"] = _ttest(syA, syCA)
     # Nelder–Mead against LM on a few models
     t_nm = t_lm = 0.0
     for M, u in list(zip(R, used))[:ev.nm_models]:
@@ -398,7 +448,7 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
     res["fast_vs_nm_speedup"] = t_nm / t_lm if t_lm > 0 else float("nan")
     res["nm_bv_after"] = float(np.median(res.get("nm_bv_after", [float("nan")])))
     res["lm_bv_after"] = float(np.median(res.get("lm_bv_after", [float("nan")])))
-    res.update({"seconds_discovery": t_disc, "seconds_build_models": t_build, "seconds_fc": t_fc})
+    res.update({"seconds_discovery": t_disc, "seconds_build_models": t_build, "seconds_fc": t_fc, "seconds_dc": t_dc})
     for k, v in to_dict(sp).items():
         res[f"params.structural.{k}"] = v if not isinstance(v, dict) else json.dumps(v, sort_keys=True)
     for k, v in ev.__dict__.items():
@@ -411,13 +461,21 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
         _endpoint_figure(sec_dir / "fig_5_3_5_4_endpoints.png", [(o, R[i], A[i]) for o, i in firsts.items()])
         _bv_figure(sec_dir / "fig_5_5_bv.png", bv0, bv1, e0, e1)
         _accuracy_figure(sec_dir / "fig_5_8_nn.png", {"f_C aligned": (nnA.mean(), nnA.std()),
-                                                       "f_C unaligned": (nnU.mean(), nnU.std())},
+                                                       "f_C unaligned": (nnU.mean(), nnU.std()),
+                                                       "d_C aligned": (nnCA.mean(), nnCA.std()),
+                                                       "d_C unaligned": (nnCU.mean(), nnCU.std())},
                          "nearest neighbour (5-fold CV)")
         _accuracy_figure(sec_dir / "fig_5_9_symbolic.png", {"f_C aligned": (syA.mean(), syA.std()),
-                                                             "f_C unaligned": (syU.mean(), syU.std())},
+                                                             "f_C unaligned": (syU.mean(), syU.std()),
+                                                             "d_C aligned": (syCA.mean(), syCA.std()),
+                                                             "d_C unaligned": (syCU.mean(), syCU.std())},
                          "symbolic classes (5-fold CV)")
         dendrogram_figure(shape_hierarchy(DA), label, "shape hierarchy (f_C, aligned)", sec_dir / "fig_5_10_dendrogram_fc.png")
-        for name, D in (("fc_aligned.csv", DA), ("fc_unaligned.csv", DU)):  # the f_C matrices, m²
+        dendrogram_figure(shape_hierarchy(DCA), label, "shape hierarchy (d_C, aligned)",
+                          sec_dir / "fig_5_10_dendrogram_dc.png", unit="")
+        # the f_C matrices (m²) and the d_C matrices (unitless)
+        for name, D in (("fc_aligned.csv", DA), ("fc_unaligned.csv", DU), ("dc_aligned.csv", DCA),
+                        ("dc_unaligned.csv", DCU)):
             with atomic_path(sec_dir / name) as tmp:
                 tmp.write_text("model," + ",".join(label) + "\n" + "".join(
                     lab + "," + ",".join(f"{v:.6g}" for v in row) + "\n" for lab, row in zip(label, D)))
@@ -500,19 +558,25 @@ def write_shapes_report(sec_dir: Path, res: dict[str, Any], tables: dict[str, An
     for r in tables["table_5_3"]:
         L.append(f"| {r['object']} | {r['instance']} | {r['against']} | {r['pos']:.4f} | {r['head']:.4f} |")
     L += ["", "## Figs. 5.8, 5.9: cross-validated recognition (stratified 5-fold × repeats; mean ± sd over folds)", "",
-          "d_C (the chapter-4 shape distance) is not computed here: `stages/classify.py` compares shape images, not "
-          "these models; f_C only.", "", "| classifier | f_C aligned | f_C unaligned | paired t-test p |", "|---|---|---|---|",
-          f"| nearest neighbour | {f(res['nn_accuracy_fc_aligned'])} ± {f(res['nn_accuracy_fc_aligned_sd'])} | "
-          f"{f(res['nn_accuracy_fc_unaligned'])} ± {f(res['nn_accuracy_fc_unaligned_sd'])} | {res['ttest_p_nn']:.3g} |",
-          f"| symbolic classes (δ 0.01 / 0.1 m²) | {f(res['symbolic_accuracy_fc_aligned'])} ± {f(res['symbolic_accuracy_fc_aligned_sd'])} | "
-          f"{f(res['symbolic_accuracy_fc_unaligned'])} ± {f(res['symbolic_accuracy_fc_unaligned_sd'])} | {res['ttest_p_symbolic']:.3g} |",
-          ""]
+          "d_C (eq. 4.2, the chapter-4 class distance, δ " + f"{res['eval.delta_dc']:g}" + ") compares each model as the "
+          "standard shape image of its used scans' endpoints (the snapshots of chapter 4) at the aligned or at the raw "
+          "poses. The t-tests pair aligned with unaligned f_C, and aligned f_C with aligned d_C, over the same folds.", "",
+          "| classifier | f_C aligned | f_C unaligned | p (f_C aligned vs unaligned) | d_C aligned | d_C unaligned | "
+          "p (f_C vs d_C, aligned) |", "|---|---|---|---|---|---|---|"]
+    for key, name in (("nn", "nearest neighbour"), ("symbolic", "symbolic classes (δ 0.01 / 0.1 m², 0.33)")):
+        L.append(f"| {name} | {f(res[f'{key}_accuracy_fc_aligned'])} ± {f(res[f'{key}_accuracy_fc_aligned_sd'])} | "
+                 f"{f(res[f'{key}_accuracy_fc_unaligned'])} ± {f(res[f'{key}_accuracy_fc_unaligned_sd'])} | "
+                 f"{res[f'ttest_p_{key}']:.3g} | "
+                 f"{f(res[f'{key}_accuracy_dc_aligned'])} ± {f(res[f'{key}_accuracy_dc_aligned_sd'])} | "
+                 f"{f(res[f'{key}_accuracy_dc_unaligned'])} ± {f(res[f'{key}_accuracy_dc_unaligned_sd'])} | "
+                 f"{res[f'ttest_p_{key}_fc_vs_dc_aligned']:.3g} |")
+    L.append("")
     for key, what in (("nn", "nearest neighbour"), ("symbolic", "symbolic classes")):
         errs = tables.get(f"errors_{key}", [])
         L.append(f"Wrong predictions of {what} (f_C aligned), share of all test items, true → predicted: "
                  + (", ".join(f"{t} → {p if p is not None else 'a new class'} {100 * v:.1f} %" for t, p, v in errs)
                     or "none") + ".")
-    L += ["", "Fig. 5.10: `fig_5_10_dendrogram_fc.png`.", "", "## All figures", "", "| figure | value |", "|---|---|"]
+    L += ["", "Fig. 5.10: `fig_5_10_dendrogram_fc.png` (f_C), `fig_5_10_dendrogram_dc.png` (d_C).", "", "## All figures", "", "| figure | value |", "|---|---|"]
     L += [f"| `{k}` | {f(v)} |" for k, v in sorted(res.items())]
     with atomic_path(sec_dir / "report.md") as tmp:
         tmp.write_text("\n".join(L) + "\n")

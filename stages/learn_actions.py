@@ -65,17 +65,17 @@ to cover the motor latency, and the output is scaled by
 
 Our choices where the thesis is silent
 --------------------------------------
-Each is a named parameter of :class:`ActionLearningParams` or documented where it is made:
-the kernel width (Silverman's rule, floored at the data's quantum); what counts as "the first local
-minimum" (the bottom of the first valley that ends in a bump holding ≥ 2 % of the samples);
-"significant improvement" (ΔU ≥ 0.01, and the examples the constraint takes out of the classified set
-satisfy the rule significantly less often than those it keeps: a one-sided Fisher exact test at
-``significance`` 0.05 family-wise over the round's (variable, operator) candidates, so that with V's 12–26 steps in context a constraint on robot_theta that removes
-one failed push is not a gain) and "low" utility (U < 0.5); the recall in α × recall (the
-fraction of the q_mag-labelled examples still covered with cos > α); the statistics reported for a
-dir action (those of the full q_dir description); ties and the zero command in eq. 6.10; wrapping δ
-of angle-valued scalars; an optional motor lag; the goal-passed stop of the control law; a percept lost
-at ``t+1`` (``lost_as_negative``, above).
+Each is a named parameter of :class:`ActionLearningParams` or documented where it is made: the kernel
+width (Silverman's rule, floored at the data's quantum); what counts as "the first local minimum" (the
+bottom of the first valley that ends in a bump holding ≥ 2 % of the samples); "significant improvement"
+(ΔU ≥ 0.01, and the examples the constraint takes out of the classified set satisfy the rule
+significantly less often than those it keeps: a one-sided Fisher exact test at ``significance`` 0.05
+family-wise over the round's (variable, operator) candidates, so that with V's 12–26 steps in context a
+constraint on robot_theta that removes one failed push is not a gain) and "low" utility (U < 0.5); the
+recall in α × recall (the fraction of the q_mag-labelled examples still covered with cos > α); the
+statistics reported for a dir action (those of the full q_dir description); ties and the zero command in
+eq. 6.10; wrapping δ of angle-valued scalars; an optional motor lag; the goal-passed stop of the control
+law; a percept lost at ``t+1`` (``lost_as_negative``, above).
 
 References
 ----------

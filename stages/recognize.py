@@ -677,7 +677,7 @@ def shape_hierarchy(dist: Any) -> FloatArray:
 
 
 def dendrogram_figure(linkage: Any, labels: Sequence[str], title: str = "shape hierarchy (f_C)",
-                      path: str | Path | None = None) -> Any:
+                      path: str | Path | None = None, unit: str = "m²") -> Any:
     """A matplotlib ``Figure`` (Agg canvas, no pyplot state) of the hierarchy as a horizontal dendrogram,
     the horizontal axis the link length (Fig. 5.10); saved to ``path`` if given."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -691,7 +691,7 @@ def dendrogram_figure(linkage: Any, labels: Sequence[str], title: str = "shape h
     ax = fig.add_subplot(1, 1, 1)
     hierarchy.dendrogram(Z, labels=list(labels), orientation="right", ax=ax, color_threshold=0,
                          above_threshold_color="k")
-    ax.set_xlabel("link length (m²)")
+    ax.set_xlabel(f"link length ({unit})" if unit else "link length")
     ax.set_title(title)
     fig.tight_layout()
     if path is not None:

@@ -51,3 +51,28 @@ def test_cv_accuracies_count_the_confused_pair_only() -> None:
     errs2: dict = {}
     nn2, sy2 = cv_accuracies(D2, labels, 0.01, 5, 2, 3, errs2)
     assert np.all(nn2 == 1.0) and np.all(sy2 == 1.0) and not errs2["nn"] and not errs2["symbolic"]
+
+
+def _ring(name: str, seed: int, heading: float):
+    from simulator.laser import LaserParams
+    from simulator.views import ring_views
+    from stages.align import Scan, ShapeModel
+
+    T, ranges, labels = ring_views(name, 8, 1.2, heading, np.random.default_rng(seed))
+    scans = tuple(Scan.from_labels(r, lab, 1, LaserParams().angles) for r, lab in zip(ranges, labels))
+    return ShapeModel(scans, T)
+
+
+def test_dc_matrix_is_symmetric_and_tells_objects_apart() -> None:
+    from stages.evaluate_shapes import dc_matrix
+
+    models = [_ring("dell-box", 1, 0.3), _ring("dell-box", 2, 1.1), _ring("garbage-can", 3, 0.0)]
+    used = [np.ones(len(m), dtype=bool) for m in models]
+    D = dc_matrix(models, used, jobs=1)
+    assert np.allclose(D, D.T) and np.all(np.diag(D) == 0.0)
+    # two observations of the box, turned differently, are nearer than the box and the round can
+    assert D[0, 1] < 0.33 < D[0, 2] and D[0, 1] < D[1, 2]
+    # the thinned-out model (every other scan) still finds the same object
+    half = [u.copy() for u in used]
+    half[1][1::2] = False
+    assert dc_matrix(models, half, jobs=1)[0, 1] < 0.33

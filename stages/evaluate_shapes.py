@@ -168,6 +168,9 @@ def _ttest(a: np.ndarray, b: np.ndarray) -> float:
 
     if a.size < 2 or np.allclose(a, b):
         return 1.0 if np.allclose(a, b) else float("nan")
+    d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    if np.allclose(d, d[0], rtol=0.0, atol=1e-12):
+        return 0.0   # the same nonzero difference in every fold: t is unbounded (scipy warns, then says 0)
     return float(ttest_rel(a, b).pvalue)
 
 

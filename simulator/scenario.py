@@ -535,12 +535,9 @@ class Simulation:
                 return False
         return True
 
-    def _robot_gap(self, o: ObjectSpec, pose: Pose) -> float:
-        """Free space (m) between the object at ``pose`` and the robot's outline (disc and bumper);
-        negative when they overlap. From the object's outline sampled every 5 mm (babbling only)."""
-        rp = self.sc.robot
-        rx, ry, rth = self.phys.robot_pose()
-        c, sn = math.cos(pose[2]), math.sin(pose[2])
+    @staticmethod
+    def _outline(o: ObjectSpec) -> np.ndarray:
+        """(k, 2) the object's outline in its own frame, sampled every 5 mm (babbling placements)."""
         pts = []
         for part in o.model.parts:
             if part.kind == "circle":
@@ -554,8 +551,17 @@ class Simulation:
                     n = max(1, int(math.ceil(float(np.hypot(*(b - a))) / 0.005)))
                     f = np.linspace(0.0, 1.0, n, endpoint=False)[:, None]
                     pts.append(a + f * (b - a))
-        p = np.vstack(pts)
-        p = np.column_stack([c * p[:, 0] - sn * p[:, 1] + pose[0] - rx, sn * p[:, 0] + c * p[:, 1] + pose[1] - ry])
+        return np.vstack(pts)
+
+    def _robot_gap(self, o: ObjectSpec, pose: Pose, outline: np.ndarray | None = None) -> float:
+        """Free space (m) between the object at ``pose`` and the robot's outline (disc and bumper);
+        negative when they overlap (babbling only). ``outline``: the object's :meth:`_outline`, when
+        the caller tries many poses of one object."""
+        rp = self.sc.robot
+        rx, ry, rth = self.phys.robot_pose()
+        c, sn = math.cos(pose[2]), math.sin(pose[2])
+        u = self._outline(o) if outline is None else outline
+        p = np.column_stack([c * u[:, 0] - sn * u[:, 1] + pose[0] - rx, sn * u[:, 0] + c * u[:, 1] + pose[1] - ry])
         cr, sr = math.cos(rth), math.sin(rth)
         q = np.column_stack([cr * p[:, 0] + sr * p[:, 1], -sr * p[:, 0] + cr * p[:, 1]])  # robot frame
         disc = np.hypot(q[:, 0], q[:, 1]) - rp.radius
@@ -572,12 +578,13 @@ class Simulation:
         heading at random, then the object slid out along the ray from the robot's centre until
         ``gap`` (a random draw in [lo, hi] m) separates it from the robot's disc and bumper."""
         rx, ry, rth = self.phys.robot_pose()
+        outline = self._outline(o)
         for _ in range(200):
             g, b = self.prog_rng.uniform(*map(float, gap)), self.prog_rng.uniform(*map(float, bearing))
             th = float(self.prog_rng.uniform(-np.pi, np.pi))
             for r in np.arange(0.0, 4.0, 0.002):
                 pose = (rx + r * math.cos(rth + b), ry + r * math.sin(rth + b), th)
-                if self._robot_gap(o, pose) >= g:
+                if self._robot_gap(o, pose, outline) >= g:
                     break
             if self._free_spot(pose, o.model.radius, robot_clearance=-math.inf):
                 return pose

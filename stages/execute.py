@@ -354,7 +354,7 @@ class ObjectLocaliser:
     def _try(self, ranges: np.ndarray, support: np.ndarray, laser: np.ndarray, loc_guess: np.ndarray) -> Any:
         from .align import Scan, compose_pose, invert_pose
         from .errors import InputError
-        from .recognize import localise, object_pose
+        from .recognize import heading_starts, localise, object_pose
 
         scan = Scan(np.where(np.isfinite(ranges), ranges, np.inf), support, self.angles)
         if self.frame is not None and self.loc_at_fix is not None:
@@ -362,11 +362,7 @@ class ObjectLocaliser:
             fr[:2] += loc_guess - self.loc_at_fix
             frames = [fr]
         else:
-            frames = []
-            for h in np.linspace(0.0, 2 * math.pi, self.p.localise_starts, endpoint=False):
-                ch, sh = math.cos(h), math.sin(h)
-                rx, ry = ch * self.ref[0] - sh * self.ref[1], sh * self.ref[0] + ch * self.ref[1]
-                frames.append(np.array([loc_guess[0] - rx, loc_guess[1] - ry, h]))
+            frames = heading_starts(loc_guess, self.ref, self.p.localise_starts)
         best = None
         for fr in frames:
             est = compose_pose(invert_pose(fr), laser)

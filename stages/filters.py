@@ -394,14 +394,6 @@ class _Localiser:
     def reset(self) -> None:
         self.frame = self.centre_at_fix = None
 
-    def _starts(self, centre: np.ndarray) -> list[np.ndarray]:
-        ref = self.shape.ref
-        out = []
-        for h in np.linspace(0.0, 2 * math.pi, self.p.localise_starts, endpoint=False):
-            c, s = math.cos(h), math.sin(h)
-            out.append(np.array([centre[0] - (c * ref[0] - s * ref[1]), centre[1] - (s * ref[0] + c * ref[1]), h]))
-        return out
-
     def _best(self, scan: Any, laser: np.ndarray, frames: list[np.ndarray]) -> tuple[Any, np.ndarray] | None:
         from .align import compose_pose, invert_pose
         from .recognize import localise
@@ -430,6 +422,7 @@ class _Localiser:
         """The object's pose (x, y, θ) in the map, or None (scan without usable bounds, or no fix)."""
         from .align import Scan, compose_pose
         from .errors import InputError as _IE
+        from .recognize import heading_starts
 
         try:
             scan = Scan(np.where(np.isfinite(ranges), ranges, np.inf), beams, angles)
@@ -441,7 +434,7 @@ class _Localiser:
             fr = self.frame.copy()
             fr[:2] += centre - self.centre_at_fix
             tries.append([fr])
-        tries.append(self._starts(centre))
+        tries.append(heading_starts(centre, self.shape.ref, self.p.localise_starts))
         for frames in tries:
             try:
                 got = self._best(scan, laser, frames)

@@ -555,6 +555,17 @@ def localise(model: ShapeModel, scan: Scan, pose_estimate: Any, params: Recogniz
                         out.converged, out.iterations)
 
 
+def heading_starts(centre: Any, ref: Any, n: int) -> list[FloatArray]:
+    """``n`` start frames for localising an object first seen near ``centre`` (2,) in the map: the
+    model frame's map poses (x, y, θ) at headings 2πk/n that put the model-frame point ``ref`` on
+    ``centre``."""
+    out = []
+    for h in np.linspace(0.0, 2 * math.pi, n, endpoint=False):
+        c, s = math.cos(h), math.sin(h)
+        out.append(np.array([centre[0] - (c * ref[0] - s * ref[1]), centre[1] - (s * ref[0] + c * ref[1]), h]))
+    return out
+
+
 def object_pose(laser_pose_map: Any, laser_pose_model: Any, reference: Any = (0.0, 0.0, 0.0)) -> FloatArray:
     """``(location(τ), heading(τ))`` as (x, y, θ) in the map: the pose of ``reference`` (a pose in the
     model's frame, e.g. its hull centroid with heading 0) when the laser stands at ``laser_pose_map``

@@ -801,7 +801,7 @@ def _finishing(step: PlanStep, goal: Goal, z: dict[str, Any], zp: dict[str, Any]
         loc = np.asarray(zp["location"], dtype=np.float64)
         d = np.asarray(step.term.center, dtype=np.float64) - loc
         along = float(d[0] * math.cos(pred[2]) + d[1] * math.sin(pred[2]))
-        near = float(np.linalg.norm(d)) <= p.finish_fraction * Planner._radius(step.term)
+        near = float(np.linalg.norm(d)) <= p.finish_fraction * step.term.written_bound
         if along <= 0.005 or near or c[0] <= 0.005:
             return None
         return c

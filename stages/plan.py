@@ -166,6 +166,12 @@ class Term:
     def upper(self) -> bool:
         return self.op in ("<", "<=")
 
+    @property
+    def written_bound(self) -> float:
+        """The bound as the goal was written (``outer`` when the executive works a margin inside it):
+        what scales a norm term's alignment requirement and the executive's finishing distance."""
+        return self.outer if self.outer is not None else self.bound
+
     def measure(self, z: Percepts) -> float:
         """The term's measured quantity (NaN when the percept is ⊥)."""
         f = z.get(self.percept)
@@ -435,7 +441,7 @@ class Planner:
             return None
         p = self.params
         if p.dir_requirement == "line":
-            return Term(MISS, "value", "<=", p.dir_miss_fraction * self._radius(term))
+            return Term(MISS, "value", "<=", p.dir_miss_fraction * term.written_bound)
         cap = math.degrees(math.acos(max(-1.0, min(1.0, 1.0 - (a.epsilon_prime or 1.0)))))
         return Term(MISALIGNMENT, "value", "<=", min(p.dir_tolerance, cap))
 
@@ -447,17 +453,12 @@ class Planner:
             ts.append(al)
         return ts
 
-    @staticmethod
-    def _radius(term: Term) -> float:
-        """The radius that scales a norm term's alignment requirement: the written one."""
-        return term.outer if term.outer is not None else term.bound
-
     def evaluate(self, z: Percepts, a: Action, term: Term) -> dict[str, Any]:
         """Percepts extended with the derived misalignment and miss for (a, term)."""
         zz = dict(z)
         if a.direction is not None and term.kind == "norm":
             zz[MISALIGNMENT] = misalignment_deg(z, a.direction, term.center,
-                                                self.params.dir_miss_fraction * self._radius(term))
+                                                self.params.dir_miss_fraction * term.written_bound)
             zz[MISS] = miss_distance(z, a.direction, term.center)
         return zz
 

@@ -57,33 +57,39 @@ def _fc_rows(args: tuple[list[Any], list[tuple[int, int]]]) -> list[float]:
     return [float(v) for v in batch_shape_distances(models, pairs)]
 
 
-def _fc_matrix(models: list[Any], jobs: int) -> np.ndarray:
-    """f_C (eq. 5.5) between every pair, in ``jobs`` processes."""
-    n = len(models)
+def _dc_rows(args: tuple[list[Any], float, int, list[tuple[int, int]]]) -> list[float]:
+    from .classify import d_C
+
+    images, epsilon, rotations, pairs = args
+    return [d_C(images[i], images[j], epsilon, rotations) for i, j in pairs]
+
+
+def _pair_matrix(rows: Any, fixed: tuple[Any, ...], n: int, jobs: int) -> np.ndarray:
+    """The symmetric (n, n) matrix of ``rows((*fixed, pairs))`` over every pair i < j, the pairs dealt
+    into ``jobs`` batches run in as many processes (one, for a handful of pairs)."""
     pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
     D = np.zeros((n, n))
     if not pairs:
         return D
-    chunks = [pairs[k::max(1, jobs)] for k in range(max(1, jobs))]  # f_C in batches (recognize.distance_matrix)
+    chunks = [pairs[k::max(1, jobs)] for k in range(max(1, jobs))]
+    args = [(*fixed, c) for c in chunks]
     if jobs > 1 and len(pairs) > 8:
         from concurrent.futures import ProcessPoolExecutor
         import multiprocessing as mp
 
         with ProcessPoolExecutor(jobs, mp_context=mp.get_context("fork")) as ex:
-            vals = list(ex.map(_fc_rows, [(models, c) for c in chunks]))
+            vals = list(ex.map(rows, args))
     else:
-        vals = [_fc_rows((models, c)) for c in chunks]
+        vals = [rows(a) for a in args]
     for c, v in zip(chunks, vals):
         for (i, j), d in zip(c, v):
             D[i, j] = D[j, i] = d
     return D
 
 
-def _dc_row(args: tuple[list[Any], float, int, list[tuple[int, int]]]) -> list[float]:
-    from .classify import d_C
-
-    images, epsilon, rotations, pairs = args
-    return [d_C(images[i], images[j], epsilon, rotations) for i, j in pairs]
+def _fc_matrix(models: list[Any], jobs: int) -> np.ndarray:
+    """f_C (eq. 5.5) between every pair, in ``jobs`` processes (batched: recognize.batch_shape_distances)."""
+    return _pair_matrix(_fc_rows, (models,), len(models), jobs)
 
 
 def dc_matrix(models: list[Any], used: list[np.ndarray], jobs: int, params: Any = None) -> np.ndarray:
@@ -95,25 +101,7 @@ def dc_matrix(models: list[Any], used: list[np.ndarray], jobs: int, params: Any 
     p = params or ShapeParams()
     images = [standard_image([M.scans[i].endpoints(M.poses[i]) for i in np.flatnonzero(u)], p).snapshots
               for M, u in zip(models, used)]
-    n = len(images)
-    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
-    D = np.zeros((n, n))
-    if not pairs:
-        return D
-    chunks = [pairs[k::max(1, jobs)] for k in range(max(1, jobs))]
-    args = [(images, p.epsilon, p.image_rotations, c) for c in chunks]
-    if jobs > 1 and len(pairs) > 8:
-        from concurrent.futures import ProcessPoolExecutor
-        import multiprocessing as mp
-
-        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("fork")) as ex:
-            vals = list(ex.map(_dc_row, args))
-    else:
-        vals = [_dc_row(a) for a in args]
-    for c, v in zip(chunks, vals):
-        for (i, j), d in zip(c, v):
-            D[i, j] = D[j, i] = d
-    return D
+    return _pair_matrix(_dc_rows, (images, p.epsilon, p.image_rotations), len(images), jobs)
 
 
 def stratified_folds(labels: list[str], folds: int, rng: np.random.Generator) -> np.ndarray:

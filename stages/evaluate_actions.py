@@ -44,7 +44,11 @@ SIM_PUSH_HALF_ANGLE = 27.0  # deg: object centre (≈0.30 m from the laser at co
 
 
 PROBE_BEARINGS_DEG = tuple(range(0, 85, 5))
-PROBE_HEADINGS = 4
+PROBE_HEADINGS = 8
+"""Object headings per probed bearing, evenly over [0, π): every heading the probes' objects can show (the
+catalogue's rounded rectangles and discs repeat every half turn). Over [0, π/2) (four headings, as first
+written) the probes missed the mirror images of the headings they tried, which a bearing of the same sign
+does not give."""
 
 
 @functools.lru_cache(maxsize=4)
@@ -69,7 +73,7 @@ def push_probe(obj: str = "recycle-bin", v: float = 0.2, step_s: float = 1.0
     for b_deg in PROBE_BEARINGS_DEG:
         b = math.radians(b_deg)
         ns, cs = [], []
-        for th in np.linspace(0.0, math.pi / 2, PROBE_HEADINGS, endpoint=False):
+        for th in np.linspace(0.0, math.pi, PROBE_HEADINGS, endpoint=False):
             for r in np.arange(0.05, 1.0, 0.005):
                 w = PhysicsWorld(dt=1 / 120)
                 w.add_robot(rp, (0.0, 0.0, 0.0))
@@ -122,7 +126,7 @@ def approach_probe(obj: str = "recycle-bin", v: float = 0.2, step_s: float = 1.0
         b = math.radians(b_deg)
         out = []
         for d in APPROACH_DISTANCES:
-            for th in np.linspace(0.0, math.pi / 2, PROBE_HEADINGS, endpoint=False):
+            for th in np.linspace(0.0, math.pi, PROBE_HEADINGS, endpoint=False):
                 shapes = model.shapes((lp.mount_x + d * math.cos(b), d * math.sin(b), float(th)), 1)
                 near = []
                 for pose in poses:
@@ -585,7 +589,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
               f"V: distance ≤ 0.25 m (±0.1; the bumper is {SIM_LASER_TO_BUMPER} m in front of the laser), "
               "angle within 90 ± the push half-angle (±20°): the largest bearing of the object's centre at which "
               "the simulator's physics, driving 0.2 m/s straight for one step from contact, moves it by more than "
-              "V's ε within V's ε' of the heading (median over four object headings; "
+              f"V's ε within V's ε' of the heading (median over {PROBE_HEADINGS} object headings over a half turn; "
               f"{SIM_PUSH_HALF_ANGLE:g}°, the bumper's width, when no V is learned); driving forward. Per seed: "
               + ", ".join(f"seed {s}: {results.get(f'push_half_angle_seed{s}', math.nan):g}°" for s in per) + ".",
               "", "The approach probe (recycle-bin free ahead, one step straight at 0.2 m/s; median −δ of "

@@ -523,7 +523,8 @@ class Simulation:
         sh = self.static_shapes
         if len(sh.seg_a):
             ab = sh.seg_b - sh.seg_a
-            t = np.clip(np.einsum("ij,ij->i", p - sh.seg_a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
+            t = np.clip(np.einsum("ij,ij->i", p - sh.seg_a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12),
+                        0, 1)
             if np.min(np.linalg.norm(sh.seg_a + t[:, None] * ab - p, axis=1)) < radius + 0.15:
                 return False
         rx, ry, _ = self.phys.robot_pose()

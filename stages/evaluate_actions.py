@@ -177,7 +177,8 @@ def simulator_adequacy(epsilon_distance: float, v: float = 0.2, step_s: float = 
     from .learn_actions import AdequacySpec, Requirement
 
     irr = frozenset({"robot_theta", "object_theta"})
-    push_half = SIM_PUSH_HALF_ANGLE if push is None else push_half_angle(push[0], push[1], push_probe(v=v, step_s=step_s))
+    push_half = (SIM_PUSH_HALF_ANGLE if push is None
+                 else push_half_angle(push[0], push[1], push_probe(v=v, step_s=step_s)))
     half = approach_half_angle(epsilon_distance, approach_probe(v=v, step_s=step_s))
     return {
         ("angle", "inc"): AdequacySpec(irrelevant=irr, control="turn"),
@@ -497,7 +498,8 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     acts1 = [per[s1]["u"][n][0] for n in names if n in per[s1]["u"]]
     lines.append(render_actions(acts1, verdicts=[per[s1]["u"][n][1] for n in names if n in per[s1]["u"]],
                                 details=True).rstrip())
-    lines += ["```", "", "| action | ours: description | ours: context | ours: control | ours: utility | thesis: description |"
+    lines += ["```", "", "| action | ours: description | ours: context | ours: control | ours: utility | "
+              "thesis: description |"
               " thesis: context | thesis: control | thesis: utility |", "|---|---|---|---|---|---|---|---|---|"]
     for n in names:
         th = THESIS_FIG_6_2[n]
@@ -509,7 +511,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
             ours = ("not learned", "", "", "")
         lines.append(f"| {n} | " + " | ".join(ours) + " | " + " | ".join(th) + " |")
     if unlearned.get(s1):
-        lines += ["", "Not learned (seed %d): " % s1 + "; ".join(unlearned[s1])]
+        lines += ["", f"Not learned (seed {s1:d}): " + "; ".join(unlearned[s1])]
     lines += ["", f"## Table 6.3, seed {s1} (Y adequate, N not, – not learned; thesis in brackets)", "",
               "| utility | I | II | III | IV | V | reasons |", "|---|---|---|---|---|---|---|"]
     for u in UTILITIES:
@@ -532,7 +534,8 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
                      + f" | {results[f'{u}_adequate_count']:.1f} |")
     lines += ["", "| action | learned rate (U) | adequate rate (U) |", "|---|---|---|"]
     for n in names:
-        lines.append(f"| {n} | {results[f'action_{n}_learned_rate']:.1f} | {results[f'action_{n}_adequate_rate']:.1f} |")
+        lines.append(f"| {n} | {results[f'action_{n}_learned_rate']:.1f} | "
+                     f"{results[f'action_{n}_adequate_rate']:.1f} |")
     lines += ["", "IV and V with U and with U without repeatability (context; precision, recall, repeatability):", "",
               "| seed | action | U: context | U: P / R / Rep | U w/o rep.: context | U w/o rep.: P / R / Rep |",
               "|---|---|---|---|---|---|"]
@@ -623,7 +626,8 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
               "", "The thesis (§6.5) found no reliable action for the object's heading: pushes off-centre slide the "
               "bin off the bumper, so there are few examples of turning it. The bin's shape (a rounded rectangle) "
               "has a half-turn symmetry, so its heading is known only modulo 180° and a fix from fresh starts "
-              "can jump by a half turn; a heading action, where one is listed, is not judged in Table 6.3 (the thesis has "
+              "can jump by a half turn; a heading action, where one is listed, is not judged in Table 6.3 "
+              "(the thesis has "
               "none to compare with).", ""]
     sec_dir.mkdir(parents=True, exist_ok=True)
     with atomic_path(sec_dir / "report.md") as tmp:

@@ -635,7 +635,8 @@ def write_report(sec_dir: Path, results: dict[str, Any], per: dict[str, dict[str
           "results were similar with every parameter varied by 20 % (§4.3)."]
     for n in names:
         t = tables[n]
-        L += ["", f"### {n}", "", "| tracker | entity | kind | decision | class | complete | distances to the prototypes |",
+        L += ["", f"### {n}", "",
+              "| tracker | entity | kind | decision | class | complete | distances to the prototypes |",
               "|---|---|---|---|---|---|---|"]
         for r in t.get("assignments", []):
             if r["decision"] == "amorphous" and r["kind"] == "pedestrian":
@@ -652,15 +653,18 @@ def write_report(sec_dir: Path, results: dict[str, Any], per: dict[str, dict[str
             L += [f"| {r['entity']} | {r['kind']} | {r['time_s']:.1f} | {r['models_spanning']} | {r['models_after']} | "
                   f"{r['complete_after']} |" for r in t["moves"]]
         if t.get("second"):
-            L += ["", "| second instance | kind | decision | class | recognised | distances |", "|---|---|---|---|---|---|"]
+            L += ["", "| second instance | kind | decision | class | recognised | distances |",
+                  "|---|---|---|---|---|---|"]
             L += [f"| {r['entity']} | {r['kind']} | {r['decision']} | {r['class_id']} | {r['recognised']} | "
                   f"{r['distances']} |" for r in t["second"]]
     if sweep_rows:
         L += ["", f"## ±20 % sweep ({logs[0][0]})", "",
               "| group | parameter | factor | value | class purity | classes | classified | classes per kind | "
-              "pedestrians classified | complete models | CPU s | error |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "pedestrians classified | complete models | CPU s | error |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in sweep_rows:
-            L.append(f"| {r['group']} | `{r['param']}` | {r['factor']:g} | {_fmt(r['value'])} | {_fmt(r['class_purity'])} | "
+            L.append(f"| {r['group']} | `{r['param']}` | {r['factor']:g} | {_fmt(r['value'])} | "
+                     f"{_fmt(r['class_purity'])} | "
                      f"{r['classes']} | {r['classified']} | {_fmt(r['classes_per_kind'])} | "
                      f"{r['pedestrians_classified']} | {r['models_complete']} | {r['cpu_s']:.1f} | {r['error']} |")
     params = {k[7:]: v for k, v in results.items() if k.startswith("params.")}

@@ -331,8 +331,10 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
         idx = [i for i, o in enumerate(obj) if o == nm]
         a, p = area[idx] * 1e4, perim[idx] * 100
         r = ref.get(nm, {})
-        rows51.append({"object": nm, "n": len(idx), "area_cm2": float(a.mean()), "area_sigma_cm2": float(a.std(ddof=1)) if len(idx) > 1 else 0.0,
-                       "perimeter_cm": float(p.mean()), "perimeter_sigma_cm": float(p.std(ddof=1)) if len(idx) > 1 else 0.0,
+        rows51.append({"object": nm, "n": len(idx), "area_cm2": float(a.mean()),
+                       "area_sigma_cm2": float(a.std(ddof=1)) if len(idx) > 1 else 0.0,
+                       "perimeter_cm": float(p.mean()),
+                       "perimeter_sigma_cm": float(p.std(ddof=1)) if len(idx) > 1 else 0.0,
                        "true_area_cm2": cat[nm].hull_area * 1e4 if nm in cat else float("nan"),
                        "true_perimeter_cm": cat[nm].hull_perimeter * 100 if nm in cat else float("nan"),
                        "thesis": r})
@@ -461,7 +463,8 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
                                                              "d_C aligned": (syCA.mean(), syCA.std()),
                                                              "d_C unaligned": (syCU.mean(), syCU.std())},
                          "symbolic classes (5-fold CV)")
-        dendrogram_figure(shape_hierarchy(DA), label, "shape hierarchy (f_C, aligned)", sec_dir / "fig_5_10_dendrogram_fc.png")
+        dendrogram_figure(shape_hierarchy(DA), label, "shape hierarchy (f_C, aligned)",
+                          sec_dir / "fig_5_10_dendrogram_fc.png")
         dendrogram_figure(shape_hierarchy(DCA), label, "shape hierarchy (d_C, aligned)",
                           sec_dir / "fig_5_10_dendrogram_dc.png", unit="")
         # the f_C matrices (m²) and the d_C matrices (unitless)
@@ -512,20 +515,26 @@ def write_shapes_report(sec_dir: Path, res: dict[str, Any], tables: dict[str, An
         L.append(f"| {what} | {f(v)} | {'yes' if ok else ('no' if ok is False else '–')} |")
     L += ["", "## Figs. 5.3–5.5: alignment (BV, eq. 5.4)", "",
           "Figures: `fig_5_3_5_4_endpoints.png` (raw above, aligned below), `fig_5_5_bv.png`.", "",
-          "| model | trackers | scans tracked | used | no bound | occluded | inconsistent | BV before (m²) | BV after | "
+          "| model | trackers | scans tracked | used | no bound | occluded | inconsistent | BV before (m²) | "
+          "BV after | "
           "max ext. before (m) | after |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in tables["models"]:
-        L.append(f"| {r['label']} | {r['trackers']} | {r['tracked']} | {r['used']} | {r['no_bound']} | {r['occluded']} | "
+        L.append(f"| {r['label']} | {r['trackers']} | {r['tracked']} | {r['used']} | {r['no_bound']} | "
+                 f"{r['occluded']} | "
                  f"{r['inconsistent']} | {r['bv0']:.3g} | {r['bv1']:.3g} | {r['e0']:.4f} | {r['e1']:.4f} |")
     L += ["", "## Pose accuracy against the truth (after each model's rigid offset) and the ICP peer", "",
           "| poses | median position error (m) |", "|---|---|"]
-    for k, lab in (("median_pose_error_raw_m", "raw (localisation)"), ("median_pose_error_aligned_m", "aligned (BV, LM)"),
+    for k, lab in (("median_pose_error_raw_m", "raw (localisation)"),
+                   ("median_pose_error_aligned_m", "aligned (BV, LM)"),
                    ("median_pose_error_icp_m", "ICP (point-to-point)")):
         L.append(f"| {lab} | {f(res.get(k, float('nan')))} |")
-    L += ["", f"Time: LM {f(res.get('lm_seconds_total', float('nan')))} s, ICP {f(res.get('icp_seconds_total', float('nan')))} s "
+    L += ["", f"Time: LM {f(res.get('lm_seconds_total', float('nan')))} s, "
+          f"ICP {f(res.get('icp_seconds_total', float('nan')))} s "
           f"over all models; median BV after ICP {res.get('bv_after_icp_median_m2', float('nan')):.3g} m² vs after LM "
-          f"{res['bv_after_median_m2']:.3g} m². Nelder–Mead vs LM on {res['eval.nm_models']} models of {res['eval.nm_scans']} "
-          f"scans: {f(res['nm_seconds'])} s vs {f(res['lm_seconds_subset'])} s (speed-up {f(res['fast_vs_nm_speedup'])}), "
+          f"{res['bv_after_median_m2']:.3g} m². Nelder–Mead vs LM on {res['eval.nm_models']} models of "
+          f"{res['eval.nm_scans']} "
+          f"scans: {f(res['nm_seconds'])} s vs {f(res['lm_seconds_subset'])} s "
+          f"(speed-up {f(res['fast_vs_nm_speedup'])}), "
           f"median BV after {res['nm_bv_after']:.3g} vs {res['lm_bv_after']:.3g} m².", "",
           "## Table 5.1: hull area and perimeter (mean ± σ over the observations)", "",
           "| object | n | area (cm²) | σ | true | thesis | perimeter (cm) | σ | true | thesis |",
@@ -534,24 +543,29 @@ def write_shapes_report(sec_dir: Path, res: dict[str, Any], tables: dict[str, An
         t = r["thesis"]
         ta = f"{t['area_cm2']:.0f} ± {t['area_sigma_cm2']:.0f}" if t else "–"
         tp = f"{t['perimeter_cm']:.1f} ± {t['perimeter_sigma_cm']:.1f}" if t else "–"
-        L.append(f"| {r['object']} | {r['n']} | {r['area_cm2']:.0f} | {r['area_sigma_cm2']:.0f} | {r['true_area_cm2']:.0f} | {ta} | "
+        L.append(f"| {r['object']} | {r['n']} | {r['area_cm2']:.0f} | {r['area_sigma_cm2']:.0f} | "
+                 f"{r['true_area_cm2']:.0f} | {ta} | "
                  f"{r['perimeter_cm']:.1f} | {r['perimeter_sigma_cm']:.2f} | {r['true_perimeter_cm']:.1f} | {tp} |")
     L += ["", "## Table 5.2: f_C (m², eq. 5.5) min–max per pair of objects (same object: different observations)", "",
-          f"Models thinned to {res['eval.fc_scans']} scans for f_C. Largest same-object f_C {res['table_5_2_threshold_m2']:.4g} m²; "
+          f"Models thinned to {res['eval.fc_scans']} scans for f_C. "
+          f"Largest same-object f_C {res['table_5_2_threshold_m2']:.4g} m²; "
           f"object pairs whose least f_C is not above it: {', '.join(tables['table_5_2_overlapping']) or 'none'}.", "",
           "| a | b | min | max |", "|---|---|---|---|"]
     for r in tables["table_5_2"]:
         L.append(f"| {r['a']} | {r['b']} | {r['min']:.4g} | {r['max']:.4g} |")
-    L += ["", "## Table 5.3: localisation of one scan against another instance, from a (0.1 m, 0.1 m, 0.1 rad) error", "",
+    L += ["", "## Table 5.3: localisation of one scan against another instance, from a (0.1 m, 0.1 m, 0.1 rad) error",
+          "",
           "Error of the object's pose in the laser frame (the hull centroid of the instance localised against); the "
           "reference pose is the scan's aligned pose carried into the other instance's frame by f_C's motion.", "",
           "| object | instance | against | position error (m) | heading error (rad) |", "|---|---|---|---|---|"]
     for r in tables["table_5_3"]:
         L.append(f"| {r['object']} | {r['instance']} | {r['against']} | {r['pos']:.4f} | {r['head']:.4f} |")
     L += ["", "## Figs. 5.8, 5.9: cross-validated recognition (stratified 5-fold × repeats; mean ± sd over folds)", "",
-          "d_C (eq. 4.2, the chapter-4 class distance, δ " + f"{res['eval.delta_dc']:g}" + ") compares each model as the "
+          "d_C (eq. 4.2, the chapter-4 class distance, δ " + f"{res['eval.delta_dc']:g}" + ") compares each model "
+          "as the "
           "standard shape image of its used scans' endpoints (the snapshots of chapter 4) at the aligned or at the raw "
-          "poses. The t-tests pair aligned with unaligned f_C, and aligned f_C with aligned d_C, over the same folds.", "",
+          "poses. The t-tests pair aligned with unaligned f_C, and aligned f_C with aligned d_C, "
+          "over the same folds.", "",
           "| classifier | f_C aligned | f_C unaligned | p (f_C aligned vs unaligned) | d_C aligned | d_C unaligned | "
           "p (f_C vs d_C, aligned) |", "|---|---|---|---|---|---|---|"]
     for key, name in (("nn", "nearest neighbour"), ("symbolic", "symbolic classes (δ 0.01 / 0.1 m², 0.33)")):
@@ -567,7 +581,8 @@ def write_shapes_report(sec_dir: Path, res: dict[str, Any], tables: dict[str, An
         L.append(f"Wrong predictions of {what} (f_C aligned), share of all test items, true → predicted: "
                  + (", ".join(f"{t} → {p if p is not None else 'a new class'} {100 * v:.1f} %" for t, p, v in errs)
                     or "none") + ".")
-    L += ["", "Fig. 5.10: `fig_5_10_dendrogram_fc.png` (f_C), `fig_5_10_dendrogram_dc.png` (d_C).", "", "## All figures", "", "| figure | value |", "|---|---|"]
+    L += ["", "Fig. 5.10: `fig_5_10_dendrogram_fc.png` (f_C), `fig_5_10_dendrogram_dc.png` (d_C).", "",
+          "## All figures", "", "| figure | value |", "|---|---|"]
     L += [f"| `{k}` | {f(v)} |" for k, v in sorted(res.items())]
     with atomic_path(sec_dir / "report.md") as tmp:
         tmp.write_text("\n".join(L) + "\n")

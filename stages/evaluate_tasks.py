@@ -88,7 +88,8 @@ def _shared_map() -> Any:
 
 @section("tasks")
 def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, runs: int = 10,
-                   laws: tuple[str, ...] = ("constant", "closed"), tasks: tuple[str, ...] = ("face", "approach", "move"),
+                   laws: tuple[str, ...] = ("constant", "closed"),
+                   tasks: tuple[str, ...] = ("face", "approach", "move"),
                    workers: int = 2, force: bool = False, record: bool = True, **_: Any) -> dict[str, Any]:
     """Tables 6.1, 6.2 and Fig. 6.3: ``runs`` runs of each task from the thesis's start state (the
     object turned by a different angle each run) with each control law. ``log_or_dir``: the report
@@ -119,7 +120,8 @@ def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, run
     else:
         rows = [_task_run(j) for j in jobs]
     wall = time.perf_counter() - t0
-    res: dict[str, Any] = {"scenario": "tasks", "runs": runs, "wall_s": wall, "actions": actions or "Fig. 6.2 (hand-built)"}
+    res: dict[str, Any] = {"scenario": "tasks", "runs": runs, "wall_s": wall,
+                           "actions": actions or "Fig. 6.2 (hand-built)"}
     for task in tasks:
         for law in laws:
             rs = [r for r in rows if r["task"] == task and r["law"] == law]
@@ -150,13 +152,15 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
          f"and localisation times are wall-clock seconds (the simulation pauses while they run, so they are not "
          f"part of the task time). "
          f"Wall time of the section: {res['wall_s']:.0f} s.", "",
-         "## Table 6.1", "", "| task | goal | law | success | accuracy (robot) | accuracy (truth) | time (s) | thesis accuracy | thesis time (s) |",
+         "## Table 6.1", "",
+         "| task | goal | law | success | accuracy (robot) | accuracy (truth) | time (s) | thesis accuracy | "
+         "thesis time (s) |",
          "|---|---|---|---|---|---|---|---|---|"]
     for task in tasks:
         ta, ts, u, tt, tts, lb = THESIS_TASKS[task]
         unit = "_deg" if task == "face" else "_m"
         for law in laws:
-            g = lambda k: res.get(f"{task}_{k}_{law}", math.nan)  # noqa: E731
+            g = lambda k, task=task, law=law: res.get(f"{task}_{k}_{law}", math.nan)  # noqa: E731
             L.append(f"| {task} | `{TASK_GOALS[task]}` | {law} | {g('successes')}/{res['runs']} | "
                      f"{g('error_mean' + unit):.3g}{u} (σ {g('error_std' + unit):.2g}) | "
                      f"{g('error_true_mean' + unit):.3g}{u} (σ {g('error_true_std' + unit):.2g}) | "
@@ -167,7 +171,7 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
     for task in tasks:
         ta, ts, u, tt, tts, lb = THESIS_TASKS[task]
         for law in laws:
-            g = lambda k: res.get(f"{task}_{k}_{law}", math.nan)  # noqa: E731
+            g = lambda k, task=task, law=law: res.get(f"{task}_{k}_{law}", math.nan)  # noqa: E731
             L.append(f"| {task} | {law} | {g('time_mean_s'):.3g} (σ {g('time_std_s'):.2g}) | "
                      f"{g('searches_mean'):.2g} | {g('search_mean_s'):.2g} | {g('localise_mean_s'):.2g} | "
                      f"{tt} (σ {tts}) | {lb} |")
@@ -177,7 +181,8 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
         unit = "_deg" if task == "face" else "_m"
         for law in laws:
             sr = res.get(f"{task}_successes_{law}", 0)
-            L.append(f"| {task} {law}: {res['runs']}/{res['runs']} succeed | {sr} | {'yes' if sr == res['runs'] else 'no'} |")
+            L.append(f"| {task} {law}: {res['runs']}/{res['runs']} succeed | {sr} | "
+                     f"{'yes' if sr == res['runs'] else 'no'} |")
             e = res.get(f"{task}_error_mean{unit}_{law}", math.nan)
             L.append(f"| {task} {law}: accuracy ≤ {acc_t} | {e:.3g} | {'yes' if e <= acc_t else 'no'} |")
         t = res.get(f"{task}_time_mean_s_closed", math.nan)
@@ -188,12 +193,16 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
         L.append(f"| {law} law: {n_all}/{n_all} runs succeed | {n_ok} | {'yes' if n_ok == n_all else 'no'} |")
     L.append(f"| section within 600 s (wall) | {res['wall_s']:.0f} s | {'yes' if res['wall_s'] <= 600 else 'no'} |")
     fails = [r for r in rows if not r["success"]]
-    L += ["", "## Failures", ""] + ([f"- {r['task']} {r['law']} run {r['run']}: {r['reason']}" for r in fails] or ["none"])
-    L += ["", "## Per run", "", "| task | law | run | success | reason | time (s) | search (s) | acc robot | acc truth |",
+    L += ["", "## Failures", ""] + ([f"- {r['task']} {r['law']} run {r['run']}: {r['reason']}" for r in fails]
+                                    or ["none"])
+    L += ["", "## Per run", "",
+          "| task | law | run | success | reason | time (s) | search (s) | acc robot | acc truth |",
           "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        L.append(f"| {r['task']} | {r['law']} | {r['run']} | {r['success']} | {r['reason']} | {r.get('time_s', math.nan):.1f} | "
-                 f"{r.get('search_s', math.nan):.2f} | {r.get('accuracy_robot', math.nan):.3f} | {r.get('accuracy_true', math.nan):.3f} |")
+        L.append(f"| {r['task']} | {r['law']} | {r['run']} | {r['success']} | {r['reason']} | "
+                 f"{r.get('time_s', math.nan):.1f} | "
+                 f"{r.get('search_s', math.nan):.2f} | {r.get('accuracy_robot', math.nan):.3f} | "
+                 f"{r.get('accuracy_true', math.nan):.3f} |")
     traj = [(r["law"], r["trajectory"]) for r in rows if r.get("trajectory")]
     if traj:
         import matplotlib

@@ -870,7 +870,8 @@ def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: Be
         if hide_after is not None and world.t - t_start >= hide_after and world.obj.entity_id in world.sim.present:
             world.sim._remove(world.obj)
         ranges, bel, lp, tb = world.sense()
-        ox, oy, _ = world.sim.phys.pose(world.obj.entity_id) if world.obj.entity_id in world.sim.present else (math.nan,) * 3
+        ox, oy, _ = (world.sim.phys.pose(world.obj.entity_id) if world.obj.entity_id in world.sim.present
+                     else (math.nan,) * 3)
         traj.append((world.t - t_start, tb[0], tb[1], ox, oy))
         z = percepts_from_scan(ranges, world.angles, lp, bel, bmap, prev_loc, p)
         if localiser is not None:

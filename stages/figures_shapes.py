@@ -301,7 +301,7 @@ def fig_4_5(folder: str | Path, path: str | Path, t_s: float | None = None, *, t
               extent=(ox, ox + labels.shape[1] * res_m, oy, oy + labels.shape[0] * res_m))
     x, y, th = sc["observer"]
     ax.plot([x], [y], marker=(3, 0, math.degrees(th) - 90), ms=14, color="tab:blue", ls="none")
-    for tid, cid, h in sc["classified"]:
+    for _tid, cid, h in sc["classified"]:
         ax.fill(h[:, 0], h[:, 1], color="tab:green", alpha=0.35, ec="tab:green", lw=1.5)
         ax.annotate(f"class {cid}", h.mean(axis=0), textcoords="offset points", xytext=(8, 8), fontsize=8)
     for tid, path_xy, pts in sc["amorphous"]:

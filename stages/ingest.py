@@ -460,7 +460,7 @@ def read_sim_mcap(path: str | Path, params: IngestParams, report: IngestReport
 
     topics = {params.scan_topic, params.tf_topic, "/ground_truth/robot", "/ground_truth/beam_labels"}
     try:
-        for ch, log_t, data in reader.messages(topics):
+        for ch, _log_t, data in reader.messages(topics):
             topic = ch.topic
             if topic == params.scan_topic:
                 if not range_known:

@@ -187,7 +187,7 @@ def decode_columns(messages: Sequence[bytes], schema: dict[int, object], paths: 
     arrays = arrays or {}
     n = len(messages)
     cols: dict[str, Any] = {name: np.full(n, defaults.get(name, 0.0), dtype=np.float64) for name in paths}
-    for name, path in arrays.items():
+    for name, _path in arrays.items():
         cols[name] = [np.zeros(0)] * n
     strings = strings or {}
     for name in strings:

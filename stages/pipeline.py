@@ -773,7 +773,9 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
         def advance() -> None:
             """Classify every log whose turn has come (its chain is done)."""
             nonlocal prev, failed_chain
-            for st, i in _ready_links(pending, results, index, lambda: failed_chain):
+            # B023 false positive: the lambda must read failed_chain late (it is nonlocal, set in the loop body),
+            # so _ready_links stops as soon as a classification fails; binding it early would be the bug.
+            for st, i in _ready_links(pending, results, index, lambda: failed_chain):  # noqa: B023
                 try:
                     prev = classify_after(results[i], args[i][1], prev, st.key, st.state != "cached", params,
                                           force)  # type: ignore[arg-type]

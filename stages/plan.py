@@ -30,8 +30,8 @@ a derived percept, in one of two forms (:attr:`PlanParams.dir_requirement`):
   and the miss stays the same all along a straight push, however near ``c`` the object gets.
 * ``cone`` — ``misalignment ≤ min(tolerance, acos(1 − ε'))``: :math:`f_k` points at the disc of
   radius ``β·r`` about ``c`` within the action's learned directional spread (``misalignment`` is
-  the angle between :math:`f_k` and the direction to ``c``, less the angle that disc subtends). Right for a law that keeps steering :math:`f_k` towards
-  ``c`` while it runs (the closed-loop law of §6.7.1).
+  the angle between :math:`f_k` and the direction to ``c``, less the angle that disc subtends).
+  Right for a law that keeps steering :math:`f_k` towards ``c`` while it runs (the closed-loop law of §6.7.1).
 
 If the action's context holds, it runs; if one constraint fails, that constraint becomes the
 sub-goal, recursively; "when more than one precondition is not satisfied ... the robot simulates
@@ -490,7 +490,7 @@ class Planner:
         ranked.sort(key=lambda r: r[:4])
         reason, conflict = "", None
         target = term.target(self._margin(term.percept))
-        for _, nf, _, i, a, fails in ranked:
+        for _, nf, _, _i, a, fails in ranked:
             pose_step = PlanStep(a, term, target, via_pose=True, search_terms=tuple(self.context_terms(a, term)))
             if nf == 0:
                 return [PlanStep(a, term, target)], "", None

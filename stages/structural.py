@@ -713,7 +713,8 @@ def load_models(folder: str | Path, aligned: bool = True) -> tuple[pa.Table, lis
     poses). Model ``k`` of the list is row ``k`` of the table."""
     d = Path(folder)
     t = read_models(d / MODELS_FILE)
-    idx = np.unique(np.concatenate([np.asarray(v, np.int64) for v in t["scan_index"].to_pylist()] or [np.zeros(0, np.int64)]))
+    idx = np.unique(np.concatenate([np.asarray(v, np.int64) for v in t["scan_index"].to_pylist()]
+                                   or [np.zeros(0, np.int64)]))
     data = read_scan_data(d / "scans.parquet", idx)
     pre = "aligned_" if aligned else "raw_"
     out = []

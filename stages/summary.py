@@ -30,7 +30,8 @@ def summarise(path: str | Path) -> list[str]:
         f"beams: {int(lengths.min())}-{int(lengths.max())} per scan, field of view "
         f"{np.degrees(a0[0]):.1f}..{np.degrees(a0[0] + inc[0] * (lengths[0] - 1)):.1f} deg, "
         f"range max {t['range_max'][0].as_py():.1f} m",
-        f"returns: {np.isfinite(ranges).mean():.1%} of beams, median range {np.median(ranges[np.isfinite(ranges)]):.2f} m",
+        f"returns: {np.isfinite(ranges).mean():.1%} of beams, "
+        f"median range {np.median(ranges[np.isfinite(ranges)]):.2f} m",
         f"laser path: {path_m:.1f} m",
     ]
     if t["beam_labels"].null_count < n:

@@ -20,7 +20,8 @@ def _tf(rng: np.random.Generator, i: int) -> bytes:
     # zeros are omitted by proto3 and varints change size: many layouts in one batch
     x = 0.0 if i % 7 == 0 else float(rng.normal(0, 5))
     th = float(rng.uniform(-math.pi, math.pi))
-    t = int(rng.integers(0, 3)) * 10 ** int(rng.integers(0, 4)) * 1_000_000_000 + int(rng.integers(0, 10 ** int(rng.integers(1, 9))))
+    t = (int(rng.integers(0, 3)) * 10 ** int(rng.integers(0, 4)) * 1_000_000_000
+         + int(rng.integers(0, 10 ** int(rng.integers(1, 9)))))
     ts = Timestamp(sec=t // 1_000_000_000, nsec=t % 1_000_000_000)
     return FrameTransforms(transforms=[
         FrameTransform(timestamp=ts, parent_frame_id="map", child_frame_id="base_link" if i % 11 else "odom",

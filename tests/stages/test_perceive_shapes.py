@@ -13,11 +13,11 @@ import pyarrow.parquet as pq
 import pytest
 
 from stages.errors import InputError, OutputError, ParameterError
-from stages.perceive_shapes import (EVENT_KINDS, SHAPE_EVENTS_FILE, SHAPES_FILE, Observation, ScanView, ShapeModelBuilder,
-                                    ShapeParams, apply_transform, build_shape_models, contradicted_points, d_D,
-                                    entropy_rotation, image_snapshots, learn_shapes, load_params,
-                                    min_enclosing_circle, projection_entropy, read_shape_events, read_shapes,
-                                    standard_image, view_bucket)
+from stages.perceive_shapes import (EVENT_KINDS, SHAPE_EVENTS_FILE, SHAPES_FILE, Observation, ScanView,
+                                    ShapeModelBuilder, ShapeParams, apply_transform, build_shape_models,
+                                    contradicted_points, d_D, entropy_rotation, image_snapshots, learn_shapes,
+                                    load_params, min_enclosing_circle, projection_entropy, read_shape_events,
+                                    read_shapes, standard_image, view_bucket)
 
 NO_SCAN = ScanView((0.0, 0.0, 0.0), -math.pi / 2, math.pi / 180, 8.0, np.zeros(0))  # no evidence
 

@@ -85,7 +85,8 @@ def test_spread_views_covers_the_bearings_not_the_time() -> None:
     a = np.r_[np.full(40, 0.0), [math.pi / 2, math.pi, -math.pi / 2]]
     pos = np.c_[np.cos(a), np.sin(a)] * 1.2
     sel = spread_views(pos, np.zeros(2), 4)
-    assert sorted(np.round(a[sel], 3).tolist()) == sorted(np.round([0.0, math.pi / 2, math.pi, -math.pi / 2], 3).tolist())
+    assert (sorted(np.round(a[sel], 3).tolist())
+            == sorted(np.round([0.0, math.pi / 2, math.pi, -math.pi / 2], 3).tolist()))
     assert spread_views(pos[:3], np.zeros(2), 4).tolist() == [0, 1, 2]
 
 

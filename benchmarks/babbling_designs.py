@@ -1,0 +1,135 @@
+"""Does another babbling design let U learn adequate approach (IV) and push (V) actions? (issue 6)
+
+    .venv/bin/python benchmarks/babbling_designs.py [--designs NAME,...] [--seeds 1,2,3,4,5] [--workers 2]
+
+The `actions` section judges one design, ``data/scenarios/babbling.toml`` (30 trials of 20 s,
+alternately the bin free in view within ±0.8 rad and touching the bumper within ±0.5 rad). The
+thesis gives neither the number of trials nor where the object was put (§6.5), so this script runs the
+same pipeline (simulate → discovery → filters → learn → §6.7.2 adequacy against the simulator's
+physics, as in ``stages/evaluate_actions.py``) on other designs built from that file and prints, per
+design, the contact data it produced and how many of the five actions each utility learned adequately.
+
+Designs (each about ten minutes of babbling but ``long``):
+
+* ``baseline`` — the scenario file as it is;
+* ``contact_wide`` — contact placements within ±0.85 rad (pushes off the bumper's centre);
+* ``contact_heavy`` — 60 trials of 10 s, two of every three touching (±0.85 rad);
+* ``free_wide`` — free placements within ±1.2 rad (views from the side);
+* ``all_wide`` — free within ±1.4 rad, contact within ±0.85 rad;
+* ``long`` — the baseline's placements over 90 trials of 20 s (30 minutes): what three times the
+  data does.
+
+Costs about 2 minutes per ten-minute design on two cores. Prints only; writes under a temporary folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+BASE = ROOT / "data" / "scenarios" / "babbling.toml"
+
+FREE = "[[babbling.placement]]\ngap = [0.3, 2.0]\nbearing = [-{b}, {b}]\n"
+TOUCH = "[[babbling.placement]]\ngap = [0.005, 0.05]\nbearing = [-{b}, {b}]\n"
+
+# name: (trials, trial duration s, placements as (kind, half-bearing rad), in turn)
+DESIGNS: dict[str, tuple[int | None, float | None, list[tuple[str, float]] | None]] = {
+    "baseline": (None, None, None),
+    "contact_wide": (None, None, [("free", 0.8), ("touch", 0.85)]),
+    "contact_heavy": (60, 10.0, [("free", 0.8), ("touch", 0.85), ("touch", 0.85)]),
+    "free_wide": (None, None, [("free", 1.2), ("touch", 0.5)]),
+    "all_wide": (None, None, [("free", 1.4), ("touch", 0.85)]),
+    "long": (90, 20.0, None),
+}
+
+
+def design_toml(name: str) -> str:
+    """The scenario text of design ``name`` (the baseline file with its trials and placements replaced)."""
+    trials, dur, places = DESIGNS[name]
+    text = BASE.read_text()
+    if trials is not None:
+        text = re.sub(r"^trials = \d+", f"trials = {trials}", text, flags=re.M)
+        text = re.sub(r"^trial_duration = [\d.]+", f"trial_duration = {dur}", text, flags=re.M)
+        text = re.sub(r"^duration = [\d.]+", f"duration = {trials * dur + 40.0}", text, flags=re.M)
+    if places is not None:
+        text = text.split("[[babbling.placement]]")[0] + "".join(
+            (FREE if kind == "free" else TOUCH).format(b=b) for kind, b in places)
+    return text
+
+
+def _percepts(job: tuple[str, int, str]) -> str:
+    from simulator.scenario import simulate
+    from stages.filters import extract_percepts
+
+    toml, seed, work = job
+    log = Path(work) / f"babbling_seed{seed}.mcap"
+    simulate(toml, seed, log, force=True)
+    return str(extract_percepts(log, work=Path(work) / f"seed{seed}", force=True))
+
+
+def judge(percepts: str) -> dict[str, object]:
+    """Contact counts and, per utility, the adequate actions among I–V (the actions section's judge)."""
+    from stages.evaluate_actions import _verdicts, simulator_adequacy
+    from stages.filters import percept_sequence, read_percepts
+    from stages.learn_actions import UTILITIES, ActionLearningParams, learn_actions
+
+    table = read_percepts(percepts)
+    seq = percept_sequence(table)
+    dist, v, w = (table[k].to_numpy() for k in ("distance", "v", "omega"))
+    out: dict[str, object] = {"contact": int(np.sum(dist <= 0.25)),
+                              "forward_contact": int(np.sum((dist <= 0.25) & (v > 0) & (w == 0)))}
+    for u in UTILITIES:
+        acts = learn_actions(seq, ActionLearningParams(utility=u), targets=["angle", "distance", "location"])
+        e_d = next((a.epsilon for a in acts if a.filter == "distance" and a.behaviour == "dec"), 0.19)
+        v_act = next((a for a in acts if a.filter == "location" and a.epsilon_prime is not None), None)
+        push = (v_act.epsilon, v_act.epsilon_prime) if v_act is not None else None
+        ver = _verdicts(acts, simulator_adequacy(e_d, push=push))
+        out[u] = {n: bool(n in ver and ver[n][1].adequate) for n in ("I", "II", "III", "IV", "V")}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--designs", default=",".join(DESIGNS), help="comma-separated design names")
+    ap.add_argument("--seeds", default="1,2,3,4,5")
+    ap.add_argument("--workers", type=int, default=2)
+    a = ap.parse_args()
+    names = [n for n in a.designs.split(",") if n]
+    bad = [n for n in names if n not in DESIGNS]
+    if bad:
+        raise SystemExit(f"unknown design(s) {', '.join(bad)}; known: {', '.join(DESIGNS)}")
+    seeds = [int(s) for s in a.seeds.split(",")]
+    from stages.learn_actions import UTILITIES
+
+    print(f"{'design':<14} {'contact':>8} {'fwd':>5}  " + " ".join(f"{u[:10]:>10}" for u in UTILITIES)
+          + "   U: IV, V adequate (of seeds)   time s")
+    with tempfile.TemporaryDirectory(prefix="opal_babbling_") as tmp:
+        for name in names:
+            t0 = time.perf_counter()
+            work = Path(tmp) / name
+            work.mkdir()
+            toml = work / f"{name}.toml"
+            toml.write_text(design_toml(name))
+            with ProcessPoolExecutor(max(1, a.workers)) as ex:
+                paths = list(ex.map(_percepts, [(str(toml), s, str(work)) for s in seeds]))
+                res = list(ex.map(judge, paths))
+            contact = np.median([r["contact"] for r in res])
+            fwd = np.median([r["forward_contact"] for r in res])
+            means = [np.mean([sum(r[u].values()) for r in res]) for u in UTILITIES]
+            iv = sum(r["u"]["IV"] for r in res)
+            v5 = sum(r["u"]["V"] for r in res)
+            print(f"{name:<14} {contact:>8.0f} {fwd:>5.0f}  " + " ".join(f"{m:>10.1f}" for m in means)
+                  + f"   {iv}/{len(seeds)}, {v5}/{len(seeds)}{'':>22}{time.perf_counter() - t0:6.0f}", flush=True)
+    print("contact: steps with distance(τ) ≤ 0.25 m (median over seeds); fwd: of which driving straight forward; "
+          "utility columns: adequate actions of I–V, mean over seeds")
+
+
+if __name__ == "__main__":
+    main()

@@ -572,12 +572,15 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
         results[f"iv_eps019_utility_seed{s}"] = a19.utility
         results[f"iv_eps019_angle_window_seed{s}"] = int({("angle", ">="), ("angle", "<=")} <=
                                                          {(c.variable, c.op) for c in a19.context})
+        results[f"iv_eps019_angle_constraint_seed{s}"] = int(any(c.variable == "angle" for c in a19.context))
         lines.append(f"| {s} | {' ∧ '.join(str(c) for c in a19.context) or '∅'} | {a19.precision:.2f} / "
                      f"{a19.recall:.2f} / {a19.repeatability:.2f} | {a19.utility * 100:.0f} % | {v19} |")
+    n_ang = sum(results.get(f"iv_eps019_angle_constraint_seed{s}", 0) for s in per)
+    n_win = sum(results.get(f"iv_eps019_angle_window_seed{s}", 0) for s in per)
     lines += ["", "With a minimum effect of a full step only the straight, head-on approaches are positives: v ≥ 0.2 "
-              "alone loses its precision, the search takes an angle window (and the utilities fall to the thesis's "
-              "magnitude, 61 % for its IV), but the same ε narrows the required window to the bearings at which one "
-              "straight step closes 0.19 m.", ""]
+              f"alone loses its precision, the search takes an angle constraint on {n_ang} of {len(per)} seeds "
+              f"(both bounds on {n_win}; and the utilities fall to the thesis's magnitude, 61 % for its IV), but the "
+              "same ε narrows the required window to the bearings at which one straight step closes 0.19 m.", ""]
     lines += ["", "## Thresholds ε (median over seeds, U)", "",
               f"* angle: {results['epsilon_angle_deg']:.1f}° (thesis 12°)",
               f"* distance: {results['epsilon_distance_m']:.3f} m (thesis 0.19 m)",

@@ -79,6 +79,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -442,6 +443,13 @@ class PackedScans:
     def m(self) -> int:
         return int(self.index.size)
 
+    @cached_property
+    def silhouette_points(self) -> tuple[IntArray, IntArray]:
+        """(m,) each scan's padded column of its RightObject and of its LeftObject endpoint (the least
+        and the greatest valid beam angle): where ``interior_min_angle`` measures the lines of sight."""
+        al = np.where(self.valid, self.alpha, np.nan)
+        return np.nanargmin(al, axis=1), np.nanargmax(al, axis=1)
+
 
 def pack(scans: tuple[Scan, ...] | list[Scan], skip_occluded_bounds: bool = True, bound_margin: int = 0
          ) -> PackedScans:
@@ -571,8 +579,7 @@ def block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, r
     active = (rside | lside) & (np.hypot(dab[:, 0], dab[:, 1]) > _COINCIDENT)
     if interior_min_angle > 0:
         # ours: the angle at b's silhouette endpoint between the lines of sight of b and a
-        al = np.where(pk.valid, pk.alpha, np.nan)
-        iro, ilo = np.nanargmin(al, axis=1), np.nanargmax(al, axis=1)
+        iro, ilo = pk.silhouette_points
         X_b = X[b, np.where(rside, iro[b], ilo[b])]               # (P, 2)
         u1, u2 = ob - X_b, poses[a, :2] - X_b
         gam = np.abs(np.arctan2(u1[:, 0] * u2[:, 1] - u1[:, 1] * u2[:, 0], np.einsum("pi,pi->p", u1, u2)))

@@ -340,36 +340,43 @@ class _Surface:
         _, j = self.tree.query(q)
         return np.sum((q - self.centres[j]) * self.normals[j], axis=1)
 
-    def fit(self, scan: Any, laser_pose: np.ndarray) -> tuple[np.ndarray, float]:
+    def fit(self, scan: Any, laser_pose: np.ndarray) -> np.ndarray:
         """The laser pose (model frame) that puts the scan's points on the surface (robust least squares,
-        a rigid motion about the points' centroid), and the points' rms distance there (m)."""
+        a rigid motion about the points' centroid)."""
         from scipy.optimize import least_squares
 
         from .align import apply_rigid_motion
 
         q0 = scan.endpoints(laser_pose)
         cen = q0.mean(axis=0)
+        near: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}   # the motion → (moved points, nearest)
 
-        def moved(m: np.ndarray) -> np.ndarray:
-            c, s = math.cos(m[2]), math.sin(m[2])
-            d = q0 - cen
-            return np.column_stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]]) + cen + m[:2]
+        def nearest(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            # least_squares asks for the Jacobian at a motion whose residuals it has just had: one
+            # KD-tree query serves both
+            key = m.tobytes()
+            if key not in near:
+                c, s = math.cos(m[2]), math.sin(m[2])
+                d = q0 - cen
+                q = np.column_stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]]) + cen + m[:2]
+                near.clear()
+                near[key] = (q, self.tree.query(q)[1])
+            return near[key]
 
         def res(m: np.ndarray) -> np.ndarray:
-            return self.residuals(moved(m))
+            q, j = nearest(m)
+            return np.sum((q - self.centres[j]) * self.normals[j], axis=1)
 
         def jac(m: np.ndarray) -> np.ndarray:
             # the nearest surface point held: d r / d(dx, dy, dθ) = (n, n · perp(q − centroid))
-            q = moved(m)
-            _, j = self.tree.query(q)
+            q, j = nearest(m)
             n = self.normals[j]
             rel = q - cen - m[:2]
             return np.column_stack([n[:, 0], n[:, 1], n[:, 1] * rel[:, 0] - n[:, 0] * rel[:, 1]])
 
         r = least_squares(res, np.zeros(3), jac=jac, x_scale=np.array([0.01, 0.01, 0.05]), loss="soft_l1",
                           f_scale=0.01)
-        pose = apply_rigid_motion(laser_pose, r.x, cen)[0]
-        return pose, self.rms(scan, pose)
+        return apply_rigid_motion(laser_pose, r.x, cen)[0]
 
     def rms(self, scan: Any, laser_pose: np.ndarray) -> float:
         return float(np.sqrt(np.mean(self.residuals(scan.endpoints(laser_pose)) ** 2)))
@@ -410,7 +417,7 @@ class _Localiser:
             for L in fixes:
                 if L.bv > least + tol:
                     continue
-                lp, _ = self.surface.fit(scan, L.pose)
+                lp = self.surface.fit(scan, L.pose)
                 L2 = localise(self.shape.model, scan, lp)
                 cands.append((L2, self.surface.rms(scan, L2.pose)))
             least = min(L.bv for L, _ in cands)

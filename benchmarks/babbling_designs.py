@@ -65,20 +65,19 @@ def design_toml(name: str) -> str:
 
 
 def _percepts(job: tuple[str, int, str]) -> str:
-    from simulator.scenario import simulate
-    from stages.filters import extract_percepts
+    from stages.evaluate_actions import _babbling_percepts, _simulate_job
 
     toml, seed, work = job
-    log = Path(work) / f"babbling_seed{seed}.mcap"
-    simulate(toml, seed, log, force=True)
-    return str(extract_percepts(log, work=Path(work) / f"seed{seed}", force=True))
+    log = _simulate_job((seed, str(Path(work) / f"babbling_seed{seed}.mcap"), None, toml))
+    return _babbling_percepts((log, str(Path(work) / f"seed{seed}"), True))
 
 
 def judge(percepts: str) -> dict[str, object]:
-    """Contact counts and, per utility, the adequate actions among I–V (the actions section's judge)."""
-    from stages.evaluate_actions import _verdicts, simulator_adequacy
+    """Contact counts and, per utility, the adequate actions among I–V (the actions section's judge,
+    :func:`stages.evaluate_actions.judged_actions`)."""
+    from stages.evaluate_actions import judged_actions
     from stages.filters import percept_sequence, read_percepts
-    from stages.learn_actions import UTILITIES, ActionLearningParams, learn_actions
+    from stages.learn_actions import UTILITIES
 
     table = read_percepts(percepts)
     seq = percept_sequence(table)
@@ -86,11 +85,7 @@ def judge(percepts: str) -> dict[str, object]:
     out: dict[str, object] = {"contact": int(np.sum(dist <= 0.25)),
                               "forward_contact": int(np.sum((dist <= 0.25) & (v > 0) & (w == 0)))}
     for u in UTILITIES:
-        acts = learn_actions(seq, ActionLearningParams(utility=u), targets=["angle", "distance", "location"])
-        e_d = next((a.epsilon for a in acts if a.filter == "distance" and a.behaviour == "dec"), 0.19)
-        v_act = next((a for a in acts if a.filter == "location" and a.epsilon_prime is not None), None)
-        push = (v_act.epsilon, v_act.epsilon_prime) if v_act is not None else None
-        ver = _verdicts(acts, simulator_adequacy(e_d, push=push))
+        _, ver, _, _ = judged_actions(seq, u, targets=("angle", "distance", "location"))
         out[u] = {n: bool(n in ver and ver[n][1].adequate) for n in ("I", "II", "III", "IV", "V")}
     return out
 

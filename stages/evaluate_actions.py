@@ -323,12 +323,27 @@ def _babbling_percepts(job: tuple[str, str, bool]) -> str:
     return str(extract_percepts(log, work=work, force=force))
 
 
-def _simulate_job(job: tuple[int, str, float | None]) -> str:
+def _simulate_job(job: tuple[Any, ...]) -> str:
+    """``(seed, out, duration[, scenario])``: simulate the babbling scenario (or the named one) to ``out``."""
     from simulator.scenario import simulate
 
-    seed, out, duration = job
-    simulate("babbling", seed, out, duration=duration, force=True)
+    seed, out, duration = job[:3]
+    simulate(job[3] if len(job) > 3 else "babbling", seed, out, duration=duration, force=True)
     return out
+
+
+def judged_actions(seq: Any, utility: str, targets: Sequence[str] = ("angle", "distance", "location", "heading")
+                   ) -> tuple[list[Any], dict[str, tuple[Any, Any]], float, tuple[float, float] | None]:
+    """The actions learned from ``seq`` with ``utility`` and their §6.7.2 verdicts, by Fig. 6.2's numeral,
+    against :func:`simulator_adequacy` set by the learned IV's ε (0.19 m when there is none) and V's
+    (ε, ε'). Returns ``(actions, verdicts, ε of IV, (ε, ε') of V or None)``."""
+    from .learn_actions import ActionLearningParams, learn_actions
+
+    acts = learn_actions(seq, ActionLearningParams(utility=utility), targets=list(targets))
+    e_d = next((a.epsilon for a in acts if a.filter == "distance" and a.behaviour == "dec"), 0.19)
+    v_act = next((a for a in acts if a.filter == "location" and a.epsilon_prime is not None), None)
+    push = (v_act.epsilon, v_act.epsilon_prime) if v_act is not None else None
+    return acts, _verdicts(acts, simulator_adequacy(e_d, push=push)), e_d, push
 
 
 def _verdicts(actions: list[Any], specs: dict[tuple[str, str], Any]) -> dict[str, tuple[Any, Any]]:
@@ -362,7 +377,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     from .filters import (LOCATION_SOURCE, HEADING_SOURCE, OBJECT_THETA_SOURCE, percept_sequence, percepts_metadata,
                           read_percepts, explain_unlearned)
     from .learn_actions import (UTILITIES, ActionLearningParams, check_adequacy, format_control, learn_action,
-                                learn_actions, render_actions)
+                                render_actions)
 
     sec_dir, work = section_folders("actions", out, work, force)
     src = Path(log_or_dir)
@@ -401,19 +416,13 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
                     "forward_contact_steps": int(np.sum((dist <= 0.25) & (cmd[:, 0] > 0) & (cmd[:, 1] == 0)))}
         per[s] = {}
         for u in UTILITIES:
-            p = ActionLearningParams(utility=u)
-            acts = learn_actions(seq, p, targets=["angle", "distance", "location", "heading"])
-            e_d = next((a.epsilon for a in acts if a.filter == "distance" and a.behaviour == "dec"), 0.19)
-            v_act = next((a for a in acts if a.filter == "location" and a.epsilon_prime is not None), None)
-            push = (v_act.epsilon, v_act.epsilon_prime) if v_act is not None else None
-            per[s][u] = _verdicts(acts, simulator_adequacy(e_d, push=push))
+            acts, per[s][u], e_d, push = judged_actions(seq, u)
             if u == "u":
                 results[f"push_half_angle_seed{s}"] = (push_half_angle(push[0], push[1], push_probe())
                                                         if push is not None else SIM_PUSH_HALF_ANGLE)
                 results[f"approach_half_angle_seed{s}"] = approach_half_angle(e_d, approach_probe())
                 heading_acts[s] = [a for a in acts if a.filter == "heading"]
-            if u == "u":
-                unlearned[s] = explain_unlearned(seq, acts, p)
+                unlearned[s] = explain_unlearned(seq, acts, ActionLearningParams(utility=u))
                 for a in acts:
                     if a.filter in eps and a.behaviour in ("inc", "dir[robot_heading]", "dir[robot_location]"):
                         eps[a.filter].append(a.epsilon)

@@ -32,8 +32,8 @@ def run(
     from stages.pipeline import dry_run as plan, find_logs, load_run_params, run_pipeline
 
     p = load_run_params(params)
+    found = find_logs(logs)     # once: run_pipeline takes the list as it is (files, rosbag2 folders)
     if dry_run:
-        found = find_logs(logs)
         steps = plan(found, out, p, force, distances)
         n_run = sum(1 for s in steps if s.state != "cached")
         for s in steps:
@@ -44,7 +44,7 @@ def run(
         return
     t0 = time.perf_counter()
     count = {"n": 0}
-    total = len(find_logs(logs))
+    total = len(found)
 
     def on_log(r) -> None:  # type: ignore[no-untyped-def]
         count["n"] += 1
@@ -63,7 +63,7 @@ def run(
     def on_fleet(name: str, state: str) -> None:
         typer.echo(f"      {out}: {name}: {state}")
 
-    rep = run_pipeline(logs, out, p, workers=workers, scheduler=scheduler, force=force, distances=distances,
+    rep = run_pipeline(found, out, p, workers=workers, scheduler=scheduler, force=force, distances=distances,
                        on_log=on_log, on_fleet=on_fleet, on_stage=on_stage)
     n_ok = len(rep.logs) - len(rep.failed)
     typer.echo(f"{out}: {n_ok} of {len(rep.logs)} logs done, {rep.work_done} stages run, in {rep.seconds:.1f} s")

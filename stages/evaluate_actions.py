@@ -302,6 +302,42 @@ def _repeat_failures(seq: Any, action: Any) -> tuple[int, int, int]:
     return int(c.sum()), int(out.sum()), int((out & turning).sum())
 
 
+def push_window_evidence(seq: Any, action: Any, spec: Any) -> dict[str, int]:
+    """What V's data hold for the angle window ``spec`` requires (:func:`simulator_adequacy`).
+
+    The examples in the action's context but for its angle constraints, and in its motor set, inside
+    the window and outside it, with how many fail q_mag (‖δ‖ > ε: the labels the search sees, §6.4) and
+    how many fail the action's q_dir (its effect): an angle bound can raise the search's utility only
+    by taking out examples that fail q_mag. And the steps that drove within the motor set with the
+    object within the required distance but outside the window, with how many had no location (⊥:
+    no example at all). Keys: ``inside``, ``inside_failing_mag``, ``inside_failing_dir``, ``outside``,
+    ``outside_failing_mag``, ``outside_failing_dir``, ``outside_steps``, ``outside_steps_unlocalised``."""
+    from .learn_actions import _examples, _labels, _mask
+
+    def bound(var: str, op: str) -> float:
+        return next(r.value for r in spec.required if r.variable == var and r.op == op)
+
+    lo, hi, d_max = bound("angle", ">="), bound("angle", "<="), bound("distance", "<=")
+    ex = _examples(seq, action.filter, 0, True)
+    n = ex.t.size
+    fail_mag = ~_labels(seq, ex, "mag", action.epsilon, None)
+    fail_dir = ~_labels(seq, ex, action.behaviour, action.epsilon, action.epsilon_prime)
+    c = _mask([k for k in action.context if k.variable != "angle"], ex.xt, n) & _mask(action.motor, ex.u, n)
+    ang = ex.xt["angle"]
+    ins = c & (ang >= lo) & (ang <= hi)
+    out = c & ~((ang >= lo) & (ang <= hi))
+    a_all = seq.scalars["angle"]
+    drove = _mask(action.motor, {m: seq.motor[:, i] for i, m in enumerate(seq.motor_names)}, a_all.size)
+    with np.errstate(invalid="ignore"):
+        steps = drove & (seq.scalars["distance"] <= d_max) & ((a_all < lo) | (a_all > hi))
+    loc = seq.values(action.filter)
+    unloc = ~np.all(np.isfinite(loc), axis=1) if loc.ndim == 2 else ~np.isfinite(loc)
+    return {"inside": int(ins.sum()), "inside_failing_mag": int((ins & fail_mag).sum()),
+            "inside_failing_dir": int((ins & fail_dir).sum()), "outside": int(out.sum()),
+            "outside_failing_mag": int((out & fail_mag).sum()), "outside_failing_dir": int((out & fail_dir).sum()),
+            "outside_steps": int(steps.sum()), "outside_steps_unlocalised": int((steps & unloc).sum())}
+
+
 def _heading_turns(table: Any, min_deg: float = 10.0) -> int:
     """Steps at which the localised heading(τ) turned by more than ``min_deg`` while the robot drove
     forward (v > 0) with the object at the bumper (distance ≤ 0.25 m): examples of turning the object."""
@@ -400,6 +436,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     stats: dict[int, dict[str, Any]] = {}
     heading_acts: dict[int, list[Any]] = {}
     seqs: dict[int, Any] = {}
+    v_specs: dict[int, Any] = {}     # U's V requirement per seed (its window from V's own ε, ε')
     for s, pth in paths.items():
         table = read_percepts(pth)
         seq = percept_sequence(table)
@@ -421,6 +458,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
                 results[f"push_half_angle_seed{s}"] = (push_half_angle(push[0], push[1], push_probe())
                                                         if push is not None else SIM_PUSH_HALF_ANGLE)
                 results[f"approach_half_angle_seed{s}"] = approach_half_angle(e_d, approach_probe())
+                v_specs[s] = simulator_adequacy(e_d, push=push)[("location", "dir[robot_heading]")]
                 heading_acts[s] = [a for a in acts if a.filter == "heading"]
                 unlearned[s] = explain_unlearned(seq, acts, ActionLearningParams(utility=u))
                 for a in acts:
@@ -568,6 +606,40 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
               "finds, the window raises precision but lowers repeatability: the motor constraint v ≥ 0.2 keeps "
               "the arcs (0.2 m/s, ±0.4 rad/s), which approach and push too but turn the view by about 23° a step, "
               "so the object leaves an angle window at the next step.", ""]
+    lines += ["V with U: the evidence for the angle window it lacks. Examples in V's context but for angle, and "
+              "in its motor set, inside and outside the required window, with how many fail q_mag (‖δ‖ > ε, the "
+              "labels the search sees) / the action's q_dir; and the steps that drove so with the object within "
+              "the required distance but outside the window, with how many had no location:", "",
+              "| seed | required window | inside: examples (fail mag / dir) | outside: examples (fail mag / dir) | "
+              "outside: steps (no location) |", "|---|---|---|---|---|"]
+    keys = ("inside", "inside_failing_mag", "inside_failing_dir", "outside", "outside_failing_mag",
+            "outside_failing_dir", "outside_steps", "outside_steps_unlocalised")
+    for s in per:
+        if "V" not in per[s]["u"]:
+            lines.append(f"| {s} | V not learned | | | |")
+            continue
+        spec = v_specs[s]
+        ev = push_window_evidence(seqs[s], per[s]["u"]["V"][0], spec)
+        for k in keys:
+            results[f"v_window_{k}_seed{s}"] = ev[k]
+        lo, hi = (next(r.value for r in spec.required if r.variable == "angle" and r.op == o) for o in (">=", "<="))
+        lines.append(f"| {s} | {lo:.0f} ≤ angle ≤ {hi:.0f} | {ev['inside']} ({ev['inside_failing_mag']} / "
+                     f"{ev['inside_failing_dir']}) | {ev['outside']} ({ev['outside_failing_mag']} / "
+                     f"{ev['outside_failing_dir']}) | {ev['outside_steps']} ({ev['outside_steps_unlocalised']}) |")
+    tot = {k: sum(results.get(f"v_window_{k}_seed{s}", 0) for s in per) for k in keys}
+    for k, v in tot.items():
+        results[f"v_window_{k}_total"] = v
+    lines += ["", f"Over the seeds where V is learned, {tot['outside']} examples lie outside the required window and "
+              f"{tot['inside']} inside. Of the {tot['outside_steps']} steps that drove with the object at the bumper "
+              f"outside it, {tot['outside_steps_unlocalised']} had no location (the bin partly outside the 180° "
+              "view is not localised), so they are no examples. The search labels by magnitude (§6.4): outside "
+              f"the window {tot['outside_failing_mag']} of {tot['outside']} examples fail ‖δ‖ > ε (inside "
+              f"{tot['inside_failing_mag']} of {tot['inside']}), while {tot['outside_failing_dir']} fail the "
+              "direction, which only α (eq. 6.9) sees after the search: an off-centre push still moves the bin "
+              "farther than ε, sideways, so to the search a window takes out "
+              f"{tot['outside'] - tot['outside_failing_mag']} successes with its {tot['outside_failing_mag']} "
+              "failures (recall falls as precision rises) and costs "
+              "repeatability (a push turns the bin's bearing out of the window).", ""]
     lines += ["IV with U when its minimum effect is the thesis's ε = 0.19 m (a full 1 s step) instead of the Parzen "
               "ε (diagnosis only; judged against the requirements that ε implies):", "",
               "| seed | context | P / R / Rep | U | adequate |", "|---|---|---|---|---|"]

@@ -44,3 +44,38 @@ def test_simulator_adequacy_derives_the_required_constraints():
     v = spec[("location", "dir[robot_heading]")]
     assert {(r.variable, r.op): r.value for r in v.required}[("angle", "<=")] == 90.0 + SIM_PUSH_HALF_ANGLE
     assert v.control == "forward" and "robot_theta" in v.irrelevant
+
+
+def test_push_window_evidence_counts_examples_and_failures_by_side_of_the_window():
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from stages.evaluate_actions import push_window_evidence
+    from stages.learn_actions import AdequacySpec, Constraint, PerceptSequence, Requirement
+
+    nan = math.nan
+    # one trial of two steps per case: (angle, distance, v, location at t, location at t+1)
+    cases = [(90, 0.15, 0.2, (0, 0), (0.15, 0)),         # inside: pushed along the heading
+             (100, 0.15, 0.2, (0, 0), (0.02, 0)),        # inside: hardly moved (fails both)
+             (30, 0.15, 0.2, (0, 0), (0.075, 0.13)),     # outside: 0.15 m but 60° off (fails dir only)
+             (150, 0.15, 0.2, (0, 0), (nan, nan)),       # outside: lost at t+1 (fails both)
+             (20, 0.15, 0.2, (nan, nan), (nan, nan)),    # outside, not localised: a step, no example
+             (90, 0.15, 0.0, (0, 0), (0.0, 0)),          # not in the motor set
+             (30, 0.5, 0.2, (0, 0), (0.15, 0))]          # beyond the bumper: neither
+    # the command at each trial's second step is no command (it makes no example: δ needs a next step)
+    rows = [(seg, a, d, v if k == 0 else 0.0, loc) for seg, (a, d, v, l0, l1) in enumerate(cases)
+            for k, loc in enumerate((l0, l1))]
+    seq = PerceptSequence(
+        scalars={"angle": [r[1] for r in rows], "distance": [r[2] for r in rows]},
+        vectors={"location": [r[4] for r in rows], "robot_heading": [(1.0, 0.0)] * len(rows)},
+        motor=np.array([(r[3], 0.0) for r in rows]), segment=np.array([r[0] for r in rows]))
+    action = SimpleNamespace(filter="location", behaviour="dir[robot_heading]", epsilon=0.1, epsilon_prime=0.15,
+                             context=(Constraint("distance", "<=", 0.22), Constraint("angle", ">=", 60.0)),
+                             motor=(Constraint("v", ">=", 0.2),))
+    spec = AdequacySpec(required=(Requirement("distance", "<=", 0.25, 0.1), Requirement("angle", ">=", 50.0, 20.0),
+                                  Requirement("angle", "<=", 130.0, 20.0)))
+    ev = push_window_evidence(seq, action, spec)
+    assert ev == {"inside": 2, "inside_failing_mag": 1, "inside_failing_dir": 1,
+                  "outside": 2, "outside_failing_mag": 1, "outside_failing_dir": 2,
+                  "outside_steps": 3, "outside_steps_unlocalised": 1}

@@ -17,7 +17,14 @@ Designs (each about ten minutes of babbling but ``long``):
 * ``free_wide`` — free placements within ±1.2 rad (views from the side);
 * ``all_wide`` — free within ±1.4 rad, contact within ±0.85 rad;
 * ``long`` — the baseline's placements over 90 trials of 20 s (30 minutes): what three times the
-  data does.
+  data does;
+* ``hold2``, ``hold3`` — each command held 2 s / 3 s instead of 1 s (the thesis's "a fixed duration"
+  at about one observation per second does not say how long: with a longer hold a push runs on over
+  several steps), the steps still 1 s;
+* ``hold2_contact_heavy``, ``hold2_contact_wide`` — the 2 s hold with those designs' placements.
+
+A five-seed mean moves by a few tenths between seed sets of one design (``--seeds 6,7,8,9,10``):
+compare designs against that spread, not against each other's single figures.
 
 Costs about 2 minutes per ten-minute design on two cores. Prints only; writes under a temporary folder.
 """
@@ -39,21 +46,27 @@ BASE = ROOT / "data" / "scenarios" / "babbling.toml"
 FREE = "[[babbling.placement]]\ngap = [0.3, 2.0]\nbearing = [-{b}, {b}]\n"
 TOUCH = "[[babbling.placement]]\ngap = [0.005, 0.05]\nbearing = [-{b}, {b}]\n"
 
-# name: (trials, trial duration s, placements as (kind, half-bearing rad), in turn)
-DESIGNS: dict[str, tuple[int | None, float | None, list[tuple[str, float]] | None]] = {
-    "baseline": (None, None, None),
-    "contact_wide": (None, None, [("free", 0.8), ("touch", 0.85)]),
-    "contact_heavy": (60, 10.0, [("free", 0.8), ("touch", 0.85), ("touch", 0.85)]),
-    "free_wide": (None, None, [("free", 1.2), ("touch", 0.5)]),
-    "all_wide": (None, None, [("free", 1.4), ("touch", 0.85)]),
-    "long": (90, 20.0, None),
+# name: (trials, trial duration s, placements as (kind, half-bearing rad), in turn, hold s)
+DESIGNS: dict[str, tuple[int | None, float | None, list[tuple[str, float]] | None, float | None]] = {
+    "baseline": (None, None, None, None),
+    "contact_wide": (None, None, [("free", 0.8), ("touch", 0.85)], None),
+    "contact_heavy": (60, 10.0, [("free", 0.8), ("touch", 0.85), ("touch", 0.85)], None),
+    "free_wide": (None, None, [("free", 1.2), ("touch", 0.5)], None),
+    "all_wide": (None, None, [("free", 1.4), ("touch", 0.85)], None),
+    "long": (90, 20.0, None, None),
+    "hold2": (None, None, None, 2.0),
+    "hold3": (None, None, None, 3.0),
+    "hold2_contact_heavy": (60, 10.0, [("free", 0.8), ("touch", 0.85), ("touch", 0.85)], 2.0),
+    "hold2_contact_wide": (None, None, [("free", 0.8), ("touch", 0.85)], 2.0),
 }
 
 
 def design_toml(name: str) -> str:
     """The scenario text of design ``name`` (the baseline file with its trials and placements replaced)."""
-    trials, dur, places = DESIGNS[name]
+    trials, dur, places, hold = DESIGNS[name]
     text = BASE.read_text()
+    if hold is not None:
+        text = re.sub(r"^hold = [\d.]+", f"hold = {hold}", text, flags=re.M)
     if trials is not None:
         text = re.sub(r"^trials = \d+", f"trials = {trials}", text, flags=re.M)
         text = re.sub(r"^trial_duration = [\d.]+", f"trial_duration = {dur}", text, flags=re.M)
@@ -103,7 +116,7 @@ def main() -> None:
     seeds = [int(s) for s in a.seeds.split(",")]
     from stages.learn_actions import UTILITIES
 
-    print(f"{'design':<14} {'contact':>8} {'fwd':>5}  " + " ".join(f"{u[:10]:>10}" for u in UTILITIES)
+    print(f"{'design':<20} {'contact':>8} {'fwd':>5}  " + " ".join(f"{u[:10]:>10}" for u in UTILITIES)
           + "   U: IV, V adequate (of seeds)   time s")
     with tempfile.TemporaryDirectory(prefix="opal_babbling_") as tmp:
         for name in names:
@@ -120,7 +133,7 @@ def main() -> None:
             means = [np.mean([sum(r[u].values()) for r in res]) for u in UTILITIES]
             iv = sum(r["u"]["IV"] for r in res)
             v5 = sum(r["u"]["V"] for r in res)
-            print(f"{name:<14} {contact:>8.0f} {fwd:>5.0f}  " + " ".join(f"{m:>10.1f}" for m in means)
+            print(f"{name:<20} {contact:>8.0f} {fwd:>5.0f}  " + " ".join(f"{m:>10.1f}" for m in means)
                   + f"   {iv}/{len(seeds)}, {v5}/{len(seeds)}{'':>22}{time.perf_counter() - t0:6.0f}", flush=True)
     print("contact: steps with distance(τ) ≤ 0.25 m (median over seeds); fwd: of which driving straight forward; "
           "utility columns: adequate actions of I–V, mean over seeds")

@@ -142,6 +142,21 @@ class GroundTruth:
         return out
 
 
+def check_simulated(log_or_dir: str | Path, what: str) -> None:
+    """Raise :class:`InputError` naming the log unless ``log_or_dir`` (a log, or a folder of a log's
+    artifacts) is a simulated log, whose ground truth ``what`` compares with; before any work."""
+    from .readers import FORMAT_NAMES, detect_format, is_log
+
+    p = Path(log_or_dir)
+    if not p.exists():
+        raise InputError(f"{p}: no such file or folder")
+    log = p if is_log(p) else _find_log(p)
+    fmt = detect_format(log)
+    if fmt != "sim_mcap":
+        raise InputError(f"{log}: a {FORMAT_NAMES.get(fmt, fmt)}, not a simulated one: {what} compares with the "
+                         "ground truth `opal simulate` records (real logs: `opal evaluate real`)")
+
+
 def read_ground_truth(log: str | Path) -> GroundTruth:
     """Read the entities of a simulated log's ``/ground_truth/objects`` (foxglove.SceneUpdate)."""
     from mcap.records import Schema as McapSchema
@@ -639,12 +654,13 @@ def prepare_discovery(log_or_dir: str | Path, work: str | Path | None = None, pa
     """
     from . import individuate as ind
     from .ingest import ingest
+    from .readers import is_log
     from .track import RELATIONS_FILE, TRACKS_FILE, track
 
     p = Path(log_or_dir)
     if not p.exists():
         raise InputError(f"{p}: no such file or folder")
-    if p.is_file():
+    if is_log(p):     # a log (never written into), not a folder of artifacts
         if work is None:
             raise ParameterError("a work folder is needed to evaluate a log")
         folder = Path(work)
@@ -711,10 +727,12 @@ def evaluate_discovery(log_or_dir: str | Path, out: str | Path | None = None, *,
     without ``force``); returns the flat results.
     """
     from .params import to_dict
+    from .readers import is_log
     from .track import default_params
 
     params = params if params is not None else default_params()
-    sec_dir, work = section_folders("discovery", out, work, force, needs_work=Path(log_or_dir).is_file(),
+    check_simulated(log_or_dir, "the discovery section")
+    sec_dir, work = section_folders("discovery", out, work, force, needs_work=is_log(log_or_dir),
                                     what="evaluating a log")
     folder, log = prepare_discovery(log_or_dir, work, params, force)
     # the parameters that made the tracks (a folder's artifacts may come from another run)

@@ -410,18 +410,21 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     """
     from concurrent.futures import ProcessPoolExecutor
 
-    from .filters import (LOCATION_SOURCE, HEADING_SOURCE, OBJECT_THETA_SOURCE, percept_sequence, percepts_metadata,
-                          read_percepts, explain_unlearned)
+    from .filters import (LOCATION_SOURCE, HEADING_SOURCE, OBJECT_THETA_SOURCE, check_babbling_log, percept_sequence,
+                          percepts_metadata, read_percepts, explain_unlearned)
     from .learn_actions import (UTILITIES, ActionLearningParams, check_adequacy, format_control, learn_action,
                                 render_actions)
+    from .readers import is_log
 
-    sec_dir, work = section_folders("actions", out, work, force)
     src = Path(log_or_dir)
-    if src.is_file():
-        logs = {int(seeds[0]): src}
-    else:
+    one = is_log(src)     # a log (a rosbag2 folder too: never a folder to simulate into)
+    logs = {int(seeds[0]): src} if one else {s: src / f"babbling_seed{s}.mcap" for s in seeds}
+    for p in logs.values():          # before any work
+        if one or p.exists():
+            check_babbling_log(p)
+    sec_dir, work = section_folders("actions", out, work, force)
+    if not one:
         src.mkdir(parents=True, exist_ok=True)
-        logs = {s: src / f"babbling_seed{s}.mcap" for s in seeds}
         missing = [(s, str(p), duration) for s, p in logs.items() if not p.exists()]
         if missing:
             with ProcessPoolExecutor(max(1, min(workers, len(missing)))) as ex:

@@ -67,7 +67,8 @@ import pyarrow.parquet as pq
 
 from .artifacts import atomic_path, write_results_json
 from .errors import InputError, ParameterError
-from .evaluate import _fmt, check_targets, prepare_discovery, read_ground_truth, section, section_folders
+from .evaluate import (_fmt, check_simulated, check_targets, prepare_discovery, read_ground_truth, section,
+                       section_folders)
 
 
 @dataclass(frozen=True)
@@ -484,16 +485,23 @@ def _simulate(scenario: str, seed: int, path: Path, duration: float | None) -> N
     simulate(scenario, seed, path, duration=duration, force=True)
 
 
-def _logs(src: Path, ev: ClassesEvalParams) -> list[tuple[str, Path, bool]]:
-    """(name, log, is a discovery seed) of the logs to evaluate; simulates missing ones into a folder."""
-    if src.is_file():
-        return [(src.stem, src, True)]
+def _logs(src: Path, ev: ClassesEvalParams, simulate: bool = True) -> list[tuple[str, Path, bool]]:
+    """(name, log, is a discovery seed) of the logs to evaluate, each checked to be a simulated log;
+    with ``simulate``, the missing ones of a folder are simulated into it."""
+    from .readers import is_log
+
     if not src.exists():
         raise InputError(f"{src}: no such file or folder")
+    if is_log(src):       # a log (a rosbag2 folder too: never a folder to simulate into)
+        check_simulated(src, "the classes section")
+        return [(src.stem, src, True)]
     out = [(f"discovery_seed{s}", src / f"discovery_seed{s}.mcap", True) for s in ev.seeds]
     if ev.twins_seed is not None:
         out.append((f"discovery_twins_seed{ev.twins_seed}", src / f"discovery_twins_seed{ev.twins_seed}.mcap", False))
-    for name, p, _ in out:
+    for _, p, _ in out:
+        if p.exists():
+            check_simulated(p, "the classes section")
+    for name, p, _ in out if simulate else ():
         if not p.exists():
             _simulate(name.rsplit("_seed", 1)[0], int(name.rsplit("_seed", 1)[1]), p, ev.duration)
     return out
@@ -540,6 +548,7 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
     ev = ev or ClassesEvalParams()
     dparams = params if params is not None else default_params()
     sparams = shape_params if shape_params is not None else ShapeParams()
+    _logs(Path(log_or_dir), ev, simulate=False)      # every log checked before any work
     sec_dir, work = section_folders("classes", out, work, force)
     t_start = time.perf_counter()
     logs = _logs(Path(log_or_dir), ev)

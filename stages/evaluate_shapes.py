@@ -15,7 +15,8 @@ import numpy as np
 
 from .artifacts import atomic_path, write_results_json
 from .errors import InputError, OpalError
-from .evaluate import section, read_ground_truth, prepare_discovery, check_targets, section_folders, _fmt  # noqa: F401
+from .evaluate import (section, read_ground_truth, prepare_discovery, check_targets, check_simulated,  # noqa: F401
+                       section_folders, _fmt)
 
 # ---------------------------------------------------------------------------------------------
 # the shapes section (thesis chapter 5): structural shape models from a circling log
@@ -235,6 +236,7 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
     from .align import AlignParams, align, boundary_violation, pose_errors, _wrap
     from .icp import icp_align
     from .params import to_dict
+    from .readers import is_log
     from .recognize import (dendrogram_figure, hull, localise, model_alignment, object_pose, shape_hierarchy)
     from .structural import MODELS_FILE, StructuralParams, build_models, load_models
     from .track import default_params
@@ -243,7 +245,8 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
     ev = ev or ShapesEvalParams()
     sp = structural or StructuralParams()
     params = params if params is not None else default_params()
-    sec_dir, work = section_folders("shapes", out, work, force, needs_work=Path(log_or_dir).is_file(),
+    check_simulated(log_or_dir, "the shapes section")
+    sec_dir, work = section_folders("shapes", out, work, force, needs_work=is_log(log_or_dir),
                                     what="evaluating a log")
     t0 = time.perf_counter()
     folder, log = prepare_discovery(log_or_dir, work, params, force)

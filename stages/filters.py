@@ -645,12 +645,13 @@ def prepare(log_or_dir: str | Path, work: str | Path | None = None, *, force: bo
     runs only the stages whose outputs are missing (all of them with ``force``)."""
     from . import individuate as ind
     from .ingest import ingest
+    from .readers import is_log
     from .track import TRACKS_FILE, default_params, track
 
     p = Path(log_or_dir)
     if not p.exists():
         raise InputError(f"{p}: no such file or folder")
-    if p.is_file():
+    if is_log(p):     # a log (never written into), not a folder of artifacts
         if work is None:
             raise ParameterError(f"{p}: a work folder is needed for the artifacts of a log")
         folder, log = Path(work), p
@@ -752,6 +753,36 @@ def has_trials(log: str | Path) -> bool:
     except Exception:  # noqa: BLE001 - a log we cannot read this way is no babbling log; ingest says why
         return False
     return False
+
+
+def check_babbling_log(log: str | Path) -> None:
+    """Raise :class:`InputError` naming ``log`` unless it can be a babbling log: an MCAP recorded by
+    `opal simulate` with its motor commands (``/cmd``) and trials (``/events``). Cheap (the format from
+    the file's head, the channels from the MCAP summary); what the messages hold is checked when they
+    are read (:func:`read_log_inputs`)."""
+    from .mcap_io import opal_metadata
+    from .readers import FORMAT_NAMES, detect_format
+    from .readers.ros2 import mcap_topics
+
+    need = ("learning actions needs the motor commands (/cmd) and the trials (/events) that `opal simulate` "
+            "records")
+    p = Path(log)
+    fmt = detect_format(p)
+    if fmt != "sim_mcap":
+        raise InputError(f"{p}: a {FORMAT_NAMES.get(fmt, fmt)}, not a babbling log: {need}")
+    topics = mcap_topics(p)
+    missing = [t for t in ("/cmd", "/events") if topics is not None and t not in topics]
+    if missing:
+        raise InputError(f"{p}: no {' and no '.join(missing)} channel: not a babbling log ({need})")
+    meta = opal_metadata(p)
+    if meta:
+        try:
+            trials = int(json.loads(meta.get("params", "{}")).get("babbling", {}).get("trials", 0))
+        except (ValueError, TypeError, AttributeError):
+            trials = 0
+        if trials <= 0:
+            raise InputError(f"{p}: its scenario ({meta.get('scenario', 'unnamed')}) has no babbling trials: not "
+                             f"a babbling log ({need})")
 
 
 def write_percepts(folder: str | Path, log: str | Path, dest: str | Path, params: FilterParams | None = None
@@ -873,6 +904,7 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     """
     from .artifacts import check_destination
     from .learn_actions import ActionLearningParams
+    from .readers import is_log
 
     dest = check_destination(out, force)
     p = params if params is not None else ActionLearningParams(utility=utility)
@@ -881,14 +913,21 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     base = Path(work) if work is not None else dest.parent / (dest.stem + "-work")
     if not logs:
         raise ParameterError("no logs given")
+    given = []
+    for log in logs:       # every log checked before any work, so a wrong one costs nothing
+        lp = Path(log)
+        if not lp.exists():
+            raise InputError(f"{lp}: no such file or folder")
+        one = is_log(lp)
+        check_babbling_log(lp if one else _find_log(lp))
+        given.append((lp, one))
     paths = []
     stems: dict[str, int] = {}
-    for log in logs:
-        lp = Path(log)
+    for lp, one in given:
         name = lp.stem if lp.is_file() else lp.name
         stems[name] = stems.get(name, 0) + 1
         sub = base / (name if stems[name] == 1 else f"{name}-{stems[name]}")
-        paths.append(extract_percepts(lp, params=filter_params, work=sub if lp.is_file() else None, force=force))
+        paths.append(extract_percepts(lp, params=filter_params, work=sub if one else None, force=force))
     return learn_from_percepts(paths, [Path(g) for g in logs], dest, p, force=force)
 
 

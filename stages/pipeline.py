@@ -592,14 +592,16 @@ class RunReport:
 def find_logs(paths: Iterable[str | Path]) -> list[Path]:
     """The logs named: files as they are; a rosbag2 folder (``metadata.yaml``) as one log; any other
     folder searched (not recursively) for logs, in name order."""
+    from .readers import is_rosbag2_folder
+
     out: list[Path] = []
     for p in map(Path, paths):
         if not p.exists():
             raise InputError(f"{p}: no such file or folder")
-        if p.is_dir() and not (p / "metadata.yaml").exists():
+        if p.is_dir() and not is_rosbag2_folder(p):
             found = sorted(q for q in p.iterdir()
                            if (q.is_file() and q.name.endswith(LOG_SUFFIXES) and not q.name.startswith("."))
-                           or (q.is_dir() and (q / "metadata.yaml").exists()))
+                           or is_rosbag2_folder(q))
             if not found:
                 raise InputError(f"{p}: no logs in this folder (looked for {', '.join(LOG_SUFFIXES)} and "
                                  "rosbag2 folders)")

@@ -49,6 +49,8 @@ from ..ingest import IngestParams, IngestReport, ScanBatcher
 from .tf import LaserPoseSource, parse_pose_spec
 
 FORMATS = ("sim_mcap", "ros2", "ros1", "carmen")
+FORMAT_NAMES = {"sim_mcap": "simulated MCAP log", "ros2": "ROS 2 MCAP log", "ros1": "ROS 1 bag", "carmen": "CARMEN log"}
+"""How messages name each of :data:`FORMATS`."""
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 ROSBAG_MAGIC = b"#ROSBAG V"
@@ -76,6 +78,19 @@ def normalize_msgtype(name: str) -> str:
 
 # ---------------------------------------------------------------------------------------------
 # format detection
+
+
+def is_rosbag2_folder(path: str | Path) -> bool:
+    """Whether ``path`` is a folder that is one log (a rosbag2 bag: ``metadata.yaml`` beside its MCAP
+    files) rather than a folder of logs or of a log's artifacts."""
+    p = Path(path)
+    return p.is_dir() and (p / "metadata.yaml").is_file()
+
+
+def is_log(path: str | Path) -> bool:
+    """Whether ``path`` names one log: a file, or a rosbag2 folder."""
+    p = Path(path)
+    return p.is_file() or is_rosbag2_folder(p)
 
 
 def rosbag2_files(folder: Path) -> list[Path]:

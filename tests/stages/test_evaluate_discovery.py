@@ -257,3 +257,23 @@ def test_evaluate_errors(tmp_path: Path):
         run_section("discovery", tmp_path / "missing.mcap", tmp_path / "r")
     with pytest.raises(InputError, match="cannot find the log"):
         run_section("discovery", tmp_path, tmp_path / "r")
+
+
+@pytest.mark.parametrize("section", ["discovery", "shapes", "classes", "actions"])
+@pytest.mark.parametrize("name", ["leg_tracker/positive_1_sequence.bag", "ros2/demo_stationary_simple_environment"])
+def test_sections_refuse_a_real_log_before_any_work(section: str, name: str, tmp_path: Path):
+    # the sections compare with a simulated log's ground truth (real logs: the real section); a
+    # rosbag2 folder is a log, never a folder of artifacts to write into or of logs to simulate into
+    from tests.conftest import REAL
+
+    log = REAL / name
+    if not log.exists():
+        pytest.skip(f"{log} not here")
+    folder = log if log.is_dir() else log.parent
+    before = sorted(p.name for p in folder.iterdir())
+    want = "not a babbling log" if section == "actions" else "not a simulated one"
+    with pytest.raises(InputError, match=want) as err:
+        run_section(section, log, tmp_path / "r")
+    assert str(log) in str(err.value)
+    assert sorted(p.name for p in folder.iterdir()) == before
+    assert not any((tmp_path / "r").rglob("*.parquet"))

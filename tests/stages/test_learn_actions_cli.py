@@ -101,3 +101,35 @@ def test_explain_filter_that_never_changes() -> None:
     assert any(w.startswith("angle inc") and "never changes" in w for w in why)
     assert any(w.startswith("location dir") and "never changes" in w for w in why)
     assert any(w.startswith("heading dir") and "no such filter" in w for w in why)
+
+
+def _listing(folder: Path) -> set[str]:
+    return {str(p.relative_to(folder)) for p in folder.rglob("*")}
+
+
+@pytest.mark.parametrize("name, kind", [("leg_tracker/positive_1_sequence.bag", "a ROS 1 bag"),
+                                        ("ros2/demo_stationary_simple_environment", "a ROS 2 MCAP log"),
+                                        ("carmen/intel-corrected.log.gz", "a CARMEN log")])
+def test_cli_refuses_a_real_log_before_any_work(name: str, kind: str, tmp_path: Path) -> None:
+    from tests.conftest import REAL
+
+    log = REAL / name
+    if not log.exists():
+        pytest.skip(f"{log} not here")
+    folder = log if log.is_dir() else log.parent
+    before = _listing(folder)
+    out = tmp_path / "a.json"
+    r = runner.invoke(app, ["learn-actions", str(log), "--out", str(out)])
+    assert r.exit_code == 2
+    assert f"{log}: {kind}, not a babbling log" in r.output and "/cmd" in r.output
+    assert "Traceback" not in r.output
+    assert not out.exists() and not (tmp_path / "a-work").exists()   # nothing ran
+    assert _listing(folder) == before          # a rosbag2 folder is a log, never written into
+
+
+def test_cli_refuses_a_simulated_log_without_trials(discovery_log: Path, tmp_path: Path) -> None:
+    out = tmp_path / "a.json"
+    r = runner.invoke(app, ["learn-actions", str(discovery_log), "--out", str(out)])
+    assert r.exit_code == 2
+    assert f"{discovery_log}: its scenario (discovery) has no babbling trials: not a babbling log" in r.output
+    assert not out.exists() and not (tmp_path / "a-work").exists()

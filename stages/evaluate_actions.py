@@ -35,6 +35,10 @@ THESIS_FIG_6_2 = {
     "V": ("⟨location, dir[robot-heading], ‖δ‖ > .21 ∧ ε' = .13⟩", "(distance ≤ 0.22) ∧ (angle ≥ 68) ∧ (angle ≤ 103)",
           "(0.2 m/s, 0.0 rad/s)", "65 %"),
 }
+THESIS_EPSILON = {("angle", "inc"): 12.0, ("angle", "dec"): 12.0, ("distance", "inc"): 0.19,
+                  ("distance", "dec"): 0.19, ("location", "dir"): 0.21}
+"""Fig. 6.2's minimum effects (°, m; for location ‖δ‖), for the diagnosis that learns with them instead
+of the Parzen ε."""
 THESIS_TABLE_6_3 = {"u": "YYYYY", "u_no_repeatability": "NYYNN", "f_measure": "NYNNN", "accuracy": "NNNNN",
                     "weighted_accuracy": "YYYYN"}
 
@@ -382,6 +386,31 @@ def judged_actions(seq: Any, utility: str, targets: Sequence[str] = ("angle", "d
     return acts, _verdicts(acts, simulator_adequacy(e_d, push=push)), e_d, push
 
 
+def positive_rates(seq: Any, epsilons: dict[tuple[str, str], float]) -> dict[str, float]:
+    """By Fig. 6.2's numeral, the share of each action's examples labelled positive (q(δ_t); for V
+    q_mag, the labels its search sees) at the given minimum effects ``{(filter, inc|dec|dir): ε}``."""
+    from .learn_actions import rule_counts
+
+    out = {}
+    for (f, b), e in epsilons.items():
+        c = rule_counts(seq, f, "mag" if b == "dir" else b, e)
+        out[ACTION_NAMES[(f, b)]] = c.n_positive / c.n_examples if c.n_examples else math.nan
+    return out
+
+
+def thesis_epsilon_verdicts(seq: Any, utility: str) -> dict[str, tuple[Any, Any]]:
+    """Actions I–V learned with ``utility`` and Fig. 6.2's ε (:data:`THESIS_EPSILON`) in place of the
+    Parzen ε, judged against :func:`simulator_adequacy` at those ε (IV's window for 0.19 m, V's for
+    0.21 m and its ε'); by numeral, the learned ones only (a diagnosis of the utility study)."""
+    from .learn_actions import ActionLearningParams, learn_action
+
+    p = ActionLearningParams(utility=utility)
+    acts = [a for (f, b), e in THESIS_EPSILON.items() if (a := learn_action(seq, f, b, p, epsilon=e)) is not None]
+    v_act = next((a for a in acts if a.filter == "location" and a.epsilon_prime is not None), None)
+    push = (v_act.epsilon, v_act.epsilon_prime) if v_act is not None else None
+    return _verdicts(acts, simulator_adequacy(THESIS_EPSILON[("distance", "dec")], push=push))
+
+
 def _verdicts(actions: list[Any], specs: dict[tuple[str, str], Any]) -> dict[str, tuple[Any, Any]]:
     from .learn_actions import Verdict, check_adequacy
 
@@ -440,6 +469,9 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     heading_acts: dict[int, list[Any]] = {}
     seqs: dict[int, Any] = {}
     v_specs: dict[int, Any] = {}     # U's V requirement per seed (its window from V's own ε, ε')
+    at_thesis_eps: dict[int, dict[str, dict[str, tuple[Any, Any]]]] = {}
+    rates: dict[int, dict[str, float]] = {}   # positive rates at the thesis's ε; ours: own_rates
+    own_rates: dict[int, dict[str, float]] = {}
     for s, pth in paths.items():
         table = read_percepts(pth)
         seq = percept_sequence(table)
@@ -455,6 +487,8 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
                     "contact_steps": int(np.sum(dist <= 0.25)),
                     "forward_contact_steps": int(np.sum((dist <= 0.25) & (cmd[:, 0] > 0) & (cmd[:, 1] == 0)))}
         per[s] = {}
+        at_thesis_eps[s] = {u: thesis_epsilon_verdicts(seq, u) for u in UTILITIES}
+        rates[s] = positive_rates(seq, THESIS_EPSILON)
         for u in UTILITIES:
             acts, per[s][u], e_d, push = judged_actions(seq, u)
             if u == "u":
@@ -467,6 +501,8 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
                 for a in acts:
                     if a.filter in eps and a.behaviour in ("inc", "dir[robot_heading]", "dir[robot_location]"):
                         eps[a.filter].append(a.epsilon)
+                own_rates[s] = positive_rates(seq, {(a.filter, "dir" if a.behaviour.startswith("dir") else
+                                                     a.behaviour): a.epsilon for a, _ in per[s][u].values()})
     names = ["I", "II", "III", "IV", "V"]
     for s in per:
         for u in UTILITIES:
@@ -480,10 +516,23 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
         results[f"action_{n}_adequate_rate"] = sum(n in per[s]["u"] and per[s]["u"][n][1].adequate for s in per) / ns
     for u in UTILITIES:
         results[f"{u}_adequate_count"] = float(np.mean([results[f"actions_adequate_{u}_seed{s}"] for s in per]))
+        for s in per:
+            results[f"thesis_eps_adequate_{u}_seed{s}"] = sum(v.adequate for _, v in at_thesis_eps[s][u].values())
+        results[f"thesis_eps_{u}_adequate_count"] = float(np.mean([results[f"thesis_eps_adequate_{u}_seed{s}"]
+                                                                   for s in per]))
+    def median(xs: list[float]) -> float:
+        xs = [x for x in xs if math.isfinite(x)]
+        return float(np.median(xs)) if xs else math.nan
+
+    for n in names:
+        results[f"positive_rate_{n}"] = median([own_rates[s].get(n, math.nan) for s in per])
+        results[f"thesis_eps_positive_rate_{n}"] = median([rates[s][n] for s in per])
     results["epsilon_angle_deg"] = float(np.median(eps["angle"])) if eps["angle"] else math.nan
     results["epsilon_distance_m"] = float(np.median(eps["distance"])) if eps["distance"] else math.nan
     results["epsilon_location_m"] = float(np.median(eps["location"])) if eps["location"] else math.nan
     results["seeds_all_adequate_u"] = sum(results[f"actions_adequate_u_seed{s}"] == 5 for s in per)
+    results["thesis_eps_u_at_least_as_adequate"] = all(
+        results["thesis_eps_u_adequate_count"] >= results[f"thesis_eps_{u}_adequate_count"] for u in UTILITIES)
     results["u_at_least_as_adequate"] = all(results["u_adequate_count"] >= results[f"{u}_adequate_count"]
                                             for u in UTILITIES)
     meta = [percepts_metadata(pth) for pth in paths.values()]
@@ -586,6 +635,32 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     for n in names:
         lines.append(f"| {n} | {results[f'action_{n}_learned_rate']:.1f} | "
                      f"{results[f'action_{n}_adequate_rate']:.1f} |")
+    lines += ["", "## The utilities at the thesis's thresholds (diagnosis)", "",
+              "The same search with Fig. 6.2's ε (12°, 0.19 m, 0.21 m) in place of the Parzen ε, judged against the "
+              "requirements those ε imply (IV's and V's windows narrow to the bearings at which one step still "
+              "makes the effect). Adequate actions of I–V per seed:", "",
+              "| utility | " + " | ".join(f"seed {s}" for s in per) + " | mean | at the Parzen ε (mean) | thesis "
+              "(Table 6.3) |", "|---|" + "---|" * (ns + 3)]
+    for u in UTILITIES:
+        lines.append(f"| {u} | " + " | ".join(str(results[f"thesis_eps_adequate_{u}_seed{s}"]) for s in per)
+                     + f" | {results[f'thesis_eps_{u}_adequate_count']:.1f} | {results[f'{u}_adequate_count']:.1f} | "
+                     f"{THESIS_TABLE_6_3[u].count('Y')} |")
+    def pct(x: float) -> str:
+        return f"{x * 100:.0f} %" if math.isfinite(x) else "–"
+
+    lines += ["", "| | " + " | ".join(names) + " |", "|---|" + "---|" * len(names),
+              "| examples labelled positive, Parzen ε (median over seeds) | "
+              + " | ".join(pct(results[f"positive_rate_{n}"]) for n in names) + " |",
+              "| the same at the thesis's ε | " + " | ".join(pct(results[f"thesis_eps_positive_rate_{n}"])
+                                                           for n in names) + " |"]
+    why = [f"{n}: " + ("not learned" if n not in at_thesis_eps[s1]["accuracy"] else
+                       "; ".join(at_thesis_eps[s1]["accuracy"][n][1].reasons))
+           for n in names if not (n in at_thesis_eps[s1]["accuracy"] and at_thesis_eps[s1]["accuracy"][n][1].adequate)]
+    lines += ["", f"Accuracy counts the true negatives too: it finds {results['accuracy_adequate_count']:.1f} adequate "
+              f"actions per seed at the Parzen ε and {results['thesis_eps_accuracy_adequate_count']:.1f} at the "
+              f"thesis's, where the effects are rarer (the second row); U finds "
+              f"{results['thesis_eps_u_adequate_count']:.1f} there. Accuracy's inadequate actions at the thesis's ε, "
+              f"seed {s1}: " + ("; ".join(why) or "none") + ".", ""]
     lines += ["", "IV and V with U and with U without repeatability (context; precision, recall, repeatability):", "",
               "| seed | action | U: context | U: P / R / Rep | U w/o rep.: context | U w/o rep.: P / R / Rep |",
               "|---|---|---|---|---|---|"]

@@ -79,3 +79,20 @@ def test_push_window_evidence_counts_examples_and_failures_by_side_of_the_window
     assert ev == {"inside": 2, "inside_failing_mag": 1, "inside_failing_dir": 1,
                   "outside": 2, "outside_failing_mag": 1, "outside_failing_dir": 2,
                   "outside_steps": 3, "outside_steps_unlocalised": 1}
+
+
+def test_positive_rates_are_the_share_of_examples_past_the_minimum_effect():
+    import numpy as np
+
+    from stages.evaluate_actions import positive_rates
+    from stages.learn_actions import PerceptSequence
+
+    # one trial: the angle steps by 20, 0, 20, 5, 20 degrees (4 of 5 steps are examples of δ; one ⊥)
+    angle = [10.0, 30.0, 30.0, 50.0, 55.0, math.nan]
+    loc = [(0.0, 0.0), (0.0, 0.0), (0.3, 0.0), (0.3, 0.0), (0.35, 0.0), (0.35, 0.0)]
+    seq = PerceptSequence(scalars={"angle": angle}, vectors={"location": loc}, motor=np.zeros((6, 2)),
+                          segment=np.zeros(6, dtype=int))
+    r = positive_rates(seq, {("angle", "inc"): 12.0, ("angle", "dec"): 12.0, ("location", "dir"): 0.21})
+    assert r["I"] == 2 / 5          # 20, 20 of the five steps from a defined angle (the last next is ⊥)
+    assert r["II"] == 0.0
+    assert r["V"] == 1 / 5          # ‖δ‖ 0.3 once of the five location steps

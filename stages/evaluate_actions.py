@@ -306,6 +306,11 @@ def _repeat_failures(seq: Any, action: Any) -> tuple[int, int, int]:
     return int(c.sum()), int(out.sum()), int((out & turning).sum())
 
 
+def required_value(spec: Any, variable: str, op: str) -> float:
+    """The value of the constraint ``variable op value`` an adequacy spec requires."""
+    return next(r.value for r in spec.required if r.variable == variable and r.op == op)
+
+
 def push_window_evidence(seq: Any, action: Any, spec: Any) -> dict[str, int]:
     """What V's data hold for the angle window ``spec`` requires (:func:`simulator_adequacy`).
 
@@ -318,18 +323,16 @@ def push_window_evidence(seq: Any, action: Any, spec: Any) -> dict[str, int]:
     ``outside_failing_mag``, ``outside_failing_dir``, ``outside_steps``, ``outside_steps_unlocalised``."""
     from .learn_actions import _examples, _labels, _mask
 
-    def bound(var: str, op: str) -> float:
-        return next(r.value for r in spec.required if r.variable == var and r.op == op)
-
-    lo, hi, d_max = bound("angle", ">="), bound("angle", "<="), bound("distance", "<=")
+    lo, hi = required_value(spec, "angle", ">="), required_value(spec, "angle", "<=")
+    d_max = required_value(spec, "distance", "<=")
     ex = _examples(seq, action.filter, 0, True)
     n = ex.t.size
     fail_mag = ~_labels(seq, ex, "mag", action.epsilon, None)
     fail_dir = ~_labels(seq, ex, action.behaviour, action.epsilon, action.epsilon_prime)
     c = _mask([k for k in action.context if k.variable != "angle"], ex.xt, n) & _mask(action.motor, ex.u, n)
     ang = ex.xt["angle"]
-    ins = c & (ang >= lo) & (ang <= hi)
-    out = c & ~((ang >= lo) & (ang <= hi))
+    win = (ang >= lo) & (ang <= hi)
+    ins, out = c & win, c & ~win
     a_all = seq.scalars["angle"]
     drove = _mask(action.motor, {m: seq.motor[:, i] for i, m in enumerate(seq.motor_names)}, a_all.size)
     with np.errstate(invalid="ignore"):
@@ -700,7 +703,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
         ev = push_window_evidence(seqs[s], per[s]["u"]["V"][0], spec)
         for k in keys:
             results[f"v_window_{k}_seed{s}"] = ev[k]
-        lo, hi = (next(r.value for r in spec.required if r.variable == "angle" and r.op == o) for o in (">=", "<="))
+        lo, hi = required_value(spec, "angle", ">="), required_value(spec, "angle", "<=")
         lines.append(f"| {s} | {lo:.0f} ≤ angle ≤ {hi:.0f} | {ev['inside']} ({ev['inside_failing_mag']} / "
                      f"{ev['inside_failing_dir']}) | {ev['outside']} ({ev['outside_failing_mag']} / "
                      f"{ev['outside_failing_dir']}) | {ev['outside_steps']} ({ev['outside_steps_unlocalised']}) |")

@@ -485,9 +485,9 @@ def _simulate(scenario: str, seed: int, path: Path, duration: float | None) -> N
     simulate(scenario, seed, path, duration=duration, force=True)
 
 
-def _logs(src: Path, ev: ClassesEvalParams, simulate: bool = True) -> list[tuple[str, Path, bool]]:
-    """(name, log, is a discovery seed) of the logs to evaluate, each checked to be a simulated log;
-    with ``simulate``, the missing ones of a folder are simulated into it."""
+def _logs(src: Path, ev: ClassesEvalParams) -> list[tuple[str, Path, bool]]:
+    """(name, log, is a discovery seed) of the logs to evaluate, each that exists checked to be a
+    simulated log; a folder's missing ones are for :func:`_simulate_missing`."""
     from .readers import is_log
 
     if not src.exists():
@@ -501,10 +501,13 @@ def _logs(src: Path, ev: ClassesEvalParams, simulate: bool = True) -> list[tuple
     for _, p, _ in out:
         if p.exists():
             check_simulated(p, "the classes section")
-    for name, p, _ in out if simulate else ():
+    return out
+
+
+def _simulate_missing(logs: list[tuple[str, Path, bool]], ev: ClassesEvalParams) -> None:
+    for name, p, _ in logs:
         if not p.exists():
             _simulate(name.rsplit("_seed", 1)[0], int(name.rsplit("_seed", 1)[1]), p, ev.duration)
-    return out
 
 
 def evaluate_log(log: Path, folder: Path, dparams: Any, sparams: Any, ev: ClassesEvalParams, *, write: bool = True
@@ -548,10 +551,10 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
     ev = ev or ClassesEvalParams()
     dparams = params if params is not None else default_params()
     sparams = shape_params if shape_params is not None else ShapeParams()
-    _logs(Path(log_or_dir), ev, simulate=False)      # every log checked before any work
+    logs = _logs(Path(log_or_dir), ev)      # every log checked before any work
     sec_dir, work = section_folders("classes", out, work, force)
     t_start = time.perf_counter()
-    logs = _logs(Path(log_or_dir), ev)
+    _simulate_missing(logs, ev)
     results: dict[str, Any] = {}
     per: dict[str, dict[str, Any]] = {}
     tables: dict[str, dict[str, Any]] = {}

@@ -728,41 +728,52 @@ def location_sources(name: str | None) -> tuple[str, str]:
     return LOCATION_SOURCE, HEADING_SOURCE
 
 
+def _babbling_summary(p: Path) -> tuple[set[str] | None, int | None]:
+    """From an MCAP's summary and metadata, without a pass over its messages: the channels' topics
+    (None when the file has no summary) and the babbling trials its ``opal`` metadata's scenario
+    names (None when it has no ``opal`` metadata; 0 when the scenario has no babbling or says
+    nothing readable). Raises what the ``mcap`` library raises on a file it cannot read."""
+    from mcap.reader import make_reader
+
+    with p.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        topics = {c.topic for c in summary.channels.values()} if summary is not None else None
+        for rec in reader.iter_metadata():
+            if rec.name == "opal":
+                try:
+                    return topics, int(json.loads(rec.metadata.get("params", "{}")).get("babbling", {})
+                                       .get("trials", 0))
+                except (ValueError, TypeError, AttributeError):
+                    return topics, 0
+    return topics, None
+
+
 def has_trials(log: str | Path) -> bool:
     """Whether ``log`` is a simulated babbling log (an MCAP whose ``opal`` metadata names a scenario
     with babbling trials, and which has ``/cmd`` and ``/events``): read from the summary, cheaply."""
     p = Path(log)
     if not p.is_file():
         return False
-    try:
-        from mcap.reader import make_reader
+    from .readers import MCAP_MAGIC
 
+    try:
         with p.open("rb") as fh:
-            if fh.read(8) != b"\x89MCAP0\r\n":
+            if fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
                 return False
-            fh.seek(0)
-            reader = make_reader(fh)
-            summary = reader.get_summary()
-            topics = {c.topic for c in summary.channels.values()} if summary is not None else set()
-            if not {"/cmd", "/events"} <= topics:
-                return False
-            for rec in reader.iter_metadata():
-                if rec.name == "opal":
-                    babbling = json.loads(rec.metadata.get("params", "{}")).get("babbling", {})
-                    return int(babbling.get("trials", 0)) > 0
+        topics, trials = _babbling_summary(p)
     except Exception:  # noqa: BLE001 - a log we cannot read this way is no babbling log; ingest says why
         return False
-    return False
+    return {"/cmd", "/events"} <= (topics or set()) and (trials or 0) > 0
 
 
 def check_babbling_log(log: str | Path) -> None:
     """Raise :class:`InputError` naming ``log`` unless it can be a babbling log: an MCAP recorded by
     `opal simulate` with its motor commands (``/cmd``) and trials (``/events``). Cheap (the format from
-    the file's head, the channels from the MCAP summary); what the messages hold is checked when they
-    are read (:func:`read_log_inputs`)."""
+    the file's head, the channels and the scenario from the MCAP summary, :func:`_babbling_summary`);
+    what the messages hold is checked when they are read (:func:`read_log_inputs`)."""
     from .mcap_io import opal_metadata
     from .readers import FORMAT_NAMES, detect_format
-    from .readers.ros2 import mcap_topics
 
     need = ("learning actions needs the motor commands (/cmd) and the trials (/events) that `opal simulate` "
             "records")
@@ -770,19 +781,16 @@ def check_babbling_log(log: str | Path) -> None:
     fmt = detect_format(p)
     if fmt != "sim_mcap":
         raise InputError(f"{p}: a {FORMAT_NAMES.get(fmt, fmt)}, not a babbling log: {need}")
-    topics = mcap_topics(p)
+    try:
+        topics, trials = _babbling_summary(p)
+    except Exception as err:  # noqa: BLE001 - the mcap library raises several kinds on a bad file
+        raise InputError(f"{p}: unreadable MCAP summary ({err})") from err
     missing = [t for t in ("/cmd", "/events") if topics is not None and t not in topics]
     if missing:
         raise InputError(f"{p}: no {' and no '.join(missing)} channel: not a babbling log ({need})")
-    meta = opal_metadata(p)
-    if meta:
-        try:
-            trials = int(json.loads(meta.get("params", "{}")).get("babbling", {}).get("trials", 0))
-        except (ValueError, TypeError, AttributeError):
-            trials = 0
-        if trials <= 0:
-            raise InputError(f"{p}: its scenario ({meta.get('scenario', 'unnamed')}) has no babbling trials: not "
-                             f"a babbling log ({need})")
+    if trials is not None and trials <= 0:
+        scenario = opal_metadata(p).get("scenario", "unnamed")
+        raise InputError(f"{p}: its scenario ({scenario}) has no babbling trials: not a babbling log ({need})")
 
 
 def write_percepts(folder: str | Path, log: str | Path, dest: str | Path, params: FilterParams | None = None

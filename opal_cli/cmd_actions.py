@@ -18,7 +18,7 @@ def learn_actions_cmd(
                                                         "accuracy, weighted_accuracy (§6.7.2)"),
     work: Path = typer.Option(None, "--work", help="folder for each log's artifacts (default: OUT-work/ beside "
                                                   "--out)"),
-    force: bool = typer.Option(False, "--force", help="overwrite --out and recompute every log's artifacts"),
+    force: bool = typer.Option(False, "--force", help="overwrite --out and recompute every log's artifacts in --work"),
 ) -> None:
     """Run ingest → individuate → track → percepts on each log, learn the object's actions from the
     concatenated percepts and write them; print them laid out like Fig. 6.2."""

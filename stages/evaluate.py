@@ -58,6 +58,7 @@ import pyarrow.parquet as pq
 
 from .artifacts import atomic_path, check_destination, read_metadata, write_results_json
 from .errors import InputError, OpalError, ParameterError
+from .pipeline import log_of_folder, prepare_discovery  # noqa: F401  (prepare_discovery: for the sections)
 
 SECTIONS: dict[str, Callable[..., dict[str, Any]]] = {}
 
@@ -145,16 +146,14 @@ class GroundTruth:
 def check_simulated(log_or_dir: str | Path, what: str) -> None:
     """Raise :class:`InputError` naming the log unless ``log_or_dir`` (a log, or a folder of a log's
     artifacts) is a simulated log, whose ground truth ``what`` compares with; before any work."""
-    from .readers import FORMAT_NAMES, detect_format, is_log
+    from .readers import is_log, require_simulated
 
     p = Path(log_or_dir)
     if not p.exists():
         raise InputError(f"{p}: no such file or folder")
-    log = p if is_log(p) else _find_log(p)
-    fmt = detect_format(log)
-    if fmt != "sim_mcap":
-        raise InputError(f"{log}: a {FORMAT_NAMES.get(fmt, fmt)}, not a simulated one: {what} compares with the "
-                         "ground truth `opal simulate` records (real logs: `opal evaluate real`)")
+    require_simulated(p if is_log(p) else log_of_folder(p),
+                      f"not a simulated one: {what} compares with the ground truth `opal simulate` records "
+                      "(real logs: `opal evaluate real`)")
 
 
 def read_ground_truth(log: str | Path) -> GroundTruth:
@@ -627,57 +626,6 @@ def _merges(gt: GroundTruth, t_scan: np.ndarray, visible: np.ndarray, peds: list
 
 # ---------------------------------------------------------------------------------------------
 # the discovery section: run or read the stages, compute, write the report
-
-
-def _find_log(folder: Path) -> Path:
-    """The simulated log a folder's artifacts were made from: the scan table's recorded source,
-    else the one ``*.mcap`` in the folder."""
-    scans = folder / "scans.parquet"
-    if scans.exists():
-        src = read_metadata(scans).get("source", {})
-        p = Path(src.get("path", "")) if isinstance(src, dict) else None
-        if p is not None and p.is_file():
-            return p
-    logs = sorted(folder.glob("*.mcap"))
-    if len(logs) == 1:
-        return logs[0]
-    raise InputError(f"{folder}: cannot find the log: the scan table names none that exists and the folder "
-                     f"holds {len(logs)} .mcap files" + (f" ({', '.join(p.name for p in logs)})" if logs else ""))
-
-
-def prepare_discovery(log_or_dir: str | Path, work: str | Path | None = None, params: Any = None,
-                      force: bool = False) -> tuple[Path, Path]:
-    """A folder holding scans.parquet, the individuation artifacts and the tracks, and the log.
-
-    Given a log: ingest → individuate → track into ``work`` (made if needed). Given a folder: its
-    artifacts, running only the stages whose outputs are missing; the log is found beside them.
-    """
-    from . import individuate as ind
-    from .ingest import ingest
-    from .readers import is_log
-    from .track import RELATIONS_FILE, TRACKS_FILE, track
-
-    p = Path(log_or_dir)
-    if not p.exists():
-        raise InputError(f"{p}: no such file or folder")
-    if is_log(p):     # a log (never written into), not a folder of artifacts
-        if work is None:
-            raise ParameterError("a work folder is needed to evaluate a log")
-        folder = Path(work)
-        folder.mkdir(parents=True, exist_ok=True)
-        log = p
-        rerun = True
-    else:
-        folder, log = p, _find_log(p)
-        rerun = False
-    scans = folder / "scans.parquet"
-    if rerun or not scans.exists():
-        ingest(log, scans, force=True if rerun else force)
-    if rerun or not (folder / "snapshots.parquet").exists():
-        ind.individuate(scans, folder, params, force=True if rerun else force)
-    if rerun or not ((folder / TRACKS_FILE).exists() and (folder / RELATIONS_FILE).exists()):
-        track(folder, params, force=True)
-    return folder, log
 
 
 def load_discovery_inputs(folder: Path, log: Path) -> DiscoveryInputs:

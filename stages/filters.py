@@ -633,45 +633,6 @@ def read_log_inputs(log: str | Path) -> tuple[Trials, Commands, tuple[float, flo
 # Shell
 # --------------------------------------------------------------------------------------------------
 
-def _find_log(folder: Path) -> Path:
-    from .evaluate import _find_log as find
-
-    return find(folder)
-
-
-def prepare(log_or_dir: str | Path, work: str | Path | None = None, *, force: bool = False,
-            discovery_params: Any = None) -> tuple[Path, Path]:
-    """A folder holding scans.parquet, snapshots.parquet and tracks.parquet for a log, and the log;
-    runs only the stages whose outputs are missing (all of them with ``force``)."""
-    from . import individuate as ind
-    from .ingest import ingest
-    from .readers import is_log
-    from .track import TRACKS_FILE, default_params, track
-
-    p = Path(log_or_dir)
-    if not p.exists():
-        raise InputError(f"{p}: no such file or folder")
-    if is_log(p):     # a log (never written into), not a folder of artifacts
-        if work is None:
-            raise ParameterError(f"{p}: a work folder is needed for the artifacts of a log")
-        folder, log = Path(work), p
-        folder.mkdir(parents=True, exist_ok=True)
-    else:
-        folder, log = p, _find_log(p)
-    params = discovery_params if discovery_params is not None else default_params()
-    scans = folder / "scans.parquet"
-    redo = force
-    if redo or not scans.exists():
-        ingest(log, scans, force=True)
-        redo = True
-    if redo or not (folder / "snapshots.parquet").exists():
-        ind.individuate(scans, folder, params, force=True)
-        redo = True
-    if redo or not (folder / TRACKS_FILE).exists():
-        track(folder, params, force=True)
-    return folder, log
-
-
 def percepts_of_folder(folder: Path, log: Path, params: FilterParams | None = None) -> pa.Table:
     """Compute (not write) the percepts of a prepared folder."""
     return _percepts(folder, log, params or FilterParams())[0]
@@ -773,14 +734,12 @@ def check_babbling_log(log: str | Path) -> None:
     the file's head, the channels and the scenario from the MCAP summary, :func:`_babbling_summary`);
     what the messages hold is checked when they are read (:func:`read_log_inputs`)."""
     from .mcap_io import opal_metadata
-    from .readers import FORMAT_NAMES, detect_format
+    from .readers import require_simulated
 
     need = ("learning actions needs the motor commands (/cmd) and the trials (/events) that `opal simulate` "
             "records")
     p = Path(log)
-    fmt = detect_format(p)
-    if fmt != "sim_mcap":
-        raise InputError(f"{p}: a {FORMAT_NAMES.get(fmt, fmt)}, not a babbling log: {need}")
+    require_simulated(p, f"not a babbling log: {need}")
     try:
         topics, trials = _babbling_summary(p)
     except Exception as err:  # noqa: BLE001 - the mcap library raises several kinds on a bad file
@@ -819,7 +778,9 @@ def extract_percepts(dir_or_log: str | Path, out: str | Path | None = None, para
     ``dir_or_log``: a log (artifacts go to ``work``) or a folder of artifacts beside its log. ``out``
     defaults to ``FOLDER/percepts.parquet``. Returns the path written.
     """
-    folder, log = prepare(dir_or_log, work, force=force)
+    from .pipeline import prepare_discovery
+
+    folder, log = prepare_discovery(dir_or_log, work, force=force)
     dest = Path(out) if out is not None else folder / PERCEPTS_FILE
     return write_percepts(folder, log, dest, params)
 
@@ -912,6 +873,7 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     """
     from .artifacts import check_destination
     from .learn_actions import ActionLearningParams
+    from .pipeline import log_of_folder
     from .readers import is_log
 
     dest = check_destination(out, force)
@@ -927,7 +889,7 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
         if not lp.exists():
             raise InputError(f"{lp}: no such file or folder")
         one = is_log(lp)
-        check_babbling_log(lp if one else _find_log(lp))
+        check_babbling_log(lp if one else log_of_folder(lp))
         given.append((lp, one))
     paths = []
     stems: dict[str, int] = {}

@@ -40,6 +40,8 @@ redoes only the unfinished stage (a ``running`` claim written before a stage sta
 outputs as the pipeline's own, so a rerun may replace them). Outputs the pipeline did not make
 (no manifest) are never overwritten without ``--force``. The source log's content hash is
 remembered by (path, size, modification time), so re-running on unchanged inputs reads no log.
+:func:`prepare_discovery` runs the first three stages through the same cache for `opal learn-actions`
+and the evaluation sections, so their work folders are reused only for the same log and parameters.
 
 Execution
 ---------
@@ -342,8 +344,8 @@ def _claim(folder: Path, name: str, key: str, outputs: Sequence[Path], force: bo
     if not force and read_manifest(folder, name) is None:
         mine = [p for p in outputs if p.exists()]
         if mine:
-            raise OutputError(f"{mine[0]}: already exists and was not made by `opal run` "
-                              "(use --force to overwrite)")
+            raise OutputError(f"{mine[0]}: already exists and was not made by opal's stage runner "
+                              f"(no {MANIFEST_DIR}/{name}.json beside it; use --force to overwrite)")
     prior = read_manifest(folder, name)
     if prior is not None and prior.get("state") == "running":
         # a run killed outright (SIGKILL, power loss) could not remove its temporary files
@@ -395,15 +397,20 @@ def log_folders(logs: Sequence[Path], out: Path) -> list[Path]:
     return folders
 
 
-def plan_log(log: Path, folder: Path, params: RunParams, force: bool = False, remember: bool = True) -> LogPlan:
-    """The keys and states of every stage ``log`` needs (nothing runs; the log is hashed)."""
+def plan_log(log: Path, folder: Path, params: RunParams, force: bool = False, remember: bool = True,
+             only: Sequence[str] | None = None) -> LogPlan:
+    """The keys and states of every stage ``log`` needs (nothing runs; the log is hashed);
+    ``only``: just the named stages and, since keys chain, the stages upstream of them."""
     keys: dict[str, str] = {}
     steps: list[StepPlan] = []
+    wanted = None if only is None else _with_upstream(only)
     try:
         if not log.exists():
             raise InputError(f"{log}: no such file")
         keys["log"] = log_hash(log, folder, remember)
         for s in LOG_STAGES:
+            if wanted is not None and s.name not in wanted:
+                continue
             if s.applies is not None and not s.applies(log):
                 continue
             key = stage_key(s.name, s.params_used(params), {i: keys[i] for i in s.inputs})
@@ -417,6 +424,19 @@ def plan_log(log: Path, folder: Path, params: RunParams, force: bool = False, re
     except OSError as err:
         return LogPlan(log, folder, steps, keys, error=f"{log}: cannot read ({err.strerror or err})")
     return LogPlan(log, folder, steps, keys)
+
+
+def _with_upstream(names: Sequence[str]) -> set[str]:
+    """The named log stages and every log stage they read from, directly or not."""
+    prod = producers()
+    todo, found = list(names), set()
+    while todo:
+        name = todo.pop()
+        if name in found:
+            continue
+        found.add(name)
+        todo.extend(prod[i] for i in stage(name).inputs if i in prod)
+    return found
 
 
 def _upstream_ran(steps: list[StepPlan]) -> None:
@@ -485,10 +505,10 @@ class LogResult:
 
 
 def run_log(log: str | Path, folder: str | Path, params: RunParams, force: bool = False,
-            on_stage: Callable[[str, str], None] | None = None) -> LogResult:
-    """Run the stages ``log`` needs into ``folder`` (cached ones are skipped). Never raises for
-    the log's own problems: the error is in the result. ``on_stage(folder, stage)`` (in-process
-    runs only) hears of each stage as it starts."""
+            on_stage: Callable[[str, str], None] | None = None, only: Sequence[str] | None = None) -> LogResult:
+    """Run the stages ``log`` needs (``only`` those named and their upstream) into ``folder``
+    (cached ones are skipped). Never raises for the log's own problems: the error is in the
+    result. ``on_stage(folder, stage)`` (in-process runs only) hears of each stage as it starts."""
     log, folder = Path(log), Path(folder)
     res = LogResult(str(log), str(folder))
     try:
@@ -496,35 +516,123 @@ def run_log(log: str | Path, folder: str | Path, params: RunParams, force: bool 
     except OSError as err:
         res.error = f"{folder}: cannot create folder ({err.strerror})"
         return res
-    plan = plan_log(log, folder, params, force)
+    plan = plan_log(log, folder, params, force, only=only)
     if plan.error is not None:
         res.error = plan.error
         return res
     _upstream_ran(plan.steps)
     for st in plan.steps:
-        s = stage(st.stage)
-        outs = [folder / ARTIFACTS[o] for o in s.outputs]
         if st.state == "cached":
-            res.cached.append(s.name)
+            res.cached.append(st.stage)
             continue
         try:
-            _claim(folder, s.name, st.key, outs, force)
-            if on_stage is not None:
-                on_stage(str(folder), s.name)
-            t0 = time.perf_counter()
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")
-                s.run(log, folder, params)
-            res.warnings.extend(f"{s.name}: {w.message}" for w in caught)
-            _done(folder, s.name, st.key, outs, time.perf_counter() - t0)
-            res.ran.append((s.name, time.perf_counter() - t0))
+            res.ran.append((st.stage, _run_step(st, log, folder, params, force, on_stage, res.warnings)))
         except OpalError as err:
-            res.error = f"{s.name}: {err}"
+            res.error = f"{st.stage}: {err}"
             return res
         except OSError as err:
-            res.error = f"{s.name}: {err.filename or log}: {err.strerror or err}"
+            res.error = f"{st.stage}: {err.filename or log}: {err.strerror or err}"
             return res
     return res
+
+
+def _run_step(st: StepPlan, log: Path, folder: Path, params: RunParams, force: bool,
+              on_stage: Callable[[str, str], None] | None, warned: list[str]) -> float:
+    """Run one planned stage between its claim and its manifest; its warnings go to ``warned``.
+    Returns its seconds; raises what the stage raises."""
+    s = stage(st.stage)
+    outs = [folder / ARTIFACTS[o] for o in s.outputs]
+    _claim(folder, s.name, st.key, outs, force)
+    if on_stage is not None:
+        on_stage(str(folder), s.name)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        s.run(log, folder, params)
+    warned.extend(f"{s.name}: {w.message}" for w in caught)
+    _done(folder, s.name, st.key, outs, time.perf_counter() - t0)
+    return time.perf_counter() - t0
+
+
+#: the stages every later one reads: the scan table, the snapshots and the trackers (§4.2)
+DISCOVERY_STAGES = ("ingest", "individuate", "track")
+
+
+def log_of_folder(folder: Path) -> Path:
+    """The log a folder's artifacts were made from: the scan table's recorded source, else the one
+    ``*.mcap`` in the folder."""
+    from .artifacts import read_metadata
+
+    scans = folder / ARTIFACTS["scans"]
+    if scans.exists():
+        src = read_metadata(scans).get("source", {})
+        p = Path(src.get("path", "")) if isinstance(src, dict) else None
+        if p is not None and p.is_file():
+            return p
+    logs = sorted(folder.glob("*.mcap"))
+    if len(logs) == 1:
+        return logs[0]
+    raise InputError(f"{folder}: cannot find the log: the scan table names none that exists and the folder "
+                     f"holds {len(logs)} .mcap files" + (f" ({', '.join(p.name for p in logs)})" if logs else ""))
+
+
+def prepare_discovery(log_or_dir: str | Path, work: str | Path | None = None, params: Any = None,
+                      force: bool = False) -> tuple[Path, Path]:
+    """A folder holding the scan table, the individuation artifacts and the trackers, and its log.
+
+    Given a log: ingest → individuate → track into ``work`` (made if needed) through the stage
+    cache, so a work folder's artifacts are reused only when they were made from this log's
+    content with these parameters (``params``: the ``[discovery]`` parameters, default
+    :class:`DiscoveryParams`); ``force`` re-runs every stage. Given a folder of artifacts beside its
+    log: the stages whose outputs are missing run into it; its artifacts are never replaced.
+    Raises :class:`OpalError` (nothing half-written) for a log a stage cannot read.
+    """
+    from .readers import is_log
+
+    p = Path(log_or_dir)
+    if not p.exists():
+        raise InputError(f"{p}: no such file or folder")
+    if not is_log(p):
+        return _complete_folder(p, params), log_of_folder(p)
+    if work is None:
+        raise ParameterError(f"{p}: a work folder is needed for the artifacts of a log")
+    folder = Path(work)
+    folder.mkdir(parents=True, exist_ok=True)
+    rp = load_run_params()
+    if params is not None:
+        rp = RunParams({**rp.tables, "discovery": params})
+    plan = plan_log(p, folder, rp, force, only=DISCOVERY_STAGES)
+    if plan.error is not None:
+        raise InputError(plan.error)
+    _upstream_ran(plan.steps)
+    warned: list[str] = []
+    for st in plan.steps:
+        if st.state != "cached":
+            _run_step(st, p, folder, rp, force, None, warned)
+    for w in warned:
+        warnings.warn(w, stacklevel=2)
+    return folder, p
+
+
+def _complete_folder(folder: Path, params: Any) -> Path:
+    """Run into a folder of artifacts the discovery stages whose outputs are missing (and every
+    one after the first that runs)."""
+    from .discovery_params import DiscoveryParams
+    from .individuate import individuate
+    from .ingest import ingest
+    from .track import track
+
+    dp = params if params is not None else DiscoveryParams()
+    scans = folder / ARTIFACTS["scans"]
+    redo = not scans.exists()
+    if redo:
+        ingest(log_of_folder(folder), scans, force=True)
+    if redo or not (folder / ARTIFACTS["snapshots"]).exists():
+        individuate(scans, folder, dp, force=True)
+        redo = True
+    if redo or not all((folder / ARTIFACTS[a]).exists() for a in stage("track").outputs):
+        track(folder, dp, force=True)
+    return folder
 
 
 def run_classify_step(folder: str | Path, prev_classes: str | Path | None, key: str, params: RunParams,
@@ -944,4 +1052,5 @@ def params_fingerprint(params: RunParams) -> dict[str, Any]:
 
 
 __all__ = ["LOG_STAGES", "FLEET_STAGES", "Stage", "RunParams", "load_run_params", "run_pipeline", "dry_run",
-           "find_logs", "graph_order", "run_log", "RunReport", "LogResult", "artifact_digest", "folder_digests"]
+           "find_logs", "graph_order", "run_log", "prepare_discovery", "log_of_folder", "DISCOVERY_STAGES",
+           "RunReport", "LogResult", "artifact_digest", "folder_digests"]

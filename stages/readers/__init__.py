@@ -93,6 +93,14 @@ def is_log(path: str | Path) -> bool:
     return p.is_file() or is_rosbag2_folder(p)
 
 
+def require_simulated(log: str | Path, refusal: str) -> None:
+    """Raise :class:`InputError` ``"LOG: a <format>, <refusal>"`` unless ``log`` is an MCAP that
+    `opal simulate` recorded (from the file's head: cheap, before any work)."""
+    fmt = detect_format(log)
+    if fmt != "sim_mcap":
+        raise InputError(f"{log}: a {FORMAT_NAMES.get(fmt, fmt)}, {refusal}")
+
+
 def rosbag2_files(folder: Path) -> list[Path]:
     """The MCAP files of a rosbag2 folder, in order (``metadata.yaml``'s ``relative_file_paths``,
     else the folder's ``*.mcap`` files by their split index)."""

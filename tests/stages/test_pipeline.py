@@ -181,8 +181,62 @@ def test_outputs_not_made_by_the_pipeline_are_not_overwritten(logs: Path, tmp_pa
     (out / "a_discovery").mkdir(parents=True)
     (out / "a_discovery" / "scans.parquet").write_text("mine")
     rep = pl.run_pipeline([logs / "a_discovery.mcap"], out)
-    assert "not made by `opal run`" in rep.failed[0].error
+    assert "not made by opal's stage runner" in rep.failed[0].error
     assert (out / "a_discovery" / "scans.parquet").read_text() == "mine"
+
+
+def test_prepare_discovery_reuses_a_work_folder_only_for_the_same_log_and_parameters(
+        discovery_log: Path, tmp_path: Path):
+    """A work folder shared by two logs (``opal learn-actions A --work W``, then ``B --work W``) once
+    kept A's scan table and trackers for B; now a stage is reused only when its key matches."""
+    from simulator.scenario import simulate
+    from stages.artifacts import read_metadata
+    from stages.discovery_params import DiscoveryParams
+
+    other = tmp_path / "other.mcap"
+    simulate("discovery", 5, other, duration=10.0)
+    work = tmp_path / "w"
+
+    def source() -> str:
+        return read_metadata(work / "scans.parquet")["source"]["path"]
+
+    def stamps() -> dict[str, int]:
+        return {n: (work / n).stat().st_mtime_ns for n in ("scans.parquet", "snapshots.parquet", "tracks.parquet")}
+
+    assert pl.prepare_discovery(discovery_log, work) == (work, discovery_log)
+    assert source() == str(discovery_log)
+    pl.prepare_discovery(other, work)
+    assert source() == str(other)                                   # B's own artifacts, not A's
+    before = stamps()
+    pl.prepare_discovery(other, work)
+    assert stamps() == before                                       # same log, same parameters: cached
+    pl.prepare_discovery(other, work, DiscoveryParams(delta_T=0.3))  # a tracking parameter only
+    after = stamps()
+    assert after["scans.parquet"] == before["scans.parquet"]
+    assert after["snapshots.parquet"] == before["snapshots.parquet"]
+    assert after["tracks.parquet"] != before["tracks.parquet"]
+    assert read_metadata(work / "tracks.parquet")["params"]["delta_T"] == 0.3
+    pl.prepare_discovery(other, work, force=True)
+    assert all(stamps()[n] != after[n] for n in after)              # --force re-runs every stage
+
+
+def test_prepare_discovery_never_replaces_a_folders_own_artifacts(tmp_path: Path, discovery_log: Path):
+    """Given a folder of artifacts beside its log, only the missing stages run into it."""
+    folder = tmp_path / "f"
+    folder.mkdir()
+    log = folder / "d.mcap"
+    shutil.copy(discovery_log, log)
+    assert pl.prepare_discovery(folder) == (folder, log)
+    made = {p.name: p.stat().st_mtime_ns for p in folder.glob("*.parquet")}
+    assert {"scans.parquet", "snapshots.parquet", "tracks.parquet", "track_relations.parquet"} <= set(made)
+    (folder / "tracks.parquet").unlink()
+    pl.prepare_discovery(folder, force=True)
+    again = {p.name: p.stat().st_mtime_ns for p in folder.glob("*.parquet")}
+    assert again["scans.parquet"] == made["scans.parquet"] and again["snapshots.parquet"] == made["snapshots.parquet"]
+    assert "tracks.parquet" in again
+    assert not (folder / ".opal").exists()
+    with pytest.raises(ParameterError, match="work folder"):
+        pl.prepare_discovery(log)
 
 
 def test_cli_run_dry_run_and_failed_logs(done: Path, logs: Path, tmp_path: Path):

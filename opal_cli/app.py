@@ -16,6 +16,7 @@ from typing import Any, TypeVar
 
 import typer
 
+from stages.artifacts import forget_made_folders, remove_made_folders
 from stages.errors import OpalError
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
@@ -33,13 +34,25 @@ def fail(msg: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+_depth = 0      # handled commands running (``opal demo`` calls ``simulate`` and others)
+
+
 def handled(fn: F) -> F:
-    """Turn OpalError (and a few OS errors) into one line on stderr and a non-zero exit."""
+    """Turn OpalError (and a few OS errors) into one line on stderr and a non-zero exit; a command
+    that fails removes the output folders it made that are still empty."""
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        global _depth
+        if _depth == 0:
+            forget_made_folders()
+        _depth += 1
+        ok = False
         try:
-            return fn(*args, **kwargs)
-        except typer.Exit:
+            out = fn(*args, **kwargs)
+            ok = True
+            return out
+        except typer.Exit as ex:
+            ok = ex.exit_code == 0
             raise
         except OpalError as err:
             if os.environ.get("OPAL_DEBUG"):
@@ -51,6 +64,12 @@ def handled(fn: F) -> F:
             if os.environ.get("OPAL_DEBUG"):
                 raise
             fail(f"{err.filename or ''}: {err.strerror or err}".lstrip(": "))
+        finally:
+            _depth -= 1
+            if _depth == 0:
+                if not ok:
+                    remove_made_folders()
+                forget_made_folders()
     return wrapper  # type: ignore[return-value]
 
 

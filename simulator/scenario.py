@@ -159,6 +159,8 @@ def _sub(cls: type, raw: dict[str, Any], key: str, src: str) -> Any:
 
 def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = None) -> Scenario:
     """Read a scenario file and resolve its generators with ``seed``."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ParameterError(f"seed must be a non-negative integer (numpy's SeedSequence), got {seed!r}")
     path = scenario_path(name_or_path)
     raw = load_toml(path)
     src = str(path)

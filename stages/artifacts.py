@@ -25,15 +25,47 @@ from .errors import InputError, OutputError
 OPAL_VERSION = "0.1.0"
 
 
+#: folders :func:`make_folder` created during the current command, outermost first
+_MADE: list[Path] = []
+
+
+def make_folder(path: str | Path) -> Path:
+    """``mkdir -p``, remembering each folder it creates, so that a command that then fails can
+    remove them while they are still empty (:func:`remove_made_folders`)."""
+    p = Path(path)
+    missing = []
+    q = p
+    while not q.exists() and q != q.parent:
+        missing.append(q)
+        q = q.parent
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OutputError(f"{p}: cannot create folder ({err.strerror})") from err
+    _MADE.extend(reversed(missing))
+    return p
+
+
+def forget_made_folders() -> None:
+    """Start a command's record of the folders it made afresh (the earlier ones are kept)."""
+    _MADE.clear()
+
+
+def remove_made_folders() -> None:
+    """Remove, deepest first, the folders made during this command that are still empty; a failed
+    command leaves no empty output folders behind (folders holding anything are kept)."""
+    for q in reversed(_MADE):
+        with contextlib.suppress(OSError):
+            q.rmdir()
+    _MADE.clear()
+
+
 def check_destination(path: str | Path, force: bool) -> Path:
     """Refuse to overwrite an existing result unless ``force``; make the parent folder."""
     p = Path(path)
     if p.exists() and not force:
         raise OutputError(f"{p}: already exists (use --force to overwrite)")
-    try:
-        p.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise OutputError(f"{p.parent}: cannot create folder ({err.strerror})") from err
+    make_folder(p.parent)
     return p
 
 

@@ -56,7 +56,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .artifacts import atomic_path, check_destination, read_metadata, write_results_json
+from .artifacts import atomic_path, check_destination, make_folder, read_metadata, write_results_json
 from .errors import InputError, OpalError, ParameterError
 from .pipeline import log_of_folder, prepare_discovery  # noqa: F401  (prepare_discovery: for the sections)
 
@@ -635,6 +635,12 @@ def load_discovery_inputs(folder: Path, log: Path) -> DiscoveryInputs:
 
     cols = ["time_ns", "pose_x", "pose_y", "pose_theta", "angle_min", "angle_increment", "ranges", "beam_labels"]
     scans = read_scans(folder / "scans.parquet", columns=cols)
+    unlabelled = scans["beam_labels"].null_count
+    if unlabelled:
+        first = int(np.flatnonzero(scans["beam_labels"].is_null().to_numpy(zero_copy_only=False))[0])
+        raise InputError(f"{folder / 'scans.parquet'} (from {log}): {unlabelled} of {scans.num_rows} scans have no "
+                         f"beam labels, the first at row {first}: the discovery evaluation needs the simulator's "
+                         "labels of every scan (a log cut off loses those of its last scan)")
     snap_path = folder / "snapshots.parquet"
     need = ["snapshot_id", "scan_index", "center_x", "center_y", "radius", "beams"]
     if not snap_path.exists():
@@ -742,7 +748,7 @@ def _fmt(v: Any) -> str:
 
 def write_report(sec_dir: Path, results: dict[str, Any], tables: dict[str, Any], log: Path, folder: Path) -> None:
     """``report.md`` (tables) and ``results.json`` (flat), both written atomically."""
-    sec_dir.mkdir(parents=True, exist_ok=True)
+    make_folder(sec_dir)
     lines = [f"# Discovery evaluation: {results.get('scenario') or log.name}, seed {results.get('seed')}", "",
              f"Log `{log}`, artifacts in `{folder}`; {results['scans']} scans.", "",
              "## Targets", "", "| target | measured | met |", "|---|---|---|"]

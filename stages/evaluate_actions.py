@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from .artifacts import atomic_path, write_results_json
+from .artifacts import atomic_path, make_folder, write_results_json
 from .errors import InputError
 from .evaluate import section, section_folders  # noqa: F401
 
@@ -456,7 +456,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
             check_babbling_log(p)
     sec_dir, work = section_folders("actions", out, work, force)
     if not one:
-        src.mkdir(parents=True, exist_ok=True)
+        make_folder(src)
         missing = [(s, str(p), duration) for s, p in logs.items() if not p.exists()]
         if missing:
             with ProcessPoolExecutor(max(1, min(workers, len(missing)))) as ex:
@@ -794,7 +794,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
               "can jump by a half turn; a heading action, where one is listed, is not judged in Table 6.3 "
               "(the thesis has "
               "none to compare with).", ""]
-    sec_dir.mkdir(parents=True, exist_ok=True)
+    make_folder(sec_dir)
     with atomic_path(sec_dir / "report.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
     write_results_json(sec_dir / "results.json", results)

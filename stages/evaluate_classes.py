@@ -65,7 +65,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .artifacts import atomic_path, write_results_json
+from .artifacts import atomic_path, make_folder, write_results_json
 from .errors import InputError, ParameterError
 from .evaluate import (_fmt, check_simulated, check_targets, prepare_discovery, read_ground_truth, section,
                        section_folders)
@@ -448,7 +448,7 @@ def run_sweep(base: LogData, dparams: Any, sparams: Any, ev: ClassesEvalParams, 
                     from . import individuate as ind
 
                     sub = work / f"sweep_{name}_{f:g}"
-                    sub.mkdir(parents=True, exist_ok=True)
+                    make_folder(sub)
                     ind.individuate(base.folder / "scans.parquet", sub, dp, force=True)
                     data = LogData(sub, base.log, base.scans, _read_snapshots(sub), base.truth)
                 data.tracks = _track_in_memory(data, dp)
@@ -518,7 +518,7 @@ def evaluate_log(log: Path, folder: Path, dparams: Any, sparams: Any, ev: Classe
     from .classify import classify
     from .perceive_shapes import learn_shapes
 
-    folder.mkdir(parents=True, exist_ok=True)
+    make_folder(folder)
     prepare_discovery(log, folder, dparams, True)
     data = _read_folder(folder, log)
     data.tracks = pq.read_table(folder / "tracks.parquet", columns=["tracker_id", "snapshot_id", "scan_index",
@@ -565,7 +565,7 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
         if sec_dir is not None:
             from .figures_shapes import fig_4_4, fig_4_5
 
-            sec_dir.mkdir(parents=True, exist_ok=True)
+            make_folder(sec_dir)
             fig_4_4(work / name / "classes.parquet", sec_dir / f"fig_4_4_{name}.png")
             fig_4_5(work / name, sec_dir / f"fig_4_5_{name}.png")
         if first is None:
@@ -628,7 +628,7 @@ def write_report(sec_dir: Path, results: dict[str, Any], per: dict[str, dict[str
                  tables: dict[str, dict[str, Any]], sweep_rows: list[dict[str, Any]],
                  logs: list[tuple[str, Path, bool]], work: Path) -> None:
     """``report.md`` (tables) and ``results.json`` (flat), both written atomically."""
-    sec_dir.mkdir(parents=True, exist_ok=True)
+    make_folder(sec_dir)
     L = ["# Shape models and classes (thesis §4.2.3–§4.2.4, §4.3)", "",
          f"Logs: {', '.join(f'`{p}`' for _, p, _ in logs)}; artifacts in `{work}`; "
          f"{results['eval_s']:.0f} s.", "",

@@ -57,7 +57,7 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from .artifacts import atomic_path, check_destination, write_results_json
+from .artifacts import atomic_path, check_destination, make_folder, write_results_json
 from .errors import InputError
 from .evaluate import section
 
@@ -219,7 +219,7 @@ def run_stages(log: Path, folder: Path, params: Any, ingest_params: Any = None) 
     from .ingest import ingest
     from .track import track
 
-    folder.mkdir(parents=True, exist_ok=True)
+    make_folder(folder)
     t0 = time.perf_counter()
     ingest(log, folder / "scans.parquet", ingest_params, force=True)
     individuate(folder / "scans.parquet", folder, params, force=True)
@@ -479,7 +479,7 @@ def evaluate_real(log_or_dir: str | Path | None = None, out: str | Path | None =
     sec = _report_dir(data, out)
     check_destination(sec / "results.json", force)
     check_destination(sec / "report.md", force)
-    sec.mkdir(parents=True, exist_ok=True)
+    make_folder(sec)
     wk = Path(work) if work is not None else sec / "work"
     t0 = time.perf_counter()
     results: dict[str, Any] = {"data": str(data), "gate_m": gate, "leg_pairing_m": LEG_PAIRING_M,

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .artifacts import atomic_path, write_results_json
+from .artifacts import atomic_path, make_folder, write_results_json
 from .errors import InputError, OpalError
 from .evaluate import (section, read_ground_truth, prepare_discovery, check_targets, check_simulated,  # noqa: F401
                        section_folders, _fmt)
@@ -450,7 +450,7 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
     for k, v in ev.__dict__.items():
         res[f"eval.{k}"] = list(v) if isinstance(v, tuple) else v
     if sec_dir is not None:
-        sec_dir.mkdir(parents=True, exist_ok=True)
+        make_folder(sec_dir)
         firsts = {}
         for i, o in enumerate(obj):
             firsts.setdefault(o, i)

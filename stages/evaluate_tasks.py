@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from .artifacts import atomic_path, check_destination, write_results_json
-from .errors import OpalError
+from .artifacts import atomic_path, check_destination, make_folder, write_results_json
+from .errors import InputError, OpalError
 from .evaluate import section, _mean  # noqa: F401
 
 # ---------------------------------------------------------------------------------------------
@@ -98,13 +98,20 @@ def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, run
     plan and its steps on ``/plan``)."""
     from concurrent.futures import ProcessPoolExecutor
 
-    src = Path(log_or_dir)
-    actions = str(src) if src.is_file() and src.suffix == ".json" else None
-    out = Path(out) if out is not None else (src if src.is_dir() else src.parent)
+    from .learn_actions import read_actions
+
+    src = Path(log_or_dir)          # the report folder (made if need be), or learned actions
+    actions = str(src) if src.suffix == ".json" and not src.is_dir() else None
+    if actions is not None:
+        if not src.is_file():
+            raise InputError(f"{src}: no such file (the tasks section takes a report folder, or an actions.json "
+                             "of learned actions)")
+        read_actions(actions)      # a bad actions file is refused before the report folder is made
+    out = Path(out) if out is not None else (src.parent if actions is not None else src)
     sec = out / "tasks"
     check_destination(sec / "results.json", force)
     check_destination(sec / "report.md", force)
-    sec.mkdir(parents=True, exist_ok=True)
+    make_folder(sec)
     jobs = [(task, law, k, TURN_SPAN * k / runs, str(sec / f"{task}_{law}_{k}.mcap") if record else None, actions)
             for task in tasks for law in laws for k in range(runs)]
     for j in jobs:            # --force: the runs' logs are rewritten too

@@ -481,9 +481,9 @@ def individuate(scans: str | Path, out_dir: str | Path, params: DiscoveryParams 
     dests = [out / GRID_FILE, out / SNAPSHOTS_FILE, out / LABELS_FILE]
     if overlay is not None:
         dests.append(Path(overlay))
+    read_table(src, SCAN_SCHEMA, "scan", columns=[])      # the schema check, reading no data (nor a folder made)
     for d in dests:
         check_destination(d, force)
-    read_table(src, SCAN_SCHEMA, "scan", columns=[])      # the schema check, reading no data
     sv = survey(src, params)
     if sv.n_scans == 0:
         raise InputError(f"{src}: no scans")

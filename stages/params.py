@@ -38,14 +38,17 @@ def validate(obj: Any) -> None:
     for f in dataclasses.fields(obj):
         v = getattr(obj, f.name)
         lo, hi = f.metadata.get("lo"), f.metadata.get("hi")
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            continue
-        if isinstance(v, float) and math.isnan(v):
-            raise ParameterError(f"{name}.{f.name} is NaN")
-        if lo is not None and v < lo:
-            raise ParameterError(f"{name}.{f.name} = {v} is below its minimum {lo} {f.metadata['unit']}")
-        if hi is not None and v > hi:
-            raise ParameterError(f"{name}.{f.name} = {v} is above its maximum {hi} {f.metadata['unit']}")
+        # a tuple of numbers (seeds, sizes): each element against the range
+        values = v if isinstance(v, (tuple, list)) else (v,)
+        for x in values:
+            if isinstance(x, bool) or not isinstance(x, (int, float)):
+                continue
+            if isinstance(x, float) and math.isnan(x):
+                raise ParameterError(f"{name}.{f.name} is NaN")
+            if lo is not None and x < lo:
+                raise ParameterError(f"{name}.{f.name} = {x} is below its minimum {lo} {f.metadata['unit']}".rstrip())
+            if hi is not None and x > hi:
+                raise ParameterError(f"{name}.{f.name} = {x} is above its maximum {hi} {f.metadata['unit']}".rstrip())
 
 
 def to_dict(obj: Any) -> dict[str, Any]:

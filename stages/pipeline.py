@@ -66,7 +66,7 @@ from dataclasses import dataclass, field as dc_field
 from pathlib import Path
 from typing import Any
 
-from .artifacts import OPAL_VERSION, atomic_path
+from .artifacts import OPAL_VERSION, atomic_path, make_folder
 from .errors import InputError, OpalError, OutputError, ParameterError
 from .params import from_dict, load_toml, to_dict
 
@@ -512,9 +512,9 @@ def run_log(log: str | Path, folder: str | Path, params: RunParams, force: bool 
     log, folder = Path(log), Path(folder)
     res = LogResult(str(log), str(folder))
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        res.error = f"{folder}: cannot create folder ({err.strerror})"
+        make_folder(folder)
+    except OpalError as err:
+        res.error = str(err)
         return res
     plan = plan_log(log, folder, params, force, only=only)
     if plan.error is not None:
@@ -597,7 +597,7 @@ def prepare_discovery(log_or_dir: str | Path, work: str | Path | None = None, pa
     if work is None:
         raise ParameterError(f"{p}: a work folder is needed for the artifacts of a log")
     folder = Path(work)
-    folder.mkdir(parents=True, exist_ok=True)
+    make_folder(folder)
     rp = load_run_params()
     if params is not None:
         rp = RunParams({**rp.tables, "discovery": params})
@@ -777,10 +777,7 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
         raise ParameterError(f"--workers must be at least 1, not {workers}")
     logs = find_logs(paths)
     out = Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise OutputError(f"{out}: cannot create folder ({err.strerror})") from err
+    make_folder(out)
     folders = log_folders(logs, out)
     client = _connect(scheduler) if scheduler else None
     try:

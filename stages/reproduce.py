@@ -36,10 +36,10 @@ from dataclasses import dataclass, field as dc_field, replace
 from pathlib import Path
 from typing import Any
 
-from .artifacts import OPAL_VERSION, atomic_path, check_destination, write_results_json
+from .artifacts import OPAL_VERSION, atomic_path, check_destination, make_folder, write_results_json
 from .errors import OpalError, ParameterError
 from .evaluate import _COMPARE
-from .params import field, to_dict
+from .params import field, to_dict, validate
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGETS_FILE = ROOT / "data" / "reference" / "targets.toml"
@@ -50,22 +50,25 @@ SECTION_ORDER = ("discovery", "classes", "shapes", "actions", "tasks", "real")
 class ReproParams:
     """What the reproduction simulates and runs (ours; the thesis's experiment sizes by default)."""
 
-    discovery_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), doc="seeds of the discovery scenario (ch. 4)")
+    discovery_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), lo=0, doc="seeds of the discovery scenario (ch. 4)")
     discovery_duration: float = field(0.0, unit="s", lo=0.0, doc="length of each discovery log; 0 = the whole "
                                                                  "scenario")
-    classes_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), doc="discovery seeds the classes section uses")
+    classes_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), lo=0, doc="discovery seeds the classes section uses")
     circling_scenario: str = field("circling", doc="the chapter-5 scenario: circling (ten objects) or "
                                                    "circling_quick (four)")
-    circling_seed: int = field(1, doc="seed of the circling scenario (ch. 5)")
+    circling_seed: int = field(1, lo=0, doc="seed of the circling scenario (ch. 5)")
     circling_duration: float = field(0.0, unit="s", lo=0.0, doc="length of the circling log; 0 = all ten "
                                                                 "objects × five observations")
-    babbling_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), doc="seeds of the babbling scenario (ch. 6)")
+    babbling_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), lo=0, doc="seeds of the babbling scenario (ch. 6)")
     babbling_duration: float = field(0.0, unit="s", lo=0.0, doc="length of each babbling log; 0 = the whole "
                                                                 "scenario (about 10 min)")
     sweep_params: tuple[str, ...] = field((), doc="parameters of the classes section's ±20 % sweep (empty: all)")
     task_runs: int = field(10, lo=1, hi=100, doc="runs of each task with each control law (Tables 6.1, 6.2)")
     real_parts: tuple[str, ...] = field(("positive1", "demo", "freiburg", "intel"), doc="real-log parts")
     workers: int = field(2, lo=1, hi=256, doc="worker processes the sections may use")
+
+    def __post_init__(self) -> None:
+        validate(self)
 
 
 PROFILES: dict[str, ReproParams] = {
@@ -130,7 +133,7 @@ def simulate_log(scenario: str, seed: int, logs: Path, duration: float = 0.0) ->
     name = f"{scenario}_seed{seed}" + (f"_{duration:g}s" if duration else "") + ".mcap"
     p = logs / name
     if not p.exists():
-        logs.mkdir(parents=True, exist_ok=True)
+        make_folder(logs)
         with atomic_path(p) as tmp:
             simulate(scenario, seed, tmp, duration=duration or None)
     return p
@@ -202,7 +205,7 @@ def run_classes(report: Path, logs: Path, rp: ReproParams, force: bool, targets:
                            sweep_params=rp.sweep_params or None)
     if rp.discovery_duration:  # the section names its logs by seed only: keep shortened ones apart
         logs = logs / f"classes_{rp.discovery_duration:g}s"
-    logs.mkdir(parents=True, exist_ok=True)
+    make_folder(logs)
     return evaluate_classes(logs, report, ev=ev, force=force)
 
 
@@ -273,7 +276,7 @@ def _demote(md: str) -> str:
 
 
 def _write_section(sec: Path, results: dict[str, Any], lines: list[str], force: bool) -> None:
-    sec.mkdir(parents=True, exist_ok=True)
+    make_folder(sec)
     check_destination(sec / "report.md", force)
     with atomic_path(sec / "report.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
@@ -426,7 +429,7 @@ def reproduce(report: str | Path, profile: str = "full", *, sections: tuple[str,
     report = Path(report)
     if (report / "index.md").exists() and not force:
         raise OpalError(f"{report / 'index.md'}: already exists (use --force to overwrite)")
-    report.mkdir(parents=True, exist_ok=True)
+    make_folder(report)
     targets = load_targets()
     logs = report / "logs"
     t0 = time.perf_counter()

@@ -30,6 +30,10 @@ def test_errors_are_one_line(tmp_path: Path):
     r = runner.invoke(app, ["simulate", "nowhere", "--out", str(tmp_path / "x.mcap")])
     assert r.exit_code == 2 and "unknown scenario 'nowhere'" in r.output
     assert not (tmp_path / "x.mcap").exists()
+    r = runner.invoke(app, ["simulate", "tasks", "--seed", "-1", "--out", str(tmp_path / "x.mcap")])
+    assert r.exit_code == 2 and "Traceback" not in r.output
+    assert "seed must be a non-negative integer" in r.output and r.output.strip().count("\n") == 0
+    assert not (tmp_path / "x.mcap").exists()
 
 
 def test_scenarios_listed():
@@ -45,3 +49,25 @@ def test_demo_runs(tmp_path: Path):
     for name in ("discovery/fig_4_1_scan359.png", "discovery/fig_4_6.png", "discovery/overlay.mcap",
                  "report/discovery/results.json"):
         assert (tmp_path / name).exists(), name
+
+
+def test_a_failed_command_leaves_no_folder_it_made(tmp_path: Path):
+    """The output folders a command makes are removed when it fails while they are still empty;
+    those that hold something, and those of a command that succeeds, are kept."""
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not a log")
+    for args in (["ingest", str(bad), "--out", str(tmp_path / "a" / "b" / "scans.parquet")],
+                 ["individuate", str(bad), "--out", str(tmp_path / "a" / "b")],
+                 ["learn-actions", str(bad), "--out", str(tmp_path / "a" / "b" / "actions.json")],
+                 ["simulate", "tasks", "--seed", "-1", "--out", str(tmp_path / "a" / "b" / "x.mcap")]):
+        r = runner.invoke(app, args)
+        assert r.exit_code == 2 and "opal: error:" in r.output, (args, r.output)
+        assert not (tmp_path / "a").exists(), args
+    keep = tmp_path / "a" / "keep"
+    keep.mkdir(parents=True)
+    (keep / "mine.txt").write_text("mine")
+    r = runner.invoke(app, ["ingest", str(bad), "--out", str(keep / "new" / "scans.parquet")])
+    assert r.exit_code == 2 and not (keep / "new").exists() and (keep / "mine.txt").read_text() == "mine"
+    r = runner.invoke(app, ["simulate", "tasks", "--seed", "2", "--duration", "1", "--out",
+                            str(tmp_path / "c" / "d" / "t.mcap")])
+    assert r.exit_code == 0 and (tmp_path / "c" / "d" / "t.mcap").is_file()

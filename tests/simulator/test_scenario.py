@@ -113,6 +113,9 @@ def test_bad_scenario_file(tmp_path: Path):
     p.write_text('[laser]\nrange_max = -3.0\n')
     with pytest.raises(ParameterError, match="range_max"):
         load_scenario(str(p))
+    for seed in (-1, 1.5, "2"):       # numpy's SeedSequence takes non-negative integers only
+        with pytest.raises(ParameterError, match="seed must be a non-negative integer"):
+            load_scenario("tasks", seed=seed)  # type: ignore[arg-type]
 
 
 def test_simulate_refuses_to_overwrite(tmp_path: Path):

@@ -182,6 +182,26 @@ def test_figures_refuse_a_log_without_labels():
                                           truth({1: ("object", [(0, 0.0, 0.0)])})))
 
 
+def test_a_scan_table_with_one_unlabelled_scan_is_refused_naming_it(discovery_log: Path, tmp_path: Path):
+    """A simulated log cut off after its last scan but before that scan's labels: ingest keeps the
+    scan (labels null); the evaluation names the table, the log, the count and the first row."""
+    import pyarrow.parquet as pq
+
+    from stages.evaluate import load_discovery_inputs
+    from stages.pipeline import prepare_discovery
+
+    folder, log = prepare_discovery(discovery_log, tmp_path / "w")
+    path = folder / "scans.parquet"
+    t = pq.read_table(path)
+    labels = t["beam_labels"].to_pylist()
+    labels[-1] = None
+    col = t.schema.get_field_index("beam_labels")
+    pq.write_table(t.set_column(col, "beam_labels", pa.array(labels, pa.list_(pa.int32()))), path)
+    with pytest.raises(InputError, match=rf"scans.parquet \(from .*\): 1 of {t.num_rows} scans have no beam labels, "
+                                         rf"the first at row {t.num_rows - 1}"):
+        load_discovery_inputs(folder, log)
+
+
 def test_ground_truth_from_a_simulated_log(discovery_log: Path):
     gt = read_ground_truth(discovery_log)
     assert gt.scenario == "discovery" and gt.seed == 1

@@ -63,3 +63,15 @@ def test_runs_turn_the_object_through_a_half_turn(tmp_path, monkeypatch):
     et.evaluate_tasks(tmp_path, runs=4, laws=("closed",), tasks=("move",), workers=1, record=False)
     assert sorted(seen) == pytest.approx([0.0, math.pi / 4, math.pi / 2, 3 * math.pi / 4])
     assert "turned by k·45°" in (tmp_path / "tasks" / "report.md").read_text()
+
+
+def test_learned_actions_are_checked_before_the_report_folder_is_made(tmp_path):
+    from stages.errors import InputError
+
+    with pytest.raises(InputError, match="missing.json: no such file"):
+        et.evaluate_tasks(tmp_path / "missing.json", tmp_path / "r", runs=1, workers=1)
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"x": 1}')
+    with pytest.raises(InputError, match="bad.json: not an actions file"):
+        et.evaluate_tasks(bad, tmp_path / "r", runs=1, workers=1)
+    assert not (tmp_path / "r").exists()

@@ -86,3 +86,10 @@ def test_reproduction_bad_input(tmp_path: Path):
     assert r.exit_code == 2 and "unknown section" in r.output and "Traceback" not in r.output
     r = runner.invoke(app, ["evaluate", "discovery"])
     assert r.exit_code == 2 and "needs a LOG_OR_DIR" in r.output
+
+
+def test_repro_params_check_every_seed():
+    from stages.reproduce import ReproParams
+
+    with pytest.raises(ParameterError, match=r"ReproParams.babbling_seeds = -2 is below its minimum 0"):
+        ReproParams(babbling_seeds=(1, -2))

@@ -702,17 +702,25 @@ def find_logs(paths: Iterable[str | Path]) -> list[Path]:
     folder searched (not recursively) for logs, in name order."""
     from .readers import is_rosbag2_folder
 
+    def logs_in(folder: Path) -> list[Path]:
+        return sorted(q for q in folder.iterdir()
+                      if (q.is_file() and q.name.endswith(LOG_SUFFIXES) and not q.name.startswith("."))
+                      or is_rosbag2_folder(q))
+
     out: list[Path] = []
     for p in map(Path, paths):
         if not p.exists():
             raise InputError(f"{p}: no such file or folder")
         if p.is_dir() and not is_rosbag2_folder(p):
-            found = sorted(q for q in p.iterdir()
-                           if (q.is_file() and q.name.endswith(LOG_SUFFIXES) and not q.name.startswith("."))
-                           or is_rosbag2_folder(q))
+            found = logs_in(p)
             if not found:
+                below = {q.name: len(logs_in(q)) for q in sorted(p.iterdir())
+                         if q.is_dir() and not q.name.startswith(".") and not is_rosbag2_folder(q)}
+                below = {k: n for k, n in below.items() if n}
+                hint = (f"; its subfolders hold some (not searched: name them): "
+                        + ", ".join(f"{k}/ ({n})" for k, n in below.items())) if below else ""
                 raise InputError(f"{p}: no logs in this folder (looked for {', '.join(LOG_SUFFIXES)} and "
-                                 "rosbag2 folders)")
+                                 f"rosbag2 folders){hint}")
             out.extend(found)
         else:
             out.append(p)

@@ -281,6 +281,10 @@ def test_bad_parameters_and_paths(tmp_path: Path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(InputError, match="no logs in this folder"):
         pl.find_logs([tmp_path / "empty"])
+    (tmp_path / "empty" / "sub").mkdir()
+    (tmp_path / "empty" / "sub" / "x.mcap").write_bytes(b"")
+    with pytest.raises(InputError, match=r"no logs in this folder .*its subfolders hold some .*: sub/ \(1\)"):
+        pl.find_logs([tmp_path / "empty"])
     with pytest.raises(ParameterError, match="workers"):
         pl.run_pipeline([tmp_path], tmp_path / "o", workers=0)
     assert OutputError  # imported for the error-path tests above

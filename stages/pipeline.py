@@ -717,7 +717,7 @@ def find_logs(paths: Iterable[str | Path]) -> list[Path]:
                 below = {q.name: len(logs_in(q)) for q in sorted(p.iterdir())
                          if q.is_dir() and not q.name.startswith(".") and not is_rosbag2_folder(q)}
                 below = {k: n for k, n in below.items() if n}
-                hint = (f"; its subfolders hold some (not searched: name them): "
+                hint = ("; its subfolders hold some (not searched: name them): "
                         + ", ".join(f"{k}/ ({n})" for k, n in below.items())) if below else ""
                 raise InputError(f"{p}: no logs in this folder (looked for {', '.join(LOG_SUFFIXES)} and "
                                  f"rosbag2 folders){hint}")

@@ -505,10 +505,10 @@ class LogResult:
 
 
 def run_log(log: str | Path, folder: str | Path, params: RunParams, force: bool = False,
-            on_stage: Callable[[str, str], None] | None = None, only: Sequence[str] | None = None) -> LogResult:
-    """Run the stages ``log`` needs (``only`` those named and their upstream) into ``folder``
-    (cached ones are skipped). Never raises for the log's own problems: the error is in the
-    result. ``on_stage(folder, stage)`` (in-process runs only) hears of each stage as it starts."""
+            on_stage: Callable[[str, str], None] | None = None) -> LogResult:
+    """Run the stages ``log`` needs into ``folder`` (cached ones are skipped). Never raises for
+    the log's own problems: the error is in the result. ``on_stage(folder, stage)`` (in-process
+    runs only) hears of each stage as it starts."""
     log, folder = Path(log), Path(folder)
     res = LogResult(str(log), str(folder))
     try:
@@ -516,7 +516,7 @@ def run_log(log: str | Path, folder: str | Path, params: RunParams, force: bool 
     except OpalError as err:
         res.error = str(err)
         return res
-    plan = plan_log(log, folder, params, force, only=only)
+    plan = plan_log(log, folder, params, force)
     if plan.error is not None:
         res.error = plan.error
         return res
@@ -550,8 +550,9 @@ def _run_step(st: StepPlan, log: Path, folder: Path, params: RunParams, force: b
         warnings.simplefilter("always")
         s.run(log, folder, params)
     warned.extend(f"{s.name}: {w.message}" for w in caught)
-    _done(folder, s.name, st.key, outs, time.perf_counter() - t0)
-    return time.perf_counter() - t0
+    seconds = time.perf_counter() - t0
+    _done(folder, s.name, st.key, outs, seconds)
+    return seconds
 
 
 #: the stages every later one reads: the scan table, the snapshots and the trackers (§4.2)

@@ -19,13 +19,14 @@ def learn_actions_cmd(
     work: Path = typer.Option(None, "--work", help="folder for each log's artifacts (default: OUT-work/ beside "
                                                   "--out)"),
     force: bool = typer.Option(False, "--force", help="overwrite --out and recompute every log's artifacts in --work"),
+    workers: int = typer.Option(1, "--workers", help="processes for the logs' percepts (one log each)"),
 ) -> None:
     """Run ingest → individuate → track → percepts on each log, learn the object's actions from the
     concatenated percepts and write them; print them laid out like Fig. 6.2."""
     from stages.filters import learn_from_logs
     from stages.learn_actions import render_actions
 
-    res = learn_from_logs(logs, out, work=work, utility=utility, force=force)
+    res = learn_from_logs(logs, out, work=work, utility=utility, force=force, workers=workers)
     for n in res.notes:
         typer.echo(n)
     for u in res.unlearned:

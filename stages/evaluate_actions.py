@@ -359,11 +359,6 @@ def _heading_turns(table: Any, min_deg: float = 10.0) -> int:
     return int(np.sum(ok & (d > math.radians(min_deg))))
 
 
-def _babbling_percepts(job: tuple[str, str, bool]) -> str:
-    from .filters import extract_percepts
-
-    log, work, force = job
-    return str(extract_percepts(log, work=work, force=force))
 
 
 def _simulate_job(job: tuple[Any, ...]) -> str:
@@ -443,7 +438,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     from concurrent.futures import ProcessPoolExecutor
 
     from .filters import (LOCATION_SOURCE, HEADING_SOURCE, OBJECT_THETA_SOURCE, check_babbling_log, percept_sequence,
-                          percepts_metadata, read_percepts, explain_unlearned)
+                          percepts_job, percepts_metadata, read_percepts, explain_unlearned)
     from .learn_actions import (UTILITIES, ActionLearningParams, check_adequacy, format_control, learn_action,
                                 render_actions)
     from .readers import is_log
@@ -461,9 +456,9 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
         if missing:
             with ProcessPoolExecutor(max(1, min(workers, len(missing)))) as ex:
                 list(ex.map(_simulate_job, missing))
-    jobs = [(str(p), str(work / f"seed{s}"), force) for s, p in logs.items()]
+    jobs = [(str(p), str(work / f"seed{s}"), force, None) for s, p in logs.items()]
     with ProcessPoolExecutor(max(1, min(workers, len(jobs)))) as ex:
-        paths = dict(zip(logs, ex.map(_babbling_percepts, jobs)))
+        paths = {s: path for s, (path, _) in zip(logs, ex.map(percepts_job, jobs))}
     results: dict[str, Any] = {"scenario": "babbling", "seeds": ",".join(str(s) for s in logs)}
     per: dict[int, dict[str, dict[str, tuple[Any, Any]]]] = {}
     eps: dict[str, list[float]] = {"angle": [], "distance": [], "location": []}

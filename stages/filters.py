@@ -862,11 +862,25 @@ class LearnResult:
     path: Path | None
 
 
+def percepts_job(job: tuple[str, str | None, bool, FilterParams | None]) -> tuple[str, list[str]]:
+    """``(log or folder, work or None, force, filter params)`` → (the percepts written, the warnings
+    raised meanwhile): :func:`extract_percepts` as a process-pool job (warnings do not cross
+    processes, so they come back as text)."""
+    import warnings
+
+    log, work, force, fp = job
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        path = extract_percepts(log, params=fp, work=work, force=force)
+    return str(path), [str(w.message) for w in caught]
+
+
 def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | Path | None = None,
                     utility: str = "u", force: bool = False, filter_params: FilterParams | None = None,
-                    params: Any = None) -> LearnResult:
-    """Percepts of every log (each in ``work/<log stem>``, default beside ``out``), concatenated
-    (trials of different logs are different segments), actions learned and written to ``out``.
+                    params: Any = None, workers: int = 1) -> LearnResult:
+    """Percepts of every log (each in ``work/<log stem>``, default beside ``out``; ``workers``
+    processes take a log each), concatenated (trials of different logs are different segments),
+    actions learned and written to ``out``.
 
     Logs in which the object is never perceived are left out with a note. Raises
     :class:`InputError` (writing nothing) when no action at all can be learned, naming why for each.
@@ -876,6 +890,8 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     from .pipeline import log_of_folder
     from .readers import is_log
 
+    if workers < 1:
+        raise ParameterError(f"--workers must be at least 1, not {workers}")
     dest = check_destination(out, force)
     p = params if params is not None else ActionLearningParams(utility=utility)
     if params is not None and utility != p.utility:
@@ -891,14 +907,26 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
         one = is_log(lp)
         check_babbling_log(lp if one else log_of_folder(lp))
         given.append((lp, one))
-    paths = []
+    jobs = []
     stems: dict[str, int] = {}
     for lp, one in given:
         name = lp.stem if lp.is_file() else lp.name
         stems[name] = stems.get(name, 0) + 1
         sub = base / (name if stems[name] == 1 else f"{name}-{stems[name]}")
-        paths.append(extract_percepts(lp, params=filter_params, work=sub if one else None, force=force))
-    return learn_from_percepts(paths, [Path(g) for g in logs], dest, p, force=force)
+        jobs.append((str(lp), str(sub) if one else None, force, filter_params))
+    if workers > 1 and len(jobs) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(min(workers, len(jobs))) as ex:
+            done = list(ex.map(percepts_job, jobs))
+    else:
+        done = [percepts_job(j) for j in jobs]
+    import warnings
+
+    for _, caught in done:
+        for w in caught:
+            warnings.warn(w, stacklevel=2)
+    return learn_from_percepts([Path(d[0]) for d in done], [Path(g) for g in logs], dest, p, force=force)
 
 
 def learn_from_percepts(percepts: Sequence[Path], logs: Sequence[Path], dest: str | Path, params: Any,

@@ -65,6 +65,23 @@ def test_cli_writes_actions_and_refuses_to_overwrite(short_log: Path, tmp_path: 
     assert json.loads(out.read_text())["params"]["utility"] == "accuracy"
 
 
+def test_cli_workers_give_the_same_actions(short_log: Path, tmp_path: Path) -> None:
+    import shutil
+
+    other = tmp_path / "other.mcap"
+    shutil.copy(short_log, other)
+    outs = []
+    for n in (1, 2):
+        out = tmp_path / f"w{n}" / "actions.json"
+        r = runner.invoke(app, ["learn-actions", str(short_log), str(other), "--out", str(out), "--workers", str(n)])
+        assert r.exit_code == 0, r.output
+        assert (out.parent / "actions-work" / "other" / "percepts.parquet").is_file()
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1]
+    r = runner.invoke(app, ["learn-actions", str(short_log), "--out", str(tmp_path / "w0.json"), "--workers", "0"])
+    assert r.exit_code == 2 and "--workers must be at least 1" in r.output and not (tmp_path / "w0.json").exists()
+
+
 def test_cli_unknown_utility(short_log: Path, tmp_path: Path) -> None:
     r = runner.invoke(app, ["learn-actions", str(short_log), "--out", str(tmp_path / "a.json"), "--utility", "nope"])
     assert r.exit_code != 0 and "valid:" in r.output

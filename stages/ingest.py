@@ -229,7 +229,7 @@ def _decode_beam_labels(data: memoryview) -> tuple[int, np.ndarray]:
     (the layout :func:`simulator.record.encode_beam_labels` writes); other layouts walk the fields."""
     if len(data) > 10 and data[0] == 0x09 and data[9] == 0x12:
         (t,) = _U64.unpack_from(data, 1)
-        ln, off = mcap_io._varint(data, 10)
+        ln, off = pb_columnar.varint(data, 10)
         return int(t), np.frombuffer(data[off:off + ln], dtype="<i4")
     f = mcap_io.pb_fields(data)
     t = f.get(1)

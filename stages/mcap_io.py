@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .pb_columnar import varint
 
 MAGIC = b"\x89MCAP0\r\n"
 
@@ -301,17 +302,6 @@ class McapReader:
 # protobuf wire format, just enough to pull fields out of small known messages quickly
 
 
-def _varint(buf: bytes | memoryview, off: int) -> tuple[int, int]:
-    result = shift = 0
-    while True:
-        b = buf[off]
-        off += 1
-        result |= (b & 0x7F) << shift
-        if b < 0x80:
-            return result, off
-        shift += 7
-
-
 def pb_fields(buf: bytes | memoryview) -> dict[int, int | float | memoryview | tuple[int, int]]:
     """Top-level fields of a protobuf message: number → value.
 
@@ -323,15 +313,15 @@ def pb_fields(buf: bytes | memoryview) -> dict[int, int | float | memoryview | t
     off, n = 0, len(buf)
     mv = memoryview(buf)
     while off < n:
-        key, off = _varint(mv, off)
+        key, off = varint(mv, off)
         num, wt = key >> 3, key & 7
         if wt == 0:
-            out[num], off = _varint(mv, off)
+            out[num], off = varint(mv, off)
         elif wt == 1:
             out[num] = mv[off:off + 8]
             off += 8
         elif wt == 2:
-            ln, off = _varint(mv, off)
+            ln, off = varint(mv, off)
             out[num] = mv[off:off + ln]
             off += ln
         elif wt == 5:
@@ -357,10 +347,10 @@ def laserscan_fields(buf: bytes | memoryview) -> tuple[int, float, float, np.nda
         key = mv[off]
         off += 1
         if key & 0x80:  # all LaserScan keys are one byte; be correct anyway
-            key, off = _varint(mv, off - 1)
+            key, off = varint(mv, off - 1)
         num, wt = key >> 3, key & 7
         if wt == 2:
-            ln, off = _varint(mv, off)
+            ln, off = varint(mv, off)
             if num == 6:
                 ranges = np.frombuffer(mv[off:off + ln], dtype="<f8")
             elif num == 1:
@@ -373,7 +363,7 @@ def laserscan_fields(buf: bytes | memoryview) -> tuple[int, float, float, np.nda
                 (a1,) = _F64.unpack_from(mv, off)
             off += 8
         elif wt == 0:
-            _, off = _varint(mv, off)
+            _, off = varint(mv, off)
         elif wt == 5:
             off += 4
         else:
@@ -384,26 +374,13 @@ def laserscan_fields(buf: bytes | memoryview) -> tuple[int, float, float, np.nda
 _D_AT = _F64.unpack_from
 
 
-def _varint_b(b: bytes, off: int) -> tuple[int, int]:
-    """A varint from ``bytes`` (faster to index than a memoryview), one-byte case first."""
-    x = b[off]
-    if x < 0x80:
-        return x, off + 1
-    result, shift, off = x & 0x7F, 7, off + 1
-    while True:
-        x = b[off]
-        off += 1
-        result |= (x & 0x7F) << shift
-        if x < 0x80:
-            return result, off
-        shift += 7
 
 
 def _stamp_b(b: bytes, off: int, end: int) -> int:
     sec = nsec = 0
     while off < end:
         k = b[off]
-        v, off = _varint_b(b, off + 1)
+        v, off = varint(b, off + 1)
         if k == 0x08:
             sec = v
         elif k == 0x10:
@@ -438,13 +415,13 @@ def frame_transforms(b: bytes) -> list[tuple[int, str, str, float, float, float]
     while off < n:
         if b[off] != 0x0A:
             raise ValueError("unexpected field in FrameTransforms")
-        ln, off = _varint_b(b, off + 1)
+        ln, off = varint(b, off + 1)
         end = off + ln
         t, parent, child = 0, "", ""
         tr, q = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]
         while off < end:
             k = b[off]
-            l2, off = _varint_b(b, off + 1)
+            l2, off = varint(b, off + 1)
             e2 = off + l2
             if k == 0x0A:
                 t = _stamp_b(b, off, e2)
@@ -481,7 +458,7 @@ def pb_timestamp_ns(v: memoryview | None) -> int:
         if key & 7:  # not a varint field: fall back to the general walk
             f = pb_fields(v)
             return int(f.get(1, 0)) * 1_000_000_000 + int(f.get(2, 0))  # type: ignore[arg-type]
-        val, off = _varint(v, off + 1)
+        val, off = varint(v, off + 1)
         if key == 0x08:
             sec = val
         elif key == 0x10:

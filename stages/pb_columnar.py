@@ -42,8 +42,13 @@ class Leaf:
     length: int      # bytes of the value
 
 
-def _varint(b: bytes, off: int) -> tuple[int, int]:
-    result = shift = 0
+def varint(b: bytes | memoryview, off: int) -> tuple[int, int]:
+    """The protobuf varint at ``off`` and the offset after it, the one-byte case first (bytes index
+    faster than a memoryview; both work)."""
+    x = b[off]
+    if x < 0x80:
+        return x, off + 1
+    result, shift, off = x & 0x7F, 7, off + 1
     while True:
         x = b[off]
         off += 1
@@ -67,12 +72,12 @@ def layout(b: bytes, schema: dict[int, object], base: Path_ = (), off: int = 0, 
     leaves: list[Leaf] = []
     seen: dict[int, int] = defaultdict(int)
     while off < end:
-        key, off = _varint(b, off)
+        key, off = varint(b, off)
         num, wt = key >> 3, key & 7
         kind = schema.get(num)
         if wt == 0:
             start = off
-            _, off = _varint(b, off)
+            _, off = varint(b, off)
             if kind == "varint":
                 leaves.append(Leaf(base + (num,), "varint", start, off - start))
         elif wt == 1:
@@ -84,7 +89,7 @@ def layout(b: bytes, schema: dict[int, object], base: Path_ = (), off: int = 0, 
                 leaves.append(Leaf(base + (num,), "f32", off, 4))
             off += 4
         elif wt == 2:
-            ln, off = _varint(b, off)
+            ln, off = varint(b, off)
             if isinstance(kind, dict):
                 i = seen[num]
                 seen[num] += 1
@@ -127,7 +132,7 @@ def _one(b: bytes, leaves: list[Leaf]) -> dict[Path_, object]:
     out: dict[Path_, object] = {}
     for lf in leaves:
         if lf.kind == "varint":
-            out[lf.path] = _varint(b, lf.offset)[0]
+            out[lf.path] = varint(b, lf.offset)[0]
         elif lf.kind in _SCALAR:
             out[lf.path] = _SCALAR[lf.kind].unpack_from(b, lf.offset)[0]
         elif lf.kind == "bytes":

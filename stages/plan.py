@@ -364,18 +364,30 @@ class Decision:
         return " ⇐ ".join(str(s) for s in self.steps)
 
 
-def misalignment_deg(z: Percepts, k: str, center: Any, radius: float = 0.0) -> float:
-    """Angle (deg) between the vector percept ``z[k]`` and the direction from ``z['location']``
-    to ``center``, less the angle the disc of ``radius`` about ``center`` subtends (0 when ``z[k]``
-    points into the disc, or the location is inside it); NaN when undefined."""
+def _ray(z: Percepts, k: str, center: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(z[k], center − z['location'])`` as float arrays; None when either percept is missing or
+    not finite."""
     try:
         fk = np.asarray(z[k], dtype=np.float64)
         loc = np.asarray(z["location"], dtype=np.float64)
     except KeyError:
-        return math.nan
+        return None
     d = np.asarray(center, dtype=np.float64) - loc
+    if not (np.all(np.isfinite(fk)) and np.all(np.isfinite(d))):
+        return None
+    return fk, d
+
+
+def misalignment_deg(z: Percepts, k: str, center: Any, radius: float = 0.0) -> float:
+    """Angle (deg) between the vector percept ``z[k]`` and the direction from ``z['location']``
+    to ``center``, less the angle the disc of ``radius`` about ``center`` subtends (0 when ``z[k]``
+    points into the disc, or the location is inside it); NaN when undefined."""
+    ray = _ray(z, k, center)
+    if ray is None:
+        return math.nan
+    fk, d = ray
     n1, n2 = float(np.linalg.norm(fk)), float(np.linalg.norm(d))
-    if not (np.all(np.isfinite(fk)) and np.all(np.isfinite(d))) or n1 < 1e-12 or n2 < 1e-12:
+    if n1 < 1e-12 or n2 < 1e-12:
         return math.nan
     c = float(np.clip(np.dot(fk, d) / (n1 * n2), -1.0, 1.0))
     if radius >= n2:
@@ -387,14 +399,12 @@ def miss_distance(z: Percepts, k: str, center: Any) -> float:
     """Distance (m) of ``center`` from the ray from ``z['location']`` along ``z[k]``: how near a
     straight push along ``f_k`` brings the location to ``center`` (the distance from the location
     itself when ``center`` is behind it); NaN when undefined."""
-    try:
-        fk = np.asarray(z[k], dtype=np.float64)
-        loc = np.asarray(z["location"], dtype=np.float64)
-    except KeyError:
+    ray = _ray(z, k, center)
+    if ray is None:
         return math.nan
-    d = np.asarray(center, dtype=np.float64) - loc
+    fk, d = ray
     n1 = float(np.linalg.norm(fk))
-    if not (np.all(np.isfinite(fk)) and np.all(np.isfinite(d))) or n1 < 1e-12:
+    if n1 < 1e-12:
         return math.nan
     u = fk / n1
     along = float(np.dot(d, u))

@@ -594,23 +594,23 @@ def block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, r
     kI = np.argmin(hI * hI + tI * tI + 1e30 * ~V, axis=1)
     hasI = active & ~(va & beyond).any(axis=1) & V[rows, kI]
 
-    E = np.zeros((P, 3, 2))
-    sel = ((kL, tL, hL, phiL, hasL), (kR, tR, hR, phiR, hasR), (kI, tI, hI, phiI, hasI))
-    for j, (k, t, h, phi, has) in enumerate(sel):
-        hk, tk = h[rows, k] * has, t[rows, k] * has
-        c, s = np.cos(phi), np.sin(phi)
-        E[:, j, 0] = hk * s - tk * c                            # −(h n + min(t, 0) d), n = (−s, c)
-        E[:, j, 1] = -hk * c - tk * s
+    # the three selected vectors (L, R, I) at once: rows j·P + p of (3P, ...) arrays
+    has = np.concatenate([hasL, hasR, hasI])
+    hk = np.concatenate([hL[rows, kL], hR[rows, kR], hI[rows, kI]]) * has
+    tk = np.concatenate([tL[rows, kL], tR[rows, kR], tI[rows, kI]]) * has
+    phi = np.concatenate([phiL, phiR, phiI])
+    c, s = np.cos(phi), np.sin(phi)
+    E = np.empty((P, 3, 2))
+    E[:, :, 0] = (hk * s - tk * c).reshape(3, P).T             # −(h n + min(t, 0) d), n = (−s, c)
+    E[:, :, 1] = (-hk * c - tk * s).reshape(3, P).T
     if not jacobian:
         return E, None, None
 
-    Ja, Jb = np.zeros((P, 3, 2, 3)), np.zeros((P, 3, 2, 3))
-    pa = poses[a, :2]
-    for j, (k, _, _, phi, has) in enumerate(sel):
-        q = Xa[rows, k]
-        ja, jb = _vec_to_ray_jac(q - ob, phi, q - pa)
-        Ja[:, j] = ja * has[:, None, None]
-        Jb[:, j] = jb * has[:, None, None]
+    q = np.concatenate([Xa[rows, kL], Xa[rows, kR], Xa[rows, kI]])      # (3P, 2)
+    ja, jb = _vec_to_ray_jac(q - np.tile(ob, (3, 1)), phi, q - np.tile(poses[a, :2], (3, 1)))
+    w = has[:, None, None]
+    Ja = (ja * w).reshape(3, P, 2, 3).transpose(1, 0, 2, 3)
+    Jb = (jb * w).reshape(3, P, 2, 3).transpose(1, 0, 2, 3)
     return E, Ja, Jb
 
 

@@ -1,6 +1,6 @@
 """Time of `learn_actions` on ten minutes of synthetic motor babbling (target: under 5 s).
 
-    .venv/bin/python benchmarks/learn_actions.py [--duration 600] [--repeats 5] [--show]
+    .venv/bin/python benchmarks/learn_actions.py [--duration 600] [--repeats 5] [--show] [--log BABBLING.mcap]
 
 Makes a babbling-like percept sequence at 1 Hz (600 steps, the thesis's §6.5 log) and at 12 Hz
 (7200 steps, the laser's rate) with all filters of Fig. 6.1 plus the distractors robot_theta and
@@ -12,6 +12,11 @@ The world is kinematic, not the simulator: a round robot (laser at its centre, b
 from it) babbles commands from {−0.2, 0, 0.2} m/s × {−0.4, 0, 0.4} rad/s, each held 2 s, near a
 round bin of radius 0.18 m; pushing with the bumper moves the bin along the robot's heading when the
 bin is nearly ahead, otherwise the bin slides off sideways. Each 1-minute trial is a segment.
+
+``--log`` also times what `opal learn-actions LOG` does from a simulated babbling log, stage by stage:
+discovery (ingest → individuate → track, forced), percepts (the filters of Fig. 6.1, the object localised
+in every scan) and learning, with the medians over the repeats. The target is on learning; the rest is
+reported beside it.
 """
 
 from __future__ import annotations
@@ -92,13 +97,44 @@ def babbling_percepts(seed: int, duration_s: float = 600.0, rate_hz: float = 1.0
                            vectors=vec, motor=np.column_stack([out["v"], out["omega"]]), segment=segment)
 
 
+def from_log(log: str, repeats: int) -> None:
+    """Time discovery, percepts and learning from ``log`` (each run in a fresh temporary folder)."""
+    import tempfile
+    from pathlib import Path
+
+    from stages.filters import OBJECT_ACTIONS, percept_sequence, read_percepts, write_percepts
+    from stages.pipeline import prepare_discovery
+
+    rows = []
+    for k in range(repeats):
+        with tempfile.TemporaryDirectory() as d:
+            t0 = time.perf_counter()
+            folder, lp = prepare_discovery(log, Path(d) / "work", force=True)
+            t1 = time.perf_counter()
+            path = write_percepts(folder, lp, Path(d) / "percepts.parquet")
+            t2 = time.perf_counter()
+            seq = percept_sequence(read_percepts(path))
+            targets = [f for f in dict.fromkeys(f for f, _ in OBJECT_ACTIONS) if f in seq.filters]
+            actions = learn_actions(seq, ActionLearningParams(), targets=targets)   # as learn-actions does
+            t3 = time.perf_counter()
+        rows.append((t1 - t0, t2 - t1, t3 - t2, t3 - t0))
+        print(f"from the log run {k + 1}: discovery {rows[-1][0]:.1f} s, percepts {rows[-1][1]:.1f} s, "
+              f"learning {rows[-1][2]:.3f} s ({len(seq)} steps, {len(actions)} actions), total {rows[-1][3]:.1f} s")
+    med = [statistics.median(r[i] for r in rows) for i in range(4)]
+    print(f"learn-actions from {log}: median total {med[3]:.1f} s over {repeats} runs (discovery {med[0]:.1f} s, "
+          f"percepts {med[1]:.1f} s, learning {med[2]:.3f} s)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--duration", type=float, default=600.0, help="seconds of babbling")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--show", action="store_true", help="print the actions learned at 1 Hz")
+    ap.add_argument("--log", default=None, help="also time learn-actions from this babbling log, stage by stage")
     a = ap.parse_args()
+    if a.log:
+        from_log(a.log, a.repeats)
     params = ActionLearningParams()
     for hz in (1.0, 12.0):
         seq = babbling_percepts(a.seed, a.duration, hz)

@@ -88,7 +88,7 @@ def from_dict(cls: type[P], values: dict[str, Any], *, source: str = "parameters
         kwargs[key] = val
     try:
         return cls(**kwargs)
-    except TypeError as err:
+    except (TypeError, ParameterError) as err:   # a wrong keyword, or a value out of range / of the wrong type
         raise ParameterError(f"{source}: {err}") from err
 
 

@@ -276,6 +276,12 @@ def test_bad_parameters_and_paths(tmp_path: Path):
     bad.write_text("[discovery]\ndelta_J = 0.4\n")
     with pytest.raises(ParameterError, match="delta_J"):
         pl.load_run_params(bad)
+    bad.write_text("[discovery]\ndelta_I = -4\n")       # the file and the table are named
+    with pytest.raises(ParameterError, match=r"p.toml \[discovery\]: DiscoveryParams.delta_I = -4.0 is below"):
+        pl.load_run_params(bad)
+    bad.write_text('[discovery]\ndelta_I = "abc"\n')
+    with pytest.raises(ParameterError, match=r"p.toml \[discovery\]: DiscoveryParams.delta_I = 'abc' is not a float"):
+        pl.load_run_params(bad)
     with pytest.raises(InputError, match="no such file"):
         pl.find_logs([tmp_path / "nope.mcap"])
     (tmp_path / "empty").mkdir()

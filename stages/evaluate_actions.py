@@ -359,8 +359,6 @@ def _heading_turns(table: Any, min_deg: float = 10.0) -> int:
     return int(np.sum(ok & (d > math.radians(min_deg))))
 
 
-
-
 def _simulate_job(job: tuple[Any, ...]) -> str:
     """``(seed, out, duration[, scenario])``: simulate the babbling scenario (or the named one) to ``out``."""
     from simulator.scenario import simulate

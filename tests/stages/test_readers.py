@@ -493,7 +493,12 @@ def test_ros1_bag_with_tf_gives_the_ros2_poses(tables, freiburg_ros1: Path):
     t, rep = tables(freiburg_ros1)
     full, _ = tables(FREIBURG_ROS2)
     assert rep.format == "ros1" and rep.pose_source == "tf:map" and 150 < rep.scans < 4791
-    assert t.equals(full.slice(0, t.num_rows).cast(t.schema))
+    head = full.slice(0, t.num_rows).cast(t.schema)
+    # the ROS 1 reader turns each quaternion into a heading with math.atan2, the ROS 2 one a column at a
+    # time with numpy's arctan2, whose SIMD kernels (AVX-512 here) may differ in the last bit
+    assert np.allclose(_poses(t), _poses(head), rtol=0, atol=1e-12)
+    poses = ["pose_x", "pose_y", "pose_theta"]
+    assert t.drop_columns(poses).equals(head.drop_columns(poses))
     odo, rep = tables(freiburg_ros1, pose="/odom")
     full_odo, _ = tables(FREIBURG_ROS2, pose="/odom")
     assert np.allclose(_poses(odo), _poses(full_odo)[: odo.num_rows], atol=1e-12)

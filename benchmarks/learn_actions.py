@@ -28,7 +28,7 @@ import time
 import numpy as np
 
 from stages.learn_actions import (THESIS_ADEQUACY, ActionLearningParams, PerceptSequence, Verdict,
-                                  check_adequacy, learn_actions, render_actions)
+                                  check_adequacy, kept, learn_actions, render_actions)
 
 ROBOT_BUMPER = 0.22   # m, laser to bumper surface
 BIN_RADIUS = 0.18     # m
@@ -143,13 +143,13 @@ def main() -> None:
             t0 = time.perf_counter()
             actions = learn_actions(seq, params, keep_discarded=True)
             times.append(time.perf_counter() - t0)
-            kept = sum(x.utility >= params.min_utility for x in actions)
-            print(f"{hz:4.0f} Hz run {k + 1}: {len(seq)} steps, {len(actions)} actions searched, {kept} kept, "
+            n_kept = sum(kept(x, params) for x in actions)
+            print(f"{hz:4.0f} Hz run {k + 1}: {len(seq)} steps, {len(actions)} actions searched, {n_kept} kept, "
                   f"{times[-1]:.3f} s")
         print(f"learn_actions at {hz:.0f} Hz ({len(seq)} steps, {a.duration:.0f} s): median "
               f"{statistics.median(times):.3f} s over {a.repeats} runs (target < 5 s)")
         if a.show:
-            shown = [x for x in actions if x.utility >= params.min_utility and x.filter in SHOWN]
+            shown = [x for x in actions if kept(x, params) and x.filter in SHOWN]
             verdicts = [check_adequacy(x, THESIS_ADEQUACY[(x.filter, x.behaviour)])
                         if (x.filter, x.behaviour) in THESIS_ADEQUACY else Verdict(False, ("not in Fig. 6.2",))
                         for x in shown]

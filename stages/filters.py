@@ -843,6 +843,9 @@ def explain_unlearned(seq: Any, learned: Sequence[Any], params: Any,
             eps = parzen_threshold(samples, params).epsilon
             out.append(f"{what}: fewer than {params.min_support} examples of the effect (ε = {eps:.3g}) "
                        f"among {ex.t.size} changes")
+        elif a.counts.n_true_positive < params.min_support:
+            out.append(f"{what}: best action keeps {a.counts.n_true_positive} true positives, fewer than "
+                       f"{params.min_support} ({a.description()}; utility {a.utility:.2f})")
         elif a.utility < params.min_utility:
             out.append(f"{what}: best action's utility {a.utility:.2f} is below {params.min_utility} "
                        f"({a.description()}; {a.counts.n_true_positive} true positives)")

@@ -165,8 +165,10 @@ class ActionLearningParams:
     max_constraints: int = field(8, unit="constraints", lo=0, hi=64,
                                  doc="at most this many constraints in C and M together (ours)")
     min_support: int = field(5, unit="steps", lo=1, hi=1_000_000,
-                             doc="a candidate context must keep at least this many true positives; an "
-                                 "action with fewer labelled positives is not learned (ours)")
+                             doc="a candidate context must keep at least this many true positives, and so "
+                                 "must the final rule (a vector filter's under its direction labels q_dir, "
+                                 "which α makes fewer than the magnitude labels searched with); an action "
+                                 "with fewer is not learned (ours)")
     motor_lag: int = field(0, unit="steps", lo=0, hi=1000, symbol="u_{t−lag}",
                            doc="δ_t is paired with the command sent this many steps earlier, for logs whose "
                                "motor latency exceeds a step (§6.7.1 gives 2 s; ours, 0 = eq. 6.7 as written)")
@@ -1153,11 +1155,19 @@ def learn_action(seq: PerceptSequence, filter: str, behaviour: str,
     return _finish(seq, ex, y, p, filter, behaviour_k, thr, ctx, mot, trace, 1.0 - alpha)
 
 
+def kept(action: Action, params: ActionLearningParams | None = None) -> bool:
+    """Whether ``action`` is learned rather than discarded (§6.4): its final utility is at least
+    ``min_utility`` and its rule keeps at least ``min_support`` true positives."""
+    p = params or ActionLearningParams()
+    return action.utility >= p.min_utility and action.counts.n_true_positive >= p.min_support
+
+
 def learn_actions(seq: PerceptSequence, params: ActionLearningParams | None = None, *,
                   targets: Sequence[str] | None = None, variables: Sequence[str] | None = None,
                   directions: Sequence[str] | None = None, keep_discarded: bool = False) -> list[Action]:
     """Learn an action for every target filter and behaviour (§6.4): inc and dec for scalar filters,
-    dir for vector filters. Actions below ``min_utility`` are discarded unless ``keep_discarded``.
+    dir for vector filters. Actions that are not :func:`kept` (utility below ``min_utility``, fewer
+    than ``min_support`` true positives) are discarded unless ``keep_discarded``.
 
     ``targets`` default to every filter of ``seq``; ``variables`` (the search space) to every scalar
     filter and motor component; ``directions`` (the f_k of dir) to every other vector filter.
@@ -1171,7 +1181,7 @@ def learn_actions(seq: PerceptSequence, params: ActionLearningParams | None = No
     for name in names:
         for b in (("inc", "dec") if name in seq.scalars else ("dir",)):
             a = learn_action(seq, name, b, p, variables=variables, directions=directions)
-            if a is not None and (keep_discarded or a.utility >= p.min_utility):
+            if a is not None and (keep_discarded or kept(a, p)):
                 out.append(a)
     return out
 

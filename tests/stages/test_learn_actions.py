@@ -14,9 +14,9 @@ import pytest
 from stages.errors import InputError, OutputError, ParameterError
 from stages.learn_actions import (THESIS_ADEQUACY, UTILITIES, Action, ActionLearningParams, AdequacySpec,
                                   Constraint, ControlLaw, Counts, PerceptSequence, Requirement, check_adequacy,
-                                  choose_alpha, control_command, deltas, direction_cosine, effect_rates, learn_action,
-                                  learn_actions, parzen_threshold, read_actions, render_actions, rule_counts,
-                                  utility_values, Verdict, write_actions)
+                                  choose_alpha, control_command, deltas, direction_cosine, effect_rates, kept,
+                                  learn_action, learn_actions, parzen_threshold, read_actions, render_actions,
+                                  rule_counts, utility_values, Verdict, write_actions)
 
 BABBLING = np.array([(v, w) for v in (-0.2, 0.0, 0.2) for w in (-0.4, 0.0, 0.4)])
 IRRELEVANT = {"robot_theta", "object_theta"}
@@ -330,6 +330,47 @@ def test_alpha_and_epsilon_prime_for_pushes_along_the_robot_heading():
     k = rule_counts(seq, "location", a.behaviour, a.epsilon, a.context, a.motor, epsilon_prime=a.epsilon_prime)
     assert k == a.counts
     assert "ε'" in a.description()
+
+
+def _few_along_heading(seed: int, n: int = 300) -> PerceptSequence:
+    """Ten pushes (‖δ‖ = 0.2 m, distance 0.1 m at the step and the next), only three of them along the
+    robot's heading; elsewhere the object jitters by 3 mm and distance lies in [0.3, 1]."""
+    rng = np.random.default_rng(seed)
+    v, w = rng.choice([-0.2, 0.0, 0.2], n), rng.choice([-0.4, 0.0, 0.4], n)
+    phi = np.cumsum(np.r_[0.0, w[:-1]])
+    loc, rloc = np.zeros((n, 2)), np.cumsum(rng.normal(0, 0.05, (n, 2)), axis=0)
+    dist = rng.uniform(0.3, 1.0, n)
+    moves = [t for t in range(1, n - 1) if v[t] > 0][::3][:10]
+    turns = [0.0, 0.0, 0.0, math.pi / 2, -math.pi / 2, math.pi, 2.0, -2.0, 2.5, -2.5]
+    for t in range(n - 1):
+        step = rng.normal(0, 0.003, 2)
+        if t in moves:
+            b = phi[t] + turns[moves.index(t)]
+            step = 0.2 * np.array([math.cos(b), math.sin(b)])
+            dist[t] = dist[t + 1] = 0.1
+        loc[t + 1] = loc[t] + step
+    return PerceptSequence(scalars={"distance": dist},
+                           vectors={"location": loc, "robot_location": rloc,
+                                    "robot_heading": np.c_[np.cos(phi), np.sin(phi)]},
+                           motor=np.c_[v, w], segment=np.zeros(n, dtype=int))
+
+
+def test_a_direction_rule_with_fewer_true_positives_than_min_support_is_not_learned():
+    from stages.filters import explain_unlearned
+
+    p = ActionLearningParams()
+    seq = _few_along_heading(2)
+    a = learn_action(seq, "location", "dir", p)
+    # the magnitude labels (ten pushes) pass min_support, the direction labels α leaves do not, and
+    # the utility alone would keep the action
+    assert a is not None and a.utility >= p.min_utility
+    assert 0 < a.counts.n_true_positive < p.min_support and not kept(a, p)
+    assert learn_actions(seq, p, targets=["location"]) == []
+    assert [x.filter for x in learn_actions(seq, p, targets=["location"], keep_discarded=True)] == ["location"]
+    assert kept(a, ActionLearningParams(min_support=a.counts.n_true_positive))
+    why = explain_unlearned(seq, [], p, wanted=[("location", "dir")])
+    assert why == [f"location dir: best action keeps {a.counts.n_true_positive} true positives, fewer than 5 "
+                   f"({a.description()}; utility {a.utility:.2f})"]
 
 
 def test_choose_alpha_on_a_small_case():

@@ -1,7 +1,7 @@
 """Does another babbling design let U learn adequate approach (IV) and push (V) actions? (issue 6)
 
     .venv/bin/python benchmarks/babbling_designs.py [--designs NAME,...] [--seeds 1,2,3,4,5] [--workers 2]
-                                                    [--issued]
+                                                    [--issued] [--motor-lag STEPS]
 
 The `actions` section judges one design, ``data/scenarios/babbling.toml`` (30 trials of 20 s,
 alternately the bin free in view within ±0.8 rad and touching the bumper within ±0.5 rad). The
@@ -27,7 +27,8 @@ Designs (each about ten minutes of babbling but ``long``):
   scenario has none) with each command held 1 s, 3 s or 5 s: the learner pairs each step's change with
   the command in effect over it (the simulator logs both); with ``--issued`` it gets the command issued
   at it, as a robot's own log would (eq. 6.7, ``motor_lag`` 0), so the first 2 s of every hold show the
-  previous command's effect.
+  previous command's effect; ``--issued --motor-lag 2`` pairs each change with the command sent two
+  steps before it, the latency the thesis measured (§6.7.1).
 
 A five-seed mean moves by a few tenths between seed sets of one design (``--seeds 6,7,8,9,10``):
 compare designs against that spread, not against each other's single figures.
@@ -117,15 +118,17 @@ def issued_commands(table: pa.Table, lag: int) -> pa.Table:
     return table.filter(pa.array(ok))
 
 
-def judge(job: tuple[str, int]) -> dict[str, object]:
+def judge(job: tuple[str, int, int]) -> dict[str, object]:
     """Contact counts and, per utility, the adequate actions among I–V (the actions section's judge,
-    :func:`stages.evaluate_actions.judged_actions`), of ``(percepts, lag)``: with ``lag`` > 0 learned
-    from the commands issued (:func:`issued_commands`), else from those in effect."""
+    :func:`stages.evaluate_actions.judged_actions`), of ``(percepts, lag, motor_lag)``: with ``lag`` > 0
+    learned from the commands issued (:func:`issued_commands`), else from those in effect; δ_t paired
+    with the command ``motor_lag`` steps earlier (``ActionLearningParams.motor_lag``)."""
     from stages.evaluate_actions import judged_actions
     from stages.filters import percept_sequence, read_percepts
-    from stages.learn_actions import UTILITIES
+    from stages.learn_actions import UTILITIES, ActionLearningParams
 
-    percepts, lag = job
+    percepts, lag, motor_lag = job
+    params = ActionLearningParams(motor_lag=motor_lag)
     table = read_percepts(percepts)
     if lag:
         table = issued_commands(table, lag)
@@ -134,7 +137,7 @@ def judge(job: tuple[str, int]) -> dict[str, object]:
     out: dict[str, object] = {"contact": int(np.sum(dist <= 0.25)),
                               "forward_contact": int(np.sum((dist <= 0.25) & (v > 0) & (w == 0)))}
     for u in UTILITIES:
-        acts, ver, _, _ = judged_actions(seq, u, targets=("angle", "distance", "location"))
+        acts, ver, _, _ = judged_actions(seq, u, targets=("angle", "distance", "location"), params=params)
         out[u] = {n: bool(n in ver and ver[n][1].adequate) for n in ("I", "II", "III", "IV", "V")}
         if u == "u":   # U's thresholds (angle inc, distance dec, location) and utilities of I–V
             eps = {(a.filter, a.behaviour[:3]): a.epsilon for a in acts}
@@ -150,6 +153,8 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--issued", action="store_true",
                     help="learn from the commands issued rather than those in effect (differs with a latency)")
+    ap.add_argument("--motor-lag", type=int, default=0,
+                    help="pair δ_t with the command this many steps earlier (ActionLearningParams.motor_lag)")
     a = ap.parse_args()
     names = [n for n in a.designs.split(",") if n]
     bad = [n for n in names if n not in DESIGNS]
@@ -170,7 +175,7 @@ def main() -> None:
             with ProcessPoolExecutor(max(1, a.workers)) as ex:
                 paths = list(ex.map(_percepts, [(str(toml), s, str(work)) for s in seeds]))
                 lag = int(round((DESIGNS[name][4] or 0.0) / STEP_S)) if a.issued else 0
-                res = list(ex.map(judge, [(p, lag) for p in paths]))
+                res = list(ex.map(judge, [(p, lag, a.motor_lag) for p in paths]))
             contact = np.median([r["contact"] for r in res])
             fwd = np.median([r["forward_contact"] for r in res])
             means = [np.mean([sum(r[u].values()) for r in res]) for u in UTILITIES]

@@ -368,14 +368,19 @@ def _simulate_job(job: tuple[Any, ...]) -> str:
     return out
 
 
-def judged_actions(seq: Any, utility: str, targets: Sequence[str] = ("angle", "distance", "location", "heading")
+def judged_actions(seq: Any, utility: str, targets: Sequence[str] = ("angle", "distance", "location", "heading"),
+                   params: Any = None
                    ) -> tuple[list[Any], dict[str, tuple[Any, Any]], float, tuple[float, float] | None]:
-    """The actions learned from ``seq`` with ``utility`` and their §6.7.2 verdicts, by Fig. 6.2's numeral,
-    against :func:`simulator_adequacy` set by the learned IV's ε (0.19 m when there is none) and V's
-    (ε, ε'). Returns ``(actions, verdicts, ε of IV, (ε, ε') of V or None)``."""
+    """The actions learned from ``seq`` with ``utility`` (and the rest of ``params``, default
+    :class:`ActionLearningParams`) and their §6.7.2 verdicts, by Fig. 6.2's numeral, against
+    :func:`simulator_adequacy` set by the learned IV's ε (0.19 m when there is none) and V's (ε, ε').
+    Returns ``(actions, verdicts, ε of IV, (ε, ε') of V or None)``."""
+    from dataclasses import replace
+
     from .learn_actions import ActionLearningParams, learn_actions
 
-    acts = learn_actions(seq, ActionLearningParams(utility=utility), targets=list(targets))
+    p = replace(params if params is not None else ActionLearningParams(), utility=utility)
+    acts = learn_actions(seq, p, targets=list(targets))
     e_d = next((a.epsilon for a in acts if a.filter == "distance" and a.behaviour == "dec"), 0.19)
     v_act = next((a for a in acts if a.filter == "location" and a.epsilon_prime is not None), None)
     push = (v_act.epsilon, v_act.epsilon_prime) if v_act is not None else None

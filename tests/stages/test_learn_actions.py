@@ -373,6 +373,24 @@ def test_a_direction_rule_with_fewer_true_positives_than_min_support_is_not_lear
                    f"({a.description()}; utility {a.utility:.2f})"]
 
 
+def test_motor_lag_pairs_each_change_with_the_command_sent_before_it():
+    """A 2-step motor latency (§6.7.1): the angle rises 23° a step two steps after ω = −0.4 is sent.
+    With motor_lag = 2 the learner finds the turning command and a high utility; as eq. 6.7 is written
+    (lag 0) the command sent at t says nothing of δ_t and no motor constraint is worth its cost."""
+    rng = np.random.default_rng(3)
+    n = 900
+    w = rng.choice([-0.4, 0.0, 0.4], n)
+    v = rng.choice([-0.2, 0.0, 0.2], n)
+    angle = np.full(n, 90.0)
+    for t in range(2, n - 1):   # δ_t = f_{t+1} − f_t answers u_{t−2}
+        angle[t + 1] = angle[t] - 57.3 * w[t - 2] + rng.normal(0, 1.0)
+    seq = PerceptSequence(scalars={"angle": angle}, vectors={}, motor=np.c_[v, w], segment=np.zeros(n, int))
+    lagged = learn_action(seq, "angle", "inc", ActionLearningParams(motor_lag=2))
+    plain = learn_action(seq, "angle", "inc", ActionLearningParams(motor_lag=0))
+    assert lagged is not None and lagged.control == (0.0, -0.4) and lagged.utility > 0.95
+    assert plain is not None and plain.utility < 0.75 and plain.precision < 0.4
+
+
 def test_choose_alpha_on_a_small_case():
     # cosines of 4 true positives out of 5 labelled: α = .9 covers 1 (score .18), .8 → 2 (.32), .5 → 3 (.3)
     alpha, recall = choose_alpha(np.array([0.95, 0.9, 0.8, 0.5, -0.2]), 5)

@@ -269,6 +269,66 @@ def _flat(col: pa.ChunkedArray | pa.Array) -> tuple[np.ndarray, np.ndarray]:
     return values[offsets[0]:offsets[-1]], offsets - offsets[0]
 
 
+@dataclass
+class LabelledBeams:
+    """The simulator's beam labels of a scan table (``beam_labels``: 0 static, ≥ 1 an entity).
+
+    ``label`` per beam, −1 where the beam read no return (a noisy hit beyond range_max did not see
+    its entity); ``offsets`` of each scan's beams; ``n_entities`` E, the largest label; ``count``
+    (scans, E + 1) the beams on each label in each scan; ``visible`` where an entity has at least the
+    visible-beams minimum (never the background, column 0)."""
+
+    label: np.ndarray
+    offsets: np.ndarray
+    n_entities: int
+    count: np.ndarray
+    visible: np.ndarray
+
+
+def labelled_beams(scans: pa.Table, visible_beams: int) -> LabelledBeams:
+    """:class:`LabelledBeams` of a scan table with ``beam_labels`` and ``ranges``."""
+    L, LO = _flat(scans["beam_labels"])
+    R, _ = _flat(scans["ranges"])
+    L = np.where(np.isfinite(R), L.astype(np.int64), -1)
+    n = scans.num_rows
+    E = int(L.max()) if len(L) else 0
+    scan_of = np.repeat(np.arange(n), np.diff(LO))
+    ent = L >= 1
+    cnt = np.bincount(scan_of[ent] * (E + 1) + L[ent], minlength=n * (E + 1)).reshape(n, E + 1)
+    visible = cnt >= visible_beams
+    visible[:, 0] = False
+    return LabelledBeams(L, LO, E, cnt, visible)
+
+
+def snapshot_identities(snaps: pa.Table, beams: LabelledBeams
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Each snapshot's identity, the label most of its beams carry (ties to the smaller label; −1
+    for a snapshot without beams), and how many of its beams carry it; with the snapshots' scan
+    indices and beam counts: ``(identity, top, scan_index, n_beams)``. Raises :class:`InputError`
+    for snapshots that refer to scans or beams the table does not hold."""
+    n_snap, n_scans = snaps.num_rows, len(beams.offsets) - 1
+    L, LO, M = beams.label, beams.offsets, beams.n_entities + 2
+    s_scan = snaps["scan_index"].to_numpy().astype(np.int64)
+    if n_snap and (s_scan.min() < 0 or s_scan.max() >= n_scans):
+        raise InputError(f"snapshots refer to scan {int(s_scan.max())}, the scan table has {n_scans} scans")
+    B, BO = _flat(snaps["beams"])
+    nb = np.diff(BO)
+    rows = np.repeat(np.arange(n_snap), nb)
+    if len(B) and (np.any(B < 0) or np.any(B >= np.diff(LO)[s_scan[rows]])):
+        raise InputError("snapshots hold beam indices outside their scans")
+    lab = L[LO[s_scan[rows]] + B.astype(np.int64)] if len(B) else np.zeros(0, np.int64)
+    identity = np.full(n_snap, -1, dtype=np.int64)
+    top = np.zeros(n_snap, dtype=np.int64)
+    if len(lab):
+        key, kc = np.unique(rows * M + (lab + 1), return_counts=True)
+        krow, klab = key // M, key % M - 1
+        o = np.lexsort((klab, -kc, krow))
+        first = np.r_[True, krow[o][1:] != krow[o][:-1]]
+        identity[krow[o][first]] = klab[o][first]
+        top[krow[o][first]] = kc[o][first]
+    return identity, top, s_scan, nb
+
+
 def _runs(mask: np.ndarray, bridge: int) -> list[tuple[int, int]]:
     """Inclusive (start, end) index runs of True in ``mask``, joining runs whose gap is ≤ bridge."""
     idx = np.flatnonzero(mask)
@@ -289,42 +349,15 @@ def discovery_figures(inp: DiscoveryInputs, ev: EvalParams = EvalParams()) -> tu
     if scans["beam_labels"].null_count:
         raise InputError("scan table has no beam labels: the discovery evaluation needs a simulated log")
     t_scan = scans["time_ns"].to_numpy()
-    L, LO = _flat(scans["beam_labels"])
-    R, _ = _flat(scans["ranges"])
-    # a beam whose noisy hit fell beyond range_max reads no return: it did not see its entity
-    L = np.where(np.isfinite(R), L.astype(np.int64), -1)
-    n_beams_scan = np.diff(LO)
-    E = int(L.max()) if len(L) else 0
-    scan_of_beam = np.repeat(np.arange(n_scans), n_beams_scan)
-    # beams on each entity in each scan
-    ent = L >= 1
-    cnt = np.bincount(scan_of_beam[ent] * (E + 1) + L[ent], minlength=n_scans * (E + 1)).reshape(n_scans, E + 1)
-    visible = cnt >= ev.visible_beams
-    visible[:, 0] = False
+    beams = labelled_beams(scans, ev.visible_beams)
+    L, LO, E = beams.label, beams.offsets, beams.n_entities
+    cnt, visible, ent = beams.count, beams.visible, beams.label >= 1
     res: dict[str, Any] = {"scans": n_scans}
     tables: dict[str, Any] = {}
 
     # --- snapshots: identity, purity, completeness
     n_snap = snaps.num_rows
-    s_scan = snaps["scan_index"].to_numpy().astype(np.int64)
-    if n_snap and (s_scan.min() < 0 or s_scan.max() >= n_scans):
-        raise InputError(f"snapshots refer to scan {int(s_scan.max())}, the scan table has {n_scans} scans")
-    B, BO = _flat(snaps["beams"])
-    nb = np.diff(BO)
-    srow = np.repeat(np.arange(n_snap), nb)
-    if len(B) and (np.any(B < 0) or np.any(B >= n_beams_scan[s_scan[srow]])):
-        raise InputError("snapshots hold beam indices outside their scans")
-    lab = L[LO[s_scan[srow]] + B.astype(np.int64)] if len(B) else np.zeros(0, np.int64)
-    identity = np.full(n_snap, -1, dtype=np.int64)
-    top = np.zeros(n_snap, dtype=np.int64)
-    if len(lab):
-        M = E + 2
-        key, kc = np.unique(srow * M + (lab + 1), return_counts=True)
-        krow, klab = key // M, key % M - 1
-        o = np.lexsort((klab, -kc, krow))
-        first = np.r_[True, krow[o][1:] != krow[o][:-1]]
-        identity[krow[o][first]] = klab[o][first]
-        top[krow[o][first]] = kc[o][first]
+    identity, top, s_scan, nb = snapshot_identities(snaps, beams)
     with np.errstate(invalid="ignore", divide="ignore"):
         purity = np.where(nb > 0, top / np.maximum(nb, 1), np.nan)
     is_ent = identity >= 1

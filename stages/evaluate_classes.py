@@ -67,8 +67,8 @@ import pyarrow.parquet as pq
 
 from .artifacts import atomic_path, make_folder, write_results_json
 from .errors import InputError, ParameterError
-from .evaluate import (_fmt, check_simulated, check_targets, prepare_discovery, read_ground_truth, section,
-                       section_folders)
+from .evaluate import (_fmt, check_simulated, check_targets, labelled_beams, prepare_discovery, read_ground_truth,
+                       section, section_folders, snapshot_identities)
 
 
 @dataclass(frozen=True)
@@ -184,13 +184,6 @@ def _classify(data: LogData, sparams: Any) -> None:
 # ground truth
 
 
-def _flat(col: Any) -> tuple[np.ndarray, np.ndarray]:
-    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
-    offsets = np.asarray(arr.offsets.to_numpy(zero_copy_only=False), dtype=np.int64)
-    values = arr.values.to_numpy(zero_copy_only=False)
-    return values[offsets[0]:offsets[-1]], offsets - offsets[0]
-
-
 @dataclass
 class Truth:
     """Identities and visibility derived once per log."""
@@ -203,29 +196,9 @@ class Truth:
 
 def derive_truth(data: LogData, ev: ClassesEvalParams) -> Truth:
     scans, snaps, gt = data.scans, data.snapshots, data.truth
-    L, LO = _flat(scans["beam_labels"])
-    R, _ = _flat(scans["ranges"])
-    L = np.where(np.isfinite(R), L.astype(np.int64), -1)
-    n = scans.num_rows
-    E = int(L.max()) if len(L) else 0
-    scan_of = np.repeat(np.arange(n), np.diff(LO))
-    ent = L >= 1
-    cnt = np.bincount(scan_of[ent] * (E + 1) + L[ent], minlength=n * (E + 1)).reshape(n, E + 1)
-    visible = cnt >= ev.visible_beams
-    visible[:, 0] = False
-    B, BO = _flat(snaps["beams"])
-    s_scan = snaps["scan_index"].to_numpy().astype(np.int64)
-    nb = np.diff(BO)
-    rows = np.repeat(np.arange(snaps.num_rows), nb)
-    lab = L[LO[s_scan[rows]] + B.astype(np.int64)] if len(B) else np.zeros(0, np.int64)
-    ident = np.full(snaps.num_rows, -1, dtype=np.int64)
-    if len(lab):
-        M = E + 2
-        key, kc = np.unique(rows * M + (lab + 1), return_counts=True)
-        krow, klab = key // M, key % M - 1
-        o = np.lexsort((klab, -kc, krow))
-        first = np.r_[True, krow[o][1:] != krow[o][:-1]]
-        ident[krow[o][first]] = klab[o][first]
+    beams = labelled_beams(scans, ev.visible_beams)
+    visible = beams.visible
+    ident, _, _, _ = snapshot_identities(snaps, beams)
     kind_of = {0: "background", -1: "none"}
     catalogue = catalogue_names(data.log)
     for e in gt.kind:

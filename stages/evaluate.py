@@ -54,7 +54,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from .artifacts import atomic_path, check_destination, make_folder, read_metadata, write_results_json
 from .errors import InputError, OpalError, ParameterError
@@ -664,6 +663,7 @@ def _merges(gt: GroundTruth, t_scan: np.ndarray, visible: np.ndarray, peds: list
 def load_discovery_inputs(folder: Path, log: Path) -> DiscoveryInputs:
     """Read a prepared folder's tables and the log's ground truth."""
     from .ingest import read_scans
+    from .individuate import read_snapshots
     from .track import read_relations, read_tracks
 
     cols = ["time_ns", "pose_x", "pose_y", "pose_theta", "angle_min", "angle_increment", "ranges", "beam_labels"]
@@ -674,15 +674,8 @@ def load_discovery_inputs(folder: Path, log: Path) -> DiscoveryInputs:
         raise InputError(f"{folder / 'scans.parquet'} (from {log}): {unlabelled} of {scans.num_rows} scans have no "
                          f"beam labels, the first at row {first}: the discovery evaluation needs the simulator's "
                          "labels of every scan (a log cut off loses those of its last scan)")
-    snap_path = folder / "snapshots.parquet"
-    need = ["snapshot_id", "scan_index", "center_x", "center_y", "radius", "beams"]
-    if not snap_path.exists():
-        raise InputError(f"{snap_path}: no such file")
-    have = pq.ParquetFile(snap_path).schema_arrow.names
-    lack = [c for c in need if c not in have]
-    if lack:
-        raise InputError(f"{snap_path}: missing column(s) {', '.join(lack)}; found {', '.join(have)}")
-    snaps = pq.read_table(snap_path, columns=need)
+    snaps = read_snapshots(folder / "snapshots.parquet",
+                           columns=["snapshot_id", "scan_index", "center_x", "center_y", "radius", "beams"])
     return DiscoveryInputs(scans, snaps, read_tracks(folder), read_relations(folder), read_ground_truth(log),
                            _reading_dynamic(folder, scans))
 

@@ -642,22 +642,14 @@ def _percepts(folder: Path, log: Path, p: FilterParams
               ) -> tuple[pa.Table, tuple[float, float, float] | None, str | None]:
     """The percepts of a prepared folder, the log's base→laser mount and the object localised
     against (None: the snapshot's centre stands in), each log input read once."""
-    import pyarrow.parquet as pq
-
+    from .individuate import read_snapshots
     from .ingest import read_scans
     from .track import read_tracks
 
     scans = read_scans(folder / "scans.parquet", columns=["time_ns", "pose_x", "pose_y", "pose_theta",
                                                           "angle_min", "angle_increment", "ranges"])
-    path = folder / "snapshots.parquet"
-    need = ["snapshot_id", "scan_index", "time_ns", "center_x", "center_y", "radius", "beams", "xs", "ys"]
-    if not path.exists():
-        raise InputError(f"{path}: no such file")
-    have = pq.ParquetFile(path).schema_arrow.names
-    lack = [c for c in need if c not in have]
-    if lack:
-        raise InputError(f"{path}: missing column(s) {', '.join(lack)}; found {', '.join(have)}")
-    snaps = pq.read_table(path, columns=need)
+    snaps = read_snapshots(folder / "snapshots.parquet", columns=["snapshot_id", "scan_index", "time_ns", "center_x",
+                                                                   "center_y", "radius", "beams", "xs", "ys"])
     trials, commands, mount = read_log_inputs(log)
     name = babbling_object(log) if p.location_from == "shape_model" else None
     shape = object_shape(name) if name else None

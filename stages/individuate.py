@@ -637,8 +637,9 @@ def read_grid(path: str | Path) -> GridArtifact:
                         hs)
 
 
-def read_snapshots(path: str | Path) -> pa.Table:
-    return read_table(path, SNAPSHOT_SCHEMA, "snapshots")
+def read_snapshots(path: str | Path, columns: list[str] | None = None) -> pa.Table:
+    """A snapshots table (:data:`SNAPSHOT_SCHEMA` checked; ``columns``, default all, read)."""
+    return read_table(path, SNAPSHOT_SCHEMA, "snapshots", columns=columns)
 
 
 def read_labels(path: str | Path) -> pa.Table:

@@ -274,6 +274,7 @@ class ScanBatcher:
         self.mount: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.has_truth = False
         self.labels: dict[int, np.ndarray] = {}
+        self.labels_latest: int | None = None  # time of the latest beam labels read (simulated logs)
         self.range_min, self.range_max = 0.0, float("nan")
         self._t: list[int] = []
         self._a0: list[float] = []
@@ -295,6 +296,13 @@ class ScanBatcher:
     def poll(self, final: bool = False) -> list[dict[str, Any]]:
         """Batches that are complete now (all remaining scans when ``final``)."""
         latest = self.base.latest_ns()
+        # a simulated log writes a scan's beam labels (and may write its true pose) after the scan:
+        # a scan waits for those too, or the last scan of a batch would go out without them
+        if latest is not None and self.labels_latest is not None:
+            latest = min(latest, self.labels_latest)
+        if latest is not None and self.has_truth:
+            truth = self.truth.latest_ns()
+            latest = None if truth is None else min(latest, truth)
         if final:
             self._ready = len(self._t)
         elif latest is not None:
@@ -479,6 +487,7 @@ def read_sim_mcap(path: str | Path, params: IngestParams, report: IngestReport
             elif topic == "/ground_truth/beam_labels":
                 t_ns, lab = _decode_beam_labels(data)
                 sb.labels[t_ns] = lab
+                sb.labels_latest = t_ns if sb.labels_latest is None else max(sb.labels_latest, t_ns)
         consume()
     except (ValueError, IndexError, struct_error) as err:
         raise InputError(f"{p}: malformed message ({err})") from err

@@ -58,6 +58,11 @@ def test_round_trip(tmp_path: Path):
         assert np.allclose([row["true_pose_x"], row["true_pose_y"], row["true_pose_theta"]], tk.true_laser, atol=1e-9)
         assert row["angle_min"] == pytest.approx(-np.pi / 2) and row["angle_increment"] == pytest.approx(np.pi / 180)
         assert row["range_max"] == 8.0
+    # every scan keeps its labels and true pose, the last of each batch too (its labels follow it in the log)
+    assert t["beam_labels"].null_count == 0
+    assert all(np.array_equal(lab, tk.labels) for lab, tk in zip(t["beam_labels"].to_pylist(), ticks))
+    assert np.allclose(np.column_stack([t[c].to_numpy() for c in ("true_pose_x", "true_pose_y", "true_pose_theta")]),
+                       [tk.true_laser for tk in ticks], atol=1e-9)
     md = read_metadata(out)
     assert md["artifact"] == "scans" and md["params"]["scan_topic"] == "/scan"
     assert md["source"]["scenario"] == "discovery" and md["source"]["size"] == log.stat().st_size

@@ -27,7 +27,8 @@ given (log *i* is classified against the classes after log *i − 1*; its folder
 
 Caching
 -------
-Every stage run has a *key*: the SHA-256 of the stage's name, opal's version, the parameters the
+Every stage run has a *key*: the SHA-256 of the stage's name, opal's version (and the stage's
+revision, :data:`STAGE_REVISIONS`, when its output changed within a version), the parameters the
 stage reads, and the keys of its inputs (the key of the stage that made an artifact, or for the
 source log the SHA-256 of its content). Keys chain, so they are known before anything runs:
 ``--dry-run`` prints the plan from them. After a stage succeeds its manifest
@@ -291,8 +292,17 @@ def log_hash(log: Path, folder: Path, remember: bool = True) -> str:
     return digest
 
 
+STAGE_REVISIONS: dict[str, int] = {"ingest": 1}
+"""Per stage, a number raised whenever the stage's output for the same inputs and parameters changes
+within one opal version, so that artifacts cached before are made again. ingest 1: the last scan of a
+batch keeps its beam labels and true pose (they were null in simulated logs over 4096 scans)."""
+
+
 def stage_key(name: str, params_used: dict[str, Any], input_keys: dict[str, str]) -> str:
-    return _digest({"stage": name, "version": OPAL_VERSION, "params": params_used, "inputs": input_keys})
+    key = {"stage": name, "version": OPAL_VERSION, "params": params_used, "inputs": input_keys}
+    if STAGE_REVISIONS.get(name, 0):
+        key["revision"] = STAGE_REVISIONS[name]
+    return _digest(key)
 
 
 def _stat(p: Path) -> list[int] | None:

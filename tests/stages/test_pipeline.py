@@ -69,6 +69,13 @@ def test_stage_keys_depend_on_what_a_stage_reads_only():
     assert pl.stage_key("x", {"a": 1}, {"i": "k"}) != pl.stage_key("x", {"a": 1}, {"i": "j"})
 
 
+def test_a_stage_revision_changes_its_key_and_only_its_key(monkeypatch):
+    before = {n: pl.stage_key(n, {"a": 1}, {"i": "k"}) for n in ("ingest", "track")}
+    monkeypatch.setitem(pl.STAGE_REVISIONS, "ingest", pl.STAGE_REVISIONS["ingest"] + 1)
+    assert pl.stage_key("ingest", {"a": 1}, {"i": "k"}) != before["ingest"]
+    assert pl.stage_key("track", {"a": 1}, {"i": "k"}) == before["track"]
+
+
 def test_complete_run_writes_every_artifact_and_rerun_does_nothing(done: Path, logs: Path):
     for name in ("scans", "grid", "snapshots", "labels", "tracks", "track_relations", "shapes", "models",
                  "classes", "assignments"):

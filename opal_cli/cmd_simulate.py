@@ -17,7 +17,8 @@ def simulate(
     scenario: str = typer.Argument(..., help="scenario name (discovery, circling, babbling, tasks) or a .toml path"),
     seed: int = typer.Option(1, help="random seed: the same seed gives the same log"),
     out: Path = typer.Option(..., "--out", "-o", help="the MCAP log to write"),
-    duration: float = typer.Option(None, help="simulated seconds (default: the scenario's)"),
+    duration: float = typer.Option(None, help="simulated seconds at most: the log ends there or when the "
+                                   "scenario's programme does (default: the scenario's duration)"),
     force: bool = typer.Option(False, help="overwrite an existing log"),
 ) -> None:
     """Simulate a scenario and record it as a Foxglove-readable MCAP log."""
@@ -31,6 +32,9 @@ def simulate(
     finally:
         bar.close()
     wall = time.monotonic() - t0
+    if duration is not None and s["simulated_s"] < duration - 1.0:
+        warn(f"{scenario}: its programme ended at {s['simulated_s']:.1f} s, before --duration {duration:g} s; "
+             "the log ends with it")
     typer.echo(f"{s['path']}: {s['scans']} scans, {s['simulated_s']:.1f} s simulated in {wall:.1f} s "
                f"({s['simulated_s'] / max(wall, 1e-9):.0f}× real time), {s['objects']} objects, "
                f"{s['pedestrians']} pedestrians, seed {s['seed']}")
@@ -81,7 +85,8 @@ def demo(
     out: Path = typer.Option(Path("out/demo"), help="folder for the demo's artifacts"),
     scenario: str = typer.Option("discovery", help="scenario to run"),
     seed: int = typer.Option(1, help="random seed"),
-    duration: float = typer.Option(None, help="simulated seconds (default: the scenario's)"),
+    duration: float = typer.Option(None, help="simulated seconds at most: the log ends there or when the "
+                                   "scenario's programme does (default: the scenario's duration)"),
     force: bool = typer.Option(False, help="overwrite earlier demo artifacts"),
 ) -> None:
     """The main job on the built-in default scenario: simulate, ingest, summarise, then discover

@@ -20,6 +20,10 @@ def test_simulate_and_ingest(tmp_path: Path):
     r = runner.invoke(app, ["ingest", str(log), "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert f"{out}: 24 scans" in r.output
+    # a duration past the end of the scenario's programme (spin, then wait 10 s) is said, not silently cut
+    r = runner.invoke(app, ["simulate", "tasks", "--out", str(tmp_path / "long.mcap"), "--duration", "60"])
+    assert r.exit_code == 0, r.output
+    assert "opal: warning: tasks: its programme ended at" in r.output and "before --duration 60 s" in r.output
 
 
 def test_errors_are_one_line(tmp_path: Path):

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, ParameterError
 from ..ingest import IngestParams, IngestReport, ScanBatcher
 from .tf import LaserPoseSource, parse_pose_spec
 
@@ -223,6 +223,13 @@ def read_log(path: str | Path, params: IngestParams, report: IngestReport) -> It
         from ..ingest import read_sim_mcap
 
         # our simulator's logs: /scan unless named, the pose from its /tf (map → base_link → laser)
+        from .tf import parse_pose_spec
+
+        spec = parse_pose_spec(params.pose)
+        if not (spec.kind == "auto" or (spec.kind == "tf" and spec.frame in ("", params.map_frame))):
+            raise ParameterError(f"{p}: a simulated MCAP log gives the laser's pose from its /tf tree "
+                                 f"({params.map_frame} → base_link → laser) only, not --pose {params.pose} "
+                                 f"(leave --pose out, or tf:{params.map_frame})")
         sim = params if params.scan_topic else dataclasses.replace(params, scan_topic="/scan")
         report.scan_topic, report.pose_source = sim.scan_topic, f"tf:{sim.map_frame}"
         return read_sim_mcap(p, sim, report)

@@ -13,7 +13,7 @@ from simulator.geometry import compose
 from simulator.record import LogWriter
 from simulator.scenario import Simulation, load_scenario
 from stages.artifacts import read_metadata
-from stages.errors import InputError, OutputError
+from stages.errors import InputError, OutputError, ParameterError
 from stages.ingest import SCAN_SCHEMA, IngestParams, ingest, read_scans
 
 
@@ -67,6 +67,16 @@ def test_round_trip(tmp_path: Path):
     assert md["artifact"] == "scans" and md["params"]["scan_topic"] == "/scan"
     assert md["source"]["scenario"] == "discovery" and md["source"]["size"] == log.stat().st_size
     assert md["report"]["scans"] == len(ticks)
+
+
+def test_a_simulated_log_takes_its_pose_from_tf_only(tmp_path: Path, discovery_log: Path):
+    for spec in ("", "tf", "tf:map"):
+        rep = ingest(discovery_log, tmp_path / f"ok{len(spec)}.parquet", IngestParams(pose=spec))
+        assert rep.pose_source == "tf:map" and rep.scans == 30 * 12
+    for spec in ("odom", "/odom", "static:0,0,0", "tf:odom"):   # were ignored: the table said tf:map
+        with pytest.raises(ParameterError, match=r"simulated MCAP log gives the laser's pose from its /tf tree"):
+            ingest(discovery_log, tmp_path / "no.parquet", IngestParams(pose=spec))
+        assert not (tmp_path / "no.parquet").exists()
 
 
 def test_simulated_log_ingests(discovery_scans: Path):

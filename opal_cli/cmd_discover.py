@@ -33,6 +33,10 @@ def individuate(
 
     p = load_params(params, {"hindsight": True} if hindsight else None)
     fig = out / f"fig_4_1_scan{figure_scan}.png" if figure_scan is not None else None
+    if fig is not None:   # before the work: a scan the table lacks fails here, not after writing
+        from stages.figures import check_scan_index
+
+        check_scan_index(scans, figure_scan)
     rep = run(scans, out, p, force=force, overlay=overlay, grid_period=grid_period)
     for w in rep.warnings:
         warn(w)

@@ -23,12 +23,12 @@ def track(
     """Follow unique clear successors through the snapshots; write tracks.parquet and
     track_relations.parquet (merge/split relations) into FOLDER."""
     from stages.errors import ParameterError
-    from stages.track import load_params, plot_tracks, track as run, write_overlay
+    from stages.track import check_figure_window, load_params, plot_tracks, track as run, write_overlay
 
     if figure is not None and (t_from is None or t_to is None):
         raise ParameterError("--figure needs --from and --to (seconds)")
-    if figure is not None and not t_to > t_from:
-        raise ParameterError(f"--to {t_to} s must be after --from {t_from} s")
+    if figure is not None:   # before the work: a window the log does not reach fails here
+        check_figure_window(folder, t_from, t_to)
     p = load_params(params)
     res = run(folder, p, force=force)
     for w in res.warnings:

@@ -594,8 +594,7 @@ def classify(folder: str | Path, params: ShapeParams | None = None, classes_file
     if not d.is_dir():
         raise InputError(f"{d}: no such folder" if not d.exists() else f"{d}: not a folder")
     params = params or ShapeParams()
-    check_destination(d / CLASSES_FILE, force)
-    check_destination(d / ASSIGNMENTS_FILE, force)
+    # the inputs first (a bad --classes file is the error to report), then the outputs, then the work
     seed: list[ShapeClass] = []
     warnings: list[str] = []
     if classes_file is not None:
@@ -604,6 +603,8 @@ def classify(folder: str | Path, params: ShapeParams | None = None, classes_file
     if not src.exists():
         raise InputError(f"{src}: no such file (run `opal learn-shapes {d}` first)")
     shapes = read_table(src, SHAPES_SCHEMA, "shapes")
+    check_destination(d / CLASSES_FILE, force)
+    check_destination(d / ASSIGNMENTS_FILE, force)
     images = images_from_shapes(shapes, where=str(src))
     res = classify_images(images, params, seed, origin=str(d) if origin is None else origin)
     res.warnings.extend(warnings)

@@ -27,8 +27,9 @@ _GRID_RGB = {UNKNOWN: (0.80, 0.80, 0.80), PERMANENT: (0.10, 0.10, 0.10), TRANSIE
              RIM: (0.55, 0.55, 0.55)}
 
 
-def _scan_row(path: Path, index: int) -> dict[str, Any]:
-    """One row of a scan table, reading only the row group that holds it."""
+def check_scan_index(path: str | Path, index: int) -> pq.ParquetFile:
+    """The scan table at ``path`` (its declared columns checked, nothing read) if it has row
+    ``index``, else :class:`InputError`: cheap, so a command can check a figure's scan before its work."""
     from .artifacts import read_table
 
     read_table(path, SCAN_SCHEMA, "scan", columns=[])
@@ -36,6 +37,12 @@ def _scan_row(path: Path, index: int) -> dict[str, Any]:
     n = pf.metadata.num_rows
     if not 0 <= index < n:
         raise InputError(f"{path}: no scan {index} (the table has {n} scans: 0 .. {n - 1})")
+    return pf
+
+
+def _scan_row(path: Path, index: int) -> dict[str, Any]:
+    """One row of a scan table, reading only the row group that holds it."""
+    pf = check_scan_index(path, index)
     start = 0
     for g in range(pf.metadata.num_row_groups):
         rows = pf.metadata.row_group(g).num_rows

@@ -949,8 +949,7 @@ def plot_tracks(folder: str | Path, out: str | Path, t_from: float, t_to: float,
     from .artifacts import atomic_path
 
     d = Path(folder)
-    if not t_to > t_from:
-        raise ParameterError(f"--to {t_to} s must be after --from {t_from} s")
+    check_figure_window(d, t_from, t_to)
     dest = check_destination(out, force)
     snaps, tracks, rel, _ = _track_view(d, ["xs", "ys"])
     s_t = snaps["time_ns"].to_numpy()
@@ -1002,6 +1001,25 @@ def plot_tracks(folder: str | Path, out: str | Path, t_from: float, t_to: float,
         fig.savefig(tmp, format="png")
     plt.close(fig)
     return drawn
+
+
+def check_figure_window(folder: str | Path, t_from: float, t_to: float) -> None:
+    """Raise :class:`ParameterError` unless ``t_from`` < ``t_to`` and the window (s since the log's
+    first scan, :func:`time_origin_ns`) overlaps the folder's snapshots; cheap (two columns of
+    ``snapshots.parquet``), so `opal track` checks its figure before tracking."""
+    if not t_to > t_from:
+        raise ParameterError(f"--to {t_to} s must be after --from {t_from} s")
+    src = Path(folder) / SNAPSHOTS_FILE
+    read_table(src, SNAPSHOT_INPUT_SCHEMA, "snapshots", columns=[])
+    t = read_table(src, SNAPSHOT_INPUT_SCHEMA, "snapshots", columns=["scan_index", "time_ns"])
+    s_t = t["time_ns"].to_numpy()
+    if len(s_t) == 0:
+        return
+    t0 = time_origin_ns(t["scan_index"].to_numpy(), s_t)
+    lo, hi = (float(s_t.min()) - t0) / 1e9, (float(s_t.max()) - t0) / 1e9
+    if t_from > hi or t_to < lo:
+        raise ParameterError(f"--from {t_from:g} s --to {t_to:g} s: the snapshots of {folder} lie between "
+                             f"{lo:.1f} s and {hi:.1f} s after the log's first scan")
 
 
 def time_origin_ns(scan_index: np.ndarray, time_ns: np.ndarray) -> int:

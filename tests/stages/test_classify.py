@@ -308,6 +308,9 @@ def test_cli_classify(tmp_path: Path):
     assert r.exit_code == 2 and "opal: error:" in r.output and r.output.strip().count("\n") == 0
     r = runner.invoke(app, ["classify", str(tmp_path), "--force", "--classes", str(bad)])
     assert r.exit_code == 2 and "classes format 99" in r.output
+    # a missing --classes file is the error, not the existing result it would have replaced
+    r = runner.invoke(app, ["classify", str(tmp_path), "--classes", str(tmp_path / "none.parquet")])
+    assert r.exit_code == 2 and "none.parquet: no such file" in r.output
     r = runner.invoke(app, ["learn-shapes", str(tmp_path), "--force"])
     assert r.exit_code == 2 and "snapshots.parquet: no such file" in r.output
 

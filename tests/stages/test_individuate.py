@@ -280,6 +280,9 @@ def test_cli(discovery_scans: Path, tmp_path: Path):
     assert (out / "fig_4_1_scan300.png").exists()
     r = runner.invoke(app, ["individuate", str(discovery_scans), "--out", str(out)])
     assert r.exit_code == 2 and "already exists (use --force" in r.output and "Traceback" not in r.output
+    # a figure scan the table lacks fails before the work (it had failed after writing every artifact)
+    r = runner.invoke(app, ["individuate", str(discovery_scans), "--out", str(tmp_path / "z"), "--figure-scan", "360"])
+    assert r.exit_code == 2 and "no scan 360 (the table has 360 scans" in r.output and not (tmp_path / "z").exists()
     bad = tmp_path / "p.toml"
     bad.write_text("delta = 1\n")
     r = runner.invoke(app, ["individuate", str(discovery_scans), "--out", str(tmp_path / "x"), "--params", str(bad)])

@@ -412,6 +412,12 @@ def test_cli_track_overlay_and_figure(tmp_path: Path):
     r = runner.invoke(app, ["track", str(tmp_path), "--force", "--figure", str(tmp_path / "f2.png"),
                             "--from", "3", "--to", "1"])
     assert r.exit_code == 2 and "must be after" in r.output
+    # a window the snapshots do not reach fails before tracking, which then writes nothing
+    (tmp_path / "tracks.parquet").unlink()
+    r = runner.invoke(app, ["track", str(tmp_path), "--figure", str(tmp_path / "f3.png"), "--from", "900",
+                            "--to", "901"])
+    assert r.exit_code == 2 and "the snapshots of" in r.output and "lie between" in r.output
+    assert not (tmp_path / "tracks.parquet").exists() and not (tmp_path / "f3.png").exists()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -12,7 +12,8 @@ from .app import app, handled, warn
 @app.command("learn-actions")
 @handled
 def learn_actions_cmd(
-    logs: list[Path] = typer.Argument(..., help="babbling logs (simulated MCAP), or folders of their artifacts"),
+    logs: list[Path] = typer.Argument(..., help="babbling logs (simulated MCAP), folders of them, or folders of "
+                                               "a log's artifacts (holding its scans.parquet)"),
     out: Path = typer.Option(..., "--out", "-o", help="the actions JSON to write"),
     utility: str = typer.Option("u", "--utility", help="utility function: u, u_no_repeatability, f_measure, "
                                                         "accuracy, weighted_accuracy (§6.7.2)"),

@@ -873,7 +873,8 @@ def percepts_job(job: tuple[str, str | None, bool, FilterParams | None]) -> tupl
 def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | Path | None = None,
                     utility: str = "u", force: bool = False, filter_params: FilterParams | None = None,
                     params: Any = None, workers: int = 1) -> LearnResult:
-    """Percepts of every log (each in ``work/<log stem>``, default beside ``out``; ``workers``
+    """Percepts of every log (``logs``: logs, folders of logs, or folders of a log's artifacts
+    holding its ``scans.parquet``; each log's in ``work/<log stem>``, default beside ``out``; ``workers``
     processes take a log each), concatenated (trials of different logs are different segments),
     actions learned and written to ``out``.
 
@@ -882,7 +883,7 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     """
     from .artifacts import check_destination
     from .learn_actions import ActionLearningParams
-    from .pipeline import log_of_folder
+    from .pipeline import find_logs, log_of_folder
     from .readers import is_log
 
     if workers < 1:
@@ -894,11 +895,25 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     base = Path(work) if work is not None else dest.parent / (dest.stem + "-work")
     if not logs:
         raise ParameterError("no logs given")
-    given = []
-    for log in logs:       # every log checked before any work, so a wrong one costs nothing
+    named: list[Path] = []
+    refused: list[str] = []
+    for log in logs:       # a folder without a scan table is a folder of logs: its logs, as opal run takes it
         lp = Path(log)
         if not lp.exists():
             raise InputError(f"{lp}: no such file or folder")
+        if lp.is_dir() and not is_log(lp) and not (lp / "scans.parquet").exists():
+            for q in find_logs([lp]):          # a folder's other logs are left out, named logs refused
+                try:
+                    check_babbling_log(q)
+                    named.append(q)
+                except InputError as err:
+                    refused.append(str(err))
+            if not any(q.parent == lp for q in named):
+                raise InputError(f"{lp}: no babbling log in this folder ({'; '.join(refused)})")
+        else:
+            named.append(lp)
+    given = []
+    for lp in named:       # every log checked before any work, so a wrong one costs nothing
         one = is_log(lp)
         check_babbling_log(lp if one else log_of_folder(lp))
         given.append((lp, one))
@@ -921,7 +936,9 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     for _, caught in done:
         for w in caught:
             warnings.warn(w, stacklevel=2)
-    return learn_from_percepts([Path(d[0]) for d in done], [Path(g) for g in logs], dest, p, force=force)
+    res = learn_from_percepts([Path(d[0]) for d in done], named, dest, p, force=force)
+    res.notes[:0] = [f"{r}; left out" for r in refused]
+    return res
 
 
 def learn_from_percepts(percepts: Sequence[Path], logs: Sequence[Path], dest: str | Path, params: Any,

@@ -4,6 +4,7 @@ and says which actions cannot be learned and why."""
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 from pathlib import Path
 
@@ -80,6 +81,37 @@ def test_cli_workers_give_the_same_actions(short_log: Path, tmp_path: Path) -> N
     assert outs[0] == outs[1]
     r = runner.invoke(app, ["learn-actions", str(short_log), "--out", str(tmp_path / "w0.json"), "--workers", "0"])
     assert r.exit_code == 2 and "--workers must be at least 1" in r.output and not (tmp_path / "w0.json").exists()
+
+
+def test_cli_folder_of_logs_is_its_logs(short_log: Path, tmp_path: Path) -> None:
+    """A folder without a scan table is a folder of logs (as opal run takes it): every log's percepts
+    are learned from, as when the logs are named (it had used one log's percepts, named by the folder)."""
+    import shutil
+
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    for name in ("a.mcap", "b.mcap"):
+        shutil.copy(short_log, logs / name)
+    r = runner.invoke(app, ["learn-actions", str(logs), "--out", str(tmp_path / "f.json")])
+    assert r.exit_code == 0, r.output
+    named = runner.invoke(app, ["learn-actions", str(logs / "a.mcap"), str(logs / "b.mcap"), "--out",
+                                str(tmp_path / "n.json")])
+    assert named.exit_code == 0, named.output
+    steps = int(re.search(r"a\.mcap: (\d+) steps", r.output).group(1))
+    assert "f.json: " in r.output and f"({2 * steps} steps)" in r.output
+    assert r.output.count(" steps, object perceived at ") == 2
+    assert json.loads((tmp_path / "f.json").read_text())["actions"] == \
+        json.loads((tmp_path / "n.json").read_text())["actions"]
+    # a folder's logs that are not babbling logs are left out with a note; a folder of none is refused
+    (logs / "notes.mcap").write_bytes(b"not an MCAP")
+    r = runner.invoke(app, ["learn-actions", str(logs), "--out", str(tmp_path / "g.json")])
+    assert r.exit_code == 0, r.output
+    assert "notes.mcap" in r.output and "left out" in r.output and f"({2 * steps} steps)" in r.output
+    none = tmp_path / "none"
+    none.mkdir()
+    (none / "x.mcap").write_bytes(b"not an MCAP")
+    r = runner.invoke(app, ["learn-actions", str(none), "--out", str(tmp_path / "h.json")])
+    assert r.exit_code == 2 and "no babbling log in this folder" in r.output and not (tmp_path / "h.json").exists()
 
 
 def test_cli_unknown_utility(short_log: Path, tmp_path: Path) -> None:

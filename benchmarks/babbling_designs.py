@@ -112,7 +112,8 @@ def issued_commands(table: pa.Table, lag: int) -> pa.Table:
     ok = np.zeros(n, dtype=bool)
     ok[: max(n - lag, 0)] = seg[: max(n - lag, 0)] == seg[lag:]
     iv, iw = np.full(n, np.nan), np.full(n, np.nan)
-    iv[ok], iw[ok] = v[np.nonzero(ok)[0] + lag], w[np.nonzero(ok)[0] + lag]
+    later = np.flatnonzero(ok) + lag
+    iv[ok], iw[ok] = v[later], w[later]
     for name, col in (("v", iv), ("omega", iw)):
         table = table.set_column(table.schema.get_field_index(name), name, pa.array(col))
     return table.filter(pa.array(ok))

@@ -883,7 +883,7 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     """
     from .artifacts import check_destination
     from .learn_actions import ActionLearningParams
-    from .pipeline import find_logs, log_of_folder
+    from .pipeline import ARTIFACTS, find_logs, log_of_folder
     from .readers import is_log
 
     if workers < 1:
@@ -895,28 +895,30 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     base = Path(work) if work is not None else dest.parent / (dest.stem + "-work")
     if not logs:
         raise ParameterError("no logs given")
-    named: list[Path] = []
+    # every log checked before any work, so a wrong one costs nothing; a folder without a scan table
+    # is a folder of logs (as opal run takes it): its other logs are left out, a named one is refused
+    given: list[tuple[Path, bool]] = []
     refused: list[str] = []
-    for log in logs:       # a folder without a scan table is a folder of logs: its logs, as opal run takes it
+    for log in logs:
         lp = Path(log)
         if not lp.exists():
             raise InputError(f"{lp}: no such file or folder")
-        if lp.is_dir() and not is_log(lp) and not (lp / "scans.parquet").exists():
-            for q in find_logs([lp]):          # a folder's other logs are left out, named logs refused
+        if lp.is_dir() and not is_log(lp) and not (lp / ARTIFACTS["scans"]).exists():
+            found, why = [], []
+            for q in find_logs([lp]):
                 try:
                     check_babbling_log(q)
-                    named.append(q)
+                    found.append((q, True))
                 except InputError as err:
-                    refused.append(str(err))
-            if not any(q.parent == lp for q in named):
-                raise InputError(f"{lp}: no babbling log in this folder ({'; '.join(refused)})")
+                    why.append(str(err))
+            if not found:
+                raise InputError(f"{lp}: no babbling log in this folder ({'; '.join(why)})")
+            given += found
+            refused += why
         else:
-            named.append(lp)
-    given = []
-    for lp in named:       # every log checked before any work, so a wrong one costs nothing
-        one = is_log(lp)
-        check_babbling_log(lp if one else log_of_folder(lp))
-        given.append((lp, one))
+            one = is_log(lp)
+            check_babbling_log(lp if one else log_of_folder(lp))
+            given.append((lp, one))
     jobs = []
     stems: dict[str, int] = {}
     for lp, one in given:
@@ -936,7 +938,7 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     for _, caught in done:
         for w in caught:
             warnings.warn(w, stacklevel=2)
-    res = learn_from_percepts([Path(d[0]) for d in done], named, dest, p, force=force)
+    res = learn_from_percepts([Path(d[0]) for d in done], [lp for lp, _ in given], dest, p, force=force)
     res.notes[:0] = [f"{r}; left out" for r in refused]
     return res
 

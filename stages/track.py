@@ -1009,9 +1009,7 @@ def check_figure_window(folder: str | Path, t_from: float, t_to: float) -> None:
     ``snapshots.parquet``), so `opal track` checks its figure before tracking."""
     if not t_to > t_from:
         raise ParameterError(f"--to {t_to} s must be after --from {t_from} s")
-    src = Path(folder) / SNAPSHOTS_FILE
-    read_table(src, SNAPSHOT_INPUT_SCHEMA, "snapshots", columns=[])
-    t = read_table(src, SNAPSHOT_INPUT_SCHEMA, "snapshots", columns=["scan_index", "time_ns"])
+    t = read_table(Path(folder) / SNAPSHOTS_FILE, SNAPSHOT_INPUT_SCHEMA, "snapshots", columns=["scan_index", "time_ns"])
     s_t = t["time_ns"].to_numpy()
     if len(s_t) == 0:
         return

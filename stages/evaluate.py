@@ -137,7 +137,9 @@ class GroundTruth:
         if dels is not None and len(dels):
             j = np.searchsorted(dels, t, side="right") - 1
             last_del = np.where(j >= 0, dels[np.clip(j, 0, None)], np.iinfo(np.int64).min)
-            absent |= (j >= 0) & (last_del >= times[np.clip(i, 0, None)])
+            # a message's deletions come before its entities (foxglove.SceneUpdate): an entity deleted
+            # and re-placed in one message (a babbling trial's new placement) is present from then on
+            absent |= (j >= 0) & (last_del > times[np.clip(i, 0, None)])
         out[absent] = np.nan
         return out
 

@@ -69,6 +69,16 @@ def truth(entities: dict[int, tuple[str, list[tuple[int, float, float]]]], legs:
     return gt
 
 
+def test_ground_truth_entity_deleted_and_replaced_in_one_message_is_present():
+    # foxglove.SceneUpdate applies a message's deletions before its entities: a deletion at the time of an
+    # update (one message) re-places the entity; a deletion after the last update removes it
+    gt = truth({1: ("object", [(10, 0.0, 0.0), (20, 1.0, 2.0)])})
+    gt.deleted[1] = np.array([20, 30], np.int64)
+    p = gt.positions(np.array([5, 15, 20, 25, 30, 35], np.int64), 1)
+    assert np.all(np.isnan(p[0])) and np.allclose(p[1], [0.0, 0.0])
+    assert np.allclose(p[2:4], [[1.0, 2.0], [1.0, 2.0]]) and np.all(np.isnan(p[4:]))
+
+
 def test_sections_are_registered_by_name():
     assert "discovery" in SECTIONS
     with pytest.raises(ParameterError, match="unknown evaluation section .nope.; valid: .*discovery"):

@@ -78,6 +78,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Collection
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
@@ -271,14 +272,18 @@ class Scan:
         """Why BV ignores this scan: ``"no_bound"`` (a bound beam, or one of the ``bound_margin`` beams
         beyond it, lies outside the fan), ``"occluded"`` (with ``skip_occluded_bounds``, see
         :meth:`bounds_occluded`), or ``""`` if it is usable."""
-        n = self.ranges.size
-        for edge, step in ((self.left_object, self._sense), (self.right_object, -self._sense)):
-            i = edge + step * (1 + bound_margin)
-            if not 0 <= i < n:
-                return "no_bound"
+        if any(self.open_sides(bound_margin)):
+            return "no_bound"
         if skip_occluded_bounds and self.bounds_occluded():
             return "occluded"
         return ""
+
+    def open_sides(self, bound_margin: int = 0) -> tuple[bool, bool]:
+        """(left, right): whether that side's bound beam, or one of the ``bound_margin`` beams beyond
+        it, lies outside the fan (the object runs on past the edge of the field of view there)."""
+        n = self.ranges.size
+        return tuple(not 0 <= edge + step * (1 + bound_margin) < n          # type: ignore[return-value]
+                     for edge, step in ((self.left_object, self._sense), (self.right_object, -self._sense)))
 
     def bounds_occluded(self) -> bool:
         """Whether a bound beam returns nearer than its neighbouring object beam (something in front)."""
@@ -424,7 +429,9 @@ class PackedScans:
     beam angles (rad, laser frame), padded; ``valid`` (m, K); ``lo``, ``ro``, ``lb``, ``rb`` (m,) the
     angles of LeftObject, RightObject, LeftBound, RightBound (rad); ``mid`` (m,) the middle of the
     object's extent, the branch cut of the bearings is opposite it. ``n_no_bound`` scans lacked a bound
-    (object at the edge of the field of view), ``n_occluded`` had an occluded bound.
+    (object at the edge of the field of view), ``n_occluded`` had an occluded bound. ``open_l``,
+    ``open_r`` (m,) or None (none): scans kept although that side runs on past the edge of the fan
+    (:func:`pack`'s ``open_edge``); their bound there is unknown, ``lb``/``rb`` hold the object ray.
     """
 
     index: IntArray
@@ -438,6 +445,8 @@ class PackedScans:
     mid: FloatArray
     n_no_bound: int
     n_occluded: int
+    open_l: BoolArray | None = None
+    open_r: BoolArray | None = None
 
     @property
     def m(self) -> int:
@@ -451,14 +460,24 @@ class PackedScans:
         return np.nanargmin(al, axis=1), np.nanargmax(al, axis=1)
 
 
-def pack(scans: tuple[Scan, ...] | list[Scan], skip_occluded_bounds: bool = True, bound_margin: int = 0
-         ) -> PackedScans:
+def pack(scans: tuple[Scan, ...] | list[Scan], skip_occluded_bounds: bool = True, bound_margin: int = 0,
+         open_edge: Collection[int] = ()) -> PackedScans:
     """Select the usable scans (:meth:`Scan.unusable`: both bounds present with ``bound_margin``
-    beams beyond them, optionally not occluded) and pad them."""
+    beams beyond them, optionally not occluded) and pad them.
+
+    ``open_edge`` (ours, beyond the thesis): positions of scans kept even when one side runs on past
+    the edge of the fan (:meth:`Scan.open_sides`; the other side's bound present and, with
+    ``skip_occluded_bounds``, not occluded). :func:`block_errors` then takes no error vector that
+    needs the unknown bound or silhouette of that side."""
     keep, no_bound, occluded = [], 0, 0
+    opened: dict[int, tuple[bool, bool]] = {}
     for i, s in enumerate(scans):
         why = s.unusable(skip_occluded_bounds, bound_margin)
-        if why == "no_bound":
+        if why == "no_bound" and i in open_edge and sum(sides := s.open_sides(bound_margin)) == 1 and \
+                not (skip_occluded_bounds and s.bounds_occluded()):
+            opened[i] = sides
+            keep.append(i)
+        elif why == "no_bound":
             no_bound += 1
         elif why == "occluded":
             occluded += 1
@@ -474,9 +493,15 @@ def pack(scans: tuple[Scan, ...] | list[Scan], skip_occluded_bounds: bool = True
         k = s.support.size
         r[j, :k], alpha[j, :k], valid[j, :k] = s.ranges[s.support], s.angles[s.support], True
         lo[j], ro[j] = s.angles[s.left_object], s.angles[s.right_object]
-        lb[j], rb[j] = s.angles[s.left_bound], s.angles[s.right_bound]  # type: ignore[index]
+        ol, orr = opened.get(i, (False, False))
+        lb[j] = s.angles[s.left_object if ol else s.left_bound]     # type: ignore[index]
+        rb[j] = s.angles[s.right_object if orr else s.right_bound]  # type: ignore[index]
+    open_l = open_r = None
+    if opened:
+        open_l = np.array([opened.get(i, (False, False))[0] for i in keep])
+        open_r = np.array([opened.get(i, (False, False))[1] for i in keep])
     return PackedScans(np.asarray(keep, dtype=np.intp), r, alpha, valid, lo, ro, lb, rb, 0.5 * (lo + ro),
-                       no_bound, occluded)
+                       no_bound, occluded, open_l, open_r)
 
 
 def all_pairs(m: int) -> tuple[IntArray, IntArray]:
@@ -563,6 +588,9 @@ def block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, r
     hL, hR = _cross(phiL, wx, wy), _cross(phiR, wx, wy)
     left = va & (hL > 0) & (hM > 0)
     right = va & (hR < 0) & (hM < 0)
+    if pk.open_l is not None and pk.open_r is not None:    # no bound ray on a side cut by the fan's edge
+        left &= ~pk.open_l[b][:, None]
+        right &= ~pk.open_r[b][:, None]
     tL = np.minimum(_along(phiL, wx, wy), 0.0)
     tR = np.minimum(_along(phiR, wx, wy), 0.0)
     kL = np.argmax((hL * hL + tL * tL + 1.0) * left, axis=1)    # masked-out points score 0
@@ -577,6 +605,10 @@ def block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, r
     rside = (cR < 0) & (cM < 0)                                 # ψ_{p_S}(p_T) < RightBound_S
     lside = ~rside if rule == "literal" else (cL > 0) & (cM > 0)
     active = (rside | lside) & (np.hypot(dab[:, 0], dab[:, 1]) > _COINCIDENT)
+    if pk.open_l is not None and pk.open_r is not None:
+        # S's silhouette on a cut side is unknown; T cut by the fan's edge may miss S's silhouette
+        # for want of beams, not of alignment
+        active &= ~np.where(rside, pk.open_r[b], pk.open_l[b]) & ~(pk.open_l[a] | pk.open_r[a])
     if interior_min_angle > 0:
         # ours: the angle at b's silhouette endpoint between the lines of sight of b and a
         iro, ilo = pk.silhouette_points

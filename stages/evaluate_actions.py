@@ -345,6 +345,26 @@ def push_window_evidence(seq: Any, action: Any, spec: Any) -> dict[str, int]:
             "outside_steps": int(steps.sum()), "outside_steps_unlocalised": int((steps & unloc).sum())}
 
 
+WINDOW_VARIANTS = ("learned", "no_angle", "lower", "upper", "window")
+"""The contexts :func:`window_utilities` scores: V's as learned; without its angle constraints; with the
+required window's lower bound, its upper bound, or both in their place."""
+
+
+def window_utilities(seq: Any, action: Any, spec: Any, utility: str = "u") -> dict[str, float]:
+    """The utility of V's rule as the search scores it (q_mag at the action's ε, §6.4) for each context
+    of :data:`WINDOW_VARIANTS`, the motor constraints as learned. The greedy search adds one bound a
+    round, so it reaches the window only if one of its bounds alone raises the utility."""
+    from .learn_actions import Constraint, rule_counts
+
+    lo, hi = required_value(spec, "angle", ">="), required_value(spec, "angle", "<=")
+    rest = [k for k in action.context if k.variable != "angle"]
+    low, high = Constraint("angle", ">=", lo), Constraint("angle", "<=", hi)
+    contexts = dict(zip(WINDOW_VARIANTS, (list(action.context), rest, rest + [low], rest + [high],
+                                          rest + [low, high])))
+    return {k: rule_counts(seq, action.filter, "mag", action.epsilon, ctx, action.motor).utility(utility)
+            for k, ctx in contexts.items()}
+
+
 def _heading_turns(table: Any, min_deg: float = 10.0) -> int:
     """Steps at which the localised heading(τ) turned by more than ``min_deg`` while the robot drove
     forward (v > 0) with the object at the bumper (distance ≤ 0.25 m): examples of turning the object."""
@@ -688,37 +708,54 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     lines += ["V with U: the evidence for the angle window it lacks. Examples in V's context but for angle, and "
               "in its motor set, inside and outside the required window, with how many fail q_mag (‖δ‖ > ε, the "
               "labels the search sees) / the action's q_dir; and the steps that drove so with the object within "
-              "the required distance but outside the window, with how many had no location:", "",
+              "the required distance but outside the window, with how many had no location; and the rule's "
+              "utility as the search scores it (q_mag) with V's context as learned, without angle constraints, "
+              "with the window's lower bound, its upper bound, and both:", "",
               "| seed | required window | inside: examples (fail mag / dir) | outside: examples (fail mag / dir) | "
-              "outside: steps (no location) |", "|---|---|---|---|---|"]
+              "outside: steps (no location) | U: learned / no angle / lower / upper / window |",
+              "|---|---|---|---|---|---|"]
+    window_u: dict[int, dict[str, float]] = {}
     keys = ("inside", "inside_failing_mag", "inside_failing_dir", "outside", "outside_failing_mag",
             "outside_failing_dir", "outside_steps", "outside_steps_unlocalised")
     for s in per:
         if "V" not in per[s]["u"]:
-            lines.append(f"| {s} | V not learned | | | |")
+            lines.append(f"| {s} | V not learned | | | | |")
             continue
         spec = v_specs[s]
         ev = push_window_evidence(seqs[s], per[s]["u"]["V"][0], spec)
         for k in keys:
             results[f"v_window_{k}_seed{s}"] = ev[k]
+        wu = window_utilities(seqs[s], per[s]["u"]["V"][0], spec)
+        for k, u in wu.items():
+            results[f"v_window_u_{k}_seed{s}"] = u
+        window_u[s] = wu
         lo, hi = required_value(spec, "angle", ">="), required_value(spec, "angle", "<=")
         lines.append(f"| {s} | {lo:.0f} ≤ angle ≤ {hi:.0f} | {ev['inside']} ({ev['inside_failing_mag']} / "
                      f"{ev['inside_failing_dir']}) | {ev['outside']} ({ev['outside_failing_mag']} / "
-                     f"{ev['outside_failing_dir']}) | {ev['outside_steps']} ({ev['outside_steps_unlocalised']}) |")
+                     f"{ev['outside_failing_dir']}) | {ev['outside_steps']} ({ev['outside_steps_unlocalised']}) | "
+                     + " / ".join(f"{wu[k]:.2f}" for k in WINDOW_VARIANTS) + " |")
     tot = {k: sum(results.get(f"v_window_{k}_seed{s}", 0) for s in per) for k in keys}
+    n_better = sum(w["window"] > w["learned"] for w in window_u.values())
+    n_single = sum(max(w["lower"], w["upper"]) > w["no_angle"] for w in window_u.values())
+    results["v_window_beats_learned_seeds"] = n_better
+    results["v_window_single_bound_gains_seeds"] = n_single
     for k, v in tot.items():
         results[f"v_window_{k}_total"] = v
     lines += ["", f"Over the seeds where V is learned, {tot['outside']} examples lie outside the required window and "
               f"{tot['inside']} inside. Of the {tot['outside_steps']} steps that drove with the object at the bumper "
-              f"outside it, {tot['outside_steps_unlocalised']} had no location (the bin partly outside the 180° "
-              "view is not localised), so they are no examples. The search labels by magnitude (§6.4): outside "
+              f"outside it, {tot['outside_steps_unlocalised']} had no location (no fix; the bin cut by one edge of "
+              "the 180° view is localised from the last fix, `localise_open_edge`), so they are no examples. The "
+              "search labels by magnitude (§6.4): outside "
               f"the window {tot['outside_failing_mag']} of {tot['outside']} examples fail ‖δ‖ > ε (inside "
               f"{tot['inside_failing_mag']} of {tot['inside']}), while {tot['outside_failing_dir']} fail the "
               "direction, which only α (eq. 6.9) sees after the search: an off-centre push still moves the bin "
               "farther than ε, sideways, so to the search a window takes out "
               f"{tot['outside'] - tot['outside_failing_mag']} successes with its {tot['outside_failing_mag']} "
               "failures (recall falls as precision rises) and costs "
-              "repeatability (a push turns the bin's bearing out of the window).", ""]
+              "repeatability (a push turns the bin's bearing out of the window). With both bounds the window "
+              f"scores above V's learned context on {n_better} of {len(window_u)} seeds; one bound alone raises "
+              f"the utility over the context without angle constraints on {n_single}, and the greedy search "
+              "(§6.4) adds one bound a round.", ""]
     lines += ["IV with U when its minimum effect is the thesis's ε = 0.19 m (a full 1 s step) instead of the Parzen "
               "ε (diagnosis only; judged against the requirements that ε implies):", "",
               "| seed | context | P / R / Rep | U | adequate |", "|---|---|---|---|---|"]

@@ -39,13 +39,19 @@ Filters (Fig. 6.1, §6.5, §6.7.2)
   ``localise_bv_tolerance`` of the least, the one whose points lie closest to the surface wins (ours,
   an ICP-style step on top of §5.4's localisation). A fix is accepted when
   its exterior error is at most ``localise_max_exterior`` and its centre within ``localise_max_shift`` of
-  the snapshot's centre; otherwise, and when the scan has no usable bound (the object cut by the edge of
-  the view, or occluded), location and heading are ⊥ at that step. Why not the snapshot's centre: when
-  the robot drives past the bin at its side the visible part of the bin changes and the snapshot's
-  centre moves by 0.13–0.34 m while the bin stays still (measured on babbling logs against the
-  simulator's truth), so side passes looked like pushes and V could learn no angle constraint; the
-  localised centre's change is within 3 cm (median) of the true change. With ``location_from =
-  "snapshot_centre"`` (or a log that names no object) the snapshot's centre stands in and heading is ⊥.
+  the snapshot's centre; otherwise, and when the scan has no usable bound (occluded, or the object cut by
+  both edges of the view), location and heading are ⊥ at that step. A scan in which the object runs on
+  past one edge of the 180° view (the bin beside the bumper) lacks that bound, and the thesis ignores
+  such scans (§5.3); with ``localise_open_edge`` (ours) it is localised from the last fix by the error
+  vectors that need no bound or silhouette on the cut side (:func:`stages.align.pack`), the range fit as
+  above: on babbling seeds 1–5 it localises 99 % of the perceived steps instead of 84 %, and the new
+  fixes' step changes are within 3.1–3.8 cm (median) of the true ones, as the others' (2.8–3.1 cm).
+  Why not the snapshot's centre: when the robot drives past the bin at its side the visible part of
+  the bin changes and the snapshot's centre moves by 0.13–0.34 m while the bin stays still (measured
+  on babbling logs against the simulator's truth), so side passes looked like pushes and V could learn
+  no angle constraint; the localised centre's change is within 3 cm (median) of the true change. With
+  ``location_from = "snapshot_centre"`` (or a log that names no object) the snapshot's centre stands in
+  and heading is ⊥.
   The source is written into the artifact's metadata (``location_source``, ``heading_source``).
 * ``object_theta`` (rad, [−π, π)): the distractor is drawn from the snapshot, defined whenever the
   object is perceived (a distractor that is ⊥ where localisation fails would tell where the object
@@ -98,7 +104,8 @@ ROBOT_POSE_LASER = "laser pose taken as the robot's (the log has no base_link→
 LOCATION_SOURCE = "snapshot centre (no localisation against an object model)"
 HEADING_SOURCE = "⊥ throughout (not computed: no localisation)"
 LOCATION_MODEL = ("the {name}'s shape model (ch. 5, learned by circling it) localised in each step's scan: "
-                  "its hull centroid in the map; ⊥ when the scan has no usable bound or no fix")
+                  "its hull centroid in the map (a scan cut by one edge of the view localised from the last "
+                  "fix); ⊥ when the scan has no usable bound or no fix")
 HEADING_MODEL = "the localised {name} shape model's heading (unit vector; the model frame's x axis)"
 OBJECT_THETA_SOURCE = "distractor: 2·(principal-axis direction of the snapshot's points in the map), wrapped"
 
@@ -157,6 +164,9 @@ class FilterParams:
                                            doc="the model's surface for the range fit: its points averaged over "
                                                "this radius, with the neighbourhood's normal (ours; 0 = no range "
                                                "fit, BV alone, the first start with the least BV wins)")
+    localise_open_edge: bool = field(True, doc="a scan in which the object runs on past one edge of the 180° "
+                                     "view is localised too, from the last fix only, by the error vectors "
+                                     "that need no bound there (ours; the thesis ignores such scans, §5.3)")
     localise_bv_tolerance: float = field(1e-4, unit="m²", lo=0.0, hi=1.0,
                                          doc="fixes whose BV is within this of the least are told apart by the "
                                              "range fit (ours; one 1 cm error vector)")
@@ -401,10 +411,14 @@ class _Localiser:
     def reset(self) -> None:
         self.frame = self.centre_at_fix = None
 
-    def _best(self, scan: Any, laser: np.ndarray, frames: list[np.ndarray]) -> tuple[Any, np.ndarray] | None:
-        from .align import compose_pose, invert_pose
-        from .recognize import localise
+    def _best(self, scan: Any, laser: np.ndarray, frames: list[np.ndarray], open_edge: bool = False
+              ) -> tuple[Any, np.ndarray] | None:
+        from functools import partial
 
+        from .align import compose_pose, invert_pose
+        from .recognize import localise as localise_
+
+        localise = partial(localise_, open_edge=open_edge)
         fixes = [localise(self.shape.model, scan, compose_pose(invert_pose(fr), laser)) for fr in frames]
         if not fixes:
             return None
@@ -440,11 +454,11 @@ class _Localiser:
         if self.frame is not None and self.centre_at_fix is not None:
             fr = self.frame.copy()
             fr[:2] += centre - self.centre_at_fix
-            tries.append([fr])
-        tries.append(heading_starts(centre, self.shape.ref, self.p.localise_starts))
-        for frames in tries:
+            tries.append(([fr], self.p.localise_open_edge))
+        tries.append((heading_starts(centre, self.shape.ref, self.p.localise_starts), False))
+        for frames, open_edge in tries:
             try:
-                got = self._best(scan, laser, frames)
+                got = self._best(scan, laser, frames, open_edge)
             except _IE:
                 return None       # the scan lacks a usable bound (edge of the view, or occluded)
             if got is None:

@@ -156,9 +156,11 @@ class _CrossObjective:
     """The cross terms of ``BV(M ∪ t(N, p))`` as a function of the motion ``p = (dx, dy, dθ)`` of ``N``
     about ``centre``, with their normal equations (3 × 3)."""
 
-    def __init__(self, M: ShapeModel, N: ShapeModel, centre: FloatArray, ap: AlignParams) -> None:
+    def __init__(self, M: ShapeModel, N: ShapeModel, centre: FloatArray, ap: AlignParams,
+                 open_edge: bool = False) -> None:
         union = M.union(N)
-        self.pk: PackedScans = pack(union.scans, ap.skip_occluded_bounds, ap.bound_margin)
+        self.pk: PackedScans = pack(union.scans, ap.skip_occluded_bounds, ap.bound_margin,
+                                    open_edge=range(len(M), len(union.scans)) if open_edge else ())
         self.rule = ap.interior_rule
         self.min_angle = ap.interior_min_angle
         self.poses_all = union.poses[self.pk.index].copy()
@@ -524,8 +526,8 @@ class Localisation:
     iterations: int
 
 
-def localise(model: ShapeModel, scan: Scan, pose_estimate: Any, params: RecognizeParams | None = None
-             ) -> Localisation:
+def localise(model: ShapeModel, scan: Scan, pose_estimate: Any, params: RecognizeParams | None = None,
+             open_edge: bool = False) -> Localisation:
     """Localise one scan against a shape model: minimise ``f_C(M, {(S, p)})`` over the scan's pose
     ``p`` (position and heading), from ``pose_estimate`` (3,) in the model's frame (§5.4, §5.5.3).
 
@@ -535,15 +537,22 @@ def localise(model: ShapeModel, scan: Scan, pose_estimate: Any, params: Recogniz
     the laser pose can be off by centimetres while the object's pose in the robot's frame
     (:func:`object_pose`) is good to millimetres. Raises :class:`InputError` if the scan lacks a
     bound or the model has no usable scan.
+
+    ``open_edge`` (ours, beyond the thesis, which ignores such scans): a scan whose object runs on past
+    one edge of the fan is localised too, by the error vectors that do not need that side's bound or
+    silhouette (:func:`stages.align.pack`); it still needs the other bound.
     """
     p = params or RecognizeParams()
     est = np.asarray(pose_estimate, dtype=np.float64).reshape(3)
-    if scan.unusable(p.align.skip_occluded_bounds, p.align.bound_margin):
+    ap = p.align
+    why = scan.unusable(ap.skip_occluded_bounds, ap.bound_margin)
+    if why and not (open_edge and why == "no_bound" and sum(scan.open_sides(ap.bound_margin)) == 1
+                    and not (ap.skip_occluded_bounds and scan.bounds_occluded())):
         raise InputError("localise: the scan lacks a usable bound (object at the edge of the field of "
                          "view, or occluded)")
     N = ShapeModel((scan,), est.reshape(1, 3))
     centre = est[:2].copy()
-    obj = _CrossObjective(model, N, centre, p.align)
+    obj = _CrossObjective(model, N, centre, ap, open_edge=open_edge)
     if obj.empty:
         raise InputError("localise: the model has no usable scan")
     scale = np.array([p.localise_sigma_xy, p.localise_sigma_xy, p.localise_sigma_theta])

@@ -379,6 +379,32 @@ def test_bound_margin_ignores_objects_near_the_edge_of_the_fan() -> None:
     assert A.pack([S, S], bound_margin=6).n_no_bound == 2 and A.pack([S, S], bound_margin=5).m == 2
 
 
+def test_a_scan_cut_by_the_edge_of_the_fan_keeps_the_errors_of_its_known_side() -> None:
+    # T's fan ends at its object's beam: its right bound would lie outside the fan (open), its left bound
+    # is the beam at +10°. S's endpoint at (1, 0.5) lies beyond T's left bound ray, at (1, -0.5) beyond
+    # where T's right bound ray would be: only the first is an error once T is kept open on the right
+    T = Scan(np.array([1.0, np.inf]), [0], np.array([0.0, 10 * DEG]))
+    assert T.open_sides() == (False, True) and T.unusable() == "no_bound"
+    S = one_beam(1.0)
+    assert A.pack([S, T]).m == 1 and A.pack([S, T]).n_no_bound == 1
+    pk = A.pack([S, T], open_edge={1})
+    assert pk.m == 2 and pk.n_no_bound == 0
+    assert pk.open_l.tolist() == [False, False] and pk.open_r.tolist() == [False, True]
+    full = A.pack([S, one_beam(1.0)])                      # T with both bounds, for comparison
+    a, b = np.array([0]), np.array([1])                    # S's points against T's rays
+    left = np.array([(1.0, 1.5, -math.pi / 2), (0.0, 0.0, 0.0)])
+    right = np.array([(1.0, -1.5, math.pi / 2), (0.0, 0.0, 0.0)])
+    q = np.array([1.0, 0.5])
+    d = np.array([math.cos(10 * DEG), math.sin(10 * DEG)])
+    E, _, _ = A.block_errors(pk, left, a, b)
+    assert np.allclose(E[0, 0], (q @ d) * d - q) and np.allclose(E[0, 1], 0.0)
+    E_open, _, _ = A.block_errors(pk, right, a, b)
+    E_full, _, _ = A.block_errors(full, right, a, b)
+    assert np.linalg.norm(E_full[0, 1]) > 0.3 and np.allclose(E_open[0, :2], 0.0)
+    # both sides open (the object fills the fan) is never kept
+    assert A.pack([S, Scan(np.array([1.0]), [0], np.array([0.0]))], open_edge={1}).m == 1
+
+
 def test_fewer_than_two_usable_scans_is_nothing_to_align() -> None:
     truth, _ = circle_model(n=1, sigma_xy=0.0)
     res = align(truth)

@@ -46,13 +46,41 @@ def test_simulator_adequacy_derives_the_required_constraints():
     assert v.control == "forward" and "robot_theta" in v.irrelevant
 
 
-def test_push_window_evidence_counts_examples_and_failures_by_side_of_the_window():
-    from types import SimpleNamespace
-
+def push_cases(cases):
+    """A percept sequence of one two-step trial per case ``(angle, distance, v, location at t, location at
+    t+1)``, the robot heading +x; the command at a trial's second step is 0 (it makes no example: δ needs
+    a next step)."""
     import numpy as np
 
+    from stages.learn_actions import PerceptSequence
+
+    rows = [(seg, a, d, v if k == 0 else 0.0, loc) for seg, (a, d, v, l0, l1) in enumerate(cases)
+            for k, loc in enumerate((l0, l1))]
+    return PerceptSequence(
+        scalars={"angle": [r[1] for r in rows], "distance": [r[2] for r in rows]},
+        vectors={"location": [r[4] for r in rows], "robot_heading": [(1.0, 0.0)] * len(rows)},
+        motor=np.array([(r[3], 0.0) for r in rows]), segment=np.array([r[0] for r in rows]))
+
+
+def push_action(angle_lo):
+    """A learned V (ε 0.1, ε' 0.15; distance ≤ 0.22 ∧ angle ≥ ``angle_lo``; v ≥ 0.2) and a spec requiring
+    distance ≤ 0.25 and 50 ≤ angle ≤ 130."""
+    from types import SimpleNamespace
+
+    from stages.learn_actions import AdequacySpec, Constraint, Requirement
+
+    action = SimpleNamespace(filter="location", behaviour="dir[robot_heading]", epsilon=0.1, epsilon_prime=0.15,
+                             context=(Constraint("distance", "<=", 0.22), Constraint("angle", ">=", angle_lo)),
+                             motor=(Constraint("v", ">=", 0.2),))
+    spec = AdequacySpec(required=(Requirement("distance", "<=", 0.25, 0.1), Requirement("angle", ">=", 50.0, 20.0),
+                                  Requirement("angle", "<=", 130.0, 20.0)))
+    return action, spec
+
+
+def test_push_window_evidence_counts_examples_and_failures_by_side_of_the_window():
+
+
     from stages.evaluate_actions import push_window_evidence
-    from stages.learn_actions import AdequacySpec, Constraint, PerceptSequence, Requirement
 
     nan = math.nan
     # one trial of two steps per case: (angle, distance, v, location at t, location at t+1)
@@ -63,18 +91,8 @@ def test_push_window_evidence_counts_examples_and_failures_by_side_of_the_window
              (20, 0.15, 0.2, (nan, nan), (nan, nan)),    # outside, not localised: a step, no example
              (90, 0.15, 0.0, (0, 0), (0.0, 0)),          # not in the motor set
              (30, 0.5, 0.2, (0, 0), (0.15, 0))]          # beyond the bumper: neither
-    # the command at each trial's second step is no command (it makes no example: δ needs a next step)
-    rows = [(seg, a, d, v if k == 0 else 0.0, loc) for seg, (a, d, v, l0, l1) in enumerate(cases)
-            for k, loc in enumerate((l0, l1))]
-    seq = PerceptSequence(
-        scalars={"angle": [r[1] for r in rows], "distance": [r[2] for r in rows]},
-        vectors={"location": [r[4] for r in rows], "robot_heading": [(1.0, 0.0)] * len(rows)},
-        motor=np.array([(r[3], 0.0) for r in rows]), segment=np.array([r[0] for r in rows]))
-    action = SimpleNamespace(filter="location", behaviour="dir[robot_heading]", epsilon=0.1, epsilon_prime=0.15,
-                             context=(Constraint("distance", "<=", 0.22), Constraint("angle", ">=", 60.0)),
-                             motor=(Constraint("v", ">=", 0.2),))
-    spec = AdequacySpec(required=(Requirement("distance", "<=", 0.25, 0.1), Requirement("angle", ">=", 50.0, 20.0),
-                                  Requirement("angle", "<=", 130.0, 20.0)))
+    seq = push_cases(cases)
+    action, spec = push_action(60.0)
     ev = push_window_evidence(seq, action, spec)
     assert ev == {"inside": 2, "inside_failing_mag": 1, "inside_failing_dir": 1,
                   "outside": 2, "outside_failing_mag": 1, "outside_failing_dir": 2,
@@ -96,3 +114,28 @@ def test_positive_rates_are_the_share_of_examples_past_the_minimum_effect():
     assert r["I"] == 2 / 5          # 20, 20 of the five steps from a defined angle (the last next is ⊥)
     assert r["II"] == 0.0
     assert r["V"] == 1 / 5          # ‖δ‖ 0.3 once of the five location steps
+
+
+def test_window_utilities_score_the_angle_bounds_as_the_search_does():
+
+    import pytest
+
+    from stages.evaluate_actions import window_utilities
+
+    nan = math.nan
+    # one trial of two steps per case: (angle, distance, v, location at t, location at t+1)
+    cases = [(90, 0.15, 0.2, (0, 0), (0.15, 0)),         # in the window: moved 0.15 m (positive)
+             (100, 0.15, 0.2, (0, 0), (0.02, 0)),        # in the window: hardly moved
+             (140, 0.15, 0.2, (0, 0), (0.075, 0.13)),    # above the window: moved 0.15 m (positive)
+             (150, 0.15, 0.2, (0, 0), (nan, nan)),       # above the window: lost at t+1 (negative, leaves C)
+             (90, 0.15, 0.0, (0, 0), (0.0, 0)),          # not in the motor set
+             (30, 0.5, 0.2, (0, 0), (0.15, 0))]          # beyond the bumper: positive, out of the context
+    seq = push_cases(cases)
+    action, spec = push_action(95.0)
+    u = window_utilities(seq, action, spec)
+    # three positives among six examples; U = (precision · recall · repeatability)^(1/3)
+    assert u["learned"] == pytest.approx((1 / 3 * 1 / 3 * 2 / 3) ** (1 / 3))       # cases 2, 3, 4: tp 1
+    assert u["no_angle"] == pytest.approx((2 / 4 * 2 / 3 * 3 / 4) ** (1 / 3))      # cases 1-4: tp 2
+    assert u["lower"] == pytest.approx(u["no_angle"])                               # angle ≥ 50 keeps 1-4
+    assert u["upper"] == pytest.approx((1 / 2 * 1 / 3 * 2 / 2) ** (1 / 3))         # cases 1, 2
+    assert u["window"] == pytest.approx(u["upper"])

@@ -175,6 +175,37 @@ def test_localisation_refuses_a_scan_without_bounds() -> None:
         localise(M, edge, (0.0, 0.0, 0.0))
 
 
+def test_localisation_of_scans_cut_by_the_edge_of_the_fan() -> None:
+    # the same scans with a quarter of the object's beams cut off by the edge of the fan, on either side:
+    # refused as the thesis does, localised with open_edge from the errors of the known side; BV is
+    # flatter without one bound and silhouette (the fix can slide along a face), hence the looser bound
+    M = aligned("dell-box", n=16, seed=4)
+    c = hull(M).centroid
+    ref = (c[0], c[1], 0.0)
+    pos, exterior = [], []
+    for i in range(0, 16, 2):
+        rest = ShapeModel(M.scans[:i] + M.scans[i + 1:], np.delete(M.poses, i, axis=0))
+        S, true_pose = M.scans[i], M.poses[i]
+        sup = S.support
+        for keep in (np.arange(sup[len(sup) // 4], S.ranges.size), np.arange(0, sup[3 * len(sup) // 4] + 1)):
+            cut = Scan(S.ranges[keep], sup[np.isin(sup, keep)] - keep[0], S.angles[keep])
+            assert sum(cut.open_sides()) == 1
+            with pytest.raises(InputError, match="lacks a usable bound"):
+                localise(rest, cut, true_pose)
+            at_truth = localise(rest, cut, true_pose, open_edge=True)
+            assert np.linalg.norm(at_truth.pose[:2] - true_pose[:2]) < 1e-3 and at_truth.cross < 1e-12
+            loc = localise(rest, cut, true_pose + (0.05, 0.05, 0.05), open_edge=True)
+            got, want = object_pose((0, 0, 0), loc.pose, ref), object_pose((0, 0, 0), true_pose, ref)
+            pos.append(np.linalg.norm(got[:2] - want[:2]))
+            exterior.append(loc.max_exterior)
+            assert loc.converged
+    assert np.median(pos) < 0.02 and max(pos) < 0.1
+    assert max(exterior) < 0.01
+    whole = Scan(np.ones(3), [0, 1, 2], np.array([-0.1, 0.0, 0.1]))     # both sides cut: never localised
+    with pytest.raises(InputError, match="lacks a usable bound"):
+        localise(M, whole, (0.0, 0.0, 0.0), open_edge=True)
+
+
 def test_object_pose_from_a_localised_scan() -> None:
     # the model's frame sits at (2, 1, 0.5) in the map; a laser seen at pose q in the model's frame
     # stands at frame ⊕ q in the map

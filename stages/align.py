@@ -285,6 +285,12 @@ class Scan:
         return tuple(not 0 <= edge + step * (1 + bound_margin) < n          # type: ignore[return-value]
                      for edge, step in ((self.left_object, self._sense), (self.right_object, -self._sense)))
 
+    def one_side_open(self, skip_occluded_bounds: bool = True, bound_margin: int = 0) -> bool:
+        """Whether the object runs on past exactly one edge of the fan (:meth:`open_sides`), the other
+        side's bound present and, with ``skip_occluded_bounds``, not occluded: the scans that
+        :func:`pack`'s ``open_edge`` keeps."""
+        return sum(self.open_sides(bound_margin)) == 1 and not (skip_occluded_bounds and self.bounds_occluded())
+
     def bounds_occluded(self) -> bool:
         """Whether a bound beam returns nearer than its neighbouring object beam (something in front)."""
         for b, o in ((self.left_bound, self.left_object), (self.right_bound, self.right_object)):
@@ -473,9 +479,8 @@ def pack(scans: tuple[Scan, ...] | list[Scan], skip_occluded_bounds: bool = True
     opened: dict[int, tuple[bool, bool]] = {}
     for i, s in enumerate(scans):
         why = s.unusable(skip_occluded_bounds, bound_margin)
-        if why == "no_bound" and i in open_edge and sum(sides := s.open_sides(bound_margin)) == 1 and \
-                not (skip_occluded_bounds and s.bounds_occluded()):
-            opened[i] = sides
+        if why == "no_bound" and i in open_edge and s.one_side_open(skip_occluded_bounds, bound_margin):
+            opened[i] = s.open_sides(bound_margin)
             keep.append(i)
         elif why == "no_bound":
             no_bound += 1

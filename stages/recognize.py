@@ -546,8 +546,8 @@ def localise(model: ShapeModel, scan: Scan, pose_estimate: Any, params: Recogniz
     est = np.asarray(pose_estimate, dtype=np.float64).reshape(3)
     ap = p.align
     why = scan.unusable(ap.skip_occluded_bounds, ap.bound_margin)
-    if why and not (open_edge and why == "no_bound" and sum(scan.open_sides(ap.bound_margin)) == 1
-                    and not (ap.skip_occluded_bounds and scan.bounds_occluded())):
+    if why and not (open_edge and why == "no_bound" and scan.one_side_open(ap.skip_occluded_bounds,
+                                                                            ap.bound_margin)):
         raise InputError("localise: the scan lacks a usable bound (object at the edge of the field of "
                          "view, or occluded)")
     N = ShapeModel((scan,), est.reshape(1, 3))

@@ -479,7 +479,7 @@ def pack(scans: tuple[Scan, ...] | list[Scan], skip_occluded_bounds: bool = True
     opened: dict[int, tuple[bool, bool]] = {}
     for i, s in enumerate(scans):
         why = s.unusable(skip_occluded_bounds, bound_margin)
-        if why == "no_bound" and i in open_edge and s.one_side_open(skip_occluded_bounds, bound_margin):
+        if why and i in open_edge and s.one_side_open(skip_occluded_bounds, bound_margin):
             opened[i] = s.open_sides(bound_margin)
             keep.append(i)
         elif why == "no_bound":
@@ -493,20 +493,17 @@ def pack(scans: tuple[Scan, ...] | list[Scan], skip_occluded_bounds: bool = True
     r, alpha = np.zeros((m, K)), np.zeros((m, K))
     valid = np.zeros((m, K), dtype=bool)
     lo, ro, lb, rb = (np.zeros(m) for _ in range(4))
+    open_l, open_r = np.zeros(m, dtype=bool), np.zeros(m, dtype=bool)
     for j, i in enumerate(keep):
         s = scans[i]
         k = s.support.size
         r[j, :k], alpha[j, :k], valid[j, :k] = s.ranges[s.support], s.angles[s.support], True
         lo[j], ro[j] = s.angles[s.left_object], s.angles[s.right_object]
-        ol, orr = opened.get(i, (False, False))
-        lb[j] = s.angles[s.left_object if ol else s.left_bound]     # type: ignore[index]
-        rb[j] = s.angles[s.right_object if orr else s.right_bound]  # type: ignore[index]
-    open_l = open_r = None
-    if opened:
-        open_l = np.array([opened.get(i, (False, False))[0] for i in keep])
-        open_r = np.array([opened.get(i, (False, False))[1] for i in keep])
+        open_l[j], open_r[j] = opened.get(i, (False, False))
+        lb[j] = s.angles[s.left_object if open_l[j] else s.left_bound]     # type: ignore[index]
+        rb[j] = s.angles[s.right_object if open_r[j] else s.right_bound]   # type: ignore[index]
     return PackedScans(np.asarray(keep, dtype=np.intp), r, alpha, valid, lo, ro, lb, rb, 0.5 * (lo + ro),
-                       no_bound, occluded, open_l, open_r)
+                       no_bound, occluded, *((open_l, open_r) if opened else (None, None)))
 
 
 def all_pairs(m: int) -> tuple[IntArray, IntArray]:

@@ -413,13 +413,11 @@ class _Localiser:
 
     def _best(self, scan: Any, laser: np.ndarray, frames: list[np.ndarray], open_edge: bool = False
               ) -> tuple[Any, np.ndarray] | None:
-        from functools import partial
-
         from .align import compose_pose, invert_pose
-        from .recognize import localise as localise_
+        from .recognize import localise
 
-        localise = partial(localise_, open_edge=open_edge)
-        fixes = [localise(self.shape.model, scan, compose_pose(invert_pose(fr), laser)) for fr in frames]
+        fixes = [localise(self.shape.model, scan, compose_pose(invert_pose(fr), laser), open_edge=open_edge)
+                 for fr in frames]
         if not fixes:
             return None
         if self.surface is None:
@@ -432,7 +430,7 @@ class _Localiser:
                 if L.bv > least + tol:
                     continue
                 lp = self.surface.fit(scan, L.pose)
-                L2 = localise(self.shape.model, scan, lp)
+                L2 = localise(self.shape.model, scan, lp, open_edge=open_edge)
                 cands.append((L2, self.surface.rms(scan, L2.pose)))
             least = min(L.bv for L, _ in cands)
             best = min((c for c in cands if c[0].bv <= least + tol), key=lambda c: c[1])[0]

@@ -545,9 +545,8 @@ def localise(model: ShapeModel, scan: Scan, pose_estimate: Any, params: Recogniz
     p = params or RecognizeParams()
     est = np.asarray(pose_estimate, dtype=np.float64).reshape(3)
     ap = p.align
-    why = scan.unusable(ap.skip_occluded_bounds, ap.bound_margin)
-    if why and not (open_edge and why == "no_bound" and scan.one_side_open(ap.skip_occluded_bounds,
-                                                                            ap.bound_margin)):
+    if scan.unusable(ap.skip_occluded_bounds, ap.bound_margin) and \
+            not (open_edge and scan.one_side_open(ap.skip_occluded_bounds, ap.bound_margin)):
         raise InputError("localise: the scan lacks a usable bound (object at the edge of the field of "
                          "view, or occluded)")
     N = ShapeModel((scan,), est.reshape(1, 3))

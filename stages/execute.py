@@ -461,25 +461,31 @@ def predicted_change(z: dict[str, Any], pose: Pose, pred: Pose, mount: Pose,
 def astar(bmap: BeliefMap, start: tuple[float, float], goal: tuple[float, float], res: float,
           clearance: float, obstacles: list[tuple[float, float, float]] = ()) -> list[tuple[float, float]] | None:
     """Shortest 8-connected path on a ``res`` grid avoiding occupied cells and the discs
-    ``obstacles`` (x, y, r), all inflated by ``clearance``. None when there is none."""
+    ``obstacles`` (x, y, r), all inflated by ``clearance``. None when there is none.
+
+    A start inside the inflation (the robot at the object it was pushing, or at a wall) may leave it
+    by cells each less deep in it than the last (depth: how far the clearance is short, m), so the
+    path backs out and never closes in on what it starts against."""
     x0, y0 = bmap.ox, bmap.oy
     H, W = bmap.occ.shape
     rows, cols = int(H * bmap.res / res), int(W * bmap.res / res)
     cx = x0 + (np.arange(cols) + 0.5) * res
     cy = y0 + (np.arange(rows) + 0.5) * res
     X, Y = np.meshgrid(cx, cy)
-    # blocked: any occupied fine cell within clearance
+    # distance to the nearest occupied fine cell, where it is within clearance (else inf)
     occ_r, occ_c = np.nonzero(bmap.occ & ~_dilate_once(bmap.occ, invert=True))
-    blocked = np.zeros((rows, cols), bool)
+    near = np.full((rows, cols), np.inf)
     ox_, oy_ = x0 + (occ_c + 0.5) * bmap.res, y0 + (occ_r + 0.5) * bmap.res
     k = int(math.ceil(clearance / res)) + 1
     for px, py in zip(ox_, oy_):
         c, r = int((px - x0) / res), int((py - y0) / res)
         r0, r1, c0, c1 = max(0, r - k), min(rows, r + k + 1), max(0, c - k), min(cols, c + k + 1)
-        sub = (X[r0:r1, c0:c1] - px) ** 2 + (Y[r0:r1, c0:c1] - py) ** 2 < clearance ** 2
-        blocked[r0:r1, c0:c1] |= sub
+        d2 = (X[r0:r1, c0:c1] - px) ** 2 + (Y[r0:r1, c0:c1] - py) ** 2
+        np.minimum(near[r0:r1, c0:c1], np.sqrt(d2), out=near[r0:r1, c0:c1])
+    depth = clearance - near          # > 0: blocked
     for (qx, qy, qr) in obstacles:
-        blocked |= (X - qx) ** 2 + (Y - qy) ** 2 < (qr + clearance) ** 2
+        np.maximum(depth, qr + clearance - np.hypot(X - qx, Y - qy), out=depth)
+    blocked = depth > 0.0
 
     def rc(p: tuple[float, float]) -> tuple[int, int]:
         return (min(max(int((p[1] - y0) / res), 0), rows - 1), min(max(int((p[0] - x0) / res), 0), cols - 1))
@@ -487,7 +493,6 @@ def astar(bmap: BeliefMap, start: tuple[float, float], goal: tuple[float, float]
     s, g = rc(start), rc(goal)
     if blocked[g]:
         return None
-    blocked[s] = False
     openq = [(0.0, s)]
     came: dict[tuple[int, int], tuple[int, int]] = {}
     cost = {s: 0.0}
@@ -499,7 +504,7 @@ def astar(bmap: BeliefMap, start: tuple[float, float], goal: tuple[float, float]
             break
         for dr, dc, w in nbrs:
             v = (u[0] + dr, u[1] + dc)
-            if not (0 <= v[0] < rows and 0 <= v[1] < cols) or blocked[v]:
+            if not (0 <= v[0] < rows and 0 <= v[1] < cols) or (blocked[v] and depth[v] >= depth[u]):
                 continue
             nc = cost[u] + w
             if nc < cost.get(v, math.inf):

@@ -132,3 +132,49 @@ def test_move_succeeds_in_closed_loop(bmap, law):
     marks = [n for _, n in r.log if n.startswith(("pose search", "reached the searched pose", "go-to-pose timed out",
                                                   "goal achieved"))]
     assert marks[-1] == "goal achieved" and (len(marks) == 1 or not marks[-2].startswith("pose search")), marks[-3:]
+
+
+def _open_room(walls: bool = False):
+    import numpy as np
+
+    from stages.execute import BeliefMap
+
+    occ = np.zeros((120, 120), bool)                  # 6 × 6 m at 5 cm, origin (-3, -3)
+    if walls:
+        occ[:, :4] = True                             # a wall along x = -3 … -2.8
+    return BeliefMap(0.05, -3.0, -3.0, occ, ~occ)
+
+
+def _clearance_along(path, disc, clearance):
+    import numpy as np
+
+    x, y, r = disc
+    return np.array([np.hypot(px - x, py - y) - r - clearance for px, py in path])
+
+
+def test_astar_backs_out_of_the_object_it_starts_against():
+    """A robot touching the object (inside its inflated disc) gets a path that only leaves it:
+    every waypoint farther from the disc than the last until the path is clear."""
+    import numpy as np
+
+    from stages.execute import astar
+
+    disc = (0.0, 0.0, 0.16)
+    start, goal = (0.0, -0.25), (0.0, 1.0)           # the object beside the robot, 0.25 m centre to centre
+    path = astar(_open_room(), start, goal, 0.1, 0.26, [disc])
+    assert path is not None and path[-1] == goal
+    gap = _clearance_along(path, disc, 0.26)         # path[0] is the start's cell centre
+    inside = int(np.argmax(gap > 0))                 # the first waypoint out of the inflation
+    assert gap[0] < 0 and inside >= 1 and np.all(np.diff(gap[:inside + 1]) > 0)
+    assert np.all(gap[inside:] > 0)                  # and it never goes back in
+
+
+def test_astar_refuses_a_goal_inside_an_obstacle_and_leaves_a_wall():
+    from stages.execute import astar
+
+    room = _open_room(walls=True)
+    assert astar(room, (1.0, 0.0), (0.05, 0.0), 0.1, 0.26, [(0.0, 0.0, 0.16)]) is None
+    path = astar(room, (-2.65, 0.0), (1.0, 0.0), 0.1, 0.26)   # 0.15 m from the wall
+    assert path is not None and path[-1] == (1.0, 0.0)
+    xs = [p[0] for p in path]
+    assert all(b >= a for a, b in zip(xs[:3], xs[1:4]))          # straight away from the wall first

@@ -311,6 +311,11 @@ def required_value(spec: Any, variable: str, op: str) -> float:
     return next(r.value for r in spec.required if r.variable == variable and r.op == op)
 
 
+def required_window(spec: Any) -> tuple[float, float]:
+    """The angle window ``(lo, hi)`` an adequacy spec requires (V's, IV's)."""
+    return required_value(spec, "angle", ">="), required_value(spec, "angle", "<=")
+
+
 def push_window_evidence(seq: Any, action: Any, spec: Any) -> dict[str, int]:
     """What V's data hold for the angle window ``spec`` requires (:func:`simulator_adequacy`).
 
@@ -323,7 +328,7 @@ def push_window_evidence(seq: Any, action: Any, spec: Any) -> dict[str, int]:
     ``outside_failing_mag``, ``outside_failing_dir``, ``outside_steps``, ``outside_steps_unlocalised``."""
     from .learn_actions import _examples, _labels, _mask
 
-    lo, hi = required_value(spec, "angle", ">="), required_value(spec, "angle", "<=")
+    lo, hi = required_window(spec)
     d_max = required_value(spec, "distance", "<=")
     ex = _examples(seq, action.filter, 0, True)
     n = ex.t.size
@@ -354,15 +359,16 @@ def window_utilities(seq: Any, action: Any, spec: Any, utility: str = "u") -> di
     """The utility of V's rule as the search scores it (q_mag at the action's ε, §6.4) for each context
     of :data:`WINDOW_VARIANTS`, the motor constraints as learned. The greedy search adds one bound a
     round, so it reaches the window only if one of its bounds alone raises the utility."""
-    from .learn_actions import Constraint, rule_counts
+    from .learn_actions import Constraint, _examples, _labels, context_counts
 
-    lo, hi = required_value(spec, "angle", ">="), required_value(spec, "angle", "<=")
+    lo, hi = required_window(spec)
     rest = [k for k in action.context if k.variable != "angle"]
     low, high = Constraint("angle", ">=", lo), Constraint("angle", "<=", hi)
     contexts = dict(zip(WINDOW_VARIANTS, (list(action.context), rest, rest + [low], rest + [high],
                                           rest + [low, high])))
-    return {k: rule_counts(seq, action.filter, "mag", action.epsilon, ctx, action.motor).utility(utility)
-            for k, ctx in contexts.items()}
+    ex = _examples(seq, action.filter, 0, True)
+    y = _labels(seq, ex, "mag", action.epsilon, None)
+    return {k: context_counts(ex, y, ctx, action.motor).utility(utility) for k, ctx in contexts.items()}
 
 
 def _heading_turns(table: Any, min_deg: float = 10.0) -> int:
@@ -729,7 +735,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
         for k, u in wu.items():
             results[f"v_window_u_{k}_seed{s}"] = u
         window_u[s] = wu
-        lo, hi = required_value(spec, "angle", ">="), required_value(spec, "angle", "<=")
+        lo, hi = required_window(spec)
         lines.append(f"| {s} | {lo:.0f} ≤ angle ≤ {hi:.0f} | {ev['inside']} ({ev['inside_failing_mag']} / "
                      f"{ev['inside_failing_dir']}) | {ev['outside']} ({ev['outside_failing_mag']} / "
                      f"{ev['outside_failing_dir']}) | {ev['outside_steps']} ({ev['outside_steps_unlocalised']}) | "

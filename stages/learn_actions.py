@@ -1037,7 +1037,12 @@ def rule_counts(seq: PerceptSequence, filter: str, behaviour: str, epsilon: floa
     ``behaviour`` is ``inc``, ``dec``, ``mag`` or ``dir[f_k]`` (which needs ``epsilon_prime``).
     """
     ex = _examples(seq, filter, motor_lag, lost_as_negative)
-    y = _labels(seq, ex, behaviour, epsilon, epsilon_prime)
+    return context_counts(ex, _labels(seq, ex, behaviour, epsilon, epsilon_prime), context, motor)
+
+
+def context_counts(ex: _Examples, y: np.ndarray, context: Sequence[Any] = (), motor: Sequence[Any] = ()) -> Counts:
+    """:func:`rule_counts` on examples ``ex`` labelled ``y`` already (to score several contexts on one
+    set of examples)."""
     ctx = [Constraint.from_any(c) for c in context]
     mot = [Constraint.from_any(c) for c in motor]
     n = ex.t.size

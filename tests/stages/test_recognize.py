@@ -145,23 +145,35 @@ def test_batched_fc_equals_the_single_pair_fc() -> None:
 
 # --- localisation (§5.4, §5.5.3) ----------------------------------------------------------------------------
 
-def test_localisation_of_a_perturbed_scan() -> None:
-    # §5.5.3: perturb one scan's pose by (0.1 m, 0.1 m, 0.1 rad) and localise it against the model; the
-    # error is that of the object's pose in the robot's frame (the hull centre seen from the laser).
-    M = aligned("dell-box", n=16, seed=4)
+def leave_one_out(name: str = "dell-box"):
+    """(rest, scan, true pose, error) for every other scan of a 16-scan model: the model without the
+    scan, the scan and its pose, and ``error(loc)``, the (position, heading) error of the object's pose
+    in the robot's frame (the hull centre seen from the laser) that a localisation ``loc`` gives."""
+    M = aligned(name, n=16, seed=4)
     c = hull(M).centroid
     ref = (c[0], c[1], 0.0)
-    pos, head, exterior = [], [], []
     for i in range(0, 16, 2):
         rest = ShapeModel(M.scans[:i] + M.scans[i + 1:], np.delete(M.poses, i, axis=0))
-        true_pose = M.poses[i]
-        loc = localise(rest, M.scans[i], true_pose + (0.1, 0.1, 0.1))
-        got, want = object_pose((0, 0, 0), loc.pose, ref), object_pose((0, 0, 0), true_pose, ref)
-        pos.append(np.linalg.norm(got[:2] - want[:2]))
-        head.append(abs((got[2] - want[2] + math.pi) % (2 * math.pi) - math.pi))
+        want = object_pose((0, 0, 0), M.poses[i], ref)
+
+        def error(loc, want=want):
+            got = object_pose((0, 0, 0), loc.pose, ref)
+            return (float(np.linalg.norm(got[:2] - want[:2])),
+                    abs((got[2] - want[2] + math.pi) % (2 * math.pi) - math.pi))
+        yield rest, M.scans[i], M.poses[i], error
+
+
+def test_localisation_of_a_perturbed_scan() -> None:
+    # §5.5.3: perturb one scan's pose by (0.1 m, 0.1 m, 0.1 rad) and localise it against the model
+    pos, head, exterior = [], [], []
+    for rest, S, true_pose, error in leave_one_out():
+        loc = localise(rest, S, true_pose + (0.1, 0.1, 0.1))
+        e_pos, e_head = error(loc)
+        pos.append(e_pos)
+        head.append(e_head)
         exterior.append(loc.max_exterior)
         assert loc.converged and loc.bv >= loc.cross >= 0
-        assert max_exterior_error(ShapeModel(rest.scans + (M.scans[i],), np.vstack([rest.poses, loc.pose]))
+        assert max_exterior_error(ShapeModel(rest.scans + (S,), np.vstack([rest.poses, loc.pose]))
                                   ) == pytest.approx(max(loc.max_exterior, max_exterior_error(rest)))
     assert np.median(pos) < 0.01 and max(pos) < 0.03           # Table 5.3: < 1 cm typically, never > 3 cm
     assert max(head) < 0.3
@@ -179,13 +191,8 @@ def test_localisation_of_scans_cut_by_the_edge_of_the_fan() -> None:
     # the same scans with a quarter of the object's beams cut off by the edge of the fan, on either side:
     # refused as the thesis does, localised with open_edge from the errors of the known side; BV is
     # flatter without one bound and silhouette (the fix can slide along a face), hence the looser bound
-    M = aligned("dell-box", n=16, seed=4)
-    c = hull(M).centroid
-    ref = (c[0], c[1], 0.0)
     pos, exterior = [], []
-    for i in range(0, 16, 2):
-        rest = ShapeModel(M.scans[:i] + M.scans[i + 1:], np.delete(M.poses, i, axis=0))
-        S, true_pose = M.scans[i], M.poses[i]
+    for rest, S, true_pose, error in leave_one_out():
         sup = S.support
         for keep in (np.arange(sup[len(sup) // 4], S.ranges.size), np.arange(0, sup[3 * len(sup) // 4] + 1)):
             cut = Scan(S.ranges[keep], sup[np.isin(sup, keep)] - keep[0], S.angles[keep])
@@ -195,15 +202,14 @@ def test_localisation_of_scans_cut_by_the_edge_of_the_fan() -> None:
             at_truth = localise(rest, cut, true_pose, open_edge=True)
             assert np.linalg.norm(at_truth.pose[:2] - true_pose[:2]) < 1e-3 and at_truth.cross < 1e-12
             loc = localise(rest, cut, true_pose + (0.05, 0.05, 0.05), open_edge=True)
-            got, want = object_pose((0, 0, 0), loc.pose, ref), object_pose((0, 0, 0), true_pose, ref)
-            pos.append(np.linalg.norm(got[:2] - want[:2]))
+            pos.append(error(loc)[0])
             exterior.append(loc.max_exterior)
             assert loc.converged
     assert np.median(pos) < 0.02 and max(pos) < 0.1
     assert max(exterior) < 0.01
     whole = Scan(np.ones(3), [0, 1, 2], np.array([-0.1, 0.0, 0.1]))     # both sides cut: never localised
     with pytest.raises(InputError, match="lacks a usable bound"):
-        localise(M, whole, (0.0, 0.0, 0.0), open_edge=True)
+        localise(rest, whole, (0.0, 0.0, 0.0), open_edge=True)
 
 
 def test_object_pose_from_a_localised_scan() -> None:

@@ -15,8 +15,10 @@ previous chapter, provides the position and heading of the object" (§6.5), so o
 ``localise_every`` is localised against the object's structural shape model (ch. 5, built by
 circling it before the tasks: :func:`object_model`) with :func:`stages.recognize.localise`, and the
 location is the model's hull centroid; in between, the centroid of the readings plus the offset
-that the last localisation found (:class:`ObjectLocaliser`). Without a model: the centroid moved
-``object_depth`` away from the laser.
+that the last localisation found (:class:`ObjectLocaliser`). A scan in which the object runs on past
+one edge of the 180° view keeps the last location, or, with ``localise_open_edge`` (ours, as the
+percepts of :mod:`stages.filters` do), is localised from the last fix by the errors that need no bound
+on the open side. Without a model: the centroid moved ``object_depth`` away from the laser.
 
 Latency: the executive keeps a copy of the commands it issued that have not yet taken effect and
 predicts the believed pose after them (:func:`predict_pose`); the change of the percepts over that
@@ -138,6 +140,10 @@ class ExecParams:
     localise_every: int = field(6, unit="scans", lo=1, hi=1000,
                                 doc="localise one scan in this many (between them, the centroid plus the "
                                     "last localisation's offset)")
+    localise_open_edge: bool = field(True, doc="a scan in which the object runs on past one edge of the "
+                                     "view is localised from the last fix by the errors that need no bound on "
+                                     "that side (as the percepts do: FilterParams.localise_open_edge; ours); "
+                                     "False: it keeps the last location")
     localise_starts: int = field(8, unit="starts", lo=1, hi=360,
                                  doc="object headings tried when the object is first localised")
     localise_max_shift: float = field(0.2, unit="m", lo=0.01, hi=2.0,
@@ -337,8 +343,10 @@ class ObjectLocaliser:
     """Refines the ``location`` percept by localising the object's scan against its shape model
     (:func:`stages.recognize.localise`) one scan in ``localise_every``; in between, the location is
     the centroid of the readings plus the offset (in the laser frame) that the last localisation
-    found between the centroid and the model's centre. The model's heading is only carried from
-    one fix to the next (it is not a percept: a rectangular bin's is ambiguous by a half turn)."""
+    found between the centroid and the model's centre (a scan cut by the view's edge: localised from
+    the last fix, ``localise_open_edge``, its centroid no base for the offset). The model's heading is
+    only carried from one fix to the next (it is not a percept: a rectangular bin's is ambiguous by a
+    half turn)."""
 
     def __init__(self, model: Any, ref: np.ndarray, angles: np.ndarray, params: ExecParams) -> None:
         self.model, self.ref, self.angles, self.p = model, np.asarray(ref, np.float64), angles, params
@@ -351,7 +359,8 @@ class ObjectLocaliser:
         self.fixes = 0
         self.wall_s = 0.0
 
-    def _try(self, ranges: np.ndarray, support: np.ndarray, laser: np.ndarray, loc_guess: np.ndarray) -> Any:
+    def _try(self, ranges: np.ndarray, support: np.ndarray, laser: np.ndarray, loc_guess: np.ndarray,
+             open_edge: bool = False) -> Any:
         from .align import Scan, compose_pose, invert_pose
         from .errors import InputError
         from .recognize import heading_starts, localise, object_pose
@@ -361,13 +370,15 @@ class ObjectLocaliser:
             fr = self.frame.copy()
             fr[:2] += loc_guess - self.loc_at_fix
             frames = [fr]
+        elif open_edge:
+            return None            # a cut scan is localised from the last fix only
         else:
             frames = heading_starts(loc_guess, self.ref, self.p.localise_starts)
         best = None
         for fr in frames:
             est = compose_pose(invert_pose(fr), laser)
             try:
-                L = localise(self.model, scan, est)
+                L = localise(self.model, scan, est, open_edge=open_edge)
             except InputError:
                 return None
             if best is None or L.bv < best.bv:
@@ -385,13 +396,23 @@ class ObjectLocaliser:
         if not force:
             self.k += 1
         due = force or self.offset is None or self.k % self.p.localise_every == 0
-        if due and not z.get("cut", False):
+        cut = bool(z.get("cut", False))
+        if due and (not cut or self.p.localise_open_edge):
             t0 = time.perf_counter()
             laser = np.asarray(laser_pose, dtype=np.float64)
             got = self._try(np.asarray(ranges, np.float64), np.asarray(z["support"]), laser,
-                            np.asarray(z["location"], np.float64))
+                            np.asarray(z["location"], np.float64), open_edge=cut)
             self.calls += 1
             self.wall_s += time.perf_counter() - t0
+            if got is not None and cut:
+                L, pose, frame = got     # the centroid of a cut scan is no base for an offset
+                if L.max_exterior <= self.p.localise_max_exterior and \
+                        float(np.linalg.norm(pose[:2] - np.asarray(z["location"]))) <= self.p.localise_max_shift:
+                    z["location"] = pose[:2].copy()
+                    self.frame, self.loc_at_fix = np.asarray(frame, np.float64), pose[:2].copy()
+                    self.fixes += 1
+                    self.fresh_k = self.k
+                return self.fresh_k == self.k
             if got is not None:
                 L, pose, frame = got
                 shift = float(np.linalg.norm(pose[:2] - np.asarray(z["location"])))

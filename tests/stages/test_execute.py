@@ -178,3 +178,44 @@ def test_astar_refuses_a_goal_inside_an_obstacle_and_leaves_a_wall():
     assert path is not None and path[-1] == (1.0, 0.0)
     xs = [p[0] for p in path]
     assert all(b >= a for a, b in zip(xs[:3], xs[1:4]))          # straight away from the wall first
+
+
+@pytest.mark.parametrize("open_edge", [True, False])
+def test_object_cut_by_the_edge_of_the_view_is_localised_from_the_last_fix(bmap, open_edge):
+    """After a fix, the robot turns until the bin runs on past the right edge of its 180° view and
+    the bin is shifted 6 cm: with localise_open_edge the cut scan is localised from the last fix
+    (within 3 cm of the truth); without it the location stays where the last fix put it."""
+    import math
+
+    import numpy as np
+
+    from stages.execute import ObjectLocaliser, object_model, percepts_from_scan
+
+    p = ExecParams(localise_open_edge=open_edge, localise_every=1)
+    w = TaskWorld(seed=21)
+    w.place_object()
+    ox, oy, oth = w.sim.phys.pose(w.obj.entity_id)
+    w.sim.phys.set_robot_pose((ox, oy - 0.7, math.pi / 2))
+    model, ref = object_model(w.obj.model.name, p, w.sc.laser)
+    lo = ObjectLocaliser(model, ref, w.angles, p)
+
+    def look():
+        ranges, bel, lp, tb = w.sense()
+        z = percepts_from_scan(ranges, w.angles, lp, bel, bmap, prev, p)
+        lo.update(z, ranges, lp)
+        x, y, _ = w.sim.phys.pose(w.obj.entity_id)
+        rel = np.asarray(z["location"]) - np.array(bel[:2]) - np.array([x - tb[0], y - tb[1]])
+        return z, float(np.linalg.norm(rel))
+
+    prev = None
+    z, err = look()
+    assert lo.fresh and not z["cut"] and err < 0.03
+    prev = fixed = np.asarray(z["location"]).copy()
+    w.sim.phys.set_pose(w.obj.entity_id, (ox + 0.06, oy, oth))
+    w.sim.phys.set_robot_pose((ox, oy - 0.7, math.pi / 2 + math.radians(84)))   # the bin at −84° and beyond
+    z, err = look()
+    assert z["cut"]
+    if open_edge:
+        assert lo.fresh and err < 0.03, err
+    else:
+        assert not lo.fresh and np.allclose(z["location"], fixed) and err > 0.05

@@ -17,12 +17,17 @@ Designs (each about ten minutes of babbling but ``long``):
 * ``contact_heavy`` — 60 trials of 10 s, two of every three touching (±0.85 rad);
 * ``free_wide`` — free placements within ±1.2 rad (views from the side);
 * ``all_wide`` — free within ±1.4 rad, contact within ±0.85 rad;
+* ``free_far`` — free placements 1–3 m of free space away (the baseline's 0.3–2 m; fewer near
+  objects, whose bearing changes most as the robot drives at them), contact as the baseline;
 * ``long`` — the baseline's placements over 90 trials of 20 s (30 minutes): what three times the
   data does;
 * ``hold2``, ``hold3`` — each command held 2 s / 3 s instead of 1 s (the thesis's "a fixed duration"
   at about one observation per second does not say how long: with a longer hold a push runs on over
   several steps), the steps still 1 s;
 * ``hold2_contact_heavy``, ``hold2_contact_wide`` — the 2 s hold with those designs' placements;
+* ``hold2_contact_heavy_far`` — ``hold2_contact_heavy`` with ``free_far``'s free placements;
+* ``hold3_contact_heavy`` — ``contact_heavy``'s placements with 3 s holds;
+* ``hold2_touch3`` — 60 trials of 10 s, three of every four touching (±0.85 rad), 2 s holds;
 * ``lat2_hold1``, ``lat2_hold3``, ``lat2_hold5`` — the robot's 2 s motor latency (§6.7.1; the babbling
   scenario has none) with each command held 1 s, 3 s or 5 s: the learner pairs each step's change with
   the command in effect over it (the simulator logs both); with ``--issued`` it gets the command issued
@@ -56,6 +61,8 @@ STEP_S = 1.0
 
 FREE = "[[babbling.placement]]\ngap = [0.3, 2.0]\nbearing = [-{b}, {b}]\n"
 TOUCH = "[[babbling.placement]]\ngap = [0.005, 0.05]\nbearing = [-{b}, {b}]\n"
+FAR = "[[babbling.placement]]\ngap = [1.0, 3.0]\nbearing = [-{b}, {b}]\n"
+PLACEMENTS = {"free": FREE, "touch": TOUCH, "far": FAR}
 
 # name: (trials, trial duration s, placements as (kind, half-bearing rad), in turn, hold s, latency s)
 DESIGNS: dict[str, tuple[int | None, float | None, list[tuple[str, float]] | None, float | None, float | None]] = {
@@ -65,10 +72,14 @@ DESIGNS: dict[str, tuple[int | None, float | None, list[tuple[str, float]] | Non
     "free_wide": (None, None, [("free", 1.2), ("touch", 0.5)], None, None),
     "all_wide": (None, None, [("free", 1.4), ("touch", 0.85)], None, None),
     "long": (90, 20.0, None, None, None),
+    "free_far": (None, None, [("far", 0.8), ("touch", 0.5)], None, None),
     "hold2": (None, None, None, 2.0, None),
     "hold3": (None, None, None, 3.0, None),
     "hold2_contact_heavy": (60, 10.0, [("free", 0.8), ("touch", 0.85), ("touch", 0.85)], 2.0, None),
     "hold2_contact_wide": (None, None, [("free", 0.8), ("touch", 0.85)], 2.0, None),
+    "hold2_contact_heavy_far": (60, 10.0, [("far", 0.8), ("touch", 0.85), ("touch", 0.85)], 2.0, None),
+    "hold3_contact_heavy": (60, 10.0, [("free", 0.8), ("touch", 0.85), ("touch", 0.85)], 3.0, None),
+    "hold2_touch3": (60, 10.0, [("free", 0.8), ("touch", 0.85), ("touch", 0.85), ("touch", 0.85)], 2.0, None),
     "lat2_hold1": (None, None, None, None, 2.0),
     "lat2_hold3": (None, None, None, 3.0, 2.0),
     "lat2_hold5": (None, None, None, 5.0, 2.0),
@@ -89,7 +100,7 @@ def design_toml(name: str) -> str:
         text = re.sub(r"^duration = [\d.]+", f"duration = {trials * dur + 40.0}", text, flags=re.M)
     if places is not None:
         text = text.split("[[babbling.placement]]")[0] + "".join(
-            (FREE if kind == "free" else TOUCH).format(b=b) for kind, b in places)
+            PLACEMENTS[kind].format(b=b) for kind, b in places)
     return text
 
 

@@ -351,14 +351,15 @@ def push_window_evidence(seq: Any, action: Any, spec: Any) -> dict[str, int]:
 
 
 WINDOW_VARIANTS = ("learned", "no_angle", "lower", "upper", "window")
-"""The contexts :func:`window_utilities` scores: V's as learned; without its angle constraints; with the
-required window's lower bound, its upper bound, or both in their place."""
+"""The contexts :func:`window_counts` scores: the action's as learned; without its angle constraints; with
+the required window's lower bound, its upper bound, or both in their place."""
 
 
-def window_utilities(seq: Any, action: Any, spec: Any, utility: str = "u") -> dict[str, float]:
-    """The utility of V's rule as the search scores it (q_mag at the action's ε, §6.4) for each context
-    of :data:`WINDOW_VARIANTS`, the motor constraints as learned. The greedy search adds one bound a
-    round, so it reaches the window only if one of its bounds alone raises the utility."""
+def window_counts(seq: Any, action: Any, spec: Any) -> dict[str, Any]:
+    """The support (:class:`~stages.learn_actions.Counts`) of IV's or V's rule as the search scores it
+    (§6.4: a scalar filter's own labels, a vector filter's q_mag at the action's ε) for each context of
+    :data:`WINDOW_VARIANTS`, the motor constraints as learned. The greedy search adds one bound a round,
+    so it reaches the window only if one of its bounds alone raises the utility."""
     from .learn_actions import Constraint, _examples, _labels, context_counts
 
     lo, hi = required_window(spec)
@@ -367,8 +368,14 @@ def window_utilities(seq: Any, action: Any, spec: Any, utility: str = "u") -> di
     contexts = dict(zip(WINDOW_VARIANTS, (list(action.context), rest, rest + [low], rest + [high],
                                           rest + [low, high])))
     ex = _examples(seq, action.filter, 0, True)
-    y = _labels(seq, ex, "mag", action.epsilon, None)
-    return {k: context_counts(ex, y, ctx, action.motor).utility(utility) for k, ctx in contexts.items()}
+    vector = action.epsilon_prime is not None or action.behaviour.startswith("dir")
+    y = _labels(seq, ex, "mag" if vector else action.behaviour, action.epsilon, None)
+    return {k: context_counts(ex, y, ctx, action.motor) for k, ctx in contexts.items()}
+
+
+def window_utilities(seq: Any, action: Any, spec: Any, utility: str = "u") -> dict[str, float]:
+    """``utility`` of each of :func:`window_counts`' contexts."""
+    return {k: c.utility(utility) for k, c in window_counts(seq, action, spec).items()}
 
 
 def _heading_turns(table: Any, min_deg: float = 10.0) -> int:
@@ -496,6 +503,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     heading_acts: dict[int, list[Any]] = {}
     seqs: dict[int, Any] = {}
     v_specs: dict[int, Any] = {}     # U's V requirement per seed (its window from V's own ε, ε')
+    iv_specs: dict[int, Any] = {}    # U's IV requirement per seed (its window from IV's own ε)
     at_thesis_eps: dict[int, dict[str, dict[str, tuple[Any, Any]]]] = {}
     rates: dict[int, dict[str, float]] = {}   # positive rates at the thesis's ε; ours: own_rates
     own_rates: dict[int, dict[str, float]] = {}
@@ -522,7 +530,9 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
                 results[f"push_half_angle_seed{s}"] = (push_half_angle(push[0], push[1], push_probe())
                                                         if push is not None else SIM_PUSH_HALF_ANGLE)
                 results[f"approach_half_angle_seed{s}"] = approach_half_angle(e_d, approach_probe())
-                v_specs[s] = simulator_adequacy(e_d, push=push)[("location", "dir[robot_heading]")]
+                specs = simulator_adequacy(e_d, push=push)
+                v_specs[s] = specs[("location", "dir[robot_heading]")]
+                iv_specs[s] = specs[("distance", "dec")]
                 heading_acts[s] = [a for a in acts if a.filter == "heading"]
                 unlearned[s] = explain_unlearned(seq, acts, ActionLearningParams(utility=u))
                 for a in acts:
@@ -762,6 +772,36 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
               f"scores above V's learned context on {n_better} of {len(window_u)} seeds; one bound alone raises "
               f"the utility over the context without angle constraints on {n_single}, and the greedy search "
               "(§6.4) adds one bound a round.", ""]
+    lines += ["IV with U: its rule as the search scores it with IV's context as learned, without angle "
+              "constraints, with the required window's lower bound, its upper bound, and both; U (precision / "
+              "recall / repeatability):", "",
+              "| seed | required window | " + " | ".join(k.replace("_", " ") for k in WINDOW_VARIANTS) + " |",
+              "|---|---|" + "---|" * len(WINDOW_VARIANTS)]
+    iv_window: dict[int, dict[str, Any]] = {}
+    for s in per:
+        if "IV" not in per[s]["u"]:
+            lines.append(f"| {s} | IV not learned |" + " |" * len(WINDOW_VARIANTS))
+            continue
+        wc = iv_window[s] = window_counts(seqs[s], per[s]["u"]["IV"][0], iv_specs[s])
+        for k, c in wc.items():
+            for m in ("precision", "recall", "repeatability"):
+                results[f"iv_window_{m}_{k}_seed{s}"] = getattr(c, m)
+            results[f"iv_window_u_{k}_seed{s}"] = c.utility("u")
+        lo, hi = required_window(iv_specs[s])
+        lines.append(f"| {s} | {lo:.0f} ≤ angle ≤ {hi:.0f} | " + " | ".join(
+            f"{c.utility('u'):.2f} ({c.precision:.2f} / {c.recall:.2f} / {c.repeatability:.2f})"
+            for c in wc.values()) + " |")
+    iv_better = sum(w["window"].utility("u") > w["learned"].utility("u") for w in iv_window.values())
+    iv_single = sum(max(w["lower"].utility("u"), w["upper"].utility("u")) > w["no_angle"].utility("u")
+                    for w in iv_window.values())
+    results["iv_window_beats_learned_seeds"] = iv_better
+    results["iv_window_single_bound_gains_seeds"] = iv_single
+    lines += ["", f"The required window scores above IV's learned context on {iv_better} of {len(iv_window)} seeds; "
+              f"one bound alone raises the utility over the context without angle constraints on {iv_single}. "
+              "Against no angle constraint the window's precision gain is paid in recall (approaches from "
+              "bearings outside it, arcs turning towards the object) and repeatability (near its edges a near "
+              "object's bearing drifts out of the window as the robot closes on it, and the arcs turn it "
+              "out).", ""]
     lines += ["IV with U when its minimum effect is the thesis's ε = 0.19 m (a full 1 s step) instead of the Parzen "
               "ε (diagnosis only; judged against the requirements that ε implies):", "",
               "| seed | context | P / R / Rep | U | adequate |", "|---|---|---|---|---|"]

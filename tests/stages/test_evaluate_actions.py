@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 from stages.evaluate_actions import (SIM_PUSH_HALF_ANGLE, approach_half_angle, approach_probe, push_half_angle,
                                      simulator_adequacy)
@@ -75,6 +76,40 @@ def push_action(angle_lo):
     spec = AdequacySpec(required=(Requirement("distance", "<=", 0.25, 0.1), Requirement("angle", ">=", 50.0, 20.0),
                                   Requirement("angle", "<=", 130.0, 20.0)))
     return action, spec
+
+
+def test_window_counts_score_approach_bounds_with_the_scalar_labels():
+
+    import numpy as np
+
+    from stages.evaluate_actions import window_counts
+    from stages.learn_actions import AdequacySpec, Constraint, PerceptSequence, Requirement
+
+    # one trial of two steps per case: (angle at t, distance at t, v, angle at t+1, distance at t+1)
+    cases = [(90, 1.0, 0.2, 90, 0.8),        # in the window: closes 0.2 m (positive)
+             (100, 1.0, 0.2, 100, 0.98),     # in the window: hardly closes
+             (140, 1.0, 0.2, 145, 0.85),     # above the window: closes 0.15 m (positive)
+             (40, 1.0, 0.2, 45, 0.85),       # below it and below the learned angle ≥ 60 (positive)
+             (90, 1.0, 0.0, 90, 1.0),        # not in the motor set
+             (90, 0.25, 0.2, 90, 0.1),       # closer than the distance bound: positive, out of the context
+             (90, 1.0, 0.2, 90, 1.15)]       # in the window, the distance grew: no approach (q_dec, not ‖δ‖)
+    rows = [(seg, a, d, v if k == 0 else 0.0) for seg, (a0, d0, v, a1, d1) in enumerate(cases)
+            for k, (a, d) in enumerate(((a0, d0), (a1, d1)))]
+    seq = PerceptSequence(scalars={"angle": [r[1] for r in rows], "distance": [r[2] for r in rows]},
+                          vectors={}, motor=np.array([(r[3], 0.0) for r in rows]),
+                          segment=np.array([r[0] for r in rows]))
+    action = SimpleNamespace(filter="distance", behaviour="dec", epsilon=0.1, epsilon_prime=None,
+                             context=(Constraint("distance", ">=", 0.3), Constraint("angle", ">=", 60.0)),
+                             motor=(Constraint("v", ">=", 0.2),))
+    spec = AdequacySpec(required=(Requirement("distance", ">=", 0.3, 0.15), Requirement("angle", ">=", 50.0, 20.0),
+                                  Requirement("angle", "<=", 130.0, 20.0)))
+    c = window_counts(seq, action, spec)
+    got = {k: (x.n_context, x.n_true_positive, x.n_positive, x.n_repeat) for k, x in c.items()}
+    assert got == {"learned": (4, 2, 4, 4),      # cases 1-3, 7; 3's next bearing 145 is still ≥ 60
+                   "no_angle": (5, 3, 4, 5),     # cases 1-4, 7
+                   "lower": (4, 2, 4, 4),        # angle ≥ 50 keeps 1-3, 7
+                   "upper": (4, 2, 4, 4),        # angle ≤ 130 keeps 1, 2, 4, 7
+                   "window": (3, 1, 4, 3)}       # cases 1, 2, 7
 
 
 def test_push_window_evidence_counts_examples_and_failures_by_side_of_the_window():

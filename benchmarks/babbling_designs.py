@@ -28,6 +28,10 @@ Designs (each about ten minutes of babbling but ``long``):
 * ``hold2_contact_heavy_far`` — ``hold2_contact_heavy`` with ``free_far``'s free placements;
 * ``hold3_contact_heavy`` — ``contact_heavy``'s placements with 3 s holds;
 * ``hold2_touch3`` — 60 trials of 10 s, three of every four touching (±0.85 rad), 2 s holds;
+* ``no_arcs``, ``hold2_contact_heavy_no_arcs`` — a diagnosis, not the thesis's design: the baseline's
+  and ``hold2_contact_heavy``'s placements with commands from {(±0.2, 0), (0, 0), (0, ±0.4)} only (no
+  arcs, which approach and push too but turn the view 23° a step; the thesis's set is the full
+  {−0.2, 0, 0.2} × {−0.4, 0, 0.4});
 * ``lat2_hold1``, ``lat2_hold3``, ``lat2_hold5`` — the robot's 2 s motor latency (§6.7.1; the babbling
   scenario has none) with each command held 1 s, 3 s or 5 s: the learner pairs each step's change with
   the command in effect over it (the simulator logs both); with ``--issued`` it gets the command issued
@@ -80,10 +84,17 @@ DESIGNS: dict[str, tuple[int | None, float | None, list[tuple[str, float]] | Non
     "hold2_contact_heavy_far": (60, 10.0, [("far", 0.8), ("touch", 0.85), ("touch", 0.85)], 2.0, None),
     "hold3_contact_heavy": (60, 10.0, [("free", 0.8), ("touch", 0.85), ("touch", 0.85)], 3.0, None),
     "hold2_touch3": (60, 10.0, [("free", 0.8), ("touch", 0.85), ("touch", 0.85), ("touch", 0.85)], 2.0, None),
+    "no_arcs": (None, None, None, None, None),
+    "hold2_contact_heavy_no_arcs": (60, 10.0, [("free", 0.8), ("touch", 0.85), ("touch", 0.85)], 2.0, None),
     "lat2_hold1": (None, None, None, None, 2.0),
     "lat2_hold3": (None, None, None, 3.0, 2.0),
     "lat2_hold5": (None, None, None, 5.0, 2.0),
 }
+
+
+NO_ARCS = "[[-0.2, 0.0], [0.0, 0.0], [0.2, 0.0], [0.0, -0.4], [0.0, 0.4]]"
+COMMANDS = {"no_arcs": NO_ARCS, "hold2_contact_heavy_no_arcs": NO_ARCS}
+"""Designs whose babbling draws from an explicit command list (``[babbling] commands``) instead of v × w."""
 
 
 def design_toml(name: str) -> str:
@@ -98,6 +109,8 @@ def design_toml(name: str) -> str:
         text = re.sub(r"^trials = \d+", f"trials = {trials}", text, flags=re.M)
         text = re.sub(r"^trial_duration = [\d.]+", f"trial_duration = {dur}", text, flags=re.M)
         text = re.sub(r"^duration = [\d.]+", f"duration = {trials * dur + 40.0}", text, flags=re.M)
+    if name in COMMANDS:
+        text = text.replace("\n[babbling]\n", f"\n[babbling]\ncommands = {COMMANDS[name]}\n", 1)
     if places is not None:
         text = text.split("[[babbling.placement]]")[0] + "".join(
             PLACEMENTS[kind].format(b=b) for kind, b in places)

@@ -28,7 +28,8 @@ A scenario is a TOML file in ``data/scenarios/``. Its tables:
     (``angle`` rad, ``w`` rad/s), ``goto`` (``waypoints``), ``ring`` (``center``, ``radius``: drive
     radially onto that circle), ``circle`` (``target`` label,
     ``radius`` m, ``sides``, ``laps``, ``ccw``), ``babble`` (``duration``, ``hold`` s, ``v`` and ``w``
-    command sets), and the instantaneous world edits ``place`` (``target``, ``pose`` or ``in_view``
+    command sets, or ``commands``: [v, w] pairs), and the instantaneous world edits ``place``
+    (``target``, ``pose`` or ``in_view``
     ``= {distance = [lo, hi], bearing = [lo, hi]}`` relative to the robot, or ``{gap = [lo, hi],
     bearing = [lo, hi]}``: that much free space between the object and the robot's disc and bumper,
     along the bearing), ``remove`` (``target``)
@@ -286,8 +287,15 @@ def expand_babbling(cfg: dict[str, Any], objects: list[ObjectSpec], steps: list[
     robot is set down somewhere in ``region`` and the ``object`` is placed in its view (``distance``
     [lo, hi] m from the robot's centre or ``gap`` [lo, hi] m of free space to its outline, and
     ``bearing`` [lo, hi] rad; or the ``placement`` tables in turn, trial after trial:
-    :func:`_babbling_view`); then it holds random commands from ``v`` × ``w`` for ``hold`` s each."""
+    :func:`_babbling_view`); then it holds random commands from ``v`` × ``w`` (or from ``commands``,
+    a list of [v, w] pairs, when given) for ``hold`` s each."""
     obj = str(cfg.get("object", "recycle-bin"))
+    commands = None
+    if "commands" in cfg:
+        commands = [[float(c) for c in pair] for pair in cfg["commands"]]
+        if not commands or any(len(pair) != 2 for pair in commands):
+            raise InputError(f"{src}: babbling commands must be a non-empty list of [v, w] pairs, "
+                             f"got {cfg['commands']!r}")
     spec = _add_object(objects, catalogue, {"name": obj, "label": obj, "present": False}, src)
     trials = int(cfg.get("trials", 10))
     for k in range(trials):
@@ -296,7 +304,7 @@ def expand_babbling(cfg: dict[str, Any], objects: list[ObjectSpec], steps: list[
                   {"type": "place", "target": spec.label, "in_view": _babbling_view(cfg, k), "trial": k + 1},
                   {"type": "babble", "duration": float(cfg.get("trial_duration", 60.0)),
                    "hold": float(cfg.get("hold", 2.0)), "v": cfg.get("v", [-0.2, 0.0, 0.2]),
-                   "w": cfg.get("w", [-0.4, 0.0, 0.4])}]
+                   "w": cfg.get("w", [-0.4, 0.0, 0.4]), **({"commands": commands} if commands else {})}]
     return {"trials": trials, "object": obj, "hold": float(cfg.get("hold", 2.0))}
 
 
@@ -416,11 +424,14 @@ class Circle(Step):
 
 
 class Babble(Step):
-    """Random commands from ``v`` × ``w`` held for ``hold`` s each (thesis §6.5)."""
+    """Random commands from ``v`` × ``w`` (or from ``commands``, [v, w] pairs) held for ``hold`` s each
+    (thesis §6.5)."""
 
-    def __init__(self, duration: float, hold: float, v: list[float], w: list[float]) -> None:
+    def __init__(self, duration: float, hold: float, v: list[float], w: list[float],
+                 commands: list[list[float]] | None = None) -> None:
         self.duration, self.hold = float(duration), float(hold)
-        self.cmds = [(float(a), float(b)) for a in v for b in w]
+        self.cmds = ([(float(a), float(b)) for a, b in commands] if commands
+                     else [(float(a), float(b)) for a in v for b in w])
         self.t0: float | None = None
         self.next_t, self.cmd = -1.0, (0.0, 0.0)
 
@@ -650,7 +661,8 @@ class Simulation:
             return Circle(s["target"], float(s.get("radius", 1.25)), int(s.get("sides", 8)),
                           float(s.get("laps", 1.0)), bool(s.get("ccw", True)), rp.v_max, rp.w_max)
         if kind == "babble":
-            return Babble(s["duration"], s.get("hold", 2.0), s.get("v", [-0.2, 0, 0.2]), s.get("w", [-0.4, 0, 0.4]))
+            return Babble(s["duration"], s.get("hold", 2.0), s.get("v", [-0.2, 0, 0.2]), s.get("w", [-0.4, 0, 0.4]),
+                          s.get("commands"))
         raise InputError(f"{self.sc.source}: step type {kind!r} is not a motion")
 
     def _programme(self, view: WorldView) -> tuple[tuple[float, float], bool]:

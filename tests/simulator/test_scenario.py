@@ -205,3 +205,37 @@ def test_log_decodes_with_the_standard_protobuf_decoder(discovery_log: Path):
     assert len(seen["/ground_truth/beam_labels"].labels) == 181
     kinds = {kv.key: kv.value for kv in seen["/ground_truth/objects"].entities[0].metadata}
     assert kinds["kind"] in ("object", "pedestrian") and "x" in kinds
+
+
+def _babbling_with(tmp_path: Path, commands: str) -> Path:
+    base = (Path(__file__).resolve().parents[2] / "data" / "scenarios" / "babbling.toml").read_text()
+    p = tmp_path / "babbling_commands.toml"
+    p.write_text(base.replace("\n[babbling]\n", f"\n[babbling]\ncommands = {commands}\n", 1))
+    return p
+
+
+def test_babbling_draws_from_an_explicit_command_list(tmp_path: Path):
+    """``commands`` replaces the v × w product: every babble step carries it, and the robot is sent only
+    those commands (here no arcs: straight drives and turns in place)."""
+    from types import SimpleNamespace
+
+    from simulator.scenario import Babble
+
+    sc = load_scenario(str(_babbling_with(tmp_path, "[[0.2, 0.0], [-0.2, 0.0], [0.0, 0.4], [0.0, -0.4]]")), seed=1)
+    babbles = [s for s in sc.steps if s["type"] == "babble"]
+    assert len(babbles) == 30
+    assert all(s["commands"] == [[0.2, 0.0], [-0.2, 0.0], [0.0, 0.4], [0.0, -0.4]] for s in babbles)
+    b = Babble(20.0, 1.0, [-0.2, 0.0, 0.2], [-0.4, 0.0, 0.4], babbles[0]["commands"])
+    rng = np.random.default_rng(0)
+    sent = {b.command(SimpleNamespace(t=float(t), rng=rng)) for t in range(20)}
+    assert sent <= {(0.2, 0.0), (-0.2, 0.0), (0.0, 0.4), (0.0, -0.4)} and len(sent) >= 3
+    assert b.command(SimpleNamespace(t=20.0, rng=rng)) is None
+    # without it, the product of v and w (nine commands, arcs among them)
+    assert len(Babble(20.0, 1.0, [-0.2, 0.0, 0.2], [-0.4, 0.0, 0.4]).cmds) == 9
+
+
+@pytest.mark.parametrize("commands", ["[[0.2]]", "[]", "[[0.2, 0.0, 1.0]]"])
+def test_babbling_commands_must_be_pairs(tmp_path: Path, commands: str):
+    p = _babbling_with(tmp_path, commands)
+    with pytest.raises(InputError, match=r"babbling_commands.toml: babbling commands must be a non-empty list"):
+        load_scenario(str(p), seed=1)

@@ -378,6 +378,14 @@ def window_utilities(seq: Any, action: Any, spec: Any, utility: str = "u") -> di
     return {k: c.utility(utility) for k, c in window_counts(seq, action, spec).items()}
 
 
+def window_gains(utilities: dict[int, dict[str, float]]) -> tuple[int, int]:
+    """Over seeds' :func:`window_utilities`: on how many both bounds score above the learned context,
+    and on how many one bound alone raises the utility over the context without angle constraints."""
+    better = sum(w["window"] > w["learned"] for w in utilities.values())
+    single = sum(max(w["lower"], w["upper"]) > w["no_angle"] for w in utilities.values())
+    return better, single
+
+
 def _heading_turns(table: Any, min_deg: float = 10.0) -> int:
     """Steps at which the localised heading(τ) turned by more than ``min_deg`` while the robot drove
     forward (v > 0) with the object at the bumper (distance ≤ 0.25 m): examples of turning the object."""
@@ -751,8 +759,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
                      f"{ev['outside_failing_dir']}) | {ev['outside_steps']} ({ev['outside_steps_unlocalised']}) | "
                      + " / ".join(f"{wu[k]:.2f}" for k in WINDOW_VARIANTS) + " |")
     tot = {k: sum(results.get(f"v_window_{k}_seed{s}", 0) for s in per) for k in keys}
-    n_better = sum(w["window"] > w["learned"] for w in window_u.values())
-    n_single = sum(max(w["lower"], w["upper"]) > w["no_angle"] for w in window_u.values())
+    n_better, n_single = window_gains(window_u)
     results["v_window_beats_learned_seeds"] = n_better
     results["v_window_single_bound_gains_seeds"] = n_single
     for k, v in tot.items():
@@ -791,9 +798,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
         lines.append(f"| {s} | {lo:.0f} ≤ angle ≤ {hi:.0f} | " + " | ".join(
             f"{c.utility('u'):.2f} ({c.precision:.2f} / {c.recall:.2f} / {c.repeatability:.2f})"
             for c in wc.values()) + " |")
-    iv_better = sum(w["window"].utility("u") > w["learned"].utility("u") for w in iv_window.values())
-    iv_single = sum(max(w["lower"].utility("u"), w["upper"].utility("u")) > w["no_angle"].utility("u")
-                    for w in iv_window.values())
+    iv_better, iv_single = window_gains({s: {k: c.utility("u") for k, c in w.items()} for s, w in iv_window.items()})
     results["iv_window_beats_learned_seeds"] = iv_better
     results["iv_window_single_bound_gains_seeds"] = iv_single
     lines += ["", f"The required window scores above IV's learned context on {iv_better} of {len(iv_window)} seeds; "

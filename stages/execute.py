@@ -404,29 +404,23 @@ class ObjectLocaliser:
                             np.asarray(z["location"], np.float64), open_edge=cut)
             self.calls += 1
             self.wall_s += time.perf_counter() - t0
-            if got is not None and cut:
-                L, pose, frame = got     # the centroid of a cut scan is no base for an offset
-                if L.max_exterior <= self.p.localise_max_exterior and \
-                        float(np.linalg.norm(pose[:2] - np.asarray(z["location"]))) <= self.p.localise_max_shift:
-                    z["location"] = pose[:2].copy()
-                    self.frame, self.loc_at_fix = np.asarray(frame, np.float64), pose[:2].copy()
-                    self.fixes += 1
-                    self.fresh_k = self.k
-                return self.fresh_k == self.k
             if got is not None:
                 L, pose, frame = got
                 shift = float(np.linalg.norm(pose[:2] - np.asarray(z["location"])))
                 if L.max_exterior <= self.p.localise_max_exterior and shift <= self.p.localise_max_shift:
-                    lth = float(laser[2])
-                    d = pose[:2] - np.asarray(z["centroid"])
-                    c, s_ = math.cos(-lth), math.sin(-lth)
-                    self.offset = np.array([c * d[0] - s_ * d[1], s_ * d[0] + c * d[1]])
+                    if cut:                    # the centroid of a cut scan is no base for an offset
+                        z["location"] = pose[:2].copy()
+                    else:
+                        lth = float(laser[2])
+                        d = pose[:2] - np.asarray(z["centroid"])
+                        c, s_ = math.cos(-lth), math.sin(-lth)
+                        self.offset = np.array([c * d[0] - s_ * d[1], s_ * d[0] + c * d[1]])
                     self.frame, self.loc_at_fix = np.asarray(frame, np.float64), pose[:2].copy()
                     self.fixes += 1
                     self.fresh_k = self.k
-                else:
+                elif not cut:
                     self.frame = None          # start afresh from several headings next time
-        if self.offset is not None and not z.get("cut", False):
+        if self.offset is not None and not cut:
             lth = float(laser_pose[2])
             c, s_ = math.cos(lth), math.sin(lth)
             o = self.offset

@@ -341,7 +341,8 @@ def object_model(name: str, params: ExecParams, laser: Any = None, seed: int = 0
 
 class ObjectLocaliser:
     """Refines the ``location`` percept by localising the object's scan against its shape model
-    (:func:`stages.recognize.localise`) one scan in ``localise_every``; in between, the location is
+    (:class:`stages.recognize.LastFixLocaliser`: from the last fix, else, or when that fix is refused,
+    from ``localise_starts`` headings) one scan in ``localise_every``; in between, the location is
     the centroid of the readings plus the offset (in the laser frame) that the last localisation
     found between the centroid and the model's centre (a scan cut by the view's edge: localised from
     the last fix, ``localise_open_edge``, its centroid no base for the offset). The model's heading is
@@ -349,48 +350,25 @@ class ObjectLocaliser:
     half turn)."""
 
     def __init__(self, model: Any, ref: np.ndarray, angles: np.ndarray, params: ExecParams) -> None:
-        self.model, self.ref, self.angles, self.p = model, np.asarray(ref, np.float64), angles, params
+        from .recognize import LastFixLocaliser
+
+        self.angles, self.p = angles, params
+        self.fix = LastFixLocaliser(model, ref, starts=params.localise_starts,
+                                    max_exterior=params.localise_max_exterior, max_shift=params.localise_max_shift,
+                                    open_edge=params.localise_open_edge)
         self.offset: np.ndarray | None = None      # laser-frame vector centroid → centre
-        self.frame: np.ndarray | None = None       # map pose of the model frame at the last fix
-        self.loc_at_fix: np.ndarray | None = None
         self.k = 0
         self.fresh_k = -1
         self.calls = 0
         self.fixes = 0
         self.wall_s = 0.0
 
-    def _try(self, ranges: np.ndarray, support: np.ndarray, laser: np.ndarray, loc_guess: np.ndarray,
-             open_edge: bool = False) -> Any:
-        from .align import Scan, compose_pose, invert_pose
-        from .errors import InputError
-        from .recognize import heading_starts, localise, object_pose
-
-        scan = Scan(np.where(np.isfinite(ranges), ranges, np.inf), support, self.angles)
-        if self.frame is not None and self.loc_at_fix is not None:
-            fr = self.frame.copy()
-            fr[:2] += loc_guess - self.loc_at_fix
-            frames = [fr]
-        elif open_edge:
-            return None            # a cut scan is localised from the last fix only
-        else:
-            frames = heading_starts(loc_guess, self.ref, self.p.localise_starts)
-        best = None
-        for fr in frames:
-            est = compose_pose(invert_pose(fr), laser)
-            try:
-                L = localise(self.model, scan, est, open_edge=open_edge)
-            except InputError:
-                return None
-            if best is None or L.bv < best.bv:
-                best = L
-        if best is None:
-            return None
-        pose = object_pose(laser, best.pose, self.ref)
-        return best, pose, compose_pose(laser, invert_pose(best.pose))
-
     def update(self, z: dict[str, Any], ranges: np.ndarray, laser_pose: Pose, force: bool = False) -> bool:
         """Refine ``z['location']`` (in place) for this scan; ``force`` localises it now (again, for
         the same scan). Returns whether the location comes from a localisation of this scan."""
+        from .align import Scan
+        from .errors import InputError
+
         if "centroid" not in z or not math.isfinite(z["distance"]):
             return False
         if not force:
@@ -400,26 +378,25 @@ class ObjectLocaliser:
         if due and (not cut or self.p.localise_open_edge):
             t0 = time.perf_counter()
             laser = np.asarray(laser_pose, dtype=np.float64)
-            got = self._try(np.asarray(ranges, np.float64), np.asarray(z["support"]), laser,
-                            np.asarray(z["location"], np.float64), open_edge=cut)
+            r = np.asarray(ranges, np.float64)
+            try:
+                got = self.fix.locate(Scan(np.where(np.isfinite(r), r, np.inf), np.asarray(z["support"]), self.angles),
+                                      laser, np.asarray(z["location"], np.float64))
+            except InputError:
+                got = None
             self.calls += 1
             self.wall_s += time.perf_counter() - t0
             if got is not None:
-                L, pose, frame = got
-                shift = float(np.linalg.norm(pose[:2] - np.asarray(z["location"])))
-                if L.max_exterior <= self.p.localise_max_exterior and shift <= self.p.localise_max_shift:
-                    if cut:                    # the centroid of a cut scan is no base for an offset
-                        z["location"] = pose[:2].copy()
-                    else:
-                        lth = float(laser[2])
-                        d = pose[:2] - np.asarray(z["centroid"])
-                        c, s_ = math.cos(-lth), math.sin(-lth)
-                        self.offset = np.array([c * d[0] - s_ * d[1], s_ * d[0] + c * d[1]])
-                    self.frame, self.loc_at_fix = np.asarray(frame, np.float64), pose[:2].copy()
-                    self.fixes += 1
-                    self.fresh_k = self.k
-                elif not cut:
-                    self.frame = None          # start afresh from several headings next time
+                pose = got[1]
+                if cut:                    # the centroid of a cut scan is no base for an offset
+                    z["location"] = pose[:2].copy()
+                else:
+                    lth = float(laser[2])
+                    d = pose[:2] - np.asarray(z["centroid"])
+                    c, s_ = math.cos(-lth), math.sin(-lth)
+                    self.offset = np.array([c * d[0] - s_ * d[1], s_ * d[0] + c * d[1]])
+                self.fixes += 1
+                self.fresh_k = self.k
         if self.offset is not None and not cut:
             lth = float(laser_pose[2])
             c, s_ = math.cos(lth), math.sin(lth)

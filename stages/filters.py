@@ -321,154 +321,31 @@ def step_times(trials: Trials, step_s: float) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(ts), np.concatenate(seg)
 
 
-class _Surface:
-    """The model's surface for the range fit: its points (every scan's endpoints at its pose, model
-    frame) averaged over ``radius``, each with the unit normal of its neighbourhood (the eigenvector of
-    the least spread); points with fewer than three neighbours are left out."""
+def _localiser(shape: ObjectShape, p: FilterParams) -> Any:
+    """The trial-long localiser of the object's scans (:class:`stages.recognize.LastFixLocaliser`):
+    from the last fix, moved by the change of the snapshot's centre since, else from
+    ``localise_starts`` headings about the snapshot's centre; each start's BV fix refined by the range
+    fit (see the module docstring); a fix accepted if its exterior error and its distance from the
+    snapshot's centre are small (:class:`FilterParams`)."""
+    from .recognize import LastFixLocaliser, SurfaceFit
 
-    def __init__(self, model: Any, radius: float) -> None:
-        from scipy.spatial import cKDTree
-
-        M = model.endpoints()
-        tree = cKDTree(M)
-        C, N = [], []
-        for nb in tree.query_ball_point(M, radius):
-            if len(nb) < 3:
-                continue
-            P = M[nb]
-            c = P.mean(axis=0)
-            _, vec = np.linalg.eigh(np.cov((P - c).T))
-            C.append(c)
-            N.append(vec[:, 0])
-        self.ok = len(C) > 0
-        self.centres = np.asarray(C).reshape(-1, 2)
-        self.normals = np.asarray(N).reshape(-1, 2)
-        self.tree = cKDTree(self.centres) if self.ok else None
-
-    def residuals(self, q: np.ndarray) -> np.ndarray:
-        """(k,) signed distance of each point (model frame) to the nearest smoothed surface point's plane."""
-        _, j = self.tree.query(q)
-        return np.sum((q - self.centres[j]) * self.normals[j], axis=1)
-
-    def fit(self, scan: Any, laser_pose: np.ndarray) -> np.ndarray:
-        """The laser pose (model frame) that puts the scan's points on the surface (robust least squares,
-        a rigid motion about the points' centroid)."""
-        from scipy.optimize import least_squares
-
-        from .align import apply_rigid_motion
-
-        q0 = scan.endpoints(laser_pose)
-        cen = q0.mean(axis=0)
-        near: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}   # the motion → (moved points, nearest)
-
-        def nearest(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            # least_squares asks for the Jacobian at a motion whose residuals it has just had: one
-            # KD-tree query serves both
-            key = m.tobytes()
-            if key not in near:
-                c, s = math.cos(m[2]), math.sin(m[2])
-                d = q0 - cen
-                q = np.column_stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]]) + cen + m[:2]
-                near.clear()
-                near[key] = (q, self.tree.query(q)[1])
-            return near[key]
-
-        def res(m: np.ndarray) -> np.ndarray:
-            q, j = nearest(m)
-            return np.sum((q - self.centres[j]) * self.normals[j], axis=1)
-
-        def jac(m: np.ndarray) -> np.ndarray:
-            # the nearest surface point held: d r / d(dx, dy, dθ) = (n, n · perp(q − centroid))
-            q, j = nearest(m)
-            n = self.normals[j]
-            rel = q - cen - m[:2]
-            return np.column_stack([n[:, 0], n[:, 1], n[:, 1] * rel[:, 0] - n[:, 0] * rel[:, 1]])
-
-        r = least_squares(res, np.zeros(3), jac=jac, x_scale=np.array([0.01, 0.01, 0.05]), loss="soft_l1",
-                          f_scale=0.01)
-        return apply_rigid_motion(laser_pose, r.x, cen)[0]
-
-    def rms(self, scan: Any, laser_pose: np.ndarray) -> float:
-        return float(np.sqrt(np.mean(self.residuals(scan.endpoints(laser_pose)) ** 2)))
+    surf = SurfaceFit(shape.model, p.localise_surface_radius) if p.localise_surface_radius > 0 else None
+    return LastFixLocaliser(shape.model, shape.ref, starts=p.localise_starts, max_exterior=p.localise_max_exterior,
+                            max_shift=p.localise_max_shift, open_edge=p.localise_open_edge, surface=surf,
+                            bv_tolerance=p.localise_bv_tolerance)
 
 
-class _Localiser:
-    """Localises one trial's scans of the object against its shape model, step after step: each scan
-    from the last fix's frame (moved by the change of the snapshot's centre since), else from
-    ``localise_starts`` headings about the snapshot's centre; each start's BV fix is refined by the
-    range fit (:class:`_Surface`, see the module docstring) and re-localised; among the fixes within
-    ``localise_bv_tolerance`` of the least BV the closest to the surface wins; a fix is accepted if its
-    exterior error and its distance from the snapshot's centre are small (:class:`FilterParams`)."""
+def _locate(localiser: Any, ranges: np.ndarray, beams: np.ndarray, angles: np.ndarray, laser: np.ndarray,
+            centre: np.ndarray) -> np.ndarray | None:
+    """The object's pose (x, y, θ) in the map from one scan, or None (no usable bounds, or no fix)."""
+    from .align import Scan
 
-    def __init__(self, shape: ObjectShape, params: FilterParams) -> None:
-        self.shape, self.p = shape, params
-        self.frame: np.ndarray | None = None   # map pose of the model frame at the last fix
-        self.centre_at_fix: np.ndarray | None = None
-        self.tried = self.fixed = 0
-        surf = _Surface(shape.model, params.localise_surface_radius) if params.localise_surface_radius > 0 else None
-        self.surface = surf if surf is not None and surf.ok else None
-
-    def reset(self) -> None:
-        self.frame = self.centre_at_fix = None
-
-    def _best(self, scan: Any, laser: np.ndarray, frames: list[np.ndarray], open_edge: bool = False
-              ) -> tuple[Any, np.ndarray] | None:
-        from .align import compose_pose, invert_pose
-        from .recognize import localise
-
-        fixes = [localise(self.shape.model, scan, compose_pose(invert_pose(fr), laser), open_edge=open_edge)
-                 for fr in frames]
-        if not fixes:
-            return None
-        if self.surface is None:
-            best = min(fixes, key=lambda L: L.bv)      # the first of equal BVs
-        else:
-            tol = self.p.localise_bv_tolerance
-            least = min(L.bv for L in fixes)
-            cands = []
-            for L in fixes:
-                if L.bv > least + tol:
-                    continue
-                lp = self.surface.fit(scan, L.pose)
-                L2 = localise(self.shape.model, scan, lp, open_edge=open_edge)
-                cands.append((L2, self.surface.rms(scan, L2.pose)))
-            least = min(L.bv for L, _ in cands)
-            best = min((c for c in cands if c[0].bv <= least + tol), key=lambda c: c[1])[0]
-        return best, compose_pose(laser, invert_pose(best.pose))
-
-    def __call__(self, ranges: np.ndarray, beams: np.ndarray, angles: np.ndarray, laser: np.ndarray,
-                 centre: np.ndarray) -> np.ndarray | None:
-        """The object's pose (x, y, θ) in the map, or None (scan without usable bounds, or no fix)."""
-        from .align import Scan, compose_pose
-        from .errors import InputError as _IE
-        from .recognize import heading_starts
-
-        try:
-            scan = Scan(np.where(np.isfinite(ranges), ranges, np.inf), beams, angles)
-        except _IE:
-            return None
-        self.tried += 1
-        tries = []
-        if self.frame is not None and self.centre_at_fix is not None:
-            fr = self.frame.copy()
-            fr[:2] += centre - self.centre_at_fix
-            tries.append(([fr], self.p.localise_open_edge))
-        tries.append((heading_starts(centre, self.shape.ref, self.p.localise_starts), False))
-        for frames, open_edge in tries:
-            try:
-                got = self._best(scan, laser, frames, open_edge)
-            except _IE:
-                return None       # the scan lacks a usable bound (edge of the view, or occluded)
-            if got is None:
-                continue
-            L, frame = got
-            pose = compose_pose(frame, self.shape.ref)
-            if L.max_exterior <= self.p.localise_max_exterior and \
-                    float(np.hypot(*(pose[:2] - centre))) <= self.p.localise_max_shift:
-                self.frame, self.centre_at_fix = frame, centre.copy()
-                self.fixed += 1
-                return pose
+    try:
+        scan = Scan(np.where(np.isfinite(ranges), ranges, np.inf), beams, angles)
+    except InputError:
         return None
+    got = localiser.locate(scan, laser, centre)
+    return None if got is None else got[1]
 
 
 def compute_percepts(scans: pa.Table, snaps: pa.Table, tracks: pa.Table, commands: Commands, trials: Trials,
@@ -523,7 +400,7 @@ def compute_percepts(scans: pa.Table, snaps: pa.Table, tracks: pa.Table, command
     ranges_col = scans["ranges"]
     head = nan2.copy()
     loc_by_model = shape is not None and p.location_from == "shape_model"
-    localiser = _Localiser(shape, p) if loc_by_model else None
+    localiser = _localiser(shape, p) if loc_by_model else None
     laser_pose = np.column_stack([scans[c].to_numpy() for c in ("pose_x", "pose_y", "pose_theta")])
     for j in range(T):
         if localiser is not None and (j == 0 or seg[j] != seg[j - 1]):
@@ -544,7 +421,7 @@ def compute_percepts(scans: pa.Table, snaps: pa.Table, tracks: pa.Table, command
         else:
             k = int(si[j])
             angles = float(amin[k]) + float(ainc[k]) * np.arange(rng.size, dtype=np.float64)
-            pose_j = localiser(rng, beams, angles, laser_pose[k], s_xy[r])
+            pose_j = _locate(localiser, rng, beams, angles, laser_pose[k], s_xy[r])
             if pose_j is not None:
                 loc[j] = pose_j[:2]
                 head[j] = (math.cos(pose_j[2]), math.sin(pose_j[2]))

@@ -584,6 +584,153 @@ def object_pose(laser_pose_map: Any, laser_pose_model: Any, reference: Any = (0.
     return compose_pose(map_from_model, reference)
 
 
+class SurfaceFit:
+    """A shape model's surface for a range fit: its points (every scan's endpoints at its pose, model
+    frame) averaged over ``radius`` (m), each with the unit normal of its neighbourhood (the
+    eigenvector of the least spread); points with fewer than three neighbours are left out. BV's
+    minimum is flat along a turn of the laser about the object (:func:`localise`); the ranges do fix
+    it, point to plane (ours, beyond the thesis)."""
+
+    def __init__(self, model: ShapeModel, radius: float) -> None:
+        from scipy.spatial import cKDTree
+
+        M = model.endpoints()
+        tree = cKDTree(M)
+        C, N = [], []
+        for nb in tree.query_ball_point(M, radius):
+            if len(nb) < 3:
+                continue
+            P = M[nb]
+            c = P.mean(axis=0)
+            _, vec = np.linalg.eigh(np.cov((P - c).T))
+            C.append(c)
+            N.append(vec[:, 0])
+        self.ok = len(C) > 0
+        self.centres = np.asarray(C).reshape(-1, 2)
+        self.normals = np.asarray(N).reshape(-1, 2)
+        self.tree = cKDTree(self.centres) if self.ok else None
+
+    def residuals(self, q: FloatArray) -> FloatArray:
+        """(k,) signed distance of each point (model frame) to the nearest smoothed surface point's plane."""
+        _, j = self.tree.query(q)
+        return np.sum((q - self.centres[j]) * self.normals[j], axis=1)
+
+    def fit(self, scan: Scan, laser_pose: FloatArray) -> FloatArray:
+        """The laser pose (model frame) that puts the scan's points on the surface (robust least squares,
+        a rigid motion about the points' centroid)."""
+        from scipy.optimize import least_squares
+
+        q0 = scan.endpoints(laser_pose)
+        cen = q0.mean(axis=0)
+        near: dict[bytes, tuple[FloatArray, IntArray]] = {}   # the motion → (moved points, nearest)
+
+        def nearest(m: FloatArray) -> tuple[FloatArray, IntArray]:
+            # least_squares asks for the Jacobian at a motion whose residuals it has just had: one
+            # KD-tree query serves both
+            key = m.tobytes()
+            if key not in near:
+                c, s = math.cos(m[2]), math.sin(m[2])
+                d = q0 - cen
+                q = np.column_stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]]) + cen + m[:2]
+                near.clear()
+                near[key] = (q, self.tree.query(q)[1])
+            return near[key]
+
+        def res(m: FloatArray) -> FloatArray:
+            q, j = nearest(m)
+            return np.sum((q - self.centres[j]) * self.normals[j], axis=1)
+
+        def jac(m: FloatArray) -> FloatArray:
+            # the nearest surface point held: d r / d(dx, dy, dθ) = (n, n · perp(q − centroid))
+            q, j = nearest(m)
+            n = self.normals[j]
+            rel = q - cen - m[:2]
+            return np.column_stack([n[:, 0], n[:, 1], n[:, 1] * rel[:, 0] - n[:, 0] * rel[:, 1]])
+
+        r = least_squares(res, np.zeros(3), jac=jac, x_scale=np.array([0.01, 0.01, 0.05]), loss="soft_l1",
+                          f_scale=0.01)
+        return apply_rigid_motion(laser_pose, r.x, cen)[0]
+
+    def rms(self, scan: Scan, laser_pose: FloatArray) -> float:
+        return float(np.sqrt(np.mean(self.residuals(scan.endpoints(laser_pose)) ** 2)))
+
+
+class LastFixLocaliser:
+    """Localises an object's scans, one after another, against its shape model (ours: the thesis
+    localises each scan on its own, §5.5.3). Each scan is localised from the last fix's model frame
+    moved by the change of the caller's location guess since that fix; if there is no fix yet, or
+    that start is refused, from ``starts`` headings about the guess (:func:`heading_starts`).
+
+    ``open_edge``: the last fix's start may localise a scan cut by the view's edge (:func:`localise`);
+    the heading starts never do, a cut scan being too ambiguous to localise from nothing.
+    ``surface``: with a :class:`SurfaceFit`, every start's fix within ``bv_tolerance`` of the least BV
+    is refined by the range fit and localised again, and among the refined fixes within
+    ``bv_tolerance`` of the least BV the closest to the surface wins; without, the least BV (the first
+    of equal BVs). A fix is accepted if its largest exterior error is at most ``max_exterior`` (m) and
+    the object's reference point lies within ``max_shift`` (m) of the guess."""
+
+    def __init__(self, model: ShapeModel, ref: Any, *, starts: int, max_exterior: float, max_shift: float,
+                 open_edge: bool = True, surface: SurfaceFit | None = None, bv_tolerance: float = 0.0,
+                 params: RecognizeParams | None = None) -> None:
+        self.model, self.ref = model, np.asarray(ref, dtype=np.float64)
+        self.starts, self.max_exterior, self.max_shift = starts, max_exterior, max_shift
+        self.open_edge, self.bv_tolerance, self.params = open_edge, bv_tolerance, params
+        self.surface = surface if surface is not None and surface.ok else None
+        self.frame: FloatArray | None = None    # map pose of the model frame at the last fix
+        self.guess_at_fix: FloatArray | None = None
+
+    def reset(self) -> None:
+        """Forget the last fix (a new trial: the object may have been moved)."""
+        self.frame = self.guess_at_fix = None
+
+    def _best(self, scan: Scan, laser: FloatArray, frames: list[FloatArray], open_edge: bool
+              ) -> tuple[Localisation, FloatArray] | None:
+        fixes = [localise(self.model, scan, compose_pose(invert_pose(fr), laser), self.params, open_edge=open_edge)
+                 for fr in frames]
+        if not fixes:
+            return None
+        if self.surface is None:
+            best = min(fixes, key=lambda L: L.bv)
+        else:
+            tol = self.bv_tolerance
+            least = min(L.bv for L in fixes)
+            cands = []
+            for L in fixes:
+                if L.bv > least + tol:
+                    continue
+                L2 = localise(self.model, scan, self.surface.fit(scan, L.pose), self.params, open_edge=open_edge)
+                cands.append((L2, self.surface.rms(scan, L2.pose)))
+            least = min(L.bv for L, _ in cands)
+            best = min((c for c in cands if c[0].bv <= least + tol), key=lambda c: c[1])[0]
+        return best, compose_pose(laser, invert_pose(best.pose))
+
+    def locate(self, scan: Scan, laser: Any, guess: Any) -> tuple[Localisation, FloatArray] | None:
+        """The accepted fix of ``scan`` and the object's pose (x, y, θ) in the map (the pose of
+        ``ref``), or None: no start accepted, or the scan lacks a usable bound. ``laser``: the laser's
+        map pose; ``guess``: the object's location (2,) in the map by other means (e.g. a centroid)."""
+        laser = np.asarray(laser, dtype=np.float64)
+        guess = np.asarray(guess, dtype=np.float64)
+        tries = []
+        if self.frame is not None and self.guess_at_fix is not None:
+            fr = self.frame.copy()
+            fr[:2] += guess - self.guess_at_fix
+            tries.append(([fr], self.open_edge))
+        tries.append((heading_starts(guess, self.ref, self.starts), False))
+        for frames, open_edge in tries:
+            try:
+                got = self._best(scan, laser, frames, open_edge)
+            except InputError:
+                return None       # the scan lacks a usable bound (edge of the view, or occluded)
+            if got is None:
+                continue
+            L, frame = got
+            pose = compose_pose(frame, self.ref)
+            if L.max_exterior <= self.max_exterior and float(np.hypot(*(pose[:2] - guess))) <= self.max_shift:
+                self.frame, self.guess_at_fix = frame, guess.copy()
+                return L, pose
+        return None
+
+
 # --- recognition from a distance matrix -------------------------------------------------------------------
 
 def _distances(d: Any, name: str, square: bool = False) -> FloatArray:

@@ -17,7 +17,9 @@ from simulator.views import ring_views
 from stages.align import AlignParams, Scan, ShapeModel, align, compose_pose, max_exterior_error
 from stages.errors import InputError, ParameterError
 from stages.recognize import (
+    LastFixLocaliser,
     RecognizeParams,
+    SurfaceFit,
     batch_shape_distances,
     classify_symbolic,
     dendrogram_figure,
@@ -210,6 +212,44 @@ def test_localisation_of_scans_cut_by_the_edge_of_the_fan() -> None:
     whole = Scan(np.ones(3), [0, 1, 2], np.array([-0.1, 0.0, 0.1]))     # both sides cut: never localised
     with pytest.raises(InputError, match="lacks a usable bound"):
         localise(rest, whole, (0.0, 0.0, 0.0), open_edge=True)
+
+
+@pytest.mark.parametrize("surface", [False, True])
+def test_last_fix_localiser_follows_an_object_and_recovers_from_a_bad_start(surface) -> None:
+    """The model frame at (2, 1, 0.5) in the map; the guess 5 cm off, as a centroid would be. A first
+    scan is found from the heading starts; a scan cut by the view's edge only from the last fix; a
+    last-fix start turned 0.8 rad off is refused and the heading starts find the object again."""
+    F = np.array([2.0, 1.0, 0.5])
+    for n, (rest, S, P, _) in enumerate(leave_one_out()):
+        if n > 1:
+            break
+        c = hull(rest).centroid
+        ref = np.array([c[0], c[1], 0.0])
+        laser = compose_pose(F, P)
+        truth = compose_pose(F, ref)
+        guess = truth[:2] + (0.03, -0.04)
+        kw = dict(starts=8, max_exterior=0.03, max_shift=0.2,
+                  surface=SurfaceFit(rest, 0.03) if surface else None, bv_tolerance=1e-4)
+        lf = LastFixLocaliser(rest, ref, **kw)
+        L, pose = lf.locate(S, laser, guess)
+        assert np.linalg.norm(pose[:2] - truth[:2]) < 0.03 and L.max_exterior <= 0.03
+        assert lf.frame is not None and np.allclose(lf.guess_at_fix, guess)
+        sup = S.support
+        keep = np.arange(sup[len(sup) // 4], S.ranges.size)
+        cut = Scan(S.ranges[keep], sup[np.isin(sup, keep)] - keep[0], S.angles[keep])
+        assert LastFixLocaliser(rest, ref, **kw).locate(cut, laser, guess) is None
+        got = lf.locate(cut, laser, guess)
+        assert got is not None and np.linalg.norm(got[1][:2] - truth[:2]) < 0.1
+        closed = LastFixLocaliser(rest, ref, open_edge=False, **kw)
+        assert closed.locate(S, laser, guess) is not None and closed.locate(cut, laser, guess) is None
+        if n == 0 and not surface:     # LM comes back from most bad starts, not from this one
+            lf.frame = lf.frame + (0.0, 0.0, 0.8)
+            off, _ = lf._best(S, laser, [lf.frame], True)              # the guess has not moved
+            assert off.max_exterior > 0.03
+        L, pose = lf.locate(S, laser, guess)
+        assert np.linalg.norm(pose[:2] - truth[:2]) < 0.03
+        lf.reset()
+        assert lf.frame is None and lf.guess_at_fix is None
 
 
 def test_object_pose_from_a_localised_scan() -> None:

@@ -14,7 +14,9 @@
   at once with exactly these starts and this LM, vectorised over pairs, starts and scan pairs.
 * :func:`localise`: a single scan's pose against a model, from an estimate (§5.4: "the optimization
   occurs over both the position and heading"), and :func:`object_pose` for the perceptual filters
-  ``location(τ)``, ``heading(τ)``.
+  ``location(τ)``, ``heading(τ)``; :class:`LastFixLocaliser` localises an object scan after scan (from
+  the last fix, else from heading starts; :class:`SurfaceFit` fixes the heading BV leaves flat by the
+  ranges), for the percepts of :mod:`stages.filters` and the task executor of :mod:`stages.execute`.
 * :func:`nearest_neighbour`, :func:`form_classes`, :func:`classify_symbolic`: recognition from a
   distance matrix: the nearest labelled model, and the symbolic classes
   ``σ_{f,M} = {N | d(N, M) < δ}`` formed online around prototypes (§3.4, §5.6).
@@ -527,7 +529,7 @@ class Localisation:
 
 
 def localise(model: ShapeModel, scan: Scan, pose_estimate: Any, params: RecognizeParams | None = None,
-             open_edge: bool = False) -> Localisation:
+             open_edge: bool = False, bv_model: float | None = None) -> Localisation:
     """Localise one scan against a shape model: minimise ``f_C(M, {(S, p)})`` over the scan's pose
     ``p`` (position and heading), from ``pose_estimate`` (3,) in the model's frame (§5.4, §5.5.3).
 
@@ -540,7 +542,8 @@ def localise(model: ShapeModel, scan: Scan, pose_estimate: Any, params: Recogniz
 
     ``open_edge`` (ours, beyond the thesis, which ignores such scans): a scan whose object runs on past
     one edge of the fan is localised too, by the error vectors that do not need that side's bound or
-    silhouette (:func:`stages.align.pack`); it still needs the other bound.
+    silhouette (:func:`stages.align.pack`); it still needs the other bound. ``bv_model``: ``BV(model)``
+    if the caller has it (it does not depend on the scan), else computed here.
     """
     p = params or RecognizeParams()
     est = np.asarray(pose_estimate, dtype=np.float64).reshape(3)
@@ -558,7 +561,7 @@ def localise(model: ShapeModel, scan: Scan, pose_estimate: Any, params: Recogniz
     out = levenberg_marquardt(obj.normal, np.zeros(3), scale, p.max_iterations)
     pose = apply_rigid_motion(est, out.x, centre)[0]
     E = obj.errors(out.x)
-    bv_m = boundary_violation(model, p.align)
+    bv_m = boundary_violation(model, p.align) if bv_model is None else bv_model
     return Localisation(pose, bv_m + out.cost, out.cost, float(np.max(np.linalg.norm(E[:, :2], axis=-1))),
                         out.converged, out.iterations)
 
@@ -678,6 +681,7 @@ class LastFixLocaliser:
         self.surface = surface if surface is not None and surface.ok else None
         self.frame: FloatArray | None = None    # map pose of the model frame at the last fix
         self.guess_at_fix: FloatArray | None = None
+        self.bv_model = boundary_violation(model, (params or RecognizeParams()).align)
 
     def reset(self) -> None:
         """Forget the last fix (a new trial: the object may have been moved)."""
@@ -685,8 +689,8 @@ class LastFixLocaliser:
 
     def _best(self, scan: Scan, laser: FloatArray, frames: list[FloatArray], open_edge: bool
               ) -> tuple[Localisation, FloatArray] | None:
-        fixes = [localise(self.model, scan, compose_pose(invert_pose(fr), laser), self.params, open_edge=open_edge)
-                 for fr in frames]
+        fixes = [localise(self.model, scan, compose_pose(invert_pose(fr), laser), self.params, open_edge=open_edge,
+                          bv_model=self.bv_model) for fr in frames]
         if not fixes:
             return None
         if self.surface is None:
@@ -698,7 +702,8 @@ class LastFixLocaliser:
             for L in fixes:
                 if L.bv > least + tol:
                     continue
-                L2 = localise(self.model, scan, self.surface.fit(scan, L.pose), self.params, open_edge=open_edge)
+                L2 = localise(self.model, scan, self.surface.fit(scan, L.pose), self.params, open_edge=open_edge,
+                              bv_model=self.bv_model)
                 cands.append((L2, self.surface.rms(scan, L2.pose)))
             least = min(L.bv for L, _ in cands)
             best = min((c for c in cands if c[0].bv <= least + tol), key=lambda c: c[1])[0]

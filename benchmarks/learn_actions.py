@@ -1,6 +1,7 @@
 """Time of `learn_actions` on ten minutes of synthetic motor babbling (target: under 5 s).
 
     .venv/bin/python benchmarks/learn_actions.py [--duration 600] [--repeats 5] [--show] [--log BABBLING.mcap]
+        [--workers N]
 
 Makes a babbling-like percept sequence at 1 Hz (600 steps, the thesis's §6.5 log) and at 12 Hz
 (7200 steps, the laser's rate) with all filters of Fig. 6.1 plus the distractors robot_theta and
@@ -16,7 +17,9 @@ bin is nearly ahead, otherwise the bin slides off sideways. Each 1-minute trial 
 ``--log`` also times what `opal learn-actions LOG` does from a simulated babbling log, stage by stage:
 discovery (ingest → individuate → track, forced), percepts (the filters of Fig. 6.1, the object localised
 in every scan) and learning, with the medians over the repeats. The target is on learning; the rest is
-reported beside it.
+reported beside it. ``--workers N`` (N > 1) also times the percepts with the trials localised in N
+processes, as ``opal learn-actions LOG --workers N`` does, alternating with one process, and checks
+that the two tables are equal.
 """
 
 from __future__ import annotations
@@ -97,15 +100,17 @@ def babbling_percepts(seed: int, duration_s: float = 600.0, rate_hz: float = 1.0
                            vectors=vec, motor=np.column_stack([out["v"], out["omega"]]), segment=segment)
 
 
-def from_log(log: str, repeats: int) -> None:
-    """Time discovery, percepts and learning from ``log`` (each run in a fresh temporary folder)."""
+def from_log(log: str, repeats: int, workers: int = 1) -> None:
+    """Time discovery, percepts and learning from ``log`` (each run in a fresh temporary folder); with
+    ``workers`` > 1 the percepts are timed again in that many processes."""
     import tempfile
     from pathlib import Path
 
     from stages.filters import OBJECT_ACTIONS, percept_sequence, read_percepts, write_percepts
     from stages.pipeline import prepare_discovery
 
-    rows = []
+    rows: list[tuple[float, float, float, float]] = []
+    par_times: list[float] = []
     for k in range(repeats):
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()
@@ -117,12 +122,22 @@ def from_log(log: str, repeats: int) -> None:
             targets = [f for f in dict.fromkeys(f for f, _ in OBJECT_ACTIONS) if f in seq.filters]
             actions = learn_actions(seq, ActionLearningParams(), targets=targets)   # as learn-actions does
             t3 = time.perf_counter()
+            if workers > 1:
+                par = write_percepts(folder, lp, Path(d) / "percepts_par.parquet", workers=workers)
+                t4 = time.perf_counter()
+                same = repr(read_percepts(par).to_pydict()) == repr(read_percepts(path).to_pydict())  # NaN = NaN
+                print(f"from the log run {k + 1}: percepts in {workers} processes {t4 - t3:.1f} s "
+                      f"({'the same table' if same else 'A DIFFERENT TABLE'})")
+                par_times.append(t4 - t3)
         rows.append((t1 - t0, t2 - t1, t3 - t2, t3 - t0))
         print(f"from the log run {k + 1}: discovery {rows[-1][0]:.1f} s, percepts {rows[-1][1]:.1f} s, "
               f"learning {rows[-1][2]:.3f} s ({len(seq)} steps, {len(actions)} actions), total {rows[-1][3]:.1f} s")
     med = [statistics.median(r[i] for r in rows) for i in range(4)]
     print(f"learn-actions from {log}: median total {med[3]:.1f} s over {repeats} runs (discovery {med[0]:.1f} s, "
           f"percepts {med[1]:.1f} s, learning {med[2]:.3f} s)")
+    if par_times:
+        print(f"percepts in {workers} processes: median {statistics.median(par_times):.1f} s, ratio to one process "
+              f"{statistics.median(par_times) / med[1]:.2f}")
 
 
 def main() -> None:
@@ -132,9 +147,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--show", action="store_true", help="print the actions learned at 1 Hz")
     ap.add_argument("--log", default=None, help="also time learn-actions from this babbling log, stage by stage")
+    ap.add_argument("--workers", type=int, default=1, help="with --log: also time the percepts in N processes")
     a = ap.parse_args()
     if a.log:
-        from_log(a.log, a.repeats)
+        from_log(a.log, a.repeats, a.workers)
     params = ActionLearningParams()
     for hz in (1.0, 12.0):
         seq = babbling_percepts(a.seed, a.duration, hz)

@@ -20,7 +20,7 @@ def learn_actions_cmd(
     work: Path = typer.Option(None, "--work", help="folder for each log's artifacts (default: OUT-work/ beside "
                                                   "--out)"),
     force: bool = typer.Option(False, "--force", help="overwrite --out and recompute every log's artifacts in --work"),
-    workers: int = typer.Option(1, "--workers", help="processes for the logs' percepts (one log each)"),
+    workers: int = typer.Option(1, "--workers", help="processes for the percepts: a log each, or one log's trials"),
 ) -> None:
     """Run ingest → individuate → track → percepts on each log, learn the object's actions from the
     concatenated percepts and write them; print them laid out like Fig. 6.2."""

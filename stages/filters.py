@@ -348,9 +348,45 @@ def _locate(localiser: Any, ranges: np.ndarray, beams: np.ndarray, angles: np.nd
     return None if got is None else got[1]
 
 
+_Request = tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+"""A step's scan to localise: (step, ranges, the object's beams, beam angles, laser pose, snapshot centre)."""
+
+_WORKER_LOCALISER: Any = None
+
+
+def _start_worker(shape: ObjectShape, p: FilterParams) -> None:
+    global _WORKER_LOCALISER
+    _WORKER_LOCALISER = _localiser(shape, p)
+
+
+def _localise_trial(requests: list[_Request], localiser: Any = None) -> list[tuple[int, np.ndarray | None]]:
+    """One trial's scans localised in order, from a fresh start (the worker's localiser if none given)."""
+    lf = localiser if localiser is not None else _WORKER_LOCALISER
+    lf.reset()
+    return [(j, _locate(lf, rng, beams, angles, laser, centre)) for j, rng, beams, angles, laser, centre in requests]
+
+
+def _localise_trials(shape: ObjectShape, p: FilterParams, trials: list[list[_Request]], workers: int
+                     ) -> list[tuple[int, np.ndarray | None]]:
+    """Every trial's scans localised (:func:`_localise_trial`), in ``workers`` processes if > 1."""
+    if workers > 1 and len(trials) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        from .pipeline import _one_thread_children
+
+        with _one_thread_children(), ProcessPoolExecutor(min(workers, len(trials)), mp_context=mp.get_context("spawn"),
+                                                         initializer=_start_worker, initargs=(shape, p)) as ex:
+            done = list(ex.map(_localise_trial, trials))
+    else:
+        lf = _localiser(shape, p)
+        done = [_localise_trial(t, lf) for t in trials]
+    return [x for trial in done for x in trial]
+
+
 def compute_percepts(scans: pa.Table, snaps: pa.Table, tracks: pa.Table, commands: Commands, trials: Trials,
                      mount: Sequence[float] | None, params: FilterParams | None = None,
-                     shape: ObjectShape | None = None) -> pa.Table:
+                     shape: ObjectShape | None = None, workers: int = 1) -> pa.Table:
     """The percepts table (:data:`PERCEPTS_SCHEMA`), one row per step.
 
     ``scans``: time_ns, pose_x/y/theta (the laser's), angle_min, angle_increment, ranges.
@@ -358,7 +394,8 @@ def compute_percepts(scans: pa.Table, snaps: pa.Table, tracks: pa.Table, command
     ``tracks``: tracker_id, snapshot_id. ``mount``: base→laser (x, y, θ), or None. ``shape``: the
     object's shape model, for location(τ)/heading(τ) by localisation (``location_from =
     "shape_model"``; without it, or with ``snapshot_centre``, location is the snapshot's centre and
-    heading ⊥).
+    heading ⊥). ``workers`` > 1: the trials' scans are localised in that many processes (a trial's
+    localisation starts afresh, so the table is the same).
     """
     p = params or FilterParams()
     t_scan = scans["time_ns"].to_numpy()
@@ -400,11 +437,9 @@ def compute_percepts(scans: pa.Table, snaps: pa.Table, tracks: pa.Table, command
     ranges_col = scans["ranges"]
     head = nan2.copy()
     loc_by_model = shape is not None and p.location_from == "shape_model"
-    localiser = _localiser(shape, p) if loc_by_model else None
     laser_pose = np.column_stack([scans[c].to_numpy() for c in ("pose_x", "pose_y", "pose_theta")])
+    scans_of: dict[int, list[_Request]] = {}   # trial → its steps' scans to localise, in order
     for j in range(T):
-        if localiser is not None and (j == 0 or seg[j] != seg[j - 1]):
-            localiser.reset()
         r = chain.get(int(si[j]))
         if r is None:
             continue
@@ -416,17 +451,19 @@ def compute_percepts(scans: pa.Table, snaps: pa.Table, tracks: pa.Table, command
         valid[j], trk[j] = True, tr_of[r]
         dist[j] = d
         ang[j] = support_angle(beams, float(amin[si[j]]), float(ainc[si[j]]))
-        if localiser is None:
+        if not loc_by_model:
             loc[j] = s_xy[r]
         else:
             k = int(si[j])
             angles = float(amin[k]) + float(ainc[k]) * np.arange(rng.size, dtype=np.float64)
-            pose_j = _locate(localiser, rng, beams, angles, laser_pose[k], s_xy[r])
+            scans_of.setdefault(int(seg[j]), []).append((j, rng, beams, angles, laser_pose[k], s_xy[r]))
+        oth[j] = axis_theta(xs_col[r].values.to_numpy(zero_copy_only=False),
+                            ys_col[r].values.to_numpy(zero_copy_only=False))
+    if loc_by_model:
+        for j, pose_j in _localise_trials(shape, p, list(scans_of.values()), workers):
             if pose_j is not None:
                 loc[j] = pose_j[:2]
                 head[j] = (math.cos(pose_j[2]), math.sin(pose_j[2]))
-        oth[j] = axis_theta(xs_col[r].values.to_numpy(zero_copy_only=False),
-                            ys_col[r].values.to_numpy(zero_copy_only=False))
     bp = pose[si] if T else np.zeros((0, 3))
     cols = {
         "time_ns": t_step, "scan_index": si.astype(np.int64), "segment": seg, "v": v, "omega": w,
@@ -527,7 +564,7 @@ def percepts_of_folder(folder: Path, log: Path, params: FilterParams | None = No
     return _percepts(folder, log, params or FilterParams())[0]
 
 
-def _percepts(folder: Path, log: Path, p: FilterParams
+def _percepts(folder: Path, log: Path, p: FilterParams, workers: int = 1
               ) -> tuple[pa.Table, tuple[float, float, float] | None, str | None]:
     """The percepts of a prepared folder, the log's base→laser mount and the object localised
     against (None: the snapshot's centre stands in), each log input read once."""
@@ -542,7 +579,8 @@ def _percepts(folder: Path, log: Path, p: FilterParams
     trials, commands, mount = read_log_inputs(log)
     name = babbling_object(log) if p.location_from == "shape_model" else None
     shape = object_shape(name) if name else None
-    return compute_percepts(scans, snaps, read_tracks(folder), commands, trials, mount, p, shape), mount, name
+    return (compute_percepts(scans, snaps, read_tracks(folder), commands, trials, mount, p, shape, workers),
+            mount, name)
 
 
 def babbling_params(log: str | Path) -> dict[str, Any]:
@@ -633,12 +671,13 @@ def check_babbling_log(log: str | Path) -> None:
         raise InputError(f"{p}: its scenario ({scenario}) has no babbling trials: not a babbling log ({need})")
 
 
-def write_percepts(folder: str | Path, log: str | Path, dest: str | Path, params: FilterParams | None = None
-                   ) -> Path:
-    """Compute the percepts of a prepared folder and write them to ``dest`` (atomically)."""
+def write_percepts(folder: str | Path, log: str | Path, dest: str | Path, params: FilterParams | None = None,
+                   workers: int = 1) -> Path:
+    """Compute the percepts of a prepared folder and write them to ``dest`` (atomically); ``workers``:
+    processes localising its trials (:func:`compute_percepts`)."""
     p = params or FilterParams()
     folder, log = Path(folder), Path(log)
-    table, mount, name = _percepts(folder, log, p)
+    table, mount, name = _percepts(folder, log, p, workers)
     loc_src, head_src = location_sources(name)
     write_table(table, dest, PERCEPTS_SCHEMA, "percepts", params=to_dict(p), source={"log": str(log)},
                 extra={"robot_pose": ROBOT_POSE_BASE if mount is not None else ROBOT_POSE_LASER,
@@ -653,17 +692,18 @@ def write_percepts(folder: str | Path, log: str | Path, dest: str | Path, params
 
 
 def extract_percepts(dir_or_log: str | Path, out: str | Path | None = None, params: FilterParams | None = None,
-                     *, work: str | Path | None = None, force: bool = False) -> Path:
+                     *, work: str | Path | None = None, force: bool = False, workers: int = 1) -> Path:
     """Run what a babbling log needs (ingest → individuate → track) and write its percepts table.
 
     ``dir_or_log``: a log (artifacts go to ``work``) or a folder of artifacts beside its log. ``out``
-    defaults to ``FOLDER/percepts.parquet``. Returns the path written.
+    defaults to ``FOLDER/percepts.parquet``; ``workers``: processes localising its trials. Returns the
+    path written.
     """
     from .pipeline import prepare_discovery
 
     folder, log = prepare_discovery(dir_or_log, work, force=force)
     dest = Path(out) if out is not None else folder / PERCEPTS_FILE
-    return write_percepts(folder, log, dest, params)
+    return write_percepts(folder, log, dest, params, workers)
 
 
 def read_percepts(path: str | Path) -> pa.Table:
@@ -746,16 +786,16 @@ class LearnResult:
     path: Path | None
 
 
-def percepts_job(job: tuple[str, str | None, bool, FilterParams | None]) -> tuple[str, list[str]]:
-    """``(log or folder, work or None, force, filter params)`` → (the percepts written, the warnings
-    raised meanwhile): :func:`extract_percepts` as a process-pool job (warnings do not cross
+def percepts_job(job: tuple[Any, ...]) -> tuple[str, list[str]]:
+    """``(log or folder, work or None, force, filter params[, workers])`` → (the percepts written, the
+    warnings raised meanwhile): :func:`extract_percepts` as a process-pool job (warnings do not cross
     processes, so they come back as text)."""
     import warnings
 
-    log, work, force, fp = job
+    log, work, force, fp, *rest = job
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        path = extract_percepts(log, params=fp, work=work, force=force)
+        path = extract_percepts(log, params=fp, work=work, force=force, workers=int(rest[0]) if rest else 1)
     return str(path), [str(w.message) for w in caught]
 
 
@@ -764,8 +804,8 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
                     params: Any = None, workers: int = 1) -> LearnResult:
     """Percepts of every log (``logs``: logs, folders of logs, or folders of a log's artifacts
     holding its ``scans.parquet``; each log's in ``work/<log stem>``, default beside ``out``; ``workers``
-    processes take a log each), concatenated (trials of different logs are different segments),
-    actions learned and written to ``out``.
+    processes take a log each, or a single log's trials), concatenated (trials of different logs are
+    different segments), actions learned and written to ``out``.
 
     Logs in which the object is never perceived are left out with a note. Raises
     :class:`InputError` (writing nothing) when no action at all can be learned, naming why for each.
@@ -820,8 +860,8 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
 
         with ProcessPoolExecutor(min(workers, len(jobs))) as ex:
             done = list(ex.map(percepts_job, jobs))
-    else:
-        done = [percepts_job(j) for j in jobs]
+    else:           # one log: its trials localised in the workers
+        done = [percepts_job((*j, workers)) for j in jobs]
     import warnings
 
     for _, caught in done:

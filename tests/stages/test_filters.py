@@ -217,6 +217,24 @@ def test_location_and_heading_by_localising_the_shape_model() -> None:
     assert np.min(np.hypot(centre[:, 0] - obj[0], centre[:, 1] - obj[1])) > 0.05
 
 
+def test_trials_localised_in_processes_give_the_same_table() -> None:
+    """Each trial's localisation starts afresh, so its scans may be localised in another process:
+    two trials in two processes give the table one process gives, value for value."""
+    from stages.filters import object_shape
+
+    poses = [(0.0 + 0.2 * k, -0.1, 0.05 * k) for k in range(8)]
+    scans, snaps, tracks = _bin_scans((1.2, 0.3, 0.4), poses)
+    trials = Trials(np.array([1, 2]), np.array([0, 4 * NS]), np.array([4 * NS, 8 * NS]))
+    cmds = Commands(np.array([0], dtype=np.int64), np.array([0.2]), np.array([0.0]))
+    shape = object_shape("recycle-bin")
+    one = compute_percepts(scans, snaps, tracks, cmds, trials, None, FilterParams(), shape)
+    two = compute_percepts(scans, snaps, tracks, cmds, trials, None, FilterParams(), shape, workers=2)
+    assert sorted(set(one["segment"].to_pylist())) == [1, 2]
+    loc = np.asarray(one["location"].to_pylist(), dtype=float)
+    assert np.isfinite(loc[np.asarray(one["segment"].to_pylist()) == 2]).all()   # the second trial localised
+    assert repr(one.to_pydict()) == repr(two.to_pydict())                          # NaN for NaN
+
+
 def test_location_from_must_be_known() -> None:
     with pytest.raises(Exception, match="location_from"):
         FilterParams(location_from="guess")

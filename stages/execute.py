@@ -366,9 +366,6 @@ class ObjectLocaliser:
     def update(self, z: dict[str, Any], ranges: np.ndarray, laser_pose: Pose, force: bool = False) -> bool:
         """Refine ``z['location']`` (in place) for this scan; ``force`` localises it now (again, for
         the same scan). Returns whether the location comes from a localisation of this scan."""
-        from .align import Scan
-        from .errors import InputError
-
         if "centroid" not in z or not math.isfinite(z["distance"]):
             return False
         if not force:
@@ -378,12 +375,8 @@ class ObjectLocaliser:
         if due and (not cut or self.p.localise_open_edge):
             t0 = time.perf_counter()
             laser = np.asarray(laser_pose, dtype=np.float64)
-            r = np.asarray(ranges, np.float64)
-            try:
-                got = self.fix.locate(Scan(np.where(np.isfinite(r), r, np.inf), np.asarray(z["support"]), self.angles),
-                                      laser, np.asarray(z["location"], np.float64))
-            except InputError:
-                got = None
+            got = self.fix.locate_ranges(ranges, np.asarray(z["support"]), self.angles, laser,
+                                         np.asarray(z["location"], np.float64))
             self.calls += 1
             self.wall_s += time.perf_counter() - t0
             if got is not None:

@@ -338,13 +338,7 @@ def _localiser(shape: ObjectShape, p: FilterParams) -> Any:
 def _locate(localiser: Any, ranges: np.ndarray, beams: np.ndarray, angles: np.ndarray, laser: np.ndarray,
             centre: np.ndarray) -> np.ndarray | None:
     """The object's pose (x, y, θ) in the map from one scan, or None (no usable bounds, or no fix)."""
-    from .align import Scan
-
-    try:
-        scan = Scan(np.where(np.isfinite(ranges), ranges, np.inf), beams, angles)
-    except InputError:
-        return None
-    got = localiser.locate(scan, laser, centre)
+    got = localiser.locate_ranges(ranges, beams, angles, laser, centre)
     return None if got is None else got[1]
 
 
@@ -369,6 +363,8 @@ def _localise_trial(requests: list[_Request], localiser: Any = None) -> list[tup
 def _localise_trials(shape: ObjectShape, p: FilterParams, trials: list[list[_Request]], workers: int
                      ) -> list[tuple[int, np.ndarray | None]]:
     """Every trial's scans localised (:func:`_localise_trial`), in ``workers`` processes if > 1."""
+    if not trials:
+        return []
     if workers > 1 and len(trials) > 1:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor

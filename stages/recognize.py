@@ -709,6 +709,17 @@ class LastFixLocaliser:
             best = min((c for c in cands if c[0].bv <= least + tol), key=lambda c: c[1])[0]
         return best, compose_pose(laser, invert_pose(best.pose))
 
+    def locate_ranges(self, ranges: Any, support: Any, angles: Any, laser: Any, guess: Any
+                      ) -> tuple[Localisation, FloatArray] | None:
+        """:meth:`locate` for a laser reading: ``ranges`` (non-finite: no return), the object's beams
+        ``support`` and the beams' ``angles``; None too if they make no scan (e.g. no object beam)."""
+        r = np.asarray(ranges, dtype=np.float64)
+        try:
+            scan = Scan(np.where(np.isfinite(r), r, np.inf), support, angles)
+        except InputError:
+            return None
+        return self.locate(scan, laser, guess)
+
     def locate(self, scan: Scan, laser: Any, guess: Any) -> tuple[Localisation, FloatArray] | None:
         """The accepted fix of ``scan`` and the object's pose (x, y, θ) in the map (the pose of
         ``ref``), or None: no start accepted, or the scan lacks a usable bound. ``laser``: the laser's

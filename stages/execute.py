@@ -62,7 +62,7 @@ from typing import Any
 
 import numpy as np
 
-from simulator.geometry import Shapes, compose, wrap_angle
+from simulator.geometry import Shapes, compose, rotation, wrap_angle
 from simulator.raycast import cast
 from simulator.robot import unicycle_step
 
@@ -289,8 +289,7 @@ def percepts_from_scan(ranges: np.ndarray, angles: np.ndarray, laser_pose: Pose,
     if offset is None:
         c = raw + params.object_depth * d / max(float(np.linalg.norm(d)), 1e-9)
     else:
-        cth, sth = math.cos(lth), math.sin(lth)
-        c = raw + np.array([cth * offset[0] - sth * offset[1], sth * offset[0] + cth * offset[1]])
+        c = raw + rotation(lth) @ np.asarray(offset, dtype=np.float64)
     cut = bool(g.min() <= 1 or g.max() >= len(r) - 2)
     if cut and prev_location is not None:
         c = np.asarray(prev_location, dtype=np.float64)   # cut by the edge of the view: keep the last centre
@@ -384,17 +383,11 @@ class ObjectLocaliser:
                 if cut:                    # the centroid of a cut scan is no base for an offset
                     z["location"] = pose[:2].copy()
                 else:
-                    lth = float(laser[2])
-                    d = pose[:2] - np.asarray(z["centroid"])
-                    c, s_ = math.cos(-lth), math.sin(-lth)
-                    self.offset = np.array([c * d[0] - s_ * d[1], s_ * d[0] + c * d[1]])
+                    self.offset = rotation(-float(laser[2])) @ (pose[:2] - np.asarray(z["centroid"]))
                 self.fixes += 1
                 self.fresh_k = self.k
         if self.offset is not None and not cut:
-            lth = float(laser_pose[2])
-            c, s_ = math.cos(lth), math.sin(lth)
-            o = self.offset
-            z["location"] = np.asarray(z["centroid"]) + np.array([c * o[0] - s_ * o[1], s_ * o[0] + c * o[1]])
+            z["location"] = np.asarray(z["centroid"]) + rotation(float(laser_pose[2])) @ self.offset
         return self.fresh_k == self.k
 
     @property

@@ -335,13 +335,6 @@ def _localiser(shape: ObjectShape, p: FilterParams) -> Any:
                             bv_tolerance=p.localise_bv_tolerance)
 
 
-def _locate(localiser: Any, ranges: np.ndarray, beams: np.ndarray, angles: np.ndarray, laser: np.ndarray,
-            centre: np.ndarray) -> np.ndarray | None:
-    """The object's pose (x, y, θ) in the map from one scan, or None (no usable bounds, or no fix)."""
-    got = localiser.locate_ranges(ranges, beams, angles, laser, centre)
-    return None if got is None else got[1]
-
-
 _Request = tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 """A step's scan to localise: (step, ranges, the object's beams, beam angles, laser pose, snapshot centre)."""
 
@@ -353,16 +346,23 @@ def _start_worker(shape: ObjectShape, p: FilterParams) -> None:
     _WORKER_LOCALISER = _localiser(shape, p)
 
 
-def _localise_trial(requests: list[_Request], localiser: Any = None) -> list[tuple[int, np.ndarray | None]]:
-    """One trial's scans localised in order, from a fresh start (the worker's localiser if none given)."""
+def _localise_group(trials: list[list[_Request]], localiser: Any = None) -> list[list[tuple[int, np.ndarray | None]]]:
+    """Some trials' scans, each trial localised in order from a fresh start, the trials side by side
+    (:meth:`stages.recognize.LastFixLocaliser.locate_sequences`; the worker's localiser if none given).
+    Each scan's outcome: the object's pose (x, y, θ) in the map, or None (no usable bounds, or no fix)."""
+    from .recognize import scan_of_reading
+
     lf = localiser if localiser is not None else _WORKER_LOCALISER
-    lf.reset()
-    return [(j, _locate(lf, rng, beams, angles, laser, centre)) for j, rng, beams, angles, laser, centre in requests]
+    seqs = [[(scan_of_reading(rng, beams, angles), laser, centre) for _, rng, beams, angles, laser, centre in t]
+            for t in trials]
+    got = lf.locate_sequences(seqs)
+    return [[(req[0], None if g is None else g[1]) for req, g in zip(t, gt)] for t, gt in zip(trials, got)]
 
 
 def _localise_trials(shape: ObjectShape, p: FilterParams, trials: list[list[_Request]], workers: int
                      ) -> list[tuple[int, np.ndarray | None]]:
-    """Every trial's scans localised (:func:`_localise_trial`), in ``workers`` processes if > 1."""
+    """Every trial's scans localised (:func:`_localise_group`), the trials shared among ``workers``
+    processes if > 1 (by their numbers of scans, greedily)."""
     if not trials:
         return []
     if workers > 1 and len(trials) > 1:
@@ -371,12 +371,22 @@ def _localise_trials(shape: ObjectShape, p: FilterParams, trials: list[list[_Req
 
         from .pipeline import _one_thread_children
 
-        with _one_thread_children(), ProcessPoolExecutor(min(workers, len(trials)), mp_context=mp.get_context("spawn"),
+        n = min(workers, len(trials))
+        groups: list[list[int]] = [[] for _ in range(n)]
+        load = [0] * n
+        for k in sorted(range(len(trials)), key=lambda k: -len(trials[k])):
+            g = load.index(min(load))
+            groups[g].append(k)
+            load[g] += len(trials[k])
+        with _one_thread_children(), ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"),
                                                          initializer=_start_worker, initargs=(shape, p)) as ex:
-            done = list(ex.map(_localise_trial, trials))
+            parts = list(ex.map(_localise_group, [[trials[k] for k in g] for g in groups]))
+        done: list[list[tuple[int, np.ndarray | None]]] = [[] for _ in trials]
+        for g, part in zip(groups, parts):
+            for k, res in zip(g, part):
+                done[k] = res
     else:
-        lf = _localiser(shape, p)
-        done = [_localise_trial(t, lf) for t in trials]
+        done = _localise_group(trials, _localiser(shape, p))
     return [x for trial in done for x in trial]
 
 

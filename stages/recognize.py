@@ -32,9 +32,10 @@ PhD thesis, University of Texas at Austin, 2007, §5.4–§5.7 (eq. 5.5).
 
 from __future__ import annotations
 
+import copy
 import math
 from collections import Counter
-from collections.abc import Hashable, Sequence
+from collections.abc import Generator, Hashable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -298,42 +299,56 @@ class _BatchCross:
     """The cross terms of ``BV(M_q ∪ t(N_q, p_q))`` for many problems ``q`` at once, as functions of
     the motions ``x`` (B, 3) of each ``N_q`` about its ``centre`` (B, 2), with their normal equations.
 
-    Each problem has its own copy of its two models' packed scans (*slots*), so one call of
-    :func:`stages.align.block_errors` evaluates the scan pairs of every problem; ``qid`` names the
-    problem of each scan pair."""
+    The models' packed scans are laid side by side (*slots*): each problem has its own copy of its
+    moving model ``N_q``, and the models held still are laid once, shared by their problems. One call
+    of :func:`stages.align.block_errors` evaluates the scan pairs of every problem; ``qid`` names the
+    problem of each scan pair. Scans packed with an open edge (:func:`stages.align.pack`) keep it."""
 
     def __init__(self, packs: list[PackedScans], poses: list[FloatArray], problems: Sequence[tuple[int, int]],
                  centres: FloatArray, rule: str, interior_min_angle: float = 0.0) -> None:
         rows_r, rows_a, rows_v, lo, ro, lb, rb, base, inN, slot_q = [], [], [], [], [], [], [], [], [], []
+        op_l: list[BoolArray] = []
+        op_r: list[BoolArray] = []
         A, Bv, Q = [], [], []
         used = {i for pr in problems for i in pr}
         K = max((int(packs[i].valid.sum(axis=1).max(initial=1)) for i in used), default=1)
         off = 0
-        for q, (i, j) in enumerate(problems):
-            m_i, m_j = packs[i].m, packs[j].m
-            for pk, P, flag in ((packs[i], poses[i], False), (packs[j], poses[j], True)):
-                k = min(pk.r.shape[1], K)
-                rows_r.append(np.pad(pk.r[:, :k], ((0, 0), (0, K - k))))
-                rows_a.append(np.pad(pk.alpha[:, :k], ((0, 0), (0, K - k))))
-                rows_v.append(np.pad(pk.valid[:, :k], ((0, 0), (0, K - k))))
-                lo.append(pk.lo), ro.append(pk.ro), lb.append(pk.lb), rb.append(pk.rb)
-                base.append(P)
-                inN.append(np.full(pk.m, flag))
-                slot_q.append(np.full(pk.m, q))
-            iM = off + np.arange(m_i)
-            iN = off + m_i + np.arange(m_j)
-            a1, b1 = np.repeat(iM, m_j), np.tile(iN, m_i)
-            A += [a1, b1]
-            Bv += [b1, a1]
-            Q.append(np.full(2 * m_i * m_j, q))
-            off += m_i + m_j
+        fixed: dict[int, int] = {}      # a model held still is packed once, shared by its problems
+        slots = [(i, -1, poses[i], False) for i in dict.fromkeys(i for i, _ in problems)]
+        slots += [(j, q, poses[j], True) for q, (_, j) in enumerate(problems)]
+        for i, q, P, flag in slots:
+            pk = packs[i]
+            if not flag:
+                fixed[i] = off
+            k = min(pk.r.shape[1], K)
+            rows_r.append(np.pad(pk.r[:, :k], ((0, 0), (0, K - k))))
+            rows_a.append(np.pad(pk.alpha[:, :k], ((0, 0), (0, K - k))))
+            rows_v.append(np.pad(pk.valid[:, :k], ((0, 0), (0, K - k))))
+            lo.append(pk.lo), ro.append(pk.ro), lb.append(pk.lb), rb.append(pk.rb)
+            no_side = np.zeros(pk.m, dtype=bool)
+            op_l.append(no_side if pk.open_l is None else pk.open_l)
+            op_r.append(no_side if pk.open_r is None else pk.open_r)
+            base.append(P)
+            inN.append(np.full(pk.m, flag))
+            slot_q.append(np.full(pk.m, q))
+            if flag:
+                m_i, m_j = packs[problems[q][0]].m, pk.m
+                iM = fixed[problems[q][0]] + np.arange(m_i)
+                iN = off + np.arange(m_j)
+                a1, b1 = np.repeat(iM, m_j), np.tile(iN, m_i)
+                A += [a1, b1]
+                Bv += [b1, a1]
+                Q.append(np.full(2 * m_i * m_j, q))
+            off += pk.m
         cat = (lambda v, dt=np.float64: np.concatenate(v).astype(dt) if v else np.zeros(0, dt))  # noqa: E731
         lo_, ro_ = cat(lo), cat(ro)
         self.pk = PackedScans(np.arange(off, dtype=np.intp),
                               np.concatenate(rows_r) if rows_r else np.zeros((0, K)),
                               np.concatenate(rows_a) if rows_a else np.zeros((0, K)),
                               np.concatenate(rows_v) if rows_v else np.zeros((0, K), bool),
-                              lo_, ro_, cat(lb), cat(rb), 0.5 * (lo_ + ro_), 0, 0)
+                              lo_, ro_, cat(lb), cat(rb), 0.5 * (lo_ + ro_), 0, 0,
+                              *((cat(op_l, bool), cat(op_r, bool)) if any(pk.open_l is not None for pk in packs)
+                                else (None, None)))
         self.base = np.concatenate(base).reshape(-1, 3) if base else np.zeros((0, 3))
         self.inN = cat(inN, bool)
         self.slot_q = cat(slot_q, np.intp)
@@ -358,7 +373,7 @@ class _BatchCross:
         return P
 
     def _select(self, active: BoolArray | None) -> tuple[IntArray, IntArray, IntArray]:
-        if active is None:
+        if active is None or active.all():
             return self.a, self.b, self.qid
         keep = active[self.qid]
         return self.a[keep], self.b[keep], self.qid[keep]
@@ -404,12 +419,25 @@ class _BatchCross:
         return F, H, g
 
 
-def batch_levenberg_marquardt(obj: _BatchCross, x0: FloatArray, scale: FloatArray, max_iterations: int = 100,
+@dataclass(frozen=True)
+class BatchLMOutcome:
+    """The outcome of :func:`batch_levenberg_marquardt` for each of B problems: the minimisers ``x``
+    (B, 3), their costs ``F`` (B,), the ``iterations`` counted as :func:`stages.align.levenberg_marquardt`
+    counts them, and whether each ``converged`` (stopped by a test, not by the iteration limit)."""
+
+    x: FloatArray
+    cost: FloatArray
+    iterations: IntArray
+    converged: BoolArray
+
+
+def batch_levenberg_marquardt(obj: Any, x0: FloatArray, scale: FloatArray, max_iterations: int = 100,
                               ftol: float = 1e-10, xtol: float = 1e-10, cost_floor: float = 1e-18
-                              ) -> tuple[FloatArray, FloatArray]:
+                              ) -> BatchLMOutcome:
     """:func:`stages.align.levenberg_marquardt` run on every problem of ``obj`` at once: each
     problem has its own ``λ``, ``ν`` and stopping test (the same rules, Nielsen's gain-ratio update),
-    and drops out of the evaluations once it has stopped. Returns ``(x (B, 3), F (B,))``."""
+    and drops out of the evaluations once it has stopped. ``obj.normal(x, active)`` gives ``(F (B,),
+    H (B, 3, 3), g (B, 3))`` of the active problems, zeros elsewhere (e.g. :class:`_BatchCross`)."""
     x = np.array(x0, dtype=np.float64).reshape(-1, 3)
     B = x.shape[0]
     D = 1.0 / np.asarray(scale, dtype=np.float64) ** 2
@@ -418,6 +446,8 @@ def batch_levenberg_marquardt(obj: _BatchCross, x0: FloatArray, scale: FloatArra
     nu = np.full(B, 2.0)
     active = F > cost_floor
     it = np.zeros(B, dtype=np.intp)
+    stopped = np.zeros(B, dtype=bool)   # by a test other than the cost floor
+    floor = ~active                     # at the cost floor (the sequential LM spends an iteration seeing it)
     eye = np.diag(D)
     while active.any():
         it[active] += 1
@@ -439,6 +469,7 @@ def batch_levenberg_marquardt(obj: _BatchCross, x0: FloatArray, scale: FloatArra
             delta_a[bad] = 0.0
         small = (np.sqrt(np.sum(delta_a * delta_a * D, axis=1)) < xtol) & ~bad
         active[ia[small]] = False
+        stopped[ia[small]] = True
         delta = np.zeros_like(x)
         delta[ia] = delta_a
         trial = active.copy()
@@ -456,13 +487,20 @@ def batch_levenberg_marquardt(obj: _BatchCross, x0: FloatArray, scale: FloatArra
             F[ok], H[ok], g[ok] = F1[ok], H1[ok], g1[ok]
             lam[ok] *= np.maximum(1.0 / 3.0, 1.0 - (2.0 * rho[acc] - 1.0) ** 3)
             nu[ok] = 2.0
-            active[ok[gain <= ftol * (F[ok] + gain)]] = False
-            active[ok[F[ok] <= cost_floor]] = False
+            done = ok[gain <= ftol * (F[ok] + gain)]
+            at_floor = ok[(F[ok] <= cost_floor) & (gain > ftol * (F[ok] + gain))]
+            active[done] = active[at_floor] = False
+            stopped[done] = True
+            floor[at_floor] = True
             lam[no] *= nu[no]
             nu[no] *= 2.0
-            active[no[lam[no] > 1e16]] = False
+            overflow = no[lam[no] > 1e16]
+            active[overflow] = False
+            stopped[overflow] = True
         active &= it < max_iterations
-    return x, F
+    # the sequential LM spends one more iteration noticing the floor, if it has one left
+    floor_seen = floor & (it < max_iterations)
+    return BatchLMOutcome(x, F, it + floor_seen, stopped | floor_seen)
 
 
 def batch_shape_distances(models: Sequence[ShapeModel], pairs: Sequence[tuple[int, int]],
@@ -505,7 +543,7 @@ def batch_shape_distances(models: Sequence[ShapeModel], pairs: Sequence[tuple[in
         order = np.argsort(costs, axis=1, kind="stable")[:, :p.refine]
         rsel = (np.arange(len(probs))[:, None] * S + order).ravel()
         robj = _BatchCross(packs, poses, [sp[r] for r in rsel], cen[rsel], ap.interior_rule, ap.interior_min_angle)
-        _, Fr = batch_levenberg_marquardt(robj, x0[rsel], scale, p.max_iterations, p.fc_ftol)
+        Fr = batch_levenberg_marquardt(robj, x0[rsel], scale, p.max_iterations, p.fc_ftol).cost
         best = np.minimum(best, Fr.reshape(len(probs), -1).min(axis=1))
         for k, v in zip(ks, best):
             out[k] += v
@@ -564,6 +602,51 @@ def localise(model: ShapeModel, scan: Scan, pose_estimate: Any, params: Recogniz
     bv_m = boundary_violation(model, p.align) if bv_model is None else bv_model
     return Localisation(pose, bv_m + out.cost, out.cost, float(np.max(np.linalg.norm(E[:, :2], axis=-1))),
                         out.converged, out.iterations)
+
+
+def localisable(scan: Scan, params: RecognizeParams | None = None, open_edge: bool = False) -> bool:
+    """Whether :func:`localise` takes ``scan``: both bounds usable, or with ``open_edge`` one side open."""
+    ap = (params or RecognizeParams()).align
+    return not scan.unusable(ap.skip_occluded_bounds, ap.bound_margin) or \
+        (open_edge and scan.one_side_open(ap.skip_occluded_bounds, ap.bound_margin))
+
+
+def localise_many(model: ShapeModel, scans: Sequence[Scan], pose_estimates: Any,
+                  params: RecognizeParams | None = None, open_edge: bool | Sequence[bool] = False,
+                  bv_model: float | None = None) -> list[Localisation]:
+    """:func:`localise` for many scans (or many starts of one scan) against one model at once: the
+    problems' LMs run side by side (:func:`batch_levenberg_marquardt`, the same rules per problem),
+    so one evaluation of the error vectors serves them all. ``pose_estimates`` (n, 3); ``open_edge``
+    one flag, or one per scan. Raises :class:`InputError` as :func:`localise` does, for the first
+    scan it would refuse."""
+    p = params or RecognizeParams()
+    ap = p.align
+    n = len(scans)
+    est = np.asarray(pose_estimates, dtype=np.float64).reshape(n, 3)
+    opens = [bool(open_edge)] * n if isinstance(open_edge, (bool, np.bool_)) else [bool(o) for o in open_edge]
+    if len(opens) != n:
+        raise ParameterError(f"localise_many: {len(opens)} open_edge flags for {n} scans")
+    for scan, o in zip(scans, opens):
+        if not localisable(scan, p, o):
+            raise InputError("localise: the scan lacks a usable bound (object at the edge of the field of "
+                             "view, or occluded)")
+    pm = pack(model.scans, ap.skip_occluded_bounds, ap.bound_margin)
+    if pm.m == 0:
+        raise InputError("localise: the model has no usable scan")
+    if n == 0:
+        return []
+    packs = [pm] + [pack([scan], ap.skip_occluded_bounds, ap.bound_margin, open_edge=(0,) if o else ())
+                    for scan, o in zip(scans, opens)]
+    poses = [model.poses[pm.index]] + [e.reshape(1, 3) for e in est]
+    obj = _BatchCross(packs, poses, [(0, q + 1) for q in range(n)], est[:, :2], ap.interior_rule,
+                      ap.interior_min_angle)
+    scale = np.array([p.localise_sigma_xy, p.localise_sigma_xy, p.localise_sigma_theta])
+    out = batch_levenberg_marquardt(obj, np.zeros((n, 3)), scale, p.max_iterations)
+    mx = obj.max_exterior(out.x)
+    bv_m = boundary_violation(model, ap) if bv_model is None else bv_model
+    return [Localisation(apply_rigid_motion(est[q], out.x[q], est[q, :2])[0], bv_m + float(out.cost[q]),
+                         float(out.cost[q]), float(mx[q]), bool(out.converged[q]), int(out.iterations[q]))
+            for q in range(n)]
 
 
 def heading_starts(centre: Any, ref: Any, n: int) -> list[FloatArray]:
@@ -681,16 +764,22 @@ class LastFixLocaliser:
         self.surface = surface if surface is not None and surface.ok else None
         self.frame: FloatArray | None = None    # map pose of the model frame at the last fix
         self.guess_at_fix: FloatArray | None = None
-        self.bv_model = boundary_violation(model, (params or RecognizeParams()).align)
+        ap = (params or RecognizeParams()).align
+        self.bv_model = boundary_violation(model, ap)
+        self.model_usable = pack(model.scans, ap.skip_occluded_bounds, ap.bound_margin).m > 0
 
     def reset(self) -> None:
         """Forget the last fix (a new trial: the object may have been moved)."""
         self.frame = self.guess_at_fix = None
 
-    def _best(self, scan: Scan, laser: FloatArray, frames: list[FloatArray], open_edge: bool
-              ) -> tuple[Localisation, FloatArray] | None:
-        fixes = [localise(self.model, scan, compose_pose(invert_pose(fr), laser), self.params, open_edge=open_edge,
-                          bv_model=self.bv_model) for fr in frames]
+    def fork(self) -> LastFixLocaliser:
+        """A localiser with this one's model, surface fit and settings, and no fix yet."""
+        other = copy.copy(self)
+        other.reset()
+        return other
+
+    def _best(self, scan: Scan, laser: FloatArray, frames: list[FloatArray], open_edge: bool) -> _Plan:
+        fixes = yield _Localise(scan, [compose_pose(invert_pose(fr), laser) for fr in frames], open_edge)
         if not fixes:
             return None
         if self.surface is None:
@@ -698,32 +787,18 @@ class LastFixLocaliser:
         else:
             tol = self.bv_tolerance
             least = min(L.bv for L in fixes)
-            cands = []
-            for L in fixes:
-                if L.bv > least + tol:
-                    continue
-                L2 = localise(self.model, scan, self.surface.fit(scan, L.pose), self.params, open_edge=open_edge,
-                              bv_model=self.bv_model)
-                cands.append((L2, self.surface.rms(scan, L2.pose)))
+            near = [L for L in fixes if L.bv <= least + tol]
+            refined = yield _Localise(scan, [self.surface.fit(scan, L.pose) for L in near], open_edge)
+            cands = [(L2, self.surface.rms(scan, L2.pose)) for L2 in refined]
             least = min(L.bv for L, _ in cands)
             best = min((c for c in cands if c[0].bv <= least + tol), key=lambda c: c[1])[0]
         return best, compose_pose(laser, invert_pose(best.pose))
 
-    def locate_ranges(self, ranges: Any, support: Any, angles: Any, laser: Any, guess: Any
-                      ) -> tuple[Localisation, FloatArray] | None:
-        """:meth:`locate` for a laser reading: ``ranges`` (non-finite: no return), the object's beams
-        ``support`` and the beams' ``angles``; None too if they make no scan (e.g. no object beam)."""
-        r = np.asarray(ranges, dtype=np.float64)
-        try:
-            scan = Scan(np.where(np.isfinite(r), r, np.inf), support, angles)
-        except InputError:
+    def _plan(self, scan: Scan | None, laser: Any, guess: Any) -> _Plan:
+        """:meth:`locate` as a plan: it yields the localisations it needs (:class:`_Localise`), is sent
+        their :class:`Localisation` s, and returns the outcome."""
+        if scan is None or not self.model_usable:
             return None
-        return self.locate(scan, laser, guess)
-
-    def locate(self, scan: Scan, laser: Any, guess: Any) -> tuple[Localisation, FloatArray] | None:
-        """The accepted fix of ``scan`` and the object's pose (x, y, θ) in the map (the pose of
-        ``ref``), or None: no start accepted, or the scan lacks a usable bound. ``laser``: the laser's
-        map pose; ``guess``: the object's location (2,) in the map by other means (e.g. a centroid)."""
         laser = np.asarray(laser, dtype=np.float64)
         guess = np.asarray(guess, dtype=np.float64)
         tries = []
@@ -733,10 +808,9 @@ class LastFixLocaliser:
             tries.append(([fr], self.open_edge))
         tries.append((heading_starts(guess, self.ref, self.starts), False))
         for frames, open_edge in tries:
-            try:
-                got = self._best(scan, laser, frames, open_edge)
-            except InputError:
+            if not localisable(scan, self.params, open_edge):
                 return None       # the scan lacks a usable bound (edge of the view, or occluded)
+            got = yield from self._best(scan, laser, frames, open_edge)
             if got is None:
                 continue
             L, frame = got
@@ -744,6 +818,98 @@ class LastFixLocaliser:
             if L.max_exterior <= self.max_exterior and float(np.hypot(*(pose[:2] - guess))) <= self.max_shift:
                 self.frame, self.guess_at_fix = frame, guess.copy()
                 return L, pose
+        return None
+
+    def locate_ranges(self, ranges: Any, support: Any, angles: Any, laser: Any, guess: Any
+                      ) -> tuple[Localisation, FloatArray] | None:
+        """:meth:`locate` for a laser reading: ``ranges`` (non-finite: no return), the object's beams
+        ``support`` and the beams' ``angles``; None too if they make no scan (e.g. no object beam)."""
+        return self.locate(scan_of_reading(ranges, support, angles), laser, guess)
+
+    def locate(self, scan: Scan | None, laser: Any, guess: Any) -> tuple[Localisation, FloatArray] | None:
+        """The accepted fix of ``scan`` and the object's pose (x, y, θ) in the map (the pose of
+        ``ref``), or None: no start accepted, or the scan lacks a usable bound. ``laser``: the laser's
+        map pose; ``guess``: the object's location (2,) in the map by other means (e.g. a centroid).
+        The starts of one try are localised together (:func:`localise_many`), a single start on its
+        own (:func:`localise`, which has less to keep track of; the two agree to about 1e-9 m)."""
+        return _run_plans(self, [[self]], [[(scan, laser, guess)]], single=True)[0][0]
+
+    def locate_sequences(self, sequences: Sequence[Sequence[tuple[Scan | None, Any, Any]]]
+                         ) -> list[list[tuple[Localisation, FloatArray] | None]]:
+        """Each sequence of ``(scan, laser, guess)`` located in order (:meth:`locate`) by its own
+        :meth:`fork`, from no fix: what each sequence alone would get after :meth:`reset`. The sequences
+        go side by side, every round's localisations of all of them in one :func:`localise_many`."""
+        forks = [self.fork() for _ in sequences]
+        return _run_plans(self, [[f] * len(seq) for f, seq in zip(forks, sequences)], sequences)
+
+
+@dataclass(frozen=True)
+class _Localise:
+    """A plan's request: ``scan`` localised from each of ``estimates`` (laser poses, model frame)."""
+
+    scan: Scan
+    estimates: list[FloatArray]
+    open_edge: bool
+
+
+_Plan = Generator[_Localise, "list[Localisation]", "tuple[Localisation, FloatArray] | None"]
+
+
+def _run_plans(lf: LastFixLocaliser, who: Sequence[Sequence[LastFixLocaliser]],
+               items: Sequence[Sequence[tuple[Scan | None, Any, Any]]], single: bool = False
+               ) -> list[list[tuple[Localisation, FloatArray] | None]]:
+    """Every sequence's items located in order, item ``k`` of sequence ``i`` by ``who[i][k]``'s plan;
+    the sequences side by side, each round's requests of all of them localised at once
+    (:func:`localise_many`), or with ``single`` a round of one start by :func:`localise`."""
+    out: list[list[tuple[Localisation, FloatArray] | None]] = [[None] * len(seq) for seq in items]
+    pos = [0] * len(items)
+    plans: dict[int, _Plan] = {}
+    pending: dict[int, _Localise] = {}
+
+    def advance(i: int, reply: list[Localisation] | None) -> None:
+        # send the reply to sequence i's plan; when a plan ends, record it and start the next item's
+        while True:
+            try:
+                pending[i] = plans[i].send(reply)   # type: ignore[arg-type]
+                return
+            except StopIteration as stop:
+                out[i][pos[i]] = stop.value
+                pos[i] += 1
+                pending.pop(i, None)
+                if pos[i] == len(items[i]):
+                    return
+                plans[i], reply = who[i][pos[i]]._plan(*items[i][pos[i]]), None
+
+    for i, seq in enumerate(items):
+        if len(seq):
+            plans[i] = who[i][0]._plan(*seq[0])
+            advance(i, None)
+    while pending:
+        keys = list(pending)
+        reqs = [pending[i] for i in keys]
+        if single and len(reqs) == 1 and len(reqs[0].estimates) == 1:
+            r = reqs[0]
+            advance(keys[0], [localise(lf.model, r.scan, r.estimates[0], lf.params, open_edge=r.open_edge,
+                                       bv_model=lf.bv_model)])
+            continue
+        fixes = localise_many(lf.model, [r.scan for r in reqs for _ in r.estimates],
+                              [e for r in reqs for e in r.estimates], lf.params,
+                              [r.open_edge for r in reqs for _ in r.estimates], lf.bv_model)
+        start = 0
+        for i, r in zip(keys, reqs):
+            n = len(r.estimates)
+            advance(i, fixes[start:start + n])
+            start += n
+    return out
+
+
+def scan_of_reading(ranges: Any, support: Any, angles: Any) -> Scan | None:
+    """The :class:`Scan` of a laser reading (non-finite ranges: no return) with the object's beams
+    ``support``, or None if they make no scan (e.g. no object beam)."""
+    r = np.asarray(ranges, dtype=np.float64)
+    try:
+        return Scan(np.where(np.isfinite(r), r, np.inf), support, angles)
+    except InputError:
         return None
 
 

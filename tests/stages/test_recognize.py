@@ -14,7 +14,7 @@ from scipy.sparse.csgraph import minimum_spanning_tree as scipy_mst
 from simulator.catalogue import load_catalogue
 from simulator.laser import LaserParams
 from simulator.views import ring_views
-from stages.align import AlignParams, Scan, ShapeModel, align, compose_pose, max_exterior_error
+from stages.align import AlignParams, Scan, ShapeModel, align, compose_pose, invert_pose, max_exterior_error
 from stages.errors import InputError, ParameterError
 from stages.recognize import (
     LastFixLocaliser,
@@ -29,6 +29,7 @@ from stages.recognize import (
     hull_of_points,
     hull_properties,
     localise,
+    localise_many,
     minimum_spanning_tree,
     model_alignment,
     nearest_neighbour,
@@ -244,12 +245,66 @@ def test_last_fix_localiser_follows_an_object_and_recovers_from_a_bad_start(surf
         assert closed.locate(S, laser, guess) is not None and closed.locate(cut, laser, guess) is None
         if n == 0 and not surface:     # LM comes back from most bad starts, not from this one
             lf.frame = lf.frame + (0.0, 0.0, 0.8)
-            off, _ = lf._best(S, laser, [lf.frame], True)              # the guess has not moved
+            off = localise(rest, S, compose_pose(invert_pose(lf.frame), laser), open_edge=True)  # guess unmoved
             assert off.max_exterior > 0.03
         L, pose = lf.locate(S, laser, guess)
         assert np.linalg.norm(pose[:2] - truth[:2]) < 0.03
         lf.reset()
         assert lf.frame is None and lf.guess_at_fix is None
+
+
+def test_localising_many_scans_at_once_agrees_with_one_at_a_time() -> None:
+    """localise_many runs the problems' LMs side by side: each comes out as localise finds it alone,
+    whole scans and a scan cut by the view's edge, from starts near and far; a refused scan raises."""
+    rest, S, true_pose, _ = next(iter(leave_one_out()))
+    sup = S.support
+    keep = np.arange(sup[len(sup) // 4], S.ranges.size)
+    cut = Scan(S.ranges[keep], sup[np.isin(sup, keep)] - keep[0], S.angles[keep])
+    probs = [(S, true_pose + d, False) for d in ((0.1, 0.1, 0.1), (-0.05, 0.02, -0.3), (0.0, 0.0, 0.0))]
+    probs += [(cut, true_pose + (0.05, 0.05, 0.05), True), (S, true_pose + (0.02, -0.03, 0.2), True)]
+    many = localise_many(rest, [q[0] for q in probs], [q[1] for q in probs], open_edge=[q[2] for q in probs])
+    assert len(many) == len(probs)
+    for (scan, est, o), got in zip(probs, many):
+        one = localise(rest, scan, est, open_edge=o)
+        assert np.allclose(got.pose, one.pose, atol=1e-7)
+        assert got.cross == pytest.approx(one.cross, rel=1e-6, abs=1e-15)
+        assert got.bv == pytest.approx(one.bv, rel=1e-6)
+        assert got.max_exterior == pytest.approx(one.max_exterior, abs=1e-7)
+        assert got.converged == one.converged and abs(got.iterations - one.iterations) <= 2
+    assert localise_many(rest, [], np.zeros((0, 3))) == []
+    with pytest.raises(InputError, match="lacks a usable bound"):
+        localise_many(rest, [S, cut], [true_pose, true_pose])
+
+
+def test_last_fix_localiser_sequences_side_by_side_as_each_alone() -> None:
+    """locate_sequences: each sequence gets what a fresh localiser locating it alone gets, although
+    the sequences' localisations are batched together round by round (the fixes carry over within a
+    sequence only); None items and refused scans stay None."""
+    rest, S, P, _ = next(iter(leave_one_out()))
+    c = hull(rest).centroid
+    ref = np.array([c[0], c[1], 0.0])
+    sup = S.support
+    keep = np.arange(sup[len(sup) // 4], S.ranges.size)
+    cut = Scan(S.ranges[keep], sup[np.isin(sup, keep)] - keep[0], S.angles[keep])
+    kw = dict(starts=8, max_exterior=0.03, max_shift=0.2, surface=SurfaceFit(rest, 0.03), bv_tolerance=1e-4)
+    seqs = []
+    for F, first in (((2.0, 1.0, 0.5), S), ((-1.0, 0.5, 2.0), cut), ((0.3, -2.0, -1.0), None)):
+        laser = compose_pose(np.array(F), P)
+        guess = compose_pose(np.array(F), ref)[:2] + (0.03, -0.04)
+        seqs.append([(first, laser, guess), (cut, laser, guess), (S, laser, guess + 0.01)])
+    lf = LastFixLocaliser(rest, ref, **kw)
+    together = lf.locate_sequences(seqs)
+    assert lf.frame is None                      # the sequences' forks carry the fixes, not lf
+    for seq, got in zip(seqs, together):
+        alone = LastFixLocaliser(rest, ref, **kw)
+        want = [alone.locate(*item) for item in seq]
+        assert [g is None for g in got] == [w is None for w in want]
+        for g, w in zip(got, want):
+            if w is not None:
+                assert np.allclose(g[1], w[1], atol=1e-7) and g[0].bv == pytest.approx(w[0].bv, rel=1e-9)
+    assert together[0][0] is not None and together[1][0] is None      # a cut scan needs a last fix
+    assert together[1][1] is None and together[0][1] is not None
+    assert together[2][0] is None and together[2][2] is not None
 
 
 def test_object_pose_from_a_localised_scan() -> None:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from simulator.laser import Laser, LaserParams
-from simulator.views import ring_views
+from ring_models import circle_model
 from stages import align as A
 from stages.align import (
     AlignParams,
@@ -38,20 +38,6 @@ def one_beam(r: float, fan: np.ndarray = FAN) -> Scan:
     ranges = np.full(fan.size, np.inf)
     ranges[fan.size // 2] = r
     return Scan(ranges, [fan.size // 2], fan)
-
-
-def circle_model(name: str = "recycle-bin", n: int = 8, radius: float = 1.2, sigma_xy: float = 0.04,
-                 sigma_theta: float = 0.0, seed: int = 0, heading: float = 0.3
-                 ) -> tuple[ShapeModel, ShapeModel]:
-    """(truth, noisy): ``n`` scans of a catalogue object at the origin from a circle of laser poses
-    facing it; the noisy model's poses carry Gaussian errors (m, rad)."""
-    rng = np.random.default_rng(seed)
-    T, ranges, labels = ring_views(name, n, radius, heading, rng)
-    scans = tuple(Scan.from_labels(r, lab, 1, LaserParams().angles) for r, lab in zip(ranges, labels))
-    noisy = T.copy()
-    noisy[:, :2] += sigma_xy * rng.standard_normal((n, 2))
-    noisy[:, 2] += sigma_theta * rng.standard_normal(n)
-    return ShapeModel(scans, T), ShapeModel(scans, noisy)
 
 
 # --- the data model --------------------------------------------------------------------------------------

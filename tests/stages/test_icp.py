@@ -8,22 +8,14 @@ import math
 import numpy as np
 import pytest
 
-from simulator.laser import LaserParams
-from simulator.views import ring_views
-from stages.align import Scan, ShapeModel, fit_rigid_motion, pose_errors
+from ring_models import circle_model
+from stages.align import fit_rigid_motion, pose_errors
 from stages.errors import InputError, ParameterError
 from stages.icp import IcpParams, icp, icp_align, rigid_fit
 
 
 def rot(a: float) -> np.ndarray:
     return np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
-
-
-def circle_model(name: str, n: int, radius: float = 1.2, seed: int = 0) -> ShapeModel:
-    """``n`` noise-free-pose scans of a catalogue object at the origin from a circle of laser poses."""
-    poses, ranges, labels = ring_views(name, n, radius, 0.3, np.random.default_rng(seed))
-    return ShapeModel(tuple(Scan.from_labels(r, lab, 1, LaserParams().angles) for r, lab in zip(ranges, labels)),
-                      poses)
 
 
 def test_rigid_fit_recovers_a_rotation_and_translation() -> None:
@@ -58,7 +50,7 @@ def test_icp_recovers_a_known_rigid_offset() -> None:
 def test_icp_align_recovers_one_offset_scan() -> None:
     # translations only: ICP's rotations are fitted about the point cloud, and a small error there
     # swings the laser, 1.2 m away, by centimetres (what the benchmark measures)
-    truth = circle_model("dell-box", n=24)
+    truth = circle_model("dell-box", n=24)[0]
     P = truth.poses.copy()
     P[5, :2] += (0.03, -0.02)
     res = icp_align(truth.with_poses(P), IcpParams(gauge="first", rotation=False))
@@ -70,7 +62,7 @@ def test_icp_align_recovers_one_offset_scan() -> None:
 
 
 def test_icp_align_gauge_keeps_the_initial_frame() -> None:
-    truth = circle_model("recycle-bin", n=8, seed=1)
+    truth = circle_model("recycle-bin", n=8, seed=1)[0]
     rng = np.random.default_rng(1)
     noisy = truth.with_poses(truth.poses + np.c_[rng.normal(0, 0.04, (8, 2)), np.zeros(8)])
     res = icp_align(noisy, IcpParams(rotation=False))
@@ -82,7 +74,7 @@ def test_icp_align_gauge_keeps_the_initial_frame() -> None:
 
 
 def test_a_scan_far_from_the_model_is_unpaired_and_keeps_its_pose() -> None:
-    truth = circle_model("dell-box", n=4)
+    truth = circle_model("dell-box", n=4)[0]
     P = truth.poses.copy()
     P[2, :2] += (3.0, 0.0)
     res = icp_align(truth.with_poses(P), IcpParams(sweeps=0, gauge="first"))

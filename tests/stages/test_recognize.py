@@ -12,8 +12,7 @@ import pytest
 from scipy.sparse.csgraph import minimum_spanning_tree as scipy_mst
 
 from simulator.catalogue import load_catalogue
-from simulator.laser import LaserParams
-from simulator.views import ring_views
+from ring_models import circle_model
 from stages.align import AlignParams, Scan, ShapeModel, align, compose_pose, invert_pose, max_exterior_error
 from stages.errors import InputError, ParameterError
 from stages.recognize import (
@@ -39,25 +38,13 @@ from stages.recognize import (
 )
 
 
-def circle_model(name: str, n: int = 8, radius: float = 1.2, sigma_xy: float = 0.04, seed: int = 0,
-                 heading: float = 0.3, sigma_theta: float = 0.0087) -> tuple[ShapeModel, ShapeModel]:
-    """(truth, noisy): ``n`` scans of a catalogue object at the origin from laser poses on a circle."""
-    rng = np.random.default_rng(seed)
-    T, ranges, labels = ring_views(name, n, radius, heading, rng)
-    scans = tuple(Scan.from_labels(r, lab, 1, LaserParams().angles) for r, lab in zip(ranges, labels))
-    noisy = T.copy()
-    noisy[:, :2] += sigma_xy * rng.standard_normal((n, 2))
-    noisy[:, 2] += sigma_theta * rng.standard_normal(n)
-    return ShapeModel(scans, T), ShapeModel(scans, noisy)
-
-
 _CACHE: dict[tuple, ShapeModel] = {}
 
 
 def aligned(name: str, n: int = 8, seed: int = 0, heading: float = 0.3, radius: float = 1.2) -> ShapeModel:
     key = (name, n, seed, heading, radius)
     if key not in _CACHE:
-        _CACHE[key] = align(circle_model(name, n, radius, seed=seed, heading=heading)[1]).model
+        _CACHE[key] = align(circle_model(name, n, radius, sigma_theta=0.0087, seed=seed, heading=heading)[1]).model
     return _CACHE[key]
 
 

@@ -702,43 +702,214 @@ class SurfaceFit:
         return np.sum((q - self.centres[j]) * self.normals[j], axis=1)
 
     def fit(self, scan: Scan, laser_pose: FloatArray) -> FloatArray:
-        """The laser pose (model frame) that puts the scan's points on the surface (robust least squares,
-        a rigid motion about the points' centroid)."""
-        from scipy.optimize import least_squares
+        """The laser pose (model frame) that puts the scan's points on the surface (:meth:`fit_many`,
+        by ``least_squares`` itself: its own loop costs less for one scan, 7.5 ms against 12 ms)."""
+        return self.fit_many([scan], [laser_pose], alone=True)[0]
 
-        q0 = scan.endpoints(laser_pose)
-        cen = q0.mean(axis=0)
-        near: dict[bytes, tuple[FloatArray, IntArray]] = {}   # the motion → (moved points, nearest)
+    def fit_many(self, scans: Sequence[Scan], laser_poses: Sequence[Any], alone: bool = False) -> list[FloatArray]:
+        """Each scan's laser pose (model frame) that puts its points on the surface, from
+        ``laser_poses``: robust least squares over a rigid motion of the points about their centroid,
+        the residuals point to plane (the nearest smoothed surface point's, found anew at each step),
+        the soft-L1 loss with scale 1 cm and the motion scaled by (1 cm, 1 cm, 0.05 rad). It is what
+        ``scipy.optimize.least_squares(method="trf", loss="soft_l1", f_scale=0.01, x_scale=...)``
+        finds for each scan alone (with ``alone``, a single scan by that call): :func:`_batch_trf`, a port
+        of its loop run on all of them side by side (the two agree to 1e-15 m)."""
+        if not scans:
+            return []
+        pts = [s.endpoints(lp) for s, lp in zip(scans, laser_poses)]
+        # in a batch every scan is padded to the widest reading's beam count, not to the batch's widest
+        # scan: a scan's sums then do not depend on the scans it is batched with (nor, then, do the
+        # percepts on how the trials are shared among processes)
+        B = len(pts)
+        K = len(pts[0]) if alone and B == 1 else max(int(s.ranges.size) for s in scans)
+        q0, valid = np.zeros((B, K, 2)), np.zeros((B, K), dtype=bool)
+        for k, q in enumerate(pts):
+            q0[k, :len(q)], valid[k, :len(q)] = q, True
+        cen = np.array([q.mean(axis=0) for q in pts]).reshape(B, 2)
 
-        def nearest(m: FloatArray) -> tuple[FloatArray, IntArray]:
-            # least_squares asks for the Jacobian at a motion whose residuals it has just had: one
-            # KD-tree query serves both
-            key = m.tobytes()
-            if key not in near:
-                c, s = math.cos(m[2]), math.sin(m[2])
-                d = q0 - cen
-                q = np.column_stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]]) + cen + m[:2]
-                near.clear()
-                near[key] = (q, self.tree.query(q)[1])
-            return near[key]
-
-        def res(m: FloatArray) -> FloatArray:
-            q, j = nearest(m)
-            return np.sum((q - self.centres[j]) * self.normals[j], axis=1)
-
-        def jac(m: FloatArray) -> FloatArray:
-            # the nearest surface point held: d r / d(dx, dy, dθ) = (n, n · perp(q − centroid))
-            q, j = nearest(m)
+        def residuals(x: FloatArray, rows: IntArray) -> tuple[FloatArray, FloatArray]:
+            # (r, K) signed distances to the nearest surface point's plane (0 on padding) and their
+            # Jacobian (r, K, 3), the nearest point held: d r / d(dx, dy, dθ) = (n, n · perp(q − c − t))
+            co, si = np.cos(x[:, 2])[:, None], np.sin(x[:, 2])[:, None]
+            d = q0[rows] - cen[rows, None]
+            q = np.stack([co * d[..., 0] - si * d[..., 1], si * d[..., 0] + co * d[..., 1]], axis=-1) \
+                + cen[rows, None] + x[:, None, :2]
+            v = valid[rows]
+            j = np.zeros(v.shape, dtype=np.intp)
+            j[v] = self.tree.query(q[v])[1]
             n = self.normals[j]
-            rel = q - cen - m[:2]
-            return np.column_stack([n[:, 0], n[:, 1], n[:, 1] * rel[:, 0] - n[:, 0] * rel[:, 1]])
+            f = np.sum((q - self.centres[j]) * n, axis=-1) * v
+            rel = q - cen[rows, None] - x[:, None, :2]
+            J = np.stack([n[..., 0], n[..., 1], n[..., 1] * rel[..., 0] - n[..., 0] * rel[..., 1]], axis=-1)
+            return f, J * v[..., None]
 
-        r = least_squares(res, np.zeros(3), jac=jac, x_scale=np.array([0.01, 0.01, 0.05]), loss="soft_l1",
-                          f_scale=0.01)
-        return apply_rigid_motion(laser_pose, r.x, cen)[0]
+        x_scale = np.array([0.01, 0.01, 0.05])
+        x = _scipy_trf(residuals, x_scale, 0.01) if alone and B == 1 else \
+            _batch_trf(residuals, valid, x_scale, 0.01)
+        return [apply_rigid_motion(lp, x[k], cen[k])[0] for k, lp in enumerate(laser_poses)]
 
     def rms(self, scan: Scan, laser_pose: FloatArray) -> float:
         return float(np.sqrt(np.mean(self.residuals(scan.endpoints(laser_pose)) ** 2)))
+
+
+_EPS = float(np.finfo(float).eps)
+
+
+def _scipy_trf(residuals: Any, x_scale: FloatArray, f_scale: float) -> FloatArray:
+    """:func:`_batch_trf` for one problem by ``scipy.optimize.least_squares`` itself (1, 3)."""
+    from scipy.optimize import least_squares
+
+    last: dict[bytes, tuple[FloatArray, FloatArray]] = {}    # the Jacobian is asked for where f was just had
+
+    def at(x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        key = x.tobytes()
+        if key not in last:
+            f, J = residuals(x.reshape(1, 3), np.zeros(1, dtype=np.intp))
+            last.clear()
+            last[key] = (f[0], J[0])
+        return last[key]
+
+    r = least_squares(lambda x: at(x)[0], np.zeros(3), jac=lambda x: at(x)[1], x_scale=x_scale, loss="soft_l1",
+                      f_scale=f_scale)
+    return r.x.reshape(1, 3)
+
+
+def _batch_trf(residuals: Any, valid: BoolArray, x_scale: FloatArray, f_scale: float, ftol: float = 1e-8,
+               xtol: float = 1e-8, gtol: float = 1e-8) -> FloatArray:
+    """Robust nonlinear least squares for B problems of 3 variables at once, each as
+    ``scipy.optimize.least_squares(fun, zeros(3), jac, method="trf", loss="soft_l1", f_scale=f_scale,
+    x_scale=x_scale, ftol=ftol, xtol=xtol, gtol=gtol)`` solves it alone: the same steps of its loop
+    for unbounded problems (``scipy/optimize/_lsq/trf.py``, ``trf_no_bounds``; the trust-region step
+    from one SVD of the scaled Jacobian by Moré's iteration, ``common.solve_lsq_trust_region``; the
+    robust loss by rescaling residuals and Jacobian, ``scale_for_robust_loss_function``), each
+    problem with its own radius, λ, evaluation count (at most 300) and stopping tests. Ported for
+    speed: a batch of localisations makes hundreds of small fits, and the loop's Python overhead
+    dominated them.
+
+    ``residuals(x (r, 3), rows (r,)) -> (f (r, K), J (r, K, 3))`` for the problems ``rows``, zero where
+    ``valid`` (B, K) is False. Returns the minimisers (B, 3)."""
+    B = valid.shape[0]
+    m = valid.sum(axis=1)
+    d, c2, max_nfev = np.asarray(x_scale, dtype=np.float64), f_scale ** 2, 300
+
+    def robust(f: FloatArray, J: FloatArray, v: BoolArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        # soft_l1 ρ(z) = 2(√(1+z) − 1), z = (f/f_scale)²: the cost ½ f_scale² Σρ, and the residuals and
+        # Jacobian rescaled so that the Gauss–Newton model of the cost holds
+        t = 1.0 + (f / f_scale) ** 2
+        rho1, rho2 = t ** -0.5, -0.5 * t ** -1.5 / c2
+        cost = 0.5 * np.sum(2.0 * (t ** 0.5 - 1.0) * c2 * v, axis=-1)
+        scale = rho1 + 2.0 * rho2 * f ** 2
+        scale = np.where(scale < _EPS, _EPS, scale) ** 0.5
+        return cost, J * scale[..., None], f * (rho1 / scale) * v
+
+    def cost_only(f: FloatArray, v: BoolArray) -> FloatArray:
+        return 0.5 * c2 * np.sum(2.0 * ((1.0 + (f / f_scale) ** 2) ** 0.5 - 1.0) * v, axis=-1)
+
+    x = np.zeros((B, 3))
+    cost, J, f = robust(*residuals(x, np.arange(B)), valid)
+    g = np.einsum("bki,bk->bi", J, f)
+    Delta, alpha = np.ones(B), np.zeros(B)      # Δ = ‖x0 / x_scale‖, or 1 if that is 0
+    nfev = np.ones(B, dtype=np.intp)
+    done = np.zeros(B, dtype=bool)
+    top = np.ones(B, dtype=bool)                 # at the top of the outer loop: the tests, then an SVD
+    S, V, uf = np.zeros((B, 3)), np.zeros((B, 3, 3)), np.zeros((B, 3))
+    while True:
+        new = np.flatnonzero(top & ~done)
+        top[:] = False
+        if new.size:
+            stop = (np.max(np.abs(g[new]), axis=1) < gtol) | (nfev[new] == max_nfev)
+            done[new[stop]] = True
+            new = new[~stop]
+        if new.size:
+            U_, S[new], VT = np.linalg.svd(J[new] * d, full_matrices=False)
+            V[new] = np.transpose(VT, (0, 2, 1))
+            uf[new] = np.einsum("bki,bk->bi", U_, f[new])
+        act = np.flatnonzero(~done)
+        if act.size == 0:
+            break
+        step, alpha[act] = _trust_region_steps(uf[act], S[act], V[act], Delta[act], alpha[act], m[act])
+        Js = np.einsum("bki,bi->bk", J[act] * d, step)
+        predicted = -(0.5 * np.sum(Js * Js, axis=1) + np.sum(step * (d * g[act]), axis=1))
+        x_new = x[act] + d * step
+        f_new, J_new = residuals(x_new, act)
+        nfev[act] += 1
+        step_h_norm = np.linalg.norm(step, axis=1)
+        cost_new = cost_only(f_new, valid[act])
+        reduction = cost[act] - cost_new
+        # the radius (common.update_tr_radius) and the termination tests (common.check_termination)
+        De = Delta[act]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(predicted > 0, reduction / predicted,
+                             np.where((predicted == 0) & (reduction == 0), 1.0, 0.0))
+        De_new = np.where(ratio < 0.25, 0.25 * step_h_norm,
+                          np.where((ratio > 0.75) & (step_h_norm > 0.95 * De), 2.0 * De, De))
+        stopped = ((reduction < ftol * cost[act]) & (ratio > 0.25)) | \
+            (np.linalg.norm(d * step, axis=1) < xtol * (xtol + np.linalg.norm(x[act], axis=1)))
+        go = ~stopped
+        alpha[act[go]] *= De[go] / De_new[go]
+        Delta[act[go]] = De_new[go]
+        better = reduction > 0
+        ok = act[better]
+        if ok.size:                                  # the step is taken (also on the last one)
+            x[ok] = x_new[better]
+            cost[ok], J[ok], f[ok] = cost_new[better], *robust(f_new[better], J_new[better], valid[ok])[1:]
+            g[ok] = np.einsum("bki,bk->bi", J[ok], f[ok])
+            top[ok] = True
+        done[act[stopped]] = True
+        worse = act[~better & go]
+        top[worse[nfev[worse] >= max_nfev]] = True   # out of evaluations: the outer loop's test stops it
+    return x
+
+
+def _trust_region_steps(uf: FloatArray, s: FloatArray, V: FloatArray, Delta: FloatArray, alpha: FloatArray,
+                        m: IntArray, rtol: float = 0.01, max_iter: int = 10) -> tuple[FloatArray, FloatArray]:
+    """``scipy.optimize._lsq.common.solve_lsq_trust_region`` for B problems of 3 variables: the step
+    (B, 3) minimising ``‖J p + f‖`` within ``‖p‖ ≤ Δ`` from ``J = U diag(s) Vᵀ`` and ``uf = Uᵀf``, and
+    its λ (Moré 1977: Newton's iteration on ``‖p(λ)‖ − Δ``; the Gauss–Newton step if it fits)."""
+    n = s.shape[1]
+    suf = s * uf
+    full = (m >= n) & (s[:, -1] > _EPS * m * s[:, 0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p = -np.einsum("bij,bj->bi", V, uf / s)
+    step, lam = np.zeros_like(uf), alpha.copy()
+    gn = full & (np.linalg.norm(p, axis=1) <= Delta)
+    step[gn], lam[gn] = p[gn], 0.0
+    rest = np.flatnonzero(~gn)
+    if rest.size == 0:
+        return step, lam
+    s, suf, De, V, full = s[rest], suf[rest], Delta[rest], V[rest], full[rest]
+
+    def phi(a: FloatArray, rows: IntArray) -> tuple[FloatArray, FloatArray]:
+        den = s[rows] ** 2 + a[:, None]
+        p_norm = np.linalg.norm(suf[rows] / den, axis=1)
+        return p_norm - De[rows], -np.sum(suf[rows] ** 2 / den ** 3, axis=1) / p_norm
+
+    upper = np.linalg.norm(suf, axis=1) / De
+    lower = np.zeros(rest.size)
+    fr = np.flatnonzero(full)
+    if fr.size:
+        ph, dph = phi(np.zeros(fr.size), fr)
+        lower[fr] = -ph / dph
+    a = alpha[rest].copy()
+    fresh = ~full & (a == 0)
+    a[fresh] = np.maximum(0.001 * upper[fresh], (lower[fresh] * upper[fresh]) ** 0.5)
+    going = np.arange(rest.size)
+    for _ in range(max_iter):
+        if going.size == 0:
+            break
+        ag = a[going]
+        out = (ag < lower[going]) | (ag > upper[going])
+        ag = np.where(out, np.maximum(0.001 * upper[going], (lower[going] * upper[going]) ** 0.5), ag)
+        ph, dph = phi(ag, going)
+        upper[going] = np.where(ph < 0, ag, upper[going])
+        ratio = ph / dph
+        lower[going] = np.maximum(lower[going], ag - ratio)
+        a[going] = ag - (ph + De[going]) * ratio / De[going]
+        going = going[np.abs(ph) >= rtol * De[going]]
+    p = -np.einsum("bij,bj->bi", V, suf / (s ** 2 + a[:, None]))
+    step[rest] = p * (De / np.linalg.norm(p, axis=1))[:, None]
+    lam[rest] = a
+    return step, lam
 
 
 class LastFixLocaliser:
@@ -788,7 +959,8 @@ class LastFixLocaliser:
             tol = self.bv_tolerance
             least = min(L.bv for L in fixes)
             near = [L for L in fixes if L.bv <= least + tol]
-            refined = yield _Localise(scan, [self.surface.fit(scan, L.pose) for L in near], open_edge)
+            starts = yield _Fit(scan, [L.pose for L in near])
+            refined = yield _Localise(scan, starts, open_edge)
             cands = [(L2, self.surface.rms(scan, L2.pose)) for L2 in refined]
             least = min(L.bv for L, _ in cands)
             best = min((c for c in cands if c[0].bv <= least + tol), key=lambda c: c[1])[0]
@@ -831,7 +1003,8 @@ class LastFixLocaliser:
         ``ref``), or None: no start accepted, or the scan lacks a usable bound. ``laser``: the laser's
         map pose; ``guess``: the object's location (2,) in the map by other means (e.g. a centroid).
         The starts of one try are localised together (:func:`localise_many`), a single start on its
-        own (:func:`localise`, which has less to keep track of; the two agree to about 1e-9 m)."""
+        own (:func:`localise`, which has less to keep track of; the two agree to about 1e-9 m), and
+        likewise the range fits."""
         return _run_plans(self, [[self]], [[(scan, laser, guess)]], single=True)[0][0]
 
     def locate_sequences(self, sequences: Sequence[Sequence[tuple[Scan | None, Any, Any]]]
@@ -852,15 +1025,25 @@ class _Localise:
     open_edge: bool
 
 
-_Plan = Generator[_Localise, "list[Localisation]", "tuple[Localisation, FloatArray] | None"]
+@dataclass(frozen=True)
+class _Fit:
+    """A plan's request: the range fit (:meth:`SurfaceFit.fit_many`) of ``scan`` from each of ``laser_poses``."""
+
+    scan: Scan
+    laser_poses: list[FloatArray]
+
+
+_Plan = Generator["_Localise | _Fit", Any, "tuple[Localisation, FloatArray] | None"]
 
 
 def _run_plans(lf: LastFixLocaliser, who: Sequence[Sequence[LastFixLocaliser]],
                items: Sequence[Sequence[tuple[Scan | None, Any, Any]]], single: bool = False
                ) -> list[list[tuple[Localisation, FloatArray] | None]]:
     """Every sequence's items located in order, item ``k`` of sequence ``i`` by ``who[i][k]``'s plan;
-    the sequences side by side, each round's requests of all of them localised at once
-    (:func:`localise_many`), or with ``single`` a round of one start by :func:`localise`."""
+    the sequences side by side, each round's requests of all of them served at once: the range fits
+    in one :meth:`SurfaceFit.fit_many`, the localisations in one :func:`localise_many` (with
+    ``single``, a round of one start by :func:`localise` and one fit by ``least_squares`` itself, which
+    cost less alone; a batch's results do not depend on what else is in it, these may differ by 1e-9 m)."""
     out: list[list[tuple[Localisation, FloatArray] | None]] = [[None] * len(seq) for seq in items]
     pos = [0] * len(items)
     plans: dict[int, _Plan] = {}
@@ -885,21 +1068,35 @@ def _run_plans(lf: LastFixLocaliser, who: Sequence[Sequence[LastFixLocaliser]],
             plans[i] = who[i][0]._plan(*seq[0])
             advance(i, None)
     while pending:
-        keys = list(pending)
-        reqs = [pending[i] for i in keys]
-        if single and len(reqs) == 1 and len(reqs[0].estimates) == 1:
-            r = reqs[0]
-            advance(keys[0], [localise(lf.model, r.scan, r.estimates[0], lf.params, open_edge=r.open_edge,
-                                       bv_model=lf.bv_model)])
-            continue
-        fixes = localise_many(lf.model, [r.scan for r in reqs for _ in r.estimates],
-                              [e for r in reqs for e in r.estimates], lf.params,
-                              [r.open_edge for r in reqs for _ in r.estimates], lf.bv_model)
-        start = 0
-        for i, r in zip(keys, reqs):
-            n = len(r.estimates)
-            advance(i, fixes[start:start + n])
-            start += n
+        replies: dict[int, list[Any]] = {}
+        fits = [(i, r) for i, r in pending.items() if isinstance(r, _Fit)]
+        if fits:
+            assert lf.surface is not None
+            poses = lf.surface.fit_many([r.scan for _, r in fits for _ in r.laser_poses],
+                                        [lp for _, r in fits for lp in r.laser_poses],
+                                        alone=single and len(fits) == 1 and len(fits[0][1].laser_poses) == 1)
+            replies.update(_share(poses, [(i, len(r.laser_poses)) for i, r in fits]))
+        locs = [(i, r) for i, r in pending.items() if isinstance(r, _Localise)]
+        if single and len(locs) == 1 and len(locs[0][1].estimates) == 1:
+            i, r = locs[0]
+            replies[i] = [localise(lf.model, r.scan, r.estimates[0], lf.params, open_edge=r.open_edge,
+                                   bv_model=lf.bv_model)]
+        elif locs:
+            fixes = localise_many(lf.model, [r.scan for _, r in locs for _ in r.estimates],
+                                  [e for _, r in locs for e in r.estimates], lf.params,
+                                  [r.open_edge for _, r in locs for _ in r.estimates], lf.bv_model)
+            replies.update(_share(fixes, [(i, len(r.estimates)) for i, r in locs]))
+        for i, reply in replies.items():
+            advance(i, reply)
+    return out
+
+
+def _share(results: list[Any], sizes: list[tuple[int, int]]) -> dict[int, list[Any]]:
+    """``results`` cut into consecutive runs, one per ``(key, size)``."""
+    out, start = {}, 0
+    for key, n in sizes:
+        out[key] = results[start:start + n]
+        start += n
     return out
 
 

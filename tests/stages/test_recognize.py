@@ -294,6 +294,57 @@ def test_last_fix_localiser_sequences_side_by_side_as_each_alone() -> None:
     assert together[2][0] is None and together[2][2] is not None
 
 
+def _scipy_surface_fit(sf: SurfaceFit, scan: Scan, laser_pose: np.ndarray) -> np.ndarray:
+    """The range fit as scipy's least_squares (trf, soft-L1) does it, one scan at a time: the reference
+    SurfaceFit.fit_many ports."""
+    from scipy.optimize import least_squares
+
+    from stages.align import apply_rigid_motion
+
+    q0 = scan.endpoints(laser_pose)
+    cen = q0.mean(axis=0)
+
+    def moved(m):
+        c, s = math.cos(m[2]), math.sin(m[2])
+        d = q0 - cen
+        q = np.column_stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]]) + cen + m[:2]
+        return q, sf.tree.query(q)[1]
+
+    def res(m):
+        q, j = moved(m)
+        return np.sum((q - sf.centres[j]) * sf.normals[j], axis=1)
+
+    def jac(m):
+        q, j = moved(m)
+        n, rel = sf.normals[j], q - cen - m[:2]
+        return np.column_stack([n[:, 0], n[:, 1], n[:, 1] * rel[:, 0] - n[:, 0] * rel[:, 1]])
+
+    r = least_squares(res, np.zeros(3), jac=jac, x_scale=np.array([0.01, 0.01, 0.05]), loss="soft_l1",
+                      f_scale=0.01)
+    return apply_rigid_motion(laser_pose, r.x, cen)[0]
+
+
+def test_range_fits_side_by_side_are_scipys_least_squares() -> None:
+    """SurfaceFit.fit_many (a port of scipy's trf loop run on many scans at once) lands where scipy's
+    least_squares lands for each scan alone, from starts near and far, for scans of different widths
+    (one cut by the view's edge); and it brings a scan moved off its pose back onto the surface (as
+    close to it as at the true pose)."""
+    rest, S, true_pose, _ = next(iter(leave_one_out()))
+    sup = S.support
+    keep = np.arange(sup[len(sup) // 4], S.ranges.size)
+    cut = Scan(S.ranges[keep], sup[np.isin(sup, keep)] - keep[0], S.angles[keep])
+    sf = SurfaceFit(rest, 0.03)
+    probs = [(S, true_pose + d) for d in ((0.0, 0.0, 0.0), (0.02, -0.01, 0.05), (-0.04, 0.03, -0.2), (0.1, 0.1, 0.1))]
+    probs += [(cut, true_pose + (0.01, 0.02, -0.03))]
+    got = sf.fit_many([q[0] for q in probs], [q[1] for q in probs])
+    for (scan, start), pose in zip(probs, got):
+        assert np.allclose(pose, _scipy_surface_fit(sf, scan, start), atol=1e-9)
+        assert np.allclose(sf.fit(scan, start), pose, atol=1e-9)
+    for (scan, start), pose in list(zip(probs, got))[1:4]:     # the whole scan, moved off: back on the surface
+        assert sf.rms(scan, pose) <= sf.rms(scan, true_pose) < sf.rms(scan, start)
+    assert sf.fit_many([], []) == []
+
+
 def test_object_pose_from_a_localised_scan() -> None:
     # the model's frame sits at (2, 1, 0.5) in the map; a laser seen at pose q in the model's frame
     # stands at frame ⊕ q in the map

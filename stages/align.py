@@ -79,7 +79,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Collection
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import Any
 
@@ -558,6 +558,44 @@ def _along(phi: FloatArray, wx: FloatArray, wy: FloatArray) -> FloatArray:
 def block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, rule: str = "symmetric",
                  jacobian: bool = False, interior_min_angle: float = 0.0
                  ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
+    """Error vectors between the points of scans ``a`` and the rays of scans ``b`` (:func:`_block_errors`).
+
+    Many pairs whose point scans differ much in width (a batch of localisations pads a model's narrow
+    scans to the widest scan in view) are evaluated in two calls, the narrow ones padded only to
+    their widest; the padding is masked out, so this changes nothing but the time (not with
+    ``interior_min_angle``, which needs the ray scans' silhouette columns)."""
+    P, K = a.size, pk.r.shape[1]
+    if P * K >= _SPLIT_MIN_CELLS and interior_min_angle == 0:    # (that measures at b's widest columns)
+        w = pk.valid.sum(axis=1)[a]
+        ws = np.sort(w)
+        # padded cells with the narrow group up to each candidate width, the rest at K
+        cand = np.unique(ws)
+        n_le = np.searchsorted(ws, cand, side="right")
+        cells = n_le * cand + (P - n_le) * K
+        k = int(np.argmin(cells))
+        if cells[k] <= (1.0 - _SPLIT_MIN_SAVING) * P * K and n_le[k] < P:
+            narrow = w <= cand[k]
+            E = np.empty((P, 3, 2))
+            Ja = np.empty((P, 3, 2, 3)) if jacobian else None
+            Jb = np.empty((P, 3, 2, 3)) if jacobian else None
+            for sel, width in ((np.flatnonzero(narrow), int(cand[k])), (np.flatnonzero(~narrow), K)):
+                cut = pk if width == K else replace(pk, r=pk.r[:, :width], alpha=pk.alpha[:, :width],
+                                                    valid=pk.valid[:, :width])
+                e, ja, jb = _block_errors(cut, poses, a[sel], b[sel], rule, jacobian, interior_min_angle)
+                E[sel] = e
+                if Ja is not None and Jb is not None:
+                    Ja[sel], Jb[sel] = ja, jb
+            return E, Ja, Jb
+    return _block_errors(pk, poses, a, b, rule, jacobian, interior_min_angle)
+
+
+_SPLIT_MIN_CELLS = 20_000     # pairs × width below which one call costs less than two (seed-1 percepts:
+_SPLIT_MIN_SAVING = 0.3       # the share of padded cells a split must save        6.0 s against 6.8 s)
+
+
+def _block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, rule: str = "symmetric",
+                  jacobian: bool = False, interior_min_angle: float = 0.0
+                  ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
     """Error vectors between the points of scans ``a`` and the rays of scans ``b`` (P pairs, ``a ≠ b``).
 
     Returns ``E`` (P, 3, 2), m: ``E[:, 0] = e_{L,a,b}`` and ``E[:, 1] = e_{R,a,b}`` (eq. 5.1–5.2: the

@@ -55,7 +55,9 @@ Filters (Fig. 6.1, §6.5, §6.7.2)
   The source is written into the artifact's metadata (``location_source``, ``heading_source``).
   A log's trials are localised side by side (each from its own fresh start, as if alone): every round's
   localisations of all trials, and the heading starts of one scan, in one batched Levenberg–Marquardt
-  (:func:`stages.recognize.localise_many`), which is what makes the percepts about twice as fast.
+  (:func:`stages.recognize.localise_many`), and their range fits in one batched trust-region solve
+  (:meth:`stages.recognize.SurfaceFit.fit_many`); on babbling seed 1 the percepts take 6 s instead of
+  17 s, the fixes the same to 1e-9 m.
 * ``object_theta`` (rad, [−π, π)): the distractor is drawn from the snapshot, defined whenever the
   object is perceived (a distractor that is ⊥ where localisation fails would tell where the object
   is, at the edge of the view): the doubled direction in the map of the principal axis of the

@@ -490,3 +490,28 @@ def test_heading_prior_is_the_same_objective_for_both_solvers() -> None:
     for r in (lm, nm):
         turn = np.abs(A._wrap(r.model.poses[:, 2] - noisy.poses[:, 2]))
         assert np.max(turn) < 0.02 and r.bv_after < 0.1 * r.bv_before
+
+
+def test_pairs_split_by_width_give_the_same_error_vectors(monkeypatch) -> None:
+    """block_errors evaluates many pairs of scans of very different widths in two calls, the narrow
+    ones padded less: the error vectors and their Jacobians are exactly those of one call."""
+    calls = []
+    one_call = A._block_errors
+    monkeypatch.setattr(A, "_block_errors", lambda pk, *args: calls.append(pk.r.shape[1]) or one_call(pk, *args))
+    near, _ = circle_model(n=12, radius=0.35, sigma_xy=0.0)
+    far, _ = circle_model(n=12, radius=1.8, sigma_xy=0.0, heading=0.1)
+    pk = A.pack(near.scans + far.scans)
+    widths = pk.valid.sum(axis=1)
+    assert widths.max() > 2 * widths.min()
+    poses = np.vstack([near.poses, far.poses])[pk.index] + 0.01 * np.random.default_rng(0).standard_normal((pk.m, 3))
+    a, b = A.all_pairs(pk.m)
+    assert a.size * pk.r.shape[1] >= A._SPLIT_MIN_CELLS
+    for jac in (False, True):
+        for angle in (0.0, 0.349):
+            calls.clear()
+            split = A.block_errors(pk, poses, a, b, jacobian=jac, interior_min_angle=angle)
+            assert len(calls) == (2 if angle == 0 else 1) and max(calls) == pk.r.shape[1]
+            whole = one_call(pk, poses, a, b, "symmetric", jac, angle)
+            for x, y in zip(split, whole):
+                assert (x is None and y is None) or np.array_equal(x, y)
+            assert np.any(split[0] != 0)

@@ -17,6 +17,9 @@
   ``location(τ)``, ``heading(τ)``; :class:`LastFixLocaliser` localises an object scan after scan (from
   the last fix, else from heading starts; :class:`SurfaceFit` fixes the heading BV leaves flat by the
   ranges), for the percepts of :mod:`stages.filters` and the task executor of :mod:`stages.execute`.
+  :func:`localise_many` and :meth:`SurfaceFit.fit_many` do the same for many scans at once (their
+  LM, and scipy's trust-region loop, run side by side), and :meth:`LastFixLocaliser.locate_sequences`
+  localises many sequences (a log's trials) side by side with them.
 * :func:`nearest_neighbour`, :func:`form_classes`, :func:`classify_symbolic`: recognition from a
   distance matrix: the nearest labelled model, and the symbolic classes
   ``σ_{f,M} = {N | d(N, M) < δ}`` formed online around prototypes (§3.4, §5.6).
@@ -431,13 +434,12 @@ class BatchLMOutcome:
     converged: BoolArray
 
 
-def batch_levenberg_marquardt(obj: Any, x0: FloatArray, scale: FloatArray, max_iterations: int = 100,
+def batch_levenberg_marquardt(obj: _BatchCross, x0: FloatArray, scale: FloatArray, max_iterations: int = 100,
                               ftol: float = 1e-10, xtol: float = 1e-10, cost_floor: float = 1e-18
                               ) -> BatchLMOutcome:
     """:func:`stages.align.levenberg_marquardt` run on every problem of ``obj`` at once: each
     problem has its own ``λ``, ``ν`` and stopping test (the same rules, Nielsen's gain-ratio update),
-    and drops out of the evaluations once it has stopped. ``obj.normal(x, active)`` gives ``(F (B,),
-    H (B, 3, 3), g (B, 3))`` of the active problems, zeros elsewhere (e.g. :class:`_BatchCross`)."""
+    and drops out of the evaluations once it has stopped."""
     x = np.array(x0, dtype=np.float64).reshape(-1, 3)
     B = x.shape[0]
     D = 1.0 / np.asarray(scale, dtype=np.float64) ** 2
@@ -566,6 +568,16 @@ class Localisation:
     iterations: int
 
 
+_NO_BOUND = "localise: the scan lacks a usable bound (object at the edge of the field of view, or occluded)"
+
+
+def localisable(scan: Scan, params: RecognizeParams | None = None, open_edge: bool = False) -> bool:
+    """Whether :func:`localise` takes ``scan``: both bounds usable, or with ``open_edge`` one side open."""
+    ap = (params or RecognizeParams()).align
+    return not scan.unusable(ap.skip_occluded_bounds, ap.bound_margin) or \
+        (open_edge and scan.one_side_open(ap.skip_occluded_bounds, ap.bound_margin))
+
+
 def localise(model: ShapeModel, scan: Scan, pose_estimate: Any, params: RecognizeParams | None = None,
              open_edge: bool = False, bv_model: float | None = None) -> Localisation:
     """Localise one scan against a shape model: minimise ``f_C(M, {(S, p)})`` over the scan's pose
@@ -586,10 +598,8 @@ def localise(model: ShapeModel, scan: Scan, pose_estimate: Any, params: Recogniz
     p = params or RecognizeParams()
     est = np.asarray(pose_estimate, dtype=np.float64).reshape(3)
     ap = p.align
-    if scan.unusable(ap.skip_occluded_bounds, ap.bound_margin) and \
-            not (open_edge and scan.one_side_open(ap.skip_occluded_bounds, ap.bound_margin)):
-        raise InputError("localise: the scan lacks a usable bound (object at the edge of the field of "
-                         "view, or occluded)")
+    if not localisable(scan, p, open_edge):
+        raise InputError(_NO_BOUND)
     N = ShapeModel((scan,), est.reshape(1, 3))
     centre = est[:2].copy()
     obj = _CrossObjective(model, N, centre, ap, open_edge=open_edge)
@@ -602,13 +612,6 @@ def localise(model: ShapeModel, scan: Scan, pose_estimate: Any, params: Recogniz
     bv_m = boundary_violation(model, p.align) if bv_model is None else bv_model
     return Localisation(pose, bv_m + out.cost, out.cost, float(np.max(np.linalg.norm(E[:, :2], axis=-1))),
                         out.converged, out.iterations)
-
-
-def localisable(scan: Scan, params: RecognizeParams | None = None, open_edge: bool = False) -> bool:
-    """Whether :func:`localise` takes ``scan``: both bounds usable, or with ``open_edge`` one side open."""
-    ap = (params or RecognizeParams()).align
-    return not scan.unusable(ap.skip_occluded_bounds, ap.bound_margin) or \
-        (open_edge and scan.one_side_open(ap.skip_occluded_bounds, ap.bound_margin))
 
 
 def localise_many(model: ShapeModel, scans: Sequence[Scan], pose_estimates: Any,
@@ -628,8 +631,7 @@ def localise_many(model: ShapeModel, scans: Sequence[Scan], pose_estimates: Any,
         raise ParameterError(f"localise_many: {len(opens)} open_edge flags for {n} scans")
     for scan, o in zip(scans, opens):
         if not localisable(scan, p, o):
-            raise InputError("localise: the scan lacks a usable bound (object at the edge of the field of "
-                             "view, or occluded)")
+            raise InputError(_NO_BOUND)
     pm = pack(model.scans, ap.skip_occluded_bounds, ap.bound_margin)
     if pm.m == 0:
         raise InputError("localise: the model has no usable scan")

@@ -723,7 +723,8 @@ class SurfaceFit:
         # scan: a scan's sums then do not depend on the scans it is batched with (nor, then, do the
         # percepts on how the trials are shared among processes)
         B = len(pts)
-        K = len(pts[0]) if alone and B == 1 else max(int(s.ranges.size) for s in scans)
+        by_scipy = alone and B == 1
+        K = len(pts[0]) if by_scipy else max(int(s.ranges.size) for s in scans)
         q0, valid = np.zeros((B, K, 2)), np.zeros((B, K), dtype=bool)
         for k, q in enumerate(pts):
             q0[k, :len(q)], valid[k, :len(q)] = q, True
@@ -746,8 +747,7 @@ class SurfaceFit:
             return f, J * v[..., None]
 
         x_scale = np.array([0.01, 0.01, 0.05])
-        x = _scipy_trf(residuals, x_scale, 0.01) if alone and B == 1 else \
-            _batch_trf(residuals, valid, x_scale, 0.01)
+        x = _scipy_trf(residuals, x_scale, 0.01) if by_scipy else _batch_trf(residuals, valid, x_scale, 0.01)
         return [apply_rigid_motion(lp, x[k], cen[k])[0] for k, lp in enumerate(laser_poses)]
 
     def rms(self, scan: Scan, laser_pose: FloatArray) -> float:
@@ -1013,7 +1013,8 @@ class LastFixLocaliser:
                          ) -> list[list[tuple[Localisation, FloatArray] | None]]:
         """Each sequence of ``(scan, laser, guess)`` located in order (:meth:`locate`) by its own
         :meth:`fork`, from no fix: what each sequence alone would get after :meth:`reset`. The sequences
-        go side by side, every round's localisations of all of them in one :func:`localise_many`."""
+        go side by side, every round's localisations of all of them in one :func:`localise_many` and
+        their range fits in one :meth:`SurfaceFit.fit_many`."""
         forks = [self.fork() for _ in sequences]
         return _run_plans(self, [[f] * len(seq) for f, seq in zip(forks, sequences)], sequences)
 
@@ -1049,7 +1050,7 @@ def _run_plans(lf: LastFixLocaliser, who: Sequence[Sequence[LastFixLocaliser]],
     out: list[list[tuple[Localisation, FloatArray] | None]] = [[None] * len(seq) for seq in items]
     pos = [0] * len(items)
     plans: dict[int, _Plan] = {}
-    pending: dict[int, _Localise] = {}
+    pending: dict[int, _Localise | _Fit] = {}    # each sequence's plan's open request
 
     def advance(i: int, reply: list[Localisation] | None) -> None:
         # send the reply to sequence i's plan; when a plan ends, record it and start the next item's

@@ -374,7 +374,7 @@ def _localise_trials(shape: ObjectShape, p: FilterParams, trials: list[list[_Req
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        from .pipeline import _one_thread_children
+        from .workers import one_thread_children
 
         n = min(workers, len(trials))
         groups: list[list[int]] = [[] for _ in range(n)]
@@ -383,7 +383,7 @@ def _localise_trials(shape: ObjectShape, p: FilterParams, trials: list[list[_Req
             g = load.index(min(load))
             groups[g].append(k)
             load[g] += len(trials[k])
-        with _one_thread_children(), ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"),
+        with one_thread_children(), ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"),
                                                          initializer=_start_worker, initargs=(shape, p)) as ex:
             parts = list(ex.map(_localise_group, [[trials[k] for k in g] for g in groups]))
         done: list[list[tuple[int, np.ndarray | None]]] = [[] for _ in trials]

@@ -58,7 +58,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import os
 import shutil
 import time
 import warnings
@@ -70,6 +69,7 @@ from typing import Any
 from .artifacts import OPAL_VERSION, atomic_path, make_folder
 from .errors import InputError, OpalError, OutputError, ParameterError
 from .params import from_dict, load_toml, to_dict
+from .workers import one_thread_children
 
 MANIFEST_DIR = ".opal"
 SOURCE_FILE = "source.json"
@@ -764,26 +764,6 @@ def _connect(address: str) -> Any:
         raise InputError(f"cannot reach the Dask scheduler at {address} within 10 s ({err})") from None
 
 
-_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-
-
-@contextlib.contextmanager
-def _one_thread_children() -> Any:
-    """Worker processes started inside inherit one BLAS thread each (unless the user set it):
-    the pool is the parallelism. Spawned children read these before importing numpy."""
-    saved = {v: os.environ.get(v) for v in _THREAD_VARS}
-    for v in _THREAD_VARS:
-        os.environ.setdefault(v, "1")
-    try:
-        yield
-    finally:
-        for v, old in saved.items():
-            if old is None:
-                os.environ.pop(v, None)
-            else:
-                os.environ[v] = old
-
-
 def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams | None = None, *,
                  workers: int = 1, scheduler: str | None = None, force: bool = False, distances: bool = False,
                  on_log: Callable[[LogResult], None] | None = None,
@@ -914,7 +894,7 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor, as_completed as completed
 
-            with _one_thread_children(), ProcessPoolExecutor(max_workers=min(workers, len(args)),
+            with one_thread_children(), ProcessPoolExecutor(max_workers=min(workers, len(args)),
                                                              mp_context=mp.get_context("spawn")) as pool:
                 pf = {pool.submit(run_log, a[0], a[1], params, force): i for i, a in enumerate(args)}
                 for fut in completed(pf):
@@ -1012,7 +992,7 @@ def run_distances(folders: Sequence[str], out: str | Path, key: str, params: Run
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        with _one_thread_children(), ProcessPoolExecutor(max_workers=workers,
+        with one_thread_children(), ProcessPoolExecutor(max_workers=workers,
                                                          mp_context=mp.get_context("spawn")) as pool:
             vals = [v for r in pool.map(distance_block, [list(folders)] * len(blocks), [index] * len(blocks), blocks,
                                         [params] * len(blocks)) for v in r]

@@ -12,8 +12,9 @@ from .app import app, handled, warn
 @app.command("learn-actions")
 @handled
 def learn_actions_cmd(
-    logs: list[Path] = typer.Argument(..., help="babbling logs (simulated MCAP), folders of them, or folders of "
-                                               "a log's artifacts (holding its scans.parquet)"),
+    logs: list[Path] = typer.Argument(..., help="babbling logs (simulated MCAP, or ROS 1 / ROS 2 with velocity "
+                                               "commands), folders of them, or folders of a log's artifacts "
+                                               "(holding its scans.parquet)"),
     out: Path = typer.Option(..., "--out", "-o", help="the actions JSON to write"),
     utility: str = typer.Option("u", "--utility", help="utility function: u, u_no_repeatability, f_measure, "
                                                         "accuracy, weighted_accuracy (§6.7.2)"),
@@ -21,13 +22,17 @@ def learn_actions_cmd(
                                                   "--out)"),
     force: bool = typer.Option(False, "--force", help="overwrite --out and recompute every log's artifacts in --work"),
     workers: int = typer.Option(1, "--workers", help="processes for the percepts: a log each, or one log's trials"),
+    command_topic: str = typer.Option("", "--command-topic", help="ROS logs: the velocity-command topic (Twist or "
+                                                                  "TwistStamped; default: the only one, or /cmd_vel)"),
+    trial_gap: float = typer.Option(5.0, "--trial-gap", help="ROS logs: seconds without a command that end a trial"),
 ) -> None:
     """Run ingest → individuate → track → percepts on each log, learn the object's actions from the
     concatenated percepts and write them; print them laid out like Fig. 6.2."""
-    from stages.filters import learn_from_logs
+    from stages.filters import FilterParams, learn_from_logs
     from stages.learn_actions import render_actions
 
-    res = learn_from_logs(logs, out, work=work, utility=utility, force=force, workers=workers)
+    fp = FilterParams(command_topic=command_topic, trial_gap_s=trial_gap)
+    res = learn_from_logs(logs, out, work=work, utility=utility, force=force, workers=workers, filter_params=fp)
     for n in res.notes:
         typer.echo(n)
     for u in res.unlearned:

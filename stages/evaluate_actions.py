@@ -17,7 +17,7 @@ import pyarrow as pa
 
 from .artifacts import atomic_path, make_folder, write_results_json
 from .errors import InputError
-from .evaluate import section, section_folders  # noqa: F401
+from .evaluate import check_simulated, section, section_folders  # noqa: F401
 
 # ---------------------------------------------------------------------------------------------
 # the actions section (thesis §6.5, Fig. 6.2, §6.7.2 Table 6.3)
@@ -492,6 +492,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     logs = {int(seeds[0]): src} if one else {s: src / f"babbling_seed{s}.mcap" for s in seeds}
     for p in logs.values():          # before any work
         if one or p.exists():
+            check_simulated(p, "the actions section")    # adequacy is judged against the simulator's physics
             check_babbling_log(p)
     sec_dir, work = section_folders("actions", out, work, force)
     if not one:

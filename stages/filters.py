@@ -85,6 +85,16 @@ is the command in effect (the log's ``active_v``, ``active_w``) at the interval'
 δ_t = f_{t+1} − f_t is paired with the command that produced it. ``segment`` is the trial number
 (from the ``place`` events of ``/events``); steps before the first trial (the empty-room spin) are
 dropped.
+
+ROS logs
+--------
+A ROS 1 bag or ROS 2 log of a robot driven by velocity commands is read too (:func:`ros_log_inputs`,
+:mod:`stages.readers.commands`): v and ω from ``geometry_msgs/Twist`` (or ``TwistStamped``) on
+``command_topic``, on the scans' clock, each held until the next; the trials are the runs of commands
+without a pause of more than ``trial_gap_s``, and since nothing tells where the object was set down,
+the seed tracker may appear anywhere in its trial and the chain is followed back from it as well as
+forward. The object names no catalogue model, so location(τ) is the snapshot's centre and heading(τ) ⊥.
+``commands_source`` in the artifact's metadata says which topic and clock were used.
 """
 
 from __future__ import annotations
@@ -175,6 +185,11 @@ class FilterParams:
     localise_bv_tolerance: float = field(1e-4, unit="m²", lo=0.0, hi=1.0,
                                          doc="fixes whose BV is within this of the least are told apart by the "
                                              "range fit (ours; one 1 cm error vector)")
+    command_topic: str = field("", doc="ROS logs: the velocity-command topic (geometry_msgs Twist or "
+                               "TwistStamped); empty: the only one, or /cmd_vel among several")
+    trial_gap_s: float = field(5.0, unit="s", lo=0.0, hi=1e6,
+                               doc="ROS logs: a pause of more than this in the commands ends a trial (ours; "
+                                   "a ROS log has no trial markers)")
 
     def __post_init__(self) -> None:
         validate(self)
@@ -206,11 +221,15 @@ def object_shape(name: str) -> ObjectShape:
 
 @dataclass
 class Trials:
-    """The experimenter's trials: ``number`` (k,), ``start_ns`` and ``end_ns`` (k,) log times."""
+    """The experimenter's trials: ``number`` (k,), ``start_ns`` and ``end_ns`` (k,) log times.
+    ``placed_at_start``: the object was set down in view as each trial began (a simulated log's
+    ``place`` events), so the seed tracker shows up within ``start_window_s``; False (a ROS log,
+    whose trials are cut at pauses in the commands) lets the seed show up anywhere in the trial."""
 
     number: np.ndarray
     start_ns: np.ndarray
     end_ns: np.ndarray
+    placed_at_start: bool = True
 
 
 @dataclass
@@ -276,11 +295,12 @@ def axis_theta(xs: np.ndarray, ys: np.ndarray) -> float:
 
 def object_chain(snap_scan: np.ndarray, snap_tracker: np.ndarray, snap_time_ns: np.ndarray,
                  snap_xy: np.ndarray, snap_radius: np.ndarray, start_ns: int, end_ns: int,
-                 params: FilterParams) -> dict[int, int]:
+                 params: FilterParams, placed_at_start: bool = True) -> dict[int, int]:
     """The trackers following the object in one trial: ``{scan_index: row of the snapshot}``.
 
     Arrays describe the snapshots (one row each): scan index, tracker id (−1 untracked), log time
-    (ns), centre (n, 2) m, radius m. The rule is the module docstring's (no ground truth).
+    (ns), centre (n, 2) m, radius m. The rule is the module docstring's (no ground truth); without
+    ``placed_at_start`` the seed is the tracker with most snapshots in the whole trial.
     """
     inw = (snap_time_ns >= start_ns) & (snap_time_ns < end_ns) & (snap_tracker >= 0) & \
         (snap_radius <= params.max_radius)
@@ -294,12 +314,26 @@ def object_chain(snap_scan: np.ndarray, snap_tracker: np.ndarray, snap_time_ns: 
     first_t = np.array([snap_time_ns[g[0]] for g in groups])
     first_scan = np.array([snap_scan[g[0]] for g in groups])
     size = np.array([g.size for g in groups])
-    seeds = np.flatnonzero(first_t <= start_ns + int(params.start_window_s * 1e9))
+    seeds = np.flatnonzero(first_t <= start_ns + int(params.start_window_s * 1e9)) if placed_at_start \
+        else np.arange(len(groups))
     if seeds.size == 0:
         return {}
     cur = int(seeds[np.argmax(size[seeds])])
     out: dict[int, int] = {}
     used = {cur}
+    if not placed_at_start:   # the object was in view before the seed too: follow the chain back
+        last_scan_of = np.array([snap_scan[g[-1]] for g in groups])
+        k = cur
+        while True:
+            first_xy = snap_xy[groups[k][0]]
+            cand = [j for j in range(len(groups)) if j not in used and last_scan_of[j] < first_scan[k] and
+                    float(np.hypot(*(snap_xy[groups[j][-1]] - first_xy))) <= params.chain_gate]
+            if not cand:
+                break
+            k = max(cand, key=lambda j: (last_scan_of[j], size[j]))
+            used.add(k)
+            for r in groups[k]:
+                out.setdefault(int(snap_scan[r]), int(r))
     while True:
         g = groups[cur]
         for r in g:
@@ -440,7 +474,7 @@ def compute_percepts(scans: pa.Table, snaps: pa.Table, tracks: pa.Table, command
     # the object per trial
     chain: dict[int, int] = {}
     for a, b in zip(trials.start_ns, trials.end_ns):
-        chain.update(object_chain(s_scan, tr_of, s_time, s_xy, s_rad, int(a), int(b), p))
+        chain.update(object_chain(s_scan, tr_of, s_time, s_xy, s_rad, int(a), int(b), p, trials.placed_at_start))
     nan2 = np.full((T, 2), np.nan)
     dist, ang, oth = np.full(T, np.nan), np.full(T, np.nan), np.full(T, np.nan)
     loc, valid, trk = nan2.copy(), np.zeros(T, bool), np.full(T, -1, np.int64)
@@ -518,7 +552,47 @@ def concat_percepts(tables: Sequence[pa.Table]) -> pa.Table:
 # Reading the log: trials, commands, mount
 # --------------------------------------------------------------------------------------------------
 
-def read_log_inputs(log: str | Path) -> tuple[Trials, Commands, tuple[float, float, float] | None]:
+SIM_COMMANDS = "/cmd (the command in effect, recorded by `opal simulate`); trials from /events"
+ROS_COMMANDS = ("{topic} ({msgtype}: linear.x as v, angular.z as omega; {clock}); one trial per run of commands "
+                "without a pause of more than {gap:g} s")
+
+
+def read_log_inputs(log: str | Path, params: FilterParams | None = None
+                    ) -> tuple[Trials, Commands, tuple[float, float, float] | None, str]:
+    """The trials, the commands in effect, the base→laser mount and where the commands came from
+    (for the artifact's metadata), of a simulated babbling log (``/events``, ``/cmd``, ``/tf``) or a
+    ROS 1 / ROS 2 log (:func:`ros_log_inputs`)."""
+    from .readers import detect_format
+
+    if detect_format(log) in ("ros1", "ros2"):
+        return ros_log_inputs(log, params or FilterParams())
+    return (*sim_log_inputs(log), SIM_COMMANDS)
+
+
+def ros_log_inputs(log: str | Path, params: FilterParams
+                   ) -> tuple[Trials, Commands, tuple[float, float, float] | None, str]:
+    """:func:`read_log_inputs` of a ROS log: its velocity commands
+    (:func:`stages.readers.commands.read_ros_commands`), cut into trials wherever they pause for more
+    than ``trial_gap_s``, each trial running from its first command to one command period after its
+    last; the object may come into view anywhere in a trial (``placed_at_start`` False)."""
+    from .readers.commands import read_ros_commands
+
+    rc = read_ros_commands(log, params.command_topic)
+    t = rc.time_ns
+    cut = np.flatnonzero(np.diff(t) > int(params.trial_gap_s * 1e9)) + 1
+    first, last = np.r_[0, cut], np.r_[cut, t.size] - 1
+    dt = np.diff(t)
+    inside = dt[dt <= int(params.trial_gap_s * 1e9)]
+    period = int(np.median(inside)) if inside.size else int(params.step_s * 1e9)
+    trials = Trials(np.arange(1, first.size + 1, dtype=np.int64), t[first].astype(np.int64),
+                    (t[last] + max(period, 1)).astype(np.int64), placed_at_start=False)
+    clock = ("stamped" if rc.msgtype.endswith("TwistStamped") else
+             f"log time − {rc.clock_offset_ns / 1e9:.6g} s, the scans' median log-time lead over their stamps")
+    src = ROS_COMMANDS.format(topic=rc.topic, msgtype=rc.msgtype, clock=clock, gap=params.trial_gap_s)
+    return trials, Commands(t, rc.v, rc.omega), rc.mount, src
+
+
+def sim_log_inputs(log: str | Path) -> tuple[Trials, Commands, tuple[float, float, float] | None]:
     """The trials (``/events``), the commands in effect (``/cmd``) and the base→laser mount (``/tf``)
     of a simulated babbling log."""
     from . import mcap_io
@@ -576,9 +650,9 @@ def percepts_of_folder(folder: Path, log: Path, params: FilterParams | None = No
 
 
 def _percepts(folder: Path, log: Path, p: FilterParams, workers: int = 1
-              ) -> tuple[pa.Table, tuple[float, float, float] | None, str | None]:
-    """The percepts of a prepared folder, the log's base→laser mount and the object localised
-    against (None: the snapshot's centre stands in), each log input read once."""
+              ) -> tuple[pa.Table, tuple[float, float, float] | None, str | None, str]:
+    """The percepts of a prepared folder, the log's base→laser mount, the object localised
+    against (None: the snapshot's centre stands in) and the commands' source, each log input read once."""
     from .individuate import read_snapshots
     from .ingest import read_scans
     from .track import read_tracks
@@ -587,11 +661,11 @@ def _percepts(folder: Path, log: Path, p: FilterParams, workers: int = 1
                                                           "angle_min", "angle_increment", "ranges"])
     snaps = read_snapshots(folder / "snapshots.parquet", columns=["snapshot_id", "scan_index", "time_ns", "center_x",
                                                                    "center_y", "radius", "beams", "xs", "ys"])
-    trials, commands, mount = read_log_inputs(log)
+    trials, commands, mount, source = read_log_inputs(log, p)
     name = babbling_object(log) if p.location_from == "shape_model" else None
     shape = object_shape(name) if name else None
     return (compute_percepts(scans, snaps, read_tracks(folder), commands, trials, mount, p, shape, workers),
-            mount, name)
+            mount, name, source)
 
 
 def babbling_params(log: str | Path) -> dict[str, Any]:
@@ -603,8 +677,13 @@ def babbling_params(log: str | Path) -> dict[str, Any]:
 
 def babbling_object(log: str | Path) -> str | None:
     """The catalogue name of the object babbled with (the log's ``opal`` metadata, ``babbling.object``),
-    or None: which object the experimenter set down, so that its shape model can be localised against."""
+    or None: which object the experimenter set down, so that its shape model can be localised against.
+    A ROS log names none (its object is not in our catalogue): the snapshot's centre stands in."""
+    from .readers import detect_format
+
     try:
+        if detect_format(log) != "sim_mcap":
+            return None
         name = babbling_params(log).get("object")
     except (InputError, ValueError, AttributeError):  # no metadata: the snapshot's centre stands in (recorded)
         return None
@@ -658,18 +737,37 @@ def has_trials(log: str | Path) -> bool:
     return {"/cmd", "/events"} <= (topics or set()) and (trials or 0) > 0
 
 
-def check_babbling_log(log: str | Path) -> None:
+def check_ros_babbling_log(log: Path, command_topic: str = "") -> None:
+    """Raise :class:`InputError` naming ``log`` unless the ROS log has a velocity-command topic
+    (:func:`stages.readers.commands.pick_command_topic`), from its summary or index; a log cut off
+    before either is taken, and its messages tell later."""
+    from .readers.commands import log_topics, pick_command_topic
+
+    _, topics = log_topics(log)
+    if topics is not None:
+        pick_command_topic(log, topics, command_topic)
+
+
+def check_babbling_log(log: str | Path, command_topic: str = "") -> None:
     """Raise :class:`InputError` naming ``log`` unless it can be a babbling log: an MCAP recorded by
-    `opal simulate` with its motor commands (``/cmd``) and trials (``/events``). Cheap (the format from
-    the file's head, the channels and the scenario from the MCAP summary, :func:`_babbling_summary`);
-    what the messages hold is checked when they are read (:func:`read_log_inputs`)."""
+    `opal simulate` with its motor commands (``/cmd``) and trials (``/events``), or a ROS 1 / ROS 2 log
+    with a velocity-command topic (``command_topic``, or the one there). Cheap (the format from the
+    file's head, the channels and the scenario from the MCAP summary, :func:`_babbling_summary`, a bag's
+    index); what the messages hold is checked when they are read (:func:`read_log_inputs`)."""
     from .mcap_io import opal_metadata
-    from .readers import require_simulated
+    from .readers import FORMAT_NAMES, detect_format
 
     need = ("learning actions needs the motor commands (/cmd) and the trials (/events) that `opal simulate` "
             "records")
     p = Path(log)
-    require_simulated(p, f"not a babbling log: {need}")
+    fmt = detect_format(p)
+    if fmt in ("ros1", "ros2"):
+        check_ros_babbling_log(p, command_topic)
+        return
+    if fmt != "sim_mcap":
+        raise InputError(f"{p}: a {FORMAT_NAMES.get(fmt, fmt)}, not a babbling log: learning actions needs motor "
+                         "commands, which a CARMEN log does not record (a ROS log's velocity commands, or "
+                         "/cmd of `opal simulate`, are read)")
     try:
         topics, trials = _babbling_summary(p)
     except Exception as err:  # noqa: BLE001 - the mcap library raises several kinds on a bad file
@@ -688,7 +786,7 @@ def write_percepts(folder: str | Path, log: str | Path, dest: str | Path, params
     processes localising its trials (:func:`compute_percepts`)."""
     p = params or FilterParams()
     folder, log = Path(folder), Path(log)
-    table, mount, name = _percepts(folder, log, p, workers)
+    table, mount, name, commands = _percepts(folder, log, p, workers)
     loc_src, head_src = location_sources(name)
     write_table(table, dest, PERCEPTS_SCHEMA, "percepts", params=to_dict(p), source={"log": str(log)},
                 extra={"robot_pose": ROBOT_POSE_BASE if mount is not None else ROBOT_POSE_LASER,
@@ -696,7 +794,7 @@ def write_percepts(folder: str | Path, log: str | Path, dest: str | Path, params
                        "location_source": loc_src, "heading_source": head_src,
                        "localised": int(np.sum(np.isfinite(table["heading"].combine_chunks().flatten()
                                                            .to_numpy(zero_copy_only=False))) // 2),
-                       "object_theta_source": OBJECT_THETA_SOURCE,
+                       "object_theta_source": OBJECT_THETA_SOURCE, "commands_source": commands,
                        "steps": table.num_rows, "perceived": int(np.sum(table["valid"].to_numpy()))},
                 force=True)
     return Path(dest)
@@ -835,6 +933,7 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     base = Path(work) if work is not None else dest.parent / (dest.stem + "-work")
     if not logs:
         raise ParameterError("no logs given")
+    cmd_topic = filter_params.command_topic if filter_params is not None else ""
     # every log checked before any work, so a wrong one costs nothing; a folder without a scan table
     # is a folder of logs (as opal run takes it): its other logs are left out, a named one is refused
     given: list[tuple[Path, bool]] = []
@@ -847,7 +946,7 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
             found, why = [], []
             for q in find_logs([lp]):
                 try:
-                    check_babbling_log(q)
+                    check_babbling_log(q, cmd_topic)
                     found.append((q, True))
                 except InputError as err:
                     why.append(str(err))
@@ -857,7 +956,7 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
             refused += why
         else:
             one = is_log(lp)
-            check_babbling_log(lp if one else log_of_folder(lp))
+            check_babbling_log(lp if one else log_of_folder(lp), cmd_topic)
             given.append((lp, one))
     jobs = []
     stems: dict[str, int] = {}

@@ -156,10 +156,14 @@ def _listing(folder: Path) -> set[str]:
     return {str(p.relative_to(folder)) for p in folder.rglob("*")}
 
 
-@pytest.mark.parametrize("name, kind", [("leg_tracker/positive_1_sequence.bag", "a ROS 1 bag"),
-                                        ("ros2/demo_stationary_simple_environment", "a ROS 2 MCAP log"),
-                                        ("carmen/intel-corrected.log.gz", "a CARMEN log")])
-def test_cli_refuses_a_real_log_before_any_work(name: str, kind: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize("name, why", [
+    ("leg_tracker/positive_1_sequence.bag", "no velocity-command topic (geometry_msgs/msg/Twist or TwistStamped): "
+                                            "not a babbling log"),
+    ("ros2/demo_stationary_simple_environment", "no velocity-command topic (geometry_msgs/msg/Twist or "
+                                                "TwistStamped): not a babbling log"),
+    ("carmen/intel-corrected.log.gz", "a CARMEN log, not a babbling log: learning actions needs motor commands")])
+def test_cli_refuses_a_real_log_before_any_work(name: str, why: str, tmp_path: Path) -> None:
+    """The real logs hold no motor commands (ROS logs with velocity commands are read: test_learn_actions_ros)."""
     from tests.conftest import REAL
 
     log = REAL / name
@@ -170,7 +174,7 @@ def test_cli_refuses_a_real_log_before_any_work(name: str, kind: str, tmp_path: 
     out = tmp_path / "a.json"
     r = runner.invoke(app, ["learn-actions", str(log), "--out", str(out)])
     assert r.exit_code == 2
-    assert f"{log}: {kind}, not a babbling log" in r.output and "/cmd" in r.output
+    assert f"{log}: {why}" in " ".join(r.output.split())
     assert "Traceback" not in r.output
     assert not out.exists() and not (tmp_path / "a-work").exists()   # nothing ran
     assert _listing(folder) == before          # a rosbag2 folder is a log, never written into

@@ -4,7 +4,6 @@ and ROS 2 copies of the demo giving the same table, every bad-input path, and th
 
 from __future__ import annotations
 
-import dataclasses
 import gzip
 import math
 import shutil
@@ -22,6 +21,8 @@ from stages.ingest import IngestParams, ingest, read_scans
 from stages.readers import detect_format
 from stages.readers.ros2 import laserscan_cdr, tfmessage_cdr
 from stages.readers.tf import TfTree, parse_pose_spec
+from tests.stages.ros_babbling import to_ros1 as _to_ros1
+from tests.stages.ros_babbling import write_ros2
 
 REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
 DEMO_BAG = REAL / "leg_tracker" / "demo_stationary_simple_environment.bag"
@@ -261,26 +262,6 @@ def odom_msg(ts2, t_ns: int, frame: str, child: str, x: float, y: float, yaw: fl
                                                          covariance=np.zeros(36)))
 
 
-def write_ros2(path: Path, ts2, messages, little_endian: bool = True) -> Path:
-    """An MCAP of (topic, log_time_ns, msg) in order, as rosbag2 writes it."""
-    from mcap.writer import Writer
-
-    with path.open("wb") as fh:
-        w = Writer(fh)
-        w.start(profile="ros2", library="opal tests")
-        schemas: dict[str, int] = {}
-        channels: dict[str, int] = {}
-        for topic, t, msg in messages:
-            name = msg.__msgtype__
-            if name not in schemas:
-                schemas[name] = w.register_schema(name, "ros2msg", b"")
-            if topic not in channels:
-                channels[topic] = w.register_channel(topic, "cdr", schemas[name])
-            w.add_message(channels[topic], t, bytes(ts2.serialize_cdr(msg, name, little_endian=little_endian)), t)
-        w.finish()
-    return path
-
-
 T0 = 1_700_000_000_000_000_000
 S = 100_000_000  # 0.1 s
 
@@ -450,18 +431,6 @@ def test_zero_byte_files(tmp_path: Path):
 
 # ---------------------------------------------------------------------------------------------
 # ROS 1 with tf: a bag written here from the ROS 2 freiburg twin
-
-
-def _to_ros1(obj, ts1):
-    if hasattr(obj, "__msgtype__"):
-        cls = ts1.types[obj.__msgtype__]
-        kw = {f.name: _to_ros1(getattr(obj, f.name), ts1) for f in dataclasses.fields(cls) if hasattr(obj, f.name)}
-        if "seq" in {f.name for f in dataclasses.fields(cls)}:
-            kw["seq"] = 0
-        return cls(**kw)
-    if isinstance(obj, list):
-        return [_to_ros1(o, ts1) for o in obj]
-    return obj
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,302 @@
+"""Motor commands of a ROS 1 bag or a ROS 2 MCAP log: what `opal learn-actions` needs besides the scans.
+
+A babbling robot under ROS is driven by velocity commands, ``geometry_msgs/Twist`` (or
+``TwistStamped``) on a topic such as ``/cmd_vel``; the learner reads ``linear.x`` as v (m/s) and
+``angular.z`` as ω (rad/s), the thesis's two motor components (§6.5). Rules (ours):
+
+* the topic is ``command_topic``, or the only Twist/TwistStamped topic of the log, or ``/cmd_vel``
+  among several (otherwise an error listing them);
+* a command holds from its time until the next one (as a robot's base controller applies it);
+* a ``TwistStamped`` is timed by its header stamp (its log time when the stamp is zero). A ``Twist``
+  has no stamp, so it is timed by its log time moved onto the scans' clock: the scan table times
+  scans by their header stamps, and the median of (log time − stamp) over the log's LaserScan
+  messages is subtracted (0 when the scans' stamps are zero). A bag recorded live has that offset
+  near the transport latency; one replayed with simulated time, or recorded with a skewed clock,
+  has it large, and it must be removed for each step's change to be paired with its command;
+* the base→laser mount is read from ``/tf_static``: the chain of static transforms from
+  ``base_link`` (or ``base_footprint``) to the scans' frame, or None when the log has none (the
+  percepts then take the laser's pose as the robot's, and say so).
+
+Everything is decoded by hand with ``struct`` (CDR for ROS 2, the ROS 1 serialisation for bags), as
+:mod:`.ros2` and :mod:`.ros1` do for the scans; each message is a few dozen bytes.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from . import LASERSCAN, TF_TYPES, _same_topic, _topic_list, detect_format, normalize_msgtype, rosbag2_files
+
+TWIST = "geometry_msgs/msg/Twist"
+TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
+COMMAND_TYPES = (TWIST, TWIST_STAMPED)
+DEFAULT_COMMAND_TOPIC = "/cmd_vel"
+BASE_FRAMES = ("base_link", "base_footprint")
+TF_STATIC_TOPIC = "/tf_static"
+
+
+@dataclass
+class RosCommands:
+    """The velocity commands of a ROS log on the scans' clock: ``time_ns`` (n,) sorted, ``v`` (n,) m/s,
+    ``omega`` (n,) rad/s; the ``topic`` and its ``msgtype``; ``clock_offset_ns`` subtracted from the
+    log times of unstamped commands; ``mount`` base→laser (x, y, θ) from /tf_static or None."""
+
+    time_ns: np.ndarray
+    v: np.ndarray
+    omega: np.ndarray
+    topic: str
+    msgtype: str
+    clock_offset_ns: int
+    mount: tuple[float, float, float] | None
+
+
+def _ros2_topics(path: Path) -> dict[str, str] | None:
+    from .ros2 import mcap_topics
+
+    out: dict[str, str] = {}
+    for f in (rosbag2_files(path) if path.is_dir() else [path]):
+        t = mcap_topics(f)
+        if t is None:
+            return None
+        out.update({k: normalize_msgtype(schema) for k, (schema, _enc) in t.items()})
+    return out
+
+
+def _ros1_topics(path: Path) -> dict[str, str] | None:
+    from rosbags.rosbag1 import Reader
+
+    reader = Reader(path)
+    try:
+        reader.open()
+    except Exception:  # noqa: BLE001 - no readable index (a cut-off bag): unknown until walked
+        return None
+    try:
+        return {c.topic: normalize_msgtype(c.msgtype) for c in reader.connections}
+    finally:
+        reader.close()
+
+
+def log_topics(path: str | Path) -> tuple[str, dict[str, str] | None]:
+    """``(format, topic → message type)`` of a ROS log, from its summary or index (cheap); the topics are
+    None when the file has neither (cut off) and only a walk would tell."""
+    p = Path(path)
+    fmt = detect_format(p)
+    if fmt == "ros2":
+        return fmt, _ros2_topics(p)
+    if fmt == "ros1":
+        return fmt, _ros1_topics(p)
+    return fmt, None
+
+
+def command_topics(topics: dict[str, str]) -> list[str]:
+    """The topics of velocity-command type (Twist, TwistStamped), sorted."""
+    return sorted(t for t, ty in topics.items() if ty in COMMAND_TYPES)
+
+
+def pick_command_topic(path: Path, topics: dict[str, str], want: str = "") -> str:
+    """The command topic of a log whose ``topics`` are known (see the module docstring); InputError
+    naming the file and what is there otherwise."""
+    cmds = command_topics(topics)
+    if want:
+        for t, ty in topics.items():
+            if _same_topic(t, want):
+                if ty not in COMMAND_TYPES:
+                    raise InputError(f"{path}: command topic {t} is {ty or 'of unknown type'}, not "
+                                     f"geometry_msgs/msg/Twist or TwistStamped")
+                return t
+        raise InputError(f"{path}: no command topic {want}; velocity-command topics there: "
+                         f"{', '.join(cmds) or 'none'}")
+    if len(cmds) == 1:
+        return cmds[0]
+    for t in cmds:
+        if _same_topic(t, DEFAULT_COMMAND_TOPIC):
+            return t
+    if not cmds:
+        raise InputError(f"{path}: no velocity-command topic (geometry_msgs/msg/Twist or TwistStamped): not a "
+                         f"babbling log (learning actions needs the motor commands); topics there: "
+                         f"{_topic_list(topics)}")
+    raise InputError(f"{path}: several velocity-command topics ({', '.join(cmds)}): choose one with "
+                     f"--command-topic")
+
+
+# --- the messages -------------------------------------------------------------------------------
+
+def _ros2_messages(path: Path, wanted: set[str]) -> Iterator[tuple[str, str, int, bytes, str]]:
+    """``(topic, message type, log time ns, bytes, message definition)`` of the ``wanted`` topics."""
+    from ..mcap_io import McapReader
+
+    for f in (rosbag2_files(path) if path.is_dir() else [path]):
+        reader = McapReader(f)
+        info = reader.info
+        for ch, log_t, data in reader.messages():
+            if ch.topic not in wanted:
+                continue
+            schema = info.schemas.get(ch.schema_id)
+            yield ch.topic, normalize_msgtype(schema.name if schema is not None else ""), log_t, bytes(data), ""
+
+
+def _ros1_messages(path: Path, wanted: set[str]) -> Iterator[tuple[str, str, int, bytes, str]]:
+    """As :func:`_ros2_messages`, for a ROS 1 bag (its index, or a walk of its records without one)."""
+    from rosbags.rosbag1 import Reader
+
+    from ..ingest import IngestReport
+    from .ros1 import BagWalk, _rosbags_messages
+
+    reader = Reader(path)
+    try:
+        reader.open()
+    except Exception:  # noqa: BLE001 - no readable index: walk the records (every complete message)
+        for c, t, raw in BagWalk(path):
+            if c.topic in wanted:
+                yield c.topic, normalize_msgtype(c.msgtype), t, bytes(raw), c.msgdef
+        return
+    try:
+        conns = [c for c in reader.connections if c.topic in wanted]
+        for c, t, raw in _rosbags_messages(reader, conns, IngestReport()):
+            yield c.topic, normalize_msgtype(c.msgtype), t, bytes(raw), c.msgdef.data
+    finally:
+        reader.close()
+
+
+def twist_cdr(b: bytes, stamped: bool) -> tuple[int, float, float]:
+    """``(stamp ns or 0, linear.x, angular.z)`` of a CDR Twist / TwistStamped (ROS 2)."""
+    from .ros2 import _Cdr
+
+    c = _Cdr(b)
+    t = 0
+    if stamped:
+        t = c.stamp()
+        c.string()
+    vals = c.doubles(6)
+    return t, vals[0], vals[5]
+
+
+_U32x3 = struct.Struct("<3I")
+_U32 = struct.Struct("<I")
+_SIX = struct.Struct("<6d")
+
+
+def twist_ros1(b: bytes, stamped: bool) -> tuple[int, float, float]:
+    """``(stamp ns or 0, linear.x, angular.z)`` of a ROS 1 Twist / TwistStamped (little-endian, no padding)."""
+    o, t = 0, 0
+    if stamped:
+        _seq, sec, nsec = _U32x3.unpack_from(b, 0)
+        (ln,) = _U32.unpack_from(b, 12)
+        t, o = sec * 1_000_000_000 + nsec, 16 + ln
+    vals = _SIX.unpack_from(b, o)
+    return t, vals[0], vals[5]
+
+
+def _scan_stamp(b: bytes, fmt: str) -> tuple[int, str]:
+    if fmt == "ros2":
+        from .ros2 import laserscan_cdr
+
+        t, frame, *_ = laserscan_cdr(b)
+    else:
+        from .ros1 import laserscan_ros1
+
+        t, frame, *_ = laserscan_ros1(b)
+    return t, frame.decode("utf-8", "replace").strip().lstrip("/")
+
+
+def _static_edges(b: bytes, fmt: str, msgtype: str, msgdef: str) -> list[tuple[str, str, float, float, float]]:
+    if fmt == "ros2":
+        from .ros2 import tfmessage_cdr
+
+        items = tfmessage_cdr(b)
+    else:
+        from .ros1 import _Decoder, tf_items
+
+        try:
+            items = tf_items(_Decoder().decode(b, msgtype, msgdef))
+        except ValueError:
+            raise
+        except Exception as err:  # noqa: BLE001 - rosbags' deserialisers on bad bytes
+            raise ValueError(f"{type(err).__name__}: {err}") from err
+    return [(p.strip().lstrip("/"), c.strip().lstrip("/"), x, y, th) for _, p, c, x, y, th in items]
+
+
+def static_mount(edges: dict[str, tuple[str, float, float, float]], laser_frame: str
+                 ) -> tuple[float, float, float] | None:
+    """The pose (x, y, θ) of ``laser_frame`` in the first of :data:`BASE_FRAMES` that the static
+    ``edges`` (child → (parent, x, y, θ)) reach going up from it; None if none does."""
+    x, y, th = 0.0, 0.0, 0.0
+    frame, seen = laser_frame, set()
+    while frame not in BASE_FRAMES:
+        if frame in seen or frame not in edges:
+            return None
+        seen.add(frame)
+        parent, px, py, pth = edges[frame]
+        c, s = math.cos(pth), math.sin(pth)     # pose in parent = parent→child ∘ pose in child
+        x, y, th = px + c * x - s * y, py + s * x + c * y, pth + th
+        frame = parent
+    return x, y, (th + math.pi) % (2 * math.pi) - math.pi
+
+
+def read_ros_commands(path: str | Path, command_topic: str = "") -> RosCommands:
+    """The velocity commands of a ROS 1 bag or ROS 2 log on the scans' clock, and the base→laser mount
+    (see the module docstring). InputError naming the file for a log without commands or with
+    malformed ones."""
+    p = Path(path)
+    fmt, topics = log_topics(p)
+    if fmt not in ("ros1", "ros2"):
+        raise InputError(f"{p}: not a ROS log")
+    walk = _ros2_messages if fmt == "ros2" else _ros1_messages
+    if topics is None:   # cut off: learn the types as the messages come
+        topics = {t: ty for t, ty, *_ in walk(p, _AnyTopic())}
+    topic = pick_command_topic(p, topics, command_topic)
+    scan_topics = {t for t, ty in topics.items() if ty == LASERSCAN}
+    static = {t for t, ty in topics.items() if ty in TF_TYPES and _same_topic(t, TF_STATIC_TOPIC)}
+    ct, cv, cw, stamped_t = [], [], [], []
+    offsets: list[int] = []
+    frames: dict[str, int] = {}
+    edges: dict[str, tuple[str, float, float, float]] = {}
+    stamped = topics[topic] == TWIST_STAMPED
+    decode = twist_cdr if fmt == "ros2" else twist_ros1
+    for t, ty, log_t, raw, msgdef in walk(p, {topic} | scan_topics | static):
+        try:
+            if t == topic:
+                stamp, v, w = decode(raw, stamped)
+                ct.append(log_t)
+                stamped_t.append(stamp)
+                cv.append(v)
+                cw.append(w)
+            elif t in scan_topics:
+                stamp, frame = _scan_stamp(raw, fmt)
+                if stamp:
+                    offsets.append(log_t - stamp)
+                frames[frame] = frames.get(frame, 0) + 1
+            else:
+                for parent, child, x, y, th in _static_edges(raw, fmt, ty, msgdef):
+                    edges.setdefault(child, (parent, x, y, th))
+        except (ValueError, IndexError, struct.error, UnicodeDecodeError) as err:
+            raise InputError(f"{p}: malformed {t} message at log time {log_t} ns ({err})") from err
+    if not ct:
+        raise InputError(f"{p}: no messages on the command topic {topic}: not a babbling log (learning actions "
+                         "needs the motor commands)")
+    offset = int(np.median(offsets)) if offsets else 0
+    tn = np.asarray(stamped_t, dtype=np.int64)
+    times = np.where(tn > 0, tn, np.asarray(ct, dtype=np.int64) - offset)
+    v, w = np.asarray(cv, dtype=np.float64), np.asarray(cw, dtype=np.float64)
+    bad = ~(np.isfinite(v) & np.isfinite(w))
+    if bad.all():
+        raise InputError(f"{p}: every command on {topic} is NaN or infinite")
+    keep = ~bad
+    order = np.argsort(times[keep], kind="stable")
+    laser = max(frames, key=frames.__getitem__) if frames else ""
+    return RosCommands(times[keep][order], v[keep][order], w[keep][order], topic, topics[topic], offset,
+                       static_mount(edges, laser) if laser else None)
+
+
+class _AnyTopic(set):
+    """Every topic is wanted (a cut-off log whose topics are learned by walking it)."""
+
+    def __contains__(self, item: object) -> bool:
+        return True

@@ -1,0 +1,182 @@
+"""`opal learn-actions` on ROS logs: velocity commands (geometry_msgs Twist / TwistStamped) read from a
+ROS 2 MCAP or a ROS 1 bag, put on the scans' clock, cut into trials at pauses; the percepts equal those
+of the simulated log the ROS log was rewritten from (tests/stages/ros_babbling.py)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+from typer.testing import CliRunner
+
+from opal_cli.main import app
+from stages.errors import InputError
+from stages.filters import FilterParams, extract_percepts, percepts_metadata, read_percepts, sim_log_inputs
+from stages.readers.commands import pick_command_topic, read_ros_commands, static_mount, twist_cdr, twist_ros1
+from tests.stages.ros_babbling import EPOCH_NS, convert
+from tests.stages.test_learn_actions_cli import _log, _scenario
+
+runner = CliRunner()
+S = 10**9
+
+
+@pytest.fixture(scope="module")
+def one_trial(tmp_path_factory) -> tuple[Path, Path]:
+    """A simulated log of one 40 s trial and its folder."""
+    tmp = tmp_path_factory.mktemp("ros_babble")
+    sc = _scenario(tmp, "one", trials=1, trial_duration=40.0)
+    return _log(tmp, sc, 1, 56.0), tmp
+
+
+def _percepts(log: Path, tmp: Path, name: str, **kw) -> pa.Table:
+    fp = FilterParams(location_from="snapshot_centre", **kw)
+    return read_percepts(extract_percepts(log, tmp / f"{name}.parquet", fp, work=tmp / f"work_{name}", force=True))
+
+
+@pytest.fixture(scope="module")
+def sim_percepts(one_trial) -> pa.Table:
+    log, tmp = one_trial
+    return _percepts(log, tmp, "sim")
+
+
+def _same_percepts(ros: pa.Table, sim: pa.Table) -> None:
+    assert ros.num_rows == sim.num_rows > 30
+    assert np.array_equal(ros["time_ns"].to_numpy() - EPOCH_NS, sim["time_ns"].to_numpy())
+    for col in ("scan_index", "segment", "v", "omega", "valid", "tracker_id", "distance", "robot_theta"):
+        assert np.array_equal(ros[col].to_numpy(zero_copy_only=False), sim[col].to_numpy(zero_copy_only=False),
+                              equal_nan=col not in ("scan_index", "segment", "valid", "tracker_id")), col
+    # the ROS log's beam angles are float32
+    for col in ("angle", "object_theta"):
+        np.testing.assert_allclose(ros[col].to_numpy(zero_copy_only=False), sim[col].to_numpy(zero_copy_only=False),
+                                   atol=1e-5, err_msg=col)
+    for col in ("location", "robot_location", "robot_heading"):
+        a, b = (np.array(t[col].to_pylist(), dtype=float) for t in (ros, sim))
+        np.testing.assert_allclose(a, b, atol=1e-6, err_msg=col)
+    assert int(np.sum(ros["valid"].to_numpy())) > 15
+
+
+@pytest.mark.parametrize("fmt, suffix", [("ros2", "mcap"), ("ros1", "bag")])
+def test_ros_log_gives_the_percepts_of_the_simulated_log(one_trial, sim_percepts, fmt: str, suffix: str) -> None:
+    """Unstamped Twist commands on a recorder clock 7 s ahead of the robot's: moved onto the scans' clock,
+    each step gets the command the simulator applied; the mount comes from /tf_static."""
+    log, tmp = one_trial
+    trials, _, _ = sim_log_inputs(log)
+    ros = convert(log, tmp / f"one.{suffix}", fmt, no_commands=[(0, int(trials.start_ns[0]))], skew_ns=7 * S)
+    got = _percepts(ros, tmp, fmt)
+    _same_percepts(got, sim_percepts)
+    md = percepts_metadata(tmp / f"{fmt}.parquet")
+    assert md["mount"] == [0.1, 0.0, 0.0] and md["robot_pose"].startswith("base pose")
+    assert "/cmd_vel (geometry_msgs/msg/Twist" in md["commands_source"] and "log time − 7 s" in md["commands_source"]
+    assert md["location_source"].startswith("snapshot centre")
+
+
+def test_twist_stamped_is_timed_by_its_stamp(one_trial, sim_percepts) -> None:
+    log, tmp = one_trial
+    trials, _, _ = sim_log_inputs(log)
+    ros = convert(log, tmp / "stamped.mcap", "ros2", no_commands=[(0, int(trials.start_ns[0]))], skew_ns=-3 * S,
+                  stamped=True)
+    rc = read_ros_commands(ros)
+    assert rc.msgtype == "geometry_msgs/msg/TwistStamped" and rc.clock_offset_ns == -3 * S
+    _same_percepts(_percepts(ros, tmp, "stamped"), sim_percepts)
+
+
+def test_a_pause_in_the_commands_ends_a_trial_and_the_cli_learns(tmp_path: Path) -> None:
+    """Two simulated trials, the first 6 s of the second without commands: two trials (segments) in the
+    ROS log, whose object is found anywhere in each (no placement at the start to go by)."""
+    sc = _scenario(tmp_path, "short", trials=2, trial_duration=24.0)
+    log = _log(tmp_path, sc, 1, 64.0)
+    trials, _, _ = sim_log_inputs(log)
+    a, b = (int(t) for t in trials.start_ns)
+    ros = convert(log, tmp_path / "short.mcap", "ros2", no_commands=[(0, a), (b, b + 6 * S)], skew_ns=3 * S)
+    got = _percepts(ros, tmp_path, "ros")
+    seg = got["segment"].to_numpy()
+    assert sorted(set(seg)) == [1, 2]
+    t = got["time_ns"].to_numpy() - EPOCH_NS
+    assert t[seg == 1].min() == a and t[seg == 2].min() == b + 6 * S
+    for k in (1, 2):
+        assert np.mean(got["valid"].to_numpy()[seg == k]) > 0.5
+    out = tmp_path / "actions.json"
+    r = runner.invoke(app, ["learn-actions", str(ros), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "2 trials" in r.output and out.exists()
+    assert "Action I" in r.output
+    # the actions section judges adequacy against the simulator's physics: simulated logs only
+    r = runner.invoke(app, ["evaluate", "actions", str(ros), "--out", str(tmp_path / "ev")])
+    assert r.exit_code == 2 and f"{ros}: a ROS 2 MCAP log, not a simulated one" in r.output
+    assert not (tmp_path / "ev").exists()
+    one = _percepts(ros, tmp_path, "ros_gap7", trial_gap_s=7.0)    # the 6 s pause no longer ends a trial
+    assert set(one["segment"].to_numpy()) == {1} and one.num_rows == got.num_rows + 6
+
+
+def test_command_topic_choice(tmp_path: Path) -> None:
+    p = tmp_path / "x.mcap"
+    tw, st = "geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistStamped"
+    assert pick_command_topic(p, {"/scan": "sensor_msgs/msg/LaserScan", "/teleop": tw}) == "/teleop"
+    assert pick_command_topic(p, {"/a": tw, "/cmd_vel": st}) == "/cmd_vel"
+    assert pick_command_topic(p, {"/a": tw, "/b": tw}, "b") == "/b"
+    with pytest.raises(InputError, match=r"x.mcap: several velocity-command topics \(/a, /b\): choose one with "
+                                         r"--command-topic"):
+        pick_command_topic(p, {"/a": tw, "/b": tw})
+    with pytest.raises(InputError, match=r"x.mcap: command topic /scan is sensor_msgs/msg/LaserScan, not"):
+        pick_command_topic(p, {"/scan": "sensor_msgs/msg/LaserScan", "/a": tw}, "/scan")
+    with pytest.raises(InputError, match=r"x.mcap: no command topic /c; velocity-command topics there: /a"):
+        pick_command_topic(p, {"/a": tw}, "/c")
+    with pytest.raises(InputError, match=r"x.mcap: no velocity-command topic .*topics there: /scan "
+                                         r"\(sensor_msgs/msg/LaserScan\)"):
+        pick_command_topic(p, {"/scan": "sensor_msgs/msg/LaserScan"})
+
+
+def test_twist_decoders_against_rosbags_serialisers() -> None:
+    from rosbags.typesys import Stores, get_typestore
+
+    ts2, ts1 = get_typestore(Stores.ROS2_HUMBLE), get_typestore(Stores.ROS1_NOETIC)
+    for ts, ser, dec in ((ts2, "cdr", twist_cdr), (ts1, "ros1", twist_ros1)):
+        T = ts.types
+        V3 = T["geometry_msgs/msg/Vector3"]
+        tw = T["geometry_msgs/msg/Twist"](linear=V3(x=0.2, y=9.0, z=9.0), angular=V3(x=9.0, y=9.0, z=-0.4))
+        for frame in ("", "b", "base", "base_link"):       # every padding after the frame id
+            hk = {"seq": 3} if ser == "ros1" else {}
+            hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=12, nanosec=345), frame_id=frame,
+                                           **hk)
+            st = T["geometry_msgs/msg/TwistStamped"](header=hdr, twist=tw)
+            for le in ((True, False) if ser == "cdr" else (True,)):
+                if ser == "cdr":
+                    b_tw = ts.serialize_cdr(tw, tw.__msgtype__, little_endian=le)
+                    b_st = ts.serialize_cdr(st, st.__msgtype__, little_endian=le)
+                else:
+                    b_tw, b_st = ts.serialize_ros1(tw, tw.__msgtype__), ts.serialize_ros1(st, st.__msgtype__)
+                assert dec(bytes(b_tw), False) == (0, 0.2, -0.4)
+                assert dec(bytes(b_st), True) == (12 * S + 345, 0.2, -0.4)
+
+
+def test_static_mount_composes_the_chain_up_to_the_base() -> None:
+    edges = {"laser": ("plate", 0.1, 0.0, math.pi / 2), "plate": ("base_link", 0.2, 0.05, -math.pi / 2)}
+    x, y, th = static_mount(edges, "laser")
+    # laser at (0.1, 0) in plate; plate turned −90° at (0.2, 0.05): (0.2 + 0, 0.05 − 0.1), heading 0
+    assert (x, y, th) == pytest.approx((0.2, -0.05, 0.0))
+    assert static_mount({"laser": ("odom", 0, 0, 0)}, "laser") is None
+    assert static_mount({"laser": ("a", 0, 0, 0), "a": ("laser", 0, 0, 0)}, "laser") is None   # a loop
+    assert static_mount({}, "base_link") == (0.0, 0.0, 0.0)
+
+
+def test_a_ros_log_with_an_empty_command_topic(tmp_path: Path) -> None:
+    from rosbags.typesys import Stores, get_typestore
+
+    from tests.stages.ros_babbling import write_ros2
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=1, nanosec=0), frame_id="laser")
+    scan = T["sensor_msgs/msg/LaserScan"](header=hdr, angle_min=-1.0, angle_max=1.0, angle_increment=1.0,
+                                          time_increment=0.0, scan_time=0.1, range_min=0.1, range_max=5.0,
+                                          ranges=np.ones(3, np.float32), intensities=np.zeros(0, np.float32))
+    p = write_ros2(tmp_path / "s.mcap", ts, [("/scan", S, scan)])
+    # a command channel declared but empty: the summary lists no channel without messages, so say so
+    with pytest.raises(InputError, match=r"s.mcap: no velocity-command topic"):
+        read_ros_commands(p)
+    r = runner.invoke(app, ["learn-actions", str(p), "--out", str(tmp_path / "a.json")])
+    assert r.exit_code == 2 and "no velocity-command topic" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "a.json").exists()

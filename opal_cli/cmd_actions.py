@@ -25,14 +25,24 @@ def learn_actions_cmd(
     command_topic: str = typer.Option("", "--command-topic", help="ROS logs: the velocity-command topic (Twist or "
                                                                   "TwistStamped; default: the only one, or /cmd_vel)"),
     trial_gap: float = typer.Option(5.0, "--trial-gap", help="ROS logs: seconds without a command that end a trial"),
+    object_model: Path = typer.Option(None, "--object-model", help="a folder `opal build-models` wrote from a log of "
+                                                                  "the object (models.parquet, scans.parquet): "
+                                                                  "localise the object against its model"),
+    object_model_id: int = typer.Option(None, "--object-model-id", help="which model of --object-model (default: "
+                                                                        "the one with most scans used)"),
 ) -> None:
     """Run ingest → individuate → track → percepts on each log, learn the object's actions from the
     concatenated percepts and write them; print them laid out like Fig. 6.2."""
     from stages.filters import FilterParams, learn_from_logs
     from stages.learn_actions import render_actions
 
+    from stages.errors import ParameterError
+
+    if object_model_id is not None and object_model is None:
+        raise ParameterError("--object-model-id needs --object-model")
     fp = FilterParams(command_topic=command_topic, trial_gap_s=trial_gap)
-    res = learn_from_logs(logs, out, work=work, utility=utility, force=force, workers=workers, filter_params=fp)
+    res = learn_from_logs(logs, out, work=work, utility=utility, force=force, workers=workers, filter_params=fp,
+                          object_model=(object_model, object_model_id) if object_model is not None else None)
     for n in res.notes:
         typer.echo(n)
     for u in res.unlearned:

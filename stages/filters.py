@@ -122,6 +122,10 @@ LOCATION_MODEL = ("the {name}'s shape model (ch. 5, learned by circling it) loca
                   "its hull centroid in the map (a scan cut by one edge of the view localised from the last "
                   "fix); ⊥ when the scan has no usable bound or no fix")
 HEADING_MODEL = "the localised {name} shape model's heading (unit vector; the model frame's x axis)"
+LOCATION_BUILT = ("{name} (ch. 5, by `opal build-models`) localised in each step's scan: its hull centroid in the "
+                  "map (a scan cut by one edge of the view localised from the last fix); ⊥ when the scan has no "
+                  "usable bound or no fix")
+HEADING_BUILT = "the heading of the localised {name} (unit vector; the model frame's x axis)"
 OBJECT_THETA_SOURCE = "distractor: 2·(principal-axis direction of the snapshot's points in the map), wrapped"
 
 _VEC = pa.list_(pa.float64(), 2)
@@ -208,6 +212,42 @@ class ObjectShape:
     name: str
     model: Any
     ref: np.ndarray
+    built: bool = False    # read from a models artifact (`opal build-models`), not the catalogue's
+
+    def sources(self) -> tuple[str, str]:
+        """What location(τ) and heading(τ) are computed from (the percepts' metadata)."""
+        if self.built:
+            return LOCATION_BUILT.format(name=self.name), HEADING_BUILT.format(name=self.name)
+        return LOCATION_MODEL.format(name=self.name), HEADING_MODEL.format(name=self.name)
+
+
+def built_shape(folder: str | Path, model_id: int | None = None) -> ObjectShape:
+    """The object's structural shape model from a folder that `opal build-models` wrote
+    (``models.parquet`` beside its ``scans.parquet``): model ``model_id``, or the one with most scans
+    used (the robot circled the object before babbling, chapter 5, as :func:`object_shape` simulates
+    for a catalogue object). InputError naming the folder when it has no such model."""
+    from .recognize import hull
+    from .structural import MODELS_FILE, load_models
+
+    d = Path(folder)
+    if not (d / MODELS_FILE).exists():
+        raise InputError(f"{d}: no {MODELS_FILE} (make one with `opal build-models` from a log of the object)")
+    table, models = load_models(d)
+    ids = table["model_id"].to_pylist()
+    used = table["n_scans_used"].to_pylist()
+    if not ids:
+        raise InputError(f"{d / MODELS_FILE}: no models")
+    if model_id is None:
+        k = max(range(len(ids)), key=lambda i: (used[i], -ids[i]))
+    elif model_id in ids:
+        k = ids.index(model_id)
+    else:
+        raise InputError(f"{d / MODELS_FILE}: no model {model_id}; models there: {', '.join(map(str, ids))}")
+    if used[k] == 0:
+        raise InputError(f"{d / MODELS_FILE}: model {ids[k]} has no usable scan")
+    c = hull(models[k]).centroid
+    return ObjectShape(f"shape model {ids[k]} of {d / MODELS_FILE}", models[k], np.array([c[0], c[1], 0.0]),
+                       built=True)
 
 
 def object_shape(name: str) -> ObjectShape:
@@ -649,10 +689,11 @@ def percepts_of_folder(folder: Path, log: Path, params: FilterParams | None = No
     return _percepts(folder, log, params or FilterParams())[0]
 
 
-def _percepts(folder: Path, log: Path, p: FilterParams, workers: int = 1
-              ) -> tuple[pa.Table, tuple[float, float, float] | None, str | None, str]:
-    """The percepts of a prepared folder, the log's base→laser mount, the object localised
-    against (None: the snapshot's centre stands in) and the commands' source, each log input read once."""
+def _percepts(folder: Path, log: Path, p: FilterParams, workers: int = 1, shape: ObjectShape | None = None
+              ) -> tuple[pa.Table, tuple[float, float, float] | None, ObjectShape | None, str]:
+    """The percepts of a prepared folder, the log's base→laser mount, the object's shape model
+    localised against (``shape``, else the catalogue's for the object a simulated log names; None: the
+    snapshot's centre stands in) and the commands' source, each log input read once."""
     from .individuate import read_snapshots
     from .ingest import read_scans
     from .track import read_tracks
@@ -662,10 +703,13 @@ def _percepts(folder: Path, log: Path, p: FilterParams, workers: int = 1
     snaps = read_snapshots(folder / "snapshots.parquet", columns=["snapshot_id", "scan_index", "time_ns", "center_x",
                                                                    "center_y", "radius", "beams", "xs", "ys"])
     trials, commands, mount, source = read_log_inputs(log, p)
-    name = babbling_object(log) if p.location_from == "shape_model" else None
-    shape = object_shape(name) if name else None
+    if shape is not None and p.location_from != "shape_model":
+        raise ParameterError(f"an object model is given but location_from is {p.location_from!r}")
+    if shape is None and p.location_from == "shape_model":
+        name = babbling_object(log)
+        shape = object_shape(name) if name else None
     return (compute_percepts(scans, snaps, read_tracks(folder), commands, trials, mount, p, shape, workers),
-            mount, name, source)
+            mount, shape, source)
 
 
 def babbling_params(log: str | Path) -> dict[str, Any]:
@@ -690,12 +734,10 @@ def babbling_object(log: str | Path) -> str | None:
     return str(name) if name else None
 
 
-def location_sources(name: str | None) -> tuple[str, str]:
-    """What location(τ) and heading(τ) are computed from (the artifact's metadata), given the object
-    localised against (None: none, the snapshot's centre)."""
-    if name:
-        return LOCATION_MODEL.format(name=name), HEADING_MODEL.format(name=name)
-    return LOCATION_SOURCE, HEADING_SOURCE
+def location_sources(shape: ObjectShape | None) -> tuple[str, str]:
+    """What location(τ) and heading(τ) are computed from (the artifact's metadata), given the object's
+    shape model localised against (None: none, the snapshot's centre)."""
+    return shape.sources() if shape is not None else (LOCATION_SOURCE, HEADING_SOURCE)
 
 
 def _babbling_summary(p: Path) -> tuple[set[str] | None, int | None]:
@@ -781,13 +823,14 @@ def check_babbling_log(log: str | Path, command_topic: str = "") -> None:
 
 
 def write_percepts(folder: str | Path, log: str | Path, dest: str | Path, params: FilterParams | None = None,
-                   workers: int = 1) -> Path:
+                   workers: int = 1, shape: ObjectShape | None = None) -> Path:
     """Compute the percepts of a prepared folder and write them to ``dest`` (atomically); ``workers``:
-    processes localising its trials (:func:`compute_percepts`)."""
+    processes localising its trials (:func:`compute_percepts`); ``shape``: the object's shape model
+    (default: the catalogue's, for the object a simulated log names)."""
     p = params or FilterParams()
     folder, log = Path(folder), Path(log)
-    table, mount, name, commands = _percepts(folder, log, p, workers)
-    loc_src, head_src = location_sources(name)
+    table, mount, shape, commands = _percepts(folder, log, p, workers, shape)
+    loc_src, head_src = location_sources(shape)
     write_table(table, dest, PERCEPTS_SCHEMA, "percepts", params=to_dict(p), source={"log": str(log)},
                 extra={"robot_pose": ROBOT_POSE_BASE if mount is not None else ROBOT_POSE_LASER,
                        "mount": list(mount) if mount is not None else None,
@@ -801,18 +844,19 @@ def write_percepts(folder: str | Path, log: str | Path, dest: str | Path, params
 
 
 def extract_percepts(dir_or_log: str | Path, out: str | Path | None = None, params: FilterParams | None = None,
-                     *, work: str | Path | None = None, force: bool = False, workers: int = 1) -> Path:
+                     *, work: str | Path | None = None, force: bool = False, workers: int = 1,
+                     shape: ObjectShape | None = None) -> Path:
     """Run what a babbling log needs (ingest → individuate → track) and write its percepts table.
 
     ``dir_or_log``: a log (artifacts go to ``work``) or a folder of artifacts beside its log. ``out``
-    defaults to ``FOLDER/percepts.parquet``; ``workers``: processes localising its trials. Returns the
-    path written.
+    defaults to ``FOLDER/percepts.parquet``; ``workers``: processes localising its trials; ``shape``
+    as :func:`write_percepts`. Returns the path written.
     """
     from .pipeline import prepare_discovery
 
     folder, log = prepare_discovery(dir_or_log, work, force=force)
     dest = Path(out) if out is not None else folder / PERCEPTS_FILE
-    return write_percepts(folder, log, dest, params, workers)
+    return write_percepts(folder, log, dest, params, workers, shape)
 
 
 def read_percepts(path: str | Path) -> pa.Table:
@@ -896,25 +940,33 @@ class LearnResult:
 
 
 def percepts_job(job: tuple[Any, ...]) -> tuple[str, list[str]]:
-    """``(log or folder, work or None, force, filter params[, workers])`` → (the percepts written, the
-    warnings raised meanwhile): :func:`extract_percepts` as a process-pool job (warnings do not cross
-    processes, so they come back as text)."""
+    """``(log or folder, work or None, force, filter params[, workers[, object model]])`` → (the
+    percepts written, the warnings raised meanwhile): :func:`extract_percepts` as a process-pool job
+    (warnings do not cross processes, so they come back as text). The object model is ``(folder,
+    model id or None)`` of :func:`built_shape`, or None."""
     import warnings
 
     log, work, force, fp, *rest = job
+    om = rest[1] if len(rest) > 1 else None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        path = extract_percepts(log, params=fp, work=work, force=force, workers=int(rest[0]) if rest else 1)
+        path = extract_percepts(log, params=fp, work=work, force=force, workers=int(rest[0]) if rest else 1,
+                                shape=built_shape(*om) if om is not None else None)
     return str(path), [str(w.message) for w in caught]
 
 
 def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | Path | None = None,
                     utility: str = "u", force: bool = False, filter_params: FilterParams | None = None,
-                    params: Any = None, workers: int = 1) -> LearnResult:
+                    params: Any = None, workers: int = 1, object_model: tuple[str | Path, int | None] | None = None
+                    ) -> LearnResult:
     """Percepts of every log (``logs``: logs, folders of logs, or folders of a log's artifacts
     holding its ``scans.parquet``; each log's in ``work/<log stem>``, default beside ``out``; ``workers``
     processes take a log each, or a single log's trials), concatenated (trials of different logs are
     different segments), actions learned and written to ``out``.
+
+    ``object_model``: ``(folder, model id or None)`` of a structural model to localise the object
+    against in every log (:func:`built_shape`; default: the catalogue's for a simulated log's object,
+    the snapshot's centre for a ROS log).
 
     Logs in which the object is never perceived are left out with a note. Raises
     :class:`InputError` (writing nothing) when no action at all can be learned, naming why for each.
@@ -934,6 +986,12 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     if not logs:
         raise ParameterError("no logs given")
     cmd_topic = filter_params.command_topic if filter_params is not None else ""
+    if object_model is not None:
+        fp0 = filter_params or FilterParams()
+        if fp0.location_from != "shape_model":
+            raise ParameterError(f"an object model is given but location_from is {fp0.location_from!r}")
+        built_shape(*object_model)      # checked before any work
+        object_model = (str(object_model[0]), object_model[1])
     # every log checked before any work, so a wrong one costs nothing; a folder without a scan table
     # is a folder of logs (as opal run takes it): its other logs are left out, a named one is refused
     given: list[tuple[Path, bool]] = []
@@ -969,9 +1027,9 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(min(workers, len(jobs))) as ex:
-            done = list(ex.map(percepts_job, jobs))
+            done = list(ex.map(percepts_job, [(*j, 1, object_model) for j in jobs]))
     else:           # one log: its trials localised in the workers
-        done = [percepts_job((*j, workers)) for j in jobs]
+        done = [percepts_job((*j, workers, object_model)) for j in jobs]
     import warnings
 
     for _, caught in done:

@@ -180,3 +180,71 @@ def test_a_ros_log_with_an_empty_command_topic(tmp_path: Path) -> None:
     r = runner.invoke(app, ["learn-actions", str(p), "--out", str(tmp_path / "a.json")])
     assert r.exit_code == 2 and "no velocity-command topic" in r.output and "Traceback" not in r.output
     assert not (tmp_path / "a.json").exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# the object's model learned by circling it (chapter 5), as a robot without our catalogue would
+
+
+@pytest.fixture(scope="module")
+def bin_models(tmp_path_factory) -> Path:
+    """A folder `opal build-models` wrote from a log of the robot circling the recycle-bin once."""
+    from simulator.scenario import simulate
+    from stages.individuate import individuate
+    from stages.ingest import ingest
+    from stages.structural import build_models
+    from stages.track import track
+
+    tmp = tmp_path_factory.mktemp("circle_bin")
+    text = (Path(__file__).resolve().parents[2] / "data" / "scenarios" / "circling_quick.toml").read_text()
+    lines = ['objects = ["recycle-bin"]' if ln.startswith("objects =") else
+             "observations = 1" if ln.startswith("observations =") else ln for ln in text.splitlines()]
+    sc = tmp / "circling_bin.toml"
+    sc.write_text("\n".join(lines).replace('name = "circling_quick"', 'name = "circling_bin"'))
+    log = tmp / "bin.mcap"
+    simulate(str(sc), 1, log)
+    folder = tmp / "bin"
+    folder.mkdir()
+    ingest(log, folder / "scans.parquet")
+    individuate(folder / "scans.parquet", folder)
+    track(folder)
+    build_models(folder)
+    return folder
+
+
+def test_built_shape_chooses_and_refuses(bin_models: Path, tmp_path: Path) -> None:
+    from stages.filters import built_shape
+
+    sh = built_shape(bin_models)
+    assert sh.built and sh.name == f"shape model 0 of {bin_models / 'models.parquet'}"
+    assert sh.sources()[0].startswith(sh.name + " (ch. 5, by `opal build-models`) localised")
+    assert len(sh.model.scans) > 10 and sh.ref[2] == 0.0
+    with pytest.raises(InputError, match=r"models.parquet: no model 7; models there: 0"):
+        built_shape(bin_models, 7)
+    with pytest.raises(InputError, match=rf"{tmp_path}: no models.parquet \(make one with `opal build-models`"):
+        built_shape(tmp_path)
+    r = runner.invoke(app, ["learn-actions", str(bin_models), "--out", str(tmp_path / "a.json"), "--object-model-id",
+                            "0"])
+    assert r.exit_code == 2 and "--object-model-id needs --object-model" in r.output
+
+
+def test_ros_log_localised_against_the_model_learned_by_circling(one_trial, bin_models: Path) -> None:
+    """The ROS log's object localised against the bin's model built from the circling log agrees with the
+    simulated log's, localised against the catalogue bin's model (two models of one object)."""
+    from stages.filters import built_shape
+
+    log, tmp = one_trial
+    trials, _, _ = sim_log_inputs(log)
+    ros = convert(log, tmp / "one_m.mcap", "ros2", no_commands=[(0, int(trials.start_ns[0]))], skew_ns=S)
+    got = read_percepts(extract_percepts(ros, tmp / "built.parquet", work=tmp / "work_built", force=True,
+                                         shape=built_shape(bin_models)))
+    ref = read_percepts(extract_percepts(log, tmp / "catalogue.parquet", work=tmp / "work_cat", force=True))
+    assert percepts_metadata(tmp / "built.parquet")["location_source"].startswith("shape model 0 of")
+    a, b = (np.array(t["location"].to_pylist(), dtype=float) for t in (got, ref))
+    ok = np.all(np.isfinite(a), axis=1) & np.all(np.isfinite(b), axis=1)
+    assert ok.sum() >= 0.8 * int(np.sum(ref["valid"].to_numpy()))
+    d = np.linalg.norm(a[ok] - b[ok], axis=1)
+    # measured: median 6.6 mm; two of 22 steps 7-8 cm apart (fixes along the bin's flat BV valley)
+    assert np.median(d) < 0.01 and np.mean(d > 0.03) < 0.15 and d.max() < 0.15
+    h = np.array(got["heading"].to_pylist(), dtype=float)
+    assert np.allclose(np.linalg.norm(h[ok], axis=1), 1.0)

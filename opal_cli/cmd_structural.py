@@ -15,6 +15,7 @@ from .app import app, handled, warn
 def build_models(
     folder: Path = typer.Argument(..., help="a folder holding scans.parquet, snapshots.parquet and tracks.parquet"),
     force: bool = typer.Option(False, help="overwrite an existing models.parquet"),
+    workers: int = typer.Option(1, "--workers", help="processes building the models (the same models)"),
 ) -> None:
     """Group the trackers of each still object's observation, align its scans by BV (eq. 5.4) and
     write FOLDER/models.parquet."""
@@ -22,7 +23,7 @@ def build_models(
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", StructuralWarning)
-        rep = run(folder, force=force)
+        rep = run(folder, force=force, workers=workers)
     for w in caught:
         warn(str(w.message))
     c = rep.counts()

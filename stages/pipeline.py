@@ -146,7 +146,7 @@ class Stage:
     inputs: tuple[str, ...]
     outputs: tuple[str, ...]
     table: str | None                        # the parameter table it reads, or None
-    run: Callable[[Path, Path, RunParams], None]   # (log, folder, params) for a log stage
+    run: Callable[..., None]   # (log, folder, params, workers=1) for a log stage
     exclude: tuple[str, ...] = ()            # fields of its table it does not read
     applies: Callable[[Path], bool] | None = None  # whether a log needs it (None: every log)
     doc: str = ""
@@ -158,40 +158,40 @@ class Stage:
         return {k: v for k, v in d.items() if k not in self.exclude}
 
 
-def _run_ingest(log: Path, folder: Path, params: RunParams) -> None:
+def _run_ingest(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
     from .ingest import ingest
 
     ingest(log, folder / ARTIFACTS["scans"], params["ingest"], force=True)
 
 
-def _run_individuate(log: Path, folder: Path, params: RunParams) -> None:
+def _run_individuate(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
     from .individuate import individuate
 
     individuate(folder / ARTIFACTS["scans"], folder, params["discovery"], force=True)
 
 
-def _run_track(log: Path, folder: Path, params: RunParams) -> None:
+def _run_track(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
     from .track import track
 
     track(folder, params["discovery"], force=True)
 
 
-def _run_shapes(log: Path, folder: Path, params: RunParams) -> None:
+def _run_shapes(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
     from .perceive_shapes import learn_shapes
 
     learn_shapes(folder, params["shapes"], force=True, scans=folder / ARTIFACTS["scans"])
 
 
-def _run_models(log: Path, folder: Path, params: RunParams) -> None:
+def _run_models(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
     from .structural import build_models
 
-    build_models(folder, params["structural"], force=True)
+    build_models(folder, params["structural"], force=True, workers=workers)
 
 
-def _run_percepts(log: Path, folder: Path, params: RunParams) -> None:
+def _run_percepts(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
     from .filters import write_percepts
 
-    write_percepts(folder, log, folder / ARTIFACTS["percepts"], params["filters"])
+    write_percepts(folder, log, folder / ARTIFACTS["percepts"], params["filters"], workers=workers)
 
 
 def is_babbling_log(log: Path) -> bool:
@@ -515,10 +515,11 @@ class LogResult:
 
 
 def run_log(log: str | Path, folder: str | Path, params: RunParams, force: bool = False,
-            on_stage: Callable[[str, str], None] | None = None) -> LogResult:
+            on_stage: Callable[[str, str], None] | None = None, workers: int = 1) -> LogResult:
     """Run the stages ``log`` needs into ``folder`` (cached ones are skipped). Never raises for
     the log's own problems: the error is in the result. ``on_stage(folder, stage)`` (in-process
-    runs only) hears of each stage as it starts."""
+    runs only) hears of each stage as it starts. ``workers``: processes the models and percepts
+    stages may use within the log (the same artifacts)."""
     log, folder = Path(log), Path(folder)
     res = LogResult(str(log), str(folder))
     try:
@@ -536,7 +537,8 @@ def run_log(log: str | Path, folder: str | Path, params: RunParams, force: bool 
             res.cached.append(st.stage)
             continue
         try:
-            res.ran.append((st.stage, _run_step(st, log, folder, params, force, on_stage, res.warnings)))
+            res.ran.append((st.stage, _run_step(st, log, folder, params, force, on_stage, res.warnings,
+                                                workers)))
         except OpalError as err:
             res.error = f"{st.stage}: {err}"
             return res
@@ -547,7 +549,7 @@ def run_log(log: str | Path, folder: str | Path, params: RunParams, force: bool 
 
 
 def _run_step(st: StepPlan, log: Path, folder: Path, params: RunParams, force: bool,
-              on_stage: Callable[[str, str], None] | None, warned: list[str]) -> float:
+              on_stage: Callable[[str, str], None] | None, warned: list[str], workers: int = 1) -> float:
     """Run one planned stage between its claim and its manifest; its warnings go to ``warned``.
     Returns its seconds; raises what the stage raises."""
     s = stage(st.stage)
@@ -558,7 +560,7 @@ def _run_step(st: StepPlan, log: Path, folder: Path, params: RunParams, force: b
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        s.run(log, folder, params)
+        s.run(log, folder, params, workers=workers)
     warned.extend(f"{s.name}: {w.message}" for w in caught)
     seconds = time.perf_counter() - t0
     _done(folder, s.name, st.key, outs, seconds)
@@ -903,7 +905,8 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
                     advance()
         else:
             for i, a in enumerate(args):
-                results[i] = run_log(a[0], a[1], params, force, on_stage=on_stage)
+                # one log at a time: the pool's processes serve its stages instead
+                results[i] = run_log(a[0], a[1], params, force, on_stage=on_stage, workers=workers)
                 on_log(results[i])  # type: ignore[arg-type]
                 advance()
         advance()

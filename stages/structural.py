@@ -579,15 +579,52 @@ class BuildReport:
         return {"groups": self.groups, "models": len(self.models), "skipped": len(self.skipped)}
 
 
+_WORKER: tuple[ScanData, StructuralParams] | None = None
+
+
+def _start_worker(data: ScanData, params: StructuralParams) -> None:
+    global _WORKER
+    _WORKER = (data, params)
+
+
+def _build_job(obs: Observation) -> tuple[BuiltModel | None, str]:
+    assert _WORKER is not None
+    return build_model(obs, *_WORKER)
+
+
+def _build_in_processes(obs: list[Observation], data: ScanData, p: StructuralParams, workers: int
+                        ) -> list[tuple[BuiltModel | None, str]]:
+    """:func:`build_model` of every observation in ``workers`` processes (each with one BLAS thread),
+    the largest groups first so that no process is left with a big one at the end; results in the
+    order of ``obs``. Each group's model is built as in one process (the same numbers)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from .workers import one_thread_children
+
+    cost = [min(len(o.scans), p.max_scans) ** 2 for o in obs]      # align's pairs, the bulk of the time
+    order = sorted(range(len(obs)), key=lambda k: -cost[k])
+    out: list[tuple[BuiltModel | None, str]] = [(None, "")] * len(obs)
+    with one_thread_children(), ProcessPoolExecutor(min(workers, len(obs)), mp_context=mp.get_context("spawn"),
+                                                     initializer=_start_worker, initargs=(data, p)) as ex:
+        for k, res in zip(order, ex.map(_build_job, [obs[k] for k in order])):
+            out[k] = res
+    return out
+
+
 def build_all(snapshots: pa.Table, tracks: pa.Table, data: ScanData, params: StructuralParams | None = None,
-              warn: bool = True) -> BuildReport:
-    """Every observation's model (pure: tables in, models out). Skipped groups are counted and, with
+              warn: bool = True, workers: int = 1) -> BuildReport:
+    """Every observation's model (pure: tables in, models out; with ``workers`` > 1 the observations
+    are shared among that many processes, the same models). Skipped groups are counted and, with
     ``warn``, reported by one :class:`StructuralWarning` naming how many and why."""
     p = params or StructuralParams()
+    if workers < 1:
+        raise ParameterError(f"workers must be at least 1, not {workers}")
     obs = observations(snapshots, tracks, p)
+    built = _build_in_processes(obs, data, p, workers) if workers > 1 and len(obs) > 1 else \
+        [build_model(o, data, p) for o in obs]
     models, skipped = [], []
-    for o in obs:
-        m, why = build_model(o, data, p)
+    for o, (m, why) in zip(obs, built):
         if m is None:
             skipped.append((o.tracker_ids, why))
         else:
@@ -679,10 +716,11 @@ def models_table(models: list[BuiltModel]) -> pa.Table:
     })
 
 
-def build_models(folder: str | Path, params: StructuralParams | None = None, force: bool = False
-                 ) -> BuildReport:
+def build_models(folder: str | Path, params: StructuralParams | None = None, force: bool = False,
+                 workers: int = 1) -> BuildReport:
     """Read ``DIR/scans.parquet``, ``DIR/snapshots.parquet``, ``DIR/tracks.parquet``; write
-    ``DIR/models.parquet`` (refusing to overwrite without ``force``)."""
+    ``DIR/models.parquet`` (refusing to overwrite without ``force``); ``workers`` processes build the
+    models (:func:`build_all`)."""
     from .track import TRACKS_FILE, read_tracks
 
     d = Path(folder)
@@ -695,7 +733,7 @@ def build_models(folder: str | Path, params: StructuralParams | None = None, for
                           columns=["snapshot_id", "scan_index", "time_ns", "center_x", "center_y", "radius", "beams"])
     tracks = read_tracks(d)
     data = read_scan_data(d / "scans.parquet", _needed_scans(tracks, snaps))
-    rep = build_all(snaps, tracks, data, p)
+    rep = build_all(snaps, tracks, data, p, workers=workers)
     write_table(models_table(rep.models), dest, MODEL_SCHEMA, "models", params=to_dict(p),
                 source={"scans": str(d / "scans.parquet"), "tracks": str(d / TRACKS_FILE)},
                 extra={"counts": rep.counts(), "skipped": [{"trackers": t, "reason": r} for t, r in rep.skipped]},

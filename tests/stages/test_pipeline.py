@@ -123,7 +123,7 @@ def test_an_interrupted_run_leaves_no_half_artifact_and_resumes(done: Path, logs
     shutil.rmtree(out / "b_babbling")
     real = pl._run_models
 
-    def killed(log: Path, folder: Path, params: pl.RunParams) -> None:
+    def killed(log: Path, folder: Path, params: pl.RunParams, workers: int = 1) -> None:
         raise KeyboardInterrupt  # the user's Ctrl-C in the middle of the stage
 
     stages = tuple(s if s.name != "models" else pl.Stage(**{**s.__dict__, "run": killed}) for s in pl.LOG_STAGES)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from stages.errors import OutputError, ParameterError
@@ -238,6 +239,25 @@ def test_build_models_from_tracks(small_run: tuple[Path, Path]) -> None:
     assert len(models) == tab.num_rows
     k = objects and t["entity_id"].to_pylist().index(objects[0])
     assert np.allclose(models[k].poses[:, 0], t["aligned_x"][k].as_py())
+
+
+def test_models_built_in_processes_are_the_same(small_run: tuple[Path, Path]) -> None:
+    from stages.structural import _needed_scans, build_all, models_table, read_scan_data
+    from stages.track import read_tracks
+
+    folder, _ = small_run
+    snaps = pq.read_table(folder / "snapshots.parquet",
+                          columns=["snapshot_id", "scan_index", "time_ns", "center_x", "center_y", "radius", "beams"])
+    tracks = read_tracks(folder)
+    data = read_scan_data(folder / "scans.parquet", _needed_scans(tracks, snaps))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", StructuralWarning)
+        one, two = (build_all(snaps, tracks, data, workers=w) for w in (1, 2))
+    assert one.groups == two.groups and one.skipped == two.skipped and len(one.models) == len(two.models) >= 4
+    a, b = (models_table(r.models).drop_columns(["align_seconds"]) for r in (one, two))
+    assert a.equals(b)
+    with pytest.raises(ParameterError, match="workers must be at least 1"):
+        build_all(snaps, tracks, data, workers=0)
 
 
 def test_evaluate_shapes_small(small_run: tuple[Path, Path], tmp_path: Path) -> None:

@@ -118,11 +118,11 @@ def design_toml(name: str) -> str:
 
 
 def _percepts(job: tuple[str, int, str]) -> str:
-    from stages.evaluate_actions import _simulate_job
+    from stages.workers import simulate_job
     from stages.filters import percepts_job
 
     toml, seed, work = job
-    log = _simulate_job((seed, str(Path(work) / f"babbling_seed{seed}.mcap"), None, toml))
+    log = simulate_job((seed, str(Path(work) / f"babbling_seed{seed}.mcap"), None, toml))
     return percepts_job((log, str(Path(work) / f"seed{seed}"), True, None))[0]
 
 

@@ -400,15 +400,6 @@ def _heading_turns(table: Any, min_deg: float = 10.0) -> int:
     return int(np.sum(ok & (d > math.radians(min_deg))))
 
 
-def _simulate_job(job: tuple[Any, ...]) -> str:
-    """``(seed, out, duration[, scenario])``: simulate the babbling scenario (or the named one) to ``out``."""
-    from simulator.scenario import simulate
-
-    seed, out, duration = job[:3]
-    simulate(job[3] if len(job) > 3 else "babbling", seed, out, duration=duration, force=True)
-    return out
-
-
 def judged_actions(seq: Any, utility: str, targets: Sequence[str] = ("angle", "distance", "location", "heading"),
                    params: Any = None
                    ) -> tuple[list[Any], dict[str, tuple[Any, Any]], float, tuple[float, float] | None]:
@@ -486,6 +477,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     from .learn_actions import (UTILITIES, ActionLearningParams, check_adequacy, format_control, learn_action,
                                 render_actions)
     from .readers import is_log
+    from .workers import simulate_job
 
     src = Path(log_or_dir)
     one = is_log(src)     # a log (a rosbag2 folder too: never a folder to simulate into)
@@ -500,7 +492,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
         missing = [(s, str(p), duration) for s, p in logs.items() if not p.exists()]
         if missing:
             with ProcessPoolExecutor(max(1, min(workers, len(missing)))) as ex:
-                list(ex.map(_simulate_job, missing))
+                list(ex.map(simulate_job, missing))
     jobs = [(str(p), str(work / f"seed{s}"), force, None) for s, p in logs.items()]
     with ProcessPoolExecutor(max(1, min(workers, len(jobs)))) as ex:
         paths = {s: path for s, (path, _) in zip(logs, ex.map(percepts_job, jobs))}

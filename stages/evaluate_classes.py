@@ -403,42 +403,72 @@ def sweep_items(dparams: Any, sparams: Any, ev: ClassesEvalParams) -> list[tuple
     return out
 
 
-def run_sweep(base: LogData, dparams: Any, sparams: Any, ev: ClassesEvalParams, work: Path
+def run_sweep(base: LogData, dparams: Any, sparams: Any, ev: ClassesEvalParams, work: Path, workers: int = 1
               ) -> list[dict[str, Any]]:
     """Purity (and the other per-log figures) of every sweep run on one log, reusing ``base``'s
-    upstream results where the varied parameter is downstream of them."""
+    upstream results where the varied parameter is downstream of them; with ``workers`` > 1 the runs
+    are shared among that many processes (the same rows, in the same order; ``cpu_s`` is each run's
+    own process time either way)."""
+    items = sweep_items(dparams, sparams, ev)
+    if workers <= 1 or len(items) < 2:
+        return [_sweep_row(base, dparams, sparams, ev, work, it) for it in items]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from .workers import one_thread_children
+
+    with one_thread_children(), ProcessPoolExecutor(min(workers, len(items)), mp_context=mp.get_context("spawn"),
+                                                     initializer=_start_sweep_worker,
+                                                     initargs=(base, dparams, sparams, ev, work)) as ex:
+        return list(ex.map(_sweep_job, items))
+
+
+_SWEEP: tuple[Any, ...] | None = None
+
+
+def _start_sweep_worker(*args: Any) -> None:
+    global _SWEEP
+    _SWEEP = args
+
+
+def _sweep_job(item: tuple[str, str, float, Any]) -> dict[str, Any]:
+    assert _SWEEP is not None
+    return _sweep_row(*_SWEEP, item)
+
+
+def _sweep_row(base: LogData, dparams: Any, sparams: Any, ev: ClassesEvalParams, work: Path,
+               item: tuple[str, str, float, Any]) -> dict[str, Any]:
+    """One sweep run: ``item`` = (group, parameter, factor, value)."""
     from .errors import OpalError
 
-    rows = []
-    for group, name, f, v in sweep_items(dparams, sparams, ev):
-        t0 = time.process_time()
-        sp = dataclasses.replace(sparams, **{name: v}) if group == "shape" else sparams
-        data = dataclasses.replace(base)
-        try:
-            if group == "track":
-                dp = dataclasses.replace(dparams, **{name: v})
-                if name == "delta_I":
-                    from . import individuate as ind
+    group, name, f, v = item
+    t0 = time.process_time()
+    sp = dataclasses.replace(sparams, **{name: v}) if group == "shape" else sparams
+    data = dataclasses.replace(base)
+    try:
+        if group == "track":
+            dp = dataclasses.replace(dparams, **{name: v})
+            if name == "delta_I":
+                from . import individuate as ind
 
-                    sub = work / f"sweep_{name}_{f:g}"
-                    make_folder(sub)
-                    ind.individuate(base.folder / "scans.parquet", sub, dp, force=True)
-                    data = LogData(sub, base.log, base.scans, _read_snapshots(sub), base.truth)
-                data.tracks = _track_in_memory(data, dp)
-            if group == "track" or name not in CLASSIFY_ONLY:
-                if group == "track" or name not in IMAGE_ONLY:
-                    _build(data, sp)
-                _images(data, sp)
-            _classify(data, sp)
-            fig, _ = log_figures(data, derived_truth(data, ev), sp)
-            err = ""
-        except OpalError as e:  # a parameter combination the stages refuse: reported, not fatal
-            fig, err = {}, str(e)
-        rows.append({"group": group, "param": name, "factor": f, "value": v, "cpu_s": time.process_time() - t0,
-                     "error": err, **{k: fig.get(k, float("nan")) for k in
-                                      ("class_purity", "classes", "classified", "classes_per_kind",
-                                       "pedestrians_classified", "models_complete", "circled_complete", "circled")}})
-    return rows
+                sub = work / f"sweep_{name}_{f:g}"
+                make_folder(sub)
+                ind.individuate(base.folder / "scans.parquet", sub, dp, force=True)
+                data = LogData(sub, base.log, base.scans, _read_snapshots(sub), base.truth)
+            data.tracks = _track_in_memory(data, dp)
+        if group == "track" or name not in CLASSIFY_ONLY:
+            if group == "track" or name not in IMAGE_ONLY:
+                _build(data, sp)
+            _images(data, sp)
+        _classify(data, sp)
+        fig, _ = log_figures(data, derived_truth(data, ev), sp)
+        err = ""
+    except OpalError as e:  # a parameter combination the stages refuse: reported, not fatal
+        fig, err = {}, str(e)
+    return {"group": group, "param": name, "factor": f, "value": v, "cpu_s": time.process_time() - t0,
+            "error": err, **{k: fig.get(k, float("nan")) for k in
+                             ("class_purity", "classes", "classified", "classes_per_kind",
+                              "pedestrians_classified", "models_complete", "circled_complete", "circled")}}
 
 
 def derived_truth(data: LogData, ev: ClassesEvalParams) -> Truth:
@@ -450,12 +480,6 @@ def derived_truth(data: LogData, ev: ClassesEvalParams) -> Truth:
 
 # ---------------------------------------------------------------------------------------------
 # the section
-
-
-def _simulate(scenario: str, seed: int, path: Path, duration: float | None) -> None:
-    from simulator.scenario import simulate
-
-    simulate(scenario, seed, path, duration=duration, force=True)
 
 
 def _logs(src: Path, ev: ClassesEvalParams) -> list[tuple[str, Path, bool]]:
@@ -477,10 +501,19 @@ def _logs(src: Path, ev: ClassesEvalParams) -> list[tuple[str, Path, bool]]:
     return out
 
 
-def _simulate_missing(logs: list[tuple[str, Path, bool]], ev: ClassesEvalParams) -> None:
-    for name, p, _ in logs:
-        if not p.exists():
-            _simulate(name.rsplit("_seed", 1)[0], int(name.rsplit("_seed", 1)[1]), p, ev.duration)
+def _simulate_missing(logs: list[tuple[str, Path, bool]], ev: ClassesEvalParams, workers: int = 1) -> None:
+    from .workers import simulate_job
+
+    jobs = [(int(name.rsplit("_seed", 1)[1]), p, ev.duration, name.rsplit("_seed", 1)[0])
+            for name, p, _ in logs if not p.exists()]
+    if workers > 1 and len(jobs) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(min(workers, len(jobs))) as ex:
+            list(ex.map(simulate_job, jobs))
+    else:
+        for j in jobs:
+            simulate_job(j)
 
 
 def evaluate_log(log: Path, folder: Path, dparams: Any, sparams: Any, ev: ClassesEvalParams, *, write: bool = True
@@ -512,8 +545,9 @@ def evaluate_log(log: Path, folder: Path, dparams: Any, sparams: Any, ev: Classe
 @section("classes")
 def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, work: str | Path | None = None,
                      params: Any = None, shape_params: Any = None, ev: ClassesEvalParams | None = None,
-                     force: bool = False, **_: Any) -> dict[str, Any]:
-    """Shape models and classes on discovery logs against the ground truth, and the ±20 % sweep.
+                     force: bool = False, workers: int = 1, **_: Any) -> dict[str, Any]:
+    """Shape models and classes on discovery logs against the ground truth, and the ±20 % sweep
+    (the missing logs simulated, and the sweep's runs made, in ``workers`` processes).
     Writes ``OUT/classes/report.md``, ``results.json`` and, per log, Fig. 4.4 (the learned classes)
     and Fig. 4.5(d) (the scene when the last tracker was classified) as PNGs; returns the flat
     results."""
@@ -527,7 +561,7 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
     logs = _logs(Path(log_or_dir), ev)      # every log checked before any work
     sec_dir, work = section_folders("classes", out, work, force)
     t_start = time.perf_counter()
-    _simulate_missing(logs, ev)
+    _simulate_missing(logs, ev, workers)
     results: dict[str, Any] = {}
     per: dict[str, dict[str, Any]] = {}
     tables: dict[str, dict[str, Any]] = {}
@@ -573,7 +607,7 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
     results["second_instances_recognised_share"] = r2 / s2 if s2 else float("nan")
     sweep_rows: list[dict[str, Any]] = []
     if ev.sweep and first is not None and disc:
-        sweep_rows = run_sweep(first, dparams, sparams, ev, work / logs[0][0])
+        sweep_rows = run_sweep(first, dparams, sparams, ev, work / logs[0][0], workers)
         for r in sweep_rows:
             results[f"sweep.{r['param']}.{r['factor']:g}.class_purity"] = r["class_purity"]
         pur = [r["class_purity"] for r in sweep_rows if isinstance(r["class_purity"], float)

@@ -206,7 +206,7 @@ def run_classes(report: Path, logs: Path, rp: ReproParams, force: bool, targets:
     if rp.discovery_duration:  # the section names its logs by seed only: keep shortened ones apart
         logs = logs / f"classes_{rp.discovery_duration:g}s"
     make_folder(logs)
-    return evaluate_classes(logs, report, ev=ev, force=force)
+    return evaluate_classes(logs, report, ev=ev, force=force, workers=rp.workers)
 
 
 def run_shapes(report: Path, logs: Path, rp: ReproParams, force: bool, targets: list[Target]) -> dict[str, Any]:

@@ -1,10 +1,12 @@
-"""Process pools shared by the stages: worker processes with one BLAS thread each."""
+"""Process pools shared by the stages: worker processes with one BLAS thread each, and the jobs
+several sections hand them."""
 
 from __future__ import annotations
 
 import contextlib
 import os
 from collections.abc import Iterator
+from typing import Any
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -24,3 +26,13 @@ def one_thread_children() -> Iterator[None]:
                 os.environ.pop(v, None)
             else:
                 os.environ[v] = old
+
+
+def simulate_job(job: tuple[Any, ...]) -> Any:
+    """``(seed, out, duration[, scenario])``: simulate the babbling scenario (or the named one) to
+    ``out`` (overwriting it); returns ``out``. A process-pool job of the evaluation sections."""
+    from simulator.scenario import simulate
+
+    seed, out, duration = job[:3]
+    simulate(job[3] if len(job) > 3 else "babbling", seed, out, duration=duration, force=True)
+    return out

@@ -130,6 +130,15 @@ def test_classes_section_on_two_circled_bins(tiny_log: Path, tmp_path: Path):
         run_section("classes", tiny_log, tmp_path, ev=ev)
 
 
+def test_sweep_runs_in_processes_give_the_same_rows(tiny_log: Path, tmp_path: Path):
+    ev = ClassesEvalParams(sweep_params=("delta_C", "delta_T", "delta_I"))
+    one, two = (run_section("classes", tiny_log, tmp_path / f"w{w}", ev=ev, workers=w) for w in (1, 2))
+    sweep = sorted(k for k in one if k.startswith("sweep"))
+    assert len(sweep) > 6 and one["sweep_runs"] == 6
+    assert {k: one[k] for k in sweep} == {k: two[k] for k in sweep}
+    assert (tmp_path / "w2" / "classes" / "work" / "tiny" / "sweep_delta_I_0.8" / "snapshots.parquet").exists()
+
+
 def test_sweep_items_round_integers_and_reject_unknown_names():
     dp, sp = DiscoveryParams(), ShapeParams()
     items = sweep_items(dp, sp, ClassesEvalParams())

@@ -301,8 +301,9 @@ def test_sections_refuse_a_real_log_before_any_work(section: str, name: str, tmp
         pytest.skip(f"{log} not here")
     folder = log if log.is_dir() else log.parent
     before = sorted(p.name for p in folder.iterdir())
-    want = "not a babbling log" if section == "actions" else "not a simulated one"
-    with pytest.raises(InputError, match=want) as err:
+    # actions too: `opal learn-actions` reads a ROS log's velocity commands, but the section judges
+    # adequacy against the simulator's physics
+    with pytest.raises(InputError, match="not a simulated one") as err:
         run_section(section, log, tmp_path / "r")
     assert str(log) in str(err.value)
     assert sorted(p.name for p in folder.iterdir()) == before

@@ -93,8 +93,11 @@ A ROS 1 bag or ROS 2 log of a robot driven by velocity commands is read too (:fu
 ``command_topic``, on the scans' clock, each held until the next; the trials are the runs of commands
 without a pause of more than ``trial_gap_s``, and since nothing tells where the object was set down,
 the seed tracker may appear anywhere in its trial and the chain is followed back from it as well as
-forward. The object names no catalogue model, so location(τ) is the snapshot's centre and heading(τ) ⊥.
-``commands_source`` in the artifact's metadata says which topic and clock were used.
+forward. The object names no catalogue model, so location(τ) is the snapshot's centre and heading(τ) ⊥,
+unless the object's structural model is given (:func:`built_shape`: a folder `opal build-models`
+wrote from a log of the robot circling the object, `opal learn-actions --object-model`), against which
+each step's scan is localised as above. ``commands_source`` in the artifact's metadata says which
+topic and clock were used.
 """
 
 from __future__ import annotations

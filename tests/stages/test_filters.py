@@ -111,6 +111,28 @@ def test_chain_gate_rejects_a_far_tracker() -> None:
     assert set(tab["tracker_id"].to_numpy()[tab["valid"].to_numpy()]) == {7}
 
 
+def test_object_chain_without_a_placement_follows_the_chain_back() -> None:
+    """A ROS log's trial (no placement at its start): the seed is the tracker with most snapshots
+    anywhere, and the trackers before it that end within the chain gate of its start are the object too."""
+    from stages.filters import FilterParams, object_chain
+
+    # tracker 1: scans 0-3 near (1, 0); tracker 2: scans 5-14 from (1.1, 0); tracker 3: scans 16-17 far away
+    scan = np.r_[0:4, 5:15, 16:18]
+    trk = np.r_[[1] * 4, [2] * 10, [3] * 2]
+    xy = np.r_[[[1.0, 0.0]] * 4, [[1.1, 0.0]] * 10, [[4.0, 4.0]] * 2]
+    t = scan * NS
+    rad = np.full(scan.size, 0.2)
+    p = FilterParams()
+    late = object_chain(scan, trk, t, xy, rad, 3 * NS, 20 * NS, p)       # placed at 3 s: seed 2, chained on only
+    assert set(late) == set(range(5, 15))
+    anywhere = object_chain(scan, trk, t, xy, rad, 3 * NS, 20 * NS, p, placed_at_start=False)
+    assert set(anywhere) == {3} | set(range(5, 15))                    # tracker 1's snapshot in the trial too
+    whole = object_chain(scan, trk, t, xy, rad, 0, 20 * NS, p, placed_at_start=False)
+    assert set(whole) == set(range(0, 4)) | set(range(5, 15))           # seed 2, chained back to 1, not 3
+    seeded = object_chain(scan, trk, t, xy, rad, 0, 20 * NS, p)          # placed: seed 1, chained on to 2
+    assert set(seeded) == set(whole)
+
+
 def test_no_seed_tracker_means_bottom_throughout() -> None:
     scans, snaps, tracks = _tables()
     trials = Trials(np.array([1]), np.array([3 * NS + NS // 2]), np.array([4 * NS + NS // 2]))  # nothing seen then

@@ -162,7 +162,7 @@ def test_static_mount_composes_the_chain_up_to_the_base() -> None:
     assert static_mount({}, "base_link") == (0.0, 0.0, 0.0)
 
 
-def test_a_ros_log_with_an_empty_command_topic(tmp_path: Path) -> None:
+def test_a_ros_log_without_commands(tmp_path: Path) -> None:
     from rosbags.typesys import Stores, get_typestore
 
     from tests.stages.ros_babbling import write_ros2
@@ -174,7 +174,7 @@ def test_a_ros_log_with_an_empty_command_topic(tmp_path: Path) -> None:
                                           time_increment=0.0, scan_time=0.1, range_min=0.1, range_max=5.0,
                                           ranges=np.ones(3, np.float32), intensities=np.zeros(0, np.float32))
     p = write_ros2(tmp_path / "s.mcap", ts, [("/scan", S, scan)])
-    # a command channel declared but empty: the summary lists no channel without messages, so say so
+    # scans only: no velocity-command topic, said before any stage runs
     with pytest.raises(InputError, match=r"s.mcap: no velocity-command topic"):
         read_ros_commands(p)
     r = runner.invoke(app, ["learn-actions", str(p), "--out", str(tmp_path / "a.json")])
@@ -248,3 +248,28 @@ def test_ros_log_localised_against_the_model_learned_by_circling(one_trial, bin_
     assert np.median(d) < 0.01 and np.mean(d > 0.03) < 0.15 and d.max() < 0.15
     h = np.array(got["heading"].to_pylist(), dtype=float)
     assert np.allclose(np.linalg.norm(h[ok], axis=1), 1.0)
+
+
+def test_malformed_and_nan_commands(tmp_path: Path) -> None:
+    from mcap.writer import Writer
+
+    def log(name: str, payloads: list[bytes]) -> Path:
+        p = tmp_path / name
+        with p.open("wb") as fh:
+            w = Writer(fh)
+            w.start(profile="ros2", library="opal tests")
+            ch = w.register_channel("/cmd_vel", "cdr", w.register_schema("geometry_msgs/msg/Twist", "ros2msg", b""))
+            for k, b in enumerate(payloads):
+                w.add_message(ch, (k + 1) * S, b, (k + 1) * S)
+            w.finish()
+        return p
+
+    cut = log("cut.mcap", [b"\x00\x01\x00\x00" + bytes(20)])          # 6 doubles need 48 bytes
+    with pytest.raises(InputError, match=r"cut.mcap: malformed /cmd_vel message at log time 1000000000 ns"):
+        read_ros_commands(cut)
+    nan = np.full(6, np.nan).tobytes()
+    with pytest.raises(InputError, match=r"nan.mcap: every command on /cmd_vel is NaN or infinite"):
+        read_ros_commands(log("nan.mcap", [b"\x00\x01\x00\x00" + nan] * 2))
+    ok = np.array([0.2, 0, 0, 0, 0, np.nan]).tobytes(), np.array([0.0, 0, 0, 0, 0, 0.4]).tobytes()
+    rc = read_ros_commands(log("some.mcap", [b"\x00\x01\x00\x00" + b for b in ok]))
+    assert rc.v.tolist() == [0.0] and rc.omega.tolist() == [0.4] and rc.mount is None and rc.clock_offset_ns == 0

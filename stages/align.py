@@ -762,27 +762,47 @@ class AlignResult:
     message: str
 
 
-def normal_equations(r: FloatArray, Ja: FloatArray, Jb: FloatArray, a: IntArray, b: IntArray, m: int
-                     ) -> tuple[FloatArray, FloatArray]:
+@dataclass(frozen=True)
+class NormalLayout:
+    """Where :func:`normal_equations` puts each pair's blocks: ``h_index`` into the flattened
+    (3m, 3m) ``H`` (the a–a, b–b, a–b, b–a 3×3 blocks of every pair, in that order), ``g_index``
+    into ``g`` (a's, then b's three rows). It depends on the pairs only, so an objective makes it once."""
+
+    n: int
+    h_index: IntArray
+    g_index: IntArray
+
+
+def normal_layout(a: IntArray, b: IntArray, m: int) -> NormalLayout:
+    n = 3 * m
+    u = np.arange(3)
+    ia, ib = 3 * a[:, None] + u, 3 * b[:, None] + u             # (P, 3) rows of each pose
+    h = [ia[:, :, None] * n + ia[:, None, :], ib[:, :, None] * n + ib[:, None, :],
+         ia[:, :, None] * n + ib[:, None, :], ib[:, :, None] * n + ia[:, None, :]]
+    return NormalLayout(n, np.concatenate([i.ravel() for i in h]), np.concatenate([ia.ravel(), ib.ravel()]))
+
+
+def normal_equations(r: FloatArray, Ja: FloatArray, Jb: FloatArray, a: IntArray, b: IntArray, m: int,
+                     layout: NormalLayout | None = None) -> tuple[FloatArray, FloatArray]:
     """``H = JᵀJ`` (3m, 3m) and ``g = Jᵀr`` (3m,) for residual blocks that each depend on two poses.
 
     ``r`` (P, R) residuals of pair ``p``; ``Ja``, ``Jb`` (P, R, 3) their derivatives with respect to
     ``poses[a[p]]`` and ``poses[b[p]]``. Assembled from 3×3 blocks with ``bincount`` (no dense
-    Jacobian: it would have 6m(m−1) rows).
+    Jacobian: it would have 6m(m−1) rows). ``layout``: :func:`normal_layout` of ``(a, b, m)``, if the
+    caller keeps it. Each pair's products are summed over its R residuals in order (as
+    ``einsum("pki,pkj->pij")`` sums them), so H and g do not depend on how they are computed.
     """
-    n = 3 * m
-    blocks = (np.einsum("pki,pkj->pij", Ja, Ja), np.einsum("pki,pkj->pij", Jb, Jb),
-              np.einsum("pki,pkj->pij", Ja, Jb))
-    u = np.arange(3)
-    ia, ib = 3 * a[:, None] + u, 3 * b[:, None] + u             # (P, 3) rows of each pose
-    idx = [ia[:, :, None] * n + ia[:, None, :], ib[:, :, None] * n + ib[:, None, :],
-           ia[:, :, None] * n + ib[:, None, :], ib[:, :, None] * n + ia[:, None, :]]
-    vals = [blocks[0], blocks[1], blocks[2], np.swapaxes(blocks[2], 1, 2)]
-    H = np.bincount(np.concatenate([i.ravel() for i in idx]), np.concatenate([v.ravel() for v in vals]),
-                    minlength=n * n).reshape(n, n)
-    g = np.bincount(np.concatenate([ia.ravel(), ib.ravel()]),
-                    np.concatenate([np.einsum("pki,pk->pi", Ja, r).ravel(), np.einsum("pki,pk->pi", Jb, r).ravel()]),
-                    minlength=n)
+    lay = layout if layout is not None else normal_layout(a, b, m)
+    J = np.concatenate([Ja, Jb], axis=2)                       # (P, R, 6): both poses' columns
+    B = J[:, 0, :, None] * J[:, 0, None, :]                    # (P, 6, 6) Σ_k J_kᵀ J_k, k in order
+    G = J[:, 0, :] * r[:, 0, None]
+    for k in range(1, J.shape[1]):
+        B += J[:, k, :, None] * J[:, k, None, :]
+        G += J[:, k, :] * r[:, k, None]
+    ab = B[:, :3, 3:]
+    vals = np.concatenate([B[:, :3, :3].ravel(), B[:, 3:, 3:].ravel(), ab.ravel(), np.swapaxes(ab, 1, 2).ravel()])
+    H = np.bincount(lay.h_index, vals, minlength=lay.n * lay.n).reshape(lay.n, lay.n)
+    g = np.bincount(lay.g_index, np.concatenate([G[:, :3].ravel(), G[:, 3:].ravel()]), minlength=lay.n)
     return H, g
 
 
@@ -860,6 +880,7 @@ class _Objective:
         self.pk, self.poses0, self.rule = pk, poses0, rule
         self.min_angle = interior_min_angle
         self.a, self.b = all_pairs(pk.m)
+        self.layout = normal_layout(self.a, self.b, pk.m)
         self.nfev = 0
 
     def poses(self, x: FloatArray) -> FloatArray:
@@ -887,7 +908,8 @@ class _Objective:
         assert Ja is not None and Jb is not None
         P = self.a.size
         r = E.reshape(P, 6)
-        H, g = normal_equations(r, Ja.reshape(P, 6, 3), Jb.reshape(P, 6, 3), self.a, self.b, self.pk.m)
+        H, g = normal_equations(r, Ja.reshape(P, 6, 3), Jb.reshape(P, 6, 3), self.a, self.b, self.pk.m,
+                                self.layout)
         H, g = H[3:, 3:], g[3:]                                   # the anchor is fixed
         F = float(np.sum(r * r))
         if prior is not None:

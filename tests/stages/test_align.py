@@ -327,6 +327,31 @@ def test_analytic_normal_equations_match_finite_differences() -> None:
     assert np.allclose(g, J.T @ r, atol=1e-6)
 
 
+def test_normal_equations_are_the_block_sums_in_order() -> None:
+    """H and g equal, to the bit, the 3×3 blocks einsum sums over each pair's residuals, scattered
+    a–a, b–b, a–b, b–a (so the assembly can change without changing an alignment)."""
+    m = 7
+    a, b = A.all_pairs(m)
+    rng = np.random.default_rng(3)
+    r, Ja, Jb = rng.normal(size=(a.size, 6)), rng.normal(size=(a.size, 6, 3)), rng.normal(size=(a.size, 6, 3))
+    n = 3 * m
+    u = np.arange(3)
+    ia, ib = 3 * a[:, None] + u, 3 * b[:, None] + u
+    blocks = [np.einsum("pki,pkj->pij", Ja, Ja), np.einsum("pki,pkj->pij", Jb, Jb),
+              np.einsum("pki,pkj->pij", Ja, Jb)]
+    idx = [ia[:, :, None] * n + ia[:, None, :], ib[:, :, None] * n + ib[:, None, :],
+           ia[:, :, None] * n + ib[:, None, :], ib[:, :, None] * n + ia[:, None, :]]
+    vals = [*blocks, np.swapaxes(blocks[2], 1, 2)]
+    H0 = np.bincount(np.concatenate([i.ravel() for i in idx]), np.concatenate([v.ravel() for v in vals]),
+                     minlength=n * n).reshape(n, n)
+    g0 = np.bincount(np.concatenate([ia.ravel(), ib.ravel()]),
+                     np.concatenate([np.einsum("pki,pk->pi", J, r).ravel() for J in (Ja, Jb)]), minlength=n)
+    for lay in (None, A.normal_layout(a, b, m)):
+        H, g = A.normal_equations(r, Ja, Jb, a, b, m, lay)
+        assert np.array_equal(H, H0) and np.array_equal(g, g0)
+    assert np.allclose(H0, H0.T)
+
+
 # --- BV (eq. 5.4) -----------------------------------------------------------------------------------------
 
 def test_bv_is_invariant_to_a_common_rigid_motion() -> None:

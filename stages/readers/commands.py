@@ -14,8 +14,10 @@ A babbling robot under ROS is driven by velocity commands, ``geometry_msgs/Twist
   near the transport latency; one replayed with simulated time, or recorded with a skewed clock,
   has it large, and it must be removed for each step's change to be paired with its command;
 * the base→laser mount is read from ``/tf_static``: the chain of static transforms from
-  ``base_link`` (or ``base_footprint``) to the scans' frame, or None when the log has none (the
-  percepts then take the laser's pose as the robot's, and say so).
+  ``base_link`` (or ``base_footprint``) to the scans' frame; an edge of that chain missing there is
+  taken from its first message among the first 500 on ``/tf`` (ROS 1's ``static_transform_publisher``
+  and older robots publish fixed joints there, over and over); None when the log has no such chain (the percepts
+  then take the laser's pose as the robot's, and say so).
 
 Everything is decoded by hand with ``struct`` (CDR for ROS 2, the ROS 1 serialisation for bags), as
 :mod:`.ros2` and :mod:`.ros1` do for the scans; each message is a few dozen bytes.
@@ -28,6 +30,7 @@ import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -40,6 +43,7 @@ COMMAND_TYPES = (TWIST, TWIST_STAMPED)
 DEFAULT_COMMAND_TOPIC = "/cmd_vel"
 BASE_FRAMES = ("base_link", "base_footprint")
 TF_STATIC_TOPIC = "/tf_static"
+TF_TOPIC = "/tf"
 
 
 @dataclass
@@ -206,7 +210,10 @@ def _scan_stamp(b: bytes, fmt: str) -> tuple[int, str]:
     return t, frame.decode("utf-8", "replace").strip().lstrip("/")
 
 
-def _static_edges(b: bytes, fmt: str, msgtype: str, msgdef: str) -> list[tuple[str, str, float, float, float]]:
+def _tf_edges(b: bytes, fmt: str, msgtype: str, msgdef: str, decoder: Any = None
+              ) -> list[tuple[str, str, float, float, float]]:
+    """``(parent, child, x, y, θ)`` of a TF message's transforms, frame names without a leading slash
+    (``decoder``: the ROS 1 :class:`.ros1._Decoder` to reuse, its typestore made once)."""
     if fmt == "ros2":
         from .ros2 import tfmessage_cdr
 
@@ -215,12 +222,15 @@ def _static_edges(b: bytes, fmt: str, msgtype: str, msgdef: str) -> list[tuple[s
         from .ros1 import _Decoder, tf_items
 
         try:
-            items = tf_items(_Decoder().decode(b, msgtype, msgdef))
+            items = tf_items((decoder or _Decoder()).decode(b, msgtype, msgdef))
         except ValueError:
             raise
         except Exception as err:  # noqa: BLE001 - rosbags' deserialisers on bad bytes
             raise ValueError(f"{type(err).__name__}: {err}") from err
     return [(p.strip().lstrip("/"), c.strip().lstrip("/"), x, y, th) for _, p, c, x, y, th in items]
+
+
+_TF_MESSAGES = 500    # /tf messages read for fixed joints: a publisher of them repeats within a second
 
 
 def static_mount(edges: dict[str, tuple[str, float, float, float]], laser_frame: str
@@ -254,13 +264,22 @@ def read_ros_commands(path: str | Path, command_topic: str = "") -> RosCommands:
     topic = pick_command_topic(p, topics, command_topic)
     scan_topics = {t for t, ty in topics.items() if ty == LASERSCAN}
     static = {t for t, ty in topics.items() if ty in TF_TYPES and _same_topic(t, TF_STATIC_TOPIC)}
+    dynamic = {t for t, ty in topics.items() if ty in TF_TYPES and _same_topic(t, TF_TOPIC)}
     ct, cv, cw, stamped_t = [], [], [], []
     offsets: list[int] = []
     frames: dict[str, int] = {}
-    edges: dict[str, tuple[str, float, float, float]] = {}
+    edges: dict[str, tuple[str, float, float, float]] = {}        # child → parent, pose: /tf_static
+    first_tf: dict[str, tuple[str, float, float, float]] = {}     # the same from /tf, first seen
+    n_tf = 0
     stamped = topics[topic] == TWIST_STAMPED
     decode = twist_cdr if fmt == "ros2" else twist_ros1
-    for t, ty, log_t, raw, msgdef in walk(p, {topic} | scan_topics | static):
+    if fmt == "ros1":
+        from .ros1 import _Decoder
+
+        tf_decoder: Any = _Decoder()
+    else:
+        tf_decoder = None
+    for t, ty, log_t, raw, msgdef in walk(p, {topic} | scan_topics | static | dynamic):
         try:
             if t == topic:
                 stamp, v, w = decode(raw, stamped)
@@ -273,9 +292,13 @@ def read_ros_commands(path: str | Path, command_topic: str = "") -> RosCommands:
                 if stamp:
                     offsets.append(log_t - stamp)
                 frames[frame] = frames.get(frame, 0) + 1
-            else:
-                for parent, child, x, y, th in _static_edges(raw, fmt, ty, msgdef):
+            elif t in static:
+                for parent, child, x, y, th in _tf_edges(raw, fmt, ty, msgdef, tf_decoder):
                     edges.setdefault(child, (parent, x, y, th))
+            elif n_tf < _TF_MESSAGES:
+                n_tf += 1
+                for parent, child, x, y, th in _tf_edges(raw, fmt, ty, msgdef, tf_decoder):
+                    first_tf.setdefault(child, (parent, x, y, th))
         except (ValueError, IndexError, struct.error, UnicodeDecodeError) as err:
             raise InputError(f"{p}: malformed {t} message at log time {log_t} ns ({err})") from err
     if not ct:
@@ -292,7 +315,7 @@ def read_ros_commands(path: str | Path, command_topic: str = "") -> RosCommands:
     order = np.argsort(times[keep], kind="stable")
     laser = max(frames, key=frames.__getitem__) if frames else ""
     return RosCommands(times[keep][order], v[keep][order], w[keep][order], topic, topics[topic], offset,
-                       static_mount(edges, laser) if laser else None)
+                       static_mount({**first_tf, **edges}, laser) if laser else None)
 
 
 class _AnyTopic(set):

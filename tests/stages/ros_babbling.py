@@ -36,11 +36,13 @@ EPOCH_NS = 1_700_000_000 * 10**9
 
 
 def ros_messages(sim_log: Path, scans, mount: tuple[float, float, float], ts, *,
-                 no_commands: Sequence[tuple[int, int]] = (), skew_ns: int = 0, stamped: bool = False
-                 ) -> list[tuple[str, int, object]]:
+                 no_commands: Sequence[tuple[int, int]] = (), skew_ns: int = 0, stamped: bool = False,
+                 mount_on_tf: bool = False) -> list[tuple[str, int, object]]:
     """``(topic, log time, message)`` in log-time order; stamps are the simulator's times plus
     :data:`EPOCH_NS`, every log time the stamp plus ``skew_ns`` (a recorder whose clock runs ahead of the
-    robot's); commands within the ``no_commands`` windows [a, b) (simulator times, ns) are left out."""
+    robot's); commands within the ``no_commands`` windows [a, b) (simulator times, ns) are left out.
+    ``mount_on_tf``: base_link → laser goes with every /tf message instead of once on /tf_static (as ROS 1's
+    static_transform_publisher does)."""
     T = ts.types
     Header = T["std_msgs/msg/Header"]
 
@@ -64,12 +66,16 @@ def ros_messages(sim_log: Path, scans, mount: tuple[float, float, float], ts, *,
     a0, inc = scans["angle_min"].to_numpy(), scans["angle_increment"].to_numpy()
     rmax = scans["range_max"].to_numpy()
     TF = T["tf2_msgs/msg/TFMessage"]
-    mount_tf = transform(int(tn[0]), "base_link", "laser", *mount)
-    out.append(("/tf_static", int(tn[0]) + EPOCH_NS + skew_ns, TF(transforms=[mount_tf])))
+    if not mount_on_tf:
+        mount_tf = transform(int(tn[0]), "base_link", "laser", *mount)
+        out.append(("/tf_static", int(tn[0]) + EPOCH_NS + skew_ns, TF(transforms=[mount_tf])))
     for k in range(tn.size):
         r = np.asarray(scans["ranges"][k].values.to_numpy(zero_copy_only=False), dtype=np.float32)
         t = int(tn[k])
-        out.append(("/tf", t + EPOCH_NS + skew_ns, TF(transforms=[transform(t, "map", "base_link", *base[k])])))
+        edges = [transform(t, "map", "base_link", *base[k])]
+        if mount_on_tf:
+            edges.append(transform(t, "base_link", "laser", *mount))
+        out.append(("/tf", t + EPOCH_NS + skew_ns, TF(transforms=edges)))
         out.append(("/scan", t + EPOCH_NS + skew_ns, T["sensor_msgs/msg/LaserScan"](
             header=Header(stamp=stamp(t), frame_id="laser"), angle_min=float(a0[k]),
             angle_max=float(a0[k] + (r.size - 1) * inc[k]), angle_increment=float(inc[k]), time_increment=0.0,

@@ -73,6 +73,17 @@ def test_ros_log_gives_the_percepts_of_the_simulated_log(one_trial, sim_percepts
     assert md["location_source"].startswith("snapshot centre")
 
 
+def test_mount_published_on_tf(one_trial, sim_percepts) -> None:
+    """base_link → laser on every /tf message, none on /tf_static (ROS 1's static_transform_publisher):
+    the mount is still found, the percepts the same."""
+    log, tmp = one_trial
+    trials, _, _ = sim_log_inputs(log)
+    for fmt, name in (("ros2", "tf_mount.mcap"), ("ros1", "tf_mount.bag")):
+        ros = convert(log, tmp / name, fmt, no_commands=[(0, int(trials.start_ns[0]))], mount_on_tf=True)
+        assert read_ros_commands(ros).mount == pytest.approx((0.1, 0.0, 0.0))
+    _same_percepts(_percepts(ros, tmp, "tf_mount"), sim_percepts)
+
+
 def test_twist_stamped_is_timed_by_its_stamp(one_trial, sim_percepts) -> None:
     log, tmp = one_trial
     trials, _, _ = sim_log_inputs(log)

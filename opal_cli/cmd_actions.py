@@ -33,10 +33,9 @@ def learn_actions_cmd(
 ) -> None:
     """Run ingest → individuate → track → percepts on each log, learn the object's actions from the
     concatenated percepts and write them; print them laid out like Fig. 6.2."""
+    from stages.errors import ParameterError
     from stages.filters import FilterParams, learn_from_logs
     from stages.learn_actions import render_actions
-
-    from stages.errors import ParameterError
 
     if object_model_id is not None and object_model is None:
         raise ParameterError("--object-model-id needs --object-model")

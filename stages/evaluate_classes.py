@@ -412,14 +412,9 @@ def run_sweep(base: LogData, dparams: Any, sparams: Any, ev: ClassesEvalParams, 
     items = sweep_items(dparams, sparams, ev)
     if workers <= 1 or len(items) < 2:
         return [_sweep_row(base, dparams, sparams, ev, work, it) for it in items]
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
+    from .workers import spawn_pool
 
-    from .workers import one_thread_children
-
-    with one_thread_children(), ProcessPoolExecutor(min(workers, len(items)), mp_context=mp.get_context("spawn"),
-                                                     initializer=_start_sweep_worker,
-                                                     initargs=(base, dparams, sparams, ev, work)) as ex:
+    with spawn_pool(min(workers, len(items)), _start_sweep_worker, (base, dparams, sparams, ev, work)) as ex:
         return list(ex.map(_sweep_job, items))
 
 

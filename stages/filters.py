@@ -448,10 +448,7 @@ def _localise_trials(shape: ObjectShape, p: FilterParams, trials: list[list[_Req
     if not trials:
         return []
     if workers > 1 and len(trials) > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        from .workers import one_thread_children
+        from .workers import spawn_pool
 
         n = min(workers, len(trials))
         groups: list[list[int]] = [[] for _ in range(n)]
@@ -460,8 +457,7 @@ def _localise_trials(shape: ObjectShape, p: FilterParams, trials: list[list[_Req
             g = load.index(min(load))
             groups[g].append(k)
             load[g] += len(trials[k])
-        with one_thread_children(), ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"),
-                                                         initializer=_start_worker, initargs=(shape, p)) as ex:
+        with spawn_pool(n, _start_worker, (shape, p)) as ex:
             parts = list(ex.map(_localise_group, [[trials[k] for k in g] for g in groups]))
         done: list[list[tuple[int, np.ndarray | None]]] = [[] for _ in trials]
         for g, part in zip(groups, parts):

@@ -69,7 +69,7 @@ from typing import Any
 from .artifacts import OPAL_VERSION, atomic_path, make_folder
 from .errors import InputError, OpalError, OutputError, ParameterError
 from .params import from_dict, load_toml, to_dict
-from .workers import one_thread_children
+from .workers import spawn_pool
 
 MANIFEST_DIR = ".opal"
 SOURCE_FILE = "source.json"
@@ -893,11 +893,9 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
                     failed_chain, prev = True, None
 
         if workers > 1 and len(args) > 1:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor, as_completed as completed
+            from concurrent.futures import as_completed as completed
 
-            with one_thread_children(), ProcessPoolExecutor(max_workers=min(workers, len(args)),
-                                                             mp_context=mp.get_context("spawn")) as pool:
+            with spawn_pool(min(workers, len(args))) as pool:
                 pf = {pool.submit(run_log, a[0], a[1], params, force): i for i, a in enumerate(args)}
                 for fut in completed(pf):
                     results[pf[fut]] = fut.result()
@@ -992,11 +990,7 @@ def run_distances(folders: Sequence[str], out: str | Path, key: str, params: Run
         futs = [client.submit(distance_block, list(folders), index, b, params, pure=False) for b in blocks]
         vals = [v for f in futs for v in f.result()]
     elif workers > 1 and len(blocks) > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        with one_thread_children(), ProcessPoolExecutor(max_workers=workers,
-                                                         mp_context=mp.get_context("spawn")) as pool:
+        with spawn_pool(workers) as pool:
             vals = [v for r in pool.map(distance_block, [list(folders)] * len(blocks), [index] * len(blocks), blocks,
                                         [params] * len(blocks)) for v in r]
     else:

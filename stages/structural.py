@@ -597,16 +597,12 @@ def _build_in_processes(obs: list[Observation], data: ScanData, p: StructuralPar
     """:func:`build_model` of every observation in ``workers`` processes (each with one BLAS thread),
     the largest groups first so that no process is left with a big one at the end; results in the
     order of ``obs``. Each group's model is built as in one process (the same numbers)."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    from .workers import one_thread_children
+    from .workers import spawn_pool
 
     cost = [min(len(o.scans), p.max_scans) ** 2 for o in obs]      # align's pairs, the bulk of the time
     order = sorted(range(len(obs)), key=lambda k: -cost[k])
     out: list[tuple[BuiltModel | None, str]] = [(None, "")] * len(obs)
-    with one_thread_children(), ProcessPoolExecutor(min(workers, len(obs)), mp_context=mp.get_context("spawn"),
-                                                     initializer=_start_worker, initargs=(data, p)) as ex:
+    with spawn_pool(min(workers, len(obs)), _start_worker, (data, p)) as ex:
         for k, res in zip(order, ex.map(_build_job, [obs[k] for k in order])):
             out[k] = res
     return out

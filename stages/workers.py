@@ -28,6 +28,19 @@ def one_thread_children() -> Iterator[None]:
                 os.environ[v] = old
 
 
+@contextlib.contextmanager
+def spawn_pool(workers: int, initializer: Any = None, initargs: tuple[Any, ...] = ()) -> Iterator[Any]:
+    """A :class:`concurrent.futures.ProcessPoolExecutor` of ``workers`` spawned processes, each with
+    one BLAS thread (:func:`one_thread_children`) and set up by ``initializer(*initargs)``: the pool
+    the stages share (spawned, not forked, so a child never inherits a parent's threads)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with one_thread_children(), ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                                     initializer=initializer, initargs=initargs) as ex:
+        yield ex
+
+
 def simulate_job(job: tuple[Any, ...]) -> Any:
     """``(seed, out, duration[, scenario])``: simulate the babbling scenario (or the named one) to
     ``out`` (overwriting it); returns ``out``. A process-pool job of the evaluation sections."""

@@ -618,10 +618,10 @@ def ros_log_inputs(log: str | Path, params: FilterParams
 
     rc = read_ros_commands(log, params.command_topic)
     t = rc.time_ns
-    cut = np.flatnonzero(np.diff(t) > int(params.trial_gap_s * 1e9)) + 1
+    dt, gap = np.diff(t), int(params.trial_gap_s * 1e9)
+    cut = np.flatnonzero(dt > gap) + 1
     first, last = np.r_[0, cut], np.r_[cut, t.size] - 1
-    dt = np.diff(t)
-    inside = dt[dt <= int(params.trial_gap_s * 1e9)]
+    inside = dt[dt <= gap]
     period = int(np.median(inside)) if inside.size else int(params.step_s * 1e9)
     trials = Trials(np.arange(1, first.size + 1, dtype=np.int64), t[first].astype(np.int64),
                     (t[last] + max(period, 1)).astype(np.int64), placed_at_start=False)
@@ -939,18 +939,17 @@ class LearnResult:
 
 
 def percepts_job(job: tuple[Any, ...]) -> tuple[str, list[str]]:
-    """``(log or folder, work or None, force, filter params[, workers[, object model]])`` → (the
+    """``(log or folder, work or None, force, filter params[, workers[, object shape]])`` → (the
     percepts written, the warnings raised meanwhile): :func:`extract_percepts` as a process-pool job
-    (warnings do not cross processes, so they come back as text). The object model is ``(folder,
-    model id or None)`` of :func:`built_shape`, or None."""
+    (warnings do not cross processes, so they come back as text). The object shape is an
+    :class:`ObjectShape` to localise against (:func:`built_shape`), or None."""
     import warnings
 
     log, work, force, fp, *rest = job
-    om = rest[1] if len(rest) > 1 else None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         path = extract_percepts(log, params=fp, work=work, force=force, workers=int(rest[0]) if rest else 1,
-                                shape=built_shape(*om) if om is not None else None)
+                                shape=rest[1] if len(rest) > 1 else None)
     return str(path), [str(w.message) for w in caught]
 
 
@@ -985,12 +984,12 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     if not logs:
         raise ParameterError("no logs given")
     cmd_topic = filter_params.command_topic if filter_params is not None else ""
-    if object_model is not None:
+    shape = None
+    if object_model is not None:       # read once, before any work
         fp0 = filter_params or FilterParams()
         if fp0.location_from != "shape_model":
             raise ParameterError(f"an object model is given but location_from is {fp0.location_from!r}")
-        built_shape(*object_model)      # checked before any work
-        object_model = (str(object_model[0]), object_model[1])
+        shape = built_shape(*object_model)
     # every log checked before any work, so a wrong one costs nothing; a folder without a scan table
     # is a folder of logs (as opal run takes it): its other logs are left out, a named one is refused
     given: list[tuple[Path, bool]] = []
@@ -1026,9 +1025,9 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(min(workers, len(jobs))) as ex:
-            done = list(ex.map(percepts_job, [(*j, 1, object_model) for j in jobs]))
+            done = list(ex.map(percepts_job, [(*j, 1, shape) for j in jobs]))
     else:           # one log: its trials localised in the workers
-        done = [percepts_job((*j, workers, object_model)) for j in jobs]
+        done = [percepts_job((*j, workers, shape)) for j in jobs]
     import warnings
 
     for _, caught in done:

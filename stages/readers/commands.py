@@ -9,8 +9,8 @@ A babbling robot under ROS is driven by velocity commands, ``geometry_msgs/Twist
 * a command holds from its time until the next one (as a robot's base controller applies it);
 * a ``TwistStamped`` is timed by its header stamp (its log time when the stamp is zero). A ``Twist``
   has no stamp, so it is timed by its log time moved onto the scans' clock: the scan table times
-  scans by their header stamps, and the median of (log time − stamp) over the log's LaserScan
-  messages is subtracted (0 when the scans' stamps are zero). A bag recorded live has that offset
+  scans by their header stamps, and the median of (log time − stamp) over the log's first 1000
+  LaserScan messages is subtracted (0 when the scans' stamps are zero). A bag recorded live has that offset
   near the transport latency; one replayed with simulated time, or recorded with a skewed clock,
   has it large, and it must be removed for each step's change to be paired with its command;
 * the base→laser mount is read from ``/tf_static``: the chain of static transforms from
@@ -25,7 +25,6 @@ Everything is decoded by hand with ``struct`` (CDR for ROS 2, the ROS 1 serialis
 
 from __future__ import annotations
 
-import math
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -61,18 +60,6 @@ class RosCommands:
     mount: tuple[float, float, float] | None
 
 
-def _ros2_topics(path: Path) -> dict[str, str] | None:
-    from .ros2 import mcap_topics
-
-    out: dict[str, str] = {}
-    for f in (rosbag2_files(path) if path.is_dir() else [path]):
-        t = mcap_topics(f)
-        if t is None:
-            return None
-        out.update({k: normalize_msgtype(schema) for k, (schema, _enc) in t.items()})
-    return out
-
-
 def _ros1_topics(path: Path) -> dict[str, str] | None:
     from rosbags.rosbag1 import Reader
 
@@ -93,7 +80,9 @@ def log_topics(path: str | Path) -> tuple[str, dict[str, str] | None]:
     p = Path(path)
     fmt = detect_format(p)
     if fmt == "ros2":
-        return fmt, _ros2_topics(p)
+        from .ros2 import declared_topics
+
+        return fmt, declared_topics(p)
     if fmt == "ros1":
         return fmt, _ros1_topics(p)
     return fmt, None
@@ -132,21 +121,20 @@ def pick_command_topic(path: Path, topics: dict[str, str], want: str = "") -> st
 
 # --- the messages -------------------------------------------------------------------------------
 
-def _ros2_messages(path: Path, wanted: set[str]) -> Iterator[tuple[str, str, int, bytes, str]]:
-    """``(topic, message type, log time ns, bytes, message definition)`` of the ``wanted`` topics."""
+def _ros2_messages(path: Path, wanted: set[str] | None) -> Iterator[tuple[str, str, int, bytes, str]]:
+    """``(topic, message type, log time ns, bytes, message definition)`` of the ``wanted`` topics
+    (None: every one)."""
     from ..mcap_io import McapReader
 
     for f in (rosbag2_files(path) if path.is_dir() else [path]):
         reader = McapReader(f)
         info = reader.info
-        for ch, log_t, data in reader.messages():
-            if ch.topic not in wanted:
-                continue
+        for ch, log_t, data in reader.messages(wanted):
             schema = info.schemas.get(ch.schema_id)
             yield ch.topic, normalize_msgtype(schema.name if schema is not None else ""), log_t, bytes(data), ""
 
 
-def _ros1_messages(path: Path, wanted: set[str]) -> Iterator[tuple[str, str, int, bytes, str]]:
+def _ros1_messages(path: Path, wanted: set[str] | None) -> Iterator[tuple[str, str, int, bytes, str]]:
     """As :func:`_ros2_messages`, for a ROS 1 bag (its index, or a walk of its records without one)."""
     from rosbags.rosbag1 import Reader
 
@@ -158,11 +146,11 @@ def _ros1_messages(path: Path, wanted: set[str]) -> Iterator[tuple[str, str, int
         reader.open()
     except Exception:  # noqa: BLE001 - no readable index: walk the records (every complete message)
         for c, t, raw in BagWalk(path):
-            if c.topic in wanted:
+            if wanted is None or c.topic in wanted:
                 yield c.topic, normalize_msgtype(c.msgtype), t, bytes(raw), c.msgdef
         return
     try:
-        conns = [c for c in reader.connections if c.topic in wanted]
+        conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
         for c, t, raw in _rosbags_messages(reader, conns, IngestReport()):
             yield c.topic, normalize_msgtype(c.msgtype), t, bytes(raw), c.msgdef.data
     finally:
@@ -230,6 +218,7 @@ def _tf_edges(b: bytes, fmt: str, msgtype: str, msgdef: str, decoder: Any = None
     return [(p.strip().lstrip("/"), c.strip().lstrip("/"), x, y, th) for _, p, c, x, y, th in items]
 
 
+_SCANS_FOR_CLOCK = 1000   # scans whose stamps give the clock offset and the laser frame
 _TF_MESSAGES = 500    # /tf messages read for fixed joints: a publisher of them repeats within a second
 
 
@@ -237,17 +226,18 @@ def static_mount(edges: dict[str, tuple[str, float, float, float]], laser_frame:
                  ) -> tuple[float, float, float] | None:
     """The pose (x, y, θ) of ``laser_frame`` in the first of :data:`BASE_FRAMES` that the static
     ``edges`` (child → (parent, x, y, θ)) reach going up from it; None if none does."""
-    x, y, th = 0.0, 0.0, 0.0
+    from .tf import compose_poses, wrap
+
+    pose = np.zeros((1, 3))
     frame, seen = laser_frame, set()
     while frame not in BASE_FRAMES:
         if frame in seen or frame not in edges:
             return None
         seen.add(frame)
-        parent, px, py, pth = edges[frame]
-        c, s = math.cos(pth), math.sin(pth)     # pose in parent = parent→child ∘ pose in child
-        x, y, th = px + c * x - s * y, py + s * x + c * y, pth + th
+        parent, *edge = edges[frame]
+        pose = compose_poses(np.array([edge], dtype=np.float64), pose)   # in parent = parent→child ∘ in child
         frame = parent
-    return x, y, (th + math.pi) % (2 * math.pi) - math.pi
+    return float(pose[0, 0]), float(pose[0, 1]), float(wrap(pose[0, 2]))
 
 
 def read_ros_commands(path: str | Path, command_topic: str = "") -> RosCommands:
@@ -260,7 +250,7 @@ def read_ros_commands(path: str | Path, command_topic: str = "") -> RosCommands:
         raise InputError(f"{p}: not a ROS log")
     walk = _ros2_messages if fmt == "ros2" else _ros1_messages
     if topics is None:   # cut off: learn the types as the messages come
-        topics = {t: ty for t, ty, *_ in walk(p, _AnyTopic())}
+        topics = {t: ty for t, ty, *_ in walk(p, None)}
     topic = pick_command_topic(p, topics, command_topic)
     scan_topics = {t for t, ty in topics.items() if ty == LASERSCAN}
     static = {t for t, ty in topics.items() if ty in TF_TYPES and _same_topic(t, TF_STATIC_TOPIC)}
@@ -270,7 +260,7 @@ def read_ros_commands(path: str | Path, command_topic: str = "") -> RosCommands:
     frames: dict[str, int] = {}
     edges: dict[str, tuple[str, float, float, float]] = {}        # child → parent, pose: /tf_static
     first_tf: dict[str, tuple[str, float, float, float]] = {}     # the same from /tf, first seen
-    n_tf = 0
+    n_tf = n_scan = 0
     stamped = topics[topic] == TWIST_STAMPED
     decode = twist_cdr if fmt == "ros2" else twist_ros1
     if fmt == "ros1":
@@ -288,6 +278,9 @@ def read_ros_commands(path: str | Path, command_topic: str = "") -> RosCommands:
                 cv.append(v)
                 cw.append(w)
             elif t in scan_topics:
+                n_scan += 1
+                if n_scan > _SCANS_FOR_CLOCK:
+                    continue
                 stamp, frame = _scan_stamp(raw, fmt)
                 if stamp:
                     offsets.append(log_t - stamp)
@@ -317,9 +310,3 @@ def read_ros_commands(path: str | Path, command_topic: str = "") -> RosCommands:
     return RosCommands(times[keep][order], v[keep][order], w[keep][order], topic, topics[topic], offset,
                        static_mount({**first_tf, **edges}, laser) if laser else None)
 
-
-class _AnyTopic(set):
-    """Every topic is wanted (a cut-off log whose topics are learned by walking it)."""
-
-    def __contains__(self, item: object) -> bool:
-        return True

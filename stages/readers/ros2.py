@@ -253,21 +253,25 @@ def mcap_topics(path: Path) -> dict[str, tuple[str, str]] | None:
                       c.message_encoding) for c in summary.channels.values()}
 
 
+def declared_topics(path: Path) -> dict[str, str] | None:
+    """Topic → message type of a ROS 2 ``.mcap`` file or rosbag2 folder, from the summaries; None
+    when a file has none (cut off) and only a walk would tell."""
+    out: dict[str, str] = {}
+    for f in (rosbag2_files(path) if path.is_dir() else [path]):
+        t = mcap_topics(f)
+        if t is None:
+            return None
+        out.update({k: schema for k, (schema, _enc) in t.items()})
+    return out
+
+
 def read_ros2(path: str | Path, params: IngestParams, report: IngestReport) -> Iterator[dict[str, Any]]:
     """Stream scan-table batches from a ROS 2 MCAP file or rosbag2 folder (see the module doc and
     :class:`stages.readers.RosSession` for the rules)."""
     p = Path(path)
     files = rosbag2_files(p) if p.is_dir() else [p]
     report.format = "ros2"
-    upfront: dict[str, str] | None = {}
-    for f in files:
-        t = mcap_topics(f)
-        if t is None:
-            upfront = None
-            break
-        assert upfront is not None
-        upfront.update({k: schema for k, (schema, _enc) in t.items()})
-    session = RosSession(p, params, report, upfront)
+    session = RosSession(p, params, report, declared_topics(p))
     sb = session.sb
     add_scan = sb.add_scan
     check = None

@@ -5,30 +5,13 @@ serialised by rosbags (an encoder independent of our decoders)."""
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-
-def _sim_commands(log: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    from stages.mcap_io import McapReader
-
-    t, v, w = [], [], []
-    for _, t_ns, data in McapReader(log).messages({"/cmd"}):
-        m = json.loads(bytes(data))
-        t.append(t_ns)
-        v.append(m["active_v"])
-        w.append(m["active_w"])
-    return np.asarray(t, np.int64), np.asarray(v), np.asarray(w)
-
-
-def _base_poses(laser: np.ndarray, mount: tuple[float, float, float]) -> np.ndarray:
-    from stages.filters import base_pose
-
-    return base_pose(laser, mount)
+from stages.filters import base_pose, sim_log_inputs
 
 
 EPOCH_NS = 1_700_000_000 * 10**9
@@ -62,7 +45,7 @@ def ros_messages(sim_log: Path, scans, mount: tuple[float, float, float], ts, *,
     out: list[tuple[str, int, object]] = []
     tn = scans["time_ns"].to_numpy()
     laser = np.column_stack([scans[c].to_numpy() for c in ("pose_x", "pose_y", "pose_theta")])
-    base = _base_poses(laser, mount)
+    base = base_pose(laser, mount)
     a0, inc = scans["angle_min"].to_numpy(), scans["angle_increment"].to_numpy()
     rmax = scans["range_max"].to_numpy()
     TF = T["tf2_msgs/msg/TFMessage"]
@@ -81,7 +64,8 @@ def ros_messages(sim_log: Path, scans, mount: tuple[float, float, float], ts, *,
             angle_max=float(a0[k] + (r.size - 1) * inc[k]), angle_increment=float(inc[k]), time_increment=0.0,
             scan_time=1 / 12, range_min=0.02, range_max=float(rmax[k]), ranges=r,
             intensities=np.zeros(0, dtype=np.float32))))
-    ct, cv, cw = _sim_commands(sim_log)
+    cmds = sim_log_inputs(sim_log)[1]      # the commands the simulator applied (/cmd: active_v, active_w)
+    ct, cv, cw = cmds.time_ns, cmds.v, cmds.omega
     V3 = T["geometry_msgs/msg/Vector3"]
     for t, v, w in zip(ct, cv, cw):
         if any(a <= t < b for a, b in no_commands):
@@ -154,7 +138,6 @@ def convert(sim_log: Path, dest: Path, fmt: str = "ros2", **kw) -> Path:
 
     from rosbags.typesys import Stores, get_typestore
 
-    from stages.filters import sim_log_inputs
     from stages.ingest import ingest, read_scans
 
     with tempfile.TemporaryDirectory() as d:

@@ -386,6 +386,161 @@ def window_gains(utilities: dict[int, dict[str, float]]) -> tuple[int, int]:
     return better, single
 
 
+FAMILY_ANGLE_STEP = 2.5
+"""°: the grid of angle bounds :func:`family_optimum` tries (the beam spacing is 1°; ours)."""
+FAMILY_DISTANCE_STEP = 0.01
+"""m: the grid of distance bounds :func:`family_optimum` tries (ours)."""
+
+
+def _bounds_grid(lo: float, hi: float, step: float) -> np.ndarray:
+    return np.round(np.arange(math.floor(lo / step) * step, hi + step / 2, step), 6)
+
+
+def family_optimum(seq: Any, action: Any, spec: Any, utility: str = "u", *, min_support: int = 5,
+                   angle_step: float = FAMILY_ANGLE_STEP, distance_step: float = FAMILY_DISTANCE_STEP
+                   ) -> dict[str, Any]:
+    """The best rule of IV's or V's family by ``utility``, found exhaustively rather than greedily (§6.4).
+
+    The family: a context of at most one distance bound (the op ``spec`` requires: ≥ for IV, ≤ for V),
+    an angle lower bound below 90 and an upper bound above 90 (each optional), on grids of
+    ``distance_step`` and ``angle_step``; the motor constraints as learned, alone or with ω ≤ 0, ω ≥ 0
+    or both (straight only: no arcs). Every rule is scored as the search scores it (eq. 6.7–6.8; a
+    vector filter's q_mag at the action's ε) and must keep ``min_support`` true positives. Whether the
+    greedy search misses an adequate rule that U prefers, or U itself prefers an inadequate one, is
+    then read off: ``optimum`` and ``best_adequate`` (the best rule meeting ``spec``'s required
+    constraints), each ``(utility, context, motor, Counts)`` or None; ``learned`` the action's
+    utility so scored; ``rules`` the number scored.
+    """
+    from .learn_actions import Constraint, Counts, _examples, _labels, _mask, context_counts, utility_values
+
+    ex = _examples(seq, action.filter, 0, True)
+    n = ex.t.size
+    vector = action.epsilon_prime is not None or action.behaviour.startswith("dir")
+    y = _labels(seq, ex, "mag" if vector else action.behaviour, action.epsilon, None)
+    n_pos = int(y.sum())
+    nxt = ex.next_ok()
+    d_op = next(r.op for r in spec.required if r.variable == "distance")
+    ang_t, ang_n = ex.xt["angle"], ex.xn["angle"]
+    dist_t, dist_n = ex.xt["distance"], ex.xn["distance"]
+    fin = dist_t[np.isfinite(dist_t)]
+    d_grid = _bounds_grid(float(fin.min()), float(fin.max()), distance_step) if fin.size else np.zeros(0)
+    lo_grid = _bounds_grid(0.0, 90.0 - angle_step, angle_step)
+    hi_grid = _bounds_grid(90.0 + angle_step, 180.0, angle_step)
+    # rows: no bound, then each bound; columns: examples (at t, and at t + 1 for z_{t+1} ∈ C)
+    lo_t = np.vstack([np.ones(n, bool)] + [Constraint("angle", ">=", float(a)).holds(ang_t) for a in lo_grid])
+    lo_n = np.vstack([np.ones(n, bool)] + [Constraint("angle", ">=", float(a)).holds(ang_n) for a in lo_grid])
+    hi_t = np.vstack([np.ones(n, bool)] + [Constraint("angle", "<=", float(a)).holds(ang_t) for a in hi_grid])
+    hi_n = np.vstack([np.ones(n, bool)] + [Constraint("angle", "<=", float(a)).holds(ang_n) for a in hi_grid])
+    hi_t_f, hi_tn_f = hi_t.astype(np.float64).T, (hi_t & hi_n).astype(np.float64).T
+    omega_options = ([], [Constraint("omega", "<=", 0.0)], [Constraint("omega", ">=", 0.0)],
+                     [Constraint("omega", "<=", 0.0), Constraint("omega", ">=", 0.0)])
+    lo_b = [None] + [Constraint("angle", ">=", float(a)) for a in lo_grid]
+    hi_b = [None] + [Constraint("angle", "<=", float(a)) for a in hi_grid]
+    found: dict[str, tuple[float, list[Any], list[Any], Any] | None] = {"optimum": None, "best_adequate": None}
+    rules = 0
+    for extra in omega_options:
+        motor = list(action.motor) + [k for k in extra if not any(m.variable == k.variable and m.op == k.op
+                                                                  for m in action.motor)]
+        m = _mask(motor, ex.u, n)
+        for d in [None, *d_grid]:
+            dc = None if d is None else Constraint("distance", d_op, float(d))
+            base_t = m & (True if dc is None else dc.holds(dist_t))
+            base_n = nxt & (True if dc is None else dc.holds(dist_n))
+            a_c = lo_t & base_t
+            cp = a_c.astype(np.float64) @ hi_t_f
+            tp = (a_c & y).astype(np.float64) @ hi_t_f
+            rep = (a_c & lo_n & base_n).astype(np.float64) @ hi_tn_f
+            u = utility_values(utility, tp, cp - tp, n_pos - tp, (n - n_pos) - (cp - tp), rep)
+            u = np.where(tp >= min_support, u, -np.inf)
+            rules += u.size
+            order = np.argsort(-u, axis=None, kind="stable")
+            for key in ("optimum", "best_adequate"):
+                cur = found[key]
+                for flat in order[:1] if key == "optimum" else order:
+                    i, j = np.unravel_index(flat, u.shape)
+                    val = float(u[i, j])
+                    if not np.isfinite(val) or (cur is not None and val <= cur[0]):
+                        break
+                    ctx = [k for k in (dc, lo_b[i], hi_b[j]) if k is not None]
+                    if key == "best_adequate" and not all(r.met_by(ctx + motor) for r in spec.required):
+                        continue
+                    counts = Counts(n, n_pos, int(cp[i, j]), int(tp[i, j]), int(rep[i, j]))
+                    found[key] = (val, ctx, motor, counts)
+                    break
+    learned = context_counts(ex, y, action.context, action.motor)
+    return {**found, "learned": learned.utility(utility), "rules": rules}
+
+
+def _rule_text(rule: tuple[float, list[Any], list[Any], Any] | None) -> str:
+    if rule is None:
+        return "none"
+    u, ctx, motor, c = rule
+    return (f"{' ∧ '.join(str(k) for k in ctx + motor)}: {u:.3f} ({c.precision:.2f} / {c.recall:.2f} / "
+            f"{c.repeatability:.2f})")
+
+
+def _family_lines(per: dict[int, Any], seqs: dict[int, Any], specs: dict[str, dict[int, Any]],
+                  results: dict[str, Any]) -> list[str]:
+    """The report's table of :func:`family_optimum` for U's IV and V, and its results keys."""
+    lines = ["Is the greedy search (§6.4) the limit? IV's and V's best rules by U found exhaustively over their "
+             f"family (a distance bound, an angle bound below and above 90, on a {FAMILY_DISTANCE_STEP * 100:.0f} cm "
+             f"× {FAMILY_ANGLE_STEP}° grid; the motor constraints as learned, alone or with ω ≤ 0, ω ≥ 0 or both), "
+             "scored as the search scores them; U (precision / recall / repeatability):", "",
+             "| seed | action | learned U | U's optimum | adequate | best adequate rule |", "|---|---|---|---|---|---|"]
+    n_opt = {"IV": 0, "V": 0}
+    n_seeds = {"IV": 0, "V": 0}
+    gaps: dict[str, list[float]] = {"IV": [], "V": []}
+    n_omega = 0
+    n_tie = {"IV": 0, "V": 0}
+    for s in per:
+        for name in ("IV", "V"):
+            if name not in per[s]["u"] or s not in specs[name]:
+                lines.append(f"| {s} | {name} | not learned | | | |")
+                continue
+            spec = specs[name][s]
+            f = family_optimum(seqs[s], per[s]["u"][name][0], spec)
+            opt, best = f["optimum"], f["best_adequate"]
+            key = name.lower()
+            results[f"{key}_family_learned_u_seed{s}"] = f["learned"]
+            if opt is None:
+                lines.append(f"| {s} | {name} | {f['learned']:.3f} | none | | |")
+                continue
+            ok = all(r.met_by(opt[1] + opt[2]) for r in spec.required)
+            n_omega += any(k.variable == "omega" for k in opt[2])
+            n_seeds[name] += 1
+            n_opt[name] += ok
+            results[f"{key}_family_optimum_u_seed{s}"] = opt[0]
+            results[f"{key}_family_optimum_adequate_seed{s}"] = int(ok)
+            if best is not None:
+                results[f"{key}_family_best_adequate_u_seed{s}"] = best[0]
+                gaps[name].append(opt[0] - best[0])
+            tie = not ok and best is not None and best[0] >= opt[0] - 1e-12
+            n_tie[name] += tie
+            lines.append(f"| {s} | {name} | {f['learned']:.3f} | {_rule_text(opt)} | "
+                         f"{'yes' if ok else 'no (an adequate rule ties it)' if tie else 'no'} | "
+                         f"{'(the optimum)' if ok else _rule_text(best)} |")
+    for name in ("IV", "V"):
+        results[f"{name.lower()}_family_optimum_adequate_seeds"] = n_opt[name]
+        results[f"{name.lower()}_family_adequate_ties_seeds"] = n_tie[name]
+        if gaps[name]:
+            results[f"{name.lower()}_family_adequate_gap_median"] = float(np.median(gaps[name]))
+    need = math.ceil(0.8 * len(per))      # the target's 4 of 5 seeds
+    reach = [name for name in ("IV", "V") if n_opt[name] + n_tie[name] >= need]
+    verdict = (f"a search that found U's optimum would make {' and '.join(reach)} adequate on at least {need} of "
+               f"{len(per)} seeds: there the greedy search is the limit" if reach else
+               f"a search that found U's optimum would not make IV or V adequate on {need} of {len(per)} seeds: on "
+               "these logs the limit is what U prefers, not the greedy search")
+    gap = {k: (f"{results[k]:.3f}" if k in results else "–")
+           for k in ("iv_family_adequate_gap_median", "v_family_adequate_gap_median")}
+    lines += ["", f"U's own optimum in the family is adequate for IV on {n_opt['IV']} of {n_seeds['IV']} seeds and for "
+              f"V on {n_opt['V']} of {n_seeds['V']} (an adequate rule ties it on {n_tie['IV']} and {n_tie['V']} more); "
+              f"the best adequate rule scores a median "
+              f"{gap['iv_family_adequate_gap_median']} (IV) and {gap['v_family_adequate_gap_median']} (V) below it. So {verdict}. "
+              f"U's optimum constrains ω (no arcs, or arcs one way only) in {n_omega} of "
+              f"{n_seeds['IV'] + n_seeds['V']} cases.", ""]
+    return lines
+
+
 def _heading_turns(table: Any, min_deg: float = 10.0) -> int:
     """Steps at which the localised heading(τ) turned by more than ``min_deg`` while the robot drove
     forward (v > 0) with the object at the bumper (distance ≤ 0.25 m): examples of turning the object."""
@@ -800,6 +955,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
               "bearings outside it, arcs turning towards the object) and repeatability (near its edges a near "
               "object's bearing drifts out of the window as the robot closes on it, and the arcs turn it "
               "out).", ""]
+    lines += _family_lines(per, seqs, {"IV": iv_specs, "V": v_specs}, results)
     lines += ["IV with U when its minimum effect is the thesis's ε = 0.19 m (a full 1 s step) instead of the Parzen "
               "ε (diagnosis only; judged against the requirements that ε implies):", "",
               "| seed | context | P / R / Rep | U | adequate |", "|---|---|---|---|---|"]

@@ -174,3 +174,55 @@ def test_window_utilities_score_the_angle_bounds_as_the_search_does():
     assert u["lower"] == pytest.approx(u["no_angle"])                               # angle ≥ 50 keeps 1-4
     assert u["upper"] == pytest.approx((1 / 2 * 1 / 3 * 2 / 2) ** (1 / 3))         # cases 1, 2
     assert u["window"] == pytest.approx(u["upper"])
+
+
+def test_family_optimum_is_the_best_rule_of_the_grid_by_brute_force():
+    import itertools
+
+    import numpy as np
+    import pytest
+
+    from stages.evaluate_actions import family_optimum
+    from stages.learn_actions import AdequacySpec, Constraint, PerceptSequence, Requirement, context_counts
+    from stages.learn_actions import _examples, _labels
+
+    rng = np.random.default_rng(3)
+    T = 3000
+    angle = rng.uniform(0, 180, T).round(1)
+    dist = rng.uniform(0.1, 1.5, T).round(3)
+    motor = np.column_stack([rng.choice([-0.2, 0.0, 0.2], T), rng.choice([-0.4, 0.0, 0.4], T)])
+    # distance falls by 0.2 on straight forward drives inside 60-120° beyond 0.4 m, by 0.05 otherwise
+    drop = np.where((motor[:, 0] > 0) & (motor[:, 1] == 0) & (angle >= 60) & (angle <= 120) & (dist >= 0.4), 0.2, 0.05)
+    seg = np.repeat(np.arange(T // 2), 2)
+    dist[1::2] = dist[0::2] - drop[0::2]
+    angle[1::2] = np.clip(angle[0::2] + rng.normal(0, 5, T // 2), 0, 180)
+    seq = PerceptSequence(scalars={"angle": angle, "distance": dist}, vectors={}, motor=motor, segment=seg)
+    action = SimpleNamespace(filter="distance", behaviour="dec", epsilon=0.1, epsilon_prime=None, context=(),
+                             motor=(Constraint("v", ">=", 0.2),))
+    spec = AdequacySpec(required=(Requirement("distance", ">=", 0.4, 0.15), Requirement("angle", ">=", 60.0, 15.0),
+                                  Requirement("angle", "<=", 120.0, 15.0)))
+    f = family_optimum(seq, action, spec, angle_step=15.0, distance_step=0.1)
+    ex = _examples(seq, "distance", 0, True)
+    y = _labels(seq, ex, "dec", 0.1, None)
+    fin = ex.xt["distance"][np.isfinite(ex.xt["distance"])]
+    d_grid = np.round(np.arange(np.floor(fin.min() / 0.1) * 0.1, fin.max() + 0.05, 0.1), 6)
+    best = -1.0
+    for omega, d, lo, hi in itertools.product(
+            ([], [("omega", "<=", 0.0)], [("omega", ">=", 0.0)], [("omega", "<=", 0.0), ("omega", ">=", 0.0)]),
+            [None, *d_grid], [None, *np.arange(0, 90, 15.0)], [None, *np.arange(105, 181, 15.0)]):
+        ctx = [c for c in (None if d is None else ("distance", ">=", float(d)),
+                           None if lo is None else ("angle", ">=", float(lo)),
+                           None if hi is None else ("angle", "<=", float(hi))) if c is not None]
+        c = context_counts(ex, y, ctx, [("v", ">=", 0.2), *omega])
+        if c.n_true_positive >= 5:
+            best = max(best, c.utility("u"))
+    assert f["optimum"][0] == pytest.approx(best)
+    # the planted rule is the optimum (on the grid): straight forward drives at 60-120°; the distance bound
+    # trades the 0.3-0.4 m examples' precision against repeatability (a 0.2 m step leaves d ≥ 0.4)
+    _, ctx, mot, counts = f["optimum"]
+    bounds = {(c.variable, c.op): round(c.value, 6) for c in ctx}
+    assert bounds[("angle", ">=")] == 60.0 and bounds[("angle", "<=")] == 120.0
+    assert 0.2 <= bounds[("distance", ">=")] <= 0.4
+    assert {(c.variable, c.op) for c in mot} == {("v", ">="), ("omega", "<="), ("omega", ">=")}
+    assert f["best_adequate"][0] == f["optimum"][0] and counts.precision > 0.8
+    assert f["learned"] == pytest.approx(context_counts(ex, y, (), action.motor).utility("u"))

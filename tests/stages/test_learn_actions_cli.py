@@ -66,6 +66,22 @@ def test_cli_writes_actions_and_refuses_to_overwrite(short_log: Path, tmp_path: 
     assert json.loads(out.read_text())["params"]["utility"] == "accuracy"
 
 
+def test_evaluate_actions_section_on_one_log(short_log: Path, tmp_path: Path) -> None:
+    """`opal evaluate actions LOG`: the whole section's report and results.json on one short log."""
+    out = tmp_path / "report"
+    r = runner.invoke(app, ["evaluate", "actions", str(short_log), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    res = json.loads((out / "actions" / "results.json").read_text())
+    report = (out / "actions" / "report.md").read_text()
+    assert "Table 6.3" in report and "Is the greedy search (§6.4) the limit?" in report
+    for k in ("iv_family_optimum_adequate_seeds", "v_family_optimum_adequate_seeds"):
+        assert res[k] in (0, 1)
+    if "iv_family_optimum_u_seed1" in res:    # U's optimum over the family is at least the learned rule's (grid)
+        assert res["iv_family_optimum_u_seed1"] >= res["iv_family_learned_u_seed1"] - 0.02
+    r = runner.invoke(app, ["evaluate", "actions", str(short_log), "--out", str(out)])
+    assert r.exit_code != 0 and "already exists" in r.output and "Traceback" not in r.output
+
+
 def test_cli_workers_give_the_same_actions(short_log: Path, tmp_path: Path) -> None:
     import shutil
 

@@ -23,7 +23,8 @@ def evaluate(
                                                        "section, report/)"),
     work: Path = typer.Option(None, "--work", help="folder for the stages' artifacts when given a log "
                                                   "(default: REPORT_DIR/SECTION/work)"),
-    params: Path = typer.Option(None, "--params", help="TOML file overriding the stage parameters"),
+    params: Path = typer.Option(None, "--params", help="TOML file overriding the discovery parameters "
+                                                       "(the discovery, classes, shapes and real sections)"),
     quick: bool = typer.Option(False, "--quick", help="with no section: the quick reproduction (few seeds, "
                                                       "short logs, every section present)"),
     sections: str = typer.Option(None, "--sections", help="with no section: a comma-separated subset to run"),
@@ -46,7 +47,13 @@ def evaluate(
         out = log_or_dir if log_or_dir.is_dir() else log_or_dir.with_name(log_or_dir.stem + "-evaluation")
     options = {"work": work, "force": force}
     if params is not None:
+        import inspect
+
         from stages.track import load_params
+
+        if "params" not in inspect.signature(SECTIONS[section]).parameters:
+            raise ParameterError(f"{params}: --params overrides the discovery parameters, which the {section} "
+                                 "section does not take (it runs with the stages' defaults)")
 
         options["params"] = load_params(params)
     res = run_section(section, log_or_dir, out, **options)

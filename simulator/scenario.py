@@ -173,6 +173,8 @@ def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = Non
         walls: list[Part] = []
         for w in raw.get("wall", []):
             pts = [list(map(float, p)) for p in w["points"]]
+            if len(pts) < 2:
+                raise InputError(f"{src}: a [[wall]] needs at least two points, got {len(pts)}")
             if w.get("closed", False):
                 pts = pts + [pts[0]]
             walls += [Part.segment(a, b) for a, b in zip(pts[:-1], pts[1:])]
@@ -207,6 +209,9 @@ def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = Non
         raise InputError(f"{src}: malformed scenario ({type(err).__name__}: {err})") from err
     if sc.duration <= 0:
         raise ParameterError(f"{src}: duration must be positive, got {sc.duration}")
+    if not steps:
+        raise InputError(f"{src}: the robot programme is empty (no [[step]], [babbling] or [circling]): the log "
+                         "would end at its first scan")
     labels = {o.label for o in objects}
     for i, s in enumerate(steps):
         if s.get("type") not in STEP_TYPES:

@@ -73,7 +73,10 @@ def check_destination(path: str | Path, force: bool) -> Path:
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it into place only if the block succeeds."""
     p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    except OSError as err:   # the folder is missing, read-only or not a real one (/proc)
+        raise OutputError(f"{p}: cannot write there ({err.strerror or err})") from err
     os.close(fd)
     os.unlink(tmp)  # writers that refuse existing files (foxglove's MCAP writer) get a free name
     tmp_path = Path(tmp)
@@ -192,7 +195,10 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     """The opal metadata of an artifact, JSON values decoded (keys added at the end of a streamed
     write override those written at its start)."""
     p = Path(path)
-    md = dict(pq.ParquetFile(p).metadata.metadata or {})
+    try:
+        md = dict(pq.ParquetFile(p).metadata.metadata or {})
+    except (pa.ArrowInvalid, OSError) as err:
+        raise InputError(f"{p}: not a Parquet file ({err})") from err
     out: dict[str, Any] = {}
     for k, v in md.items():
         key = k.decode()

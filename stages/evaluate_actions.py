@@ -530,13 +530,12 @@ def _family_lines(per: dict[int, Any], seqs: dict[int, Any], specs: dict[str, di
                f"{len(per)} seeds: there the greedy search is the limit" if reach else
                f"a search that found U's optimum would not make IV or V adequate on {need} of {len(per)} seeds: on "
                "these logs the limit is what U prefers, not the greedy search")
-    gap = {k: (f"{results[k]:.3f}" if k in results else "–")
-           for k in ("iv_family_adequate_gap_median", "v_family_adequate_gap_median")}
-    lines += ["", f"U's own optimum in the family is adequate for IV on {n_opt['IV']} of {n_seeds['IV']} seeds and for "
-              f"V on {n_opt['V']} of {n_seeds['V']} (an adequate rule ties it on {n_tie['IV']} and {n_tie['V']} more); "
-              f"the best adequate rule scores a median "
-              f"{gap['iv_family_adequate_gap_median']} (IV) and {gap['v_family_adequate_gap_median']} (V) below it. So {verdict}. "
-              f"U's optimum constrains ω (no arcs, or arcs one way only) in {n_omega} of "
+    gap = {k: (f"{results[f'{k.lower()}_family_adequate_gap_median']:.3f}"
+               if f"{k.lower()}_family_adequate_gap_median" in results else "–") for k in ("IV", "V")}
+    lines += ["", f"U's own optimum in the family is adequate for IV on {n_opt['IV']} of {n_seeds['IV']} seeds and "
+              f"for V on {n_opt['V']} of {n_seeds['V']} (an adequate rule ties it on {n_tie['IV']} and "
+              f"{n_tie['V']} more); the best adequate rule scores a median {gap['IV']} (IV) and {gap['V']} (V) "
+              f"below it. So {verdict}. U's optimum constrains ω (no arcs, or arcs one way only) in {n_omega} of "
               f"{n_seeds['IV'] + n_seeds['V']} cases.", ""]
     return lines
 

@@ -812,7 +812,9 @@ def check_babbling_log(log: str | Path, command_topic: str = "") -> None:
     try:
         topics, trials = _babbling_summary(p)
     except Exception as err:  # noqa: BLE001 - the mcap library raises several kinds on a bad file
-        raise InputError(f"{p}: unreadable MCAP summary ({err})") from err
+        raise InputError(f"{p}: unreadable MCAP summary ({err}): is the log cut off? Learning actions needs the "
+                         "whole log, its trials and commands (`opal ingest` recovers the scans of a cut-off log)"
+                         ) from err
     missing = [t for t in ("/cmd", "/events") if topics is not None and t not in topics]
     if missing:
         raise InputError(f"{p}: no {' and no '.join(missing)} channel: not a babbling log ({need})")
@@ -1014,6 +1016,12 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
             one = is_log(lp)
             check_babbling_log(lp if one else log_of_folder(lp), cmd_topic)
             given.append((lp, one))
+    seen: dict[Path, Path] = {}
+    for lp, one in given:         # the same log twice would count its steps twice
+        key = (lp if one else log_of_folder(lp)).resolve()
+        if key in seen:
+            raise InputError(f"{lp}: the same log as {seen[key]}, given twice (its steps would count twice)")
+        seen[key] = lp
     jobs = []
     stems: dict[str, int] = {}
     for lp, one in given:

@@ -101,7 +101,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from dataclasses import replace
 
@@ -717,6 +716,7 @@ def build_models(folder: str | Path, params: StructuralParams | None = None, for
     """Read ``DIR/scans.parquet``, ``DIR/snapshots.parquet``, ``DIR/tracks.parquet``; write
     ``DIR/models.parquet`` (refusing to overwrite without ``force``); ``workers`` processes build the
     models (:func:`build_all`)."""
+    from .individuate import read_snapshots
     from .track import TRACKS_FILE, read_tracks
 
     d = Path(folder)
@@ -725,8 +725,8 @@ def build_models(folder: str | Path, params: StructuralParams | None = None, for
         if not (d / name).exists():
             raise InputError(f"{d / name}: no such file (run the discovery stages first)")
     dest = check_destination(d / MODELS_FILE, force)
-    snaps = pq.read_table(d / "snapshots.parquet",
-                          columns=["snapshot_id", "scan_index", "time_ns", "center_x", "center_y", "radius", "beams"])
+    snaps = read_snapshots(d / "snapshots.parquet",
+                           columns=["snapshot_id", "scan_index", "time_ns", "center_x", "center_y", "radius", "beams"])
     tracks = read_tracks(d)
     data = read_scan_data(d / "scans.parquet", _needed_scans(tracks, snaps))
     rep = build_all(snaps, tracks, data, p, workers=workers)

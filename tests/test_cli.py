@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from opal_cli.main import app
@@ -75,3 +76,47 @@ def test_a_failed_command_leaves_no_folder_it_made(tmp_path: Path):
     r = runner.invoke(app, ["simulate", "tasks", "--seed", "2", "--duration", "1", "--out",
                             str(tmp_path / "c" / "d" / "t.mcap")])
     assert r.exit_code == 0 and (tmp_path / "c" / "d" / "t.mcap").is_file()
+
+
+@pytest.mark.parametrize("command", ["track", "learn-shapes", "build-models", "classify"])
+@pytest.mark.parametrize("broken", ["snapshots.parquet", "tracks.parquet", "shapes.parquet"])
+def test_folder_stages_refuse_a_broken_artifact_in_one_line(command, broken, tmp_path):
+    """A folder stage given an input artifact that is not Parquet: one line naming it, exit 2, no output."""
+    for name in ("scans.parquet", "snapshots.parquet", "tracks.parquet", "shapes.parquet"):
+        (tmp_path / name).write_bytes(b"PAR1" if name != broken else b"x\n")
+    before = sorted(p.name for p in tmp_path.iterdir())
+    r = runner.invoke(app, [command, str(tmp_path), "--force"])
+    assert r.exit_code == 2, r.output
+    assert "Traceback" not in r.output and r.output.count("\n") == 1 and "not a Parquet file" in r.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+@pytest.mark.parametrize("toml, why", [
+    ('[scenario]\nname = "x"\n[[wall]]\npoints = [[0, 0], [1, 0]]\n',
+     "the robot programme is empty (no [[step]], [babbling] or [circling])"),
+    ('[scenario]\nname = "x"\n[[wall]]\npoints = [[0, 0]]\n[[step]]\ntype = "wait"\nduration = 1\n',
+     "a [[wall]] needs at least two points, got 1")])
+def test_simulate_refuses_a_scenario_that_records_nothing(toml, why, tmp_path):
+    sc = tmp_path / "s.toml"
+    sc.write_text(toml)
+    r = runner.invoke(app, ["simulate", str(sc), "--out", str(tmp_path / "x.mcap")])
+    assert r.exit_code == 2 and f"{sc}: {why}" in r.output and r.output.count("\n") == 1
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_evaluate_refuses_params_a_section_does_not_take(tmp_path):
+    p = tmp_path / "p.toml"
+    p.write_text("delta_I = 0.4\n")
+    log = tmp_path / "b.mcap"
+    log.write_bytes(b"\x89MCAP0\r\n")
+    r = runner.invoke(app, ["evaluate", "actions", str(log), "--params", str(p), "--out", str(tmp_path / "r")])
+    assert r.exit_code == 2 and "--params overrides the discovery parameters, which the actions section" in r.output
+    assert not (tmp_path / "r").exists()
+
+
+def test_an_output_that_cannot_be_written_is_one_line_naming_it(tmp_path):
+    log = tmp_path / "t.mcap"
+    assert runner.invoke(app, ["simulate", "tasks", "--out", str(log), "--duration", "1"]).exit_code == 0
+    dest = Path("/proc") / "opal-scans.parquet"       # a folder no file can be made in (Linux)
+    r = runner.invoke(app, ["ingest", str(log), "--out", str(dest)])
+    assert r.exit_code == 2 and f"{dest}: cannot write there" in r.output and r.output.count("\n") == 1

@@ -75,3 +75,15 @@ def test_learned_actions_are_checked_before_the_report_folder_is_made(tmp_path):
     with pytest.raises(InputError, match="bad.json: not an actions file"):
         et.evaluate_tasks(bad, tmp_path / "r", runs=1, workers=1)
     assert not (tmp_path / "r").exists()
+
+
+def test_a_log_is_refused_the_tasks_section_reads_none(tmp_path):
+    from typer.testing import CliRunner
+
+    from opal_cli.main import app
+
+    log = tmp_path / "run.mcap"
+    log.write_bytes(b"\x89MCAP0\r\n")
+    r = CliRunner().invoke(app, ["evaluate", "tasks", str(log)])
+    assert r.exit_code == 2 and "run.mcap: a file, not a report folder or an actions.json" in r.output
+    assert "Traceback" not in r.output and sorted(p.name for p in tmp_path.iterdir()) == ["run.mcap"]

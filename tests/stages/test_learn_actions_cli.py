@@ -202,3 +202,23 @@ def test_cli_refuses_a_simulated_log_without_trials(discovery_log: Path, tmp_pat
     assert r.exit_code == 2
     assert f"{discovery_log}: its scenario (discovery) has no babbling trials: not a babbling log" in r.output
     assert not out.exists() and not (tmp_path / "a-work").exists()
+
+
+def test_cli_refuses_a_cut_off_log_saying_so(short_log: Path, tmp_path: Path) -> None:
+    cut = tmp_path / "cut.mcap"
+    data = short_log.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    out = tmp_path / "a.json"
+    r = runner.invoke(app, ["learn-actions", str(cut), "--out", str(out)])
+    assert r.exit_code == 2 and r.output.count("\n") == 1 and "Traceback" not in r.output
+    assert f"{cut}: unreadable MCAP summary" in r.output and "cut off" in r.output
+    assert not out.exists() and not (tmp_path / "a-work").exists()
+
+
+def test_cli_refuses_the_same_log_twice(short_log: Path, tmp_path: Path) -> None:
+    out = tmp_path / "a.json"
+    again = short_log.parent / ".." / short_log.parent.name / short_log.name
+    r = runner.invoke(app, ["learn-actions", str(short_log), str(again), "--out", str(out)])
+    assert r.exit_code == 2 and r.output.count("\n") == 1
+    assert f"{again}: the same log as {short_log}, given twice" in r.output
+    assert not out.exists() and not (tmp_path / "a-work").exists()

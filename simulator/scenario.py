@@ -207,8 +207,9 @@ def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = Non
         if isinstance(err, ParameterError):
             raise
         raise InputError(f"{src}: malformed scenario ({type(err).__name__}: {err})") from err
-    if sc.duration <= 0:
-        raise ParameterError(f"{src}: duration must be positive, got {sc.duration}")
+    if not math.isfinite(sc.duration) or sc.duration <= 0:
+        where = "--duration" if duration is not None else f"{src}: duration"
+        raise ParameterError(f"{where} must be positive and finite, got {sc.duration}")
     if not steps:
         raise InputError(f"{src}: the robot programme is empty (no [[step]], [babbling] or [circling]): the log "
                          "would end at its first scan")

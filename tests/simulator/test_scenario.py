@@ -4,6 +4,7 @@ the ground-truth geometry."""
 from __future__ import annotations
 
 import hashlib
+import math
 from pathlib import Path
 
 import numpy as np
@@ -110,6 +111,12 @@ def test_bad_scenario_file(tmp_path: Path):
     p.write_text('[scenario]\nduration = -1\n')
     with pytest.raises(ParameterError, match="duration must be positive"):
         load_scenario(str(p))
+    p.write_text('[scenario]\nduration = inf\n')         # TOML has inf and nan
+    with pytest.raises(ParameterError, match="bad.toml: duration must be positive and finite, got inf"):
+        load_scenario(str(p))
+    for d in (math.nan, math.inf, 0.0):
+        with pytest.raises(ParameterError, match="--duration must be positive and finite"):
+            load_scenario("babbling", duration=d)
     p.write_text('[laser]\nrange_max = -3.0\n')
     with pytest.raises(ParameterError, match="range_max"):
         load_scenario(str(p))

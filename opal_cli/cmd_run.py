@@ -22,16 +22,21 @@ def run(
     distances: bool = typer.Option(False, "--distances", help="also the pairwise f_C matrix of every structural "
                                                               "model of every log (DIR/shape_distances.parquet)"),
     dry_run: bool = typer.Option(False, "--dry-run", help="print the plan (what is cached, what would run, why)"),
+    command_topic: str = typer.Option(None, "--command-topic", help="ROS 1 / ROS 2 logs holding this velocity-"
+                                                                    "command topic (Twist or TwistStamped) are "
+                                                                    "babbling logs: percepts and actions too "
+                                                                    "([filters] command_topic)"),
     force: bool = typer.Option(False, "--force", help="re-run every stage, overwriting what is there"),
 ) -> None:
-    """Run ingest → individuate → track → shapes → models (→ percepts for babbling logs) on every
-    log, then the class set over all logs and the actions over the babbling logs. A stage re-runs
+    """Run ingest → individuate → track → shapes → models (→ percepts for babbling logs: simulated
+    ones, and ROS logs with --command-topic) on every log, then the class set over all logs and the
+    actions over the babbling logs. A stage re-runs
     only when its inputs, its parameters or opal's version changed."""
     import time
 
     from stages.pipeline import dry_run as plan, find_logs, load_run_params, run_pipeline
 
-    p = load_run_params(params)
+    p = load_run_params(params, {"filters": {"command_topic": command_topic}} if command_topic else None)
     found = find_logs(logs)     # once: run_pipeline takes the list as it is (files, rosbag2 folders)
     if dry_run:
         steps = plan(found, out, p, force, distances)

@@ -23,7 +23,9 @@ Across logs (:data:`FLEET_STAGES`): ``classify`` grows one class set over the lo
 given (log *i* is classified against the classes after log *i − 1*; its folder keeps
 ``classes.parquet`` and ``assignments.parquet``, and ``DIR/classes.parquet`` is the final set);
 ``learn-actions`` learns the object's actions from the percepts of every babbling log
-(``DIR/actions.json``).
+(``DIR/actions.json``). A babbling log is a simulated log with trials, or a ROS log holding the
+velocity-command topic ``[filters] command_topic`` names (``opal run --command-topic``;
+:func:`is_babbling_log`).
 
 Caching
 -------
@@ -148,7 +150,7 @@ class Stage:
     table: str | None                        # the parameter table it reads, or None
     run: Callable[..., None]   # (log, folder, params, workers=1) for a log stage
     exclude: tuple[str, ...] = ()            # fields of its table it does not read
-    applies: Callable[[Path], bool] | None = None  # whether a log needs it (None: every log)
+    applies: Callable[[Path, RunParams], bool] | None = None  # whether a log needs it (None: every log)
     doc: str = ""
 
     def params_used(self, params: RunParams) -> dict[str, Any]:
@@ -194,11 +196,25 @@ def _run_percepts(log: Path, folder: Path, params: RunParams, workers: int = 1) 
     write_percepts(folder, log, folder / ARTIFACTS["percepts"], params["filters"], workers=workers)
 
 
-def is_babbling_log(log: Path) -> bool:
-    """A simulated log with motor commands and numbered trials: the percepts stage applies."""
-    from .filters import has_trials
+def is_babbling_log(log: Path, params: RunParams | None = None) -> bool:
+    """Whether the percepts stage applies: a simulated log with motor commands and numbered trials,
+    or a ROS 1 / ROS 2 log holding the velocity-command topic that ``[filters] command_topic`` names
+    (opt-in: most robot logs carry velocity commands without being babbling logs)."""
+    from .filters import check_ros_babbling_log, has_trials
+    from .readers import detect_format
 
-    return has_trials(log)
+    if has_trials(log):
+        return True
+    topic = params["filters"].command_topic if params is not None else ""
+    if not topic:
+        return False
+    try:
+        if detect_format(log) not in ("ros1", "ros2"):
+            return False
+        check_ros_babbling_log(log, topic)
+    except InputError:        # not a ROS log, or no such topic: no percepts (ingest says what is wrong)
+        return False
+    return True
 
 
 #: tracking reads these fields of [discovery]; individuation reads the others
@@ -421,7 +437,7 @@ def plan_log(log: Path, folder: Path, params: RunParams, force: bool = False, re
         for s in LOG_STAGES:
             if wanted is not None and s.name not in wanted:
                 continue
-            if s.applies is not None and not s.applies(log):
+            if s.applies is not None and not s.applies(log, params):
                 continue
             key = stage_key(s.name, s.params_used(params), {i: keys[i] for i in s.inputs})
             outs = [folder / ARTIFACTS[o] for o in s.outputs]

@@ -284,3 +284,30 @@ def test_malformed_and_nan_commands(tmp_path: Path) -> None:
     ok = np.array([0.2, 0, 0, 0, 0, np.nan]).tobytes(), np.array([0.0, 0, 0, 0, 0, 0.4]).tobytes()
     rc = read_ros_commands(log("some.mcap", [b"\x00\x01\x00\x00" + b for b in ok]))
     assert rc.v.tolist() == [0.0] and rc.omega.tolist() == [0.4] and rc.mount is None and rc.clock_offset_ns == 0
+
+
+def test_opal_run_learns_from_a_ros_log_given_its_command_topic(tmp_path: Path) -> None:
+    """`opal run` gives a ROS log the percepts stage (and the fleet its actions) only with --command-topic:
+    most robot logs carry velocity commands without being babbling logs."""
+    from stages.learn_actions import read_actions
+
+    sc = _scenario(tmp_path, "three", trials=3, trial_duration=30.0)
+    log = _log(tmp_path, sc, 2, 110.0)
+    starts = [int(t) for t in sim_log_inputs(log)[0].start_ns]      # a 6 s pause opens each trial
+    ros = convert(log, tmp_path / "three.mcap", "ros2", no_commands=[(t, t + 6 * S) for t in starts])
+    for extra, has in (([], False), (["--command-topic", "/nope"], False), (["--command-topic", "/cmd_vel"], True)):
+        r = runner.invoke(app, ["run", str(ros), "--out", str(tmp_path / "plan"), "--dry-run", *extra])
+        assert r.exit_code == 0, r.output
+        assert ("percepts" in r.output) is has and ("learn-actions" in r.output) is has
+    out = tmp_path / "run"
+    r = runner.invoke(app, ["run", str(ros), "--out", str(out), "--command-topic", "/cmd_vel"])
+    assert r.exit_code == 0, r.output
+    got = read_percepts(out / "three" / "percepts.parquet")
+    direct = read_percepts(extract_percepts(ros, tmp_path / "direct.parquet", FilterParams(command_topic="/cmd_vel"),
+                                            work=tmp_path / "work_direct"))
+    # the first spin of the empty room is a run of commands too: four segments
+    assert got.num_rows > 60 and set(got["segment"].to_numpy()) == {1, 2, 3, 4}
+    for col in ("time_ns", "segment", "valid", "v", "omega", "distance", "angle"):
+        assert np.array_equal(got[col].to_numpy(), direct[col].to_numpy(), equal_nan=col in ("distance", "angle"))
+    assert percepts_metadata(out / "three" / "percepts.parquet")["commands_source"].startswith("/cmd_vel")
+    assert read_actions(out / "actions.json")

@@ -1043,6 +1043,11 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
             warnings.warn(w, stacklevel=2)
     res = learn_from_percepts([Path(d[0]) for d in done], [lp for lp, _ in given], dest, p, force=force)
     res.notes[:0] = [f"{r}; left out" for r in refused]
+    if cmd_topic:               # a simulated log's commands are its /cmd, whatever the option says
+        from .readers import detect_format
+
+        res.notes += [f"{lp}: a simulated log, its commands read from /cmd (--command-topic {cmd_topic} is for ROS "
+                      "logs)" for lp, one in given if detect_format(lp if one else log_of_folder(lp)) == "sim_mcap"]
     return res
 
 

@@ -222,3 +222,13 @@ def test_cli_refuses_the_same_log_twice(short_log: Path, tmp_path: Path) -> None
     assert r.exit_code == 2 and r.output.count("\n") == 1
     assert f"{again}: the same log as {short_log}, given twice" in r.output
     assert not out.exists() and not (tmp_path / "a-work").exists()
+
+
+def test_cli_says_a_command_topic_does_not_apply_to_a_simulated_log(short_log: Path, tmp_path: Path) -> None:
+    out = tmp_path / "a.json"
+    r = runner.invoke(app, ["learn-actions", str(short_log), "--out", str(out), "--command-topic", "/cmd_vel"])
+    assert r.exit_code == 0, r.output
+    assert f"{short_log}: a simulated log, its commands read from /cmd (--command-topic /cmd_vel is for ROS" in r.output
+    plain = tmp_path / "b.json"
+    assert runner.invoke(app, ["learn-actions", str(short_log), "--out", str(plain)]).exit_code == 0
+    assert [a.to_dict() for a in read_actions(out)] == [a.to_dict() for a in read_actions(plain)]

@@ -776,6 +776,14 @@ def _connect(address: str) -> Any:
         from distributed import Client
     except ImportError as err:  # pragma: no cover - a dependency
         raise ParameterError("--scheduler needs dask.distributed (pip install 'dask[distributed]')") from err
+    from distributed.comm.addressing import parse_address, parse_host_port
+
+    try:   # before the Client: one made from a bad address still closes itself at exit, 20 s and a traceback
+        scheme, location = parse_address(address)
+        if scheme in ("tcp", "tls"):
+            parse_host_port(location)
+    except ValueError as err:
+        raise ParameterError(f"--scheduler {address}: not a scheduler address ({err}); e.g. tcp://HOST:8786") from None
     try:
         return Client(address, timeout="10s", set_as_default=False)
     except (OSError, TimeoutError, ValueError) as err:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import shutil
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -145,9 +147,6 @@ def test_a_run_killed_outright_resumes_and_clears_its_temporary_files(done: Path
     """SIGKILL in the middle of a stage: no artifact, a stale temporary file; the next run resumes."""
     import os
     import signal
-    import subprocess
-    import sys
-
     out = _copy(done, tmp_path)
     (out / "a_discovery" / "models.parquet").unlink()
     shutil.rmtree(out / "b_babbling")
@@ -273,6 +272,20 @@ def test_unreachable_scheduler_is_a_clear_error_within_ten_seconds(logs: Path, t
     with pytest.raises(InputError, match="cannot reach the Dask scheduler at tcp://127.0.0.1:9"):
         pl.run_pipeline([logs / "a_discovery.mcap"], tmp_path / "o", scheduler="tcp://127.0.0.1:9")
     assert time.perf_counter() - t0 < 15.0
+
+
+@pytest.mark.parametrize("address", ["notanaddress", "tcp://host", "tcp://host:port"])
+def test_malformed_scheduler_address_is_one_line_before_any_client(logs: Path, tmp_path: Path, address: str):
+    # in a process of its own: a dask Client made from a bad address closes itself at interpreter exit,
+    # which printed "Exception ignored ... TimeoutError" after the error and took 20 s
+    proc = subprocess.run([sys.executable, "-m", "opal_cli.main", "run", str(logs / "a_discovery.mcap"), "--out",
+                           str(tmp_path / "o"), "--scheduler", address], capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[2])
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    out = (proc.stdout + proc.stderr).strip()
+    assert out.count("\n") == 0 and f"--scheduler {address}: not a scheduler address" in out
+    assert not (tmp_path / "o").exists()
 
 
 def test_bad_parameters_and_paths(tmp_path: Path):

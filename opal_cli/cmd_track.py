@@ -22,6 +22,7 @@ def track(
 ) -> None:
     """Follow unique clear successors through the snapshots; write tracks.parquet and
     track_relations.parquet (merge/split relations) into FOLDER."""
+    from stages.artifacts import check_writable
     from stages.errors import ParameterError
     from stages.track import check_figure_window, load_params, plot_tracks, track as run, write_overlay
 
@@ -29,6 +30,9 @@ def track(
         raise ParameterError("--figure needs --from and --to (seconds)")
     if figure is not None:   # before the work: a window the log does not reach fails here
         check_figure_window(folder, t_from, t_to)
+    for view in (overlay, figure):   # and so does a view that could not be written
+        if view is not None:
+            check_writable(view, force)
     p = load_params(params)
     res = run(folder, p, force=force)
     for w in res.warnings:

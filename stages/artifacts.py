@@ -69,6 +69,19 @@ def check_destination(path: str | Path, force: bool) -> Path:
     return p
 
 
+def check_writable(path: str | Path, force: bool) -> Path:
+    """:func:`check_destination`, and a file can be made beside ``path`` (a probe, removed): for a
+    command's second output, checked before the work its first output costs."""
+    p = check_destination(path, force)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".probe", dir=p.parent)
+    except OSError as err:
+        raise OutputError(f"{p}: cannot write there ({err.strerror or err})") from err
+    os.close(fd)
+    os.unlink(tmp)
+    return p
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it into place only if the block succeeds."""

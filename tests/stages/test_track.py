@@ -418,6 +418,13 @@ def test_cli_track_overlay_and_figure(tmp_path: Path):
                             "--to", "901"])
     assert r.exit_code == 2 and "the snapshots of" in r.output and "lie between" in r.output
     assert not (tmp_path / "tracks.parquet").exists() and not (tmp_path / "f3.png").exists()
+    # so does an overlay or figure that exists (no --force) or cannot be made where it is asked for
+    for args, why in ((["--overlay", str(ov)], f"{ov}: already exists"),
+                      (["--figure", str(fig), "--from", "0", "--to", "3"], f"{fig}: already exists"),
+                      (["--overlay", "/proc/opal-overlay.mcap"], "/proc/opal-overlay.mcap: cannot write there")):
+        r = runner.invoke(app, ["track", str(tmp_path), *args])
+        assert r.exit_code == 2 and why in r.output and r.output.strip().count("\n") == 0, r.output
+        assert not (tmp_path / "tracks.parquet").exists()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -76,8 +76,10 @@ def test_evaluate_actions_section_on_one_log(short_log: Path, tmp_path: Path) ->
     assert "Table 6.3" in report and "Is the greedy search (§6.4) the limit?" in report
     for k in ("iv_family_optimum_adequate_seeds", "v_family_optimum_adequate_seeds"):
         assert res[k] in (0, 1)
-    if "iv_family_optimum_u_seed1" in res:    # U's optimum over the family is at least the learned rule's (grid)
-        assert res["iv_family_optimum_u_seed1"] >= res["iv_family_learned_u_seed1"] - 0.02
+    # IV is learned on this log; U's optimum over its family is at least the learned rule's, but for the
+    # grid (the learned bounds lie at observed values, the family's on a 1 cm × 2.5° grid)
+    assert res["iv_family_optimum_u_seed1"] >= res["iv_family_learned_u_seed1"] - 0.02
+    assert res["iv_family_best_adequate_u_seed1"] <= res["iv_family_optimum_u_seed1"]
     r = runner.invoke(app, ["evaluate", "actions", str(short_log), "--out", str(out)])
     assert r.exit_code != 0 and "already exists" in r.output and "Traceback" not in r.output
 

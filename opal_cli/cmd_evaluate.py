@@ -47,14 +47,10 @@ def evaluate(
         out = log_or_dir if log_or_dir.is_dir() else log_or_dir.with_name(log_or_dir.stem + "-evaluation")
     options = {"work": work, "force": force}
     if params is not None:
-        import inspect
-
+        from stages.evaluate import check_section_params
         from stages.track import load_params
 
-        if "params" not in inspect.signature(SECTIONS[section]).parameters:
-            raise ParameterError(f"{params}: --params overrides the discovery parameters, which the {section} "
-                                 "section does not take (it runs with the stages' defaults)")
-
+        check_section_params(section, params)
         options["params"] = load_params(params)
     res = run_section(section, log_or_dir, out, **options)
     typer.echo(f"{out / section}: report.md, results.json")

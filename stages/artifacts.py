@@ -69,16 +69,23 @@ def check_destination(path: str | Path, force: bool) -> Path:
     return p
 
 
-def check_writable(path: str | Path, force: bool) -> Path:
-    """:func:`check_destination`, and a file can be made beside ``path`` (a probe, removed): for a
-    command's second output, checked before the work its first output costs."""
-    p = check_destination(path, force)
+def _free_name_beside(p: Path, suffix: str) -> Path:
+    """A fresh hidden name in ``p``'s folder (the file made to claim it is removed again); an
+    :class:`OutputError` naming ``p`` when no file can be made there (missing, read-only, /proc)."""
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".probe", dir=p.parent)
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=suffix, dir=p.parent)
     except OSError as err:
         raise OutputError(f"{p}: cannot write there ({err.strerror or err})") from err
     os.close(fd)
     os.unlink(tmp)
+    return Path(tmp)
+
+
+def check_writable(path: str | Path, force: bool) -> Path:
+    """:func:`check_destination`, and a file can be made beside ``path``: for a command's second
+    output, checked before the work its first output costs."""
+    p = check_destination(path, force)
+    _free_name_beside(p, ".probe")
     return p
 
 
@@ -86,13 +93,7 @@ def check_writable(path: str | Path, force: bool) -> Path:
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it into place only if the block succeeds."""
     p = Path(path)
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    except OSError as err:   # the folder is missing, read-only or not a real one (/proc)
-        raise OutputError(f"{p}: cannot write there ({err.strerror or err})") from err
-    os.close(fd)
-    os.unlink(tmp)  # writers that refuse existing files (foxglove's MCAP writer) get a free name
-    tmp_path = Path(tmp)
+    tmp_path = _free_name_beside(p, ".tmp")  # writers that refuse existing files (foxglove's MCAP writer)
     try:
         yield tmp_path
         os.replace(tmp_path, p)
@@ -177,16 +178,21 @@ class TableWriter:
         self._ctx.__exit__(exc_type, exc, tb)
 
 
+def parquet_file(path: str | Path) -> pq.ParquetFile:
+    """``path`` opened as Parquet; an :class:`InputError` naming it when it is not one."""
+    try:
+        return pq.ParquetFile(path)
+    except (pa.ArrowInvalid, OSError) as err:
+        raise InputError(f"{path}: not a Parquet file ({err})") from err
+
+
 def read_table(path: str | Path, schema: pa.Schema, name: str | None = None,
                columns: list[str] | None = None) -> pa.Table:
     """Read a Parquet artifact and check it has ``schema``'s columns with compatible types."""
     p = Path(path)
     if not p.exists():
         raise InputError(f"{p}: no such file")
-    try:
-        pf = pq.ParquetFile(p)
-    except (pa.ArrowInvalid, OSError) as err:
-        raise InputError(f"{p}: not a Parquet file ({err})") from err
+    pf = parquet_file(p)
     found = pf.schema_arrow
     missing = [f.name for f in schema if f.name not in found.names]
     if missing:
@@ -208,10 +214,7 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     """The opal metadata of an artifact, JSON values decoded (keys added at the end of a streamed
     write override those written at its start)."""
     p = Path(path)
-    try:
-        md = dict(pq.ParquetFile(p).metadata.metadata or {})
-    except (pa.ArrowInvalid, OSError) as err:
-        raise InputError(f"{p}: not a Parquet file ({err})") from err
+    md = dict(parquet_file(p).metadata.metadata or {})
     out: dict[str, Any] = {}
     for k, v in md.items():
         key = k.decode()

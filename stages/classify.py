@@ -70,7 +70,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
@@ -546,11 +545,7 @@ def read_classes(path: str | Path, params: ShapeParams | None = None) -> tuple[l
     p = Path(path)
     if not p.exists():
         raise InputError(f"{p}: no such file")
-    try:
-        pq.ParquetFile(p)
-    except (pa.ArrowInvalid, OSError) as err:
-        raise InputError(f"{p}: not a Parquet file ({err})") from err
-    md = read_metadata(p)
+    md = read_metadata(p)        # InputError when it is not Parquet
     if md.get("artifact") != "classes":
         raise InputError(f"{p}: not a classes file (its artifact is {md.get('artifact', 'unnamed')!r}; "
                          f"`opal classify` writes one)")

@@ -86,6 +86,17 @@ def section_folders(name: str, out: str | Path | None, work: str | Path | None, 
     return sec_dir, Path(work) if work is not None else None
 
 
+def check_section_params(name: str, params_file: str | Path) -> None:
+    """Raise :class:`ParameterError` naming ``params_file`` unless section ``name`` takes the discovery
+    parameters (a ``params`` keyword: discovery, classes, shapes, real)."""
+    import inspect
+
+    fn = SECTIONS.get(name)
+    if fn is not None and "params" not in inspect.signature(fn).parameters:
+        raise ParameterError(f"{params_file}: --params overrides the discovery parameters, which the {name} "
+                             "section does not take (it runs with the stages' defaults)")
+
+
 def run_section(name: str, log_or_dir: str | Path, out: str | Path | None = None, **options: Any
                 ) -> dict[str, Any]:
     """Run the evaluation section ``name``; unknown names list the valid ones."""

@@ -355,21 +355,29 @@ WINDOW_VARIANTS = ("learned", "no_angle", "lower", "upper", "window")
 the required window's lower bound, its upper bound, or both in their place."""
 
 
+def search_labels(seq: Any, action: Any) -> tuple[Any, np.ndarray]:
+    """The examples of ``action``'s filter and their labels as the search sees them (§6.4): a scalar
+    filter's own q at the action's ε, a vector filter's q_mag."""
+    from .learn_actions import _examples, _labels
+
+    ex = _examples(seq, action.filter, 0, True)
+    vector = action.epsilon_prime is not None or action.behaviour.startswith("dir")
+    return ex, _labels(seq, ex, "mag" if vector else action.behaviour, action.epsilon, None)
+
+
 def window_counts(seq: Any, action: Any, spec: Any) -> dict[str, Any]:
     """The support (:class:`~stages.learn_actions.Counts`) of IV's or V's rule as the search scores it
     (§6.4: a scalar filter's own labels, a vector filter's q_mag at the action's ε) for each context of
     :data:`WINDOW_VARIANTS`, the motor constraints as learned. The greedy search adds one bound a round,
     so it reaches the window only if one of its bounds alone raises the utility."""
-    from .learn_actions import Constraint, _examples, _labels, context_counts
+    from .learn_actions import Constraint, context_counts
 
     lo, hi = required_window(spec)
     rest = [k for k in action.context if k.variable != "angle"]
     low, high = Constraint("angle", ">=", lo), Constraint("angle", "<=", hi)
     contexts = dict(zip(WINDOW_VARIANTS, (list(action.context), rest, rest + [low], rest + [high],
                                           rest + [low, high])))
-    ex = _examples(seq, action.filter, 0, True)
-    vector = action.epsilon_prime is not None or action.behaviour.startswith("dir")
-    y = _labels(seq, ex, "mag" if vector else action.behaviour, action.epsilon, None)
+    ex, y = search_labels(seq, action)
     return {k: context_counts(ex, y, ctx, action.motor) for k, ctx in contexts.items()}
 
 
@@ -411,41 +419,46 @@ def family_optimum(seq: Any, action: Any, spec: Any, utility: str = "u", *, min_
     constraints), each ``(utility, context, motor, Counts)`` or None; ``learned`` the action's
     utility so scored; ``rules`` the number scored.
     """
-    from .learn_actions import Constraint, Counts, _examples, _labels, _mask, context_counts, utility_values
+    from .learn_actions import Constraint, Counts, _mask, context_counts, utility_values
 
-    ex = _examples(seq, action.filter, 0, True)
-    n = ex.t.size
-    vector = action.epsilon_prime is not None or action.behaviour.startswith("dir")
-    y = _labels(seq, ex, "mag" if vector else action.behaviour, action.epsilon, None)
-    n_pos = int(y.sum())
-    nxt = ex.next_ok()
-    d_op = next(r.op for r in spec.required if r.variable == "distance")
-    ang_t, ang_n = ex.xt["angle"], ex.xn["angle"]
+    ex, y = search_labels(seq, action)
+    n, n_pos, nxt = ex.t.size, int(y.sum()), ex.next_ok()
+    reqs = spec.required
+    d_op = next(r.op for r in reqs if r.variable == "distance")
     dist_t, dist_n = ex.xt["distance"], ex.xn["distance"]
     fin = dist_t[np.isfinite(dist_t)]
     d_grid = _bounds_grid(float(fin.min()), float(fin.max()), distance_step) if fin.size else np.zeros(0)
     lo_grid = _bounds_grid(0.0, 90.0 - angle_step, angle_step)
     hi_grid = _bounds_grid(90.0 + angle_step, 180.0, angle_step)
-    # rows: no bound, then each bound; columns: examples (at t, and at t + 1 for z_{t+1} ∈ C)
-    lo_t = np.vstack([np.ones(n, bool)] + [Constraint("angle", ">=", float(a)).holds(ang_t) for a in lo_grid])
-    lo_n = np.vstack([np.ones(n, bool)] + [Constraint("angle", ">=", float(a)).holds(ang_n) for a in lo_grid])
-    hi_t = np.vstack([np.ones(n, bool)] + [Constraint("angle", "<=", float(a)).holds(ang_t) for a in hi_grid])
-    hi_n = np.vstack([np.ones(n, bool)] + [Constraint("angle", "<=", float(a)).holds(ang_n) for a in hi_grid])
+    lo_b = [None] + [Constraint("angle", ">=", float(a)) for a in lo_grid]
+    hi_b = [None] + [Constraint("angle", "<=", float(a)) for a in hi_grid]
+
+    def meets(c: Any) -> np.ndarray:        # which requirements the one constraint ``c`` meets
+        return np.array([c is not None and r.met_by([c]) for r in reqs], dtype=bool)
+
+    met_lo = np.array([meets(c) for c in lo_b]).reshape(len(lo_b), len(reqs))     # (L + 1, R)
+    met_hi = np.array([meets(c) for c in hi_b]).reshape(len(hi_b), len(reqs))     # (H + 1, R)
+    # rows: no bound, then each bound; columns: examples (at t, and at t + 1 for z_{t+1} ∈ C); NaN holds none
+    with np.errstate(invalid="ignore"):
+        no = np.ones((1, n), dtype=bool)
+        lo_t = np.vstack([no, ex.xt["angle"][None, :] >= lo_grid[:, None]])
+        lo_n = np.vstack([no, ex.xn["angle"][None, :] >= lo_grid[:, None]])
+        hi_t = np.vstack([no, ex.xt["angle"][None, :] <= hi_grid[:, None]])
+        hi_n = np.vstack([no, ex.xn["angle"][None, :] <= hi_grid[:, None]])
     hi_t_f, hi_tn_f = hi_t.astype(np.float64).T, (hi_t & hi_n).astype(np.float64).T
     omega_options = ([], [Constraint("omega", "<=", 0.0)], [Constraint("omega", ">=", 0.0)],
                      [Constraint("omega", "<=", 0.0), Constraint("omega", ">=", 0.0)])
-    lo_b = [None] + [Constraint("angle", ">=", float(a)) for a in lo_grid]
-    hi_b = [None] + [Constraint("angle", "<=", float(a)) for a in hi_grid]
     found: dict[str, tuple[float, list[Any], list[Any], Any] | None] = {"optimum": None, "best_adequate": None}
     rules = 0
     for extra in omega_options:
         motor = list(action.motor) + [k for k in extra if not any(m.variable == k.variable and m.op == k.op
                                                                   for m in action.motor)]
         m = _mask(motor, ex.u, n)
+        met_m = np.array([r.met_by(motor) for r in reqs], dtype=bool)
         for d in [None, *d_grid]:
             dc = None if d is None else Constraint("distance", d_op, float(d))
-            base_t = m & (True if dc is None else dc.holds(dist_t))
-            base_n = nxt & (True if dc is None else dc.holds(dist_n))
+            base_t = m if dc is None else m & dc.holds(dist_t)
+            base_n = nxt if dc is None else nxt & dc.holds(dist_n)
             a_c = lo_t & base_t
             cp = a_c.astype(np.float64) @ hi_t_f
             tp = (a_c & y).astype(np.float64) @ hi_t_f
@@ -453,20 +466,13 @@ def family_optimum(seq: Any, action: Any, spec: Any, utility: str = "u", *, min_
             u = utility_values(utility, tp, cp - tp, n_pos - tp, (n - n_pos) - (cp - tp), rep)
             u = np.where(tp >= min_support, u, -np.inf)
             rules += u.size
-            order = np.argsort(-u, axis=None, kind="stable")
-            for key in ("optimum", "best_adequate"):
-                cur = found[key]
-                for flat in order[:1] if key == "optimum" else order:
-                    i, j = np.unravel_index(flat, u.shape)
-                    val = float(u[i, j])
-                    if not np.isfinite(val) or (cur is not None and val <= cur[0]):
-                        break
+            adequate = np.all(met_lo[:, None, :] | met_hi[None, :, :] | (meets(dc) | met_m), axis=2)
+            for key, cand in (("optimum", u), ("best_adequate", np.where(adequate, u, -np.inf))):
+                i, j = np.unravel_index(int(np.argmax(cand)), cand.shape)   # the first (loosest) of ties
+                val, cur = float(cand[i, j]), found[key]
+                if np.isfinite(val) and (cur is None or val > cur[0]):
                     ctx = [k for k in (dc, lo_b[i], hi_b[j]) if k is not None]
-                    if key == "best_adequate" and not all(r.met_by(ctx + motor) for r in spec.required):
-                        continue
-                    counts = Counts(n, n_pos, int(cp[i, j]), int(tp[i, j]), int(rep[i, j]))
-                    found[key] = (val, ctx, motor, counts)
-                    break
+                    found[key] = (val, ctx, motor, Counts(n, n_pos, int(cp[i, j]), int(tp[i, j]), int(rep[i, j])))
     learned = context_counts(ex, y, action.context, action.motor)
     return {**found, "learned": learned.utility(utility), "rules": rules}
 

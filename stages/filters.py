@@ -1016,9 +1016,10 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
             one = is_log(lp)
             check_babbling_log(lp if one else log_of_folder(lp), cmd_topic)
             given.append((lp, one))
+    sources = [lp if one else log_of_folder(lp) for lp, one in given]    # the log behind each argument
     seen: dict[Path, Path] = {}
-    for lp, one in given:         # the same log twice would count its steps twice
-        key = (lp if one else log_of_folder(lp)).resolve()
+    for (lp, _), src in zip(given, sources):    # the same log twice would count its steps twice
+        key = src.resolve()
         if key in seen:
             raise InputError(f"{lp}: the same log as {seen[key]}, given twice (its steps would count twice)")
         seen[key] = lp
@@ -1047,7 +1048,7 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
         from .readers import detect_format
 
         res.notes += [f"{lp}: a simulated log, its commands read from /cmd (--command-topic {cmd_topic} is for ROS "
-                      "logs)" for lp, one in given if detect_format(lp if one else log_of_folder(lp)) == "sim_mcap"]
+                      "logs)" for (lp, _), src in zip(given, sources) if detect_format(src) == "sim_mcap"]
     return res
 
 

@@ -151,13 +151,16 @@ class Stage:
     run: Callable[..., None]   # (log, folder, params, workers=1) for a log stage
     exclude: tuple[str, ...] = ()            # fields of its table it does not read
     applies: Callable[[Path, RunParams], bool] | None = None  # whether a log needs it (None: every log)
+    unused: Callable[[Path], tuple[str, ...]] | None = None  # fields of its table a given log does not read
     doc: str = ""
 
-    def params_used(self, params: RunParams) -> dict[str, Any]:
+    def params_used(self, params: RunParams, log: Path | None = None) -> dict[str, Any]:
+        """The fields of its table that count in its key: all but ``exclude`` and, for ``log``,
+        the fields it does not read for that log."""
         if self.table is None:
             return {}
-        d = to_dict(params[self.table])
-        return {k: v for k, v in d.items() if k not in self.exclude}
+        skip = set(self.exclude) | set(self.unused(log) if self.unused is not None and log is not None else ())
+        return {k: v for k, v in to_dict(params[self.table]).items() if k not in skip}
 
 
 def _run_ingest(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
@@ -217,6 +220,16 @@ def is_babbling_log(log: Path, params: RunParams | None = None) -> bool:
     return True
 
 
+#: [filters] fields that only ROS logs read (a simulated log's commands are ``/cmd``, its trials numbered)
+ROS_ONLY_FILTERS = ("command_topic", "trial_gap_s")
+
+
+def _percepts_unused(log: Path) -> tuple[str, ...]:
+    from .filters import has_trials
+
+    return ROS_ONLY_FILTERS if has_trials(log) else ()
+
+
 #: tracking reads these fields of [discovery]; individuation reads the others
 TRACK_ONLY = ("delta_T", "delta_R", "missing_frames")
 
@@ -231,7 +244,7 @@ LOG_STAGES: tuple[Stage, ...] = (
     Stage("models", ("scans", "snapshots", "tracks"), ("models",), "structural", _run_models,
           doc="structural shape models (ch. 5)"),
     Stage("percepts", ("log", "scans", "snapshots", "tracks"), ("percepts",), "filters", _run_percepts,
-          applies=is_babbling_log, doc="perceptual filters of the object (§6.3)"),
+          applies=is_babbling_log, unused=_percepts_unused, doc="perceptual filters of the object (§6.3)"),
 )
 
 #: the cross-log stages, run after every log's chain (see the module docstring); ``distances``
@@ -439,7 +452,7 @@ def plan_log(log: Path, folder: Path, params: RunParams, force: bool = False, re
                 continue
             if s.applies is not None and not s.applies(log, params):
                 continue
-            key = stage_key(s.name, s.params_used(params), {i: keys[i] for i in s.inputs})
+            key = stage_key(s.name, s.params_used(params, log), {i: keys[i] for i in s.inputs})
             outs = [folder / ARTIFACTS[o] for o in s.outputs]
             state = "forced" if force else cache_state(folder, s.name, key, outs)
             steps.append(StepPlan(s.name, key, state, str(log)))

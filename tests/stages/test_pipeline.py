@@ -117,6 +117,22 @@ def test_a_changed_parameter_reruns_only_the_stages_downstream_of_it(done: Path,
     assert ran["a_discovery"] == {"track", "shapes", "models"} and ran["b_babbling"] == set()
 
 
+def test_ros_only_filter_fields_do_not_count_in_a_simulated_logs_percepts_key(done: Path, logs: Path,
+                                                                             tmp_path: Path):
+    """A simulated log's commands are ``/cmd`` and its trials numbered: ``command_topic`` and
+    ``trial_gap_s`` change nothing there, so they neither change its percepts key nor rerun it."""
+    out = _copy(done, tmp_path)
+    other = pl.load_run_params(overrides={"filters": {"command_topic": "/cmd_vel", "trial_gap_s": 9.0}})
+    perc = pl.stage("percepts")
+    assert perc.params_used(other, logs / "b_babbling.mcap") == perc.params_used(pl.load_run_params(),
+                                                                                 logs / "b_babbling.mcap")
+    assert perc.params_used(other) != perc.params_used(pl.load_run_params())   # a ROS log reads them
+    rep = pl.run_pipeline([logs], out, other)
+    assert rep.work_done == 0, _ran(rep)
+    ran = _ran(pl.run_pipeline([logs], out, pl.load_run_params(overrides={"filters": {"step_s": 2.0}})))
+    assert ran["b_babbling"] == {"percepts"} and ran["a_discovery"] == set()
+
+
 def test_an_interrupted_run_leaves_no_half_artifact_and_resumes(done: Path, logs: Path, tmp_path: Path,
                                                                 monkeypatch: pytest.MonkeyPatch):
     out = _copy(done, tmp_path)

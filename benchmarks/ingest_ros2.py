@@ -7,7 +7,9 @@ Writes a long ROS 2 MCAP with the mcap library's writer (zstd chunks, as rosbag2
 ``map → base_link`` (a robot driving a circle) on /tf for every scan and one ``base_link → laser``
 on /tf_static, so the laser's pose goes through the tf tree. Ingests it several times and prints
 each run's rate and the median; then the same for the real rosbag2 demo log (1265 scans, static
-pose). With --log PATH it ingests that log instead of writing one.
+pose). The same long log is then written in rosbag2's SQLite storage (a ``.db3``, Humble's schema),
+ingested the same way, and the ratio of the two medians printed. With --log PATH it ingests that log
+instead of writing one.
 """
 
 from __future__ import annotations
@@ -90,6 +92,35 @@ def write_long_log(path: Path, scans: int, beams: int, seed: int = 1) -> None:
         w.finish()
 
 
+def mcap_to_db3(src: Path, dest: Path) -> None:
+    """The messages of ROS 2 MCAP ``src`` in a rosbag2 SQLite file ``dest`` (the tables of Humble's
+    rosbag2_storage_sqlite3: topics, messages, the timestamp index; schema version 3)."""
+    import sqlite3
+
+    from mcap.reader import make_reader
+
+    con = sqlite3.connect(dest)
+    con.executescript(
+        "CREATE TABLE schema(schema_version INTEGER PRIMARY KEY, ros_distro TEXT NOT NULL);"
+        "INSERT INTO schema VALUES (3, 'humble');"
+        "CREATE TABLE metadata(id INTEGER PRIMARY KEY, metadata_version INTEGER NOT NULL, metadata TEXT NOT NULL);"
+        "CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL, "
+        "serialization_format TEXT NOT NULL, offered_qos_profiles TEXT NOT NULL);"
+        "CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL, timestamp INTEGER NOT NULL, "
+        "data BLOB NOT NULL);"
+        "CREATE INDEX timestamp_idx ON messages (timestamp ASC);")
+    with src.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        assert summary is not None
+        con.executemany("INSERT INTO topics VALUES (?, ?, ?, 'cdr', '')",
+                        [(c.id, c.topic, summary.schemas[c.schema_id].name) for c in summary.channels.values()])
+        con.executemany("INSERT INTO messages(topic_id, timestamp, data) VALUES (?, ?, ?)",
+                        ((ch.id, m.log_time, m.data) for _, ch, m in reader.iter_messages()))
+    con.commit()
+    con.close()
+
+
 def bench(log: Path, repeats: int, d: Path, label: str) -> float:
     size_mb = (log.stat().st_size if log.is_file() else sum(f.stat().st_size for f in log.iterdir())) / 1e6
     rates, cpu_rates = [], []
@@ -124,7 +155,14 @@ def main() -> None:
             t0 = time.perf_counter()
             write_long_log(log, a.scans, a.beams)
             print(f"wrote {log.name}: {a.scans} scans x {a.beams} beams + /tf in {time.perf_counter() - t0:.1f} s")
-        bench(log, a.repeats, d, "long ROS 2 MCAP" if a.log is None else str(log))
+        med = bench(log, a.repeats, d, "long ROS 2 MCAP" if a.log is None else str(log))
+        if a.log is None:
+            db3 = d / "long_ros2.db3"
+            t0 = time.perf_counter()
+            mcap_to_db3(log, db3)
+            print(f"wrote {db3.name} (rosbag2 SQLite) in {time.perf_counter() - t0:.1f} s")
+            med_db3 = bench(db3, a.repeats, d, "long ROS 2 SQLite")
+            print(f"SQLite / MCAP median rate: {med_db3 / med:.2f}")
         if a.log is None and REAL_DEMO.is_dir():
             bench(REAL_DEMO, a.repeats, d, "real rosbag2 demo")
 

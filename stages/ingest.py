@@ -118,7 +118,7 @@ class IngestReport:
     def warnings(self, path: str) -> list[str]:
         out = []
         if self.truncated:
-            out.append(f"{path}: log is cut off ({self.problem}); recovered {self.messages_read} complete "
+            out.append(f"{path}: log is cut off or damaged ({self.problem}); recovered {self.messages_read} complete "
                        f"messages, {self.scans} scans")
         if self.invalid_ranges:
             out.append(f"{path}: {self.invalid_ranges} NaN or negative ranges treated as no return")

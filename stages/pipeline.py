@@ -86,7 +86,7 @@ ARTIFACTS: dict[str, str] = {
 }
 
 #: log suffixes a folder of logs is searched for (besides rosbag2 folders)
-LOG_SUFFIXES = (".mcap", ".bag", ".log", ".log.gz", ".clf", ".clf.gz")
+LOG_SUFFIXES = (".mcap", ".db3", ".bag", ".log", ".log.gz", ".clf", ".clf.gz")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -428,7 +428,7 @@ def log_folders(logs: Sequence[Path], out: Path) -> list[Path]:
     folders = []
     for log in logs:
         name = log.name
-        for suf in (".gz", ".mcap", ".bag", ".log", ".clf"):
+        for suf in (".gz", ".mcap", ".db3", ".bag", ".log", ".clf"):
             if name.endswith(suf) and name != suf:
                 name = name[: -len(suf)]
         seen[name] = seen.get(name, 0) + 1

@@ -4,8 +4,9 @@
 format         what                                                     reader
 =============  =======================================================  ==========================
 ``sim_mcap``   our simulator's MCAP (foxglove.LaserScan + FrameTransforms)  :func:`stages.ingest.read_sim_mcap`
-``ros2``       ROS 2 MCAP (CDR ``sensor_msgs/msg/LaserScan``), a ``.mcap``  :func:`.ros2.read_ros2`
-               file or a rosbag2 folder (``metadata.yaml`` + ``.mcap``)
+``ros2``       ROS 2 (CDR ``sensor_msgs/msg/LaserScan``): a ``.mcap`` or    :func:`.ros2.read_ros2`
+               ``.db3`` (rosbag2 SQLite, :mod:`.db3`) file, or a rosbag2
+               folder (``metadata.yaml`` + its ``.mcap`` or ``.db3`` files)
 ``ros1``       ROS 1 bag (``#ROSBAG V2.0``)                              :func:`.ros1.read_ros1`
 ``carmen``     CARMEN log (``FLASER`` / ``ROBOTLASER1`` lines), gzipped or not  :func:`.carmen.read_carmen`
 =============  =======================================================  ==========================
@@ -46,10 +47,11 @@ import numpy as np
 
 from ..errors import InputError, ParameterError
 from ..ingest import IngestParams, IngestReport, ScanBatcher
+from . import db3
 from .tf import LaserPoseSource, parse_pose_spec
 
 FORMATS = ("sim_mcap", "ros2", "ros1", "carmen")
-FORMAT_NAMES = {"sim_mcap": "simulated MCAP log", "ros2": "ROS 2 MCAP log", "ros1": "ROS 1 bag", "carmen": "CARMEN log"}
+FORMAT_NAMES = {"sim_mcap": "simulated MCAP log", "ros2": "ROS 2 log", "ros1": "ROS 1 bag", "carmen": "CARMEN log"}
 """How messages name each of :data:`FORMATS`."""
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -101,20 +103,28 @@ def require_simulated(log: str | Path, refusal: str) -> None:
         raise InputError(f"{log}: a {FORMAT_NAMES.get(fmt, fmt)}, {refusal}")
 
 
+ROSBAG2_STORAGE = {"mcap": ".mcap", "sqlite3": ".db3"}
+"""The rosbag2 storage plugins read (``storage_identifier`` → file suffix)."""
+
+
 def rosbag2_files(folder: Path) -> list[Path]:
-    """The MCAP files of a rosbag2 folder, in order (``metadata.yaml``'s ``relative_file_paths``,
-    else the folder's ``*.mcap`` files by their split index)."""
+    """The MCAP or SQLite (``.db3``) files of a rosbag2 folder, in order (``metadata.yaml``'s
+    ``relative_file_paths``, else the folder's ``*.mcap`` files, else its ``*.db3`` files, by their split
+    index)."""
     meta = folder / "metadata.yaml"
     files: list[Path] = []
+    suffixes = (".mcap", ".db3")
     if meta.is_file():
         try:
             text = meta.read_text(encoding="utf-8", errors="replace")
         except OSError as err:
             raise InputError(f"{meta}: cannot read ({err.strerror})") from err
         m = re.search(r"^\s*storage_identifier:\s*['\"]?([\w.-]*)", text, re.M)
-        if m and m.group(1) and m.group(1) != "mcap":
-            raise InputError(f"{folder}: rosbag2 storage {m.group(1)!r} is not supported, only MCAP "
-                             f"(convert it: ros2 bag convert)")
+        if m and m.group(1):
+            if m.group(1) not in ROSBAG2_STORAGE:
+                raise InputError(f"{folder}: rosbag2 storage {m.group(1)!r} is not supported, only "
+                                 f"{' and '.join(ROSBAG2_STORAGE)} (convert it: ros2 bag convert)")
+            suffixes = (ROSBAG2_STORAGE[m.group(1)],)
         m = re.search(r"^\s*compression_mode:\s*['\"]?(\w*)", text, re.M)
         if m and m.group(1).lower() == "file":
             raise InputError(f"{folder}: file-compressed rosbag2 is not supported (decompress its files first)")
@@ -129,11 +139,14 @@ def rosbag2_files(folder: Path) -> list[Path]:
             m = re.search(r"_(\d+)$", p.stem)
             return (int(m.group(1)) if m else -1, p.name)
 
-        files = sorted(folder.glob("*.mcap"), key=split_index)
+        for suffix in suffixes:
+            files = sorted(folder.glob(f"*{suffix}"), key=split_index)
+            if files:
+                break
     if not files:
         there = ", ".join(sorted(p.name for p in folder.iterdir())[:20]) or "nothing"
-        raise InputError(f"{folder}: a folder but not a rosbag2 MCAP bag (no metadata.yaml with MCAP files, no "
-                         f".mcap file); it holds: {there}")
+        raise InputError(f"{folder}: a folder but not a rosbag2 bag (no metadata.yaml with MCAP or SQLite files, "
+                         f"no .mcap or .db3 file); it holds: {there}")
     for f in files:
         if not f.is_file():
             raise InputError(f"{folder}: metadata.yaml lists {f.name}, which is missing")
@@ -192,6 +205,9 @@ def detect_format(path: str | Path) -> str:
         raise InputError(f"{p}: empty file (0 bytes), not a log")
     if head.startswith(MCAP_MAGIC):
         return _mcap_kind(p)
+    if head.startswith(db3.SQLITE_MAGIC):
+        db3.db3_topics(p)      # a rosbag2 bag's tables, or an InputError naming the file
+        return "ros2"
     if head.startswith(ROSBAG_MAGIC):
         return "ros1"
     if head.startswith(GZIP_MAGIC):
@@ -211,7 +227,8 @@ def detect_format(path: str | Path) -> str:
         raise InputError(f"{p}: not an MCAP file (bad magic bytes)")
     if p.suffix == ".bag":
         raise InputError(f"{p}: not a ROS 1 bag (no #ROSBAG header)")
-    raise InputError(f"{p}: not a log opal reads (expected MCAP, a ROS 1 bag, a rosbag2 folder or a CARMEN log)")
+    raise InputError(f"{p}: not a log opal reads (expected MCAP, a ROS 1 bag, a rosbag2 folder or .db3 file, or a "
+                     f"CARMEN log)")
 
 
 def read_log(path: str | Path, params: IngestParams, report: IngestReport) -> Iterator[dict[str, Any]]:

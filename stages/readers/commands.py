@@ -1,4 +1,4 @@
-"""Motor commands of a ROS 1 bag or a ROS 2 MCAP log: what `opal learn-actions` needs besides the scans.
+"""Motor commands of a ROS 1 bag or a ROS 2 log (MCAP or SQLite): what `opal learn-actions` needs besides the scans.
 
 A babbling robot under ROS is driven by velocity commands, ``geometry_msgs/Twist`` (or
 ``TwistStamped``) on a topic such as ``/cmd_vel``; the learner reads ``linear.x`` as v (m/s) and
@@ -124,10 +124,10 @@ def pick_command_topic(path: Path, topics: dict[str, str], want: str = "") -> st
 def _ros2_messages(path: Path, wanted: set[str] | None) -> Iterator[tuple[str, str, int, bytes, str]]:
     """``(topic, message type, log time ns, bytes, message definition)`` of the ``wanted`` topics
     (None: every one)."""
-    from ..mcap_io import McapReader
+    from .ros2 import open_ros2_file
 
     for f in (rosbag2_files(path) if path.is_dir() else [path]):
-        reader = McapReader(f)
+        reader = open_ros2_file(f)
         info = reader.info
         for ch, log_t, data in reader.messages(wanted):
             schema = info.schemas.get(ch.schema_id)

@@ -1,7 +1,9 @@
-"""ROS 2 logs: MCAP files with CDR messages (a ``.mcap`` file or a rosbag2 folder).
+"""ROS 2 logs: CDR messages in MCAP or rosbag2 SQLite files (a ``.mcap`` or ``.db3`` file, or a
+rosbag2 folder of them).
 
 The messages are walked with :class:`stages.mcap_io.McapReader` (linear, tolerant of a cut-off
-file) and decoded by hand with ``struct``:
+file) or :class:`stages.readers.db3.Db3Reader` (the same interface, log-time order) and decoded by
+hand with ``struct``:
 
 * ``sensor_msgs/msg/LaserScan``: the hot path (``ranges`` with one ``np.frombuffer``), which is what
   makes an ingest of more than 20,000 scans/s possible;
@@ -29,6 +31,7 @@ from ..errors import InputError
 from ..ingest import IngestParams, IngestReport
 from ..mcap_io import McapReader
 from . import POSE, SCAN, TF, TF_STATIC, RosSession, rosbag2_files
+from .db3 import Db3Reader, db3_topics, is_db3
 from .tf import yaw_of
 
 _LE = (struct.Struct("<iII"), struct.Struct("<7fI"), struct.Struct("<I"), "<f4")
@@ -237,6 +240,11 @@ def pose_msg_cdr(b: bytes, msgtype: str) -> tuple[int, str, str, tuple[float, fl
 # ---------------------------------------------------------------------------------------------
 
 
+def open_ros2_file(f: Path) -> McapReader | Db3Reader:
+    """The reader of one ROS 2 storage file: SQLite (``.db3``) by its magic bytes, else MCAP."""
+    return Db3Reader(f) if is_db3(f) else McapReader(f)
+
+
 def mcap_topics(path: Path) -> dict[str, tuple[str, str]] | None:
     """Topic → (schema name, message encoding) from an MCAP file's summary; None when it has none
     (a file cut off) or it cannot be read."""
@@ -254,11 +262,12 @@ def mcap_topics(path: Path) -> dict[str, tuple[str, str]] | None:
 
 
 def declared_topics(path: Path) -> dict[str, str] | None:
-    """Topic → message type of a ROS 2 ``.mcap`` file or rosbag2 folder, from the summaries; None
-    when a file has none (cut off) and only a walk would tell."""
+    """Topic → message type of a ROS 2 ``.mcap`` or ``.db3`` file or rosbag2 folder, from the MCAP
+    summaries or the SQLite ``topics`` tables; None when an MCAP has no summary (cut off) and only a
+    walk would tell."""
     out: dict[str, str] = {}
     for f in (rosbag2_files(path) if path.is_dir() else [path]):
-        t = mcap_topics(f)
+        t = db3_topics(f) if is_db3(f) else mcap_topics(f)
         if t is None:
             return None
         out.update({k: schema for k, (schema, _enc) in t.items()})
@@ -295,7 +304,7 @@ def read_ros2(path: str | Path, params: IngestParams, report: IngestReport) -> I
 
     next_poll = batch
     for f in files:
-        reader = McapReader(f)
+        reader = open_ros2_file(f)
         roles: dict[int, int] = {}
         info = reader.info
         for ch, log_t, data in reader.messages():

@@ -148,3 +148,52 @@ def convert(sim_log: Path, dest: Path, fmt: str = "ros2", **kw) -> Path:
     ts2 = get_typestore(Stores.ROS2_HUMBLE)
     msgs = ros_messages(sim_log, scans, mount, ts2, **kw)
     return write_ros2(dest, ts2, msgs) if fmt == "ros2" else write_ros1(dest, msgs)
+
+
+def write_rosbag2_sqlite(src: Path, dest: Path) -> Path:
+    """The ROS 2 log ``src`` (a rosbag2 folder, or a ``.mcap`` file) re-written by rosbags as a rosbag2
+    folder ``dest`` in SQLite storage (``metadata.yaml`` + ``dest.name.db3``), every message's bytes as
+    they are: what ``ros2 bag convert`` to sqlite3 gives. Returns the ``.db3`` file."""
+    import shutil
+    import tempfile
+
+    from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)    # for files that carry no message definitions (ours)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        if src.is_file():      # rosbags reads folders: give the file a minimal metadata.yaml beside it
+            folder = Path(tmp) / "src"
+            folder.mkdir()
+            shutil.copy(src, folder / src.name)
+            _mcap_metadata(folder / src.name)
+            src = folder
+        with Reader(src) as r, Writer(dest, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
+            conns = {c.id: (w.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, rihs01=c.digest)
+                            if c.msgdef.data and c.digest else w.add_connection(c.topic, c.msgtype, typestore=ts))
+                     for c in r.connections}
+            for c, t, data in r.messages():
+                w.write(conns[c.id], t, data)
+    return dest / f"{dest.name}.db3"
+
+
+def _mcap_metadata(mcap: Path) -> None:
+    """A rosbag2 ``metadata.yaml`` for one MCAP file (topics, counts, times from its summary)."""
+    from mcap.reader import make_reader
+
+    with mcap.open("rb") as fh:
+        s = make_reader(fh).get_summary()
+    st = s.statistics
+    topics = "".join(
+        f"  - message_count: {st.channel_message_counts.get(c.id, 0)}\n    topic_metadata:\n"
+        f"      name: {c.topic}\n      offered_qos_profiles: ''\n      serialization_format: cdr\n"
+        f"      type: {s.schemas[c.schema_id].name}\n      type_description_hash: ''\n"
+        for c in s.channels.values())
+    (mcap.parent / "metadata.yaml").write_text(
+        "rosbag2_bagfile_information:\n  version: 9\n  storage_identifier: mcap\n"
+        f"  duration:\n    nanoseconds: {st.message_end_time - st.message_start_time}\n"
+        f"  starting_time:\n    nanoseconds_since_epoch: {st.message_start_time}\n"
+        f"  message_count: {st.message_count}\n  topics_with_message_count:\n{topics}"
+        "  compression_format: ''\n  compression_mode: ''\n"
+        f"  relative_file_paths:\n  - {mcap.name}\n  files: []\n  custom_data: {{}}\n  ros_distro: ''\n")

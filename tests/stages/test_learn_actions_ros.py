@@ -16,7 +16,7 @@ from opal_cli.main import app
 from stages.errors import InputError
 from stages.filters import FilterParams, extract_percepts, percepts_metadata, read_percepts, sim_log_inputs
 from stages.readers.commands import pick_command_topic, read_ros_commands, static_mount, twist_cdr, twist_ros1
-from tests.stages.ros_babbling import EPOCH_NS, convert
+from tests.stages.ros_babbling import EPOCH_NS, convert, write_rosbag2_sqlite
 from tests.stages.test_learn_actions_cli import _log, _scenario
 
 runner = CliRunner()
@@ -58,16 +58,20 @@ def _same_percepts(ros: pa.Table, sim: pa.Table) -> None:
     assert int(np.sum(ros["valid"].to_numpy())) > 15
 
 
-@pytest.mark.parametrize("fmt, suffix", [("ros2", "mcap"), ("ros1", "bag")])
+@pytest.mark.parametrize("fmt, suffix", [("ros2", "mcap"), ("ros1", "bag"), ("ros2", "db3")])
 def test_ros_log_gives_the_percepts_of_the_simulated_log(one_trial, sim_percepts, fmt: str, suffix: str) -> None:
     """Unstamped Twist commands on a recorder clock 7 s ahead of the robot's: moved onto the scans' clock,
-    each step gets the command the simulator applied; the mount comes from /tf_static."""
+    each step gets the command the simulator applied; the mount comes from /tf_static. ``db3``: the ROS 2
+    MCAP re-written by rosbags as a rosbag2 folder in SQLite storage."""
     log, tmp = one_trial
     trials, _, _ = sim_log_inputs(log)
-    ros = convert(log, tmp / f"one.{suffix}", fmt, no_commands=[(0, int(trials.start_ns[0]))], skew_ns=7 * S)
-    got = _percepts(ros, tmp, fmt)
+    ros = convert(log, tmp / f"one_{suffix}.{'mcap' if suffix == 'db3' else suffix}", fmt,
+                  no_commands=[(0, int(trials.start_ns[0]))], skew_ns=7 * S)
+    if suffix == "db3":
+        ros = write_rosbag2_sqlite(ros, tmp / "one_sqlite").parent
+    got = _percepts(ros, tmp, suffix)
     _same_percepts(got, sim_percepts)
-    md = percepts_metadata(tmp / f"{fmt}.parquet")
+    md = percepts_metadata(tmp / f"{suffix}.parquet")
     assert md["mount"] == [0.1, 0.0, 0.0] and md["robot_pose"].startswith("base pose")
     assert "/cmd_vel (geometry_msgs/msg/Twist" in md["commands_source"] and "log time − 7 s" in md["commands_source"]
     assert md["location_source"].startswith("snapshot centre")
@@ -116,7 +120,7 @@ def test_a_pause_in_the_commands_ends_a_trial_and_the_cli_learns(tmp_path: Path)
     assert "Action I" in r.output
     # the actions section judges adequacy against the simulator's physics: simulated logs only
     r = runner.invoke(app, ["evaluate", "actions", str(ros), "--out", str(tmp_path / "ev")])
-    assert r.exit_code == 2 and f"{ros}: a ROS 2 MCAP log, not a simulated one" in r.output
+    assert r.exit_code == 2 and f"{ros}: a ROS 2 log, not a simulated one" in r.output
     assert not (tmp_path / "ev").exists()
     one = _percepts(ros, tmp_path, "ros_gap7", trial_gap_s=7.0)    # the 6 s pause no longer ends a trial
     assert set(one["segment"].to_numpy()) == {1} and one.num_rows == got.num_rows + 6

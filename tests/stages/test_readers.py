@@ -419,12 +419,12 @@ def test_truncated_bag_reads_what_is_intact(tmp_path: Path, tables):
 
 
 def test_zero_byte_files(tmp_path: Path):
-    for name in ("e.bag", "e.mcap", "e.log.gz", "e.log", "e"):
+    for name in ("e.bag", "e.mcap", "e.db3", "e.log.gz", "e.log", "e"):
         (tmp_path / name).write_bytes(b"")
         with pytest.raises(InputError, match=rf"{name}: empty file \(0 bytes\)"):
             ingest(tmp_path / name, tmp_path / "o.parquet")
     (tmp_path / "d").mkdir()
-    with pytest.raises(InputError, match=r"d: a folder but not a rosbag2 MCAP bag"):
+    with pytest.raises(InputError, match=r"d: a folder but not a rosbag2 bag"):
         ingest(tmp_path / "d", tmp_path / "o.parquet")
     assert not (tmp_path / "o.parquet").exists()
 
@@ -669,7 +669,10 @@ def test_rosbag2_folder_with_split_files(tmp_path: Path, ts2):
     t = read_scans(tmp_path / "o.parquet")
     assert rep.scans == 20 and _ranges(t)[:, 0].tolist() == [1.0] * 10 + [2.0] * 10
     (bag / "metadata.yaml").write_text("rosbag2_bagfile_information:\n  storage_identifier: sqlite3\n")
-    with pytest.raises(InputError, match=r"rosbag2 storage 'sqlite3' is not supported, only MCAP"):
+    with pytest.raises(InputError, match=r"bag: a folder but not a rosbag2 bag \(.*no .mcap or .db3 file"):
+        ingest(bag, tmp_path / "p.parquet")      # SQLite storage named, but only MCAP files there
+    (bag / "metadata.yaml").write_text("rosbag2_bagfile_information:\n  storage_identifier: hdf5\n")
+    with pytest.raises(InputError, match=r"rosbag2 storage 'hdf5' is not supported, only mcap and sqlite3"):
         ingest(bag, tmp_path / "p.parquet")
 
 

@@ -3,11 +3,12 @@ or raises an OpalError (one line, nothing written), never another exception.
 
 The corpus is small so the whole module runs in well under a minute: the first ~200 KB of the real
 files (no index, no summary: the linear-walk paths), a plain-text prefix of a CARMEN log (so flipped
-bytes reach the line parser, not only gzip's CRC), and two small *complete* logs re-written from the
-real ones (a ROS 1 bag with its index, read by rosbags; a ROS 2 MCAP with its summary), so flipped
-bytes also reach the paths of intact files. Hypothesis draws a truncation offset, a few flipped
-bytes, or both. ``OPAL_FUZZ_EXAMPLES`` raises the number of examples per corpus file (default 30);
-the examples are derandomised so a run is reproducible (``OPAL_FUZZ_RANDOM=1``: fresh ones each run).
+bytes reach the line parser, not only gzip's CRC), and three small *complete* logs re-written from the
+real ones (a ROS 1 bag with its index, read by rosbags; a ROS 2 MCAP with its summary; that MCAP as a
+rosbag2 SQLite file, written by rosbags), so flipped bytes also reach the paths of intact files.
+Hypothesis draws a truncation offset, a few flipped bytes, or both. ``OPAL_FUZZ_EXAMPLES`` raises the
+number of examples per corpus file (default 30); the examples are derandomised so a run is
+reproducible (``OPAL_FUZZ_RANDOM=1``: fresh ones each run).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 from stages.errors import OpalError
 from stages.ingest import ingest, read_scans
+from tests.stages.ros_babbling import write_rosbag2_sqlite
 
 REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
 PREFIX = 200_000
@@ -88,6 +90,8 @@ def corpus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[bytes, s
     out["small_complete_bag"] = ((d / "small.bag").read_bytes(), "small.bag")
     _small_ros2_mcap(d / "small.mcap")
     out["small_complete_mcap"] = ((d / "small.mcap").read_bytes(), "small.mcap")
+    db3 = write_rosbag2_sqlite(d / "small.mcap", d / "small_sqlite")
+    out["small_complete_db3"] = (db3.read_bytes(), "small.db3")
     return out
 
 
@@ -133,7 +137,7 @@ def _damage(data: bytes, cut: int, flips: list[tuple[int, int]]) -> bytes:
 
 @pytest.mark.parametrize("name", ["demo_bag_head", "sequence_bag_head", "freiburg_mcap_head", "freiburg_carmen_head",
                                   "intel_carmen_head", "intel_carmen_text", "small_complete_bag",
-                                  "small_complete_mcap"])
+                                  "small_complete_mcap", "small_complete_db3"])
 def test_damaged_logs_read_what_is_intact_or_raise_an_opal_error(corpus, baseline, name):
     data, fname = corpus[name]
 

@@ -1,0 +1,131 @@
+"""ROS 2 logs in rosbag2's SQLite storage (``.db3``): the real ROS 2 twins re-written by rosbags (an
+independent writer) must give the scan tables of their MCAP originals, as a rosbag2 folder and as a
+bare ``.db3`` file; an older schema, messages stored out of time order, a cut-off or damaged file,
+an SQLite file that is no bag, and `opal run` finding a ``.db3`` in a folder of logs."""
+
+from __future__ import annotations
+
+import shutil
+import sqlite3
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from opal_cli.main import app
+from stages.errors import InputError
+from stages.ingest import ingest, read_scans
+from stages.readers import detect_format
+from stages.readers.commands import log_topics
+from tests.stages.ros_babbling import write_rosbag2_sqlite
+
+REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
+DEMO_ROS2 = REAL / "ros2" / "demo_stationary_simple_environment"
+FREIBURG_ROS2 = REAL / "ros2" / "freiburg-079"
+
+pytestmark = pytest.mark.skipif(not REAL.is_dir(), reason="the real logs are not there")
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def twins(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, Path, object]]:
+    """name → (SQLite rosbag2 folder, its .db3, the MCAP original's scan table)."""
+    d = tmp_path_factory.mktemp("db3")
+    out = {}
+    for name, src in (("demo", DEMO_ROS2), ("freiburg", FREIBURG_ROS2)):
+        db3 = write_rosbag2_sqlite(src, d / name)
+        ingest(src, d / f"{name}_mcap.parquet")
+        out[name] = (d / name, db3, read_scans(d / f"{name}_mcap.parquet"))
+    return out
+
+
+@pytest.mark.parametrize("name, scans", [("demo", 1265), ("freiburg", 4791)])
+def test_sqlite_twin_gives_the_mcap_table(twins, tmp_path: Path, name: str, scans: int):
+    folder, db3, want = twins[name]
+    assert "storage_identifier: sqlite3" in (folder / "metadata.yaml").read_text()
+    for src in (folder, db3):
+        assert detect_format(src) == "ros2"
+        rep = ingest(src, tmp_path / "t.parquet", force=True)
+        got = read_scans(tmp_path / "t.parquet")
+        assert rep.scans == got.num_rows == scans and not rep.truncated
+        assert got.equals(want)               # every column, ranges and poses alike
+    fmt, topics = log_topics(db3)
+    assert fmt == "ros2" and topics is not None and topics["/scan"] == "sensor_msgs/msg/LaserScan"
+
+
+def _old_schema_copy(db3: Path, dest: Path, reverse: bool) -> Path:
+    """``db3``'s topics and messages in the schema of rosbag2 before Foxy (no QoS column, no index, no
+    schema table), the messages inserted newest first when ``reverse`` (a reader must order them by time)."""
+    src = sqlite3.connect(db3)
+    dst = sqlite3.connect(dest)
+    dst.executescript("CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL, "
+                      "serialization_format TEXT NOT NULL);"
+                      "CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL, "
+                      "timestamp INTEGER NOT NULL, data BLOB NOT NULL);")
+    dst.executemany("INSERT INTO topics VALUES (?, ?, ?, ?)",
+                    src.execute("SELECT id, name, type, serialization_format FROM topics"))
+    rows = src.execute("SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id").fetchall()
+    dst.executemany("INSERT INTO messages(topic_id, timestamp, data) VALUES (?, ?, ?)",
+                    rows[::-1] if reverse else rows)
+    dst.commit()
+    src.close()
+    dst.close()
+    return dest
+
+
+def test_old_schema_and_messages_out_of_time_order(twins, tmp_path: Path):
+    _, db3, want = twins["demo"]
+    old = _old_schema_copy(db3, tmp_path / "old.db3", reverse=True)
+    ingest(old, tmp_path / "t.parquet")
+    assert read_scans(tmp_path / "t.parquet").equals(want)
+    assert not any(p.name.startswith("old.db3-") for p in tmp_path.iterdir())  # no journal or WAL left beside it
+
+
+def test_cut_off_and_foreign_sqlite_files_are_one_line_errors(twins, tmp_path: Path):
+    _, db3, _ = twins["demo"]
+    data = db3.read_bytes()
+    cut = tmp_path / "cut.db3"
+    for size in (len(data) // 2, len(data) - 100):   # SQLite itself reads the second without an error
+        cut.write_bytes(data[:size])
+        with pytest.raises(InputError, match=rf"cut.db3: an SQLite file, cut off: its header counts {len(data)} "
+                                             rf"bytes, the file holds {size}"):
+            ingest(cut, tmp_path / "o.parquet")
+    other = tmp_path / "other.db3"
+    con = sqlite3.connect(other)
+    con.execute("CREATE TABLE readings(x REAL)")
+    con.commit()
+    con.close()
+    with pytest.raises(InputError, match=r"other.db3: an SQLite file but not a rosbag2 bag .*no such table: topics"):
+        ingest(other, tmp_path / "o.parquet")
+    assert not (tmp_path / "o.parquet").exists()
+    r = runner.invoke(app, ["ingest", str(cut), "-o", str(tmp_path / "o.parquet")])
+    assert r.exit_code == 2 and r.output.count("\n") == 1 and "Traceback" not in r.output, r.output
+
+
+def test_a_message_row_damaged_in_place_keeps_what_came_before(twins, tmp_path: Path):
+    """A row no recorder writes (its data turned into text part way) ends the read there, as a cut-off
+    MCAP does: the scans before it are kept, the report says the file is damaged."""
+    _, db3, want = twins["demo"]
+    bad = tmp_path / "bad.db3"
+    shutil.copy(db3, bad)
+    con = sqlite3.connect(bad)
+    scan_id = con.execute("SELECT id FROM topics WHERE name = '/scan'").fetchone()[0]
+    ids = [r[0] for r in con.execute("SELECT id FROM messages WHERE topic_id = ? ORDER BY timestamp", (scan_id,))]
+    con.execute("UPDATE messages SET data = 'x' WHERE id = ?", (ids[600],))
+    con.commit()
+    con.close()
+    rep = ingest(bad, tmp_path / "t.parquet")
+    got = read_scans(tmp_path / "t.parquet")
+    assert rep.truncated and "damaged after" in rep.problem
+    assert 500 < got.num_rows <= 600 and got.equals(want.slice(0, got.num_rows))
+
+
+def test_opal_run_finds_a_db3_in_a_folder_of_logs(twins, tmp_path: Path):
+    _, db3, _ = twins["demo"]
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    shutil.copy(db3, logs / "robot.db3")
+    r = runner.invoke(app, ["run", str(logs), "--out", str(tmp_path / "out"), "--dry-run"])
+    assert r.exit_code == 0, r.output
+    assert "robot" in r.output and "ingest" in r.output

@@ -6,7 +6,8 @@ format         what                                                     reader
 ``sim_mcap``   our simulator's MCAP (foxglove.LaserScan + FrameTransforms)  :func:`stages.ingest.read_sim_mcap`
 ``ros2``       ROS 2 (CDR ``sensor_msgs/msg/LaserScan``): a ``.mcap`` or    :func:`.ros2.read_ros2`
                ``.db3`` (rosbag2 SQLite, :mod:`.db3`) file, or a rosbag2
-               folder (``metadata.yaml`` + its ``.mcap`` or ``.db3`` files)
+               folder (``metadata.yaml`` + its ``.mcap`` or ``.db3`` files,
+               zstd-compressed by message or by file or not)
 ``ros1``       ROS 1 bag (``#ROSBAG V2.0``)                              :func:`.ros1.read_ros1`
 ``carmen``     CARMEN log (``FLASER`` / ``ROBOTLASER1`` lines), gzipped or not  :func:`.carmen.read_carmen`
 =============  =======================================================  ==========================
@@ -107,10 +108,41 @@ ROSBAG2_STORAGE = {"mcap": ".mcap", "sqlite3": ".db3"}
 """The rosbag2 storage plugins read (``storage_identifier`` → file suffix)."""
 
 
+ROSBAG2_COMPRESSION = ("zstd",)
+"""The rosbag2 compression formats undone (``compression_mode`` file or message)."""
+
+
+def rosbag2_compression(path: Path, text: str | None = None) -> tuple[str, str]:
+    """``(mode, format)`` of a rosbag2 folder's compression from its ``metadata.yaml`` (``text``, if read
+    already): ``("", "")`` for none (a file, a folder without one), ``("message", "zstd")`` (each
+    message's bytes compressed) or ``("file", "zstd")`` (each storage file compressed whole). An
+    InputError for a mode or format rosbag2 does not write or we cannot undo."""
+    meta = path / "metadata.yaml"
+    if text is None:
+        if not (path.is_dir() and meta.is_file()):
+            return "", ""
+        try:
+            text = meta.read_text(encoding="utf-8", errors="replace")
+        except OSError as err:
+            raise InputError(f"{meta}: cannot read ({err.strerror})") from err
+    m = re.search(r"^\s*compression_mode:\s*['\"]?(\w*)", text, re.M)
+    mode = m.group(1).lower() if m else ""
+    if mode in ("", "none"):
+        return "", ""
+    m = re.search(r"^\s*compression_format:\s*['\"]?(\w*)", text, re.M)
+    fmt = m.group(1).lower() if m else ""
+    if mode not in ("file", "message"):
+        raise InputError(f"{meta}: unknown compression_mode {mode!r} (rosbag2 writes none, file or message)")
+    if fmt not in ROSBAG2_COMPRESSION:
+        raise InputError(f"{meta}: compression_format {fmt!r} is not supported, only "
+                         f"{', '.join(ROSBAG2_COMPRESSION)}")
+    return mode, fmt
+
+
 def rosbag2_files(folder: Path) -> list[Path]:
     """The MCAP or SQLite (``.db3``) files of a rosbag2 folder, in order (``metadata.yaml``'s
     ``relative_file_paths``, else the folder's ``*.mcap`` files, else its ``*.db3`` files, by their split
-    index)."""
+    index; ``*.mcap.zstd`` and ``*.db3.zstd`` when its files are compressed whole)."""
     meta = folder / "metadata.yaml"
     files: list[Path] = []
     suffixes = (".mcap", ".db3")
@@ -125,9 +157,9 @@ def rosbag2_files(folder: Path) -> list[Path]:
                 raise InputError(f"{folder}: rosbag2 storage {m.group(1)!r} is not supported, only "
                                  f"{' and '.join(ROSBAG2_STORAGE)} (convert it: ros2 bag convert)")
             suffixes = (ROSBAG2_STORAGE[m.group(1)],)
-        m = re.search(r"^\s*compression_mode:\s*['\"]?(\w*)", text, re.M)
-        if m and m.group(1).lower() == "file":
-            raise InputError(f"{folder}: file-compressed rosbag2 is not supported (decompress its files first)")
+        mode, fmt = rosbag2_compression(folder, text)      # refuses a compression it cannot undo
+        if mode == "file":
+            suffixes = tuple(f"{x}.{fmt}" for x in suffixes)
         m = re.search(r"^( *)relative_file_paths:\s*\n((?:\1 *- .*\n?)+)", text, re.M)
         if m:
             for line in m.group(2).splitlines():
@@ -136,7 +168,7 @@ def rosbag2_files(folder: Path) -> list[Path]:
                     files.append(folder / name)
     if not files:
         def split_index(p: Path) -> tuple[int, str]:
-            m = re.search(r"_(\d+)$", p.stem)
+            m = re.search(r"_(\d+)\.", p.name)
             return (int(m.group(1)) if m else -1, p.name)
 
         for suffix in suffixes:

@@ -124,14 +124,16 @@ def pick_command_topic(path: Path, topics: dict[str, str], want: str = "") -> st
 def _ros2_messages(path: Path, wanted: set[str] | None) -> Iterator[tuple[str, str, int, bytes, str]]:
     """``(topic, message type, log time ns, bytes, message definition)`` of the ``wanted`` topics
     (None: every one)."""
+    from . import rosbag2_compression
     from .ros2 import open_ros2_file
 
+    compression = rosbag2_compression(path)
     for f in (rosbag2_files(path) if path.is_dir() else [path]):
-        reader = open_ros2_file(f)
-        info = reader.info
-        for ch, log_t, data in reader.messages(wanted):
-            schema = info.schemas.get(ch.schema_id)
-            yield ch.topic, normalize_msgtype(schema.name if schema is not None else ""), log_t, bytes(data), ""
+        with open_ros2_file(f, compression) as reader:
+            info = reader.info
+            for ch, log_t, data in reader.messages(wanted):
+                schema = info.schemas.get(ch.schema_id)
+                yield ch.topic, normalize_msgtype(schema.name if schema is not None else ""), log_t, bytes(data), ""
 
 
 def _ros1_messages(path: Path, wanted: set[str] | None) -> Iterator[tuple[str, str, int, bytes, str]]:

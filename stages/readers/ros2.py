@@ -19,6 +19,7 @@ then the bytes; sequences a uint32 count, then the elements.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import struct
 from collections.abc import Iterator
@@ -30,7 +31,7 @@ import numpy as np
 from ..errors import InputError
 from ..ingest import IngestParams, IngestReport
 from ..mcap_io import McapReader
-from . import POSE, SCAN, TF, TF_STATIC, RosSession, rosbag2_files
+from . import POSE, SCAN, TF, TF_STATIC, RosSession, rosbag2_compression, rosbag2_files
 from .db3 import Db3Reader, db3_topics, is_db3
 from .tf import yaw_of
 
@@ -240,9 +241,57 @@ def pose_msg_cdr(b: bytes, msgtype: str) -> tuple[int, str, str, tuple[float, fl
 # ---------------------------------------------------------------------------------------------
 
 
-def open_ros2_file(f: Path) -> McapReader | Db3Reader:
-    """The reader of one ROS 2 storage file: SQLite (``.db3``) by its magic bytes, else MCAP."""
-    return Db3Reader(f) if is_db3(f) else McapReader(f)
+class _MessageZstd:
+    """A reader whose messages' bytes are each zstd-compressed (rosbag2 ``compression_mode: message``),
+    giving them decompressed."""
+
+    def __init__(self, reader: McapReader | Db3Reader) -> None:
+        import zstandard
+
+        self.reader, self.info = reader, reader.info
+        self._dctx = zstandard.ZstdDecompressor()
+        self._error = zstandard.ZstdError
+
+    def messages(self, topics: set[str] | None = None) -> Iterator[tuple[Any, int, bytes]]:
+        for ch, t, data in self.reader.messages(topics):
+            try:
+                yield ch, t, self._dctx.decompress(bytes(data))
+            except self._error as err:
+                raise InputError(f"{self.reader.path}: a {ch.topic} message at log time {t} ns does not "
+                                 f"zstd-decompress ({err}), though metadata.yaml says each message is "
+                                 f"compressed") from err
+
+
+@contextlib.contextmanager
+def open_ros2_file(f: Path, compression: tuple[str, str] = ("", "")
+                   ) -> Iterator[McapReader | Db3Reader | _MessageZstd]:
+    """The reader of one ROS 2 storage file: SQLite (``.db3``) by its magic bytes, else MCAP, with its
+    rosbag2 ``compression`` (:func:`stages.readers.rosbag2_compression`) undone: a file compressed whole
+    is decompressed to a temporary file first (errors still name ``f``), a message-compressed one
+    message by message."""
+    mode, _fmt = compression
+    if mode != "file":
+        r = Db3Reader(f) if is_db3(f) else McapReader(f)
+        yield _MessageZstd(r) if mode == "message" else r
+        return
+    import tempfile
+
+    import zstandard
+
+    with tempfile.TemporaryDirectory(prefix="opal-rosbag2-") as tmp:
+        plain = Path(tmp) / f.name.removesuffix(".zstd")
+        try:
+            with f.open("rb") as src, plain.open("wb") as dst:
+                zstandard.ZstdDecompressor().copy_stream(src, dst)
+        except zstandard.ZstdError as err:
+            raise InputError(f"{f}: does not zstd-decompress ({err}), though metadata.yaml says its files are "
+                             f"compressed whole") from err
+        except OSError as err:
+            raise InputError(f"{f}: cannot decompress it to {tmp} ({err.strerror or err})") from err
+        try:
+            yield Db3Reader(plain) if is_db3(plain) else McapReader(plain)
+        except InputError as err:
+            raise InputError(str(err).replace(str(plain), str(f))) from err
 
 
 def mcap_topics(path: Path) -> dict[str, tuple[str, str]] | None:
@@ -303,55 +352,56 @@ def read_ros2(path: str | Path, params: IngestParams, report: IngestReport) -> I
         tf_buf.clear()
 
     next_poll = batch
+    compression = rosbag2_compression(p)
     for f in files:
-        reader = open_ros2_file(f)
-        roles: dict[int, int] = {}
-        info = reader.info
-        for ch, log_t, data in reader.messages():
-            role = roles.get(ch.id)
-            if role is None:
-                schema = info.schemas.get(ch.schema_id)
-                name = schema.name if schema is not None else ""
-                role = session.role(ch.topic, name) if ch.message_encoding == "cdr" else 0
-                roles[ch.id] = role
-            if not role:
-                continue
-            try:
-                if role == SCAN:
-                    t_ns, frame, a0, inc, rmin, rmax, ranges = laserscan_cdr(data)
-                    if check is None:
-                        session.scan(t_ns or log_t, frame.decode("utf-8", "replace"), a0, inc, rmin, rmax, ranges)
-                        check = session.geom.check  # type: ignore[union-attr]
-                    else:
-                        # the hot path: session.scan without its first-scan work
-                        check(len(ranges), a0, inc)
-                        add_scan(t_ns or log_t, a0, inc, ranges)
-                        if len(sb._t) < next_poll:
+        with open_ros2_file(f, compression) as reader:
+            roles: dict[int, int] = {}
+            info = reader.info
+            for ch, log_t, data in reader.messages():
+                role = roles.get(ch.id)
+                if role is None:
+                    schema = info.schemas.get(ch.schema_id)
+                    name = schema.name if schema is not None else ""
+                    role = session.role(ch.topic, name) if ch.message_encoding == "cdr" else 0
+                    roles[ch.id] = role
+                if not role:
+                    continue
+                try:
+                    if role == SCAN:
+                        t_ns, frame, a0, inc, rmin, rmax, ranges = laserscan_cdr(data)
+                        if check is None:
+                            session.scan(t_ns or log_t, frame.decode("utf-8", "replace"), a0, inc, rmin, rmax, ranges)
+                            check = session.geom.check  # type: ignore[union-attr]
+                        else:
+                            # the hot path: session.scan without its first-scan work
+                            check(len(ranges), a0, inc)
+                            add_scan(t_ns or log_t, a0, inc, ranges)
+                            if len(sb._t) < next_poll:
+                                continue
+                    elif role == TF:
+                        tf_buf.append(bytes(data))
+                        if len(tf_buf) < batch:
                             continue
-                elif role == TF:
-                    tf_buf.append(bytes(data))
-                    if len(tf_buf) < batch:
-                        continue
+                        flush_tf()
+                    elif role == TF_STATIC:
+                        flush_tf()
+                        session.transforms(tfmessage_cdr(bytes(data)), True)
+                    elif role == POSE:
+                        flush_tf()
+                        t_ns, frame, child, pose = pose_msg_cdr(bytes(data), session.pose_topic_type)
+                        if not all(math.isfinite(v) for v in pose):
+                            continue
+                        session.pose(t_ns or log_t, frame, child, pose)
+                except (ValueError, IndexError, struct.error, UnicodeDecodeError) as err:
+                    raise InputError(f"{f}: malformed {ch.topic} message at log time {log_t} ns ({err})") from err
+                if len(sb._t) >= next_poll:
                     flush_tf()
-                elif role == TF_STATIC:
-                    flush_tf()
-                    session.transforms(tfmessage_cdr(bytes(data)), True)
-                elif role == POSE:
-                    flush_tf()
-                    t_ns, frame, child, pose = pose_msg_cdr(bytes(data), session.pose_topic_type)
-                    if not all(math.isfinite(v) for v in pose):
-                        continue
-                    session.pose(t_ns or log_t, frame, child, pose)
-            except (ValueError, IndexError, struct.error, UnicodeDecodeError) as err:
-                raise InputError(f"{f}: malformed {ch.topic} message at log time {log_t} ns ({err})") from err
-            if len(sb._t) >= next_poll:
-                flush_tf()
-                yield from session.poll()
-                # scans still waiting (for later transforms): poll again after a few more
-                next_poll = max(batch, len(sb._t) + max(1, batch // 16))
-        flush_tf()
-        report.messages_read += info.messages
-        if info.truncated:
-            report.truncated = True
-            report.problem = f"{f.name}: {info.problem}" if len(files) > 1 else info.problem
+                    yield from session.poll()
+                    # scans still waiting (for later transforms): poll again after a few more
+                    next_poll = max(batch, len(sb._t) + max(1, batch // 16))
+            flush_tf()
+            report.messages_read += info.messages
+            if info.truncated:
+                report.truncated = True
+                report.problem = f"{f.name}: {info.problem}" if len(files) > 1 else info.problem
     yield from session.finish()

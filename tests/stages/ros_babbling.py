@@ -150,14 +150,16 @@ def convert(sim_log: Path, dest: Path, fmt: str = "ros2", **kw) -> Path:
     return write_ros2(dest, ts2, msgs) if fmt == "ros2" else write_ros1(dest, msgs)
 
 
-def write_rosbag2_sqlite(src: Path, dest: Path) -> Path:
+def write_rosbag2_sqlite(src: Path, dest: Path, storage: str = "sqlite3", compression: str = "") -> Path:
     """The ROS 2 log ``src`` (a rosbag2 folder, or a ``.mcap`` file) re-written by rosbags as a rosbag2
     folder ``dest`` in SQLite storage (``metadata.yaml`` + ``dest.name.db3``), every message's bytes as
-    they are: what ``ros2 bag convert`` to sqlite3 gives. Returns the ``.db3`` file."""
+    they are: what ``ros2 bag convert`` to sqlite3 gives. ``storage`` "mcap": MCAP storage instead;
+    ``compression`` "message" or "file": zstd, as ``ros2 bag record --compression-mode`` writes it.
+    Returns the storage file."""
     import shutil
     import tempfile
 
-    from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_HUMBLE)    # for files that carry no message definitions (ours)
@@ -169,13 +171,17 @@ def write_rosbag2_sqlite(src: Path, dest: Path) -> Path:
             shutil.copy(src, folder / src.name)
             _mcap_metadata(folder / src.name)
             src = folder
-        with Reader(src) as r, Writer(dest, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
+        w = Writer(dest, version=9, storage_plugin=StoragePlugin[storage.upper()])
+        if compression:
+            w.set_compression(CompressionMode[compression.upper()], CompressionFormat.ZSTD)
+        with Reader(src) as r, w:
             conns = {c.id: (w.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, rihs01=c.digest)
                             if c.msgdef.data and c.digest else w.add_connection(c.topic, c.msgtype, typestore=ts))
                      for c in r.connections}
             for c, t, data in r.messages():
                 w.write(conns[c.id], t, data)
-    return dest / f"{dest.name}.db3"
+    suffix = ".db3" if storage == "sqlite3" else ".mcap"
+    return dest / f"{dest.name}{suffix}{'.zstd' if compression == 'file' else ''}"
 
 
 def _mcap_metadata(mcap: Path) -> None:

@@ -58,17 +58,19 @@ def _same_percepts(ros: pa.Table, sim: pa.Table) -> None:
     assert int(np.sum(ros["valid"].to_numpy())) > 15
 
 
-@pytest.mark.parametrize("fmt, suffix", [("ros2", "mcap"), ("ros1", "bag"), ("ros2", "db3")])
+@pytest.mark.parametrize("fmt, suffix", [("ros2", "mcap"), ("ros1", "bag"), ("ros2", "db3"), ("ros2", "zstd")])
 def test_ros_log_gives_the_percepts_of_the_simulated_log(one_trial, sim_percepts, fmt: str, suffix: str) -> None:
     """Unstamped Twist commands on a recorder clock 7 s ahead of the robot's: moved onto the scans' clock,
     each step gets the command the simulator applied; the mount comes from /tf_static. ``db3``: the ROS 2
-    MCAP re-written by rosbags as a rosbag2 folder in SQLite storage."""
+    MCAP re-written by rosbags as a rosbag2 folder in SQLite storage; ``zstd``: the same with each message
+    zstd-compressed."""
     log, tmp = one_trial
     trials, _, _ = sim_log_inputs(log)
-    ros = convert(log, tmp / f"one_{suffix}.{'mcap' if suffix == 'db3' else suffix}", fmt,
+    ros = convert(log, tmp / f"one_{suffix}.{suffix if suffix in ('mcap', 'bag') else 'mcap'}", fmt,
                   no_commands=[(0, int(trials.start_ns[0]))], skew_ns=7 * S)
-    if suffix == "db3":
-        ros = write_rosbag2_sqlite(ros, tmp / "one_sqlite").parent
+    if suffix in ("db3", "zstd"):
+        ros = write_rosbag2_sqlite(ros, tmp / f"one_{suffix}_bag", compression="message" if suffix == "zstd" else "")
+        ros = ros.parent
     got = _percepts(ros, tmp, suffix)
     _same_percepts(got, sim_percepts)
     md = percepts_metadata(tmp / f"{suffix}.parquet")

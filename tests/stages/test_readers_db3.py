@@ -129,3 +129,40 @@ def test_opal_run_finds_a_db3_in_a_folder_of_logs(twins, tmp_path: Path):
     r = runner.invoke(app, ["run", str(logs), "--out", str(tmp_path / "out"), "--dry-run"])
     assert r.exit_code == 0, r.output
     assert "robot" in r.output and "ingest" in r.output
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+@pytest.mark.parametrize("compression", ["message", "file"])
+def test_zstd_compressed_rosbag2_gives_the_same_table(twins, tmp_path: Path, storage: str, compression: str):
+    """``ros2 bag record --compression-mode message|file --compression-format zstd``, in either storage:
+    each message, or each storage file whole, zstd-compressed (written by rosbags)."""
+    _, _, want = twins["demo"]
+    stored = write_rosbag2_sqlite(DEMO_ROS2, tmp_path / "bag", storage=storage, compression=compression)
+    meta = (tmp_path / "bag" / "metadata.yaml").read_text()
+    assert f"compression_mode: {compression}" in meta and "compression_format: zstd" in meta
+    assert stored.is_file() and stored.name.endswith(".zstd") == (compression == "file")
+    assert detect_format(tmp_path / "bag") == "ros2"
+    rep = ingest(tmp_path / "bag", tmp_path / "t.parquet")
+    assert rep.scans == 1265 and read_scans(tmp_path / "t.parquet").equals(want)
+    assert not list(tmp_path.glob("opal-rosbag2-*"))
+
+
+def test_compressed_rosbag2_errors_name_the_bags_file(twins, tmp_path: Path):
+    write_rosbag2_sqlite(DEMO_ROS2, tmp_path / "bag", compression="file")
+    stored = tmp_path / "bag" / "bag.db3.zstd"
+    stored.write_bytes(b"\x28\xb5\x2f\xfd" + b"junk" * 10)         # a zstd magic, then nothing that decodes
+    with pytest.raises(InputError, match=r"bag\.db3\.zstd: does not zstd-decompress"):
+        ingest(tmp_path / "bag", tmp_path / "o.parquet")
+    meta = tmp_path / "bag" / "metadata.yaml"
+    meta.write_text(meta.read_text().replace("compression_format: zstd", "compression_format: lz4"))
+    with pytest.raises(InputError, match=r"compression_format 'lz4' is not supported, only zstd"):
+        ingest(tmp_path / "bag", tmp_path / "o.parquet")
+    write_rosbag2_sqlite(DEMO_ROS2, tmp_path / "msg", compression="message")
+    meta = tmp_path / "msg" / "metadata.yaml"
+    meta.write_text(meta.read_text().replace("compression_mode: message", "compression_mode: ''"))
+    with pytest.raises(InputError, match=r"msg\.db3: malformed /scan message"):   # compressed, not said
+        ingest(tmp_path / "msg", tmp_path / "o.parquet")
+    meta.write_text(meta.read_text().replace("compression_mode: ''", "compression_mode: chunk"))
+    with pytest.raises(InputError, match=r"unknown compression_mode 'chunk'"):
+        ingest(tmp_path / "msg", tmp_path / "o.parquet")
+    assert not (tmp_path / "o.parquet").exists()

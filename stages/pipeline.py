@@ -363,10 +363,12 @@ def _write_manifest(folder: Path, name: str, d: dict[str, Any]) -> None:
 
 def cache_state(folder: Path, name: str, key: str, outputs: Sequence[Path]) -> str:
     """``cached``, or why the stage must run: ``new``, ``changed`` (key), ``outputs changed``,
-    ``interrupted``."""
+    ``failed`` (the last run of it raised), ``interrupted`` (the last run of it never finished)."""
     m = read_manifest(folder, name)
     if m is None:
         return "new"
+    if m.get("state") == "failed":
+        return "failed"
     if m.get("state") != "done":
         return "interrupted"
     if m.get("key") != key:
@@ -398,6 +400,23 @@ def _claim(folder: Path, name: str, key: str, outputs: Sequence[Path], force: bo
 def _done(folder: Path, name: str, key: str, outputs: Sequence[Path], seconds: float) -> None:
     _write_manifest(folder, name, {"key": key, "state": "done", "seconds": round(seconds, 3),
                                    "outputs": {p.name: _stat(p) for p in outputs}})
+
+
+@contextlib.contextmanager
+def _claimed(folder: Path, name: str, key: str, outputs: Sequence[Path], force: bool) -> Iterator[None]:
+    """Claim ``name``'s outputs (:func:`_claim`) for the body, then record the stage done or, when the
+    body raises an OpalError or OSError, failed with the error: not left "running", which a later plan
+    reads as a run cut short (a KeyboardInterrupt or a kill still leaves it so)."""
+    _claim(folder, name, key, outputs, force)
+    t0 = time.perf_counter()
+    try:
+        yield
+    except (OpalError, OSError) as err:
+        with contextlib.suppress(OSError):
+            _write_manifest(folder, name, {"key": key, "state": "failed", "error": str(err),
+                                           "seconds": round(time.perf_counter() - t0, 3)})
+        raise
+    _done(folder, name, key, outputs, time.perf_counter() - t0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -583,17 +602,15 @@ def _run_step(st: StepPlan, log: Path, folder: Path, params: RunParams, force: b
     Returns its seconds; raises what the stage raises."""
     s = stage(st.stage)
     outs = [folder / ARTIFACTS[o] for o in s.outputs]
-    _claim(folder, s.name, st.key, outs, force)
-    if on_stage is not None:
-        on_stage(str(folder), s.name)
     t0 = time.perf_counter()
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        s.run(log, folder, params, workers=workers)
-    warned.extend(f"{s.name}: {w.message}" for w in caught)
-    seconds = time.perf_counter() - t0
-    _done(folder, s.name, st.key, outs, seconds)
-    return seconds
+    with _claimed(folder, s.name, st.key, outs, force):
+        if on_stage is not None:
+            on_stage(str(folder), s.name)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            s.run(log, folder, params, workers=workers)
+        warned.extend(f"{s.name}: {w.message}" for w in caught)
+    return time.perf_counter() - t0
 
 
 #: the stages every later one reads: the scan table, the snapshots and the trackers (§4.2)
@@ -686,11 +703,9 @@ def run_classify_step(folder: str | Path, prev_classes: str | Path | None, key: 
     folder = Path(folder)
     outs = [folder / ARTIFACTS["classes"], folder / ARTIFACTS["assignments"]]
     if force or rerun or cache_state(folder, "classify", key, outs) != "cached":
-        _claim(folder, "classify", key, outs, force)
-        t0 = time.perf_counter()
-        # a class founded here names the log's folder, not its path: the same wherever DIR is
-        classify(folder, params["shapes"], classes_file=prev_classes, force=True, origin=folder.name)
-        _done(folder, "classify", key, outs, time.perf_counter() - t0)
+        with _claimed(folder, "classify", key, outs, force):
+            # a class founded here names the log's folder, not its path: the same wherever DIR is
+            classify(folder, params["shapes"], classes_file=prev_classes, force=True, origin=folder.name)
     return str(outs[0])
 
 
@@ -699,10 +714,8 @@ def publish_classes(src: str | Path, out: str | Path, key: str, force: bool = Fa
     dest = out / ARTIFACTS["classes"]
     if not force and cache_state(out, "classes", key, [dest]) == "cached":
         return str(dest)
-    _claim(out, "classes", key, [dest], force)
-    with atomic_path(dest) as tmp:
+    with _claimed(out, "classes", key, [dest], force), atomic_path(dest) as tmp:
         shutil.copyfile(src, tmp)
-    _done(out, "classes", key, [dest], 0.0)
     return str(dest)
 
 
@@ -714,11 +727,9 @@ def run_learn_actions(folders: Sequence[str | Path], logs: Sequence[str | Path],
     dest = out / ARTIFACTS["actions"]
     if not force and cache_state(out, "learn-actions", key, [dest]) == "cached":
         return str(dest)
-    _claim(out, "learn-actions", key, [dest], force)
-    t0 = time.perf_counter()
-    learn_from_percepts([Path(f) / ARTIFACTS["percepts"] for f in folders], [Path(g) for g in logs], dest,
-                        params["actions"], force=True)
-    _done(out, "learn-actions", key, [dest], time.perf_counter() - t0)
+    with _claimed(out, "learn-actions", key, [dest], force):
+        learn_from_percepts([Path(f) / ARTIFACTS["percepts"] for f in folders], [Path(g) for g in logs], dest,
+                            params["actions"], force=True)
     return str(dest)
 
 
@@ -1007,17 +1018,25 @@ def run_distances(folders: Sequence[str], out: str | Path, key: str, params: Run
     """The pairwise f_C matrix of every structural model of every log (the cross-log shape
     hierarchy's input), in blocks of :data:`DISTANCE_BLOCK` pairs: Dask tasks on a cluster, a
     process pool with ``workers > 1``. Writes ``out/shape_distances.parquet`` (one row per pair)."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     from .artifacts import write_table
 
     out = Path(out)
     dest = out / ARTIFACTS["shape_distances"]
     if not force and cache_state(out, "distances", key, [dest]) == "cached":
         return str(dest)
-    _claim(out, "distances", key, [dest], force)
-    t0 = time.perf_counter()
+    with _claimed(out, "distances", key, [dest], force):
+        table, models = _distance_table(folders, params, client, workers)
+        write_table(table, dest, table.schema, "shape_distances", params=to_dict(params["recognize"]),
+                    source={"logs": [Path(f).name for f in folders]},
+                    extra={"models": models, "pairs": table.num_rows}, force=True)
+    return str(dest)
+
+
+def _distance_table(folders: Sequence[str | Path], params: RunParams, client: Any, workers: int) -> tuple[Any, int]:
+    """(the table of f_C for every pair of the logs' models, how many models) for :func:`run_distances`."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     index = [(f, int(m)) for f, folder in enumerate(folders)
              for m in pq.read_table(Path(folder) / ARTIFACTS["models"], columns=["model_id"])["model_id"].to_pylist()]
     rows = list(range(len(index)))
@@ -1038,10 +1057,7 @@ def run_distances(folders: Sequence[str], out: str | Path, key: str, params: Run
     table = pa.table({"log_a": [names[index[a][0]] for a, _ in pairs], "model_a": [index[a][1] for a, _ in pairs],
                       "log_b": [names[index[b][0]] for _, b in pairs], "model_b": [index[b][1] for _, b in pairs],
                       "f_c": vals}, schema=schema)
-    write_table(table, dest, schema, "shape_distances", params=to_dict(params["recognize"]),
-                source={"logs": names}, extra={"models": len(index), "pairs": len(pairs)}, force=True)
-    _done(out, "distances", key, [dest], time.perf_counter() - t0)
-    return str(dest)
+    return table, len(index)
 
 
 def artifact_digest(path: str | Path) -> str:

@@ -112,6 +112,17 @@ ROSBAG2_COMPRESSION = ("zstd",)
 """The rosbag2 compression formats undone (``compression_mode`` file or message)."""
 
 
+def _rosbag2_metadata(folder: Path) -> str | None:
+    """The text of a rosbag2 folder's ``metadata.yaml``; None when ``folder`` is a file or has none."""
+    meta = folder / "metadata.yaml"
+    if not meta.is_file():
+        return None
+    try:
+        return meta.read_text(encoding="utf-8", errors="replace")
+    except OSError as err:
+        raise InputError(f"{meta}: cannot read ({err.strerror})") from err
+
+
 def rosbag2_compression(path: Path, text: str | None = None) -> tuple[str, str]:
     """``(mode, format)`` of a rosbag2 folder's compression from its ``metadata.yaml`` (``text``, if read
     already): ``("", "")`` for none (a file, a folder without one), ``("message", "zstd")`` (each
@@ -119,12 +130,9 @@ def rosbag2_compression(path: Path, text: str | None = None) -> tuple[str, str]:
     InputError for a mode or format rosbag2 does not write or we cannot undo."""
     meta = path / "metadata.yaml"
     if text is None:
-        if not (path.is_dir() and meta.is_file()):
+        text = _rosbag2_metadata(path)
+        if text is None:
             return "", ""
-        try:
-            text = meta.read_text(encoding="utf-8", errors="replace")
-        except OSError as err:
-            raise InputError(f"{meta}: cannot read ({err.strerror})") from err
     m = re.search(r"^\s*compression_mode:\s*['\"]?(\w*)", text, re.M)
     mode = m.group(1).lower() if m else ""
     if mode in ("", "none"):
@@ -143,14 +151,10 @@ def rosbag2_files(folder: Path) -> list[Path]:
     """The MCAP or SQLite (``.db3``) files of a rosbag2 folder, in order (``metadata.yaml``'s
     ``relative_file_paths``, else the folder's ``*.mcap`` files, else its ``*.db3`` files, by their split
     index; ``*.mcap.zstd`` and ``*.db3.zstd`` when its files are compressed whole)."""
-    meta = folder / "metadata.yaml"
     files: list[Path] = []
     suffixes = (".mcap", ".db3")
-    if meta.is_file():
-        try:
-            text = meta.read_text(encoding="utf-8", errors="replace")
-        except OSError as err:
-            raise InputError(f"{meta}: cannot read ({err.strerror})") from err
+    text = _rosbag2_metadata(folder)
+    if text is not None:
         m = re.search(r"^\s*storage_identifier:\s*['\"]?([\w.-]*)", text, re.M)
         if m and m.group(1):
             if m.group(1) not in ROSBAG2_STORAGE:

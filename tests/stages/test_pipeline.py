@@ -278,6 +278,12 @@ def test_cli_run_dry_run_and_failed_logs(done: Path, logs: Path, tmp_path: Path)
     assert "Traceback" not in r.output
     assert (tmp_path / "m" / "good" / "models.parquet").exists()
     assert not (tmp_path / "m" / "empty" / "scans.parquet").exists()
+    # a stage that raised is recorded as failed, with its error (not left 'running', which reads as cut short)
+    m = pl.read_manifest(tmp_path / "m" / "junk", "ingest")
+    assert m is not None and m["state"] == "failed" and "junk.bag" in m["error"]
+    r = runner.invoke(app, ["run", str(mixed), "--out", str(tmp_path / "m"), "--dry-run"])
+    states = {ln.split()[2]: ln.split()[3] for ln in r.output.splitlines() if " junk.bag " in ln}
+    assert states["ingest"] == "failed" and states["individuate"] == "new", r.output
     # the same folder again: the good log is cached, the bad ones fail again, nothing else runs
     r = runner.invoke(app, ["run", str(mixed), "--out", str(tmp_path / "m")])
     assert r.exit_code == 1 and "0 stages run" in r.output, r.output

@@ -1026,10 +1026,20 @@ def run_distances(folders: Sequence[str], out: str | Path, key: str, params: Run
         return str(dest)
     with _claimed(out, "distances", key, [dest], force):
         table, models = _distance_table(folders, params, client, workers)
-        write_table(table, dest, table.schema, "shape_distances", params=to_dict(params["recognize"]),
+        write_table(table, dest, distances_schema(), "shape_distances", params=to_dict(params["recognize"]),
                     source={"logs": [Path(f).name for f in folders]},
                     extra={"models": models, "pairs": table.num_rows}, force=True)
     return str(dest)
+
+
+def distances_schema() -> Any:
+    """The declared schema of ``shape_distances.parquet`` (one row per pair of models; made on demand, so
+    that importing this module does not import pyarrow)."""
+    import pyarrow as pa
+
+    return pa.schema([pa.field("log_a", pa.string(), nullable=False), pa.field("model_a", pa.int64(), nullable=False),
+                      pa.field("log_b", pa.string(), nullable=False), pa.field("model_b", pa.int64(), nullable=False),
+                      pa.field("f_c", pa.float64(), nullable=False)])
 
 
 def _distance_table(folders: Sequence[str | Path], params: RunParams, client: Any, workers: int) -> tuple[Any, int]:
@@ -1052,11 +1062,9 @@ def _distance_table(folders: Sequence[str | Path], params: RunParams, client: An
     else:
         vals = [v for b in blocks for v in distance_block(list(folders), index, b, params)]
     names = [Path(f).name for f in folders]
-    schema = pa.schema([("log_a", pa.string()), ("model_a", pa.int64()), ("log_b", pa.string()),
-                        ("model_b", pa.int64()), ("f_c", pa.float64())])
     table = pa.table({"log_a": [names[index[a][0]] for a, _ in pairs], "model_a": [index[a][1] for a, _ in pairs],
                       "log_b": [names[index[b][0]] for _, b in pairs], "model_b": [index[b][1] for _, b in pairs],
-                      "f_c": vals}, schema=schema)
+                      "f_c": vals}, schema=distances_schema())
     return table, len(index)
 
 

@@ -11,9 +11,11 @@ A ``.db3`` file is an SQLite database (stdlib :mod:`sqlite3`, opened read-only) 
 (``messages(topics)`` yields ``(channel, log time ns, bytes)``; ``info`` holds the schemas, the
 channels, the count and whether the file ended early), so that the ROS 2 reader and the command
 reader walk either storage the same way. Messages come in log-time order, as ``ros2 bag play``
-replays them. A database damaged part way (cut off, overwritten) yields the messages read before
-the damage and sets ``info.truncated``, as a cut-off MCAP does; one whose tables cannot be read at
-all is an :class:`~stages.errors.InputError` naming the file.
+replays them. A file damaged in place part way (a row SQLite cannot read, or one of types no
+recorder writes) yields the messages read before the damage and sets ``info.truncated``, as a
+cut-off MCAP does. A file shorter than its header says (an incomplete copy), or whose tables cannot
+be read at all, is an :class:`~stages.errors.InputError` naming the file: SQLite may read a cut-off
+file without an error yet return rows from pages that are not there.
 """
 
 from __future__ import annotations

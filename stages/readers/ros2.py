@@ -255,7 +255,11 @@ class _MessageZstd:
     def messages(self, topics: set[str] | None = None) -> Iterator[tuple[Any, int, bytes]]:
         for ch, t, data in self.reader.messages(topics):
             try:
-                yield ch, t, self._dctx.decompress(bytes(data))
+                try:
+                    plain = self._dctx.decompress(bytes(data))
+                except self._error:       # a frame that does not record its size: decode it as a stream
+                    plain = self._dctx.decompressobj().decompress(bytes(data))
+                yield ch, t, plain
             except self._error as err:
                 raise InputError(f"{self.reader.path}: a {ch.topic} message at log time {t} ns does not "
                                  f"zstd-decompress ({err}), though metadata.yaml says each message is "

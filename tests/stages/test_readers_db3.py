@@ -166,3 +166,25 @@ def test_compressed_rosbag2_errors_name_the_bags_file(twins, tmp_path: Path):
     with pytest.raises(InputError, match=r"unknown compression_mode 'chunk'"):
         ingest(tmp_path / "msg", tmp_path / "o.parquet")
     assert not (tmp_path / "o.parquet").exists()
+
+
+def test_message_compression_without_recorded_sizes(twins, tmp_path: Path):
+    """zstd frames that do not record their content size (a streaming compressor's) decode too."""
+    import zstandard
+
+    folder, db3, want = twins["demo"]
+    bag = tmp_path / "bag"
+    shutil.copytree(folder, bag)
+    con = sqlite3.connect(bag / db3.name)
+    cz = zstandard.ZstdCompressor(write_content_size=False)
+    con.executemany("UPDATE messages SET data = ? WHERE id = ?",
+                    [(cz.compress(d), i) for i, d in con.execute("SELECT id, data FROM messages").fetchall()])
+    con.commit()
+    con.close()
+    meta = bag / "metadata.yaml"
+    text = meta.read_text()
+    assert "compression_mode: ''" in text and "compression_format: ''" in text
+    meta.write_text(text.replace("compression_mode: ''", "compression_mode: message")
+                    .replace("compression_format: ''", "compression_format: zstd"))
+    ingest(bag, tmp_path / "t.parquet")
+    assert read_scans(tmp_path / "t.parquet").equals(want)

@@ -363,16 +363,16 @@ def _write_manifest(folder: Path, name: str, d: dict[str, Any]) -> None:
 
 def cache_state(folder: Path, name: str, key: str, outputs: Sequence[Path]) -> str:
     """``cached``, or why the stage must run: ``new``, ``changed`` (key), ``outputs changed``,
-    ``failed`` (the last run of it raised), ``interrupted`` (the last run of it never finished)."""
+    ``failed`` (its last run, with this key, raised), ``interrupted`` (its last run never finished)."""
     m = read_manifest(folder, name)
     if m is None:
         return "new"
-    if m.get("state") == "failed":
-        return "failed"
-    if m.get("state") != "done":
+    if m.get("state") not in ("done", "failed"):
         return "interrupted"
     if m.get("key") != key:
         return "changed"
+    if m.get("state") == "failed":
+        return "failed"
     recorded = m.get("outputs", {})
     for p in outputs:
         if recorded.get(p.name) != _stat(p):

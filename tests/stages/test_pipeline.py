@@ -287,6 +287,11 @@ def test_cli_run_dry_run_and_failed_logs(done: Path, logs: Path, tmp_path: Path)
     # the same folder again: the good log is cached, the bad ones fail again, nothing else runs
     r = runner.invoke(app, ["run", str(mixed), "--out", str(tmp_path / "m")])
     assert r.exit_code == 1 and "0 stages run" in r.output, r.output
+    # the failed log mended (a log in its place): its key changed, and the plan says so
+    shutil.copy(logs / "a_discovery.mcap", mixed / "junk.bag")
+    r = runner.invoke(app, ["run", str(mixed), "--out", str(tmp_path / "m"), "--dry-run"])
+    states = {ln.split()[2]: ln.split()[3] for ln in r.output.splitlines() if " junk.bag " in ln}
+    assert states["ingest"] == "changed", r.output
 
 
 def test_unreachable_scheduler_is_a_clear_error_within_ten_seconds(logs: Path, tmp_path: Path):

@@ -1,6 +1,8 @@
 """The README's examples: every `opal` line in its command blocks names a real command and parses
 (options and arguments), so the documentation cannot drift from the CLI unseen. Parsing only, no
-command runs (running them in order is a slower, manual check: see the README's order)."""
+command runs (running them in order is a slower, manual check: see the README's order). And its
+Artifacts section: every Parquet artifact's columns and types as its declared schema has them
+(actions.json's keys are checked against a written file in tests/stages/test_learn_actions_cli.py)."""
 
 from __future__ import annotations
 

@@ -66,6 +66,32 @@ def test_cli_writes_actions_and_refuses_to_overwrite(short_log: Path, tmp_path: 
     assert json.loads(out.read_text())["params"]["utility"] == "accuracy"
 
 
+def _json_keys(obj: object, prefix: str = "") -> set[str]:
+    """Every key of a JSON document, nested ones dotted, those of a list of objects as ``name[].key``."""
+    out: set[str] = set()
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            out.add(prefix + k)
+            out |= _json_keys(v, f"{prefix}{k}.")
+    elif isinstance(obj, list) and obj and all(isinstance(x, dict) for x in obj):
+        base = prefix[:-1] + "[]."
+        for x in obj:
+            out |= _json_keys(x, base)
+    return out
+
+
+def test_the_readme_documents_every_key_of_actions_json(short_log: Path, tmp_path: Path) -> None:
+    from tests.test_readme import _artifact_tables
+
+    out = tmp_path / "actions.json"
+    r = runner.invoke(app, ["learn-actions", str(short_log), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(out.read_text())
+    assert doc["actions"] and any(a["trace"] for a in doc["actions"])
+    documented = {name for name, _ in _artifact_tables()["actions.json"]}
+    assert documented == _json_keys(doc)
+
+
 def test_evaluate_actions_section_on_one_log(short_log: Path, tmp_path: Path) -> None:
     """`opal evaluate actions LOG`: the whole section's report and results.json on one short log."""
     out = tmp_path / "report"

@@ -147,6 +147,22 @@ def rosbag2_compression(path: Path, text: str | None = None) -> tuple[str, str]:
     return mode, fmt
 
 
+def rosbag2_metadata_topics(folder: Path) -> dict[str, str] | None:
+    """Topic → message type from a rosbag2 folder's ``metadata.yaml`` (``topics_with_message_count``:
+    each ``topic_metadata``'s ``name`` and ``type``); None when it has no metadata.yaml or lists no topic."""
+    text = _rosbag2_metadata(folder)
+    if text is None or "topics_with_message_count:" not in text:
+        return None
+    block = text.split("topics_with_message_count:", 1)[1]
+    out = {}
+    for item in block.split("topic_metadata:")[1:]:
+        name = re.search(r"^\s*name:\s*['\"]?([^'\"\s]+)", item, re.M)
+        typ = re.search(r"^\s*type:\s*['\"]?([^'\"\s]+)", item, re.M)
+        if name and typ:
+            out[name.group(1)] = typ.group(1)
+    return out or None
+
+
 def rosbag2_files(folder: Path) -> list[Path]:
     """The MCAP or SQLite (``.db3``) files of a rosbag2 folder, in order (``metadata.yaml``'s
     ``relative_file_paths``, else the folder's ``*.mcap`` files, else its ``*.db3`` files, by their split

@@ -31,7 +31,7 @@ import numpy as np
 from ..errors import InputError
 from ..ingest import IngestParams, IngestReport
 from ..mcap_io import McapReader
-from . import POSE, SCAN, TF, TF_STATIC, RosSession, rosbag2_compression, rosbag2_files
+from . import POSE, SCAN, TF, TF_STATIC, RosSession, rosbag2_compression, rosbag2_files, rosbag2_metadata_topics
 from .db3 import Db3Reader, db3_topics, is_db3
 from .tf import yaw_of
 
@@ -316,8 +316,11 @@ def mcap_topics(path: Path) -> dict[str, tuple[str, str]] | None:
 
 def declared_topics(path: Path) -> dict[str, str] | None:
     """Topic → message type of a ROS 2 ``.mcap`` or ``.db3`` file or rosbag2 folder, from the MCAP
-    summaries or the SQLite ``topics`` tables; None when an MCAP has no summary (cut off) and only a
-    walk would tell."""
+    summaries or the SQLite ``topics`` tables (a folder whose files are compressed whole: from its
+    metadata.yaml, so that nothing is decompressed to learn them); None when an MCAP has no summary
+    (cut off) and only a walk would tell."""
+    if path.is_dir() and rosbag2_compression(path)[0] == "file":
+        return rosbag2_metadata_topics(path)
     out: dict[str, str] = {}
     for f in (rosbag2_files(path) if path.is_dir() else [path]):
         t = db3_topics(f) if is_db3(f) else mcap_topics(f)

@@ -188,3 +188,23 @@ def test_message_compression_without_recorded_sizes(twins, tmp_path: Path):
                     .replace("compression_format: ''", "compression_format: zstd"))
     ingest(bag, tmp_path / "t.parquet")
     assert read_scans(tmp_path / "t.parquet").equals(want)
+
+
+def test_a_file_compressed_bags_topics_come_from_its_metadata(twins, tmp_path: Path, monkeypatch):
+    """Its topics are known without decompressing anything: a wrong --scan-topic is refused at once, and
+    `opal run --command-topic` sees that the bag has no such topic (so plans no percepts for it)."""
+    from stages import pipeline as pl
+    from stages.ingest import IngestParams
+    from stages.readers import ros2
+
+    write_rosbag2_sqlite(FREIBURG_ROS2, tmp_path / "bag", compression="file")
+    assert ros2.declared_topics(tmp_path / "bag") == ros2.declared_topics(FREIBURG_ROS2)
+
+    def no_walk(*_a, **_k):
+        raise AssertionError("the bag was opened")
+
+    monkeypatch.setattr(ros2, "open_ros2_file", no_walk)
+    with pytest.raises(InputError, match=r"no LaserScan topic /nope"):
+        ingest(tmp_path / "bag", tmp_path / "o.parquet", IngestParams(scan_topic="/nope"))
+    params = pl.load_run_params(overrides={"filters": {"command_topic": "/cmd_vel"}})
+    assert not pl.is_babbling_log(tmp_path / "bag", params)

@@ -43,8 +43,8 @@ def simulate(
 @app.command()
 @handled
 def ingest(
-    log: Annotated[Path, typer.Argument(help="the log: our simulator's MCAP, a ROS 2 MCAP file or rosbag2 folder, "
-                                             "a ROS 1 bag, or a CARMEN log (.log or .log.gz)")],
+    log: Annotated[Path, typer.Argument(help="the log: our simulator's MCAP, a ROS 2 .mcap or .db3 file or rosbag2 "
+                                             "folder, a ROS 1 bag, or a CARMEN log (.log or .log.gz)")],
     out: Annotated[Path, typer.Option("--out", "-o", help="the scan table (Parquet) to write")],
     scan_topic: Annotated[str, typer.Option(
         help="topic of the laser scans (CARMEN: FLASER, RLASER, ROBOTLASER1 or ROBOTLASER2); default: the only "

@@ -167,6 +167,17 @@ def rosbag2_files(folder: Path) -> list[Path]:
     """The MCAP or SQLite (``.db3``) files of a rosbag2 folder, in order (``metadata.yaml``'s
     ``relative_file_paths``, else the folder's ``*.mcap`` files, else its ``*.db3`` files, by their split
     index; ``*.mcap.zstd`` and ``*.db3.zstd`` when its files are compressed whole)."""
+    return _rosbag2_layout(folder)[0]
+
+
+def ros2_storage(path: Path) -> tuple[list[Path], tuple[str, str]]:
+    """The storage files of a ROS 2 log (a file: itself; a rosbag2 folder: :func:`rosbag2_files`) and
+    their rosbag2 compression (:func:`rosbag2_compression`), from one reading of its metadata.yaml."""
+    return _rosbag2_layout(path) if path.is_dir() else ([path], ("", ""))
+
+
+def _rosbag2_layout(folder: Path) -> tuple[list[Path], tuple[str, str]]:
+    mode, fmt = "", ""
     files: list[Path] = []
     suffixes = (".mcap", ".db3")
     text = _rosbag2_metadata(folder)
@@ -202,7 +213,7 @@ def rosbag2_files(folder: Path) -> list[Path]:
     for f in files:
         if not f.is_file():
             raise InputError(f"{folder}: metadata.yaml lists {f.name}, which is missing")
-    return files
+    return files, (mode, fmt)
 
 
 def source_file(path: Path) -> Path | None:

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from . import LASERSCAN, TF_TYPES, _same_topic, _topic_list, detect_format, normalize_msgtype, rosbag2_files
+from . import LASERSCAN, TF_TYPES, _same_topic, _topic_list, detect_format, normalize_msgtype, ros2_storage
 
 TWIST = "geometry_msgs/msg/Twist"
 TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
@@ -124,11 +124,10 @@ def pick_command_topic(path: Path, topics: dict[str, str], want: str = "") -> st
 def _ros2_messages(path: Path, wanted: set[str] | None) -> Iterator[tuple[str, str, int, bytes, str]]:
     """``(topic, message type, log time ns, bytes, message definition)`` of the ``wanted`` topics
     (None: every one)."""
-    from . import rosbag2_compression
     from .ros2 import open_ros2_file
 
-    compression = rosbag2_compression(path)
-    for f in (rosbag2_files(path) if path.is_dir() else [path]):
+    files, compression = ros2_storage(path)
+    for f in files:
         with open_ros2_file(f, compression) as reader:
             info = reader.info
             for ch, log_t, data in reader.messages(wanted):

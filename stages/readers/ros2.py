@@ -31,7 +31,7 @@ import numpy as np
 from ..errors import InputError
 from ..ingest import IngestParams, IngestReport
 from ..mcap_io import McapReader
-from . import POSE, SCAN, TF, TF_STATIC, RosSession, rosbag2_compression, rosbag2_files, rosbag2_metadata_topics
+from . import POSE, SCAN, TF, TF_STATIC, RosSession, ros2_storage, rosbag2_metadata_topics
 from .db3 import Db3Reader, db3_topics, is_db3
 from .tf import yaw_of
 
@@ -251,14 +251,15 @@ class _MessageZstd:
         self.reader, self.info = reader, reader.info
         self._dctx = zstandard.ZstdDecompressor()
         self._error = zstandard.ZstdError
+        self._content_size = zstandard.frame_content_size
 
     def messages(self, topics: set[str] | None = None) -> Iterator[tuple[Any, int, bytes]]:
+        dctx = self._dctx
         for ch, t, data in self.reader.messages(topics):
             try:
-                try:
-                    plain = self._dctx.decompress(bytes(data))
-                except self._error:       # a frame that does not record its size: decode it as a stream
-                    plain = self._dctx.decompressobj().decompress(bytes(data))
+                raw = bytes(data)
+                # a frame that does not record its size (a streaming compressor's) is decoded as a stream
+                plain = dctx.decompress(raw) if self._content_size(raw) >= 0 else dctx.decompressobj().decompress(raw)
                 yield ch, t, plain
             except self._error as err:
                 raise InputError(f"{self.reader.path}: a {ch.topic} message at log time {t} ns does not "
@@ -270,7 +271,7 @@ class _MessageZstd:
 def open_ros2_file(f: Path, compression: tuple[str, str] = ("", "")
                    ) -> Iterator[McapReader | Db3Reader | _MessageZstd]:
     """The reader of one ROS 2 storage file: SQLite (``.db3``) by its magic bytes, else MCAP, with its
-    rosbag2 ``compression`` (:func:`stages.readers.rosbag2_compression`) undone: a file compressed whole
+    rosbag2 ``compression`` (:func:`stages.readers.ros2_storage`) undone: a file compressed whole
     is decompressed to a temporary file first (errors still name ``f``), a message-compressed one
     message by message."""
     mode, _fmt = compression
@@ -319,10 +320,11 @@ def declared_topics(path: Path) -> dict[str, str] | None:
     summaries or the SQLite ``topics`` tables (a folder whose files are compressed whole: from its
     metadata.yaml, so that nothing is decompressed to learn them); None when an MCAP has no summary
     (cut off) and only a walk would tell."""
-    if path.is_dir() and rosbag2_compression(path)[0] == "file":
+    files, (mode, _) = ros2_storage(path)
+    if mode == "file":
         return rosbag2_metadata_topics(path)
     out: dict[str, str] = {}
-    for f in (rosbag2_files(path) if path.is_dir() else [path]):
+    for f in files:
         t = db3_topics(f) if is_db3(f) else mcap_topics(f)
         if t is None:
             return None
@@ -334,7 +336,7 @@ def read_ros2(path: str | Path, params: IngestParams, report: IngestReport) -> I
     """Stream scan-table batches from a ROS 2 MCAP file or rosbag2 folder (see the module doc and
     :class:`stages.readers.RosSession` for the rules)."""
     p = Path(path)
-    files = rosbag2_files(p) if p.is_dir() else [p]
+    files, compression = ros2_storage(p)
     report.format = "ros2"
     session = RosSession(p, params, report, declared_topics(p))
     sb = session.sb
@@ -359,7 +361,6 @@ def read_ros2(path: str | Path, params: IngestParams, report: IngestReport) -> I
         tf_buf.clear()
 
     next_poll = batch
-    compression = rosbag2_compression(p)
     for f in files:
         with open_ros2_file(f, compression) as reader:
             roles: dict[int, int] = {}

@@ -78,7 +78,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Collection
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import Any
@@ -93,6 +93,7 @@ from .params import field, validate
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 BoolArray = NDArray[np.bool_]
+Deferred = Callable[[], tuple[FloatArray, FloatArray]]   # two arrays computed when called: (Ja, Jb) or (H, g)
 
 SOLVERS = ("lm", "nelder-mead")
 INTERIOR_RULES = ("symmetric", "literal")
@@ -558,7 +559,29 @@ def _along(phi: FloatArray, wx: FloatArray, wy: FloatArray) -> FloatArray:
 def block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, rule: str = "symmetric",
                  jacobian: bool = False, interior_min_angle: float = 0.0
                  ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
-    """Error vectors between the points of scans ``a`` and the rays of scans ``b`` (:func:`_block_errors`).
+    """Error vectors between the points of scans ``a`` and the rays of scans ``b`` (:func:`_block_errors`),
+    with their Jacobians if ``jacobian``."""
+    E, jac = _split_block_errors(pk, poses, a, b, rule, jacobian, interior_min_angle)
+    if jac is None:
+        return E, None, None
+    return (E, *jac())
+
+
+def deferred_block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, rule: str = "symmetric",
+                          interior_min_angle: float = 0.0) -> tuple[FloatArray, Deferred]:
+    """:func:`block_errors`' ``E`` now, and a function that gives its ``(Ja, Jb)`` when called. A
+    Levenberg–Marquardt step that is rejected never needs them (about a quarter of the steps of the
+    models stage on a real log), and they come from the points this call selected, so they are the
+    same numbers :func:`block_errors` would give."""
+    E, jac = _split_block_errors(pk, poses, a, b, rule, True, interior_min_angle)
+    assert jac is not None
+    return E, jac
+
+
+
+def _split_block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, rule: str,
+                        jacobian: bool, interior_min_angle: float) -> tuple[FloatArray, Deferred | None]:
+    """:func:`_block_errors`, and the Jacobians' function if ``jacobian``.
 
     Many pairs whose point scans differ much in width (a batch of localisations pads a model's narrow
     scans to the widest scan in view) are evaluated in two calls, the narrow ones padded only to
@@ -576,33 +599,61 @@ def block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, r
         if cells[k] <= (1.0 - _SPLIT_MIN_SAVING) * P * K and n_le[k] < P:
             narrow = w <= cand[k]
             E = np.empty((P, 3, 2))
-            Ja = np.empty((P, 3, 2, 3)) if jacobian else None
-            Jb = np.empty((P, 3, 2, 3)) if jacobian else None
+            parts: list[tuple[IntArray, _Selected]] = []
             for sel, width in ((np.flatnonzero(narrow), int(cand[k])), (np.flatnonzero(~narrow), K)):
                 cut = pk if width == K else replace(pk, r=pk.r[:, :width], alpha=pk.alpha[:, :width],
                                                     valid=pk.valid[:, :width])
-                e, ja, jb = _block_errors(cut, poses, a[sel], b[sel], rule, jacobian, interior_min_angle)
-                E[sel] = e
-                if Ja is not None and Jb is not None:
-                    Ja[sel], Jb[sel] = ja, jb
-            return E, Ja, Jb
-    return _block_errors(pk, poses, a, b, rule, jacobian, interior_min_angle)
+                E[sel], chosen = _block_errors(cut, poses, a[sel], b[sel], rule, jacobian, interior_min_angle)
+                if chosen is not None:
+                    parts.append((sel, chosen))
+            if not jacobian:
+                return E, None
+
+            def merged() -> tuple[FloatArray, FloatArray]:
+                Ja, Jb = np.empty((P, 3, 2, 3)), np.empty((P, 3, 2, 3))
+                for sel, chosen in parts:
+                    Ja[sel], Jb[sel] = chosen.jacobian()
+                return Ja, Jb
+            return E, merged
+    E, chosen = _block_errors(pk, poses, a, b, rule, jacobian, interior_min_angle)
+    return E, (chosen.jacobian if chosen is not None else None)
 
 
 _SPLIT_MIN_CELLS = 20_000     # pairs × width below which one call costs less than two (seed-1 percepts:
 _SPLIT_MIN_SAVING = 0.3       # the share of padded cells a split must save        6.0 s against 6.8 s)
 
 
+@dataclass(frozen=True)
+class _Selected:
+    """The point :func:`_block_errors` selected for each of its 3P error vectors (rows ``j·P + p``,
+    ``j`` = L, R, I): the point ``q`` (3P, 2), the ray's angle ``phi`` (3P,), whether the vector is
+    there at all (``has``), and the pairs' ray and point owners' positions ``ob``, ``oa`` (P, 2)."""
+
+    q: FloatArray
+    phi: FloatArray
+    has: BoolArray
+    ob: FloatArray
+    oa: FloatArray
+
+    def jacobian(self) -> tuple[FloatArray, FloatArray]:
+        """``(Ja, Jb)`` (P, 3, 2, 3): the error vectors' derivatives with respect to the pairs' poses."""
+        P = self.ob.shape[0]
+        ja, jb = _vec_to_ray_jac(self.q - np.tile(self.ob, (3, 1)), self.phi, self.q - np.tile(self.oa, (3, 1)))
+        w = self.has[:, None, None]
+        return ((ja * w).reshape(3, P, 2, 3).transpose(1, 0, 2, 3),
+                (jb * w).reshape(3, P, 2, 3).transpose(1, 0, 2, 3))
+
+
 def _block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, rule: str = "symmetric",
-                  jacobian: bool = False, interior_min_angle: float = 0.0
-                  ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
+                  jacobian: bool = False, interior_min_angle: float = 0.0) -> tuple[FloatArray, _Selected | None]:
     """Error vectors between the points of scans ``a`` and the rays of scans ``b`` (P pairs, ``a ≠ b``).
 
     Returns ``E`` (P, 3, 2), m: ``E[:, 0] = e_{L,a,b}`` and ``E[:, 1] = e_{R,a,b}`` (eq. 5.1–5.2: the
     longest vector from a point of ``x_a`` beyond ``b``'s left/right bound ray to that ray), and
     ``E[:, 2] = e_{I,b,a}`` (eq. 5.3: the interior error of ``S = b``, ``T = a``). With ``jacobian``,
-    also ``Ja``, ``Jb`` (P, 3, 2, 3): their derivatives with respect to ``poses[a]`` and ``poses[b]``
-    (exact away from the kinks where the selected point or the active side changes).
+    also the selected points, whose :meth:`_Selected.jacobian` gives ``Ja``, ``Jb`` (P, 3, 2, 3): the
+    derivatives with respect to ``poses[a]`` and ``poses[b]`` (exact away from the kinks where the
+    selected point or the active side changes).
 
     ``interior_min_angle`` (rad, ours; 0 = eq. 5.3) drops ``e_I`` where the lines of sight from ``b``'s
     and ``a``'s lasers to ``b``'s silhouette endpoint (at RightObject or LeftObject) differ by less.
@@ -676,14 +727,9 @@ def _block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, 
     E[:, :, 0] = (hk * s - tk * c).reshape(3, P).T             # −(h n + min(t, 0) d), n = (−s, c)
     E[:, :, 1] = (-hk * c - tk * s).reshape(3, P).T
     if not jacobian:
-        return E, None, None
-
+        return E, None
     q = np.concatenate([Xa[rows, kL], Xa[rows, kR], Xa[rows, kI]])      # (3P, 2)
-    ja, jb = _vec_to_ray_jac(q - np.tile(ob, (3, 1)), phi, q - np.tile(poses[a, :2], (3, 1)))
-    w = has[:, None, None]
-    Ja = (ja * w).reshape(3, P, 2, 3).transpose(1, 0, 2, 3)
-    Jb = (jb * w).reshape(3, P, 2, 3).transpose(1, 0, 2, 3)
-    return E, Ja, Jb
+    return E, _Selected(q, phi, has, ob, poses[a, :2])
 
 
 @dataclass(frozen=True)
@@ -823,7 +869,8 @@ def levenberg_marquardt(evaluate: Any, x0: FloatArray, scale: FloatArray, max_it
                         ftol: float = 1e-10, xtol: float = 1e-10, cost_floor: float = 1e-18) -> LMOutcome:
     """Minimise a sum of squares ``F(x) = ‖r(x)‖²`` by Levenberg–Marquardt on the normal equations.
 
-    ``evaluate(x) -> (F, H, g)`` with ``H = JᵀJ`` and ``g = Jᵀr``. Steps solve
+    ``evaluate(x) -> (F, derivatives)`` with ``derivatives() -> (H, g)``, ``H = JᵀJ`` and ``g = Jᵀr``:
+    they are asked for only at the start and where a step is accepted. Steps solve
     ``(H + λ D) δ = −g`` with ``D = diag(1 / scale²)``: the damping measures a step in units of
     ``scale`` (the expected error of each variable), so a damped step prefers the variables that are
     least certain. ``λ`` follows Nielsen's gain-ratio rule. Stops when ``F ≤ cost_floor``, when an
@@ -835,7 +882,8 @@ def levenberg_marquardt(evaluate: Any, x0: FloatArray, scale: FloatArray, max_it
     """
     x = np.asarray(x0, dtype=np.float64).copy()
     D = 1.0 / np.asarray(scale, dtype=np.float64) ** 2
-    F, H, g = evaluate(x)
+    F, derivatives = evaluate(x)
+    H, g = derivatives()
     nev, lam, nu = 1, 1e-3 * float(np.max(np.diag(H) / D, initial=1e-12)), 2.0
     msg, ok = f"{max_iterations} iterations reached", False
     it = 0
@@ -852,13 +900,13 @@ def levenberg_marquardt(evaluate: Any, x0: FloatArray, scale: FloatArray, max_it
         if float(np.sqrt(np.sum(delta * delta * D))) < xtol:
             msg, ok = "step below xtol", True
             break
-        F1, H1, g1 = evaluate(x + delta)
+        F1, derivatives = evaluate(x + delta)
         nev += 1
         predicted = float(-g @ delta + lam * np.sum(D * delta * delta))
         rho = (F - F1) / predicted if predicted > 0 else -1.0
         if rho > 0:
             x, gain = x + delta, F - F1
-            F, H, g = F1, H1, g1
+            F, (H, g) = F1, derivatives()
             lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             nu = 2.0
             if gain <= ftol * (F + gain):
@@ -900,25 +948,29 @@ class _Objective:
         return float(r @ r)
 
     def normal(self, x: FloatArray, free: BoolArray | None = None, prior: FloatArray | None = None
-               ) -> tuple[float, FloatArray, FloatArray]:
-        """``(BV, H, g)`` over the free variables (mask over ``x``); ``prior`` adds ``Σ (prior_i x_i)²``."""
+               ) -> tuple[float, Deferred]:
+        """``(BV, derivatives)`` with ``derivatives() -> (H, g)`` over the free variables (mask over
+        ``x``), computed when called (:func:`levenberg_marquardt`); ``prior`` adds ``Σ (prior_i x_i)²``."""
         self.nfev += 1
-        E, Ja, Jb = block_errors(self.pk, self.poses(x), self.a, self.b, self.rule, jacobian=True,
-                                 interior_min_angle=self.min_angle)
-        assert Ja is not None and Jb is not None
+        E, jac = deferred_block_errors(self.pk, self.poses(x), self.a, self.b, self.rule, self.min_angle)
         P = self.a.size
         r = E.reshape(P, 6)
-        H, g = normal_equations(r, Ja.reshape(P, 6, 3), Jb.reshape(P, 6, 3), self.a, self.b, self.pk.m,
-                                self.layout)
-        H, g = H[3:, 3:], g[3:]                                   # the anchor is fixed
         F = float(np.sum(r * r))
         if prior is not None:
             F += float(np.sum((prior * x) ** 2))
-            H = H + np.diag(prior ** 2)
-            g = g + prior ** 2 * x
-        if free is not None:
-            H, g = H[np.ix_(free, free)], g[free]
-        return F, H, g
+
+        def derivatives() -> tuple[FloatArray, FloatArray]:
+            Ja, Jb = jac()
+            H, g = normal_equations(r, Ja.reshape(P, 6, 3), Jb.reshape(P, 6, 3), self.a, self.b, self.pk.m,
+                                    self.layout)
+            H, g = H[3:, 3:], g[3:]                               # the anchor is fixed
+            if prior is not None:
+                H = H + np.diag(prior ** 2)
+                g = g + prior ** 2 * x
+            if free is not None:
+                H, g = H[np.ix_(free, free)], g[free]
+            return H, g
+        return F, derivatives
 
 
 def _solve_lm(obj: _Objective, p: AlignParams) -> tuple[FloatArray, bool, str]:
@@ -939,7 +991,7 @@ def _solve_lm(obj: _Objective, p: AlignParams) -> tuple[FloatArray, bool, str]:
     ok, msgs = True, []
     for free in stages:
         def evaluate(z: FloatArray, free: BoolArray = free, x: FloatArray = x
-                     ) -> tuple[float, FloatArray, FloatArray]:
+                     ) -> tuple[float, Deferred]:
             full = x.copy()
             full[free] = z
             return obj.normal(full, free, prior)

@@ -48,9 +48,9 @@ from scipy.cluster import hierarchy
 from scipy.spatial import ConvexHull, QhullError
 from scipy.spatial.distance import squareform
 
-from .align import (AlignParams, BoolArray, FloatArray, IntArray, PackedScans, Scan, ShapeModel,
-                    apply_rigid_motion, block_errors, boundary_violation, compose_pose, invert_pose,
-                    levenberg_marquardt, pack)
+from .align import (AlignParams, BoolArray, Deferred, FloatArray, IntArray, PackedScans, Scan, ShapeModel,
+                    apply_rigid_motion, block_errors, boundary_violation, compose_pose, deferred_block_errors,
+                    invert_pose, levenberg_marquardt, pack)
 from .errors import InputError, ParameterError
 from .params import field, validate
 
@@ -197,25 +197,26 @@ class _CrossObjective:
     def cost(self, p: FloatArray) -> float:
         return float(np.sum(self.errors(p) ** 2))
 
-    def normal(self, p: FloatArray) -> tuple[float, FloatArray, FloatArray]:
+    def normal(self, p: FloatArray) -> tuple[float, Deferred]:
+        """``(cross, derivatives)`` with ``derivatives() -> (H, g)`` (3, 3), (3,), computed when called."""
         self.nfev += 1
         P = self.poses(p)
-        E, Ja, Jb = block_errors(self.pk, P, self.a, self.b, self.rule, jacobian=True,
-                                 interior_min_angle=self.min_angle)
-        assert Ja is not None and Jb is not None
+        E, jac = deferred_block_errors(self.pk, P, self.a, self.b, self.rule, self.min_angle)
         n = self.a.size
         r = E.reshape(n, 6)
-        # every cross pair has exactly one scan of N; chain its pose through the motion
-        aN = self.inN[self.a]
-        J = np.where(aN[:, None, None], Ja.reshape(n, 6, 3), Jb.reshape(n, 6, 3))
-        own = np.where(aN, self.a, self.b)
-        rel = P[own, :2] - self.centre - p[:2]                     # R(dθ)(pos₀ − c)
-        # ∂pose/∂p = [[1, 0, −rel_y], [0, 1, rel_x], [0, 0, 1]]
-        Jp = J.copy()
-        Jp[:, :, 2] = J[:, :, 2] - J[:, :, 0] * rel[:, None, 1] + J[:, :, 1] * rel[:, None, 0]
-        H = np.einsum("pki,pkj->ij", Jp, Jp)
-        g = np.einsum("pki,pk->i", Jp, r)
-        return float(np.sum(r * r)), H, g
+
+        def derivatives() -> tuple[FloatArray, FloatArray]:
+            Ja, Jb = jac()
+            # every cross pair has exactly one scan of N; chain its pose through the motion
+            aN = self.inN[self.a]
+            J = np.where(aN[:, None, None], Ja.reshape(n, 6, 3), Jb.reshape(n, 6, 3))
+            own = np.where(aN, self.a, self.b)
+            rel = P[own, :2] - self.centre - p[:2]                 # R(dθ)(pos₀ − c)
+            # ∂pose/∂p = [[1, 0, −rel_y], [0, 1, rel_x], [0, 0, 1]]
+            Jp = J.copy()
+            Jp[:, :, 2] = J[:, :, 2] - J[:, :, 0] * rel[:, None, 1] + J[:, :, 1] * rel[:, None, 0]
+            return np.einsum("pki,pkj->ij", Jp, Jp), np.einsum("pki,pk->i", Jp, r)
+        return float(np.sum(r * r)), derivatives
 
 
 @dataclass(frozen=True)

@@ -317,7 +317,8 @@ def test_analytic_normal_equations_match_finite_differences() -> None:
     pk = A.pack(noisy.scans)
     obj = A._Objective(pk, noisy.poses.copy(), "symmetric")
     x = np.random.default_rng(1).normal(0, 0.01, 3 * (pk.m - 1))
-    F, H, g = obj.normal(x)
+    F, derivatives = obj.normal(x)
+    H, g = derivatives()
     eps = 1e-7
     J = np.stack([(obj.residuals(x + eps * e) - obj.residuals(x - eps * e)) / (2 * eps)
                   for e in np.eye(x.size)], axis=1)
@@ -536,7 +537,31 @@ def test_pairs_split_by_width_give_the_same_error_vectors(monkeypatch) -> None:
             calls.clear()
             split = A.block_errors(pk, poses, a, b, jacobian=jac, interior_min_angle=angle)
             assert len(calls) == (2 if angle == 0 else 1) and max(calls) == pk.r.shape[1]
-            whole = one_call(pk, poses, a, b, "symmetric", jac, angle)
+            E1, chosen = one_call(pk, poses, a, b, "symmetric", jac, angle)
+            whole = (E1, *(chosen.jacobian() if chosen is not None else (None, None)))
             for x, y in zip(split, whole):
                 assert (x is None and y is None) or np.array_equal(x, y)
             assert np.any(split[0] != 0)
+            # the Jacobians asked for later are the same numbers
+            E2, later = A.deferred_block_errors(pk, poses, a, b, interior_min_angle=angle)
+            assert np.array_equal(E2, split[0])
+            assert all(np.array_equal(x, y) for x, y in zip(later(), whole[1:] if jac else
+                                                            A.block_errors(pk, poses, a, b, "symmetric", True,
+                                                                           angle)[1:]))
+
+
+def test_lm_asks_for_derivatives_only_where_a_step_is_accepted() -> None:
+    """Rosenbrock's residuals (10(y − x²), 1 − x) from (−1.2, 1): some steps are rejected, and
+    derivatives are computed once at the start and once per accepted step."""
+    asked, costs = [], []
+
+    def evaluate(z: np.ndarray) -> tuple[float, A.Deferred]:
+        r = np.array([10 * (z[1] - z[0] ** 2), 1 - z[0]])
+        J = np.array([[-20 * z[0], 10.0], [-1.0, 0.0]])
+        costs.append(float(r @ r))
+        return costs[-1], lambda: asked.append(1) or (J.T @ J, J.T @ r)
+
+    out = A.levenberg_marquardt(evaluate, np.array([-1.2, 1.0]), np.ones(2), max_iterations=200)
+    assert out.converged and np.allclose(out.x, [1.0, 1.0], atol=1e-4)
+    accepted = sum(1 for k in range(1, len(costs)) if costs[k] < min(costs[:k]))
+    assert out.evaluations == len(costs) > len(asked) == 1 + accepted

@@ -93,7 +93,8 @@ from .params import field, validate
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 BoolArray = NDArray[np.bool_]
-Deferred = Callable[[], tuple[FloatArray, FloatArray]]   # two arrays computed when called: (Ja, Jb) or (H, g)
+# two arrays computed when called: (Ja, Jb) or (H, g); a batch's take a mask of the pairs or problems wanted
+Deferred = Callable[..., tuple[FloatArray, FloatArray]]
 
 SOLVERS = ("lm", "nelder-mead")
 INTERIOR_RULES = ("symmetric", "literal")
@@ -569,10 +570,11 @@ def block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, r
 
 def deferred_block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, rule: str = "symmetric",
                           interior_min_angle: float = 0.0) -> tuple[FloatArray, Deferred]:
-    """:func:`block_errors`' ``E`` now, and a function that gives its ``(Ja, Jb)`` when called. A
-    Levenberg–Marquardt step that is rejected never needs them (about a quarter of the steps of the
-    models stage on a real log), and they come from the points this call selected, so they are the
-    same numbers :func:`block_errors` would give."""
+    """:func:`block_errors`' ``E`` now, and a function that gives its ``(Ja, Jb)`` when called
+    (``jac(keep)`` with a (P,) mask: those of the pairs kept, in order). A Levenberg–Marquardt step
+    that is rejected never needs them (about a quarter of the steps of the models stage on a real
+    log), and they come from the points this call selected, so they are the same numbers
+    :func:`block_errors` would give."""
     E, jac = _split_block_errors(pk, poses, a, b, rule, True, interior_min_angle)
     assert jac is not None
     return E, jac
@@ -609,10 +611,14 @@ def _split_block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntA
             if not jacobian:
                 return E, None
 
-            def merged() -> tuple[FloatArray, FloatArray]:
-                Ja, Jb = np.empty((P, 3, 2, 3)), np.empty((P, 3, 2, 3))
+            def merged(keep: BoolArray | None = None) -> tuple[FloatArray, FloatArray]:
+                n = P if keep is None else int(np.count_nonzero(keep))
+                Ja, Jb = np.empty((n, 3, 2, 3)), np.empty((n, 3, 2, 3))
+                at = np.arange(P) if keep is None else np.cumsum(keep) - 1     # each pair's output row
                 for sel, chosen in parts:
-                    Ja[sel], Jb[sel] = chosen.jacobian()
+                    k = None if keep is None else keep[sel]
+                    dst = at[sel] if k is None else at[sel[k]]
+                    Ja[dst], Jb[dst] = chosen.jacobian(k)
                 return Ja, Jb
             return E, merged
     E, chosen = _block_errors(pk, poses, a, b, rule, jacobian, interior_min_angle)
@@ -635,9 +641,14 @@ class _Selected:
     ob: FloatArray
     oa: FloatArray
 
-    def jacobian(self) -> tuple[FloatArray, FloatArray]:
-        """``(Ja, Jb)`` (P, 3, 2, 3): the error vectors' derivatives with respect to the pairs' poses."""
+    def jacobian(self, keep: BoolArray | None = None) -> tuple[FloatArray, FloatArray]:
+        """``(Ja, Jb)`` (P, 3, 2, 3): the error vectors' derivatives with respect to the pairs' poses
+        (with a (P,) mask ``keep``: of the pairs kept only, in order)."""
         P = self.ob.shape[0]
+        if keep is not None:
+            idx = np.flatnonzero(keep)
+            rows = (np.arange(3)[:, None] * P + idx).ravel()
+            return _Selected(self.q[rows], self.phi[rows], self.has[rows], self.ob[idx], self.oa[idx]).jacobian()
         ja, jb = _vec_to_ray_jac(self.q - np.tile(self.ob, (3, 1)), self.phi, self.q - np.tile(self.oa, (3, 1)))
         w = self.has[:, None, None]
         return ((ja * w).reshape(3, P, 2, 3).transpose(1, 0, 2, 3),

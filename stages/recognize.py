@@ -397,30 +397,34 @@ class _BatchCross:
         np.maximum.at(out, self.qid, np.max(np.linalg.norm(E[:, :2], axis=-1), axis=1))
         return out
 
-    def normal(self, x: FloatArray, active: BoolArray | None = None
-               ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """``(F (B,), H (B, 3, 3), g (B, 3))`` of every problem (zeros for inactive ones)."""
+    def normal(self, x: FloatArray, active: BoolArray | None = None) -> tuple[FloatArray, Deferred]:
+        """``(F (B,), derivatives)`` of every problem (0 for inactive ones); ``derivatives(keep)`` gives
+        ``H`` (B, 3, 3) and ``g`` (B, 3) of the problems in the (B,) mask ``keep`` (None: all the
+        active ones), zeros elsewhere, computed when called (:func:`batch_levenberg_marquardt`)."""
         self.nfev += 1
         a, b, q = self._select(active)
         P = self.poses(x)
-        E, Ja, Jb = block_errors(self.pk, P, a, b, self.rule, jacobian=True, interior_min_angle=self.min_angle)
-        assert Ja is not None and Jb is not None
-        n = a.size
-        r = E.reshape(n, 6)
-        aN = self.inN[a]
-        J = np.where(aN[:, None, None], Ja.reshape(n, 6, 3), Jb.reshape(n, 6, 3))
-        own = np.where(aN, a, b)
-        rel = P[own, :2] - self.centres[q] - x[q, :2]              # R(dθ)(pos₀ − c)
-        Jp = J.copy()
-        Jp[:, :, 2] = J[:, :, 2] - J[:, :, 0] * rel[:, None, 1] + J[:, :, 1] * rel[:, None, 0]
-        Hb = np.einsum("pki,pkj->pij", Jp, Jp).reshape(n, 9)
-        gb = np.einsum("pki,pk->pi", Jp, r)
-        idx9 = (q[:, None] * 9 + np.arange(9)).ravel()
-        idx3 = (q[:, None] * 3 + np.arange(3)).ravel()
-        H = np.bincount(idx9, Hb.ravel(), minlength=9 * self.B).reshape(self.B, 3, 3)
-        g = np.bincount(idx3, gb.ravel(), minlength=3 * self.B).reshape(self.B, 3)
-        F = np.bincount(q, np.sum(r * r, axis=1), minlength=self.B)
-        return F, H, g
+        E, jac = deferred_block_errors(self.pk, P, a, b, self.rule, self.min_angle)
+        r = E.reshape(a.size, 6)
+
+        def derivatives(keep: BoolArray | None = None) -> tuple[FloatArray, FloatArray]:
+            pairs = None if keep is None else keep[q]
+            Ja, Jb = jac(pairs)
+            aa, bb, qq, rr = (a, b, q, r) if pairs is None else (a[pairs], b[pairs], q[pairs], r[pairs])
+            n = aa.size
+            aN = self.inN[aa]
+            J = np.where(aN[:, None, None], Ja.reshape(n, 6, 3), Jb.reshape(n, 6, 3))
+            own = np.where(aN, aa, bb)
+            rel = P[own, :2] - self.centres[qq] - x[qq, :2]        # R(dθ)(pos₀ − c)
+            Jp = J.copy()
+            Jp[:, :, 2] = J[:, :, 2] - J[:, :, 0] * rel[:, None, 1] + J[:, :, 1] * rel[:, None, 0]
+            Hb = np.einsum("pki,pkj->pij", Jp, Jp).reshape(n, 9)
+            gb = np.einsum("pki,pk->pi", Jp, rr)
+            idx9 = (qq[:, None] * 9 + np.arange(9)).ravel()
+            idx3 = (qq[:, None] * 3 + np.arange(3)).ravel()
+            return (np.bincount(idx9, Hb.ravel(), minlength=9 * self.B).reshape(self.B, 3, 3),
+                    np.bincount(idx3, gb.ravel(), minlength=3 * self.B).reshape(self.B, 3))
+        return np.bincount(q, np.sum(r * r, axis=1), minlength=self.B), derivatives
 
 
 @dataclass(frozen=True)
@@ -444,7 +448,8 @@ def batch_levenberg_marquardt(obj: _BatchCross, x0: FloatArray, scale: FloatArra
     x = np.array(x0, dtype=np.float64).reshape(-1, 3)
     B = x.shape[0]
     D = 1.0 / np.asarray(scale, dtype=np.float64) ** 2
-    F, H, g = obj.normal(x)
+    F, derivatives = obj.normal(x)
+    H, g = derivatives()
     lam = 1e-3 * np.maximum(np.max(np.diagonal(H, axis1=1, axis2=2) / D, axis=1), 1e-12)
     nu = np.full(B, 2.0)
     active = F > cost_floor
@@ -478,7 +483,7 @@ def batch_levenberg_marquardt(obj: _BatchCross, x0: FloatArray, scale: FloatArra
         trial = active.copy()
         trial[ia[bad]] = False
         if trial.any():
-            F1, H1, g1 = obj.normal(x + delta, trial)
+            F1, derivatives = obj.normal(x + delta, trial)
             it_t = np.flatnonzero(trial)
             d = delta[it_t]
             predicted = -np.sum(g[it_t] * d, axis=1) + lam[it_t] * np.sum(D * d * d, axis=1)
@@ -487,7 +492,11 @@ def batch_levenberg_marquardt(obj: _BatchCross, x0: FloatArray, scale: FloatArra
             ok, no = it_t[acc], it_t[~acc]
             gain = F[ok] - F1[ok]
             x[ok] += delta[ok]
-            F[ok], H[ok], g[ok] = F1[ok], H1[ok], g1[ok]
+            if ok.size:                  # the derivatives of the accepted steps only
+                keep = np.zeros(B, dtype=bool)
+                keep[ok] = True
+                H1, g1 = derivatives(keep)
+                F[ok], H[ok], g[ok] = F1[ok], H1[ok], g1[ok]
             lam[ok] *= np.maximum(1.0 / 3.0, 1.0 - (2.0 * rho[acc] - 1.0) ** 3)
             nu[ok] = 2.0
             done = ok[gain <= ftol * (F[ok] + gain)]

@@ -545,9 +545,11 @@ def test_pairs_split_by_width_give_the_same_error_vectors(monkeypatch) -> None:
             # the Jacobians asked for later are the same numbers
             E2, later = A.deferred_block_errors(pk, poses, a, b, interior_min_angle=angle)
             assert np.array_equal(E2, split[0])
-            assert all(np.array_equal(x, y) for x, y in zip(later(), whole[1:] if jac else
-                                                            A.block_errors(pk, poses, a, b, "symmetric", True,
-                                                                           angle)[1:]))
+            full = whole[1:] if jac else A.block_errors(pk, poses, a, b, "symmetric", True, angle)[1:]
+            assert all(np.array_equal(x, y) for x, y in zip(later(), full))
+            # and those of some pairs only, in order, from both calls of a split
+            keep = np.random.default_rng(1).random(a.size) < 0.3
+            assert all(np.array_equal(x, y[keep]) for x, y in zip(later(keep), full))
 
 
 def test_lm_asks_for_derivatives_only_where_a_step_is_accepted() -> None:

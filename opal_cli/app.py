@@ -74,20 +74,25 @@ def handled(fn: F) -> F:
 
 
 class Progress:
-    """A one-line progress display on stderr (only when stderr is a terminal)."""
+    """A one-line progress display on stderr (only when stderr is a terminal). ``speed``: also show
+    ``done`` per second of wall time as a factor (simulated seconds: the real-time factor)."""
 
-    def __init__(self, label: str, total: float, unit: str) -> None:
-        self.label, self.total, self.unit = label, total, unit
+    def __init__(self, label: str, total: float, unit: str, speed: bool = True) -> None:
+        self.label, self.total, self.unit, self.speed = label, total, unit, speed
         self.tty = sys.stderr.isatty()
         self.t0 = time.monotonic()
 
-    def __call__(self, done: float) -> None:
+    def __call__(self, done: float, total: float | None = None) -> None:
+        """Show ``done`` of the total (``total`` replaces it, for work counted only once started)."""
+        if total is not None:
+            self.total = total
         if not self.tty:
             return
         frac = min(1.0, done / self.total) if self.total > 0 else 1.0
         bar = "#" * int(30 * frac)
-        rate = done / max(time.monotonic() - self.t0, 1e-9)
-        sys.stderr.write(f"\r{self.label} [{bar:<30}] {done:8.1f}/{self.total:.0f} {self.unit} ({rate:.0f}×)")
+        count = f"{done:8.1f}/{self.total:.0f}" if self.speed else f"{done:.0f}/{self.total:.0f}"
+        rate = f" ({done / max(time.monotonic() - self.t0, 1e-9):.0f}×)" if self.speed else ""
+        sys.stderr.write(f"\r{self.label} [{bar:<30}] {count} {self.unit}{rate}")
         sys.stderr.flush()
 
     def close(self) -> None:

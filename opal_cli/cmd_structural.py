@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from .app import app, handled, warn
+from .app import Progress, app, handled, warn
 
 
 @app.command("build-models")
@@ -21,9 +21,13 @@ def build_models(
     write FOLDER/models.parquet."""
     from stages.structural import StructuralWarning, build_models as run
 
+    bar = Progress("build-models", 0, "snapshot groups", speed=False)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", StructuralWarning)
-        rep = run(folder, force=force, workers=workers)
+        try:
+            rep = run(folder, force=force, workers=workers, progress=bar)
+        finally:
+            bar.close()
     for w in caught:
         warn(str(w.message))
     c = rep.counts()

@@ -95,6 +95,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field as dc_field
 from pathlib import Path
 from typing import Any
@@ -591,11 +592,12 @@ def _build_job(obs: Observation) -> tuple[BuiltModel | None, str]:
     return build_model(obs, *_WORKER)
 
 
-def _build_in_processes(obs: list[Observation], data: ScanData, p: StructuralParams, workers: int
-                        ) -> list[tuple[BuiltModel | None, str]]:
+def _build_in_processes(obs: list[Observation], data: ScanData, p: StructuralParams, workers: int,
+                        done: Callable[[], None]) -> list[tuple[BuiltModel | None, str]]:
     """:func:`build_model` of every observation in ``workers`` processes (each with one BLAS thread),
     the largest groups first so that no process is left with a big one at the end; results in the
-    order of ``obs``. Each group's model is built as in one process (the same numbers)."""
+    order of ``obs``, ``done()`` called as each arrives. Each group's model is built as in one process
+    (the same numbers)."""
     from .workers import spawn_pool
 
     cost = [min(len(o.scans), p.max_scans) ** 2 for o in obs]      # align's pairs, the bulk of the time
@@ -604,20 +606,37 @@ def _build_in_processes(obs: list[Observation], data: ScanData, p: StructuralPar
     with spawn_pool(min(workers, len(obs)), _start_worker, (data, p)) as ex:
         for k, res in zip(order, ex.map(_build_job, [obs[k] for k in order])):
             out[k] = res
+            done()
     return out
 
 
 def build_all(snapshots: pa.Table, tracks: pa.Table, data: ScanData, params: StructuralParams | None = None,
-              warn: bool = True, workers: int = 1) -> BuildReport:
+              warn: bool = True, workers: int = 1, progress: Callable[[int, int], None] | None = None
+              ) -> BuildReport:
     """Every observation's model (pure: tables in, models out; with ``workers`` > 1 the observations
     are shared among that many processes, the same models). Skipped groups are counted and, with
-    ``warn``, reported by one :class:`StructuralWarning` naming how many and why."""
+    ``warn``, reported by one :class:`StructuralWarning` naming how many and why. ``progress(done,
+    total)`` is called with the number of groups built so far, 0 first."""
     p = params or StructuralParams()
     if workers < 1:
         raise ParameterError(f"workers must be at least 1, not {workers}")
     obs = observations(snapshots, tracks, p)
-    built = _build_in_processes(obs, data, p, workers) if workers > 1 and len(obs) > 1 else \
-        [build_model(o, data, p) for o in obs]
+    count = [0]
+
+    def done() -> None:
+        count[0] += 1
+        if progress is not None:
+            progress(count[0], len(obs))
+
+    if progress is not None:
+        progress(0, len(obs))
+    if workers > 1 and len(obs) > 1:
+        built = _build_in_processes(obs, data, p, workers, done)
+    else:
+        built = []
+        for o in obs:
+            built.append(build_model(o, data, p))
+            done()
     models, skipped = [], []
     for o, (m, why) in zip(obs, built):
         if m is None:
@@ -712,10 +731,10 @@ def models_table(models: list[BuiltModel]) -> pa.Table:
 
 
 def build_models(folder: str | Path, params: StructuralParams | None = None, force: bool = False,
-                 workers: int = 1) -> BuildReport:
+                 workers: int = 1, progress: Callable[[int, int], None] | None = None) -> BuildReport:
     """Read ``DIR/scans.parquet``, ``DIR/snapshots.parquet``, ``DIR/tracks.parquet``; write
     ``DIR/models.parquet`` (refusing to overwrite without ``force``); ``workers`` processes build the
-    models (:func:`build_all`)."""
+    models, ``progress`` is told how many groups are done (:func:`build_all`)."""
     from .individuate import read_snapshots
     from .track import TRACKS_FILE, read_tracks
 
@@ -729,7 +748,7 @@ def build_models(folder: str | Path, params: StructuralParams | None = None, for
                            columns=["snapshot_id", "scan_index", "time_ns", "center_x", "center_y", "radius", "beams"])
     tracks = read_tracks(d)
     data = read_scan_data(d / "scans.parquet", _needed_scans(tracks, snaps))
-    rep = build_all(snaps, tracks, data, p, workers=workers)
+    rep = build_all(snaps, tracks, data, p, workers=workers, progress=progress)
     write_table(models_table(rep.models), dest, MODEL_SCHEMA, "models", params=to_dict(p),
                 source={"scans": str(d / "scans.parquet"), "tracks": str(d / TRACKS_FILE)},
                 extra={"counts": rep.counts(), "skipped": [{"trackers": t, "reason": r} for t, r in rep.skipped]},

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
@@ -120,3 +121,29 @@ def test_an_output_that_cannot_be_written_is_one_line_naming_it(tmp_path):
     dest = Path("/proc") / "opal-scans.parquet"       # a folder no file can be made in (Linux)
     r = runner.invoke(app, ["ingest", str(log), "--out", str(dest)])
     assert r.exit_code == 2 and f"{dest}: cannot write there" in r.output and r.output.count("\n") == 1
+
+
+def test_progress_line_counts_work_and_shows_speed_only_when_asked(capsys, monkeypatch) -> None:
+    from opal_cli.app import Progress
+
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
+    groups = Progress("build-models", 0, "snapshot groups", speed=False)
+    groups(0, 8)                    # the total, once known
+    groups(2)
+    sim = Progress("simulate x", 100.0, "s")
+    sim(50.0)
+    sim.close()
+    err = capsys.readouterr().err
+    assert f"\rbuild-models [{'#' * 7:<30}] 2/8 snapshot groups\rsimulate" in err
+    assert "×" not in err.split("simulate")[0]
+    assert f"simulate x [{'#' * 15:<30}]     50.0/100 s (" in err and err.endswith("×)\n")
+
+
+def test_progress_is_silent_off_a_terminal(capsys, monkeypatch) -> None:
+    from opal_cli.app import Progress
+
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: False, raising=False)
+    bar = Progress("build-models", 3, "snapshot groups", speed=False)
+    bar(1)
+    bar.close()
+    assert capsys.readouterr().err == ""

@@ -252,7 +252,12 @@ def test_models_built_in_processes_are_the_same(small_run: tuple[Path, Path]) ->
     data = read_scan_data(folder / "scans.parquet", _needed_scans(tracks, snaps))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", StructuralWarning)
-        one, two = (build_all(snaps, tracks, data, workers=w) for w in (1, 2))
+        told: dict[int, list[tuple[int, int]]] = {1: [], 2: []}
+        one, two = (build_all(snaps, tracks, data, workers=w, progress=lambda d, t, w=w: told[w].append((d, t)))
+                    for w in (1, 2))
+    # progress: 0 first, then one more group at a time up to all of them, in either way of working
+    for w in (1, 2):
+        assert told[w] == [(k, one.groups) for k in range(one.groups + 1)]
     assert one.groups == two.groups and one.skipped == two.skipped and len(one.models) == len(two.models) >= 4
     a, b = (models_table(r.models).drop_columns(["align_seconds"]) for r in (one, two))
     assert a.equals(b)

@@ -158,6 +158,21 @@ def hull_properties(models: Sequence[ShapeModel]) -> HullTable:
 
 # --- f_C: model alignment (eq. 5.5) ----------------------------------------------------------------------
 
+def _motion_jacobian(Ja: FloatArray, Jb: FloatArray, a: IntArray, b: IntArray, inN: BoolArray, P: FloatArray,
+                     centre: FloatArray, shift: FloatArray) -> FloatArray:
+    """(n, 6, 3) the cross pairs' residual derivatives with respect to the motion ``p`` of ``N`` about
+    its ``centre`` (``shift`` = ``p[:2]``; per pair, or one for all) from :func:`block_errors`'
+    ``Ja``, ``Jb``: every cross pair has exactly one scan of ``N``, whose pose is chained through the
+    motion, ``∂pose/∂p = [[1, 0, −rel_y], [0, 1, rel_x], [0, 0, 1]]`` with ``rel = R(dθ)(pos₀ − c)``."""
+    n = a.size
+    aN = inN[a]
+    J = np.where(aN[:, None, None], Ja.reshape(n, 6, 3), Jb.reshape(n, 6, 3))
+    rel = P[np.where(aN, a, b), :2] - centre - shift
+    Jp = J.copy()
+    Jp[:, :, 2] = J[:, :, 2] - J[:, :, 0] * rel[:, None, 1] + J[:, :, 1] * rel[:, None, 0]
+    return Jp
+
+
 class _CrossObjective:
     """The cross terms of ``BV(M ∪ t(N, p))`` as a function of the motion ``p = (dx, dy, dθ)`` of ``N``
     about ``centre``, with their normal equations (3 × 3)."""
@@ -206,15 +221,7 @@ class _CrossObjective:
         r = E.reshape(n, 6)
 
         def derivatives() -> tuple[FloatArray, FloatArray]:
-            Ja, Jb = jac()
-            # every cross pair has exactly one scan of N; chain its pose through the motion
-            aN = self.inN[self.a]
-            J = np.where(aN[:, None, None], Ja.reshape(n, 6, 3), Jb.reshape(n, 6, 3))
-            own = np.where(aN, self.a, self.b)
-            rel = P[own, :2] - self.centre - p[:2]                 # R(dθ)(pos₀ − c)
-            # ∂pose/∂p = [[1, 0, −rel_y], [0, 1, rel_x], [0, 0, 1]]
-            Jp = J.copy()
-            Jp[:, :, 2] = J[:, :, 2] - J[:, :, 0] * rel[:, None, 1] + J[:, :, 1] * rel[:, None, 0]
+            Jp = _motion_jacobian(*jac(), self.a, self.b, self.inN, P, self.centre, p[:2])
             return np.einsum("pki,pkj->ij", Jp, Jp), np.einsum("pki,pk->i", Jp, r)
         return float(np.sum(r * r)), derivatives
 
@@ -412,12 +419,7 @@ class _BatchCross:
             Ja, Jb = jac(pairs)
             aa, bb, qq, rr = (a, b, q, r) if pairs is None else (a[pairs], b[pairs], q[pairs], r[pairs])
             n = aa.size
-            aN = self.inN[aa]
-            J = np.where(aN[:, None, None], Ja.reshape(n, 6, 3), Jb.reshape(n, 6, 3))
-            own = np.where(aN, aa, bb)
-            rel = P[own, :2] - self.centres[qq] - x[qq, :2]        # R(dθ)(pos₀ − c)
-            Jp = J.copy()
-            Jp[:, :, 2] = J[:, :, 2] - J[:, :, 0] * rel[:, None, 1] + J[:, :, 1] * rel[:, None, 0]
+            Jp = _motion_jacobian(Ja, Jb, aa, bb, self.inN, P, self.centres[qq], x[qq, :2])
             Hb = np.einsum("pki,pkj->pij", Jp, Jp).reshape(n, 9)
             gb = np.einsum("pki,pk->pi", Jp, rr)
             idx9 = (qq[:, None] * 9 + np.arange(9)).ravel()

@@ -649,10 +649,13 @@ class _Selected:
             idx = np.flatnonzero(keep)
             rows = (np.arange(3)[:, None] * P + idx).ravel()
             return _Selected(self.q[rows], self.phi[rows], self.has[rows], self.ob[idx], self.oa[idx]).jacobian()
-        ja, jb = _vec_to_ray_jac(self.q - np.tile(self.ob, (3, 1)), self.phi, self.q - np.tile(self.oa, (3, 1)))
-        w = self.has[:, None, None]
-        return ((ja * w).reshape(3, P, 2, 3).transpose(1, 0, 2, 3),
-                (jb * w).reshape(3, P, 2, 3).transpose(1, 0, 2, 3))
+        # only the vectors that are there (about a quarter of them in an alignment); the rest are zero
+        there = np.flatnonzero(self.has)
+        pair = there % P
+        q = self.q[there]
+        ja, jb = np.zeros((3 * P, 2, 3)), np.zeros((3 * P, 2, 3))
+        ja[there], jb[there] = _vec_to_ray_jac(q - self.ob[pair], self.phi[there], q - self.oa[pair])
+        return ja.reshape(3, P, 2, 3).transpose(1, 0, 2, 3), jb.reshape(3, P, 2, 3).transpose(1, 0, 2, 3)
 
 
 def _block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, rule: str = "symmetric",

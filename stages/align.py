@@ -93,7 +93,8 @@ from .params import field, validate
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 BoolArray = NDArray[np.bool_]
-# two arrays computed when called: (Ja, Jb) or (H, g); a batch's take a mask of the pairs or problems wanted
+# two arrays computed when called: (Ja, Jb) or (H, g); a batch's functions take a mask of the pairs
+# or problems wanted
 Deferred = Callable[..., tuple[FloatArray, FloatArray]]
 
 SOLVERS = ("lm", "nelder-mead")
@@ -578,7 +579,6 @@ def deferred_block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: In
     E, jac = _split_block_errors(pk, poses, a, b, rule, True, interior_min_angle)
     assert jac is not None
     return E, jac
-
 
 
 def _split_block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, rule: str,

@@ -315,12 +315,14 @@ def mcap_topics(path: Path) -> dict[str, tuple[str, str]] | None:
                       c.message_encoding) for c in summary.channels.values()}
 
 
-def declared_topics(path: Path) -> dict[str, str] | None:
+def declared_topics(path: Path, storage: tuple[list[Path], tuple[str, str]] | None = None
+                    ) -> dict[str, str] | None:
     """Topic → message type of a ROS 2 ``.mcap`` or ``.db3`` file or rosbag2 folder, from the MCAP
     summaries or the SQLite ``topics`` tables (a folder whose files are compressed whole: from its
     metadata.yaml, so that nothing is decompressed to learn them); None when an MCAP has no summary
-    (cut off) and only a walk would tell."""
-    files, (mode, _) = ros2_storage(path)
+    (cut off) and only a walk would tell. ``storage``: :func:`stages.readers.ros2_storage` of
+    ``path``, if the caller has it."""
+    files, (mode, _) = storage if storage is not None else ros2_storage(path)
     if mode == "file":
         return rosbag2_metadata_topics(path)
     out: dict[str, str] = {}
@@ -338,7 +340,7 @@ def read_ros2(path: str | Path, params: IngestParams, report: IngestReport) -> I
     p = Path(path)
     files, compression = ros2_storage(p)
     report.format = "ros2"
-    session = RosSession(p, params, report, declared_topics(p))
+    session = RosSession(p, params, report, declared_topics(p, (files, compression)))
     sb = session.sb
     add_scan = sb.add_scan
     check = None

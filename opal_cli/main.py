@@ -14,6 +14,7 @@ from . import cmd_structural  # noqa: F401  (registers commands)
 from . import cmd_actions  # noqa: F401  (registers commands)
 from . import cmd_shapes  # noqa: F401  (registers commands)
 from . import cmd_run  # noqa: F401  (registers commands)
+from . import cmd_inspect  # noqa: F401  (registers commands)
 from .app import app
 
 

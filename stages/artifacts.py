@@ -24,6 +24,42 @@ from .errors import InputError, OutputError
 
 OPAL_VERSION = "0.1.0"
 
+ARTIFACTS: dict[str, tuple[str, str]] = {
+    "scans": ("stages.ingest", "SCAN_SCHEMA"),
+    "snapshots": ("stages.individuate", "SNAPSHOT_SCHEMA"),
+    "labels": ("stages.individuate", "LABELS_SCHEMA"),
+    "grid": ("stages.individuate", "GRID_SCHEMA"),
+    "tracks": ("stages.track", "TRACKS_SCHEMA"),
+    "track_relations": ("stages.track", "RELATIONS_SCHEMA"),
+    "shapes": ("stages.perceive_shapes", "SHAPES_SCHEMA"),
+    "shape_events": ("stages.perceive_shapes", "SHAPE_EVENTS_SCHEMA"),
+    "models": ("stages.structural", "MODEL_SCHEMA"),
+    "classes": ("stages.classify", "CLASSES_SCHEMA"),
+    "assignments": ("stages.classify", "ASSIGNMENTS_SCHEMA"),
+    "percepts": ("stages.filters", "PERCEPTS_SCHEMA"),
+    "shape_distances": ("stages.pipeline", "distances_schema"),
+}
+"""Every Parquet artifact the stages write: its name (the file is ``NAME.parquet``, its
+``opal:artifact`` metadata ``NAME``) → the module and attribute of its declared schema (a schema, or
+a function that makes it), imported on demand so that this table costs no import. :func:`write_table`
+and :class:`TableWriter` write only these names; the README's Artifacts section documents each
+(checked by tests/test_readme.py) and ``opal inspect`` checks a file against its entry."""
+
+
+def declared_schema(name: str) -> pa.Schema:
+    """The declared schema of the artifact ``name`` (a key of :data:`ARTIFACTS`)."""
+    import importlib
+
+    module, attr = ARTIFACTS[name]
+    schema = getattr(importlib.import_module(module), attr)
+    return schema() if callable(schema) else schema
+
+
+def _declared(name: str) -> None:
+    """A programming error unless ``name`` is a key of :data:`ARTIFACTS`."""
+    if name not in ARTIFACTS:
+        raise ValueError(f"artifact {name!r} is not declared in stages.artifacts.ARTIFACTS")
+
 
 #: folders :func:`make_folder` created during the current command, outermost first
 _MADE: list[Path] = []
@@ -134,6 +170,7 @@ def parquet_options(schema: pa.Schema) -> dict[str, Any]:
 def write_table(table: pa.Table, path: str | Path, schema: pa.Schema, name: str, *, params: Any = None,
                 source: Any = None, extra: dict[str, Any] | None = None, force: bool = False) -> Path:
     """Cast ``table`` to ``schema`` and write it atomically with opal metadata."""
+    _declared(name)
     p = check_destination(path, force)
     table = table.select(schema.names).cast(schema)
     table = table.replace_schema_metadata(metadata(name, params, source, extra))
@@ -150,6 +187,7 @@ class TableWriter:
 
     def __init__(self, path: str | Path, schema: pa.Schema, name: str, *, params: Any = None,
                  source: Any = None, extra: dict[str, Any] | None = None, force: bool = False) -> None:
+        _declared(name)
         self.path = check_destination(path, force)
         self.schema = schema.with_metadata(metadata(name, params, source, extra))
         self._ctx = atomic_path(self.path)
@@ -186,6 +224,15 @@ def parquet_file(path: str | Path) -> pq.ParquetFile:
         raise InputError(f"{path}: not a Parquet file ({err})") from err
 
 
+def _schema_problems(found: pa.Schema, schema: pa.Schema) -> tuple[list[str], list[str]]:
+    """``(missing, mistyped)`` columns of ``found`` against ``schema``: the names ``schema`` has and
+    ``found`` lacks, and ``NAME (TYPE, expected TYPE)`` for those present with another type."""
+    missing = [f.name for f in schema if f.name not in found.names]
+    wrong = [f"{f.name} ({found.field(f.name).type}, expected {f.type})" for f in schema
+             if f.name in found.names and not found.field(f.name).type.equals(f.type)]
+    return missing, wrong
+
+
 def read_table(path: str | Path, schema: pa.Schema, name: str | None = None,
                columns: list[str] | None = None) -> pa.Table:
     """Read a Parquet artifact and check it has ``schema``'s columns with compatible types."""
@@ -194,13 +241,11 @@ def read_table(path: str | Path, schema: pa.Schema, name: str | None = None,
         raise InputError(f"{p}: no such file")
     pf = parquet_file(p)
     found = pf.schema_arrow
-    missing = [f.name for f in schema if f.name not in found.names]
+    missing, wrong = _schema_problems(found, schema)
     if missing:
         raise InputError(
             f"{p}: not {'a ' + name + ' table' if name else 'the expected table'}: missing column(s) "
             f"{', '.join(missing)}; expected {', '.join(schema.names)}; found {', '.join(found.names)}")
-    wrong = [f"{f.name} ({found.field(f.name).type}, expected {f.type})" for f in schema
-             if not found.field(f.name).type.equals(f.type)]
     if wrong:
         raise InputError(f"{p}: column type mismatch: {', '.join(wrong)}")
     want = columns if columns is not None else schema.names
@@ -210,13 +255,10 @@ def read_table(path: str | Path, schema: pa.Schema, name: str | None = None,
         raise InputError(f"{p}: cannot read ({err})") from err
 
 
-def read_metadata(path: str | Path) -> dict[str, Any]:
-    """The opal metadata of an artifact, JSON values decoded (keys added at the end of a streamed
-    write override those written at its start)."""
-    p = Path(path)
-    md = dict(parquet_file(p).metadata.metadata or {})
+def _opal_metadata(pf: pq.ParquetFile) -> dict[str, Any]:
+    """The ``opal:`` key/value metadata of an open Parquet file, ``opal:`` stripped, JSON decoded."""
     out: dict[str, Any] = {}
-    for k, v in md.items():
+    for k, v in (pf.metadata.metadata or {}).items():
         key = k.decode()
         if not key.startswith("opal:"):
             continue
@@ -227,6 +269,12 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     return out
 
 
+def read_metadata(path: str | Path) -> dict[str, Any]:
+    """The opal metadata of an artifact, JSON values decoded (keys added at the end of a streamed
+    write override those written at its start)."""
+    return _opal_metadata(parquet_file(Path(path)))
+
+
 def write_results_json(path: str | Path, results: dict[str, Any]) -> None:
     """An evaluation's flat ``results.json`` (figure name → value), atomically; NaN and ±inf
     become null so any JSON reader opens it."""
@@ -235,3 +283,138 @@ def write_results_json(path: str | Path, results: dict[str, Any]) -> None:
     clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in results.items()}
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(clean, indent=1, sort_keys=True, default=str) + "\n")
+
+
+# --------------------------------------------------------------------------------------------------
+# What an artifact is (``opal inspect``)
+# --------------------------------------------------------------------------------------------------
+
+def type_name(t: pa.DataType) -> str:
+    """An Arrow type as the README writes it: float64 (not double), list<float32>, float64[2]."""
+    names = {"double": "float64", "float": "float32", "halffloat": "float16"}
+    if pa.types.is_fixed_size_list(t):
+        return f"{type_name(t.value_type)}[{t.list_size}]"
+    if pa.types.is_list(t):
+        return f"list<{type_name(t.value_type)}>"
+    return names.get(str(t), str(t))
+
+
+def describe(path: str | Path) -> dict[str, Any]:
+    """What an artifact is, from its footer or header alone (no data is read).
+
+    A Parquet file gives ``artifact`` (its ``opal:artifact``, ``None`` when it has no opal
+    metadata), ``opal_version``, ``rows``, ``row_groups``, ``bytes``, ``columns`` (name → type, in order),
+    ``schema_check`` (``"as declared"``, ``"differs"``, ``"not declared"`` or ``"no opal metadata"``)
+    with ``schema_problems``, ``params`` and ``source`` (the JSON that made it) and ``metadata`` (its
+    other ``opal:`` keys). An opal JSON document (``actions.json``) gives its ``format`` as
+    ``artifact``, ``opal_version``, ``bytes``, ``params``, ``source`` and ``items`` (the length of each
+    list it holds). Anything else is an :class:`InputError` naming the file.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: {'a folder' if p.is_dir() else 'no such file'}")
+    if p.suffix == ".json":
+        return _describe_json(p)
+    pf = parquet_file(p)
+    md = _opal_metadata(pf)
+    name = md.pop("artifact", None)
+    found = pf.schema_arrow
+    problems: list[str] = []
+    if name is None:
+        check = "no opal metadata"
+    elif name not in ARTIFACTS:
+        check = "not declared"
+    else:
+        declared = declared_schema(name)
+        missing, wrong = _schema_problems(found, declared)
+        extra = [n for n in found.names if n not in declared.names]
+        problems = ([f"missing {m}" for m in missing] + [f"type of {w}" for w in wrong]
+                    + [f"undeclared column {e}" for e in extra])
+        check = "differs" if problems else "as declared"
+    return {"path": str(p), "artifact": name, "opal_version": md.pop("version", None),
+            "rows": pf.metadata.num_rows, "row_groups": pf.metadata.num_row_groups, "bytes": p.stat().st_size,
+            "columns": {f.name: type_name(f.type) for f in found}, "schema_check": check,
+            "schema_problems": problems, "params": md.pop("params", {}), "source": md.pop("source", {}),
+            "metadata": md}
+
+
+def _describe_json(p: Path) -> dict[str, Any]:
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise InputError(f"{p}: not JSON ({err})") from err
+    except OSError as err:
+        raise InputError(f"{p}: cannot read ({err.strerror or err})") from err
+    fmt = doc.get("format") if isinstance(doc, dict) else None
+    if not (isinstance(fmt, str) and fmt.startswith("opal.")):
+        raise InputError(f"{p}: not an opal document (no \"format\": \"opal.…\" tag)")
+    return {"path": str(p), "artifact": fmt, "opal_version": doc.get("opal_version"), "bytes": p.stat().st_size,
+            "params": doc.get("params", {}), "source": doc.get("source", {}),
+            "items": {k: len(v) for k, v in doc.items() if isinstance(v, list)}}
+
+
+def describe_all(paths: list[str | Path] | tuple[str | Path, ...]) -> list[dict[str, Any]]:
+    """:func:`describe` of each path; a folder stands for its Parquet files and opal JSON documents
+    (sorted by name; other JSON files, such as ``results.json``, are passed over). A folder holding
+    none is an :class:`InputError`."""
+    out: list[dict[str, Any]] = []
+    for path in paths:
+        p = Path(path)
+        if not p.is_dir():
+            out.append(describe(p))
+            continue
+        found = []
+        for f in sorted(p.iterdir()):
+            if f.suffix == ".parquet" and f.is_file():
+                found.append(describe(f))
+            elif f.suffix == ".json" and f.is_file():
+                with contextlib.suppress(InputError):
+                    found.append(_describe_json(f))
+        if not found:
+            raise InputError(f"{p}: no Parquet artifacts or opal JSON documents in this folder")
+        out.extend(found)
+    return out
+
+
+def _flat(value: Any, prefix: str) -> list[tuple[str, Any]]:
+    """Nested JSON objects as ``(dotted.key, value)`` pairs, in key order."""
+    if isinstance(value, dict) and value:
+        return [kv for k in sorted(value) for kv in _flat(value[k], f"{prefix}.{k}" if prefix else str(k))]
+    return [(prefix, value)]
+
+
+def _count(n: int, what: str) -> str:
+    return f"{n:,} {what}{'' if n == 1 else 's'}"
+
+
+def _size(n: int) -> str:
+    for unit, k in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= k:
+            return f"{n / k:.1f} {unit}"
+    return f"{n} B"
+
+
+def render_description(d: dict[str, Any], details: bool = True) -> str:
+    """:func:`describe`'s record as text: a head line, then (``details``) its columns, parameters,
+    source and other metadata, one per line."""
+    what = d["artifact"] or "not an opal artifact"
+    version = f" (opal {d['opal_version']})" if d.get("opal_version") else ""
+    if "rows" in d:
+        head = (f"{d['path']}: {what}{version}, {_count(d['rows'], 'row')} in {_count(d['row_groups'], 'row group')}, "
+                f"{_size(d['bytes'])}; schema {d['schema_check']}")
+        if d["schema_problems"]:
+            head += ": " + "; ".join(d["schema_problems"])
+    else:
+        items = ", ".join(f"{k}: {n}" for k, n in d["items"].items())
+        head = f"{d['path']}: {what}{version}, {_size(d['bytes'])}" + (f"; {items}" if items else "")
+    lines = [head]
+    if not details:
+        return head
+    columns = d.get("columns", {})
+    width = max(map(len, columns), default=0)
+    lines += [f"  column  {c:<{width}}  {t}" for c, t in columns.items()]
+    for section in ("params", "source", "metadata"):
+        for k, v in _flat(d.get(section, {}), ""):
+            if k:
+                lines.append(f"  {section}  {k} = {json.dumps(v, ensure_ascii=False, default=str)}")
+    return "\n".join(lines)

@@ -147,3 +147,31 @@ def test_progress_is_silent_off_a_terminal(capsys, monkeypatch) -> None:
     bar(1)
     bar.close()
     assert capsys.readouterr().err == ""
+
+
+def test_inspect_prints_what_an_artifact_is_and_fails_on_a_schema_mismatch(tmp_path: Path):
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from stages.artifacts import write_table
+    from stages.track import TRACKS_SCHEMA
+
+    good = write_table(pa.table({"tracker_id": [1], "snapshot_id": [2], "scan_index": [0], "time_ns": [5]}),
+                       tmp_path / "tracks.parquet", TRACKS_SCHEMA, "tracks", params={"delta_T": 1.0})
+    r = runner.invoke(app, ["inspect", str(good)])
+    assert r.exit_code == 0, r.output
+    assert r.output.splitlines()[0].startswith(f"{good}: tracks (opal ") and "schema as declared" in r.output
+    assert "  params  delta_T = 1.0" in r.output
+    r = runner.invoke(app, ["inspect", "--json", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    assert [d["artifact"] for d in json.loads(r.output)] == ["tracks"]
+    bad = tmp_path / "sub" / "tracks.parquet"
+    bad.parent.mkdir()
+    pq.write_table(pa.table({"tracker_id": [1]}).replace_schema_metadata({b"opal:artifact": b"tracks"}), bad)
+    r = runner.invoke(app, ["inspect", str(bad.parent)])
+    assert r.exit_code == 2 and "Traceback" not in r.output
+    assert r.output.splitlines()[-1] == f"opal: error: {bad}: columns differ from the declared tracks schema"
+    r = runner.invoke(app, ["inspect", str(tmp_path / "missing.parquet")])
+    assert r.exit_code == 2 and r.output.strip() == f"opal: error: {tmp_path / 'missing.parquet'}: no such file"

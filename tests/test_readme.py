@@ -15,6 +15,7 @@ import typer
 
 import opal_cli.main  # noqa: F401  (registers the commands)
 from opal_cli.app import app
+from stages.artifacts import ARTIFACTS, declared_schema, type_name
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -42,36 +43,6 @@ def test_each_readme_example_parses(line: str):
 
 # --- the artifacts' columns ---------------------------------------------------------------------
 
-ARTIFACT_SCHEMAS = {
-    "scans.parquet": ("stages.ingest", "SCAN_SCHEMA"),
-    "snapshots.parquet": ("stages.individuate", "SNAPSHOT_SCHEMA"),
-    "labels.parquet": ("stages.individuate", "LABELS_SCHEMA"),
-    "grid.parquet": ("stages.individuate", "GRID_SCHEMA"),
-    "tracks.parquet": ("stages.track", "TRACKS_SCHEMA"),
-    "track_relations.parquet": ("stages.track", "RELATIONS_SCHEMA"),
-    "shapes.parquet": ("stages.perceive_shapes", "SHAPES_SCHEMA"),
-    "shape_events.parquet": ("stages.perceive_shapes", "SHAPE_EVENTS_SCHEMA"),
-    "models.parquet": ("stages.structural", "MODEL_SCHEMA"),
-    "classes.parquet": ("stages.classify", "CLASSES_SCHEMA"),
-    "assignments.parquet": ("stages.classify", "ASSIGNMENTS_SCHEMA"),
-    "percepts.parquet": ("stages.filters", "PERCEPTS_SCHEMA"),
-    "shape_distances.parquet": ("stages.pipeline", "distances_schema"),
-}
-"""Every Parquet artifact the stages write, and the declared schema it is written with."""
-
-
-def _plain(t) -> str:
-    """An Arrow type as the README writes it: float64 (not double), list<float32>, float64[2]."""
-    import pyarrow as pa
-
-    names = {"double": "float64", "float": "float32", "halffloat": "float16"}
-    if pa.types.is_fixed_size_list(t):
-        return f"{_plain(t.value_type)}[{t.list_size}]"
-    if pa.types.is_list(t):
-        return f"list<{_plain(t.value_type)}>"
-    return names.get(str(t), str(t))
-
-
 def _artifact_tables() -> dict[str, list[tuple[str, str]]]:
     """``#### `NAME` `` heading → the (column, type) rows of the table under it, in the Artifacts section."""
     text = README.read_text()
@@ -88,16 +59,12 @@ def _artifact_tables() -> dict[str, list[tuple[str, str]]]:
     return out
 
 
-@pytest.mark.parametrize("artifact", sorted(ARTIFACT_SCHEMAS))
+@pytest.mark.parametrize("artifact", sorted(ARTIFACTS))
 def test_the_readme_documents_every_column_of_every_artifact(artifact: str):
-    """The Artifacts section lists each artifact's columns in schema order with their Arrow types, so
-    the README cannot fall behind a schema unseen."""
-    import importlib
-
-    module, name = ARTIFACT_SCHEMAS[artifact]
-    schema = getattr(importlib.import_module(module), name)
-    schema = schema() if callable(schema) else schema
-    documented = _artifact_tables().get(artifact)
-    assert documented is not None, f"no table for {artifact} in the README's Artifacts section"
+    """The Artifacts section lists each declared artifact's columns in schema order with their Arrow
+    types (as ``opal inspect`` prints them), so the README cannot fall behind a schema unseen."""
+    schema = declared_schema(artifact)
+    documented = _artifact_tables().get(f"{artifact}.parquet")
+    assert documented is not None, f"no table for {artifact}.parquet in the README's Artifacts section"
     assert [c for c, _ in documented] == schema.names
-    assert [t for _, t in documented] == [_plain(f.type) for f in schema]
+    assert [t for _, t in documented] == [type_name(f.type) for f in schema]

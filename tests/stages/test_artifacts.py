@@ -1,0 +1,114 @@
+"""The artifact registry and ``describe`` (what ``opal inspect`` prints): round trips through written
+artifacts, the schema check against the declared schema, and the bad-input paths."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from stages.artifacts import (ARTIFACTS, declared_schema, describe, describe_all, render_description, type_name,
+                              write_table)
+from stages.errors import InputError
+from stages.track import TRACKS_SCHEMA
+
+
+def _tracks(path: Path, **kw) -> Path:
+    t = pa.table({"tracker_id": [1, 1, 2], "snapshot_id": [10, 11, 12], "scan_index": [0, 1, 1],
+                  "time_ns": [0, 83_000_000, 83_000_000]})
+    return write_table(t, path, TRACKS_SCHEMA, "tracks", **kw)
+
+
+def test_every_declared_artifact_has_a_schema():
+    for name in ARTIFACTS:
+        schema = declared_schema(name)
+        assert isinstance(schema, pa.Schema) and len(schema) > 0, name
+
+
+def test_writing_an_undeclared_artifact_is_refused(tmp_path: Path):
+    with pytest.raises(ValueError, match="'trakcs' is not declared"):
+        write_table(pa.table({"tracker_id": [1]}), tmp_path / "x.parquet", TRACKS_SCHEMA, "trakcs")
+    assert not (tmp_path / "x.parquet").exists()
+
+
+def test_describe_round_trips_what_was_written(tmp_path: Path):
+    p = _tracks(tmp_path / "tracks.parquet", params={"delta_T": 1.0, "grid": {"resolution": 0.1}},
+                source={"snapshots": "s.parquet"}, extra={"counts": {"trackers": 2}})
+    d = describe(p)
+    assert d["artifact"] == "tracks" and d["rows"] == 3 and d["row_groups"] == 1
+    assert d["bytes"] == p.stat().st_size
+    assert d["columns"] == {f.name: type_name(f.type) for f in TRACKS_SCHEMA} == {
+        "tracker_id": "int64", "snapshot_id": "int64", "scan_index": "int64", "time_ns": "int64"}
+    assert d["schema_check"] == "as declared" and d["schema_problems"] == []
+    assert d["params"] == {"delta_T": 1.0, "grid": {"resolution": 0.1}}
+    assert d["source"] == {"snapshots": "s.parquet"} and d["metadata"] == {"counts": {"trackers": 2}}
+    text = render_description(d).splitlines()
+    size = p.stat().st_size
+    assert 1000 <= size < 1_000_000       # the size is written in kB then
+    assert text[0] == (f"{p}: tracks (opal {d['opal_version']}), 3 rows in 1 row group, {size / 1e3:.1f} kB; "
+                       "schema as declared")
+    assert "  column  tracker_id   int64" in text
+    assert '  params  grid.resolution = 0.1' in text and '  source  snapshots = "s.parquet"' in text
+    assert "  metadata  counts.trackers = 2" in text
+    assert render_description(d, details=False) == text[0]
+
+
+def test_a_file_that_differs_from_its_declared_schema_is_named(tmp_path: Path):
+    t = pa.table({"tracker_id": pa.array([1], pa.int32()), "snapshot_id": [2], "scan_index": [0], "extra": [1.5]})
+    t = t.replace_schema_metadata({b"opal:artifact": b"tracks", b"opal:version": b"0.1.0"})
+    p = tmp_path / "tracks.parquet"
+    pq.write_table(t, p)
+    d = describe(p)
+    assert d["schema_check"] == "differs"
+    assert d["schema_problems"] == ["missing time_ns", "type of tracker_id (int32, expected int64)",
+                                    "undeclared column extra"]
+    assert render_description(d, details=False).endswith(
+        "schema differs: missing time_ns; type of tracker_id (int32, expected int64); undeclared column extra")
+
+
+def test_parquet_without_opal_metadata_and_unknown_artifacts(tmp_path: Path):
+    pq.write_table(pa.table({"x": [1, 2]}), tmp_path / "plain.parquet")
+    d = describe(tmp_path / "plain.parquet")
+    assert d["artifact"] is None and d["schema_check"] == "no opal metadata" and d["rows"] == 2
+    head = render_description(d, details=False)
+    assert head.startswith(f"{tmp_path / 'plain.parquet'}: not an opal artifact, 2 rows in 1 row group")
+    pq.write_table(pa.table({"x": [1]}).replace_schema_metadata({b"opal:artifact": b"future"}), tmp_path / "f.parquet")
+    assert describe(tmp_path / "f.parquet")["schema_check"] == "not declared"
+
+
+def test_a_folder_lists_its_artifacts_and_opal_documents(tmp_path: Path):
+    _tracks(tmp_path / "tracks.parquet")
+    (tmp_path / "actions.json").write_text(json.dumps(
+        {"format": "opal.actions/1", "opal_version": "0.1.0", "params": {"min_gain": 0.01}, "source": {},
+         "actions": [{}, {}]}))
+    (tmp_path / "results.json").write_text(json.dumps({"mota": 0.9}))
+    (tmp_path / "notes.txt").write_text("not an artifact")
+    got = describe_all([tmp_path])
+    assert [Path(d["path"]).name for d in got] == ["actions.json", "tracks.parquet"]
+    assert got[0]["artifact"] == "opal.actions/1" and got[0]["items"] == {"actions": 2}
+    assert render_description(got[0], details=False).endswith("; actions: 2")
+
+
+@pytest.mark.parametrize("content, message", [
+    (None, "no such file"),
+    ("{not json", "not JSON"),
+    (json.dumps({"mota": 1.0}), 'not an opal document'),
+])
+def test_bad_input_is_an_error_naming_the_file(tmp_path: Path, content, message):
+    p = tmp_path / "doc.json"
+    if content is not None:
+        p.write_text(content)
+    with pytest.raises(InputError, match=message) as err:
+        describe(p)
+    assert str(err.value).startswith(f"{p}: ")
+
+
+def test_bad_folders_and_non_parquet_files(tmp_path: Path):
+    with pytest.raises(InputError, match="no Parquet artifacts or opal JSON documents in this folder"):
+        describe_all([tmp_path])
+    (tmp_path / "x.parquet").write_text("not parquet")
+    with pytest.raises(InputError, match=f"{tmp_path / 'x.parquet'}: not a Parquet file"):
+        describe_all([tmp_path])

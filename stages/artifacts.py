@@ -314,7 +314,7 @@ def describe(path: str | Path) -> dict[str, Any]:
     if not p.is_file():
         raise InputError(f"{p}: {'a folder' if p.is_dir() else 'no such file'}")
     if p.suffix == ".json":
-        return _describe_json(p)
+        return describe_json(p)
     pf = parquet_file(p)
     md = _opal_metadata(pf)
     name = md.pop("artifact", None)
@@ -331,14 +331,15 @@ def describe(path: str | Path) -> dict[str, Any]:
         problems = ([f"missing {m}" for m in missing] + [f"type of {w}" for w in wrong]
                     + [f"undeclared column {e}" for e in extra])
         check = "differs" if problems else "as declared"
-    return {"path": str(p), "artifact": name, "opal_version": md.pop("version", None),
+    return {"path": str(p), "kind": "artifact", "artifact": name, "opal_version": md.pop("version", None),
             "rows": pf.metadata.num_rows, "row_groups": pf.metadata.num_row_groups, "bytes": p.stat().st_size,
             "columns": {f.name: type_name(f.type) for f in found}, "schema_check": check,
             "schema_problems": problems, "params": md.pop("params", {}), "source": md.pop("source", {}),
             "metadata": md}
 
 
-def _describe_json(p: Path) -> dict[str, Any]:
+def describe_json(p: Path) -> dict[str, Any]:
+    """:func:`describe` of an opal JSON document."""
     try:
         doc = json.loads(p.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
@@ -348,32 +349,10 @@ def _describe_json(p: Path) -> dict[str, Any]:
     fmt = doc.get("format") if isinstance(doc, dict) else None
     if not (isinstance(fmt, str) and fmt.startswith("opal.")):
         raise InputError(f"{p}: not an opal document (no \"format\": \"opal.…\" tag)")
-    return {"path": str(p), "artifact": fmt, "opal_version": doc.get("opal_version"), "bytes": p.stat().st_size,
+    return {"path": str(p), "kind": "document", "artifact": fmt, "opal_version": doc.get("opal_version"),
+            "bytes": p.stat().st_size,
             "params": doc.get("params", {}), "source": doc.get("source", {}),
             "items": {k: len(v) for k, v in doc.items() if isinstance(v, list)}}
-
-
-def describe_all(paths: list[str | Path] | tuple[str | Path, ...]) -> list[dict[str, Any]]:
-    """:func:`describe` of each path; a folder stands for its Parquet files and opal JSON documents
-    (sorted by name; other JSON files, such as ``results.json``, are passed over). A folder holding
-    none is an :class:`InputError`."""
-    out: list[dict[str, Any]] = []
-    for path in paths:
-        p = Path(path)
-        if not p.is_dir():
-            out.append(describe(p))
-            continue
-        found = []
-        for f in sorted(p.iterdir()):
-            if f.suffix == ".parquet" and f.is_file():
-                found.append(describe(f))
-            elif f.suffix == ".json" and f.is_file():
-                with contextlib.suppress(InputError):
-                    found.append(_describe_json(f))
-        if not found:
-            raise InputError(f"{p}: no Parquet artifacts or opal JSON documents in this folder")
-        out.extend(found)
-    return out
 
 
 def _flat(value: Any, prefix: str) -> list[tuple[str, Any]]:
@@ -383,11 +362,13 @@ def _flat(value: Any, prefix: str) -> list[tuple[str, Any]]:
     return [(prefix, value)]
 
 
-def _count(n: int, what: str) -> str:
+def count_text(n: int, what: str) -> str:
+    """``1 row``, ``7,398 rows``."""
     return f"{n:,} {what}{'' if n == 1 else 's'}"
 
 
-def _size(n: int) -> str:
+def size_text(n: int) -> str:
+    """A byte count as people read it: 14.6 kB, 2.8 MB."""
     for unit, k in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
         if n >= k:
             return f"{n / k:.1f} {unit}"
@@ -400,13 +381,13 @@ def render_description(d: dict[str, Any], details: bool = True) -> str:
     what = d["artifact"] or "not an opal artifact"
     version = f" (opal {d['opal_version']})" if d.get("opal_version") else ""
     if "rows" in d:
-        head = (f"{d['path']}: {what}{version}, {_count(d['rows'], 'row')} in {_count(d['row_groups'], 'row group')}, "
-                f"{_size(d['bytes'])}; schema {d['schema_check']}")
+        head = (f"{d['path']}: {what}{version}, {count_text(d['rows'], 'row')} in "
+                f"{count_text(d['row_groups'], 'row group')}, {size_text(d['bytes'])}; schema {d['schema_check']}")
         if d["schema_problems"]:
             head += ": " + "; ".join(d["schema_problems"])
     else:
         items = ", ".join(f"{k}: {n}" for k, n in d["items"].items())
-        head = f"{d['path']}: {what}{version}, {_size(d['bytes'])}" + (f"; {items}" if items else "")
+        head = f"{d['path']}: {what}{version}, {size_text(d['bytes'])}" + (f"; {items}" if items else "")
     lines = [head]
     if not details:
         return head

@@ -10,9 +10,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from stages.artifacts import (ARTIFACTS, declared_schema, describe, describe_all, render_description, type_name,
-                              write_table)
+from stages.artifacts import ARTIFACTS, declared_schema, describe, render_description, type_name, write_table
 from stages.errors import InputError
+from stages.inspect import inspect_all
 from stages.track import TRACKS_SCHEMA
 
 
@@ -86,7 +86,7 @@ def test_a_folder_lists_its_artifacts_and_opal_documents(tmp_path: Path):
          "actions": [{}, {}]}))
     (tmp_path / "results.json").write_text(json.dumps({"mota": 0.9}))
     (tmp_path / "notes.txt").write_text("not an artifact")
-    got = describe_all([tmp_path])
+    got = inspect_all([tmp_path])
     assert [Path(d["path"]).name for d in got] == ["actions.json", "tracks.parquet"]
     assert got[0]["artifact"] == "opal.actions/1" and got[0]["items"] == {"actions": 2}
     assert render_description(got[0], details=False).endswith("; actions: 2")
@@ -107,8 +107,6 @@ def test_bad_input_is_an_error_naming_the_file(tmp_path: Path, content, message)
 
 
 def test_bad_folders_and_non_parquet_files(tmp_path: Path):
-    with pytest.raises(InputError, match="no Parquet artifacts or opal JSON documents in this folder"):
-        describe_all([tmp_path])
     (tmp_path / "x.parquet").write_text("not parquet")
     with pytest.raises(InputError, match=f"{tmp_path / 'x.parquet'}: not a Parquet file"):
-        describe_all([tmp_path])
+        inspect_all([tmp_path])

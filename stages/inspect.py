@@ -1,0 +1,96 @@
+"""``opal inspect``: what each artifact or log is, from its footer, header or index.
+
+Artifacts (Parquet tables, ``actions.json``) are described by :func:`stages.artifacts.describe`, logs
+(every format ingest reads) by :func:`stages.readers.info.log_info`. A folder stands for what it holds:
+its artifacts, opal JSON documents and logs, by name; a rosbag2 folder is one log.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from .artifacts import count_text, describe, describe_json, render_description, size_text
+from .errors import InputError
+
+LOG_SUFFIXES = (".mcap", ".bag", ".db3", ".log", ".gz")
+"""Files of a folder taken for logs (each is then identified by its content, as ingest does)."""
+
+
+def inspect_path(path: str | Path) -> dict[str, Any]:
+    """The record of one file or rosbag2 folder: an artifact (``.parquet``), an opal JSON document
+    (``.json``) or a log (anything else ingest reads)."""
+    from .readers import is_rosbag2_folder
+    from .readers.info import log_info
+
+    p = Path(path)
+    if p.suffix in (".parquet", ".json") and p.is_file():
+        return describe(p)
+    if p.is_file() or is_rosbag2_folder(p):
+        return log_info(p)
+    raise InputError(f"{p}: no such file")
+
+
+def inspect_all(paths: Iterable[str | Path]) -> list[dict[str, Any]]:
+    """:func:`inspect_path` of each path; a folder that is not a rosbag2 bag stands for its Parquet
+    files, opal JSON documents (other JSON, such as ``results.json``, is passed over) and logs, and
+    its rosbag2 sub-folders, sorted by name. A folder holding none of them is an :class:`InputError`."""
+    from .readers import is_rosbag2_folder
+
+    out: list[dict[str, Any]] = []
+    for path in paths:
+        p = Path(path)
+        if not p.is_dir() or is_rosbag2_folder(p):
+            out.append(inspect_path(p))
+            continue
+        found = []
+        for f in sorted(p.iterdir()):
+            if f.is_file() and f.suffix == ".json":
+                try:
+                    found.append(describe_json(f))
+                except InputError:
+                    continue
+            elif (f.is_file() and (f.suffix == ".parquet" or f.suffix in LOG_SUFFIXES)) or is_rosbag2_folder(f):
+                found.append(inspect_path(f))
+        if not found:
+            raise InputError(f"{p}: no artifacts, opal JSON documents or logs in this folder")
+        out.extend(found)
+    return out
+
+
+def _when(ns: int | None) -> str:
+    """An epoch time in UTC, to the second; log-relative times (before 1980) as seconds."""
+    if ns is None:
+        return "–"
+    if ns < 315_532_800 * 10**9:
+        return f"{ns / 1e9:.3f} s"
+    return dt.datetime.fromtimestamp(ns / 1e9, dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def render_log(d: dict[str, Any], details: bool = True) -> str:
+    """A log's record as text: a head line (format, size, messages, time span, where the figures come
+    from), then (``details``) one line per topic with its type, count and mean rate."""
+    what = d["format_name"]
+    if d.get("scenario"):
+        what += f" ({d['scenario']}, seed {d['seed']})"
+    span = (f" over {d['duration_s']:.1f} s, {_when(d['start_ns'])} to {_when(d['end_ns'])}"
+            if d["duration_s"] is not None else "")
+    head = (f"{d['path']}: {what}, {size_text(d['bytes'])}, {count_text(d['messages'], 'message')} in "
+            f"{count_text(len(d['topics']), 'topic')}{span} (from {d['read_from']})")
+    if not details:
+        return head
+    width = max(map(len, d["topics"]), default=0)
+    type_width = max((len(t["type"]) for t in d["topics"].values()), default=0)
+    lines = [head]
+    for name, t in d["topics"].items():
+        rate = f", {t['messages'] / d['duration_s']:.2f} Hz" if d["duration_s"] and t["messages"] > 2 else ""
+        lines.append(f"  topic  {name:<{width}}  {t['type']:<{type_width}}  {count_text(t['messages'], 'message')}"
+                     f"{rate}")
+    return "\n".join(lines)
+
+
+def render(d: dict[str, Any], details: bool = True) -> str:
+    """Any record of :func:`inspect_all` as text."""
+    return render_log(d, details) if d.get("kind") == "log" else render_description(d, details)

@@ -1,0 +1,158 @@
+"""``opal inspect`` on logs: each format's topics, counts and span from its index against an independent
+count of its messages (the ``mcap`` library's reader, rosbags' or our record walk, a plain read of the
+text), on the real logs and on the rosbag2 variants rosbags writes; cut-off files; folders; errors."""
+
+from __future__ import annotations
+
+import gzip
+import shutil
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from opal_cli.main import app
+from stages.errors import InputError
+from stages.inspect import inspect_all, inspect_path, render
+from stages.readers.info import log_info
+from tests.stages.ros_babbling import write_rosbag2_sqlite
+
+REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
+DEMO_ROS2 = REAL / "ros2" / "demo_stationary_simple_environment"
+FREIBURG_ROS2 = REAL / "ros2" / "freiburg-079"
+real = pytest.mark.skipif(not REAL.is_dir(), reason="the real logs are not there")
+
+runner = CliRunner()
+
+
+def _mcap_library_counts(path: Path) -> tuple[Counter[str], int, int]:
+    """Messages per topic and the first and last log time, by the ``mcap`` library's own reader."""
+    from mcap.reader import make_reader
+
+    counts: Counter[str] = Counter()
+    times = []
+    with path.open("rb") as fh:
+        for _schema, channel, message in make_reader(fh).iter_messages():
+            counts[channel.topic] += 1
+            times.append(message.log_time)
+    return counts, min(times), max(times)
+
+
+def _counts(info: dict) -> Counter[str]:
+    return Counter({t: v["messages"] for t, v in info["topics"].items() if v["messages"]})
+
+
+def test_a_simulated_log_from_its_summary(discovery_log: Path):
+    info = log_info(discovery_log)
+    assert info["format"] == "sim_mcap" and info["read_from"] == "its summary"
+    assert info["scenario"] == "discovery" and info["seed"] == 1
+    counts, lo, hi = _mcap_library_counts(discovery_log)
+    assert _counts(info) == counts and info["messages"] == sum(counts.values())
+    assert (info["start_ns"], info["end_ns"]) == (lo, hi)
+    assert info["topics"]["/scan"] == {"type": "foxglove.LaserScan", "messages": counts["/scan"]}
+    assert counts["/scan"] == 360                     # 30 s at 12 Hz
+    assert info["duration_s"] == pytest.approx(359 / 12)
+    head = render(info, details=False)
+    assert head.startswith(f"{discovery_log}: simulated MCAP log (discovery, seed 1), ")
+    assert "in 8 topics over 29.9 s" in head and head.endswith("(from its summary)")
+
+
+def test_a_cut_off_mcap_is_walked(discovery_log: Path, tmp_path: Path):
+    from stages.ingest import ingest
+
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(discovery_log.read_bytes()[: discovery_log.stat().st_size * 3 // 5])
+    info = log_info(cut)
+    assert info["read_from"].startswith("a walk of its messages: ") and "past the end" in info["read_from"]
+    full = log_info(discovery_log)
+    assert 0 < info["topics"]["/scan"]["messages"] < full["topics"]["/scan"]["messages"]
+    assert info["topics"]["/scan"]["messages"] == ingest(cut, tmp_path / "s.parquet").scans
+    assert info["scenario"] is None                   # its metadata record was in the part cut off
+
+
+@real
+@pytest.mark.parametrize("path", [FREIBURG_ROS2, FREIBURG_ROS2 / "freiburg-079.mcap", DEMO_ROS2])
+def test_real_ros2_logs_against_the_mcap_library(path: Path):
+    info = log_info(path)
+    mcap = path if path.is_file() else next(path.glob("*.mcap"))
+    counts, lo, hi = _mcap_library_counts(mcap)
+    assert info["format"] == "ros2" and _counts(info) == counts and (info["start_ns"], info["end_ns"]) == (lo, hi)
+    assert info["topics"]["/scan"]["type"] == "sensor_msgs/msg/LaserScan"
+    assert info["topics"]["/scan"]["messages"] == (4791 if "freiburg" in str(path) else 1265)
+
+
+@real
+@pytest.mark.parametrize("storage, compression", [("sqlite3", ""), ("sqlite3", "message"), ("sqlite3", "file"),
+                                                  ("mcap", "message"), ("mcap", "file")])
+def test_rosbag2_storages_and_compressions_give_the_same_figures(tmp_path: Path, storage: str, compression: str):
+    want = log_info(DEMO_ROS2)
+    stored = write_rosbag2_sqlite(DEMO_ROS2, tmp_path / "bag", storage=storage, compression=compression)
+    for p in (tmp_path / "bag", stored) if not compression else (tmp_path / "bag",):
+        info = log_info(p)
+        assert _counts(info) == _counts(want) and (info["start_ns"], info["end_ns"]) == (want["start_ns"],
+                                                                                       want["end_ns"])
+        assert {t: v["type"] for t, v in info["topics"].items()} == {t: v["type"] for t, v in want["topics"].items()}
+    assert info["read_from"] == ("its SQLite tables" if storage == "sqlite3" else "its summary")
+    assert not list(tmp_path.glob("opal-rosbag2-*"))
+
+
+@real
+@pytest.mark.parametrize("name", ["demo_stationary_simple_environment.bag", "positive_1_sequence.bag",
+                                  "positive_1_annotated.bag"])
+def test_ros1_bags_from_their_index_against_a_walk(name: str, tmp_path: Path):
+    from stages.readers.ros1 import BagWalk
+
+    bag = REAL / "leg_tracker" / name
+    info = log_info(bag)
+    walk = [(c.topic, t) for c, t, _ in BagWalk(bag)]
+    assert info["format"] == "ros1" and info["read_from"] == "its index"
+    assert _counts(info) == Counter(t for t, _ in walk)
+    assert (info["start_ns"], info["end_ns"]) == (min(t for _, t in walk), max(t for _, t in walk))
+    cut = tmp_path / name
+    cut.write_bytes(bag.read_bytes()[: bag.stat().st_size * 2 // 3])
+    part = log_info(cut)
+    assert part["read_from"].startswith("a walk of its messages: ")
+    assert 0 < part["messages"] < info["messages"]
+
+
+@real
+@pytest.mark.parametrize("name, lasers", [("intel-corrected.log.gz", 910), ("freiburg-079-corrected.log.gz", 4791)])
+def test_carmen_logs_against_a_plain_read(name: str, lasers: int):
+    log = REAL / "carmen" / name
+    info = log_info(log)
+    lines = [ln.split() for ln in gzip.open(log, "rt")]
+    kinds = Counter(t[0] for t in lines if t and not t[0].startswith("#"))
+    assert info["format"] == "carmen" and _counts(info) == kinds and info["topics"]["FLASER"]["messages"] == lasers
+    stamps = [float(t[-3]) for t in lines if t and t[0] in ("FLASER", "ODOM")]
+    assert info["start_ns"] / 1e9 == pytest.approx(min(stamps), abs=1e-6)
+    assert info["end_ns"] / 1e9 == pytest.approx(max(stamps), abs=1e-6)
+
+
+def test_a_folder_holds_logs_artifacts_and_documents(discovery_log: Path, discovery_scans: Path, tmp_path: Path):
+    shutil.copy(discovery_log, tmp_path / "discovery.mcap")
+    shutil.copy(discovery_scans, tmp_path / "scans.parquet")
+    (tmp_path / "results.json").write_text('{"mota": 0.9}')
+    (tmp_path / "notes.txt").write_text("not a log")
+    got = inspect_all([tmp_path])
+    assert [(Path(d["path"]).name, d["kind"]) for d in got] == [("discovery.mcap", "log"),
+                                                                 ("scans.parquet", "artifact")]
+    r = runner.invoke(app, ["inspect", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    assert len(r.output.splitlines()) == 2            # a head line each
+    r = runner.invoke(app, ["inspect", str(tmp_path / "discovery.mcap")])
+    assert r.exit_code == 0 and "  topic  /scan " in r.output and "360 messages, 12.03 Hz" in r.output
+
+
+def test_what_is_not_a_log_is_a_one_line_error(tmp_path: Path):
+    (tmp_path / "notes.txt").write_text("hello\n")
+    with pytest.raises(InputError, match="not a log opal reads"):
+        inspect_path(tmp_path / "notes.txt")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(InputError, match="no artifacts, opal JSON documents or logs in this folder"):
+        inspect_all([empty])
+    r = runner.invoke(app, ["inspect", str(tmp_path / "notes.txt")])
+    assert r.exit_code == 2 and r.output.count("\n") == 1 and r.output.startswith(f"opal: error: {tmp_path}")
+    r = runner.invoke(app, ["inspect", str(tmp_path / "nowhere.bag")])
+    assert r.exit_code == 2 and r.output.strip() == f"opal: error: {tmp_path / 'nowhere.bag'}: no such file"

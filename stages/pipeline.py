@@ -71,7 +71,7 @@ from typing import Any
 from .artifacts import OPAL_VERSION, atomic_path, make_folder
 from .errors import InputError, OpalError, OutputError, ParameterError
 from .params import from_dict, load_toml, to_dict
-from .workers import spawn_pool
+from .workers import log_pool, spare_workers, spawn_pool
 
 MANIFEST_DIR = ".opal"
 SOURCE_FILE = "source.json"
@@ -190,13 +190,15 @@ def _run_shapes(log: Path, folder: Path, params: RunParams, workers: int = 1) ->
 def _run_models(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
     from .structural import build_models
 
-    build_models(folder, params["structural"], force=True, workers=workers)
+    with spare_workers(workers) as w:
+        build_models(folder, params["structural"], force=True, workers=w)
 
 
 def _run_percepts(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
     from .filters import write_percepts
 
-    write_percepts(folder, log, folder / ARTIFACTS["percepts"], params["filters"], workers=workers)
+    with spare_workers(workers) as w:
+        write_percepts(folder, log, folder / ARTIFACTS["percepts"], params["filters"], workers=w)
 
 
 def is_babbling_log(log: Path, params: RunParams | None = None) -> bool:
@@ -943,9 +945,10 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
         if workers > 1 and len(args) > 1:
             from concurrent.futures import as_completed as completed
 
-            with spawn_pool(min(workers, len(args))) as pool:
+            with log_pool(workers, len(args)) as (pool, finished):
                 pf = {pool.submit(run_log, a[0], a[1], params, force): i for i, a in enumerate(args)}
                 for fut in completed(pf):
+                    finished()
                     results[pf[fut]] = fut.result()
                     on_log(results[pf[fut]])  # type: ignore[arg-type]
                     advance()

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -39,6 +39,58 @@ def spawn_pool(workers: int, initializer: Any = None, initargs: tuple[Any, ...] 
     with one_thread_children(), ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
                                                      initializer=initializer, initargs=initargs) as ex:
         yield ex
+
+
+# --- idle pool processes lent to a stage ------------------------------------------------------------
+
+_SPARE: Any = None
+"""In a process of a pool made by :func:`log_pool`: the semaphore counting the pool's processes that have
+no job left to take (None elsewhere)."""
+
+
+def _share_spare(sem: Any) -> None:
+    global _SPARE
+    _SPARE = sem
+
+
+@contextlib.contextmanager
+def log_pool(workers: int, jobs: int) -> Iterator[tuple[Any, Callable[[], None]]]:
+    """``(pool, finished)``: a :func:`spawn_pool` of ``min(workers, jobs)`` processes for ``jobs`` jobs
+    submitted at once, and the function to call as each job finishes. The jobs' stages may take the
+    processes nobody uses with :func:`spare_workers`: the ``workers − jobs`` never started, and, once no
+    job is left queued, each process that finishes (``finished`` lends it to the jobs still running). So
+    one log's shape models build in two processes while the other logs are done."""
+    import multiprocessing as mp
+
+    n = max(1, min(workers, jobs))
+    spare = mp.get_context("spawn").Semaphore(max(0, workers - n))
+    queued = jobs - n
+
+    def finished() -> None:
+        nonlocal queued
+        if queued > 0:
+            queued -= 1            # the process takes the next job
+        else:
+            spare.release()
+
+    with spawn_pool(n, _share_spare, (spare,)) as pool:
+        yield pool, finished
+
+
+@contextlib.contextmanager
+def spare_workers(workers: int) -> Iterator[int]:
+    """``workers`` plus every idle process of this process's :func:`log_pool`, taken for the duration and
+    then given back (outside such a pool: ``workers``). For stages that can spread their work over
+    processes (shape models, percepts): the results do not depend on how many."""
+    got = 0
+    if _SPARE is not None:
+        while _SPARE.acquire(block=False):
+            got += 1
+    try:
+        yield workers + got
+    finally:
+        for _ in range(got):
+            _SPARE.release()
 
 
 def simulate_job(job: tuple[Any, ...]) -> Any:

@@ -1,0 +1,45 @@
+"""The process pools: idle processes lent to the stages still running (:func:`stages.workers.log_pool`,
+:func:`stages.workers.spare_workers`), counted exactly, given back after use."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+
+import stages.workers as w
+
+
+def _probe(base: int) -> tuple[int, int]:
+    """In a pool process: what spare_workers(base) gives, and then what a second taker would get."""
+    with w.spare_workers(base) as got:
+        with w.spare_workers(1) as second:
+            return got, second
+
+
+def test_spare_workers_outside_a_pool_is_the_base(monkeypatch):
+    monkeypatch.setattr(w, "_SPARE", None)
+    with w.spare_workers(3) as got:
+        assert got == 3
+
+
+def test_spare_workers_takes_every_idle_process_and_gives_it_back(monkeypatch):
+    sem = mp.get_context("spawn").Semaphore(2)
+    monkeypatch.setattr(w, "_SPARE", sem)
+    with w.spare_workers(1) as got:
+        assert got == 3
+        with w.spare_workers(1) as none_left:
+            assert none_left == 1
+    with w.spare_workers(1) as again:              # both given back
+        assert again == 3
+
+
+def test_a_log_pool_lends_the_processes_it_never_started():
+    with w.log_pool(3, 1) as (pool, _finished):     # one log, three workers: two never started
+        assert pool.submit(_probe, 1).result() == (3, 1)
+
+
+def test_a_log_pool_lends_a_process_once_no_job_is_queued():
+    with w.log_pool(2, 3) as (pool, finished):
+        finished()                                   # a process takes the third job: nothing lent
+        assert pool.submit(_probe, 1).result() == (1, 1)
+        finished()                                   # no job left: that process is idle
+        assert pool.submit(_probe, 1).result() == (2, 1)

@@ -820,8 +820,11 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
                  workers: int = 1, scheduler: str | None = None, force: bool = False, distances: bool = False,
                  on_log: Callable[[LogResult], None] | None = None,
                  on_fleet: Callable[[str, str], None] | None = None,
-                 on_stage: Callable[[str, str], None] | None = None) -> RunReport:
-    """Run the graph over the logs ``paths`` name into ``out`` (see the module docstring)."""
+                 on_stage: Callable[[str, str], None] | None = None, lend_idle: bool = True) -> RunReport:
+    """Run the graph over the logs ``paths`` name into ``out`` (see the module docstring). ``lend_idle``:
+    with ``workers > 1`` and several logs, lend the pool's idle processes to the models and percepts
+    stages of the logs still running (:func:`stages.workers.log_pool`; the artifacts are the same either
+    way, ``benchmarks/run_uneven.py`` measures what it saves)."""
     t0 = time.perf_counter()
     params = params or load_run_params()
     if workers < 1:
@@ -833,7 +836,7 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
     client = _connect(scheduler) if scheduler else None
     try:
         results, fleet = _execute(logs, folders, out, params, force, workers, client, distances,
-                                  on_log or (lambda r: None), on_fleet or (lambda s, m: None), on_stage)
+                                  on_log or (lambda r: None), on_fleet or (lambda s, m: None), on_stage, lend_idle)
     finally:
         if client is not None:
             client.close()
@@ -863,8 +866,8 @@ def _ready_links(pending: list[StepPlan], results: Sequence[LogResult | None], i
 
 def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: RunParams, force: bool,
              workers: int, client: Any, distances: bool, on_log: Callable[[LogResult], None],
-             on_fleet: Callable[[str, str], None], on_stage: Callable[[str, str], None] | None
-             ) -> tuple[list[LogResult], list[tuple[str, str]]]:
+             on_fleet: Callable[[str, str], None], on_stage: Callable[[str, str], None] | None,
+             lend_idle: bool = True) -> tuple[list[LogResult], list[tuple[str, str]]]:
     """Run every log's chain and the fleet stages. The class-set chain is pipelined: log *i* is
     classified as soon as its chain and log *i − 1*'s classification are done, while other logs
     are still running (a chain of tasks on a cluster; the parent process with a local pool)."""
@@ -945,7 +948,7 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
         if workers > 1 and len(args) > 1:
             from concurrent.futures import as_completed as completed
 
-            with log_pool(workers, len(args)) as (pool, finished):
+            with log_pool(workers, len(args), lend=lend_idle) as (pool, finished):
                 pf = {pool.submit(run_log, a[0], a[1], params, force): i for i, a in enumerate(args)}
                 for fut in completed(pf):
                     finished()

@@ -54,23 +54,24 @@ def _share_spare(sem: Any) -> None:
 
 
 @contextlib.contextmanager
-def log_pool(workers: int, jobs: int) -> Iterator[tuple[Any, Callable[[], None]]]:
+def log_pool(workers: int, jobs: int, lend: bool = True) -> Iterator[tuple[Any, Callable[[], None]]]:
     """``(pool, finished)``: a :func:`spawn_pool` of ``min(workers, jobs)`` processes for ``jobs`` jobs
     submitted at once, and the function to call as each job finishes. The jobs' stages may take the
     processes nobody uses with :func:`spare_workers`: the ``workers − jobs`` never started, and, once no
     job is left queued, each process that finishes (``finished`` lends it to the jobs still running). So
-    one log's shape models build in two processes while the other logs are done."""
+    one log's shape models build in two processes while the other logs are done. ``lend`` False: none
+    are lent (each job's stages keep their one process)."""
     import multiprocessing as mp
 
     n = max(1, min(workers, jobs))
-    spare = mp.get_context("spawn").Semaphore(max(0, workers - n))
+    spare = mp.get_context("spawn").Semaphore(max(0, workers - n) if lend else 0)
     queued = jobs - n
 
     def finished() -> None:
         nonlocal queued
         if queued > 0:
             queued -= 1            # the process takes the next job
-        else:
+        elif lend:
             spare.release()
 
     with spawn_pool(n, _share_spare, (spare,)) as pool:

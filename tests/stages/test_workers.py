@@ -43,3 +43,9 @@ def test_a_log_pool_lends_a_process_once_no_job_is_queued():
         assert pool.submit(_probe, 1).result() == (1, 1)
         finished()                                   # no job left: that process is idle
         assert pool.submit(_probe, 1).result() == (2, 1)
+
+
+def test_a_log_pool_that_does_not_lend():
+    with w.log_pool(3, 2, lend=False) as (pool, finished):
+        finished()
+        assert pool.submit(_probe, 1).result() == (1, 1)

@@ -15,10 +15,6 @@ from typing import Any
 from .artifacts import count_text, describe, describe_json, render_description, size_text
 from .errors import InputError
 
-LOG_SUFFIXES = (".mcap", ".bag", ".db3", ".log", ".gz")
-"""Files of a folder taken for logs (each is then identified by its content, as ingest does)."""
-
-
 def inspect_path(path: str | Path) -> dict[str, Any]:
     """The record of one file or rosbag2 folder: an artifact (``.parquet``), an opal JSON document
     (``.json``) or a log (anything else ingest reads)."""
@@ -35,8 +31,10 @@ def inspect_path(path: str | Path) -> dict[str, Any]:
 
 def inspect_all(paths: Iterable[str | Path]) -> list[dict[str, Any]]:
     """:func:`inspect_path` of each path; a folder that is not a rosbag2 bag stands for its Parquet
-    files, opal JSON documents (other JSON, such as ``results.json``, is passed over) and logs, and
-    its rosbag2 sub-folders, sorted by name. A folder holding none of them is an :class:`InputError`."""
+    files, opal JSON documents (other JSON, such as ``results.json``, is passed over) and logs (the
+    files ``opal run`` takes for logs in a folder), and its rosbag2 sub-folders, sorted by name. A
+    folder holding none of them is an :class:`InputError`."""
+    from .pipeline import LOG_SUFFIXES
     from .readers import is_rosbag2_folder
 
     out: list[dict[str, Any]] = []
@@ -52,7 +50,7 @@ def inspect_all(paths: Iterable[str | Path]) -> list[dict[str, Any]]:
                     found.append(describe_json(f))
                 except InputError:
                     continue
-            elif (f.is_file() and (f.suffix == ".parquet" or f.suffix in LOG_SUFFIXES)) or is_rosbag2_folder(f):
+            elif (f.is_file() and f.name.endswith((".parquet", *LOG_SUFFIXES))) or is_rosbag2_folder(f):
                 found.append(inspect_path(f))
         if not found:
             raise InputError(f"{p}: no artifacts, opal JSON documents or logs in this folder")

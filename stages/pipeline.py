@@ -68,7 +68,7 @@ from dataclasses import dataclass, field as dc_field
 from pathlib import Path
 from typing import Any
 
-from .artifacts import OPAL_VERSION, atomic_path, make_folder
+from .artifacts import ARTIFACTS as DECLARED_TABLES, OPAL_VERSION, atomic_path, make_folder
 from .errors import InputError, OpalError, OutputError, ParameterError
 from .params import from_dict, load_toml, to_dict
 from .workers import log_pool, spare_workers, spawn_pool
@@ -76,14 +76,9 @@ from .workers import log_pool, spare_workers, spawn_pool
 MANIFEST_DIR = ".opal"
 SOURCE_FILE = "source.json"
 
-#: file name of every artifact the graph knows
-ARTIFACTS: dict[str, str] = {
-    "scans": "scans.parquet", "grid": "grid.parquet", "snapshots": "snapshots.parquet",
-    "labels": "labels.parquet", "tracks": "tracks.parquet", "track_relations": "track_relations.parquet",
-    "shapes": "shapes.parquet", "shape_events": "shape_events.parquet", "models": "models.parquet",
-    "percepts": "percepts.parquet", "classes": "classes.parquet", "assignments": "assignments.parquet",
-    "actions": "actions.json", "shape_distances": "shape_distances.parquet",
-}
+#: file name of every artifact the graph knows: each declared table (:data:`stages.artifacts.ARTIFACTS`)
+#: as ``NAME.parquet``, and the actions document
+ARTIFACTS: dict[str, str] = {**{name: f"{name}.parquet" for name in DECLARED_TABLES}, "actions": "actions.json"}
 
 #: log suffixes a folder of logs is searched for (besides rosbag2 folders)
 LOG_SUFFIXES = (".mcap", ".db3", ".bag", ".log", ".log.gz", ".clf", ".clf.gz")

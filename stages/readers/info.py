@@ -76,15 +76,12 @@ def _mcap(path: Path, tally: _Tally) -> None:
 
     r = McapReader(path)
     counts: Counter[int] = Counter()
-    lo = hi = None
     for ch, t, _ in r.messages():
         counts[ch.id] += 1
-        lo = t if lo is None else min(lo, t)
-        hi = t if hi is None else max(hi, t)
+        tally.span(t, t)
     for cid, ch in r.info.channels.items():
         schema = r.info.schemas.get(ch.schema_id)
         tally.add(ch.topic, normalize_msgtype(schema.name) if schema is not None else "", counts[cid])
-    tally.span(lo, hi)
     tally.sources.append(_walked("messages", r.info.problem if r.info.truncated else "no summary"))
 
 
@@ -132,12 +129,9 @@ def _ros1(path: Path, tally: _Tally) -> None:
         from .ros1 import BagWalk
 
         walk = BagWalk(path)
-        lo = hi = None
         for c, t, _ in walk:
             tally.add(c.topic, normalize_msgtype(c.msgtype), 1)
-            lo = t if lo is None else min(lo, t)
-            hi = t if hi is None else max(hi, t)
-        tally.span(lo, hi)
+            tally.span(t, t)
         tally.sources.append(_walked("messages", walk.problem if walk.truncated else "no readable index"))
         return
     try:
@@ -159,7 +153,6 @@ the logger's start, other lines, such as NEFF, no time at all)."""
 def _carmen(path: Path, tally: _Tally) -> None:
     from .carmen import stamp_ns
 
-    lo = hi = None
     try:
         fh = open_text_log(path)
     except OSError as err:
@@ -177,11 +170,9 @@ def _carmen(path: Path, tally: _Tally) -> None:
                         t = stamp_ns(tok[-3])
                     except (ValueError, UnicodeDecodeError):
                         continue
-                    lo = t if lo is None else min(lo, t)
-                    hi = t if hi is None else max(hi, t)
+                    tally.span(t, t)
         except (EOFError, OSError) as err:     # a gzip stream cut off or damaged: what came before counts
             problem = str(err) or type(err).__name__
-    tally.span(lo, hi)
     tally.sources.append(_walked("lines", problem))
 
 

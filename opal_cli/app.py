@@ -60,6 +60,11 @@ def handled(fn: F) -> F:
             fail(str(err))
         except KeyboardInterrupt:
             fail("interrupted; no partial output was kept", 130)
+        except BrokenPipeError:
+            # the reader of our output went away (``opal inspect DIR | head``): stop quietly, as other
+            # tools do, with the shell's code for a pipe closed under a writer (128 + SIGPIPE)
+            _silence_stdout()
+            raise typer.Exit(141) from None
         except OSError as err:
             if os.environ.get("OPAL_DEBUG"):
                 raise
@@ -71,6 +76,15 @@ def handled(fn: F) -> F:
                     remove_made_folders()
                 forget_made_folders()
     return wrapper  # type: ignore[return-value]
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's last flush at exit finds no closed pipe."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):
+        pass                # a stdout with no file descriptor (a test's capture): nothing to flush
 
 
 class Progress:

@@ -30,32 +30,51 @@ def inspect_path(path: str | Path) -> dict[str, Any]:
 
 
 def inspect_all(paths: Iterable[str | Path]) -> list[dict[str, Any]]:
-    """:func:`inspect_path` of each path; a folder that is not a rosbag2 bag stands for its Parquet
-    files, opal JSON documents (other JSON, such as ``results.json``, is passed over) and logs (the
-    files ``opal run`` takes for logs in a folder), and its rosbag2 sub-folders, sorted by name. A
-    folder holding none of them is an :class:`InputError`."""
-    from .pipeline import LOG_SUFFIXES
-    from .readers import is_rosbag2_folder
-
+    """:func:`inspect_path` of each path. A folder that is not a rosbag2 bag stands for what it holds,
+    sub-folders too (an ``opal run`` output: the fleet's tables, then each log's folder): its Parquet
+    files, opal JSON documents (other JSON, such as ``results.json``, is passed over), logs (the files
+    ``opal run`` takes for logs in a folder) and rosbag2 bags, files before sub-folders, each sorted by
+    name; hidden folders (``.opal``, the stage manifests) are passed over. A folder holding none of them
+    is an :class:`InputError`."""
     out: list[dict[str, Any]] = []
     for path in paths:
         p = Path(path)
-        if not p.is_dir() or is_rosbag2_folder(p):
+        if not p.is_dir() or _is_bag(p):
             out.append(inspect_path(p))
             continue
-        found = []
-        for f in sorted(p.iterdir()):
-            if f.is_file() and f.suffix == ".json":
-                try:
-                    found.append(describe_json(f))
-                except InputError:
-                    continue
-            elif (f.is_file() and f.name.endswith((".parquet", *LOG_SUFFIXES))) or is_rosbag2_folder(f):
-                found.append(inspect_path(f))
+        found = _folder(p)
         if not found:
             raise InputError(f"{p}: no artifacts, opal JSON documents or logs in this folder")
         out.extend(found)
     return out
+
+
+def _is_bag(p: Path) -> bool:
+    from .readers import is_rosbag2_folder
+
+    return is_rosbag2_folder(p)
+
+
+def _folder(p: Path) -> list[dict[str, Any]]:
+    """The records of what folder ``p`` holds (see :func:`inspect_all`)."""
+    from .pipeline import LOG_SUFFIXES
+
+    entries = sorted(p.iterdir())
+    found = []
+    for f in entries:
+        if not f.is_file():
+            continue
+        if f.suffix == ".json":
+            try:
+                found.append(describe_json(f))
+            except InputError:
+                continue
+        elif f.name.endswith((".parquet", *LOG_SUFFIXES)):
+            found.append(inspect_path(f))
+    for d in entries:
+        if d.is_dir() and not d.name.startswith("."):
+            found.extend([inspect_path(d)] if _is_bag(d) else _folder(d))
+    return found
 
 
 def _when(ns: int | None) -> str:

@@ -175,3 +175,26 @@ def test_inspect_prints_what_an_artifact_is_and_fails_on_a_schema_mismatch(tmp_p
     assert r.output.splitlines()[-1] == f"opal: error: {bad}: columns differ from the declared tracks schema"
     r = runner.invoke(app, ["inspect", str(tmp_path / "missing.parquet")])
     assert r.exit_code == 2 and r.output.strip() == f"opal: error: {tmp_path / 'missing.parquet'}: no such file"
+
+
+def test_output_cut_short_by_its_reader_ends_quietly(tmp_path: Path):
+    """``opal inspect DIR | head -1``: the pipe closes under the writer; no error line, no traceback, the
+    shell's code for SIGPIPE (141)."""
+    import subprocess
+
+    import pyarrow as pa
+
+    from stages.artifacts import write_table
+    from stages.track import TRACKS_SCHEMA
+
+    t = pa.table({"tracker_id": [1], "snapshot_id": [2], "scan_index": [0], "time_ns": [5]})
+    for k in range(300):            # ~120 kB of --details output: more than a pipe holds
+        write_table(t, tmp_path / f"t{k:03d}.parquet", TRACKS_SCHEMA, "tracks", params={"delta_T": 1.0})
+    proc = subprocess.Popen([sys.executable, "-m", "opal_cli.main", "inspect", "--details", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=Path(__file__).resolve().parents[1])
+    first = proc.stdout.readline()
+    proc.stdout.close()
+    err = proc.stderr.read()
+    proc.wait(timeout=60)
+    assert first.startswith(str(tmp_path / "t000.parquet").encode())
+    assert err == b"" and proc.returncode == 141

@@ -156,3 +156,14 @@ def test_what_is_not_a_log_is_a_one_line_error(tmp_path: Path):
     assert r.exit_code == 2 and r.output.count("\n") == 1 and r.output.startswith(f"opal: error: {tmp_path}")
     r = runner.invoke(app, ["inspect", str(tmp_path / "nowhere.bag")])
     assert r.exit_code == 2 and r.output.strip() == f"opal: error: {tmp_path / 'nowhere.bag'}: no such file"
+
+
+def test_a_run_folder_is_listed_with_its_log_folders_but_not_its_manifests(discovery_scans: Path, tmp_path: Path):
+    out = tmp_path / "run"
+    (out / "log_a" / ".opal").mkdir(parents=True)
+    shutil.copy(discovery_scans, out / "log_a" / "scans.parquet")
+    shutil.copy(discovery_scans, out / "log_a" / ".opal" / "scans.parquet")      # hidden: passed over
+    (out / "log_a" / ".opal" / "ingest.json").write_text('{"key": "k", "state": "done"}')
+    shutil.copy(discovery_scans, out / "z.parquet")
+    got = [Path(d["path"]).relative_to(out).as_posix() for d in inspect_all([out])]
+    assert got == ["z.parquet", "log_a/scans.parquet"]                             # files, then sub-folders

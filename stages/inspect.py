@@ -14,13 +14,13 @@ from typing import Any
 
 from .artifacts import count_text, describe, describe_json, render_description, size_text
 from .errors import InputError
+from .pipeline import LOG_SUFFIXES
+from .readers import is_rosbag2_folder
+from .readers.info import log_info
 
 def inspect_path(path: str | Path) -> dict[str, Any]:
     """The record of one file or rosbag2 folder: an artifact (``.parquet``), an opal JSON document
     (``.json``) or a log (anything else ingest reads)."""
-    from .readers import is_rosbag2_folder
-    from .readers.info import log_info
-
     p = Path(path)
     if p.suffix in (".parquet", ".json") and p.is_file():
         return describe(p)
@@ -39,7 +39,7 @@ def inspect_all(paths: Iterable[str | Path]) -> list[dict[str, Any]]:
     out: list[dict[str, Any]] = []
     for path in paths:
         p = Path(path)
-        if not p.is_dir() or _is_bag(p):
+        if not p.is_dir() or is_rosbag2_folder(p):
             out.append(inspect_path(p))
             continue
         found = _folder(p)
@@ -49,16 +49,8 @@ def inspect_all(paths: Iterable[str | Path]) -> list[dict[str, Any]]:
     return out
 
 
-def _is_bag(p: Path) -> bool:
-    from .readers import is_rosbag2_folder
-
-    return is_rosbag2_folder(p)
-
-
 def _folder(p: Path) -> list[dict[str, Any]]:
     """The records of what folder ``p`` holds (see :func:`inspect_all`)."""
-    from .pipeline import LOG_SUFFIXES
-
     entries = sorted(p.iterdir())
     found = []
     for f in entries:
@@ -73,7 +65,7 @@ def _folder(p: Path) -> list[dict[str, Any]]:
             found.append(inspect_path(f))
     for d in entries:
         if d.is_dir() and not d.name.startswith("."):
-            found.extend([inspect_path(d)] if _is_bag(d) else _folder(d))
+            found.extend([inspect_path(d)] if is_rosbag2_folder(d) else _folder(d))
     return found
 
 

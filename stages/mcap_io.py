@@ -19,6 +19,7 @@ import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -70,6 +71,18 @@ class McapScan:
         """Topic → schema name of every channel seen so far."""
         return {c.topic: (self.schemas[c.schema_id].name if c.schema_id in self.schemas else "")
                 for c in self.channels.values()}
+
+
+def mcap_summary(path: str | Path) -> Any:
+    """The ``mcap`` library's summary of an MCAP file (schemas, channels, statistics), None when the file
+    has none (cut off before it) or it cannot be read: a hint, which a linear walk replaces."""
+    from mcap.reader import make_reader
+
+    try:
+        with Path(path).open("rb") as fh:
+            return make_reader(fh).get_summary()
+    except Exception:  # noqa: BLE001 - the mcap library raises several kinds on a bad file
+        return None
 
 
 def opal_metadata(path: str | Path) -> dict[str, str]:

@@ -621,12 +621,13 @@ def build_all(snapshots: pa.Table, tracks: pa.Table, data: ScanData, params: Str
     if workers < 1:
         raise ParameterError(f"workers must be at least 1, not {workers}")
     obs = observations(snapshots, tracks, p)
-    count = [0]
+    count = 0
 
     def done() -> None:
-        count[0] += 1
+        nonlocal count
+        count += 1
         if progress is not None:
-            progress(count[0], len(obs))
+            progress(count, len(obs))
 
     if progress is not None:
         progress(0, len(obs))

@@ -61,17 +61,10 @@ class RosCommands:
 
 
 def _ros1_topics(path: Path) -> dict[str, str] | None:
-    from rosbags.rosbag1 import Reader
+    from .ros1 import bag_index
 
-    reader = Reader(path)
-    try:
-        reader.open()
-    except Exception:  # noqa: BLE001 - no readable index (a cut-off bag): unknown until walked
-        return None
-    try:
-        return {c.topic: normalize_msgtype(c.msgtype) for c in reader.connections}
-    finally:
-        reader.close()
+    with bag_index(path) as (reader, _why):     # no readable index (a cut-off bag): unknown until walked
+        return None if reader is None else {c.topic: normalize_msgtype(c.msgtype) for c in reader.connections}
 
 
 def log_topics(path: str | Path) -> tuple[str, dict[str, str] | None]:
@@ -137,25 +130,18 @@ def _ros2_messages(path: Path, wanted: set[str] | None) -> Iterator[tuple[str, s
 
 def _ros1_messages(path: Path, wanted: set[str] | None) -> Iterator[tuple[str, str, int, bytes, str]]:
     """As :func:`_ros2_messages`, for a ROS 1 bag (its index, or a walk of its records without one)."""
-    from rosbags.rosbag1 import Reader
-
     from ..ingest import IngestReport
-    from .ros1 import BagWalk, _rosbags_messages
+    from .ros1 import BagWalk, _rosbags_messages, bag_index
 
-    reader = Reader(path)
-    try:
-        reader.open()
-    except Exception:  # noqa: BLE001 - no readable index: walk the records (every complete message)
-        for c, t, raw in BagWalk(path):
-            if wanted is None or c.topic in wanted:
-                yield c.topic, normalize_msgtype(c.msgtype), t, bytes(raw), c.msgdef
-        return
-    try:
-        conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
-        for c, t, raw in _rosbags_messages(reader, conns, IngestReport()):
-            yield c.topic, normalize_msgtype(c.msgtype), t, bytes(raw), c.msgdef.data
-    finally:
-        reader.close()
+    with bag_index(path) as (reader, _why):
+        if reader is not None:
+            conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
+            for c, t, raw in _rosbags_messages(reader, conns, IngestReport()):
+                yield c.topic, normalize_msgtype(c.msgtype), t, bytes(raw), c.msgdef.data
+            return
+    for c, t, raw in BagWalk(path):         # no readable index: walk the records (every complete message)
+        if wanted is None or c.topic in wanted:
+            yield c.topic, normalize_msgtype(c.msgtype), t, bytes(raw), c.msgdef
 
 
 def twist_cdr(b: bytes, stamped: bool) -> tuple[int, float, float]:

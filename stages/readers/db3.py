@@ -107,6 +107,23 @@ def db3_topics(path: Path) -> dict[str, tuple[str, str]]:
     return {str(name): (str(typ), str(fmt)) for name, typ, fmt in rows}
 
 
+def db3_message_counts(path: Path) -> list[tuple[str, str, int, int | None, int | None]]:
+    """``(topic, message type, messages, first, last timestamp ns)`` of each topic of a rosbag2 SQLite
+    file, from one query (the timestamps None for a topic with no message); InputError naming the file
+    when it is not one."""
+    try:
+        con = _connect(path)
+        try:
+            rows = con.execute("SELECT t.name, t.type, COUNT(m.id), MIN(m.timestamp), MAX(m.timestamp) "
+                               "FROM topics t LEFT JOIN messages m ON m.topic_id = t.id GROUP BY t.id").fetchall()
+        finally:
+            con.close()
+    except _FAILS as err:
+        raise _unreadable(path, err) from err
+    return [(str(name), str(typ), int(n), lo if isinstance(lo, int) else None, hi if isinstance(hi, int) else None)
+            for name, typ, n, lo, hi in rows]
+
+
 class Db3Reader:
     """The messages of a rosbag2 SQLite file, as :class:`stages.mcap_io.McapReader` gives an MCAP's."""
 

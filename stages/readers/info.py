@@ -54,14 +54,9 @@ def _walked(what: str, why: str) -> str:
 
 def _mcap(path: Path, tally: _Tally) -> None:
     """An MCAP file: its summary's statistics, else a walk."""
-    from mcap.reader import make_reader
+    from ..mcap_io import McapReader, mcap_summary
 
-    summary = None
-    try:
-        with path.open("rb") as fh:
-            summary = make_reader(fh).get_summary()
-    except Exception:  # noqa: BLE001 - a missing or damaged summary: the walk below decides
-        summary = None
+    summary = mcap_summary(path)
     st = summary.statistics if summary is not None else None
     if summary is not None and st is not None and summary.channels:
         for cid, ch in summary.channels.items():
@@ -72,8 +67,6 @@ def _mcap(path: Path, tally: _Tally) -> None:
             tally.span(int(st.message_start_time), int(st.message_end_time))
         tally.sources.append("its summary")
         return
-    from ..mcap_io import McapReader
-
     r = McapReader(path)
     counts: Counter[int] = Counter()
     for ch, t, _ in r.messages():
@@ -87,22 +80,11 @@ def _mcap(path: Path, tally: _Tally) -> None:
 
 def _db3(path: Path, tally: _Tally) -> None:
     """A rosbag2 SQLite file: one query."""
-    from .db3 import _FAILS, _connect, _unreadable
+    from .db3 import db3_message_counts
 
-    try:
-        con = _connect(path)
-    except _FAILS as err:
-        raise _unreadable(path, err) from err
-    try:
-        rows = con.execute("SELECT t.name, t.type, COUNT(m.id), MIN(m.timestamp), MAX(m.timestamp) "
-                           "FROM topics t LEFT JOIN messages m ON m.topic_id = t.id GROUP BY t.id").fetchall()
-    except _FAILS as err:
-        raise _unreadable(path, err) from err
-    finally:
-        con.close()
-    for name, typ, n, lo, hi in rows:
-        tally.add(str(name), normalize_msgtype(str(typ)), int(n))
-        tally.span(lo if isinstance(lo, int) else None, hi if isinstance(hi, int) else None)
+    for name, typ, n, lo, hi in db3_message_counts(path):
+        tally.add(name, normalize_msgtype(typ), n)
+        tally.span(lo, hi)
     tally.sources.append("its SQLite tables")
 
 
@@ -120,29 +102,22 @@ def _ros2(path: Path, tally: _Tally) -> None:
 
 
 def _ros1(path: Path, tally: _Tally) -> None:
-    from rosbags.rosbag1 import Reader
+    from .ros1 import BagWalk, bag_index
 
-    reader = Reader(path)
-    try:
-        reader.open()
-    except Exception:  # noqa: BLE001 - no readable index (cut off): walk every complete message
-        from .ros1 import BagWalk
-
-        walk = BagWalk(path)
-        for c, t, _ in walk:
-            tally.add(c.topic, normalize_msgtype(c.msgtype), 1)
-            tally.span(t, t)
-        tally.sources.append(_walked("messages", walk.problem if walk.truncated else "no readable index"))
-        return
-    try:
-        for c in reader.connections:
-            tally.add(c.topic, normalize_msgtype(c.msgtype), int(c.msgcount))
-        if reader.message_count:
-            # rosbags' end_time is one past the last message's stamp
-            tally.span(int(reader.start_time), int(reader.end_time) - 1)
-    finally:
-        reader.close()
-    tally.sources.append("its index")
+    with bag_index(path) as (reader, _why):
+        if reader is not None:
+            for c in reader.connections:
+                tally.add(c.topic, normalize_msgtype(c.msgtype), int(c.msgcount))
+            if reader.message_count:
+                # rosbags' end_time is one past the last message's stamp
+                tally.span(int(reader.start_time), int(reader.end_time) - 1)
+            tally.sources.append("its index")
+            return
+    walk = BagWalk(path)                     # no readable index (cut off): walk every complete message
+    for c, t, _ in walk:
+        tally.add(c.topic, normalize_msgtype(c.msgtype), 1)
+        tally.span(t, t)
+    tally.sources.append(_walked("messages", walk.problem if walk.truncated else "no readable index"))
 
 
 _TIMED = (b"FLASER", b"RLASER", b"ROBOTLASER1", b"ROBOTLASER2", b"ODOM", b"TRUEPOS")

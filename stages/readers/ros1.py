@@ -16,6 +16,7 @@ store).
 from __future__ import annotations
 
 import bz2
+import contextlib
 import math
 import mmap
 import struct
@@ -238,31 +239,40 @@ def _decompress(comp: str, data: bytes) -> tuple[bytes, str]:
 # ---------------------------------------------------------------------------------------------
 
 
-def read_ros1(path: str | Path, params: IngestParams, report: IngestReport) -> Iterator[dict[str, Any]]:
-    """Stream scan-table batches from a ROS 1 bag (see the module doc and
-    :class:`stages.readers.RosSession` for the rules)."""
+@contextlib.contextmanager
+def bag_index(path: Path) -> Iterator[tuple[Any, str]]:
+    """``(reader, "")``: rosbags' reader of the bag, opened on its index (closed after), or ``(None, why)``
+    when the bag has no readable index (cut off mid-write, damaged): only a walk of its records
+    (:class:`BagWalk`) reads it then."""
     from rosbags.rosbag1 import Reader
 
-    p = Path(path)
-    report.format = "ros1"
-    decoder = _Decoder()
-    reader: Any = Reader(p)
+    reader: Any = Reader(path)
     try:
         reader.open()
     except Exception as err:  # noqa: BLE001 - rosbags raises ReaderError, AssertionError, ... on a bad index
-        reader = None
-        why = str(err).strip() or type(err).__name__
-    if reader is not None:
-        try:
+        yield None, str(err).strip() or type(err).__name__
+        return
+    try:
+        yield reader, ""
+    finally:
+        reader.close()
+
+
+def read_ros1(path: str | Path, params: IngestParams, report: IngestReport) -> Iterator[dict[str, Any]]:
+    """Stream scan-table batches from a ROS 1 bag (see the module doc and
+    :class:`stages.readers.RosSession` for the rules)."""
+    p = Path(path)
+    report.format = "ros1"
+    decoder = _Decoder()
+    with bag_index(p) as (reader, why):
+        if reader is not None:
             topics = {c.topic: c.msgtype for c in reader.connections}
             session = RosSession(p, params, report, topics)
             conns = [c for c in reader.connections if session.role(c.topic, c.msgtype)]
             defs = {c.id: c.msgdef.data for c in reader.connections}
             items = _rosbags_messages(reader, conns, report)
             yield from _feed(p, session, decoder, ((c.id, c.topic, c.msgtype, t, raw) for c, t, raw in items), defs)
-        finally:
-            reader.close()
-    else:
+    if reader is None:
         walk = BagWalk(p)
         session = RosSession(p, params, report, None)
         defs: dict[int, str] = {}

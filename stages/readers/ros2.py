@@ -30,7 +30,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..ingest import IngestParams, IngestReport
-from ..mcap_io import McapReader
+from ..mcap_io import McapReader, mcap_summary
 from . import POSE, SCAN, TF, TF_STATIC, RosSession, ros2_storage, rosbag2_metadata_topics
 from .db3 import Db3Reader, db3_topics, is_db3
 from .tf import yaw_of
@@ -302,13 +302,7 @@ def open_ros2_file(f: Path, compression: tuple[str, str] = ("", "")
 def mcap_topics(path: Path) -> dict[str, tuple[str, str]] | None:
     """Topic → (schema name, message encoding) from an MCAP file's summary; None when it has none
     (a file cut off) or it cannot be read."""
-    try:
-        from mcap.reader import make_reader
-
-        with path.open("rb") as fh:
-            summary = make_reader(fh).get_summary()
-    except Exception:  # noqa: BLE001 - the summary is only a hint; the linear walk decides
-        return None
+    summary = mcap_summary(path)
     if summary is None or not summary.channels:
         return None
     return {c.topic: (summary.schemas[c.schema_id].name if c.schema_id in summary.schemas else "",

@@ -55,6 +55,12 @@ def declared_schema(name: str) -> pa.Schema:
     return schema() if callable(schema) else schema
 
 
+def artifact_file(name: str) -> str:
+    """The file name of the declared artifact ``name`` (a key of :data:`ARTIFACTS`): ``NAME.parquet``."""
+    _declared(name)
+    return f"{name}.parquet"
+
+
 def _declared(name: str) -> None:
     """A programming error unless ``name`` is a key of :data:`ARTIFACTS`."""
     if name not in ARTIFACTS:

@@ -73,14 +73,14 @@ import pyarrow as pa
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from .artifacts import check_destination, read_metadata, read_table, write_table
+from .artifacts import artifact_file, check_destination, read_metadata, read_table, write_table
 from .errors import InputError
 from .params import to_dict
 from .perceive_shapes import (SHAPES_FILE, SHAPES_SCHEMA, FloatArray, ShapeParams, _list_values, _points,
                               write_pair)
 
-CLASSES_FILE = "classes.parquet"
-ASSIGNMENTS_FILE = "assignments.parquet"
+CLASSES_FILE = artifact_file("classes")
+ASSIGNMENTS_FILE = artifact_file("assignments")
 #: Format of ``classes.parquet``; bump it whenever its columns or their meaning change.
 CLASSES_FORMAT = 1
 

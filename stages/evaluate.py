@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from .artifacts import atomic_path, check_destination, make_folder, read_metadata, write_results_json
+from .artifacts import artifact_file, atomic_path, check_destination, make_folder, read_metadata, write_results_json
 from .errors import InputError, OpalError, ParameterError
 from .pipeline import log_of_folder, prepare_discovery  # noqa: F401  (prepare_discovery: for the sections)
 
@@ -680,14 +680,14 @@ def load_discovery_inputs(folder: Path, log: Path) -> DiscoveryInputs:
     from .track import read_relations, read_tracks
 
     cols = ["time_ns", "pose_x", "pose_y", "pose_theta", "angle_min", "angle_increment", "ranges", "beam_labels"]
-    scans = read_scans(folder / "scans.parquet", columns=cols)
+    scans = read_scans(folder / artifact_file("scans"), columns=cols)
     unlabelled = scans["beam_labels"].null_count
     if unlabelled:
         first = int(np.flatnonzero(scans["beam_labels"].is_null().to_numpy(zero_copy_only=False))[0])
         raise InputError(f"{folder / 'scans.parquet'} (from {log}): {unlabelled} of {scans.num_rows} scans have no "
                          f"beam labels, the first at row {first}: the discovery evaluation needs the simulator's "
                          "labels of every scan (a log cut off loses those of its last scan)")
-    snaps = read_snapshots(folder / "snapshots.parquet",
+    snaps = read_snapshots(folder / artifact_file("snapshots"),
                            columns=["snapshot_id", "scan_index", "center_x", "center_y", "radius", "beams"])
     return DiscoveryInputs(scans, snaps, read_tracks(folder), read_relations(folder), read_ground_truth(log),
                            _reading_dynamic(folder, scans))
@@ -729,7 +729,7 @@ def evaluate_discovery(log_or_dir: str | Path, out: str | Path | None = None, *,
                                     what="evaluating a log")
     folder, log = prepare_discovery(log_or_dir, work, params, force)
     # the parameters that made the tracks (a folder's artifacts may come from another run)
-    used = read_metadata(folder / "tracks.parquet").get("params") or to_dict(params)
+    used = read_metadata(folder / artifact_file("tracks")).get("params") or to_dict(params)
     ev = ev or EvalParams(delta_I=float(used.get("delta_I", 0.5)))
     inp = load_discovery_inputs(folder, log)
     res, tables = discovery_figures(inp, ev)

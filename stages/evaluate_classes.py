@@ -65,7 +65,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .artifacts import atomic_path, make_folder, write_results_json
+from .artifacts import artifact_file, atomic_path, make_folder, write_results_json
 from .errors import InputError, ParameterError
 from .evaluate import (_fmt, check_simulated, check_targets, labelled_beams, prepare_discovery, read_ground_truth,
                        section, section_folders, snapshot_identities)
@@ -137,7 +137,7 @@ def _read_folder(folder: Path, log: Path) -> LogData:
 
 
 def _read_snapshots(folder: Path) -> pa.Table:
-    return pq.read_table(folder / "snapshots.parquet",
+    return pq.read_table(folder / artifact_file("snapshots"),
                          columns=["snapshot_id", "scan_index", "time_ns", "center_x", "center_y", "radius",
                                   "n_points", "beams", "xs", "ys"])
 
@@ -146,7 +146,7 @@ def _track_in_memory(data: LogData, dparams: Any) -> pa.Table:
     from .track import Snapshots, link_still_trackers, reset_scans, _n_scans, track_snapshots
     from .artifacts import read_metadata
 
-    src = data.folder / "snapshots.parquet"
+    src = data.folder / artifact_file("snapshots")
     md = read_metadata(src)
     sn = Snapshots.from_table(data.snapshots)
     resets = reset_scans(src, md)
@@ -448,7 +448,7 @@ def _sweep_row(base: LogData, dparams: Any, sparams: Any, ev: ClassesEvalParams,
 
                 sub = work / f"sweep_{name}_{f:g}"
                 make_folder(sub)
-                ind.individuate(base.folder / "scans.parquet", sub, dp, force=True)
+                ind.individuate(base.folder / artifact_file("scans"), sub, dp, force=True)
                 data = LogData(sub, base.log, base.scans, _read_snapshots(sub), base.truth)
             data.tracks = _track_in_memory(data, dp)
         if group == "track" or name not in CLASSIFY_ONLY:
@@ -522,8 +522,8 @@ def evaluate_log(log: Path, folder: Path, dparams: Any, sparams: Any, ev: Classe
     make_folder(folder)
     prepare_discovery(log, folder, dparams, True)
     data = _read_folder(folder, log)
-    data.tracks = pq.read_table(folder / "tracks.parquet", columns=["tracker_id", "snapshot_id", "scan_index",
-                                                                    "time_ns"])
+    data.tracks = pq.read_table(folder / artifact_file("tracks"), columns=["tracker_id", "snapshot_id", "scan_index",
+                                                                           "time_ns"])
     if write:
         res = learn_shapes(folder, sparams, force=True)
         data.models, data.images = res.models, res.images
@@ -568,7 +568,7 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
             from .figures_shapes import fig_4_4, fig_4_5
 
             make_folder(sec_dir)
-            fig_4_4(work / name / "classes.parquet", sec_dir / f"fig_4_4_{name}.png")
+            fig_4_4(work / name / artifact_file("classes"), sec_dir / f"fig_4_4_{name}.png")
             fig_4_5(work / name, sec_dir / f"fig_4_5_{name}.png")
         if first is None:
             first = data

@@ -57,7 +57,7 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from .artifacts import atomic_path, check_destination, make_folder, write_results_json
+from .artifacts import artifact_file, atomic_path, check_destination, make_folder, write_results_json
 from .errors import InputError
 from .evaluate import section
 
@@ -221,17 +221,17 @@ def run_stages(log: Path, folder: Path, params: Any, ingest_params: Any = None) 
 
     make_folder(folder)
     t0 = time.perf_counter()
-    ingest(log, folder / "scans.parquet", ingest_params, force=True)
-    individuate(folder / "scans.parquet", folder, params, force=True)
+    ingest(log, folder / artifact_file("scans"), ingest_params, force=True)
+    individuate(folder / artifact_file("scans"), folder, params, force=True)
     track(folder, params, force=True)
-    lab = pq.read_table(folder / "labels.parquet", columns=["labels"])["labels"].combine_chunks().values
+    lab = pq.read_table(folder / artifact_file("labels"), columns=["labels"])["labels"].combine_chunks().values
     lab = lab.to_numpy(zero_copy_only=False)
     returns = int((lab != NO_RETURN).sum())
-    tracks = pq.read_table(folder / "tracks.parquet", columns=["tracker_id", "snapshot_id"])
-    return {"scans": pq.ParquetFile(folder / "scans.parquet").metadata.num_rows,
+    tracks = pq.read_table(folder / artifact_file("tracks"), columns=["tracker_id", "snapshot_id"])
+    return {"scans": pq.ParquetFile(folder / artifact_file("scans")).metadata.num_rows,
             "readings": returns, "dynamic_readings": int((lab == DYNAMIC).sum()),
             "dynamic_share": float((lab == DYNAMIC).sum() / returns) if returns else math.nan,
-            "snapshots": pq.ParquetFile(folder / "snapshots.parquet").metadata.num_rows,
+            "snapshots": pq.ParquetFile(folder / artifact_file("snapshots")).metadata.num_rows,
             "tracked_snapshots": tracks.num_rows,
             "trackers": int(len(np.unique(tracks["tracker_id"].to_numpy()))),
             "seconds": time.perf_counter() - t0}
@@ -239,8 +239,8 @@ def run_stages(log: Path, folder: Path, params: Any, ingest_params: Any = None) 
 
 def tracked_snapshots(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``(scan_index, centre (T, 2), tracker_id, n_readings)`` of every tracked snapshot."""
-    snaps = pq.read_table(folder / "snapshots.parquet", columns=["snapshot_id", "center_x", "center_y", "beams"])
-    tracks = pq.read_table(folder / "tracks.parquet", columns=["tracker_id", "snapshot_id", "scan_index"])
+    snaps = pq.read_table(folder / artifact_file("snapshots"), columns=["snapshot_id", "center_x", "center_y", "beams"])
+    tracks = pq.read_table(folder / artifact_file("tracks"), columns=["tracker_id", "snapshot_id", "scan_index"])
     sid = snaps["snapshot_id"].to_numpy()
     order = np.argsort(sid)
     pos = order[np.searchsorted(sid[order], tracks["snapshot_id"].to_numpy())]
@@ -283,7 +283,7 @@ def evaluate_positive1(data: Path, work: Path, params: Any, gate: float = GATE_M
     legs_mean = np.array([lg.mean(axis=0) if len(lg) else (np.nan, np.nan) for lg in legs]).reshape(-1, 2)
     lit = person_scores(legs_mean, scan_of, s_scan, s_xy, s_tr, gate)
     # why misses happen: the person's readings labelled dynamic at all (any snapshot, tracked or not)
-    snaps = pq.read_table(work / "snapshots.parquet", columns=["scan_index", "center_x", "center_y"])
+    snaps = pq.read_table(work / artifact_file("snapshots"), columns=["scan_index", "center_x", "center_y"])
     sn_scan = snaps["scan_index"].to_numpy()
     sn_xy = np.c_[snaps["center_x"].to_numpy(), snaps["center_y"].to_numpy()]
     any_sc = person_scores(people, scan_of, sn_scan, sn_xy, np.zeros(snaps.num_rows, dtype=np.int64), gate)
@@ -334,9 +334,9 @@ def miss_causes(work: Path, people: list[np.ndarray], legs: list[np.ndarray], sc
     """
     from .background import DYNAMIC, NEITHER, STATIC
 
-    sc = pq.read_table(work / "scans.parquet", columns=["pose_x", "pose_y", "pose_theta", "angle_min",
-                                                         "angle_increment", "ranges"])
-    lab = pq.read_table(work / "labels.parquet", columns=["labels"])["labels"]
+    sc = pq.read_table(work / artifact_file("scans"), columns=["pose_x", "pose_y", "pose_theta", "angle_min",
+                                                                "angle_increment", "ranges"])
+    lab = pq.read_table(work / artifact_file("labels"), columns=["labels"])["labels"]
     out: list[dict[str, Any]] = []
     for a, (pp, lg) in enumerate(zip(people, legs)):
         s = int(scan_of[a])
@@ -385,7 +385,7 @@ def evaluate_demo(data: Path, work: Path, params: Any) -> dict[str, Any]:
     r1 = run_stages(data / DEMO_ROS1, work / "demo_ros1", params, ip)
     r2 = run_stages(data / DEMO_ROS2, work / "demo_ros2", params, ip)
     eq = _tables_equal(work / "demo_ros1", work / "demo_ros2",
-                       ("scans.parquet", "labels.parquet", "snapshots.parquet", "tracks.parquet"))
+                       tuple(map(artifact_file, ("scans", "labels", "snapshots", "tracks"))))
     return {"ros1": r1, "ros2": r2, "equal": eq, "identical": all(eq.values())}
 
 
@@ -393,7 +393,7 @@ def _activity(folder: Path) -> tuple[int, float, float, int]:
     """The scan with the most tracked readings, and the WINDOW_S window (s since the first scan)
     holding the most tracked snapshots; with the t0 used."""
     s_scan, _xy, _tr, n = tracked_snapshots(folder)
-    t = pq.read_table(folder / "scans.parquet", columns=["time_ns"])["time_ns"].to_numpy()
+    t = pq.read_table(folder / artifact_file("scans"), columns=["time_ns"])["time_ns"].to_numpy()
     if len(s_scan) == 0:
         return 0, 0.0, WINDOW_S, int(t[0]) if len(t) else 0
     per_scan = np.bincount(s_scan, weights=n, minlength=len(t))
@@ -413,7 +413,7 @@ def evaluate_carmen(data: Path, work: Path, sec: Path, name: str, params: Any) -
     folder = work / name
     res = run_stages(data / CARMEN[name], folder, params, IngestParams())
     scan, a, b, t0 = _activity(folder)
-    fig_4_1(folder / "scans.parquet", folder / "grid.parquet", folder / "snapshots.parquet", scan,
+    fig_4_1(folder / artifact_file("scans"), folder / artifact_file("grid"), folder / artifact_file("snapshots"), scan,
             sec / f"{name}_fig_4_1.png", force=True)
     drawn = plot_tracks(folder, sec / f"{name}_fig_4_6.png", a, b, t0_ns=t0, force=True)
     res.update({"fig_4_1_scan": scan, "fig_4_6_from_s": a, "fig_4_6_to_s": b,

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import pyarrow.compute as pc
 
-from .artifacts import atomic_path, check_destination, read_table
+from .artifacts import artifact_file, atomic_path, check_destination, read_table
 from .errors import InputError
 from .perceive_shapes import (SHAPE_EVENTS_FILE, SHAPES_FILE, SNAPSHOT_INPUT_SCHEMA, SNAPSHOTS_FILE,
                               image_snapshots, read_shape_events, read_shapes)
@@ -207,12 +207,12 @@ class SceneData:
         from .track import read_tracks
 
         d = Path(folder)
-        for f in ("grid.parquet", SNAPSHOTS_FILE, "tracks.parquet", SHAPES_FILE, ASSIGNMENTS_FILE):
+        for f in (artifact_file("grid"), SNAPSHOTS_FILE, artifact_file("tracks"), SHAPES_FILE, ASSIGNMENTS_FILE):
             if not (d / f).exists():
                 raise InputError(f"{d / f}: no such file (the scene needs the discovery, shape and class artifacts)")
         gcols = ["resolution", "origin_x", "origin_y", "rows", "cols", "labels"]
         try:
-            g = pq.read_table(d / "grid.parquet", columns=gcols).to_pylist()[0]
+            g = pq.read_table(d / artifact_file("grid"), columns=gcols).to_pylist()[0]
         except (KeyError, IndexError, pa.ArrowInvalid) as err:
             raise InputError(f"{d / 'grid.parquet'}: not a grid table with {', '.join(gcols)} ({err})") from err
         self.labels = np.asarray(g["labels"]).reshape(int(g["rows"]), int(g["cols"]))

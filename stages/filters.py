@@ -112,11 +112,11 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from .artifacts import read_metadata, read_table, write_table
+from .artifacts import artifact_file, read_metadata, read_table, write_table
 from .errors import InputError, ParameterError
 from .params import field, to_dict, validate
 
-PERCEPTS_FILE = "percepts.parquet"
+PERCEPTS_FILE = artifact_file("percepts")
 ROBOT_POSE_BASE = "base pose: the laser pose with the base_link→laser mount of /tf removed"
 ROBOT_POSE_LASER = "laser pose taken as the robot's (the log has no base_link→laser transform)"
 LOCATION_SOURCE = "snapshot centre (no localisation against an object model)"
@@ -697,10 +697,11 @@ def _percepts(folder: Path, log: Path, p: FilterParams, workers: int = 1, shape:
     from .ingest import read_scans
     from .track import read_tracks
 
-    scans = read_scans(folder / "scans.parquet", columns=["time_ns", "pose_x", "pose_y", "pose_theta",
-                                                          "angle_min", "angle_increment", "ranges"])
-    snaps = read_snapshots(folder / "snapshots.parquet", columns=["snapshot_id", "scan_index", "time_ns", "center_x",
-                                                                   "center_y", "radius", "beams", "xs", "ys"])
+    scans = read_scans(folder / artifact_file("scans"), columns=["time_ns", "pose_x", "pose_y", "pose_theta",
+                                                                 "angle_min", "angle_increment", "ranges"])
+    snaps = read_snapshots(folder / artifact_file("snapshots"),
+                           columns=["snapshot_id", "scan_index", "time_ns", "center_x", "center_y", "radius", "beams",
+                                    "xs", "ys"])
     trials, commands, mount, source = read_log_inputs(log, p)
     if shape is not None and p.location_from != "shape_model":
         raise ParameterError(f"an object model is given but location_from is {p.location_from!r}")
@@ -973,7 +974,7 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     """
     from .artifacts import check_destination
     from .learn_actions import ActionLearningParams
-    from .pipeline import ARTIFACTS, find_logs, log_of_folder
+    from .pipeline import FILES, find_logs, log_of_folder
     from .readers import is_log
 
     if workers < 1:
@@ -1000,7 +1001,7 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
         lp = Path(log)
         if not lp.exists():
             raise InputError(f"{lp}: no such file or folder")
-        if lp.is_dir() and not is_log(lp) and not (lp / ARTIFACTS["scans"]).exists():
+        if lp.is_dir() and not is_log(lp) and not (lp / FILES["scans"]).exists():
             found, why = [], []
             for q in find_logs([lp]):
                 try:

@@ -65,7 +65,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from .artifacts import TableWriter, atomic_path, check_destination, read_metadata, read_table, write_table
+from .artifacts import (TableWriter, artifact_file, atomic_path, check_destination, read_metadata, read_table,
+                        write_table)
 from .background import (DYNAMIC, NEITHER, NEVER, NO_RETURN, STATIC, BackgroundModel, GridSpec,
                          ScanBatch, scan_batch)
 from .discovery_params import DiscoveryParams
@@ -73,9 +74,9 @@ from .errors import InputError, ParameterError
 from .ingest import SCAN_SCHEMA
 from .params import to_dict
 
-GRID_FILE = "grid.parquet"
-SNAPSHOTS_FILE = "snapshots.parquet"
-LABELS_FILE = "labels.parquet"
+GRID_FILE = artifact_file("grid")
+SNAPSHOTS_FILE = artifact_file("snapshots")
+LABELS_FILE = artifact_file("labels")
 
 SNAPSHOT_SCHEMA = pa.schema([
     pa.field("snapshot_id", pa.int64(), nullable=False),

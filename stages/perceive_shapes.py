@@ -117,17 +117,17 @@ import pyarrow as pa
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from .artifacts import check_destination, read_metadata, read_table
+from .artifacts import artifact_file, check_destination, read_metadata, read_table
 from .errors import InputError, ParameterError
 from .params import field, from_dict, load_toml, to_dict, validate
 
 FloatArray = NDArray[np.float64]
 
-SNAPSHOTS_FILE = "snapshots.parquet"
-TRACKS_FILE = "tracks.parquet"
-SCANS_FILE = "scans.parquet"
-SHAPES_FILE = "shapes.parquet"
-SHAPE_EVENTS_FILE = "shape_events.parquet"
+SNAPSHOTS_FILE = artifact_file("snapshots")
+TRACKS_FILE = artifact_file("tracks")
+SCANS_FILE = artifact_file("scans")
+SHAPES_FILE = artifact_file("shapes")
+SHAPE_EVENTS_FILE = artifact_file("shape_events")
 
 EVENT_KINDS = ("added", "discarded-moved", "removed-incompatible", "move-unconfirmed")
 ADD_REASONS = ("first", "distinct", "new-bucket")

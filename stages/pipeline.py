@@ -68,7 +68,7 @@ from dataclasses import dataclass, field as dc_field
 from pathlib import Path
 from typing import Any
 
-from .artifacts import ARTIFACTS as DECLARED_TABLES, OPAL_VERSION, atomic_path, make_folder
+from .artifacts import ARTIFACTS as DECLARED_TABLES, OPAL_VERSION, artifact_file, atomic_path, make_folder
 from .errors import InputError, OpalError, OutputError, ParameterError
 from .params import from_dict, load_toml, to_dict
 from .workers import log_pool, spare_workers, spawn_pool
@@ -78,7 +78,7 @@ SOURCE_FILE = "source.json"
 
 #: file name of every artifact the graph knows: each declared table (:data:`stages.artifacts.ARTIFACTS`)
 #: as ``NAME.parquet``, and the actions document
-ARTIFACTS: dict[str, str] = {**{name: f"{name}.parquet" for name in DECLARED_TABLES}, "actions": "actions.json"}
+FILES: dict[str, str] = {**{name: artifact_file(name) for name in DECLARED_TABLES}, "actions": "actions.json"}
 
 #: log suffixes a folder of logs is searched for (besides rosbag2 folders)
 LOG_SUFFIXES = (".mcap", ".db3", ".bag", ".log", ".log.gz", ".clf", ".clf.gz")
@@ -161,13 +161,13 @@ class Stage:
 def _run_ingest(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
     from .ingest import ingest
 
-    ingest(log, folder / ARTIFACTS["scans"], params["ingest"], force=True)
+    ingest(log, folder / FILES["scans"], params["ingest"], force=True)
 
 
 def _run_individuate(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
     from .individuate import individuate
 
-    individuate(folder / ARTIFACTS["scans"], folder, params["discovery"], force=True)
+    individuate(folder / FILES["scans"], folder, params["discovery"], force=True)
 
 
 def _run_track(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
@@ -179,7 +179,7 @@ def _run_track(log: Path, folder: Path, params: RunParams, workers: int = 1) -> 
 def _run_shapes(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
     from .perceive_shapes import learn_shapes
 
-    learn_shapes(folder, params["shapes"], force=True, scans=folder / ARTIFACTS["scans"])
+    learn_shapes(folder, params["shapes"], force=True, scans=folder / FILES["scans"])
 
 
 def _run_models(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
@@ -193,7 +193,7 @@ def _run_percepts(log: Path, folder: Path, params: RunParams, workers: int = 1) 
     from .filters import write_percepts
 
     with spare_workers(workers) as w:
-        write_percepts(folder, log, folder / ARTIFACTS["percepts"], params["filters"], workers=w)
+        write_percepts(folder, log, folder / FILES["percepts"], params["filters"], workers=w)
 
 
 def is_babbling_log(log: Path, params: RunParams | None = None) -> bool:
@@ -469,7 +469,7 @@ def plan_log(log: Path, folder: Path, params: RunParams, force: bool = False, re
             if s.applies is not None and not s.applies(log, params):
                 continue
             key = stage_key(s.name, s.params_used(params, log), {i: keys[i] for i in s.inputs})
-            outs = [folder / ARTIFACTS[o] for o in s.outputs]
+            outs = [folder / FILES[o] for o in s.outputs]
             state = "forced" if force else cache_state(folder, s.name, key, outs)
             steps.append(StepPlan(s.name, key, state, str(log)))
             for o in s.outputs:
@@ -517,24 +517,24 @@ def plan_fleet(plans: Sequence[LogPlan], out: Path, params: RunParams, force: bo
         if "shapes" not in p.keys:
             continue
         key = stage_key("classify", to_dict(params["shapes"]), {"shapes": p.keys["shapes"], "classes": prev})
-        outs = [p.folder / ARTIFACTS["classes"], p.folder / ARTIFACTS["assignments"]]
+        outs = [p.folder / FILES["classes"], p.folder / FILES["assignments"]]
         state = "forced" if force else cache_state(p.folder, "classify", key, outs)
         steps.append(StepPlan("classify", key, state, str(p.log)))
         prev = key
     if steps:
-        state = "forced" if force else cache_state(out, "classes", prev, [out / ARTIFACTS["classes"]])
+        state = "forced" if force else cache_state(out, "classes", prev, [out / FILES["classes"]])
         steps.append(StepPlan("classes", prev, state))
     babbling = [p for p in ok if "percepts" in p.keys]
     if babbling:
         key = stage_key("learn-actions", to_dict(params["actions"]),
                         {str(i): p.keys["percepts"] for i, p in enumerate(babbling)})
-        state = "forced" if force else cache_state(out, "learn-actions", key, [out / ARTIFACTS["actions"]])
+        state = "forced" if force else cache_state(out, "learn-actions", key, [out / FILES["actions"]])
         steps.append(StepPlan("learn-actions", key, state))
     with_models = [p for p in ok if "models" in p.keys]
     if distances and with_models:
         key = stage_key("distances", to_dict(params["recognize"]),
                         {p.folder.name: p.keys["models"] for p in with_models})
-        state = "forced" if force else cache_state(out, "distances", key, [out / ARTIFACTS["shape_distances"]])
+        state = "forced" if force else cache_state(out, "distances", key, [out / FILES["shape_distances"]])
         steps.append(StepPlan("distances", key, state))
     # a classify step after one that runs runs too
     running = False
@@ -598,7 +598,7 @@ def _run_step(st: StepPlan, log: Path, folder: Path, params: RunParams, force: b
     """Run one planned stage between its claim and its manifest; its warnings go to ``warned``.
     Returns its seconds; raises what the stage raises."""
     s = stage(st.stage)
-    outs = [folder / ARTIFACTS[o] for o in s.outputs]
+    outs = [folder / FILES[o] for o in s.outputs]
     t0 = time.perf_counter()
     with _claimed(folder, s.name, st.key, outs, force):
         if on_stage is not None:
@@ -619,7 +619,7 @@ def log_of_folder(folder: Path) -> Path:
     ``*.mcap`` in the folder."""
     from .artifacts import read_metadata
 
-    scans = folder / ARTIFACTS["scans"]
+    scans = folder / FILES["scans"]
     if scans.exists():
         src = read_metadata(scans).get("source", {})
         p = Path(src.get("path", "")) if isinstance(src, dict) else None
@@ -679,14 +679,14 @@ def _complete_folder(folder: Path, params: Any) -> Path:
     from .track import track
 
     dp = params if params is not None else DiscoveryParams()
-    scans = folder / ARTIFACTS["scans"]
+    scans = folder / FILES["scans"]
     redo = not scans.exists()
     if redo:
         ingest(log_of_folder(folder), scans, force=True)
-    if redo or not (folder / ARTIFACTS["snapshots"]).exists():
+    if redo or not (folder / FILES["snapshots"]).exists():
         individuate(scans, folder, dp, force=True)
         redo = True
-    if redo or not all((folder / ARTIFACTS[a]).exists() for a in stage("track").outputs):
+    if redo or not all((folder / FILES[a]).exists() for a in stage("track").outputs):
         track(folder, dp, force=True)
     return folder
 
@@ -698,7 +698,7 @@ def run_classify_step(folder: str | Path, prev_classes: str | Path | None, key: 
     from .classify import classify
 
     folder = Path(folder)
-    outs = [folder / ARTIFACTS["classes"], folder / ARTIFACTS["assignments"]]
+    outs = [folder / FILES["classes"], folder / FILES["assignments"]]
     if force or rerun or cache_state(folder, "classify", key, outs) != "cached":
         with _claimed(folder, "classify", key, outs, force):
             # a class founded here names the log's folder, not its path: the same wherever DIR is
@@ -708,7 +708,7 @@ def run_classify_step(folder: str | Path, prev_classes: str | Path | None, key: 
 
 def publish_classes(src: str | Path, out: str | Path, key: str, force: bool = False) -> str:
     out = Path(out)
-    dest = out / ARTIFACTS["classes"]
+    dest = out / FILES["classes"]
     if not force and cache_state(out, "classes", key, [dest]) == "cached":
         return str(dest)
     with _claimed(out, "classes", key, [dest], force), atomic_path(dest) as tmp:
@@ -721,11 +721,11 @@ def run_learn_actions(folders: Sequence[str | Path], logs: Sequence[str | Path],
     from .filters import learn_from_percepts
 
     out = Path(out)
-    dest = out / ARTIFACTS["actions"]
+    dest = out / FILES["actions"]
     if not force and cache_state(out, "learn-actions", key, [dest]) == "cached":
         return str(dest)
     with _claimed(out, "learn-actions", key, [dest], force):
-        learn_from_percepts([Path(f) / ARTIFACTS["percepts"] for f in folders], [Path(g) for g in logs], dest,
+        learn_from_percepts([Path(f) / FILES["percepts"] for f in folders], [Path(g) for g in logs], dest,
                             params["actions"], force=True)
     return str(dest)
 
@@ -845,7 +845,7 @@ def classify_after(result: LogResult, folder: str, prev: str | None, key: str, r
     if result.error is not None:
         # recorded as done, so an unchanged failing log does not make the rest of the chain re-run
         with contextlib.suppress(OSError):
-            _done(Path(folder), "classify", key, [Path(folder) / ARTIFACTS["classes"]], 0.0)
+            _done(Path(folder), "classify", key, [Path(folder) / FILES["classes"]], 0.0)
         return prev
     return run_classify_step(folder, prev, key, params, force, rerun=rerun)
 
@@ -1022,7 +1022,7 @@ def run_distances(folders: Sequence[str], out: str | Path, key: str, params: Run
     from .artifacts import write_table
 
     out = Path(out)
-    dest = out / ARTIFACTS["shape_distances"]
+    dest = out / FILES["shape_distances"]
     if not force and cache_state(out, "distances", key, [dest]) == "cached":
         return str(dest)
     with _claimed(out, "distances", key, [dest], force):
@@ -1049,7 +1049,7 @@ def _distance_table(folders: Sequence[str | Path], params: RunParams, client: An
     import pyarrow.parquet as pq
 
     index = [(f, int(m)) for f, folder in enumerate(folders)
-             for m in pq.read_table(Path(folder) / ARTIFACTS["models"], columns=["model_id"])["model_id"].to_pylist()]
+             for m in pq.read_table(Path(folder) / FILES["models"], columns=["model_id"])["model_id"].to_pylist()]
     rows = list(range(len(index)))
     pairs = [(i, j) for i in rows for j in rows if i < j]
     blocks = [pairs[k:k + DISTANCE_BLOCK] for k in range(0, len(pairs), DISTANCE_BLOCK)]
@@ -1096,7 +1096,7 @@ def artifact_digest(path: str | Path) -> str:
 def folder_digests(out: str | Path) -> dict[str, str]:
     """``artifact_digest`` of every artifact under ``out`` (relative path → digest)."""
     out = Path(out)
-    names = set(ARTIFACTS.values())
+    names = set(FILES.values())
     return {str(p.relative_to(out)): artifact_digest(p) for p in sorted(out.rglob("*"))
             if p.is_file() and p.name in names and MANIFEST_DIR not in p.parts}
 

@@ -106,11 +106,11 @@ import pyarrow as pa
 from dataclasses import replace
 
 from .align import AlignParams, Scan, ShapeModel, align, error_vectors, pose_errors
-from .artifacts import check_destination, read_metadata, read_table, write_table
+from .artifacts import artifact_file, check_destination, read_metadata, read_table, write_table
 from .errors import InputError, ParameterError
 from .params import field, to_dict, validate
 
-MODELS_FILE = "models.parquet"
+MODELS_FILE = artifact_file("models")
 
 _F64L = pa.list_(pa.float64())
 MODEL_SCHEMA = pa.schema([
@@ -741,17 +741,17 @@ def build_models(folder: str | Path, params: StructuralParams | None = None, for
 
     d = Path(folder)
     p = params or StructuralParams()
-    for name in ("scans.parquet", "snapshots.parquet", TRACKS_FILE):
+    for name in (artifact_file("scans"), artifact_file("snapshots"), TRACKS_FILE):
         if not (d / name).exists():
             raise InputError(f"{d / name}: no such file (run the discovery stages first)")
     dest = check_destination(d / MODELS_FILE, force)
-    snaps = read_snapshots(d / "snapshots.parquet",
+    snaps = read_snapshots(d / artifact_file("snapshots"),
                            columns=["snapshot_id", "scan_index", "time_ns", "center_x", "center_y", "radius", "beams"])
     tracks = read_tracks(d)
-    data = read_scan_data(d / "scans.parquet", _needed_scans(tracks, snaps))
+    data = read_scan_data(d / artifact_file("scans"), _needed_scans(tracks, snaps))
     rep = build_all(snaps, tracks, data, p, workers=workers, progress=progress)
     write_table(models_table(rep.models), dest, MODEL_SCHEMA, "models", params=to_dict(p),
-                source={"scans": str(d / "scans.parquet"), "tracks": str(d / TRACKS_FILE)},
+                source={"scans": str(d / artifact_file("scans")), "tracks": str(d / TRACKS_FILE)},
                 extra={"counts": rep.counts(), "skipped": [{"trackers": t, "reason": r} for t, r in rep.skipped]},
                 force=True)
     return rep
@@ -769,7 +769,7 @@ def load_models(folder: str | Path, aligned: bool = True) -> tuple[pa.Table, lis
     t = read_models(d / MODELS_FILE)
     idx = np.unique(np.concatenate([np.asarray(v, np.int64) for v in t["scan_index"].to_pylist()]
                                    or [np.zeros(0, np.int64)]))
-    data = read_scan_data(d / "scans.parquet", idx)
+    data = read_scan_data(d / artifact_file("scans"), idx)
     pre = "aligned_" if aligned else "raw_"
     out = []
     for sc, sup, x, y, th in zip(t["scan_index"].to_pylist(), t["support"].to_pylist(), t[pre + "x"].to_pylist(),

@@ -112,13 +112,13 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from .artifacts import check_destination, read_metadata, read_table, write_table
+from .artifacts import artifact_file, check_destination, read_metadata, read_table, write_table
 from .errors import InputError, ParameterError
 from .params import to_dict
 
-SNAPSHOTS_FILE = "snapshots.parquet"
-TRACKS_FILE = "tracks.parquet"
-RELATIONS_FILE = "track_relations.parquet"
+SNAPSHOTS_FILE = artifact_file("snapshots")
+TRACKS_FILE = artifact_file("tracks")
+RELATIONS_FILE = artifact_file("track_relations")
 
 #: The columns tracking needs from ``snapshots.parquet`` (the individuation stage writes more).
 SNAPSHOT_INPUT_SCHEMA = pa.schema([

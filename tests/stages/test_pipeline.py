@@ -81,7 +81,7 @@ def test_a_stage_revision_changes_its_key_and_only_its_key(monkeypatch):
 def test_complete_run_writes_every_artifact_and_rerun_does_nothing(done: Path, logs: Path):
     for name in ("scans", "grid", "snapshots", "labels", "tracks", "track_relations", "shapes", "models",
                  "classes", "assignments"):
-        assert (done / "a_discovery" / pl.ARTIFACTS[name]).exists(), name
+        assert (done / "a_discovery" / pl.FILES[name]).exists(), name
     assert (done / "b_babbling" / "percepts.parquet").exists()
     assert not (done / "a_discovery" / "percepts.parquet").exists()  # not a babbling log
     assert (done / "classes.parquet").exists() and (done / "actions.json").exists()

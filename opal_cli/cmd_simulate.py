@@ -91,29 +91,26 @@ def demo(
 ) -> None:
     """The main job on the built-in default scenario: simulate, ingest, summarise, then discover
     objects (individuate, track, with Figs. 4.1 and 4.6) and evaluate discovery against the truth."""
-    from stages.summary import summarise
+    from stages.artifacts import artifact_file
+    from stages.ingest import read_scans
+    from stages.summary import demo_window, summarise
 
     from .cmd_discover import individuate
     from .cmd_evaluate import evaluate
     from .cmd_track import track
 
     log = out / f"{scenario}.mcap"
-    table = out / "scans.parquet"
+    table = out / artifact_file("scans")
     work = out / "discovery"
     simulate(scenario=scenario, seed=seed, out=log, duration=duration, force=force)
     ingest(log=log, out=table, scan_topic="", pose="", pose_tolerance=0.2, force=force)
     for line in summarise(table):
         typer.echo(line)
-    import pyarrow.parquet as pq
-
-    n_scans = pq.ParquetFile(table).metadata.num_rows
-    seconds = n_scans / 12.0
     # Fig. 4.1 at 75 s and Fig. 4.6 over 55-75 s show the two pedestrians passing each other
+    scan, t_from, t_to = demo_window(read_scans(table, columns=["time_ns"])["time_ns"].to_numpy())
     individuate(scans=table, out=work, params=None, hindsight=False, force=force, overlay=work / "overlay.mcap",
-                grid_period=5.0, figure_scan=min(900, n_scans - 1))
-    t_to = min(75.0, seconds)
-    track(folder=work, params=None, force=force, overlay=None, figure=work / "fig_4_6.png",
-          t_from=max(0.0, t_to - 20.0), t_to=t_to)
+                grid_period=5.0, figure_scan=scan)
+    track(folder=work, params=None, force=force, overlay=None, figure=work / "fig_4_6.png", t_from=t_from, t_to=t_to)
     if scenario == "discovery":
         evaluate(section="discovery", log_or_dir=log, out=out / "report", work=out / "evaluation", params=None,
                  force=force)

@@ -1,4 +1,4 @@
-"""A short human summary of a scan table (``opal demo`` prints it)."""
+"""A short human summary of a scan table, and where ``opal demo`` draws its figures."""
 
 from __future__ import annotations
 
@@ -46,3 +46,17 @@ def summarise(path: str | Path) -> list[str]:
     if "scenario" in src:
         lines.append(f"source: scenario {src['scenario']}, seed {src.get('seed')}, opal {src.get('opal_version')}")
     return lines
+
+
+def demo_window(time_ns: np.ndarray, at_s: float = 75.0, span_s: float = 20.0) -> tuple[int, float, float]:
+    """Where ``opal demo`` draws Fig. 4.1 (a scan) and Fig. 4.6 (a time window), from the scans' times
+    ``time_ns`` (int64 ns, ascending): the last scan at most ``at_s`` seconds (s) after the first, and
+    the ``span_s`` seconds ending there (from 0 at the first scan). A log shorter than ``at_s`` gives
+    its last scan and its last ``span_s`` seconds. Returns ``(scan, from_s, to_s)``."""
+    t = np.asarray(time_ns, dtype=np.int64)
+    if t.size == 0:
+        raise ValueError("demo_window: no scans")
+    rel = (t - t[0]) / 1e9
+    scan = max(int(np.searchsorted(rel, at_s, side="right")) - 1, 0)
+    to_s = float(rel[scan])
+    return scan, max(0.0, to_s - span_s), to_s

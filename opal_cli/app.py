@@ -1,8 +1,8 @@
 """The shared Typer app of the ``opal`` console script, and its error handling.
 
 Every :class:`~stages.errors.OpalError` becomes one line on stderr (``opal: error: ...``) and exit
-code 2; warnings are one line each (``opal: warning: ...``). No traceback reaches the user unless
-``OPAL_DEBUG=1`` is set.
+code 2; warnings are one line each (``opal: warning: ...``), those the stages raise with
+:func:`warnings.warn` too. No traceback reaches the user unless ``OPAL_DEBUG=1`` is set.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import functools
 import os
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from typing import Any, TypeVar
 
@@ -27,6 +28,13 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 def warn(msg: str) -> None:
     typer.echo(f"opal: warning: {msg}", err=True)
+
+
+def _show_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                  file: Any = None, line: str | None = None) -> None:
+    """:func:`warnings.showwarning` while a command runs: the message alone, as :func:`warn` prints it
+    (not Python's two lines of file, line number and source)."""
+    warn(str(message))
 
 
 def fail(msg: str, code: int = 2) -> None:
@@ -48,7 +56,10 @@ def handled(fn: F) -> F:
         _depth += 1
         ok = False
         try:
-            out = fn(*args, **kwargs)
+            with warnings.catch_warnings():
+                if _depth == 1:
+                    warnings.showwarning = _show_warning
+                out = fn(*args, **kwargs)
             ok = True
             return out
         except typer.Exit as ex:

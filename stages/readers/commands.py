@@ -16,8 +16,10 @@ A babbling robot under ROS is driven by velocity commands, ``geometry_msgs/Twist
 * the base→laser mount is read from ``/tf_static``: the chain of static transforms from
   ``base_link`` (or ``base_footprint``) to the scans' frame; an edge of that chain missing there is
   taken from its first message among the first 500 on ``/tf`` (ROS 1's ``static_transform_publisher``
-  and older robots publish fixed joints there, over and over); None when the log has no such chain (the percepts
-  then take the laser's pose as the robot's, and say so).
+  and older robots publish fixed joints there, over and over). Such an edge that moves among those
+  messages by more than :data:`FIXED_TOLERANCE` is not a fixed joint (a laser on a pan unit, a
+  mislabelled frame): it is not used, with a warning naming it. None when the log has no such chain
+  (the percepts then take the laser's pose as the robot's, and say so).
 
 Everything is decoded by hand with ``struct`` (CDR for ROS 2, the ROS 1 serialisation for bags), as
 :mod:`.ros2` and :mod:`.ros1` do for the scans; each message is a few dozen bytes.
@@ -25,6 +27,7 @@ Everything is decoded by hand with ``struct`` (CDR for ROS 2, the ROS 1 serialis
 
 from __future__ import annotations
 
+import math
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -207,6 +210,9 @@ def _tf_edges(b: bytes, fmt: str, msgtype: str, msgdef: str, decoder: Any = None
 
 _SCANS_FOR_CLOCK = 1000   # scans whose stamps give the clock offset and the laser frame
 _TF_MESSAGES = 500    # /tf messages read for fixed joints: a publisher of them repeats within a second
+FIXED_TOLERANCE = 1e-3
+"""m and rad: how far an edge published on /tf may move among the first messages read and still be
+taken as a fixed joint of the base→laser mount (float noise of a re-published transform is far below)."""
 
 
 def static_mount(edges: dict[str, tuple[str, float, float, float]], laser_frame: str
@@ -247,6 +253,7 @@ def read_ros_commands(path: str | Path, command_topic: str = "") -> RosCommands:
     frames: dict[str, int] = {}
     edges: dict[str, tuple[str, float, float, float]] = {}        # child → parent, pose: /tf_static
     first_tf: dict[str, tuple[str, float, float, float]] = {}     # the same from /tf, first seen
+    moved: dict[str, float] = {}      # child → the farthest its /tf edge moved from its first value
     n_tf = n_scan = 0
     stamped = topics[topic] == TWIST_STAMPED
     decode = twist_cdr if fmt == "ros2" else twist_ros1
@@ -278,7 +285,10 @@ def read_ros_commands(path: str | Path, command_topic: str = "") -> RosCommands:
             elif n_tf < _TF_MESSAGES:
                 n_tf += 1
                 for parent, child, x, y, th in _tf_edges(raw, fmt, ty, msgdef, tf_decoder):
-                    first_tf.setdefault(child, (parent, x, y, th))
+                    par, x0, y0, th0 = first_tf.setdefault(child, (parent, x, y, th))
+                    if parent == par:
+                        d = max(abs(x - x0), abs(y - y0), abs(math.remainder(th - th0, 2 * math.pi)))
+                        moved[child] = max(moved.get(child, 0.0), d)
         except (ValueError, IndexError, struct.error, UnicodeDecodeError) as err:
             raise InputError(f"{p}: malformed {t} message at log time {log_t} ns ({err})") from err
     if not ct:
@@ -295,5 +305,27 @@ def read_ros_commands(path: str | Path, command_topic: str = "") -> RosCommands:
     order = np.argsort(times[keep], kind="stable")
     laser = max(frames, key=frames.__getitem__) if frames else ""
     return RosCommands(times[keep][order], v[keep][order], w[keep][order], topic, topics[topic], offset,
-                       static_mount({**first_tf, **edges}, laser) if laser else None)
+                       _mount(p, laser, edges, first_tf, moved) if laser else None)
+
+
+def _mount(path: Path, laser: str, static: dict[str, tuple[str, float, float, float]],
+           first_tf: dict[str, tuple[str, float, float, float]], moved: dict[str, float]
+           ) -> tuple[float, float, float] | None:
+    """:func:`static_mount` over the /tf_static edges and those /tf edges that stayed put (warning of
+    any on the laser's chain to the base that moved: that chain then ends there)."""
+    import warnings
+
+    edges = {**first_tf, **static}
+    fixed = {c: e for c, e in edges.items() if c in static or moved.get(c, 0.0) <= FIXED_TOLERANCE}
+    mount = static_mount(fixed, laser)
+    if mount is None and static_mount(edges, laser) is not None:     # the chain is there, but moves
+        frame, bad = laser, []
+        while frame not in BASE_FRAMES:
+            parent = edges[frame][0]
+            if frame not in fixed:
+                bad.append(f"{parent}→{frame} moved {moved[frame]:.3g} over the first {_TF_MESSAGES} /tf messages")
+            frame = parent
+        warnings.warn(f"{path}: the base→laser mount is not fixed on /tf ({'; '.join(bad)}); the percepts take the "
+                      "laser's pose as the robot's", stacklevel=3)
+    return mount
 

@@ -20,12 +20,13 @@ EPOCH_NS = 1_700_000_000 * 10**9
 
 def ros_messages(sim_log: Path, scans, mount: tuple[float, float, float], ts, *,
                  no_commands: Sequence[tuple[int, int]] = (), skew_ns: int = 0, stamped: bool = False,
-                 mount_on_tf: bool = False) -> list[tuple[str, int, object]]:
+                 mount_on_tf: bool = False, mount_sway: float = 0.0) -> list[tuple[str, int, object]]:
     """``(topic, log time, message)`` in log-time order; stamps are the simulator's times plus
     :data:`EPOCH_NS`, every log time the stamp plus ``skew_ns`` (a recorder whose clock runs ahead of the
     robot's); commands within the ``no_commands`` windows [a, b) (simulator times, ns) are left out.
     ``mount_on_tf``: base_link → laser goes with every /tf message instead of once on /tf_static (as ROS 1's
-    static_transform_publisher does)."""
+    static_transform_publisher does); ``mount_sway`` (m): with it, the laser slides back and forth along
+    the base's x axis by up to that much (a laser on a moving joint)."""
     T = ts.types
     Header = T["std_msgs/msg/Header"]
 
@@ -57,7 +58,8 @@ def ros_messages(sim_log: Path, scans, mount: tuple[float, float, float], ts, *,
         t = int(tn[k])
         edges = [transform(t, "map", "base_link", *base[k])]
         if mount_on_tf:
-            edges.append(transform(t, "base_link", "laser", *mount))
+            sway = mount_sway * math.sin(0.3 * k)
+            edges.append(transform(t, "base_link", "laser", mount[0] + sway, *mount[1:]))
         out.append(("/tf", t + EPOCH_NS + skew_ns, TF(transforms=edges)))
         out.append(("/scan", t + EPOCH_NS + skew_ns, T["sensor_msgs/msg/LaserScan"](
             header=Header(stamp=stamp(t), frame_id="laser"), angle_min=float(a0[k]),

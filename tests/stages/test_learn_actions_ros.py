@@ -90,6 +90,27 @@ def test_mount_published_on_tf(one_trial, sim_percepts) -> None:
     _same_percepts(_percepts(ros, tmp, "tf_mount"), sim_percepts)
 
 
+def test_a_mount_that_moves_on_tf_is_not_taken_for_a_fixed_joint(one_trial, recwarn) -> None:
+    """base_link → laser on /tf sliding by 5 cm: not a fixed joint, so no mount (warned, naming the edge);
+    sliding by 0.1 mm (below FIXED_TOLERANCE): the mount, from the first message, and no warning."""
+    log, tmp = one_trial
+    trials, _, _ = sim_log_inputs(log)
+    ros = convert(log, tmp / "sway.mcap", "ros2", no_commands=[(0, int(trials.start_ns[0]))], mount_on_tf=True,
+                  mount_sway=0.05)
+    with pytest.warns(UserWarning, match=r"sway.mcap: the base→laser mount is not fixed on /tf "
+                                         r"\(base_link→laser moved 0.05 over"):
+        assert read_ros_commands(ros).mount is None
+    # the command prints it as its one-line warning, not as Python's file, line and source
+    r = runner.invoke(app, ["learn-actions", str(ros), "--out", str(tmp / "sway.json"), "--work", str(tmp / "w_sway")])
+    lines = [ln for ln in r.output.splitlines() if "mount is not fixed" in ln]
+    assert len(lines) == 1 and lines[0].startswith("opal: warning: ") and "UserWarning" not in r.output, r.output
+    ros = convert(log, tmp / "still.mcap", "ros2", no_commands=[(0, int(trials.start_ns[0]))], mount_on_tf=True,
+                  mount_sway=1e-4)
+    recwarn.clear()
+    assert read_ros_commands(ros).mount == pytest.approx((0.1, 0.0, 0.0), abs=1e-4)
+    assert not [w for w in recwarn if "mount" in str(w.message)]
+
+
 def test_twist_stamped_is_timed_by_its_stamp(one_trial, sim_percepts) -> None:
     log, tmp = one_trial
     trials, _, _ = sim_log_inputs(log)

@@ -517,8 +517,13 @@ def all_pairs(m: int) -> tuple[IntArray, IntArray]:
 
 def endpoints_packed(pk: PackedScans, poses: FloatArray) -> FloatArray:
     """(m, K, 2) the endpoints ``x_S(p_S)`` of the packed scans at ``poses`` (m, 3); padding is junk."""
+    return np.stack(_endpoints_xy(pk, poses), axis=-1)
+
+
+def _endpoints_xy(pk: PackedScans, poses: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """:func:`endpoints_packed` as its x and y (m, K) each."""
     ang = poses[:, 2, None] + pk.alpha
-    return np.stack([poses[:, 0, None] + pk.r * np.cos(ang), poses[:, 1, None] + pk.r * np.sin(ang)], axis=-1)
+    return poses[:, 0, None] + pk.r * np.cos(ang), poses[:, 1, None] + pk.r * np.sin(ang)
 
 
 # --- the error vectors ---------------------------------------------------------------------------------
@@ -556,6 +561,23 @@ def _cross(phi: FloatArray, wx: FloatArray, wy: FloatArray) -> FloatArray:
 def _along(phi: FloatArray, wx: FloatArray, wy: FloatArray) -> FloatArray:
     """``t = w·d``: how far along the ray (P,) the points (P, K) project."""
     return wx * np.cos(phi)[:, None] + wy * np.sin(phi)[:, None]
+
+
+def _farthest_beyond(beyond: BoolArray, h: FloatArray, phi: FloatArray, wx: FloatArray, wy: FloatArray
+                     ) -> tuple[IntArray, FloatArray]:
+    """Per pair (row), the point of ``beyond`` (P, K) with the longest vector to the ray ``phi`` (P,),
+    ``h² + min(t, 0)²`` with ``h`` (P, K) = :func:`_cross`, and its ``min(t, 0)``; point 0 and 0 in a row
+    without such a point. Only the rows with one are computed: in an alignment most pairs have none."""
+    P = beyond.shape[0]
+    k, tk = np.zeros(P, dtype=np.intp), np.zeros(P)
+    on = np.flatnonzero(beyond.any(axis=1))
+    if on.size:
+        sub = slice(None) if on.size == P else on
+        t = np.minimum(_along(phi[sub], wx[sub], wy[sub]), 0.0)
+        hs = h[sub]
+        ks = np.argmax((hs * hs + t * t + 1.0) * beyond[sub], axis=1)    # masked-out points score 0
+        k[on], tk[on] = ks, t[np.arange(on.size), ks]
+    return k, tk
 
 
 def block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, rule: str = "symmetric",
@@ -681,10 +703,9 @@ def _block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, 
     """
     P = a.size
     rows = np.arange(P)
-    X = endpoints_packed(pk, poses)
-    Xa = X[a]                                                   # (P, K, 2)
+    ex, ey = _endpoints_xy(pk, poses)                           # (m, K) each
     ob, thb = poses[b, :2], poses[b, 2]
-    wx, wy = Xa[..., 0] - ob[:, 0, None], Xa[..., 1] - ob[:, 1, None]
+    wx, wy = ex[a] - ob[:, 0, None], ey[a] - ob[:, 1, None]     # (P, K): x_a − o_b
     va = pk.valid[a]
     phiL, phiR, phiM = thb + pk.lb[b], thb + pk.rb[b], thb + pk.mid[b]
     hM = _cross(phiM, wx, wy)
@@ -696,10 +717,8 @@ def _block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, 
     if pk.open_l is not None and pk.open_r is not None:    # no bound ray on a side cut by the fan's edge
         left &= ~pk.open_l[b][:, None]
         right &= ~pk.open_r[b][:, None]
-    tL = np.minimum(_along(phiL, wx, wy), 0.0)
-    tR = np.minimum(_along(phiR, wx, wy), 0.0)
-    kL = np.argmax((hL * hL + tL * tL + 1.0) * left, axis=1)    # masked-out points score 0
-    kR = np.argmax((hR * hR + tR * tR + 1.0) * right, axis=1)
+    kL, tkL = _farthest_beyond(left, hL, phiL, wx, wy)
+    kR, tkR = _farthest_beyond(right, hR, phiR, wx, wy)
     hasL, hasR = left[rows, kL], right[rows, kR]
 
     # interior (eq. 5.3) of S = b, T = a: on which side of b's bound rays does a's laser stand?
@@ -717,24 +736,34 @@ def _block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, 
     if interior_min_angle > 0:
         # ours: the angle at b's silhouette endpoint between the lines of sight of b and a
         iro, ilo = pk.silhouette_points
-        X_b = X[b, np.where(rside, iro[b], ilo[b])]               # (P, 2)
+        ib = np.where(rside, iro[b], ilo[b])
+        X_b = np.stack([ex[b, ib], ey[b, ib]], axis=-1)           # (P, 2)
         u1, u2 = ob - X_b, poses[a, :2] - X_b
         gam = np.abs(np.arctan2(u1[:, 0] * u2[:, 1] - u1[:, 1] * u2[:, 0], np.einsum("pi,pi->p", u1, u2)))
         active &= gam >= interior_min_angle
     phiI = thb + np.where(rside, pk.ro[b], pk.lo[b])
-    hI = _cross(phiI, wx, wy)
-    tI = np.minimum(_along(phiI, wx, wy), 0.0)
-    # W: points of x_T at or beyond S's object ray on that side (ψ ≤ RightObject, or ψ ≥ LeftObject)
-    rs = rside[:, None]
-    beyond = (rs & (hI <= 0) & (hM <= 0)) | (~rs & (hI >= 0) & (hM >= 0))
-    V = va & ~beyond
-    kI = np.argmin(hI * hI + tI * tI + 1e30 * ~V, axis=1)
-    hasI = active & ~(va & beyond).any(axis=1) & V[rows, kI]
+    # only the active pairs (about a third in the models stage) can have e_I: the rest keep point 0
+    kI, hkI, tkI = np.zeros(P, dtype=np.intp), np.zeros(P), np.zeros(P)
+    hasI = np.zeros(P, dtype=bool)
+    on = np.flatnonzero(active)
+    if on.size:
+        sub = slice(None) if on.size == P else on
+        wxs, wys, vas = wx[sub], wy[sub], va[sub]
+        hI = _cross(phiI[sub], wxs, wys)
+        tI = np.minimum(_along(phiI[sub], wxs, wys), 0.0)
+        # W: points of x_T at or beyond S's object ray on that side (ψ ≤ RightObject, or ψ ≥ LeftObject)
+        rs, hMs = rside[sub, None], hM[sub]
+        beyond = (rs & (hI <= 0) & (hMs <= 0)) | (~rs & (hI >= 0) & (hMs >= 0))
+        V = vas & ~beyond
+        k = np.argmin(hI * hI + tI * tI + 1e30 * ~V, axis=1)
+        j = np.arange(on.size)
+        kI[on], hkI[on], tkI[on] = k, hI[j, k], tI[j, k]
+        hasI[on] = ~(vas & beyond).any(axis=1) & V[j, k]
 
     # the three selected vectors (L, R, I) at once: rows j·P + p of (3P, ...) arrays
     has = np.concatenate([hasL, hasR, hasI])
-    hk = np.concatenate([hL[rows, kL], hR[rows, kR], hI[rows, kI]]) * has
-    tk = np.concatenate([tL[rows, kL], tR[rows, kR], tI[rows, kI]]) * has
+    hk = np.concatenate([hL[rows, kL], hR[rows, kR], hkI]) * has
+    tk = np.concatenate([tkL, tkR, tkI]) * has
     phi = np.concatenate([phiL, phiR, phiI])
     c, s = np.cos(phi), np.sin(phi)
     E = np.empty((P, 3, 2))
@@ -742,7 +771,9 @@ def _block_errors(pk: PackedScans, poses: FloatArray, a: IntArray, b: IntArray, 
     E[:, :, 1] = (-hk * c - tk * s).reshape(3, P).T
     if not jacobian:
         return E, None
-    q = np.concatenate([Xa[rows, kL], Xa[rows, kR], Xa[rows, kI]])      # (3P, 2)
+    k3 = np.concatenate([kL, kR, kI])
+    a3 = np.tile(a, 3)
+    q = np.stack([ex[a3, k3], ey[a3, k3]], axis=-1)             # (3P, 2)
     return E, _Selected(q, phi, has, ob, poses[a, :2])
 
 
@@ -850,10 +881,19 @@ def normal_equations(r: FloatArray, Ja: FloatArray, Jb: FloatArray, a: IntArray,
     ``poses[a[p]]`` and ``poses[b[p]]``. Assembled from 3×3 blocks with ``bincount`` (no dense
     Jacobian: it would have 6m(m−1) rows). ``layout``: :func:`normal_layout` of ``(a, b, m)``, if the
     caller keeps it. Each pair's products are summed over its R residuals in order (as
-    ``einsum("pki,pkj->pij")`` sums them), so H and g do not depend on how they are computed.
+    ``einsum("pki,pkj->pij")`` sums them), so H and g do not depend on how they are computed. Pairs
+    whose derivatives are all zero (about half of an alignment's: no error vector) add only zeros, so
+    they are left out of the sums.
     """
     lay = layout if layout is not None else normal_layout(a, b, m)
     J = np.concatenate([Ja, Jb], axis=2)                       # (P, R, 6): both poses' columns
+    h_index, g_index = lay.h_index, lay.g_index
+    P = J.shape[0]
+    on = np.flatnonzero(J.reshape(P, -1).any(axis=1))
+    if on.size < P:
+        J, r = J[on], r[on]
+        h_index = h_index.reshape(4, P, 9)[:, on].ravel()
+        g_index = g_index.reshape(2, P, 3)[:, on].ravel()
     B = J[:, 0, :, None] * J[:, 0, None, :]                    # (P, 6, 6) Σ_k J_kᵀ J_k, k in order
     G = J[:, 0, :] * r[:, 0, None]
     for k in range(1, J.shape[1]):
@@ -861,8 +901,8 @@ def normal_equations(r: FloatArray, Ja: FloatArray, Jb: FloatArray, a: IntArray,
         G += J[:, k, :] * r[:, k, None]
     ab = B[:, :3, 3:]
     vals = np.concatenate([B[:, :3, :3].ravel(), B[:, 3:, 3:].ravel(), ab.ravel(), np.swapaxes(ab, 1, 2).ravel()])
-    H = np.bincount(lay.h_index, vals, minlength=lay.n * lay.n).reshape(lay.n, lay.n)
-    g = np.bincount(lay.g_index, np.concatenate([G[:, :3].ravel(), G[:, 3:].ravel()]), minlength=lay.n)
+    H = np.bincount(h_index, vals, minlength=lay.n * lay.n).reshape(lay.n, lay.n)
+    g = np.bincount(g_index, np.concatenate([G[:, :3].ravel(), G[:, 3:].ravel()]), minlength=lay.n)
     return H, g
 
 

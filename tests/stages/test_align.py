@@ -330,11 +330,13 @@ def test_analytic_normal_equations_match_finite_differences() -> None:
 
 def test_normal_equations_are_the_block_sums_in_order() -> None:
     """H and g equal, to the bit, the 3×3 blocks einsum sums over each pair's residuals, scattered
-    a–a, b–b, a–b, b–a (so the assembly can change without changing an alignment)."""
+    a–a, b–b, a–b, b–a (so the assembly can change without changing an alignment), also when a third
+    of the pairs have zero derivatives."""
     m = 7
     a, b = A.all_pairs(m)
     rng = np.random.default_rng(3)
     r, Ja, Jb = rng.normal(size=(a.size, 6)), rng.normal(size=(a.size, 6, 3)), rng.normal(size=(a.size, 6, 3))
+    Ja[::3], Jb[::3] = 0.0, 0.0      # pairs without an error vector (left out of the sums)
     n = 3 * m
     u = np.arange(3)
     ia, ib = 3 * a[:, None] + u, 3 * b[:, None] + u

@@ -92,8 +92,7 @@ def demo(
     """The main job on the built-in default scenario: simulate, ingest, summarise, then discover
     objects (individuate, track, with Figs. 4.1 and 4.6) and evaluate discovery against the truth."""
     from stages.artifacts import artifact_file
-    from stages.ingest import read_scans
-    from stages.summary import demo_window, summarise
+    from stages.summary import demo_window_of, summarise
 
     from .cmd_discover import individuate
     from .cmd_evaluate import evaluate
@@ -107,7 +106,7 @@ def demo(
     for line in summarise(table):
         typer.echo(line)
     # Fig. 4.1 at 75 s and Fig. 4.6 over 55-75 s show the two pedestrians passing each other
-    scan, t_from, t_to = demo_window(read_scans(table, columns=["time_ns"])["time_ns"].to_numpy())
+    scan, t_from, t_to = demo_window_of(table)
     individuate(scans=table, out=work, params=None, hindsight=False, force=force, overlay=work / "overlay.mcap",
                 grid_period=5.0, figure_scan=scan)
     track(folder=work, params=None, force=force, overlay=None, figure=work / "fig_4_6.png", t_from=t_from, t_to=t_to)

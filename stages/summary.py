@@ -60,3 +60,8 @@ def demo_window(time_ns: np.ndarray, at_s: float = 75.0, span_s: float = 20.0) -
     scan = max(int(np.searchsorted(rel, at_s, side="right")) - 1, 0)
     to_s = float(rel[scan])
     return scan, max(0.0, to_s - span_s), to_s
+
+
+def demo_window_of(scans: str | Path) -> tuple[int, float, float]:
+    """:func:`demo_window` of the scan table at ``scans``."""
+    return demo_window(read_scans(scans, columns=["time_ns"])["time_ns"].to_numpy())

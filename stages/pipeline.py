@@ -399,21 +399,32 @@ def _done(folder: Path, name: str, key: str, outputs: Sequence[Path], seconds: f
                                    "outputs": {p.name: _stat(p) for p in outputs}})
 
 
+@dataclass
+class _Timing:
+    """The seconds a claimed stage took (set when its body ends), as its manifest records them."""
+
+    seconds: float = 0.0
+
+
 @contextlib.contextmanager
-def _claimed(folder: Path, name: str, key: str, outputs: Sequence[Path], force: bool) -> Iterator[None]:
+def _claimed(folder: Path, name: str, key: str, outputs: Sequence[Path], force: bool) -> Iterator[_Timing]:
     """Claim ``name``'s outputs (:func:`_claim`) for the body, then record the stage done or, when the
     body raises an OpalError or OSError, failed with the error: not left "running", which a later plan
-    reads as a run cut short (a KeyboardInterrupt or a kill still leaves it so)."""
+    reads as a run cut short (a KeyboardInterrupt or a kill still leaves it so). Yields the
+    :class:`_Timing` that gets the body's seconds."""
     _claim(folder, name, key, outputs, force)
+    timing = _Timing()
     t0 = time.perf_counter()
     try:
-        yield
+        yield timing
     except (OpalError, OSError) as err:
+        timing.seconds = time.perf_counter() - t0
         with contextlib.suppress(OSError):
             _write_manifest(folder, name, {"key": key, "state": "failed", "error": str(err),
-                                           "seconds": round(time.perf_counter() - t0, 3)})
+                                           "seconds": round(timing.seconds, 3)})
         raise
-    _done(folder, name, key, outputs, time.perf_counter() - t0)
+    timing.seconds = time.perf_counter() - t0
+    _done(folder, name, key, outputs, timing.seconds)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -596,18 +607,17 @@ def run_log(log: str | Path, folder: str | Path, params: RunParams, force: bool 
 def _run_step(st: StepPlan, log: Path, folder: Path, params: RunParams, force: bool,
               on_stage: Callable[[str, str], None] | None, warned: list[str], workers: int = 1) -> float:
     """Run one planned stage between its claim and its manifest; its warnings go to ``warned``.
-    Returns its seconds; raises what the stage raises."""
+    Returns its seconds (those its manifest records); raises what the stage raises."""
     s = stage(st.stage)
     outs = [folder / FILES[o] for o in s.outputs]
-    t0 = time.perf_counter()
-    with _claimed(folder, s.name, st.key, outs, force):
+    with _claimed(folder, s.name, st.key, outs, force) as timing:
         if on_stage is not None:
             on_stage(str(folder), s.name)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             s.run(log, folder, params, workers=workers)
         warned.extend(f"{s.name}: {w.message}" for w in caught)
-    return time.perf_counter() - t0
+    return timing.seconds
 
 
 #: the stages every later one reads: the scan table, the snapshots and the trackers (§4.2)

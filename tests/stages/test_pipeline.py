@@ -103,6 +103,9 @@ def test_a_changed_parameter_reruns_only_the_stages_downstream_of_it(done: Path,
     ran = _ran(rep)
     assert ran["a_discovery"] == {"track", "shapes", "models"}
     assert ran["b_babbling"] == {"track", "shapes", "models", "percepts"}
+    for r in rep.logs:      # each stage's seconds are those its manifest records
+        for name, seconds in r.ran:
+            assert pl.read_manifest(Path(r.folder), name)["seconds"] == round(seconds, 3) > 0, (r.folder, name)
     assert ran["fleet"] == {"classify", "classes", "learn-actions"}
     # a shape parameter: shapes and the class set, nothing upstream, not the structural models
     rep = pl.run_pipeline([logs], out, pl.load_run_params(overrides={"discovery": {"delta_T": 0.9},

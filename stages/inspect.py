@@ -18,6 +18,7 @@ from .pipeline import LOG_SUFFIXES
 from .readers import is_rosbag2_folder
 from .readers.info import log_info
 
+
 def inspect_path(path: str | Path) -> dict[str, Any]:
     """The record of one file or rosbag2 folder: an artifact (``.parquet``), an opal JSON document
     (``.json``) or a log (anything else ingest reads)."""

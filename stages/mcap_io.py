@@ -69,8 +69,14 @@ class McapScan:
 
     def topics(self) -> dict[str, str]:
         """Topic → schema name of every channel seen so far."""
-        return {c.topic: (self.schemas[c.schema_id].name if c.schema_id in self.schemas else "")
-                for c in self.channels.values()}
+        return {c.topic: schema_name(self.schemas, c) for c in self.channels.values()}
+
+
+def schema_name(schemas: Any, channel: Any) -> str:
+    """The name of ``channel``'s schema among ``schemas`` (id → schema: an :class:`McapScan`'s, or the
+    ``mcap`` library's summary's), "" when it has none there."""
+    schema = schemas.get(channel.schema_id)
+    return schema.name if schema is not None else ""
 
 
 def mcap_summary(path: str | Path) -> Any:

@@ -237,13 +237,12 @@ def _mcap_kind(path: Path) -> str:
 
     topics = ros2.mcap_topics(path)
     if topics is None:  # no summary: the first channels of a linear walk tell
-        from ..mcap_io import McapReader
+        from ..mcap_io import McapReader, schema_name
 
         r = McapReader(path)
         for _ in r.messages():
             break
-        topics = {c.topic: (r.info.schemas[c.schema_id].name if c.schema_id in r.info.schemas else "",
-                            c.message_encoding) for c in r.info.channels.values()}
+        topics = {c.topic: (schema_name(r.info.schemas, c), c.message_encoding) for c in r.info.channels.values()}
     if any(schema == "foxglove.LaserScan" for schema, _ in topics.values()):
         return "sim_mcap"
     if any(enc == "cdr" for _, enc in topics.values()):

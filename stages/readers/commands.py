@@ -120,6 +120,7 @@ def pick_command_topic(path: Path, topics: dict[str, str], want: str = "") -> st
 def _ros2_messages(path: Path, wanted: set[str] | None) -> Iterator[tuple[str, str, int, bytes, str]]:
     """``(topic, message type, log time ns, bytes, message definition)`` of the ``wanted`` topics
     (None: every one)."""
+    from ..mcap_io import schema_name
     from .ros2 import open_ros2_file
 
     files, compression = ros2_storage(path)
@@ -127,8 +128,7 @@ def _ros2_messages(path: Path, wanted: set[str] | None) -> Iterator[tuple[str, s
         with open_ros2_file(f, compression) as reader:
             info = reader.info
             for ch, log_t, data in reader.messages(wanted):
-                schema = info.schemas.get(ch.schema_id)
-                yield ch.topic, normalize_msgtype(schema.name if schema is not None else ""), log_t, bytes(data), ""
+                yield ch.topic, normalize_msgtype(schema_name(info.schemas, ch)), log_t, bytes(data), ""
 
 
 def _ros1_messages(path: Path, wanted: set[str] | None) -> Iterator[tuple[str, str, int, bytes, str]]:

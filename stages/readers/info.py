@@ -54,14 +54,13 @@ def _walked(what: str, why: str) -> str:
 
 def _mcap(path: Path, tally: _Tally) -> None:
     """An MCAP file: its summary's statistics, else a walk."""
-    from ..mcap_io import McapReader, mcap_summary
+    from ..mcap_io import McapReader, mcap_summary, schema_name
 
     summary = mcap_summary(path)
     st = summary.statistics if summary is not None else None
     if summary is not None and st is not None and summary.channels:
         for cid, ch in summary.channels.items():
-            schema = summary.schemas.get(ch.schema_id)
-            tally.add(ch.topic, normalize_msgtype(schema.name) if schema is not None else "",
+            tally.add(ch.topic, normalize_msgtype(schema_name(summary.schemas, ch)),
                       int(st.channel_message_counts.get(cid, 0)))
         if st.message_count:
             tally.span(int(st.message_start_time), int(st.message_end_time))
@@ -73,8 +72,7 @@ def _mcap(path: Path, tally: _Tally) -> None:
         counts[ch.id] += 1
         tally.span(t, t)
     for cid, ch in r.info.channels.items():
-        schema = r.info.schemas.get(ch.schema_id)
-        tally.add(ch.topic, normalize_msgtype(schema.name) if schema is not None else "", counts[cid])
+        tally.add(ch.topic, normalize_msgtype(schema_name(r.info.schemas, ch)), counts[cid])
     tally.sources.append(_walked("messages", r.info.problem if r.info.truncated else "no summary"))
 
 

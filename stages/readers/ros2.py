@@ -30,7 +30,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..ingest import IngestParams, IngestReport
-from ..mcap_io import McapReader, mcap_summary
+from ..mcap_io import McapReader, mcap_summary, schema_name
 from . import POSE, SCAN, TF, TF_STATIC, RosSession, ros2_storage, rosbag2_metadata_topics
 from .db3 import Db3Reader, db3_topics, is_db3
 from .tf import yaw_of
@@ -305,8 +305,7 @@ def mcap_topics(path: Path) -> dict[str, tuple[str, str]] | None:
     summary = mcap_summary(path)
     if summary is None or not summary.channels:
         return None
-    return {c.topic: (summary.schemas[c.schema_id].name if c.schema_id in summary.schemas else "",
-                      c.message_encoding) for c in summary.channels.values()}
+    return {c.topic: (schema_name(summary.schemas, c), c.message_encoding) for c in summary.channels.values()}
 
 
 def declared_topics(path: Path, storage: tuple[list[Path], tuple[str, str]] | None = None
@@ -364,9 +363,7 @@ def read_ros2(path: str | Path, params: IngestParams, report: IngestReport) -> I
             for ch, log_t, data in reader.messages():
                 role = roles.get(ch.id)
                 if role is None:
-                    schema = info.schemas.get(ch.schema_id)
-                    name = schema.name if schema is not None else ""
-                    role = session.role(ch.topic, name) if ch.message_encoding == "cdr" else 0
+                    role = session.role(ch.topic, schema_name(info.schemas, ch)) if ch.message_encoding == "cdr" else 0
                     roles[ch.id] = role
                 if not role:
                     continue

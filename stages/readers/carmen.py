@@ -52,6 +52,12 @@ def stamp_ns(tok: bytes) -> int:
     return round(v * 1e9)
 
 
+def ipc_stamp(tokens: list[bytes]) -> int:
+    """A message line's ``ipc_timestamp`` in ns: every timed CARMEN line ends ``ipc_ts host logger_ts``,
+    so it is the third token from the end (``FLASER``'s ``8 + n``, ``ROBOTLASER1``'s ``n + m + 21``)."""
+    return stamp_ns(tokens[-3])
+
+
 class _LinePoses:
     """``ScanBatcher.base`` for poses given on each scan's own line: a queue in scan order (exact,
     even for two scans with the same stamp)."""
@@ -165,7 +171,7 @@ def read_carmen(path: str | Path, params: IngestParams, report: IngestReport) ->
                         raise ValueError(f"{w.decode()} with {n} readings needs {n + 11} fields, has {len(parts)}")
                     ranges = np.array(parts[2:2 + n], dtype=np.float64)
                     vals = [float(v) for v in parts[2 + n:8 + n]]
-                    t_ns = stamp_ns(parts[8 + n])
+                    t_ns = ipc_stamp(parts)
                     robot = tuple(vals[3:6]) if use == "odom" else tuple(vals[0:3])
                     a0, inc = -math.pi / 2, math.pi / n
                     mount = (offsets[w], 0.0, math.pi if w == b"RLASER" else 0.0)
@@ -186,7 +192,7 @@ def read_carmen(path: str | Path, params: IngestParams, report: IngestReport) ->
                         raise InputError(f"{p}: --pose odom: {w.decode()} lines carry no raw odometry (line "
                                          f"{lineno}); use corrected or static")
                     pose = tuple(float(v) for v in parts[o:o + 3])  # type: ignore[assignment]
-                    t_ns = stamp_ns(parts[o + 11])
+                    t_ns = ipc_stamp(parts)
                     if geom is None and math.isfinite(rmax) and rmax > 0:
                         sb.range_max = rmax
                 if static is not None:

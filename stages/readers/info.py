@@ -124,7 +124,7 @@ the logger's start, other lines, such as NEFF, no time at all)."""
 
 
 def _carmen(path: Path, tally: _Tally) -> None:
-    from .carmen import stamp_ns
+    from .carmen import ipc_stamp
 
     try:
         fh = open_text_log(path)
@@ -140,7 +140,7 @@ def _carmen(path: Path, tally: _Tally) -> None:
                 tally.add(tok[0].decode("ascii", "replace"), "", 1)
                 if tok[0] in _TIMED and len(tok) >= 4:
                     try:
-                        t = stamp_ns(tok[-3])
+                        t = ipc_stamp(tok)
                     except (ValueError, UnicodeDecodeError):
                         continue
                     tally.span(t, t)

@@ -19,6 +19,7 @@ from stages.artifacts import read_metadata
 from stages.errors import InputError, OpalError, ParameterError
 from stages.ingest import IngestParams, ingest, read_scans
 from stages.readers import detect_format
+from stages.readers.info import log_info
 from stages.readers.ros2 import laserscan_cdr, tfmessage_cdr
 from stages.readers.tf import TfTree, parse_pose_spec
 from tests.stages.ros_babbling import to_ros1 as _to_ros1
@@ -505,10 +506,13 @@ def test_carmen_robotlaser_and_errors(tmp_path: Path):
     rl = "ROBOTLASER1 0 -1.5 3.0 0.75 8.0 0.01 0 5 1 2 3 9 4 0 4.0 5.0 1.0 3.9 5.0 1.0 0 0 0 0 0 %s host %s"
     log = tmp_path / "r.log.gz"
     with gzip.open(log, "wt") as fh:
-        fh.write("\n".join([rl % ("5.0", "5.0"), rl % ("5.5", "5.5")]) + "\n")
+        fh.write("\n".join([rl % ("5.0", "7.0"), rl % ("5.5", "7.5")]) + "\n")
     rep = ingest(log, tmp_path / "o.parquet")
     t = read_scans(tmp_path / "o.parquet")
     assert rep.scan_topic == "ROBOTLASER1" and rep.scans == 2 and t["range_max"][0].as_py() == 8.0
+    assert t["time_ns"].to_pylist() == [5_000_000_000, 5_500_000_000]  # ipc_ts, not logger_ts or a pose field
+    info = log_info(log)  # opal inspect's line walk finds the same ipc_ts
+    assert (info["start_ns"], info["end_ns"]) == (5_000_000_000, 5_500_000_000)
     assert _poses(t)[0] == pytest.approx([4.0, 5.0, 1.0])
     assert t["angle_min"][0].as_py() == -1.5 and t["angle_increment"][0].as_py() == 0.75
     assert np.isinf(_ranges(t)[0][3])  # 9 m > the 8 m maximum

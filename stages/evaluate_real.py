@@ -62,7 +62,7 @@ from .errors import InputError
 from .evaluate import section
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = REPO / ".." / "shared" / "data" / "real"
+DEFAULT_DATA = REPO.parent / "shared" / "data" / "real"
 GATE_M = 0.5
 LEG_PAIRING_M = 0.8
 """m: two annotated legs of one scan belong to one person when nearer than this (single linkage).

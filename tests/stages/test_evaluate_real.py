@@ -23,6 +23,11 @@ def test_section_registered() -> None:
     assert SECTIONS["real"] is er.evaluate_real
 
 
+def test_the_default_data_folder_is_written_without_dot_dot() -> None:
+    # the report and results.json name it: the repository's sibling `shared`, not `REPO/../shared`
+    assert ".." not in DATA.parts and DATA.parent.parent.parent == er.REPO.parent
+
+
 def test_match_scans_by_ranges_small() -> None:
     seq = [np.array([1.0, 2.0], np.float32), np.array([1.0, np.inf], np.float32), np.array([3.0, 3.0], np.float32)]
     ann = [np.array([3.0, 3.0], np.float32), np.array([1.0, np.inf], np.float32), np.array([9.0, 9.0], np.float32)]

@@ -175,29 +175,60 @@ def _d_prime_of(M: FloatArray, sizes_cols: NDArray[np.int64]) -> float:
     return float(M[:, cols].min(axis=1).mean())
 
 
+class DPrimeWork:
+    """The arrays :func:`d_prime_points` fills, kept for the many evaluations of one alignment (the
+    same V sizes, the same W): a fresh megabyte-sized array per evaluation costs page faults, most of
+    all where freed memory goes straight back to the system (Dask's workers run with
+    ``MALLOC_TRIM_THRESHOLD_=65536``: there the alignment took twice as long)."""
+
+    def __init__(self, n_points: int, sizes_v: NDArray[np.int64], snap_w: NDArray[np.int64], n_w: int) -> None:
+        self.cost = np.empty((n_points, n_w))                   # per V point, its least cost per W snapshot
+        self.ne = sizes_v > 0
+        self.starts = np.r_[0, np.cumsum(sizes_v)[:-1]][self.ne]
+        self.sizes = sizes_v[self.ne][:, None].astype(np.float64)
+        self.sums = np.empty((len(self.starts), n_w))
+        self.per = np.zeros((len(sizes_v), n_w))               # d_D(v_a, w_b); an empty v_a: 0
+        self.has = np.bincount(snap_w, minlength=n_w) > 0       # the W snapshots with points
+        self._flat = np.empty(0, dtype=np.int64)
+        self._snap = np.empty(0, dtype=np.int64)
+        self._cost = np.empty(0)
+
+    def pair_arrays(self, n: int) -> tuple[NDArray[np.int64], NDArray[np.int64], FloatArray]:
+        """Room for ``n`` point pairs: their flat cell index, their W snapshot and their cost."""
+        if n > self._cost.size:
+            m = max(n, 2 * self._cost.size)
+            self._flat, self._snap, self._cost = np.empty(m, np.int64), np.empty(m, np.int64), np.empty(m)
+        return self._flat[:n], self._snap[:n], self._cost[:n]
+
+
 def d_prime_points(pts_v: FloatArray, sizes_v: NDArray[np.int64], tree_w: cKDTree, snap_w: NDArray[np.int64],
-                   n_w: int, epsilon: float) -> float:
+                   n_w: int, epsilon: float, work: DPrimeWork | None = None) -> float:
     """d'(V, W) from V's points (N, 2) with its snapshot sizes (|V|,), a KD-tree over W's points
     and the snapshot (0 … n_w − 1) of each: the same value as :func:`d_prime`, from the point
     pairs closer than ε only (a sparse distance matrix), which is what the alignment's many
-    evaluations need."""
+    evaluations need (``work``: their arrays, made for these sizes; None: made here)."""
     if len(sizes_v) == 0:
         return 0.0
     if tree_w.n == 0:
         return 1.0
-    cost = np.ones((len(pts_v), n_w))
+    w = work if work is not None else DPrimeWork(len(pts_v), sizes_v, snap_w, n_w)
+    cost = w.cost
+    cost.fill(1.0)
     if len(pts_v):
         pairs = cKDTree(pts_v).sparse_distance_matrix(tree_w, epsilon, output_type="ndarray")
         if len(pairs):
             # on the flat index: numpy's fast path for ufunc.at is one 1-D index (~6x the 2-D one)
-            np.minimum.at(cost.reshape(-1), pairs["i"] * n_w + snap_w[pairs["j"]], pairs["v"] / epsilon)
-    ne = sizes_v > 0
-    per = np.zeros((len(sizes_v), n_w))   # d_D(v_a, w_b); an empty v_a: 0
-    if ne.any():
-        starts = np.r_[0, np.cumsum(sizes_v)[:-1]][ne]
-        per[ne] = np.add.reduceat(cost, starts, axis=0) / sizes_v[ne][:, None]
-    has = np.bincount(snap_w, minlength=n_w) > 0
-    return float(per[:, has].min(axis=1).mean())
+            flat, snap, c = w.pair_arrays(len(pairs))
+            np.multiply(pairs["i"], n_w, out=flat)
+            np.take(snap_w, pairs["j"], out=snap)
+            np.add(flat, snap, out=flat)
+            np.divide(pairs["v"], epsilon, out=c)
+            np.minimum.at(cost.reshape(-1), flat, c)
+    if w.ne.any():
+        np.add.reduceat(cost, w.starts, axis=0, out=w.sums)
+        np.divide(w.sums, w.sizes, out=w.sums)
+        w.per[w.ne] = w.sums
+    return float(np.minimum.reduce(w.per, axis=1, where=w.has, initial=np.inf).mean())
 
 
 def d_prime(V: Image, W: Image, epsilon: float) -> float:
@@ -273,11 +304,12 @@ def align_partial(V: Image, W: Image, params: ShapeParams) -> tuple[float, float
 
     sizes_v = np.array([len(v) for v in Vp], dtype=np.int64)
     _, w_snap, _ = _flat(W)
+    work = DPrimeWork(len(src_all), sizes_v, w_snap, len(nw))
 
     def cost(x: FloatArray) -> float:
         c, s = math.cos(x[0]), math.sin(x[0])
         R = np.array([[c, -s], [s, c]])
-        return d_prime_points(src_all @ R.T + x[1:], sizes_v, tree, w_snap, len(nw), eps)
+        return d_prime_points(src_all @ R.T + x[1:], sizes_v, tree, w_snap, len(nw), eps, work)
 
     # ICP minimises squared distances; d' itself is then polished from the best start
     scored = sorted(((cost(x), i) for i, x in enumerate(starts)))

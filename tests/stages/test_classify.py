@@ -329,3 +329,26 @@ def test_sparse_d_prime_equals_the_dense_one():
         pv, _, sv = _flat(V)
         pw, snw, nw = _flat(W)
         assert d_prime_points(pv, sv, cKDTree(pw), snw, len(nw), eps) == pytest.approx(d_prime(V, W, eps), abs=1e-12)
+
+
+def test_d_prime_points_reusing_its_arrays_gives_each_pose_its_own_value():
+    """align_partial's evaluations share one DPrimeWork: nothing of one pose's pairs may stay for the next,
+    whether the next has more pairs (the arrays grow), fewer, or none."""
+    from scipy.spatial import cKDTree
+
+    from stages.classify import DPrimeWork, _flat, d_prime_points
+
+    rng = np.random.default_rng(5)
+    V = [rng.normal(size=(n, 2)) * 0.2 for n in (12, 0, 30, 7)]
+    W = [rng.normal(size=(n, 2)) * 0.2 for n in (20, 9, 0, 15)]
+    pv, _, sv = _flat(V)
+    pw, snw, nw = _flat(W)
+    tree, eps = cKDTree(pw), 0.05
+    work = DPrimeWork(len(pv), sv, snw, len(nw))
+    for shift in (0.0, 0.3, 5.0, 0.02, 0.0, 1.0):   # the far shift (5 m) has no pair within ε
+        moved = pv + shift
+        fresh = d_prime_points(moved, sv, tree, snw, len(nw), eps)
+        assert d_prime_points(moved, sv, tree, snw, len(nw), eps, work) == fresh
+        assert 0.0 < fresh <= 1.0
+    # no pair: V's three snapshots with points are wholly unexplained (1), its empty one costs 0
+    assert d_prime_points(pv + 5.0, sv, tree, snw, len(nw), eps, work) == 0.75

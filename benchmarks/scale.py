@@ -9,12 +9,17 @@ class set over all logs) into a fresh folder each time:
 * ``serial``: one worker, in this process;
 * ``pool``: a local process pool of ``--workers``;
 * ``dask``: a ``distributed.LocalCluster`` of ``--workers`` single-threaded worker processes
-  (started before the clock; a real cluster is started once and reused too).
+  (started before the clock; a real cluster is started once and reused too), as Dask starts them;
+* ``dask_untrimmed``: the same, its nanny not setting ``MALLOC_TRIM_THRESHOLD_`` in the workers'
+  environment (``distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_: null``, as the README
+  advises for opal's workers). Dask's default, 65536, hands freed memory straight back to the system,
+  so every large numpy temporary is page-faulted afresh; opal's classify step then takes about twice as
+  long, and it is the class-set chain that runs after the logs.
 
-Each configuration runs ``--repeats`` times, interleaved (serial, pool, dask, serial, ...) so a
-change in the machine's load hits all three alike; the medians are printed with the speed-up
-serial / pool and the ratio dask / pool, and the run's total CPU seconds. The artifacts of the
-three are checked to be identical (:func:`stages.pipeline.folder_digests`). A final re-run on
+Each configuration runs ``--repeats`` times, interleaved (serial, pool, dask, dask_untrimmed, serial, ...) so a
+change in the machine's load hits them all alike; the medians are printed with the speed-up
+serial / pool and the ratios dask / pool, and the run's total CPU seconds. The artifacts of the
+four are checked to be identical (:func:`stages.pipeline.folder_digests`). A final re-run on
 the finished folder measures the no-work time of a cached run. Targets (issue 9): speed-up
 ≥ 1.7× on 2 workers, Dask within 15 % of the pool, a cached re-run under 2 s.
 """
@@ -35,6 +40,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+#: the Dask setting that keeps the nanny from setting MALLOC_TRIM_THRESHOLD_ for its workers
+UNTRIMMED = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
+
 
 def _simulate(folder: Path, n: int, duration: float | None) -> None:
     from simulator.scenario import simulate
@@ -43,6 +51,11 @@ def _simulate(folder: Path, n: int, duration: float | None) -> None:
         p = folder / f"discovery_{seed}.mcap"
         if not p.exists():
             simulate("discovery", seed, p, duration=duration)
+
+
+def _trim_threshold() -> str | None:
+    """(run on a worker) its MALLOC_TRIM_THRESHOLD_, None when unset."""
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_")
 
 
 def _children_cpu() -> float:
@@ -60,7 +73,8 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     a = ap.parse_args()
 
-    from distributed import LocalCluster
+    import dask
+    from distributed import Client, LocalCluster
 
     from stages.pipeline import folder_digests, load_run_params, run_pipeline
 
@@ -69,15 +83,32 @@ def main() -> None:
     logs.mkdir(parents=True, exist_ok=True)
     _simulate(logs, a.logs, a.duration)
     params = load_run_params()
-    times: dict[str, list[float]] = {"serial": [], "pool": [], "dask": []}
+    times: dict[str, list[float]] = {"serial": [], "pool": [], "dask": [], "dask_untrimmed": []}
     cpu: dict[str, list[float]] = {k: [] for k in times}
     digests: dict[str, dict[str, str]] = {}
-    with LocalCluster(n_workers=a.workers, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
+
+    def cluster() -> LocalCluster:
+        return LocalCluster(n_workers=a.workers, threads_per_worker=1, processes=True, dashboard_address=":0")
+
+    # A nanny writes its pre-spawn variables into this process's environment before it spawns a worker,
+    # and a later nanny's children, and the pool's, inherit them: so the untrimmed cluster starts first,
+    # and this process's environment is put back once both are up (the pool runs as `opal run` would).
+    before = dict(os.environ)
+    with dask.config.set({UNTRIMMED: None}):
+        untrimmed = cluster()
+    dflt = cluster()
+    os.environ.clear()
+    os.environ.update(before)
+    with untrimmed, dflt:
+        for name, cl in (("dask", dflt), ("dask_untrimmed", untrimmed)):
+            with Client(cl) as c:
+                seen = sorted({str(v) for v in c.run(_trim_threshold).values()})
+            print(f"  {name}: the workers' MALLOC_TRIM_THRESHOLD_ is {', '.join(seen)}", flush=True)
         for rep in range(a.repeats):
             for how in times:
                 out = tmp / f"{how}-{rep}"
-                kw = {"serial": {}, "pool": {"workers": a.workers},
-                      "dask": {"scheduler": cluster.scheduler_address}}[how]
+                kw = {"serial": {}, "pool": {"workers": a.workers}, "dask": {"scheduler": dflt.scheduler_address},
+                      "dask_untrimmed": {"scheduler": untrimmed.scheduler_address}}[how]
                 c0 = _children_cpu()
                 t0 = time.perf_counter()
                 res = run_pipeline([logs], out, params, **kw)
@@ -86,7 +117,7 @@ def main() -> None:
                 if res.failed:
                     raise SystemExit(f"{how}: {[r.error for r in res.failed]}")
                 digests.setdefault(how, folder_digests(out))
-                print(f"  {how:<6} run {rep + 1}: {times[how][-1]:6.1f} s", flush=True)
+                print(f"  {how:<14} run {rep + 1}: {times[how][-1]:6.1f} s", flush=True)
                 if rep < a.repeats - 1:
                     shutil.rmtree(out)
     # a cached re-run, through the command line as a user runs it
@@ -96,18 +127,21 @@ def main() -> None:
                    check=True, capture_output=True, cwd=ROOT)
     cached = time.perf_counter() - t0
     med = {k: statistics.median(v) for k, v in times.items()}
-    same = digests["serial"] == digests["pool"] == digests["dask"]
+    same = all(digests[k] == digests["serial"] for k in times)
     fig = {"logs": a.logs, "workers": a.workers, "repeats": a.repeats, "cpus": os.cpu_count(),
            "serial_s": med["serial"], "pool_s": med["pool"], "dask_s": med["dask"],
-           "speedup_pool": med["serial"] / med["pool"], "dask_over_pool": med["dask"] / med["pool"],
+           "dask_untrimmed_s": med["dask_untrimmed"], "speedup_pool": med["serial"] / med["pool"],
+           "dask_over_pool": med["dask"] / med["pool"], "dask_untrimmed_over_pool": med["dask_untrimmed"] / med["pool"],
            "identical_artifacts": same, "artifacts": len(digests["serial"]), "cached_rerun_s": cached}
     print(f"{a.logs} discovery logs, {a.workers} workers, medians of {a.repeats} (interleaved):")
     print(f"  serial (1 worker)        {med['serial']:7.1f} s")
     print(f"  process pool ({a.workers})         {med['pool']:7.1f} s   speed-up {fig['speedup_pool']:.2f}x "
           "(target >= 1.7x)")
     print(f"  Dask LocalCluster ({a.workers})    {med['dask']:7.1f} s   {fig['dask_over_pool']:.2f} of the pool "
-          "(target <= 1.15)")
-    print(f"  artifacts identical across the three: {same} ({fig['artifacts']} artifacts)")
+          "(target <= 1.15; Dask's worker environment)")
+    print(f"  the same, untrimmed      {med['dask_untrimmed']:7.1f} s   {fig['dask_untrimmed_over_pool']:.2f} of the "
+          "pool (target <= 1.15; no MALLOC_TRIM_THRESHOLD_, as the README advises)")
+    print(f"  artifacts identical across the four: {same} ({fig['artifacts']} artifacts)")
     print(f"  cached re-run through `opal run`: {cached:.2f} s (target < 2 s)")
     if a.json:
         a.json.write_text(json.dumps(fig, indent=1) + "\n")

@@ -60,6 +60,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import os
 import shutil
 import time
 import warnings
@@ -821,6 +822,26 @@ def _connect(address: str) -> Any:
         raise InputError(f"cannot reach the Dask scheduler at {address} within 10 s ({err})") from None
 
 
+TRIM_VARIABLE = "MALLOC_TRIM_THRESHOLD_"
+"""glibc's trim threshold, which a Dask nanny sets for its workers (65536 by default): freed memory goes
+back to the system at once, and every large array is page-faulted in afresh (see the README, ``opal run``)."""
+
+
+def worker_trim_threshold() -> str | None:
+    """(run on a Dask worker) its :data:`TRIM_VARIABLE`, None when unset."""
+    return os.environ.get(TRIM_VARIABLE)
+
+
+def warn_if_trimmed(client: Any) -> None:
+    """Warn once when the cluster's workers run with :data:`TRIM_VARIABLE` set: opal's classify step
+    takes about 2.4 times as long there, and the class-set chain with it."""
+    seen = sorted({v for v in client.run(worker_trim_threshold).values() if v is not None})
+    if seen:
+        warnings.warn(f"the Dask workers run with {TRIM_VARIABLE}={', '.join(seen)} (a nanny's default), under "
+                      "which opal's classify step takes about 2.4 times as long; the README (opal run, "
+                      "\"Dask's workers and memory\") gives the setting that unsets it", stacklevel=2)
+
+
 def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams | None = None, *,
                  workers: int = 1, scheduler: str | None = None, force: bool = False, distances: bool = False,
                  on_log: Callable[[LogResult], None] | None = None,
@@ -840,6 +861,8 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
     folders = log_folders(logs, out)
     client = _connect(scheduler) if scheduler else None
     try:
+        if client is not None:
+            warn_if_trimmed(client)
         results, fleet = _execute(logs, folders, out, params, force, workers, client, distances,
                                   on_log or (lambda r: None), on_fleet or (lambda s, m: None), on_stage, lend_idle)
     finally:

@@ -6,6 +6,7 @@ import shutil
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -197,8 +198,26 @@ def test_process_pool_and_local_cluster_give_identical_artifacts(done: Path, log
     assert not pool.failed and pl.folder_digests(tmp_path / "pool") == ref
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=":0") as cluster:
-        rep = pl.run_pipeline([logs], tmp_path / "dask", scheduler=cluster.scheduler_address, distances=True)
+        with pytest.warns(UserWarning, match=r"Dask workers run with MALLOC_TRIM_THRESHOLD_=65536 \(a nanny's"):
+            rep = pl.run_pipeline([logs], tmp_path / "dask", scheduler=cluster.scheduler_address, distances=True)
     assert not rep.failed and pl.folder_digests(tmp_path / "dask") == ref
+
+
+def test_the_trim_warning_names_what_the_workers_have_and_is_silent_when_none_has_it():
+    class Cluster:      # Client.run's answer: worker address -> the function's value there
+        def __init__(self, values: list[str | None]) -> None:
+            self.values = values
+
+        def run(self, fn):
+            assert fn is pl.worker_trim_threshold
+            return {f"tcp://w{i}": v for i, v in enumerate(self.values)}
+
+    with pytest.warns(UserWarning, match=r"MALLOC_TRIM_THRESHOLD_=0, 65536 \(a nanny's default\)"):
+        pl.warn_if_trimmed(Cluster(["65536", None, "0", "65536"]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        pl.warn_if_trimmed(Cluster([None, None]))
+        pl.warn_if_trimmed(Cluster([]))
 
 
 def test_outputs_not_made_by_the_pipeline_are_not_overwritten(logs: Path, tmp_path: Path):

@@ -40,8 +40,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from stages.pipeline import TRIM_VARIABLE, worker_trim_threshold  # noqa: E402  (after the path insert)
+
 #: the Dask setting that keeps the nanny from setting MALLOC_TRIM_THRESHOLD_ for its workers
-UNTRIMMED = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
+UNTRIMMED = f"distributed.nanny.pre-spawn-environ.{TRIM_VARIABLE}"
 
 
 def _simulate(folder: Path, n: int, duration: float | None) -> None:
@@ -51,11 +53,6 @@ def _simulate(folder: Path, n: int, duration: float | None) -> None:
         p = folder / f"discovery_{seed}.mcap"
         if not p.exists():
             simulate("discovery", seed, p, duration=duration)
-
-
-def _trim_threshold() -> str | None:
-    """(run on a worker) its MALLOC_TRIM_THRESHOLD_, None when unset."""
-    return os.environ.get("MALLOC_TRIM_THRESHOLD_")
 
 
 def _children_cpu() -> float:
@@ -102,7 +99,7 @@ def main() -> None:
     with untrimmed, dflt:
         for name, cl in (("dask", dflt), ("dask_untrimmed", untrimmed)):
             with Client(cl) as c:
-                seen = sorted({str(v) for v in c.run(_trim_threshold).values()})
+                seen = sorted({str(v) for v in c.run(worker_trim_threshold).values()})
             print(f"  {name}: the workers' MALLOC_TRIM_THRESHOLD_ is {', '.join(seen)}", flush=True)
         for rep in range(a.repeats):
             for how in times:

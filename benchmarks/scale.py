@@ -11,10 +11,11 @@ class set over all logs) into a fresh folder each time:
 * ``dask``: a ``distributed.LocalCluster`` of ``--workers`` single-threaded worker processes
   (started before the clock; a real cluster is started once and reused too), as Dask starts them;
 * ``dask_untrimmed``: the same, its nanny not setting ``MALLOC_TRIM_THRESHOLD_`` in the workers'
-  environment (``distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_: null``, as the README
-  advises for opal's workers). Dask's default, 65536, hands freed memory straight back to the system,
-  so every large numpy temporary is page-faulted afresh; opal's classify step then takes about twice as
-  long, and it is the class-set chain that runs after the logs.
+  environment (``distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_: null``). Dask's default,
+  65536, fixes glibc's malloc thresholds, so every large numpy temporary is page-faulted in afresh;
+  opal's stages lift them while they run (:mod:`stages.heap`), and this configuration is the control
+  that shows what remains of the setting's cost (before they did, classify took 2.4 times as long
+  there, and the Dask run 1.39-1.49 times the pool's).
 
 Each configuration runs ``--repeats`` times, interleaved (serial, pool, dask, dask_untrimmed, serial, ...) so a
 change in the machine's load hits them all alike; the medians are printed with the speed-up
@@ -40,10 +41,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from stages.pipeline import TRIM_VARIABLE, worker_trim_threshold  # noqa: E402  (after the path insert)
+from stages.heap import fixed_thresholds, lifts_here  # noqa: E402  (after the path insert)
 
 #: the Dask setting that keeps the nanny from setting MALLOC_TRIM_THRESHOLD_ for its workers
-UNTRIMMED = f"distributed.nanny.pre-spawn-environ.{TRIM_VARIABLE}"
+UNTRIMMED = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
 
 
 def _simulate(folder: Path, n: int, duration: float | None) -> None:
@@ -99,8 +100,10 @@ def main() -> None:
     with untrimmed, dflt:
         for name, cl in (("dask", dflt), ("dask_untrimmed", untrimmed)):
             with Client(cl) as c:
-                seen = sorted({str(v) for v in c.run(worker_trim_threshold).values()})
-            print(f"  {name}: the workers' MALLOC_TRIM_THRESHOLD_ is {', '.join(seen)}", flush=True)
+                seen = sorted({str(v) for v in c.run(fixed_thresholds).values()})
+                lifted = sorted({str(v) for v in c.run(lifts_here).values()})
+            print(f"  {name}: the workers' fixed malloc thresholds: {', '.join(seen)}; opal's stages lift them: "
+                  f"{', '.join(lifted)}", flush=True)
         for rep in range(a.repeats):
             for how in times:
                 out = tmp / f"{how}-{rep}"
@@ -135,9 +138,9 @@ def main() -> None:
     print(f"  process pool ({a.workers})         {med['pool']:7.1f} s   speed-up {fig['speedup_pool']:.2f}x "
           "(target >= 1.7x)")
     print(f"  Dask LocalCluster ({a.workers})    {med['dask']:7.1f} s   {fig['dask_over_pool']:.2f} of the pool "
-          "(target <= 1.15; Dask's worker environment)")
+          "(target <= 1.15; as Dask starts it)")
     print(f"  the same, untrimmed      {med['dask_untrimmed']:7.1f} s   {fig['dask_untrimmed_over_pool']:.2f} of the "
-          "pool (target <= 1.15; no MALLOC_TRIM_THRESHOLD_, as the README advises)")
+          "pool (no MALLOC_TRIM_THRESHOLD_: the control)")
     print(f"  artifacts identical across the four: {same} ({fig['artifacts']} artifacts)")
     print(f"  cached re-run through `opal run`: {cached:.2f} s (target < 2 s)")
     if a.json:

@@ -179,7 +179,8 @@ class DPrimeWork:
     """The arrays :func:`d_prime_points` fills, kept for the many evaluations of one alignment (the
     same V sizes, the same W): a fresh megabyte-sized array per evaluation costs page faults, most of
     all where freed memory goes straight back to the system (Dask's workers run with
-    ``MALLOC_TRIM_THRESHOLD_=65536``: there the alignment took twice as long)."""
+    ``MALLOC_TRIM_THRESHOLD_=65536``: there the alignment took twice as long, before the pipeline
+    lifted glibc's thresholds around each stage, :mod:`stages.heap`)."""
 
     def __init__(self, n_points: int, sizes_v: NDArray[np.int64], snap_w: NDArray[np.int64], n_w: int) -> None:
         self.cost = np.empty((n_points, n_w))                   # per V point, its least cost per W snapshot

@@ -60,7 +60,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import os
 import shutil
 import time
 import warnings
@@ -71,6 +70,7 @@ from typing import Any
 
 from .artifacts import ARTIFACTS as DECLARED_TABLES, OPAL_VERSION, artifact_file, atomic_path, make_folder
 from .errors import InputError, OpalError, OutputError, ParameterError
+from .heap import reusable_heap
 from .params import from_dict, load_toml, to_dict
 from .workers import log_pool, spare_workers, spawn_pool
 
@@ -611,7 +611,7 @@ def _run_step(st: StepPlan, log: Path, folder: Path, params: RunParams, force: b
     Returns its seconds (those its manifest records); raises what the stage raises."""
     s = stage(st.stage)
     outs = [folder / FILES[o] for o in s.outputs]
-    with _claimed(folder, s.name, st.key, outs, force) as timing:
+    with _claimed(folder, s.name, st.key, outs, force) as timing, reusable_heap():
         if on_stage is not None:
             on_stage(str(folder), s.name)
         with warnings.catch_warnings(record=True) as caught:
@@ -711,7 +711,7 @@ def run_classify_step(folder: str | Path, prev_classes: str | Path | None, key: 
     folder = Path(folder)
     outs = [folder / FILES["classes"], folder / FILES["assignments"]]
     if force or rerun or cache_state(folder, "classify", key, outs) != "cached":
-        with _claimed(folder, "classify", key, outs, force):
+        with _claimed(folder, "classify", key, outs, force), reusable_heap():
             # a class founded here names the log's folder, not its path: the same wherever DIR is
             classify(folder, params["shapes"], classes_file=prev_classes, force=True, origin=folder.name)
     return str(outs[0])
@@ -735,7 +735,7 @@ def run_learn_actions(folders: Sequence[str | Path], logs: Sequence[str | Path],
     dest = out / FILES["actions"]
     if not force and cache_state(out, "learn-actions", key, [dest]) == "cached":
         return str(dest)
-    with _claimed(out, "learn-actions", key, [dest], force):
+    with _claimed(out, "learn-actions", key, [dest], force), reusable_heap():
         learn_from_percepts([Path(f) / FILES["percepts"] for f in folders], [Path(g) for g in logs], dest,
                             params["actions"], force=True)
     return str(dest)
@@ -822,26 +822,6 @@ def _connect(address: str) -> Any:
         raise InputError(f"cannot reach the Dask scheduler at {address} within 10 s ({err})") from None
 
 
-TRIM_VARIABLE = "MALLOC_TRIM_THRESHOLD_"
-"""glibc's trim threshold, which a Dask nanny sets for its workers (65536 by default): freed memory goes
-back to the system at once, and every large array is page-faulted in afresh (see the README, ``opal run``)."""
-
-
-def worker_trim_threshold() -> str | None:
-    """(run on a Dask worker) its :data:`TRIM_VARIABLE`, None when unset."""
-    return os.environ.get(TRIM_VARIABLE)
-
-
-def warn_if_trimmed(client: Any) -> None:
-    """Warn once when the cluster's workers run with :data:`TRIM_VARIABLE` set: opal's classify step
-    takes about 2.4 times as long there, and the class-set chain with it."""
-    seen = sorted({v for v in client.run(worker_trim_threshold).values() if v is not None})
-    if seen:
-        warnings.warn(f"the Dask workers run with {TRIM_VARIABLE}={', '.join(seen)} (a nanny's default), under "
-                      "which opal's classify step takes about 2.4 times as long; the README (opal run, "
-                      "\"Dask's workers and memory\") gives the setting that unsets it", stacklevel=2)
-
-
 def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams | None = None, *,
                  workers: int = 1, scheduler: str | None = None, force: bool = False, distances: bool = False,
                  on_log: Callable[[LogResult], None] | None = None,
@@ -861,8 +841,6 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
     folders = log_folders(logs, out)
     client = _connect(scheduler) if scheduler else None
     try:
-        if client is not None:
-            warn_if_trimmed(client)
         results, fleet = _execute(logs, folders, out, params, force, workers, client, distances,
                                   on_log or (lambda r: None), on_fleet or (lambda s, m: None), on_stage, lend_idle)
     finally:
@@ -1043,7 +1021,8 @@ def distance_block(folders: Sequence[str], index: Sequence[tuple[int, int]], pai
     local = sorted({i for pr in pairs for i in pr})
     pos = {g: k for k, g in enumerate(local)}
     models = [loaded[index[g][0]][index[g][1]] for g in local]
-    D = distance_matrix(models, params["recognize"], pairs=[(pos[a], pos[b]) for a, b in pairs])
+    with reusable_heap():
+        D = distance_matrix(models, params["recognize"], pairs=[(pos[a], pos[b]) for a, b in pairs])
     return [float(D[pos[a], pos[b]]) for a, b in pairs]
 
 

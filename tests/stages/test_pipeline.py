@@ -2,19 +2,22 @@
 
 from __future__ import annotations
 
+import contextlib
+import math
 import shutil
 import subprocess
 import sys
 import time
-import warnings
 from pathlib import Path
 
+import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
 from opal_cli.main import app
 from stages import pipeline as pl
 from stages.errors import InputError, OutputError, ParameterError
+from stages.heap import lifts_here
 
 runner = CliRunner()
 
@@ -86,7 +89,6 @@ def test_complete_run_writes_every_artifact_and_rerun_does_nothing(done: Path, l
     assert (done / "b_babbling" / "percepts.parquet").exists()
     assert not (done / "a_discovery" / "percepts.parquet").exists()  # not a babbling log
     assert (done / "classes.parquet").exists() and (done / "actions.json").exists()
-    import pyarrow.parquet as pq
 
     models = sum(pq.read_metadata(done / f / "models.parquet").num_rows for f in ("a_discovery", "b_babbling"))
     dist = pq.read_table(done / "shape_distances.parquet")
@@ -135,6 +137,27 @@ def test_ros_only_filter_fields_do_not_count_in_a_simulated_logs_percepts_key(do
     assert rep.work_done == 0, _ran(rep)
     ran = _ran(pl.run_pipeline([logs], out, pl.load_run_params(overrides={"filters": {"step_s": 2.0}})))
     assert ran["b_babbling"] == {"percepts"} and ran["a_discovery"] == set()
+
+
+def test_every_stage_and_fleet_step_runs_with_a_reusable_heap(done: Path, logs: Path, tmp_path: Path,
+                                                              monkeypatch):
+    entered: list[int] = []
+
+    @contextlib.contextmanager
+    def counted():
+        entered.append(1)
+        yield True
+
+    monkeypatch.setattr(pl, "reusable_heap", counted)
+    out = _copy(done, tmp_path)
+    rep = pl.run_pipeline([logs], out, pl.load_run_params(overrides={"discovery": {"delta_T": 0.9}}),
+                          distances=True)
+    per_log = sum(len(r.ran) for r in rep.logs)
+    fleet = [n.split()[0] for n, s in rep.fleet if s == "ran"]
+    models = sum(pq.read_metadata(out / f / "models.parquet").num_rows for f in ("a_discovery", "b_babbling"))
+    blocks = math.ceil(models * (models - 1) // 2 / pl.DISTANCE_BLOCK)
+    assert per_log == 7 and fleet.count("classify") == 2 and "learn-actions" in fleet and "distances" in fleet
+    assert len(entered) == per_log + 2 + 1 + blocks  # "classes" only copies a file
 
 
 def test_an_interrupted_run_leaves_no_half_artifact_and_resumes(done: Path, logs: Path, tmp_path: Path,
@@ -198,26 +221,11 @@ def test_process_pool_and_local_cluster_give_identical_artifacts(done: Path, log
     assert not pool.failed and pl.folder_digests(tmp_path / "pool") == ref
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=":0") as cluster:
-        with pytest.warns(UserWarning, match=r"Dask workers run with MALLOC_TRIM_THRESHOLD_=65536 \(a nanny's"):
-            rep = pl.run_pipeline([logs], tmp_path / "dask", scheduler=cluster.scheduler_address, distances=True)
+        with distributed.Client(cluster) as client:
+            # a nanny's MALLOC_TRIM_THRESHOLD_ fixes glibc's thresholds there: the stages lift them (stages.heap)
+            assert set(client.run(lifts_here).values()) == {True}
+        rep = pl.run_pipeline([logs], tmp_path / "dask", scheduler=cluster.scheduler_address, distances=True)
     assert not rep.failed and pl.folder_digests(tmp_path / "dask") == ref
-
-
-def test_the_trim_warning_names_what_the_workers_have_and_is_silent_when_none_has_it():
-    class Cluster:      # Client.run's answer: worker address -> the function's value there
-        def __init__(self, values: list[str | None]) -> None:
-            self.values = values
-
-        def run(self, fn):
-            assert fn is pl.worker_trim_threshold
-            return {f"tcp://w{i}": v for i, v in enumerate(self.values)}
-
-    with pytest.warns(UserWarning, match=r"MALLOC_TRIM_THRESHOLD_=0, 65536 \(a nanny's default\)"):
-        pl.warn_if_trimmed(Cluster(["65536", None, "0", "65536"]))
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        pl.warn_if_trimmed(Cluster([None, None]))
-        pl.warn_if_trimmed(Cluster([]))
 
 
 def test_outputs_not_made_by_the_pipeline_are_not_overwritten(logs: Path, tmp_path: Path):

@@ -26,6 +26,7 @@ import os
 import sys
 import threading
 from collections.abc import Iterator, Mapping
+from pathlib import Path
 
 #: mallopt(3) parameter numbers (glibc's malloc.h)
 M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD, M_MMAP_MAX = -1, -2, -3, -4
@@ -42,11 +43,29 @@ FIXING_VARIABLES = {"MALLOC_TRIM_THRESHOLD_": "glibc.malloc.trim_threshold",
                     "MALLOC_MMAP_MAX_": "glibc.malloc.mmap_max"}
 
 
+def start_environment() -> Mapping[str, str]:
+    """The environment this process started with, which is what glibc read: ``/proc/self/environ``.
+    ``os.environ`` may have changed since (a Dask nanny writes ``MALLOC_TRIM_THRESHOLD_`` into the
+    environment of the process that starts it, whose own malloc never saw it); it stands in where
+    ``/proc`` is missing or holds no variable (a process title written over it)."""
+    try:
+        raw = Path("/proc/self/environ").read_bytes()
+    except OSError:
+        return os.environ
+    env = {}
+    for item in raw.split(b"\0"):
+        key, sep, value = item.partition(b"=")
+        if sep and key:
+            env[os.fsdecode(key)] = os.fsdecode(value)
+    return env or os.environ
+
+
 def fixed_thresholds(environ: Mapping[str, str] | None = None) -> dict[str, int] | None:
-    """The thresholds an environment fixes (``{"trim": bytes, "mmap": bytes}``, an unset one at
-    glibc's initial 128 KiB), or None when it fixes none and glibc adapts them itself. A tunable
-    in ``GLIBC_TUNABLES`` counts as its variable; the variable wins over it, as in glibc."""
-    env = os.environ if environ is None else environ
+    """The thresholds an environment (default: :func:`start_environment`) fixes (``{"trim": bytes,
+    "mmap": bytes}``, an unset one at glibc's initial 128 KiB), or None when it fixes none and glibc
+    adapts them itself. A tunable in ``GLIBC_TUNABLES`` counts as its variable; the variable wins
+    over it, as in glibc."""
+    env = start_environment() if environ is None else environ
     tunables: dict[str, str] = {}
     for item in env.get("GLIBC_TUNABLES", "").split(":"):
         name, _, value = item.partition("=")

@@ -52,7 +52,9 @@ Logs are independent until the fleet stages: with ``workers > 1`` they run in a 
 pool; with ``scheduler=ADDRESS`` on a Dask distributed cluster (per-log chains are
 ``client.map``-ed over the logs, the classify chain and action learning are Dask tasks that
 depend on them). The same functions run either way, so the artifacts are identical. A log that
-fails (unreadable, no laser topic...) is reported with its error; the others finish.
+fails (unreadable, no laser topic...) is reported with its error; the others finish. Every stage
+runs inside :func:`stages.heap.reusable_heap`: a Dask worker's environment fixes glibc's malloc
+thresholds, under which classification took 2.4 times as long.
 """
 
 from __future__ import annotations

@@ -92,6 +92,17 @@ def test_a_fixed_trim_threshold_faults_every_large_array_in_afresh_until_lifted(
 
 
 @glibc_only
+def test_a_variable_set_after_the_process_started_does_not_count():
+    # what a Dask nanny does to the process that starts a LocalCluster: that process's malloc never read it
+    code = ("import os; os.environ['MALLOC_TRIM_THRESHOLD_'] = '65536'\n"
+            "from stages.heap import fixed_thresholds, lifts_here; print(fixed_thresholds(), lifts_here())")
+    keep = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=keep, capture_output=True, text=True,
+                       timeout=60, check=True)
+    assert r.stdout.split() == ["None", "False"]
+
+
+@glibc_only
 def test_without_the_variable_nothing_changes_and_glibc_adapts_itself():
     pages = 40 * (1 << 21) // os.sysconf("SC_PAGE_SIZE")
     got = _probe({})

@@ -8,7 +8,8 @@ same megabyte-sized arrays soon reuses heap memory. Setting any of ``MALLOC_TRIM
 ``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TOP_PAD_`` or ``MALLOC_MMAP_MAX_`` (or their ``GLIBC_TUNABLES``)
 turns that adaptation off (mallopt(3)). A Dask nanny starts its workers with
 ``MALLOC_TRIM_THRESHOLD_=65536``, so there every array above 128 KiB is page-faulted in afresh: one
-classification against a class set took 2.4 times as long (1.48 million page faults against 32,000).
+classification against a class set took 7.8 s instead of 3.6 s (1.49 million minor page faults
+against 32,000; with the lift below, 3.5 s and 12,500).
 
 :func:`reusable_heap` sets, for as long as a stage runs, the thresholds glibc's own adaptation
 reaches (mmap 32 MiB, trim 64 MiB) and afterwards restores the ones the environment set and returns
@@ -78,7 +79,7 @@ def fixed_thresholds(environ: Mapping[str, str] | None = None) -> dict[str, int]
         try:
             found[var] = int(raw, 0)
         except ValueError:
-            found[var] = DEFAULT_THRESHOLD  # glibc ignores a value it cannot read; the variable still counts
+            found[var] = DEFAULT_THRESHOLD  # not a number: counted, at glibc's initial threshold
     if not found:
         return None
     return {"trim": found.get("MALLOC_TRIM_THRESHOLD_", DEFAULT_THRESHOLD),

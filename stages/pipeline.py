@@ -54,7 +54,7 @@ pool; with ``scheduler=ADDRESS`` on a Dask distributed cluster (per-log chains a
 depend on them). The same functions run either way, so the artifacts are identical. A log that
 fails (unreadable, no laser topic...) is reported with its error; the others finish. Every stage
 runs inside :func:`stages.heap.reusable_heap`: a Dask worker's environment fixes glibc's malloc
-thresholds, under which classification took 2.4 times as long.
+thresholds, under which classification took twice as long.
 """
 
 from __future__ import annotations

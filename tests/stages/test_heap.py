@@ -72,11 +72,15 @@ PROBE = textwrap.dedent("""
 """)
 
 
-def _probe(env: dict[str, str]) -> dict[str, int]:
+def _python(code: str, env: dict[str, str]) -> str:
+    """The output of ``code`` in a fresh interpreter started with ``env`` and no other malloc setting."""
     keep = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}
-    r = subprocess.run([sys.executable, "-c", PROBE], cwd=REPO, env={**keep, **env}, capture_output=True, text=True,
-                       timeout=60, check=True)
-    return json.loads(r.stdout)
+    return subprocess.run([sys.executable, "-c", code], cwd=REPO, env={**keep, **env}, capture_output=True, text=True,
+                          timeout=60, check=True).stdout
+
+
+def _probe(env: dict[str, str]) -> dict[str, int]:
+    return json.loads(_python(PROBE, env))
 
 
 @glibc_only
@@ -96,10 +100,7 @@ def test_a_variable_set_after_the_process_started_does_not_count():
     # what a Dask nanny does to the process that starts a LocalCluster: that process's malloc never read it
     code = ("import os; os.environ['MALLOC_TRIM_THRESHOLD_'] = '65536'\n"
             "from stages.heap import fixed_thresholds, lifts_here; print(fixed_thresholds(), lifts_here())")
-    keep = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}
-    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=keep, capture_output=True, text=True,
-                       timeout=60, check=True)
-    assert r.stdout.split() == ["None", "False"]
+    assert _python(code, {}).split() == ["None", "False"]
 
 
 @glibc_only

@@ -20,8 +20,9 @@ import typer
 from stages.artifacts import forget_made_folders, remove_made_folders
 from stages.errors import OpalError
 
+# Markdown, not Typer's default Rich markup: that takes "[ingest]" for a tag and keeps a docstring's line breaks
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
-                  help="opal: objects, shapes, classes and actions from 2D laser logs.")
+                  rich_markup_mode="markdown", help="opal: objects, shapes, classes and actions from 2D laser logs.")
 
 F = TypeVar("F", bound=Callable[..., Any])
 

@@ -24,7 +24,7 @@ def individuate(
                                       help="seconds between grids in the overlay"),
     figure_scan: int = typer.Option(None, "--figure-scan",
                                     help="also draw Fig. 4.1 for this scan (row of the scan table) into "
-                                         "OUT/fig_4_1_scan<N>.png"),
+                                         "`OUT/fig_4_1_scan<N>.png`"),
 ) -> None:
     """Classify every reading static or dynamic against the occupancy grid and cluster each scan's
     dynamic readings into object snapshots."""

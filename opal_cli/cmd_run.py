@@ -13,7 +13,7 @@ from .app import app, fail, handled, warn
 @handled
 def run(
     logs: list[Path] = typer.Argument(..., help="logs (any format `opal ingest` reads), or folders of logs"),
-    out: Path = typer.Option(..., "--out", "-o", help="output folder: DIR/<log name>/ per log, fleet results in DIR"),
+    out: Path = typer.Option(..., "--out", "-o", help="output folder: `DIR/<log name>/` per log, fleet results in DIR"),
     params: Path = typer.Option(None, "--params", help="TOML file: tables [ingest] [discovery] [shapes] "
                                                        "[structural] [filters] [actions]"),
     workers: int = typer.Option(1, "--workers", "-j", help="logs processed in parallel (local process pool)"),

@@ -198,3 +198,30 @@ def test_output_cut_short_by_its_reader_ends_quietly(tmp_path: Path):
     proc.wait(timeout=60)
     assert first.startswith(str(tmp_path / "t000.parquet").encode())
     assert err == b"" and proc.returncode == 141
+
+
+def _help_words(args: list[str]) -> str:
+    r = runner.invoke(app, [*args, "--help"], env={"COLUMNS": "300"})
+    assert r.exit_code == 0, r.output
+    return " ".join(r.output.translate(str.maketrans("│╭╮╰╯─", "      ")).split())
+
+
+def test_help_shows_every_word_of_each_help_text():
+    """Typer renders help as Markdown (ours): brackets such as ``[ingest]`` must not be taken for Rich
+    markup, nor ``<log name>`` for HTML, and a docstring's line breaks must not break its sentences."""
+    import re
+
+    import typer.main
+
+    group = typer.main.get_command(app)
+    for name, cmd in group.commands.items():
+        shown = _help_words([name])
+        for p in cmd.params:
+            for token in re.findall(r"\[[a-z_]+\]|<[^>]+>", getattr(p, "help", None) or ""):
+                assert token in shown, (name, p.name, token)
+    assert "TOML file: tables [ingest] [discovery] [shapes] [structural] [filters] [actions]" in _help_words(["run"])
+    assert "DIR/<log name>/ per log" in _help_words(["run"])
+    # the command list: each command's first paragraph as one flowing sentence
+    listing = _help_words([])
+    assert ("individuate Classify every reading static or dynamic against the occupancy grid and cluster each "
+            "scan's dynamic readings into object snapshots.") in listing

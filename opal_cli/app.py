@@ -24,6 +24,11 @@ from stages.errors import OpalError
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
                   rich_markup_mode="markdown", help="opal: objects, shapes, classes and actions from 2D laser logs.")
 
+#: the panels of `opal --help`: commands in the order of the work they do
+LOGS = "Logs"
+STAGES = "Stages, one at a time"
+RUNS = "The whole pipeline and the reproduction"
+
 F = TypeVar("F", bound=Callable[..., Any])
 
 

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import typer
 
-from .app import app, handled, warn
+from .app import STAGES, app, handled, warn
 
 
-@app.command("learn-actions")
+@app.command("learn-actions", rich_help_panel=STAGES)
 @handled
 def learn_actions_cmd(
     logs: list[Path] = typer.Argument(..., help="babbling logs (simulated MCAP, or ROS 1 / ROS 2 with velocity "

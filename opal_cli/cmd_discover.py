@@ -6,10 +6,10 @@ from pathlib import Path
 
 import typer
 
-from .app import app, handled, warn
+from .app import STAGES, app, handled, warn
 
 
-@app.command()
+@app.command(rich_help_panel=STAGES)
 @handled
 def individuate(
     scans: Path = typer.Argument(..., help="a scan table (from `opal ingest`)"),

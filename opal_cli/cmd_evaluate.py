@@ -7,10 +7,10 @@ from pathlib import Path
 
 import typer
 
-from .app import app, fail, handled
+from .app import RUNS, app, fail, handled
 
 
-@app.command()
+@app.command(rich_help_panel=RUNS)
 @handled
 def evaluate(
     section: str = typer.Argument(None, help="what to evaluate: discovery, classes, shapes, actions, tasks, real "

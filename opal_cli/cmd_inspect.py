@@ -8,10 +8,10 @@ from typing import Annotated
 
 import typer
 
-from .app import app, fail, handled
+from .app import LOGS, app, fail, handled
 
 
-@app.command()
+@app.command(rich_help_panel=LOGS)
 @handled
 def inspect(
     paths: Annotated[list[Path], typer.Argument(help="artifacts (Parquet, actions.json), logs (any format ingest "

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import typer
 
-from .app import app, fail, handled, warn
+from .app import RUNS, app, fail, handled, warn
 
 
-@app.command()
+@app.command(rich_help_panel=RUNS)
 @handled
 def run(
     logs: list[Path] = typer.Argument(..., help="logs (any format `opal ingest` reads), or folders of logs"),

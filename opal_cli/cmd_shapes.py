@@ -6,10 +6,10 @@ from pathlib import Path
 
 import typer
 
-from .app import app, handled, warn
+from .app import STAGES, app, handled, warn
 
 
-@app.command("learn-shapes")
+@app.command("learn-shapes", rich_help_panel=STAGES)
 @handled
 def learn_shapes(
     folder: Path = typer.Argument(..., help="a folder holding snapshots.parquet and tracks.parquet"),
@@ -40,7 +40,7 @@ def learn_shapes(
         typer.echo(f"{out}: Fig. 4.3, tracker {d['tracker_id']} model {d['model_id']}, {d['added']} snapshots")
 
 
-@app.command()
+@app.command(rich_help_panel=STAGES)
 @handled
 def classify(
     folder: Path = typer.Argument(..., help="a folder holding shapes.parquet (from `opal learn-shapes`)"),

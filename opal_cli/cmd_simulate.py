@@ -1,4 +1,4 @@
-"""``opal simulate``, ``opal ingest``, ``opal scenarios``, ``opal demo``."""
+"""``opal simulate``, ``opal ingest``, ``opal scenarios``."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ from typing import Annotated
 
 import typer
 
-from .app import Progress, app, handled, warn
+from .app import LOGS, Progress, app, handled, warn
 
 
-@app.command()
+@app.command(rich_help_panel=LOGS)
 @handled
 def simulate(
     scenario: str = typer.Argument(..., help="scenario name (discovery, circling, babbling, tasks) or a .toml path"),
@@ -40,7 +40,7 @@ def simulate(
                f"{s['pedestrians']} pedestrians, seed {s['seed']}")
 
 
-@app.command()
+@app.command(rich_help_panel=LOGS)
 @handled
 def ingest(
     log: Annotated[Path, typer.Argument(help="the log: our simulator's MCAP, a ROS 2 .mcap or .db3 file or rosbag2 "
@@ -68,7 +68,7 @@ def ingest(
                f"pose {report.pose_source})")
 
 
-@app.command()
+@app.command(rich_help_panel=LOGS)
 @handled
 def scenarios() -> None:
     """List the built-in scenarios."""
@@ -77,41 +77,3 @@ def scenarios() -> None:
     for name in list_scenarios():
         sc = load_scenario(name)
         typer.echo(f"{name:10s} {sc.duration:7.0f} s  {sc.description}")
-
-
-@app.command()
-@handled
-def demo(
-    out: Path = typer.Option(Path("out/demo"), help="folder for the demo's artifacts"),
-    scenario: str = typer.Option("discovery", help="scenario to run"),
-    seed: int = typer.Option(1, help="random seed"),
-    duration: float = typer.Option(None, help="simulated seconds at most: the log ends there or when the "
-                                   "scenario's programme does (default: the scenario's duration)"),
-    force: bool = typer.Option(False, help="overwrite earlier demo artifacts"),
-) -> None:
-    """The main job on the built-in default scenario: simulate, ingest, summarise, then discover
-    objects (individuate, track, with Figs. 4.1 and 4.6) and evaluate discovery against the truth."""
-    from stages.artifacts import artifact_file
-    from stages.summary import demo_window_of, summarise
-
-    from .cmd_discover import individuate
-    from .cmd_evaluate import evaluate
-    from .cmd_track import track
-
-    log = out / f"{scenario}.mcap"
-    table = out / artifact_file("scans")
-    work = out / "discovery"
-    simulate(scenario=scenario, seed=seed, out=log, duration=duration, force=force)
-    ingest(log=log, out=table, scan_topic="", pose="", pose_tolerance=0.2, force=force)
-    for line in summarise(table):
-        typer.echo(line)
-    # Fig. 4.1 at 75 s and Fig. 4.6 over 55-75 s show the two pedestrians passing each other
-    scan, t_from, t_to = demo_window_of(table)
-    individuate(scans=table, out=work, params=None, hindsight=False, force=force, overlay=work / "overlay.mcap",
-                grid_period=5.0, figure_scan=scan)
-    track(folder=work, params=None, force=force, overlay=None, figure=work / "fig_4_6.png", t_from=t_from, t_to=t_to)
-    if scenario == "discovery":
-        evaluate(section="discovery", log_or_dir=log, out=out / "report", work=out / "evaluation", params=None,
-                 force=force)
-
-

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import typer
 
-from .app import Progress, app, handled, warn
+from .app import STAGES, Progress, app, handled, warn
 
 
-@app.command("build-models")
+@app.command("build-models", rich_help_panel=STAGES)
 @handled
 def build_models(
     folder: Path = typer.Argument(..., help="a folder holding scans.parquet, snapshots.parquet and tracks.parquet"),

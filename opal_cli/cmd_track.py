@@ -6,10 +6,10 @@ from pathlib import Path
 
 import typer
 
-from .app import app, handled, warn
+from .app import STAGES, app, handled, warn
 
 
-@app.command()
+@app.command(rich_help_panel=STAGES)
 @handled
 def track(
     folder: Path = typer.Argument(..., help="a folder holding snapshots.parquet (from `opal individuate`)"),

@@ -6,15 +6,17 @@ module only imports them. Commands parse arguments and call stages, nothing else
 
 from __future__ import annotations
 
+# in the order `opal --help` lists them within each panel (logs; stages; whole runs)
 from . import cmd_simulate  # noqa: F401  (registers commands)
+from . import cmd_inspect  # noqa: F401  (registers commands)
 from . import cmd_discover  # noqa: F401  (registers commands)
-from . import cmd_evaluate  # noqa: F401  (registers commands)
 from . import cmd_track  # noqa: F401  (registers commands)
+from . import cmd_shapes  # noqa: F401  (registers commands)
 from . import cmd_structural  # noqa: F401  (registers commands)
 from . import cmd_actions  # noqa: F401  (registers commands)
-from . import cmd_shapes  # noqa: F401  (registers commands)
 from . import cmd_run  # noqa: F401  (registers commands)
-from . import cmd_inspect  # noqa: F401  (registers commands)
+from . import cmd_evaluate  # noqa: F401  (registers commands)
+from . import cmd_demo  # noqa: F401  (registers commands)
 from .app import app
 
 

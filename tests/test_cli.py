@@ -221,7 +221,13 @@ def test_help_shows_every_word_of_each_help_text():
                 assert token in shown, (name, p.name, token)
     assert "TOML file: tables [ingest] [discovery] [shapes] [structural] [filters] [actions]" in _help_words(["run"])
     assert "DIR/<log name>/ per log" in _help_words(["run"])
-    # the command list: each command's first paragraph as one flowing sentence
+    # the command list: in panels, in the order of the work, each command's first paragraph as one flowing sentence
     listing = _help_words([])
+    at = [listing.index(w) for w in ("Logs simulate Simulate", "ingest Read", "scenarios List", "inspect What",
+                                     "Stages, one at a time individuate Classify", "track Follow",
+                                     "learn-shapes Build", "classify Classify", "build-models Group",
+                                     "learn-actions Run", "The whole pipeline and the reproduction run Run",
+                                     "evaluate Run", "demo The")]
+    assert at == sorted(at)
     assert ("individuate Classify every reading static or dynamic against the occupancy grid and cluster each "
             "scan's dynamic readings into object snapshots.") in listing

@@ -824,6 +824,30 @@ def _connect(address: str) -> Any:
         raise InputError(f"cannot reach the Dask scheduler at {address} within 10 s ({err})") from None
 
 
+#: (run on each Dask worker) the opal version it imports. A lambda, so that Dask pickles it by value:
+#: a worker that cannot import opal must still load the function to say so (a task of opal's own
+#: functions would fail to load there, and the run would wait for it forever)
+_WORKER_OPAL_VERSION = lambda: __import__("stages.artifacts", fromlist=["OPAL_VERSION"]).OPAL_VERSION  # noqa: E731
+
+
+def check_workers(client: Any, address: str, wait_s: float = 10.0) -> None:
+    """That the cluster at ``address`` has workers (one joins within ``wait_s``) and that each imports
+    this opal (:data:`~stages.artifacts.OPAL_VERSION`), else an :class:`InputError` naming the first
+    worker that does not: the same artifacts need the same code."""
+    try:
+        client.wait_for_workers(1, timeout=wait_s)
+    except TimeoutError:
+        raise InputError(f"the Dask scheduler at {address} has no workers (none joined within {wait_s:g} s)") from None
+    found = client.run(_WORKER_OPAL_VERSION, on_error="return")
+    for worker, version in sorted(found.items()):
+        if isinstance(version, BaseException):
+            raise InputError(f"the Dask worker {worker} cannot import opal ({type(version).__name__}: {version}); "
+                             f"install opal {OPAL_VERSION} where the workers run")
+        if version != OPAL_VERSION:
+            raise InputError(f"the Dask worker {worker} runs opal {version}, not {OPAL_VERSION} as here: "
+                             "its artifacts would differ")
+
+
 def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams | None = None, *,
                  workers: int = 1, scheduler: str | None = None, force: bool = False, distances: bool = False,
                  on_log: Callable[[LogResult], None] | None = None,
@@ -843,6 +867,8 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
     folders = log_folders(logs, out)
     client = _connect(scheduler) if scheduler else None
     try:
+        if client is not None:
+            check_workers(client, str(scheduler))
         results, fleet = _execute(logs, folders, out, params, force, workers, client, distances,
                                   on_log or (lambda r: None), on_fleet or (lambda s, m: None), on_stage, lend_idle)
     finally:

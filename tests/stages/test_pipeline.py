@@ -331,6 +331,56 @@ def test_unreachable_scheduler_is_a_clear_error_within_ten_seconds(logs: Path, t
     assert time.perf_counter() - t0 < 15.0
 
 
+class _Cluster:
+    """What :func:`stages.pipeline.check_workers` asks of a Dask client: workers joining, and
+    ``Client.run``'s answers (worker address -> value or the exception it raised)."""
+
+    def __init__(self, answers: dict[str, object], joins: bool = True) -> None:
+        self.answers, self.joins = answers, joins
+
+    def wait_for_workers(self, n: int, timeout: float) -> None:
+        if not self.joins:
+            raise TimeoutError
+
+    def run(self, fn, on_error: str):
+        assert fn is pl._WORKER_OPAL_VERSION and on_error == "return"
+        return self.answers
+
+
+def test_a_cluster_without_workers_or_without_this_opal_is_a_clear_error():
+    from stages.artifacts import OPAL_VERSION
+
+    pl.check_workers(_Cluster({"tcp://a:1": OPAL_VERSION, "tcp://b:1": OPAL_VERSION}), "tcp://s:8786")
+    with pytest.raises(InputError, match=r"^the Dask scheduler at tcp://s:8786 has no workers \(none joined within "
+                                         r"10 s\)$"):
+        pl.check_workers(_Cluster({}, joins=False), "tcp://s:8786")
+    with pytest.raises(InputError, match=r"^the Dask worker tcp://b:1 cannot import opal \(ModuleNotFoundError: No "
+                                         r"module named 'stages'\); install opal .* where the workers run$"):
+        pl.check_workers(_Cluster({"tcp://a:1": OPAL_VERSION, "tcp://b:1": ModuleNotFoundError(
+            "No module named 'stages'")}), "tcp://s:8786")
+    with pytest.raises(InputError, match=r"^the Dask worker tcp://a:1 runs opal 0.0.1, not .* as here"):
+        pl.check_workers(_Cluster({"tcp://a:1": "0.0.1"}), "tcp://s:8786")
+
+
+def test_the_worker_check_loads_where_opal_does_not(tmp_path: Path):
+    # Dask pickles it with cloudpickle: by value, so a worker without opal can run it and say so (a
+    # function of opal's pickled by reference would fail to load there, and the run would hang)
+    import site
+
+    import cloudpickle
+
+    blob = tmp_path / "fn.pkl"
+    blob.write_bytes(cloudpickle.dumps(pl._WORKER_OPAL_VERSION))
+    code = ("import pickle, sys\nfn = pickle.loads(open(sys.argv[1], 'rb').read())\n"
+            "try:\n    fn()\nexcept ModuleNotFoundError as e:\n    print('no', e.name)")
+    # no site processing: the site-packages on the path, but not the .pth that makes opal importable
+    env = {"PYTHONPATH": ":".join(site.getsitepackages()), "PATH": "/usr/bin:/bin"}
+    r = subprocess.run([sys.executable, "-S", "-c", code, str(blob)], cwd=tmp_path, env=env, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["no", "stages"]
+
+
 @pytest.mark.parametrize("address", ["notanaddress", "tcp://host", "tcp://host:port"])
 def test_malformed_scheduler_address_is_one_line_before_any_client(logs: Path, tmp_path: Path, address: str):
     # in a process of its own: a dask Client made from a bad address closes itself at interpreter exit,

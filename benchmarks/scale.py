@@ -19,7 +19,8 @@ class set over all logs) into a fresh folder each time:
 
 Each configuration runs ``--repeats`` times, interleaved (serial, pool, dask, dask_untrimmed, serial, ...) so a
 change in the machine's load hits them all alike; the medians are printed with the speed-up
-serial / pool and the ratios dask / pool, and the run's total CPU seconds. The artifacts of the
+serial / pool and the ratios dask / pool, and the CPU seconds of the serial and pool runs (this
+process and the pool's; a Dask worker's are not this process's to count). The artifacts of the
 four are checked to be identical (:func:`stages.pipeline.folder_digests`). A final re-run on
 the finished folder measures the no-work time of a cached run. Targets (issue 9): speed-up
 ≥ 1.7× on 2 workers, Dask within 15 % of the pool, a cached re-run under 2 s.
@@ -132,11 +133,12 @@ def main() -> None:
            "serial_s": med["serial"], "pool_s": med["pool"], "dask_s": med["dask"],
            "dask_untrimmed_s": med["dask_untrimmed"], "speedup_pool": med["serial"] / med["pool"],
            "dask_over_pool": med["dask"] / med["pool"], "dask_untrimmed_over_pool": med["dask_untrimmed"] / med["pool"],
-           "identical_artifacts": same, "artifacts": len(digests["serial"]), "cached_rerun_s": cached}
+           "identical_artifacts": same, "artifacts": len(digests["serial"]), "cached_rerun_s": cached,
+           "serial_cpu_s": statistics.median(cpu["serial"]), "pool_cpu_s": statistics.median(cpu["pool"])}
     print(f"{a.logs} discovery logs, {a.workers} workers, medians of {a.repeats} (interleaved):")
-    print(f"  serial (1 worker)        {med['serial']:7.1f} s")
+    print(f"  serial (1 worker)        {med['serial']:7.1f} s   CPU {fig['serial_cpu_s']:.1f} s")
     print(f"  process pool ({a.workers})         {med['pool']:7.1f} s   speed-up {fig['speedup_pool']:.2f}x "
-          "(target >= 1.7x)")
+          f"(target >= 1.7x); CPU {fig['pool_cpu_s']:.1f} s, {fig['pool_cpu_s'] / med['pool']:.2f} cores busy")
     print(f"  Dask LocalCluster ({a.workers})    {med['dask']:7.1f} s   {fig['dask_over_pool']:.2f} of the pool "
           "(target <= 1.15; as Dask starts it)")
     print(f"  the same, untrimmed      {med['dask_untrimmed']:7.1f} s   {fig['dask_untrimmed_over_pool']:.2f} of the "

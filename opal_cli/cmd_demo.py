@@ -25,8 +25,8 @@ def demo(
     from stages.summary import demo_window_of, summarise
 
     from .cmd_discover import individuate
-    from .cmd_simulate import ingest, simulate
     from .cmd_evaluate import evaluate
+    from .cmd_simulate import ingest, simulate
     from .cmd_track import track
 
     log = out / f"{scenario}.mcap"
@@ -44,5 +44,3 @@ def demo(
     if scenario == "discovery":
         evaluate(section="discovery", log_or_dir=log, out=out / "report", work=out / "evaluation", params=None,
                  force=force)
-
-

@@ -100,16 +100,23 @@ def _libc() -> ctypes.CDLL | None:
     return libc
 
 
+@functools.cache
+def _lifted() -> dict[str, int] | None:
+    """The thresholds this process started with fixed, when :func:`reusable_heap` lifts them here
+    (glibc, and a fixing variable at start), else None. Read once: neither changes afterwards."""
+    fixed = fixed_thresholds()
+    return fixed if fixed is not None and _libc() is not None else None
+
+
 def lifts_here() -> bool:
     """Whether :func:`reusable_heap` changes anything in this process (glibc, thresholds fixed by
     the environment); ``Client.run(lifts_here)`` asks a cluster's workers."""
-    return fixed_thresholds() is not None and _libc() is not None
+    return _lifted() is not None
 
 
 _INT_MAX = 2**31 - 1  # mallopt takes an int
 _lock = threading.Lock()
 _depth = 0
-_restore: dict[str, int] | None = None
 
 
 @contextlib.contextmanager
@@ -117,28 +124,22 @@ def reusable_heap() -> Iterator[bool]:
     """Within: glibc's adapted thresholds, when the environment fixed them (yields True), else
     nothing changes (False). Nested or concurrent uses share one setting; the last to leave
     restores the environment's thresholds and trims the heap."""
-    global _depth, _restore
+    global _depth
+    fixed, libc = _lifted(), _libc()
+    if fixed is None or libc is None:
+        yield False
+        return
     with _lock:
         if _depth == 0:
-            fixed = fixed_thresholds()
-            libc = _libc() if fixed is not None else None
-            if libc is not None and fixed is not None:
-                libc.mallopt(M_MMAP_THRESHOLD, ADAPTED_MMAP_THRESHOLD)
-                libc.mallopt(M_TRIM_THRESHOLD, ADAPTED_TRIM_THRESHOLD)
-                _restore = fixed
-            else:
-                _restore = None
+            libc.mallopt(M_MMAP_THRESHOLD, ADAPTED_MMAP_THRESHOLD)
+            libc.mallopt(M_TRIM_THRESHOLD, ADAPTED_TRIM_THRESHOLD)
         _depth += 1
-        active = _restore is not None
     try:
-        yield active
+        yield True
     finally:
         with _lock:
             _depth -= 1
-            if _depth == 0 and _restore is not None:
-                libc = _libc()
-                if libc is not None:
-                    libc.mallopt(M_MMAP_THRESHOLD, min(_restore["mmap"], _INT_MAX))
-                    libc.mallopt(M_TRIM_THRESHOLD, min(_restore["trim"], _INT_MAX))
-                    libc.malloc_trim(0)
-                _restore = None
+            if _depth == 0:
+                libc.mallopt(M_MMAP_THRESHOLD, min(fixed["mmap"], _INT_MAX))
+                libc.mallopt(M_TRIM_THRESHOLD, min(fixed["trim"], _INT_MAX))
+                libc.malloc_trim(0)

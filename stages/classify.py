@@ -63,7 +63,7 @@ Experience*, PhD thesis, §4.2.4 (eq. 4.2), §4.3 (δ_C = 0.33).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field as dc_field
 from pathlib import Path
 from typing import Any
@@ -75,6 +75,7 @@ from scipy.spatial import cKDTree
 
 from .artifacts import artifact_file, check_destination, read_metadata, read_table, write_table
 from .errors import InputError
+from .heap import reusable_heap
 from .params import to_dict
 from .perceive_shapes import (SHAPES_FILE, SHAPES_SCHEMA, FloatArray, ShapeParams, _list_values, _points,
                               write_pair)
@@ -398,23 +399,39 @@ class ClassifyResult:
         return out
 
 
-def distances_to(image: ShapeImage, classes: Sequence[ShapeClass], params: ShapeParams) -> list[float]:
-    """The distance of ``image`` to each prototype: d_C (complete) or aligned d' (incomplete)."""
-    out = []
-    for c in classes:
+#: ``map_fn(f, xs)``: ``f`` applied to each of ``xs``, results in order (builtin ``map``, or an
+#: executor's ``map`` that spreads them over processes)
+MapFn = Callable[[Callable[[Any], float], Iterable[Any]], Iterator[float]]
+
+
+def _distance(job: tuple[ShapeImage, ShapeImage, ShapeParams]) -> float:
+    """One prototype's distance (:func:`distances_to`), a job another process can run."""
+    image, proto, params = job
+    with reusable_heap():
         if image.complete:
-            out.append(d_C(image.snapshots, c.prototype.snapshots, params.epsilon, params.image_rotations))
-        else:
-            out.append(align_partial(image.snapshots, c.prototype.snapshots, params)[0])
-    return out
+            return d_C(image.snapshots, proto.snapshots, params.epsilon, params.image_rotations)
+        return align_partial(image.snapshots, proto.snapshots, params)[0]
+
+
+def distances_to(image: ShapeImage, classes: Sequence[ShapeClass], params: ShapeParams,
+                 map_fn: MapFn | None = None) -> list[float]:
+    """The distance of ``image`` to each prototype: d_C (complete) or aligned d' (incomplete).
+    ``map_fn`` (:data:`MapFn`) computes them, one job per prototype; None: one after another here."""
+    jobs = [(image, c.prototype, params) for c in classes]
+    if map_fn is None or len(jobs) < 2:
+        return [_distance(j) for j in jobs]
+    return [float(d) for d in map_fn(_distance, jobs)]
 
 
 def classify_images(images: Sequence[ShapeImage], params: ShapeParams | None = None,
-                    classes: Sequence[ShapeClass] = (), origin: str = "") -> ClassifyResult:
+                    classes: Sequence[ShapeClass] = (), origin: str = "", map_fn: MapFn | None = None
+                    ) -> ClassifyResult:
     """Classify the trackers of ``images`` online (see the module docstring for the rule).
 
     ``classes`` seeds the class set (copied, not changed). Returns the classes (seeded ones first,
-    member counts updated) and one :class:`Assignment` per tracker, in tracker order.
+    member counts updated) and one :class:`Assignment` per tracker, in tracker order. ``map_fn``:
+    how each image's distances to the prototypes are computed (:func:`distances_to`); the result
+    is the same with any.
     """
     p = params or ShapeParams()
     cls = [ShapeClass(c.class_id, c.prototype, c.n_members, c.origin) for c in classes]
@@ -438,7 +455,7 @@ def classify_images(images: Sequence[ShapeImage], params: ShapeParams | None = N
         prev = decided.get(tid)
         if prev is not None and prev.class_id >= 0:
             continue  # a tracker keeps its class
-        dist = distances_to(im, cls, p)
+        dist = distances_to(im, cls, p, map_fn)
         within = [i for i, d in enumerate(dist) if d < p.delta_C]
         metric = "d_C" if im.complete else "d'"
         if len(within) == 1:
@@ -614,10 +631,11 @@ def read_classes(path: str | Path, params: ShapeParams | None = None) -> tuple[l
 
 
 def classify(folder: str | Path, params: ShapeParams | None = None, classes_file: str | Path | None = None,
-             force: bool = False, origin: str | None = None) -> ClassifyResult:
+             force: bool = False, origin: str | None = None, map_fn: MapFn | None = None) -> ClassifyResult:
     """Read ``folder/shapes.parquet`` (and seed classes from ``classes_file``); write
     ``folder/classes.parquet`` and ``folder/assignments.parquet`` atomically. New classes record
-    ``origin`` (default: the folder's path) as where they were founded."""
+    ``origin`` (default: the folder's path) as where they were founded. ``map_fn``: see
+    :func:`classify_images`."""
     d = Path(folder)
     if not d.is_dir():
         raise InputError(f"{d}: no such folder" if not d.exists() else f"{d}: not a folder")
@@ -634,7 +652,7 @@ def classify(folder: str | Path, params: ShapeParams | None = None, classes_file
     check_destination(d / CLASSES_FILE, force)
     check_destination(d / ASSIGNMENTS_FILE, force)
     images = images_from_shapes(shapes, where=str(src))
-    res = classify_images(images, params, seed, origin=str(d) if origin is None else origin)
+    res = classify_images(images, params, seed, origin=str(d) if origin is None else origin, map_fn=map_fn)
     res.warnings.extend(warnings)
     source = {"shapes": str(src), "classes_seed": str(classes_file) if classes_file is not None else None,
               "shapes_source": read_metadata(src).get("source", {})}

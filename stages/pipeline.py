@@ -51,7 +51,10 @@ Execution
 Logs are independent until the fleet stages: with ``workers > 1`` they run in a local process
 pool; with ``scheduler=ADDRESS`` on a Dask distributed cluster (per-log chains are
 ``client.map``-ed over the logs, the classify chain and action learning are Dask tasks that
-depend on them). The same functions run either way, so the artifacts are identical. A log that
+depend on them). Once every log is done, the chain's remaining links spread each image's
+distances to the prototypes over the idle pool or cluster (one job per prototype: the last link
+of eight discovery logs, on 2 workers, took 2.1 s instead of 3.6 s). The same functions run either
+way, so the artifacts are identical. A log that
 fails (unreadable, no laser topic...) is reported with its error; the others finish. Every stage
 runs inside :func:`stages.heap.reusable_heap`: a Dask worker's environment fixes glibc's malloc
 thresholds, under which classification took twice as long.
@@ -705,9 +708,10 @@ def _complete_folder(folder: Path, params: Any) -> Path:
 
 
 def run_classify_step(folder: str | Path, prev_classes: str | Path | None, key: str, params: RunParams,
-                      force: bool = False, rerun: bool = False) -> str:
+                      force: bool = False, rerun: bool = False, map_fn: Any = None) -> str:
     """Classify one log's shapes against the classes after the previous log (unless cached and not
-    ``rerun``: the plan says a step re-runs after one upstream of it did); returns the class file."""
+    ``rerun``: the plan says a step re-runs after one upstream of it did); returns the class file.
+    ``map_fn``: how the distances to the prototypes are spread (:func:`stages.classify.classify_images`)."""
     from .classify import classify
 
     folder = Path(folder)
@@ -715,7 +719,8 @@ def run_classify_step(folder: str | Path, prev_classes: str | Path | None, key: 
     if force or rerun or cache_state(folder, "classify", key, outs) != "cached":
         with _claimed(folder, "classify", key, outs, force), reusable_heap():
             # a class founded here names the log's folder, not its path: the same wherever DIR is
-            classify(folder, params["shapes"], classes_file=prev_classes, force=True, origin=folder.name)
+            classify(folder, params["shapes"], classes_file=prev_classes, force=True, origin=folder.name,
+                     map_fn=map_fn)
     return str(outs[0])
 
 
@@ -878,15 +883,25 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
 
 
 def classify_after(result: LogResult, folder: str, prev: str | None, key: str, rerun: bool, params: RunParams,
-                   force: bool = False) -> str | None:
+                   force: bool = False, map_fn: Any = None, spread: bool = False) -> str | None:
     """One link of the class-set chain: classify ``folder`` against ``prev`` once its log is done;
-    a log that failed passes the previous classes on unchanged."""
+    a log that failed passes the previous classes on unchanged. ``map_fn``: see
+    :func:`run_classify_step`; ``spread`` (in a Dask task): spread the distances over the cluster."""
     if result.error is not None:
         # recorded as done, so an unchanged failing log does not make the rest of the chain re-run
         with contextlib.suppress(OSError):
             _done(Path(folder), "classify", key, [Path(folder) / FILES["classes"]], 0.0)
         return prev
-    return run_classify_step(folder, prev, key, params, force, rerun=rerun)
+    if spread:
+        from distributed import worker_client
+
+        # the task leaves its thread while it waits, so this worker runs distances too
+        with worker_client() as c:
+            def on_cluster(f: Callable[[Any], float], xs: Iterable[Any]) -> Iterator[float]:
+                return iter(c.gather(c.map(f, list(xs), pure=False, priority=20)))
+
+            return run_classify_step(folder, prev, key, params, force, rerun=rerun, map_fn=on_cluster)
+    return run_classify_step(folder, prev, key, params, force, rerun=rerun, map_fn=map_fn)
 
 
 def _ready_links(pending: list[StepPlan], results: Sequence[LogResult | None], index: dict[str, int],
@@ -944,8 +959,11 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
         def link() -> None:
             nonlocal prev
             for st, i in _ready_links(pending_dask, results, index):
+                # once every log is done the cluster is idle but for the chain: its last links
+                # spread their distances over the workers
+                spread = all(r is not None for r in results)
                 prev = client.submit(classify_after, results[i], args[i][1], prev, st.key, st.state != "cached",
-                                     params, force, pure=False, priority=10)
+                                     params, force, spread=spread, pure=False, priority=10)
 
         for i in range(min(slots, len(args))):
             submit_log(i)
@@ -965,15 +983,16 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
         pending = list(cls_steps)
         failed_chain = False
 
-        def advance() -> None:
-            """Classify every log whose turn has come (its chain is done)."""
+        def advance(pool: Any = None) -> None:
+            """Classify every log whose turn has come (its chain is done); ``pool``: an executor with
+            nothing else to do, over which the distances to the prototypes are spread."""
             nonlocal prev, failed_chain
             # B023 false positive: the lambda must read failed_chain late (it is nonlocal, set in the loop body),
             # so _ready_links stops as soon as a classification fails; binding it early would be the bug.
             for st, i in _ready_links(pending, results, index, lambda: failed_chain):  # noqa: B023
                 try:
                     prev = classify_after(results[i], args[i][1], prev, st.key, st.state != "cached", params,
-                                          force)  # type: ignore[arg-type]
+                                          force, map_fn=pool.map if pool is not None else None)  # type: ignore[arg-type]
                     note(f"classify {folders[i].name}", ran(st) if results[i].error is None else "skipped (log failed)")
                 except OpalError as err:
                     note("classify", f"error: {logs[i]}: {err}")
@@ -988,7 +1007,8 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
                     finished()
                     results[pf[fut]] = fut.result()
                     on_log(results[pf[fut]])  # type: ignore[arg-type]
-                    advance()
+                    # the last links, after every log, have the pool to themselves
+                    advance(pool if all(r is not None for r in results) else None)
         else:
             for i, a in enumerate(args):
                 # one log at a time: the pool's processes serve its stages instead

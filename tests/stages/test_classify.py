@@ -162,6 +162,33 @@ def test_incomplete_models():
     assert alone.assignments[0].decision == "amorphous" and alone.classes == []
 
 
+
+def test_distances_spread_over_processes_give_the_same_classes():
+    """The pipeline's last class-set links compute an image's distances to the prototypes in its
+    idle pool (``map_fn``); the assignments and classes are the very same as computed here."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    box, disc = _outline(0.6, 0.4), _circle(0.3)
+    seeds = [ShapeClass(0, image(100, 1, box, 0.0)), ShapeClass(1, image(101, 2, disc, 0.0)),
+             ShapeClass(2, image(102, 3, _outline(0.3, 0.3), 0.0))]
+    views = _split_views(box, 6)
+    half = ShapeImage(0, 8, False, 3, 10**9, tuple(apply_transform(v, 0.1, 0.03, 0.02) for v in views[:3]))
+    ims = [half, image(1, 9, _outline(0.61, 0.41), 2.0), image(2, 10, _circle(0.5), 3.0)]
+    jobs: list[int] = []
+    with ProcessPoolExecutor(2, mp_context=get_context("spawn")) as pool:
+        def spread(f, xs):
+            xs = list(xs)
+            jobs.append(len(xs))
+            return pool.map(f, xs)
+
+        got = classify_images(ims, P, classes=seeds, map_fn=spread)
+    ref = classify_images(ims, P, classes=seeds)
+    assert jobs == [3, 3, 3]                      # every image against the three prototypes, in processes
+    assert got.assignments == ref.assignments     # distances equal to the last bit, decisions alike
+    assert [x.decision for x in got.assignments] == ["matched-incomplete", "matched", "new-class"]
+    assert [(c.class_id, c.n_members) for c in got.classes] == [(c.class_id, c.n_members) for c in ref.classes]
+
 # --- persistence -----------------------------------------------------------------------------------
 
 def test_classes_round_trip_and_seed_a_new_run(tmp_path: Path):

@@ -214,6 +214,28 @@ def test_a_run_killed_outright_resumes_and_clears_its_temporary_files(done: Path
         pl.artifact_digest(done / "a_discovery" / "models.parquet")
 
 
+
+def test_the_last_class_set_link_has_the_idle_pool(done: Path, logs: Path, tmp_path: Path, monkeypatch):
+    """Once every log is done, the chain's remaining links spread their distances over the pool,
+    which has nothing else to do; a link before that (a log still running) keeps to this process."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    seen: list[tuple[str, object]] = []
+    step = pl.run_classify_step
+
+    def recorded(folder, *a, map_fn=None, **k):
+        seen.append((Path(folder).name, map_fn))
+        return step(folder, *a, map_fn=map_fn, **k)
+
+    monkeypatch.setattr(pl, "run_classify_step", recorded)
+    rep = pl.run_pipeline([logs], _copy(done, tmp_path), workers=2)
+    assert not rep.failed and [n for n, _ in seen] == ["a_discovery", "b_babbling"]
+    last = seen[-1][1]
+    assert isinstance(getattr(last, "__self__", None), ProcessPoolExecutor)
+    seen.clear()
+    pl.run_pipeline([logs], _copy(done, tmp_path / "serial"))
+    assert [m for _, m in seen] == [None, None]
+
 def test_process_pool_and_local_cluster_give_identical_artifacts(done: Path, logs: Path, tmp_path: Path):
     import distributed  # a dependency of opal (pyproject): missing, this fails rather than skips
     ref = pl.folder_digests(done)

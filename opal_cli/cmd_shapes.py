@@ -48,13 +48,15 @@ def classify(
     params: Path = typer.Option(None, "--params", help="TOML file overriding the shape parameters"),
     force: bool = typer.Option(False, help="overwrite existing classes and assignments"),
     figure: bool = typer.Option(False, "--figure", help="also draw Fig. 4.4 into FOLDER/fig_4_4.png"),
+    workers: int = typer.Option(1, "--workers", help="processes computing each model's distances to the "
+                                                            "prototypes (the same classes with any number)"),
 ) -> None:
     """Classify every tracker's standard shape image online against the known classes (new classes
     from complete models); write classes.parquet and assignments.parquet into FOLDER."""
     from stages.classify import CLASSES_FILE, classify as run
     from stages.perceive_shapes import load_params
 
-    res = run(folder, load_params(params), classes_file=classes, force=force)
+    res = run(folder, load_params(params), classes_file=classes, force=force, workers=workers)
     for w in res.warnings:
         warn(w)
     c = res.counts()

@@ -62,6 +62,7 @@ Experience*, PhD thesis, §4.2.4 (eq. 4.2), §4.3 (δ_C = 0.33).
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field as dc_field
@@ -74,7 +75,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from .artifacts import artifact_file, check_destination, read_metadata, read_table, write_table
-from .errors import InputError
+from .errors import InputError, ParameterError
 from .heap import reusable_heap
 from .params import to_dict
 from .perceive_shapes import (SHAPES_FILE, SHAPES_SCHEMA, FloatArray, ShapeParams, _list_values, _points,
@@ -404,6 +405,10 @@ class ClassifyResult:
 MapFn = Callable[[Callable[[Any], float], Iterable[Any]], Iterator[float]]
 
 
+def _ready() -> None:
+    """A job that does nothing: sent to a new process, it makes it import this module."""
+
+
 def _distance(job: tuple[ShapeImage, ShapeImage, ShapeParams]) -> float:
     """One prototype's distance (:func:`distances_to`), a job another process can run."""
     image, proto, params = job
@@ -631,15 +636,19 @@ def read_classes(path: str | Path, params: ShapeParams | None = None) -> tuple[l
 
 
 def classify(folder: str | Path, params: ShapeParams | None = None, classes_file: str | Path | None = None,
-             force: bool = False, origin: str | None = None, map_fn: MapFn | None = None) -> ClassifyResult:
+             force: bool = False, origin: str | None = None, map_fn: MapFn | None = None,
+             workers: int = 1) -> ClassifyResult:
     """Read ``folder/shapes.parquet`` (and seed classes from ``classes_file``); write
     ``folder/classes.parquet`` and ``folder/assignments.parquet`` atomically. New classes record
     ``origin`` (default: the folder's path) as where they were founded. ``map_fn``: see
-    :func:`classify_images`."""
+    :func:`classify_images`; without one, ``workers`` > 1 spreads the distances over that many
+    spawned processes (the same result)."""
     d = Path(folder)
     if not d.is_dir():
         raise InputError(f"{d}: no such folder" if not d.exists() else f"{d}: not a folder")
     params = params or ShapeParams()
+    if workers < 1:
+        raise ParameterError(f"workers must be at least 1, not {workers}")
     # the inputs first (a bad --classes file is the error to report), then the outputs, then the work
     seed: list[ShapeClass] = []
     warnings: list[str] = []
@@ -652,7 +661,15 @@ def classify(folder: str | Path, params: ShapeParams | None = None, classes_file
     check_destination(d / CLASSES_FILE, force)
     check_destination(d / ASSIGNMENTS_FILE, force)
     images = images_from_shapes(shapes, where=str(src))
-    res = classify_images(images, params, seed, origin=str(d) if origin is None else origin, map_fn=map_fn)
+    with contextlib.ExitStack() as stack:
+        if map_fn is None and workers > 1 and images:
+            from .workers import spawn_pool
+
+            pool = stack.enter_context(spawn_pool(workers))
+            for _ in range(workers):    # the processes start and import this module while this one compares
+                pool.submit(_ready)
+            map_fn = pool.map
+        res = classify_images(images, params, seed, origin=str(d) if origin is None else origin, map_fn=map_fn)
     res.warnings.extend(warnings)
     source = {"shapes": str(src), "classes_seed": str(classes_file) if classes_file is not None else None,
               "shapes_source": read_metadata(src).get("source", {})}

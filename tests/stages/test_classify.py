@@ -329,6 +329,12 @@ def test_cli_classify(tmp_path: Path):
     assert r.exit_code == 0, r.output
     assert "3 trackers → 2 classes; 2 new, 1 matched" in r.output
     assert (tmp_path / "fig_4_4.png").stat().st_size > 1000
+    serial = read_assignments(tmp_path / ASSIGNMENTS_FILE)
+    r = runner.invoke(app, ["classify", str(tmp_path), "--workers", "2", "--force"])
+    assert r.exit_code == 0, r.output
+    assert read_assignments(tmp_path / ASSIGNMENTS_FILE).equals(serial)   # distances and all
+    r = runner.invoke(app, ["classify", str(tmp_path), "--workers", "0", "--force"])
+    assert r.exit_code == 2 and "workers must be at least 1, not 0" in r.output
     bad = tmp_path / "bad.parquet"
     write_table(classes_table([]), bad, CLASSES_SCHEMA, "classes", extra={"classes_format": 99})
     r = runner.invoke(app, ["classify", str(tmp_path / "x"), "--classes", str(bad)])

@@ -43,4 +43,4 @@ def demo(
     track(folder=work, params=None, force=force, overlay=None, figure=work / "fig_4_6.png", t_from=t_from, t_to=t_to)
     if scenario == "discovery":
         evaluate(section="discovery", log_or_dir=log, out=out / "report", work=out / "evaluation", params=None,
-                 force=force)
+                 quick=False, sections=None, force=force)

@@ -37,8 +37,17 @@ def evaluate(
     from stages.evaluate import SECTIONS, run_section, target_status
 
     if section is None:
+        # the reproduction runs every section with the defaults: an option it would ignore is refused
+        for flag, given in (("--params", params), ("--work", work)):
+            if given is not None:
+                raise ParameterError(f"{flag} applies to one section (`opal evaluate SECTION LOG_OR_DIR {flag} "
+                                     f"{given}`); the reproduction runs every section with the defaults")
         _reproduce(out or Path("report"), "quick" if quick else "full", sections, force)
         return
+    for flag, given in (("--quick", quick or None), ("--sections", sections)):
+        if given is not None:
+            raise ParameterError(f"{flag} applies only to the reproduction (`opal evaluate` with no SECTION), "
+                                 f"not to the {section} section")
     if section not in SECTIONS:
         raise ParameterError(f"unknown evaluation section {section!r}; valid: {', '.join(sorted(SECTIONS))}")
     if log_or_dir is None:

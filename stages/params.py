@@ -9,8 +9,11 @@ written into every artifact's metadata with :func:`to_dict`.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import numbers
 import tomllib
+import typing
 from pathlib import Path
 from typing import Any, TypeVar, get_type_hints
 
@@ -79,6 +82,11 @@ def from_dict(cls: type[P], values: dict[str, Any], *, source: str = "parameters
     kwargs: dict[str, Any] = {}
     for key, val in values.items():
         typ = hints[key]
+        wrong = _type_problem(typ, val)
+        if wrong:
+            unit = names[key].metadata.get("unit", "")
+            raise ParameterError(f"{source}: {cls.__name__}.{key} must be {wrong}"
+                                 f"{f' (in {unit})' if unit and 'number' in wrong else ''}, not {_toml(val)}")
         if dataclasses.is_dataclass(typ) and isinstance(val, dict):
             val = from_dict(typ, val, source=f"{source}.{key}")  # type: ignore[arg-type]
         elif typ is float and isinstance(val, int) and not isinstance(val, bool):
@@ -90,6 +98,50 @@ def from_dict(cls: type[P], values: dict[str, Any], *, source: str = "parameters
         return cls(**kwargs)
     except (TypeError, ParameterError) as err:   # a wrong keyword, or a value out of range / of the wrong type
         raise ParameterError(f"{source}: {err}") from err
+
+
+def _is(typ: Any, x: Any) -> bool:
+    """Whether ``x`` is a value of the scalar type ``typ`` (an int is a float too; a bool is neither)."""
+    if typ is bool:
+        return isinstance(x, bool)
+    if typ is int:
+        return isinstance(x, numbers.Integral) and not isinstance(x, bool)
+    if typ is float:
+        return isinstance(x, numbers.Real) and not isinstance(x, bool)
+    if typ is str:
+        return isinstance(x, str)
+    return True                       # a type the checks do not know: its class validates it
+
+
+def _toml(val: Any) -> str:
+    """``val`` as TOML writes it (true, "a", [1, 2]), for the messages."""
+    if isinstance(val, bool):
+        return "true" if val else "false"
+    if isinstance(val, str):
+        return json.dumps(val)
+    if isinstance(val, (list, tuple)):
+        return "[" + ", ".join(_toml(x) for x in val) + "]"
+    if isinstance(val, dict):
+        return "a table"
+    return repr(val)
+
+
+_KIND = {bool: "true or false", int: "a whole number", float: "a number", str: "a string"}
+_KINDS = {bool: "true or false values", int: "whole numbers", float: "numbers", str: "strings"}
+
+
+def _type_problem(typ: Any, val: Any) -> str:
+    """What ``val`` should have been for a field of type ``typ`` ("" when it is one): a TOML value of
+    the wrong type would otherwise fail deep inside a stage, with a traceback."""
+    if dataclasses.is_dataclass(typ):
+        return "" if isinstance(val, (dict, typ)) else "a table"
+    if typing.get_origin(typ) is tuple:
+        args = [a for a in typing.get_args(typ) if a is not Ellipsis]
+        if not isinstance(val, (list, tuple)):
+            return f"a list of {_KINDS.get(args[0], 'values')}" if args else "a list"
+        bad = [x for x in val if args and not _is(args[0], x)]
+        return f"a list of {_KINDS.get(args[0], 'values')}" if bad else ""
+    return "" if _is(typ, val) else _KIND.get(typ, str(typ))
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:

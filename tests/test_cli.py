@@ -115,6 +115,21 @@ def test_evaluate_refuses_params_a_section_does_not_take(tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+
+@pytest.mark.parametrize("args, message", [
+    (["--params", "p.toml"], "--params applies to one section (`opal evaluate SECTION LOG_OR_DIR --params p.toml`)"),
+    (["--work", "w"], "--work applies to one section"),
+    (["discovery", "x.mcap", "--quick"], "--quick applies only to the reproduction (`opal evaluate` with no "
+                                         "SECTION), not to the discovery section"),
+    (["tasks", "--sections", "tasks"], "--sections applies only to the reproduction"),
+])
+def test_evaluate_refuses_an_option_it_would_ignore(args, message, tmp_path, monkeypatch):
+    """`opal evaluate --params FILE` ran the whole reproduction with the defaults, saying nothing."""
+    monkeypatch.chdir(tmp_path)
+    r = runner.invoke(app, ["evaluate", *args, "--out", "r"])
+    assert r.exit_code == 2 and message in r.output and r.output.count("\n") == 1
+    assert not (tmp_path / "r").exists() and not (tmp_path / "report").exists()
+
 def test_an_output_that_cannot_be_written_is_one_line_naming_it(tmp_path):
     log = tmp_path / "t.mcap"
     assert runner.invoke(app, ["simulate", "tasks", "--out", str(log), "--duration", "1"]).exit_code == 0

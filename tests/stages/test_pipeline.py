@@ -429,7 +429,7 @@ def test_bad_parameters_and_paths(tmp_path: Path):
     with pytest.raises(ParameterError, match=r"p.toml \[discovery\]: DiscoveryParams.delta_I = -4.0 is below"):
         pl.load_run_params(bad)
     bad.write_text('[discovery]\ndelta_I = "abc"\n')
-    with pytest.raises(ParameterError, match=r"p.toml \[discovery\]: DiscoveryParams.delta_I = 'abc' is not a float"):
+    with pytest.raises(ParameterError, match=r'p.toml \[discovery\]: DiscoveryParams.delta_I must be a number .*"abc"'):
         pl.load_run_params(bad)
     with pytest.raises(InputError, match="no such file"):
         pl.find_logs([tmp_path / "nope.mcap"])

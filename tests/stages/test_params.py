@@ -1,0 +1,55 @@
+"""Parameter files: every value is checked against its field's type before any stage runs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from opal_cli.main import app
+from stages.align import AlignParams
+from stages.errors import ParameterError
+from stages.params import from_dict
+from stages.perceive_shapes import ShapeParams
+from stages.recognize import RecognizeParams
+from stages.reproduce import ReproParams
+
+
+@pytest.mark.parametrize("cls, values, message", [
+    (ShapeParams, {"epsilon": "a"}, 'ShapeParams.epsilon must be a number (in m), not "a"'),
+    (ShapeParams, {"epsilon": [1, 2]}, "ShapeParams.epsilon must be a number (in m), not [1, 2]"),
+    (ShapeParams, {"epsilon": True}, "ShapeParams.epsilon must be a number (in m), not true"),
+    (ShapeParams, {"image_rotations": 2.5}, "ShapeParams.image_rotations must be a whole number (in rotations), "
+                                            "not 2.5"),
+    (AlignParams, {"skip_occluded_bounds": 1}, "AlignParams.skip_occluded_bounds must be true or false, not 1"),
+    (AlignParams, {"solver": 3}, "AlignParams.solver must be a string, not 3"),
+    (ReproParams, {"discovery_seeds": [1, "x"]}, 'ReproParams.discovery_seeds must be a list of whole numbers, '
+                                                 'not [1, "x"]'),
+    (ReproParams, {"discovery_seeds": 3}, "ReproParams.discovery_seeds must be a list of whole numbers, not 3"),
+    (RecognizeParams, {"align": 3}, "RecognizeParams.align must be a table, not 3"),
+    (RecognizeParams, {"align": {"solver": 3}}, "f.toml [recognize].align: AlignParams.solver must be a string"),
+])
+def test_a_value_of_the_wrong_type_is_refused_with_its_field_and_file(cls, values, message):
+    with pytest.raises(ParameterError) as err:
+        from_dict(cls, values, source="f.toml [recognize]")
+    assert message in str(err.value) and str(err.value).startswith("f.toml [recognize]")
+
+
+def test_values_of_the_right_type_are_taken_as_before():
+    p = from_dict(ShapeParams, {"epsilon": 1, "image_rotations": 4})
+    assert p.epsilon == 1.0 and isinstance(p.epsilon, float) and p.image_rotations == 4
+    r = from_dict(ReproParams, {"discovery_seeds": [3, 4]})
+    assert r.discovery_seeds == (3, 4)
+    a = from_dict(RecognizeParams, {"align": {"skip_occluded_bounds": False}})
+    assert a.align.skip_occluded_bounds is False
+
+
+def test_a_wrong_type_in_a_params_file_is_one_line_before_any_work(tmp_path: Path, discovery_log: Path):
+    """It used to pass: `opal run --params` then failed in the shapes stage with scipy's TypeError."""
+    f = tmp_path / "p.toml"
+    f.write_text('[shapes]\nepsilon = "a"\n')
+    r = CliRunner().invoke(app, ["run", str(discovery_log), "--out", str(tmp_path / "out"), "--params", str(f)])
+    assert r.exit_code == 2 and "Traceback" not in r.output
+    assert r.output.strip() == f'opal: error: {f} [shapes]: ShapeParams.epsilon must be a number (in m), not "a"'
+    assert not (tmp_path / "out").exists()

@@ -22,7 +22,8 @@ change in the machine's load hits them all alike; the medians are printed with t
 serial / pool and the ratios dask / pool, and the CPU seconds of the serial and pool runs (this
 process and the pool's; a Dask worker's are not this process's to count). The artifacts of the
 four are checked to be identical (:func:`stages.pipeline.folder_digests`). A final re-run on
-the finished folder measures the no-work time of a cached run. Targets (issue 9): speed-up
+the finished folder measures the no-work time of a cached run (and one with ``--workers``, which
+starts no pool when no log has work). Targets (issue 9): speed-up
 ≥ 1.7× on 2 workers, Dask within 15 % of the pool, a cached re-run under 2 s.
 """
 
@@ -121,12 +122,15 @@ def main() -> None:
                 print(f"  {how:<14} run {rep + 1}: {times[how][-1]:6.1f} s", flush=True)
                 if rep < a.repeats - 1:
                     shutil.rmtree(out)
-    # a cached re-run, through the command line as a user runs it
-    t0 = time.perf_counter()
+    # a cached re-run, through the command line as a user runs it, without and with --workers
     last = tmp / f"serial-{a.repeats - 1}"
-    subprocess.run([sys.executable, "-m", "opal_cli.main", "run", str(logs), "--out", str(last)],
-                   check=True, capture_output=True, cwd=ROOT)
-    cached = time.perf_counter() - t0
+    rerun = {}
+    for extra in ((), ("--workers", str(a.workers))):
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "opal_cli.main", "run", str(logs), "--out", str(last), *extra],
+                       check=True, capture_output=True, cwd=ROOT)
+        rerun[bool(extra)] = time.perf_counter() - t0
+    cached = rerun[False]
     med = {k: statistics.median(v) for k, v in times.items()}
     same = all(digests[k] == digests["serial"] for k in times)
     fig = {"logs": a.logs, "workers": a.workers, "repeats": a.repeats, "cpus": os.cpu_count(),
@@ -134,6 +138,7 @@ def main() -> None:
            "dask_untrimmed_s": med["dask_untrimmed"], "speedup_pool": med["serial"] / med["pool"],
            "dask_over_pool": med["dask"] / med["pool"], "dask_untrimmed_over_pool": med["dask_untrimmed"] / med["pool"],
            "identical_artifacts": same, "artifacts": len(digests["serial"]), "cached_rerun_s": cached,
+           "cached_rerun_workers_s": rerun[True],
            "serial_cpu_s": statistics.median(cpu["serial"]), "pool_cpu_s": statistics.median(cpu["pool"])}
     print(f"{a.logs} discovery logs, {a.workers} workers, medians of {a.repeats} (interleaved):")
     print(f"  serial (1 worker)        {med['serial']:7.1f} s   CPU {fig['serial_cpu_s']:.1f} s")
@@ -144,7 +149,8 @@ def main() -> None:
     print(f"  the same, untrimmed      {med['dask_untrimmed']:7.1f} s   {fig['dask_untrimmed_over_pool']:.2f} of the "
           "pool (no MALLOC_TRIM_THRESHOLD_: the control)")
     print(f"  artifacts identical across the four: {same} ({fig['artifacts']} artifacts)")
-    print(f"  cached re-run through `opal run`: {cached:.2f} s (target < 2 s)")
+    print(f"  cached re-run through `opal run`: {cached:.2f} s, with --workers {a.workers}: {rerun[True]:.2f} s "
+          "(target < 2 s)")
     if a.json:
         a.json.write_text(json.dumps(fig, indent=1) + "\n")
     shutil.rmtree(tmp, ignore_errors=True)

@@ -998,7 +998,10 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
                     note("classify", f"error: {logs[i]}: {err}")
                     failed_chain, prev = True, None
 
-        if workers > 1 and len(args) > 1:
+        # a pool only for two logs or more with work to do: a re-run with nothing to do starts no
+        # processes, and a single changed log has the processes for its stages instead
+        busy = sum(1 for p in plans if p.error is None and (force or any(st.state != "cached" for st in p.steps)))
+        if workers > 1 and busy > 1:
             from concurrent.futures import as_completed as completed
 
             with log_pool(workers, len(args), lend=lend_idle) as (pool, finished):

@@ -228,13 +228,39 @@ def test_the_last_class_set_link_has_the_idle_pool(done: Path, logs: Path, tmp_p
         return step(folder, *a, map_fn=map_fn, **k)
 
     monkeypatch.setattr(pl, "run_classify_step", recorded)
-    rep = pl.run_pipeline([logs], _copy(done, tmp_path), workers=2)
+    # a shapes parameter changed: both logs have work (their shapes), so the pool starts
+    rep = pl.run_pipeline([logs], _copy(done, tmp_path), pl.load_run_params(overrides={"shapes": {"delta_M": 0.45}}),
+                          workers=2)
     assert not rep.failed and [n for n, _ in seen] == ["a_discovery", "b_babbling"]
+    assert {n for r in rep.logs for n, _ in r.ran} == {"shapes"}
     last = seen[-1][1]
     assert isinstance(getattr(last, "__self__", None), ProcessPoolExecutor)
     seen.clear()
     pl.run_pipeline([logs], _copy(done, tmp_path / "serial"))
     assert [m for _, m in seen] == [None, None]
+
+
+def test_a_pool_starts_only_for_two_logs_with_work(done: Path, logs: Path, tmp_path: Path, monkeypatch):
+    """A cached re-run with --workers 2 took 2.3-3.0 s, starting two processes for nothing (1.2-1.3 s
+    without them); one changed log runs here, its stages given the processes instead."""
+    def no_pool(*a, **k):
+        raise AssertionError("a pool was started")
+
+    out = _copy(done, tmp_path)
+    monkeypatch.setattr(pl, "log_pool", no_pool)
+    rep = pl.run_pipeline([logs], out, workers=2)
+    assert not rep.failed and rep.work_done == 0
+    given: list[int] = []
+    spare = pl.spare_workers
+
+    def counted(workers):
+        given.append(workers)
+        return spare(workers)
+
+    monkeypatch.setattr(pl, "spare_workers", counted)
+    (out / "a_discovery" / "models.parquet").unlink()        # one log has work: the models stage
+    rep = pl.run_pipeline([logs], out, workers=2)
+    assert not rep.failed and [n for r in rep.logs for n, _ in r.ran] == ["models"] and given == [2]
 
 def test_process_pool_and_local_cluster_give_identical_artifacts(done: Path, logs: Path, tmp_path: Path):
     import distributed  # a dependency of opal (pyproject): missing, this fails rather than skips

@@ -49,7 +49,7 @@ def classify(
     force: bool = typer.Option(False, help="overwrite existing classes and assignments"),
     figure: bool = typer.Option(False, "--figure", help="also draw Fig. 4.4 into FOLDER/fig_4_4.png"),
     workers: int = typer.Option(1, "--workers", help="processes computing each model's distances to the "
-                                                            "prototypes (the same classes with any number)"),
+                                                     "prototypes (the same classes with any number)"),
 ) -> None:
     """Classify every tracker's standard shape image online against the known classes (new classes
     from complete models); write classes.parquet and assignments.parquet into FOLDER."""

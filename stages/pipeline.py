@@ -53,11 +53,11 @@ pool; with ``scheduler=ADDRESS`` on a Dask distributed cluster (per-log chains a
 ``client.map``-ed over the logs, the classify chain and action learning are Dask tasks that
 depend on them). Once every log is done, the chain's remaining links spread each image's
 distances to the prototypes over the idle pool or cluster (one job per prototype: the last link
-of eight discovery logs, on 2 workers, took 2.1 s instead of 3.6 s). The same functions run either
-way, so the artifacts are identical. A log that
-fails (unreadable, no laser topic...) is reported with its error; the others finish. Every stage
-runs inside :func:`stages.heap.reusable_heap`: a Dask worker's environment fixes glibc's malloc
-thresholds, under which classification took twice as long.
+of eight discovery logs, on 2 workers, took 2.1 s instead of 3.6 s). The local pool starts only
+when two logs or more have work. The same functions run either way, so the artifacts are
+identical. A log that fails (unreadable, no laser topic...) is reported with its error; the
+others finish. Every stage runs inside :func:`stages.heap.reusable_heap`: a Dask worker's
+environment fixes glibc's malloc thresholds, under which classification took twice as long.
 """
 
 from __future__ import annotations

@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -77,6 +78,12 @@ POSITIVE_ANN = "leg_tracker/positive_1_annotated.bag"
 DEMO_ROS1 = "leg_tracker/demo_stationary_simple_environment.bag"
 DEMO_ROS2 = "ros2/demo_stationary_simple_environment"
 CARMEN = {"freiburg": "carmen/freiburg-079-corrected.log.gz", "intel": "carmen/intel-corrected.log.gz"}
+
+
+def _section_logs(parts: Sequence[str]) -> list[str]:
+    """The logs (paths in the real-data folder) the chosen ``parts`` read."""
+    need = {"positive1": [POSITIVE_SEQ, POSITIVE_ANN], "demo": [DEMO_ROS1, DEMO_ROS2]}
+    return [lg for part in parts for lg in need.get(part, [CARMEN[part]] if part in CARMEN else [])]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -473,7 +480,11 @@ def evaluate_real(log_or_dir: str | Path | None = None, out: str | Path | None =
 
     data = Path(log_or_dir) if log_or_dir is not None else DEFAULT_DATA
     if not data.is_dir():
-        raise InputError(f"{data}: no such folder (the real-data folder, see its README.md)")
+        what = "a file, not a folder" if data.exists() else "no such folder"
+        raise InputError(f"{data}: {what} (the real section reads the real-data folder, see its README.md)")
+    missing = [str(lg) for lg in _section_logs(parts) if not (data / lg).exists()]
+    if missing:
+        raise InputError(f"{data}: not the real-data folder (no {', '.join(missing)}; see its README.md)")
     fixed = params if params is not None else stationary_params()
     moving = params if params is not None else thesis_params()
     sec = _report_dir(data, out)

@@ -28,6 +28,21 @@ def test_the_default_data_folder_is_written_without_dot_dot() -> None:
     assert ".." not in DATA.parts and DATA.parent.parent.parent == er.REPO.parent
 
 
+
+def test_a_folder_that_is_not_the_real_data_folder_is_named_before_any_work(tmp_path: Path) -> None:
+    from stages.errors import InputError
+
+    log = tmp_path / "intel.log"
+    log.write_text("FLASER 0\n")
+    with pytest.raises(InputError, match=r"intel.log: a file, not a folder \(the real section reads"):
+        er.evaluate_real(log, tmp_path / "r1")
+    (tmp_path / "leg_tracker").mkdir()
+    (tmp_path / er.POSITIVE_SEQ).write_bytes(b"")
+    # each chosen part's logs are looked for: here the annotated bag is missing, the rest not read
+    with pytest.raises(InputError, match=r"not the real-data folder \(no leg_tracker/positive_1_annotated.bag;"):
+        er.evaluate_real(tmp_path, tmp_path / "r2", parts=("positive1",))
+    assert not (tmp_path / "r1").exists() and not (tmp_path / "r2").exists()
+
 def test_match_scans_by_ranges_small() -> None:
     seq = [np.array([1.0, 2.0], np.float32), np.array([1.0, np.inf], np.float32), np.array([3.0, 3.0], np.float32)]
     ann = [np.array([3.0, 3.0], np.float32), np.array([1.0, np.inf], np.float32), np.array([9.0, 9.0], np.float32)]

@@ -934,6 +934,10 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
         return "cached" if st.state == "cached" else "ran"
 
     results: list[LogResult | None] = [None] * len(logs)
+
+    def every_log_done() -> bool:
+        """The cluster or pool then has nothing left but the chain: its links spread their distances."""
+        return all(r is not None for r in results)
     args = [(str(lg), str(f)) for lg, f in zip(logs, folders)]
     prev: Any = None
     final = [st for st in steps if st.stage == "classes"]
@@ -959,11 +963,8 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
         def link() -> None:
             nonlocal prev
             for st, i in _ready_links(pending_dask, results, index):
-                # once every log is done the cluster is idle but for the chain: its last links
-                # spread their distances over the workers
-                spread = all(r is not None for r in results)
                 prev = client.submit(classify_after, results[i], args[i][1], prev, st.key, st.state != "cached",
-                                     params, force, spread=spread, pure=False, priority=10)
+                                     params, force, spread=every_log_done(), pure=False, priority=10)
 
         for i in range(min(slots, len(args))):
             submit_log(i)
@@ -1010,8 +1011,7 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
                     finished()
                     results[pf[fut]] = fut.result()
                     on_log(results[pf[fut]])  # type: ignore[arg-type]
-                    # the last links, after every log, have the pool to themselves
-                    advance(pool if all(r is not None for r in results) else None)
+                    advance(pool if every_log_done() else None)
         else:
             for i, a in enumerate(args):
                 # one log at a time: the pool's processes serve its stages instead

@@ -2,7 +2,9 @@
 
 Every :class:`~stages.errors.OpalError` becomes one line on stderr (``opal: error: ...``) and exit
 code 2; warnings are one line each (``opal: warning: ...``), those the stages raise with
-:func:`warnings.warn` too. No traceback reaches the user unless ``OPAL_DEBUG=1`` is set.
+:func:`warnings.warn` too. No traceback reaches the user unless ``OPAL_DEBUG=1`` is set. A usage
+error (an unknown option or command, a missing argument, a value that does not parse) is one such
+line too, from :func:`run` (the console script), not Typer's boxed panel.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 import typer
+import typer.main
 
 from stages.artifacts import forget_made_folders, remove_made_folders
 from stages.errors import OpalError
@@ -93,6 +96,49 @@ def handled(fn: F) -> F:
                     remove_made_folders()
                 forget_made_folders()
     return wrapper  # type: ignore[return-value]
+
+
+#: the base class of the usage errors Typer's parser raises. Typer 0.29 vendors click as a private
+#: module, older ones use click itself; either way its public ``BadParameter`` derives from it.
+_CLICK_EXCEPTION: type[Exception] = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
+
+
+def usage_line(err: Exception, args: list[str]) -> str:
+    """One line for a usage error of Typer's parser on the command line ``args``: the command it
+    concerns, click's message with its whitespace folded, and where to read the command's usage."""
+    ctx = getattr(err, "ctx", None)
+    if ctx is not None:
+        command = ctx.command_path.partition(" ")[2]     # "opal run" → "run"; "opal" → ""
+    else:                                               # an option's missing value has no context: the
+        commands = typer.main.get_command(app).commands  # command is the first word that names one
+        command = next((a for a in args if not a.startswith("-")), "")
+        command = command if command in commands else ""
+    path = f"opal {command}".strip()
+    msg = " ".join(err.format_message().split()).rstrip(".")
+    if msg[:1].isupper() and msg[1:2].islower():
+        msg = msg[0].lower() + msg[1:]                  # "No such option" → "no such option"
+    return f"{command + ': ' if command else ''}{msg}; see '{path} --help'"
+
+
+def run(args: list[str] | None = None) -> int:
+    """Run the app on ``args`` (default: ``sys.argv[1:]``) and return the exit code. As Typer's own
+    standalone mode, but a usage error is one line on stderr (``opal: error: run: no such option:
+    --bogus; see 'opal run --help'``), exit 2, as every other error of opal is."""
+    args = sys.argv[1:] if args is None else list(args)
+    try:
+        code = app(args=args, prog_name="opal", standalone_mode=False)
+    except _CLICK_EXCEPTION as err:
+        if type(err).__name__ == "NoArgsIsHelpError":     # `opal` alone: the help, as standalone mode shows it
+            text = err.format_message()                     # (Rich has printed it already; plain click has not)
+            if text.strip():
+                typer.echo(text, err=True)
+        else:
+            typer.echo(f"opal: error: {usage_line(err, args)}", err=True)
+        return int(getattr(err, "exit_code", 2))
+    except typer.Abort:
+        typer.echo("opal: error: aborted", err=True)
+        return 1
+    return code if isinstance(code, int) else 0        # a command's return value is not an exit code
 
 
 def _silence_stdout() -> None:

@@ -6,6 +6,8 @@ module only imports them. Commands parse arguments and call stages, nothing else
 
 from __future__ import annotations
 
+import sys
+
 # in the order `opal --help` lists them within each panel (logs; stages; whole runs)
 from . import cmd_simulate  # noqa: F401  (registers commands)
 from . import cmd_inspect  # noqa: F401  (registers commands)
@@ -17,11 +19,11 @@ from . import cmd_actions  # noqa: F401  (registers commands)
 from . import cmd_run  # noqa: F401  (registers commands)
 from . import cmd_evaluate  # noqa: F401  (registers commands)
 from . import cmd_demo  # noqa: F401  (registers commands)
-from .app import app
+from .app import app, run  # noqa: F401  (app: the Typer app, as tests and users import it)
 
 
 def main() -> None:
-    app()
+    sys.exit(run())
 
 
 if __name__ == "__main__":

@@ -246,3 +246,35 @@ def test_help_shows_every_word_of_each_help_text():
     assert at == sorted(at)
     assert ("individuate Classify every reading static or dynamic against the occupancy grid and cluster each "
             "scan's dynamic readings into object snapshots.") in listing
+
+
+@pytest.mark.parametrize("args, line", [
+    (["run", "--bogus"], "opal: error: run: no such option: --bogus"),
+    (["run"], "opal: error: run: missing argument 'logs'; see 'opal run --help'"),
+    (["simulate", "tasks", "--seed", "x"], "opal: error: simulate: invalid value for '--seed'"),
+    # an option's missing value has no parser context: the command is found on the command line
+    (["run", "a.mcap", "--workers"],
+     "opal: error: run: option '--workers' requires an argument; see 'opal run --help'"),
+    (["nonesuch"], "opal: error: no such command 'nonesuch'; see 'opal --help'"),
+])
+def test_usage_errors_are_one_line(args: list[str], line: str, capsys: pytest.CaptureFixture[str]):
+    """The console script's usage errors are one line and exit 2, as opal's own errors are (Typer's
+    standalone mode, which CliRunner uses, prints a usage line and a boxed panel)."""
+    from opal_cli.app import run
+    assert run(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(line) and err.count("\n") == 1, err
+
+
+def test_console_script_exit_codes(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    """Through :func:`opal_cli.app.run`: help exits 0, `opal` alone shows the help and exits 2 (as
+    Typer's standalone mode does), a command's own error keeps its line and code, success is 0."""
+    from opal_cli.app import run
+    assert run(["--help"]) == 0 and "Usage: opal" in capsys.readouterr().out
+    assert run([]) == 2
+    out = capsys.readouterr()
+    assert "Usage: opal" in out.out + out.err
+    assert run(["ingest", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "o.parquet")]) == 2
+    assert capsys.readouterr().err.startswith("opal: error:")
+    log = tmp_path / "t.mcap"
+    assert run(["simulate", "tasks", "--out", str(log), "--duration", "1"]) == 0 and log.exists()

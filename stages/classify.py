@@ -662,7 +662,8 @@ def classify(folder: str | Path, params: ShapeParams | None = None, classes_file
     check_destination(d / ASSIGNMENTS_FILE, force)
     images = images_from_shapes(shapes, where=str(src))
     with contextlib.ExitStack() as stack:
-        if map_fn is None and workers > 1 and images:
+        # a pool only when some image has a prototype to be compared with (one image and no seed: none)
+        if map_fn is None and workers > 1 and len(images) + len(seed) >= 2 and images:
             from .workers import spawn_pool
 
             pool = stack.enter_context(spawn_pool(workers))

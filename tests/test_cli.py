@@ -210,6 +210,7 @@ def test_output_cut_short_by_its_reader_ends_quietly(tmp_path: Path):
     first = proc.stdout.readline()
     proc.stdout.close()
     err = proc.stderr.read()
+    proc.stderr.close()
     proc.wait(timeout=60)
     assert first.startswith(str(tmp_path / "t000.parquet").encode())
     assert err == b"" and proc.returncode == 141

@@ -267,14 +267,14 @@ def test_recycle_bins_share_a_class_and_the_box_does_not(learned):
 
 # --- the shell and the CLI ------------------------------------------------------------------------
 
-def _shapes_folder(folder: Path) -> None:
+def _shapes_folder(folder: Path, n: int = 3) -> None:
     """A folder with shapes.parquet holding two box trackers and a disc (written by the shell's
-    own table builder from synthetic models)."""
+    own table builder from synthetic models); ``n``: only the first ``n`` of them."""
     from stages.perceive_shapes import (SHAPES_FILE, SHAPES_SCHEMA, ModelSnapshot, ShapeModel, ShapesResult,
                                         shapes_table)
 
     models, images = [], []
-    for mid, (tid, outline) in enumerate([(1, _outline(0.6, 0.4)), (2, _outline(0.61, 0.4)), (3, _circle(0.3))]):
+    for mid, (tid, outline) in enumerate([(1, _outline(0.6, 0.4)), (2, _outline(0.61, 0.4)), (3, _circle(0.3))][:n]):
         snaps = _split_views(apply_transform(outline, 0.4 * mid, mid, 0.0), 6)
         m = ShapeModel(mid, tid, 6, mid * 10**9, mid * 10**9 + 5, complete_ns=mid * 10**9 + 5,
                        end_reason="track-ended")
@@ -316,6 +316,24 @@ def test_classify_shell_errors(tmp_path: Path):
     with pytest.raises(InputError, match="classes format 0"):
         classify(tmp_path, classes_file=bad)
     assert not (tmp_path / CLASSES_FILE).exists() and not (tmp_path / ASSIGNMENTS_FILE).exists()
+
+
+def test_classify_pool_only_with_prototypes_to_compare(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """workers > 1 starts no processes for one image and no seed classes (nothing to compare it with);
+    with seed classes, the same image's distances go through the pool."""
+    import stages.workers
+
+    _shapes_folder(tmp_path / "seed")
+    classify(tmp_path / "seed")
+    _shapes_folder(tmp_path / "one", n=1)
+
+    def refuse(workers: int):
+        raise AssertionError("a pool was started")
+    monkeypatch.setattr(stages.workers, "spawn_pool", refuse)
+    res = classify(tmp_path / "one", workers=2)
+    assert [a.decision for a in res.assignments] == ["new-class"]
+    with pytest.raises(AssertionError, match="a pool was started"):
+        classify(tmp_path / "one", workers=2, force=True, classes_file=tmp_path / "seed" / CLASSES_FILE)
 
 
 def test_cli_classify(tmp_path: Path):

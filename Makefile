@@ -29,7 +29,7 @@ constraints:
 	$(PYTHON) -m venv $(VENV)-fresh
 	$(VENV)-fresh/bin/python -m pip install --quiet --upgrade pip
 	$(VENV)-fresh/bin/python -m pip install --quiet -e '.[test]'
-	{ sed -n '1,3p' constraints.txt; $(VENV)-fresh/bin/python -m pip freeze --exclude-editable; } > constraints.txt.new
+	{ sed -n '1,3p' constraints.txt; $(VENV)-fresh/bin/python -m pip freeze --exclude-editable --all; } > constraints.txt.new
 	mv constraints.txt.new constraints.txt
 	rm -rf $(VENV)-fresh
 

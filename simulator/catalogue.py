@@ -22,12 +22,12 @@ from typing import Any
 
 import numpy as np
 
+from stages.data_files import DATA_DIR
 from stages.errors import InputError
 from stages.params import load_toml
 
 from .geometry import FloatArray, Part, Shapes, hull_area_perimeter, parts_sample_points
 
-DATA_DIR = Path(__file__).resolve().parents[1] / "data"
 DEFAULT_CATALOGUE = DATA_DIR / "objects.toml"
 DEFAULT_TABLE_5_1 = DATA_DIR / "reference" / "table_5_1.toml"
 

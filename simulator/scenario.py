@@ -57,6 +57,8 @@ import numpy as np
 from stages.errors import InputError, ParameterError
 from stages.params import field, from_dict, load_toml, to_dict, validate
 
+from stages.data_files import DATA_DIR
+
 from .catalogue import ObjectModel, load_catalogue
 from .geometry import STATIC_ID, Part, Shapes, compose, moved, wrap_angle
 from .laser import Laser, LaserParams
@@ -65,7 +67,7 @@ from .pedestrians import Pedestrian, PedestrianParams
 from .physics import PhysicsWorld
 from .robot import CommandQueue, RobotParams
 
-SCENARIO_DIR = Path(__file__).resolve().parents[1] / "data" / "scenarios"
+SCENARIO_DIR = DATA_DIR / "scenarios"
 NS_PER_S = 1_000_000_000
 Pose = tuple[float, float, float]
 

@@ -1,10 +1,11 @@
 """The ``real`` evaluation section: the discovery stages on real laser logs (no simulator).
 
 ``opal evaluate real DIR`` (DIR = the real-data folder, ``/work/shared/data/real`` laid out as its
-README says; default ``REPO/../shared/data/real``) runs ingest → individuate → track on the logs
-below. Parameters: ``--params`` for every log if given; else the fixed-laser profile
-``data/params/stationary.toml`` (:func:`stationary_params`) for the leg_tracker logs, whose laser
-does not move, and the thesis's values (:func:`thesis_params`) for the moving robots' CARMEN logs.
+README says; default ``$OPAL_REAL_DATA``, else ``REPO/../shared/data/real``) runs ingest →
+individuate → track on the logs below. Parameters: ``--params`` for every log if given; else the
+fixed-laser profile ``data/params/stationary.toml`` (:func:`stationary_params`) for the leg_tracker
+logs, whose laser does not move, and the thesis's values (:func:`thesis_params`) for the moving
+robots' CARMEN logs.
 
 * ``leg_tracker/positive_1_sequence.bag`` (``right_scan``, stationary laser: ``static:0,0,0``),
   scored against the hand annotations of ``positive_1_annotated.bag``: each ``/training_scan``
@@ -43,12 +44,13 @@ does not move, and the thesis's values (:func:`thesis_params`) for the moving ro
 
 Writes ``OUT/real/report.md``, ``OUT/real/results.json`` (flat) and the PNGs; the stages'
 artifacts go to ``OUT/real/work/<log>/``. When ``OUT`` is the (read-only) data folder itself,
-the report goes to ``REPO/reports`` instead.
+the report goes to ``reports/real`` in the working directory instead.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import replace
@@ -59,11 +61,14 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from .artifacts import artifact_file, atomic_path, check_destination, make_folder, write_results_json
+from .data_files import DATA_DIR
 from .errors import InputError
 from .evaluate import section
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = REPO.parent / "shared" / "data" / "real"
+DEFAULT_DATA = Path(os.environ.get("OPAL_REAL_DATA") or REPO.parent / "shared" / "data" / "real")
+"""The real-data folder the section and the reproduction read without DIR: ``$OPAL_REAL_DATA`` if set
+(an installed opal has no ``../shared`` beside it), else the one beside the repository."""
 GATE_M = 0.5
 LEG_PAIRING_M = 0.8
 """m: two annotated legs of one scan belong to one person when nearer than this (single linkage).
@@ -437,7 +442,7 @@ neighbours of a transient cell to have been unoccupied (rim_width 1); the projec
 the *simulator's* localisation error. The section runs the moving robots' CARMEN logs with these
 (and reports the project defaults beside); chosen from the thesis, not from the annotations."""
 
-STATIONARY_PARAMS = REPO / "data" / "params" / "stationary.toml"
+STATIONARY_PARAMS = DATA_DIR / "params" / "stationary.toml"
 """The profile for a laser that does not move (rim_width 1 and two passes to unoccupied; the file
 says why): the section runs the leg_tracker logs, all from a fixed laser, with it."""
 
@@ -456,7 +461,7 @@ def stationary_params() -> Any:
 
 def _report_dir(data: Path, out: str | Path | None) -> Path:
     if out is None or Path(out).resolve() == data.resolve():
-        return REPO / "reports" / "real"
+        return Path("reports") / "real"
     return Path(out) / "real"
 
 
@@ -481,7 +486,8 @@ def evaluate_real(log_or_dir: str | Path | None = None, out: str | Path | None =
     data = Path(log_or_dir) if log_or_dir is not None else DEFAULT_DATA
     if not data.is_dir():
         what = "a file, not a folder" if data.exists() else "no such folder"
-        raise InputError(f"{data}: {what} (the real section reads the real-data folder, see its README.md)")
+        raise InputError(f"{data}: {what} (the real section reads the real-data folder, see its README.md; "
+                         "give it as DIR or as $OPAL_REAL_DATA)")
     missing = [str(lg) for lg in _section_logs(parts) if not (data / lg).exists()]
     if missing:
         raise InputError(f"{data}: not the real-data folder (no {', '.join(missing)}; see its README.md)")

@@ -37,12 +37,13 @@ from pathlib import Path
 from typing import Any
 
 from .artifacts import OPAL_VERSION, atomic_path, check_destination, make_folder, write_results_json
+from .data_files import DATA_DIR
 from .errors import OpalError, ParameterError
 from .evaluate import _COMPARE
 from .params import field, to_dict, validate
 
 ROOT = Path(__file__).resolve().parents[1]
-TARGETS_FILE = ROOT / "data" / "reference" / "targets.toml"
+TARGETS_FILE = DATA_DIR / "reference" / "targets.toml"
 SECTION_ORDER = ("discovery", "classes", "shapes", "actions", "tasks", "real")
 
 
@@ -290,11 +291,13 @@ def environment(rp: ReproParams, profile: str) -> dict[str, Any]:
     env: dict[str, Any] = {"opal_version": OPAL_VERSION, "profile": profile, "python": sys.version.split()[0],
                            "platform": platform.platform(), "machine": platform.machine(),
                            "cpus": os.cpu_count() or 0}
-    try:
-        env["commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                                       text=True, timeout=5).stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        env["commit"] = "unknown"
+    env["commit"] = "unknown"       # an installed wheel: no checkout (nor some other repository's commit)
+    if (ROOT / ".git").exists():
+        try:
+            env["commit"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                                           text=True, timeout=5).stdout.strip() or "unknown"
+        except (OSError, subprocess.SubprocessError):
+            pass
     for pkg in ("numpy", "scipy", "pyarrow", "pymunk", "mcap", "motmetrics", "dask", "distributed"):
         try:
             env[f"package.{pkg}"] = metadata.version(pkg)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +26,29 @@ def test_section_registered() -> None:
 
 def test_the_default_data_folder_is_written_without_dot_dot() -> None:
     # the report and results.json name it: the repository's sibling `shared`, not `REPO/../shared`
-    assert ".." not in DATA.parts and DATA.parent.parent.parent == er.REPO.parent
+    if os.environ.get("OPAL_REAL_DATA"):
+        assert DATA == Path(os.environ["OPAL_REAL_DATA"])
+    else:
+        assert ".." not in DATA.parts and DATA.parent.parent.parent == er.REPO.parent
+
+
+def test_the_default_data_folder_from_the_environment(tmp_path: Path) -> None:
+    """$OPAL_REAL_DATA names the folder an installed opal reads without DIR (the reproduction's real
+    section); one that is missing fails the section with a line naming it and both ways to give it."""
+    import subprocess
+    import sys
+
+    missing = tmp_path / "no-real-data"
+    env = {**os.environ, "OPAL_REAL_DATA": str(missing)}
+    r = subprocess.run([sys.executable, "-m", "opal_cli.main", "evaluate", "--quick", "--sections", "real",
+                        "--out", str(tmp_path / "r")], capture_output=True, text=True, env=env, cwd=tmp_path,
+                       timeout=120)
+    assert r.returncode == 1 and r.stderr.endswith("opal: error: 1 of 1 sections failed: real\n")
+    assert (f"real: FAILED: {missing}: no such folder (the real section reads the real-data folder, see its "
+            "README.md; give it as DIR or as $OPAL_REAL_DATA)\n") in r.stderr
+    assert not (tmp_path / "r" / "real").exists()
+    # with the data folder as OUT (read-only), the report goes to reports/real in the working directory
+    assert er._report_dir(tmp_path, tmp_path) == Path("reports") / "real"
 
 
 

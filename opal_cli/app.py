@@ -35,6 +35,20 @@ RUNS = "The whole pipeline and the reproduction"
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+def _show_version(value: bool) -> None:
+    if value:
+        from stages.artifacts import OPAL_VERSION
+
+        typer.echo(f"opal {OPAL_VERSION}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _options(version: bool = typer.Option(False, "--version", callback=_show_version, is_eager=True,
+                                          help="print opal's version and exit")) -> None:
+    pass
+
+
 def warn(msg: str) -> None:
     typer.echo(f"opal: warning: {msg}", err=True)
 

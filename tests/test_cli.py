@@ -268,10 +268,12 @@ def test_usage_errors_are_one_line(args: list[str], line: str, capsys: pytest.Ca
 
 
 def test_console_script_exit_codes(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
-    """Through :func:`opal_cli.app.run`: help exits 0, `opal` alone shows the help and exits 2 (as
+    """Through :func:`opal_cli.app.run`: help and --version exit 0, `opal` alone shows the help and exits 2 (as
     Typer's standalone mode does), a command's own error keeps its line and code, success is 0."""
     from opal_cli.app import run
     assert run(["--help"]) == 0 and "Usage: opal" in capsys.readouterr().out
+    from stages.artifacts import OPAL_VERSION
+    assert run(["--version"]) == 0 and capsys.readouterr().out == f"opal {OPAL_VERSION}\n"
     assert run([]) == 2
     out = capsys.readouterr()
     assert "Usage: opal" in out.out + out.err

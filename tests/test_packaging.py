@@ -40,6 +40,13 @@ def test_pyproject_lists_every_package():
     assert {p.suffix for p in (ROOT / "data").rglob("*") if p.is_file()} == {".toml"}
 
 
+def test_the_version_the_artifacts_carry_is_the_package_version():
+    from stages.artifacts import OPAL_VERSION
+
+    with open(ROOT / "pyproject.toml", "rb") as fh:
+        assert tomllib.load(fh)["project"]["version"] == OPAL_VERSION
+
+
 def test_wheel_carries_the_data_files(tmp_path: Path):
     """Build a wheel offline (no build isolation: the test extras' setuptools) from a copy of the
     sources, check that it holds every data file, unpack it and run opal from the unpacked tree."""

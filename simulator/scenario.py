@@ -54,10 +54,9 @@ from typing import Any
 
 import numpy as np
 
+from stages.data_files import DATA_DIR
 from stages.errors import InputError, ParameterError
 from stages.params import field, from_dict, load_toml, to_dict, validate
-
-from stages.data_files import DATA_DIR
 
 from .catalogue import ObjectModel, load_catalogue
 from .geometry import STATIC_ID, Part, Shapes, compose, moved, wrap_angle

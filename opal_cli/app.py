@@ -152,6 +152,11 @@ def run(args: list[str] | None = None) -> int:
     except typer.Abort:
         typer.echo("opal: error: aborted", err=True)
         return 1
+    except SystemExit as ex:        # Typer's own exit on a closed pipe (help cut short by its reader): 1
+        if isinstance(ex.__context__, BrokenPipeError):
+            _silence_stdout()
+            return 141              # as a command's output cut short ends (:func:`handled`)
+        raise
     return code if isinstance(code, int) else 0        # a command's return value is not an exit code
 
 

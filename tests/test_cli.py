@@ -216,6 +216,21 @@ def test_output_cut_short_by_its_reader_ends_quietly(tmp_path: Path):
     assert err == b"" and proc.returncode == 141
 
 
+@pytest.mark.parametrize("args", [["--help"], ["run", "--help"]])
+def test_help_cut_short_by_its_reader_ends_quietly(args: list[str]):
+    """``opal --help | head -1`` with the pipe closed before the help is written: no error line, 141
+    as for a command's output (Typer's own handling of the closed pipe exits 1)."""
+    import subprocess
+
+    proc = subprocess.Popen([sys.executable, "-m", "opal_cli.main", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, cwd=Path(__file__).resolve().parents[1])
+    proc.stdout.close()             # before the interpreter has even imported opal
+    err = proc.stderr.read()
+    proc.stderr.close()
+    proc.wait(timeout=60)
+    assert err == b"" and proc.returncode == 141
+
+
 def _help_words(args: list[str]) -> str:
     r = runner.invoke(app, [*args, "--help"], env={"COLUMNS": "300"})
     assert r.exit_code == 0, r.output

@@ -60,8 +60,13 @@ def _show_warning(message: Warning | str, category: type[Warning], filename: str
     warn(str(message))
 
 
-def fail(msg: str, code: int = 2) -> None:
+def error(msg: str) -> None:
+    """The one line of an error on stderr (:func:`fail` and :func:`run` print every error with it)."""
     typer.echo(f"opal: error: {msg}", err=True)
+
+
+def fail(msg: str, code: int = 2) -> None:
+    error(msg)
     raise typer.Exit(code)
 
 
@@ -147,10 +152,10 @@ def run(args: list[str] | None = None) -> int:
             if text.strip():
                 typer.echo(text, err=True)
         else:
-            typer.echo(f"opal: error: {usage_line(err, args)}", err=True)
+            error(usage_line(err, args))
         return int(getattr(err, "exit_code", 2))
     except typer.Abort:
-        typer.echo("opal: error: aborted", err=True)
+        error("aborted")
         return 1
     except SystemExit as ex:        # Typer's own exit on a closed pipe (help cut short by its reader): 1
         if isinstance(ex.__context__, BrokenPipeError):

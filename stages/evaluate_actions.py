@@ -634,6 +634,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
 
     from .filters import (LOCATION_SOURCE, HEADING_SOURCE, OBJECT_THETA_SOURCE, check_babbling_log, percept_sequence,
                           percepts_job, percepts_metadata, read_percepts, explain_unlearned)
+    from .figures_actions import adequacy_figure, threshold_figure, threshold_panels
     from .learn_actions import (UTILITIES, ActionLearningParams, check_adequacy, format_control, learn_action,
                                 render_actions)
     from .readers import is_log
@@ -714,6 +715,9 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
         results[f"action_{n}_adequate_rate"] = sum(n in per[s]["u"] and per[s]["u"][n][1].adequate for s in per) / ns
     for u in UTILITIES:
         results[f"{u}_adequate_count"] = float(np.mean([results[f"actions_adequate_{u}_seed{s}"] for s in per]))
+        for n in names:
+            results[f"{u}_action_{n}_adequate_rate"] = sum(n in per[s][u] and per[s][u][n][1].adequate
+                                                           for s in per) / ns
         for s in per:
             results[f"thesis_eps_adequate_{u}_seed{s}"] = sum(v.adequate for _, v in at_thesis_eps[s][u].values())
         results[f"thesis_eps_{u}_adequate_count"] = float(np.mean([results[f"thesis_eps_adequate_{u}_seed{s}"]
@@ -739,6 +743,13 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     results["filters.location"] = loc_src
     results["filters.heading"] = head_src
     results["filters.object_theta"] = OBJECT_THETA_SOURCE
+    # each action's ε per seed and what set it (the report's figure and table)
+    panels = {s: {pn.name: pn for pn in threshold_panels(seqs[s], THESIS_EPSILON, ACTION_NAMES)} for s in per}
+    for n in names:
+        for s in per:
+            results[f"epsilon_{n}_seed{s}"] = panels[s][n].choice.epsilon if n in panels[s] else math.nan
+        results[f"epsilon_{n}_fallback_seeds"] = sum(n in panels[s] and panels[s][n].choice.rule == "sigma"
+                                                     for s in per)
     if sec_dir is None:
         return results
     s1 = min(per)
@@ -791,6 +802,21 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
                  and all(math.isfinite(results[f"epsilon_{f}_{key}"]) for f in thesis_eps)]
     lines += ["", ("Readings that give all three thesis thresholds: " + ", ".join(all_three) + ".") if all_three else
               "No reading gives all three thesis thresholds on these logs."]
+    threshold_figure(sec_dir / "fig_6_2_thresholds.png", list(panels[s1].values()),
+                     f"The threshold ε of each action (§6.4), seed {s1}: samples, Parzen density, ours, the thesis's")
+    lines += ["", "![thresholds](fig_6_2_thresholds.png)", "",
+              f"Seed {s1}: the samples each action's ε is chosen on (δ, −δ or ‖δ‖ over the learner's examples), the "
+              "Parzen density with the kernel width the learner used, our ε (solid) and Fig. 6.2's (dashed). Per "
+              "seed, each action's ε and what set it (min: the first valley; σ: no valley, one standard deviation "
+              "from the mean):", "", "| seed | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for s in per:
+        cells = []
+        for n in names:
+            pn = panels[s].get(n)
+            cells.append(f"{pn.choice.epsilon:{'.1f' if pn.unit == '°' else '.3f'}} "
+                         f"({'min' if pn.choice.rule == 'minimum' else 'σ'})" if pn else "–")
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    lines.append("| thesis | " + " | ".join(f"{THESIS_EPSILON[k]:g}" for k in ACTION_NAMES) + " |")
     lines += ["", f"## Learned actions, seed {s1}, utility U (beside Fig. 6.2)", "", "```"]
     acts1 = [per[s1]["u"][n][0] for n in names if n in per[s1]["u"]]
     lines.append(render_actions(acts1, verdicts=[per[s1]["u"][n][1] for n in names if n in per[s1]["u"]],
@@ -833,6 +859,13 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     for n in names:
         lines.append(f"| {n} | {results[f'action_{n}_learned_rate']:.1f} | "
                      f"{results[f'action_{n}_adequate_rate']:.1f} |")
+    adequacy_figure(sec_dir / "table_6_3_seeds.png",
+                    {u: [round(results[f"{u}_action_{n}_adequate_rate"] * ns) for n in names] for u in UTILITIES},
+                    ns, names, THESIS_TABLE_6_3, f"Table 6.3 over seeds {results['seeds']}: seeds on which each "
+                    "action is learned and adequate (thesis's verdict)")
+    lines += ["", "![Table 6.3 over seeds](table_6_3_seeds.png)", "",
+              "Each cell: the seeds on which the action is learned and adequate with that utility "
+              "(`<utility>_action_<N>_adequate_rate` × seeds), the thesis's Table 6.3 verdict in brackets."]
     lines += ["", "## The utilities at the thesis's thresholds (diagnosis)", "",
               "The same search with Fig. 6.2's ε (12°, 0.19 m, 0.21 m) in place of the Parzen ε, judged against the "
               "requirements those ε imply (IV's and V's windows narrow to the bearings at which one step still "

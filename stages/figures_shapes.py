@@ -32,7 +32,8 @@ from .perceive_shapes import (SHAPE_EVENTS_FILE, SHAPES_FILE, SNAPSHOT_INPUT_SCH
 _MARKERS = ("o", "s", "^", "v", "D", "P", "X", "<", ">", "*", "h", "p")
 
 
-def _figure(w: float, h: float) -> Any:
+def new_figure(w: float, h: float) -> Any:
+    """A bare matplotlib figure of ``w`` × ``h`` inches on an Agg canvas (no pyplot state)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -44,7 +45,8 @@ def _figure(w: float, h: float) -> Any:
     return fig
 
 
-def _save(fig: Any, out: Path) -> Path:
+def save_png(fig: Any, out: Path) -> Path:
+    """Write ``fig`` to ``out`` as a PNG at 110 dpi, atomically."""
     with atomic_path(out) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     return out
@@ -136,7 +138,7 @@ def fig_4_3(folder: str | Path, path: str | Path, tracker_id: int | None = None,
             added.append((pts(sid), (t - t_first) / 1e9, bearings.get(sid)))
         elif kind == "removed-incompatible":
             removed.append(pts(sid))
-    fig = _figure(11, 5)
+    fig = new_figure(11, 5)
     ax1, ax2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     state = "complete" if shapes["complete"][i] else "incomplete (amorphous)"
     plot_shape_model(ax1, ax2, added, removed, image_snapshots({k: shapes[k][i] for k in shapes}),
@@ -144,7 +146,7 @@ def fig_4_3(folder: str | Path, path: str | Path, tracker_id: int | None = None,
                      f"{len(removed)} removed; {state}")
     fig.suptitle("Fig. 4.3: perceptual shape model", fontsize=10)
     fig.tight_layout()
-    _save(fig, out)
+    save_png(fig, out)
     return {"model_id": mid, "tracker_id": shapes["tracker_id"][i], "added": len(added), "removed": len(removed),
             "complete": bool(shapes["complete"][i])}
 
@@ -185,11 +187,11 @@ def fig_4_4(classes_file: str | Path, path: str | Path, *, force: bool = True) -
     classes = read_table(classes_file, CLASSES_SCHEMA, "classes").to_pydict()
     n = len(classes["class_id"])
     cols = min(4, max(1, n))
-    fig = _figure(3.0 * cols, 3.0 * max(1, math.ceil(n / cols)) + 0.4)
+    fig = new_figure(3.0 * cols, 3.0 * max(1, math.ceil(n / cols)) + 0.4)
     plot_classes(fig, classes)
     fig.suptitle("Fig. 4.4: standard shape images of the learned classes (m)", fontsize=10)
     fig.tight_layout()
-    _save(fig, out)
+    save_png(fig, out)
     return n
 
 
@@ -293,7 +295,7 @@ def fig_4_5(folder: str | Path, path: str | Path, t_s: float | None = None, *, t
     else:
         t_ns = sd.t0 + int(t_s * 1e9)
     sc = sd.scene(int(t_ns), trail_s, window_s)
-    fig = _figure(8, 6.5)
+    fig = new_figure(8, 6.5)
     ax = fig.add_subplot(1, 1, 1)
     labels, res_m, ox, oy = sd.labels, sd.res, sd.ox, sd.oy
     perm = np.where(labels == 1, 1.0, np.nan)       # 1 = permanent (stages.individuate)
@@ -320,7 +322,7 @@ def fig_4_5(folder: str | Path, path: str | Path, t_s: float | None = None, *, t
     ax.set_title(f"Fig. 4.5(d): scene at {drawn['t_s']:.1f} s — static map, observer ▷, amorphous objects "
                  f"(paths), classified objects (model hull)", fontsize=8)
     fig.tight_layout()
-    _save(fig, out)
+    save_png(fig, out)
     return drawn
 
 

@@ -100,6 +100,11 @@ def test_evaluate_actions_section_on_one_log(short_log: Path, tmp_path: Path) ->
     res = json.loads((out / "actions" / "results.json").read_text())
     report = (out / "actions" / "report.md").read_text()
     assert "Table 6.3" in report and "Is the greedy search (§6.4) the limit?" in report
+    for png in ("fig_6_2_thresholds.png", "table_6_3_seeds.png"):
+        assert f"]({png})" in report and (out / "actions" / png).read_bytes()[:4] == b"\x89PNG"
+    for n in ("I", "II", "III", "IV", "V"):
+        assert res[f"u_action_{n}_adequate_rate"] == res[f"action_{n}_adequate_rate"]
+    assert res["u_adequate_count"] == sum(res[f"u_action_{n}_adequate_rate"] for n in ("I", "II", "III", "IV", "V"))
     for k in ("iv_family_optimum_adequate_seeds", "v_family_optimum_adequate_seeds"):
         assert res[k] in (0, 1)
     # IV is learned on this log; U's optimum over its family is at least the learned rule's, but for the

@@ -448,6 +448,11 @@ def discovery_figures(inp: DiscoveryInputs, ev: EvalParams = EvalParams()) -> tu
                                tr_id, tr_scan, tr_ident, t_scan[tr_scan] if len(tr_scan) else tr_scan, rel, ev)
     tables["merges"] = truth_rows
     res.update(mres)
+    # who tracked whom, scan by scan (the report's identity timeline)
+    tables["timeline"] = {"t_s": (t_scan - t_scan[0]) / 1e9 if n_scans else t_scan.astype(float),
+                          "visible": visible, "entities": entities,
+                          "labels": {e: f"{gt.name.get(e) or kinds[e]} ({e})" for e in entities},
+                          "tr_scan": tr_scan, "tr_ident": tr_ident, "tr_id": tr_id}
     return res, tables
 
 
@@ -739,8 +744,34 @@ def evaluate_discovery(log_or_dir: str | Path, out: str | Path | None = None, *,
     for k, v in ev.__dict__.items():
         results[f"eval.{k}"] = v
     if sec_dir is not None:
+        results.update(discovery_plots(sec_dir, folder, tables, results))
         write_report(sec_dir, results, tables, log, folder)
     return results
+
+
+def discovery_plots(sec_dir: Path, folder: Path, tables: dict[str, Any], results: dict[str, Any]) -> dict[str, Any]:
+    """The discovery report's figures, in ``sec_dir``: who tracked whom over the whole log
+    (:func:`stages.figures.identity_timeline`), Fig. 4.1 at the scan with the most tracked readings and
+    Fig. 4.6 over the 10 s holding the most tracked snapshots (as the real section draws them).
+    Returns the figures' results: what they show."""
+    from .evaluate_real import busiest_moment
+    from .figures import fig_4_1, identity_timeline
+    from .track import plot_tracks
+
+    make_folder(sec_dir)
+    tl = tables["timeline"]
+    drawn = identity_timeline(sec_dir / "fig_identity_timeline.png", tl["t_s"], tl["visible"], tl["entities"],
+                              tl["labels"], tl["tr_scan"], tl["tr_ident"], tl["tr_id"],
+                              f"Who tracked whom: {results.get('scenario')}, seed {results.get('seed')} "
+                              f"(MOTA {results.get('mota', math.nan):.3f}, IDF1 {results.get('idf1', math.nan):.3f})")
+    out: dict[str, Any] = {"timeline_entities": drawn["entities"], "timeline_trackers": drawn["trackers"]}
+    scan, a, b, t0 = busiest_moment(folder)
+    fig_4_1(folder / artifact_file("scans"), folder / artifact_file("grid"), folder / artifact_file("snapshots"),
+            scan, sec_dir / "fig_4_1.png", force=True)
+    if len(tl["tr_id"]):                 # a window of tracked snapshots (else there is nothing to draw)
+        out["fig_4_6_trackers"] = plot_tracks(folder, sec_dir / "fig_4_6.png", a, b, t0_ns=t0, force=True)["trackers"]
+    out.update({"fig_4_1_scan": scan, "fig_4_6_from_s": a, "fig_4_6_to_s": b})
+    return out
 
 
 TARGETS = [  # (figure, comparison, threshold, what)
@@ -822,6 +853,18 @@ def write_report(sec_dir: Path, results: dict[str, Any], tables: dict[str, Any],
     for r in tables.get("merges", []):
         lines.append(f"| {r['a']} | {r['b']} | {r['start_s']:.2f} | {r['end_s']:.2f} | {r['min_gap_m']:.3f} | "
                      f"{r['merge']} | {r['split']} |")
+    if "timeline_entities" in results:
+        lines += ["", "## Figures", "", "![who tracked whom](fig_identity_timeline.png)", "",
+                  f"Who tracked whom: each of the {results['timeline_entities']} entities at every scan where it is "
+                  "visible, in the colour of the tracker whose snapshot is mostly its readings (its id wherever "
+                  "the row's tracker changes), grey where none is. A change of colour along a row is an identity "
+                  f"switch; {results['timeline_trackers']} trackers cover an entity.", "",
+                  "![Fig. 4.1](fig_4_1.png)", "",
+                  f"Fig. 4.1 at scan {results['fig_4_1_scan']}, the scan with the most tracked readings."]
+        if "fig_4_6_trackers" in results:
+            lines += ["", "![Fig. 4.6](fig_4_6.png)", "",
+                      f"Fig. 4.6, {results['fig_4_6_from_s']:g}–{results['fig_4_6_to_s']:g} s, the 10 s with the most "
+                      f"tracked snapshots ({results['fig_4_6_trackers']} trackers drawn)."]
     params = {k[7:]: v for k, v in results.items() if k.startswith("params.")}
     lines += ["", "## Parameters", "", "| parameter | value |", "|---|---|"]
     lines += [f"| `{k}` | {v} |" for k, v in params.items()]

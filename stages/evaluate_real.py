@@ -401,7 +401,7 @@ def evaluate_demo(data: Path, work: Path, params: Any) -> dict[str, Any]:
     return {"ros1": r1, "ros2": r2, "equal": eq, "identical": all(eq.values())}
 
 
-def _activity(folder: Path) -> tuple[int, float, float, int]:
+def busiest_moment(folder: Path) -> tuple[int, float, float, int]:
     """The scan with the most tracked readings, and the WINDOW_S window (s since the first scan)
     holding the most tracked snapshots; with the t0 used."""
     s_scan, _xy, _tr, n = tracked_snapshots(folder)
@@ -424,7 +424,7 @@ def evaluate_carmen(data: Path, work: Path, sec: Path, name: str, params: Any) -
 
     folder = work / name
     res = run_stages(data / CARMEN[name], folder, params, IngestParams())
-    scan, a, b, t0 = _activity(folder)
+    scan, a, b, t0 = busiest_moment(folder)
     fig_4_1(folder / artifact_file("scans"), folder / artifact_file("grid"), folder / artifact_file("snapshots"), scan,
             sec / f"{name}_fig_4_1.png", force=True)
     drawn = plot_tracks(folder, sec / f"{name}_fig_4_6.png", a, b, t0_ns=t0, force=True)

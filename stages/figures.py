@@ -161,3 +161,58 @@ def fig_4_1(scans: str | Path, grid: str | Path, snapshots: str | Path, scan_ind
     with atomic_path(out) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     return out
+
+
+def identity_timeline(path: str | Path, t_s: np.ndarray, visible: np.ndarray, entities: list[int],
+                      labels: dict[int, str], tr_scan: np.ndarray, tr_ident: np.ndarray, tr_id: np.ndarray,
+                      title: str = "Who tracked whom", *, force: bool = True) -> dict[str, int]:
+    """Ground truth against the trackers over a whole simulated log: one row per entity (object or
+    pedestrian), a mark at every scan where it is visible, in grey where no tracker's snapshot is
+    mostly its readings, else in the colour of that tracker (the first, if several). A change of
+    colour along a row is an identity switch, grey inside a row a miss. Returns counts of what was
+    drawn: the entities and the trackers that covered one."""
+    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    out = check_destination(path, force)
+    n = max(1, len(entities))
+    fig = Figure(figsize=(10, 0.32 * n + 1.3))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    cover = np.full((len(t_s), int(visible.shape[1]) if visible.ndim == 2 else 1), -1, dtype=np.int64)
+    ok = tr_ident >= 1
+    order = np.argsort(tr_id[ok], kind="stable")[::-1]       # the smallest tracker id written last: it wins
+    cover[tr_scan[ok][order], tr_ident[ok][order]] = tr_id[ok][order]
+    used: set[int] = set()
+    # trackers coloured in the order they first cover an entity, over tab10 without its grey (grey = a miss)
+    palette = [c for i, c in enumerate(matplotlib.colormaps["tab10"].colors) if i != 7]
+    first: dict[int, int] = {}
+    for _sc, tid in sorted(zip(tr_scan[ok].tolist(), tr_id[ok].tolist())):
+        first.setdefault(int(tid), len(first))
+
+    def cmap(tid: int) -> Any:
+        return palette[first[tid] % len(palette)]
+    for row, e in enumerate(entities):
+        vis = np.flatnonzero(visible[:, e])
+        k = cover[vis, e]
+        miss = vis[k < 0]
+        ax.plot(t_s[miss], np.full(miss.size, row), "|", color="0.75", ms=6, mew=0.8)
+        for tid in np.unique(k[k >= 0]):
+            at = vis[k == tid]
+            used.add(int(tid))
+            ax.plot(t_s[at], np.full(at.size, row), "|", color=cmap(int(tid)), ms=8, mew=1.0)
+        # the tracker's id wherever the row's tracker changes (misses between do not count)
+        kk, vv = k[k >= 0], vis[k >= 0]
+        for i in np.flatnonzero(np.r_[True, kk[1:] != kk[:-1]] if kk.size else []):
+            ax.annotate(str(int(kk[i])), (float(t_s[vv[i]]), row + 0.3), fontsize=5, color=cmap(int(kk[i])))
+    ax.set_yticks(range(len(entities)), [labels.get(e, str(e)) for e in entities], fontsize=6)
+    ax.set_ylim(-0.7, n - 0.3)
+    ax.invert_yaxis()
+    ax.set_xlabel("time (s)")
+    ax.set_title(title, fontsize=9)
+    ax.tick_params(axis="x", labelsize=7)
+    fig.tight_layout()
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    return {"entities": len(entities), "trackers": len(used)}

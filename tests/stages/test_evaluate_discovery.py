@@ -122,6 +122,32 @@ def test_figures_on_hand_built_tables():
     assert res["mota_objects"] == pytest.approx(1.0) and res["id_switches_pedestrians"] == 1
     assert res["object_tracked_share_min"] == pytest.approx(1.0)
     assert tables["objects"][0]["visible_unmerged_scans"] == 6
+    # the identity timeline: both entities, covered by trackers 1, 2 and 3
+    tl = tables["timeline"]
+    assert tl["entities"] == [1, 2] and tl["t_s"][0] == 0.0 and tl["visible"][:, 1:].all()
+    assert sorted(zip(tl["tr_scan"].tolist(), tl["tr_ident"].tolist(), tl["tr_id"].tolist()))[:4] == \
+        [(0, 1, 1), (0, 2, 2), (1, 1, 1), (1, 2, 2)]
+
+
+def test_identity_timeline_draws_who_tracked_whom(tmp_path: Path):
+    from stages.errors import OutputError
+    from stages.figures import identity_timeline
+
+    t = np.arange(6) * 0.5
+    visible = np.zeros((6, 3), bool)
+    visible[:, 1] = True
+    visible[2:, 2] = True
+    # entity 1 by tracker 4 then 9 (a switch); entity 2 missed at scan 2, then tracker 5; a snapshot of
+    # the static world (identity 0) is not drawn
+    tr_scan = np.array([0, 1, 2, 3, 4, 5, 3, 4, 5, 1])
+    tr_ident = np.array([1, 1, 1, 1, 1, 1, 2, 2, 2, 0])
+    tr_id = np.array([4, 4, 4, 9, 9, 9, 5, 5, 5, 7])
+    out = tmp_path / "tl.png"
+    drawn = identity_timeline(out, t, visible, [1, 2], {1: "bin (1)", 2: "walker (2)"}, tr_scan, tr_ident, tr_id)
+    assert drawn == {"entities": 2, "trackers": 3}
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(OutputError, match="already exists"):
+        identity_timeline(out, t, visible, [1, 2], {}, tr_scan, tr_ident, tr_id, force=False)
 
 
 def test_identity_gating_misses_and_false_positives():
@@ -273,6 +299,11 @@ def test_end_to_end_discovery(log90: Path, tmp_path: Path):
     report = (sec / "report.md").read_text()
     assert "| every real merge found as a merge relation | 1.0000 | yes |" in report
     assert "Per placed object" in report and "recycle-bin" in report
+    for png in ("fig_identity_timeline.png", "fig_4_1.png", "fig_4_6.png"):
+        assert f"]({png})" in report and (sec / png).read_bytes()[:4] == b"\x89PNG", png
+    assert res["timeline_entities"] == res["gt_entities"] and res["timeline_trackers"] >= res["gt_entities"]
+    assert 0 <= res["fig_4_1_scan"] < res["scans"] and res["fig_4_6_to_s"] - res["fig_4_6_from_s"] == 10
+    assert res["fig_4_6_trackers"] >= 1
     assert "merges_true" in r.output or "merge" in r.output
     # the folder mode reads the artifacts (and finds the log from the scan table's metadata)
     res2 = run_section("discovery", work, tmp_path / "again")

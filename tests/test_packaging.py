@@ -11,6 +11,8 @@ import tomllib
 import zipfile
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 CODE = ("opal_cli", "stages", "simulator")
 
@@ -49,7 +51,11 @@ def test_the_version_the_artifacts_carry_is_the_package_version():
 
 def test_wheel_carries_the_data_files(tmp_path: Path):
     """Build a wheel offline (no build isolation: the test extras' setuptools) from a copy of the
-    sources, check that it holds every data file, unpack it and run opal from the unpacked tree."""
+    sources, check that it holds every data file, unpack it and run opal from the unpacked tree. Skipped
+    where the environment's setuptools is older than the build backend pyproject asks for (the test
+    extras and constraints.txt install one that is not)."""
+    pytest.importorskip("setuptools", minversion="77", reason="the wheel is built offline with the installed "
+                        "setuptools, and pyproject's build backend needs setuptools >= 77")
     src = tmp_path / "src"
     src.mkdir()
     for name in ("pyproject.toml", "README.md"):

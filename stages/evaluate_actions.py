@@ -229,15 +229,19 @@ def _step_diagnosis(table: Any, seq: Any) -> dict[str, float]:
             "eps_angle_over_turn_step": e_a / turn_step if turn_step else math.nan}
 
 
+LITERAL_MINIMUM = {"parzen_min_mode_mass": 0.0, "parzen_min_depth": 0.0}
+"""§6.4's "first local minimum above zero" as such: every local minimum ends the valley (a diagnosis)."""
 THRESHOLD_VARIANTS = (("ours (Silverman h, first valley)", {}),
                       ("Scott h", {"parzen_bandwidth_rule": "scott"}),
                       ("2 × h", {"parzen_bandwidth_scale": 2.0}),
-                      ("4 × h", {"parzen_bandwidth_scale": 4.0}))
+                      ("4 × h", {"parzen_bandwidth_scale": 4.0}),
+                      ("Silverman h, the first local minimum as such (no mass or depth test)", LITERAL_MINIMUM))
 
 
 def _threshold_variants(seq: Any) -> dict[str, float]:
     """Diagnosis of §6.4's threshold on one log: ε of angle inc, distance dec and location ‖δ‖ under
-    other kernel widths (:data:`THRESHOLD_VARIANTS`) and under the one-σ fallback alone (mean + σ),
+    other kernel widths and the first local minimum as such (:data:`THRESHOLD_VARIANTS`) and under
+    the one-σ fallback alone (mean + σ),
     so the report can say which reading, if any, gives the thesis's figures."""
     from .learn_actions import ActionLearningParams, deltas, parzen_threshold
 
@@ -667,6 +671,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     v_specs: dict[int, Any] = {}     # U's V requirement per seed (its window from V's own ε, ε')
     iv_specs: dict[int, Any] = {}    # U's IV requirement per seed (its window from IV's own ε)
     at_thesis_eps: dict[int, dict[str, dict[str, tuple[Any, Any]]]] = {}
+    at_literal: dict[int, dict[str, dict[str, tuple[Any, Any]]]] = {}   # ε at the first local minimum as such
     rates: dict[int, dict[str, float]] = {}   # positive rates at the thesis's ε; ours: own_rates
     own_rates: dict[int, dict[str, float]] = {}
     for s, pth in paths.items():
@@ -685,6 +690,8 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
                     "forward_contact_steps": int(np.sum((dist <= 0.25) & (cmd[:, 0] > 0) & (cmd[:, 1] == 0)))}
         per[s] = {}
         at_thesis_eps[s] = {u: thesis_epsilon_verdicts(seq, u) for u in UTILITIES}
+        at_literal[s] = {u: judged_actions(seq, u, params=ActionLearningParams(**LITERAL_MINIMUM))[1]
+                         for u in UTILITIES}
         rates[s] = positive_rates(seq, THESIS_EPSILON)
         for u in UTILITIES:
             acts, per[s][u], e_d, push = judged_actions(seq, u)
@@ -722,6 +729,10 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
             results[f"thesis_eps_adequate_{u}_seed{s}"] = sum(v.adequate for _, v in at_thesis_eps[s][u].values())
         results[f"thesis_eps_{u}_adequate_count"] = float(np.mean([results[f"thesis_eps_adequate_{u}_seed{s}"]
                                                                    for s in per]))
+        for s in per:
+            results[f"literal_minimum_adequate_{u}_seed{s}"] = sum(v.adequate for _, v in at_literal[s][u].values())
+        results[f"literal_minimum_{u}_adequate_count"] = float(np.mean(
+            [results[f"literal_minimum_adequate_{u}_seed{s}"] for s in per]))
     def median(xs: list[float]) -> float:
         xs = [x for x in xs if math.isfinite(x)]
         return float(np.median(xs)) if xs else math.nan
@@ -876,6 +887,15 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
         lines.append(f"| {u} | " + " | ".join(str(results[f"thesis_eps_adequate_{u}_seed{s}"]) for s in per)
                      + f" | {results[f'thesis_eps_{u}_adequate_count']:.1f} | {results[f'{u}_adequate_count']:.1f} | "
                      f"{THESIS_TABLE_6_3[u].count('Y')} |")
+    lines += ["", "The same with ε at the Parzen density's first local minimum above zero as such (§6.4's words; "
+              "`parzen_min_mode_mass` = `parzen_min_depth` = 0, so a wiggle of the density may end the valley), "
+              "judged as the Parzen ε's actions are. Adequate actions of I–V per seed:", "",
+              "| utility | " + " | ".join(f"seed {s}" for s in per) + " | mean | at the Parzen ε (mean) |",
+              "|---|" + "---|" * (ns + 2)]
+    for u in UTILITIES:
+        lines.append(f"| {u} | " + " | ".join(str(results[f"literal_minimum_adequate_{u}_seed{s}"]) for s in per)
+                     + f" | {results[f'literal_minimum_{u}_adequate_count']:.1f} | "
+                     f"{results[f'{u}_adequate_count']:.1f} |")
     def pct(x: float) -> str:
         return f"{x * 100:.0f} %" if math.isfinite(x) else "–"
 

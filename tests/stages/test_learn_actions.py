@@ -138,6 +138,18 @@ def test_parzen_threshold_ignores_the_quanta_of_a_quantised_percept():
     assert parzen_threshold(x, no_floor).epsilon < 0.01     # a spurious minimum between quanta
 
 
+def test_parzen_threshold_as_such_stops_at_a_small_bump_the_valley_test_passes_over():
+    """A cluster of 1 % of the samples at 0.1, between no change and the 0.25 effect: the first valley
+    (ours) passes over it, §6.4's first local minimum as such (the report's diagnosis) stops before it."""
+    from stages.evaluate_actions import LITERAL_MINIMUM
+
+    rng = np.random.default_rng(6)
+    x = np.r_[rng.normal(0.0, 0.02, 800), rng.normal(0.1, 0.004, 10), rng.normal(0.25, 0.02, 190)]
+    ours, literal = parzen_threshold(x), parzen_threshold(x, ActionLearningParams(**LITERAL_MINIMUM))
+    assert ours.rule == literal.rule == "minimum"
+    assert 0.06 < literal.epsilon < 0.1 < ours.epsilon < 0.2
+
+
 def test_parzen_threshold_without_samples_is_an_input_error():
     with pytest.raises(InputError, match="no finite samples"):
         parzen_threshold(np.array([np.nan]))

@@ -104,6 +104,9 @@ def test_evaluate_actions_section_on_one_log(short_log: Path, tmp_path: Path) ->
         assert f"]({png})" in report and (out / "actions" / png).read_bytes()[:4] == b"\x89PNG"
     for n in ("I", "II", "III", "IV", "V"):
         assert res[f"u_action_{n}_adequate_rate"] == res[f"action_{n}_adequate_rate"]
+    assert "first local minimum above zero as such" in report
+    assert 0 <= res["literal_minimum_adequate_u_seed1"] <= 5
+    assert res["literal_minimum_u_adequate_count"] == res["literal_minimum_adequate_u_seed1"]     # one log
     assert res["u_adequate_count"] == sum(res[f"u_action_{n}_adequate_rate"] for n in ("I", "II", "III", "IV", "V"))
     for k in ("iv_family_optimum_adequate_seeds", "v_family_optimum_adequate_seeds"):
         assert res[k] in (0, 1)

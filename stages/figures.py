@@ -168,7 +168,7 @@ def identity_timeline(path: str | Path, t_s: np.ndarray, visible: np.ndarray, en
                       title: str = "Who tracked whom", *, force: bool = True) -> dict[str, int]:
     """Ground truth against the trackers over a whole simulated log: one row per entity (object or
     pedestrian), a mark at every scan where it is visible, in grey where no tracker's snapshot is
-    mostly its readings, else in the colour of that tracker (the first, if several). A change of
+    mostly its readings, else in the colour of that tracker (the smallest id, if several). A change of
     colour along a row is an identity switch, grey inside a row a miss. Returns counts of what was
     drawn: the entities and the trackers that covered one."""
     import matplotlib
@@ -180,7 +180,7 @@ def identity_timeline(path: str | Path, t_s: np.ndarray, visible: np.ndarray, en
     fig = Figure(figsize=(10, 0.32 * n + 1.3))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    cover = np.full((len(t_s), int(visible.shape[1]) if visible.ndim == 2 else 1), -1, dtype=np.int64)
+    cover = np.full(visible.shape, -1, dtype=np.int64)          # (scans, entities + 1): the covering tracker
     ok = tr_ident >= 1
     order = np.argsort(tr_id[ok], kind="stable")[::-1]       # the smallest tracker id written last: it wins
     cover[tr_scan[ok][order], tr_ident[ok][order]] = tr_id[ok][order]
@@ -193,6 +193,7 @@ def identity_timeline(path: str | Path, t_s: np.ndarray, visible: np.ndarray, en
 
     def cmap(tid: int) -> Any:
         return palette[first[tid] % len(palette)]
+
     for row, e in enumerate(entities):
         vis = np.flatnonzero(visible[:, e])
         k = cover[vis, e]

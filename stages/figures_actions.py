@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from .figures_shapes import new_figure, save_png
-from .learn_actions import ActionLearningParams, ThresholdChoice, _examples, parzen_density, parzen_threshold
+from .learn_actions import (ActionLearningParams, PerceptSequence, ThresholdChoice, _examples, parzen_density,
+                            parzen_threshold)
 
 
 @dataclass(frozen=True)
@@ -36,7 +37,7 @@ class ThresholdPanel:
     unit: str
 
 
-def threshold_panels(seq: object, thesis: Mapping[tuple[str, str], float],
+def threshold_panels(seq: PerceptSequence, thesis: Mapping[tuple[str, str], float],
                      names: Mapping[tuple[str, str], str], params: ActionLearningParams | None = None
                      ) -> list[ThresholdPanel]:
     """The panels of :func:`threshold_figure` for one percept sequence: the samples of each action in
@@ -45,7 +46,7 @@ def threshold_panels(seq: object, thesis: Mapping[tuple[str, str], float],
     p = params or ActionLearningParams()
     out = []
     for (f, b), name in names.items():
-        ex = _examples(seq, f, p.motor_lag, p.lost_as_negative)     # type: ignore[arg-type]
+        ex = _examples(seq, f, p.motor_lag, p.lost_as_negative)
         d = ex.delta
         x = np.linalg.norm(d, axis=1) if d.ndim == 2 else (d if b == "inc" else -d)
         x = x[np.isfinite(x)]

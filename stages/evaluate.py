@@ -220,7 +220,11 @@ def read_ground_truth(log: str | Path) -> GroundTruth:
                 continue
     if reader.info.truncated and not raw:
         raise InputError(f"{p}: log is cut off ({reader.info.problem}) before any ground truth")
-    if "/ground_truth/objects" not in reader.info.topics():
+    topics = reader.info.topics()
+    if "/ground_truth/objects" not in topics:
+        if any(t.startswith("/ground_truth/") for t in topics):    # simulated, but no entity ever appeared
+            raise InputError(f"{p}: no object or pedestrian appears in this simulated log (no /ground_truth/objects "
+                             "message), so there is nothing to compare with: simulate it for longer")
         raise InputError(f"{p}: no /ground_truth/objects topic: ground truth exists only for simulated logs")
     for eid, rows in raw.items():
         times = np.array([r[0] for r in rows], dtype=np.int64)
@@ -678,8 +682,8 @@ def _merges(gt: GroundTruth, t_scan: np.ndarray, visible: np.ndarray, peds: list
 # the discovery section: run or read the stages, compute, write the report
 
 
-def load_discovery_inputs(folder: Path, log: Path) -> DiscoveryInputs:
-    """Read a prepared folder's tables and the log's ground truth."""
+def load_discovery_inputs(folder: Path, log: Path, truth: GroundTruth | None = None) -> DiscoveryInputs:
+    """Read a prepared folder's tables and the log's ground truth (``truth``, if already read)."""
     from .ingest import read_scans
     from .individuate import read_snapshots
     from .track import read_relations, read_tracks
@@ -694,8 +698,8 @@ def load_discovery_inputs(folder: Path, log: Path) -> DiscoveryInputs:
                          "labels of every scan (a log cut off loses those of its last scan)")
     snaps = read_snapshots(folder / artifact_file("snapshots"),
                            columns=["snapshot_id", "scan_index", "center_x", "center_y", "radius", "beams"])
-    return DiscoveryInputs(scans, snaps, read_tracks(folder), read_relations(folder), read_ground_truth(log),
-                           _reading_dynamic(folder, scans))
+    return DiscoveryInputs(scans, snaps, read_tracks(folder), read_relations(folder),
+                           truth if truth is not None else read_ground_truth(log), _reading_dynamic(folder, scans))
 
 
 def _reading_dynamic(folder: Path, scans: pa.Table) -> np.ndarray | None:
@@ -730,13 +734,15 @@ def evaluate_discovery(log_or_dir: str | Path, out: str | Path | None = None, *,
 
     params = params if params is not None else default_params()
     check_simulated(log_or_dir, "the discovery section")
+    # a log's ground truth first: a log without any entity is refused before its stages run
+    truth = read_ground_truth(log_or_dir) if is_log(log_or_dir) else None
     sec_dir, work = section_folders("discovery", out, work, force, needs_work=is_log(log_or_dir),
                                     what="evaluating a log")
     folder, log = prepare_discovery(log_or_dir, work, params, force)
     # the parameters that made the tracks (a folder's artifacts may come from another run)
     used = read_metadata(folder / artifact_file("tracks")).get("params") or to_dict(params)
     ev = ev or EvalParams(delta_I=float(used.get("delta_I", 0.5)))
-    inp = load_discovery_inputs(folder, log)
+    inp = load_discovery_inputs(folder, log, truth)
     res, tables = discovery_figures(inp, ev)
     results: dict[str, Any] = {"scenario": inp.truth.scenario, "seed": inp.truth.seed, **res}
     for k, v in used.items():

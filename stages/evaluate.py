@@ -158,14 +158,25 @@ class GroundTruth:
 def check_simulated(log_or_dir: str | Path, what: str) -> None:
     """Raise :class:`InputError` naming the log unless ``log_or_dir`` (a log, or a folder of a log's
     artifacts) is a simulated log, whose ground truth ``what`` compares with; before any work."""
+    from .mcap_io import mcap_summary
     from .readers import is_log, require_simulated
 
     p = Path(log_or_dir)
     if not p.exists():
         raise InputError(f"{p}: no such file or folder")
-    require_simulated(p if is_log(p) else log_of_folder(p),
-                      f"not a simulated one: {what} compares with the ground truth `opal simulate` records "
-                      "(real logs: `opal evaluate real`)")
+    log = p if is_log(p) else log_of_folder(p)
+    require_simulated(log, f"not a simulated one: {what} compares with the ground truth `opal simulate` records "
+                           "(real logs: `opal evaluate real`)")
+    summary = mcap_summary(log)      # None for a log cut off before its summary: read_ground_truth says more
+    if summary is not None and "/ground_truth/objects" not in {c.topic for c in summary.channels.values()}:
+        raise InputError(no_entity_message(log))
+
+
+def no_entity_message(log: Path) -> str:
+    """The refusal of a simulated log with no ``/ground_truth/objects`` channel. The recorder sends an
+    entity when it appears or moves, so such a log ended before any object or pedestrian appeared."""
+    return (f"{log}: no object or pedestrian appears in this simulated log (no /ground_truth/objects message), "
+            "so there is nothing to compare with: simulate it for longer")
 
 
 def read_ground_truth(log: str | Path) -> GroundTruth:
@@ -223,8 +234,7 @@ def read_ground_truth(log: str | Path) -> GroundTruth:
     topics = reader.info.topics()
     if "/ground_truth/objects" not in topics:
         if any(t.startswith("/ground_truth/") for t in topics):    # simulated, but no entity ever appeared
-            raise InputError(f"{p}: no object or pedestrian appears in this simulated log (no /ground_truth/objects "
-                             "message), so there is nothing to compare with: simulate it for longer")
+            raise InputError(no_entity_message(p))
         raise InputError(f"{p}: no /ground_truth/objects topic: ground truth exists only for simulated logs")
     for eid, rows in raw.items():
         times = np.array([r[0] for r in rows], dtype=np.int64)
@@ -682,8 +692,8 @@ def _merges(gt: GroundTruth, t_scan: np.ndarray, visible: np.ndarray, peds: list
 # the discovery section: run or read the stages, compute, write the report
 
 
-def load_discovery_inputs(folder: Path, log: Path, truth: GroundTruth | None = None) -> DiscoveryInputs:
-    """Read a prepared folder's tables and the log's ground truth (``truth``, if already read)."""
+def load_discovery_inputs(folder: Path, log: Path) -> DiscoveryInputs:
+    """Read a prepared folder's tables and the log's ground truth."""
     from .ingest import read_scans
     from .individuate import read_snapshots
     from .track import read_relations, read_tracks
@@ -698,8 +708,8 @@ def load_discovery_inputs(folder: Path, log: Path, truth: GroundTruth | None = N
                          "labels of every scan (a log cut off loses those of its last scan)")
     snaps = read_snapshots(folder / artifact_file("snapshots"),
                            columns=["snapshot_id", "scan_index", "center_x", "center_y", "radius", "beams"])
-    return DiscoveryInputs(scans, snaps, read_tracks(folder), read_relations(folder),
-                           truth if truth is not None else read_ground_truth(log), _reading_dynamic(folder, scans))
+    return DiscoveryInputs(scans, snaps, read_tracks(folder), read_relations(folder), read_ground_truth(log),
+                           _reading_dynamic(folder, scans))
 
 
 def _reading_dynamic(folder: Path, scans: pa.Table) -> np.ndarray | None:
@@ -734,15 +744,13 @@ def evaluate_discovery(log_or_dir: str | Path, out: str | Path | None = None, *,
 
     params = params if params is not None else default_params()
     check_simulated(log_or_dir, "the discovery section")
-    # a log's ground truth first: a log without any entity is refused before its stages run
-    truth = read_ground_truth(log_or_dir) if is_log(log_or_dir) else None
     sec_dir, work = section_folders("discovery", out, work, force, needs_work=is_log(log_or_dir),
                                     what="evaluating a log")
     folder, log = prepare_discovery(log_or_dir, work, params, force)
     # the parameters that made the tracks (a folder's artifacts may come from another run)
     used = read_metadata(folder / artifact_file("tracks")).get("params") or to_dict(params)
     ev = ev or EvalParams(delta_I=float(used.get("delta_I", 0.5)))
-    inp = load_discovery_inputs(folder, log, truth)
+    inp = load_discovery_inputs(folder, log)
     res, tables = discovery_figures(inp, ev)
     results: dict[str, Any] = {"scenario": inp.truth.scenario, "seed": inp.truth.seed, **res}
     for k, v in used.items():

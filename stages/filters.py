@@ -817,6 +817,10 @@ def check_babbling_log(log: str | Path, command_topic: str = "") -> None:
                          "whole log, its trials and commands (`opal ingest` recovers the scans of a cut-off log)"
                          ) from err
     missing = [t for t in ("/cmd", "/events") if topics is not None and t not in topics]
+    if missing == ["/events"] and trials:
+        # a babbling scenario's log that ends before its first trial sets the object down
+        raise InputError(f"{p}: no trial starts in this babbling log (no /events message: it ends before the "
+                         "first trial sets the object down): simulate it for longer")
     if missing:
         raise InputError(f"{p}: no {' and no '.join(missing)} channel: not a babbling log ({need})")
     if trials is not None and trials <= 0:

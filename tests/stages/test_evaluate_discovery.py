@@ -320,15 +320,18 @@ def test_evaluate_errors(tmp_path: Path):
         run_section("discovery", tmp_path, tmp_path / "r")
 
 
-def test_a_simulated_log_in_which_nothing_appears_is_refused_before_any_work(tmp_path: Path):
+@pytest.mark.parametrize("section", ["discovery", "shapes", "classes", "actions"])
+def test_a_simulated_log_in_which_nothing_appears_is_refused_before_any_work(section: str, tmp_path: Path):
     """The discovery scenario's room is empty for its first 20 s: a 5 s log has no entity to compare with."""
     from simulator.scenario import simulate
 
     log = tmp_path / "d.mcap"
     simulate("discovery", 1, log, duration=5.0)
     with pytest.raises(InputError, match="no object or pedestrian appears in this simulated log"):
-        run_section("discovery", log, tmp_path / "r")
+        run_section(section, log, tmp_path / "r")
     assert not (tmp_path / "r").exists()
+    with pytest.raises(InputError, match="no object or pedestrian appears"):    # the same from the reader
+        read_ground_truth(log)
 
 
 @pytest.mark.parametrize("section", ["discovery", "shapes", "classes", "actions"])

@@ -192,6 +192,15 @@ def test_cli_one_command_only(tmp_path: Path) -> None:
     assert not out.exists()
 
 
+def test_cli_log_that_ends_before_its_first_trial(tmp_path: Path) -> None:
+    """The babbling scenario spins in the empty room first: a 5 s log has no trial and no object."""
+    log = _log(tmp_path, SCENARIO, 1, 5.0)
+    out = tmp_path / "a.json"
+    r = runner.invoke(app, ["learn-actions", str(log), "--out", str(out)])
+    assert r.exit_code == 2 and "no trial starts in this babbling log" in r.output and "longer" in r.output
+    assert not out.exists()
+
+
 def test_explain_filter_that_never_changes() -> None:
     T = 40
     rng = np.random.default_rng(0)

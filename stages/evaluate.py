@@ -157,7 +157,8 @@ class GroundTruth:
 
 def check_simulated(log_or_dir: str | Path, what: str) -> None:
     """Raise :class:`InputError` naming the log unless ``log_or_dir`` (a log, or a folder of a log's
-    artifacts) is a simulated log, whose ground truth ``what`` compares with; before any work."""
+    artifacts) is a simulated log in which some object or pedestrian appears, whose ground truth
+    ``what`` compares with; before any work (the file's head and the MCAP summary's channels)."""
     from .mcap_io import mcap_summary
     from .readers import is_log, require_simulated
 

@@ -27,6 +27,26 @@ _GRID_RGB = {UNKNOWN: (0.80, 0.80, 0.80), PERMANENT: (0.10, 0.10, 0.10), TRANSIE
              RIM: (0.55, 0.55, 0.55)}
 
 
+def new_figure(w: float, h: float) -> Any:
+    """A bare matplotlib figure of ``w`` × ``h`` inches on an Agg canvas (no pyplot state)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(w, h))
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def save_png(fig: Any, out: Path) -> Path:
+    """Write ``fig`` to ``out`` as a PNG at 110 dpi, atomically."""
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    return out
+
+
 def check_scan_index(path: str | Path, index: int) -> pq.ParquetFile:
     """The scan table at ``path`` (its declared columns checked, nothing read) if it has row
     ``index``, else :class:`InputError`: cheap, so a command can check a figure's scan before its work."""
@@ -172,13 +192,10 @@ def identity_timeline(path: str | Path, t_s: np.ndarray, visible: np.ndarray, en
     colour along a row is an identity switch, grey inside a row a miss. Returns counts of what was
     drawn: the entities and the trackers that covered one."""
     import matplotlib
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
 
     out = check_destination(path, force)
     n = max(1, len(entities))
-    fig = Figure(figsize=(10, 0.32 * n + 1.3))
-    FigureCanvasAgg(fig)
+    fig = new_figure(10, 0.32 * n + 1.3)
     ax = fig.add_subplot(1, 1, 1)
     cover = np.full(visible.shape, -1, dtype=np.int64)          # (scans, entities + 1): the covering tracker
     ok = tr_ident >= 1
@@ -214,6 +231,5 @@ def identity_timeline(path: str | Path, t_s: np.ndarray, visible: np.ndarray, en
     ax.set_title(title, fontsize=9)
     ax.tick_params(axis="x", labelsize=7)
     fig.tight_layout()
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
+    save_png(fig, out)
     return {"entities": len(entities), "trackers": len(used)}

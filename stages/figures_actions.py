@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .figures_shapes import new_figure, save_png
+from .figures import new_figure, save_png
 from .learn_actions import (ActionLearningParams, PerceptSequence, ThresholdChoice, _examples, parzen_density,
                             parzen_threshold)
 

@@ -26,30 +26,11 @@ import pyarrow.compute as pc
 
 from .artifacts import artifact_file, atomic_path, check_destination, read_table
 from .errors import InputError
+from .figures import new_figure, save_png
 from .perceive_shapes import (SHAPE_EVENTS_FILE, SHAPES_FILE, SNAPSHOT_INPUT_SCHEMA, SNAPSHOTS_FILE,
                               image_snapshots, read_shape_events, read_shapes)
 
 _MARKERS = ("o", "s", "^", "v", "D", "P", "X", "<", ">", "*", "h", "p")
-
-
-def new_figure(w: float, h: float) -> Any:
-    """A bare matplotlib figure of ``w`` × ``h`` inches on an Agg canvas (no pyplot state)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(w, h))
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def save_png(fig: Any, out: Path) -> Path:
-    """Write ``fig`` to ``out`` as a PNG at 110 dpi, atomically."""
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    return out
 
 
 def pick_model(shapes: dict[str, list[Any]], tracker_id: int | None = None) -> int:

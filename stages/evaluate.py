@@ -769,9 +769,8 @@ def discovery_plots(sec_dir: Path, folder: Path, tables: dict[str, Any], results
     (:func:`stages.figures.identity_timeline`), Fig. 4.1 at the scan with the most tracked readings and
     Fig. 4.6 over the 10 s holding the most tracked snapshots (as the real section draws them).
     Returns the figures' results: what they show."""
-    from .evaluate_real import busiest_moment
     from .figures import fig_4_1, identity_timeline
-    from .track import plot_tracks
+    from .track import busiest_moment, plot_tracks
 
     make_folder(sec_dir)
     tl = tables["timeline"]

@@ -64,6 +64,7 @@ from .artifacts import artifact_file, atomic_path, check_destination, make_folde
 from .data_files import DATA_DIR
 from .errors import InputError
 from .evaluate import section
+from .track import busiest_moment, tracked_snapshots
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = Path(os.environ.get("OPAL_REAL_DATA") or REPO.parent / "shared" / "data" / "real")
@@ -249,18 +250,6 @@ def run_stages(log: Path, folder: Path, params: Any, ingest_params: Any = None) 
             "seconds": time.perf_counter() - t0}
 
 
-def tracked_snapshots(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``(scan_index, centre (T, 2), tracker_id, n_readings)`` of every tracked snapshot."""
-    snaps = pq.read_table(folder / artifact_file("snapshots"), columns=["snapshot_id", "center_x", "center_y", "beams"])
-    tracks = pq.read_table(folder / artifact_file("tracks"), columns=["tracker_id", "snapshot_id", "scan_index"])
-    sid = snaps["snapshot_id"].to_numpy()
-    order = np.argsort(sid)
-    pos = order[np.searchsorted(sid[order], tracks["snapshot_id"].to_numpy())]
-    xy = np.c_[snaps["center_x"].to_numpy()[pos], snaps["center_y"].to_numpy()[pos]]
-    n = np.diff(snaps["beams"].combine_chunks().offsets.to_numpy())[pos]
-    return tracks["scan_index"].to_numpy(), xy, tracks["tracker_id"].to_numpy(), n
-
-
 def _tables_equal(a: Path, b: Path, names: tuple[str, ...]) -> dict[str, bool]:
     out = {}
     for n in names:
@@ -401,22 +390,6 @@ def evaluate_demo(data: Path, work: Path, params: Any) -> dict[str, Any]:
     return {"ros1": r1, "ros2": r2, "equal": eq, "identical": all(eq.values())}
 
 
-def busiest_moment(folder: Path) -> tuple[int, float, float, int]:
-    """The scan with the most tracked readings, and the WINDOW_S window (s since the first scan)
-    holding the most tracked snapshots; with the t0 used."""
-    s_scan, _xy, _tr, n = tracked_snapshots(folder)
-    t = pq.read_table(folder / artifact_file("scans"), columns=["time_ns"])["time_ns"].to_numpy()
-    if len(s_scan) == 0:
-        return 0, 0.0, WINDOW_S, int(t[0]) if len(t) else 0
-    per_scan = np.bincount(s_scan, weights=n, minlength=len(t))
-    best = int(np.argmax(per_scan))
-    ts = (t[s_scan] - t[0]) / 1e9
-    starts = np.arange(0.0, max(float(ts.max()), 0.0) + 1e-9, 1.0)
-    counts = np.searchsorted(np.sort(ts), starts + WINDOW_S, "right") - np.searchsorted(np.sort(ts), starts, "left")
-    a = float(starts[int(np.argmax(counts))])
-    return best, a, a + WINDOW_S, int(t[0])
-
-
 def evaluate_carmen(data: Path, work: Path, sec: Path, name: str, params: Any) -> dict[str, Any]:
     from .figures import fig_4_1
     from .ingest import IngestParams
@@ -424,7 +397,7 @@ def evaluate_carmen(data: Path, work: Path, sec: Path, name: str, params: Any) -
 
     folder = work / name
     res = run_stages(data / CARMEN[name], folder, params, IngestParams())
-    scan, a, b, t0 = busiest_moment(folder)
+    scan, a, b, t0 = busiest_moment(folder, WINDOW_S)
     fig_4_1(folder / artifact_file("scans"), folder / artifact_file("grid"), folder / artifact_file("snapshots"), scan,
             sec / f"{name}_fig_4_1.png", force=True)
     drawn = plot_tracks(folder, sec / f"{name}_fig_4_6.png", a, b, t0_ns=t0, force=True)

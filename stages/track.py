@@ -111,6 +111,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from .artifacts import artifact_file, check_destination, read_metadata, read_table, write_table
 from .errors import InputError, ParameterError
@@ -712,7 +713,6 @@ def reset_scans(path: str | Path, md: dict[str, Any]) -> list[int]:
             for k2 in ("scans", "scan_index", "scan_indices"):
                 if isinstance(v.get(k2), list):
                     out.update(int(x) for x in v[k2])
-    import pyarrow.parquet as pq
 
     names = pq.ParquetFile(path).schema_arrow.names
     if "reset" in names:
@@ -798,7 +798,6 @@ def load_params(path: str | Path | None) -> Any:
 
 def _track_view(folder: Path, columns: list[str]) -> tuple[pa.Table, pa.Table, pa.Table, dict[str, Any]]:
     """Snapshots (with ``columns``), tracks and relations of a folder, and the tracks' metadata."""
-    import pyarrow.parquet as pq
 
     src = folder / SNAPSHOTS_FILE
     read_table(src, SNAPSHOT_INPUT_SCHEMA, "snapshots", columns=[])
@@ -1032,3 +1031,33 @@ def time_origin_ns(scan_index: np.ndarray, time_ns: np.ndarray) -> int:
     else:
         period = 0.0
     return int(time_ns[k] - scan_index[k] * period)
+
+
+def tracked_snapshots(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(scan_index, centre (T, 2), tracker_id, n_readings)`` of every tracked snapshot."""
+    snaps = pq.read_table(folder / artifact_file("snapshots"), columns=["snapshot_id", "center_x", "center_y", "beams"])
+    tracks = pq.read_table(folder / artifact_file("tracks"), columns=["tracker_id", "snapshot_id", "scan_index"])
+    sid = snaps["snapshot_id"].to_numpy()
+    order = np.argsort(sid)
+    pos = order[np.searchsorted(sid[order], tracks["snapshot_id"].to_numpy())]
+    xy = np.c_[snaps["center_x"].to_numpy()[pos], snaps["center_y"].to_numpy()[pos]]
+    n = np.diff(snaps["beams"].combine_chunks().offsets.to_numpy())[pos]
+    return tracks["scan_index"].to_numpy(), xy, tracks["tracker_id"].to_numpy(), n
+
+
+def busiest_moment(folder: Path, window_s: float = 10.0) -> tuple[int, float, float, int]:
+    """The scan with the most tracked readings, and the ``window_s`` window (s since the first scan)
+    holding the most tracked snapshots, on whole seconds; with the t0 used (where Figs. 4.1 and 4.6
+    are drawn)."""
+    s_scan, _xy, _tr, n = tracked_snapshots(folder)
+    t = pq.read_table(folder / artifact_file("scans"), columns=["time_ns"])["time_ns"].to_numpy()
+    if len(s_scan) == 0:
+        return 0, 0.0, window_s, int(t[0]) if len(t) else 0
+    per_scan = np.bincount(s_scan, weights=n, minlength=len(t))
+    best = int(np.argmax(per_scan))
+    ts = (t[s_scan] - t[0]) / 1e9
+    starts = np.arange(0.0, max(float(ts.max()), 0.0) + 1e-9, 1.0)
+    ts_sorted = np.sort(ts)
+    counts = np.searchsorted(ts_sorted, starts + window_s, "right") - np.searchsorted(ts_sorted, starts, "left")
+    a = float(starts[int(np.argmax(counts))])
+    return best, a, a + window_s, int(t[0])

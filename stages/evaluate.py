@@ -769,8 +769,7 @@ def discovery_plots(sec_dir: Path, folder: Path, tables: dict[str, Any], results
     (:func:`stages.figures.identity_timeline`), Fig. 4.1 at the scan with the most tracked readings and
     Fig. 4.6 over the 10 s holding the most tracked snapshots (as the real section draws them).
     Returns the figures' results: what they show."""
-    from .figures import fig_4_1, identity_timeline
-    from .track import busiest_moment, plot_tracks
+    from .figures import busiest_figures, identity_timeline
 
     make_folder(sec_dir)
     tl = tables["timeline"]
@@ -779,12 +778,7 @@ def discovery_plots(sec_dir: Path, folder: Path, tables: dict[str, Any], results
                               f"Who tracked whom: {results.get('scenario')}, seed {results.get('seed')} "
                               f"(MOTA {results.get('mota', math.nan):.3f}, IDF1 {results.get('idf1', math.nan):.3f})")
     out: dict[str, Any] = {"timeline_entities": drawn["entities"], "timeline_trackers": drawn["trackers"]}
-    scan, a, b, t0 = busiest_moment(folder)
-    fig_4_1(folder / artifact_file("scans"), folder / artifact_file("grid"), folder / artifact_file("snapshots"),
-            scan, sec_dir / "fig_4_1.png", force=True)
-    if len(tl["tr_id"]):                 # a window of tracked snapshots (else there is nothing to draw)
-        out["fig_4_6_trackers"] = plot_tracks(folder, sec_dir / "fig_4_6.png", a, b, t0_ns=t0, force=True)["trackers"]
-    out.update({"fig_4_1_scan": scan, "fig_4_6_from_s": a, "fig_4_6_to_s": b})
+    out.update(busiest_figures(folder, sec_dir / "fig_4_1.png", sec_dir / "fig_4_6.png"))
     return out
 
 

@@ -64,7 +64,7 @@ from .artifacts import artifact_file, atomic_path, check_destination, make_folde
 from .data_files import DATA_DIR
 from .errors import InputError
 from .evaluate import section
-from .track import busiest_moment, tracked_snapshots
+from .track import tracked_snapshots
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = Path(os.environ.get("OPAL_REAL_DATA") or REPO.parent / "shared" / "data" / "real")
@@ -391,18 +391,12 @@ def evaluate_demo(data: Path, work: Path, params: Any) -> dict[str, Any]:
 
 
 def evaluate_carmen(data: Path, work: Path, sec: Path, name: str, params: Any) -> dict[str, Any]:
-    from .figures import fig_4_1
+    from .figures import busiest_figures
     from .ingest import IngestParams
-    from .track import plot_tracks
 
     folder = work / name
     res = run_stages(data / CARMEN[name], folder, params, IngestParams())
-    scan, a, b, t0 = busiest_moment(folder, WINDOW_S)
-    fig_4_1(folder / artifact_file("scans"), folder / artifact_file("grid"), folder / artifact_file("snapshots"), scan,
-            sec / f"{name}_fig_4_1.png", force=True)
-    drawn = plot_tracks(folder, sec / f"{name}_fig_4_6.png", a, b, t0_ns=t0, force=True)
-    res.update({"fig_4_1_scan": scan, "fig_4_6_from_s": a, "fig_4_6_to_s": b,
-                "fig_4_6_trackers": drawn["trackers"]})
+    res.update(busiest_figures(folder, sec / f"{name}_fig_4_1.png", sec / f"{name}_fig_4_6.png", WINDOW_S))
     return res
 
 

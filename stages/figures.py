@@ -233,3 +233,22 @@ def identity_timeline(path: str | Path, t_s: np.ndarray, visible: np.ndarray, en
     fig.tight_layout()
     save_png(fig, out)
     return {"entities": len(entities), "trackers": len(used)}
+
+
+def busiest_figures(folder: str | Path, fig_4_1_path: str | Path, fig_4_6_path: str | Path,
+                    window_s: float = 10.0) -> dict[str, Any]:
+    """Fig. 4.1 at the scan of a folder's artifacts with the most tracked readings, and Fig. 4.6 over
+    the ``window_s`` seconds holding the most tracked snapshots (:func:`stages.track.busiest_moment`;
+    not drawn when no snapshot is tracked). Returns what they show: ``fig_4_1_scan``,
+    ``fig_4_6_from_s``, ``fig_4_6_to_s`` and, when drawn, ``fig_4_6_trackers``."""
+    from .artifacts import artifact_file
+    from .track import busiest_moment, plot_tracks
+
+    d = Path(folder)
+    scan, a, b, t0 = busiest_moment(d, window_s)
+    fig_4_1(d / artifact_file("scans"), d / artifact_file("grid"), d / artifact_file("snapshots"), scan,
+            fig_4_1_path, force=True)
+    out: dict[str, Any] = {"fig_4_1_scan": scan, "fig_4_6_from_s": a, "fig_4_6_to_s": b}
+    if pq.ParquetFile(d / artifact_file("tracks")).metadata.num_rows:
+        out["fig_4_6_trackers"] = plot_tracks(d, fig_4_6_path, a, b, t0_ns=t0, force=True)["trackers"]
+    return out

@@ -15,6 +15,7 @@ import numpy as np
 
 from .artifacts import atomic_path, make_folder, write_results_json
 from .errors import InputError, OpalError
+from .figures import new_figure, save_png
 from .evaluate import (section, read_ground_truth, prepare_discovery, check_targets, check_simulated,  # noqa: F401
                        section_folders, _fmt)
 
@@ -165,12 +166,8 @@ def _ttest(a: np.ndarray, b: np.ndarray) -> float:
 
 def _endpoint_figure(path: Path, items: list[tuple[str, Any, Any]]) -> None:
     """Figs. 5.3–5.4: raw (top) and aligned (bottom) endpoints of one model per object."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     n = max(1, len(items))
-    fig = Figure(figsize=(2.2 * n, 4.6))
-    FigureCanvasAgg(fig)
+    fig = new_figure(2.2 * n, 4.6)
     for k, (name, raw, ali) in enumerate(items):
         for row, (M, what) in enumerate(((raw, "raw"), (ali, "aligned"))):
             ax = fig.add_subplot(2, n, row * n + k + 1)
@@ -182,16 +179,12 @@ def _endpoint_figure(path: Path, items: list[tuple[str, Any, Any]]) -> None:
             ax.set_title(f"{name}\n{what}", fontsize=7)
             ax.tick_params(labelsize=5)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_png(fig, path)
 
 
 def _bv_figure(path: Path, bv0: np.ndarray, bv1: np.ndarray, e0: np.ndarray, e1: np.ndarray) -> None:
     """Fig. 5.5: BV and the largest exterior error of every model before and after alignment."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(9, 3.2))
-    FigureCanvasAgg(fig)
+    fig = new_figure(9, 3.2)
     x = np.arange(len(bv0))
     for k, (a, b, lab) in enumerate(((bv0, bv1, "BV (m²)"), (e0, e1, "largest exterior error (m)"))):
         ax = fig.add_subplot(1, 2, k + 1)
@@ -203,15 +196,12 @@ def _bv_figure(path: Path, bv0: np.ndarray, bv1: np.ndarray, e0: np.ndarray, e1:
         ax.set_ylabel(lab)
         ax.legend(fontsize=6)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_png(fig, path)
 
 
 def _accuracy_figure(path: Path, bars: dict[str, tuple[float, float]], title: str) -> None:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(4.5, 3))
-    FigureCanvasAgg(fig)
+    """Figs. 5.8–5.9: mean accuracy (± σ over folds) per distance."""
+    fig = new_figure(4.5, 3)
     ax = fig.add_subplot(1, 1, 1)
     names = list(bars)
     ax.bar(names, [bars[k][0] for k in names], yerr=[bars[k][1] for k in names], capsize=4)
@@ -219,7 +209,7 @@ def _accuracy_figure(path: Path, bars: dict[str, tuple[float, float]], title: st
     ax.set_ylabel("accuracy")
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_png(fig, path)
 
 
 @section("shapes")

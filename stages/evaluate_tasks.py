@@ -15,6 +15,7 @@ import numpy as np
 
 from .artifacts import atomic_path, check_destination, make_folder, write_results_json
 from .errors import InputError, OpalError
+from .figures import new_figure, save_png
 from .evaluate import section, _mean  # noqa: F401
 
 # ---------------------------------------------------------------------------------------------
@@ -215,12 +216,9 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
                  f"{r.get('accuracy_true', math.nan):.3f} |")
     traj = [(r["law"], r["trajectory"]) for r in rows if r.get("trajectory")]
     if traj:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, axes = plt.subplots(1, len(traj), figsize=(5 * len(traj), 5))
-        for ax, (law, tr) in zip(np.atleast_1d(axes), traj):
+        fig = new_figure(5 * len(traj), 5)
+        for k, (law, tr) in enumerate(traj):
+            ax = fig.add_subplot(1, len(traj), k + 1)
             a = np.array(tr)
             ax.plot(a[:, 1], a[:, 2], "-", label="robot (truth)")
             ax.plot(a[:, 3], a[:, 4], "-", label="object (truth)")
@@ -230,8 +228,7 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
             ax.set_aspect("equal")
             ax.set_title(f"Fig. 6.3: pushing, {law} law")
             ax.legend(fontsize=7)
-        fig.savefig(sec / "fig_6_3.png", dpi=110)
-        plt.close(fig)
+        save_png(fig, sec / "fig_6_3.png")
         L += ["", "## Fig. 6.3", "", "![pushing trajectories](fig_6_3.png)"]
     L += ["", "Each run is recorded as `TASK_LAW_K.mcap` beside this report (scans, tf, commands, ground truth; "
           "the plan and its steps as log messages on `/plan`)."]

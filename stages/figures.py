@@ -40,10 +40,10 @@ def new_figure(w: float, h: float) -> Any:
     return fig
 
 
-def save_png(fig: Any, out: Path) -> Path:
-    """Write ``fig`` to ``out`` as a PNG at 110 dpi, atomically."""
+def save_png(fig: Any, out: Path, dpi: int = 110) -> Path:
+    """Write ``fig`` to ``out`` as a PNG at ``dpi``, atomically."""
     with atomic_path(out) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
+        fig.savefig(tmp, format="png", dpi=dpi)
     return out
 
 

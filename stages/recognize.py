@@ -1239,15 +1239,13 @@ def shape_hierarchy(dist: Any) -> FloatArray:
 def dendrogram_figure(linkage: Any, labels: Sequence[str], title: str = "shape hierarchy (f_C)",
                       path: str | Path | None = None, unit: str = "m²") -> Any:
     """A matplotlib ``Figure`` (Agg canvas, no pyplot state) of the hierarchy as a horizontal dendrogram,
-    the horizontal axis the link length (Fig. 5.10); saved to ``path`` if given."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    the horizontal axis the link length (Fig. 5.10); saved to ``path`` (PNG, atomically) if given."""
+    from .figures import new_figure, save_png
 
     Z = np.asarray(linkage, dtype=np.float64)
     if len(labels) != Z.shape[0] + 1:
         raise InputError(f"dendrogram_figure: {len(labels)} labels for {Z.shape[0] + 1} models")
-    fig = Figure(figsize=(6.0, max(2.5, 0.25 * len(labels) + 1.0)))
-    FigureCanvasAgg(fig)
+    fig = new_figure(6.0, max(2.5, 0.25 * len(labels) + 1.0))
     ax = fig.add_subplot(1, 1, 1)
     hierarchy.dendrogram(Z, labels=list(labels), orientation="right", ax=ax, color_threshold=0,
                          above_threshold_color="k")
@@ -1255,6 +1253,6 @@ def dendrogram_figure(linkage: Any, labels: Sequence[str], title: str = "shape h
     ax.set_title(title)
     fig.tight_layout()
     if path is not None:
-        fig.savefig(path)
+        save_png(fig, Path(path))
     return fig
 

@@ -940,12 +940,9 @@ def plot_tracks(folder: str | Path, out: str | Path, t_from: float, t_to: float,
     a table that starts at scan 0). Returns counts of what was drawn.
     """
     import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
-    from .artifacts import atomic_path
+    from .figures import new_figure, save_png
 
     d = Path(folder)
     check_figure_window(d, t_from, t_to)
@@ -961,10 +958,11 @@ def plot_tracks(folder: str | Path, out: str | Path, t_from: float, t_to: float,
     sel = np.flatnonzero((t_ns >= lo_ns) & (t_ns <= hi_ns))
     cx, cy, rad = snaps["center_x"].to_numpy(), snaps["center_y"].to_numpy(), snaps["radius"].to_numpy()
     xs, ys = snaps["xs"], snaps["ys"]
-    fig, ax = plt.subplots(figsize=(7, 7), dpi=120)
+    fig = new_figure(7, 7)
+    ax = fig.add_subplot(1, 1, 1)
     drawn = {"trackers": 0, "snapshots": 0, "merges": 0, "splits": 0}
     pos: dict[tuple[int, int], tuple[float, float]] = {}
-    palette = plt.get_cmap("tab10").colors
+    palette = matplotlib.colormaps["tab10"].colors
     for n_tr, tr in enumerate(np.unique(tid[sel]).tolist()):
         k = sel[tid[sel] == tr]
         k = k[np.argsort(t_ns[k])]
@@ -996,9 +994,7 @@ def plot_tracks(folder: str | Path, out: str | Path, t_from: float, t_to: float,
     ax.grid(True, lw=0.3, alpha=0.5)
     if 0 < drawn["trackers"] <= 20:
         ax.legend(fontsize=7, loc="best", ncol=2)
-    with atomic_path(dest) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    save_png(fig, dest, dpi=120)
     return drawn
 
 

@@ -25,6 +25,10 @@ def learn_shapes(
     and shape_events.parquet into FOLDER."""
     from stages.perceive_shapes import learn_shapes as run, load_params
 
+    if figure and tracker is not None:   # before the work: a tracker the folder lacks fails here
+        from stages.figures_shapes import check_figure_tracker
+
+        check_figure_tracker(folder, tracker)
     res = run(folder, load_params(params), force=force, scans=scans)
     for w in res.warnings:
         warn(w)

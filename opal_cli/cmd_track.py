@@ -24,12 +24,14 @@ def track(
     track_relations.parquet (merge/split relations) into FOLDER."""
     from stages.artifacts import check_writable
     from stages.errors import ParameterError
-    from stages.track import check_figure_window, load_params, plot_tracks, track as run, write_overlay
+    from stages.track import (check_figure_window, check_track_outputs, load_params, plot_tracks, track as run,
+                              write_overlay)
 
     if figure is not None and (t_from is None or t_to is None):
         raise ParameterError("--figure needs --from and --to (seconds)")
     if figure is not None:   # before the work: a window the log does not reach fails here
         check_figure_window(folder, t_from, t_to)
+    check_track_outputs(folder, overlay, figure)
     for view in (overlay, figure):   # and so does a view that could not be written
         if view is not None:
             check_writable(view, force)

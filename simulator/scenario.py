@@ -155,6 +155,28 @@ def _pose(v: Any, where: str) -> Pose:
     return (x, y, th)
 
 
+#: the longest simulation (s) a scenario or --duration may ask for: 1e6 s (11.6 days), some
+#: 10⁷ scans at 10 Hz, already far beyond a log anyone records; it keeps scan counts in range
+MAX_DURATION_S = 1.0e6
+
+
+def _check_numbers(v: Any, src: str, key: str = "") -> None:
+    """Raise :class:`InputError` naming the key of the first number of a scenario's TOML that is
+    not finite (TOML has nan and inf), or of a step with a negative duration."""
+    if isinstance(v, float) and not math.isfinite(v):
+        raise InputError(f"{src}: {key} = {v}: every number in a scenario must be finite")
+    if isinstance(v, dict):
+        for k, x in v.items():
+            _check_numbers(x, src, f"{key}.{k}" if key else str(k))
+    elif isinstance(v, list):
+        for i, x in enumerate(v):
+            _check_numbers(x, src, f"{key}[{i}]")
+    if key.startswith("step[") and isinstance(v, dict):
+        d = v.get("duration", 0.0)
+        if isinstance(d, (int, float)) and d < 0:
+            raise InputError(f"{src}: {key}.duration = {d}: a step's duration (s) cannot be negative")
+
+
 def _sub(cls: type, raw: dict[str, Any], key: str, src: str) -> Any:
     return from_dict(cls, raw.get(key, {}), source=f"{src} [{key}]")
 
@@ -166,6 +188,7 @@ def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = Non
     path = scenario_path(name_or_path)
     raw = load_toml(path)
     src = str(path)
+    _check_numbers(raw, src)
     head = raw.get("scenario", {})
     catalogue = load_catalogue()
     ss = np.random.SeedSequence(int(seed))
@@ -208,9 +231,9 @@ def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = Non
         if isinstance(err, ParameterError):
             raise
         raise InputError(f"{src}: malformed scenario ({type(err).__name__}: {err})") from err
-    if not math.isfinite(sc.duration) or sc.duration <= 0:
+    if not math.isfinite(sc.duration) or not 0 < sc.duration <= MAX_DURATION_S:
         where = "--duration" if duration is not None else f"{src}: duration"
-        raise ParameterError(f"{where} must be positive and finite, got {sc.duration}")
+        raise ParameterError(f"{where} must be positive and at most {MAX_DURATION_S:g} s, got {sc.duration}")
     if not steps:
         raise InputError(f"{src}: the robot programme is empty (no [[step]], [babbling] or [circling]): the log "
                          "would end at its first scan")
@@ -791,10 +814,11 @@ class Simulation:
 def simulate(name_or_path: str, seed: int, out: str | Path, *, duration: float | None = None,
              force: bool = False, progress: Callable[[float], None] | None = None) -> dict[str, Any]:
     """Simulate a scenario and record its MCAP log at ``out`` (atomically). Returns a summary."""
-    from stages.artifacts import OPAL_VERSION, atomic_path, check_destination
+    from stages.artifacts import OPAL_VERSION, atomic_path, check_destination, check_distinct
     from .record import LogWriter
 
     sc = load_scenario(name_or_path, seed=seed, duration=duration)
+    check_distinct([out], [scenario_path(name_or_path)])
     dest = check_destination(out, force)
     sim = Simulation(sc)
     lp = sc.laser

@@ -13,7 +13,7 @@ import contextlib
 import json
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -103,12 +103,35 @@ def remove_made_folders() -> None:
 
 
 def check_destination(path: str | Path, force: bool) -> Path:
-    """Refuse to overwrite an existing result unless ``force``; make the parent folder."""
+    """Refuse to overwrite an existing result unless ``force``, and a folder always (a file is
+    written there); make the parent folder."""
     p = Path(path)
+    if p.is_dir():
+        raise OutputError(f"{p}: is a folder; give a file name for this output")
     if p.exists() and not force:
         raise OutputError(f"{p}: already exists (use --force to overwrite)")
     make_folder(p.parent)
     return p
+
+
+def check_distinct(outputs: Iterable[str | Path | None], inputs: Iterable[str | Path | None] = ()) -> None:
+    """Refuse an output path that is one of the command's inputs, or another of its outputs (the
+    same file once resolved; ``None`` entries are skipped): even ``--force`` overwrites only earlier
+    results, never what the command reads."""
+    seen: dict[Path, str] = {}
+    for p in inputs:
+        if p is not None:
+            seen.setdefault(Path(p).resolve(), "input")
+    for p in outputs:
+        if p is None:
+            continue
+        key = Path(p).resolve()
+        if seen.get(key) == "input":
+            raise OutputError(f"{p}: is an input of this command; write the output elsewhere (--force "
+                              "overwrites earlier results, never the inputs)")
+        if key in seen:
+            raise OutputError(f"{p}: is given for two of this command's outputs; give each its own path")
+        seen[key] = "output"
 
 
 def _free_name_beside(p: Path, suffix: str) -> Path:

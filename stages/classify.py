@@ -530,10 +530,22 @@ def _split(xs: np.ndarray, ys: np.ndarray, sizes: Sequence[int]) -> tuple[FloatA
     return tuple(np.c_[a, b] for a, b in zip(np.split(xs, cuts), np.split(ys, cuts)))
 
 
+def _check_finite_points(xs: np.ndarray, ys: np.ndarray, offs: np.ndarray, ids: Sequence[int], what: str,
+                         where: str) -> None:
+    """:class:`InputError` naming ``where`` and the row (``what`` ``ids[row]``) of the first point
+    that is not finite: a shape image's points must all be (the distances compare every one)."""
+    bad = ~(np.isfinite(xs) & np.isfinite(ys))
+    if bad.any():
+        row = int(np.searchsorted(offs, int(np.argmax(bad)), side="right") - 1)
+        raise InputError(f"{where}: {what} {ids[row]}: a point is not finite (NaN or inf in xs or ys)")
+
+
 def images_from_shapes(t: pa.Table, *, where: str = "shapes") -> list[ShapeImage]:
     """The :class:`ShapeImage` of every row of a ``shapes.parquet`` table."""
     xs, offs = _list_values(t["xs"], np.float64)
     ys, offs_y = _list_values(t["ys"], np.float64)
+    if len(xs) == len(ys):
+        _check_finite_points(xs, ys, offs, t["model_id"].to_pylist(), "model", where)
     out = []
     cols = {c: t[c].to_pylist() for c in ("model_id", "tracker_id", "complete", "complete_ns", "end_ns",
                                           "buckets", "snapshot_sizes")}
@@ -611,6 +623,8 @@ def read_classes(path: str | Path, params: ShapeParams | None = None) -> tuple[l
     t = read_table(p, CLASSES_SCHEMA, "classes")
     xs, offs = _list_values(t["xs"], np.float64)
     ys, _ = _list_values(t["ys"], np.float64)
+    if len(xs) == len(ys):
+        _check_finite_points(xs, ys, offs, t["class_id"].to_pylist(), "class", str(p))
     cols = t.to_pydict()
     out = []
     for i in range(t.num_rows):
@@ -642,7 +656,7 @@ def classify(folder: str | Path, params: ShapeParams | None = None, classes_file
     ``folder/classes.parquet`` and ``folder/assignments.parquet`` atomically. New classes record
     ``origin`` (default: the folder's path) as where they were founded. ``map_fn``: see
     :func:`classify_images`; without one, ``workers`` > 1 spreads the distances over that many
-    spawned processes (the same result)."""
+    spawned processes, at most one per model and seed class (the same result)."""
     d = Path(folder)
     if not d.is_dir():
         raise InputError(f"{d}: no such folder" if not d.exists() else f"{d}: not a folder")
@@ -666,12 +680,15 @@ def classify(folder: str | Path, params: ShapeParams | None = None, classes_file
         if map_fn is None and workers > 1 and len(images) + len(seed) >= 2 and images:
             from .workers import spawn_pool
 
-            pool = stack.enter_context(spawn_pool(workers))
-            for _ in range(workers):    # the processes start and import this module while this one compares
+            n = min(workers, len(images) + len(seed))    # no more processes than prototypes to compare with
+            pool = stack.enter_context(spawn_pool(n))
+            for _ in range(n):          # the processes start and import this module while this one compares
                 pool.submit(_ready)
             map_fn = pool.map
         res = classify_images(images, params, seed, origin=str(d) if origin is None else origin, map_fn=map_fn)
     res.warnings.extend(warnings)
+    if not images:
+        res.warnings.append(f"{src}: no shape models, so no tracker to classify")
     source = {"shapes": str(src), "classes_seed": str(classes_file) if classes_file is not None else None,
               "shapes_source": read_metadata(src).get("source", {})}
     extra = {"counts": res.counts(), "warnings": res.warnings, "classes_format": CLASSES_FORMAT}

@@ -160,7 +160,7 @@ def _track_in_memory(data: LogData, dparams: Any) -> pa.Table:
 def _build(data: LogData, sparams: Any) -> None:
     from .perceive_shapes import build_shape_models, observations_from_tables
 
-    obs = observations_from_tables(data.snapshots, data.tracks, data.scans, where=f"{data.folder}: ")
+    obs = observations_from_tables(data.snapshots, data.tracks, data.scans, folder=data.folder)
     data.models, _ = build_shape_models(obs, sparams)
 
 

@@ -27,10 +27,24 @@ import pyarrow.compute as pc
 from .artifacts import artifact_file, atomic_path, check_destination, read_table
 from .errors import InputError
 from .figures import new_figure, save_png
-from .perceive_shapes import (SHAPE_EVENTS_FILE, SHAPES_FILE, SNAPSHOT_INPUT_SCHEMA, SNAPSHOTS_FILE,
-                              image_snapshots, read_shape_events, read_shapes)
+from .perceive_shapes import (SHAPE_EVENTS_FILE, SHAPES_FILE, SNAPSHOT_INPUT_SCHEMA, SNAPSHOTS_FILE, TRACKS_FILE,
+                              TRACKS_INPUT_SCHEMA, image_snapshots, read_shape_events, read_shapes)
 
 _MARKERS = ("o", "s", "^", "v", "D", "P", "X", "<", ">", "*", "h", "p")
+
+
+def _shown(ids: list[int]) -> str:
+    valid = sorted(set(ids))
+    return ", ".join(str(v) for v in valid[:10]) + (", ..." if len(valid) > 10 else "") or "none"
+
+
+def check_figure_tracker(folder: str | Path, tracker_id: int) -> None:
+    """Raise :class:`InputError` naming ``tracks.parquet`` unless tracker ``tracker_id`` is in it:
+    cheap (one column), so ``opal learn-shapes --figure --tracker`` checks it before the work."""
+    path = Path(folder) / TRACKS_FILE
+    ids = read_table(path, TRACKS_INPUT_SCHEMA, "tracks", columns=["tracker_id"])["tracker_id"].to_pylist()
+    if tracker_id not in ids:
+        raise InputError(f"{path}: no tracker {tracker_id}; trackers: {_shown(ids)}")
 
 
 def pick_model(shapes: dict[str, list[Any]], tracker_id: int | None = None) -> int:
@@ -40,9 +54,8 @@ def pick_model(shapes: dict[str, list[Any]], tracker_id: int | None = None) -> i
     if tracker_id is not None:
         rows = [i for i in rows if shapes["tracker_id"][i] == tracker_id]
         if not rows:
-            valid = sorted(set(shapes["tracker_id"]))
-            shown = ", ".join(str(v) for v in valid[:10]) + (", ..." if len(valid) > 10 else "")
-            raise InputError(f"no shape model of tracker {tracker_id}; trackers with models: {shown or 'none'}")
+            raise InputError(f"no shape model of tracker {tracker_id}; trackers with models: "
+                             f"{_shown(shapes['tracker_id'])}")
     if not rows:
         raise InputError("no shape models to draw")
     return max(rows, key=lambda i: (bool(shapes["complete"][i]), shapes["n_snapshots"][i], -shapes["model_id"][i]))
@@ -98,7 +111,10 @@ def fig_4_3(folder: str | Path, path: str | Path, tracker_id: int | None = None,
     d = Path(folder)
     out = check_destination(path, force)
     shapes = read_shapes(d / SHAPES_FILE).to_pydict()
-    i = pick_model(shapes, tracker_id)
+    try:
+        i = pick_model(shapes, tracker_id)
+    except InputError as err:
+        raise InputError(f"{d / SHAPES_FILE}: {err}") from err
     mid = shapes["model_id"][i]
     ev = read_shape_events(d / SHAPE_EVENTS_FILE)
     ev = ev.filter(pc.equal(ev["model_id"], mid)).to_pydict()

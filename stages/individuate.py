@@ -65,8 +65,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from .artifacts import (TableWriter, artifact_file, atomic_path, check_destination, read_metadata, read_table,
-                        write_table)
+from .artifacts import (TableWriter, artifact_file, atomic_path, check_destination, check_distinct, read_metadata,
+                        read_table, write_table)
 from .background import (DYNAMIC, NEITHER, NEVER, NO_RETURN, STATIC, BackgroundModel, GridSpec,
                          ScanBatch, scan_batch)
 from .discovery_params import DiscoveryParams
@@ -307,6 +307,11 @@ def individuate_batches(batches: list[ScanBatch], spec: GridSpec, params: Discov
 # the survey: a first, cheap pass over the poses
 
 
+#: the largest |pose_x|, |pose_y| (m) individuation takes: 10 000 km, beyond any map frame (UTM's
+#: northings included); farther out the beams' endpoints lose the precision of the grid's cells
+MAX_MAP_COORD = 1.0e7
+
+
 @dataclass
 class Survey:
     """What the first pass over a scan table finds: how many scans, where the laser went, how
@@ -321,6 +326,10 @@ class Survey:
     range_max_known: bool = True
     n_no_pose: int = 0
     first_no_pose: int = -1
+    n_no_bearing: int = 0        # scans whose angle_min or angle_increment is not finite, or the increment 0
+    first_no_bearing: int = -1
+    n_far: int = 0               # scans whose pose lies beyond MAX_MAP_COORD
+    first_far: int = -1
     jumps: list[int] = dc_field(default_factory=list)
     n_beams_min: int = 0
     n_beams_max: int = 0
@@ -345,8 +354,14 @@ def survey(path: Path, params: DiscoveryParams, batch_scans: int = 65536) -> Sur
     sv.n_beams_min = int(min(per_scan)) if per_scan else 0
     last: tuple[float, float, int] | None = None
     for rb in pf.iter_batches(batch_size=batch_scans, columns=["time_ns", "pose_x", "pose_y", "pose_theta",
-                                                              "range_max"]):
+                                                              "range_max", "angle_min", "angle_increment"]):
         i0 = sv.n_scans
+        a0, da = as_numpy(rb.column("angle_min")), as_numpy(rb.column("angle_increment"))
+        no_bearing = ~(np.isfinite(a0) & np.isfinite(da) & (da != 0))
+        if no_bearing.any():
+            if sv.first_no_bearing < 0:
+                sv.first_no_bearing = i0 + int(np.argmax(no_bearing))
+            sv.n_no_bearing += int(no_bearing.sum())
         t = as_numpy(rb.column("time_ns"))
         px, py = as_numpy(rb.column("pose_x")), as_numpy(rb.column("pose_y"))
         th, rm = as_numpy(rb.column("pose_theta")), as_numpy(rb.column("range_max"))
@@ -356,6 +371,12 @@ def survey(path: Path, params: DiscoveryParams, batch_scans: int = 65536) -> Sur
             if sv.first_no_pose < 0:
                 sv.first_no_pose = i0 + int(np.argmax(bad))
             sv.n_no_pose += int(bad.sum())
+            continue
+        far = (np.abs(px) > MAX_MAP_COORD) | (np.abs(py) > MAX_MAP_COORD)
+        if far.any():
+            if sv.first_far < 0:
+                sv.first_far = i0 + int(np.argmax(far))
+            sv.n_far += int(far.sum())
             continue
         sv.x_lo, sv.x_hi = min(sv.x_lo, float(px.min())), max(sv.x_hi, float(px.max()))
         sv.y_lo, sv.y_hi = min(sv.y_lo, float(py.min())), max(sv.y_hi, float(py.max()))
@@ -372,7 +393,7 @@ def survey(path: Path, params: DiscoveryParams, batch_scans: int = 65536) -> Sur
         jump = np.flatnonzero(step > params.jump_distance + params.jump_speed * dt)
         sv.jumps.extend((i0 + jump).tolist())
         last = (float(px[-1]), float(py[-1]), int(t[-1]))
-    if sv.n_no_pose == 0 and (not sv.range_max_known or sv.reach > params.no_return_range):
+    if sv.n_no_pose == sv.n_far == 0 and (not sv.range_max_known or sv.reach > params.no_return_range):
         # the grid need only reach the farthest return (and what no-return beams clear): with a
         # nominal range_max of 80 m, most of a grid sized by it would never be touched
         far = 0.0
@@ -483,6 +504,7 @@ def individuate(scans: str | Path, out_dir: str | Path, params: DiscoveryParams 
     if overlay is not None:
         dests.append(Path(overlay))
     read_table(src, SCAN_SCHEMA, "scan", columns=[])      # the schema check, reading no data (nor a folder made)
+    check_distinct(dests, [src])
     for d in dests:
         check_destination(d, force)
     sv = survey(src, params)
@@ -492,6 +514,14 @@ def individuate(scans: str | Path, out_dir: str | Path, params: DiscoveryParams 
         raise InputError(f"{src}: {sv.n_no_pose} of {sv.n_scans} scans have no pose (NaN pose_x, pose_y or "
                          f"pose_theta), the first at row {sv.first_no_pose}; individuation needs the laser's "
                          f"pose in the map")
+    if sv.n_far:
+        raise InputError(f"{src}: {sv.n_far} of {sv.n_scans} scans have a pose more than {MAX_MAP_COORD:g} m from "
+                         f"the map's origin (|pose_x| or |pose_y|), the first at row {sv.first_far}; so far out "
+                         f"the grid loses its precision: shift the map frame")
+    if sv.n_no_bearing:
+        raise InputError(f"{src}: {sv.n_no_bearing} of {sv.n_scans} scans have a non-finite angle_min or "
+                         f"angle_increment, or an angle_increment of 0, the first at row {sv.first_no_bearing}; "
+                         f"individuation needs each beam's bearing")
     spec = sv.grid_spec(params)
     rep = IndividuationReport(mode="hindsight" if params.hindsight else "online", pose_jumps=sv.jumps)
     rep.grid = {"resolution": spec.resolution, "origin_x": spec.origin_x, "origin_y": spec.origin_y,
@@ -677,8 +707,8 @@ class DiscoveryOverlay:
                                        SceneUpdateChannel)
         from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
-        if not grid_period > 0:
-            raise ParameterError(f"grid_period = {grid_period} s must be positive")
+        if not 0 < grid_period < math.inf:
+            raise ParameterError(f"grid_period = {grid_period} s must be positive and finite")
         self._ctx = Context()
         opts = MCAPWriteOptions(compression=MCAPCompression.Zstd, compression_threads=0)
         self._writer = foxglove.open_mcap(str(path), context=self._ctx, writer_options=opts)

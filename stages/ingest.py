@@ -36,7 +36,7 @@ import numpy as np
 import pyarrow as pa
 
 from . import mcap_io, pb_columnar
-from .artifacts import TableWriter, read_table
+from .artifacts import TableWriter, check_destination, check_distinct, read_table
 from .errors import InputError
 from .params import field, to_dict, validate
 
@@ -528,6 +528,8 @@ def ingest(log: str | Path, out: str | Path, params: IngestParams | None = None,
     if not p.exists():
         raise InputError(f"{p}: no such file")
     data_file = source_file(p)
+    check_distinct([out], [p, data_file])
+    check_destination(out, force)      # before reading: a folder, or a result kept without force
     report.source = source_identity(data_file) if data_file is not None else {}
     report.source["path"] = str(p)
     try:

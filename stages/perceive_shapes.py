@@ -958,13 +958,17 @@ def _list_values(col: pa.ChunkedArray, dtype: Any) -> tuple[np.ndarray, np.ndarr
     return values[offsets[0]:offsets[-1]], offsets - offsets[0]
 
 
-def observations_from_tables(snapshots: pa.Table, tracks: pa.Table, scans: pa.Table, *, where: str = ""
-                             ) -> list[tuple[int, list[Observation]]]:
+def observations_from_tables(snapshots: pa.Table, tracks: pa.Table, scans: pa.Table, *,
+                             folder: str | Path | None = None) -> list[tuple[int, list[Observation]]]:
     """Join the three tables into ``(tracker_id, observations in time order)`` per tracker.
 
-    Raises :class:`InputError` when the tracks name snapshots that do not exist, or a snapshot
-    names a scan the scan table does not have, or a snapshot's xs and ys differ in length.
+    Raises :class:`InputError` (naming the table in ``folder`` at fault, when given) when the tracks
+    name snapshots that do not exist, or a snapshot names a scan the scan table does not have, or a
+    snapshot's xs and ys differ in length or hold a point that is not finite.
     """
+    def where(file: str) -> str:
+        return f"{Path(folder) / file}: " if folder is not None else ""
+
     sid = snapshots["snapshot_id"].to_numpy()
     scan_idx = snapshots["scan_index"].to_numpy()
     times = snapshots["time_ns"].to_numpy()
@@ -972,9 +976,13 @@ def observations_from_tables(snapshots: pa.Table, tracks: pa.Table, scans: pa.Ta
     ys, offs_y = _list_values(snapshots["ys"], np.float64)
     if not np.array_equal(offs, offs_y):
         bad = int(sid[np.flatnonzero(np.diff(offs) != np.diff(offs_y))[0]])
-        raise InputError(f"{where}snapshot {bad}: xs and ys differ in length")
+        raise InputError(f"{where(SNAPSHOTS_FILE)}snapshot {bad}: xs and ys differ in length")
+    not_finite = ~(np.isfinite(xs) & np.isfinite(ys))
+    if not_finite.any():
+        bad = int(sid[np.searchsorted(offs, int(np.argmax(not_finite)), side="right") - 1])
+        raise InputError(f"{where(SNAPSHOTS_FILE)}snapshot {bad}: a point is not finite (NaN or inf in xs or ys)")
     if len(np.unique(sid)) != len(sid):
-        raise InputError(f"{where}snapshot ids are not unique")
+        raise InputError(f"{where(SNAPSHOTS_FILE)}snapshot ids are not unique")
     order = np.argsort(sid, kind="stable")
     t_tid = tracks["tracker_id"].to_numpy()
     t_sid = tracks["snapshot_id"].to_numpy()
@@ -984,15 +992,15 @@ def observations_from_tables(snapshots: pa.Table, tracks: pa.Table, scans: pa.Ta
     if not np.all(found):
         missing = np.unique(t_sid[~found])
         shown = ", ".join(str(int(v)) for v in missing[:5]) + (", ..." if len(missing) > 5 else "")
-        raise InputError(f"{where}the tracks name {len(missing)} snapshot(s) that the snapshots table does not "
-                         f"have: {shown}")
+        raise InputError(f"{where(TRACKS_FILE)}the tracks name {len(missing)} snapshot(s) that the snapshots "
+                         f"table does not have: {shown}")
     rows = order[pos_c]
     n_scans = scans.num_rows
     need = scan_idx[rows]
     if len(need) and (need.min() < 0 or need.max() >= n_scans):
         j = int(np.flatnonzero((need < 0) | (need >= n_scans))[0])
-        raise InputError(f"{where}snapshot {int(t_sid[j])} names scan {int(need[j])}, but the scan table has "
-                         f"{n_scans} scans")
+        raise InputError(f"{where(SNAPSHOTS_FILE)}snapshot {int(t_sid[j])} names scan {int(need[j])}, but the "
+                         f"scan table has {n_scans} scans")
     px, py, pth = (scans[c].to_numpy() for c in ("pose_x", "pose_y", "pose_theta"))
     a_min, a_inc, rmax = (scans[c].to_numpy() for c in ("angle_min", "angle_increment", "range_max"))
     rv, roffs = _list_values(scans["ranges"], np.float64)
@@ -1077,9 +1085,11 @@ def learn_shapes(folder: str | Path, params: ShapeParams | None = None, force: b
     snaps = read_table(d / SNAPSHOTS_FILE, SNAPSHOT_INPUT_SCHEMA, "snapshots", columns=SNAPSHOT_INPUT_SCHEMA.names)
     tracks = read_table(d / TRACKS_FILE, TRACKS_INPUT_SCHEMA, "tracks", columns=TRACKS_INPUT_SCHEMA.names)
     scan_t = read_table(scan_file, SCAN_INPUT_SCHEMA, "scan", columns=SCAN_INPUT_SCHEMA.names)
-    obs = observations_from_tables(snaps, tracks, scan_t, where=f"{d / TRACKS_FILE}: ")
+    obs = observations_from_tables(snaps, tracks, scan_t, folder=d)
     models, events = build_shape_models(obs, params)
     res = learn_shapes_core(models, events, params)
+    if tracks.num_rows == 0:
+        res.warnings.append(f"{d / TRACKS_FILE}: no tracks (no tracker followed a snapshot), so no shape models")
     source = {"snapshots": str(d / SNAPSHOTS_FILE), "tracks": str(d / TRACKS_FILE), "scans": str(scan_file),
               "scans_source": read_metadata(scan_file).get("source", {})}
     write_pair([(shapes_table(res), d / SHAPES_FILE, SHAPES_SCHEMA, "shapes"),

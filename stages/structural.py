@@ -750,6 +750,9 @@ def build_models(folder: str | Path, params: StructuralParams | None = None, for
     tracks = read_tracks(d)
     data = read_scan_data(d / artifact_file("scans"), _needed_scans(tracks, snaps))
     rep = build_all(snaps, tracks, data, p, workers=workers, progress=progress)
+    if rep.groups == 0:
+        warnings.warn(f"{d / TRACKS_FILE}: no snapshot groups (no tracker holds a still segment: rule 1 of "
+                      "stages.structural), so no shape models", StructuralWarning, stacklevel=2)
     write_table(models_table(rep.models), dest, MODEL_SCHEMA, "models", params=to_dict(p),
                 source={"scans": str(d / artifact_file("scans")), "tracks": str(d / TRACKS_FILE)},
                 extra={"counts": rep.counts(), "skipped": [{"trackers": t, "reason": r} for t, r in rep.skipped]},

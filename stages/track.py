@@ -113,7 +113,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .artifacts import artifact_file, check_destination, read_metadata, read_table, write_table
+from .artifacts import (ARTIFACTS, artifact_file, check_destination, check_distinct, read_metadata, read_table,
+                        write_table)
 from .errors import InputError, ParameterError
 from .params import to_dict
 
@@ -954,7 +955,10 @@ def plot_tracks(folder: str | Path, out: str | Path, t_from: float, t_to: float,
     by_id = {int(k): i for i, k in enumerate(snaps["snapshot_id"].to_numpy().tolist())}
     tid = tracks["tracker_id"].to_numpy()
     t_ns = tracks["time_ns"].to_numpy()
-    lo_ns, hi_ns = t0_ns + int(t_from * 1e9), t0_ns + int(t_to * 1e9)
+    # the window clipped to the tracks (1 s margin), so an open end (--to inf) means "to the last"
+    span = (float(t_ns.min() - t0_ns) / 1e9 - 1.0, float(t_ns.max() - t0_ns) / 1e9 + 1.0) if len(t_ns) else (0.0, 0.0)
+    lo_ns = t0_ns + int(min(max(t_from, span[0]), span[1]) * 1e9)
+    hi_ns = t0_ns + int(max(min(t_to, span[1]), span[0]) * 1e9)
     sel = np.flatnonzero((t_ns >= lo_ns) & (t_ns <= hi_ns))
     cx, cy, rad = snaps["center_x"].to_numpy(), snaps["center_y"].to_numpy(), snaps["radius"].to_numpy()
     xs, ys = snaps["xs"], snaps["ys"]
@@ -998,10 +1002,18 @@ def plot_tracks(folder: str | Path, out: str | Path, t_from: float, t_to: float,
     return drawn
 
 
+def check_track_outputs(folder: str | Path, *views: str | Path | None) -> None:
+    """Raise :class:`OutputError` when a view of `opal track` (overlay, figure) would overwrite an
+    artifact of ``folder`` (its inputs, its tracks) or another view, even with ``--force``."""
+    d = Path(folder)
+    check_distinct([d / TRACKS_FILE, d / RELATIONS_FILE, *views],
+                   [d / artifact_file(n) for n in ARTIFACTS if n not in ("tracks", "track_relations")])
+
+
 def check_figure_window(folder: str | Path, t_from: float, t_to: float) -> None:
     """Raise :class:`ParameterError` unless ``t_from`` < ``t_to`` and the window (s since the log's
-    first scan, :func:`time_origin_ns`) overlaps the folder's snapshots; cheap (two columns of
-    ``snapshots.parquet``), so `opal track` checks its figure before tracking."""
+    first scan, :func:`time_origin_ns`; either end may be infinite) overlaps the folder's snapshots;
+    cheap (two columns of ``snapshots.parquet``), so `opal track` checks its figure before tracking."""
     if not t_to > t_from:
         raise ParameterError(f"--to {t_to} s must be after --from {t_from} s")
     t = read_table(Path(folder) / SNAPSHOTS_FILE, SNAPSHOT_INPUT_SCHEMA, "snapshots", columns=["scan_index", "time_ns"])

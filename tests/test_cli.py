@@ -296,3 +296,74 @@ def test_console_script_exit_codes(tmp_path: Path, capsys: pytest.CaptureFixture
     assert capsys.readouterr().err.startswith("opal: error:")
     log = tmp_path / "t.mcap"
     assert run(["simulate", "tasks", "--out", str(log), "--duration", "1"]) == 0 and log.exists()
+
+
+def _digest(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_an_output_is_never_an_input_a_folder_or_another_output(discovery_log: Path, tmp_path: Path):
+    """Even with --force an output may not overwrite the command's input, another of its outputs or
+    a folder; each is refused in one line before any work, and nothing in the folder changes."""
+    log = tmp_path / "d.mcap"
+    log.write_bytes(discovery_log.read_bytes())
+    w = tmp_path / "w"
+    for args in (["ingest", str(log), "--out", str(w / "scans.parquet")], ["individuate", str(w / "scans.parquet"),
+                 "--out", str(w)], ["track", str(w)], ["learn-shapes", str(w)]):
+        r = runner.invoke(app, args)
+        assert r.exit_code == 0, r.output
+    (tmp_path / "dir").mkdir()
+    before = _digest(tmp_path)
+    for args, line in (
+            (["ingest", str(log), "--out", str(log)],
+             f"{log}: is an input of this command; write the output elsewhere (--force overwrites earlier results, "
+             "never the inputs)"),
+            (["ingest", str(log), "--out", str(tmp_path / "dir")], f"{tmp_path / 'dir'}: is a folder; give a file "
+                                                                    "name for this output"),
+            (["simulate", "tasks", "--out", str(tmp_path / "dir")], "dir: is a folder"),
+            (["individuate", str(w / "scans.parquet"), "--out", str(tmp_path / "w2"), "--overlay",
+              str(w / "scans.parquet")], "scans.parquet: is an input of this command"),
+            (["individuate", str(w / "scans.parquet"), "--out", str(w), "--overlay", str(tmp_path / "dir")],
+             "dir: is a folder"),
+            (["track", str(w), "--overlay", str(w / "snapshots.parquet")], "snapshots.parquet: is an input"),
+            (["track", str(w), "--overlay", str(w / "tracks.parquet")],
+             "tracks.parquet: is given for two of this command's outputs; give each its own path"),
+            (["track", str(w), "--overlay", str(tmp_path / "o.mcap"), "--figure", str(tmp_path / "o.mcap"),
+              "--from", "0", "--to", "30"], "o.mcap: is given for two of this command's outputs"),
+            (["track", str(w), "--overlay", str(tmp_path / "dir")], "dir: is a folder"),
+            (["learn-shapes", str(w), "--figure", "--tracker", "99999"],
+             f"{w / 'tracks.parquet'}: no tracker 99999; trackers: 1, 2")):
+        r = runner.invoke(app, [*args, "--force"])
+        assert r.exit_code == 2 and r.output.count("\n") == 1 and "Traceback" not in r.output, (args, r.output)
+        assert line in r.output, (args, r.output)
+        assert _digest(tmp_path) == before, args
+    assert not (tmp_path / "w2").exists()
+
+
+def test_an_open_figure_window_draws_to_the_last_track(discovery_scans: Path, tmp_path: Path):
+    w = tmp_path / "w"
+    assert runner.invoke(app, ["individuate", str(discovery_scans), "--out", str(w)]).exit_code == 0
+    for t_from, t_to in (("0", "inf"), ("-inf", "1e300")):
+        fig = tmp_path / f"f{t_to}.png"
+        r = runner.invoke(app, ["track", str(w), "--force", "--figure", str(fig), "--from", t_from, "--to", t_to])
+        assert r.exit_code == 0, r.output
+        assert f"{fig}: 4 trackers" in r.output and fig.stat().st_size > 10_000
+
+
+def test_stages_say_when_they_have_nothing_to_work_on(discovery_scans: Path, tmp_path: Path):
+    """A folder whose tracks table is empty: each later stage succeeds with an empty artifact and says why."""
+    import pyarrow.parquet as pq
+
+    w = tmp_path / "w"
+    w.mkdir()
+    (w / "scans.parquet").write_bytes(discovery_scans.read_bytes())
+    assert runner.invoke(app, ["individuate", str(w / "scans.parquet"), "--out", str(w)]).exit_code == 0
+    assert runner.invoke(app, ["track", str(w)]).exit_code == 0
+    t = pq.read_table(w / "tracks.parquet")
+    pq.write_table(t.slice(0, 0), w / "tracks.parquet")     # the metadata kept
+    for args, line in ((["learn-shapes", str(w)], f"{w / 'tracks.parquet'}: no tracks (no tracker followed a "
+                                                  "snapshot), so no shape models"),
+                       (["classify", str(w)], f"{w / 'shapes.parquet'}: no shape models, so no tracker to classify"),
+                       (["build-models", str(w)], f"{w / 'tracks.parquet'}: no snapshot groups")):
+        r = runner.invoke(app, args)
+        assert r.exit_code == 0 and f"opal: warning: {line}" in r.output, (args, r.output)

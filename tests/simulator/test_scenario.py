@@ -13,7 +13,7 @@ from mcap.reader import make_reader
 
 from simulator.geometry import compose
 from simulator.raycast import cast
-from simulator.scenario import Simulation, list_scenarios, load_scenario, simulate
+from simulator.scenario import SCENARIO_DIR, Simulation, list_scenarios, load_scenario, simulate
 from stages.errors import InputError, OutputError, ParameterError
 
 
@@ -112,11 +112,23 @@ def test_bad_scenario_file(tmp_path: Path):
     with pytest.raises(ParameterError, match="duration must be positive"):
         load_scenario(str(p))
     p.write_text('[scenario]\nduration = inf\n')         # TOML has inf and nan
-    with pytest.raises(ParameterError, match="bad.toml: duration must be positive and finite, got inf"):
+    with pytest.raises(InputError, match="bad.toml: scenario.duration = inf: every number in a scenario must be"):
         load_scenario(str(p))
-    for d in (math.nan, math.inf, 0.0):
-        with pytest.raises(ParameterError, match="--duration must be positive and finite"):
+    p.write_text('[scenario]\nduration = 2e6\n')
+    with pytest.raises(ParameterError, match="bad.toml: duration must be positive and at most 1e.06 s, got 2000000.0"):
+        load_scenario(str(p))
+    for d in (math.nan, math.inf, 0.0, 1e308):
+        with pytest.raises(ParameterError, match="--duration must be positive and at most 1e.06 s"):
             load_scenario("babbling", duration=d)
+    tasks = (SCENARIO_DIR / "tasks.toml").read_text()
+    bad = {"robot_start = [nan, 0.0, 0.7854]": r"scenario.robot_start\[0\] = nan: every number in a scenario must",
+           '[[step]]\ntype = "spin"\nangle = nan': r"step\[\d+\].angle = nan: every number in a scenario must",
+           '[[step]]\ntype = "wait"\nduration = -1.0': r"step\[\d+\].duration = -1.0: a step's duration \(s\)"}
+    for edit, message in bad.items():
+        p.write_text(tasks.replace("robot_start = [0.0, 0.0, 0.7854]", edit) if edit.startswith("robot_start")
+                     else tasks + "\n" + edit + "\n")
+        with pytest.raises(InputError, match=message):
+            load_scenario(str(p))
     p.write_text('[laser]\nrange_max = -3.0\n')
     with pytest.raises(ParameterError, match="range_max"):
         load_scenario(str(p))

@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from stages.artifacts import write_table
+from stages.artifacts import read_table, write_table
 from stages.classify import (ASSIGNMENTS_FILE, CLASSES_FILE, CLASSES_SCHEMA, NO_CLASS, UNCERTAIN, ShapeClass,
                              ShapeImage, align_partial, classify, classify_images, classes_table, d_C,
                              d_D_matrices, d_prime, read_assignments, read_classes, rotate_image, write_classes)
@@ -316,6 +316,59 @@ def test_classify_shell_errors(tmp_path: Path):
     with pytest.raises(InputError, match="classes format 0"):
         classify(tmp_path, classes_file=bad)
     assert not (tmp_path / CLASSES_FILE).exists() and not (tmp_path / ASSIGNMENTS_FILE).exists()
+
+
+def _with_a_nan_point(path: Path, row: int) -> None:
+    """Rewrite an artifact (metadata kept) with the first x of row ``row`` NaN."""
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(path)
+    xs = t["xs"].to_pylist()
+    xs[row][0] = float("nan")
+    pq.write_table(t.set_column(t.schema.get_field_index("xs"), "xs", pa.array(xs, t.schema.field("xs").type)),
+                   path)
+
+
+def test_classify_refuses_points_that_are_not_finite(tmp_path: Path):
+    from stages.perceive_shapes import SHAPES_FILE, SHAPES_SCHEMA
+
+    _shapes_folder(tmp_path / "seed")
+    classify(tmp_path / "seed")
+    seed = tmp_path / "seed" / CLASSES_FILE
+    _with_a_nan_point(seed, 1)
+    _shapes_folder(tmp_path / "run")
+    with pytest.raises(InputError, match=f"{seed}: class 1: a point is not finite \\(NaN or inf in xs or ys\\)"):
+        classify(tmp_path / "run", classes_file=seed)
+    _with_a_nan_point(tmp_path / "run" / SHAPES_FILE, 2)
+    model = read_table(tmp_path / "run" / SHAPES_FILE, SHAPES_SCHEMA, "shapes")["model_id"][2].as_py()
+    with pytest.raises(InputError, match=f"{tmp_path / 'run' / SHAPES_FILE}: model {model}: a point is not finite"):
+        classify(tmp_path / "run")
+    assert not (tmp_path / "run" / CLASSES_FILE).exists()
+
+
+def test_classify_starts_no_more_processes_than_prototypes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """A huge --workers starts one process per image and seed class at most (the same classes)."""
+    import contextlib
+
+    import stages.workers
+
+    asked = []
+
+    @contextlib.contextmanager
+    def inline(workers: int):
+        asked.append(workers)
+
+        class Inline:
+            def submit(self, fn, *args):
+                return fn(*args)
+
+            def map(self, fn, *its):
+                return map(fn, *its)
+        yield Inline()
+    monkeypatch.setattr(stages.workers, "spawn_pool", inline)
+    _shapes_folder(tmp_path)
+    res = classify(tmp_path, workers=100_000)
+    assert asked == [3] and [a.decision for a in res.assignments] == ["new-class", "matched", "new-class"]
 
 
 def test_classify_pool_only_with_prototypes_to_compare(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):

@@ -134,6 +134,22 @@ def test_bad_inputs_leave_no_artifacts(tmp_path: Path):
     nan = _write(tmp_path / "nan.parquet", _scan_table(poses, ranges))
     with pytest.raises(InputError, match=r"1 of 5 scans have no pose \(NaN .*the first at row 2"):
         individuate(nan, out)
+    poses, ranges = _room(5)
+    poses[3, 0] = 2e7
+    remote = _write(tmp_path / "remote.parquet", _scan_table(poses, ranges))
+    with pytest.raises(InputError, match=r"remote.parquet: 1 of 5 scans have a pose more than 1e\+07 m from the map's "
+                                         r"origin \(\|pose_x\| or \|pose_y\|\), the first at row 3"):
+        individuate(remote, out)
+    poses, ranges = _room(5)
+    for a0, inc in ((math.nan, math.pi / 180), (-math.pi / 2, math.inf), (-math.pi / 2, 0.0)):
+        t = _scan_table(poses, ranges)
+        col = "angle_min" if math.isnan(a0) else "angle_increment"
+        t = t.set_column(t.schema.get_field_index(col), col, pa.array([a0 if col == "angle_min" else inc] * 5))
+        bearing = tmp_path / "bearing.parquet"
+        pq.write_table(t, bearing)
+        with pytest.raises(InputError, match=r"bearing.parquet: 5 of 5 scans have a non-finite angle_min or "
+                                             r"angle_increment, or an angle_increment of 0, the first at row 0"):
+            individuate(bearing, out)
     other = tmp_path / "other.parquet"
     pq.write_table(pa.table({"t": [1, 2], "x": [0.0, 1.0]}), other)
     with pytest.raises(InputError, match="not a scan table: missing column.*time_ns.*found t, x"):
@@ -153,8 +169,9 @@ def test_bad_inputs_leave_no_artifacts(tmp_path: Path):
 def test_existing_artifacts_need_force(tmp_path: Path):
     poses, ranges = _room(8)
     scans = _write(tmp_path / "s.parquet", _scan_table(poses, ranges))
-    with pytest.raises(ParameterError, match="grid_period = 0 s must be positive"):
-        individuate(scans, tmp_path / "out", overlay=tmp_path / "out" / "o.mcap", grid_period=0)
+    for period in (0, math.inf):
+        with pytest.raises(ParameterError, match=f"grid_period = {period} s must be positive and finite"):
+            individuate(scans, tmp_path / "out", overlay=tmp_path / "out" / "o.mcap", grid_period=period)
     assert not any((tmp_path / "out").iterdir())
     individuate(scans, tmp_path / "out")
     with pytest.raises(OutputError, match="grid.parquet: already exists"):

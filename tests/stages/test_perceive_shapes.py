@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from stages.errors import InputError, OutputError, ParameterError
-from stages.perceive_shapes import (EVENT_KINDS, SHAPE_EVENTS_FILE, SHAPES_FILE, Observation, ScanView,
+from stages.perceive_shapes import (EVENT_KINDS, SHAPE_EVENTS_FILE, SHAPES_FILE, SNAPSHOTS_FILE, Observation, ScanView,
                                     ShapeModelBuilder, ShapeParams, apply_transform, build_shape_models,
                                     contradicted_points, d_D, entropy_rotation, image_snapshots, learn_shapes,
                                     load_params, min_enclosing_circle, projection_entropy, read_shape_events,
@@ -569,8 +569,22 @@ def test_learn_shapes_errors(tmp_path: Path, bin_views):
     write_folder(d, [(1, obs)])
     t = pq.read_table(d / "scans.parquet")
     pq.write_table(t.slice(0, 5), d / "short.parquet")
-    with pytest.raises(InputError, match="names scan 5, but the scan table has 5 scans"):
+    with pytest.raises(InputError, match=f"{d / SNAPSHOTS_FILE}: snapshot .* names scan 5, but the scan table has 5"):
         learn_shapes(d, scans=d / "short.parquet")
+    # a point that is not finite, and xs and ys of different lengths: both named in the snapshots table
+    t = pq.read_table(d / SNAPSHOTS_FILE)
+    xs = t["xs"].to_pylist()
+    xs[3][1] = float("inf")
+    col = t.schema.get_field_index("xs")
+    pq.write_table(t.set_column(col, "xs", pa.array(xs, t.schema.field("xs").type)), d / SNAPSHOTS_FILE)
+    sid = t["snapshot_id"][3].as_py()
+    with pytest.raises(InputError, match=f"{d / SNAPSHOTS_FILE}: snapshot {sid}: a point is not finite"):
+        learn_shapes(d)
+    xs[3] = xs[3][:-1]
+    pq.write_table(t.set_column(col, "xs", pa.array(xs, t.schema.field("xs").type)), d / SNAPSHOTS_FILE)
+    with pytest.raises(InputError, match=f"{d / SNAPSHOTS_FILE}: snapshot {sid}: xs and ys differ in length"):
+        learn_shapes(d)
+    assert not (d / SHAPES_FILE).exists() and not (d / SHAPE_EVENTS_FILE).exists()
 
 
 def _ray_scan(laser, centre, radius: float, heading: float = 0.0, far: float = 6.0) -> ScanView:

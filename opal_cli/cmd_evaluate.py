@@ -79,7 +79,7 @@ def _reproduce(out: Path, profile: str, sections: str | None, force: bool) -> No
 
     from stages.reproduce import SECTION_ORDER, reproduce
 
-    chosen = tuple(s.strip() for s in sections.split(",") if s.strip()) if sections else SECTION_ORDER
+    chosen = tuple(s.strip() for s in sections.split(",") if s.strip()) if sections is not None else SECTION_ORDER
     t0 = time.perf_counter()
 
     def on_section(name: str, outcome) -> None:  # type: ignore[no-untyped-def]

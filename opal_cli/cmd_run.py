@@ -79,5 +79,7 @@ def run(
         for e in errs:
             typer.echo(f"  failed: {e}", err=True)
         more = f", {len(errs)} fleet steps failed" if errs else ""
-        fail(f"{len(rep.failed)} of {len(rep.logs)} logs failed{more}",
-             code=1)
+        first = f": {rep.failed[0].log}: {rep.failed[0].error}" if rep.failed else f": {errs[0]}"
+        if len(rep.failed) + len(errs) > 1:
+            first += " (the others above)"
+        fail(f"{len(rep.failed)} of {len(rep.logs)} logs failed{more}{first}", code=1)

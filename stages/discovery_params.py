@@ -165,13 +165,22 @@ def logit(p: float) -> float:
 
 
 def load_params(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> DiscoveryParams:
-    """Defaults, overridden by a TOML file (top-level keys, or a ``[discovery]`` table) and then by
-    ``overrides`` (e.g. ``{"hindsight": True}`` from a CLI flag)."""
+    """Defaults, overridden by a TOML file (top-level keys, or the ``[discovery]`` table of a file of
+    `opal run`'s tables, all checked) and then by ``overrides`` (e.g. ``{"hindsight": True}`` from a
+    CLI flag)."""
     values: dict[str, Any] = {}
     source = "parameters"
     if path is not None:
         data = load_toml(path)
         source = str(path)
-        values.update(data.get("discovery", data) if isinstance(data.get("discovery"), dict) else data)
+        if isinstance(data.get("discovery"), dict):
+            # a file of `opal run`'s tables: every table and key checked as `opal run` checks them (an
+            # unknown one, or a key beside the tables, is an error), its [discovery] table used
+            from .pipeline import load_run_params
+
+            load_run_params(path)
+            values.update(data["discovery"])
+        else:
+            values.update(data)
     values.update(overrides or {})
     return from_dict(DiscoveryParams, values, source=source)

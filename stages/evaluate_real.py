@@ -52,6 +52,7 @@ from __future__ import annotations
 import math
 import os
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -120,23 +121,38 @@ def read_annotations(bag: str | Path) -> tuple[list[np.ndarray], list[np.ndarray
     """``(ranges, legs)`` of the annotated bag: per ``/training_scan`` its ranges (float32) and the
     (K, 2) leg positions of the ``/leg_cluster_positions`` PoseArray paired with it (the i-th of
     each topic in bag order: each PoseArray is recorded just before its scan)."""
-    from rosbags.rosbag1 import Reader
     from rosbags.typesys import Stores, get_typestore
 
-    from .readers.ros1 import laserscan_ros1
+    from .readers.ros1 import bag_index, laserscan_ros1
 
     ts = get_typestore(Stores.ROS1_NOETIC)
     ranges: list[np.ndarray] = []
     legs: list[np.ndarray] = []
-    with Reader(Path(bag)) as r:
-        conns = [c for c in r.connections if c.topic in ("/training_scan", "/leg_cluster_positions")]
-        for c, _t, raw in r.messages(connections=conns):
-            if c.topic == "/training_scan":
-                ranges.append(np.array(laserscan_ros1(raw)[6], dtype=np.float32))
-            else:
-                m = ts.deserialize_ros1(raw, c.msgtype)
-                legs.append(np.array([(p.position.x, p.position.y) for p in m.poses], dtype=np.float64
-                                     ).reshape(-1, 2))
+    if not Path(bag).is_file():
+        raise InputError(f"{bag}: {'a folder' if Path(bag).is_dir() else 'no such file'}, not the annotated bag")
+    want = {"/training_scan": "sensor_msgs/msg/LaserScan", "/leg_cluster_positions": "geometry_msgs/msg/PoseArray"}
+    with bag_index(Path(bag)) as (r, why):
+        if r is None:
+            raise InputError(f"{bag}: not a readable ROS 1 bag ({why})")
+        have = {c.topic: c.msgtype for c in r.connections}
+        wrong = [f"{t} ({m})" for t, m in want.items() if have.get(t) != m]
+        if wrong:
+            raise InputError(f"{bag}: not the annotated bag: it lacks {', '.join(wrong)}; its topics: "
+                             f"{', '.join(f'{t} ({m})' for t, m in sorted(have.items())) or 'none'}")
+        conns = [c for c in r.connections if c.topic in want]
+        try:
+            for c, _t, raw in r.messages(connections=conns):
+                if c.topic == "/training_scan":
+                    ranges.append(np.array(laserscan_ros1(raw)[6], dtype=np.float32))
+                else:
+                    m = ts.deserialize_ros1(raw, c.msgtype)
+                    legs.append(np.array([(p.position.x, p.position.y) for p in m.poses], dtype=np.float64
+                                         ).reshape(-1, 2))
+        except InputError:
+            raise
+        except Exception as err:  # noqa: BLE001 - rosbags and the decoders raise many kinds on damaged data
+            raise InputError(f"{bag}: a message does not decode after {len(ranges) + len(legs)} "
+                             f"({type(err).__name__}: {err})") from err
     if len(ranges) != len(legs):
         raise InputError(f"{bag}: {len(ranges)} annotated scans but {len(legs)} leg annotations")
     return ranges, legs
@@ -234,7 +250,8 @@ def run_stages(log: Path, folder: Path, params: Any, ingest_params: Any = None) 
 
     make_folder(folder)
     t0 = time.perf_counter()
-    ingest(log, folder / artifact_file("scans"), ingest_params, force=True)
+    for w in ingest(log, folder / artifact_file("scans"), ingest_params, force=True).warnings(str(log)):
+        warnings.warn(w, stacklevel=2)           # a log cut off: its figures are of what was recovered
     individuate(folder / artifact_file("scans"), folder, params, force=True)
     track(folder, params, force=True)
     lab = pq.read_table(folder / artifact_file("labels"), columns=["labels"])["labels"].combine_chunks().values
@@ -270,11 +287,11 @@ def evaluate_positive1(data: Path, work: Path, params: Any, gate: float = GATE_M
     for p in (seq, ann):
         if not p.exists():
             raise InputError(f"{p}: no such file")
+    a_ranges, legs = read_annotations(ann)      # the ground truth first: a damaged bag costs no work
     res = run_stages(seq, work, params, IngestParams(scan_topic="right_scan", pose="static:0,0,0"))
     seq_ranges = read_bag_ranges(seq, "right_scan")
     if len(seq_ranges) != res["scans"]:
         raise InputError(f"{seq}: {len(seq_ranges)} scans in the bag, {res['scans']} in the scan table")
-    a_ranges, legs = read_annotations(ann)
     scan_of = match_scans(a_ranges, seq_ranges)
     people = [people_of(lg) for lg in legs]
     s_scan, s_xy, s_tr, _n = tracked_snapshots(work)

@@ -107,7 +107,8 @@ def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, run
         if not src.is_file():
             raise InputError(f"{src}: no such file (the tasks section takes a report folder, or an actions.json "
                              "of learned actions)")
-        read_actions(actions)      # a bad actions file is refused before the report folder is made
+        if not read_actions(actions):      # a bad actions file is refused before the report folder is made
+            raise InputError(f"{src}: no actions in it, so no task can be planned (learn-actions learned none)")
     elif src.is_file():
         raise InputError(f"{src}: a file, not a report folder or an actions.json: the tasks section reads no log "
                          "(it simulates its own task runs, with Fig. 6.2's actions or those of an actions.json)")

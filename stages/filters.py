@@ -976,14 +976,14 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     Logs in which the object is never perceived are left out with a note. Raises
     :class:`InputError` (writing nothing) when no action at all can be learned, naming why for each.
     """
-    from .artifacts import check_destination
+    from .artifacts import check_distinct, check_writable
     from .learn_actions import ActionLearningParams
     from .pipeline import FILES, find_logs, log_of_folder
     from .readers import is_log
 
     if workers < 1:
         raise ParameterError(f"--workers must be at least 1, not {workers}")
-    dest = check_destination(out, force)
+    dest = check_writable(out, force)         # before the work the actions cost
     p = params if params is not None else ActionLearningParams(utility=utility)
     if params is not None and utility != p.utility:
         p = ActionLearningParams(**{**to_dict(p), "utility": utility})
@@ -1022,6 +1022,7 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
             check_babbling_log(lp if one else log_of_folder(lp), cmd_topic)
             given.append((lp, one))
     sources = [lp if one else log_of_folder(lp) for lp, one in given]    # the log behind each argument
+    check_distinct([dest], sources)
     seen: dict[Path, Path] = {}
     for (lp, _), src in zip(given, sources):    # the same log twice would count its steps twice
         key = src.resolve()

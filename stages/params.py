@@ -154,6 +154,9 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise InputError(f"{p}: no such file") from err
     except tomllib.TOMLDecodeError as err:
         raise InputError(f"{p}: not valid TOML ({err})") from err
+    except UnicodeDecodeError as err:       # TOML is UTF-8; tomllib decodes before it parses
+        raise InputError(f"{p}: not valid TOML (not UTF-8 text: byte {err.start} is {err.object[err.start]:#04x})"
+                         ) from err
     except OSError as err:
         raise InputError(f"{p}: cannot read ({err.strerror})") from err
 

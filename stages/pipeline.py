@@ -167,7 +167,9 @@ class Stage:
 def _run_ingest(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
     from .ingest import ingest
 
-    ingest(log, folder / FILES["scans"], params["ingest"], force=True)
+    rep = ingest(log, folder / FILES["scans"], params["ingest"], force=True)
+    for w in rep.warnings(str(log)):        # a log cut off, scans dropped: said, as `opal ingest` says them
+        warnings.warn(w, stacklevel=2)
 
 
 def _run_individuate(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
@@ -669,6 +671,8 @@ def prepare_discovery(log_or_dir: str | Path, work: str | Path | None = None, pa
     if work is None:
         raise ParameterError(f"{p}: a work folder is needed for the artifacts of a log")
     folder = Path(work)
+    if not force:
+        _check_same_log(folder, p)
     make_folder(folder)
     rp = load_run_params()
     if params is not None:
@@ -686,6 +690,31 @@ def prepare_discovery(log_or_dir: str | Path, work: str | Path | None = None, pa
     return folder, p
 
 
+def _check_same_log(folder: Path, log: Path) -> None:
+    """Raise :class:`OutputError` when ``folder`` holds a scan table made from another log (another
+    size, or another first MiB: :func:`stages.ingest.source_identity`): its artifacts are another
+    run's results, replaced only with ``force``. A table of the same content (a copy, a log
+    simulated again the same) is this log's, and the stage cache decides what to re-run."""
+    from .artifacts import read_metadata
+    from .ingest import source_identity
+    from .readers import source_file
+
+    scans = folder / FILES["scans"]
+    if not scans.is_file():
+        return
+    try:
+        made = read_metadata(scans).get("source", {})
+    except OpalError:
+        return                   # not a readable table: the stages replace it as a failed result
+    data = source_file(log)
+    if not isinstance(made, dict) or data is None or "sha256_first_mib" not in made:
+        return
+    now = source_identity(data)
+    if (made.get("size"), made.get("sha256_first_mib")) != (now["size"], now["sha256_first_mib"]):
+        raise OutputError(f"{folder}: holds the artifacts of another log ({made.get('path', '?')}), not of {log}: "
+                          "give another work folder, or --force to replace them")
+
+
 def _complete_folder(folder: Path, params: Any) -> Path:
     """Run into a folder of artifacts the discovery stages whose outputs are missing (and every
     one after the first that runs)."""
@@ -698,7 +727,9 @@ def _complete_folder(folder: Path, params: Any) -> Path:
     scans = folder / FILES["scans"]
     redo = not scans.exists()
     if redo:
-        ingest(log_of_folder(folder), scans, force=True)
+        log = log_of_folder(folder)
+        for w in ingest(log, scans, force=True).warnings(str(log)):
+            warnings.warn(w, stacklevel=2)
     if redo or not (folder / FILES["snapshots"]).exists():
         individuate(scans, folder, dp, force=True)
         redo = True
@@ -794,6 +825,12 @@ def find_logs(paths: Iterable[str | Path]) -> list[Path]:
             out.append(p)
     if not out:
         raise ParameterError("no logs given")
+    seen: dict[Path, Path] = {}
+    for q in out:          # a log named twice (or in a folder named too) would be counted twice
+        key = q.resolve()
+        if key in seen:
+            raise InputError(f"{q}: the same log as {seen[key]}, given twice (it would count twice)")
+        seen[key] = q
     return out
 
 

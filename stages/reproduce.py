@@ -428,6 +428,11 @@ def reproduce(report: str | Path, profile: str = "full", *, sections: tuple[str,
     unknown = [s for s in sections if s not in RUNNERS]
     if unknown:
         raise ParameterError(f"unknown section(s) {', '.join(unknown)}; valid: {', '.join(RUNNERS)}")
+    if not sections:
+        raise ParameterError(f"no sections to run; valid: {', '.join(RUNNERS)}")
+    twice = sorted({s for s in sections if sections.count(s) > 1})
+    if twice:
+        raise ParameterError(f"section(s) {', '.join(twice)} given twice")
     rp = replace(PROFILES[profile], **(overrides or {}))
     report = Path(report)
     if (report / "index.md").exists() and not force:

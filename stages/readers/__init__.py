@@ -307,8 +307,9 @@ def read_log(path: str | Path, params: IngestParams, report: IngestReport) -> It
         spec = parse_pose_spec(params.pose)
         if not (spec.kind == "auto" or (spec.kind == "tf" and spec.frame in ("", params.map_frame))):
             raise ParameterError(f"{p}: a simulated MCAP log gives the laser's pose from its /tf tree "
-                                 f"({params.map_frame} → base_link → laser) only, not --pose {params.pose} "
-                                 f"(leave --pose out, or tf:{params.map_frame})")
+                                 f"({params.map_frame} → base_link → laser) only, not pose {params.pose!r} "
+                                 f"(leave --pose, or a params file's [ingest] pose, out, or give "
+                                 f"tf:{params.map_frame})")
         sim = params if params.scan_topic else dataclasses.replace(params, scan_topic="/scan")
         report.scan_topic, report.pose_source = sim.scan_topic, f"tf:{sim.map_frame}"
         return read_sim_mcap(p, sim, report)

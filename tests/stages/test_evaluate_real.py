@@ -83,6 +83,26 @@ def test_annotated_scans_all_match() -> None:
     assert all(1 <= len(lg) <= 4 for lg in legs)
 
 
+def test_a_damaged_annotated_bag_is_one_line_naming_it(tmp_path: Path) -> None:
+    from stages.errors import InputError
+
+    _need_data()
+    good = (DATA / er.POSITIVE_ANN).read_bytes()
+    cases = {"empty.bag": (b"", "not a readable ROS 1 bag"),
+             "cut.bag": (good[:5000], "not a readable ROS 1 bag"),
+             "text.bag": (b"a README, not a bag\n" * 50, "not a readable ROS 1 bag"),
+             "sequence.bag": ((DATA / er.POSITIVE_SEQ).read_bytes(),
+                              r"not the annotated bag: it lacks /training_scan \(sensor_msgs/msg/LaserScan\)")}
+    for name, (data, why) in cases.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(InputError, match=f"{name}: {why}") as info:
+            er.read_annotations(tmp_path / name)
+        assert "\n" not in str(info.value)
+    (tmp_path / "dir.bag").mkdir()
+    with pytest.raises(InputError, match="dir.bag: a folder, not the annotated bag"):
+        er.read_annotations(tmp_path / "dir.bag")
+
+
 def test_person_scores_hand_built() -> None:
     # person in 3 scored scans (scan 5, 6, 7) and one unmatched annotation
     person = np.array([[1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [0.0, 0.0]])
@@ -138,7 +158,8 @@ def test_stationary_profile() -> None:
 
 def test_positive1_part(tmp_path: Path) -> None:
     _need_data()
-    res = er.evaluate_real(DATA, tmp_path, parts=("positive1",))
+    with pytest.warns(UserWarning, match="positive_1_sequence.bag: 264 NaN or negative ranges treated as no return"):
+        res = er.evaluate_real(DATA, tmp_path, parts=("positive1",))   # ingest's warnings are said here too
     for k in ("positive1_recall", "positive1_false_tracked_per_scan", "positive1_person_trackers",
               "positive1_hindsight_recall", "positive1_thesis_recall", "positive1_recall_legs_mean",
               "positive1_misses_not_dynamic"):

@@ -74,6 +74,10 @@ def test_learned_actions_are_checked_before_the_report_folder_is_made(tmp_path):
     bad.write_text('{"x": 1}')
     with pytest.raises(InputError, match="bad.json: not an actions file"):
         et.evaluate_tasks(bad, tmp_path / "r", runs=1, workers=1)
+    none = tmp_path / "none.json"
+    none.write_text('{"format": "opal.actions/1", "actions": []}')
+    with pytest.raises(InputError, match="none.json: no actions in it, so no task can be planned"):
+        et.evaluate_tasks(none, tmp_path / "r", runs=1, workers=1)
     assert not (tmp_path / "r").exists()
 
 

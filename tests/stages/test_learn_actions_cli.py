@@ -269,6 +269,15 @@ def test_cli_refuses_the_same_log_twice(short_log: Path, tmp_path: Path) -> None
     assert not out.exists() and not (tmp_path / "a-work").exists()
 
 
+def test_cli_refuses_to_write_over_its_log_before_any_work(short_log: Path, tmp_path: Path) -> None:
+    log = tmp_path / "in.mcap"
+    log.write_bytes(short_log.read_bytes())
+    r = runner.invoke(app, ["learn-actions", str(log), "--out", str(log), "--force"])
+    assert r.exit_code == 2 and r.output.count("\n") == 1 and "Traceback" not in r.output
+    assert f"{log}: is an input of this command; write the output elsewhere" in r.output
+    assert log.read_bytes() == short_log.read_bytes() and sorted(p.name for p in tmp_path.iterdir()) == ["in.mcap"]
+
+
 def test_cli_says_a_command_topic_does_not_apply_to_a_simulated_log(short_log: Path, tmp_path: Path) -> None:
     out = tmp_path / "a.json"
     r = runner.invoke(app, ["learn-actions", str(short_log), "--out", str(out), "--command-topic", "/cmd_vel"])

@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from opal_cli.main import app
 from stages.align import AlignParams
-from stages.errors import ParameterError
+from stages.errors import InputError, ParameterError
 from stages.params import from_dict
 from stages.perceive_shapes import ShapeParams
 from stages.recognize import RecognizeParams
@@ -53,3 +53,29 @@ def test_a_wrong_type_in_a_params_file_is_one_line_before_any_work(tmp_path: Pat
     assert r.exit_code == 2 and "Traceback" not in r.output
     assert r.output.strip() == f'opal: error: {f} [shapes]: ShapeParams.epsilon must be a number (in m), not "a"'
     assert not (tmp_path / "out").exists()
+
+
+def test_a_toml_file_that_is_not_utf8_is_one_line(tmp_path) -> None:
+    from stages.params import load_toml
+
+    for name, data in (("bin.toml", b"\xff\xfe\x00garbage"), ("utf16.toml", "delta_I = 0.4\n".encode("utf-16"))):
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(InputError, match=f"{name}: not valid TOML \\(not UTF-8 text: byte 0 is 0xff\\)"):
+            load_toml(tmp_path / name)
+
+
+def test_discovery_params_from_a_file_of_run_tables_are_all_checked(tmp_path) -> None:
+    """`--params` of a section: top-level keys, or a file of `opal run`'s tables (its [discovery] used);
+    in the latter an unknown table or a key beside the tables is refused, not dropped."""
+    from stages.discovery_params import load_params
+
+    f = tmp_path / "p.toml"
+    f.write_text("delta_I = 0.4\n")
+    assert load_params(f).delta_I == 0.4
+    f.write_text("[discovery]\ndelta_I = 0.4\n[shapes]\nepsilon = 0.06\n")
+    assert load_params(f).delta_I == 0.4
+    for text, line in (("delta_I = 0.4\n[discovery]\ndelta_T = 1.0\n", r"p.toml: unknown table\(s\) delta_I"),
+                       ("[discovery]\ndelta_T = 1.0\n[shapes]\nnot_a_param = 1\n", "not_a_param")):
+        f.write_text(text)
+        with pytest.raises(ParameterError, match=line):
+            load_params(f)

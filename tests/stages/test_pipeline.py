@@ -288,7 +288,8 @@ def test_outputs_not_made_by_the_pipeline_are_not_overwritten(logs: Path, tmp_pa
 def test_prepare_discovery_reuses_a_work_folder_only_for_the_same_log_and_parameters(
         discovery_log: Path, tmp_path: Path):
     """A work folder shared by two logs (``opal learn-actions A --work W``, then ``B --work W``) once
-    kept A's scan table and trackers for B; now a stage is reused only when its key matches."""
+    kept A's scan table and trackers for B; now B is refused without --force (W holds A's results),
+    and a stage is reused only when its key matches."""
     from simulator.scenario import simulate
     from stages.artifacts import read_metadata
     from stages.discovery_params import DiscoveryParams
@@ -305,7 +306,14 @@ def test_prepare_discovery_reuses_a_work_folder_only_for_the_same_log_and_parame
 
     assert pl.prepare_discovery(discovery_log, work) == (work, discovery_log)
     assert source() == str(discovery_log)
-    pl.prepare_discovery(other, work)
+    with pytest.raises(OutputError, match=f"{work}: holds the artifacts of another log \\({discovery_log}\\), "
+                                          f"not of {other}: give another work folder, or --force"):
+        pl.prepare_discovery(other, work)
+    assert source() == str(discovery_log)
+    copy = tmp_path / "copy.mcap"
+    shutil.copy(discovery_log, copy)
+    assert pl.prepare_discovery(copy, work) == (work, copy)         # the same content: this log's artifacts
+    pl.prepare_discovery(other, work, force=True)
     assert source() == str(other)                                   # B's own artifacts, not A's
     before = stamps()
     pl.prepare_discovery(other, work)
@@ -466,6 +474,21 @@ def test_bad_parameters_and_paths(tmp_path: Path):
     (tmp_path / "empty" / "sub" / "x.mcap").write_bytes(b"")
     with pytest.raises(InputError, match=r"no logs in this folder .*its subfolders hold some .*: sub/ \(1\)"):
         pl.find_logs([tmp_path / "empty"])
+    sub = tmp_path / "empty" / "sub"
+    with pytest.raises(InputError, match=f"{sub / '..' / 'sub' / 'x.mcap'}: the same log as {sub / 'x.mcap'}, "
+                                         "given twice"):
+        pl.find_logs([sub, sub / ".." / "sub" / "x.mcap"])
     with pytest.raises(ParameterError, match="workers"):
         pl.run_pipeline([tmp_path], tmp_path / "o", workers=0)
     assert OutputError  # imported for the error-path tests above
+
+
+def test_a_cut_off_log_is_said_by_run_and_by_the_sections(discovery_log: Path, tmp_path: Path):
+    """`opal ingest` warns of a log cut off mid-write; `opal run` and the sections, which ingest it
+    through the stage cache, now say the same (they said nothing)."""
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(discovery_log.read_bytes()[:200_000])
+    rep = pl.run_pipeline([cut], tmp_path / "o")
+    assert any(f"ingest: {cut}: log is cut off or damaged" in w for w in rep.logs[0].warnings), rep.logs[0].warnings
+    with pytest.warns(UserWarning, match=f"ingest: {cut}: log is cut off or damaged"):
+        pl.prepare_discovery(cut, tmp_path / "w")

@@ -84,6 +84,11 @@ def test_reproduction_bad_input(tmp_path: Path):
         rp.reproduce(tmp_path, "quick", sections=("shapez",))
     r = runner.invoke(app, ["evaluate", "--quick", "--sections", "nope", "--out", str(tmp_path / "r")])
     assert r.exit_code == 2 and "unknown section" in r.output and "Traceback" not in r.output
+    for given, line in ((",", "no sections to run; valid: "), ("", "no sections to run"),
+                        ("tasks,real,tasks", "section(s) tasks given twice")):
+        r = runner.invoke(app, ["evaluate", "--quick", "--sections", given, "--out", str(tmp_path / "r")])
+        assert r.exit_code == 2 and line in r.output and r.output.count("\n") == 1, (given, r.output)
+    assert not (tmp_path / "r").exists()
     r = runner.invoke(app, ["evaluate", "discovery"])
     assert r.exit_code == 2 and "needs a LOG_OR_DIR" in r.output
 

@@ -27,15 +27,16 @@ _GRID_RGB = {UNKNOWN: (0.80, 0.80, 0.80), PERMANENT: (0.10, 0.10, 0.10), TRANSIE
              RIM: (0.55, 0.55, 0.55)}
 
 
-def new_figure(w: float, h: float) -> Any:
-    """A bare matplotlib figure of ``w`` × ``h`` inches on an Agg canvas (no pyplot state)."""
+def new_figure(w: float, h: float, layout: str | None = None) -> Any:
+    """A bare matplotlib figure of ``w`` × ``h`` inches on an Agg canvas (no pyplot state);
+    ``layout``: matplotlib's layout engine (``"constrained"``, ...), none by default."""
     import matplotlib
 
     matplotlib.use("Agg")
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(w, h))
+    fig = Figure(figsize=(w, h), layout=layout)
     FigureCanvasAgg(fig)
     return fig
 
@@ -85,9 +86,6 @@ def fig_4_1(scans: str | Path, grid: str | Path, snapshots: str | Path, scan_ind
     the robot (default: the scan's returns' extent).
     """
     import matplotlib
-    matplotlib.use("Agg")
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
     from matplotlib.patches import Circle, Rectangle
 
     from .individuate import read_grid, read_snapshots
@@ -131,8 +129,7 @@ def fig_4_1(scans: str | Path, grid: str | Path, snapshots: str | Path, scan_ind
     rgb = np.zeros(lab_grid.shape + (3,))
     for k, col in _GRID_RGB.items():
         rgb[lab_grid == k] = col
-    fig = Figure(figsize=(15, 5.2), layout="constrained")
-    FigureCanvasAgg(fig)
+    fig = new_figure(15, 5.2, layout="constrained")
     ax = fig.subplots(1, 3)
     t_s = row["time_ns"] / 1e9
     # (a) the grid, cut to its known part
@@ -178,8 +175,7 @@ def fig_4_1(scans: str | Path, grid: str | Path, snapshots: str | Path, scan_ind
         a.set_xlabel("x (m)")
         a.set_ylabel("y (m)")
     fig.suptitle("Object individuation (thesis Fig. 4.1)", fontsize=11)
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
+    save_png(fig, out)
     return out
 
 

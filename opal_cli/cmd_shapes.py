@@ -29,7 +29,7 @@ def learn_shapes(
         from stages.figures_shapes import check_figure_tracker
 
         check_figure_tracker(folder, tracker)
-    res = run(folder, load_params(params), force=force, scans=scans)
+    res = run(folder, load_params(params), force=force, scans=scans, model_of=tracker if figure else None)
     for w in res.warnings:
         warn(w)
     c = res.counts()

@@ -74,7 +74,7 @@ import pyarrow as pa
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from .artifacts import artifact_file, check_destination, read_metadata, read_table, write_table
+from .artifacts import artifact_file, check_destination, check_distinct, read_metadata, read_table, write_table
 from .errors import InputError, ParameterError
 from .heap import reusable_heap
 from .params import to_dict
@@ -672,6 +672,7 @@ def classify(folder: str | Path, params: ShapeParams | None = None, classes_file
     if not src.exists():
         raise InputError(f"{src}: no such file (run `opal learn-shapes {d}` first)")
     shapes = read_table(src, SHAPES_SCHEMA, "shapes")
+    check_distinct([d / CLASSES_FILE, d / ASSIGNMENTS_FILE], [src, classes_file])   # --classes DIR/classes.parquet
     check_destination(d / CLASSES_FILE, force)
     check_destination(d / ASSIGNMENTS_FILE, force)
     images = images_from_shapes(shapes, where=str(src))

@@ -173,12 +173,16 @@ def load_params(path: str | Path | None = None, overrides: dict[str, Any] | None
     if path is not None:
         data = load_toml(path)
         source = str(path)
-        if isinstance(data.get("discovery"), dict):
+        tables = sorted(k for k, v in data.items() if isinstance(v, dict))
+        if tables:
             # a file of `opal run`'s tables: every table and key checked as `opal run` checks them (an
             # unknown one, or a key beside the tables, is an error), its [discovery] table used
             from .pipeline import load_run_params
 
             load_run_params(path)
+            if "discovery" not in tables:
+                raise ParameterError(f"{path}: no [discovery] table (only {', '.join(f'[{t}]' for t in tables)}): "
+                                     "these parameters are the discovery stages'")
             values.update(data["discovery"])
         else:
             values.update(data)

@@ -28,14 +28,9 @@ from .artifacts import artifact_file, atomic_path, check_destination, read_table
 from .errors import InputError
 from .figures import new_figure, save_png
 from .perceive_shapes import (SHAPE_EVENTS_FILE, SHAPES_FILE, SNAPSHOT_INPUT_SCHEMA, SNAPSHOTS_FILE, TRACKS_FILE,
-                              TRACKS_INPUT_SCHEMA, image_snapshots, read_shape_events, read_shapes)
+                              TRACKS_INPUT_SCHEMA, image_snapshots, read_shape_events, read_shapes, shown_ids)
 
 _MARKERS = ("o", "s", "^", "v", "D", "P", "X", "<", ">", "*", "h", "p")
-
-
-def _shown(ids: list[int]) -> str:
-    valid = sorted(set(ids))
-    return ", ".join(str(v) for v in valid[:10]) + (", ..." if len(valid) > 10 else "") or "none"
 
 
 def check_figure_tracker(folder: str | Path, tracker_id: int) -> None:
@@ -44,7 +39,7 @@ def check_figure_tracker(folder: str | Path, tracker_id: int) -> None:
     path = Path(folder) / TRACKS_FILE
     ids = read_table(path, TRACKS_INPUT_SCHEMA, "tracks", columns=["tracker_id"])["tracker_id"].to_pylist()
     if tracker_id not in ids:
-        raise InputError(f"{path}: no tracker {tracker_id}; trackers: {_shown(ids)}")
+        raise InputError(f"{path}: no tracker {tracker_id}; trackers: {shown_ids(ids)}")
 
 
 def pick_model(shapes: dict[str, list[Any]], tracker_id: int | None = None) -> int:
@@ -55,7 +50,7 @@ def pick_model(shapes: dict[str, list[Any]], tracker_id: int | None = None) -> i
         rows = [i for i in rows if shapes["tracker_id"][i] == tracker_id]
         if not rows:
             raise InputError(f"no shape model of tracker {tracker_id}; trackers with models: "
-                             f"{_shown(shapes['tracker_id'])}")
+                             f"{shown_ids(shapes['tracker_id'])}")
     if not rows:
         raise InputError("no shape models to draw")
     return max(rows, key=lambda i: (bool(shapes["complete"][i]), shapes["n_snapshots"][i], -shapes["model_id"][i]))

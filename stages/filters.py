@@ -113,7 +113,7 @@ import numpy as np
 import pyarrow as pa
 
 from .artifacts import artifact_file, read_metadata, read_table, write_table
-from .errors import InputError, ParameterError
+from .errors import InputError, OutputError, ParameterError
 from .params import field, to_dict, validate
 
 PERCEPTS_FILE = artifact_file("percepts")
@@ -988,6 +988,9 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     if params is not None and utility != p.utility:
         p = ActionLearningParams(**{**to_dict(p), "utility": utility})
     base = Path(work) if work is not None else dest.parent / (dest.stem + "-work")
+    if dest.resolve().is_relative_to(base.resolve()):
+        raise OutputError(f"{dest}: lies in the work folder {base}, whose artifacts the stages write; write the "
+                          "actions elsewhere")
     if not logs:
         raise ParameterError("no logs given")
     cmd_topic = filter_params.command_topic if filter_params is not None else ""

@@ -307,6 +307,9 @@ def individuate_batches(batches: list[ScanBatch], spec: GridSpec, params: Discov
 # the survey: a first, cheap pass over the poses
 
 
+#: the longest overlay grid period (s): 1e6 s, longer than any log (the simulator's limit too)
+MAX_GRID_PERIOD_S = 1.0e6
+
 #: the largest |pose_x|, |pose_y| (m) individuation takes: 10 000 km, beyond any map frame (UTM's
 #: northings included); farther out the beams' endpoints lose the precision of the grid's cells
 MAX_MAP_COORD = 1.0e7
@@ -522,7 +525,10 @@ def individuate(scans: str | Path, out_dir: str | Path, params: DiscoveryParams 
         raise InputError(f"{src}: {sv.n_no_bearing} of {sv.n_scans} scans have a non-finite angle_min or "
                          f"angle_increment, or an angle_increment of 0, the first at row {sv.first_no_bearing}; "
                          f"individuation needs each beam's bearing")
-    spec = sv.grid_spec(params)
+    try:
+        spec = sv.grid_spec(params)
+    except InputError as err:       # a grid too big for max_cells: the table's poses make it so
+        raise InputError(f"{src}: {err}") from err
     rep = IndividuationReport(mode="hindsight" if params.hindsight else "online", pose_jumps=sv.jumps)
     rep.grid = {"resolution": spec.resolution, "origin_x": spec.origin_x, "origin_y": spec.origin_y,
                 "rows": spec.rows, "cols": spec.cols}
@@ -707,8 +713,8 @@ class DiscoveryOverlay:
                                        SceneUpdateChannel)
         from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
-        if not 0 < grid_period < math.inf:
-            raise ParameterError(f"grid_period = {grid_period} s must be positive and finite")
+        if not 0 < grid_period <= MAX_GRID_PERIOD_S:
+            raise ParameterError(f"grid_period = {grid_period} s must be positive and at most {MAX_GRID_PERIOD_S:g} s")
         self._ctx = Context()
         opts = MCAPWriteOptions(compression=MCAPCompression.Zstd, compression_threads=0)
         self._writer = foxglove.open_mcap(str(path), context=self._ctx, writer_options=opts)

@@ -1355,6 +1355,9 @@ def actions_from_json(text: str, *, where: str = "actions") -> list[Action]:
         raise InputError(f"{where}: not JSON ({err})") from err
     if not isinstance(doc, dict) or doc.get("format") != ACTIONS_FORMAT:
         raise InputError(f"{where}: not an actions file (expected format {ACTIONS_FORMAT!r})")
+    if not isinstance(doc.get("actions"), list):
+        raise InputError(f"{where}: its \"actions\" must be a list of actions, not "
+                         f"{json.dumps(doc.get('actions')) if 'actions' in doc else 'missing'}")
     try:
         return [Action.from_dict(a) for a in doc["actions"]]
     except InputError as err:

@@ -1063,14 +1063,21 @@ def write_pair(tables: list[tuple[pa.Table, Path, pa.Schema, str]], *, params: A
             pq.write_table(t, tmp, compression="zstd")
 
 
+def shown_ids(ids: Sequence[int], most: int = 10) -> str:
+    """The distinct ``ids`` in order, the first ``most`` of them, for a message ("none" if empty)."""
+    valid = sorted(set(ids))
+    return ", ".join(str(v) for v in valid[:most]) + (", ..." if len(valid) > most else "") or "none"
+
+
 def learn_shapes(folder: str | Path, params: ShapeParams | None = None, force: bool = False, *,
-                 scans: str | Path | None = None) -> ShapesResult:
+                 scans: str | Path | None = None, model_of: int | None = None) -> ShapesResult:
     """Read ``folder``'s snapshots and tracks and the scan table (:func:`scans_path`); write
     ``shapes.parquet`` and ``shape_events.parquet`` (all or none; an existing result needs
     ``force``).
 
     Raises :class:`InputError` when an input is missing or malformed, when the snapshots have no
-    tracks, or when the tracks name snapshots (or the snapshots scans) that do not exist.
+    tracks, or when the tracks name snapshots (or the snapshots scans) that do not exist; and,
+    writing nothing, when ``model_of`` (a tracker a figure is to show) has no model.
     """
     d = Path(folder)
     if not d.is_dir():
@@ -1090,6 +1097,9 @@ def learn_shapes(folder: str | Path, params: ShapeParams | None = None, force: b
     res = learn_shapes_core(models, events, params)
     if tracks.num_rows == 0:
         res.warnings.append(f"{d / TRACKS_FILE}: no tracks (no tracker followed a snapshot), so no shape models")
+    if model_of is not None and all(m.tracker_id != model_of for m in res.models):
+        raise InputError(f"{d / TRACKS_FILE}: tracker {model_of} yields no shape model (trackers with models: "
+                         f"{shown_ids([m.tracker_id for m in res.models])}); nothing written")
     source = {"snapshots": str(d / SNAPSHOTS_FILE), "tracks": str(d / TRACKS_FILE), "scans": str(scan_file),
               "scans_source": read_metadata(scan_file).get("source", {})}
     write_pair([(shapes_table(res), d / SHAPES_FILE, SHAPES_SCHEMA, "shapes"),

@@ -458,7 +458,9 @@ class LogPlan:
 
 
 def log_folders(logs: Sequence[Path], out: Path) -> list[Path]:
-    """``out/<log name>`` for each log, a suffix ``-2``, ``-3`` for repeated names."""
+    """``out/<log name>`` for each log, a suffix ``-2``, ``-3`` for repeated names and for names the
+    fleet's own outputs take (a log ``classes.parquet.mcap``, ``.opal.mcap``)."""
+    taken = {FILES["classes"], FILES["shape_distances"], FILES["actions"], MANIFEST_DIR}
     seen: dict[str, int] = {}
     folders = []
     for log in logs:
@@ -466,7 +468,7 @@ def log_folders(logs: Sequence[Path], out: Path) -> list[Path]:
         for suf in (".gz", ".mcap", ".db3", ".bag", ".log", ".clf"):
             if name.endswith(suf) and name != suf:
                 name = name[: -len(suf)]
-        seen[name] = seen.get(name, 0) + 1
+        seen[name] = seen.get(name, 1 if name in taken else 0) + 1
         folders.append(out / (name if seen[name] == 1 else f"{name}-{seen[name]}"))
     return folders
 

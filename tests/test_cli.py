@@ -312,6 +312,11 @@ def test_an_output_is_never_an_input_a_folder_or_another_output(discovery_log: P
                  "--out", str(w)], ["track", str(w)], ["learn-shapes", str(w)]):
         r = runner.invoke(app, args)
         assert r.exit_code == 0, r.output
+    import pyarrow.parquet as pq
+
+    modelless = sorted(set(pq.read_table(w / "tracks.parquet")["tracker_id"].to_pylist())
+                       - set(pq.read_table(w / "shapes.parquet")["tracker_id"].to_pylist()))
+    assert modelless, "the fixture's log has a tracker without a shape model"
     (tmp_path / "dir").mkdir()
     before = _digest(tmp_path)
     for args, line in (
@@ -332,7 +337,9 @@ def test_an_output_is_never_an_input_a_folder_or_another_output(discovery_log: P
               "--from", "0", "--to", "30"], "o.mcap: is given for two of this command's outputs"),
             (["track", str(w), "--overlay", str(tmp_path / "dir")], "dir: is a folder"),
             (["learn-shapes", str(w), "--figure", "--tracker", "99999"],
-             f"{w / 'tracks.parquet'}: no tracker 99999; trackers: 1, 2")):
+             f"{w / 'tracks.parquet'}: no tracker 99999; trackers: 1, 2"),
+            (["learn-shapes", str(w), "--figure", "--tracker", str(modelless[0])],
+             f"{w / 'tracks.parquet'}: tracker {modelless[0]} yields no shape model (trackers with models: ")):
         r = runner.invoke(app, [*args, "--force"])
         assert r.exit_code == 2 and r.output.count("\n") == 1 and "Traceback" not in r.output, (args, r.output)
         assert line in r.output, (args, r.output)

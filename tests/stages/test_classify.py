@@ -299,6 +299,10 @@ def test_classify_shell(tmp_path: Path):
     assert len(res.classes) == 2
     with pytest.raises(OutputError, match="already exists"):
         classify(tmp_path)
+    before = (tmp_path / CLASSES_FILE).read_bytes()
+    with pytest.raises(OutputError, match=f"{tmp_path / CLASSES_FILE}: is an input of this command"):
+        classify(tmp_path, classes_file=tmp_path / CLASSES_FILE, force=True)   # --force replaces results only
+    assert (tmp_path / CLASSES_FILE).read_bytes() == before
     # the classes of this run seed the next: the same shapes now all match
     other = tmp_path / "next"
     _shapes_folder(other)

@@ -5,6 +5,7 @@ the overlay, Fig. 4.1, the CLI, and every bad input."""
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -161,7 +162,7 @@ def test_bad_inputs_leave_no_artifacts(tmp_path: Path):
     poses, ranges = _room(5)
     poses[4, :2] = 5000.0
     far = _write(tmp_path / "far.parquet", _scan_table(poses, ranges))
-    with pytest.raises(InputError, match="more than max_cells"):
+    with pytest.raises(InputError, match="far.parquet: the grid would have .* more than max_cells"):
         individuate(far, out)
     assert not out.exists() or not any(out.iterdir())
 
@@ -169,8 +170,9 @@ def test_bad_inputs_leave_no_artifacts(tmp_path: Path):
 def test_existing_artifacts_need_force(tmp_path: Path):
     poses, ranges = _room(8)
     scans = _write(tmp_path / "s.parquet", _scan_table(poses, ranges))
-    for period in (0, math.inf):
-        with pytest.raises(ParameterError, match=f"grid_period = {period} s must be positive and finite"):
+    for period in (0, math.inf, 1e300):
+        with pytest.raises(ParameterError, match=rf"grid_period = {re.escape(str(period))} s must be positive and at "
+                                                 r"most 1e\+06 s"):
             individuate(scans, tmp_path / "out", overlay=tmp_path / "out" / "o.mcap", grid_period=period)
     assert not any((tmp_path / "out").iterdir())
     individuate(scans, tmp_path / "out")

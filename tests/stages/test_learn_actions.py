@@ -516,6 +516,10 @@ def test_action_json_round_trip(tmp_path):
     (tmp_path / "bad.json").write_text('{"format": "something else"}')
     with pytest.raises(InputError, match="bad.json: not an actions file"):
         read_actions(tmp_path / "bad.json")
+    for body, said in (("", "missing"), (', "actions": null', "null"), (', "actions": {"a": 1}', '{"a": 1}')):
+        (tmp_path / "bad.json").write_text('{"format": "opal.actions/1"' + body + "}")
+        with pytest.raises(InputError, match=f'bad.json: its "actions" must be a list of actions, not {said}'):
+            read_actions(tmp_path / "bad.json")
     with pytest.raises(InputError, match="no such file"):
         read_actions(tmp_path / "missing.json")
 

@@ -276,6 +276,10 @@ def test_cli_refuses_to_write_over_its_log_before_any_work(short_log: Path, tmp_
     assert r.exit_code == 2 and r.output.count("\n") == 1 and "Traceback" not in r.output
     assert f"{log}: is an input of this command; write the output elsewhere" in r.output
     assert log.read_bytes() == short_log.read_bytes() and sorted(p.name for p in tmp_path.iterdir()) == ["in.mcap"]
+    out = tmp_path / "wk" / "in" / "scans.parquet"       # where the stages will write
+    r = runner.invoke(app, ["learn-actions", str(log), "--out", str(out), "--work", str(tmp_path / "wk")])
+    assert r.exit_code == 2 and f"{out}: lies in the work folder {tmp_path / 'wk'}" in r.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.mcap"]
 
 
 def test_cli_says_a_command_topic_does_not_apply_to_a_simulated_log(short_log: Path, tmp_path: Path) -> None:

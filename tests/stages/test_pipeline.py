@@ -492,3 +492,10 @@ def test_a_cut_off_log_is_said_by_run_and_by_the_sections(discovery_log: Path, t
     assert any(f"ingest: {cut}: log is cut off or damaged" in w for w in rep.logs[0].warnings), rep.logs[0].warnings
     with pytest.warns(UserWarning, match=f"ingest: {cut}: log is cut off or damaged"):
         pl.prepare_discovery(cut, tmp_path / "w")
+
+
+def test_log_folders_never_take_a_fleet_outputs_name(tmp_path: Path):
+    logs = [Path("a/classes.parquet.mcap"), Path("b/.opal.mcap"), Path("c/x.mcap"), Path("d/x.mcap"),
+            Path("e/actions.json.mcap")]
+    assert [f.name for f in pl.log_folders(logs, tmp_path)] == ["classes.parquet-2", ".opal-2", "x", "x-2",
+                                                              "actions.json-2"]

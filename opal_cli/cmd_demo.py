@@ -21,7 +21,22 @@ def demo(
 ) -> None:
     """The main job on the built-in default scenario: simulate, ingest, summarise, then discover
     objects (individuate, track, with Figs. 4.1 and 4.6) and evaluate discovery against the truth."""
-    from stages.artifacts import artifact_file
+    from stages.artifacts import artifact_file, new_files_removed_on_failure
+    from stages.errors import OutputError
+
+    log = out / f"{scenario}.mcap"
+    table = out / artifact_file("scans")
+    work = out / "discovery"
+    for done in (log, table, work / artifact_file("snapshots"), out / "report" / "discovery" / "results.json"):
+        if done.exists() and not force:     # an earlier demo's results: refused before any work
+            raise OutputError(f"{done}: already exists (use --force to overwrite)")
+    with new_files_removed_on_failure(out):     # a failed demo leaves none of its steps' outputs
+        _demo_steps(log, table, work, out, scenario, seed, duration, force)
+
+
+def _demo_steps(log: Path, table: Path, work: Path, out: Path, scenario: str, seed: int, duration: float | None,
+                force: bool) -> None:
+    from stages.errors import InputError
     from stages.summary import demo_window_of, summarise
 
     from .cmd_discover import individuate
@@ -29,15 +44,15 @@ def demo(
     from .cmd_simulate import ingest, simulate
     from .cmd_track import track
 
-    log = out / f"{scenario}.mcap"
-    table = out / artifact_file("scans")
-    work = out / "discovery"
     simulate(scenario=scenario, seed=seed, out=log, duration=duration, force=force)
     ingest(log=log, out=table, scan_topic="", pose="", pose_tolerance=0.2, force=force)
     for line in summarise(table):
         typer.echo(line)
     # Fig. 4.1 at 75 s and Fig. 4.6 over 55-75 s show the two pedestrians passing each other
     scan, t_from, t_to = demo_window_of(table)
+    if not t_to > t_from:
+        raise InputError(f"{log}: {t_to:.1f} s of scans, too short for the demo's figures: give a longer --duration "
+                         "(the default is the scenario's)")
     individuate(scans=table, out=work, params=None, hindsight=False, force=force, overlay=work / "overlay.mcap",
                 grid_period=5.0, figure_scan=scan)
     track(folder=work, params=None, force=force, overlay=None, figure=work / "fig_4_6.png", t_from=t_from, t_to=t_to)

@@ -155,6 +155,25 @@ def check_writable(path: str | Path, force: bool) -> Path:
 
 
 @contextlib.contextmanager
+def new_files_removed_on_failure(folder: str | Path) -> Iterator[None]:
+    """For a command of several steps, each writing its own outputs into ``folder`` (``opal demo``): if
+    the block fails, the files and folders it added there are removed, so a failed run leaves none
+    of its steps' outputs behind. What was there before stays (a step that replaced it under
+    ``--force`` replaced it whole)."""
+    d = Path(folder)
+    before = set(d.rglob("*")) if d.exists() else set()
+    try:
+        yield
+    except BaseException:
+        made = sorted((p for p in (d.rglob("*") if d.exists() else ()) if p not in before),
+                      key=lambda p: len(p.parts), reverse=True)       # the deepest first
+        for p in made:
+            with contextlib.suppress(OSError):
+                p.rmdir() if p.is_dir() and not p.is_symlink() else p.unlink()
+        raise
+
+
+@contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it into place only if the block succeeds."""
     p = Path(path)
@@ -288,13 +307,13 @@ def _opal_metadata(pf: pq.ParquetFile) -> dict[str, Any]:
     """The ``opal:`` key/value metadata of an open Parquet file, ``opal:`` stripped, JSON decoded."""
     out: dict[str, Any] = {}
     for k, v in (pf.metadata.metadata or {}).items():
-        key = k.decode()
+        key = k.decode("utf-8", errors="replace")
         if not key.startswith("opal:"):
             continue
         try:
             out[key[5:]] = json.loads(v)
-        except json.JSONDecodeError:
-            out[key[5:]] = v.decode()
+        except (json.JSONDecodeError, UnicodeDecodeError):   # kept as text (another writer's, or damaged)
+            out[key[5:]] = v.decode("utf-8", errors="replace")
     return out
 
 
@@ -427,4 +446,6 @@ def render_description(d: dict[str, Any], details: bool = True) -> str:
         for k, v in _flat(d.get(section, {}), ""):
             if k:
                 lines.append(f"  {section}  {k} = {json.dumps(v, ensure_ascii=False, default=str)}")
+            elif v not in ({}, None):      # damaged or another writer's: shown, not dropped
+                lines.append(f"  {section} = {json.dumps(v, ensure_ascii=False, default=str)} (not a JSON object)")
     return "\n".join(lines)

@@ -148,7 +148,7 @@ def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, run
                 unit = "_deg" if task == "face" and "error" in name else ("_m" if "error" in name else "")
                 res[n.format(name + unit)] = _mean(vals)
                 res[n.format(name.replace("mean", "std") + unit)] = float(np.std(vals)) if len(vals) else math.nan
-            res[n.format("failures")] = "; ".join(f"run {r['run']}: {r['reason']}" for r in rs if not r["success"])
+            res[n.format("failures")] = len(rs) - len(ok)     # a number, as results.json holds; reasons: the report
     _tasks_report(sec, res, rows, tasks, laws)
     return res
 

@@ -194,9 +194,10 @@ class FilterParams:
                                              "range fit (ours; one 1 cm error vector)")
     command_topic: str = field("", doc="ROS logs: the velocity-command topic (geometry_msgs Twist or "
                                "TwistStamped); empty: the only one, or /cmd_vel among several")
-    trial_gap_s: float = field(5.0, unit="s", lo=0.0, hi=1e6,
+    trial_gap_s: float = field(5.0, unit="s", lo=0.01, hi=1e6,
                                doc="ROS logs: a pause of more than this in the commands ends a trial (ours; "
-                                   "a ROS log has no trial markers)")
+                                   "a ROS log has no trial markers; at least 10 ms, or every command would be "
+                                   "a trial of its own)")
 
     def __post_init__(self) -> None:
         validate(self)
@@ -978,7 +979,7 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     """
     from .artifacts import check_distinct, check_writable
     from .learn_actions import ActionLearningParams
-    from .pipeline import FILES, find_logs, log_of_folder
+    from .pipeline import FILES, check_distinct_logs, find_logs, log_of_folder
     from .readers import is_log
 
     if workers < 1:
@@ -1032,6 +1033,7 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
         if key in seen:
             raise InputError(f"{lp}: the same log as {seen[key]}, given twice (its steps would count twice)")
         seen[key] = lp
+    check_distinct_logs(sources)          # and a copy of one under another name
     jobs = []
     stems: dict[str, int] = {}
     for lp, one in given:
@@ -1042,7 +1044,9 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
     if workers > 1 and len(jobs) > 1:
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(min(workers, len(jobs))) as ex:
+        from .workers import capped
+
+        with ProcessPoolExecutor(capped(min(workers, len(jobs)))) as ex:
             done = list(ex.map(percepts_job, [(*j, 1, shape) for j in jobs]))
     else:           # one log: its trials localised in the workers
         done = [percepts_job((*j, workers, shape)) for j in jobs]

@@ -63,6 +63,7 @@ environment fixes glibc's malloc thresholds, under which classification took twi
 from __future__ import annotations
 
 import contextlib
+import filecmp
 import hashlib
 import json
 import shutil
@@ -833,12 +834,40 @@ def find_logs(paths: Iterable[str | Path]) -> list[Path]:
         if key in seen:
             raise InputError(f"{q}: the same log as {seen[key]}, given twice (it would count twice)")
         seen[key] = q
+    check_distinct_logs(out)
     return out
+
+
+def check_distinct_logs(logs: Sequence[Path]) -> None:
+    """Raise :class:`InputError` when two of ``logs`` hold the same content (a copy under another
+    name): its scans would count twice. Cheap for distinct logs (size and first MiB,
+    :func:`stages.ingest.source_identity`); only logs that agree there are hashed whole."""
+    from .ingest import source_identity
+    from .readers import source_file
+
+    groups: dict[tuple[int, str], list[Path]] = {}
+    for q in logs:
+        data = source_file(q)
+        if data is None:
+            continue
+        try:
+            ident = source_identity(data)
+        except OSError:
+            continue                     # unreadable: its own stage says so
+        same = groups.setdefault((ident["size"], ident["sha256_first_mib"]), [])
+        for other in same:
+            a, b = _log_files(q), _log_files(other)
+            if len(a) == len(b) and all(filecmp.cmp(x, y, shallow=False) for x, y in zip(a, b)):
+                raise InputError(f"{q}: the same content as {other}, given twice (its scans would count twice)")
+        same.append(q)
 
 
 def dry_run(logs: Sequence[Path], out: Path, params: RunParams, force: bool = False,
             distances: bool = False) -> list[StepPlan]:
-    """The plan: every stage of every log and every fleet stage, with ``cached`` or why it runs."""
+    """The plan: every stage of every log and every fleet stage, with ``cached`` or why it runs (an
+    ``out`` the run could not make its folder refused, as the run refuses it)."""
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"{out}: cannot create folder (a file is there)")
     plans = [plan_log(log, f, params, force, remember=False) for log, f in zip(logs, log_folders(logs, out))]
     steps: list[StepPlan] = []
     for p in plans:
@@ -862,6 +891,9 @@ def _connect(address: str) -> Any:
             parse_host_port(location)
     except ValueError as err:
         raise ParameterError(f"--scheduler {address}: not a scheduler address ({err}); e.g. tcp://HOST:8786") from None
+    if scheme != "tcp":     # tls needs certificates opal does not configure; udp, http, inproc are no scheduler's
+        raise ParameterError(f"--scheduler {address}: opal connects over tcp:// only, not {scheme}:// "
+                             "(e.g. tcp://HOST:8786)")
     try:
         return Client(address, timeout="10s", set_as_default=False)
     except (OSError, TimeoutError, ValueError) as err:
@@ -909,6 +941,8 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
     out = Path(out)
     make_folder(out)
     folders = log_folders(logs, out)
+    if scheduler is not None and not scheduler.strip():
+        raise ParameterError("--scheduler needs an address (e.g. tcp://HOST:8786)")
     client = _connect(scheduler) if scheduler else None
     try:
         if client is not None:

@@ -28,15 +28,27 @@ def one_thread_children() -> Iterator[None]:
                 os.environ[v] = old
 
 
+def capped(workers: int) -> int:
+    """``workers`` processes, but no more than the CPUs this process may run on (its affinity, which
+    a container's CPU set limits; else the machine's count): more would only share those CPUs and cost
+    a process start each (``--workers 100000`` started 100000). At least 1."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):          # pragma: no cover - not on Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(int(workers), cpus))
+
+
 @contextlib.contextmanager
 def spawn_pool(workers: int, initializer: Any = None, initargs: tuple[Any, ...] = ()) -> Iterator[Any]:
-    """A :class:`concurrent.futures.ProcessPoolExecutor` of ``workers`` spawned processes, each with
-    one BLAS thread (:func:`one_thread_children`) and set up by ``initializer(*initargs)``: the pool
-    the stages share (spawned, not forked, so a child never inherits a parent's threads)."""
+    """A :class:`concurrent.futures.ProcessPoolExecutor` of ``workers`` spawned processes (:func:`capped`
+    at the CPUs there are), each with one BLAS thread (:func:`one_thread_children`) and set up by
+    ``initializer(*initargs)``: the pool the stages share (spawned, not forked, so a child never
+    inherits a parent's threads)."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    with one_thread_children(), ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+    with one_thread_children(), ProcessPoolExecutor(capped(workers), mp_context=mp.get_context("spawn"),
                                                      initializer=initializer, initargs=initargs) as ex:
         yield ex
 
@@ -63,6 +75,7 @@ def log_pool(workers: int, jobs: int, lend: bool = True) -> Iterator[tuple[Any, 
     are lent (each job's stages keep their one process)."""
     import multiprocessing as mp
 
+    workers = capped(workers)
     n = max(1, min(workers, jobs))
     spare = mp.get_context("spawn").Semaphore(max(0, workers - n) if lend else 0)
     queued = jobs - n

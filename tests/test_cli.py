@@ -57,6 +57,22 @@ def test_demo_runs(tmp_path: Path):
         assert (tmp_path / name).exists(), name
 
 
+def test_a_failed_demo_leaves_none_of_its_steps_outputs(tmp_path: Path):
+    """The demo's steps each write their outputs; when a later one fails (a log too short to compare
+    with the truth, or for the figures), the earlier ones' outputs go too, and an earlier result is
+    refused before any work."""
+    for duration, line in (("3", "no object or pedestrian appears"), ("0.1", "too short for the demo's figures")):
+        r = runner.invoke(app, ["demo", "--out", str(tmp_path / "d"), "--duration", duration])
+        assert r.exit_code == 2 and line in r.output and "Traceback" not in r.output, r.output
+        assert not (tmp_path / "d").exists()
+    mine = tmp_path / "e" / "scans.parquet"
+    mine.parent.mkdir()
+    mine.write_text("mine")
+    r = runner.invoke(app, ["demo", "--out", str(tmp_path / "e"), "--duration", "30"])
+    assert r.exit_code == 2 and f"{mine}: already exists" in r.output
+    assert [p.name for p in (tmp_path / "e").iterdir()] == ["scans.parquet"] and mine.read_text() == "mine"
+
+
 def test_a_failed_command_leaves_no_folder_it_made(tmp_path: Path):
     """The output folders a command makes are removed when it fails while they are still empty;
     those that hold something, and those of a command that succeeds, are kept."""

@@ -20,7 +20,9 @@ def test_tasks_section_writes_tables_and_mcap(tmp_path):
     report = (sec / "report.md").read_text()
     assert "## Table 6.1" in report and "## Table 6.2" in report and "| face | closed |" in report
     assert "4.38" in report                                   # the thesis's figure beside ours
-    assert json.loads((sec / "results.json").read_text())["face_successes_closed"] == 1
+    flat = json.loads((sec / "results.json").read_text())
+    assert flat["face_successes_closed"] == 1 and flat["face_failures_closed"] == 0   # counts, not text
+    assert {k for k, v in flat.items() if not isinstance(v, (int, float))} <= {"scenario", "actions"}
     assert (sec / "face_closed_0.mcap").stat().st_size > 1000
     with pytest.raises(Exception, match="exists"):
         et.evaluate_tasks(tmp_path, runs=1, laws=("closed",), tasks=("face",), workers=1)

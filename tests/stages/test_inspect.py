@@ -167,3 +167,18 @@ def test_a_run_folder_is_listed_with_its_log_folders_but_not_its_manifests(disco
     shutil.copy(discovery_scans, out / "z.parquet")
     got = [Path(d["path"]).relative_to(out).as_posix() for d in inspect_all([out])]
     assert got == ["z.parquet", "log_a/scans.parquet"]                             # files, then sub-folders
+
+
+def test_metadata_that_is_not_json_or_not_utf8_is_shown_not_dropped(tmp_path: Path) -> None:
+    """An artifact whose opal:params another writer (or damage) made invalid JSON or invalid UTF-8:
+    inspect shows the text, marked, and exits 0 (it crashed on the bytes, and dropped the text)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    t = pa.table({"x": [1]})
+    for name, raw, shown in (("bin", b"\xff\xfe", '"\ufffd\ufffd"'), ("nj", b"{not json", '"{not json"')):
+        f = tmp_path / f"{name}.parquet"
+        pq.write_table(t.replace_schema_metadata({b"opal:artifact": b'"tracks"', b"opal:params": raw}), f)
+        r = runner.invoke(app, ["inspect", str(f)])
+        assert r.exit_code in (0, 2) and "Traceback" not in r.output, r.output   # 2: the schema differs
+        assert f"  params = {shown} (not a JSON object)" in r.output, r.output

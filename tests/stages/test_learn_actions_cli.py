@@ -51,6 +51,12 @@ def short_log(tmp_path_factory) -> Path:
     return _log(tmp, sc, 1, 64.0)
 
 
+@pytest.fixture(scope="module")
+def other_log(short_log: Path) -> Path:
+    """``short_log``'s scenario with seed 2: a second log (a copy of the first is refused, counting twice)."""
+    return _log(short_log.parent, short_log.parent / "short.toml", 2, 64.0)
+
+
 def test_cli_writes_actions_and_refuses_to_overwrite(short_log: Path, tmp_path: Path) -> None:
     out = tmp_path / "actions.json"
     r = runner.invoke(app, ["learn-actions", str(short_log), "--out", str(out)])
@@ -118,11 +124,11 @@ def test_evaluate_actions_section_on_one_log(short_log: Path, tmp_path: Path) ->
     assert r.exit_code != 0 and "already exists" in r.output and "Traceback" not in r.output
 
 
-def test_cli_workers_give_the_same_actions(short_log: Path, tmp_path: Path) -> None:
+def test_cli_workers_give_the_same_actions(short_log: Path, other_log: Path, tmp_path: Path) -> None:
     import shutil
 
     other = tmp_path / "other.mcap"
-    shutil.copy(short_log, other)
+    shutil.copy(other_log, other)
     outs = []
     for n in (1, 2):
         out = tmp_path / f"w{n}" / "actions.json"
@@ -135,22 +141,22 @@ def test_cli_workers_give_the_same_actions(short_log: Path, tmp_path: Path) -> N
     assert r.exit_code == 2 and "--workers must be at least 1" in r.output and not (tmp_path / "w0.json").exists()
 
 
-def test_cli_folder_of_logs_is_its_logs(short_log: Path, tmp_path: Path) -> None:
+def test_cli_folder_of_logs_is_its_logs(short_log: Path, other_log: Path, tmp_path: Path) -> None:
     """A folder without a scan table is a folder of logs (as opal run takes it): every log's percepts
     are learned from, as when the logs are named (it had used one log's percepts, named by the folder)."""
     import shutil
 
     logs = tmp_path / "logs"
     logs.mkdir()
-    for name in ("a.mcap", "b.mcap"):
-        shutil.copy(short_log, logs / name)
+    for name, log in (("a.mcap", short_log), ("b.mcap", other_log)):
+        shutil.copy(log, logs / name)
     r = runner.invoke(app, ["learn-actions", str(logs), "--out", str(tmp_path / "f.json")])
     assert r.exit_code == 0, r.output
     named = runner.invoke(app, ["learn-actions", str(logs / "a.mcap"), str(logs / "b.mcap"), "--out",
                                 str(tmp_path / "n.json")])
     assert named.exit_code == 0, named.output
-    steps = int(re.search(r"a\.mcap: (\d+) steps", r.output).group(1))
-    assert "f.json: " in r.output and f"({2 * steps} steps)" in r.output
+    steps = sum(int(re.search(rf"{n}\.mcap: (\d+) steps", r.output).group(1)) for n in "ab")
+    assert "f.json: " in r.output and f"({steps} steps)" in r.output
     assert r.output.count(" steps, object perceived at ") == 2
     assert json.loads((tmp_path / "f.json").read_text())["actions"] == \
         json.loads((tmp_path / "n.json").read_text())["actions"]
@@ -158,7 +164,7 @@ def test_cli_folder_of_logs_is_its_logs(short_log: Path, tmp_path: Path) -> None
     (logs / "notes.mcap").write_bytes(b"not an MCAP")
     r = runner.invoke(app, ["learn-actions", str(logs), "--out", str(tmp_path / "g.json")])
     assert r.exit_code == 0, r.output
-    assert "notes.mcap" in r.output and "left out" in r.output and f"({2 * steps} steps)" in r.output
+    assert "notes.mcap" in r.output and "left out" in r.output and f"({steps} steps)" in r.output
     none = tmp_path / "none"
     none.mkdir()
     (none / "x.mcap").write_bytes(b"not an MCAP")
@@ -266,6 +272,11 @@ def test_cli_refuses_the_same_log_twice(short_log: Path, tmp_path: Path) -> None
     r = runner.invoke(app, ["learn-actions", str(short_log), str(again), "--out", str(out)])
     assert r.exit_code == 2 and r.output.count("\n") == 1
     assert f"{again}: the same log as {short_log}, given twice" in r.output
+    assert not out.exists() and not (tmp_path / "a-work").exists()
+    copy = tmp_path / "copy.mcap"
+    copy.write_bytes(short_log.read_bytes())
+    r = runner.invoke(app, ["learn-actions", str(short_log), str(copy), "--out", str(out)])
+    assert r.exit_code == 2 and f"{copy}: the same content as {short_log}, given twice" in r.output
     assert not out.exists() and not (tmp_path / "a-work").exists()
 
 

@@ -80,3 +80,12 @@ def test_discovery_params_from_a_file_of_run_tables_are_all_checked(tmp_path) ->
         f.write_text(text)
         with pytest.raises(ParameterError, match=line):
             load_params(f)
+
+
+def test_a_trial_gap_of_zero_is_refused() -> None:
+    from stages.filters import FilterParams
+
+    for gap in (0.0, -1.0, float("nan")):
+        with pytest.raises(ParameterError, match="FilterParams.trial_gap_s"):
+            FilterParams(trial_gap_s=gap)
+    assert FilterParams(trial_gap_s=0.5).trial_gap_s == 0.5

@@ -352,6 +352,9 @@ def test_cli_run_dry_run_and_failed_logs(done: Path, logs: Path, tmp_path: Path)
     r = runner.invoke(app, ["run", str(logs), "--out", str(out), "--dry-run"])
     assert r.exit_code == 0, r.output
     assert "0 to run" in r.output and "skip" in r.output
+    (tmp_path / "a.json").write_text("{}")             # an out the run could not make: refused by the plan too
+    r = runner.invoke(app, ["run", str(logs), "--out", str(tmp_path / "a.json"), "--dry-run"])
+    assert r.exit_code == 2 and "a.json: cannot create folder (a file is there)" in r.output
     mixed = tmp_path / "mixed"
     mixed.mkdir()
     shutil.copy(logs / "a_discovery.mcap", mixed / "good.mcap")
@@ -373,8 +376,8 @@ def test_cli_run_dry_run_and_failed_logs(done: Path, logs: Path, tmp_path: Path)
     # the same folder again: the good log is cached, the bad ones fail again, nothing else runs
     r = runner.invoke(app, ["run", str(mixed), "--out", str(tmp_path / "m")])
     assert r.exit_code == 1 and "0 stages run" in r.output, r.output
-    # the failed log mended (a log in its place): its key changed, and the plan says so
-    shutil.copy(logs / "a_discovery.mcap", mixed / "junk.bag")
+    # the failed log mended (a log in its place; another than good.mcap, which a copy would repeat)
+    shutil.copy(logs / "b_babbling.mcap", mixed / "junk.bag")
     r = runner.invoke(app, ["run", str(mixed), "--out", str(tmp_path / "m"), "--dry-run"])
     states = {ln.split()[2]: ln.split()[3] for ln in r.output.splitlines() if " junk.bag " in ln}
     assert states["ingest"] == "changed", r.output
@@ -437,8 +440,12 @@ def test_the_worker_check_loads_where_opal_does_not(tmp_path: Path):
     assert r.stdout.split() == ["no", "stages"]
 
 
-@pytest.mark.parametrize("address", ["notanaddress", "tcp://host", "tcp://host:port"])
-def test_malformed_scheduler_address_is_one_line_before_any_client(logs: Path, tmp_path: Path, address: str):
+@pytest.mark.parametrize("address, said", [
+    ("notanaddress", "not a scheduler address"), ("tcp://host", "not a scheduler address"),
+    ("tcp://host:port", "not a scheduler address"), ("tls://127.0.0.1:1", "opal connects over tcp:// only, not tls://"),
+    ("udp://127.0.0.1:8786", "opal connects over tcp:// only, not udp://"), ("", "needs an address")])
+def test_malformed_scheduler_address_is_one_line_before_any_client(logs: Path, tmp_path: Path, address: str,
+                                                                    said: str):
     # in a process of its own: a dask Client made from a bad address closes itself at interpreter exit,
     # which printed "Exception ignored ... TimeoutError" after the error and took 20 s
     proc = subprocess.run([sys.executable, "-m", "opal_cli.main", "run", str(logs / "a_discovery.mcap"), "--out",
@@ -447,7 +454,7 @@ def test_malformed_scheduler_address_is_one_line_before_any_client(logs: Path, t
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     out = (proc.stdout + proc.stderr).strip()
-    assert out.count("\n") == 0 and f"--scheduler {address}: not a scheduler address" in out
+    assert out.count("\n") == 0 and said in out and (not address or f"--scheduler {address}: " in out), out
     assert not (tmp_path / "o").exists()
 
 
@@ -478,6 +485,11 @@ def test_bad_parameters_and_paths(tmp_path: Path):
     with pytest.raises(InputError, match=f"{sub / '..' / 'sub' / 'x.mcap'}: the same log as {sub / 'x.mcap'}, "
                                          "given twice"):
         pl.find_logs([sub, sub / ".." / "sub" / "x.mcap"])
+    (tmp_path / "copy.mcap").write_bytes(b"")          # the same (empty) content under another name
+    with pytest.raises(InputError, match=f"{tmp_path / 'copy.mcap'}: the same content as {sub / 'x.mcap'}"):
+        pl.find_logs([sub, tmp_path / "copy.mcap"])
+    (tmp_path / "copy.mcap").write_bytes(b"x")         # the same size, another content
+    assert pl.find_logs([sub, tmp_path / "copy.mcap"]) == [sub / "x.mcap", tmp_path / "copy.mcap"]
     with pytest.raises(ParameterError, match="workers"):
         pl.run_pipeline([tmp_path], tmp_path / "o", workers=0)
     assert OutputError  # imported for the error-path tests above

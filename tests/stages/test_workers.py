@@ -32,7 +32,10 @@ def test_spare_workers_takes_every_idle_process_and_gives_it_back(monkeypatch):
         assert again == 3
 
 
-def test_a_log_pool_lends_the_processes_it_never_started():
+def test_a_log_pool_lends_the_processes_it_never_started(monkeypatch):
+    import os
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(8)))   # 8 CPUs, whatever this has
     with w.log_pool(3, 1) as (pool, _finished):     # one log, three workers: two never started
         assert pool.submit(_probe, 1).result() == (3, 1)
 
@@ -49,3 +52,15 @@ def test_a_log_pool_that_does_not_lend():
     with w.log_pool(3, 2, lend=False) as (pool, finished):
         finished()
         assert pool.submit(_probe, 1).result() == (1, 1)
+
+
+def test_pools_are_capped_at_the_cpus_there_are(monkeypatch) -> None:
+    """`--workers 100000` started 100000 processes (classify hung): no more than the usable CPUs."""
+    import os
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2})
+    assert [w.capped(n) for n in (0, 1, 2, 3, 100_000)] == [1, 1, 2, 3, 3]
+    with w.spawn_pool(100_000) as ex:
+        assert ex._max_workers == 3
+    with w.log_pool(100_000, 1) as (pool, _finished):    # one job in one process; two CPUs lent, not 99 999
+        assert pool.submit(_probe, 1).result() == (3, 1)

@@ -30,7 +30,8 @@ def demo(
     for done in (log, table, work / artifact_file("snapshots"), out / "report" / "discovery" / "results.json"):
         if done.exists() and not force:     # an earlier demo's results: refused before any work
             raise OutputError(f"{done}: already exists (use --force to overwrite)")
-    with new_files_removed_on_failure(out):     # a failed demo leaves none of its steps' outputs
+    owned = (log, table, work, out / "report", out / "evaluation")     # what the steps write
+    with new_files_removed_on_failure(owned):   # a failed demo leaves none of its steps' outputs
         _demo_steps(log, table, work, out, scenario, seed, duration, force)
 
 

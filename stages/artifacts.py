@@ -155,19 +155,28 @@ def check_writable(path: str | Path, force: bool) -> Path:
 
 
 @contextlib.contextmanager
-def new_files_removed_on_failure(folder: str | Path) -> Iterator[None]:
-    """For a command of several steps, each writing its own outputs into ``folder`` (``opal demo``): if
-    the block fails, the files and folders it added there are removed, so a failed run leaves none
-    of its steps' outputs behind. What was there before stays (a step that replaced it under
-    ``--force`` replaced it whole)."""
-    d = Path(folder)
-    before = set(d.rglob("*")) if d.exists() else set()
+def new_files_removed_on_failure(paths: Iterable[str | Path]) -> Iterator[None]:
+    """For a command of several steps, each writing its own outputs (``opal demo``): if the block
+    fails, whichever of ``paths`` (files, or folders the command owns) it created, and what it added
+    inside those folders, are removed, so a failed run leaves none of its steps' outputs behind.
+    Only these paths are touched, never their neighbours; what was there before stays (a step that
+    replaced it under ``--force`` replaced it whole)."""
+    owned = [Path(p) for p in paths]
+
+    def present() -> set[Path]:
+        found: set[Path] = set()
+        for p in owned:
+            if p.exists() or p.is_symlink():
+                found.add(p)
+                if p.is_dir() and not p.is_symlink():
+                    found.update(p.rglob("*"))
+        return found
+
+    before = present()
     try:
         yield
     except BaseException:
-        made = sorted((p for p in (d.rglob("*") if d.exists() else ()) if p not in before),
-                      key=lambda p: len(p.parts), reverse=True)       # the deepest first
-        for p in made:
+        for p in sorted(present() - before, key=lambda q: len(q.parts), reverse=True):   # the deepest first
             with contextlib.suppress(OSError):
                 p.rmdir() if p.is_dir() and not p.is_symlink() else p.unlink()
         raise

@@ -841,7 +841,7 @@ def find_logs(paths: Iterable[str | Path]) -> list[Path]:
 def check_distinct_logs(logs: Sequence[Path]) -> None:
     """Raise :class:`InputError` when two of ``logs`` hold the same content (a copy under another
     name): its scans would count twice. Cheap for distinct logs (size and first MiB,
-    :func:`stages.ingest.source_identity`); only logs that agree there are hashed whole."""
+    :func:`stages.ingest.source_identity`); only logs that agree there are compared whole."""
     from .ingest import source_identity
     from .readers import source_file
 
@@ -938,11 +938,11 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
     if workers < 1:
         raise ParameterError(f"--workers must be at least 1, not {workers}")
     logs = find_logs(paths)
+    if scheduler is not None and not scheduler.strip():
+        raise ParameterError("--scheduler needs an address (e.g. tcp://HOST:8786)")
     out = Path(out)
     make_folder(out)
     folders = log_folders(logs, out)
-    if scheduler is not None and not scheduler.strip():
-        raise ParameterError("--scheduler needs an address (e.g. tcp://HOST:8786)")
     client = _connect(scheduler) if scheduler else None
     try:
         if client is not None:

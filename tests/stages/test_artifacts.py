@@ -110,3 +110,25 @@ def test_bad_folders_and_non_parquet_files(tmp_path: Path):
     (tmp_path / "x.parquet").write_text("not parquet")
     with pytest.raises(InputError, match=f"{tmp_path / 'x.parquet'}: not a Parquet file"):
         inspect_all([tmp_path])
+
+
+def test_new_files_removed_on_failure_touches_only_the_paths_it_owns(tmp_path) -> None:
+    from stages.artifacts import new_files_removed_on_failure
+
+    old = tmp_path / "work" / "old.parquet"
+    old.parent.mkdir()
+    old.write_text("earlier")
+    owned = [tmp_path / "log.mcap", tmp_path / "work", tmp_path / "report"]
+    with pytest.raises(RuntimeError, match="step 3 failed"):
+        with new_files_removed_on_failure(owned):
+            (tmp_path / "log.mcap").write_text("new")
+            (tmp_path / "work" / "new.parquet").write_text("new")
+            (tmp_path / "report" / "sec").mkdir(parents=True)
+            (tmp_path / "report" / "sec" / "r.md").write_text("new")
+            (tmp_path / "neighbour.txt").write_text("someone else's")
+            raise RuntimeError("step 3 failed")
+    assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == [
+        "neighbour.txt", "work", "work/old.parquet"]
+    with new_files_removed_on_failure(owned):        # success: everything stays
+        (tmp_path / "log.mcap").write_text("new")
+    assert (tmp_path / "log.mcap").read_text() == "new"

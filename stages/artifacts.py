@@ -321,8 +321,8 @@ def _opal_metadata(pf: pq.ParquetFile) -> dict[str, Any]:
             continue
         try:
             out[key[5:]] = json.loads(v)
-        except (json.JSONDecodeError, UnicodeDecodeError):   # kept as text (another writer's, or damaged)
-            out[key[5:]] = v.decode("utf-8", errors="replace")
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):   # kept as text (another writer's,
+            out[key[5:]] = v.decode("utf-8", errors="replace")               # damaged, nested past reading)
     return out
 
 
@@ -401,6 +401,8 @@ def describe_json(p: Path) -> dict[str, Any]:
         doc = json.loads(p.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise InputError(f"{p}: not JSON ({err})") from err
+    except RecursionError as err:
+        raise InputError(f"{p}: JSON nested too deeply to read") from err
     except OSError as err:
         raise InputError(f"{p}: cannot read ({err.strerror or err})") from err
     fmt = doc.get("format") if isinstance(doc, dict) else None
@@ -412,10 +414,11 @@ def describe_json(p: Path) -> dict[str, Any]:
             "items": {k: len(v) for k, v in doc.items() if isinstance(v, list)}}
 
 
-def _flat(value: Any, prefix: str) -> list[tuple[str, Any]]:
-    """Nested JSON objects as ``(dotted.key, value)`` pairs, in key order."""
-    if isinstance(value, dict) and value:
-        return [kv for k in sorted(value) for kv in _flat(value[k], f"{prefix}.{k}" if prefix else str(k))]
+def _flat(value: Any, prefix: str, depth: int = 0) -> list[tuple[str, Any]]:
+    """Nested JSON objects as ``(dotted.key, value)`` pairs, in key order; below 32 levels the rest is
+    one value (no artifact of ours nests so deep; a damaged one may)."""
+    if isinstance(value, dict) and value and depth < 32:
+        return [kv for k in sorted(value) for kv in _flat(value[k], f"{prefix}.{k}" if prefix else str(k), depth + 1)]
     return [(prefix, value)]
 
 

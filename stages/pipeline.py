@@ -888,7 +888,9 @@ def _connect(address: str) -> Any:
     try:   # before the Client: one made from a bad address still closes itself at exit, 20 s and a traceback
         scheme, location = parse_address(address)
         if scheme in ("tcp", "tls"):
-            parse_host_port(location)
+            host, port = parse_host_port(location)
+            if not host or not 0 < int(port) < 65536:
+                raise ValueError(f"{'no host' if not host else f'port {port} is not 1..65535'}")
     except ValueError as err:
         raise ParameterError(f"--scheduler {address}: not a scheduler address ({err}); e.g. tcp://HOST:8786") from None
     if scheme != "tcp":     # tls needs certificates opal does not configure; udp, http, inproc are no scheduler's
@@ -938,8 +940,10 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
     if workers < 1:
         raise ParameterError(f"--workers must be at least 1, not {workers}")
     logs = find_logs(paths)
-    if scheduler is not None and not scheduler.strip():
-        raise ParameterError("--scheduler needs an address (e.g. tcp://HOST:8786)")
+    if scheduler is not None:
+        scheduler = scheduler.strip()
+        if not scheduler:
+            raise ParameterError("--scheduler needs an address (e.g. tcp://HOST:8786)")
     out = Path(out)
     make_folder(out)
     folders = log_folders(logs, out)

@@ -182,3 +182,20 @@ def test_metadata_that_is_not_json_or_not_utf8_is_shown_not_dropped(tmp_path: Pa
         r = runner.invoke(app, ["inspect", str(f)])
         assert r.exit_code in (0, 2) and "Traceback" not in r.output, r.output   # 2: the schema differs
         assert f"  params = {shown} (not a JSON object)" in r.output, r.output
+
+
+def test_metadata_or_a_document_nested_too_deeply_is_no_traceback(tmp_path: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    t = pa.table({"x": [1]})
+    for name, raw in (("dict500", b'{"a":' * 500 + b"1" + b"}" * 500), ("list5000", b"[" * 5000 + b"]" * 5000)):
+        f = tmp_path / f"{name}.parquet"
+        pq.write_table(t.replace_schema_metadata({b"opal:artifact": b'"tracks"', b"opal:params": raw}), f)
+        for args in (["inspect", str(f)], ["inspect", "--json", str(f)]):
+            r = runner.invoke(app, args)
+            assert r.exit_code in (0, 2) and "Traceback" not in r.output and "params" in r.output, (name, r.output)
+    deep = tmp_path / "deep.json"
+    deep.write_text('{"format": "opal.actions/1", "x": ' + "[" * 5000 + "]" * 5000 + "}")
+    r = runner.invoke(app, ["inspect", str(deep)])
+    assert r.exit_code == 2 and r.output.count("\n") == 1 and "deep.json: JSON nested too deeply to read" in r.output

@@ -443,7 +443,9 @@ def test_the_worker_check_loads_where_opal_does_not(tmp_path: Path):
 @pytest.mark.parametrize("address, said", [
     ("notanaddress", "not a scheduler address"), ("tcp://host", "not a scheduler address"),
     ("tcp://host:port", "not a scheduler address"), ("tls://127.0.0.1:1", "opal connects over tcp:// only, not tls://"),
-    ("udp://127.0.0.1:8786", "opal connects over tcp:// only, not udp://"), ("", "needs an address")])
+    ("udp://127.0.0.1:8786", "opal connects over tcp:// only, not udp://"), ("", "needs an address"),
+    ("tcp://127.0.0.1:99999", "not a scheduler address (port 99999 is not 1..65535)"),
+    ("tcp://:8786", "not a scheduler address (no host)")])
 def test_malformed_scheduler_address_is_one_line_before_any_client(logs: Path, tmp_path: Path, address: str,
                                                                     said: str):
     # in a process of its own: a dask Client made from a bad address closes itself at interpreter exit,

@@ -120,6 +120,11 @@ def test_bad_scenario_file(tmp_path: Path):
     for d in (math.nan, math.inf, 0.0, 1e308):
         with pytest.raises(ParameterError, match="--duration must be positive and at most 1e.06 s"):
             load_scenario("babbling", duration=d)
+    hz = load_scenario("babbling").laser.rate_hz
+    with pytest.raises(ParameterError, match=rf"--duration 0.01 s is shorter than one scan period \({1 / hz:g} s at "
+                                             rf"{hz:g} Hz\): the log would hold no scan"):
+        load_scenario("babbling", duration=0.01)
+    assert load_scenario("babbling", duration=1 / hz).duration == 1 / hz       # one scan
     tasks = (SCENARIO_DIR / "tasks.toml").read_text()
     bad = {"robot_start = [nan, 0.0, 0.7854]": r"scenario.robot_start\[0\] = nan: every number in a scenario must",
            '[[step]]\ntype = "spin"\nangle = nan': r"step\[\d+\].angle = nan: every number in a scenario must",

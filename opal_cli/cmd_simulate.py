@@ -61,9 +61,7 @@ def ingest(
     from stages.ingest import IngestParams, ingest as run
 
     params = IngestParams(scan_topic=scan_topic, pose=pose, pose_tolerance=pose_tolerance)
-    report = run(log, out, params, force=force)
-    for w in report.warnings(str(log)):
-        warn(w)
+    report = run(log, out, params, force=force)      # its warnings are printed as it issues them
     typer.echo(f"{out}: {report.scans} scans from {log} ({report.format}, {report.scan_topic}, "
                f"pose {report.pose_source})")
 

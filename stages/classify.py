@@ -79,7 +79,7 @@ from .errors import InputError, ParameterError
 from .heap import reusable_heap
 from .params import to_dict
 from .perceive_shapes import (SHAPES_FILE, SHAPES_SCHEMA, FloatArray, ShapeParams, _list_values, _points,
-                              write_pair)
+                              check_finite_points, write_pair)
 
 CLASSES_FILE = artifact_file("classes")
 ASSIGNMENTS_FILE = artifact_file("assignments")
@@ -530,22 +530,12 @@ def _split(xs: np.ndarray, ys: np.ndarray, sizes: Sequence[int]) -> tuple[FloatA
     return tuple(np.c_[a, b] for a, b in zip(np.split(xs, cuts), np.split(ys, cuts)))
 
 
-def _check_finite_points(xs: np.ndarray, ys: np.ndarray, offs: np.ndarray, ids: Sequence[int], what: str,
-                         where: str) -> None:
-    """:class:`InputError` naming ``where`` and the row (``what`` ``ids[row]``) of the first point
-    that is not finite: a shape image's points must all be (the distances compare every one)."""
-    bad = ~(np.isfinite(xs) & np.isfinite(ys))
-    if bad.any():
-        row = int(np.searchsorted(offs, int(np.argmax(bad)), side="right") - 1)
-        raise InputError(f"{where}: {what} {ids[row]}: a point is not finite (NaN or inf in xs or ys)")
-
-
 def images_from_shapes(t: pa.Table, *, where: str = "shapes") -> list[ShapeImage]:
     """The :class:`ShapeImage` of every row of a ``shapes.parquet`` table."""
     xs, offs = _list_values(t["xs"], np.float64)
     ys, offs_y = _list_values(t["ys"], np.float64)
     if len(xs) == len(ys):
-        _check_finite_points(xs, ys, offs, t["model_id"].to_pylist(), "model", where)
+        check_finite_points(xs, ys, offs, t["model_id"].to_pylist(), f"{where}: model ")
     out = []
     cols = {c: t[c].to_pylist() for c in ("model_id", "tracker_id", "complete", "complete_ns", "end_ns",
                                           "buckets", "snapshot_sizes")}
@@ -624,7 +614,7 @@ def read_classes(path: str | Path, params: ShapeParams | None = None) -> tuple[l
     xs, offs = _list_values(t["xs"], np.float64)
     ys, _ = _list_values(t["ys"], np.float64)
     if len(xs) == len(ys):
-        _check_finite_points(xs, ys, offs, t["class_id"].to_pylist(), "class", str(p))
+        check_finite_points(xs, ys, offs, t["class_id"].to_pylist(), f"{p}: class ")
     cols = t.to_pydict()
     out = []
     for i in range(t.num_rows):

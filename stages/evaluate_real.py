@@ -52,7 +52,6 @@ from __future__ import annotations
 import math
 import os
 import time
-import warnings
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -250,8 +249,7 @@ def run_stages(log: Path, folder: Path, params: Any, ingest_params: Any = None) 
 
     make_folder(folder)
     t0 = time.perf_counter()
-    for w in ingest(log, folder / artifact_file("scans"), ingest_params, force=True).warnings(str(log)):
-        warnings.warn(w, stacklevel=2)           # a log cut off: its figures are of what was recovered
+    ingest(log, folder / artifact_file("scans"), ingest_params, force=True)   # warns of a log cut off
     individuate(folder / artifact_file("scans"), folder, params, force=True)
     track(folder, params, force=True)
     lab = pq.read_table(folder / artifact_file("labels"), columns=["labels"])["labels"].combine_chunks().values

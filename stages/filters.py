@@ -1027,13 +1027,7 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
             given.append((lp, one))
     sources = [lp if one else log_of_folder(lp) for lp, one in given]    # the log behind each argument
     check_distinct([dest], sources)
-    seen: dict[Path, Path] = {}
-    for (lp, _), src in zip(given, sources):    # the same log twice would count its steps twice
-        key = src.resolve()
-        if key in seen:
-            raise InputError(f"{lp}: the same log as {seen[key]}, given twice (its steps would count twice)")
-        seen[key] = lp
-    check_distinct_logs(sources)          # and a copy of one under another name
+    check_distinct_logs(sources, [lp for lp, _ in given])    # the same log twice would count its steps twice
     jobs = []
     stems: dict[str, int] = {}
     for lp, one in given:

@@ -310,6 +310,14 @@ def individuate_batches(batches: list[ScanBatch], spec: GridSpec, params: Discov
 #: the longest overlay grid period (s): 1e6 s, longer than any log (the simulator's limit too)
 MAX_GRID_PERIOD_S = 1.0e6
 
+#: the survey's faults, in the order they are reported: what the scans have, and why that is refused
+SURVEY_FAULTS = {
+    "no_pose": ("have no pose (NaN pose_x, pose_y or pose_theta)", "individuation needs the laser's pose in the map"),
+    "far": ("have a pose more than {far:g} m from the map's origin (|pose_x| or |pose_y|)",
+            "so far out the grid loses its precision: shift the map frame"),
+    "no_bearing": ("have a non-finite angle_min or angle_increment, or an angle_increment of 0",
+                   "individuation needs each beam's bearing")}
+
 #: the largest |pose_x|, |pose_y| (m) individuation takes: 10 000 km, beyond any map frame (UTM's
 #: northings included); farther out the beams' endpoints lose the precision of the grid's cells
 MAX_MAP_COORD = 1.0e7
@@ -327,15 +335,19 @@ class Survey:
     y_hi: float = -math.inf
     reach: float = 0.0
     range_max_known: bool = True
-    n_no_pose: int = 0
-    first_no_pose: int = -1
-    n_no_bearing: int = 0        # scans whose angle_min or angle_increment is not finite, or the increment 0
-    first_no_bearing: int = -1
-    n_far: int = 0               # scans whose pose lies beyond MAX_MAP_COORD
-    first_far: int = -1
+    #: scans that individuation cannot take, by fault (:data:`SURVEY_FAULTS`): (how many, the first row)
+    faults: dict[str, tuple[int, int]] = dc_field(default_factory=dict)
     jumps: list[int] = dc_field(default_factory=list)
     n_beams_min: int = 0
     n_beams_max: int = 0
+
+    def count(self, fault: str, bad: np.ndarray, i0: int) -> bool:
+        """Count the scans ``bad`` marks (a batch starting at row ``i0``) as having ``fault``; whether any."""
+        if not bad.any():
+            return False
+        n, first = self.faults.get(fault, (0, i0 + int(np.argmax(bad))))
+        self.faults[fault] = (n + int(bad.sum()), first)
+        return True
 
     def grid_spec(self, params: DiscoveryParams) -> GridSpec:
         return GridSpec.covering(self.x_lo, self.x_hi, self.y_lo, self.y_hi, self.reach, params.resolution,
@@ -360,26 +372,13 @@ def survey(path: Path, params: DiscoveryParams, batch_scans: int = 65536) -> Sur
                                                               "range_max", "angle_min", "angle_increment"]):
         i0 = sv.n_scans
         a0, da = as_numpy(rb.column("angle_min")), as_numpy(rb.column("angle_increment"))
-        no_bearing = ~(np.isfinite(a0) & np.isfinite(da) & (da != 0))
-        if no_bearing.any():
-            if sv.first_no_bearing < 0:
-                sv.first_no_bearing = i0 + int(np.argmax(no_bearing))
-            sv.n_no_bearing += int(no_bearing.sum())
+        sv.count("no_bearing", ~(np.isfinite(a0) & np.isfinite(da) & (da != 0)), i0)
         t = as_numpy(rb.column("time_ns"))
         px, py = as_numpy(rb.column("pose_x")), as_numpy(rb.column("pose_y"))
         th, rm = as_numpy(rb.column("pose_theta")), as_numpy(rb.column("range_max"))
         sv.n_scans += len(px)
-        bad = ~(np.isfinite(px) & np.isfinite(py) & np.isfinite(th))
-        if bad.any():
-            if sv.first_no_pose < 0:
-                sv.first_no_pose = i0 + int(np.argmax(bad))
-            sv.n_no_pose += int(bad.sum())
-            continue
-        far = (np.abs(px) > MAX_MAP_COORD) | (np.abs(py) > MAX_MAP_COORD)
-        if far.any():
-            if sv.first_far < 0:
-                sv.first_far = i0 + int(np.argmax(far))
-            sv.n_far += int(far.sum())
+        if (sv.count("no_pose", ~(np.isfinite(px) & np.isfinite(py) & np.isfinite(th)), i0)
+                or sv.count("far", (np.abs(px) > MAX_MAP_COORD) | (np.abs(py) > MAX_MAP_COORD), i0)):
             continue
         sv.x_lo, sv.x_hi = min(sv.x_lo, float(px.min())), max(sv.x_hi, float(px.max()))
         sv.y_lo, sv.y_hi = min(sv.y_lo, float(py.min())), max(sv.y_hi, float(py.max()))
@@ -396,7 +395,7 @@ def survey(path: Path, params: DiscoveryParams, batch_scans: int = 65536) -> Sur
         jump = np.flatnonzero(step > params.jump_distance + params.jump_speed * dt)
         sv.jumps.extend((i0 + jump).tolist())
         last = (float(px[-1]), float(py[-1]), int(t[-1]))
-    if sv.n_no_pose == sv.n_far == 0 and (not sv.range_max_known or sv.reach > params.no_return_range):
+    if not ({"no_pose", "far"} & set(sv.faults)) and (not sv.range_max_known or sv.reach > params.no_return_range):
         # the grid need only reach the farthest return (and what no-return beams clear): with a
         # nominal range_max of 80 m, most of a grid sized by it would never be touched
         far = 0.0
@@ -513,18 +512,11 @@ def individuate(scans: str | Path, out_dir: str | Path, params: DiscoveryParams 
     sv = survey(src, params)
     if sv.n_scans == 0:
         raise InputError(f"{src}: no scans")
-    if sv.n_no_pose:
-        raise InputError(f"{src}: {sv.n_no_pose} of {sv.n_scans} scans have no pose (NaN pose_x, pose_y or "
-                         f"pose_theta), the first at row {sv.first_no_pose}; individuation needs the laser's "
-                         f"pose in the map")
-    if sv.n_far:
-        raise InputError(f"{src}: {sv.n_far} of {sv.n_scans} scans have a pose more than {MAX_MAP_COORD:g} m from "
-                         f"the map's origin (|pose_x| or |pose_y|), the first at row {sv.first_far}; so far out "
-                         f"the grid loses its precision: shift the map frame")
-    if sv.n_no_bearing:
-        raise InputError(f"{src}: {sv.n_no_bearing} of {sv.n_scans} scans have a non-finite angle_min or "
-                         f"angle_increment, or an angle_increment of 0, the first at row {sv.first_no_bearing}; "
-                         f"individuation needs each beam's bearing")
+    for fault, (what, why) in SURVEY_FAULTS.items():
+        if fault in sv.faults:
+            n, first = sv.faults[fault]
+            raise InputError(f"{src}: {n} of {sv.n_scans} scans {what.format(far=MAX_MAP_COORD)}, the first at row "
+                             f"{first}; {why}")
     try:
         spec = sv.grid_spec(params)
     except InputError as err:       # a grid too big for max_cells: the table's poses make it so

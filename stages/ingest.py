@@ -28,6 +28,7 @@ import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field as dc_field
 import struct
+import warnings
 from struct import error as struct_error
 from pathlib import Path
 from typing import Any
@@ -519,7 +520,9 @@ _SCAN_PATHS = {"sec": (1, 0, 1), "ns": (1, 0, 2), "a0": (4,), "a1": (5,)}
 def ingest(log: str | Path, out: str | Path, params: IngestParams | None = None, *,
            force: bool = False) -> IngestReport:
     """Read ``log`` (any format :func:`stages.readers.detect_format` knows) and write its scan table
-    to ``out`` (atomically: nothing is written when reading fails). Returns the report."""
+    to ``out`` (atomically: nothing is written when reading fails). Returns the report; its
+    warnings (a log cut off, scans dropped) are also issued as :mod:`warnings`, so every caller (the
+    CLI, the stage cache, the sections) says them."""
     from .readers import read_log, source_file
 
     params = params or IngestParams()
@@ -538,6 +541,8 @@ def ingest(log: str | Path, out: str | Path, params: IngestParams | None = None,
         if str(p) in str(err):
             raise
         raise InputError(f"{p}: {err}") from err  # every message names the file
+    for w in report.warnings(str(p)):
+        warnings.warn(w, stacklevel=2)
     return report
 
 

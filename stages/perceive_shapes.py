@@ -958,6 +958,16 @@ def _list_values(col: pa.ChunkedArray, dtype: Any) -> tuple[np.ndarray, np.ndarr
     return values[offsets[0]:offsets[-1]], offsets - offsets[0]
 
 
+def check_finite_points(xs: np.ndarray, ys: np.ndarray, offsets: np.ndarray, ids: Sequence[Any], where: str) -> None:
+    """:class:`InputError` ``"{where}{ids[row]}: a point is not finite ..."`` for the first row of a
+    list-column pair (``xs``, ``ys``: :func:`_list_values`, sharing ``offsets``) holding NaN or inf:
+    every stage that compares points needs them all."""
+    bad = ~(np.isfinite(xs) & np.isfinite(ys))
+    if bad.any():
+        row = int(np.searchsorted(offsets, int(np.argmax(bad)), side="right") - 1)
+        raise InputError(f"{where}{ids[row]}: a point is not finite (NaN or inf in xs or ys)")
+
+
 def observations_from_tables(snapshots: pa.Table, tracks: pa.Table, scans: pa.Table, *,
                              folder: str | Path | None = None) -> list[tuple[int, list[Observation]]]:
     """Join the three tables into ``(tracker_id, observations in time order)`` per tracker.
@@ -977,10 +987,7 @@ def observations_from_tables(snapshots: pa.Table, tracks: pa.Table, scans: pa.Ta
     if not np.array_equal(offs, offs_y):
         bad = int(sid[np.flatnonzero(np.diff(offs) != np.diff(offs_y))[0]])
         raise InputError(f"{where(SNAPSHOTS_FILE)}snapshot {bad}: xs and ys differ in length")
-    not_finite = ~(np.isfinite(xs) & np.isfinite(ys))
-    if not_finite.any():
-        bad = int(sid[np.searchsorted(offs, int(np.argmax(not_finite)), side="right") - 1])
-        raise InputError(f"{where(SNAPSHOTS_FILE)}snapshot {bad}: a point is not finite (NaN or inf in xs or ys)")
+    check_finite_points(xs, ys, offs, sid.tolist(), f"{where(SNAPSHOTS_FILE)}snapshot ")
     if len(np.unique(sid)) != len(sid):
         raise InputError(f"{where(SNAPSHOTS_FILE)}snapshot ids are not unique")
     order = np.argsort(sid, kind="stable")

@@ -168,9 +168,7 @@ class Stage:
 def _run_ingest(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
     from .ingest import ingest
 
-    rep = ingest(log, folder / FILES["scans"], params["ingest"], force=True)
-    for w in rep.warnings(str(log)):        # a log cut off, scans dropped: said, as `opal ingest` says them
-        warnings.warn(w, stacklevel=2)
+    ingest(log, folder / FILES["scans"], params["ingest"], force=True)     # its warnings go to _run_step's
 
 
 def _run_individuate(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
@@ -730,9 +728,7 @@ def _complete_folder(folder: Path, params: Any) -> Path:
     scans = folder / FILES["scans"]
     redo = not scans.exists()
     if redo:
-        log = log_of_folder(folder)
-        for w in ingest(log, scans, force=True).warnings(str(log)):
-            warnings.warn(w, stacklevel=2)
+        ingest(log_of_folder(folder), scans, force=True)
     if redo or not (folder / FILES["snapshots"]).exists():
         individuate(scans, folder, dp, force=True)
         redo = True
@@ -828,23 +824,26 @@ def find_logs(paths: Iterable[str | Path]) -> list[Path]:
             out.append(p)
     if not out:
         raise ParameterError("no logs given")
-    seen: dict[Path, Path] = {}
-    for q in out:          # a log named twice (or in a folder named too) would be counted twice
-        key = q.resolve()
-        if key in seen:
-            raise InputError(f"{q}: the same log as {seen[key]}, given twice (it would count twice)")
-        seen[key] = q
     check_distinct_logs(out)
     return out
 
 
-def check_distinct_logs(logs: Sequence[Path]) -> None:
-    """Raise :class:`InputError` when two of ``logs`` hold the same content (a copy under another
-    name): its scans would count twice. Cheap for distinct logs (size and first MiB,
-    :func:`stages.ingest.source_identity`); only logs that agree there are compared whole."""
+def check_distinct_logs(logs: Sequence[Path], given: Sequence[Path] | None = None) -> None:
+    """Raise :class:`InputError` when two of ``logs`` are the same log: the same file once resolved (a
+    log named twice, or in a folder named too), or the same content (a copy under another name); its
+    scans would count twice. ``given``: how each was named (a folder of its artifacts, say), for the
+    message. Cheap for distinct logs (size and first MiB, :func:`stages.ingest.source_identity`); only
+    logs that agree there are compared whole."""
     from .ingest import source_identity
     from .readers import source_file
 
+    names = list(given) if given is not None else list(logs)
+    seen: dict[Path, Path] = {}
+    for q, name in zip(logs, names):
+        key = q.resolve()
+        if key in seen:
+            raise InputError(f"{name}: the same log as {seen[key]}, given twice (its scans would count twice)")
+        seen[key] = name
     groups: dict[tuple[int, str], list[Path]] = {}
     for q in logs:
         data = source_file(q)

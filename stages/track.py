@@ -956,9 +956,8 @@ def plot_tracks(folder: str | Path, out: str | Path, t_from: float, t_to: float,
     tid = tracks["tracker_id"].to_numpy()
     t_ns = tracks["time_ns"].to_numpy()
     # the window clipped to the tracks (1 s margin), so an open end (--to inf) means "to the last"
-    span = (float(t_ns.min() - t0_ns) / 1e9 - 1.0, float(t_ns.max() - t0_ns) / 1e9 + 1.0) if len(t_ns) else (0.0, 0.0)
-    lo_ns = t0_ns + int(min(max(t_from, span[0]), span[1]) * 1e9)
-    hi_ns = t0_ns + int(max(min(t_to, span[1]), span[0]) * 1e9)
+    span = ((t_ns.min() - t0_ns) / 1e9 - 1.0, (t_ns.max() - t0_ns) / 1e9 + 1.0) if len(t_ns) else (0.0, 0.0)
+    lo_ns, hi_ns = (t0_ns + int(s * 1e9) for s in np.clip([t_from, t_to], *span))
     sel = np.flatnonzero((t_ns >= lo_ns) & (t_ns <= hi_ns))
     cx, cy, rad = snaps["center_x"].to_numpy(), snaps["center_y"].to_numpy(), snaps["radius"].to_numpy()
     xs, ys = snaps["xs"], snaps["ys"]

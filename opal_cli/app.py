@@ -15,6 +15,7 @@ import sys
 import time
 import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TypeVar
 
 import typer
@@ -68,6 +69,15 @@ def error(msg: str) -> None:
 def fail(msg: str, code: int = 2) -> None:
     error(msg)
     raise typer.Exit(code)
+
+
+def output_file(text: str) -> Path:
+    """The ``parser`` of an option that names a file to write: a path, refused when it ends in a
+    separator (``-o newdir/`` names a folder, and :class:`~pathlib.Path` would drop the slash and write
+    a file named ``newdir``)."""
+    if text.endswith(("/", os.sep)):
+        raise typer.BadParameter(f"{text}: ends in '/', so names a folder; give a file name for this output")
+    return Path(text)
 
 
 _depth = 0      # handled commands running (``opal demo`` calls ``simulate`` and others)

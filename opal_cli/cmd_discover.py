@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from .app import STAGES, app, handled, warn
+from .app import STAGES, app, handled, output_file, warn
 
 
 @app.command(rich_help_panel=STAGES)
@@ -19,7 +19,8 @@ def individuate(
                                    help="label readings with the final grid (default: online, the grid as it "
                                         "stood at each scan)"),
     force: bool = typer.Option(False, "--force", help="overwrite existing artifacts"),
-    overlay: Path = typer.Option(None, "--overlay", help="also write an MCAP overlay for the Foxglove app"),
+    overlay: Path = typer.Option(None, "--overlay", parser=output_file,
+                                 help="also write an MCAP overlay for the Foxglove app"),
     grid_period: float = typer.Option(5.0, "--grid-period", min=0.1,
                                       help="seconds between grids in the overlay"),
     figure_scan: int = typer.Option(None, "--figure-scan",

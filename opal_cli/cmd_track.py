@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from .app import STAGES, app, handled, warn
+from .app import STAGES, app, handled, output_file, warn
 
 
 @app.command(rich_help_panel=STAGES)
@@ -15,8 +15,10 @@ def track(
     folder: Path = typer.Argument(..., help="a folder holding snapshots.parquet (from `opal individuate`)"),
     params: Path = typer.Option(None, "--params", help="TOML file overriding the discovery parameters"),
     force: bool = typer.Option(False, help="overwrite existing tracks"),
-    overlay: Path = typer.Option(None, "--overlay", help="also write the trackers as a Foxglove MCAP overlay"),
-    figure: Path = typer.Option(None, "--figure", help="also draw Fig. 4.6 (tracker paths) as a PNG"),
+    overlay: Path = typer.Option(None, "--overlay", parser=output_file,
+                                 help="also write the trackers as a Foxglove MCAP overlay"),
+    figure: Path = typer.Option(None, "--figure", parser=output_file,
+                                  help="also draw Fig. 4.6 (tracker paths) as a PNG"),
     t_from: float = typer.Option(None, "--from", help="figure window start, s since the log's first scan"),
     t_to: float = typer.Option(None, "--to", help="figure window end, s since the log's first scan"),
 ) -> None:

@@ -298,6 +298,26 @@ def test_usage_errors_are_one_line(args: list[str], line: str, capsys: pytest.Ca
     assert err.startswith(line) and err.count("\n") == 1, err
 
 
+@pytest.mark.parametrize("args, option", [
+    (["simulate", "tasks", "--out", "{d}/"], "'--out' / '-o'"),
+    (["ingest", "a.mcap", "--out", "{d}/"], "'--out' / '-o'"),
+    (["learn-actions", "a.mcap", "-o", "{d}/"], "'--out' / '-o'"),
+    (["individuate", "s.parquet", "--out", "w", "--overlay", "{d}/"], "'--overlay'"),
+    (["track", "w", "--overlay", "{d}/"], "'--overlay'"),
+    (["track", "w", "--figure", "{d}/", "--from", "0", "--to", "1"], "'--figure'"),
+])
+def test_a_file_output_ending_in_a_slash_is_refused(args: list[str], option: str, tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]):
+    """``-o newdir/`` names a folder: refused in one line before any work, where pathlib would drop the
+    slash and the command write a file named ``newdir``."""
+    from opal_cli.app import run
+    d = tmp_path / "newdir"
+    assert run([a.format(d=d) for a in args]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"invalid value for {option}: {d}/: ends in '/', so names a folder" in err, err
+    assert not d.exists()
+
+
 def test_console_script_exit_codes(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
     """Through :func:`opal_cli.app.run`: help and --version exit 0, `opal` alone shows the help and exits 2 (as
     Typer's standalone mode does), a command's own error keeps its line and code, success is 0."""

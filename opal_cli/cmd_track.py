@@ -18,7 +18,7 @@ def track(
     overlay: Path = typer.Option(None, "--overlay", parser=output_file,
                                  help="also write the trackers as a Foxglove MCAP overlay"),
     figure: Path = typer.Option(None, "--figure", parser=output_file,
-                                  help="also draw Fig. 4.6 (tracker paths) as a PNG"),
+                                 help="also draw Fig. 4.6 (tracker paths) as a PNG"),
     t_from: float = typer.Option(None, "--from", help="figure window start, s since the log's first scan"),
     t_to: float = typer.Option(None, "--to", help="figure window end, s since the log's first scan"),
 ) -> None:

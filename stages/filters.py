@@ -104,6 +104,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -762,9 +763,11 @@ def _babbling_summary(p: Path) -> tuple[set[str] | None, int | None]:
     return topics, None
 
 
-def has_trials(log: str | Path) -> bool:
+def has_trials(log: str | Path, warn_unreadable: bool = False) -> bool:
     """Whether ``log`` is a simulated babbling log (an MCAP whose ``opal`` metadata names a scenario
-    with babbling trials, and which has ``/cmd`` and ``/events``): read from the summary, cheaply."""
+    with babbling trials, and which has ``/cmd`` and ``/events``): read from the summary, cheaply.
+    ``warn_unreadable``: warn when an MCAP's summary cannot be read (a cut-off log), since whether it
+    is a babbling log then cannot be told, and no actions are learned from it."""
     p = Path(log)
     if not p.is_file():
         return False
@@ -776,6 +779,10 @@ def has_trials(log: str | Path) -> bool:
                 return False
         topics, trials = _babbling_summary(p)
     except Exception:  # noqa: BLE001 - a log we cannot read this way is no babbling log; ingest says why
+        if warn_unreadable:
+            warnings.warn(f"{p}: its MCAP summary is unreadable (is it cut off?), so whether it is a babbling "
+                          "log cannot be told: no percepts or actions are learned from it (that needs the "
+                          "whole log)", stacklevel=2)
         return False
     return {"/cmd", "/events"} <= (topics or set()) and (trials or 0) > 0
 

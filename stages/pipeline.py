@@ -210,7 +210,7 @@ def is_babbling_log(log: Path, params: RunParams | None = None) -> bool:
     from .filters import check_ros_babbling_log, has_trials
     from .readers import detect_format
 
-    if has_trials(log):
+    if has_trials(log, warn_unreadable=True):
         return True
     topic = params["filters"].command_topic if params is not None else ""
     if not topic:

@@ -499,10 +499,13 @@ def test_bad_parameters_and_paths(tmp_path: Path):
 
 def test_a_cut_off_log_is_said_by_run_and_by_the_sections(discovery_log: Path, tmp_path: Path):
     """`opal ingest` warns of a log cut off mid-write; `opal run` and the sections, which ingest it
-    through the stage cache, now say the same (they said nothing)."""
+    through the stage cache, now say the same (they said nothing). `opal run` also says that it cannot
+    tell whether such a log is a babbling log, so learns no actions from it."""
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(discovery_log.read_bytes()[:200_000])
-    rep = pl.run_pipeline([cut], tmp_path / "o")
+    with pytest.warns(UserWarning, match=f"{cut}: its MCAP summary is unreadable .* whether it is a babbling log "
+                                         "cannot be told: no percepts or actions are learned from it"):
+        rep = pl.run_pipeline([cut], tmp_path / "o")
     assert any(f"ingest: {cut}: log is cut off or damaged" in w for w in rep.logs[0].warnings), rep.logs[0].warnings
     with pytest.warns(UserWarning, match=f"ingest: {cut}: log is cut off or damaged"):
         pl.prepare_discovery(cut, tmp_path / "w")

@@ -332,6 +332,17 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     return _opal_metadata(parquet_file(Path(path)))
 
 
+def _refuse_constant(name: str) -> Any:
+    raise ValueError(f"a bare {name}, which JSON does not allow")
+
+
+def strict_json(text: str) -> Any:
+    """``json.loads``, refusing ``NaN`` and ``±Infinity``: Python's extension, which other JSON readers
+    reject and opal never writes. A :class:`ValueError` (of which ``JSONDecodeError`` is one) on text
+    that is not JSON, a :class:`RecursionError` on arrays or objects nested too deeply to read."""
+    return json.loads(text, parse_constant=_refuse_constant)
+
+
 def write_results_json(path: str | Path, results: dict[str, Any]) -> None:
     """An evaluation's flat ``results.json`` (figure name → value), atomically; NaN and ±inf
     become null so any JSON reader opens it."""
@@ -398,8 +409,8 @@ def describe(path: str | Path) -> dict[str, Any]:
 def describe_json(p: Path) -> dict[str, Any]:
     """:func:`describe` of an opal JSON document."""
     try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        doc = strict_json(p.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as err:
         raise InputError(f"{p}: not JSON ({err})") from err
     except RecursionError as err:
         raise InputError(f"{p}: JSON nested too deeply to read") from err

@@ -95,7 +95,7 @@ from typing import Any
 
 import numpy as np
 
-from .artifacts import OPAL_VERSION, atomic_path, check_destination
+from .artifacts import OPAL_VERSION, atomic_path, check_destination, strict_json
 from .errors import InputError, ParameterError
 from .params import field, to_dict, validate
 
@@ -1350,9 +1350,11 @@ def actions_to_json(actions: Sequence[Action], params: ActionLearningParams | No
 
 def actions_from_json(text: str, *, where: str = "actions") -> list[Action]:
     try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as err:
+        doc = strict_json(text)
+    except ValueError as err:
         raise InputError(f"{where}: not JSON ({err})") from err
+    except RecursionError as err:
+        raise InputError(f"{where}: JSON nested too deeply to read") from err
     if not isinstance(doc, dict) or doc.get("format") != ACTIONS_FORMAT:
         raise InputError(f"{where}: not an actions file (expected format {ACTIONS_FORMAT!r})")
     if not isinstance(doc.get("actions"), list):

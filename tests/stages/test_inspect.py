@@ -199,3 +199,7 @@ def test_metadata_or_a_document_nested_too_deeply_is_no_traceback(tmp_path: Path
     deep.write_text('{"format": "opal.actions/1", "x": ' + "[" * 5000 + "]" * 5000 + "}")
     r = runner.invoke(app, ["inspect", str(deep)])
     assert r.exit_code == 2 and r.output.count("\n") == 1 and "deep.json: JSON nested too deeply to read" in r.output
+    nan = tmp_path / "nan.json"
+    nan.write_text('{"format": "opal.actions/1", "actions": [], "x": NaN}')
+    r = runner.invoke(app, ["inspect", str(nan)])
+    assert r.exit_code == 2 and r.output.count("\n") == 1 and "nan.json: not JSON (a bare NaN" in r.output, r.output

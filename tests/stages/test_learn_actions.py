@@ -522,6 +522,16 @@ def test_action_json_round_trip(tmp_path):
             read_actions(tmp_path / "bad.json")
     with pytest.raises(InputError, match="no such file"):
         read_actions(tmp_path / "missing.json")
+    # Python's NaN and Infinity are not JSON (opal writes null): refused, not read into an action's epsilon
+    text = path.read_text()
+    for bare in ("NaN", "Infinity", "-Infinity"):
+        (tmp_path / "bad.json").write_text(text.replace(f'"epsilon": {a.epsilon!r}', f'"epsilon": {bare}', 1))
+        assert (tmp_path / "bad.json").read_text() != text
+        with pytest.raises(InputError, match=f"bad.json: not JSON \\(a bare {bare}, which JSON does not allow\\)"):
+            read_actions(tmp_path / "bad.json")
+    (tmp_path / "bad.json").write_text('{"format": "opal.actions/1", "actions": ' + "[" * 5000 + "]" * 5000 + "}")
+    with pytest.raises(InputError, match="bad.json: JSON nested too deeply to read"):
+        read_actions(tmp_path / "bad.json")
 
 
 def test_render_like_figure_6_2():

@@ -300,12 +300,12 @@ def _thresholds_per_hold(table: Any, every_s: float = 2.0) -> dict[str, float]:
 def _repeat_failures(seq: Any, action: Any) -> tuple[int, int, int]:
     """For a learned action on its log: (steps in its context, those whose next percept leaves the
     context, those of them under a turning command ω ≠ 0), eq. 6.8's repeatability broken down."""
-    from .learn_actions import _examples, _mask
+    from .learn_actions import constraint_mask, examples
 
-    ex = _examples(seq, action.filter, 0, True)
+    ex = examples(seq, action.filter, 0, True)
     n = ex.t.size
-    c = _mask(action.context, ex.xt, n) & _mask(action.motor, ex.u, n)
-    out = c & ~(_mask(action.context, ex.xn, n) & ex.next_ok())
+    c = constraint_mask(action.context, ex.xt, n) & constraint_mask(action.motor, ex.u, n)
+    out = c & ~(constraint_mask(action.context, ex.xn, n) & ex.next_ok())
     turning = np.abs(ex.u.get("omega", np.zeros(n))) > 0
     return int(c.sum()), int(out.sum()), int((out & turning).sum())
 
@@ -330,20 +330,21 @@ def push_window_evidence(seq: Any, action: Any, spec: Any) -> dict[str, int]:
     object within the required distance but outside the window, with how many had no location (⊥:
     no example at all). Keys: ``inside``, ``inside_failing_mag``, ``inside_failing_dir``, ``outside``,
     ``outside_failing_mag``, ``outside_failing_dir``, ``outside_steps``, ``outside_steps_unlocalised``."""
-    from .learn_actions import _examples, _labels, _mask
+    from .learn_actions import behaviour_labels, constraint_mask, examples
 
     lo, hi = required_window(spec)
     d_max = required_value(spec, "distance", "<=")
-    ex = _examples(seq, action.filter, 0, True)
+    ex = examples(seq, action.filter, 0, True)
     n = ex.t.size
-    fail_mag = ~_labels(seq, ex, "mag", action.epsilon, None)
-    fail_dir = ~_labels(seq, ex, action.behaviour, action.epsilon, action.epsilon_prime)
-    c = _mask([k for k in action.context if k.variable != "angle"], ex.xt, n) & _mask(action.motor, ex.u, n)
+    fail_mag = ~behaviour_labels(seq, ex, "mag", action.epsilon, None)
+    fail_dir = ~behaviour_labels(seq, ex, action.behaviour, action.epsilon, action.epsilon_prime)
+    c = (constraint_mask([k for k in action.context if k.variable != "angle"], ex.xt, n)
+         & constraint_mask(action.motor, ex.u, n))
     ang = ex.xt["angle"]
     win = (ang >= lo) & (ang <= hi)
     ins, out = c & win, c & ~win
     a_all = seq.scalars["angle"]
-    drove = _mask(action.motor, {m: seq.motor[:, i] for i, m in enumerate(seq.motor_names)}, a_all.size)
+    drove = constraint_mask(action.motor, {m: seq.motor[:, i] for i, m in enumerate(seq.motor_names)}, a_all.size)
     with np.errstate(invalid="ignore"):
         steps = drove & (seq.scalars["distance"] <= d_max) & ((a_all < lo) | (a_all > hi))
     loc = seq.values(action.filter)
@@ -362,11 +363,11 @@ the required window's lower bound, its upper bound, or both in their place."""
 def search_labels(seq: Any, action: Any) -> tuple[Any, np.ndarray]:
     """The examples of ``action``'s filter and their labels as the search sees them (§6.4): a scalar
     filter's own q at the action's ε, a vector filter's q_mag."""
-    from .learn_actions import _examples, _labels
+    from .learn_actions import behaviour_labels, examples
 
-    ex = _examples(seq, action.filter, 0, True)
+    ex = examples(seq, action.filter, 0, True)
     vector = action.epsilon_prime is not None or action.behaviour.startswith("dir")
-    return ex, _labels(seq, ex, "mag" if vector else action.behaviour, action.epsilon, None)
+    return ex, behaviour_labels(seq, ex, "mag" if vector else action.behaviour, action.epsilon, None)
 
 
 def window_counts(seq: Any, action: Any, spec: Any) -> dict[str, Any]:
@@ -423,7 +424,7 @@ def family_optimum(seq: Any, action: Any, spec: Any, utility: str = "u", *, min_
     constraints), each ``(utility, context, motor, Counts)`` or None; ``learned`` the action's
     utility so scored; ``rules`` the number scored.
     """
-    from .learn_actions import Constraint, Counts, _mask, context_counts, utility_values
+    from .learn_actions import Constraint, Counts, constraint_mask, context_counts, utility_values
 
     ex, y = search_labels(seq, action)
     n, n_pos, nxt = ex.t.size, int(y.sum()), ex.next_ok()
@@ -457,7 +458,7 @@ def family_optimum(seq: Any, action: Any, spec: Any, utility: str = "u", *, min_
     for extra in omega_options:
         motor = list(action.motor) + [k for k in extra if not any(m.variable == k.variable and m.op == k.op
                                                                   for m in action.motor)]
-        m = _mask(motor, ex.u, n)
+        m = constraint_mask(motor, ex.u, n)
         met_m = np.array([r.met_by(motor) for r in reqs], dtype=bool)
         for d in [None, *d_grid]:
             dc = None if d is None else Constraint("distance", d_op, float(d))

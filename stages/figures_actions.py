@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from .figures import new_figure, save_png
-from .learn_actions import (ActionLearningParams, PerceptSequence, ThresholdChoice, _examples, parzen_density,
-                            parzen_threshold)
+from .learn_actions import (ActionLearningParams, PerceptSequence, ThresholdChoice, examples, parzen_density,
+                            parzen_threshold, threshold_samples)
 
 
 @dataclass(frozen=True)
@@ -46,10 +46,7 @@ def threshold_panels(seq: PerceptSequence, thesis: Mapping[tuple[str, str], floa
     p = params or ActionLearningParams()
     out = []
     for (f, b), name in names.items():
-        ex = _examples(seq, f, p.motor_lag, p.lost_as_negative)
-        d = ex.delta
-        x = np.linalg.norm(d, axis=1) if d.ndim == 2 else (d if b == "inc" else -d)
-        x = x[np.isfinite(x)]
+        x = threshold_samples(examples(seq, f, p.motor_lag, p.lost_as_negative).delta, b)
         if x.size < 2:
             continue
         what = {"inc": "δ", "dec": "−δ", "dir": "‖δ‖"}[b]

@@ -895,7 +895,7 @@ def explain_unlearned(seq: Any, learned: Sequence[Any], params: Any,
                       wanted: Sequence[tuple[str, str]] = OBJECT_ACTIONS) -> list[str]:
     """One line per wanted action that was not learned, saying why (⊥ throughout, no change, one
     motor command only, too few examples of the effect, utility too low)."""
-    from .learn_actions import _examples, learn_action, parzen_threshold
+    from .learn_actions import examples, learn_action, parzen_threshold, threshold_samples
 
     have = {(a.filter, "dir" if a.behaviour.startswith("dir") else a.behaviour) for a in learned}
     out: list[str] = []
@@ -913,7 +913,7 @@ def explain_unlearned(seq: Any, learned: Sequence[Any], params: Any,
             out.append(f"{what}: {f} is ⊥ at every step (the object is never perceived, or the filter is "
                        "not computed)")
             continue
-        ex = _examples(seq, f, params.motor_lag)
+        ex = examples(seq, f, params.motor_lag)
         if ex.t.size == 0:
             out.append(f"{what}: {f} is never defined at two successive steps of one trial, so it has no change δ")
             continue
@@ -927,8 +927,7 @@ def explain_unlearned(seq: Any, learned: Sequence[Any], params: Any,
             continue
         a = learn_action(seq, f, b, params)
         if a is None:
-            samples = mag if b != "dec" else -mag
-            eps = parzen_threshold(samples, params).epsilon
+            eps = parzen_threshold(threshold_samples(ex.delta, b), params).epsilon
             out.append(f"{what}: fewer than {params.min_support} examples of the effect (ε = {eps:.3g}) "
                        f"among {ex.t.size} changes")
         elif a.counts.n_true_positive < params.min_support:

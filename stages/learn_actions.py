@@ -336,7 +336,7 @@ class PerceptSequence:
 # --------------------------------------------------------------------------------------------------
 
 @dataclass
-class _Examples:
+class Examples:
     """The examples of one controlled filter: rows ``t`` with δ_t defined and a command u_{t−lag}."""
 
     t: np.ndarray                      # (n,) row indices
@@ -366,7 +366,7 @@ def _pairs(seq: PerceptSequence, lag: int) -> np.ndarray:
     return t[ok]
 
 
-def _examples(seq: PerceptSequence, target: str, lag: int, lost_as_negative: bool = False) -> _Examples:
+def examples(seq: PerceptSequence, target: str, lag: int, lost_as_negative: bool = False) -> Examples:
     """The examples of ``target``: rows t with δ_t defined; with ``lost_as_negative`` also the rows
     where f_t is defined but f_{t+1} is ⊥ (δ_t NaN: q is false there, see ActionLearningParams)."""
     t = _pairs(seq, lag)
@@ -380,7 +380,7 @@ def _examples(seq: PerceptSequence, target: str, lag: int, lost_as_negative: boo
     nd = None
     if lost_as_negative:
         nd = np.isfinite(d) if d.ndim == 1 else np.all(np.isfinite(d), axis=1)
-    return _Examples(t=t, delta=d, next_defined=nd,
+    return Examples(t=t, delta=d, next_defined=nd,
                      xt={n: a[t] for n, a in seq.scalars.items()},
                      xn={n: a[t + 1] for n, a in seq.scalars.items()},
                      u={n: seq.motor[t - lag, k] for k, n in enumerate(seq.motor_names)})
@@ -465,6 +465,14 @@ def parzen_density(x: np.ndarray, h: float, step: float) -> tuple[np.ndarray, np
     kern = np.exp(-0.5 * (k / h) ** 2) / (x.size * h * math.sqrt(2 * math.pi))
     dens = np.convolve(counts[:G], kern, mode="full")[K:K + G]
     return grid, dens
+
+
+def threshold_samples(delta: np.ndarray, behaviour: str) -> np.ndarray:
+    """The samples §6.4 chooses ε on, from the changes ``delta`` of one filter: δ for ``inc``, −δ for
+    ``dec``, ‖δ‖ for a vector filter's changes (``(n, d)``, any behaviour); undefined changes dropped."""
+    d = np.asarray(delta, dtype=np.float64)
+    x = np.linalg.norm(d, axis=1) if d.ndim == 2 else (-d if behaviour == "dec" else d)
+    return x[np.isfinite(x)]
 
 
 def parzen_threshold(samples: np.ndarray, params: ActionLearningParams | None = None) -> ThresholdChoice:
@@ -665,7 +673,8 @@ class Constraint:
         return f"{self.variable} {'≤' if self.op == '<=' else '≥'} {self.value:.4g}"
 
 
-def _mask(constraints: Iterable[Constraint], values: Mapping[str, np.ndarray], n: int) -> np.ndarray:
+def constraint_mask(constraints: Iterable[Constraint], values: Mapping[str, np.ndarray], n: int) -> np.ndarray:
+    """Where every constraint holds (``values``: each variable's ``(n,)`` values); all true for none."""
     m = np.ones(n, dtype=bool)
     for c in constraints:
         if c.variable not in values:
@@ -749,7 +758,7 @@ class SearchStep:
     utility: float
 
 
-def _greedy_search(ex: _Examples, y: np.ndarray, params: ActionLearningParams,
+def _greedy_search(ex: Examples, y: np.ndarray, params: ActionLearningParams,
                    variables: Sequence[str]) -> tuple[list[Constraint], list[Constraint], list[SearchStep], float]:
     """Greedy constraint search (§6.4) for labels ``y`` over examples ``ex``.
 
@@ -1036,22 +1045,23 @@ def rule_counts(seq: PerceptSequence, filter: str, behaviour: str, epsilon: floa
 
     ``behaviour`` is ``inc``, ``dec``, ``mag`` or ``dir[f_k]`` (which needs ``epsilon_prime``).
     """
-    ex = _examples(seq, filter, motor_lag, lost_as_negative)
-    return context_counts(ex, _labels(seq, ex, behaviour, epsilon, epsilon_prime), context, motor)
+    ex = examples(seq, filter, motor_lag, lost_as_negative)
+    return context_counts(ex, behaviour_labels(seq, ex, behaviour, epsilon, epsilon_prime), context, motor)
 
 
-def context_counts(ex: _Examples, y: np.ndarray, context: Sequence[Any] = (), motor: Sequence[Any] = ()) -> Counts:
+def context_counts(ex: Examples, y: np.ndarray, context: Sequence[Any] = (), motor: Sequence[Any] = ()) -> Counts:
     """:func:`rule_counts` on examples ``ex`` labelled ``y`` already (to score several contexts on one
     set of examples)."""
     ctx = [Constraint.from_any(c) for c in context]
     mot = [Constraint.from_any(c) for c in motor]
     n = ex.t.size
-    c = _mask(ctx, ex.xt, n) & _mask(mot, ex.u, n)
-    return _counts(y, c, _mask(ctx, ex.xn, n) & ex.next_ok())
+    c = constraint_mask(ctx, ex.xt, n) & constraint_mask(mot, ex.u, n)
+    return _counts(y, c, constraint_mask(ctx, ex.xn, n) & ex.next_ok())
 
 
-def _labels(seq: PerceptSequence, ex: _Examples, behaviour: str, epsilon: float,
-            epsilon_prime: float | None) -> np.ndarray:
+def behaviour_labels(seq: PerceptSequence, ex: Examples, behaviour: str, epsilon: float,
+                     epsilon_prime: float | None) -> np.ndarray:
+    """The labels q(δ_t) of the examples ``ex`` (eq. 6.3–6.5): ``inc``, ``dec``, ``mag`` or ``dir[f_k]``."""
     if behaviour == "inc":
         return q_inc(ex.delta, epsilon)
     if behaviour == "dec":
@@ -1066,13 +1076,13 @@ def _labels(seq: PerceptSequence, ex: _Examples, behaviour: str, epsilon: float,
     raise ParameterError(f"unknown behaviour {behaviour!r}; valid: inc, dec, mag, dir[<vector filter>]")
 
 
-def _finish(seq: PerceptSequence, ex: _Examples, y: np.ndarray, params: ActionLearningParams,
+def _finish(seq: PerceptSequence, ex: Examples, y: np.ndarray, params: ActionLearningParams,
             filter: str, behaviour: str, thr: ThresholdChoice, context: list[Constraint],
             motor: list[Constraint], trace: Sequence[SearchStep], epsilon_prime: float | None) -> Action:
     n = y.size
-    ctx_mask = _mask(context, ex.xt, n)
-    c = ctx_mask & _mask(motor, ex.u, n)
-    counts = _counts(y, c, _mask(context, ex.xn, n) & ex.next_ok())
+    ctx_mask = constraint_mask(context, ex.xt, n)
+    c = ctx_mask & constraint_mask(motor, ex.u, n)
+    counts = _counts(y, c, constraint_mask(context, ex.xn, n) & ex.next_ok())
     cmds = seq.commands()
     u = np.column_stack([ex.u[k] for k in seq.motor_names])
     m = control_command(motor, cmds, seq.motor_names, zero_command=params.zero_command,
@@ -1112,16 +1122,16 @@ def learn_action(seq: PerceptSequence, filter: str, behaviour: str,
     """
     p = params or ActionLearningParams()
     vars_ = _variables(seq, variables)
-    ex = _examples(seq, filter, p.motor_lag, p.lost_as_negative)
+    ex = examples(seq, filter, p.motor_lag, p.lost_as_negative)
     fin = np.isfinite(ex.delta) if ex.delta.ndim == 1 else np.all(np.isfinite(ex.delta), axis=1)
     if not fin.any():
         return None
     if filter in seq.scalars:
         if behaviour not in ("inc", "dec"):
             raise ParameterError(f"behaviour {behaviour!r} of scalar filter {filter}; valid: inc, dec")
-        thr = parzen_threshold(ex.delta if behaviour == "inc" else -ex.delta, p) if epsilon is None \
+        thr = parzen_threshold(threshold_samples(ex.delta, behaviour), p) if epsilon is None \
             else ThresholdChoice(float(epsilon), "given", 0.0)
-        y = _labels(seq, ex, behaviour, thr.epsilon, None)
+        y = behaviour_labels(seq, ex, behaviour, thr.epsilon, None)
         if y.sum() < p.min_support:
             return None
         ctx, mot, trace, _ = _greedy_search(ex, y, p, vars_)
@@ -1137,14 +1147,14 @@ def learn_action(seq: PerceptSequence, filter: str, behaviour: str,
     bad = [k for k in refs if k not in seq.vectors]
     if bad:
         raise ParameterError(f"unknown direction filter(s) {', '.join(bad)}; valid: {', '.join(seq.vectors)}")
-    thr = parzen_threshold(np.linalg.norm(ex.delta, axis=1), p) if epsilon is None \
+    thr = parzen_threshold(threshold_samples(ex.delta, behaviour), p) if epsilon is None \
         else ThresholdChoice(float(epsilon), "given", 0.0)
     y_mag = q_mag(ex.delta, thr.epsilon)
     if y_mag.sum() < p.min_support:
         return None
     ctx, mot, trace, _ = _greedy_search(ex, y_mag, p, vars_)
     n = y_mag.size
-    c = _mask(ctx, ex.xt, n) & _mask(mot, ex.u, n)
+    c = constraint_mask(ctx, ex.xt, n) & constraint_mask(mot, ex.u, n)
     best: tuple[float, str, float] | None = None
     for k in refs:
         cos = direction_cosine(ex.delta, seq.vectors[k][ex.t], p.direction_min_norm)
@@ -1156,7 +1166,7 @@ def learn_action(seq: PerceptSequence, filter: str, behaviour: str,
     _, k, alpha = best
     behaviour_k = f"dir[{k}]"
     # The reported statistics are those of the full description q_dir (ours: the thesis does not say).
-    y = _labels(seq, ex, behaviour_k, thr.epsilon, 1.0 - alpha)
+    y = behaviour_labels(seq, ex, behaviour_k, thr.epsilon, 1.0 - alpha)
     return _finish(seq, ex, y, p, filter, behaviour_k, thr, ctx, mot, trace, 1.0 - alpha)
 
 

@@ -184,7 +184,7 @@ def test_family_optimum_is_the_best_rule_of_the_grid_by_brute_force():
 
     from stages.evaluate_actions import family_optimum
     from stages.learn_actions import AdequacySpec, Constraint, PerceptSequence, Requirement, context_counts
-    from stages.learn_actions import _examples, _labels
+    from stages.learn_actions import behaviour_labels, examples
 
     rng = np.random.default_rng(3)
     T = 3000
@@ -202,8 +202,8 @@ def test_family_optimum_is_the_best_rule_of_the_grid_by_brute_force():
     spec = AdequacySpec(required=(Requirement("distance", ">=", 0.4, 0.15), Requirement("angle", ">=", 60.0, 15.0),
                                   Requirement("angle", "<=", 120.0, 15.0)))
     f = family_optimum(seq, action, spec, angle_step=15.0, distance_step=0.1)
-    ex = _examples(seq, "distance", 0, True)
-    y = _labels(seq, ex, "dec", 0.1, None)
+    ex = examples(seq, "distance", 0, True)
+    y = behaviour_labels(seq, ex, "dec", 0.1, None)
     fin = ex.xt["distance"][np.isfinite(ex.xt["distance"])]
     d_grid = np.round(np.arange(np.floor(fin.min() / 0.1) * 0.1, fin.max() + 0.05, 0.1), 6)
     best = -1.0

@@ -16,7 +16,7 @@ from stages.learn_actions import (THESIS_ADEQUACY, UTILITIES, Action, ActionLear
                                   Constraint, ControlLaw, Counts, PerceptSequence, Requirement, check_adequacy,
                                   choose_alpha, control_command, deltas, direction_cosine, effect_rates, kept,
                                   learn_action, learn_actions, parzen_threshold, read_actions, render_actions,
-                                  rule_counts, utility_values, Verdict, write_actions)
+                                  rule_counts, threshold_samples, utility_values, Verdict, write_actions)
 
 BABBLING = np.array([(v, w) for v in (-0.2, 0.0, 0.2) for w in (-0.4, 0.0, 0.4)])
 IRRELEVANT = {"robot_theta", "object_theta"}
@@ -109,6 +109,14 @@ def _action(filter: str, behaviour: str, context=(), motor=(), control=(0.2, 0.0
 
 
 # ------------------------------------------------------------------------------------ Parzen window
+
+def test_threshold_samples_are_delta_minus_delta_or_the_norm():
+    d = np.array([0.5, -2.0, np.nan])
+    assert threshold_samples(d, "inc").tolist() == [0.5, -2.0]
+    assert threshold_samples(d, "dec").tolist() == [-0.5, 2.0]
+    v = np.array([[3.0, 4.0], [np.nan, 1.0], [0.0, -1.0]])
+    assert threshold_samples(v, "dir").tolist() == [5.0, 1.0]
+
 
 def test_parzen_threshold_lies_at_the_density_minimum_of_a_bimodal_sample():
     rng = np.random.default_rng(3)

@@ -766,8 +766,8 @@ def _babbling_summary(p: Path) -> tuple[set[str] | None, int | None]:
 def has_trials(log: str | Path, warn_unreadable: bool = False) -> bool:
     """Whether ``log`` is a simulated babbling log (an MCAP whose ``opal`` metadata names a scenario
     with babbling trials, and which has ``/cmd`` and ``/events``): read from the summary, cheaply.
-    ``warn_unreadable``: warn when an MCAP's summary cannot be read (a cut-off log), since whether it
-    is a babbling log then cannot be told, and no actions are learned from it."""
+    ``warn_unreadable``: warn when a simulated log's summary cannot be read (it is cut off), since
+    whether it is a babbling log then cannot be told, and no actions are learned from it."""
     p = Path(log)
     if not p.is_file():
         return False
@@ -779,12 +779,22 @@ def has_trials(log: str | Path, warn_unreadable: bool = False) -> bool:
                 return False
         topics, trials = _babbling_summary(p)
     except Exception:  # noqa: BLE001 - a log we cannot read this way is no babbling log; ingest says why
-        if warn_unreadable:
+        if warn_unreadable and _is_simulated(p):
             warnings.warn(f"{p}: its MCAP summary is unreadable (is it cut off?), so whether it is a babbling "
                           "log cannot be told: no percepts or actions are learned from it (that needs the "
                           "whole log)", stacklevel=2)
         return False
     return {"/cmd", "/events"} <= (topics or set()) and (trials or 0) > 0
+
+
+def _is_simulated(p: Path) -> bool:
+    """Whether ``p`` reads as a log of `opal simulate` (not a ROS 2 MCAP), even cut off."""
+    from .readers import detect_format
+
+    try:
+        return detect_format(p) == "sim_mcap"
+    except (InputError, OSError):
+        return False
 
 
 def check_ros_babbling_log(log: Path, command_topic: str = "") -> None:

@@ -511,6 +511,23 @@ def test_a_cut_off_log_is_said_by_run_and_by_the_sections(discovery_log: Path, t
         pl.prepare_discovery(cut, tmp_path / "w")
 
 
+def test_a_cut_off_ros2_mcap_is_not_warned_of_as_a_babbling_log(tmp_path: Path):
+    """The warning that a cut-off log cannot be told for a babbling log is for simulated logs: a ROS 2
+    MCAP is a babbling log only when --command-topic names one, cut off or not."""
+    import warnings
+
+    from tests.conftest import REAL
+
+    src = REAL / "ros2" / "freiburg-079" / "freiburg-079.mcap"
+    if not src.exists():
+        pytest.skip(f"{src}: real data not present")
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(src.read_bytes()[:1_500_000])      # cut halfway, past its first chunk
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert not pl.is_babbling_log(cut, pl.load_run_params())
+
+
 def test_log_folders_never_take_a_fleet_outputs_name(tmp_path: Path):
     logs = [Path("a/classes.parquet.mcap"), Path("b/.opal.mcap"), Path("c/x.mcap"), Path("d/x.mcap"),
             Path("e/actions.json.mcap")]

@@ -895,10 +895,43 @@ def _connect(address: str) -> Any:
     if scheme != "tcp":     # tls needs certificates opal does not configure; udp, http, inproc are no scheduler's
         raise ParameterError(f"--scheduler {address}: opal connects over tcp:// only, not {scheme}:// "
                              "(e.g. tcp://HOST:8786)")
+    _probe_scheduler(address)
     try:
         return Client(address, timeout="10s", set_as_default=False)
     except (OSError, TimeoutError, ValueError) as err:
         raise InputError(f"cannot reach the Dask scheduler at {address} within 10 s ({err})") from None
+
+
+def _probe_scheduler(address: str, timeout_s: float = 10.0) -> None:
+    """Ask ``address`` for its identity over Dask's own protocol before a Client is made: a Client made
+    to an address nothing answers on, or where another server answers (an HTTP server's reply read as
+    Dask's frames asks for exabytes), fails with a traceback and then waits 20 s at exit to close."""
+    import asyncio
+
+    from distributed.comm import connect
+
+    async def identity() -> Any:
+        comm = await connect(address, timeout=timeout_s)
+        try:
+            await comm.write({"op": "identity", "reply": True})
+            return await asyncio.wait_for(comm.read(), timeout_s)
+        finally:
+            comm.abort()
+
+    try:
+        asyncio.get_running_loop()
+        return                  # inside a running event loop (a notebook): the Client's own checks only
+    except RuntimeError:
+        pass
+    try:
+        reply = asyncio.run(identity())
+    except (OSError, TimeoutError) as err:
+        raise InputError(f"cannot reach the Dask scheduler at {address} within {timeout_s:g} s ({err})") from None
+    except Exception as err:  # noqa: BLE001 - what a server that is no Dask scheduler makes the reader raise
+        raise InputError(f"{address} does not answer as a Dask scheduler (its reply is not Dask's protocol: "
+                         f"{type(err).__name__})") from None
+    if not (isinstance(reply, dict) and reply.get("type") == "Scheduler"):
+        raise InputError(f"{address} does not answer as a Dask scheduler (its identity: {str(reply)[:120]})")
 
 
 #: (run on each Dask worker) the opal version it imports. A lambda, so that Dask pickles it by value:

@@ -390,6 +390,37 @@ def test_unreachable_scheduler_is_a_clear_error_within_ten_seconds(logs: Path, t
     assert time.perf_counter() - t0 < 15.0
 
 
+def test_a_server_that_is_no_dask_scheduler_is_one_line_at_once(logs: Path, tmp_path: Path):
+    """An HTTP server where the scheduler should be: one line naming the address, no traceback, no 20 s
+    wait at exit (a Client made to it raised MemoryError, its frames read as exabytes, then waited to
+    close)."""
+    import socket
+    import threading
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen()
+
+    def answer() -> None:
+        with contextlib.suppress(OSError):
+            while True:
+                c, _ = srv.accept()
+                with c:
+                    c.recv(65536)
+                    c.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n")
+
+    threading.Thread(target=answer, daemon=True).start()
+    address = f"tcp://127.0.0.1:{srv.getsockname()[1]}"
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-m", "opal_cli.main", "run", str(logs / "a_discovery.mcap"), "--out",
+                          str(tmp_path / "o"), "--scheduler", address], capture_output=True, text=True, timeout=120)
+    srv.close()
+    assert out.returncode == 2 and out.stdout == "", out
+    assert out.stderr.startswith(f"opal: error: {address} does not answer as a Dask scheduler (its reply is not "
+                                 "Dask's protocol: ") and out.stderr.count("\n") == 1, out.stderr
+    assert time.perf_counter() - t0 < 15.0
+
+
 class _Cluster:
     """What :func:`stages.pipeline.check_workers` asks of a Dask client: workers joining, and
     ``Client.run``'s answers (worker address -> value or the exception it raised)."""

@@ -383,11 +383,11 @@ def test_cli_run_dry_run_and_failed_logs(done: Path, logs: Path, tmp_path: Path)
     assert states["ingest"] == "changed", r.output
 
 
-def test_unreachable_scheduler_is_a_clear_error_within_ten_seconds(logs: Path, tmp_path: Path):
+def test_unreachable_scheduler_is_a_clear_error_after_the_ten_second_timeout(logs: Path, tmp_path: Path):
     t0 = time.perf_counter()
     with pytest.raises(InputError, match="cannot reach the Dask scheduler at tcp://127.0.0.1:9"):
         pl.run_pipeline([logs / "a_discovery.mcap"], tmp_path / "o", scheduler="tcp://127.0.0.1:9")
-    assert time.perf_counter() - t0 < 15.0
+    assert time.perf_counter() - t0 < 15.0      # the connect timeout, 10 s, and a margin for a loaded machine
 
 
 def test_a_server_that_is_no_dask_scheduler_is_one_line_at_once(logs: Path, tmp_path: Path):

@@ -35,8 +35,10 @@ Per log: ``circled`` and ``circled_complete``; ``pedestrian_models_complete``; `
 classes their trackers fall into, ``pedestrians_classified``; and ``second_instances`` /
 ``second_instances_recognised``: entities of a kind whose earlier entity founded a class, and those
 of them classified into that class (``matched`` or ``matched-incomplete``) rather than given a new
-one. With several logs each figure appears as ``<log stem>.<figure>`` and the targets use the
-aggregates (``class_purity_min``, ``classes_per_kind_mean``, ...) over the discovery seeds.
+one, and ``second_instances_nearest_distance_max``: the largest, over those entities, of their
+distance (d_C, or d' for an incomplete model) to the nearest class, to set against δ_C. With
+several logs each figure appears as ``<log stem>.<figure>`` and the targets use the aggregates
+(``class_purity_min``, ``classes_per_kind_mean``, ...) over the discovery seeds.
 
 Parameter sensitivity (§4.3: "similar results arise when the parameters are varied by twenty
 percent"): every numeric shape parameter (:class:`~stages.perceive_shapes.ShapeParams`) and every
@@ -339,6 +341,7 @@ def log_figures(data: LogData, truth: Truth, sparams: Any) -> tuple[dict[str, An
     founder = {c.class_id: tr_ident.get(c.prototype.tracker_id, -1) for c in data.classes.classes}
     seen: dict[str, list[int]] = {}
     n2 = rec2 = 0
+    nearest2: list[float] = []
     for a in sorted(classified, key=lambda a: a.time_ns):
         e = tr_ident.get(a.tracker_id, -1)
         k = truth.kind_of.get(e, "none")
@@ -351,11 +354,15 @@ def log_figures(data: LogData, truth: Truth, sparams: Any) -> tuple[dict[str, An
             n2 += 1
             ok = a.decision in ("matched", "matched-incomplete") and founder.get(a.class_id) in prev
             rec2 += ok
+            if a.distances:
+                nearest2.append(min(a.distances))
             tables.setdefault("second", []).append({"entity": e, "kind": k, "decision": a.decision,
                                                     "class_id": a.class_id, "recognised": ok,
                                                     "distances": ", ".join(f"{d:.3f}" for d in a.distances)})
         prev.append(e)
     res["second_instances"], res["second_instances_recognised"] = n2, rec2
+    # how near the threshold the hardest second instance came: its distance to the nearest class
+    res["second_instances_nearest_distance_max"] = max(nearest2) if nearest2 else float("nan")
     rows = []
     for a in asg:
         e = tr_ident.get(a.tracker_id, -1)
@@ -600,6 +607,7 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
     s2, r2 = sum(per[n]["second_instances"] for n in every), sum(per[n]["second_instances_recognised"] for n in every)
     results["second_instances_total"], results["second_instances_recognised_total"] = int(s2), int(r2)
     results["second_instances_recognised_share"] = r2 / s2 if s2 else float("nan")
+    results["second_instances_nearest_distance_max"] = agg("second_instances_nearest_distance_max", max, every)
     sweep_rows: list[dict[str, Any]] = []
     if ev.sweep and first is not None and disc:
         sweep_rows = run_sweep(first, dparams, sparams, ev, work / logs[0][0], workers)
@@ -640,7 +648,8 @@ def write_report(sec_dir: Path, results: dict[str, Any], per: dict[str, dict[str
     keys = ["models", "models_complete", "pedestrian_models", "pedestrian_models_complete", "circled",
             "circled_complete", "moves", "moves_spanned", "moves_rebuilt", "trackers_with_model", "classified",
             "uncertain", "amorphous", "classes", "class_purity", "object_kinds_classified", "classes_per_kind",
-            "pedestrians_classified", "second_instances", "second_instances_recognised"]
+            "pedestrians_classified", "second_instances", "second_instances_recognised",
+            "second_instances_nearest_distance_max"]
     names = list(per)
     L += ["", "## Per log", "", "| figure | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for k in keys:

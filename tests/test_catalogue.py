@@ -145,7 +145,7 @@ def test_shapes_places_and_tags_parts(cat: dict[str, ObjectModel]) -> None:
     assert len(s.seg_a) == n_seg and len(s.circ_c) == n_circ
     assert set(s.seg_id.tolist()) == {7} and set(s.circ_id.tolist()) == {7}
     assert np.all(np.linalg.norm(s.circ_c - [1.0, 2.0], axis=1) <= m.radius)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="entity id must be >= 1, got 0"):
         m.shapes((0.0, 0.0, 0.0), entity_id=0)
 
 

@@ -37,21 +37,21 @@ def test_wide_laser():
 
 
 def test_parameter_validation():
-    with pytest.raises(ParameterError):
+    with pytest.raises(ParameterError, match=r"LaserParams\.range_max = -1\.0 is below its minimum"):
         LaserParams(range_max=-1.0)
-    with pytest.raises(ParameterError):
+    with pytest.raises(ParameterError, match=r"LaserParams\.range_min = 9\.0 m must be below range_max"):
         LaserParams(range_min=9.0)  # not below range_max
-    with pytest.raises(ParameterError):
+    with pytest.raises(ParameterError, match=r"LaserParams\.n_beams = 0 is below its minimum 1"):
         LaserParams(n_beams=0)
-    with pytest.raises(ParameterError):
+    with pytest.raises(ParameterError, match=r"LaserParams\.n_beams = 181\.0 must be an integer"):
         LaserParams(n_beams=181.0)  # type: ignore[arg-type]
-    with pytest.raises(ParameterError):
+    with pytest.raises(ParameterError, match=r"LaserParams\.noise_sigma = -0\.001 is below its minimum"):
         LaserParams(noise_sigma=-0.001)
-    with pytest.raises(ParameterError):
+    with pytest.raises(ParameterError, match=r"LaserParams\.angle_increment is 0"):
         LaserParams(angle_increment=0.0)
-    with pytest.raises(ParameterError):
+    with pytest.raises(ParameterError, match=r"LaserParams: 400 beams .* span more than 2π"):
         LaserParams(n_beams=400, angle_increment=math.pi / 180)  # more than a full turn
-    with pytest.raises(ParameterError):
+    with pytest.raises(ParameterError, match=r"LaserParams\.rate_hz is NaN"):
         LaserParams(rate_hz=float("nan"))
     assert from_dict(LaserParams, {"range_max": 10, "n_beams": 361}).range_max == 10.0
 
@@ -153,5 +153,5 @@ def test_hits_closer_than_range_min_read_range_min():
 
 def test_angles_are_read_only():
     laser = Laser(LaserParams())
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="read-only"):
         laser.angles[0] = 1.0

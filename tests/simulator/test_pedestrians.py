@@ -85,7 +85,7 @@ def test_pure_function_of_time():
 
 
 def test_speed_out_of_range_is_rejected():
-    with pytest.raises(ParameterError):
+    with pytest.raises(ParameterError, match=r"waypoint 0: speed 2\.0 m/s is outside \[0\.5, 1\.4\]"):
         Pedestrian([(0.0, 0.0, 2.0, 0.0), (1.0, 0.0, 1.0, 0.0)])
-    with pytest.raises(ParameterError):
+    with pytest.raises(ParameterError, match="at least two waypoints"):
         Pedestrian([(0.0, 0.0, 1.0, 0.0)])

@@ -209,7 +209,7 @@ def test_set_pose_and_remove_object():
     assert w.pose(3) == pytest.approx((10.0, -5.0, 1.0), abs=1e-9)
     w.remove_object(3)
     assert w.object_ids == [4]
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="entity id 4 is taken"):
         w.add_object(4, box_parts(), 5.0, 0.5, (0.0, 0.0, 0.0))
 
 

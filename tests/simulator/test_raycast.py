@@ -204,14 +204,35 @@ def test_empty_inputs(cull):
 
 
 def test_no_numpy_warnings(cull):
-    # collinear, through the origin, and a point segment; a circle around the origin, one ahead
-    scene = Shapes.concat([segs(((1.0, 0.0), (3.0, 0.0)), ((0.0, -1.0), (0.0, 1.0)),
-                                ((2.0, 2.0), (2.0, 2.0))),
-                           circles(((0.0, 0.0), 0.5), ((2.0, 0.0), 0.5))])
+    # collinear (1), through the origin (2), and a point segment (3); a circle around the origin (4),
+    # one ahead (5); the same scene without segment 2
+    collinear, through, point = ((1.0, 0.0), (3.0, 0.0)), ((0.0, -1.0), (0.0, 1.0)), ((2.0, 2.0), (2.0, 2.0))
+    circ = (((0.0, 0.0), 0.5), ((2.0, 0.0), 0.5))
+    scene = Shapes.concat([segs(collinear, through, point, ids=[1, 2, 3]), circles(*circ, ids=[4, 5])])
+    rest = Shapes.concat([segs(collinear, point, ids=[1, 3]), circles(*circ, ids=[4, 5])])
+    angles = np.linspace(-math.pi, math.pi, 361)              # 1° apart, angles[180] = 0
+    got = {}
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        cast((0.0, 0.0), np.linspace(-math.pi, math.pi, 361), scene, 8.0)
-        cast((0.0, 0.0), np.linspace(-math.pi, math.pi, 361), scene, np.inf)
+        for name, sc in (("scene", scene), ("rest", rest)):
+            for max_range in (8.0, np.inf):
+                got[name, max_range] = cast((0.0, 0.0), angles, sc, max_range)
+    for max_range in (8.0, np.inf):
+        # the origin lies on segment 2: every beam (none exactly along it) hits it at distance 0
+        d, i = got["scene", max_range]
+        assert (d == 0.0).all() and (i == 2).all()
+        # without it: only circle 5, within asin(0.5 / 2) = 14.5° of the x axis, 1.5 m ahead at 0°; the
+        # collinear segment is parallel, the point segment never hit, the circle around the origin ignored
+        d, i = got["rest", max_range]
+        assert np.flatnonzero(i == 5).tolist() == list(range(180 - 14, 180 + 15))
+        assert (i[i != 5] == -1).all() and np.isinf(d[i == -1]).all()
+        assert d[180] == pytest.approx(1.5) and np.all((d[i == 5] >= 1.5) & (d[i == 5] < 2.0))
+        for name in ("scene", "rest"):
+            rd, ri = reference_cast((0.0, 0.0), angles, scene if name == "scene" else rest, max_range)
+            d, i = got[name, max_range]
+            fin = np.isfinite(rd)
+            assert np.array_equal(i, ri) and np.array_equal(fin, np.isfinite(d))
+            assert np.allclose(d[fin], rd[fin], rtol=1e-9, atol=1e-12)
 
 
 @pytest.fixture(params=["auto", "always", "never"])

@@ -13,7 +13,7 @@ def test_defaults_and_bumper_geometry():
     verts = p.bumper_part().verts
     assert verts[:, 0].min() == pytest.approx(0.20) and verts[:, 0].max() == pytest.approx(0.24)
     assert verts[:, 1].min() == pytest.approx(-0.15) and verts[:, 1].max() == pytest.approx(0.15)
-    with pytest.raises(ParameterError):
+    with pytest.raises(ParameterError, match=r"RobotParams\.radius = -1\.0 is below its minimum"):
         RobotParams(radius=-1.0)
 
 

@@ -13,7 +13,8 @@ import pytest
 from stages.discovery_params import DiscoveryParams
 from stages.errors import OutputError, ParameterError
 from stages.evaluate import SECTIONS, run_section
-from stages.evaluate_classes import (CLASSIFY_ONLY, TRACK_SWEEP, ClassesEvalParams, sweep_items, target_status)
+from stages.evaluate_classes import (CLASSIFY_ONLY, TARGETS, TRACK_SWEEP, ClassesEvalParams, sweep_items,
+                                     target_status)
 from stages.perceive_shapes import ShapeParams
 
 TINY = """
@@ -93,14 +94,21 @@ def test_classes_section_on_two_circled_bins(tiny_log: Path, tmp_path: Path):
     assert r["pedestrian_models_complete"] == 0 and r["pedestrians_classified"] == 0
     assert r["moves"] == 0 and r["moves_spanned"] == 0
     # one kind: every class is pure; bin-b is a second instance, recognised when within δ_C
+    # (purity < 1 on two kinds: test_class_purity_and_classes_per_kind_on_two_kinds_in_one_class)
     assert r["class_purity"] == 1.0 and r["object_kinds_classified"] == 1
+    assert r["classified"] == 2 and r["trackers_with_model"] == 2 and r["uncertain"] == r["amorphous"] == 0
     assert r["second_instances"] == 1 and r["classes"] == 1 + (1 - r["second_instances_recognised"])
-    assert r["classes_per_kind"] == r["classes"]
+    # ... and its distance to the nearest class is reported, below δ_C exactly when it was recognised
+    near = r["second_instances_nearest_distance_max"]
+    assert 0 < near < 2 and (near < ShapeParams().delta_C) == bool(r["second_instances_recognised"]), near
+    # the recycle-bins fall into one class when bin-b was recognised, two when it founded its own
+    assert r["classes_per_kind"] == 2 - r["second_instances_recognised"]
     # the sweep: δ_T re-tracks, δ_C only re-classifies; 0.8× and 1.2× each
     assert r["sweep_runs"] == 4 and r["sweep_errors"] == 0
+    sweep_target = next(th for fig, op, th, _ in TARGETS if fig == "sweep_purity_min")    # ≥ 0.8
     for name in ("delta_C", "delta_T"):
         for f in ("0.8", "1.2"):
-            assert 0.0 <= r[f"sweep.{name}.{f}.class_purity"] <= 1.0
+            assert r[f"sweep.{name}.{f}.class_purity"] >= sweep_target, (name, f)
     assert r["sweep_purity_min"] == min(r[k] for k in r if k.startswith("sweep.") and k.endswith("class_purity"))
     # the flat results and the report
     sec = tmp_path / "classes"
@@ -128,6 +136,43 @@ def test_classes_section_on_two_circled_bins(tiny_log: Path, tmp_path: Path):
     assert rd.info.topics() == {"/opal/scene": "foxglove.SceneUpdate"}
     with pytest.raises(OutputError, match="already exists"):
         run_section("classes", tiny_log, tmp_path, ev=ev)
+
+
+def test_class_purity_and_classes_per_kind_on_two_kinds_in_one_class():
+    """log_figures on hand-built trackers and classes (no simulation): class 0 holds two recycle-bins
+    (entities 1, 2) and a dell-box (3); class 1 another dell-box (4), which founded it. Purity =
+    Σ_c max_k n_ck / Σ_c n_c = (2 + 1) / 4; the recycle-bins fall into one class, the dell-boxes
+    into two: classes_per_kind = (1 + 2) / 2."""
+    import numpy as np
+    import pyarrow as pa
+
+    from stages.classify import Assignment, ClassifyResult, ShapeClass, ShapeImage
+    from stages.evaluate import GroundTruth
+    from stages.evaluate_classes import LogData, Truth, log_figures
+
+    kinds = {1: "recycle-bin", 2: "recycle-bin", 3: "dell-box", 4: "dell-box"}
+    # tracker 10 + e on snapshot 100 + e of entity e
+    tracks = pa.table({"tracker_id": pa.array([10 + e for e in kinds], pa.int64()),
+                       "snapshot_id": pa.array([100 + e for e in kinds], pa.int64())})
+    truth = Truth(snap_identity={100 + e: e for e in kinds}, visible=np.zeros((1, 5), bool),
+                  kind_of={0: "background", -1: "none", **kinds}, moves={})
+    image = lambda e: ShapeImage(e, 10 + e, True, 8, e * 10**9, ())  # noqa: E731
+    classes = [ShapeClass(0, image(1), n_members=3), ShapeClass(1, image(4))]
+    asg = [Assignment(11, 1, 0, "new-class", True, 1 * 10**9, "d_C"),
+           Assignment(12, 2, 0, "matched", True, 2 * 10**9, "d_C", (0,), (0.1,)),
+           Assignment(13, 3, 0, "matched", True, 3 * 10**9, "d_C", (0,), (0.2,)),
+           Assignment(14, 4, 1, "new-class", True, 4 * 10**9, "d_C", (0,), (0.5,))]
+    scans = pa.table({"time_ns": pa.array([0], pa.int64()), "true_pose_x": [0.0], "true_pose_y": [0.0],
+                      "pose_x": [0.0], "pose_y": [0.0]})
+    data = LogData(Path("."), Path("hand.mcap"), scans, pa.table({}), GroundTruth(), tracks=tracks, models=[],
+                   classes=ClassifyResult(classes, asg))
+    res, tables = log_figures(data, truth, ShapeParams())
+    assert res["classified"] == 4 and res["classes"] == 2
+    assert res["class_purity"] == pytest.approx(3 / 4)
+    assert res["object_kinds_classified"] == 2 and res["classes_per_kind"] == pytest.approx(1.5)
+    # bin 2 is a recognised second instance; dell-box 4 one that founded its own class
+    assert res["second_instances"] == 2 and res["second_instances_recognised"] == 1
+    assert [row["kind"] for row in tables["assignments"]] == ["recycle-bin", "recycle-bin", "dell-box", "dell-box"]
 
 
 def test_sweep_runs_in_processes_give_the_same_rows(tiny_log: Path, tmp_path: Path):

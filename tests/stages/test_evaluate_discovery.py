@@ -127,6 +127,24 @@ def test_figures_on_hand_built_tables():
     assert tl["entities"] == [1, 2] and tl["t_s"][0] == 0.0 and tl["visible"][:, 1:].all()
     assert sorted(zip(tl["tr_scan"].tolist(), tl["tr_ident"].tolist(), tl["tr_id"].tolist()))[:4] == \
         [(0, 1, 1), (0, 2, 2), (1, 1, 1), (1, 2, 2)]
+    # the same scans, but snapshot A of scan 5 covers only beams 0-1 of entity 1's four, and scan 4
+    # has no tracker row for entity 1 (its snapshot is there, untracked). Completeness = the snapshot's
+    # beams on its identity / the entity's beams in that scan: eleven snapshots at 1, A5 at 2/4, so
+    # the mean is (11 + 0.5) / 12. Purity: A5 is still pure, the mean unchanged. Entity 1 is visible
+    # and unmerged in 6 scans, tracked in 5: its tracked share, the only object's, is 5/6. CLEAR MOT:
+    # one more miss (scan 4), so MOTA = 1 - (1 miss + 1 switch) / 12.
+    rows2 = [(s, [0, 1] if (s == 5 and b == [0, 1, 2, 3]) else b, x, y) for s, b, x, y in rows]
+    tr2 = [r for r in tr if r != (1, 8, 4)]
+    assert len(tr2) == len(tr) - 1
+    res2, tables2 = discovery_figures(DiscoveryInputs(scan_table(labels, ranges=5.0), snap_table(rows2),
+                                                      track_table(tr2), relation_table([]), gt, dyn))
+    assert res2["snapshot_completeness_mean"] == pytest.approx((11 + 2 / 4) / 12)
+    assert res2["snapshot_purity_mean"] == pytest.approx((1.0 + 0.75) / 2)
+    assert res2["object_tracked_share_min"] == pytest.approx(5 / 6)
+    assert res2["object_tracked_share_mean"] == pytest.approx(5 / 6)
+    assert tables2["objects"][0]["visible_unmerged_scans"] == 6
+    assert tables2["objects"][0]["tracked_share"] == pytest.approx(5 / 6)
+    assert res2["misses"] == 1 and res2["id_switches"] == 1 and res2["mota"] == pytest.approx(1 - 2 / 12)
 
 
 def test_identity_timeline_draws_who_tracked_whom(tmp_path: Path):
@@ -295,7 +313,10 @@ def test_end_to_end_discovery(log90: Path, tmp_path: Path):
     # the one real merge of two pedestrians (about 65 s) and the split after it are relations
     assert res["merges_true"] == 1 and res["merges_true_found"] == 1
     assert res["splits_true"] == 1 and res["splits_true_found"] == 1
-    assert 0.0 <= res["false_dynamic_rate"] <= 1.0 and 0.0 < res["motp_m"] < 0.5
+    # the background model: about 2e-5 of the static readings labelled dynamic on this log (the
+    # target is ≤ 1 %), and nearly every reading of an entity (0.999) labelled dynamic
+    assert res["false_dynamic_rate"] < 0.002 and res["entity_dynamic_rate"] >= 0.95
+    assert 0.0 < res["motp_m"] < 0.5
     report = (sec / "report.md").read_text()
     assert "| every real merge found as a merge relation | 1.0000 | yes |" in report
     assert "Per placed object" in report and "recycle-bin" in report
@@ -304,7 +325,9 @@ def test_end_to_end_discovery(log90: Path, tmp_path: Path):
     assert res["timeline_entities"] == res["gt_entities"] and res["timeline_trackers"] >= res["gt_entities"]
     assert 0 <= res["fig_4_1_scan"] < res["scans"] and res["fig_4_6_to_s"] - res["fig_4_6_from_s"] == 10
     assert res["fig_4_6_trackers"] >= 1
-    assert "merges_true" in r.output or "merge" in r.output
+    lines = r.output.splitlines()
+    assert "  ok   every real merge found as a merge relation: 1.0000" in lines, r.output
+    assert "  ok   every real split found as a split relation: 1.0000" in lines, r.output
     # the folder mode reads the artifacts (and finds the log from the scan table's metadata)
     res2 = run_section("discovery", work, tmp_path / "again")
     assert res2["mota"] == pytest.approx(res["mota"]) and res2["merges_true_found"] == 1

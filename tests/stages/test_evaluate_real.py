@@ -170,6 +170,16 @@ def test_positive1_part(tmp_path: Path) -> None:
     assert res["positive1_recall"] >= 0.9
     assert res["positive1_hindsight_recall"] >= 0.9
     assert res["positive1_first_hit_scan"] == res["positive1_annotated_first_scan"] == 2
+    # measured with the fixed-laser profile: 0.71 false tracked snapshots per scan, 6 trackers on the
+    # person, recall 0.93 with the thesis's values and 0.94 at the mean of all legs, 7 misses, every one
+    # with no dynamic reading of the legs
+    assert res["positive1_false_tracked_per_scan"] < 1.0
+    assert 1 <= res["positive1_person_trackers"] <= 10
+    assert res["positive1_thesis_recall"] >= 0.85
+    assert res["positive1_recall_legs_mean"] >= 0.88
+    misses = round(res["positive1_annotated_people"] * (1 - res["positive1_recall"]))
+    causes = sum(res[f"positive1_misses_{c}"] for c in ("no_readings", "not_dynamic", "snapshot_off", "not_tracked"))
+    assert causes == misses <= 15 and res["positive1_misses_not_dynamic"] <= 15
     out = json.loads((tmp_path / "real" / "results.json").read_text())
     assert out["positive1_recall"] == pytest.approx(res["positive1_recall"])
     assert (tmp_path / "real" / "report.md").read_text().startswith("# Discovery on real logs")

@@ -24,7 +24,9 @@ def test_tasks_section_writes_tables_and_mcap(tmp_path):
     assert flat["face_successes_closed"] == 1 and flat["face_failures_closed"] == 0   # counts, not text
     assert {k for k, v in flat.items() if not isinstance(v, (int, float))} <= {"scenario", "actions"}
     assert (sec / "face_closed_0.mcap").stat().st_size > 1000
-    with pytest.raises(Exception, match="exists"):
+    from stages.errors import OutputError
+
+    with pytest.raises(OutputError, match=r"tasks/results\.json: already exists \(use --force to overwrite\)"):
         et.evaluate_tasks(tmp_path, runs=1, laws=("closed",), tasks=("face",), workers=1)
 
 
@@ -42,9 +44,21 @@ def test_bad_goals_are_recorded_as_failures_with_their_reason(monkeypatch):
 
 def test_force_rewrites_the_report_and_the_run_logs(tmp_path):
     et.evaluate_tasks(tmp_path, runs=1, laws=("constant",), tasks=("face",), workers=1)
+    sec = tmp_path / "tasks"
+    first = {n: (sec / n).read_bytes() for n in ("report.md", "results.json", "face_constant_0.mcap")}
+    # stale files in their place: --force must write every one anew
+    (sec / "report.md").write_text("stale")
+    (sec / "results.json").write_text("{}")
+    (sec / "face_constant_0.mcap").write_bytes(b"stale")
     res = et.evaluate_tasks(tmp_path, runs=1, laws=("constant",), tasks=("face",), workers=1, force=True)
     assert res["face_successes_constant"] == 1
-    assert (tmp_path / "tasks" / "face_constant_0.mcap").stat().st_size > 1000
+    assert (sec / "report.md").read_text().startswith("# Tasks evaluation") and "| face | constant |" in \
+        (sec / "report.md").read_text()
+    assert json.loads((sec / "results.json").read_text())["face_successes_constant"] == 1
+    mcap = (sec / "face_constant_0.mcap").read_bytes()
+    assert mcap[:8] == b"\x89MCAP0\r\n" and len(mcap) > 1000
+    # the run is deterministic: the rewritten log is the first one, byte for byte
+    assert mcap == first["face_constant_0.mcap"]
 
 
 def test_runs_turn_the_object_through_a_half_turn(tmp_path, monkeypatch):

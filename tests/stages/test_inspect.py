@@ -175,13 +175,26 @@ def test_metadata_that_is_not_json_or_not_utf8_is_shown_not_dropped(tmp_path: Pa
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    t = pa.table({"x": [1]})
+    from stages.artifacts import declared_schema
+
+    schema = declared_schema("tracks")
+    good = pa.table({n: pa.array([1], pa.int64()) for n in schema.names}, schema=schema)
     for name, raw, shown in (("bin", b"\xff\xfe", '"\ufffd\ufffd"'), ("nj", b"{not json", '"{not json"')):
         f = tmp_path / f"{name}.parquet"
-        pq.write_table(t.replace_schema_metadata({b"opal:artifact": b'"tracks"', b"opal:params": raw}), f)
+        pq.write_table(good.replace_schema_metadata({b"opal:artifact": b'"tracks"', b"opal:params": raw}), f)
         r = runner.invoke(app, ["inspect", str(f)])
-        assert r.exit_code in (0, 2) and "Traceback" not in r.output, r.output   # 2: the schema differs
-        assert f"  params = {shown} (not a JSON object)" in r.output, r.output
+        assert r.exit_code == 0 and "Traceback" not in r.output, r.output   # the declared schema: exit 0
+        lines = r.output.splitlines()
+        assert lines[0].endswith("schema as declared") and f"  params = {shown} (not a JSON object)" in lines, r.output
+        # a table whose columns differ from the declared schema: the text still shown, then exit 2, saying why
+        f = tmp_path / f"{name}_x.parquet"
+        pq.write_table(pa.table({"x": [1]}).replace_schema_metadata({b"opal:artifact": b'"tracks"',
+                                                                     b"opal:params": raw}), f)
+        r = runner.invoke(app, ["inspect", str(f)])
+        lines = r.output.splitlines()
+        assert r.exit_code == 2 and "Traceback" not in r.output, r.output
+        assert f"  params = {shown} (not a JSON object)" in lines, r.output
+        assert lines[-1] == f"opal: error: {f}: columns differ from the declared tracks schema", r.output
 
 
 def test_metadata_or_a_document_nested_too_deeply_is_no_traceback(tmp_path: Path) -> None:

@@ -108,14 +108,24 @@ def test_evaluate_actions_section_on_one_log(short_log: Path, tmp_path: Path) ->
     assert "Table 6.3" in report and "Is the greedy search (§6.4) the limit?" in report
     for png in ("fig_6_2_thresholds.png", "table_6_3_seeds.png"):
         assert f"]({png})" in report and (out / "actions" / png).read_bytes()[:4] == b"\x89PNG"
-    for n in ("I", "II", "III", "IV", "V"):
-        assert res[f"u_action_{n}_adequate_rate"] == res[f"action_{n}_adequate_rate"]
+    # what this seeded (deterministic) log gives: with U, I-III learned and adequate; IV learned but
+    # not adequate; V not learned
+    learned = {n: res[f"action_{n}_learned_rate"] for n in ("I", "II", "III", "IV", "V")}
+    adequate = {n: res[f"u_action_{n}_adequate_rate"] for n in ("I", "II", "III", "IV", "V")}
+    assert learned == {"I": 1.0, "II": 1.0, "III": 1.0, "IV": 1.0, "V": 0.0}, learned
+    assert adequate == {"I": 1.0, "II": 1.0, "III": 1.0, "IV": 0.0, "V": 0.0}, adequate
+    assert all(res[f"action_{n}_adequate_rate"] == adequate[n] for n in adequate)
+    lines = r.output.splitlines()
+    for n in ("I", "II", "III"):
+        assert f"  ok   action {n} learned and adequate with U on ≥ 4 of 5 seeds: 1.0000" in lines, r.output
+    assert "  FAIL action IV learned and adequate with U on ≥ 4 of 5 seeds: 0.0000" in lines, r.output
     assert "first local minimum above zero as such" in report
-    assert 0 <= res["literal_minimum_adequate_u_seed1"] <= 5
-    assert res["literal_minimum_u_adequate_count"] == res["literal_minimum_adequate_u_seed1"]     # one log
-    assert res["u_adequate_count"] == sum(res[f"u_action_{n}_adequate_rate"] for n in ("I", "II", "III", "IV", "V"))
-    for k in ("iv_family_optimum_adequate_seeds", "v_family_optimum_adequate_seeds"):
-        assert res[k] in (0, 1)
+    assert res["u_adequate_count"] == 3 and res["actions_adequate_u_seed1"] == 3
+    # accuracy as the utility finds fewer adequate actions (I is lost), U at least as many as any other
+    assert res["accuracy_adequate_count"] == 2 and res["accuracy_action_I_adequate_rate"] == 0.0
+    assert res["u_at_least_as_adequate"] is True
+    assert res["literal_minimum_adequate_u_seed1"] == 3 and res["literal_minimum_u_adequate_count"] == 3
+    assert res["iv_family_optimum_adequate_seeds"] == 0 and res["v_family_optimum_adequate_seeds"] == 0
     # IV is learned on this log; U's optimum over its family is at least the learned rule's, but for the
     # grid (the learned bounds lie at observed values, the family's on a 1 cm × 2.5° grid)
     assert res["iv_family_optimum_u_seed1"] >= res["iv_family_learned_u_seed1"] - 0.02

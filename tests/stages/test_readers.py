@@ -579,8 +579,9 @@ def test_pose_specs():
     assert parse_pose_spec("tf:/map").frame == "map" and parse_pose_spec("tf").frame == ""
     assert parse_pose_spec("static:1,-2,0.5").pose == (1.0, -2.0, 0.5)
     assert parse_pose_spec("/amcl_pose").topic == "/amcl_pose"
-    for bad in ("static:1,2", "static:a,b,c", "static:1,2,nan", "two words"):
-        with pytest.raises(ParameterError):
+    for bad, why in (("static:1,2", "static:x,y,theta"), ("static:a,b,c", "static:x,y,theta"),
+                     ("static:1,2,nan", "static:x,y,theta"), ("two words", "tf:FRAME, a topic name")):
+        with pytest.raises(ParameterError, match=rf"IngestParams\.pose = '{bad}': expected {why}"):
             IngestParams(pose=bad)
 
 

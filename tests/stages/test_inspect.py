@@ -207,7 +207,10 @@ def test_metadata_or_a_document_nested_too_deeply_is_no_traceback(tmp_path: Path
         pq.write_table(t.replace_schema_metadata({b"opal:artifact": b'"tracks"', b"opal:params": raw}), f)
         for args in (["inspect", str(f)], ["inspect", "--json", str(f)]):
             r = runner.invoke(app, args)
-            assert r.exit_code in (0, 2) and "Traceback" not in r.output and "params" in r.output, (name, r.output)
+            assert "Traceback" not in r.output and "params" in r.output, (name, r.output)
+            # the params are shown, and the table (one column x) still judged against the declared schema
+            assert r.exit_code == 2 and r.output.endswith(f"opal: error: {f}: columns differ from the declared "
+                                                          "tracks schema\n"), (name, r.output[-300:])
     deep = tmp_path / "deep.json"
     deep.write_text('{"format": "opal.actions/1", "x": ' + "[" * 5000 + "]" * 5000 + "}")
     r = runner.invoke(app, ["inspect", str(deep)])

@@ -417,12 +417,29 @@ def describe_json(p: Path) -> dict[str, Any]:
     except OSError as err:
         raise InputError(f"{p}: cannot read ({err.strerror or err})") from err
     fmt = doc.get("format") if isinstance(doc, dict) else None
+    if fmt is None and p.name == "results.json" and isinstance(doc, dict) \
+            and not any(isinstance(v, (dict, list)) for v in doc.values()):
+        return _describe_results(p, doc)
     if not (isinstance(fmt, str) and fmt.startswith("opal.")):
         raise InputError(f"{p}: not an opal document (no \"format\": \"opal.…\" tag)")
     return {"path": str(p), "kind": "document", "artifact": fmt, "opal_version": doc.get("opal_version"),
             "bytes": p.stat().st_size,
             "params": doc.get("params", {}), "source": doc.get("source", {}),
             "items": {k: len(v) for k, v in doc.items() if isinstance(v, list)}}
+
+
+def _describe_results(p: Path, doc: dict[str, Any]) -> dict[str, Any]:
+    """:func:`describe` of an evaluation's flat ``results.json`` (figure name → value): how many
+    figures are numbers, booleans (verdicts), null (not measured) and text; the text ones
+    (parameters, seed lists, rule names) as its ``params``."""
+    kinds = {"numbers": 0, "booleans": 0, "null": 0, "text": 0}
+    for v in doc.values():
+        kinds["booleans" if isinstance(v, bool) else "numbers" if isinstance(v, (int, float))
+              else "null" if v is None else "text"] += 1
+    return {"path": str(p), "kind": "document", "artifact": "evaluation figures (results.json)",
+            "opal_version": None, "bytes": p.stat().st_size,
+            "params": {k: v for k, v in sorted(doc.items()) if isinstance(v, str)}, "source": {},
+            "items": kinds}
 
 
 def _flat(value: Any, prefix: str, depth: int = 0) -> list[tuple[str, Any]]:

@@ -20,8 +20,8 @@ from .readers.info import log_info
 
 
 def inspect_path(path: str | Path) -> dict[str, Any]:
-    """The record of one file or rosbag2 folder: an artifact (``.parquet``), an opal JSON document
-    (``.json``) or a log (anything else ingest reads)."""
+    """The record of one file or rosbag2 folder: an artifact (``.parquet``), an opal JSON document or
+    an evaluation's ``results.json`` (``.json``), or a log (anything else ingest reads)."""
     p = Path(path)
     if p.suffix in (".parquet", ".json") and p.is_file():
         return describe(p)
@@ -33,7 +33,7 @@ def inspect_path(path: str | Path) -> dict[str, Any]:
 def inspect_all(paths: Iterable[str | Path]) -> list[dict[str, Any]]:
     """:func:`inspect_path` of each path. A folder that is not a rosbag2 bag stands for what it holds,
     sub-folders too (an ``opal run`` output: the fleet's tables, then each log's folder): its Parquet
-    files, opal JSON documents (other JSON, such as ``results.json``, is passed over), logs (the files
+    files, opal JSON documents and evaluations' ``results.json`` (other JSON is passed over), logs (the files
     ``opal run`` takes for logs in a folder) and rosbag2 bags, files before sub-folders, each sorted by
     name; hidden folders (``.opal``, the stage manifests) are passed over. A folder holding none of them
     is an :class:`InputError`."""

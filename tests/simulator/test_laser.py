@@ -155,3 +155,18 @@ def test_angles_are_read_only():
     laser = Laser(LaserParams())
     with pytest.raises(ValueError, match="read-only"):
         laser.angles[0] = 1.0
+
+
+def test_a_hit_that_noise_carries_beyond_range_max_is_no_return():
+    """No return is judged on the measured (noisy) range, not the true distance: a wall 1 cm inside
+    range_max with 5 cm of noise reads +inf wherever true + σ·n exceeds range_max (the noise stream
+    is one normal per beam, so n is the generator's first 181 normals)."""
+    p = LaserParams(noise_sigma=0.05, quantum=0.0)
+    ranges, labels, true_dist = Laser(p).scan((0.0, 0.0, 0.0), wall_at(7.99), np.random.default_rng(5))
+    n = np.random.default_rng(5).normal(size=p.n_beams)
+    seen = np.isfinite(true_dist)                                      # within 8 m: the beams near ahead
+    beyond = seen & (true_dist + p.noise_sigma * n > p.range_max)
+    assert beyond.any() and (seen & ~beyond).any()
+    assert np.isinf(ranges[beyond]).all() and (labels[beyond] == -1).all()
+    assert np.isfinite(ranges[seen & ~beyond]).all()
+    assert np.isinf(ranges[~seen]).all()

@@ -263,3 +263,14 @@ def test_babbling_commands_must_be_pairs(tmp_path: Path, commands: str):
     p = _babbling_with(tmp_path, commands)
     with pytest.raises(InputError, match=r"babbling_commands.toml: babbling commands must be a non-empty list"):
         load_scenario(str(p), seed=1)
+
+
+def test_a_closed_wall_joins_its_last_point_to_its_first(tmp_path: Path):
+    p = tmp_path / "room.toml"
+    room = '[[wall]]\npoints = [[0, 0], [4, 0], [4, 3], [0, 3]]\n'
+    step = '[[step]]\ntype = "wait"\nduration = 1.0\n'
+    p.write_text(room + "closed = true\n" + step)
+    segs = [w.verts.tolist() for w in load_scenario(str(p)).walls]
+    assert segs == [[[0, 0], [4, 0]], [[4, 0], [4, 3]], [[4, 3], [0, 3]], [[0, 3], [0, 0]]]
+    p.write_text(room + step)                                          # open: three segments
+    assert len(load_scenario(str(p)).walls) == 3

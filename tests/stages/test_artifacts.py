@@ -84,10 +84,12 @@ def test_a_folder_lists_its_artifacts_and_opal_documents(tmp_path: Path):
     (tmp_path / "actions.json").write_text(json.dumps(
         {"format": "opal.actions/1", "opal_version": "0.1.0", "params": {"min_gain": 0.01}, "source": {},
          "actions": [{}, {}]}))
-    (tmp_path / "results.json").write_text(json.dumps({"mota": 0.9}))
+    (tmp_path / "results.json").write_text(json.dumps({"mota": 0.9}))     # an evaluation's figures
+    (tmp_path / "other.json").write_text(json.dumps({"mota": 0.9}))       # neither: passed over
     (tmp_path / "notes.txt").write_text("not an artifact")
     got = inspect_all([tmp_path])
-    assert [Path(d["path"]).name for d in got] == ["actions.json", "tracks.parquet"]
+    assert [Path(d["path"]).name for d in got] == ["actions.json", "results.json", "tracks.parquet"]
+    assert got[1]["artifact"] == "evaluation figures (results.json)" and got[1]["items"]["numbers"] == 1
     assert got[0]["artifact"] == "opal.actions/1" and got[0]["items"] == {"actions": 2}
     assert render_description(got[0], details=False).endswith("; actions: 2")
 
@@ -132,3 +134,20 @@ def test_new_files_removed_on_failure_touches_only_the_paths_it_owns(tmp_path) -
     with new_files_removed_on_failure(owned):        # success: everything stays
         (tmp_path / "log.mcap").write_text("new")
     assert (tmp_path / "log.mcap").read_text() == "new"
+
+
+def test_atomic_path_replaces_only_on_success_and_leaves_no_temporary(tmp_path: Path) -> None:
+    from stages.artifacts import atomic_path
+
+    dest = tmp_path / "out.bin"
+    dest.write_bytes(b"old")
+    with pytest.raises(RuntimeError):
+        with atomic_path(dest) as tmp:
+            assert tmp.parent == tmp_path and tmp != dest
+            tmp.write_bytes(b"half")
+            raise RuntimeError("the writer failed")
+    assert dest.read_bytes() == b"old" and sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]
+    with atomic_path(dest) as tmp:
+        tmp.write_bytes(b"new")
+        assert dest.read_bytes() == b"old"                             # not in place until the block ends
+    assert dest.read_bytes() == b"new" and sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]

@@ -112,6 +112,32 @@ def test_a_cell_turns_transient_after_beams_pass_through_it():
     assert m.label_cells(np.array([c, c]), np.array([3, 4])).tolist() == [STATIC, DYNAMIC]
 
 
+def test_a_cell_at_exactly_the_threshold_is_not_yet_unoccupied():
+    """Unoccupied means L < logit(p_free) strictly: with l_free = −0.462, three free updates give
+    L = −1.386, just above logit(0.2) = −1.38629 (and exactly the quantised threshold, −1386 units);
+    only the fourth, −1.848, makes the cell unoccupied."""
+    p = DiscoveryParams(rim=False, l_free=-0.462)
+    q = _Quantised.of(p)
+    assert 3 * q.l_free == q.thr and 3 * p.l_free > logit(p.p_free)
+    m = BackgroundModel(SPEC, p)
+    c = cell(1.05, 0.05)
+    m.update(batch([wall_ranges()] * 3))
+    assert m.grid.log_odds[c] == q.thr and m.grid.free_since[c] == NEVER
+    m.update(batch([wall_ranges()], first=3))
+    assert m.grid.free_since[c] == 3
+
+
+def test_a_range_equal_to_range_max_is_a_hit():
+    """A beam reading exactly range_max is a return (REP 117: a range in [range_min, range_max] is
+    valid); one a hair beyond is no return, its far point at range_max."""
+    rmax = 3.0
+    r = np.array([[1.0, rmax, np.nextafter(rmax, np.inf), np.inf]])
+    b = scan_batch_from_arrays([POSE], r, 0.0, math.radians(1), rmax)
+    assert b.hit.tolist() == [True, True, False, False]
+    ang = np.radians(np.arange(4))
+    assert np.allclose(b.x, POSE[0] + np.array([1.0, rmax, rmax, rmax]) * np.cos(ang))
+
+
 @pytest.mark.parametrize("rim, width, in_front, two_in_front", [
     (False, 1, TRANSIENT, TRANSIENT),
     (True, 1, RIM, TRANSIENT),

@@ -219,3 +219,46 @@ def test_object_cut_by_the_edge_of_the_view_is_localised_from_the_last_fix(bmap,
         assert lo.fresh and err < 0.03, err
     else:
         assert not lo.fresh and np.allclose(z["location"], fixed) and err > 0.05
+
+
+def test_percepts_of_a_flat_face_ahead():
+    """An object face 1 m ahead seen by beams 85..95 (of 181, 1° apart, beam 90 ahead) in an empty
+    map: distance = the least range (1 m, beam 90), angle = the mean beam index (90), location =
+    the readings' centroid moved object_depth farther from the laser."""
+    import numpy as np
+
+    from stages.execute import BeliefMap, percepts_from_scan
+
+    bmap = BeliefMap(0.05, -5.0, -5.0, np.zeros((200, 200), bool), np.ones((200, 200), bool))
+    angles = np.radians(np.arange(181) - 90.0)
+    ranges = np.full(181, np.inf)
+    face = np.arange(85, 96)
+    ranges[face] = 1.0 / np.cos(angles[face])
+    p = ExecParams()
+    z = percepts_from_scan(ranges, angles, (0.0, 0.0, 0.0), (-0.1, 0.0, 0.0), bmap, None, p)
+    assert z["distance"] == pytest.approx(1.0) and z["angle"] == pytest.approx(90.0)
+    assert z["support"].tolist() == face.tolist()
+    # every reading lies on x = 1, symmetric about y = 0: the centroid is (1, 0)
+    assert z["location"] == pytest.approx([1.0 + p.object_depth, 0.0], abs=1e-12)
+
+
+def test_finishing_keeps_turning_until_the_scaled_command_dies_out():
+    """Once |angle − 90| < 10 holds at 84°, the face action still turns (eq. 6.11 scales its 0.4 rad/s
+    by the 6° left of its 12° effect: −0.2 rad/s) although v = 0; at 90° its command is zero: stop."""
+    import numpy as np
+
+    from stages.execute import _finishing
+    from stages.plan import PlanStep, thesis_actions
+
+    goal = parse_goal("abs(angle-90)<10")
+    face = thesis_actions()[0]
+    assert (face.filter, face.behaviour, face.control, face.epsilon) == ("angle", "inc", (0.0, -0.4), 12.0)
+    step = PlanStep(face, goal.terms[0], 90.0)
+    change = {"angle": 0.0, "distance": 0.0, "location": np.zeros(2)}
+    p = ExecParams(law="constant")
+    z = {"distance": 1.5, "angle": 84.0, "location": np.array([1.5, 0.0])}
+    assert _finishing(step, goal, z, z, change, p, (0.0, 0.0, 0.0)) == pytest.approx((0.0, -0.2))
+    z["angle"] = 90.0
+    assert _finishing(step, goal, z, z, change, p, (0.0, 0.0, 0.0)) is None
+    other = PlanStep(face, parse_goal("abs(angle-90)<10").terms[0], 90.0)    # a term not of this goal
+    assert _finishing(other, goal, z, z, change, p, (0.0, 0.0, 0.0)) is None

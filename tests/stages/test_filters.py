@@ -38,6 +38,24 @@ def test_base_pose_removes_the_mount() -> None:
     assert np.allclose(base_pose(laser, None), laser)
 
 
+def test_base_pose_inverts_a_mount_with_a_side_offset_and_a_turn() -> None:
+    # a laser 0.1 m ahead, 0.05 m left, turned 30° on a base at (1, 2, 0.3): laser = base ∘ mount
+    mx, my, mt = 0.1, 0.05, math.pi / 6
+    bases = np.array([[1.0, 2.0, 0.3], [-0.5, 0.25, 3.0]])
+    c, s = np.cos(bases[:, 2]), np.sin(bases[:, 2])
+    laser = np.column_stack([bases[:, 0] + c * mx - s * my, bases[:, 1] + s * mx + c * my, bases[:, 2] + mt])
+    got = base_pose(laser, (mx, my, mt))
+    assert np.allclose(got[:, :2], bases[:, :2])
+    assert np.allclose(np.cos(got[:, 2] - bases[:, 2]), 1.0)        # the heading, up to wrapping
+
+
+def test_commands_at_takes_the_last_command_at_or_before_each_time() -> None:
+    cmds = Commands(np.array([10, 20], dtype=np.int64), np.array([0.1, 0.2]), np.array([0.3, -0.4]))
+    v, w = cmds.at(np.array([5, 10, 15, 20, 25], dtype=np.int64))
+    assert math.isnan(v[0]) and math.isnan(w[0])                    # before the first command
+    assert v[1:].tolist() == [0.1, 0.1, 0.2, 0.2] and w[1:].tolist() == [0.3, 0.3, -0.4, -0.4]
+
+
 def test_axis_theta_doubles_the_principal_axis() -> None:
     x = np.linspace(-1, 1, 5)
     assert axis_theta(x, 0 * x) == pytest.approx(0.0)

@@ -234,6 +234,9 @@ def test_greedy_search_recovers_the_planted_rule_and_ignores_irrelevant_variable
     assert 0.06 < a.epsilon < 0.19 and a.threshold_rule == "minimum"
     assert a.utility > 0.75 and a.precision > 0.8 and a.repeatability > 0.8
     assert all(s2.utility > s1.utility for s1, s2 in zip(a.trace, a.trace[1:]))
+    # the search's running utility is that of the rule it returns (its repeatability counted with z_{t+1}
+    # in every constraint found so far)
+    assert a.trace[-1].utility == pytest.approx(a.utility, abs=1e-12)
     assert check_adequacy(a, THESIS_ADEQUACY[("distance", "dec")]).adequate
 
 
@@ -280,6 +283,27 @@ def test_a_constraint_that_removes_one_example_is_no_significant_improvement():
     assert np.isclose(removal_p_value(20, 18, 1, 0), 2 / 20)
     assert np.isclose(removal_p_value(20, 18, 2, 0), 1 / 190)
     assert removal_p_value(20, 18, 0, 0) == 1.0
+
+
+def test_the_significance_level_is_shared_among_the_rounds_candidates():
+    # Bonferroni: 4 variables (distance, robot_theta, v, omega) × 2 operators share the level 0.2, so
+    # each candidate is tested at 0.025; the robot_theta constraint's p = 0.1 passes 0.2 but not 0.025
+    seq = _few_examples()
+    a = learn_action(seq, "distance", "dec", ActionLearningParams(significance=0.2))
+    assert [str(c) for c in a.context + a.motor] == ["v ≥ 0.2"]
+    b = learn_action(seq, "distance", "dec", ActionLearningParams(significance=0.8))   # 0.1 per candidate
+    assert {c.variable for c in b.context + b.motor} == {"v", "robot_theta"}
+
+
+def test_on_a_tie_the_loosest_threshold_wins():
+    from stages.learn_actions import _best_threshold
+
+    # a ≤ 2 and a ≤ 3 both have accuracy 5/6 (a ≤ 3 adds one positive and one negative): 3 is looser
+    a = np.array([1.0, 2.0, 3.0, 3.0, 5.0, 6.0])
+    y = np.array([True, True, True, False, False, False])
+    ones = np.ones(6, dtype=bool)
+    thr, u = _best_threshold(a, a, y, ones, ones, 3, 6, "accuracy", 1)
+    assert (thr, u) == (3.0, pytest.approx(5 / 6))
 
 
 def test_a_given_minimum_effect_replaces_the_parzen_threshold():

@@ -185,3 +185,32 @@ def test_alignment_scaled_by_the_written_radius():
     # the tighter bound is the one that must hold
     near = z_of(0.2, 90.0, location=(3.0, 1.88))
     assert not inner.holds(near) and written.holds(near)
+
+
+def _two_approaches():
+    """The thesis actions with a second, slower approach (utility 0.9) listed before the thesis's
+    (0.61): both contexts hold at distance 1.8 m, angle 90."""
+    from dataclasses import replace
+
+    acts = thesis_actions()
+    slow = replace(acts[3], control=(0.1, 0.0), utility=0.9)
+    return [slow] + acts
+
+
+def test_among_actions_whose_context_holds_the_highest_utility_is_chosen():
+    from dataclasses import replace
+
+    acts = _two_approaches()
+    acts[0] = replace(acts[0], utility=0.5)                            # now below the thesis's 0.61
+    dec = Planner(acts).decide(parse_goal("distance<1"), z_of(1.8, 90.0))
+    assert dec.kind == "act" and [s.action.control for s in dec.steps] == [(0.2, 0.0)]
+    dec = Planner(_two_approaches()).decide(parse_goal("distance<1"), z_of(1.8, 90.0))
+    assert [s.action.control for s in dec.steps] == [(0.1, 0.0)]
+
+
+def test_a_blocked_action_is_ranked_last():
+    """An action blocked for making no progress gives way to any other, even one of lower utility."""
+    pl = Planner(_two_approaches())
+    pl.blocked.add(0)                                                   # the 0.9 approach
+    dec = pl.decide(parse_goal("distance<1"), z_of(1.8, 90.0))
+    assert dec.kind == "act" and [s.action.control for s in dec.steps] == [(0.2, 0.0)]

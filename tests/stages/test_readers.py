@@ -501,6 +501,18 @@ def test_carmen_malformed_lines_are_skipped_and_counted(tmp_path: Path):
     assert t["angle_min"][0].as_py() == -math.pi / 2 and t["angle_increment"][0].as_py() == math.pi / 4
 
 
+def test_carmen_rear_laser_faces_backwards(tmp_path: Path):
+    # RLASER: the rear laser sits robot_rearlaser_offset along the robot's x axis, turned by π
+    line = _flaser(4, "2.0").replace("FLASER", "RLASER", 1)
+    log = tmp_path / "rear.log"
+    log.write_text("PARAM robot_rearlaser_offset 0.1 host 0\n" + line + "\n")
+    ingest(log, tmp_path / "o.parquet")
+    t = read_scans(tmp_path / "o.parquet")
+    x, y, th = _poses(t)[0]
+    assert (x, y) == pytest.approx((1 + 0.1 * math.cos(0.5), 2 + 0.1 * math.sin(0.5)))
+    assert th == pytest.approx(0.5 + math.pi - 2 * math.pi)       # 0.5 + π, wrapped into [−π, π)
+
+
 def test_carmen_robotlaser_and_errors(tmp_path: Path):
     # ROBOTLASER1 type start fov res max_range accuracy mode n r.. m e.. laser(3) robot(3) tv rv fs ss ta ts host lts
     rl = "ROBOTLASER1 0 -1.5 3.0 0.75 8.0 0.01 0 5 1 2 3 9 4 0 4.0 5.0 1.0 3.9 5.0 1.0 0 0 0 0 0 %s host %s"
@@ -572,6 +584,19 @@ def test_tf_tree_chain_goes_up_and_down():
     assert p[0] == pytest.approx([-1.0, -1.5, -math.pi / 2])
     tree.add(0, "elsewhere", "laser", (0, 0, 0))  # a second parent is ignored and counted
     assert tree.conflicts == 1 and tree.parent["laser"] == "base_link"
+
+
+def test_tf_chain_up_an_edge_inverts_it():
+    """An edge walked from child to parent (the fixed frame below the common ancestor) is inverted:
+    a camera at (2, 0) turned 90° in the map sees a laser at map pose (1, 1.5, 90°) at (1.5, 1, 0).
+    (A turn of π, as in the test above, is its own inverse and cannot tell.)"""
+    tree = TfTree()
+    tree.add(0, "map", "laser", (1.0, 1.5, math.pi / 2), static=True)
+    tree.add(0, "map", "camera", (2.0, 0.0, math.pi / 2), static=True)
+    chain = tree.chain("camera", "laser")
+    assert chain == [("camera", -1), ("laser", 1)]
+    p, ok = tree.resolve(chain, np.array([5]), 0)
+    assert ok.all() and p[0] == pytest.approx([1.5, 1.0, 0.0], abs=1e-12)
 
 
 def test_pose_specs():

@@ -424,3 +424,15 @@ def test_parameters_are_validated() -> None:
     with pytest.raises(ParameterError, match="start_angles = 0 is below its minimum 1"):
         RecognizeParams(start_angles=0)
     assert RecognizeParams(align=AlignParams(interior_rule="literal")).align.interior_rule == "literal"
+
+
+def test_heading_starts_put_the_reference_point_on_the_centre():
+    from stages.recognize import heading_starts
+
+    centre, ref = np.array([2.0, -1.0]), np.array([0.3, 0.1])
+    starts = heading_starts(centre, ref, 4)
+    assert [s[2] for s in starts] == pytest.approx([0.0, math.pi / 2, math.pi, 3 * math.pi / 2])
+    for s in starts:
+        assert compose_pose(s, np.array([ref[0], ref[1], 0.0]))[:2] == pytest.approx(centre)
+    # by hand at 90°: the frame's origin is the centre less ref turned by 90°, (−0.1, 0.3)
+    assert starts[1][:2] == pytest.approx([2.1, -1.3])

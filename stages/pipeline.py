@@ -908,13 +908,13 @@ def _probe_scheduler(address: str, timeout_s: float = 10.0) -> None:
     Dask's frames asks for exabytes), fails with a traceback and then waits 20 s at exit to close."""
     import asyncio
 
-    from distributed.comm import connect
+    from distributed.comm import CommClosedError, connect
 
     async def identity() -> Any:
         comm = await connect(address, timeout=timeout_s)
         try:
             await comm.write({"op": "identity", "reply": True})
-            return await asyncio.wait_for(comm.read(), timeout_s)
+            return await comm.read()
         finally:
             comm.abort()
 
@@ -923,10 +923,14 @@ def _probe_scheduler(address: str, timeout_s: float = 10.0) -> None:
         return                  # inside a running event loop (a notebook): the Client's own checks only
     except RuntimeError:
         pass
-    try:
-        reply = asyncio.run(identity())
+    try:   # the whole exchange is timed: connect's own timeout covers the TCP connect, not the handshake
+        reply = asyncio.run(asyncio.wait_for(identity(), timeout_s))
+    except CommClosedError:    # an OSError too, but no timeout: the peer hung up (a tls:// scheduler does)
+        raise InputError(f"{address} closed the connection without answering as a Dask scheduler (a tls:// "
+                         "scheduler, or another service?)") from None
     except (OSError, TimeoutError) as err:
-        raise InputError(f"cannot reach the Dask scheduler at {address} within {timeout_s:g} s ({err})") from None
+        raise InputError(f"cannot reach the Dask scheduler at {address} within {timeout_s:g} s "
+                         f"({str(err) or 'no answer'})") from None
     except Exception as err:  # noqa: BLE001 - what a server that is no Dask scheduler makes the reader raise
         raise InputError(f"{address} does not answer as a Dask scheduler (its reply is not Dask's protocol: "
                          f"{type(err).__name__})") from None

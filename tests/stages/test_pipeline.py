@@ -390,24 +390,36 @@ def test_unreachable_scheduler_is_a_clear_error_after_the_ten_second_timeout(log
     assert time.perf_counter() - t0 < 15.0      # the connect timeout, 10 s, and a margin for a loaded machine
 
 
-def test_a_server_that_is_no_dask_scheduler_is_one_line_at_once(logs: Path, tmp_path: Path):
-    """An HTTP server where the scheduler should be: one line naming the address, no traceback, no 20 s
-    wait at exit (a Client made to it raised MemoryError, its frames read as exabytes, then waited to
-    close)."""
+@pytest.mark.parametrize("mode, said, within", [
+    ("http", "{a} does not answer as a Dask scheduler (its reply is not Dask's protocol: ", 15.0),
+    ("close", "{a} closed the connection without answering as a Dask scheduler (a tls:// scheduler, or "
+              "another service?)", 15.0),
+    ("silent", "cannot reach the Dask scheduler at {a} within 10 s (no answer)", 25.0)])
+def test_a_server_that_is_no_dask_scheduler_is_one_line(logs: Path, tmp_path: Path, mode: str, said: str,
+                                                        within: float):
+    """Where the scheduler should be: an HTTP server (a Client made to it raised MemoryError, its frames
+    read as exabytes, then waited 20 s at exit to close), one that hangs up (as a tls:// scheduler does
+    to tcp://), one that accepts and never answers (the Client waited forever). One line naming the
+    address, exit 2, no traceback, within the probe's 10 s."""
     import socket
     import threading
 
     srv = socket.socket()
     srv.bind(("127.0.0.1", 0))
     srv.listen()
+    held = []
 
     def answer() -> None:
         with contextlib.suppress(OSError):
             while True:
                 c, _ = srv.accept()
+                if mode == "silent":
+                    held.append(c)
+                    continue
                 with c:
                     c.recv(65536)
-                    c.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n")
+                    if mode == "http":
+                        c.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n")
 
     threading.Thread(target=answer, daemon=True).start()
     address = f"tcp://127.0.0.1:{srv.getsockname()[1]}"
@@ -415,10 +427,12 @@ def test_a_server_that_is_no_dask_scheduler_is_one_line_at_once(logs: Path, tmp_
     out = subprocess.run([sys.executable, "-m", "opal_cli.main", "run", str(logs / "a_discovery.mcap"), "--out",
                           str(tmp_path / "o"), "--scheduler", address], capture_output=True, text=True, timeout=120)
     srv.close()
+    for c in held:
+        c.close()
     assert out.returncode == 2 and out.stdout == "", out
-    assert out.stderr.startswith(f"opal: error: {address} does not answer as a Dask scheduler (its reply is not "
-                                 "Dask's protocol: ") and out.stderr.count("\n") == 1, out.stderr
-    assert time.perf_counter() - t0 < 15.0
+    assert out.stderr.startswith(f"opal: error: {said.format(a=address)}") and out.stderr.count("\n") == 1, \
+        out.stderr
+    assert time.perf_counter() - t0 < within
 
 
 class _Cluster:

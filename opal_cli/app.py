@@ -72,11 +72,14 @@ def fail(msg: str, code: int = 2) -> None:
 
 
 def output_file(text: str) -> Path:
-    """The ``parser`` of an option that names a file to write: a path, refused when it ends in a
-    separator (``-o newdir/`` names a folder, and :class:`~pathlib.Path` would drop the slash and write
-    a file named ``newdir``)."""
-    if text.endswith(("/", os.sep)):
-        raise typer.BadParameter(f"{text}: ends in '/', so names a folder; give a file name for this output")
+    """The ``parser`` of an option that names a file to write: a path, refused when it names a folder
+    by its spelling: it ends in a separator, ``.`` or ``..`` (:class:`~pathlib.Path` drops a trailing
+    ``/`` or ``/.``, so ``-o newdir/`` would write a file named ``newdir``), or it is empty."""
+    last = text.replace(os.sep, "/").rsplit("/", 1)[-1]
+    if not text.strip():
+        raise typer.BadParameter("an empty path; give a file name for this output")
+    if last in ("", ".", ".."):
+        raise typer.BadParameter(f"{text}: names a folder; give a file name for this output")
     return Path(text)
 
 

@@ -15,7 +15,8 @@ def learn_actions_cmd(
     logs: list[Path] = typer.Argument(..., help="babbling logs (simulated MCAP, or ROS 1 / ROS 2 with velocity "
                                                "commands), folders of them, or folders of a log's artifacts "
                                                "(holding its scans.parquet)"),
-    out: Path = typer.Option(..., "--out", "-o", parser=output_file, help="the actions JSON to write"),
+    out: Path = typer.Option(..., "--out", "-o", parser=output_file, metavar="<path>",
+                             help="the actions JSON to write"),
     utility: str = typer.Option("u", "--utility", help="utility function: u, u_no_repeatability, f_measure, "
                                                         "accuracy, weighted_accuracy (§6.7.2)"),
     work: Path = typer.Option(None, "--work", help="folder for each log's artifacts (default: OUT-work/ beside "

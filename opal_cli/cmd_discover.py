@@ -19,7 +19,7 @@ def individuate(
                                    help="label readings with the final grid (default: online, the grid as it "
                                         "stood at each scan)"),
     force: bool = typer.Option(False, "--force", help="overwrite existing artifacts"),
-    overlay: Path = typer.Option(None, "--overlay", parser=output_file,
+    overlay: Path = typer.Option(None, "--overlay", parser=output_file, metavar="<path>",
                                  help="also write an MCAP overlay for the Foxglove app"),
     grid_period: float = typer.Option(5.0, "--grid-period", min=0.1,
                                       help="seconds between grids in the overlay"),

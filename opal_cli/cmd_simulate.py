@@ -16,7 +16,7 @@ from .app import LOGS, Progress, app, handled, output_file, warn
 def simulate(
     scenario: str = typer.Argument(..., help="scenario name (discovery, circling, babbling, tasks) or a .toml path"),
     seed: int = typer.Option(1, help="random seed: the same seed gives the same log"),
-    out: Path = typer.Option(..., "--out", "-o", parser=output_file, help="the MCAP log to write"),
+    out: Path = typer.Option(..., "--out", "-o", parser=output_file, metavar="<path>", help="the MCAP log to write"),
     duration: float = typer.Option(None, help="simulated seconds at most: the log ends there or when the "
                                    "scenario's programme does (default: the scenario's duration)"),
     force: bool = typer.Option(False, help="overwrite an existing log"),
@@ -45,7 +45,8 @@ def simulate(
 def ingest(
     log: Annotated[Path, typer.Argument(help="the log: our simulator's MCAP, a ROS 2 .mcap or .db3 file or rosbag2 "
                                              "folder, a ROS 1 bag, or a CARMEN log (.log or .log.gz)")],
-    out: Annotated[Path, typer.Option("--out", "-o", parser=output_file, help="the scan table (Parquet) to write")],
+    out: Annotated[Path, typer.Option("--out", "-o", parser=output_file, metavar="<path>",
+                                      help="the scan table (Parquet) to write")],
     scan_topic: Annotated[str, typer.Option(
         help="topic of the laser scans (CARMEN: FLASER, RLASER, ROBOTLASER1 or ROBOTLASER2); default: the only "
              "LaserScan topic (simulator logs: /scan)")] = "",

@@ -314,8 +314,21 @@ def test_a_file_output_ending_in_a_slash_is_refused(args: list[str], option: str
     d = tmp_path / "newdir"
     assert run([a.format(d=d) for a in args]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and f"invalid value for {option}: {d}/: ends in '/', so names a folder" in err, err
+    assert err.count("\n") == 1 and f"invalid value for {option}: {d}/: names a folder; give a file name" in err, err
     assert not d.exists()
+
+
+@pytest.mark.parametrize("spelled, said", [("newdir/.", "names a folder"), ("newdir/..", "names a folder"),
+                                           (".", "names a folder"), ("", "an empty path")])
+def test_a_file_output_spelled_as_a_folder_is_refused(spelled: str, said: str, tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]):
+    """``-o newdir/.`` wrote a file named ``newdir`` (pathlib drops the ``/.``)."""
+    from opal_cli.app import run
+    out = f"{tmp_path}/{spelled}" if spelled not in (".", "") else spelled      # not Path: it drops "/."
+    assert run(["simulate", "tasks", "--duration", "1", "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "invalid value for '--out' / '-o': " in err and said in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
 def test_console_script_exit_codes(tmp_path: Path, capsys: pytest.CaptureFixture[str]):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import tempfile
 from collections.abc import Iterable, Iterator
@@ -336,18 +337,24 @@ def _refuse_constant(name: str) -> Any:
     raise ValueError(f"a bare {name}, which JSON does not allow")
 
 
+def _finite_float(text: str) -> float:
+    x = float(text)
+    if not math.isfinite(x):
+        raise ValueError(f"the number {text} overflows a double")
+    return x
+
+
 def strict_json(text: str) -> Any:
-    """``json.loads``, refusing ``NaN`` and ``±Infinity``: Python's extension, which other JSON readers
-    reject and opal never writes. A :class:`ValueError` (of which ``JSONDecodeError`` is one) on text
-    that is not JSON, a :class:`RecursionError` on arrays or objects nested too deeply to read."""
-    return json.loads(text, parse_constant=_refuse_constant)
+    """``json.loads``, refusing ``NaN`` and ``±Infinity`` (Python's extension, which other JSON readers
+    reject and opal never writes) and numbers that overflow to infinity (``1e999``). A
+    :class:`ValueError` (of which ``JSONDecodeError`` is one) on text that is not JSON, a
+    :class:`RecursionError` on arrays or objects nested too deeply to read."""
+    return json.loads(text, parse_constant=_refuse_constant, parse_float=_finite_float)
 
 
 def write_results_json(path: str | Path, results: dict[str, Any]) -> None:
     """An evaluation's flat ``results.json`` (figure name → value), atomically; NaN and ±inf
     become null so any JSON reader opens it."""
-    import math
-
     clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in results.items()}
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(clean, indent=1, sort_keys=True, default=str) + "\n")
@@ -417,8 +424,7 @@ def describe_json(p: Path) -> dict[str, Any]:
     except OSError as err:
         raise InputError(f"{p}: cannot read ({err.strerror or err})") from err
     fmt = doc.get("format") if isinstance(doc, dict) else None
-    if fmt is None and p.name == "results.json" and isinstance(doc, dict) \
-            and not any(isinstance(v, (dict, list)) for v in doc.values()):
+    if fmt is None and p.name == "results.json" and isinstance(doc, dict) and all(map(_flat_value, doc.values())):
         return _describe_results(p, doc)
     if not (isinstance(fmt, str) and fmt.startswith("opal.")):
         raise InputError(f"{p}: not an opal document (no \"format\": \"opal.…\" tag)")
@@ -428,17 +434,22 @@ def describe_json(p: Path) -> dict[str, Any]:
             "items": {k: len(v) for k, v in doc.items() if isinstance(v, list)}}
 
 
+def _flat_value(v: Any) -> bool:
+    """A value a flat ``results.json`` holds: a scalar, or a list of scalars (a parameter vector)."""
+    return not isinstance(v, dict) and (not isinstance(v, list) or not any(isinstance(x, (dict, list)) for x in v))
+
+
 def _describe_results(p: Path, doc: dict[str, Any]) -> dict[str, Any]:
     """:func:`describe` of an evaluation's flat ``results.json`` (figure name → value): how many
-    figures are numbers, booleans (verdicts), null (not measured) and text; the text ones
-    (parameters, seed lists, rule names) as its ``params``."""
-    kinds = {"numbers": 0, "booleans": 0, "null": 0, "text": 0}
+    figures are numbers, booleans (verdicts), null (not measured), text and lists; the text and list
+    ones (parameters, seed lists, rule names) as its ``params``."""
+    kinds = {"numbers": 0, "booleans": 0, "null": 0, "text": 0, "lists": 0}
     for v in doc.values():
         kinds["booleans" if isinstance(v, bool) else "numbers" if isinstance(v, (int, float))
-              else "null" if v is None else "text"] += 1
+              else "null" if v is None else "lists" if isinstance(v, list) else "text"] += 1
     return {"path": str(p), "kind": "document", "artifact": "evaluation figures (results.json)",
             "opal_version": None, "bytes": p.stat().st_size,
-            "params": {k: v for k, v in sorted(doc.items()) if isinstance(v, str)}, "source": {},
+            "params": {k: v for k, v in sorted(doc.items()) if isinstance(v, (str, list))}, "source": {},
             "items": kinds}
 
 

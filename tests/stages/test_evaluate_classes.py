@@ -172,6 +172,8 @@ def test_class_purity_and_classes_per_kind_on_two_kinds_in_one_class():
     assert res["object_kinds_classified"] == 2 and res["classes_per_kind"] == pytest.approx(1.5)
     # bin 2 is a recognised second instance; dell-box 4 one that founded its own class
     assert res["second_instances"] == 2 and res["second_instances_recognised"] == 1
+    # the farther of the two from its nearest class: dell-box 4 at 0.5 (bin 2 at 0.1)
+    assert res["second_instances_nearest_distance_max"] == 0.5
     assert [row["kind"] for row in tables["assignments"]] == ["recycle-bin", "recycle-bin", "dell-box", "dell-box"]
 
 

@@ -132,24 +132,28 @@ def test_carmen_logs_against_a_plain_read(name: str, lasers: int):
 def test_a_folder_holds_logs_artifacts_and_documents(discovery_log: Path, discovery_scans: Path, tmp_path: Path):
     shutil.copy(discovery_log, tmp_path / "discovery.mcap")
     shutil.copy(discovery_scans, tmp_path / "scans.parquet")
-    (tmp_path / "results.json").write_text('{"mota": 0.9, "met": true, "idf1": null, "scenario": "discovery"}')
+    (tmp_path / "results.json").write_text('{"mota": 0.9, "met": true, "idf1": null, "scenario": "discovery", '
+                                           '"perturbation": [0.1, 0.1]}')
     (tmp_path / "other.json").write_text('{"mota": 0.9}')         # JSON that is neither: passed over
     (tmp_path / "notes.txt").write_text("not a log")
     got = inspect_all([tmp_path])
     assert [(Path(d["path"]).name, d["kind"]) for d in got] == [("discovery.mcap", "log"),
                                                                  ("results.json", "document"),
                                                                  ("scans.parquet", "artifact")]
-    assert got[1]["items"] == {"numbers": 1, "booleans": 1, "null": 1, "text": 1}
-    assert got[1]["params"] == {"scenario": "discovery"}
+    assert got[1]["items"] == {"numbers": 1, "booleans": 1, "null": 1, "text": 1, "lists": 1}
+    assert got[1]["params"] == {"perturbation": [0.1, 0.1], "scenario": "discovery"}
     r = runner.invoke(app, ["inspect", str(tmp_path)])
     assert r.exit_code == 0, r.output
     assert len(r.output.splitlines()) == 3            # a head line each
     r = runner.invoke(app, ["inspect", str(tmp_path / "results.json")])
     assert r.exit_code == 0 and r.output.splitlines() == [
-        f"{tmp_path / 'results.json'}: evaluation figures (results.json), 65 B; numbers: 1, booleans: 1, null: 1, "
-        "text: 1", '  params  scenario = "discovery"'], r.output
-    # a results.json that is not flat is no evaluation's: refused as before
-    (tmp_path / "results.json").write_text('{"mota": [0.9]}')
+        f"{tmp_path / 'results.json'}: evaluation figures (results.json), 93 B; numbers: 1, booleans: 1, null: 1, "
+        "text: 1, lists: 1", "  params  perturbation = [0.1, 0.1]", '  params  scenario = "discovery"'], r.output
+    # a results.json that is not flat (an object in it, or a list of lists) is no evaluation's: refused
+    (tmp_path / "results.json").write_text('{"mota": {"seed1": 0.9}}')
+    with pytest.raises(InputError, match="results.json: not an opal document"):
+        inspect_path(tmp_path / "results.json")
+    (tmp_path / "results.json").write_text('{"mota": [[0.9]]}')
     with pytest.raises(InputError, match="results.json: not an opal document"):
         inspect_path(tmp_path / "results.json")
     r = runner.invoke(app, ["inspect", str(tmp_path / "discovery.mcap")])

@@ -561,6 +561,10 @@ def test_action_json_round_trip(tmp_path):
         assert (tmp_path / "bad.json").read_text() != text
         with pytest.raises(InputError, match=f"bad.json: not JSON \\(a bare {bare}, which JSON does not allow\\)"):
             read_actions(tmp_path / "bad.json")
+    # ... and neither is a number that overflows to infinity
+    (tmp_path / "bad.json").write_text(text.replace(f'"epsilon": {a.epsilon!r}', '"epsilon": 1e999', 1))
+    with pytest.raises(InputError, match="bad.json: not JSON \\(the number 1e999 overflows a double\\)"):
+        read_actions(tmp_path / "bad.json")
     (tmp_path / "bad.json").write_text('{"format": "opal.actions/1", "actions": ' + "[" * 5000 + "]" * 5000 + "}")
     with pytest.raises(InputError, match="bad.json: JSON nested too deeply to read"):
         read_actions(tmp_path / "bad.json")

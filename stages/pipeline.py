@@ -697,8 +697,6 @@ def _check_same_log(folder: Path, log: Path) -> None:
     run's results, replaced only with ``force``. A table of the same content (a copy, a log
     simulated again the same) is this log's, and the stage cache decides what to re-run."""
     from .artifacts import read_metadata
-    from .ingest import source_identity
-    from .readers import source_file
 
     scans = folder / FILES["scans"]
     if not scans.is_file():
@@ -707,11 +705,10 @@ def _check_same_log(folder: Path, log: Path) -> None:
         made = read_metadata(scans).get("source", {})
     except OpalError:
         return                   # not a readable table: the stages replace it as a failed result
-    data = source_file(log)
-    if not isinstance(made, dict) or data is None or "sha256_first_mib" not in made:
+    if not isinstance(made, dict) or "sha256_first_mib" not in made:
         return
-    now = source_identity(data)
-    if (made.get("size"), made.get("sha256_first_mib")) != (now["size"], now["sha256_first_mib"]):
+    now = _log_identity(log)
+    if now is not None and (made.get("size"), made.get("sha256_first_mib")) != now:
         raise OutputError(f"{folder}: holds the artifacts of another log ({made.get('path', '?')}), not of {log}: "
                           "give another work folder, or --force to replace them")
 
@@ -828,15 +825,29 @@ def find_logs(paths: Iterable[str | Path]) -> list[Path]:
     return out
 
 
+def _log_identity(log: Path) -> tuple[int, str] | None:
+    """The (size, SHA-256 of the first MiB) a scan table records of its log
+    (:func:`stages.ingest.source_identity` of :func:`stages.readers.source_file`); None when the log
+    cannot be read."""
+    from .ingest import source_identity
+    from .readers import source_file
+
+    data = source_file(log)
+    if data is None:
+        return None
+    try:
+        ident = source_identity(data)
+    except OSError:
+        return None
+    return ident["size"], ident["sha256_first_mib"]
+
+
 def check_distinct_logs(logs: Sequence[Path], given: Sequence[Path] | None = None) -> None:
     """Raise :class:`InputError` when two of ``logs`` are the same log: the same file once resolved (a
     log named twice, or in a folder named too), or the same content (a copy under another name); its
     scans would count twice. ``given``: how each was named (a folder of its artifacts, say), for the
     message. Cheap for distinct logs (size and first MiB, :func:`stages.ingest.source_identity`); only
     logs that agree there are compared whole."""
-    from .ingest import source_identity
-    from .readers import source_file
-
     names = list(given) if given is not None else list(logs)
     seen: dict[Path, Path] = {}
     for q, name in zip(logs, names):
@@ -846,14 +857,10 @@ def check_distinct_logs(logs: Sequence[Path], given: Sequence[Path] | None = Non
         seen[key] = name
     groups: dict[tuple[int, str], list[Path]] = {}
     for q in logs:
-        data = source_file(q)
-        if data is None:
-            continue
-        try:
-            ident = source_identity(data)
-        except OSError:
-            continue                     # unreadable: its own stage says so
-        same = groups.setdefault((ident["size"], ident["sha256_first_mib"]), [])
+        ident = _log_identity(q)
+        if ident is None:
+            continue                     # missing or unreadable: its own stage says so
+        same = groups.setdefault(ident, [])
         for other in same:
             a, b = _log_files(q), _log_files(other)
             if len(a) == len(b) and all(filecmp.cmp(x, y, shallow=False) for x, y in zip(a, b)):

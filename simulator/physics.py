@@ -295,12 +295,11 @@ class PhysicsWorld:
             if self._robot is not None and self._control is not None:
                 body, ctl = self._robot.body, self._control
                 v, w = self._cmd
-                # Heading at mid-step, meant to follow the unicycle's arc. The robot body follows the
-                # control body one step late, so along an arc each step's displacement points w·dt
-                # behind this heading (0.38° at 0.4 rad/s: about 7 mm per metre of arc off the unicycle;
-                # straight drives and turns in place are exact). Known, not yet corrected: correcting it
-                # changes every simulated log.
-                mid = body.angle + 0.5 * w * self.dt
+                # Chipmunk moves a body with the velocity its joints solved in the step before, so
+                # the velocity solved now carries the robot through the next step: aim at that step's
+                # mid-heading, 1.5·w·dt ahead, and the robot follows the unicycle's arc (with one
+                # step of latency, and the drive's acceleration limit at the start).
+                mid = body.angle + 1.5 * w * self.dt
                 ctl.position = body.position
                 ctl.angle = body.angle
                 ctl.velocity = (v * math.cos(mid), v * math.sin(mid))

@@ -257,3 +257,21 @@ def test_object_pose_is_the_pose_asked_for_even_with_offset_centre_of_mass():
     assert np.allclose(w.pose(1), (4.0, 4.0, 0.5), atol=1e-9)
     w.set_pose(1, (2.0, 1.0, -2.0))
     assert np.allclose(w.pose(1), (2.0, 1.0, -2.0), atol=1e-12)
+
+
+@pytest.mark.parametrize("v, w_cmd", [(0.2, 0.4), (0.2, -0.4), (0.1, 0.3)])
+def test_steady_arc_follows_the_unicycle(v, w_cmd):
+    """Once the drive is up to speed, the robot follows unicycle_step's arc. Aiming each step's
+    velocity at its own mid-heading left the robot w·dt behind: 5.6 mm off after 5 s at (0.2, 0.4)."""
+    from simulator.robot import unicycle_step
+
+    w = PhysicsWorld()
+    w.add_robot(RobotParams(), (0.0, 0.0, 0.0))
+    w.set_robot_velocity(v, w_cmd)
+    w.step(steps(1.0))
+    start = w.robot_pose()
+    w.step(steps(5.0))
+    x, y, th = w.robot_pose()
+    ux, uy, uth = unicycle_step(start, v, w_cmd, 5.0)
+    assert math.hypot(x - ux, y - uy) < 1e-4
+    assert abs(math.remainder(th - uth, 2 * math.pi)) < 1e-9

@@ -281,3 +281,116 @@ def test_evaluate_shapes_small(small_run: tuple[Path, Path], tmp_path: Path) -> 
     assert res["n_models"] == 4 and saved["seed"] == 1
     assert (tmp_path / "shapes" / "report.md").read_text().startswith("# Structural shape models")
     assert (tmp_path / "shapes" / "fig_5_10_dendrogram_fc.png").exists()
+
+
+# --- rules 1-3 of observations, and build_model's choices, on exact hand-built cases -----------------------
+
+def test_still_segments_allow_both_snapshots_radii() -> None:
+    # anchor radius 0.2, a later snapshot of radius 0.5 whose centre is 0.7 m away: both centres may lie
+    # inside one still object (0.7 < 0.2 + 0.5 + 0.1); 0.85 m is beyond that
+    r = np.array([0.2, 0.5, 0.5])
+    segs = still_segments(np.arange(3), np.array([0.0, 0.7, 0.7]), np.zeros(3), r, 0.1)
+    assert [s.tolist() for s in segs] == [[0, 1, 2]]
+    segs = still_segments(np.arange(3), np.array([0.0, 0.85, 0.85]), np.zeros(3), r, 0.1)
+    assert [s.tolist() for s in segs] == [[0], [1, 2]]
+
+
+def test_still_segments_measure_a_break_between_consecutive_snapshots() -> None:
+    # a tracker seen at 10 Hz for 20 s without a break is one segment however long it lasts
+    t = np.arange(200) * 100_000_000
+    segs = still_segments(np.arange(200), np.zeros(200), np.zeros(200), np.full(200, 0.2), 0.1, t, 8.0)
+    assert [s.tolist() for s in segs] == [list(range(200))]
+
+
+def _tables_beams(rows: list[tuple[int, int, float, float, list[int]]]) -> tuple[pa.Table, pa.Table]:
+    """(tracker, scan, centre x, centre y, beams) rows → snapshot and track tables (10 Hz scans)."""
+    snaps, tracks = _tables([r[:4] for r in rows])
+    snaps = snaps.set_column(snaps.schema.get_field_index("beams"), "beams",
+                             pa.array([r[4] for r in rows], pa.list_(pa.int32())))
+    return snaps, tracks
+
+
+def test_trackers_merge_when_their_discs_overlap_and_join_the_nearest_group() -> None:
+    # radii 0.1: discs closer than 0.1 + 0.1 + merge_distance 0.3 = 0.5 m merge. Trackers 1 (x = 0) and
+    # 2 (x = 0.6) are two groups; tracker 3 at x = 0.45 (1 s later) reaches both and joins 2, the nearer;
+    # tracker 4 at x = 0.15 reaches both and joins 1
+    rows = [(1, s, 0.0, 0.0) for s in range(0, 10)] + [(2, s, 0.6, 0.0) for s in range(0, 10)] \
+        + [(3, s, 0.45, 0.0) for s in range(20, 30)] + [(4, s, 0.15, 0.0) for s in range(40, 50)]
+    obs = observations(*_tables(rows))
+    assert sorted(o.tracker_ids for o in obs) == [[1, 4], [2, 3]]
+    # 0.55 m apart: beyond 0.5, two observations
+    rows = [(1, s, 0.0, 0.0) for s in range(0, 10)] + [(2, s, 0.55, 0.0) for s in range(20, 30)]
+    assert sorted(o.tracker_ids for o in observations(*_tables(rows))) == [[1], [2]]
+
+
+def test_support_per_scan_is_the_union_of_the_groups_snapshots() -> None:
+    # a chair's two legs, each its own tracker, in the same scans: one observation, the beams of both
+    rows = [(1, s, 0.0, 0.0, [40, 41, 42]) for s in range(10)] + [(2, s, 0.1, 0.0, [45, 46]) for s in range(10)]
+    obs = observations(*_tables_beams(rows))
+    assert len(obs) == 1 and obs[0].tracker_ids == [1, 2]
+    assert obs[0].scans.tolist() == list(range(10))
+    assert all(s.tolist() == [40, 41, 42, 45, 46] for s in obs[0].support)
+
+
+def test_snapshots_without_a_finite_centre_are_left_out() -> None:
+    rows = [(1, s, (math.nan if s == 5 else 1.0), 1.0) for s in range(10)]
+    obs = observations(*_tables(rows))
+    assert len(obs) == 1
+    assert obs[0].scans.tolist() == [0, 1, 2, 3, 4, 6, 7, 8, 9]
+    assert np.allclose(obs[0].centre, [1.0, 1.0])
+
+
+def test_porous_observations_need_the_bound_margin() -> None:
+    # the wheelchair (a gap inside the support in most scans) from 16 poses; every other scan turned so
+    # that the object's last beam lies 3 beams from the end of the fan (the same geometry: ranges
+    # rolled, heading turned back by as many beams). Porous: those 8 lack the 7-beam margin
+    data, obs = _wheelchair_ring(16, 1.8, 1)
+    ranges, sup, pose = list(data.ranges), list(obs.support), data.pose.copy()
+    inc, n = float(data.angle_increment[0]), ranges[0].size
+    for k in range(0, 16, 2):
+        sh = n - 1 - 3 - int(sup[k].max())
+        ranges[k], sup[k] = np.roll(ranges[k], sh), sup[k] + sh
+        pose[k, 2] -= sh * inc
+    data = ScanData(data.index, ranges, data.angle_min, data.angle_increment, pose, None, None)
+    obs = Observation(obs.tracker_ids, obs.scans, sup, obs.centre, obs.times_ns)
+    porous, _ = build_model(obs, data, StructuralParams(min_scans=4))
+    solid, _ = build_model(obs, data, StructuralParams(min_scans=4, porous_share=1.0))  # 15 of 16 gappy
+    assert porous is not None and solid is not None
+    assert (porous.n_no_bound, porous.scans.size) == (8, 8)
+    assert (solid.n_no_bound, solid.scans.size) == (0, 16)
+
+
+def test_flung_poses_fall_back_to_a_weak_prior_only_if_it_stays_consistent() -> None:
+    from stages.align import pose_errors
+
+    data, obs = _scan_data(12)          # localisation errors of 2 cm
+    shift = {}
+    for name, p in (("aligned", StructuralParams(min_scans=4)),
+                    # every model "flung" (a shift above 0 m), the prior strong: the localisation poses stay
+                    ("fallback", StructuralParams(min_scans=4, max_pose_shift=0.0, fallback_prior_weight=1.0,
+                                                  reject_tolerance=1.0, reject_interior_tolerance=1.0)),
+                    # the same, but the fallback's exterior errors (cm) exceed reject_tolerance: refused
+                    ("refused", StructuralParams(min_scans=4, max_pose_shift=0.0, fallback_prior_weight=1.0))):
+        m, why = build_model(obs, data, p)
+        assert m is not None, why
+        shift[name] = float(pose_errors(m.aligned, m.raw)[0].max())
+    assert shift["aligned"] > 0.01 and shift["refused"] > 0.01
+    assert shift["fallback"] < 0.002
+
+
+def test_entity_and_purity_come_from_the_beam_labels_of_the_kept_scans() -> None:
+    from dataclasses import replace as dc_replace
+
+    data, obs = _scan_data(12)
+    labels = []
+    for k, (r, s) in enumerate(zip(data.ranges, obs.support)):
+        lab = np.full(r.size, -1, dtype=np.int64)
+        lab[s] = 1
+        if k == 0:
+            lab[s[0]] = 0          # one beam of the first scan labelled with another entity (a lower id)
+        labels.append(lab)
+    m, why = build_model(obs, dc_replace(data, labels=labels), StructuralParams(min_scans=4))
+    assert m is not None, why
+    n_beams = sum(s.size for s in m.support)
+    assert m.entity_id == 1
+    assert m.entity_purity == pytest.approx((n_beams - 1) / n_beams)

@@ -291,6 +291,17 @@ def test_a_split_off_part_too_small_to_track_keeps_its_descent():
     assert all((r[2], r[3]) in held for r in res.relations)
 
 
+def test_a_merge_at_the_end_of_the_log_waits_for_the_tolerated_gap():
+    """A merge two scans before the log ends is still pending (either walker may yet reappear within
+    its two missed frames): no relation. When the log goes on without snapshots for longer than the
+    gap (``n_scans``), the trackers have ended and both merges are reported."""
+    frames = _pass_by(range(12, 18), n=14)          # merged in scans 12 and 13, the last of the log
+    assert track_snapshots(build(frames), params()).relations == []
+    t = 83_333_333
+    res = track_snapshots(build(frames), params(), n_scans=20)
+    assert sorted(res.relations) == [("merge", 1, 3, 12 * t), ("merge", 2, 3, 12 * t)]
+
+
 def test_a_merge_flicker_is_not_a_merge():
     """Two trackers whose snapshots merge for one scan and come apart again, each continued within
     its tolerated gap, leave no merge relation (the pending relations are dropped)."""

@@ -60,3 +60,10 @@ def test_believed_pose_adds_error_and_wraps():
     assert b[0] == pytest.approx(1.0 + ex) and b[1] == pytest.approx(2.0 + ey)
     assert -math.pi <= b[2] < math.pi
     assert math.cos(b[2]) == pytest.approx(math.cos(math.pi + eth))
+
+
+def test_negative_dt_is_refused():
+    # exp(+|dt|/τ) > 1 would make the noise scale sqrt(1 - a²) NaN.
+    err = LocalisationError(LocalisationParams(), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="dt must be non-negative, got -0.5"):
+        err.step(-0.5)

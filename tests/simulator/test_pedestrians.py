@@ -89,3 +89,29 @@ def test_speed_out_of_range_is_rejected():
         Pedestrian([(0.0, 0.0, 2.0, 0.0), (1.0, 0.0, 1.0, 0.0)])
     with pytest.raises(ParameterError, match="at least two waypoints"):
         Pedestrian([(0.0, 0.0, 1.0, 0.0)])
+
+
+def test_segment_steps_are_the_nearest_whole_number():
+    # 1 m at 0.6 m a step: round(1.67) = 2 steps of 0.5 m (floor would give one 1 m step). The legs
+    # are side by side after each whole step (0.5 m in) and fully apart a quarter cycle in (0.25 m).
+    ped = Pedestrian([(0.0, 0.0, 1.0, 0.0), (1.0, 0.0, 1.0, 0.0)])
+    _, pose, legs = ped.state(0.5)
+    assert pose[:2] == pytest.approx((0.5, 0.0))
+    assert (legs[0] - legs[1])[0] == pytest.approx(0.0, abs=1e-12)
+    _, _, legs = ped.state(0.25)
+    assert (legs[0] - legs[1])[0] == pytest.approx(2 * P.swing_amplitude)
+
+
+def test_dwelling_pedestrian_faces_the_way_it_came():
+    # At a corner (east, then north) it stands facing east, as at the end of its path, and turns
+    # north only when it sets off: left leg at +y, right at -y during the dwell.
+    ped = Pedestrian([(0.0, 0.0, 1.0, 0.0), (3.0, 0.0, 1.0, 4.0), (3.0, 3.0, 1.0, 0.0)])
+    _, pose, legs = ped.state(5.0)
+    assert pose == pytest.approx((3.0, 0.0, 0.0))
+    np.testing.assert_allclose(legs, [[3.0, P.hip_half_width], [3.0, -P.hip_half_width]], atol=1e-12)
+    assert ped.state(7.0 + 1e-6)[1][2] == pytest.approx(math.pi / 2)
+
+
+def test_negative_dwell_is_rejected():
+    with pytest.raises(ParameterError, match="dwell times must be non-negative"):
+        Pedestrian([(0.0, 0.0, 1.0, -0.5), (1.0, 0.0, 1.0, 0.0)])

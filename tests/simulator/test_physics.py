@@ -275,3 +275,67 @@ def test_steady_arc_follows_the_unicycle(v, w_cmd):
     ux, uy, uth = unicycle_step(start, v, w_cmd, 5.0)
     assert math.hypot(x - ux, y - uy) < 1e-4
     assert abs(math.remainder(th - uth, 2 * math.pi)) < 1e-9
+
+
+def test_sliding_spinning_box_decays_on_the_limit_surface():
+    """A box sliding and spinning at once: on the ellipsoidal limit surface with τ_max = f_max k and
+    I = m k², both v and ω decelerate at the same rate f_max² / (m s), so v/ω keeps its initial
+    ratio and they stop together. The pymunk body is kicked directly (nothing public sets a velocity)."""
+    w = PhysicsWorld()
+    w.add_object(1, box_parts(), 5.0, 0.5, (0.0, 0.0, 0.0))
+    body = w._objects[1].body
+    body.velocity, body.angular_velocity = (0.5, 0.0), 2.0
+    w.step(3)
+    vx, vy, om = w.velocity(1)
+    assert 0.1 < vx < 0.45 and vy == pytest.approx(0.0, abs=1e-12)
+    assert vx / om == pytest.approx(0.25, rel=1e-9)
+    w.step(10)
+    assert w.velocity(1) == pytest.approx((0.0, 0.0, 0.0), abs=1e-12)
+
+
+def test_spinning_object_turns_about_its_area_weighted_centre_of_mass():
+    """Two boxes of areas 0.16 and 0.01 m²: the centre of mass is the area-weighted mean of their
+    centroids, x = (0.16·0.2 + 0.01·0.45) / 0.17, not the plain mean 0.325. A pure spin leaves it put."""
+    parts = [Part.poly([[0, 0], [0.4, 0], [0.4, 0.4], [0, 0.4]]),
+             Part.poly([[0.4, 0], [0.5, 0], [0.5, 0.1], [0.4, 0.1]])]
+    cog = np.array([[(0.16 * 0.2 + 0.01 * 0.45) / 0.17, (0.16 * 0.2 + 0.01 * 0.05) / 0.17]])
+    w = PhysicsWorld()
+    w.add_object(1, parts, 2.0, 0.5, (1.0, 1.0, 0.0))
+    w._objects[1].body.angular_velocity = 3.0
+    before = transform_points(cog, w.pose(1))
+    w.step(30)
+    assert w.velocity(1) == pytest.approx((0.0, 0.0, 0.0), abs=1e-12)
+    assert abs(w.pose(1)[2]) > 0.1  # it did turn
+    assert np.allclose(transform_points(cog, w.pose(1)), before, atol=1e-9)
+
+
+def test_non_convex_polygon_is_refused():
+    # Chipmunk's Poly takes the convex hull silently: an L-shaped part must be split by the caller.
+    ell = Part.poly([[0, 0], [0.4, 0], [0.4, 0.2], [0.2, 0.2], [0.2, 0.4], [0, 0.4]])
+    with pytest.raises(ValueError, match="object 7: physics needs convex polygons"):
+        PhysicsWorld().add_object(7, [ell], 1.0, 0.5, (0.0, 0.0, 0.0))
+
+
+def test_robot_velocity_is_signed_along_the_heading():
+    # Reversing at 0.1 m/s reports -0.1, not the speed 0.1 (heading π/2, so the motion is along -y).
+    w = PhysicsWorld()
+    w.add_robot(RobotParams(), (0.0, 0.0, math.pi / 2))
+    w.set_robot_velocity(-0.1, 0.0)
+    w.step(steps(1.0))
+    assert w.robot_velocity() == pytest.approx((-0.1, 0.0), abs=1e-9)
+    assert w.robot_pose()[1] < -0.05
+
+
+def test_contacts_are_dropped_when_the_robot_is_teleported_away():
+    # The body keeps the last step's arbiters until the next step; their contacts are now ~3 m
+    # apart, beyond the tolerance, so no contact is reported.
+    w = PhysicsWorld()
+    rp = RobotParams()
+    w.add_robot(rp, (0.0, 0.0, 0.0))
+    w.add_object(1, box_parts(), 5.0, 0.5, (rp.bumper_front + GAP + BOX / 2, 0.0, 0.0))
+    w.set_robot_velocity(0.2, 0.0)
+    drive_until_contact(w)
+    w.step(steps(0.5))
+    assert w.bumper_contacts() == [1]
+    w.set_robot_pose((-3.0, 0.0, 0.0))
+    assert w.bumper_contacts() == []

@@ -69,3 +69,21 @@ def test_unicycle_composes_exactly():
     once = unicycle_step(p, 0.15, -0.3, 2.0)
     twice = unicycle_step(unicycle_step(p, 0.15, -0.3, 1.2), 0.15, -0.3, 0.8)
     assert once == pytest.approx(twice, abs=1e-12)
+
+
+def test_unicycle_tiny_turn_keeps_the_arc_sagitta():
+    # w·dt = 1e-10 takes the small-turn branch; over 1000 m the arc still bends by the sagitta
+    # v·dt·(w·dt)/2 = 5e-8 m (a chord along the start heading would give y = 0).
+    x, y, th = unicycle_step((0.0, 0.0, 0.0), 1.0, 1e-13, 1000.0)
+    assert x == pytest.approx(1000.0, rel=1e-15)
+    assert y == pytest.approx(5e-8, rel=1e-9) and th == pytest.approx(1e-10, rel=1e-12)
+
+
+def test_latency_is_rounded_to_the_nanosecond():
+    # 1.001 * 1e9 is 1000999999.9999999 in floating point: truncating would make the command
+    # active one nanosecond early.
+    q = CommandQueue(RobotParams(latency=1.001))
+    assert q.latency_ns == 1_001_000_000
+    q.push(0, 0.1, 0.0)
+    assert q.active(1_000_999_999) == (0.0, 0.0)
+    assert q.active(1_001_000_000) == (0.1, 0.0)

@@ -107,3 +107,55 @@ def test_a_log_is_refused_the_tasks_section_reads_none(tmp_path):
     r = CliRunner().invoke(app, ["evaluate", "tasks", str(log)])
     assert r.exit_code == 2 and "run.mcap: a file, not a report folder or an actions.json" in r.output
     assert "Traceback" not in r.output and sorted(p.name for p in tmp_path.iterdir()) == ["run.mcap"]
+
+
+def test_task_accuracy_is_the_distance_to_each_goal_value():
+    # |angle − 90|, |distance − 1|, ‖location − (3, 2)‖ (Table 6.1), whichever side the robot stopped on
+    assert et._task_accuracy("face", {"angle": 83.0}) == pytest.approx(7.0)
+    assert et._task_accuracy("face", {"angle": 95.5}) == pytest.approx(5.5)
+    assert et._task_accuracy("approach", {"distance": 0.97}) == pytest.approx(0.03)
+    assert et._task_accuracy("move", {"location_x": 3.3, "location_y": 2.4}) == pytest.approx(0.5)
+    assert et._task_accuracy("move", {"x": 2.94, "y": 1.92}) == pytest.approx(0.1)
+
+
+def test_means_are_over_the_successful_runs_and_the_rate_over_all(tmp_path, monkeypatch):
+    """Three runs, the middle one failed (its numbers must not enter the means): success rate 2/3,
+    error mean (0.1 + 0.3)/2 = 0.2 with σ 0.1, time mean (10 + 30)/2 = 20; then one run alone."""
+    acc = {0: 0.1, 1: 5.0, 2: 0.3}
+
+    def fake(job):
+        task, law, k, theta, mcap, actions = job
+        return {"task": task, "law": law, "run": k, "theta": theta, "success": k != 1, "reason": "",
+                "time_s": 10.0 * (k + 1) if k != 1 else 999.0, "search_s": 0.0, "searches": 0, "localise_s": 0.0,
+                "accuracy_robot": acc[k], "accuracy_true": acc[k], "trajectory": None}
+
+    monkeypatch.setattr(et, "_task_run", fake)
+    res = et.evaluate_tasks(tmp_path, runs=3, laws=("closed",), tasks=("approach",), workers=1, record=False)
+    assert res["approach_success_rate_closed"] == pytest.approx(2 / 3)
+    assert res["approach_successes_closed"] == 2 and res["approach_failures_closed"] == 1
+    assert res["approach_error_mean_m_closed"] == pytest.approx(0.2)
+    assert res["approach_error_std_m_closed"] == pytest.approx(0.1)
+    assert res["approach_time_mean_s_closed"] == pytest.approx(20.0)
+    one = et.evaluate_tasks(tmp_path / "one", runs=1, laws=("closed",), tasks=("approach",), workers=1, record=False)
+    assert one["approach_success_rate_closed"] == 1.0   # a single successful run: 1/1
+
+
+def test_a_run_the_robot_calls_done_fails_when_the_truth_misses_the_goal(monkeypatch):
+    """The robot believes it faces the object (its own percept says 88°) but the true bearing is
+    75°: the row is a failure, with the truth's reason."""
+    import numpy as np
+    from types import SimpleNamespace
+
+    import stages.execute
+
+    def run_task(goal, **_):
+        return SimpleNamespace(truth={"angle": 75.0, "distance": 2.0, "x": 3.0, "y": 0.0}, final={"angle": 88.0},
+                               success_robot=True, reason="", time_s=3.0, search_s=0.0, searches=0, replans=0,
+                               localise_s=0.0, trajectory=np.zeros((0, 5)))
+
+    monkeypatch.setattr(stages.execute, "run_task", run_task)
+    monkeypatch.setattr(et, "_shared_map", lambda: None)
+    row = et._task_run(("face", "closed", 0, 0.0, None, None))
+    assert row["robot_success"] is True and row["success"] is False
+    assert row["reason"] == "truth: goal not met"
+    assert row["accuracy_robot"] == pytest.approx(2.0) and row["accuracy_true"] == pytest.approx(15.0)

@@ -109,3 +109,55 @@ def test_without_the_variable_nothing_changes_and_glibc_adapts_itself():
     got = _probe({})
     assert got["outer"] is False and got["inner"] is False
     assert max(got["nested"], got["after_inner"], got["after"]) < 0.1 * pages
+
+
+MMAPPED = textwrap.dedent("""
+    import ctypes, json
+    from stages.heap import reusable_heap
+
+    class Mallinfo2(ctypes.Structure):
+        _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                    "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+    libc = ctypes.CDLL("libc.so.6")
+    libc.mallinfo2.restype = Mallinfo2
+    libc.malloc.restype = ctypes.c_void_p
+    libc.free.argtypes = [ctypes.c_void_p]
+
+    def mmapped(size):  # whether malloc serves a block of `size` bytes with pages of its own
+        h0 = libc.mallinfo2().hblks
+        p = libc.malloc(size)
+        h1 = libc.mallinfo2().hblks
+        libc.free(p)
+        return h1 > h0
+
+    out = {"before": [mmapped(96 << 10), mmapped(192 << 10)]}
+    with reusable_heap():
+        out["lifted"] = [mmapped(96 << 10), mmapped(192 << 10)]
+    out["after"] = [mmapped(96 << 10), mmapped(192 << 10)]
+    print(json.dumps(out))
+""")
+
+
+@glibc_only
+def test_leaving_restores_each_threshold_to_its_own_value():
+    """MALLOC_TRIM_THRESHOLD_=65536 alone leaves the mmap threshold at glibc's initial 128 KiB: a
+    96 KiB block comes from the heap and a 192 KiB one is mmapped, before the lift and after it
+    (restoring the mmap threshold to the trim value, 64 KiB, would mmap the 96 KiB block too)."""
+    got = json.loads(_python(MMAPPED, {"MALLOC_TRIM_THRESHOLD_": "65536"}))
+    assert got == {"before": [False, True], "lifted": [False, False], "after": [False, True]}
+
+
+def test_an_environ_with_no_variable_left_falls_back_to_os_environ(monkeypatch):
+    # a process title written over /proc/self/environ leaves only NUL bytes: os.environ stands in
+    import stages.heap as heap
+
+    class Blank:
+        def __init__(self, *_):
+            pass
+
+        def read_bytes(self):
+            return b"\0" * 64
+
+    monkeypatch.setattr(heap, "Path", Blank)
+    assert heap.start_environment() is os.environ

@@ -180,3 +180,117 @@ def test_wrong_table_is_named(tmp_path: Path):
     pq.write_table(pa.table({"a": [1]}), p)
     with pytest.raises(InputError, match="missing column"):
         read_scans(p)
+
+
+def test_removals_reach_the_ground_truth(tmp_path: Path):
+    """LogWriter.entities → read_ground_truth: two objects placed at 1 s, both removed at 2 s in a
+    message with no entity (a removal alone is still sent), one placed again at 3 s."""
+    from simulator.record import EntityState
+    from stages.evaluate import read_ground_truth
+
+    log = tmp_path / "gt.mcap"
+    sq = np.array([[-0.1, -0.1], [0.1, -0.1], [0.1, 0.1], [-0.1, 0.1]])
+    a, b = (EntityState(k, "object", f"box-{k}", (float(k), 2.0 * k, 0.0), outline=sq) for k in (1, 2))
+    with LogWriter(log, laser_meta={"range_min": 0.0, "range_max": 8.0}, metadata={"seed": "3"}) as w:
+        w.entities(1_000_000_000, [a, b], [])
+        w.entities(2_000_000_000, [], [1, 2])
+        w.entities(3_000_000_000, [b], [])
+    gt = read_ground_truth(log)
+    t = np.array([1_500_000_000, 2_500_000_000, 3_500_000_000], np.int64)
+    p1, p2 = gt.positions(t, 1), gt.positions(t, 2)
+    assert np.allclose(p1[0], [1.0, 2.0]) and np.all(np.isnan(p1[1:]))
+    assert np.allclose(p2[0], [2.0, 4.0]) and np.all(np.isnan(p2[1])) and np.allclose(p2[2], [2.0, 4.0])
+
+
+def _hand_log(path: Path, tfs: list, scans: list[int], mount=(0.0, 0.0, 0.0)) -> None:
+    """A log of ``tfs`` [(t_ns, base pose)] and two-beam scans at ``scans`` (t_ns), in time order.
+    Poses are interpolated only across gaps of at most twice pose_tolerance (0.4 s)."""
+    with LogWriter(path, laser_meta={"range_min": 0.0, "range_max": 8.0}, metadata={}) as log:
+        events = [(t, 0, base) for t, base in tfs] + [(t, 1, None) for t in scans]
+        for t, kind, base in sorted(events, key=lambda e: (e[0], e[1])):
+            if kind == 0:
+                log.tf(t, base, mount)
+            else:
+                log.scan(t, -0.5, 0.5, np.array([1.0, 2.0]), np.array([0, 0], np.int32))
+
+
+S = 1_000_000_000
+
+
+def test_laser_pose_turns_the_mount_offset_with_the_heading(tmp_path: Path):
+    # Base at (1, 2) facing +y; laser mounted 0.1 m ahead and 0.2 m to the left: (1 - 0.2, 2 + 0.1).
+    log = tmp_path / "a.mcap"
+    _hand_log(log, [(9 * S // 10, (1.0, 2.0, np.pi / 2)), (11 * S // 10, (1.0, 2.0, np.pi / 2))], [S],
+              mount=(0.1, 0.2, 0.0))
+    ingest(log, tmp_path / "o.parquet")
+    row = read_scans(tmp_path / "o.parquet").to_pylist()[0]
+    assert (row["pose_x"], row["pose_y"], row["pose_theta"]) == pytest.approx((0.8, 2.1, np.pi / 2), abs=1e-12)
+
+
+def test_heading_interpolates_the_short_way_across_pi(tmp_path: Path):
+    # From π - 0.1 to -π + 0.1 is a 0.2 rad turn through π: halfway the heading is ±π, not 0.
+    log = tmp_path / "a.mcap"
+    _hand_log(log, [(9 * S // 10, (0.0, 0.0, np.pi - 0.1)), (11 * S // 10, (2.0, 0.0, -np.pi + 0.1))], [S])
+    ingest(log, tmp_path / "o.parquet")
+    row = read_scans(tmp_path / "o.parquet").to_pylist()[0]
+    assert row["pose_x"] == pytest.approx(1.0) and abs(row["pose_theta"]) == pytest.approx(np.pi, abs=1e-9)
+
+
+def test_scans_at_equal_times_are_kept(tmp_path: Path):
+    # Equal stamps are not time going backwards: both scans at 2 s stay, none is counted as dropped.
+    log = tmp_path / "a.mcap"
+    _hand_log(log, [(k * S // 5, (k / 5, 0.0, 0.0)) for k in range(16)], [S, 2 * S, 2 * S])
+    rep = ingest(log, tmp_path / "o.parquet")
+    assert rep.scans == 3 and rep.dropped_time_backwards == 0
+    assert read_scans(tmp_path / "o.parquet")["time_ns"].to_pylist() == [S, 2 * S, 2 * S]
+
+
+def test_a_nan_pose_drops_its_scan(tmp_path: Path):
+    # The tf sample at 2 s is NaN: the scan at 1 s takes the exact sample there; the scan at 2 s has
+    # only the corrupt one (the sample before is 1 s away) and is dropped and counted.
+    log = tmp_path / "a.mcap"
+    _hand_log(log, [(S, (1.0, 0.0, 0.0)), (2 * S, (np.nan, 0.0, 0.0))], [S, 2 * S])
+    rep = ingest(log, tmp_path / "o.parquet")
+    assert rep.scans == 1 and rep.dropped_no_pose == 1
+    row = read_scans(tmp_path / "o.parquet").to_pylist()[0]
+    assert row["time_ns"] == S and row["pose_x"] == 1.0
+
+
+def test_pose_track_add_and_extend_agree_on_repeated_times():
+    # The tf readers add() samples one by one, the simulator's reader extend()s: a repeated time is
+    # kept by both (and an earlier one dropped), so past the end the later of the two serves.
+    from stages.ingest import PoseTrack
+
+    samples = [(0, (0.0, 0.0, 0.0)), (10, (1.0, 0.0, 0.0)), (10, (2.0, 0.0, 0.0)), (5, (9.0, 9.0, 0.0))]
+    a, b = PoseTrack(), PoseTrack()
+    for t, p in samples:
+        a.add(t, p)
+    b.extend(np.array([t for t, _ in samples]), np.array([p for _, p in samples]))
+    assert a.t == b.t == [0, 10, 10]
+    q = np.array([5, 10, 15])
+    pa_, oka = a.interpolate(q, 100)
+    pb_, okb = b.interpolate(q, 100)
+    assert np.array_equal(pa_, pb_) and oka.all() and okb.all()
+    assert pa_[2, 0] == 2.0
+
+
+def test_mcap_reader_reads_lz4_chunks_and_names_an_empty_file(tmp_path: Path):
+    # The simulator writes zstd; other writers use lz4 (the mcap library's default).
+    from mcap.writer import CompressionType, Writer
+
+    from stages.mcap_io import McapReader
+
+    path = tmp_path / "lz4.mcap"
+    with path.open("wb") as fh:
+        w = Writer(fh, compression=CompressionType.LZ4)
+        w.start()
+        cid = w.register_channel("/x", "json", w.register_schema("s", "jsonschema", b"{}"))
+        for k in range(3):
+            w.add_message(cid, log_time=k, data=b'{"k": %d}' % k, publish_time=k)
+        w.finish()
+    got = [(ch.topic, t, bytes(d)) for ch, t, d in McapReader(path).messages()]
+    assert got == [("/x", k, b'{"k": %d}' % k) for k in range(3)]
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    with pytest.raises(InputError, match=r"empty file \(0 bytes\), not an MCAP log"):
+        McapReader(empty)

@@ -89,3 +89,15 @@ def test_a_trial_gap_of_zero_is_refused() -> None:
         with pytest.raises(ParameterError, match="FilterParams.trial_gap_s"):
             FilterParams(trial_gap_s=gap)
     assert FilterParams(trial_gap_s=0.5).trial_gap_s == 0.5
+
+
+def test_ranges_are_closed_at_both_ends_and_check_every_element_of_a_tuple() -> None:
+    from simulator.robot import RobotParams
+
+    # RobotParams.radius has the range [0.05, 1.0] m: both ends are allowed, a hair beyond is not
+    assert RobotParams(radius=0.05).radius == 0.05 and RobotParams(radius=1.0).radius == 1.0
+    with pytest.raises(ParameterError, match=r"RobotParams\.radius = 1\.000001 is above its maximum 1\.0 m"):
+        RobotParams(radius=1.000001)
+    # seeds have a minimum of 0: the second element is checked too
+    with pytest.raises(ParameterError, match=r"ReproParams\.discovery_seeds = -2 is below its minimum 0"):
+        ReproParams(discovery_seeds=(1, -2))

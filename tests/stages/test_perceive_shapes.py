@@ -76,6 +76,16 @@ def test_entropy_rotation_aligns_long_axis_with_y(beta):
     assert ext[0] == pytest.approx(0.2, abs=0.01) and ext[1] == pytest.approx(0.6, abs=0.01)
 
 
+@pytest.mark.parametrize("deg", [30.7, 120.8])
+def test_entropy_rotation_refines_on_both_sides_of_the_coarse_best(deg):
+    # A segment at π/2 − α collapses onto x = 0 when rotated by α. α = 30.7°: the 1° grid picks 31°,
+    # so the best lies below it and only a refinement on both sides reaches it (to 0.05°).
+    a = math.radians(deg)
+    t = np.linspace(-0.5, 0.5, 41)
+    pts = np.c_[t * math.cos(math.pi / 2 - a), t * math.sin(math.pi / 2 - a)]
+    assert entropy_rotation(pts, 0.05) == pytest.approx(a, abs=math.radians(0.03))
+
+
 def test_min_enclosing_circle_known_sets():
     tri = np.array([[0.0, 0.0], [1.0, 0.0], [0.5, math.sqrt(3) / 2]])
     c, r = min_enclosing_circle(tri)

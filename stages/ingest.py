@@ -367,20 +367,20 @@ class ScanBatcher:
 _TF_ITEMS = 4  # transforms per /tf message decoded column-wise; longer messages take the walk
 
 
-def _tf_columns() -> tuple[dict[str, tuple[int, ...]], dict[str, float], dict[str, tuple[int, ...]]]:
+def _tf_columns() -> tuple[dict[str, tuple[int, ...]], dict[str, tuple[int, ...]]]:
+    # every absent leaf is 0, the quaternion's w too: proto3 leaves out a w of exactly 0 (a half turn
+    # written as (0, 0, 1, 0)), and an absent rotation, (0, 0, 0, 0), still gives yaw 0 (the identity's)
     paths: dict[str, tuple[int, ...]] = {}
-    defaults: dict[str, float] = {}
     strings: dict[str, tuple[int, ...]] = {}
     for i in range(_TF_ITEMS):
         paths.update({f"sec{i}": (1, i, 1, 0, 1), f"ns{i}": (1, i, 1, 0, 2), f"x{i}": (1, i, 4, 0, 1),
                       f"y{i}": (1, i, 4, 0, 2), f"qx{i}": (1, i, 5, 0, 1), f"qy{i}": (1, i, 5, 0, 2),
                       f"qz{i}": (1, i, 5, 0, 3), f"qw{i}": (1, i, 5, 0, 4)})
-        defaults[f"qw{i}"] = 1.0
         strings.update({f"parent{i}": (1, i, 2), f"child{i}": (1, i, 3)})
-    return paths, defaults, strings
+    return paths, strings
 
 
-_TF_PATHS, _TF_DEFAULTS, _TF_STRINGS = _tf_columns()
+_TF_PATHS, _TF_STRINGS = _tf_columns()
 
 
 def _yaw_v(qx: np.ndarray, qy: np.ndarray, qz: np.ndarray, qw: np.ndarray) -> np.ndarray:
@@ -392,7 +392,7 @@ def decode_frame_transforms(messages: list[bytes]
     """foxglove.FrameTransforms messages → per (parent, child) pair, in message order:
     ``(order keys, parent, child, stamp ns, x, y, yaw)`` arrays. Column-wise for messages of up to
     four transforms (see :mod:`stages.pb_columnar`), a walk for longer ones."""
-    cols = pb_columnar.decode_columns(messages, pb_columnar.FRAME_TRANSFORMS, _TF_PATHS, _TF_DEFAULTS,
+    cols = pb_columnar.decode_columns(messages, pb_columnar.FRAME_TRANSFORMS, _TF_PATHS,
                                       strings=_TF_STRINGS, count=1)
     n = len(messages)
     rows: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
@@ -454,9 +454,7 @@ def read_sim_mcap(path: str | Path, params: IngestParams, report: IngestReport
                         mount = (float(x[-1]), float(y[-1]), float(yaw[-1]))
                         sb.mount = mount
         if raw["truth"]:
-            c = pb_columnar.decode_columns(raw["truth"], pb_columnar.POSE_IN_FRAME, _TRUTH_PATHS, {"qw": 1.0})
-            t = c["sec"].astype(np.int64) * 1_000_000_000 + c["ns"].astype(np.int64)
-            sb.truth.extend(t, np.c_[c["x"], c["y"], _yaw_v(c["qx"], c["qy"], c["qz"], c["qw"])])
+            sb.truth.extend(*decode_truth(raw["truth"]))
         if raw["scan"]:
             c = pb_columnar.decode_columns(raw["scan"], pb_columnar.LASER_SCAN, _SCAN_PATHS, arrays={"ranges": (6,)})
             t = c["sec"].astype(np.int64) * 1_000_000_000 + c["ns"].astype(np.int64)
@@ -515,6 +513,14 @@ def read_sim_mcap(path: str | Path, params: IngestParams, report: IngestReport
 _TRUTH_PATHS = {"sec": (1, 0, 1), "ns": (1, 0, 2), "x": (3, 0, 1, 0, 1), "y": (3, 0, 1, 0, 2),
                 "qx": (3, 0, 2, 0, 1), "qy": (3, 0, 2, 0, 2), "qz": (3, 0, 2, 0, 3), "qw": (3, 0, 2, 0, 4)}
 _SCAN_PATHS = {"sec": (1, 0, 1), "ns": (1, 0, 2), "a0": (4,), "a1": (5,)}
+
+
+def decode_truth(messages: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
+    """foxglove.PoseInFrame messages (``/ground_truth/robot``) → ``(stamp ns, (n, 3) x, y, yaw)``,
+    column-wise; absent leaves are 0 (see :func:`_tf_columns`)."""
+    c = pb_columnar.decode_columns(messages, pb_columnar.POSE_IN_FRAME, _TRUTH_PATHS)
+    t = c["sec"].astype(np.int64) * 1_000_000_000 + c["ns"].astype(np.int64)
+    return t, np.c_[c["x"], c["y"], _yaw_v(c["qx"], c["qy"], c["qz"], c["qw"])]
 
 
 def ingest(log: str | Path, out: str | Path, params: IngestParams | None = None, *,

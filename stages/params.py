@@ -44,9 +44,12 @@ def validate(obj: Any) -> None:
         # a tuple of numbers (seeds, sizes): each element against the range
         values = v if isinstance(v, (tuple, list)) else (v,)
         for x in values:
-            if isinstance(x, bool) or not isinstance(x, (int, float)):
+            if lo is None and hi is None:
                 continue
-            if isinstance(x, float) and math.isnan(x):
+            if isinstance(x, bool) or not isinstance(x, numbers.Real):
+                # from_dict refuses these first; this catches a Python caller's RobotParams(radius=False)
+                raise ParameterError(f"{name}.{f.name} = {x!r} is not a number")
+            if math.isnan(float(x)):
                 raise ParameterError(f"{name}.{f.name} is NaN")
             if lo is not None and x < lo:
                 raise ParameterError(f"{name}.{f.name} = {x} is below its minimum {lo} {f.metadata['unit']}".rstrip())

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -101,3 +102,15 @@ def test_ranges_are_closed_at_both_ends_and_check_every_element_of_a_tuple() -> 
     # seeds have a minimum of 0: the second element is checked too
     with pytest.raises(ParameterError, match=r"ReproParams\.discovery_seeds = -2 is below its minimum 0"):
         ReproParams(discovery_seeds=(1, -2))
+
+
+def test_a_ranged_field_refuses_what_is_not_a_number() -> None:
+    # from_dict refuses these from a file; a Python caller reaches validate() directly
+    from simulator.robot import RobotParams
+
+    for bad in (False, "0.2", None):
+        with pytest.raises(ParameterError, match=rf"RobotParams\.radius = {bad!r} is not a number"):
+            RobotParams(radius=bad)
+    with pytest.raises(ParameterError, match=r"ReproParams\.discovery_seeds = True is not a number"):
+        ReproParams(discovery_seeds=(1, True))
+    assert RobotParams(radius=np.float32(0.25)).radius == np.float32(0.25)   # numpy scalars are numbers

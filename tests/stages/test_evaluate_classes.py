@@ -5,6 +5,7 @@ rounding, and its errors."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import json
 from pathlib import Path
 
@@ -209,3 +210,137 @@ def test_classes_section_errors(tmp_path: Path, tiny_log: Path):
 
     with pytest.raises(InputError, match="no such file or folder"):
         run_section("classes", tmp_path / "nowhere.mcap", tmp_path / "rep")
+
+
+def test_purity_kinds_and_second_instances_count_only_classified_trackers_of_objects():
+    """log_figures on hand-built classes: class 0 founded by bin 1, class 1 by dell-box 3. In time
+    order: dell-box 4 matched into the bins' class (a second instance, not recognised: class 0's
+    founder is no dell-box), bin 2 matched into class 0 (recognised), tracker 15 on one snapshot of
+    bin 2 and one of dell-box 4 (a tie: the smaller entity, bin 2, already seen), tracker 16
+    uncertain (no class), tracker 17 on no known snapshot (kind "none") put in class 1.
+    Purity over the six classified: class 0 holds bin, dell-box, bin, bin (3), class 1 dell-box,
+    none (1): 4 / 6. Object kinds: bins in {0}, dell-boxes in {1, 0}: (1 + 2) / 2. The nearest
+    class of each second instance: dell-box 4 at 0.2, bin 2 at 0.1; the largest 0.2."""
+    import numpy as np
+    import pyarrow as pa
+
+    from stages.classify import UNCERTAIN, Assignment, ClassifyResult, ShapeClass, ShapeImage
+    from stages.evaluate import GroundTruth
+    from stages.evaluate_classes import LogData, Truth, log_figures
+
+    kinds = {1: "recycle-bin", 2: "recycle-bin", 3: "dell-box", 4: "dell-box"}
+    snaps = [(10 + e, 100 + e) for e in kinds] + [(15, 102), (15, 104), (16, 101), (17, 999)]
+    tracks = pa.table({"tracker_id": pa.array([t for t, _ in snaps], pa.int64()),
+                       "snapshot_id": pa.array([s for _, s in snaps], pa.int64())})
+    truth = Truth(snap_identity={100 + e: e for e in kinds}, visible=np.zeros((1, 5), bool),
+                  kind_of={0: "background", -1: "none", **kinds}, moves={})
+    image = lambda e: ShapeImage(e, 10 + e, True, 8, e * 10**9, ())  # noqa: E731
+    classes = [ShapeClass(0, image(1), n_members=4), ShapeClass(1, image(3), n_members=2)]
+    s = 10**9
+    asg = [Assignment(11, 1, 0, "new-class", True, 1 * s, "d_C"),
+           Assignment(13, 3, 1, "new-class", True, 2 * s, "d_C", (0,), (0.9,)),
+           Assignment(14, 4, 0, "matched", True, 3 * s, "d_C", (0, 1), (0.2, 0.4)),
+           Assignment(12, 2, 0, "matched", True, 4 * s, "d_C", (0, 1), (0.1, 0.7)),
+           Assignment(15, 5, 0, "matched", True, 5 * s, "d_C", (0, 1), (0.15, 0.8)),
+           Assignment(16, 6, UNCERTAIN, "uncertain", False, 6 * s, "d'", (0, 1), (0.5, 0.6)),
+           Assignment(17, 7, 1, "matched", True, 7 * s, "d_C", (0, 1), (0.6, 0.3))]
+    scans = pa.table({"time_ns": pa.array([0], pa.int64()), "true_pose_x": [0.0], "true_pose_y": [0.0],
+                      "pose_x": [0.0], "pose_y": [0.0]})
+    data = LogData(Path("."), Path("hand.mcap"), scans, pa.table({}), GroundTruth(), tracks=tracks, models=[],
+                   classes=ClassifyResult(classes, asg))
+    res, tables = log_figures(data, truth, ShapeParams())
+    assert res["classified"] == 6 and res["uncertain"] == 1 and res["trackers_with_model"] == 7
+    assert res["class_purity"] == pytest.approx(4 / 6)
+    assert res["object_kinds_classified"] == 2 and res["classes_per_kind"] == pytest.approx(1.5)
+    assert res["second_instances"] == 2 and res["second_instances_recognised"] == 1
+    assert [(r["entity"], r["recognised"]) for r in tables["second"]] == [(4, False), (2, True)]
+    assert res["second_instances_nearest_distance_max"] == pytest.approx(0.2)
+    assert {r["tracker"]: r["entity"] for r in tables["assignments"]}[15] == 2
+
+
+def test_circled_periods_moves_and_complete_models_on_a_hand_built_log(monkeypatch: pytest.MonkeyPatch):
+    """Thirteen scans 1 s apart; bin 1 (beams 0-2) at the origin, nudged 3 cm at 6 s (not a move:
+    ≤ move_m 5 cm), moved to (5, 0) at 8 s; pedestrian 2 on beams 4-6. The robot is 1 m from the bin,
+    in viewing-direction bucket s mod 6 at scans 0-7 (all six: the first still period is circled)
+    and in buckets 0-4 at scans 8-12 (five of six: not circled). Model A (complete) holds the bin's
+    snapshots at 0-8 s: it spans the move, so the circled period gets no complete model of its own;
+    model C (incomplete) starts at 9 s: the move is rebuilt. The pedestrian's model is incomplete."""
+    import numpy as np
+    import pyarrow as pa
+
+    from stages import evaluate_classes as ec
+    from stages.classify import ClassifyResult
+    from stages.evaluate import GroundTruth
+    from stages.perceive_shapes import ModelSnapshot, ShapeModel
+
+    s, n = 10**9, 13
+    gt = GroundTruth()
+    gt.kind, gt.name = {1: "object", 2: "pedestrian"}, {1: "bin-a", 2: "walker"}
+    gt.updates = {1: (np.array([0, 6 * s, 8 * s]), np.array([[0.0, 0.0], [0.03, 0.0], [5.0, 0.0]]), None, 0.0),
+                  2: (np.array([0]), np.array([[2.0, 2.0]]), None, 0.0)}
+    centre = [(0.0, 0.0)] * 6 + [(0.03, 0.0)] * 2 + [(5.0, 0.0)] * 5
+    bucket = [i % 6 for i in range(8)] + [0, 1, 2, 3, 4]
+    th = [(b + 0.5) * math.pi / 3 for b in bucket]
+    scans = pa.table({"time_ns": pa.array(np.arange(n) * s, pa.int64()),
+                      "true_pose_x": [c[0] + math.cos(a) for c, a in zip(centre, th)],
+                      "true_pose_y": [c[1] + math.sin(a) for c, a in zip(centre, th)],
+                      "pose_x": np.zeros(n), "pose_y": np.zeros(n),
+                      "ranges": pa.array([[1.0] * 8] * n, pa.list_(pa.float32())),
+                      "beam_labels": pa.array([[1, 1, 1, 0, 2, 2, 2, 0]] * n, pa.list_(pa.int32()))})
+    snaps = pa.table({"snapshot_id": pa.array(np.arange(2 * n), pa.int64()),
+                      "scan_index": pa.array(np.repeat(np.arange(n), 2), pa.int64()),
+                      "beams": pa.array([[0, 1, 2], [4, 5, 6]] * n, pa.list_(pa.int32()))})
+
+    def model(mid: int, scans_: range, buckets: list[int], ped: bool = False) -> ShapeModel:
+        ms = [ModelSnapshot(2 * i + ped, i * s, np.zeros((1, 2)), 0.0, b) for i, b in zip(scans_, buckets)]
+        return ShapeModel(mid, mid, 2, ms[0].time_ns, ms[-1].time_ns, ms)
+
+    models = [model(0, range(0, 9), [0, 1] * 4 + [0]), model(1, range(9, 13), [0] * 4),
+              model(2, range(0, 4), [0, 0, 0, 0], ped=True)]
+    monkeypatch.setattr(ec, "catalogue_names", lambda log: {1: "recycle-bin"})
+    data = ec.LogData(Path("."), Path("hand.mcap"), scans, snaps, gt, tracks=pa.table({"tracker_id": [],
+                      "snapshot_id": []}), models=models, classes=ClassifyResult([], []))
+    truth = ec.derive_truth(data, ec.ClassesEvalParams())
+    assert truth.moves == {1: [8 * s]}
+    assert ec.circled_periods(data, truth, ShapeParams()) == [(1, -1, 8 * s)]
+    res, tables = ec.log_figures(data, truth, ShapeParams())
+    assert res["circled"] == 1 and res["circled_complete"] == 0
+    assert res["moves"] == 1 and res["moves_spanned"] == 1 and res["moves_rebuilt"] == 1
+    assert tables["moves"] == [{"entity": 1, "kind": "recycle-bin", "time_s": 8.0, "models_spanning": 1,
+                                "models_after": 1, "complete_after": 0}]
+    assert res["pedestrian_models"] == 1 and res["pedestrian_models_complete"] == 0
+    assert res["models_complete"] == 1
+
+
+def test_aggregates_over_logs_use_the_discovery_seeds_and_sum_counts(monkeypatch: pytest.MonkeyPatch, tmp_path: Path):
+    """The section's figures over logs, each log's figures stubbed: class purity 0.95 and 0.8 on
+    discovery seeds 1 and 2, 0.5 on the twins log (not a discovery seed: left out of the min);
+    circled 2 of 2, 1 of 2, 0 of 0: share 3/4; the sweep's purities 0.9 and 0.7: min 0.7. With
+    nothing circled anywhere the share is not measured (NaN), not 0."""
+    from types import SimpleNamespace
+
+    from stages import evaluate_classes as ec
+
+    def fig(purity: float, circled: int, complete: int) -> dict:
+        return {"class_purity": purity, "classes_per_kind": 1.0, "pedestrians_classified": 0,
+                "pedestrian_models_complete": 0, "circled": circled, "circled_complete": complete, "moves": 0,
+                "moves_spanned": 0, "moves_rebuilt": 0, "second_instances": 0, "second_instances_recognised": 0,
+                "second_instances_nearest_distance_max": float("nan")}
+
+    figs = {"discovery_seed1": fig(0.95, 2, 2), "discovery_seed2": fig(0.8, 2, 1),
+            "discovery_twins_seed1": fig(0.5, 0, 0)}
+    monkeypatch.setattr(ec, "_simulate_missing", lambda logs, ev, workers=1: None)
+    monkeypatch.setattr(ec, "evaluate_log", lambda log, folder, dp, sp, ev: (SimpleNamespace(truth=None),
+                                                                             figs[folder.name], {}))
+    monkeypatch.setattr(ec, "run_sweep", lambda *a, **k: [{"param": "delta_C", "factor": f, "class_purity": p,
+                                                            "error": ""} for f, p in ((0.8, 0.9), (1.2, 0.7))])
+    ev = ClassesEvalParams(seeds=(1, 2), twins_seed=1)
+    r = ec.evaluate_classes(tmp_path, None, work=tmp_path / "w", ev=ev)
+    assert r["discovery_twins_seed1.class_purity"] == 0.5
+    assert r["class_purity_min"] == pytest.approx(0.8) and r["class_purity_mean"] == pytest.approx(0.875)
+    assert r["circled_total"] == 4 and r["circled_complete_share"] == pytest.approx(3 / 4)
+    assert r["sweep_runs"] == 2 and r["sweep_purity_min"] == pytest.approx(0.7)
+    figs.update({k: fig(0.9, 0, 0) for k in figs})
+    r = ec.evaluate_classes(tmp_path, None, work=tmp_path / "w", ev=ev)
+    assert math.isnan(r["circled_complete_share"])
+    assert dict((w, ok) for w, _, ok in target_status(r))["every still object circled gets a complete model"] is None

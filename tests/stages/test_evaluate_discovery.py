@@ -376,3 +376,116 @@ def test_sections_refuse_a_real_log_before_any_work(section: str, name: str, tmp
     assert str(log) in str(err.value)
     assert sorted(p.name for p in folder.iterdir()) == before
     assert not any((tmp_path / "r").rglob("*.parquet"))
+
+
+def test_identity_ties_go_to_the_smaller_label_and_purity_counts_static_snapshots():
+    """One scan: entity 1 on beams 0-1, entity 2 on beams 2-4, static 5-9, beam 9 read no return.
+    A = beams 0-3 (1, 1, 2, 2): a tie, identity 1; B = beams 4-5 (2, 0): a tie, identity 0 (the
+    static world); C = beams 6-8, static and pure. Purity is over every snapshot with beams:
+    (2/4 + 1/2 + 1) / 3, the entity snapshots alone 1/2. The false dynamic rate counts the static
+    beams that returned (5-8; beam 9 is a no-return): beam 5 dynamic, 1/4."""
+    t = scan_table([[1, 1, 2, 2, 2, 0, 0, 0, 0, 0]], ranges=5.0)
+    t = t.set_column(6, "ranges", pa.array([[5.0] * 9 + [math.inf]], pa.list_(pa.float32())))
+    snaps = snap_table([(0, [0, 1, 2, 3], 4.9, 0.4), (0, [4, 5], 4.6, 2.2), (0, [6, 7, 8], 3.8, 3.3)])
+    gt = truth({1: ("object", [(0, 5.0, 0.2)]), 2: ("pedestrian", [(0, 4.9, 0.9)])})
+    dyn = np.zeros(10, bool)
+    dyn[[5, 9]] = True                     # beam 9, a no-return, is no static reading
+    res, _ = discovery_figures(DiscoveryInputs(t, snaps, track_table([]), relation_table([]), gt, dyn))
+    assert res["snapshots_entity"] == 1 and res["snapshots_static"] == 2
+    assert res["snapshot_purity_mean"] == pytest.approx((0.5 + 0.5 + 1.0) / 3)
+    assert res["snapshot_purity_mean_entity"] == pytest.approx(0.5)
+    assert res["snapshot_completeness_mean"] == pytest.approx(1.0)    # A holds both of entity 1's beams
+    assert res["false_dynamic_rate"] == pytest.approx(1 / 4)
+
+
+def test_object_tracked_share_min_is_the_worst_object():
+    # objects 1 (beams 0-2) and 2 (beams 7-9), 5 m out and 2.5 m apart (never merged), four scans:
+    # object 1 tracked in all four, object 2 in one; min 1/4, mean (1 + 1/4) / 2
+    labels = [[1, 1, 1, 0, 0, 0, 0, 2, 2, 2]] * 4
+    rows = [(s, [0, 1, 2], 5.0, 0.5) for s in range(4)] + [(0, [7, 8, 9], 3.8, 3.9)]
+    tr = [(1, s, s) for s in range(4)] + [(2, 4, 0)]
+    gt = truth({1: ("object", [(0, 5.0, 0.5)]), 2: ("object", [(0, 3.8, 3.9)])})
+    res, tables = discovery_figures(DiscoveryInputs(scan_table(labels, ranges=5.0), snap_table(rows),
+                                                    track_table(tr), relation_table([]), gt))
+    assert [r["tracked_share"] for r in tables["objects"]] == pytest.approx([1.0, 0.25])
+    assert res["object_tracked_share_min"] == pytest.approx(0.25)
+    assert res["object_tracked_share_mean"] == pytest.approx(0.625)
+
+
+def test_a_tracker_on_an_entity_before_its_first_ground_truth_update_still_matches():
+    # entity 1 is labelled in scans 0-2 but /ground_truth/objects places it from scan 1 on: the
+    # identity decides, the unknown distance counts 0, so the three detections are three matches
+    labels = [[1, 1, 1, 0]] * 3
+    rows = [(s, [0, 1, 2], 1.0, 0.1) for s in range(3)]
+    gt = truth({1: ("object", [(T, 1.0, 0.0)])})
+    res, _ = discovery_figures(DiscoveryInputs(scan_table(labels), snap_table(rows),
+                                               track_table([(1, s, s) for s in range(3)]), relation_table([]), gt))
+    assert res["matches"] == 3 and res["misses"] == 0 and res["false_positives"] == 0
+    assert res["mota"] == pytest.approx(1.0) and res["motp_m"] == pytest.approx((0 + 0.1 + 0.1) / 3)
+
+
+def test_discovery_targets_at_their_thresholds_and_unmeasured():
+    from stages.evaluate import target_status
+
+    # a figure equal to its threshold meets it; NaN is not measured (None), not "not met"; one of two
+    # real merges found does not meet "every real merge found"; no real split: not measured
+    status = target_status({"false_dynamic_rate": 0.01, "snapshot_purity_mean": 0.95, "mota": math.nan,
+                            "object_tracked_share_min": 0.89, "merges_true": 2, "merges_true_found": 1,
+                            "splits_true": 0, "splits_true_found": 0})
+    assert [ok for _, _, ok in status] == [True, True, None, False, False, None]
+    assert status[4][1] == pytest.approx(0.5) and math.isnan(status[5][1])
+
+
+def pair_in_contact(labels: list[list[int]], tr: list[list[tuple[int, list[int]]]],
+                    rel: list[tuple[str, int, int, int]]) -> tuple[dict, dict]:
+    """Pedestrians 3 (beams 0-2) and 4 (beams 6-8), twelve scans: 4's legs 2 m from 3's, then
+    0.6, 0.3, 0.3, 0.6 m (scans 4-7), then 2 m again. Leg radius 0.06, so the surface gap is the
+    centre distance less 0.12: 0.48 < δ_I at scans 4 and 7, an episode 0.4-0.7 s, its least gap 0.18.
+    ``tr``: per scan, its (tracker, beams) snapshots; context 0.3 s (three scans), no bridging."""
+    xb = [2.0] * 4 + [0.6, 0.3, 0.3, 0.6] + [2.0] * 4
+    n = len(xb)
+    gt = truth({3: ("pedestrian", [(s * T, 0.0, 0.05) for s in range(n)]),
+                4: ("pedestrian", [(s * T, xb[s], 0.05) for s in range(n)])},
+               legs={3: [[(0.0, 0.0), (0.0, 0.1)]] * n, 4: [[(x, 0.0), (x, 0.1)] for x in xb]})
+    rows, trs = [], []
+    for s, held in enumerate(tr):
+        for k, b in held:
+            trs.append((k, len(rows), s))
+            rows.append((s, b, 0.0, 0.05))
+    inp = DiscoveryInputs(scan_table(labels), snap_table(rows), track_table(trs), relation_table(rel), gt)
+    return discovery_figures(inp, EvalParams(context_s=0.3, bridge_s=0.0))
+
+
+SEEN = [[3, 3, 3, 0, 0, 0, 4, 4, 4, 0]] * 12
+APART = [(1, [0, 1, 2]), (2, [6, 7, 8])]
+AFTER = [(6, [0, 1, 2]), (7, [6, 7, 8])]
+
+
+def test_merge_and_split_relations_within_the_context_of_the_episode_are_found():
+    # trackers 1 and 2 merge into 5 at scan 2, two scans before the legs come within δ_I (inside the
+    # 0.3 s before the episode); 5 splits into 6 and 7 at scan 6, a scan before the episode ends
+    tr = [APART] * 2 + [[(5, [0, 1, 2, 6, 7, 8])]] * 4 + [AFTER] * 6
+    rel = [("merge", 1, 5, 2 * T), ("merge", 2, 5, 2 * T), ("split", 5, 6, 6 * T), ("split", 5, 7, 6 * T)]
+    res, tables = pair_in_contact(SEEN, tr, rel)
+    assert res["merges_true"] == 1 and res["merges_true_found"] == 1
+    assert res["splits_true"] == 1 and res["splits_true_found"] == 1
+    row = tables["merges"][0]
+    assert (row["start_s"], row["end_s"]) == pytest.approx((0.4, 0.7)) and row["min_gap_m"] == pytest.approx(0.18)
+    # tracker 1 absorbs tracker 2 at scan 4; its merged snapshot is mostly 4's readings (identity 4),
+    # but its identity before the merge (3) names the other pedestrian: found
+    tr = [APART] * 4 + [[(1, [0, 1, 6, 7, 8])]] * 2 + [AFTER] * 6
+    res, _ = pair_in_contact(SEEN, tr, [("merge", 2, 1, 4 * T)])
+    assert res["merges_true"] == 1 and res["merges_true_found"] == 1
+
+
+def test_close_pedestrians_are_a_real_merge_only_when_seen_apart_just_before_and_one_seen_during():
+    tr = [APART] * 12
+    # neither pedestrian is visible during the episode (scans 4-7): no real merge, no real split
+    hidden = [[0] * 10 if 4 <= s <= 7 else SEEN[s] for s in range(12)]
+    res, tables = pair_in_contact(hidden, tr, [])
+    assert res["merges_true"] == 0 and res["splits_true"] == 0 and tables["merges"] == []
+    # both visible at scan 0 only, pedestrian 4 hidden in the three scans (0.3 s) before the episode:
+    # not a real merge; both visible after it: a real split
+    late = [[3, 3, 3, 0, 0, 0, 0, 0, 0, 0] if 1 <= s <= 3 else SEEN[s] for s in range(12)]
+    res, tables = pair_in_contact(late, tr, [])
+    assert res["merges_true"] == 0 and res["splits_true"] == 1 and tables["merges"][0]["merge"] == "-"

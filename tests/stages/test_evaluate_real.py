@@ -70,6 +70,8 @@ def test_match_scans_by_ranges_small() -> None:
     seq = [np.array([1.0, 2.0], np.float32), np.array([1.0, np.inf], np.float32), np.array([3.0, 3.0], np.float32)]
     ann = [np.array([3.0, 3.0], np.float32), np.array([1.0, np.inf], np.float32), np.array([9.0, 9.0], np.float32)]
     assert er.match_scans(ann, seq).tolist() == [2, 1, -1]
+    # two identical sequence scans (a laser seeing nothing move): the first is the match
+    assert er.match_scans(ann[:1], seq + [seq[2].copy()]).tolist() == [2]
 
 
 def test_annotated_scans_all_match() -> None:
@@ -127,6 +129,8 @@ def test_people_of_groups_legs_by_pairing_distance() -> None:
     assert sorted(map(tuple, np.round(two, 3))) == [(1.15, 0.0), (3.1, 0.05)]
     # single linkage: a chain of legs each within 0.8 m of the next is one person
     assert len(er.people_of(np.array([[0.0, 0.0], [0.7, 0.0], [1.4, 0.0]]))) == 1
+    # "nearer than" 0.8 m: legs exactly 0.8 m apart are two people
+    assert len(er.people_of(np.array([[0.0, 0.0], [0.8, 0.0]]))) == 2
     assert er.people_of(np.zeros((0, 2))).shape == (0, 2)
 
 
@@ -143,6 +147,10 @@ def test_person_scores_with_two_people_in_a_scan() -> None:
     # only the snapshot between them: neither person covered
     sc = er.person_scores(people[:1], scan_of[:1], np.array([3]), np.array([[2.5, 0.0]]), np.array([5]))
     assert sc["recall"] == 0.0 and sc["false_tracked_per_scan"] == 1.0 and sc["nearest"][0] == pytest.approx(1.5)
+    # only the first of two people covered: recall 1/2, the scan not hit, and its nearest distance is
+    # the uncovered person's (2.9 m to the snapshot at (1.1, 0)), the largest over its people
+    sc = er.person_scores(people[:1], scan_of[:1], np.array([3]), np.array([[1.1, 0.0]]), np.array([1]))
+    assert sc["recall"] == 0.5 and sc["hit"].tolist() == [False] and sc["nearest"][0] == pytest.approx(2.9)
     # a scan without people is not scored
     sc = er.person_scores([np.zeros((0, 2))], np.array([3]), np.array([3]), np.array([[0.0, 0.0]]), np.array([1]))
     assert sc["scored_scans"] == 0 and np.isnan(sc["recall"])
@@ -183,3 +191,47 @@ def test_positive1_part(tmp_path: Path) -> None:
     out = json.loads((tmp_path / "real" / "results.json").read_text())
     assert out["positive1_recall"] == pytest.approx(res["positive1_recall"])
     assert (tmp_path / "real" / "report.md").read_text().startswith("# Discovery on real logs")
+
+
+def test_miss_causes_on_a_hand_built_scan(tmp_path: Path) -> None:
+    """One scan from the origin, four beams at 0, π/2, π and 3π/2 rad; one leg per person. A at (1, 0):
+    its beam reads static (not_dynamic); B at (0, 2): dynamic, no snapshot within the gate
+    (snapshot_off); C at (−1, 0): dynamic, an untracked snapshot on it (not_tracked); D at (0, −3): its
+    beam has no return (no_readings); E at (3, 3) has a tracked snapshot: no miss. Each person's
+    readings are those near their own legs only (A's are not B's or C's dynamic ones)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from stages.background import DYNAMIC, NO_RETURN, STATIC
+
+    pq.write_table(pa.table({"pose_x": [0.0], "pose_y": [0.0], "pose_theta": [0.0], "angle_min": [0.0],
+                             "angle_increment": [np.pi / 2],
+                             "ranges": pa.array([[1.0, 2.0, 1.0, np.inf]], pa.list_(pa.float32()))}),
+                   tmp_path / "scans.parquet")
+    pq.write_table(pa.table({"labels": pa.array([[STATIC, DYNAMIC, DYNAMIC, NO_RETURN]], pa.list_(pa.int8()))}),
+                   tmp_path / "labels.parquet")
+    legs = np.array([[1.0, 0.0], [0.0, 2.0], [-1.0, 0.0], [0.0, -3.0], [3.0, 3.0]])
+    people = [er.people_of(legs)]
+    out = er.miss_causes(tmp_path, people, [legs], np.array([0]), np.array([0]), np.array([[3.0, 3.0]]),
+                         np.array([0, 0]), np.array([[-1.0, 0.0], [3.0, 3.0]]))
+    assert [(m["x"], m["y"], m["cause"]) for m in out] == [
+        (1.0, 0.0, "not_dynamic"), (0.0, 2.0, "snapshot_off"), (-1.0, 0.0, "not_tracked"), (0.0, -3.0, "no_readings")]
+    assert [(m["legs"], m["static"], m["dynamic"]) for m in out] == [(1, 1, 0), (1, 0, 1), (1, 0, 1), (1, 0, 0)]
+
+
+def test_dynamic_share_counts_readings_with_a_return(tmp_path: Path) -> None:
+    # positive_1 has 264 NaN or negative ranges (no return): they are no readings, so the dynamic share's
+    # denominator is the labels that are not NO_RETURN
+    import pyarrow.parquet as pq
+
+    from stages.background import DYNAMIC, NO_RETURN
+    from stages.ingest import IngestParams
+
+    _need_data()
+    with pytest.warns(UserWarning, match="264 NaN or negative ranges"):
+        r = er.run_stages(DATA / er.POSITIVE_SEQ, tmp_path, er.stationary_params(),
+                          IngestParams(scan_topic="right_scan", pose="static:0,0,0"))
+    lab = pq.read_table(tmp_path / "labels.parquet")["labels"].combine_chunks().values.to_numpy(zero_copy_only=False)
+    assert r["readings"] == int((lab != NO_RETURN).sum()) <= len(lab) - 264
+    assert r["dynamic_readings"] == int((lab == DYNAMIC).sum()) > 0
+    assert r["dynamic_share"] == pytest.approx(r["dynamic_readings"] / r["readings"])

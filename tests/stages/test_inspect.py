@@ -235,3 +235,16 @@ def test_metadata_or_a_document_nested_too_deeply_is_no_traceback(tmp_path: Path
     nan.write_text('{"format": "opal.actions/1", "actions": [], "x": NaN}')
     r = runner.invoke(app, ["inspect", str(nan)])
     assert r.exit_code == 2 and r.output.count("\n") == 1 and "nan.json: not JSON (a bare NaN" in r.output, r.output
+
+
+def test_render_log_rates_and_log_relative_times():
+    # a topic's mean rate only from three messages on (3 in 2 s: 1.50 Hz); times before 1980 are
+    # log-relative seconds, later ones UTC dates
+    d = {"kind": "log", "format_name": "CARMEN log", "path": "x.log", "bytes": 10, "messages": 5, "duration_s": 2.0,
+         "start_ns": 5_000_000_000, "end_ns": 7_000_000_000, "read_from": "a read of the text",
+         "topics": {"/a": {"type": "FLASER", "messages": 2}, "/b": {"type": "ODOM", "messages": 3}}}
+    lines = render(d).splitlines()
+    assert "over 2.0 s, 5.000 s to 7.000 s (from a read of the text)" in lines[0]
+    assert lines[1].endswith("2 messages") and lines[2].endswith("3 messages, 1.50 Hz")
+    d.update(start_ns=1_700_000_000 * 10**9, end_ns=1_700_000_002 * 10**9)
+    assert "2023-11-14T22:13:20Z to 2023-11-14T22:13:22Z" in render(d, details=False)

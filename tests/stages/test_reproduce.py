@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 
@@ -98,3 +99,59 @@ def test_repro_params_check_every_seed():
 
     with pytest.raises(ParameterError, match=r"ReproParams.babbling_seeds = -2 is below its minimum 0"):
         ReproParams(babbling_seeds=(1, -2))
+
+
+def test_within_is_inclusive_and_relative_to_the_size_of_the_threshold():
+    # |15 − 12| = 3 = 0.25 × 12: on the bound is within; a negative threshold's band is 0.5 × |−2| = 1
+    assert rp.Target("x", "f", "within", 12.0, "", tolerance=0.25).judge({"f": 15.0}) == (15.0, True)
+    t = rp.Target("x", "f", "within", -2.0, "", tolerance=0.5)
+    assert t.judge({"f": -2.5}) == (-2.5, True) and t.judge({"f": -3.5}) == (-3.5, False)
+
+
+def test_worst_seed_of_a_strict_comparison_and_seeds_that_did_not_measure():
+    # ">" is judged on the smallest seed like ">="; a seed whose figure is NaN (e.g. no real merge in
+    # it) is left out of the worst and the mean instead of making them NaN
+    targets = [rp.Target("d", "p_worst", ">", 0.5, ""), rp.Target("d", "q_worst", "<=", 0.3, "")]
+    agg = rp._aggregate_seeds({1: {"p": 0.9, "q": float("nan")}, 2: {"p": 0.6, "q": 0.2}}, targets, "d")
+    assert agg["p_worst"] == 0.6 and agg["q_worst"] == 0.2 and agg["q_mean"] == 0.2
+
+
+def test_discovery_shares_of_real_merges_found_are_unmeasured_without_any():
+    extra = rp._discovery_extra({"merges_true": 0, "merges_true_found": 0, "splits_true": 2, "splits_true_found": 1})
+    assert math.isnan(extra["merges_found_share"]) and extra["splits_found_share"] == 0.5
+
+
+def test_targets_file_agrees_with_the_sections_own_targets():
+    # `opal evaluate SECTION` judges the section's own list; the reproduction judges targets.toml:
+    # the same figures, comparisons and thresholds (discovery's over the worst seed)
+    from stages.evaluate import TARGETS as DISCOVERY
+    from stages.evaluate_classes import TARGETS as CLASSES
+    from stages.evaluate_shapes import SHAPES_TARGETS
+
+    file = {(t.section, t.figure): (t.op, t.threshold) for t in rp.load_targets()}
+    for sec, own, suffix in (("discovery", DISCOVERY, "_worst"), ("classes", CLASSES, ""),
+                             ("shapes", SHAPES_TARGETS, "")):
+        for fig, op, thr, _ in own:
+            assert file[(sec, fig + suffix)] == (op, pytest.approx(thr)), (sec, fig)
+    assert file[("discovery", "merges_found_share_worst")] == file[("discovery", "splits_found_share_worst")] == \
+        (">=", 1.0)
+
+
+def test_index_counts_targets_met_not_met_and_not_measured(tmp_path: Path):
+    """Hand-built outcomes: recall 0.95 ≥ 0.9 met, identical 0 ≥ 1 not met, a figure the section did
+    not give and a section that failed: not measured; the quick profile's 10 minutes met in 30 s."""
+    targets = [rp.Target("real", "positive1_recall", ">=", 0.9, "recall"),
+               rp.Target("real", "demo_tables_identical", ">=", 1, "identical"),
+               rp.Target("real", "absent", ">=", 1, "absent"), rp.Target("tasks", "wall_s", "<=", 600, "tasks time")]
+    outcomes = [rp.SectionOutcome("real", {"positive1_recall": 0.95, "demo_tables_identical": 0}),
+                rp.SectionOutcome("tasks", error="boom | bad")]
+    env = {"opal_version": "0", "cpus": 1}
+    flat = rp.write_index(tmp_path, outcomes, targets, env, rp.PROFILES["quick"], 30.0, "quick")
+    assert (flat["targets_met"], flat["targets_not_met"], flat["targets_unknown"]) == (2, 1, 2)
+    assert flat["target.real.positive1_recall"] == 1 and flat["target.real.demo_tables_identical"] == 0
+    assert flat["target.real.absent"] is None and flat["target.tasks.wall_s"] is None
+    assert flat["target.reproduction.seconds_total"] == 1
+    md = (tmp_path / "index.md").read_text()
+    assert "| tasks | tasks time | boom / bad | error |" in md and "| real | identical | 0 | **no** |" in md
+    flat = rp.write_index(tmp_path, outcomes, targets, env, rp.PROFILES["quick"], 601.0, "quick")
+    assert flat["target.reproduction.seconds_total"] == 0 and flat["targets_not_met"] == 2

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -107,8 +108,9 @@ def dc_matrix(models: list[Any], used: list[np.ndarray], jobs: int, params: Any 
 
 
 def stratified_folds(labels: list[str], folds: int, rng: np.random.Generator) -> np.ndarray:
-    """(n,) fold of each item: each label's items shuffled and dealt round-robin, the deal starting at
-    a random fold per label (so the folds are balanced in size as well as in labels)."""
+    """(n,) fold of each item: each label's items shuffled and dealt round-robin, each label's deal
+    starting at the fold after the last one dealt (the first at fold 0), so the folds are balanced in
+    size as well as in labels."""
     out = np.empty(len(labels), dtype=np.intp)
     start = 0
     for lab in sorted(set(labels)):
@@ -212,6 +214,23 @@ def _accuracy_figure(path: Path, bars: dict[str, tuple[float, float]], title: st
     save_png(fig, path)
 
 
+def object_models(entity_ids: Sequence[int | None], n_scans: Sequence[int], kinds: Mapping[int, str]
+                  ) -> tuple[list[int], int, int]:
+    """One model per placed object observation: the rows whose beams are mostly an object's (entity
+    ≥ 1 of kind ``object`` in ``kinds``; an unknown id counts as an object), of two of one entity the
+    one tracked over more scans (the first on a tie). Returns ``(rows by entity id, number of
+    non-object models, number of duplicates left out)``; the three add up to the table's rows."""
+    best: dict[int, int] = {}
+    n_non_object = 0
+    for k, e in enumerate(entity_ids):
+        if e is None or e < 1 or kinds.get(int(e), "object") != "object":
+            n_non_object += 1
+            continue
+        if e not in best or n_scans[k] > n_scans[best[int(e)]]:
+            best[int(e)] = k
+    return [best[e] for e in sorted(best)], n_non_object, len(entity_ids) - n_non_object - len(best)
+
+
 @section("shapes")
 def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, work: str | Path | None = None,
                     params: Any = None, structural: Any = None, ev: ShapesEvalParams | None = None,
@@ -252,18 +271,7 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
     _, raw = load_models(folder, aligned=False)
     gt = read_ground_truth(log)
     T = table.to_pydict()
-    # one model per placed object observation: the models whose beams are mostly an object's; of two
-    # of one observation, the longer (the others are counted)
-    best: dict[int, int] = {}
-    n_non_object = 0
-    for k, e in enumerate(T["entity_id"]):
-        if e is None or e < 1 or gt.kind.get(int(e), "object") != "object":
-            n_non_object += 1
-            continue
-        if e not in best or T["n_scans_tracked"][k] > T["n_scans_tracked"][best[e]]:
-            best[int(e)] = k
-    n_dup = sum(1 for e in T["entity_id"] if e is not None and e >= 1) - len(best)
-    keep = [best[e] for e in sorted(best)]
+    keep, n_non_object, n_dup = object_models(T["entity_id"], T["n_scans_tracked"], gt.kind)
     if len(keep) < 2:
         raise InputError(f"{folder}: {len(keep)} object models; the shapes evaluation needs at least two")
     label = [gt.name.get(int(T["entity_id"][k]), str(T["entity_id"][k])) for k in keep]

@@ -1,9 +1,10 @@
 """The shapes section's cross-validation helpers (thesis §5.6): stratified folds, accuracies and the
-confusions they count."""
+confusions they count, the t-test and the targets; and the section's figures on the quick circling log."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from stages.evaluate_shapes import cv_accuracies, stratified_folds
 
@@ -76,3 +77,126 @@ def test_dc_matrix_is_symmetric_and_tells_objects_apart() -> None:
     half = [u.copy() for u in used]
     half[1][1::2] = False
     assert dc_matrix(models, half, jobs=1)[0, 1] < 0.33
+
+
+def test_stratified_folds_are_balanced_in_size_when_labels_are_fewer_than_folds() -> None:
+    # three labels of two items, three folds: each label's deal starts where the last one stopped
+    # (a: 0, 1; b: 2, 0; c: 1, 2), so every fold gets two items, never one fold four and another none
+    labels = [c for c in "abc" for _ in range(2)]
+    f = stratified_folds(labels, 3, np.random.default_rng(0))
+    assert np.bincount(f, minlength=3).tolist() == [2, 2, 2]
+
+
+def test_symbolic_accuracy_depends_on_delta() -> None:
+    # two labels 0.05 apart (0.001 within): δ 0.01 keeps them in their own classes (every prediction
+    # right); δ 0.1 joins all into one class whose majority label is one of the two, so each fold's
+    # two test items (one of each label) are half wrong. Nearest neighbour does not use δ.
+    labels = [c for c in "ab" for _ in range(5)]
+    D = np.where(np.equal.outer(labels, labels), 0.001, 0.05)
+    np.fill_diagonal(D, 0.0)
+    nn, sy = cv_accuracies(D, labels, 0.01, 5, 2, 1)
+    assert np.all(nn == 1.0) and np.all(sy == 1.0)
+    nn, sy = cv_accuracies(D, labels, 0.1, 5, 2, 1)
+    assert np.all(nn == 1.0) and np.allclose(sy, 0.5)
+
+
+def test_paired_t_test_p_values() -> None:
+    from stages.evaluate_shapes import _ttest
+
+    a = np.array([0.9, 0.8, 1.0])
+    assert _ttest(a, a.copy()) == 1.0  # identical accuracies: no difference at all
+    assert _ttest(a, a - 0.1) == 0.0  # the same nonzero difference in every fold
+    assert np.isnan(_ttest(np.array([0.9]), np.array([0.8])))  # one fold: no test
+    # differences 0.2, 0, 0.4: mean 0.2, sd 0.2, t = 0.2 / (0.2 / √3) = √3 on 2 degrees of freedom;
+    # the two-sided p of Student's t with 2 dof is 1 − |t| / √(t² + 2) = 1 − √3 / √5
+    assert _ttest(a, np.array([0.7, 0.8, 0.6])) == pytest.approx(1 - np.sqrt(3 / 5))
+
+
+def test_shapes_targets_directions_and_thresholds() -> None:
+    from stages.evaluate_shapes import SHAPES_TARGETS, shapes_target_status
+
+    keys = [k for k, _, _, _ in SHAPES_TARGETS]
+    assert keys == [
+        "max_exterior_error_m",
+        "median_pose_error_aligned_m",
+        "perimeter_sigma_max_cm",
+        "table_5_2_separable_except_bins",
+        "localisation_error_median_m",
+        "localisation_error_max_m",
+        "nn_accuracy_fc_aligned",
+        "symbolic_accuracy_fc_aligned",
+        "ttest_p_nn",
+        "seconds_total",
+    ]
+    good = [0.002, 0.005, 1.3, 1, 0.005, 0.01, 0.99, 0.95, 0.001, 30.0]
+    bad = [0.02, 0.02, 3.0, 0, 0.02, 0.05, 0.8, 0.7, 0.3, 900.0]
+    # at the threshold: "< 1 cm", "< 1 cm typical" and "p < 0.05" are strict, the others are not
+    edge = [0.01, 0.01, 2.3, 1, 0.01, 0.03, 0.95, 0.90, 0.05, 600.0]
+    for values, want in (
+        (good, [True] * 10),
+        (bad, [False] * 10),
+        (edge, [False, True, True, True, False, True, True, True, False, True]),
+    ):
+        assert [ok for _, _, ok in shapes_target_status(dict(zip(keys, values)))] == want
+    assert all(ok is None for _, _, ok in shapes_target_status({}))
+
+
+@pytest.fixture(scope="module")
+def quick_shapes(tmp_path_factory: pytest.TempPathFactory):
+    """The shapes section on the quick circling log (four objects × five observations), seed 1; a
+    short cross-validation (2 repeats) and one Nelder–Mead model: about 20 s."""
+    from simulator.scenario import simulate
+    from stages.evaluate import run_section
+    from stages.evaluate_shapes import ShapesEvalParams
+
+    d = tmp_path_factory.mktemp("shapes")
+    simulate("circling_quick", 1, d / "cq.mcap")
+    res = run_section("shapes", d / "cq.mcap", None, work=d / "w", ev=ShapesEvalParams(repeats=2, jobs=1, nm_models=1))
+    return res, d
+
+
+def test_shapes_section_figures_are_those_of_the_models_table(quick_shapes) -> None:
+    """The published figures recomputed from the section's own models.parquet: the largest and the
+    median exterior error after alignment over the models, the largest perimeter σ (sample σ,
+    n − 1) over objects, and the median aligned pose error over every used scan of every model."""
+    import pyarrow.parquet as pq
+
+    from stages.align import pose_errors
+    from stages.evaluate import read_ground_truth
+    from stages.structural import load_models
+
+    res, d = quick_shapes
+    T = pq.read_table(d / "w" / "models.parquet").to_pydict()
+    assert res["n_models"] == len(T["model_id"]) == 20 and res["n_objects"] == 4 and res["n_models_duplicate"] == 0
+    e1 = np.array(T["max_exterior_after"])
+    assert res["max_exterior_error_m"] == pytest.approx(e1.max())
+    assert res["median_exterior_error_after_m"] == pytest.approx(np.median(e1))
+    assert res["n_models_exterior_below_1cm"] == int(np.sum(e1 < 0.01))
+    gt = read_ground_truth(d / "cq.mcap")
+    obj = np.array([gt.name[e].split("#")[0] for e in T["entity_id"]])
+    per = np.array(T["hull_perimeter"]) * 100
+    sig = {o: per[obj == o].std(ddof=1) for o in set(obj)}
+    assert len(sig) == 4 and all((obj == o).sum() == 5 for o in sig)
+    assert res["perimeter_sigma_max_cm"] == pytest.approx(max(sig.values()))
+    _, models = load_models(d / "w", aligned=True)
+    errs = []
+    for k, M in enumerate(models):
+        u = np.asarray(T["used"][k], dtype=bool)
+        truth = np.c_[T["true_x"][k], T["true_y"][k], T["true_theta"][k]]
+        errs.append(pose_errors(M.poses[u], truth[u])[0])
+    assert res["median_pose_error_aligned_m"] == pytest.approx(np.median(np.concatenate(errs)))
+    assert res["max_model_median_pose_error_aligned_m"] == pytest.approx(max(np.median(e) for e in errs))
+
+
+def test_one_model_per_object_and_the_rest_counted_once() -> None:
+    from stages.evaluate_shapes import object_models
+
+    # rows: bin (entity 3) twice, tracked 40 and 55 scans; a pedestrian (7); no entity; background (0);
+    # the chair (5); an id the ground truth does not know (9, taken as an object). The bin's longer
+    # model is kept; the pedestrian, None and 0 are non-object models, not duplicates: 7 rows = 4 + 3 + 0 + 1
+    ids = [3, 7, None, 3, 0, 5, 9]
+    scans = [40, 80, 10, 55, 20, 30, 12]
+    keep, n_non, n_dup = object_models(ids, scans, {3: "object", 5: "object", 7: "pedestrian"})
+    assert keep == [3, 5, 6] and n_non == 3 and n_dup == 1
+    # a tie keeps the first
+    assert object_models([3, 3], [40, 40], {3: "object"}) == ([0], 0, 1)

@@ -33,6 +33,7 @@ def test_approach_half_angle_is_the_last_bearing_of_the_contiguous_effect():
     probe = ((0, 0.19), (5, 0.18), (10, 0.12), (15, 0.2))
     assert approach_half_angle(0.15, probe) == 5.0
     assert approach_half_angle(0.195, probe) == 0.0
+    assert approach_half_angle(0.18, probe) == 0.0      # 5°: −δ of exactly ε is no effect (−δ > ε)
 
 
 def test_simulator_adequacy_derives_the_required_constraints():
@@ -45,6 +46,47 @@ def test_simulator_adequacy_derives_the_required_constraints():
     v = spec[("location", "dir[robot_heading]")]
     assert {(r.variable, r.op): r.value for r in v.required}[("angle", "<=")] == 90.0 + SIM_PUSH_HALF_ANGLE
     assert v.control == "forward" and "robot_theta" in v.irrelevant
+
+
+def test_simulator_adequacy_sets_v_s_window_from_its_epsilon_and_epsilon_prime():
+    from stages.evaluate_actions import push_probe
+
+    # without a learned V: the bumper's ±27° on both sides
+    v = simulator_adequacy(0.1)[("location", "dir[robot_heading]")]
+    req = {(r.variable, r.op): r.value for r in v.required}
+    assert req[("angle", ">=")] == 90.0 - SIM_PUSH_HALF_ANGLE and req[("distance", "<=")] == 0.25
+    # with V's (ε, ε') = (0.05, 0.3): the probed bearings pushed by > 0.05 m within cos > 0.7 (ε, ε' in
+    # that order: (0.3, 0.05) asks for pushes of 0.3 m, which no bearing gives)
+    half = push_half_angle(0.05, 0.3, push_probe())
+    assert half > 0.0 and push_half_angle(0.3, 0.05, push_probe()) == 0.0
+    v = simulator_adequacy(0.1, push=(0.05, 0.3))[("location", "dir[robot_heading]")]
+    req = {(r.variable, r.op): r.value for r in v.required}
+    assert (req[("angle", ">=")], req[("angle", "<=")]) == (90.0 - half, 90.0 + half)
+
+
+def test_window_gains_count_seeds_by_strict_improvement():
+    from stages.evaluate_actions import window_gains
+
+    u = {1: {"learned": 0.5, "no_angle": 0.5, "lower": 0.55, "upper": 0.4, "window": 0.6},
+         2: {"learned": 0.6, "no_angle": 0.6, "lower": 0.5, "upper": 0.5, "window": 0.6}}
+    # the window beats the learned context on seed 1 only (a tie on 2 is no gain); one bound alone
+    # (the better of the two: lower on seed 1) raises U over no angle constraint on seed 1 only
+    assert window_gains(u) == (1, 1)
+
+
+def test_judged_actions_set_iv_s_requirements_from_the_learned_iv():
+    from stages.evaluate_actions import judged_actions
+    from tests.stages.test_learn_actions import planted
+
+    acts, verdicts, e_d, push = judged_actions(planted(0), "u", targets=("angle", "distance"))
+    iv = next(a for a in acts if (a.filter, a.behaviour) == ("distance", "dec"))
+    assert e_d == iv.epsilon and e_d != 0.19 and push is None
+    assert verdicts["IV"][0] is iv
+    # IV is judged against the requirements its own ε implies: distance ≥ bumper + ε
+    spec = simulator_adequacy(e_d)[("distance", "dec")]
+    assert {(r.variable, r.op): r.value for r in spec.required}[("distance", ">=")] == 0.14 + iv.epsilon
+    from stages.learn_actions import check_adequacy
+    assert verdicts["IV"][1] == check_adequacy(iv, spec)
 
 
 def push_cases(cases):

@@ -49,6 +49,13 @@ def test_base_pose_inverts_a_mount_with_a_side_offset_and_a_turn() -> None:
     assert np.allclose(np.cos(got[:, 2] - bases[:, 2]), 1.0)        # the heading, up to wrapping
 
 
+def test_base_pose_heading_is_wrapped_into_minus_pi_pi() -> None:
+    # a laser turned 30° on a base heading 3.0 rad: the log's laser heading 3.0 + π/6 wraps to −2.76, and
+    # the base's robot_theta is 3.0 again (a scalar filter the search puts bounds on), not −3.28
+    laser = np.array([[0.0, 0.0, 3.0 + math.pi / 6 - 2 * math.pi]])
+    assert base_pose(laser, (0.0, 0.0, math.pi / 6))[0, 2] == pytest.approx(3.0)
+
+
 def test_commands_at_takes_the_last_command_at_or_before_each_time() -> None:
     cmds = Commands(np.array([10, 20], dtype=np.int64), np.array([0.1, 0.2]), np.array([0.3, -0.4]))
     v, w = cmds.at(np.array([5, 10, 15, 20, 25], dtype=np.int64))
@@ -116,6 +123,32 @@ def test_compute_percepts_steps_segments_and_bottom() -> None:
     seq = percept_sequence(tab)
     assert set(seq.scalars) == {"distance", "angle", "robot_theta", "object_theta"}
     assert len(seq) == 11
+
+
+def test_steps_take_the_command_at_their_midpoint_and_need_a_scan_soon_after() -> None:
+    scans, snaps, tracks = _tables()
+    trials = Trials(np.array([1]), np.array([0]), np.array([5 * NS]))
+    # the command changes at 2.25 s: the step at 2 s (interval 2-3 s, midpoint 2.5 s) is under the new one
+    cmds = Commands(np.array([0, 9 * NS // 4], dtype=np.int64), np.array([0.2, -0.2]), np.zeros(2))
+    tab = compute_percepts(scans, snaps, tracks, cmds, trials, None)
+    assert tab["v"].to_pylist() == [0.2, 0.2, -0.2, -0.2, -0.2]
+    # steps at 0.1 s, 1.1 s, ...: the next scan (4 Hz) comes 0.15 s later, too late for a 0.1 s tolerance
+    late = Trials(np.array([1]), np.array([NS // 10]), np.array([5 * NS]))
+    assert compute_percepts(scans, snaps, tracks, cmds, late, None, FilterParams(scan_tolerance_s=0.2)).num_rows == 5
+    assert compute_percepts(scans, snaps, tracks, cmds, late, None, FilterParams(scan_tolerance_s=0.1)).num_rows == 0
+
+
+def test_a_support_without_a_finite_range_is_not_perceived() -> None:
+    scans, snaps, tracks = _tables()
+    ranges = scans["ranges"].to_pylist()
+    ranges[4][89:92] = [math.inf] * 3          # scan 4 (the step at 1 s): the object's beams returned nothing
+    scans = scans.set_column(scans.schema.get_field_index("ranges"), "ranges",
+                             pa.array(ranges, type=pa.list_(pa.float32())))
+    trials = Trials(np.array([1]), np.array([0]), np.array([3 * NS]))
+    cmds = Commands(np.array([0], dtype=np.int64), np.array([0.2]), np.array([0.0]))
+    tab = compute_percepts(scans, snaps, tracks, cmds, trials, None)
+    assert tab["valid"].to_pylist() == [True, False, True]
+    assert np.isnan(tab["distance"].to_numpy()[1]) and np.isnan(tab["angle"].to_numpy()[1])     # ⊥
 
 
 def test_chain_gate_rejects_a_far_tracker() -> None:

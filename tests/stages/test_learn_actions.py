@@ -163,6 +163,56 @@ def test_parzen_threshold_without_samples_is_an_input_error():
         parzen_threshold(np.array([np.nan]))
 
 
+def test_parzen_bandwidth_rules_by_hand():
+    from stages.learn_actions import parzen_bandwidth
+
+    no_floor = ActionLearningParams(parzen_min_bandwidth_gaps=0.0)
+    # eight zeros and 1, 2: both quartiles are 0, so Silverman's min(σ, IQR/1.34) falls back to σ
+    # (σ² = (8·0.3² + 0.7² + 1.7²)/9 = 4.1/9), not to a zero width
+    x = np.array([0.0] * 8 + [1.0, 2.0])
+    assert np.isclose(parzen_bandwidth(x, no_floor), 0.9 * math.sqrt(4.1 / 9) * 10 ** -0.2)
+    # Scott: 1.06·σ·n^-1/5; 0, 1, 3, 4 have σ² = 10/3
+    scott = ActionLearningParams(parzen_bandwidth_rule="scott", parzen_min_bandwidth_gaps=0.0)
+    assert np.isclose(parzen_bandwidth(np.array([0.0, 1.0, 3.0, 4.0]), scott), 1.06 * math.sqrt(10 / 3) * 4 ** -0.2)
+
+
+def test_parzen_density_is_a_normalised_kernel_sum_on_a_grid_from_below_zero():
+    from stages.learn_actions import parzen_density
+
+    x = np.array([0.3, 0.537])
+    grid, dens = parzen_density(x, 0.1, 0.0125)
+    # the grid starts 8h below min(x, 0) = 0, so the density between 0 and the samples is on it
+    assert np.isclose(grid[0], -0.8) and grid[-1] >= 0.537 + 0.8
+    # a density (the figure plots it): integral 1, and linear binning keeps the first moment, the samples' mean
+    assert np.isclose(dens.sum() * 0.0125, 1.0)
+    assert np.isclose((grid * dens).sum() / dens.sum(), x.mean(), rtol=0, atol=1e-9)
+
+
+def test_parzen_threshold_sees_no_minimum_in_the_empty_stretch_below_the_samples():
+    # ‖δ‖-like samples all near 1: the density is exactly 0 between 0 and the samples (the kernel is cut
+    # at 8h); that flat stretch is no valley, so no minimum above zero and the one-σ fallback
+    x = 1.0 + 0.02 * np.linspace(-1.5, 1.5, 500)
+    got = parzen_threshold(x)
+    assert got.rule == "sigma" and np.isclose(got.epsilon, x.mean() + x.std(ddof=1))
+
+
+def test_parzen_threshold_valley_floor_is_the_lowest_density_since_the_first_minimum():
+    """Clusters of 50, 12 and 16 samples at 0, 0.2 and 0.35 (evenly spread over ±1.5 sd: 0.025, 0.015,
+    0.025; h ≈ 0.053). The density has minima m1 ≈ 0.135 (0.89) and m2 ≈ 0.27 (1.06); the bump after m1
+    peaks at 1.16 (0.89 > 0.7 × 1.16: too shallow), the one after m2 at 1.40: the valley's floor so far,
+    0.89, is below 0.7 × 1.40 = 0.98, though m2 itself (1.06) is not. ε is the floor, at m1."""
+    x = np.concatenate([c + s * np.linspace(-1.5, 1.5, k) for c, s, k in ((0.0, 0.025, 50), (0.2, 0.015, 12),
+                                                                           (0.35, 0.025, 16))])
+    got = parzen_threshold(x)
+    assert got.rule == "minimum" and 0.12 < got.epsilon < 0.15
+
+
+def test_parzen_threshold_one_sigma_fallback_is_not_below_zero():
+    # samples of a filter that mostly falls (δ of inc around −1): mean + σ ≈ −0.91, ε is 0
+    got = parzen_threshold(-1.0 + 0.1 * np.linspace(-1.5, 1.5, 200))
+    assert got.rule == "sigma" and got.epsilon == 0.0
+
+
 # ------------------------------------------------------------------------------- counts by hand
 
 def _hand_sequence(valid=None) -> PerceptSequence:
@@ -220,6 +270,18 @@ def test_circular_filters_wrap_their_change():
     assert np.allclose(deltas(seq, "robot_theta")[1], [2 * np.pi - 6.2, 0.1])
 
 
+def test_effects_are_strict_and_short_references_have_no_direction():
+    from stages.learn_actions import q_dec, q_inc
+
+    # eq. 6.4: δ > ε, not ≥ (a change of exactly ε is no effect)
+    assert q_inc(np.array([0.1, 0.2]), 0.1).tolist() == [False, True]
+    assert q_dec(np.array([-0.1, -0.2]), 0.1).tolist() == [False, True]
+    # a reference f_k shorter than min_norm has no direction, as a short δ has none
+    c = direction_cosine(np.array([[1.0, 0.0], [1.0, 0.0], [0.1, 0.0]]),
+                         np.array([[0.1, 0.0], [1.0, 1.0], [1.0, 0.0]]), 0.5)
+    assert np.isnan(c[0]) and np.isclose(c[1], 1 / math.sqrt(2)) and np.isnan(c[2])
+
+
 # ------------------------------------------------------------------------------ the greedy search
 
 def test_greedy_search_recovers_the_planted_rule_and_ignores_irrelevant_variables():
@@ -234,6 +296,15 @@ def test_greedy_search_recovers_the_planted_rule_and_ignores_irrelevant_variable
     assert 0.06 < a.epsilon < 0.19 and a.threshold_rule == "minimum"
     assert a.utility > 0.75 and a.precision > 0.8 and a.repeatability > 0.8
     assert all(s2.utility > s1.utility for s1, s2 in zip(a.trace, a.trace[1:]))
+    # the control law's mean effect is the mean δ over the rule's true positives (about the planted −0.2)
+    from stages.learn_actions import behaviour_labels, constraint_mask, examples
+
+    ex = examples(planted(0), "distance", 0, True)
+    n = ex.t.size
+    tp = (constraint_mask(a.context, ex.xt, n) & constraint_mask(a.motor, ex.u, n)
+          & behaviour_labels(planted(0), ex, "dec", a.epsilon, None))
+    assert a.mean_effect == (pytest.approx(float(ex.delta[tp].mean()), abs=1e-12),)
+    assert abs(a.mean_effect[0] + 0.2) < 0.01
     # the search's running utility is that of the rule it returns (its repeatability counted with z_{t+1}
     # in every constraint found so far)
     assert a.trace[-1].utility == pytest.approx(a.utility, abs=1e-12)
@@ -304,6 +375,17 @@ def test_on_a_tie_the_loosest_threshold_wins():
     ones = np.ones(6, dtype=bool)
     thr, u = _best_threshold(a, a, y, ones, ones, 3, 6, "accuracy", 1)
     assert (thr, u) == (3.0, pytest.approx(5 / 6))
+
+
+def test_a_threshold_keeping_exactly_min_support_true_positives_competes():
+    from stages.learn_actions import _best_threshold
+
+    # a ≤ 2 classifies the two positives and nothing else (accuracy 1): kept with min_support 2, not 3
+    a = np.array([1.0, 2.0, 3.0, 4.0])
+    y = np.array([True, True, False, False])
+    ones = np.ones(4, dtype=bool)
+    assert _best_threshold(a, a, y, ones, ones, 2, 4, "accuracy", 2) == (2.0, pytest.approx(1.0))
+    assert _best_threshold(a, a, y, ones, ones, 2, 4, "accuracy", 3) is None
 
 
 def test_a_given_minimum_effect_replaces_the_parzen_threshold():
@@ -463,6 +545,12 @@ def test_control_law_is_the_least_norm_command_in_M():
     assert control_command([], BABBLING, zero_command="exclude_if_ineffective", effect_rates=rates) == (0.2, 0.0)
     # M holding no observed command: the least-norm point of the box
     assert control_command([Constraint("v", ">=", 0.1)], np.zeros((1, 2))) == (0.1, 0.0)
+    assert control_command([Constraint("v", "<=", -0.1)], np.zeros((1, 2))) == (-0.1, 0.0)
+    assert control_command([Constraint("omega", "<=", 0.3), Constraint("omega", ">=", 0.1)], np.zeros((1, 2))) \
+        == (0.0, 0.1)
+    # exclude_if_ineffective: u = 0 as effective as the others (a tie) is not below them, so it stays
+    assert control_command([], BABBLING, zero_command="exclude_if_ineffective", effect_rates=np.full(9, 0.5)) \
+        == (0.0, 0.0)
 
 
 def test_control_law_prediction_and_scaling():
@@ -507,6 +595,15 @@ def test_utility_functions_on_hand_counts():
     assert utility_values("u", 0, 0, 5, 95, 0) == 0.0
     with pytest.raises(ParameterError, match="unknown utility function 'gini'; valid: u, u_no_repeatability"):
         utility_values("gini", 1, 1, 1, 1, 1)
+
+
+def test_accuracies_on_asymmetric_hand_counts():
+    # 100 examples, 8 positive, 10 classified, 6 of them positive: TP 6, FP 4, FN 2, TN 100 − 10 − 8 + 6 = 88
+    c = Counts(n_examples=100, n_positive=8, n_context=10, n_true_positive=6, n_repeat=3)
+    assert np.isclose(c.utility("accuracy"), (6 + 88) / 100)
+    # weighted accuracy: ½(TP/(TP + FN) + TN/(TN + FP)) (FP ≠ FN, so the two ratios cannot be swapped)
+    assert np.isclose(c.utility("weighted_accuracy"), 0.5 * (6 / 8 + 88 / 92))
+    assert np.isclose(utility_values("weighted_accuracy", 6, 4, 2, 88, 3), 0.5 * (6 / 8 + 88 / 92))
 
 
 def _flicker(seed: int = 0, n: int = 900) -> PerceptSequence:
@@ -611,6 +708,24 @@ def test_adequacy_verdicts_of_tables_6_4_to_6_8():
     assert str(extra) == "Yes"
     with pytest.raises(ParameterError, match="unknown control kind 'hover'"):
         AdequacySpec(control="hover")
+
+
+def test_adequacy_operators_motion_and_direction():
+    # a requirement is met only by a constraint with its operator
+    assert not Requirement("angle", ">=", 68, 10).met_by([Constraint("angle", "<=", 70)])
+    # the zero command is no motion even when any control would do
+    assert str(check_adequacy(_action("angle", "inc", control=(0.0, 0.0)), AdequacySpec())) == "No: no motion"
+    assert str(check_adequacy(_action("angle", "inc", control=(0.0, 0.4)), AdequacySpec())) == "Yes"
+    back = AdequacySpec(control="backward")
+    assert str(check_adequacy(_action("distance", "inc", control=(0.2, 0.0)), back)) == \
+        "No: driving forward to change distance"
+    assert str(check_adequacy(_action("distance", "inc", control=(-0.2, 0.0)), back)) == "Yes"
+
+
+def test_kept_at_exactly_the_minimum_utility():
+    a = _action("distance", "dec")      # utility 0.6, 12 true positives
+    assert kept(a, ActionLearningParams(min_utility=0.6))
+    assert not kept(a, ActionLearningParams(min_utility=0.61))
 
 
 # --------------------------------------------------------------------------- parameters, inputs

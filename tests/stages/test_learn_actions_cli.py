@@ -134,6 +134,29 @@ def test_evaluate_actions_section_on_one_log(short_log: Path, tmp_path: Path) ->
     assert r.exit_code != 0 and "already exists" in r.output and "Traceback" not in r.output
 
 
+def test_evaluate_actions_aggregates_over_seeds(short_log: Path, other_log: Path, tmp_path: Path) -> None:
+    """Two seeds: the adequate count is the mean over the seeds, each adequate rate a share of them (the
+    one-log test cannot tell a mean from a sum, or a share from a count)."""
+    import shutil
+
+    from stages.evaluate_actions import evaluate_actions
+
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    shutil.copy(short_log, logs / "babbling_seed1.mcap")
+    shutil.copy(other_log, logs / "babbling_seed2.mcap")
+    res = evaluate_actions(logs, work=tmp_path / "work", seeds=(1, 2), workers=1)
+    names = ("I", "II", "III", "IV", "V")
+    for u in ("u", "accuracy"):
+        per_seed = [res[f"actions_adequate_{u}_seed{s}"] for s in (1, 2)]
+        assert sum(per_seed) > 0
+        assert res[f"{u}_adequate_count"] == pytest.approx(sum(per_seed) / 2)
+        rates = [res[f"{u}_action_{n}_adequate_rate"] for n in names]
+        assert set(rates) <= {0.0, 0.5, 1.0} and sum(rates) * 2 == sum(per_seed)
+    assert [res[f"action_{n}_adequate_rate"] for n in names] == [res[f"u_action_{n}_adequate_rate"] for n in names]
+    assert all(res[f"action_{n}_adequate_rate"] <= res[f"action_{n}_learned_rate"] <= 1.0 for n in names)
+
+
 def test_cli_workers_give_the_same_actions(short_log: Path, other_log: Path, tmp_path: Path) -> None:
     import shutil
 

@@ -138,6 +138,7 @@ def test_evaluate_refuses_params_a_section_does_not_take(tmp_path):
     (["discovery", "x.mcap", "--quick"], "--quick applies only to the reproduction (`opal evaluate` with no "
                                          "SECTION), not to the discovery section"),
     (["tasks", "--sections", "tasks"], "--sections applies only to the reproduction"),
+    (["discovery"], "opal evaluate discovery needs a LOG_OR_DIR"),
 ])
 def test_evaluate_refuses_an_option_it_would_ignore(args, message, tmp_path, monkeypatch):
     """`opal evaluate --params FILE` ran the whole reproduction with the defaults, saying nothing."""
@@ -423,3 +424,31 @@ def test_stages_say_when_they_have_nothing_to_work_on(discovery_scans: Path, tmp
                        (["build-models", str(w)], f"{w / 'tracks.parquet'}: no snapshot groups")):
         r = runner.invoke(app, args)
         assert r.exit_code == 0 and f"opal: warning: {line}" in r.output, (args, r.output)
+
+
+def test_os_errors_and_interrupts_are_one_line(tmp_path: Path, monkeypatch):
+    """An OSError no stage turned into an opal error (a name longer than the file system takes) is one line
+    naming the path; Ctrl-C is one line and the shell's code for SIGINT, 130."""
+    long = tmp_path / ("x" * 300 + ".mcap")
+    r = runner.invoke(app, ["ingest", str(long), "-o", str(tmp_path / "o.parquet")])
+    assert r.exit_code == 2 and r.output == f"opal: error: {long}: File name too long\n", r.output
+    import stages.ingest
+
+    def interrupted(*_a, **_k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(stages.ingest, "ingest", interrupted)
+    r = runner.invoke(app, ["ingest", str(tmp_path / "a.mcap"), "-o", str(tmp_path / "o.parquet")])
+    assert r.exit_code == 130 and r.output == "opal: error: interrupted; no partial output was kept\n"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["track", ".", "--figure", "f.png", "--from", "1"], "--figure needs --from and --to (seconds)"),
+    (["track", ".", "--figure", "f.png", "--to", "5"], "--figure needs --from and --to (seconds)"),
+    (["learn-actions", "b.mcap", "-o", "a.json", "--object-model-id", "2"], "--object-model-id needs --object-model"),
+])
+def test_options_that_need_another_are_refused_in_one_line(args, message, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    r = runner.invoke(app, args)
+    assert r.exit_code == 2 and r.output == f"opal: error: {message}\n", r.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == []

@@ -87,3 +87,19 @@ def test_wheel_carries_the_data_files(tmp_path: Path):
     assert data_dir == str(site / "opal_data") and module.startswith(str(site))
     assert set(scenarios.split(",")) == {p.stem for p in (ROOT / "data" / "scenarios").glob("*.toml")}
     assert int(objects) >= 10 and targets == "True"
+
+
+def test_a_data_folder_counts_only_with_its_catalogue(tmp_path: Path):
+    """Beside the packages, data/ is ours only if it holds objects.toml (another distribution's top-level
+    ``data`` in site-packages is not); else opal_data/, the installed wheel's."""
+    import runpy
+
+    (tmp_path / "stages").mkdir()
+    shutil.copy(ROOT / "stages" / "data_files.py", tmp_path / "stages" / "data_files.py")
+    (tmp_path / "data").mkdir()
+    (tmp_path / "opal_data").mkdir()
+    (tmp_path / "opal_data" / "objects.toml").write_text("")
+    got = runpy.run_path(str(tmp_path / "stages" / "data_files.py"))["DATA_DIR"]
+    assert got == tmp_path.resolve() / "opal_data"
+    (tmp_path / "data" / "objects.toml").write_text("")
+    assert runpy.run_path(str(tmp_path / "stages" / "data_files.py"))["DATA_DIR"] == tmp_path.resolve() / "data"

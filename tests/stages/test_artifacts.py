@@ -151,3 +151,31 @@ def test_atomic_path_replaces_only_on_success_and_leaves_no_temporary(tmp_path: 
         tmp.write_bytes(b"new")
         assert dest.read_bytes() == b"old"                             # not in place until the block ends
     assert dest.read_bytes() == b"new" and sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]
+
+
+def test_written_columns_are_cast_to_the_declared_types(tmp_path: Path) -> None:
+    t = pa.table({n: pa.array([1, 2], pa.int32()) for n in ("tracker_id", "snapshot_id", "scan_index", "time_ns")})
+    p = write_table(t, tmp_path / "tracks.parquet", TRACKS_SCHEMA, "tracks")
+    assert pq.read_schema(p).remove_metadata().equals(TRACKS_SCHEMA.remove_metadata())
+    assert describe(p)["schema_check"] == "as declared"
+
+
+def test_results_json_writes_nan_and_inf_as_null(tmp_path: Path) -> None:
+    from stages.artifacts import strict_json, write_results_json
+
+    p = tmp_path / "results.json"
+    write_results_json(p, {"a": float("nan"), "b": float("inf"), "c": 1.5, "d": "x"})
+    assert strict_json(p.read_text()) == {"a": None, "b": None, "c": 1.5, "d": "x"}
+
+
+def test_outputs_are_compared_once_resolved_and_must_be_writable(tmp_path: Path) -> None:
+    from stages.artifacts import check_distinct, check_writable
+    from stages.errors import OutputError
+
+    (tmp_path / "sub").mkdir()
+    with pytest.raises(OutputError, match="is an input of this command"):     # the same file, spelled otherwise
+        check_distinct([tmp_path / "sub" / ".." / "in.mcap"], [tmp_path / "in.mcap"])
+    with pytest.raises(OutputError, match="is given for two of this command's outputs"):
+        check_distinct([tmp_path / "o.parquet", tmp_path / "sub" / ".." / "o.parquet"])
+    with pytest.raises(OutputError, match="/proc/opal-o.parquet: cannot write there"):   # no file can be made in /proc
+        check_writable(Path("/proc") / "opal-o.parquet", force=False)

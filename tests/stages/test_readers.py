@@ -4,9 +4,11 @@ and ROS 2 copies of the demo giving the same table, every bad-input path, and th
 
 from __future__ import annotations
 
+import bz2
 import gzip
 import math
 import shutil
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -19,11 +21,13 @@ from stages.artifacts import read_metadata
 from stages.errors import InputError, OpalError, ParameterError
 from stages.ingest import IngestParams, ingest, read_scans
 from stages.readers import detect_format
+from stages.readers.carmen import stamp_ns
 from stages.readers.info import log_info
-from stages.readers.ros2 import laserscan_cdr, tfmessage_cdr
-from stages.readers.tf import TfTree, parse_pose_spec
+from stages.readers.ros1 import _decompress, laserscan_ros1
+from stages.readers.ros2 import laserscan_cdr, pose_msg_cdr, tfmessage_cdr, tfmessages_batch
+from stages.readers.tf import TfTree, compose_poses, invert_poses, parse_pose_spec
 from tests.stages.ros_babbling import to_ros1 as _to_ros1
-from tests.stages.ros_babbling import write_ros2
+from tests.stages.ros_babbling import write_ros1, write_ros2
 
 REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
 DEMO_BAG = REAL / "leg_tracker" / "demo_stationary_simple_environment.bag"
@@ -126,9 +130,10 @@ def test_intel_keeps_every_line_but_four_scans_going_back_in_time(tables):
 
 
 def test_ros1_and_ros2_demo_tables_are_identical(tables):
-    a, _ = tables(DEMO_BAG)
-    b, _ = tables(DEMO_ROS2)
+    a, ra = tables(DEMO_BAG)
+    b, rb = tables(DEMO_ROS2)
     assert a.num_rows == b.num_rows == 1265
+    assert ra.messages_read == rb.messages_read == 1265  # one topic: every message is a scan
     for col in ("time_ns", "pose_x", "pose_y", "pose_theta", "angle_min", "angle_increment", "range_max"):
         assert a[col].equals(b[col]), col
     assert np.array_equal(_ranges(a), _ranges(b))  # +inf where no return, on both
@@ -404,6 +409,9 @@ def test_truncated_mcap_reads_what_is_intact(tmp_path: Path, tables):
     assert any("cut off" in w and "recovered" in w for w in rep.warnings(str(cut)))
     t = read_scans(tmp_path / "o.parquet")
     assert t.equals(full.slice(0, t.num_rows))
+    # no summary: the topics are known only at the end, where a pose topic that is not there is named
+    with pytest.raises(InputError, match=r"cut.mcap: no pose topic /gps; topics there: /odom \(nav_msgs"):
+        ingest(cut, tmp_path / "g.parquet", IngestParams(pose="/gps"))
 
 
 def test_truncated_bag_reads_what_is_intact(tmp_path: Path, tables):
@@ -698,6 +706,15 @@ def test_rosbag2_folder_with_split_files(tmp_path: Path, ts2):
     rep = ingest(bag, tmp_path / "o.parquet", IngestParams(pose="static:0,0,0"))
     t = read_scans(tmp_path / "o.parquet")
     assert rep.scans == 20 and _ranges(t)[:, 0].tolist() == [1.0] * 10 + [2.0] * 10
+    assert rep.messages_read == 20  # added up over the files
+    # no relative_file_paths: the files in the order of their split index (bag_9 before bag_10, not by name);
+    # compression_mode NONE is no compression
+    (bag / "bag_0.mcap").rename(bag / "bag_9.mcap")
+    (bag / "bag_1.mcap").rename(bag / "bag_10.mcap")
+    (bag / "metadata.yaml").write_text("rosbag2_bagfile_information:\n  storage_identifier: mcap\n"
+                                       "  compression_mode: NONE\n  compression_format: ''\n")
+    ingest(bag, tmp_path / "n.parquet", IngestParams(pose="static:0,0,0"))
+    assert read_scans(tmp_path / "n.parquet").equals(t)
     (bag / "metadata.yaml").write_text("rosbag2_bagfile_information:\n  storage_identifier: sqlite3\n")
     with pytest.raises(InputError, match=r"bag: a folder but not a rosbag2 bag \(.*no .mcap or .db3 file"):
         ingest(bag, tmp_path / "p.parquet")      # SQLite storage named, but only MCAP files there
@@ -732,3 +749,265 @@ def test_tf_messages_with_several_transforms_give_the_same_poses(tmp_path: Path,
     expect = np.column_stack([ox + np.cos(oth) * bx - np.sin(oth) * by, np.sin(oth) * bx + np.cos(oth) * by,
                               oth + bth])
     assert np.allclose(poses[0], expect, atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# ROS 1 bytes built by hand (the layout of http://wiki.ros.org/Bags/Format/2.0)
+
+
+def _fields(fields: dict[str, bytes]) -> bytes:
+    """A record header (or a connection's data): uint32 length, then name=value, for each field."""
+    return b"".join(struct.pack("<I", len(k) + 1 + len(v)) + k.encode() + b"=" + v for k, v in fields.items())
+
+
+def _record(fields: dict[str, bytes], data: bytes) -> bytes:
+    head = _fields(fields)
+    return struct.pack("<I", len(head)) + head + struct.pack("<I", len(data)) + data
+
+
+def _ros1_scan(sec: int, nsec: int, ranges, intensities=()) -> bytes:
+    """A ROS 1 sensor_msgs/LaserScan: seq, stamp, frame_id "laser", 7 float32, ranges, intensities."""
+    return (struct.pack("<4I", 7, sec, nsec, 5) + b"laser" + struct.pack("<7f", -1.0, 1.0, 0.5, 0.0, 0.1, 0.1, 10.0)
+            + struct.pack(f"<I{len(ranges)}f", len(ranges), *ranges)
+            + struct.pack(f"<I{len(intensities)}f", len(intensities), *intensities))
+
+
+def test_ros1_laserscan_decoded_by_hand():
+    b = _ros1_scan(1_700_000_000, 250_000_000, [1.0, 2.0, 3.0, 4.0, 5.0], [9.0] * 5)
+    t, frame, a0, inc, rmin, rmax, r = laserscan_ros1(b)
+    assert (t, frame, a0, inc, rmax) == (1_700_000_000_250_000_000, b"laser", -1.0, 0.5, 10.0)
+    assert rmin == pytest.approx(0.1) and r.tolist() == [1.0, 2.0, 3.0, 4.0, 5.0]
+    with pytest.raises(ValueError, match="bad header stamp"):   # nanoseconds must stay below 1e9
+        laserscan_ros1(_ros1_scan(1, 1_000_000_000, [1.0]))
+    with pytest.raises(ValueError, match=r"the ranges \(5\) and intensities \(5\) run past"):
+        laserscan_ros1(b[:-4])                                  # the last intensity missing
+
+
+def _hand_bag(k: int = 3) -> bytes:
+    """A bag of one chunk (no compression, no index) holding a /scan connection and ``k`` scans whose
+    header stamps are 0: each is timed by its record's time, (1_700_000_000 + i) s + 0.25 s."""
+    conn = _record({"op": b"\x07", "conn": struct.pack("<I", 0), "topic": b"/scan"},
+                   _fields({"topic": b"/scan", "type": b"sensor_msgs/LaserScan", "md5sum": b"0" * 32,
+                            "message_definition": b""}))
+    msgs = b"".join(_record({"op": b"\x02", "conn": struct.pack("<I", 0),
+                             "time": struct.pack("<II", 1_700_000_000 + i, 250_000_000)},
+                            _ros1_scan(0, 0, [1.0 + i, 2.0, 3.0, 4.0, 5.0])) for i in range(k))
+    inner = conn + msgs
+    return b"#ROSBAG V2.0\n" + _record({"op": b"\x05", "compression": b"none",
+                                        "size": struct.pack("<I", len(inner))}, inner)
+
+
+def test_a_bag_without_index_built_byte_by_byte(tmp_path: Path):
+    bag = tmp_path / "hand.bag"
+    bag.write_bytes(_hand_bag())
+    rep = ingest(bag, tmp_path / "a.parquet")
+    t = read_scans(tmp_path / "a.parquet")
+    assert rep.format == "ros1" and rep.truncated and "no readable index" in rep.problem
+    assert t["time_ns"].to_pylist() == [(1_700_000_000 + i) * 10**9 + 250_000_000 for i in range(3)]
+    assert _ranges(t)[:, 0].tolist() == [1.0, 2.0, 3.0]
+    # cut 2 bytes short: the chunk (at byte 13, after the 13-byte first line) runs past the end; its
+    # complete records are read, and the report names the chunk, not the record cut inside it
+    bag.write_bytes(_hand_bag()[:-2])
+    rep = ingest(bag, tmp_path / "b.parquet")
+    assert rep.scans == 2 and rep.problem.endswith("; record at byte 13 of the file runs past its end")
+
+
+def test_a_bz2_chunk_cut_off_says_so():
+    data = bz2.compress(b"x" * 1000)
+    assert _decompress("bz2", data) == (b"x" * 1000, "")
+    out, problem = _decompress("bz2", data[:-8])
+    assert problem == "its bz2 data is cut off" and (b"x" * 1000).startswith(out)
+
+
+@pytest.mark.parametrize("fmt", ["ros1", "ros2"])
+def test_pose_topic_child_frame_and_a_nan_pose(tmp_path: Path, ts2, fmt: str):
+    """/odom (odom → base_footprint, its child_frame_id) with /tf_static base_footprint → laser: the
+    laser's pose is the odometry's plus 0.3 m; a NaN odometry message is skipped, not interpolated."""
+    msgs = [("/tf_static", T0, tf_msg(ts2, [(T0, "base_footprint", "laser", 0.3, 0.0, 0.0)]))]
+    for k in range(11):
+        t = T0 + k * S
+        msgs.append(("/odom", t, odom_msg(ts2, t, "odom", "base_footprint", math.nan if k == 5 else 0.1 * k, 0.0, 0.0)))
+        if k < 10:
+            msgs.append(("/scan", t + S // 2, scan_msg(ts2, t + S // 2, [1.0, 2.0])))
+    log = (write_ros2(tmp_path / "o.mcap", ts2, msgs) if fmt == "ros2"
+           else write_ros1(tmp_path / "o.bag", msgs))
+    rep = ingest(log, tmp_path / "o.parquet", IngestParams(pose="/odom"))
+    p = _poses(read_scans(tmp_path / "o.parquet"))
+    assert rep.scans == 10 and not any("no tf path" in w for w in rep.warnings("x"))
+    assert p[:, 0] == pytest.approx(0.1 * np.arange(10) + 0.05 + 0.3) and np.allclose(p[:, 1:], 0)
+
+
+def _cdr2(b: bytes) -> bytes:
+    """The same bytes under plain CDR2's encapsulation (00 06 big-endian, 00 07 little-endian)."""
+    return b[:1] + bytes([b[1] + 6]) + b[2:]
+
+
+def test_cdr2_encapsulations_and_bad_strings(ts2):
+    r = np.array([1.0, 2.5, 3.0], dtype=np.float32)
+    for le in (True, False):   # a LaserScan has no 8-byte field: its CDR2 bytes are its CDR bytes
+        b = _cdr2(bytes(ts2.serialize_cdr(scan_msg(ts2, T0 + 7, r, frame="laser"), "sensor_msgs/msg/LaserScan",
+                                          little_endian=le)))
+        t, fr, *_, ranges = laserscan_cdr(b)
+        assert (t, fr) == (T0 + 7, b"laser") and ranges.tolist() == r.tolist()
+    # an Odometry in little-endian plain CDR2 (00 07), built by hand: doubles aligned to 4, not 8
+    b = (b"\x00\x07\x00\x00" + struct.pack("<iII", 5, 250, 5) + b"odom\x00" + bytes(3)    # offsets 0-19
+         + struct.pack("<I", 10) + b"base_link\x00" + bytes(2)                               # 20-35
+         + struct.pack("<7d", 1.5, -2.0, 0.0, 0.0, 0.0, math.sin(0.2), math.cos(0.2)))      # 36: the pose
+    t, frame, child, (x, y, yaw) = pose_msg_cdr(b, "nav_msgs/msg/Odometry")
+    assert (t, frame, child, x, y) == (5_000_000_250, "odom", "base_link", 1.5, -2.0)
+    assert yaw == pytest.approx(0.4)
+    # a string of length 0 has not even its NUL: no CDR writer makes one
+    good = struct.pack("<iII", 5, 250, 1) + b"\x00" + bytes(3) + struct.pack("<7fI", 0, 1, 0.5, 0, 0, 0, 9, 0)
+    bad = struct.pack("<iII", 5, 250, 0) + struct.pack("<7fI", 0, 1, 0.5, 0, 0, 0, 9, 0)
+    assert laserscan_cdr(b"\x00\x01\x00\x00" + good + struct.pack("<I", 0))[1] == b""
+    with pytest.raises(ValueError, match="bad header"):
+        laserscan_cdr(b"\x00\x01\x00\x00" + bad + struct.pack("<I", 0))
+
+
+def test_batched_tf_refuses_a_stamp_of_1e9_nanoseconds(ts2):
+    T = ts2.types
+
+    def one(nsec: int) -> bytes:
+        m = tf_msg(ts2, [(T0, "map", "base_link", 1.0, 2.0, 0.3)])
+        m.transforms[0].header.stamp = T["builtin_interfaces/msg/Time"](sec=7, nanosec=nsec)
+        return bytes(ts2.serialize_cdr(m, "tf2_msgs/msg/TFMessage"))
+
+    (parent, child, t, p), = tfmessages_batch([one(999_999_999)] * 2)
+    assert (parent, child, t.tolist()) == ("map", "base_link", [7_999_999_999] * 2)
+    with pytest.raises(ValueError, match="nanoseconds >= 1e9"):
+        tfmessages_batch([one(999_999_999), one(1_000_000_000)])
+
+
+def _tilted(ts2, yaw: float, roll: float):
+    """Rz(yaw) · Rx(roll): a laser tilted about its x axis keeps its heading ``yaw``."""
+    a, b = yaw / 2, roll / 2
+    return ts2.types["geometry_msgs/msg/Quaternion"](x=math.cos(a) * math.sin(b), y=math.sin(a) * math.sin(b),
+                                                   z=math.sin(a) * math.cos(b), w=math.cos(a) * math.cos(b))
+
+
+def test_a_tilted_transform_keeps_its_heading(tmp_path: Path, ts2):
+    """The heading of a quaternion that also rolls: each /tf alone (decoded column-wise) and two in one
+    message (decoded one by one) give the yaw, not a mix of the roll in."""
+    msgs = []
+    for k in range(10):
+        t = T0 + k * S
+        m = tf_msg(ts2, [(t, "map", "laser", 0.0, 0.0, 0.0)])
+        m.transforms[0].transform.rotation = _tilted(ts2, 0.1 * k, 0.4)
+        msgs += [("/tf", t, m), ("/scan", t, scan_msg(ts2, t, [1.0, 2.0]))]
+    log = write_ros2(tmp_path / "tilt.mcap", ts2, msgs)
+    rep = ingest(log, tmp_path / "o.parquet", IngestParams(batch_scans=4))
+    assert rep.scans == 10 and np.allclose(_poses(read_scans(tmp_path / "o.parquet"))[:, 2], 0.1 * np.arange(10))
+    m = tf_msg(ts2, [(T0, "map", "a", 0, 0, 0), (T0, "map", "b", 0, 0, 0)])
+    m.transforms[0].transform.rotation = _tilted(ts2, 1.2, 0.4)
+    m.transforms[1].transform.rotation = _tilted(ts2, -2.5, -0.7)
+    got = tfmessage_cdr(bytes(ts2.serialize_cdr(m, "tf2_msgs/msg/TFMessage")))
+    assert [g[5] for g in got] == [pytest.approx(1.2), pytest.approx(-2.5)]
+
+
+# ---------------------------------------------------------------------------------------------
+# more CARMEN, tf and detection cases written here
+
+
+def test_carmen_odometry_fields_and_stamps(tmp_path: Path):
+    # --pose odom reads odom_x odom_y odom_theta, not the corrected x y theta before them
+    line = _flaser(4, "1.0").replace(" 0 0 0 1.0 host", " -3 4 0.25 1.0 host")
+    log = tmp_path / "odom.log"
+    log.write_text("PARAM robot_frontlaser_offset 0.1 host 0\n" + line + "\n")
+    ingest(log, tmp_path / "o.parquet", IngestParams(pose="odom"))
+    assert _poses(read_scans(tmp_path / "o.parquet"))[0] == pytest.approx(
+        [-3 + 0.1 * math.cos(0.25), 4 + 0.1 * math.sin(0.25), 0.25])
+    # decimal seconds exact, and an exponent's rounded to the nearest ns (1.001 * 1e9 = 1000999999.9999999)
+    assert stamp_ns(b"1071078718.462310") == 1_071_078_718_462_310_000 and stamp_ns(b"5") == 5_000_000_000
+    assert stamp_ns(b"1.001e0") == 1_001_000_000
+
+
+def test_carmen_range_limits_hold_from_the_first_scan(tmp_path: Path):
+    # PARAM robot_front_laser_max after the first scan does not change the limit (80 m by default):
+    # the second scan's 50 m readings are returns like the first's
+    log = tmp_path / "late.log"
+    log.write_text("\n".join([_flaser(3, "1.0", r=50), "PARAM robot_front_laser_max 40 host 0",
+                              _flaser(3, "1.1", r=50)]) + "\n")
+    ingest(log, tmp_path / "o.parquet")
+    assert _ranges(read_scans(tmp_path / "o.parquet")).tolist() == [[50.0] * 3] * 2
+    # nor does a later ROBOTLASER1 line's max_range (8 m, then 4 m): its 5 m reading stays a return
+    rl = "ROBOTLASER1 0 -1.5 3.0 0.75 %s 0.01 0 5 1 2 3 5 4 0 4.0 5.0 1.0 3.9 5.0 1.0 0 0 0 0 0 %s host %s"
+    log = tmp_path / "rl.log"
+    log.write_text("\n".join([rl % ("8.0", "1.0", "1.0"), rl % ("4.0", "1.1", "1.1"),
+                              (rl % ("8.0", "1.2", "1.2")).replace(" 0 0 0 0 0 ", " 0 0 0 0 0 0 ")]) + "\n")
+    rep = ingest(log, tmp_path / "r.parquet")
+    assert rep.scans == 2 and _ranges(read_scans(tmp_path / "r.parquet"))[:, 3].tolist() == [5.0, 5.0]
+    assert rep.skipped_lines == 1   # the third line: one field too many
+    assert any("line 3 skipped: ROBOTLASER1 with 5 readings and 0 remissions needs 29 fields, has 30" in w
+               for w in rep.warnings("x"))
+
+
+def test_carmen_last_line_cut_off(tmp_path: Path):
+    log = tmp_path / "cut.log"
+    log.write_text(_flaser(4, "1.0") + "\n" + _flaser(4, "1.1") + "\n" + _flaser(4, "1.2")[:20])
+    rep = ingest(log, tmp_path / "o.parquet")
+    assert rep.scans == 2 and rep.truncated and rep.problem == "line 3 is cut off" and rep.skipped_lines == 0
+
+
+def test_tf_inverse_and_self_edges():
+    a = np.array([[1.0, 2.0, 0.5], [-3.0, 0.5, -2.0]])
+    assert np.allclose(compose_poses(a, invert_poses(a)), 0, atol=1e-12)
+    assert np.allclose(compose_poses(invert_poses(a), a), 0, atol=1e-12)
+    tree = TfTree()
+    tree.add(0, "base_link", "base_link", (1.0, 0.0, 0.0), static=True)   # a frame is not its own parent
+    tree.add(0, "map", "base_link", (2.0, 0.0, 0.0), static=True)
+    assert tree.parent == {"base_link": "map"} and tree.conflicts == 0
+
+
+def test_a_second_parent_in_many_transform_messages_is_ignored(tmp_path: Path, ts2):
+    """Messages of two transforms each (decoded one by one, the known edges straight to their tracks):
+    a later odom → base_link for the child of map → base_link is ignored and counted, not taken."""
+    msgs = []
+    for k in range(10):
+        t = T0 + k * S
+        parent = "odom" if k == 6 else "map"
+        msgs += [("/tf", t, tf_msg(ts2, [(t, parent, "base_link", 99.0 if k == 6 else 0.1 * k, 0.0, 0.0),
+                                         (t, "base_link", "laser", 0.3, 0.0, 0.0)])),
+                 ("/scan", t, scan_msg(ts2, t, [1.0, 2.0]))]
+    log = write_ros2(tmp_path / "two.mcap", ts2, msgs)
+    rep = ingest(log, tmp_path / "o.parquet", IngestParams(batch_scans=4))
+    p = _poses(read_scans(tmp_path / "o.parquet"))
+    assert rep.scans == 10 and rep.pose_source == "tf:map"
+    assert p[:, 0] == pytest.approx(0.1 * np.arange(10) + 0.3)
+    assert any("1 transforms ignored: they gave a frame a second parent" in w for w in rep.warnings("x"))
+
+
+def test_only_tf_static_gives_the_mount(tmp_path: Path, ts2):
+    """A log with /tf_static and no /tf (a robot standing still): the default pose is the static tree's."""
+    msgs = [("/tf_static", T0, tf_msg(ts2, [(T0, "base_link", "laser", 0.2, -0.1, 0.5)]))]
+    msgs += [("/scan", T0 + k * S, scan_msg(ts2, T0 + k * S, [1.0, 2.0])) for k in range(5)]
+    log = write_ros2(tmp_path / "static.mcap", ts2, msgs)
+    rep = ingest(log, tmp_path / "o.parquet")
+    assert rep.pose_source == "tf:base_link" and np.allclose(_poses(read_scans(tmp_path / "o.parquet")),
+                                                           [0.2, -0.1, 0.5])
+
+
+def test_small_changes_of_the_beam_angles_are_errors(tmp_path: Path, ts2):
+    for kw in ({"a0": -math.pi / 2 + 1e-4}, {"inc": math.pi / 180 + 1e-6}):
+        msgs = [("/scan", T0 + k * S, scan_msg(ts2, T0 + k * S, [1.0] * 5, **(kw if k == 2 else {})))
+                for k in range(3)]
+        log = write_ros2(tmp_path / "a.mcap", ts2, msgs)
+        with pytest.raises(InputError, match=r"a.mcap: /scan changes its beam angles at scan 3"):
+            ingest(log, tmp_path / "o.parquet")
+
+
+def test_binary_file_starting_with_a_carmen_word(tmp_path: Path):
+    f = tmp_path / "x.dat"
+    f.write_bytes(b"ODOM 1 2 3\n" + bytes(range(256)))
+    with pytest.raises(InputError, match="x.dat: not a log opal reads"):
+        detect_format(f)
+
+
+def test_a_tf_sample_repeated_at_its_stamp_counts_as_the_later(tmp_path: Path, ts2):
+    """Two /tf samples of one edge at the same stamp (x = 1, then 5): decoded column-wise, as one by one,
+    both are kept and a scan between that stamp and the next (x = 6) interpolates from the later: 5.5."""
+    samples = [(0, 0.0), (S, 1.0), (S, 5.0), (2 * S, 6.0)]
+    msgs = [("/tf", T0 + t, tf_msg(ts2, [(T0 + t, "map", "laser", x, 0.0, 0.0)])) for t, x in samples]
+    msgs.append(("/scan", T0 + 3 * S // 2, scan_msg(ts2, T0 + 3 * S // 2, [1.0, 2.0])))
+    log = write_ros2(tmp_path / "dup.mcap", ts2, msgs)
+    ingest(log, tmp_path / "o.parquet", IngestParams(batch_scans=8))
+    assert _poses(read_scans(tmp_path / "o.parquet"))[0] == pytest.approx([5.5, 0.0, 0.0])

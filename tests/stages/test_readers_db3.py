@@ -208,3 +208,35 @@ def test_a_file_compressed_bags_topics_come_from_its_metadata(twins, tmp_path: P
         ingest(tmp_path / "bag", tmp_path / "o.parquet", IngestParams(scan_topic="/nope"))
     params = pl.load_run_params(overrides={"filters": {"command_topic": "/cmd_vel"}})
     assert not pl.is_babbling_log(tmp_path / "bag", params)
+
+
+def test_the_header_size_counts_only_when_its_version_matches(twins, tmp_path: Path):
+    """SQLite's in-header database size (bytes 28-31) holds only when the version-valid-for number (92-95)
+    equals the change counter (24-27): a file whose numbers differ (a writer before SQLite 3.7.0) and whose
+    size field says more than it holds is read, not refused as cut off."""
+    _, db3, want = twins["demo"]
+    data = bytearray(db3.read_bytes())
+    data[92:96] = (int.from_bytes(data[24:28], "big") + 1).to_bytes(4, "big")
+    data[28:32] = (int.from_bytes(data[28:32], "big") * 2).to_bytes(4, "big")
+    old = tmp_path / "old.db3"
+    old.write_bytes(bytes(data))
+    ingest(old, tmp_path / "t.parquet")
+    assert read_scans(tmp_path / "t.parquet").equals(want)
+
+
+def test_a_cut_off_file_of_64k_pages(twins, tmp_path: Path):
+    """A page size of 65536 is written 1 in the header (bytes 16-17): the size it counts is pages × 65536."""
+    _, db3, _ = twins["demo"]
+    big = tmp_path / "big.db3"
+    shutil.copy(db3, big)
+    con = sqlite3.connect(big)
+    con.execute("PRAGMA journal_mode=DELETE")
+    con.execute("PRAGMA page_size=65536")
+    con.execute("VACUUM")
+    con.close()
+    data = big.read_bytes()
+    assert data[16:18] == b"\x00\x01" and len(data) % 65536 == 0
+    big.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match=rf"big.db3: an SQLite file, cut off: its header counts {len(data)} bytes, "
+                                         rf"the file holds {len(data) // 2}"):
+        ingest(big, tmp_path / "o.parquet")

@@ -64,3 +64,14 @@ def test_pools_are_capped_at_the_cpus_there_are(monkeypatch) -> None:
         assert ex._max_workers == 3
     with w.log_pool(100_000, 1) as (pool, _finished):    # one job in one process; two CPUs lent, not 99 999
         assert pool.submit(_probe, 1).result() == (3, 1)
+
+
+def test_one_thread_children_keeps_the_users_setting_and_restores_the_rest(monkeypatch) -> None:
+    import os
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "4")
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+    with w.one_thread_children():
+        assert [os.environ.get(v) for v in w.THREAD_VARS] == ["4", "1", "1"]
+    assert [os.environ.get(v) for v in w.THREAD_VARS] == ["4", None, None]

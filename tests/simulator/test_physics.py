@@ -29,6 +29,20 @@ def drive_until_contact(w, limit_s=5.0):
     raise AssertionError("the robot never touched the object")
 
 
+def pushing(*static) -> PhysicsWorld:
+    """The robot at the origin driving 0.2 m/s at a 5 kg box GAP ahead (and ``static`` parts), stepped
+    until the bumper touches it."""
+    w = PhysicsWorld()
+    rp = RobotParams()
+    w.add_robot(rp, (0.0, 0.0, 0.0))
+    if static:
+        w.add_static(list(static))
+    w.add_object(1, box_parts(), 5.0, 0.5, (rp.bumper_front + GAP + BOX / 2, 0.0, 0.0))
+    w.set_robot_velocity(0.2, 0.0)
+    drive_until_contact(w)
+    return w
+
+
 def test_drive_straight_one_metre():
     w = PhysicsWorld()
     w.add_robot(RobotParams(), (0.0, 0.0, 0.0))
@@ -58,12 +72,7 @@ def test_velocity_command_is_clipped():
 
 
 def test_centred_push_carries_the_box():
-    w = PhysicsWorld()
-    rp = RobotParams()
-    w.add_robot(rp, (0.0, 0.0, 0.0))
-    w.add_object(1, box_parts(), 5.0, 0.5, (rp.bumper_front + GAP + BOX / 2, 0.0, 0.0))
-    w.set_robot_velocity(0.2, 0.0)
-    drive_until_contact(w)
+    w = pushing()
     x0, y0, _ = w.pose(1)
     n, pressed = steps(10.0), 0
     for _ in range(n):
@@ -115,13 +124,7 @@ def test_off_centre_round_bin_slides_off_the_bumper():
 
 def test_box_pushed_into_wall_never_crosses_it_and_robot_stalls():
     wall_x = 1.2
-    w = PhysicsWorld()
-    rp = RobotParams()
-    w.add_robot(rp, (0.0, 0.0, 0.0))
-    w.add_static([Part.segment([wall_x, -3.0], [wall_x, 3.0])])
-    w.add_object(1, box_parts(), 5.0, 0.5, (rp.bumper_front + GAP + BOX / 2, 0.0, 0.0))
-    w.set_robot_velocity(0.2, 0.0)
-    drive_until_contact(w)
+    w, rp = pushing(Part.segment([wall_x, -3.0], [wall_x, 3.0])), RobotParams()
     for _ in range(steps(10.0)):
         w.step()
         x, _, th = w.pose(1)
@@ -182,12 +185,7 @@ def test_object_at_rest_stays_put():
 
 
 def test_pushed_box_stops_when_the_robot_backs_off():
-    w = PhysicsWorld()
-    rp = RobotParams()
-    w.add_robot(rp, (0.0, 0.0, 0.0))
-    w.add_object(1, box_parts(), 5.0, 0.5, (rp.bumper_front + GAP + BOX / 2, 0.0, 0.0))
-    w.set_robot_velocity(0.2, 0.0)
-    drive_until_contact(w)
+    w = pushing()
     w.step(steps(2.0))
     w.set_robot_velocity(-0.2, 0.0)
     w.step(steps(1.0))
@@ -329,12 +327,7 @@ def test_robot_velocity_is_signed_along_the_heading():
 def test_contacts_are_dropped_when_the_robot_is_teleported_away():
     # The body keeps the last step's arbiters until the next step; their contacts are now ~3 m
     # apart, beyond the tolerance, so no contact is reported.
-    w = PhysicsWorld()
-    rp = RobotParams()
-    w.add_robot(rp, (0.0, 0.0, 0.0))
-    w.add_object(1, box_parts(), 5.0, 0.5, (rp.bumper_front + GAP + BOX / 2, 0.0, 0.0))
-    w.set_robot_velocity(0.2, 0.0)
-    drive_until_contact(w)
+    w = pushing()
     w.step(steps(0.5))
     assert w.bumper_contacts() == [1]
     w.set_robot_pose((-3.0, 0.0, 0.0))

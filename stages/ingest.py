@@ -186,8 +186,12 @@ class PoseTrack:
         i = np.searchsorted(T, t_q, side="left")
         lo = np.clip(i - 1, 0, len(T) - 1)
         hi = np.clip(i, 0, len(T) - 1)
-        exact = (i < len(T)) & (T[hi] == t_q)
-        lo = np.where(exact, hi, lo)
+        # at a stamp held twice (a transform re-sent with a correction) the later sample serves, as it
+        # does past it; approaching it from before, the pose runs to the first
+        j = np.clip(np.searchsorted(T, t_q, side="right") - 1, 0, len(T) - 1)
+        exact = T[j] == t_q
+        lo = np.where(exact, j, lo)
+        hi = np.where(exact, j, hi)
         d_lo = np.abs(t_q - T[lo])
         d_hi = np.abs(T[hi] - t_q)
         inside = (T[lo] <= t_q) & (t_q <= T[hi]) & (hi != lo)

@@ -294,3 +294,14 @@ def test_mcap_reader_reads_lz4_chunks_and_names_an_empty_file(tmp_path: Path):
     empty.write_bytes(b"")
     with pytest.raises(InputError, match=r"empty file \(0 bytes\), not an MCAP log"):
         McapReader(empty)
+
+
+def test_at_a_stamp_held_twice_the_later_sample_serves():
+    # samples at 0, 10 and again at 10 (a re-sent, corrected transform): at 10 and after it the later,
+    # x = 2; approaching 10 from before, the pose runs to the first, x = 1 (at 5: 0.5)
+    from stages.ingest import PoseTrack
+
+    tr = PoseTrack()
+    tr.extend(np.array([0, 10, 10]), np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]]))
+    p, ok = tr.interpolate(np.array([5, 10, 11]), 100)
+    assert ok.all() and p[:, 0].tolist() == [0.5, 2.0, 2.0]

@@ -1011,3 +1011,19 @@ def test_a_tf_sample_repeated_at_its_stamp_counts_as_the_later(tmp_path: Path, t
     log = write_ros2(tmp_path / "dup.mcap", ts2, msgs)
     ingest(log, tmp_path / "o.parquet", IngestParams(batch_scans=8))
     assert _poses(read_scans(tmp_path / "o.parquet"))[0] == pytest.approx([5.5, 0.0, 0.0])
+
+
+def test_a_tf_static_edge_after_tf_named_the_parent_is_a_conflict(tmp_path: Path, ts2):
+    """/tf names odom the parent of base_link at T0; half a second later /tf_static names map. The first
+    parent seen in log order holds, though the /tf messages wait to be decoded in a batch: the static
+    edge is the conflict, and the poses follow odom → base_link (x = 5 + 0.1 k), not map → base_link (100)."""
+    msgs = [("/tf_static", T0, tf_msg(ts2, [(T0, "base_link", "laser", 0.0, 0.0, 0.0)]))]
+    msgs += [("/tf", T0 + k * S, tf_msg(ts2, [(T0 + k * S, "map", "odom", 5.0, 0.0, 0.0),
+                                              (T0 + k * S, "odom", "base_link", 0.1 * k, 0.0, 0.0)]))
+             for k in range(4)]
+    msgs.append(("/tf_static", T0 + S // 2, tf_msg(ts2, [(T0 + S // 2, "map", "base_link", 100.0, 0.0, 0.0)])))
+    msgs += [("/scan", T0 + k * S, scan_msg(ts2, T0 + k * S, [1.0, 2.0, 3.0])) for k in (1, 2, 3)]
+    log = write_ros2(tmp_path / "order.mcap", ts2, sorted(msgs, key=lambda m: m[1]))
+    rep = ingest(log, tmp_path / "o.parquet")
+    assert _poses(read_scans(tmp_path / "o.parquet"))[:, 0] == pytest.approx([5.1, 5.2, 5.3], abs=1e-12)
+    assert any("transforms ignored" in n for n in rep.notes)

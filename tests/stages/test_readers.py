@@ -1027,3 +1027,20 @@ def test_a_tf_static_edge_after_tf_named_the_parent_is_a_conflict(tmp_path: Path
     rep = ingest(log, tmp_path / "o.parquet")
     assert _poses(read_scans(tmp_path / "o.parquet"))[:, 0] == pytest.approx([5.1, 5.2, 5.3], abs=1e-12)
     assert any("transforms ignored" in n for n in rep.notes)
+
+
+def test_the_commands_clock_offset_is_the_median_over_the_scans(tmp_path: Path, ts2):
+    """Five scans logged 3 s after their stamps, one 100 s after (a stamp from another clock): the
+    offset is the median, 3 s (the mean would be 19.2 s), so a Twist logged at T0 + 10 s is on the
+    scans' clock at T0 + 7 s."""
+    from stages.readers.commands import read_ros_commands
+
+    T = ts2.types
+    vec = T["geometry_msgs/msg/Vector3"]
+    twist = T["geometry_msgs/msg/Twist"](linear=vec(x=0.2, y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=0.4))
+    msgs = [("/scan", T0 + k * 10 * S, scan_msg(ts2, T0 + k * 10 * S - (1000 if k == 2 else 30) * S, [1.0, 2.0]))
+            for k in range(6)]
+    msgs.append(("/cmd_vel", T0 + 100 * S, twist))
+    rc = read_ros_commands(write_ros2(tmp_path / "clock.mcap", ts2, sorted(msgs, key=lambda m: m[1])))
+    assert rc.clock_offset_ns == 30 * S
+    assert rc.time_ns.tolist() == [T0 + 70 * S] and rc.v.tolist() == [0.2] and rc.omega.tolist() == [0.4]

@@ -1044,3 +1044,20 @@ def test_the_commands_clock_offset_is_the_median_over_the_scans(tmp_path: Path, 
     rc = read_ros_commands(write_ros2(tmp_path / "clock.mcap", ts2, sorted(msgs, key=lambda m: m[1])))
     assert rc.clock_offset_ns == 30 * S
     assert rc.time_ns.tolist() == [T0 + 70 * S] and rc.v.tolist() == [0.2] and rc.omega.tolist() == [0.4]
+
+
+def test_a_pose_topic_is_one_edge(tmp_path: Path, ts2):
+    """/odom's first message names odom → base_link; messages on it naming another pair (here
+    base_link → laser at x = 50, which as a pose topic's edge would take over the static mount) are
+    not that edge and are ignored: the laser follows x = 0.1 k."""
+    msgs = [("/tf_static", T0, tf_msg(ts2, [(T0, "base_link", "laser", 0.0, 0.0, 0.0)]))]
+    for k in range(6):
+        t = T0 + k * S
+        msgs.append(("/odom", t, odom_msg(ts2, t, "odom", "base_link", 0.1 * k, 0.0, 0.0)))
+        msgs.append(("/odom", t + 1, odom_msg(ts2, t + 1, "base_link", "laser", 50.0, 0.0, 0.0)))
+        if k < 5:
+            msgs.append(("/scan", t + S // 2, scan_msg(ts2, t + S // 2, [1.0, 2.0])))
+    log = write_ros2(tmp_path / "pair.mcap", ts2, msgs)
+    rep = ingest(log, tmp_path / "o.parquet", IngestParams(pose="/odom"))
+    assert rep.scans == 5
+    assert _poses(read_scans(tmp_path / "o.parquet"))[:, 0] == pytest.approx(0.1 * np.arange(5) + 0.05)

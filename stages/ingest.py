@@ -387,6 +387,11 @@ def _tf_columns() -> tuple[dict[str, tuple[int, ...]], dict[str, tuple[int, ...]
 _TF_PATHS, _TF_STRINGS = _tf_columns()
 
 
+def _stamps(sec: np.ndarray, ns: np.ndarray) -> np.ndarray:
+    """int64 nanosecond stamps from the float64 columns of a timestamp's seconds and nanoseconds."""
+    return sec.astype(np.int64) * 1_000_000_000 + ns.astype(np.int64)
+
+
 def _yaw_v(qx: np.ndarray, qy: np.ndarray, qz: np.ndarray, qw: np.ndarray) -> np.ndarray:
     return np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
 
@@ -407,7 +412,7 @@ def decode_frame_transforms(messages: list[bytes]
         if not has.any():
             continue
         yaw = _yaw_v(cols[f"qx{i}"], cols[f"qy{i}"], cols[f"qz{i}"], cols[f"qw{i}"])
-        t = cols[f"sec{i}"].astype(np.int64) * 1_000_000_000 + cols[f"ns{i}"].astype(np.int64)
+        t = _stamps(cols[f"sec{i}"], cols[f"ns{i}"])
         rows.append((msg[has] * 1024 + i, cols[f"parent{i}"][has], cols[f"child{i}"][has], t[has],
                      cols[f"x{i}"][has], cols[f"y{i}"][has], yaw[has]))
     for j in np.flatnonzero(~short):
@@ -461,7 +466,7 @@ def read_sim_mcap(path: str | Path, params: IngestParams, report: IngestReport
             sb.truth.extend(*decode_truth(raw["truth"]))
         if raw["scan"]:
             c = pb_columnar.decode_columns(raw["scan"], pb_columnar.LASER_SCAN, _SCAN_PATHS, arrays={"ranges": (6,)})
-            t = c["sec"].astype(np.int64) * 1_000_000_000 + c["ns"].astype(np.int64)
+            t = _stamps(c["sec"], c["ns"])
             for k in range(len(t)):
                 r = c["ranges"][k]
                 n = len(r)
@@ -523,7 +528,7 @@ def decode_truth(messages: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
     """foxglove.PoseInFrame messages (``/ground_truth/robot``) → ``(stamp ns, (n, 3) x, y, yaw)``,
     column-wise; absent leaves are 0 (see :func:`_tf_columns`)."""
     c = pb_columnar.decode_columns(messages, pb_columnar.POSE_IN_FRAME, _TRUTH_PATHS)
-    t = c["sec"].astype(np.int64) * 1_000_000_000 + c["ns"].astype(np.int64)
+    t = _stamps(c["sec"], c["ns"])
     return t, np.c_[c["x"], c["y"], _yaw_v(c["qx"], c["qy"], c["qz"], c["qw"])]
 
 

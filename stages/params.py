@@ -41,11 +41,11 @@ def validate(obj: Any) -> None:
     for f in dataclasses.fields(obj):
         v = getattr(obj, f.name)
         lo, hi = f.metadata.get("lo"), f.metadata.get("hi")
+        if lo is None and hi is None:
+            continue
         # a tuple of numbers (seeds, sizes): each element against the range
         values = v if isinstance(v, (tuple, list)) else (v,)
         for x in values:
-            if lo is None and hi is None:
-                continue
             if isinstance(x, bool) or not isinstance(x, numbers.Real):
                 # from_dict refuses these first; this catches a Python caller's RobotParams(radius=False)
                 raise ParameterError(f"{name}.{f.name} = {x!r} is not a number")

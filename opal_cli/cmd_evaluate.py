@@ -87,13 +87,16 @@ def _reproduce(out: Path, profile: str, sections: str | None, force: bool) -> No
             typer.echo(f"[{time.perf_counter() - t0:6.0f} s] {name} ...")
         elif outcome.error:
             typer.echo(f"[{time.perf_counter() - t0:6.0f} s] {name}: FAILED: {outcome.error}", err=True)
+        elif outcome.skipped:
+            typer.echo(f"[{time.perf_counter() - t0:6.0f} s] {name}: skipped: {outcome.skipped}", err=True)
         else:
             typer.echo(f"[{time.perf_counter() - t0:6.0f} s] {name}: done in {outcome.seconds:.0f} s")
 
     flat, outcomes = reproduce(out, profile, sections=chosen, force=force, on_section=on_section)
     typer.echo(f"{out}: index.md, index.html, results.json ({profile}, {flat['seconds_total'] / 60:.1f} min): "
                f"targets {flat['targets_met']} met, {flat['targets_not_met']} not met, "
-               f"{flat['targets_unknown']} not measured")
+               f"{flat['targets_unknown']} not measured"
+               + "".join(f"; {o.name} skipped" for o in outcomes if o.skipped))
     failed = [o for o in outcomes if o.error]
     if failed:
         fail(f"{len(failed)} of {len(outcomes)} sections failed: {', '.join(o.name for o in failed)}", code=1)

@@ -21,3 +21,9 @@ class ParameterError(OpalError, ValueError):
 
 class OutputError(OpalError):
     """An output cannot be written (exists without --force, unwritable folder)."""
+
+
+class SectionSkipped(OpalError):
+    """A reproduction section cannot run on this machine for a reason that is not an error of the run
+    (the real-data folder is not beside the repository and ``$OPAL_REAL_DATA`` is unset): the section
+    is reported as skipped, its targets as not measured, and the command still succeeds."""

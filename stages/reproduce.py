@@ -38,7 +38,7 @@ from typing import Any
 
 from .artifacts import OPAL_VERSION, atomic_path, check_destination, make_folder, write_results_json
 from .data_files import DATA_DIR
-from .errors import OpalError, ParameterError
+from .errors import OpalError, ParameterError, SectionSkipped
 from .evaluate import _COMPARE
 from .params import field, to_dict, validate
 
@@ -236,6 +236,9 @@ def run_real(report: Path, logs: Path, rp: ReproParams, force: bool, targets: li
 
     from .evaluate_real import DEFAULT_DATA
 
+    if not os.environ.get("OPAL_REAL_DATA") and not DEFAULT_DATA.exists():
+        raise SectionSkipped(f"no real-data folder at {DEFAULT_DATA} (set $OPAL_REAL_DATA to it, or run "
+                             "`opal evaluate real DIR`)")
     return SECTIONS["real"](DEFAULT_DATA, report, force=force, parts=rp.real_parts)
 
 
@@ -317,6 +320,7 @@ class SectionOutcome:
     results: dict[str, Any] = dc_field(default_factory=dict)
     seconds: float = 0.0
     error: str | None = None
+    skipped: str | None = None  # why the section did not run (SectionSkipped): its targets not measured
     warnings: list[str] = dc_field(default_factory=list)
 
 
@@ -334,19 +338,23 @@ def write_index(report: Path, outcomes: list[SectionOutcome], targets: list[Targ
     flat: dict[str, Any] = {"profile": profile, "seconds_total": seconds}
     for k, v in to_dict(rp).items():
         flat[f"repro.{k}"] = ",".join(map(str, v)) if isinstance(v, list) else v
-    rows: list[tuple[str, str, float | None, bool | None, str]] = []
+    rows: list[tuple[str, str, float | None, bool | None, str, str]] = []  # ..., note, mark if unjudged
     for o in outcomes:
         for k, v in o.results.items():
             if isinstance(v, (int, float, str, bool)) or v is None:
                 flat[f"{o.name}.{k}"] = v
         flat[f"{o.name}.section_seconds"] = o.seconds
+        flat[f"{o.name}.section_skipped"] = int(o.skipped is not None)
         for t in (t for t in targets if t.section == o.name):
-            v, ok = t.judge(o.results) if o.error is None else (None, None)
-            rows.append((o.name, t.what, v, ok, o.error or ""))
+            v, ok = t.judge(o.results) if o.error is None and o.skipped is None else (None, None)
+            note, unjudged = (o.error, "error") if o.error else (("skipped: " + o.skipped, "skipped")
+                                                                 if o.skipped else ("", "–"))
+            rows.append((o.name, t.what, v, ok, note, unjudged))
             flat[f"target.{o.name}.{t.figure}"] = None if ok is None else int(ok)
     limit = TIME_TARGETS[profile] if profile in TIME_TARGETS else math.inf
     ok_time = seconds <= limit
-    rows.append(("reproduction", f"the {profile} reproduction within {limit / 60:.0f} minutes", seconds, ok_time, ""))
+    rows.append(("reproduction", f"the {profile} reproduction within {limit / 60:.0f} minutes", seconds, ok_time, "",
+                 "–"))
     flat["target.reproduction.seconds_total"] = int(ok_time)
     met = sum(1 for r in rows if r[3] is True)
     failed = sum(1 for r in rows if r[3] is False)
@@ -360,12 +368,13 @@ def write_index(report: Path, outcomes: list[SectionOutcome], targets: list[Targ
          "thesis's numbers appear only as reference columns inside the sections.", "",
          f"**Targets: {met} met, {failed} not met, {unknown} not measured** (of {len(rows)}).", "",
          "## Summary of targets", "", "| section | target | measured | met |", "|---|---|---|---|"]
-    for sec, what, v, ok, err in rows:
-        mark = "yes" if ok else ("**no**" if ok is False else ("error" if err else "–"))
-        L.append(f"| {sec} | {what} | {_fmt(v) if not err else err.replace('|', '/')} | {mark} |")
+    for sec, what, v, ok, note, unjudged in rows:
+        mark = "yes" if ok else ("**no**" if ok is False else unjudged)
+        L.append(f"| {sec} | {what} | {_fmt(v) if not note else note.replace('|', '/')} | {mark} |")
     L += ["", "## Sections", "", "| section | time (s) | status |", "|---|---|---|"]
     for o in outcomes:
-        status = "error: " + o.error.replace("|", "/") if o.error else "done"
+        status = ("error: " + o.error.replace("|", "/") if o.error
+                  else "skipped: " + o.skipped.replace("|", "/") if o.skipped else "done")
         L.append(f"| [{o.name}](#{o.name}) | {o.seconds:.0f} | {status} |")
     L += ["", "## Environment", "", "| | |", "|---|---|"]
     L += [f"| {k} | {v} |" for k, v in env.items()]
@@ -380,6 +389,9 @@ def write_index(report: Path, outcomes: list[SectionOutcome], targets: list[Targ
         sec = report / o.name
         if o.error:
             L += [f"## {o.name}", "", f"This section failed: {o.error}"]
+            continue
+        if o.skipped:
+            L += [f"## {o.name}", "", f"This section was skipped: {o.skipped}. Its targets are not measured."]
             continue
         body = (sec / "report.md").read_text() if (sec / "report.md").exists() else f"## {o.name}\n\n(no report)"
         L.append(_demote(_relink(body, o.name)))
@@ -451,6 +463,8 @@ def reproduce(report: str | Path, profile: str = "full", *, sections: tuple[str,
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
                 o.results = RUNNERS[name](report, logs, rp, force, targets)
+        except SectionSkipped as why:
+            o.skipped = str(why)
         except OpalError as err:
             o.error = str(err)
         o.warnings = sorted({f"{w.category.__name__}: {w.message}" for w in caught})

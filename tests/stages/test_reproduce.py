@@ -155,3 +155,40 @@ def test_index_counts_targets_met_not_met_and_not_measured(tmp_path: Path):
     assert "| tasks | tasks time | boom / bad | error |" in md and "| real | identical | 0 | **no** |" in md
     flat = rp.write_index(tmp_path, outcomes, targets, env, rp.PROFILES["quick"], 601.0, "quick")
     assert flat["target.reproduction.seconds_total"] == 0 and flat["targets_not_met"] == 2
+
+
+def test_index_reports_a_skipped_section_and_leaves_its_targets_unmeasured(tmp_path: Path):
+    targets = [rp.Target("real", "positive1_recall", ">=", 0.9, "recall")]
+    outcomes = [rp.SectionOutcome("real", skipped="no real-data folder at /x | y")]
+    env = {"opal_version": "0", "cpus": 1}
+    flat = rp.write_index(tmp_path, outcomes, targets, env, rp.PROFILES["quick"], 30.0, "quick")
+    assert flat["target.real.positive1_recall"] is None and flat["real.section_skipped"] == 1
+    assert (flat["targets_met"], flat["targets_not_met"], flat["targets_unknown"]) == (1, 0, 1)
+    md = (tmp_path / "index.md").read_text()
+    assert "| real | recall | skipped: no real-data folder at /x / y | skipped |" in md
+    assert "| [real](#real) | 0 | skipped: no real-data folder at /x / y |" in md
+    assert "This section was skipped: no real-data folder at /x | y. Its targets are not measured." in md
+
+
+def test_the_reproduction_skips_the_real_section_without_a_real_data_folder(tmp_path: Path, monkeypatch):
+    """An installed opal, or a clone without the shared folder beside it, and no $OPAL_REAL_DATA: the
+    real section is skipped with a line saying why, the command succeeds. With $OPAL_REAL_DATA set to a
+    missing folder it fails instead (test_evaluate_real)."""
+    from stages import evaluate_real as er
+
+    missing = tmp_path / "shared" / "data" / "real"
+    monkeypatch.delenv("OPAL_REAL_DATA", raising=False)
+    monkeypatch.setattr(er, "DEFAULT_DATA", missing)
+    r = runner.invoke(app, ["evaluate", "--quick", "--sections", "real", "--out", str(tmp_path / "r")])
+    assert r.exit_code == 0, r.output
+    assert (f"real: skipped: no real-data folder at {missing} (set $OPAL_REAL_DATA to it, or run "
+            "`opal evaluate real DIR`)") in r.output
+    assert r.output.rstrip().endswith("; real skipped") and "Traceback" not in r.output
+    res = json.loads((tmp_path / "r" / "results.json").read_text())
+    assert res["real.section_skipped"] == 1 and res["target.real.positive1_recall"] is None
+    assert not (tmp_path / "r" / "real").exists()
+    # a data path that exists but is no folder is an error, not a reason to skip
+    missing.parent.mkdir(parents=True)
+    missing.write_text("")
+    r = runner.invoke(app, ["evaluate", "--quick", "--sections", "real", "--out", str(tmp_path / "r2")])
+    assert r.exit_code == 1 and "a file, not a folder" in r.output

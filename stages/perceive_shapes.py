@@ -699,9 +699,14 @@ def entropy_rotation(points: Any, bin_width: float, step: float = math.pi / 180,
     coarse = np.arange(0.0, math.pi, step)
     e = projection_entropy(p, coarse, bin_width)
     a0 = float(coarse[int(np.argmin(e))])
-    fine = a0 + np.arange(-step, step + 0.5 * refine_step, refine_step)
+    k = int(round(step / refine_step))
+    fine = a0 + refine_step * np.arange(-k, k + 1)  # a0 itself exactly at the centre
     e2 = projection_entropy(p, fine, bin_width)
-    return float(np.mod(fine[int(np.argmin(e2))], math.pi))
+    # the fine grid can reach below 0: wrap it into [0, π) (a rounding error short of π is 0), then
+    # take the smallest of the tied best
+    wrapped = np.mod(fine, math.pi)
+    wrapped[wrapped > math.pi - 0.5 * refine_step] = 0.0
+    return float(wrapped[e2 == e2.min()].min())
 
 
 def _circle2(a: FloatArray, b: FloatArray) -> tuple[FloatArray, float]:

@@ -375,3 +375,51 @@ def test_rim_of_hits_labels_are_batch_independent():
             labs.append(m.label(b))
         out[bs] = (np.concatenate(labs), m.grid.hit_since.copy())
     assert all(np.array_equal(out[1][0], out[k][0]) and np.array_equal(out[1][1], out[k][1]) for k in (7, 30))
+
+
+def test_cell_of_a_grid_that_is_not_square():
+    spec = GridSpec(0.5, -1.0, 2.0, 3, 5)       # 3 rows (y in [2, 3.5)), 5 columns (x in [-1, 1.5))
+    x = np.array([-1.0, 1.25, 1.25, 1.5, -1.25, 0.0])
+    y = np.array([2.0, 3.25, 2.25, 2.25, 2.25, 3.5])
+    # the last three lie just beyond the right, left and top edges
+    assert spec.cell_of(x, y).tolist() == [0, 2 * 5 + 4, 4, -1, -1, -1]
+
+
+def test_a_zero_range_is_a_hit_at_the_laser():
+    b = scan_batch_from_arrays([POSE], [[0.0, 1.0, -0.5]], 0.0, INC, 3.0)
+    assert b.hit.tolist() == [True, True, False]          # finite, non-negative, at most range_max
+    assert (b.x[0], b.y[0]) == POSE[:2]
+
+
+@pytest.mark.parametrize("lens, a0, inc", [([2, 3], [0.2, -0.4], [0.1, 0.1]),      # beam counts differ
+                                           ([3, 3], [0.2, 0.2], [0.1, -0.05])])    # only the increments differ
+def test_endpoints_of_scans_with_differing_geometries(lens, a0, inc):
+    th, px, py = np.array([0.3, -1.1]), np.array([1.0, -2.0]), np.array([0.5, 0.25])
+    offs = np.r_[0, np.cumsum(lens)]
+    r = np.linspace(1.0, 2.0, offs[-1])
+    b = scan_batch(0, np.array([0, 1]), px, py, th, np.array(a0), np.array(inc), np.array([5.0, 5.0]), r, offs)
+    for s in range(2):
+        ang = th[s] + a0[s] + np.arange(lens[s]) * inc[s]      # beam i at θ + angle_min + i · angle_increment
+        rs = r[offs[s]:offs[s + 1]]
+        assert np.allclose(b.x[offs[s]:offs[s + 1]], px[s] + rs * np.cos(ang))
+        assert np.allclose(b.y[offs[s]:offs[s + 1]], py[s] + rs * np.sin(ang))
+
+
+def test_transient_since_counts_cells_beyond_the_border_as_never_unoccupied():
+    f = np.zeros((3, 4), dtype=np.int32)
+    f[1, 1] = 5
+    expected = np.full((3, 4), NEVER, dtype=np.int32)   # every border cell has a neighbour beyond the grid
+    expected[1, 1:3] = 5                                  # the two inner cells: the latest free_since around
+    assert np.array_equal(transient_since(f, rim=True, width=1), expected)
+    assert np.array_equal(transient_since(f, rim=False), f)
+
+
+def test_a_cell_seen_with_even_odds_is_unknown():
+    # l_occ = −l_free: a cell hit in scan 0 and passed through in scan 1 has L = 0 and was never
+    # unoccupied, so it is not more likely occupied than free: unknown (not permanent)
+    m = BackgroundModel(SPEC, DiscoveryParams(l_occ=0.4))
+    m.update(batch([wall_ranges(1.05), wall_ranges(2.05)]))
+    c = cell(1.05, 0.05)
+    assert m.grid.seen[c] and m.grid.log_odds[c] == 0 and m.grid.free_since[c] == NEVER
+    lab = m.cell_labels().reshape(-1)
+    assert lab[c] == UNKNOWN and lab[cell(2.05, 0.05)] == PERMANENT

@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from opal_cli.main import app
 from stages.artifacts import read_metadata, write_table
-from stages.background import DYNAMIC, NEVER, NO_RETURN, STATIC
+from stages.background import DYNAMIC, NEITHER, NEVER, NO_RETURN, STATIC
 from stages.discovery_params import DiscoveryParams
 from stages.errors import InputError, OutputError, ParameterError
 from stages.individuate import (GRID_SCHEMA, LABELS_SCHEMA, SNAPSHOT_SCHEMA, individuate, read_grid, read_labels,
@@ -63,6 +63,21 @@ def test_snapshots_chain_transitively_and_stay_within_a_scan():
     s = snapshots_of(np.zeros(9), np.arange(9), r * np.cos(ang), r * np.sin(ang), 0.5)
     assert s.n_points.tolist() == [6, 3] and s.beam[:6].tolist() == [0, 1, 2, 6, 7, 8]
     assert len(snapshots_of([], [], [], [], 0.5)) == 0
+
+
+def test_snapshots_are_ordered_by_scan_then_beam_whatever_the_input_order():
+    # scan 1's beam 0 comes first, then scan 0's beams 2 and 0 (all far apart): scan 0 still comes
+    # first, with its beams in order (the sort key must not confuse (0, 2) with (1, 0))
+    s = snapshots_of(np.array([1, 0, 0]), np.array([0, 2, 0]), np.array([0.0, 5.0, 10.0]), np.zeros(3), 0.5)
+    assert s.scan.tolist() == [0, 0, 1] and s.beam.tolist() == [0, 2, 0]
+    assert s.x.tolist() == [10.0, 5.0, 0.0]
+
+
+def test_close_is_strict_along_a_diagonal_too():
+    # 0.375 m along x and 0.5 m along y: exactly 0.625 m apart (binary fractions, exact)
+    x, y = np.array([0.0, 0.375]), np.array([0.0, 0.5])
+    assert snapshots_of(np.zeros(2), np.arange(2), x, y, 0.625).n_points.tolist() == [1, 1]
+    assert snapshots_of(np.zeros(2), np.arange(2), x, y, 0.625 + 2.0**-20).n_points.tolist() == [2]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -113,6 +128,36 @@ def test_synthetic_room_and_a_pose_jump(tmp_path: Path):
     assert md["reset_scans"] == [25] and md["n_scans"] == 40
     assert rep.static > 0.9 * (rep.readings - rep.no_return)       # walls: static
     assert rep.dynamic < 0.02 * rep.readings
+
+
+def test_label_counts_match_the_labels_of_each_scan(tmp_path: Path):
+    poses, ranges = _room(12)
+    ranges[:, ::9] = np.inf
+    ranges[6:, 85:96] = 1.0         # an object 1 m ahead of the laser from scan 6 on: dynamic readings
+    scans = _write(tmp_path / "s.parquet", _scan_table(poses, ranges))
+    individuate(scans, tmp_path / "out")
+    lab = read_labels(tmp_path / "out" / "labels.parquet")
+    per_scan = np.array(lab["labels"].to_pylist())
+    for col, code in (("n_no_return", NO_RETURN), ("n_neither", NEITHER), ("n_static", STATIC), ("n_dynamic", DYNAMIC)):
+        assert lab[col].to_numpy().tolist() == (per_scan == code).sum(axis=1).tolist(), col
+    assert (lab["n_static"].to_numpy() > 100).all() and lab["n_dynamic"].to_numpy()[6:].sum() > 0
+
+
+def test_grid_artifact_holds_the_model(tmp_path: Path):
+    poses, ranges = _room(10)
+    scans = _write(tmp_path / "s.parquet", _scan_table(poses, ranges))
+    models = []
+    # l_free below logit(p_free): one pass leaves a cell unoccupied, so scan 0 already frees cells
+    individuate(scans, tmp_path / "out", DiscoveryParams(l_free=-1.5), on_batch=lambda res, m: models.append(m))
+    model = models[-1]
+    g = read_grid(tmp_path / "out" / "grid.parquet")
+    shape = (g.spec.rows, g.spec.cols)
+    fs = model.grid.free_since.reshape(shape)
+    assert (fs == 0).any() and (fs == NEVER).any()
+    assert np.array_equal(g.free_since, fs) and np.array_equal(g.hit_since, model.grid.hit_since.reshape(shape))
+    assert np.array_equal(g.log_odds, model.grid.log_odds_float()) and np.array_equal(g.labels, model.cell_labels())
+    raw = pq.read_table(tmp_path / "out" / "grid.parquet")
+    assert raw["free_since"][0].values.to_numpy().tolist() == np.where(fs == NEVER, -1, fs).reshape(-1).tolist()
 
 
 def test_every_beam_without_return_works(tmp_path: Path):

@@ -655,3 +655,181 @@ def test_cli_bad_input_is_one_line_and_writes_nothing(tmp_path: Path, bin_views)
         assert r.exit_code == 2 and want in r.output and "Traceback" not in r.output, r.output
         assert len(r.output.strip().splitlines()) == 1 and r.output.startswith("opal: error:")
         assert not (d / SHAPES_FILE).exists() and not (d / SHAPE_EVENTS_FILE).exists()
+
+
+# --- edge cases and boundaries ----------------------------------------------------------------------
+
+def test_d_D_against_an_empty_prebuilt_tree():
+    from scipy.spatial import cKDTree
+
+    assert d_D([[0.0, 0.0]], None, 0.1, tree=cKDTree(np.zeros((0, 2)))) == 1.0   # as against an empty S_old
+    assert d_D(np.zeros((0, 2)), None, 0.1, tree=cKDTree(np.zeros((0, 2)))) == 0.0
+
+
+def test_entropy_rotation_of_one_point_is_zero():
+    assert entropy_rotation([[1.0, 2.0]], 0.02) == 0.0
+
+
+def test_contradicted_points_of_a_one_beam_scan():
+    scan = ScanView((0.0, 0.0, 0.0), 0.0, math.pi / 180, 8.0, np.array([5.0]))
+    # on the beam; behind the laser (on the beam's line, not its ray); 0.2 m beside it; near its end
+    pts = np.array([[1.0, 0.0], [-1.0, 0.0], [1.0, 0.2], [4.9, 0.0]])
+    assert contradicted_points(pts, scan, 0.15, 0.15).tolist() == [True, False, False, False]
+
+
+def test_a_point_on_a_beam_is_bracketed_by_that_beam_alone():
+    # beams at 0° (5 m) and 10° (0.5 m); a point on the 0° beam at 1 m: the 10° beam passes 0.17 m
+    # from it, outside the 0.15 m window, so only the 0° beam counts
+    scan = ScanView((0.0, 0.0, 0.0), 0.0, math.radians(10), 8.0, np.array([5.0, 0.5]))
+    assert contradicted_points([[1.0, 0.0]], scan, 0.15, 0.15).tolist() == [True]
+    assert contradicted_points([[1.0, 0.0]], scan, 0.2, 0.15).tolist() == [False]
+
+
+def test_contradicted_points_with_a_negative_angle_increment():
+    # the same beams swept clockwise from the other end: the same evidence
+    rng = np.random.default_rng(5)
+    ranges = rng.uniform(0.5, 4.0, 91)
+    ranges[rng.random(91) < 0.2] = np.inf
+    fwd = ScanView((0.3, -0.2, 0.1), -math.pi / 4, math.pi / 180, 4.5, ranges)
+    rev = ScanView((0.3, -0.2, 0.1), -math.pi / 4 + 90 * math.pi / 180, -math.pi / 180, 4.5, ranges[::-1])
+    p = rng.uniform([-1.0, -3.0], [4.0, 3.0], size=(300, 2))
+    got = contradicted_points(p, rev, 0.1, 0.15)
+    assert got.sum() >= 5 and np.array_equal(got, contradicted_points(p, fwd, 0.1, 0.15))
+
+
+def test_viewing_direction_is_from_the_centroid_of_the_model_and_the_snapshot():
+    laser = (0.5, 1.0)
+    a = np.c_[[0.0, 0.02, 0.04], np.zeros(3)]
+    b = ShapeModelBuilder(1, ShapeParams())
+    b.observe(obs_from(0, 0.0, a, laser))
+    b.observe(obs_from(1, 0.1, a + [0.5, 0.0], laser))   # a move by d_D, unconfirmed (no beams); distinct
+    s0, s1 = b.current.snapshots
+    assert s0.bearing == pytest.approx(math.atan2(1.0, 0.5 - 0.02))
+    assert s1.bearing == pytest.approx(math.atan2(1.0, 0.5 - 0.27))   # centroid of all six points: (0.27, 0)
+
+
+def test_view_range_is_the_median_range():
+    near = np.array([[1.0, 0.0], [1.0, 0.05], [4.0, 0.0]])    # median range 1 m, though one point is 4 m away
+    far = np.array([[1.0, 0.0], [4.0, 0.05], [4.0, 0.0]])     # median range 4 m > max_view_range
+    assert len(build_shape_models([(1, [obs_from(0, 0.0, near, (0.0, 0.0))])], ShapeParams())[0]) == 1
+    assert build_shape_models([(1, [obs_from(0, 0.0, far, (0.0, 0.0))])], ShapeParams())[0] == []
+
+
+def test_snapshots_exactly_successive_s_apart_are_successive():
+    scan = dataclasses.replace(NO_SCAN, pose=(1.5, 0.0, 0.0))
+    a = arc((0.0, 0.0), 0.0)
+    for gap_ns, kinds in ((500_000_000, ["move-unconfirmed"]), (500_000_001, [])):
+        b = ShapeModelBuilder(1, ShapeParams())
+        b.observe(Observation(0, 0, a, scan))
+        b.observe(Observation(1, gap_ns, a + [0.0, 0.6], scan))   # d_D = 1 both ways
+        assert [e.kind for e in b.events if e.kind != "added"] == kinds
+
+
+def test_a_growing_snapshot_is_not_a_move_even_without_confirmation():
+    laser = np.array([1.5, 0.0])
+    full = arc((0.0, 0.0), 0.0, n=20)
+    obs = [obs_from(0, 0.0, full[:4], laser), obs_from(1, 0.1, full, laser)]
+    assert d_D(full, full[:4], 0.1) > 0.5 and d_D(full[:4], full, 0.1) == 0.0
+    models, events = build_shape_models([(1, obs)], ShapeParams(move_confirm=False))
+    assert len(models) == 1 and not any(e.kind in ("discarded-moved", "move-unconfirmed") for e in events)
+
+
+def test_a_snapshot_exactly_delta_N_from_the_model_is_not_distinct():
+    laser = (0.0, -2.0)
+    s1 = np.c_[np.linspace(0.0, 0.09, 10), np.zeros(10)]
+    for n_new, added in ((1, False), (2, True)):
+        s2 = np.concatenate([s1[n_new:], np.c_[np.full(n_new, 0.045), 0.5 + 0.01 * np.arange(n_new)]])
+        assert d_D(s2, s1, 0.1) == n_new / 10                 # 0.1 = δ_N exactly, then 0.2
+        b = ShapeModelBuilder(1, ShapeParams())
+        b.observe(obs_from(0, 0.0, s1, laser))
+        b.observe(obs_from(1, 0.1, s2, laser))                # the same bucket
+        assert b.current.snapshot_ids == ([0, 1] if added else [0])
+
+
+def _fan_scan(far_from_deg: int) -> ScanView:
+    """61 beams from the origin facing +x at −30°..30°: 1 m (on ARC20) below ``far_from_deg``, 5 m from it on."""
+    deg = np.arange(-30, 31)
+    return ScanView((0.0, 0.0, 0.0), math.radians(-30), math.radians(1), 8.0, np.where(deg >= far_from_deg, 5.0, 1.0))
+
+
+#: 20 points 1 m from the origin at bearings −9.5°, −8.5°, ..., 9.5°: each between two beams of _fan_scan
+ARC20 = np.c_[np.cos(np.radians(np.arange(-10, 10) + 0.5)), np.sin(np.radians(np.arange(-10, 10) + 0.5))]
+
+
+@pytest.mark.parametrize("far_from, n_bad", [(7, 3), (4, 6)])
+def test_fraction_and_count_both_decide_incompatibility(far_from, n_bad):
+    # with no lateral tolerance a point is judged by its two bracketing beams: 3 of 20 points (0.15,
+    # not above incompat_fraction, though incompat_min_points) or 6 of 20 (0.3) are seen through
+    p = ShapeParams(incompat_lateral=0.0, confirm_lateral=0.0)
+    scan = _fan_scan(far_from)
+    assert contradicted_points(ARC20, scan, 0.0, p.incompat_depth).sum() == n_bad
+    blind = dataclasses.replace(NO_SCAN, pose=(0.0, 0.0, 0.0))
+    many = n_bad / 20 > p.incompat_fraction
+    # removal: the same snapshot again, 0.1 s later
+    b = ShapeModelBuilder(1, p)
+    b.observe(Observation(0, 0, ARC20, blind))
+    b.observe(Observation(1, 10**8, ARC20, scan))
+    assert any(e.kind == "removed-incompatible" for e in b.events) == many
+    # after a break (1 s): the object moved while unseen
+    b = ShapeModelBuilder(1, p)
+    b.observe(Observation(0, 0, ARC20, blind))
+    b.observe(Observation(1, 10**9, ARC20, scan))
+    assert [e.detail for e in b.events if e.kind == "discarded-moved"] == (["unseen"] if many else [])
+    # a move by d_D is confirmed when the current scan sees through the previous snapshot
+    b = ShapeModelBuilder(1, p)
+    b.observe(Observation(0, 0, ARC20, blind))
+    b.observe(Observation(1, 10**8, ARC20 + [0.0, 0.6], scan))
+    assert [e.kind for e in b.events if e.kind != "added"] == (["discarded-moved"] if many else ["move-unconfirmed"])
+
+
+def test_a_move_is_confirmed_by_the_two_beams_bracketing_each_point():
+    # the previous snapshot lay within ±1.5° at 1 m; now beams within ±2° pass through it, the
+    # beams beside them hit at 1 m: within confirm_lateral (0.02 m) only the bracketing beams count
+    prev = np.c_[np.cos(np.radians([-1.5, -0.5, 0.5, 1.5])), np.sin(np.radians([-1.5, -0.5, 0.5, 1.5]))]
+    deg = np.arange(-30, 31)
+    scan = ScanView((0.0, 0.0, 0.0), math.radians(-30), math.radians(1), 8.0, np.where(np.abs(deg) <= 2, 5.0, 1.0))
+    p = ShapeParams()
+    assert contradicted_points(prev, scan, p.confirm_lateral, p.incompat_depth).all()
+    assert not contradicted_points(prev, scan, p.incompat_lateral, p.incompat_depth).any()
+    b = ShapeModelBuilder(1, p)
+    b.observe(Observation(0, 0, prev, dataclasses.replace(NO_SCAN, pose=(0.0, 0.0, 0.0))))
+    b.observe(Observation(1, 10**8, prev + [0.0, 0.6], scan))
+    assert [(e.kind, e.snapshot_id) for e in b.events if e.kind != "added"] == [("discarded-moved", 1)]
+    assert [m.end_reason for m in b.models] == ["moved", "open"]
+
+
+def test_a_snapshot_is_judged_distinct_against_what_the_removals_left():
+    p = ShapeParams(delta_M=1.0)                      # no moves
+    a = np.c_[[0.0, 0.02, 0.04, 0.06], np.zeros(4)]
+    blind = ScanView((0.5, -2.0, 0.0), 0.0, math.pi / 180, 20.0, np.zeros(0))
+    # beams at 95°..115° from the laser see through where a lay (bearing ~104°) and miss a + 1 m (~76°)
+    through_a = ScanView((0.5, -2.0, 0.0), math.radians(95), math.radians(1), 20.0, np.full(21, 10.0))
+    b = ShapeModelBuilder(1, p)
+    for sid, (pts, scan) in enumerate([(a, blind), (a + [1.0, 0.0], blind), (a, blind), (a, through_a)]):
+        b.observe(Observation(sid, sid * 10**8, pts, scan))
+    assert [(e.kind, e.snapshot_id, e.detail) for e in b.events] == [
+        ("added", 0, "first"), ("added", 1, "distinct"), ("removed-incompatible", 0, ""), ("added", 3, "distinct")]
+    assert b.current.snapshot_ids == [1, 3]
+
+
+def test_model_ids_count_up_across_trackers():
+    obs = [obs_from(0, 0.0, arc((0.0, 0.0), 0.0), (1.5, 0.0))]
+    models, events = build_shape_models([(4, obs), (9, obs)], ShapeParams())
+    assert [(m.model_id, m.tracker_id) for m in models] == [(0, 4), (1, 9)]
+    assert [(e.model_id, e.tracker_id) for e in events] == [(0, 4), (1, 9)]
+
+
+def test_entropy_rotation_of_coincident_points_is_zero():
+    # every α ties: the smallest, 0, not π − 1° (the fine grid's first entry, −1°, wrapped)
+    assert entropy_rotation([[1.0, 2.0], [1.0, 2.0]], 0.02) == 0.0
+
+
+def test_entropy_rotation_keeps_a_best_just_below_a_half_turn():
+    # a segment at 0.3° to the y axis: its x-projection is narrowest when rotated back to vertical,
+    # by −0.3° ≡ 179.7°; the fine grid around the coarse best 0 reaches it as −0.3°, wrapped, which
+    # must stay (not be taken for 0)
+    a = math.radians(0.3)
+    t = np.linspace(-0.5, 0.5, 41)
+    pts = np.c_[t * -math.sin(a), t * math.cos(a)]
+    got = entropy_rotation(pts, 0.02)
+    assert abs(got - (math.pi - a)) < math.radians(0.05), math.degrees(got)

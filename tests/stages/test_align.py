@@ -40,6 +40,16 @@ def one_beam(r: float, fan: np.ndarray = FAN) -> Scan:
     return Scan(ranges, [fan.size // 2], fan)
 
 
+def aimed(laser_xy, points, spread: float = 5 * DEG) -> tuple[Scan, tuple[float, float, float]]:
+    """A scan from a laser at ``laser_xy`` facing +x whose object endpoints are ``points`` (given in the
+    order of their bearings), each bound beam ``spread`` beyond the object, and the laser's pose."""
+    o = np.asarray(laser_xy, dtype=float)
+    ang = [math.atan2(q[1] - o[1], q[0] - o[0]) for q in points]
+    fan = np.array([ang[0] - spread, *ang, ang[-1] + spread])
+    r = np.array([np.inf, *(math.hypot(q[0] - o[0], q[1] - o[1]) for q in points), np.inf])
+    return Scan(r, np.arange(1, len(points) + 1), fan), (float(o[0]), float(o[1]), 0.0)
+
+
 # --- the data model --------------------------------------------------------------------------------------
 
 def test_object_and_bound_beams_follow_the_angles_not_the_indices() -> None:
@@ -84,6 +94,16 @@ def test_bad_models_and_parameters_are_refused() -> None:
         AlignParams(pose_sigma_xy=0.0)
 
 
+def test_a_bound_beam_as_far_as_the_object_does_not_occlude_it() -> None:
+    # "a bound beam whose return is nearer than the adjacent object beam": an equal range (a flat
+    # surface running on, or the range quantum) hides nothing
+    r = np.array([1.0, 1.0, 1.0, 1.0, np.inf])
+    S = Scan(r, [1, 2], np.array([-0.2, -0.1, 0.0, 0.1, 0.2]))
+    assert not S.bounds_occluded() and S.unusable() == ""
+    nearer = Scan(np.array([0.99, 1.0, 1.0, 1.0, np.inf]), [1, 2], S.angles)
+    assert nearer.bounds_occluded() and nearer.unusable() == "occluded"
+
+
 # --- exterior errors (eq. 5.1–5.2) ------------------------------------------------------------------------
 
 def test_exterior_error_is_the_vector_to_the_violated_bound_ray() -> None:
@@ -124,6 +144,43 @@ def test_exterior_error_behind_the_laser_points_to_the_rays_origin() -> None:
     # q = (−1, 0.5) is 153° left of T's axis: beyond the left bound, behind the ray's origin
     M = ShapeModel((one_beam(1.0), one_beam(1.0)), [(-1.0, 1.5, -math.pi / 2), (0.0, 0.0, 0.0)])
     assert np.allclose(error_vectors(M).e_L[0, 1], [1.0, -0.5])
+
+
+def test_exterior_error_counts_the_part_behind_the_rays_origin_when_choosing_the_longest() -> None:
+    # two points of S beyond T's left bound: (0.5, 0.8) is 0.70 m beside the ray, (−1, 0.5) only 0.67 m
+    # from the ray's line but behind its origin, 1.12 m from the ray itself: that one is e_L
+    S, pS = aimed((0.0, 3.0), [(-1.0, 0.5), (0.5, 0.8)])
+    ev = error_vectors(ShapeModel((S, one_beam(1.0)), [pS, (0.0, 0.0, 0.0)]))
+    assert np.allclose(ev.e_L[0, 1], [1.0, -0.5]) and np.allclose(ev.e_R[0, 1], 0.0)
+
+
+def test_a_point_straight_behind_the_laser_violates_one_bound_only() -> None:
+    # behind T, 6° right of straight back (bearing −174°): beyond the right bound (through the branch
+    # cut opposite the object), not the left one, though it lies on the left of the left bound's line
+    right = ShapeModel((one_beam(1.0), one_beam(1.0)), [(-1.0, 0.9, -math.pi / 2), (0.0, 0.0, 0.0)])
+    ev = error_vectors(right)                                  # S's point (−1, −0.1)
+    assert np.allclose(ev.e_R[0, 1], [1.0, 0.1]) and np.allclose(ev.e_L[0, 1], 0.0)
+    left = ShapeModel((one_beam(1.0), one_beam(1.0)), [(-1.0, 1.1, -math.pi / 2), (0.0, 0.0, 0.0)])
+    ev = error_vectors(left)                                   # (−1, 0.1), bearing +174°
+    assert np.allclose(ev.e_L[0, 1], [1.0, -0.1]) and np.allclose(ev.e_R[0, 1], 0.0)
+
+
+def test_exterior_jacobian_matches_finite_differences() -> None:
+    # e_L of the first exterior case: the derivatives with respect to both poses, heading included
+    # (∂vec/∂φ = t n + h d), against central differences of the error vector itself
+    M = ShapeModel((one_beam(1.0), one_beam(1.0)), [(1.0, 1.5, -math.pi / 2), (0.0, 0.0, 0.0)])
+    pk = A.pack(M.scans)
+    a, b = np.array([0]), np.array([1])
+    poses = np.array(M.poses)
+    E, Ja, Jb = A.block_errors(pk, poses, a, b, jacobian=True)
+    assert np.linalg.norm(E[0, 0]) > 0.3
+    eps = 1e-7
+    for J, who in ((Ja, 0), (Jb, 1)):
+        for k in range(3):
+            d = np.zeros_like(poses)
+            d[who, k] = eps
+            fd = (A.block_errors(pk, poses + d, a, b)[0] - A.block_errors(pk, poses - d, a, b)[0]) / (2 * eps)
+            assert np.allclose(J[0, 0, :, k], fd[0, 0], atol=1e-6)
 
 
 # --- interior errors (eq. 5.3) ----------------------------------------------------------------------------
@@ -174,6 +231,41 @@ def test_interior_min_angle_lowers_bv_at_the_true_poses_of_a_ring() -> None:
     assert np.array_equal(full.e_L, gated.e_L) and np.array_equal(full.e_R, gated.e_R)
     assert 0 < np.sum(gated.e_I ** 2) < 0.8 * np.sum(full.e_I ** 2)
     assert np.all((np.linalg.norm(gated.e_I, axis=-1) == 0) | np.isclose(gated.e_I, full.e_I).all(axis=-1))
+
+
+def test_interior_min_angle_gate_works_on_the_left_side_too() -> None:
+    # the mirror image of the right-side case: the lines of sight (from S and from T to S's left
+    # silhouette point) are 90° apart, turning the other way; the gate measures the angle, not its sign
+    far = ShapeModel((one_beam(1.0), one_beam(1.3)), [(0.0, 0.0, 0.0), (1.0, 1.0, -math.pi / 2)])
+    assert np.allclose(error_vectors(far, AlignParams(interior_min_angle=10 * DEG)).e_I[0, 1], [0.0, 0.3])
+
+
+def test_interior_error_from_behind_s_takes_the_side_through_the_branch_cut() -> None:
+    # T stands behind S at bearing +174° (left of S's left bound past the cut opposite the object),
+    # so it must see S's left silhouette; its one point (1, −0.3) lies right of S's object ray
+    T, pT = aimed((-1.0, 0.1), [(1.0, -0.3)])
+    ev = error_vectors(ShapeModel((one_beam(1.0), T), [(0.0, 0.0, 0.0), pT]))
+    assert np.allclose(ev.e_I[0, 1], [0.0, 0.3])
+
+
+def wide_object_seen_from_the_right() -> ShapeModel:
+    """S at the origin sees an object from 0° (RightObject, endpoint (1, 0)) to 45° (LeftObject), its
+    bounds at −10° and 90°; T at (√3, −1), 30° right of S's axis, sees (1.2, 0.3), left of S's right
+    object ray, and (−1, −0.2), behind S's laser (bearing 191°, counter-clockwise past LeftBound)."""
+    S = Scan(np.array([np.inf, 1.0, 1.0, np.inf]), [1, 2], np.array([-10, 0, 45, 90]) * DEG)
+    T, pT = aimed((math.sqrt(3.0), -1.0), [(1.2, 0.3), (-1.0, -0.2)])
+    return ShapeModel((S, T), [(0.0, 0.0, 0.0), pT])
+
+
+def test_interior_error_of_a_wide_object_takes_the_nearest_point_onto_the_right_object_ray() -> None:
+    # neither of T's points is at or clockwise of S's right object ray: the one behind S's laser is
+    # 0.2 m from the ray's line but 1.02 m from the ray; e_I moves (1.2, 0.3) onto the ray
+    M = wide_object_seen_from_the_right()
+    assert np.allclose(error_vectors(M).e_I[0, 1], [0.0, -0.3])
+    # the gate measures the lines of sight at S's right silhouette point (1, 0): 126° apart there
+    # (at the left one, (cos 45°, sin 45°), they are 76° apart)
+    assert np.allclose(error_vectors(M, AlignParams(interior_min_angle=100 * DEG)).e_I[0, 1], [0.0, -0.3])
+    assert np.allclose(error_vectors(M, AlignParams(interior_min_angle=130 * DEG)).e_I[0, 1], 0.0)
 
 
 def test_interior_error_between_the_bounds_depends_on_the_rule() -> None:
@@ -441,6 +533,13 @@ def test_rigid_motion_helpers() -> None:
     assert np.allclose(compose_pose(g, P[0]), Q[0])
 
 
+def test_fit_rigid_motion_fits_the_headings_too() -> None:
+    # one pose: the positions say nothing about the turn, the heading says it all
+    assert np.allclose(fit_rigid_motion([(0.0, 0.0, 0.0)], [(0.0, 0.0, 1.0)]), [0.0, 0.0, 1.0])
+    assert np.allclose(fit_rigid_motion([(2.0, 0.0, 0.5)], [(2.0, 0.0, -0.3)]),
+                       [2.0 - 2.0 * math.cos(-0.8), -2.0 * math.sin(-0.8), -0.8])
+
+
 # --- alignment --------------------------------------------------------------------------------------------
 
 def test_alignment_removes_a_known_offset() -> None:
@@ -569,3 +668,29 @@ def test_lm_asks_for_derivatives_only_where_a_step_is_accepted() -> None:
     assert out.converged and np.allclose(out.x, [1.0, 1.0], atol=1e-4)
     accepted = sum(1 for k in range(1, len(costs)) if costs[k] < min(costs[:k]))
     assert out.evaluations == len(costs) > len(asked) == 1 + accepted
+
+
+def test_normal_equations_with_a_prior_are_those_of_bv_plus_the_prior() -> None:
+    # F = BV + Σ (c_i x_i)²: H gains diag(c²) and g gains c² x (g is half F's gradient, as Jᵀr is BV's)
+    _, noisy = circle_model(n=4, sigma_xy=0.04, seed=4)
+    pk = A.pack(noisy.scans)
+    obj = A._Objective(pk, noisy.poses.copy(), "symmetric")
+    x = np.random.default_rng(1).normal(0, 0.01, 3 * (pk.m - 1))
+    prior = A._prior(AlignParams(heading_prior=0.01, lm_prior_weight=0.1), pk.m)
+    F0, d0 = obj.normal(x)
+    F, derivatives = obj.normal(x, prior=prior)
+    H0, g0 = d0()
+    H, g = derivatives()
+    assert F == pytest.approx(F0 + float(np.sum((prior * x) ** 2)))
+    assert np.allclose(H, H0 + np.diag(prior ** 2)) and np.allclose(g, g0 + prior ** 2 * x)
+    assert np.all(np.abs(prior ** 2 * x) > 1e-6)
+
+
+def test_the_largest_exterior_error_leaves_the_interior_errors_out() -> None:
+    # the nearly-in-line case of the interior gate: BV is one interior error of 5 cm, no exterior one
+    S = one_beam(1.0)
+    th = math.atan2(0.15, 2.0)
+    M = ShapeModel((S, one_beam(math.hypot(2.0, 0.15))), [(0.0, 0.0, 0.0), (-1.0, -0.1, th)])
+    res = align(M)
+    assert res.bv_before == pytest.approx(0.05 ** 2)
+    assert res.max_exterior_before == 0.0 == max_exterior_error(M)

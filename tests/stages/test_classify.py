@@ -460,3 +460,138 @@ def test_d_prime_points_reusing_its_arrays_gives_each_pose_its_own_value():
         assert 0.0 < fresh <= 1.0
     # no pair: V's three snapshots with points are wholly unexplained (1), its empty one costs 0
     assert d_prime_points(pv + 5.0, sv, tree, snw, len(nw), eps, work) == 0.75
+
+
+# --- hand-made cases: rotations, alignment of partial images, the online rule ------------------------
+
+PTS = np.array([[0.0, 0.0], [0.6, 0.0], [0.1, 0.5], [0.7, 0.8]])   # isolated points, no symmetry
+
+
+def _rot(a: float) -> np.ndarray:
+    return np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+
+
+def test_rotate_image_turns_counter_clockwise():
+    got = rotate_image([np.array([[1.0, 0.0], [0.0, 2.0]])], math.pi / 2)
+    assert np.allclose(got[0], [[0.0, 1.0], [-2.0, 0.0]])
+
+
+def test_kabsch_never_returns_a_reflection():
+    from stages.classify import _kabsch
+
+    R, _ = _kabsch(PTS, PTS * [-1.0, 1.0])                   # the best fit would be a mirror
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    R, t = _kabsch(PTS, PTS @ _rot(0.4).T + [0.1, -0.2])
+    assert np.allclose(R, _rot(0.4)) and np.allclose(t, [0.1, -0.2])
+
+
+def test_d_prime_points_against_no_points_is_one():
+    from scipy.spatial import cKDTree
+
+    from stages.classify import d_prime_points
+
+    empty = cKDTree(np.zeros((0, 2)))
+    assert d_prime_points(PTS, np.array([4]), empty, np.zeros(0, dtype=np.int64), 1, EPS) == 1.0
+    assert d_prime_points(PTS, np.array([4]), empty, np.zeros(0, dtype=np.int64), 1, EPS) == d_prime([PTS], [], EPS)
+
+
+def test_align_partial_of_empty_images():
+    assert align_partial([], [PTS], P)[0] == 0.0
+    assert align_partial([np.zeros((0, 2))], [PTS], P)[0] == 0.0
+    assert align_partial([PTS], [], P)[0] == 1.0
+
+
+def test_align_partial_icp_starts_without_polish():
+    p = ShapeParams(epsilon=EPS, polish_iterations=0)
+    # shifted 12 cm: beyond ε, within the ICP's trim max(3ε, 0.1 m) = 0.15 m
+    d, angle, t = align_partial([PTS + [0.12, 0.0]], [PTS], p)
+    assert d == pytest.approx(0.0, abs=1e-9) and angle == pytest.approx(0.0, abs=1e-9)
+    assert np.allclose(t, [-0.12, 0.0])
+    # turned by 0.1 rad about its centre: the transform p ↦ R(angle) p + t is the ICP's
+    c = PTS.mean(axis=0)
+    V = (PTS - c) @ _rot(-0.1).T + c
+    d, angle, t = align_partial([V], [PTS], p)
+    assert d == pytest.approx(0.0, abs=1e-9) and angle == pytest.approx(0.1)
+    assert np.allclose(t, c - _rot(0.1) @ c)
+    # turned by a half turn: found from the image_rotations start at π
+    d, angle, t = align_partial([-PTS], [PTS], p)
+    assert d == pytest.approx(0.0, abs=1e-9) and abs(angle) == pytest.approx(math.pi)
+
+
+def test_align_partial_polishes_a_start_below_twice_delta_C():
+    # no ICP: the start is 3 cm off, d' = 0.03/ε = 0.6, above δ_C (0.33) but below 2δ_C: polished
+    p = ShapeParams(epsilon=EPS, icp_iterations=0)
+    V = [PTS + [0.03, 0.0]]
+    assert d_prime(V, [PTS], EPS) == pytest.approx(0.6)
+    d, _, t = align_partial(V, [PTS], p)
+    assert d < 0.1 and np.allclose(t, [-0.03, 0.0], atol=0.005)
+
+
+def test_a_distance_of_exactly_delta_C_is_not_within_it():
+    # the hand-computed pair: d_C = 0.5 exactly; "within δ_C" is d < δ_C
+    V = (np.array([[0.0, 0.0]]), np.array([[1.0, 0.0]]))
+    W = (np.array([[0.0, 0.0]]), np.array([[0.0, 0.02]]))
+    p = ShapeParams(epsilon=EPS, image_rotations=1, delta_C=0.5)
+    ims = [ShapeImage(0, 1, True, 6, 10**9, V), ShapeImage(1, 2, True, 6, 2 * 10**9, W)]
+    res = classify_images(ims, p)
+    assert res.assignments[1].distances == (0.5,)
+    assert [a.decision for a in res.assignments] == ["new-class", "new-class"]
+
+
+def test_a_complete_model_without_snapshots_founds_no_class():
+    box = _outline(0.6, 0.4)
+    empty = ShapeImage(0, 3, True, 6, 10**9, ())
+    res = classify_images([empty, image(1, 4, box, 2.0)], P)
+    a = {x.tracker_id: x for x in res.assignments}
+    assert a[3].decision == "amorphous" and a[3].class_id == NO_CLASS and a[3].metric == ""
+    assert a[4].decision == "new-class" and a[4].class_id == 0 and len(res.classes) == 1
+
+
+def test_classes_form_in_time_order_not_tracker_order():
+    box, box2 = _outline(0.6, 0.4), _outline(0.61, 0.41)
+    res = classify_images([image(0, 20, box, 1.0), image(1, 10, box2, 2.0)], P)
+    a = {x.tracker_id: x for x in res.assignments}
+    assert a[20].decision == "new-class" and a[20].class_id == 0
+    assert a[10].decision == "matched" and a[10].class_id == 0
+    assert res.classes[0].prototype.model_id == 0
+
+
+def test_new_classes_count_on_from_the_largest_seeded_id():
+    seed = ShapeClass(5, image(100, 1, _circle(0.3), 0.0))
+    res = classify_images([image(0, 7, _outline(0.6, 0.4), 1.0)], P, classes=[seed])
+    assert res.assignments[0].decision == "new-class" and res.assignments[0].class_id == 6
+    assert [c.class_id for c in res.classes] == [5, 6]
+
+
+def test_complete_models_are_compared_over_the_residual_rotations():
+    # the same box turned by a quarter turn: its standard image's primary axis may be either one
+    box = _outline(0.6, 0.4)
+    turned = ShapeImage(1, 11, True, 6, 2 * 10**9, tuple(rotate_image(_split_views(box, 6), math.pi / 2)))
+    res = classify_images([image(0, 10, box, 1.0), turned], P)
+    assert res.assignments[1].decision == "matched" and res.assignments[1].distances[0] < 1e-9
+
+
+def test_the_best_incomplete_model_of_a_tracker_is_the_one_classified():
+    box = _outline(0.6, 0.4)
+    proto = ShapeClass(0, image(100, 1, box, 0.0))
+    views = _split_views(box, 6)
+    three = ShapeImage(0, 8, False, 3, 10**9, tuple(views[:3]))
+    four = ShapeImage(1, 8, False, 4, 2 * 10**9, tuple(views[:4]))
+    res = classify_images([three, four], P, classes=[proto])
+    assert res.assignments[0].model_id == 1 and res.assignments[0].decision == "matched-incomplete"
+    # a tracker with no comparable model is amorphous with its largest model
+    small = [ShapeImage(2, 9, False, 1, 10**9, tuple(views[:1])), ShapeImage(3, 9, False, 2, 10**9, tuple(views[:2]))]
+    x = classify_images(small, P, classes=[proto]).assignments[0]
+    assert x.decision == "amorphous" and x.model_id == 3 and x.metric == ""
+
+
+def test_align_partial_icp_composes_its_steps():
+    # W = R(−0.05) V + (0.05, 0): V's first point is nearer W's second point (8 cm from the first), so
+    # the first ICP step pairs it wrongly; the second pairs all rightly and, composed with the first,
+    # lands exactly (two ICP steps, no polish)
+    W = np.array([[0.0, 0.0], [0.08, 0.0], [0.6, 0.1], [0.2, 0.7], [0.7, 0.6]])
+    V = (W - [0.05, 0.0]) @ _rot(-0.05)
+    assert np.allclose(V @ _rot(-0.05).T + [0.05, 0.0], W)
+    p = ShapeParams(epsilon=EPS, polish_iterations=0, icp_iterations=2, image_rotations=1)
+    d, angle, t = align_partial([V], [W], p)
+    assert d == pytest.approx(0.0, abs=1e-9) and angle == pytest.approx(-0.05) and np.allclose(t, [0.05, 0.0])

@@ -87,3 +87,42 @@ def test_parameters_are_validated() -> None:
         IcpParams(mode="chain")
     with pytest.raises(ParameterError, match="max_correspondence"):
         IcpParams(max_correspondence=0.0)
+
+
+def test_icp_with_exactly_the_minimum_of_pairs_fits() -> None:
+    target = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 0.7]])
+    fit = icp(target - [0.02, -0.01], target, IcpParams(min_correspondences=3))
+    assert fit.n_pairs == 3 and fit.converged and np.allclose(fit.t, [0.02, -0.01])
+
+
+def test_icp_rms_is_the_root_mean_square_of_the_final_pairs() -> None:
+    # translations only: the best shift is 0, the residuals 0.01, −0.02, 0.01 m
+    target = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+    source = target + [[0.0, 0.01], [0.0, -0.02], [0.0, 0.01]]
+    fit = icp(source, target, IcpParams(rotation=False))
+    assert fit.converged and np.allclose(fit.t, 0.0, atol=1e-12)
+    assert fit.rms == pytest.approx(math.sqrt((1e-4 + 4e-4 + 1e-4) / 3))
+
+
+def test_icp_stops_on_the_largest_move_and_counts_its_iterations() -> None:
+    # a turn of 0.02 rad about the first point moves the others 0, 0.02, 0.04 and 0.02 m: the first
+    # iteration moves a point 4 cm, more than the 3 cm tolerance (the mean move is 2 cm)
+    target = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [0.0, 1.0]])
+    source = target @ rot(0.02)                                 # target = R(0.02) source
+    one = icp(source, target, IcpParams(tolerance=0.03, max_iterations=1))
+    assert one.iterations == 1 and not one.converged and np.allclose(one.R, rot(0.02))
+    two = icp(source, target, IcpParams(tolerance=0.03, max_iterations=2))
+    assert two.iterations == 2 and two.converged
+
+
+def test_pairwise_mode_registers_each_scan_against_the_previous_one() -> None:
+    # scan 3 moved 3 m away: pairwise, scan 3 finds nothing of scan 2 and scan 4 nothing of scan 3, so
+    # both keep their poses; accumulating, scan 4 pairs with scans 0-2 and moves
+    truth = circle_model("dell-box", n=8)[0]
+    P = truth.poses.copy()
+    P[3, :2] += (3.0, 0.0)
+    res = icp_align(truth.with_poses(P), IcpParams(mode="pairwise", sweeps=0, gauge="first", rotation=False))
+    assert res.n_registrations == 7 and res.n_unpaired == 2
+    assert np.array_equal(res.model.poses[3], P[3]) and np.array_equal(res.model.poses[4], P[4])
+    acc = icp_align(truth.with_poses(P), IcpParams(sweeps=0, gauge="first", rotation=False))
+    assert acc.n_unpaired == 1 and not np.array_equal(acc.model.poses[4], P[4])

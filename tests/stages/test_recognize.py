@@ -13,7 +13,8 @@ from scipy.sparse.csgraph import minimum_spanning_tree as scipy_mst
 
 from simulator.catalogue import load_catalogue
 from ring_models import circle_model
-from stages.align import AlignParams, Scan, ShapeModel, align, compose_pose, invert_pose, max_exterior_error
+from stages.align import (AlignParams, Scan, ShapeModel, align, boundary_violation, compose_pose, error_vectors,
+                          invert_pose, max_exterior_error)
 from stages.errors import InputError, ParameterError
 from stages.recognize import (
     LastFixLocaliser,
@@ -436,3 +437,125 @@ def test_heading_starts_put_the_reference_point_on_the_centre():
         assert compose_pose(s, np.array([ref[0], ref[1], 0.0]))[:2] == pytest.approx(centre)
     # by hand at 90°: the frame's origin is the centre less ref turned by 90°, (−0.1, 0.3)
     assert starts[1][:2] == pytest.approx([2.1, -1.3])
+
+
+def test_fc_adds_both_models_own_bv_and_the_batch_does_too() -> None:
+    # f_C(M, N) = BV(M ∪ t(N, p)) = BV(M) + BV(N) + the cross terms: N unaligned has a BV of its own
+    M = aligned("recycle-bin")
+    _, N = circle_model("recycle-bin", n=6, sigma_xy=0.04, seed=2)
+    bv_n = boundary_violation(N)
+    assert bv_n > 1e-3
+    res = model_alignment(M, N)
+    assert res.bv_n == pytest.approx(bv_n) and res.bv_m == pytest.approx(boundary_violation(M))
+    assert res.value == pytest.approx(res.bv_m + res.bv_n + res.cross) and res.value >= bv_n
+    assert batch_shape_distances([M, N], [(0, 1)])[0] == pytest.approx(res.value, rel=1e-9)
+
+
+def test_fc_max_exterior_is_the_largest_cross_error_after_alignment() -> None:
+    M, N = aligned("recycle-bin"), aligned("dell-box", seed=2)
+    res = model_alignment(M, N)
+    ev = error_vectors(M.union(res.moved))
+    m = len(M)
+    cross = [ev.e_L[:m, m:], ev.e_L[m:, :m], ev.e_R[:m, m:], ev.e_R[m:, :m]]
+    largest = [float(np.max(np.linalg.norm(e, axis=-1))) for e in cross]
+    assert res.max_exterior == pytest.approx(max(largest))
+    assert max(largest[2:]) > 0 and max(largest[:2]) > 0
+
+
+def test_localisation_bv_is_that_of_the_model_with_the_scan() -> None:
+    # "bv: BV(M ∪ {(S, pose)})": the model's own BV (unaligned here) plus the cross terms
+    _, noisy = circle_model("dell-box", n=8, sigma_xy=0.04, seed=3)
+    rest = ShapeModel(noisy.scans[1:], noisy.poses[1:])
+    assert boundary_violation(rest) > 1e-3
+    loc = localise(rest, noisy.scans[0], noisy.poses[0])
+    union = rest.union(ShapeModel((noisy.scans[0],), loc.pose.reshape(1, 3)))
+    assert loc.bv == pytest.approx(boundary_violation(union))
+    assert loc.bv == pytest.approx(boundary_violation(rest) + loc.cross)
+
+
+def test_a_distance_of_exactly_delta_founds_a_new_class() -> None:
+    # σ = {N | d(N, M) < δ}: at d = δ the model is not in the class
+    D = np.array([[0.0, 0.01, 0.5], [0.01, 0.0, 0.5], [0.5, 0.5, 0.0]])
+    classes = form_classes(D, delta=0.01)
+    assert classes.prototypes.tolist() == [0, 1, 2] and classes.assignment.tolist() == [0, 1, 2]
+    labels = ["bin", "bin", "box"]
+    assert classify_symbolic(np.array([[0.01, 0.2, 0.5], [0.009, 0.2, 0.5]]), classes, labels, 0.01) == [None, "bin"]
+
+
+def test_hierarchy_of_an_asymmetric_matrix_averages_it() -> None:
+    D = np.array([[0, 1, 5], [3, 0, 6], [5, 6, 0]], dtype=float)    # d(0, 1) is 1 one way, 3 the other
+    assert np.allclose(shape_hierarchy(D)[:, 2], [2.0, 5.0])
+
+
+def _last_fix_setup():
+    """The first leave-one-out case with the model frame at F = (2, 1, 0.5) in the map: (rest, scan,
+    the scan cut by the view's edge, ref, F, the laser's map pose, the object's true map pose, a guess
+    5 cm off)."""
+    rest, S, P, _ = next(leave_one_out())
+    c = hull(rest).centroid
+    ref = np.array([c[0], c[1], 0.0])
+    F = np.array([2.0, 1.0, 0.5])
+    sup = S.support
+    keep = np.arange(sup[len(sup) // 4], S.ranges.size)
+    cut = Scan(S.ranges[keep], sup[np.isin(sup, keep)] - keep[0], S.angles[keep])
+    truth = compose_pose(F, ref)
+    return rest, S, cut, P, ref, F, truth, truth[:2] + (0.03, -0.04)
+
+
+def test_last_fix_localiser_takes_the_start_with_the_least_bv() -> None:
+    # no surface fit: of the heading starts' fixes the least BV wins (LM cut to two iterations, so
+    # that the starts end apart), and a fix farther than max_shift from the guess is refused
+    from stages.recognize import heading_starts
+
+    rest, S, _, P, ref, F, truth, guess = _last_fix_setup()
+    laser = compose_pose(F, P)
+    params = RecognizeParams(max_iterations=2)
+    lf = LastFixLocaliser(rest, ref, starts=8, max_exterior=10.0, max_shift=10.0, params=params)
+    L, _ = lf.locate(S, laser, guess)
+    bvs = [localise(rest, S, compose_pose(invert_pose(fr), laser), params).bv for fr in heading_starts(guess, ref, 8)]
+    assert L.bv == pytest.approx(min(bvs)) and max(bvs) > 10 * min(bvs)
+    assert LastFixLocaliser(rest, ref, starts=8, max_exterior=0.03, max_shift=0.2).locate(S, laser, guess) is not None
+    assert LastFixLocaliser(rest, ref, starts=8, max_exterior=0.03, max_shift=0.01).locate(S, laser, guess) is None
+
+
+def test_last_fix_start_follows_the_change_of_the_guess() -> None:
+    # the last fix put the model frame at F; the object has since moved 0.3 m, and the guess with it:
+    # the start is F moved by the guess's change, here exactly the new frame, so the cut scan (which
+    # only the last fix's start may localise) is found where it is
+    rest, _, cut, P, ref, F, truth, guess = _last_fix_setup()
+    lf = LastFixLocaliser(rest, ref, starts=8, max_exterior=0.03, max_shift=0.2)
+    lf.frame, lf.guess_at_fix = F.copy(), guess.copy()
+    F2 = F + (0.3, 0.0, 0.0)
+    got = lf.locate(cut, compose_pose(F2, P), guess + (0.3, 0.0))
+    assert got is not None and np.linalg.norm(got[1][:2] - compose_pose(F2, ref)[:2]) < 1e-6
+    assert np.allclose(lf.frame, F2, atol=1e-6) and np.allclose(lf.guess_at_fix, guess + (0.3, 0.0))
+
+
+def test_last_fix_localiser_with_a_surface_takes_the_refined_fix_nearest_the_surface() -> None:
+    # every start's fix within bv_tolerance (here all) is refined by the range fit and localised again;
+    # of the refined fixes the one with the least range residual wins
+    from stages.recognize import heading_starts
+
+    rest, S, _, P, ref, F, truth, guess = _last_fix_setup()
+    laser = compose_pose(F, P)
+    sf = SurfaceFit(rest, 0.03)
+    params = RecognizeParams(max_iterations=2)
+    lf = LastFixLocaliser(rest, ref, starts=4, max_exterior=10.0, max_shift=10.0, surface=sf, bv_tolerance=1e9,
+                          params=params)
+    L, _ = lf.locate(S, laser, guess)
+    est = [compose_pose(invert_pose(fr), laser) for fr in heading_starts(guess, ref, 4)]
+    fixes = localise_many(rest, [S] * 4, est, params)
+    refined = localise_many(rest, [S] * 4, sf.fit_many([S] * 4, [x.pose for x in fixes]), params)
+    rms = [sf.rms(S, x.pose) for x in refined]
+    assert np.allclose(L.pose, refined[int(np.argmin(rms))].pose, atol=1e-9) and max(rms) > 1.5 * min(rms)
+    assert np.linalg.norm(refined[int(np.argmax(rms))].pose[:2] - L.pose[:2]) > 1e-3
+
+
+def test_surface_fit_leaves_out_points_with_fewer_than_three_neighbours() -> None:
+    # five endpoints 1 cm apart on an arc of radius 1 m about the laser, and one 2 m away from them
+    wall = Scan(np.ones(7) * np.r_[np.inf, np.ones(5), np.inf], [1, 2, 3, 4, 5], np.arange(-3, 4) * 0.01)
+    lone = Scan(np.array([np.inf, 1.0, np.inf]), [1], np.array([-0.01, 0.0, 0.01]))
+    sf = SurfaceFit(ShapeModel((wall, lone), [(0.0, 0.0, 0.0), (0.0, 2.0, 0.0)]), 0.025)
+    assert sf.ok and len(sf.centres) == 5 and len(sf.normals) == 5
+    assert np.all(sf.centres[:, 1] < 1.0)                       # none near (1, 2)
+    assert np.allclose(np.abs(sf.normals[2]), [1.0, 0.0], atol=1e-6)   # the middle point's: radial

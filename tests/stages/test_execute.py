@@ -45,6 +45,7 @@ def test_object_lost_for_good(bmap):
     r = run_task(parse_goal("distance<1"), seed=3, law="constant", bmap=bmap, params=p, hide_object_after=1.0)
     assert not r.success_robot and "lost" in r.reason
     assert r.time_s < 8.0
+    assert r.time_s == pytest.approx(1.0 + 3.0, abs=0.2)      # hidden at 1 s, given up lost_timeout later
 
 
 def test_predicted_change_carries_the_object_only_after_contact():
@@ -262,3 +263,282 @@ def test_finishing_keeps_turning_until_the_scaled_command_dies_out():
     assert _finishing(step, goal, z, z, change, p, (0.0, 0.0, 0.0)) is None
     other = PlanStep(face, parse_goal("abs(angle-90)<10").terms[0], 90.0)    # a term not of this goal
     assert _finishing(other, goal, z, z, change, p, (0.0, 0.0, 0.0)) is None
+
+
+def _empty_map():
+    import numpy as np
+
+    from stages.execute import BeliefMap
+
+    return BeliefMap(0.05, -5.0, -5.0, np.zeros((200, 200), bool), np.ones((200, 200), bool))
+
+
+def _beams():
+    import numpy as np
+
+    return np.radians(np.arange(181) - 90.0)
+
+
+def _face(ranges, beams, x):
+    """Readings of a flat face at x (laser frame, laser at the origin facing +x) on ``beams``."""
+    import numpy as np
+
+    ranges[beams] = x / np.cos(_beams()[beams])
+    return ranges
+
+
+def test_percepts_pick_the_longest_run_or_the_one_nearest_the_last_location():
+    """Two faces, beams 80..89 at x = 1 and 90..93 at x = 2 (a range jump > 0.15 m splits them):
+    without a last location the longer run is the object; with one, the run nearest it. A beam
+    missing inside a run (an index gap of 2) does not split it; a lone reading is no object."""
+    import numpy as np
+
+    from stages.execute import percepts_from_scan
+
+    p, bm, a = ExecParams(), _empty_map(), _beams()
+    r = _face(_face(np.full(181, np.inf), np.arange(80, 90), 1.0), np.arange(90, 94), 2.0)
+    z = percepts_from_scan(r, a, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), bm, None, p)
+    assert z["support"].tolist() == list(range(80, 90)) and z["distance"] == pytest.approx(1.0 / np.cos(a[89]))
+    z = percepts_from_scan(r, a, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), bm, np.array([2.1, 0.05]), p)
+    assert z["support"].tolist() == list(range(90, 94)) and z["distance"] == pytest.approx(2.0)
+    gap = _face(np.full(181, np.inf), np.arange(85, 96), 1.0)
+    gap[90] = np.inf
+    z = percepts_from_scan(gap, a, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), bm, None, p)
+    assert z["support"].tolist() == [85, 86, 87, 88, 89, 91, 92, 93, 94, 95] and z["angle"] == pytest.approx(90.0)
+    lone = np.full(181, np.inf)
+    lone[90] = 1.0
+    assert np.isnan(percepts_from_scan(lone, a, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), bm, None, p)["distance"])
+
+
+def test_percepts_ignore_a_run_far_from_the_last_location():
+    """A run whose centroid is more than 0.8 m from the last location is not the object: ⊥."""
+    import numpy as np
+
+    from stages.execute import percepts_from_scan
+
+    r = _face(np.full(181, np.inf), np.arange(85, 96), 1.0)
+    z = percepts_from_scan(r, _beams(), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), _empty_map(), np.array([1.5, 1.0]),
+                           ExecParams())
+    assert np.isnan(z["distance"]) and np.isnan(z["angle"])
+
+
+def test_percepts_of_an_object_at_the_edge_of_the_view_keep_the_last_location():
+    """A run reaching beam 1 (or 179 of 0..180) is cut by the edge of the view: its location is the
+    last one; a run clear of the edges is located from its readings, whatever the last location."""
+    import numpy as np
+
+    from stages.execute import percepts_from_scan
+
+    p, bm, a = ExecParams(), _empty_map(), _beams()
+    for beams in (np.arange(1, 7), np.arange(174, 180)):
+        r = np.full(181, np.inf)
+        r[beams] = 1.0
+        prev = np.array([np.cos(a[beams]).mean(), np.sin(a[beams]).mean()]) * 1.05
+        z = percepts_from_scan(r, a, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), bm, prev, p)
+        assert z["cut"] and np.array_equal(z["location"], prev)
+    r = _face(np.full(181, np.inf), np.arange(85, 96), 1.0)
+    z = percepts_from_scan(r, a, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), bm, np.array([1.2, 0.05]), p)
+    assert not z["cut"] and z["location"] == pytest.approx([1.0 + p.object_depth, 0.0], abs=1e-12)
+
+
+def test_percepts_location_moved_by_a_laser_frame_offset():
+    """With ``offset`` (laser frame) the location is the centroid plus the offset rotated by the
+    laser's heading: a laser facing +y sees the face at y = 1, and offset (0.1, 0) puts it at y = 1.1."""
+    import math
+
+    import numpy as np
+
+    from stages.execute import percepts_from_scan
+
+    r = _face(np.full(181, np.inf), np.arange(85, 96), 1.0)
+    z = percepts_from_scan(r, _beams(), (0.0, 0.0, math.pi / 2), (0.0, -0.1, math.pi / 2), _empty_map(), None,
+                           ExecParams(), offset=np.array([0.1, 0.0]))
+    assert z["location"] == pytest.approx([0.0, 1.1], abs=1e-9)
+
+
+def test_predicted_change_carries_only_an_object_ahead_by_the_travel_along_the_old_heading():
+    import numpy as np
+
+    from stages.execute import predicted_change
+
+    mount = (0.1, 0.0, 0.0)
+    # an object 10 cm away, inside the contact range 0.14 already: carried by the whole travel
+    z = {"location": np.array([1.0, 0.0]), "distance": 0.10, "angle": 90.0}
+    assert predicted_change(z, (0.0, 0.0, 0.0), (0.4, 0.0, 0.0), mount, 0.14)["location"] == \
+        pytest.approx([0.4, 0.0])
+    # beside the robot (angle 170): never carried
+    side = {"location": np.array([0.0, 0.3]), "distance": 0.10, "angle": 170.0}
+    assert predicted_change(side, (0.0, 0.0, 0.0), (0.4, 0.0, 0.0), mount, 0.14)["location"] == \
+        pytest.approx([0.0, 0.0])
+    # a turn during the travel: carried along the heading the robot had, by the travel along it
+    z = {"location": np.array([1.0, 0.0]), "distance": 0.30, "angle": 90.0}
+    assert predicted_change(z, (0.0, 0.0, 0.0), (0.4, 0.0, 0.5), mount, 0.14)["location"] == \
+        pytest.approx([0.24, 0.0])
+
+
+def _step(index, term, target):
+    from stages.plan import PlanStep, thesis_actions
+
+    return PlanStep(thesis_actions()[index], term, target)
+
+
+def test_closed_law_commands():
+    """The closed law of §6.7.1 on hand-built percepts (no latency change unless stated):
+
+    * turning: ω = k_angle·1.5·(predicted angle − target) rad, clipped to 0.4, also past the goal
+      (where the constant law's scale is 0) but not within 0.02 rad of it;
+    * approaching: the constant speed, ω = k_angle·(angle − 90) rad; nothing once the scale is 0;
+    * pushing: v scaled by the distance left along the heading over ε (0.21), ω = k_goal·atan2(lateral,
+      max(along, push_lookahead)) plus k_angle·(|angle − 90| − deadband 10°) beyond the deadband."""
+    import math
+
+    import numpy as np
+
+    from stages.execute import law_command
+    from stages.plan import Term
+
+    p = ExecParams(law="closed")
+    none = {"angle": 0.0, "distance": 0.0, "location": np.zeros(2)}
+    face = _step(0, Term("angle", "abs", "<", 10.0, (90.0,)), 90.0)
+    assert law_command(face, {"angle": 80.0}, none, "closed", p, 0.0) == \
+        pytest.approx((0.0, 1.2 * 1.5 * math.radians(-10.0)))
+    assert law_command(face, {"angle": 80.0}, {**none, "angle": 4.0}, "closed", p, 0.0) == \
+        pytest.approx((0.0, 1.2 * 1.5 * math.radians(-6.0)))
+    assert law_command(face, {"angle": 80.0}, none, "constant", p, 0.0) == pytest.approx((0.0, -0.4 * 10 / 12))
+    assert law_command(face, {"angle": 95.0}, none, "closed", p, 0.0) == \
+        pytest.approx((0.0, 1.2 * 1.5 * math.radians(5.0)))
+    assert law_command(face, {"angle": 90.5}, none, "closed", p, 0.0) == (0.0, 0.0)
+    assert law_command(face, {"angle": 40.0}, none, "closed", p, 0.0) == pytest.approx((0.0, -0.4))
+
+    approach = _step(3, Term("distance", "value", "<", 1.0), 0.97)
+    assert law_command(approach, {"distance": 1.5, "angle": 100.0}, none, "closed", p, 0.0) == \
+        pytest.approx((0.2, 1.2 * math.radians(10.0)))
+    assert law_command(approach, {"distance": 0.9, "angle": 100.0}, none, "closed", p, 0.0) == (0.0, 0.0)
+
+    term = Term("location", "norm", "<", 0.1, (3.2, 2.0))
+    push = _step(4, term, np.array(term.center))
+    up = math.pi / 2
+
+    def cmd(loc, angle=90.0, law="closed"):
+        return law_command(push, {"location": np.array(loc), "angle": angle, "distance": 0.15}, none, law, p, up)
+
+    assert cmd((3.0, 0.5)) == pytest.approx((0.2, 1.2 * math.atan2(-0.2, 1.5)))        # goal 0.2 m to the right
+    assert cmd((3.0, 0.5), law="constant") == pytest.approx((0.2, 0.0))
+    assert cmd((3.0, 0.5), 95.0) == pytest.approx((0.2, 1.2 * math.atan2(-0.2, 1.5)))  # within the deadband
+    assert cmd((3.0, 0.5), 105.0) == pytest.approx((0.2, 1.2 * math.radians(5.0) + 1.2 * math.atan2(-0.2, 1.5)))
+    assert cmd((3.1, 1.8)) == pytest.approx((0.2 * 0.2 / 0.21, 1.2 * math.atan2(-0.1, 0.5)))
+    assert cmd((3.2, 1.9)) == pytest.approx((0.2 * 0.1 / 0.21, 0.0), abs=1e-12)
+
+
+def test_finishing_a_push_stops_near_the_centre_or_past_it():
+    """Once the worked-on goal ‖location − (3, 2)‖ < 0.10 (written 0.15) holds, the push heading +y
+    runs on while the centre is still ahead and more than finish_fraction (0.2) of the written
+    radius (0.03 m) away; within 0.03 m, or past the centre, it stops."""
+    import math
+
+    import numpy as np
+
+    from stages.execute import _finishing
+    from stages.plan import Goal, Term
+
+    inner = Term("location", "norm", "<", 0.10, (3.0, 2.0), outer=0.15)
+    goal = Goal((inner,))
+    push = _step(4, inner, np.array(inner.center))
+    none = {"angle": 0.0, "distance": 0.0, "location": np.zeros(2)}
+    p = ExecParams(law="constant")
+    pose = (3.0, 1.5, math.pi / 2)
+
+    def fin(loc):
+        z = {"location": np.array(loc), "angle": 90.0, "distance": 0.15}
+        return _finishing(push, goal, z, z, none, p, pose)
+
+    assert fin((3.0, 1.9)) == pytest.approx((0.2 * 0.1 / 0.21, 0.0))
+    assert fin((3.0, 1.975)) is None                     # 0.025 m from the centre: near enough
+    assert fin((3.0, 2.05)) is None                      # past it
+
+
+def test_simulated_observation_of_the_object_disc():
+    """From (0, 0, 0) with the laser 0.1 m ahead, a disc of radius 0.16 at (3, 0) is at distance
+    3 − 0.1 − 0.16 and angle 90 (its beams' mean index); a background disc at (1.5, 0), 1.5 m from it,
+    hides it."""
+    import math
+
+    import numpy as np
+
+    from simulator.geometry import Shapes
+    from stages.execute import BeliefMap, make_observer
+
+    angles = _beams()
+    obs = make_observer(_empty_map(), np.array([3.0, 0.0]), 0.16, (0.1, 0.0, 0.0), angles)
+    z = obs((0.0, 0.0, 0.0))
+    assert z["distance"] == pytest.approx(2.74, abs=1e-9) and z["angle"] == pytest.approx(90.0)
+    z2 = np.zeros((0, 2))
+    wall = Shapes(z2, z2, np.zeros(0, np.int32), np.array([[1.5, 0.0]]), np.array([0.1]), np.zeros(1, np.int32))
+    bm = _empty_map()
+    hidden = make_observer(BeliefMap(bm.res, bm.ox, bm.oy, bm.occ, bm.free, wall), np.array([3.0, 0.0]), 0.16,
+                           (0.1, 0.0, 0.0), angles)((0.0, 0.0, 0.0))
+    assert math.isnan(hidden["distance"]) and math.isnan(hidden["angle"])
+
+
+def test_pursue_turns_drives_and_backs_up():
+    """Pure pursuit from (0, 0, 0): a goal 0.2 m to the left is turned to in place (not reversed to:
+    it is 90° off, not behind); a goal ahead-left is driven to curving left, ω = 2v·sin α / ld; a
+    goal 0.2 m just behind is backed up to."""
+    import math
+
+    from stages.execute import pursue
+
+    p = ExecParams()
+    assert pursue((0.0, 0.0, 0.0), [(0.0, 0.0), (0.0, 0.2)], None, p) == ((0.0, 0.4), False)
+    (v, w), arrived = pursue((0.0, 0.0, 0.0), [(0.0, 0.0), (1.0, 0.2)], None, p)
+    ld = math.hypot(1.0, 0.2)
+    assert not arrived and (v, w) == pytest.approx((0.2, 2 * 0.2 * math.sin(math.atan2(0.2, 1.0)) / ld))
+    (v, w), _ = pursue((0.0, 0.0, 0.0), [(0.0, 0.0), (-0.2, 0.02)], None, p)
+    assert (v, w) == pytest.approx((-(0.8 * math.hypot(0.2, 0.02) + 0.02), math.atan2(0.02, 0.2)))
+
+
+def test_search_and_path_calibrates_avoids_the_object_and_drives_near_poses_directly():
+    """The push's pose search on the believed world (a disc at (3, 0)):
+
+    * real distance 5 cm more than simulated at the start: the searched pose's simulated distance
+      satisfies the tightened 0.205 with the 5 cm added, and it is near (< near_pose): a direct path;
+    * from a pose overlapping the object (centres 0.30 apart, < radius + 0.2) it backs off to
+      at least 0.36 m."""
+    import math
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from stages.execute import _search_and_path, make_observer
+    from stages.plan import Planner, PlanParams, PlanStep, Term, thesis_actions
+
+    p, bm, angles, mount = ExecParams(), _empty_map(), _beams(), (0.1, 0.0, 0.0)
+    world = SimpleNamespace(sim=SimpleNamespace(mount=mount), angles=angles, t=0.0)
+    planner = Planner(thesis_actions(), PlanParams(dir_requirement="line"))
+    push = thesis_actions()[4]
+    term = Term("location", "norm", "<", 0.15, (3.0, 2.0))
+    step = PlanStep(push, term, np.array(term.center), via_pose=True,
+                    search_terms=tuple(planner.context_terms(push, term)))
+    sim = make_observer(bm, np.array([3.0, 0.0]), p.object_radius, mount, angles)
+
+    start = (3.0, -0.5, math.pi / 2)
+    z = dict(sim(start))
+    z["distance"] += 0.05
+    res, path = _search_and_path(step, z, start, bm, planner, p, world)
+    assert res.found and sim(res.pose)["distance"] + 0.05 <= 0.205 + 1e-9
+    assert math.hypot(res.pose[0] - start[0], res.pose[1] - start[1]) <= p.near_pose
+    assert path == [(3.0, -0.5), (res.pose[0], res.pose[1])]
+
+    start = (3.0, -0.30, math.pi / 2)
+    res, path = _search_and_path(step, dict(sim(start)), start, bm, planner, p, world)
+    assert math.hypot(res.pose[0] - 3.0, res.pose[1]) >= p.object_radius + 0.2 - 1e-9
+
+
+def test_pose_searches_are_counted_against_max_replans(bmap):
+    """The move needs one pose search: max_replans = 1 allows it."""
+    from stages.evaluate_tasks import TASK_GOALS
+
+    r = run_task(parse_goal(TASK_GOALS["move"]), seed=1000, law="constant", bmap=bmap,
+                 params=ExecParams(law="constant", max_replans=1))
+    assert r.success_robot, r.reason
+    assert r.replans == 1

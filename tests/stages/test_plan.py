@@ -214,3 +214,188 @@ def test_a_blocked_action_is_ranked_last():
     pl.blocked.add(0)                                                   # the 0.9 approach
     dec = pl.decide(parse_goal("distance<1"), z_of(1.8, 90.0))
     assert dec.kind == "act" and [s.action.control for s in dec.steps] == [(0.2, 0.0)]
+
+
+def test_strict_bounds_are_violated_at_the_bound_and_written_symbols_parse():
+    """``<`` and ``>`` fail at the bound itself, ``<=`` and ``>=`` hold there; ``≤``/``≥`` read as the
+    non-strict operators."""
+    assert not parse_goal("distance<1").holds({"distance": 1.0})
+    assert parse_goal("distance<=1").holds({"distance": 1.0})
+    assert not parse_goal("distance>1").holds({"distance": 1.0})
+    assert parse_goal("distance>=1").holds({"distance": 1.0})
+    assert parse_goal("distance≤1").terms[0].op == "<=" and parse_goal("distance≥1").terms[0].op == ">="
+
+
+def test_need_of_terms_that_keep_a_percept_away():
+    """``|angle − 90| > 10`` at 85 must move further below 90 (dec), at 95 further above (inc);
+    ``‖location − c‖ > r`` asks no dir[f_k] action (need None) and the value terms inc/dec."""
+    away = Term("angle", "abs", ">", 10.0, (90.0,))
+    assert away.need({"angle": 85.0}) == "dec" and away.need({"angle": 95.0}) == "inc"
+    assert away.need({"angle": 75.0}) is None
+    out = Term("location", "norm", ">", 0.5, (3.0, 2.0))
+    assert out.need({"location": np.array([3.0, 2.1])}) is None
+    assert Term("distance", "value", ">", 0.43).need({"distance": 0.3}) == "inc"
+
+
+def test_targets_aim_the_subgoal_margins_inside_the_bounds():
+    """The face sub-goal angle ≥ 69 aims subgoal_margin_angle (6°) inside it, at 75; the approach
+    to distance < 1 aims subgoal_margin_distance (0.03 m) inside, at 0.97."""
+    dec = Planner(thesis_actions()).decide(parse_goal("distance<1"), z_of(1.8, 45.0))
+    assert [s.target for s in dec.steps] == [pytest.approx(75.0), pytest.approx(0.97)]
+    assert Term("distance", "value", "<", 1.0).target(0.03) == pytest.approx(0.97)
+    assert Term("distance", "value", ">=", 0.43).target(0.03) == pytest.approx(0.46)
+    assert Term("angle", "abs", "<", 10.0, (90.0,)).target(6.0) == 90.0
+
+
+def test_a_location_action_without_a_direction_does_not_serve_a_norm_goal():
+    """Only a dir[f_k] action moves the location towards a centre: with the push replaced by a
+    'location mag' action the move goal has no plan."""
+    from dataclasses import replace
+
+    acts = thesis_actions()
+    acts[4] = replace(acts[4], behaviour="mag", epsilon_prime=None)
+    dec = Planner(acts).decide(parse_goal("norm(location-(3,2))<0.15"), z_of(0.18, 90.0, location=(3.0, 0.5),
+                                                                              heading=(0.0, 1.0)))
+    assert dec.kind == "fail" and "no action changes location" in dec.reason
+
+
+def test_an_action_whose_context_holds_beats_one_of_higher_utility_whose_context_fails():
+    """Fewer failing context constraints rank before utility: a 0.9 approach needing angle ≥ 100 at
+    angle 90 gives way to the thesis's 0.61 approach, whose context holds."""
+    from dataclasses import replace
+
+    from stages.learn_actions import Constraint
+
+    acts = _two_approaches()
+    acts[0] = replace(acts[0], context=acts[0].context + (Constraint("angle", ">=", 100.0),))
+    dec = Planner(acts).decide(parse_goal("distance<1"), z_of(1.8, 90.0))
+    assert dec.kind == "act" and [s.action.control for s in dec.steps] == [(0.2, 0.0)]
+
+
+def test_an_unperceived_goal_percept_fails_at_once():
+    dec = Planner(thesis_actions()).decide(parse_goal("distance<1"), z_of(math.nan, 90.0))
+    assert dec.kind == "fail" and "not perceived" in dec.reason
+
+
+def _scalar_action(filter: str, behaviour: str, context):
+    from stages.plan import _hand_action
+
+    return _hand_action(filter, behaviour, 0.1, context, (0.1, 0.0), 0.5, (0.01,))
+
+
+def test_chain_depth_is_bounded_by_max_depth():
+    """face → approach → push needs depth 2; with max_depth 1 the approach (at depth 1) searches a
+    pose instead of chaining the face."""
+    from dataclasses import replace
+
+    from stages.learn_actions import Constraint
+    from stages.plan import PlanParams
+
+    acts = thesis_actions()
+    acts[4] = replace(acts[4], context=(Constraint("distance", "<=", 0.22),))
+    goal = parse_goal("norm(location-(3,2))<0.15")
+    z = z_of(1.5, 40.0, heading=(0.0, 1.0))
+    assert len(Planner(acts, PlanParams(max_depth=2)).decide(goal, z).steps) == 3
+    dec = Planner(acts, PlanParams(max_depth=1)).decide(goal, z)
+    assert dec.kind == "pose"
+    assert [(s.action.filter, s.via_pose) for s in dec.steps] == [("distance", True), ("location", False)]
+
+
+def test_a_cycle_of_contexts_ends_in_a_pose_search():
+    """A (a inc) needs b ≥ 1, B (b inc) needs a ≥ 1: the chain for a > 2 is A ⇐ B ⇐ A again, where
+    the constraint b ≥ 1 is already being sought: that A searches a pose: [pose A, B, A]."""
+    acts = [_scalar_action("a", "inc", [("b", ">=", 1.0)]), _scalar_action("b", "inc", [("a", ">=", 1.0)])]
+    dec = Planner(acts).decide(parse_goal("a>2"), {"a": 0.0, "b": 0.0})
+    assert dec.kind == "pose"
+    assert [(s.action.filter, s.via_pose) for s in dec.steps] == [("a", True), ("b", False), ("a", False)]
+    assert [str(t) for t in dec.steps[0].search_terms] == ["b ≥ 1"]
+
+
+def test_a_subgoal_that_undoes_a_grandparent_constraint_hands_the_pose_search_to_its_owner():
+    """r > 1 ⇐ A0 (needs p ≤ 0) ⇐ A1 (p dec, needs q ≥ 1) ⇐ A2 (q inc, needs p ≥ 2): A2's context
+    undoes p ≤ 0, so A0 — whose context holds p ≤ 0 — searches a pose, not A1."""
+    acts = [_scalar_action("r", "inc", [("p", "<=", 0.0)]), _scalar_action("p", "dec", [("q", ">=", 1.0)]),
+            _scalar_action("q", "inc", [("p", ">=", 2.0)])]
+    dec = Planner(acts).decide(parse_goal("r>1"), {"r": 0.0, "p": 1.0, "q": 0.0})
+    assert dec.kind == "pose"
+    assert [(s.action.filter, s.via_pose) for s in dec.steps] == [("r", True)]
+    assert [str(t) for t in dec.steps[0].search_terms] == ["p ≤ 0"]
+
+
+def test_a_subgoal_two_levels_down_that_undoes_the_goal_term_searches_a_pose():
+    """r ≤ 0 ⇐ A0 (r dec, needs q ≥ 1) ⇐ A1 (q inc, needs r ≥ 2): satisfying A1's context undoes the
+    goal term itself; A0 searches a pose (not a failure)."""
+    acts = [_scalar_action("r", "dec", [("q", ">=", 1.0)]), _scalar_action("q", "inc", [("r", ">=", 2.0)])]
+    dec = Planner(acts).decide(parse_goal("r<=0"), {"r": 1.0, "q": 0.0})
+    assert dec.kind == "pose" and [(s.action.filter, s.via_pose) for s in dec.steps] == [("r", True)]
+
+
+def test_miss_distance_of_a_diagonal_push_and_misalignment_on_the_disc_rim():
+    from stages.plan import miss_distance, misalignment_deg
+
+    z = {"location": np.array([0.0, 0.0]), "h": np.array([1.0, 1.0]) / math.sqrt(2.0)}
+    # the line y = x passes (1, 2) at |1 − 2|/√2
+    assert miss_distance(z, "h", (1.0, 2.0)) == pytest.approx(1.0 / math.sqrt(2.0))
+    # a location on the rim of the disc (distance = radius) counts as inside it, whatever f_k
+    rim = {"location": np.array([3.0, 0.0]), "h": np.array([0.0, -1.0])}
+    assert misalignment_deg(rim, "h", (3.0, 0.1), 0.1) == 0.0
+
+
+def test_pose_search_error_is_the_scaled_violation_vector_of_the_tightened_terms():
+    """From a pose where nothing changes the search stays put (1 + 5 rounds of 10 moves, the step
+    halved from 0.2 to 0.0125 m) and reports the length of the violations of the tightened terms,
+    each divided by its scale, plus 10 × the collision overlap:
+
+    * distance ≤ 0.22 aims 2·0.25·0.03 inside: ≤ 0.205; at 1.22 it is violated by 1.015 (scale 1 m);
+    * 68 ≤ angle ≤ 103 aims 0.25·35 inside each end: [76.75, 94.25]; at 60 violated by 16.75 (30°);
+    * misalignment ≤ 25 aims at 0.3·25 = 7.5; at 40 violated by 32.5 (scale 30°, an angle)."""
+    terms = [Term("distance", "value", "<=", 0.22), Term("angle", "value", ">=", 68.0),
+             Term("angle", "value", "<=", 103.0), Term(MISALIGNMENT, "value", "<=", 25.0)]
+    z = {"distance": 1.22, "angle": 60.0, MISALIGNMENT: 40.0}
+    res = search_pose(terms, lambda pose: z, (0.5, 0.5, 0.0), collision=lambda pose: 0.05)
+    assert res.pose == (0.5, 0.5, 0.0) and res.evaluations == 51 and not res.found
+    assert res.error == pytest.approx(math.hypot(1.015, 16.75 / 30.0, 32.5 / 30.0) + 0.5)
+    assert res.violations == {"distance ≤ 0.205": pytest.approx(1.015), "angle ≥ 76.75": pytest.approx(16.75),
+                              "angle ≤ 94.25": 0.0, "misalignment ≤ 7.5": pytest.approx(32.5)}
+    # a violation of a hundredth of a metre is not found
+    near = search_pose(terms[:1], lambda pose: {"distance": 0.215}, (0.0, 0.0, 0.0))
+    assert near.error == pytest.approx(0.01) and not near.found
+
+
+def test_pose_search_restarts_on_a_ring_facing_the_object_and_keeps_the_best():
+    """With 1 mm steps (one round of 10 moves per start: 11 observations) on a violation flat but
+    for a step at x = 3.3, the 12 ring starts lie search_ring from the object, 30° apart, each
+    facing it, and the best start wins (the ring poses east of x = 3.3 see the smaller violation)."""
+    from stages.plan import PlanParams
+
+    seen = []
+
+    def obs(pose):
+        seen.append(pose)
+        return {"distance": 1.205 + (0.0 if pose[0] > 3.3 else 1.0)}
+
+    p = PlanParams(search_step=0.001, search_min_step=0.001)
+    res = search_pose([Term("distance", "value", "<=", 0.22)], obs, (0.0, 0.0, 0.0), around=(3.0, 0.0), params=p)
+    assert res.evaluations == 13 * 11 == len(seen)
+    assert res.error == pytest.approx(1.0) and res.pose[0] > 3.3
+    ring = np.array(seen[11::11])
+    assert np.allclose(np.hypot(ring[:, 0] - 3.0, ring[:, 1]), 0.6)
+    bearing = np.arctan2(ring[:, 1], ring[:, 0] - 3.0)
+    assert np.allclose(np.diff(np.unwrap(bearing)), 2 * math.pi / 12)
+    facing = np.arctan2(-ring[:, 1], 3.0 - ring[:, 0])
+    assert np.allclose(np.cos(ring[:, 2] - facing), 1.0)
+
+
+def test_pose_search_climbs_by_the_steepest_of_its_moves():
+    """From (0, 0) towards a disc about (1, 0.3) three of the ten moves improve — +x (0.854), the
+    diagonal +x+y (0.806) and +x−y (0.943) — and the climb takes the steepest, to (0.2, 0.2): the
+    second round's moves are about that pose. It ends inside the disc."""
+    seen = []
+
+    def obs(pose):
+        seen.append(pose)
+        return {"distance": 0.205 + max(0.0, math.hypot(pose[0] - 1.0, pose[1] - 0.3) - 0.05)}
+
+    res = search_pose([Term("distance", "value", "<=", 0.22)], obs, (0.0, 0.0, 0.0))
+    assert seen[11] == pytest.approx((0.2 + 0.2, 0.2, 0.0))          # move (+1, 0, 0) about (0.2, 0.2)
+    assert res.found and math.hypot(res.pose[0] - 1.0, res.pose[1] - 0.3) <= 0.05

@@ -335,3 +335,148 @@ def test_babbling_trials_set_the_bin_down_free_and_touching() -> None:
     assert {1, 2} <= set(got)
     assert 0.3 - 0.003 <= got[1][0] <= 2.0 + 0.003 and abs(got[1][1]) <= 0.8 + 1e-9
     assert 0.005 - 0.003 <= got[2][0] <= 0.05 + 0.003 and abs(got[2][1]) <= 0.5 + 1e-9
+
+
+def test_axis_theta_is_twice_the_principal_axis_direction_wrapped() -> None:
+    # points along a 30° axis away from the origin: 2φ = 60°, whatever the points' offset
+    t = np.linspace(-1, 1, 5)
+    phi = math.pi / 6
+    assert axis_theta(3.0 + t * math.cos(phi), -1.0 + t * math.sin(phi)) == pytest.approx(math.pi / 3)
+    # a vertical axis: 2φ = π, wrapped into [−π, π) as −π
+    assert axis_theta(0 * t, t) == pytest.approx(-math.pi)
+
+
+def _chain(trackers: list[tuple], start_s: int, end_s: int, placed: bool = True) -> dict[int, int]:
+    """:func:`object_chain` of hand-built trackers, one scan a second: each ``(tracker id, scans, centre)``
+    or ``(tracker id, scans, centre, radius)`` (radius 0.2 m by default); returns {scan: tracker id}."""
+    from stages.filters import object_chain
+
+    rows = [(k, s, c, rest[0] if rest else 0.2) for k, scans, c, *rest in trackers for s in scans]
+    trk = np.array([r[0] for r in rows])
+    scan = np.array([r[1] for r in rows])
+    xy = np.array([r[2] for r in rows], dtype=float)
+    rad = np.array([r[3] for r in rows], dtype=float)
+    got = object_chain(scan, trk, scan * NS, xy, rad, start_s * NS, end_s * NS, FilterParams(),
+                       placed_at_start=placed)
+    return {s: int(trk[r]) for s, r in got.items()}
+
+
+def test_the_seed_is_the_tracker_with_most_small_snapshots_in_the_trial() -> None:
+    # untracked snapshots (tracker −1) are no tracker, however many
+    assert _chain([(-1, range(10), (1.0, 0.0)), (5, range(3), (1.0, 0.0))], 0, 20) == {0: 5, 1: 5, 2: 5}
+    # snapshots larger than max_radius are not the object
+    assert _chain([(9, range(10), (1.0, 0.0), 1.0), (5, range(3), (1.0, 0.0))], 0, 20) == {0: 5, 1: 5, 2: 5}
+    # two trackers seen in the same scans: the one with more snapshots, each scan its own
+    assert _chain([(3, range(5), (1.3, 0.0)), (5, range(10), (1.0, 0.0))], 0, 20) == {s: 5 for s in range(10)}
+    # a snapshot at the trial's end belongs to the next trial
+    assert _chain([(1, range(5), (1.0, 0.0)), (2, [5], (1.0, 0.0))], 0, 5) == {s: 1 for s in range(5)}
+
+
+def test_the_chain_goes_on_with_the_earliest_tracker_starting_after_it_within_the_gate() -> None:
+    near = [(1, range(5), (1.0, 0.0)), (2, range(6, 9), (1.1, 0.0)), (3, range(10, 15), (1.1, 0.0))]
+    assert _chain(near, 0, 20) == {**{s: 1 for s in range(5)}, 6: 2, 7: 2, 8: 2, **{s: 3 for s in range(10, 15)}}
+    # two successors starting in the same scan: the one with more snapshots
+    tie = [(1, range(5), (1.0, 0.0)), (2, range(6, 8), (1.1, 0.0)), (3, range(6, 11), (1.0, 0.1))]
+    assert _chain(tie, 0, 20) == {**{s: 1 for s in range(5)}, **{s: 3 for s in range(6, 11)}}
+    # a tracker starting in the chain's last scan does not start after it
+    assert _chain([(1, range(5), (1.0, 0.0)), (2, range(4, 9), (1.0, 0.0))], 0, 20) == {s: 1 for s in range(5)}
+
+
+def test_without_a_placement_the_chain_goes_back_to_the_latest_tracker_ending_before_it() -> None:
+    back = [(1, range(3), (1.0, 0.0)), (2, range(4, 7), (1.05, 0.0)), (3, range(8, 21), (1.1, 0.0))]
+    assert _chain(back, 0, 30, placed=False) == {**{s: 1 for s in range(3)}, **{s: 2 for s in range(4, 7)},
+                                                 **{s: 3 for s in range(8, 21)}}
+    # not one beyond the gate, nor one ending in the seed's first scan
+    assert _chain([(1, range(4), (4.0, 4.0)), (2, range(5, 15), (1.0, 0.0))], 0, 30, placed=False) == \
+        {s: 2 for s in range(5, 15)}
+    assert _chain([(1, range(6), (1.0, 0.0)), (2, range(5, 15), (1.0, 0.0))], 0, 30, placed=False) == \
+        {s: 2 for s in range(5, 15)}
+
+
+def test_a_step_keeps_a_scan_exactly_the_tolerance_after_it() -> None:
+    scans, snaps, tracks = _tables()
+    cmds = Commands(np.array([0], dtype=np.int64), np.array([0.2]), np.array([0.0]))
+    late = Trials(np.array([1]), np.array([NS // 10]), np.array([5 * NS]))     # the next scan 0.15 s after
+    assert compute_percepts(scans, snaps, tracks, cmds, late, None, FilterParams(scan_tolerance_s=0.15)).num_rows == 5
+
+
+def test_steps_without_a_command_in_effect_are_dropped() -> None:
+    scans, snaps, tracks = _tables()
+    trials = Trials(np.array([1]), np.array([0]), np.array([5 * NS]))
+    # the first command at 1.6 s; from 3 s the turn rate is unknown (a /cmd without it)
+    cmds = Commands(np.array([16 * NS // 10, 3 * NS], dtype=np.int64), np.array([0.2, 0.2]), np.array([0.0, np.nan]))
+    tab = compute_percepts(scans, snaps, tracks, cmds, trials, None)
+    assert tab["time_ns"].to_pylist() == [2 * NS]                  # its midpoint, 2.5 s, under the first command
+    assert tab["v"].to_pylist() == [0.2] and tab["omega"].to_pylist() == [0.0]
+
+
+def test_a_trial_without_a_placement_finds_its_object_anywhere_in_it() -> None:
+    """A ROS log's trial (``placed_at_start`` False): the object's tracker may first show up after the
+    start window; with a placement, no tracker there is the object."""
+    scans, snaps, tracks = _tables()
+    cmds = Commands(np.array([0], dtype=np.int64), np.array([0.2]), np.array([0.0]))
+    start, end = np.array([29 * NS // 10]), np.array([10 * NS + NS // 2])    # tracker 8 from 5 s on only
+    ros = compute_percepts(scans, snaps, tracks, cmds, Trials(np.array([1]), start, end, placed_at_start=False), None)
+    assert ros["valid"].to_pylist() == [False, False] + [True] * 6
+    assert set(ros["tracker_id"].to_numpy()[2:]) == {8}
+    placed = compute_percepts(scans, snaps, tracks, cmds, Trials(np.array([1]), start, end), None)
+    assert placed.num_rows == 8 and not placed["valid"].to_numpy().any()
+
+
+def test_angle_uses_each_scans_own_beam_angles() -> None:
+    scans, snaps, tracks = _tables()
+    amin = scans["angle_min"].to_numpy().copy()
+    amin[4] += math.radians(2.0)                    # scan 4 (the step at 1 s) starts 2° further left
+    scans = scans.set_column(scans.schema.get_field_index("angle_min"), "angle_min", pa.array(amin))
+    trials = Trials(np.array([1]), np.array([0]), np.array([3 * NS]))
+    cmds = Commands(np.array([0], dtype=np.int64), np.array([0.2]), np.array([0.0]))
+    assert compute_percepts(scans, snaps, tracks, cmds, trials, None)["angle"].to_pylist() == \
+        pytest.approx([90.0, 92.0, 90.0])
+
+
+def test_location_object_theta_and_the_robot_filters_of_each_step() -> None:
+    """location(τ) is the step's snapshot's centre (no shape model), object_theta its points' doubled
+    axis, and the robot's filters the base pose: the laser pose (heading 0.2 rad) with the mount (0.1 m
+    ahead, turned 0.3 rad) removed."""
+    scans, snaps, tracks = _tables()
+    si = snaps["scan_index"].to_numpy()
+    snaps = snaps.set_column(snaps.schema.get_field_index("center_x"), "center_x", pa.array(1.0 + 0.01 * si))
+    scans = scans.set_column(scans.schema.get_field_index("pose_theta"), "pose_theta", pa.array(np.full(41, 0.2)))
+    trials = Trials(np.array([1]), np.array([0]), np.array([10 * NS + NS // 2]))
+    cmds = Commands(np.array([0], dtype=np.int64), np.array([0.2]), np.array([0.0]))
+    tab = compute_percepts(scans, snaps, tracks, cmds, trials, (0.1, 0.0, 0.3))
+    valid = tab["valid"].to_numpy()
+    assert valid.tolist() == [True, True, True, False, False] + [True] * 6
+    step_scan = tab["scan_index"].to_numpy()
+    loc = np.asarray(tab["location"].to_pylist(), dtype=float)
+    assert np.allclose(loc[valid], np.column_stack([1.0 + 0.01 * step_scan[valid], np.zeros(valid.sum())]))
+    assert np.isnan(loc[~valid]).all()
+    oth = tab["object_theta"].to_numpy()
+    assert np.allclose(oth[valid], -math.pi) and np.isnan(oth[~valid]).all()   # the points lie along map y
+    assert np.allclose(tab["robot_theta"].to_numpy(), -0.1)
+    assert np.allclose(np.asarray(tab["robot_heading"].to_pylist()), [[math.cos(-0.1), math.sin(-0.1)]] * 11)
+    assert np.allclose(np.asarray(tab["robot_location"].to_pylist()),
+                       [[-0.1 * math.cos(-0.1), -0.1 * math.sin(-0.1)]] * 11)
+
+
+def test_sim_log_inputs_read_the_trials_the_commands_in_effect_and_the_mount(tmp_path) -> None:
+    """From a hand-written log: a trial runs from its ``place`` event to the next ``remove`` (the last to
+    just after the last command), the commands are those in effect (``active_v``, ``active_w``, not the
+    issued ones) and the mount is base_link → laser of /tf."""
+    from simulator.record import LogWriter
+    from stages.filters import sim_log_inputs
+
+    log = tmp_path / "hand.mcap"
+    with LogWriter(log, laser_meta={}, metadata={}) as w:
+        w.tf(0, (0.5, 0.5, 1.0), (0.1, 0.02, 0.05))
+        for k in range(9):
+            w.command(k * NS, 0.3, 0.5, 0.1, -0.2)
+        w.event(1 * NS, {"event": "place", "trial": 1, "label": "recycle-bin", "pose": [1.0, 0.0, 0.0]})
+        w.event(4 * NS, {"event": "remove", "label": "recycle-bin"})
+        w.event(5 * NS, {"event": "place", "trial": 2, "label": "recycle-bin", "pose": [1.0, 0.0, 0.0]})
+    trials, cmds, mount = sim_log_inputs(log)
+    assert trials.number.tolist() == [1, 2]
+    assert trials.start_ns.tolist() == [1 * NS, 5 * NS] and trials.end_ns.tolist() == [4 * NS, 8 * NS + 1]
+    assert cmds.time_ns.tolist() == [k * NS for k in range(9)]
+    assert cmds.v.tolist() == [0.1] * 9 and cmds.omega.tolist() == [-0.2] * 9
+    assert mount == pytest.approx((0.1, 0.02, 0.05))

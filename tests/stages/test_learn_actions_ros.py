@@ -338,3 +338,24 @@ def test_opal_run_learns_from_a_ros_log_given_its_command_topic(tmp_path: Path) 
         assert np.array_equal(got[col].to_numpy(), direct[col].to_numpy(), equal_nan=col in ("distance", "angle"))
     assert percepts_metadata(out / "three" / "percepts.parquet")["commands_source"].startswith("/cmd_vel")
     assert read_actions(out / "actions.json")
+
+
+def test_a_ros_logs_trials_run_from_a_first_command_to_a_period_after_the_last(tmp_path: Path) -> None:
+    """Commands at 1, 2, 3 s and at 10, 11 s (a pause of 7 s, more than trial_gap_s): two trials, each
+    ending one command period (1 s) after its last command, so that its last command's step is kept."""
+    from mcap.writer import Writer
+
+    from stages.filters import ros_log_inputs
+
+    log = tmp_path / "two.mcap"
+    with log.open("wb") as fh:
+        w = Writer(fh)
+        w.start(profile="ros2", library="opal tests")
+        ch = w.register_channel("/cmd_vel", "cdr", w.register_schema("geometry_msgs/msg/Twist", "ros2msg", b""))
+        for t in (1, 2, 3, 10, 11):
+            w.add_message(ch, t * S, b"\x00\x01\x00\x00" + np.array([0.2, 0, 0, 0, 0, -0.1]).tobytes(), t * S)
+        w.finish()
+    trials, cmds, mount, _ = ros_log_inputs(log, FilterParams())
+    assert trials.number.tolist() == [1, 2] and not trials.placed_at_start
+    assert trials.start_ns.tolist() == [1 * S, 10 * S] and trials.end_ns.tolist() == [4 * S, 12 * S]
+    assert cmds.v.tolist() == [0.2] * 5 and cmds.omega.tolist() == [-0.1] * 5 and mount is None

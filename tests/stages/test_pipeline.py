@@ -578,3 +578,244 @@ def test_log_folders_never_take_a_fleet_outputs_name(tmp_path: Path):
             Path("e/actions.json.mcap")]
     assert [f.name for f in pl.log_folders(logs, tmp_path)] == ["classes.parquet-2", ".opal-2", "x", "x-2",
                                                               "actions.json-2"]
+
+
+def test_a_new_opal_version_changes_every_stage_key(monkeypatch):
+    before = {n: pl.stage_key(n, {"a": 1}, {"i": "k"}) for n in ("ingest", "track")}
+    monkeypatch.setattr(pl, "OPAL_VERSION", "0.0.0+other")
+    assert all(pl.stage_key(n, {"a": 1}, {"i": "k"}) != k for n, k in before.items())
+
+
+def test_the_log_hash_is_remembered_only_while_the_logs_size_and_mtime_hold(tmp_path: Path):
+    import os
+
+    log, folder = tmp_path / "x.mcap", tmp_path / "f"
+    log.write_bytes(b"abcd")
+    h = pl.log_hash(log, folder)
+    assert (folder / pl.MANIFEST_DIR / pl.SOURCE_FILE).exists() and pl.log_hash(log, folder) == h
+    st = log.stat()
+    log.write_bytes(b"wxyz")                          # rewritten, the same size: only its mtime tells
+    os.utime(log, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    now = pl.log_hash(log, folder)
+    assert now != h and now == pl.log_hash(log, tmp_path / "g", remember=False)
+
+
+def test_cache_state_checks_every_output_by_size_and_mtime(tmp_path: Path):
+    import os
+
+    outs = [tmp_path / "grid.parquet", tmp_path / "snapshots.parquet", tmp_path / "labels.parquet"]
+    for p in outs:
+        p.write_bytes(b"1234")
+    assert pl.cache_state(tmp_path, "individuate", "k", outs) == "new"
+    pl._done(tmp_path, "individuate", "k", outs, 0.5)
+    assert pl.cache_state(tmp_path, "individuate", "k", outs) == "cached"
+    assert pl.cache_state(tmp_path, "individuate", "k2", outs) == "changed"
+    st = outs[1].stat()                               # the second output replaced by one of the same size
+    os.utime(outs[1], ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert pl.cache_state(tmp_path, "individuate", "k", outs) == "outputs changed"
+
+
+def test_no_output_the_pipeline_did_not_make_is_overwritten_without_force(tmp_path: Path):
+    outs = [tmp_path / "grid.parquet", tmp_path / "snapshots.parquet", tmp_path / "labels.parquet"]
+    outs[1].write_text("mine")                        # not the stage's first output
+    with pytest.raises(OutputError, match=f"{outs[1]}: already exists and was not made by opal's stage runner"):
+        pl._claim(tmp_path, "individuate", "k", outs, force=False)
+    assert pl.read_manifest(tmp_path, "individuate") is None and outs[1].read_text() == "mine"
+    pl._claim(tmp_path, "individuate", "k", outs, force=True)
+    assert pl.read_manifest(tmp_path, "individuate")["state"] == "running"
+
+
+def test_a_stage_that_raises_an_os_error_is_recorded_failed(tmp_path: Path):
+    """Not left 'running' (which a later plan reads as a run cut short): a full disk is the stage's failure."""
+    outs = [tmp_path / "scans.parquet"]
+    with pytest.raises(OSError, match="No space left"):
+        with pl._claimed(tmp_path, "ingest", "k", outs, False):
+            raise OSError(28, "No space left on device")
+    m = pl.read_manifest(tmp_path, "ingest")
+    assert m["state"] == "failed" and m["key"] == "k" and "No space left on device" in m["error"]
+    assert pl.cache_state(tmp_path, "ingest", "k", outs) == "failed"
+
+
+def test_a_plan_for_some_stages_holds_them_and_what_they_read_only(tmp_path: Path):
+    log = tmp_path / "x.mcap"
+    log.write_bytes(b"no log: planning only hashes it")
+    params = pl.load_run_params()
+
+    def planned(only):
+        plan = pl.plan_log(log, tmp_path / "f", params, only=only)
+        assert plan.error is None
+        return [st.stage for st in plan.steps]
+
+    assert planned(pl.DISCOVERY_STAGES) == ["ingest", "individuate", "track"]
+    assert planned(["track"]) == ["ingest", "individuate", "track"]
+    assert planned(["shapes"]) == ["ingest", "individuate", "track", "shapes"]
+    assert planned(None) == ["ingest", "individuate", "track", "shapes", "models"]     # no babbling log
+
+
+def test_every_stage_downstream_of_one_that_runs_runs_however_far():
+    """'outputs changed' keeps a stage's key, so only the plan can make what reads it, directly or
+    not, run again."""
+    names = ("ingest", "individuate", "track", "shapes", "models", "percepts")
+    steps = [pl.StepPlan("ingest", "k", "outputs changed")] + [pl.StepPlan(n, "k", "cached") for n in names[1:]]
+    pl._upstream_ran(steps)
+    assert [st.state for st in steps] == ["outputs changed"] + ["upstream re-ran"] * 5
+    steps = [pl.StepPlan(n, "k", "outputs changed" if n == "shapes" else "cached") for n in names]
+    pl._upstream_ran(steps)
+    assert [st.state for st in steps] == ["cached"] * 3 + ["outputs changed", "cached", "cached"]  # none reads shapes
+
+
+def test_fleet_keys_chain_the_class_set_in_log_order_and_read_their_own_parameters(tmp_path: Path):
+    a = pl.LogPlan(Path("a.mcap"), tmp_path / "a", [], {"shapes": "sa", "percepts": "pa", "models": "ma"})
+    b = pl.LogPlan(Path("b.mcap"), tmp_path / "b", [], {"shapes": "sb", "models": "mb"})
+
+    def keys(plans, params=pl.load_run_params()):
+        return {(st.stage, st.log): st.key for st in pl.plan_fleet(plans, tmp_path, params, distances=True)}
+
+    ab, ba = keys([a, b]), keys([b, a])
+    # b classified against a's classes, or first against none: another class set
+    assert ab[("classify", "b.mcap")] != ba[("classify", "b.mcap")]
+    assert ab[("classes", None)] == ab[("classify", "b.mcap")] and ba[("classes", None)] == ba[("classify", "a.mcap")]
+    other = keys([a, b], pl.load_run_params(overrides={"actions": {"parzen_bandwidth_scale": 2.0},
+                                                       "recognize": {"refine": 4}}))
+    assert other[("learn-actions", None)] != ab[("learn-actions", None)]
+    assert other[("distances", None)] != ab[("distances", None)]
+    assert other[("classify", "a.mcap")] == ab[("classify", "a.mcap")]
+
+
+def _cached_fleet(tmp_path: Path) -> tuple[list[pl.LogPlan], Path]:
+    """Two logs' plans (hand-made keys) whose class-set steps are all recorded done, into ``tmp_path/out``."""
+    out = tmp_path / "out"
+    plans = [pl.LogPlan(Path(f"{n}.mcap"), out / n, [], {"shapes": f"s{n}"}) for n in ("a", "b")]
+    for st in pl.plan_fleet(plans, out, pl.load_run_params()):
+        folder = out / Path(st.log).stem if st.log else out
+        outs = [folder / pl.FILES["classes"]] + ([folder / pl.FILES["assignments"]] if st.log else [])
+        for p in outs:
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_bytes(b"made")
+        pl._done(folder, st.stage, st.key, outs, 0.1)
+    return plans, out
+
+
+def test_a_class_set_link_after_one_that_re_runs_re_runs_too(tmp_path: Path):
+    import os
+
+    plans, out = _cached_fleet(tmp_path)
+    assert [st.state for st in pl.plan_fleet(plans, out, pl.load_run_params())] == ["cached"] * 3
+    p = out / "a" / pl.FILES["classes"]                  # a's classes touched: its key is the same
+    os.utime(p, ns=(p.stat().st_atime_ns, p.stat().st_mtime_ns + 10**9))
+    assert [st.state for st in pl.plan_fleet(plans, out, pl.load_run_params())] == \
+        ["outputs changed", "upstream re-ran", "upstream re-ran"]
+
+
+def test_a_cached_fleet_step_does_no_work_and_a_re_run_link_classifies_again(tmp_path: Path, monkeypatch):
+    import stages.classify
+    import stages.filters
+
+    plans, out = _cached_fleet(tmp_path)
+    steps = pl.plan_fleet(plans, out, pl.load_run_params())
+    classified: list[str] = []
+    monkeypatch.setattr(stages.classify, "classify", lambda folder, *a, **k: classified.append(Path(folder).name))
+    params = pl.load_run_params()
+    assert pl.run_classify_step(out / "a", None, steps[0].key, params) == str(out / "a" / pl.FILES["classes"])
+    assert classified == []
+    pl.run_classify_step(out / "a", None, steps[0].key, params, rerun=True)      # the plan said: upstream re-ran
+    assert classified == ["a"]
+
+    def no_work(*a, **k):
+        raise AssertionError("a cached step ran")
+
+    monkeypatch.setattr(pl.shutil, "copyfile", no_work)
+    assert pl.publish_classes(out / "b" / pl.FILES["classes"], out, steps[-1].key) == str(out / pl.FILES["classes"])
+    monkeypatch.setattr(stages.filters, "learn_from_percepts", no_work)
+    (out / pl.FILES["actions"]).write_text("{}")
+    pl._done(out, "learn-actions", "ka", [out / pl.FILES["actions"]], 0.1)
+    assert pl.run_learn_actions([out / "a"], [Path("a.mcap")], out, "ka", params) == str(out / pl.FILES["actions"])
+
+
+def test_a_dry_run_writes_nothing_and_says_what_runs_downstream(tmp_path: Path):
+    import os
+
+    log = tmp_path / "x.mcap"
+    log.write_bytes(b"no log: planning only hashes it")
+    out = tmp_path / "out"
+    params = pl.load_run_params()
+
+    def planned() -> list[tuple[str, str]]:     # the log's stages (the class set's follow them)
+        return [(st.stage, st.state) for st in pl.dry_run([log], out, params)
+                if st.stage not in ("classify", "classes")]
+
+    assert {st.state for st in pl.dry_run([log], out, params)} == {"new"}
+    assert not out.exists()                              # not even the log's remembered hash
+    folder = out / "x"
+    for st in pl.plan_log(log, folder, params).steps:    # every stage recorded done
+        outs = [folder / pl.FILES[o] for o in pl.stage(st.stage).outputs]
+        for p in outs:
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_bytes(b"made")
+        pl._done(folder, st.stage, st.key, outs, 0.1)
+    assert [state for _, state in planned()] == ["cached"] * 5
+    p = folder / pl.FILES["snapshots"]
+    os.utime(p, ns=(p.stat().st_atime_ns, p.stat().st_mtime_ns + 10**9))
+    assert planned() == [
+        ("ingest", "cached"), ("individuate", "outputs changed"), ("track", "upstream re-ran"),
+        ("shapes", "upstream re-ran"), ("models", "upstream re-ran")]
+
+
+def test_find_logs_leaves_out_hidden_files(tmp_path: Path):
+    (tmp_path / "a.mcap").write_bytes(b"a log")
+    (tmp_path / "._a.mcap").write_bytes(b"a copier's resource fork")
+    assert pl.find_logs([tmp_path]) == [tmp_path / "a.mcap"]
+
+
+def test_ros_only_filter_fields_count_in_a_ros_logs_percepts_key(tmp_path: Path):
+    from mcap.writer import Writer
+
+    ros = tmp_path / "r.mcap"
+    with ros.open("wb") as fh:
+        w = Writer(fh)
+        w.start(profile="ros2", library="opal tests")
+        ch = w.register_channel("/cmd_vel", "cdr", w.register_schema("geometry_msgs/msg/Twist", "ros2msg", b""))
+        w.add_message(ch, 10**9, b"\x00\x01\x00\x00" + bytes(48), 10**9)
+        w.finish()
+    other = pl.load_run_params(overrides={"filters": {"command_topic": "/cmd_vel", "trial_gap_s": 9.0}})
+    perc = pl.stage("percepts")
+    assert perc.params_used(other, ros) != perc.params_used(pl.load_run_params(), ros)
+
+
+def test_artifact_digests_count_content_and_parameters_not_sources(tmp_path: Path):
+    import json
+
+    import pyarrow as pa
+
+    def table(name: str, params: dict, seconds: float) -> Path:
+        t = pa.table({"x": [1, 2], "fit_seconds": [seconds, seconds]})
+        t = t.replace_schema_metadata({b"opal:params": json.dumps(params).encode()})
+        pq.write_table(t, tmp_path / name)
+        return tmp_path / name
+
+    a = pl.artifact_digest(table("a.parquet", {"k": 1}, 0.5))
+    assert pl.artifact_digest(table("b.parquet", {"k": 1}, 0.7)) == a        # wall-clock columns do not count
+    assert pl.artifact_digest(table("c.parquet", {"k": 2}, 0.5)) != a        # the parameters do
+    for name, source, rules in (("a.json", "/x/a.mcap", 1), ("b.json", "/y/a.mcap", 1), ("c.json", "/x/a.mcap", 2)):
+        (tmp_path / name).write_text(json.dumps({"source": {"logs": [source]}, "rules": rules}))
+    da, db, dc = (pl.artifact_digest(tmp_path / n) for n in ("a.json", "b.json", "c.json"))
+    assert da == db != dc
+
+
+def test_folder_digests_take_the_artifacts_only(tmp_path: Path):
+    (tmp_path / "x" / pl.MANIFEST_DIR).mkdir(parents=True)
+    (tmp_path / "actions.json").write_text('{"rules": 1}')
+    (tmp_path / "x" / pl.MANIFEST_DIR / "actions.json").write_text('{"state": "done"}')
+    (tmp_path / "x" / "notes.txt").write_text("the user's notes")
+    assert pl.folder_digests(tmp_path) == {"actions.json": pl.artifact_digest(tmp_path / "actions.json")}
+
+
+def test_prepare_discovery_runs_tracking_when_any_of_its_outputs_is_missing(tmp_path: Path, discovery_log: Path):
+    folder = tmp_path / "f"
+    folder.mkdir()
+    shutil.copy(discovery_log, folder / "d.mcap")
+    pl.prepare_discovery(folder)
+    (folder / "track_relations.parquet").unlink()
+    made = (folder / "tracks.parquet").stat().st_mtime_ns
+    pl.prepare_discovery(folder)
+    assert (folder / "track_relations.parquet").exists() and (folder / "tracks.parquet").stat().st_mtime_ns != made

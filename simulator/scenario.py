@@ -506,6 +506,21 @@ class Tick:
     events: list[dict[str, Any]]
 
 
+
+def _part_contains(part: Any, p: np.ndarray) -> bool:
+    """Whether the point ``p`` (2,) in the part's frame lies inside a closed part: a circle, or a
+    polygon (crossing number); a segment has no inside."""
+    if part.kind == "circle":
+        return bool(np.hypot(*(p - part.center)) < part.radius)
+    if part.kind != "poly":
+        return False
+    v = np.asarray(part.verts, dtype=np.float64)
+    a, b = v, np.roll(v, -1, axis=0)
+    straddle = (a[:, 1] > p[1]) != (b[:, 1] > p[1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_cross = a[:, 0] + (p[1] - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+    return bool(np.count_nonzero(straddle & (p[0] < x_cross)) % 2)
+
 class Simulation:
     """Steps a scenario scan by scan. ``run(on_tick)`` calls ``on_tick(tick)`` for every scan."""
 
@@ -619,7 +634,13 @@ class Simulation:
         dy = np.maximum(np.abs(q[:, 1]) - hw, 0.0)
         inside = (q[:, 0] >= x0) & (q[:, 0] <= x1) & (np.abs(q[:, 1]) <= hw)
         box = np.where(inside, -1.0, np.hypot(dx, dy))
-        return float(min(disc.min(), box.min()))
+        gap = float(min(disc.min(), box.min()))
+        # the outline can lie wholly outside the robot because it encloses it (a box over the robot):
+        # overlap too, at least the robot's radius deep
+        centre = np.array([c * (rx - pose[0]) + sn * (ry - pose[1]), -sn * (rx - pose[0]) + c * (ry - pose[1])])
+        if any(_part_contains(part, centre) for part in o.model.parts):
+            gap = min(gap, -float(np.hypot(q[:, 0], q[:, 1]).min()) - rp.radius)
+        return gap
 
     def _gap_spot(self, o: ObjectSpec, gap: list[float], bearing: list[float]) -> Pose:
         """Babbling placement (thesis §6.5, the experimenter puts the object in view): a bearing and a

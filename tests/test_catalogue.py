@@ -229,3 +229,68 @@ def test_bad_reference_table(tmp_path: Path) -> None:
                          "perimeter_sigma_cm = 1\n", "t51b.toml")
     with pytest.raises(InputError, match=r"t51b\.toml: 'recycle-bin'\.area_cm2"):
         load_reference_table_5_1(p)
+
+
+def test_shapes_rotates_the_outline_counter_clockwise(cat: dict[str, ObjectModel]) -> None:
+    """At heading π/2 a body-frame point (x, y) lands at (px − y, py + x): the front (+x) faces +y."""
+    m = cat["red-chair"]
+    s = m.shapes((1.0, 2.0, np.pi / 2), entity_id=3)
+    polys = [p.verts for p in m.parts if p.kind == "poly" and p.verts is not None]
+    centres = [p.center for p in m.parts if p.kind == "circle" and p.center is not None]
+    assert polys and centres
+    v = np.concatenate(polys)
+    assert np.allclose(s.seg_a, np.c_[1.0 - v[:, 1], 2.0 + v[:, 0]], atol=1e-12)
+    c = np.array(centres)
+    assert np.allclose(s.circ_c, np.c_[1.0 - c[:, 1], 2.0 + c[:, 0]], atol=1e-12)
+    # each polygon's edges run from a vertex to the next one, the last back to the first
+    first = polys[0]
+    b = s.seg_b[:len(first)]
+    nxt = np.roll(first, -1, axis=0)
+    assert np.allclose(b, np.c_[1.0 - nxt[:, 1], 2.0 + nxt[:, 0]], atol=1e-12)
+
+
+def test_hull_of_a_circle_is_the_circle(cat: dict[str, ObjectModel]) -> None:
+    """The yoga-ball is one circle of r = 0.316 m: its hull is the disc to the 5 mm sampling's accuracy."""
+    ball = cat["yoga-ball"]
+    r = 0.316
+    assert ball.radius == pytest.approx(r, abs=1e-12)
+    assert ball.hull_area == pytest.approx(np.pi * r * r, rel=2e-4)
+    assert ball.hull_perimeter == pytest.approx(2 * np.pi * r, rel=1e-4)
+
+
+def test_polygon_vertex_count_limit_is_inclusive(tmp_path: Path) -> None:
+    def ngon(k: int) -> str:
+        a = np.linspace(0, 2 * np.pi, k, endpoint=False)
+        pts = ", ".join(f"[{0.2 * np.cos(t):.6f}, {0.2 * np.sin(t):.6f}]" for t in a)
+        return f'{{ type = "poly", verts = [{pts}] }}'
+
+    cat = load_catalogue(_write(tmp_path, GOOD.replace("{PART}", ngon(MAX_POLY_VERTS))))
+    assert cat["crate"].parts[0].verts is not None and len(cat["crate"].parts[0].verts) == MAX_POLY_VERTS
+    with pytest.raises(InputError, match=rf"a polygon needs 3 to {MAX_POLY_VERTS} vertices, got {MAX_POLY_VERTS + 1}"):
+        load_catalogue(_write(tmp_path, GOOD.replace("{PART}", ngon(MAX_POLY_VERTS + 1))))
+
+
+def test_friction_interval_is_open(tmp_path: Path) -> None:
+    for mu in ("0.0", "2.0"):
+        text = GOOD.replace("{PART}", SQUARE).replace("friction = 0.5", f"friction = {mu}")
+        with pytest.raises(InputError, match=rf"friction = {mu} is outside \(0.0, 2.0\)"):
+            load_catalogue(_write(tmp_path, text))
+    ok = GOOD.replace("{PART}", SQUARE).replace("friction = 0.5", "friction = 1.99")
+    assert load_catalogue(_write(tmp_path, ok))["crate"].friction == 1.99
+
+
+def test_zero_circle_radius_is_an_input_error(tmp_path: Path) -> None:
+    text = GOOD.replace("{PART}", '{ type = "circle", center = [0, 0], r = 0.0 }')
+    with pytest.raises(InputError, match=r"object 'crate': part 1: circle radius r = 0.0 m must be positive"):
+        load_catalogue(_write(tmp_path, text))
+
+
+def test_convexity_problem_names_collinear_vertices_and_double_winding() -> None:
+    square = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]
+    assert convexity_problem(np.array(square)) is None
+    collinear = [[0.0, 0.0], [0.5, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]
+    assert convexity_problem(np.array(collinear)) == "vertex 2 is collinear with its neighbours"
+    # a pentagram turns the same way at every vertex but winds twice round its centre
+    a = np.radians(90.0 + 144.0 * np.arange(5))
+    star = np.c_[np.cos(a), np.sin(a)]
+    assert convexity_problem(star) == "it winds 2 times (self-intersecting)"

@@ -170,3 +170,29 @@ def test_a_hit_that_noise_carries_beyond_range_max_is_no_return():
     assert np.isinf(ranges[beyond]).all() and (labels[beyond] == -1).all()
     assert np.isfinite(ranges[seen & ~beyond]).all()
     assert np.isinf(ranges[~seen]).all()
+
+
+def test_range_min_equal_to_range_max_is_refused():
+    with pytest.raises(ParameterError, match=r"LaserParams\.range_min = 8\.0 m must be below range_max = 8\.0 m"):
+        LaserParams(range_min=8.0)
+
+
+def test_two_beams_need_a_non_zero_increment():
+    with pytest.raises(ParameterError, match=r"LaserParams\.angle_increment is 0 with 2 beams"):
+        LaserParams(n_beams=2, angle_increment=0.0)
+    assert LaserParams(n_beams=1, angle_increment=0.0).angles.tolist() == [-math.pi / 2]
+
+
+def test_a_range_quantised_onto_range_max_is_in_range():
+    """3 · 0.1 is 0.30000000000000004 in floating point, an ulp above a 0.3 m range_max: still a return."""
+    p = LaserParams(range_max=0.3, range_min=0.02, quantum=0.1, noise_sigma=0.0)
+    ranges, labels, true_dist = Laser(p).scan((0.0, 0.0, 0.0), wall_at(0.28, entity_id=3), np.random.default_rng(0))
+    assert true_dist[90] == pytest.approx(0.28, abs=1e-15)
+    assert ranges[90] == np.float32(0.3) and labels[90] == 3
+
+
+def test_mount_offset_to_the_left():
+    p = LaserParams(mount_x=0.10, mount_y=0.05, mount_theta=0.2)
+    assert p.mount == (0.10, 0.05, 0.2)
+    # base at (1, 2) facing +y: the robot's left (+y in its frame) is the map's −x
+    assert Laser(p).pose_in_map((1.0, 2.0, math.pi / 2)) == pytest.approx((0.95, 2.1, math.pi / 2 + 0.2), abs=1e-12)

@@ -283,3 +283,57 @@ def test_beam_order_and_unsorted_angles_do_not_matter():
     d, i = cast((0.3, -0.2), angles, scene, 8.0)
     dp, ip = cast((0.3, -0.2), angles[perm], scene, 8.0)
     assert np.array_equal(d[perm], dp) and np.array_equal(i[perm], ip)
+
+
+def test_origin_on_a_circle_rim_ignores_it(cull):
+    # the origin lies on the rim of the unit circle round (1, 0): |C|² − r² = 0 exactly
+    scene = Shapes.concat([circles(((1.0, 0.0), 1.0), ids=[6]), segs(((3.0, -5.0), (3.0, 5.0)), ids=[2])])
+    dist, ids = cast((0.0, 0.0), [0.0, 0.5], scene, 10.0)
+    assert np.allclose(dist, [3.0, 3.0 / math.cos(0.5)], rtol=1e-12) and (ids == 2).all()
+
+
+def test_long_wall_with_both_ends_out_of_range_is_hit(cull):
+    # both end points are 50.2 m away, the wall's nearest point 5 m: within range, whatever the cull
+    wall = segs(((5.0, -50.0), (5.0, 50.0)), ids=[4])
+    dist, ids = cast((0.0, 0.0), [0.0, 0.3], wall, 6.0)
+    assert np.allclose(dist, [5.0, 5.0 / math.cos(0.3)], rtol=1e-12) and (ids == 4).all()
+    dist, ids = cast((0.0, 0.0), [0.0, 0.3], wall, 4.9)
+    assert np.isinf(dist).all() and (ids == -1).all()
+
+
+def test_hit_exactly_at_max_range_is_returned(cull):
+    # circle of radius 1 at (3, 0): the beam along x hits at t = 2 exactly (score (3 + 1) / 8 = 1/2)
+    circ = circles(((3.0, 0.0), 1.0), ids=[5])
+    dist, ids = cast((0.0, 0.0), [0.0], circ, 2.0)
+    assert dist[0] == 2.0 and ids[0] == 5
+    dist, ids = cast((0.0, 0.0), [0.0], circ, 1.999)
+    assert np.isinf(dist[0]) and ids[0] == -1
+
+
+def test_origin_at_a_segment_end_point_is_at_distance_zero(cull):
+    # the origin is the end point A of segment 3: closed segments contain their end points
+    scene = segs(((0.0, 0.0), (1.0, 0.0)), ((-5.0, 4.0), (5.0, 4.0)), ids=[3, 1])
+    dist, ids = cast((0.0, 0.0), [math.pi / 2, -math.pi / 2, math.pi / 4], scene, 10.0)
+    assert list(dist) == [0.0, 0.0, 0.0] and list(ids) == [3, 3, 3]
+    dist, ids = cast((0.0, 0.0), [0.0], scene, 10.0)  # along the segment: parallel, no hit
+    assert np.isinf(dist[0]) and ids[0] == -1
+
+
+def test_circle_straddling_the_edge_of_the_fan_is_hit(cull):
+    # the 180° fan looks along +x; the circle's centre is behind the origin (x = −0.3) but its rim
+    # reaches into the fan: the beam at +90° hits it at y = 2 − √(0.5² − 0.3²) = 1.6
+    circ = circles(((-0.3, 2.0), 0.5), ids=[7])
+    angles = np.radians(np.arange(-90, 91, 1.0))
+    dist, ids = cast((0.0, 0.0), angles, circ, 10.0)
+    assert dist[180] == pytest.approx(1.6, abs=1e-12) and ids[180] == 7
+    assert np.isinf(dist[:170]).all() and (ids[:170] == -1).all()
+
+
+def test_wrap_angle_scalars_and_arrays():
+    from simulator.geometry import wrap_angle
+
+    assert wrap_angle(1.5 * math.pi) == pytest.approx(-0.5 * math.pi, abs=1e-15)
+    assert wrap_angle(math.pi) == -math.pi and wrap_angle(0.5) == 0.5
+    got = wrap_angle(np.array([1.5 * math.pi, -1.5 * math.pi, math.pi, 7.0, 0.5]))
+    assert isinstance(got, np.ndarray)
+    assert np.allclose(got, [-0.5 * math.pi, 0.5 * math.pi, -math.pi, 7.0 - 2 * math.pi, 0.5], atol=1e-15)

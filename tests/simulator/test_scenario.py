@@ -274,3 +274,205 @@ def test_a_closed_wall_joins_its_last_point_to_its_first(tmp_path: Path):
     assert segs == [[[0, 0], [4, 0]], [[4, 0], [4, 3]], [[4, 3], [0, 3]], [[0, 3], [0, 0]]]
     p.write_text(room + step)                                          # open: three segments
     assert len(load_scenario(str(p)).walls) == 3
+
+
+ROOM = '[[wall]]\npoints = [[-5.0, -5.0], [5.0, -5.0], [5.0, 5.0], [-5.0, 5.0]]\nclosed = true\n'
+
+
+def _scenario(tmp_path: Path, body: str, name: str = "s.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(ROOM + body)
+    return p
+
+
+def _events(sc) -> list[dict]:
+    out: list[dict] = []
+    Simulation(sc).run(lambda tk: out.extend(tk.events))
+    return out
+
+
+def test_run_records_one_scan_per_period_of_the_duration():
+    got = []
+    Simulation(load_scenario("tasks", seed=1, duration=1.0)).run(lambda tk: got.append(tk))
+    assert [tk.scan_index for tk in got] == list(range(12))          # 1 s at 12 Hz
+    assert got[-1].t_ns == round(11 * 1e9 / 12)
+
+
+def test_an_object_is_present_unless_the_scenario_says_otherwise(tmp_path: Path):
+    p = _scenario(tmp_path, '[[object]]\nname = "recycle-bin"\npose = [2.0, 0.0, 0.0]\n'
+                            '[[object]]\nname = "dell-box"\npose = [-2.0, 0.0, 0.0]\npresent = false\n'
+                            '[[step]]\ntype = "wait"\nduration = 0.5\n')
+    sc = load_scenario(str(p))
+    assert [(o.entity_id, o.present) for o in sc.objects] == [(1, True), (2, False)]
+    assert list(Simulation(sc).present) == [1]
+
+
+def test_babbling_trials_alternate_the_placements_and_are_numbered():
+    sc = load_scenario("babbling", seed=1)
+    places = [s for s in sc.steps if s["type"] == "place"]
+    assert [s["trial"] for s in places] == list(range(1, 31))
+    assert [s["in_view"] for s in places[:3]] == [{"gap": [0.3, 2.0], "bearing": [-0.8, 0.8]},
+                                                  {"gap": [0.005, 0.05], "bearing": [-0.5, 0.5]},
+                                                  {"gap": [0.3, 2.0], "bearing": [-0.8, 0.8]}]
+    # every trial but the first starts by removing the object the previous trial left
+    assert sum(s["type"] == "remove" for s in sc.steps) == 29
+    babbles = [s for s in sc.steps if s["type"] == "babble"]
+    assert {(s["duration"], s["hold"]) for s in babbles} == {(20.0, 1.0)}
+
+
+def test_place_events_carry_the_trial_number(tmp_path: Path):
+    body = ('[[object]]\nname = "recycle-bin"\npresent = false\n'
+            '[[step]]\ntype = "place"\ntarget = "recycle-bin"\npose = [2.0, 0.0, 0.0]\ntrial = 7\n'
+            '[[step]]\ntype = "wait"\nduration = 0.5\n')
+    ev = _events(load_scenario(str(_scenario(tmp_path, body)), duration=0.5))
+    assert ev == [{"event": "place", "entity_id": 1, "label": "recycle-bin", "pose": [2.0, 0.0, 0.0], "trial": 7}]
+
+
+def test_teleport_into_a_region_stays_inside_it(tmp_path: Path):
+    body = ('[[step]]\ntype = "teleport_robot"\nregion = [[0.5, 2.0], [1.0, 2.5]]\n' * 5
+            + '[[step]]\ntype = "wait"\nduration = 0.5\n')
+    ev = _events(load_scenario(str(_scenario(tmp_path, body)), duration=0.5))
+    poses = np.array([e["pose"] for e in ev if e["event"] == "teleport_robot"])
+    assert poses.shape == (5, 3)
+    assert np.all((poses[:, 0] >= 0.5) & (poses[:, 0] <= 1.0)) and np.all((poses[:, 1] >= 2.0) & (poses[:, 1] <= 2.5))
+
+
+def test_in_view_placement_is_at_the_bearing_from_the_robot_heading(tmp_path: Path):
+    body = ('[scenario]\nrobot_start = [0.0, 0.0, 0.3]\n'
+            '[[object]]\nname = "recycle-bin"\npresent = false\n'
+            '[[step]]\ntype = "place"\ntarget = "recycle-bin"\n'
+            'in_view = { distance = [1.5, 1.5], bearing = [0.5, 0.5] }\n'
+            '[[step]]\ntype = "wait"\nduration = 0.5\n')
+    (ev,) = _events(load_scenario(str(_scenario(tmp_path, body)), duration=0.5))
+    assert ev["pose"][:2] == pytest.approx([1.5 * math.cos(0.8), 1.5 * math.sin(0.8)], abs=1e-9)
+
+
+def test_in_view_placement_keeps_clear_of_the_robot(tmp_path: Path):
+    """The object's and the robot's bounding circles keep 0.35 m between them: a distance that leaves
+    less finds no spot."""
+    from simulator.catalogue import load_catalogue
+
+    d = load_catalogue()["recycle-bin"].radius + 0.35 + 0.1      # < bin + robot (0.20 m) + 0.35
+    body = ('[[object]]\nname = "recycle-bin"\npresent = false\n'
+            f'[[step]]\ntype = "place"\ntarget = "recycle-bin"\n'
+            f'in_view = {{ distance = [{d}, {d}], bearing = [0.0, 0.0] }}\n'
+            '[[step]]\ntype = "wait"\nduration = 0.5\n')
+    with pytest.raises(InputError, match="found no free spot in view for recycle-bin"):
+        _events(load_scenario(str(_scenario(tmp_path, body)), duration=0.5))
+
+
+def _gap_to_robot(sim: Simulation, pts: np.ndarray) -> float:
+    """Free space (m) between map points and the robot's disc and bumper box, computed here from scratch."""
+    rp = sim.sc.robot
+    rx, ry, rth = sim.phys.robot_pose()
+    d = pts - [rx, ry]
+    x = math.cos(rth) * d[:, 0] + math.sin(rth) * d[:, 1]            # robot frame
+    y = -math.sin(rth) * d[:, 0] + math.cos(rth) * d[:, 1]
+    disc = np.hypot(x, y) - rp.radius
+    x0, x1, hw = rp.bumper_x - rp.bumper_depth / 2, rp.bumper_x + rp.bumper_depth / 2, rp.bumper_width / 2
+    box = np.hypot(np.maximum(np.maximum(x0 - x, x - x1), 0.0), np.maximum(np.abs(y) - hw, 0.0))
+    return float(min(disc.min(), box.min()))
+
+
+@pytest.mark.parametrize("bearing, gap", [(0.0, 0.02), (0.3, 0.02), (-2.5, 0.4)])
+def test_gap_placement_leaves_that_much_free_space(tmp_path: Path, bearing: float, gap: float):
+    """``in_view = {gap, bearing}``: the object is slid out along the bearing (from the robot's heading
+    1.0 rad) until ``gap`` m (within the 2 mm search step) separate it from the robot's disc and bumper."""
+    body = ('[scenario]\nrobot_start = [0.0, 0.0, 1.0]\n'
+            '[[object]]\nname = "recycle-bin"\npresent = false\n'
+            f'[[step]]\ntype = "place"\ntarget = "recycle-bin"\n'
+            f'in_view = {{ gap = [{gap}, {gap}], bearing = [{bearing}, {bearing}] }}\n'
+            '[[step]]\ntype = "wait"\nduration = 0.5\n')
+    sc = load_scenario(str(_scenario(tmp_path, body)), duration=0.5)
+    sim = Simulation(sc)
+    poses = []
+    sim.run(lambda tk: poses.extend(e["pose"] for e in tk.events))
+    sim = Simulation(sc)                                  # the robot back at its start, as at the edit
+    (x, y, th) = poses[0]
+    assert math.atan2(y, x) == pytest.approx(1.0 + bearing, abs=1e-9)
+    box = sc.objects[0].model.hull_points()
+    pts = box @ np.array([[math.cos(th), math.sin(th)], [-math.sin(th), math.cos(th)]]) + [x, y]
+    assert gap <= _gap_to_robot(sim, pts) <= gap + 0.0025
+
+
+def test_rotation_alone_re_sends_an_object():
+    sc = load_scenario("tasks", seed=1, duration=1.0)
+    sim = Simulation(sc)
+    o = sc.objects[0]
+    sim._place(o, (3.0, 0.0, 0.0))
+    sim._entity_updates(0.0)
+    assert [e.entity_id for e in sim.changed] == [o.entity_id]
+    for turn, resent in ((0.0005, False), (0.01, True)):
+        sim.changed = []
+        sim.phys.set_pose(o.entity_id, (3.0, 0.0, turn))
+        sim._entity_updates(0.1)
+        assert [e.entity_id for e in sim.changed] == ([o.entity_id] if resent else [])
+
+
+def test_shapes_follow_an_object_that_is_moved(tmp_path: Path):
+    """The map-frame shapes of an object at rest are cached; moving it must move them, rotated
+    counter-clockwise by its heading (the red-chair: polygons and circles)."""
+    body = '[[object]]\nname = "red-chair"\npresent = false\n[[step]]\ntype = "wait"\nduration = 0.5\n'
+    sc = load_scenario(str(_scenario(tmp_path, body)), duration=0.5)
+    sim = Simulation(sc)
+    o = sc.objects[0]
+    sim._place(o, (3.0, 0.0, 0.0))
+    sim.shapes(0.0)
+    sim._place(o, (1.0, 2.0, math.pi / 2))
+    s = sim.shapes(0.0)
+    mine = s.seg_id == o.entity_id
+    local = o.model.shapes((0.0, 0.0, 0.0), o.entity_id)
+    assert np.allclose(s.seg_a[mine], np.c_[1.0 - local.seg_a[:, 1], 2.0 + local.seg_a[:, 0]], atol=1e-12)
+    assert np.allclose(s.seg_b[mine], np.c_[1.0 - local.seg_b[:, 1], 2.0 + local.seg_b[:, 0]], atol=1e-12)
+    cm = s.circ_id == o.entity_id
+    assert cm.sum() == 4 and mine.sum() == 24
+    assert np.allclose(s.circ_c[cm], np.c_[1.0 - local.circ_c[:, 1], 2.0 + local.circ_c[:, 0]], atol=1e-12)
+
+
+def test_furniture_is_seen_by_the_laser():
+    sc = load_scenario("babbling", seed=1)
+    sim = Simulation(sc)
+    # straight up from (-3.35, 0): the furniture's lower edge y = 2.6 before the wall at y = 4
+    dist, ids = cast(np.array([-3.35, 0.0]), [math.pi / 2], sim.shapes(0.0), 8.0)
+    assert dist[0] == pytest.approx(2.6, abs=1e-12) and ids[0] == 0
+
+
+def test_clockwise_circle_visits_the_corners_the_other_way():
+    from simulator.scenario import Circle, WorldView
+
+    rng = np.random.default_rng(0)
+    view = WorldView(0.0, (3.0, 0.0, 0.0), {"x": (1.0, 0.0, 0.0)}, rng)
+    for ccw, expected in ((True, [(2, 0), (1, 1), (0, 0), (1, -1), (2, 0)]),
+                          (False, [(2, 0), (1, -1), (0, 0), (1, 1), (2, 0)])):
+        c = Circle("x", 1.0, 4, 1.0, ccw, 0.2, 0.4)
+        c.command(view)
+        assert c.goto is not None and np.allclose(c.goto.wps, expected, atol=1e-12)
+
+
+def test_circling_radius_is_the_bounding_radius_plus_a_clearance():
+    sc = load_scenario("circling", seed=1)
+    by_label = {o.label: o for o in sc.objects}
+    clear = [s["radius"] - by_label[s["target"]].model.radius for s in sc.steps if s["type"] == "circle"]
+    assert len(clear) == 50 and min(clear) >= 0.9 and max(clear) <= 1.3
+
+
+def test_gap_placement_never_puts_a_large_object_over_the_robot(tmp_path: Path):
+    body = ('[[object]]\nname = "dell-box"\npresent = false\n'
+            '[[step]]\ntype = "place"\ntarget = "dell-box"\nin_view = { gap = [0.02, 0.02], bearing = [0.0, 0.0] }\n'
+            '[[step]]\ntype = "wait"\nduration = 0.5\n')
+    sc = load_scenario(str(_scenario(tmp_path, body)), duration=0.5)
+    (ev,) = _events(sc)
+    assert math.hypot(ev["pose"][0], ev["pose"][1]) > sc.robot.radius
+
+
+def test_a_point_inside_a_closed_part_and_never_inside_a_segment():
+    from simulator.geometry import Part
+    from simulator.scenario import _part_contains
+
+    square = Part.poly([[0, 0], [1, 0], [1, 1], [0, 1]])
+    ell = Part.poly([[0, 0], [2, 0], [2, 1], [1, 1], [1, 2], [0, 2]])    # not convex
+    assert _part_contains(square, np.array([0.5, 0.5])) and not _part_contains(square, np.array([1.5, 0.5]))
+    assert _part_contains(ell, np.array([0.5, 1.5])) and not _part_contains(ell, np.array([1.5, 1.5]))
+    assert _part_contains(Part.circle([1, 1], 0.5), np.array([1.3, 1.3]))
+    assert not _part_contains(Part.circle([1, 1], 0.5), np.array([1.4, 1.4]))
+    assert not _part_contains(Part.segment([0, 0], [1, 1]), np.array([0.5, 0.5]))

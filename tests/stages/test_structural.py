@@ -394,3 +394,210 @@ def test_entity_and_purity_come_from_the_beam_labels_of_the_kept_scans() -> None
     n_beams = sum(s.size for s in m.support)
     assert m.entity_id == 1
     assert m.entity_purity == pytest.approx((n_beams - 1) / n_beams)
+
+
+# --- mutation-audit additions: exact boundaries of rules 1-3 and build_model's counts --------------------
+
+def test_still_segments_boundaries_are_exclusive() -> None:
+    # a break of exactly max_gap_s is not longer than it: one segment; a centre exactly r_a + r + tol
+    # from the anchor (0.25 + 0.25 + 0.5 = 1.0 m) is not farther: one segment
+    t = np.r_[np.arange(5), 12 + np.arange(5)] * 1_000_000_000
+    segs = still_segments(np.arange(10), np.zeros(10), np.zeros(10), np.full(10, 0.2), 0.1, t, 8.0)
+    assert [s.tolist() for s in segs] == [list(range(10))]
+    segs = still_segments(np.arange(3), np.array([0.0, 1.0, 1.0]), np.zeros(3), np.full(3, 0.25), 0.5)
+    assert [s.tolist() for s in segs] == [[0, 1, 2]]
+
+
+def test_still_segments_measure_a_slow_drift_from_the_anchor() -> None:
+    # 5 cm per scan: never 0.3 m between consecutive snapshots, but 0.35 m from the anchor at snapshot 7
+    cx = 0.05 * np.arange(10)
+    segs = still_segments(np.arange(10), cx, np.zeros(10), np.full(10, 0.1), 0.1)
+    assert [s.tolist() for s in segs] == [[0, 1, 2, 3, 4, 5, 6], [7, 8, 9]]
+
+
+def test_a_tracker_s_long_break_cuts_its_observation_whatever_the_table_order() -> None:
+    # one tracker at one place, seen in scans 0-9 and 200-209 (a 19 s break, beyond merge_gap_s): two
+    # observations; the same with the snapshot table's rows in reverse order
+    rows = [(1, s, 1.0, 1.0) for s in list(range(10)) + list(range(200, 210))]
+    for rr in (rows, rows[::-1]):
+        obs = observations(*_tables(rr))
+        assert sorted(o.scans.tolist() for o in obs) == [list(range(10)), list(range(200, 210))]
+
+
+def test_segments_join_groups_in_the_order_of_their_first_scan() -> None:
+    # tracker 1 at x = 0 (scans 0-9), tracker 3 at x = 0.05 (scans 20-29), tracker 2 at x = 0.05 sixty
+    # seconds later (600-609): taken in time order, 3 joins 1 (2 does not exist yet); 2 founds its own
+    rows = [(1, s, 0.0, 0.0) for s in range(10)] + [(2, s, 0.05, 0.0) for s in range(600, 610)] \
+        + [(3, s, 0.05, 0.0) for s in range(20, 30)]
+    assert sorted(o.tracker_ids for o in observations(*_tables(rows))) == [[1, 3], [2]]
+
+
+def test_a_group_s_gap_is_measured_from_its_latest_end() -> None:
+    # tracker 1 ends at 0.9 s; tracker 2 starts exactly merge_gap_s (8 s) later: it joins; 8.1 s: it does not
+    for start, want in ((89, [[1, 2]]), (90, [[1], [2]])):
+        rows = [(1, s, 0.0, 0.0) for s in range(10)] + [(2, s, 0.0, 0.0) for s in range(start, start + 10)]
+        assert sorted(o.tracker_ids for o in observations(*_tables(rows))) == want
+    # tracker 1 lasts to 9.9 s, tracker 2 (scans 5-14) joins and ends earlier; tracker 3 starting at 15 s
+    # is within 8 s of the group's last scan (tracker 1's), so it joins too
+    rows = [(1, s, 0.0, 0.0) for s in range(100)] + [(2, s, 0.0, 0.0) for s in range(5, 15)] \
+        + [(3, s, 0.0, 0.0) for s in range(150, 160)]
+    assert [o.tracker_ids for o in observations(*_tables(rows))] == [[1, 2, 3]]
+
+
+def test_an_observation_s_centre_trackers_support_and_times() -> None:
+    # tracker 5 (x = 0, scans 0-9, beams 40-42) and tracker 2 (x = 0.1, the same scans, beams 42-43):
+    # one observation, ids sorted, centre the median of all 20 snapshot centres, support the union
+    # without repeats, one time per scan
+    rows = [(5, s, 0.0, 0.0, [40, 41, 42]) for s in range(10)] + [(2, s, 0.1, 0.0, [42, 43]) for s in range(10)]
+    obs = observations(*_tables_beams(rows))
+    assert len(obs) == 1 and obs[0].tracker_ids == [2, 5]
+    assert np.allclose(obs[0].centre, [0.05, 0.0])
+    assert all(s.tolist() == [40, 41, 42, 43] for s in obs[0].support)
+    assert obs[0].times_ns.tolist() == [s * 100_000_000 for s in range(10)]
+    # ids sorted also when the higher id comes first
+    rows = [(5, s, 0.0, 0.0) for s in range(10)] + [(2, s, 0.05, 0.0) for s in range(20, 30)]
+    assert [o.tracker_ids for o in observations(*_tables(rows))] == [[2, 5]]
+    # a tracker that moved 0.4 m (a new still segment) within reach of its group: listed once
+    rows = [(1, s, 0.0, 0.0) for s in range(10)] + [(1, s, 0.4, 0.0) for s in range(10, 20)]
+    obs = observations(*_tables(rows))
+    assert len(obs) == 1 and obs[0].tracker_ids == [1] and obs[0].scans.tolist() == list(range(20))
+
+
+def test_snapshots_without_a_finite_y_are_left_out() -> None:
+    rows = [(1, s, 1.0, (math.nan if s == 5 else 1.0)) for s in range(10)]
+    obs = observations(*_tables(rows))
+    assert len(obs) == 1 and obs[0].scans.tolist() == [0, 1, 2, 3, 4, 6, 7, 8, 9]
+
+
+def test_build_model_boundaries_of_min_support_and_min_scans() -> None:
+    data, obs = _scan_data(12)
+    assert {s.size for s in obs.support} == {31}
+    # a support of exactly min_support beams is kept; with one beam more every scan is dropped
+    m, why = build_model(obs, data, StructuralParams(min_scans=4, min_support=31))
+    assert m is not None, why
+    assert m.scans.size == 12
+    m, why = build_model(obs, data, StructuralParams(min_scans=4, min_support=32))
+    assert m is None and why.startswith("0 usable scans")
+    # exactly min_scans usable scans make a model
+    m, why = build_model(obs, data, StructuralParams(min_scans=12, max_scans=12))
+    assert m is not None, why
+    assert m.scans.size == 12
+
+
+def test_build_model_keeps_max_scans_spread_over_the_bearings_and_counts_the_rest() -> None:
+    # 12 poses evenly round the object, scan 4 from 0.9 m (the others 1.2 m): the most beams on the
+    # object. At most 4 kept: one every quarter turn, starting from scan 4; the 8 others thinned
+    from simulator.catalogue import load_catalogue
+    from simulator.laser import Laser, LaserParams
+
+    data, obs = _scan_data(12)
+    lp = LaserParams()
+    phi = 2 * math.pi * 4 / 12
+    pose = (0.9 * math.cos(phi), 0.9 * math.sin(phi), phi + math.pi)
+    r, lab, _ = Laser(lp).scan(pose, load_catalogue()["yoga-ball"].shapes((0.0, 0.0, 0.0), 1), np.random.default_rng(0))
+    data.ranges[4] = np.asarray(r, dtype=np.float64)
+    data.pose[4] = pose
+    obs.support[4] = np.flatnonzero(np.asarray(lab) == 1).astype(np.int32)
+    assert int(np.argmax([s.size for s in obs.support])) == 4 and obs.support[4].size > obs.support[0].size
+    m, why = build_model(obs, data, StructuralParams(min_scans=4, max_scans=4))
+    assert m is not None, why
+    assert m.scans.tolist() == [1, 4, 7, 10]
+    assert m.n_thinned == 8 and m.n_tracked == 12
+
+
+def test_an_observation_exactly_at_porous_share_is_porous() -> None:
+    # as test_porous_observations_need_the_bound_margin: 15 of 16 scans have a gap in their support
+    data, obs = _wheelchair_ring(16, 1.8, 1)
+    ranges, sup, pose = list(data.ranges), list(obs.support), data.pose.copy()
+    inc, n = float(data.angle_increment[0]), ranges[0].size
+    for k in range(0, 16, 2):
+        sh = n - 1 - 3 - int(sup[k].max())
+        ranges[k], sup[k] = np.roll(ranges[k], sh), sup[k] + sh
+        pose[k, 2] -= sh * inc
+    data = ScanData(data.index, ranges, data.angle_min, data.angle_increment, pose, None, None)
+    obs = Observation(obs.tracker_ids, obs.scans, sup, obs.centre, obs.times_ns)
+    gappy = sum(bool(np.any(np.diff(s) > 1)) for s in sup)
+    m, why = build_model(obs, data, StructuralParams(min_scans=4, porous_share=gappy / 16))
+    assert m is not None, why
+    assert (m.n_no_bound, m.scans.size) == (8, 8)
+
+
+def replace_params(p: StructuralParams, **kw: object) -> StructuralParams:
+    from dataclasses import replace
+
+    return replace(p, **kw)
+
+
+def _interior_case(**kw) -> tuple[Observation, ScanData, StructuralParams]:
+    """The wheelchair ring of test_interior_errors_left_after_alignment_start_a_rejection_round, with
+    e_I between lines of sight 10° apart and a 2 mm interior tolerance (rejection happens)."""
+    from dataclasses import replace
+
+    data, obs = _wheelchair_ring(24, 1.8, 1)
+    ap = replace(StructuralParams().align, interior_min_angle=math.radians(10.0))
+    return obs, data, StructuralParams(**{"min_scans": 4, "reject_interior_tolerance": 0.002, "align": ap, **kw})
+
+
+def test_rejection_counts_every_dropped_scan_and_stops_at_min_scans() -> None:
+    obs, data, p = _interior_case()
+    m, why = build_model(obs, data, replace_params(p, reject_rounds=0))
+    assert m is not None, why
+    usable = m.scans.size                    # nothing thinned (max_scans 32)
+    m, why = build_model(obs, data, p)
+    assert m is not None, why
+    assert m.n_inconsistent >= 1 and m.n_inconsistent == usable - m.scans.size
+    # min_scans = the usable scans: no scan may go, however inconsistent
+    m, why = build_model(obs, data, replace_params(p, min_scans=usable))
+    assert m is not None, why
+    assert m.n_inconsistent == 0 and m.scans.size == usable
+
+
+def test_reject_share_one_drops_the_worst_scan_as_share_zero_does() -> None:
+    # share 1: only the worst scan each round; share 0: all of them, too many at once, so the worst alone
+    obs, data, p = _interior_case()
+    one, why = build_model(obs, data, replace_params(p, reject_share=1.0))
+    assert one is not None, why
+    zero, why = build_model(obs, data, replace_params(p, reject_share=0.0))
+    assert zero is not None, why
+    assert one.n_inconsistent >= 1
+    assert zero.scans.tolist() == one.scans.tolist() and zero.n_inconsistent == one.n_inconsistent
+
+
+def test_replacing_rejected_scans_without_thinning_keeps_them_out() -> None:
+    # with every usable scan kept (no thinning) there is nothing to replace them by: the same model
+    obs, data, p = _interior_case()
+    plain, why = build_model(obs, data, p)
+    assert plain is not None, why
+    repl, why = build_model(obs, data, replace_params(p, reject_replace=True))
+    assert repl is not None, why
+    assert plain.n_inconsistent >= 1
+    assert repl.scans.tolist() == plain.scans.tolist() and repl.n_inconsistent == plain.n_inconsistent
+
+
+def test_the_hulls_are_of_the_aligned_and_of_the_raw_poses() -> None:
+    from stages.recognize import hull
+
+    data, obs = _scan_data(12)
+    m, why = build_model(obs, data, StructuralParams(min_scans=4))
+    assert m is not None, why
+    assert m.hull_area == hull(m.model(aligned=True)).area
+    assert m.hull_area_raw == hull(m.model(aligned=False)).area
+    assert m.hull_area != m.hull_area_raw
+
+
+def test_entity_purity_counts_the_kept_scans_only() -> None:
+    from dataclasses import replace as dc_replace
+
+    data, obs = _scan_data(12)
+    labels = []
+    for k, (r, s) in enumerate(zip(data.ranges, obs.support)):
+        lab = np.full(r.size, -1, dtype=np.int64)
+        lab[s] = 1
+        lab[s[:k % 3]] = 0         # k % 3 beams of scan k labelled with another entity
+        labels.append(lab)
+    m, why = build_model(obs, dc_replace(data, labels=labels), StructuralParams(min_scans=4, max_scans=4))
+    assert m is not None, why
+    n_beams = sum(s.size for s in m.support)
+    other = sum(int(k) % 3 for k in m.scans)
+    assert m.scans.size == 4 and m.entity_id == 1 and other != 4     # not the share over all 12 scans
+    assert m.entity_purity == pytest.approx((n_beams - other) / n_beams)

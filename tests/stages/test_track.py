@@ -489,3 +489,190 @@ def test_track_shell_applies_permanence_unless_off(tmp_path: Path):
     assert np.all(np.diff(read_tracks(tmp_path)["scan_index"].to_numpy()) >= 0)
     res = track(tmp_path, params(permanence=False), force=True)
     assert res.n_trackers == 2 and "reappearances" not in read_metadata(tmp_path / "tracks.parquet")["counts"]
+
+
+# ---------------------------------------------------------------------------------------------
+# mutation-audit additions: exact boundaries and rules the tests above leave unchecked
+
+
+def test_a_snapshot_of_exactly_min_points_starts_a_tracker():
+    frames = [[(1.0, 1.0, 0.1, 3)] for _ in range(4)]
+    res = track_snapshots(build(frames), params(min_points=3))
+    assert res.n_trackers == 1 and list(chains(res).values()) == [[0, 1, 2, 3]]
+    assert track_snapshots(build(frames), params(min_points=4)).n_trackers == 0
+
+
+def test_tracks_are_listed_in_scan_order_then_tracker():
+    res = track_snapshots(build(_pass_by(range(12, 18))), params())
+    key = list(zip(res.scan_index.tolist(), res.tracker_id.tolist()))
+    assert key == sorted(key) and key[:4] == [(0, 1), (0, 2), (1, 1), (1, 2)]
+
+
+def test_a_gap_ending_at_an_empty_scan_still_counts_every_missed_frame():
+    # the walker misses scans 5, 6, 7 (its third miss ends it); scans 5 and 6 hold a distant object,
+    # scan 7 holds nothing: at scan 8 the walker has ended and a new tracker starts
+    frames = [[(0.05 * s, 0.0, 0.15, 6)] + [(5.0, 5.0, 0.3, 9)] if s not in (5, 6, 7)
+              else ([(5.0, 5.0, 0.3, 9)] if s < 7 else []) for s in range(12)]
+    c = chains(track_snapshots(build(frames), params()))
+    assert sorted(c.values()) == [[0, 1, 2, 3, 4], [0, 1, 2, 3, 4, 5, 6, 8, 9, 10, 11], [8, 9, 10, 11]]
+
+
+def test_a_gap_s_predecessors_are_only_the_previous_scan_s_untracked_snapshots():
+    # a still object missed at scans 5 and 6; scan 5 holds two 2-reading snapshots 5 mm either side of
+    # it (no clear successor, too small to track), scan 6 nothing. At scan 7 those are two scans old:
+    # they are not predecessors, so they cannot block the object's clear successor
+    frames = [[(1.0, 1.0, 0.2, 12)] for _ in range(10)]
+    frames[5] = [(0.995, 1.0, 0.2, 2), (1.005, 1.0, 0.2, 2)]
+    frames[6] = []
+    c = chains(track_snapshots(build(frames), params()))
+    assert list(c.values()) == [[0, 1, 2, 3, 4, 7, 8, 9]]
+
+
+def test_a_merge_at_the_end_of_the_log_is_reported_exactly_at_the_third_missed_frame():
+    # merged in scans 12 and 13 (the last snapshots); both walkers were last seen at scan 11. A log of
+    # 14 scans ends at 13: two missed frames, the merges still pending. A log of 15 ends at 14, the
+    # walkers' third missed frame: they have ended, so both merges are reported
+    frames = _pass_by(range(12, 18), n=14)
+    t = 83_333_333
+    assert track_snapshots(build(frames), params(), n_scans=14).relations == []
+    res = track_snapshots(build(frames), params(), n_scans=15)
+    assert sorted(res.relations) == [("merge", 1, 3, 12 * t), ("merge", 2, 3, 12 * t)]
+
+
+def test_a_merge_flicker_leaves_no_relation_when_the_trackers_end_later():
+    # as the flicker above, but both trackers end before the log does: their dropped pending merges
+    # must not come back when they finish
+    frames = [[(0.0, 0.0, 0.15, 6), (0.6, 0.0, 0.15, 6)] for _ in range(10)]
+    frames[5] = [(0.3, 0.0, 0.45, 12)]
+    res = track_snapshots(build(frames), params(), n_scans=20)
+    assert chains(res)[1] == [0, 1, 2, 3, 4, 6, 7, 8, 9] and res.relations == []
+
+
+def test_one_claimant_is_no_merge():
+    # A (x = 0) and B (x = 0.5) are followed by S (x = 0.25, 0.25 m from both) and S2 (x = 0.6). B goes
+    # on with S2; A's clear nearest is S, but B's predecessor explains S as well, so a new tracker N
+    # takes S. At scan 5 A is S's only claimant: no merge yet; at scan 6 N, continued onto S, claims it
+    # too: merge A → N at scan 6
+    frames = [[(0.0, 0.0, 0.2, 6), (0.5, 0.0, 0.2, 6)] for _ in range(5)] \
+        + [[(0.25, 0.0, 0.2, 6), (0.6, 0.0, 0.2, 6)] for _ in range(5)]
+    res = track_snapshots(build(frames), params(), n_scans=15)
+    c = chains(res)
+    assert c == {1: [0, 1, 2, 3, 4], 2: list(range(10)), 3: [5, 6, 7, 8, 9]}
+    assert res.relations == [("merge", 1, 3, 6 * 83_333_333)]
+
+
+def test_a_claimant_whose_nearest_is_not_clear_does_not_merge():
+    # A (x = 0) and B (x = 0.6) vanish; S (x = 0.3, r 0.45) and S' (x = -0.3, r 0.45) appear and start
+    # trackers. S is 0.6 from both, S' 0.6 from A: A has no clear nearest, so at scan 5 S has one claimant
+    # (B) and no merge is made; at scan 6 S's tracker, continued, claims it with B: merge B → it. A
+    # never merges
+    frames = [[(0.0, 0.0, 0.15, 6), (0.6, 0.0, 0.15, 6)] for _ in range(5)] \
+        + [[(0.3, 0.0, 0.45, 12), (-0.3, 0.0, 0.45, 12)] for _ in range(5)]
+    res = track_snapshots(build(frames), params(), n_scans=15)
+    assert res.n_trackers == 4 and res.relations == [("merge", 2, 3, 6 * 83_333_333)]
+
+
+def test_a_new_object_far_from_every_tracker_is_no_split_off():
+    # a walker goes on; 3 m away a new object appears: its nearest predecessor is the walker's, but
+    # beyond δ_T, so it descends from nobody
+    frames = [[(0.05 * s, 0.0, 0.15, 6)] + ([(3.0, 3.0, 0.2, 9)] if s >= 5 else []) for s in range(10)]
+    res = track_snapshots(build(frames), params())
+    assert res.n_trackers == 2 and res.relations == []
+
+
+def test_a_snapshot_without_a_clear_nearest_predecessor_is_nobody_s_offspring():
+    # M (x = 0) and X (x = 1) vanish; S1 (x = -0.5) descends clearly from M, S2 (x = 0.5) lies 0.5 from
+    # both. M did not go on and has one clear offspring: no split (S2, unclear, does not count)
+    frames = [[(0.0, 0.0, 0.2, 6), (1.0, 0.0, 0.2, 6)] for _ in range(5)] \
+        + [[(-0.5, 0.0, 0.2, 6), (0.5, 0.0, 0.2, 6)] for _ in range(5)]
+    res = track_snapshots(build(frames), params())
+    assert res.n_trackers == 4 and res.relations == []
+
+
+def test_a_split_off_part_keeps_its_descent_for_exactly_missing_frames_plus_one_scans():
+    # walker a's tracker goes on after the merge (scans 10-13); walker b comes back with two readings
+    # from scan 14 and becomes trackable at 17 (3 scans after the split: a split) or 18 (4: none)
+    def frames(first_big: int):
+        out = []
+        for s in range(24):
+            a, b = (0.1 * s, 0.0), (2.4 - 0.1 * s, 0.3)
+            if s < 10:
+                out.append([(a[0], a[1], 0.15, 6), (b[0], b[1], 0.15, 6)])
+            elif s < 14:
+                out.append([((a[0] + b[0]) / 2, 0.15, 0.35, 12)])
+            else:
+                small = s < first_big
+                out.append([(a[0], a[1], 0.15, 6), (b[0], b[1], 0.03 if small else 0.15, 2 if small else 4)])
+        return out
+    t = 83_333_333
+    res = track_snapshots(build(frames(17)), params())
+    splits = [r for r in res.relations if r[0] == "split"]
+    assert len(splits) == 1 and splits[0][1] == 3 and splits[0][3] == 17 * t
+    res = track_snapshots(build(frames(18)), params())
+    assert not [r for r in res.relations if r[0] == "split"]
+
+
+def test_a_tracker_does_not_merge_into_its_own_split_off():
+    # M (x = 0, r 0.3) splits at scan 10 into A (x = -0.2) and B (x = 0.2), neither M's clear successor:
+    # split M → A, M → B. At scan 11 A moves to x = -0.1: M, left in its gap, has A's snapshot as its
+    # clear nearest while A goes on with it; M is not merged into its own offspring
+    frames = [[(0.0, 0.0, 0.3, 20)] for _ in range(10)] + [[(-0.2, 0.0, 0.15, 10), (0.2, 0.0, 0.15, 10)]] \
+        + [[(-0.1, 0.0, 0.15, 10), (0.2, 0.0, 0.15, 10)] for _ in range(5)]
+    t = 83_333_333
+    res = track_snapshots(build(frames), params())
+    assert chains(res)[1] == list(range(10))
+    assert sorted(res.relations) == [("split", 1, 2, 10 * t), ("split", 1, 3, 10 * t)]
+
+
+def test_a_tracker_ambiguous_between_two_ended_still_trackers_is_not_linked():
+    from stages.track import link_still_trackers
+
+    # A (y = 1.0, scans 0-35) and A' (y = 1.3, scans 10-40) end; B starts at scan 96 at y = 1.15, as
+    # near one as the other: no clear nearest, no link
+    frames = [([(2.0, 1.0, 0.2, 12)] if s < 36 else []) + ([(2.0, 1.3, 0.2, 12)] if 10 <= s < 41 else [])
+              + ([(2.0, 1.15, 0.2, 12)] if s >= 96 else []) for s in range(132)]
+    sn = build(frames)
+    res = track_snapshots(sn, params())
+    assert res.n_trackers == 3
+    linked = link_still_trackers(res, sn, params())
+    assert linked.n_trackers == 3 and linked.reappearances == 0
+
+
+def test_two_still_trackers_starting_together_near_one_that_ended_are_not_linked():
+    from stages.track import link_still_trackers
+
+    # A (y = 1.0) ends at scan 35; B1 (y = 0.85) and B2 (y = 1.15) start together at scan 96, each
+    # 0.15 m from A's place: neither is the clear nearest to A, no link
+    frames = [[(2.0, 1.0, 0.2, 12)] if s < 36 else ([(2.0, 0.85, 0.2, 12), (2.0, 1.15, 0.2, 12)] if s >= 96 else [])
+              for s in range(132)]
+    sn = build(frames)
+    linked = link_still_trackers(track_snapshots(sn, params()), sn, params())
+    assert linked.n_trackers == 3 and linked.reappearances == 0
+
+
+def test_a_pose_jump_at_the_reappearance_scan_prevents_the_link():
+    from stages.track import link_still_trackers
+
+    frames = [[(2.0, 1.0, 0.2, 12)] if s < 36 or s >= 96 else [] for s in range(132)]
+    sn = build(frames)
+    res = track_snapshots(sn, params(), resets=[96])
+    linked = link_still_trackers(res, sn, params(), resets=[96])
+    assert linked.n_trackers == 2 and linked.reappearances == 0
+
+
+def test_a_relation_inside_one_chain_is_dropped_and_the_others_renamed():
+    from stages.track import link_still_trackers
+
+    # a still object A (x = 2.0) and a walker W arriving from +x (at x = 2.4 at scan 59) merge at scan
+    # 60 into a snapshot at x = 2.2 (r 0.3), as near to either: a new tracker N takes it and stays still.
+    # merge A → N, W → N; N continues A (object permanence), so A → N is inside the chain and W → N
+    # becomes W → A
+    frames = [[(2.0, 1.0, 0.2, 12), (2.4 + 0.1 * (59 - s), 1.0, 0.2, 12)] if s < 60 else [(2.2, 1.0, 0.3, 20)]
+              for s in range(132)]
+    sn = build(frames)
+    res = track_snapshots(sn, params())
+    t = 83_333_333
+    assert sorted(res.relations) == [("merge", 1, 3, 60 * t), ("merge", 2, 3, 60 * t)]
+    linked = link_still_trackers(res, sn, params())
+    assert linked.reappearances == 1 and sorted(chains(linked)) == [1, 2]
+    assert linked.relations == [("merge", 2, 1, 60 * t)]

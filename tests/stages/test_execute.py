@@ -542,3 +542,146 @@ def test_pose_searches_are_counted_against_max_replans(bmap):
                  params=ExecParams(law="constant", max_replans=1))
     assert r.success_robot, r.reason
     assert r.replans == 1
+
+
+# ---------------------------------------------------------------------------------------------
+# the closed loop's monitoring, judged on short scripted runs (commands recorded as issued)
+
+
+@pytest.fixture
+def commands(monkeypatch):
+    """The (t, v, ω) of every command the executive issues (t from the start of the task: the
+    runs below reuse a background grid, so the task starts at t = 0)."""
+    issued = []
+    act = TaskWorld.act
+
+    def recording(self, v, w):
+        issued.append((self.t, v, w))
+        return act(self, v, w)
+
+    monkeypatch.setattr(TaskWorld, "act", recording)
+    return issued
+
+
+def test_face_is_judged_on_the_percepts_as_sensed_not_only_as_predicted(bmap):
+    """Facing the bin from 45° off, the predicted angle reaches the goal after some 1.6 s of turning
+    ('done': nothing more to command), but the sensed angle only once the robot has truly turned:
+    not before the 2 s latency plus 35° at 0.4 rad/s. "goal achieved" waits for both."""
+    import math
+
+    r = run_task(parse_goal("abs(angle-90)<10"), seed=3, law="constant", bmap=bmap)
+    assert r.success_robot, r.reason
+    notes = [n for _, n in r.log]
+    assert notes.index("done") < notes.index("goal achieved")
+    t_done = next(t for t, n in r.log if n == "done")
+    assert t_done < 2.0
+    assert r.time_s >= 2.0 + math.radians(35.0) / 0.4
+
+
+def test_no_sweep_wait_when_the_object_is_clear_of_the_bumper(bmap, commands):
+    """Facing a bin 0.25 m from the laser (beyond the bumper's contact range 0.24 − 0.10 = 0.14 m
+    plus contact_slack): "goal achieved" comes as soon as the finishing turn dies out, although
+    more than sweep_tolerance of turn is still queued — only an object touching the bumper would
+    be swept by it."""
+    import math
+
+    p = ExecParams(law="constant")
+    r = run_task(parse_goal("abs(angle-90)<10"), seed=3, law="constant", bmap=bmap, params=p,
+                 object_pose=(0.55, 0.0))
+    assert r.success_robot, r.reason
+    contact = 0.24 - 0.10
+    assert r.final["distance"] > contact + p.contact_slack + 0.05
+    dt = 1.0 / 12.0
+    queued = [w for t, _, w in commands if r.time_s - 2.0 - 1e-6 <= t < r.time_s - 1e-6]
+    assert len(queued) == 24
+    assert abs(sum(queued)) * dt > math.radians(p.sweep_tolerance)
+
+
+def test_goal_not_judged_on_the_way_to_a_searched_pose(bmap):
+    """The bin (3, 0) lies 0.17 m from the goal centre (3, 0.17), inside the worked-on radius 0.20
+    but believed just outside it from the start: a pose search, then the drive there. On the way,
+    a look through the drifting pose error finds the goal holding (judge_en_route=True stops
+    there, ~1 s in); by default the goal is only judged on arrival."""
+    goal = parse_goal("norm(location-(3,0.17))<0.25")
+    r = run_task(goal, seed=3, law="constant", bmap=bmap, params=ExecParams(law="constant", time_limit=25.0))
+    assert r.success_robot, r.reason
+    marks = [n for _, n in r.log if n.startswith(("pose search", "reached the searched pose", "go-to-pose timed out",
+                                                  "goal achieved"))]
+    assert len(marks) == 3 and marks[0].startswith("pose search") and marks[1:] == [
+        "reached the searched pose", "goal achieved"], marks
+    assert r.time_s > 15.0
+    eager = run_task(goal, seed=3, law="constant", bmap=bmap,
+                     params=ExecParams(law="constant", time_limit=25.0, judge_en_route=True))
+    assert eager.success_robot and eager.time_s < 5.0           # the same run, judged en route
+
+
+def _dead_face_actions():
+    """The thesis's actions with the face action (angle inc) commanding nothing: it never progresses."""
+    import dataclasses
+
+    from stages.plan import thesis_actions
+
+    acts = thesis_actions(1.0 / 12.0)
+    acts[0] = dataclasses.replace(acts[0], control=(0.0, 0.0))
+    return acts
+
+
+def test_an_action_without_progress_is_blocked_after_the_window_plus_latency(bmap):
+    """An action whose term does not improve is blocked progress_window + latency (6 + 2 s) after
+    it started (the first scan past 8 s), not before (its effect is 2 s late) and not never."""
+    p = ExecParams(law="constant", time_limit=10.0)
+    r = run_task(parse_goal("abs(angle-90)<10"), seed=3, law="constant", bmap=bmap, params=p,
+                 actions=_dead_face_actions())
+    assert not r.success_robot and "time limit" in r.reason
+    blocked = [t for t, n in r.log if n.startswith("no progress on angle inc")]
+    dt = 1.0 / 12.0
+    assert len(blocked) == 1
+    assert p.progress_window + 2.0 < blocked[0] <= p.progress_window + 2.0 + dt + 1e-9
+
+
+def test_an_improving_action_is_never_blocked(bmap):
+    """Approaching the bin from 2.7 m takes far longer than the progress window, but every scan
+    brings it nearer: the approach is never blocked."""
+    r = run_task(parse_goal("distance<0.6"), seed=3, law="constant", bmap=bmap)
+    assert r.success_robot, r.reason
+    t_app = next(t for t, n in r.log if n.startswith("distance dec"))
+    assert r.time_s - t_app > ExecParams().progress_window + 2.0
+    assert not [n for _, n in r.log if n.startswith("no progress")]
+
+
+def test_no_path_gives_up_after_four_searches(bmap):
+    """The bin against the bottom wall, to be pushed up to (3, 0): the push's pre-pose lies in the
+    wall, so A* has no path; the fourth search in a row without one ends the run (not max_replans)."""
+    from stages.plan import PlanParams
+
+    r = run_task(parse_goal("norm(location-(3,0))<0.15"), seed=3, law="constant", bmap=bmap,
+                 object_pose=(3.0, -2.6), params=ExecParams(law="constant", time_limit=20.0, max_replans=5),
+                 plan_params=PlanParams(dir_requirement="line", search_restarts=1, search_max_evals=200))
+    assert not r.success_robot
+    assert r.reason.startswith("no reachable pose satisfies the context of")
+    assert r.searches == 4 and r.replans == 4
+    assert sum(1 for _, n in r.log if n.endswith(": no path")) == 4
+
+
+def test_lost_object_is_searched_for_by_turning_towards_its_last_location(bmap, commands):
+    """The bin (to the robot's right) removed at 1 s: the executive turns right, towards where it
+    was last seen, at 0.4 rad/s, until its predicted heading passes it."""
+    p = ExecParams(law="constant", lost_timeout=3.0)
+    r = run_task(parse_goal("distance<1"), seed=3, law="constant", bmap=bmap, params=p, hide_object_after=1.0)
+    assert not r.success_robot and "lost" in r.reason
+    lost = [(v, w) for t, v, w in commands if 1.0 - 1e-6 <= t < 1.9]
+    assert len(lost) == 11 and all(c == (0.0, -0.4) for c in lost), lost
+
+
+def test_unverified_location_turns_the_object_into_view(bmap, commands):
+    """The bin at the right edge of the view (cut by it, so not localised with localise_open_edge off)
+    already in the goal: before judging it the robot turns it into view — right, at 0.4 rad/s (its
+    angle is far below 90) — and the goal is achieved once a scan of it is localised."""
+    p = ExecParams(law="constant", localise_open_edge=False)
+    r = run_task(parse_goal("norm(location-(1.2,-1.2))<0.5"), seed=3, law="constant", bmap=bmap, params=p,
+                 object_pose=(1.2, -1.2))
+    assert r.success_robot, r.reason
+    assert [n for _, n in r.log][-1] == "goal achieved" and len(r.log) == 3     # no plan was needed
+    assert commands[0] == (0.0, 0.0, -0.4)
+    turn = [w for t, _, w in commands if t < r.time_s - 1e-6]
+    assert turn and all(w < 0 for w in turn)

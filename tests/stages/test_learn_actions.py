@@ -763,3 +763,233 @@ def test_percept_sequence_checks_and_columns():
         PerceptSequence.from_columns({"v": [0.0], "omega": [0.0]})
     with pytest.raises(ParameterError, match="unknown filter or motor component 'size'"):
         seq.values("size")
+
+
+# --------------------------------------------------------------------- mutation-audit additions (s22)
+
+def test_a_step_without_a_finite_command_is_no_example():
+    # u_1 = (⊥, 0): t = 1 is no example (a command with any component ⊥), and (⊥, 0) is no observed command
+    base = _hand_sequence()
+    motor = base.motor.copy()
+    motor[1, 0] = np.nan
+    seq = PerceptSequence(scalars=base.scalars, vectors={}, motor=motor, segment=base.segment)
+    # examples t = 0, 2, 3, 5, 6 with δ = −0.2, 0, −0.2, 0, −0.2
+    assert rule_counts(seq, "x", "dec", 0.1) == Counts(n_examples=5, n_positive=3, n_context=5,
+                                                       n_true_positive=3, n_repeat=5)
+    assert seq.commands().tolist() == [[0.0, 0.0], [0.2, 0.0]]
+
+
+def test_robot_vector_filters_stay_defined_when_the_object_is_not_perceived():
+    seq = PerceptSequence(scalars={}, vectors={"location": np.ones((3, 2)), "robot_location": np.ones((3, 2))},
+                          motor=np.zeros((3, 2)), segment=np.zeros(3, dtype=np.int64),
+                          valid=np.array([True, False, True]))
+    assert np.isnan(seq.vectors["location"][1]).all()
+    assert seq.vectors["robot_location"][1].tolist() == [1.0, 1.0]
+
+
+def test_parzen_bandwidth_quartiles_scale_and_gap_floor_by_hand():
+    from stages.learn_actions import parzen_bandwidth
+
+    # two samples 0, 1: σ = 1/√2, IQR = 0.75 − 0.25 = 0.5 < 1.34 σ, so h = 0.9 · 0.5/1.34 · 2^-1/5
+    no_floor = ActionLearningParams(parzen_min_bandwidth_gaps=0.0)
+    want = 0.9 * (0.5 / 1.34) * 2 ** -0.2
+    assert np.isclose(parzen_bandwidth(np.array([0.0, 1.0]), no_floor), want)
+    twice = ActionLearningParams(parzen_min_bandwidth_gaps=0.0, parzen_bandwidth_scale=2.0)
+    assert np.isclose(parzen_bandwidth(np.array([0.0, 1.0]), twice), 2 * want)
+    # gaps 1, 2, 3 between 0, 1, 3, 6: a narrow rule's width is floored at the median gap (2), not the least (1)
+    narrow = ActionLearningParams(parzen_bandwidth_scale=0.05)
+    assert parzen_bandwidth(np.array([0.0, 1.0, 3.0, 6.0]), narrow) == 2.0
+    assert parzen_bandwidth(np.array([0.0, 1.0, 3.0, 6.0]),
+                            ActionLearningParams(parzen_bandwidth_scale=0.05, parzen_min_bandwidth_gaps=1.5)) == 3.0
+
+
+def test_parzen_threshold_a_far_bump_of_exactly_the_minimum_mass_ends_the_valley():
+    """No change (±0.01) and an effect at 1 (±0.01) far beyond the kernel's reach (h ≈ 0.0017): the density
+    is exactly 0 between them. 20 of 1000 samples (2 %, parzen_min_mode_mass) make a mode: ε is the middle
+    of the flat floor, ≈ 0.5; 19 do not, and ε falls back to one σ."""
+    def sample(k):
+        return np.r_[0.01 * np.linspace(-1, 1, 1000 - k), 1.0 + 0.01 * np.linspace(-1, 1, k)]
+
+    got = parzen_threshold(sample(20))
+    assert got.rule == "minimum" and abs(got.epsilon - 0.5) < 0.01
+    few = parzen_threshold(sample(19))
+    assert few.rule == "sigma" and np.isclose(few.epsilon, sample(19).mean() + sample(19).std(ddof=1))
+    # depth 1: the valley's floor must be at most 0 × the peak, which the exactly-zero floor is
+    deep = parzen_threshold(sample(20), ActionLearningParams(parzen_min_depth=1.0))
+    assert deep.rule == "minimum" and abs(deep.epsilon - 0.5) < 0.01
+
+
+def test_magnitude_effect_is_strict():
+    from stages.learn_actions import q_mag
+
+    assert q_mag(np.array([[3.0, 4.0], [6.0, 8.0]]), 5.0).tolist() == [False, True]
+
+
+def test_ratios_with_a_zero_denominator_are_zero():
+    empty = Counts(n_examples=10, n_positive=0, n_context=0, n_true_positive=0, n_repeat=0)
+    assert (empty.precision, empty.recall, empty.repeatability) == (0.0, 0.0, 0.0)
+    assert utility_values("accuracy", 0, 0, 0, 0, 0) == 0.0
+    # no negatives: TN/(TN + FP) is 0, so the weighted accuracy is ½ · recall
+    assert utility_values("weighted_accuracy", 2, 0, 2, 0, 0) == 0.25
+
+
+def test_the_other_utilities_on_asymmetric_hand_counts():
+    # TP 6, FP 4, FN 2: precision 0.6, recall 0.75
+    assert np.isclose(utility_values("u_no_repeatability", 6, 4, 2, 88, 3), math.sqrt(0.6 * 0.75))
+    assert np.isclose(utility_values("f_measure", 6, 4, 2, 88, 3), 2 * 0.6 * 0.75 / (0.6 + 0.75))
+
+
+def test_constraints_from_a_mapping():
+    assert Constraint.from_any({"variable": "a", "op": "<=", "value": 2}) == Constraint("a", "<=", 2.0)
+
+
+def test_a_threshold_exactly_at_the_floor_competes():
+    from stages.learn_actions import _best_threshold
+
+    a = np.array([1.0, 2.0, 3.0, 4.0])
+    y = np.array([True, True, False, False])
+    ones = np.ones(4, dtype=bool)
+    assert _best_threshold(a, a, y, ones, ones, 2, 4, "accuracy", 2, floor=1.0) == (2.0, pytest.approx(1.0))
+
+
+def _significance_case():
+    """24 classified examples, a = 1..24: the 20 with a ≤ 20 are positive, those with 15 ≤ a ≤ 20 are
+    not repeatable (z_{t+1} ∉ C), so 14 examples satisfy the rule (good)."""
+    a = np.arange(1.0, 25.0)
+    y = a <= 20
+    nxt = (a <= 14) | (a > 20)
+    return a, y, nxt, np.ones(24, dtype=bool)
+
+
+def test_the_significance_test_counts_the_rule_satisfied_not_the_effect_alone():
+    from stages.learn_actions import _best_threshold, removal_p_value
+
+    a, y, nxt, c = _significance_case()
+    # a ≤ 20 (accuracy 1) removes the 4 negatives, no good one: p = C(10,4)/C(24,4) ≈ 0.02 > 0.01; a ≤ 19
+    # removes 5, none good: p ≈ 0.006. (Counting the effect alone, 20 good, a ≤ 20 would give p ≈ 1e-4.)
+    assert np.isclose(removal_p_value(24, 14, 4, 0), 210 / 10626)
+    assert _best_threshold(a, a, y, c, nxt, 20, 24, "accuracy", 1, 0.01) == (19.0, pytest.approx(23 / 24))
+
+
+def test_the_significance_test_counts_examples_removed_for_an_unperceived_value():
+    from stages.learn_actions import _best_threshold
+
+    a, y, nxt, c = _significance_case()
+    a[20:] = np.nan
+    # the 4 negatives have a = ⊥: a ≤ 20 removes them (⊥ satisfies no constraint), p ≈ 0.02 ≤ 0.05
+    assert _best_threshold(a, a, y, c, nxt, 20, 24, "accuracy", 1, 0.05) == (20.0, pytest.approx(1.0))
+
+
+def test_the_bonferroni_share_is_over_both_operators_of_each_variable():
+    # significance 0.6 over 4 variables × 2 operators: 0.075 each, below robot_theta's p = 0.1
+    a = learn_action(_few_examples(), "distance", "dec", ActionLearningParams(significance=0.6))
+    assert [str(c) for c in a.context + a.motor] == ["v ≥ 0.2"]
+
+
+def test_choose_alpha_ignores_undefined_and_non_positive_cosines():
+    # a zero cosine is no candidate α
+    assert math.isnan(choose_alpha(np.array([0.0, -0.5]), 3)[0])
+    # an undefined cosine (NaN) is no true positive: recall(0.8) = 1 / 2
+    alpha, recall = choose_alpha(np.array([0.9, np.nan, 0.8]), 2)
+    assert (alpha, recall) == (0.8, 0.5)
+
+
+def test_a_vector_filter_is_not_its_own_direction():
+    """Pushes move the object radially (δ along location itself); robot_heading is 60° off the push."""
+    rng = np.random.default_rng(0)
+    n = 200
+    v = rng.choice([-0.2, 0.0, 0.2], n)
+    loc = np.zeros((n, 2))
+    loc[0] = [1.0, 0.0]
+    for t in range(n - 1):
+        loc[t + 1] = loc[t] + (0.2 * loc[t] / np.linalg.norm(loc[t]) if v[t] > 0 else rng.normal(0, 0.003, 2))
+    r = loc / np.linalg.norm(loc, axis=1)[:, None]
+    c, s = 0.5, math.sqrt(3) / 2
+    head = np.c_[c * r[:, 0] - s * r[:, 1], s * r[:, 0] + c * r[:, 1]]
+    seq = PerceptSequence(scalars={}, vectors={"location": loc, "robot_heading": head},
+                          motor=np.c_[v, np.zeros(n)], segment=np.zeros(n, dtype=np.int64))
+    a = learn_action(seq, "location", "dir")
+    assert a.behaviour == "dir[robot_heading]" and np.isclose(a.alpha, 0.5)
+
+
+def test_no_action_with_fewer_labelled_positives_than_min_support():
+    # ten pushes: q_mag labels ten examples, fewer than 11
+    assert learn_action(_few_along_heading(2), "location", "dir", ActionLearningParams(min_support=11)) is None
+    # x dec with ε = 0.1: four positives (t = 0, 1, 3, 6)
+    seq = _hand_sequence()
+    assert learn_action(seq, "x", "dec", ActionLearningParams(min_support=4), epsilon=0.1) is not None
+    assert learn_action(seq, "x", "dec", ActionLearningParams(min_support=5), epsilon=0.1) is None
+    # an object never perceived has no examples
+    assert learn_action(_hand_sequence(np.zeros(8, dtype=bool)), "x", "dec") is None
+
+
+def test_a_learned_action_reports_the_counts_and_utility_of_its_rule():
+    # x7 = ⊥: t = 6 is an example whose effect failed and whose z_{t+1} is in no context, even the empty one
+    valid = np.ones(8, dtype=bool)
+    valid[7] = False
+    seq = _hand_sequence(valid)
+    p = ActionLearningParams(min_support=1, max_constraints=0, utility="accuracy")
+    a = learn_action(seq, "x", "dec", p, epsilon=0.1)
+    assert a.counts == rule_counts(seq, "x", "dec", 0.1) == Counts(n_examples=6, n_positive=3, n_context=6,
+                                                                  n_true_positive=3, n_repeat=5)
+    assert a.utility == a.counts.utility("accuracy") == 0.5
+
+
+def test_learn_actions_discards_by_the_given_minimum_utility():
+    seq = planted(1)
+    assert learn_actions(seq, targets=["distance"]) != []
+    assert learn_actions(seq, ActionLearningParams(min_utility=1.0), targets=["distance"]) == []
+
+
+def test_exclude_if_ineffective_drops_a_zero_command_never_seen_in_the_context():
+    rates = np.array([np.nan if (v, w) == (0.0, 0.0) else 0.5 if (v, w) == (0.2, 0.0) else 0.1 for v, w in BABBLING])
+    assert control_command([], BABBLING, zero_command="exclude_if_ineffective", effect_rates=rates) == (0.2, 0.0)
+
+
+def test_equal_norms_rank_an_unknown_effect_rate_below_a_zero_one():
+    # without u = 0, (−0.2, 0) and (0.2, 0) are the least-norm commands; the effect was never seen under the
+    # first (NaN) and seen at rate 0 under the second: the seen one is preferred
+    rates = np.array([np.nan if (v, w) == (-0.2, 0.0) else 0.0 for v, w in BABBLING])
+    assert control_command([], BABBLING, zero_command="exclude", effect_rates=rates) == (0.2, 0.0)
+
+
+def test_control_law_without_a_minimum_effect_is_not_scaled():
+    law = ControlLaw(m=(0.2, 0.0), filter="distance", behaviour="dec", epsilon=0.0)
+    assert law.command(1.0, goal=0.5) == (0.2, 0.0)
+
+
+def test_an_actions_control_law_predicts_with_its_mean_effect():
+    import dataclasses
+
+    law = dataclasses.replace(_action("distance", "dec"), mean_effect=(-0.2,)).control_law
+    assert law.mean_effect == (-0.2,) and np.allclose(law.predicted_change(2), [-0.4])
+
+
+def test_action_from_dict_defaults_and_bad_values():
+    d = _action("distance", "dec").to_dict()
+    del d["utility_name"]
+    assert Action.from_dict(d).utility_name == "u"
+    with pytest.raises(InputError, match="not an action"):
+        Action.from_dict({**_action("distance", "dec").to_dict(), "epsilon": "wide"})
+
+
+def test_adequacy_sees_irrelevant_motor_constraints():
+    got = check_adequacy(_action("distance", "dec", motor=[("omega", "<=", 0.0)]),
+                         AdequacySpec(irrelevant=frozenset({"omega"})))
+    assert str(got) == "No: includes constraint on an irrelevant variable (omega)"
+
+
+def test_a_vector_percept_with_any_component_undefined_is_undefined():
+    seq = PerceptSequence(scalars={}, vectors={"location": [[0.0, 0.0], [1.0, np.nan], [2.0, 0.0]]},
+                          motor=np.zeros((3, 2)), segment=np.zeros(3, dtype=np.int64))
+    t, d = deltas(seq, "location")
+    assert t.tolist() == [] and d.shape == (0, 2)
+    # with lost_as_negative, t = 0 (f_0 defined, f_1 not) is an example, t = 1 (f_1 undefined) is not
+    assert rule_counts(seq, "location", "mag", 0.5).n_examples == 1
+
+
+def test_defaults_are_the_documented_ones():
+    p = ActionLearningParams()
+    assert (p.utility, p.min_gain, p.significance, p.min_utility, p.min_support) == ("u", 0.01, 0.05, 0.5, 5)
+    assert (p.parzen_min_mode_mass, p.parzen_min_depth, p.parzen_grid_step) == (0.02, 0.3, 0.125)
+    assert (p.max_constraints, p.motor_lag, p.zero_command, p.lost_as_negative) == (8, 0, "allow", True)

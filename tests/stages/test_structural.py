@@ -340,10 +340,10 @@ def test_snapshots_without_a_finite_centre_are_left_out() -> None:
     assert np.allclose(obs[0].centre, [1.0, 1.0])
 
 
-def test_porous_observations_need_the_bound_margin() -> None:
-    # the wheelchair (a gap inside the support in most scans) from 16 poses; every other scan turned so
-    # that the object's last beam lies 3 beams from the end of the fan (the same geometry: ranges
-    # rolled, heading turned back by as many beams). Porous: those 8 lack the 7-beam margin
+def _wheelchair_ring_half_at_the_edge():
+    """The wheelchair (a gap inside the support in most scans) from 16 poses; every other scan turned so
+    that the object's last beam lies 3 beams from the end of the fan (the same geometry: ranges rolled,
+    heading turned back by as many beams): those 8 lack the 7-beam bound margin."""
     data, obs = _wheelchair_ring(16, 1.8, 1)
     ranges, sup, pose = list(data.ranges), list(obs.support), data.pose.copy()
     inc, n = float(data.angle_increment[0]), ranges[0].size
@@ -352,7 +352,11 @@ def test_porous_observations_need_the_bound_margin() -> None:
         ranges[k], sup[k] = np.roll(ranges[k], sh), sup[k] + sh
         pose[k, 2] -= sh * inc
     data = ScanData(data.index, ranges, data.angle_min, data.angle_increment, pose, None, None)
-    obs = Observation(obs.tracker_ids, obs.scans, sup, obs.centre, obs.times_ns)
+    return data, Observation(obs.tracker_ids, obs.scans, sup, obs.centre, obs.times_ns)
+
+
+def test_porous_observations_need_the_bound_margin() -> None:
+    data, obs = _wheelchair_ring_half_at_the_edge()
     porous, _ = build_model(obs, data, StructuralParams(min_scans=4))
     solid, _ = build_model(obs, data, StructuralParams(min_scans=4, porous_share=1.0))  # 15 of 16 gappy
     assert porous is not None and solid is not None
@@ -506,16 +510,8 @@ def test_build_model_keeps_max_scans_spread_over_the_bearings_and_counts_the_res
 
 
 def test_an_observation_exactly_at_porous_share_is_porous() -> None:
-    # as test_porous_observations_need_the_bound_margin: 15 of 16 scans have a gap in their support
-    data, obs = _wheelchair_ring(16, 1.8, 1)
-    ranges, sup, pose = list(data.ranges), list(obs.support), data.pose.copy()
-    inc, n = float(data.angle_increment[0]), ranges[0].size
-    for k in range(0, 16, 2):
-        sh = n - 1 - 3 - int(sup[k].max())
-        ranges[k], sup[k] = np.roll(ranges[k], sh), sup[k] + sh
-        pose[k, 2] -= sh * inc
-    data = ScanData(data.index, ranges, data.angle_min, data.angle_increment, pose, None, None)
-    obs = Observation(obs.tracker_ids, obs.scans, sup, obs.centre, obs.times_ns)
+    data, obs = _wheelchair_ring_half_at_the_edge()       # 15 of 16 scans have a gap in their support
+    sup = obs.support
     gappy = sum(bool(np.any(np.diff(s) > 1)) for s in sup)
     m, why = build_model(obs, data, StructuralParams(min_scans=4, porous_share=gappy / 16))
     assert m is not None, why

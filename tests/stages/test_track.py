@@ -265,18 +265,26 @@ def test_merge_into_a_continuing_tracker_and_split_off():
     assert len(splits) == 1 and splits[0][1] == 1 and splits[0][3] == 18 * t
 
 
-def test_a_split_off_part_too_small_to_track_keeps_its_descent():
-    """After a merge, the merged tracker follows one walker; the other walker is seen by two beams
-    for two scans (no tracker), then by four: the new tracker is a split-off of the merged one."""
-    frames = []
+def _merge_then_split_frames(first_big: int) -> list[list[tuple[float, float, float, int]]]:
+    """Two walkers meet (one snapshot over scans 10-13) and part; from scan 14 walker b is seen by two
+    beams, and by four from ``first_big`` on."""
+    out = []
     for s in range(24):
         a, b = (0.1 * s, 0.0), (2.4 - 0.1 * s, 0.3)
         if s < 10:
-            frames.append([(a[0], a[1], 0.15, 6), (b[0], b[1], 0.15, 6)])
+            out.append([(a[0], a[1], 0.15, 6), (b[0], b[1], 0.15, 6)])
         elif s < 14:
-            frames.append([((a[0] + b[0]) / 2, 0.15, 0.35, 12)])
+            out.append([((a[0] + b[0]) / 2, 0.15, 0.35, 12)])
         else:
-            frames.append([(a[0], a[1], 0.15, 6), (b[0], b[1], 0.03 if s < 16 else 0.15, 2 if s < 16 else 4)])
+            small = s < first_big
+            out.append([(a[0], a[1], 0.15, 6), (b[0], b[1], 0.03 if small else 0.15, 2 if small else 4)])
+    return out
+
+
+def test_a_split_off_part_too_small_to_track_keeps_its_descent():
+    """After a merge, the merged tracker follows one walker; the other walker is seen by two beams
+    for two scans (no tracker), then by four: the new tracker is a split-off of the merged one."""
+    frames = _merge_then_split_frames(16)
     res = track_snapshots(build(frames), params())
     splits = [r for r in res.relations if r[0] == "split"]
     merges = [r for r in res.relations if r[0] == "merge"]
@@ -592,18 +600,7 @@ def test_a_snapshot_without_a_clear_nearest_predecessor_is_nobody_s_offspring():
 def test_a_split_off_part_keeps_its_descent_for_exactly_missing_frames_plus_one_scans():
     # walker a's tracker goes on after the merge (scans 10-13); walker b comes back with two readings
     # from scan 14 and becomes trackable at 17 (3 scans after the split: a split) or 18 (4: none)
-    def frames(first_big: int):
-        out = []
-        for s in range(24):
-            a, b = (0.1 * s, 0.0), (2.4 - 0.1 * s, 0.3)
-            if s < 10:
-                out.append([(a[0], a[1], 0.15, 6), (b[0], b[1], 0.15, 6)])
-            elif s < 14:
-                out.append([((a[0] + b[0]) / 2, 0.15, 0.35, 12)])
-            else:
-                small = s < first_big
-                out.append([(a[0], a[1], 0.15, 6), (b[0], b[1], 0.03 if small else 0.15, 2 if small else 4)])
-        return out
+    frames = _merge_then_split_frames
     t = 83_333_333
     res = track_snapshots(build(frames(17)), params())
     splits = [r for r in res.relations if r[0] == "split"]

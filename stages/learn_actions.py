@@ -764,6 +764,10 @@ def _greedy_search(ex: Examples, y: np.ndarray, params: ActionLearningParams,
 
     Returns ``(context, motor, trace, utility)``. A new constraint on a (variable, op) already
     constrained replaces the old one (it is tighter, else it would not change the classification).
+    The search starts from the empty rule: every example classified, repeatable where the object is
+    perceived at t + 1 (``Examples.next_ok``), so the first constraint must beat that utility. Of
+    candidates of equal utility in one round the first wins: ``variables`` in their order, ``≤``
+    before ``≥`` (ours: the thesis does not say).
     """
     n = y.size
     n_pos = int(y.sum())

@@ -993,3 +993,35 @@ def test_defaults_are_the_documented_ones():
     assert (p.utility, p.min_gain, p.significance, p.min_utility, p.min_support) == ("u", 0.01, 0.05, 0.5, 5)
     assert (p.parzen_min_mode_mass, p.parzen_min_depth, p.parzen_grid_step) == (0.02, 0.3, 0.125)
     assert (p.max_constraints, p.motor_lag, p.zero_command, p.lost_as_negative) == (8, 0, "allow", True)
+
+
+def test_of_two_equally_good_variables_the_search_takes_the_first_given():
+    base = planted(0)
+    scalars = dict(base.scalars)
+    scalars["angle_copy"] = scalars["angle"].copy()
+    seq = PerceptSequence(scalars=scalars, vectors={}, motor=base.motor, segment=base.segment)
+    first = learn_action(seq, "distance", "dec", variables=("angle", "angle_copy", "distance", "v", "omega"))
+    second = learn_action(seq, "distance", "dec", variables=("angle_copy", "angle", "distance", "v", "omega"))
+    assert {c.variable for c in first.context} == {"angle", "distance"}
+    assert {c.variable for c in second.context} == {"angle_copy", "distance"}
+    assert first.utility == second.utility
+
+
+def test_the_search_starts_from_the_utility_of_the_empty_rule_with_its_lost_examples():
+    """The object unseen at every tenth step: the empty rule classifies every example, and its
+    repeatability is the share of them whose object is still perceived at t + 1 (not 1)."""
+    from stages.learn_actions import _greedy_search, examples
+
+    base = planted(0)
+    valid = np.arange(len(base)) % 10 != 9
+    seq = PerceptSequence(scalars=base.scalars, vectors={}, motor=base.motor, segment=base.segment, valid=valid)
+    ex = examples(seq, "distance", 0, True)
+    y = np.zeros(ex.t.size, dtype=bool)
+    y[::2] = True
+    nxt = ex.next_ok()
+    assert 0.8 < nxt.mean() < 0.95
+    # U of the empty rule: precision = the share of positives, recall 1, repeatability = nxt's share
+    p = ActionLearningParams(significance=1.0, min_gain=0.0, max_constraints=0)
+    _, _, trace, u0 = _greedy_search(ex, y, p, ["angle"])
+    assert trace == []
+    assert u0 == pytest.approx((y.mean() * 1.0 * nxt.mean()) ** (1 / 3), abs=1e-12)

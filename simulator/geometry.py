@@ -157,6 +157,21 @@ def polygon_signed_area(verts: FloatArray) -> float:
     return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
 
 
+def part_contains(part: Part, p: FloatArray) -> bool:
+    """Whether the point ``p`` (2,), in the part's frame, lies inside a closed part: a circle, or a
+    polygon (crossing number); a segment has no inside."""
+    if part.kind == "circle":
+        assert part.center is not None
+        return bool(np.hypot(*(p - part.center)) < part.radius)
+    if part.kind != "poly":
+        return False
+    assert part.verts is not None
+    a, b = part.verts, np.roll(part.verts, -1, axis=0)
+    straddle = (a[:, 1] > p[1]) != (b[:, 1] > p[1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_cross = a[:, 0] + (p[1] - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+    return bool(np.count_nonzero(straddle & (p[0] < x_cross)) % 2)
+
 def parts_sample_points(parts: list[Part], step: float = 0.005) -> FloatArray:
     """Points densely sampled on every part's boundary (m, body frame): for hulls and footprints."""
     pts = []

@@ -59,7 +59,7 @@ from stages.errors import InputError, ParameterError
 from stages.params import field, from_dict, load_toml, to_dict, validate
 
 from .catalogue import ObjectModel, load_catalogue
-from .geometry import STATIC_ID, Part, Shapes, compose, moved, wrap_angle
+from .geometry import STATIC_ID, Part, Shapes, compose, moved, part_contains, wrap_angle
 from .laser import Laser, LaserParams
 from .localisation import LocalisationError, LocalisationParams
 from .pedestrians import Pedestrian, PedestrianParams
@@ -506,21 +506,6 @@ class Tick:
     events: list[dict[str, Any]]
 
 
-
-def _part_contains(part: Any, p: np.ndarray) -> bool:
-    """Whether the point ``p`` (2,) in the part's frame lies inside a closed part: a circle, or a
-    polygon (crossing number); a segment has no inside."""
-    if part.kind == "circle":
-        return bool(np.hypot(*(p - part.center)) < part.radius)
-    if part.kind != "poly":
-        return False
-    v = np.asarray(part.verts, dtype=np.float64)
-    a, b = v, np.roll(v, -1, axis=0)
-    straddle = (a[:, 1] > p[1]) != (b[:, 1] > p[1])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x_cross = a[:, 0] + (p[1] - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
-    return bool(np.count_nonzero(straddle & (p[0] < x_cross)) % 2)
-
 class Simulation:
     """Steps a scenario scan by scan. ``run(on_tick)`` calls ``on_tick(tick)`` for every scan."""
 
@@ -638,7 +623,7 @@ class Simulation:
         # the outline can lie wholly outside the robot because it encloses it (a box over the robot):
         # overlap too, at least the robot's radius deep
         centre = np.array([c * (rx - pose[0]) + sn * (ry - pose[1]), -sn * (rx - pose[0]) + c * (ry - pose[1])])
-        if any(_part_contains(part, centre) for part in o.model.parts):
+        if any(part_contains(part, centre) for part in o.model.parts):
             gap = min(gap, -float(np.hypot(q[:, 0], q[:, 1]).min()) - rp.radius)
         return gap
 

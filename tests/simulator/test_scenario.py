@@ -466,8 +466,7 @@ def test_gap_placement_never_puts_a_large_object_over_the_robot(tmp_path: Path):
 
 
 def test_a_point_inside_a_closed_part_and_never_inside_a_segment():
-    from simulator.geometry import Part
-    from simulator.scenario import _part_contains
+    from simulator.geometry import Part, part_contains as _part_contains
 
     square = Part.poly([[0, 0], [1, 0], [1, 1], [0, 1]])
     ell = Part.poly([[0, 0], [2, 0], [2, 1], [1, 1], [1, 2], [0, 2]])    # not convex

@@ -323,6 +323,15 @@ class SectionOutcome:
     skipped: str | None = None  # why the section did not run (SectionSkipped): its targets not measured
     warnings: list[str] = dc_field(default_factory=list)
 
+    @property
+    def not_run(self) -> tuple[str, str] | None:
+        """``("error", why)`` or ``("skipped", why)`` when the section gave no figures, else None."""
+        if self.error:
+            return "error", self.error
+        if self.skipped:
+            return "skipped", self.skipped
+        return None
+
 
 def _figures(sec: Path, body: str) -> list[str]:
     """PNG figures of a section folder that its report does not show already."""
@@ -338,7 +347,7 @@ def write_index(report: Path, outcomes: list[SectionOutcome], targets: list[Targ
     flat: dict[str, Any] = {"profile": profile, "seconds_total": seconds}
     for k, v in to_dict(rp).items():
         flat[f"repro.{k}"] = ",".join(map(str, v)) if isinstance(v, list) else v
-    rows: list[tuple[str, str, float | None, bool | None, str, str]] = []  # ..., note, mark if unjudged
+    rows: list[tuple[str, str, float | None, bool | None, tuple[str, str] | None]] = []  # ..., not_run
     for o in outcomes:
         for k, v in o.results.items():
             if isinstance(v, (int, float, str, bool)) or v is None:
@@ -346,15 +355,12 @@ def write_index(report: Path, outcomes: list[SectionOutcome], targets: list[Targ
         flat[f"{o.name}.section_seconds"] = o.seconds
         flat[f"{o.name}.section_skipped"] = int(o.skipped is not None)
         for t in (t for t in targets if t.section == o.name):
-            v, ok = t.judge(o.results) if o.error is None and o.skipped is None else (None, None)
-            note, unjudged = (o.error, "error") if o.error else (("skipped: " + o.skipped, "skipped")
-                                                                 if o.skipped else ("", "–"))
-            rows.append((o.name, t.what, v, ok, note, unjudged))
+            v, ok = t.judge(o.results) if o.not_run is None else (None, None)
+            rows.append((o.name, t.what, v, ok, o.not_run))
             flat[f"target.{o.name}.{t.figure}"] = None if ok is None else int(ok)
     limit = TIME_TARGETS[profile] if profile in TIME_TARGETS else math.inf
     ok_time = seconds <= limit
-    rows.append(("reproduction", f"the {profile} reproduction within {limit / 60:.0f} minutes", seconds, ok_time, "",
-                 "–"))
+    rows.append(("reproduction", f"the {profile} reproduction within {limit / 60:.0f} minutes", seconds, ok_time, None))
     flat["target.reproduction.seconds_total"] = int(ok_time)
     met = sum(1 for r in rows if r[3] is True)
     failed = sum(1 for r in rows if r[3] is False)
@@ -368,13 +374,16 @@ def write_index(report: Path, outcomes: list[SectionOutcome], targets: list[Targ
          "thesis's numbers appear only as reference columns inside the sections.", "",
          f"**Targets: {met} met, {failed} not met, {unknown} not measured** (of {len(rows)}).", "",
          "## Summary of targets", "", "| section | target | measured | met |", "|---|---|---|---|"]
-    for sec, what, v, ok, note, unjudged in rows:
-        mark = "yes" if ok else ("**no**" if ok is False else unjudged)
-        L.append(f"| {sec} | {what} | {_fmt(v) if not note else note.replace('|', '/')} | {mark} |")
+    for sec, what, v, ok, not_run in rows:
+        if not_run is None:
+            measured, mark = _fmt(v), "yes" if ok else ("**no**" if ok is False else "–")
+        else:  # the error as such; a skip says so
+            why = not_run[1] if not_run[0] == "error" else f"skipped: {not_run[1]}"
+            measured, mark = why.replace("|", "/"), not_run[0]
+        L.append(f"| {sec} | {what} | {measured} | {mark} |")
     L += ["", "## Sections", "", "| section | time (s) | status |", "|---|---|---|"]
     for o in outcomes:
-        status = ("error: " + o.error.replace("|", "/") if o.error
-                  else "skipped: " + o.skipped.replace("|", "/") if o.skipped else "done")
+        status = "done" if o.not_run is None else f"{o.not_run[0]}: {o.not_run[1]}".replace("|", "/")
         L.append(f"| [{o.name}](#{o.name}) | {o.seconds:.0f} | {status} |")
     L += ["", "## Environment", "", "| | |", "|---|---|"]
     L += [f"| {k} | {v} |" for k, v in env.items()]

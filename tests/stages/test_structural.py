@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -382,18 +383,24 @@ def test_flung_poses_fall_back_to_a_weak_prior_only_if_it_stays_consistent() -> 
     assert shift["fallback"] < 0.002
 
 
-def test_entity_and_purity_come_from_the_beam_labels_of_the_kept_scans() -> None:
+def _labelled(data: ScanData, obs: Observation, n_other: Callable[[int], int]) -> ScanData:
+    """``data`` with beam labels: entity 1 on each scan's support, but for its first ``n_other(k)``
+    beams in scan k, labelled with entity 0 (another entity, a lower id); -1 elsewhere."""
     from dataclasses import replace as dc_replace
 
-    data, obs = _scan_data(12)
     labels = []
     for k, (r, s) in enumerate(zip(data.ranges, obs.support)):
         lab = np.full(r.size, -1, dtype=np.int64)
         lab[s] = 1
-        if k == 0:
-            lab[s[0]] = 0          # one beam of the first scan labelled with another entity (a lower id)
+        lab[s[:n_other(k)]] = 0
         labels.append(lab)
-    m, why = build_model(obs, dc_replace(data, labels=labels), StructuralParams(min_scans=4))
+    return dc_replace(data, labels=labels)
+
+
+def test_entity_and_purity_come_from_the_beam_labels_of_the_kept_scans() -> None:
+    data, obs = _scan_data(12)
+    # one beam of the first scan labelled with another entity
+    m, why = build_model(obs, _labelled(data, obs, lambda k: int(k == 0)), StructuralParams(min_scans=4))
     assert m is not None, why
     n_beams = sum(s.size for s in m.support)
     assert m.entity_id == 1
@@ -582,16 +589,9 @@ def test_the_hulls_are_of_the_aligned_and_of_the_raw_poses() -> None:
 
 
 def test_entity_purity_counts_the_kept_scans_only() -> None:
-    from dataclasses import replace as dc_replace
-
     data, obs = _scan_data(12)
-    labels = []
-    for k, (r, s) in enumerate(zip(data.ranges, obs.support)):
-        lab = np.full(r.size, -1, dtype=np.int64)
-        lab[s] = 1
-        lab[s[:k % 3]] = 0         # k % 3 beams of scan k labelled with another entity
-        labels.append(lab)
-    m, why = build_model(obs, dc_replace(data, labels=labels), StructuralParams(min_scans=4, max_scans=4))
+    # k % 3 beams of scan k labelled with another entity
+    m, why = build_model(obs, _labelled(data, obs, lambda k: k % 3), StructuralParams(min_scans=4, max_scans=4))
     assert m is not None, why
     n_beams = sum(s.size for s in m.support)
     other = sum(int(k) % 3 for k in m.scans)

@@ -486,8 +486,9 @@ def parzen_threshold(samples: np.ndarray, params: ActionLearningParams | None = 
     minima m₁ < m₂ < ... above zero, the bump after mᵢ (up to mᵢ₊₁) ends the valley if it holds at least
     ``parzen_min_mode_mass`` of the samples and its peak is at least 1/(1 − ``parzen_min_depth``) times
     the valley's lowest density; smaller bumps belong to the valley. ε is the lowest point of the
-    density on [m₁, mᵢ] (the middle of that floor if it is flat, as between clusters farther apart than
-    the kernel reaches). Without such a bump, ε = mean + σ (not below 0).
+    density on [m₁, mᵢ]; if that floor is flat (as between clusters farther apart than the kernel
+    reaches), ε is the middle of the run of grid points above zero around it whose density is within
+    10⁻⁹ of the peak's. Without such a bump, ε = mean + σ (not below 0).
     """
     p = params or ActionLearningParams()
     x = np.asarray(samples, dtype=np.float64)
@@ -517,12 +518,15 @@ def parzen_threshold(samples: np.ndarray, params: ActionLearningParams | None = 
                 top = a + int(np.argmax(d[a:b + 1]))
                 seg = d[mins[0]:top + 1]
                 i = int(np.argmin(seg))
-                # a floor that is flat (clusters farther apart than the kernel reaches): its middle
-                flat = seg <= seg[i] + 1e-9 * float(d.max())
-                j = i
-                while j + 1 < seg.size and flat[j + 1]:
+                # a floor that is flat (clusters farther apart than the kernel reaches): its middle,
+                # the floor being the run around the lowest point within 1e-9 of the peak density
+                flat = d <= seg[i] + 1e-9 * float(d.max())
+                k = j = mins[0] + i
+                while k > 0 and flat[k - 1] and grid[k - 1] > 0:
+                    k -= 1
+                while j < top and flat[j + 1]:
                     j += 1
-                return ThresholdChoice(float(grid[mins[0] + (i + j) // 2]), "minimum", h)
+                return ThresholdChoice(float(grid[(k + j) // 2]), "minimum", h)
     return ThresholdChoice(fallback, "sigma", h)
 
 

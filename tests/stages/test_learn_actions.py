@@ -819,6 +819,23 @@ def test_parzen_threshold_a_far_bump_of_exactly_the_minimum_mass_ends_the_valley
     assert deep.rule == "minimum" and abs(deep.epsilon - 0.5) < 0.01
 
 
+def test_parzen_threshold_flat_floor_runs_both_ways_to_where_the_tails_fall_below_1e_9_of_the_peak():
+    """90 samples at 0 and 10 at 1, kernel h ≈ 0.049 (1/20.6 of the gap; no gap floor): between the two
+    kernels' reach (8 h) the density is exactly 0, and up to it their tails are below 1e-9 of the peak.
+    The flat floor is that whole stretch: from where the heavy mode's tail falls below 1e-9 × its peak
+    (h·√(2 ln 1e9) above 0) to where the light one's does (h·√(2 ln(1e9 · 10/90)) below 1), and ε is its
+    middle, ≈ 0.5085. (Taking only the exact zeros gives 0.5; taking the tails on the right side only,
+    0.547.)"""
+    x = np.r_[np.zeros(90), np.ones(10)]
+    p = ActionLearningParams(parzen_min_bandwidth_gaps=0.0, parzen_bandwidth_scale=0.45, parzen_grid_step=0.01)
+    got = parzen_threshold(x, p)
+    h = got.bandwidth
+    left = h * np.sqrt(2 * np.log(1e9))
+    right = 1.0 - h * np.sqrt(2 * np.log(1e9 * 10 / 90))
+    assert got.rule == "minimum" and 19 < 1 / h < 22
+    assert abs(got.epsilon - 0.5 * (left + right)) < 3 * 0.01 * h
+
+
 def test_magnitude_effect_is_strict():
     from stages.learn_actions import q_mag
 

@@ -13,7 +13,9 @@ from .app import STAGES, Progress, app, handled, warn
 @app.command("build-models", rich_help_panel=STAGES)
 @handled
 def build_models(
-    folder: Path = typer.Argument(..., help="a folder holding scans.parquet, snapshots.parquet and tracks.parquet"),
+    folder: Path = typer.Argument(..., help="a folder holding snapshots.parquet and tracks.parquet"),
+    scans: Path = typer.Option(None, "--scans", help="the scan table the snapshots were made from (default: the "
+                                                      "one they record, else FOLDER/scans.parquet)"),
     force: bool = typer.Option(False, help="overwrite an existing models.parquet"),
     workers: int = typer.Option(1, "--workers", help="processes building the models (the same models)"),
 ) -> None:
@@ -25,7 +27,7 @@ def build_models(
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", StructuralWarning)
         try:
-            rep = run(folder, force=force, workers=workers, progress=bar)
+            rep = run(folder, force=force, workers=workers, progress=bar, scans=scans)
         finally:
             bar.close()
     for w in caught:

@@ -3,13 +3,18 @@
 Every Parquet artifact is written to a temporary file beside its destination and renamed into
 place, so an interrupted run never leaves half an artifact. Its key/value metadata holds
 ``opal:artifact`` (the artifact name), ``opal:version``, ``opal:params`` (JSON) and
-``opal:source`` (JSON: what it was made from). Reading checks the schema and names the file and
-the missing or mistyped columns.
+``opal:source`` (JSON: what it was made from) and ``opal:id``, the artifact's identity: a hash of its
+name, opal's version, its parameters and its source, whose entries for the artifacts it was read from
+carry their ids (``ROLE_id``). A stage that reads several artifacts of one folder checks with
+:func:`check_made_from` that each was made from the others it names, so a folder whose artifacts
+come from different runs is refused instead of joined. Reading checks the schema and names the file
+and the missing or mistyped columns.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import math
 import os
@@ -197,6 +202,30 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise
 
 
+def artifact_id(name: str, params: Any = None, source: Any = None) -> str:
+    """An artifact's identity: what made it (its name, opal's version, its parameters and its source,
+    which holds its inputs' ids) hashed. The same inputs and parameters give the same id, so a copied
+    folder or a re-run that changed nothing stays consistent; anything else upstream changes it."""
+    made = {"artifact": name, "version": OPAL_VERSION, "params": params if params is not None else {},
+            "source": _made_of(source if source is not None else {})}
+    return hashlib.sha256(json.dumps(made, sort_keys=True, default=str).encode()).hexdigest()[:32]
+
+
+def _made_of(source: Any) -> Any:
+    """What of a source an id covers: not where the inputs were (a copied folder, the same log in
+    another place), only what they were. An input with an id is that id (not its path nor its own
+    source, which the id covers); a log is its size and hash."""
+    if not isinstance(source, dict):
+        return source
+    ided = {k[:-3] for k, v in source.items() if k.endswith("_id") and v is not None}
+    out = {}
+    for k, v in source.items():
+        if k in ided or (k.endswith("_source") and k[:-7] in ided) or (k == "path" and "sha256_first_mib" in source):
+            continue
+        out[k] = _made_of(v)
+    return out
+
+
 def metadata(name: str, params: Any = None, source: Any = None, extra: dict[str, Any] | None = None
              ) -> dict[bytes, bytes]:
     """Parquet key/value metadata for an artifact."""
@@ -205,6 +234,7 @@ def metadata(name: str, params: Any = None, source: Any = None, extra: dict[str,
         "opal:version": OPAL_VERSION,
         "opal:params": json.dumps(params if params is not None else {}, sort_keys=True, default=str),
         "opal:source": json.dumps(source if source is not None else {}, sort_keys=True, default=str),
+        "opal:id": artifact_id(name, params, source),
     }
     for k, v in (extra or {}).items():
         md[f"opal:{k}"] = v if isinstance(v, str) else json.dumps(v, sort_keys=True, default=str)
@@ -333,6 +363,28 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     return _opal_metadata(parquet_file(Path(path)))
 
 
+def input_id(path: str | Path) -> str | None:
+    """The ``opal:id`` of an artifact, None when it has none (written before opal recorded ids, or by
+    another tool)."""
+    v = read_metadata(path).get("id")
+    return v if isinstance(v, str) else None
+
+
+def made_from(role: str, path: str | Path) -> dict[str, Any]:
+    """The source entries of one input: ``{ROLE: path, ROLE_id: its id}``."""
+    return {role: str(path), f"{role}_id": input_id(path)}
+
+
+def check_made_from(child: str | Path, role: str, parent: str | Path, remedy: str) -> None:
+    """Refuse ``child`` when its source names a ``role`` input whose id is not ``parent``'s: the two
+    come from different runs (``remedy`` says what to re-run). Artifacts without ids pass."""
+    src = read_metadata(child).get("source")
+    want = src.get(f"{role}_id") if isinstance(src, dict) else None
+    got = input_id(parent)
+    if isinstance(want, str) and got is not None and want != got:
+        raise InputError(f"{child}: made from another {role} table than {parent} ({remedy})")
+
+
 def _refuse_constant(name: str) -> Any:
     raise ValueError(f"a bare {name}, which JSON does not allow")
 
@@ -409,8 +461,8 @@ def describe(path: str | Path) -> dict[str, Any]:
     return {"path": str(p), "kind": "artifact", "artifact": name, "opal_version": md.pop("version", None),
             "rows": pf.metadata.num_rows, "row_groups": pf.metadata.num_row_groups, "bytes": p.stat().st_size,
             "columns": {f.name: type_name(f.type) for f in found}, "schema_check": check,
-            "schema_problems": problems, "params": md.pop("params", {}), "source": md.pop("source", {}),
-            "metadata": md}
+            "schema_problems": problems, "id": md.pop("id", None), "params": md.pop("params", {}),
+            "source": md.pop("source", {}), "metadata": md}
 
 
 def describe_json(p: Path) -> dict[str, Any]:
@@ -493,6 +545,8 @@ def render_description(d: dict[str, Any], details: bool = True) -> str:
     columns = d.get("columns", {})
     width = max(map(len, columns), default=0)
     lines += [f"  column  {c:<{width}}  {t}" for c, t in columns.items()]
+    if d.get("id"):
+        lines.append(f"  id  {d['id']}")
     for section in ("params", "source", "metadata"):
         for k, v in _flat(d.get(section, {}), ""):
             if k:

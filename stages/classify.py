@@ -74,7 +74,8 @@ import pyarrow as pa
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from .artifacts import artifact_file, check_destination, check_distinct, read_metadata, read_table, write_table
+from .artifacts import (artifact_file, check_destination, check_distinct, made_from, read_metadata, read_table,
+                        write_table)
 from .errors import InputError, ParameterError
 from .heap import reusable_heap
 from .params import to_dict
@@ -652,7 +653,7 @@ def classify(folder: str | Path, params: ShapeParams | None = None, classes_file
         raise InputError(f"{d}: no such folder" if not d.exists() else f"{d}: not a folder")
     params = params or ShapeParams()
     if workers < 1:
-        raise ParameterError(f"workers must be at least 1, not {workers}")
+        raise ParameterError(f"--workers must be at least 1, not {workers}")
     # the inputs first (a bad --classes file is the error to report), then the outputs, then the work
     seed: list[ShapeClass] = []
     warnings: list[str] = []
@@ -680,7 +681,7 @@ def classify(folder: str | Path, params: ShapeParams | None = None, classes_file
     res.warnings.extend(warnings)
     if not images:
         res.warnings.append(f"{src}: no shape models, so no tracker to classify")
-    source = {"shapes": str(src), "classes_seed": str(classes_file) if classes_file is not None else None,
+    source = {**made_from("shapes", src), "classes_seed": str(classes_file) if classes_file is not None else None,
               "shapes_source": read_metadata(src).get("source", {})}
     extra = {"counts": res.counts(), "warnings": res.warnings, "classes_format": CLASSES_FORMAT}
     write_pair([(classes_table(res.classes), d / CLASSES_FILE, CLASSES_SCHEMA, "classes"),

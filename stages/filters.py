@@ -113,7 +113,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from .artifacts import artifact_file, read_metadata, read_table, write_table
+from .artifacts import artifact_file, made_from, read_metadata, read_table, write_table
 from .errors import InputError, OutputError, ParameterError
 from .params import field, to_dict, validate
 
@@ -697,8 +697,10 @@ def _percepts(folder: Path, log: Path, p: FilterParams, workers: int = 1, shape:
     snapshot's centre stands in) and the commands' source, each log input read once."""
     from .individuate import read_snapshots
     from .ingest import read_scans
+    from .perceive_shapes import check_folder_made_together
     from .track import read_tracks
 
+    check_folder_made_together(folder, folder / artifact_file("scans"))
     scans = read_scans(folder / artifact_file("scans"), columns=["time_ns", "pose_x", "pose_y", "pose_theta",
                                                                  "angle_min", "angle_increment", "ranges"])
     snaps = read_snapshots(folder / artifact_file("snapshots"),
@@ -855,7 +857,8 @@ def write_percepts(folder: str | Path, log: str | Path, dest: str | Path, params
     folder, log = Path(folder), Path(log)
     table, mount, shape, commands = _percepts(folder, log, p, workers, shape)
     loc_src, head_src = location_sources(shape)
-    write_table(table, dest, PERCEPTS_SCHEMA, "percepts", params=to_dict(p), source={"log": str(log)},
+    write_table(table, dest, PERCEPTS_SCHEMA, "percepts", params=to_dict(p),
+                source={"log": str(log), **made_from("tracks", folder / artifact_file("tracks"))},
                 extra={"robot_pose": ROBOT_POSE_BASE if mount is not None else ROBOT_POSE_LASER,
                        "mount": list(mount) if mount is not None else None,
                        "location_source": loc_src, "heading_source": head_src,

@@ -65,8 +65,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from .artifacts import (TableWriter, artifact_file, atomic_path, check_destination, check_distinct, read_metadata,
-                        read_table, write_table)
+from .artifacts import (TableWriter, artifact_file, atomic_path, check_destination, check_distinct, made_from,
+                        read_metadata, read_table, write_table)
 from .background import (DYNAMIC, NEITHER, NEVER, NO_RETURN, STATIC, BackgroundModel, GridSpec,
                          ScanBatch, scan_batch)
 from .discovery_params import DiscoveryParams
@@ -534,7 +534,7 @@ def individuate(scans: str | Path, out_dir: str | Path, params: DiscoveryParams 
     jumps = np.asarray(sv.jumps, dtype=np.int64)
     src_md = read_metadata(src)
     pd = to_dict(params)
-    source = {"scans": str(src), "scans_source": src_md.get("source", {})}
+    source = {**made_from("scans", src), "scans_source": src_md.get("source", {})}
     base_md = {"n_scans": sv.n_scans, "reset_scans": sv.jumps, "grid": rep.grid}
     batch_n = chunk_scans(sv.n_beams_max)
     # everything is written to temporary files, renamed into place only when all succeeded

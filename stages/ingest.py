@@ -574,12 +574,13 @@ def _write(p: Path, out: str | Path, params: IngestParams, report: IngestReport,
     # the table records what was actually read: the scan topic and pose source chosen by default
     used["scan_topic"] = report.scan_topic or used["scan_topic"]
     used["pose"] = report.pose_source or used["pose"]
-    with TableWriter(out, SCAN_SCHEMA, "scans", params=used, force=force) as w:
+    with TableWriter(out, SCAN_SCHEMA, "scans", params=used, source=report.source, force=force) as w:
         if first is not None:
             w.write(first)
         for cols in batches:
             w.write(cols)
-        # known only once the whole log was read
+        # known only once the whole log was read (the source gains a simulated log's scenario and seed;
+        # the id, from the file's size and hash, already covers them)
         w.add_metadata({"report": {k: v for k, v in report.__dict__.items() if k != "source"},
                         "source": report.source})
 

@@ -117,7 +117,7 @@ import pyarrow as pa
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from .artifacts import artifact_file, check_destination, read_metadata, read_table
+from .artifacts import artifact_file, check_destination, check_made_from, made_from, read_metadata, read_table
 from .errors import InputError, ParameterError
 from .params import field, from_dict, load_toml, to_dict, validate
 
@@ -1056,6 +1056,16 @@ def scans_path(folder: Path, scans: str | Path | None = None) -> Path:
     return folder / SCANS_FILE
 
 
+def check_folder_made_together(folder: Path, scan_file: Path) -> None:
+    """Refuse a discovery folder whose tracks were not made from its snapshots, or whose snapshots
+    were not made from ``scan_file`` (a stage re-run upstream and not below it, or another log's
+    scan table)."""
+    check_made_from(folder / TRACKS_FILE, "snapshots", folder / SNAPSHOTS_FILE,
+                    f"run `opal track {folder} --force` after individuate")
+    check_made_from(folder / SNAPSHOTS_FILE, "scans", scan_file,
+                    "give the scan table they were made from with --scans, or re-run individuate")
+
+
 def write_pair(tables: list[tuple[pa.Table, Path, pa.Schema, str]], *, params: Any, source: Any,
                extra: dict[str, Any], force: bool) -> None:
     """Write several artifacts all or none: each goes to a temporary file beside its destination
@@ -1101,6 +1111,7 @@ def learn_shapes(folder: str | Path, params: ShapeParams | None = None, force: b
     _require(d / TRACKS_FILE, f"the snapshots have no tracks: run `opal track {d}` first")
     scan_file = scans_path(d, scans)
     _require(scan_file, "the scan table the snapshots were made from; pass it with --scans")
+    check_folder_made_together(d, scan_file)
     snaps = read_table(d / SNAPSHOTS_FILE, SNAPSHOT_INPUT_SCHEMA, "snapshots", columns=SNAPSHOT_INPUT_SCHEMA.names)
     tracks = read_table(d / TRACKS_FILE, TRACKS_INPUT_SCHEMA, "tracks", columns=TRACKS_INPUT_SCHEMA.names)
     scan_t = read_table(scan_file, SCAN_INPUT_SCHEMA, "scan", columns=SCAN_INPUT_SCHEMA.names)
@@ -1112,8 +1123,8 @@ def learn_shapes(folder: str | Path, params: ShapeParams | None = None, force: b
     if model_of is not None and all(m.tracker_id != model_of for m in res.models):
         raise InputError(f"{d / TRACKS_FILE}: tracker {model_of} yields no shape model (trackers with models: "
                          f"{shown_ids([m.tracker_id for m in res.models])}); nothing written")
-    source = {"snapshots": str(d / SNAPSHOTS_FILE), "tracks": str(d / TRACKS_FILE), "scans": str(scan_file),
-              "scans_source": read_metadata(scan_file).get("source", {})}
+    source = {**made_from("snapshots", d / SNAPSHOTS_FILE), **made_from("tracks", d / TRACKS_FILE),
+              **made_from("scans", scan_file), "scans_source": read_metadata(scan_file).get("source", {})}
     write_pair([(shapes_table(res), d / SHAPES_FILE, SHAPES_SCHEMA, "shapes"),
                 (events_table(res.events), d / SHAPE_EVENTS_FILE, SHAPE_EVENTS_SCHEMA, "shape_events")],
                params=to_dict(params), source=source, extra={"counts": res.counts(), "warnings": res.warnings},

@@ -106,7 +106,8 @@ import pyarrow as pa
 from dataclasses import replace
 
 from .align import AlignParams, Scan, ShapeModel, align, error_vectors, pose_errors
-from .artifacts import artifact_file, check_destination, read_metadata, read_table, write_table
+from .artifacts import (artifact_file, check_destination, check_made_from, made_from, read_metadata, read_table,
+                        write_table)
 from .errors import InputError, ParameterError
 from .params import field, to_dict, validate
 
@@ -619,7 +620,7 @@ def build_all(snapshots: pa.Table, tracks: pa.Table, data: ScanData, params: Str
     total)`` is called with the number of groups built so far, 0 first."""
     p = params or StructuralParams()
     if workers < 1:
-        raise ParameterError(f"workers must be at least 1, not {workers}")
+        raise ParameterError(f"--workers must be at least 1, not {workers}")
     obs = observations(snapshots, tracks, p)
     count = 0
 
@@ -732,29 +733,42 @@ def models_table(models: list[BuiltModel]) -> pa.Table:
 
 
 def build_models(folder: str | Path, params: StructuralParams | None = None, force: bool = False,
-                 workers: int = 1, progress: Callable[[int, int], None] | None = None) -> BuildReport:
-    """Read ``DIR/scans.parquet``, ``DIR/snapshots.parquet``, ``DIR/tracks.parquet``; write
-    ``DIR/models.parquet`` (refusing to overwrite without ``force``); ``workers`` processes build the
-    models, ``progress`` is told how many groups are done (:func:`build_all`)."""
+                 workers: int = 1, progress: Callable[[int, int], None] | None = None,
+                 scans: str | Path | None = None) -> BuildReport:
+    """Read ``DIR/snapshots.parquet``, ``DIR/tracks.parquet`` and the scan table (``scans``, else the
+    one the snapshots were made from, else ``DIR/scans.parquet``); write ``DIR/models.parquet``
+    (refusing to overwrite without ``force``); ``workers`` processes build the models, ``progress``
+    is told how many groups are done (:func:`build_all`). A folder whose artifacts were not made
+    from each other is refused."""
     from .individuate import read_snapshots
+    from .perceive_shapes import check_folder_made_together, scans_path
     from .track import TRACKS_FILE, read_tracks
 
     d = Path(folder)
+    if not d.is_dir():
+        raise InputError(f"{d}: no such folder" if not d.exists() else f"{d}: not a folder")
     p = params or StructuralParams()
-    for name in (artifact_file("scans"), artifact_file("snapshots"), TRACKS_FILE):
+    for name, how in ((artifact_file("snapshots"), f"run `opal individuate SCANS --out {d}` first"),
+                      (TRACKS_FILE, f"the snapshots have no tracks: run `opal track {d}` first")):
         if not (d / name).exists():
-            raise InputError(f"{d / name}: no such file (run the discovery stages first)")
+            raise InputError(f"{d / name}: no such file ({how})")
+    scan_file = scans_path(d, scans)
+    if not scan_file.exists():
+        raise InputError(f"{scan_file}: no such file (the scan table the snapshots were made from; "
+                         "pass it with --scans)")
+    check_folder_made_together(d, scan_file)
     dest = check_destination(d / MODELS_FILE, force)
     snaps = read_snapshots(d / artifact_file("snapshots"),
                            columns=["snapshot_id", "scan_index", "time_ns", "center_x", "center_y", "radius", "beams"])
     tracks = read_tracks(d)
-    data = read_scan_data(d / artifact_file("scans"), _needed_scans(tracks, snaps))
+    data = read_scan_data(scan_file, _needed_scans(tracks, snaps))
     rep = build_all(snaps, tracks, data, p, workers=workers, progress=progress)
     if rep.groups == 0:
         warnings.warn(f"{d / TRACKS_FILE}: no snapshot groups (no tracker holds a still segment: rule 1 of "
                       "stages.structural), so no shape models", StructuralWarning, stacklevel=2)
     write_table(models_table(rep.models), dest, MODEL_SCHEMA, "models", params=to_dict(p),
-                source={"scans": str(d / artifact_file("scans")), "tracks": str(d / TRACKS_FILE)},
+                source={**made_from("scans", scan_file), **made_from("snapshots", d / artifact_file("snapshots")),
+                        **made_from("tracks", d / TRACKS_FILE)},
                 extra={"counts": rep.counts(), "skipped": [{"trackers": t, "reason": r} for t, r in rep.skipped]},
                 force=True)
     return rep
@@ -765,14 +779,30 @@ def read_models(path: str | Path) -> pa.Table:
     return read_table(path, MODEL_SCHEMA, "models")
 
 
+def models_scans_path(folder: Path) -> Path:
+    """The scan table of ``folder``'s models: ``folder/scans.parquet`` if there is one, else the one
+    ``models.parquet`` records it was made from."""
+    here = folder / artifact_file("scans")
+    if here.exists():
+        return here
+    src = read_metadata(folder / MODELS_FILE).get("source")
+    if isinstance(src, dict) and isinstance(src.get("scans"), str) and Path(src["scans"]).exists():
+        return Path(src["scans"])
+    return here
+
+
 def load_models(folder: str | Path, aligned: bool = True) -> tuple[pa.Table, list[ShapeModel]]:
-    """``DIR/models.parquet`` and its shape models rebuilt from ``DIR/scans.parquet`` (aligned or raw
-    poses). Model ``k`` of the list is row ``k`` of the table."""
+    """``DIR/models.parquet`` and its shape models rebuilt from their scan table
+    (:func:`models_scans_path`; refused when it is not the one they were made from), with aligned or
+    raw poses. Model ``k`` of the list is row ``k`` of the table."""
     d = Path(folder)
     t = read_models(d / MODELS_FILE)
     idx = np.unique(np.concatenate([np.asarray(v, np.int64) for v in t["scan_index"].to_pylist()]
                                    or [np.zeros(0, np.int64)]))
-    data = read_scan_data(d / artifact_file("scans"), idx)
+    scan_file = models_scans_path(d)
+    if scan_file.exists():
+        check_made_from(d / MODELS_FILE, "scans", scan_file, "re-run `opal build-models` on the folder")
+    data = read_scan_data(scan_file, idx)
     pre = "aligned_" if aligned else "raw_"
     out = []
     for sc, sup, x, y, th in zip(t["scan_index"].to_pylist(), t["support"].to_pylist(), t[pre + "x"].to_pylist(),

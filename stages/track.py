@@ -113,8 +113,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .artifacts import (ARTIFACTS, artifact_file, check_destination, check_distinct, read_metadata, read_table,
-                        write_table)
+from .artifacts import (ARTIFACTS, artifact_file, check_destination, check_distinct, made_from, read_metadata,
+                        read_table, write_table)
 from .errors import InputError, ParameterError
 from .params import to_dict
 
@@ -763,7 +763,7 @@ def track(folder: str | Path, params: Any = None, force: bool = False) -> TrackR
         result = link_still_trackers(result, snaps, params, resets=resets)
     pd = to_dict(params) if dataclasses.is_dataclass(params) else dict(vars(params))
     extra = {"counts": result.counts(), "warnings": result.warnings, "reset_scans": resets}
-    source = {"snapshots": str(src), "snapshots_source": md.get("source", {})}
+    source = {**made_from("snapshots", src), "snapshots_source": md.get("source", {})}
     write_table(pa.table({"tracker_id": result.tracker_id, "snapshot_id": result.snapshot_id,
                           "scan_index": result.scan_index, "time_ns": result.time_ns}),
                 d / TRACKS_FILE, TRACKS_SCHEMA, "tracks", params=pd, source=source, extra=extra, force=force)

@@ -10,7 +10,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from stages.artifacts import ARTIFACTS, declared_schema, describe, render_description, type_name, write_table
+from stages.artifacts import (ARTIFACTS, artifact_id, declared_schema, describe, render_description, type_name,
+                             write_table)
 from stages.errors import InputError
 from stages.inspect import inspect_all
 from stages.track import TRACKS_SCHEMA
@@ -45,6 +46,7 @@ def test_describe_round_trips_what_was_written(tmp_path: Path):
     assert d["schema_check"] == "as declared" and d["schema_problems"] == []
     assert d["params"] == {"delta_T": 1.0, "grid": {"resolution": 0.1}}
     assert d["source"] == {"snapshots": "s.parquet"} and d["metadata"] == {"counts": {"trackers": 2}}
+    assert d["id"] == artifact_id("tracks", {"delta_T": 1.0, "grid": {"resolution": 0.1}}, {"snapshots": "s.parquet"})
     text = render_description(d).splitlines()
     size = p.stat().st_size
     assert 1000 <= size < 1_000_000       # the size is written in kB then

@@ -1,0 +1,150 @@
+"""Artifact identities: a folder whose artifacts come from different runs is refused, not joined."""
+
+from __future__ import annotations
+
+import shutil
+import warnings
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from opal_cli.app import app
+from stages.artifacts import artifact_id, check_made_from, input_id, read_metadata
+from stages.discovery_params import DiscoveryParams
+from stages.errors import InputError
+from stages.individuate import individuate
+from stages.perceive_shapes import learn_shapes
+from stages.structural import StructuralWarning, build_models, load_models
+from stages.track import track
+
+runner = CliRunner()
+
+
+def _discover(scans: Path, out: Path, **params: float) -> Path:
+    p = DiscoveryParams(**params)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        individuate(scans, out, p, force=True)
+        track(out, p, force=True)
+    return out
+
+
+@pytest.fixture(scope="module")
+def folder(discovery_scans: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The 30 s discovery log's snapshots and tracks, the scan table outside the folder (the README's
+    ``out/scans.parquet`` beside ``out/disc``)."""
+    return _discover(discovery_scans, tmp_path_factory.mktemp("prov") / "disc")
+
+
+def test_artifact_id_is_a_hash_of_name_version_params_and_source():
+    a = artifact_id("tracks", {"delta_T": 1.0}, {"snapshots_id": "x"})
+    assert a == artifact_id("tracks", {"delta_T": 1.0}, {"snapshots_id": "x"}) and len(a) == 32
+    assert len({a, artifact_id("track_relations", {"delta_T": 1.0}, {"snapshots_id": "x"}),
+                artifact_id("tracks", {"delta_T": 2.0}, {"snapshots_id": "x"}),
+                artifact_id("tracks", {"delta_T": 1.0}, {"snapshots_id": "y"})}) == 4
+
+
+def test_each_stage_records_the_ids_of_the_artifacts_it_read(folder: Path, discovery_scans: Path):
+    scans_id = input_id(discovery_scans)
+    assert scans_id and read_metadata(discovery_scans)["source"]["sha256_first_mib"]
+    snap = read_metadata(folder / "snapshots.parquet")
+    assert snap["source"]["scans_id"] == scans_id and snap["source"]["scans"] == str(discovery_scans)
+    assert read_metadata(folder / "labels.parquet")["source"]["scans_id"] == scans_id
+    tr = read_metadata(folder / "tracks.parquet")
+    assert tr["source"]["snapshots_id"] == snap["id"] == input_id(folder / "snapshots.parquet")
+    assert tr["id"] != read_metadata(folder / "track_relations.parquet")["id"]
+
+
+def test_the_same_run_again_gives_the_same_ids(folder: Path, discovery_scans: Path, tmp_path: Path):
+    again = _discover(discovery_scans, tmp_path / "again")
+    for name in ("snapshots", "labels", "grid", "tracks", "track_relations"):
+        assert input_id(again / f"{name}.parquet") == input_id(folder / f"{name}.parquet"), name
+    other = _discover(discovery_scans, tmp_path / "other", delta_I=0.2)
+    assert input_id(other / "snapshots.parquet") != input_id(folder / "snapshots.parquet")
+    assert input_id(other / "tracks.parquet") != input_id(folder / "tracks.parquet")
+
+
+def test_a_copied_folder_is_still_consistent(folder: Path, tmp_path: Path):
+    copy = tmp_path / "copy"
+    shutil.copytree(folder, copy)
+    res = learn_shapes(copy)
+    assert res.models and read_metadata(copy / "shapes.parquet")["source"]["tracks_id"] == \
+        input_id(folder / "tracks.parquet")
+
+
+def test_snapshots_re_made_under_old_tracks_are_refused(folder: Path, discovery_scans: Path, tmp_path: Path):
+    """individuate re-run with other parameters and track not: the old tracks name snapshot ids of
+    the old table. learn-shapes and build-models refuse the folder, write nothing and say what to re-run."""
+    stale = tmp_path / "stale"
+    shutil.copytree(folder, stale)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        individuate(discovery_scans, stale, DiscoveryParams(delta_I=0.2), force=True)
+    why = (f"{stale / 'tracks.parquet'}: made from another snapshots table than {stale / 'snapshots.parquet'} "
+           f"(run `opal track {stale} --force` after individuate)")
+    with pytest.raises(InputError) as err:
+        learn_shapes(stale)
+    assert str(err.value) == why
+    with pytest.raises(InputError) as err:
+        build_models(stale)
+    assert str(err.value) == why
+    for command in (["learn-shapes", str(stale)], ["build-models", str(stale)]):
+        r = runner.invoke(app, command)
+        assert r.exit_code == 2 and r.output == f"opal: error: {why}\n", r.output
+    assert not (stale / "shapes.parquet").exists() and not (stale / "models.parquet").exists()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        track(stale, DiscoveryParams(delta_I=0.2), force=True)
+    assert learn_shapes(stale).models
+
+
+def test_another_logs_scan_table_is_refused(folder: Path, tmp_path: Path):
+    from simulator.scenario import simulate
+    from stages.ingest import ingest
+
+    log = tmp_path / "seed2.mcap"
+    simulate("discovery", 2, log, duration=5.0)
+    other = ingest(log, tmp_path / "scans2.parquet") and tmp_path / "scans2.parquet"
+    with pytest.raises(InputError, match=r"snapshots.parquet: made from another scans table than .*scans2.parquet "
+                                         r"\(give the scan table they were made from with --scans"):
+        learn_shapes(folder, scans=other)
+    r = runner.invoke(app, ["build-models", str(folder), "--scans", str(other)])
+    assert r.exit_code == 2 and "made from another scans table" in r.output and r.output.count("\n") == 1
+
+
+def test_build_models_finds_the_scan_table_the_snapshots_were_made_from(folder: Path, tmp_path: Path):
+    """The README's layout: the scan table beside the folder, not in it. build-models finds it through
+    the snapshots' source, and the models load from the one they record."""
+    work = tmp_path / "disc"
+    shutil.copytree(folder, work)
+    assert not (work / "scans.parquet").exists()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", StructuralWarning)
+        rep = build_models(work)
+    md = read_metadata(work / "models.parquet")
+    assert md["source"]["scans"] == read_metadata(work / "snapshots.parquet")["source"]["scans"]
+    assert md["source"]["snapshots_id"] == input_id(work / "snapshots.parquet")
+    table, models = load_models(work)
+    assert table.num_rows == len(models) == len(rep.models)
+
+
+def test_a_models_table_over_another_scan_table_is_refused(folder: Path, tmp_path: Path):
+    work = tmp_path / "disc"
+    shutil.copytree(folder, work)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", StructuralWarning)
+        build_models(work)
+    (work / "scans.parquet").write_bytes((work / "labels.parquet").read_bytes())   # another table in its place
+    with pytest.raises(InputError, match="models.parquet: made from another scans table than"):
+        load_models(work)
+
+
+def test_artifacts_without_ids_pass_the_check(tmp_path: Path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    for name in ("a", "b"):
+        pq.write_table(pa.table({"x": [1]}), tmp_path / f"{name}.parquet")
+    check_made_from(tmp_path / "a.parquet", "b", tmp_path / "b.parquet", "nothing")
+    assert input_id(tmp_path / "a.parquet") is None

@@ -553,9 +553,12 @@ def ingest(log: str | Path, out: str | Path, params: IngestParams | None = None,
     try:
         _write(p, out, params, report, read_log(p, params, report), force)
     except InputError as err:
-        if str(p) in str(err):
+        why = str(err) if str(p) in str(err) else f"{p}: {err}"   # every message names the file
+        if report.truncated and "cut off" not in why:   # what is missing may lie beyond the cut
+            why += f" (the log is cut off or damaged: {report.problem or 'it ends early'})"
+        if why == str(err):
             raise
-        raise InputError(f"{p}: {err}") from err  # every message names the file
+        raise InputError(why) from err
     for w in report.warnings(str(p)):
         warnings.warn(w, stacklevel=2)
     return report

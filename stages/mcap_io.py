@@ -91,6 +91,17 @@ def mcap_summary(path: str | Path) -> Any:
         return None
 
 
+def mcap_profile(path: str | Path) -> str:
+    """The profile its header record names (``ros2`` for a rosbag2 MCAP; empty for ours), read from the
+    first bytes alone, so it is known however early the file is cut off; "" when there is no header."""
+    with Path(path).open("rb") as fh:
+        head = fh.read(1 << 12)
+    if len(head) < 21 or head[:8] != MAGIC or head[8] != OP_HEADER:
+        return ""
+    n = int.from_bytes(head[17:21], "little")
+    return head[21:21 + n].decode("utf-8", errors="replace") if 21 + n <= len(head) else ""
+
+
 def opal_metadata(path: str | Path) -> dict[str, str]:
     """The ``opal`` metadata record a simulated log carries (``params``, ``entities``, … as JSON
     strings), ``{}`` when there is none; read through the ``mcap`` library's summary, without a

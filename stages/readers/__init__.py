@@ -206,6 +206,13 @@ def _rosbag2_layout(folder: Path) -> tuple[list[Path], tuple[str, str]]:
             files = sorted(folder.glob(f"*{suffix}"), key=split_index)
             if files:
                 break
+        stems = {re.sub(r"_\d+$", "", f.name[:-len(suffix)]) if re.search(r"_\d+$", f.name[:-len(suffix)])
+                 else None for f in files}
+        if len(files) > 1 and (None in stems or len(stems) > 1):
+            raise InputError(f"{folder}: no metadata.yaml, and its {len(files)} {suffix} files are not the splits of "
+                             f"one bag (NAME_0{suffix}, NAME_1{suffix}, ...): "
+                             f"{', '.join(f.name for f in files[:5])}{', ...' if len(files) > 5 else ''}; "
+                             "give one file, or the bag's metadata.yaml")
     if not files:
         there = ", ".join(sorted(p.name for p in folder.iterdir())[:20]) or "nothing"
         raise InputError(f"{folder}: a folder but not a rosbag2 bag (no metadata.yaml with MCAP or SQLite files, "
@@ -247,6 +254,11 @@ def _mcap_kind(path: Path) -> str:
         return "sim_mcap"
     if any(enc == "cdr" for _, enc in topics.values()):
         return "ros2"
+    if not topics:      # cut off before its first channel: the header's profile still tells
+        from ..mcap_io import mcap_profile
+
+        if mcap_profile(path) == "ros2":
+            return "ros2"
     return "sim_mcap"  # its reader names what is missing
 
 
@@ -425,8 +437,10 @@ class RosSession:
         if len(scans) == 1:
             return scans[0]
         if not scans:
+            ours = "foxglove.LaserScan" in topics.values() and self.path.is_dir()
             raise InputError(f"{self.path}: no LaserScan topic (sensor_msgs/msg/LaserScan); topics there: "
-                             f"{_topic_list(topics)}")
+                             f"{_topic_list(topics)}" + ("; it holds a simulated log, which is read as a file: "
+                                                         "give its .mcap file, not the folder" if ours else ""))
         raise InputError(f"{self.path}: several LaserScan topics ({', '.join(scans)}): choose one with --scan-topic")
 
     def _check_pose_topic(self, topics: dict[str, str], final: bool) -> None:

@@ -414,6 +414,53 @@ def test_truncated_mcap_reads_what_is_intact(tmp_path: Path, tables):
         ingest(cut, tmp_path / "g.parquet", IngestParams(pose="/gps"))
 
 
+def test_a_log_cut_off_before_its_first_scan_says_so(tmp_path: Path, discovery_log: Path):
+    """A log cut off inside its first chunk holds no topic: the error says it is cut off, not only that
+    the scan topic is missing; a ROS 2 MCAP is still read as one (its header's profile says ros2)."""
+    from stages.mcap_io import mcap_profile
+
+    for src, name, missing in ((discovery_log, "sim.mcap", "no /scan topic"),
+                               (FREIBURG_MCAP, "ros2.mcap", "no LaserScan topic (sensor_msgs/msg/LaserScan)"),
+                               (DEMO_BAG, "ros1.bag", "no LaserScan topic (sensor_msgs/msg/LaserScan)")):
+        cut = tmp_path / name
+        cut.write_bytes(src.read_bytes()[:100 if name.endswith(".bag") else 5000])
+        with pytest.raises(InputError) as err:
+            ingest(cut, tmp_path / f"{name}.parquet")
+        msg = str(err.value)
+        assert msg.startswith(f"{cut}: {missing}; topics there: none (the log is cut off or damaged: "), msg
+        assert "\n" not in msg and not (tmp_path / f"{name}.parquet").exists()
+    assert mcap_profile(FREIBURG_MCAP) == "ros2" and mcap_profile(tmp_path / "ros2.mcap") == "ros2"
+    assert mcap_profile(discovery_log) == "" and mcap_profile(DEMO_BAG) == ""
+
+
+def test_a_folder_of_unrelated_mcaps_is_not_read_as_one_bag(tmp_path: Path, discovery_log: Path):
+    """Without metadata.yaml, several files are one bag only as its splits (NAME_0.mcap, NAME_1.mcap);
+    others would be merged into one time line with scans dropped as going back in time."""
+    from stages.readers import rosbag2_files
+
+    two = tmp_path / "two"
+    two.mkdir()
+    for name in ("a.mcap", "b.mcap"):
+        (two / name).write_bytes(b"x")
+    with pytest.raises(InputError) as err:
+        ingest(two, tmp_path / "o.parquet")
+    assert str(err.value) == (f"{two}: no metadata.yaml, and its 2 .mcap files are not the splits of one bag "
+                              "(NAME_0.mcap, NAME_1.mcap, ...): a.mcap, b.mcap; give one file, or the bag's "
+                              "metadata.yaml")
+    for name in ("a.mcap", "b.mcap"):
+        (two / name).rename(two / f"run_{'10' if name == 'a.mcap' else '2'}.mcap")
+    assert [p.name for p in rosbag2_files(two)] == ["run_2.mcap", "run_10.mcap"]     # by split index
+    (two / "run_2.mcap").rename(two / "other_2.mcap")
+    with pytest.raises(InputError, match="are not the splits of one bag"):
+        rosbag2_files(two)
+    ours = tmp_path / "ours"
+    ours.mkdir()
+    (ours / "sim.mcap").write_bytes(discovery_log.read_bytes())
+    with pytest.raises(InputError, match=r"/scan \(foxglove.LaserScan\).*; it holds a simulated log, which is read "
+                                         r"as a file: give its .mcap file, not the folder$"):
+        ingest(ours, tmp_path / "o.parquet")
+
+
 def test_truncated_bag_reads_what_is_intact(tmp_path: Path, tables):
     full, _ = tables(DEMO_BAG)
     data = DEMO_BAG.read_bytes()

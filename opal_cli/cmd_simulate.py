@@ -14,7 +14,7 @@ from .app import LOGS, Progress, app, handled, output_file, warn
 @app.command(rich_help_panel=LOGS)
 @handled
 def simulate(
-    scenario: str = typer.Argument(..., help="scenario name (discovery, circling, babbling, tasks) or a .toml path"),
+    scenario: str = typer.Argument(..., help="a built-in scenario (`opal scenarios` lists them) or a .toml path"),
     seed: int = typer.Option(1, help="random seed: the same seed gives the same log"),
     out: Path = typer.Option(..., "--out", "-o", parser=output_file, metavar="<path>", help="the MCAP log to write"),
     duration: float = typer.Option(None, help="simulated seconds at most: the log ends there or when the "
@@ -23,6 +23,7 @@ def simulate(
 ) -> None:
     """Simulate a scenario and record it as a Foxglove-readable MCAP log."""
     from simulator.scenario import load_scenario, simulate as run
+    from stages.artifacts import count_text
 
     total = duration if duration is not None else load_scenario(scenario, seed).duration
     bar = Progress(f"simulate {scenario}", total, "s")
@@ -35,9 +36,11 @@ def simulate(
     if duration is not None and s["simulated_s"] < duration - 1.0:
         warn(f"{scenario}: its programme ended at {s['simulated_s']:.1f} s, before --duration {duration:g} s; "
              "the log ends with it")
+    n, k = s["objects"], s["object_models"]
+    objects = count_text(k, "object") + (f" ({n} placements)" if n != k else "")
     typer.echo(f"{s['path']}: {s['scans']} scans, {s['simulated_s']:.1f} s simulated in {wall:.1f} s "
-               f"({s['simulated_s'] / max(wall, 1e-9):.0f}× real time), {s['objects']} objects, "
-               f"{s['pedestrians']} pedestrians, seed {s['seed']}")
+               f"({s['simulated_s'] / max(wall, 1e-9):.0f}× real time), {objects}, "
+               f"{count_text(s['pedestrians'], 'pedestrian')}, seed {s['seed']}")
 
 
 @app.command(rich_help_panel=LOGS)
@@ -70,9 +73,12 @@ def ingest(
 @app.command(rich_help_panel=LOGS)
 @handled
 def scenarios() -> None:
-    """List the built-in scenarios."""
+    """List the built-in scenarios: name, the most seconds a log of it lasts (its programme may end
+    sooner) and what happens."""
     from simulator.scenario import list_scenarios, load_scenario
 
-    for name in list_scenarios():
+    names = list_scenarios()
+    width = max(map(len, names), default=0)
+    for name in names:
         sc = load_scenario(name)
-        typer.echo(f"{name:10s} {sc.duration:7.0f} s  {sc.description}")
+        typer.echo(f"{name:<{width}}  up to {sc.duration:5.0f} s  {sc.description}")

@@ -177,6 +177,60 @@ def _check_numbers(v: Any, src: str, key: str = "") -> None:
             raise InputError(f"{src}: {key}.duration = {d}: a step's duration (s) cannot be negative")
 
 
+#: the keys each table of a scenario's TOML may hold (the parameter tables [laser], [robot],
+#: [localisation], [sim] and [pedestrian_params] are checked by their dataclasses)
+_TABLE_KEYS: dict[str, set[str] | None] = {
+    "scenario": {"name", "description", "duration", "robot_start"},
+    "wall": {"points", "closed"}, "furniture": {"poly"}, "object": {"name", "label", "pose", "present"},
+    "pedestrian": {"waypoints", "start"}, "step": None,
+    "circling": {"objects", "observations", "center", "jitter", "clearance", "sides", "laps"},
+    "babbling": {"object", "trials", "trial_duration", "hold", "region", "v", "w", "commands", "placement",
+                 "gap", "distance", "bearing"},
+    "tasks": {"object", "object_position"},
+    "laser": None, "robot": None, "localisation": None, "sim": None, "pedestrian_params": None,
+}
+#: the keys of each step type, besides ``type`` and the labels ``trial`` and ``observation`` (which a
+#: place or move step's /events message carries)
+_STEP_KEYS = {"wait": {"duration"}, "spin": {"angle", "w"}, "goto": {"waypoints"}, "ring": {"center", "radius"},
+              "circle": {"target", "radius", "sides", "laps", "ccw"},
+              "babble": {"duration", "hold", "v", "w", "commands"},
+              "place": {"target", "pose", "in_view"}, "move": {"target", "pose", "in_view", "unseen"},
+              "remove": {"target"}, "teleport_robot": {"pose", "region"}}
+
+
+def _unknown(found: Any, allowed: set[str]) -> str:
+    keys = sorted(set(found) - allowed) if isinstance(found, dict) else []
+    return ", ".join(keys)
+
+
+def _check_keys(raw: dict[str, Any], src: str) -> None:
+    """Raise :class:`InputError` for a table or key a scenario's TOML may not hold (a typo would
+    otherwise be silently ignored and the default used)."""
+    bad = _unknown(raw, set(_TABLE_KEYS))
+    if bad:
+        raise InputError(f"{src}: unknown table or key {bad}; a scenario has {', '.join(sorted(_TABLE_KEYS))}")
+    for table, allowed in _TABLE_KEYS.items():
+        if allowed is None or table not in raw:
+            continue
+        entries = raw[table] if isinstance(raw[table], list) else [raw[table]]
+        for i, e in enumerate(entries):
+            bad = _unknown(e, allowed)
+            where = f"[[{table}]] {i + 1}" if isinstance(raw[table], list) else f"[{table}]"
+            if bad:
+                raise InputError(f"{src}: {where}: unknown key {bad}; valid: {', '.join(sorted(allowed))}")
+    for i, pl in enumerate(raw.get("babbling", {}).get("placement", []) if isinstance(raw.get("babbling"), dict)
+                           else []):
+        bad = _unknown(pl, {"gap", "distance", "bearing"})
+        if bad:
+            raise InputError(f"{src}: [[babbling.placement]] {i + 1}: unknown key {bad}; valid: bearing, distance, gap")
+    for i, s in enumerate(raw.get("step", [])):
+        allowed = _STEP_KEYS.get(s.get("type")) if isinstance(s, dict) else None
+        bad = _unknown(s, allowed | {"type", "trial", "observation"}) if allowed is not None else ""
+        if bad:
+            raise InputError(f"{src}: step {i + 1} ({s['type']}): unknown key {bad}; valid: "
+                             f"{', '.join(sorted(allowed))}")
+
+
 def _sub(cls: type, raw: dict[str, Any], key: str, src: str) -> Any:
     return from_dict(cls, raw.get(key, {}), source=f"{src} [{key}]")
 
@@ -189,6 +243,7 @@ def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = Non
     raw = load_toml(path)
     src = str(path)
     _check_numbers(raw, src)
+    _check_keys(raw, src)
     head = raw.get("scenario", {})
     catalogue = load_catalogue()
     ss = np.random.SeedSequence(int(seed))
@@ -857,4 +912,5 @@ def simulate(name_or_path: str, seed: int, out: str | Path, *, duration: float |
             sim.run(on_tick, progress)
     return {"path": str(dest), "scenario": sc.name, "seed": sc.seed, "scans": counts["scans"],
             "simulated_s": counts["scans"] / lp.rate_hz, "objects": len(sc.objects),
+            "object_models": len({o.model.name for o in sc.objects}),
             "pedestrians": len(sc.pedestrians), "events": counts["events"]}

@@ -43,8 +43,23 @@ def test_errors_are_one_line(tmp_path: Path):
 
 
 def test_scenarios_listed():
+    """One line per scenario, the names padded to the longest, each duration an upper bound."""
     r = runner.invoke(app, ["scenarios"])
-    assert r.exit_code == 0 and "discovery" in r.output and "circling" in r.output
+    lines = r.output.splitlines()
+    assert r.exit_code == 0 and lines[0].startswith("babbling         up to   640 s  thirty 20-second trials")
+    assert {ln.split()[0] for ln in lines} >= {"discovery", "discovery_twins", "circling_quick", "tasks"}
+    assert len({ln.index(" up to ") for ln in lines}) == 1
+
+
+def test_simulate_counts_objects_and_their_placements(tmp_path: Path):
+    """circling places each of its objects several times (one entity per observation)."""
+    sc = tmp_path / "c.toml"
+    sc.write_text('[scenario]\nduration = 5\n[[wall]]\npoints = [[-3, -3], [3, -3], [3, 3], [-3, 3]]\nclosed = true\n'
+                  '[circling]\nobjects = ["recycle-bin"]\nobservations = 2\n')
+    r = runner.invoke(app, ["simulate", str(sc), "--out", str(tmp_path / "c.mcap")])
+    assert r.exit_code == 0 and ", 1 object (2 placements), 0 pedestrians, seed 1" in r.output, r.output
+    r = runner.invoke(app, ["simulate", "tasks", "--out", str(tmp_path / "t.mcap")])
+    assert r.exit_code == 0 and ", 1 object, 0 pedestrians, seed 1" in r.output, r.output
 
 
 def test_demo_runs(tmp_path: Path):

@@ -103,6 +103,25 @@ def test_unknown_scenario_lists_valid_names():
         load_scenario("nope")
 
 
+@pytest.mark.parametrize("extra, why", [
+    ('[lasr]\nn_beams = 3\n', "unknown table or key lasr; a scenario has babbling, circling, furniture"),
+    ('bogus_key = 3\n', "unknown table or key bogus_key;"),
+    ('[scenario]\nname = "x"\nduraton = 5\n', "[scenario]: unknown key duraton; valid: description, duration, name, "
+                                                "robot_start"),
+    ('[[wall]]\npoints = [[0, 0], [1, 0]]\nclose = true\n', "[[wall]] 1: unknown key close; valid: closed, points"),
+    ('[[step]]\ntype = "spin"\nangel = 1\n', "step 1 (spin): unknown key angel; valid: angle, w"),
+    ('[babbling]\ntrials = 2\n[[babbling.placement]]\ngap = [0.1, 0.2]\nbaring = [0, 1]\n',
+     "[[babbling.placement]] 1: unknown key baring; valid: bearing, distance, gap"),
+])
+def test_a_scenario_with_an_unknown_table_or_key_is_refused(extra, why, tmp_path: Path):
+    """A typo would otherwise leave the default in force without a word ([lasr] n_beams = 3 gave 181 beams)."""
+    p = tmp_path / "typo.toml"
+    p.write_text(extra + '[[step]]\ntype = "wait"\nduration = 1\n' * ("step" not in extra))
+    with pytest.raises(InputError) as err:
+        load_scenario(str(p))
+    assert str(err.value).startswith(f"{p}: {why}")
+
+
 def test_bad_scenario_file(tmp_path: Path):
     p = tmp_path / "bad.toml"
     p.write_text('[scenario]\nname = "x"\n[[step]]\ntype = "dance"\n')

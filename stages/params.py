@@ -31,6 +31,12 @@ def field(default: Any, *, unit: str = "", symbol: str = "", doc: str = "",
     return dataclasses.field(default=default, metadata=md)
 
 
+def _unit(f: Any) -> str:
+    """A field's unit as a message writes it after a number: none for a pure number ("1")."""
+    u = f.metadata.get("unit", "")
+    return "" if u in ("", "1") else u
+
+
 def validate(obj: Any) -> None:
     """Check every numeric field of a parameter dataclass against its declared range.
 
@@ -52,9 +58,9 @@ def validate(obj: Any) -> None:
             if math.isnan(float(x)):
                 raise ParameterError(f"{name}.{f.name} is NaN")
             if lo is not None and x < lo:
-                raise ParameterError(f"{name}.{f.name} = {x} is below its minimum {lo} {f.metadata['unit']}".rstrip())
+                raise ParameterError(f"{name}.{f.name} = {x} is below its minimum {lo} {_unit(f)}".rstrip())
             if hi is not None and x > hi:
-                raise ParameterError(f"{name}.{f.name} = {x} is above its maximum {hi} {f.metadata['unit']}".rstrip())
+                raise ParameterError(f"{name}.{f.name} = {x} is above its maximum {hi} {_unit(f)}".rstrip())
 
 
 def to_dict(obj: Any) -> dict[str, Any]:
@@ -87,7 +93,7 @@ def from_dict(cls: type[P], values: dict[str, Any], *, source: str = "parameters
         typ = hints[key]
         wrong = _type_problem(typ, val)
         if wrong:
-            unit = names[key].metadata.get("unit", "")
+            unit = _unit(names[key])
             raise ParameterError(f"{source}: {cls.__name__}.{key} must be {wrong}"
                                  f"{f' (in {unit})' if unit and 'number' in wrong else ''}, not {_toml(val)}")
         if dataclasses.is_dataclass(typ) and isinstance(val, dict):

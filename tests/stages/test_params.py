@@ -114,3 +114,15 @@ def test_a_ranged_field_refuses_what_is_not_a_number() -> None:
     with pytest.raises(ParameterError, match=r"ReproParams\.discovery_seeds = True is not a number"):
         ReproParams(discovery_seeds=(1, True))
     assert RobotParams(radius=np.float32(0.25)).radius == np.float32(0.25)   # numpy scalars are numbers
+
+
+def test_a_pure_number_has_no_unit_in_the_messages():
+    """δ_C is a fraction (unit "1"): "above its maximum 1.0", not "1.0 1"; "(in 1)" is not written either."""
+    with pytest.raises(ParameterError) as err:
+        from_dict(ShapeParams, {"delta_C": 5.0}, source="p.toml")
+    assert str(err.value) == "p.toml: ShapeParams.delta_C = 5.0 is above its maximum 1.0"
+    with pytest.raises(ParameterError) as err:
+        from_dict(ShapeParams, {"delta_C": "a"}, source="p.toml")
+    assert str(err.value) == 'p.toml: ShapeParams.delta_C must be a number, not "a"'
+    with pytest.raises(ParameterError, match=r"ShapeParams.epsilon must be a number \(in m\)"):
+        from_dict(ShapeParams, {"epsilon": "a"}, source="p.toml")

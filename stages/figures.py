@@ -75,15 +75,29 @@ def _scan_row(path: Path, index: int) -> dict[str, Any]:
     raise InputError(f"{path}: no scan {index}")  # pragma: no cover
 
 
+def grid_before(g: Any, before: int, transient: np.ndarray | None = None) -> np.ndarray:
+    """The cell labels of a read ``grid.parquet`` (:func:`stages.individuate.read_grid`) as the grid
+    stood before scan ``before``, with the rim rule its parameters name. A cell counts as known
+    then if it was already unoccupied or hit: one the robot first saw later is unknown (its
+    ``free_since`` lies beyond ``before``, which would otherwise read as permanent)."""
+    params = g.metadata.get("params", {})
+    rim, width = bool(params.get("rim", True)), int(params.get("rim_width", 1))
+    known = g.labels != UNKNOWN
+    if g.hit_since is not None:
+        known = known & ((g.free_since < before) | (g.hit_since < before))
+    of_hits = g.hit_since if rim and params.get("rim_of_hits", False) else None
+    return cell_labels(g.free_since, known, rim, width, before, transient, hit_since=of_hits)
+
+
 def fig_4_1(scans: str | Path, grid: str | Path, snapshots: str | Path, scan_index: int, path: str | Path, *,
             force: bool = True, window: float | None = None) -> Path:
     """Draw Fig. 4.1 for scan ``scan_index`` of a discovery run and write it to ``path`` (PNG).
 
     ``scans``: the scan table; ``grid``, ``snapshots``: the individuation's ``grid.parquet`` and
     ``snapshots.parquet``. The readings are labelled online, as the individuation did, from the
-    grid's ``free_since`` (exact); panel (a) shows the grid as it stood before that scan (cells
-    first seen later are drawn as seen). ``window`` (m): half-width of the zoomed region around
-    the robot (default: the scan's returns' extent).
+    grid's ``free_since`` (exact); panel (a) shows the grid as it stood before that scan
+    (:func:`grid_before`). ``window`` (m): half-width of the zoomed region around the robot
+    (default: the scan's returns' extent).
     """
     import matplotlib
     from matplotlib.patches import Circle, Rectangle
@@ -99,10 +113,9 @@ def fig_4_1(scans: str | Path, grid: str | Path, snapshots: str | Path, scan_ind
     sel = np.flatnonzero(snaps["scan_index"].to_numpy() == scan_index)
     spec = g.spec
     fs = g.free_since
-    known = g.labels != UNKNOWN
     tt = transient_since(fs, rim, width)
     before = int(scan_index)
-    lab_grid = cell_labels(fs, known, rim, width, before, tt)
+    lab_grid = grid_before(g, before, tt)
     r = np.asarray(row["ranges"], dtype=np.float64)
     b = scan_batch(scan_index, np.array([row["time_ns"]]), np.array([row["pose_x"]]), np.array([row["pose_y"]]),
                    np.array([row["pose_theta"]]), np.array([row["angle_min"]]), np.array([row["angle_increment"]]),

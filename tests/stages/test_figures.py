@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
+from stages.background import PERMANENT, RIM, TRANSIENT, UNKNOWN
 from stages.evaluate_shapes import _accuracy_figure
 from stages.figures import new_figure, save_png
 from stages.recognize import dendrogram_figure, shape_hierarchy
@@ -55,3 +56,23 @@ def test_dendrogram_and_shapes_figures_are_atomic(tmp_path, failing_savefig) -> 
         _accuracy_figure(out, {"f_C": (0.9, 0.05)}, "NN accuracy")
     assert out.read_bytes() == b"earlier result"
     assert [p.name for p in tmp_path.iterdir()] == ["fig.png"]
+
+
+def test_fig_4_1_panel_a_draws_cells_first_seen_after_the_scan_as_unknown() -> None:
+    """Before scan 10: a cell free since 5 is transient, one hit at 2 permanent, one hit at 3 and free
+    since 20 still permanent; one the robot first saw at 20 (free since then, never hit) was unknown,
+    not permanent as its free_since ≥ 10 alone would say; one never seen is unknown."""
+    from stages.background import NEVER
+    from stages.figures import grid_before
+    from stages.individuate import GridArtifact, GridSpec
+
+    fs = np.array([[5, NEVER, 20, NEVER, 20]], dtype=np.int32)
+    hs = np.array([[NEVER, 2, NEVER, NEVER, 3]], dtype=np.int32)
+    final = np.array([[TRANSIENT, PERMANENT, TRANSIENT, UNKNOWN, TRANSIENT]], dtype=np.int8)
+    g = GridArtifact(GridSpec(0.1, 0.0, 0.0, 1, 5), 30, np.zeros((1, 5), np.int16), final, fs,
+                     {"params": {"rim": False}}, hs)
+    assert grid_before(g, 10).tolist() == [[TRANSIENT, PERMANENT, UNKNOWN, UNKNOWN, PERMANENT]]
+    assert grid_before(g, 30).tolist() == [[TRANSIENT, PERMANENT, TRANSIENT, UNKNOWN, TRANSIENT]]
+    # rim_of_hits: the rim is held by the neighbours hit and not yet free (cell 1 next to cell 0)
+    g.metadata["params"] = {"rim": True, "rim_width": 1, "rim_of_hits": True}
+    assert grid_before(g, 10).tolist() == [[RIM, PERMANENT, UNKNOWN, UNKNOWN, PERMANENT]]

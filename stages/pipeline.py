@@ -367,10 +367,13 @@ def _write_manifest(folder: Path, name: str, d: dict[str, Any]) -> None:
 
 def cache_state(folder: Path, name: str, key: str, outputs: Sequence[Path]) -> str:
     """``cached``, or why the stage must run: ``new``, ``changed`` (key), ``outputs changed``,
-    ``failed`` (its last run, with this key, raised), ``interrupted`` (its last run never finished)."""
+    ``failed`` (its last run, with this key, raised), ``interrupted`` (its last run never finished),
+    ``log failed`` (a classify step passed over because its log failed: :func:`classify_after`)."""
     m = read_manifest(folder, name)
     if m is None:
         return "new"
+    if m.get("state") == "log failed":
+        return "log failed"
     if m.get("state") not in ("done", "failed"):
         return "interrupted"
     if m.get("key") != key:
@@ -556,13 +559,14 @@ def plan_fleet(plans: Sequence[LogPlan], out: Path, params: RunParams, force: bo
                         {p.folder.name: p.keys["models"] for p in with_models})
         state = "forced" if force else cache_state(out, "distances", key, [out / FILES["shape_distances"]])
         steps.append(StepPlan("distances", key, state))
-    # a classify step after one that runs runs too
+    # a classify step after one that runs runs too; after one passed over because its log failed, only
+    # if that log now succeeds (known when it is done: _ready_links)
     running = False
     for st in steps:
         if st.stage in ("classify", "classes"):
             if running and st.state == "cached":
                 st.state = "upstream re-ran"
-            running = running or st.state != "cached"
+            running = running or st.state not in ("cached", "log failed")
     return steps
 
 
@@ -751,10 +755,10 @@ def run_classify_step(folder: str | Path, prev_classes: str | Path | None, key: 
     return str(outs[0])
 
 
-def publish_classes(src: str | Path, out: str | Path, key: str, force: bool = False) -> str:
+def publish_classes(src: str | Path, out: str | Path, key: str, force: bool = False, rerun: bool = False) -> str:
     out = Path(out)
     dest = out / FILES["classes"]
-    if not force and cache_state(out, "classes", key, [dest]) == "cached":
+    if not (force or rerun) and cache_state(out, "classes", key, [dest]) == "cached":
         return str(dest)
     with _claimed(out, "classes", key, [dest], force), atomic_path(dest) as tmp:
         shutil.copyfile(src, tmp)
@@ -1008,9 +1012,10 @@ def classify_after(result: LogResult, folder: str, prev: str | None, key: str, r
     a log that failed passes the previous classes on unchanged. ``map_fn``: see
     :func:`run_classify_step`; ``spread`` (in a Dask task): spread the distances over the cluster."""
     if result.error is not None:
-        # recorded as done, so an unchanged failing log does not make the rest of the chain re-run
+        # recorded as passed over, never as done: once the log is mended its classification must run
+        # (a "done" with no outputs read as cached, and the next run failed on the missing classes)
         with contextlib.suppress(OSError):
-            _done(Path(folder), "classify", key, [Path(folder) / FILES["classes"]], 0.0)
+            _write_manifest(Path(folder), "classify", {"key": key, "state": "log failed", "error": result.error})
         return prev
     if spread:
         from distributed import worker_client
@@ -1025,12 +1030,20 @@ def classify_after(result: LogResult, folder: str, prev: str | None, key: str, r
 
 
 def _ready_links(pending: list[StepPlan], results: Sequence[LogResult | None], index: dict[str, int],
-                 stop: Callable[[], bool] = lambda: False) -> Iterator[tuple[StepPlan, int]]:
+                 stop: Callable[[], bool] = lambda: False, final: Sequence[StepPlan] = ()
+                 ) -> Iterator[tuple[StepPlan, int]]:
     """Pop the class-set steps whose turn has come (their log is done, in log order) with their
-    log's number, until one is not ready or ``stop()``."""
+    log's number, until one is not ready or ``stop()``. A step passed over last time because its log
+    failed, whose log now succeeded, adds that log's classes: the steps after it, and the
+    published class set (``final``), then run too (their keys cannot tell)."""
     while pending and not stop() and results[index[pending[0].log]] is not None:  # type: ignore[index]
         st = pending.pop(0)
-        yield st, index[st.log]  # type: ignore[index]
+        i = index[st.log]  # type: ignore[index]
+        if st.state == "log failed" and results[i].error is None:  # type: ignore[union-attr]
+            for later in [*pending, *final]:
+                if later.state == "cached":
+                    later.state = "upstream re-ran"
+        yield st, i
 
 
 def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: RunParams, force: bool,
@@ -1082,7 +1095,7 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
 
         def link() -> None:
             nonlocal prev
-            for st, i in _ready_links(pending_dask, results, index):
+            for st, i in _ready_links(pending_dask, results, index, final=final):
                 prev = client.submit(classify_after, results[i], args[i][1], prev, st.key, st.state != "cached",
                                      params, force, spread=every_log_done(), pure=False, priority=10)
 
@@ -1098,8 +1111,8 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
                 submit_log(nxt)
                 nxt += 1
         if final and prev is not None:
-            tasks.append(("classes", client.submit(publish_classes, prev, str(out), final[0].key, force, pure=False,
-                                                   priority=10), final[0]))
+            tasks.append(("classes", client.submit(publish_classes, prev, str(out), final[0].key, force,
+                                                   final[0].state != "cached", pure=False, priority=10), final[0]))
     else:
         pending = list(cls_steps)
         failed_chain = False
@@ -1110,7 +1123,7 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
             nonlocal prev, failed_chain
             # B023 false positive: the lambda must read failed_chain late (it is nonlocal, set in the loop body),
             # so _ready_links stops as soon as a classification fails; binding it early would be the bug.
-            for st, i in _ready_links(pending, results, index, lambda: failed_chain):  # noqa: B023
+            for st, i in _ready_links(pending, results, index, lambda: failed_chain, final):  # noqa: B023
                 try:
                     prev = classify_after(results[i], args[i][1], prev, st.key, st.state != "cached", params,
                                           force, map_fn=pool.map if pool is not None else None)  # type: ignore[arg-type]
@@ -1140,7 +1153,7 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
                 advance()
         advance()
         if final and prev is not None:
-            publish_classes(prev, out, final[0].key, force)
+            publish_classes(prev, out, final[0].key, force, final[0].state != "cached")
             note("classes", ran(final[0]))
     res = [r for r in results if r is not None]
     if client is not None:

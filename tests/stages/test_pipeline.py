@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import re
 import shutil
 import subprocess
 import sys
@@ -819,3 +820,37 @@ def test_prepare_discovery_runs_tracking_when_any_of_its_outputs_is_missing(tmp_
     made = (folder / "tracks.parquet").stat().st_mtime_ns
     pl.prepare_discovery(folder)
     assert (folder / "track_relations.parquet").exists() and (folder / "tracks.parquet").stat().st_mtime_ns != made
+
+
+def test_a_log_mended_after_it_failed_is_classified_and_the_chain_after_it_re_runs(discovery_log: Path,
+                                                                                   tmp_path: Path):
+    """Log x fails (a scan table not made by opal blocks its ingest); y is classified without it. Once
+    x is mended (the table removed; no key changes), x is classified, y again against x's classes, and
+    the published class set is the new one. Before, x's classify step was recorded done with no output:
+    it read as cached, and every later run failed on x's missing classes.parquet."""
+    from simulator.scenario import simulate
+
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    shutil.copy(discovery_log, logs / "x.mcap")
+    simulate("discovery", 2, logs / "y.mcap", duration=30.0)
+    out = tmp_path / "out"
+    (out / "x").mkdir(parents=True)
+    (out / "x" / "scans.parquet").write_bytes(b"someone else's")
+    first = pl.run_pipeline([logs], out)
+    assert [Path(r.log).name for r in first.failed] == ["x.mcap"]
+    m = pl.read_manifest(out / "x", "classify")
+    assert m is not None and m["state"] == "log failed" and "not made by opal" in m["error"]
+    y_before = pl.read_manifest(out / "y", "classify")
+    plan = runner.invoke(app, ["run", str(logs), "--out", str(out), "--dry-run"])
+    assert re.search(r"run +x\.mcap +classify +log failed", plan.output), plan.output
+    (out / "x" / "scans.parquet").unlink()
+    second = pl.run_pipeline([logs], out)
+    assert not second.failed, [r.error for r in second.failed]
+    assert dict(second.fleet) == {"classify x": "ran", "classify y": "ran", "classes": "ran"}
+    assert pl.read_manifest(out / "x", "classify")["state"] == "done"
+    assert pl.read_manifest(out / "y", "classify")["key"] == y_before["key"]     # the keys could not tell
+    assert (out / "classes.parquet").read_bytes() == (out / "y" / "classes.parquet").read_bytes()
+    assert (out / "x" / "assignments.parquet").exists()   # (30 s of discovery found no class yet)
+    third = pl.run_pipeline([logs], out)
+    assert dict(third.fleet) == {"classify x": "cached", "classify y": "cached", "classes": "cached"}

@@ -24,16 +24,24 @@ def inspect(
     """What each artifact or log is, from its footer, header or index: an artifact's name and the opal
     version that wrote it, rows, columns checked against its declared schema, the parameters and source
     that made it; a log's format, topics with their types and message counts, and time span. Exits 2
-    when an artifact's columns differ from its declared schema."""
+    when an artifact's columns differ from its declared schema, or when a file cannot be read (each
+    other file is still described, the damaged one by its error in its place)."""
+    from stages.artifacts import count_text
     from stages.inspect import inspect_all, render
 
     records = inspect_all(paths)
+    errors = [d for d in records if d.get("kind") == "error"]
+    if len(records) == 1 and errors:
+        fail(errors[0]["error"])
     if as_json:
         typer.echo(json.dumps(records, indent=2, ensure_ascii=False, default=str))
     else:
         named = {str(p) for p in paths}
         for d in records:
             typer.echo(render(d, details=details or d["path"] in named))
+    if errors:
+        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+        fail(f"{len(errors)} of {count_text(len(records), 'file')} unreadable: {errors[0]['error']}{more}")
     bad = [d for d in records if d.get("schema_check") == "differs"]
     if bad:
         more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""

@@ -36,12 +36,13 @@ def inspect_all(paths: Iterable[str | Path]) -> list[dict[str, Any]]:
     files, opal JSON documents and evaluations' ``results.json`` (other JSON is passed over), logs (the files
     ``opal run`` takes for logs in a folder) and rosbag2 bags, files before sub-folders, each sorted by
     name; hidden folders (``.opal``, the stage manifests) are passed over. A folder holding none of them
-    is an :class:`InputError`."""
+    is an :class:`InputError`. A file that cannot be read is a record of kind ``error`` (``path``,
+    ``error``: the one-line message), so one damaged file does not hide the others."""
     out: list[dict[str, Any]] = []
     for path in paths:
         p = Path(path)
         if not p.is_dir() or is_rosbag2_folder(p):
-            out.append(inspect_path(p))
+            out.append(_record(p))
             continue
         found = _folder(p)
         if not found:
@@ -63,11 +64,19 @@ def _folder(p: Path) -> list[dict[str, Any]]:
             except InputError:
                 continue
         elif f.name.endswith((".parquet", *LOG_SUFFIXES)):
-            found.append(inspect_path(f))
+            found.append(_record(f))
     for d in entries:
         if d.is_dir() and not d.name.startswith("."):
-            found.extend([inspect_path(d)] if is_rosbag2_folder(d) else _folder(d))
+            found.extend([_record(d)] if is_rosbag2_folder(d) else _folder(d))
     return found
+
+
+def _record(p: Path) -> dict[str, Any]:
+    """:func:`inspect_path`, or the error record of a file it cannot read."""
+    try:
+        return inspect_path(p)
+    except InputError as err:
+        return {"path": str(p), "kind": "error", "error": str(err)}
 
 
 def _when(ns: int | None) -> str:
@@ -102,5 +111,7 @@ def render_log(d: dict[str, Any], details: bool = True) -> str:
 
 
 def render(d: dict[str, Any], details: bool = True) -> str:
-    """Any record of :func:`inspect_all` as text."""
+    """Any record of :func:`inspect_all` as text (an error record: its message, which names the file)."""
+    if d.get("kind") == "error":
+        return str(d["error"])
     return render_log(d, details) if d.get("kind") == "log" else render_description(d, details)

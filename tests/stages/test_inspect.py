@@ -5,6 +5,7 @@ text), on the real logs and on the rosbag2 variants rosbags writes; cut-off file
 from __future__ import annotations
 
 import gzip
+import json
 import shutil
 from collections import Counter
 from pathlib import Path
@@ -172,6 +173,27 @@ def test_what_is_not_a_log_is_a_one_line_error(tmp_path: Path):
     assert r.exit_code == 2 and r.output.count("\n") == 1 and r.output.startswith(f"opal: error: {tmp_path}")
     r = runner.invoke(app, ["inspect", str(tmp_path / "nowhere.bag")])
     assert r.exit_code == 2 and r.output.strip() == f"opal: error: {tmp_path / 'nowhere.bag'}: no such file"
+
+
+def test_a_damaged_file_does_not_hide_the_others(discovery_scans: Path, tmp_path: Path):
+    """Each readable file is still described, the damaged one by its error in its place; exit 2 with a
+    last line that counts them. One damaged file named alone is the one-line error it was."""
+    for name in ("a.parquet", "c.parquet"):
+        shutil.copy(discovery_scans, tmp_path / name)
+    (tmp_path / "b.parquet").write_bytes(discovery_scans.read_bytes()[:3000])      # cut off: no footer
+    got = inspect_all([tmp_path])
+    assert [d["kind"] for d in got] == ["artifact", "error", "artifact"]
+    assert got[1]["error"].startswith(f"{tmp_path / 'b.parquet'}: not a Parquet file")
+    r = runner.invoke(app, ["inspect", str(tmp_path)])
+    lines = r.output.splitlines()
+    assert r.exit_code == 2 and len(lines) == 4, r.output
+    assert lines[0].startswith(f"{tmp_path / 'a.parquet'}: scans") and lines[2].startswith(f"{tmp_path / 'c.parquet'}")
+    assert lines[1] == got[1]["error"]
+    assert lines[3] == f"opal: error: 1 of 3 files unreadable: {got[1]['error']}"
+    r = runner.invoke(app, ["inspect", str(tmp_path / "a.parquet"), str(tmp_path / "b.parquet"), "--json"])
+    assert r.exit_code == 2 and json.loads(r.output[:r.output.rindex("]") + 1])[1]["kind"] == "error"
+    r = runner.invoke(app, ["inspect", str(tmp_path / "b.parquet")])
+    assert r.exit_code == 2 and r.output == f"opal: error: {got[1]['error']}\n"
 
 
 def test_a_run_folder_is_listed_with_its_log_folders_but_not_its_manifests(discovery_scans: Path, tmp_path: Path):

@@ -337,9 +337,12 @@ class ScanBatcher:
         n_bad = int(bad.sum())
         if n_bad:
             self.report.invalid_ranges += n_bad
+        # the limits at the ranges' own precision: a float32 range equal to range_min (a laser's ranges and
+        # limits are float32 in ROS; ours reads a too-close hit as range_min) is float32(0.02) < 0.02 in
+        # float64, and would become no return
+        lo, hi = float(np.float32(self.range_min)), float(np.float32(self.range_max))
         with np.errstate(invalid="ignore"):
-            out_of_range = (vals < self.range_min) | (vals > self.range_max) if np.isfinite(self.range_max) \
-                else vals < self.range_min
+            out_of_range = (vals < lo) | (vals > hi) if np.isfinite(hi) else vals < lo
         vals = np.where(bad | out_of_range, np.inf, vals).astype(np.float32)
         ranges = pa.ListArray.from_arrays(col.offsets, pa.array(vals))
         cols: dict[str, Any] = {

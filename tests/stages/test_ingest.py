@@ -305,3 +305,20 @@ def test_at_a_stamp_held_twice_the_later_sample_serves():
     tr.extend(np.array([0, 10, 10]), np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]]))
     p, ok = tr.interpolate(np.array([5, 10, 11]), 100)
     assert ok.all() and p[:, 0].tolist() == [0.5, 2.0, 2.0]
+
+
+def test_a_range_at_exactly_range_min_or_range_max_is_a_return(tmp_path: Path):
+    """The laser reads a too-close hit as range_min (0.02 m), stored as float32: 0.0199999996 < 0.02 in
+    float64, so it became no return (+inf) with its beam still labelled by the entity (37 beams of a
+    pedestrian at the robot in discovery seed 1). The limits are compared at the ranges' precision."""
+    log = tmp_path / "limits.mcap"
+    with LogWriter(log, laser_meta={"range_min": 0.02, "range_max": 8.0}, metadata={}) as w:
+        for k in range(3):
+            t = (k + 1) * 100_000_000
+            w.tf(t, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+            w.scan(t, -0.5, 0.5, np.array([0.02, 8.0, 0.019, 8.01, 3.0], np.float32),
+                   np.array([6, 0, 6, 0, 0], np.int32))
+        w.tf(400_000_000, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    ingest(log, tmp_path / "s.parquet")
+    r = np.asarray(read_scans(tmp_path / "s.parquet")["ranges"][0].as_py())
+    assert r[[0, 1, 4]] == pytest.approx([0.02, 8.0, 3.0]) and np.isinf(r[[2, 3]]).all()

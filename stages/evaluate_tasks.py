@@ -112,6 +112,10 @@ def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, run
     elif src.is_file():
         raise InputError(f"{src}: a file, not a report folder or an actions.json: the tasks section reads no log "
                          "(it simulates its own task runs, with Fig. 6.2's actions or those of an actions.json)")
+    elif out is not None and not src.exists():
+        # with --out the argument can only be an actions.json: a missing path here is a typo, not a folder to make
+        raise InputError(f"{src}: no such file or folder (the tasks section takes an actions.json of learned "
+                         "actions, or the report folder when no --out is given)")
     out = Path(out) if out is not None else (src.parent if actions is not None else src)
     sec = out / "tasks"
     check_destination(sec / "results.json", force)

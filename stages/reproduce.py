@@ -38,7 +38,7 @@ from typing import Any
 
 from .artifacts import OPAL_VERSION, atomic_path, check_destination, make_folder, write_results_json
 from .data_files import DATA_DIR
-from .errors import OpalError, ParameterError, SectionSkipped
+from .errors import InputError, OpalError, ParameterError, SectionSkipped
 from .evaluate import _COMPARE
 from .params import field, to_dict, validate
 
@@ -229,6 +229,20 @@ def run_tasks(report: Path, logs: Path, rp: ReproParams, force: bool, targets: l
     from .evaluate import SECTIONS
 
     return SECTIONS["tasks"](report, report, runs=rp.task_runs, workers=rp.workers, force=force)
+
+
+def _check_real_data() -> None:
+    """Before anything runs: a real-data folder given ($OPAL_REAL_DATA) that is not there, or a default
+    path that is a file, is bad input (a missing default is not: the section is skipped)."""
+    from .evaluate_real import DEFAULT_DATA
+
+    if os.environ.get("OPAL_REAL_DATA") and not DEFAULT_DATA.is_dir():
+        what = "a file, not a folder" if DEFAULT_DATA.exists() else "no such folder"
+        raise InputError(f"$OPAL_REAL_DATA = {DEFAULT_DATA}: {what} (the real section's data; unset it to skip "
+                         "the section)")
+    if DEFAULT_DATA.exists() and not DEFAULT_DATA.is_dir():
+        raise InputError(f"{DEFAULT_DATA}: a file, not a folder (the real section reads the real-data folder; "
+                         "set $OPAL_REAL_DATA to it)")
 
 
 def run_real(report: Path, logs: Path, rp: ReproParams, force: bool, targets: list[Target]) -> dict[str, Any]:
@@ -455,6 +469,8 @@ def reproduce(report: str | Path, profile: str = "full", *, sections: tuple[str,
     if twice:
         raise ParameterError(f"section(s) {', '.join(twice)} given twice")
     rp = replace(PROFILES[profile], **(overrides or {}))
+    if "real" in sections:
+        _check_real_data()
     report = Path(report)
     if (report / "index.md").exists() and not force:
         raise OpalError(f"{report / 'index.md'}: already exists (use --force to overwrite)")

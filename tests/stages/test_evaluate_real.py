@@ -34,7 +34,7 @@ def test_the_default_data_folder_is_written_without_dot_dot() -> None:
 
 def test_the_default_data_folder_from_the_environment(tmp_path: Path) -> None:
     """$OPAL_REAL_DATA names the folder an installed opal reads without DIR (the reproduction's real
-    section); one that is missing fails the section with a line naming it and both ways to give it."""
+    section); one that is missing is refused before anything runs, with a line naming it."""
     import subprocess
     import sys
 
@@ -43,10 +43,9 @@ def test_the_default_data_folder_from_the_environment(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-m", "opal_cli.main", "evaluate", "--quick", "--sections", "real",
                         "--out", str(tmp_path / "r")], capture_output=True, text=True, env=env, cwd=tmp_path,
                        timeout=120)
-    assert r.returncode == 1 and r.stderr.endswith("opal: error: 1 of 1 sections failed: real\n")
-    assert (f"real: FAILED: {missing}: no such folder (the real section reads the real-data folder, see its "
-            "README.md; give it as DIR or as $OPAL_REAL_DATA)\n") in r.stderr
-    assert not (tmp_path / "r" / "real").exists()
+    assert r.returncode == 2 and r.stderr == (f"opal: error: $OPAL_REAL_DATA = {missing}: no such folder (the real "
+                                              "section's data; unset it to skip the section)\n"), r.stderr
+    assert not (tmp_path / "r").exists()
     # with the data folder as OUT (read-only), the report goes to reports/real in the working directory
     assert er._report_dir(tmp_path, tmp_path) == Path("reports") / "real"
 

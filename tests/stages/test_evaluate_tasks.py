@@ -109,6 +109,21 @@ def test_a_log_is_refused_the_tasks_section_reads_none(tmp_path):
     assert "Traceback" not in r.output and sorted(p.name for p in tmp_path.iterdir()) == ["run.mcap"]
 
 
+def test_a_missing_path_with_out_is_refused_not_ignored(tmp_path):
+    """With --out, the argument can only be an actions.json: a mistyped one (actions.json.nope) ran the 60
+    runs with the hand-built actions and exit 0. Without --out a missing path is the report folder to make."""
+    from typer.testing import CliRunner
+
+    from opal_cli.main import app
+
+    typo = tmp_path / "actions.json.nope"
+    r = CliRunner().invoke(app, ["evaluate", "tasks", str(typo), "--out", str(tmp_path / "r")])
+    assert r.exit_code == 2 and r.output == (f"opal: error: {typo}: no such file or folder (the tasks section takes "
+                                             "an actions.json of learned actions, or the report folder when no --out "
+                                             "is given)\n")
+    assert not (tmp_path / "r").exists()
+
+
 def test_task_accuracy_is_the_distance_to_each_goal_value():
     # |angle − 90|, |distance − 1|, ‖location − (3, 2)‖ (Table 6.1), whichever side the robot stopped on
     assert et._task_accuracy("face", {"angle": 83.0}) == pytest.approx(7.0)

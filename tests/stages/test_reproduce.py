@@ -173,7 +173,7 @@ def test_index_reports_a_skipped_section_and_leaves_its_targets_unmeasured(tmp_p
 def test_the_reproduction_skips_the_real_section_without_a_real_data_folder(tmp_path: Path, monkeypatch):
     """An installed opal, or a clone without the shared folder beside it, and no $OPAL_REAL_DATA: the
     real section is skipped with a line saying why, the command succeeds. With $OPAL_REAL_DATA set to a
-    missing folder it fails instead (test_evaluate_real)."""
+    missing folder it is refused instead (test_evaluate_real)."""
     from stages import evaluate_real as er
 
     missing = tmp_path / "shared" / "data" / "real"
@@ -191,4 +191,6 @@ def test_the_reproduction_skips_the_real_section_without_a_real_data_folder(tmp_
     missing.parent.mkdir(parents=True)
     missing.write_text("")
     r = runner.invoke(app, ["evaluate", "--quick", "--sections", "real", "--out", str(tmp_path / "r2")])
-    assert r.exit_code == 1 and "a file, not a folder" in r.output
+    assert r.exit_code == 2 and r.output == (f"opal: error: {missing}: a file, not a folder (the real section reads "
+                                             "the real-data folder; set $OPAL_REAL_DATA to it)\n")
+    assert not (tmp_path / "r2").exists()

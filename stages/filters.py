@@ -1085,23 +1085,24 @@ def learn_from_percepts(percepts: Sequence[Path], logs: Sequence[Path], dest: st
     from .learn_actions import learn_actions, write_actions
 
     p = params
-    tables, notes, used = [], [], []
+    tables, notes, used, unusable = [], [], [], []
     for pp, lp in zip(percepts, logs):
         t = read_percepts(pp)
         n_valid = int(np.sum(t["valid"].to_numpy()))
         if t.num_rows == 0:
-            notes.append(f"{lp}: no steps (no trial with motor commands); left out")
+            unusable.append(f"{lp}: no steps (no trial with motor commands)")
+        elif n_valid == 0:
+            unusable.append(f"{lp}: the object is never perceived in its {t.num_rows} steps (no tracker follows "
+                            "an object placed in view at a trial's start)")
+        else:
+            notes.append(f"{lp}: {t.num_rows} steps, object perceived at {n_valid}, "
+                         f"{len(np.unique(t['segment'].to_numpy()))} trials")
+            tables.append(t)
+            used.append(str(lp))
             continue
-        if n_valid == 0:
-            notes.append(f"{lp}: the object is never perceived in its {t.num_rows} steps (no tracker follows "
-                         "an object placed in view at a trial's start); left out")
-            continue
-        notes.append(f"{lp}: {t.num_rows} steps, object perceived at {n_valid}, "
-                     f"{len(np.unique(t['segment'].to_numpy()))} trials")
-        tables.append(t)
-        used.append(str(lp))
+        notes.append(f"{unusable[-1]}; left out")
     if not tables:
-        raise InputError("no action can be learned: " + "; ".join(notes))
+        raise InputError("no action can be learned: " + "; ".join(unusable))
     meta = [read_metadata(pp) for pp, t in zip(percepts, logs) if str(t) in used]
     loc_src = "; ".join(dict.fromkeys(str(m.get("location_source", LOCATION_SOURCE)) for m in meta))
     head_src = "; ".join(dict.fromkeys(str(m.get("heading_source", HEADING_SOURCE)) for m in meta))
@@ -1109,7 +1110,7 @@ def learn_from_percepts(percepts: Sequence[Path], logs: Sequence[Path], dest: st
     seq = percept_sequence(table)
     cmds = seq.commands()
     if len(cmds) < 2:
-        raise InputError(f"no action can be learned: the babbling holds one motor command only "
+        raise InputError(f"{', '.join(used)}: no action can be learned: the babbling holds one motor command only "
                          f"({', '.join(f'{c:g}' for c in cmds[0]) if len(cmds) else 'none'}), so no command can be "
                          "told apart from another; the object's actions (angle, distance, location) need several")
     targets = [f for f in dict.fromkeys(f for f, _ in OBJECT_ACTIONS) if f in seq.filters]

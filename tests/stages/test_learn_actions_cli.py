@@ -218,7 +218,8 @@ def test_cli_object_never_perceived(tmp_path: Path) -> None:
     out = tmp_path / "a.json"
     r = runner.invoke(app, ["learn-actions", str(log), "--out", str(out)])
     assert r.exit_code != 0
-    assert "never perceived" in r.output and "no action can be learned" in r.output
+    assert "never perceived" in r.output and r.output.startswith("opal: error: no action can be learned: ")
+    assert "left out" not in r.output and r.output.count("\n") == 1
     assert not out.exists()
 
 
@@ -227,7 +228,8 @@ def test_cli_one_command_only(tmp_path: Path) -> None:
     log = _log(tmp_path, sc, 2, 22.0)
     out = tmp_path / "a.json"
     r = runner.invoke(app, ["learn-actions", str(log), "--out", str(out)])
-    assert r.exit_code != 0 and "one motor command only" in r.output
+    assert r.exit_code != 0 and r.output.startswith(f"opal: error: {log}: no action can be learned: the babbling "
+                                                    "holds one motor command only (0, 0.4)"), r.output
     assert not out.exists()
 
 

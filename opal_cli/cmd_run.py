@@ -74,10 +74,11 @@ def run(
     typer.echo(f"{out}: {n_ok} of {len(rep.logs)} logs done, {rep.work_done} stages run, in {rep.seconds:.1f} s")
     errs = [s for _, s in rep.fleet if s.startswith("error")]
     if rep.failed or errs:
-        for r in rep.failed:
-            typer.echo(f"  failed: {r.log}: {r.error}", err=True)
-        for e in errs:
-            typer.echo(f"  failed: {e}", err=True)
+        if len(rep.failed) + len(errs) > 1:     # one failure is the last line's alone
+            for r in rep.failed:
+                typer.echo(f"  failed: {r.log}: {r.error}", err=True)
+            for e in errs:
+                typer.echo(f"  failed: {e}", err=True)
         more = f", {len(errs)} fleet steps failed" if errs else ""
         first = f": {rep.failed[0].log}: {rep.failed[0].error}" if rep.failed else f": {errs[0]}"
         if len(rep.failed) + len(errs) > 1:

@@ -387,13 +387,18 @@ def cache_state(folder: Path, name: str, key: str, outputs: Sequence[Path]) -> s
     return "cached"
 
 
-def _claim(folder: Path, name: str, key: str, outputs: Sequence[Path], force: bool) -> None:
-    """Refuse outputs the pipeline did not make (unless ``force``); mark the stage as running."""
+def _refuse_foreign(folder: Path, name: str, outputs: Sequence[Path], force: bool) -> None:
+    """Refuse outputs the pipeline did not make (no manifest of ``name`` beside them), unless ``force``."""
     if not force and read_manifest(folder, name) is None:
         mine = [p for p in outputs if p.exists()]
         if mine:
             raise OutputError(f"{mine[0]}: already exists and was not made by opal's stage runner "
                               f"(no {MANIFEST_DIR}/{name}.json beside it; use --force to overwrite)")
+
+
+def _claim(folder: Path, name: str, key: str, outputs: Sequence[Path], force: bool) -> None:
+    """Refuse outputs the pipeline did not make (unless ``force``); mark the stage as running."""
+    _refuse_foreign(folder, name, outputs, force)
     prior = read_manifest(folder, name)
     if prior is not None and prior.get("state") == "running":
         # a run killed outright (SIGKILL, power loss) could not remove its temporary files
@@ -559,6 +564,12 @@ def plan_fleet(plans: Sequence[LogPlan], out: Path, params: RunParams, force: bo
                         {p.folder.name: p.keys["models"] for p in with_models})
         state = "forced" if force else cache_state(out, "distances", key, [out / FILES["shape_distances"]])
         steps.append(StepPlan("distances", key, state))
+    # the fleet's outputs in OUT: one not made by opal run is refused now, not after every log's stages
+    for st in steps:
+        dest = {"classes": FILES["classes"], "learn-actions": FILES["actions"],
+                "distances": FILES["shape_distances"]}.get(st.stage)
+        if dest is not None:
+            _refuse_foreign(out, st.stage, [out / dest], force)
     # a classify step after one that runs runs too; after one passed over because its log failed, only
     # if that log now succeeds (known when it is done: _ready_links)
     running = False

@@ -854,3 +854,20 @@ def test_a_log_mended_after_it_failed_is_classified_and_the_chain_after_it_re_ru
     assert (out / "x" / "assignments.parquet").exists()   # (30 s of discovery found no class yet)
     third = pl.run_pipeline([logs], out)
     assert dict(third.fleet) == {"classify x": "cached", "classify y": "cached", "classes": "cached"}
+
+
+def test_a_fleet_output_not_made_by_opal_is_refused_by_the_plan(logs: Path, tmp_path: Path):
+    """OUT/classes.parquet that opal run did not make: refused before any log's stage runs (it was refused
+    only after all of them), and by --dry-run too; the file is kept."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "classes.parquet").write_bytes(b"mine")
+    why = (f"{out / 'classes.parquet'}: already exists and was not made by opal's stage runner (no .opal/classes.json "
+           "beside it; use --force to overwrite)")
+    for extra in ([], ["--dry-run"]):
+        r = runner.invoke(app, ["run", str(logs / "a_discovery.mcap"), "--out", str(out), *extra])
+        assert r.exit_code == 2 and r.output == f"opal: error: {why}\n", r.output
+    # nothing ran: only the plan's memo of the log's hash (.opal/source.json) is there besides the file
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()) == [
+        "a_discovery/.opal/source.json", "classes.parquet"]
+    assert (out / "classes.parquet").read_bytes() == b"mine"

@@ -31,6 +31,8 @@ def track(
 
     if figure is not None and (t_from is None or t_to is None):
         raise ParameterError("--figure needs --from and --to (seconds)")
+    if figure is None and (t_from is not None or t_to is not None):
+        raise ParameterError("--from and --to set Fig. 4.6's window: give --figure PNG too")
     if figure is not None:   # before the work: a window the log does not reach fails here
         check_figure_window(folder, t_from, t_to)
     check_track_outputs(folder, overlay, figure)

@@ -460,6 +460,7 @@ def test_os_errors_and_interrupts_are_one_line(tmp_path: Path, monkeypatch):
 @pytest.mark.parametrize("args, message", [
     (["track", ".", "--figure", "f.png", "--from", "1"], "--figure needs --from and --to (seconds)"),
     (["track", ".", "--figure", "f.png", "--to", "5"], "--figure needs --from and --to (seconds)"),
+    (["track", ".", "--from", "1", "--to", "5"], "--from and --to set Fig. 4.6's window: give --figure PNG too"),
     (["learn-actions", "b.mcap", "-o", "a.json", "--object-model-id", "2"], "--object-model-id needs --object-model"),
 ])
 def test_options_that_need_another_are_refused_in_one_line(args, message, tmp_path, monkeypatch):

@@ -113,7 +113,9 @@ def test_bad_input_is_an_error_naming_the_file(tmp_path: Path, content, message)
 def test_bad_folders_and_non_parquet_files(tmp_path: Path):
     (tmp_path / "x.parquet").write_text("not parquet")
     with pytest.raises(InputError, match=f"{tmp_path / 'x.parquet'}: not a Parquet file"):
-        inspect_all([tmp_path])
+        describe(tmp_path / "x.parquet")
+    # in a folder it is listed by its error (test_inspect: the others are still described)
+    assert [d["kind"] for d in inspect_all([tmp_path])] == ["error"]
 
 
 def test_new_files_removed_on_failure_touches_only_the_paths_it_owns(tmp_path) -> None:

@@ -404,10 +404,23 @@ def strict_json(text: str) -> Any:
     return json.loads(text, parse_constant=_refuse_constant, parse_float=_finite_float)
 
 
+def flat_results(results: dict[str, Any]) -> dict[str, Any]:
+    """``results`` with every nested object's entries as dotted keys (``params.structural.align`` →
+    ``params.structural.align.bound_margin``, ...), so that the file is flat."""
+    out: dict[str, Any] = {}
+    for k, v in results.items():
+        if isinstance(v, dict):
+            out.update(flat_results({f"{k}.{kk}": vv for kk, vv in v.items()}))
+        else:
+            out[k] = v
+    return out
+
+
 def write_results_json(path: str | Path, results: dict[str, Any]) -> None:
-    """An evaluation's flat ``results.json`` (figure name → value), atomically; NaN and ±inf
-    become null so any JSON reader opens it."""
-    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in results.items()}
+    """An evaluation's flat ``results.json`` (figure name → value; a nested object's entries as dotted
+    keys), atomically; NaN and ±inf become null so any JSON reader opens it."""
+    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+             for k, v in flat_results(results).items()}
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(clean, indent=1, sort_keys=True, default=str) + "\n")
 

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from .artifacts import atomic_path, make_folder, write_results_json
+from .artifacts import atomic_path, flat_results, make_folder, write_results_json
 from .errors import InputError
 from .evaluate import check_simulated, section, section_folders  # noqa: F401
 
@@ -637,11 +637,12 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     """
     from concurrent.futures import ProcessPoolExecutor
 
-    from .filters import (LOCATION_SOURCE, HEADING_SOURCE, OBJECT_THETA_SOURCE, check_babbling_log, percept_sequence,
-                          percepts_job, percepts_metadata, read_percepts, explain_unlearned)
+    from .filters import (LOCATION_SOURCE, HEADING_SOURCE, OBJECT_THETA_SOURCE, FilterParams, check_babbling_log,
+                          percept_sequence, percepts_job, percepts_metadata, read_percepts, explain_unlearned)
     from .figures_actions import adequacy_figure, threshold_figure, threshold_panels
     from .learn_actions import (UTILITIES, ActionLearningParams, check_adequacy, format_control, learn_action,
                                 render_actions)
+    from .params import to_dict
     from .readers import is_log
     from .workers import simulate_job
 
@@ -663,6 +664,10 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     with ProcessPoolExecutor(max(1, min(workers, len(jobs)))) as ex:
         paths = {s: path for s, (path, _) in zip(logs, ex.map(percepts_job, jobs))}
     results: dict[str, Any] = {"scenario": "babbling", "seeds": ",".join(str(s) for s in logs)}
+    # the defaults every seed's percepts and learning ran with (each utility in turn replaces ``utility``)
+    results.update(flat_results({"params.filters": to_dict(FilterParams()),
+                                 "params.actions": {k: v for k, v in to_dict(ActionLearningParams()).items()
+                                                    if k != "utility"}}))
     per: dict[int, dict[str, dict[str, tuple[Any, Any]]]] = {}
     eps: dict[str, list[float]] = {"angle": [], "distance": [], "location": []}
     unlearned: dict[int, list[str]] = {}

@@ -6,7 +6,6 @@ Registered in :data:`stages.evaluate.SECTIONS` when :mod:`stages.evaluate` is im
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from collections.abc import Mapping, Sequence
@@ -444,7 +443,7 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
     res["lm_bv_after"] = float(np.median(res.get("lm_bv_after", [float("nan")])))
     res.update({"seconds_discovery": t_disc, "seconds_build_models": t_build, "seconds_fc": t_fc, "seconds_dc": t_dc})
     for k, v in to_dict(sp).items():
-        res[f"params.structural.{k}"] = v if not isinstance(v, dict) else json.dumps(v, sort_keys=True)
+        res[f"params.structural.{k}"] = v
     for k, v in ev.__dict__.items():
         res[f"eval.{k}"] = list(v) if isinstance(v, tuple) else v
     if sec_dir is not None:

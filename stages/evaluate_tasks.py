@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .artifacts import atomic_path, check_destination, make_folder, write_results_json
+from .artifacts import atomic_path, check_destination, flat_results, make_folder, write_results_json
 from .errors import InputError, OpalError
 from .figures import new_figure, save_png
 from .evaluate import section, _mean  # noqa: F401
@@ -27,6 +27,8 @@ THESIS_TASKS = {  # Table 6.1 / 6.2: accuracy mean, σ, unit; time mean, σ; low
     "move": (0.09, 0.04, "m", 258.0, 138.0, 27.0)}
 TASK_TARGETS = {"face": (7.4, 5.0), "approach": (0.04, 15.0), "move": (0.09, 80.0)}
 TURN_SPAN = math.pi
+RUN_SEED = 1000      # run k's world is seeded RUN_SEED + k
+MAP_SEED = 999       # the world the shared belief map is made in
 """The object is turned by ``TURN_SPAN·k/runs`` in run k ("the object was placed at different
 orientations", §6.7): a half turn spans every distinct placement of an object with a half-turn
 symmetry (the recycle-bin, a rounded rectangle); a quarter turn would cover only half of them."""
@@ -55,7 +57,7 @@ def _task_run(job: tuple[str, str, int, float, str | None, str | None]) -> dict[
     t0 = time.perf_counter()
     try:
         goal = parse_goal(TASK_GOALS[task])
-        r = run_task(goal, seed=1000 + k, object_theta=theta, law=law, actions=acts, mcap=mcap, bmap=_shared_map())
+        r = run_task(goal, seed=RUN_SEED + k, object_theta=theta, law=law, actions=acts, mcap=mcap, bmap=_shared_map())
     except OpalError as err:
         return {"task": task, "law": law, "run": k, "success": False, "reason": str(err),
                 "wall_s": time.perf_counter() - t0}
@@ -83,7 +85,7 @@ def _shared_map() -> Any:
     if _MAP is None:
         from .execute import ExecParams, TaskWorld, spin_map
 
-        _MAP = spin_map(TaskWorld(seed=999), ExecParams())
+        _MAP = spin_map(TaskWorld(seed=MAP_SEED), ExecParams())
     return _MAP
 
 
@@ -99,7 +101,10 @@ def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, run
     plan and its steps on ``/plan``)."""
     from concurrent.futures import ProcessPoolExecutor
 
+    from .execute import ExecParams
     from .learn_actions import read_actions
+    from .params import to_dict
+    from .plan import PlanParams
 
     src = Path(log_or_dir)          # the report folder (made if need be), or learned actions
     actions = str(src) if src.suffix == ".json" and not src.is_dir() else None
@@ -137,7 +142,12 @@ def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, run
         rows = [_task_run(j) for j in jobs]
     wall = time.perf_counter() - t0
     res: dict[str, Any] = {"scenario": "tasks", "runs": runs, "wall_s": wall,
-                           "actions": actions or "Fig. 6.2 (hand-built)"}
+                           "actions": actions or "Fig. 6.2 (hand-built)",
+                           # run k: the world seeded 1000 + k, the object turned by k · turn step; the
+                           # shared belief map from a world seeded 999
+                           "seed": RUN_SEED, "map_seed": MAP_SEED,
+                           "object_turn_step_deg": math.degrees(TURN_SPAN / runs)}
+    res.update(flat_results({"params.exec": to_dict(ExecParams()), "params.plan": to_dict(PlanParams())}))
     for task in tasks:
         for law in laws:
             rs = [r for r in rows if r["task"] == task and r["law"] == law]

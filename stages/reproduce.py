@@ -36,7 +36,7 @@ from dataclasses import dataclass, field as dc_field, replace
 from pathlib import Path
 from typing import Any
 
-from .artifacts import OPAL_VERSION, atomic_path, check_destination, make_folder, write_results_json
+from .artifacts import OPAL_VERSION, atomic_path, check_destination, flat_results, make_folder, write_results_json
 from .data_files import DATA_DIR
 from .errors import InputError, OpalError, ParameterError, SectionSkipped
 from .evaluate import _COMPARE
@@ -363,7 +363,7 @@ def write_index(report: Path, outcomes: list[SectionOutcome], targets: list[Targ
         flat[f"repro.{k}"] = ",".join(map(str, v)) if isinstance(v, list) else v
     rows: list[tuple[str, str, float | None, bool | None, tuple[str, str] | None]] = []  # ..., not_run
     for o in outcomes:
-        for k, v in o.results.items():
+        for k, v in flat_results(o.results).items():
             if isinstance(v, (int, float, str, bool)) or v is None:
                 flat[f"{o.name}.{k}"] = v
         flat[f"{o.name}.section_seconds"] = o.seconds

@@ -170,6 +170,9 @@ def test_results_json_writes_nan_and_inf_as_null(tmp_path: Path) -> None:
     p = tmp_path / "results.json"
     write_results_json(p, {"a": float("nan"), "b": float("inf"), "c": 1.5, "d": "x"})
     assert strict_json(p.read_text()) == {"a": None, "b": None, "c": 1.5, "d": "x"}
+    # a nested object's entries become dotted keys: the file stays flat
+    write_results_json(p, {"params.align": {"bound_margin": 7, "lm": {"tol": 1e-6}}, "n": 2})
+    assert strict_json(p.read_text()) == {"params.align.bound_margin": 7, "params.align.lm.tol": 1e-6, "n": 2}
 
 
 def test_outputs_are_compared_once_resolved_and_must_be_writable(tmp_path: Path) -> None:

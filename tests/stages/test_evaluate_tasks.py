@@ -22,7 +22,12 @@ def test_tasks_section_writes_tables_and_mcap(tmp_path):
     assert "4.38" in report                                   # the thesis's figure beside ours
     flat = json.loads((sec / "results.json").read_text())
     assert flat["face_successes_closed"] == 1 and flat["face_failures_closed"] == 0   # counts, not text
-    assert {k for k, v in flat.items() if not isinstance(v, (int, float))} <= {"scenario", "actions"}
+    assert {k for k, v in flat.items() if not isinstance(v, (int, float)) and not k.startswith("params.")} <= {
+        "scenario", "actions"}
+    # the seeds and parameters that made it (run k: the world seeded 1000 + k)
+    assert flat["seed"] == 1000 and flat["map_seed"] == 999 and flat["object_turn_step_deg"] == 180.0
+    assert flat["params.exec.time_limit"] == 400.0 and "params.plan.max_depth" in flat
+    assert not any(isinstance(v, dict) for v in flat.values())
     assert (sec / "face_closed_0.mcap").stat().st_size > 1000
     from stages.errors import OutputError
 

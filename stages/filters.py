@@ -781,12 +781,25 @@ def has_trials(log: str | Path, warn_unreadable: bool = False) -> bool:
                 return False
         topics, trials = _babbling_summary(p)
     except Exception:  # noqa: BLE001 - a log we cannot read this way is no babbling log; ingest says why
-        if warn_unreadable and _is_simulated(p):
+        if warn_unreadable and _is_simulated(p) and _first_time(p):
             warnings.warn(f"{p}: its MCAP summary is unreadable (is it cut off?), so whether it is a babbling "
                           "log cannot be told: no percepts or actions are learned from it (that needs the "
                           "whole log)", stacklevel=2)
         return False
     return {"/cmd", "/events"} <= (topics or set()) and (trials or 0) > 0
+
+
+_WARNED_UNREADABLE: set[tuple[str, int]] = set()
+
+
+def _first_time(p: Path) -> bool:
+    """Whether the unreadable-summary warning for ``p`` (as it is now: its size) has not been given in
+    this process: the plan and the run both ask, and the warning was printed twice."""
+    key = (str(p.resolve()), p.stat().st_size)
+    if key in _WARNED_UNREADABLE:
+        return False
+    _WARNED_UNREADABLE.add(key)
+    return True
 
 
 def _is_simulated(p: Path) -> bool:

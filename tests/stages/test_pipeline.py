@@ -550,8 +550,9 @@ def test_a_cut_off_log_is_said_by_run_and_by_the_sections(discovery_log: Path, t
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(discovery_log.read_bytes()[:200_000])
     with pytest.warns(UserWarning, match=f"{cut}: its MCAP summary is unreadable .* whether it is a babbling log "
-                                         "cannot be told: no percepts or actions are learned from it"):
+                                         "cannot be told: no percepts or actions are learned from it") as said:
         rep = pl.run_pipeline([cut], tmp_path / "o")
+    assert sum("summary is unreadable" in str(w.message) for w in said) == 1     # said once (plan and run both ask)
     assert any(f"ingest: {cut}: log is cut off or damaged" in w for w in rep.logs[0].warnings), rep.logs[0].warnings
     with pytest.warns(UserWarning, match=f"ingest: {cut}: log is cut off or damaged"):
         pl.prepare_discovery(cut, tmp_path / "w")

@@ -872,3 +872,18 @@ def test_a_fleet_output_not_made_by_opal_is_refused_by_the_plan(logs: Path, tmp_
     assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()) == [
         "a_discovery/.opal/source.json", "classes.parquet"]
     assert (out / "classes.parquet").read_bytes() == b"mine"
+
+
+def test_the_dry_run_tells_apart_two_logs_of_one_name(discovery_log: Path, tmp_path: Path):
+    """Two logs named x.mcap in two folders go to DIR/x and DIR/x-2; the plan's lines say which."""
+    from simulator.scenario import simulate
+
+    for d in ("a", "b"):
+        (tmp_path / d).mkdir()
+    shutil.copy(discovery_log, tmp_path / "a" / "x.mcap")
+    simulate("discovery", 3, tmp_path / "b" / "x.mcap", duration=5.0)
+    r = runner.invoke(app, ["run", str(tmp_path / "a" / "x.mcap"), str(tmp_path / "b" / "x.mcap"),
+                            "--out", str(tmp_path / "out"), "--dry-run"])
+    assert r.exit_code == 0, r.output
+    ingest = [ln.split()[1:4] for ln in r.output.splitlines() if " ingest " in ln]
+    assert ingest == [["x.mcap", "->", "x/"], ["x.mcap", "->", "x-2/"]], r.output

@@ -800,9 +800,11 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
               "command that does. At one observation per second with 0.2 m/s and 0.4 rad/s a full step is about "
               "0.2 m and 23°, so the valley lies near half of it. The thesis's 12° is about half a 1 s turn, but "
               "its 0.19 m (distance) and 0.21 m (location) are a whole 1 s step at 0.2 m/s, which no valley "
-              "below the full-step mode can reach at this rate. Other readings of §6.4 on the same logs "
-              "(diagnosis only; the figures judged are the first row's; median over seeds, * within ±25 % of "
-              "the thesis):", "", "| reading | angle (°) | distance (m) | location (m) |", "|---|---|---|---|"]
+              "below the full-step mode can reach at this rate. Readings of §6.4 on the same logs, each on every "
+              "step's change (angle increases, distance decreases, location ‖δ‖; diagnosis only: the figures "
+              "judged are the learned actions' ε, in 'Thresholds ε' below, which the learner chooses on its own "
+              "examples of I, III and V; median over seeds, * within ±25 % of the thesis):", "",
+              "| reading | angle (°) | distance (m) | location (m) |", "|---|---|---|---|"]
     for label, key in readings:
         cells = []
         for f in ("angle", "distance", "location"):

@@ -655,7 +655,9 @@ def write_report(sec_dir: Path, results: dict[str, Any], per: dict[str, dict[str
     for k in keys:
         L.append(f"| `{k}` | " + " | ".join(_fmt(per[n].get(k, float('nan'))) for n in names) + " |")
     L += ["", "The thesis reports no such figures: it shows four learned classes (Fig. 4.4) and says "
-          "results were similar with every parameter varied by 20 % (§4.3)."]
+          "results were similar with every parameter varied by 20 % (§4.3).", "",
+          "Figures, per log: " + "; ".join(f"`fig_4_4_{n}.png` (its classes, Fig. 4.4), `fig_4_5_{n}.png` "
+                                           "(Fig. 4.5)" for n in names) + "."]
     for n in names:
         t = tables[n]
         L += ["", f"### {n}", "",

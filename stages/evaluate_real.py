@@ -543,7 +543,8 @@ def write_real_report(sec: Path, res: dict[str, Any], detail: dict[str, Any]) ->
     if "positive1" in detail:
         on, hs = detail["positive1"], detail["positive1_hindsight"]
         cols = [("positive1", "online"), ("positive1_hindsight", "hindsight"),
-                ("positive1_thesis", "thesis, online"), ("positive1_thesis_hindsight", "thesis, hindsight"),
+                ("positive1_thesis", "thesis's parameters, online"),
+                ("positive1_thesis_hindsight", "thesis's parameters, hindsight"),
                 ("positive1_project", "project defaults, online"),
                 ("positive1_project_hindsight", "project defaults, hindsight")]
         L += ["## positive_1 (leg_tracker): people walking past a stationary laser", "",

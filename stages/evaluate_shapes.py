@@ -568,6 +568,8 @@ def write_shapes_report(sec_dir: Path, res: dict[str, Any], tables: dict[str, An
           "over the same folds.", "",
           "| classifier | f_C aligned | f_C unaligned | p (f_C aligned vs unaligned) | d_C aligned | d_C unaligned | "
           "p (f_C vs d_C, aligned) |", "|---|---|---|---|---|---|---|"]
+    L.insert(len(L) - 2, "Figures: `fig_5_8_nn.png` (nearest neighbour), `fig_5_9_symbolic.png` (symbolic classes).")
+    L.insert(len(L) - 2, "")
     for key, name in (("nn", "nearest neighbour"), ("symbolic", "symbolic classes (δ 0.01 / 0.1 m², 0.33)")):
         L.append(f"| {name} | {f(res[f'{key}_accuracy_fc_aligned'])} ± {f(res[f'{key}_accuracy_fc_aligned_sd'])} | "
                  f"{f(res[f'{key}_accuracy_fc_unaligned'])} ± {f(res[f'{key}_accuracy_fc_unaligned_sd'])} | "

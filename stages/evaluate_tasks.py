@@ -192,7 +192,7 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
                      f"{g('error_true_mean' + unit):.3g}{u} (σ {g('error_true_std' + unit):.2g}) | "
                      f"{g('time_mean_s'):.3g} (σ {g('time_std_s'):.2g}) | {ta}{u} (σ {ts}) | {tt} (σ {tts}) |")
     L += ["", "## Table 6.2", "", "| task | law | time (s) | pose searches | pose search (s, wall) | "
-          "shape-model localisation (s, wall) | thesis time (s) | lower bound (s) |",
+          "shape-model localisation (s, wall) | thesis time (s) | thesis lower bound (s) |",
           "|---|---|---|---|---|---|---|---|"]
     for task in tasks:
         ta, ts, u, tt, tts, lb = THESIS_TASKS[task]

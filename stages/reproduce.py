@@ -185,7 +185,8 @@ def run_discovery(report: Path, logs: Path, rp: ReproParams, force: bool, target
             "merges_found_share", "splits_found_share"]
     lines = ["# Discovery (chapter 4): individuation and tracking, over seeds", "",
              f"The discovery scenario, seeds {', '.join(map(str, rp.discovery_seeds))}; each seed's own report is in "
-             "`seedN/discovery/report.md` (with the thesis's figures beside ours).", "",
+             "`seedN/discovery/report.md` (the thesis gives no discovery figures to set beside ours: the "
+             "targets are the project's).", "",
              "| figure | " + " | ".join(f"seed {s}" for s in per) + " | worst |",
              "|---|" + "---|" * (len(per) + 1)]
     for k in keys:

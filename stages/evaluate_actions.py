@@ -720,6 +720,13 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
         for u in UTILITIES:
             results[f"actions_adequate_{u}_seed{s}"] = sum(per[s][u].get(n, (None, None))[1] is not None and
                                                          per[s][u][n][1].adequate for n in names)
+            # each action as the report's tables give it: learned, adequate, utility and its three measures
+            for n in names:
+                a, v = per[s][u].get(n, (None, None))
+                results[f"{u}_action_{n}_learned_seed{s}"] = int(a is not None)
+                results[f"{u}_action_{n}_adequate_seed{s}"] = int(v is not None and v.adequate)
+                for m in ("utility", "precision", "recall", "repeatability"):
+                    results[f"{u}_action_{n}_{m}_seed{s}"] = float(getattr(a, m)) if a is not None else math.nan
         for k, v in stats[s].items():
             results[f"{k}_seed{s}"] = v
     ns = len(per)

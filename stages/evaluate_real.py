@@ -503,21 +503,21 @@ def evaluate_real(log_or_dir: str | Path | None = None, out: str | Path | None =
         d = evaluate_demo(data, wk, fixed)
         detail["demo"] = d
         for tag in ("ros1", "ros2"):
-            for k in ("scans", "snapshots", "tracked_snapshots", "trackers", "dynamic_share"):
+            for k in ("scans", "readings", "snapshots", "tracked_snapshots", "trackers", "dynamic_share", "seconds"):
                 results[f"demo_{tag}_{k}"] = d[tag][k]
         results["demo_tables_identical"] = int(d["identical"])
     for name in ("freiburg", "intel"):
         if name in parts:
             r = evaluate_carmen(data, wk, sec, name, moving)
             detail[name] = r
-            for k in ("scans", "snapshots", "tracked_snapshots", "trackers", "dynamic_share", "fig_4_1_scan",
-                      "fig_4_6_from_s", "fig_4_6_to_s"):
+            for k in ("scans", "readings", "snapshots", "tracked_snapshots", "trackers", "dynamic_share", "seconds",
+                      "fig_4_1_scan", "fig_4_6_from_s", "fig_4_6_to_s"):
                 results[f"{name}_{k}"] = r[k]
             # the project's defaults (rim_width 3: made for localisation error, which a moving robot's
             # corrected poses have), for comparison; no figures
             pr = run_stages(data / CARMEN[name], wk / f"{name}_project", default_params(), None)
             detail[f"{name}_project"] = pr
-            for k in ("snapshots", "tracked_snapshots", "trackers", "dynamic_share"):
+            for k in ("scans", "readings", "snapshots", "tracked_snapshots", "trackers", "dynamic_share", "seconds"):
                 results[f"{name}_project_{k}"] = pr[k]
     results["seconds_total"] = time.perf_counter() - t0
     for tag, pp in (("fixed", fixed), ("moving", moving)):

@@ -339,6 +339,9 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
                        "true_perimeter_cm": cat[nm].hull_perimeter * 100 if nm in cat else float("nan"),
                        "thesis": r})
     tables["table_5_1"] = rows51
+    for r in rows51:      # the table's rows as figures too (results.json: figure name → number)
+        for k in ("n", "area_cm2", "area_sigma_cm2", "perimeter_cm", "perimeter_sigma_cm"):
+            res[f"table_5_1.{r['object']}.{k}"] = r[k]
     res["perimeter_sigma_max_cm"] = float(max(r["perimeter_sigma_cm"] for r in rows51))
     res["area_sigma_max_cm2"] = float(max(r["area_sigma_cm2"] for r in rows51))
     res["perimeter_error_vs_true_max_cm"] = float(max(abs(r["perimeter_cm"] - r["true_perimeter_cm"]) for r in rows51))
@@ -368,6 +371,9 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
             if a != b and vals.min() <= same_max:
                 overlapping.append(f"{names[a]}/{names[b]}")
     tables["table_5_2"] = rows52
+    for r in rows52:
+        pair = f"table_5_2.{r['a']}.{r['b']}"
+        res[f"{pair}.fc_min_m2"], res[f"{pair}.fc_max_m2"] = r["min"], r["max"]
     tables["table_5_2_overlapping"] = overlapping
     bins = {"recycle-bin/black-bin", "black-bin/recycle-bin"}
     res["table_5_2_threshold_m2"] = same_max
@@ -396,6 +402,9 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
         loc_pos.append(dp), loc_head.append(dh)
         rows53.append({"object": obj[i], "instance": label[i], "against": label[j], "pos": dp, "head": dh})
     tables["table_5_3"] = rows53
+    for r in rows53:
+        res[f"table_5_3.{r['instance']}.position_error_m"] = r["pos"]
+        res[f"table_5_3.{r['instance']}.heading_error_rad"] = r["head"]
     if loc_pos:
         res.update({"localisation_error_median_m": float(np.median(loc_pos)),
                     "localisation_error_max_m": float(np.max(loc_pos)),
@@ -585,7 +594,9 @@ def write_shapes_report(sec_dir: Path, res: dict[str, Any], tables: dict[str, An
                     or "none") + ".")
     L += ["", "Fig. 5.10: `fig_5_10_dendrogram_fc.png` (f_C), `fig_5_10_dendrogram_dc.png` (d_C).", "",
           "## All figures", "", "| figure | value |", "|---|---|"]
-    L += [f"| `{k}` | {f(v)} |" for k, v in sorted(res.items())]
+    # (Tables 5.1–5.3's rows, also in results.json, are in their tables above)
+    L += [f"| `{k}` | {f(v)} |" for k, v in sorted(res.items())
+          if not k.startswith(("table_5_1.", "table_5_2.", "table_5_3."))]
     with atomic_path(sec_dir / "report.md") as tmp:
         tmp.write_text("\n".join(L) + "\n")
     write_results_json(sec_dir / "results.json", res)

@@ -178,6 +178,12 @@ def test_shapes_section_figures_are_those_of_the_models_table(quick_shapes) -> N
     sig = {o: per[obj == o].std(ddof=1) for o in set(obj)}
     assert len(sig) == 4 and all((obj == o).sum() == 5 for o in sig)
     assert res["perimeter_sigma_max_cm"] == pytest.approx(max(sig.values()))
+    # Table 5.1's rows are figures of their own, the same numbers
+    for o in sig:
+        assert res[f"table_5_1.{o}.n"] == 5
+        assert res[f"table_5_1.{o}.perimeter_cm"] == pytest.approx(per[obj == o].mean())
+        assert res[f"table_5_1.{o}.perimeter_sigma_cm"] == pytest.approx(sig[o])
+    assert sum(k.startswith("table_5_2.") and k.endswith(".fc_min_m2") for k in res) == 4 * 5 // 2
     _, models = load_models(d / "w", aligned=True)
     errs = []
     for k, M in enumerate(models):

@@ -121,6 +121,12 @@ def test_evaluate_actions_section_on_one_log(short_log: Path, tmp_path: Path) ->
     assert "  FAIL action IV learned and adequate with U on ≥ 4 of 5 seeds: 0.0000" in lines, r.output
     assert "first local minimum above zero as such" in report
     assert res["u_adequate_count"] == 3 and res["actions_adequate_u_seed1"] == 3
+    # each action of each utility as figures: learned, adequate and its measures (V not learned: NaN → null)
+    assert [res[f"u_action_{n}_adequate_seed1"] for n in ("I", "II", "III", "IV", "V")] == [1, 1, 1, 0, 0]
+    assert res["u_action_V_learned_seed1"] == 0 and res["u_action_V_utility_seed1"] is None
+    iv = [res[f"u_action_IV_{m}_seed1"] for m in ("utility", "precision", "recall", "repeatability")]
+    assert iv[0] == pytest.approx((iv[1] * iv[2] * iv[3]) ** (1 / 3)) and res["u_action_IV_learned_seed1"] == 1
+    assert res["params.actions.parzen_bandwidth_rule"] == "silverman" and "params.actions.utility" not in res
     # accuracy as the utility finds fewer adequate actions (I is lost), U at least as many as any other
     assert res["accuracy_adequate_count"] == 2 and res["accuracy_action_I_adequate_rate"] == 0.0
     assert res["u_at_least_as_adequate"] is True

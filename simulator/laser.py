@@ -39,7 +39,7 @@ class LaserParams:
     angle_increment: float = field(math.pi / 180, unit="rad", symbol="Δθ", lo=-math.pi, hi=math.pi,
                                    doc="angle from one beam to the next (non-zero; may be negative)")
     # Hz: 12 scans per second (thesis §4.2.1)
-    rate_hz: float = field(12.0, unit="Hz", symbol="f", lo=0.1, hi=1000.0, doc="scans per second")
+    rate_hz: float = field(12.0, unit="Hz", lo=0.1, hi=1000.0, doc="scans per second (12 Hz, §4.2.1)")
     # m: farthest range reported; a return beyond it is +inf
     range_max: float = field(8.0, unit="m", symbol="r_max", lo=0.01, hi=1000.0,
                              doc="largest range reported; beyond it the beam is no return (+inf)")
@@ -47,8 +47,8 @@ class LaserParams:
     range_min: float = field(0.02, unit="m", symbol="r_min", lo=0.0, hi=100.0,
                              doc="smallest range reported; closer hits are clamped to it")
     # m: 1 cm, the SICK's range resolution (thesis §5.5)
-    quantum: float = field(0.01, unit="m", symbol="q", lo=0.0, hi=1.0,
-                           doc="range quantisation step; 0 = none")
+    quantum: float = field(0.01, unit="m", lo=0.0, hi=1.0,
+                           doc="range quantisation step (1 cm, the SICK's precision, §5.5); 0 = none")
     # m: standard deviation of the range noise
     noise_sigma: float = field(0.005, unit="m", symbol="σ_r", lo=0.0, hi=1.0,
                                doc="standard deviation of the Gaussian range noise")

@@ -32,7 +32,8 @@ class RobotParams:
 
     # m: the base is a disc of 0.40 m diameter (thesis §6.1).
     radius: float = field(0.20, unit="m", symbol="r_robot", lo=0.05, hi=1.0,
-                          doc="radius of the robot's disc (Magellan Pro: 0.40 m diameter, §6.1)")
+                          doc="radius of the robot's disc (about 0.40 m across, as SPEC §0 gives the Magellan Pro; "
+                              "the thesis gives no size)")
     # kg
     mass: float = field(25.0, unit="kg", symbol="m_robot", lo=1.0, hi=500.0,
                         doc="mass of the robot (the disc carries all of it; the bumper is massless)")
@@ -45,7 +46,8 @@ class RobotParams:
     # s: 0 by default; the task scenario sets 2.0 (§6.7.1).
     latency: float = field(0.0, unit="s", symbol="t_latency", lo=0.0, hi=60.0,
                            doc="motor latency: a command issued at t takes effect at t + latency "
-                               "(2 s in the thesis's task experiments, §6.7.1)")
+                               "(default 0, an ideal drive: ours; the thesis's robot has 2 s in its task "
+                               "experiments, §6.7.1, which data/scenarios/tasks.toml sets)")
     # m: extent of the bumper along the robot's x axis.
     bumper_depth: float = field(0.04, unit="m", symbol="", lo=0.001, hi=0.5,
                                 doc="thickness of the foam bumper along the robot's x axis")

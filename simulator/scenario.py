@@ -75,9 +75,9 @@ Pose = tuple[float, float, float]
 class SimParams:
     """Simulation loop settings."""
 
-    substeps: int = field(5, unit="", lo=1, hi=100,
+    substeps: int = field(5, unit="steps", lo=1, hi=100,
                           doc="physics steps per laser scan (dt = 1 / (rate_hz · substeps))")
-    move_epsilon: float = field(0.001, unit="m", lo=0.0, hi=1.0,
+    move_epsilon: float = field(0.001, unit="m, rad", lo=0.0, hi=1.0,
                                 doc="an object is re-sent on /ground_truth/objects when it moved more "
                                     "than this (or turned more than move_epsilon rad) since last sent")
     unseen_scans: int = field(12, unit="scans", lo=1, hi=10_000,

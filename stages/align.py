@@ -159,9 +159,11 @@ class AlignParams:
     nm_maxfev_per_dim: int = field(400, unit="evaluations", lo=1, hi=1_000_000,
                                    doc="Nelder–Mead: BV evaluations allowed per free variable "
                                        "(scipy's default is 200)")
-    nm_xatol: float = field(1e-5, unit="m", lo=0.0, hi=1.0, doc="Nelder–Mead: simplex size at convergence")
+    nm_xatol: float = field(1e-5, unit="m, rad", lo=0.0, hi=1.0,
+                            doc="Nelder–Mead: simplex size at convergence (largest change of any pose offset: m "
+                                "for x, y, rad for θ)")
     nm_fatol: float = field(1e-10, unit="m²", lo=0.0, hi=1.0,
-                            doc="Nelder–Mead: spread of BV over the simplex at convergence")
+                            doc="Nelder–Mead: spread of BV (eq. 5.4) over the simplex at convergence")
     nm_adaptive: bool = field(False, doc="Nelder–Mead: scipy's dimension-adapted coefficients (Gao & Han "
                               "2012) instead of the classic ones the thesis's scipy had")
     # Levenberg–Marquardt (ours)
@@ -171,9 +173,9 @@ class AlignParams:
                            "fraction")
     lm_translation_first: bool = field(True, doc="LM: first align the positions with the headings held "
                                        "(coarse), then every pose variable (fine)")
-    lm_prior_weight: float = field(0.0, lo=0.0, hi=1.0,
-                                   doc="LM: adds (w·Δ/σ)² per pose variable to BV, a weak pull towards the "
-                                       "localisation poses that resolves BV's flat directions (ours; 0 = "
+    lm_prior_weight: float = field(0.0, unit="m", lo=0.0, hi=1.0,
+                                   doc="LM: adds (w·Δ/σ)² per pose variable to BV (eq. 5.4, m²), a weak pull "
+                                       "towards the localisation poses that resolves BV's flat directions (ours; 0 = "
                                        "pure BV, the thesis's objective)")
     # ours: "This yields accurate orientations, but can suffer from visible errors in translation"
     # (§5.5.1). BV is flat along a turn of one scan about the object (zero on a region about a beam gap

@@ -39,7 +39,7 @@ class DiscoveryParams:
                                "snapshots are the connected components of close (§4.2.1)")
     # --- tracking, §4.2.2
     # m: δ_T, d_S(S_t, S') < δ_T for a successor (§4.2.2)
-    delta_T: float = field(1.0, unit="m", symbol="δ_T", lo=0.0, hi=100.0,
+    delta_T: float = field(1.0, unit="m", symbol="δ_T", lo=1e-6, hi=100.0,
                            doc="largest snapshot dissimilarity d_S of a successor (§4.2.2)")
     # m: δ_R, the margin that makes a successor clear (§4.2.2)
     delta_R: float = field(0.01, unit="m", symbol="δ_R", lo=0.0, hi=100.0,

@@ -83,7 +83,7 @@ class ExecParams:
     lost_timeout: float = field(20.0, unit="s", lo=0.5, hi=1e4, doc="object unseen this long → fail")
     progress_window: float = field(6.0, unit="s", lo=0.5, hi=1e3,
                                    doc="an action that does not improve its term over this long is blocked")
-    max_replans: int = field(40, unit="", lo=1, hi=10_000, doc="pose searches before giving up")
+    max_replans: int = field(40, unit="searches", lo=1, hi=10_000, doc="pose searches before giving up")
     object_depth: float = field(0.10, unit="m", lo=0.0, hi=1.0,
                                 doc="centre of the object behind the centroid of its readings")
     contact_slack: float = field(0.04, unit="m", lo=0.0, hi=1.0,

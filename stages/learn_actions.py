@@ -130,28 +130,30 @@ class ActionLearningParams:
 
     utility: str = field("u", symbol="U", doc="utility function: u (eq. 6.8), u_no_repeatability, f_measure, "
                          "accuracy, weighted_accuracy (§6.7.2, Table 6.3)")
-    parzen_bandwidth_rule: str = field("silverman", symbol="h", doc="Gaussian-kernel width of the Parzen "
-                                       "window over δ (§6.4; the rule is ours): silverman 0.9·min(σ, IQR/1.34)·n^-1/5, "
+    parzen_bandwidth_rule: str = field("silverman", doc="Gaussian-kernel width h of the Parzen window over δ "
+                                       "that chooses ε (eq. 6.4; over ‖δ‖ for eq. 6.5; the rule is ours): "
+                                       "silverman 0.9·min(σ, IQR/1.34)·n^-1/5, "
                                        "or scott 1.06·σ·n^-1/5")
-    parzen_bandwidth_scale: float = field(1.0, lo=0.05, hi=20.0, symbol="h",
+    parzen_bandwidth_scale: float = field(1.0, lo=0.05, hi=20.0,
                                           doc="multiplier on the rule's kernel width (ours)")
-    parzen_min_bandwidth_gaps: float = field(1.0, unit="gaps", lo=0.0, hi=100.0, symbol="h",
+    parzen_min_bandwidth_gaps: float = field(1.0, unit="gaps", lo=0.0, hi=100.0,
                                              doc="the kernel width is at least this many median gaps between "
                                                  "distinct δ values, so quantised percepts (1 cm ranges) give no "
                                                  "spurious minima between quanta (ours)")
-    parzen_grid_step: float = field(0.125, unit="h", lo=0.01, hi=1.0,
+    parzen_grid_step: float = field(0.125, unit="kernel widths", lo=0.01, hi=1.0,
                                     doc="spacing of the density grid, in kernel widths (ours)")
-    parzen_min_mode_mass: float = field(0.02, lo=0.0, hi=0.5, symbol="ε",
-                                        doc="a bump of the density after a local minimum ends the valley of "
+    parzen_min_mode_mass: float = field(0.02, lo=0.0, hi=0.5,
+                                        doc="(shapes the choice of ε, eq. 6.4) a bump of the density after a local "
+                                            "minimum ends the valley of "
                                             "no change only if it holds this fraction of the samples; "
                                             "smaller bumps (tail outliers) are part of the valley (ours)")
-    parzen_min_depth: float = field(0.3, lo=0.0, hi=1.0, symbol="ε",
+    parzen_min_depth: float = field(0.3, lo=0.0, hi=1.0,
                                     doc="... and if the valley's floor is at most (1 − this) × the bump's "
                                         "peak (ours)")
     min_gain: float = field(0.01, lo=0.0, hi=1.0, symbol="ΔU",
                             doc="a constraint is added only if it raises the utility by at least this "
                                 "('no significant improvement', §6.4; ours)")
-    significance: float = field(0.05, lo=0.0, hi=1.0, symbol="p",
+    significance: float = field(0.05, lo=0.0, hi=1.0,
                                 doc="a constraint is a significant improvement only if the examples it takes "
                                     "out of the classified set satisfy the rule (q(δ_t) ∧ z_{t+1} ∈ C) less often "
                                     "than those it keeps: one-sided Fisher exact test, i.e. the hypergeometric "
@@ -159,7 +161,7 @@ class ActionLearningParams:
                                     "family-wise level over the round's candidates (Bonferroni: this / (2 × the "
                                     "variables searched) each) ('no significant improvement', §6.4, read "
                                     "statistically; ours; 1 = no test, ΔU ≥ min_gain alone)")
-    min_utility: float = field(0.5, lo=0.0, hi=1.0, symbol="U",
+    min_utility: float = field(0.5, lo=0.0, hi=1.0, symbol="U_min",
                                doc="actions whose final utility is below this are discarded "
                                    "('discarded if the final utility measure is low', §6.4; ours)")
     max_constraints: int = field(8, unit="constraints", lo=0, hi=64,

@@ -147,7 +147,8 @@ class ShapeParams:
 
     # m, ε of d_D (§4.2.3); not given by the thesis (ours: see the module docstring)
     epsilon: float = field(0.10, unit="m", symbol="ε", lo=1e-4, hi=10.0,
-                           doc="distance at which a point counts as wholly unexplained in d_D (ours)")
+                           doc="distance at which a point counts as wholly unexplained in d_D (ours: 0.10 m, "
+                               "not SPEC §4's 0.05 m; why: the module docstring)")
     # 1, δ_M (§4.2.3, §4.3)
     delta_M: float = field(0.5, unit="1", symbol="δ_M", lo=0.0, hi=1.0,
                            doc="d_D between successive snapshots above which the object moved")
@@ -159,7 +160,8 @@ class ShapeParams:
                            doc="d_C (eq. 4.2) below which a shape image is in a prototype's class")
     # buckets, footnote 3 of §4.2.3
     n_buckets: int = field(6, unit="buckets", symbol="", lo=1, hi=360,
-                           doc="viewing-direction buckets around the object; complete = all hold a snapshot")
+                           doc="viewing-direction buckets around the object; complete = all hold a snapshot "
+                               "(six 60° buckets, §4.2.3)")
     # ours
     move_both_ways: bool = field(True, doc="the object moved when successive snapshots differ by more than δ_M "
                                            "both ways, min(d_D(S_t, S_t−1), d_D(S_t−1, S_t)); False: d_D(S_t, "

@@ -93,7 +93,7 @@ class PlanningError(OpalError):
 class PlanParams:
     """Parameters of the planner (ours: the thesis gives none)."""
 
-    max_depth: int = field(4, unit="", lo=1, hi=20, doc="depth of the backward chaining")
+    max_depth: int = field(4, unit="levels", lo=1, hi=20, doc="depth of the backward chaining")
     scale_distance: float = field(1.0, unit="m", lo=1e-6, hi=100.0,
                                   doc="a violation of this many metres weighs 1 in the pose search")
     scale_angle: float = field(30.0, unit="deg", lo=1e-6, hi=360.0,
@@ -116,11 +116,11 @@ class PlanParams:
     search_aim_dir: float = field(0.3, unit="", lo=0.0, hi=1.0,
                                   doc="the pose search aims the alignment term at this fraction of its "
                                       "bound (so the pose still satisfies it after the go-to-pose's errors)")
-    search_restarts: int = field(12, unit="", lo=0, hi=200, doc="ring starts of the pose search")
+    search_restarts: int = field(12, unit="starts", lo=0, hi=200, doc="ring starts of the pose search")
     search_ring: float = field(0.6, unit="m", lo=0.1, hi=5.0, doc="radius of the ring of starts")
     search_step: float = field(0.2, unit="m", lo=0.001, hi=2.0, doc="first step of the compass search")
     search_min_step: float = field(0.01, unit="m", lo=1e-4, hi=1.0, doc="search ends below this step")
-    search_max_evals: int = field(3000, unit="", lo=10, hi=1_000_000, doc="observation budget")
+    search_max_evals: int = field(3000, unit="observations", lo=10, hi=1_000_000, doc="observation budget")
     target_inside: float = field(0.25, unit="", lo=0.0, hi=1.0,
                                  doc="the pose search aims this fraction of the way inside a two-sided "
                                      "interval (so the pose still satisfies it after small errors)")

@@ -69,18 +69,20 @@ class RecognizeParams:
                         doc="f_C: the starts with the least BV that are refined by LM")
     fc_sigma_xy: float = field(0.05, unit="m", lo=1e-6, hi=10.0,
                                doc="f_C: unit of the LM damping of the motion's translation")
-    fc_sigma_theta: float = field(0.2, unit="rad", lo=1e-6, hi=10.0,
+    fc_sigma_theta: float = field(0.2, unit="rad", lo=1e-6, hi=3.2,
                                   doc="f_C: unit of the LM damping of the motion's rotation")
     localise_sigma_xy: float = field(0.1, unit="m", lo=1e-6, hi=10.0,
                                      doc="localisation: expected error of the position estimate")
-    localise_sigma_theta: float = field(0.1, unit="rad", lo=1e-6, hi=10.0,
+    localise_sigma_theta: float = field(0.1, unit="rad", lo=1e-6, hi=3.2,
                                         doc="localisation: expected error of the heading estimate")
     max_iterations: int = field(100, unit="iterations", lo=1, hi=100_000, doc="LM iterations per start")
     fc_ftol: float = field(1e-6, lo=0.0, hi=1.0, doc="f_C: LM stops when a step lowers the cross terms by "
                            "less than this fraction (ours; f_C is compared with thresholds of 0.01 m²)")
     # m²: "the sensor resolution of 0.01m for f_C function with aligned shape data" (§5.6)
     delta: float = field(0.01, unit="m²", symbol="δ", lo=0.0, hi=1e6,
-                         doc="symbolic class threshold on f_C (0.01 aligned, 0.1 unaligned, §5.6)")
+                         doc="symbolic class threshold on f_C (eq. 5.5): class σ_M = {N | f_C(N, M) < δ}, "
+                             "eq. 3.4 (0.01 aligned, 0.1 unaligned, §5.6; the thesis writes '0.01m', but f_C is "
+                             "in m² like BV)")
 
     def __post_init__(self) -> None:
         validate(self)

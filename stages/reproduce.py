@@ -64,9 +64,10 @@ class ReproParams:
     babbling_duration: float = field(0.0, unit="s", lo=0.0, doc="length of each babbling log; 0 = the whole "
                                                                 "scenario (about 10 min)")
     sweep_params: tuple[str, ...] = field((), doc="parameters of the classes section's ±20 % sweep (empty: all)")
-    task_runs: int = field(10, lo=1, hi=100, doc="runs of each task with each control law (Tables 6.1, 6.2)")
+    task_runs: int = field(10, unit="runs", lo=1, hi=100,
+                           doc="runs of each task with each control law (Tables 6.1, 6.2)")
     real_parts: tuple[str, ...] = field(("positive1", "demo", "freiburg", "intel"), doc="real-log parts")
-    workers: int = field(2, lo=1, hi=256, doc="worker processes the sections may use")
+    workers: int = field(2, unit="processes", lo=1, hi=256, doc="worker processes the sections may use")
 
     def __post_init__(self) -> None:
         validate(self)

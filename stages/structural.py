@@ -185,15 +185,16 @@ class StructuralParams:
     # ours: the simulator's thin rays miss thin parts (chair legs, 1.25-2.5 cm) between 1° beams; a scan
     # that missed one at its edge has a bound ray through the object, violated even at the true poses
     reject_tolerance: float = field(0.01, unit="m", lo=0.0, hi=10.0,
-                                    doc="after alignment, a largest exterior error above this starts a "
-                                        "round of rejecting inconsistent scans")
+                                    doc="after alignment, a largest exterior error (max ‖e_L‖, ‖e_R‖, eq. 5.1–5.2) "
+                                        "above this starts a round of rejecting inconsistent scans (1 cm: the "
+                                        "sensor's precision, §5.5.1)")
     # ours: a scan that missed a thin part (a 2.5 cm tube between 1° beams at 1.7 m) has no point near
     # another scan's silhouette ray when that part forms the silhouette; its e_I stays long at the
     # optimum. Circling seed 1: the first scan of wheelchair#2 (24 beams, 1.7 m; its neighbours 32-41)
     # missed the left footrest tube, e_I 1.3 cm in its model (every other model ≤ 0.9 cm) and 7-9 cm
     # against wheelchair#4's scans from the other side, f_C 0.015 m² (0.0009 without that scan)
     reject_interior_tolerance: float = field(0.01, unit="m", lo=0.0, hi=10.0,
-                                             doc="after alignment, an interior error e_I,S,T longer than "
+                                             doc="after alignment, an interior error e_I,S,T (eq. 5.3) longer than "
                                                  "this also starts a round of rejection, charged to T "
                                                  "(the scan whose points miss S's silhouette, ours)")
     reject_rounds: int = field(8, unit="rounds", lo=0, hi=100,
@@ -207,7 +208,8 @@ class StructuralParams:
     max_pose_shift: float = field(0.20, unit="m", lo=0.0, hi=100.0,
                                   doc="an aligned pose farther than this from its localisation pose (after "
                                       "the rigid fit) makes the model re-aligned with a weak prior")
-    fallback_prior_weight: float = field(1e-2, lo=0.0, hi=1.0, doc="AlignParams.lm_prior_weight of that re-alignment")
+    fallback_prior_weight: float = field(1e-2, unit="m", lo=0.0, hi=1.0,
+                                         doc="AlignParams.lm_prior_weight of that re-alignment")
     porous_share: float = field(0.25, lo=0.0, hi=1.0,
                                 doc="an observation is porous when at least this share of its scans have a "
                                     "gap inside the support; only porous ones get align.bound_margin (ours)")

@@ -49,6 +49,8 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field as dc_field
+
+from .params import field as pfield, validate
 from pathlib import Path
 from typing import Any
 
@@ -261,10 +263,18 @@ def read_ground_truth(log: str | Path) -> GroundTruth:
 class EvalParams:
     """How the discovery evaluation judges (ours: the thesis has no evaluation protocol)."""
 
-    visible_beams: int = 3        # beams: an entity is visible when this many beams hit it
-    bridge_s: float = 0.5         # s: close-pedestrian episodes separated by less are one episode
-    context_s: float = 1.0        # s: visibility window before/after an episode; relation time slack
-    delta_I: float = 0.5          # m: δ_I, closeness of readings and of pedestrians' legs
+    visible_beams: int = pfield(3, unit="beams", lo=1, hi=10_000,
+                                doc="an entity is visible in a scan when this many beams hit it")
+    bridge_s: float = pfield(0.5, unit="s", lo=0.0, hi=3600.0,
+                             doc="close-pedestrian episodes separated by less are one episode")
+    context_s: float = pfield(1.0, unit="s", lo=0.0, hi=3600.0,
+                              doc="visibility window before and after an episode; the relations' time slack")
+    delta_I: float = pfield(0.5, unit="m", symbol="δ_I", lo=1e-6, hi=100.0,
+                            doc="closeness of readings and of pedestrians' legs (§4.2.1; set from the discovery "
+                                "parameters that made the tracks)")
+
+    def __post_init__(self) -> None:
+        validate(self)
 
 
 @dataclass

@@ -69,6 +69,7 @@ import pyarrow.parquet as pq
 
 from .artifacts import artifact_file, atomic_path, make_folder, write_results_json
 from .errors import InputError, ParameterError
+from .params import field, validate
 from .evaluate import (_fmt, check_simulated, check_targets, labelled_beams, prepare_discovery, read_ground_truth,
                        section, section_folders, snapshot_identities)
 
@@ -77,14 +78,22 @@ from .evaluate import (_fmt, check_simulated, check_targets, labelled_beams, pre
 class ClassesEvalParams:
     """How the classes section judges and what it runs (ours)."""
 
-    visible_beams: int = 3                    # beams: an entity is visible when this many hit it
-    move_m: float = 0.05                      # m: a ground-truth update moving an object farther is a move
-    seeds: tuple[int, ...] = (1, 2, 3, 4, 5)  # discovery seeds simulated into a folder
-    twins_seed: int | None = 1                # discovery_twins seed (None: not run)
-    duration: float | None = None             # s: simulated duration (None: the scenario's)
-    sweep: bool = True                        # run the ±20 % sweep on the first discovery log
-    sweep_params: tuple[str, ...] | None = None   # only these parameters (None: all)
-    sweep_factors: tuple[float, ...] = (0.8, 1.2)
+    visible_beams: int = field(3, unit="beams", lo=1, hi=10_000,
+                               doc="an entity is visible in a scan when this many beams hit it")
+    move_m: float = field(0.05, unit="m", lo=0.0, hi=100.0,
+                          doc="a ground-truth update moving an object farther is a move")
+    seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), lo=0, hi=2**32 - 1,
+                                   doc="discovery seeds simulated into a folder")
+    twins_seed: int | None = field(1, doc="discovery_twins seed (None: not run)")
+    duration: float | None = field(None, unit="s", doc="simulated duration (None: the scenario's)")
+    sweep: bool = field(True, doc="run the ±20 % sweep on the first discovery log (§4.3)")
+    sweep_params: tuple[str, ...] | None = field(None, doc="only these parameters (None: all)")
+    sweep_factors: tuple[float, ...] = field((0.8, 1.2), lo=0.0, hi=100.0,
+                                             doc="the factors each swept parameter is multiplied by: ±20 %, as "
+                                                 "§4.3 varies every parameter")
+
+    def __post_init__(self) -> None:
+        validate(self)
 
 
 #: tracking parameters the sweep varies (DiscoveryParams fields)

@@ -15,6 +15,7 @@ import numpy as np
 
 from .artifacts import atomic_path, make_folder, write_results_json
 from .errors import InputError, OpalError
+from .params import field, validate
 from .figures import new_figure, save_png
 from .evaluate import (section, read_ground_truth, prepare_discovery, check_targets, check_simulated,  # noqa: F401
                        section_folders, _fmt)
@@ -27,17 +28,27 @@ from .evaluate import (section, read_ground_truth, prepare_discovery, check_targ
 class ShapesEvalParams:
     """How the chapter-5 evaluation is run (ours: sizes chosen to fit the 10-minute budget)."""
 
-    folds: int = 5                 # folds of the stratified cross-validation (Figs. 5.8, 5.9)
-    repeats: int = 10              # repetitions of it with other fold assignments (paired t-tests)
-    fc_scans: int = 8              # scans per model in f_C (spread over the laser bearings, _thin); cost ∝ scans²
-    delta_aligned: float = 0.01    # m², δ on aligned f_C (§5.6)
-    delta_unaligned: float = 0.1   # m², δ on unaligned f_C (§5.6)
-    delta_dc: float = 0.33         # δ on d_C, the chapter-4 class distance (§5.6, eq. 4.2; unitless)
-    perturbation: tuple[float, float, float] = (0.1, 0.1, 0.1)  # m, m, rad: Table 5.3's start error
-    nm_models: int = 3             # models timed with Nelder–Mead for the speed ratio
-    nm_scans: int = 8              # scans of those models
-    jobs: int = 2                  # worker processes for f_C
-    seed: int = 1                  # the fold assignment's generator
+    folds: int = field(5, unit="folds", lo=2, hi=1000,
+                       doc="folds of the stratified cross-validation (Figs. 5.8, 5.9)")
+    repeats: int = field(10, unit="repeats", lo=1, hi=1000,
+                         doc="repetitions of it with other fold assignments (the paired t-tests)")
+    fc_scans: int = field(8, unit="scans", lo=1, hi=1000,
+                          doc="scans per model in f_C (spread over the laser bearings, _thin; cost ∝ scans²)")
+    delta_aligned: float = field(0.01, unit="m²", symbol="δ", lo=0.0, hi=1e6,
+                                 doc="δ of the symbolic classes on aligned f_C (eq. 3.4 with eq. 5.5; §5.6)")
+    delta_unaligned: float = field(0.1, unit="m²", symbol="δ", lo=0.0, hi=1e6,
+                                   doc="δ of the symbolic classes on unaligned f_C (§5.6)")
+    delta_dc: float = field(0.33, symbol="δ_C", lo=0.0, hi=1.0,
+                            doc="δ on d_C, the chapter-4 class distance (§5.6, eq. 4.2; a fraction)")
+    perturbation: tuple[float, float, float] = field((0.1, 0.1, 0.1), unit="m, m, rad", lo=0.0, hi=10.0,
+                                                     doc="Table 5.3's start error of the localisation")
+    nm_models: int = field(3, unit="models", lo=0, hi=1000, doc="models timed with Nelder–Mead for the speed ratio")
+    nm_scans: int = field(8, unit="scans", lo=1, hi=1000, doc="scans of those models")
+    jobs: int = field(2, unit="processes", lo=1, hi=256, doc="worker processes for f_C")
+    seed: int = field(1, lo=0, hi=2**32 - 1, doc="the fold assignment's generator")
+
+    def __post_init__(self) -> None:
+        validate(self)
 
 
 def _thin(model: Any, used: np.ndarray, k: int) -> Any:

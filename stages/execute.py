@@ -106,7 +106,14 @@ class ExecParams:
     lookahead: float = field(0.3, unit="m", lo=0.05, hi=3.0, doc="pure-pursuit lookahead")
     pose_tol: float = field(0.05, unit="m", lo=0.005, hi=1.0, doc="go-to-pose position tolerance")
     heading_tol: float = field(1.5, unit="deg", lo=0.1, hi=90.0, doc="go-to-pose heading tolerance")
-    k_angle: float = field(1.2, unit="1/s", lo=0.0, hi=20.0, doc="closed law: turn rate per rad of angle error")
+    k_angle: float = field(1.2, unit="1/s", lo=0.0, hi=20.0,
+                           doc="closed law: turn rate per rad of angle error (times face_gain for an action on "
+                               "the angle itself)")
+    face_gain: float = field(1.5, lo=0.0, hi=20.0,
+                             doc="closed law: factor on k_angle when the action changes the angle (facing; ours)")
+    w_max: float = field(0.4, unit="rad/s", lo=0.01, hi=10.0,
+                         doc="closed law: the turn rate its commands are clamped to (the robot's limit, "
+                             "RobotParams.w_max; the babbling's largest command, §6.5)")
     k_goal: float = field(1.2, unit="1/s", lo=0.0, hi=20.0, doc="closed law: turn rate per rad of push heading error")
     push_deadband: float = field(10.0, unit="deg", lo=0.0, hi=90.0,
                                  doc="closed law, pushing: the angle is corrected towards 90 only beyond this "
@@ -566,12 +573,15 @@ def law_command(step: PlanStep, z: dict[str, Any], change: dict[str, Any], law: 
         return v, w
     ang_pred = float(z["angle"]) + float(change["angle"])
     e_ang = math.radians(ang_pred - 90.0)   # > 0: object to the left
+
+    def clamp(rate: float) -> float:
+        return max(-params.w_max, min(params.w_max, rate))
     if a.filter == "angle":
         g = float(step.target)
         e = math.radians(ang_pred - g)
-        return 0.0, max(-0.4, min(0.4, params.k_angle * 1.5 * e)) if abs(w) > 0 or abs(e) > 0.02 else 0.0
+        return 0.0, clamp(params.k_angle * params.face_gain * e) if abs(w) > 0 or abs(e) > 0.02 else 0.0
     if a.filter == "distance" and v > 0:
-        return v, max(-0.4, min(0.4, params.k_angle * e_ang))
+        return v, clamp(params.k_angle * e_ang)
     if a.direction is not None:
         # steer the push at the goal: the goal's offset across the (predicted) heading seen from at
         # least push_lookahead m along it, and keep the object centred on the bumper
@@ -583,7 +593,7 @@ def law_command(step: PlanStep, z: dict[str, Any], change: dict[str, Any], law: 
         v = float(a.control[0]) * min(1.0, max(0.0, along) / a.epsilon)
         db = math.radians(params.push_deadband)
         e_c = math.copysign(max(0.0, abs(e_ang) - db), e_ang)
-        return v, max(-0.4, min(0.4, params.k_angle * e_c + params.k_goal * e_goal))
+        return v, clamp(params.k_angle * e_c + params.k_goal * e_goal)
     return v, w
 
 

@@ -704,11 +704,14 @@ def _merges(gt: GroundTruth, t_scan: np.ndarray, visible: np.ndarray, peds: list
 
 
 def load_discovery_inputs(folder: Path, log: Path) -> DiscoveryInputs:
-    """Read a prepared folder's tables and the log's ground truth."""
+    """Read a prepared folder's tables and the log's ground truth; a folder whose tracks were not made
+    from its snapshots, or its snapshots from its scan table, is refused (they come from other runs)."""
     from .ingest import read_scans
     from .individuate import read_snapshots
+    from .perceive_shapes import check_folder_made_together
     from .track import read_relations, read_tracks
 
+    check_folder_made_together(folder, folder / artifact_file("scans"))
     cols = ["time_ns", "pose_x", "pose_y", "pose_theta", "angle_min", "angle_increment", "ranges", "beam_labels"]
     scans = read_scans(folder / artifact_file("scans"), columns=cols)
     unlabelled = scans["beam_labels"].null_count

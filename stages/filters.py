@@ -792,9 +792,15 @@ def has_trials(log: str | Path, warn_unreadable: bool = False) -> bool:
 _WARNED_UNREADABLE: set[tuple[str, int]] = set()
 
 
+def forget_warnings() -> None:
+    """Start a new run: the warnings :func:`_first_time` held back are said again."""
+    _WARNED_UNREADABLE.clear()
+
+
 def _first_time(p: Path) -> bool:
     """Whether the unreadable-summary warning for ``p`` (as it is now: its size) has not been given in
-    this process: the plan and the run both ask, and the warning was printed twice."""
+    this run (:func:`forget_warnings` starts one): the plan and the run both ask, and the warning was
+    printed twice."""
     key = (str(p.resolve()), p.stat().st_size)
     if key in _WARNED_UNREADABLE:
         return False

@@ -337,10 +337,11 @@ class ScanBatcher:
         n_bad = int(bad.sum())
         if n_bad:
             self.report.invalid_ranges += n_bad
-        # the limits at the ranges' own precision: a float32 range equal to range_min (a laser's ranges and
-        # limits are float32 in ROS; ours reads a too-close hit as range_min) is float32(0.02) < 0.02 in
-        # float64, and would become no return
-        lo, hi = float(np.float32(self.range_min)), float(np.float32(self.range_max))
+        # the limits at either precision: a float32 range equal to range_min (a laser's ranges and limits
+        # are float32 in ROS; ours reads a too-close hit as range_min) is float32(0.02) < 0.02 in float64,
+        # and a float64 range (CARMEN's text) equal to range_max may lie above float32(range_max)
+        lo = min(self.range_min, float(np.float32(self.range_min)))
+        hi = max(self.range_max, float(np.float32(self.range_max)))
         with np.errstate(invalid="ignore"):
             out_of_range = (vals < lo) | (vals > hi) if np.isfinite(hi) else vals < lo
         vals = np.where(bad | out_of_range, np.inf, vals).astype(np.float32)

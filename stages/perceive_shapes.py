@@ -117,7 +117,8 @@ import pyarrow as pa
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from .artifacts import artifact_file, check_destination, check_made_from, made_from, read_metadata, read_table
+from .artifacts import (artifact_file, check_destination, check_made_from, input_id, made_from, read_metadata,
+                        read_table)
 from .errors import InputError, ParameterError
 from .params import field, from_dict, load_toml, to_dict, validate
 
@@ -1046,16 +1047,29 @@ def _require(path: Path, what: str) -> None:
 
 
 def scans_path(folder: Path, scans: str | Path | None = None) -> Path:
-    """The scan table of a discovery folder: ``scans`` if given, else the one its snapshots were
-    made from (recorded in ``snapshots.parquet``), else ``folder/scans.parquet``."""
+    """The scan table of a discovery folder: ``scans`` if given, else of ``folder/scans.parquet`` and
+    the table the snapshots record they were made from, the one whose id they record (else the first
+    that exists, which :func:`check_folder_made_together` then refuses, else ``folder/scans.parquet``)."""
     if scans is not None:
         return Path(scans)
     snap = folder / SNAPSHOTS_FILE
-    if snap.exists():
-        src = read_metadata(snap).get("source")
-        if isinstance(src, dict) and isinstance(src.get("scans"), str) and Path(src["scans"]).exists():
-            return Path(src["scans"])
-    return folder / SCANS_FILE
+    src = read_metadata(snap).get("source") if snap.exists() else None
+    return recorded_input(folder / SCANS_FILE, src, "scans")
+
+
+def recorded_input(here: Path, source: Any, role: str) -> Path:
+    """Of ``here`` and the ``role`` input a ``source`` records, the one with the id it records, else the
+    first that exists, else ``here``: a folder's own copy is found after the folder moved, the recorded
+    table when the folder has none (the README's ``out/scans.parquet`` beside ``out/disc``)."""
+    cands = [here]
+    if isinstance(source, dict) and isinstance(source.get(role), str):
+        cands.append(Path(source[role]))
+    there = [c for c in cands if c.exists()]
+    want = source.get(f"{role}_id") if isinstance(source, dict) else None
+    for c in there:
+        if want is not None and input_id(c) == want:
+            return c
+    return there[0] if there else here
 
 
 def check_folder_made_together(folder: Path, scan_file: Path) -> None:

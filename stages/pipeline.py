@@ -193,7 +193,7 @@ def _run_models(log: Path, folder: Path, params: RunParams, workers: int = 1) ->
     from .structural import build_models
 
     with spare_workers(workers) as w:
-        build_models(folder, params["structural"], force=True, workers=w)
+        build_models(folder, params["structural"], force=True, workers=w, scans=folder / FILES["scans"])
 
 
 def _run_percepts(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
@@ -997,6 +997,9 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
     params = params or load_run_params()
     if workers < 1:
         raise ParameterError(f"--workers must be at least 1, not {workers}")
+    from .filters import forget_warnings
+
+    forget_warnings()       # each run says its warnings once (the plan and the run both ask)
     logs = find_logs(paths)
     if scheduler is not None:
         scheduler = scheduler.strip()

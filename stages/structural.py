@@ -782,15 +782,13 @@ def read_models(path: str | Path) -> pa.Table:
 
 
 def models_scans_path(folder: Path) -> Path:
-    """The scan table of ``folder``'s models: ``folder/scans.parquet`` if there is one, else the one
-    ``models.parquet`` records it was made from."""
-    here = folder / artifact_file("scans")
-    if here.exists():
-        return here
-    src = read_metadata(folder / MODELS_FILE).get("source")
-    if isinstance(src, dict) and isinstance(src.get("scans"), str) and Path(src["scans"]).exists():
-        return Path(src["scans"])
-    return here
+    """The scan table of ``folder``'s models, chosen as :func:`stages.perceive_shapes.scans_path`
+    chooses the snapshots': of ``folder/scans.parquet`` and the one ``models.parquet`` records, the
+    one with the id it records."""
+    from .perceive_shapes import recorded_input
+
+    return recorded_input(folder / artifact_file("scans"), read_metadata(folder / MODELS_FILE).get("source"),
+                          "scans")
 
 
 def load_models(folder: str | Path, aligned: bool = True) -> tuple[pa.Table, list[ShapeModel]]:

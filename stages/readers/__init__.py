@@ -209,7 +209,8 @@ def _rosbag2_layout(folder: Path) -> tuple[list[Path], tuple[str, str]]:
         stems = {re.sub(r"_\d+$", "", f.name[:-len(suffix)]) if re.search(r"_\d+$", f.name[:-len(suffix)])
                  else None for f in files}
         if len(files) > 1 and (None in stems or len(stems) > 1):
-            raise InputError(f"{folder}: no metadata.yaml, and its {len(files)} {suffix} files are not the splits of "
+            head = "no metadata.yaml" if text is None else "metadata.yaml lists no files"
+            raise InputError(f"{folder}: {head}, and its {len(files)} {suffix} files are not the splits of "
                              f"one bag (NAME_0{suffix}, NAME_1{suffix}, ...): "
                              f"{', '.join(f.name for f in files[:5])}{', ...' if len(files) > 5 else ''}; "
                              "give one file, or the bag's metadata.yaml")

@@ -553,6 +553,9 @@ def test_a_cut_off_log_is_said_by_run_and_by_the_sections(discovery_log: Path, t
                                          "cannot be told: no percepts or actions are learned from it") as said:
         rep = pl.run_pipeline([cut], tmp_path / "o")
     assert sum("summary is unreadable" in str(w.message) for w in said) == 1     # said once (plan and run both ask)
+    with pytest.warns(UserWarning, match="summary is unreadable") as again:   # and again by the next run
+        pl.run_pipeline([cut], tmp_path / "o")
+    assert sum("summary is unreadable" in str(w.message) for w in again) == 1
     assert any(f"ingest: {cut}: log is cut off or damaged" in w for w in rep.logs[0].warnings), rep.logs[0].warnings
     with pytest.warns(UserWarning, match=f"ingest: {cut}: log is cut off or damaged"):
         pl.prepare_discovery(cut, tmp_path / "w")
@@ -887,3 +890,22 @@ def test_the_dry_run_tells_apart_two_logs_of_one_name(discovery_log: Path, tmp_p
     assert r.exit_code == 0, r.output
     ingest = [ln.split()[1:4] for ln in r.output.splitlines() if " ingest " in ln]
     assert ingest == [["x.mcap", "->", "x/"], ["x.mcap", "->", "x-2/"]], r.output
+
+
+def test_a_moved_run_folder_rebuilds_its_models_from_its_own_scan_table(discovery_log: Path, tmp_path: Path):
+    """The snapshots record the scan table's path when they were made. After the run folder moved and a
+    new run with another scan table took its old place, a models re-run of the moved folder was refused
+    (its snapshots 'made from another scans table' than the new one at the recorded path)."""
+    old, moved = tmp_path / "run1", tmp_path / "run1_old"
+    pl.run_pipeline([discovery_log], old)
+    old.rename(moved)
+    (tmp_path / "ing.toml").write_text("[ingest]\npose_tolerance = 0.3\n")
+    (tmp_path / "st.toml").write_text("[structural]\nporous_share = 0.3\n")
+    pl.run_pipeline([discovery_log], old, pl.load_run_params(tmp_path / "ing.toml"))
+    rep = pl.run_pipeline([discovery_log], moved, pl.load_run_params(tmp_path / "st.toml"))
+    assert not rep.failed, [r.error for r in rep.failed]
+    assert [s for s, _ in rep.logs[0].ran] == ["models"]
+    from stages.artifacts import read_metadata
+
+    assert read_metadata(moved / "discovery" / "models.parquet")["source"]["scans"] == str(
+        moved / "discovery" / "scans.parquet")

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from opal_cli.app import app
+from opal_cli.main import app
 from stages.artifacts import artifact_id, check_made_from, input_id, read_metadata
 from stages.discovery_params import DiscoveryParams
 from stages.errors import InputError
@@ -129,9 +129,12 @@ def test_build_models_finds_the_scan_table_the_snapshots_were_made_from(folder: 
     assert table.num_rows == len(models) == len(rep.models)
 
 
-def test_a_models_table_over_another_scan_table_is_refused(folder: Path, tmp_path: Path):
+def test_a_models_table_over_another_scan_table_is_refused(discovery_scans: Path, tmp_path: Path):
+    """The folder's own scan table (the one its models record) replaced by another: refused."""
     work = tmp_path / "disc"
-    shutil.copytree(folder, work)
+    work.mkdir()
+    shutil.copy(discovery_scans, work / "scans.parquet")
+    _discover(work / "scans.parquet", work)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", StructuralWarning)
         build_models(work)
@@ -148,3 +151,58 @@ def test_artifacts_without_ids_pass_the_check(tmp_path: Path):
         pq.write_table(pa.table({"x": [1]}), tmp_path / f"{name}.parquet")
     check_made_from(tmp_path / "a.parquet", "b", tmp_path / "b.parquet", "nothing")
     assert input_id(tmp_path / "a.parquet") is None
+
+
+def test_the_scan_table_is_the_one_whose_id_the_snapshots_record(folder: Path, discovery_scans: Path,
+                                                                tmp_path: Path):
+    """Of the folder's own scans.parquet and the table the snapshots record, the one with the recorded id:
+    a run folder moved away finds its own copy even when a new table lies at the recorded path (the
+    models stage of `opal run` was refused so), and a foreign table in the folder does not hide the
+    recorded one. build-models and load_models choose alike (load_models refused models built fine)."""
+    from stages.ingest import IngestParams, ingest
+    from stages.perceive_shapes import scans_path
+
+    other = tmp_path / "other.parquet"
+    ingest(_log_of(discovery_scans), other, IngestParams(pose_tolerance=0.3))   # another table of the same log
+    assert input_id(other) != input_id(discovery_scans)
+    # a foreign table in the folder: the recorded one is chosen, and models load from it too
+    work = tmp_path / "asym"
+    shutil.copytree(folder, work)
+    shutil.copy(other, work / "scans.parquet")
+    assert scans_path(work) == discovery_scans
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", StructuralWarning)
+        build_models(work)
+    table, models = load_models(work)
+    assert table.num_rows == len(models)
+    assert read_metadata(work / "models.parquet")["source"]["scans"] == str(discovery_scans)
+    # a folder with its own copy: that copy, also when the recorded path now holds another table
+    from stages.perceive_shapes import recorded_input
+
+    moved = tmp_path / "moved"
+    shutil.copytree(folder, moved)
+    shutil.copy(discovery_scans, moved / "scans.parquet")
+    assert scans_path(moved) == moved / "scans.parquet"
+    src = dict(read_metadata(moved / "snapshots.parquet")["source"], scans=str(other))
+    assert recorded_input(moved / "scans.parquet", src, "scans") == moved / "scans.parquet"
+    (moved / "scans.parquet").unlink()          # none of its own: the recorded table, whatever it holds
+    assert recorded_input(moved / "scans.parquet", src, "scans") == other
+
+
+def _log_of(scans: Path) -> Path:
+    return Path(read_metadata(scans)["source"]["path"])
+
+
+def test_the_discovery_evaluation_refuses_a_folder_of_mixed_runs(folder: Path, discovery_scans: Path,
+                                                                 tmp_path: Path):
+    """opal evaluate discovery joined old tracks to re-made snapshots (MOTA −0.30 on a 30 s log)."""
+    from stages.evaluate import load_discovery_inputs
+
+    stale = tmp_path / "stale"
+    shutil.copytree(folder, stale)
+    shutil.copy(discovery_scans, stale / "scans.parquet")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        individuate(stale / "scans.parquet", stale, DiscoveryParams(delta_I=0.2), force=True)
+    with pytest.raises(InputError, match="tracks.parquet: made from another snapshots table"):
+        load_discovery_inputs(stale, _log_of(discovery_scans))

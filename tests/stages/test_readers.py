@@ -556,6 +556,17 @@ def test_carmen_malformed_lines_are_skipped_and_counted(tmp_path: Path):
     assert t["angle_min"][0].as_py() == -math.pi / 2 and t["angle_increment"][0].as_py() == math.pi / 4
 
 
+def test_carmen_readings_at_exactly_the_range_limit_are_returns(tmp_path: Path):
+    """CARMEN ranges are float64: a reading of exactly robot_front_laser_max 5.6 is a return (float32(5.6)
+    lies below 5.6, so a float32 limit alone dropped it); 5.61 is no return."""
+    log = tmp_path / "lim.log"
+    log.write_text("PARAM robot_front_laser_max 5.6 host 0\n" + "\n".join(
+        f"FLASER 3 5.6 5.61 2 1 2 0.5 0 0 0 {t} host {t}" for t in ("1.0", "1.2")) + "\n")
+    ingest(log, tmp_path / "o.parquet")
+    r = np.asarray(read_scans(tmp_path / "o.parquet")["ranges"][0].as_py())
+    assert r[0] == pytest.approx(5.6) and np.isinf(r[1]) and r[2] == pytest.approx(2.0)
+
+
 def test_carmen_rear_laser_faces_backwards(tmp_path: Path):
     # RLASER: the rear laser sits robot_rearlaser_offset along the robot's x axis, turned by π
     line = _flaser(4, "2.0").replace("FLASER", "RLASER", 1)

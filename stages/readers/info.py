@@ -181,4 +181,10 @@ def log_info(path: str | Path) -> dict[str, Any]:
             md = {}
         out["scenario"] = md.get("scenario")
         out["seed"] = int(md["seed"]) if md.get("seed", "").isdigit() else md.get("seed")
+        if not out["scenario"]:      # no simulation record: one of the stages' Foxglove overlays?
+            t = out["topics"]
+            if "/opal/trackers" in t:
+                out["format_name"] = "opal track overlay (MCAP for Foxglove)"
+            elif "/grid" in t and "/snapshots" in t:
+                out["format_name"] = "opal individuate overlay (MCAP for Foxglove)"
     return out

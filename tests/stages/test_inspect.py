@@ -270,3 +270,22 @@ def test_render_log_rates_and_log_relative_times():
     assert lines[1].endswith("2 messages") and lines[2].endswith("3 messages, 1.50 Hz")
     d.update(start_ns=1_700_000_000 * 10**9, end_ns=1_700_000_002 * 10**9)
     assert "2023-11-14T22:13:20Z to 2023-11-14T22:13:22Z" in render(d, details=False)
+
+
+def test_the_stages_overlays_are_named_as_overlays(discovery_scans: Path, tmp_path: Path):
+    """individuate's and track's Foxglove overlays are MCAP files with no simulation record: inspect
+    named them 'simulated MCAP log'."""
+    import warnings
+
+    from stages.individuate import individuate
+    from stages.track import track, write_overlay
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        individuate(discovery_scans, tmp_path / "d", overlay=tmp_path / "ind.mcap")
+        track(tmp_path / "d")
+    write_overlay(tmp_path / "d", tmp_path / "trk.mcap")
+    got = inspect_all([tmp_path / "ind.mcap", tmp_path / "trk.mcap"])
+    names = {Path(d["path"]).name: d["format_name"] for d in got}
+    assert names == {"ind.mcap": "opal individuate overlay (MCAP for Foxglove)",
+                     "trk.mcap": "opal track overlay (MCAP for Foxglove)"}

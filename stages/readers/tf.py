@@ -75,11 +75,12 @@ def parse_pose_spec(spec: str) -> PoseSpec:
         except ValueError:
             vals = ()
         if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
-            raise ParameterError(f"IngestParams.pose = {spec!r}: expected static:x,y,theta (three numbers: "
+            raise ParameterError(f"--pose (IngestParams.pose) {spec!r}: expected static:x,y,theta (three numbers: "
                                  f"m, m, rad)")
         return PoseSpec("static", pose=vals)  # type: ignore[arg-type]
     if any(c.isspace() for c in s):
-        raise ParameterError(f"IngestParams.pose = {spec!r}: expected tf:FRAME, a topic name or static:x,y,theta")
+        raise ParameterError(f"--pose (IngestParams.pose) {spec!r}: expected tf:FRAME, a topic name or "
+                             "static:x,y,theta")
     return PoseSpec("topic", topic=s)
 
 

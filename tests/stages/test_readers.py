@@ -672,7 +672,7 @@ def test_pose_specs():
     assert parse_pose_spec("/amcl_pose").topic == "/amcl_pose"
     for bad, why in (("static:1,2", "static:x,y,theta"), ("static:a,b,c", "static:x,y,theta"),
                      ("static:1,2,nan", "static:x,y,theta"), ("two words", "tf:FRAME, a topic name")):
-        with pytest.raises(ParameterError, match=rf"IngestParams\.pose = '{bad}': expected {why}"):
+        with pytest.raises(ParameterError, match=rf"--pose \(IngestParams\.pose\) '{bad}': expected {why}"):
             IngestParams(pose=bad)
 
 

@@ -494,3 +494,19 @@ def test_a_point_inside_a_closed_part_and_never_inside_a_segment():
     assert _part_contains(Part.circle([1, 1], 0.5), np.array([1.3, 1.3]))
     assert not _part_contains(Part.circle([1, 1], 0.5), np.array([1.4, 1.4]))
     assert not _part_contains(Part.segment([0, 0], [1, 1]), np.array([0.5, 0.5]))
+
+
+@pytest.mark.parametrize("name", ["discovery", "discovery_twins"])
+def test_no_pedestrian_walks_through_the_robot(name):
+    """Pedestrians are kinematic (a function of time), so nothing but their routes keeps them out of the
+    robot: the first one walked through it near (4, 4) at 24.9 s (40 beams at range_min in one scan)."""
+    sc = load_scenario(name, 1)
+    sim = Simulation(sc)
+    t, xy = [], []
+    sim.run(lambda tk: (t.append(tk.t_ns / 1e9), xy.append(tk.true_base[:2])))
+    xy = np.asarray(xy)
+    clear = sc.robot.radius + sc.pedestrian_params.leg_radius
+    for k, ped in enumerate(sc.pedestrians):
+        d = [np.min(np.linalg.norm(np.asarray(legs).reshape(-1, 2) - p, axis=1))
+             for ti, p in zip(t, xy) for on, _, legs in [ped.state(ti)] if on]
+        assert min(d) > clear + 0.1, (k, min(d))

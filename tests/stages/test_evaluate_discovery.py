@@ -261,13 +261,13 @@ def test_ground_truth_from_a_simulated_log(discovery_log: Path):
     assert gt.scenario == "discovery" and gt.seed == 1
     objects = sorted(e for e, k in gt.kind.items() if k == "object")
     assert [gt.name[e] for e in objects] == ["recycle-bin", "big-chair", "dell-box", "garbage-can", "red-chair"]
-    t = np.array([0, 17_000_000_000, 25_000_000_000], np.int64)
+    t = np.array([0, 17_000_000_000, 29_000_000_000], np.int64)
     p = gt.positions(t, objects[0])
     assert np.all(np.isnan(p[0])) and np.allclose(p[1:], [3.0, 6.2])   # placed at 16.5 s
     peds = [e for e, k in gt.kind.items() if k == "pedestrian"]
     assert len(peds) == 1
     legs = gt.legs(t, peds[0])
-    assert np.all(np.isnan(legs[:2])) and np.all(np.isfinite(legs[2]))  # walking from 20 s
+    assert np.all(np.isnan(legs[:2])) and np.all(np.isfinite(legs[2]))  # walking from 28 s
     assert gt.updates[peds[0]][3] == pytest.approx(0.06)
     with pytest.raises(InputError, match="no such file"):
         read_ground_truth(discovery_log.parent / "missing.mcap")
@@ -279,7 +279,7 @@ def test_ground_truth_from_a_simulated_log(discovery_log: Path):
 
 @pytest.fixture(scope="module")
 def log90(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """90 s of the discovery scenario, seed 1: objects placed at 16.5 s, a pedestrian at 20-32 s,
+    """90 s of the discovery scenario, seed 1: objects placed at 16.5 s, a pedestrian at 28-40 s,
     two pedestrians passing each other closely at about 65 s (a merge, then a split)."""
     from simulator.scenario import simulate
 

@@ -363,6 +363,14 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     return _opal_metadata(parquet_file(Path(path)))
 
 
+def require_folder(path: str | Path) -> Path:
+    """``path`` as a Path, or an :class:`InputError` saying it is no folder (missing, or a file)."""
+    d = Path(path)
+    if not d.is_dir():
+        raise InputError(f"{d}: no such folder" if not d.exists() else f"{d}: not a folder")
+    return d
+
+
 def input_id(path: str | Path) -> str | None:
     """The ``opal:id`` of an artifact, None when it has none (written before opal recorded ids, or by
     another tool)."""

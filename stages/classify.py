@@ -75,7 +75,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from .artifacts import (artifact_file, check_destination, check_distinct, made_from, read_metadata, read_table,
-                        write_table)
+                        require_folder, write_table)
 from .errors import InputError, ParameterError
 from .heap import reusable_heap
 from .params import to_dict
@@ -648,9 +648,7 @@ def classify(folder: str | Path, params: ShapeParams | None = None, classes_file
     ``origin`` (default: the folder's path) as where they were founded. ``map_fn``: see
     :func:`classify_images`; without one, ``workers`` > 1 spreads the distances over that many
     spawned processes, at most one per model and seed class (the same result)."""
-    d = Path(folder)
-    if not d.is_dir():
-        raise InputError(f"{d}: no such folder" if not d.exists() else f"{d}: not a folder")
+    d = require_folder(folder)
     params = params or ShapeParams()
     if workers < 1:
         raise ParameterError(f"--workers must be at least 1, not {workers}")

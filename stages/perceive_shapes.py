@@ -118,7 +118,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from .artifacts import (artifact_file, check_destination, check_made_from, input_id, made_from, read_metadata,
-                        read_table)
+                        read_table, require_folder)
 from .errors import InputError, ParameterError
 from .params import field, from_dict, load_toml, to_dict, validate
 
@@ -1072,6 +1072,18 @@ def recorded_input(here: Path, source: Any, role: str) -> Path:
     return there[0] if there else here
 
 
+def discovery_folder_inputs(folder: Path, scans: str | Path | None = None) -> Path:
+    """Check that a discovery folder holds its snapshots and tracks and that its scan table
+    (:func:`scans_path`) is there, all made together (:func:`check_folder_made_together`); returns
+    the scan table's path. The inputs of learn-shapes and build-models."""
+    _require(folder / SNAPSHOTS_FILE, f"run `opal individuate SCANS --out {folder}` first")
+    _require(folder / TRACKS_FILE, f"the snapshots have no tracks: run `opal track {folder}` first")
+    scan_file = scans_path(folder, scans)
+    _require(scan_file, "the scan table the snapshots were made from; pass it with --scans")
+    check_folder_made_together(folder, scan_file)
+    return scan_file
+
+
 def check_folder_made_together(folder: Path, scan_file: Path) -> None:
     """Refuse a discovery folder whose tracks were not made from its snapshots, or whose snapshots
     were not made from ``scan_file`` (a stage re-run upstream and not below it, or another log's
@@ -1117,17 +1129,11 @@ def learn_shapes(folder: str | Path, params: ShapeParams | None = None, force: b
     tracks, or when the tracks name snapshots (or the snapshots scans) that do not exist; and,
     writing nothing, when ``model_of`` (a tracker a figure is to show) has no model.
     """
-    d = Path(folder)
-    if not d.is_dir():
-        raise InputError(f"{d}: no such folder" if not d.exists() else f"{d}: not a folder")
+    d = require_folder(folder)
     params = params or ShapeParams()
     check_destination(d / SHAPES_FILE, force)
     check_destination(d / SHAPE_EVENTS_FILE, force)
-    _require(d / SNAPSHOTS_FILE, f"run `opal individuate SCANS --out {d}` first")
-    _require(d / TRACKS_FILE, f"the snapshots have no tracks: run `opal track {d}` first")
-    scan_file = scans_path(d, scans)
-    _require(scan_file, "the scan table the snapshots were made from; pass it with --scans")
-    check_folder_made_together(d, scan_file)
+    scan_file = discovery_folder_inputs(d, scans)
     snaps = read_table(d / SNAPSHOTS_FILE, SNAPSHOT_INPUT_SCHEMA, "snapshots", columns=SNAPSHOT_INPUT_SCHEMA.names)
     tracks = read_table(d / TRACKS_FILE, TRACKS_INPUT_SCHEMA, "tracks", columns=TRACKS_INPUT_SCHEMA.names)
     scan_t = read_table(scan_file, SCAN_INPUT_SCHEMA, "scan", columns=SCAN_INPUT_SCHEMA.names)

@@ -535,6 +535,13 @@ def _upstream_ran(steps: list[StepPlan]) -> None:
             running.add(st.stage)
 
 
+def _fleet_state(out: Path, name: str, key: str, file: str, force: bool) -> str:
+    """The plan's state of a fleet stage writing ``out/file``; an output there not made by opal run is
+    refused now, not after every log's stages (:func:`_refuse_foreign`)."""
+    _refuse_foreign(out, name, [out / file], force)
+    return "forced" if force else cache_state(out, name, key, [out / file])
+
+
 def plan_fleet(plans: Sequence[LogPlan], out: Path, params: RunParams, force: bool = False,
                distances: bool = False) -> list[StepPlan]:
     """Keys and states of the cross-log stages, from the per-log keys."""
@@ -550,26 +557,17 @@ def plan_fleet(plans: Sequence[LogPlan], out: Path, params: RunParams, force: bo
         steps.append(StepPlan("classify", key, state, str(p.log)))
         prev = key
     if steps:
-        state = "forced" if force else cache_state(out, "classes", prev, [out / FILES["classes"]])
-        steps.append(StepPlan("classes", prev, state))
+        steps.append(StepPlan("classes", prev, _fleet_state(out, "classes", prev, FILES["classes"], force)))
     babbling = [p for p in ok if "percepts" in p.keys]
     if babbling:
         key = stage_key("learn-actions", to_dict(params["actions"]),
                         {str(i): p.keys["percepts"] for i, p in enumerate(babbling)})
-        state = "forced" if force else cache_state(out, "learn-actions", key, [out / FILES["actions"]])
-        steps.append(StepPlan("learn-actions", key, state))
+        steps.append(StepPlan("learn-actions", key, _fleet_state(out, "learn-actions", key, FILES["actions"], force)))
     with_models = [p for p in ok if "models" in p.keys]
     if distances and with_models:
         key = stage_key("distances", to_dict(params["recognize"]),
                         {p.folder.name: p.keys["models"] for p in with_models})
-        state = "forced" if force else cache_state(out, "distances", key, [out / FILES["shape_distances"]])
-        steps.append(StepPlan("distances", key, state))
-    # the fleet's outputs in OUT: one not made by opal run is refused now, not after every log's stages
-    for st in steps:
-        dest = {"classes": FILES["classes"], "learn-actions": FILES["actions"],
-                "distances": FILES["shape_distances"]}.get(st.stage)
-        if dest is not None:
-            _refuse_foreign(out, st.stage, [out / dest], force)
+        steps.append(StepPlan("distances", key, _fleet_state(out, "distances", key, FILES["shape_distances"], force)))
     # a classify step after one that runs runs too; after one passed over because its log failed, only
     # if that log now succeeds (known when it is done: _ready_links)
     running = False

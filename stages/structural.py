@@ -107,7 +107,7 @@ from dataclasses import replace
 
 from .align import AlignParams, Scan, ShapeModel, align, error_vectors, pose_errors
 from .artifacts import (artifact_file, check_destination, check_made_from, made_from, read_metadata, read_table,
-                        write_table)
+                        require_folder, write_table)
 from .errors import InputError, ParameterError
 from .params import field, to_dict, validate
 
@@ -737,28 +737,18 @@ def models_table(models: list[BuiltModel]) -> pa.Table:
 def build_models(folder: str | Path, params: StructuralParams | None = None, force: bool = False,
                  workers: int = 1, progress: Callable[[int, int], None] | None = None,
                  scans: str | Path | None = None) -> BuildReport:
-    """Read ``DIR/snapshots.parquet``, ``DIR/tracks.parquet`` and the scan table (``scans``, else the
-    one the snapshots were made from, else ``DIR/scans.parquet``); write ``DIR/models.parquet``
-    (refusing to overwrite without ``force``); ``workers`` processes build the models, ``progress``
-    is told how many groups are done (:func:`build_all`). A folder whose artifacts were not made
-    from each other is refused."""
+    """Read ``DIR/snapshots.parquet``, ``DIR/tracks.parquet`` and the scan table (``scans``, else
+    :func:`stages.perceive_shapes.scans_path`'s); write ``DIR/models.parquet`` (refusing to
+    overwrite without ``force``); ``workers`` processes build the models, ``progress`` is told how
+    many groups are done (:func:`build_all`). A folder whose artifacts were not made from each other
+    is refused (:func:`stages.perceive_shapes.discovery_folder_inputs`)."""
     from .individuate import read_snapshots
-    from .perceive_shapes import check_folder_made_together, scans_path
+    from .perceive_shapes import discovery_folder_inputs
     from .track import TRACKS_FILE, read_tracks
 
-    d = Path(folder)
-    if not d.is_dir():
-        raise InputError(f"{d}: no such folder" if not d.exists() else f"{d}: not a folder")
+    d = require_folder(folder)
     p = params or StructuralParams()
-    for name, how in ((artifact_file("snapshots"), f"run `opal individuate SCANS --out {d}` first"),
-                      (TRACKS_FILE, f"the snapshots have no tracks: run `opal track {d}` first")):
-        if not (d / name).exists():
-            raise InputError(f"{d / name}: no such file ({how})")
-    scan_file = scans_path(d, scans)
-    if not scan_file.exists():
-        raise InputError(f"{scan_file}: no such file (the scan table the snapshots were made from; "
-                         "pass it with --scans)")
-    check_folder_made_together(d, scan_file)
+    scan_file = discovery_folder_inputs(d, scans)
     dest = check_destination(d / MODELS_FILE, force)
     snaps = read_snapshots(d / artifact_file("snapshots"),
                            columns=["snapshot_id", "scan_index", "time_ns", "center_x", "center_y", "radius", "beams"])

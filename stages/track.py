@@ -114,7 +114,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .artifacts import (ARTIFACTS, artifact_file, check_destination, check_distinct, made_from, read_metadata,
-                        read_table, write_table)
+                        read_table, require_folder, write_table)
 from .errors import InputError, ParameterError
 from .params import to_dict
 
@@ -748,9 +748,7 @@ def track(folder: str | Path, params: Any = None, force: bool = False) -> TrackR
 
     The resolved parameters go into both artifacts' metadata, with the counts and warnings.
     """
-    d = Path(folder)
-    if not d.is_dir():
-        raise InputError(f"{d}: no such folder" if not d.exists() else f"{d}: not a folder")
+    d = require_folder(folder)
     params = params if params is not None else default_params()
     src = d / SNAPSHOTS_FILE
     # refuse before the work, not after it

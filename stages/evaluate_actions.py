@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from .artifacts import atomic_path, flat_results, make_folder, write_results_json
+from .artifacts import atomic_path, make_folder, write_results_json
 from .errors import InputError
 from .evaluate import check_simulated, section, section_folders  # noqa: F401
 
@@ -665,9 +665,9 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
         paths = {s: path for s, (path, _) in zip(logs, ex.map(percepts_job, jobs))}
     results: dict[str, Any] = {"scenario": "babbling", "seeds": ",".join(str(s) for s in logs)}
     # the defaults every seed's percepts and learning ran with (each utility in turn replaces ``utility``)
-    results.update(flat_results({"params.filters": to_dict(FilterParams()),
-                                 "params.actions": {k: v for k, v in to_dict(ActionLearningParams()).items()
-                                                    if k != "utility"}}))
+    # (flattened into params.filters.*, params.actions.* when written)
+    results["params.filters"] = to_dict(FilterParams())
+    results["params.actions"] = {k: v for k, v in to_dict(ActionLearningParams()).items() if k != "utility"}
     per: dict[int, dict[str, dict[str, tuple[Any, Any]]]] = {}
     eps: dict[str, list[float]] = {"angle": [], "distance": [], "location": []}
     unlearned: dict[int, list[str]] = {}

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .artifacts import atomic_path, make_folder, write_results_json
+from .artifacts import atomic_path, flat_results, make_folder, write_results_json
 from .errors import InputError, OpalError
 from .params import field, validate
 from .figures import new_figure, save_png
@@ -586,10 +586,9 @@ def write_shapes_report(sec_dir: Path, res: dict[str, Any], tables: dict[str, An
           "standard shape image of its used scans' endpoints (the snapshots of chapter 4) at the aligned or at the raw "
           "poses. The t-tests pair aligned with unaligned f_C, and aligned f_C with aligned d_C, "
           "over the same folds.", "",
+          "Figures: `fig_5_8_nn.png` (nearest neighbour), `fig_5_9_symbolic.png` (symbolic classes).", "",
           "| classifier | f_C aligned | f_C unaligned | p (f_C aligned vs unaligned) | d_C aligned | d_C unaligned | "
           "p (f_C vs d_C, aligned) |", "|---|---|---|---|---|---|---|"]
-    L.insert(len(L) - 2, "Figures: `fig_5_8_nn.png` (nearest neighbour), `fig_5_9_symbolic.png` (symbolic classes).")
-    L.insert(len(L) - 2, "")
     for key, name in (("nn", "nearest neighbour"), ("symbolic", "symbolic classes (δ 0.01 / 0.1 m², 0.33)")):
         L.append(f"| {name} | {f(res[f'{key}_accuracy_fc_aligned'])} ± {f(res[f'{key}_accuracy_fc_aligned_sd'])} | "
                  f"{f(res[f'{key}_accuracy_fc_unaligned'])} ± {f(res[f'{key}_accuracy_fc_unaligned_sd'])} | "
@@ -606,7 +605,7 @@ def write_shapes_report(sec_dir: Path, res: dict[str, Any], tables: dict[str, An
     L += ["", "Fig. 5.10: `fig_5_10_dendrogram_fc.png` (f_C), `fig_5_10_dendrogram_dc.png` (d_C).", "",
           "## All figures", "", "| figure | value |", "|---|---|"]
     # (Tables 5.1–5.3's rows, also in results.json, are in their tables above)
-    L += [f"| `{k}` | {f(v)} |" for k, v in sorted(res.items())
+    L += [f"| `{k}` | {f(v)} |" for k, v in sorted(flat_results(res).items())
           if not k.startswith(("table_5_1.", "table_5_2.", "table_5_3."))]
     with atomic_path(sec_dir / "report.md") as tmp:
         tmp.write_text("\n".join(L) + "\n")

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .artifacts import atomic_path, check_destination, flat_results, make_folder, write_results_json
+from .artifacts import atomic_path, check_destination, make_folder, write_results_json
 from .errors import InputError, OpalError
 from .figures import new_figure, save_png
 from .evaluate import section, _mean  # noqa: F401
@@ -147,7 +147,7 @@ def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, run
                            # shared belief map from a world seeded 999
                            "seed": RUN_SEED, "map_seed": MAP_SEED,
                            "object_turn_step_deg": math.degrees(TURN_SPAN / runs)}
-    res.update(flat_results({"params.exec": to_dict(ExecParams()), "params.plan": to_dict(PlanParams())}))
+    res["params.exec"], res["params.plan"] = to_dict(ExecParams()), to_dict(PlanParams())  # flattened when written
     for task in tasks:
         for law in laws:
             rs = [r for r in rows if r["task"] == task and r["law"] == law]

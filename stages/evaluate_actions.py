@@ -98,6 +98,102 @@ def push_probe(obj: str = "recycle-bin", v: float = 0.2, step_s: float = 1.0
     return tuple(rows)
 
 
+TRIAL_BEARINGS_DEG = tuple(range(-60, 61, 10))
+TRIAL_GAPS = (0.005, 0.05, 0.10, 0.15)
+"""Where :func:`heading_trial` sets the object down: its centre's bearing from the laser (deg) and the free
+space between it and the robot's disc and bumper (m), at :data:`PROBE_HEADINGS` headings each."""
+
+
+def _contact_range(w_args: tuple[Any, ...], bearing: float, heading: float) -> float:
+    """The least range (m, from the laser, along ``bearing`` rad) at which ``obj`` at ``heading`` clears
+    the robot (disc and bumper), to 1 mm, by bisection over fresh pymunk worlds."""
+    from simulator.physics import PhysicsWorld
+
+    rp, lx, model = w_args
+
+    def overlaps(r: float) -> bool:
+        w = PhysicsWorld(dt=1 / 120)
+        w.add_robot(rp, (0.0, 0.0, 0.0))
+        before = set(w.space.shapes)
+        w.add_object(1, list(model.parts), model.mass, model.friction,
+                     (lx + r * math.cos(bearing), r * math.sin(bearing), heading))
+        return any(w.space.shape_query(sh) for sh in w.space.shapes if sh not in before)
+
+    lo, hi = 0.0, 1.5
+    while hi - lo > 1e-3:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if overlaps(mid) else (lo, mid)
+    return hi
+
+
+def heading_trial(action: Any, obj: str = "recycle-bin", step_s: float = 1.0) -> dict[str, Any]:
+    """Evidence whether a learned heading action works: ``action`` (``heading``, ``dir[robot_heading]``)
+    executed for one step of ``step_s`` in the simulator's physics from every placement of ``obj`` that
+    meets its context (ours; §6.5 gives no such test).
+
+    The object is set down at :data:`TRIAL_BEARINGS_DEG` × :data:`TRIAL_GAPS` × :data:`PROBE_HEADINGS`
+    headings before the robot (at the origin, heading 0). distance(τ) and angle(τ) are read from the
+    simulator's laser without noise (eq. 6.13–6.14); a placement is in the context when every constraint
+    on those holds (constraints on other variables, such as the distractor robot_theta, which the physics
+    does not depend on, are listed in ``unchecked``).
+    Then the control law's command runs for one step and heading(τ) is the body's true heading (the
+    model frame's x axis; the best a localiser could report): the effect holds when ‖δ‖ > ε and
+    cos(δ, robot-heading) > 1 − ε'. Returns placements, in_context, succeeded, rate (None if no
+    placement is in the context), turned (in the context, rotated by more than ε's angle either way),
+    median_turn_deg (|rotation| in the context) and unchecked.
+    """
+    from simulator.catalogue import load_catalogue
+    from simulator.laser import Laser, LaserParams
+    from simulator.physics import PhysicsWorld
+    from simulator.robot import RobotParams
+
+    if action.filter != "heading" or action.direction != "robot_heading":
+        raise InputError(f"heading trial: {action.filter} {action.behaviour} is not a heading action "
+                         "in the robot's heading")
+    model = load_catalogue()[obj]
+    rp, lp = RobotParams(), LaserParams()
+    laser, rng = Laser(lp), np.random.default_rng(0)
+    checked = {"distance", "angle"}
+    unchecked = sorted({c.variable for c in action.context} - checked)
+    ctx = [c for c in action.context if c.variable in checked]
+    v, w_cmd = (tuple(action.control) + (0.0, 0.0))[:2]
+    eps, cos_min = float(action.epsilon), 1.0 - float(action.epsilon_prime or 0.0)
+    turn_eps = math.degrees(2.0 * math.asin(min(1.0, eps / 2.0)))   # ‖δ‖ of a unit vector turned by φ: 2 sin(φ/2)
+    n = n_in = n_ok = n_turned = 0
+    turns: list[float] = []
+    for b_deg in TRIAL_BEARINGS_DEG:
+        b = math.radians(b_deg)
+        for th in np.linspace(0.0, math.pi, PROBE_HEADINGS, endpoint=False):
+            r0 = _contact_range((rp, lp.mount_x, model), b, float(th))
+            for gap in TRIAL_GAPS:
+                n += 1
+                pose0 = (lp.mount_x + (r0 + gap) * math.cos(b), (r0 + gap) * math.sin(b), float(th))
+                _, lab, true = laser.scan((lp.mount_x, 0.0, 0.0), model.shapes(pose0, 1), rng)
+                hit = np.flatnonzero((lab == 1) & np.isfinite(true))
+                if not hit.size:
+                    continue
+                z = {"distance": float(true[hit].min()),
+                     "angle": 90.0 + math.degrees(lp.angle_min + float(hit.mean()) * lp.angle_increment)}
+                if not all(bool(c.holds(np.array([z[c.variable]]))[0]) for c in ctx):
+                    continue
+                n_in += 1
+                world = PhysicsWorld(dt=1 / 120)
+                world.add_robot(rp, (0.0, 0.0, 0.0))
+                world.add_object(1, list(model.parts), model.mass, model.friction, pose0)
+                world.set_robot_velocity(float(v), float(w_cmd))
+                world.step(int(round(step_s * 120)))
+                th1 = float(world.pose(1)[2])
+                d = np.array([math.cos(th1) - math.cos(th), math.sin(th1) - math.sin(th)])
+                norm = float(np.linalg.norm(d))
+                turn = abs(math.degrees(math.atan2(math.sin(th1 - th), math.cos(th1 - th))))
+                turns.append(turn)
+                n_turned += turn > turn_eps
+                n_ok += bool(norm > eps and d[0] / norm > cos_min)     # the robot's heading is the x axis
+    return {"placements": n, "in_context": n_in, "succeeded": int(n_ok), "rate": n_ok / n_in if n_in else None,
+            "turned": int(n_turned), "median_turn_deg": float(np.median(turns)) if turns else None,
+            "unchecked": unchecked}
+
+
 APPROACH_DISTANCES = (0.5, 0.75, 1.0, 1.5)
 
 
@@ -549,6 +645,34 @@ def _family_lines(per: dict[int, Any], seqs: dict[int, Any], specs: dict[str, di
               f"below it. So {verdict}. U's optimum constrains ω (no arcs, or arcs one way only) in {n_omega} of "
               f"{n_seeds['IV'] + n_seeds['V']} cases.", ""]
     return lines
+
+
+def _trial_text(action: Any, results: dict[str, Any], tag: str) -> str:
+    """:func:`heading_trial` of a learned heading action as the report's line, its figures put in
+    ``results`` as ``heading_trial_*_{tag}``; a heading action in another direction is not tried."""
+    if action.direction != "robot_heading":
+        return f"not tried (its direction is {action.direction}; the trial moves the robot along its heading)"
+    t = heading_trial(action)
+    for k in ("in_context", "succeeded", "rate", "turned", "median_turn_deg"):
+        results[f"heading_trial_{k}_{tag}"] = t[k]
+    if not t["in_context"]:
+        return f"none of the {t['placements']} placements meets its context"
+    text = (f"from {t['in_context']} of {t['placements']} placements in its context the heading changed as "
+            f"described in {t['succeeded']} ({t['rate'] * 100:.0f} %, against its training precision "
+            f"{action.precision:.2f}); the bin turned by more than ε either way in {t['turned']}, by a median "
+            f"{t['median_turn_deg']:.1f}°")
+    return text + (f" (constraints on {', '.join(t['unchecked'])} not checked)" if t["unchecked"] else "")
+
+
+def _trial_verdict(results: dict[str, Any]) -> str:
+    """The report's sentence on the heading trials in ``results`` (none tried: nothing)."""
+    rates = sorted(v for k, v in results.items() if k.startswith("heading_trial_rate_") and v is not None)
+    if not rates:
+        return ""
+    span = f"{rates[0] * 100:.0f} %" if len(rates) == 1 else f"{rates[0] * 100:.0f}–{rates[-1] * 100:.0f} %"
+    how = ("none is reliable, as the thesis found" if rates[-1] < 0.5
+           else "at least one works from most placements of its context")
+    return f" Executed so, the learned heading actions do what they describe from {span} of them; {how}."
 
 
 def _heading_turns(table: Any, min_deg: float = 10.0) -> int:
@@ -1087,6 +1211,8 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
                 f"{a.description()}, context {' ∧ '.join(str(c) for c in a.context) or '∅'}, control "
                 f"{format_control(a.control, a.motor_names)}, U {a.utility * 100:.0f} % (precision {a.precision:.2f}, "
                 f"recall {a.recall:.2f}, {a.counts.n_true_positive} true positives)" for a in acts_h)]
+            for k, a in enumerate(acts_h):
+                head_lines.append("  * executed: " + _trial_text(a, results, f"seed{s}" + (f"_{k + 1}" if k else "")))
         else:
             why = [u for u in unlearned.get(s, []) if u.startswith("heading")]
             head_lines.append(f"* seed {s}: none learned" + (f" ({'; '.join(why)})" if why else ""))
@@ -1100,8 +1226,12 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
               "bin off the bumper, so there are few examples of turning it. The bin's shape (a rounded rectangle) "
               "has a half-turn symmetry, so its heading is known only modulo 180° and a fix from fresh starts "
               "can jump by a half turn; a heading action, where one is listed, is not judged in Table 6.3 "
-              "(the thesis has "
-              "none to compare with).", ""]
+              "(the thesis has none to compare with). Whether a listed one works is tried in the simulator's "
+              "physics (ours): its command for one step from every placement of the bin that meets its context "
+              f"(centre at bearings {TRIAL_BEARINGS_DEG[0]}° to {TRIAL_BEARINGS_DEG[-1]}° from the laser, "
+              f"{', '.join(f'{g * 100:g}' for g in TRIAL_GAPS)} cm from the robot, {PROBE_HEADINGS} headings over a "
+              "half turn; distance and angle read from the laser without noise), judged on the body's true "
+              "heading by the action's own ‖δ‖ > ε and ε'." + _trial_verdict(results), ""]
     make_folder(sec_dir)
     with atomic_path(sec_dir / "report.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")

@@ -5,8 +5,11 @@ from __future__ import annotations
 import math
 from types import SimpleNamespace
 
+import pytest
+
 from stages.evaluate_actions import (SIM_PUSH_HALF_ANGLE, approach_half_angle, approach_probe, push_half_angle,
                                      simulator_adequacy)
+from stages.errors import InputError
 
 PROBE = ((0, 0.19, 0.99), (5, 0.19, 0.99), (10, 0.18, 0.97), (15, 0.15, 0.90), (20, 0.12, 0.80), (25, 0.05, 0.5))
 
@@ -268,3 +271,47 @@ def test_family_optimum_is_the_best_rule_of_the_grid_by_brute_force():
     assert {(c.variable, c.op) for c in mot} == {("v", ">="), ("omega", "<="), ("omega", ">=")}
     assert f["best_adequate"][0] == f["optimum"][0] and counts.precision > 0.8
     assert f["learned"] == pytest.approx(context_counts(ex, y, (), action.motor).utility("u"))
+
+
+def _heading_action(context, control, epsilon=0.134, epsilon_prime=0.34, behaviour="dir[robot_heading]"):
+    from stages.learn_actions import Action, Constraint, Counts
+    return Action(filter="heading", behaviour=behaviour, epsilon=epsilon,
+                  context=tuple(Constraint(*c) for c in context), motor=(), control=control, utility=0.5,
+                  precision=0.25, recall=0.5, repeatability=0.9, epsilon_prime=epsilon_prime,
+                  counts=Counts(n_examples=100, n_positive=10, n_context=20, n_true_positive=5, n_repeat=18))
+
+
+def test_heading_trial_pushes_turn_the_bin_but_standing_still_does_not():
+    from stages.evaluate_actions import TRIAL_BEARINGS_DEG, TRIAL_GAPS, heading_trial
+    n = len(TRIAL_BEARINGS_DEG) * len(TRIAL_GAPS) * 8
+    still = heading_trial(_heading_action([("distance", "<=", 0.32)], (0.0, 0.0)))
+    assert still["placements"] == n and 0 < still["in_context"] < n      # the farthest gaps are out of it
+    assert still["succeeded"] == 0 and still["turned"] == 0 and still["median_turn_deg"] == 0.0
+    push = heading_trial(_heading_action([("distance", "<=", 0.32)], (0.2, 0.0)))
+    assert push["in_context"] == still["in_context"]
+    # pushes off-centre turn the bin, some by more than ε's 7.7°, but not most: the thesis's "slides off"
+    assert 0 < push["succeeded"] <= push["turned"] < push["in_context"] / 2
+    assert push["rate"] == pytest.approx(push["succeeded"] / push["in_context"])
+    # any turn at all counts when ε is 0 and ε' lets every direction through (cos > −1): more successes
+    loose = heading_trial(_heading_action([("distance", "<=", 0.32)], (0.2, 0.0), epsilon=0.0, epsilon_prime=2.0))
+    assert loose["succeeded"] > push["succeeded"]
+
+
+def test_heading_trial_context_and_refusals():
+    from stages.evaluate_actions import heading_trial
+    none = heading_trial(_heading_action([("distance", ">=", 5.0)], (0.2, 0.0)))
+    assert none["in_context"] == 0 and none["rate"] is None and none["median_turn_deg"] is None
+    narrow = heading_trial(_heading_action([("distance", "<=", 0.32), ("angle", ">=", 80), ("angle", "<=", 100),
+                                            ("robot_theta", "<=", 1.0)], (0.2, 0.0)))
+    wide = heading_trial(_heading_action([("distance", "<=", 0.32)], (0.2, 0.0)))
+    assert 0 < narrow["in_context"] < wide["in_context"] and narrow["unchecked"] == ["robot_theta"]
+    with pytest.raises(InputError, match="not a heading action in the robot's heading"):
+        heading_trial(_heading_action([], (0.2, 0.0), behaviour="dir[location]"))
+
+
+def test_trial_verdict_reads_the_rates():
+    from stages.evaluate_actions import _trial_verdict
+    assert _trial_verdict({"heading_actions_seed1": 0}) == ""
+    low = _trial_verdict({"heading_trial_rate_seed1": 0.12, "heading_trial_rate_seed4": 0.08, "x": 1})
+    assert "from 8–12 % of them" in low and "none is reliable" in low
+    assert "works from most" in _trial_verdict({"heading_trial_rate_seed2": 0.7})

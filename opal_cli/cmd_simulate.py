@@ -36,6 +36,10 @@ def simulate(
     if duration is not None and s["simulated_s"] < duration - 1.0:
         warn(f"{scenario}: its programme ended at {s['simulated_s']:.1f} s, before --duration {duration:g} s; "
              "the log ends with it")
+    for who, (t, dist) in s["pedestrian_contacts"].items():
+        warn(f"{scenario}: {who} walked into the robot at {t:.1f} s ({dist:.2f} m from its centre): "
+             "pedestrians follow their routes and do not avoid the robot, so the log holds legs inside it; "
+             "move the pedestrian's start or waypoints")
     n, k = s["objects"], s["object_models"]
     objects = count_text(k, "object") + (f" ({n} placements)" if n != k else "")
     typer.echo(f"{s['path']}: {s['scans']} scans, {s['simulated_s']:.1f} s simulated in {wall:.1f} s "

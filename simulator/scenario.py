@@ -59,7 +59,7 @@ from stages.errors import InputError, ParameterError
 from stages.params import field, from_dict, load_toml, to_dict, validate
 
 from .catalogue import ObjectModel, load_catalogue
-from .geometry import STATIC_ID, Part, Shapes, compose, moved, part_contains, wrap_angle
+from .geometry import STATIC_ID, Part, Shapes, compose, moved, part_contains, parts_sample_points, wrap_angle
 from .laser import Laser, LaserParams
 from .localisation import LocalisationError, LocalisationParams
 from .pedestrians import Pedestrian, PedestrianParams
@@ -589,6 +589,13 @@ class Simulation:
         self.pending: list[dict[str, Any]] = []
         self.ped_ids = [len(sc.objects) + 1 + k for k in range(len(sc.pedestrians))]
         self.ped_active: set[int] = set()
+        #: pedestrian id -> (t s, m from the robot's centre to the body's) when its legs first touched the
+        #: robot: pedestrians walk their routes whatever is in the way (a function of time), so a route
+        #: across the robot's path walks through it, and the log then holds legs at range_min
+        self.pedestrian_contacts: dict[int, tuple[float, float]] = {}
+        self._robot_parts = sc.robot.parts()
+        self._robot_outline = parts_sample_points(self._robot_parts, step=0.005)
+        self._robot_reach = float(np.linalg.norm(self._robot_outline, axis=1).max())
         self.step_i = 0
         self.current: Step | None = None
         self.changed: list[Any] = []
@@ -815,6 +822,24 @@ class Simulation:
                                 np.repeat(np.array([eid for eid, _ in legs], np.int32), 2)))
         return Shapes.concat(parts)
 
+    def _check_pedestrians(self, t: float, base: Pose) -> None:
+        """Note in :attr:`pedestrian_contacts` each pedestrian whose leg first overlaps the robot's disc
+        or bumper at ``t`` (``base`` the robot's true pose)."""
+        r_leg = self.sc.pedestrian_params.leg_radius
+        c, s_ = math.cos(base[2]), math.sin(base[2])
+        for eid, (active, body, legs) in zip(self.ped_ids, self._pedestrian_states(t)):
+            if not active or eid in self.pedestrian_contacts or \
+                    math.hypot(body[0] - base[0], body[1] - base[1]) > self._robot_reach + 1.0:  # legs within 1 m
+                continue
+            d = np.asarray(legs, dtype=np.float64).reshape(-1, 2) - np.array(base[:2])
+            local = np.c_[c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1]]    # in the robot's frame
+            local = local[np.linalg.norm(local, axis=1) <= self._robot_reach + r_leg]
+            if not len(local):
+                continue
+            gap = np.linalg.norm(local[:, None, :] - self._robot_outline[None], axis=2).min()
+            if gap < r_leg or any(part_contains(part, p) for p in local for part in self._robot_parts):
+                self.pedestrian_contacts[eid] = (t, float(math.hypot(body[0] - base[0], body[1] - base[1])))
+
     def _entity_updates(self, t: float) -> None:
         from .record import EntityState
 
@@ -856,6 +881,8 @@ class Simulation:
                 hit = bool(np.any(labels == eid))
                 self.unseen[eid] = 0 if hit else self.unseen.get(eid, 0) + 1
             self._entity_updates(t)
+            if self.sc.pedestrians:
+                self._check_pedestrians(t, true_base)
             believed = self.loc.believed(true_base)
             active = self.queue.active(t_ns)
             tick = Tick(t_ns, k, true_base, believed, true_laser, ranges, labels, cmd, active,
@@ -913,4 +940,5 @@ def simulate(name_or_path: str, seed: int, out: str | Path, *, duration: float |
     return {"path": str(dest), "scenario": sc.name, "seed": sc.seed, "scans": counts["scans"],
             "simulated_s": counts["scans"] / lp.rate_hz, "objects": len(sc.objects),
             "object_models": len({o.model.name for o in sc.objects}),
-            "pedestrians": len(sc.pedestrians), "events": counts["events"]}
+            "pedestrians": len(sc.pedestrians), "events": counts["events"],
+            "pedestrian_contacts": {f"pedestrian-{eid}": tr for eid, tr in sorted(sim.pedestrian_contacts.items())}}

@@ -468,3 +468,24 @@ def test_options_that_need_another_are_refused_in_one_line(args, message, tmp_pa
     r = runner.invoke(app, args)
     assert r.exit_code == 2 and r.output == f"opal: error: {message}\n", r.output
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_simulate_warns_of_a_pedestrian_walking_into_the_robot(tmp_path: Path):
+    """Pedestrians walk their routes whatever is in the way: one whose route crosses the standing robot
+    walks through it, and the log holds its legs inside the robot. simulate says so, per pedestrian."""
+    room = '[scenario]\nduration = 8\nrobot_start = [0.0, 0.0, 0.0]\n' \
+           '[[wall]]\npoints = [[-3, -3], [3, -3], [3, 3], [-3, 3]]\nclosed = true\n' \
+           '[[step]]\ntype = "wait"\nduration = 8.0\n'
+    through = '[[pedestrian]]\nstart = 1.0\nwaypoints = [[-2.5, 0.1, 1.0, 0.0], [2.5, 0.1, 1.0, 0.0]]\n'
+    past = '[[pedestrian]]\nstart = 1.0\nwaypoints = [[-2.5, 0.6, 1.0, 0.0], [2.5, 0.6, 1.0, 0.0]]\n'
+    sc = tmp_path / "p.toml"
+    sc.write_text(room + past + through)
+    r = runner.invoke(app, ["simulate", str(sc), "--out", str(tmp_path / "p.mcap")])
+    assert r.exit_code == 0, r.output
+    warned = [ln for ln in r.output.splitlines() if "walked into the robot" in ln]
+    # the second pedestrian (entity 2) walks from x = -2.5 m at 1 m/s from 1 s: its leading leg touches the
+    # robot's 0.2 m disc as its body comes within about 0.35 m (at 3.2 s; the first one passes 0.6 m away)
+    assert len(warned) == 1 and "pedestrian-2 walked into the robot at 3.2 s (0.3" in warned[0], r.output
+    sc.write_text(room + past)
+    r = runner.invoke(app, ["simulate", str(sc), "--out", str(tmp_path / "q.mcap")])
+    assert r.exit_code == 0 and "walked into" not in r.output, r.output

@@ -71,6 +71,13 @@ the thesis, all ours and all parameters:
   ``reject_rounds`` rounds drop the scans whose bound rays carry exterior errors, or whose points
   carry interior errors, of at least ``reject_share`` of the largest (in units of the two
   tolerances; or the worst alone, if that would leave fewer than ``min_scans``) and re-align.
+* *Moving groups.* Rule 1 lets a snapshot centre wander ``r_a + r + move_tolerance`` (about 0.6 m for
+  a pair of legs) and rule 2 joins the pieces, so a person walking past a fixed laser made "still"
+  groups 1-1.4 m long, aligned by moving the laser metres. Before alignment, a group is refused
+  when later scans see through at least ``max_see_through`` of its earlier endpoints
+  (:func:`see_through_share`): the beams towards where the object was pass beyond it, or, from the
+  same place, meet it nearer or farther. A still object is never seen through, but at its silhouette
+  under pose error.
 * *Flung scans.* An aligned pose more than ``max_pose_shift`` from its localisation pose (after the
   rigid fit) makes the model re-aligned with a weak prior to the localisation poses, kept only if
   it stays as consistent.
@@ -95,7 +102,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field as dc_field
 from pathlib import Path
 from typing import Any
@@ -210,6 +217,27 @@ class StructuralParams:
                                       "the rigid fit) makes the model re-aligned with a weak prior")
     fallback_prior_weight: float = field(1e-2, unit="m", lo=0.0, hi=1.0,
                                          doc="AlignParams.lm_prior_weight of that re-alignment")
+    # ours: rule 1 lets a snapshot centre wander r_a + r + move_tolerance, about 0.6 m for a pair of
+    # legs, and rule 2 joins the pieces: people walking past a fixed laser (positive_1, the
+    # stationary demo bag) made "still" groups spanning 1-1.4 m, aligned by moving the laser metres.
+    # Measured share (30 scans, 20 endpoints each, the group's laser poses): still objects 0-0.23
+    # (discovery seed 1, 20 groups) and 0.005-0.16 (circling seed 1, 50); pedestrians median 0.61
+    # (36 groups; below 0.2 only those that stood still)
+    max_see_through: float = field(0.3, lo=0.0, hi=1.0,
+                                   doc="a group whose later scans see through at least this share of its "
+                                       "earlier endpoints (see_through_share) moved, and yields no model "
+                                       "(ours: a still object is never seen through; 1 = no test)")
+    see_through_margin: float = field(0.15, unit="m", lo=0.0, hi=10.0,
+                                      doc="an endpoint is seen through when a later scan's beams towards it "
+                                          "all read at least this much farther (or no return)")
+    see_through_halfwidth: float = field(math.radians(2.0), unit="rad", lo=0.0, hi=0.5,
+                                         doc="... every beam within this angle of its bearing, so that a "
+                                             "silhouette endpoint shifted by the pose error is not one")
+    see_through_same_view: float = field(0.10, unit="m", lo=-1.0, hi=10.0,
+                                         doc="... and, for two scans taken within this of each other, when "
+                                             "the later one sees the object along the endpoint's beam more "
+                                             "than see_through_margin nearer or farther (it moved along the "
+                                             "line of sight; < 0: never)")
     porous_share: float = field(0.25, lo=0.0, hi=1.0,
                                 doc="an observation is porous when at least this share of its scans have a "
                                     "gap inside the support; only porous ones get align.bound_margin (ours)")
@@ -457,6 +485,64 @@ class BuiltModel:
         return self.result.model if aligned else self.result.model.with_poses(self.raw)
 
 
+SEE_THROUGH_SCANS = 30
+SEE_THROUGH_POINTS = 20
+""":func:`see_through_share` samples at most this many of a group's scans, evenly in time, and this
+many endpoints of each, evenly over its support."""
+
+
+def see_through_share(ranges: Sequence[np.ndarray], support: Sequence[np.ndarray], pose: np.ndarray,
+                      angle_min: np.ndarray, angle_increment: np.ndarray, margin: float = 0.15,
+                      halfwidth: float = math.radians(2.0), same_view: float = 0.1) -> tuple[float, int]:
+    """How often later scans see through earlier endpoints of one object (ours; rows in time order).
+
+    For scans ``i < j`` of those sampled (:data:`SEE_THROUGH_SCANS`, :data:`SEE_THROUGH_POINTS`), each
+    endpoint of scan ``i``'s support (at its laser ``pose``) that lies within scan ``j``'s field of view
+    is a trial; it is *seen through* when every beam of ``j`` within ``halfwidth`` of its bearing reads
+    more than ``margin`` beyond it (or no return): the space the object filled is empty; or, when the
+    two laser positions lie within ``same_view`` of each other, when ``j`` sees the object along the
+    endpoint's beam more than ``margin`` nearer or farther (it moved along the line of sight). Returns
+    (share, trials); (0, 0) with no trial. A still object blocks those beams (share near 0 but for
+    pose error at its silhouette); one that moved away leaves them free."""
+    n = len(ranges)
+    pick = np.unique(np.linspace(0, n - 1, min(SEE_THROUGH_SCANS, n)).round().astype(int)) if n else np.zeros(0, int)
+    pts = []
+    for i in pick:
+        sup = np.asarray(support[i])
+        sup = sup[np.linspace(0, sup.size - 1, min(SEE_THROUGH_POINTS, sup.size)).round().astype(int)] if sup.size \
+            else sup
+        r = np.asarray(ranges[i], dtype=np.float64)[sup]
+        a = pose[i, 2] + angle_min[i] + sup * angle_increment[i]
+        pts.append(np.c_[pose[i, 0] + r * np.cos(a), pose[i, 1] + r * np.sin(a)][np.isfinite(r)])
+    seen = trials = 0
+    for k, i in enumerate(pick[:-1]):
+        p = pts[k]
+        if not len(p):
+            continue
+        for j in pick[k + 1:]:
+            r_j = np.asarray(ranges[j], dtype=np.float64)
+            dx, dy = p[:, 0] - pose[j, 0], p[:, 1] - pose[j, 1]
+            dist = np.hypot(dx, dy)
+            bearing = (np.arctan2(dy, dx) - pose[j, 2] + np.pi) % (2 * np.pi) - np.pi
+            inc = float(angle_increment[j])
+            w = int(math.floor(halfwidth / abs(inc))) if inc else 0
+            b = np.round((bearing - angle_min[j]) / inc).astype(np.int64) if inc else np.zeros(len(p), np.int64)
+            ok = (b - w >= 0) & (b + w < r_j.size)
+            if not ok.any():
+                continue
+            window = r_j[b[ok][:, None] + np.arange(-w, w + 1)[None, :]]
+            window = np.where(np.isnan(window), np.inf, window)
+            trials += int(ok.sum())
+            moved = window.min(axis=1) > dist[ok] + margin
+            if math.hypot(pose[j, 0] - pose[i, 0], pose[j, 1] - pose[i, 1]) <= same_view:
+                # from (nearly) the same place the object, where j sees it, lies where i saw it: an
+                # object that moved along the line of sight is not seen through, but is met elsewhere
+                on = np.isin(b[ok], np.asarray(support[j]))
+                moved |= on & (np.abs(r_j[b[ok]] - dist[ok]) > margin)
+            seen += int(np.count_nonzero(moved))
+    return (seen / trials if trials else 0.0), trials
+
+
 def build_model(obs: Observation, data: ScanData, params: StructuralParams | None = None
                 ) -> tuple[BuiltModel | None, str]:
     """Build and align the shape model of one observation. Returns ``(model, "")`` or ``(None, reason)``
@@ -483,6 +569,15 @@ def build_model(obs: Observation, data: ScanData, params: StructuralParams | Non
         sc = Scan.from_fan(r, sup, float(data.angle_min[i]), float(data.angle_increment[i]))
         tp = data.true_pose[i] if data.true_pose is not None else None
         cand.append((int(s), sc, pose, tp))
+    if p.max_see_through < 1.0 and cand:
+        rows = [data.row(c[0]) for c in cand]
+        share, trials = see_through_share([data.ranges[i] for i in rows], [c[1].support for c in cand],
+                                          np.array([c[2] for c in cand], dtype=np.float64),
+                                          data.angle_min[rows], data.angle_increment[rows],
+                                          p.see_through_margin, p.see_through_halfwidth, p.see_through_same_view)
+        if share >= p.max_see_through:
+            return None, (f"moving: later scans see through its earlier endpoints ({share * 100:.0f} %, ≥ "
+                          f"max_see_through {p.max_see_through:g}; {trials} trials)")
     # porous (ours): a gap inside the support in at least porous_share of the scans; only then may a
     # bound beam pass through a gap between parts, and only then is AlignParams.bound_margin applied
     gaps = [bool(np.any(np.diff(c[1].support) > 1)) for c in cand]

@@ -597,3 +597,67 @@ def test_entity_purity_counts_the_kept_scans_only() -> None:
     other = sum(int(k) % 3 for k in m.scans)
     assert m.scans.size == 4 and m.entity_id == 1 and other != 4     # not the share over all 12 scans
     assert m.entity_purity == pytest.approx((n_beams - other) / n_beams)
+
+
+# --- see_through_share: a moving object is seen through, a still one is not ------------------------
+
+def _box_scans(box_centres, laser_poses, half=0.2):
+    """Scans (181 beams over 180°, 8 m) of a 0.4 m box at each of ``box_centres`` in a 10 m room, from
+    the laser at each of ``laser_poses``: ranges, the box's support and the fan."""
+    from simulator.geometry import Part, Shapes
+    from simulator.raycast import cast
+    room = Part.poly([[-5, -5], [5, -5], [5, 5], [-5, 5]])
+    a0, da = -math.pi / 2, math.pi / 180
+    ranges, support = [], []
+    for (cx, cy), (x, y, th) in zip(box_centres, laser_poses):
+        box = Part.poly([[cx - half, cy - half], [cx + half, cy - half], [cx + half, cy + half], [cx - half, cy + half]])
+        shapes = Shapes.concat([Shapes.from_parts([room], (0, 0, 0), 0), Shapes.from_parts([box], (0, 0, 0), 1)])
+        d, ids = cast((x, y), th + a0 + da * np.arange(181), shapes, 8.0)
+        ranges.append(np.where(np.isfinite(d), d, np.inf))
+        support.append(np.flatnonzero(ids == 1))
+    n = len(laser_poses)
+    return ranges, support, np.asarray(laser_poses, dtype=float), np.full(n, a0), np.full(n, da)
+
+
+def test_see_through_share_of_a_still_box_is_zero_from_one_place_and_from_around_it():
+    from stages.structural import see_through_share
+    fixed = [(0.0, 0.0, 0.0)] * 12
+    share, trials = see_through_share(*_box_scans([(2.0, 0.5)] * 12, fixed))
+    assert share == 0.0 and trials > 500
+    # a laser walking a half circle around it, facing it, pose exact
+    around = [(2.0 - 1.5 * math.cos(a), 0.5 - 1.5 * math.sin(a), a) for a in np.linspace(-1.5, 1.5, 12)]
+    share, trials = see_through_share(*_box_scans([(2.0, 0.5)] * 12, around))
+    assert share < 0.05 and trials > 300
+
+
+def test_see_through_share_of_a_box_that_moves_sideways_or_along_the_line_of_sight():
+    from stages.structural import see_through_share
+    fixed = [(0.0, 0.0, 0.0)] * 12
+    # sideways 0.1 m a scan: the space it left is seen through
+    share, _ = see_through_share(*_box_scans([(2.0, -0.6 + 0.1 * k) for k in range(12)], fixed))
+    assert share > 0.5
+    # straight away from the laser, 0.1 m a scan: its old place is seen through (the beams reach it,
+    # farther); straight at the laser it comes in front of its old place, which is never seen through,
+    # but from the same place it is met nearer along the same beams
+    away = _box_scans([(1.5 + 0.1 * k, 0.0) for k in range(12)], fixed)
+    toward = _box_scans([(2.6 - 0.1 * k, 0.0) for k in range(12)], fixed)
+    assert see_through_share(*away, same_view=-1.0)[0] > 0.5
+    assert see_through_share(*toward, same_view=-1.0)[0] == 0.0       # only the views from one place tell
+    assert see_through_share(*toward)[0] > 0.5 and see_through_share(*away)[0] > 0.5
+
+
+def test_build_model_refuses_a_moving_group_and_keeps_a_still_one():
+    from stages.structural import Observation, ScanData, StructuralParams, build_model
+    fixed = [(0.0, 0.0, 0.0)] * 12
+    for centres, moving in (([(2.0, 0.5)] * 12, False), ([(2.0, -0.6 + 0.1 * k) for k in range(12)], True)):
+        ranges, support, pose, a0, da = _box_scans(centres, fixed)
+        idx = np.arange(12)
+        obs = Observation([1], idx, support, np.array(centres[6]), idx * 100_000_000)
+        data = ScanData(idx, ranges, a0, da, pose, None, None)
+        model, why = build_model(obs, data, StructuralParams(min_scans=4))
+        if moving:
+            assert model is None and why.startswith("moving: later scans see through its earlier endpoints (")
+            off, why_off = build_model(obs, data, StructuralParams(min_scans=4, max_see_through=1.0))
+            assert not why_off.startswith("moving")
+        else:
+            assert model is not None, why

@@ -379,8 +379,9 @@ def input_id(path: str | Path) -> str | None:
 
 
 def made_from(role: str, path: str | Path) -> dict[str, Any]:
-    """The source entries of one input: ``{ROLE: path, ROLE_id: its id}``."""
-    return {role: str(path), f"{role}_id": input_id(path)}
+    """The source entries of one input: ``{ROLE: path, ROLE_id: its id}``, the path made absolute (not
+    resolved through links) so that it names the same file from any working directory."""
+    return {role: os.path.abspath(path), f"{role}_id": input_id(path)}
 
 
 def check_made_from(child: str | Path, role: str, parent: str | Path, remedy: str) -> None:

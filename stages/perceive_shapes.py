@@ -1079,7 +1079,13 @@ def discovery_folder_inputs(folder: Path, scans: str | Path | None = None) -> Pa
     _require(folder / SNAPSHOTS_FILE, f"run `opal individuate SCANS --out {folder}` first")
     _require(folder / TRACKS_FILE, f"the snapshots have no tracks: run `opal track {folder}` first")
     scan_file = scans_path(folder, scans)
-    _require(scan_file, "the scan table the snapshots were made from; pass it with --scans")
+    if scans is None and not scan_file.exists():
+        src = read_metadata(folder / SNAPSHOTS_FILE).get("source")
+        there = src.get("scans") if isinstance(src, dict) and isinstance(src.get("scans"), str) else None
+        raise InputError(f"{scan_file}: no such file" + (f", nor {there}," if there and Path(there) != scan_file
+                                                         else "")
+                         + " (the scan table the snapshots were made from; pass it with --scans)")
+    _require(scan_file, "the scan table given with --scans")
     check_folder_made_together(folder, scan_file)
     return scan_file
 

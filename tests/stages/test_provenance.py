@@ -206,3 +206,23 @@ def test_the_discovery_evaluation_refuses_a_folder_of_mixed_runs(folder: Path, d
         individuate(stale / "scans.parquet", stale, DiscoveryParams(delta_I=0.2), force=True)
     with pytest.raises(InputError, match="tracks.parquet: made from another snapshots table"):
         load_discovery_inputs(stale, _log_of(discovery_scans))
+
+
+def test_a_relative_scan_table_is_found_from_another_working_directory(discovery_scans: Path, tmp_path: Path,
+                                                                        monkeypatch: pytest.MonkeyPatch):
+    """The README's real-log layout: the scan table beside the folder, named relative to where the stages
+    ran. The snapshots record it absolute, so learn-shapes run from elsewhere still finds it."""
+    work = tmp_path / "w"
+    work.mkdir()
+    shutil.copy(discovery_scans, work / "p1.parquet")
+    monkeypatch.chdir(work)
+    _discover(Path("p1.parquet"), Path("disc"))
+    assert read_metadata(work / "disc" / "snapshots.parquet")["source"]["scans"] == str(work / "p1.parquet")
+    monkeypatch.chdir(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert learn_shapes(work / "disc", force=True).models
+    # gone from both places: the message names both
+    (work / "p1.parquet").rename(work / "moved.parquet")
+    with pytest.raises(InputError, match=r"disc/scans.parquet: no such file, nor .*w/p1.parquet, \(the scan table"):
+        learn_shapes(work / "disc", force=True)

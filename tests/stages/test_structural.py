@@ -610,7 +610,8 @@ def _box_scans(box_centres, laser_poses, half=0.2):
     a0, da = -math.pi / 2, math.pi / 180
     ranges, support = [], []
     for (cx, cy), (x, y, th) in zip(box_centres, laser_poses):
-        box = Part.poly([[cx - half, cy - half], [cx + half, cy - half], [cx + half, cy + half], [cx - half, cy + half]])
+        box = Part.poly([[cx - half, cy - half], [cx + half, cy - half], [cx + half, cy + half],
+                         [cx - half, cy + half]])
         shapes = Shapes.concat([Shapes.from_parts([room], (0, 0, 0), 0), Shapes.from_parts([box], (0, 0, 0), 1)])
         d, ids = cast((x, y), th + a0 + da * np.arange(181), shapes, 8.0)
         ranges.append(np.where(np.isfinite(d), d, np.inf))

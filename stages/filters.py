@@ -789,7 +789,7 @@ def has_trials(log: str | Path, warn_unreadable: bool = False) -> bool:
     return {"/cmd", "/events"} <= (topics or set()) and (trials or 0) > 0
 
 
-_WARNED_UNREADABLE: set[tuple[str, int]] = set()
+_WARNED_UNREADABLE: set[tuple[str, str, int]] = set()
 
 
 def forget_warnings() -> None:
@@ -797,11 +797,11 @@ def forget_warnings() -> None:
     _WARNED_UNREADABLE.clear()
 
 
-def _first_time(p: Path) -> bool:
-    """Whether the unreadable-summary warning for ``p`` (as it is now: its size) has not been given in
-    this run (:func:`forget_warnings` starts one): the plan and the run both ask, and the warning was
-    printed twice."""
-    key = (str(p.resolve()), p.stat().st_size)
+def _first_time(p: Path, what: str = "unreadable") -> bool:
+    """Whether the warning ``what`` for ``p`` (as it is now: its size) has not been given in this run
+    (:func:`forget_warnings` starts one): the plan and the run both ask, and the warning was printed
+    twice."""
+    key = (what, str(p.resolve()), p.stat().st_size if p.is_file() else 0)
     if key in _WARNED_UNREADABLE:
         return False
     _WARNED_UNREADABLE.add(key)

@@ -207,7 +207,7 @@ def is_babbling_log(log: Path, params: RunParams | None = None) -> bool:
     """Whether the percepts stage applies: a simulated log with motor commands and numbered trials,
     or a ROS 1 / ROS 2 log holding the velocity-command topic that ``[filters] command_topic`` names
     (opt-in: most robot logs carry velocity commands without being babbling logs)."""
-    from .filters import check_ros_babbling_log, has_trials
+    from .filters import _first_time, check_ros_babbling_log, has_trials
     from .readers import detect_format
 
     if has_trials(log, warn_unreadable=True):
@@ -218,8 +218,13 @@ def is_babbling_log(log: Path, params: RunParams | None = None) -> bool:
     try:
         if detect_format(log) not in ("ros1", "ros2"):
             return False
+    except InputError:        # not a log we read: ingest says what is wrong
+        return False
+    try:
         check_ros_babbling_log(log, topic)
-    except InputError:        # not a ROS log, or no such topic: no percepts (ingest says what is wrong)
+    except InputError as err:  # asked for, and not there: said once a run, the other stages still run
+        if _first_time(Path(log), "command_topic"):
+            warnings.warn(f"{err} (so no percepts or actions are made from it)", stacklevel=2)
         return False
     return True
 

@@ -325,7 +325,13 @@ def test_opal_run_learns_from_a_ros_log_given_its_command_topic(tmp_path: Path) 
     for extra, has in (([], False), (["--command-topic", "/nope"], False), (["--command-topic", "/cmd_vel"], True)):
         r = runner.invoke(app, ["run", str(ros), "--out", str(tmp_path / "plan"), "--dry-run", *extra])
         assert r.exit_code == 0, r.output
-        assert ("percepts" in r.output) is has and ("learn-actions" in r.output) is has
+        plan = "\n".join(ln for ln in r.output.splitlines() if not ln.startswith("opal: warning"))
+        assert ("percepts" in plan) is has and ("learn-actions" in plan) is has
+        # a topic asked for that the log lacks is said, once, with the topics it has
+        said = [ln for ln in r.output.splitlines() if "no command topic" in ln]
+        assert len(said) == (extra == ["--command-topic", "/nope"]), r.output
+        assert not said or said[0].endswith("no command topic /nope; velocity-command topics there: /cmd_vel "
+                                            "(so no percepts or actions are made from it)")
     out = tmp_path / "run"
     r = runner.invoke(app, ["run", str(ros), "--out", str(out), "--command-topic", "/cmd_vel"])
     assert r.exit_code == 0, r.output

@@ -121,10 +121,18 @@ class RunParams:
 def load_run_params(path: str | Path | None = None, overrides: dict[str, dict[str, Any]] | None = None
                     ) -> RunParams:
     """Defaults, overridden by the tables of a TOML file and then by ``overrides``
-    (``{"discovery": {"delta_I": 0.4}}``). An unknown table or parameter is an error."""
+    (``{"discovery": {"delta_I": 0.4}}``). A file of keys and no tables is the ``[discovery]`` table
+    (the stage commands' ``--params`` files, such as ``data/params/stationary.toml``). An unknown
+    table or parameter, or a key beside the tables, is an error."""
     classes = _param_classes()
     doc: dict[str, Any] = load_toml(path) if path is not None else {}
     source = str(path) if path is not None else "parameters"
+    keys = sorted(k for k, v in doc.items() if not isinstance(v, dict))
+    if keys and len(keys) == len(doc):
+        doc = {"discovery": doc}
+    elif keys:
+        raise ParameterError(f"{source}: {', '.join(keys)} {'is a key' if len(keys) == 1 else 'are keys'} beside "
+                             f"the tables; each belongs in a table (valid: {', '.join(classes)})")
     for k, v in (overrides or {}).items():
         doc.setdefault(k, {}).update(v)
     unknown = sorted(set(doc) - set(classes))

@@ -75,7 +75,7 @@ def test_discovery_params_from_a_file_of_run_tables_are_all_checked(tmp_path) ->
     assert load_params(f).delta_I == 0.4
     f.write_text("[discovery]\ndelta_I = 0.4\n[shapes]\nepsilon = 0.06\n")
     assert load_params(f).delta_I == 0.4
-    for text, line in (("delta_I = 0.4\n[discovery]\ndelta_T = 1.0\n", r"p.toml: unknown table\(s\) delta_I"),
+    for text, line in (("delta_I = 0.4\n[discovery]\ndelta_T = 1.0\n", r"p.toml: delta_I is a key beside the tables"),
                        ("[discovery]\ndelta_T = 1.0\n[shapes]\nnot_a_param = 1\n", "not_a_param"),
                        ("[shapes]\nepsilon = 0.06\n", r"p.toml: no \[discovery\] table \(only \[shapes\]\)")):
         f.write_text(text)

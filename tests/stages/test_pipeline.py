@@ -514,6 +514,13 @@ def test_bad_parameters_and_paths(tmp_path: Path):
     bad.write_text("[discovery]\ndelta_J = 0.4\n")
     with pytest.raises(ParameterError, match="delta_J"):
         pl.load_run_params(bad)
+    # a flat file, the stage commands' --params (data/params/stationary.toml), is the [discovery] table
+    from stages.data_files import DATA_DIR
+    flat = pl.load_run_params(DATA_DIR / "params" / "stationary.toml")
+    assert (flat["discovery"].rim_width, flat["discovery"].l_free) == (1, -0.75)
+    bad.write_text("rim_width = 1\n[shapes]\nepsilon = 0.06\n")
+    with pytest.raises(ParameterError, match=r"p.toml: rim_width is a key beside the tables; each belongs in a table"):
+        pl.load_run_params(bad)
     bad.write_text("[discovery]\ndelta_I = -4\n")       # the file and the table are named
     with pytest.raises(ParameterError, match=r"p.toml \[discovery\]: DiscoveryParams.delta_I = -4.0 is below"):
         pl.load_run_params(bad)

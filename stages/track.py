@@ -530,6 +530,12 @@ def track_snapshots(snaps: Snapshots, params: Any, *, resets: Any = (), n_scans:
                        relations=relations, warnings=warnings, n_trackers=next_id - 1, resets=n_resets)
 
 
+TRACK_FIELDS = ("delta_T", "delta_R", "missing_frames", "min_points", "permanence", "still_s", "still_min_s",
+                "still_margin")
+"""The fields of :class:`~stages.discovery_params.DiscoveryParams` that tracking reads; the tracks
+record these as given and the others as the snapshots record them."""
+
+
 def _permanence_params(params: Any) -> tuple[bool, float, float, float]:
     return (bool(getattr(params, "permanence", False)), float(getattr(params, "still_s", 2.0)),
             float(getattr(params, "still_min_s", 1.0)), float(getattr(params, "still_margin", 0.1)))
@@ -760,6 +766,10 @@ def track(folder: str | Path, params: Any = None, force: bool = False) -> TrackR
     if _permanence_params(params)[0]:
         result = link_still_trackers(result, snaps, params, resets=resets)
     pd = to_dict(params) if dataclasses.is_dataclass(params) else dict(vars(params))
+    # the parameters that made the tracks: tracking's own, and individuation's as the snapshots record
+    # them (the [discovery] table given here may differ in those, which tracking does not read)
+    made = md.get("params") if isinstance(md.get("params"), dict) else {}
+    pd = {**pd, **made, **{k: pd[k] for k in TRACK_FIELDS if k in pd}}
     extra = {"counts": result.counts(), "warnings": result.warnings, "reset_scans": resets}
     source = {**made_from("snapshots", src), "snapshots_source": md.get("source", {})}
     write_table(pa.table({"tracker_id": result.tracker_id, "snapshot_id": result.snapshot_id,

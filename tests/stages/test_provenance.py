@@ -226,3 +226,17 @@ def test_a_relative_scan_table_is_found_from_another_working_directory(discovery
     (work / "p1.parquet").rename(work / "moved.parquet")
     with pytest.raises(InputError, match=r"disc/scans.parquet: no such file, nor .*w/p1.parquet, \(the scan table"):
         learn_shapes(work / "disc", force=True)
+
+
+def test_tracks_record_the_individuation_parameters_their_snapshots_were_made_with(discovery_scans: Path,
+                                                                                   tmp_path: Path):
+    """individuate with rim_width 1 and l_free -0.75, then track with the defaults: the tracks record the
+    snapshots' individuation parameters (which tracking does not read) and their own tracking ones."""
+    out = tmp_path / "d"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        individuate(discovery_scans, out, DiscoveryParams(rim_width=1, l_free=-0.75), force=True)
+        track(out, DiscoveryParams(delta_T=0.8), force=True)
+    made = read_metadata(out / "tracks.parquet")["params"]
+    assert (made["rim_width"], made["l_free"], made["delta_T"]) == (1, -0.75, 0.8)
+    assert read_metadata(out / "track_relations.parquet")["params"] == made

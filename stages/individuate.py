@@ -436,10 +436,15 @@ class IndividuationReport:
         return {k: v for k, v in self.__dict__.items() if k not in ("warnings", "pose_jumps")}
 
     def summary(self) -> str:
-        r = max(self.readings, 1)
-        return (f"{self.scans} scans, {self.readings} readings: {100 * self.static / r:.1f} % static, "
-                f"{100 * self.dynamic / r:.1f} % dynamic, {100 * self.neither / r:.1f} % neither, "
-                f"{100 * self.no_return / r:.1f} % no return; {self.snapshots} snapshots ({self.mode})")
+        """One line: the labels as shares of the readings (beams with a return, the denominator of the
+        real section's and the README's dynamic shares), then the beams with none (``readings`` in
+        :meth:`counts` counts every beam)."""
+        beams = max(self.readings, 1)
+        r = max(self.readings - self.no_return, 1)
+        return (f"{self.scans} scans, {self.readings - self.no_return} readings: {100 * self.static / r:.1f} % "
+                f"static, {100 * self.dynamic / r:.1f} % dynamic, {100 * self.neither / r:.1f} % neither "
+                f"(of {self.readings} beams {100 * self.no_return / beams:.1f} % no return); "
+                f"{self.snapshots} snapshots ({self.mode})")
 
 
 def chunk_scans(n_beams: int) -> int:

@@ -17,9 +17,9 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from .artifacts import atomic_path, check_destination
-from .background import (DYNAMIC, NEITHER, PERMANENT, RIM, STATIC, TRANSIENT, UNKNOWN, cell_labels,
-                         scan_batch, transient_since)
+from .artifacts import artifact_file, atomic_path, check_destination
+from .background import (DYNAMIC, NEITHER, NEVER, NO_RETURN, PERMANENT, RIM, STATIC, TRANSIENT, UNKNOWN,
+                         cell_labels, scan_batch, transient_since)
 from .errors import InputError
 from .ingest import SCAN_SCHEMA
 
@@ -89,15 +89,45 @@ def grid_before(g: Any, before: int, transient: np.ndarray | None = None) -> np.
     return cell_labels(g.free_since, known, rim, width, before, transient, hit_since=of_hits)
 
 
+def figure_readings(row: dict[str, Any], scan_index: int, g: Any, tt: np.ndarray, before: int,
+                    labels_file: Path | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fig. 4.1's readings of scan ``scan_index`` (``row`` of the scan table): their map x, y (m) and labels as
+    the individuation gave them, from ``labels_file`` (its ``labels.parquet``) when it holds the scan,
+    else from the grid ``g`` (``tt`` its transient-since) as it stood before scan ``before`` (exact for
+    an online run; NEVER for the final grid)."""
+    spec, fs = g.spec, g.free_since
+    scan_index = int(scan_index)
+    r = np.asarray(row["ranges"], dtype=np.float64)
+    b = scan_batch(scan_index, np.array([row["time_ns"]]), np.array([row["pose_x"]]), np.array([row["pose_y"]]),
+                   np.array([row["pose_theta"]]), np.array([row["angle_min"]]), np.array([row["angle_increment"]]),
+                   np.array([row["range_max"]]), r, np.array([0, len(r)]))
+    h = b.hit
+    u, v = spec.grid_coords(b.x[h], b.y[h])
+    iu, iv = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+    inside = (iu >= 0) & (iu < spec.cols) & (iv >= 0) & (iv < spec.rows)
+    lab = np.full(int(h.sum()), NEITHER, dtype=np.int8)
+    c_f = fs[iv[inside], iu[inside]]
+    c_t = tt[iv[inside], iu[inside]]
+    lab[inside] = np.where(c_f >= before, STATIC, np.where(c_t < before, DYNAMIC, NEITHER))
+    if labels_file is not None and labels_file.exists():    # what the run wrote (hindsight, rim_of_hits and all)
+        got = pq.read_table(labels_file, columns=["scan_index", "labels"], filters=[("scan_index", "=", scan_index)])
+        if got.num_rows == 1:
+            beams = np.asarray(got["labels"][0].as_py(), dtype=np.int8)
+            if beams.size == h.size and not np.any(beams[h] == NO_RETURN):
+                lab = beams[h]
+    return b.x[h], b.y[h], lab
+
+
 def fig_4_1(scans: str | Path, grid: str | Path, snapshots: str | Path, scan_index: int, path: str | Path, *,
             force: bool = True, window: float | None = None) -> Path:
     """Draw Fig. 4.1 for scan ``scan_index`` of a discovery run and write it to ``path`` (PNG).
 
     ``scans``: the scan table; ``grid``, ``snapshots``: the individuation's ``grid.parquet`` and
-    ``snapshots.parquet``. The readings are labelled online, as the individuation did, from the
-    grid's ``free_since`` (exact); panel (a) shows the grid as it stood before that scan
-    (:func:`grid_before`). ``window`` (m): half-width of the zoomed region around the robot
-    (default: the scan's returns' extent).
+    ``snapshots.parquet``. The readings are labelled as the individuation labelled them: its
+    ``labels.parquet`` beside the snapshots (else, online, from the grid's ``free_since``, which is
+    exact for an online run); panel (a) shows the grid as it stood before that scan
+    (:func:`grid_before`), or the final grid when the run labelled in hindsight. ``window`` (m):
+    half-width of the zoomed region around the robot (default: the scan's returns' extent).
     """
     import matplotlib
     from matplotlib.patches import Circle, Rectangle
@@ -114,21 +144,10 @@ def fig_4_1(scans: str | Path, grid: str | Path, snapshots: str | Path, scan_ind
     spec = g.spec
     fs = g.free_since
     tt = transient_since(fs, rim, width)
-    before = int(scan_index)
+    hindsight = bool(params.get("hindsight", False))
+    before = NEVER if hindsight else int(scan_index)
     lab_grid = grid_before(g, before, tt)
-    r = np.asarray(row["ranges"], dtype=np.float64)
-    b = scan_batch(scan_index, np.array([row["time_ns"]]), np.array([row["pose_x"]]), np.array([row["pose_y"]]),
-                   np.array([row["pose_theta"]]), np.array([row["angle_min"]]), np.array([row["angle_increment"]]),
-                   np.array([row["range_max"]]), r, np.array([0, len(r)]))
-    h = b.hit
-    u, v = spec.grid_coords(b.x[h], b.y[h])
-    iu, iv = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
-    inside = (iu >= 0) & (iu < spec.cols) & (iv >= 0) & (iv < spec.rows)
-    lab = np.full(int(h.sum()), NEITHER, dtype=np.int8)
-    c_f = fs[iv[inside], iu[inside]]
-    c_t = tt[iv[inside], iu[inside]]
-    lab[inside] = np.where(c_f >= before, STATIC, np.where(c_t < before, DYNAMIC, NEITHER))
-    xs, ys = b.x[h], b.y[h]
+    xs, ys, lab = figure_readings(row, scan_index, g, tt, before, Path(snapshots).with_name(artifact_file("labels")))
     px, py, th = row["pose_x"], row["pose_y"], row["pose_theta"]
     if window is not None:
         box = (px - window, px + window, py - window, py + window)
@@ -153,8 +172,9 @@ def fig_4_1(scans: str | Path, grid: str | Path, snapshots: str | Path, scan_ind
         ax[0].set_xlim(min(ox + (cols.min() - 5) * r0, box[0]), max(ox + (cols.max() + 6) * r0, box[1]))
         ax[0].set_ylim(min(oy + (rows.min() - 5) * r0, box[2]), max(oy + (rows.max() + 6) * r0, box[3]))
     ax[0].add_patch(Rectangle((box[0], box[2]), box[1] - box[0], box[3] - box[2], fill=False, ec="tab:red", lw=1.5))
-    ax[0].set_title(f"(a) occupancy grid before scan {scan_index}\nblack permanent, white transient, "
-                    f"grey rim, light unknown", fontsize=9)
+    ax[0].set_title(("(a) final occupancy grid (hindsight labelling)" if hindsight
+                     else f"(a) occupancy grid before scan {scan_index}")
+                    + "\nblack permanent, white transient, grey rim, light unknown", fontsize=9)
     # (b) static vs dynamic readings
     faint = rgb * 0.25 + 0.75
     ax[1].imshow(faint, origin="lower", extent=extent, interpolation="nearest")
@@ -250,7 +270,6 @@ def busiest_figures(folder: str | Path, fig_4_1_path: str | Path, fig_4_6_path: 
     the ``window_s`` seconds holding the most tracked snapshots (:func:`stages.track.busiest_moment`;
     not drawn when no snapshot is tracked). Returns what they show: ``fig_4_1_scan``,
     ``fig_4_6_from_s``, ``fig_4_6_to_s`` and, when drawn, ``fig_4_6_trackers``."""
-    from .artifacts import artifact_file
     from .track import busiest_moment, plot_tracks
 
     d = Path(folder)

@@ -76,3 +76,33 @@ def test_fig_4_1_panel_a_draws_cells_first_seen_after_the_scan_as_unknown() -> N
     # rim_of_hits: the rim is held by the neighbours hit and not yet free (cell 1 next to cell 0)
     g.metadata["params"] = {"rim": True, "rim_width": 1, "rim_of_hits": True}
     assert grid_before(g, 10).tolist() == [[RIM, PERMANENT, UNKNOWN, UNKNOWN, PERMANENT]]
+
+
+def test_fig_4_1_readings_are_the_runs_labels_online_and_in_hindsight(discovery_scans, tmp_path) -> None:
+    """Fig. 4.1 (b) labels a scan's readings as the run did: from labels.parquet, so a hindsight run's
+    figure shows its final-grid labels, not the online ones the grid's free_since gives."""
+    import warnings
+
+    from stages.background import NEVER, transient_since
+    from stages.discovery_params import DiscoveryParams
+    from stages.figures import _scan_row, figure_readings
+    from stages.individuate import individuate, read_grid, read_labels
+
+    scan = 40
+    row = _scan_row(discovery_scans, scan)
+    seen = {}
+    for hindsight in (False, True):
+        out = tmp_path / str(hindsight)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            individuate(discovery_scans, out, DiscoveryParams(hindsight=hindsight), force=True)
+        g = read_grid(out / "grid.parquet")
+        tt = transient_since(g.free_since, True, DiscoveryParams().rim_width)
+        _, _, lab = figure_readings(row, scan, g, tt, NEVER if hindsight else scan, out / "labels.parquet")
+        wrote = np.asarray(read_labels(out / "labels.parquet")["labels"][scan].as_py())
+        assert np.array_equal(lab, wrote[wrote >= 0])
+        if not hindsight:   # online, the grid's free_since gives the same labels without the file
+            _, _, again = figure_readings(row, scan, g, tt, scan, None)
+            assert np.array_equal(again, lab)
+        seen[hindsight] = lab
+    assert not np.array_equal(seen[False], seen[True])      # the early scans read otherwise in hindsight

@@ -267,15 +267,36 @@ class Individuation:
     """
 
     def __init__(self, spec: GridSpec, params: DiscoveryParams,
-                 on_update: Callable[[BackgroundModel, ScanBatch], None] | None = None) -> None:
+                 on_update: Callable[[BackgroundModel, ScanBatch], None] | None = None,
+                 period_s: float | None = None) -> None:
         self.params = params
         self.model = BackgroundModel(spec, params)
         self.on_update = on_update
+        self.period_ns = int(period_s * 1e9) if period_s else 0
+        self._t0: int | None = None
+        self._last_k: int | None = None      # the period of the last scan updated
+
+    def _cuts(self, batch: ScanBatch) -> list[int]:
+        """Where the batch's updates end: every ``batch_scans`` scans and, with ``period_s``, at the first
+        scan of each period (counted from the first scan seen), so that ``on_update`` sees the grid as
+        it stood at each period's start, whatever ``batch_scans`` is (the labels do not depend on it)."""
+        n = batch.n_scans
+        cuts = set(range(self.params.batch_scans, n, self.params.batch_scans)) | {n}
+        if self.period_ns and n:
+            t = np.asarray(batch.time_ns, dtype=np.int64)
+            if self._t0 is None:
+                self._t0 = int(t[0])
+            k = (t - self._t0) // self.period_ns
+            prev = np.r_[k[0] if self._last_k is None else self._last_k, k[:-1]]
+            cuts |= {int(i) + 1 for i in np.flatnonzero(k > prev)}
+            self._last_k = int(k[-1])
+        return sorted(c for c in cuts if c > 0)
 
     def update(self, batch: ScanBatch) -> None:
-        step = self.params.batch_scans
-        for a in range(0, batch.n_scans, step):
-            sub = batch.slice(a, min(batch.n_scans, a + step))
+        a = 0
+        for b in self._cuts(batch):
+            sub = batch.slice(a, b)
+            a = b
             self.model.update(sub)
             if self.on_update is not None:
                 self.on_update(self.model, sub)
@@ -560,7 +581,7 @@ def individuate(scans: str | Path, out_dir: str | Path, params: DiscoveryParams 
             if on_update is not None:
                 on_update(model, sub)
 
-        ind = Individuation(spec, params, upd)
+        ind = Individuation(spec, params, upd, grid_period if ov is not None and not params.hindsight else None)
         if params.hindsight:
             for b, _ in read_batches(src, batch_n, sv.reach):
                 ind.update(b)

@@ -323,6 +323,25 @@ def test_overlay(discovered):
     assert counts["/grid"] == 5 + 1          # every 5 s of a 30 s log, and the final grid
 
 
+def test_overlay_grids_come_every_period_whatever_the_update_batch(discovery_scans: Path, discovered,
+                                                                   tmp_path: Path):
+    """The grid is updated batch_scans scans at a time; the overlay's updates also end at each period's
+    start, so grids come every grid_period s (to a scan), not at the next batch's end (at 12 Hz, 32
+    scans are 2.7 s: a 1 s period gave grids 2.7 s apart), and the labels are the same."""
+    from mcap.reader import make_reader
+
+    out, _ = discovered
+    for period, batch in ((1.0, 32), (0.5, 100)):
+        o = tmp_path / f"p{period}"
+        individuate(discovery_scans, o, DiscoveryParams(batch_scans=batch), overlay=o / "ov.mcap", grid_period=period)
+        with (o / "ov.mcap").open("rb") as fh:
+            t = np.array([m.log_time for _, _, m in make_reader(fh).iter_messages(topics=["/grid"])]) / 1e9
+        gaps = np.diff(t[:-1])                                 # the last is the final grid
+        assert len(t) >= 29 / period and np.all(np.abs(gaps - period) <= 1 / 12 + 1e-6), gaps
+        assert np.array_equal(_flat(read_labels(o / "labels.parquet")["labels"]),
+                              _flat(read_labels(out / "labels.parquet")["labels"]))
+
+
 def test_figure_4_1(discovery_scans: Path, discovered, tmp_path: Path):
     from stages.figures import fig_4_1
 

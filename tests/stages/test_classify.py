@@ -595,3 +595,18 @@ def test_align_partial_icp_composes_its_steps():
     p = ShapeParams(epsilon=EPS, polish_iterations=0, icp_iterations=2, image_rotations=1)
     d, angle, t = align_partial([V], [W], p)
     assert d == pytest.approx(0.0, abs=1e-9) and angle == pytest.approx(-0.05) and np.allclose(t, [0.05, 0.0])
+
+
+def test_fig_4_4_title_fits_with_no_class(tmp_path: Path):
+    """A log with no complete model has no class; Fig. 4.4 was 3 in wide and cut its title."""
+    import matplotlib.image as mpimg
+    import pyarrow as pa
+
+    from stages.artifacts import write_table
+    from stages.classify import CLASSES_SCHEMA
+    from stages.figures_shapes import fig_4_4
+
+    empty = pa.table({f.name: pa.array([], f.type) for f in CLASSES_SCHEMA})
+    write_table(empty, tmp_path / "classes.parquet", CLASSES_SCHEMA, "classes")
+    assert fig_4_4(tmp_path / "classes.parquet", tmp_path / "f.png") == 0
+    assert mpimg.imread(tmp_path / "f.png").shape[1] >= 6.5 * 110 * 0.9     # save_png's 110 dpi

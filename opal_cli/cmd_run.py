@@ -37,7 +37,7 @@ def run(
     from stages.pipeline import dry_run as plan, find_logs, load_run_params, log_folders, run_pipeline
 
     p = load_run_params(params, {"filters": {"command_topic": command_topic}} if command_topic else None)
-    found = find_logs(logs)     # once: run_pipeline takes the list as it is (files, rosbag2 folders)
+    found = find_logs(logs, named=True)     # once: run_pipeline takes the list as it is (files, rosbag2 folders)
     if dry_run:
         steps = plan(found, out, p, force, distances)
         n_run = sum(1 for s in steps if s.state != "cached")

@@ -818,10 +818,12 @@ class RunReport:
         return sum(len(r.ran) for r in self.logs) + sum(1 for _, s in self.fleet if s == "ran")
 
 
-def find_logs(paths: Iterable[str | Path]) -> list[Path]:
+def find_logs(paths: Iterable[str | Path], named: bool = False) -> list[Path]:
     """The logs named: files as they are; a rosbag2 folder (``metadata.yaml``) as one log; any other
-    folder searched (not recursively) for logs, in name order."""
-    from .readers import is_rosbag2_folder
+    folder searched (not recursively) for logs, in name order. ``named`` (the paths a user gave): a
+    file named that is no log at all, such as a Parquet table, is refused (a folder's damaged file
+    fails at its ingest, and the other logs run)."""
+    from .readers import is_rosbag2_folder, not_a_log
 
     def logs_in(folder: Path) -> list[Path]:
         return sorted(q for q in folder.iterdir()
@@ -844,6 +846,9 @@ def find_logs(paths: Iterable[str | Path]) -> list[Path]:
                                  f"rosbag2 folders){hint}")
             out.extend(found)
         else:
+            why = not_a_log(p) if named and p.is_file() else None
+            if why:     # refused before any folder is made for it
+                raise InputError(why)
             out.append(p)
     if not out:
         raise ParameterError("no logs given")

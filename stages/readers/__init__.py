@@ -306,6 +306,26 @@ def detect_format(path: str | Path) -> str:
                      f"CARMEN log)")
 
 
+def not_a_log(path: str | Path) -> str | None:
+    """Why the file ``path`` is no log of any format at all (empty, or no format's signature at its
+    start: a Parquet table, a text file), else None. A file with a log's signature that is damaged
+    further on is a log: reading it says what is wrong (:func:`detect_format`)."""
+    p = Path(path)
+    try:
+        with p.open("rb") as fh:
+            head = fh.read(1 << 16)
+    except OSError:
+        return None             # said when it is read
+    if not head:
+        return f"{p}: empty file (0 bytes), not a log"
+    if head.startswith((MCAP_MAGIC, db3.SQLITE_MAGIC, ROSBAG_MAGIC, GZIP_MAGIC)):
+        return None
+    if b"\0" not in head[:4096] and _carmen_head(head):
+        return None
+    return (f"{p}: not a log opal reads (expected MCAP, a ROS 1 bag, a rosbag2 folder or .db3 file, or a "
+            f"CARMEN log)")
+
+
 def read_log(path: str | Path, params: IngestParams, report: IngestReport) -> Iterator[dict[str, Any]]:
     """Stream scan-table column batches from a log of any known format."""
     p = Path(path)

@@ -135,7 +135,7 @@ def read_carmen(path: str | Path, params: IngestParams, report: IngestReport) ->
                 break
             lineno += 1
             parts = raw.split()
-            if not parts:
+            if not parts or parts[0].startswith(b"#"):       # blank, or a comment
                 continue
             w = parts[0]
             counts[w] = counts.get(w, 0) + 1

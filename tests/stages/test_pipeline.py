@@ -916,3 +916,15 @@ def test_a_moved_run_folder_rebuilds_its_models_from_its_own_scan_table(discover
 
     assert read_metadata(moved / "discovery" / "models.parquet")["source"]["scans"] == str(
         moved / "discovery" / "scans.parquet")
+
+
+def test_cli_run_refuses_a_named_file_that_is_no_log(tmp_path: Path, discovery_scans: Path):
+    """A Parquet table named as a log: refused up front, one line, exit 2, no folder made for it (it
+    used to fail at ingest and leave OUT/scans.parquet/.opal behind)."""
+    out = tmp_path / "o"
+    r = runner.invoke(app, ["run", str(discovery_scans), "--out", str(out)])
+    assert r.exit_code == 2 and r.output.count("\n") == 1, r.output
+    assert f"{discovery_scans}: not a log opal reads (expected MCAP" in r.output and not out.exists()
+    (tmp_path / "e.mcap").write_bytes(b"")
+    r = runner.invoke(app, ["run", str(tmp_path / "e.mcap"), "--out", str(out)])
+    assert r.exit_code == 2 and "e.mcap: empty file (0 bytes), not a log" in r.output and not out.exists()

@@ -604,7 +604,7 @@ def test_carmen_robotlaser_and_errors(tmp_path: Path):
     with pytest.raises(InputError, match=r"b.log: FLASER changes its beam count at scan 3: 4 beams, 3 in the scans"):
         ingest(beams, tmp_path / "y.parquet")
     none = tmp_path / "n.log"
-    none.write_text("PARAM a 1 h 0\nODOM 0 0 0 0 0 0 1.0 h 1.0\n")
+    none.write_text("# a comment\nPARAM a 1 h 0\nODOM 0 0 0 0 0 0 1.0 h 1.0\n")       # comments are not types
     with pytest.raises(InputError,
                        match=r"n.log: no laser \(FLASER.*\) lines; message types there: ODOM \(1\), PARAM \(1\)"):
         ingest(none, tmp_path / "z.parquet")

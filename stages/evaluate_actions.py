@@ -759,7 +759,7 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     ``log_or_dir``: one babbling log, or a folder of ``babbling_seed<N>.mcap`` (missing seeds are
     simulated into it). Artifacts go to ``work`` (default ``OUT/actions/work``).
     """
-    from concurrent.futures import ProcessPoolExecutor
+    from .workers import pool
 
     from .filters import (LOCATION_SOURCE, HEADING_SOURCE, OBJECT_THETA_SOURCE, FilterParams, check_babbling_log,
                           percept_sequence, percepts_job, percepts_metadata, read_percepts, explain_unlearned)
@@ -782,10 +782,10 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
         make_folder(src)
         missing = [(s, str(p), duration) for s, p in logs.items() if not p.exists()]
         if missing:
-            with ProcessPoolExecutor(max(1, min(workers, len(missing)))) as ex:
+            with pool(max(1, min(workers, len(missing)))) as ex:
                 list(ex.map(simulate_job, missing))
     jobs = [(str(p), str(work / f"seed{s}"), force, None) for s, p in logs.items()]
-    with ProcessPoolExecutor(max(1, min(workers, len(jobs)))) as ex:
+    with pool(max(1, min(workers, len(jobs)))) as ex:
         paths = {s: path for s, (path, _) in zip(logs, ex.map(percepts_job, jobs))}
     results: dict[str, Any] = {"scenario": "babbling", "seeds": ",".join(str(s) for s in logs)}
     # the defaults every seed's percepts and learning ran with (each utility in turn replaces ``utility``)

@@ -518,9 +518,9 @@ def _simulate_missing(logs: list[tuple[str, Path, bool]], ev: ClassesEvalParams,
     jobs = [(int(name.rsplit("_seed", 1)[1]), p, ev.duration, name.rsplit("_seed", 1)[0])
             for name, p, _ in logs if not p.exists()]
     if workers > 1 and len(jobs) > 1:
-        from concurrent.futures import ProcessPoolExecutor
+        from .workers import pool
 
-        with ProcessPoolExecutor(min(workers, len(jobs))) as ex:
+        with pool(min(workers, len(jobs))) as ex:
             list(ex.map(simulate_job, jobs))
     else:
         for j in jobs:

@@ -87,10 +87,9 @@ def _pair_matrix(rows: Any, fixed: tuple[Any, ...], n: int, jobs: int) -> np.nda
     chunks = [pairs[k::max(1, jobs)] for k in range(max(1, jobs))]
     args = [(*fixed, c) for c in chunks]
     if jobs > 1 and len(pairs) > 8:
-        from concurrent.futures import ProcessPoolExecutor
-        import multiprocessing as mp
+        from .workers import pool
 
-        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("fork")) as ex:
+        with pool(jobs, "fork") as ex:
             vals = list(ex.map(rows, args))
     else:
         vals = [rows(a) for a in args]

@@ -99,7 +99,7 @@ def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, run
     folder (or an ``actions.json`` of learned actions, the report then goes to ``out``). ``record``:
     save every run as ``TASK_LAW_K.mcap`` beside the report (scans, poses, commands, truth, and the
     plan and its steps on ``/plan``)."""
-    from concurrent.futures import ProcessPoolExecutor
+    from .workers import pool
 
     from .execute import ExecParams
     from .learn_actions import read_actions
@@ -136,7 +136,7 @@ def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, run
     jobs.sort(key=lambda j: j[0] != "move")   # long runs first
     t0 = time.perf_counter()
     if workers > 1:
-        with ProcessPoolExecutor(workers) as ex:
+        with pool(workers) as ex:
             rows = list(ex.map(_task_run, jobs))
     else:
         rows = [_task_run(j) for j in jobs]

@@ -1074,11 +1074,9 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
         sub = base / (name if stems[name] == 1 else f"{name}-{stems[name]}")
         jobs.append((str(lp), str(sub) if one else None, force, filter_params))
     if workers > 1 and len(jobs) > 1:
-        from concurrent.futures import ProcessPoolExecutor
+        from .workers import capped, pool
 
-        from .workers import capped
-
-        with ProcessPoolExecutor(capped(min(workers, len(jobs)))) as ex:
+        with pool(capped(min(workers, len(jobs)))) as ex:
             done = list(ex.map(percepts_job, [(*j, 1, shape) for j in jobs]))
     else:           # one log: its trials localised in the workers
         done = [percepts_job((*j, workers, shape)) for j in jobs]

@@ -39,17 +39,73 @@ def capped(workers: int) -> int:
     return max(1, min(int(workers), cpus))
 
 
-@contextlib.contextmanager
-def spawn_pool(workers: int, initializer: Any = None, initargs: tuple[Any, ...] = ()) -> Iterator[Any]:
-    """A :class:`concurrent.futures.ProcessPoolExecutor` of ``workers`` spawned processes (:func:`capped`
-    at the CPUs there are), each with one BLAS thread (:func:`one_thread_children`) and set up by
-    ``initializer(*initargs)``: the pool the stages share (spawned, not forked, so a child never
-    inherits a parent's threads)."""
-    import multiprocessing as mp
+def _pool_class() -> Any:
     from concurrent.futures import ProcessPoolExecutor
 
-    with one_thread_children(), ProcessPoolExecutor(capped(workers), mp_context=mp.get_context("spawn"),
-                                                     initializer=initializer, initargs=initargs) as ex:
+    class _Pool(ProcessPoolExecutor):  # type: ignore[misc]
+        """Its processes start with SIGINT blocked: Ctrl-C (sent to the whole process group) reaches
+        the parent alone, which stops them (:func:`pool`); a worker interrupted mid-job, or while still
+        importing, printed its own traceback and could leave the pool's shutdown waiting for ever.
+        The parent blocks SIGINT only while it starts a process (the child inherits the mask); one
+        that comes then waits and is taken as soon as the process has started (ignoring it instead
+        lost it: a start that sends a large initializer's data to the child takes a while)."""
+
+        def _spawn_process(self) -> None:
+            import signal
+            import threading
+
+            if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+                super()._spawn_process()
+                return
+            old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+            try:
+                super()._spawn_process()
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+    return _Pool
+
+
+def stop_pool(ex: Any) -> None:
+    """Stop a process pool at once: cancel what is queued and end its processes (terminate, then kill
+    what is still there after a second)."""
+    procs = list((getattr(ex, "_processes", None) or {}).values())
+    ex.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    for p in procs:
+        p.join(1.0)
+        if p.is_alive():
+            p.kill()
+            p.join(1.0)
+
+
+@contextlib.contextmanager
+def pool(workers: int, context: str | None = None, initializer: Any = None, initargs: tuple[Any, ...] = ()
+         ) -> Iterator[Any]:
+    """A :class:`concurrent.futures.ProcessPoolExecutor` of ``workers`` processes started by the
+    multiprocessing ``context`` (None: the platform's default) that Ctrl-C or any error leaving the
+    ``with`` stops at once (:func:`stop_pool`) instead of waiting for its jobs; otherwise shut down,
+    waiting, as usual."""
+    import multiprocessing as mp
+
+    ex = _pool_class()(max(1, int(workers)), mp_context=mp.get_context(context) if context else None,
+                       initializer=initializer, initargs=initargs)
+    try:
+        yield ex
+    except BaseException:
+        stop_pool(ex)
+        raise
+    ex.shutdown(wait=True)
+
+
+@contextlib.contextmanager
+def spawn_pool(workers: int, initializer: Any = None, initargs: tuple[Any, ...] = ()) -> Iterator[Any]:
+    """A :func:`pool` of ``workers`` spawned processes (:func:`capped` at the CPUs there are), each with
+    one BLAS thread (:func:`one_thread_children`) and set up by ``initializer(*initargs)``: the pool
+    the stages share (spawned, not forked, so a child never inherits a parent's threads)."""
+    with one_thread_children(), pool(capped(workers), "spawn", initializer, initargs) as ex:
         yield ex
 
 

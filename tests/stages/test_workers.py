@@ -4,6 +4,10 @@
 from __future__ import annotations
 
 import multiprocessing as mp
+import signal
+import time
+
+import pytest
 
 import stages.workers as w
 
@@ -75,3 +79,33 @@ def test_one_thread_children_keeps_the_users_setting_and_restores_the_rest(monke
     with w.one_thread_children():
         assert [os.environ.get(v) for v in w.THREAD_VARS] == ["4", "1", "1"]
     assert [os.environ.get(v) for v in w.THREAD_VARS] == ["4", None, None]
+
+
+# --- Ctrl-C stops a pool at once ------------------------------------------------------------------
+
+
+def _sleep(s: float) -> float:
+    time.sleep(s)
+    return s
+
+
+def _sigint_mask(_: int) -> bool:
+    return signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, set())
+
+
+def test_an_interrupt_stops_the_pool_at_once_and_its_processes_never_see_sigint():
+    with w.spawn_pool(2) as ex:
+        # the workers start with SIGINT blocked: Ctrl-C, sent to the whole process group, is the parent's
+        assert all(ex.map(_sigint_mask, range(2)))
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        with w.spawn_pool(2) as ex:
+            futures = [ex.submit(_sleep, 60.0) for _ in range(4)]
+            time.sleep(1.0)
+            procs = list(ex._processes.values())
+            raise KeyboardInterrupt
+    assert time.monotonic() - t0 < 20                  # not the 60 s jobs (shutdown used to wait, or hang)
+    assert procs and not any(p.is_alive() for p in procs)
+    assert all(f.cancelled() or f.done() for f in futures)
+    # the parent's own mask is as it was
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, set())

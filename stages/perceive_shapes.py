@@ -107,6 +107,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field as dc_field
 from pathlib import Path
@@ -1082,8 +1083,8 @@ def discovery_folder_inputs(folder: Path, scans: str | Path | None = None) -> Pa
     if scans is None and not scan_file.exists():
         src = read_metadata(folder / SNAPSHOTS_FILE).get("source")
         there = src.get("scans") if isinstance(src, dict) and isinstance(src.get("scans"), str) else None
-        raise InputError(f"{scan_file}: no such file" + (f", nor {there}," if there and Path(there) != scan_file
-                                                         else "")
+        other = there is not None and os.path.abspath(there) != os.path.abspath(scan_file)
+        raise InputError(f"{scan_file}: no such file" + (f", nor {there}," if other else "")
                          + " (the scan table the snapshots were made from; pass it with --scans)")
     _require(scan_file, "the scan table given with --scans")
     check_folder_made_together(folder, scan_file)

@@ -231,7 +231,10 @@ def is_babbling_log(log: Path, params: RunParams | None = None) -> bool:
     try:
         check_ros_babbling_log(log, topic)
     except InputError as err:  # asked for, and not there: said once a run, the other stages still run
-        if _first_time(Path(log), "command_topic"):
+        import multiprocessing as mp
+
+        # the plan, in the main process, has said it; a pool's process asks again, with its own memo
+        if mp.parent_process() is None and _first_time(Path(log), "command_topic"):
             warnings.warn(f"{err} (so no percepts or actions are made from it)", stacklevel=2)
         return False
     return True

@@ -220,9 +220,10 @@ class StructuralParams:
     # ours: rule 1 lets a snapshot centre wander r_a + r + move_tolerance, about 0.6 m for a pair of
     # legs, and rule 2 joins the pieces: people walking past a fixed laser (positive_1, the
     # stationary demo bag) made "still" groups spanning 1-1.4 m, aligned by moving the laser metres.
-    # Measured share (30 scans, 20 endpoints each, the group's laser poses): still objects 0-0.23
-    # (discovery seed 1, 20 groups) and 0.005-0.16 (circling seed 1, 50); pedestrians median 0.61
-    # (36 groups; below 0.2 only those that stood still)
+    # Measured share (30 scans, 20 endpoints each, the group's laser poses): still objects 0-0.065
+    # (discovery seeds 1-2, 40 groups) and 0-0.014 (circling seed 1, 50); pedestrians median 0.63
+    # (66 groups, 64 at 0.3 or more). A fixed 2° window alone gave still objects up to 0.23 (near
+    # ones under pose error) and refused two at 8 cm of localisation error
     max_see_through: float = field(0.3, lo=0.0, hi=1.0,
                                    doc="a group whose later scans see through at least this share of its "
                                        "earlier endpoints (see_through_share) moved, and yields no model "
@@ -233,6 +234,9 @@ class StructuralParams:
     see_through_halfwidth: float = field(math.radians(2.0), unit="rad", lo=0.0, hi=0.5,
                                          doc="... every beam within this angle of its bearing, so that a "
                                              "silhouette endpoint shifted by the pose error is not one")
+    see_through_lateral: float = field(0.15, unit="m", lo=0.0, hi=10.0,
+                                       doc="... and every beam within this of it across the line of sight at its "
+                                           "range: a pose error's angle grows as the object nears")
     see_through_same_view: float = field(0.10, unit="m", lo=-1.0, hi=10.0,
                                          doc="... and, for two scans taken within this of each other, when "
                                              "the later one sees the object along the endpoint's beam more "
@@ -493,17 +497,20 @@ many endpoints of each, evenly over its support."""
 
 def see_through_share(ranges: Sequence[np.ndarray], support: Sequence[np.ndarray], pose: np.ndarray,
                       angle_min: np.ndarray, angle_increment: np.ndarray, margin: float = 0.15,
-                      halfwidth: float = math.radians(2.0), same_view: float = 0.1) -> tuple[float, int]:
+                      halfwidth: float = math.radians(2.0), same_view: float = 0.1, lateral: float = 0.15
+                      ) -> tuple[float, int]:
     """How often later scans see through earlier endpoints of one object (ours; rows in time order).
 
     For scans ``i < j`` of those sampled (:data:`SEE_THROUGH_SCANS`, :data:`SEE_THROUGH_POINTS`), each
     endpoint of scan ``i``'s support (at its laser ``pose``) that lies within scan ``j``'s field of view
-    is a trial; it is *seen through* when every beam of ``j`` within ``halfwidth`` of its bearing reads
-    more than ``margin`` beyond it (or no return): the space the object filled is empty; or, when the
-    two laser positions lie within ``same_view`` of each other, when ``j`` sees the object along the
-    endpoint's beam more than ``margin`` nearer or farther (it moved along the line of sight). Returns
-    (share, trials); (0, 0) with no trial. A still object blocks those beams (share near 0 but for
-    pose error at its silhouette); one that moved away leaves them free."""
+    is a trial; it is *seen through* when every beam of ``j`` within ``halfwidth`` of its bearing, and
+    within ``lateral`` (m) of it at its range, reads more than ``margin`` beyond it (or no return):
+    the space the object filled is empty; or, when the two laser positions lie within ``same_view`` of
+    each other, when ``j`` sees the object along the endpoint's beam more than ``margin`` nearer or
+    farther (it moved along the line of sight). A fan of a full turn wraps. Returns (share, trials);
+    (0, 0) with no trial. A still object blocks those beams (but where a pose error moves its
+    silhouette by more than the window: the window's ``lateral`` part keeps that error's angle, which
+    grows as the object nears); one that moved away leaves them free."""
     n = len(ranges)
     pick = np.unique(np.linspace(0, n - 1, min(SEE_THROUGH_SCANS, n)).round().astype(int)) if n else np.zeros(0, int)
     pts = []
@@ -521,24 +528,36 @@ def see_through_share(ranges: Sequence[np.ndarray], support: Sequence[np.ndarray
             continue
         for j in pick[k + 1:]:
             r_j = np.asarray(ranges[j], dtype=np.float64)
+            nb, inc = r_j.size, float(angle_increment[j])
+            if not inc or not nb:
+                continue
             dx, dy = p[:, 0] - pose[j, 0], p[:, 1] - pose[j, 1]
             dist = np.hypot(dx, dy)
-            bearing = (np.arctan2(dy, dx) - pose[j, 2] + np.pi) % (2 * np.pi) - np.pi
-            inc = float(angle_increment[j])
-            w = int(math.floor(halfwidth / abs(inc))) if inc else 0
-            b = np.round((bearing - angle_min[j]) / inc).astype(np.int64) if inc else np.zeros(len(p), np.int64)
-            ok = (b - w >= 0) & (b + w < r_j.size)
+            # the beam towards each endpoint, counted from angle_min the way the fan turns (mod a turn)
+            off = ((np.arctan2(dy, dx) - pose[j, 2] - angle_min[j]) * np.sign(inc)) % (2 * np.pi)
+            b = np.round(off / abs(inc)).astype(np.int64)
+            full = nb * abs(inc) >= 2 * np.pi - 1e-9
+            half = np.maximum(halfwidth, np.arctan2(lateral, np.maximum(dist, 1e-9)))
+            w = np.floor(half / abs(inc)).astype(np.int64)
+            if full:
+                b %= nb
+                ok = np.ones(len(p), dtype=bool)
+            else:
+                ok = (b - w >= 0) & (b + w < nb)
             if not ok.any():
                 continue
-            window = r_j[b[ok][:, None] + np.arange(-w, w + 1)[None, :]]
-            window = np.where(np.isnan(window), np.inf, window)
+            wmax = int(w[ok].max())
+            steps = np.arange(-wmax, wmax + 1)[None, :]
+            idx = b[ok][:, None] + steps
+            window = r_j[idx % nb if full else np.clip(idx, 0, nb - 1)]
+            window = np.where(np.isnan(window) | (np.abs(steps) > w[ok][:, None]), np.inf, window)
             trials += int(ok.sum())
             moved = window.min(axis=1) > dist[ok] + margin
             if math.hypot(pose[j, 0] - pose[i, 0], pose[j, 1] - pose[i, 1]) <= same_view:
                 # from (nearly) the same place the object, where j sees it, lies where i saw it: an
                 # object that moved along the line of sight is not seen through, but is met elsewhere
-                on = np.isin(b[ok], np.asarray(support[j]))
-                moved |= on & (np.abs(r_j[b[ok]] - dist[ok]) > margin)
+                on = np.isin(b[ok] % nb, np.asarray(support[j]))
+                moved |= on & (np.abs(r_j[b[ok] % nb] - dist[ok]) > margin)
             seen += int(np.count_nonzero(moved))
     return (seen / trials if trials else 0.0), trials
 
@@ -569,15 +588,6 @@ def build_model(obs: Observation, data: ScanData, params: StructuralParams | Non
         sc = Scan.from_fan(r, sup, float(data.angle_min[i]), float(data.angle_increment[i]))
         tp = data.true_pose[i] if data.true_pose is not None else None
         cand.append((int(s), sc, pose, tp))
-    if p.max_see_through < 1.0 and cand:
-        rows = [data.row(c[0]) for c in cand]
-        share, trials = see_through_share([data.ranges[i] for i in rows], [c[1].support for c in cand],
-                                          np.array([c[2] for c in cand], dtype=np.float64),
-                                          data.angle_min[rows], data.angle_increment[rows],
-                                          p.see_through_margin, p.see_through_halfwidth, p.see_through_same_view)
-        if share >= p.max_see_through:
-            return None, (f"moving: later scans see through its earlier endpoints ({share * 100:.0f} %, ≥ "
-                          f"max_see_through {p.max_see_through:g}; {trials} trials)")
     # porous (ours): a gap inside the support in at least porous_share of the scans; only then may a
     # bound beam pass through a gap between parts, and only then is AlignParams.bound_margin applied
     gaps = [bool(np.any(np.diff(c[1].support) > 1)) for c in cand]
@@ -592,6 +602,18 @@ def build_model(obs: Observation, data: ScanData, params: StructuralParams | Non
     if u.size < p.min_scans:
         return None, (f"{u.size} usable scans (< min_scans {p.min_scans}; {n_nb} without a bound, {n_occ} "
                       f"occluded, {n_bad} with a NaN pose)")
+    # moving (ours): tested on the groups that would otherwise be built
+    if p.max_see_through < 1.0:
+        rows = [data.row(c[0]) for c in cand]
+        share, trials = see_through_share([data.ranges[i] for i in rows], [c[1].support for c in cand],
+                                          np.array([c[2] for c in cand], dtype=np.float64),
+                                          data.angle_min[rows], data.angle_increment[rows],
+                                          p.see_through_margin, p.see_through_halfwidth, p.see_through_same_view,
+                                          p.see_through_lateral)
+        if share >= p.max_see_through:
+            return None, (f"moving: later scans see through its earlier endpoints ({share * 100:.0f} %, ≥ "
+                          f"max_see_through {p.max_see_through:g}; {trials} trials)")
+
     def spread(idx: np.ndarray) -> np.ndarray:
         """At most max_scans of the candidates ``idx``, spread over the bearings (spread_views)."""
         return idx[spread_views(np.array([cand[k][2][:2] for k in idx]).reshape(-1, 2), obs.centre, p.max_scans,

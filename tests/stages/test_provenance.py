@@ -226,6 +226,15 @@ def test_a_relative_scan_table_is_found_from_another_working_directory(discovery
     (work / "p1.parquet").rename(work / "moved.parquet")
     with pytest.raises(InputError, match=r"disc/scans.parquet: no such file, nor .*w/p1.parquet, \(the scan table"):
         learn_shapes(work / "disc", force=True)
+    # the folder's own table, named relative when it was made, is named once when it is gone
+    monkeypatch.chdir(work)
+    shutil.copy(discovery_scans, work / "own.parquet")
+    (work / "own").mkdir()
+    shutil.move(str(work / "own.parquet"), str(work / "own" / "scans.parquet"))
+    _discover(Path("own/scans.parquet"), Path("own"))
+    (work / "own" / "scans.parquet").rename(work / "gone.parquet")
+    with pytest.raises(InputError, match=r"own/scans.parquet: no such file \(the scan table the snapshots"):
+        learn_shapes(Path("own"), force=True)
 
 
 def test_tracks_record_the_individuation_parameters_their_snapshots_were_made_with(discovery_scans: Path,

@@ -601,19 +601,20 @@ def test_entity_purity_counts_the_kept_scans_only() -> None:
 
 # --- see_through_share: a moving object is seen through, a still one is not ------------------------
 
-def _box_scans(box_centres, laser_poses, half=0.2):
-    """Scans (181 beams over 180°, 8 m) of a 0.4 m box at each of ``box_centres`` in a 10 m room, from
-    the laser at each of ``laser_poses``: ranges, the box's support and the fan."""
+def _box_scans(box_centres, laser_poses, half=0.2, fan=(-math.pi / 2, math.pi / 180, 181)):
+    """Scans (``fan`` = angle_min, increment, beams: 181 over 180°; 8 m) of a 0.4 m box at each of
+    ``box_centres`` in a 10 m room, from the laser at each of ``laser_poses``: ranges, the box's support
+    and the fan."""
     from simulator.geometry import Part, Shapes
     from simulator.raycast import cast
     room = Part.poly([[-5, -5], [5, -5], [5, 5], [-5, 5]])
-    a0, da = -math.pi / 2, math.pi / 180
+    a0, da, nb = fan
     ranges, support = [], []
     for (cx, cy), (x, y, th) in zip(box_centres, laser_poses):
         box = Part.poly([[cx - half, cy - half], [cx + half, cy - half], [cx + half, cy + half],
                          [cx - half, cy + half]])
         shapes = Shapes.concat([Shapes.from_parts([room], (0, 0, 0), 0), Shapes.from_parts([box], (0, 0, 0), 1)])
-        d, ids = cast((x, y), th + a0 + da * np.arange(181), shapes, 8.0)
+        d, ids = cast((x, y), th + a0 + da * np.arange(nb), shapes, 8.0)
         ranges.append(np.where(np.isfinite(d), d, np.inf))
         support.append(np.flatnonzero(ids == 1))
     n = len(laser_poses)
@@ -662,3 +663,32 @@ def test_build_model_refuses_a_moving_group_and_keeps_a_still_one():
             assert not why_off.startswith("moving")
         else:
             assert model is not None, why
+
+
+@pytest.mark.parametrize("fan", [(-math.pi, math.pi / 180, 360), (0.0, math.pi / 180, 360),
+                                 (0.0, -math.pi / 180, 360), (math.pi / 2, -math.pi / 180, 181)])
+def test_see_through_share_on_any_fan(fan):
+    """A full turn starting anywhere, either way round, and a half turn counted clockwise: a box moving
+    sideways on the laser's right is seen through, a still one is not (a 360° fan starting at 0 used to
+    try no endpoint at a negative bearing)."""
+    from stages.structural import see_through_share
+    fixed = [(0.0, 0.0, 0.0)] * 12
+    moving, trials = see_through_share(*_box_scans([(1.0 + 0.1 * k, -2.0) for k in range(12)], fixed, fan=fan))
+    assert moving > 0.5 and trials > 300
+    still, trials = see_through_share(*_box_scans([(2.0, -1.0)] * 12, fixed, fan=fan))
+    assert still == 0.0 and trials > 300
+
+
+def test_see_through_share_of_a_near_still_box_under_pose_error():
+    """A still box 0.8 m away, scanned from the origin, the scans' poses off by 8 cm and 1° (noisy
+    localisation, each scan's error drawn afresh): its silhouette shifts by about 6° between scans.
+    The window's lateral part (see_through_lateral, 0.15 m at the endpoint's range) keeps that from
+    reading as seen through;
+    a fixed 2° window alone read it so (a still object refused as moving)."""
+    from stages.structural import see_through_share
+    rng = np.random.default_rng(3)
+    ranges, support, _, a0, da = _box_scans([(0.8, 0.3)] * 16, [(0.0, 0.0, 0.0)] * 16)
+    noisy = np.c_[rng.normal(0, 0.08, (16, 2)), rng.normal(0, math.radians(1.0), 16)]
+    share, trials = see_through_share(ranges, support, noisy, a0, da)
+    assert share < 0.15 and trials > 500                    # 0.11; 0.30 (at the refusal) without it
+    assert see_through_share(ranges, support, noisy, a0, da, lateral=0.0)[0] > share + 0.1

@@ -99,12 +99,11 @@ def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, run
     folder (or an ``actions.json`` of learned actions, the report then goes to ``out``). ``record``:
     save every run as ``TASK_LAW_K.mcap`` beside the report (scans, poses, commands, truth, and the
     plan and its steps on ``/plan``)."""
-    from .workers import pool
-
     from .execute import ExecParams
     from .learn_actions import read_actions
     from .params import to_dict
     from .plan import PlanParams
+    from .workers import pool
 
     src = Path(log_or_dir)          # the report folder (made if need be), or learned actions
     actions = str(src) if src.suffix == ".json" and not src.is_dir() else None
@@ -112,8 +111,18 @@ def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, run
         if not src.is_file():
             raise InputError(f"{src}: no such file (the tasks section takes a report folder, or an actions.json "
                              "of learned actions)")
-        if not read_actions(actions):      # a bad actions file is refused before the report folder is made
+        acts = read_actions(actions)       # a bad actions file is refused before the report folder is made
+        if not acts:
             raise InputError(f"{src}: no actions in it, so no task can be planned (learn-actions learned none)")
+        from .filters import FILTER_COLUMNS
+
+        for a in acts:
+            if a.filter not in FILTER_COLUMNS or (a.direction is not None and a.direction not in FILTER_COLUMNS):
+                raise InputError(f"{src}: action {a.description()} is on a filter the robot does not perceive "
+                                 f"(its filters: {', '.join(FILTER_COLUMNS)})")
+            if tuple(a.motor_names) != ("v", "omega"):
+                raise InputError(f"{src}: action {a.description()} commands {', '.join(a.motor_names)}; the "
+                                 "simulated robot takes v and omega")
     elif src.is_file():
         raise InputError(f"{src}: a file, not a report folder or an actions.json: the tasks section reads no log "
                          "(it simulates its own task runs, with Fig. 6.2's actions or those of an actions.json)")

@@ -1047,6 +1047,11 @@ class Action:
         except (KeyError, TypeError, ValueError) as err:
             raise InputError(f"not an action: {err!r}") from err
 
+    def __post_init__(self) -> None:
+        if len(self.control) != len(self.motor_names):
+            raise InputError(f"not an action: control {list(self.control)} has {len(self.control)} components "
+                             f"for the motor's {len(self.motor_names)} ({', '.join(self.motor_names)})")
+
 
 def rule_counts(seq: PerceptSequence, filter: str, behaviour: str, epsilon: float,
                 context: Sequence[Any] = (), motor: Sequence[Any] = (), *, epsilon_prime: float | None = None,

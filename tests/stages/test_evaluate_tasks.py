@@ -99,6 +99,22 @@ def test_learned_actions_are_checked_before_the_report_folder_is_made(tmp_path):
     none.write_text('{"format": "opal.actions/1", "actions": []}')
     with pytest.raises(InputError, match="none.json: no actions in it, so no task can be planned"):
         et.evaluate_tasks(none, tmp_path / "r", runs=1, workers=1)
+    # a control of one component (the runs crashed on it, leaving their logs), a filter nobody perceives
+    import json
+
+    from stages.learn_actions import actions_to_json
+    from stages.plan import thesis_actions
+    import dataclasses
+    good = json.loads(actions_to_json([dataclasses.replace(a, precision=0.5, recall=0.5, repeatability=0.5)
+                                       for a in thesis_actions()]))
+    for change, said in ((lambda a: a.update(control=[0.1]), r"control \[0.1\] has 1 components for the motor's 2"),
+                         (lambda a: a.update(filter="nosuch"), "on a filter the robot does not perceive")):
+        doc = json.loads(json.dumps(good))
+        change(doc["actions"][0])
+        f = tmp_path / "changed.json"
+        f.write_text(json.dumps(doc))
+        with pytest.raises(InputError, match=said):
+            et.evaluate_tasks(f, tmp_path / "r", runs=1, workers=1)
     assert not (tmp_path / "r").exists()
 
 

@@ -67,7 +67,8 @@ def error(msg: str) -> None:
 
 
 def fail(msg: str, code: int = 2) -> None:
-    error(msg)
+    """Say ``msg`` as one line (a library's message may hold line breaks) and exit with ``code``."""
+    error("; ".join(part.strip() for part in str(msg).splitlines() if part.strip()) or str(msg))
     raise typer.Exit(code)
 
 

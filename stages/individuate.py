@@ -389,8 +389,8 @@ def survey(path: Path, params: DiscoveryParams, batch_scans: int = 65536) -> Sur
     sv.n_beams_max = int(math.ceil(max(per_scan))) if per_scan else 0
     sv.n_beams_min = int(min(per_scan)) if per_scan else 0
     last: tuple[float, float, int] | None = None
-    for rb in pf.iter_batches(batch_size=batch_scans, columns=["time_ns", "pose_x", "pose_y", "pose_theta",
-                                                              "range_max", "angle_min", "angle_increment"]):
+    cols = ["time_ns", "pose_x", "pose_y", "pose_theta", "range_max", "angle_min", "angle_increment"]
+    for rb in table_batches(pf, path, batch_size=batch_scans, columns=cols):
         i0 = sv.n_scans
         a0, da = as_numpy(rb.column("angle_min")), as_numpy(rb.column("angle_increment"))
         sv.count("no_bearing", ~(np.isfinite(a0) & np.isfinite(da) & (da != 0)), i0)
@@ -420,7 +420,7 @@ def survey(path: Path, params: DiscoveryParams, batch_scans: int = 65536) -> Sur
         # the grid need only reach the farthest return (and what no-return beams clear): with a
         # nominal range_max of 80 m, most of a grid sized by it would never be touched
         far = 0.0
-        for rb in pf.iter_batches(batch_size=batch_scans, columns=["range_max", "ranges"]):
+        for rb in table_batches(pf, path, batch_size=batch_scans, columns=["range_max", "ranges"]):
             vals, offs = list_parts(rb.column("ranges"))
             rm = as_numpy(rb.column("range_max"))
             lim = np.repeat(np.where(np.isfinite(rm) & (rm > 0), rm, np.inf), np.diff(offs))
@@ -473,13 +473,29 @@ def chunk_scans(n_beams: int) -> int:
     return int(max(16, min(4096, (1 << 17) // max(n_beams, 1))))
 
 
+def table_batches(pf: pq.ParquetFile, path: Path, **kwargs: Any) -> Iterator[pa.RecordBatch]:
+    """``pf.iter_batches(**kwargs)``, a table damaged inside (a page that does not decompress) said as
+    an :class:`InputError` naming ``path`` and the rows read before it."""
+    rows = 0
+    batches = pf.iter_batches(**kwargs)
+    while True:
+        try:
+            rb = next(batches)
+        except StopIteration:
+            return
+        except (OSError, pa.ArrowException) as err:
+            raise InputError(f"{path}: cannot read it after row {rows} ({err})") from err
+        rows += rb.num_rows
+        yield rb
+
+
 def read_batches(path: Path, batch_scans: int, reach: float = math.inf
                  ) -> Iterator[tuple[ScanBatch, pa.RecordBatch]]:
     """Stream a scan table as :class:`ScanBatch` es of ``batch_scans`` scans (with the raw columns);
     ``reach`` bounds the returns of scans whose range_max is unknown."""
     pf = pq.ParquetFile(path)
     first = 0
-    for rb in pf.iter_batches(batch_size=batch_scans, columns=SCAN_COLUMNS):
+    for rb in table_batches(pf, path, batch_size=batch_scans, columns=SCAN_COLUMNS):
         if rb.num_rows == 0:
             continue
         col = {k: as_numpy(rb.column(k)) for k in SCAN_COLUMNS[:-1]}

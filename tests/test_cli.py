@@ -489,3 +489,15 @@ def test_simulate_warns_of_a_pedestrian_walking_into_the_robot(tmp_path: Path):
     sc.write_text(room + past)
     r = runner.invoke(app, ["simulate", str(sc), "--out", str(tmp_path / "q.mcap")])
     assert r.exit_code == 0 and "walked into" not in r.output, r.output
+
+
+def test_an_error_with_line_breaks_is_said_on_one_line(capsys):
+    """A library's message may hold line breaks (pyarrow's thrift errors): the user gets one line."""
+    import typer
+
+    from opal_cli.app import fail
+    with pytest.raises(typer.Exit):
+        fail("x.parquet: cannot read (Couldn't deserialize thrift: No more data to read.\nDeserializing page "
+             "header failed.\n)")
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "No more data to read.; Deserializing page header failed.; )" in err, err

@@ -398,3 +398,15 @@ def test_real_log_with_a_person_walking_past(tmp_path: Path):
     big = np.zeros(400, dtype=bool)
     big[snaps["scan_index"].to_numpy()[snaps["n_points"].to_numpy() >= 3]] = True
     assert big[100:].mean() > 0.8
+
+
+def test_a_scan_table_damaged_inside_is_named(discovery_scans: Path, tmp_path: Path):
+    """A page that does not decompress (its footer intact): one InputError naming the table, not the
+    codec's bare 'ZSTD decompression failed'."""
+    data = bytearray(discovery_scans.read_bytes())
+    data[len(data) // 3: len(data) // 3 + 2000] = bytes(2000)
+    bad = tmp_path / "c.parquet"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(InputError, match=r"c.parquet: cannot read it after row \d+ \("):
+        individuate(bad, tmp_path / "out")
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())

@@ -22,7 +22,7 @@ import typer
 import typer.main
 
 from stages.artifacts import forget_made_folders, remove_made_folders
-from stages.errors import OpalError
+from stages.errors import InputError, OpalError
 
 # Markdown, not Typer's default Rich markup: that takes "[ingest]" for a tag and keeps a docstring's line breaks
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
@@ -87,6 +87,19 @@ def output_file(text: str) -> Path:
 _depth = 0      # handled commands running (``opal demo`` calls ``simulate`` and others)
 
 
+def _not_utf8(values: Any) -> str | None:
+    """The first path among a command's arguments whose name is not valid UTF-8 (bytes the file system
+    holds, which Python keeps as surrogates): pyarrow cannot open such a path."""
+    for v in values:
+        for q in (v if isinstance(v, (list, tuple)) else [v]):
+            if isinstance(q, Path):
+                try:
+                    str(q).encode("utf-8")
+                except UnicodeEncodeError:
+                    return os.fsencode(q).decode("utf-8", "backslashreplace")
+    return None
+
+
 def handled(fn: F) -> F:
     """Turn OpalError (and a few OS errors) into one line on stderr and a non-zero exit; a command
     that fails removes the output folders it made that are still empty."""
@@ -98,6 +111,10 @@ def handled(fn: F) -> F:
         _depth += 1
         ok = False
         try:
+            bad = _not_utf8(list(args) + list(kwargs.values()))
+            if bad is not None:
+                raise InputError(f"{bad}: a name that is not valid UTF-8; opal's table library cannot use "
+                                 "it: rename it")
             with warnings.catch_warnings():
                 if _depth == 1:
                     warnings.showwarning = _show_warning

@@ -501,3 +501,17 @@ def test_an_error_with_line_breaks_is_said_on_one_line(capsys):
              "header failed.\n)")
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "No more data to read.; Deserializing page header failed.; )" in err, err
+
+
+def test_a_path_that_is_not_utf8_is_refused_before_anything_is_made(tmp_path: Path):
+    """pyarrow cannot open a path whose name holds bytes that are not UTF-8 (a UnicodeEncodeError
+    traceback, and opal run left its folder behind): such a path is refused up front."""
+    import os
+
+    name = os.fsdecode(b"r\xff")
+    for args in (["run", "nowhere.mcap", "--out", str(tmp_path / name)],
+                 ["ingest", "nowhere.mcap", "--out", str(tmp_path / (name + ".parquet"))]):
+        r = runner.invoke(app, args)
+        assert r.exit_code == 2 and r.output.count("\n") == 1, r.output
+        assert "r\\xff" in r.output and "not valid UTF-8" in r.output, r.output
+    assert not any(tmp_path.iterdir())

@@ -34,10 +34,12 @@ def individuate(
 
     p = load_params(params, {"hindsight": True} if hindsight else None)
     fig = out / f"fig_4_1_scan{figure_scan}.png" if figure_scan is not None else None
-    if fig is not None:   # before the work: a scan the table lacks fails here, not after writing
+    if fig is not None:   # before the work: a scan the table lacks, or a figure there, fails here
+        from stages.artifacts import check_destination
         from stages.figures import check_scan_index
 
         check_scan_index(scans, figure_scan)
+        check_destination(fig, force)
     rep = run(scans, out, p, force=force, overlay=overlay, grid_period=grid_period)
     for w in rep.warnings:
         warn(w)

@@ -25,6 +25,10 @@ def learn_shapes(
     and shape_events.parquet into FOLDER."""
     from stages.perceive_shapes import learn_shapes as run, load_params
 
+    if figure:                           # before the work: a figure there is not overwritten unasked
+        from stages.artifacts import check_destination
+
+        check_destination(folder / "fig_4_3.png", force)
     if figure and tracker is not None:   # before the work: a tracker the folder lacks fails here
         from stages.figures_shapes import check_figure_tracker
 
@@ -60,6 +64,10 @@ def classify(
     from stages.classify import CLASSES_FILE, classify as run
     from stages.perceive_shapes import load_params
 
+    if figure:                           # before the work: a figure there is not overwritten unasked
+        from stages.artifacts import check_destination
+
+        check_destination(folder / "fig_4_4.png", force)
     res = run(folder, load_params(params), classes_file=classes, force=force, workers=workers)
     for w in res.warnings:
         warn(w)

@@ -410,3 +410,26 @@ def test_a_scan_table_damaged_inside_is_named(discovery_scans: Path, tmp_path: P
     with pytest.raises(InputError, match=r"c.parquet: cannot read it after row \d+ \("):
         individuate(bad, tmp_path / "out")
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_cli_a_figure_there_is_not_overwritten_without_force(discovery_scans: Path, tmp_path: Path):
+    """individuate --figure-scan (and learn-shapes/classify --figure) checked only their tables: a figure
+    already there was replaced without --force."""
+    from typer.testing import CliRunner
+
+    from opal_cli.main import app
+
+    runner = CliRunner()
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / "fig_4_1_scan5.png").write_text("mine")
+    r = runner.invoke(app, ["individuate", str(discovery_scans), "--out", str(out), "--figure-scan", "5"])
+    assert r.exit_code == 2 and "fig_4_1_scan5.png: already exists (use --force to overwrite)" in r.output
+    assert (out / "fig_4_1_scan5.png").read_text() == "mine" and not (out / "snapshots.parquet").exists()
+    (out / "fig_4_3.png").write_text("mine")
+    r = runner.invoke(app, ["individuate", str(discovery_scans), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert runner.invoke(app, ["track", str(out)]).exit_code == 0
+    r = runner.invoke(app, ["learn-shapes", str(out), "--scans", str(discovery_scans), "--figure"])
+    assert r.exit_code == 2 and "fig_4_3.png: already exists" in r.output and not (out / "shapes.parquet").exists()
+    assert (out / "fig_4_3.png").read_text() == "mine"

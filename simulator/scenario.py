@@ -304,7 +304,72 @@ def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = Non
         if "target" in s and s["target"] not in labels:
             raise InputError(f"{src}: step {i + 1} targets unknown object {s['target']!r}; "
                              f"objects: {', '.join(sorted(labels))}")
+        _check_step(s, f"{src}: step {i + 1} ({s['type']})")
     return sc
+
+
+def _step_number(s: dict[str, Any], key: str, where: str, default: float, lo: float, hi: float = math.inf,
+                 integer: bool = False, open_lo: bool = False) -> None:
+    v = s.get(key, default)
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and (not integer or float(v).is_integer())
+    if ok:
+        x = float(v)
+        ok = math.isfinite(x) and (x > lo if open_lo else x >= lo) and x <= hi
+    if not ok:
+        bound = f"{'above' if open_lo else 'at least'} {lo:g}" + (f" and at most {hi:g}" if math.isfinite(hi) else "")
+        raise InputError(f"{where}: {key} must be {'an integer' if integer else 'a number'} {bound}, got {v!r}")
+
+
+def _step_points(v: Any, where: str, key: str, n: int, at_least: int = 1) -> list[list[float]]:
+    try:
+        pts = [[float(a) for a in q] for q in v]
+    except (TypeError, ValueError) as err:
+        raise InputError(f"{where}: {key} must be a list of [{', '.join('xyz'[:n])}] points, got {v!r}") from err
+    if len(pts) < at_least or any(len(q) != n or not all(map(math.isfinite, q)) for q in pts):
+        raise InputError(f"{where}: {key} must be a list of at least {at_least} [{', '.join('xyz'[:n])}] "
+                         f"points of finite numbers, got {v!r}")
+    return pts
+
+
+def _check_step(s: dict[str, Any], where: str) -> None:
+    """Refuse a step whose values its motion or edit could not use (at load, not when the step starts,
+    which a short --duration may never reach): one line naming the scenario, the step and the key."""
+    kind = s["type"]
+    if kind == "wait":
+        _step_number(s, "duration", where, 0.0, 0.0)
+    elif kind == "spin":
+        _step_number(s, "angle", where, 2 * math.pi, -1e6, 1e6)
+        _step_number(s, "w", where, 0.4, 0.0, open_lo=True)
+    elif kind == "goto":
+        _step_points(s.get("waypoints"), where, "waypoints", 2)
+    elif kind == "ring":
+        _step_points([s.get("center")], where, "center", 2)
+        _step_number(s, "radius", where, math.nan, 0.0, open_lo=True)
+    elif kind == "circle":
+        _step_number(s, "radius", where, 1.25, 0.0, open_lo=True)
+        _step_number(s, "sides", where, 8, 3, integer=True)
+        _step_number(s, "laps", where, 1.0, 0.0, open_lo=True)
+    elif kind == "babble":
+        _step_number(s, "duration", where, math.nan, 0.0, open_lo=True)
+        _step_number(s, "hold", where, 2.0, 0.0, open_lo=True)
+        if s.get("commands") is not None:
+            _step_points(s["commands"], where, "commands", 2)
+        else:
+            for key in ("v", "w"):
+                vals = s.get(key, [0.0])
+                if not (isinstance(vals, list) and vals and all(
+                        isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in vals)):
+                    raise InputError(f"{where}: {key} must be a non-empty list of numbers, got {vals!r}")
+    elif kind in ("place", "move") and "pose" in s and not s.get("in_view"):
+        _step_points([s["pose"]], where, "pose", 3)
+    elif kind == "teleport_robot":
+        if "region" in s:
+            (x0, y0), (x1, y1) = _step_points(s["region"], where, "region", 2, at_least=2)[:2]
+            if not (x0 < x1 and y0 < y1):
+                raise InputError(f"{where}: region must be [[xmin, ymin], [xmax, ymax]] with xmin < xmax and "
+                                 f"ymin < ymax, got {s['region']!r}")
+        elif "pose" in s:
+            _step_points([s["pose"]], where, "pose", 3)
 
 
 def _add_object(objects: list[ObjectSpec], catalogue: dict[str, ObjectModel], o: dict[str, Any],
@@ -333,7 +398,12 @@ def expand_circling(cfg: dict[str, Any], objects: list[ObjectSpec], steps: list[
     pose (random heading) and a different localisation error. Each occasion places the object,
     circles it and removes it.
     """
+    where = f"{src}: [circling]"
     names = list(cfg.get("objects", sorted(catalogue)))
+    _step_number(cfg, "observations", where, 5, 1, integer=True)
+    _step_number(cfg, "jitter", where, 0.3, 0.0, 10.0)
+    _step_number(cfg, "sides", where, 8, 3, integer=True)
+    _step_number(cfg, "laps", where, 1.0, 0.0, open_lo=True)
     n_obs = int(cfg.get("observations", 5))
     cx, cy = (float(v) for v in cfg.get("center", [0.0, 0.0]))
     jitter = float(cfg.get("jitter", 0.3))
@@ -386,6 +456,8 @@ def expand_babbling(cfg: dict[str, Any], objects: list[ObjectSpec], steps: list[
             raise InputError(f"{src}: babbling commands must be a non-empty list of [v, w] pairs, "
                              f"got {cfg['commands']!r}")
     spec = _add_object(objects, catalogue, {"name": obj, "label": obj, "present": False}, src)
+    _step_number(cfg, "trials", f"{src}: [babbling]", 10, 1, integer=True)
+    _step_number(cfg, "trial_duration", f"{src}: [babbling]", 60.0, 0.0, open_lo=True)
     trials = int(cfg.get("trials", 10))
     for k in range(trials):
         steps += [{"type": "remove", "target": spec.label} if k else {"type": "wait", "duration": 0.0},

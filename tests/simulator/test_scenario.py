@@ -122,6 +122,28 @@ def test_a_scenario_with_an_unknown_table_or_key_is_refused(extra, why, tmp_path
     assert str(err.value).startswith(f"{p}: {why}")
 
 
+@pytest.mark.parametrize("extra, why", [
+    ('[[step]]\ntype = "babble"\nduration = 10.0\nv = []\n', "step 1 (babble): v must be a non-empty list of numbers"),
+    ('[[step]]\ntype = "spin"\nangle = "x"\n', "step 1 (spin): angle must be a number"),
+    ('[[step]]\ntype = "goto"\nwaypoints = [[1.0]]\n', "step 1 (goto): waypoints must be a list of at least 1 [x, y]"),
+    ('[[step]]\ntype = "teleport_robot"\nregion = [[5, 5], [1, 1]]\n',
+     "step 1 (teleport_robot): region must be [[xmin, ymin], [xmax, ymax]] with xmin < xmax"),
+    ('[[step]]\ntype = "ring"\ncenter = [0, 0]\nradius = -1\n', "step 1 (ring): radius must be a number above 0"),
+    ('[[step]]\ntype = "babble"\nduration = 10.0\nhold = "x"\n', "step 1 (babble): hold must be a number above 0"),
+    ('[circling]\nobjects = ["recycle-bin"]\nsides = 0\n', "[circling]: sides must be an integer at least 3"),
+    ('[circling]\nobjects = ["recycle-bin"]\nobservations = -1\n', "[circling]: observations must be an integer"),
+    ('[babbling]\ntrials = -2\n', "[babbling]: trials must be an integer at least 1"),
+])
+def test_a_step_value_its_motion_cannot_use_is_refused_at_load(extra, why, tmp_path: Path):
+    """Step values were read when the step started: a short --duration hid them, a longer one ended in
+    a ZeroDivisionError, IndexError or ValueError traceback (sides = 0, waypoints = [[1.0]], v = [])."""
+    p = tmp_path / "bad.toml"
+    p.write_text('[[wall]]\npoints = [[-3, -3], [3, -3], [3, 3], [-3, 3]]\nclosed = true\n' + extra)
+    with pytest.raises(InputError) as err:
+        load_scenario(str(p))
+    assert str(err.value).startswith(f"{p}: {why}"), str(err.value)
+
+
 def test_bad_scenario_file(tmp_path: Path):
     p = tmp_path / "bad.toml"
     p.write_text('[scenario]\nname = "x"\n[[step]]\ntype = "dance"\n')

@@ -46,8 +46,11 @@ pedestrians' leg circles).
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable
+import os
+import shutil
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field as dc_field
 
 from .params import field as pfield, validate
@@ -65,11 +68,65 @@ SECTIONS: dict[str, Callable[..., dict[str, Any]]] = {}
 
 
 def section(name: str) -> Callable[[Callable[..., dict[str, Any]]], Callable[..., dict[str, Any]]]:
-    """Register an evaluation section under ``name``."""
+    """Register an evaluation section under ``name``, run as one transaction on its report folder
+    ``OUT/NAME`` (:func:`_transaction`)."""
     def deco(fn: Callable[..., dict[str, Any]]) -> Callable[..., dict[str, Any]]:
-        SECTIONS[name] = fn
-        return fn
+        import functools
+        import inspect
+
+        sig = inspect.signature(fn)
+
+        @functools.wraps(fn)
+        def run(*args: Any, **kwargs: Any) -> dict[str, Any]:
+            bound = sig.bind(*args, **kwargs)
+            out, force = bound.arguments.get("out"), bool(bound.arguments.get("force", False))
+            if out is None:
+                return fn(*args, **kwargs)
+            with _transaction(Path(out) / name, force):
+                return fn(*args, **kwargs)
+
+        SECTIONS[name] = run
+        return run
     return deco
+
+
+@contextlib.contextmanager
+def _transaction(sec_dir: Path, force: bool) -> Iterator[None]:
+    """A section's files in ``sec_dir`` (its top level: report, results, figures, run logs; not its
+    work folder, the stage cache) all or none: a run that fails or is interrupted removes the files it
+    wrote there and, with ``force``, puts back the ones it replaced, so the folder is never half old,
+    half new. Without ``force`` an earlier report is refused first, as the section would."""
+    for f in ("results.json", "report.md"):     # the section's own refusal, before this makes anything
+        if (sec_dir / f).is_dir() or ((sec_dir / f).exists() and not force):
+            check_destination(sec_dir / f, force)
+
+    def state() -> dict[str, tuple[int, int, int]]:
+        if not sec_dir.is_dir():
+            return {}
+        return {q.name: (st.st_ino, st.st_size, st.st_mtime_ns) for q in sec_dir.iterdir()
+                if q.is_file() and not q.name.startswith(".") for st in [q.stat()]}
+
+    before = state()
+    keep = sec_dir / f".previous-{os.getpid()}"
+    if before:
+        keep.mkdir(exist_ok=True)
+        for n in before:     # a link keeps the old file: every write replaces a file, never edits it
+            try:
+                os.link(sec_dir / n, keep / n)
+            except OSError:
+                shutil.copy2(sec_dir / n, keep / n)
+    try:
+        yield
+    except BaseException:
+        for n, st in state().items():
+            if before.get(n) != st:                         # written by this run
+                (sec_dir / n).unlink(missing_ok=True)
+        for n in before:
+            if not (sec_dir / n).exists():
+                os.replace(keep / n, sec_dir / n)
+        raise
+    finally:
+        shutil.rmtree(keep, ignore_errors=True)
 
 
 def section_folders(name: str, out: str | Path | None, work: str | Path | None, force: bool,

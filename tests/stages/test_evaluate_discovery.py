@@ -489,3 +489,33 @@ def test_close_pedestrians_are_a_real_merge_only_when_seen_apart_just_before_and
     late = [[3, 3, 3, 0, 0, 0, 0, 0, 0, 0] if 1 <= s <= 3 else SEEN[s] for s in range(12)]
     res, tables = pair_in_contact(late, tr, [])
     assert res["merges_true"] == 0 and res["splits_true"] == 1 and tables["merges"][0]["merge"] == "-"
+
+
+def test_a_section_cut_short_leaves_its_report_folder_as_it_was(discovery_log: Path, tmp_path: Path, monkeypatch):
+    """A section interrupted after its figures and before its report: the figures it wrote are removed;
+    with --force the report, results and figures it was replacing are put back (not half old, half new)."""
+    import json
+
+    import stages.evaluate as ev_mod
+
+    out, sec = tmp_path / "r", tmp_path / "r" / "discovery"
+    real_write = ev_mod.write_report
+
+    def cut(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ev_mod, "write_report", cut)
+    with pytest.raises(KeyboardInterrupt):
+        ev_mod.SECTIONS["discovery"](discovery_log, out)
+    assert sec.is_dir() and not [q.name for q in sec.iterdir() if q.is_file()]      # the work folder stays
+    monkeypatch.setattr(ev_mod, "write_report", real_write)
+    ev_mod.SECTIONS["discovery"](discovery_log, out)
+    (sec / "fig_identity_timeline.png").write_bytes(b"the earlier figure")    # told apart from a redraw
+    files = {q.name: q.read_bytes() for q in sec.iterdir() if q.is_file()}
+    assert {"report.md", "results.json", "fig_identity_timeline.png"} <= set(files)
+    monkeypatch.setattr(ev_mod, "write_report", cut)
+    with pytest.raises(KeyboardInterrupt):
+        ev_mod.SECTIONS["discovery"](discovery_log, out, force=True)
+    assert {q.name: q.read_bytes() for q in sec.iterdir() if q.is_file()} == files
+    assert not [q for q in sec.iterdir() if q.name.startswith(".previous")]
+    assert json.loads(files["results.json"])["scenario"] == "discovery"

@@ -293,6 +293,9 @@ def open_ros2_file(f: Path, compression: tuple[str, str] = ("", "")
                              f"compressed whole") from err
         except OSError as err:
             raise InputError(f"{f}: cannot decompress it to {tmp} ({err.strerror or err})") from err
+        if plain.stat().st_size == 0:          # its frame cut off before any whole block
+            raise InputError(f"{f}: its zstd stream decompresses to nothing ({f.stat().st_size} bytes, cut off?), "
+                             "not an MCAP log")
         try:
             yield Db3Reader(plain) if is_db3(plain) else McapReader(plain)
         except InputError as err:

@@ -153,6 +153,11 @@ def test_compressed_rosbag2_errors_name_the_bags_file(twins, tmp_path: Path):
     stored.write_bytes(b"\x28\xb5\x2f\xfd" + b"junk" * 10)         # a zstd magic, then nothing that decodes
     with pytest.raises(InputError, match=r"bag\.db3\.zstd: does not zstd-decompress"):
         ingest(tmp_path / "bag", tmp_path / "o.parquet")
+    # cut off before its first whole block: it decompresses to nothing (said as 'empty file (0 bytes)')
+    cut = write_rosbag2_sqlite(DEMO_ROS2, tmp_path / "cut", storage="mcap", compression="file")
+    cut.write_bytes(cut.read_bytes()[:5000])
+    with pytest.raises(InputError, match=r"cut\.mcap\.zstd: its zstd stream decompresses to nothing \(5000 bytes"):
+        ingest(tmp_path / "cut", tmp_path / "o.parquet")
     meta = tmp_path / "bag" / "metadata.yaml"
     meta.write_text(meta.read_text().replace("compression_format: zstd", "compression_format: lz4"))
     with pytest.raises(InputError, match=r"compression_format 'lz4' is not supported, only zstd"):

@@ -129,7 +129,7 @@ def handled(fn: F) -> F:
                 raise
             fail(str(err))
         except KeyboardInterrupt:
-            fail("interrupted; no partial output was kept", 130)
+            fail("interrupted; no file was left half-written (those finished before it are kept)", 130)
         except BrokenPipeError:
             # the reader of our output went away (``opal inspect DIR | head``): stop quietly, as other
             # tools do, with the shell's code for a pipe closed under a writer (128 + SIGPIPE)

@@ -21,7 +21,7 @@ def individuate(
     force: bool = typer.Option(False, "--force", help="overwrite existing artifacts"),
     overlay: Path = typer.Option(None, "--overlay", parser=output_file, metavar="<path>",
                                  help="also write an MCAP overlay for the Foxglove app"),
-    grid_period: float = typer.Option(5.0, "--grid-period", min=0.1,
+    grid_period: float = typer.Option(None, "--grid-period", min=0.1, show_default="5.0",
                                       help="seconds between grids in the overlay"),
     figure_scan: int = typer.Option(None, "--figure-scan",
                                     help="also draw Fig. 4.1 for this scan (row of the scan table) into "
@@ -32,6 +32,10 @@ def individuate(
     from stages.discovery_params import load_params
     from stages.individuate import GRID_FILE, SNAPSHOTS_FILE, individuate as run
 
+    if overlay is None and grid_period is not None:
+        from stages.errors import ParameterError
+
+        raise ParameterError("--grid-period sets the overlay's grids: give --overlay OUT.mcap too")
     p = load_params(params, {"hindsight": True} if hindsight else None)
     fig = out / f"fig_4_1_scan{figure_scan}.png" if figure_scan is not None else None
     if fig is not None:   # before the work: a scan the table lacks, or a figure there, fails here
@@ -40,7 +44,7 @@ def individuate(
 
         check_scan_index(scans, figure_scan)
         check_destination(fig, force)
-    rep = run(scans, out, p, force=force, overlay=overlay, grid_period=grid_period)
+    rep = run(scans, out, p, force=force, overlay=overlay, grid_period=5.0 if grid_period is None else grid_period)
     for w in rep.warnings:
         warn(w)
     typer.echo(f"{out}: {rep.summary()}")

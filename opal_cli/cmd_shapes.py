@@ -25,6 +25,10 @@ def learn_shapes(
     and shape_events.parquet into FOLDER."""
     from stages.perceive_shapes import learn_shapes as run, load_params
 
+    if tracker is not None and not figure:
+        from stages.errors import ParameterError
+
+        raise ParameterError("--tracker picks the tracker Fig. 4.3 shows: give --figure too")
     if figure:                           # before the work: a figure there is not overwritten unasked
         from stages.artifacts import check_destination
 

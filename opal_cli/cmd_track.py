@@ -33,9 +33,11 @@ def track(
         raise ParameterError("--figure needs --from and --to (seconds)")
     if figure is None and (t_from is not None or t_to is not None):
         raise ParameterError("--from and --to set Fig. 4.6's window: give --figure PNG too")
+    check_track_outputs(folder, overlay, figure)
+    if figure is not None and figure.suffix.lower() != ".png":
+        raise ParameterError(f"--figure {figure}: Fig. 4.6 is written as a PNG; name it .png")
     if figure is not None:   # before the work: a window the log does not reach fails here
         check_figure_window(folder, t_from, t_to)
-    check_track_outputs(folder, overlay, figure)
     for view in (overlay, figure):   # and so does a view that could not be written
         if view is not None:
             check_writable(view, force)

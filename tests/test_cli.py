@@ -454,7 +454,8 @@ def test_os_errors_and_interrupts_are_one_line(tmp_path: Path, monkeypatch):
 
     monkeypatch.setattr(stages.ingest, "ingest", interrupted)
     r = runner.invoke(app, ["ingest", str(tmp_path / "a.mcap"), "-o", str(tmp_path / "o.parquet")])
-    assert r.exit_code == 130 and r.output == "opal: error: interrupted; no partial output was kept\n"
+    said = "opal: error: interrupted; no file was left half-written (those finished before it are kept)\n"
+    assert r.exit_code == 130 and r.output == said
 
 
 @pytest.mark.parametrize("args, message", [
@@ -514,4 +515,18 @@ def test_a_path_that_is_not_utf8_is_refused_before_anything_is_made(tmp_path: Pa
         r = runner.invoke(app, args)
         assert r.exit_code == 2 and r.output.count("\n") == 1, r.output
         assert "r\\xff" in r.output and "not valid UTF-8" in r.output, r.output
+    assert not any(tmp_path.iterdir())
+
+
+def test_options_that_need_another_are_refused_without_it(tmp_path: Path):
+    """--grid-period without --overlay, --tracker without --figure, and a Fig. 4.6 not named .png were
+    silently ignored (the last written as PNG bytes under its name)."""
+    for args, said in ((["individuate", "s.parquet", "--out", str(tmp_path / "o"), "--grid-period", "1"],
+                        "--grid-period sets the overlay's grids: give --overlay OUT.mcap too"),
+                       (["learn-shapes", str(tmp_path), "--tracker", "3"],
+                        "--tracker picks the tracker Fig. 4.3 shows: give --figure too"),
+                       (["track", str(tmp_path), "--figure", str(tmp_path / "f.svg"), "--from", "0", "--to", "5"],
+                        "Fig. 4.6 is written as a PNG; name it .png")):
+        r = runner.invoke(app, args)
+        assert r.exit_code == 2 and said in r.output and r.output.count("\n") == 1, r.output
     assert not any(tmp_path.iterdir())

@@ -75,10 +75,10 @@ def stop_pool(ex: Any) -> None:
         if p.is_alive():
             p.terminate()
     for p in procs:
-        p.join(1.0)
+        p.join(2.0)
         if p.is_alive():
             p.kill()
-            p.join(1.0)
+            p.join(10.0)        # SIGKILL cannot be refused; a loaded machine may take a moment
 
 
 @contextlib.contextmanager

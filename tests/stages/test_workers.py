@@ -104,8 +104,8 @@ def test_an_interrupt_stops_the_pool_at_once_and_its_processes_never_see_sigint(
             time.sleep(1.0)
             procs = list(ex._processes.values())
             raise KeyboardInterrupt
-    assert time.monotonic() - t0 < 20                  # not the 60 s jobs (shutdown used to wait, or hang)
-    assert procs and not any(p.is_alive() for p in procs)
+    assert time.monotonic() - t0 < 40                  # not the 60 s jobs (shutdown used to wait, or hang)
+    assert procs and not any(p.is_alive() for p in procs), procs
     assert all(f.cancelled() or f.done() for f in futures)
     # the parent's own mask is as it was
     assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, set())

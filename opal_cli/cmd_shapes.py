@@ -23,20 +23,17 @@ def learn_shapes(
 ) -> None:
     """Build every tracker's perceptual shape model and standard shape image; write shapes.parquet
     and shape_events.parquet into FOLDER."""
+    from stages.artifacts import check_destination
+    from stages.errors import ParameterError
+    from stages.figures_shapes import check_figure_tracker
     from stages.perceive_shapes import learn_shapes as run, load_params
 
     if tracker is not None and not figure:
-        from stages.errors import ParameterError
-
         raise ParameterError("--tracker picks the tracker Fig. 4.3 shows: give --figure too")
-    if figure:                           # before the work: a figure there is not overwritten unasked
-        from stages.artifacts import check_destination
-
+    if figure:                           # before the work: a figure there is not overwritten unasked,
         check_destination(folder / "fig_4_3.png", force)
-    if figure and tracker is not None:   # before the work: a tracker the folder lacks fails here
-        from stages.figures_shapes import check_figure_tracker
-
-        check_figure_tracker(folder, tracker)
+        if tracker is not None:          # and a tracker the folder lacks fails here
+            check_figure_tracker(folder, tracker)
     res = run(folder, load_params(params), force=force, scans=scans, model_of=tracker if figure else None)
     for w in res.warnings:
         warn(w)
@@ -65,12 +62,11 @@ def classify(
 ) -> None:
     """Classify every tracker's standard shape image online against the known classes (new classes
     from complete models); write classes.parquet and assignments.parquet into FOLDER."""
+    from stages.artifacts import check_destination
     from stages.classify import CLASSES_FILE, classify as run
     from stages.perceive_shapes import load_params
 
     if figure:                           # before the work: a figure there is not overwritten unasked
-        from stages.artifacts import check_destination
-
         check_destination(folder / "fig_4_4.png", force)
     res = run(folder, load_params(params), classes_file=classes, force=force, workers=workers)
     for w in res.warnings:

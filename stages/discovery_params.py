@@ -28,6 +28,13 @@ from .errors import ParameterError
 from .params import field, from_dict, load_toml, validate
 
 
+TRACK_FIELDS = ("delta_T", "delta_R", "missing_frames", "min_points", "permanence", "still_s", "still_min_s",
+                "still_margin")
+"""The fields of :class:`DiscoveryParams` that tracking reads (stages.track); individuation reads the
+others. The tracks record these as given and the others as their snapshots record them, and
+individuation's stage key leaves them out."""
+
+
 @dataclass(frozen=True)
 class DiscoveryParams:
     """Background model, individuation and tracking parameters (SI units, log-odds in nats)."""

@@ -75,6 +75,7 @@ from pathlib import Path
 from typing import Any
 
 from .artifacts import ARTIFACTS as DECLARED_TABLES, OPAL_VERSION, artifact_file, atomic_path, make_folder
+from .discovery_params import TRACK_FIELDS
 from .errors import InputError, OpalError, OutputError, ParameterError
 from .heap import reusable_heap
 from .params import from_dict, load_toml, to_dict
@@ -251,7 +252,7 @@ def _percepts_unused(log: Path) -> tuple[str, ...]:
 
 
 #: tracking reads these fields of [discovery]; individuation reads the others
-TRACK_ONLY = ("delta_T", "delta_R", "missing_frames")
+TRACK_ONLY = TRACK_FIELDS
 
 LOG_STAGES: tuple[Stage, ...] = (
     Stage("ingest", ("log",), ("scans",), "ingest", _run_ingest, doc="the scan table"),

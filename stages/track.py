@@ -115,6 +115,7 @@ import pyarrow.parquet as pq
 
 from .artifacts import (ARTIFACTS, artifact_file, check_destination, check_distinct, made_from, read_metadata,
                         read_table, require_folder, write_table)
+from .discovery_params import TRACK_FIELDS
 from .errors import InputError, ParameterError
 from .params import to_dict
 
@@ -528,12 +529,6 @@ def track_snapshots(snaps: Snapshots, params: Any, *, resets: Any = (), n_scans:
         warnings.append(f"{n} snapshots but none of at least {min_points} readings: no trackers were started")
     return TrackResult(tr[o], snaps.snapshot_id[src], snaps.scan_index[src], snaps.time_ns[src],
                        relations=relations, warnings=warnings, n_trackers=next_id - 1, resets=n_resets)
-
-
-TRACK_FIELDS = ("delta_T", "delta_R", "missing_frames", "min_points", "permanence", "still_s", "still_min_s",
-                "still_margin")
-"""The fields of :class:`~stages.discovery_params.DiscoveryParams` that tracking reads; the tracks
-record these as given and the others as the snapshots record them."""
 
 
 def _permanence_params(params: Any) -> tuple[bool, float, float, float]:

@@ -263,6 +263,27 @@ def _mcap_kind(path: Path) -> str:
     return "sim_mcap"  # its reader names what is missing
 
 
+def _signature(head: bytes) -> str | None:
+    """Which format's signature the first bytes of a file carry: ``mcap``, ``sqlite``, ``ros1``, ``gzip``
+    or ``carmen`` (text with CARMEN lines at its start); None for none, an empty head included."""
+    for sig, magic in (("mcap", MCAP_MAGIC), ("sqlite", db3.SQLITE_MAGIC), ("ros1", ROSBAG_MAGIC),
+                       ("gzip", GZIP_MAGIC)):
+        if head.startswith(magic):
+            return sig
+    return "carmen" if head and b"\0" not in head[:4096] and _carmen_head(head) else None
+
+
+def _unsigned(p: Path, head: bytes) -> str:
+    """The refusal of a file whose ``head`` carries no format's signature (:func:`_signature`)."""
+    if not head:
+        return f"{p}: empty file (0 bytes), not a log"
+    if p.suffix == ".mcap":
+        return f"{p}: not an MCAP file (bad magic bytes)"
+    if p.suffix == ".bag":
+        return f"{p}: not a ROS 1 bag (no #ROSBAG header)"
+    return f"{p}: not a log opal reads (expected MCAP, a ROS 1 bag, a rosbag2 folder or .db3 file, or a CARMEN log)"
+
+
 def detect_format(path: str | Path) -> str:
     """One of :data:`FORMATS` from the content of ``path``; an InputError when it is none of them."""
     p = Path(path)
@@ -276,16 +297,15 @@ def detect_format(path: str | Path) -> str:
             head = fh.read(1 << 16)
     except OSError as err:
         raise InputError(f"{p}: cannot read ({err.strerror})") from err
-    if not head:
-        raise InputError(f"{p}: empty file (0 bytes), not a log")
-    if head.startswith(MCAP_MAGIC):
+    sig = _signature(head)
+    if sig == "mcap":
         return _mcap_kind(p)
-    if head.startswith(db3.SQLITE_MAGIC):
+    if sig == "sqlite":
         db3.db3_topics(p)      # a rosbag2 bag's tables, or an InputError naming the file
         return "ros2"
-    if head.startswith(ROSBAG_MAGIC):
-        return "ros1"
-    if head.startswith(GZIP_MAGIC):
+    if sig in ("ros1", "carmen"):
+        return sig
+    if sig == "gzip":
         try:
             text = zlib.decompressobj(16 + zlib.MAX_WBITS).decompress(head, 1 << 16)
         except zlib.error as err:
@@ -296,14 +316,7 @@ def detect_format(path: str | Path) -> str:
             return "carmen"
         raise InputError(f"{p}: a gzip file, but not a CARMEN log (no PARAM, ODOM, FLASER or ROBOTLASER1 lines "
                          f"at its start)")
-    if b"\0" not in head[:4096] and _carmen_head(head):
-        return "carmen"
-    if p.suffix == ".mcap":
-        raise InputError(f"{p}: not an MCAP file (bad magic bytes)")
-    if p.suffix == ".bag":
-        raise InputError(f"{p}: not a ROS 1 bag (no #ROSBAG header)")
-    raise InputError(f"{p}: not a log opal reads (expected MCAP, a ROS 1 bag, a rosbag2 folder or .db3 file, or a "
-                     f"CARMEN log)")
+    raise InputError(_unsigned(p, head))
 
 
 def not_a_log(path: str | Path) -> str | None:
@@ -316,14 +329,7 @@ def not_a_log(path: str | Path) -> str | None:
             head = fh.read(1 << 16)
     except OSError:
         return None             # said when it is read
-    if not head:
-        return f"{p}: empty file (0 bytes), not a log"
-    if head.startswith((MCAP_MAGIC, db3.SQLITE_MAGIC, ROSBAG_MAGIC, GZIP_MAGIC)):
-        return None
-    if b"\0" not in head[:4096] and _carmen_head(head):
-        return None
-    return (f"{p}: not a log opal reads (expected MCAP, a ROS 1 bag, a rosbag2 folder or .db3 file, or a "
-            f"CARMEN log)")
+    return None if _signature(head) else _unsigned(p, head)
 
 
 def read_log(path: str | Path, params: IngestParams, report: IngestReport) -> Iterator[dict[str, Any]]:

@@ -458,6 +458,33 @@ def test_os_errors_and_interrupts_are_one_line(tmp_path: Path, monkeypatch):
     assert r.exit_code == 130 and r.output == said
 
 
+def test_an_interrupt_before_the_command_starts_is_one_line(monkeypatch):
+    """Ctrl-C while the console script imports opal's libraries (about 0.3 s after it starts), or while
+    Typer parses the command line, is one line and 130 too, not an import's traceback."""
+    import subprocess
+
+    # the interrupt lands while opal_cli.main imports its commands: a finder raises it on one import
+    boom = ("import sys\n"
+            "class Boom:\n"
+            "    def find_spec(self, name, path, target=None):\n"
+            "        if name == 'opal_cli.cmd_evaluate':\n"
+            "            raise KeyboardInterrupt\n"
+            "sys.meta_path.insert(0, Boom())\n"
+            "from opal_cli.main import main\n"
+            "main()\n")
+    r = subprocess.run([sys.executable, "-c", boom, "--version"], capture_output=True, text=True, timeout=60)
+    said = "opal: error: interrupted before the command started; nothing was written\n"
+    assert (r.returncode, r.stderr, r.stdout) == (130, said, ""), r.stderr
+    import opal_cli.main
+
+    def interrupted(*_a, **_k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(opal_cli.main, "run", interrupted)
+    with pytest.raises(SystemExit) as ex:
+        opal_cli.main.main()
+    assert ex.value.code == 130
+
 @pytest.mark.parametrize("args, message", [
     (["track", ".", "--figure", "f.png", "--from", "1"], "--figure needs --from and --to (seconds)"),
     (["track", ".", "--figure", "f.png", "--to", "5"], "--figure needs --from and --to (seconds)"),

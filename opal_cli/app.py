@@ -9,6 +9,7 @@ line too, from :func:`run` (the console script), not Typer's boxed panel.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import sys
@@ -22,7 +23,9 @@ import typer
 import typer.main
 
 from stages.artifacts import forget_made_folders, remove_made_folders
-from stages.errors import InputError, OpalError
+from stages.errors import InputError, OpalError, Terminated
+
+from .interrupts import signals_raised_between_imports
 
 # Markdown, not Typer's default Rich markup: that takes "[ingest]" for a tag and keeps a docstring's line breaks
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
@@ -115,8 +118,9 @@ def handled(fn: F) -> F:
             if bad is not None:
                 raise InputError(f"{bad}: a name that is not valid UTF-8; opal's table library cannot use "
                                  "it: rename it")
-            with warnings.catch_warnings():
-                if _depth == 1:
+            outer = _depth == 1
+            with warnings.catch_warnings(), signals_raised_between_imports() if outer else contextlib.nullcontext():
+                if outer:
                     warnings.showwarning = _show_warning
                 out = fn(*args, **kwargs)
             ok = True
@@ -128,8 +132,9 @@ def handled(fn: F) -> F:
             if os.environ.get("OPAL_DEBUG"):
                 raise
             fail(str(err))
-        except KeyboardInterrupt:
-            fail("interrupted; no file was left half-written (those finished before it are kept)", 130)
+        except KeyboardInterrupt as ex:
+            what, code = ("terminated", 143) if isinstance(ex, Terminated) else ("interrupted", 130)
+            fail(f"{what}; no file was left half-written (those finished before it are kept)", code)
         except BrokenPipeError:
             # the reader of our output went away (``opal inspect DIR | head``): stop quietly, as other
             # tools do, with the shell's code for a pipe closed under a writer (128 + SIGPIPE)

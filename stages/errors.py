@@ -27,3 +27,9 @@ class SectionSkipped(OpalError):
     """A reproduction section cannot run on this machine for a reason that is not an error of the run
     (the real-data folder is not beside the repository and ``$OPAL_REAL_DATA`` is unset): the section
     is reported as skipped, its targets as not measured, and the command still succeeds."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill``, a CI job's time limit, ``timeout``) while a command runs: handled as Ctrl-C
+    is, so that every file being written is removed and every worker process stopped, and said as
+    "terminated" with the shell's code for it, 143."""

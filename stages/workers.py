@@ -39,6 +39,47 @@ def capped(workers: int) -> int:
     return max(1, min(int(workers), cpus))
 
 
+class _JobTerminated(SystemExit):
+    """SIGTERM in a pool's process while it runs a job: unwinds the job (its temporary files are
+    removed, the pools it made are stopped), after which the process exits (:func:`_job`)."""
+
+
+_IN_JOB = False     # in a pool's process: a job is running
+
+
+def _on_terminate(signum: int, frame: Any) -> None:
+    """SIGTERM in a pool's process (:func:`stop_pool` sends it, and so does a ``timeout`` or ``kill``
+    of the process group). Python's default, dying on the spot, left the job's temporary files and
+    the processes of the job's own pool behind, running with no parent."""
+    if _IN_JOB:
+        raise _JobTerminated(128 + signum)
+    os._exit(128 + signum)      # idle: nothing to clean up
+
+
+def _worker_start(initializer: Any, initargs: tuple[Any, ...]) -> None:
+    """The initializer of every pool's process: SIGTERM as :func:`_on_terminate`, then unblocked (it
+    was blocked while the process was started: :meth:`_Pool._spawn_process`), then ``initializer``."""
+    import signal
+
+    signal.signal(signal.SIGTERM, _on_terminate)
+    if hasattr(signal, "pthread_sigmask"):
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
+    if initializer is not None:
+        initializer(*initargs)
+
+
+def _job(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    """``fn(*args, **kwargs)`` in a pool's process, as every job of :func:`pool` runs."""
+    global _IN_JOB
+    _IN_JOB = True
+    try:
+        return fn(*args, **kwargs)
+    except _JobTerminated as ex:
+        os._exit(int(ex.code or 143))   # unwound; the pool that sent SIGTERM waits for no result
+    finally:
+        _IN_JOB = False
+
+
 def _pool_class() -> Any:
     from concurrent.futures import ProcessPoolExecutor
 
@@ -48,7 +89,10 @@ def _pool_class() -> Any:
         importing, printed its own traceback and could leave the pool's shutdown waiting for ever.
         The parent blocks SIGINT only while it starts a process (the child inherits the mask); one
         that comes then waits and is taken as soon as the process has started (ignoring it instead
-        lost it: a start that sends a large initializer's data to the child takes a while)."""
+        lost it: a start that sends a large initializer's data to the child takes a while). SIGTERM
+        is blocked then too: one that cut a start short left the child reading half its data (an
+        ``UnpicklingError`` traceback); the child unblocks it (:func:`_worker_start`). Every job runs
+        through :func:`_job`."""
 
         def _spawn_process(self) -> None:
             import signal
@@ -57,18 +101,21 @@ def _pool_class() -> Any:
             if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
                 super()._spawn_process()
                 return
-            old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+            old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
             try:
                 super()._spawn_process()
             finally:
                 signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
+        def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Any:
+            return super().submit(_job, fn, *args, **kwargs)
+
     return _Pool
 
 
 def stop_pool(ex: Any) -> None:
-    """Stop a process pool at once: cancel what is queued and end its processes (terminate, then kill
-    what is still there after a second)."""
+    """Stop a process pool at once: cancel what is queued and end its processes: SIGTERM (each unwinds
+    the job it runs and exits, :func:`_on_terminate`), then SIGKILL for what is still there 2 s later."""
     procs = list((getattr(ex, "_processes", None) or {}).values())
     ex.shutdown(wait=False, cancel_futures=True)
     for p in procs:
@@ -91,7 +138,7 @@ def pool(workers: int, context: str | None = None, initializer: Any = None, init
     import multiprocessing as mp
 
     ex = _pool_class()(max(1, int(workers)), mp_context=mp.get_context(context) if context else None,
-                       initializer=initializer, initargs=initargs)
+                       initializer=_worker_start, initargs=(initializer, initargs))
     try:
         yield ex
     except BaseException:

@@ -456,6 +456,14 @@ def test_os_errors_and_interrupts_are_one_line(tmp_path: Path, monkeypatch):
     r = runner.invoke(app, ["ingest", str(tmp_path / "a.mcap"), "-o", str(tmp_path / "o.parquet")])
     said = "opal: error: interrupted; no file was left half-written (those finished before it are kept)\n"
     assert r.exit_code == 130 and r.output == said
+    from stages.errors import Terminated
+
+    def terminated(*_a, **_k):
+        raise Terminated
+
+    monkeypatch.setattr(stages.ingest, "ingest", terminated)
+    r = runner.invoke(app, ["ingest", str(tmp_path / "a.mcap"), "-o", str(tmp_path / "o.parquet")])
+    assert r.exit_code == 143 and r.output == said.replace("interrupted", "terminated")
 
 
 def test_an_interrupt_before_the_command_starts_is_one_line(monkeypatch):

@@ -187,6 +187,16 @@ def test_an_interrupted_run_leaves_no_half_artifact_and_resumes(done: Path, logs
     assert pl.folder_digests(out) == pl.folder_digests(done)
 
 
+def _wait_for_the_models_stage(proc: subprocess.Popen, out: Path) -> None:
+    """Until the run in ``proc`` has started a_discovery's models stage (or has ended)."""
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        m = pl.read_manifest(out / "a_discovery", "models")
+        if m is not None and m.get("state") == "running":
+            return
+        time.sleep(0.05)
+
+
 def test_a_run_killed_outright_resumes_and_clears_its_temporary_files(done: Path, logs: Path, tmp_path: Path):
     """SIGKILL in the middle of a stage: no artifact, a stale temporary file; the next run resumes."""
     import os
@@ -197,12 +207,7 @@ def test_a_run_killed_outright_resumes_and_clears_its_temporary_files(done: Path
     proc = subprocess.Popen([sys.executable, "-m", "opal_cli.main", "run", str(logs / "a_discovery.mcap"),
                              "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             cwd=Path(__file__).resolve().parents[2])
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        m = pl.read_manifest(out / "a_discovery", "models")
-        if m is not None and m.get("state") == "running":
-            break
-        time.sleep(0.05)
+    _wait_for_the_models_stage(proc, out)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not (out / "a_discovery" / "models.parquet").exists()
@@ -213,6 +218,45 @@ def test_a_run_killed_outright_resumes_and_clears_its_temporary_files(done: Path
     assert not list((out / "a_discovery").glob(".*.tmp"))
     assert pl.artifact_digest(out / "a_discovery" / "models.parquet") == \
         pl.artifact_digest(done / "a_discovery" / "models.parquet")
+
+
+@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="finds the run's processes in /proc")
+def test_a_run_sent_sigterm_stops_every_process_and_leaves_no_temporary_file(done: Path, logs: Path,
+                                                                              tmp_path: Path):
+    """``kill PID`` (or a CI job's time limit) in the middle of a stage with worker processes: Python's
+    default died on the spot, leaving a temporary file and the workers running with no parent. Now it
+    is one line, exit 143, and nothing of the run is left running or half-written."""
+    import os
+    import signal
+    out = _copy(done, tmp_path)
+    (out / "a_discovery" / "models.parquet").unlink()
+    marker = f"OPAL_TEST_RUN_{os.getpid()}"
+    proc = subprocess.Popen([sys.executable, "-m", "opal_cli.main", "run", str(logs / "a_discovery.mcap"),
+                             "--out", str(out), "--workers", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True, cwd=Path(__file__).resolve().parents[2], env={**os.environ, marker: "1"})
+    _wait_for_the_models_stage(proc, out)
+    time.sleep(0.3)                             # into the stage's work
+    os.kill(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+
+    def ours() -> list[int]:
+        found = []
+        for env in Path("/proc").glob("[0-9]*/environ"):
+            try:
+                if f"{marker}=1".encode() in env.read_bytes().split(b"\0"):
+                    found.append(int(env.parent.name))
+            except OSError:
+                pass
+        return found
+
+    deadline = time.monotonic() + 30
+    while ours() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert (proc.returncode, err) == (143, "opal: error: terminated; no file was left half-written "
+                                           "(those finished before it are kept)\n"), err
+    assert not ours()
+    assert not (out / "a_discovery" / "models.parquet").exists()
+    assert not list(out.rglob("*.tmp"))
 
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import signal
 import time
+from pathlib import Path
 
 import pytest
 
@@ -109,3 +110,62 @@ def test_an_interrupt_stops_the_pool_at_once_and_its_processes_never_see_sigint(
     assert all(f.cancelled() or f.done() for f in futures)
     # the parent's own mask is as it was
     assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, set())
+
+
+# --- SIGTERM: a job unwinds, the processes it started stop with it ------------------------------------
+
+
+def _sigterm_blocked(_: int) -> bool:
+    return signal.SIGTERM in signal.pthread_sigmask(signal.SIG_BLOCK, set())
+
+
+def _grandchild(pid_file: str) -> None:
+    import os
+
+    Path(pid_file).write_text(str(os.getpid()))
+    time.sleep(120.0)
+
+
+def _writes_and_waits(folder: str) -> None:
+    """A job that is writing an artifact (a temporary file beside it) and waits on a pool of its own."""
+    from stages.artifacts import atomic_path
+
+    with atomic_path(Path(folder) / "out.bin") as tmp:
+        tmp.write_bytes(b"half")
+        with w.spawn_pool(1) as inner:
+            inner.submit(_grandchild, str(Path(folder) / "grandchild.pid")).result()
+
+
+def _gone(pid: int) -> bool:
+    stat = Path(f"/proc/{pid}/stat")
+    try:
+        return stat.read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X")    # a zombie has stopped
+    except (FileNotFoundError, ProcessLookupError):
+        return True
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+def test_a_stopped_pool_unwinds_its_jobs_removing_their_files_and_their_own_pools(tmp_path: Path):
+    """SIGTERM (from stop_pool, or ``timeout`` and ``kill``) killed a pool's processes on the spot: a job's
+    temporary file stayed, and the processes of the job's own pool ran on with no parent. Now the job
+    unwinds and the process exits with 143 (not -15, killed by the signal)."""
+    with w.spawn_pool(1) as ex:
+        assert not any(ex.map(_sigterm_blocked, range(2)))     # blocked while started, then not
+    assert not _sigterm_blocked(0)
+    pid_file = tmp_path / "grandchild.pid"
+    with pytest.raises(KeyboardInterrupt):
+        with w.spawn_pool(1) as ex:
+            fut = ex.submit(_writes_and_waits, str(tmp_path))
+            deadline = time.monotonic() + 120
+            while not (pid_file.exists() and pid_file.read_text()) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            procs = list(ex._processes.values())
+            raise KeyboardInterrupt
+    assert pid_file.exists(), fut
+    grandchild = int(pid_file.read_text())
+    assert [p.exitcode for p in procs] == [143]
+    deadline = time.monotonic() + 30
+    while not _gone(grandchild) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _gone(grandchild)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["grandchild.pid"]    # no out.bin, no .out.bin.*.tmp

@@ -1,0 +1,96 @@
+"""SIGINT and SIGTERM in opal's main process (:mod:`opal_cli.interrupts`): raised as exceptions that
+unwind the command, never in the middle of an import, and a repeat of the same request ignored."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from opal_cli.interrupts import REPEAT_S, signals_raised_between_imports
+from stages.errors import Terminated
+
+pytestmark = pytest.mark.skipif(signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL
+                                or signal.getsignal(signal.SIGINT) is not signal.default_int_handler,
+                                reason="the test runner handles SIGINT or SIGTERM itself")
+
+
+def _wait_for_signal(seconds: float) -> None:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
+def test_sigterm_unwinds_as_terminated_and_the_defaults_come_back():
+    with pytest.raises(Terminated):
+        with signals_raised_between_imports():
+            os.kill(os.getpid(), signal.SIGTERM)
+            _wait_for_signal(5.0)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert issubclass(Terminated, KeyboardInterrupt)     # every clean-up for Ctrl-C runs for it too
+
+
+def test_a_signal_during_an_import_is_raised_once_the_import_is_done(tmp_path: Path, monkeypatch):
+    """A module that is sent Ctrl-C half-way through its import still finishes it; the interrupt comes
+    right after. (Python's own handler raised it inside the import: the module was never made.)"""
+    (tmp_path / "opal_test_slow_import.py").write_text(
+        "import os, signal, time\n"
+        "os.kill(os.getpid(), signal.SIGINT)\n"
+        "for _ in range(30):\n"
+        "    time.sleep(0.01)\n"
+        "done = True\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "opal_test_slow_import", raising=False)
+    reached = []
+    with pytest.raises(KeyboardInterrupt):
+        with signals_raised_between_imports():
+            import opal_test_slow_import  # noqa: F401
+            reached.append("after the import")
+            _wait_for_signal(10.0)
+            reached.append("never")
+    assert reached == ["after the import"]
+    assert sys.modules["opal_test_slow_import"].done
+
+
+def test_a_signal_deferred_when_the_command_ends_is_raised_at_its_end(tmp_path: Path, monkeypatch):
+    (tmp_path / "opal_test_slow_import2.py").write_text(
+        "import os, signal, time\nos.kill(os.getpid(), signal.SIGTERM)\ntime.sleep(0.2)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "opal_test_slow_import2", raising=False)
+    with pytest.raises(Terminated):
+        with signals_raised_between_imports():
+            import opal_test_slow_import2  # noqa: F401
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+def test_the_same_request_twice_is_raised_once_and_a_later_one_again():
+    """``timeout`` signals the command and its process group: two SIGINTs at once; the second must not
+    cut the first one's clean-up short. One sent after REPEAT_S is a new request."""
+    cleaned = []
+    with pytest.raises(KeyboardInterrupt):
+        with signals_raised_between_imports():
+            try:
+                os.kill(os.getpid(), signal.SIGINT)
+                _wait_for_signal(5.0)
+            except KeyboardInterrupt:
+                os.kill(os.getpid(), signal.SIGINT)      # the copy for the process group
+                _wait_for_signal(0.2)
+                cleaned.append(True)
+                raise
+    assert cleaned == [True]
+    with pytest.raises(KeyboardInterrupt):
+        with signals_raised_between_imports():
+            try:
+                os.kill(os.getpid(), signal.SIGINT)
+                _wait_for_signal(5.0)
+            except KeyboardInterrupt:
+                _wait_for_signal(REPEAT_S + 0.1)
+                os.kill(os.getpid(), signal.SIGINT)      # the user presses Ctrl-C again: clean-up is cut
+                _wait_for_signal(5.0)
+                cleaned.append("never")
+    assert cleaned == [True]

@@ -15,7 +15,7 @@ def run(
     logs: list[Path] = typer.Argument(..., help="logs (any format `opal ingest` reads), or folders of logs"),
     out: Path = typer.Option(..., "--out", "-o", help="output folder: `DIR/<log name>/` per log, fleet results in DIR"),
     params: Path = typer.Option(None, "--params", help="TOML file: tables [ingest] [discovery] [shapes] "
-                                                       "[structural] [filters] [actions]"),
+                                                       "[structural] [filters] [actions] [recognize]"),
     workers: int = typer.Option(1, "--workers", "-j", help="logs processed in parallel (local process pool)"),
     scheduler: str = typer.Option(None, "--scheduler", help="a Dask distributed scheduler address "
                                                             "(tcp://HOST:PORT) to run the graph on instead"),

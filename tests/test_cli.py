@@ -282,7 +282,10 @@ def test_help_shows_every_word_of_each_help_text():
         for p in cmd.params:
             for token in re.findall(r"\[[a-z_]+\]|<[^>]+>", getattr(p, "help", None) or ""):
                 assert token in shown, (name, p.name, token)
-    assert "TOML file: tables [ingest] [discovery] [shapes] [structural] [filters] [actions]" in _help_words(["run"])
+    from stages.pipeline import _param_classes
+
+    tables = " ".join(f"[{t}]" for t in _param_classes())    # every table opal run reads, and no other
+    assert f"TOML file: tables {tables}" in _help_words(["run"])
     assert "DIR/<log name>/ per log" in _help_words(["run"])
     # the command list: in panels, in the order of the work, each command's first paragraph as one flowing sentence
     listing = _help_words([])

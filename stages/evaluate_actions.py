@@ -68,7 +68,6 @@ def push_probe(obj: str = "recycle-bin", v: float = 0.2, step_s: float = 1.0
     """
     from simulator.catalogue import load_catalogue
     from simulator.laser import LaserParams
-    from simulator.physics import PhysicsWorld
     from simulator.robot import RobotParams
 
     model = load_catalogue()[obj]
@@ -79,13 +78,8 @@ def push_probe(obj: str = "recycle-bin", v: float = 0.2, step_s: float = 1.0
         ns, cs = [], []
         for th in np.linspace(0.0, math.pi, PROBE_HEADINGS, endpoint=False):
             for r in np.arange(0.05, 1.0, 0.005):
-                w = PhysicsWorld(dt=1 / 120)
-                w.add_robot(rp, (0.0, 0.0, 0.0))
-                before = set(w.space.shapes)
-                w.add_object(1, list(model.parts), model.mass, model.friction,
-                             (lx + r * math.cos(b), r * math.sin(b), float(th)))
-                mine = [sh for sh in w.space.shapes if sh not in before]
-                if not any(w.space.shape_query(sh) for sh in mine):
+                w, overlaps = _placed((rp, lx, model), float(r), b, float(th))
+                if not overlaps:
                     break
             p0 = np.array(w.pose(1)[:2])
             w.set_robot_velocity(v, 0.0)
@@ -104,25 +98,28 @@ TRIAL_GAPS = (0.005, 0.05, 0.10, 0.15)
 space between it and the robot's disc and bumper (m), at :data:`PROBE_HEADINGS` headings each."""
 
 
-def _contact_range(w_args: tuple[Any, ...], bearing: float, heading: float) -> float:
-    """The least range (m, from the laser, along ``bearing`` rad) at which ``obj`` at ``heading`` clears
-    the robot (disc and bumper), to 1 mm, by bisection over fresh pymunk worlds."""
+def _placed(w_args: tuple[Any, ...], r: float, bearing: float, heading: float) -> tuple[Any, bool]:
+    """A fresh pymunk world of the simulator with the robot at the origin and ``obj`` at ``heading``,
+    its centre ``r`` m from the laser along ``bearing`` rad; and whether the object overlaps the robot
+    (disc and bumper). ``w_args``: (RobotParams, the laser's mount x, the catalogue model)."""
     from simulator.physics import PhysicsWorld
 
     rp, lx, model = w_args
+    w = PhysicsWorld(dt=1 / 120)
+    w.add_robot(rp, (0.0, 0.0, 0.0))
+    before = set(w.space.shapes)
+    w.add_object(1, list(model.parts), model.mass, model.friction,
+                 (lx + r * math.cos(bearing), r * math.sin(bearing), heading))
+    return w, any(w.space.shape_query(sh) for sh in w.space.shapes if sh not in before)
 
-    def overlaps(r: float) -> bool:
-        w = PhysicsWorld(dt=1 / 120)
-        w.add_robot(rp, (0.0, 0.0, 0.0))
-        before = set(w.space.shapes)
-        w.add_object(1, list(model.parts), model.mass, model.friction,
-                     (lx + r * math.cos(bearing), r * math.sin(bearing), heading))
-        return any(w.space.shape_query(sh) for sh in w.space.shapes if sh not in before)
 
+def _contact_range(w_args: tuple[Any, ...], bearing: float, heading: float) -> float:
+    """The least range (m, from the laser, along ``bearing`` rad) at which ``obj`` at ``heading`` clears
+    the robot (disc and bumper), to 1 mm, by bisection over fresh worlds (:func:`_placed`)."""
     lo, hi = 0.0, 1.5
     while hi - lo > 1e-3:
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if overlaps(mid) else (lo, mid)
+        lo, hi = (mid, hi) if _placed(w_args, mid, bearing, heading)[1] else (lo, mid)
     return hi
 
 

@@ -108,15 +108,16 @@ def remove_made_folders() -> None:
     _MADE.clear()
 
 
-def check_destination(path: str | Path, force: bool) -> Path:
+def check_destination(path: str | Path, force: bool, make_parent: bool = True) -> Path:
     """Refuse to overwrite an existing result unless ``force``, and a folder always (a file is
-    written there); make the parent folder."""
+    written there); make the parent folder (unless not ``make_parent``)."""
     p = Path(path)
     if p.is_dir():
         raise OutputError(f"{p}: is a folder; give a file name for this output")
     if p.exists() and not force:
         raise OutputError(f"{p}: already exists (use --force to overwrite)")
-    make_folder(p.parent)
+    if make_parent:
+        make_folder(p.parent)
     return p
 
 

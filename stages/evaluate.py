@@ -96,9 +96,7 @@ def _transaction(sec_dir: Path, force: bool) -> Iterator[None]:
     work folder, the stage cache) all or none: a run that fails or is interrupted removes the files it
     wrote there and, with ``force``, puts back the ones it replaced, so the folder is never half old,
     half new. Without ``force`` an earlier report is refused first, as the section would."""
-    for f in ("results.json", "report.md"):     # the section's own refusal, before this makes anything
-        if (sec_dir / f).is_dir() or ((sec_dir / f).exists() and not force):
-            check_destination(sec_dir / f, force)
+    refuse_earlier_report(sec_dir, force, make=False)   # the section's own refusal, before anything is made
 
     def state() -> dict[str, tuple[int, int, int]]:
         if not sec_dir.is_dir():
@@ -129,6 +127,13 @@ def _transaction(sec_dir: Path, force: bool) -> Iterator[None]:
         shutil.rmtree(keep, ignore_errors=True)
 
 
+def refuse_earlier_report(sec_dir: Path, force: bool, make: bool = True) -> None:
+    """Refuse a section's report.md and results.json in ``sec_dir`` unless ``force`` (and a folder by
+    either name always); ``make``: make ``sec_dir``."""
+    for f in ("results.json", "report.md"):
+        check_destination(sec_dir / f, force, make_parent=make)
+
+
 def section_folders(name: str, out: str | Path | None, work: str | Path | None, force: bool,
                     needs_work: bool = True, what: str | None = None) -> tuple[Path | None, Path | None]:
     """``REPORT/NAME`` (``None`` without ``out``), refusing to overwrite its report.md and
@@ -136,8 +141,7 @@ def section_folders(name: str, out: str | Path | None, work: str | Path | None, 
     ``needs_work`` (an error naming ``what`` needs it when there is no report folder either)."""
     sec_dir = Path(out) / name if out is not None else None
     if sec_dir is not None:
-        check_destination(sec_dir / "results.json", force)
-        check_destination(sec_dir / "report.md", force)
+        refuse_earlier_report(sec_dir, force)
     if work is None and needs_work:
         if sec_dir is None:
             raise ParameterError(f"{what or 'the ' + name + ' section'} needs an output folder (or a work folder)")

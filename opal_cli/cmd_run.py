@@ -42,12 +42,13 @@ def run(
         steps = plan(found, out, p, force, distances)
         n_run = sum(1 for s in steps if s.state != "cached")
         names = [Path(lg).name for lg in found]
-        # a name that two logs share (from two folders) is told apart by the folder each goes to
+        # a name that two logs share (from two folders) is told apart by its path, as given, and the
+        # folder each goes to
         folder = {str(lg): f.name for lg, f in zip(found, log_folders(found, out))}
         for s in steps:
             where = Path(s.log).name if s.log else str(out)
             if s.log and names.count(where) > 1:
-                where = f"{where} -> {folder.get(str(s.log), where)}/"
+                where = f"{s.log} -> {folder.get(str(s.log), where)}/"
             typer.echo(f"{'run ' if s.state != 'cached' else 'skip'}  {where:<28} {s.stage:<14} {s.state}"
                        f"{'' if not s.key else '  ' + s.key[:12]}")
         typer.echo(f"plan: {len(found)} logs, {len(steps)} steps, {n_run} to run, {len(steps) - n_run} cached")

@@ -929,7 +929,8 @@ def test_a_fleet_output_not_made_by_opal_is_refused_by_the_plan(logs: Path, tmp_
 
 
 def test_the_dry_run_tells_apart_two_logs_of_one_name(discovery_log: Path, tmp_path: Path):
-    """Two logs named x.mcap in two folders go to DIR/x and DIR/x-2; the plan's lines say which."""
+    """Two logs named x.mcap in two folders go to DIR/x and DIR/x-2; the plan's lines say which, with
+    each log's path as given (the name alone was the same on both)."""
     from simulator.scenario import simulate
 
     for d in ("a", "b"):
@@ -940,7 +941,8 @@ def test_the_dry_run_tells_apart_two_logs_of_one_name(discovery_log: Path, tmp_p
                             "--out", str(tmp_path / "out"), "--dry-run"])
     assert r.exit_code == 0, r.output
     ingest = [ln.split()[1:4] for ln in r.output.splitlines() if " ingest " in ln]
-    assert ingest == [["x.mcap", "->", "x/"], ["x.mcap", "->", "x-2/"]], r.output
+    assert ingest == [[str(tmp_path / "a" / "x.mcap"), "->", "x/"], [str(tmp_path / "b" / "x.mcap"), "->", "x-2/"]], \
+        r.output
 
 
 def test_a_moved_run_folder_rebuilds_its_models_from_its_own_scan_table(discovery_log: Path, tmp_path: Path):

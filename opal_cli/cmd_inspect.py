@@ -20,16 +20,21 @@ def inspect(
                                                "topics, for what is found in folders too (always shown for a path "
                                                "named directly)")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print a JSON list of the records instead")] = False,
+    verify: Annotated[bool, typer.Option("--verify", help="also read every byte and check it: each Parquet page "
+                                                          "with its CRC, each MCAP chunk with its CRC, gzip and "
+                                                          "zstd to the end, SQLite's integrity check, every "
+                                                          "message of a ROS 1 bag")] = False,
 ) -> None:
     """What each artifact or log is, from its footer, header or index: an artifact's name and the opal
     version that wrote it, rows, columns checked against its declared schema, the parameters and source
     that made it; a log's format, topics with their types and message counts, and time span. Exits 2
     when an artifact's columns differ from its declared schema, or when a file cannot be read (each
-    other file is still described, the damaged one by its error in its place)."""
+    other file is still described, the damaged one by its error in its place). With `--verify` a file
+    whose content fails its check (a damaged page, a chunk's CRC) counts as unreadable."""
     from stages.artifacts import count_text
     from stages.inspect import inspect_all, render
 
-    records = inspect_all(paths)
+    records = inspect_all(paths, verify=verify)
     errors = [d for d in records if d.get("kind") == "error"]
     if len(records) == 1 and errors:
         fail(errors[0]["error"])

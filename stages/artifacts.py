@@ -247,13 +247,15 @@ def parquet_options(schema: pa.Schema) -> dict[str, Any]:
 
     Float lists (ranges, endpoints) are noise to a dictionary and their min/max statistics are
     never used; skipping both makes a scan table write about 30 % faster. Integer and string
-    columns (labels, ids, kinds) keep dictionaries.
+    columns (labels, ids, kinds) keep dictionaries. Every page carries its CRC-32, which
+    ``opal inspect --verify`` checks (:func:`stages.inspect.check_content`).
     """
     floats = (pa.float32(), pa.float64())
     dict_cols = [f.name for f in schema if not (f.type in floats or (pa.types.is_list(f.type)
                                                                       and f.type.value_type in floats))]
     stat_cols = [f.name for f in schema if not pa.types.is_list(f.type)]
-    return {"compression": "zstd", "use_dictionary": dict_cols, "write_statistics": stat_cols}
+    return {"compression": "zstd", "use_dictionary": dict_cols, "write_statistics": stat_cols,
+            "write_page_checksum": True}
 
 
 def write_table(table: pa.Table, path: str | Path, schema: pa.Schema, name: str, *, params: Any = None,
@@ -311,6 +313,22 @@ def parquet_file(path: str | Path) -> pq.ParquetFile:
         return pq.ParquetFile(path)
     except (pa.ArrowInvalid, OSError) as err:
         raise InputError(f"{path}: not a Parquet file ({err})") from err
+
+
+def table_batches(pf: pq.ParquetFile, path: str | Path, **kwargs: Any) -> Iterator[pa.RecordBatch]:
+    """``pf.iter_batches(**kwargs)``, a table damaged inside (a page that does not decompress, or whose
+    checksum fails) said as an :class:`InputError` naming ``path`` and the rows read before it."""
+    rows = 0
+    batches = pf.iter_batches(**kwargs)
+    while True:
+        try:
+            rb = next(batches)
+        except StopIteration:
+            return
+        except (OSError, pa.ArrowException) as err:
+            raise InputError(f"{path}: cannot read it after row {rows} ({err})") from err
+        rows += rb.num_rows
+        yield rb
 
 
 def _schema_problems(found: pa.Schema, schema: pa.Schema) -> tuple[list[str], list[str]]:

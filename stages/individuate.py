@@ -66,7 +66,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .artifacts import (TableWriter, artifact_file, atomic_path, check_destination, check_distinct, made_from,
-                        read_metadata, read_table, write_table)
+                        read_metadata, read_table, table_batches, write_table)
 from .background import (DYNAMIC, NEITHER, NEVER, NO_RETURN, STATIC, BackgroundModel, GridSpec,
                          ScanBatch, scan_batch)
 from .discovery_params import DiscoveryParams
@@ -471,22 +471,6 @@ class IndividuationReport:
 def chunk_scans(n_beams: int) -> int:
     """Scans read at once: about 130,000 beams (a few MB of working arrays, kept in cache)."""
     return int(max(16, min(4096, (1 << 17) // max(n_beams, 1))))
-
-
-def table_batches(pf: pq.ParquetFile, path: Path, **kwargs: Any) -> Iterator[pa.RecordBatch]:
-    """``pf.iter_batches(**kwargs)``, a table damaged inside (a page that does not decompress) said as
-    an :class:`InputError` naming ``path`` and the rows read before it."""
-    rows = 0
-    batches = pf.iter_batches(**kwargs)
-    while True:
-        try:
-            rb = next(batches)
-        except StopIteration:
-            return
-        except (OSError, pa.ArrowException) as err:
-            raise InputError(f"{path}: cannot read it after row {rows} ({err})") from err
-        rows += rb.num_rows
-        yield rb
 
 
 def read_batches(path: Path, batch_scans: int, reach: float = math.inf

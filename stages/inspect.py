@@ -2,7 +2,8 @@
 
 Artifacts (Parquet tables, ``actions.json``) are described by :func:`stages.artifacts.describe`, logs
 (every format ingest reads) by :func:`stages.readers.info.log_info`. A folder stands for what it holds:
-its artifacts, opal JSON documents and logs, by name; a rosbag2 folder is one log.
+its artifacts, opal JSON documents and logs, by name; a rosbag2 folder is one log. With ``verify``
+every byte of each file is read and checked as far as its format can be (:func:`check_content`).
 """
 
 from __future__ import annotations
@@ -19,39 +20,123 @@ from .readers import is_rosbag2_folder
 from .readers.info import log_info
 
 
-def inspect_path(path: str | Path) -> dict[str, Any]:
+def inspect_path(path: str | Path, verify: bool = False) -> dict[str, Any]:
     """The record of one file or rosbag2 folder: an artifact (``.parquet``), an opal JSON document or
-    an evaluation's ``results.json`` (``.json``), or a log (anything else ingest reads)."""
+    an evaluation's ``results.json`` (``.json``), or a log (anything else ingest reads); with
+    ``verify``, also ``verified`` (:func:`check_content`)."""
     p = Path(path)
     if p.suffix in (".parquet", ".json") and p.is_file():
-        return describe(p)
-    if p.is_file() or is_rosbag2_folder(p):
-        return log_info(p)
-    raise InputError(f"{p}: no such file")
+        rec = describe(p)
+    elif p.is_file() or is_rosbag2_folder(p):
+        rec = log_info(p)
+    else:
+        raise InputError(f"{p}: no such file")
+    if verify:
+        rec["verified"] = check_content(p)
+    return rec
 
 
-def inspect_all(paths: Iterable[str | Path]) -> list[dict[str, Any]]:
+def check_content(path: str | Path) -> str:
+    """Read all of a file (every file of a rosbag2 folder) and check it as far as its format can be
+    checked; what was checked, or an :class:`InputError` naming the file and the first fault.
+
+    Parquet: every page decompressed and decoded, and its CRC-32 compared where the writer stored one
+    (opal's do: :func:`stages.artifacts.parquet_options`). MCAP: every record read and every chunk's
+    CRC compared (the ``mcap`` library's reader). gzip (CARMEN ``.gz``): decompressed to the end, which
+    checks its CRC-32. zstd (a rosbag2 file compressed whole): decompressed to the end (frame checksums
+    where written). SQLite (``.db3``): ``PRAGMA integrity_check``. ROS 1 bag: every message read (its
+    chunks decompressed; the format has no checksums). JSON was read whole already. Plain CARMEN text
+    and ``metadata.yaml`` have nothing to check."""
+    p = Path(path)
+    files = sorted(f for f in p.iterdir() if f.is_file()) if p.is_dir() else [p]
+    return "; ".join(f"{f.name}: {_verify_file(f)}" if p.is_dir() else _verify_file(f) for f in files)
+
+
+def _verify_file(p: Path) -> str:
+    import contextlib
+
+    if p.suffix == ".json":
+        return "read whole"
+    if p.suffix == ".parquet":
+        import pyarrow.parquet as pq
+
+        from .artifacts import table_batches
+
+        try:
+            pf = pq.ParquetFile(p, page_checksum_verification=True)
+        except (OSError, ValueError) as err:
+            raise InputError(f"{p}: not a Parquet file ({err})") from err
+        rows = sum(rb.num_rows for rb in table_batches(pf, p, batch_size=65_536))
+        if rows != pf.metadata.num_rows:
+            raise InputError(f"{p}: {rows} rows read where its footer counts {pf.metadata.num_rows}")
+        return f"every page read, CRCs checked where written ({count_text(rows, 'row')})"
+    with open(p, "rb") as fh:
+        head = fh.read(16)
+    from .readers import GZIP_MAGIC, MCAP_MAGIC, ROSBAG_MAGIC, ZSTD_MAGIC
+    from .readers.db3 import SQLITE_MAGIC
+
+    try:
+        if head.startswith(MCAP_MAGIC):
+            from mcap.reader import make_reader
+
+            with open(p, "rb") as fh:
+                n = sum(1 for _ in make_reader(fh, validate_crcs=True).iter_messages(log_time_order=False))
+            return f"every chunk's CRC checked ({count_text(n, 'message')})"
+        if head.startswith((GZIP_MAGIC, ZSTD_MAGIC)):
+            import gzip
+
+            import zstandard
+
+            opener = gzip.open if head.startswith(GZIP_MAGIC) else zstandard.open
+            n = 0
+            with opener(p, "rb") as z:
+                while chunk := z.read(1 << 20):
+                    n += len(chunk)
+            return f"decompressed to the end ({size_text(n)}{', CRC-32 checked' if opener is gzip.open else ''})"
+        if head.startswith(SQLITE_MAGIC):
+            import sqlite3
+
+            with contextlib.closing(sqlite3.connect(f"file:{p}?mode=ro", uri=True)) as db:
+                found = [r[0] for r in db.execute("PRAGMA integrity_check")]
+            if found != ["ok"]:
+                raise InputError(f"{p}: SQLite integrity check failed ({'; '.join(found[:3])})")
+            return "SQLite integrity check ok"
+        if head.startswith(ROSBAG_MAGIC):
+            from rosbags.rosbag1 import Reader
+
+            with Reader(p) as bag:
+                n = sum(1 for _ in bag.messages())
+            return f"every message read ({count_text(n, 'message')}; the format has no checksums)"
+    except InputError:
+        raise
+    except Exception as err:    # each library's own error for a damaged file: said as the file's fault
+        raise InputError(f"{p}: damaged ({type(err).__name__}: {err})") from err
+    return "nothing to check (no checksums in this format)"
+
+
+def inspect_all(paths: Iterable[str | Path], verify: bool = False) -> list[dict[str, Any]]:
     """:func:`inspect_path` of each path. A folder that is not a rosbag2 bag stands for what it holds,
     sub-folders too (an ``opal run`` output: the fleet's tables, then each log's folder): its Parquet
     files, opal JSON documents and evaluations' ``results.json`` (other JSON is passed over), logs (the files
     ``opal run`` takes for logs in a folder) and rosbag2 bags, files before sub-folders, each sorted by
     name; hidden folders (``.opal``, the stage manifests) are passed over. A folder holding none of them
-    is an :class:`InputError`. A file that cannot be read is a record of kind ``error`` (``path``,
-    ``error``: the one-line message), so one damaged file does not hide the others."""
+    is an :class:`InputError`. A file that cannot be read (or, with ``verify``, fails its check) is a
+    record of kind ``error`` (``path``, ``error``: the one-line message), so one damaged file does not
+    hide the others."""
     out: list[dict[str, Any]] = []
     for path in paths:
         p = Path(path)
         if not p.is_dir() or is_rosbag2_folder(p):
-            out.append(_record(p))
+            out.append(_record(p, verify))
             continue
-        found = _folder(p)
+        found = _folder(p, verify)
         if not found:
             raise InputError(f"{p}: no artifacts, opal JSON documents or logs in this folder")
         out.extend(found)
     return out
 
 
-def _folder(p: Path) -> list[dict[str, Any]]:
+def _folder(p: Path, verify: bool = False) -> list[dict[str, Any]]:
     """The records of what folder ``p`` holds (see :func:`inspect_all`)."""
     entries = sorted(p.iterdir())
     found = []
@@ -60,21 +145,22 @@ def _folder(p: Path) -> list[dict[str, Any]]:
             continue
         if f.suffix == ".json":
             try:
-                found.append(describe_json(f))
+                rec = describe_json(f)
             except InputError:
                 continue
+            found.append({**rec, "verified": "read whole"} if verify else rec)
         elif f.name.endswith((".parquet", *LOG_SUFFIXES)):
-            found.append(_record(f))
+            found.append(_record(f, verify))
     for d in entries:
         if d.is_dir() and not d.name.startswith("."):
-            found.extend([_record(d)] if is_rosbag2_folder(d) else _folder(d))
+            found.extend([_record(d, verify)] if is_rosbag2_folder(d) else _folder(d, verify))
     return found
 
 
-def _record(p: Path) -> dict[str, Any]:
+def _record(p: Path, verify: bool = False) -> dict[str, Any]:
     """:func:`inspect_path`, or the error record of a file it cannot read."""
     try:
-        return inspect_path(p)
+        return inspect_path(p, verify)
     except InputError as err:
         return {"path": str(p), "kind": "error", "error": str(err)}
 
@@ -114,4 +200,8 @@ def render(d: dict[str, Any], details: bool = True) -> str:
     """Any record of :func:`inspect_all` as text (an error record: its message, which names the file)."""
     if d.get("kind") == "error":
         return str(d["error"])
-    return render_log(d, details) if d.get("kind") == "log" else render_description(d, details)
+    text = render_log(d, details) if d.get("kind") == "log" else render_description(d, details)
+    if "verified" not in d:
+        return text
+    head, _, rest = text.partition("\n")
+    return f"{head}\n  verified  {d['verified']}" + (f"\n{rest}" if rest else "")

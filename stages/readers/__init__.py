@@ -58,6 +58,7 @@ FORMAT_NAMES = {"sim_mcap": "simulated MCAP log", "ros2": "ROS 2 log", "ros1": "
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 ROSBAG_MAGIC = b"#ROSBAG V"
 GZIP_MAGIC = b"\x1f\x8b"
+ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"     # a zstd frame (a rosbag2 file compressed whole)
 
 LASERSCAN = "sensor_msgs/msg/LaserScan"
 TF_TYPES = ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage")

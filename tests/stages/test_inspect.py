@@ -289,3 +289,67 @@ def test_the_stages_overlays_are_named_as_overlays(discovery_scans: Path, tmp_pa
     names = {Path(d["path"]).name: d["format_name"] for d in got}
     assert names == {"ind.mcap": "opal individuate overlay (MCAP for Foxglove)",
                      "trk.mcap": "opal track overlay (MCAP for Foxglove)"}
+
+
+# --- --verify: every byte read and checked ---------------------------------------------------------
+
+
+def _flip(path: Path, offset: int) -> None:
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0x40
+    path.write_bytes(bytes(data))
+
+
+def test_verify_finds_a_damaged_page_that_the_footer_does_not_show(tmp_path: Path):
+    """A flipped bit in a float column of an uncompressed table decodes to another number with no
+    error at all; opal's tables carry each page's CRC-32, which --verify checks."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from stages.artifacts import parquet_options
+
+    t = pa.table({"x": np.arange(1000, dtype=np.float64)})
+    p = tmp_path / "t.parquet"
+    pq.write_table(t, p, **{**parquet_options(t.schema), "compression": "none"})
+    col = pq.ParquetFile(p).metadata.row_group(0).column(0)
+    _flip(p, col.data_page_offset + col.total_compressed_size // 2)
+    assert pq.read_table(p)["x"].to_pylist() != t["x"].to_pylist()      # silently other numbers
+    r = runner.invoke(app, ["inspect", str(p)])
+    assert r.exit_code == 0, r.output                                   # the footer is intact
+    r = runner.invoke(app, ["inspect", str(p), "--verify"])
+    assert r.exit_code == 2 and r.output.startswith(f"opal: error: {p}: cannot read it after row 0 ("), r.output
+    assert r.output.count("\n") == 1
+
+
+def test_verify_reads_every_format_and_says_what_it_checked(discovery_log: Path, discovery_scans: Path,
+                                                            tmp_path: Path):
+    shutil.copy(discovery_scans, tmp_path / "scans.parquet")
+    gz = tmp_path / "c.log.gz"
+    gz.write_bytes(gzip.compress(b"ODOM 0 0 0 0 0 0 1.0 host 1.0\n"))
+    recs = inspect_all([discovery_log, tmp_path / "scans.parquet", gz], verify=True)
+    n = log_info(discovery_log)["messages"]
+    assert [r["verified"] for r in recs] == [
+        f"every chunk's CRC checked ({n:,} messages)",
+        f"every page read, CRCs checked where written ({recs[1]['rows']:,} rows)",
+        "decompressed to the end (30 B, CRC-32 checked)"]
+    assert "\n  verified  every chunk's CRC checked" in render(recs[0], details=False)
+    # a chunk of the log damaged: its CRC (or its zstd frame) says so, the summary does not
+    bad = tmp_path / "bad.mcap"
+    shutil.copy(discovery_log, bad)
+    _flip(bad, bad.stat().st_size // 3)
+    assert inspect_all([bad])[0]["kind"] == "log"
+    rec = inspect_all([bad], verify=True)[0]
+    assert rec["kind"] == "error" and rec["error"].startswith(f"{bad}: damaged ("), rec
+    # a gzip CARMEN log cut short of its end: its CRC and length are gone
+    cut = tmp_path / "cut.log.gz"
+    cut.write_bytes(gzip.compress(b"ODOM 0 0 0 0 0 0 1.0 host 1.0\n" * 2000)[:-6])
+    assert inspect_all([cut], verify=True)[0]["kind"] == "error"
+
+
+@real
+def test_verify_on_the_real_logs():
+    recs = inspect_all([REAL / "leg_tracker" / "positive_1_sequence.bag", FREIBURG_ROS2], verify=True)
+    assert recs[0]["verified"] == "every message read (400 messages; the format has no checksums)"
+    assert recs[1]["verified"] == ("freiburg-079.mcap: every chunk's CRC checked (14,374 messages); "
+                                   "metadata.yaml: nothing to check (no checksums in this format)")

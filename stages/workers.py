@@ -117,7 +117,10 @@ def stop_pool(ex: Any) -> None:
     """Stop a process pool at once: cancel what is queued and end its processes: SIGTERM (each unwinds
     the job it runs and exits, :func:`_on_terminate`), then SIGKILL for what is still there 2 s later."""
     procs = list((getattr(ex, "_processes", None) or {}).values())
-    ex.shutdown(wait=False, cancel_futures=True)
+    try:
+        ex.shutdown(wait=False, cancel_futures=True)
+    except (OSError, ValueError):   # its manager thread closed the wake-up pipe between check and write
+        pass                        # (CPython 3.11's _ThreadWakeup race): it is stopping anyway
     for p in procs:
         if p.is_alive():
             p.terminate()
@@ -126,6 +129,12 @@ def stop_pool(ex: Any) -> None:
         if p.is_alive():
             p.kill()
             p.join(10.0)        # SIGKILL cannot be refused; a loaded machine may take a moment
+    # the manager thread sees its processes gone and closes its wake-up pipe; waiting for it here keeps
+    # the interpreter's exit hook, which writes to that pipe, from racing its close (an OSError(9)
+    # traceback from a thread, now and then, at the end of an interrupted run)
+    manager = getattr(ex, "_executor_manager_thread", None)
+    if manager is not None:
+        manager.join(5.0)
 
 
 @contextlib.contextmanager

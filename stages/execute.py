@@ -67,6 +67,7 @@ from simulator.raycast import cast
 from simulator.robot import unicycle_step
 
 from .errors import ParameterError
+from .filters import support_angle
 from .learn_actions import Action
 from .params import field, validate
 from .plan import Decision, Goal, Planner, PlanParams, PlanStep, Pose, Term, search_pose, thesis_actions
@@ -257,12 +258,15 @@ def build_map(poses: list[Pose], scans: list[np.ndarray], angles: np.ndarray, re
 
 def percepts_from_scan(ranges: np.ndarray, angles: np.ndarray, laser_pose: Pose, base_pose: Pose,
                        bmap: BeliefMap, prev_location: np.ndarray | None, params: ExecParams,
-                       beam_deg0: float = 0.0, beam_step_deg: float = 1.0,
                        offset: np.ndarray | None = None) -> dict[str, Any]:
     """The percepts of §6.3 from one scan (see the module docstring); ⊥ (NaN) when no object.
 
-    ``location`` is the centroid of the object's readings (``centroid``) moved ``object_depth`` m
-    away from the laser, or, given ``offset`` (m, laser frame), moved by that vector."""
+    ``angles`` are the beams' directions in the laser frame (rad, evenly spaced); ``angle`` is
+    :func:`stages.filters.support_angle` of the support, as the learned actions' contexts were (it was
+    the bare mean beam index, the same for the thesis's laser, 181 beams from −90° at 1°, but 405 for
+    an object ahead of an 811-beam laser from −135°). ``location`` is the centroid of the object's
+    readings (``centroid``) moved ``object_depth`` m away from the laser, or, given ``offset`` (m,
+    laser frame), moved by that vector."""
     lx, ly, lth = laser_pose
     r = np.asarray(ranges, dtype=np.float64)
     ok = np.isfinite(r)
@@ -300,7 +304,8 @@ def percepts_from_scan(ranges: np.ndarray, angles: np.ndarray, laser_pose: Pose,
     cut = bool(g.min() <= 1 or g.max() >= len(r) - 2)
     if cut and prev_location is not None:
         c = np.asarray(prev_location, dtype=np.float64)   # cut by the edge of the view: keep the last centre
-    z.update(distance=float(r[g].min()), angle=float(beam_deg0 + beam_step_deg * g.mean()), location=c,
+    step = float(angles[1] - angles[0]) if len(angles) > 1 else 0.0
+    z.update(distance=float(r[g].min()), angle=support_angle(g, float(angles[0]), step), location=c,
              support=g, centroid=raw, cut=cut)
     return z
 

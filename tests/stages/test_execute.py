@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from stages.execute import ExecParams, TaskWorld, run_task, spin_map
@@ -241,6 +243,27 @@ def test_percepts_of_a_flat_face_ahead():
     assert z["support"].tolist() == face.tolist()
     # every reading lies on x = 1, symmetric about y = 0: the centroid is (1, 0)
     assert z["location"] == pytest.approx([1.0 + p.object_depth, 0.0], abs=1e-12)
+
+
+def test_the_angle_percept_is_the_learned_one_for_any_laser():
+    """angle(τ) as the percepts the actions were learned from compute it (filters.support_angle): 90
+    for an object ahead, 60 for one 30° to the right, whatever the laser's beams. The executive took
+    the bare mean beam index: 405 for an object ahead of an 811-beam laser from −135° at 1/3°."""
+    import numpy as np
+
+    from stages.execute import BeliefMap, percepts_from_scan
+    from stages.filters import support_angle
+
+    bmap = BeliefMap(0.05, -5.0, -5.0, np.zeros((200, 200), bool), np.ones((200, 200), bool))
+    for n, amin, inc in ((181, -math.pi / 2, math.radians(1.0)), (811, math.radians(-135.0), math.radians(1 / 3))):
+        angles = amin + inc * np.arange(n)
+        for bearing, want in ((0.0, 90.0), (-30.0, 60.0)):
+            ranges = np.full(n, np.inf)
+            face = np.flatnonzero(np.abs(angles - math.radians(bearing)) <= math.radians(4.0) + 1e-9)
+            ranges[face] = 1.0
+            z = percepts_from_scan(ranges, angles, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), bmap, None, ExecParams())
+            assert z["angle"] == pytest.approx(want, abs=0.2), (n, bearing)
+            assert z["angle"] == pytest.approx(support_angle(face, amin, inc), abs=1e-9)
 
 
 def test_finishing_keeps_turning_until_the_scaled_command_dies_out():

@@ -99,16 +99,17 @@ class DiscoveryParams:
                          doc="log-odds never rise above this (ours): how many scans seeing through a "
                              "long-occupied cell it takes to make it unoccupied")
     # the footnote of §4.2.1, on by default
-    rim: bool = field(True, doc="a transient cell also needs its 8 neighbours to have been unoccupied, "
-                                "leaving a thin unlabelled rim around permanent cells (§4.2.1, footnote 1)")
+    rim: bool = field(True, doc="a transient cell also needs its neighbours (those within rim_width cells; "
+                                "footnote 1 of §4.2.1 has the 8 next to it) to have been unoccupied, leaving "
+                                "an unlabelled rim around permanent cells")
     # cells: 1 = the 8 neighbours of the footnote; 3 (ours) = the 48 cells within 0.3 m
     rim_width: int = field(3, unit="cells", lo=1, hi=10,
                            doc="with rim: the neighbours that must have been unoccupied are those within this "
                                "many cells: 1 = the 8 neighbours of footnote 1 (§4.2.1); our default 3 "
                                "absorbs the simulated localisation error (σ = 4 cm per axis plus 0.5° of "
                                "heading moves wall readings by 10-15 cm) and walls seen at grazing angles "
-                               "through doorways. Discovery seed 2: false-dynamic rate 1.27 % with 2 cells, "
-                               "0.06 % with 3, the static readings labelled static unchanged (37.4 %), "
+                               "through doorways. Discovery seed 2: false-dynamic rate 1.28 % with 2 cells, "
+                               "0.053 % with 3, the static readings labelled static unchanged (37.4 %), "
                                "beams on objects labelled dynamic unchanged (99.9 %)")
     # ours: which neighbours hold the rim
     rim_of_hits: bool = field(False, doc="with rim: only a neighbour that a reading has ended in and that has "

@@ -6,6 +6,7 @@ Registered in :data:`stages.evaluate.SECTIONS` when :mod:`stages.evaluate` is im
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from collections.abc import Mapping, Sequence
@@ -173,6 +174,25 @@ def _ttest(a: np.ndarray, b: np.ndarray) -> float:
     if np.allclose(d, d[0], rtol=0.0, atol=1e-12):
         return 0.0   # the same nonzero difference in every fold: t is unbounded (scipy warns, then says 0)
     return float(ttest_rel(a, b).pvalue)
+
+
+def _ttest_corrected(a: np.ndarray, b: np.ndarray, folds: int) -> float:
+    """Two-sided p of the corrected resampled paired t-test (Nadeau & Bengio 2003, "Inference for the
+    generalization error") over the accuracies of the same repeats × folds: the folds of repeated
+    cross-validation share training data, so their differences are not independent, and the plain
+    paired t-test (:func:`_ttest`, as §5.6 used) takes 50 of them for 50 independent samples. The
+    variance of the mean difference is scaled by 1/J + n_test/n_train (= 1/(folds − 1)) instead of 1/J."""
+    from scipy.stats import t as student
+
+    d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    J = d.size
+    if J < 2:
+        return float("nan")
+    mean, var = float(d.mean()), float(d.var(ddof=1))
+    if var <= 1e-24:
+        return 1.0 if abs(mean) <= 1e-12 else 0.0
+    t = mean / math.sqrt((1.0 / J + 1.0 / (folds - 1)) * var)
+    return float(2.0 * student.sf(abs(t), J - 1))
 
 
 def _endpoint_figure(path: Path, items: list[tuple[str, Any, Any]]) -> None:
@@ -437,6 +457,10 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
                 "symbolic_accuracy_fc_aligned_sd": float(syA.std(ddof=1)) if syA.size > 1 else 0.0,
                 "symbolic_accuracy_fc_unaligned_sd": float(syU.std(ddof=1)) if syU.size > 1 else 0.0,
                 "ttest_p_nn": _ttest(nnA, nnU), "ttest_p_symbolic": _ttest(syA, syU),
+                "ttest_p_nn_corrected": _ttest_corrected(nnA, nnU, ev.folds),
+                "ttest_p_symbolic_corrected": _ttest_corrected(syA, syU, ev.folds),
+                "nn_accuracy_gain_fc_aligned": float(nnA.mean() - nnU.mean()),
+                "symbolic_accuracy_gain_fc_aligned": float(syA.mean() - syU.mean()),
                 "cv_folds_total": int(nnA.size), "d_C_available": 1})
     nnCA, syCA = cv_accuracies(DCA, obj, ev.delta_dc, ev.folds, ev.repeats, ev.seed)
     nnCU, syCU = cv_accuracies(DCU, obj, ev.delta_dc, ev.folds, ev.repeats, ev.seed)
@@ -513,7 +537,9 @@ SHAPES_TARGETS = [  # (figure, comparison, threshold, what)
     ("localisation_error_max_m", "<=", 0.03, "localisation error never > 3 cm"),
     ("nn_accuracy_fc_aligned", ">=", 0.95, "NN with aligned f_C ≥ 95 %"),
     ("symbolic_accuracy_fc_aligned", ">=", 0.90, "symbolic classes with aligned f_C ≥ 90 %"),
-    ("ttest_p_nn", "<", 0.05, "aligned beats unaligned (NN, paired t-test p < 0.05)"),
+    ("nn_accuracy_gain_fc_aligned", ">", 0.0, "aligned beats unaligned (NN accuracy higher)"),
+    ("ttest_p_nn_corrected", "<", 0.01, "and significantly (corrected resampled paired t-test, two-tailed, "
+                                        "p < .01 as §5.6)"),
     ("seconds_total", "<=", 600, "the whole section within 10 minutes"),
 ]
 
@@ -584,14 +610,16 @@ def write_shapes_report(sec_dir: Path, res: dict[str, Any], tables: dict[str, An
           "as the "
           "standard shape image of its used scans' endpoints (the snapshots of chapter 4) at the aligned or at the raw "
           "poses. The t-tests pair aligned with unaligned f_C, and aligned f_C with aligned d_C, "
-          "over the same folds.", "",
+          "over the same folds, two-tailed: p as §5.6's paired t-test, and p corrected (Nadeau and Bengio's "
+          "corrected resampled t-test: the repeats reuse the same models, so the folds' differences are "
+          "not independent; the target is p corrected < .01, §5.6's level).", "",
           "Figures: `fig_5_8_nn.png` (nearest neighbour), `fig_5_9_symbolic.png` (symbolic classes).", "",
-          "| classifier | f_C aligned | f_C unaligned | p (f_C aligned vs unaligned) | d_C aligned | d_C unaligned | "
-          "p (f_C vs d_C, aligned) |", "|---|---|---|---|---|---|---|"]
+          "| classifier | f_C aligned | f_C unaligned | p (f_C aligned vs unaligned) | p corrected | d_C aligned | "
+          "d_C unaligned | p (f_C vs d_C, aligned) |", "|---|---|---|---|---|---|---|---|"]
     for key, name in (("nn", "nearest neighbour"), ("symbolic", "symbolic classes (δ 0.01 / 0.1 m², 0.33)")):
         L.append(f"| {name} | {f(res[f'{key}_accuracy_fc_aligned'])} ± {f(res[f'{key}_accuracy_fc_aligned_sd'])} | "
                  f"{f(res[f'{key}_accuracy_fc_unaligned'])} ± {f(res[f'{key}_accuracy_fc_unaligned_sd'])} | "
-                 f"{res[f'ttest_p_{key}']:.3g} | "
+                 f"{res[f'ttest_p_{key}']:.3g} | {res[f'ttest_p_{key}_corrected']:.3g} | "
                  f"{f(res[f'{key}_accuracy_dc_aligned'])} ± {f(res[f'{key}_accuracy_dc_aligned_sd'])} | "
                  f"{f(res[f'{key}_accuracy_dc_unaligned'])} ± {f(res[f'{key}_accuracy_dc_unaligned_sd'])} | "
                  f"{res[f'ttest_p_{key}_fc_vs_dc_aligned']:.3g} |")

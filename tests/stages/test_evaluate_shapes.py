@@ -112,6 +112,21 @@ def test_paired_t_test_p_values() -> None:
     assert _ttest(a, np.array([0.7, 0.8, 0.6])) == pytest.approx(1 - np.sqrt(3 / 5))
 
 
+def test_the_corrected_resampled_t_test() -> None:
+    """Nadeau and Bengio's correction: the variance of the mean difference is (1/J + 1/(k − 1))·s², not
+    s²/J. Differences 0.2, 0, 0.4 over J = 3 folds of k = 3: t = 0.2 / √((1/3 + 1/2)·0.04) = √1.2 on
+    2 dof, p = 1 − |t| / √(t² + 2) = 1 − √(1.2 / 3.2); plain, t = √3 (above). Direction does not
+    matter to p (two-tailed); the gain figure says which way."""
+    from stages.evaluate_shapes import _ttest, _ttest_corrected
+
+    a, b = np.array([0.9, 0.8, 1.0]), np.array([0.7, 0.8, 0.6])
+    assert _ttest_corrected(a, b, 3) == pytest.approx(1 - np.sqrt(1.2 / 3.2))
+    assert _ttest_corrected(b, a, 3) == _ttest_corrected(a, b, 3)
+    assert _ttest_corrected(a, b, 3) > _ttest(a, b)          # wider: fewer effective samples
+    assert _ttest_corrected(a, a.copy(), 3) == 1.0 and _ttest_corrected(a, a - 0.1, 3) == 0.0
+    assert np.isnan(_ttest_corrected(np.array([0.9]), np.array([0.8]), 5))
+
+
 def test_shapes_targets_directions_and_thresholds() -> None:
     from stages.evaluate_shapes import SHAPES_TARGETS, shapes_target_status
 
@@ -125,17 +140,18 @@ def test_shapes_targets_directions_and_thresholds() -> None:
         "localisation_error_max_m",
         "nn_accuracy_fc_aligned",
         "symbolic_accuracy_fc_aligned",
-        "ttest_p_nn",
+        "nn_accuracy_gain_fc_aligned",
+        "ttest_p_nn_corrected",
         "seconds_total",
     ]
-    good = [0.002, 0.005, 1.3, 1, 0.005, 0.01, 0.99, 0.95, 0.001, 30.0]
-    bad = [0.02, 0.02, 3.0, 0, 0.02, 0.05, 0.8, 0.7, 0.3, 900.0]
-    # at the threshold: "< 1 cm", "< 1 cm typical" and "p < 0.05" are strict, the others are not
-    edge = [0.01, 0.01, 2.3, 1, 0.01, 0.03, 0.95, 0.90, 0.05, 600.0]
+    good = [0.002, 0.005, 1.3, 1, 0.005, 0.01, 0.99, 0.95, 0.2, 0.001, 30.0]
+    bad = [0.02, 0.02, 3.0, 0, 0.02, 0.05, 0.8, 0.7, -0.2, 0.03, 900.0]
+    # at the threshold: "< 1 cm", "< 1 cm typical", "higher" and "p < .01" are strict, the others are not
+    edge = [0.01, 0.01, 2.3, 1, 0.01, 0.03, 0.95, 0.90, 0.0, 0.01, 600.0]
     for values, want in (
-        (good, [True] * 10),
-        (bad, [False] * 10),
-        (edge, [False, True, True, True, False, True, True, True, False, True]),
+        (good, [True] * 11),
+        (bad, [False] * 11),
+        (edge, [False, True, True, True, False, True, True, True, False, False, True]),
     ):
         assert [ok for _, _, ok in shapes_target_status(dict(zip(keys, values)))] == want
     assert all(ok is None for _, _, ok in shapes_target_status({}))

@@ -25,7 +25,7 @@ import typer.main
 from stages.artifacts import forget_made_folders, remove_made_folders
 from stages.errors import InputError, OpalError, Terminated
 
-from .interrupts import signals_raised_between_imports
+from .interrupts import command_finished, command_started, interrupt_said, signals_raised_between_imports
 
 # Markdown, not Typer's default Rich markup: that takes "[ingest]" for a tag and keeps a docstring's line breaks
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
@@ -111,6 +111,7 @@ def handled(fn: F) -> F:
         global _depth
         if _depth == 0:
             forget_made_folders()
+            command_started()
         _depth += 1
         ok = False
         try:
@@ -134,6 +135,7 @@ def handled(fn: F) -> F:
             fail(str(err))
         except KeyboardInterrupt as ex:
             what, code = ("terminated", 143) if isinstance(ex, Terminated) else ("interrupted", 130)
+            interrupt_said()
             fail(f"{what}; no file was left half-written (those finished before it are kept)", code)
         except BrokenPipeError:
             # the reader of our output went away (``opal inspect DIR | head``): stop quietly, as other
@@ -150,6 +152,7 @@ def handled(fn: F) -> F:
                 if not ok:
                     remove_made_folders()
                 forget_made_folders()
+                command_finished()
     return wrapper  # type: ignore[return-value]
 
 

@@ -36,10 +36,26 @@ except KeyboardInterrupt:
 
 
 def main() -> None:
+    """Run the command line with :mod:`opal_cli.interrupts`' handlers from before its parsing to the
+    process's end (then signals are ignored: the command has finished)."""
+    import signal
+
+    from .app import error
+    from .entry import before_start
+    from .interrupts import signals_raised_between_imports, unsaid_interrupt
+
+    code: int | None = None
     try:
-        code = run()
-    except KeyboardInterrupt:   # outside a command (a command's own is :func:`~opal_cli.app.handled`'s)
-        _interrupted()
+        with signals_raised_between_imports(replacing=before_start, leaving=signal.SIG_IGN):
+            code = run()
+    except KeyboardInterrupt as ex:   # outside a command (a command's own is :func:`~opal_cli.app.handled`'s)
+        from stages.errors import Terminated
+
+        code = 143 if isinstance(ex, Terminated) else 130
+    unsaid = unsaid_interrupt()
+    if unsaid is not None:                  # before the command started: Typer made it a silent 130
+        error(unsaid[0])
+        code = unsaid[1]
     sys.exit(code)
 
 

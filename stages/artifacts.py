@@ -14,6 +14,7 @@ and the missing or mistyped columns.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import hashlib
 import json
 import math
@@ -189,18 +190,57 @@ def new_files_removed_on_failure(paths: Iterable[str | Path]) -> Iterator[None]:
         raise
 
 
+_GROUP: contextvars.ContextVar[list[tuple[Path, Path]] | None] = contextvars.ContextVar("opal_renames", default=None)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it into place only if the block succeeds."""
+    """Yield a temporary path beside ``path``; rename it into place only if the block succeeds (inside
+    :func:`renamed_together`: when that block ends, with the others)."""
     p = Path(path)
     tmp_path = _free_name_beside(p, ".tmp")  # writers that refuse existing files (foxglove's MCAP writer)
+    group = _GROUP.get()
     try:
         yield tmp_path
-        os.replace(tmp_path, p)
+        if group is None:
+            os.replace(tmp_path, p)
+        else:
+            group.append((tmp_path, p))
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
         raise
+
+
+@contextlib.contextmanager
+def renamed_together() -> Iterator[None]:
+    """The outputs of one command, all or none: every :func:`atomic_path` written inside the block is
+    renamed into place when it ends, one after the other with SIGINT and SIGTERM held back
+    (:func:`stages.signals.signals_held`), and removed if it fails. A command writing two files one
+    after the other (tracks.parquet, track_relations.parquet) left, interrupted between them, the new
+    first beside the earlier run's second."""
+    from .signals import signals_held
+
+    pending: list[tuple[Path, Path]] = []
+    token = _GROUP.set(pending)
+    try:
+        yield
+    except BaseException:
+        _GROUP.reset(token)
+        for tmp, _ in pending:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+        raise
+    _GROUP.reset(token)
+    with signals_held():
+        for i, (tmp, final) in enumerate(pending):
+            try:
+                os.replace(tmp, final)
+            except BaseException:
+                for t, _ in pending[i:]:
+                    with contextlib.suppress(FileNotFoundError):
+                        t.unlink()
+                raise
 
 
 def artifact_id(name: str, params: Any = None, source: Any = None) -> str:

@@ -66,7 +66,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .artifacts import (TableWriter, artifact_file, atomic_path, check_destination, check_distinct, made_from,
-                        read_metadata, read_table, table_batches, write_table)
+                        read_metadata, read_table, renamed_together, table_batches, write_table)
 from .background import (DYNAMIC, NEITHER, NEVER, NO_RETURN, STATIC, BackgroundModel, GridSpec,
                          ScanBatch, scan_batch)
 from .discovery_params import DiscoveryParams
@@ -563,8 +563,8 @@ def individuate(scans: str | Path, out_dir: str | Path, params: DiscoveryParams 
     source = {**made_from("scans", src), "scans_source": src_md.get("source", {})}
     base_md = {"n_scans": sv.n_scans, "reset_scans": sv.jumps, "grid": rep.grid}
     batch_n = chunk_scans(sv.n_beams_max)
-    # everything is written to temporary files, renamed into place only when all succeeded
-    with contextlib.ExitStack() as stack:
+    # everything is written to temporary files, renamed into place together only when all succeeded
+    with renamed_together(), contextlib.ExitStack() as stack:
         grid_tmp = stack.enter_context(atomic_path(out / GRID_FILE))
         ov: DiscoveryOverlay | None = None
         if overlay is not None:

@@ -119,7 +119,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from .artifacts import (artifact_file, check_destination, check_made_from, input_id, made_from, read_metadata,
-                        read_table, require_folder)
+                        read_table, renamed_together, require_folder, write_table)
 from .errors import InputError, ParameterError
 from .params import field, from_dict, load_toml, to_dict, validate
 
@@ -1104,20 +1104,13 @@ def check_folder_made_together(folder: Path, scan_file: Path) -> None:
 def write_pair(tables: list[tuple[pa.Table, Path, pa.Schema, str]], *, params: Any, source: Any,
                extra: dict[str, Any], force: bool) -> None:
     """Write several artifacts all or none: each goes to a temporary file beside its destination
-    and all are renamed into place only when every one was written."""
-    import contextlib
-
-    import pyarrow.parquet as pq
-
-    from .artifacts import atomic_path, metadata
-
+    and all are renamed into place together only when every one was written
+    (:func:`~stages.artifacts.renamed_together`)."""
     for _, path, _, _ in tables:
         check_destination(path, force)
-    with contextlib.ExitStack() as stack:
+    with renamed_together():
         for t, path, schema, name in tables:
-            tmp = stack.enter_context(atomic_path(path))
-            t = t.select(schema.names).cast(schema).replace_schema_metadata(metadata(name, params, source, extra))
-            pq.write_table(t, tmp, compression="zstd")
+            write_table(t, path, schema, name, params=params, source=source, extra=extra, force=force)
 
 
 def shown_ids(ids: Sequence[int], most: int = 10) -> str:

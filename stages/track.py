@@ -114,7 +114,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .artifacts import (ARTIFACTS, artifact_file, check_destination, check_distinct, made_from, read_metadata,
-                        read_table, require_folder, write_table)
+                        read_table, renamed_together, require_folder, write_table)
 from .discovery_params import TRACK_FIELDS
 from .errors import InputError, ParameterError
 from .params import to_dict
@@ -767,16 +767,17 @@ def track(folder: str | Path, params: Any = None, force: bool = False) -> TrackR
     pd = {**pd, **made, **{k: pd[k] for k in TRACK_FIELDS if k in pd}}
     extra = {"counts": result.counts(), "warnings": result.warnings, "reset_scans": resets}
     source = {**made_from("snapshots", src), "snapshots_source": md.get("source", {})}
-    write_table(pa.table({"tracker_id": result.tracker_id, "snapshot_id": result.snapshot_id,
-                          "scan_index": result.scan_index, "time_ns": result.time_ns}),
-                d / TRACKS_FILE, TRACKS_SCHEMA, "tracks", params=pd, source=source, extra=extra, force=force)
     rel = result.relations
-    write_table(pa.table({"kind": pa.array([r[0] for r in rel], pa.string()),
-                          "from_tracker": pa.array([r[1] for r in rel], pa.int64()),
-                          "to_tracker": pa.array([r[2] for r in rel], pa.int64()),
-                          "time_ns": pa.array([r[3] for r in rel], pa.int64())}),
-                d / RELATIONS_FILE, RELATIONS_SCHEMA, "track_relations", params=pd, source=source,
-                extra=extra, force=force)
+    with renamed_together():        # the pair belongs together: both or neither
+        write_table(pa.table({"tracker_id": result.tracker_id, "snapshot_id": result.snapshot_id,
+                              "scan_index": result.scan_index, "time_ns": result.time_ns}),
+                    d / TRACKS_FILE, TRACKS_SCHEMA, "tracks", params=pd, source=source, extra=extra, force=force)
+        write_table(pa.table({"kind": pa.array([r[0] for r in rel], pa.string()),
+                              "from_tracker": pa.array([r[1] for r in rel], pa.int64()),
+                              "to_tracker": pa.array([r[2] for r in rel], pa.int64()),
+                              "time_ns": pa.array([r[3] for r in rel], pa.int64())}),
+                    d / RELATIONS_FILE, RELATIONS_SCHEMA, "track_relations", params=pd, source=source,
+                    extra=extra, force=force)
     return result
 
 

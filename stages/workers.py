@@ -8,6 +8,8 @@ import os
 from collections.abc import Callable, Iterator
 from typing import Any
 
+from .signals import signals_held
+
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -87,25 +89,16 @@ def _pool_class() -> Any:
         """Its processes start with SIGINT blocked: Ctrl-C (sent to the whole process group) reaches
         the parent alone, which stops them (:func:`pool`); a worker interrupted mid-job, or while still
         importing, printed its own traceback and could leave the pool's shutdown waiting for ever.
-        The parent blocks SIGINT only while it starts a process (the child inherits the mask); one
-        that comes then waits and is taken as soon as the process has started (ignoring it instead
-        lost it: a start that sends a large initializer's data to the child takes a while). SIGTERM
-        is blocked then too: one that cut a start short left the child reading half its data (an
-        ``UnpicklingError`` traceback); the child unblocks it (:func:`_worker_start`). Every job runs
-        through :func:`_job`."""
+        The parent holds SIGINT back only while it starts a process (:func:`stages.signals.signals_held`; the child
+        inherits the mask); one that comes then waits and is taken as soon as the process has
+        started and is in the pool's table (ignoring it instead lost it: a start that sends a large
+        initializer's data to the child takes a while). SIGTERM is held then too: one that cut a
+        start short left the child reading half its data (an ``UnpicklingError`` traceback); the
+        child unblocks it (:func:`_worker_start`). Every job runs through :func:`_job`."""
 
         def _spawn_process(self) -> None:
-            import signal
-            import threading
-
-            if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+            with signals_held():
                 super()._spawn_process()
-                return
-            old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-            try:
-                super()._spawn_process()
-            finally:
-                signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
         def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Any:
             return super().submit(_job, fn, *args, **kwargs)
@@ -117,6 +110,7 @@ def stop_pool(ex: Any) -> None:
     """Stop a process pool at once: cancel what is queued and end its processes: SIGTERM (each unwinds
     the job it runs and exits, :func:`_on_terminate`), then SIGKILL for what is still there 2 s later."""
     procs = list((getattr(ex, "_processes", None) or {}).values())
+    manager = getattr(ex, "_executor_manager_thread", None)     # (shutdown forgets it)
     try:
         ex.shutdown(wait=False, cancel_futures=True)
     except (OSError, ValueError):   # its manager thread closed the wake-up pipe between check and write
@@ -132,7 +126,6 @@ def stop_pool(ex: Any) -> None:
     # the manager thread sees its processes gone and closes its wake-up pipe; waiting for it here keeps
     # the interpreter's exit hook, which writes to that pipe, from racing its close (an OSError(9)
     # traceback from a thread, now and then, at the end of an interrupted run)
-    manager = getattr(ex, "_executor_manager_thread", None)
     if manager is not None:
         manager.join(5.0)
 

@@ -492,9 +492,17 @@ def test_an_interrupt_before_the_command_starts_is_one_line(monkeypatch):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(opal_cli.main, "run", interrupted)
-    with pytest.raises(SystemExit) as ex:
-        opal_cli.main.main()
-    assert ex.value.code == 130
+    import signal
+
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with pytest.raises(SystemExit) as ex:
+            opal_cli.main.main()
+        assert ex.value.code == 130
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN   # the process is ending: late ones ignored
+    finally:
+        for s, h in saved.items():          # (this process goes on: its children would inherit SIG_IGN)
+            signal.signal(s, h)
 
 @pytest.mark.parametrize("args, message", [
     (["track", ".", "--figure", "f.png", "--from", "1"], "--figure needs --from and --to (seconds)"),

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -94,3 +95,85 @@ def test_the_same_request_twice_is_raised_once_and_a_later_one_again():
                 _wait_for_signal(5.0)
                 cleaned.append("never")
     assert cleaned == [True]
+
+
+def test_a_held_step_takes_a_signal_after_it_even_one_another_thread_received():
+    """Blocking SIGINT in the main thread does not keep its handler out: the kernel gives it to another
+    thread, and Python runs the handler in the main thread at its next instruction. That cut a pool's
+    process start in two (the process ran on with no parent); signals_held records it and replays it."""
+    import threading
+
+    from stages.signals import signals_held
+
+    go, sent = threading.Event(), threading.Event()
+
+    def other() -> None:              # a thread made before the step: SIGINT is not blocked in it
+        go.wait(10)
+        signal.raise_signal(signal.SIGINT)
+        sent.set()
+
+    t = threading.Thread(target=other, daemon=True)
+    t.start()
+    steps = []
+    with pytest.raises(KeyboardInterrupt):
+        with signals_held():
+            go.set()
+            assert sent.wait(10)
+            _wait_for_signal(0.2)                       # the handler would have run by now
+            steps.append("the step ran to its end")
+    assert steps == ["the step ran to its end"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, set())
+
+
+def _script(body: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", body], capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[1])
+
+
+def test_the_console_script_says_a_signal_at_every_stage_of_its_life():
+    """opal_cli.entry holds SIGINT and SIGTERM from its first instant: SIGTERM while opal's libraries
+    import (it ended the process silently, -15); a signal while Typer parses the command line (Typer made
+    it a silent exit 130); and one after the command finished is ignored (Python's default ended the
+    process by the signal while it shut down, with no word, though its outputs were complete)."""
+    during_import = ("import os, signal, sys\n"
+                     "class Boom:\n"
+                     "    def find_spec(self, name, path, target=None):\n"
+                     "        if name == 'opal_cli.cmd_evaluate':\n"
+                     "            os.kill(os.getpid(), signal.SIGTERM)\n"
+                     "sys.meta_path.insert(0, Boom())\n"
+                     "sys.argv = ['opal', '--version']\n"
+                     "from opal_cli.entry import main\n"
+                     "main()\n")
+    r = _script(during_import)
+    assert (r.returncode, r.stderr, r.stdout) == (
+        143, "opal: error: terminated before the command started; nothing was written\n", ""), r.stderr
+    # a command of Typer's that is not a handled one of ours: where Typer stands while it parses
+    while_parsing = ("import os, signal, sys, time\n"
+                     "import opal_cli.main as m\n"
+                     "@m.app.command('parse-probe')\n"
+                     "def probe():\n"
+                     "    os.kill(os.getpid(), signal.SIGINT)\n"
+                     "    time.sleep(5)\n"
+                     "sys.argv = ['opal', 'parse-probe']\n"
+                     "from opal_cli.entry import main\n"
+                     "main()\n")
+    r = _script(while_parsing)
+    assert (r.returncode, r.stderr) == (
+        130, "opal: error: interrupted before the command started; nothing was written\n"), r.stderr
+    after_the_command = ("import os, signal, sys, time\n"
+                         "import opal_cli.main as m\n"
+                         "from opal_cli.app import handled\n"
+                         "@handled\n"
+                         "def command():\n"
+                         "    return 0\n"
+                         "def run(*a, **k):\n"
+                         "    command()\n"
+                         "    os.kill(os.getpid(), signal.SIGTERM)\n"
+                         "    os.kill(os.getpid(), signal.SIGINT)\n"
+                         "    time.sleep(0.3)\n"
+                         "    return 0\n"
+                         "m.run = run\n"
+                         "m.main()\n")
+    r = _script(after_the_command)
+    assert (r.returncode, r.stderr) == (0, ""), r.stderr

@@ -157,6 +157,65 @@ def test_atomic_path_replaces_only_on_success_and_leaves_no_temporary(tmp_path: 
     assert dest.read_bytes() == b"new" and sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]
 
 
+def test_outputs_renamed_together_are_all_new_or_all_old(tmp_path: Path) -> None:
+    """Two outputs of one command: the first is not in place when its own block ends but when the group's
+    does; an interrupt while the second is written leaves both earlier files (a new first beside an old
+    second, before) and no temporary file."""
+    from stages.artifacts import atomic_path, renamed_together
+
+    a, b = tmp_path / "a.bin", tmp_path / "b.bin"
+    a.write_bytes(b"old a")
+    b.write_bytes(b"old b")
+    with pytest.raises(KeyboardInterrupt):
+        with renamed_together():
+            with atomic_path(a) as tmp:
+                tmp.write_bytes(b"new a")
+            assert a.read_bytes() == b"old a"
+            with atomic_path(b) as tmp:
+                tmp.write_bytes(b"half")
+                raise KeyboardInterrupt
+    assert (a.read_bytes(), b.read_bytes()) == (b"old a", b"old b")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.bin", "b.bin"]
+    with renamed_together():
+        for p, text in ((a, b"new a"), (b, b"new b")):
+            with atomic_path(p) as tmp:
+                tmp.write_bytes(text)
+        assert a.read_bytes() == b"old a"
+    assert (a.read_bytes(), b.read_bytes()) == (b"new a", b"new b")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.bin", "b.bin"]
+
+
+def test_an_interrupted_track_keeps_the_earlier_pair(discovery_scans: Path, tmp_path: Path, monkeypatch) -> None:
+    """opal track --force over an earlier result, interrupted while it writes track_relations.parquet: the
+    earlier tracks.parquet stays beside it (it used to be replaced already)."""
+    import shutil
+
+    import stages.artifacts as art
+    from stages.individuate import individuate
+    from stages.track import track
+
+    d = tmp_path / "d"
+    d.mkdir()
+    shutil.copy(discovery_scans, d / "scans.parquet")
+    individuate(d / "scans.parquet", d)
+    track(d)
+    before = {n: (d / n).read_bytes() for n in ("tracks.parquet", "track_relations.parquet")}
+    real = art.pq.write_table
+
+    def cut(table, where, **kw):
+        if ".track_relations.parquet." in str(where):
+            raise KeyboardInterrupt
+        return real(table, where, **kw)
+
+    monkeypatch.setattr(art.pq, "write_table", cut)
+    from stages.discovery_params import DiscoveryParams
+
+    with pytest.raises(KeyboardInterrupt):
+        track(d, DiscoveryParams(delta_T=0.9), force=True)
+    assert {n: (d / n).read_bytes() for n in before} == before
+    assert not list(d.glob(".*.tmp"))
+
+
 def test_written_columns_are_cast_to_the_declared_types(tmp_path: Path) -> None:
     t = pa.table({n: pa.array([1, 2], pa.int32()) for n in ("tracker_id", "snapshot_id", "scan_index", "time_ns")})
     p = write_table(t, tmp_path / "tracks.parquet", TRACKS_SCHEMA, "tracks")

@@ -234,20 +234,24 @@ def test_a_run_sent_sigterm_stops_every_process_and_leaves_no_temporary_file(don
     proc = subprocess.Popen([sys.executable, "-m", "opal_cli.main", "run", str(logs / "a_discovery.mcap"),
                              "--out", str(out), "--workers", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True, cwd=Path(__file__).resolve().parents[2], env={**os.environ, marker: "1"})
-    _wait_for_the_models_stage(proc, out)
-    time.sleep(0.3)                             # into the stage's work
-    os.kill(proc.pid, signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
 
-    def ours() -> list[int]:
+    def ours(what: bytes = b"") -> list[int]:
         found = []
         for env in Path("/proc").glob("[0-9]*/environ"):
             try:
-                if f"{marker}=1".encode() in env.read_bytes().split(b"\0"):
+                if f"{marker}=1".encode() in env.read_bytes().split(b"\0") and \
+                        what in (env.parent / "cmdline").read_bytes():
                     found.append(int(env.parent.name))
             except OSError:
                 pass
         return found
+
+    _wait_for_the_models_stage(proc, out)
+    deadline = time.monotonic() + 60            # into the stage's work: its pool's processes have started
+    while proc.poll() is None and not ours(b"multiprocessing.spawn") and time.monotonic() < deadline:
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
 
     deadline = time.monotonic() + 30
     while ours() and time.monotonic() < deadline:

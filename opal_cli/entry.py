@@ -1,0 +1,35 @@
+"""The ``opal`` console script's entry point.
+
+Before anything else it takes SIGINT and SIGTERM, so that a signal in the 0.3 s the script spends
+importing opal's libraries is one line and the shell's code for it (Python's defaults gave an
+import's traceback for Ctrl-C and ended silently for SIGTERM). Nothing has been written then, so the
+handler just says so and exits. :func:`opal_cli.main.main` replaces it with the command's handlers
+(:mod:`opal_cli.interrupts`). Kept free of imports beyond the standard library's smallest.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+
+_LINES = {signal.SIGINT: (b"opal: error: interrupted before the command started; nothing was written\n", 130),
+          signal.SIGTERM: (b"opal: error: terminated before the command started; nothing was written\n", 143)}
+
+
+def before_start(signum: int, frame: object) -> None:
+    line, code = _LINES[signum]
+    os.write(2, line)
+    os._exit(code)
+
+
+def main() -> None:
+    for s in _LINES:
+        if signal.getsignal(s) is not signal.SIG_IGN:      # ignored by whoever started us: stays ignored
+            signal.signal(s, before_start)
+    from opal_cli.main import main as opal_main
+
+    opal_main()
+
+
+if __name__ == "__main__":
+    main()

@@ -111,7 +111,6 @@ def handled(fn: F) -> F:
         global _depth
         if _depth == 0:
             forget_made_folders()
-            command_started()
         _depth += 1
         ok = False
         try:
@@ -123,6 +122,7 @@ def handled(fn: F) -> F:
             with warnings.catch_warnings(), signals_raised_between_imports() if outer else contextlib.nullcontext():
                 if outer:
                     warnings.showwarning = _show_warning
+                    command_started()       # (inside: installing the handlers starts their state afresh)
                 out = fn(*args, **kwargs)
             ok = True
             return out

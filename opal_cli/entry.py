@@ -12,18 +12,19 @@ from __future__ import annotations
 import os
 import signal
 
-_LINES = {signal.SIGINT: (b"opal: error: interrupted before the command started; nothing was written\n", 130),
-          signal.SIGTERM: (b"opal: error: terminated before the command started; nothing was written\n", 143)}
+#: what a signal is called in opal's one line, and the shell's code for it
+SIGNAL_WORDS = {signal.SIGINT: ("interrupted", 130), signal.SIGTERM: ("terminated", 143)}
+BEFORE_START = "before the command started; nothing was written"
 
 
 def before_start(signum: int, frame: object) -> None:
-    line, code = _LINES[signum]
-    os.write(2, line)
+    word, code = SIGNAL_WORDS[signum]
+    os.write(2, f"opal: error: {word} {BEFORE_START}\n".encode())
     os._exit(code)
 
 
 def main() -> None:
-    for s in _LINES:
+    for s in SIGNAL_WORDS:
         if signal.getsignal(s) is not signal.SIG_IGN:      # ignored by whoever started us: stays ignored
             signal.signal(s, before_start)
     from opal_cli.main import main as opal_main

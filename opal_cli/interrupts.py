@@ -15,14 +15,16 @@ a second of the first is the same request and is not raised again; a later one i
 
 The console script (:mod:`opal_cli.entry`, :func:`opal_cli.main.main`) holds these handlers from
 before the command line is parsed to the process's end: a signal before the command started is
-said as such (Typer turned one while it parsed into a silent exit 130), and one after the command
-finished is ignored (the outputs are complete; Python's defaults then ended the process by the
-signal, with no word, while it shut down).
+said as such (Typer turned one while it parsed into a silent exit 130), and one within AFTER_S of
+the command's end is ignored, the outputs being complete (Python's defaults ended the process by
+the signal, with no word, while it shut down); a later one, or one after that repeat window, ends
+the process at once, in case its shutdown hangs.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import sys
 import threading
@@ -31,6 +33,7 @@ from collections.abc import Iterator
 from typing import Any
 
 from stages.errors import Terminated
+from stages.signals import deferred
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 DEFAULTS: dict[int, Any] = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL}
@@ -40,6 +43,9 @@ DEFAULTS: dict[int, Any] = {signal.SIGINT: signal.default_int_handler, signal.SI
 #: the second cut the first's clean-up short (or an import the first had waited for); a double Ctrl-C
 #: does the same. Later ones are raised at once, deferred or not. [s]
 REPEAT_S = 1.0
+
+#: a signal this soon after the command finished is ignored (the process is ending by itself) [s]
+AFTER_S = 2.0
 
 
 class _State:
@@ -51,7 +57,8 @@ class _State:
         self.seen_at: float | None = None            # monotonic time of the first signal
         self.raised: int | None = None               # the signal raised as an exception, if one was
         self.started = False                         # a command (opal_cli.app.handled) has started
-        self.done = False                            # ... and has finished: later signals are ignored
+        self.done_at: float | None = None            # ... and has finished then (monotonic)
+        self.ignored_at: float | None = None         # a signal after that was ignored then
         self.said = False                            # handled has said the interrupt in its line
 
 
@@ -65,11 +72,23 @@ def importing() -> bool:
                for name, m in list(sys.modules.items()) if name != "__main__")
 
 
-def _on_signal(signum: int, frame: Any) -> None:
+def on_signal(signum: int, frame: Any) -> None:
+    """The handler of SIGINT and SIGTERM (see the module doc)."""
+    if deferred(signum):                        # a step that must not be cut in two is running
+        return
     st = _state
     now = time.monotonic()
-    if st.done:
-        return                                  # the command has finished: nothing to stop
+    if st.done_at is not None:                  # the command has finished: nothing to stop
+        if st.ignored_at is None and now - st.done_at < AFTER_S:
+            st.ignored_at = now
+            return
+        if st.ignored_at is not None and now - st.ignored_at < REPEAT_S:
+            return
+        from .entry import SIGNAL_WORDS
+
+        word, code = SIGNAL_WORDS.get(signum, ("interrupted", 128 + signum))
+        os.write(2, f"opal: error: {word} while exiting; the command had finished\n".encode())
+        os._exit(code)                          # its shutdown is taking too long: end it
     if st.resending:                            # the deferred signal, its imports done
         st.resend, st.resending = None, False
     elif st.seen_at is not None and now - st.seen_at < REPEAT_S:
@@ -92,12 +111,12 @@ def _raise_after_imports(signum: int) -> None:
         time.sleep(0.01)
     if _state.resend is threading.current_thread():     # not raised already by a later signal
         _state.resending = True
-        signal.raise_signal(signum)                     # the main thread runs :func:`_on_signal` again
+        signal.raise_signal(signum)                     # the main thread runs :func:`on_signal` again
 
 
 def installed() -> bool:
     """Whether this module's handler holds SIGINT now."""
-    return signal.getsignal(signal.SIGINT) is _on_signal
+    return signal.getsignal(signal.SIGINT) is on_signal
 
 
 @contextlib.contextmanager
@@ -105,7 +124,7 @@ def signals_raised_between_imports(replacing: Any = None, leaving: Any = None) -
     """SIGINT and SIGTERM raised as exceptions, never inside an import, for the duration: in the main
     thread, and only in place of Python's default handlers or of ``replacing`` (a handler someone else
     set is left alone). A signal still deferred when the body ends is raised here. Afterwards Python's
-    defaults again, or ``leaving`` (``signal.SIG_IGN``: the console script, about to exit)."""
+    defaults again, or ``leaving`` (the console script keeps :func:`on_signal` to its end)."""
     st = _state
     mine = [s for s in SIGNALS if threading.current_thread() is threading.main_thread()
             and (signal.getsignal(s) is DEFAULTS[s] or (replacing is not None and signal.getsignal(s) is replacing))]
@@ -114,7 +133,7 @@ def signals_raised_between_imports(replacing: Any = None, leaving: Any = None) -
         return
     _state.__init__()                           # type: ignore[misc]  # a fresh invocation
     for s in mine:
-        signal.signal(s, _on_signal)
+        signal.signal(s, on_signal)
     try:
         yield
     finally:
@@ -147,9 +166,8 @@ def interrupt_said() -> None:
 
 
 def command_finished() -> None:
-    """The outermost command has finished. Signals from now on are ignored, while this module's
-    handler holds them."""
-    _state.done = True
+    """The outermost command has finished: a signal from now on ends nothing (see the module doc)."""
+    _state.done_at = time.monotonic()
 
 
 def unsaid_interrupt() -> tuple[str, int] | None:
@@ -158,7 +176,11 @@ def unsaid_interrupt() -> tuple[str, int] | None:
     st = _state
     if st.raised is None or st.said:
         return None
-    what, code = ("terminated", 143) if st.raised == signal.SIGTERM else ("interrupted", 130)
+    from .entry import SIGNAL_WORDS
+
+    what, code = SIGNAL_WORDS.get(st.raised, ("interrupted", 130))
     if st.started:
         return f"{what}; no file was left half-written (those finished before it are kept)", code
-    return f"{what} before the command started; nothing was written", code
+    from .entry import BEFORE_START
+
+    return f"{what} {BEFORE_START}", code

@@ -7,13 +7,16 @@ module only imports them. Commands parse arguments and call stages, nothing else
 from __future__ import annotations
 
 import sys
+import time
 
 
 def _interrupted() -> None:
     """Ctrl-C before a command has started (while Python imports opal's libraries, about 0.3 s, or
     while Typer parses the command line): one line and the shell's code for SIGINT, no traceback.
     No file has been written yet. Written without Typer, which may not be imported yet."""
-    sys.stderr.write("opal: error: interrupted before the command started; nothing was written\n")
+    from .entry import BEFORE_START
+
+    sys.stderr.write(f"opal: error: interrupted {BEFORE_START}\n")
     sys.stderr.flush()
     raise SystemExit(130)
 
@@ -37,16 +40,14 @@ except KeyboardInterrupt:
 
 def main() -> None:
     """Run the command line with :mod:`opal_cli.interrupts`' handlers from before its parsing to the
-    process's end (then signals are ignored: the command has finished)."""
-    import signal
-
+    process's end (once the command has finished, they ignore a signal that comes soon after)."""
     from .app import error
     from .entry import before_start
-    from .interrupts import signals_raised_between_imports, unsaid_interrupt
+    from .interrupts import on_signal, signals_raised_between_imports, unsaid_interrupt
 
     code: int | None = None
     try:
-        with signals_raised_between_imports(replacing=before_start, leaving=signal.SIG_IGN):
+        with signals_raised_between_imports(replacing=before_start, leaving=on_signal):
             code = run()
     except KeyboardInterrupt as ex:   # outside a command (a command's own is :func:`~opal_cli.app.handled`'s)
         from stages.errors import Terminated
@@ -56,6 +57,36 @@ def main() -> None:
     if unsaid is not None:                  # before the command started: Typer made it a silent 130
         error(unsaid[0])
         code = unsaid[1]
+    exit_quietly(code)
+
+
+#: how long the interpreter's shutdown may take once the command has finished before it is ended [s]
+EXIT_GRACE_S = 30.0
+
+
+def exit_quietly(code: int | None) -> None:
+    """Exit with ``code``, SIGINT and SIGTERM ignored meanwhile. The shutdown that follows (threads
+    joined, modules freed: about 0.2 s after a track run) first takes Python's handlers away, and a
+    signal then ended the finished process by its default action, with no word (−15 in 7 of 12 tries
+    of SIGTERM in a track run's last 0.3 s). Ignored signals stay ignored through it; so that a
+    shutdown that hangs can still be ended, a watchdog ends the process after EXIT_GRACE_S."""
+    import os
+    import signal
+    import threading
+
+    def watchdog() -> None:
+        time.sleep(EXIT_GRACE_S)
+        os.write(2, f"opal: error: still exiting {EXIT_GRACE_S:g} s after the command finished; ended\n".encode())
+        os._exit(code if isinstance(code, int) else 1)
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        while True:
+            try:                    # (a pending signal is taken first, by the handler still there)
+                signal.signal(s, signal.SIG_IGN)
+                break
+            except KeyboardInterrupt:
+                pass
+    threading.Thread(target=watchdog, name="opal-exit", daemon=True).start()
     sys.exit(code)
 
 

@@ -218,29 +218,28 @@ def renamed_together() -> Iterator[None]:
     renamed into place when it ends, one after the other with SIGINT and SIGTERM held back
     (:func:`stages.signals.signals_held`), and removed if it fails. A command writing two files one
     after the other (tracks.parquet, track_relations.parquet) left, interrupted between them, the new
-    first beside the earlier run's second."""
+    first beside the earlier run's second. (An OS error in the renames, which the files' being
+    written already makes unlikely, keeps those before it.) Nothing inside the block may read what
+    it wrote there: the files are not in place before it ends."""
     from .signals import signals_held
 
     pending: list[tuple[Path, Path]] = []
     token = _GROUP.set(pending)
+    done = 0
     try:
-        yield
+        try:
+            yield
+        finally:
+            _GROUP.reset(token)
+        with signals_held():
+            for tmp, final in pending:
+                os.replace(tmp, final)
+                done += 1
     except BaseException:
-        _GROUP.reset(token)
-        for tmp, _ in pending:
+        for tmp, _ in pending[done:]:       # (an OS error at a rename keeps the ones before it)
             with contextlib.suppress(FileNotFoundError):
                 tmp.unlink()
         raise
-    _GROUP.reset(token)
-    with signals_held():
-        for i, (tmp, final) in enumerate(pending):
-            try:
-                os.replace(tmp, final)
-            except BaseException:
-                for t, _ in pending[i:]:
-                    with contextlib.suppress(FileNotFoundError):
-                        t.unlink()
-                raise
 
 
 def artifact_id(name: str, params: Any = None, source: Any = None) -> str:

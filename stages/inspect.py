@@ -82,17 +82,16 @@ def _verify_file(p: Path) -> str:
             with open(p, "rb") as fh:
                 n = sum(1 for _ in make_reader(fh, validate_crcs=True).iter_messages(log_time_order=False))
             return f"every chunk's CRC checked ({count_text(n, 'message')})"
-        if head.startswith((GZIP_MAGIC, ZSTD_MAGIC)):
+        if head.startswith(GZIP_MAGIC):
             import gzip
 
-            import zstandard
-
-            opener = gzip.open if head.startswith(GZIP_MAGIC) else zstandard.open
             n = 0
-            with opener(p, "rb") as z:
+            with gzip.open(p, "rb") as z:       # raises at a cut-off end or a CRC or length that fails
                 while chunk := z.read(1 << 20):
                     n += len(chunk)
-            return f"decompressed to the end ({size_text(n)}{', CRC-32 checked' if opener is gzip.open else ''})"
+            return f"decompressed to the end ({size_text(n)}, CRC-32 checked)"
+        if head.startswith(ZSTD_MAGIC):
+            return f"decompressed to the end ({size_text(_zstd_frames(p))})"
         if head.startswith(SQLITE_MAGIC):
             import sqlite3
 
@@ -112,6 +111,28 @@ def _verify_file(p: Path) -> str:
     except Exception as err:    # each library's own error for a damaged file: said as the file's fault
         raise InputError(f"{p}: damaged ({type(err).__name__}: {err})") from err
     return "nothing to check (no checksums in this format)"
+
+
+def _zstd_frames(p: Path) -> int:
+    """Decompress every zstd frame of ``p`` (each frame's checksum checked where written); the bytes
+    it holds. A file cut off inside a frame is an :class:`InputError`: zstandard's stream reader
+    stops there without a word."""
+    import zstandard
+
+    dctx = zstandard.ZstdDecompressor()
+    obj, fed, n = dctx.decompressobj(), False, 0
+    with open(p, "rb") as fh:
+        while chunk := fh.read(1 << 20):
+            while chunk:
+                n += len(obj.decompress(chunk))
+                fed = True
+                if not obj.eof:
+                    break
+                chunk = obj.unused_data        # the next frame's first bytes
+                obj, fed = dctx.decompressobj(), False
+    if fed and not obj.eof:
+        raise InputError(f"{p}: cut off inside a zstd frame ({size_text(n)} decompressed before the end)")
+    return n
 
 
 def inspect_all(paths: Iterable[str | Path], verify: bool = False) -> list[dict[str, Any]]:

@@ -36,7 +36,8 @@ from dataclasses import dataclass, field as dc_field, replace
 from pathlib import Path
 from typing import Any
 
-from .artifacts import OPAL_VERSION, atomic_path, check_destination, flat_results, make_folder, write_results_json
+from .artifacts import (OPAL_VERSION, atomic_path, check_destination, flat_results, make_folder, renamed_together,
+                        write_results_json)
 from .data_files import DATA_DIR
 from .errors import InputError, OpalError, ParameterError, SectionSkipped
 from .evaluate import _COMPARE
@@ -426,11 +427,12 @@ def write_index(report: Path, outcomes: list[SectionOutcome], targets: list[Targ
         if figs:
             L += ["", f"### Figures of {o.name}", ""] + [f"![{f}]({o.name}/{f})" for f in figs]
     md = "\n".join(L) + "\n"
-    with atomic_path(report / "index.md") as tmp:
-        tmp.write_text(md)
-    with atomic_path(report / "index.html") as tmp:
-        tmp.write_text(to_html(md, report, title=f"opal reproduction ({profile})"))
-    write_results_json(report / "results.json", flat)
+    with renamed_together():            # the index and its figures: all of this run's, or the last's
+        with atomic_path(report / "index.md") as tmp:
+            tmp.write_text(md)
+        with atomic_path(report / "index.html") as tmp:
+            tmp.write_text(to_html(md, report, title=f"opal reproduction ({profile})"))
+        write_results_json(report / "results.json", flat)
     return flat
 
 

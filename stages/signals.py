@@ -1,42 +1,63 @@
 """Signals held back over a short step that must not be cut in two (starting a pool's process,
-renaming a command's outputs into place), then replayed."""
+stopping a pool, renaming a command's outputs into place), then replayed.
+
+Blocking SIGINT and SIGTERM in the main thread does not keep their Python handlers out: the kernel
+gives a signal this thread blocks to another thread (a pool's manager thread, a queue's feeder),
+whose C handler marks it, and Python runs the handler in the main thread at its next instruction.
+One did, between a process's start and its entry in the pool's table: the pool stopped without it,
+and it waited on its pipe for ever with no parent (5 of 36 interrupted build-models runs; it also
+held the caller's stderr open). Swapping the handlers for a recorder and back cannot be made safe
+either: between putting back one and the other, the first may run and raise, and the second stays
+swapped. So opal's own handlers (:func:`opal_cli.interrupts.on_signal`,
+:func:`stages.workers._on_terminate`) ask :func:`deferred` first, and while a step is held they
+only note the signal; it is raised again when the last held step ends. Handlers of others (Python's
+default, in a test) are not held back.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import signal
+import threading
 from collections.abc import Iterator
-from typing import Any
+
+_held = 0                   # held steps running in the main thread
+_noted: list[int] = []      # signals that came meanwhile, to raise again when the last one ends
+
+
+def deferred(signum: int) -> bool:
+    """For opal's handlers: whether a step is held now, in which case ``signum`` is noted to be raised
+    again after it and the handler should return at once."""
+    if _held:
+        if signum not in _noted:
+            _noted.append(signum)
+        return True
+    return False
 
 
 @contextlib.contextmanager
 def signals_held() -> Iterator[None]:
-    """SIGINT and SIGTERM held back for the duration, in the main thread, and replayed after it.
-
-    Blocked, so that a process started meanwhile inherits them blocked (:func:`stages.workers._worker_start` unblocks
-    SIGTERM); and their Python handlers replaced by a recorder, since blocking them here does not keep
-    their handlers out: the kernel gives a signal this thread blocks to another thread (a pool's
-    manager thread, a queue's feeder), whose C handler marks it, and Python runs the handler in this
-    thread at its next instruction. One did, between a process's start and its entry in the pool's
-    table: the pool stopped without it, and it waited on its pipe for ever with no parent (5 of 36
-    interrupted build-models runs; it also held the caller's stderr open). Also held while a command's
-    outputs are renamed into place together (:func:`stages.artifacts.renamed_together`)."""
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+    """SIGINT and SIGTERM held back for the duration (in the main thread; elsewhere nothing is held):
+    blocked, so that a process started meanwhile inherits them blocked
+    (:func:`stages.workers._worker_start` unblocks SIGTERM), and noted by opal's handlers instead of
+    raised (:func:`deferred`); then the first of them raised again."""
+    global _held
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
-    got: list[int] = []
-    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-    handlers: dict[int, Any] = {}
+    _held += 1
+    mask = None
     try:
-        for s in (signal.SIGINT, signal.SIGTERM):
-            if signal.getsignal(s) is not None:         # None: a handler set outside Python, left alone
-                handlers[s] = signal.signal(s, lambda signum, frame: got.append(signum))
+        if hasattr(signal, "pthread_sigmask"):
+            mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
         yield
     finally:
-        for s, h in handlers.items():
-            signal.signal(s, h)         # (runs what is pending first: the recorder takes it)
-        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
-        if got:
-            signal.raise_signal(got[0])     # the real handler now, the step done
+        try:
+            if mask is not None:    # (what was blocked reaches the handlers now, which note it)
+                signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        finally:
+            _held -= 1
+            if not _held and _noted:
+                first = _noted[0]
+                _noted.clear()
+                signal.raise_signal(first)      # its handler now, the step done

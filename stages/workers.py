@@ -8,7 +8,7 @@ import os
 from collections.abc import Callable, Iterator
 from typing import Any
 
-from .signals import signals_held
+from .signals import deferred, signals_held
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -46,14 +46,20 @@ class _JobTerminated(SystemExit):
     removed, the pools it made are stopped), after which the process exits (:func:`_job`)."""
 
 
-_IN_JOB = False     # in a pool's process: a job is running
+_IN_JOB = False         # in a pool's process: a job is running
+_TERMINATING = False    # ... and SIGTERM has been raised in it: it is unwinding
 
 
 def _on_terminate(signum: int, frame: Any) -> None:
     """SIGTERM in a pool's process (:func:`stop_pool` sends it, and so does a ``timeout`` or ``kill``
     of the process group). Python's default, dying on the spot, left the job's temporary files and
-    the processes of the job's own pool behind, running with no parent."""
+    the processes of the job's own pool behind, running with no parent. Raised once: a second one
+    (the group's, then stop_pool's) would cut the unwinding short."""
+    global _TERMINATING
+    if _TERMINATING or deferred(signum):
+        return
     if _IN_JOB:
+        _TERMINATING = True
         raise _JobTerminated(128 + signum)
     os._exit(128 + signum)      # idle: nothing to clean up
 
@@ -73,13 +79,14 @@ def _worker_start(initializer: Any, initargs: tuple[Any, ...]) -> None:
 def _job(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
     """``fn(*args, **kwargs)`` in a pool's process, as every job of :func:`pool` runs."""
     global _IN_JOB
-    _IN_JOB = True
     try:
-        return fn(*args, **kwargs)
-    except _JobTerminated as ex:
+        _IN_JOB = True
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            _IN_JOB = False
+    except _JobTerminated as ex:        # (also one raised as the job returned, in the finally)
         os._exit(int(ex.code or 143))   # unwound; the pool that sent SIGTERM waits for no result
-    finally:
-        _IN_JOB = False
 
 
 def _pool_class() -> Any:
@@ -89,12 +96,13 @@ def _pool_class() -> Any:
         """Its processes start with SIGINT blocked: Ctrl-C (sent to the whole process group) reaches
         the parent alone, which stops them (:func:`pool`); a worker interrupted mid-job, or while still
         importing, printed its own traceback and could leave the pool's shutdown waiting for ever.
-        The parent holds SIGINT back only while it starts a process (:func:`stages.signals.signals_held`; the child
-        inherits the mask); one that comes then waits and is taken as soon as the process has
-        started and is in the pool's table (ignoring it instead lost it: a start that sends a large
-        initializer's data to the child takes a while). SIGTERM is held then too: one that cut a
-        start short left the child reading half its data (an ``UnpicklingError`` traceback); the
-        child unblocks it (:func:`_worker_start`). Every job runs through :func:`_job`."""
+        The parent holds SIGINT back only while it starts a process
+        (:func:`stages.signals.signals_held`; the child inherits the mask); one that comes then
+        waits and is taken as soon as the process has started and is in the pool's table
+        (ignoring it instead lost it: a start that sends a large initializer's data to the child
+        takes a while). SIGTERM is held then too: one that cut a start short left the child reading
+        half its data (an ``UnpicklingError`` traceback); the child unblocks it
+        (:func:`_worker_start`). Every job runs through :func:`_job`."""
 
         def _spawn_process(self) -> None:
             with signals_held():
@@ -108,13 +116,18 @@ def _pool_class() -> Any:
 
 def stop_pool(ex: Any) -> None:
     """Stop a process pool at once: cancel what is queued and end its processes: SIGTERM (each unwinds
-    the job it runs and exits, :func:`_on_terminate`), then SIGKILL for what is still there 2 s later."""
+    the job it runs and exits, :func:`_on_terminate`), then SIGKILL for what is still there 2 s later.
+    Signals are held meanwhile (:func:`~stages.signals.signals_held`; at most about 17 s per process
+    that will not die): a second Ctrl-C cut the joins short and left a worker that SIGTERM had not
+    ended."""
+    with signals_held():
+        _stop_pool(ex)
+
+
+def _stop_pool(ex: Any) -> None:
     procs = list((getattr(ex, "_processes", None) or {}).values())
     manager = getattr(ex, "_executor_manager_thread", None)     # (shutdown forgets it)
-    try:
-        ex.shutdown(wait=False, cancel_futures=True)
-    except (OSError, ValueError):   # its manager thread closed the wake-up pipe between check and write
-        pass                        # (CPython 3.11's _ThreadWakeup race): it is stopping anyway
+    ex.shutdown(wait=False, cancel_futures=True)
     for p in procs:
         if p.is_alive():
             p.terminate()

@@ -469,7 +469,7 @@ def test_os_errors_and_interrupts_are_one_line(tmp_path: Path, monkeypatch):
     assert r.exit_code == 143 and r.output == said.replace("interrupted", "terminated")
 
 
-def test_an_interrupt_before_the_command_starts_is_one_line(monkeypatch):
+def test_an_interrupt_before_the_command_starts_is_one_line(monkeypatch, capsys):
     """Ctrl-C while the console script imports opal's libraries (about 0.3 s after it starts), or while
     Typer parses the command line, is one line and 130 too, not an import's traceback."""
     import subprocess
@@ -486,22 +486,29 @@ def test_an_interrupt_before_the_command_starts_is_one_line(monkeypatch):
     r = subprocess.run([sys.executable, "-c", boom, "--version"], capture_output=True, text=True, timeout=60)
     said = "opal: error: interrupted before the command started; nothing was written\n"
     assert (r.returncode, r.stderr, r.stdout) == (130, said, ""), r.stderr
+    import os
+    import signal
+    import time
+
+    import opal_cli.interrupts
     import opal_cli.main
 
-    def interrupted(*_a, **_k):
-        raise KeyboardInterrupt
+    def interrupted(*_a, **_k):             # Ctrl-C while Typer parses: no command has started
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(5)
 
     monkeypatch.setattr(opal_cli.main, "run", interrupted)
-    import signal
-
+    # (its exit ignores the signals and starts a watchdog that ends the process: not this one's)
+    monkeypatch.setattr(opal_cli.main, "exit_quietly", sys.exit)
     saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         with pytest.raises(SystemExit) as ex:
             opal_cli.main.main()
         assert ex.value.code == 130
-        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN   # the process is ending: late ones ignored
+        assert capsys.readouterr().err == said
+        assert signal.getsignal(signal.SIGINT) is opal_cli.interrupts.on_signal    # held to the process's end
     finally:
-        for s, h in saved.items():          # (this process goes on: its children would inherit SIG_IGN)
+        for s, h in saved.items():          # (this process goes on)
             signal.signal(s, h)
 
 @pytest.mark.parametrize("args, message", [

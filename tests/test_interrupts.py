@@ -116,11 +116,12 @@ def test_a_held_step_takes_a_signal_after_it_even_one_another_thread_received():
     t.start()
     steps = []
     with pytest.raises(KeyboardInterrupt):
-        with signals_held():
-            go.set()
-            assert sent.wait(10)
-            _wait_for_signal(0.2)                       # the handler would have run by now
-            steps.append("the step ran to its end")
+        with signals_raised_between_imports():             # opal's handler, which a held step defers
+            with signals_held():
+                go.set()
+                assert sent.wait(10)
+                _wait_for_signal(0.2)                   # the handler would have run by now
+                steps.append("the step ran to its end")
     assert steps == ["the step ran to its end"]
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, set())
@@ -148,7 +149,7 @@ def test_the_console_script_says_a_signal_at_every_stage_of_its_life():
     r = _script(during_import)
     assert (r.returncode, r.stderr, r.stdout) == (
         143, "opal: error: terminated before the command started; nothing was written\n", ""), r.stderr
-    # a command of Typer's that is not a handled one of ours: where Typer stands while it parses
+    # a command of Typer's that is not a handled one of ours: outside handled, as Typer is while it parses
     while_parsing = ("import os, signal, sys, time\n"
                      "import opal_cli.main as m\n"
                      "@m.app.command('parse-probe')\n"
@@ -177,3 +178,66 @@ def test_the_console_script_says_a_signal_at_every_stage_of_its_life():
                          "m.main()\n")
     r = _script(after_the_command)
     assert (r.returncode, r.stderr) == (0, ""), r.stderr
+    # signals are ignored while the process exits, but a shutdown that hangs (a thread that will not end)
+    # is ended after EXIT_GRACE_S (30 s; 1.5 s here), with the command's code
+    hangs = after_the_command.replace(
+        "    os.kill(os.getpid(), signal.SIGTERM)\n    os.kill(os.getpid(), signal.SIGINT)\n    time.sleep(0.3)\n",
+        "    import threading\n"
+        "    threading.Thread(target=time.sleep, args=(60,)).start()\n"
+        "    threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGTERM)).start()\n").replace(
+        "m.run = run\n", "m.run = run\nm.EXIT_GRACE_S = 1.5\n")
+    assert hangs.count("EXIT_GRACE_S") == 1 and "Timer" in hangs
+    t0 = time.monotonic()
+    r = _script(hangs)
+    assert (r.returncode, r.stderr) == (0, "opal: error: still exiting 1.5 s after the command finished; ended\n")
+    assert time.monotonic() - t0 < 30
+
+
+def test_held_steps_under_a_storm_of_signals_leave_nothing_blocked_or_lost():
+    """A thread sends SIGINT every 0.2 ms to a handler that defers to held steps and raises otherwise,
+    around 1.5 s of held steps (in a process of its own: such a handler raises anywhere). No held step
+    is cut short, the mask is as it was, and the signals keep coming through between the steps."""
+    body = ("import os, signal, threading, time\n"
+            "from stages.signals import deferred, signals_held\n"
+            "armed, cut_inside = False, 0\n"
+            "def handler(signum, frame):\n"       # opal's kind: defers; raises once per arming
+            "    global armed\n"
+            "    if deferred(signum):\n"
+            "        return\n"
+            "    if armed:\n"
+            "        armed = False\n"
+            "        raise KeyboardInterrupt\n"
+            "stop, go = threading.Event(), threading.Event()\n"
+            "def hammer():\n"
+            "    go.wait()\n"
+            "    while not stop.is_set():\n"
+            "        signal.raise_signal(signal.SIGINT)\n"
+            "        time.sleep(0.0002)\n"
+            "t = threading.Thread(target=hammer, daemon=True)\n"
+            "t.start()\n"
+            "signal.signal(signal.SIGINT, handler)\n"
+            "go.set()\n"
+            "deadline, n, raised = time.monotonic() + 1.5, 0, 0\n"
+            "while time.monotonic() < deadline:\n"
+            "    try:\n"
+            "        armed = True\n"
+            "        with signals_held():\n"
+            "            inside = True\n"
+            "            for _ in range(200):\n"
+            "                pass\n"
+            "            inside = False\n"
+            "            n += 1\n"
+            "        armed = False\n"
+            "    except KeyboardInterrupt:\n"
+            "        raised += 1\n"
+            "        cut_inside += inside\n"
+            "        inside = False\n"
+            "stop.set()\n"
+            "t.join(5)\n"
+            "time.sleep(0.05)\n"
+            "blocked = signal.pthread_sigmask(signal.SIG_BLOCK, set())\n"
+            "print(sorted(int(x) for x in blocked & {signal.SIGINT, signal.SIGTERM}), cut_inside,\n"
+            "      signal.getsignal(signal.SIGINT) is handler, n > 100, raised > 10, flush=True)\n"
+            "os._exit(0)\n")
+    r = _script(body)
+    assert (r.returncode, r.stdout) == (0, "[] 0 True True True\n"), (r.stdout, r.stderr[-2000:])

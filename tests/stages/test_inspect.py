@@ -345,6 +345,20 @@ def test_verify_reads_every_format_and_says_what_it_checked(discovery_log: Path,
     cut = tmp_path / "cut.log.gz"
     cut.write_bytes(gzip.compress(b"ODOM 0 0 0 0 0 0 1.0 host 1.0\n" * 2000)[:-6])
     assert inspect_all([cut], verify=True)[0]["kind"] == "error"
+    # zstd frames (a rosbag2 file compressed whole): whole, two of them; then cut inside the second,
+    # which zstandard's stream reader passed over without a word
+    import zstandard
+
+    from stages.inspect import check_content
+
+    c = zstandard.ZstdCompressor(write_checksum=True)
+    z = tmp_path / "x.mcap.zstd"
+    data = c.compress(b"a" * 20_000) + c.compress(b"b" * 30_000)
+    z.write_bytes(data)
+    assert check_content(z) == "decompressed to the end (50.0 kB)"
+    z.write_bytes(data[:-10])
+    with pytest.raises(InputError, match="cut off inside a zstd frame"):
+        check_content(z)
 
 
 @real

@@ -114,11 +114,6 @@ def _raise_after_imports(signum: int) -> None:
         signal.raise_signal(signum)                     # the main thread runs :func:`on_signal` again
 
 
-def installed() -> bool:
-    """Whether this module's handler holds SIGINT now."""
-    return signal.getsignal(signal.SIGINT) is on_signal
-
-
 @contextlib.contextmanager
 def signals_raised_between_imports(replacing: Any = None, leaving: Any = None) -> Iterator[None]:
     """SIGINT and SIGTERM raised as exceptions, never inside an import, for the duration: in the main

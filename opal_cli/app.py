@@ -23,9 +23,9 @@ import typer
 import typer.main
 
 from stages.artifacts import forget_made_folders, remove_made_folders
-from stages.errors import InputError, OpalError, Terminated
+from stages.errors import InputError, OpalError
 
-from .interrupts import command_finished, command_started, interrupt_said, signals_raised_between_imports
+from .interrupts import command_finished, command_started, interrupt_said, said_as, signals_raised_between_imports
 
 # Markdown, not Typer's default Rich markup: that takes "[ingest]" for a tag and keeps a docstring's line breaks
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
@@ -134,7 +134,7 @@ def handled(fn: F) -> F:
                 raise
             fail(str(err))
         except KeyboardInterrupt as ex:
-            what, code = ("terminated", 143) if isinstance(ex, Terminated) else ("interrupted", 130)
+            what, code = said_as(ex)
             interrupt_said()
             fail(f"{what}; no file was left half-written (those finished before it are kept)", code)
         except BrokenPipeError:

@@ -14,17 +14,15 @@ during an import is raised once the imports have finished (at most 5 s later). O
 a second of the first is the same request and is not raised again; a later one is raised at once.
 
 The console script (:mod:`opal_cli.entry`, :func:`opal_cli.main.main`) holds these handlers from
-before the command line is parsed to the process's end: a signal before the command started is
-said as such (Typer turned one while it parsed into a silent exit 130), and one within AFTER_S of
-the command's end is ignored, the outputs being complete (Python's defaults ended the process by
-the signal, with no word, while it shut down); a later one, or one after that repeat window, ends
-the process at once, in case its shutdown hangs.
+before the command line is parsed to its exit: a signal before the command started is said as such
+(Typer turned one while it parsed into a silent exit 130), and one after the command finished is
+ignored, the outputs being complete (:func:`opal_cli.main.exit_quietly` then ignores both through
+the interpreter's shutdown, whose first step takes Python's handlers away).
 """
 
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
 import sys
 import threading
@@ -35,6 +33,8 @@ from typing import Any
 from stages.errors import Terminated
 from stages.signals import deferred
 
+from .entry import BEFORE_START, SIGNAL_WORDS
+
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 DEFAULTS: dict[int, Any] = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL}
 
@@ -43,9 +43,6 @@ DEFAULTS: dict[int, Any] = {signal.SIGINT: signal.default_int_handler, signal.SI
 #: the second cut the first's clean-up short (or an import the first had waited for); a double Ctrl-C
 #: does the same. Later ones are raised at once, deferred or not. [s]
 REPEAT_S = 1.0
-
-#: a signal this soon after the command finished is ignored (the process is ending by itself) [s]
-AFTER_S = 2.0
 
 
 class _State:
@@ -57,8 +54,7 @@ class _State:
         self.seen_at: float | None = None            # monotonic time of the first signal
         self.raised: int | None = None               # the signal raised as an exception, if one was
         self.started = False                         # a command (opal_cli.app.handled) has started
-        self.done_at: float | None = None            # ... and has finished then (monotonic)
-        self.ignored_at: float | None = None         # a signal after that was ignored then
+        self.done = False                            # ... and has finished: later signals are ignored
         self.said = False                            # handled has said the interrupt in its line
 
 
@@ -78,17 +74,8 @@ def on_signal(signum: int, frame: Any) -> None:
         return
     st = _state
     now = time.monotonic()
-    if st.done_at is not None:                  # the command has finished: nothing to stop
-        if st.ignored_at is None and now - st.done_at < AFTER_S:
-            st.ignored_at = now
-            return
-        if st.ignored_at is not None and now - st.ignored_at < REPEAT_S:
-            return
-        from .entry import SIGNAL_WORDS
-
-        word, code = SIGNAL_WORDS.get(signum, ("interrupted", 128 + signum))
-        os.write(2, f"opal: error: {word} while exiting; the command had finished\n".encode())
-        os._exit(code)                          # its shutdown is taking too long: end it
+    if st.done:                                 # the command has finished: nothing to stop
+        return
     if st.resending:                            # the deferred signal, its imports done
         st.resend, st.resending = None, False
     elif st.seen_at is not None and now - st.seen_at < REPEAT_S:
@@ -162,7 +149,7 @@ def interrupt_said() -> None:
 
 def command_finished() -> None:
     """The outermost command has finished: a signal from now on ends nothing (see the module doc)."""
-    _state.done_at = time.monotonic()
+    _state.done = True
 
 
 def unsaid_interrupt() -> tuple[str, int] | None:
@@ -171,11 +158,13 @@ def unsaid_interrupt() -> tuple[str, int] | None:
     st = _state
     if st.raised is None or st.said:
         return None
-    from .entry import SIGNAL_WORDS
-
-    what, code = SIGNAL_WORDS.get(st.raised, ("interrupted", 130))
+    what, code = SIGNAL_WORDS.get(st.raised, SIGNAL_WORDS[signal.SIGINT])
     if st.started:
         return f"{what}; no file was left half-written (those finished before it are kept)", code
-    from .entry import BEFORE_START
-
     return f"{what} {BEFORE_START}", code
+
+
+def said_as(ex: KeyboardInterrupt) -> tuple[str, int]:
+    """How an interrupt raised here is said and the code it exits with: ("terminated", 143) for
+    :class:`~stages.errors.Terminated`, ("interrupted", 130) for Ctrl-C."""
+    return SIGNAL_WORDS[signal.SIGTERM if isinstance(ex, Terminated) else signal.SIGINT]

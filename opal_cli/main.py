@@ -39,20 +39,18 @@ except KeyboardInterrupt:
 
 
 def main() -> None:
-    """Run the command line with :mod:`opal_cli.interrupts`' handlers from before its parsing to the
-    process's end (once the command has finished, they ignore a signal that comes soon after)."""
+    """Run the command line with :mod:`opal_cli.interrupts`' handlers from before its parsing to its
+    exit (once the command has finished, they ignore signals; so does :func:`exit_quietly`)."""
     from .app import error
     from .entry import before_start
-    from .interrupts import on_signal, signals_raised_between_imports, unsaid_interrupt
+    from .interrupts import on_signal, said_as, signals_raised_between_imports, unsaid_interrupt
 
     code: int | None = None
     try:
         with signals_raised_between_imports(replacing=before_start, leaving=on_signal):
             code = run()
     except KeyboardInterrupt as ex:   # outside a command (a command's own is :func:`~opal_cli.app.handled`'s)
-        from stages.errors import Terminated
-
-        code = 143 if isinstance(ex, Terminated) else 130
+        code = said_as(ex)[1]
     unsaid = unsaid_interrupt()
     if unsaid is not None:                  # before the command started: Typer made it a silent 130
         error(unsaid[0])

@@ -346,10 +346,11 @@ class TableWriter:
         self._ctx.__exit__(exc_type, exc, tb)
 
 
-def parquet_file(path: str | Path) -> pq.ParquetFile:
-    """``path`` opened as Parquet; an :class:`InputError` naming it when it is not one."""
+def parquet_file(path: str | Path, **options: Any) -> pq.ParquetFile:
+    """``path`` opened as Parquet (``options`` for :class:`pyarrow.parquet.ParquetFile`); an
+    :class:`InputError` naming it when it is not one."""
     try:
-        return pq.ParquetFile(path)
+        return pq.ParquetFile(path, **options)
     except (pa.ArrowInvalid, OSError) as err:
         raise InputError(f"{path}: not a Parquet file ({err})") from err
 

@@ -58,14 +58,9 @@ def _verify_file(p: Path) -> str:
     if p.suffix == ".json":
         return "read whole"
     if p.suffix == ".parquet":
-        import pyarrow.parquet as pq
+        from .artifacts import parquet_file, table_batches
 
-        from .artifacts import table_batches
-
-        try:
-            pf = pq.ParquetFile(p, page_checksum_verification=True)
-        except (OSError, ValueError) as err:
-            raise InputError(f"{p}: not a Parquet file ({err})") from err
+        pf = parquet_file(p, page_checksum_verification=True)
         rows = sum(rb.num_rows for rb in table_batches(pf, p, batch_size=65_536))
         if rows != pf.metadata.num_rows:
             raise InputError(f"{p}: {rows} rows read where its footer counts {pf.metadata.num_rows}")
@@ -169,7 +164,7 @@ def _folder(p: Path, verify: bool = False) -> list[dict[str, Any]]:
                 rec = describe_json(f)
             except InputError:
                 continue
-            found.append({**rec, "verified": "read whole"} if verify else rec)
+            found.append({**rec, "verified": check_content(f)} if verify else rec)
         elif f.name.endswith((".parquet", *LOG_SUFFIXES)):
             found.append(_record(f, verify))
     for d in entries:

@@ -69,32 +69,32 @@ def test_a_signal_deferred_when_the_command_ends_is_raised_at_its_end(tmp_path: 
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
 
 
+def _interrupted_then_again(after: float, cleaned: list[str]) -> None:
+    """SIGINT, and in the clean-up it starts, SIGINT again ``after`` seconds later; then the clean-up
+    ends (``cleaned`` records it)."""
+    with signals_raised_between_imports():
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            _wait_for_signal(5.0)
+        except KeyboardInterrupt:
+            _wait_for_signal(after)
+            os.kill(os.getpid(), signal.SIGINT)
+            _wait_for_signal(0.2)
+            cleaned.append(f"after {after}")
+            raise
+
+
 def test_the_same_request_twice_is_raised_once_and_a_later_one_again():
     """``timeout`` signals the command and its process group: two SIGINTs at once; the second must not
-    cut the first one's clean-up short. One sent after REPEAT_S is a new request."""
-    cleaned = []
+    cut the first one's clean-up short. One sent after REPEAT_S (the user presses Ctrl-C again) is a
+    new request and cuts it."""
+    cleaned: list[str] = []
     with pytest.raises(KeyboardInterrupt):
-        with signals_raised_between_imports():
-            try:
-                os.kill(os.getpid(), signal.SIGINT)
-                _wait_for_signal(5.0)
-            except KeyboardInterrupt:
-                os.kill(os.getpid(), signal.SIGINT)      # the copy for the process group
-                _wait_for_signal(0.2)
-                cleaned.append(True)
-                raise
-    assert cleaned == [True]
+        _interrupted_then_again(0.0, cleaned)        # the copy for the process group
+    assert cleaned == ["after 0.0"]
     with pytest.raises(KeyboardInterrupt):
-        with signals_raised_between_imports():
-            try:
-                os.kill(os.getpid(), signal.SIGINT)
-                _wait_for_signal(5.0)
-            except KeyboardInterrupt:
-                _wait_for_signal(REPEAT_S + 0.1)
-                os.kill(os.getpid(), signal.SIGINT)      # the user presses Ctrl-C again: clean-up is cut
-                _wait_for_signal(5.0)
-                cleaned.append("never")
-    assert cleaned == [True]
+        _interrupted_then_again(REPEAT_S + 0.1, cleaned)
+    assert cleaned == ["after 0.0"]
 
 
 def test_a_held_step_takes_a_signal_after_it_even_one_another_thread_received():

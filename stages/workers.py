@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Callable, Iterator
+import time
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from .signals import deferred, signals_held
@@ -117,11 +118,22 @@ def _pool_class() -> Any:
 def stop_pool(ex: Any) -> None:
     """Stop a process pool at once: cancel what is queued and end its processes: SIGTERM (each unwinds
     the job it runs and exits, :func:`_on_terminate`), then SIGKILL for what is still there 2 s later.
-    Signals are held meanwhile (:func:`~stages.signals.signals_held`; at most about 17 s per process
-    that will not die): a second Ctrl-C cut the joins short and left a worker that SIGTERM had not
+    Signals are held meanwhile (:func:`~stages.signals.signals_held`; at most about 17 s however many
+    processes will not die): a second Ctrl-C cut the joins short and left a worker that SIGTERM had not
     ended."""
     with signals_held():
         _stop_pool(ex)
+
+
+_TERM_GRACE_S = 2.0     # s a SIGTERM'd pool process has to unwind its job before SIGKILL
+_KILL_WAIT_S = 10.0     # s to wait for SIGKILL'd processes to be reaped
+
+
+def _join_all(procs: Sequence[Any], seconds: float) -> None:
+    """Join ``procs`` within one deadline ``seconds`` from now (each join waits only for what is left)."""
+    end = time.monotonic() + seconds
+    for p in procs:
+        p.join(max(0.0, end - time.monotonic()))
 
 
 def _stop_pool(ex: Any) -> None:
@@ -131,11 +143,12 @@ def _stop_pool(ex: Any) -> None:
     for p in procs:
         if p.is_alive():
             p.terminate()
+    # one deadline for all the processes, not one each: N stuck processes cost 2 s + 10 s, not N × 12 s
+    _join_all(procs, _TERM_GRACE_S)
     for p in procs:
-        p.join(2.0)
         if p.is_alive():
             p.kill()
-            p.join(10.0)        # SIGKILL cannot be refused; a loaded machine may take a moment
+    _join_all(procs, _KILL_WAIT_S)     # SIGKILL cannot be refused; a loaded machine may take a moment
     # the manager thread sees its processes gone and closes its wake-up pipe; waiting for it here keeps
     # the interpreter's exit hook, which writes to that pipe, from racing its close (an OSError(9)
     # traceback from a thread, now and then, at the end of an interrupted run)

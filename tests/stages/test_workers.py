@@ -169,3 +169,44 @@ def test_a_stopped_pool_unwinds_its_jobs_removing_their_files_and_their_own_pool
         time.sleep(0.05)
     assert _gone(grandchild)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["grandchild.pid"]    # no out.bin, no .out.bin.*.tmp
+
+
+class _Stuck:
+    """A pool process that ignores SIGTERM: each join waits its whole timeout on a fake clock."""
+
+    def __init__(self, clock: list[float]) -> None:
+        self.clock, self.killed, self.waits = clock, False, []
+
+    def is_alive(self) -> bool:
+        return not self.killed
+
+    def terminate(self) -> None:
+        pass
+
+    def kill(self) -> None:
+        self.killed = True
+
+    def join(self, timeout: float) -> None:
+        self.waits.append(timeout)
+        if not self.killed:
+            self.clock[0] += timeout
+
+
+def test_stop_pool_gives_stuck_processes_one_deadline_not_one_each(monkeypatch):
+    """Three processes that ignore SIGTERM: stop_pool waited 2 s for each in turn (6 s before the
+    first SIGKILL, 2 s + 10 s per process at worst); now the three share the 2 s grace."""
+    clock = [0.0]
+    monkeypatch.setattr(w.time, "monotonic", lambda: clock[0])
+    procs = [_Stuck(clock) for _ in range(3)]
+
+    class _Executor:
+        _processes = dict(enumerate(procs))
+        _executor_manager_thread = None
+
+        def shutdown(self, wait: bool, cancel_futures: bool) -> None:
+            pass
+
+    w.stop_pool(_Executor())
+    assert clock[0] == pytest.approx(w._TERM_GRACE_S)
+    assert all(p.killed for p in procs)
+    assert [p.waits[0] for p in procs] == pytest.approx([w._TERM_GRACE_S, 0.0, 0.0])

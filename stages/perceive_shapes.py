@@ -311,6 +311,15 @@ class ScanView:
     ranges: FloatArray
 
 
+#: A value within this of its bound counts as at the bound (m, or 1 for d_D). Ranges come rounded
+#: (CARMEN logs in whole centimetres), so a point's range recomputed from its map coordinates, or a
+#: point beside a reading exactly ``depth`` farther, often meets a bound exactly but for rounding in
+#: the last bits, and that rounding differs with how the pose was composed: the Freiburg log's ROS 2
+#: copy (pose from its tf tree) and its CARMEN original gave 801 and 800 shape models from the same
+#: scans, a median range of 3.0 m read as 3 − 4e−16 in one and 3 + 4e−16 in the other.
+TIE = 1e-9
+
+
 def scan_endpoints(scan: ScanView) -> FloatArray:
     """The map-frame endpoints (K, 2) of the scan's returns (finite ranges), m."""
     r = np.asarray(scan.ranges, dtype=np.float64)
@@ -349,7 +358,7 @@ def contradicted_points(points: Any, scan: ScanView, lateral: float, depth: floa
     meas = np.minimum(r, float(scan.range_max))  # +inf (no return) reads as the maximum range
     if n == 1 or inc == 0.0:
         d = np.abs(np.sin(phi - a0)) * rho
-        return (np.cos(phi - a0) > 0) & (d <= lateral) & (meas[0] > rho + depth)
+        return (np.cos(phi - a0) > 0) & (d <= lateral) & (meas[0] > rho + depth + TIE)
     step = abs(inc)
     # angle past beam 0 in the sweep's sense, wrapped to [-π, π), in beams
     f = (np.mod(np.sign(inc) * (phi - a0) + math.pi, 2 * math.pi) - math.pi) / step
@@ -362,7 +371,7 @@ def contradicted_points(points: Any, scan: ScanView, lateral: float, depth: floa
     half = np.arcsin(np.minimum(1.0, lateral / np.maximum(rho, 1e-12))) / step
     first = np.clip(np.minimum(lo, np.ceil(f - half - 1e-9)).astype(np.int64), 0, n - 1)
     last = np.clip(np.maximum(hi, np.floor(f + half + 1e-9)).astype(np.int64), 0, n - 1)
-    out &= _range_min(meas, first, last) > rho + depth
+    out &= _range_min(meas, first, last) > rho + depth + TIE
     return out
 
 
@@ -550,7 +559,7 @@ class ShapeModelBuilder:
         if len(pts) < p.min_snapshot_points:
             return
         rng = np.hypot(pts[:, 0] - float(obs.scan.pose[0]), pts[:, 1] - float(obs.scan.pose[1]))
-        if float(np.median(rng)) > p.max_view_range:
+        if float(np.median(rng)) > p.max_view_range + TIE:
             return
         prev_ns, self._last_ns = self._last_ns, int(obs.time_ns)
         obs = dataclasses.replace(obs, points=pts)
@@ -563,9 +572,9 @@ class ShapeModelBuilder:
             successive = prev_ns is None or obs.time_ns - prev_ns <= int(p.successive_s * 1e9)
             if successive:
                 moved = d_D(pts, self._prev, p.epsilon, tree=self._prev_tree)
-                if p.move_both_ways and moved > p.delta_M:
+                if p.move_both_ways and moved > p.delta_M + TIE:
                     moved = min(moved, d_D(self._prev, None, p.epsilon, tree=cKDTree(pts)))
-                is_moved, how = moved > p.delta_M, ""
+                is_moved, how = moved > p.delta_M + TIE, ""
                 if is_moved and p.move_confirm and not self._seen_through(pts, obs.scan):
                     is_moved = False
                     self.events.append(ShapeEvent(self.tracker_id, m.model_id, int(obs.snapshot_id),
@@ -592,7 +601,7 @@ class ShapeModelBuilder:
                     self._add(m, obs, b, k, "first", math.nan)
                 else:
                     dist = d_D(pts, None, p.epsilon, tree=self._model_tree(m))
-                    if dist > p.delta_N:
+                    if dist > p.delta_N + TIE:
                         self._add(m, obs, b, k, "distinct", dist)
                     elif not m.buckets[k]:
                         self._add(m, obs, b, k, "new-bucket", dist)

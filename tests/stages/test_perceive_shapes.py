@@ -715,6 +715,34 @@ def test_view_range_is_the_median_range():
     assert build_shape_models([(1, [obs_from(0, 0.0, far, (0.0, 0.0))])], ShapeParams())[0] == []
 
 
+def _at_range(laser_xy, bearings, r: float) -> np.ndarray:
+    """Points ``r`` from the laser along ``bearings``, as a scan's endpoints are made (pose + r·(cos, sin))."""
+    b = np.asarray(bearings)
+    return np.c_[laser_xy[0] + r * np.cos(b), laser_xy[1] + r * np.sin(b)]
+
+
+def test_a_bound_met_exactly_is_met_whatever_the_rounding():
+    """Ranges come in whole centimetres, so a snapshot's median range is often exactly max_view_range
+    (3 m), but recomputed from its map coordinates it reads 3 ± 4e−16 m, depending on the pose: the
+    Freiburg log's ROS 2 copy and its CARMEN original gave 801 and 800 shape models. Within
+    perceive_shapes.TIE the bound counts as met, on both sides of it; the same for a reading exactly
+    ``depth`` beyond a point."""
+    def median_range(laser, pts):
+        return float(np.median(np.hypot(pts[:, 0] - laser[0], pts[:, 1] - laser[1])))
+
+    cases = [((-9.45, 5.07), 0.23), ((6.55, -1.82), 0.3)]
+    snaps = [(laser, _at_range(laser, b + np.array([-0.01, 0.0, 0.01]), 3.0)) for laser, b in cases]
+    assert median_range(*snaps[0]) > 3.0 > median_range(*snaps[1])        # the rounding, each way
+    for laser, pts in snaps:
+        models, _ = build_shape_models([(1, [obs_from(0, 0.0, pts, laser)])], ShapeParams(max_view_range=3.0))
+        assert len(models) == 1
+    # a point at 3 m on beam 0 and a reading there 3.1 m: exactly depth (0.1 m) beyond, not beyond it
+    for (laser, b), (_, pts) in zip(cases, snaps):
+        scan = ScanView((laser[0], laser[1], b), 0.0, math.radians(1.0), 8.0, np.array([3.1, 3.1]))
+        assert not contradicted_points(pts[1:2], scan, 0.01, 0.1).any()
+        assert contradicted_points(pts[1:2], scan, 0.01, 0.1 - 1e-6).all()
+
+
 def test_snapshots_exactly_successive_s_apart_are_successive():
     scan = dataclasses.replace(NO_SCAN, pose=(1.5, 0.0, 0.0))
     a = arc((0.0, 0.0), 0.0)

@@ -315,12 +315,16 @@ def _log_files(log: Path) -> list[Path]:
 
 
 def log_hash(log: Path, folder: Path, remember: bool = True) -> str:
-    """SHA-256 of the log's content (a folder: of its files), remembered by (path, size, mtime)
-    in ``folder/.opal/source.json`` (unless ``remember`` is false)."""
+    """SHA-256 of the log's content (a folder: of its files), remembered in ``folder/.opal/source.json``
+    (unless ``remember`` is false) by each file's absolute path, size, mtime, inode and ctime. The
+    ctime is what no one sets: a log rewritten in place with its size kept and its mtime put back
+    (``touch -r``) matched a stamp of path, size and mtime, and the run reused the old content's
+    artifacts; so did another file reached by the same relative path from another folder."""
     files = _log_files(log)
     if not files:
         raise InputError(f"{log}: empty folder, not a log")
-    stamp = [[str(f), f.stat().st_size, f.stat().st_mtime_ns] for f in files]
+    stamp = [[str(f.resolve()), st.st_size, st.st_mtime_ns, st.st_ino, st.st_ctime_ns]
+             for f in files for st in [f.stat()]]
     memo = folder / MANIFEST_DIR / SOURCE_FILE
     with contextlib.suppress(OSError, ValueError, KeyError):
         d = json.loads(memo.read_text())
@@ -441,15 +445,16 @@ class _Timing:
 @contextlib.contextmanager
 def _claimed(folder: Path, name: str, key: str, outputs: Sequence[Path], force: bool) -> Iterator[_Timing]:
     """Claim ``name``'s outputs (:func:`_claim`) for the body, then record the stage done or, when the
-    body raises an OpalError or OSError, failed with the error: not left "running", which a later plan
-    reads as a run cut short (a KeyboardInterrupt or a kill still leaves it so). Yields the
+    body raises (an OpalError, an OSError, or a bug's ValueError), failed with the error: not left
+    "running", which a later plan reads as a run cut short (a KeyboardInterrupt or a kill still leaves
+    it so). Yields the
     :class:`_Timing` that gets the body's seconds."""
     _claim(folder, name, key, outputs, force)
     timing = _Timing()
     t0 = time.perf_counter()
     try:
         yield timing
-    except (OpalError, OSError) as err:
+    except Exception as err:
         timing.seconds = time.perf_counter() - t0
         with contextlib.suppress(OSError):
             _write_manifest(folder, name, {"key": key, "state": "failed", "error": str(err),
@@ -483,7 +488,12 @@ class LogPlan:
 
 def log_folders(logs: Sequence[Path], out: Path) -> list[Path]:
     """``out/<log name>`` for each log, a suffix ``-2``, ``-3`` for repeated names and for names the
-    fleet's own outputs take (a log ``classes.parquet.mcap``, ``.opal.mcap``)."""
+    fleet's own outputs take (a log ``classes.parquet.mcap``, ``.opal.mcap``). Every folder is another:
+    a suffixed name skips one a log already has (``x.mcap``, ``x.mcap`` and ``x-2.mcap`` went to ``x``,
+    ``x-2`` and ``x-2``, the third log's stages overwriting the second's). Raises :class:`OutputError`
+    when a folder would be a log given (a rosbag2 folder) or lie inside one, or ``out`` itself would:
+    the artifacts would be written into that log, whose content, and key, they would change."""
+    given = [lg.resolve() for lg in logs]
     taken = {FILES["classes"], FILES["shape_distances"], FILES["actions"], MANIFEST_DIR}
     seen: dict[str, int] = {}
     folders = []
@@ -492,8 +502,18 @@ def log_folders(logs: Sequence[Path], out: Path) -> list[Path]:
         for suf in (".gz", ".mcap", ".db3", ".bag", ".log", ".clf"):
             if name.endswith(suf) and name != suf:
                 name = name[: -len(suf)]
-        seen[name] = seen.get(name, 1 if name in taken else 0) + 1
-        folders.append(out / (name if seen[name] == 1 else f"{name}-{seen[name]}"))
+        k = seen.get(name, 0) + 1
+        while (folder := name if k == 1 else f"{name}-{k}") in taken:
+            k += 1
+        seen[name] = k
+        taken.add(folder)
+        folders.append(out / folder)
+    for where in [out, *folders]:
+        w = where.resolve()
+        for log, lg in zip(logs, given):
+            if w == lg or lg in w.parents:
+                raise OutputError(f"{log}: --out {out} would write into this log itself ({where}), "
+                                  "changing its content; choose another --out")
     return folders
 
 
@@ -1026,8 +1046,8 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
         if not scheduler:
             raise ParameterError("--scheduler needs an address (e.g. tcp://HOST:8786)")
     out = Path(out)
+    folders = log_folders(logs, out)      # (refuses an out in a log before making anything there)
     make_folder(out)
-    folders = log_folders(logs, out)
     client = _connect(scheduler) if scheduler else None
     try:
         if client is not None:
@@ -1068,12 +1088,17 @@ def _ready_links(pending: list[StepPlan], results: Sequence[LogResult | None], i
                  ) -> Iterator[tuple[StepPlan, int]]:
     """Pop the class-set steps whose turn has come (their log is done, in log order) with their
     log's number, until one is not ready or ``stop()``. A step passed over last time because its log
-    failed, whose log now succeeded, adds that log's classes: the steps after it, and the
-    published class set (``final``), then run too (their keys cannot tell)."""
+    failed, whose log now succeeded, adds that log's classes; one whose log added them last time and
+    now fails takes them away: the steps after it, and the published class set (``final``), then run
+    too (their keys cannot tell)."""
     while pending and not stop() and results[index[pending[0].log]] is not None:  # type: ignore[index]
         st = pending.pop(0)
         i = index[st.log]  # type: ignore[index]
-        if st.state == "log failed" and results[i].error is None:  # type: ignore[union-attr]
+        failed = results[i].error is not None  # type: ignore[union-attr]
+        # the plan's keys chain through this link as it was last time: when the log then failed and
+        # now succeeds, or then added its classes and now fails (its classes would have stayed in
+        # the later links and the class set, cached), the later ones must run
+        if (st.state == "log failed") != failed:
             for later in [*pending, *final]:
                 if later.state == "cached":
                     later.state = "upstream re-ran"

@@ -65,14 +65,37 @@ def _on_terminate(signum: int, frame: Any) -> None:
     os._exit(128 + signum)      # idle: nothing to clean up
 
 
+#: s between a pool process's looks at whether its parent is still there (:func:`_watch_parent`)
+PARENT_POLL_S = 0.5
+
+
+def _watch_parent(parent: int) -> None:
+    """In a pool's process, a daemon thread: once the parent that started it is gone, SIGTERM to
+    itself, so that its job unwinds as when :func:`stop_pool` ends it and the process exits. A parent
+    killed outright (SIGKILL, the OOM killer) left its pool's processes running for ever: they finished
+    their jobs into folders a re-run was writing too, then waited on queues whose pipes they hold both
+    ends of, so they never saw the parent go."""
+    import signal
+    import threading
+
+    while os.getppid() == parent:
+        time.sleep(PARENT_POLL_S)
+    # to the main thread itself: sent to the process, the signal could go to this thread and leave the
+    # main thread asleep in its read of the job queue, which would then never end
+    signal.pthread_kill(threading.main_thread().ident, signal.SIGTERM)  # type: ignore[arg-type]
+
+
 def _worker_start(initializer: Any, initargs: tuple[Any, ...]) -> None:
     """The initializer of every pool's process: SIGTERM as :func:`_on_terminate`, then unblocked (it
-    was blocked while the process was started: :meth:`_Pool._spawn_process`), then ``initializer``."""
+    was blocked while the process was started: :meth:`_Pool._spawn_process`), a watch on its parent
+    (:func:`_watch_parent`), then ``initializer``."""
     import signal
+    import threading
 
     signal.signal(signal.SIGTERM, _on_terminate)
     if hasattr(signal, "pthread_sigmask"):
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
+    threading.Thread(target=_watch_parent, args=(os.getppid(),), name="opal-parent-watch", daemon=True).start()
     if initializer is not None:
         initializer(*initargs)
 

@@ -640,13 +640,33 @@ def test_log_folders_never_take_a_fleet_outputs_name(tmp_path: Path):
                                                               "actions.json-2"]
 
 
+def test_log_folders_are_all_different_and_never_inside_a_log(tmp_path: Path):
+    """x.mcap, x.mcap and x-2.mcap went to x, x-2 and x-2: the third log's stages overwrote the second's
+    artifacts, and each run after re-ran both. And a rosbag2 folder given with --out its own parent got
+    the artifacts (and .opal/) written into it, which changed its content, so every run re-ran it all."""
+    names = [f.name for f in pl.log_folders([Path("A/x.mcap"), Path("B/x.mcap"), Path("C/x-2.mcap")], tmp_path)]
+    assert names == ["x", "x-2", "x-2-2"]
+    names = [f.name for f in pl.log_folders([Path("C/x-2.mcap"), Path("A/x.mcap"), Path("B/x.mcap")], tmp_path)]
+    assert names == ["x-2", "x", "x-3"]
+    bag = tmp_path / "logs" / "bag"
+    bag.mkdir(parents=True)
+    (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    for out in (bag.parent, bag, bag / "out"):
+        with pytest.raises(OutputError, match=f"^{bag}: --out {out} would write into this log itself"):
+            pl.log_folders([bag], out)
+    assert [f.name for f in pl.log_folders([bag], tmp_path / "out")] == ["bag"]
+    r = runner.invoke(app, ["run", str(bag), "--out", str(bag / "out")])
+    assert r.exit_code != 0 and "would write into this log itself" in r.output
+    assert sorted(p.name for p in bag.iterdir()) == ["metadata.yaml"]      # nothing made in it
+
+
 def test_a_new_opal_version_changes_every_stage_key(monkeypatch):
     before = {n: pl.stage_key(n, {"a": 1}, {"i": "k"}) for n in ("ingest", "track")}
     monkeypatch.setattr(pl, "OPAL_VERSION", "0.0.0+other")
     assert all(pl.stage_key(n, {"a": 1}, {"i": "k"}) != k for n, k in before.items())
 
 
-def test_the_log_hash_is_remembered_only_while_the_logs_size_and_mtime_hold(tmp_path: Path):
+def test_the_log_hash_is_remembered_only_while_the_logs_stamp_holds(tmp_path: Path):
     import os
 
     log, folder = tmp_path / "x.mcap", tmp_path / "f"
@@ -658,6 +678,11 @@ def test_the_log_hash_is_remembered_only_while_the_logs_size_and_mtime_hold(tmp_
     os.utime(log, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
     now = pl.log_hash(log, folder)
     assert now != h and now == pl.log_hash(log, tmp_path / "g", remember=False)
+    st = log.stat()
+    log.write_bytes(b"1234")                          # rewritten with its size and its mtime put back
+    os.utime(log, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert log.stat().st_mtime_ns == st.st_mtime_ns and log.stat().st_size == st.st_size
+    assert pl.log_hash(log, folder) == pl.log_hash(log, tmp_path / "g", remember=False) != now   # the ctime tells
 
 
 def test_cache_state_checks_every_output_by_size_and_mtime(tmp_path: Path):
@@ -693,6 +718,15 @@ def test_a_stage_that_raises_an_os_error_is_recorded_failed(tmp_path: Path):
             raise OSError(28, "No space left on device")
     m = pl.read_manifest(tmp_path, "ingest")
     assert m["state"] == "failed" and m["key"] == "k" and "No space left on device" in m["error"]
+    assert pl.cache_state(tmp_path, "ingest", "k", outs) == "failed"
+
+
+def test_a_stage_that_raises_a_bug_is_recorded_failed_not_interrupted(tmp_path: Path):
+    outs = [tmp_path / "scans.parquet"]
+    with pytest.raises(ValueError, match="a bug"):
+        with pl._claimed(tmp_path, "ingest", "k", outs, False):
+            raise ValueError("a bug")
+    assert pl.read_manifest(tmp_path, "ingest")["state"] == "failed"
     assert pl.cache_state(tmp_path, "ingest", "k", outs) == "failed"
 
 
@@ -913,6 +947,29 @@ def test_a_log_mended_after_it_failed_is_classified_and_the_chain_after_it_re_ru
     assert (out / "x" / "assignments.parquet").exists()   # (30 s of discovery found no class yet)
     third = pl.run_pipeline([logs], out)
     assert dict(third.fleet) == {"classify x": "cached", "classify y": "cached", "classes": "cached"}
+
+
+def test_a_log_that_fails_after_it_was_classified_takes_its_classes_out_of_the_chain(discovery_log: Path,
+                                                                                    tmp_path: Path):
+    """x and y classified; then x fails (its tracks made, by the look of it, by someone else) with no
+    key changed. y's link and the class set read as cached, so they kept x's classes: the class set
+    depended on the runs before. Now they run again, without x, and stay cached while x fails."""
+    from simulator.scenario import simulate
+
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    shutil.copy(discovery_log, logs / "x.mcap")
+    simulate("discovery", 2, logs / "y.mcap", duration=30.0)
+    out = tmp_path / "out"
+    first = pl.run_pipeline([logs], out)
+    assert not first.failed and dict(first.fleet) == {"classify x": "ran", "classify y": "ran", "classes": "ran"}
+    (out / "x" / pl.MANIFEST_DIR / "track.json").unlink()
+    second = pl.run_pipeline([logs], out)
+    assert [Path(r.log).name for r in second.failed] == ["x.mcap"]
+    assert dict(second.fleet) == {"classify x": "skipped (log failed)", "classify y": "ran", "classes": "ran"}
+    third = pl.run_pipeline([logs], out)
+    assert [Path(r.log).name for r in third.failed] == ["x.mcap"]
+    assert dict(third.fleet) == {"classify x": "skipped (log failed)", "classify y": "cached", "classes": "cached"}
 
 
 def test_a_fleet_output_not_made_by_opal_is_refused_by_the_plan(logs: Path, tmp_path: Path):

@@ -210,3 +210,54 @@ def test_stop_pool_gives_stuck_processes_one_deadline_not_one_each(monkeypatch):
     assert clock[0] == pytest.approx(w._TERM_GRACE_S)
     assert all(p.killed for p in procs)
     assert [p.waits[0] for p in procs] == pytest.approx([w._TERM_GRACE_S, 0.0, 0.0])
+
+
+_PARENT = """
+import sys, time
+from pathlib import Path
+import stages.workers as w
+from tests.stages.test_workers import _writes_and_waits
+
+folder = Path(sys.argv[1])
+with w.spawn_pool(2) as ex:
+    ex.submit(_writes_and_waits, str(folder))        # one process busy, the other idle
+    ex.submit(time.sleep, 0.01).result()
+    while not (folder / "grandchild.pid").exists():
+        time.sleep(0.05)
+    time.sleep(0.5)
+    (folder / "pool.pids").write_text(" ".join(str(p) for p in ex._processes))
+    time.sleep(120)
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+def test_a_pool_whose_parent_is_killed_outright_unwinds_and_exits(tmp_path: Path):
+    """SIGKILL of the parent left its pool's processes running for ever (they hold both ends of their
+    queues' pipes, so they never saw it go): the busy one finished its job into a folder a re-run
+    could be writing, the idle one waited. Now each notices within PARENT_POLL_S, unwinds its job
+    (its temporary file removed, its own pool stopped) and exits."""
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen([sys.executable, "-c", _PARENT, str(tmp_path)], cwd=root,
+                            env={**os.environ, "PYTHONPATH": str(root)}, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while not (tmp_path / "pool.pids").exists() and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        pids = [int(p) for p in (tmp_path / "pool.pids").read_text().split()]
+        grandchild = int((tmp_path / "grandchild.pid").read_text())
+        assert len(pids) == 2 and not any(_gone(p) for p in pids)
+    finally:
+        proc.kill()
+        proc.wait()
+    deadline = time.monotonic() + 30
+    while not all(_gone(p) for p in [*pids, grandchild]) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    left = [p for p in [*pids, grandchild] if not _gone(p)]
+    for p in left:
+        os.kill(p, 9)
+    assert not left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["grandchild.pid", "pool.pids"]   # no .out.bin.*.tmp

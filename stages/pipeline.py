@@ -30,7 +30,8 @@ velocity-command topic ``[filters] command_topic`` names (``opal run --command-t
 Caching
 -------
 Every stage run has a *key*: the SHA-256 of the stage's name, opal's version (and the stage's
-revision, :data:`STAGE_REVISIONS`, when its output changed within a version), the parameters the
+revision, :data:`STAGE_REVISIONS`, when its output changed within a version), a digest of the
+``stages`` package's code (:func:`code_digest`), the parameters the
 stage reads, and the keys of its inputs (the key of the stage that made an artifact, or for the
 source log the SHA-256 of its content). Keys chain, so they are known before anything runs:
 ``--dry-run`` prints the plan from them. After a stage succeeds its manifest
@@ -64,6 +65,7 @@ from __future__ import annotations
 
 import contextlib
 import filecmp
+import functools
 import hashlib
 import json
 import shutil
@@ -352,8 +354,24 @@ within one opal version, so that artifacts cached before are made again. ingest 
 batch keeps its beam labels and true pose (they were null in simulated logs over 4096 scans)."""
 
 
+@functools.cache
+def code_digest() -> str:
+    """SHA-256 of the source of every module of the ``stages`` package (names and contents), which
+    every stage key holds: a stage whose code changed within a version (all of opal's history is
+    0.1.0) reused the artifacts of the code before unless someone raised its revision by hand, which
+    was done once. Any change of the package's code makes every stage again; within one install the
+    cache works as before. Read once per process (about 1 MB)."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0")
+        h.update(f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
 def stage_key(name: str, params_used: dict[str, Any], input_keys: dict[str, str]) -> str:
-    key = {"stage": name, "version": OPAL_VERSION, "params": params_used, "inputs": input_keys}
+    key = {"stage": name, "version": OPAL_VERSION, "code": code_digest(), "params": params_used,
+           "inputs": input_keys}
     if STAGE_REVISIONS.get(name, 0):
         key["revision"] = STAGE_REVISIONS[name]
     return _digest(key)
@@ -1004,12 +1022,15 @@ def _probe_scheduler(address: str, timeout_s: float = 10.0) -> None:
 #: a worker that cannot import opal must still load the function to say so (a task of opal's own
 #: functions would fail to load there, and the run would wait for it forever)
 _WORKER_OPAL_VERSION = lambda: __import__("stages.artifacts", fromlist=["OPAL_VERSION"]).OPAL_VERSION  # noqa: E731
+#: (run on each Dask worker) its :func:`code_digest` ("" from an opal without one)
+_WORKER_OPAL_CODE = lambda: getattr(__import__("stages.pipeline", fromlist=["code_digest"]),  # noqa: E731
+                                    "code_digest", lambda: "")()
 
 
 def check_workers(client: Any, address: str, wait_s: float = 10.0) -> None:
     """That the cluster at ``address`` has workers (one joins within ``wait_s``) and that each imports
-    this opal (:data:`~stages.artifacts.OPAL_VERSION`), else an :class:`InputError` naming the first
-    worker that does not: the same artifacts need the same code."""
+    this opal (:data:`~stages.artifacts.OPAL_VERSION` and :func:`code_digest`), else an
+    :class:`InputError` naming the first worker that does not: the same artifacts need the same code."""
     try:
         client.wait_for_workers(1, timeout=wait_s)
     except TimeoutError:
@@ -1022,6 +1043,10 @@ def check_workers(client: Any, address: str, wait_s: float = 10.0) -> None:
         if version != OPAL_VERSION:
             raise InputError(f"the Dask worker {worker} runs opal {version}, not {OPAL_VERSION} as here: "
                              "its artifacts would differ")
+    for worker, code in sorted(client.run(_WORKER_OPAL_CODE, on_error="return").items()):
+        if code != code_digest():
+            raise InputError(f"the Dask worker {worker} runs opal {OPAL_VERSION} from other code than here "
+                             "(its stages package differs): its artifacts could differ")
 
 
 def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams | None = None, *,

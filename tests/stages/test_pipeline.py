@@ -83,6 +83,15 @@ def test_a_stage_revision_changes_its_key_and_only_its_key(monkeypatch):
     assert pl.stage_key("track", {"a": 1}, {"i": "k"}) == before["track"]
 
 
+def test_a_change_of_the_stages_code_changes_every_key(tmp_path: Path, monkeypatch):
+    """A stage's output changed with its code, but its key did not (every commit is opal 0.1.0): a
+    cache made before was reused. The key holds a digest of the stages package's source."""
+    before = pl.stage_key("track", {"a": 1}, {"i": "k"})
+    assert pl.code_digest() == pl.code_digest.__wrapped__()      # the package's own source, read once
+    monkeypatch.setattr(pl, "code_digest", lambda: "other code")
+    assert pl.stage_key("track", {"a": 1}, {"i": "k"}) != before
+
+
 def test_complete_run_writes_every_artifact_and_rerun_does_nothing(done: Path, logs: Path):
     for name in ("scans", "grid", "snapshots", "labels", "tracks", "track_relations", "shapes", "models",
                  "classes", "assignments"):
@@ -488,16 +497,17 @@ class _Cluster:
     """What :func:`stages.pipeline.check_workers` asks of a Dask client: workers joining, and
     ``Client.run``'s answers (worker address -> value or the exception it raised)."""
 
-    def __init__(self, answers: dict[str, object], joins: bool = True) -> None:
+    def __init__(self, answers: dict[str, object], joins: bool = True, code: dict[str, str] | None = None) -> None:
         self.answers, self.joins = answers, joins
+        self.code = code if code is not None else {w: pl.code_digest() for w in answers}
 
     def wait_for_workers(self, n: int, timeout: float) -> None:
         if not self.joins:
             raise TimeoutError
 
     def run(self, fn, on_error: str):
-        assert fn is pl._WORKER_OPAL_VERSION and on_error == "return"
-        return self.answers
+        assert fn in (pl._WORKER_OPAL_VERSION, pl._WORKER_OPAL_CODE) and on_error == "return"
+        return self.answers if fn is pl._WORKER_OPAL_VERSION else self.code
 
 
 def test_a_cluster_without_workers_or_without_this_opal_is_a_clear_error():
@@ -513,6 +523,9 @@ def test_a_cluster_without_workers_or_without_this_opal_is_a_clear_error():
             "No module named 'stages'")}), "tcp://s:8786")
     with pytest.raises(InputError, match=r"^the Dask worker tcp://a:1 runs opal 0.0.1, not .* as here"):
         pl.check_workers(_Cluster({"tcp://a:1": "0.0.1"}), "tcp://s:8786")
+    with pytest.raises(InputError, match=r"^the Dask worker tcp://b:1 runs opal .* from other code than here"):
+        pl.check_workers(_Cluster({"tcp://a:1": OPAL_VERSION, "tcp://b:1": OPAL_VERSION},
+                                  code={"tcp://a:1": pl.code_digest(), "tcp://b:1": ""}), "tcp://s:8786")
 
 
 def test_the_worker_check_loads_where_opal_does_not(tmp_path: Path):

@@ -40,7 +40,10 @@ def signals_held() -> Iterator[None]:
     """SIGINT and SIGTERM held back for the duration (in the main thread; elsewhere nothing is held):
     blocked, so that a process started meanwhile inherits them blocked
     (:func:`stages.workers._worker_start` unblocks SIGTERM), and noted by opal's handlers instead of
-    raised (:func:`deferred`); then the first of them raised again."""
+    raised (:func:`deferred`); then the first noted raised again. "First" is the order the handlers
+    ran in: while the main thread is blocked in a call (a join, a process start), signals another
+    thread received wait, and Python then runs their handlers in signal-number order, so SIGINT
+    (2) is noted before a SIGTERM (15) that came earlier."""
     global _held
     if threading.current_thread() is not threading.main_thread():
         yield

@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -14,10 +15,13 @@ import pytest
 
 from opal_cli.interrupts import REPEAT_S, signals_raised_between_imports
 from stages.errors import Terminated
+from stages.signals import signals_held
 
 pytestmark = pytest.mark.skipif(signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL
                                 or signal.getsignal(signal.SIGINT) is not signal.default_int_handler,
                                 reason="the test runner handles SIGINT or SIGTERM itself")
+
+BOTH = {signal.SIGINT, signal.SIGTERM}
 
 
 def _wait_for_signal(seconds: float) -> None:
@@ -127,9 +131,9 @@ def test_a_held_step_takes_a_signal_after_it_even_one_another_thread_received():
     assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, set())
 
 
-def _script(body: str) -> subprocess.CompletedProcess:
+def _script(body: str, **kw: object) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", body], capture_output=True, text=True, timeout=120,
-                          cwd=Path(__file__).resolve().parents[1])
+                          cwd=Path(__file__).resolve().parents[1], **kw)  # type: ignore[call-overload]
 
 
 def test_the_console_script_says_a_signal_at_every_stage_of_its_life():
@@ -241,3 +245,150 @@ def test_held_steps_under_a_storm_of_signals_leave_nothing_blocked_or_lost():
             "os._exit(0)\n")
     r = _script(body)
     assert (r.returncode, r.stdout) == (0, "[] 0 True True True\n"), (r.stdout, r.stderr[-2000:])
+
+
+# --- from a mutation audit: what no test pinned down -----------------------------------------------
+
+def test_a_signal_in_a_command_of_the_console_script_is_said_once_as_the_commands():
+    """Through opal_cli.entry (before_start installed first), Ctrl-C in a running command unwinds it
+    and is said once, as the command's, not 'before the command started' and not twice."""
+    body = ("import os, signal, sys, time\n"
+            "import opal_cli.main as m\n"
+            "from opal_cli.app import handled\n"
+            "@m.app.command('probe')\n"
+            "@handled\n"
+            "def probe():\n"
+            "    try:\n"
+            "        os.kill(os.getpid(), signal.SIGINT)\n"
+            "        time.sleep(5)\n"
+            "    finally:\n"
+            "        print('unwound', flush=True)\n"
+            "sys.argv = ['opal', 'probe']\n"
+            "from opal_cli.entry import main\n"
+            "main()\n")
+    r = _script(body)
+    assert (r.returncode, r.stdout, r.stderr) == (
+        130, "unwound\n",
+        "opal: error: interrupted; no file was left half-written (those finished before it are kept)\n")
+
+
+def test_a_signal_the_parent_ignores_stays_ignored():
+    """`opal ... &` in a script, or nohup: SIGINT ignored by whoever started opal stays ignored."""
+    body = ("import os, signal, sys\n"
+            "class Boom:\n"
+            "    def find_spec(self, name, path, target=None):\n"
+            "        if name == 'opal_cli.cmd_evaluate':\n"
+            "            os.kill(os.getpid(), signal.SIGINT)\n"
+            "sys.meta_path.insert(0, Boom())\n"
+            "sys.argv = ['opal', '--version']\n"
+            "from opal_cli.entry import main\n"
+            "main()\n")
+    r = _script(body, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    assert r.returncode == 0 and r.stderr == "" and r.stdout.strip(), (r.returncode, r.stderr)
+
+
+def test_signals_through_the_interpreters_shutdown_do_not_end_a_finished_command():
+    """SIGTERM sent over and over from the command's end to the process's exit: exit 0, no word."""
+    body = ("import os, subprocess, sys, time\n"
+            "import opal_cli.main as m\n"
+            "from opal_cli.app import handled\n"
+            "@handled\n"
+            "def command():\n"
+            "    return 0\n"
+            "def run(*a, **k):\n"
+            "    command()\n"
+            "    hammer = ('import os, sys, time\\nend = time.monotonic() + 3\\n'\n"
+            "              'while os.getppid() == int(sys.argv[1]) and time.monotonic() < end:\\n'\n"
+            "              '    os.kill(int(sys.argv[1]), 15)\\n')\n"
+            "    subprocess.Popen([sys.executable, '-S', '-c', hammer, str(os.getpid())],\n"
+            "                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)\n"
+            "    time.sleep(0.3)\n"
+            "    return 0\n"
+            "m.run = run\n"
+            "m.main()\n")
+    for _ in range(3):
+        r = _script(body)
+        assert (r.returncode, r.stderr) == (0, ""), r
+
+
+def test_a_later_request_during_an_import_is_raised_at_once_and_the_first_not_again(tmp_path: Path, monkeypatch):
+    """Ctrl-C during an import is deferred; Ctrl-C again more than REPEAT_S later is raised at once
+    (inside the import); the deferred first one is then not raised a second time into the clean-up."""
+    (tmp_path / "opal_test_slow_import3.py").write_text(
+        "import os, signal, time\n"
+        "os.kill(os.getpid(), signal.SIGINT)\n"
+        f"time.sleep({REPEAT_S + 0.3})\n"
+        "os.kill(os.getpid(), signal.SIGINT)\n"
+        "time.sleep(1.0)\n"
+        "done = True\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, "opal_test_slow_import3", raising=False)
+    events: list[str] = []
+    with pytest.raises(KeyboardInterrupt):
+        with signals_raised_between_imports():
+            try:
+                import opal_test_slow_import3  # noqa: F401
+                events.append("imported")
+            except KeyboardInterrupt:
+                events.append("interrupted")
+                _wait_for_signal(1.0)
+                events.append("cleaned")
+                raise
+    assert events == ["interrupted", "cleaned"]
+
+
+# --- stages/signals.py -------------------------------------------------------------------------------
+
+def test_a_held_step_blocks_both_signals_and_unblocks_them_after():
+    """A process started in a held step inherits SIGINT and SIGTERM blocked (_worker_start unblocks SIGTERM)."""
+    with signals_held():
+        assert BOTH <= signal.pthread_sigmask(signal.SIG_BLOCK, set())
+    assert not BOTH & signal.pthread_sigmask(signal.SIG_BLOCK, set())
+
+
+def test_a_held_step_replays_the_first_signal_that_came_during_it():
+    go, sent = threading.Event(), threading.Event()
+
+    def other() -> None:
+        go.wait(10)
+        signal.raise_signal(signal.SIGTERM)
+        time.sleep(0.2)
+        signal.raise_signal(signal.SIGINT)
+        sent.set()
+
+    threading.Thread(target=other, daemon=True).start()
+    with pytest.raises(KeyboardInterrupt) as got:
+        with signals_raised_between_imports():
+            with signals_held():
+                go.set()
+                while not sent.is_set():        # (polling: the handler runs as each one comes)
+                    time.sleep(0.01)
+                _wait_for_signal(0.2)
+    assert type(got.value) is Terminated       # SIGTERM came first: "terminated", 143
+
+
+def test_a_held_step_in_another_thread_holds_nothing_back_in_the_main_thread():
+    entered, leave = threading.Event(), threading.Event()
+
+    def other() -> None:
+        with signals_held():
+            entered.set()
+            leave.wait(10)
+
+    t = threading.Thread(target=other, daemon=True)
+    t.start()
+    assert entered.wait(10)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(KeyboardInterrupt):
+            with signals_raised_between_imports():
+                os.kill(os.getpid(), signal.SIGINT)
+                _wait_for_signal(2.0)
+        assert time.monotonic() - t0 < 1.0
+    finally:
+        leave.set()
+        try:
+            t.join(10)
+            _wait_for_signal(0.2)
+        except KeyboardInterrupt:
+            pass

@@ -4,6 +4,9 @@ artifacts, the schema check against the declared schema, and the bad-input paths
 from __future__ import annotations
 
 import json
+import os
+import signal
+import time
 from pathlib import Path
 
 import pyarrow as pa
@@ -12,6 +15,7 @@ import pytest
 
 from stages.artifacts import (ARTIFACTS, artifact_id, declared_schema, describe, render_description, type_name,
                              write_table)
+from opal_cli.interrupts import signals_raised_between_imports
 from stages.errors import InputError
 from stages.inspect import inspect_all
 from stages.track import TRACKS_SCHEMA
@@ -245,3 +249,35 @@ def test_outputs_are_compared_once_resolved_and_must_be_writable(tmp_path: Path)
         check_distinct([tmp_path / "o.parquet", tmp_path / "sub" / ".." / "o.parquet"])
     with pytest.raises(OutputError, match="/proc/opal-o.parquet: cannot write there"):   # no file can be made in /proc
         check_writable(Path("/proc") / "opal-o.parquet", force=False)
+
+
+def _wait_for_signal(seconds: float) -> None:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
+def test_a_signal_during_the_renames_lets_all_of_them_finish(tmp_path: Path, monkeypatch):
+    import stages.artifacts as art
+
+    a, b = tmp_path / "a.bin", tmp_path / "b.bin"
+    a.write_bytes(b"old")
+    b.write_bytes(b"old")
+    real = os.replace
+
+    def replace(src, dst):
+        real(src, dst)
+        if Path(dst).name == "a.bin":        # Ctrl-C between the first rename and the second
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+
+    monkeypatch.setattr(art.os, "replace", replace)
+    with pytest.raises(KeyboardInterrupt):
+        with signals_raised_between_imports():
+            with art.renamed_together():
+                for p in (a, b):
+                    with art.atomic_path(p) as tmp:
+                        tmp.write_bytes(b"new")
+            _wait_for_signal(2.0)
+    assert (a.read_bytes(), b.read_bytes()) == (b"new", b"new")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.bin", "b.bin"]

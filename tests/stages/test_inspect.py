@@ -7,6 +7,7 @@ from __future__ import annotations
 import gzip
 import json
 import shutil
+import sqlite3
 from collections import Counter
 from pathlib import Path
 
@@ -15,7 +16,7 @@ from typer.testing import CliRunner
 
 from opal_cli.main import app
 from stages.errors import InputError
-from stages.inspect import inspect_all, inspect_path, render
+from stages.inspect import check_content, inspect_all, inspect_path, render
 from stages.readers.info import log_info
 from tests.stages.ros_babbling import write_rosbag2_sqlite
 
@@ -367,3 +368,26 @@ def test_verify_on_the_real_logs():
     assert recs[0]["verified"] == "every message read (400 messages; the format has no checksums)"
     assert recs[1]["verified"] == ("freiburg-079.mcap: every chunk's CRC checked (14,374 messages); "
                                    "metadata.yaml: nothing to check (no checksums in this format)")
+
+
+def test_verify_runs_sqlites_integrity_check_on_a_db3(tmp_path: Path):
+    """A rosbag2 .db3 whose index page is damaged still reads (every row is there) but fails
+    PRAGMA integrity_check: --verify says so, naming the file."""
+    p = tmp_path / "bag_0.db3"
+    db = sqlite3.connect(p)
+    db.execute("create table messages(id integer primary key, topic_id integer, timestamp integer, data blob)")
+    db.execute("create index ts on messages(timestamp)")
+    db.executemany("insert into messages(topic_id, timestamp, data) values (1, ?, ?)",
+                   [(i * 1000, bytes(20)) for i in range(200)])
+    db.commit()
+    root = db.execute("select rootpage from sqlite_master where name = 'ts'").fetchone()[0]
+    page = db.execute("pragma page_size").fetchone()[0]
+    db.close()
+    assert check_content(p) == "SQLite integrity check ok"
+    data = bytearray(p.read_bytes())
+    data[(root - 1) * page + page - 5] ^= 0x55          # a key in the index's b-tree page
+    p.write_bytes(bytes(data))
+    with sqlite3.connect(p) as db:                      # (it still reads)
+        assert db.execute("select count(*) from messages").fetchone() == (200,)
+    with pytest.raises(InputError, match=r"bag_0\.db3: SQLite integrity check failed \(row \d+ missing from index ts"):
+        check_content(p)

@@ -1042,3 +1042,10 @@ def test_the_search_starts_from_the_utility_of_the_empty_rule_with_its_lost_exam
     _, _, trace, u0 = _greedy_search(ex, y, p, ["angle"])
     assert trace == []
     assert u0 == pytest.approx((y.mean() * 1.0 * nxt.mean()) ** (1 / 3), abs=1e-12)
+
+
+def test_norms_that_differ_only_by_rounding_are_equal_and_ranked_by_effect_rate():
+    from stages.learn_actions import control_command
+
+    cmds = np.array([[0.3, 0.0], [0.1 + 0.2, 0.0]])       # 0.3 and 0.30000000000000004
+    assert control_command([], cmds, effect_rates=np.array([0.1, 0.9])) == (0.1 + 0.2, 0.0)

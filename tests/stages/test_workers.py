@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import signal
 import time
 from pathlib import Path
@@ -11,6 +12,13 @@ from pathlib import Path
 import pytest
 
 import stages.workers as w
+from opal_cli.interrupts import signals_raised_between_imports
+
+
+def _wait_for_signal(seconds: float) -> None:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        time.sleep(0.01)
 
 
 def _probe(base: int) -> tuple[int, int]:
@@ -261,3 +269,80 @@ def test_a_pool_whose_parent_is_killed_outright_unwinds_and_exits(tmp_path: Path
         os.kill(p, 9)
     assert not left
     assert sorted(p.name for p in tmp_path.iterdir()) == ["grandchild.pid", "pool.pids"]   # no .out.bin.*.tmp
+
+
+# --- from a mutation audit -------------------------------------------------------------------------------
+
+def _unwinds_slowly(folder: str) -> None:
+    Path(folder, "started").write_text("1")
+    try:
+        time.sleep(60)
+    finally:
+        time.sleep(0.5)
+        Path(folder, "unwound").write_text("1")
+
+
+def test_a_second_sigterm_does_not_cut_a_jobs_unwinding_short(tmp_path: Path):
+    """`timeout` signals the process group, then stop_pool signals each process again."""
+    with w.spawn_pool(1) as ex:
+        ex.submit(_unwinds_slowly, str(tmp_path))
+        deadline = time.monotonic() + 60
+        while not (tmp_path / "started").exists() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        (proc,) = ex._processes.values()
+        os.kill(proc.pid, signal.SIGTERM)
+        time.sleep(0.2)
+        os.kill(proc.pid, signal.SIGTERM)
+        proc.join(30)
+    assert proc.exitcode == 143
+    assert (tmp_path / "unwound").exists()
+
+
+class _P:
+    def __init__(self, sends: bool) -> None:
+        self.killed, self.sends = False, sends
+
+    def is_alive(self) -> bool:
+        return not self.killed
+
+    def terminate(self) -> None:
+        pass
+
+    def kill(self) -> None:
+        self.killed = True
+
+    def join(self, timeout: float) -> None:
+        if self.sends:                       # Ctrl-C again while stop_pool waits for its processes
+            self.sends = False
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+
+
+def test_a_signal_while_stop_pool_waits_is_taken_after_every_process_is_ended():
+    procs = [_P(True), _P(False)]
+
+    class _Ex:
+        _processes = dict(enumerate(procs))
+        _executor_manager_thread = None
+
+        def shutdown(self, wait: bool, cancel_futures: bool) -> None:
+            pass
+
+    with pytest.raises(KeyboardInterrupt):
+        with signals_raised_between_imports():
+            w.stop_pool(_Ex())
+            _wait_for_signal(2.0)
+    assert all(p.killed for p in procs)
+
+
+def _write_later(path: str) -> None:
+    time.sleep(0.5)
+    Path(path).write_text("done")
+
+
+def test_a_pool_left_normally_waits_for_its_jobs_and_ends_its_processes(tmp_path: Path):
+    with w.spawn_pool(1) as ex:
+        ex.submit(_write_later, str(tmp_path / "done"))
+        procs = list(ex._processes.values())
+    assert (tmp_path / "done").read_text() == "done"
+    assert procs and not any(p.is_alive() for p in procs)

@@ -68,6 +68,7 @@ import filecmp
 import functools
 import hashlib
 import json
+import os
 import shutil
 import time
 import warnings
@@ -1073,16 +1074,48 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
     out = Path(out)
     folders = log_folders(logs, out)      # (refuses an out in a log before making anything there)
     make_folder(out)
-    client = _connect(scheduler) if scheduler else None
-    try:
-        if client is not None:
-            check_workers(client, str(scheduler))
-        results, fleet = _execute(logs, folders, out, params, force, workers, client, distances,
-                                  on_log or (lambda r: None), on_fleet or (lambda s, m: None), on_stage, lend_idle)
-    finally:
-        if client is not None:
-            client.close()
+    with run_lock(out):
+        client = _connect(scheduler) if scheduler else None
+        try:
+            if client is not None:
+                check_workers(client, str(scheduler))
+            results, fleet = _execute(logs, folders, out, params, force, workers, client, distances,
+                                      on_log or (lambda r: None), on_fleet or (lambda s, m: None), on_stage,
+                                      lend_idle)
+        finally:
+            if client is not None:
+                client.close()
     return RunReport(results, fleet, time.perf_counter() - t0)
+
+
+LOCK_FILE = "run.lock"
+
+
+@contextlib.contextmanager
+def run_lock(out: Path) -> Iterator[None]:
+    """``out`` held by this run: an exclusive ``flock`` on ``out/.opal/run.lock`` for the duration, or an
+    :class:`OutputError` naming the process that holds it. Two runs into one folder both claimed its
+    stages and wrote the same artifacts. The kernel drops the lock when the process ends, however it
+    ends (a SIGKILL too), so no stale lock is left to clear."""
+    import fcntl
+
+    (out / MANIFEST_DIR).mkdir(parents=True, exist_ok=True)
+    fh = (out / MANIFEST_DIR / LOCK_FILE).open("a+")
+    try:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            holder = fh.read().strip() or "?"
+            raise OutputError(f"{out}: another opal run (pid {holder}) is writing into this folder; "
+                              "wait for it to finish or choose another --out") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+        yield
+    finally:
+        fh.close()
 
 
 def classify_after(result: LogResult, folder: str, prev: str | None, key: str, rerun: bool, params: RunParams,

@@ -40,18 +40,22 @@ def run(
     found = find_logs(logs, named=True)     # once: run_pipeline takes the list as it is (files, rosbag2 folders)
     if dry_run:
         steps = plan(found, out, p, force, distances)
-        n_run = sum(1 for s in steps if s.state != "cached")
+        failing = sum(1 for s in steps if s.state.startswith(("refused", "error")))
+        n_run = sum(1 for s in steps if s.state != "cached") - failing
         names = [Path(lg).name for lg in found]
         # a name that two logs share (from two folders) is told apart by its path, as given, and the
-        # folder each goes to
+        # folder each goes to; so is a log whose folder is not the one it would have alone
         folder = {str(lg): f.name for lg, f in zip(found, log_folders(found, out))}
+        alone = {str(lg): log_folders([lg], out)[0].name for lg in found}
         for s in steps:
             where = Path(s.log).name if s.log else str(out)
-            if s.log and names.count(where) > 1:
+            if s.log and (names.count(where) > 1 or folder.get(str(s.log)) != alone.get(str(s.log))):
                 where = f"{s.log} -> {folder.get(str(s.log), where)}/"
-            typer.echo(f"{'run ' if s.state != 'cached' else 'skip'}  {where:<28} {s.stage:<14} {s.state}"
+            word = "skip" if s.state == "cached" else "fail" if s.state.startswith(("refused", "error")) else "run "
+            typer.echo(f"{word}  {where:<28} {s.stage:<14} {s.state}"
                        f"{'' if not s.key else '  ' + s.key[:12]}")
-        typer.echo(f"plan: {len(found)} logs, {len(steps)} steps, {n_run} to run, {len(steps) - n_run} cached")
+        typer.echo(f"plan: {len(found)} logs, {len(steps)} steps, {n_run} to run, {len(steps) - n_run - failing} "
+                   f"cached{f', {failing} will fail' if failing else ''}")
         return
     t0 = time.perf_counter()
     count = {"n": 0}

@@ -546,6 +546,8 @@ def plan_log(log: Path, folder: Path, params: RunParams, force: bool = False, re
     try:
         if not log.exists():
             raise InputError(f"{log}: no such file")
+        if folder.exists() and not folder.is_dir():
+            raise OutputError(f"{folder}: cannot create folder (a file is there)")
         keys["log"] = log_hash(log, folder, remember)
         for s in LOG_STAGES:
             if wanted is not None and s.name not in wanted:
@@ -555,6 +557,9 @@ def plan_log(log: Path, folder: Path, params: RunParams, force: bool = False, re
             key = stage_key(s.name, s.params_used(params, log), {i: keys[i] for i in s.inputs})
             outs = [folder / FILES[o] for o in s.outputs]
             state = "forced" if force else cache_state(folder, s.name, key, outs)
+            if state == "new" and (foreign := [p for p in outs if p.exists()]):
+                # what _claim will refuse, said by the plan too (it planned these as 'new')
+                state = f"refused: {foreign[0].name} was not made by opal run (--force replaces it)"
             steps.append(StepPlan(s.name, key, state, str(log)))
             for o in s.outputs:
                 keys[o] = key

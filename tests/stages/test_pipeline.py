@@ -1078,3 +1078,24 @@ def test_two_runs_into_one_folder_are_refused_and_a_killed_one_leaves_no_lock(tm
         holder.wait()
     with pl.run_lock(out):
         assert (out / pl.MANIFEST_DIR / pl.LOCK_FILE).read_text() == f"{os.getpid()}\n"
+
+
+def test_the_dry_run_says_which_stages_a_run_would_refuse(discovery_log: Path, tmp_path: Path):
+    """The plan said 'run … new' where the run then failed: an output there that opal run did not
+    make, a file in the place of a log's folder."""
+    out = tmp_path / "out"
+    (out / "x").mkdir(parents=True)
+    (out / "x" / "tracks.parquet").write_bytes(b"mine")
+    shutil.copy(discovery_log, tmp_path / "x.mcap")
+    r = runner.invoke(app, ["run", str(tmp_path / "x.mcap"), "--out", str(out), "--dry-run"])
+    assert r.exit_code == 0, r.output
+    assert re.search(r"^fail +x\.mcap +track +refused: tracks\.parquet was not made by opal run \(--force "
+                     r"replaces it\)", r.output, re.M), r.output
+    assert re.search(r"^run +x\.mcap +ingest +new", r.output, re.M) and "1 will fail" in r.output
+    run = runner.invoke(app, ["run", str(tmp_path / "x.mcap"), "--out", str(out)])
+    assert run.exit_code == 1 and "tracks.parquet: already exists and was not made by opal" in run.output
+    shutil.rmtree(out / "x")
+    (out / "x").write_text("a file")
+    r = runner.invoke(app, ["run", str(tmp_path / "x.mcap"), "--out", str(out), "--dry-run"])
+    assert re.search(rf"^fail +x\.mcap +\(log\) +error: {out / 'x'}: cannot create folder \(a file is there\)",
+                     r.output, re.M), r.output

@@ -1093,34 +1093,25 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
     return RunReport(results, fleet, time.perf_counter() - t0)
 
 
-LOCK_FILE = "run.lock"
-
-
 @contextlib.contextmanager
 def run_lock(out: Path) -> Iterator[None]:
-    """``out`` held by this run: an exclusive ``flock`` on ``out/.opal/run.lock`` for the duration, or an
-    :class:`OutputError` naming the process that holds it. Two runs into one folder both claimed its
-    stages and wrote the same artifacts. The kernel drops the lock when the process ends, however it
-    ends (a SIGKILL too), so no stale lock is left to clear."""
+    """``out`` held by this run: an exclusive ``flock`` on the folder itself for the duration, or an
+    :class:`OutputError`. Two runs into one folder both claimed its stages and wrote the same
+    artifacts. The lock is on the folder, so it adds no file (a run that fails leaves a folder it
+    made empty, to be removed); the kernel drops it when the process ends, however it ends (a
+    SIGKILL too), so no stale lock is left to clear."""
     import fcntl
 
-    (out / MANIFEST_DIR).mkdir(parents=True, exist_ok=True)
-    fh = (out / MANIFEST_DIR / LOCK_FILE).open("a+")
+    fd = os.open(out, os.O_RDONLY | os.O_DIRECTORY)
     try:
         try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            fh.seek(0)
-            holder = fh.read().strip() or "?"
-            raise OutputError(f"{out}: another opal run (pid {holder}) is writing into this folder; "
-                              "wait for it to finish or choose another --out") from None
-        fh.seek(0)
-        fh.truncate()
-        fh.write(f"{os.getpid()}\n")
-        fh.flush()
+            raise OutputError(f"{out}: another opal run is writing into this folder; wait for it to finish "
+                              "or choose another --out") from None
         yield
     finally:
-        fh.close()
+        os.close(fd)
 
 
 def classify_after(result: LogResult, folder: str, prev: str | None, key: str, rerun: bool, params: RunParams,

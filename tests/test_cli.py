@@ -9,6 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from opal_cli.main import app
+from tests.handlers import default_handlers
 
 runner = CliRunner()
 
@@ -469,6 +470,7 @@ def test_os_errors_and_interrupts_are_one_line(tmp_path: Path, monkeypatch):
     assert r.exit_code == 143 and r.output == said.replace("interrupted", "terminated")
 
 
+@default_handlers
 def test_an_interrupt_before_the_command_starts_is_one_line(monkeypatch, capsys):
     """Ctrl-C while the console script imports opal's libraries (about 0.3 s after it starts), or while
     Typer parses the command line, is one line and 130 too, not an import's traceback."""

@@ -16,10 +16,9 @@ import pytest
 from opal_cli.interrupts import REPEAT_S, signals_raised_between_imports
 from stages.errors import Terminated
 from stages.signals import signals_held
+from tests.handlers import default_handlers
 
-pytestmark = pytest.mark.skipif(signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL
-                                or signal.getsignal(signal.SIGINT) is not signal.default_int_handler,
-                                reason="the test runner handles SIGINT or SIGTERM itself")
+pytestmark = default_handlers
 
 BOTH = {signal.SIGINT, signal.SIGTERM}
 

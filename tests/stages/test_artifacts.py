@@ -19,6 +19,7 @@ from opal_cli.interrupts import signals_raised_between_imports
 from stages.errors import InputError
 from stages.inspect import inspect_all
 from stages.track import TRACKS_SCHEMA
+from tests.handlers import default_handlers
 
 
 def _tracks(path: Path, **kw) -> Path:
@@ -257,6 +258,7 @@ def _wait_for_signal(seconds: float) -> None:
         time.sleep(0.01)
 
 
+@default_handlers
 def test_a_signal_during_the_renames_lets_all_of_them_finish(tmp_path: Path, monkeypatch):
     import stages.artifacts as art
 

@@ -1052,32 +1052,32 @@ def test_cli_run_refuses_a_named_file_that_is_no_log(tmp_path: Path, discovery_s
 
 def test_two_runs_into_one_folder_are_refused_and_a_killed_one_leaves_no_lock(tmp_path: Path, discovery_log: Path):
     """Two opal runs into one DIR both claimed its stages and wrote the same artifacts. The second is
-    refused in one line naming the holder; a holder killed outright leaves nothing to clear."""
-    import os
+    refused in one line; a holder killed outright leaves nothing to clear."""
     import signal
 
     out = tmp_path / "out"
+    out.mkdir()
     with pl.run_lock(out):
-        with pytest.raises(OutputError, match=rf"^{out}: another opal run \(pid {os.getpid()}\) is writing into"):
+        with pytest.raises(OutputError, match=rf"^{out}: another opal run is writing into this folder"):
             with pl.run_lock(out):
                 pass
         with pytest.raises(OutputError, match="another opal run"):
             pl.run_pipeline([discovery_log], out)
-    assert sorted(p.name for p in out.iterdir()) == [pl.MANIFEST_DIR]           # nothing run
+    assert list(out.iterdir()) == []                                             # nothing run, no lock file
     holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom pathlib import Path\n"
                                "import stages.pipeline as pl\nwith pl.run_lock(Path(sys.argv[1])):\n"
                                "    print('held', flush=True)\n    time.sleep(60)\n", str(out)],
                               stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline() == "held\n"
-        with pytest.raises(OutputError, match=rf"another opal run \(pid {holder.pid}\)"):
+        with pytest.raises(OutputError, match="another opal run is writing"):
             with pl.run_lock(out):
                 pass
     finally:
         holder.send_signal(signal.SIGKILL)
         holder.wait()
     with pl.run_lock(out):
-        assert (out / pl.MANIFEST_DIR / pl.LOCK_FILE).read_text() == f"{os.getpid()}\n"
+        pass
 
 
 def test_the_dry_run_says_which_stages_a_run_would_refuse(discovery_log: Path, tmp_path: Path):

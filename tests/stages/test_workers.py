@@ -13,6 +13,7 @@ import pytest
 
 import stages.workers as w
 from opal_cli.interrupts import signals_raised_between_imports
+from tests.handlers import default_handlers
 
 
 def _wait_for_signal(seconds: float) -> None:
@@ -318,6 +319,7 @@ class _P:
             time.sleep(0.05)
 
 
+@default_handlers
 def test_a_signal_while_stop_pool_waits_is_taken_after_every_process_is_ended():
     procs = [_P(True), _P(False)]
 

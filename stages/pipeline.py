@@ -1090,7 +1090,25 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
         finally:
             if client is not None:
                 client.close()
+    _say_earlier_fleet_outputs(out, fleet)
     return RunReport(results, fleet, time.perf_counter() - t0)
+
+
+#: the fleet stages, what each writes into DIR, and why a run may make none
+FLEET_OUTPUTS = (("classes", "classes", "no log has shapes"), ("learn-actions", "actions", "no babbling log"),
+                 ("distances", "shape_distances", "no --distances"))
+
+
+def _say_earlier_fleet_outputs(out: Path, fleet: Sequence[tuple[str, str]]) -> None:
+    """Warn of a DIR-level output this run did not make but an earlier one did (``DIR/actions.json``
+    after a run whose logs were all babbling logs, then one with none): it is left as it was, as
+    every earlier result is, but it is not this run's, which a reader of DIR could not tell."""
+    made = {name for name, _ in fleet}
+    for stage_name, artifact, why in FLEET_OUTPUTS:
+        dest = out / FILES[artifact]
+        if stage_name not in made and dest.exists():
+            warnings.warn(f"{dest}: from an earlier run; this run makes no {dest.name} ({why}), so it is left "
+                          "as it was", stacklevel=3)
 
 
 @contextlib.contextmanager

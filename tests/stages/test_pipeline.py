@@ -1099,3 +1099,19 @@ def test_the_dry_run_says_which_stages_a_run_would_refuse(discovery_log: Path, t
     r = runner.invoke(app, ["run", str(tmp_path / "x.mcap"), "--out", str(out), "--dry-run"])
     assert re.search(rf"^fail +x\.mcap +\(log\) +error: {out / 'x'}: cannot create folder \(a file is there\)",
                      r.output, re.M), r.output
+
+
+def test_a_fleet_output_of_an_earlier_run_is_said_to_be_earlier(done: Path, logs: Path, tmp_path: Path):
+    """A run over the discovery log alone into the folder of a run with a babbling log and
+    --distances left DIR/actions.json and DIR/shape_distances.parquet as they were (never replaced
+    without --force), with nothing to tell that they were not this run's."""
+    out = _copy(done, tmp_path)
+    before = (out / "actions.json").read_bytes()
+    with pytest.warns(UserWarning) as said:
+        rep = pl.run_pipeline([logs / "a_discovery.mcap"], out)
+    assert not rep.failed and (out / "actions.json").read_bytes() == before
+    lines = sorted(str(w.message) for w in said if "from an earlier run" in str(w.message))
+    assert lines == [f"{out / 'actions.json'}: from an earlier run; this run makes no actions.json (no babbling log), "
+                     "so it is left as it was",
+                     f"{out / 'shape_distances.parquet'}: from an earlier run; this run makes no "
+                     "shape_distances.parquet (no --distances), so it is left as it was"]

@@ -1398,8 +1398,8 @@ def _distance_table(folders: Sequence[str | Path], params: RunParams, client: An
 
 def artifact_digest(path: str | Path) -> str:
     """SHA-256 of an artifact's content: a Parquet table's columns and its parameters (not the
-    paths it records, nor wall-clock columns ``*_seconds``), a JSON file's content less its
-    ``source``. Equal digests = the same result."""
+    paths it records, nor wall-clock columns ``*_seconds``, nor how its rows fall into row groups),
+    a JSON file's content less its ``source``. Equal digests = the same result."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -1411,7 +1411,9 @@ def artifact_digest(path: str | Path) -> str:
         return _digest(d)
     t = pq.read_table(p)
     md = t.schema.metadata or {}
-    t = t.drop_columns([c for c in t.column_names if c.endswith("_seconds")])
+    # one chunk per column: the same rows written in other row groups (``[ingest] batch_scans``) are the
+    # same content, but an IPC stream writes one record batch per chunk
+    t = t.drop_columns([c for c in t.column_names if c.endswith("_seconds")]).combine_chunks()
     sink = pa.BufferOutputStream()
     with pa.ipc.new_stream(sink, t.schema.remove_metadata()) as w:
         w.write_table(t.replace_schema_metadata(None))

@@ -907,6 +907,10 @@ def test_artifact_digests_count_content_and_parameters_not_sources(tmp_path: Pat
         (tmp_path / name).write_text(json.dumps({"source": {"logs": [source]}, "rules": rules}))
     da, db, dc = (pl.artifact_digest(tmp_path / n) for n in ("a.json", "b.json", "c.json"))
     assert da == db != dc
+    rows = pa.table({"x": list(range(1000)), "y": [0.5] * 1000})
+    pq.write_table(rows, tmp_path / "one.parquet", row_group_size=1000)
+    pq.write_table(rows, tmp_path / "ten.parquet", row_group_size=100)      # the same rows in ten groups
+    assert pl.artifact_digest(tmp_path / "one.parquet") == pl.artifact_digest(tmp_path / "ten.parquet")
 
 
 def test_folder_digests_take_the_artifacts_only(tmp_path: Path):

@@ -960,7 +960,17 @@ def dry_run(logs: Sequence[Path], out: Path, params: RunParams, force: bool = Fa
         steps.extend(p.steps)
         if p.error is not None:
             steps.append(StepPlan("(log)", "", f"error: {p.error}", str(p.log)))
-    return steps + plan_fleet(plans, out, params, force, distances)
+    fleet = plan_fleet(plans, out, params, force, distances)
+    # a class-set link passed over because its log failed: the run tries the log again, and if it now
+    # succeeds the links after it run too (_ready_links), which no key can tell beforehand
+    failed = next((st.log for st in fleet if st.stage == "classify" and st.state == "log failed"), None)
+    if failed is not None:
+        after = False
+        for st in fleet:
+            after = after or st.log == failed
+            if after and st.stage in ("classify", "classes") and st.state == "cached":
+                st.state = f"runs if {Path(failed).name} now succeeds"
+    return steps + fleet
 
 
 def _connect(address: str) -> Any:

@@ -954,6 +954,9 @@ def test_a_log_mended_after_it_failed_is_classified_and_the_chain_after_it_re_ru
     y_before = pl.read_manifest(out / "y", "classify")
     plan = runner.invoke(app, ["run", str(logs), "--out", str(out), "--dry-run"])
     assert re.search(r"run +x\.mcap +classify +log failed", plan.output), plan.output
+    # (the plan said y's link and the class set were cached: if x now succeeds they run)
+    assert re.search(r"run +y\.mcap +classify +runs if x\.mcap now succeeds", plan.output), plan.output
+    assert re.search(r"run +\S+ +classes +runs if x\.mcap now succeeds", plan.output), plan.output
     (out / "x" / "scans.parquet").unlink()
     second = pl.run_pipeline([logs], out)
     assert not second.failed, [r.error for r in second.failed]

@@ -334,8 +334,11 @@ def log_hash(log: Path, folder: Path, remember: bool = True) -> str:
         if d["stamp"] == stamp:
             return str(d["sha256"])
     h = hashlib.sha256()
-    for f in files:
-        h.update(f.name.encode())
+    for f, (_, size, *_rest) in zip(files, stamp):
+        # each file framed by its path in the log and its size: names and contents run together
+        # otherwise ("ab" + "c…" and "a" + "bc…" hashed alike), and files in subfolders lost their place
+        rel = f.relative_to(log).as_posix() if log.is_dir() else f.name
+        h.update(f"{rel}\0{size}\0".encode())
         with f.open("rb") as fh:
             while chunk := fh.read(1 << 22):
                 h.update(chunk)

@@ -1122,3 +1122,18 @@ def test_a_fleet_output_of_an_earlier_run_is_said_to_be_earlier(done: Path, logs
                      "so it is left as it was",
                      f"{out / 'shape_distances.parquet'}: from an earlier run; this run makes no "
                      "shape_distances.parquet (no --distances), so it is left as it was"]
+
+
+def test_a_folder_logs_hash_frames_each_file_by_its_path_and_size(tmp_path: Path):
+    """A rosbag2 folder's hash ran its files' names and contents together: a file 'ab' holding 'c'
+    and a file 'a' holding 'bc' hashed alike, and so did a file moved into a subfolder."""
+    def bag(name: str, files: dict[str, str]) -> Path:
+        d = tmp_path / name
+        for rel, text in files.items():
+            (d / rel).parent.mkdir(parents=True, exist_ok=True)
+            (d / rel).write_text(text)
+        return d
+
+    hashes = [pl.log_hash(bag(n, f), tmp_path / "f", remember=False) for n, f in (
+        ("one", {"ab": "c"}), ("two", {"a": "bc"}), ("three", {"x/ab": "c"}), ("four", {"ab": "c"}))]
+    assert len(set(hashes[:3])) == 3 and hashes[3] == hashes[0]

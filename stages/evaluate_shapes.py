@@ -402,7 +402,9 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
                 overlapping.append(f"{names[a]}/{names[b]}")
     tables["table_5_2"] = rows52
     for r in rows52:
-        pair = f"table_5_2.{r['a']}.{r['b']}"
+        # named in alphabetical order, whatever order the objects came in (the quick and full runs
+        # named the dell-box's pairs each way)
+        pair = "table_5_2." + ".".join(sorted((r["a"], r["b"])))
         res[f"{pair}.fc_min_m2"], res[f"{pair}.fc_max_m2"] = r["min"], r["max"]
     tables["table_5_2_overlapping"] = overlapping
     bins = {"recycle-bin/black-bin", "black-bin/recycle-bin"}

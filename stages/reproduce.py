@@ -371,14 +371,23 @@ def write_index(report: Path, outcomes: list[SectionOutcome], targets: list[Targ
                 flat[f"{o.name}.{k}"] = v
         flat[f"{o.name}.section_seconds"] = o.seconds
         flat[f"{o.name}.section_skipped"] = int(o.skipped is not None)
+        flat[f"{o.name}.section_failed"] = int(o.error is not None)
         for t in (t for t in targets if t.section == o.name):
             v, ok = t.judge(o.results) if o.not_run is None else (None, None)
             rows.append((o.name, t.what, v, ok, o.not_run))
             flat[f"target.{o.name}.{t.figure}"] = None if ok is None else int(ok)
+    failed_sections = [o.name for o in outcomes if o.error]
+    skipped_sections = [o.name for o in outcomes if o.skipped]
+    left_out = [s for s in SECTION_ORDER if s not in {o.name for o in outcomes}]
+    complete = not (failed_sections or skipped_sections or left_out)
+    flat.update({"complete": int(complete), "sections_failed": len(failed_sections),
+                 "sections_skipped": len(skipped_sections), "sections_not_run": len(left_out)})
     limit = TIME_TARGETS[profile] if profile in TIME_TARGETS else math.inf
-    ok_time = seconds <= limit
-    rows.append(("reproduction", f"the {profile} reproduction within {limit / 60:.0f} minutes", seconds, ok_time, None))
-    flat["target.reproduction.seconds_total"] = int(ok_time)
+    # the time of the whole reproduction: not measured by a run that left sections out or lost some
+    ok_time = (seconds <= limit) if complete else None
+    rows.append(("reproduction", f"the {profile} reproduction within {limit / 60:.0f} minutes",
+                 seconds if complete else None, ok_time, None))
+    flat["target.reproduction.seconds_total"] = None if ok_time is None else int(ok_time)
     met = sum(1 for r in rows if r[3] is True)
     failed = sum(1 for r in rows if r[3] is False)
     unknown = sum(1 for r in rows if r[3] is None)
@@ -390,6 +399,12 @@ def write_index(report: Path, outcomes: list[SectionOutcome], targets: list[Targ
          f"{seconds / 60:.1f} minutes on {env['cpus']} CPUs. Every figure below was measured by this run; the "
          "thesis's numbers appear only as reference columns inside the sections.", "",
          f"**Targets: {met} met, {failed} not met, {unknown} not measured** (of {len(rows)}).", "",
+         *([] if complete else [
+             "**This reproduction is incomplete**: " + "; ".join(part for part in (
+                 f"failed: {', '.join(failed_sections)}" if failed_sections else "",
+                 f"skipped: {', '.join(skipped_sections)}" if skipped_sections else "",
+                 f"not run: {', '.join(left_out)}" if left_out else "") if part)
+             + ". Its targets there are not measured, nor is the reproduction's time.", ""]),
          "## Summary of targets", "", "| section | target | measured | met |", "|---|---|---|---|"]
     for sec, what, v, ok, not_run in rows:
         if not_run is None:
@@ -457,6 +472,9 @@ def to_html(md: str, base: Path, title: str = "opal") -> str:
             f"<style>{_CSS}</style></head><body>\n{body}</body></html>\n")
 
 
+INDEX_FILES = ("index.md", "index.html", "results.json")
+
+
 def reproduce(report: str | Path, profile: str = "full", *, sections: tuple[str, ...] = SECTION_ORDER,
               force: bool = False, overrides: dict[str, Any] | None = None,
               on_section: Any = None) -> tuple[dict[str, Any], list[SectionOutcome]]:
@@ -478,7 +496,19 @@ def reproduce(report: str | Path, profile: str = "full", *, sections: tuple[str,
     report = Path(report)
     if (report / "index.md").exists() and not force:
         raise OpalError(f"{report / 'index.md'}: already exists (use --force to overwrite)")
+    if not force:
+        # a section folder with no index beside it: a run that was cut short or failed (each section
+        # refuses its earlier outputs without --force, so this one would fail there, after the others)
+        for name in sections:
+            if (report / name).is_dir() and any((report / name).iterdir()):
+                raise OpalError(f"{report / name}: holds this section from an earlier run that did not "
+                                "finish (no index.md); use --force to replace it")
     make_folder(report)
+    if force:
+        # the earlier index goes before any section is redone: cut short, this run leaves no index
+        # that claims the earlier figures beside sections already replaced
+        for name in INDEX_FILES:
+            (report / name).unlink(missing_ok=True)
     targets = load_targets()
     logs = report / "logs"
     t0 = time.perf_counter()

@@ -147,14 +147,24 @@ def test_index_counts_targets_met_not_met_and_not_measured(tmp_path: Path):
                 rp.SectionOutcome("tasks", error="boom | bad")]
     env = {"opal_version": "0", "cpus": 1}
     flat = rp.write_index(tmp_path, outcomes, targets, env, rp.PROFILES["quick"], 30.0, "quick")
-    assert (flat["targets_met"], flat["targets_not_met"], flat["targets_unknown"]) == (2, 1, 2)
+    assert (flat["targets_met"], flat["targets_not_met"], flat["targets_unknown"]) == (1, 1, 3)
     assert flat["target.real.positive1_recall"] == 1 and flat["target.real.demo_tables_identical"] == 0
     assert flat["target.real.absent"] is None and flat["target.tasks.wall_s"] is None
-    assert flat["target.reproduction.seconds_total"] == 1
+    # a run that lost a section and left the others out: not complete, so its time is not measured
+    # (it was 'met' in 30 s, the time of two sections, one of them failed)
+    assert flat["target.reproduction.seconds_total"] is None
+    assert (flat["complete"], flat["sections_failed"], flat["tasks.section_failed"], flat["real.section_failed"]) == \
+        (0, 1, 1, 0)
+    assert flat["sections_not_run"] == len(rp.SECTION_ORDER) - 2
     md = (tmp_path / "index.md").read_text()
     assert "| tasks | tasks time | boom / bad | error |" in md and "| real | identical | 0 | **no** |" in md
-    flat = rp.write_index(tmp_path, outcomes, targets, env, rp.PROFILES["quick"], 601.0, "quick")
-    assert flat["target.reproduction.seconds_total"] == 0 and flat["targets_not_met"] == 2
+    assert "**This reproduction is incomplete**: failed: tasks; not run: " in md
+    every = [rp.SectionOutcome(n) for n in rp.SECTION_ORDER]
+    flat = rp.write_index(tmp_path, every, [], env, rp.PROFILES["quick"], 30.0, "quick")
+    assert flat["complete"] == 1 and flat["target.reproduction.seconds_total"] == 1
+    assert "This reproduction is incomplete" not in (tmp_path / "index.md").read_text()
+    flat = rp.write_index(tmp_path, every, [], env, rp.PROFILES["quick"], 601.0, "quick")
+    assert flat["target.reproduction.seconds_total"] == 0 and flat["targets_not_met"] == 1
 
 
 def test_index_reports_a_skipped_section_and_leaves_its_targets_unmeasured(tmp_path: Path):
@@ -163,7 +173,7 @@ def test_index_reports_a_skipped_section_and_leaves_its_targets_unmeasured(tmp_p
     env = {"opal_version": "0", "cpus": 1}
     flat = rp.write_index(tmp_path, outcomes, targets, env, rp.PROFILES["quick"], 30.0, "quick")
     assert flat["target.real.positive1_recall"] is None and flat["real.section_skipped"] == 1
-    assert (flat["targets_met"], flat["targets_not_met"], flat["targets_unknown"]) == (1, 0, 1)
+    assert (flat["targets_met"], flat["targets_not_met"], flat["targets_unknown"]) == (0, 0, 2)
     md = (tmp_path / "index.md").read_text()
     assert "| real | recall | skipped: no real-data folder at /x / y | skipped |" in md
     assert "| [real](#real) | 0 | skipped: no real-data folder at /x / y |" in md
@@ -194,3 +204,34 @@ def test_the_reproduction_skips_the_real_section_without_a_real_data_folder(tmp_
     assert r.exit_code == 2 and r.output == (f"opal: error: {missing}: a file, not a folder (the real section reads "
                                              "the real-data folder; set $OPAL_REAL_DATA to it)\n")
     assert not (tmp_path / "r2").exists()
+
+
+def test_a_forced_run_cut_short_leaves_no_earlier_index_and_an_unfinished_one_is_refused(tmp_path: Path,
+                                                                                       monkeypatch):
+    """Ctrl-C in a --force re-run left the earlier index (its figures) beside sections already
+    redone; a re-run without --force then ran every other section before failing on the first's
+    earlier outputs, and wrote an index for that failed run."""
+    report = tmp_path / "r"
+    report.mkdir()
+    for name in rp.INDEX_FILES:
+        (report / name).write_text("an earlier run's")
+    ran: list[str] = []
+
+    def cut(report: Path, logs: Path, rp_: object, force: bool, targets: object) -> dict:
+        (report / "discovery").mkdir(exist_ok=True)
+        (report / "discovery" / "results.json").write_text("{}")
+        raise KeyboardInterrupt
+
+    def other(report: Path, logs: Path, rp_: object, force: bool, targets: object) -> dict:
+        ran.append("classes")
+        return {}
+
+    monkeypatch.setitem(rp.RUNNERS, "discovery", cut)
+    monkeypatch.setitem(rp.RUNNERS, "classes", other)
+    with pytest.raises(KeyboardInterrupt):
+        rp.reproduce(report, "quick", sections=("discovery", "classes"), force=True)
+    assert not any((report / name).exists() for name in rp.INDEX_FILES)
+    with pytest.raises(OpalError, match=rf"^{report / 'discovery'}: holds this section from an earlier run that "
+                                        r"did not finish \(no index.md\); use --force to replace it$"):
+        rp.reproduce(report, "quick", sections=("classes", "discovery"))
+    assert ran == [] and not (report / "index.md").exists()

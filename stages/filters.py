@@ -690,6 +690,21 @@ def percepts_of_folder(folder: Path, log: Path, params: FilterParams | None = No
     return _percepts(folder, log, params or FilterParams())[0]
 
 
+def _check_robot_pose(scans: Path, log: Path) -> None:
+    """Raise :class:`InputError` for a ROS log whose scans were read with the laser fixed (no tf to it,
+    nor to the robot): a babbling robot moves, and with its pose taken as constant the robot-location
+    and location filters are wrong and the actions learned from them too (learn-actions exited 0)."""
+    from .readers import detect_format
+
+    if detect_format(log) not in ("ros1", "ros2"):
+        return
+    pose = str((read_metadata(scans).get("params") or {}).get("pose", ""))
+    if pose.startswith("static:"):
+        raise InputError(f"{log}: no robot pose: its scans were read with the laser fixed at {pose} (the log has "
+                         "no tf from a fixed frame to the laser or to base_link); a babbling robot moves, so "
+                         "learning actions needs its pose: record /tf (map or odom → base_link → laser)")
+
+
 def _percepts(folder: Path, log: Path, p: FilterParams, workers: int = 1, shape: ObjectShape | None = None
               ) -> tuple[pa.Table, tuple[float, float, float] | None, ObjectShape | None, str]:
     """The percepts of a prepared folder, the log's base→laser mount, the object's shape model
@@ -701,6 +716,7 @@ def _percepts(folder: Path, log: Path, p: FilterParams, workers: int = 1, shape:
     from .track import read_tracks
 
     check_folder_made_together(folder, folder / artifact_file("scans"))
+    _check_robot_pose(folder / artifact_file("scans"), log)
     scans = read_scans(folder / artifact_file("scans"), columns=["time_ns", "pose_x", "pose_y", "pose_theta",
                                                                  "angle_min", "angle_increment", "ranges"])
     snaps = read_snapshots(folder / artifact_file("snapshots"),

@@ -42,6 +42,10 @@ def yaw_of(qx: float, qy: float, qz: float, qw: float) -> float:
 # pose specs
 
 
+#: frames that name a robot's body (REP 105), the laser's stand-in when the log has no transform to it
+ROBOT_FRAMES = ("base_link", "base_footprint")
+
+
 @dataclass(frozen=True)
 class PoseSpec:
     """A parsed ``IngestParams.pose``: ``kind`` is auto, tf, topic or static."""
@@ -419,6 +423,16 @@ class LaserPoseSource:
             where = "in the log" if final else f"before the first {self.params.batch_scans} scans"
             self._set_static((0.0, 0.0, 0.0), f"no {tf} {where}: the laser is taken as fixed at static:0,0,0 "
                                               f"(choose with --pose)")
+        elif final and (base := next((b for b in ROBOT_FRAMES if b in tree.frames() and tree.root(b) != b), None)):
+            # the robot's pose without the laser's mount (no base_link → laser transform): the laser is
+            # taken at the robot's pose, as with a pose topic, rather than fixed at the origin
+            root = tree.root(base)
+            chain = tree.chain(root, base)
+            assert chain is not None
+            self._set_chain(root, base, chain, f"tf:{root}")
+            self.report.notes.append(
+                f"no tf path from {base!r} to the laser frame {laser!r}: the laser is taken at {base!r}'s pose "
+                f"(frames there: {self._frames_there()})")
         elif final:
             self._set_static((0.0, 0.0, 0.0),
                              f"the tf tree has no path to the laser frame {laser!r} (frames there: "

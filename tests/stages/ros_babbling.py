@@ -20,13 +20,14 @@ EPOCH_NS = 1_700_000_000 * 10**9
 
 def ros_messages(sim_log: Path, scans, mount: tuple[float, float, float], ts, *,
                  no_commands: Sequence[tuple[int, int]] = (), skew_ns: int = 0, stamped: bool = False,
-                 mount_on_tf: bool = False, mount_sway: float = 0.0) -> list[tuple[str, int, object]]:
+                 mount_on_tf: bool = False, mount_sway: float = 0.0, tf: str = "all") -> list[tuple[str, int, object]]:
     """``(topic, log time, message)`` in log-time order; stamps are the simulator's times plus
     :data:`EPOCH_NS`, every log time the stamp plus ``skew_ns`` (a recorder whose clock runs ahead of the
     robot's); commands within the ``no_commands`` windows [a, b) (simulator times, ns) are left out.
     ``mount_on_tf``: base_link → laser goes with every /tf message instead of once on /tf_static (as ROS 1's
     static_transform_publisher does); ``mount_sway`` (m): with it, the laser slides back and forth along
-    the base's x axis by up to that much (a laser on a moving joint)."""
+    the base's x axis by up to that much (a laser on a moving joint). ``tf``: ``"all"``, ``"no_mount"``
+    (map → base_link only: a recording without /tf_static) or ``"none"`` (no /tf, no /tf_static)."""
     T = ts.types
     Header = T["std_msgs/msg/Header"]
 
@@ -50,7 +51,7 @@ def ros_messages(sim_log: Path, scans, mount: tuple[float, float, float], ts, *,
     a0, inc = scans["angle_min"].to_numpy(), scans["angle_increment"].to_numpy()
     rmax = scans["range_max"].to_numpy()
     TF = T["tf2_msgs/msg/TFMessage"]
-    if not mount_on_tf:
+    if not mount_on_tf and tf == "all":
         mount_tf = transform(int(tn[0]), "base_link", "laser", *mount)
         out.append(("/tf_static", int(tn[0]) + EPOCH_NS + skew_ns, TF(transforms=[mount_tf])))
     for k in range(tn.size):
@@ -60,7 +61,8 @@ def ros_messages(sim_log: Path, scans, mount: tuple[float, float, float], ts, *,
         if mount_on_tf:
             sway = mount_sway * math.sin(0.3 * k)
             edges.append(transform(t, "base_link", "laser", mount[0] + sway, *mount[1:]))
-        out.append(("/tf", t + EPOCH_NS + skew_ns, TF(transforms=edges)))
+        if tf != "none":
+            out.append(("/tf", t + EPOCH_NS + skew_ns, TF(transforms=edges)))
         out.append(("/scan", t + EPOCH_NS + skew_ns, T["sensor_msgs/msg/LaserScan"](
             header=Header(stamp=stamp(t), frame_id="laser"), angle_min=float(a0[k]),
             angle_max=float(a0[k] + (r.size - 1) * inc[k]), angle_increment=float(inc[k]), time_increment=0.0,

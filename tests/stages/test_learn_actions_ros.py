@@ -365,3 +365,24 @@ def test_a_ros_logs_trials_run_from_a_first_command_to_a_period_after_the_last(t
     assert trials.number.tolist() == [1, 2] and not trials.placed_at_start
     assert trials.start_ns.tolist() == [1 * S, 10 * S] and trials.end_ns.tolist() == [4 * S, 12 * S]
     assert cmds.v.tolist() == [0.2] * 5 and cmds.omega.tolist() == [-0.1] * 5 and mount is None
+
+
+def test_a_ros_log_without_the_robots_pose_is_refused_and_one_without_the_mount_takes_the_bases(
+        one_trial) -> None:
+    """No tf at all: the laser was taken as fixed at the origin and the actions learned from a robot
+    that never moved (exit 0). Now refused in one line. map → base_link without base_link → laser
+    (no /tf_static): the laser is taken at the base's pose, so the robot's location is the log's."""
+    log, tmp = one_trial
+    bare = convert(log, tmp / "no_tf.mcap", tf="none")
+    with pytest.raises(InputError, match=r"no_tf\.mcap: no robot pose: its scans were read with the laser fixed at "
+                                         r"static:0,0,0 .*record /tf"):
+        _percepts(bare, tmp, "no_tf", command_topic="/cmd_vel")
+    r = runner.invoke(app, ["learn-actions", str(bare), "--out", str(tmp / "no_tf.json"), "--command-topic",
+                            "/cmd_vel", "--work", str(tmp / "no_tf_cli")])
+    assert r.exit_code == 2 and "no robot pose" in r.output and not (tmp / "no_tf.json").exists()
+    unmounted = _percepts(convert(log, tmp / "no_mount.mcap", tf="no_mount"), tmp, "no_mount",
+                          command_topic="/cmd_vel")
+    whole = _percepts(convert(log, tmp / "whole.mcap"), tmp, "whole", command_topic="/cmd_vel")
+    a, b = (np.array(t["robot_location"].to_pylist(), dtype=float) for t in (unmounted, whole))
+    assert a.shape == b.shape and np.ptp(b, axis=0).max() > 0.3        # (the robot moves)
+    np.testing.assert_allclose(a, b, atol=1e-6)

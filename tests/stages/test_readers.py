@@ -727,16 +727,27 @@ def test_every_reader_error_is_an_opal_error(tmp_path: Path):
         ingest(junk, tmp_path / "o.parquet")
 
 
-def test_default_pose_falls_back_to_static_when_tf_does_not_reach_the_laser(tmp_path: Path, ts2):
-    msgs = []
+def test_default_pose_takes_the_robots_when_tf_does_not_reach_the_laser(tmp_path: Path, ts2):
+    """map → base_link but no base_link → laser (a bag recorded without /tf_static): the laser was taken
+    as fixed at the origin, so a moving robot's scans all lay there (and learn-actions learned from a
+    robot that never moved). It is now taken at base_link's pose, said in a note; with no robot frame
+    either, it is still fixed at the origin."""
+    msgs, lone = [], []
     for k in range(5):
         t = T0 + k * S
         msgs.append(("/tf", t, tf_msg(ts2, [(t, "map", "base_link", float(k), 0.0, 0.0)])))
         msgs.append(("/scan", t, scan_msg(ts2, t, [1.0, 2.0], frame="front_laser")))
+        lone.append(("/tf", t, tf_msg(ts2, [(t, "map", "arm", float(k), 0.0, 0.0)])))
+        lone.append(("/scan", t, scan_msg(ts2, t, [1.0, 2.0], frame="front_laser")))
     log = write_ros2(tmp_path / "nolink.mcap", ts2, msgs)
     rep = ingest(log, tmp_path / "o.parquet")
-    assert rep.pose_source == "static:0,0,0" and rep.scans == 5
-    assert any("the tf tree has no path to the laser frame 'front_laser' (frames there: base_link, map)" in w
+    assert rep.pose_source == "tf:map" and rep.scans == 5
+    assert np.allclose(_poses(read_scans(tmp_path / "o.parquet"))[:, 0], np.arange(5))
+    assert any("no tf path from 'base_link' to the laser frame 'front_laser': the laser is taken at 'base_link''s "
+               "pose (frames there: base_link, map)" in w for w in rep.warnings("x"))
+    rep = ingest(write_ros2(tmp_path / "lone.mcap", ts2, lone), tmp_path / "l.parquet")
+    assert rep.pose_source == "static:0,0,0"
+    assert any("the tf tree has no path to the laser frame 'front_laser' (frames there: arm, map)" in w
                for w in rep.warnings("x"))
     with pytest.raises(InputError, match=r"no tf path from frame 'map' to the laser frame 'front_laser'; "
                                          r"frames there: base_link, map"):

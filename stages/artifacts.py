@@ -474,11 +474,15 @@ def strict_json(text: str) -> Any:
 
 def flat_results(results: dict[str, Any]) -> dict[str, Any]:
     """``results`` with every nested object's entries as dotted keys (``params.structural.align`` →
-    ``params.structural.align.bound_margin``, ...), so that the file is flat."""
+    ``params.structural.align.bound_margin``, ...) and a list's items joined by commas (a parameter
+    such as ``eval.perturbation`` → ``"0.1,0.1,0.1"``, as the reproduction's index writes its own), so
+    that the file is flat: every value a number, a string, a boolean or null."""
     out: dict[str, Any] = {}
     for k, v in results.items():
         if isinstance(v, dict):
             out.update(flat_results({f"{k}.{kk}": vv for kk, vv in v.items()}))
+        elif isinstance(v, (list, tuple)):
+            out[k] = ",".join(map(str, v))
         else:
             out[k] = v
     return out

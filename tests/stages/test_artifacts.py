@@ -237,6 +237,9 @@ def test_results_json_writes_nan_and_inf_as_null(tmp_path: Path) -> None:
     # a nested object's entries become dotted keys: the file stays flat
     write_results_json(p, {"params.align": {"bound_margin": 7, "lm": {"tol": 1e-6}}, "n": 2})
     assert strict_json(p.read_text()) == {"params.align.bound_margin": 7, "params.align.lm.tol": 1e-6, "n": 2}
+    # and a list (the shapes section's eval.perturbation was one) is one string: every value a scalar
+    write_results_json(p, {"eval": {"perturbation": (0.1, 0.1, 0.1)}})
+    assert strict_json(p.read_text()) == {"eval.perturbation": "0.1,0.1,0.1"}
 
 
 def test_outputs_are_compared_once_resolved_and_must_be_writable(tmp_path: Path) -> None:

@@ -328,6 +328,18 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
                          "used": T["n_scans_used"][k], "no_bound": T["n_scans_no_bound"][k],
                          "occluded": T["n_scans_occluded"][k], "inconsistent": T["n_scans_inconsistent"][k],
                          "bv0": bv0[i], "bv1": bv1[i], "e0": e0[i], "e1": e1[i]} for i, k in enumerate(keep)]
+    # the table's rows in results.json too (the "< 1 cm on every model" target rests on them), each model
+    # by its entity's name ("red-chair#1" → models.red-chair_1.…), its model id after a name met before
+    seen: set[str] = set()
+    for r, k in zip(tables["models"], keep):
+        name = r["label"].replace("#", "_")
+        name = name if name not in seen else f"{name}_model{int(T['model_id'][k])}"
+        seen.add(name)
+        for key, col_name in (("trackers", "trackers"), ("tracked", "scans_tracked"), ("used", "scans_used"),
+                              ("no_bound", "scans_no_bound"), ("occluded", "scans_occluded"),
+                              ("inconsistent", "scans_inconsistent"), ("bv0", "bv_before_m2"),
+                              ("bv1", "bv_after_m2"), ("e0", "max_exterior_before_m"), ("e1", "max_exterior_after_m")):
+            res[f"models.{name}.{col_name}"] = float(r[key]) if key.startswith(("bv", "e")) else int(r[key])
     # pose accuracy (the thesis could not measure it) and the ICP peer
     pe_a, pe_r, pe_i, he_a, he_r = [], [], [], [], []
     t_icp = 0.0

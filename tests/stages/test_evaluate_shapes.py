@@ -200,6 +200,14 @@ def test_shapes_section_figures_are_those_of_the_models_table(quick_shapes) -> N
         assert res[f"table_5_1.{o}.perimeter_cm"] == pytest.approx(per[obj == o].mean())
         assert res[f"table_5_1.{o}.perimeter_sigma_cm"] == pytest.approx(sig[o])
     assert sum(k.startswith("table_5_2.") and k.endswith(".fc_min_m2") for k in res) == 4 * 5 // 2
+    # Table 5.2's pairs named in alphabetical order, whatever order the objects came in
+    assert all(k.split(".")[1] <= k.split(".")[2] for k in res if k.startswith("table_5_2.") and k.count(".") == 3)
+    # Figs. 5.3-5.5's rows, one per model, are figures of their own: the models table's numbers
+    for k, e in enumerate(T["entity_id"]):
+        name = gt.name[e].replace("#", "_")
+        assert res[f"models.{name}.max_exterior_after_m"] == pytest.approx(T["max_exterior_after"][k])
+        assert res[f"models.{name}.bv_after_m2"] == pytest.approx(T["bv_after"][k])
+        assert res[f"models.{name}.scans_used"] == T["n_scans_used"][k]
     _, models = load_models(d / "w", aligned=True)
     errs = []
     for k, M in enumerate(models):

@@ -836,13 +836,20 @@ def _is_simulated(p: Path) -> bool:
 
 def check_ros_babbling_log(log: Path, command_topic: str = "") -> None:
     """Raise :class:`InputError` naming ``log`` unless the ROS log has a velocity-command topic
-    (:func:`stages.readers.commands.pick_command_topic`), from its summary or index; a log cut off
-    before either is taken, and its messages tell later."""
+    (:func:`stages.readers.commands.pick_command_topic`) with messages, from its summary or index; a
+    log cut off before either is taken, and its messages tell later."""
     from .readers.commands import log_topics, pick_command_topic
+    from .readers.info import log_info
 
     _, topics = log_topics(log)
     if topics is not None:
-        pick_command_topic(log, topics, command_topic)
+        topic = pick_command_topic(log, topics, command_topic)
+        # its message count from the same summary or index: an empty topic was found only after
+        # ingest, individuate and track had run
+        count = log_info(log)["topics"].get(topic, {}).get("messages")
+        if count == 0:
+            raise InputError(f"{log}: no messages on the command topic {topic}: not a babbling log (learning "
+                             "actions needs the motor commands)")
 
 
 def check_babbling_log(log: str | Path, command_topic: str = "") -> None:

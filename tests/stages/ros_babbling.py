@@ -82,8 +82,9 @@ def ros_messages(sim_log: Path, scans, mount: tuple[float, float, float], ts, *,
     return out
 
 
-def write_ros2(path: Path, ts, messages, little_endian: bool = True) -> Path:
-    """An MCAP of (topic, log_time_ns, msg) in order, CDR as rosbag2 writes it."""
+def write_ros2(path: Path, ts, messages, little_endian: bool = True, empty: dict[str, str] | None = None) -> Path:
+    """An MCAP of (topic, log_time_ns, msg) in order, CDR as rosbag2 writes it; ``empty``: topics
+    (→ message type) declared with no message."""
     from mcap.writer import Writer
 
     with path.open("wb") as fh:
@@ -91,6 +92,9 @@ def write_ros2(path: Path, ts, messages, little_endian: bool = True) -> Path:
         w.start(profile="ros2", library="opal tests")
         schemas: dict[str, int] = {}
         channels: dict[str, int] = {}
+        for topic, name in (empty or {}).items():
+            schemas[name] = w.register_schema(name, "ros2msg", b"")
+            channels[topic] = w.register_channel(topic, "cdr", schemas[name])
         for topic, t, msg in messages:
             name = msg.__msgtype__
             if name not in schemas:

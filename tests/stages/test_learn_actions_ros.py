@@ -218,6 +218,12 @@ def test_a_ros_log_without_commands(tmp_path: Path) -> None:
     r = runner.invoke(app, ["learn-actions", str(p), "--out", str(tmp_path / "a.json")])
     assert r.exit_code == 2 and "no velocity-command topic" in r.output and "Traceback" not in r.output
     assert not (tmp_path / "a.json").exists()
+    # the topic declared, with no message: said before any stage runs too (it was said after ingest,
+    # individuate and track, which left their artifacts in the work folder)
+    q = write_ros2(tmp_path / "e.mcap", ts, [("/scan", S, scan)], empty={"/cmd_vel": "geometry_msgs/msg/Twist"})
+    r = runner.invoke(app, ["learn-actions", str(q), "--out", str(tmp_path / "e.json"), "--work", str(tmp_path / "w")])
+    assert r.exit_code == 2 and "e.mcap: no messages on the command topic /cmd_vel" in r.output, r.output
+    assert not (tmp_path / "e.json").exists() and not (tmp_path / "w").exists()
 
 
 # ---------------------------------------------------------------------------------------------

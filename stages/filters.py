@@ -624,6 +624,12 @@ def ros_log_inputs(log: str | Path, params: FilterParams
     cut = np.flatnonzero(dt > gap) + 1
     first, last = np.r_[0, cut], np.r_[cut, t.size] - 1
     inside = dt[dt <= gap]
+    if dt.size and not inside.size:
+        # every command a trial of its own: the learner then said only that no filter is ever
+        # defined at two successive steps of one trial
+        raise InputError(f"{log}: --trial-gap {params.trial_gap_s:g} s is shorter than every pause between the "
+                         f"commands on {rc.topic} (they come every {np.median(dt) / 1e9:.3g} s), so each command "
+                         "would be a trial of its own: give a --trial-gap above that")
     period = int(np.median(inside)) if inside.size else int(params.step_s * 1e9)
     trials = Trials(np.arange(1, first.size + 1, dtype=np.int64), t[first].astype(np.int64),
                     (t[last] + max(period, 1)).astype(np.int64), placed_at_start=False)

@@ -147,6 +147,11 @@ def test_a_pause_in_the_commands_ends_a_trial_and_the_cli_learns(tmp_path: Path)
     assert not (tmp_path / "ev").exists()
     one = _percepts(ros, tmp_path, "ros_gap7", trial_gap_s=7.0)    # the 6 s pause no longer ends a trial
     assert set(one["segment"].to_numpy()) == {1} and one.num_rows == got.num_rows + 6
+    # a gap below the commands' period (12 Hz) made every command a trial: the learner then said only
+    # that angle is never defined at two successive steps of one trial
+    with pytest.raises(InputError, match=r"short\.mcap: --trial-gap 0\.05 s is shorter than every pause between "
+                                         r"the commands on /cmd_vel \(they come every 0\.0833 s\)"):
+        _percepts(ros, tmp_path, "ros_gap005", trial_gap_s=0.05)
 
 
 def test_command_topic_choice(tmp_path: Path) -> None:

@@ -233,6 +233,11 @@ def static_mount(edges: dict[str, tuple[str, float, float, float]], laser_frame:
     return float(pose[0, 0]), float(pose[0, 1]), float(wrap(pose[0, 2]))
 
 
+#: ns by which a TwistStamped topic's recording lead over its stamps may differ from the scans' before
+#: it is warned of: more is a clock of its own (ours: a recorder's queueing is tens of ms)
+STAMP_SKEW_NS = 200_000_000
+
+
 def read_ros_commands(path: str | Path, command_topic: str = "") -> RosCommands:
     """The velocity commands of a ROS 1 bag or ROS 2 log on the scans' clock, and the base→laser mount
     (see the module docstring). InputError naming the file for a log without commands or with
@@ -297,6 +302,17 @@ def read_ros_commands(path: str | Path, command_topic: str = "") -> RosCommands:
     offset = int(np.median(offsets)) if offsets else 0
     tn = np.asarray(stamped_t, dtype=np.int64)
     times = np.where(tn > 0, tn, np.asarray(ct, dtype=np.int64) - offset)
+    if offsets and (tn > 0).any():
+        # stamps are trusted; but a clock of the robot's that differs from the laser's pairs commands
+        # with the wrong scans, which the recorder's log times show (they lead both by the same)
+        lead = int(np.median(np.asarray(ct, dtype=np.int64)[tn > 0] - tn[tn > 0]))
+        if abs(lead - offset) > STAMP_SKEW_NS:
+            import warnings
+
+            warnings.warn(f"{p}: the stamps on {topic} are {(offset - lead) / 1e9:+.3g} s off the scans' clock "
+                          f"(the recorder logged the commands {lead / 1e9:.3g} s after their stamps, the scans "
+                          f"{offset / 1e9:.3g} s after theirs); the stamps are used as they are, so each command "
+                          "goes with the scans of its stamp", stacklevel=2)
     v, w = np.asarray(cv, dtype=np.float64), np.asarray(cw, dtype=np.float64)
     bad = ~(np.isfinite(v) & np.isfinite(w))
     if bad.all():

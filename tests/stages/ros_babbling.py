@@ -20,14 +20,16 @@ EPOCH_NS = 1_700_000_000 * 10**9
 
 def ros_messages(sim_log: Path, scans, mount: tuple[float, float, float], ts, *,
                  no_commands: Sequence[tuple[int, int]] = (), skew_ns: int = 0, stamped: bool = False,
-                 mount_on_tf: bool = False, mount_sway: float = 0.0, tf: str = "all") -> list[tuple[str, int, object]]:
+                 mount_on_tf: bool = False, mount_sway: float = 0.0, tf: str = "all",
+                 cmd_stamp_skew_ns: int = 0) -> list[tuple[str, int, object]]:
     """``(topic, log time, message)`` in log-time order; stamps are the simulator's times plus
     :data:`EPOCH_NS`, every log time the stamp plus ``skew_ns`` (a recorder whose clock runs ahead of the
     robot's); commands within the ``no_commands`` windows [a, b) (simulator times, ns) are left out.
     ``mount_on_tf``: base_link → laser goes with every /tf message instead of once on /tf_static (as ROS 1's
     static_transform_publisher does); ``mount_sway`` (m): with it, the laser slides back and forth along
     the base's x axis by up to that much (a laser on a moving joint). ``tf``: ``"all"``, ``"no_mount"``
-    (map → base_link only: a recording without /tf_static) or ``"none"`` (no /tf, no /tf_static)."""
+    (map → base_link only: a recording without /tf_static) or ``"none"`` (no /tf, no /tf_static);
+    ``cmd_stamp_skew_ns``: stamped commands' stamps that far ahead of the scans' clock."""
     T = ts.types
     Header = T["std_msgs/msg/Header"]
 
@@ -75,7 +77,8 @@ def ros_messages(sim_log: Path, scans, mount: tuple[float, float, float], ts, *,
         if any(a <= t < b for a, b in no_commands):
             continue
         tw = T["geometry_msgs/msg/Twist"](linear=V3(x=float(v), y=0.0, z=0.0), angular=V3(x=0.0, y=0.0, z=float(w)))
-        msg = T["geometry_msgs/msg/TwistStamped"](header=Header(stamp=stamp(int(t)), frame_id="base_link"),
+        msg = T["geometry_msgs/msg/TwistStamped"](header=Header(stamp=stamp(int(t) + cmd_stamp_skew_ns),
+                                                                frame_id="base_link"),
                                                   twist=tw) if stamped else tw
         out.append(("/cmd_vel", int(t) + EPOCH_NS + skew_ns, msg))
     out.sort(key=lambda m: m[1])

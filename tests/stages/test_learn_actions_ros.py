@@ -119,6 +119,11 @@ def test_twist_stamped_is_timed_by_its_stamp(one_trial, sim_percepts) -> None:
     rc = read_ros_commands(ros)
     assert rc.msgtype == "geometry_msgs/msg/TwistStamped" and rc.clock_offset_ns == -3 * S
     _same_percepts(_percepts(ros, tmp, "stamped"), sim_percepts)
+    # stamps on a clock 2.5 s ahead of the laser's: used as they are, but no longer without a word
+    skewed = convert(log, tmp / "skewed.mcap", "ros2", no_commands=[(0, int(trials.start_ns[0]))],
+                     stamped=True, cmd_stamp_skew_ns=2_500_000_000)
+    with pytest.warns(UserWarning, match=r"skewed\.mcap: the stamps on /cmd_vel are \+2\.5 s off the scans' clock"):
+        read_ros_commands(skewed)
 
 
 def test_a_pause_in_the_commands_ends_a_trial_and_the_cli_learns(tmp_path: Path) -> None:

@@ -1116,11 +1116,16 @@ def learn_from_logs(logs: Sequence[str | Path], out: str | Path, *, work: str | 
             warnings.warn(w, stacklevel=2)
     res = learn_from_percepts([Path(d[0]) for d in done], [lp for lp, _ in given], dest, p, force=force)
     res.notes[:0] = [f"{r}; left out" for r in refused]
-    if cmd_topic:               # a simulated log's commands are its /cmd, whatever the option says
+    gap = filter_params.trial_gap_s if filter_params is not None else FilterParams().trial_gap_s
+    ros_only = [f"--command-topic {cmd_topic}" if cmd_topic else "",
+                f"--trial-gap {gap:g}" if gap != FilterParams().trial_gap_s else ""]
+    if any(ros_only):           # a simulated log's commands are its /cmd and its trials numbered, whatever is given
         from .readers import detect_format
 
-        res.notes += [f"{lp}: a simulated log, its commands read from /cmd (--command-topic {cmd_topic} is for ROS "
-                      "logs)" for (lp, _), src in zip(given, sources) if detect_format(src) == "sim_mcap"]
+        said = " and ".join(o for o in ros_only if o)
+        res.notes += [f"{lp}: a simulated log, its commands read from /cmd and its trials from /events ({said} "
+                      f"{'is' if ' and ' not in said else 'are'} for ROS logs)"
+                      for (lp, _), src in zip(given, sources) if detect_format(src) == "sim_mcap"]
     return res
 
 

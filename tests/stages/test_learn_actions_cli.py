@@ -338,7 +338,13 @@ def test_cli_says_a_command_topic_does_not_apply_to_a_simulated_log(short_log: P
     out = tmp_path / "a.json"
     r = runner.invoke(app, ["learn-actions", str(short_log), "--out", str(out), "--command-topic", "/cmd_vel"])
     assert r.exit_code == 0, r.output
-    assert f"{short_log}: a simulated log, its commands read from /cmd (--command-topic /cmd_vel is for ROS" in r.output
+    assert (f"{short_log}: a simulated log, its commands read from /cmd and its trials from /events "
+            "(--command-topic /cmd_vel is for ROS logs)") in r.output
     plain = tmp_path / "b.json"
-    assert runner.invoke(app, ["learn-actions", str(short_log), "--out", str(plain)]).exit_code == 0
+    r = runner.invoke(app, ["learn-actions", str(short_log), "--out", str(plain)])
+    assert r.exit_code == 0 and "is for ROS logs" not in r.output and "are for ROS logs" not in r.output
     assert [a.to_dict() for a in read_actions(out)] == [a.to_dict() for a in read_actions(plain)]
+    # --trial-gap too (it was passed over without a word)
+    r = runner.invoke(app, ["learn-actions", str(short_log), "--out", str(tmp_path / "c.json"), "--trial-gap", "2",
+                            "--command-topic", "/cmd_vel"])
+    assert r.exit_code == 0 and "(--command-topic /cmd_vel and --trial-gap 2 are for ROS logs)" in r.output

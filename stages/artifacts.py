@@ -89,6 +89,10 @@ def make_folder(path: str | Path) -> Path:
         q = q.parent
     try:
         p.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError) as err:     # a file where it, or a parent, would go
+        blocking = next((q for q in (p, *p.parents) if q.exists() and not q.is_dir()), p)
+        raise OutputError(f"{p}: cannot create folder (a file is there{'' if blocking == p else f': {blocking}'})"
+                          ) from err
     except OSError as err:
         raise OutputError(f"{p}: cannot create folder ({err.strerror})") from err
     _MADE.extend(reversed(missing))

@@ -286,3 +286,17 @@ def test_a_signal_during_the_renames_lets_all_of_them_finish(tmp_path: Path, mon
             _wait_for_signal(2.0)
     assert (a.read_bytes(), b.read_bytes()) == (b"new", b"new")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.bin", "b.bin"]
+
+
+def test_a_folder_that_a_file_blocks_is_said_so(tmp_path: Path) -> None:
+    """'cannot create folder (File exists)' (or 'Not a directory' for a file among its parents) named
+    neither the file nor the problem plainly."""
+    from stages.artifacts import make_folder
+    from stages.errors import OutputError
+
+    f = tmp_path / "index.md"
+    f.write_text("x")
+    with pytest.raises(OutputError, match=rf"^{f}: cannot create folder \(a file is there\)$"):
+        make_folder(f)
+    with pytest.raises(OutputError, match=rf"^{f / 'x'}: cannot create folder \(a file is there: {f}\)$"):
+        make_folder(f / "x")

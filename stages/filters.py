@@ -624,12 +624,12 @@ def ros_log_inputs(log: str | Path, params: FilterParams
     cut = np.flatnonzero(dt > gap) + 1
     first, last = np.r_[0, cut], np.r_[cut, t.size] - 1
     inside = dt[dt <= gap]
-    if dt.size and not inside.size:
-        # every command a trial of its own: the learner then said only that no filter is ever
+    if dt.size and np.median(dt) > gap:
+        # most commands a trial of their own: the learner then said only that no filter is ever
         # defined at two successive steps of one trial
-        raise InputError(f"{log}: --trial-gap {params.trial_gap_s:g} s is shorter than every pause between the "
-                         f"commands on {rc.topic} (they come every {np.median(dt) / 1e9:.3g} s), so each command "
-                         "would be a trial of its own: give a --trial-gap above that")
+        raise InputError(f"{log}: --trial-gap {params.trial_gap_s:g} s is shorter than most pauses between the "
+                         f"commands on {rc.topic} (they come every {np.median(dt) / 1e9:.3g} s), so most commands "
+                         "would be trials of their own: give a --trial-gap above that")
     period = int(np.median(inside)) if inside.size else int(params.step_s * 1e9)
     trials = Trials(np.arange(1, first.size + 1, dtype=np.int64), t[first].astype(np.int64),
                     (t[last] + max(period, 1)).astype(np.int64), placed_at_start=False)
@@ -696,19 +696,27 @@ def percepts_of_folder(folder: Path, log: Path, params: FilterParams | None = No
     return _percepts(folder, log, params or FilterParams())[0]
 
 
-def _check_robot_pose(scans: Path, log: Path) -> None:
-    """Raise :class:`InputError` for a ROS log whose scans were read with the laser fixed (no tf to it,
-    nor to the robot): a babbling robot moves, and with its pose taken as constant the robot-location
-    and location filters are wrong and the actions learned from them too (learn-actions exited 0)."""
+def _check_robot_pose(scans: Path, log: Path, poses: np.ndarray) -> None:
+    """Raise :class:`InputError` for a ROS log whose laser pose never changes (``poses`` (N, 3), the
+    scans'): read with the laser fixed (no tf to it, nor to the robot), or through a tf tree that
+    holds only the robot's own frames (``/tf_static`` base_link → laser and no ``/tf``). A babbling
+    robot moves, and with its pose constant the robot-location and location filters are wrong and the
+    actions learned from them too (learn-actions exited 0)."""
     from .readers import detect_format
 
-    if detect_format(log) not in ("ros1", "ros2"):
+    if detect_format(log) not in ("ros1", "ros2") or len(poses) < 2:
+        return
+    if float(np.ptp(poses, axis=0).max()) > STILL_POSE:
         return
     pose = str((read_metadata(scans).get("params") or {}).get("pose", ""))
-    if pose.startswith("static:"):
-        raise InputError(f"{log}: no robot pose: its scans were read with the laser fixed at {pose} (the log has "
-                         "no tf from a fixed frame to the laser or to base_link); a babbling robot moves, so "
-                         "learning actions needs its pose: record /tf (map or odom → base_link → laser)")
+    how = (f"with the laser fixed at {pose}" if pose.startswith("static:") else
+           f"with the pose {pose or '?'}, which never changes")
+    raise InputError(f"{log}: no robot pose: its scans were read {how}; a babbling robot moves, so learning "
+                     "actions needs its pose: record /tf (map or odom → base_link → laser)")
+
+
+#: m or rad: a laser pose that spans no more than this over a log has not moved (:func:`_check_robot_pose`)
+STILL_POSE = 1e-6
 
 
 def _percepts(folder: Path, log: Path, p: FilterParams, workers: int = 1, shape: ObjectShape | None = None
@@ -722,9 +730,10 @@ def _percepts(folder: Path, log: Path, p: FilterParams, workers: int = 1, shape:
     from .track import read_tracks
 
     check_folder_made_together(folder, folder / artifact_file("scans"))
-    _check_robot_pose(folder / artifact_file("scans"), log)
     scans = read_scans(folder / artifact_file("scans"), columns=["time_ns", "pose_x", "pose_y", "pose_theta",
                                                                  "angle_min", "angle_increment", "ranges"])
+    _check_robot_pose(folder / artifact_file("scans"), log,
+                      np.column_stack([scans[c].to_numpy() for c in ("pose_x", "pose_y", "pose_theta")]))
     snaps = read_snapshots(folder / artifact_file("snapshots"),
                            columns=["snapshot_id", "scan_index", "time_ns", "center_x", "center_y", "radius", "beams",
                                     "xs", "ys"])
@@ -847,11 +856,14 @@ def check_ros_babbling_log(log: Path, command_topic: str = "") -> None:
     from .readers.commands import log_topics, pick_command_topic
     from .readers.info import log_info
 
-    _, topics = log_topics(log)
+    fmt, topics = log_topics(log)
     if topics is not None:
         topic = pick_command_topic(log, topics, command_topic)
-        # its message count from the same summary or index: an empty topic was found only after
-        # ingest, individuate and track had run
+        # its message count from a ROS 1 bag's index or an MCAP file's summary (cheap; the plan asks on
+        # every run): an empty topic was found only after ingest, individuate and track had run. A
+        # rosbag2 folder's .db3 (a count over every message) or compressed file is left to the reader
+        if not (fmt == "ros1" or (fmt == "ros2" and Path(log).is_file())):
+            return
         count = log_info(log)["topics"].get(topic, {}).get("messages")
         if count == 0:
             raise InputError(f"{log}: no messages on the command topic {topic}: not a babbling log (learning "

@@ -311,13 +311,18 @@ class ScanView:
     ranges: FloatArray
 
 
-#: A value within this of its bound counts as at the bound (m, or 1 for d_D). Ranges come rounded
-#: (CARMEN logs in whole centimetres), so a point's range recomputed from its map coordinates, or a
-#: point beside a reading exactly ``depth`` farther, often meets a bound exactly but for rounding in
-#: the last bits, and that rounding differs with how the pose was composed: the Freiburg log's ROS 2
-#: copy (pose from its tf tree) and its CARMEN original gave 801 and 800 shape models from the same
-#: scans, a median range of 3.0 m read as 3 − 4e−16 in one and 3 + 4e−16 in the other.
-TIE = 1e-9
+#: m: a distance within this of its bound counts as at the bound. Ranges come rounded (to whole
+#: centimetres, CARMEN's and our simulator's) and are stored as float32, so a point's range recomputed
+#: from its map coordinates, or a reading exactly ``depth`` beyond a point, often meets a bound exactly
+#: but for rounding: in the last bits of a float64, which differ with how the pose was composed (the
+#: Freiburg log's ROS 2 copy and its CARMEN original gave 801 and 800 shape models from the same scans,
+#: a median range of 3.0 m read as 3 − 4e−16 in one and 3 + 4e−16 in the other), and in float32's
+#: step, about 1e−7 of the range (3.15f − 3.0f reads 9.5e−8 m beyond a depth of 0.15 m, 1.15f − 1.0f
+#: 2.4e−8 short of it). 10 µm is above float32's step to 80 m and far below any range's resolution.
+TIE = 1e-5
+
+#: the same for d_D (unitless): its ties are counts (k of n points unexplained) plus rounding
+TIE_D = 1e-9
 
 
 def scan_endpoints(scan: ScanView) -> FloatArray:
@@ -358,7 +363,7 @@ def contradicted_points(points: Any, scan: ScanView, lateral: float, depth: floa
     meas = np.minimum(r, float(scan.range_max))  # +inf (no return) reads as the maximum range
     if n == 1 or inc == 0.0:
         d = np.abs(np.sin(phi - a0)) * rho
-        return (np.cos(phi - a0) > 0) & (d <= lateral) & (meas[0] > rho + depth + TIE)
+        return (np.cos(phi - a0) > 0) & (d <= lateral + TIE) & (meas[0] > rho + depth + TIE)
     step = abs(inc)
     # angle past beam 0 in the sweep's sense, wrapped to [-π, π), in beams
     f = (np.mod(np.sign(inc) * (phi - a0) + math.pi, 2 * math.pi) - math.pi) / step
@@ -572,9 +577,9 @@ class ShapeModelBuilder:
             successive = prev_ns is None or obs.time_ns - prev_ns <= int(p.successive_s * 1e9)
             if successive:
                 moved = d_D(pts, self._prev, p.epsilon, tree=self._prev_tree)
-                if p.move_both_ways and moved > p.delta_M + TIE:
+                if p.move_both_ways and moved > p.delta_M + TIE_D:
                     moved = min(moved, d_D(self._prev, None, p.epsilon, tree=cKDTree(pts)))
-                is_moved, how = moved > p.delta_M + TIE, ""
+                is_moved, how = moved > p.delta_M + TIE_D, ""
                 if is_moved and p.move_confirm and not self._seen_through(pts, obs.scan):
                     is_moved = False
                     self.events.append(ShapeEvent(self.tracker_id, m.model_id, int(obs.snapshot_id),
@@ -601,7 +606,7 @@ class ShapeModelBuilder:
                     self._add(m, obs, b, k, "first", math.nan)
                 else:
                     dist = d_D(pts, None, p.epsilon, tree=self._model_tree(m))
-                    if dist > p.delta_N + TIE:
+                    if dist > p.delta_N + TIE_D:
                         self._add(m, obs, b, k, "distinct", dist)
                     elif not m.buckets[k]:
                         self._add(m, obs, b, k, "new-bucket", dist)

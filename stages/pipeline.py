@@ -368,7 +368,11 @@ def code_digest() -> str:
     root = Path(__file__).resolve().parent
     h = hashlib.sha256()
     for f in sorted(root.rglob("*.py")):
-        h.update(f.relative_to(root).as_posix().encode() + b"\0")
+        rel = f.relative_to(root)
+        # the package's modules only: not an editor's lock or backup (".#pipeline.py", a dangling link)
+        if any(part.startswith(".") for part in rel.parts) or not f.is_file():
+            continue
+        h.update(rel.as_posix().encode() + b"\0")
         h.update(f.read_bytes() + b"\0")
     return h.hexdigest()
 
@@ -520,7 +524,7 @@ def log_folders(logs: Sequence[Path], out: Path) -> list[Path]:
     seen: dict[str, int] = {}
     folders = []
     for log in logs:
-        name = log.name
+        name = log.name or log.resolve().name       # ("." names the folder it is)
         for suf in (".gz", ".mcap", ".db3", ".bag", ".log", ".clf"):
             if name.endswith(suf) and name != suf:
                 name = name[: -len(suf)]
@@ -1107,9 +1111,8 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
     return RunReport(results, fleet, time.perf_counter() - t0)
 
 
-#: the fleet stages, what each writes into DIR, and why a run may make none
-FLEET_OUTPUTS = (("classes", "classes", "no log has shapes"), ("learn-actions", "actions", "no babbling log"),
-                 ("distances", "shape_distances", "no --distances"))
+#: the fleet stages and what each writes into DIR
+FLEET_OUTPUTS = (("classes", "classes"), ("learn-actions", "actions"), ("distances", "shape_distances"))
 
 
 def _say_earlier_fleet_outputs(out: Path, fleet: Sequence[tuple[str, str]]) -> None:
@@ -1117,11 +1120,11 @@ def _say_earlier_fleet_outputs(out: Path, fleet: Sequence[tuple[str, str]]) -> N
     after a run whose logs were all babbling logs, then one with none): it is left as it was, as
     every earlier result is, but it is not this run's, which a reader of DIR could not tell."""
     made = {name for name, _ in fleet}
-    for stage_name, artifact, why in FLEET_OUTPUTS:
+    for stage_name, artifact in FLEET_OUTPUTS:
         dest = out / FILES[artifact]
-        if stage_name not in made and dest.exists():
-            warnings.warn(f"{dest}: from an earlier run; this run makes no {dest.name} ({why}), so it is left "
-                          "as it was", stacklevel=3)
+        if stage_name not in made and dest.exists():     # (not planned, or its logs all failed)
+            warnings.warn(f"{dest}: from an earlier run; this run made no {dest.name}, so it is left as it was",
+                          stacklevel=3)
 
 
 @contextlib.contextmanager
@@ -1140,6 +1143,11 @@ def run_lock(out: Path) -> Iterator[None]:
         except BlockingIOError:
             raise OutputError(f"{out}: another opal run is writing into this folder; wait for it to finish "
                               "or choose another --out") from None
+        except OSError as err:
+            # NFS emulates flock with byte-range locks, which need a file open for writing (EBADF on a
+            # folder); some FUSE or SMB mounts have no locks (ENOLCK, EOPNOTSUPP): run unlocked, said
+            warnings.warn(f"{out}: cannot lock the folder ({err.strerror}); a second opal run into it would "
+                          "not be refused", stacklevel=3)
         yield
     finally:
         os.close(fd)

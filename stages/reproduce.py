@@ -501,8 +501,8 @@ def reproduce(report: str | Path, profile: str = "full", *, sections: tuple[str,
         # refuses its earlier outputs without --force, so this one would fail there, after the others)
         for name in sections:
             if (report / name).is_dir() and any((report / name).iterdir()):
-                raise OpalError(f"{report / name}: holds this section from an earlier run that did not "
-                                "finish (no index.md); use --force to replace it")
+                raise OpalError(f"{report / name}: holds this section from an earlier run, and {report} has no "
+                                "index.md (the last run there did not finish); use --force to replace it")
     make_folder(report)
     if force:
         # the earlier index goes before any section is redone: cut short, this run leaves no index

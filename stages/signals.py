@@ -25,6 +25,15 @@ _held = 0                   # held steps running in the main thread
 _noted: list[int] = []      # signals that came meanwhile, to raise again when the last one ends
 
 
+def forget_held() -> None:
+    """In a forked child: no step is held there, though its parent was holding one when it forked
+    (a pool starts its processes in a held step), and nothing is noted. Without this a forked pool
+    process deferred every SIGTERM for ever: stop_pool's, and its own on its parent's death."""
+    global _held
+    _held = 0
+    _noted.clear()
+
+
 def deferred(signum: int) -> bool:
     """For opal's handlers: whether a step is held now, in which case ``signum`` is noted to be raised
     again after it and the handler should return at once."""

@@ -65,23 +65,22 @@ def _on_terminate(signum: int, frame: Any) -> None:
     os._exit(128 + signum)      # idle: nothing to clean up
 
 
-#: s between a pool process's looks at whether its parent is still there (:func:`_watch_parent`)
-PARENT_POLL_S = 0.5
-
-
-def _watch_parent(parent: int) -> None:
+def _watch_parent(sentinel: int) -> None:
     """In a pool's process, a daemon thread: once the parent that started it is gone, SIGTERM to
     itself, so that its job unwinds as when :func:`stop_pool` ends it and the process exits. A parent
     killed outright (SIGKILL, the OOM killer) left its pool's processes running for ever: they finished
     their jobs into folders a re-run was writing too, then waited on queues whose pipes they hold both
-    ends of, so they never saw the parent go."""
+    ends of, so they never saw the parent go. ``sentinel``: multiprocessing's handle on the parent,
+    made before this process started, which is ready once the parent has ended (even one that ended
+    while this process was still starting; its pid would by then be another process's parent)."""
     import signal
     import threading
+    from multiprocessing.connection import wait
 
-    while os.getppid() == parent:
-        time.sleep(PARENT_POLL_S)
-    # to the main thread itself: sent to the process, the signal could go to this thread and leave the
-    # main thread asleep in its read of the job queue, which would then never end
+    # process-directed signals are the main thread's (one taken here would leave it asleep in its read)
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    wait([sentinel])
+    # to the main thread itself, which then unwinds its job (or, idle, exits)
     signal.pthread_kill(threading.main_thread().ident, signal.SIGTERM)  # type: ignore[arg-type]
 
 
@@ -89,13 +88,20 @@ def _worker_start(initializer: Any, initargs: tuple[Any, ...]) -> None:
     """The initializer of every pool's process: SIGTERM as :func:`_on_terminate`, then unblocked (it
     was blocked while the process was started: :meth:`_Pool._spawn_process`), a watch on its parent
     (:func:`_watch_parent`), then ``initializer``."""
+    import multiprocessing as mp
     import signal
     import threading
 
+    from .signals import forget_held
+
+    forget_held()          # (forked in the parent's held step)
     signal.signal(signal.SIGTERM, _on_terminate)
     if hasattr(signal, "pthread_sigmask"):
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
-    threading.Thread(target=_watch_parent, args=(os.getppid(),), name="opal-parent-watch", daemon=True).start()
+    parent = mp.parent_process()
+    if parent is not None and parent.sentinel is not None:
+        threading.Thread(target=_watch_parent, args=(parent.sentinel,), name="opal-parent-watch",
+                         daemon=True).start()
     if initializer is not None:
         initializer(*initargs)
 
@@ -152,11 +158,14 @@ _TERM_GRACE_S = 2.0     # s a SIGTERM'd pool process has to unwind its job befor
 _KILL_WAIT_S = 10.0     # s to wait for SIGKILL'd processes to be reaped
 
 
+_clock = time.monotonic    # (a test's fake clock replaces this, not the time module's)
+
+
 def _join_all(procs: Sequence[Any], seconds: float) -> None:
     """Join ``procs`` within one deadline ``seconds`` from now (each join waits only for what is left)."""
-    end = time.monotonic() + seconds
+    end = _clock() + seconds
     for p in procs:
-        p.join(max(0.0, end - time.monotonic()))
+        p.join(max(0.0, end - _clock()))
 
 
 def _stop_pool(ex: Any) -> None:

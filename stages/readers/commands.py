@@ -302,7 +302,7 @@ def read_ros_commands(path: str | Path, command_topic: str = "") -> RosCommands:
     offset = int(np.median(offsets)) if offsets else 0
     tn = np.asarray(stamped_t, dtype=np.int64)
     times = np.where(tn > 0, tn, np.asarray(ct, dtype=np.int64) - offset)
-    if offsets and (tn > 0).any():
+    if (tn > 0).any():          # (scans without stamps are on the log's clock: offset 0)
         # stamps are trusted; but a clock of the robot's that differs from the laser's pairs commands
         # with the wrong scans, which the recorder's log times show (they lead both by the same)
         lead = int(np.median(np.asarray(ct, dtype=np.int64)[tn > 0] - tn[tn > 0]))
@@ -310,9 +310,9 @@ def read_ros_commands(path: str | Path, command_topic: str = "") -> RosCommands:
             import warnings
 
             warnings.warn(f"{p}: the stamps on {topic} are {(offset - lead) / 1e9:+.3g} s off the scans' clock "
-                          f"(the recorder logged the commands {lead / 1e9:.3g} s after their stamps, the scans "
-                          f"{offset / 1e9:.3g} s after theirs); the stamps are used as they are, so each command "
-                          "goes with the scans of its stamp", stacklevel=2)
+                          f"(the commands' log times lead their stamps by {lead / 1e9:.3g} s, the scans' by "
+                          f"{offset / 1e9:.3g} s); the stamps are used as they are, so each command goes with "
+                          "the scans of its stamp", stacklevel=2)
     v, w = np.asarray(cv, dtype=np.float64), np.asarray(cw, dtype=np.float64)
     bad = ~(np.isfinite(v) & np.isfinite(w))
     if bad.all():

@@ -423,9 +423,11 @@ class LaserPoseSource:
             where = "in the log" if final else f"before the first {self.params.batch_scans} scans"
             self._set_static((0.0, 0.0, 0.0), f"no {tf} {where}: the laser is taken as fixed at static:0,0,0 "
                                               f"(choose with --pose)")
-        elif final and (base := next((b for b in ROBOT_FRAMES if b in tree.frames() and tree.root(b) != b), None)):
+        elif final and (base := next((b for b in ROBOT_FRAMES if b in tree.frames() and tree.root(b) != b
+                                      and tree.root(b) not in ROBOT_FRAMES), None)):
             # the robot's pose without the laser's mount (no base_link → laser transform): the laser is
-            # taken at the robot's pose, as with a pose topic, rather than fixed at the origin
+            # taken at the robot's pose, as with a pose topic, rather than fixed at the origin (only from a
+            # fixed frame: base_footprint → base_link alone is the robot's own, and constant)
             root = tree.root(base)
             chain = tree.chain(root, base)
             assert chain is not None

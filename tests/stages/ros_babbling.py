@@ -28,7 +28,8 @@ def ros_messages(sim_log: Path, scans, mount: tuple[float, float, float], ts, *,
     ``mount_on_tf``: base_link → laser goes with every /tf message instead of once on /tf_static (as ROS 1's
     static_transform_publisher does); ``mount_sway`` (m): with it, the laser slides back and forth along
     the base's x axis by up to that much (a laser on a moving joint). ``tf``: ``"all"``, ``"no_mount"``
-    (map → base_link only: a recording without /tf_static) or ``"none"`` (no /tf, no /tf_static);
+    (map → base_link only: a recording without /tf_static), ``"mount_only"`` (base_link → laser on
+    /tf_static, no /tf) or ``"none"`` (no /tf, no /tf_static);
     ``cmd_stamp_skew_ns``: stamped commands' stamps that far ahead of the scans' clock."""
     T = ts.types
     Header = T["std_msgs/msg/Header"]
@@ -53,7 +54,7 @@ def ros_messages(sim_log: Path, scans, mount: tuple[float, float, float], ts, *,
     a0, inc = scans["angle_min"].to_numpy(), scans["angle_increment"].to_numpy()
     rmax = scans["range_max"].to_numpy()
     TF = T["tf2_msgs/msg/TFMessage"]
-    if not mount_on_tf and tf == "all":
+    if not mount_on_tf and tf in ("all", "mount_only"):
         mount_tf = transform(int(tn[0]), "base_link", "laser", *mount)
         out.append(("/tf_static", int(tn[0]) + EPOCH_NS + skew_ns, TF(transforms=[mount_tf])))
     for k in range(tn.size):
@@ -63,7 +64,7 @@ def ros_messages(sim_log: Path, scans, mount: tuple[float, float, float], ts, *,
         if mount_on_tf:
             sway = mount_sway * math.sin(0.3 * k)
             edges.append(transform(t, "base_link", "laser", mount[0] + sway, *mount[1:]))
-        if tf != "none":
+        if tf not in ("none", "mount_only"):
             out.append(("/tf", t + EPOCH_NS + skew_ns, TF(transforms=edges)))
         out.append(("/scan", t + EPOCH_NS + skew_ns, T["sensor_msgs/msg/LaserScan"](
             header=Header(stamp=stamp(t), frame_id="laser"), angle_min=float(a0[k]),

@@ -154,7 +154,7 @@ def test_a_pause_in_the_commands_ends_a_trial_and_the_cli_learns(tmp_path: Path)
     assert set(one["segment"].to_numpy()) == {1} and one.num_rows == got.num_rows + 6
     # a gap below the commands' period (12 Hz) made every command a trial: the learner then said only
     # that angle is never defined at two successive steps of one trial
-    with pytest.raises(InputError, match=r"short\.mcap: --trial-gap 0\.05 s is shorter than every pause between "
+    with pytest.raises(InputError, match=r"short\.mcap: --trial-gap 0\.05 s is shorter than most pauses between "
                                          r"the commands on /cmd_vel \(they come every 0\.0833 s\)"):
         _percepts(ros, tmp_path, "ros_gap005", trial_gap_s=0.05)
 
@@ -391,11 +391,16 @@ def test_a_ros_log_without_the_robots_pose_is_refused_and_one_without_the_mount_
     log, tmp = one_trial
     bare = convert(log, tmp / "no_tf.mcap", tf="none")
     with pytest.raises(InputError, match=r"no_tf\.mcap: no robot pose: its scans were read with the laser fixed at "
-                                         r"static:0,0,0 .*record /tf"):
+                                         r"static:0,0,0; .*record /tf"):
         _percepts(bare, tmp, "no_tf", command_topic="/cmd_vel")
     r = runner.invoke(app, ["learn-actions", str(bare), "--out", str(tmp / "no_tf.json"), "--command-topic",
                             "/cmd_vel", "--work", str(tmp / "no_tf_cli")])
     assert r.exit_code == 2 and "no robot pose" in r.output and not (tmp / "no_tf.json").exists()
+    # /tf_static's base_link → laser and no /tf: read as tf:base_link, a pose that never changes
+    still = convert(log, tmp / "mount_only.mcap", tf="mount_only")
+    with pytest.raises(InputError, match=r"mount_only\.mcap: no robot pose: its scans were read with the pose "
+                                         r"tf:base_link, which never changes"):
+        _percepts(still, tmp, "mount_only", command_topic="/cmd_vel")
     unmounted = _percepts(convert(log, tmp / "no_mount.mcap", tf="no_mount"), tmp, "no_mount",
                           command_topic="/cmd_vel")
     whole = _percepts(convert(log, tmp / "whole.mcap"), tmp, "whole", command_topic="/cmd_vel")

@@ -740,7 +740,12 @@ def test_a_bound_met_exactly_is_met_whatever_the_rounding():
     for (laser, b), (_, pts) in zip(cases, snaps):
         scan = ScanView((laser[0], laser[1], b), 0.0, math.radians(1.0), 8.0, np.array([3.1, 3.1]))
         assert not contradicted_points(pts[1:2], scan, 0.01, 0.1).any()
-        assert contradicted_points(pts[1:2], scan, 0.01, 0.1 - 1e-6).all()
+        assert contradicted_points(pts[1:2], scan, 0.01, 0.1 - 1e-4).all()
+        # ranges as the scan table stores them, float32: 3.15f reads 9.5e-8 m beyond 3 m + 0.15 m
+        f32 = dataclasses.replace(scan, ranges=np.array([3.15, 3.15], dtype=np.float32).astype(np.float64))
+        assert float(f32.ranges[0]) > 3.0 + 0.15
+        assert not contradicted_points(pts[1:2], f32, 0.01, 0.15).any()
+        assert contradicted_points(pts[1:2], f32, 0.01, 0.15 - 1e-4).all()
 
 
 def test_snapshots_exactly_successive_s_apart_are_successive():

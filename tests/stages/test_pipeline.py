@@ -1060,6 +1060,7 @@ def test_cli_run_refuses_a_named_file_that_is_no_log(tmp_path: Path, discovery_s
 def test_two_runs_into_one_folder_are_refused_and_a_killed_one_leaves_no_lock(tmp_path: Path, discovery_log: Path):
     """Two opal runs into one DIR both claimed its stages and wrote the same artifacts. The second is
     refused in one line; a holder killed outright leaves nothing to clear."""
+    import os
     import signal
 
     out = tmp_path / "out"
@@ -1071,10 +1072,12 @@ def test_two_runs_into_one_folder_are_refused_and_a_killed_one_leaves_no_lock(tm
         with pytest.raises(OutputError, match="another opal run"):
             pl.run_pipeline([discovery_log], out)
     assert list(out.iterdir()) == []                                             # nothing run, no lock file
+    root = Path(__file__).resolve().parents[2]
     holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom pathlib import Path\n"
                                "import stages.pipeline as pl\nwith pl.run_lock(Path(sys.argv[1])):\n"
                                "    print('held', flush=True)\n    time.sleep(60)\n", str(out)],
-                              stdout=subprocess.PIPE, text=True)
+                              stdout=subprocess.PIPE, text=True, cwd=root,
+                              env={**os.environ, "PYTHONPATH": str(root)})
     try:
         assert holder.stdout.readline() == "held\n"
         with pytest.raises(OutputError, match="another opal run is writing"):
@@ -1118,10 +1121,10 @@ def test_a_fleet_output_of_an_earlier_run_is_said_to_be_earlier(done: Path, logs
         rep = pl.run_pipeline([logs / "a_discovery.mcap"], out)
     assert not rep.failed and (out / "actions.json").read_bytes() == before
     lines = sorted(str(w.message) for w in said if "from an earlier run" in str(w.message))
-    assert lines == [f"{out / 'actions.json'}: from an earlier run; this run makes no actions.json (no babbling log), "
-                     "so it is left as it was",
-                     f"{out / 'shape_distances.parquet'}: from an earlier run; this run makes no "
-                     "shape_distances.parquet (no --distances), so it is left as it was"]
+    assert lines == [f"{out / 'actions.json'}: from an earlier run; this run made no actions.json, so it is left "
+                     "as it was",
+                     f"{out / 'shape_distances.parquet'}: from an earlier run; this run made no "
+                     "shape_distances.parquet, so it is left as it was"]
 
 
 def test_a_folder_logs_hash_frames_each_file_by_its_path_and_size(tmp_path: Path):

@@ -231,7 +231,8 @@ def test_a_forced_run_cut_short_leaves_no_earlier_index_and_an_unfinished_one_is
     with pytest.raises(KeyboardInterrupt):
         rp.reproduce(report, "quick", sections=("discovery", "classes"), force=True)
     assert not any((report / name).exists() for name in rp.INDEX_FILES)
-    with pytest.raises(OpalError, match=rf"^{report / 'discovery'}: holds this section from an earlier run that "
-                                        r"did not finish \(no index.md\); use --force to replace it$"):
+    with pytest.raises(OpalError, match=rf"^{report / 'discovery'}: holds this section from an earlier run, and "
+                                        rf"{report} has no index.md \(the last run there did not finish\); use "
+                                        r"--force to replace it$"):
         rp.reproduce(report, "quick", sections=("classes", "discovery"))
     assert ran == [] and not (report / "index.md").exists()

@@ -205,7 +205,7 @@ def test_stop_pool_gives_stuck_processes_one_deadline_not_one_each(monkeypatch):
     """Three processes that ignore SIGTERM: stop_pool waited 2 s for each in turn (6 s before the
     first SIGKILL, 2 s + 10 s per process at worst); now the three share the 2 s grace."""
     clock = [0.0]
-    monkeypatch.setattr(w.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(w, "_clock", lambda: clock[0])
     procs = [_Stuck(clock) for _ in range(3)]
 
     class _Executor:
@@ -228,7 +228,7 @@ import stages.workers as w
 from tests.stages.test_workers import _writes_and_waits
 
 folder = Path(sys.argv[1])
-with w.spawn_pool(2) as ex:
+with (w.spawn_pool(2) if sys.argv[2] == "spawn" else w.pool(2, "fork")) as ex:
     ex.submit(_writes_and_waits, str(folder))        # one process busy, the other idle
     ex.submit(time.sleep, 0.01).result()
     while not (folder / "grandchild.pid").exists():
@@ -240,17 +240,19 @@ with w.spawn_pool(2) as ex:
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
-def test_a_pool_whose_parent_is_killed_outright_unwinds_and_exits(tmp_path: Path):
+@pytest.mark.parametrize("context", ["spawn", "fork"])
+def test_a_pool_whose_parent_is_killed_outright_unwinds_and_exits(tmp_path: Path, context: str):
     """SIGKILL of the parent left its pool's processes running for ever (they hold both ends of their
     queues' pipes, so they never saw it go): the busy one finished its job into a folder a re-run
-    could be writing, the idle one waited. Now each notices within PARENT_POLL_S, unwinds its job
-    (its temporary file removed, its own pool stopped) and exits."""
+    could be writing, the idle one waited. Now each sees its parent's sentinel close, unwinds its job
+    (its temporary file removed, its own pool stopped) and exits. A forked process also forgets the
+    held step it was forked in (it deferred every SIGTERM for ever)."""
     import os
     import subprocess
     import sys
 
     root = Path(__file__).resolve().parents[2]
-    proc = subprocess.Popen([sys.executable, "-c", _PARENT, str(tmp_path)], cwd=root,
+    proc = subprocess.Popen([sys.executable, "-c", _PARENT, str(tmp_path), context], cwd=root,
                             env={**os.environ, "PYTHONPATH": str(root)}, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 120
@@ -348,3 +350,23 @@ def test_a_pool_left_normally_waits_for_its_jobs_and_ends_its_processes(tmp_path
         procs = list(ex._processes.values())
     assert (tmp_path / "done").read_text() == "done"
     assert procs and not any(p.is_alive() for p in procs)
+
+
+def test_the_parent_watch_signals_the_main_thread_once_the_sentinel_is_ready():
+    """A parent that died while the process was still starting (its pid then another's parent) is
+    still seen: the watch waits on multiprocessing's sentinel, ready once the parent has gone."""
+    import threading
+
+    got: list[str] = []
+    r, wfd = os.pipe()
+    os.close(wfd)                                   # the parent already gone
+    old = signal.signal(signal.SIGTERM, lambda *_: got.append(threading.current_thread().name))
+    try:
+        t = threading.Thread(target=w._watch_parent, args=(r,), daemon=True)
+        t.start()
+        t.join(10)
+        _wait_for_signal(0.5)
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        os.close(r)
+    assert not t.is_alive() and got == ["MainThread"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import signal
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -26,3 +28,17 @@ def discovery_scans(discovery_log: Path, tmp_path_factory: pytest.TempPathFactor
     out = tmp_path_factory.mktemp("scans") / "scans.parquet"
     ingest(discovery_log, out)
     return out
+
+
+@pytest.fixture
+def python_default_signal_handlers() -> Iterator[None]:
+    """SIGINT and SIGTERM as Python starts with them (``default_int_handler``, ``SIG_DFL``) for the
+    test, the runner's own again afterwards (see ``tests/handlers.py``)."""
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        yield
+    finally:
+        for s, h in saved.items():
+            signal.signal(s, h)

@@ -130,6 +130,23 @@ def test_a_held_step_takes_a_signal_after_it_even_one_another_thread_received():
     assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, set())
 
 
+def _after_a_finished_command(lines: str) -> str:
+    """A script running :func:`opal_cli.main.main` whose command (one that ``handled`` wraps) has
+    finished, then ``lines`` (Python, indented 4), before main's exit."""
+    return ("import os, signal, subprocess, sys, time\n"
+            "import opal_cli.main as m\n"
+            "from opal_cli.app import handled\n"
+            "@handled\n"
+            "def command():\n"
+            "    return 0\n"
+            "def run(*a, **k):\n"
+            "    command()\n"
+            + lines +
+            "    return 0\n"
+            "m.run = run\n"
+            "m.main()\n")
+
+
 def _script(body: str, **kw: object) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", body], capture_output=True, text=True, timeout=120,
                           cwd=Path(__file__).resolve().parents[1], **kw)  # type: ignore[call-overload]
@@ -165,20 +182,9 @@ def test_the_console_script_says_a_signal_at_every_stage_of_its_life():
     r = _script(while_parsing)
     assert (r.returncode, r.stderr) == (
         130, "opal: error: interrupted before the command started; nothing was written\n"), r.stderr
-    after_the_command = ("import os, signal, sys, time\n"
-                         "import opal_cli.main as m\n"
-                         "from opal_cli.app import handled\n"
-                         "@handled\n"
-                         "def command():\n"
-                         "    return 0\n"
-                         "def run(*a, **k):\n"
-                         "    command()\n"
-                         "    os.kill(os.getpid(), signal.SIGTERM)\n"
-                         "    os.kill(os.getpid(), signal.SIGINT)\n"
-                         "    time.sleep(0.3)\n"
-                         "    return 0\n"
-                         "m.run = run\n"
-                         "m.main()\n")
+    after_the_command = _after_a_finished_command("    os.kill(os.getpid(), signal.SIGTERM)\n"
+                                                  "    os.kill(os.getpid(), signal.SIGINT)\n"
+                                                  "    time.sleep(0.3)\n")
     r = _script(after_the_command)
     assert (r.returncode, r.stderr) == (0, ""), r.stderr
     # signals are ignored while the process exits, but a shutdown that hangs (a thread that will not end)
@@ -288,29 +294,19 @@ def test_a_signal_the_parent_ignores_stays_ignored():
 
 def test_signals_through_the_interpreters_shutdown_do_not_end_a_finished_command():
     """SIGTERM sent over and over from the command's end to the process's exit: exit 0, no word."""
-    body = ("import os, subprocess, sys, time\n"
-            "import opal_cli.main as m\n"
-            "from opal_cli.app import handled\n"
-            "@handled\n"
-            "def command():\n"
-            "    return 0\n"
-            "def run(*a, **k):\n"
-            "    command()\n"
-            "    hammer = ('import os, sys, time\\nend = time.monotonic() + 3\\nfirst = True\\n'\n"
-            "              'while os.getppid() == int(sys.argv[1]) and time.monotonic() < end:\\n'\n"
-            "              '    os.kill(int(sys.argv[1]), 15)\\n'\n"
-            "              '    if first: open(sys.argv[2], \"w\").close(); first = False\\n')\n"
-            "    import tempfile\n"
-            "    ready = os.path.join(tempfile.mkdtemp(), 'ready')\n"
-            "    subprocess.Popen([sys.executable, '-S', '-c', hammer, str(os.getpid()), ready],\n"
-            "                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)\n"
-            "    end = time.monotonic() + 30\n"
-            "    while not os.path.exists(ready) and time.monotonic() < end:   # (signalled before it returns)\n"
-            "        time.sleep(0.01)\n"
-            "    time.sleep(0.1)\n"
-            "    return 0\n"
-            "m.run = run\n"
-            "m.main()\n")
+    body = _after_a_finished_command(
+        "    hammer = ('import os, sys, time\\nend = time.monotonic() + 3\\nfirst = True\\n'\n"
+        "              'while os.getppid() == int(sys.argv[1]) and time.monotonic() < end:\\n'\n"
+        "              '    os.kill(int(sys.argv[1]), 15)\\n'\n"
+        "              '    if first: open(sys.argv[2], \"w\").close(); first = False\\n')\n"
+        "    import tempfile\n"
+        "    ready = os.path.join(tempfile.mkdtemp(), 'ready')\n"
+        "    subprocess.Popen([sys.executable, '-S', '-c', hammer, str(os.getpid()), ready],\n"
+        "                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)\n"
+        "    end = time.monotonic() + 30\n"
+        "    while not os.path.exists(ready) and time.monotonic() < end:   # (signalled before it returns)\n"
+        "        time.sleep(0.01)\n"
+        "    time.sleep(0.1)\n")
     for _ in range(3):
         r = _script(body)
         assert (r.returncode, r.stderr) == (0, ""), r

@@ -8,6 +8,7 @@ import os
 import signal
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -181,10 +182,11 @@ def test_a_stopped_pool_unwinds_its_jobs_removing_their_files_and_their_own_pool
 
 
 class _Stuck:
-    """A pool process that ignores SIGTERM: each join waits its whole timeout on a fake clock."""
+    """A pool process that ignores SIGTERM: each join waits its whole timeout on a fake ``clock`` (if
+    one is given), after calling ``on_join`` the first time (if given)."""
 
-    def __init__(self, clock: list[float]) -> None:
-        self.clock, self.killed, self.waits = clock, False, []
+    def __init__(self, clock: list[float] | None = None, on_join: Any = None) -> None:
+        self.clock, self.on_join, self.killed, self.waits = clock, on_join, False, []
 
     def is_alive(self) -> bool:
         return not self.killed
@@ -197,8 +199,22 @@ class _Stuck:
 
     def join(self, timeout: float) -> None:
         self.waits.append(timeout)
-        if not self.killed:
+        if self.on_join is not None:
+            hook, self.on_join = self.on_join, None
+            hook()
+        if not self.killed and self.clock is not None:
             self.clock[0] += timeout
+
+
+def _executor(procs: list[_Stuck]) -> Any:
+    """What :func:`stages.workers.stop_pool` reads of a pool: its processes, no manager thread."""
+    class _Executor:
+        _processes = dict(enumerate(procs))
+        _executor_manager_thread = None
+
+        def shutdown(self, wait: bool, cancel_futures: bool) -> None:
+            pass
+    return _Executor()
 
 
 def test_stop_pool_gives_stuck_processes_one_deadline_not_one_each(monkeypatch):
@@ -207,15 +223,7 @@ def test_stop_pool_gives_stuck_processes_one_deadline_not_one_each(monkeypatch):
     clock = [0.0]
     monkeypatch.setattr(w, "_clock", lambda: clock[0])
     procs = [_Stuck(clock) for _ in range(3)]
-
-    class _Executor:
-        _processes = dict(enumerate(procs))
-        _executor_manager_thread = None
-
-        def shutdown(self, wait: bool, cancel_futures: bool) -> None:
-            pass
-
-    w.stop_pool(_Executor())
+    w.stop_pool(_executor(procs))
     assert clock[0] == pytest.approx(w._TERM_GRACE_S)
     assert all(p.killed for p in procs)
     assert [p.waits[0] for p in procs] == pytest.approx([w._TERM_GRACE_S, 0.0, 0.0])
@@ -301,40 +309,18 @@ def test_a_second_sigterm_does_not_cut_a_jobs_unwinding_short(tmp_path: Path):
     assert (tmp_path / "unwound").exists()
 
 
-class _P:
-    def __init__(self, sends: bool) -> None:
-        self.killed, self.sends = False, sends
-
-    def is_alive(self) -> bool:
-        return not self.killed
-
-    def terminate(self) -> None:
-        pass
-
-    def kill(self) -> None:
-        self.killed = True
-
-    def join(self, timeout: float) -> None:
-        if self.sends:                       # Ctrl-C again while stop_pool waits for its processes
-            self.sends = False
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(0.05)
+def _ctrl_c_again() -> None:
+    """Ctrl-C again while stop_pool waits for its processes."""
+    os.kill(os.getpid(), signal.SIGINT)
+    time.sleep(0.05)
 
 
 @default_handlers
 def test_a_signal_while_stop_pool_waits_is_taken_after_every_process_is_ended():
-    procs = [_P(True), _P(False)]
-
-    class _Ex:
-        _processes = dict(enumerate(procs))
-        _executor_manager_thread = None
-
-        def shutdown(self, wait: bool, cancel_futures: bool) -> None:
-            pass
-
+    procs = [_Stuck(on_join=_ctrl_c_again), _Stuck()]
     with pytest.raises(KeyboardInterrupt):
         with signals_raised_between_imports():
-            w.stop_pool(_Ex())
+            w.stop_pool(_executor(procs))
             _wait_for_signal(2.0)
     assert all(p.killed for p in procs)
 

@@ -43,7 +43,8 @@ the manifest is written last, so a run killed mid-stage leaves no half artifact 
 redoes only the unfinished stage (a ``running`` claim written before a stage starts marks its
 outputs as the pipeline's own, so a rerun may replace them). Outputs the pipeline did not make
 (no manifest) are never overwritten without ``--force``. The source log's content hash is
-remembered by (path, size, modification time), so re-running on unchanged inputs reads no log.
+remembered by each file's (absolute path, size, mtime, inode, ctime) (:func:`log_hash`), so re-running
+on unchanged inputs reads no log.
 :func:`prepare_discovery` runs the first three stages through the same cache for `opal learn-actions`
 and the evaluation sections, so their work folders are reused only for the same log and parameters.
 

@@ -853,18 +853,25 @@ def check_ros_babbling_log(log: Path, command_topic: str = "") -> None:
     """Raise :class:`InputError` naming ``log`` unless the ROS log has a velocity-command topic
     (:func:`stages.readers.commands.pick_command_topic`) with messages, from its summary or index; a
     log cut off before either is taken, and its messages tell later."""
+    from .readers import rosbag2_metadata_counts
     from .readers.commands import log_topics, pick_command_topic
+    from .readers.db3 import db3_has_messages, is_db3
     from .readers.info import log_info
 
-    fmt, topics = log_topics(log)
+    topics = log_topics(log)[1]
     if topics is not None:
         topic = pick_command_topic(log, topics, command_topic)
-        # its message count from a ROS 1 bag's index or an MCAP file's summary (cheap; the plan asks on
-        # every run): an empty topic was found only after ingest, individuate and track had run. A
-        # rosbag2 folder's .db3 (a count over every message) or compressed file is left to the reader
-        if not (fmt == "ros1" or (fmt == "ros2" and Path(log).is_file())):
-            return
-        count = log_info(log)["topics"].get(topic, {}).get("messages")
+        # whether it has messages, from a ROS 1 bag's index, an MCAP file's summary, a rosbag2 folder's
+        # metadata.yaml or a query on a .db3 that stops at the first (cheap; the plan asks on every run):
+        # an empty topic was found only after ingest, individuate and track had run. A folder without a
+        # metadata.yaml is left to the reader (a compressed file would have to be decompressed)
+        p = Path(log)
+        if p.is_dir():
+            count = (rosbag2_metadata_counts(p) or {}).get(topic)
+        elif is_db3(p):
+            count = int(db3_has_messages(p, topic))
+        else:
+            count = log_info(p)["topics"].get(topic, {}).get("messages")
         if count == 0:
             raise InputError(f"{log}: no messages on the command topic {topic}: not a babbling log (learning "
                              "actions needs the motor commands)")

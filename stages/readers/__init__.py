@@ -164,6 +164,41 @@ def rosbag2_metadata_topics(folder: Path) -> dict[str, str] | None:
     return out or None
 
 
+def rosbag2_metadata_counts(folder: Path) -> dict[str, int] | None:
+    """Topic → message count from a rosbag2 folder's ``metadata.yaml`` (each ``topics_with_message_count``
+    item's ``topic_metadata`` ``name`` and its ``message_count``, in either order, as rosbag2 and rosbags
+    write them); None when it has no metadata.yaml or its list cannot be read this way. The recorder
+    writes the file when it closes the bag, so the counts are those of the whole bag."""
+    text = _rosbag2_metadata(folder)
+    m = re.search(r"^( *)topics_with_message_count:[ \t]*\n", text or "", re.M)
+    if text is None or m is None:
+        return None
+    base, item_indent = len(m.group(1)), None
+    items: list[list[str]] = []
+    for line in text[m.end():].splitlines():
+        body = line.lstrip(" ")
+        indent = len(line) - len(body)
+        if not body or body.startswith("#"):
+            continue
+        is_item = body == "-" or body.startswith("- ")
+        if indent < base or (indent == base and not is_item):
+            break                                  # the next key of rosbag2_bagfile_information
+        if is_item and item_indent in (None, indent):
+            item_indent = indent
+            items.append([])
+        if items:
+            items[-1].append(body.removeprefix("- ") if is_item and indent == item_indent else body)
+    out: dict[str, int] = {}
+    for item in items:
+        text_item = "\n".join(item)
+        name = re.search(r"^name:\s*['\"]?([^'\"\s]+)", text_item, re.M)
+        count = re.search(r"^message_count:\s*(\d+)", text_item, re.M)
+        if name is None or count is None:
+            return None
+        out[name.group(1)] = int(count.group(1))
+    return out or None
+
+
 def rosbag2_files(folder: Path) -> list[Path]:
     """The MCAP or SQLite (``.db3``) files of a rosbag2 folder, in order (``metadata.yaml``'s
     ``relative_file_paths``, else the folder's ``*.mcap`` files, else its ``*.db3`` files, by their split

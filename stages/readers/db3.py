@@ -124,6 +124,21 @@ def db3_message_counts(path: Path) -> list[tuple[str, str, int, int | None, int 
             for name, typ, n, lo, hi in rows]
 
 
+def db3_has_messages(path: Path, topic: str) -> bool:
+    """Whether a rosbag2 SQLite file holds a message on ``topic``: a query that stops at the first one
+    (a count would pass over every message); InputError naming the file when it is not one."""
+    try:
+        con = _connect(path)
+        try:
+            (found,), = con.execute("SELECT EXISTS (SELECT 1 FROM messages m JOIN topics t ON m.topic_id = t.id "
+                                    "WHERE t.name = ?)", (topic,)).fetchall()
+        finally:
+            con.close()
+    except _FAILS as err:
+        raise _unreadable(path, err) from err
+    return bool(found)
+
+
 class Db3Reader:
     """The messages of a rosbag2 SQLite file, as :class:`stages.mcap_io.McapReader` gives an MCAP's."""
 

@@ -14,7 +14,8 @@ from typer.testing import CliRunner
 
 from opal_cli.main import app
 from stages.errors import InputError
-from stages.filters import FilterParams, extract_percepts, percepts_metadata, read_percepts, sim_log_inputs
+from stages.filters import (FilterParams, check_ros_babbling_log, extract_percepts, percepts_metadata, read_percepts,
+                            sim_log_inputs)
 from stages.readers.commands import pick_command_topic, read_ros_commands, static_mount, twist_cdr, twist_ros1
 from tests.stages.ros_babbling import EPOCH_NS, convert, write_rosbag2_sqlite
 from tests.stages.test_learn_actions_cli import _log, _scenario
@@ -234,6 +235,22 @@ def test_a_ros_log_without_commands(tmp_path: Path) -> None:
     r = runner.invoke(app, ["learn-actions", str(q), "--out", str(tmp_path / "e.json"), "--work", str(tmp_path / "w")])
     assert r.exit_code == 2 and "e.mcap: no messages on the command topic /cmd_vel" in r.output, r.output
     assert not (tmp_path / "e.json").exists() and not (tmp_path / "w").exists()
+    # and so in a rosbag2 folder (from its metadata.yaml), SQLite or MCAP, and in a .db3 by itself
+    for storage in ("sqlite3", "mcap"):
+        folder = tmp_path / f"bag_{storage}"
+        db = write_rosbag2_sqlite(q, folder, storage=storage)
+        for log in (folder, db) if storage == "sqlite3" else (folder,):
+            with pytest.raises(InputError, match=rf"{log.name}: no messages on the command topic /cmd_vel"):
+                check_ros_babbling_log(log)
+    # a topic with messages passes, as does a folder whose metadata.yaml is gone (the reader tells)
+    twist = T["geometry_msgs/msg/Twist"](linear=T["geometry_msgs/msg/Vector3"](x=0.2, y=0.0, z=0.0),
+                                         angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0))
+    ok = write_ros2(tmp_path / "ok.mcap", ts, [("/scan", S, scan), ("/cmd_vel", S, twist)])
+    ok_db = write_rosbag2_sqlite(ok, tmp_path / "ok_bag")
+    check_ros_babbling_log(ok_db.parent)
+    check_ros_babbling_log(ok_db)
+    (folder / "metadata.yaml").unlink()
+    check_ros_babbling_log(folder)
 
 
 # ---------------------------------------------------------------------------------------------

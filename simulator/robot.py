@@ -120,6 +120,29 @@ class CommandQueue:
         i = bisect.bisect_right(self._times, int(t_ns) - self.latency_ns)
         return self._cmds[i - 1] if i > 0 else (0.0, 0.0)
 
+    def stop(self, t_ns: int) -> None:
+        """Cancel the commands still in flight at ``t_ns`` and stop the robot from then (someone lifted
+        it: a teleport); a command issued at ``t_ns`` or later takes effect as usual."""
+        cut = int(t_ns) - self.latency_ns
+        i = bisect.bisect_right(self._times, cut)
+        del self._times[i:], self._cmds[i:]
+        self._times.append(cut)
+        self._cmds.append((0.0, 0.0))
+
+    def planned(self, pose: Pose, t_ns: int) -> Pose:
+        """Where the robot at ``pose`` at ``t_ns`` will be when a command issued now takes effect: the
+        commands in flight integrated as a unicycle over the latency (contacts aside). ``pose`` itself
+        when there is no latency, so a controller that steers on it steers on the pose it acts from."""
+        if self.latency_ns <= 0:
+            return pose
+        t0, t1 = int(t_ns), int(t_ns) + self.latency_ns
+        edges = [t0] + [t + self.latency_ns for t in self._times if t0 < t + self.latency_ns < t1] + [t1]
+        out = pose
+        for a, b in zip(edges[:-1], edges[1:]):
+            if b > a:
+                out = unicycle_step(out, *self.active(a), (b - a) / NS_PER_S)
+        return out
+
     def __len__(self) -> int:
         return len(self._times)
 

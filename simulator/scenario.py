@@ -481,6 +481,15 @@ class WorldView:
     robot: Pose
     objects: dict[str, Pose]
     rng: np.random.Generator
+    #: where the robot will be when a command issued now takes effect (its commands in flight through
+    #: the motor latency, :meth:`simulator.robot.CommandQueue.planned`); ``robot`` without latency.
+    #: Motions steer on it: steering on ``robot`` with a latency overshoots every turn and circles
+    #: every goal
+    planned: Pose | None = None
+
+    @property
+    def steer(self) -> Pose:
+        return self.robot if self.planned is None else self.planned
 
 
 def _goto_command(robot: Pose, target: tuple[float, float], v_max: float, w_max: float,
@@ -520,8 +529,8 @@ class Spin(Step):
 
     def command(self, view: WorldView) -> tuple[float, float] | None:
         if self.last is not None:
-            self.turned += abs(float(wrap_angle(view.robot[2] - self.last)))
-        self.last = view.robot[2]
+            self.turned += abs(float(wrap_angle(view.steer[2] - self.last)))
+        self.last = view.steer[2]
         left = abs(self.angle) - self.turned
         if left <= 0.01:
             return None
@@ -534,7 +543,7 @@ class Goto(Step):
 
     def command(self, view: WorldView) -> tuple[float, float] | None:
         while self.i < len(self.wps):
-            cmd = _goto_command(view.robot, self.wps[self.i], self.v_max, self.w_max, self.tol)
+            cmd = _goto_command(view.steer, self.wps[self.i], self.v_max, self.w_max, self.tol)
             if cmd is not None:
                 return cmd
             self.i += 1
@@ -551,7 +560,7 @@ class Ring(Step):
     def command(self, view: WorldView) -> tuple[float, float] | None:
         if self.goto is None:
             cx, cy = self.center
-            a = math.atan2(view.robot[1] - cy, view.robot[0] - cx)
+            a = math.atan2(view.steer[1] - cy, view.steer[0] - cx)
             self.goto = Goto([(cx + self.radius * math.cos(a), cy + self.radius * math.sin(a))],
                              self.v_max, self.w_max)
         return self.goto.command(view)
@@ -575,7 +584,7 @@ class Circle(Step):
     def command(self, view: WorldView) -> tuple[float, float] | None:
         if self.goto is None:
             cx, cy, _ = view.objects[self.target]
-            a0 = math.atan2(view.robot[1] - cy, view.robot[0] - cx)
+            a0 = math.atan2(view.steer[1] - cy, view.steer[0] - cx)
             sgn = 1.0 if self.ccw else -1.0
             n = int(round(self.sides * self.laps)) + 1
             wps = [(cx + self.radius * math.cos(a0 + sgn * 2 * math.pi * k / self.sides),
@@ -608,6 +617,8 @@ class Babble(Step):
 
 
 STEP_TYPES = {"wait", "spin", "goto", "ring", "circle", "babble", "place", "remove", "move", "teleport_robot"}
+EDITS = ("place", "remove", "move", "teleport_robot")
+"""The instantaneous steps: edits of the world, between scans."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -670,6 +681,7 @@ class Simulation:
         self._robot_reach = float(np.linalg.norm(self._robot_outline, axis=1).max())
         self.step_i = 0
         self.current: Step | None = None
+        self.settling = False            # current is the stop after a motion (motor latency)
         self.changed: list[Any] = []
         self.removed: list[int] = []
         self.events: list[dict[str, Any]] = []
@@ -789,6 +801,7 @@ class Simulation:
                 pose = (float(self.prog_rng.uniform(x0, x1)), float(self.prog_rng.uniform(y0, y1)),
                         float(self.prog_rng.uniform(-np.pi, np.pi)))
             self.phys.set_robot_pose(pose)
+            self.queue.stop(int(round(t * NS_PER_S)))     # the commands in flight do not follow it
             self.events.append({"event": "teleport_robot", "pose": list(pose)})
             return True
         o = self.by_label[s["target"]]
@@ -849,7 +862,7 @@ class Simulation:
                 if self.step_i >= len(steps):
                     return (0.0, 0.0), True
                 s = steps[self.step_i]
-                if s["type"] in ("place", "remove", "move", "teleport_robot"):
+                if s["type"] in EDITS:
                     if not self._edit(s, view.t):
                         self.pending.append(s)
                     self.step_i += 1
@@ -860,12 +873,21 @@ class Simulation:
             if cmd is not None:
                 self.pending = [s for s in self.pending if not self._edit(s, view.t)]
                 return cmd, False
-            self.current = None
+            settled, self.current = self.settling, None
+            self.settling = False
+            if settled:
+                continue
             self.step_i += 1
+            # a motion steers on the pose its commands will have taken the robot to; before an edit
+            # or the programme's end the robot stands still until they have played out, so that the
+            # edit sees (and the log holds) the whole motion
+            if self.queue.latency_ns > 0 and (self.step_i >= len(steps) or steps[self.step_i]["type"] in EDITS):
+                self.current, self.settling = Wait(self.queue.latency_ns / NS_PER_S), True
 
     def _view(self, t: float) -> WorldView:
-        return WorldView(t, self.phys.robot_pose(),
-                         {o.label: self.phys.pose(eid) for eid, o in self.present.items()}, self.prog_rng)
+        robot = self.phys.robot_pose()
+        return WorldView(t, robot, {o.label: self.phys.pose(eid) for eid, o in self.present.items()},
+                         self.prog_rng, self.queue.planned(robot, int(round(t * NS_PER_S))))
 
     # sensing ----------------------------------------------------------------------------------
 

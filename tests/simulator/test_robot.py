@@ -87,3 +87,28 @@ def test_latency_is_rounded_to_the_nanosecond():
     q.push(0, 0.1, 0.0)
     assert q.active(1_000_999_999) == (0.0, 0.0)
     assert q.active(1_001_000_000) == (0.1, 0.0)
+
+
+def test_stop_cancels_the_commands_in_flight():
+    q = CommandQueue(RobotParams(latency=2.0))
+    q.push(0, 0.0, 0.4)
+    q.push(1 * NS_PER_S, 0.2, 0.0)
+    q.stop(2 * NS_PER_S)                       # lifted at 2 s: the command of 1 s never acts
+    assert q.active(2 * NS_PER_S) == (0.0, 0.0) and q.active(3 * NS_PER_S) == (0.0, 0.0)
+    q.push(2 * NS_PER_S, -0.2, 0.0)            # issued at the stop: acts 2 s later, as any command
+    assert q.active(4 * NS_PER_S - 1) == (0.0, 0.0) and q.active(4 * NS_PER_S) == (-0.2, 0.0)
+
+
+def test_planned_pose_integrates_the_commands_in_flight():
+    q = CommandQueue(RobotParams(latency=2.0))
+    assert q.planned((1.0, 2.0, 0.5), 0) == (1.0, 2.0, 0.5)          # nothing in flight
+    q.push(0, 0.2, 0.0)                                                # acts over [2, 3] s
+    q.push(1 * NS_PER_S, 0.0, 0.4)                                     # acts from 3 s
+    # at 1 s, after the latency (3 s): 1 s of (0, 0) then 1 s straight at 0.2 m/s
+    assert q.planned((0.0, 0.0, 0.0), NS_PER_S) == pytest.approx((0.2, 0.0, 0.0))
+    # at 2.5 s: 0.5 s straight, then 1.5 s turning in place at 0.4 rad/s
+    assert q.planned((0.0, 0.0, 0.0), 2 * NS_PER_S + NS_PER_S // 2) == pytest.approx((0.1, 0.0, 0.6))
+    # without latency the pose is the robot's own, untouched
+    q0 = CommandQueue(RobotParams())
+    q0.push(0, 0.2, 0.4)
+    assert q0.planned((1.0, 2.0, 0.5), 0) == (1.0, 2.0, 0.5)

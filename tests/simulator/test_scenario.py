@@ -532,3 +532,34 @@ def test_no_pedestrian_walks_through_the_robot(name):
         d = [np.min(np.linalg.norm(np.asarray(legs).reshape(-1, 2) - p, axis=1))
              for ti, p in zip(t, xy) for on, _, legs in [ped.state(ti)] if on]
         assert min(d) > clear + 0.1, (k, min(d))
+
+
+def test_the_tasks_log_starts_where_its_scenario_says():
+    # tasks.toml spins with a 2 s motor latency, then sets the robot down at 45 degrees: the spin's
+    # commands still in flight used to turn it on to 85.5 degrees
+    ticks: list = []
+    Simulation(load_scenario("tasks", seed=1)).run(ticks.append)
+    at = next(i for i, tk in enumerate(ticks) if any(e["event"] == "teleport_robot" for e in tk.events))
+    for tk in ticks[at:]:
+        assert tk.true_base == pytest.approx((0.0, 0.0, 0.7854), abs=1e-6) and tk.active == (0.0, 0.0)
+    spun = sum(abs(float(np.angle(np.exp(1j * (b.true_base[2] - a.true_base[2])))))
+               for a, b in zip(ticks[:at - 1], ticks[1:at]))
+    assert spun == pytest.approx(2 * math.pi, abs=0.05)          # the spin turned by its angle, not more
+
+
+@pytest.mark.parametrize("latency", [0.0, 2.0])
+def test_motions_reach_their_goal_with_a_motor_latency(latency: float, tmp_path: Path):
+    body = (f'[robot]\nlatency = {latency}\n'
+            '[[step]]\ntype = "goto"\nwaypoints = [[2.0, 2.0]]\n'
+            '[[step]]\ntype = "spin"\nangle = 3.1416\n'
+            '[[step]]\ntype = "wait"\nduration = 3.0\n')
+    ticks: list = []
+    Simulation(load_scenario(str(_scenario(tmp_path, body)), duration=60.0)).run(ticks.append)
+    x, y, th = ticks[-1].true_base
+    assert math.hypot(x - 2.0, y - 2.0) < 0.08                                   # goto's tolerance
+    path = sum(math.dist(a.true_base[:2], b.true_base[:2]) for a, b in zip(ticks, ticks[1:]))
+    assert path < 1.02 * math.hypot(2.0, 2.0)          # no circling round the goal (7.8 m before)
+    assert len(ticks) / 12 < 30                        # it finished: 120 s, the cap, before
+    turned = [tk.true_base[2] for tk in ticks if math.hypot(tk.true_base[0] - 2, tk.true_base[1] - 2) < 0.08]
+    # the spin at the goal turned by its angle (it overshot by the latency's 0.8 rad before)
+    assert abs(float(np.angle(np.exp(1j * (turned[-1] - turned[0]))))) == pytest.approx(math.pi, abs=0.15)

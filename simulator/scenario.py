@@ -58,7 +58,7 @@ from stages.data_files import DATA_DIR
 from stages.errors import InputError, ParameterError
 from stages.params import field, from_dict, load_toml, to_dict, validate
 
-from .catalogue import ObjectModel, load_catalogue
+from .catalogue import ObjectModel, _points, convexity_problem, load_catalogue
 from .geometry import STATIC_ID, Part, Shapes, compose, moved, part_contains, parts_sample_points, wrap_angle
 from .laser import Laser, LaserParams
 from .localisation import LocalisationError, LocalisationParams
@@ -254,10 +254,10 @@ def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = Non
             pts = [list(map(float, p)) for p in w["points"]]
             if len(pts) < 2:
                 raise InputError(f"{src}: a [[wall]] needs at least two points, got {len(pts)}")
-            if w.get("closed", False):
+            if _flag(w, "closed", False, f"{src}: [[wall]]"):
                 pts = pts + [pts[0]]
             walls += [Part.segment(a, b) for a, b in zip(pts[:-1], pts[1:])]
-        furniture = [Part.poly(f["poly"]) for f in raw.get("furniture", [])]
+        furniture = [_furniture(f, f"{src}: [[furniture]] {i + 1}") for i, f in enumerate(raw.get("furniture", []))]
         objects: list[ObjectSpec] = []
         for o in raw.get("object", []):
             _add_object(objects, catalogue, o, src)
@@ -271,8 +271,7 @@ def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = Non
             extra["babbling"] = expand_babbling(raw["babbling"], objects, steps, catalogue, src)
         if "tasks" in raw:
             extra["tasks"] = dict(raw["tasks"])
-        pedestrians = [Pedestrian([tuple(map(float, wp)) for wp in p["waypoints"]],
-                                  float(p.get("start", 0.0)), ped_params) for p in peds_raw]
+        pedestrians = [_pedestrian(p, ped_params, f"{src}: [[pedestrian]] {i + 1}") for i, p in enumerate(peds_raw)]
         sc = Scenario(
             name=str(head.get("name", path.stem)), description=str(head.get("description", "")),
             duration=float(duration if duration is not None else head.get("duration", 60.0)),
@@ -293,6 +292,7 @@ def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = Non
         where = "--duration" if duration is not None else f"{src}: duration"
         raise ParameterError(f"{where} {sc.duration:g} s is shorter than one scan period "
                              f"({1 / sc.laser.rate_hz:g} s at {sc.laser.rate_hz:g} Hz): the log would hold no scan")
+    _check_physics_step(sc)
     if not steps:
         raise InputError(f"{src}: the robot programme is empty (no [[step]], [babbling] or [circling]): the log "
                          "would end at its first scan")
@@ -306,6 +306,26 @@ def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = Non
                              f"objects: {', '.join(sorted(labels))}")
         _check_step(s, f"{src}: step {i + 1} ({s['type']})")
     return sc
+
+
+#: the farthest (m) a point of the robot may move in one physics step: the contact solver sees
+#: overlaps, not paths, so a body moving more than a wall's thickness and the robot's depth in a step
+#: can pass through (a review's 1 s step at 1 m/s, or 2 s at 0.2 m/s, did); 60 steps a second at
+#: 0.2 m/s move 3.3 mm
+MAX_PHYSICS_STEP_M = 0.05
+
+
+def _check_physics_step(sc: Scenario) -> None:
+    """Refuse a scan rate and substep count whose physics step lets the robot move farther than
+    :data:`MAX_PHYSICS_STEP_M`."""
+    rp, rate, sub = sc.robot, sc.laser.rate_hz, sc.sim.substeps
+    reach = max(rp.radius, math.hypot(rp.bumper_front, 0.5 * rp.bumper_width))
+    per_step = (rp.v_max + rp.w_max * reach) / (rate * sub)
+    if per_step > MAX_PHYSICS_STEP_M:
+        need = math.ceil((rp.v_max + rp.w_max * reach) / (rate * MAX_PHYSICS_STEP_M))
+        raise InputError(f"{sc.source}: [sim] substeps = {sub} at [laser] rate_hz = {rate:g} gives physics steps of "
+                         f"{1 / (rate * sub):.3g} s, in which the robot moves up to {per_step:.3g} m, more than "
+                         f"{MAX_PHYSICS_STEP_M:g} m: bodies could pass through walls; give substeps >= {need}")
 
 
 def _step_number(s: dict[str, Any], key: str, where: str, default: float, lo: float, hi: float = math.inf,
@@ -331,10 +351,49 @@ def _step_points(v: Any, where: str, key: str, n: int, at_least: int = 1) -> lis
     return pts
 
 
+def _flag(d: dict[str, Any], key: str, default: bool, where: str) -> bool:
+    """A true/false key: TOML's booleans only (``bool("false")`` is True)."""
+    v = d.get(key, default)
+    if not isinstance(v, bool):
+        raise InputError(f"{where}: {key} must be true or false, got {v!r}")
+    return v
+
+
+def _check_range(v: Any, where: str, key: str, lo: float, hi: float = math.inf) -> None:
+    """A [lo, hi] pair of numbers inside [``lo``, ``hi``] with its first at most its second."""
+    ok = (isinstance(v, list) and len(v) == 2
+          and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v))
+    if not ok or not lo <= v[0] <= v[1] <= hi:
+        bound = f"in [{lo:g}, {hi:g}]" if math.isfinite(hi) else f"at least {lo:g}"
+        raise InputError(f"{where}: {key} must be [lo, hi] with lo <= hi, both {bound}, got {v!r}")
+
+
+def _check_in_view(v: Any, where: str) -> None:
+    """A place/move step's ``in_view``: a ``bearing`` [lo, hi] rad and a ``distance`` [lo, hi] m from
+    the robot's centre or a ``gap`` [lo, hi] m of free space to its outline."""
+    if not isinstance(v, dict) or "bearing" not in v or ("gap" in v) == ("distance" in v):
+        raise InputError(f"{where}: in_view must hold a bearing [lo, hi] (rad) and one of distance [lo, hi] or "
+                         f"gap [lo, hi] (m), got {v!r}")
+    bad = _unknown(v, {"bearing", "gap", "distance"})
+    if bad:
+        raise InputError(f"{where}: in_view: unknown key {bad}; valid: bearing, distance, gap")
+    _check_range(v["bearing"], f"{where}: in_view", "bearing", -math.pi, math.pi)
+    if "gap" in v:
+        _check_range(v["gap"], f"{where}: in_view", "gap", 0.0, 4.0)
+    else:
+        _check_range(v["distance"], f"{where}: in_view", "distance", 0.0)
+
+
 def _check_step(s: dict[str, Any], where: str) -> None:
     """Refuse a step whose values its motion or edit could not use (at load, not when the step starts,
     which a short --duration may never reach): one line naming the scenario, the step and the key."""
     kind = s["type"]
+    if kind in ("place", "move", "remove", "circle") and "target" not in s:
+        raise InputError(f"{where}: needs a target (the label of an [[object]])")
+    if kind == "circle":
+        _flag(s, "ccw", True, where)
+    if kind == "move":
+        _flag(s, "unseen", False, where)
     if kind == "wait":
         _step_number(s, "duration", where, 0.0, 0.0)
     elif kind == "spin":
@@ -360,8 +419,14 @@ def _check_step(s: dict[str, Any], where: str) -> None:
                 if not (isinstance(vals, list) and vals and all(
                         isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in vals)):
                     raise InputError(f"{where}: {key} must be a non-empty list of numbers, got {vals!r}")
-    elif kind in ("place", "move") and "pose" in s and not s.get("in_view"):
-        _step_points([s["pose"]], where, "pose", 3)
+    elif kind in ("place", "move"):
+        if "in_view" in s:
+            _check_in_view(s["in_view"], where)
+        elif "pose" in s:
+            _step_points([s["pose"]], where, "pose", 3)
+        else:
+            raise InputError(f"{where}: needs a pose [x, y, theta] or an in_view table (where to set the object "
+                             "down)")
     elif kind == "teleport_robot":
         if "region" in s:
             (x0, y0), (x1, y1) = _step_points(s["region"], where, "region", 2, at_least=2)[:2]
@@ -370,6 +435,35 @@ def _check_step(s: dict[str, Any], where: str) -> None:
                                  f"ymin < ymax, got {s['region']!r}")
         elif "pose" in s:
             _step_points([s["pose"]], where, "pose", 3)
+
+
+def _furniture(f: dict[str, Any], where: str) -> Part:
+    """A piece of furniture: one convex polygon (the physics would take a concave one's hull, which the
+    laser does not see; give such a piece as several [[furniture]] polygons)."""
+    verts = _points(where, "poly", f.get("poly"))
+    if len(verts) < 3:
+        raise InputError(f"{where}: a furniture polygon needs at least three [x, y] points, got {len(verts)}")
+    problem = convexity_problem(verts)
+    if problem:
+        raise InputError(f"{where}: polygon is not convex ({problem}): the physics would use its convex hull, "
+                         "which the laser does not see; give the piece as several convex polygons")
+    return Part.poly(verts)
+
+
+def _pedestrian(p: dict[str, Any], params: PedestrianParams, where: str) -> Pedestrian:
+    """A pedestrian's route: [x, y, speed, dwell] waypoints (m, m, m/s, s)."""
+    wps = p.get("waypoints")
+    if not (isinstance(wps, list) and all(
+            isinstance(w, list) and len(w) == 4
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in w) for w in wps)):
+        raise InputError(f"{where}: waypoints must be [x, y, speed, dwell] lists (m, m, m/s, s), got {wps!r}")
+    start = p.get("start", 0.0)
+    if isinstance(start, bool) or not isinstance(start, (int, float)) or start < 0:
+        raise InputError(f"{where}: start must be a non-negative number of seconds, got {start!r}")
+    try:
+        return Pedestrian([tuple(map(float, w)) for w in wps], float(start), params)
+    except ParameterError as err:
+        raise InputError(f"{where}: {err}") from err
 
 
 def _add_object(objects: list[ObjectSpec], catalogue: dict[str, ObjectModel], o: dict[str, Any],
@@ -381,7 +475,7 @@ def _add_object(objects: list[ObjectSpec], catalogue: dict[str, ObjectModel], o:
     if any(s.label == label for s in objects):
         raise InputError(f"{src}: two objects are labelled {label!r}; give each a unique label")
     spec = ObjectSpec(len(objects) + 1, label, catalogue[name], _pose(o.get("pose", [0, 0, 0]), src),
-                      bool(o.get("present", True)))
+                      _flag(o, "present", True, f"{src}: object {label!r}"))
     objects.append(spec)
     return spec
 
@@ -400,6 +494,10 @@ def expand_circling(cfg: dict[str, Any], objects: list[ObjectSpec], steps: list[
     """
     where = f"{src}: [circling]"
     names = list(cfg.get("objects", sorted(catalogue)))
+    unknown = [str(n) for n in names if n not in catalogue]
+    if unknown or not names:
+        raise InputError(f"{where}: objects must name catalogue objects, got "
+                         f"{', '.join(map(repr, unknown)) or 'none'}; catalogue: {', '.join(sorted(catalogue))}")
     _step_number(cfg, "observations", where, 5, 1, integer=True)
     _step_number(cfg, "jitter", where, 0.3, 0.0, 10.0)
     _step_number(cfg, "sides", where, 8, 3, integer=True)
@@ -1031,6 +1129,9 @@ def simulate(name_or_path: str, seed: int, out: str | Path, *, duration: float |
                 counts["events"] += len(tk.events)
 
             sim.run(on_tick, progress)
+            if not counts["scans"]:
+                raise InputError(f"{sc.source}: the robot programme ends before the first scan (its steps take "
+                                 "no time): the log would hold no scan")
     return {"path": str(dest), "scenario": sc.name, "seed": sc.seed, "scans": counts["scans"],
             "simulated_s": counts["scans"] / lp.rate_hz, "objects": len(sc.objects),
             "object_models": len({o.model.name for o in sc.objects}),

@@ -133,6 +133,31 @@ def test_a_scenario_with_an_unknown_table_or_key_is_refused(extra, why, tmp_path
     ('[circling]\nobjects = ["recycle-bin"]\nsides = 0\n', "[circling]: sides must be an integer at least 3"),
     ('[circling]\nobjects = ["recycle-bin"]\nobservations = -1\n', "[circling]: observations must be an integer"),
     ('[babbling]\ntrials = -2\n', "[babbling]: trials must be an integer at least 1"),
+    # from a review of the simulator: these crashed with a traceback when the step came, or were read
+    # as something else
+    ('[[object]]\nname = "dell-box"\n[[step]]\ntype = "place"\ntarget = "dell-box"\n'
+     'in_view = {distance = [1.0], bearing = [0, 1]}\n',
+     "step 1 (place): in_view: distance must be [lo, hi] with lo <= hi"),
+    ('[[object]]\nname = "dell-box"\n[[step]]\ntype = "place"\ntarget = "dell-box"\n'
+     'in_view = {distance = [1.0, 2.0], bearing = [0.1, -0.1]}\n', "step 1 (place): in_view: bearing must be [lo, hi]"),
+    ('[[object]]\nname = "dell-box"\n[[step]]\ntype = "place"\ntarget = "dell-box"\n',
+     "step 1 (place): needs a pose [x, y, theta] or an in_view table"),
+    ('[[object]]\nname = "dell-box"\n[[step]]\ntype = "remove"\n', "step 1 (remove): needs a target"),
+    ('[[object]]\nname = "dell-box"\n[[step]]\ntype = "move"\ntarget = "dell-box"\npose = [1, 1, 0]\nunseen = "yes"\n',
+     "step 1 (move): unseen must be true or false, got 'yes'"),
+    ('[[wall]]\npoints = [[0, 0], [1, 0], [1, 1]]\nclosed = "false"\n[[step]]\ntype = "wait"\nduration = 1\n',
+     "[[wall]]: closed must be true or false, got 'false'"),
+    ('[[object]]\nname = "dell-box"\npresent = "false"\n[[step]]\ntype = "wait"\nduration = 1\n',
+     "object 'dell-box': present must be true or false, got 'false'"),
+    ('[[furniture]]\npoly = [[0, 0], [2, 0], [2, 1], [1.5, 1], [1.5, 0.3], [0.5, 0.3], [0.5, 1], [0, 1]]\n'
+     '[[step]]\ntype = "wait"\nduration = 1\n', "[[furniture]] 1: polygon is not convex (vertex 5 turns the wrong way)"),
+    ('[[pedestrian]]\nwaypoints = [[-2, 1, 1], [1, 1, 1], [1, 2, 1], [-2, 2, 1]]\n[[step]]\ntype = "wait"\nduration = 1\n',
+     "[[pedestrian]] 1: waypoints must be [x, y, speed, dwell] lists"),
+    ('[[pedestrian]]\nwaypoints = [[-2, 1, -1, 0], [1, 1, 1, 0]]\n[[step]]\ntype = "wait"\nduration = 1\n',
+     "[[pedestrian]] 1: waypoint 0: speed -1.0 m/s is outside"),
+    ('[circling]\nobjects = ["nope"]\n', "[circling]: objects must name catalogue objects, got 'nope'; catalogue: "),
+    ('[laser]\nrate_hz = 1.0\n[sim]\nsubsteps = 1\n[[step]]\ntype = "wait"\nduration = 5\n',
+     "[sim] substeps = 1 at [laser] rate_hz = 1 gives physics steps of 1 s, in which the robot moves up to 0.313 m"),
 ])
 def test_a_step_value_its_motion_cannot_use_is_refused_at_load(extra, why, tmp_path: Path):
     """Step values were read when the step started: a short --duration hid them, a longer one ended in
@@ -142,6 +167,13 @@ def test_a_step_value_its_motion_cannot_use_is_refused_at_load(extra, why, tmp_p
     with pytest.raises(InputError) as err:
         load_scenario(str(p))
     assert str(err.value).startswith(f"{p}: {why}"), str(err.value)
+
+
+def test_a_programme_that_takes_no_time_writes_no_log(tmp_path: Path):
+    p = _scenario(tmp_path, '[[step]]\ntype = "wait"\nduration = 0.0\n')
+    with pytest.raises(InputError, match=r"s.toml: the robot programme ends before the first scan"):
+        simulate(str(p), 1, tmp_path / "z.mcap")
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["s.toml"]
 
 
 def test_bad_scenario_file(tmp_path: Path):

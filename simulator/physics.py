@@ -336,6 +336,29 @@ class PhysicsWorld:
         rv = b.rotation_vector
         return (float(b.velocity.dot(rv)), float(b.angular_velocity))
 
+    def overlaps(self, entity_id: int, depth: float) -> dict[int, float]:
+        """The owners (``STATIC_ID`` for walls and furniture, ``ROBOT_ID``, object ids) whose shapes
+        penetrate those of ``entity_id`` (an object id or ``ROBOT_ID``) by more than ``depth`` m, with
+        the deepest penetration of each: bodies the solver would push apart at once."""
+        if entity_id == ROBOT_ID:
+            self._require_robot()
+            assert self._robot is not None
+            shapes = self._robot.shapes
+        else:
+            shapes = self._objects[entity_id].shapes
+        out: dict[int, float] = {}
+        for shape in shapes:
+            for hit in self.space.shape_query(shape):
+                owner = self._shape_owner.get(hit.shape)
+                if owner is None or owner == entity_id:
+                    continue
+                # the query reports only overlapping pairs; its distances' sign is not to be relied on
+                # (negative for a circle in a segment, positive for a polygon in one, pymunk 7.4)
+                d = max((abs(q.distance) for q in hit.contact_point_set.points), default=0.0)
+                if d > depth:
+                    out[owner] = max(out.get(owner, 0.0), d)
+        return out
+
     def set_pose(self, entity_id: int, pose: Pose | np.ndarray) -> None:
         """Teleport object ``entity_id`` to ``pose`` and stop it."""
         b = self._objects[entity_id].body

@@ -63,7 +63,7 @@ from .geometry import STATIC_ID, Part, Shapes, compose, moved, part_contains, pa
 from .laser import Laser, LaserParams
 from .localisation import LocalisationError, LocalisationParams
 from .pedestrians import Pedestrian, PedestrianParams
-from .physics import PhysicsWorld
+from .physics import ROBOT_ID, PhysicsWorld
 from .robot import CommandQueue, RobotParams
 
 SCENARIO_DIR = DATA_DIR / "scenarios"
@@ -307,6 +307,10 @@ def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = Non
         _check_step(s, f"{src}: step {i + 1} ({s['type']})")
     return sc
 
+
+#: how deep (m) two bodies may overlap at the start or where a step sets one down (the solver's
+#: slop is 1 mm; a body resting against a wall is not an overlap)
+OVERLAP_M = 0.005
 
 #: the farthest (m) a point of the robot may move in one physics step: the contact solver sees
 #: overlaps, not paths, so a body moving more than a wall's thickness and the robot's depth in a step
@@ -786,6 +790,28 @@ class Simulation:
         for o in sc.objects:
             if o.present:
                 self._place(o, o.pose)
+        for eid in (ROBOT_ID, *self.present):
+            problem = self._overlap(eid)
+            if problem:
+                raise InputError(f"{sc.source}: at the start {problem}: the physics would push them apart at once "
+                                 "(an impossible jump in the log); move one of them")
+
+    def _overlap(self, eid: int) -> str | None:
+        """What the robot (``ROBOT_ID``) or object ``eid`` overlaps by more than :data:`OVERLAP_M`, or
+        None."""
+        hits = self.phys.overlaps(eid, OVERLAP_M)
+        if not hits:
+            return None
+        other, depth = max(hits.items(), key=lambda kv: kv[1])
+
+        def name(e: int) -> str:
+            if e == ROBOT_ID:
+                return "the robot"
+            if e == STATIC_ID:
+                return "a wall or furniture"
+            return f"object {self.present[e].label!r}" if e in self.present else f"entity {e}"
+
+        return f"{name(eid)} overlaps {name(other)} by {100 * depth:.1f} cm"
 
     # world edits ------------------------------------------------------------------------------
 
@@ -892,13 +918,20 @@ class Simulation:
         """Apply an instantaneous step; False when it must wait (``move ... unseen``)."""
         kind = s["type"]
         if kind == "teleport_robot":
-            if "pose" in s:
-                pose = _pose(s["pose"], "teleport_robot")
+            for _ in range(200 if "region" in s else 1):
+                if "pose" in s:
+                    pose = _pose(s["pose"], "teleport_robot")
+                else:
+                    (x0, y0), (x1, y1) = s["region"]
+                    pose = (float(self.prog_rng.uniform(x0, x1)), float(self.prog_rng.uniform(y0, y1)),
+                            float(self.prog_rng.uniform(-np.pi, np.pi)))
+                self.phys.set_robot_pose(pose)
+                problem = self._overlap(ROBOT_ID)
+                if problem is None:
+                    break
             else:
-                (x0, y0), (x1, y1) = s["region"]
-                pose = (float(self.prog_rng.uniform(x0, x1)), float(self.prog_rng.uniform(y0, y1)),
-                        float(self.prog_rng.uniform(-np.pi, np.pi)))
-            self.phys.set_robot_pose(pose)
+                where = "at " + ", ".join(f"{v:g}" for v in pose) if "pose" in s else "anywhere in its region"
+                raise InputError(f"{self.sc.source}: teleport_robot at {t:.2f} s: set down {where}, {problem}")
             self.queue.stop(int(round(t * NS_PER_S)))     # the commands in flight do not follow it
             self.events.append({"event": "teleport_robot", "pose": list(pose)})
             return True
@@ -926,6 +959,10 @@ class Simulation:
         else:
             pose = _pose(s["pose"], f"step {kind}")
         self._place(o, pose)
+        problem = self._overlap(o.entity_id)
+        if problem:
+            raise InputError(f"{self.sc.source}: {kind} {o.label!r} at {t:.2f} s: set down at "
+                             f"{', '.join(f'{v:.3g}' for v in pose)}, {problem}")
         ev = {"event": kind, "entity_id": o.entity_id, "label": o.label, "pose": list(pose)}
         ev.update({k: s[k] for k in ("trial", "observation") if k in s})
         self.events.append(ev)

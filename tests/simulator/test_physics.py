@@ -332,3 +332,22 @@ def test_contacts_are_dropped_when_the_robot_is_teleported_away():
     assert w.bumper_contacts() == [1]
     w.set_robot_pose((-3.0, 0.0, 0.0))
     assert w.bumper_contacts() == []
+
+
+def test_overlaps_measures_how_deep_bodies_interpenetrate():
+    from simulator.geometry import STATIC_ID
+    from simulator.physics import ROBOT_ID
+
+    w = PhysicsWorld()
+    w.add_robot(RobotParams(), (0.0, 0.0, 0.0))
+    w.add_static([Part.segment([3.0, -3.0], [3.0, 3.0])])            # 1 cm thick: its face at x = 2.99
+    w.add_object(1, box_parts(), 5.0, 0.5, (2.9, 0.0, 0.0))          # reaches 3.1: 11 cm into the wall
+    w.add_object(2, [Part.circle([0.0, 0.0], 0.25)], 5.0, 0.5, (-0.35, 0.0, 0.0))   # 10 cm into the disc
+    w.add_object(3, box_parts(), 5.0, 0.5, (1.0, 2.79 - BOX / 2, 0.0))
+    w.add_static([Part.segment([-3.0, 2.8], [3.0, 2.8])])           # box 3 rests against its face
+    assert w.overlaps(1, 0.005) == {STATIC_ID: pytest.approx(0.11)}       # a polygon in a segment
+    assert w.overlaps(2, 0.005) == {ROBOT_ID: pytest.approx(0.10)}        # a circle in the disc
+    assert w.overlaps(ROBOT_ID, 0.005) == {2: pytest.approx(0.10)}
+    assert w.overlaps(3, 0.005) == {}                                     # touching is not overlapping
+    w.step(steps(2.0))
+    assert w.overlaps(1, 0.005) == {} and w.overlaps(2, 0.005) == {}      # the solver pushed them apart

@@ -150,8 +150,10 @@ def test_a_scenario_with_an_unknown_table_or_key_is_refused(extra, why, tmp_path
     ('[[object]]\nname = "dell-box"\npresent = "false"\n[[step]]\ntype = "wait"\nduration = 1\n',
      "object 'dell-box': present must be true or false, got 'false'"),
     ('[[furniture]]\npoly = [[0, 0], [2, 0], [2, 1], [1.5, 1], [1.5, 0.3], [0.5, 0.3], [0.5, 1], [0, 1]]\n'
-     '[[step]]\ntype = "wait"\nduration = 1\n', "[[furniture]] 1: polygon is not convex (vertex 5 turns the wrong way)"),
-    ('[[pedestrian]]\nwaypoints = [[-2, 1, 1], [1, 1, 1], [1, 2, 1], [-2, 2, 1]]\n[[step]]\ntype = "wait"\nduration = 1\n',
+     '[[step]]\ntype = "wait"\nduration = 1\n',
+     "[[furniture]] 1: polygon is not convex (vertex 5 turns the wrong way)"),
+    ('[[pedestrian]]\nwaypoints = [[-2, 1, 1], [1, 1, 1], [1, 2, 1], [-2, 2, 1]]\n'
+     '[[step]]\ntype = "wait"\nduration = 1\n',
      "[[pedestrian]] 1: waypoints must be [x, y, speed, dwell] lists"),
     ('[[pedestrian]]\nwaypoints = [[-2, 1, -1, 0], [1, 1, 1, 0]]\n[[step]]\ntype = "wait"\nduration = 1\n',
      "[[pedestrian]] 1: waypoint 0: speed -1.0 m/s is outside"),
@@ -595,3 +597,41 @@ def test_motions_reach_their_goal_with_a_motor_latency(latency: float, tmp_path:
     turned = [tk.true_base[2] for tk in ticks if math.hypot(tk.true_base[0] - 2, tk.true_base[1] - 2) < 0.08]
     # the spin at the goal turned by its angle (it overshot by the latency's 0.8 rad before)
     assert abs(float(np.angle(np.exp(1j * (turned[-1] - turned[0]))))) == pytest.approx(math.pi, abs=0.15)
+
+
+@pytest.mark.parametrize("body, why", [
+    ('[[object]]\nname = "dell-box"\npose = [4.9, 0.0, 0.0]\n', "at the start object 'dell-box' overlaps a wall or "
+                                                                 "furniture by 24.0 cm"),
+    ('[[object]]\nname = "dell-box"\npose = [0.3, 0.0, 0.0]\n', "at the start the robot overlaps object 'dell-box'"),
+    ('[[furniture]]\npoly = [[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]]\n',
+     "at the start the robot overlaps a wall or furniture by "),
+])
+def test_bodies_overlapping_at_the_start_are_refused(body: str, why: str, tmp_path: Path):
+    # the solver pushed them apart in the first scans: a box jumped 8 cm in 1/12 s, the robot in the
+    # furniture 0.21 m, against its 0.2 m/s, with no push (from the simulator review)
+    p = _scenario(tmp_path, body + '[[step]]\ntype = "wait"\nduration = 1.0\n')
+    with pytest.raises(InputError) as err:
+        simulate(str(p), 1, tmp_path / "o.mcap")
+    assert str(err.value).startswith(f"{p}: {why}"), str(err.value)
+    assert not (tmp_path / "o.mcap").exists()
+
+
+def test_a_step_setting_a_body_down_on_another_is_refused_and_a_region_avoids_them(tmp_path: Path):
+    wall = '[[step]]\ntype = "wait"\nduration = 0.5\n[[step]]\ntype = "teleport_robot"\npose = [4.95, 0.0, 0.0]\n'
+    with pytest.raises(InputError, match=r"s.toml: teleport_robot at 0.50 s: set down at 4.95, 0, 0, the robot "
+                                         r"overlaps a wall or furniture by 16.0 cm"):
+        Simulation(load_scenario(str(_scenario(tmp_path, wall)))).run(lambda tk: None)
+    onto = ('[[object]]\nname = "dell-box"\npresent = false\n'
+            '[[step]]\ntype = "place"\ntarget = "dell-box"\npose = [0.2, 0.0, 0.0]\n'
+            '[[step]]\ntype = "wait"\nduration = 1\n')
+    with pytest.raises(InputError, match=r"place 'dell-box' at 0.00 s: set down at 0.2, 0, 0, object 'dell-box' "
+                                         r"overlaps the robot"):
+        Simulation(load_scenario(str(_scenario(tmp_path, onto)))).run(lambda tk: None)
+    # a region half covered by furniture: every set-down lands in the free half
+    region = ('[[furniture]]\npoly = [[0.0, -2.0], [2.5, -2.0], [2.5, 2.0], [0.0, 2.0]]\n'
+              + '[[step]]\ntype = "teleport_robot"\nregion = [[-2.0, -1.0], [2.0, 1.0]]\n' * 20
+              + '[[step]]\ntype = "wait"\nduration = 0.5\n')
+    sc = load_scenario(str(_scenario(tmp_path, region)), duration=0.5)
+    sc.robot_start = (-3.0, 0.0, 0.0)                                # outside the furniture
+    poses = np.array([e["pose"] for e in _events(sc) if e["event"] == "teleport_robot"])
+    assert poses.shape == (20, 3) and poses[:, 0].max() < -0.2       # the disc (0.2 m) clear of x = 0

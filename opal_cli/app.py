@@ -137,6 +137,13 @@ def handled(fn: F) -> F:
             what, code = said_as(ex)
             interrupt_said()
             fail(f"{what}; no file was left half-written (those finished before it are kept)", code)
+        except MemoryError as err:
+            if os.environ.get("OPAL_DEBUG"):
+                raise
+            # numpy says how much it wanted ("Unable to allocate 327. MiB for an array ..."); a parameter
+            # in range can still ask for more than the machine has (a fine grid over a large map)
+            fail(f"out of memory ({' '.join(str(err).split()) or 'MemoryError'}): this machine has not enough for "
+                 "these inputs and parameters")
         except BrokenPipeError:
             # the reader of our output went away (``opal inspect DIR | head``): stop quietly, as other
             # tools do, with the shell's code for a pipe closed under a writer (128 + SIGPIPE)

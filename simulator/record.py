@@ -45,6 +45,8 @@ from foxglove.messages import (Color, CylinderPrimitive, Duration, FrameTransfor
                                Pose, PoseInFrame, Quaternion, SceneEntity, SceneEntityDeletion,
                                SceneUpdate, TextPrimitive, Timestamp, Vector3)
 
+from stages.mcap_io import close_foxglove
+
 BEAM_LABELS_SCHEMA_NAME = "opal.BeamLabels"
 
 
@@ -178,10 +180,9 @@ class LogWriter:
         self.close()
 
     def close(self) -> None:
-        if self._writer is not None:
-            self._writer.write_metadata("opal", self._meta)
-            self._writer.close()
-            self._writer = None
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            close_foxglove(writer, lambda: writer.write_metadata("opal", self._meta))
 
     def scan(self, t_ns: int, angle_min: float, angle_max: float, ranges: np.ndarray, labels: np.ndarray) -> None:
         self._scan.log(LaserScan(timestamp=timestamp(t_ns), frame_id="laser", pose=self._identity,

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import errno
 import hashlib
 import json
 import math
@@ -119,6 +120,11 @@ def check_destination(path: str | Path, force: bool, make_parent: bool = True) -
     p = Path(path)
     if p.is_dir():
         raise OutputError(f"{p}: is a folder; give a file name for this output")
+    if p.exists() and not p.is_file():
+        # a device, FIFO or socket: --force overwrites earlier results, and the rename would put a file
+        # in its place (as root, /dev/null itself)
+        raise OutputError(f"{p}: is not a regular file (a device, pipe or socket); give a file name for this "
+                          "output")
     if p.exists() and not force:
         raise OutputError(f"{p}: already exists (use --force to overwrite)")
     if make_parent:
@@ -210,10 +216,27 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
             os.replace(tmp_path, p)
         else:
             group.append((tmp_path, p))
-    except BaseException:
+    except BaseException as err:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
+        full = write_failure(err)
+        if full is not None:
+            raise OutputError(f"{p}: cannot write ({full})") from err
         raise
+
+
+#: the errors only a write gives: the disk or the quota is full, the file too large
+_WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+
+
+def write_failure(err: BaseException) -> str | None:
+    """Why ``err`` is a failed write (the disk full, ...), or None. pyarrow's OSError carries the errno
+    only in its text ("Error writing bytes to file. Detail: [errno 28] No space left on device")."""
+    if not isinstance(err, OSError):
+        return None
+    code = err.errno if err.errno in _WRITE_ERRNOS else next(
+        (c for c in _WRITE_ERRNOS if f"[errno {c}]" in str(err)), None)
+    return os.strerror(code) if code is not None else None
 
 
 @contextlib.contextmanager
@@ -346,7 +369,15 @@ class TableWriter:
 
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
         assert self._writer is not None
-        self._writer.close()
+        try:
+            self._writer.close()
+        except BaseException as err:
+            # the footer's write failed (a full disk): the temporary file goes now, not when the
+            # generator is collected (a failed command's empty folder was left for that)
+            if exc is None:
+                exc_type, exc, tb = type(err), err, err.__traceback__
+            self._ctx.__exit__(exc_type, exc, tb)        # raises what atomic_path makes of it, or returns
+            raise exc  # noqa: B904 - the block's own error, or the close's, as it was
         self._ctx.__exit__(exc_type, exc, tb)
 
 

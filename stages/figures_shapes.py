@@ -330,6 +330,8 @@ def write_scene_overlay(folder: str | Path, out: str | Path, *, every_s: float =
     beside the log: times are the log's.
     """
     import foxglove
+
+    from .mcap_io import close_foxglove
     from foxglove import Context
     from foxglove.channels import SceneUpdateChannel
     from foxglove.mcap import MCAPCompression, MCAPWriteOptions
@@ -374,5 +376,5 @@ def write_scene_overlay(folder: str | Path, out: str | Path, *, every_s: float =
                 ch.log(SceneUpdate(entities=ents), log_time=t)
                 n += 1
         finally:
-            writer.close()
+            close_foxglove(writer)
     return n

@@ -848,7 +848,9 @@ class DiscoveryOverlay:
         """Send the final grid (if ``model``) and finish the file."""
         if self._writer is None:
             return
+        from .mcap_io import close_foxglove
+
         if model is not None:
             self.grid(model, self._last_t, NEVER)
-        self._writer.close()
+        close_foxglove(self._writer)
         self._writer = None

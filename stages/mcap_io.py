@@ -13,10 +13,13 @@ Record layout follows the MCAP specification (https://mcap.dev/spec): magic, the
 
 from __future__ import annotations
 
+import logging
 import math
 import mmap
+import os
+import re
 import struct
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +28,53 @@ import numpy as np
 
 from .errors import InputError
 from .pb_columnar import varint
+
+
+class _SinkFailures(logging.Filter):
+    """The foxglove SDK's MCAP writer logs one WARNING per message it could not write, every message
+    after the first failure ("error logging message: McapError(...)": 711 lines for 20 s of a log on a
+    full disk), and only its close raises, with "attempted another write after a write method
+    failed". This keeps those lines off stderr and holds the first, the cause, for
+    :func:`close_foxglove`."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.first: str | None = None
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        msg = record.getMessage()
+        if msg.startswith("error logging message:"):
+            self.first = self.first or msg
+            return False
+        return True
+
+
+_SINK_FAILURES = _SinkFailures()
+logging.getLogger("foxglove.log_sink_set").addFilter(_SINK_FAILURES)
+
+
+def close_foxglove(writer: Any, last: Callable[[], Any] | None = None) -> None:
+    """Close a foxglove MCAP writer, after ``last()`` (its last writes, such as metadata); a write that
+    failed is raised as the :class:`OSError` it was (its errno from the SDK's first failure:
+    :func:`stages.artifacts.atomic_path` names the file and says why in one line), else as the SDK's
+    error. The writer is closed whatever fails: one left to the interpreter's shutdown panics there."""
+    failed: RuntimeError | None = None
+    if last is not None:
+        try:
+            last()
+        except RuntimeError as err:
+            failed = err
+    try:
+        writer.close()
+    except RuntimeError as err:
+        failed = failed or err
+    first, _SINK_FAILURES.first = _SINK_FAILURES.first, None
+    if failed is None:
+        return
+    code = re.search(r"code: (\d+)", first or "")
+    if code is not None:
+        raise OSError(int(code.group(1)), os.strerror(int(code.group(1)))) from failed
+    raise failed
 
 MAGIC = b"\x89MCAP0\r\n"
 

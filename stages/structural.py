@@ -871,7 +871,12 @@ def build_models(folder: str | Path, params: StructuralParams | None = None, for
                            columns=["snapshot_id", "scan_index", "time_ns", "center_x", "center_y", "radius", "beams"])
     tracks = read_tracks(d)
     data = read_scan_data(scan_file, _needed_scans(tracks, snaps))
-    rep = build_all(snaps, tracks, data, p, workers=workers, progress=progress)
+    try:
+        rep = build_all(snaps, tracks, data, p, workers=workers, progress=progress)
+    except InputError as err:      # the core's errors name the tables, not the files
+        if str(err).startswith(str(d)):
+            raise
+        raise InputError(f"{d / TRACKS_FILE}: {err}") from err
     if rep.groups == 0:
         warnings.warn(f"{d / TRACKS_FILE}: no snapshot groups (no tracker holds a still segment: rule 1 of "
                       "stages.structural), so no shape models", StructuralWarning, stacklevel=2)

@@ -757,7 +757,10 @@ def track(folder: str | Path, params: Any = None, force: bool = False) -> TrackR
     check_destination(d / RELATIONS_FILE, force)
     snaps, md = read_snapshots(src)
     resets = reset_scans(src, md)
-    result = track_snapshots(snaps, params, resets=resets, n_scans=_n_scans(md))
+    try:
+        result = track_snapshots(snaps, params, resets=resets, n_scans=_n_scans(md))
+    except InputError as err:      # the core's errors name the table, not the file
+        raise InputError(f"{src}: {err}") from err
     if _permanence_params(params)[0]:
         result = link_still_trackers(result, snaps, params, resets=resets)
     pd = to_dict(params) if dataclasses.is_dataclass(params) else dict(vars(params))
@@ -835,6 +838,8 @@ def write_overlay(folder: str | Path, out: str | Path, *, path_s: float = 5.0, f
     import math
 
     import foxglove
+
+    from .mcap_io import close_foxglove
     from foxglove import Context
     from foxglove.channels import SceneUpdateChannel
     from foxglove.mcap import MCAPCompression, MCAPWriteOptions
@@ -930,7 +935,7 @@ def write_overlay(folder: str | Path, out: str | Path, *, path_s: float = 5.0, f
                            log_time=int(t))
                 n_msgs += 1
         finally:
-            writer.close()
+            close_foxglove(writer)
     return n_msgs
 
 

@@ -585,3 +585,21 @@ def test_options_that_need_another_are_refused_without_it(tmp_path: Path):
         r = runner.invoke(app, args)
         assert r.exit_code == 2 and said in r.output and r.output.count("\n") == 1, r.output
     assert not any(tmp_path.iterdir())
+
+
+def test_running_out_of_memory_is_one_line(capsys):
+    import typer
+
+    from opal_cli.app import handled
+
+    @handled
+    def hungry() -> None:
+        raise MemoryError("Unable to allocate 327. MiB for an array with shape (42860, 1000) and data type float64")
+
+    with pytest.raises(typer.Exit) as ex:
+        hungry()
+    err = capsys.readouterr().err
+    assert ex.value.exit_code == 2 and "Traceback" not in err
+    assert err.strip().splitlines() == ["opal: error: out of memory (Unable to allocate 327. MiB for an array with "
+                                        "shape (42860, 1000) and data type float64): this machine has not enough "
+                                        "for these inputs and parameters"]

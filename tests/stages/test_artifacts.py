@@ -16,7 +16,7 @@ import pytest
 from stages.artifacts import (ARTIFACTS, artifact_id, declared_schema, describe, render_description, type_name,
                              write_table)
 from opal_cli.interrupts import signals_raised_between_imports
-from stages.errors import InputError
+from stages.errors import InputError, OutputError
 from stages.inspect import inspect_all
 from stages.track import TRACKS_SCHEMA
 from tests.handlers import default_handlers
@@ -300,3 +300,80 @@ def test_a_folder_that_a_file_blocks_is_said_so(tmp_path: Path) -> None:
         make_folder(f)
     with pytest.raises(OutputError, match=rf"^{f / 'x'}: cannot create folder \(a file is there: {f}\)$"):
         make_folder(f / "x")
+
+
+def test_a_device_or_pipe_is_never_overwritten(tmp_path: Path):
+    from stages.artifacts import check_destination
+
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    for force in (False, True):            # --force overwrites earlier results; a pipe is not one
+        with pytest.raises(OutputError, match=r"fifo: is not a regular file \(a device, pipe or socket\)"):
+            check_destination(fifo, force)
+    assert fifo.exists() and not fifo.is_file()
+
+
+def test_a_full_disk_is_said_naming_the_file_and_leaves_no_temporary_file(tmp_path: Path, monkeypatch):
+    import errno
+
+    from stages.artifacts import TableWriter, atomic_path, write_failure
+
+    # pyarrow's OSError carries the errno only in its text
+    assert write_failure(OSError("Error writing bytes to file. Detail: [errno 28] No space left on device")) == \
+        "No space left on device"
+    assert write_failure(OSError(errno.EDQUOT, "quota")) == os.strerror(errno.EDQUOT)
+    assert write_failure(OSError(errno.ENOENT, "gone")) is None and write_failure(ValueError("x")) is None
+    dest = tmp_path / "a.json"
+    with pytest.raises(OutputError, match=r"a.json: cannot write \(No space left on device\)"):
+        with atomic_path(dest) as tmp:
+            tmp.write_text("{")
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    assert list(tmp_path.iterdir()) == []
+    # a Parquet footer that cannot be written: the temporary file goes at once (it went only when the
+    # generator was collected, after the command had kept the folder it made, then empty)
+    w = TableWriter(tmp_path / "t.parquet", TRACKS_SCHEMA, "tracks")
+    w.__enter__()
+    w.write({name: [1, 2] for name in TRACKS_SCHEMA.names})
+    real_close = w._writer.close
+
+    def full() -> None:
+        real_close()
+        raise OSError("Error writing bytes to file. Detail: [errno 28] No space left on device")
+
+    monkeypatch.setattr(w._writer, "close", full)
+    with pytest.raises(OutputError, match=r"t.parquet: cannot write \(No space left on device\)"):
+        w.__exit__(None, None, None)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_failed_foxglove_write_is_raised_as_its_os_error():
+    import errno
+    import logging
+
+    from stages.mcap_io import close_foxglove
+
+    class Failed:
+        closed = False
+
+        def close(self) -> None:
+            self.closed = True
+            raise RuntimeError("FoxgloveError: MCAP error: attempted another write after a write method failed")
+
+    sink = logging.getLogger("foxglove.log_sink_set")
+    seen: list[str] = []
+    handler = logging.Handler()
+    handler.emit = lambda r: seen.append(r.getMessage())        # type: ignore[method-assign]
+    sink.addHandler(handler)
+    try:
+        sink.warning('error logging message: McapError(Io(Os { code: 28, kind: StorageFull, message: "No space" }))')
+        sink.warning("error logging message: McapError(AttemptedWriteAfterFailure)")
+        sink.warning("something else the SDK says")
+    finally:
+        sink.removeHandler(handler)
+    assert seen == ["something else the SDK says"]               # one line per message kept off stderr
+    w = Failed()
+    with pytest.raises(OSError) as err:
+        close_foxglove(w, last=lambda: None)
+    assert err.value.errno == errno.ENOSPC and w.closed
+    with pytest.raises(RuntimeError, match="attempted another write"):     # no cause seen: the SDK's error
+        close_foxglove(Failed())

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from .artifacts import artifact_file, atomic_path, check_destination
+from .artifacts import artifact_file, atomic_path, check_destination, parquet_file, read_parquet
 from .background import (DYNAMIC, NEITHER, NEVER, NO_RETURN, PERMANENT, RIM, STATIC, TRANSIENT, UNKNOWN,
                          cell_labels, scan_batch, transient_since)
 from .errors import InputError
@@ -54,7 +54,7 @@ def check_scan_index(path: str | Path, index: int) -> pq.ParquetFile:
     from .artifacts import read_table
 
     read_table(path, SCAN_SCHEMA, "scan", columns=[])
-    pf = pq.ParquetFile(path)
+    pf = parquet_file(path)
     n = pf.metadata.num_rows
     if not 0 <= index < n:
         raise InputError(f"{path}: no scan {index} (the table has {n} scans: 0 .. {n - 1})")
@@ -110,7 +110,7 @@ def figure_readings(row: dict[str, Any], scan_index: int, g: Any, tt: np.ndarray
     c_t = tt[iv[inside], iu[inside]]
     lab[inside] = np.where(c_f >= before, STATIC, np.where(c_t < before, DYNAMIC, NEITHER))
     if labels_file is not None and labels_file.exists():    # what the run wrote (hindsight, rim_of_hits and all)
-        got = pq.read_table(labels_file, columns=["scan_index", "labels"], filters=[("scan_index", "=", scan_index)])
+        got = read_parquet(labels_file, columns=["scan_index", "labels"], filters=[("scan_index", "=", scan_index)])
         if got.num_rows == 1:
             beams = np.asarray(got["labels"][0].as_py(), dtype=np.int8)
             if beams.size == h.size and not np.any(beams[h] == NO_RETURN):
@@ -277,6 +277,6 @@ def busiest_figures(folder: str | Path, fig_4_1_path: str | Path, fig_4_6_path: 
     fig_4_1(d / artifact_file("scans"), d / artifact_file("grid"), d / artifact_file("snapshots"), scan,
             fig_4_1_path, force=True)
     out: dict[str, Any] = {"fig_4_1_scan": scan, "fig_4_6_from_s": a, "fig_4_6_to_s": b}
-    if pq.ParquetFile(d / artifact_file("tracks")).metadata.num_rows:
+    if parquet_file(d / artifact_file("tracks")).metadata.num_rows:
         out["fig_4_6_trackers"] = plot_tracks(d, fig_4_6_path, a, b, t0_ns=t0, force=True)["trackers"]
     return out

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import pyarrow.compute as pc
 
-from .artifacts import artifact_file, atomic_path, check_destination, read_table
+from .artifacts import artifact_file, atomic_path, check_destination, read_parquet, read_table
 from .errors import InputError
 from .figures import new_figure, save_png
 from .perceive_shapes import (SHAPE_EVENTS_FILE, SHAPES_FILE, SNAPSHOT_INPUT_SCHEMA, SNAPSHOTS_FILE, TRACKS_FILE,
@@ -195,7 +195,6 @@ class SceneData:
 
     def __init__(self, folder: str | Path) -> None:
         import pyarrow as pa
-        import pyarrow.parquet as pq
 
         from .classify import ASSIGNMENTS_FILE, read_assignments
         from .perceive_shapes import scans_path
@@ -207,12 +206,12 @@ class SceneData:
                 raise InputError(f"{d / f}: no such file (the scene needs the discovery, shape and class artifacts)")
         gcols = ["resolution", "origin_x", "origin_y", "rows", "cols", "labels"]
         try:
-            g = pq.read_table(d / artifact_file("grid"), columns=gcols).to_pylist()[0]
+            g = read_parquet(d / artifact_file("grid"), columns=gcols).to_pylist()[0]
         except (KeyError, IndexError, pa.ArrowInvalid) as err:
             raise InputError(f"{d / 'grid.parquet'}: not a grid table with {', '.join(gcols)} ({err})") from err
         self.labels = np.asarray(g["labels"]).reshape(int(g["rows"]), int(g["cols"]))
         self.res, self.ox, self.oy = float(g["resolution"]), float(g["origin_x"]), float(g["origin_y"])
-        self.scans = pq.read_table(scans_path(d), columns=["time_ns", "pose_x", "pose_y", "pose_theta"]).to_pydict()
+        self.scans = read_parquet(scans_path(d), columns=["time_ns", "pose_x", "pose_y", "pose_theta"]).to_pydict()
         if not self.scans["time_ns"]:
             raise InputError(f"{scans_path(d)}: no scans")
         self.t0 = int(self.scans["time_ns"][0])

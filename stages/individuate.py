@@ -60,13 +60,12 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .artifacts import (TableWriter, artifact_file, atomic_path, check_destination, check_distinct, made_from,
-                        read_metadata, read_table, renamed_together, table_batches, write_table)
+                        parquet_file, read_metadata, read_table, renamed_together, table_batches, write_table)
 from .background import (DYNAMIC, NEITHER, NEVER, NO_RETURN, STATIC, BackgroundModel, GridSpec,
                          ScanBatch, scan_batch)
 from .discovery_params import DiscoveryParams
@@ -380,7 +379,7 @@ def survey(path: Path, params: DiscoveryParams, batch_scans: int = 65536) -> Sur
     jumps. Streams; nothing per scan is kept but the jump indices. The ranges are read only if
     some scan has no known range_max or it is longer than ``no_return_range`` (to find how far
     the returns reach); the beams per scan come from the Parquet metadata."""
-    pf = pq.ParquetFile(path)
+    pf = parquet_file(path)
     sv = Survey()
     md = pf.metadata
     leaf = [md.schema.column(i).path for i in range(md.num_columns)].index("ranges.list.element")
@@ -477,7 +476,7 @@ def read_batches(path: Path, batch_scans: int, reach: float = math.inf
                  ) -> Iterator[tuple[ScanBatch, pa.RecordBatch]]:
     """Stream a scan table as :class:`ScanBatch` es of ``batch_scans`` scans (with the raw columns);
     ``reach`` bounds the returns of scans whose range_max is unknown."""
-    pf = pq.ParquetFile(path)
+    pf = parquet_file(path)
     first = 0
     for rb in table_batches(pf, path, batch_size=batch_scans, columns=SCAN_COLUMNS):
         if rb.num_rows == 0:

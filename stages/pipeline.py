@@ -78,7 +78,7 @@ from dataclasses import dataclass, field as dc_field
 from pathlib import Path
 from typing import Any
 
-from .artifacts import ARTIFACTS as DECLARED_TABLES, OPAL_VERSION, artifact_file, atomic_path, make_folder
+from .artifacts import ARTIFACTS as DECLARED_TABLES, OPAL_VERSION, artifact_file, atomic_path, make_folder, read_parquet
 from .discovery_params import TRACK_FIELDS
 from .errors import InputError, OpalError, OutputError, ParameterError
 from .heap import reusable_heap
@@ -1395,10 +1395,9 @@ def distances_schema() -> Any:
 def _distance_table(folders: Sequence[str | Path], params: RunParams, client: Any, workers: int) -> tuple[Any, int]:
     """(the table of f_C for every pair of the logs' models, how many models) for :func:`run_distances`."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     index = [(f, int(m)) for f, folder in enumerate(folders)
-             for m in pq.read_table(Path(folder) / FILES["models"], columns=["model_id"])["model_id"].to_pylist()]
+             for m in read_parquet(Path(folder) / FILES["models"], columns=["model_id"])["model_id"].to_pylist()]
     rows = list(range(len(index)))
     pairs = [(i, j) for i in rows for j in rows if i < j]
     blocks = [pairs[k:k + DISTANCE_BLOCK] for k in range(0, len(pairs), DISTANCE_BLOCK)]
@@ -1423,7 +1422,6 @@ def artifact_digest(path: str | Path) -> str:
     paths it records, nor wall-clock columns ``*_seconds``, nor how its rows fall into row groups),
     a JSON file's content less its ``source``. Equal digests = the same result."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     p = Path(path)
     if p.suffix == ".json":
@@ -1431,7 +1429,7 @@ def artifact_digest(path: str | Path) -> str:
         if isinstance(d, dict):
             d.pop("source", None)
         return _digest(d)
-    t = pq.read_table(p)
+    t = read_parquet(p)
     md = t.schema.metadata or {}
     # one chunk per column: the same rows written in other row groups (``[ingest] batch_scans``) are the
     # same content, but an IPC stream writes one record batch per chunk

@@ -111,10 +111,9 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
-from .artifacts import (ARTIFACTS, artifact_file, check_destination, check_distinct, made_from, read_metadata,
-                        read_table, renamed_together, require_folder, write_table)
+from .artifacts import (ARTIFACTS, artifact_file, check_destination, check_distinct, made_from, parquet_file,
+                        read_metadata, read_parquet, read_table, renamed_together, require_folder, write_table)
 from .discovery_params import TRACK_FIELDS
 from .errors import InputError, ParameterError
 from .params import to_dict
@@ -716,9 +715,9 @@ def reset_scans(path: str | Path, md: dict[str, Any]) -> list[int]:
                 if isinstance(v.get(k2), list):
                     out.update(int(x) for x in v[k2])
 
-    names = pq.ParquetFile(path).schema_arrow.names
+    names = parquet_file(path).schema_arrow.names
     if "reset" in names:
-        t = pq.read_table(path, columns=["scan_index", "reset"])
+        t = read_parquet(path, columns=["scan_index", "reset"])
         m = np.asarray(t["reset"].fill_null(False).to_numpy(zero_copy_only=False), dtype=bool)
         out.update(t["scan_index"].to_numpy()[m].tolist())
     return sorted(out)
@@ -809,11 +808,11 @@ def _track_view(folder: Path, columns: list[str]) -> tuple[pa.Table, pa.Table, p
 
     src = folder / SNAPSHOTS_FILE
     read_table(src, SNAPSHOT_INPUT_SCHEMA, "snapshots", columns=[])
-    have = pq.ParquetFile(src).schema_arrow.names
+    have = parquet_file(src).schema_arrow.names
     missing = [c for c in columns if c not in have]
     if missing:
         raise InputError(f"{src}: missing column(s) {', '.join(missing)}; found {', '.join(have)}")
-    snaps = pq.read_table(src, columns=list(dict.fromkeys(SNAPSHOT_INPUT_SCHEMA.names + columns)))
+    snaps = read_parquet(src, columns=list(dict.fromkeys(SNAPSHOT_INPUT_SCHEMA.names + columns)))
     return snaps, read_tracks(folder), read_relations(folder), read_metadata(folder / TRACKS_FILE)
 
 
@@ -1051,8 +1050,8 @@ def time_origin_ns(scan_index: np.ndarray, time_ns: np.ndarray) -> int:
 
 def tracked_snapshots(folder: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``(scan_index, centre (T, 2), tracker_id, n_readings)`` of every tracked snapshot."""
-    snaps = pq.read_table(folder / artifact_file("snapshots"), columns=["snapshot_id", "center_x", "center_y", "beams"])
-    tracks = pq.read_table(folder / artifact_file("tracks"), columns=["tracker_id", "snapshot_id", "scan_index"])
+    snaps = read_parquet(folder / artifact_file("snapshots"), columns=["snapshot_id", "center_x", "center_y", "beams"])
+    tracks = read_parquet(folder / artifact_file("tracks"), columns=["tracker_id", "snapshot_id", "scan_index"])
     sid = snaps["snapshot_id"].to_numpy()
     order = np.argsort(sid)
     pos = order[np.searchsorted(sid[order], tracks["snapshot_id"].to_numpy())]
@@ -1066,7 +1065,7 @@ def busiest_moment(folder: Path, window_s: float = 10.0) -> tuple[int, float, fl
     holding the most tracked snapshots, on whole seconds; with the t0 used (where Figs. 4.1 and 4.6
     are drawn)."""
     s_scan, _xy, _tr, n = tracked_snapshots(folder)
-    t = pq.read_table(folder / artifact_file("scans"), columns=["time_ns"])["time_ns"].to_numpy()
+    t = read_parquet(folder / artifact_file("scans"), columns=["time_ns"])["time_ns"].to_numpy()
     if len(s_scan) == 0:
         return 0, 0.0, window_s, int(t[0]) if len(t) else 0
     per_scan = np.bincount(s_scan, weights=n, minlength=len(t))

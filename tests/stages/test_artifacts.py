@@ -377,3 +377,22 @@ def test_a_failed_foxglove_write_is_raised_as_its_os_error():
     assert err.value.errno == errno.ENOSPC and w.closed
     with pytest.raises(RuntimeError, match="attempted another write"):     # no cause seen: the SDK's error
         close_foxglove(Failed())
+
+
+def test_a_damaged_page_is_refused_not_read_as_other_numbers(tmp_path: Path):
+    from stages.artifacts import read_parquet, read_table
+
+    p = tmp_path / "tracks.parquet"
+    n = 5000
+    write_table(pa.table({name: pa.array(range(n), pa.int64()) for name in TRACKS_SCHEMA.names}),
+                p, TRACKS_SCHEMA, "tracks")
+    b = bytearray(p.read_bytes())
+    first = pq.ParquetFile(p).metadata.row_group(0).column(0)
+    b[first.data_page_offset + first.total_compressed_size // 2] ^= 0xFF        # inside the first data page
+    p.write_bytes(bytes(b))
+    # the page's checksum is checked before it is decompressed: a flip that still decompressed was read
+    # as other numbers (a scan table's time_ns, in the review), one that does not gave zstd's error
+    with pytest.raises(InputError, match=r"tracks.parquet: cannot read \(.*CRC checksum verification failed"):
+        read_table(p, TRACKS_SCHEMA, "tracks")
+    with pytest.raises(OSError, match="CRC checksum verification failed"):
+        read_parquet(p)

@@ -332,10 +332,15 @@ def _check_physics_step(sc: Scenario) -> None:
                          f"{MAX_PHYSICS_STEP_M:g} m: bodies could pass through walls; give substeps >= {need}")
 
 
+def _is_number(v: Any) -> bool:
+    """A TOML integer or float (a boolean is an int to Python, not a number here)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def _step_number(s: dict[str, Any], key: str, where: str, default: float, lo: float, hi: float = math.inf,
                  integer: bool = False, open_lo: bool = False) -> None:
     v = s.get(key, default)
-    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and (not integer or float(v).is_integer())
+    ok = _is_number(v) and (not integer or float(v).is_integer())
     if ok:
         x = float(v)
         ok = math.isfinite(x) and (x > lo if open_lo else x >= lo) and x <= hi
@@ -366,7 +371,7 @@ def _flag(d: dict[str, Any], key: str, default: bool, where: str) -> bool:
 def _check_range(v: Any, where: str, key: str, lo: float, hi: float = math.inf) -> None:
     """A [lo, hi] pair of numbers inside [``lo``, ``hi``] with its first at most its second."""
     ok = (isinstance(v, list) and len(v) == 2
-          and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v))
+          and all(_is_number(x) and math.isfinite(x) for x in v))
     if not ok or not lo <= v[0] <= v[1] <= hi:
         bound = f"in [{lo:g}, {hi:g}]" if math.isfinite(hi) else f"at least {lo:g}"
         raise InputError(f"{where}: {key} must be [lo, hi] with lo <= hi, both {bound}, got {v!r}")
@@ -421,7 +426,7 @@ def _check_step(s: dict[str, Any], where: str) -> None:
             for key in ("v", "w"):
                 vals = s.get(key, [0.0])
                 if not (isinstance(vals, list) and vals and all(
-                        isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in vals)):
+                        _is_number(x) and math.isfinite(x) for x in vals)):
                     raise InputError(f"{where}: {key} must be a non-empty list of numbers, got {vals!r}")
     elif kind in ("place", "move"):
         if "in_view" in s:
@@ -459,10 +464,10 @@ def _pedestrian(p: dict[str, Any], params: PedestrianParams, where: str) -> Pede
     wps = p.get("waypoints")
     if not (isinstance(wps, list) and all(
             isinstance(w, list) and len(w) == 4
-            and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in w) for w in wps)):
+            and all(_is_number(x) for x in w) for w in wps)):
         raise InputError(f"{where}: waypoints must be [x, y, speed, dwell] lists (m, m, m/s, s), got {wps!r}")
     start = p.get("start", 0.0)
-    if isinstance(start, bool) or not isinstance(start, (int, float)) or start < 0:
+    if not _is_number(start) or start < 0:
         raise InputError(f"{where}: start must be a non-negative number of seconds, got {start!r}")
     try:
         return Pedestrian([tuple(map(float, w)) for w in wps], float(start), params)
@@ -809,7 +814,7 @@ class Simulation:
                 return "the robot"
             if e == STATIC_ID:
                 return "a wall or furniture"
-            return f"object {self.present[e].label!r}" if e in self.present else f"entity {e}"
+            return f"object {self.present[e].label!r}"
 
         return f"{name(eid)} overlaps {name(other)} by {100 * depth:.1f} cm"
 

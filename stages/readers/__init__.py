@@ -148,27 +148,11 @@ def rosbag2_compression(path: Path, text: str | None = None) -> tuple[str, str]:
     return mode, fmt
 
 
-def rosbag2_metadata_topics(folder: Path) -> dict[str, str] | None:
-    """Topic → message type from a rosbag2 folder's ``metadata.yaml`` (``topics_with_message_count``:
-    each ``topic_metadata``'s ``name`` and ``type``); None when it has no metadata.yaml or lists no topic."""
-    text = _rosbag2_metadata(folder)
-    if text is None or "topics_with_message_count:" not in text:
-        return None
-    block = text.split("topics_with_message_count:", 1)[1]
-    out = {}
-    for item in block.split("topic_metadata:")[1:]:
-        name = re.search(r"^\s*name:\s*['\"]?([^'\"\s]+)", item, re.M)
-        typ = re.search(r"^\s*type:\s*['\"]?([^'\"\s]+)", item, re.M)
-        if name and typ:
-            out[name.group(1)] = typ.group(1)
-    return out or None
-
-
-def rosbag2_metadata_counts(folder: Path) -> dict[str, int] | None:
-    """Topic → message count from a rosbag2 folder's ``metadata.yaml`` (each ``topics_with_message_count``
-    item's ``topic_metadata`` ``name`` and its ``message_count``, in either order, as rosbag2 and rosbags
-    write them); None when it has no metadata.yaml or its list cannot be read this way. The recorder
-    writes the file when it closes the bag, so the counts are those of the whole bag."""
+def _rosbag2_topic_items(folder: Path) -> list[str] | None:
+    """The items of a rosbag2 folder's ``metadata.yaml`` list ``topics_with_message_count``, each as its
+    keys' lines with the list's indent and dash taken off (``topic_metadata``'s own keys, ``name``,
+    ``type`` and so on, and ``message_count``, in either order, as rosbag2 and rosbags write them);
+    None when it has no metadata.yaml or no such list."""
     text = _rosbag2_metadata(folder)
     m = re.search(r"^( *)topics_with_message_count:[ \t]*\n", text or "", re.M)
     if text is None or m is None:
@@ -188,14 +172,33 @@ def rosbag2_metadata_counts(folder: Path) -> dict[str, int] | None:
             items.append([])
         if items:
             items[-1].append(body.removeprefix("- ") if is_item and indent == item_indent else body)
+    return ["\n".join(item) for item in items]
+
+
+def _item_value(item: str, key: str) -> str | None:
+    m = re.search(rf"^{key}:\s*['\"]?([^'\"\s]+)", item, re.M)
+    return m.group(1) if m else None
+
+
+def rosbag2_metadata_topics(folder: Path) -> dict[str, str] | None:
+    """Topic → message type from a rosbag2 folder's ``metadata.yaml`` (each ``topics_with_message_count``
+    item's ``topic_metadata`` ``name`` and ``type``); None when it has no metadata.yaml or lists no topic."""
+    items = _rosbag2_topic_items(folder) or []
+    out = {name: typ for name, typ in ((_item_value(i, "name"), _item_value(i, "type")) for i in items)
+           if name and typ}
+    return out or None
+
+
+def rosbag2_metadata_counts(folder: Path) -> dict[str, int] | None:
+    """Topic → message count from a rosbag2 folder's ``metadata.yaml`` (each item's ``name`` and
+    ``message_count``); None when it has no metadata.yaml or an item lacks either. The recorder writes
+    the file when it closes the bag, so the counts are those of the whole bag."""
     out: dict[str, int] = {}
-    for item in items:
-        text_item = "\n".join(item)
-        name = re.search(r"^name:\s*['\"]?([^'\"\s]+)", text_item, re.M)
-        count = re.search(r"^message_count:\s*(\d+)", text_item, re.M)
-        if name is None or count is None:
+    for item in _rosbag2_topic_items(folder) or []:
+        name, count = _item_value(item, "name"), _item_value(item, "message_count")
+        if name is None or count is None or not count.isdigit():
             return None
-        out[name.group(1)] = int(count.group(1))
+        out[name] = int(count)
     return out or None
 
 

@@ -19,6 +19,7 @@ import mmap
 import os
 import re
 import struct
+import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -246,9 +247,12 @@ class McapReader:
             off = start + length
             if top and op in (OP_DATA_END, OP_FOOTER):
                 return
-        if top and off < end:
+        if top:
+            # A whole file ends with a data-end record, its summary and footer: ending here, even
+            # between two records (a recorder killed after writing a chunk), means it was cut off.
             self.info.truncated = True
-            self.info.problem = f"file ends inside a record header at byte {off}"
+            self.info.problem = (f"file ends inside a record header at byte {off}" if off < end
+                                 else f"file ends at byte {off}, between records, without its data-end record")
 
     def messages(self, topics: set[str] | None = None
                  ) -> Iterator[tuple[Channel, int, memoryview]]:
@@ -339,7 +343,7 @@ class McapReader:
                         yield info.channels[cid], log_time, memoryview(
                             mv[start + _MSG_HEAD.size:start + length])
                 elif op == OP_CHUNK:
-                    _s, _e, usize, _crc = _CHUNK_HEAD.unpack_from(buf, start)
+                    _s, _e, usize, crc = _CHUNK_HEAD.unpack_from(buf, start)
                     comp, p = _str(buf, start + _CHUNK_HEAD.size)
                     (n,) = _U64.unpack_from(buf, p)
                     p += 8
@@ -353,6 +357,14 @@ class McapReader:
                     except Exception as err:  # noqa: BLE001 - a corrupt chunk: stop here, keep what was read
                         info.truncated = True
                         info.problem = f"chunk at byte {start} does not decompress ({err})"
+                        return
+                    if len(raw) != usize or (crc and zlib.crc32(raw) != crc):
+                        # A damaged chunk (a flipped byte in an uncompressed one decompresses
+                        # "fine"): stop before yielding any of it, as for one that does not decompress.
+                        info.truncated = True
+                        info.problem = (f"chunk at byte {start} fails its CRC-32 check" if len(raw) == usize
+                                        else f"chunk at byte {start} holds {len(raw)} bytes, not the {usize} "
+                                             "its header says")
                         return
                     yield from self._chunk(raw, topics)
                     wanted.clear()  # channels may have been added inside the chunk

@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -86,13 +87,15 @@ def ros_messages(sim_log: Path, scans, mount: tuple[float, float, float], ts, *,
     return out
 
 
-def write_ros2(path: Path, ts, messages, little_endian: bool = True, empty: dict[str, str] | None = None) -> Path:
+def write_ros2(path: Path, ts, messages, little_endian: bool = True, empty: dict[str, str] | None = None,
+               **writer: Any) -> Path:
     """An MCAP of (topic, log_time_ns, msg) in order, CDR as rosbag2 writes it; ``empty``: topics
-    (→ message type) declared with no message."""
+    (→ message type) declared with no message; ``writer``: the ``mcap`` Writer's own arguments
+    (``chunk_size``, ``compression``)."""
     from mcap.writer import Writer
 
     with path.open("wb") as fh:
-        w = Writer(fh)
+        w = Writer(fh, **writer)
         w.start(profile="ros2", library="opal tests")
         schemas: dict[str, int] = {}
         channels: dict[str, int] = {}

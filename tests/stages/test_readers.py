@@ -414,6 +414,49 @@ def test_truncated_mcap_reads_what_is_intact(tmp_path: Path, tables):
         ingest(cut, tmp_path / "g.parquet", IngestParams(pose="/gps"))
 
 
+def _chunked_scans(tmp_path: Path, ts2) -> tuple[Path, list[int], list[int]]:
+    """40 scans in uncompressed chunks of a few scans each; each chunk's start offset and the scans
+    before it."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType
+
+    msgs = [("/scan", T0 + k * S, scan_msg(ts2, T0 + k * S, [1.0 + 0.01 * k, 2.0])) for k in range(40)]
+    log = write_ros2(tmp_path / "chunked.mcap", ts2, msgs, chunk_size=600, compression=CompressionType.NONE)
+    with log.open("rb") as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    before = [sum(1 for t in range(40) if T0 + t * S < c.message_start_time) for c in chunks]
+    assert len(chunks) >= 5 and before[0] == 0 and all(c.chunk_length > 300 for c in chunks)
+    return log, [c.chunk_start_offset for c in chunks], before
+
+
+def test_a_damaged_chunk_stops_the_read_before_it(tmp_path: Path, ts2):
+    """A flipped byte inside an uncompressed chunk still "decompresses": its CRC-32 catches it, and
+    the scans of the chunks before it are kept, those of the damaged one are not."""
+    log, starts, before = _chunked_scans(tmp_path, ts2)
+    whole = ingest(log, tmp_path / "whole.parquet", IngestParams(pose="static:0,0,0"))
+    assert whole.scans == 40 and not whole.truncated
+    data = bytearray(log.read_bytes())
+    data[starts[3] + 200] ^= 0x10  # inside the chunk's records, past its header
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    rep = ingest(bad, tmp_path / "bad.parquet", IngestParams(pose="static:0,0,0"))
+    assert rep.truncated and rep.problem == f"chunk at byte {starts[3] + 9} fails its CRC-32 check"
+    assert rep.scans == before[3]
+    assert read_scans(tmp_path / "bad.parquet").equals(read_scans(tmp_path / "whole.parquet").slice(0, before[3]))
+
+
+def test_a_log_cut_between_two_chunks_is_said_to_be_cut_off(tmp_path: Path, ts2):
+    """A recorder killed just after writing a chunk leaves a file ending between records, without its
+    data-end record and summary: that is cut off too, not a whole log."""
+    log, starts, before = _chunked_scans(tmp_path, ts2)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(log.read_bytes()[:starts[2]])
+    rep = ingest(cut, tmp_path / "cut.parquet", IngestParams(pose="static:0,0,0"))
+    assert rep.truncated and rep.scans == before[2]
+    assert rep.problem == f"file ends at byte {starts[2]}, between records, without its data-end record"
+    assert any("cut off" in w for w in rep.warnings(str(cut)))
+
+
 def test_a_log_cut_off_before_its_first_scan_says_so(tmp_path: Path, discovery_log: Path):
     """A log cut off inside its first chunk holds no topic: the error says it is cut off, not only that
     the scan topic is missing; a ROS 2 MCAP is still read as one (its header's profile says ros2)."""

@@ -145,7 +145,10 @@ def inspect_all(paths: Iterable[str | Path], verify: bool = False) -> list[dict[
         if not p.is_dir() or is_rosbag2_folder(p):
             out.append(_record(p, verify))
             continue
-        found = _folder(p, verify)
+        try:
+            found = _folder(p, verify)
+        except OSError as err:
+            raise InputError(f"{p}: cannot read this folder ({err.strerror or type(err).__name__})") from err
         if not found:
             raise InputError(f"{p}: no artifacts, opal JSON documents or logs in this folder")
         out.extend(found)
@@ -169,7 +172,11 @@ def _folder(p: Path, verify: bool = False) -> list[dict[str, Any]]:
             found.append(_record(f, verify))
     for d in entries:
         if d.is_dir() and not d.name.startswith("."):
-            found.extend([_record(d, verify)] if is_rosbag2_folder(d) else _folder(d, verify))
+            try:
+                found.extend([_record(d, verify)] if is_rosbag2_folder(d) else _folder(d, verify))
+            except OSError as err:  # one unreadable sub-folder does not hide the rest
+                found.append({"path": str(d), "kind": "error",
+                              "error": f"{d}: cannot read this folder ({err.strerror or type(err).__name__})"})
     return found
 
 

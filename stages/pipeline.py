@@ -398,12 +398,24 @@ def _manifest_path(folder: Path, name: str) -> Path:
     return folder / MANIFEST_DIR / f"{name}.json"
 
 
-def read_manifest(folder: Path, name: str) -> dict[str, Any] | None:
-    with contextlib.suppress(OSError, ValueError):
+def _read_manifest(folder: Path, name: str) -> tuple[dict[str, Any] | None, str]:
+    """The manifest of stage ``name`` in ``folder`` and, when there is a file that cannot be used, why
+    ("" when there is none)."""
+    try:
         d = json.loads(_manifest_path(folder, name).read_text())
-        if isinstance(d, dict):
-            return d
-    return None
+    except FileNotFoundError:
+        return None, ""
+    except OSError as err:
+        return None, f"cannot be read ({err.strerror or type(err).__name__})"
+    except ValueError:  # JSONDecodeError, UnicodeDecodeError
+        return None, "is not valid JSON"
+    return (d, "") if isinstance(d, dict) else (None, "is not a JSON object")
+
+
+def read_manifest(folder: Path, name: str) -> dict[str, Any] | None:
+    """The manifest of stage ``name`` in ``folder``; None when there is none or it cannot be used (the
+    stage then counts as never run)."""
+    return _read_manifest(folder, name)[0]
 
 
 def _write_manifest(folder: Path, name: str, d: dict[str, Any]) -> None:
@@ -437,8 +449,15 @@ def cache_state(folder: Path, name: str, key: str, outputs: Sequence[Path]) -> s
 
 def _refuse_foreign(folder: Path, name: str, outputs: Sequence[Path], force: bool) -> None:
     """Refuse outputs the pipeline did not make (no manifest of ``name`` beside them), unless ``force``."""
-    if not force and read_manifest(folder, name) is None:
+    if force:
+        return
+    manifest, why = _read_manifest(folder, name)
+    if manifest is None:
         mine = [p for p in outputs if p.exists()]
+        if mine and why:
+            raise OutputError(f"{mine[0]}: already exists, and whether opal's stage runner made it cannot be "
+                              f"told: its record {folder / MANIFEST_DIR / name}.json {why} "
+                              "(use --force to overwrite)")
         if mine:
             raise OutputError(f"{mine[0]}: already exists and was not made by opal's stage runner "
                               f"(no {MANIFEST_DIR}/{name}.json beside it; use --force to overwrite)")
@@ -567,7 +586,10 @@ def plan_log(log: Path, folder: Path, params: RunParams, force: bool = False, re
             state = "forced" if force else cache_state(folder, s.name, key, outs)
             if state == "new" and (foreign := [p for p in outs if p.exists()]):
                 # what _claim will refuse, said by the plan too (it planned these as 'new')
-                state = f"refused: {foreign[0].name} was not made by opal run (--force replaces it)"
+                why = _read_manifest(folder, s.name)[1]
+                state = (f"refused: {foreign[0].name} was not made by opal run" if not why else
+                         f"refused: {foreign[0].name}'s record {MANIFEST_DIR}/{s.name}.json {why}")
+                state += " (--force replaces it)"
             steps.append(StepPlan(s.name, key, state, str(log)))
             for o in s.outputs:
                 keys[o] = key

@@ -197,6 +197,32 @@ def test_a_damaged_file_does_not_hide_the_others(discovery_scans: Path, tmp_path
     assert r.exit_code == 2 and r.output == f"opal: error: {got[1]['error']}\n"
 
 
+def test_an_unreadable_sub_folder_does_not_hide_the_others(discovery_scans: Path, tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch):
+    """It is listed by its error in its place (it stopped the whole listing, naming a metadata.yaml
+    inside it); the folder named itself unreadable is the one-line error."""
+    for rel in ("a.parquet", "locked/x.parquet", "z/y.parquet"):
+        (tmp_path / rel).parent.mkdir(exist_ok=True)
+        shutil.copy(discovery_scans, tmp_path / rel)
+    locked = tmp_path / "locked"
+    iterdir = Path.iterdir
+
+    def refuse(self: Path):
+        if self == locked:
+            raise PermissionError(13, "Permission denied", str(self))
+        return iterdir(self)
+
+    monkeypatch.setattr(Path, "iterdir", refuse)     # as root, a mode of 000 would not stop the listing
+    got = inspect_all([tmp_path])
+    assert [(Path(d["path"]).relative_to(tmp_path).as_posix(), d["kind"]) for d in got] == [
+        ("a.parquet", "artifact"), ("locked", "error"), ("z/y.parquet", "artifact")]
+    assert got[1]["error"] == f"{locked}: cannot read this folder (Permission denied)"
+    r = runner.invoke(app, ["inspect", str(tmp_path)])
+    assert r.exit_code == 2 and r.output.splitlines()[-1] == f"opal: error: 1 of 3 files unreadable: {got[1]['error']}"
+    with pytest.raises(InputError, match=r"locked: cannot read this folder \(Permission denied\)$"):
+        inspect_all([locked])
+
+
 def test_a_run_folder_is_listed_with_its_log_folders_but_not_its_manifests(discovery_scans: Path, tmp_path: Path):
     out = tmp_path / "run"
     (out / "log_a" / ".opal").mkdir(parents=True)

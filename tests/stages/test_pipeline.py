@@ -723,6 +723,31 @@ def test_no_output_the_pipeline_did_not_make_is_overwritten_without_force(tmp_pa
     assert pl.read_manifest(tmp_path, "individuate")["state"] == "running"
 
 
+def test_a_damaged_stage_record_is_named_not_said_missing(tmp_path: Path):
+    """An output beside a stage record that cannot be used is still refused without --force, and the
+    error names the record and what is wrong with it, not 'no .opal/NAME.json'."""
+    outs = [tmp_path / "tracks.parquet"]
+    outs[0].write_text("an earlier result")
+    record = tmp_path / pl.MANIFEST_DIR / "track.json"
+    record.parent.mkdir()
+    for content, why in ((b'{"key": "k", "sta', "is not valid JSON"), (b"\xff\xfe", "is not valid JSON"),
+                         (b"[1, 2]", "is not a JSON object"), (None, "cannot be read (Is a directory)")):
+        if content is None:
+            record.unlink()
+            record.mkdir()
+        else:
+            record.write_bytes(content)
+        with pytest.raises(OutputError) as err:
+            pl._claim(tmp_path, "track", "k", outs, force=False)
+        assert str(err.value) == (f"{outs[0]}: already exists, and whether opal's stage runner made it cannot be "
+                                  f"told: its record {record} {why} (use --force to overwrite)")
+        assert outs[0].read_text() == "an earlier result" and pl.cache_state(tmp_path, "track", "k", outs) == "new"
+    record.rmdir()
+    record.write_text("not json")
+    pl._claim(tmp_path, "track", "k", outs, force=True)
+    assert pl.read_manifest(tmp_path, "track")["state"] == "running"
+
+
 def test_a_stage_that_raises_an_os_error_is_recorded_failed(tmp_path: Path):
     """Not left 'running' (which a later plan reads as a run cut short): a full disk is the stage's failure."""
     outs = [tmp_path / "scans.parquet"]
@@ -1102,6 +1127,12 @@ def test_the_dry_run_says_which_stages_a_run_would_refuse(discovery_log: Path, t
     assert re.search(r"^fail +x\.mcap +track +refused: tracks\.parquet was not made by opal run \(--force "
                      r"replaces it\)", r.output, re.M), r.output
     assert re.search(r"^run +x\.mcap +ingest +new", r.output, re.M) and "1 will fail" in r.output
+    (out / "x" / ".opal").mkdir()
+    (out / "x" / ".opal" / "track.json").write_text("{")             # a damaged record is named as such
+    r = runner.invoke(app, ["run", str(tmp_path / "x.mcap"), "--out", str(out), "--dry-run"])
+    assert re.search(r"^fail +x\.mcap +track +refused: tracks\.parquet's record \.opal/track\.json is not valid "
+                     r"JSON \(--force replaces it\)", r.output, re.M), r.output
+    shutil.rmtree(out / "x" / ".opal")
     run = runner.invoke(app, ["run", str(tmp_path / "x.mcap"), "--out", str(out)])
     assert run.exit_code == 1 and "tracks.parquet: already exists and was not made by opal" in run.output
     shutil.rmtree(out / "x")

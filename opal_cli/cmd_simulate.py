@@ -59,8 +59,8 @@ def ingest(
              "LaserScan topic (simulator logs: /scan)")] = "",
     pose: Annotated[str, typer.Option(
         help="the laser's pose: tf:FRAME (the tf tree, FRAME fixed), an Odometry or PoseWithCovarianceStamped "
-             "topic, or static:x,y,theta (CARMEN: corrected, odom or static); default: tf when the log's tf tree "
-             "reaches the laser frame, else static:0,0,0 (warned)")] = "",
+             "topic, or static:x,y,theta (CARMEN: corrected, laser, odom or static); default: tf when the log's "
+             "tf tree reaches the laser frame, else static:0,0,0 (warned)")] = "",
     pose_tolerance: Annotated[float, typer.Option(
         help="seconds: a scan farther than this from every pose sample is dropped and counted")] = 0.2,
     force: Annotated[bool, typer.Option(help="overwrite an existing table")] = False,

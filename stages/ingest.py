@@ -72,7 +72,8 @@ class IngestParams:
                               "as the fixed frame ('tf' alone: the root of the laser frame's tree), a topic of "
                               "nav_msgs/Odometry or geometry_msgs/PoseWithCovarianceStamped, or "
                               "'static:x,y,theta' (m, m, rad) for a fixed laser; CARMEN logs: 'corrected' (the "
-                              "pose on the laser line), 'odom' (the raw odometry on the line) or static; '' = tf "
+                              "pose on the laser line, as the robot's), 'laser' (the same, as the laser's: "
+                              "CARMEN's own reading), 'odom' (the raw odometry on the line) or static; '' = tf "
                               "if the log has a tf tree with a path to the laser frame, else static:0,0,0 with a "
                               "warning (CARMEN: corrected)")
     tf_topic: str = field("/tf", doc="topic of the transforms (map → base_link → laser)")

@@ -274,8 +274,13 @@ def source_file(path: Path) -> Path | None:
 
 
 def _carmen_head(head: bytes) -> bool:
-    lines = [ln for ln in head.decode("latin-1").splitlines()[:-1] or head.decode("latin-1").splitlines()
-             if ln.strip()][:50]
+    """Whether one of the first 50 message lines of ``head`` (comments and blank lines passed over: a
+    CARMEN logger's header is some 40 comment lines) starts with a CARMEN message word."""
+    text = head.decode("latin-1")
+    lines = text.splitlines()
+    if not text.endswith(("\n", "\r")) and len(lines) > 1:
+        lines = lines[:-1]                  # a line the head cut off
+    lines = [ln for ln in lines if ln.strip() and not ln.lstrip().startswith("#")][:50]
     return any(ln.split()[0] in CARMEN_WORDS for ln in lines)
 
 

@@ -4,9 +4,15 @@ Laser lines read (``--scan-topic`` names the message type; default: the only las
 
 ``FLASER n r1 … rn x y theta odom_x odom_y odom_theta ipc_ts host logger_ts`` (and ``RLASER``, the
 rear laser, same fields)
-    n + 11 fields. The ranges cover 180° from −90° (increment π/n). ``x y theta`` is the robot's
-    corrected pose, ``odom_*`` its raw odometry. The laser sits at ``PARAM robot_frontlaser_offset``
-    (``robot_rearlaser_offset`` for RLASER, which faces backwards: +π) along the robot's x axis.
+    n + 11 fields. The beams start at −90° with CARMEN's own increment for n readings
+    (:func:`flaser_increment`, as ``readlog.c``'s ``carmen_laser_guess_angle_increment``: 1° for 180 or
+    181, 0.5° for 360 or 361, 0.25° for 400 or 401, else π/(n − 1)). ``odom_*`` is the robot's raw
+    odometry. ``x y theta`` is read as the robot's corrected pose by default (``--pose corrected``, what
+    the README of the shared real logs says of them), the laser at ``PARAM robot_frontlaser_offset``
+    (``robot_rearlaser_offset`` for RLASER, which faces backwards: +π) along the robot's x axis. CARMEN's
+    own writer puts the laser's pose there (offset and +π applied), and its ``readlog.c``, GMapping and
+    MRPT read it so: ``--pose laser`` takes it as it is. (With a zero offset, FLASER reads the same
+    either way.)
 
 ``ROBOTLASER1 type start_angle fov resolution max_range accuracy remission_mode n r1 … rn m e1 … em
 laser_x laser_y laser_theta robot_x robot_y robot_theta tv rv forward_safety side_safety turn_axis
@@ -14,10 +20,11 @@ ipc_ts host logger_ts`` (and ``ROBOTLASER2``)
     n + m + 24 fields; beam i at ``start_angle + i · resolution``; the laser's pose is on the line.
 
 The scan's time is ``ipc_ts`` (decimal seconds, converted exactly to ns). ``PARAM
-robot_front_laser_max`` sets the range limit (else ``IngestParams.carmen_range_max``): longer readings
-are no return. A line with the wrong number of fields or a field that is not a number is skipped and
-counted (the report names the first line numbers); a gzip stream that ends early or is damaged ends
-the log there (warned).
+robot_front_laser_max`` (``robot_rear_laser_max`` for RLASER) sets the range limit (else
+``IngestParams.carmen_range_max``; ROBOTLASER lines carry their own): longer readings are no return.
+A line with the wrong number of fields or a field that is not a number is skipped and counted (the
+report names the first line numbers); a gzip stream that ends early or is damaged ends the log there
+(warned).
 """
 
 from __future__ import annotations
@@ -50,6 +57,18 @@ def stamp_ns(tok: bytes) -> int:
     if not math.isfinite(v):
         raise ValueError(f"timestamp {s!r}")
     return round(v * 1e9)
+
+
+def flaser_increment(n: int) -> float:
+    """The beam increment (rad) CARMEN's ``readlog.c`` gives an FLASER/RLASER line of ``n`` readings
+    (``carmen_laser_guess_angle_increment``); the first beam is at −π/2."""
+    if n in (180, 181):
+        return math.pi / 180
+    if n in (360, 361):
+        return math.pi / 360
+    if n in (400, 401):
+        return math.pi / 720
+    return math.pi / (n - 1) if n > 1 else math.pi
 
 
 def ipc_stamp(tokens: list[bytes]) -> int:
@@ -88,13 +107,13 @@ def read_carmen(path: str | Path, params: IngestParams, report: IngestReport) ->
     spec = parse_pose_spec(params.pose)
     if spec.kind == "auto" or (spec.kind == "topic" and spec.topic.lower() == "corrected"):
         use, static = "corrected", None
-    elif spec.kind == "topic" and spec.topic.lower() == "odom":
-        use, static = "odom", None
+    elif spec.kind == "topic" and spec.topic.lower() in ("odom", "laser"):
+        use, static = spec.topic.lower(), None
     elif spec.kind == "static":
         use, static = "static", spec.pose
     else:
         raise InputError(f"{p}: --pose {params.pose!r} is not available for a CARMEN log (it has no tf tree or "
-                         f"topics): use corrected, odom or static:x,y,theta")
+                         f"topics): use corrected, laser, odom or static:x,y,theta")
     report.pose_source = str(spec) if static is not None else use
     want = params.scan_topic.strip().upper().encode()
     if want and want not in LASER_TYPES:
@@ -106,6 +125,7 @@ def read_carmen(path: str | Path, params: IngestParams, report: IngestReport) ->
     sb.base = poses
     sb.range_min, sb.range_max = 0.0, params.carmen_range_max
     offsets = {b"FLASER": 0.0, b"RLASER": 0.0}
+    limits: dict[bytes, float] = {}      # PARAM robot_front_laser_max / robot_rear_laser_max
     counts: dict[bytes, int] = {}
     geom: BeamGeometry | None = None
     batch = params.batch_scans
@@ -147,10 +167,10 @@ def read_carmen(path: str | Path, params: IngestParams, report: IngestReport) ->
                             offsets[b"FLASER"] = float(parts[2])
                         elif name == b"robot_rearlaser_offset":
                             offsets[b"RLASER"] = float(parts[2])
-                        elif name == b"robot_front_laser_max" and geom is None:
+                        elif name in (b"robot_front_laser_max", b"robot_rear_laser_max") and geom is None:
                             v = float(parts[2])
                             if math.isfinite(v) and v > 0:
-                                sb.range_max = v
+                                limits[b"FLASER" if name == b"robot_front_laser_max" else b"RLASER"] = v
                     except ValueError:
                         skip(lineno, f"PARAM {name.decode('ascii', 'replace')} is not a number")
                 continue
@@ -172,10 +192,13 @@ def read_carmen(path: str | Path, params: IngestParams, report: IngestReport) ->
                     ranges = np.array(parts[2:2 + n], dtype=np.float64)
                     vals = [float(v) for v in parts[2 + n:8 + n]]
                     t_ns = ipc_stamp(parts)
-                    robot = tuple(vals[3:6]) if use == "odom" else tuple(vals[0:3])
-                    a0, inc = -math.pi / 2, math.pi / n
-                    mount = (offsets[w], 0.0, math.pi if w == b"RLASER" else 0.0)
-                    pose = _compose(robot, mount)  # type: ignore[arg-type]
+                    a0, inc = -math.pi / 2, flaser_increment(n)
+                    if use == "laser":
+                        pose = tuple(vals[0:3])  # type: ignore[assignment]
+                    else:
+                        robot = tuple(vals[3:6]) if use == "odom" else tuple(vals[0:3])
+                        mount = (offsets[w], 0.0, math.pi if w == b"RLASER" else 0.0)
+                        pose = _compose(robot, mount)  # type: ignore[arg-type]
                 else:
                     n = int(parts[8])
                     if n <= 0 or len(parts) < n + 24:
@@ -190,7 +213,7 @@ def read_carmen(path: str | Path, params: IngestParams, report: IngestReport) ->
                     o = 10 + n + m
                     if use == "odom":
                         raise InputError(f"{p}: --pose odom: {w.decode()} lines carry no raw odometry (line "
-                                         f"{lineno}); use corrected or static")
+                                         f"{lineno}); use corrected (the laser's pose on the line) or static")
                     pose = tuple(float(v) for v in parts[o:o + 3])  # type: ignore[assignment]
                     t_ns = ipc_stamp(parts)
                     if geom is None and math.isfinite(rmax) and rmax > 0:
@@ -200,7 +223,8 @@ def read_carmen(path: str | Path, params: IngestParams, report: IngestReport) ->
                 if not all(math.isfinite(v) for v in pose):
                     raise ValueError("the pose is not finite")
             except (ValueError, IndexError, UnicodeDecodeError) as err:
-                if cut:  # the last line of a file cut off mid-line
+                if cut:  # the last line of a file cut off mid-line: not a message read
+                    counts[w] -= 1
                     report.truncated = True
                     report.problem = f"line {lineno} is cut off"
                     break
@@ -208,6 +232,8 @@ def read_carmen(path: str | Path, params: IngestParams, report: IngestReport) ->
                 continue
             if geom is None:
                 geom = BeamGeometry(p, chosen.decode())
+                if chosen in limits:
+                    sb.range_max = limits[chosen]
             geom.check(len(ranges), a0, inc)
             before = len(sb._t)
             sb.add_scan(t_ns, a0, inc, ranges)

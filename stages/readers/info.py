@@ -19,6 +19,7 @@ Times are nanoseconds since the Unix epoch, as the logs give them.
 
 from __future__ import annotations
 
+import zlib
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -144,7 +145,7 @@ def _carmen(path: Path, tally: _Tally) -> None:
                     except (ValueError, UnicodeDecodeError):
                         continue
                     tally.span(t, t)
-        except (EOFError, OSError) as err:     # a gzip stream cut off or damaged: what came before counts
+        except (EOFError, OSError, zlib.error) as err:   # a gzip stream cut off or damaged: what came before counts
             problem = str(err) or type(err).__name__
     tally.sources.append(_walked("lines", problem))
 

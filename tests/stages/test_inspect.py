@@ -131,6 +131,27 @@ def test_carmen_logs_against_a_plain_read(name: str, lasers: int):
     assert info["end_ns"] / 1e9 == pytest.approx(max(stamps), abs=1e-6)
 
 
+@real
+def test_a_gzip_log_damaged_past_its_head_is_read_to_the_damage(tmp_path: Path):
+    """A flipped byte deep in intel's gzip stream makes zlib raise its own error (not EOFError or
+    BadGzipFile), which gave a traceback: now the lines before it are counted, the damage said, as
+    ingest does."""
+    import zlib
+
+    data = bytearray((REAL / "carmen" / "intel-corrected.log.gz").read_bytes())
+    data[323735] ^= 0x55                                    # past the 64 KiB the format detection reads
+    bad = tmp_path / "intel.log.gz"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(zlib.error), gzip.open(bad, "rb") as fh:
+        fh.read()
+    info = log_info(bad)
+    assert info["format"] == "carmen" and 0 < info["topics"]["FLASER"]["messages"] < 910
+    assert info["read_from"] == "a walk of its lines: Error -3 while decompressing data: invalid code lengths set"
+    shutil.copy(REAL / "carmen" / "intel-corrected.log.gz", tmp_path / "ok.log.gz")
+    r = runner.invoke(app, ["inspect", str(tmp_path)])
+    assert r.exit_code == 0 and len([ln for ln in r.output.splitlines() if "CARMEN log" in ln]) == 2, r.output
+
+
 def test_a_folder_holds_logs_artifacts_and_documents(discovery_log: Path, discovery_scans: Path, tmp_path: Path):
     shutil.copy(discovery_log, tmp_path / "discovery.mcap")
     shutil.copy(discovery_scans, tmp_path / "scans.parquet")

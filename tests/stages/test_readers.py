@@ -596,7 +596,57 @@ def test_carmen_malformed_lines_are_skipped_and_counted(tmp_path: Path):
     t = read_scans(tmp_path / "o.parquet")
     assert t["time_ns"].to_pylist() == [1_000_000_000, 1_200_000_000, 1_400_000_000]
     assert _poses(t)[0] == pytest.approx([1 + 0.1 * math.cos(0.5), 2 + 0.1 * math.sin(0.5), 0.5])
-    assert t["angle_min"][0].as_py() == -math.pi / 2 and t["angle_increment"][0].as_py() == math.pi / 4
+    assert t["angle_min"][0].as_py() == -math.pi / 2 and t["angle_increment"][0].as_py() == math.pi / 3
+
+
+@pytest.mark.parametrize("n, step_deg, last_deg", [(180, 1.0, 89.0), (181, 1.0, 90.0), (360, 0.5, 89.5),
+                                                   (361, 0.5, 90.0), (401, 0.25, 10.0), (4, 60.0, 90.0)])
+def test_carmen_flaser_beams_as_carmens_readlog_places_them(tmp_path: Path, n: int, step_deg: float, last_deg: float):
+    """readlog.c: the first beam at −90°, carmen_laser_guess_angle_increment(n) apart (a 181-beam scan
+    ended at +89.01° with an increment of π/n)."""
+    log = tmp_path / "n.log"
+    log.write_text(_flaser(n, "1.0") + "\n")
+    ingest(log, tmp_path / "o.parquet")
+    t = read_scans(tmp_path / "o.parquet")
+    a0, inc = t["angle_min"][0].as_py(), t["angle_increment"][0].as_py()
+    assert a0 == -math.pi / 2 and math.degrees(inc) == pytest.approx(step_deg)
+    assert math.degrees(a0 + (n - 1) * inc) == pytest.approx(last_deg)
+
+
+def test_carmen_pose_laser_takes_the_line_pose_as_the_lasers(tmp_path: Path):
+    """CARMEN's writer puts the laser's pose on an FLASER/RLASER line (offset and, for the rear laser,
+    +π applied): --pose laser reads it so, without applying them again; the default reads it as the
+    robot's."""
+    log = tmp_path / "l.log"
+    log.write_text("PARAM robot_frontlaser_offset 0.5 host 0\nPARAM robot_rearlaser_offset 0.3 host 0\n"
+                   + _flaser(4, "1.0", x=1.5, y=2.0, th=0.0) + "\n"
+                   + _flaser(4, "1.1", x=0.7, y=2.0, th=math.pi).replace("FLASER", "RLASER", 1) + "\n")
+    for topic, want in (("FLASER", [1.5, 2.0, 0.0]), ("RLASER", [0.7, 2.0, -math.pi])):
+        ingest(log, tmp_path / f"{topic}.parquet", IngestParams(scan_topic=topic, pose="laser"))
+        got = _poses(read_scans(tmp_path / f"{topic}.parquet"))[0]
+        assert got[:2] == pytest.approx(want[:2]) and math.cos(got[2] - want[2]) == pytest.approx(1.0)
+    ingest(log, tmp_path / "robot.parquet", IngestParams(scan_topic="FLASER"))
+    assert _poses(read_scans(tmp_path / "robot.parquet"))[0] == pytest.approx([2.0, 2.0, 0.0])
+
+
+def test_carmen_rear_laser_has_its_own_range_limit(tmp_path: Path):
+    """PARAM robot_rear_laser_max for RLASER (robot_front_laser_max was applied to both)."""
+    log = tmp_path / "rr.log"
+    log.write_text("PARAM robot_front_laser_max 3.0 host 0\nPARAM robot_rear_laser_max 5.0 host 0\n"
+                   + "RLASER 3 2 4 6 1 2 0.5 0 0 0 1.0 host 1.0\n")
+    ingest(log, tmp_path / "o.parquet")
+    t = read_scans(tmp_path / "o.parquet")
+    r = np.asarray(t["ranges"][0].as_py())
+    assert t["range_max"][0].as_py() == 5.0 and r[:2] == pytest.approx([2.0, 4.0]) and np.isinf(r[2])
+
+
+def test_a_carmen_log_with_a_long_comment_header_is_one(tmp_path: Path):
+    log = tmp_path / "h.log"
+    log.write_text("".join(f"# header line {k}\n" for k in range(80)) + _flaser(4, "1.0") + "\n")
+    assert detect_format(log) == "carmen"
+    gz = tmp_path / "h.log.gz"
+    gz.write_bytes(gzip.compress(log.read_bytes()))
+    assert detect_format(gz) == "carmen"
 
 
 def test_carmen_readings_at_exactly_the_range_limit_are_returns(tmp_path: Path):
@@ -1058,6 +1108,7 @@ def test_carmen_last_line_cut_off(tmp_path: Path):
     log.write_text(_flaser(4, "1.0") + "\n" + _flaser(4, "1.1") + "\n" + _flaser(4, "1.2")[:20])
     rep = ingest(log, tmp_path / "o.parquet")
     assert rep.scans == 2 and rep.truncated and rep.problem == "line 3 is cut off" and rep.skipped_lines == 0
+    assert rep.messages_read == 2                         # the cut line is not a message read
 
 
 def test_tf_inverse_and_self_edges():

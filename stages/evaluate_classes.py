@@ -337,6 +337,8 @@ def log_figures(data: LogData, truth: Truth, sparams: Any) -> tuple[dict[str, An
         res["class_purity"] = sum(max(Counter(v).values()) for v in per_class.values()) / len(classified)
     else:
         res["class_purity"] = float("nan")
+    # trackers classified into a class another tracker founded: with none, purity is 1 by construction
+    res["trackers_joining_a_class"] = len(classified) - len(per_class)
     kinds: dict[str, set[int]] = {}
     for a in classified:
         k = truth.kind_of.get(tr_ident.get(a.tracker_id, -1), "none")
@@ -600,7 +602,12 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
         vals = [per[n][key] for n in names if isinstance(per[n].get(key), (int, float)) and math.isfinite(per[n][key])]
         return float(fn(vals)) if vals else float("nan")
 
-    results["class_purity_min"] = agg("class_purity", min, disc)
+    # the target's figure: a seed that classified nothing shows no purity, so the minimum is not measured
+    unmeasured = [n for n in disc if not (isinstance(per[n].get("class_purity"), (int, float))
+                                          and math.isfinite(per[n]["class_purity"]))]
+    results["class_purity_unmeasured_logs"] = len(unmeasured)
+    results["class_purity_min"] = agg("class_purity", min, disc) if not unmeasured else float("nan")
+    results["trackers_joining_a_class_total"] = int(sum(per[n]["trackers_joining_a_class"] for n in per))
     results["class_purity_mean"] = agg("class_purity", np.mean, disc)
     results["classes_per_kind_mean"] = agg("classes_per_kind", np.mean, disc)
     results["classes_per_kind_max"] = agg("classes_per_kind", max, disc)
@@ -625,7 +632,10 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
         pur = [r["class_purity"] for r in sweep_rows if isinstance(r["class_purity"], float)
                and math.isfinite(r["class_purity"])]
         results["sweep_runs"] = len(sweep_rows)
-        results["sweep_purity_min"] = float(min(pur)) if pur else float("nan")
+        # a run that classified nothing (or failed) shows no purity: the minimum over every run is then
+        # not measured, rather than the minimum of the others
+        results["sweep_runs_without_purity"] = len(sweep_rows) - len(pur)
+        results["sweep_purity_min"] = float(min(pur)) if pur and len(pur) == len(sweep_rows) else float("nan")
         results["sweep_errors"] = sum(bool(r["error"]) for r in sweep_rows)
     results["eval_s"] = time.perf_counter() - t_start
     for k, v in to_dict(dparams).items():
@@ -656,14 +666,18 @@ def write_report(sec_dir: Path, results: dict[str, Any], per: dict[str, dict[str
         L.append(f"| {what} | {_fmt(v)} | {'yes' if ok else ('no' if ok is False else '–')} |")
     keys = ["models", "models_complete", "pedestrian_models", "pedestrian_models_complete", "circled",
             "circled_complete", "moves", "moves_spanned", "moves_rebuilt", "trackers_with_model", "classified",
-            "uncertain", "amorphous", "classes", "class_purity", "object_kinds_classified", "classes_per_kind",
+            "uncertain", "amorphous", "classes", "class_purity", "trackers_joining_a_class", "object_kinds_classified",
+            "classes_per_kind",
             "pedestrians_classified", "second_instances", "second_instances_recognised",
             "second_instances_nearest_distance_max"]
     names = list(per)
     L += ["", "## Per log", "", "| figure | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for k in keys:
         L.append(f"| `{k}` | " + " | ".join(_fmt(per[n].get(k, float('nan'))) for n in names) + " |")
-    L += ["", "The thesis reports no such figures: it shows four learned classes (Fig. 4.4) and says "
+    L += ["", f"Trackers classified into a class another tracker founded: {results['trackers_joining_a_class_total']} "
+          "over these logs; where there is none, each class holds its founder alone and its purity is 1 by "
+          "construction.", "",
+          "The thesis reports no such figures: it shows four learned classes (Fig. 4.4) and says "
           "results were similar with every parameter varied by 20 % (§4.3).", "",
           "Figures, per log: " + "; ".join(f"`fig_4_4_{n}.png` (its classes, Fig. 4.4), `fig_4_5_{n}.png` "
                                            "(Fig. 4.5)" for n in names) + "."]

@@ -7,7 +7,7 @@ Registered in :data:`stages.evaluate.SECTIONS` when :mod:`stages.evaluate` is im
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -276,7 +276,7 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
     from .params import to_dict
     from .readers import is_log
     from .recognize import (dendrogram_figure, hull, localise, model_alignment, object_pose, shape_hierarchy)
-    from .structural import MODELS_FILE, StructuralParams, build_models, load_models
+    from .structural import MODELS_FILE, StructuralParams, build_folder_models, build_models, load_models
     from .track import default_params
 
     t_start = time.perf_counter()
@@ -324,10 +324,27 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
                 "n_models_exterior_below_1cm": int(np.sum(e1 < 0.01)),
                 "n_scans_inconsistent_total": int(col("n_scans_inconsistent").sum()),
                 "n_scans_used_median": float(np.median(col("n_scans_used")))})
+    # The rejection of inconsistent scans (ours: the thesis drops none) stops at the same 1 cm as the
+    # target above, which it therefore meets by construction: the same models built with no scan
+    # rejected show what the alignment alone reaches.
+    t0 = time.perf_counter()
+    plain = {(tuple(m.obs.tracker_ids), int(m.obs.times_ns[0])): m for m in   # one observation each
+             build_folder_models(folder, replace(sp, reject_rounds=0), workers=ev.jobs).models}
+    e_all = np.array([plain[key].result.max_exterior_after
+                      if (key := (tuple(T["tracker_ids"][k]), int(T["start_time_ns"][k]))) in plain
+                      else math.nan for k in keep], dtype=np.float64)
+    e_plain = e_all[np.isfinite(e_all)]
+    t_plain = time.perf_counter() - t0
+    res.update({"max_exterior_error_no_rejection_m": float(e_plain.max()) if e_plain.size else math.nan,
+                "median_exterior_error_no_rejection_m": float(np.median(e_plain)) if e_plain.size else math.nan,
+                "n_models_no_rejection": int(e_plain.size),
+                "n_models_exterior_below_1cm_no_rejection": int(np.sum(e_plain < 0.01)),
+                "seconds_build_models_no_rejection": t_plain})
     tables["models"] = [{"label": label[i], "trackers": len(T["tracker_ids"][k]), "tracked": T["n_scans_tracked"][k],
                          "used": T["n_scans_used"][k], "no_bound": T["n_scans_no_bound"][k],
                          "occluded": T["n_scans_occluded"][k], "inconsistent": T["n_scans_inconsistent"][k],
-                         "bv0": bv0[i], "bv1": bv1[i], "e0": e0[i], "e1": e1[i]} for i, k in enumerate(keep)]
+                         "bv0": bv0[i], "bv1": bv1[i], "e0": e0[i], "e1": e1[i], "e_plain": e_all[i]}
+                        for i, k in enumerate(keep)]
     # the table's rows in results.json too (the "< 1 cm on every model" target rests on them), each model
     # by its entity's name ("red-chair#1" → models.red-chair_1.…), its model id after a name met before
     seen: set[str] = set()
@@ -338,12 +355,13 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
         for key, col_name in (("trackers", "trackers"), ("tracked", "scans_tracked"), ("used", "scans_used"),
                               ("no_bound", "scans_no_bound"), ("occluded", "scans_occluded"),
                               ("inconsistent", "scans_inconsistent"), ("bv0", "bv_before_m2"),
-                              ("bv1", "bv_after_m2"), ("e0", "max_exterior_before_m"), ("e1", "max_exterior_after_m")):
+                              ("bv1", "bv_after_m2"), ("e0", "max_exterior_before_m"), ("e1", "max_exterior_after_m"),
+                              ("e_plain", "max_exterior_no_rejection_m")):
             res[f"models.{name}.{col_name}"] = float(r[key]) if key.startswith(("bv", "e")) else int(r[key])
     # pose accuracy (the thesis could not measure it) and the ICP peer
     pe_a, pe_r, pe_i, he_a, he_r = [], [], [], [], []
     t_icp = 0.0
-    bv_icp_list = []
+    bv_icp_list, bv_lm_list = [], []
     for M, N, u, tr in zip(A, R, used, truth):
         if tr is None:
             continue
@@ -352,7 +370,10 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
         ic = icp_align(N)
         t_icp += ic.seconds
         pi_, _ = pose_errors(ic.model.poses[u], tr[u])
+        # both by eq. 5.4 with the default parameters (the models' own BV counts interior errors only
+        # between lines of sight 20° apart, and lets porous objects' bound rays in by 7 beams)
         bv_icp_list.append(boundary_violation(ic.model))
+        bv_lm_list.append(boundary_violation(M))
         pe_a.append(pa_), pe_r.append(pr), pe_i.append(pi_), he_a.append(ha), he_r.append(hr)
     if pe_a:
         per_model_a = np.array([np.median(p) for p in pe_a])
@@ -363,7 +384,8 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
                     "median_heading_error_aligned_rad": float(np.median(np.concatenate(he_a))),
                     "median_heading_error_raw_rad": float(np.median(np.concatenate(he_r))),
                     "icp_seconds_total": t_icp, "lm_seconds_total": float(col("align_seconds").sum()),
-                    "bv_after_icp_median_m2": float(np.median(bv_icp_list))})
+                    "bv_after_icp_median_m2": float(np.median(bv_icp_list)),
+                    "bv_after_lm_default_median_m2": float(np.median(bv_lm_list))})
     # Table 5.1: hull area and perimeter per object
     cat = load_catalogue()
     ref = load_reference_table_5_1()
@@ -543,7 +565,9 @@ def apply_motion(pose: Any, motion: Any, centre: Any) -> np.ndarray:
 
 
 SHAPES_TARGETS = [  # (figure, comparison, threshold, what)
-    ("max_exterior_error_m", "<", 0.01, "largest exterior error after alignment < 1 cm on every model"),
+    ("max_exterior_error_m", "<", 0.01, "largest exterior error after alignment < 1 cm on every model "
+                                        "(inconsistent scans dropped at 1 cm)"),
+    ("max_exterior_error_no_rejection_m", "<", 0.01, "the same with no scan dropped (as the thesis)"),
     ("median_pose_error_aligned_m", "<=", 0.01, "aligned poses within 1 cm of the truth (median)"),
     ("perimeter_sigma_max_cm", "<=", 2.3, "perimeter σ ≤ 2.3 cm for every object"),
     ("table_5_2_separable_except_bins", ">=", 1, "Table 5.2: one threshold separates all but the two bins"),
@@ -574,13 +598,20 @@ def write_shapes_report(sec_dir: Path, res: dict[str, Any], tables: dict[str, An
         L.append(f"| {what} | {f(v)} | {'yes' if ok else ('no' if ok is False else '–')} |")
     L += ["", "## Figs. 5.3–5.5: alignment (BV, eq. 5.4)", "",
           "Figures: `fig_5_3_5_4_endpoints.png` (raw above, aligned below), `fig_5_5_bv.png`.", "",
+          f"Scans whose exterior or interior error stays above 1 cm after alignment are dropped as inconsistent "
+          f"and the rest re-aligned (`reject_tolerance`; ours, the thesis drops none): "
+          f"{res['n_scans_inconsistent_total']} scans over the {res['n_models']} models. That rule stops at the "
+          f"target's own 1 cm, so the last column builds the same models with no scan dropped: largest exterior "
+          f"error {f(res['max_exterior_error_no_rejection_m'])} m, under 1 cm on "
+          f"{res['n_models_exterior_below_1cm_no_rejection']} of {res['n_models_no_rejection']} models.", "",
           "| model | trackers | scans tracked | used | no bound | occluded | inconsistent | BV before (m²) | "
           "BV after | "
-          "max ext. before (m) | after |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+          "max ext. before (m) | after | after, none dropped |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in tables["models"]:
         L.append(f"| {r['label']} | {r['trackers']} | {r['tracked']} | {r['used']} | {r['no_bound']} | "
                  f"{r['occluded']} | "
-                 f"{r['inconsistent']} | {r['bv0']:.3g} | {r['bv1']:.3g} | {r['e0']:.4f} | {r['e1']:.4f} |")
+                 f"{r['inconsistent']} | {r['bv0']:.3g} | {r['bv1']:.3g} | {r['e0']:.4f} | {r['e1']:.4f} | "
+                 f"{r['e_plain']:.4f} |")
     L += ["", "## Pose accuracy against the truth (after each model's rigid offset) and the ICP peer", "",
           "| poses | median position error (m) |", "|---|---|"]
     for k, lab in (("median_pose_error_raw_m", "raw (localisation)"),
@@ -589,10 +620,12 @@ def write_shapes_report(sec_dir: Path, res: dict[str, Any], tables: dict[str, An
         L.append(f"| {lab} | {f(res.get(k, float('nan')))} |")
     L += ["", f"Time: LM {f(res.get('lm_seconds_total', float('nan')))} s, "
           f"ICP {f(res.get('icp_seconds_total', float('nan')))} s "
-          f"over all models; median BV after ICP {res.get('bv_after_icp_median_m2', float('nan')):.3g} m² vs after LM "
-          f"{res['bv_after_median_m2']:.3g} m². Nelder–Mead vs LM on {res['eval.nm_models']} models of "
-          f"{res['eval.nm_scans']} "
-          f"scans: {f(res['nm_seconds'])} s vs {f(res['lm_seconds_subset'])} s "
+          f"over all models; median BV (eq. 5.4, default parameters) after ICP "
+          f"{res.get('bv_after_icp_median_m2', float('nan')):.3g} m² vs after LM "
+          f"{res.get('bv_after_lm_default_median_m2', float('nan')):.3g} m² "
+          f"({res['bv_after_median_m2']:.3g} m² by the models' own parameters). Nelder–Mead vs LM (default "
+          f"parameters) on {res['eval.nm_models']} models of {res['eval.nm_scans']} scans: "
+          f"{f(res['nm_seconds'])} s vs {f(res['lm_seconds_subset'])} s "
           f"(speed-up {f(res['fast_vs_nm_speedup'])}), "
           f"median BV after {res['nm_bv_after']:.3g} vs {res['lm_bv_after']:.3g} m².", "",
           "## Table 5.1: hull area and perimeter (mean ± σ over the observations)", "",

@@ -58,7 +58,11 @@ class ReproParams:
     classes_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), lo=0, doc="discovery seeds the classes section uses")
     circling_scenario: str = field("circling", doc="the chapter-5 scenario: circling (ten objects) or "
                                                    "circling_quick (four)")
-    circling_seed: int = field(1, lo=0, doc="seed of the circling scenario (ch. 5)")
+    circling_seed: int = field(1, lo=0, doc="seed of the circling scenario (ch. 5) whose figures the shapes "
+                                            "section names (the structural parameters were chosen on seeds 1 and 2)")
+    circling_heldout_seeds: tuple[int, ...] = field((3, 4), lo=0, doc="circling seeds run beside it, held out from "
+                                                                      "that choice; the shapes targets are judged on "
+                                                                      "the worst seed")
     circling_duration: float = field(0.0, unit="s", lo=0.0, doc="length of the circling log; 0 = all ten "
                                                                 "objects × five observations")
     babbling_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), lo=0, doc="seeds of the babbling scenario (ch. 6)")
@@ -77,6 +81,7 @@ class ReproParams:
 PROFILES: dict[str, ReproParams] = {
     "full": ReproParams(),
     "quick": ReproParams(discovery_seeds=(1,), classes_seeds=(1,), circling_scenario="circling_quick",
+                         circling_heldout_seeds=(),
                          babbling_seeds=(1, 2), sweep_params=("delta_C", "delta_I", "delta_T"),
                          task_runs=2, real_parts=("positive1", "demo")),
 }
@@ -214,10 +219,43 @@ def run_classes(report: Path, logs: Path, rp: ReproParams, force: bool, targets:
 
 
 def run_shapes(report: Path, logs: Path, rp: ReproParams, force: bool, targets: list[Target]) -> dict[str, Any]:
+    """The shapes section on ``circling_seed``'s log (its report, figures and figure names are the
+    section's), then on each held-out seed (``shapes/heldout/seedN/shapes/``); the section's results add
+    FIGURE_seedN for every seed and, for each target, FIGURE_worst over them (:func:`_aggregate_seeds`),
+    and its report a table of the targets' figures per seed."""
     from .evaluate import SECTIONS
 
+    held = [s for s in dict.fromkeys(rp.circling_heldout_seeds) if s != rp.circling_seed]
+    per: dict[int, dict[str, Any]] = {}
+    for seed in held:   # first, so that a failure leaves no section report claiming them
+        log = simulate_log(rp.circling_scenario, seed, logs, rp.circling_duration)
+        per[seed] = SECTIONS["shapes"](log, report / "shapes" / "heldout" / f"seed{seed}", force=force)
     log = simulate_log(rp.circling_scenario, rp.circling_seed, logs, rp.circling_duration)
-    return SECTIONS["shapes"](log, report, force=force)
+    first = SECTIONS["shapes"](log, report, force=force)
+    per = {rp.circling_seed: first, **per}
+    mine = [t for t in targets if t.section == "shapes"]
+    # per seed only the targets' figures (a seed's own results.json, beside its report, holds the rest)
+    bases = {t.figure[: -len("_worst")] for t in mine if t.figure.endswith("_worst")}
+    agg = _aggregate_seeds({s: {k: v for k, v in r.items() if k in bases} for s, r in per.items()}, targets, "shapes")
+    out = {**first, **agg}
+    sec = report / "shapes"
+    lines = ["", "## Every seed: the targets judged on the worst",
+             "",
+             f"Seed {rp.circling_seed} above (the structural parameters were chosen on seeds 1 and 2)"
+             + (f"; held out: {', '.join(f'seed {s} (`heldout/seed{s}/shapes/report.md`)' for s in held)}"
+                if held else "; no seed held out in this profile") + ".", "",
+             "| target | " + " | ".join(f"seed {s}" for s in per) + " | worst | met |",
+             "|---|" + "---|" * (len(per) + 2)]
+    for t in mine:
+        base = t.figure[: -len("_worst")] if t.figure.endswith("_worst") else t.figure
+        v, ok = t.judge(out)
+        lines.append(f"| {t.what} | " + " | ".join(_fmt(per[s].get(base)) for s in per)
+                     + f" | {_fmt(v)} | {'–' if ok is None else ('yes' if ok else '**no**')} |")
+    body = (sec / "report.md").read_text()
+    with atomic_path(sec / "report.md") as tmp:
+        tmp.write_text(body.rstrip("\n") + "\n" + "\n".join(lines) + "\n")
+    write_results_json(sec / "results.json", out)
+    return out
 
 
 def run_actions(report: Path, logs: Path, rp: ReproParams, force: bool, targets: list[Target]) -> dict[str, Any]:

@@ -859,24 +859,12 @@ def build_models(folder: str | Path, params: StructuralParams | None = None, for
     overwrite without ``force``); ``workers`` processes build the models, ``progress`` is told how
     many groups are done (:func:`build_all`). A folder whose artifacts were not made from each other
     is refused (:func:`stages.perceive_shapes.discovery_folder_inputs`)."""
-    from .individuate import read_snapshots
-    from .perceive_shapes import discovery_folder_inputs
-    from .track import TRACKS_FILE, read_tracks
+    from .track import TRACKS_FILE
 
     d = require_folder(folder)
     p = params or StructuralParams()
-    scan_file = discovery_folder_inputs(d, scans)
     dest = check_destination(d / MODELS_FILE, force)
-    snaps = read_snapshots(d / artifact_file("snapshots"),
-                           columns=["snapshot_id", "scan_index", "time_ns", "center_x", "center_y", "radius", "beams"])
-    tracks = read_tracks(d)
-    data = read_scan_data(scan_file, _needed_scans(tracks, snaps))
-    try:
-        rep = build_all(snaps, tracks, data, p, workers=workers, progress=progress)
-    except InputError as err:      # the core's errors name the tables, not the files
-        if str(err).startswith(str(d)):
-            raise
-        raise InputError(f"{d / TRACKS_FILE}: {err}") from err
+    rep, scan_file = _build_folder(d, p, workers, progress, scans)
     if rep.groups == 0:
         warnings.warn(f"{d / TRACKS_FILE}: no snapshot groups (no tracker holds a still segment: rule 1 of "
                       "stages.structural), so no shape models", StructuralWarning, stacklevel=2)
@@ -886,6 +874,35 @@ def build_models(folder: str | Path, params: StructuralParams | None = None, for
                 extra={"counts": rep.counts(), "skipped": [{"trackers": t, "reason": r} for t, r in rep.skipped]},
                 force=True)
     return rep
+
+
+def _build_folder(d: Path, p: StructuralParams, workers: int = 1, progress: Callable[[int, int], None] | None = None,
+                  scans: str | Path | None = None) -> tuple[BuildReport, Path]:
+    """:func:`build_all` on folder ``d``'s tables (nothing written), and the scan table it read."""
+    from .individuate import read_snapshots
+    from .perceive_shapes import discovery_folder_inputs
+    from .track import TRACKS_FILE, read_tracks
+
+    scan_file = discovery_folder_inputs(d, scans)
+    snaps = read_snapshots(d / artifact_file("snapshots"),
+                           columns=["snapshot_id", "scan_index", "time_ns", "center_x", "center_y", "radius", "beams"])
+    tracks = read_tracks(d)
+    data = read_scan_data(scan_file, _needed_scans(tracks, snaps))
+    try:
+        return build_all(snaps, tracks, data, p, workers=workers, progress=progress), scan_file
+    except InputError as err:      # the core's errors name the tables, not the files
+        if str(err).startswith(str(d)):
+            raise
+        raise InputError(f"{d / TRACKS_FILE}: {err}") from err
+
+
+def build_folder_models(folder: str | Path, params: StructuralParams | None = None, workers: int = 1
+                        ) -> BuildReport:
+    """The models :func:`build_models` would write for ``folder``, built in memory only (an evaluation's
+    variant of the parameters beside the models written)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", StructuralWarning)
+        return _build_folder(require_folder(folder), params or StructuralParams(), workers)[0]
 
 
 def read_models(path: str | Path) -> pa.Table:

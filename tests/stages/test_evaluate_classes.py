@@ -169,7 +169,7 @@ def test_class_purity_and_classes_per_kind_on_two_kinds_in_one_class():
                    classes=ClassifyResult(classes, asg))
     res, tables = log_figures(data, truth, ShapeParams())
     assert res["classified"] == 4 and res["classes"] == 2
-    assert res["class_purity"] == pytest.approx(3 / 4)
+    assert res["class_purity"] == pytest.approx(3 / 4) and res["trackers_joining_a_class"] == 2   # 12 and 13
     assert res["object_kinds_classified"] == 2 and res["classes_per_kind"] == pytest.approx(1.5)
     # bin 2 is a recognised second instance; dell-box 4 one that founded its own class
     assert res["second_instances"] == 2 and res["second_instances_recognised"] == 1
@@ -325,7 +325,7 @@ def test_aggregates_over_logs_use_the_discovery_seeds_and_sum_counts(monkeypatch
         return {"class_purity": purity, "classes_per_kind": 1.0, "pedestrians_classified": 0,
                 "pedestrian_models_complete": 0, "circled": circled, "circled_complete": complete, "moves": 0,
                 "moves_spanned": 0, "moves_rebuilt": 0, "second_instances": 0, "second_instances_recognised": 0,
-                "second_instances_nearest_distance_max": float("nan")}
+                "second_instances_nearest_distance_max": float("nan"), "trackers_joining_a_class": 1}
 
     figs = {"discovery_seed1": fig(0.95, 2, 2), "discovery_seed2": fig(0.8, 2, 1),
             "discovery_twins_seed1": fig(0.5, 0, 0)}
@@ -340,6 +340,19 @@ def test_aggregates_over_logs_use_the_discovery_seeds_and_sum_counts(monkeypatch
     assert r["class_purity_min"] == pytest.approx(0.8) and r["class_purity_mean"] == pytest.approx(0.875)
     assert r["circled_total"] == 4 and r["circled_complete_share"] == pytest.approx(3 / 4)
     assert r["sweep_runs"] == 2 and r["sweep_purity_min"] == pytest.approx(0.7)
+    assert r["trackers_joining_a_class_total"] == 3 and r["class_purity_unmeasured_logs"] == 0
+    # a discovery seed, or a sweep run, that classified nothing has no purity: the minimum over all of
+    # them is then not measured (it was the minimum of the others, so the target could be met)
+    figs["discovery_seed2"] = fig(float("nan"), 2, 1)
+    monkeypatch.setattr(ec, "run_sweep", lambda *a, **k: [{"param": "delta_C", "factor": f, "class_purity": p,
+                                                            "error": ""} for f, p in ((0.8, 0.9), (1.2, float("nan")))])
+    r = ec.evaluate_classes(tmp_path, None, work=tmp_path / "w", ev=ev)
+    assert math.isnan(r["class_purity_min"]) and r["class_purity_mean"] == pytest.approx(0.95)
+    assert r["class_purity_unmeasured_logs"] == 1
+    assert math.isnan(r["sweep_purity_min"]) and r["sweep_runs_without_purity"] == 1
+    status = dict((w, ok) for w, _, ok in target_status(r))
+    assert status["class purity ≥ 0.9 on every discovery seed"] is None
+    assert status["±20 % sweep: class purity ≥ 0.8 everywhere"] is None
     figs.update({k: fig(0.9, 0, 0) for k in figs})
     r = ec.evaluate_classes(tmp_path, None, work=tmp_path / "w", ev=ev)
     assert math.isnan(r["circled_complete_share"])

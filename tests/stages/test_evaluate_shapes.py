@@ -133,6 +133,7 @@ def test_shapes_targets_directions_and_thresholds() -> None:
     keys = [k for k, _, _, _ in SHAPES_TARGETS]
     assert keys == [
         "max_exterior_error_m",
+        "max_exterior_error_no_rejection_m",
         "median_pose_error_aligned_m",
         "perimeter_sigma_max_cm",
         "table_5_2_separable_except_bins",
@@ -144,14 +145,14 @@ def test_shapes_targets_directions_and_thresholds() -> None:
         "ttest_p_nn_corrected",
         "seconds_total",
     ]
-    good = [0.002, 0.005, 1.3, 1, 0.005, 0.01, 0.99, 0.95, 0.2, 0.001, 30.0]
-    bad = [0.02, 0.02, 3.0, 0, 0.02, 0.05, 0.8, 0.7, -0.2, 0.03, 900.0]
+    good = [0.002, 0.004, 0.005, 1.3, 1, 0.005, 0.01, 0.99, 0.95, 0.2, 0.001, 30.0]
+    bad = [0.02, 0.3, 0.02, 3.0, 0, 0.02, 0.05, 0.8, 0.7, -0.2, 0.03, 900.0]
     # at the threshold: "< 1 cm", "< 1 cm typical", "higher" and "p < .01" are strict, the others are not
-    edge = [0.01, 0.01, 2.3, 1, 0.01, 0.03, 0.95, 0.90, 0.0, 0.01, 600.0]
+    edge = [0.01, 0.01, 0.01, 2.3, 1, 0.01, 0.03, 0.95, 0.90, 0.0, 0.01, 600.0]
     for values, want in (
-        (good, [True] * 11),
-        (bad, [False] * 11),
-        (edge, [False, True, True, True, False, True, True, True, False, False, True]),
+        (good, [True] * 12),
+        (bad, [False] * 12),
+        (edge, [False, False, True, True, True, False, True, True, True, False, False, True]),
     ):
         assert [ok for _, _, ok in shapes_target_status(dict(zip(keys, values)))] == want
     assert all(ok is None for _, _, ok in shapes_target_status({}))
@@ -208,6 +209,22 @@ def test_shapes_section_figures_are_those_of_the_models_table(quick_shapes) -> N
         assert res[f"models.{name}.max_exterior_after_m"] == pytest.approx(T["max_exterior_after"][k])
         assert res[f"models.{name}.bv_after_m2"] == pytest.approx(T["bv_after"][k])
         assert res[f"models.{name}.scans_used"] == T["n_scans_used"][k]
+    # the same models with no scan dropped as inconsistent, built again here: none dropped, and none better
+    from dataclasses import replace
+
+    from stages.structural import StructuralParams, build_folder_models
+
+    plain = build_folder_models(d / "w", replace(StructuralParams(), reject_rounds=0)).models
+    assert len(plain) == 20 and all(m.n_inconsistent == 0 for m in plain)
+    e_plain = {(tuple(m.obs.tracker_ids), int(m.obs.times_ns[0])): m.result.max_exterior_after for m in plain}
+    assert len(e_plain) == 20                       # one observation each (tracker ids alone repeat)
+    assert res["max_exterior_error_no_rejection_m"] == pytest.approx(max(e_plain.values()))
+    assert res["n_models_exterior_below_1cm_no_rejection"] == sum(v < 0.01 for v in e_plain.values())
+    for k, e in enumerate(T["entity_id"]):
+        e0 = e_plain[(tuple(T["tracker_ids"][k]), T["start_time_ns"][k])]
+        assert res[f"models.{gt.name[e].replace('#', '_')}.max_exterior_no_rejection_m"] == pytest.approx(e0)
+        if T["n_scans_inconsistent"][k] == 0:    # nothing was dropped: the same model
+            assert e0 == pytest.approx(T["max_exterior_after"][k])
     _, models = load_models(d / "w", aligned=True)
     errs = []
     for k, M in enumerate(models):

@@ -37,6 +37,44 @@ def test_worst_seed_aggregation_follows_the_comparison():
     assert agg["mota_seed2"] == 0.8 and agg["mota_mean"] == pytest.approx(0.85)
 
 
+def test_shapes_targets_are_judged_on_the_worst_of_every_circling_seed(tmp_path: Path, monkeypatch):
+    """The named seed's figures keep their names; each held-out seed runs first, into
+    shapes/heldout/seedN, and a target is judged on the worst seed (here seed 3's Table 5.2)."""
+    from stages import evaluate
+
+    ran: list[tuple[str, Path]] = []
+
+    def fake_shapes(log: Path, out: Path, force: bool = False) -> dict:
+        seed = int(log.stem.split("seed")[1])
+        ran.append((log.name, Path(out)))
+        res = {"seed": seed, "max_exterior_error_m": 0.005 + 0.001 * seed,
+               "table_5_2_separable_except_bins": int(seed != 3), "nn_accuracy_fc_aligned": 0.99, "models.x.e": 1.0}
+        (Path(out) / "shapes").mkdir(parents=True, exist_ok=True)
+        (Path(out) / "shapes" / "report.md").write_text(f"# Shapes, seed {seed}\n")
+        return res
+
+    monkeypatch.setitem(evaluate.SECTIONS, "shapes", fake_shapes)
+    monkeypatch.setattr(rp, "simulate_log",
+                        lambda scenario, seed, logs, duration=0.0: logs / f"{scenario}_seed{seed}.mcap")
+    targets = [t for t in rp.load_targets() if t.section == "shapes"]
+    params = rp.ReproParams(circling_seed=1, circling_heldout_seeds=(3, 4, 1))
+    out = rp.run_shapes(tmp_path, tmp_path / "logs", params, False, targets)
+    assert ran == [("circling_seed3.mcap", tmp_path / "shapes" / "heldout" / "seed3"),
+                   ("circling_seed4.mcap", tmp_path / "shapes" / "heldout" / "seed4"),
+                   ("circling_seed1.mcap", tmp_path)]
+    assert out["seed"] == 1 and out["max_exterior_error_m"] == pytest.approx(0.006) and out["seeds"] == "1,3,4"
+    assert out["max_exterior_error_m_worst"] == out["max_exterior_error_m_seed4"] == pytest.approx(0.009)
+    assert out["table_5_2_separable_except_bins_worst"] == 0 and out["nn_accuracy_fc_aligned_worst"] == 0.99
+    assert "models.x.e_seed3" not in out                     # a seed's other figures stay in its own results.json
+    verdict = {t.figure: t.judge(out)[1] for t in targets}
+    assert verdict["max_exterior_error_m_worst"] is True and verdict["table_5_2_separable_except_bins_worst"] is False
+    assert verdict["max_exterior_error_no_rejection_m_worst"] is None            # not given: not measured
+    assert json.loads((tmp_path / "shapes" / "results.json").read_text()) == out
+    md = (tmp_path / "shapes" / "report.md").read_text()
+    assert md.startswith("# Shapes, seed 1\n") and "held out: seed 3 (`heldout/seed3/shapes/report.md`), seed 4" in md
+    assert re.search(r"^\| Table 5\.2[^|]*\| 1 \| 0 \| 1 \| 0 \| \*\*no\*\* \|$", md, re.M), md
+
+
 def test_links_of_a_section_are_rebased_and_headings_demoted():
     md = "# T\n\n![a](fig.png) [b](http://x/y.png) ![c](/abs.png)\n## U"
     out = rp._demote(rp._relink(md, "shapes"))
@@ -123,14 +161,14 @@ def test_discovery_shares_of_real_merges_found_are_unmeasured_without_any():
 
 def test_targets_file_agrees_with_the_sections_own_targets():
     # `opal evaluate SECTION` judges the section's own list; the reproduction judges targets.toml:
-    # the same figures, comparisons and thresholds (discovery's over the worst seed)
+    # the same figures, comparisons and thresholds (discovery's and shapes' over the worst seed)
     from stages.evaluate import TARGETS as DISCOVERY
     from stages.evaluate_classes import TARGETS as CLASSES
     from stages.evaluate_shapes import SHAPES_TARGETS
 
     file = {(t.section, t.figure): (t.op, t.threshold) for t in rp.load_targets()}
     for sec, own, suffix in (("discovery", DISCOVERY, "_worst"), ("classes", CLASSES, ""),
-                             ("shapes", SHAPES_TARGETS, "")):
+                             ("shapes", SHAPES_TARGETS, "_worst")):
         for fig, op, thr, _ in own:
             assert file[(sec, fig + suffix)] == (op, pytest.approx(thr)), (sec, fig)
     assert file[("discovery", "merges_found_share_worst")] == file[("discovery", "splits_found_share_worst")] == \

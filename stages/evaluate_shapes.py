@@ -532,15 +532,15 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
             firsts.setdefault(o, i)
         _endpoint_figure(sec_dir / "fig_5_3_5_4_endpoints.png", [(o, R[i], A[i]) for o, i in firsts.items()])
         _bv_figure(sec_dir / "fig_5_5_bv.png", bv0, bv1, e0, e1)
-        _accuracy_figure(sec_dir / "fig_5_8_nn.png", {"f_C aligned": (nnA.mean(), nnA.std()),
-                                                       "f_C unaligned": (nnU.mean(), nnU.std()),
-                                                       "d_C aligned": (nnCA.mean(), nnCA.std()),
-                                                       "d_C unaligned": (nnCU.mean(), nnCU.std())},
+
+        def bar(v: np.ndarray) -> tuple[float, float]:   # mean ± the tables' σ (sample, n − 1)
+            return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0
+
+        _accuracy_figure(sec_dir / "fig_5_8_nn.png", {"f_C aligned": bar(nnA), "f_C unaligned": bar(nnU),
+                                                       "d_C aligned": bar(nnCA), "d_C unaligned": bar(nnCU)},
                          "nearest neighbour (5-fold CV)")
-        _accuracy_figure(sec_dir / "fig_5_9_symbolic.png", {"f_C aligned": (syA.mean(), syA.std()),
-                                                             "f_C unaligned": (syU.mean(), syU.std()),
-                                                             "d_C aligned": (syCA.mean(), syCA.std()),
-                                                             "d_C unaligned": (syCU.mean(), syCU.std())},
+        _accuracy_figure(sec_dir / "fig_5_9_symbolic.png", {"f_C aligned": bar(syA), "f_C unaligned": bar(syU),
+                                                             "d_C aligned": bar(syCA), "d_C unaligned": bar(syCU)},
                          "symbolic classes (5-fold CV)")
         dendrogram_figure(shape_hierarchy(DA), label, "shape hierarchy (f_C, aligned)",
                           sec_dir / "fig_5_10_dendrogram_fc.png")

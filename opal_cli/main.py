@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import sys
 import time
+from typing import Any
 
 
 def _interrupted() -> None:
@@ -77,6 +78,17 @@ def exit_quietly(code: int | None) -> None:
         os.write(2, f"opal: error: still exiting {EXIT_GRACE_S:g} s after the command finished; ended\n".encode())
         os._exit(code if isinstance(code, int) else 1)
 
+    default_hook = sys.unraisablehook
+
+    def quiet(u: Any) -> None:
+        # A signal that arrived just as its handler became SIG_IGN is reported by CPython as an
+        # unraisable "OSError: Signal 15 ignored due to race condition", a traceback on stderr (5 of
+        # 52 runs of tests/test_interrupts' shutdown test): it is a signal ignored, as asked.
+        if isinstance(u.exc_value, OSError) and "ignored due to race condition" in str(u.exc_value):
+            return
+        default_hook(u)
+
+    sys.unraisablehook = quiet
     for s in (signal.SIGINT, signal.SIGTERM):
         while True:
             try:                    # (a pending signal is taken first, by the handler still there)

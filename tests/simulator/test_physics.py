@@ -351,3 +351,15 @@ def test_overlaps_measures_how_deep_bodies_interpenetrate():
     assert w.overlaps(3, 0.005) == {}                                     # touching is not overlapping
     w.step(steps(2.0))
     assert w.overlaps(1, 0.005) == {} and w.overlaps(2, 0.005) == {}      # the solver pushed them apart
+
+
+def test_the_robot_velocity_is_clipped_both_ways_in_v_and_in_omega():
+    """set_robot_velocity is called directly (stages.evaluate_actions), not only behind the command
+    queue's own clip: a reverse speed and both turn rates are held at the robot's limits."""
+    w = PhysicsWorld()
+    rp = RobotParams()
+    w.add_robot(rp, (0.0, 0.0, 0.0))
+    for cmd, k, want in (((-5.0, 0.0), 0, -rp.v_max), ((0.0, -5.0), 1, -rp.w_max), ((0.0, 5.0), 1, rp.w_max)):
+        w.set_robot_velocity(*cmd)
+        w.step(60)
+        assert w.robot_velocity()[k] == pytest.approx(want, abs=1e-6)

@@ -123,6 +123,9 @@ def test_exterior_error_is_the_vector_to_the_violated_bound_ray() -> None:
     Mr = ShapeModel((S, T), [(1.0, -1.5, math.pi / 2), (0.0, 0.0, 0.0)])
     evr = error_vectors(Mr)
     assert np.allclose(evr.e_R[0, 1], expected * [1, -1]) and np.allclose(evr.e_L[0, 1], 0.0)
+    # and the largest exterior error counts that right-bound vector (0.31875 m by hand)
+    assert max_exterior_error(Mr) == pytest.approx(float(np.linalg.norm(expected)), rel=1e-9)
+    assert max_exterior_error(Mr) == pytest.approx(0.31875, abs=1e-4) == max_exterior_error(M)
 
 
 def test_exterior_error_is_zero_inside_the_bounds_and_the_longest_wins() -> None:

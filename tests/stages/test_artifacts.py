@@ -396,3 +396,16 @@ def test_a_damaged_page_is_refused_not_read_as_other_numbers(tmp_path: Path):
         read_table(p, TRACKS_SCHEMA, "tracks")
     with pytest.raises(OSError, match="CRC checksum verification failed"):
         read_parquet(p)
+
+
+def test_check_destination_refuses_an_existing_file_without_force_and_a_folder_always(tmp_path: Path):
+    from stages.artifacts import check_destination
+    from stages.errors import OutputError
+
+    f = tmp_path / "x.parquet"
+    f.write_bytes(b"old")
+    with pytest.raises(OutputError, match=r"x\.parquet: already exists"):
+        check_destination(f, force=False)
+    assert check_destination(f, force=True) == f and f.read_bytes() == b"old"   # checked, not yet replaced
+    with pytest.raises(OutputError, match="is a folder"):
+        check_destination(tmp_path, force=True)

@@ -226,6 +226,40 @@ def test_merges_of_pedestrians_against_relations():
     assert res["merges_true_found"] == 0 and tables["merges"][0]["merge"] == "missed"
 
 
+def _two_pedestrians(xa: list[float], labels: list[list[int]]) -> DiscoveryInputs:
+    """Pedestrians 3 and 4 walking towards each other along y = 0 (3 at xa, 4 at 2.4 − xa), one
+    tracker on 3's snapshots, no relations: what counts as a real merge is the truth's alone."""
+    n = len(xa)
+    ups = lambda xs: [(s * T, xs[s], 0.05) for s in range(n)]  # noqa: E731
+    gt = truth({3: ("pedestrian", ups(xa)), 4: ("pedestrian", ups([2.4 - x for x in xa]))},
+               legs={3: [[(x, 0.0), (x, 0.1)] for x in xa], 4: [[(2.4 - x, 0.0), (2.4 - x, 0.1)] for x in xa]})
+    rows = [(s, [0, 1, 2], xa[s], 0.05) for s in range(n)]
+    return DiscoveryInputs(scan_table(labels), snap_table(rows), track_table([(1, s, s) for s in range(n)]),
+                           relation_table([]), gt)
+
+
+def test_a_real_merge_needs_both_seen_within_context_s_before_it():
+    """Legs within δ_I at scans 4–6; pedestrian 4 unseen at scans 2 and 3, so both are seen together
+    last at scan 1, 0.3 s before: a real merge with context_s 0.3 s, none with 0.1 s."""
+    xa = [0.0, 0.3, 0.6, 0.9, 1.2, 1.3, 1.2, 0.9, 0.6, 0.3, 0.0]
+    labels = [[3, 3, 3, 0, 0, 0] + [0 if s in (2, 3) else 4] * 3 + [0] for s in range(len(xa))]
+    res, _ = discovery_figures(_two_pedestrians(xa, labels), EvalParams(context_s=0.3, bridge_s=0.0))
+    assert res["merges_true"] == 1
+    res, _ = discovery_figures(_two_pedestrians(xa, labels), EvalParams(context_s=0.1, bridge_s=0.0))
+    assert res["merges_true"] == 0
+
+
+def test_close_runs_apart_by_at_most_bridge_s_are_one_episode():
+    """Legs within δ_I at scans 4–5 and 7–8, 1.2 m apart at scan 6: one merge and one split with
+    bridge_s 0.1 s (one scan), two of each with none."""
+    xa = [0.0, 0.3, 0.6, 0.9, 1.2, 1.2, 0.6, 1.2, 1.2, 0.9, 0.6, 0.3, 0.0]
+    labels = [[3, 3, 3, 0, 0, 0, 4, 4, 4, 0]] * len(xa)
+    res, _ = discovery_figures(_two_pedestrians(xa, labels), EvalParams(context_s=0.3, bridge_s=0.1))
+    assert res["merges_true"] == 1 and res["splits_true"] == 1
+    res, _ = discovery_figures(_two_pedestrians(xa, labels), EvalParams(context_s=0.3, bridge_s=0.0))
+    assert res["merges_true"] == 2 and res["splits_true"] == 2
+
+
 def test_figures_refuse_a_log_without_labels():
     t = scan_table([[0, 0]]).set_column(7, "beam_labels", pa.nulls(1, pa.list_(pa.int32())))
     with pytest.raises(InputError, match="no beam labels"):

@@ -8,7 +8,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from stages.errors import InputError
+from stages.errors import InputError, ParameterError
 from stages.filters import (Commands, FilterParams, Trials, axis_theta, base_pose, compute_percepts,
                             concat_percepts, extract_percepts, percept_sequence, read_percepts,
                             support_angle, support_distance)
@@ -309,7 +309,7 @@ def test_trials_localised_in_processes_give_the_same_table() -> None:
 
 
 def test_location_from_must_be_known() -> None:
-    with pytest.raises(Exception, match="location_from"):
+    with pytest.raises(ParameterError, match="location_from"):
         FilterParams(location_from="guess")
 
 

@@ -144,6 +144,7 @@ def read_carmen(path: str | Path, params: IngestParams, report: IngestReport) ->
     with fh:
         it = iter(fh)
         lineno = 0
+        last = b""
         while True:
             try:
                 raw = next(it)
@@ -154,6 +155,7 @@ def read_carmen(path: str | Path, params: IngestParams, report: IngestReport) ->
                 report.problem = f"the compressed data ends or breaks after line {lineno} ({err})"
                 break
             lineno += 1
+            last = raw
             parts = raw.split()
             if not parts or parts[0].startswith(b"#"):       # blank, or a comment
                 continue
@@ -241,6 +243,10 @@ def read_carmen(path: str | Path, params: IngestParams, report: IngestReport) ->
                 poses.q.append(pose)  # type: ignore[arg-type]
                 if len(sb._t) >= batch:
                     yield from sb.poll()
+    if lineno and not report.truncated and not last.endswith(b"\n"):
+        # a CARMEN logger ends every line: a last line without its end (of a message type passed over,
+        # or one that still parsed) may be where the log was cut off
+        report.notes.append(f"line {lineno}, the last, has no line end: the log may have been cut off there")
     report.messages_read = sum(counts.values())
     report.scan_topic = chosen.decode()
     if not counts.get(chosen or b"FLASER"):

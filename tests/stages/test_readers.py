@@ -1111,6 +1111,21 @@ def test_carmen_last_line_cut_off(tmp_path: Path):
     assert rep.messages_read == 2                         # the cut line is not a message read
 
 
+def test_carmen_last_line_without_its_end_is_said(tmp_path: Path):
+    """A plain log cut inside a line of a type not read (ODOM) read on silently; a last line without
+    its line end is now noted, the scans kept. A log that ends its last line is not."""
+    whole = _flaser(4, "1.0") + "\n" + _flaser(4, "1.1") + "\nODOM 1.0 2.0 0.5 0 0 0 1.2 host 1.2\n"
+    log = tmp_path / "odom_cut.log"
+    log.write_text(whole[:-12])
+    rep = ingest(log, tmp_path / "o.parquet")
+    assert rep.scans == 2 and not rep.truncated
+    assert any("line 3, the last, has no line end: the log may have been cut off there" in w
+               for w in rep.warnings(str(log)))
+    log.write_text(whole)
+    rep = ingest(log, tmp_path / "p.parquet")
+    assert rep.scans == 2 and not any("line end" in w for w in rep.warnings(str(log)))
+
+
 def test_tf_inverse_and_self_edges():
     a = np.array([[1.0, 2.0, 0.5], [-3.0, 0.5, -2.0]])
     assert np.allclose(compose_poses(a, invert_poses(a)), 0, atol=1e-12)

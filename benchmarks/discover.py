@@ -10,7 +10,10 @@ Two simulated logs (the discovery scenario, seed 1):
 * a modern one: 1081 beams over 270°, 40 Hz, 30 m, ``--wide-seconds`` long.
 
 Every stage runs ``--repeats`` times, each in a fresh process (so its peak RSS is its own, from
-``resource.getrusage``; imports are done before the clock starts); the medians are printed:
+``resource.getrusage``; the stage's module, numpy, pandas and pyarrow are imported before the clock
+starts, but what the stage imports on its first call, as a CLI run does, is timed: for ingest the
+log readers, mcap, lz4, sqlite3…, about 0.08 s of a first call against a warm one); the medians are
+printed:
 scans/s by wall clock and by CPU time (one core: nothing here is multi-threaded), and the peak
 RSS. A short 181-beam log is measured too, to
 show that memory does not grow with the log's length. Target: ≥ 5,000 scans/s on one core for

@@ -1,6 +1,6 @@
 """Scans per second of `opal ingest` on a simulated MCAP log (target >= 20,000 scans/s).
 
-    .venv/bin/python benchmarks/ingest.py [--duration 600] [--repeats 5]
+    .venv/bin/python benchmarks/ingest.py [--duration S] [--repeats 5]
 
 Simulates one log (discovery, seed 1), then ingests it several times and prints each run's rate
 and the median. With --log PATH it ingests that log instead.
@@ -20,7 +20,9 @@ from stages.ingest import ingest
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--duration", type=float, default=600.0, help="simulated seconds of the log")
+    ap.add_argument("--duration", type=float, default=None,
+                    help="simulated seconds of the log (default: the whole discovery programme, about 257 s and "
+                         "3,079 scans; a longer one ends there too)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--log", type=Path, default=None, help="ingest this log instead of simulating one")
     a = ap.parse_args()

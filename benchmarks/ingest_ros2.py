@@ -8,8 +8,9 @@ Writes a long ROS 2 MCAP with the mcap library's writer (zstd chunks, as rosbag2
 on /tf_static, so the laser's pose goes through the tf tree. Ingests it several times and prints
 each run's rate and the median; then the same for the real rosbag2 demo log (1265 scans, static
 pose). The same long log is then written in rosbag2's SQLite storage (a ``.db3``, Humble's schema),
-ingested the same way, and the ratio of the two medians printed. With --log PATH it ingests that log
-instead of writing one.
+ingested the same way, and the ratio of the two medians printed. Each log is ingested once untimed
+first, and the logs then take turns in every repeat. With --log PATH it ingests that log instead of
+writing one.
 """
 
 from __future__ import annotations
@@ -121,22 +122,39 @@ def mcap_to_db3(src: Path, dest: Path) -> None:
     con.close()
 
 
-def bench(log: Path, repeats: int, d: Path, label: str) -> float:
-    size_mb = (log.stat().st_size if log.is_file() else sum(f.stat().st_size for f in log.iterdir())) / 1e6
-    rates, cpu_rates = [], []
+def _size_mb(log: Path) -> float:
+    return (log.stat().st_size if log.is_file() else sum(f.stat().st_size for f in log.iterdir())) / 1e6
+
+
+def run_once(log: Path, out: Path, label: str, k: int) -> tuple[float, float]:
+    """One timed ingest of ``log``: (scans per wall second, scans per CPU second), printed."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    rep = ingest(log, out, IngestParams())
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    out.unlink()
+    print(f"{label} run {k + 1}: {rep.scans} scans ({_size_mb(log):.1f} MB, pose {rep.pose_source}) in {wall:.3f} s "
+          f"= {rep.scans / wall:,.0f} scans/s ({cpu:.3f} s CPU = {rep.scans / cpu:,.0f} scans per CPU second)")
+    return rep.scans / wall, rep.scans / cpu
+
+
+def bench(logs: dict[str, Path], repeats: int, d: Path) -> dict[str, float]:
+    """Median rates of each log in ``logs`` (label → log). Each is ingested once untimed first (the
+    process's first ingest of a format pays its imports and caches: about 0.2 s, which otherwise
+    fell on the first-listed log's first run), then the logs take turns in every repeat, so that a
+    ratio of two medians compares runs made side by side."""
+    for log in logs.values():
+        ingest(log, d / "warm.parquet", IngestParams())
+        (d / "warm.parquet").unlink()
+    rates: dict[str, list[tuple[float, float]]] = {label: [] for label in logs}
     for k in range(repeats):
-        out = d / f"scans_{label}_{k}.parquet"
-        t0, c0 = time.perf_counter(), time.process_time()
-        rep = ingest(log, out, IngestParams())
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-        rates.append(rep.scans / wall)
-        cpu_rates.append(rep.scans / cpu)
-        print(f"{label} run {k + 1}: {rep.scans} scans ({size_mb:.1f} MB, pose {rep.pose_source}) in {wall:.3f} s "
-              f"= {rates[-1]:,.0f} scans/s ({cpu:.3f} s CPU = {cpu_rates[-1]:,.0f} scans per CPU second)")
-        out.unlink()
-    med = statistics.median(rates)
-    print(f"{label}: median {med:,.0f} scans/s wall, {statistics.median(cpu_rates):,.0f} scans per CPU second, "
-          f"over {repeats} runs (target >= 20,000; wall time suffers when other processes share the CPUs)")
+        for label, log in logs.items():
+            rates[label].append(run_once(log, d / f"scans_{k}.parquet", label, k))
+    med = {}
+    for label, rs in rates.items():
+        med[label] = statistics.median(r for r, _ in rs)
+        print(f"{label}: median {med[label]:,.0f} scans/s wall, {statistics.median(c for _, c in rs):,.0f} scans per "
+              f"CPU second, over {repeats} runs after one untimed (target >= 20,000; wall time suffers when other "
+              "processes share the CPUs)")
     return med
 
 
@@ -149,22 +167,22 @@ def main() -> None:
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
-        log = a.log
-        if log is None:
-            log = d / "long_ros2.mcap"
-            t0 = time.perf_counter()
-            write_long_log(log, a.scans, a.beams)
-            print(f"wrote {log.name}: {a.scans} scans x {a.beams} beams + /tf in {time.perf_counter() - t0:.1f} s")
-        med = bench(log, a.repeats, d, "long ROS 2 MCAP" if a.log is None else str(log))
-        if a.log is None:
-            db3 = d / "long_ros2.db3"
-            t0 = time.perf_counter()
-            mcap_to_db3(log, db3)
-            print(f"wrote {db3.name} (rosbag2 SQLite) in {time.perf_counter() - t0:.1f} s")
-            med_db3 = bench(db3, a.repeats, d, "long ROS 2 SQLite")
-            print(f"SQLite / MCAP median rate: {med_db3 / med:.2f}")
-        if a.log is None and REAL_DEMO.is_dir():
-            bench(REAL_DEMO, a.repeats, d, "real rosbag2 demo")
+        if a.log is not None:
+            bench({str(a.log): a.log}, a.repeats, d)
+            return
+        log = d / "long_ros2.mcap"
+        t0 = time.perf_counter()
+        write_long_log(log, a.scans, a.beams)
+        print(f"wrote {log.name}: {a.scans} scans x {a.beams} beams + /tf in {time.perf_counter() - t0:.1f} s")
+        db3 = d / "long_ros2.db3"
+        t0 = time.perf_counter()
+        mcap_to_db3(log, db3)
+        print(f"wrote {db3.name} (rosbag2 SQLite) in {time.perf_counter() - t0:.1f} s")
+        logs = {"long ROS 2 MCAP": log, "long ROS 2 SQLite": db3}
+        if REAL_DEMO.is_dir():
+            logs["real rosbag2 demo"] = REAL_DEMO
+        med = bench(logs, a.repeats, d)
+        print(f"SQLite / MCAP median rate: {med['long ROS 2 SQLite'] / med['long ROS 2 MCAP']:.2f} (runs alternated)")
 
 
 if __name__ == "__main__":

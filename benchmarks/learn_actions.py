@@ -160,8 +160,8 @@ def main() -> None:
             actions = learn_actions(seq, params, keep_discarded=True)
             times.append(time.perf_counter() - t0)
             n_kept = sum(kept(x, params) for x in actions)
-            print(f"{hz:4.0f} Hz run {k + 1}: {len(seq)} steps, {len(actions)} actions searched, {n_kept} kept, "
-                  f"{times[-1]:.3f} s")
+            print(f"{hz:4.0f} Hz run {k + 1}: {len(seq)} steps, {len(actions)} actions found (discarded ones too), "
+                  f"{n_kept} kept, {times[-1]:.3f} s")
         print(f"learn_actions at {hz:.0f} Hz ({len(seq)} steps, {a.duration:.0f} s): median "
               f"{statistics.median(times):.3f} s over {a.repeats} runs (target < 5 s)")
         if a.show:

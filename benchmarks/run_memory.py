@@ -43,17 +43,24 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=60.0)
     ap.add_argument("--keep", type=Path, default=None, help="folder for the log and artifacts (default: temporary)")
     a = ap.parse_args()
+    if a.keep is None:
+        with tempfile.TemporaryDirectory(prefix="opal-mem-") as tmp:
+            measure(Path(tmp), a.minutes)
+    else:
+        a.keep.mkdir(parents=True, exist_ok=True)
+        measure(a.keep, a.minutes)
 
+
+def measure(work: Path, minutes: float) -> None:
+    """Simulate (unless there already) and run the log in ``work``; print the figures."""
     from discover import scenario_file
 
     from simulator.scenario import simulate
 
-    work = a.keep or Path(tempfile.mkdtemp(prefix="opal-mem-"))
-    work.mkdir(parents=True, exist_ok=True)
-    log = work / f"discovery_{a.minutes:g}min.mcap"
+    log = work / f"discovery_{minutes:g}min.mcap"
     if not log.exists():
-        sc = scenario_file(work, f"discovery_{a.minutes:g}min", a.minutes * 60)
-        simulate(str(sc), 1, log, duration=a.minutes * 60)
+        sc = scenario_file(work, f"discovery_{minutes:g}min", minutes * 60)
+        simulate(str(sc), 1, log, duration=minutes * 60)
     opal = [sys.executable, "-m", "opal_cli.main"]
     disc = work / "discovery"
     w1, _ = _child(opal + ["ingest", str(log), "--out", str(disc / "scans.parquet"), "--force"])
@@ -65,12 +72,13 @@ def main() -> None:
     n = int(read_metadata(disc / "snapshots.parquet").get("n_scans", 0))
     folder = work / "run" / log.name.removesuffix(".mcap")
     stages = {}
-    for m in sorted((folder / ".opal").glob("*.json")):
+    # the log's stages, then the fleet's (the class set), whose manifests are in the run folder's own .opal/
+    for m in [*sorted((folder / ".opal").glob("*.json")), *sorted((work / "run" / ".opal").glob("*.json"))]:
         d = json.loads(m.read_text())
         if "seconds" in d:
             stages[m.stem] = d["seconds"]
     size = log.stat().st_size / 2**20
-    print(f"{log.name}: {n} scans ({n / (a.minutes * 60):.1f} Hz, {a.minutes:g} min), log {size:.0f} MB")
+    print(f"{log.name}: {n} scans ({n / (minutes * 60):.1f} Hz, {minutes:g} min), log {size:.0f} MB")
     print(f"  discovery (ingest {w1:.1f} s, individuate {w2:.1f} s, track {w3:.1f} s): peak RSS {rss_disc:.0f} MB "
           "(target < 1024 MB)")
     print(f"  opal run, every stage ({w4:.1f} s: " + ", ".join(f"{k} {v:.1f} s" for k, v in stages.items())

@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import statistics
 import subprocess
@@ -86,6 +87,7 @@ def main() -> None:
     times: dict[str, list[float]] = {"serial": [], "pool": [], "dask": [], "dask_untrimmed": []}
     cpu: dict[str, list[float]] = {k: [] for k in times}
     digests: dict[str, dict[str, str]] = {}
+    differing: list[str] = []          # runs whose artifacts differ from the first serial run's
 
     def cluster() -> LocalCluster:
         return LocalCluster(n_workers=a.workers, threads_per_worker=1, processes=True, dashboard_address=":0")
@@ -118,27 +120,36 @@ def main() -> None:
                 cpu[how].append(_children_cpu() - c0)
                 if res.failed:
                     raise SystemExit(f"{how}: {[r.error for r in res.failed]}")
-                digests.setdefault(how, folder_digests(out))
+                got = folder_digests(out)
+                digests.setdefault(how, got)
+                if got != digests.setdefault("serial", got):   # every repeat of every configuration
+                    differing.append(f"{how} run {rep + 1}")
                 print(f"  {how:<14} run {rep + 1}: {times[how][-1]:6.1f} s", flush=True)
                 if rep < a.repeats - 1:
                     shutil.rmtree(out)
     # a cached re-run, through the command line as a user runs it, without and with --workers
     last = tmp / f"serial-{a.repeats - 1}"
-    rerun = {}
+    rerun, reran = {}, {}
     for extra in ((), ("--workers", str(a.workers))):
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "opal_cli.main", "run", str(logs), "--out", str(last), *extra],
-                       check=True, capture_output=True, cwd=ROOT)
+        done = subprocess.run([sys.executable, "-m", "opal_cli.main", "run", str(logs), "--out", str(last), *extra],
+                              check=True, capture_output=True, text=True, cwd=ROOT)
         rerun[bool(extra)] = time.perf_counter() - t0
+        # its last line: "OUT: N of N logs done, K stages run, in S s"; a cached re-run runs none
+        found = re.search(r"(\d+) stages run", done.stdout)
+        reran[bool(extra)] = int(found.group(1)) if found else -1
     cached = rerun[False]
     med = {k: statistics.median(v) for k, v in times.items()}
-    same = all(digests[k] == digests["serial"] for k in times)
+    same = not differing and all(digests[k] == digests["serial"] for k in times)
     fig = {"logs": a.logs, "workers": a.workers, "repeats": a.repeats, "cpus": os.cpu_count(),
            "serial_s": med["serial"], "pool_s": med["pool"], "dask_s": med["dask"],
            "dask_untrimmed_s": med["dask_untrimmed"], "speedup_pool": med["serial"] / med["pool"],
            "dask_over_pool": med["dask"] / med["pool"], "dask_untrimmed_over_pool": med["dask_untrimmed"] / med["pool"],
            "identical_artifacts": same, "artifacts": len(digests["serial"]), "cached_rerun_s": cached,
-           "cached_rerun_workers_s": rerun[True],
+           "cached_rerun_workers_s": rerun[True], "cached_rerun_stages_run": reran[False],
+           "cached_rerun_workers_stages_run": reran[True],
+           "speedup_pool_per_repeat": [s_ / p_ for s_, p_ in zip(times["serial"], times["pool"])],
+           "dask_over_pool_per_repeat": [d_ / p_ for d_, p_ in zip(times["dask"], times["pool"])],
            "serial_cpu_s": statistics.median(cpu["serial"]), "pool_cpu_s": statistics.median(cpu["pool"])}
     print(f"{a.logs} discovery logs, {a.workers} workers, medians of {a.repeats} (interleaved):")
     print(f"  serial (1 worker)        {med['serial']:7.1f} s   CPU {fig['serial_cpu_s']:.1f} s")
@@ -148,9 +159,12 @@ def main() -> None:
           "(target <= 1.15; as Dask starts it)")
     print(f"  the same, untrimmed      {med['dask_untrimmed']:7.1f} s   {fig['dask_untrimmed_over_pool']:.2f} of the "
           "pool (no MALLOC_TRIM_THRESHOLD_: the control)")
-    print(f"  artifacts identical across the four: {same} ({fig['artifacts']} artifacts)")
-    print(f"  cached re-run through `opal run`: {cached:.2f} s, with --workers {a.workers}: {rerun[True]:.2f} s "
-          "(target < 2 s)")
+    print("  per repeat: speed-up " + ", ".join(f"{v:.2f}" for v in fig["speedup_pool_per_repeat"])
+          + "; Dask / pool " + ", ".join(f"{v:.2f}" for v in fig["dask_over_pool_per_repeat"]))
+    print(f"  artifacts identical across the four, every repeat: {same} ({fig['artifacts']} artifacts"
+          + (f"; differing: {', '.join(differing)}" if differing else "") + ")")
+    print(f"  cached re-run through `opal run`: {cached:.2f} s ({reran[False]} stages run), with --workers "
+          f"{a.workers}: {rerun[True]:.2f} s ({reran[True]} stages run) (target < 2 s, none run)")
     if a.json:
         a.json.write_text(json.dumps(fig, indent=1) + "\n")
     shutil.rmtree(tmp, ignore_errors=True)

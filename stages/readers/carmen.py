@@ -195,8 +195,8 @@ def read_carmen(path: str | Path, params: IngestParams, report: IngestReport) ->
                     vals = [float(v) for v in parts[2 + n:8 + n]]
                     t_ns = ipc_stamp(parts)
                     a0, inc = -math.pi / 2, flaser_increment(n)
-                    if use == "laser":
-                        pose = tuple(vals[0:3])  # type: ignore[assignment]
+                    if use == "laser":       # as it stands (its heading into [−π, π), as _compose's)
+                        pose = (vals[0], vals[1], (vals[2] + math.pi) % (2 * math.pi) - math.pi)
                     else:
                         robot = tuple(vals[3:6]) if use == "odom" else tuple(vals[0:3])
                         mount = (offsets[w], 0.0, math.pi if w == b"RLASER" else 0.0)

@@ -620,11 +620,11 @@ def test_carmen_pose_laser_takes_the_line_pose_as_the_lasers(tmp_path: Path):
     log = tmp_path / "l.log"
     log.write_text("PARAM robot_frontlaser_offset 0.5 host 0\nPARAM robot_rearlaser_offset 0.3 host 0\n"
                    + _flaser(4, "1.0", x=1.5, y=2.0, th=0.0) + "\n"
-                   + _flaser(4, "1.1", x=0.7, y=2.0, th=math.pi).replace("FLASER", "RLASER", 1) + "\n")
-    for topic, want in (("FLASER", [1.5, 2.0, 0.0]), ("RLASER", [0.7, 2.0, -math.pi])):
+                   + _flaser(4, "1.1", x=0.7, y=2.0, th=4.0).replace("FLASER", "RLASER", 1) + "\n")
+    for topic, want in (("FLASER", [1.5, 2.0, 0.0]), ("RLASER", [0.7, 2.0, 4.0 - 2 * math.pi])):
         ingest(log, tmp_path / f"{topic}.parquet", IngestParams(scan_topic=topic, pose="laser"))
         got = _poses(read_scans(tmp_path / f"{topic}.parquet"))[0]
-        assert got[:2] == pytest.approx(want[:2]) and math.cos(got[2] - want[2]) == pytest.approx(1.0)
+        assert got == pytest.approx(want)                  # the heading in [−π, π), as every heading
     ingest(log, tmp_path / "robot.parquet", IngestParams(scan_topic="FLASER"))
     assert _poses(read_scans(tmp_path / "robot.parquet"))[0] == pytest.approx([2.0, 2.0, 0.0])
 

@@ -324,8 +324,8 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
                 "n_models_exterior_below_1cm": int(np.sum(e1 < 0.01)),
                 "n_scans_inconsistent_total": int(col("n_scans_inconsistent").sum()),
                 "n_scans_used_median": float(np.median(col("n_scans_used")))})
-    # The rejection of inconsistent scans (ours: the thesis drops none) stops at the same 1 cm as the
-    # target above, which it therefore meets by construction: the same models built with no scan
+    # The rejection of inconsistent scans (ours: the thesis describes no such step) stops at the same
+    # 1 cm as the target above, which it therefore meets by construction: the same models built with no scan
     # rejected show what the alignment alone reaches.
     t0 = time.perf_counter()
     plain = {(tuple(m.obs.tracker_ids), int(m.obs.times_ns[0])): m for m in   # one observation each
@@ -567,7 +567,8 @@ def apply_motion(pose: Any, motion: Any, centre: Any) -> np.ndarray:
 SHAPES_TARGETS = [  # (figure, comparison, threshold, what)
     ("max_exterior_error_m", "<", 0.01, "largest exterior error after alignment < 1 cm on every model "
                                         "(inconsistent scans dropped at 1 cm)"),
-    ("max_exterior_error_no_rejection_m", "<", 0.01, "the same with no scan dropped (as the thesis)"),
+    ("max_exterior_error_no_rejection_m", "<", 0.01,
+     "the same with no scan dropped (the thesis describes no dropping)"),
     ("median_pose_error_aligned_m", "<=", 0.01, "aligned poses within 1 cm of the truth (median)"),
     ("perimeter_sigma_max_cm", "<=", 2.3, "perimeter σ ≤ 2.3 cm for every object"),
     ("table_5_2_separable_except_bins", ">=", 1, "Table 5.2: one threshold separates all but the two bins"),
@@ -599,7 +600,7 @@ def write_shapes_report(sec_dir: Path, res: dict[str, Any], tables: dict[str, An
     L += ["", "## Figs. 5.3–5.5: alignment (BV, eq. 5.4)", "",
           "Figures: `fig_5_3_5_4_endpoints.png` (raw above, aligned below), `fig_5_5_bv.png`.", "",
           f"Scans whose exterior or interior error stays above 1 cm after alignment are dropped as inconsistent "
-          f"and the rest re-aligned (`reject_tolerance`; ours, the thesis drops none): "
+          f"and the rest re-aligned (`reject_tolerance`; ours, the thesis describes no such step): "
           f"{res['n_scans_inconsistent_total']} scans over the {res['n_models']} models. That rule stops at the "
           f"target's own 1 cm, so the last column builds the same models with no scan dropped: largest exterior "
           f"error {f(res['max_exterior_error_no_rejection_m'])} m, under 1 cm on "

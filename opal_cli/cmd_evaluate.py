@@ -65,10 +65,10 @@ def evaluate(
     typer.echo(f"{out / section}: report.md, results.json")
     if section == "discovery":
         status = target_status(res)
-    else:  # the issues' targets of this section (data/reference/targets.toml)
-        from stages.reproduce import load_targets
+    else:  # the issues' targets of this section (data/reference/targets.toml), on this one log
+        from stages.reproduce import section_status
 
-        status = [(t.what, *t.judge(res)) for t in load_targets() if t.section == section]
+        status = section_status(section, res)
     for what, v, ok in status:
         mark = "ok  " if ok else ("FAIL" if ok is False else "n/a ")
         typer.echo(f"  {mark} {what}: {v:.4f}" if isinstance(v, float) else f"  {mark} {what}: {v}")

@@ -186,8 +186,18 @@ class GroundTruth:
     name: dict[int, str] = dc_field(default_factory=dict)
     updates: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray | None, float]] = dc_field(default_factory=dict)
     deleted: dict[int, np.ndarray] = dc_field(default_factory=dict)
+    #: an object's heading (rad) at each of its updates (``theta`` of its metadata; NaN when absent)
+    headings: dict[int, np.ndarray] = dc_field(default_factory=dict)
     scenario: str = ""
     seed: int | None = None
+
+    def pose_at(self, t_ns: int, eid: int) -> np.ndarray:
+        """``(x, y, θ)`` of ``eid`` by its last update at or before ``t_ns`` (NaN before its first)."""
+        times, xy, _, _ = self.updates[eid]
+        i = int(np.searchsorted(times, int(t_ns), side="right")) - 1
+        if i < 0:
+            return np.full(3, np.nan)
+        return np.array([xy[i, 0], xy[i, 1], self.headings.get(eid, np.full(len(times), np.nan))[i]])
 
     def positions(self, t_ns: np.ndarray, eid: int) -> np.ndarray:
         """(S, 2) body position of ``eid`` at each time (NaN while absent: before its first update
@@ -258,6 +268,7 @@ def read_ground_truth(log: str | Path) -> GroundTruth:
     raw: dict[int, list[tuple[int, float, float, Any]]] = {}
     leg_r: dict[int, float] = {}
     dels: dict[int, list[int]] = {}
+    heads: dict[int, list[float]] = {}
     for ch, t_ns, data in reader.messages({"/ground_truth/objects"}):
         dec = decoders.get(ch.id)
         if dec is None:
@@ -288,6 +299,7 @@ def read_ground_truth(log: str | Path) -> GroundTruth:
             x = float(md.get("x", "nan"))
             y = float(md.get("y", "nan"))
             raw.setdefault(eid, []).append((int(t_ns), x, y, legs))
+            heads.setdefault(eid, []).append(float(md.get("theta", "nan")))
         for d in msg.deletions:
             try:
                 dels.setdefault(int(d.id), []).append(int(t_ns))
@@ -306,6 +318,7 @@ def read_ground_truth(log: str | Path) -> GroundTruth:
         has_legs = all(r[3] is not None and len(r[3]) == 2 for r in rows)
         legs = np.array([r[3] for r in rows], dtype=np.float64) if has_legs else None
         gt.updates[eid] = (times, xy, legs, leg_r.get(eid, 0.0))
+        gt.headings[eid] = np.array(heads[eid], dtype=np.float64)
     gt.deleted = {k: np.array(sorted(v), dtype=np.int64) for k, v in dels.items()}
     md = reader.info.metadata.get("opal", {})
     gt.scenario = md.get("scenario", "")

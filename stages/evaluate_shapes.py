@@ -271,7 +271,8 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
 
     from simulator.catalogue import load_catalogue, load_reference_table_5_1
 
-    from .align import AlignParams, align, boundary_violation, pose_errors, _wrap
+    from .align import (AlignParams, align, apply_rigid_motion, boundary_violation, compose_pose,
+                        fit_rigid_motion, invert_pose, pose_errors, _wrap)
     from .icp import icp_align
     from .params import to_dict
     from .readers import is_log
@@ -446,7 +447,9 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
     res["table_5_2_overlapping_pairs"] = len(overlapping)
     res["table_5_2_separable_except_bins"] = int(set(overlapping) <= bins)
     # Table 5.3: localisation against another instance
-    rows53, loc_pos, loc_head = [], [], []
+    rows53, loc_pos, loc_head, loc_truth = [], [], [], []
+    ent = [int(T["entity_id"][k]) for k in keep]
+    when = [(int(T["start_time_ns"][k]) + int(T["end_time_ns"][k])) // 2 for k in keep]
     for i in range(len(A)):
         js = [j for j in range(len(A)) if oi[j] == oi[i] and j != i]
         if not js:
@@ -466,16 +469,36 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
         o_tru = object_pose((0.0, 0.0, 0.0), p_true, refp)
         dp, dh = float(np.hypot(*(o_est[:2] - o_tru[:2]))), float(abs(_wrap(o_est[2] - o_tru[2])))
         loc_pos.append(dp), loc_head.append(dh)
-        rows53.append({"object": obj[i], "instance": label[i], "against": label[j], "pos": dp, "head": dh})
+        # The same fix against the simulator's truth rather than f_C's reference (the thesis's protocol,
+        # above): the true laser pose of scan s relative to object i, carried to object j, and model j's
+        # frame tied to the world by the rigid fit of its aligned poses to their true ones (so this
+        # includes model j's own shape error). The objects stand still while they are observed.
+        d_truth = math.nan
+        if truth[i] is not None and truth[j] is not None and ent[i] in gt.updates and ent[j] in gt.updates:
+            o_i, o_j = gt.pose_at(when[i], ent[i]), gt.pose_at(when[j], ent[j])
+            if np.isfinite(o_i).all() and np.isfinite(o_j).all():
+                seen_from = compose_pose(o_j, compose_pose(invert_pose(o_i), truth[i][s]))
+                G = fit_rigid_motion(A[j].poses[used[j]], truth[j][used[j]])
+                ref_w = apply_rigid_motion(refp, G)[0]
+                c_true = object_pose((0.0, 0.0, 0.0), seen_from, ref_w)
+                c_loc = object_pose((0.0, 0.0, 0.0), apply_rigid_motion(loc.pose, G)[0], ref_w)
+                d_truth = float(np.hypot(*(c_loc[:2] - c_true[:2])))
+                loc_truth.append(d_truth)
+        rows53.append({"object": obj[i], "instance": label[i], "against": label[j], "pos": dp, "head": dh,
+                       "pos_truth": d_truth})
     tables["table_5_3"] = rows53
     for r in rows53:
         res[f"table_5_3.{r['instance']}.position_error_m"] = r["pos"]
         res[f"table_5_3.{r['instance']}.heading_error_rad"] = r["head"]
+        res[f"table_5_3.{r['instance']}.position_error_truth_m"] = r["pos_truth"]
     if loc_pos:
         res.update({"localisation_error_median_m": float(np.median(loc_pos)),
                     "localisation_error_max_m": float(np.max(loc_pos)),
                     "localisation_heading_error_median_rad": float(np.median(loc_head)),
                     "localisation_heading_error_max_rad": float(np.max(loc_head)), "localisation_trials": len(loc_pos)})
+    if loc_truth:
+        res.update({"localisation_error_truth_median_m": float(np.median(loc_truth)),
+                    "localisation_error_truth_max_m": float(np.max(loc_truth))})
     # Figs. 5.8, 5.9: cross-validated recognition
     errA: dict[str, Any] = {}
     nnA, syA = cv_accuracies(DA, obj, ev.delta_aligned, ev.folds, ev.repeats, ev.seed, errA)
@@ -649,10 +672,17 @@ def write_shapes_report(sec_dir: Path, res: dict[str, Any], tables: dict[str, An
     L += ["", "## Table 5.3: localisation of one scan against another instance, from a (0.1 m, 0.1 m, 0.1 rad) error",
           "",
           "Error of the object's pose in the laser frame (the hull centroid of the instance localised against); the "
-          "reference pose is the scan's aligned pose carried into the other instance's frame by f_C's motion.", "",
-          "| object | instance | against | position error (m) | heading error (rad) |", "|---|---|---|---|---|"]
+          "reference pose is the scan's aligned pose carried into the other instance's frame by f_C's motion, as "
+          "the thesis's protocol has it. The last column measures the same fix against the simulator's truth "
+          "(the true laser pose relative to the first instance, carried to the other's true pose, in the other "
+          "model's frame fitted to its true poses: its own shape error included): median "
+          f"{f(res.get('localisation_error_truth_median_m', float('nan')))} m, largest "
+          f"{f(res.get('localisation_error_truth_max_m', float('nan')))} m.", "",
+          "| object | instance | against | position error (m) | heading error (rad) | position error, vs truth (m) |",
+          "|---|---|---|---|---|---|"]
     for r in tables["table_5_3"]:
-        L.append(f"| {r['object']} | {r['instance']} | {r['against']} | {r['pos']:.4f} | {r['head']:.4f} |")
+        L.append(f"| {r['object']} | {r['instance']} | {r['against']} | {r['pos']:.4f} | {r['head']:.4f} | "
+                 f"{r['pos_truth']:.4f} |")
     L += ["", "## Figs. 5.8, 5.9: cross-validated recognition (stratified 5-fold × repeats; mean ± sd over folds)", "",
           "d_C (eq. 4.2, the chapter-4 class distance, δ " + f"{res['eval.delta_dc']:g}" + ") compares each model "
           "as the "

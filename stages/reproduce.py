@@ -131,6 +131,21 @@ def load_targets(path: str | Path = TARGETS_FILE) -> list[Target]:
     return out
 
 
+def section_status(section: str, results: dict[str, Any], targets: list[Target] | None = None
+                   ) -> list[tuple[str, float | None, bool | None]]:
+    """``(what, value, met)`` of each of ``section``'s targets judged on one run of the section (`opal
+    evaluate SECTION LOG`): a target on the worst of several seeds (FIGURE_worst) is judged on the one
+    log's FIGURE."""
+    out = []
+    for t in targets if targets is not None else load_targets():
+        if t.section != section:
+            continue
+        if t.figure.endswith("_worst") and t.figure not in results:
+            t = replace(t, figure=t.figure[: -len("_worst")])
+        out.append((t.what, *t.judge(results)))
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 # logs
 

@@ -225,6 +225,11 @@ def test_shapes_section_figures_are_those_of_the_models_table(quick_shapes) -> N
         assert res[f"models.{gt.name[e].replace('#', '_')}.max_exterior_no_rejection_m"] == pytest.approx(e0)
         if T["n_scans_inconsistent"][k] == 0:    # nothing was dropped: the same model
             assert e0 == pytest.approx(T["max_exterior_after"][k])
+    # Table 5.3 against the truth: one figure per trial, their median and largest published, and within a
+    # few cm of the truth (a frame mixed up, e.g. the object's pose left out, is off by metres)
+    vt = np.array([v for k, v in res.items() if k.startswith("table_5_3.") and k.endswith(".position_error_truth_m")])
+    assert vt.size == res["localisation_trials"] and np.isfinite(vt).all()
+    assert res["localisation_error_truth_median_m"] == pytest.approx(np.median(vt)) and vt.max() < 0.05
     _, models = load_models(d / "w", aligned=True)
     errs = []
     for k, M in enumerate(models):

@@ -75,6 +75,21 @@ def test_shapes_targets_are_judged_on_the_worst_of_every_circling_seed(tmp_path:
     assert re.search(r"^\| Table 5\.2[^|]*\| 1 \| 0 \| 1 \| 0 \| \*\*no\*\* \|$", md, re.M), md
 
 
+def test_one_log_of_a_section_is_judged_on_its_own_figures():
+    """`opal evaluate shapes LOG` judges targets.toml's shapes targets, which take the worst of the
+    reproduction's seeds (FIGURE_worst), on the one log's FIGURE; they read as not measured before."""
+    got = {what: (v, ok) for what, v, ok in rp.section_status("shapes", {"max_exterior_error_m": 0.005,
+                                                                         "perimeter_sigma_max_cm": 3.0})}
+    targets = {t.figure: t.what for t in rp.load_targets() if t.section == "shapes"}
+    assert got[targets["max_exterior_error_m_worst"]] == (0.005, True)
+    assert got[targets["perimeter_sigma_max_cm_worst"]] == (3.0, False)
+    assert got[targets["nn_accuracy_fc_aligned_worst"]] == (None, None)
+    # a reproduction's results, which hold FIGURE_worst, are judged on it
+    both = {"max_exterior_error_m": 0.005, "max_exterior_error_m_worst": 0.02}
+    assert dict((w, ok) for w, _, ok in rp.section_status("shapes", both))[targets["max_exterior_error_m_worst"]] \
+        is False
+
+
 def test_links_of_a_section_are_rebased_and_headings_demoted():
     md = "# T\n\n![a](fig.png) [b](http://x/y.png) ![c](/abs.png)\n## U"
     out = rp._demote(rp._relink(md, "shapes"))

@@ -136,7 +136,10 @@ class CommandQueue:
         if self.latency_ns <= 0:
             return pose
         t0, t1 = int(t_ns), int(t_ns) + self.latency_ns
-        edges = [t0] + [t + self.latency_ns for t in self._times if t0 < t + self.latency_ns < t1] + [t1]
+        # the commands taking effect inside (t0, t1): issued in (t0 − latency, t0), by bisection (a
+        # log's queue holds every command so far, and this runs at every control step)
+        lo, hi = bisect.bisect_right(self._times, t0 - self.latency_ns), bisect.bisect_left(self._times, t0)
+        edges = [t0] + [t + self.latency_ns for t in self._times[lo:hi]] + [t1]
         out = pose
         for a, b in zip(edges[:-1], edges[1:]):
             if b > a:

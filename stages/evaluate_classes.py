@@ -599,14 +599,13 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
     results["logs"] = ",".join(n for n, _, _ in logs)
 
     def agg(key: str, fn: Any, names: list[str]) -> float:
-        vals = [per[n][key] for n in names if isinstance(per[n].get(key), (int, float)) and math.isfinite(per[n][key])]
+        vals = [per[n][key] for n in names if _measured(per[n].get(key))]
         return float(fn(vals)) if vals else float("nan")
 
     # the target's figure: a seed that classified nothing shows no purity, so the minimum is not measured
-    unmeasured = [n for n in disc if not (isinstance(per[n].get("class_purity"), (int, float))
-                                          and math.isfinite(per[n]["class_purity"]))]
-    results["class_purity_unmeasured_logs"] = len(unmeasured)
-    results["class_purity_min"] = agg("class_purity", min, disc) if not unmeasured else float("nan")
+    purities = [per[n].get("class_purity") for n in disc]
+    results["class_purity_unmeasured_logs"] = sum(not _measured(v) for v in purities)
+    results["class_purity_min"] = _min_of_all(purities)
     results["trackers_joining_a_class_total"] = int(sum(per[n]["trackers_joining_a_class"] for n in per))
     results["class_purity_mean"] = agg("class_purity", np.mean, disc)
     results["classes_per_kind_mean"] = agg("classes_per_kind", np.mean, disc)
@@ -629,13 +628,12 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
         sweep_rows = run_sweep(first, dparams, sparams, ev, work / logs[0][0], workers)
         for r in sweep_rows:
             results[f"sweep.{r['param']}.{r['factor']:g}.class_purity"] = r["class_purity"]
-        pur = [r["class_purity"] for r in sweep_rows if isinstance(r["class_purity"], float)
-               and math.isfinite(r["class_purity"])]
+        pur = [r["class_purity"] for r in sweep_rows]
         results["sweep_runs"] = len(sweep_rows)
         # a run that classified nothing (or failed) shows no purity: the minimum over every run is then
         # not measured, rather than the minimum of the others
-        results["sweep_runs_without_purity"] = len(sweep_rows) - len(pur)
-        results["sweep_purity_min"] = float(min(pur)) if pur and len(pur) == len(sweep_rows) else float("nan")
+        results["sweep_runs_without_purity"] = sum(not _measured(v) for v in pur)
+        results["sweep_purity_min"] = _min_of_all(pur)
         results["sweep_errors"] = sum(bool(r["error"]) for r in sweep_rows)
     results["eval_s"] = time.perf_counter() - t_start
     for k, v in to_dict(dparams).items():
@@ -651,6 +649,17 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
 
 def target_status(results: dict[str, Any]) -> list[tuple[str, float, bool | None]]:
     return check_targets(results, TARGETS)
+
+
+def _measured(v: Any) -> bool:
+    """A figure that was measured: a finite number (NaN, None or missing is not)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _min_of_all(values: list[Any]) -> float:
+    """The least of ``values`` when every one was measured, else NaN (not measured): a minimum over
+    the measured ones alone could meet a target that an unmeasured one fails."""
+    return float(min(values)) if values and all(_measured(v) for v in values) else float("nan")
 
 
 def write_report(sec_dir: Path, results: dict[str, Any], per: dict[str, dict[str, Any]],

@@ -592,11 +592,15 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
             first = data
         for k, v in fig.items():
             results[f"{name}.{k}" if len(logs) > 1 else k] = v
+        if len(logs) > 1 and data.truth is not None:
+            results[f"{name}.seed"] = data.truth.seed
     disc = [n for n, _, d in logs if d]
     gt0 = first.truth if first is not None else None
     results["scenario"] = gt0.scenario if len(logs) == 1 and gt0 is not None else "discovery"
     results["seed"] = gt0.seed if len(logs) == 1 and gt0 is not None else None
     results["logs"] = ",".join(n for n, _, _ in logs)
+    if len(logs) > 1:       # one seed per log (the section's "seed" is a single log's)
+        results["seeds"] = ",".join(str(results.get(f"{n}.seed")) for n, _, _ in logs)
 
     def agg(key: str, fn: Any, names: list[str]) -> float:
         vals = [per[n][key] for n in names if _measured(per[n].get(key))]

@@ -330,8 +330,10 @@ def test_aggregates_over_logs_use_the_discovery_seeds_and_sum_counts(monkeypatch
     figs = {"discovery_seed1": fig(0.95, 2, 2), "discovery_seed2": fig(0.8, 2, 1),
             "discovery_twins_seed1": fig(0.5, 0, 0)}
     monkeypatch.setattr(ec, "_simulate_missing", lambda logs, ev, workers=1: None)
-    monkeypatch.setattr(ec, "evaluate_log", lambda log, folder, dp, sp, ev: (SimpleNamespace(truth=None),
-                                                                             figs[folder.name], {}))
+    def log_data(folder: Path) -> SimpleNamespace:
+        return SimpleNamespace(truth=SimpleNamespace(seed=int(folder.name[-1]), scenario=folder.name[:-6]))
+
+    monkeypatch.setattr(ec, "evaluate_log", lambda log, folder, dp, sp, ev: (log_data(folder), figs[folder.name], {}))
     monkeypatch.setattr(ec, "run_sweep", lambda *a, **k: [{"param": "delta_C", "factor": f, "class_purity": p,
                                                             "error": ""} for f, p in ((0.8, 0.9), (1.2, 0.7))])
     ev = ClassesEvalParams(seeds=(1, 2), twins_seed=1)
@@ -341,6 +343,8 @@ def test_aggregates_over_logs_use_the_discovery_seeds_and_sum_counts(monkeypatch
     assert r["circled_total"] == 4 and r["circled_complete_share"] == pytest.approx(3 / 4)
     assert r["sweep_runs"] == 2 and r["sweep_purity_min"] == pytest.approx(0.7)
     assert r["trackers_joining_a_class_total"] == 3 and r["class_purity_unmeasured_logs"] == 0
+    # one seed per log, not a null "seed" alone
+    assert r["seeds"] == "1,2,1" and r["discovery_seed2.seed"] == 2 and r["seed"] is None
     # a discovery seed, or a sweep run, that classified nothing has no purity: the minimum over all of
     # them is then not measured (it was the minimum of the others, so the target could be met)
     figs["discovery_seed2"] = fig(float("nan"), 2, 1)

@@ -447,20 +447,25 @@ def cache_state(folder: Path, name: str, key: str, outputs: Sequence[Path]) -> s
     return "cached"
 
 
+def _foreign(folder: Path, name: str, outputs: Sequence[Path], full: bool = True) -> str:
+    """Why the first existing output of ``outputs`` is not the stage runner's to replace (no record
+    ``name`` beside it, or a damaged one), or "" when none is in the way. ``full``: the whole path and
+    the record's path (an error), else the file name (a plan line)."""
+    manifest, why = _read_manifest(folder, name)
+    mine = [p for p in outputs if p.exists()] if manifest is None else []
+    if not mine:
+        return ""
+    rec = f"{MANIFEST_DIR}/{name}.json"
+    out, rec = (mine[0], folder / rec) if full else (mine[0].name, rec)
+    if why:
+        return f"{out}: already exists, and whether opal's stage runner made it cannot be told: its record {rec} {why}"
+    return f"{out}: already exists and was not made by opal's stage runner: no {MANIFEST_DIR}/{name}.json beside it"
+
+
 def _refuse_foreign(folder: Path, name: str, outputs: Sequence[Path], force: bool) -> None:
     """Refuse outputs the pipeline did not make (no manifest of ``name`` beside them), unless ``force``."""
-    if force:
-        return
-    manifest, why = _read_manifest(folder, name)
-    if manifest is None:
-        mine = [p for p in outputs if p.exists()]
-        if mine and why:
-            raise OutputError(f"{mine[0]}: already exists, and whether opal's stage runner made it cannot be "
-                              f"told: its record {folder / MANIFEST_DIR / name}.json {why} "
-                              "(use --force to overwrite)")
-        if mine:
-            raise OutputError(f"{mine[0]}: already exists and was not made by opal's stage runner "
-                              f"(no {MANIFEST_DIR}/{name}.json beside it; use --force to overwrite)")
+    if not force and (why := _foreign(folder, name, outputs)):
+        raise OutputError(f"{why} (use --force to overwrite)")
 
 
 def _claim(folder: Path, name: str, key: str, outputs: Sequence[Path], force: bool) -> None:
@@ -584,12 +589,9 @@ def plan_log(log: Path, folder: Path, params: RunParams, force: bool = False, re
             key = stage_key(s.name, s.params_used(params, log), {i: keys[i] for i in s.inputs})
             outs = [folder / FILES[o] for o in s.outputs]
             state = "forced" if force else cache_state(folder, s.name, key, outs)
-            if state == "new" and (foreign := [p for p in outs if p.exists()]):
+            if state == "new" and (why := _foreign(folder, s.name, outs, full=False)):
                 # what _claim will refuse, said by the plan too (it planned these as 'new')
-                why = _read_manifest(folder, s.name)[1]
-                state = (f"refused: {foreign[0].name} was not made by opal run" if not why else
-                         f"refused: {foreign[0].name}'s record {MANIFEST_DIR}/{s.name}.json {why}")
-                state += " (--force replaces it)"
+                state = f"refused: {why} (use --force to overwrite)"
             steps.append(StepPlan(s.name, key, state, str(log)))
             for o in s.outputs:
                 keys[o] = key

@@ -1023,8 +1023,8 @@ def test_a_fleet_output_not_made_by_opal_is_refused_by_the_plan(logs: Path, tmp_
     out = tmp_path / "out"
     out.mkdir()
     (out / "classes.parquet").write_bytes(b"mine")
-    why = (f"{out / 'classes.parquet'}: already exists and was not made by opal's stage runner (no .opal/classes.json "
-           "beside it; use --force to overwrite)")
+    why = (f"{out / 'classes.parquet'}: already exists and was not made by opal's stage runner: no .opal/classes.json "
+           "beside it (use --force to overwrite)")
     for extra in ([], ["--dry-run"]):
         r = runner.invoke(app, ["run", str(logs / "a_discovery.mcap"), "--out", str(out), *extra])
         assert r.exit_code == 2 and r.output == f"opal: error: {why}\n", r.output
@@ -1124,14 +1124,17 @@ def test_the_dry_run_says_which_stages_a_run_would_refuse(discovery_log: Path, t
     shutil.copy(discovery_log, tmp_path / "x.mcap")
     r = runner.invoke(app, ["run", str(tmp_path / "x.mcap"), "--out", str(out), "--dry-run"])
     assert r.exit_code == 0, r.output
-    assert re.search(r"^fail +x\.mcap +track +refused: tracks\.parquet was not made by opal run \(--force "
-                     r"replaces it\)", r.output, re.M), r.output
+    # the plan's words are the run's refusal (one text for both), with the file's name for its path
+    assert re.search(r"^fail +x\.mcap +track +refused: tracks\.parquet: already exists and was not made by opal's "
+                     r"stage runner: no \.opal/track\.json beside it \(use --force to overwrite\)", r.output,
+                     re.M), r.output
     assert re.search(r"^run +x\.mcap +ingest +new", r.output, re.M) and "1 will fail" in r.output
     (out / "x" / ".opal").mkdir()
     (out / "x" / ".opal" / "track.json").write_text("{")             # a damaged record is named as such
     r = runner.invoke(app, ["run", str(tmp_path / "x.mcap"), "--out", str(out), "--dry-run"])
-    assert re.search(r"^fail +x\.mcap +track +refused: tracks\.parquet's record \.opal/track\.json is not valid "
-                     r"JSON \(--force replaces it\)", r.output, re.M), r.output
+    assert re.search(r"^fail +x\.mcap +track +refused: tracks\.parquet: already exists, and whether opal's stage "
+                     r"runner made it cannot be told: its record \.opal/track\.json is not valid JSON \(use --force "
+                     r"to overwrite\)", r.output, re.M), r.output
     shutil.rmtree(out / "x" / ".opal")
     run = runner.invoke(app, ["run", str(tmp_path / "x.mcap"), "--out", str(out)])
     assert run.exit_code == 1 and "tracks.parquet: already exists and was not made by opal" in run.output

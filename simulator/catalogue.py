@@ -244,12 +244,12 @@ def _parse_part(where: str, raw: Any) -> Part:
         raise InputError(f"{where}: a {typ} needs exactly the keys {', '.join(sorted(keys))}"
                          f" (missing: {', '.join(missing) or 'none'}; unknown: {', '.join(unknown) or 'none'})")
     if typ == "circle":
-        center = _points(where, "center", [raw["center"]])[0]
+        center = xy_pairs(where, "center", [raw["center"]])[0]
         r = _number(where, "r", raw["r"])
         if r <= 0:
             raise InputError(f"{where}: circle radius r = {r} m must be positive")
         return Part.circle(center, r)
-    verts = _points(where, "verts", raw["verts"])
+    verts = xy_pairs(where, "verts", raw["verts"])
     if not 3 <= len(verts) <= MAX_POLY_VERTS:
         raise InputError(f"{where}: a polygon needs 3 to {MAX_POLY_VERTS} vertices, got {len(verts)}")
     problem = convexity_problem(verts)
@@ -291,7 +291,9 @@ def _number(where: str, key: str, v: Any) -> float:
     return float(v)
 
 
-def _points(where: str, key: str, v: Any) -> FloatArray:
+def xy_pairs(where: str, key: str, v: Any) -> FloatArray:
+    """``v`` as (n, 2) float64 when it is a list of [x, y] pairs of finite numbers (m), else
+    :class:`InputError` naming ``where`` and ``key`` (the catalogue's and the scenarios' checks)."""
     ok = isinstance(v, list) and all(
         isinstance(q, list) and len(q) == 2
         and all(not isinstance(c, bool) and isinstance(c, (int, float)) and math.isfinite(c) for c in q)

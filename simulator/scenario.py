@@ -58,7 +58,7 @@ from stages.data_files import DATA_DIR
 from stages.errors import InputError, ParameterError
 from stages.params import field, from_dict, load_toml, to_dict, validate
 
-from .catalogue import ObjectModel, _points, convexity_problem, load_catalogue
+from .catalogue import ObjectModel, xy_pairs, convexity_problem, load_catalogue
 from .geometry import STATIC_ID, Part, Shapes, compose, moved, part_contains, parts_sample_points, wrap_angle
 from .laser import Laser, LaserParams
 from .localisation import LocalisationError, LocalisationParams
@@ -449,7 +449,7 @@ def _check_step(s: dict[str, Any], where: str) -> None:
 def _furniture(f: dict[str, Any], where: str) -> Part:
     """A piece of furniture: one convex polygon (the physics would take a concave one's hull, which the
     laser does not see; give such a piece as several [[furniture]] polygons)."""
-    verts = _points(where, "poly", f.get("poly"))
+    verts = xy_pairs(where, "poly", f.get("poly"))
     if len(verts) < 3:
         raise InputError(f"{where}: a furniture polygon needs at least three [x, y] points, got {len(verts)}")
     problem = convexity_problem(verts)

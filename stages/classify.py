@@ -79,7 +79,7 @@ from .artifacts import (artifact_file, check_destination, check_distinct, made_f
 from .errors import InputError, ParameterError
 from .heap import reusable_heap
 from .params import to_dict
-from .perceive_shapes import (SHAPES_FILE, SHAPES_SCHEMA, FloatArray, ShapeParams, _list_values, _points,
+from .perceive_shapes import (SHAPES_FILE, SHAPES_SCHEMA, FloatArray, ShapeParams, list_values, as_points,
                               check_finite_points, write_pair)
 
 CLASSES_FILE = artifact_file("classes")
@@ -103,12 +103,12 @@ def rotate_image(V: Image, angle: float) -> list[FloatArray]:
     """Every snapshot of ``V`` turned by ``angle`` (rad) about the origin."""
     c, s = math.cos(angle), math.sin(angle)
     R = np.array([[c, s], [-s, c]])
-    return [_points(v) @ R for v in V]
+    return [as_points(v) @ R for v in V]
 
 
 def _flat(V: Image) -> tuple[FloatArray, NDArray[np.int64], NDArray[np.int64]]:
     """All points of an image (N, 2), the snapshot of each point (N,), the snapshot sizes."""
-    Vp = [_points(v) for v in V]
+    Vp = [as_points(v) for v in V]
     sizes = np.array([len(v) for v in Vp], dtype=np.int64)
     pts = np.concatenate(Vp) if Vp else np.zeros((0, 2))
     return pts, np.repeat(np.arange(len(Vp)), sizes), sizes
@@ -126,8 +126,8 @@ def d_D_matrices(V: Image, W: Image, epsilon: float) -> tuple[FloatArray, FloatA
     mean over the contiguous points of each snapshot with ``add.reduceat``. An empty snapshot has
     d_D 0 against anything; anything has d_D 1 against an empty snapshot.
     """
-    Vp = [_points(v) for v in V]
-    Wp = [_points(w) for w in W]
+    Vp = [as_points(v) for v in V]
+    Wp = [as_points(w) for w in W]
     A = np.zeros((len(Vp), len(Wp)))
     B = np.zeros((len(Wp), len(Vp)))
     iv = [k for k, v in enumerate(Vp) if len(v)]
@@ -280,7 +280,7 @@ def align_partial(V: Image, W: Image, params: ShapeParams) -> tuple[float, float
     others cannot come within δ_C). The transform is ``p ↦ R(angle) p + t`` (ours).
     """
     eps = params.epsilon
-    Vp = [_points(v) for v in V]
+    Vp = [as_points(v) for v in V]
     src_all = np.concatenate(Vp) if Vp else np.zeros((0, 2))
     dst_all, _, nw = _flat(W)
     if len(src_all) == 0 or len(dst_all) == 0:
@@ -533,8 +533,8 @@ def _split(xs: np.ndarray, ys: np.ndarray, sizes: Sequence[int]) -> tuple[FloatA
 
 def images_from_shapes(t: pa.Table, *, where: str = "shapes") -> list[ShapeImage]:
     """The :class:`ShapeImage` of every row of a ``shapes.parquet`` table."""
-    xs, offs = _list_values(t["xs"], np.float64)
-    ys, offs_y = _list_values(t["ys"], np.float64)
+    xs, offs = list_values(t["xs"], np.float64)
+    ys, offs_y = list_values(t["ys"], np.float64)
     if len(xs) == len(ys):
         check_finite_points(xs, ys, offs, t["model_id"].to_pylist(), f"{where}: model ")
     out = []
@@ -612,8 +612,8 @@ def read_classes(path: str | Path, params: ShapeParams | None = None) -> tuple[l
         raise InputError(f"{p}: classes format {fmt!r} (written by opal {md.get('version', '?')}); this opal reads "
                          f"format {CLASSES_FORMAT}: re-run `opal classify` to make a compatible file")
     t = read_table(p, CLASSES_SCHEMA, "classes")
-    xs, offs = _list_values(t["xs"], np.float64)
-    ys, _ = _list_values(t["ys"], np.float64)
+    xs, offs = list_values(t["xs"], np.float64)
+    ys, _ = list_values(t["ys"], np.float64)
     if len(xs) == len(ys):
         check_finite_points(xs, ys, offs, t["class_id"].to_pylist(), f"{p}: class ")
     cols = t.to_pydict()

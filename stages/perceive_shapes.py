@@ -263,7 +263,8 @@ def load_params(path: str | Path | None) -> ShapeParams:
 # d_D
 
 
-def _points(a: Any, name: str = "points") -> FloatArray:
+def as_points(a: Any, name: str = "points") -> FloatArray:
+    """``a`` as (N, 2) float64 points ((0, 2) when empty); ValueError naming ``name`` otherwise."""
     p = np.asarray(a, dtype=np.float64)
     if p.size == 0:
         return np.zeros((0, 2))
@@ -279,11 +280,11 @@ def d_D(S_new: Any, S_old: Any, epsilon: float, tree: cKDTree | None = None) -> 
     prebuilt ``cKDTree(S_old)``. Conventions (ours): an empty ``S_new`` has nothing unexplained
     (0); a non-empty ``S_new`` against an empty ``S_old`` is wholly unexplained (1).
     """
-    new = _points(S_new, "S_new")
+    new = as_points(S_new, "S_new")
     if len(new) == 0:
         return 0.0
     if tree is None:
-        old = _points(S_old, "S_old")
+        old = as_points(S_old, "S_old")
         if len(old) == 0:
             return 1.0
         tree = cKDTree(old)
@@ -349,7 +350,7 @@ def contradicted_points(points: Any, scan: ScanView, lateral: float, depth: floa
     beside it. Vectorised over the points, looping only over the window's beam offsets (ours; the
     thesis only says "incompatible with the full set of current readings").
     """
-    p = _points(points)
+    p = as_points(points)
     r = np.asarray(scan.ranges, dtype=np.float64)
     n = len(r)
     out = np.zeros(len(p), dtype=bool)
@@ -557,7 +558,7 @@ class ShapeModelBuilder:
     def observe(self, obs: Observation) -> None:
         """Update the model with one snapshot (see the module docstring for the rule)."""
         p = self.params
-        pts = _points(obs.points, f"snapshot {obs.snapshot_id}")
+        pts = as_points(obs.points, f"snapshot {obs.snapshot_id}")
         if self._last_ns is not None and obs.time_ns < self._last_ns:
             raise InputError(f"tracker {self.tracker_id}: snapshot {obs.snapshot_id} at {obs.time_ns} ns comes "
                              f"before the previous one at {self._last_ns} ns")
@@ -686,7 +687,7 @@ def projection_entropy(points: Any, angles: Any, bin_width: float) -> FloatArray
     unit mass to the two bin centres around ``x'/bin_width`` in proportion to its nearness, which
     makes the entropy continuous in α.
     """
-    p = _points(points)
+    p = as_points(points)
     a = np.atleast_1d(np.asarray(angles, dtype=np.float64))
     if len(p) == 0:
         return np.zeros(len(a))
@@ -710,7 +711,7 @@ def entropy_rotation(points: Any, bin_width: float, step: float = math.pi / 180,
     rotated by α (§4.2.3): a grid of ``step`` over [0, π), then a grid of ``refine_step`` within
     one step either side of the best. The projection of a shape and of its half turn are mirror
     images with the same entropy, so [0, π) covers every orientation. Ties go to the smallest α."""
-    p = _points(points)
+    p = as_points(points)
     if len(p) < 2:
         return 0.0
     p = p - p.mean(axis=0)
@@ -759,7 +760,7 @@ def min_enclosing_circle(points: Any, seed: int = 0) -> tuple[FloatArray, float]
     the convex hull's vertices, in an order shuffled by a generator seeded with ``seed`` (the
     result does not depend on it, beyond rounding).
     """
-    p = _points(points)
+    p = as_points(points)
     if len(p) == 0:
         raise ValueError("min_enclosing_circle: no points")
     p = np.unique(p, axis=0)
@@ -818,14 +819,14 @@ class StandardImage:
 
     def invert(self, points: Any) -> FloatArray:
         """Image-frame points (N, 2) back to the map frame."""
-        q = _points(points) - np.array([self.tx, self.ty])
+        q = as_points(points) - np.array([self.tx, self.ty])
         c, s = math.cos(self.rotation), math.sin(self.rotation)
         return q @ np.array([[c, -s], [s, c]])
 
 
 def apply_transform(points: Any, rotation: float, tx: float, ty: float) -> FloatArray:
     """``R(rotation) p + (tx, ty)`` for every row ``p`` of ``points`` (N, 2)."""
-    p = _points(points)
+    p = as_points(points)
     c, s = math.cos(rotation), math.sin(rotation)
     return p @ np.array([[c, s], [-s, c]]) + np.array([tx, ty])
 
@@ -835,7 +836,7 @@ def standard_image(snapshots: Sequence[Any], params: ShapeParams | None = None) 
     rotate by the entropy-minimising α (:func:`entropy_rotation`), then translate the minimax centre
     (:func:`min_enclosing_circle`) to the origin (§4.2.3, Fig. 4.4)."""
     p = params or ShapeParams()
-    snaps = [_points(s) for s in snapshots]
+    snaps = [as_points(s) for s in snapshots]
     allp = np.concatenate(snaps) if snaps else np.zeros((0, 2))
     if len(allp) == 0:
         return StandardImage([], 0.0, 0.0, 0.0, 0.0)
@@ -971,7 +972,7 @@ def events_table(events: list[ShapeEvent]) -> pa.Table:
     return pa.table(cols, schema=SHAPE_EVENTS_SCHEMA)
 
 
-def _list_values(col: pa.ChunkedArray, dtype: Any) -> tuple[np.ndarray, np.ndarray]:
+def list_values(col: pa.ChunkedArray, dtype: Any) -> tuple[np.ndarray, np.ndarray]:
     """Flattened values and (n+1,) offsets of a list column."""
     arr = col.combine_chunks()
     if isinstance(arr, pa.ChunkedArray):  # an empty table
@@ -983,7 +984,7 @@ def _list_values(col: pa.ChunkedArray, dtype: Any) -> tuple[np.ndarray, np.ndarr
 
 def check_finite_points(xs: np.ndarray, ys: np.ndarray, offsets: np.ndarray, ids: Sequence[Any], where: str) -> None:
     """:class:`InputError` ``"{where}{ids[row]}: a point is not finite ..."`` for the first row of a
-    list-column pair (``xs``, ``ys``: :func:`_list_values`, sharing ``offsets``) holding NaN or inf:
+    list-column pair (``xs``, ``ys``: :func:`list_values`, sharing ``offsets``) holding NaN or inf:
     every stage that compares points needs them all."""
     bad = ~(np.isfinite(xs) & np.isfinite(ys))
     if bad.any():
@@ -1005,8 +1006,8 @@ def observations_from_tables(snapshots: pa.Table, tracks: pa.Table, scans: pa.Ta
     sid = snapshots["snapshot_id"].to_numpy()
     scan_idx = snapshots["scan_index"].to_numpy()
     times = snapshots["time_ns"].to_numpy()
-    xs, offs = _list_values(snapshots["xs"], np.float64)
-    ys, offs_y = _list_values(snapshots["ys"], np.float64)
+    xs, offs = list_values(snapshots["xs"], np.float64)
+    ys, offs_y = list_values(snapshots["ys"], np.float64)
     if not np.array_equal(offs, offs_y):
         bad = int(sid[np.flatnonzero(np.diff(offs) != np.diff(offs_y))[0]])
         raise InputError(f"{where(SNAPSHOTS_FILE)}snapshot {bad}: xs and ys differ in length")
@@ -1033,7 +1034,7 @@ def observations_from_tables(snapshots: pa.Table, tracks: pa.Table, scans: pa.Ta
                          f"scan table has {n_scans} scans")
     px, py, pth = (scans[c].to_numpy() for c in ("pose_x", "pose_y", "pose_theta"))
     a_min, a_inc, rmax = (scans[c].to_numpy() for c in ("angle_min", "angle_increment", "range_max"))
-    rv, roffs = _list_values(scans["ranges"], np.float64)
+    rv, roffs = list_values(scans["ranges"], np.float64)
     views: dict[int, ScanView] = {}
 
     def view(i: int) -> ScanView:

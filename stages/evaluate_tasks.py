@@ -63,17 +63,29 @@ def _task_run(job: tuple[str, str, int, float, str | None, str | None]) -> dict[
                 "wall_s": time.perf_counter() - t0}
     truth = r.truth
     acc_true = _task_accuracy(task, truth)
-    # the goal judged on the true percepts (the object's true centre, bearing and nearest range)
-    z_true = {"distance": truth.get("distance", math.nan), "angle": truth.get("angle", math.nan),
-              "location": np.array([truth.get("x", math.nan), truth.get("y", math.nan)])}
-    goal_true = goal.holds(z_true)
+    goal_true = goal.holds(_true_percepts(truth))
     return {"task": task, "law": law, "run": k, "theta": theta, "robot_success": r.success_robot,
             "success": bool(r.success_robot and goal_true),
             "reason": r.reason or ("" if goal_true else "truth: goal not met"),
-            "time_s": r.time_s, "search_s": r.search_s, "searches": r.searches, "replans": r.replans,
+            "time_s": r.time_s, "time_rest_s": r.time_rest_s, "at_rest": r.at_rest,
+            "goal_true_at_done": bool(r.success_robot and r.truth_at_done
+                                      and goal.holds(_true_percepts(r.truth_at_done))),
+            "search_s": r.search_s, "searches": r.searches, "replans": r.replans,
             "localise_s": r.localise_s, "accuracy_robot": _task_accuracy(task, r.final), "accuracy_true": acc_true,
             "wall_s": time.perf_counter() - t0,
             "trajectory": r.trajectory[::6].tolist() if task == "move" and k == 0 else None}
+
+
+def _true_percepts(truth: dict[str, float]) -> dict[str, Any]:
+    """The goal's percepts from :meth:`stages.execute.TaskWorld.truth` (the object's true centre,
+    bearing and nearest range)."""
+    return {"distance": truth.get("distance", math.nan), "angle": truth.get("angle", math.nan),
+            "location": np.array([truth.get("x", math.nan), truth.get("y", math.nan)])}
+
+
+def _std(vals: np.ndarray) -> float:
+    """The sample standard deviation (ddof 1; NaN below two values)."""
+    return float(np.std(vals, ddof=1)) if len(vals) > 1 else math.nan
 
 
 _MAP: Any = None
@@ -165,13 +177,17 @@ def evaluate_tasks(log_or_dir: str | Path, out: str | Path | None = None, *, run
             res[n.format("success_rate")] = len(ok) / max(len(rs), 1)
             res[n.format("successes")] = len(ok)
             for key, name in (("accuracy_robot", "error_mean"), ("accuracy_true", "error_true_mean"),
-                              ("time_s", "time_mean_s"), ("search_s", "search_mean_s"),
+                              ("time_s", "time_mean_s"), ("time_rest_s", "time_rest_mean_s"),
+                              ("search_s", "search_mean_s"),
                               ("searches", "searches_mean"), ("localise_s", "localise_mean_s")):
                 vals = np.array([r.get(key, math.nan) for r in ok], dtype=np.float64)
                 unit = "_deg" if task == "face" and "error" in name else ("_m" if "error" in name else "")
                 res[n.format(name + unit)] = _mean(vals)
-                res[n.format(name.replace("mean", "std") + unit)] = float(np.std(vals)) if len(vals) else math.nan
+                res[n.format(name.replace("mean", "std") + unit)] = _std(vals)
             res[n.format("failures")] = len(rs) - len(ok)     # a number, as results.json holds; reasons: the report
+            # the goal already true in the world when the robot declared it (the queued commands still to run)
+            res[n.format("goal_true_at_done")] = sum(bool(r.get("goal_true_at_done")) for r in ok)
+            res[n.format("at_rest")] = sum(bool(r.get("at_rest")) for r in ok)
     _tasks_report(sec, res, rows, tasks, laws)
     return res
 
@@ -183,14 +199,24 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
          f"the object at (3, 0), target (3, 2), 2 s latency), the object turned by "
          f"k·{math.degrees(TURN_SPAN) / res['runs']:.3g}° in run k. Actions: "
          f"{res['actions']}. Success is judged from ground truth at rest; accuracy as the robot measured it "
-         f"(and the truth). Time is simulated seconds from the start to the robot's 'goal achieved'; pose-search "
-         f"and localisation times are wall-clock seconds (the simulation pauses while they run, so they are not "
-         f"part of the task time). "
+         f"(and the truth), at rest. Time is simulated seconds from the start to the robot's 'goal achieved', "
+         f"the thesis's elapsed time as the robot measured its performance; up to the 2 s latency of commands "
+         f"still queued then run afterwards, so the time to rest (the last motion of robot or object) is given "
+         f"beside it, and how many runs had the goal already true in the world at 'goal achieved'. "
+         f"Pose-search and localisation times are wall-clock seconds (the simulation pauses while they run, so "
+         f"they are not part of the task time; the thesis's move time includes its 113 s of simulated "
+         f"observations). The move goal is worked on, and judged achieved by the robot, "
+         f"{res.get('params.exec', {}).get('location_margin', math.nan):g} m inside its 0.15 m (the believed "
+         f"pose errs by a few cm), and its push runs on towards "
+         f"{res.get('params.exec', {}).get('finish_fraction', math.nan):g} of the radius from the centre "
+         f"(ours). The planner adds to the pushing action's context that it points the object at the goal "
+         f"(ours: its push line passes within β·r of the goal for the constant law, `line`; within a cone for "
+         f"the closed law, `cone`; `stages.plan`). σ: sample standard deviation (ddof 1). "
          f"Wall time of the section: {res['wall_s']:.0f} s.", "",
          "## Table 6.1", "",
-         "| task | goal | law | success | accuracy (robot) | accuracy (truth) | time (s) | thesis accuracy | "
-         "thesis time (s) |",
-         "|---|---|---|---|---|---|---|---|---|"]
+         "| task | goal | law | success | accuracy (robot) | accuracy (truth) | time (s) | time to rest (s) | "
+         "goal true at 'goal achieved' | thesis accuracy | thesis time (s) |",
+         "|---|---|---|---|---|---|---|---|---|---|---|"]
     for task in tasks:
         ta, ts, u, tt, tts, lb = THESIS_TASKS[task]
         unit = "_deg" if task == "face" else "_m"
@@ -199,15 +225,20 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
             L.append(f"| {task} | `{TASK_GOALS[task]}` | {law} | {g('successes')}/{res['runs']} | "
                      f"{g('error_mean' + unit):.3g}{u} (σ {g('error_std' + unit):.2g}) | "
                      f"{g('error_true_mean' + unit):.3g}{u} (σ {g('error_true_std' + unit):.2g}) | "
-                     f"{g('time_mean_s'):.3g} (σ {g('time_std_s'):.2g}) | {ta}{u} (σ {ts}) | {tt} (σ {tts}) |")
-    L += ["", "## Table 6.2", "", "| task | law | time (s) | pose searches | pose search (s, wall) | "
+                     f"{g('time_mean_s'):.3g} (σ {g('time_std_s'):.2g}) | "
+                     f"{g('time_rest_mean_s'):.3g} (σ {g('time_rest_std_s'):.2g}) | "
+                     f"{g('goal_true_at_done')}/{g('successes')} | {ta}{u} (σ {ts}) | {tt} (σ {tts}) |")
+    L += ["", "## Table 6.2", "", "The lower bound is the latency plus the turn or travel at top speed (§6.7.1): "
+          "physical completion, which the time to rest measures.", "",
+          "| task | law | time (s) | time to rest (s) | pose searches | pose search (s, wall) | "
           "shape-model localisation (s, wall) | thesis time (s) | thesis lower bound (s) |",
-          "|---|---|---|---|---|---|---|---|"]
+          "|---|---|---|---|---|---|---|---|---|"]
     for task in tasks:
         ta, ts, u, tt, tts, lb = THESIS_TASKS[task]
         for law in laws:
             g = lambda k, task=task, law=law: res.get(f"{task}_{k}_{law}", math.nan)  # noqa: E731
             L.append(f"| {task} | {law} | {g('time_mean_s'):.3g} (σ {g('time_std_s'):.2g}) | "
+                     f"{g('time_rest_mean_s'):.3g} (σ {g('time_rest_std_s'):.2g}) | "
                      f"{g('searches_mean'):.2g} | {g('search_mean_s'):.2g} | {g('localise_mean_s'):.2g} | "
                      f"{tt} (σ {tts}) | {lb} |")
     L += ["", "## Targets", "", "| target | measured | met |", "|---|---|---|"]
@@ -221,7 +252,8 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
             e = res.get(f"{task}_error_mean{unit}_{law}", math.nan)
             L.append(f"| {task} {law}: accuracy ≤ {acc_t} | {e:.3g} | {'yes' if e <= acc_t else 'no'} |")
         t = res.get(f"{task}_time_mean_s_closed", math.nan)
-        L.append(f"| {task} closed: time ≤ {time_t} s | {t:.3g} | {'yes' if t <= time_t else 'no'} |")
+        L.append(f"| {task} closed: time ≤ {time_t} s (to 'goal achieved') | {t:.3g} | "
+                 f"{'yes' if t <= time_t else 'no'} |")
     for law in laws:
         n_ok = sum(int(res.get(f"{task}_successes_{law}", 0)) for task in tasks)
         n_all = res["runs"] * len(tasks)
@@ -231,11 +263,13 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
     L += ["", "## Failures", ""] + ([f"- {r['task']} {r['law']} run {r['run']}: {r['reason']}" for r in fails]
                                     or ["none"])
     L += ["", "## Per run", "",
-          "| task | law | run | success | reason | time (s) | search (s) | acc robot | acc truth |",
-          "|---|---|---|---|---|---|---|---|---|"]
+          "| task | law | run | success | reason | time (s) | to rest (s) | goal true then | search (s) | acc robot | "
+          "acc truth |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         L.append(f"| {r['task']} | {r['law']} | {r['run']} | {r['success']} | {r['reason']} | "
-                 f"{r.get('time_s', math.nan):.1f} | "
+                 f"{r.get('time_s', math.nan):.1f} | {r.get('time_rest_s', math.nan):.1f} | "
+                 f"{r.get('goal_true_at_done', False)} | "
                  f"{r.get('search_s', math.nan):.2f} | {r.get('accuracy_robot', math.nan):.3f} | "
                  f"{r.get('accuracy_true', math.nan):.3f} |")
     traj = [(r["law"], r["trajectory"]) for r in rows if r.get("trajectory")]
@@ -254,8 +288,9 @@ def _tasks_report(sec: Path, res: dict[str, Any], rows: list[dict[str, Any]], ta
             ax.legend(fontsize=7)
         save_png(fig, sec / "fig_6_3.png")
         L += ["", "## Fig. 6.3", "", "![pushing trajectories](fig_6_3.png)"]
-    L += ["", "Each run is recorded as `TASK_LAW_K.mcap` beside this report (scans, tf, commands, ground truth; "
-          "the plan and its steps as log messages on `/plan`)."]
+    L += ["", "Each run is recorded as `TASK_LAW_K.mcap` beside this report (scans, tf, commands, ground truth, "
+          "each stamped when sensed or sent, the settle after 'goal achieved' included; the plan and its steps as "
+          "log messages on `/plan`)."]
     with atomic_path(sec / "report.md") as tmp:
         tmp.write_text("\n".join(L) + "\n")
     write_results_json(sec / "results.json", res)

@@ -620,6 +620,9 @@ class RunResult:
     replans: int = 0
     localise_s: float = 0.0           # wall-clock seconds spent localising the object's scans
     localisations: int = 0            # scans localised against the shape model (accepted)
+    time_rest_s: float = math.nan     # from the start to the last motion of robot or object after 'goal achieved'
+    at_rest: bool = False             # the robot and the object were still at the end of the settle
+    truth_at_done: dict[str, float] = dc_field(default_factory=dict)   # world.truth() at 'goal achieved'
 
 
 class TaskWorld:
@@ -690,8 +693,7 @@ def spin_map(world: TaskWorld, params: ExecParams, log_writer: Any = None) -> Be
         r, bel, lp, tb = world.sense()
         poses.append(lp)
         scans.append(np.asarray(r, np.float64))
-        _record(log_writer, world, r, bel, tb, (0.0, 0.4))
-        world.act(0.0, 0.4)
+        _act(log_writer, world, r, bel, tb, (0.0, 0.4))
         th = world.sim.phys.robot_pose()[2]
         turned += abs(float(wrap_angle(th - last)))
         last = th
@@ -702,20 +704,25 @@ def spin_map(world: TaskWorld, params: ExecParams, log_writer: Any = None) -> Be
     return bmap
 
 
-def _record(log: Any, world: TaskWorld, ranges: np.ndarray, believed: Pose, true_base: Pose,
-            cmd: tuple[float, float]) -> None:
-    if log is None:
-        return
+def _act(log: Any, world: TaskWorld, ranges: np.ndarray, believed: Pose, true_base: Pose,
+         cmd: tuple[float, float]) -> tuple[float, float]:
+    """Send ``cmd`` (:meth:`TaskWorld.act`: one scan period) and record the step as `opal simulate`
+    records a tick: what was sensed at time t (the scan, the believed and true poses, the objects and
+    the bumper), all stamped t, and the command sent then. Returns the command as sent."""
     t_ns = int(round(world.t * 1e9))
-    lp = world.sc.laser
-    log.tf(t_ns, believed, world.sim.mount)
-    log.truth(t_ns, true_base)
-    log.scan(t_ns, lp.angle_min, lp.angle_max, ranges, world.labels)
-    world.sim._entity_updates(world.t)
-    log.entities(t_ns, world.sim.changed, world.sim.removed)
-    world.sim.changed, world.sim.removed = [], []
-    log.command(t_ns, cmd[0], cmd[1], *world.sim.queue.active(t_ns))
-    log.bumper(t_ns, world.sim.phys.bumper_pressed())
+    if log is not None:
+        lp = world.sc.laser
+        log.tf(t_ns, believed, world.sim.mount)
+        log.truth(t_ns, true_base)
+        log.scan(t_ns, lp.angle_min, lp.angle_max, ranges, world.labels)
+        world.sim._entity_updates(world.t)
+        log.entities(t_ns, world.sim.changed, world.sim.removed)
+        world.sim.changed, world.sim.removed = [], []
+        log.bumper(t_ns, world.sim.phys.bumper_pressed())
+    sent = world.act(*cmd)
+    if log is not None:
+        log.command(t_ns, sent[0], sent[1], *world.sim.queue.active(t_ns))
+    return sent
 
 
 def run_task(goal: Goal, *, seed: int = 1, object_theta: float = 0.0, law: str = "constant",
@@ -919,8 +926,7 @@ def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: Be
                 mode = {"kind": None} if mode.get("kind") == "goto" else mode
                 e = float(z["angle"]) - 90.0
                 cmd = (0.0, 0.4 * math.copysign(min(1.0, abs(e) / 30.0), e))
-                cmd = world.act(*cmd)
-                _record(logw, world, ranges, bel, tb, cmd)
+                cmd = _act(logw, world, ranges, bel, tb, cmd)
                 issued.append(cmd)
                 continue
             if verify:
@@ -995,12 +1001,14 @@ def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: Be
                     cmd = law_command(step, z, change, p.law, p, pred[2])
                     if step.action.direction is None and step.action.filter == "location":
                         cmd = (0.0, 0.0)
-        cmd = world.act(*cmd)
-        _record(logw, world, ranges, bel, tb, cmd)
+        cmd = _act(logw, world, ranges, bel, tb, cmd)
         issued.append(cmd)
     t_done = world.t
-    # let the pipeline drain, then measure at rest
+    truth_done = world.truth() if world.obj.entity_id in world.sim.present else {}
+    # let the pipeline drain (the commands still queued behind the latency run now), then measure at
+    # rest; the last step in which the robot or the object moved ends the time to rest
     final_z = z
+    t_rest, before = t_done, _motion_state(world)
     for _ in range(int(round(p.settle / world.dt))):
         ranges, bel, lp, tb = world.sense()
         zz = percepts_from_scan(ranges, world.angles, lp, bel, bmap, prev_loc, p)
@@ -1008,15 +1016,35 @@ def _run(goal: Goal, world: TaskWorld, planner: Planner, p: ExecParams, bmap: Be
             localiser.update(zz, ranges, lp)
         if math.isfinite(zz["distance"]):
             final_z = zz
-        world.act(0.0, 0.0)
+        _act(logw, world, ranges, bel, tb, (0.0, 0.0))     # recorded: success and accuracy are judged here
+        after = _motion_state(world)
+        if np.max(np.abs(after - before), initial=0.0) > REST_TOLERANCE:
+            t_rest = world.t
+        before = after
     final = {k: float(final_z[k]) for k in ("distance", "angle") if k in final_z}
     if "location" in final_z:
         final["location_x"], final["location_y"] = (float(v) for v in final_z["location"])
     res = _finish(world, success, reason, t_start, search_s, searches, final, traj, notes, replans, p)
     res.time_s = t_done - t_start
+    res.time_rest_s = t_rest - t_start
+    res.at_rest = t_rest < world.t - 0.5 * world.dt
+    res.truth_at_done = truth_done
     if localiser is not None:
         res.localise_s, res.localisations = localiser.wall_s, localiser.fixes
     return res
+
+
+REST_TOLERANCE = 1e-4
+"""m or rad: a step of one scan period that moves the robot's or the object's true pose by more than
+this is motion (the time to rest ends after the last such step)."""
+
+
+def _motion_state(world: TaskWorld) -> np.ndarray:
+    """The robot's and (when present) the object's true poses, for telling motion from rest."""
+    poses = [world.sim.phys.robot_pose()]
+    if world.obj.entity_id in world.sim.present:
+        poses.append(world.sim.phys.pose(world.obj.entity_id))
+    return np.asarray(poses, dtype=np.float64).reshape(-1)
 
 
 def pending_motion(pending: list[tuple[float, float]]) -> bool:

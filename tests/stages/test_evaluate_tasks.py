@@ -22,8 +22,13 @@ def test_tasks_section_writes_tables_and_mcap(tmp_path):
     assert "4.38" in report                                   # the thesis's figure beside ours
     flat = json.loads((sec / "results.json").read_text())
     assert flat["face_successes_closed"] == 1 and flat["face_failures_closed"] == 0   # counts, not text
-    assert {k for k, v in flat.items() if not isinstance(v, (int, float)) and not k.startswith("params.")} <= {
-        "scenario", "actions"}
+    # σ is the sample standard deviation: of one run, not measured (null), not 0
+    assert all(flat[k] is None for k in flat if "_std_" in k)
+    assert {k for k, v in flat.items() if not isinstance(v, (int, float)) and not k.startswith("params.")
+            and "_std_" not in k} <= {"scenario", "actions"}
+    # the time to rest comes after 'goal achieved' (the queued turn still runs); the goal was true then or not
+    assert flat["face_time_rest_mean_s_closed"] > flat["face_time_mean_s_closed"] and flat["face_at_rest_closed"] == 1
+    assert flat["face_goal_true_at_done_closed"] in (0, 1)
     # the seeds and parameters that made it (run k: the world seeded 1000 + k)
     assert flat["seed"] == 1000 and flat["map_seed"] == 999 and flat["object_turn_step_deg"] == 180.0
     assert flat["params.exec.time_limit"] == 400.0 and "params.plan.max_depth" in flat
@@ -156,7 +161,7 @@ def test_task_accuracy_is_the_distance_to_each_goal_value():
 
 def test_means_are_over_the_successful_runs_and_the_rate_over_all(tmp_path, monkeypatch):
     """Three runs, the middle one failed (its numbers must not enter the means): success rate 2/3,
-    error mean (0.1 + 0.3)/2 = 0.2 with σ 0.1, time mean (10 + 30)/2 = 20; then one run alone."""
+    error mean (0.1 + 0.3)/2 = 0.2 with σ 0.1·√2, time mean (10 + 30)/2 = 20; then one run alone."""
     acc = {0: 0.1, 1: 5.0, 2: 0.3}
 
     def fake(job):
@@ -170,7 +175,7 @@ def test_means_are_over_the_successful_runs_and_the_rate_over_all(tmp_path, monk
     assert res["approach_success_rate_closed"] == pytest.approx(2 / 3)
     assert res["approach_successes_closed"] == 2 and res["approach_failures_closed"] == 1
     assert res["approach_error_mean_m_closed"] == pytest.approx(0.2)
-    assert res["approach_error_std_m_closed"] == pytest.approx(0.1)
+    assert res["approach_error_std_m_closed"] == pytest.approx(0.1 * 2 ** 0.5)     # sample σ (ddof 1) of 0.1, 0.3
     assert res["approach_time_mean_s_closed"] == pytest.approx(20.0)
     one = et.evaluate_tasks(tmp_path / "one", runs=1, laws=("closed",), tasks=("approach",), workers=1, record=False)
     assert one["approach_success_rate_closed"] == 1.0   # a single successful run: 1/1
@@ -187,7 +192,8 @@ def test_a_run_the_robot_calls_done_fails_when_the_truth_misses_the_goal(monkeyp
     def run_task(goal, **_):
         return SimpleNamespace(truth={"angle": 75.0, "distance": 2.0, "x": 3.0, "y": 0.0}, final={"angle": 88.0},
                                success_robot=True, reason="", time_s=3.0, search_s=0.0, searches=0, replans=0,
-                               localise_s=0.0, trajectory=np.zeros((0, 5)))
+                               localise_s=0.0, trajectory=np.zeros((0, 5)), time_rest_s=5.0, at_rest=True,
+                               truth_at_done={"angle": 84.0, "distance": 2.0, "x": 3.0, "y": 0.0})
 
     monkeypatch.setattr(stages.execute, "run_task", run_task)
     monkeypatch.setattr(et, "_shared_map", lambda: None)
@@ -195,3 +201,5 @@ def test_a_run_the_robot_calls_done_fails_when_the_truth_misses_the_goal(monkeyp
     assert row["robot_success"] is True and row["success"] is False
     assert row["reason"] == "truth: goal not met"
     assert row["accuracy_robot"] == pytest.approx(2.0) and row["accuracy_true"] == pytest.approx(15.0)
+    # true at 'goal achieved' (84°), then turned out of the band by the commands still queued
+    assert row["goal_true_at_done"] is True and row["time_rest_s"] == 5.0

@@ -27,7 +27,10 @@ pedestrians' leg circles).
   identities, and MOTP is the mean centre error in metres over the matches. (A position gate
   instead would let a merged two-person snapshot match either person, and an object's centre of
   mass sits off its body origin by up to its radius when one side is seen, so a fixed gate is
-  either too tight for big objects or too loose for people.)
+  either too tight for big objects or too loose for people.) The per-kind figures keep only the
+  trackers whose identity is of that kind, so a tracker on the static world counts in neither. When
+  the tracks used object permanence (ours), the same snapshots tracked by the thesis's rule alone give
+  ``*_without_permanence``.
 * *Real merges*: two pedestrians whose leg circles come closer than δ_I (the surface gap, centre
   distance less the two leg radii, so the same scale as the individuation's closeness of
   readings). An episode is a run of such scans (gaps up to ``bridge_s`` closed); it is a *real
@@ -359,7 +362,9 @@ class DiscoveryInputs:
     ranges, beam_labels). ``snapshots``: the snapshots table (snapshot_id, scan_index, center_x,
     center_y, radius, beams). ``tracks`` and ``relations``: the tracking artifacts.
     ``dynamic``: per beam of the scan table (flattened like ``ranges``) whether the background
-    model labelled it dynamic, or None when unknown.
+    model labelled it dynamic, or None when unknown. ``tracks_without_permanence``: the same
+    snapshots tracked by the thesis's rule alone, when ``tracks`` used object permanence (ours), else
+    None (:func:`tracks_without_permanence`).
     """
 
     scans: pa.Table
@@ -368,6 +373,7 @@ class DiscoveryInputs:
     relations: pa.Table
     truth: GroundTruth
     dynamic: np.ndarray | None = None
+    tracks_without_permanence: pa.Table | None = None
 
 
 def _flat(col: pa.ChunkedArray | pa.Array) -> tuple[np.ndarray, np.ndarray]:
@@ -485,10 +491,16 @@ def discovery_figures(inp: DiscoveryInputs, ev: EvalParams = EvalParams()) -> tu
 
     # --- trackers per scan, their identities and positions
     sid_to_row = _index(snaps["snapshot_id"].to_numpy())
-    tr_id = tracks["tracker_id"].to_numpy().astype(np.int64)
-    tr_row = _lookup(sid_to_row, tracks["snapshot_id"].to_numpy(), "tracks", "snapshot")
-    tr_scan = s_scan[tr_row] if len(tr_row) else np.zeros(0, np.int64)
-    tr_ident = identity[tr_row] if len(tr_row) else np.zeros(0, np.int64)
+
+    def hypotheses(tracks: pa.Table) -> tuple[np.ndarray, ...]:
+        """(tracker id, scan, identity, snapshot row) of every row of a tracks table."""
+        tr_id = tracks["tracker_id"].to_numpy().astype(np.int64)
+        tr_row = _lookup(sid_to_row, tracks["snapshot_id"].to_numpy(), "tracks", "snapshot")
+        tr_scan = s_scan[tr_row] if len(tr_row) else np.zeros(0, np.int64)
+        tr_ident = identity[tr_row] if len(tr_row) else np.zeros(0, np.int64)
+        return tr_id, tr_scan, tr_ident, tr_row
+
+    tr_id, tr_scan, tr_ident, tr_row = hypotheses(tracks)
     cx, cy = snaps["center_x"].to_numpy(), snaps["center_y"].to_numpy()
     entities = sorted(e for e in gt.updates if 1 <= e <= E) if E else []
     missing = sorted(set(np.unique(L[ent]).tolist()) - set(gt.updates))
@@ -509,6 +521,13 @@ def discovery_figures(inp: DiscoveryInputs, ev: EvalParams = EvalParams()) -> tu
             res[f"idf1_{label}"] = m["idf1"]
             for k in ("id_switches", "misses", "false_positives", "gt_detections", "motp_m"):
                 res[f"{k}_{label}"] = m[k]
+    if inp.tracks_without_permanence is not None:
+        # what the thesis's tracker alone gives: identity is what object permanence (ours) buys
+        t2 = inp.tracks_without_permanence
+        m = _clear_mot(n_scans, visible, entities, *hypotheses(t2), cx, cy, pos, None)
+        res["trackers_without_permanence"] = int(len(np.unique(t2["tracker_id"].to_numpy())))
+        for k in ("mota", "idf1", "id_switches", "fragmentations"):
+            res[f"{k}_without_permanence"] = m[k]
 
     # --- static/dynamic split
     if inp.dynamic is not None:
@@ -800,6 +819,22 @@ def load_discovery_inputs(folder: Path, log: Path) -> DiscoveryInputs:
                            _reading_dynamic(folder, scans))
 
 
+def tracks_without_permanence(folder: Path, used: dict[str, Any]) -> pa.Table | None:
+    """The folder's snapshots tracked again with the tracking parameters ``used`` but object
+    permanence off (the thesis's tracker alone; in memory), or None when the tracks had none."""
+    import dataclasses
+
+    from .discovery_params import TRACK_FIELDS
+    from .track import default_params, track_table
+
+    if not used.get("permanence"):
+        return None
+    p = default_params()
+    given = {k: used[k] for k in TRACK_FIELDS if k in used and hasattr(p, k)}
+    r = track_table(folder / artifact_file("snapshots"), dataclasses.replace(p, **{**given, "permanence": False}))[0]
+    return pa.table({"tracker_id": r.tracker_id, "snapshot_id": r.snapshot_id})
+
+
 def _reading_dynamic(folder: Path, scans: pa.Table) -> np.ndarray | None:
     """Per beam (flattened like the scan table's ranges): labelled dynamic by the background model
     (the individuation's ``labels.parquet``); None when the folder has no reading labels."""
@@ -839,6 +874,7 @@ def evaluate_discovery(log_or_dir: str | Path, out: str | Path | None = None, *,
     used = read_metadata(folder / artifact_file("tracks")).get("params") or to_dict(params)
     ev = ev or EvalParams(delta_I=float(used.get("delta_I", 0.5)))
     inp = load_discovery_inputs(folder, log)
+    inp.tracks_without_permanence = tracks_without_permanence(folder, used)
     res, tables = discovery_figures(inp, ev)
     results: dict[str, Any] = {"scenario": inp.truth.scenario, "seed": inp.truth.seed, **res}
     for k, v in used.items():
@@ -873,6 +909,9 @@ TARGETS = [  # (figure, comparison, threshold, what)
     ("false_dynamic_rate", "<=", 0.01, "false dynamic rate ≤ 1 %"),
     ("snapshot_purity_mean", ">=", 0.95, "snapshot purity ≥ 0.95 mean"),
     ("mota", ">=", 0.85, "MOTA ≥ 0.85 (objects and pedestrians)"),
+    # ours, beside the issue's pooled MOTA: 94 % of the ground truth is still objects, so the pooled
+    # figure stays above 0.85 with every pedestrian missed
+    ("mota_pedestrians", ">=", 0.85, "MOTA of the pedestrians alone ≥ 0.85"),
     ("object_tracked_share_min", ">=", 0.90, "every object tracked ≥ 90 % of its visible, unmerged scans"),
 ]
 
@@ -919,6 +958,14 @@ def write_report(sec_dir: Path, results: dict[str, Any], tables: dict[str, Any],
              "## Targets", "", "| target | measured | met |", "|---|---|---|"]
     for what, v, ok in target_status(results):
         lines.append(f"| {what} | {_fmt(v)} | {'yes' if ok else ('no' if ok is False else '–')} |")
+    lines += ["", "How tracking is scored (`stages.evaluate`): a tracker is paired only with the entity most of "
+              "its snapshot's beams belong to, with no distance gate; a tracker on an entity seen by fewer than "
+              f"{results.get('eval.visible_beams', '?')} beams is left out of that scan (neither a match nor a "
+              "false positive); MOTP is the distance from the snapshot's centre to the entity's body origin; the "
+              "per-kind figures leave out trackers on the static world. The pooled MOTA is mostly still objects, "
+              "hence the pedestrians' own target. IDF1 and the switches are those of the tracks as made, with "
+              "object permanence (ours) when it is on; `*_without_permanence` gives the thesis's tracker alone "
+              "on the same snapshots."]
     groups = [
         ("Individuation", ["false_dynamic_rate", "entity_dynamic_rate", "snapshots", "snapshots_entity",
                            "snapshots_static", "snapshot_purity_mean", "snapshot_purity_mean_entity",
@@ -928,7 +975,8 @@ def write_report(sec_dir: Path, results: dict[str, Any], tables: dict[str, Any],
             "recall", "gt_detections", "matches", "misses", "false_positives", "gt_entities", "mostly_tracked",
             "partially_tracked", "mostly_lost"]
          + [f"{k}_{kind}" for kind in ("objects", "pedestrians")
-            for k in ("mota", "idf1", "motp_m", "id_switches", "misses", "false_positives", "gt_detections")]),
+            for k in ("mota", "idf1", "motp_m", "id_switches", "misses", "false_positives", "gt_detections")]
+         + [f"{k}_without_permanence" for k in ("trackers", "mota", "idf1", "id_switches", "fragmentations")]),
         ("Merges and splits", ["merges_true", "merges_true_found", "splits_true", "splits_true_found",
                                "merges_found", "merge_events_found", "merge_events_matched", "splits_found",
                                "split_events_found", "split_events_matched"]),

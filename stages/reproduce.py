@@ -203,8 +203,8 @@ def run_discovery(report: Path, logs: Path, rp: ReproParams, force: bool, target
     agg = {"scenario": "discovery", **_aggregate_seeds(per, targets, "discovery")}
     first = per[rp.discovery_seeds[0]]
     agg.update({k: v for k, v in first.items() if k.startswith("params.")})
-    keys = ["false_dynamic_rate", "snapshot_purity_mean", "mota", "idf1", "object_tracked_share_min",
-            "merges_found_share", "splits_found_share"]
+    keys = ["false_dynamic_rate", "snapshot_purity_mean", "mota", "mota_pedestrians", "idf1",
+            "idf1_without_permanence", "object_tracked_share_min", "merges_found_share", "splits_found_share"]
     lines = ["# Discovery (chapter 4): individuation and tracking, over seeds", "",
              f"The discovery scenario, seeds {', '.join(map(str, rp.discovery_seeds))}; each seed's own report is in "
              "`seedN/discovery/report.md` (the thesis gives no discovery figures to set beside ours: the "

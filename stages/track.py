@@ -742,6 +742,20 @@ def default_params() -> Any:
     return DiscoveryParams()
 
 
+def track_table(src: str | Path, params: Any) -> tuple[TrackResult, dict[str, Any], list[int]]:
+    """Track the snapshot table ``src`` (with object permanence when ``params`` asks for it); nothing
+    is written. Returns the result, the table's metadata and its reset scans."""
+    snaps, md = read_snapshots(src)
+    resets = reset_scans(src, md)
+    try:
+        result = track_snapshots(snaps, params, resets=resets, n_scans=_n_scans(md))
+    except InputError as err:      # the core's errors name the table, not the file
+        raise InputError(f"{src}: {err}") from err
+    if _permanence_params(params)[0]:
+        result = link_still_trackers(result, snaps, params, resets=resets)
+    return result, md, resets
+
+
 def track(folder: str | Path, params: Any = None, force: bool = False) -> TrackResult:
     """Read ``folder/snapshots.parquet``; write ``folder/tracks.parquet`` and
     ``folder/track_relations.parquet`` (atomically; an existing result needs ``force``).
@@ -754,14 +768,7 @@ def track(folder: str | Path, params: Any = None, force: bool = False) -> TrackR
     # refuse before the work, not after it
     check_destination(d / TRACKS_FILE, force)
     check_destination(d / RELATIONS_FILE, force)
-    snaps, md = read_snapshots(src)
-    resets = reset_scans(src, md)
-    try:
-        result = track_snapshots(snaps, params, resets=resets, n_scans=_n_scans(md))
-    except InputError as err:      # the core's errors name the table, not the file
-        raise InputError(f"{src}: {err}") from err
-    if _permanence_params(params)[0]:
-        result = link_still_trackers(result, snaps, params, resets=resets)
+    result, md, resets = track_table(src, params)
     pd = to_dict(params) if dataclasses.is_dataclass(params) else dict(vars(params))
     # the parameters that made the tracks: tracking's own, and individuation's as the snapshots record
     # them (the [discovery] table given here may differ in those, which tracking does not read)

@@ -351,7 +351,12 @@ def test_end_to_end_discovery(log90: Path, tmp_path: Path):
     # target is ≤ 1 %), and nearly every reading of an entity (0.999) labelled dynamic
     assert res["false_dynamic_rate"] < 0.002 and res["entity_dynamic_rate"] >= 0.95
     assert 0.0 < res["motp_m"] < 0.5
+    # the thesis's tracker alone on the same snapshots: no fewer trackers or switches than with
+    # permanence (the robot's circling brings objects back into view under new trackers)
+    assert res["trackers_without_permanence"] >= res["trackers"]
+    assert res["id_switches_without_permanence"] >= res["id_switches"]
     report = (sec / "report.md").read_text()
+    assert "| MOTA of the pedestrians alone ≥ 0.85 |" in report and "`idf1_without_permanence`" in report
     assert "| every real merge found as a merge relation | 1.0000 | yes |" in report
     assert "Per placed object" in report and "recycle-bin" in report
     for png in ("fig_identity_timeline.png", "fig_4_1.png", "fig_4_6.png"):
@@ -463,11 +468,13 @@ def test_discovery_targets_at_their_thresholds_and_unmeasured():
 
     # a figure equal to its threshold meets it; NaN is not measured (None), not "not met"; one of two
     # real merges found does not meet "every real merge found"; no real split: not measured
+    # the pedestrians' own MOTA (0.84) fails where the pooled one would not
     status = target_status({"false_dynamic_rate": 0.01, "snapshot_purity_mean": 0.95, "mota": math.nan,
-                            "object_tracked_share_min": 0.89, "merges_true": 2, "merges_true_found": 1,
-                            "splits_true": 0, "splits_true_found": 0})
-    assert [ok for _, _, ok in status] == [True, True, None, False, False, None]
-    assert status[4][1] == pytest.approx(0.5) and math.isnan(status[5][1])
+                            "mota_pedestrians": 0.84, "object_tracked_share_min": 0.89, "merges_true": 2,
+                            "merges_true_found": 1, "splits_true": 0, "splits_true_found": 0})
+    assert [ok for _, _, ok in status] == [True, True, None, False, False, False, None]
+    assert status[3][0] == "MOTA of the pedestrians alone ≥ 0.85"
+    assert status[5][1] == pytest.approx(0.5) and math.isnan(status[6][1])
 
 
 def pair_in_contact(labels: list[list[int]], tr: list[list[tuple[int, list[int]]]],
@@ -553,3 +560,26 @@ def test_a_section_cut_short_leaves_its_report_folder_as_it_was(discovery_log: P
     assert {q.name: q.read_bytes() for q in sec.iterdir() if q.is_file()} == files
     assert not [q for q in sec.iterdir() if q.name.startswith(".previous")]
     assert json.loads(files["results.json"])["scenario"] == "discovery"
+
+
+def test_figures_without_permanence_score_the_thesis_trackers_on_the_same_snapshots(tmp_path: Path):
+    """One object seen in six scans: the tracks as made (one tracker) and the thesis's tracker alone
+    (a new tracker after scan 2, as an object back in view gets without permanence): one switch, two
+    trackers and IDF1 1/2 for the latter, the published figures unchanged. With permanence off in the
+    parameters that made the tracks there is nothing to re-track."""
+    from stages.evaluate import tracks_without_permanence
+
+    labels = [[1, 1, 1, 0]] * 6
+    snaps = snap_table([(s, [0, 1, 2], 0.0, 0.0) for s in range(6)])
+    gt = truth({1: ("object", [(0, 0.0, 0.0)])})
+    made = track_table([(1, s, s) for s in range(6)])
+    alone = track_table([(1 if s < 3 else 2, s, s) for s in range(6)])
+    inp = DiscoveryInputs(scan_table(labels), snaps, made, relation_table([]), gt, tracks_without_permanence=alone)
+    res, _ = discovery_figures(inp, EvalParams())
+    assert res["id_switches"] == 0 and res["idf1"] == pytest.approx(1.0) and res["trackers"] == 1
+    assert res["id_switches_without_permanence"] == 1 and res["trackers_without_permanence"] == 2
+    assert res["idf1_without_permanence"] == pytest.approx(0.5) and res["mota_without_permanence"] == pytest.approx(
+        1 - 1 / 6)
+    inp.tracks_without_permanence = None
+    assert "idf1_without_permanence" not in discovery_figures(inp, EvalParams())[0]
+    assert tracks_without_permanence(tmp_path, {"permanence": False}) is None

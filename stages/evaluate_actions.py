@@ -526,6 +526,9 @@ def family_optimum(seq: Any, action: Any, spec: Any, utility: str = "u", *, min_
     dist_t, dist_n = ex.xt["distance"], ex.xn["distance"]
     fin = dist_t[np.isfinite(dist_t)]
     d_grid = _bounds_grid(float(fin.min()), float(fin.max()), distance_step) if fin.size else np.zeros(0)
+    # only bounds that exclude an observed distance: a bound beyond every value is no constraint (and
+    # would meet a requirement whose tolerance reaches past the data), the no-bound rule is there already
+    d_grid = d_grid[(d_grid > fin.min()) & (d_grid < fin.max())] if fin.size else d_grid
     lo_grid = _bounds_grid(0.0, 90.0 - angle_step, angle_step)
     hi_grid = _bounds_grid(90.0 + angle_step, 180.0, angle_step)
     lo_b = [None] + [Constraint("angle", ">=", float(a)) for a in lo_grid]
@@ -954,8 +957,11 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
     lines += ["", "![thresholds](fig_6_2_thresholds.png)", "",
               f"Seed {s1}: the samples each action's ε is chosen on (δ, −δ or ‖δ‖ over the learner's examples), the "
               "Parzen density with the kernel width the learner used, our ε (solid) and Fig. 6.2's (dashed). Per "
-              "seed, each action's ε and what set it (min: the first valley; σ: no valley, one standard deviation "
-              "from the mean):", "", "| seed | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+              "seed, each action's ε and what set it (min: the first valley; σ: one standard deviation from the "
+              "mean, where no bump after a local minimum holds parzen_min_mode_mass of the samples and rises "
+              "parzen_min_depth above it, a test of ours: a local minimum as such may still be there, and "
+              "§6.4's first local minimum taken as such is the diagnosis above):", "",
+              "| seed | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for s in per:
         cells = []
         for n in names:

@@ -71,6 +71,10 @@ DEFAULT_DATA = Path(os.environ.get("OPAL_REAL_DATA") or REPO.parent / "shared" /
 """The real-data folder the section and the reproduction read without DIR: ``$OPAL_REAL_DATA`` if set
 (an installed opal has no ``../shared`` beside it), else the one beside the repository."""
 GATE_M = 0.5
+TIGHT_GATE_M = 0.2
+"""m: recall is also given at this gate. The 0.5 m gate forgives a frame error of 0.3 m or 5°
+(recall 0.952-0.976 with the annotations so moved, as a review measured); annotated legs lie a median
+1.3 cm from a reading of their scan, so a tight gate tells a right frame from a wrong one."""
 LEG_PAIRING_M = 0.8
 """m: two annotated legs of one scan belong to one person when nearer than this (single linkage).
 It is leg_tracker's own ``max_leg_pairing_dist`` (default 0.8 m, "the maximum distance between a
@@ -256,13 +260,43 @@ def run_stages(log: Path, folder: Path, params: Any, ingest_params: Any = None) 
     lab = lab.to_numpy(zero_copy_only=False)
     returns = int((lab != NO_RETURN).sum())
     tracks = pq.read_table(folder / artifact_file("tracks"), columns=["tracker_id", "snapshot_id"])
+    seconds = time.perf_counter() - t0
     return {"scans": pq.ParquetFile(folder / artifact_file("scans")).metadata.num_rows,
             "readings": returns, "dynamic_readings": int((lab == DYNAMIC).sum()),
             "dynamic_share": float((lab == DYNAMIC).sum() / returns) if returns else math.nan,
+            "dynamic_on_final_map_share": dynamic_on_final_map(folder, lab),
             "snapshots": pq.ParquetFile(folder / artifact_file("snapshots")).metadata.num_rows,
             "tracked_snapshots": tracks.num_rows,
             "trackers": int(len(np.unique(tracks["tracker_id"].to_numpy()))),
-            "seconds": time.perf_counter() - t0}
+            "seconds": seconds}
+
+
+def dynamic_on_final_map(folder: Path, labels: np.ndarray | None = None) -> float:
+    """The share of the readings labelled dynamic whose endpoint lies in a cell the final grid holds
+    occupied (log-odds > 0): structure still there at the end of the log. Without ground truth, a
+    high share says the dynamic readings are mostly walls read through a pose error, not movers
+    (a person's cells end free); NaN without dynamic readings. ``labels``: the flattened per-beam
+    labels of ``labels.parquet`` when already read."""
+    from .background import DYNAMIC
+    from .individuate import read_batches, read_grid
+
+    g = read_grid(folder / artifact_file("grid"))
+    if labels is None:
+        labels = pq.read_table(folder / artifact_file("labels"), columns=["labels"])["labels"].combine_chunks()
+        labels = labels.values.to_numpy(zero_copy_only=False)
+    occupied = (g.log_odds > 0).reshape(-1)
+    on = total = start = 0
+    for b, _ in read_batches(folder / artifact_file("scans"), 256):
+        lab = labels[start:start + b.n_beams]
+        start += b.n_beams
+        dyn = (lab == DYNAMIC) & b.hit
+        cell = g.spec.cell_of(b.x[dyn], b.y[dyn])
+        on += int(np.count_nonzero(occupied[cell[cell >= 0]]))
+        total += int(dyn.sum())
+    if start != len(labels):
+        raise InputError(f"{folder / artifact_file('labels')}: {len(labels)} beam labels for {start} beams of the "
+                         "scan table")
+    return on / total if total else math.nan
 
 
 def _tables_equal(a: Path, b: Path, names: tuple[str, ...]) -> dict[str, bool]:
@@ -304,6 +338,8 @@ def evaluate_positive1(data: Path, work: Path, params: Any, gate: float = GATE_M
     sn_xy = np.c_[snaps["center_x"].to_numpy(), snaps["center_y"].to_numpy()]
     any_sc = person_scores(people, scan_of, sn_scan, sn_xy, np.zeros(snaps.num_rows, dtype=np.int64), gate)
     causes = miss_causes(work, people, legs, scan_of, s_scan, s_xy, sn_scan, sn_xy, gate)
+    tight = person_scores(people, scan_of, s_scan, s_xy, s_tr, min(gate, TIGHT_GATE_M))
+    blind = motion_blind_scores(work, people, scan_of, params, gate)
     scored = (scan_of >= 0) & np.array([len(p) > 0 for p in people])
     matched = scan_of[scan_of >= 0]
     hit_scans = scan_of[sc["hit"] & scored]
@@ -317,11 +353,41 @@ def evaluate_positive1(data: Path, work: Path, params: Any, gate: float = GATE_M
                 "person_trackers": sc["person_trackers"], "person_tracker_ids": sc["trackers"],
                 "snapshot_recall": any_sc["recall"],
                 "recall_legs_mean": lit["recall"], "false_tracked_per_scan_legs_mean": lit["false_tracked_per_scan"],
-                "misses": causes,
+                "annotated_range_min_m": _people_range(people, scored, np.min),
+                "annotated_range_max_m": _people_range(people, scored, np.max),
+                "misses": causes, "recall_tight_gate": tight["recall"],
+                "baseline_recall": blind["recall"], "baseline_false_per_scan": blind["false_tracked_per_scan"],
                 "legs_per_scan_mean": float(np.mean([len(lg) for lg in legs])) if legs else math.nan})
     for c in MISS_CAUSES:
         res[f"misses_{c}"] = sum(1 for m in causes if m["cause"] == c)
     return res
+
+
+def _people_range(people: list[np.ndarray], scored: np.ndarray, fn: Any) -> float:
+    """``fn`` (min or max) of the scored people's distances from the laser (at the origin), m."""
+    d = [np.hypot(p[:, 0], p[:, 1]) for p, ok in zip(people, scored) if ok and len(p)]
+    return float(fn(np.concatenate(d))) if d else math.nan
+
+
+def motion_blind_scores(work: Path, people: list[np.ndarray], scan_of: np.ndarray, params: Any,
+                        gate: float = GATE_M) -> dict[str, Any]:
+    """The scores of a segmenter with no background model, for reference: every return of each
+    scored scan taken as dynamic, cut into snapshots as the individuation cuts dynamic readings
+    (:func:`stages.individuate.snapshots_of`, δ_I), those of at least ``min_points`` readings
+    counted as tracked. Recall alone does not tell it from the pipeline: its false snapshots do."""
+    from .individuate import read_batches, snapshots_of
+
+    want = np.unique(scan_of[scan_of >= 0])
+    xs, ys, sc, bm = [], [], [], []
+    for b, _ in read_batches(work / artifact_file("scans"), 512):
+        sel = b.hit & np.isin(b.scan_index[b.scan], want)
+        xs.append(b.x[sel]), ys.append(b.y[sel]), sc.append(b.scan_index[b.scan[sel]]), bm.append(b.beam[sel])
+    cat = (lambda v, dt: np.concatenate(v).astype(dt) if v else np.zeros(0, dt))  # noqa: E731
+    snaps = snapshots_of(cat(sc, np.int64), cat(bm, np.int32), cat(xs, np.float64), cat(ys, np.float64),
+                         float(params.delta_I))
+    keep = snaps.n_points >= int(params.min_points)
+    return person_scores(people, scan_of, snaps.scan[keep], snaps.center[keep], np.zeros(int(keep.sum()), np.int64),
+                         gate)
 
 
 MISS_CAUSES = ("no_readings", "not_dynamic", "snapshot_off", "not_tracked")
@@ -450,7 +516,12 @@ def _report_dir(data: Path, out: str | Path | None) -> Path:
 POSITIVE1_KEYS = ("recall", "false_tracked_per_scan", "person_trackers", "snapshot_recall", "recall_legs_mean",
                   "false_tracked_per_scan_legs_mean", "annotated_people", "two_person_scans", "scans",
                   "annotated_scans", "matched_scans", "snapshots", "trackers", "dynamic_share", "first_hit_scan",
-                  "annotated_first_scan", "annotated_last_scan") + tuple(f"misses_{c}" for c in MISS_CAUSES)
+                  "annotated_first_scan", "annotated_last_scan", "recall_tight_gate", "baseline_recall",
+                  "baseline_false_per_scan", "annotated_range_min_m", "annotated_range_max_m",
+                  "dynamic_on_final_map_share") + tuple(f"misses_{c}" for c in MISS_CAUSES)
+RUN_KEYS = ("scans", "readings", "snapshots", "tracked_snapshots", "trackers", "dynamic_share",
+            "dynamic_on_final_map_share", "seconds")
+"""The figures of every log's run (:func:`run_stages`) that results.json carries."""
 
 
 @section("real")
@@ -503,21 +574,20 @@ def evaluate_real(log_or_dir: str | Path | None = None, out: str | Path | None =
         d = evaluate_demo(data, wk, fixed)
         detail["demo"] = d
         for tag in ("ros1", "ros2"):
-            for k in ("scans", "readings", "snapshots", "tracked_snapshots", "trackers", "dynamic_share", "seconds"):
+            for k in RUN_KEYS:
                 results[f"demo_{tag}_{k}"] = d[tag][k]
         results["demo_tables_identical"] = int(d["identical"])
     for name in ("freiburg", "intel"):
         if name in parts:
             r = evaluate_carmen(data, wk, sec, name, moving)
             detail[name] = r
-            for k in ("scans", "readings", "snapshots", "tracked_snapshots", "trackers", "dynamic_share", "seconds",
-                      "fig_4_1_scan", "fig_4_6_from_s", "fig_4_6_to_s"):
+            for k in (*RUN_KEYS, "fig_4_1_scan", "fig_4_6_from_s", "fig_4_6_to_s"):
                 results[f"{name}_{k}"] = r[k]
             # the project's defaults (rim_width 3: made for localisation error, which a moving robot's
             # corrected poses have), for comparison; no figures
             pr = run_stages(data / CARMEN[name], wk / f"{name}_project", default_params(), None)
             detail[f"{name}_project"] = pr
-            for k in ("scans", "readings", "snapshots", "tracked_snapshots", "trackers", "dynamic_share", "seconds"):
+            for k in RUN_KEYS:
                 results[f"{name}_project_{k}"] = pr[k]
     results["seconds_total"] = time.perf_counter() - t0
     for tag, pp in (("fixed", fixed), ("moving", moving)):
@@ -564,6 +634,9 @@ def write_real_report(sec: Path, res: dict[str, Any], detail: dict[str, Any]) ->
               f"{detail['positive1_project']['rim_width']}).", "",
               "| figure | " + " | ".join(c for _, c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
         for k, what in (("recall", "recall: annotated people with a tracked snapshot within the gate (target ≥ 0.9)"),
+                        ("recall_tight_gate", f"… within {TIGHT_GATE_M} m"),
+                        ("baseline_recall", "recall of a segmenter with no background model (every reading dynamic)"),
+                        ("baseline_false_per_scan", "… its false snapshots per annotated scan"),
                         ("snapshot_recall", "… with any snapshot (tracked or not) within the gate"),
                         ("recall_legs_mean", "recall with one person per scan at the mean of all its legs"),
                         ("false_tracked_per_scan", "false tracked snapshots per annotated scan (farther than the "
@@ -576,12 +649,20 @@ def write_real_report(sec: Path, res: dict[str, Any], detail: dict[str, Any]) ->
                         ("misses_snapshot_off", "misses: dynamic legs, no snapshot centre within the gate"),
                         ("misses_no_readings", "misses: no reading near the annotated legs"),
                         ("snapshots", "snapshots (all scans)"), ("trackers", "trackers (all scans)"),
-                        ("dynamic_share", "dynamic share (all scans)")):
+                        ("dynamic_share", "dynamic share (all scans)"),
+                        ("dynamic_on_final_map_share", "dynamic readings ending in a cell the final grid holds "
+                                                       "occupied")):
             L.append(f"| {what} | " + " | ".join(_f(detail[c][k]) for c, _ in cols) + " |")
         met = on["recall"] >= 0.9
         L += ["", f"Target recall ≥ 0.9 with the online labelling: **{'met' if met else 'not met'}** "
               f"({_f(on['recall'])}); with hindsight: {'met' if hs['recall'] >= 0.9 else 'not met'} "
-              f"({_f(hs['recall'])}).", "",
+              f"({_f(hs['recall'])}). Recall says the person is not lost among the static world; a segmenter "
+              f"with no background model has it too ({_f(on['baseline_recall'])}), at "
+              f"{_f(on['baseline_false_per_scan'])} false snapshots per scan against the pipeline's "
+              f"{_f(on['false_tracked_per_scan'])}: what the background model buys is in the false ones. The "
+              f"annotations cover people {_f(on['annotated_range_min_m'])}–{_f(on['annotated_range_max_m'])} m "
+              "from the laser; the person tracked nearer or farther, and a second person beyond the annotated "
+              "range, count only as false snapshots.", "",
               "Misses (online, first column): the person's readings are those within "
               f"{LEG_READINGS_M} m of their annotated legs.", "",
               "| sequence scan | person x, y (m) | legs | readings static / dynamic / neither | nearest snapshot (m) | "
@@ -589,6 +670,8 @@ def write_real_report(sec: Path, res: dict[str, Any], detail: dict[str, Any]) ->
         for m in on["misses"]:
             L.append(f"| {m['scan']} | {m['x']:.2f}, {m['y']:.2f} | {m['legs']} | {m['static']} / {m['dynamic']} / "
                      f"{m['neither']} | {_f(m['nearest_snapshot_m'])} | {_f(m['nearest_tracked_m'])} | {m['cause']} |")
+        L += ([] if not given else ["", "(The notes below are of the section's own profile's run: the misses "
+                                        "above, with `--params`, may differ.)"])
         L += ["", "Why people are missed, and what the profile changes:", "",
               "* *Not yet seen free.* Online, a reading is dynamic only once the grid has seen its cell unoccupied. "
               "The person walks into view at the log's third scan (sequence scan 2) onto floor the laser has "
@@ -597,20 +680,23 @@ def write_real_report(sec: Path, res: dict[str, Any], detail: dict[str, Any]) ->
               "labelling finds them from the start with either.",
               "* *Annotated door frame.* In sequence scans 352–357 the annotation puts a leg at (1.04, 0.1–0.2), "
               "the end of the door frame, a static cluster cut off from its wall by the shadow of the person, who "
-              "is 0.3–0.6 m nearer the laser (tracked there); where that is the only annotated leg, the scan "
-              "counts as a miss whatever the labelling.",
+              "is 0.4–0.7 m nearer the laser (tracked there); where that is the only annotated leg, the scan "
+              "counts as a miss whatever the labelling, unless the person's own snapshot falls within the gate "
+              "of it (sequence scan 355, a hit on a wrong annotation).",
               "* *Rim at the edge of a shadow.* In sequence scans 373–377 the first person stands at (2.5, −0.67), "
               "at the edge of what the laser sees through the doorway; the cells beyond were never observed, so "
               "with footnote 1's rim their neighbours are never transient and the person reads *neither*. "
               "`rim_of_hits = true` lets only cells readings have ended in hold the rim and finds them too, at "
               "the price of a thin static object read dynamic (see `data/params/stationary.toml`).",
-              "", "No parameter was chosen on the annotations: the profile's values follow from the fixed "
-              "laser (see the file); the annotated people only measure the result.", ""]
+              "", "The fixed-laser profile was made after the thesis's values missed this log's people in sequence "
+              "scans 2–9 (recall 0.898 then, before the legs were grouped into people); its values are argued "
+              "from the fixed laser (see the file), but the annotations prompted it. The thesis's values, "
+              f"untuned, meet the target too ({_f(detail['positive1_thesis']['recall'])}).", ""]
     if "demo" in detail:
         d = detail["demo"]
         L += ["## demo_stationary_simple_environment: ROS 1 bag and its ROS 2 (MCAP) twin", "",
               "| figure | ROS 1 | ROS 2 |", "|---|---|---|"]
-        for k in ("scans", "readings", "snapshots", "tracked_snapshots", "trackers", "dynamic_share", "seconds"):
+        for k in RUN_KEYS:
             L.append(f"| {k} | {_f(d['ros1'][k])} | {_f(d['ros2'][k])} |")
         L += ["", "Tables identical (data, not metadata): " + ", ".join(
             f"`{k}` {'yes' if v else 'NO'}" for k, v in d["equal"].items()) + ".", ""]
@@ -620,16 +706,26 @@ def write_real_report(sec: Path, res: dict[str, Any], detail: dict[str, Any]) ->
             pr = detail.get(f"{name}_project", {})
             L += [f"## CARMEN {name} (corrected poses)", "",
                   "| figure | section parameters | project defaults (rim_width 3) |", "|---|---|---|"]
-            for k in ("scans", "readings", "dynamic_share", "snapshots", "tracked_snapshots", "trackers", "seconds"):
+            for k in RUN_KEYS:
                 L.append(f"| {k} | {_f(r[k])} | {_f(pr.get(k, math.nan))} |")
             L += ["", f"Fig. 4.1 (`{name}_fig_4_1.png`): scan {r['fig_4_1_scan']}, the scan with the most tracked "
                   f"readings. Fig. 4.6 (`{name}_fig_4_6.png`): {r['fig_4_6_from_s']:g}–{r['fig_4_6_to_s']:g} s "
                   "after the "
                   f"first scan, the {WINDOW_S:g} s window with the most tracked snapshots "
                   f"({r['fig_4_6_trackers']} trackers drawn).", "",
-                  "No ground truth: part of the dynamic share is static structure (walls) labelled dynamic "
-                  "where the corrected poses err by more than the rim absorbs; the project-defaults column "
-                  "(wider rim) shows how much.", ""]
+                  "No ground truth. Of the readings labelled dynamic, "
+                  f"{_f(r.get('dynamic_on_final_map_share', math.nan))} (project defaults "
+                  f"{_f(pr.get('dynamic_on_final_map_share', math.nan))}) end in cells the final grid holds "
+                  "occupied (`dynamic_on_final_map_share`): structure still there at the end, most of it walls "
+                  "read dynamic where the corrected poses err by more than the rim absorbs (a person's cells end "
+                  "free; the fixed lasers' logs: "
+                  + ", ".join(f"{n} {_f(v.get('dynamic_on_final_map_share', math.nan))}"
+                              for n, v in (("positive_1", detail.get("positive1")),
+                                           ("demo", detail.get("demo", {}).get("ros1"))) if v)
+                  + f"). The wider rim takes the dynamic share from {_f(r['dynamic_share'])} to "
+                  f"{_f(pr.get('dynamic_share', math.nan))}, but not that proportion. So the scan with the most "
+                  "tracked readings, drawn as Fig. 4.1, is where the most structure reads dynamic: these figures "
+                  "show the failure under pose error more than objects.", ""]
     L += [f"Wall time: {res['seconds_total']:.1f} s.", "", "## Parameters", "",
           "| parameter | fixed-laser logs | CARMEN logs |", "|---|---|---|"]
     L += [f"| `{k[13:]}` | {v} | {res.get('params.moving.' + k[13:])} |" for k, v in res.items()

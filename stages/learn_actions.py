@@ -1318,7 +1318,9 @@ def check_adequacy(action: Action, spec: AdequacySpec, *, tol: float = 1e-9) -> 
     for var in missing:
         reqs = " ∧ ".join(f"{r.variable} {'≤' if r.op == '<=' else '≥'} {r.value:.4g}"
                           for r in spec.required if r.variable == var)
-        reasons.append(f"missing constraints on {var} ({reqs})")
+        have = " ∧ ".join(str(c) for c in constraints if c.variable == var)
+        reasons.append(f"constraints on {var} out of tolerance ({have}; required {reqs})" if have
+                       else f"missing constraints on {var} ({reqs})")
     ctl = dict(zip(action.motor_names, action.control))
     v, w = ctl.get("v", 0.0), ctl.get("omega", 0.0)
     moving_v, moving_w = abs(v) > tol, abs(w) > tol

@@ -271,6 +271,11 @@ def test_family_optimum_is_the_best_rule_of_the_grid_by_brute_force():
     assert {(c.variable, c.op) for c in mot} == {("v", ">="), ("omega", "<="), ("omega", ">=")}
     assert f["best_adequate"][0] == f["optimum"][0] and counts.precision > 0.8
     assert f["learned"] == pytest.approx(context_counts(ex, y, (), action.motor).utility("u"))
+    # a bound at or below every observed distance excludes nothing, so it meets no requirement: with
+    # one only such a bound could meet (0.05 ± 0.1, the distances from 0.1 up), no rule is adequate
+    loose = AdequacySpec(required=(Requirement("distance", ">=", 0.05, 0.1),))
+    assert 0.1 <= fin.min() < 0.15
+    assert family_optimum(seq, action, loose, angle_step=15.0, distance_step=0.1)["best_adequate"] is None
 
 
 def _heading_action(context, control, epsilon=0.134, epsilon_prime=0.34, behaviour="dir[robot_heading]"):

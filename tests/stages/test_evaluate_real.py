@@ -187,6 +187,15 @@ def test_positive1_part(tmp_path: Path) -> None:
     misses = round(res["positive1_annotated_people"] * (1 - res["positive1_recall"]))
     causes = sum(res[f"positive1_misses_{c}"] for c in ("no_readings", "not_dynamic", "snapshot_off", "not_tracked"))
     assert causes == misses <= 15 and res["positive1_misses_not_dynamic"] <= 15
+    # a segmenter with no background model finds the people as often (recall says little alone), at many
+    # times the false snapshots (measured: 0.966 at 17.3 per scan against 0.71); a 0.2 m gate keeps
+    # most hits (0.947: annotated legs lie about 1 cm from a reading), people are annotated 0.7-5 m away
+    assert res["positive1_baseline_recall"] >= res["positive1_recall"] - 0.02
+    assert res["positive1_baseline_false_per_scan"] > 10 * res["positive1_false_tracked_per_scan"]
+    assert 0.9 <= res["positive1_recall_tight_gate"] <= res["positive1_recall"]
+    assert 0.5 < res["positive1_annotated_range_min_m"] < res["positive1_annotated_range_max_m"] < 5.5
+    # a person's cells end free: few dynamic readings end in the final grid's occupied cells (0.079)
+    assert 0.0 < res["positive1_dynamic_on_final_map_share"] < 0.2
     out = json.loads((tmp_path / "real" / "results.json").read_text())
     assert out["positive1_recall"] == pytest.approx(res["positive1_recall"])
     assert (tmp_path / "real" / "report.md").read_text().startswith("# Discovery on real logs")

@@ -690,6 +690,10 @@ def test_adequacy_verdicts_of_tables_6_4_to_6_8():
     v = THESIS_ADEQUACY[("location", "dir[robot_heading]")]
     miss = check_adequacy(_action("location", "dir[robot_heading]", [("distance", "<=", 0.23)]), v)  # Table 6.8
     assert str(miss).startswith("No: missing constraints on angle")
+    # a bound there but tighter than the tolerance allows is said so, not "missing"
+    far = check_adequacy(_action("distance", "dec", [("distance", ">=", 0.9), ("angle", "<=", 132),
+                                                     ("angle", ">=", 68)], [("v", ">=", 0.2)]), spec_iv)
+    assert str(far) == "No: constraints on distance out of tolerance (distance ≥ 0.9; required distance ≥ 0.43)"
     still = check_adequacy(_action("angle", "dec", [("angle", ">=", 174)], control=(0.0, 0.0)),
                            THESIS_ADEQUACY[("angle", "dec")])                                      # Table 6.7
     assert str(still) == "No: no motion"

@@ -857,7 +857,12 @@ def run_classify_step(folder: str | Path, prev_classes: str | Path | None, key: 
     return str(outs[0])
 
 
-def publish_classes(src: str | Path, out: str | Path, key: str, force: bool = False, rerun: bool = False) -> str:
+def publish_classes(src: str | Path | None, out: str | Path, key: str, force: bool = False, rerun: bool = False
+                    ) -> str | None:
+    """Copy the class-set chain's last classes ``src`` to ``out``'s class set; None (nothing written)
+    when ``src`` is None: no log was classified (every log failed)."""
+    if src is None:
+        return None
     out = Path(out)
     dest = out / FILES["classes"]
     if not (force or rerun) and cache_state(out, "classes", key, [dest]) == "cached":
@@ -1126,7 +1131,10 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
         try:
             if client is not None:
                 check_workers(client, str(scheduler))
-            results, fleet = _execute(logs, folders, out, params, force, workers, client, distances,
+                # a worker resolves a relative path against its own working directory, not ours
+                logs, folders = [p.resolve() for p in logs], [f.resolve() for f in folders]
+            results, fleet = _execute(logs, folders, out.resolve() if client is not None else out, params, force,
+                                      workers, client, distances,
                                       on_log or (lambda r: None), on_fleet or (lambda s, m: None), on_stage,
                                       lend_idle)
         finally:
@@ -1352,7 +1360,8 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
                 note("learn-actions", f"error: {err}")
     for name, fut, st in tasks:
         try:
-            fut.result()
+            if fut.result() is None:       # no log classified: no class set, as with a local run
+                continue
             note(name, ran(st))
         except OpalError as err:
             note(name, f"error: {err}")

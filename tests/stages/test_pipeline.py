@@ -320,18 +320,27 @@ def test_a_pool_starts_only_for_two_logs_with_work(done: Path, logs: Path, tmp_p
     rep = pl.run_pipeline([logs], out, workers=2)
     assert not rep.failed and [n for r in rep.logs for n, _ in r.ran] == ["models"] and given == [2]
 
-def test_process_pool_and_local_cluster_give_identical_artifacts(done: Path, logs: Path, tmp_path: Path):
+def test_process_pool_and_local_cluster_give_identical_artifacts(done: Path, logs: Path, tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch):
     import distributed  # a dependency of opal (pyproject): missing, this fails rather than skips
     ref = pl.folder_digests(done)
     pool = pl.run_pipeline([logs], tmp_path / "pool", workers=2, distances=True)
     assert not pool.failed and pl.folder_digests(tmp_path / "pool") == ref
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "junk.mcap").write_bytes(b"not a log")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=":0") as cluster:
         with distributed.Client(cluster) as client:
             # a nanny's MALLOC_TRIM_THRESHOLD_ fixes glibc's thresholds there: the stages lift them (stages.heap)
             assert set(client.run(lifts_here).values()) == {True}
         rep = pl.run_pipeline([logs], tmp_path / "dask", scheduler=cluster.scheduler_address, distances=True)
+        # relative paths, from a directory the workers were not started in: they get absolute ones (they
+        # read "no such file" before); every log failing leaves no class set (it was a TypeError traceback)
+        monkeypatch.chdir(tmp_path)
+        bad = pl.run_pipeline([Path("bad")], Path("dask_bad"), scheduler=cluster.scheduler_address)
     assert not rep.failed and pl.folder_digests(tmp_path / "dask") == ref
+    assert [Path(r.log).name for r in bad.failed] == ["junk.mcap"] and "no such file" not in bad.failed[0].error
+    assert not (tmp_path / "dask_bad" / "classes.parquet").exists()
 
 
 def test_outputs_not_made_by_the_pipeline_are_not_overwritten(logs: Path, tmp_path: Path):

@@ -327,10 +327,11 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
                 "n_scans_used_median": float(np.median(col("n_scans_used")))})
     # The rejection of inconsistent scans (ours: the thesis describes no such step) stops at the same
     # 1 cm as the target above, which it therefore meets by construction: the same models built with no scan
-    # rejected show what the alignment alone reaches.
+    # rejected show what the alignment alone reaches (and none refused as flung: with no scan dropped,
+    # scans that do not fit are flung, and refusing those models would hide what the figure measures).
     t0 = time.perf_counter()
     plain = {(tuple(m.obs.tracker_ids), int(m.obs.times_ns[0])): m for m in   # one observation each
-             build_folder_models(folder, replace(sp, reject_rounds=0), workers=ev.jobs).models}
+             build_folder_models(folder, replace(sp, reject_rounds=0, refuse_flung=False), workers=ev.jobs).models}
     e_all = np.array([plain[key].result.max_exterior_after
                       if (key := (tuple(T["tracker_ids"][k]), int(T["start_time_ns"][k]))) in plain
                       else math.nan for k in keep], dtype=np.float64)

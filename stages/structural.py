@@ -80,7 +80,9 @@ the thesis, all ours and all parameters:
   under pose error.
 * *Flung scans.* An aligned pose more than ``max_pose_shift`` from its localisation pose (after the
   rigid fit) makes the model re-aligned with a weak prior to the localisation poses, kept only if
-  it stays as consistent.
+  it stays as consistent. A pose still that far from its localisation pose then (``refuse_flung``)
+  leaves the group without a model: localisation errs by centimetres, and a pedestrian's scans a
+  fixed laser saw while they walked were "aligned" by moving the laser 2.5 m.
 
 A group with fewer than ``min_scans`` usable scans, or whose hull is degenerate, yields no model: it
 is counted among the skipped groups with a reason, never a crash or a NaN.
@@ -217,6 +219,11 @@ class StructuralParams:
                                       "the rigid fit) makes the model re-aligned with a weak prior")
     fallback_prior_weight: float = field(1e-2, unit="m", lo=0.0, hi=1.0,
                                          doc="AlignParams.lm_prior_weight of that re-alignment")
+    # ours: a pose known to a few cm moved by metres is no alignment (people walking past a fixed
+    # laser, whose pose is exact, were "aligned" by moving it 2.5 m and their hulls grew sixfold)
+    refuse_flung: bool = field(True, doc="a group whose aligned poses still lie more than max_pose_shift "
+                               "from their localisation poses after that re-alignment yields no model "
+                               "(skipped as flung)")
     # ours: rule 1 lets a snapshot centre wander r_a + r + move_tolerance, about 0.6 m for a pair of
     # legs, and rule 2 joins the pieces: people walking past a fixed laser (positive_1, the
     # stationary demo bag) made "still" groups spanning 1-1.4 m, aligned by moving the laser metres.
@@ -659,6 +666,11 @@ def build_model(obs: Observation, data: ScanData, params: StructuralParams | Non
         fb = align(model, replace(ap, lm_prior_weight=p.fallback_prior_weight))
         if fb.max_exterior_after <= max(p.reject_tolerance, res.max_exterior_after):
             res = fb
+        shift = float(pose_errors(res.model.poses, model.poses)[0].max())
+        if p.refuse_flung and shift > p.max_pose_shift:
+            return None, (f"flung (alignment moves a scan {shift:.2f} m from its localisation pose, more than "
+                          f"max_pose_shift {p.max_pose_shift:g} m with the prior too: a moving group, or scans "
+                          "that do not fit together)")
     scans = np.array([c[0] for c in kept], dtype=np.int64)
     raw = model.poses.copy()
     h, h0 = hull(res.model), hull(model)

@@ -373,14 +373,21 @@ def test_flung_poses_fall_back_to_a_weak_prior_only_if_it_stays_consistent() -> 
     for name, p in (("aligned", StructuralParams(min_scans=4)),
                     # every model "flung" (a shift above 0 m), the prior strong: the localisation poses stay
                     ("fallback", StructuralParams(min_scans=4, max_pose_shift=0.0, fallback_prior_weight=1.0,
-                                                  reject_tolerance=1.0, reject_interior_tolerance=1.0)),
+                                                  reject_tolerance=1.0, reject_interior_tolerance=1.0,
+                                                  refuse_flung=False)),
                     # the same, but the fallback's exterior errors (cm) exceed reject_tolerance: refused
-                    ("refused", StructuralParams(min_scans=4, max_pose_shift=0.0, fallback_prior_weight=1.0))):
+                    ("refused", StructuralParams(min_scans=4, max_pose_shift=0.0, fallback_prior_weight=1.0,
+                                                 refuse_flung=False))):
         m, why = build_model(obs, data, p)
         assert m is not None, why
         shift[name] = float(pose_errors(m.aligned, m.raw)[0].max())
     assert shift["aligned"] > 0.01 and shift["refused"] > 0.01
     assert shift["fallback"] < 0.002
+    # a pose still more than max_pose_shift from its localisation pose after the fallback: no model
+    m, why = build_model(obs, data, StructuralParams(min_scans=4, max_pose_shift=0.005, fallback_prior_weight=1.0))
+    assert m is None and why.startswith("flung (alignment moves a scan 0.0") and "max_pose_shift 0.005 m" in why
+    assert build_model(obs, data, StructuralParams(min_scans=4, max_pose_shift=shift["refused"] + 1e-3,
+                                                   fallback_prior_weight=1.0))[0] is not None
 
 
 def _labelled(data: ScanData, obs: Observation, n_other: Callable[[int], int]) -> ScanData:

@@ -657,6 +657,19 @@ def size_text(n: int) -> str:
     return f"{n} B"
 
 
+LONG_LIST = 8
+"""Items of a list in an artifact's metadata that ``opal inspect`` shows before saying how many more
+(a structural models table lists every skipped group: 481 of them made one line of 60 kB)."""
+
+
+def _shown(v: Any) -> str:
+    """A metadata value as JSON; a list longer than :data:`LONG_LIST`, its first items and its length."""
+    if isinstance(v, list) and len(v) > LONG_LIST:
+        head = ", ".join(json.dumps(x, ensure_ascii=False, default=str) for x in v[:LONG_LIST])
+        return f"[{head}, … {len(v) - LONG_LIST} more] ({len(v)} items)"
+    return json.dumps(v, ensure_ascii=False, default=str)
+
+
 def render_description(d: dict[str, Any], details: bool = True) -> str:
     """:func:`describe`'s record as text: a head line, then (``details``) its columns, parameters,
     source and other metadata, one per line."""
@@ -681,7 +694,7 @@ def render_description(d: dict[str, Any], details: bool = True) -> str:
     for section in ("params", "source", "metadata"):
         for k, v in _flat(d.get(section, {}), ""):
             if k:
-                lines.append(f"  {section}  {k} = {json.dumps(v, ensure_ascii=False, default=str)}")
+                lines.append(f"  {section}  {k} = {_shown(v)}")
             elif v not in ({}, None):      # damaged or another writer's: shown, not dropped
                 lines.append(f"  {section} = {json.dumps(v, ensure_ascii=False, default=str)} (not a JSON object)")
     return "\n".join(lines)

@@ -74,6 +74,15 @@ def _verify_file(p: Path) -> str:
         if head.startswith(MCAP_MAGIC):
             from mcap.reader import make_reader
 
+            from .mcap_io import McapReader
+
+            # our reader first: a file cut off is said so (the mcap library's error for it reads as a
+            # record length of exabytes), and a chunk that fails its CRC where
+            rd = McapReader(p)
+            for _ in rd.messages():
+                pass
+            if rd.info.truncated:
+                raise InputError(f"{p}: damaged ({rd.info.problem})")
             with open(p, "rb") as fh:
                 n = sum(1 for _ in make_reader(fh, validate_crcs=True).iter_messages(log_time_order=False))
             return f"every chunk's CRC checked ({count_text(n, 'message')})"
@@ -105,7 +114,27 @@ def _verify_file(p: Path) -> str:
         raise
     except Exception as err:    # each library's own error for a damaged file: said as the file's fault
         raise InputError(f"{p}: damaged ({type(err).__name__}: {err})") from err
+    if _is_text_log(p):
+        if _last_byte(p) not in b"\n\r":
+            raise InputError(f"{p}: cut off (its last line has no line end)")
+        return "nothing to check (no checksums in this format; its last line ends)"
     return "nothing to check (no checksums in this format)"
+
+
+def _is_text_log(p: Path) -> bool:
+    """A plain CARMEN log (a line-based text format)."""
+    from .readers import detect_format
+
+    try:
+        return p.stat().st_size > 0 and detect_format(p) == "carmen"
+    except (InputError, OSError):
+        return False
+
+
+def _last_byte(p: Path) -> bytes:
+    with open(p, "rb") as fh:
+        fh.seek(-1, 2)
+        return fh.read(1)
 
 
 def _zstd_frames(p: Path) -> int:

@@ -971,6 +971,12 @@ def check_distinct_logs(logs: Sequence[Path], given: Sequence[Path] | None = Non
         if key in seen:
             raise InputError(f"{name}: the same log as {seen[key]}, given twice (its scans would count twice)")
         seen[key] = name
+    # a file inside a rosbag2 folder given too (its storage file, the same messages)
+    inside = {f.resolve(): name for q, name in zip(logs, names) if q.is_dir() for f in _log_files(q)}
+    for q, name in zip(logs, names):
+        if not q.is_dir() and q.resolve() in inside:
+            raise InputError(f"{name}: part of the rosbag2 folder {inside[q.resolve()]}, given too (its scans "
+                             "would count twice)")
     groups: dict[tuple[int, str], list[Path]] = {}
     for q in logs:
         ident = _log_identity(q)

@@ -743,12 +743,13 @@ def _build_in_processes(obs: list[Observation], data: ScanData, p: StructuralPar
 
 
 def build_all(snapshots: pa.Table, tracks: pa.Table, data: ScanData, params: StructuralParams | None = None,
-              warn: bool = True, workers: int = 1, progress: Callable[[int, int], None] | None = None
-              ) -> BuildReport:
+              warn: bool = True, workers: int = 1, progress: Callable[[int, int], None] | None = None,
+              where: str = "") -> BuildReport:
     """Every observation's model (pure: tables in, models out; with ``workers`` > 1 the observations
     are shared among that many processes, the same models). Skipped groups are counted and, with
-    ``warn``, reported by one :class:`StructuralWarning` naming how many and why. ``progress(done,
-    total)`` is called with the number of groups built so far, 0 first."""
+    ``warn``, reported by one :class:`StructuralWarning` naming how many and why (and ``where``, the
+    tables' file or folder, when given). ``progress(done, total)`` is called with the number of groups
+    built so far, 0 first."""
     p = params or StructuralParams()
     if workers < 1:
         raise ParameterError(f"--workers must be at least 1, not {workers}")
@@ -778,7 +779,8 @@ def build_all(snapshots: pa.Table, tracks: pa.Table, data: ScanData, params: Str
             models.append(m)
     if warn and skipped:
         reasons = Counter(w.split(" (")[0] if "usable" not in w else "too few usable scans" for _, w in skipped)
-        warnings.warn(f"{len(skipped)} of {len(obs)} snapshot groups yielded no shape model: "
+        warnings.warn(f"{where + ': ' if where else ''}{len(skipped)} of {len(obs)} snapshot groups yielded no "
+                      "shape model: "
                       + ", ".join(f"{n} × {r}" for r, n in reasons.items()), StructuralWarning, stacklevel=2)
     return BuildReport(models, skipped, len(obs))
 
@@ -901,7 +903,7 @@ def _build_folder(d: Path, p: StructuralParams, workers: int = 1, progress: Call
     tracks = read_tracks(d)
     data = read_scan_data(scan_file, _needed_scans(tracks, snaps))
     try:
-        return build_all(snaps, tracks, data, p, workers=workers, progress=progress), scan_file
+        return build_all(snaps, tracks, data, p, workers=workers, progress=progress, where=str(d)), scan_file
     except InputError as err:      # the core's errors name the tables, not the files
         if str(err).startswith(str(d)):
             raise

@@ -19,6 +19,7 @@ import bz2
 import contextlib
 import math
 import mmap
+import re
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -250,7 +251,8 @@ def bag_index(path: Path) -> Iterator[tuple[Any, str]]:
     try:
         reader.open()
     except Exception as err:  # noqa: BLE001 - rosbags raises ReaderError, AssertionError, ... on a bad index
-        yield None, str(err).strip() or type(err).__name__
+        # rosbags words some as "...: ('Header could not be read from file.',)": the args tuple's text
+        yield None, re.sub(r"\('([^']*)',\)", r"\1", str(err).strip()) or type(err).__name__
         return
     try:
         yield reader, ""

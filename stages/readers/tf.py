@@ -292,7 +292,8 @@ class LaserPoseSource:
             self._set_static(self.spec.pose)
         elif self.spec.kind == "auto" and has_tf is False:
             self._set_static((0.0, 0.0, 0.0), f"no {params.tf_topic} in the log: the laser is taken as fixed at "
-                                              f"static:0,0,0 (choose with --pose)")
+                                              "static:0,0,0 (choose with --pose; for opal run, [ingest] pose in "
+                                              "--params)")
 
     # feeding ------------------------------------------------------------------------------------
 
@@ -422,7 +423,7 @@ class LaserPoseSource:
         elif not self.tf_seen and (final or self.has_tf is not True):
             where = "in the log" if final else f"before the first {self.params.batch_scans} scans"
             self._set_static((0.0, 0.0, 0.0), f"no {tf} {where}: the laser is taken as fixed at static:0,0,0 "
-                                              f"(choose with --pose)")
+                                              f"(choose with --pose; for opal run, [ingest] pose in --params)")
         elif final and (base := next((b for b in ROBOT_FRAMES if b in tree.frames() and tree.root(b) != b
                                       and tree.root(b) not in ROBOT_FRAMES), None)):
             # the robot's pose without the laser's mount (no base_link → laser transform): the laser is

@@ -61,6 +61,12 @@ def test_describe_round_trips_what_was_written(tmp_path: Path):
     assert '  params  grid.resolution = 0.1' in text and '  source  snapshots = "s.parquet"' in text
     assert "  metadata  counts.trackers = 2" in text
     assert render_description(d, details=False) == text[0]
+    # a long list (a models table's 481 skipped groups were one line of 60 kB): its first items and length
+    d["metadata"] = {"skipped": [[k, "why"] for k in range(20)], "few": [1, 2]}
+    text = render_description(d).splitlines()
+    assert '  metadata  few = [1, 2]' in text
+    assert ('  metadata  skipped = [[0, "why"], [1, "why"], [2, "why"], [3, "why"], [4, "why"], [5, "why"], '
+            '[6, "why"], [7, "why"], … 12 more] (20 items)') in text
 
 
 def test_a_file_that_differs_from_its_declared_schema_is_named(tmp_path: Path):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import re
 import shutil
 import sqlite3
 from collections import Counter
@@ -389,6 +390,19 @@ def test_verify_reads_every_format_and_says_what_it_checked(discovery_log: Path,
     assert inspect_all([bad])[0]["kind"] == "log"
     rec = inspect_all([bad], verify=True)[0]
     assert rec["kind"] == "error" and rec["error"].startswith(f"{bad}: damaged ("), rec
+    # cut in half: said so (the mcap library's own error read "HEADER record has length 159...")
+    half = tmp_path / "half.mcap"
+    half.write_bytes(discovery_log.read_bytes()[: discovery_log.stat().st_size // 2])
+    err = inspect_all([half], verify=True)[0]["error"]
+    assert re.fullmatch(rf"{re.escape(str(half))}: damaged \((chunk )?record at byte \d+ (runs past the end of the "
+                        r"file|is cut off)\)", err), err
+    # a plain CARMEN log: whole, and cut inside its last line (which passed as "nothing to check")
+    plain = tmp_path / "c.log"
+    plain.write_bytes(b"ODOM 0 0 0 0 0 0 1.0 host 1.0\n" * 3)
+    assert inspect_all([plain], verify=True)[0]["verified"] == ("nothing to check (no checksums in this format; "
+                                                                "its last line ends)")
+    plain.write_bytes(plain.read_bytes()[:-7])
+    assert inspect_all([plain], verify=True)[0]["error"] == f"{plain}: cut off (its last line has no line end)"
     # a gzip CARMEN log cut short of its end: its CRC and length are gone
     cut = tmp_path / "cut.log.gz"
     cut.write_bytes(gzip.compress(b"ODOM 0 0 0 0 0 0 1.0 host 1.0\n" * 2000)[:-6])

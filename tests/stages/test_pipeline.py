@@ -615,6 +615,14 @@ def test_bad_parameters_and_paths(tmp_path: Path):
         pl.find_logs([sub, tmp_path / "copy.mcap"])
     (tmp_path / "copy.mcap").write_bytes(b"x")         # the same size, another content
     assert pl.find_logs([sub, tmp_path / "copy.mcap"]) == [sub / "x.mcap", tmp_path / "copy.mcap"]
+    # a rosbag2 folder and its own storage file: one log (their file lists differ, so the content
+    # comparison had let both through, and the classes counted its scans twice)
+    bag2 = tmp_path / "bag2"
+    bag2.mkdir()
+    (bag2 / "metadata.yaml").write_text("rosbag2_bagfile_information:\n  storage_identifier: mcap\n")
+    (bag2 / "bag2_0.mcap").write_bytes(b"y")
+    with pytest.raises(InputError, match=f"^{bag2 / 'bag2_0.mcap'}: part of the rosbag2 folder {bag2}, given too"):
+        pl.find_logs([bag2, bag2 / "bag2_0.mcap"])
     with pytest.raises(ParameterError, match="workers"):
         pl.run_pipeline([tmp_path], tmp_path / "o", workers=0)
     assert OutputError  # imported for the error-path tests above

@@ -1239,3 +1239,20 @@ def test_a_pose_topic_is_one_edge(tmp_path: Path, ts2):
     rep = ingest(log, tmp_path / "o.parquet", IngestParams(pose="/odom"))
     assert rep.scans == 5
     assert _poses(read_scans(tmp_path / "o.parquet"))[:, 0] == pytest.approx(0.1 * np.arange(5) + 0.05)
+
+
+def test_a_damaged_bag_index_is_said_without_the_python_tuple(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """rosbags words a damaged index as "Bag index looks damaged: ('Header could not be read from
+    file.',)"; the warning gives the text, not the tuple."""
+    from rosbags.rosbag1 import Reader, ReaderError
+
+    from stages.readers.ros1 import bag_index
+
+    def damaged(self):
+        raise ReaderError(f"Bag index looks damaged: {('Header could not be read from file.',)}")
+
+    monkeypatch.setattr(Reader, "open", damaged)
+    bag = tmp_path / "hand.bag"
+    bag.write_bytes(_hand_bag())
+    with bag_index(bag) as (reader, why):
+        assert reader is None and why == "Bag index looks damaged: Header could not be read from file."

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -225,11 +226,16 @@ def test_interior_errors_left_after_alignment_start_a_rejection_round() -> None:
 
 def test_build_models_from_tracks(small_run: tuple[Path, Path]) -> None:
     folder, _ = small_run
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", StructuralWarning)
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always", StructuralWarning)
         rep = build_models(folder, force=True)
         with pytest.raises(OutputError, match="already exists"):
             build_models(folder)
+    assert not [w for w in said if "yielded no shape model" in str(w.message)] and not rep.skipped
+    # skipped groups are said of this folder (a stage command's warning named none)
+    with pytest.warns(StructuralWarning, match=rf"^{re.escape(str(folder))}: 4 of 4 snapshot groups yielded no "):
+        build_models(folder, StructuralParams(min_support=10_000), force=True)
+    build_models(folder, force=True)
     t = read_models(folder / MODELS_FILE)
     objects = [e for e in t["entity_id"].to_pylist() if e is not None and e >= 1]
     assert sorted(objects) == [1, 2, 3, 4]  # one model per observation

@@ -77,7 +77,7 @@ def _verify_file(p: Path) -> str:
             from .mcap_io import McapReader
 
             # our reader first: a file cut off is said so (the mcap library's error for it reads as a
-            # record length of exabytes), and a chunk that fails its CRC where
+            # record length of exabytes), and a chunk that fails its CRC-32 by its byte offset
             rd = McapReader(p)
             for _ in rd.messages():
                 pass

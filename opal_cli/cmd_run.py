@@ -34,7 +34,7 @@ def run(
     only when its inputs, its parameters or opal's version changed."""
     import time
 
-    from stages.pipeline import dry_run as plan, find_logs, load_run_params, log_folders, run_pipeline
+    from stages.pipeline import dry_run as plan, find_logs, load_run_params, log_folders, log_summary, run_pipeline
 
     p = load_run_params(params, {"filters": {"command_topic": command_topic}} if command_topic else None)
     found = find_logs(logs, named=True)     # once: run_pipeline takes the list as it is (files, rosbag2 folders)
@@ -71,6 +71,8 @@ def run(
         ran = ", ".join(f"{n} {s:.1f} s" for n, s in r.ran) or "nothing to do"
         typer.echo(f"[{count['n']}/{total}] {r.folder}: {ran}"
                    + (f" ({len(r.cached)} cached)" if r.cached else "") + f"  [{time.perf_counter() - t0:.1f} s]")
+        if summary := log_summary(r.folder):
+            typer.echo(f"      {summary}")
 
     def on_stage(folder: str, stage: str) -> None:
         typer.echo(f"      {folder}: {stage} ...  [{time.perf_counter() - t0:.1f} s]")

@@ -685,6 +685,30 @@ class LogResult:
     error: str | None = None
 
 
+#: (artifact, count in its metadata, what it is called) that a log's summary line gives
+SUMMARY_COUNTS = (("snapshots", "snapshots", "snapshots"), ("tracks", "trackers", "trackers"),
+                  ("models", "models", "structural models"), ("shapes", "complete", "complete shape models"),
+                  ("percepts", "steps", "percept steps"))
+
+
+def log_summary(folder: str | Path) -> str:
+    """What a log's folder holds, from its artifacts' recorded counts: ``1,830 trackers, 218 structural
+    models, …`` (an artifact not there, or with no such count, is left out)."""
+    from .artifacts import read_metadata
+
+    parts = []
+    for name, key, what in SUMMARY_COUNTS:
+        f = Path(folder) / FILES[name]
+        try:
+            md = read_metadata(f) if f.exists() else {}
+        except (OpalError, OSError):
+            continue
+        n = (md.get("counts") or {}).get(key) if name != "percepts" else md.get("steps")
+        if isinstance(n, (int, str)) and str(n).isdigit():
+            parts.append(f"{int(n):,} {what}")
+    return ", ".join(parts)
+
+
 def run_log(log: str | Path, folder: str | Path, params: RunParams, force: bool = False,
             on_stage: Callable[[str, str], None] | None = None, workers: int = 1) -> LogResult:
     """Run the stages ``log`` needs into ``folder`` (cached ones are skipped). Never raises for

@@ -434,6 +434,12 @@ def test_cli_run_dry_run_and_failed_logs(done: Path, logs: Path, tmp_path: Path)
     assert "Traceback" not in r.output
     assert (tmp_path / "m" / "good" / "models.parquet").exists()
     assert not (tmp_path / "m" / "empty" / "scans.parquet").exists()
+    # each log done says what it holds, from its artifacts' counts (a run said only its stages' times)
+    from stages.artifacts import read_metadata
+
+    n = read_metadata(tmp_path / "m" / "good" / "tracks.parquet")["counts"]["trackers"]
+    summary = pl.log_summary(tmp_path / "m" / "good")
+    assert f"{n:,} trackers, " in summary and "structural models" in summary and f"      {summary}" in r.output
     # a stage that raised is recorded as failed, with its error (not left 'running', which reads as cut short)
     m = pl.read_manifest(tmp_path / "m" / "junk", "ingest")
     assert m is not None and m["state"] == "failed" and "junk.bag" in m["error"]

@@ -64,7 +64,7 @@ def run(
     def on_log(r) -> None:  # type: ignore[no-untyped-def]
         count["n"] += 1
         if r.error is not None:
-            typer.echo(f"[{count['n']}/{total}] {r.log}: FAILED: {r.error}", err=True)
+            typer.echo(f"[{count['n']}/{total}] {r.log}: FAILED: {_reason(r.log, r.error)}", err=True)
             return
         for w in r.warnings:
             warn(f"{r.folder}: {w}")
@@ -88,11 +88,24 @@ def run(
     if rep.failed or errs:
         if len(rep.failed) + len(errs) > 1:     # one failure is the last line's alone
             for r in rep.failed:
-                typer.echo(f"  failed: {r.log}: {r.error}", err=True)
+                typer.echo(f"  failed: {r.log}: {_reason(r.log, r.error)}", err=True)
             for e in errs:
                 typer.echo(f"  failed: {e}", err=True)
         more = f", {len(errs)} fleet steps failed" if errs else ""
-        first = f": {rep.failed[0].log}: {rep.failed[0].error}" if rep.failed else f": {errs[0]}"
-        if len(rep.failed) + len(errs) > 1:
-            first += " (the others above)"
-        fail(f"{len(rep.failed)} of {len(rep.logs)} logs failed{more}{first}", code=1)
+        if len(rep.failed) + len(errs) == 1:     # the one failure in full, on the last line alone
+            what = f": {rep.failed[0].log}: {_reason(rep.failed[0].log, rep.failed[0].error)}" if rep.failed \
+                else f": {errs[0]}"
+        else:                                    # each said above once: here which, not why again
+            names = [str(r.log) for r in rep.failed] + (["fleet steps"] if errs else [])
+            what = f" (each above): {', '.join(names[:3])}" + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+        fail(f"{len(rep.failed)} of {len(rep.logs)} logs failed{more}{what}", code=1)
+
+
+def _reason(log: object, error: str | None) -> str:
+    """A failed log's error after its name: the stage and the problem, without the log's path again
+    (``ingest: a.mcap: not an MCAP file`` after ``a.mcap:``); another file it names is kept."""
+    text = str(error)
+    stage, sep, rest = text.partition(": ")
+    if sep and rest.startswith(f"{log}: "):
+        return f"{stage}: {rest[len(str(log)) + 2:]}"
+    return text[len(str(log)) + 2:] if text.startswith(f"{log}: ") else text

@@ -187,13 +187,20 @@ def _run_ingest(log: Path, folder: Path, params: RunParams, workers: int = 1) ->
 def _run_individuate(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
     from .individuate import individuate
 
-    individuate(folder / FILES["scans"], folder, params["discovery"], force=True)
+    rep = individuate(folder / FILES["scans"], folder, params["discovery"], force=True)
+    for w in rep.warnings:      # as `opal individuate` prints them (pose jumps, no dynamic readings)
+        warnings.warn(w, stacklevel=2)
 
 
 def _run_track(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
     from .track import track
 
-    track(folder, params["discovery"], force=True)
+    result = track(folder, params["discovery"], force=True)
+    # its warnings, as `opal track` prints them, but the pose jumps' (a line per jump): individuate
+    # has said those, in one line
+    for w in result.warnings:
+        if not (w.startswith("scan ") and "pose jump" in w):
+            warnings.warn(w, stacklevel=2)
 
 
 def _run_shapes(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
@@ -378,12 +385,60 @@ def code_digest() -> str:
     return h.hexdigest()
 
 
-def stage_key(name: str, params_used: dict[str, Any], input_keys: dict[str, str]) -> str:
+class StageKey(str):
+    """A stage's key, the digest of what makes its output, carrying that by part (``parts``: opal's
+    version, a digest of its code, the stage's revision, each parameter's value, each input's key) so
+    that a manifest can record it and a changed key can say what changed (:func:`changed_why`). It
+    compares, hashes, pickles and serialises to JSON as the digest string."""
+
+    parts: dict[str, Any]
+
+
+def stage_key(name: str, params_used: dict[str, Any], input_keys: dict[str, str]) -> StageKey:
     key = {"stage": name, "version": OPAL_VERSION, "code": code_digest(), "params": params_used,
            "inputs": input_keys}
     if STAGE_REVISIONS.get(name, 0):
         key["revision"] = STAGE_REVISIONS[name]
-    return _digest(key)
+    k = StageKey(_digest(key))
+    # the values as JSON holds them (a tuple reads back as a list), so a record read back compares equal
+    k.parts = json.loads(json.dumps({"version": OPAL_VERSION, "code": code_digest()[:16],
+                                     "revision": STAGE_REVISIONS.get(name, 0), "params": params_used,
+                                     "inputs": {i: str(v)[:16] for i, v in input_keys.items()}},
+                                    default=str))
+    return k
+
+
+def changed_why(old: Any, new: Any, most: int = 3) -> str:
+    """What differs between two keys' ``parts`` (a manifest's record and the key now), as the plan
+    says it: ``changed (gate_m 0.3 → 0.4; input snapshots)``, at most ``most`` reasons and a count of
+    the rest; plain ``changed`` when either record is missing (a manifest written before opal kept
+    them) or no part differs that it names."""
+    if not isinstance(old, dict) or not isinstance(new, dict):
+        return "changed"
+
+    def short(v: Any) -> str:
+        t = "(none)" if v is _NONE else json.dumps(v, default=str) if not isinstance(v, str) else v
+        return t if len(t) <= 24 else t[:21] + "..."
+
+    why: list[str] = []
+    if old.get("version") != new.get("version"):
+        why.append(f"opal {old.get('version')} → {new.get('version')}")
+    elif old.get("code") != new.get("code"):
+        why.append("opal's code")
+    if old.get("revision") != new.get("revision"):
+        why.append("stage revision")
+    po, pn = old.get("params") or {}, new.get("params") or {}
+    why += [f"{k} {short(po.get(k, _NONE))} → {short(pn.get(k, _NONE))}"
+            for k in sorted(set(po) | set(pn)) if po.get(k, _NONE) != pn.get(k, _NONE)]
+    io, inew = old.get("inputs") or {}, new.get("inputs") or {}
+    why += ["the log" if k == "log" else f"input {k}" for k in sorted(set(io) | set(inew)) if io.get(k) != inew.get(k)]
+    if not why:
+        return "changed"
+    more = f"; {len(why) - most} more" if len(why) > most else ""
+    return f"changed ({'; '.join(why[:most])}{more})"
+
+
+_NONE = object()
 
 
 def _stat(p: Path) -> list[int] | None:
@@ -437,7 +492,7 @@ def cache_state(folder: Path, name: str, key: str, outputs: Sequence[Path]) -> s
     if m.get("state") not in ("done", "failed"):
         return "interrupted"
     if m.get("key") != key:
-        return "changed"
+        return changed_why(m.get("parts"), getattr(key, "parts", None))
     if m.get("state") == "failed":
         return "failed"
     recorded = m.get("outputs", {})
@@ -483,7 +538,8 @@ def _claim(folder: Path, name: str, key: str, outputs: Sequence[Path], force: bo
 
 def _done(folder: Path, name: str, key: str, outputs: Sequence[Path], seconds: float) -> None:
     _write_manifest(folder, name, {"key": key, "state": "done", "seconds": round(seconds, 3),
-                                   "outputs": {p.name: _stat(p) for p in outputs}})
+                                   "outputs": {p.name: _stat(p) for p in outputs},
+                                   "parts": getattr(key, "parts", None)})
 
 
 @dataclass
@@ -509,7 +565,8 @@ def _claimed(folder: Path, name: str, key: str, outputs: Sequence[Path], force: 
         timing.seconds = time.perf_counter() - t0
         with contextlib.suppress(OSError):
             _write_manifest(folder, name, {"key": key, "state": "failed", "error": str(err),
-                                           "seconds": round(timing.seconds, 3)})
+                                           "seconds": round(timing.seconds, 3),
+                                           "parts": getattr(key, "parts", None)})
         raise
     timing.seconds = time.perf_counter() - t0
     _done(folder, name, key, outputs, timing.seconds)

@@ -526,8 +526,38 @@ def track_snapshots(snaps: Snapshots, params: Any, *, resets: Any = (), n_scans:
     src = order[rows[o]]
     if next_id == 1:
         warnings.append(f"{n} snapshots but none of at least {min_points} readings: no trackers were started")
+    if (sparse := sparse_scans(snaps.scan_index, snaps.time_ns, delta_T)) is not None:
+        warnings.append(sparse)
     return TrackResult(tr[o], snaps.snapshot_id[src], snaps.scan_index[src], snaps.time_ns[src],
                        relations=relations, warnings=warnings, n_trackers=next_id - 1, resets=n_resets)
+
+
+WALKING_SPEED = 1.3
+"""m/s: a person's walking pace, against which :func:`sparse_scans` judges a log's scan period."""
+
+
+def scan_period(scan_index: np.ndarray, time_ns: np.ndarray) -> float:
+    """The median seconds per scan over the snapshots' scans (consecutive scans that hold a
+    snapshot, their time apart over their index apart); NaN below two such scans."""
+    idx, first = np.unique(np.asarray(scan_index, np.int64), return_index=True)
+    if len(idx) < 2:
+        return math.nan
+    t = np.asarray(time_ns, np.int64)[first]
+    return float(np.median(np.diff(t) / np.diff(idx))) * 1e-9
+
+
+def sparse_scans(scan_index: np.ndarray, time_ns: np.ndarray, delta_T: float) -> str | None:
+    """A warning when scans come too seldom to track (None otherwise): a person walking at
+    :data:`WALKING_SPEED` moves farther than δ_T between two scans, so no moving object has a
+    successor and each of its snapshots starts a tracker of its own (the thesis tracks at 12 Hz; the
+    Intel CARMEN log has a scan every 2.85 s, the median)."""
+    period = scan_period(scan_index, time_ns)
+    if not period > 0 or WALKING_SPEED * period <= delta_T:
+        return None
+    return (f"one scan every {period:.2f} s ({1 / period:.2g} Hz): a person walking at {WALKING_SPEED:g} m/s "
+            f"moves {WALKING_SPEED * period:.1f} m between scans, beyond delta_T = {delta_T:g} m, so moving "
+            f"objects have no successor and each of their snapshots is a tracker of its own (tracking wants "
+            f"a scan every {delta_T / WALKING_SPEED:.2f} s or less)")
 
 
 def _permanence_params(params: Any) -> tuple[bool, float, float, float]:

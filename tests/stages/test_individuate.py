@@ -128,6 +128,19 @@ def test_synthetic_room_and_a_pose_jump(tmp_path: Path):
     assert md["reset_scans"] == [25] and md["n_scans"] == 40
     assert rep.static > 0.9 * (rep.readings - rep.no_return)       # walls: static
     assert rep.dynamic < 0.02 * rep.readings
+    # `opal run`'s step says what `opal individuate` says (it said nothing of the jump)
+    import warnings
+
+    from stages import pipeline as pl
+
+    _write(tmp_path / "run" / "scans.parquet", _scan_table(poses, ranges))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        pl._run_individuate(tmp_path / "x.mcap", tmp_path / "run",
+                            pl.load_run_params(overrides={"discovery": {"batch_scans": 7}}))
+    said = [str(w.message) for w in caught if "pose jump" in str(w.message)]
+    assert said == [w.replace(str(scans), str(tmp_path / "run" / "scans.parquet")) for w in rep.warnings
+                    if "pose jump" in w] and len(said) == 1, said
 
 
 def test_label_counts_match_the_labels_of_each_scan(tmp_path: Path):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import re
 import shutil
@@ -431,6 +432,12 @@ def test_cli_run_dry_run_and_failed_logs(done: Path, logs: Path, tmp_path: Path)
     assert r.exit_code == 1, r.output
     assert "1 of 3 logs done" in r.output
     assert "2 of 3 logs failed" in r.output and "empty.mcap" in r.output and "junk.bag" in r.output
+    # each failure's reason twice, as it happens and in the list at the end, the log's path once in each
+    # (it was thrice, the path twice in each: "junk.bag: FAILED: ingest: junk.bag: ...")
+    last = r.output.strip().splitlines()[-1]
+    assert last.startswith("opal: error: 2 of 3 logs failed (each above): ") and last.endswith("junk.bag"), last
+    reason = next(ln for ln in r.output.splitlines() if "junk.bag: FAILED: ingest: " in ln).split("FAILED: ")[1]
+    assert r.output.count(reason) == 2 and str(mixed / "junk.bag") not in reason, r.output
     assert "Traceback" not in r.output
     assert (tmp_path / "m" / "good" / "models.parquet").exists()
     assert not (tmp_path / "m" / "empty" / "scans.parquet").exists()
@@ -909,6 +916,17 @@ def test_a_dry_run_writes_nothing_and_says_what_runs_downstream(tmp_path: Path):
             p.write_bytes(b"made")
         pl._done(folder, st.stage, st.key, outs, 0.1)
     assert [state for _, state in planned()] == ["cached"] * 5
+    # a changed key says what changed, from the parts each manifest records beside its key
+    dt = params["discovery"].delta_T
+    moved = pl.load_run_params(overrides={"discovery": {"delta_T": 0.9}})
+    states = dict((st.stage, st.state) for st in pl.dry_run([log], out, moved))
+    assert states["track"] == f"changed (delta_T {json.dumps(dt)} → 0.9)", states
+    assert states["shapes"] == "changed (input tracks)", states
+    assert states["ingest"] == states["individuate"] == "cached", states
+    text = log.read_bytes()
+    log.write_bytes(b"another log, the same length" + text[28:])
+    assert dict(planned())["ingest"] == "changed (the log)"
+    log.write_bytes(text)
     p = folder / pl.FILES["snapshots"]
     os.utime(p, ns=(p.stat().st_atime_ns, p.stat().st_mtime_ns + 10**9))
     assert planned() == [

@@ -3,6 +3,7 @@ relations (§4.3.1), the vectorised d_S, and the artifact shell's error paths.""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -394,6 +395,24 @@ def test_track_shell_reads_pose_jumps(tmp_path: Path):
     assert res.n_trackers == 2 and res.resets == 1
 
 
+def test_opal_runs_track_step_warns_as_opal_track_does_but_of_pose_jumps(tmp_path: Path):
+    """`opal run` said nothing of tracking's warnings (a log too sparse to track, no snapshots); the
+    pose jumps' lines, one per jump, individuate has said in one."""
+    import warnings
+
+    from stages import pipeline as pl
+
+    frames = [[(4.0 * s, 0.0, 0.15, 6)] for s in range(10)]
+    write_snapshots(tmp_path / "snapshots.parquet", build(frames, period_ns=3_000_000_000),
+                    metadata={"reset_scans": [4]})
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        pl._run_track(tmp_path / "x.mcap", tmp_path, pl.load_run_params())
+    said = [str(w.message) for w in caught]
+    assert len(said) == 1 and said[0].startswith("one scan every 3.00 s"), said
+    assert any("pose jump" in w for w in read_metadata(tmp_path / "tracks.parquet")["warnings"])
+
+
 # ---------------------------------------------------------------------------------------------
 # the CLI, the overlay and the figure
 
@@ -673,3 +692,26 @@ def test_a_relation_inside_one_chain_is_dropped_and_the_others_renamed():
     linked = link_still_trackers(res, sn, params())
     assert linked.reappearances == 1 and sorted(chains(linked)) == [1, 2]
     assert linked.relations == [("merge", 2, 1, 60 * t)]
+
+
+def test_a_log_whose_scans_come_too_seldom_to_track_is_warned_of():
+    """A walker (1.3 m/s) 3 s apart moves 3.9 m between scans, beyond δ_T: every snapshot is a tracker
+    of its own, and the result says why (the Intel CARMEN log, a scan every 2.85 s, said nothing)."""
+    from stages.track import WALKING_SPEED, scan_period, sparse_scans
+
+    walk = [[(WALKING_SPEED * 3.0 * s, 0.0, 0.2, 5)] for s in range(6)]
+    res = track_snapshots(build(walk, period_ns=3_000_000_000), params())
+    assert res.n_trackers == 6
+    assert [w for w in res.warnings if w.startswith("one scan every 3.00 s (0.33 Hz): ")
+            and "moves 3.9 m between scans, beyond delta_T = 1 m" in w], res.warnings
+    # at 12 Hz the same walker is one tracker, and nothing is said
+    walk = [[(WALKING_SPEED / 12 * s, 0.0, 0.2, 5)] for s in range(6)]
+    res = track_snapshots(build(walk), params())
+    assert res.n_trackers == 1 and res.warnings == []
+    # the period is per scan: scans without snapshots between (index 0, 4, 5 at 0.5 s each) count
+    assert scan_period(np.array([0, 4, 4, 5]), np.array([0, 2, 2, 2.5]) * 1e9) == pytest.approx(0.5)
+    assert math.isnan(scan_period(np.array([3, 3]), np.array([0, 0])))
+    # the bound: a walker's step between scans against δ_T
+    assert sparse_scans(np.array([0, 1]), np.array([0, 0.76e9]), 1.0) is None
+    assert sparse_scans(np.array([0, 1]), np.array([0, 0.78e9]), 1.0) is not None
+    assert sparse_scans(np.array([0, 1]), np.array([0, 0.78e9]), 2.0) is None

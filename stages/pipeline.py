@@ -187,19 +187,25 @@ def _run_ingest(log: Path, folder: Path, params: RunParams, workers: int = 1) ->
 def _run_individuate(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
     from .individuate import individuate
 
+    from .filters import has_trials
+
     rep = individuate(folder / FILES["scans"], folder, params["discovery"], force=True)
-    for w in rep.warnings:      # as `opal individuate` prints them (pose jumps, no dynamic readings)
-        warnings.warn(w, stacklevel=2)
+    # as `opal individuate` prints them (pose jumps, no dynamic readings); but a babbling log's jumps,
+    # where each trial's start sets the robot down elsewhere (the percepts stage splits at the trials)
+    trials = any("pose jump" in w for w in rep.warnings) and has_trials(log)
+    for w in rep.warnings:
+        if not (trials and "pose jump" in w):
+            warnings.warn(w, stacklevel=2)
 
 
 def _run_track(log: Path, folder: Path, params: RunParams, workers: int = 1) -> None:
     from .track import track
 
     result = track(folder, params["discovery"], force=True)
-    # its warnings, as `opal track` prints them, but the pose jumps' (a line per jump): individuate
-    # has said those, in one line
+    # its warnings, as `opal track` prints them, but the pose jumps' (a line per jump) and "no
+    # snapshots": individuate has said those, the jumps in one line
     for w in result.warnings:
-        if not (w.startswith("scan ") and "pose jump" in w):
+        if not (w.startswith("scan ") and "pose jump" in w) and not w.startswith("no snapshots"):
             warnings.warn(w, stacklevel=2)
 
 

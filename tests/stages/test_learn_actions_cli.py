@@ -224,8 +224,11 @@ def test_cli_object_never_perceived(tmp_path: Path) -> None:
     out = tmp_path / "a.json"
     r = runner.invoke(app, ["learn-actions", str(log), "--out", str(out)])
     assert r.exit_code != 0
-    assert "never perceived" in r.output and r.output.startswith("opal: error: no action can be learned: ")
-    assert "left out" not in r.output and r.output.count("\n") == 1
+    # individuate's warning of why (nothing moved in view), then the one-line error
+    said, error = r.output.splitlines()
+    assert said.startswith("opal: warning: individuate: ") and said.endswith("no dynamic readings, so no snapshots")
+    assert "never perceived" in error and error.startswith("opal: error: no action can be learned: ")
+    assert "left out" not in r.output
     assert not out.exists()
 
 

@@ -63,12 +63,15 @@ def ingest(
              "tf tree reaches the laser frame, else static:0,0,0 (warned)")] = "",
     pose_tolerance: Annotated[float, typer.Option(
         help="seconds: a scan farther than this from every pose sample is dropped and counted")] = 0.2,
+    bad_reading: Annotated[str, typer.Option(
+        help="a reading that is NaN, negative or below range_min (a laser's error codes): no_return (it clears "
+             "its beam, as one beyond range_max) or no_reading (it clears nothing)")] = "no_return",
     force: Annotated[bool, typer.Option(help="overwrite an existing table")] = False,
 ) -> None:
     """Read a log into the scan table every later stage reads."""
     from stages.ingest import IngestParams, ingest as run
 
-    params = IngestParams(scan_topic=scan_topic, pose=pose, pose_tolerance=pose_tolerance)
+    params = IngestParams(scan_topic=scan_topic, pose=pose, pose_tolerance=pose_tolerance, bad_reading=bad_reading)
     report = run(log, out, params, force=force)      # its warnings are printed as it issues them
     typer.echo(f"{out}: {report.scans} scans from {log} ({report.format}, {report.scan_topic}, "
                f"pose {report.pose_source})")

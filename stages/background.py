@@ -16,7 +16,8 @@ Every scan updates it at the scan's laser pose:
 
 A no-return beam (+inf) clears the cells along it up to the scan's ``range_max`` (but at most
 ``no_return_range``, 8 m) when ``free_on_no_return`` (ROS REP 117: nothing was within range),
-else it changes nothing. A finite range above the scan's ``range_max`` is treated as no return.
+else it changes nothing. A finite range above the scan's ``range_max`` is treated as no return. A
+NaN range (a bad reading ingested with ``bad_reading = "no_reading"``) is no reading: it changes nothing.
 
 The cells a beam passes through are those of a DDA line walk: one cell per column crossed along
 the beam's major axis (per row for steep beams), namely the cell holding the beam's point on that
@@ -252,7 +253,9 @@ def scan_batch(first_index: int, time_ns: np.ndarray, pose_x: np.ndarray, pose_y
     px = np.asarray(pose_x, dtype=np.float64)
     py = np.asarray(pose_y, dtype=np.float64)
     # the far point of a no-return beam is at range_max (NaN when unknown: not traced)
+    # and a NaN range is no reading at all: its endpoint NaN, not traced
     rr = np.where(hit, r, np.where(np.isfinite(rmax), rmax, np.nan)[scan])
+    rr[np.isnan(r)] = np.nan
     if B and np.all(lens == lens[0]) and np.all(a0 == a0[0]) and np.all(inc == inc[0]):
         # one laser geometry: rotate a table of beam directions instead of B·n cos/sin
         n = int(lens[0])

@@ -253,7 +253,7 @@ def run_stages(log: Path, folder: Path, params: Any, ingest_params: Any = None) 
 
     make_folder(folder)
     t0 = time.perf_counter()
-    ingest(log, folder / artifact_file("scans"), ingest_params, force=True)   # warns of a log cut off
+    rep = ingest(log, folder / artifact_file("scans"), ingest_params, force=True)   # warns of a log cut off
     individuate(folder / artifact_file("scans"), folder, params, force=True)
     track(folder, params, force=True)
     lab = pq.read_table(folder / artifact_file("labels"), columns=["labels"])["labels"].combine_chunks().values
@@ -263,6 +263,9 @@ def run_stages(log: Path, folder: Path, params: Any, ingest_params: Any = None) 
     seconds = time.perf_counter() - t0
     return {"scans": pq.ParquetFile(folder / artifact_file("scans")).metadata.num_rows,
             "readings": returns, "dynamic_readings": int((lab == DYNAMIC).sum()),
+            # NaN, negative or below range_min: a laser's error codes (IngestParams.bad_reading)
+            "bad_reading_share": ((rep.invalid_ranges + rep.below_range_min) / rep.readings if rep.readings
+                                  else math.nan),
             "dynamic_share": float((lab == DYNAMIC).sum() / returns) if returns else math.nan,
             "dynamic_on_final_map_share": dynamic_on_final_map(folder, lab),
             "snapshots": pq.ParquetFile(folder / artifact_file("snapshots")).metadata.num_rows,
@@ -311,8 +314,10 @@ def _tables_equal(a: Path, b: Path, names: tuple[str, ...]) -> dict[str, bool]:
 # the parts
 
 
-def evaluate_positive1(data: Path, work: Path, params: Any, gate: float = GATE_M) -> dict[str, Any]:
-    """The positive_1 part for one parameter set (see the module docstring)."""
+def evaluate_positive1(data: Path, work: Path, params: Any, gate: float = GATE_M,
+                       bad_reading: str = "no_return") -> dict[str, Any]:
+    """The positive_1 part for one parameter set (see the module docstring); ``bad_reading`` is
+    :attr:`~stages.ingest.IngestParams.bad_reading` (the bag's Hokuyo codes below range_min)."""
     from .ingest import IngestParams
 
     seq, ann = data / POSITIVE_SEQ, data / POSITIVE_ANN
@@ -320,7 +325,8 @@ def evaluate_positive1(data: Path, work: Path, params: Any, gate: float = GATE_M
         if not p.exists():
             raise InputError(f"{p}: no such file")
     a_ranges, legs = read_annotations(ann)      # the ground truth first: a damaged bag costs no work
-    res = run_stages(seq, work, params, IngestParams(scan_topic="right_scan", pose="static:0,0,0"))
+    res = run_stages(seq, work, params, IngestParams(scan_topic="right_scan", pose="static:0,0,0",
+                                                     bad_reading=bad_reading))
     seq_ranges = read_bag_ranges(seq, "right_scan")
     if len(seq_ranges) != res["scans"]:
         raise InputError(f"{seq}: {len(seq_ranges)} scans in the bag, {res['scans']} in the scan table")
@@ -518,8 +524,8 @@ POSITIVE1_KEYS = ("recall", "false_tracked_per_scan", "person_trackers", "snapsh
                   "annotated_scans", "matched_scans", "snapshots", "trackers", "dynamic_share", "first_hit_scan",
                   "annotated_first_scan", "annotated_last_scan", "recall_tight_gate", "baseline_recall",
                   "baseline_false_per_scan", "annotated_range_min_m", "annotated_range_max_m",
-                  "dynamic_on_final_map_share") + tuple(f"misses_{c}" for c in MISS_CAUSES)
-RUN_KEYS = ("scans", "readings", "snapshots", "tracked_snapshots", "trackers", "dynamic_share",
+                  "dynamic_on_final_map_share", "bad_reading_share") + tuple(f"misses_{c}" for c in MISS_CAUSES)
+RUN_KEYS = ("scans", "readings", "bad_reading_share", "snapshots", "tracked_snapshots", "trackers", "dynamic_share",
             "dynamic_on_final_map_share", "seconds")
 """The figures of every log's run (:func:`run_stages`) that results.json carries."""
 
@@ -567,7 +573,11 @@ def evaluate_real(log_or_dir: str | Path | None = None, out: str | Path | None =
             detail[pre] = evaluate_positive1(data, wk / pre, pp, gate)
             detail[pre]["rim_width"] = pp.rim_width
             detail[pre]["l_free"] = pp.l_free
-        for pre in runs:
+        # the bag's readings below range_min (Hokuyo codes) discarded, where they clear their beams above
+        pre = "positive1_no_reading"
+        detail[pre] = evaluate_positive1(data, wk / pre, runs["positive1"], gate, bad_reading="no_reading")
+        detail[pre]["rim_width"], detail[pre]["l_free"] = runs["positive1"].rim_width, runs["positive1"].l_free
+        for pre in (*runs, "positive1_no_reading"):
             for k in POSITIVE1_KEYS:
                 results[f"{pre}_{k}"] = detail[pre][k]
     if "demo" in parts:
@@ -616,7 +626,8 @@ def write_real_report(sec: Path, res: dict[str, Any], detail: dict[str, Any]) ->
                 ("positive1_thesis", "thesis's parameters, online"),
                 ("positive1_thesis_hindsight", "thesis's parameters, hindsight"),
                 ("positive1_project", "project defaults, online"),
-                ("positive1_project_hindsight", "project defaults, hindsight")]
+                ("positive1_project_hindsight", "project defaults, hindsight"),
+                ("positive1_no_reading", "fixed-laser profile, online, readings below range_min discarded")]
         L += ["## positive_1 (leg_tracker): people walking past a stationary laser", "",
               f"{on['annotated_scans']} annotated scans, {on['matched_scans']} matched to sequence scans by identical "
               f"ranges (sequence scans {on['annotated_first_scan']}–{on['annotated_last_scan']} of {on['scans']}), "
@@ -631,7 +642,10 @@ def write_real_report(sec: Path, res: dict[str, Any], detail: dict[str, Any]) ->
               f"{on['rim_width']}, l_free {on['l_free']}) online as in the thesis and with hindsight labelling (ours, "
               f"a named alternative); the thesis's values (rim_width {detail['positive1_thesis']['rim_width']}, "
               f"l_free {detail['positive1_thesis']['l_free']}); the project's defaults (rim_width "
-              f"{detail['positive1_project']['rim_width']}).", "",
+              f"{detail['positive1_project']['rim_width']}); the fixed-laser profile online with the bag's "
+              f"readings below range_min (Hokuyo error codes, {_f(on['bad_reading_share'])} of its readings) "
+              "discarded (`[ingest] bad_reading = \"no_reading\"`, as ROS's costmap_2d drops them; gmapping "
+              "reads them as range_max) where the other columns read them as no return, clearing their beams.", "",
               "| figure | " + " | ".join(c for _, c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
         for k, what in (("recall", "recall: annotated people with a tracked snapshot within the gate (target ≥ 0.9)"),
                         ("recall_tight_gate", f"… within {TIGHT_GATE_M} m"),
@@ -650,6 +664,7 @@ def write_real_report(sec: Path, res: dict[str, Any], detail: dict[str, Any]) ->
                         ("misses_no_readings", "misses: no reading near the annotated legs"),
                         ("snapshots", "snapshots (all scans)"), ("trackers", "trackers (all scans)"),
                         ("dynamic_share", "dynamic share (all scans)"),
+                        ("bad_reading_share", "readings NaN, negative or below range_min"),
                         ("dynamic_on_final_map_share", "dynamic readings ending in a cell the final grid holds "
                                                        "occupied")):
             L.append(f"| {what} | " + " | ".join(_f(detail[c][k]) for c, _ in cols) + " |")
@@ -691,7 +706,16 @@ def write_real_report(sec: Path, res: dict[str, Any], detail: dict[str, Any]) ->
               "", "The fixed-laser profile was made after the thesis's values missed this log's people in sequence "
               "scans 2–9 (recall 0.898 then, before the legs were grouped into people); its values are argued "
               "from the fixed laser (see the file), but the annotations prompted it. The thesis's values, "
-              f"untuned, meet the target too ({_f(detail['positive1_thesis']['recall'])}).", ""]
+              f"untuned, meet the target too ({_f(detail['positive1_thesis']['recall'])}).", "",
+              "Readings below range_min: the bag's Hokuyo writes error codes of 0–15 mm (and −inf) for "
+              f"{_f(on['bad_reading_share'])} of its readings, most of them ahead, across the floor the people "
+              "walk. Read as no return (the default, as gmapping reads them) they clear their beams and that "
+              f"floor is seen free: recall {_f(on['recall'])}, {_f(on['false_tracked_per_scan'])} false tracked "
+              "snapshots per scan. Discarded (last column, as costmap_2d drops them), it is seen free only by "
+              f"the beams that return beyond it: recall {_f(detail['positive1_no_reading']['recall'])}, "
+              f"{_f(detail['positive1_no_reading']['false_tracked_per_scan'])} false. Which is right is the "
+              "laser's to say (its codes tell \"no echo\" from \"too close\" and a dazzled beam); opal does "
+              "not read vendor codes.", ""]
     if "demo" in detail:
         d = detail["demo"]
         L += ["## demo_stationary_simple_environment: ROS 1 bag and its ROS 2 (MCAP) twin", "",

@@ -11,7 +11,8 @@ column                 type                 meaning
 ``angle_min``          float64              angle of beam 0 in the laser frame (rad)
 ``angle_increment``    float64              angle between beams (rad)
 ``range_max``          float64              the sensor's maximum range (m)
-``ranges``             list<float32>        ranges (m); +inf = no return
+``ranges``             list<float32>        ranges (m); +inf = no return, NaN = no reading (a bad
+                                            reading, with ``bad_reading = "no_reading"``)
 ``true_pose_x/y/theta`` float64 (nullable)  the laser's true pose, simulated logs only
 ``beam_labels``        list<int32> (null.)  entity hit by each beam (0 static, −1 none), simulated
 =====================  ===================  ======================================================
@@ -38,7 +39,7 @@ import pyarrow as pa
 
 from . import mcap_io, pb_columnar
 from .artifacts import TableWriter, check_destination, check_distinct, read_table
-from .errors import InputError
+from .errors import InputError, ParameterError
 from .params import field, to_dict, validate
 
 SCAN_SCHEMA = pa.schema([
@@ -55,6 +56,10 @@ SCAN_SCHEMA = pa.schema([
     pa.field("true_pose_theta", pa.float64()),
     pa.field("beam_labels", pa.list_(pa.int32())),
 ])
+
+
+BAD_READINGS = ("no_return", "no_reading")
+"""The choices of :attr:`IngestParams.bad_reading`."""
 
 
 @dataclass(frozen=True)
@@ -88,11 +93,18 @@ class IngestParams:
     carmen_range_max: float = field(80.0, unit="m", lo=0.1, hi=1000.0,
                                     doc="CARMEN logs: longer readings are no return (SICK scanners report "
                                         "81.91 m for no echo); PARAM robot_front_laser_max overrides it")
+    bad_reading: str = field("no_return", doc="a reading that is NaN, negative or below the laser's range_min "
+                                             "(a laser's error codes: a Hokuyo writes 1-20 mm codes, most for no "
+                                             "echo): 'no_return' (+inf, the beam clears the cells it crosses, as "
+                                             "a reading beyond range_max does; gmapping reads them as range_max) "
+                                             "or 'no_reading' (NaN, it clears nothing; costmap_2d drops them)")
     batch_scans: int = field(4096, unit="scans", lo=1, hi=1_000_000,
                              doc="scans per Parquet row group (bounds the memory of a streaming ingest)")
 
     def __post_init__(self) -> None:
         validate(self)
+        if self.bad_reading not in BAD_READINGS:
+            raise ParameterError(f"IngestParams.bad_reading = {self.bad_reading!r}; valid: {', '.join(BAD_READINGS)}")
         from .readers.tf import parse_pose_spec
 
         parse_pose_spec(self.pose)  # a ParameterError for a malformed spec
@@ -106,6 +118,9 @@ class IngestReport:
     dropped_no_pose: int = 0
     dropped_time_backwards: int = 0
     invalid_ranges: int = 0
+    below_range_min: int = 0  # readings in [0, range_min) (a laser's error codes), as IngestParams.bad_reading says
+    readings: int = 0  # readings in the scans kept
+    bad_reading: str = "no_return"  # what the bad readings became (IngestParams.bad_reading)
     truncated: bool = False
     messages_read: int = 0
     problem: str = ""
@@ -122,8 +137,14 @@ class IngestReport:
         if self.truncated:
             out.append(f"{path}: log is cut off or damaged ({self.problem}); recovered {self.messages_read} complete "
                        f"messages, {self.scans} scans")
-        if self.invalid_ranges:
-            out.append(f"{path}: {self.invalid_ranges} NaN or negative ranges treated as no return")
+        bad = self.invalid_ranges + self.below_range_min
+        if bad:
+            kinds = "; ".join(f"{n:,} {w}" for n, w in ((self.below_range_min, "below range_min"),
+                                                       (self.invalid_ranges, "NaN or negative")) if n)
+            share = f"{100 * bad / self.readings:.1f} % of {self.readings:,}; " if self.readings else ""
+            out.append(f"{path}: {bad:,} bad readings ({share}{kinds}): " + (
+                "read as no reading (NaN), none clears its beam" if self.bad_reading == "no_reading" else
+                "read as no return, each clearing its beam (with [ingest] bad_reading = \"no_reading\" none does)"))
         if self.dropped_time_backwards:
             out.append(f"{path}: {self.dropped_time_backwards} scans dropped because their time went backwards")
         if self.dropped_no_pose:
@@ -268,8 +289,8 @@ class ScanBatcher:
     :attr:`base` (a :class:`PoseTrack`, or any object with its ``latest_ns()`` and
     ``interpolate()``, such as the tf-tree pose source of :mod:`stages.readers.tf`); scans wait
     until a later base pose exists (so they can be interpolated, never extrapolated), then go out
-    in batches of ``params.batch_scans``. Range clean-up (NaN and negative → no return and counted;
-    outside [range_min, range_max] → no return) is vectorised over the batch.
+    in batches of ``params.batch_scans``. Range clean-up (above range_max → no return; NaN,
+    negative and below range_min → as ``params.bad_reading`` says, and counted) is vectorised over the batch.
     """
 
     def __init__(self, params: IngestParams, report: IngestReport) -> None:
@@ -344,8 +365,15 @@ class ScanBatcher:
         lo = min(self.range_min, float(np.float32(self.range_min)))
         hi = max(self.range_max, float(np.float32(self.range_max)))
         with np.errstate(invalid="ignore"):
-            out_of_range = (vals < lo) | (vals > hi) if np.isfinite(hi) else vals < lo
-        vals = np.where(bad | out_of_range, np.inf, vals).astype(np.float32)
+            below = ~bad & (vals < lo)
+            beyond = vals > hi if np.isfinite(hi) else np.zeros(vals.shape, bool)
+        self.report.below_range_min += int(below.sum())
+        self.report.readings += int(vals.size)
+        # beyond range_max: no return (+inf, the beam clears what it crosses); a bad reading (NaN,
+        # negative, below range_min) the same, or with bad_reading = "no_reading" none at all (NaN: it
+        # clears nothing)
+        void = np.nan if self.params.bad_reading == "no_reading" else np.inf
+        vals = np.where(bad | below, void, np.where(beyond, np.inf, vals)).astype(np.float32)
         ranges = pa.ListArray.from_arrays(col.offsets, pa.array(vals))
         cols: dict[str, Any] = {
             "time_ns": t[keep], "pose_x": lp[:, 0], "pose_y": lp[:, 1], "pose_theta": lp[:, 2],
@@ -547,7 +575,7 @@ def ingest(log: str | Path, out: str | Path, params: IngestParams | None = None,
 
     params = params or IngestParams()
     p = Path(log)
-    report = IngestReport()
+    report = IngestReport(bad_reading=params.bad_reading)
     if not p.exists():
         raise InputError(f"{p}: no such file")
     data_file = source_file(p)

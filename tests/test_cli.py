@@ -34,6 +34,10 @@ def test_errors_are_one_line(tmp_path: Path):
     assert r.exit_code == 2
     assert r.output.strip().count("\n") == 0 and "opal: error:" in r.output and "no such file" in r.output
     assert "Traceback" not in r.output
+    r = runner.invoke(app, ["ingest", str(tmp_path / "a.mcap"), "--out", str(tmp_path / "o.parquet"),
+                            "--bad-reading", "drop"])
+    assert r.exit_code == 2 and r.output.strip().count("\n") == 0, r.output
+    assert "bad_reading = 'drop'; valid: no_return, no_reading" in r.output
     r = runner.invoke(app, ["simulate", "nowhere", "--out", str(tmp_path / "x.mcap")])
     assert r.exit_code == 2 and "unknown scenario 'nowhere'" in r.output
     assert not (tmp_path / "x.mcap").exists()

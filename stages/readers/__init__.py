@@ -22,9 +22,10 @@ Shared rules of the ROS readers (:class:`RosSession`):
 * the scan topic is ``params.scan_topic``, or the only LaserScan topic (several: an error listing
   them; none: an error listing the topics there);
 * the scan's time is its header stamp (the log time when the stamp is zero);
-* ranges outside [range_min, range_max], NaN and ±inf are no return (ROS conventions; the first
-  scan's range_min and range_max hold for the log); angle_min and angle_increment are kept as they
-  are (a negative increment, 270–360° fields of view are fine);
+* ranges above range_max and +inf are no return; NaN, negative (−inf: REP 117's "too close") and
+  below range_min are bad readings, no return too or no reading (NaN) as ``params.bad_reading`` says
+  (the first scan's range_min and range_max hold for the log); angle_min and angle_increment are kept
+  as they are (a negative increment, 270–360° fields of view are fine);
 * **the beam geometry must not change** (:class:`BeamGeometry`): a scan whose beam count, angle_min
   or angle_increment differs from the first scan's is an InputError naming the scan's index. The scan
   table could hold rows of different lengths, but every later stage (background model, per-beam

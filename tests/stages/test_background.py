@@ -233,6 +233,11 @@ def test_no_return_beams_clear_up_to_range_max_or_nothing():
         assert (m.grid.free_since[cell(2.0, 0.05)] != NEVER) == want
         assert m.grid.free_since[far] == NEVER and not m.grid.seen[far]     # beyond range_max
         assert (m.label(b) == NO_RETURN).all()
+    # a NaN range (a bad reading ingested as no reading) changes nothing, whatever free_on_no_return
+    m = BackgroundModel(SPEC, DiscoveryParams(free_on_no_return=True))
+    b = scan_batch_from_arrays([POSE] * 6, np.stack([np.full(N, np.nan)] * 6), A0, INC, 2.9)
+    m.update(b)
+    assert not m.grid.seen.any() and (m.label(b) == NO_RETURN).all()
     # no further than no_return_range
     m = BackgroundModel(SPEC, DiscoveryParams(no_return_range=1.0))
     m.update(scan_batch_from_arrays([POSE] * 6, np.stack([r] * 6), A0, INC, 2.9))

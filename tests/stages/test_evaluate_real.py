@@ -165,7 +165,8 @@ def test_stationary_profile() -> None:
 
 def test_positive1_part(tmp_path: Path) -> None:
     _need_data()
-    with pytest.warns(UserWarning, match="positive_1_sequence.bag: 264 NaN or negative ranges treated as no return"):
+    with pytest.warns(UserWarning, match=r"positive_1_sequence.bag: 50,337 bad readings \(16.4 % of 307,200; "
+                                          r"50,073 below range_min; 264 NaN or negative\): read as no return"):
         res = er.evaluate_real(DATA, tmp_path, parts=("positive1",))   # ingest's warnings are said here too
     for k in ("positive1_recall", "positive1_false_tracked_per_scan", "positive1_person_trackers",
               "positive1_hindsight_recall", "positive1_thesis_recall", "positive1_recall_legs_mean",
@@ -196,6 +197,13 @@ def test_positive1_part(tmp_path: Path) -> None:
     assert 0.5 < res["positive1_annotated_range_min_m"] < res["positive1_annotated_range_max_m"] < 5.5
     # a person's cells end free: few dynamic readings end in the final grid's occupied cells (0.079)
     assert 0.0 < res["positive1_dynamic_on_final_map_share"] < 0.2
+    # the bag's Hokuyo codes below range_min (and -inf), 16.4 % of its readings: read as no return they
+    # clear the floor the people walk, discarded they do not (measured: recall 0.754 at 0.244 false
+    # per scan, against 0.966 at 0.71)
+    assert res["positive1_bad_reading_share"] == res["positive1_no_reading_bad_reading_share"] \
+        == pytest.approx(50337 / 307200)
+    assert res["positive1_no_reading_recall"] < res["positive1_recall"] - 0.1
+    assert res["positive1_no_reading_false_tracked_per_scan"] < 0.5 * res["positive1_false_tracked_per_scan"]
     out = json.loads((tmp_path / "real" / "results.json").read_text())
     assert out["positive1_recall"] == pytest.approx(res["positive1_recall"])
     assert (tmp_path / "real" / "report.md").read_text().startswith("# Discovery on real logs")
@@ -228,18 +236,19 @@ def test_miss_causes_on_a_hand_built_scan(tmp_path: Path) -> None:
 
 
 def test_dynamic_share_counts_readings_with_a_return(tmp_path: Path) -> None:
-    # positive_1 has 264 NaN or negative ranges (no return): they are no readings, so the dynamic share's
-    # denominator is the labels that are not NO_RETURN
+    # positive_1 has 50,337 bad readings (264 NaN or negative, the rest below range_min; read as no return):
+    # they are no readings, so the dynamic share's denominator is the labels that are not NO_RETURN
     import pyarrow.parquet as pq
 
     from stages.background import DYNAMIC, NO_RETURN
     from stages.ingest import IngestParams
 
     _need_data()
-    with pytest.warns(UserWarning, match="264 NaN or negative ranges"):
+    with pytest.warns(UserWarning, match="50,073 below range_min; 264 NaN or negative"):
         r = er.run_stages(DATA / er.POSITIVE_SEQ, tmp_path, er.stationary_params(),
                           IngestParams(scan_topic="right_scan", pose="static:0,0,0"))
     lab = pq.read_table(tmp_path / "labels.parquet")["labels"].combine_chunks().values.to_numpy(zero_copy_only=False)
-    assert r["readings"] == int((lab != NO_RETURN).sum()) <= len(lab) - 264
+    assert r["readings"] == int((lab != NO_RETURN).sum()) <= len(lab) - 50337
+    assert r["bad_reading_share"] == pytest.approx(50337 / len(lab))
     assert r["dynamic_readings"] == int((lab == DYNAMIC).sum()) > 0
     assert r["dynamic_share"] == pytest.approx(r["dynamic_readings"] / r["readings"])

@@ -136,19 +136,42 @@ def test_no_scan_or_no_tf_names_the_topics(tmp_path: Path):
     assert not (tmp_path / "o.parquet").exists()
 
 
-def test_nan_and_negative_ranges_are_no_return(tmp_path: Path):
+def test_bad_readings_are_no_return_or_no_reading(tmp_path: Path):
+    """NaN, negative, −inf and below range_min (0.02 m in our logs; a Hokuyo's error codes) are bad
+    readings: no return (+inf, they clear their beam) by default, no reading (NaN) with
+    bad_reading = "no_reading"; either way counted and warned of. Beyond range_max is no return."""
+    import warnings
+
+    from stages.ingest import IngestParams
+
     def mutate(tk):
         tk.ranges = tk.ranges.copy()
-        tk.ranges[:3] = [np.nan, -1.0, -0.5]
+        tk.ranges[:7] = [np.nan, -1.0, -0.5, -np.inf, 0.0, 0.006, 0.019]
+        tk.ranges[7] = 50.0                      # beyond range_max
         return tk
 
     log = tmp_path / "a.mcap"
     ticks = _record(log, duration=2.0, mutate=mutate)
+    n = len(ticks)
     rep = ingest(log, tmp_path / "o.parquet")
-    assert rep.invalid_ranges == 3 * len(ticks)
-    assert any("NaN or negative" in w for w in rep.warnings("x"))
+    assert (rep.invalid_ranges, rep.below_range_min) == (4 * n, 3 * n)
+    beams = len(read_scans(tmp_path / "o.parquet")["ranges"][0])
+    assert rep.readings == n * beams
+    said = [w for w in rep.warnings("x") if "bad readings" in w]
+    assert said == [f"x: {7 * n:,} bad readings ({100 * 7 / beams:.1f} % of {n * beams:,}; {3 * n:,} below range_min; "
+                    f"{4 * n:,} NaN or negative): read as no return, each clearing its beam (with [ingest] "
+                    'bad_reading = "no_reading" none does)'], said
     r = read_scans(tmp_path / "o.parquet")["ranges"].to_pylist()
-    assert all(np.isinf(row[:3]).all() for row in r)
+    assert all(np.isposinf(row[:8]).all() for row in r)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rep = ingest(log, tmp_path / "n.parquet", IngestParams(bad_reading="no_reading"))
+    assert rep.warnings("x")[0].endswith("): read as no reading (NaN), none clears its beam")
+    rn = read_scans(tmp_path / "n.parquet")["ranges"].to_pylist()
+    assert all(np.isnan(row[:7]).all() and np.isposinf(row[7]) for row in rn)
+    assert [row[8:] for row in rn] == [row[8:] for row in r]     # the good readings as they were
+    with pytest.raises(ParameterError, match=r"bad_reading = 'drop'; valid: no_return, no_reading"):
+        IngestParams(bad_reading="drop")
 
 
 def test_time_going_backwards_is_dropped_and_counted(tmp_path: Path):

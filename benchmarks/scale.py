@@ -136,7 +136,7 @@ def main() -> None:
                               check=True, capture_output=True, text=True, cwd=ROOT)
         rerun[bool(extra)] = time.perf_counter() - t0
         # its last line: "OUT: N of N logs done, K stages run, in S s"; a cached re-run runs none
-        found = re.search(r"(\d+) stages run", done.stdout)
+        found = re.search(r"(\d+) stages? run", done.stdout)
         reran[bool(extra)] = int(found.group(1)) if found else -1
     cached = rerun[False]
     med = {k: statistics.median(v) for k, v in times.items()}

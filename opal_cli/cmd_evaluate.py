@@ -77,6 +77,7 @@ def evaluate(
 def _reproduce(out: Path, profile: str, sections: str | None, force: bool) -> None:
     import time
 
+    from stages.artifacts import of_text
     from stages.reproduce import SECTION_ORDER, reproduce
 
     chosen = tuple(s.strip() for s in sections.split(",") if s.strip()) if sections is not None else SECTION_ORDER
@@ -99,4 +100,4 @@ def _reproduce(out: Path, profile: str, sections: str | None, force: bool) -> No
                + "".join(f"; {o.name} skipped" for o in outcomes if o.skipped))
     failed = [o for o in outcomes if o.error]
     if failed:
-        fail(f"{len(failed)} of {len(outcomes)} sections failed: {', '.join(o.name for o in failed)}", code=1)
+        fail(f"{of_text(len(failed), len(outcomes), 'section')} failed: {', '.join(o.name for o in failed)}", code=1)

@@ -34,6 +34,7 @@ def run(
     only when its inputs, its parameters or opal's version changed."""
     import time
 
+    from stages.artifacts import count_text, of_text
     from stages.pipeline import dry_run as plan, find_logs, load_run_params, log_folders, log_summary, run_pipeline
 
     p = load_run_params(params, {"filters": {"command_topic": command_topic}} if command_topic else None)
@@ -54,7 +55,8 @@ def run(
             word = "skip" if s.state == "cached" else "fail" if s.state.startswith(("refused", "error")) else "run "
             typer.echo(f"{word}  {where:<28} {s.stage:<14} {s.state}"
                        f"{'' if not s.key else '  ' + s.key[:12]}")
-        typer.echo(f"plan: {len(found)} logs, {len(steps)} steps, {n_run} to run, {len(steps) - n_run - failing} "
+        typer.echo(f"plan: {count_text(len(found), 'log')}, {count_text(len(steps), 'step')}, {n_run} to run, "
+                   f"{len(steps) - n_run - failing} "
                    f"cached{f', {failing} will fail' if failing else ''}")
         return
     t0 = time.perf_counter()
@@ -83,7 +85,8 @@ def run(
     rep = run_pipeline(found, out, p, workers=workers, scheduler=scheduler, force=force, distances=distances,
                        on_log=on_log, on_fleet=on_fleet, on_stage=on_stage)
     n_ok = len(rep.logs) - len(rep.failed)
-    typer.echo(f"{out}: {n_ok} of {len(rep.logs)} logs done, {rep.work_done} stages run, in {rep.seconds:.1f} s")
+    typer.echo(f"{out}: {of_text(n_ok, len(rep.logs), 'log')} done, {count_text(rep.work_done, 'stage')} run, "
+               f"in {rep.seconds:.1f} s")
     errs = [s for _, s in rep.fleet if s.startswith("error")]
     if rep.failed or errs:
         if len(rep.failed) + len(errs) > 1:     # one failure is the last line's alone
@@ -91,14 +94,14 @@ def run(
                 typer.echo(f"  failed: {r.log}: {_reason(r.log, r.error)}", err=True)
             for e in errs:
                 typer.echo(f"  failed: {e}", err=True)
-        more = f", {len(errs)} fleet steps failed" if errs else ""
+        more = f", {count_text(len(errs), 'fleet step')} failed" if errs else ""
         if len(rep.failed) + len(errs) == 1:     # the one failure in full, on the last line alone
             what = f": {rep.failed[0].log}: {_reason(rep.failed[0].log, rep.failed[0].error)}" if rep.failed \
                 else f": {errs[0]}"
         else:                                    # each said above once: here which, not why again
             names = [str(r.log) for r in rep.failed] + (["fleet steps"] if errs else [])
             what = f" (each above): {', '.join(names[:3])}" + (f" and {len(names) - 3} more" if len(names) > 3 else "")
-        fail(f"{len(rep.failed)} of {len(rep.logs)} logs failed{more}{what}", code=1)
+        fail(f"{of_text(len(rep.failed), len(rep.logs), 'log')} failed{more}{what}", code=1)
 
 
 def _reason(log: object, error: str | None) -> str:

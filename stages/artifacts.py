@@ -649,6 +649,11 @@ def count_text(n: int, what: str) -> str:
     return f"{n:,} {what}{'' if n == 1 else 's'}"
 
 
+def of_text(k: int, n: int, what: str) -> str:
+    """``0 of 1 log``, ``2 of 3 logs``: the noun agrees with the whole."""
+    return f"{k:,} of {count_text(n, what)}"
+
+
 def size_text(n: int) -> str:
     """A byte count as people read it: 14.6 kB, 2.8 MB."""
     for unit, k in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):

@@ -749,15 +749,15 @@ class LogResult:
 
 
 #: (artifact, count in its metadata, what it is called) that a log's summary line gives
-SUMMARY_COUNTS = (("snapshots", "snapshots", "snapshots"), ("tracks", "trackers", "trackers"),
-                  ("models", "models", "structural models"), ("shapes", "complete", "complete shape models"),
-                  ("percepts", "steps", "percept steps"))
+SUMMARY_COUNTS = (("snapshots", "snapshots", "snapshot"), ("tracks", "trackers", "tracker"),
+                  ("models", "models", "structural model"), ("shapes", "complete", "complete shape model"),
+                  ("percepts", "steps", "percept step"))
 
 
 def log_summary(folder: str | Path) -> str:
     """What a log's folder holds, from its artifacts' recorded counts: ``1,830 trackers, 218 structural
     models, …`` (an artifact not there, or with no such count, is left out)."""
-    from .artifacts import read_metadata
+    from .artifacts import count_text, read_metadata
 
     parts = []
     for name, key, what in SUMMARY_COUNTS:
@@ -768,7 +768,7 @@ def log_summary(folder: str | Path) -> str:
             continue
         n = (md.get("counts") or {}).get(key) if name != "percepts" else md.get("steps")
         if isinstance(n, (int, str)) and str(n).isdigit():
-            parts.append(f"{int(n):,} {what}")
+            parts.append(count_text(int(n), what))
     return ", ".join(parts)
 
 

@@ -415,3 +415,10 @@ def test_check_destination_refuses_an_existing_file_without_force_and_a_folder_a
     assert check_destination(f, force=True) == f and f.read_bytes() == b"old"   # checked, not yet replaced
     with pytest.raises(OutputError, match="is a folder"):
         check_destination(tmp_path, force=True)
+
+
+def test_counts_agree_with_their_nouns():
+    from stages.artifacts import count_text, of_text
+
+    assert [count_text(n, "log") for n in (0, 1, 2, 1234)] == ["0 logs", "1 log", "2 logs", "1,234 logs"]
+    assert of_text(0, 1, "log") == "0 of 1 log" and of_text(1, 3, "log") == "1 of 3 logs"

@@ -446,7 +446,12 @@ def test_cli_run_dry_run_and_failed_logs(done: Path, logs: Path, tmp_path: Path)
 
     n = read_metadata(tmp_path / "m" / "good" / "tracks.parquet")["counts"]["trackers"]
     summary = pl.log_summary(tmp_path / "m" / "good")
-    assert f"{n:,} trackers, " in summary and "structural models" in summary and f"      {summary}" in r.output
+    assert f"{n:,} trackers, " in summary and "structural model" in summary and f"      {summary}" in r.output
+    # the noun agrees with its count ("1 structural models", "0 of 1 logs done" before)
+    import re as _re
+
+    agree = r"1 [a-z ]*[^s]|(0|[2-9]|\d[\d,]+) [a-z ]+s"
+    assert all(_re.fullmatch(agree, part) for part in summary.split(", ")), summary
     # a stage that raised is recorded as failed, with its error (not left 'running', which reads as cut short)
     m = pl.read_manifest(tmp_path / "m" / "junk", "ingest")
     assert m is not None and m["state"] == "failed" and "junk.bag" in m["error"]

@@ -242,9 +242,16 @@ def is_babbling_log(log: Path, params: RunParams | None = None) -> bool:
     if not topic:
         return False
     try:
-        if detect_format(log) not in ("ros1", "ros2"):
-            return False
+        fmt = detect_format(log)
     except InputError:        # not a log we read: ingest says what is wrong
+        return False
+    if fmt not in ("ros1", "ros2"):
+        import multiprocessing as mp
+
+        # a CARMEN log has no topics; its ODOM lines' velocities are odometry, not the commands sent
+        if fmt == "carmen" and mp.parent_process() is None and _first_time(Path(log), "command_topic"):
+            warnings.warn(f"{log}: a CARMEN log holds no topic {topic} ([filters] command_topic names a ROS "
+                          "topic), so no percepts or actions are made from it", stacklevel=2)
         return False
     try:
         check_ros_babbling_log(log, topic)

@@ -681,6 +681,26 @@ def test_a_cut_off_ros2_mcap_is_not_warned_of_as_a_babbling_log(tmp_path: Path):
         assert not pl.is_babbling_log(cut, pl.load_run_params())
 
 
+def test_a_carmen_log_given_a_command_topic_is_warned_of_once(tmp_path: Path):
+    """--command-topic was passed over in silence for a CARMEN log (it has no topics)."""
+    import warnings
+
+    from stages.filters import forget_warnings
+
+    log = tmp_path / "a.log"
+    log.write_text("ROBOTLASER1 0 -1.5708 3.1416 0.0175 81.9 0.01 0 3 1.0 1.0 1.0 0 0 0 0 0 0 0 0 0 0 0 0 0 "
+                   "1.0 nohost 1.0\n")
+    forget_warnings()
+    rp = pl.load_run_params(overrides={"filters": {"command_topic": "/cmd_vel"}})
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert not pl.is_babbling_log(log, rp) and not pl.is_babbling_log(log, rp)
+        assert not pl.is_babbling_log(log, pl.load_run_params())
+    said = [str(w.message) for w in caught]
+    assert said == [f"{log}: a CARMEN log holds no topic /cmd_vel ([filters] command_topic names a ROS topic), "
+                    "so no percepts or actions are made from it"], said
+
+
 def test_log_folders_never_take_a_fleet_outputs_name(tmp_path: Path):
     logs = [Path("a/classes.parquet.mcap"), Path("b/.opal.mcap"), Path("c/x.mcap"), Path("d/x.mcap"),
             Path("e/actions.json.mcap")]

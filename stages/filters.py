@@ -143,12 +143,12 @@ PERCEPTS_SCHEMA = pa.schema([
     pa.field("tracker_id", pa.int64(), nullable=False),   # −1 when not perceived
     pa.field("distance", pa.float64()),                   # m, eq. 6.14
     pa.field("angle", pa.float64()),                      # beam-index degrees, 90 ahead, eq. 6.13
-    pa.field("robot_theta", pa.float64()),                # rad
+    pa.field("robot_theta", pa.float64(), nullable=False),   # rad; the robot's pose: never ⊥
     pa.field("object_theta", pa.float64()),               # rad (distractor, see module docstring)
     pa.field("location", _VEC),                           # m, map
     pa.field("heading", _VEC),                            # unit vector (⊥ here)
-    pa.field("robot_location", _VEC),                     # m, map
-    pa.field("robot_heading", _VEC),                      # unit vector
+    pa.field("robot_location", _VEC, nullable=False),     # m, map
+    pa.field("robot_heading", _VEC, nullable=False),      # unit vector
 ])
 """The percepts table: one row per step."""
 

@@ -214,6 +214,13 @@ def test_extract_percepts_on_a_short_babbling_log(tmp_path) -> None:
     assert np.allclose(dt, NS)                                      # one step a second within a trial
     assert t["valid"].to_numpy().any()
     assert set(t["v"].to_numpy()) <= {-0.2, 0.0, 0.2}
+    # the robot's filters are never ⊥, and the file's schema says so (they were marked nullable)
+    import pyarrow.parquet as pq
+
+    written = pq.read_schema(p)
+    for c in ("robot_theta", "robot_location", "robot_heading"):
+        assert not written.field(c).nullable and t[c].null_count == 0, c
+    assert written.field("distance").nullable and t["distance"].null_count == (~t["valid"].to_numpy()).sum()
 
 
 def test_extract_percepts_needs_a_babbling_log(tmp_path) -> None:

@@ -64,8 +64,9 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from .artifacts import (TableWriter, artifact_file, atomic_path, check_destination, check_distinct, made_from,
-                        parquet_file, read_metadata, read_table, renamed_together, table_batches, write_table)
+from .artifacts import (TableWriter, artifact_file, atomic_path, check_destination, check_distinct, count_text,
+                        made_from, parquet_file, read_metadata, read_table, renamed_together, table_batches,
+                        write_table)
 from .background import (DYNAMIC, NEITHER, NEVER, NO_RETURN, STATIC, BackgroundModel, GridSpec,
                          ScanBatch, scan_batch)
 from .discovery_params import DiscoveryParams
@@ -360,6 +361,14 @@ class Survey:
     jumps: list[int] = dc_field(default_factory=list)
     n_beams_min: int = 0
     n_beams_max: int = 0
+    #: seconds between consecutive scans, batch by batch
+    gaps: list[np.ndarray] = dc_field(default_factory=list)
+
+    @property
+    def scan_period(self) -> float | None:
+        """The median seconds between consecutive scans (None below two scans)."""
+        g = np.concatenate(self.gaps) if self.gaps else np.zeros(0)
+        return float(np.median(g)) if len(g) else None
 
     def count(self, fault: str, bad: np.ndarray, i0: int) -> bool:
         """Count the scans ``bad`` marks (a batch starting at row ``i0``) as having ``fault``; whether any."""
@@ -411,6 +420,7 @@ def survey(path: Path, params: DiscoveryParams, batch_scans: int = 65536) -> Sur
         prev_y = np.concatenate([[py[0] if last is None else last[1]], py[:-1]])
         prev_t = np.concatenate([[t[0] if last is None else last[2]], t[:-1]])
         dt = np.abs(t - prev_t) * 1e-9
+        sv.gaps.append(dt if last is not None else dt[1:])
         step = np.hypot(px - prev_x, py - prev_y)
         jump = np.flatnonzero(step > params.jump_distance + params.jump_speed * dt)
         sv.jumps.extend((i0 + jump).tolist())
@@ -445,6 +455,7 @@ class IndividuationReport:
     dynamic: int = 0
     neither: int = 0
     no_return: int = 0
+    no_reading: int = 0  # of the no_return beams, those with no reading at all (NaN: bad readings ingested so)
     snapshots: int = 0
     snapshot_points: int = 0
     pose_jumps: list[int] = dc_field(default_factory=list)
@@ -461,10 +472,12 @@ class IndividuationReport:
         :meth:`counts` counts every beam)."""
         beams = max(self.readings, 1)
         r = max(self.readings - self.no_return, 1)
-        return (f"{self.scans} scans, {self.readings - self.no_return} readings: {100 * self.static / r:.1f} % "
+        none = (f"{100 * (self.no_return - self.no_reading) / beams:.1f} % no return, "
+                f"{100 * self.no_reading / beams:.1f} % no reading" if self.no_reading
+                else f"{100 * self.no_return / beams:.1f} % no return")
+        return (f"{self.scans:,} scans, {self.readings - self.no_return:,} readings: {100 * self.static / r:.1f} % "
                 f"static, {100 * self.dynamic / r:.1f} % dynamic, {100 * self.neither / r:.1f} % neither "
-                f"(of {self.readings} beams {100 * self.no_return / beams:.1f} % no return); "
-                f"{self.snapshots} snapshots ({self.mode})")
+                f"(of {self.readings:,} beams {none}); {count_text(self.snapshots, 'snapshot')} ({self.mode})")
 
 
 def chunk_scans(n_beams: int) -> int:
@@ -560,7 +573,7 @@ def individuate(scans: str | Path, out_dir: str | Path, params: DiscoveryParams 
     src_md = read_metadata(src)
     pd = to_dict(params)
     source = {**made_from("scans", src), "scans_source": src_md.get("source", {})}
-    base_md = {"n_scans": sv.n_scans, "reset_scans": sv.jumps, "grid": rep.grid}
+    base_md = {"n_scans": sv.n_scans, "reset_scans": sv.jumps, "grid": rep.grid, "scan_period_s": sv.scan_period}
     batch_n = chunk_scans(sv.n_beams_max)
     # everything is written to temporary files, renamed into place together only when all succeeded
     with renamed_together(), contextlib.ExitStack() as stack:
@@ -625,6 +638,7 @@ def _write_batch(res: BatchResult, w_snap: TableWriter, w_lab: TableWriter, jump
     rep.scans += B
     rep.readings += b.n_beams
     rep.no_return += int(tot[1 + NO_RETURN])
+    rep.no_reading += int(np.isnan(b.r).sum())
     rep.neither += int(tot[1 + NEITHER])
     rep.static += int(tot[1 + STATIC])
     rep.dynamic += int(tot[1 + DYNAMIC])

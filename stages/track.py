@@ -357,15 +357,17 @@ def consecutive_pairs(scan: np.ndarray, mu: np.ndarray, r: np.ndarray, delta_T: 
     return out
 
 
-def track_snapshots(snaps: Snapshots, params: Any, *, resets: Any = (), n_scans: int | None = None
-                    ) -> TrackResult:
+def track_snapshots(snaps: Snapshots, params: Any, *, resets: Any = (), n_scans: int | None = None,
+                    period: float | None = None) -> TrackResult:
     """Track snapshots through the scans (thesis §4.2.2) and find merge/split relations (§4.3.1).
 
     ``params`` supplies ``delta_T`` (m, δ_T), ``delta_R`` (m, δ_R), ``missing_frames`` and
     ``min_points`` (the discovery stage's :class:`~stages.discovery_params.DiscoveryParams`).
     ``resets``: scan indices after a pose jump, where every tracker ends. ``n_scans``: the number
     of scans in the log (so a tracker still inside its tolerated gap at the end is not taken as
-    ended); default the last snapshot's scan + 1. See the module docstring for the rules.
+    ended); default the last snapshot's scan + 1. ``period``: the log's median seconds between scans
+    (the snapshot table's ``scan_period_s``), for the warning of a log too sparse to track
+    (:func:`sparse_scans`). See the module docstring for the rules.
 
     The d_S matrices of all consecutive scan pairs are computed in one vectorised pass
     (:func:`consecutive_pairs`); only a scan where some tracker is inside a tolerated gap (its
@@ -526,7 +528,7 @@ def track_snapshots(snaps: Snapshots, params: Any, *, resets: Any = (), n_scans:
     src = order[rows[o]]
     if next_id == 1:
         warnings.append(f"{n} snapshots but none of at least {min_points} readings: no trackers were started")
-    if (sparse := sparse_scans(snaps.scan_index, snaps.time_ns, delta_T)) is not None:
+    if (sparse := sparse_scans(snaps.scan_index, snaps.time_ns, delta_T, period)) is not None:
         warnings.append(sparse)
     return TrackResult(tr[o], snaps.snapshot_id[src], snaps.scan_index[src], snaps.time_ns[src],
                        relations=relations, warnings=warnings, n_trackers=next_id - 1, resets=n_resets)
@@ -546,12 +548,16 @@ def scan_period(scan_index: np.ndarray, time_ns: np.ndarray) -> float:
     return float(np.median(np.diff(t) / np.diff(idx))) * 1e-9
 
 
-def sparse_scans(scan_index: np.ndarray, time_ns: np.ndarray, delta_T: float) -> str | None:
+def sparse_scans(scan_index: np.ndarray, time_ns: np.ndarray, delta_T: float,
+                 period: float | None = None) -> str | None:
     """A warning when scans come too seldom to track (None otherwise): a person walking at
     :data:`WALKING_SPEED` moves farther than δ_T between two scans, so no moving object has a
     successor and each of its snapshots starts a tracker of its own (the thesis tracks at 12 Hz; the
-    Intel CARMEN log has a scan every 2.85 s, the median)."""
-    period = scan_period(scan_index, time_ns)
+    Intel CARMEN log has a scan every 3.36 s, the median). ``period``: the log's median seconds
+    between scans, as individuation measured it over every scan; else :func:`scan_period` of the
+    snapshots' scans (which leans on the scans that hold a snapshot)."""
+    if period is None:
+        period = scan_period(scan_index, time_ns)
     if not period > 0 or WALKING_SPEED * period <= delta_T:
         return None
     return (f"one scan every {period:.2f} s ({1 / period:.2g} Hz): a person walking at {WALKING_SPEED:g} m/s "
@@ -778,7 +784,9 @@ def track_table(src: str | Path, params: Any) -> tuple[TrackResult, dict[str, An
     snaps, md = read_snapshots(src)
     resets = reset_scans(src, md)
     try:
-        result = track_snapshots(snaps, params, resets=resets, n_scans=_n_scans(md))
+        period = md.get("scan_period_s")
+        result = track_snapshots(snaps, params, resets=resets, n_scans=_n_scans(md),
+                                 period=float(period) if isinstance(period, (int, float)) and period > 0 else None)
     except InputError as err:      # the core's errors name the table, not the file
         raise InputError(f"{src}: {err}") from err
     if _permanence_params(params)[0]:

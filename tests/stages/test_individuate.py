@@ -126,6 +126,9 @@ def test_synthetic_room_and_a_pose_jump(tmp_path: Path):
     assert lab["reset"].to_pylist() == [i == 25 for i in range(40)]
     md = read_metadata(tmp_path / "out" / "snapshots.parquet")
     assert md["reset_scans"] == [25] and md["n_scans"] == 40
+    # the median time between scans, over every scan across the batches of 7 (tracking's sparse-log warning)
+    t = read_scans(scans)["time_ns"].to_numpy()
+    assert md["scan_period_s"] == pytest.approx(float(np.median(np.diff(t))) * 1e-9)
     assert rep.static > 0.9 * (rep.readings - rep.no_return)       # walls: static
     assert rep.dynamic < 0.02 * rep.readings
     # `opal run`'s step says what `opal individuate` says (it said nothing of the jump)
@@ -141,6 +144,19 @@ def test_synthetic_room_and_a_pose_jump(tmp_path: Path):
     said = [str(w.message) for w in caught if "pose jump" in str(w.message)]
     assert said == [w.replace(str(scans), str(tmp_path / "run" / "scans.parquet")) for w in rep.warnings
                     if "pose jump" in w] and len(said) == 1, said
+
+
+def test_no_reading_beams_are_told_from_no_return_ones(tmp_path: Path):
+    """A NaN range (a bad reading ingested with bad_reading = "no_reading") is labelled as a no return,
+    but the summary says the two apart (it called both "no return")."""
+    poses, ranges = _room(10)
+    ranges[:, :20] = np.nan                       # 20 of 181 beams: no reading
+    ranges[:, 20:29] = np.inf                     # 9: no return
+    rep = individuate(_write(tmp_path / "s.parquet", _scan_table(poses, ranges)), tmp_path / "out", DiscoveryParams())
+    assert rep.no_return == 10 * 29 and rep.no_reading == 10 * 20
+    assert f"(of 1,810 beams {100 * 90 / 1810:.1f} % no return, {100 * 200 / 1810:.1f} % no reading)" in rep.summary()
+    lab = read_labels(tmp_path / "out" / "labels.parquet")["labels"].to_pylist()
+    assert all(set(row[:29]) == {NO_RETURN} for row in lab)
 
 
 def test_label_counts_match_the_labels_of_each_scan(tmp_path: Path):

@@ -696,7 +696,7 @@ def test_a_relation_inside_one_chain_is_dropped_and_the_others_renamed():
 
 def test_a_log_whose_scans_come_too_seldom_to_track_is_warned_of():
     """A walker (1.3 m/s) 3 s apart moves 3.9 m between scans, beyond δ_T: every snapshot is a tracker
-    of its own, and the result says why (the Intel CARMEN log, a scan every 2.85 s, said nothing)."""
+    of its own, and the result says why (the Intel CARMEN log, a scan every 3.36 s, said nothing)."""
     from stages.track import WALKING_SPEED, scan_period, sparse_scans
 
     walk = [[(WALKING_SPEED * 3.0 * s, 0.0, 0.2, 5)] for s in range(6)]
@@ -715,3 +715,7 @@ def test_a_log_whose_scans_come_too_seldom_to_track_is_warned_of():
     assert sparse_scans(np.array([0, 1]), np.array([0, 0.76e9]), 1.0) is None
     assert sparse_scans(np.array([0, 1]), np.array([0, 0.78e9]), 1.0) is not None
     assert sparse_scans(np.array([0, 1]), np.array([0, 0.78e9]), 2.0) is None
+    # the log's own period (individuation's median over every scan) wins over the snapshots' scans'
+    assert sparse_scans(np.array([0, 1]), np.array([0, 0.78e9]), 1.0, period=0.5) is None
+    res = track_snapshots(build(walk), params(), period=3.0)
+    assert [w for w in res.warnings if w.startswith("one scan every 3.00 s")], res.warnings

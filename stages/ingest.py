@@ -144,7 +144,8 @@ class IngestReport:
             share = f"{100 * bad / self.readings:.1f} % of {self.readings:,}; " if self.readings else ""
             out.append(f"{path}: {bad:,} bad readings ({share}{kinds}): " + (
                 "read as no reading (NaN), none clears its beam" if self.bad_reading == "no_reading" else
-                "read as no return, each clearing its beam (with [ingest] bad_reading = \"no_reading\" none does)"))
+                "read as no return, each clearing its beam (with --bad-reading no_reading, for opal run [ingest] "
+                "bad_reading, none does)"))
         if self.dropped_time_backwards:
             out.append(f"{path}: {self.dropped_time_backwards} scans dropped because their time went backwards")
         if self.dropped_no_pose:

@@ -250,8 +250,9 @@ def is_babbling_log(log: Path, params: RunParams | None = None) -> bool:
 
         # a CARMEN log has no topics; its ODOM lines' velocities are odometry, not the commands sent
         if fmt == "carmen" and mp.parent_process() is None and _first_time(Path(log), "command_topic"):
-            warnings.warn(f"{log}: a CARMEN log holds no topic {topic} ([filters] command_topic names a ROS "
-                          "topic), so no percepts or actions are made from it", stacklevel=2)
+            warnings.warn(f"{log}: no command topic {topic}: a CARMEN log has no topics (--command-topic, "
+                          "[filters] command_topic, names a ROS one), so no percepts or actions are made from it",
+                          stacklevel=2)
         return False
     try:
         check_ros_babbling_log(log, topic)
@@ -549,17 +550,22 @@ def _claim(folder: Path, name: str, key: str, outputs: Sequence[Path], force: bo
     _write_manifest(folder, name, {"key": key, "state": "running", "started": time.time()})
 
 
-def _done(folder: Path, name: str, key: str, outputs: Sequence[Path], seconds: float) -> None:
+def _done(folder: Path, name: str, key: str, outputs: Sequence[Path], seconds: float,
+          said: Sequence[str] = ()) -> None:
+    """Record the stage done: its key and what made it, its outputs' sizes and times, and the warnings
+    it gave (``said``: a cached run says them again, its outputs being the same)."""
     _write_manifest(folder, name, {"key": key, "state": "done", "seconds": round(seconds, 3),
                                    "outputs": {p.name: _stat(p) for p in outputs},
-                                   "parts": getattr(key, "parts", None)})
+                                   "parts": getattr(key, "parts", None), "warnings": list(said)})
 
 
 @dataclass
 class _Timing:
-    """The seconds a claimed stage took (set when its body ends), as its manifest records them."""
+    """The seconds a claimed stage took (set when its body ends) and the warnings it gave, as its
+    manifest records them."""
 
     seconds: float = 0.0
+    warnings: list[str] = dc_field(default_factory=list)
 
 
 @contextlib.contextmanager
@@ -582,7 +588,7 @@ def _claimed(folder: Path, name: str, key: str, outputs: Sequence[Path], force: 
                                            "parts": getattr(key, "parts", None)})
         raise
     timing.seconds = time.perf_counter() - t0
-    _done(folder, name, key, outputs, timing.seconds)
+    _done(folder, name, key, outputs, timing.seconds, timing.warnings)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -800,6 +806,9 @@ def run_log(log: str | Path, folder: str | Path, params: RunParams, force: bool 
     for st in plan.steps:
         if st.state == "cached":
             res.cached.append(st.stage)
+            m = read_manifest(folder, st.stage) or {}
+            said = m.get("warnings")       # what it said when it ran holds of the same outputs
+            res.warnings.extend(w for w in (said if isinstance(said, list) else []) if isinstance(w, str))
             continue
         try:
             res.ran.append((st.stage, _run_step(st, log, folder, params, force, on_stage, res.warnings,
@@ -825,7 +834,9 @@ def _run_step(st: StepPlan, log: Path, folder: Path, params: RunParams, force: b
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             s.run(log, folder, params, workers=workers)
-        warned.extend(f"{s.name}: {w.message}" for w in caught)
+        # the log's folder is said before them ("FOLDER: models: ..."): not again after the stage
+        timing.warnings = [f"{s.name}: {str(w.message).removeprefix(f'{folder}: ')}" for w in caught]
+        warned.extend(timing.warnings)
     return timing.seconds
 
 

@@ -159,8 +159,8 @@ def test_bad_readings_are_no_return_or_no_reading(tmp_path: Path):
     assert rep.readings == n * beams
     said = [w for w in rep.warnings("x") if "bad readings" in w]
     assert said == [f"x: {7 * n:,} bad readings ({100 * 7 / beams:.1f} % of {n * beams:,}; {3 * n:,} below range_min; "
-                    f"{4 * n:,} NaN or negative): read as no return, each clearing its beam (with [ingest] "
-                    'bad_reading = "no_reading" none does)'], said
+                    f"{4 * n:,} NaN or negative): read as no return, each clearing its beam (with --bad-reading "
+                    "no_reading, for opal run [ingest] bad_reading, none does)"], said
     r = read_scans(tmp_path / "o.parquet")["ranges"].to_pylist()
     assert all(np.isposinf(row[:8]).all() for row in r)
     with warnings.catch_warnings():

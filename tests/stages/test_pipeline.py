@@ -697,8 +697,8 @@ def test_a_carmen_log_given_a_command_topic_is_warned_of_once(tmp_path: Path):
         assert not pl.is_babbling_log(log, rp) and not pl.is_babbling_log(log, rp)
         assert not pl.is_babbling_log(log, pl.load_run_params())
     said = [str(w.message) for w in caught]
-    assert said == [f"{log}: a CARMEN log holds no topic /cmd_vel ([filters] command_topic names a ROS topic), "
-                    "so no percepts or actions are made from it"], said
+    assert said == [f"{log}: no command topic /cmd_vel: a CARMEN log has no topics (--command-topic, [filters] "
+                    "command_topic, names a ROS one), so no percepts or actions are made from it"], said
 
 
 def test_log_folders_never_take_a_fleet_outputs_name(tmp_path: Path):
@@ -1240,3 +1240,19 @@ def test_a_folder_logs_hash_frames_each_file_by_its_path_and_size(tmp_path: Path
     hashes = [pl.log_hash(bag(n, f), tmp_path / "f", remember=False) for n, f in (
         ("one", {"ab": "c"}), ("two", {"a": "bc"}), ("three", {"x/ab": "c"}), ("four", {"ab": "c"}))]
     assert len(set(hashes[:3])) == 3 and hashes[3] == hashes[0]
+
+
+def test_a_cached_stage_says_its_warnings_again(discovery_log: Path, tmp_path: Path):
+    """A cached re-run printed none of the stages' warnings, though the artifacts they describe are the
+    same: each manifest keeps what its stage said, and a cached step says it again."""
+    import warnings
+
+    rp = pl.load_run_params(overrides={"discovery": {"delta_T": 0.01}})    # nothing tracks: models warn
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        first = pl.run_log(discovery_log, tmp_path / "d", rp)
+        again = pl.run_log(discovery_log, tmp_path / "d", rp)
+    assert first.error is None and again.error is None and not again.ran
+    assert first.warnings and again.warnings == first.warnings, (first.warnings, again.warnings)
+    assert pl.read_manifest(tmp_path / "d", "models")["warnings"] == [w for w in first.warnings
+                                                                     if w.startswith("models: ")]

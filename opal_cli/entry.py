@@ -1,6 +1,6 @@
 """The ``opal`` console script's entry point.
 
-Before anything else it takes SIGINT and SIGTERM, so that a signal in the 0.3 s the script spends
+Before anything else it takes SIGINT, SIGTERM and SIGHUP, so that a signal in the 0.3 s the script spends
 importing opal's libraries is one line and the shell's code for it (Python's defaults gave an
 import's traceback for Ctrl-C and ended silently for SIGTERM). Nothing has been written then, so the
 handler just says so and exits. :func:`opal_cli.main.main` replaces it with the command's handlers
@@ -13,7 +13,8 @@ import os
 import signal
 
 #: what a signal is called in opal's one line, and the shell's code for it
-SIGNAL_WORDS = {signal.SIGINT: ("interrupted", 130), signal.SIGTERM: ("terminated", 143)}
+SIGNAL_WORDS = {signal.SIGINT: ("interrupted", 130), signal.SIGTERM: ("terminated", 143),
+                signal.SIGHUP: ("hung up", 129)}
 BEFORE_START = "before the command started; nothing was written"
 
 

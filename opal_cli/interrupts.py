@@ -1,7 +1,8 @@
-"""SIGINT and SIGTERM in opal's main process.
+"""SIGINT, SIGTERM and SIGHUP in opal's main process.
 
-While a command runs, Ctrl-C raises :class:`KeyboardInterrupt` and SIGTERM
-:class:`~stages.errors.Terminated` (a kind of it), so that both unwind the command: files being
+While a command runs, Ctrl-C raises :class:`KeyboardInterrupt` and SIGTERM or SIGHUP (a terminal or
+ssh session closed; left alone under ``nohup``, which ignores it)
+:class:`~stages.errors.Terminated` (a kind of it), so that each unwinds the command: files being
 written are removed, worker pools are stopped (:mod:`stages.workers`), and
 :func:`opal_cli.app.handled` says so in one line. Python's default for SIGTERM is to die on the spot,
 leaving the workers running with no parent and temporary files behind.
@@ -35,8 +36,9 @@ from stages.signals import deferred
 
 from .entry import BEFORE_START, SIGNAL_WORDS
 
-SIGNALS = (signal.SIGINT, signal.SIGTERM)
-DEFAULTS: dict[int, Any] = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL}
+SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+DEFAULTS: dict[int, Any] = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL,
+                            signal.SIGHUP: signal.SIG_DFL}
 
 #: a signal that comes within this many seconds of the first is the same request and changes nothing:
 #: ``timeout`` sends its signal to the command and to its process group, so the command got two, and
@@ -89,7 +91,7 @@ def on_signal(signum: int, frame: Any) -> None:
         st.resend = None
         st.seen_at = now if st.seen_at is None else st.seen_at
     st.raised = signum
-    raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+    raise KeyboardInterrupt() if signum == signal.SIGINT else Terminated(signum)
 
 
 def _raise_after_imports(signum: int) -> None:
@@ -167,4 +169,4 @@ def unsaid_interrupt() -> tuple[str, int] | None:
 def said_as(ex: KeyboardInterrupt) -> tuple[str, int]:
     """How an interrupt raised here is said and the code it exits with: ("terminated", 143) for
     :class:`~stages.errors.Terminated`, ("interrupted", 130) for Ctrl-C."""
-    return SIGNAL_WORDS[signal.SIGTERM if isinstance(ex, Terminated) else signal.SIGINT]
+    return SIGNAL_WORDS[getattr(ex, "signum", signal.SIGTERM) if isinstance(ex, Terminated) else signal.SIGINT]

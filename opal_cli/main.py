@@ -89,7 +89,9 @@ def exit_quietly(code: int | None) -> None:
         default_hook(u)
 
     sys.unraisablehook = quiet
-    for s in (signal.SIGINT, signal.SIGTERM):
+    for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        if signal.getsignal(s) is signal.SIG_IGN:
+            continue                # ignored already (nohup)
         while True:
             try:                    # (a pending signal is taken first, by the handler still there)
                 signal.signal(s, signal.SIG_IGN)

@@ -30,6 +30,11 @@ class SectionSkipped(OpalError):
 
 
 class Terminated(KeyboardInterrupt):
-    """SIGTERM (``kill``, a CI job's time limit, ``timeout``) while a command runs: handled as Ctrl-C
-    is, so that every file being written is removed and every worker process stopped, and said as
-    "terminated" with the shell's code for it, 143."""
+    """SIGTERM (``kill``, a CI job's time limit, ``timeout``) or SIGHUP (the terminal or the ssh
+    session closed) while a command runs: handled as Ctrl-C is, so that every file being written is
+    removed and every worker process stopped, and said as "terminated" (143) or "hung up" (129), the
+    shell's codes. ``signum`` is the signal."""
+
+    def __init__(self, signum: int = 15) -> None:
+        super().__init__()
+        self.signum = signum

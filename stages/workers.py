@@ -78,7 +78,7 @@ def _watch_parent(sentinel: int) -> None:
     from multiprocessing.connection import wait
 
     # process-directed signals are the main thread's (one taken here would leave it asleep in its read)
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM, signal.SIGHUP})
     wait([sentinel])
     # to the main thread itself, which then unwinds its job (or, idle, exits)
     signal.pthread_kill(threading.main_thread().ident, signal.SIGTERM)  # type: ignore[arg-type]
@@ -96,8 +96,13 @@ def _worker_start(initializer: Any, initargs: tuple[Any, ...]) -> None:
 
     forget_held()          # (forked in the parent's held step)
     signal.signal(signal.SIGTERM, _on_terminate)
+    # a terminal that closes hangs up the whole group: a job unwinds as for SIGTERM (under nohup the
+    # parent ignores SIGHUP, and so does the process it starts)
+    hup = signal.getsignal(signal.SIGHUP) is not signal.SIG_IGN
+    if hup:
+        signal.signal(signal.SIGHUP, _on_terminate)
     if hasattr(signal, "pthread_sigmask"):
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM} | ({signal.SIGHUP} if hup else set()))
     parent = mp.parent_process()
     if parent is not None and parent.sentinel is not None:
         threading.Thread(target=_watch_parent, args=(parent.sentinel,), name="opal-parent-watch",

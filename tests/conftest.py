@@ -32,11 +32,12 @@ def discovery_scans(discovery_log: Path, tmp_path_factory: pytest.TempPathFactor
 
 @pytest.fixture
 def python_default_signal_handlers() -> Iterator[None]:
-    """SIGINT and SIGTERM as Python starts with them (``default_int_handler``, ``SIG_DFL``) for the
+    """SIGINT, SIGTERM and SIGHUP as Python starts with them (``default_int_handler``, ``SIG_DFL``) for the
     test, the runner's own again afterwards (see ``tests/handlers.py``)."""
-    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)      # (a runner under nohup ignores it)
     try:
         yield
     finally:

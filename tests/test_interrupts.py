@@ -39,6 +39,20 @@ def test_sigterm_unwinds_as_terminated_and_the_defaults_come_back():
     assert issubclass(Terminated, KeyboardInterrupt)     # every clean-up for Ctrl-C runs for it too
 
 
+def test_sighup_unwinds_as_terminated_and_is_said_hung_up():
+    """A closed terminal or ssh session (SIGHUP) ended opal by Python's default, on the spot: its
+    temporary files stayed beside the outputs. It now unwinds as SIGTERM does, said as "hung up"."""
+    from opal_cli.interrupts import said_as
+
+    with pytest.raises(Terminated) as caught:
+        with signals_raised_between_imports():
+            os.kill(os.getpid(), signal.SIGHUP)
+            _wait_for_signal(5.0)
+    assert caught.value.signum == signal.SIGHUP and said_as(caught.value) == ("hung up", 129)
+    assert said_as(Terminated()) == ("terminated", 143) and said_as(KeyboardInterrupt()) == ("interrupted", 130)
+    assert signal.getsignal(signal.SIGHUP) is signal.SIG_DFL
+
+
 def test_a_signal_during_an_import_is_raised_once_the_import_is_done(tmp_path: Path, monkeypatch):
     """A module that is sent Ctrl-C half-way through its import still finishes it; the interrupt comes
     right after. (Python's own handler raised it inside the import: the module was never made.)"""
@@ -275,6 +289,30 @@ def test_a_signal_in_a_command_of_the_console_script_is_said_once_as_the_command
     assert (r.returncode, r.stdout, r.stderr) == (
         130, "unwound\n",
         "opal: error: interrupted; no file was left half-written (those finished before it are kept)\n")
+
+
+def test_a_hangup_in_a_command_is_said_once_and_ignored_under_nohup():
+    """SIGHUP in a running command unwinds it (its finally runs) and is said once, exit 129; under
+    nohup (SIGHUP ignored by whoever started opal) it changes nothing."""
+    body = ("import os, signal, sys, time\n"
+            "import opal_cli.main as m\n"
+            "from opal_cli.app import handled\n"
+            "@m.app.command('probe')\n"
+            "@handled\n"
+            "def probe():\n"
+            "    try:\n"
+            "        os.kill(os.getpid(), signal.SIGHUP)\n"
+            "        time.sleep(2)\n"
+            "    finally:\n"
+            "        print('unwound', flush=True)\n"
+            "sys.argv = ['opal', 'probe']\n"
+            "from opal_cli.entry import main\n"
+            "main()\n")
+    r = _script(body)
+    assert (r.returncode, r.stdout, r.stderr) == (
+        129, "unwound\n", "opal: error: hung up; no file was left half-written (those finished before it are kept)\n")
+    r = _script(body, preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
+    assert (r.returncode, r.stdout, r.stderr) == (0, "unwound\n", ""), (r.returncode, r.stderr)
 
 
 def test_a_signal_the_parent_ignores_stays_ignored():

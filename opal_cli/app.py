@@ -136,7 +136,7 @@ def handled(fn: F) -> F:
         except KeyboardInterrupt as ex:
             what, code = said_as(ex)
             interrupt_said()
-            fail(f"{what}; no file was left half-written (those finished before it are kept)", code)
+            fail(f"{what}; no file was left half-written", code)
         except MemoryError as err:
             if os.environ.get("OPAL_DEBUG"):
                 raise

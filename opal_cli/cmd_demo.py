@@ -21,7 +21,7 @@ def demo(
 ) -> None:
     """The main job on the built-in default scenario: simulate, ingest, summarise, then discover
     objects (individuate, track, with Figs. 4.1 and 4.6) and evaluate discovery against the truth."""
-    from stages.artifacts import artifact_file, new_files_removed_on_failure
+    from stages.artifacts import artifact_file, earlier_outputs_kept_on_failure
     from stages.errors import OutputError
 
     log = out / f"{scenario}.mcap"
@@ -31,7 +31,9 @@ def demo(
         if done.exists() and not force:     # an earlier demo's results: refused before any work
             raise OutputError(f"{done}: already exists (use --force to overwrite)")
     owned = (log, table, work, out / "report", out / "evaluation")     # what the steps write
-    with new_files_removed_on_failure(owned):   # a failed demo leaves none of its steps' outputs
+    # a failed demo leaves none of its steps' outputs; one run again with --force that fails or is
+    # interrupted leaves the earlier demo's whole (it left new snapshots beside the old tracks)
+    with earlier_outputs_kept_on_failure(owned):
         _demo_steps(log, table, work, out, scenario, seed, duration, force)
 
 

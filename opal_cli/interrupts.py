@@ -162,7 +162,7 @@ def unsaid_interrupt() -> tuple[str, int] | None:
         return None
     what, code = SIGNAL_WORDS.get(st.raised, SIGNAL_WORDS[signal.SIGINT])
     if st.started:
-        return f"{what}; no file was left half-written (those finished before it are kept)", code
+        return f"{what}; no file was left half-written", code
     return f"{what} {BEFORE_START}", code
 
 

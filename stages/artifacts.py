@@ -200,6 +200,54 @@ def new_files_removed_on_failure(paths: Iterable[str | Path]) -> Iterator[None]:
         raise
 
 
+@contextlib.contextmanager
+def earlier_outputs_kept_on_failure(paths: Iterable[str | Path]) -> Iterator[None]:
+    """For a command of several steps run again with ``--force`` over its earlier outputs (``opal
+    demo``): each of ``paths`` that exists is first moved aside (renamed beside itself); if the block
+    fails or is interrupted, what it wrote there is removed (:func:`new_files_removed_on_failure`) and
+    the earlier outputs are put back, so a cut-off re-run leaves the earlier set whole, never new
+    snapshots beside old tracks and an old report; if it succeeds, they are deleted. The renames are
+    held against signals (:func:`stages.signals.signals_held`)."""
+    import shutil
+
+    from .signals import signals_held
+
+    owned = [Path(p) for p in paths]
+    aside: list[tuple[Path, Path]] = []
+
+    def put_back() -> None:
+        for p, q in reversed(aside):
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            elif p.exists() or p.is_symlink():
+                p.unlink()
+            os.replace(q, p)
+
+    with signals_held():
+        try:
+            for p in owned:
+                if p.exists() or p.is_symlink():
+                    q = _free_name_beside(p, ".earlier")
+                    os.replace(p, q)
+                    aside.append((p, q))
+        except BaseException:
+            put_back()
+            raise
+    try:
+        with new_files_removed_on_failure(owned):
+            yield
+    except BaseException:
+        with signals_held():
+            put_back()
+        raise
+    for _, q in aside:
+        if q.is_dir() and not q.is_symlink():
+            shutil.rmtree(q, ignore_errors=True)
+        else:
+            with contextlib.suppress(OSError):
+                q.unlink()
+
+
 _GROUP: contextvars.ContextVar[list[tuple[Path, Path]] | None] = contextvars.ContextVar("opal_renames", default=None)
 
 

@@ -462,7 +462,7 @@ def test_os_errors_and_interrupts_are_one_line(tmp_path: Path, monkeypatch):
 
     monkeypatch.setattr(stages.ingest, "ingest", interrupted)
     r = runner.invoke(app, ["ingest", str(tmp_path / "a.mcap"), "-o", str(tmp_path / "o.parquet")])
-    said = "opal: error: interrupted; no file was left half-written (those finished before it are kept)\n"
+    said = "opal: error: interrupted; no file was left half-written\n"
     assert r.exit_code == 130 and r.output == said
     from stages.errors import Terminated
 

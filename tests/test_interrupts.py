@@ -288,7 +288,7 @@ def test_a_signal_in_a_command_of_the_console_script_is_said_once_as_the_command
     r = _script(body)
     assert (r.returncode, r.stdout, r.stderr) == (
         130, "unwound\n",
-        "opal: error: interrupted; no file was left half-written (those finished before it are kept)\n")
+        "opal: error: interrupted; no file was left half-written\n")
 
 
 def test_a_hangup_in_a_command_is_said_once_and_ignored_under_nohup():
@@ -310,7 +310,7 @@ def test_a_hangup_in_a_command_is_said_once_and_ignored_under_nohup():
             "main()\n")
     r = _script(body)
     assert (r.returncode, r.stdout, r.stderr) == (
-        129, "unwound\n", "opal: error: hung up; no file was left half-written (those finished before it are kept)\n")
+        129, "unwound\n", "opal: error: hung up; no file was left half-written\n")
     r = _script(body, preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
     assert (r.returncode, r.stdout, r.stderr) == (0, "unwound\n", ""), (r.returncode, r.stderr)
 

@@ -151,6 +151,40 @@ def test_new_files_removed_on_failure_touches_only_the_paths_it_owns(tmp_path) -
     assert (tmp_path / "log.mcap").read_text() == "new"
 
 
+def test_earlier_outputs_come_back_whole_when_a_forced_rerun_is_cut_off(tmp_path: Path) -> None:
+    """`opal demo --force` interrupted after its first steps left the new log and snapshots beside the
+    earlier tracks and report (R19): now the earlier set comes back whole; a success replaces it."""
+    from stages.artifacts import earlier_outputs_kept_on_failure
+
+    def tree() -> dict[str, str]:
+        return {str(p.relative_to(tmp_path)): p.read_text() for p in sorted(tmp_path.rglob("*")) if p.is_file()}
+
+    (tmp_path / "log.mcap").write_text("old log")
+    (tmp_path / "work").mkdir()
+    (tmp_path / "work" / "snapshots.parquet").write_text("old snapshots")
+    (tmp_path / "work" / "tracks.parquet").write_text("old tracks")
+    (tmp_path / "neighbour.txt").write_text("someone else's")
+    earlier = tree()
+    owned = [tmp_path / "log.mcap", tmp_path / "work", tmp_path / "report"]
+    with pytest.raises(KeyboardInterrupt):
+        with earlier_outputs_kept_on_failure(owned):
+            assert not (tmp_path / "work").exists()          # set aside while the steps run
+            (tmp_path / "log.mcap").write_text("new log")
+            (tmp_path / "work").mkdir()
+            (tmp_path / "work" / "snapshots.parquet").write_text("new snapshots")
+            (tmp_path / "report").mkdir()
+            raise KeyboardInterrupt
+    assert tree() == earlier and not (tmp_path / "report").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["log.mcap", "neighbour.txt", "work"]
+    with earlier_outputs_kept_on_failure(owned):
+        (tmp_path / "log.mcap").write_text("new log")
+        (tmp_path / "work").mkdir()
+        (tmp_path / "work" / "snapshots.parquet").write_text("new snapshots")
+    assert tree() == {"log.mcap": "new log", "neighbour.txt": "someone else's",
+                      "work/snapshots.parquet": "new snapshots"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["log.mcap", "neighbour.txt", "work"]
+
+
 def test_atomic_path_replaces_only_on_success_and_leaves_no_temporary(tmp_path: Path) -> None:
     from stages.artifacts import atomic_path
 

@@ -266,8 +266,7 @@ def test_a_run_sent_sigterm_stops_every_process_and_leaves_no_temporary_file(don
     deadline = time.monotonic() + 30
     while ours() and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert (proc.returncode, err) == (143, "opal: error: terminated; no file was left half-written "
-                                           "(those finished before it are kept)\n"), err
+    assert (proc.returncode, err) == (143, "opal: error: terminated; no file was left half-written\n"), err
     assert not ours()
     assert not (out / "a_discovery" / "models.parquet").exists()
     assert not list(out.rglob("*.tmp"))

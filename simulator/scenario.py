@@ -235,6 +235,16 @@ def _sub(cls: type, raw: dict[str, Any], key: str, src: str) -> Any:
     return from_dict(cls, raw.get(key, {}), source=f"{src} [{key}]")
 
 
+def _scenario_duration(value: Any, src: str) -> float:
+    """A scenario file's ``duration``: a number, positive and at most :data:`MAX_DURATION_S` (an
+    InputError naming the file and the key)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(f"{src}: scenario.duration = {value!r} must be a number (s)")
+    if not math.isfinite(value) or not 0 < value <= MAX_DURATION_S:
+        raise ParameterError(f"{src}: duration must be positive and at most {MAX_DURATION_S:g} s, got {float(value)}")
+    return float(value)
+
+
 def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = None) -> Scenario:
     """Read a scenario file and resolve its generators with ``seed``."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -272,6 +282,8 @@ def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = Non
         if "tasks" in raw:
             extra["tasks"] = dict(raw["tasks"])
         pedestrians = [_pedestrian(p, ped_params, f"{src}: [[pedestrian]] {i + 1}") for i, p in enumerate(peds_raw)]
+        if "duration" in head:      # the file's own, checked even when --duration stands in for it
+            _scenario_duration(head["duration"], src)
         sc = Scenario(
             name=str(head.get("name", path.stem)), description=str(head.get("description", "")),
             duration=float(duration if duration is not None else head.get("duration", 60.0)),

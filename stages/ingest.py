@@ -39,7 +39,7 @@ import pyarrow as pa
 
 from . import mcap_io, pb_columnar
 from .artifacts import TableWriter, check_destination, check_distinct, read_table
-from .errors import InputError, ParameterError
+from .errors import InputError, OutputError, ParameterError
 from .params import field, to_dict, validate
 
 SCAN_SCHEMA = pa.schema([
@@ -581,6 +581,9 @@ def ingest(log: str | Path, out: str | Path, params: IngestParams | None = None,
         raise InputError(f"{p}: no such file")
     data_file = source_file(p)
     check_distinct([out], [p, data_file])
+    if p.is_dir() and p.resolve() in Path(out).resolve().parents:
+        # a table written into a rosbag2 folder changes the log (and a later run's key of it)
+        raise OutputError(f"{out}: inside the log {p} itself; write the scan table elsewhere")
     check_destination(out, force)      # before reading: a folder, or a result kept without force
     report.source = source_identity(data_file) if data_file is not None else {}
     report.source["path"] = str(p)

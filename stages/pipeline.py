@@ -355,6 +355,12 @@ def log_hash(log: Path, folder: Path, remember: bool = True) -> str:
         d = json.loads(memo.read_text())
         if d["stamp"] == stamp:
             return str(d["sha256"])
+    seen = json.dumps(stamp)
+    if seen in _HASHED:         # hashed in this process already (a plan that remembered nothing)
+        digest = _HASHED[seen]
+        if remember:
+            _remember_hash(memo, stamp, digest)
+        return digest
     h = hashlib.sha256()
     for f, (_, size, *_rest) in zip(files, stamp):
         # each file framed by its path in the log and its size: names and contents run together
@@ -365,13 +371,22 @@ def log_hash(log: Path, folder: Path, remember: bool = True) -> str:
             while chunk := fh.read(1 << 22):
                 h.update(chunk)
     digest = h.hexdigest()
-    if not remember:
-        return digest
+    _HASHED[seen] = digest
+    if remember:
+        _remember_hash(memo, stamp, digest)
+    return digest
+
+
+_HASHED: dict[str, str] = {}
+"""Log digests by their files' stamps, in this process: the run's first plan, which writes nothing
+(a run refused then leaves no folder behind), does not make the logs' own plans hash them again."""
+
+
+def _remember_hash(memo: Path, stamp: list[list[Any]], digest: str) -> None:
     with contextlib.suppress(OSError):
         memo.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(memo) as tmp:
             tmp.write_text(json.dumps({"stamp": stamp, "sha256": digest}))
-    return digest
 
 
 STAGE_REVISIONS: dict[str, int] = {"ingest": 1}
@@ -1349,7 +1364,9 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
     """Run every log's chain and the fleet stages. The class-set chain is pipelined: log *i* is
     classified as soon as its chain and log *i − 1*'s classification are done, while other logs
     are still running (a chain of tasks on a cluster; the parent process with a local pool)."""
-    plans = [plan_log(lg, f, params) for lg, f in zip(logs, folders)]
+    # nothing written yet: a fleet output in the way (not the runner's, no --force) is refused with
+    # no log folder made
+    plans = [plan_log(lg, f, params, remember=False) for lg, f in zip(logs, folders)]
     steps = plan_fleet([p for p in plans if p.error is None], out, params, force, distances)
     cls_steps = [st for st in steps if st.stage == "classify"]
     index = {str(lg): i for i, lg in enumerate(logs)}

@@ -192,6 +192,14 @@ def test_bad_scenario_file(tmp_path: Path):
     p.write_text('[scenario]\nduration = 2e6\n')
     with pytest.raises(ParameterError, match="bad.toml: duration must be positive and at most 1e.06 s, got 2000000.0"):
         load_scenario(str(p))
+    # the file's own duration is checked even when --duration stands in for it (R19: exit 0)
+    p.write_text('[scenario]\nduration = -10.0\n[[step]]\ntype = "wait"\nduration = 1\n')
+    with pytest.raises(ParameterError, match="bad.toml: duration must be positive and at most 1e.06 s, got -10.0"):
+        load_scenario(str(p), duration=3.0)
+    p.write_text('[scenario]\nduration = "long"\n[[step]]\ntype = "wait"\nduration = 1\n')
+    for d in (None, 5.0):
+        with pytest.raises(InputError, match="bad.toml: scenario.duration = 'long' must be a number"):
+            load_scenario(str(p), duration=d)
     for d in (math.nan, math.inf, 0.0, 1e308):
         with pytest.raises(ParameterError, match="--duration must be positive and at most 1e.06 s"):
             load_scenario("babbling", duration=d)

@@ -1093,9 +1093,9 @@ def test_a_fleet_output_not_made_by_opal_is_refused_by_the_plan(logs: Path, tmp_
     for extra in ([], ["--dry-run"]):
         r = runner.invoke(app, ["run", str(logs / "a_discovery.mcap"), "--out", str(out), *extra])
         assert r.exit_code == 2 and r.output == f"opal: error: {why}\n", r.output
-    # nothing ran: only the plan's memo of the log's hash (.opal/source.json) is there besides the file
-    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()) == [
-        "a_discovery/.opal/source.json", "classes.parquet"]
+    # nothing ran and nothing was written: not even the memo of the log's hash (R19: a refused run
+    # left a_discovery/.opal/source.json)
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*")) == ["classes.parquet"]
     assert (out / "classes.parquet").read_bytes() == b"mine"
 
 

@@ -1256,3 +1256,17 @@ def test_a_damaged_bag_index_is_said_without_the_python_tuple(tmp_path: Path, mo
     bag.write_bytes(_hand_bag())
     with bag_index(bag) as (reader, why):
         assert reader is None and why == "Bag index looks damaged: Header could not be read from file."
+
+
+def test_ingest_refuses_to_write_into_a_rosbag2_folder_it_reads(tmp_path: Path):
+    """`opal ingest BAG --out BAG/scans.parquet` wrote the table into the log (R19), changing it."""
+    from stages.errors import OutputError
+    from stages.ingest import ingest
+
+    bag = tmp_path / "bag"
+    shutil.copytree(DEMO_ROS2, bag)
+    before = sorted(p.name for p in bag.iterdir())
+    with pytest.raises(OutputError, match=r"scans.parquet: inside the log .*bag itself; write the scan table "
+                                          r"elsewhere"):
+        ingest(bag, bag / "scans.parquet", force=True)
+    assert sorted(p.name for p in bag.iterdir()) == before

@@ -19,7 +19,7 @@ from .errors import InputError, OpalError
 from .params import field, validate
 from .figures import new_figure, save_png
 from .evaluate import (section, read_ground_truth, prepare_discovery, check_targets, check_simulated,  # noqa: F401
-                       section_folders, _fmt)
+                       section_folders, _fmt, log_of_folder)
 
 # ---------------------------------------------------------------------------------------------
 # the shapes section (thesis chapter 5): structural shape models from a circling log
@@ -260,6 +260,29 @@ def object_models(entity_ids: Sequence[int | None], n_scans: Sequence[int], kind
     return [best[e] for e in sorted(best)], n_non_object, len(entity_ids) - n_non_object - len(best)
 
 
+def check_circling(log_or_dir: str | Path) -> None:
+    """Raise :class:`InputError` naming the log unless its scenario has a ``[circling]`` table (the
+    robot circles each object: the observations chapter 5 builds models from), read from the log's
+    ``opal`` metadata before any work. Another simulated log (discovery's) was scored, every verdict
+    "ok" over the few objects it circled by chance."""
+    import json
+
+    from .mcap_io import opal_metadata
+    from .readers import is_log
+
+    p = Path(log_or_dir)
+    log = p if is_log(p) else log_of_folder(p)
+    md = opal_metadata(log)
+    try:
+        made = json.loads(md.get("params", "{}"))
+    except ValueError:
+        made = {}
+    if isinstance(made, dict) and "circling" not in made:
+        raise InputError(f"{log}: a {md.get('scenario', 'simulated')} log, not a circling one: the shapes section "
+                         "builds each object's model from a robot circling it (`opal simulate circling`, or a "
+                         "scenario with a [circling] table)")
+
+
 @section("shapes")
 def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, work: str | Path | None = None,
                     params: Any = None, structural: Any = None, ev: ShapesEvalParams | None = None,
@@ -285,6 +308,7 @@ def evaluate_shapes(log_or_dir: str | Path, out: str | Path | None = None, *, wo
     sp = structural or StructuralParams()
     params = params if params is not None else default_params()
     check_simulated(log_or_dir, "the shapes section")
+    check_circling(log_or_dir)
     sec_dir, work = section_folders("shapes", out, work, force, needs_work=is_log(log_or_dir),
                                     what="evaluating a log")
     t0 = time.perf_counter()

@@ -252,3 +252,13 @@ def test_one_model_per_object_and_the_rest_counted_once() -> None:
     assert keep == [3, 5, 6] and n_non == 3 and n_dup == 1
     # a tie keeps the first
     assert object_models([3, 3], [40, 40], {3: "object"}) == ([0], 0, 1)
+
+
+def test_the_shapes_section_refuses_a_log_that_is_not_a_circling_one(discovery_log, tmp_path) -> None:
+    """A discovery log was scored, every verdict "ok" (R19): refused before any work, naming the log."""
+    from stages.errors import InputError
+    from stages.evaluate import run_section
+
+    with pytest.raises(InputError, match=f"{discovery_log}: a discovery log, not a circling one: the shapes section"):
+        run_section("shapes", discovery_log, tmp_path / "out", work=tmp_path / "w")
+    assert not (tmp_path / "out").exists() and not (tmp_path / "w").exists()

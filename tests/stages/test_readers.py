@@ -1270,3 +1270,22 @@ def test_ingest_refuses_to_write_into_a_rosbag2_folder_it_reads(tmp_path: Path):
                                           r"elsewhere"):
         ingest(bag, bag / "scans.parquet", force=True)
     assert sorted(p.name for p in bag.iterdir()) == before
+
+
+def test_a_damaged_rosbag2_metadata_file_is_said(tmp_path: Path):
+    """A metadata.yaml that is no rosbag2 metadata was passed over in silence (R19): the storage files
+    are read without it, and ingest says so."""
+    import warnings
+
+    from stages.ingest import ingest
+
+    bag = tmp_path / "bag"
+    shutil.copytree(DEMO_ROS2, bag)
+    (bag / "metadata.yaml").write_text("{{ not: yaml: [\n")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rep = ingest(bag, tmp_path / "s.parquet")
+    assert rep.scans == 1265
+    said = [str(w.message) for w in caught if "metadata.yaml" in str(w.message)]
+    assert said == [f"{bag}: {bag / 'metadata.yaml'}: not a rosbag2 metadata file (no rosbag2_bagfile_information); "
+                    "the folder's storage files are read without it"], said

@@ -475,7 +475,8 @@ def test_unreachable_scheduler_is_a_clear_error_after_the_ten_second_timeout(log
 
 
 @pytest.mark.parametrize("mode, said, within", [
-    ("http", "{a} does not answer as a Dask scheduler (its reply is not Dask's protocol: ", 15.0),
+    ("http", "{a} does not answer as a Dask scheduler (its reply is not Dask's protocol: another service, perhaps "
+             "an HTTP server or proxy, answers there)", 15.0),
     ("close", "{a} closed the connection without answering as a Dask scheduler (a tls:// scheduler, or "
               "another service?)", 15.0),
     ("silent", "cannot reach the Dask scheduler at {a} within 10 s (no answer)", 25.0)])

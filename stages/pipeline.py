@@ -1190,7 +1190,7 @@ def _probe_scheduler(address: str, timeout_s: float = 10.0) -> None:
     except (OSError, TimeoutError) as err:
         raise InputError(f"cannot reach the Dask scheduler at {address} within {timeout_s:g} s "
                          f"({str(err) or 'no answer'})") from None
-    except Exception as err:  # noqa: BLE001 - what a server that is no Dask scheduler makes the reader raise
+    except Exception:  # noqa: BLE001 - what a server that is no Dask scheduler makes the reader raise
         # (an HTTP server's or proxy's reply, read as Dask's frame lengths, asks for exabytes: the
         # reader's MemoryError says nothing to the user, so it is not named)
         raise InputError(f"{address} does not answer as a Dask scheduler (its reply is not Dask's protocol: "

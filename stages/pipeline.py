@@ -113,14 +113,41 @@ def _param_classes() -> dict[str, type]:
             "recognize": RecognizeParams}
 
 
+PER_LOG_TABLES = ("ingest", "discovery", "structural", "filters")
+"""The tables a ``[[log]]`` entry of the run's parameters may set: those only a log's own stages read
+(``[shapes]`` serves the class set too, ``[actions]`` and ``[recognize]`` only the fleet's steps)."""
+
+
 @dataclass(frozen=True)
 class RunParams:
-    """The parameters of every stage: one dataclass per TOML table (``[discovery]``, ...)."""
+    """The parameters of every stage: one dataclass per TOML table (``[discovery]``, ...), and the
+    ``[[log]]`` entries that override some tables for the logs whose path matches (:meth:`for_log`)."""
 
     tables: dict[str, Any]
+    #: (pattern, {table: {field: value}}) per ``[[log]]`` entry, in file order, and the tables as given
+    per_log: tuple[tuple[str, dict[str, dict[str, Any]]], ...] = ()
+    given: dict[str, dict[str, Any]] = dc_field(default_factory=dict)
 
     def __getitem__(self, name: str) -> Any:
         return self.tables[name]
+
+    def for_log(self, log: str | Path) -> RunParams:
+        """The parameters of ``log``: the run's, then each ``[[log]]`` entry whose ``match`` (a glob,
+        ``fnmatch``) matches the log's path as given, its absolute path or its name, in file order."""
+        import fnmatch
+
+        if not self.per_log:
+            return self
+        p = Path(log)
+        names = {str(log), str(p.absolute()), p.name}
+        doc = {t: dict(v) for t, v in self.given.items()}
+        hit = False
+        for pattern, tables in self.per_log:
+            if any(fnmatch.fnmatchcase(n, pattern) for n in names):
+                hit = True
+                for t, values in tables.items():
+                    doc.setdefault(t, {}).update(values)
+        return _run_params(doc, f"[[log]] for {log}") if hit else RunParams(self.tables)
 
 
 def load_run_params(path: str | Path | None = None, overrides: dict[str, dict[str, Any]] | None = None
@@ -128,10 +155,13 @@ def load_run_params(path: str | Path | None = None, overrides: dict[str, dict[st
     """Defaults, overridden by the tables of a TOML file and then by ``overrides``
     (``{"discovery": {"delta_I": 0.4}}``). A file of keys and no tables is the ``[discovery]`` table
     (the stage commands' ``--params`` files, such as ``data/params/stationary.toml``). An unknown
-    table or parameter, or a key beside the tables, is an error."""
+    table or parameter, or a key beside the tables, is an error. ``[[log]]`` entries (``match =
+    "GLOB"`` and tables among :data:`PER_LOG_TABLES`) override the tables for the logs they match
+    (:meth:`RunParams.for_log`), each checked here."""
     classes = _param_classes()
     doc: dict[str, Any] = load_toml(path) if path is not None else {}
     source = str(path) if path is not None else "parameters"
+    entries = doc.pop("log", None)
     keys = sorted(k for k, v in doc.items() if not isinstance(v, dict))
     if keys and len(keys) == len(doc):
         doc = {"discovery": doc}
@@ -140,6 +170,34 @@ def load_run_params(path: str | Path | None = None, overrides: dict[str, dict[st
                              f"the tables; each belongs in a table (valid: {', '.join(classes)})")
     for k, v in (overrides or {}).items():
         doc.setdefault(k, {}).update(v)
+    base = _run_params(doc, source)
+    if entries is None:
+        return base
+    if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
+        raise ParameterError(f"{source}: log must be [[log]] entries (a match = \"GLOB\" and the tables it sets)")
+    per_log = []
+    for i, e in enumerate(entries, 1):
+        where = f"{source}: [[log]] {i}"
+        e = dict(e)
+        pattern = e.pop("match", None)
+        if not isinstance(pattern, str) or not pattern:
+            raise ParameterError(f"{where}: needs match = \"GLOB\" (the logs it is for, by path or name)")
+        bad = sorted(set(e) - set(PER_LOG_TABLES))
+        if bad:
+            raise ParameterError(f"{where}: {', '.join(bad)} cannot be set per log; a [[log]] entry sets "
+                                 f"{', '.join(PER_LOG_TABLES)} (the others serve every log's steps at once)")
+        for t, values in e.items():
+            if not isinstance(values, dict):
+                raise ParameterError(f"{where}: {t} must be a table of parameters")
+            # checked now, on the run's tables: a typo fails the run before any log, not at its log
+            _run_params({**{k: dict(v) for k, v in doc.items()}, t: {**doc.get(t, {}), **values}},
+                        f"{where} (match {pattern!r})")
+        per_log.append((pattern, e))
+    return RunParams(base.tables, tuple(per_log), {k: dict(v) for k, v in doc.items()})
+
+
+def _run_params(doc: dict[str, Any], source: str) -> RunParams:
+    classes = _param_classes()
     unknown = sorted(set(doc) - set(classes))
     if unknown:
         raise ParameterError(f"{source}: unknown table(s) {', '.join(unknown)}; valid: {', '.join(classes)}")
@@ -663,6 +721,7 @@ def plan_log(log: Path, folder: Path, params: RunParams, force: bool = False, re
              only: Sequence[str] | None = None) -> LogPlan:
     """The keys and states of every stage ``log`` needs (nothing runs; the log is hashed);
     ``only``: just the named stages and, since keys chain, the stages upstream of them."""
+    params = params.for_log(log)
     keys: dict[str, str] = {}
     steps: list[StepPlan] = []
     wanted = None if only is None else _with_upstream(only)
@@ -807,6 +866,7 @@ def run_log(log: str | Path, folder: str | Path, params: RunParams, force: bool 
     runs only) hears of each stage as it starts. ``workers``: processes the models and percepts
     stages may use within the log (the same artifacts)."""
     log, folder = Path(log), Path(folder)
+    params = params.for_log(log)
     res = LogResult(str(log), str(folder))
     try:
         make_folder(folder)

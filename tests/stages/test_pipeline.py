@@ -1256,3 +1256,41 @@ def test_a_cached_stage_says_its_warnings_again(discovery_log: Path, tmp_path: P
     assert first.warnings and again.warnings == first.warnings, (first.warnings, again.warnings)
     assert pl.read_manifest(tmp_path / "d", "models")["warnings"] == [w for w in first.warnings
                                                                      if w.startswith("models: ")]
+
+
+def test_log_entries_set_a_logs_own_parameters(tmp_path: Path):
+    """`[[log]]` entries: a fixed laser's profile for the logs they match, the run's tables for the
+    rest (parameters were per run: a fixed-laser and a moving-robot log needed two runs, and two class
+    sets). Checked when read; tables the fleet's steps read cannot be set per log."""
+    f = tmp_path / "p.toml"
+    f.write_text('[discovery]\ndelta_T = 0.9\n\n[[log]]\nmatch = "*leg_tracker/*"\n[log.ingest]\n'
+                 'pose = "static:0,0,0"\n[log.discovery]\nrim_width = 1\n\n[[log]]\nmatch = "p1.bag"\n'
+                 '[log.discovery]\nrim_width = 2\n')
+    rp = pl.load_run_params(f)
+    assert rp["discovery"].delta_T == 0.9 and rp["discovery"].rim_width == 3
+    fixed = rp.for_log(Path("data/leg_tracker/p1.bag"))          # both entries, in file order
+    assert (fixed["discovery"].rim_width, fixed["discovery"].delta_T, fixed["ingest"].pose) == (2, 0.9,
+                                                                                               "static:0,0,0")
+    other = rp.for_log(tmp_path / "intel.log.gz")
+    assert other.tables == rp.tables and other.for_log("x") is other
+    assert rp.for_log(Path("elsewhere/leg_tracker/a.bag"))["discovery"].rim_width == 1
+    for body, said in (('[[log]]\n[log.discovery]\nrim_width = 1\n', r"\[\[log\]\] 1: needs match"),
+                       ('[[log]]\nmatch = "*"\n[log.shapes]\nepsilon = 0.1\n', r"shapes cannot be set per log"),
+                       ('[[log]]\nmatch = "*"\n[log.discovery]\nrim_widht = 1\n', r"\[\[log\]\] 1 \(match '\*'\) "
+                                                                                  r"\[discovery\].*rim_widht")):
+        f.write_text(body)
+        with pytest.raises(ParameterError, match=said):
+            pl.load_run_params(f)
+
+
+def test_a_log_entry_changes_only_its_logs_keys(logs: Path, tmp_path: Path):
+    base = pl.load_run_params()
+    f = tmp_path / "p.toml"
+    f.write_text('[[log]]\nmatch = "a_*"\n[log.discovery]\nrim_width = 1\n')
+    rp = pl.load_run_params(f)
+    a, b = logs / "a_discovery.mcap", logs / "b_babbling.mcap"
+    for log, changed in ((a, True), (b, False)):
+        before = {st.stage: st.key for st in pl.plan_log(log, tmp_path / "w" / log.stem, base, remember=False).steps}
+        after = {st.stage: st.key for st in pl.plan_log(log, tmp_path / "w" / log.stem, rp, remember=False).steps}
+        assert before["ingest"] == after["ingest"]
+        assert (before["individuate"] != after["individuate"]) == changed, log

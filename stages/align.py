@@ -275,9 +275,9 @@ class Scan:
 
     def unusable(self, skip_occluded_bounds: bool = True, bound_margin: int = 0) -> str:
         """Why BV ignores this scan: ``"no_bound"`` (a bound beam, or one of the ``bound_margin`` beams
-        beyond it, lies outside the fan), ``"occluded"`` (with ``skip_occluded_bounds``, see
-        :meth:`bounds_occluded`), or ``""`` if it is usable."""
-        if any(self.open_sides(bound_margin)):
+        beyond it, lies outside the fan, or a bound beam has no reading), ``"occluded"`` (with
+        ``skip_occluded_bounds``, see :meth:`bounds_occluded`), or ``""`` if it is usable."""
+        if any(self.open_sides(bound_margin)) or self.bound_unread():
             return "no_bound"
         if skip_occluded_bounds and self.bounds_occluded():
             return "occluded"
@@ -295,6 +295,11 @@ class Scan:
         side's bound present and, with ``skip_occluded_bounds``, not occluded: the scans that
         :func:`pack`'s ``open_edge`` keeps."""
         return sum(self.open_sides(bound_margin)) == 1 and not (skip_occluded_bounds and self.bounds_occluded())
+
+    def bound_unread(self) -> bool:
+        """Whether a bound beam has no reading (NaN: a bad reading ingested with ``bad_reading =
+        "no_reading"``): nothing is known past that side, as with a bound outside the fan."""
+        return any(b is not None and math.isnan(float(self.ranges[b])) for b in (self.left_bound, self.right_bound))
 
     def bounds_occluded(self) -> bool:
         """Whether a bound beam returns nearer than its neighbouring object beam (something in front)."""

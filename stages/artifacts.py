@@ -202,12 +202,14 @@ def new_files_removed_on_failure(paths: Iterable[str | Path]) -> Iterator[None]:
 
 @contextlib.contextmanager
 def earlier_outputs_kept_on_failure(paths: Iterable[str | Path]) -> Iterator[None]:
-    """For a command of several steps run again with ``--force`` over its earlier outputs (``opal
-    demo``): each of ``paths`` that exists is first moved aside (renamed beside itself); if the block
-    fails or is interrupted, what it wrote there is removed (:func:`new_files_removed_on_failure`) and
-    the earlier outputs are put back, so a cut-off re-run leaves the earlier set whole, never new
-    snapshots beside old tracks and an old report; if it succeeds, they are deleted. The renames are
-    held against signals (:func:`stages.signals.signals_held`)."""
+    """For a command of several steps run again over its earlier outputs (``opal demo``): each of
+    ``paths`` that exists is first moved aside (renamed beside itself); if the block fails or is
+    interrupted, what it wrote there is removed (:func:`new_files_removed_on_failure`) and the earlier
+    outputs are put back, so a cut-off re-run leaves the earlier set whole, never new snapshots
+    beside old tracks and an old report. If it succeeds, every earlier file the block did not write
+    again is moved back into place (another section's report, a user's notes in an owned folder:
+    nothing but what the block rewrote is lost) and the rest is deleted. The renames are held against
+    signals (:func:`stages.signals.signals_held`)."""
     import shutil
 
     from .signals import signals_held
@@ -215,13 +217,32 @@ def earlier_outputs_kept_on_failure(paths: Iterable[str | Path]) -> Iterator[Non
     owned = [Path(p) for p in paths]
     aside: list[tuple[Path, Path]] = []
 
+    def remove(p: Path) -> None:
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        elif p.exists() or p.is_symlink():
+            with contextlib.suppress(OSError):
+                p.unlink()
+
     def put_back() -> None:
         for p, q in reversed(aside):
-            if p.is_dir() and not p.is_symlink():
-                shutil.rmtree(p, ignore_errors=True)
-            elif p.exists() or p.is_symlink():
-                p.unlink()
-            os.replace(q, p)
+            remove(p)
+            with contextlib.suppress(OSError):      # (best effort: the original error is the one to say)
+                os.replace(q, p)
+
+    def keep_the_rest() -> None:
+        for p, q in aside:
+            if q.is_dir() and not q.is_symlink():
+                for f in sorted(q.rglob("*")):
+                    dest = p / f.relative_to(q)
+                    if (f.is_file() or f.is_symlink()) and not (dest.exists() or dest.is_symlink()):
+                        with contextlib.suppress(OSError):
+                            dest.parent.mkdir(parents=True, exist_ok=True)
+                            os.replace(f, dest)
+            elif not (p.exists() or p.is_symlink()):
+                with contextlib.suppress(OSError):
+                    os.replace(q, p)
+            remove(q)
 
     with signals_held():
         try:
@@ -240,12 +261,8 @@ def earlier_outputs_kept_on_failure(paths: Iterable[str | Path]) -> Iterator[Non
         with signals_held():
             put_back()
         raise
-    for _, q in aside:
-        if q.is_dir() and not q.is_symlink():
-            shutil.rmtree(q, ignore_errors=True)
-        else:
-            with contextlib.suppress(OSError):
-                q.unlink()
+    with signals_held():
+        keep_the_rest()
 
 
 _GROUP: contextvars.ContextVar[list[tuple[Path, Path]] | None] = contextvars.ContextVar("opal_renames", default=None)

@@ -385,9 +385,10 @@ class Survey:
 
 def survey(path: Path, params: DiscoveryParams, batch_scans: int = 65536) -> Survey:
     """First pass over the scan table's pose columns: grid extent, reach, poses missing, pose
-    jumps. Streams; nothing per scan is kept but the jump indices. The ranges are read only if
-    some scan has no known range_max or it is longer than ``no_return_range`` (to find how far
-    the returns reach); the beams per scan come from the Parquet metadata."""
+    jumps. Streams; nothing per scan is kept but the jump indices and the time between scans (8
+    bytes a scan). The ranges are read only if some scan has no known range_max or it is longer
+    than ``no_return_range`` (to find how far the returns reach); the beams per scan come from the
+    Parquet metadata."""
     pf = parquet_file(path)
     sv = Survey()
     md = pf.metadata

@@ -127,27 +127,48 @@ class RunParams:
     #: (pattern, {table: {field: value}}) per ``[[log]]`` entry, in file order, and the tables as given
     per_log: tuple[tuple[str, dict[str, dict[str, Any]]], ...] = ()
     given: dict[str, dict[str, Any]] = dc_field(default_factory=dict)
+    source: str = "parameters"
 
     def __getitem__(self, name: str) -> Any:
         return self.tables[name]
 
     def for_log(self, log: str | Path) -> RunParams:
         """The parameters of ``log``: the run's, then each ``[[log]]`` entry whose ``match`` (a glob,
-        ``fnmatch``) matches the log's path as given, its absolute path or its name, in file order."""
+        ``fnmatch``) matches the log's path as given, its absolute path (with or without its symlinks
+        resolved) or its name, in file order."""
+        if not self.per_log:
+            return self
+        doc = {t: dict(v) for t, v in self.given.items()}
+        hit = False
+        for tables in self._matching(log):
+            hit = True
+            for t, values in tables.items():
+                doc.setdefault(t, {}).update(values)
+        return _run_params(doc, f"{self.source}: the [[log]] entries for {log}") if hit else RunParams(self.tables)
+
+    def _matching(self, log: str | Path) -> list[dict[str, dict[str, Any]]]:
         import fnmatch
+
+        names = {str(log), os.path.abspath(log), os.path.realpath(log), Path(log).name}
+        return [tables for pattern, tables in self.per_log if any(fnmatch.fnmatchcase(n, pattern) for n in names)]
+
+    def pinned(self, logs: Sequence[str | Path]) -> RunParams:
+        """The same parameters with each ``[[log]]`` entry tied to the logs it matches now, by their
+        absolute paths: a cluster's workers see only those (a relative ``match`` then matched
+        nothing, and the run used the run's tables for those logs)."""
+        import glob
 
         if not self.per_log:
             return self
-        p = Path(log)
-        names = {str(log), str(p.absolute()), p.name}
-        doc = {t: dict(v) for t, v in self.given.items()}
-        hit = False
-        for pattern, tables in self.per_log:
-            if any(fnmatch.fnmatchcase(n, pattern) for n in names):
-                hit = True
+        pins = []
+        for lg in logs:
+            merged: dict[str, dict[str, Any]] = {}
+            for tables in self._matching(lg):
                 for t, values in tables.items():
-                    doc.setdefault(t, {}).update(values)
-        return _run_params(doc, f"[[log]] for {log}") if hit else RunParams(self.tables)
+                    merged.setdefault(t, {}).update(values)
+            if merged:
+                pins.append((glob.escape(os.path.realpath(lg)), merged))
+        return RunParams(self.tables, tuple(pins), self.given, self.source)
 
 
 def load_run_params(path: str | Path | None = None, overrides: dict[str, dict[str, Any]] | None = None
@@ -168,6 +189,7 @@ def load_run_params(path: str | Path | None = None, overrides: dict[str, dict[st
     elif keys:
         raise ParameterError(f"{source}: {', '.join(keys)} {'is a key' if len(keys) == 1 else 'are keys'} beside "
                              f"the tables; each belongs in a table (valid: {', '.join(classes)})")
+    given = {k: dict(v) if isinstance(v, dict) else v for k, v in doc.items()}
     for k, v in (overrides or {}).items():
         doc.setdefault(k, {}).update(v)
     base = _run_params(doc, source)
@@ -193,7 +215,9 @@ def load_run_params(path: str | Path | None = None, overrides: dict[str, dict[st
             _run_params({**{k: dict(v) for k, v in doc.items()}, t: {**doc.get(t, {}), **values}},
                         f"{where} (match {pattern!r})")
         per_log.append((pattern, e))
-    return RunParams(base.tables, tuple(per_log), {k: dict(v) for k, v in doc.items()})
+    if overrides:       # the command line's (--command-topic) over every entry: last, for every log
+        per_log.append(("*", {k: dict(v) for k, v in overrides.items()}))
+    return RunParams(base.tables, tuple(per_log), given, source)
 
 
 def _run_params(doc: dict[str, Any], source: str) -> RunParams:
@@ -1312,6 +1336,7 @@ def run_pipeline(paths: Sequence[str | Path], out: str | Path, params: RunParams
         if not scheduler:
             raise ParameterError("--scheduler needs an address (e.g. tcp://HOST:8786)")
     out = Path(out)
+    params = params.pinned(logs)          # (the [[log]] entries matched on the paths as given)
     folders = log_folders(logs, out)      # (refuses an out in a log before making anything there)
     make_folder(out)
     with run_lock(out):
@@ -1430,6 +1455,12 @@ def _execute(logs: Sequence[Path], folders: Sequence[Path], out: Path, params: R
     # no log folder made
     plans = [plan_log(lg, f, params, remember=False) for lg, f in zip(logs, folders)]
     steps = plan_fleet([p for p in plans if p.error is None], out, params, force, distances)
+    # not refused: each log's digest is remembered now (from this process's memo, no second read), for
+    # the pool's processes and the cluster's workers, which do not share that memo
+    for lg, f, pl_ in zip(logs, folders, plans):
+        if pl_.error is None:
+            with contextlib.suppress(OpalError, OSError):
+                log_hash(lg, f, remember=True)
     cls_steps = [st for st in steps if st.stage == "classify"]
     index = {str(lg): i for i, lg in enumerate(logs)}
     done: list[tuple[str, str]] = []

@@ -1118,11 +1118,12 @@ def _share(results: list[Any], sizes: list[tuple[int, int]]) -> dict[int, list[A
 
 
 def scan_of_reading(ranges: Any, support: Any, angles: Any) -> Scan | None:
-    """The :class:`Scan` of a laser reading (non-finite ranges: no return) with the object's beams
+    """The :class:`Scan` of a laser reading (±inf: no return; NaN, a bad reading ingested as no
+    reading, kept: it tells nothing, where +inf would say the beam met nothing) with the object's beams
     ``support``, or None if they make no scan (e.g. no object beam)."""
     r = np.asarray(ranges, dtype=np.float64)
     try:
-        return Scan(np.where(np.isfinite(r), r, np.inf), support, angles)
+        return Scan(np.where(np.isinf(r), np.inf, r), support, angles)
     except InputError:
         return None
 

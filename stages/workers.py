@@ -193,6 +193,20 @@ def _stop_pool(ex: Any) -> None:
         manager.join(5.0)
 
 
+def _tracker_without_hangup() -> None:
+    """Start multiprocessing's resource tracker (if it is not running) with SIGHUP blocked: it ignores
+    SIGINT and SIGTERM itself but not SIGHUP, so a closed terminal killed it with the run, and the pool
+    then printed "resource_tracker: process died unexpectedly" and a KeyError traceback per semaphore
+    (R21). The tracker inherits the mask it was started with (:func:`stages.signals.signals_held`
+    blocks SIGHUP too); opal's own process unwinds as the hang-up asks."""
+    from multiprocessing import resource_tracker
+
+    from .signals import signals_held
+
+    with signals_held():
+        resource_tracker.ensure_running()
+
+
 @contextlib.contextmanager
 def pool(workers: int, context: str | None = None, initializer: Any = None, initargs: tuple[Any, ...] = ()
          ) -> Iterator[Any]:
@@ -202,6 +216,7 @@ def pool(workers: int, context: str | None = None, initializer: Any = None, init
     waiting, as usual."""
     import multiprocessing as mp
 
+    _tracker_without_hangup()
     ex = _pool_class()(max(1, int(workers)), mp_context=mp.get_context(context) if context else None,
                        initializer=_worker_start, initargs=(initializer, initargs))
     try:

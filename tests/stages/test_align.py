@@ -697,3 +697,21 @@ def test_the_largest_exterior_error_leaves_the_interior_errors_out() -> None:
     res = align(M)
     assert res.bv_before == pytest.approx(0.05 ** 2)
     assert res.max_exterior_before == 0.0 == max_exterior_error(M)
+
+
+def test_a_bound_beam_with_no_reading_makes_the_scan_unusable_for_bv():
+    """A NaN bound (a bad reading ingested as no reading) told BV nothing, yet the scan was used (and
+    the localiser read it as no return, free space): now it counts as "no_bound" (R21)."""
+    from stages.recognize import scan_of_reading
+
+    a = np.radians(np.arange(-10, 11))
+    r = np.full(21, 3.0)
+    r[8:13] = 1.0
+    assert Scan(r, np.arange(8, 13), a).unusable() == ""
+    for bound in (7, 13):
+        rr = r.copy()
+        rr[bound] = np.nan
+        s = Scan(rr, np.arange(8, 13), a)
+        assert s.bound_unread() and s.unusable() == "no_bound" and not s.bounds_occluded()
+    assert np.array_equal(scan_of_reading([np.nan, 1.0, np.inf, -np.inf], [1], np.radians([0, 1, 2, 3])).ranges,
+                          [np.nan, 1.0, np.inf, np.inf], equal_nan=True)

@@ -176,12 +176,17 @@ def test_earlier_outputs_come_back_whole_when_a_forced_rerun_is_cut_off(tmp_path
             raise KeyboardInterrupt
     assert tree() == earlier and not (tmp_path / "report").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["log.mcap", "neighbour.txt", "work"]
+    (tmp_path / "work" / "notes").mkdir()
+    (tmp_path / "work" / "notes" / "mine.txt").write_text("a user's notes")
     with earlier_outputs_kept_on_failure(owned):
         (tmp_path / "log.mcap").write_text("new log")
         (tmp_path / "work").mkdir()
         (tmp_path / "work" / "snapshots.parquet").write_text("new snapshots")
+    # what the block wrote replaces the earlier; what it did not write (the earlier tracks, a user's
+    # notes) is as it was (R21: a succeeding demo deleted every file of its folders it had not written)
     assert tree() == {"log.mcap": "new log", "neighbour.txt": "someone else's",
-                      "work/snapshots.parquet": "new snapshots"}
+                      "work/notes/mine.txt": "a user's notes", "work/snapshots.parquet": "new snapshots",
+                      "work/tracks.parquet": "old tracks"}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["log.mcap", "neighbour.txt", "work"]
 
 

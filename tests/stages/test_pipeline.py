@@ -1294,3 +1294,38 @@ def test_a_log_entry_changes_only_its_logs_keys(logs: Path, tmp_path: Path):
         after = {st.stage: st.key for st in pl.plan_log(log, tmp_path / "w" / log.stem, rp, remember=False).steps}
         assert before["ingest"] == after["ingest"]
         assert (before["individuate"] != after["individuate"]) == changed, log
+
+
+def test_log_entries_hold_for_a_logs_resolved_path_once_pinned(tmp_path: Path, monkeypatch):
+    """With --scheduler the logs go to the workers as resolved paths: a relative match ("logs/fixed_*")
+    matched none of them, and the cluster ran those logs with the run's tables (R21)."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "logs").mkdir()
+    f = tmp_path / "p.toml"
+    f.write_text('[[log]]\nmatch = "logs/fixed_*"\n[log.discovery]\nrim_width = 1\n')
+    rp = pl.load_run_params(f)
+    given = Path("logs/fixed_a.mcap")
+    assert rp.for_log(given)["discovery"].rim_width == 1
+    assert rp.for_log(given.resolve())["discovery"].rim_width == 3          # the match is on the path given
+    pinned = rp.pinned([given, Path("logs/other.mcap")])
+    assert pinned.for_log(given.resolve())["discovery"].rim_width == 1
+    assert pinned.for_log(given)["discovery"].rim_width == 1
+    assert pinned.for_log(Path("logs/other.mcap").resolve())["discovery"].rim_width == 3
+    assert pinned.tables == rp.tables
+
+
+def test_the_command_line_beats_a_log_entry(tmp_path: Path):
+    """--command-topic (an override) was silently overridden by a [[log]] entry's [log.filters] (R21)."""
+    f = tmp_path / "p.toml"
+    f.write_text('[[log]]\nmatch = "*.bag"\n[log.filters]\ncommand_topic = "/teleop"\n[log.discovery]\n'
+                 'rim_width = 1\n')
+    rp = pl.load_run_params(f, {"filters": {"command_topic": "/cmd_vel"}})
+    mine = rp.for_log("a.bag")
+    assert mine["filters"].command_topic == "/cmd_vel" and mine["discovery"].rim_width == 1
+    assert rp.for_log("a.mcap")["filters"].command_topic == "/cmd_vel"
+    assert rp.pinned(["a.bag"]).for_log(Path("a.bag").resolve())["filters"].command_topic == "/cmd_vel"
+    # two entries valid alone but not together: refused at the log, naming the file
+    f.write_text('[[log]]\nmatch = "*a*"\n[log.structural]\nmin_scans = 20\n[[log]]\nmatch = "*b*"\n'
+                 '[log.structural]\nmax_scans = 10\n')
+    with pytest.raises(ParameterError, match=rf"{f}: the \[\[log\]\] entries for ab.mcap \[structural\]"):
+        pl.load_run_params(f).for_log("ab.mcap")

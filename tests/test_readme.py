@@ -21,8 +21,10 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 
 
 def _example_lines() -> list[str]:
-    blocks = re.findall(r"^```\n(.*?)^```", README.read_text(), re.S | re.M)
-    lines = [ln.split("  #")[0].strip() for b in blocks for ln in b.splitlines()]
+    # a block may name its language (```toml): its fence still closes it, and only shell blocks hold commands
+    blocks = re.findall(r"^```(\w*)\n(.*?)^```", README.read_text(), re.S | re.M)
+    lines = [ln.split("  #")[0].strip() for lang, b in blocks if lang in ("", "sh", "bash", "console")
+             for ln in b.splitlines()]
     return [ln for ln in lines if ln.startswith("opal ")]
 
 

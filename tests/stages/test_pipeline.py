@@ -1329,3 +1329,17 @@ def test_the_command_line_beats_a_log_entry(tmp_path: Path):
                  '[log.structural]\nmax_scans = 10\n')
     with pytest.raises(ParameterError, match=rf"{f}: the \[\[log\]\] entries for ab.mcap \[structural\]"):
         pl.load_run_params(f).for_log("ab.mcap")
+
+
+def test_the_mixed_fleet_file_gives_the_fixed_lasers_the_stationary_profile():
+    """data/params/mixed_fleet.toml's fixed-laser entry holds stationary.toml's values, for the
+    leg_tracker bags only."""
+    from stages.discovery_params import load_params
+
+    root = Path(__file__).resolve().parents[2]
+    rp = pl.load_run_params(root / "data" / "params" / "mixed_fleet.toml")
+    fixed = rp.for_log("../shared/data/real/leg_tracker/positive_1_sequence.bag")
+    profile = load_params(root / "data" / "params" / "stationary.toml")
+    assert fixed["discovery"] == profile and fixed["ingest"].pose == "static:0,0,0"
+    moving = rp.for_log("../shared/data/real/carmen/intel-corrected.log.gz")
+    assert moving.tables == pl.load_run_params().tables

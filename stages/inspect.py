@@ -188,6 +188,7 @@ def _folder(p: Path, verify: bool = False) -> list[dict[str, Any]]:
     """The records of what folder ``p`` holds (see :func:`inspect_all`)."""
     entries = sorted(p.iterdir())
     found = []
+    _say_stray(p, entries)
     for f in entries:
         if not f.is_file():
             continue
@@ -207,6 +208,27 @@ def _folder(p: Path, verify: bool = False) -> list[dict[str, Any]]:
                 found.append({"path": str(d), "kind": "error",
                               "error": f"{d}: cannot read this folder ({err.strerror or type(err).__name__})"})
     return found
+
+
+def _say_stray(folder: Path, entries: list[Path]) -> None:
+    """Warn of the hidden temporary files an opal command makes beside its outputs (``.NAME.XXXX.tmp``,
+    and ``.NAME.XXXX.earlier`` of ``opal demo``) found in ``folder``: a run killed outright (SIGKILL,
+    a power cut) leaves them, and no later run removes them (or a run is writing them now)."""
+    import warnings
+
+    stray = [f for f in entries if f.name.startswith(".") and (f.name.endswith(".tmp") or ".earlier" in f.name)
+             and f.name.count(".") >= 3]
+    if stray:
+        def size(f: Path) -> int:
+            try:
+                return f.stat().st_size if f.is_file() else sum(q.stat().st_size for q in f.rglob("*") if q.is_file())
+            except OSError:
+                return 0
+        names = ", ".join(f"{f.name} ({size_text(size(f))})" for f in stray[:3])
+        more = f" and {len(stray) - 3} more" if len(stray) > 3 else ""
+        warnings.warn(f"{folder}: {count_text(len(stray), 'temporary file')} of opal's left beside the outputs: "
+                      f"{names}{more}; a run killed outright leaves them (the outputs beside them are the "
+                      "earlier ones), unless one is writing them now: remove them", stacklevel=3)
 
 
 def _record(p: Path, verify: bool = False) -> dict[str, Any]:

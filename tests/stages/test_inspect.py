@@ -452,3 +452,22 @@ def test_verify_runs_sqlites_integrity_check_on_a_db3(tmp_path: Path):
         assert db.execute("select count(*) from messages").fetchone() == (200,)
     with pytest.raises(InputError, match=r"bag_0\.db3: SQLite integrity check failed \(row \d+ missing from index ts"):
         check_content(p)
+
+
+def test_temporary_files_a_killed_run_left_are_said(discovery_scans: Path, tmp_path: Path):
+    """A run killed outright leaves `.NAME.XXXX.tmp` beside its outputs, which no later run removes;
+    inspect listed the folder as if whole (R19)."""
+    import warnings
+
+    shutil.copy(discovery_scans, tmp_path / "scans.parquet")
+    (tmp_path / ".scans.parquet.k3j2h1g0.tmp").write_bytes(b"x" * 2000)
+    (tmp_path / "sub").mkdir()
+    shutil.copy(discovery_scans, tmp_path / "sub" / "scans.parquet")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        got = inspect_all([tmp_path])
+    assert [d["kind"] for d in got] == ["artifact", "artifact"]
+    said = [str(w.message) for w in caught]
+    assert said == [f"{tmp_path}: 1 temporary file of opal's left beside the outputs: .scans.parquet.k3j2h1g0.tmp "
+                    "(2.0 kB); a run killed outright leaves them (the outputs beside them are the earlier ones), "
+                    "unless one is writing them now: remove them"], said

@@ -37,6 +37,7 @@ STAGES = "Stages, one at a time"
 RUNS = "The whole pipeline and the reproduction"
 
 F = TypeVar("F", bound=Callable[..., Any])
+T = TypeVar("T")
 
 
 def _show_version(value: bool) -> None:
@@ -73,6 +74,23 @@ def fail(msg: str, code: int = 2) -> None:
     """Say ``msg`` as one line (a library's message may hold line breaks) and exit with ``code``."""
     error("; ".join(part.strip() for part in str(msg).splitlines() if part.strip()) or str(msg))
     raise typer.Exit(code)
+
+
+def from_options(cls: type[T], options: dict[str, str], **values: Any) -> T:
+    """``cls(**values)`` for a command whose options set those fields, a refused value said by its
+    option: ``--pose-tolerance -1.0 is below its minimum 0.0 s``, not ``IngestParams.pose_tolerance =
+    -1.0 ...``, which names a field the user never typed. ``options``: field → option name."""
+    from stages.errors import ParameterError
+
+    try:
+        return cls(**values)
+    except ParameterError as err:
+        text = str(err)
+        for field, option in options.items():
+            for head in (f"{cls.__name__}.{field} = ", f"{cls.__name__}.{field} "):
+                if text.startswith(head):
+                    raise ParameterError(f"{option} {text[len(head):]}") from None
+        raise
 
 
 def output_file(text: str) -> Path:

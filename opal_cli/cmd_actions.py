@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from .app import STAGES, app, handled, output_file, warn
+from .app import STAGES, app, from_options, handled, output_file, warn
 
 
 @app.command("learn-actions", rich_help_panel=STAGES)
@@ -40,7 +40,8 @@ def learn_actions_cmd(
 
     if object_model_id is not None and object_model is None:
         raise ParameterError("--object-model-id needs --object-model")
-    fp = FilterParams(command_topic=command_topic, trial_gap_s=trial_gap)
+    fp = from_options(FilterParams, {"trial_gap_s": "--trial-gap", "command_topic": "--command-topic"},
+                      command_topic=command_topic, trial_gap_s=trial_gap)
     res = learn_from_logs(logs, out, work=work, utility=utility, force=force, workers=workers, filter_params=fp,
                           object_model=(object_model, object_model_id) if object_model is not None else None)
     for n in res.notes:

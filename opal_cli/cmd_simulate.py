@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from .app import LOGS, Progress, app, handled, output_file, warn
+from .app import LOGS, Progress, app, from_options, handled, output_file, warn
 
 
 @app.command(rich_help_panel=LOGS)
@@ -71,7 +71,9 @@ def ingest(
     """Read a log into the scan table every later stage reads."""
     from stages.ingest import IngestParams, ingest as run
 
-    params = IngestParams(scan_topic=scan_topic, pose=pose, pose_tolerance=pose_tolerance, bad_reading=bad_reading)
+    params = from_options(IngestParams, {"pose_tolerance": "--pose-tolerance", "bad_reading": "--bad-reading",
+                                         "pose": "--pose", "scan_topic": "--scan-topic"},
+                          scan_topic=scan_topic, pose=pose, pose_tolerance=pose_tolerance, bad_reading=bad_reading)
     report = run(log, out, params, force=force)      # its warnings are printed as it issues them
     typer.echo(f"{out}: {report.scans} scans from {log} ({report.format}, {report.scan_topic}, "
                f"pose {report.pose_source})")

@@ -37,7 +37,14 @@ def test_errors_are_one_line(tmp_path: Path):
     r = runner.invoke(app, ["ingest", str(tmp_path / "a.mcap"), "--out", str(tmp_path / "o.parquet"),
                             "--bad-reading", "drop"])
     assert r.exit_code == 2 and r.output.strip().count("\n") == 0, r.output
-    assert "bad_reading = 'drop'; valid: no_return, no_reading" in r.output
+    assert r.output == "opal: error: --bad-reading 'drop'; valid: no_return, no_reading\n", r.output
+    # a refused option value is said by the option, not by the field behind it (R19)
+    r = runner.invoke(app, ["ingest", str(tmp_path / "a.mcap"), "--out", str(tmp_path / "o.parquet"),
+                            "--pose-tolerance", "-1"])
+    assert r.exit_code == 2 and r.output == "opal: error: --pose-tolerance -1.0 is below its minimum 0.0 s\n"
+    r = runner.invoke(app, ["learn-actions", str(tmp_path / "a.mcap"), "--out", str(tmp_path / "a.json"),
+                            "--trial-gap", "-1"])
+    assert r.exit_code == 2 and r.output == "opal: error: --trial-gap -1.0 is below its minimum 0.01 s\n", r.output
     r = runner.invoke(app, ["simulate", "nowhere", "--out", str(tmp_path / "x.mcap")])
     assert r.exit_code == 2 and "unknown scenario 'nowhere'" in r.output
     assert not (tmp_path / "x.mcap").exists()

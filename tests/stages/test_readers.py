@@ -798,7 +798,7 @@ def test_cli_errors_are_one_line(tmp_path: Path):
         (["--pose", "tf:odom"], "no tf path from frame 'odom'"),
         (["--pose", "static:1,2"], "expected static:x,y,theta"),
         (["--scan-topic", "/nope"], "no LaserScan topic /nope"),
-        (["--pose-tolerance", "-1"], "pose_tolerance = -1.0 is below its minimum"),
+        (["--pose-tolerance", "-1"], "--pose-tolerance -1.0 is below its minimum"),
     ]:
         r = runner.invoke(app, ["ingest", str(FREIBURG_ROS2), "-o", str(tmp_path / "o.parquet"), *args])
         assert r.exit_code == 2, (args, r.output)

@@ -300,10 +300,12 @@ def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = Non
     if not math.isfinite(sc.duration) or not 0 < sc.duration <= MAX_DURATION_S:
         where = "--duration" if duration is not None else f"{src}: duration"
         raise ParameterError(f"{where} must be positive and at most {MAX_DURATION_S:g} s, got {sc.duration}")
-    if math.floor(sc.duration * sc.laser.rate_hz + 1e-9) < 1:     # Simulation.run's scan count
-        where = "--duration" if duration is not None else f"{src}: duration"
-        raise ParameterError(f"{where} {sc.duration:g} s is shorter than one scan period "
-                             f"({1 / sc.laser.rate_hz:g} s at {sc.laser.rate_hz:g} Hz): the log would hold no scan")
+    own = float(head["duration"]) if "duration" in head else sc.duration    # the file's, checked under --duration too
+    for where, d in (("--duration" if duration is not None else f"{src}: duration", sc.duration),
+                     (f"{src}: duration", own)):
+        if math.floor(d * sc.laser.rate_hz + 1e-9) < 1:     # Simulation.run's scan count
+            raise ParameterError(f"{where} {d:g} s is shorter than one scan period "
+                                 f"({1 / sc.laser.rate_hz:g} s at {sc.laser.rate_hz:g} Hz): the log would hold no scan")
     _check_physics_step(sc)
     if not steps:
         raise InputError(f"{src}: the robot programme is empty (no [[step]], [babbling] or [circling]): the log "

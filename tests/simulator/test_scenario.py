@@ -200,6 +200,9 @@ def test_bad_scenario_file(tmp_path: Path):
     for d in (None, 5.0):
         with pytest.raises(InputError, match="bad.toml: scenario.duration = 'long' must be a number"):
             load_scenario(str(p), duration=d)
+    p.write_text('[scenario]\nduration = 0.01\n[[step]]\ntype = "wait"\nduration = 1\n')
+    with pytest.raises(ParameterError, match=r"bad.toml: duration 0.01 s is shorter than one scan period"):
+        load_scenario(str(p), duration=3.0)
     for d in (math.nan, math.inf, 0.0, 1e308):
         with pytest.raises(ParameterError, match="--duration must be positive and at most 1e.06 s"):
             load_scenario("babbling", duration=d)

@@ -24,7 +24,6 @@ SHA-256 of its first MiB, and for simulated logs the scenario and seed) go into 
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import math
 from collections.abc import Iterator
@@ -573,7 +572,7 @@ def ingest(log: str | Path, out: str | Path, params: IngestParams | None = None,
     to ``out`` (atomically: nothing is written when reading fails). Returns the report; its
     warnings (a log cut off, scans dropped) are also issued as :mod:`warnings`, so every caller (the
     CLI, the stage cache, the sections) says them."""
-    from .readers import read_log, source_file
+    from .readers import _rosbag2_metadata, read_log, source_file
 
     params = params or IngestParams()
     p = Path(log)
@@ -588,12 +587,9 @@ def ingest(log: str | Path, out: str | Path, params: IngestParams | None = None,
     check_destination(out, force)      # before reading: a folder, or a result kept without force
     report.source = source_identity(data_file) if data_file is not None else {}
     report.source["path"] = str(p)
-    meta = p / "metadata.yaml"
-    if p.is_dir() and meta.is_file():
-        with contextlib.suppress(OSError):
-            if "rosbag2_bagfile_information" not in meta.read_text(encoding="utf-8", errors="replace"):
-                report.notes.append(f"{meta}: not a rosbag2 metadata file (no rosbag2_bagfile_information); the "
-                                    "folder's storage files are read without it")
+    if p.is_dir() and (text := _rosbag2_metadata(p)) is not None and "rosbag2_bagfile_information" not in text:
+        report.notes.append(f"{p / 'metadata.yaml'}: not a rosbag2 metadata file (no rosbag2_bagfile_information); "
+                            "the folder's storage files are read without it")
     try:
         _write(p, out, params, report, read_log(p, params, report), force)
     except InputError as err:

@@ -136,21 +136,23 @@ class RunParams:
         """The parameters of ``log``: the run's, then each ``[[log]]`` entry whose ``match`` (a glob,
         ``fnmatch``) matches the log's path as given, its absolute path (with or without its symlinks
         resolved) or its name, in file order."""
-        if not self.per_log:
-            return self
-        doc = {t: dict(v) for t, v in self.given.items()}
-        hit = False
-        for tables in self._matching(log):
-            hit = True
-            for t, values in tables.items():
-                doc.setdefault(t, {}).update(values)
-        return _run_params(doc, f"{self.source}: the [[log]] entries for {log}") if hit else RunParams(self.tables)
+        merged = self._merged(log)
+        if not merged:
+            return self if not self.per_log else RunParams(self.tables)
+        doc = {t: {**self.given.get(t, {}), **values} for t, values in merged.items()}
+        return _run_params({**self.given, **doc}, f"{self.source}: the [[log]] entries for {log}")
 
-    def _matching(self, log: str | Path) -> list[dict[str, dict[str, Any]]]:
+    def _merged(self, log: str | Path) -> dict[str, dict[str, Any]]:
+        """The tables of every entry that matches ``log``, merged in file order ({} for none)."""
         import fnmatch
 
         names = {str(log), os.path.abspath(log), os.path.realpath(log), Path(log).name}
-        return [tables for pattern, tables in self.per_log if any(fnmatch.fnmatchcase(n, pattern) for n in names)]
+        merged: dict[str, dict[str, Any]] = {}
+        for pattern, tables in self.per_log:
+            if any(fnmatch.fnmatchcase(n, pattern) for n in names):
+                for t, values in tables.items():
+                    merged.setdefault(t, {}).update(values)
+        return merged
 
     def pinned(self, logs: Sequence[str | Path]) -> RunParams:
         """The same parameters with each ``[[log]]`` entry tied to the logs it matches now, by their
@@ -160,15 +162,8 @@ class RunParams:
 
         if not self.per_log:
             return self
-        pins = []
-        for lg in logs:
-            merged: dict[str, dict[str, Any]] = {}
-            for tables in self._matching(lg):
-                for t, values in tables.items():
-                    merged.setdefault(t, {}).update(values)
-            if merged:
-                pins.append((glob.escape(os.path.realpath(lg)), merged))
-        return RunParams(self.tables, tuple(pins), self.given, self.source)
+        pins = tuple((glob.escape(os.path.realpath(lg)), m) for lg in logs if (m := self._merged(lg)))
+        return RunParams(self.tables, pins, self.given, self.source)
 
 
 def load_run_params(path: str | Path | None = None, overrides: dict[str, dict[str, Any]] | None = None

@@ -268,23 +268,29 @@ def test_held_steps_under_a_storm_of_signals_leave_nothing_blocked_or_lost():
 
 # --- from a mutation audit: what no test pinned down -----------------------------------------------
 
-def test_a_signal_in_a_command_of_the_console_script_is_said_once_as_the_commands():
-    """Through opal_cli.entry (before_start installed first), Ctrl-C in a running command unwinds it
-    and is said once, as the command's, not 'before the command started' and not twice."""
-    body = ("import os, signal, sys, time\n"
+def _probe_sending(sig: str, seconds: float) -> str:
+    """A console-script run (through opal_cli.entry) of a command `probe` that sends itself ``sig``,
+    then sleeps ``seconds`` and prints "unwound" as it unwinds."""
+    return ("import os, signal, sys, time\n"
             "import opal_cli.main as m\n"
             "from opal_cli.app import handled\n"
             "@m.app.command('probe')\n"
             "@handled\n"
             "def probe():\n"
             "    try:\n"
-            "        os.kill(os.getpid(), signal.SIGINT)\n"
-            "        time.sleep(5)\n"
+            f"        os.kill(os.getpid(), signal.{sig})\n"
+            f"        time.sleep({seconds})\n"
             "    finally:\n"
             "        print('unwound', flush=True)\n"
             "sys.argv = ['opal', 'probe']\n"
             "from opal_cli.entry import main\n"
             "main()\n")
+
+
+def test_a_signal_in_a_command_of_the_console_script_is_said_once_as_the_commands():
+    """Through opal_cli.entry (before_start installed first), Ctrl-C in a running command unwinds it
+    and is said once, as the command's, not 'before the command started' and not twice."""
+    body = _probe_sending("SIGINT", 5)
     r = _script(body)
     assert (r.returncode, r.stdout, r.stderr) == (
         130, "unwound\n",
@@ -294,20 +300,7 @@ def test_a_signal_in_a_command_of_the_console_script_is_said_once_as_the_command
 def test_a_hangup_in_a_command_is_said_once_and_ignored_under_nohup():
     """SIGHUP in a running command unwinds it (its finally runs) and is said once, exit 129; under
     nohup (SIGHUP ignored by whoever started opal) it changes nothing."""
-    body = ("import os, signal, sys, time\n"
-            "import opal_cli.main as m\n"
-            "from opal_cli.app import handled\n"
-            "@m.app.command('probe')\n"
-            "@handled\n"
-            "def probe():\n"
-            "    try:\n"
-            "        os.kill(os.getpid(), signal.SIGHUP)\n"
-            "        time.sleep(2)\n"
-            "    finally:\n"
-            "        print('unwound', flush=True)\n"
-            "sys.argv = ['opal', 'probe']\n"
-            "from opal_cli.entry import main\n"
-            "main()\n")
+    body = _probe_sending("SIGHUP", 2)
     r = _script(body)
     assert (r.returncode, r.stdout, r.stderr) == (
         129, "unwound\n", "opal: error: hung up; no file was left half-written\n")

@@ -38,7 +38,10 @@ A tracker keeps its class once classified (§4.2.4): the first decisive model (m
 matched-incomplete) settles it and later models of the tracker are not classified. A tracker whose
 complete models were all uncertain stays uncertain; only trackers without a complete model are
 tried with their best incomplete model (most buckets, then most snapshots), at that model's end.
-A prototype is the model that founded the class; it does not change as members join.
+A prototype is the model that founded the class; it does not change as members join. A model
+that was complete but lost a bucket to the removal of incompatible snapshots (§4.2.3) is
+classified as complete by its last complete state (``lost_complete_*`` in ``shapes.parquet``,
+:func:`model_image`): the thesis classifies a model when it becomes complete.
 
 Measured on the simulator (complete models from one circling each, localisation error σ = 4 cm,
 τ = 5 s; ε = 0.10 m, four residual turns): same-object d_C 0.18–0.40 (mean 0.26; the porous
@@ -531,26 +534,47 @@ def _split(xs: np.ndarray, ys: np.ndarray, sizes: Sequence[int]) -> tuple[FloatA
     return tuple(np.c_[a, b] for a, b in zip(np.split(xs, cuts), np.split(ys, cuts)))
 
 
-def images_from_shapes(t: pa.Table, *, where: str = "shapes") -> list[ShapeImage]:
-    """The :class:`ShapeImage` of every row of a ``shapes.parquet`` table."""
-    xs, offs = list_values(t["xs"], np.float64)
-    ys, offs_y = list_values(t["ys"], np.float64)
+def model_image(model_id: int, tracker_id: int, complete: bool, complete_ns: int, end_ns: int, buckets: Sequence[bool],
+                snapshots: tuple[FloatArray, ...], lost: tuple[FloatArray, ...] | None = None) -> ShapeImage:
+    """The image a model is classified by: its standard image when it is complete at its end
+    (decided at ``complete_ns``); when it was complete once but a removal of incompatible snapshots
+    emptied a bucket, the image of its last complete state (``lost``, decided at ``complete_ns``:
+    §4.2.4 classifies a model when it is complete, and the tracker keeps the class); else its
+    incomplete image at ``end_ns``."""
+    if complete:
+        return ShapeImage(model_id, tracker_id, True, int(sum(bool(b) for b in buckets)),
+                          int(complete_ns if complete_ns >= 0 else end_ns), snapshots)
+    if lost and complete_ns >= 0:
+        return ShapeImage(model_id, tracker_id, True, len(buckets), int(complete_ns), lost)
+    return ShapeImage(model_id, tracker_id, False, int(sum(bool(b) for b in buckets)), int(end_ns), snapshots)
+
+
+def _list_points(t: pa.Table, xs_col: str, ys_col: str, sizes_col: str, where: str) -> list[tuple[FloatArray, ...]]:
+    """Per row, the snapshots of a pair of point-list columns split by a sizes column."""
+    xs, offs = list_values(t[xs_col], np.float64)
+    ys, offs_y = list_values(t[ys_col], np.float64)
+    ids = t["model_id"].to_pylist()
     if len(xs) == len(ys):
-        check_finite_points(xs, ys, offs, t["model_id"].to_pylist(), f"{where}: model ")
+        check_finite_points(xs, ys, offs, ids, f"{where}: model ")
     out = []
-    cols = {c: t[c].to_pylist() for c in ("model_id", "tracker_id", "complete", "complete_ns", "end_ns",
-                                          "buckets", "snapshot_sizes")}
-    for i in range(t.num_rows):
-        sizes = cols["snapshot_sizes"][i]
+    for i, sizes in enumerate(t[sizes_col].to_pylist()):
         if sum(sizes) != offs[i + 1] - offs[i] or offs[i + 1] - offs[i] != offs_y[i + 1] - offs_y[i]:
-            raise InputError(f"{where}: model {cols['model_id'][i]}: snapshot_sizes sum to {sum(sizes)}, but it "
-                             f"has {offs[i + 1] - offs[i]} xs and {offs_y[i + 1] - offs_y[i]} ys")
-        comp = bool(cols["complete"][i])
-        t_ns = cols["complete_ns"][i] if comp and cols["complete_ns"][i] >= 0 else cols["end_ns"][i]
-        out.append(ShapeImage(int(cols["model_id"][i]), int(cols["tracker_id"][i]), comp,
-                              int(sum(bool(b) for b in cols["buckets"][i])), int(t_ns),
-                              _split(xs[offs[i]:offs[i + 1]], ys[offs_y[i]:offs_y[i + 1]], sizes)))
+            raise InputError(f"{where}: model {ids[i]}: {sizes_col} sum to {sum(sizes)}, but it has "
+                             f"{offs[i + 1] - offs[i]} {xs_col} and {offs_y[i + 1] - offs_y[i]} {ys_col}")
+        out.append(_split(xs[offs[i]:offs[i + 1]], ys[offs_y[i]:offs_y[i + 1]], sizes))
     return out
+
+
+def images_from_shapes(t: pa.Table, *, where: str = "shapes") -> list[ShapeImage]:
+    """The :class:`ShapeImage` of every row of a ``shapes.parquet`` table (:func:`model_image`)."""
+    own = _list_points(t, "xs", "ys", "snapshot_sizes", where)
+    lost = _list_points(t, "lost_complete_xs", "lost_complete_ys", "lost_complete_sizes", where)
+    cols = {c: t[c].to_pylist() for c in ("model_id", "tracker_id", "complete", "complete_ns", "end_ns",
+                                          "buckets", "lost_complete_ns")}
+    return [model_image(int(cols["model_id"][i]), int(cols["tracker_id"][i]), bool(cols["complete"][i]),
+                        int(cols["complete_ns"][i]), int(cols["end_ns"][i]), cols["buckets"][i], own[i],
+                        lost[i] if cols["lost_complete_ns"][i] >= 0 else None)
+            for i in range(t.num_rows)]
 
 
 def classes_table(classes: Sequence[ShapeClass]) -> pa.Table:

@@ -4,9 +4,13 @@
 Registered in :data:`stages.evaluate.SECTIONS` when :mod:`stages.evaluate` is imported.
 
 ``opal evaluate classes LOG_OR_DIR``: ``LOG_OR_DIR`` is a discovery log (one log is evaluated),
-or a folder, into which the discovery scenario's seeds (``ClassesEvalParams.seeds``, 1–5) and
-the two-recycle-bin scenario ``discovery_twins`` (seed ``twins_seed``) are simulated as
-``discovery_seed<N>.mcap`` / ``discovery_twins_seed<N>.mcap`` when missing. Every log runs
+or a folder, into which the discovery scenario's seeds (``ClassesEvalParams.seeds``, 1–5), the
+two-recycle-bin scenario ``discovery_twins`` (seed ``twins_seed``) and ``discovery_pairs`` (seeds
+``pairs_seeds``, 1–5: two instances of each of three kinds, all circled, and a box moved while the robot
+watches it) are simulated as ``discovery_seed<N>.mcap``, ``discovery_twins_seed<N>.mcap`` and
+``discovery_pairs_seed<N>.mcap`` when missing. On the discovery seeds each class holds the tracker
+that founded it alone and the garbage-can is moved out of view, so class purity, classes per kind
+and "no model spans a move" hold there by construction; the pairs log is what tests them. Every log runs
 ingest → individuate → track (``stages.evaluate.prepare_discovery``) → shape models → classes;
 the artifacts go to ``WORK/<log stem>/`` (default ``OUT/classes/work``).
 
@@ -22,14 +26,19 @@ Ground truth (ours: the thesis has no evaluation protocol)
   one of the ``n_buckets`` viewing-direction buckets within ``max_view_range`` of the laser's true
   position (the shape parameters' values): what a complete model needs. A circled period *gets a
   complete model* when some complete model has that identity and all its snapshots lie in the
-  period.
+  period. A *complete model* is one complete at its end, or once complete and then made incomplete
+  by the removal of incompatible snapshots: its last complete state (its snapshots then) is what it
+  is classified by and judged on (``ShapeModel.complete_snapshots``).
 * *Moves*: a model *spans* a move when it holds snapshots of the moved object from before and
-  after it; the move is *rebuilt* when a model of the object holds snapshots only from after it.
+  after it; the move is *rebuilt* when a model of the object holds snapshots only from after it;
+  it is *in view* when the object is visible in the last scan before it and the first at or after
+  it (only then can the move test δ_M see it: an unseen move is caught, if at all, by the scans
+  seeing through the old model).
 
 Figures
 -------
 Per log: ``circled`` and ``circled_complete``; ``pedestrian_models_complete``; ``moves``,
-``moves_spanned`` and ``moves_rebuilt``; over the trackers with a class (``class_id`` ≥ 0):
+``moves_in_view``, ``moves_spanned`` and ``moves_rebuilt``; over the trackers with a class (``class_id`` ≥ 0):
 ``class_purity`` = Σ_c max_k n_ck / Σ_c n_c (n_ck: trackers of kind k in class c),
 ``classes_per_kind`` = the mean over object kinds with a classified tracker of the number of
 classes their trackers fall into, ``pedestrians_classified``; and ``second_instances`` /
@@ -38,13 +47,15 @@ of them classified into that class (``matched`` or ``matched-incomplete``) rathe
 one, and ``second_instances_nearest_distance_max``: the largest, over those entities, of their
 distance (d_C, or d' for an incomplete model) to the nearest class, to set against δ_C. With
 several logs each figure appears as ``<log stem>.<figure>`` and the targets use the aggregates
-(``class_purity_min``, ``classes_per_kind_mean``, ...) over the discovery seeds.
+over every log (``class_purity_min``, ``classes_per_kind_mean``, the ``*_total`` counts and their
+shares).
 
 Parameter sensitivity (§4.3: "similar results arise when the parameters are varied by twenty
 percent"): every numeric shape parameter (:class:`~stages.perceive_shapes.ShapeParams`) and every
 tracking parameter (δ_I, δ_T, δ_R, missing frames, min points, the permanence windows) at 0.8× and
 1.2× its value (integers rounded; a value that rounds back to itself is not run), on the first
-discovery log, reporting the class purity of each run. The sweep reuses what the varied parameter
+discovery log, reporting the class purity of each run, on the first pairs log when one is evaluated (where classes hold
+more than one tracker), else on the first log. The sweep reuses what the varied parameter
 does not change: δ_I re-runs individuation; the other tracking parameters re-track the stored
 snapshots; shape-model parameters rebuild the models from the stored tracks; image parameters
 (``entropy_bin``, rotation steps) recompute the standard images; classification parameters (δ_C,
@@ -85,8 +96,11 @@ class ClassesEvalParams:
     seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), lo=0, hi=2**32 - 1,
                                    doc="discovery seeds simulated into a folder")
     twins_seed: int | None = field(1, doc="discovery_twins seed (None: not run)")
+    pairs_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), lo=0, hi=2**32 - 1,
+                                         doc="discovery_pairs seeds simulated into a folder (two instances of each of "
+                                             "three kinds, and a move in view; empty: none)")
     duration: float | None = field(None, unit="s", doc="simulated duration (None: the scenario's)")
-    sweep: bool = field(True, doc="run the ±20 % sweep on the first discovery log (§4.3)")
+    sweep: bool = field(True, doc="run the ±20 % sweep (§4.3) on the discovery_pairs log, else on the first log")
     sweep_params: tuple[str, ...] | None = field(None, doc="only these parameters (None: all)")
     sweep_factors: tuple[float, ...] = field((0.8, 1.2), lo=0.0, hi=100.0,
                                              doc="the factors each swept parameter is multiplied by: ±20 %, as "
@@ -104,7 +118,7 @@ CLASSIFY_ONLY = ("delta_C", "image_rotations", "min_buckets_incomplete", "icp_it
 IMAGE_ONLY = ("entropy_bin", "rotation_step", "rotation_refine_step")
 
 TARGETS = [  # (figure, comparison, threshold, what)
-    ("class_purity_min", ">=", 0.9, "class purity ≥ 0.9 on every discovery seed"),
+    ("class_purity_min", ">=", 0.9, "class purity ≥ 0.9 on every log"),
     ("classes_per_kind_mean", "<=", 1.5, "≤ 1.5 classes per object kind on average"),
     ("pedestrians_classified_total", "<=", 0, "no pedestrian classified"),
     ("circled_complete_share", ">=", 1.0, "every still object circled gets a complete model"),
@@ -133,6 +147,7 @@ class LogData:
     tracks: pa.Table | None = None
     models: list[Any] | None = None
     images: list[Any] | None = None
+    lost_images: list[Any] | None = None
     classes: Any = None
     derived: tuple[pa.Table, Any] | None = None    # (the snapshots it was derived from, Truth)
 
@@ -176,18 +191,20 @@ def _build(data: LogData, sparams: Any) -> None:
 
 
 def _images(data: LogData, sparams: Any) -> None:
-    from .perceive_shapes import standard_image
+    from .perceive_shapes import lost_complete_images, standard_image
 
     data.images = [standard_image([s.points for s in m.snapshots], sparams) for m in data.models]
+    data.lost_images = lost_complete_images(data.models, sparams)
 
 
 def _classify(data: LogData, sparams: Any) -> None:
-    from .classify import ShapeImage, classify_images
+    """Classify in memory as ``opal classify`` does from shapes.parquet (:func:`classify.model_image`)."""
+    from .classify import classify_images, model_image
 
-    ims = [ShapeImage(m.model_id, m.tracker_id, m.complete, int(m.buckets.sum()),
-                      int(m.complete_ns if m.complete and m.complete_ns >= 0 else m.end_ns),
-                      tuple(im.snapshots))
-           for m, im in zip(data.models, data.images) if m.snapshots]
+    lost = data.lost_images if data.lost_images is not None else [None] * len(data.models)
+    ims = [model_image(m.model_id, m.tracker_id, m.complete, m.complete_ns, m.end_ns, m.buckets.tolist(),
+                       tuple(im.snapshots), tuple(li.snapshots) if li is not None else None)
+           for m, im, li in zip(data.models, data.images, lost) if m.snapshots]
     data.classes = classify_images(ims, sparams)
 
 
@@ -293,8 +310,8 @@ def log_figures(data: LogData, truth: Truth, sparams: Any) -> tuple[dict[str, An
     tr_ident = {tid: _majority(v) for tid, v in tr_snaps.items()}
     models = data.models
     m_ident = [_majority([sid_ident.get(s.snapshot_id, -1) for s in m.snapshots]) for m in models]
-    # complete models, circled objects
-    complete = [(m, e) for m, e in zip(models, m_ident) if m.complete]
+    # complete models (complete at their end, or once: ShapeModel.complete_snapshots), circled objects
+    complete = [(m, e) for m, e in zip(models, m_ident) if m.complete_snapshots is not None]
     res["models"] = len(models)
     res["models_complete"] = len(complete)
     res["pedestrian_models"] = sum(truth.kind_of.get(e) == "pedestrian" for e in m_ident)
@@ -302,26 +319,35 @@ def log_figures(data: LogData, truth: Truth, sparams: Any) -> tuple[dict[str, An
     circled = circled_periods(data, truth, sparams)
     got = []
     for e, a, b in circled:
-        ok = any(me == e and all(a <= s.time_ns < b for s in m.snapshots) for m, me in complete)
+        ok = any(me == e and all(a <= s.time_ns < b for s in m.complete_snapshots) for m, me in complete)
         got.append(ok)
         tables.setdefault("circled", []).append({"entity": e, "kind": truth.kind_of.get(e, "?"), "from_s": a / 1e9,
                                                  "to_s": b / 1e9, "complete_model": ok})
     res["circled"] = len(circled)
     res["circled_complete"] = int(sum(got))
     # moves
-    n_moves = spanned = rebuilt = 0
+    n_moves = spanned = rebuilt = in_view = 0
+    scan_t = data.scans["time_ns"].to_numpy()
     for e, times in truth.moves.items():
         for tm in times:
             mine = [m for m, me in zip(models, m_ident) if me == e and m.snapshots]
             before_after = [m for m in mine if m.snapshots[0].time_ns < tm <= m.snapshots[-1].time_ns]
             after = [m for m in mine if m.snapshots[0].time_ns >= tm]
+            # visible in the last scan before the move and the first at or after it
+            i = int(np.searchsorted(scan_t, tm, side="left"))
+            seen = bool(0 < i < len(scan_t) and e < truth.visible.shape[1] and truth.visible[i - 1, e]
+                        and truth.visible[i, e])
             n_moves += 1
             spanned += bool(before_after)
             rebuilt += bool(after)
+            in_view += seen
             tables.setdefault("moves", []).append({"entity": e, "kind": truth.kind_of.get(e, "?"), "time_s": tm / 1e9,
-                                                   "models_spanning": len(before_after), "models_after": len(after),
-                                                   "complete_after": sum(m.complete for m in after)})
+                                                   "in_view": seen, "models_spanning": len(before_after),
+                                                   "models_after": len(after),
+                                                   "complete_after": sum(m.complete_snapshots is not None
+                                                                         for m in after)})
     res["moves"], res["moves_spanned"], res["moves_rebuilt"] = n_moves, spanned, rebuilt
+    res["moves_in_view"] = in_view
     # classes
     asg = data.classes.assignments
     classified = [a for a in asg if a.class_id >= 0]
@@ -508,6 +534,7 @@ def _logs(src: Path, ev: ClassesEvalParams) -> list[tuple[str, Path, bool]]:
     out = [(f"discovery_seed{s}", src / f"discovery_seed{s}.mcap", True) for s in ev.seeds]
     if ev.twins_seed is not None:
         out.append((f"discovery_twins_seed{ev.twins_seed}", src / f"discovery_twins_seed{ev.twins_seed}.mcap", False))
+    out += [(f"discovery_pairs_seed{s}", src / f"discovery_pairs_seed{s}.mcap", False) for s in ev.pairs_seeds]
     for _, p, _ in out:
         if p.exists():
             check_simulated(p, "the classes section")
@@ -544,7 +571,7 @@ def evaluate_log(log: Path, folder: Path, dparams: Any, sparams: Any, ev: Classe
                                                                            "time_ns"])
     if write:
         res = learn_shapes(folder, sparams, force=True)
-        data.models, data.images = res.models, res.images
+        data.models, data.images, data.lost_images = res.models, res.images, res.lost_images
         data.classes = classify(folder, sparams, force=True)
     else:
         _build(data, sparams)
@@ -579,6 +606,9 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
     per: dict[str, dict[str, Any]] = {}
     tables: dict[str, dict[str, Any]] = {}
     first: LogData | None = None
+    # the sweep's log: the first pairs log, whose classes hold more than their founders, else the first log
+    sweep_name = next((n for n, _, _ in logs if n.startswith("discovery_pairs_seed")), logs[0][0] if logs else "")
+    sweep_data: LogData | None = None
     for name, log, _ in logs:
         data, fig, tab = evaluate_log(log, work / name, dparams, sparams, ev)
         per[name], tables[name] = fig, tab
@@ -590,11 +620,12 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
             fig_4_5(work / name, sec_dir / f"fig_4_5_{name}.png")
         if first is None:
             first = data
+        if name == sweep_name:
+            sweep_data = data
         for k, v in fig.items():
             results[f"{name}.{k}" if len(logs) > 1 else k] = v
         if len(logs) > 1 and data.truth is not None:
             results[f"{name}.seed"] = data.truth.seed
-    disc = [n for n, _, d in logs if d]
     gt0 = first.truth if first is not None else None
     results["scenario"] = gt0.scenario if len(logs) == 1 and gt0 is not None else "discovery"
     results["seed"] = gt0.seed if len(logs) == 1 and gt0 is not None else None
@@ -607,14 +638,14 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
         return float(fn(vals)) if vals else float("nan")
 
     # the target's figure: a seed that classified nothing shows no purity, so the minimum is not measured
-    purities = [per[n].get("class_purity") for n in disc]
+    every = list(per)
+    purities = [per[n].get("class_purity") for n in every]
     results["class_purity_unmeasured_logs"] = sum(not _measured(v) for v in purities)
     results["class_purity_min"] = _min_of_all(purities)
     results["trackers_joining_a_class_total"] = int(sum(per[n]["trackers_joining_a_class"] for n in per))
-    results["class_purity_mean"] = agg("class_purity", np.mean, disc)
-    results["classes_per_kind_mean"] = agg("classes_per_kind", np.mean, disc)
-    results["classes_per_kind_max"] = agg("classes_per_kind", max, disc)
-    every = list(per)
+    results["class_purity_mean"] = agg("class_purity", np.mean, every)
+    results["classes_per_kind_mean"] = agg("classes_per_kind", np.mean, every)
+    results["classes_per_kind_max"] = agg("classes_per_kind", max, every)
     results["pedestrians_classified_total"] = int(sum(per[n]["pedestrians_classified"] for n in every))
     results["pedestrian_models_complete_total"] = int(sum(per[n]["pedestrian_models_complete"] for n in every))
     c, cc = sum(per[n]["circled"] for n in every), sum(per[n]["circled_complete"] for n in every)
@@ -622,14 +653,16 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
     results["circled_complete_share"] = cc / c if c else float("nan")
     mv, ms, mr = (sum(per[n][k] for n in every) for k in ("moves", "moves_spanned", "moves_rebuilt"))
     results["moves_total"], results["moves_spanned_total"], results["moves_rebuilt_total"] = int(mv), int(ms), int(mr)
+    results["moves_in_view_total"] = int(sum(per[n].get("moves_in_view", 0) for n in every))
     results["moves_rebuilt_share"] = mr / mv if mv else float("nan")
     s2, r2 = sum(per[n]["second_instances"] for n in every), sum(per[n]["second_instances_recognised"] for n in every)
     results["second_instances_total"], results["second_instances_recognised_total"] = int(s2), int(r2)
     results["second_instances_recognised_share"] = r2 / s2 if s2 else float("nan")
     results["second_instances_nearest_distance_max"] = agg("second_instances_nearest_distance_max", max, every)
     sweep_rows: list[dict[str, Any]] = []
-    if ev.sweep and first is not None and disc:
-        sweep_rows = run_sweep(first, dparams, sparams, ev, work / logs[0][0], workers)
+    if ev.sweep and sweep_data is not None:
+        sweep_rows = run_sweep(sweep_data, dparams, sparams, ev, work / sweep_name, workers)
+        results["sweep_log"] = sweep_name
         for r in sweep_rows:
             results[f"sweep.{r['param']}.{r['factor']:g}.class_purity"] = r["class_purity"]
         pur = [r["class_purity"] for r in sweep_rows]
@@ -678,7 +711,8 @@ def write_report(sec_dir: Path, results: dict[str, Any], per: dict[str, dict[str
     for what, v, ok in target_status(results):
         L.append(f"| {what} | {_fmt(v)} | {'yes' if ok else ('no' if ok is False else '–')} |")
     keys = ["models", "models_complete", "pedestrian_models", "pedestrian_models_complete", "circled",
-            "circled_complete", "moves", "moves_spanned", "moves_rebuilt", "trackers_with_model", "classified",
+            "circled_complete", "moves", "moves_in_view", "moves_spanned", "moves_rebuilt", "trackers_with_model",
+            "classified",
             "uncertain", "amorphous", "classes", "class_purity", "trackers_joining_a_class", "object_kinds_classified",
             "classes_per_kind",
             "pedestrians_classified", "second_instances", "second_instances_recognised",
@@ -709,17 +743,17 @@ def write_report(sec_dir: Path, results: dict[str, Any], per: dict[str, dict[str
             L += [f"| {r['entity']} | {r['kind']} | {r['from_s']:.1f} | {r['to_s']:.1f} | {r['complete_model']} |"
                   for r in t["circled"]]
         if t.get("moves"):
-            L += ["", "| moved entity | kind | at (s) | models spanning the move | models after | complete after |",
-                  "|---|---|---|---|---|---|"]
-            L += [f"| {r['entity']} | {r['kind']} | {r['time_s']:.1f} | {r['models_spanning']} | {r['models_after']} | "
-                  f"{r['complete_after']} |" for r in t["moves"]]
+            L += ["", "| moved entity | kind | at (s) | in view | models spanning the move | models after | "
+                      "complete after |", "|---|---|---|---|---|---|---|"]
+            L += [f"| {r['entity']} | {r['kind']} | {r['time_s']:.1f} | {'yes' if r['in_view'] else 'no'} | "
+                  f"{r['models_spanning']} | {r['models_after']} | {r['complete_after']} |" for r in t["moves"]]
         if t.get("second"):
             L += ["", "| second instance | kind | decision | class | recognised | distances |",
                   "|---|---|---|---|---|---|"]
             L += [f"| {r['entity']} | {r['kind']} | {r['decision']} | {r['class_id']} | {r['recognised']} | "
                   f"{r['distances']} |" for r in t["second"]]
     if sweep_rows:
-        L += ["", f"## ±20 % sweep ({logs[0][0]})", "",
+        L += ["", f"## ±20 % sweep ({results.get('sweep_log', logs[0][0])})", "",
               "| group | parameter | factor | value | class purity | classes | classified | classes per kind | "
               "pedestrians classified | complete models | CPU s | error |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]

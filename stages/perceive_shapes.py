@@ -456,6 +456,11 @@ class ShapeModel:
 
     ``end_reason``: ``"moved"`` (discarded because the object moved), ``"track-ended"`` or
     ``"open"`` (still being built). ``complete_ns``: when it first became complete, −1 if never.
+    ``lost_complete``: the snapshots it held when it was last complete, kept when a removal of
+    incompatible snapshots (§4.2.3) emptied a bucket of a complete model, so that a model once
+    complete is still classified as complete (§4.2.4: "when the shape model is complete, the agent
+    creates a standard shape image ... [and] must classify it"); ``lost_complete_ns``: the time of
+    the last observation it was complete at (−1: it never lost completeness).
     """
 
     model_id: int
@@ -466,6 +471,8 @@ class ShapeModel:
     snapshots: list[ModelSnapshot] = dc_field(default_factory=list)
     complete_ns: int = -1
     end_reason: str = "open"
+    lost_complete: list[ModelSnapshot] | None = None
+    lost_complete_ns: int = -1
 
     @property
     def buckets(self) -> NDArray[np.bool_]:
@@ -478,6 +485,14 @@ class ShapeModel:
     @property
     def complete(self) -> bool:
         return bool(self.snapshots) and bool(self.buckets.all())
+
+    @property
+    def complete_snapshots(self) -> list[ModelSnapshot] | None:
+        """The snapshots of its last complete state: its own when it is complete at its end, those
+        it held before a removal made it incomplete (:attr:`lost_complete`), None if never complete."""
+        if self.complete:
+            return self.snapshots
+        return self.lost_complete
 
     @property
     def points(self) -> FloatArray:
@@ -636,6 +651,8 @@ class ShapeModelBuilder:
         p = self.params
         if not m.snapshots:
             return
+        was_complete = m.complete
+        before = list(m.snapshots)
         sizes = [len(s.points) for s in m.snapshots]
         bad = contradicted_points(m.points, obs.scan, p.incompat_lateral, p.incompat_depth)
         counts = np.add.reduceat(bad.astype(np.int64), np.r_[0, np.cumsum(sizes)[:-1]])
@@ -646,6 +663,8 @@ class ShapeModelBuilder:
         keep = [s for s, d in zip(m.snapshots, drop) if not d]
         gone = [(s, f) for s, d, f in zip(m.snapshots, drop, frac) if d]
         m.snapshots = keep
+        if was_complete and not m.complete:     # complete up to the previous observation (m.end_ns)
+            m.lost_complete, m.lost_complete_ns = before, int(m.end_ns)
         for s, f in gone:
             self._event(m, s.snapshot_id, obs.time_ns, "removed-incompatible", "", f, s.bucket)
         self._tree = None
@@ -898,6 +917,12 @@ SHAPES_SCHEMA = pa.schema([
     pa.field("tx", pa.float64(), nullable=False),            # m
     pa.field("ty", pa.float64(), nullable=False),            # m
     pa.field("radius", pa.float64(), nullable=False),        # m, enclosing circle of the image
+    # a model complete once but not at its end (a removal emptied a bucket): the standard image of its
+    # last complete state, which classification uses; -1 and empty lists otherwise
+    pa.field("lost_complete_ns", pa.int64(), nullable=False),
+    pa.field("lost_complete_sizes", pa.list_(pa.int32()), nullable=False),
+    pa.field("lost_complete_xs", pa.list_(pa.float64()), nullable=False),
+    pa.field("lost_complete_ys", pa.list_(pa.float64()), nullable=False),
 ])
 
 #: ``shape_events.parquet``: every change of every shape model, in order.
@@ -917,12 +942,14 @@ SHAPE_EVENTS_SCHEMA = pa.schema([
 @dataclass
 class ShapesResult:
     """What :func:`learn_shapes_core` returns: the models, their standard images (same order) and
-    the event log."""
+    the event log; ``lost_images``: per model, the standard image of its last complete state when
+    it is not complete at its end (:attr:`ShapeModel.lost_complete`), else None."""
 
     models: list[ShapeModel]
     images: list[StandardImage]
     events: list[ShapeEvent]
     warnings: list[str] = dc_field(default_factory=list)
+    lost_images: list[StandardImage | None] | None = None
 
     def counts(self) -> dict[str, int]:
         kinds = [e.kind for e in self.events]
@@ -934,14 +961,23 @@ class ShapesResult:
 
 
 def learn_shapes_core(models: list[ShapeModel], events: list[ShapeEvent], params: ShapeParams) -> ShapesResult:
-    """Standard images of built models."""
-    return ShapesResult(models, [standard_image([s.points for s in m.snapshots], params) for m in models], events)
+    """Standard images of built models (and of the last complete state of those that lost it)."""
+    return ShapesResult(models, [standard_image([s.points for s in m.snapshots], params) for m in models], events,
+                        lost_images=lost_complete_images(models, params))
+
+
+def lost_complete_images(models: Sequence[ShapeModel], params: ShapeParams) -> list[StandardImage | None]:
+    """Per model, the standard image of its last complete state when it is not complete at its end
+    (:attr:`ShapeModel.lost_complete`), else None."""
+    return [standard_image([s.points for s in m.lost_complete], params)
+            if not m.complete and m.lost_complete else None for m in models]
 
 
 def shapes_table(res: ShapesResult) -> pa.Table:
     """The ``shapes.parquet`` rows of a :class:`ShapesResult`."""
     rows: dict[str, list[Any]] = {f.name: [] for f in SHAPES_SCHEMA}
-    for m, im in zip(res.models, res.images):
+    lost = res.lost_images if res.lost_images is not None else [None] * len(res.models)
+    for m, im, lim in zip(res.models, res.images, lost):
         pts = im.points
         rows["model_id"].append(m.model_id)
         rows["tracker_id"].append(m.tracker_id)
@@ -963,6 +999,11 @@ def shapes_table(res: ShapesResult) -> pa.Table:
         rows["tx"].append(im.tx)
         rows["ty"].append(im.ty)
         rows["radius"].append(im.radius)
+        lp = lim.points if lim is not None else np.zeros((0, 2))
+        rows["lost_complete_ns"].append(m.lost_complete_ns if lim is not None else -1)
+        rows["lost_complete_sizes"].append([len(q) for q in lim.snapshots] if lim is not None else [])
+        rows["lost_complete_xs"].append(lp[:, 0].tolist())
+        rows["lost_complete_ys"].append(lp[:, 1].tolist())
     return pa.table(rows, schema=SHAPES_SCHEMA)
 
 

@@ -55,7 +55,8 @@ class ReproParams:
     discovery_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), lo=0, doc="seeds of the discovery scenario (ch. 4)")
     discovery_duration: float = field(0.0, unit="s", lo=0.0, doc="length of each discovery log; 0 = the whole "
                                                                  "scenario")
-    classes_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), lo=0, doc="discovery seeds the classes section uses")
+    classes_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), lo=0,
+                                           doc="discovery seeds of the classes section (its discovery_pairs seeds too)")
     circling_scenario: str = field("circling", doc="the chapter-5 scenario: circling (ten objects) or "
                                                    "circling_quick (four)")
     circling_seed: int = field(1, lo=0, doc="seed of the circling scenario (ch. 5) whose figures the shapes "
@@ -225,7 +226,8 @@ def run_discovery(report: Path, logs: Path, rp: ReproParams, force: bool, target
 def run_classes(report: Path, logs: Path, rp: ReproParams, force: bool, targets: list[Target]) -> dict[str, Any]:
     from .evaluate_classes import ClassesEvalParams, evaluate_classes
 
-    ev = ClassesEvalParams(seeds=tuple(rp.classes_seeds), duration=rp.discovery_duration or None,
+    ev = ClassesEvalParams(seeds=tuple(rp.classes_seeds), pairs_seeds=tuple(rp.classes_seeds),
+                           duration=rp.discovery_duration or None,
                            sweep_params=rp.sweep_params or None)
     if rp.discovery_duration:  # the section names its logs by seed only: keep shortened ones apart
         logs = logs / f"classes_{rp.discovery_duration:g}s"

@@ -276,13 +276,16 @@ def test_robot_starts_where_the_scenario_says(name: str):
     assert np.isfinite(got[0].ranges).mean() > 0.5  # it sees its room, not the inside of a wall
 
 
-def test_discovery_robot_never_pushes_an_object():
-    """The tour and the circles keep clear of every object: each stays where it was put."""
+def _pushes_and_moves(name: str) -> tuple[dict[int, list[float]], float, list[tuple[int, int]]]:
+    """Run scenario ``name`` (seed 1): where each object was last put (place or move), the farthest
+    any present object got from there (m), and per move the beams on the moved object in the scan
+    before it and in the scan of the move."""
     import math
 
-    sc = load_scenario("discovery", seed=1)
-    sim = Simulation(sc)
+    sim = Simulation(load_scenario(name, seed=1))
     put: dict[int, list[float]] = {}
+    seen_before: dict[int, int] = {}      # entity -> beams on it in the previous scan
+    moves: list[tuple[int, int]] = []
     worst = 0.0
 
     def on_tick(tk) -> None:
@@ -290,12 +293,33 @@ def test_discovery_robot_never_pushes_an_object():
         for ev in tk.events:
             if ev["event"] in ("place", "move"):
                 put[ev["entity_id"]] = ev["pose"]
+            if ev["event"] == "move":
+                moves.append((seen_before.get(ev["entity_id"], 0), int(np.sum(tk.labels == ev["entity_id"]))))
+        seen_before.clear()
+        seen_before.update(zip(*(a.tolist() for a in np.unique(tk.labels, return_counts=True))))
         for eid in sim.present:
             p, q = sim.phys.pose(eid), put[eid]
             worst = max(worst, math.hypot(p[0] - q[0], p[1] - q[1]))
 
     sim.run(on_tick)
+    return put, worst, moves
+
+
+def test_pairs_box_is_moved_in_view_and_no_object_is_pushed():
+    """discovery_pairs: the second dell-box is moved while the laser sees it (in the scan before
+    the move and in the scan of the move, at least 3 beams each: the move test δ_M is what must
+    catch it), and the tour and the six circles push nothing."""
+    put, worst, moves = _pushes_and_moves("discovery_pairs")
+    assert len(put) == 6 and worst < 0.005
+    assert len(moves) == 1 and min(moves[0]) >= 3, moves
+
+
+def test_discovery_robot_never_pushes_an_object():
+    """The tour and the circles keep clear of every object: each stays where it was put; the
+    garbage-can is moved unseen (no beam on it before or at the move)."""
+    put, worst, moves = _pushes_and_moves("discovery")
     assert len(put) == 5 and worst < 0.005
+    assert moves == [(0, 0)]
 
 
 def test_log_decodes_with_the_standard_protobuf_decoder(discovery_log: Path):
@@ -563,7 +587,7 @@ def test_a_point_inside_a_closed_part_and_never_inside_a_segment():
     assert not _part_contains(Part.segment([0, 0], [1, 1]), np.array([0.5, 0.5]))
 
 
-@pytest.mark.parametrize("name", ["discovery", "discovery_twins"])
+@pytest.mark.parametrize("name", ["discovery", "discovery_twins", "discovery_pairs"])
 def test_no_pedestrian_walks_through_the_robot(name):
     """Pedestrians are kinematic (a function of time), so nothing but their routes keeps them out of the
     robot: the first one walked through it near (4, 4) at 24.9 s (40 beams at range_min in one scan)."""

@@ -306,17 +306,27 @@ def test_circled_periods_moves_and_complete_models_on_a_hand_built_log(monkeypat
     res, tables = ec.log_figures(data, truth, ShapeParams())
     assert res["circled"] == 1 and res["circled_complete"] == 0
     assert res["moves"] == 1 and res["moves_spanned"] == 1 and res["moves_rebuilt"] == 1
-    assert tables["moves"] == [{"entity": 1, "kind": "recycle-bin", "time_s": 8.0, "models_spanning": 1,
-                                "models_after": 1, "complete_after": 0}]
+    assert tables["moves"] == [{"entity": 1, "kind": "recycle-bin", "time_s": 8.0, "in_view": True,
+                                "models_spanning": 1, "models_after": 1, "complete_after": 0}]
+    assert res["moves_in_view"] == 1
+    # hidden in the last scan before the move (7 s): the move is not in view, the rest unchanged
+    labels = [[1, 1, 1, 0, 2, 2, 2, 0]] * 7 + [[0, 0, 0, 0, 2, 2, 2, 0]] + [[1, 1, 1, 0, 2, 2, 2, 0]] * 5
+    data.scans = scans.set_column(scans.schema.get_field_index("beam_labels"), "beam_labels",
+                                  pa.array(labels, pa.list_(pa.int32())))
+    res_hidden, tables_hidden = ec.log_figures(data, ec.derive_truth(data, ec.ClassesEvalParams()), ShapeParams())
+    assert res_hidden["moves_in_view"] == 0 and tables_hidden["moves"][0]["in_view"] is False
+    assert res_hidden["moves_spanned"] == 1 and res_hidden["moves_rebuilt"] == 1
     assert res["pedestrian_models"] == 1 and res["pedestrian_models_complete"] == 0
     assert res["models_complete"] == 1
 
 
-def test_aggregates_over_logs_use_the_discovery_seeds_and_sum_counts(monkeypatch: pytest.MonkeyPatch, tmp_path: Path):
+def test_aggregates_over_every_log_and_the_sweep_on_the_pairs_log(monkeypatch: pytest.MonkeyPatch, tmp_path: Path):
     """The section's figures over logs, each log's figures stubbed: class purity 0.95 and 0.8 on
-    discovery seeds 1 and 2, 0.5 on the twins log (not a discovery seed: left out of the min);
-    circled 2 of 2, 1 of 2, 0 of 0: share 3/4; the sweep's purities 0.9 and 0.7: min 0.7. With
-    nothing circled anywhere the share is not measured (NaN), not 0."""
+    discovery seeds 1 and 2, 0.5 on the twins log and 0.9 on the pairs log: the min is over every
+    log (0.5; the discovery seeds' classes hold their founders alone, so a min over them only could
+    not fail); circled 2 of 2, 1 of 2, 0 of 0, 0 of 0: share 3/4; the sweep runs on the pairs log,
+    its purities 0.9 and 0.7: min 0.7. With nothing circled anywhere the share is not measured
+    (NaN), not 0."""
     from types import SimpleNamespace
 
     from stages import evaluate_classes as ec
@@ -328,34 +338,40 @@ def test_aggregates_over_logs_use_the_discovery_seeds_and_sum_counts(monkeypatch
                 "second_instances_nearest_distance_max": float("nan"), "trackers_joining_a_class": 1}
 
     figs = {"discovery_seed1": fig(0.95, 2, 2), "discovery_seed2": fig(0.8, 2, 1),
-            "discovery_twins_seed1": fig(0.5, 0, 0)}
+            "discovery_twins_seed1": fig(0.5, 0, 0), "discovery_pairs_seed1": fig(0.9, 0, 0)}
     monkeypatch.setattr(ec, "_simulate_missing", lambda logs, ev, workers=1: None)
     def log_data(folder: Path) -> SimpleNamespace:
         return SimpleNamespace(truth=SimpleNamespace(seed=int(folder.name[-1]), scenario=folder.name[:-6]))
 
     monkeypatch.setattr(ec, "evaluate_log", lambda log, folder, dp, sp, ev: (log_data(folder), figs[folder.name], {}))
-    monkeypatch.setattr(ec, "run_sweep", lambda *a, **k: [{"param": "delta_C", "factor": f, "class_purity": p,
-                                                            "error": ""} for f, p in ((0.8, 0.9), (1.2, 0.7))])
-    ev = ClassesEvalParams(seeds=(1, 2), twins_seed=1)
+    swept: list[Path] = []
+
+    def sweep(base, dp, sp, ev, work, workers=1):
+        swept.append(work)
+        return [{"param": "delta_C", "factor": f, "class_purity": p, "error": ""} for f, p in ((0.8, 0.9), (1.2, 0.7))]
+
+    monkeypatch.setattr(ec, "run_sweep", sweep)
+    ev = ClassesEvalParams(seeds=(1, 2), twins_seed=1, pairs_seeds=(1,))
     r = ec.evaluate_classes(tmp_path, None, work=tmp_path / "w", ev=ev)
     assert r["discovery_twins_seed1.class_purity"] == 0.5
-    assert r["class_purity_min"] == pytest.approx(0.8) and r["class_purity_mean"] == pytest.approx(0.875)
+    assert r["class_purity_min"] == pytest.approx(0.5) and r["class_purity_mean"] == pytest.approx(0.7875)
     assert r["circled_total"] == 4 and r["circled_complete_share"] == pytest.approx(3 / 4)
     assert r["sweep_runs"] == 2 and r["sweep_purity_min"] == pytest.approx(0.7)
-    assert r["trackers_joining_a_class_total"] == 3 and r["class_purity_unmeasured_logs"] == 0
+    assert swept == [tmp_path / "w" / "discovery_pairs_seed1"] and r["sweep_log"] == "discovery_pairs_seed1"
+    assert r["trackers_joining_a_class_total"] == 4 and r["class_purity_unmeasured_logs"] == 0
     # one seed per log, not a null "seed" alone
-    assert r["seeds"] == "1,2,1" and r["discovery_seed2.seed"] == 2 and r["seed"] is None
+    assert r["seeds"] == "1,2,1,1" and r["discovery_seed2.seed"] == 2 and r["seed"] is None
     # a discovery seed, or a sweep run, that classified nothing has no purity: the minimum over all of
     # them is then not measured (it was the minimum of the others, so the target could be met)
     figs["discovery_seed2"] = fig(float("nan"), 2, 1)
     monkeypatch.setattr(ec, "run_sweep", lambda *a, **k: [{"param": "delta_C", "factor": f, "class_purity": p,
                                                             "error": ""} for f, p in ((0.8, 0.9), (1.2, float("nan")))])
     r = ec.evaluate_classes(tmp_path, None, work=tmp_path / "w", ev=ev)
-    assert math.isnan(r["class_purity_min"]) and r["class_purity_mean"] == pytest.approx(0.95)
+    assert math.isnan(r["class_purity_min"]) and r["class_purity_mean"] == pytest.approx((0.95 + 0.5 + 0.9) / 3)
     assert r["class_purity_unmeasured_logs"] == 1
     assert math.isnan(r["sweep_purity_min"]) and r["sweep_runs_without_purity"] == 1
     status = dict((w, ok) for w, _, ok in target_status(r))
-    assert status["class purity ≥ 0.9 on every discovery seed"] is None
+    assert status["class purity ≥ 0.9 on every log"] is None
     assert status["±20 % sweep: class purity ≥ 0.8 everywhere"] is None
     figs.update({k: fig(0.9, 0, 0) for k in figs})
     r = ec.evaluate_classes(tmp_path, None, work=tmp_path / "w", ev=ev)

@@ -262,6 +262,55 @@ def test_bucket_completeness_and_new_bucket_snapshots():
     assert b.models[0].end_reason == "track-ended" and b.models[0].end_ns == 99 * 10**9
 
 
+def test_a_model_made_incomplete_by_removals_keeps_its_last_complete_state(tmp_path: Path):
+    """A round object circled in 10° steps gives a complete model (no scan evidence). Then, 0.1 s
+    after the last view (successive, the same points: no move), a scan from the opposite side
+    whose beams all pass 8 m through the object contradicts the snapshots facing it: buckets 1 and
+    3 are emptied, and the model is incomplete at its end. It keeps the snapshots it held when last
+    complete (and that time), which classification uses (§4.2.4), through shapes.parquet too."""
+    from stages.classify import images_from_shapes
+    from stages.perceive_shapes import learn_shapes_core, shapes_table
+
+    p = ShapeParams()
+    b = ShapeModelBuilder(7, p)
+    c = np.array([1.0, 2.0])
+    degs = list(range(5, 360, 10))
+    for k, deg in enumerate(degs):
+        bear = math.radians(deg)
+        b.observe(obs_from(k, k, arc(c, bear, n=33), c + 1.5 * np.array([math.cos(bear), math.sin(bear)])))
+    m = b.current
+    assert m.complete and m.lost_complete is None and m.complete_snapshots == m.snapshots
+    held, last_t = list(m.snapshots), (len(degs) - 1) * 10**9
+    bear = math.radians(175.0)
+    laser = c + 1.5 * np.array([math.cos(bear), math.sin(bear)])
+    through = ScanView((float(laser[0]), float(laser[1]), bear + math.pi), -math.pi / 2, math.pi / 180, 8.0,
+                       np.full(181, 8.0))
+    b.observe(Observation(99, last_t + 10**8, m.snapshots[-1].points.copy(), through))
+    assert any(e.kind == "removed-incompatible" for e in b.events)
+    assert not m.complete and not m.buckets[1] and not m.buckets[3]
+    assert m.lost_complete == held and m.lost_complete_ns == last_t and m.complete_snapshots == held
+    assert m.complete_ns >= 0 and m.complete_ns < last_t
+    # through the table: classified by the last complete state, as complete, at complete_ns
+    b.finish()
+    res = learn_shapes_core(b.models, b.events, p)
+    t = shapes_table(res)
+    assert t["complete"][0].as_py() is False and t["lost_complete_ns"][0].as_py() == last_t
+    assert t["lost_complete_sizes"][0].as_py() == [len(q.points) for q in held]
+    im = images_from_shapes(t)[0]
+    assert im.complete and im.time_ns == m.complete_ns and len(im.snapshots) == len(held)
+    assert im.n_buckets == p.n_buckets
+    ref = standard_image([q.points for q in held], p)
+    assert np.allclose(np.concatenate(im.snapshots), ref.points)
+    # a model complete at its end writes no lost state
+    b2 = ShapeModelBuilder(8, p)
+    for k, deg in enumerate(degs):
+        bear = math.radians(deg)
+        b2.observe(obs_from(k, k, arc(c, bear, n=33), c + 1.5 * np.array([math.cos(bear), math.sin(bear)])))
+    t2 = shapes_table(learn_shapes_core(b2.models, b2.events, p))
+    assert t2["lost_complete_ns"][0].as_py() == -1 and t2["lost_complete_xs"][0].as_py() == []
+    assert images_from_shapes(t2)[0].time_ns == b2.models[0].complete_ns
+
+
 def test_model_discarded_on_a_move_and_rebuilt():
     p = ShapeParams()
     c = np.array([0.0, 0.0])

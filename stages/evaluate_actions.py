@@ -278,13 +278,13 @@ def simulator_adequacy(epsilon_distance: float, v: float = 0.2, step_s: float = 
                  else push_half_angle(push[0], push[1], push_probe(v=v, step_s=step_s)))
     half = approach_half_angle(epsilon_distance, approach_probe(v=v, step_s=step_s))
     return {
-        ("angle", "inc"): AdequacySpec(irrelevant=irr, control="turn"),
-        ("angle", "dec"): AdequacySpec(irrelevant=irr, control="turn"),
-        ("distance", "inc"): AdequacySpec(irrelevant=irr, control="drive"),
+        ("angle", "inc"): AdequacySpec(irrelevant=irr, control="turn_cw"),
+        ("angle", "dec"): AdequacySpec(irrelevant=irr, control="turn_ccw"),
+        ("distance", "inc"): AdequacySpec(irrelevant=irr, control="backward"),
         ("distance", "dec"): AdequacySpec(
             required=(Requirement("distance", ">=", SIM_LASER_TO_BUMPER + epsilon_distance, 0.15),
                       Requirement("angle", ">=", 90.0 - half, 20.0), Requirement("angle", "<=", 90.0 + half, 20.0)),
-            irrelevant=irr, control="drive"),
+            irrelevant=irr, control="forward"),
         ("location", "dir[robot_heading]"): AdequacySpec(
             required=(Requirement("distance", "<=", 0.25, 0.1), Requirement("angle", ">=", 90 - push_half, 20.0),
                       Requirement("angle", "<=", 90 + push_half, 20.0)),
@@ -1183,11 +1183,12 @@ def evaluate_actions(log_or_dir: str | Path, out: str | Path | None = None, *, w
               f"* distance: {results['epsilon_distance_m']:.3f} m (thesis 0.19 m)",
               f"* location: {results['epsilon_location_m']:.3f} m (thesis 0.21 m)", "",
               "## Required constraints (how Table 6.3's verdicts are set)", "",
-              "Irrelevant everywhere: robot_theta, object_theta. I, II: turning only; III: driving only. "
+              "Irrelevant everywhere: robot_theta, object_theta. I: turning clockwise only (ω < 0); II: "
+              "counter-clockwise only (ω > 0); III: driving backward only. "
               f"IV: distance ≥ {SIM_LASER_TO_BUMPER} m + ε (±0.15), angle within 90 ± the approach half-angle "
               "(±20°): the largest bearing of the object's centre at which one straight step at 0.2 m/s (the "
               "simulator's robot and laser, the object free at 0.5–1.5 m) closes distance(τ) by more than IV's "
-              "ε; driving. Per seed: "
+              "ε; driving forward. Per seed: "
               + ", ".join(f"seed {s}: {results.get(f'approach_half_angle_seed{s}', math.nan):g}°" for s in per) + ". "
               f"V: distance ≤ 0.25 m (±0.1; the bumper is {SIM_LASER_TO_BUMPER} m in front of the laser), "
               "angle within 90 ± the push half-angle (±20°): the largest bearing of the object's centre at which "

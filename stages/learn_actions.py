@@ -104,7 +104,7 @@ UTILITIES = ("u", "u_no_repeatability", "f_measure", "accuracy", "weighted_accur
 
 BANDWIDTH_RULES = ("silverman", "scott")
 ZERO_COMMAND_CHOICES = ("allow", "exclude_if_ineffective", "exclude")
-CONTROL_KINDS = ("any", "turn", "drive", "forward", "backward")
+CONTROL_KINDS = ("any", "turn", "turn_cw", "turn_ccw", "drive", "forward", "backward")
 OPS = ("<=", ">=")
 MOTOR_UNITS = {"v": "m/s", "omega": "rad/s"}
 
@@ -1284,8 +1284,9 @@ class Requirement:
 @dataclass(frozen=True)
 class AdequacySpec:
     """What the experimenter knows about an action (§6.7.2): required constraints, variables that are
-    irrelevant, and the kind of control law (``any``, ``turn``: v = 0, ω ≠ 0; ``drive``: v ≠ 0, ω = 0;
-    ``forward``/``backward``: drive with v > 0 / v < 0)."""
+    irrelevant, and the kind of control law (``any``, ``turn``: v = 0, ω ≠ 0; ``turn_cw``/``turn_ccw``:
+    turn with ω < 0 (clockwise: a fixed object's bearing, and so angle(τ), increases) / ω > 0;
+    ``drive``: v ≠ 0, ω = 0; ``forward``/``backward``: drive with v > 0 / v < 0)."""
 
     required: tuple[Requirement, ...] = ()
     irrelevant: frozenset[str] = frozenset()
@@ -1327,8 +1328,14 @@ def check_adequacy(action: Action, spec: AdequacySpec, *, tol: float = 1e-9) -> 
     if spec.control != "any" or not (moving_v or moving_w):
         if not (moving_v or moving_w):
             reasons.append("no motion")
-        elif spec.control == "turn" and moving_v:
+        elif spec.control in ("turn", "turn_cw", "turn_ccw") and moving_v:
             reasons.append(f"driving to change {action.filter}")
+        elif spec.control in ("turn_cw", "turn_ccw") and not moving_w:
+            reasons.append(f"not turning to change {action.filter}")
+        elif spec.control == "turn_cw" and w > 0:
+            reasons.append(f"turning counter-clockwise (ω > 0) to increase {action.filter}")
+        elif spec.control == "turn_ccw" and w < 0:
+            reasons.append(f"turning clockwise (ω < 0) to decrease {action.filter}")
         elif spec.control in ("drive", "forward", "backward") and moving_w:
             reasons.append(f"turning to change {action.filter}")
         elif spec.control in ("drive", "forward", "backward") and not moving_v:
@@ -1342,13 +1349,13 @@ def check_adequacy(action: Action, spec: AdequacySpec, *, tol: float = 1e-9) -> 
 
 _IRRELEVANT = frozenset({"robot_theta", "object_theta"})
 THESIS_ADEQUACY: dict[tuple[str, str], AdequacySpec] = {
-    ("angle", "inc"): AdequacySpec(irrelevant=_IRRELEVANT, control="turn"),
-    ("angle", "dec"): AdequacySpec(irrelevant=_IRRELEVANT, control="turn"),
-    ("distance", "inc"): AdequacySpec(irrelevant=_IRRELEVANT, control="drive"),
+    ("angle", "inc"): AdequacySpec(irrelevant=_IRRELEVANT, control="turn_cw"),
+    ("angle", "dec"): AdequacySpec(irrelevant=_IRRELEVANT, control="turn_ccw"),
+    ("distance", "inc"): AdequacySpec(irrelevant=_IRRELEVANT, control="backward"),
     ("distance", "dec"): AdequacySpec(
         required=(Requirement("distance", ">=", 0.43, 0.25), Requirement("angle", ">=", 68.0, 20.0),
                   Requirement("angle", "<=", 132.0, 20.0)),
-        irrelevant=_IRRELEVANT, control="drive"),
+        irrelevant=_IRRELEVANT, control="forward"),
     ("location", "dir[robot_heading]"): AdequacySpec(
         required=(Requirement("distance", "<=", 0.22, 0.15), Requirement("angle", ">=", 68.0, 15.0),
                   Requirement("angle", "<=", 103.0, 15.0)),
@@ -1356,7 +1363,10 @@ THESIS_ADEQUACY: dict[tuple[str, str], AdequacySpec] = {
 }
 """The experimenter's knowledge behind Table 6.3 for the five actions of Fig. 6.2, with filter names
 as in :class:`PerceptSequence` (robot-theta → ``robot_theta``). The tolerances are ours, wide enough
-to accept every constraint the thesis calls adequate in Tables 6.4–6.8 (e.g. angle ≤ 134, ≥ 64)."""
+to accept every constraint the thesis calls adequate in Tables 6.4–6.8 (e.g. angle ≤ 134, ≥ 64). The
+control laws' directions are those of Fig. 6.2 (I turns clockwise, II counter-clockwise, III backs
+away, IV and V drive forward): with the laser facing forward the object is ahead, so only those
+directions can make the effect."""
 
 
 # --------------------------------------------------------------------------------------------------

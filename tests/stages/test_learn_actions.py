@@ -705,6 +705,19 @@ def test_adequacy_verdicts_of_tables_6_4_to_6_8():
                                   [("distance", "<=", 0.22), ("angle", ">=", 68), ("angle", "<=", 103)],
                                   control=(-0.2, 0.0)), v)
     assert str(back) == "No: driving backward to change location"
+    # the direction of each law (Fig. 6.2): I turns clockwise, II counter-clockwise, III backs away,
+    # IV drives forward; the opposite sense cannot make the effect with the object ahead
+    assert str(check_adequacy(_action("angle", "inc", control=(0.0, 0.4)), THESIS_ADEQUACY[("angle", "inc")])) \
+        == "No: turning counter-clockwise (ω > 0) to increase angle"
+    assert str(check_adequacy(_action("angle", "dec", control=(0.0, -0.4)), THESIS_ADEQUACY[("angle", "dec")])) \
+        == "No: turning clockwise (ω < 0) to decrease angle"
+    assert check_adequacy(_action("angle", "inc", control=(0.0, -0.4)), THESIS_ADEQUACY[("angle", "inc")]).adequate
+    assert str(check_adequacy(_action("distance", "inc", control=(0.2, 0.0)),
+                              THESIS_ADEQUACY[("distance", "inc")])) == "No: driving forward to change distance"
+    backs = check_adequacy(_action("distance", "inc", control=(-0.2, 0.0)), THESIS_ADEQUACY[("distance", "inc")])
+    assert backs.adequate
+    assert str(check_adequacy(_action("distance", "dec", iv, control=(-0.2, 0.0)), spec_iv)) \
+        == "No: driving backward to change distance"
     # a requirement far from the learned value is missing; extra relevant constraints are fine
     assert not Requirement("angle", ">=", 68, 10).met_by([Constraint("angle", ">=", 25)])
     extra = check_adequacy(_action("angle", "dec", [("angle", ">=", 25), ("distance", ">=", 0.32)],

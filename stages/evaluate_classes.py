@@ -53,9 +53,9 @@ shares).
 Parameter sensitivity (§4.3: "similar results arise when the parameters are varied by twenty
 percent"): every numeric shape parameter (:class:`~stages.perceive_shapes.ShapeParams`) and every
 tracking parameter (δ_I, δ_T, δ_R, missing frames, min points, the permanence windows) at 0.8× and
-1.2× its value (integers rounded; a value that rounds back to itself is not run), on the first
-discovery log, reporting the class purity of each run, on the first pairs log when one is evaluated (where classes hold
-more than one tracker), else on the first log. The sweep reuses what the varied parameter
+1.2× its value (integers rounded; a value that rounds back to itself is not run), reporting the
+class purity of each run, on the first pairs log when one is evaluated (where classes hold more
+than one tracker), else on the first log. The sweep reuses what the varied parameter
 does not change: δ_I re-runs individuation; the other tracking parameters re-track the stored
 snapshots; shape-model parameters rebuild the models from the stored tracks; image parameters
 (``entropy_bin``, rotation steps) recompute the standard images; classification parameters (δ_C,
@@ -309,7 +309,9 @@ def log_figures(data: LogData, truth: Truth, sparams: Any) -> tuple[dict[str, An
         tr_snaps.setdefault(int(tid), []).append(sid_ident.get(int(sid), -1))
     tr_ident = {tid: _majority(v) for tid, v in tr_snaps.items()}
     models = data.models
-    m_ident = [_majority([sid_ident.get(s.snapshot_id, -1) for s in m.snapshots]) for m in models]
+    # a model's identity from the snapshots it is classified by (its last complete state, if it lost it)
+    m_ident = [_majority([sid_ident.get(s.snapshot_id, -1) for s in (m.complete_snapshots or m.snapshots)])
+               for m in models]
     # complete models (complete at their end, or once: ShapeModel.complete_snapshots), circled objects
     complete = [(m, e) for m, e in zip(models, m_ident) if m.complete_snapshots is not None]
     res["models"] = len(models)
@@ -328,11 +330,16 @@ def log_figures(data: LogData, truth: Truth, sparams: Any) -> tuple[dict[str, An
     # moves
     n_moves = spanned = rebuilt = in_view = 0
     scan_t = data.scans["time_ns"].to_numpy()
+    def states(m: Any) -> list[list[Any]]:
+        """The snapshot lists a model is judged by: its own, and the last complete state it is
+        classified by when it lost completeness (a model spans a move if either does)."""
+        return [q for q in (m.snapshots, m.complete_snapshots) if q]
+
     for e, times in truth.moves.items():
         for tm in times:
             mine = [m for m, me in zip(models, m_ident) if me == e and m.snapshots]
-            before_after = [m for m in mine if m.snapshots[0].time_ns < tm <= m.snapshots[-1].time_ns]
-            after = [m for m in mine if m.snapshots[0].time_ns >= tm]
+            before_after = [m for m in mine if any(q[0].time_ns < tm <= q[-1].time_ns for q in states(m))]
+            after = [m for m in mine if all(q[0].time_ns >= tm for q in states(m))]
             # visible in the last scan before the move and the first at or after it
             i = int(np.searchsorted(scan_t, tm, side="left"))
             seen = bool(0 < i < len(scan_t) and e < truth.visible.shape[1] and truth.visible[i - 1, e]
@@ -646,6 +653,9 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
     results["class_purity_mean"] = agg("class_purity", np.mean, every)
     results["classes_per_kind_mean"] = agg("classes_per_kind", np.mean, every)
     results["classes_per_kind_max"] = agg("classes_per_kind", max, every)
+    # the same over the pairs logs alone (on the other logs each kind has one class by construction)
+    pairs = [n for n in every if n.startswith("discovery_pairs_seed")]
+    results["pairs_classes_per_kind_mean"] = agg("classes_per_kind", np.mean, pairs)
     results["pedestrians_classified_total"] = int(sum(per[n]["pedestrians_classified"] for n in every))
     results["pedestrian_models_complete_total"] = int(sum(per[n]["pedestrian_models_complete"] for n in every))
     c, cc = sum(per[n]["circled"] for n in every), sum(per[n]["circled_complete"] for n in every)

@@ -9,6 +9,7 @@ import math
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from stages.discovery_params import DiscoveryParams
@@ -316,8 +317,61 @@ def test_circled_periods_moves_and_complete_models_on_a_hand_built_log(monkeypat
     res_hidden, tables_hidden = ec.log_figures(data, ec.derive_truth(data, ec.ClassesEvalParams()), ShapeParams())
     assert res_hidden["moves_in_view"] == 0 and tables_hidden["moves"][0]["in_view"] is False
     assert res_hidden["moves_spanned"] == 1 and res_hidden["moves_rebuilt"] == 1
+    # a model that lost completeness is judged by its last complete state too: at its end it holds
+    # only snapshots after the move (9-12 s), but its last complete state (6-10 s) spans the move
+    lost = model(3, range(9, 13), [0] * 4)
+    lost.lost_complete = model(9, range(6, 11), [0, 1, 0, 1, 0]).snapshots
+    lost.complete_ns, lost.lost_complete_ns = 7 * s, 10 * s
+    assert not lost.complete and lost.complete_snapshots is lost.lost_complete
+    data.models = [lost]
+    res_lost, tables_lost = ec.log_figures(data, ec.derive_truth(data, ec.ClassesEvalParams()), ShapeParams())
+    assert res_lost["moves_spanned"] == 1 and res_lost["moves_rebuilt"] == 0 and res_lost["models_complete"] == 1
+    assert tables_lost["moves"][0]["models_after"] == 0
     assert res["pedestrian_models"] == 1 and res["pedestrian_models_complete"] == 0
     assert res["models_complete"] == 1
+
+
+def _lost_complete_model():
+    """A round object circled in 10° steps (a complete model), then a scan from the opposite side
+    whose beams pass through it: removals leave the model incomplete at its end, with its last
+    complete state kept (ShapeModel.lost_complete). Returns (builder, params)."""
+    from stages.perceive_shapes import Observation, ScanView, ShapeModelBuilder, ShapeParams
+
+    p = ShapeParams()
+    b = ShapeModelBuilder(7, p)
+    c = np.array([1.0, 2.0])
+    no_scan = ScanView((0.0, 0.0, 0.0), -math.pi / 2, math.pi / 180, 8.0, np.zeros(0))
+    for k, deg in enumerate(range(5, 360, 10)):
+        a = math.radians(deg) + np.linspace(-math.radians(80), math.radians(80), 33)
+        pts = c + 0.2 * np.c_[np.cos(a), np.sin(a)]
+        laser = c + 1.5 * np.array([math.cos(math.radians(deg)), math.sin(math.radians(deg))])
+        b.observe(Observation(k, k * 10**9, pts, dataclasses.replace(no_scan, pose=(*laser, 0.0))))
+    laser = c + 1.5 * np.array([math.cos(math.radians(175)), math.sin(math.radians(175))])
+    b.observe(Observation(99, k * 10**9 + 10**8, pts.copy(),    # 0.1 s after the last view, its points
+                          ScanView((*laser, math.radians(175) + math.pi), -math.pi / 2, math.pi / 180, 8.0,
+                                   np.full(181, 8.0))))
+    b.finish()
+    assert not b.models[0].complete and b.models[0].lost_complete
+    return b, p
+
+
+def test_a_lost_complete_model_is_classified_alike_in_memory_and_from_the_table():
+    """The sweep's in-memory classification (_images, _classify) and opal classify's, from
+    shapes.parquet's rows, decide a model that lost completeness alike: as complete, by its last
+    complete state, at its complete_ns."""
+    from stages import evaluate_classes as ec
+    from stages.classify import classify_images, images_from_shapes
+    from stages.perceive_shapes import learn_shapes_core, shapes_table
+
+    b, p = _lost_complete_model()
+    data = ec.LogData(Path("."), Path("x.mcap"), None, None, None, models=b.models)
+    ec._images(data, p)
+    ec._classify(data, p)
+    mem = data.classes.assignments
+    table = classify_images(images_from_shapes(shapes_table(learn_shapes_core(b.models, b.events, p))), p).assignments
+    assert mem == table
+    assert mem[0].decision == "new-class" and mem[0].complete and mem[0].time_ns == b.models[0].complete_ns
+    assert len(data.classes.classes[0].prototype.snapshots) == len(b.models[0].lost_complete)
 
 
 def test_aggregates_over_every_log_and_the_sweep_on_the_pairs_log(monkeypatch: pytest.MonkeyPatch, tmp_path: Path):

@@ -501,9 +501,12 @@ def read_table(path: str | Path, schema: pa.Schema, name: str | None = None,
     found = pf.schema_arrow
     missing, wrong = _schema_problems(found, schema)
     if missing:
+        made = _opal_metadata(pf).get("artifact") if name else None
+        older = (f" (a {name} table from an earlier opal, whose {name} tables lack them: make it again with "
+                 f"this one)" if made == name else "")
         raise InputError(
             f"{p}: not {'a ' + name + ' table' if name else 'the expected table'}: missing column(s) "
-            f"{', '.join(missing)}; expected {', '.join(schema.names)}; found {', '.join(found.names)}")
+            f"{', '.join(missing)}{older}; expected {', '.join(schema.names)}; found {', '.join(found.names)}")
     if wrong:
         raise InputError(f"{p}: column type mismatch: {', '.join(wrong)}")
     want = columns if columns is not None else schema.names

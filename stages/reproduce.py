@@ -53,8 +53,10 @@ class ReproParams:
     """What the reproduction simulates and runs (ours; the thesis's experiment sizes by default)."""
 
     discovery_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), lo=0, doc="seeds of the discovery scenario (ch. 4)")
-    discovery_duration: float = field(0.0, unit="s", lo=0.0, doc="length of each discovery log; 0 = the whole "
-                                                                 "scenario")
+    discovery_duration: float = field(0.0, unit="s", lo=0.0, doc="length of each discovery log (the classes "
+                                                                 "section's discovery_twins and discovery_pairs "
+                                                                 "logs too: its in-view move is at 314 s, its last "
+                                                                 "circle ends at 437 s); 0 = the whole scenario")
     classes_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), lo=0,
                                            doc="discovery seeds of the classes section (its discovery_pairs seeds too)")
     circling_scenario: str = field("circling", doc="the chapter-5 scenario: circling (ten objects) or "

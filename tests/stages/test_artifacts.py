@@ -443,6 +443,24 @@ def test_a_damaged_page_is_refused_not_read_as_other_numbers(tmp_path: Path):
         read_parquet(p)
 
 
+def test_an_artifact_from_an_earlier_opal_is_told_apart_from_another_table(tmp_path: Path):
+    """A tracks table that lacks a column its schema now has (an earlier opal's) is said to be one,
+    with what to do; a table some other program wrote is only said to miss the columns."""
+    from stages.artifacts import read_table
+
+    old = pa.schema([f for f in TRACKS_SCHEMA if f.name != "time_ns"])
+    p = tmp_path / "tracks.parquet"
+    write_table(pa.table({f.name: pa.array([1], f.type) for f in old}), p, old, "tracks")
+    with pytest.raises(InputError, match=r"missing column\(s\) time_ns \(a tracks table from an earlier opal, "
+                                         r"whose tracks tables lack them: make it again with this one\); expected"):
+        read_table(p, TRACKS_SCHEMA, "tracks")
+    q = tmp_path / "other.parquet"
+    pq.write_table(pa.table({f.name: pa.array([1], f.type) for f in old}), q)
+    with pytest.raises(InputError) as err:
+        read_table(q, TRACKS_SCHEMA, "tracks")
+    assert "missing column(s) time_ns; expected" in str(err.value) and "earlier opal" not in str(err.value)
+
+
 def test_check_destination_refuses_an_existing_file_without_force_and_a_folder_always(tmp_path: Path):
     from stages.artifacts import check_destination
     from stages.errors import OutputError

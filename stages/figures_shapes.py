@@ -44,7 +44,8 @@ def check_figure_tracker(folder: str | Path, tracker_id: int) -> None:
 
 def pick_model(shapes: dict[str, list[Any]], tracker_id: int | None = None) -> int:
     """The row of the model to draw: of ``tracker_id`` (or of every tracker), the complete model
-    with the most snapshots, else the model with the most snapshots."""
+    with the most snapshots (complete at its end, or once: ``lost_complete_ns`` ≥ 0), else the model
+    with the most snapshots."""
     rows = list(range(len(shapes["model_id"])))
     if tracker_id is not None:
         rows = [i for i in rows if shapes["tracker_id"][i] == tracker_id]
@@ -53,7 +54,8 @@ def pick_model(shapes: dict[str, list[Any]], tracker_id: int | None = None) -> i
                              f"{shown_ids(shapes['tracker_id'])}")
     if not rows:
         raise InputError("no shape models to draw")
-    return max(rows, key=lambda i: (bool(shapes["complete"][i]), shapes["n_snapshots"][i], -shapes["model_id"][i]))
+    return max(rows, key=lambda i: (bool(shapes["complete"][i]) or shapes["lost_complete_ns"][i] >= 0,
+                                    shapes["n_snapshots"][i], -shapes["model_id"][i]))
 
 
 def plot_shape_model(ax_map: Any, ax_image: Any, added: list[tuple[np.ndarray, float, float | None]],
@@ -132,7 +134,13 @@ def fig_4_3(folder: str | Path, path: str | Path, tracker_id: int | None = None,
             removed.append(pts(sid))
     fig = new_figure(11, 5)
     ax1, ax2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
-    state = "complete" if shapes["complete"][i] else "incomplete (amorphous)"
+    if shapes["complete"][i]:
+        state = "complete"
+    elif shapes["lost_complete_ns"][i] >= 0:
+        state = (f"complete until {(shapes['lost_complete_ns'][i] - t_first) / 1e9:.1f} s, then incomplete (classified "
+                 "by that state)")
+    else:
+        state = "incomplete (amorphous)"
     plot_shape_model(ax1, ax2, added, removed, image_snapshots({k: shapes[k][i] for k in shapes}),
                      f"tracker {shapes['tracker_id'][i]}, model {mid}: {len(added)} snapshots added, "
                      f"{len(removed)} removed; {state}")

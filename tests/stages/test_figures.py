@@ -106,3 +106,17 @@ def test_fig_4_1_readings_are_the_runs_labels_online_and_in_hindsight(discovery_
             assert np.array_equal(again, lab)
         seen[hindsight] = lab
     assert not np.array_equal(seen[False], seen[True])      # the early scans read otherwise in hindsight
+
+
+def test_fig_4_3_picks_a_complete_model_first_even_one_that_lost_completeness():
+    """pick_model: a model complete once (lost_complete_ns ≥ 0) beats a larger one never complete;
+    between it and one complete at its end, the one with more snapshots is drawn."""
+    from stages.figures_shapes import pick_model
+
+    shapes = {"model_id": [0, 1, 2], "tracker_id": [4, 4, 5], "complete": [False, False, False],
+              "lost_complete_ns": [-1, 7, -1], "n_snapshots": [30, 10, 50]}
+    assert pick_model(shapes, 4) == 1 and pick_model(shapes) == 1
+    shapes["complete"][2] = True
+    assert pick_model(shapes) == 2
+    shapes["lost_complete_ns"][1], shapes["n_snapshots"][1] = 7, 60
+    assert pick_model(shapes) == 1

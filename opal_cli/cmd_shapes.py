@@ -38,7 +38,9 @@ def learn_shapes(
     for w in res.warnings:
         warn(w)
     c = res.counts()
-    typer.echo(f"{folder}: {c['models']} shape models of {c['trackers']} trackers, {c['complete']} complete; "
+    once = (f" ({c['complete_once']} of them complete only once: removals made them incomplete; classified by their "
+            f"last complete state)" if c["complete_once"] else "")
+    typer.echo(f"{folder}: {c['models']} shape models of {c['trackers']} trackers, {c['complete']} complete{once}; "
                f"{c['added']} snapshots added, {c['discarded_moved']} models discarded (moved), "
                f"{c['removed_incompatible']} snapshots removed (incompatible)")
     if figure:

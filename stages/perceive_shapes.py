@@ -953,7 +953,9 @@ class ShapesResult:
 
     def counts(self) -> dict[str, int]:
         kinds = [e.kind for e in self.events]
-        return {"models": len(self.models), "complete": sum(m.complete for m in self.models),
+        # complete: complete at its end, or once (a removal made it incomplete: classified by that state)
+        return {"models": len(self.models), "complete": sum(m.complete_snapshots is not None for m in self.models),
+                "complete_once": sum(not m.complete and m.complete_snapshots is not None for m in self.models),
                 "trackers": len({m.tracker_id for m in self.models}),
                 "added": kinds.count("added"), "discarded_moved": kinds.count("discarded-moved"),
                 "removed_incompatible": kinds.count("removed-incompatible"),

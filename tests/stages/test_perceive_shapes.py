@@ -293,6 +293,7 @@ def test_a_model_made_incomplete_by_removals_keeps_its_last_complete_state(tmp_p
     # through the table: classified by the last complete state, as complete, at complete_ns
     b.finish()
     res = learn_shapes_core(b.models, b.events, p)
+    assert res.counts()["complete"] == 1 and res.counts()["complete_once"] == 1
     t = shapes_table(res)
     assert t["complete"][0].as_py() is False and t["lost_complete_ns"][0].as_py() == last_t
     assert t["lost_complete_sizes"][0].as_py() == [len(q.points) for q in held]
@@ -306,7 +307,9 @@ def test_a_model_made_incomplete_by_removals_keeps_its_last_complete_state(tmp_p
     for k, deg in enumerate(degs):
         bear = math.radians(deg)
         b2.observe(obs_from(k, k, arc(c, bear, n=33), c + 1.5 * np.array([math.cos(bear), math.sin(bear)])))
-    t2 = shapes_table(learn_shapes_core(b2.models, b2.events, p))
+    res2 = learn_shapes_core(b2.models, b2.events, p)
+    assert res2.counts()["complete"] == 1 and res2.counts()["complete_once"] == 0
+    t2 = shapes_table(res2)
     assert t2["lost_complete_ns"][0].as_py() == -1 and t2["lost_complete_xs"][0].as_py() == []
     assert images_from_shapes(t2)[0].time_ns == b2.models[0].complete_ns
 

@@ -47,7 +47,7 @@ def _demo_steps(log: Path, table: Path, work: Path, out: Path, scenario: str, se
     from .cmd_simulate import ingest, simulate
     from .cmd_track import track
 
-    simulate(scenario=scenario, seed=seed, out=log, duration=duration, force=force)
+    simulate(scenario=scenario, seed=seed, out=log, duration=duration, force=force, set_=[])
     ingest(log=log, out=table, scan_topic="", pose="", pose_tolerance=0.2, force=force)
     for line in summarise(table):
         typer.echo(line)

@@ -20,16 +20,21 @@ def simulate(
     duration: float = typer.Option(None, help="simulated seconds at most: the log ends there or when the "
                                    "scenario's programme does (default: the scenario's duration)"),
     force: bool = typer.Option(False, help="overwrite an existing log"),
+    set_: list[str] = typer.Option([], "--set", metavar="TABLE.KEY=VALUE",
+                                   help="set a parameter of the scenario's [laser], [robot], [localisation], [sim] "
+                                        "or [pedestrian_params] over the file's (repeatable; a TOML value), e.g. "
+                                        "--set localisation.trans_sigma=0"),
 ) -> None:
     """Simulate a scenario and record it as a Foxglove-readable MCAP log."""
-    from simulator.scenario import load_scenario, simulate as run
+    from simulator.scenario import load_scenario, parse_overrides, simulate as run
     from stages.artifacts import count_text
 
-    total = duration if duration is not None else load_scenario(scenario, seed).duration
+    overrides = parse_overrides(set_)
+    total = duration if duration is not None else load_scenario(scenario, seed, overrides=overrides).duration
     bar = Progress(f"simulate {scenario}", total, "s")
     t0 = time.monotonic()
     try:
-        s = run(scenario, seed, out, duration=duration, force=force, progress=bar)
+        s = run(scenario, seed, out, duration=duration, force=force, progress=bar, overrides=overrides)
     finally:
         bar.close()
     wall = time.monotonic() - t0

@@ -245,13 +245,49 @@ def _scenario_duration(value: Any, src: str) -> float:
     return float(value)
 
 
-def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = None) -> Scenario:
-    """Read a scenario file and resolve its generators with ``seed``."""
+#: the parameter tables ``overrides`` may set (each checked by its dataclass)
+OVERRIDE_TABLES = ("laser", "robot", "localisation", "sim", "pedestrian_params")
+
+
+def parse_overrides(items: list[str] | tuple[str, ...], option: str = "--set") -> dict[str, dict[str, Any]]:
+    """``["localisation.trans_sigma=0", ...]`` → ``{"localisation": {"trans_sigma": 0}}``: each item
+    ``TABLE.KEY=VALUE`` with a TOML value (a number, true/false, a quoted string, an array); a
+    malformed one is a :class:`ParameterError` naming ``option`` and the item."""
+    import tomllib
+
+    out: dict[str, dict[str, Any]] = {}
+    for item in items:
+        name, eq, text = item.partition("=")
+        table, dot, key = name.strip().partition(".")
+        if not eq or not dot or not table or not key or table not in OVERRIDE_TABLES:
+            raise ParameterError(f"{option} {item!r}: expected TABLE.KEY=VALUE with TABLE one of "
+                                 f"{', '.join(OVERRIDE_TABLES)} (e.g. localisation.trans_sigma=0)")
+        try:
+            value = tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            raise ParameterError(f"{option} {item!r}: {text.strip()!r} is not a TOML value (a number, true or "
+                                 "false, a quoted string, an array)") from None
+        out.setdefault(table, {})[key.strip()] = value
+    return out
+
+
+def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = None,
+                  overrides: dict[str, dict[str, Any]] | None = None) -> Scenario:
+    """Read a scenario file and resolve its generators with ``seed``. ``overrides``: ``{table:
+    {key: value}}`` set over the file's parameter tables (:data:`OVERRIDE_TABLES`), e.g.
+    ``{"localisation": {"trans_sigma": 0.0}}``: the same scene under other sensing."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ParameterError(f"seed must be a non-negative integer (numpy's SeedSequence), got {seed!r}")
     path = scenario_path(name_or_path)
     raw = load_toml(path)
     src = str(path)
+    for table, values in (overrides or {}).items():
+        if table not in OVERRIDE_TABLES or not isinstance(values, dict):
+            raise ParameterError(f"scenario override [{table}]: only the tables {', '.join(OVERRIDE_TABLES)} "
+                                 "may be overridden, each with key = value pairs")
+        raw[table] = {**raw.get(table, {}), **values}
+    if overrides:
+        src = f"{src} (with overrides)"
     _check_numbers(raw, src)
     _check_keys(raw, src)
     head = raw.get("scenario", {})
@@ -1152,18 +1188,21 @@ class Simulation:
 
 
 def simulate(name_or_path: str, seed: int, out: str | Path, *, duration: float | None = None,
-             force: bool = False, progress: Callable[[float], None] | None = None) -> dict[str, Any]:
-    """Simulate a scenario and record its MCAP log at ``out`` (atomically). Returns a summary."""
+             force: bool = False, progress: Callable[[float], None] | None = None,
+             overrides: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
+    """Simulate a scenario and record its MCAP log at ``out`` (atomically). Returns a summary.
+    ``overrides``: see :func:`load_scenario`; the log's metadata records them (``overrides``) and the
+    parameters in effect (``params``)."""
     from stages.artifacts import OPAL_VERSION, atomic_path, check_destination, check_distinct
     from .record import LogWriter
 
-    sc = load_scenario(name_or_path, seed=seed, duration=duration)
+    sc = load_scenario(name_or_path, seed=seed, duration=duration, overrides=overrides)
     check_distinct([out], [scenario_path(name_or_path)])
     dest = check_destination(out, force)
     sim = Simulation(sc)
     lp = sc.laser
     meta = {"scenario": sc.name, "scenario_file": Path(sc.source).name, "seed": str(sc.seed),
-            "opal_version": OPAL_VERSION, "params": sc.params(),
+            "opal_version": OPAL_VERSION, "params": sc.params(), "overrides": overrides or {},
             "entities": [{"entity_id": o.entity_id, "label": o.label, "name": o.model.name, "kind": "object"}
                          for o in sc.objects]
             + [{"entity_id": eid, "label": f"pedestrian-{eid}", "name": "pedestrian", "kind": "pedestrian"}

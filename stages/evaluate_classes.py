@@ -99,6 +99,9 @@ class ClassesEvalParams:
     pairs_seeds: tuple[int, ...] = field((1, 2, 3, 4, 5), lo=0, hi=2**32 - 1,
                                          doc="discovery_pairs seeds simulated into a folder (two instances of each of "
                                              "three kinds, and a move in view; empty: none)")
+    pairs_exact: bool = field(True, doc="also simulate each pairs seed without localisation error "
+                                        "(discovery_pairs_exact_seed<N>: a diagnosis of what that error costs, "
+                                        "reported as exact_* and not judged by the targets)")
     duration: float | None = field(None, unit="s", doc="simulated duration (None: the scenario's)")
     sweep: bool = field(True, doc="run the ±20 % sweep (§4.3) on the discovery_pairs log, else on the first log")
     sweep_params: tuple[str, ...] | None = field(None, doc="only these parameters (None: all)")
@@ -528,9 +531,15 @@ def derived_truth(data: LogData, ev: ClassesEvalParams) -> Truth:
 # the section
 
 
+#: the pairs logs' diagnosis: the same scene with the localisation error off (simulator overrides)
+EXACT = {"localisation": {"trans_sigma": 0.0, "heading_sigma": 0.0}}
+EXACT_PREFIX = "discovery_pairs_exact_seed"
+
+
 def _logs(src: Path, ev: ClassesEvalParams) -> list[tuple[str, Path, bool]]:
-    """(name, log, is a discovery seed) of the logs to evaluate, each that exists checked to be a
-    simulated log; a folder's missing ones are for :func:`_simulate_missing`."""
+    """(name, log, judged: its figures count toward the targets) of the logs to evaluate, each that
+    exists checked to be a simulated log (an exact pairs log, to be simulated without localisation
+    error); a folder's missing ones are for :func:`_simulate_missing`."""
     from .readers import is_log
 
     if not src.exists():
@@ -540,18 +549,37 @@ def _logs(src: Path, ev: ClassesEvalParams) -> list[tuple[str, Path, bool]]:
         return [(src.stem, src, True)]
     out = [(f"discovery_seed{s}", src / f"discovery_seed{s}.mcap", True) for s in ev.seeds]
     if ev.twins_seed is not None:
-        out.append((f"discovery_twins_seed{ev.twins_seed}", src / f"discovery_twins_seed{ev.twins_seed}.mcap", False))
-    out += [(f"discovery_pairs_seed{s}", src / f"discovery_pairs_seed{s}.mcap", False) for s in ev.pairs_seeds]
-    for _, p, _ in out:
+        out.append((f"discovery_twins_seed{ev.twins_seed}", src / f"discovery_twins_seed{ev.twins_seed}.mcap", True))
+    out += [(f"discovery_pairs_seed{s}", src / f"discovery_pairs_seed{s}.mcap", True) for s in ev.pairs_seeds]
+    if ev.pairs_exact:
+        out += [(f"{EXACT_PREFIX}{s}", src / f"{EXACT_PREFIX}{s}.mcap", False) for s in ev.pairs_seeds]
+    for name, p, _ in out:
         if p.exists():
             check_simulated(p, "the classes section")
+            if name.startswith(EXACT_PREFIX):
+                _check_exact(p)
     return out
+
+
+def _check_exact(log: Path) -> None:
+    """An exact pairs log must have been simulated with :data:`EXACT`'s overrides (InputError)."""
+    from .mcap_io import opal_metadata
+
+    try:
+        got = json.loads(opal_metadata(log).get("overrides", "{}"))
+    except ValueError:
+        got = None
+    if got != EXACT:
+        raise InputError(f"{log}: not simulated without localisation error (its scenario overrides: {got}; "
+                         f"expected {EXACT}): remove it, and the section simulates it again")
 
 
 def _simulate_missing(logs: list[tuple[str, Path, bool]], ev: ClassesEvalParams, workers: int = 1) -> None:
     from .workers import simulate_job
 
-    jobs = [(int(name.rsplit("_seed", 1)[1]), p, ev.duration, name.rsplit("_seed", 1)[0])
+    jobs = [(int(name.rsplit("_seed", 1)[1]), p, ev.duration, "discovery_pairs", EXACT)
+            if name.startswith(EXACT_PREFIX) else (int(name.rsplit("_seed", 1)[1]), p, ev.duration,
+                                                   name.rsplit("_seed", 1)[0])
             for name, p, _ in logs if not p.exists()]
     if workers > 1 and len(jobs) > 1:
         from .workers import pool
@@ -645,11 +673,11 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
         return float(fn(vals)) if vals else float("nan")
 
     # the target's figure: a seed that classified nothing shows no purity, so the minimum is not measured
-    every = list(per)
+    every = [n for n, _, judged in logs if judged]
     purities = [per[n].get("class_purity") for n in every]
     results["class_purity_unmeasured_logs"] = sum(not _measured(v) for v in purities)
     results["class_purity_min"] = _min_of_all(purities)
-    results["trackers_joining_a_class_total"] = int(sum(per[n]["trackers_joining_a_class"] for n in per))
+    results["trackers_joining_a_class_total"] = int(sum(per[n]["trackers_joining_a_class"] for n in every))
     results["class_purity_mean"] = agg("class_purity", np.mean, every)
     results["classes_per_kind_mean"] = agg("classes_per_kind", np.mean, every)
     results["classes_per_kind_max"] = agg("classes_per_kind", max, every)
@@ -669,6 +697,16 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
     results["second_instances_total"], results["second_instances_recognised_total"] = int(s2), int(r2)
     results["second_instances_recognised_share"] = r2 / s2 if s2 else float("nan")
     results["second_instances_nearest_distance_max"] = agg("second_instances_nearest_distance_max", max, every)
+    # the diagnosis: the pairs scene without localisation error
+    exact = [n for n in per if n.startswith(EXACT_PREFIX)]
+    if exact:
+        s2, r2 = (sum(per[n][k] for n in exact) for k in ("second_instances", "second_instances_recognised"))
+        results["exact_second_instances_total"], results["exact_second_instances_recognised_total"] = int(s2), int(r2)
+        results["exact_second_instances_recognised_share"] = r2 / s2 if s2 else float("nan")
+        results["exact_second_instances_nearest_distance_max"] = agg("second_instances_nearest_distance_max", max,
+                                                                     exact)
+        results["exact_classes_per_kind_mean"] = agg("classes_per_kind", np.mean, exact)
+        results["exact_class_purity_min"] = _min_of_all([per[n].get("class_purity") for n in exact])
     sweep_rows: list[dict[str, Any]] = []
     if ev.sweep and sweep_data is not None:
         sweep_rows = run_sweep(sweep_data, dparams, sparams, ev, work / sweep_name, workers)
@@ -733,7 +771,18 @@ def write_report(sec_dir: Path, results: dict[str, Any], per: dict[str, dict[str
         L.append(f"| `{k}` | " + " | ".join(_fmt(per[n].get(k, float('nan'))) for n in names) + " |")
     L += ["", f"Trackers classified into a class another tracker founded: {results['trackers_joining_a_class_total']} "
           "over these logs; where there is none, each class holds its founder alone and its purity is 1 by "
-          "construction.", "",
+          "construction.", ""]
+    if "exact_second_instances_total" in results:
+        L += ["Diagnosis, not judged by the targets: the pairs logs simulated again without localisation error "
+              f"(`{EXACT_PREFIX}<N>`, scenario overrides {EXACT}): second instances recognised "
+              f"{results['exact_second_instances_recognised_total']} of {results['exact_second_instances_total']} "
+              f"(`exact_second_instances_recognised_share` {_fmt(results['exact_second_instances_recognised_share'])}, "
+              f"against {_fmt(results['second_instances_recognised_share'])} on the judged logs), the largest "
+              f"distance to the nearest class {_fmt(results['exact_second_instances_nearest_distance_max'])} "
+              f"(δ_C {_fmt(results.get('params.shapes.delta_C'))}), classes per kind "
+              f"{_fmt(results['exact_classes_per_kind_mean'])}: what the localisation error costs (it offsets "
+              "the snapshots of one model from each other).", ""]
+    L += [
           "The thesis reports no such figures: it shows four learned classes (Fig. 4.4) and says "
           "results were similar with every parameter varied by 20 % (§4.3).", "",
           "Figures, per log: " + "; ".join(f"`fig_4_4_{n}.png` (its classes, Fig. 4.4), `fig_4_5_{n}.png` "

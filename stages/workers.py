@@ -291,10 +291,12 @@ def spare_workers(workers: int) -> Iterator[int]:
 
 
 def simulate_job(job: tuple[Any, ...]) -> Any:
-    """``(seed, out, duration[, scenario])``: simulate the babbling scenario (or the named one) to
-    ``out`` (overwriting it); returns ``out``. A process-pool job of the evaluation sections."""
+    """``(seed, out, duration[, scenario[, overrides]])``: simulate the babbling scenario (or the named
+    one, with the simulator's parameter ``overrides``) to ``out`` (overwriting it); returns ``out``. A
+    process-pool job of the evaluation sections."""
     from simulator.scenario import simulate
 
     seed, out, duration = job[:3]
-    simulate(job[3] if len(job) > 3 else "babbling", seed, out, duration=duration, force=True)
+    simulate(job[3] if len(job) > 3 else "babbling", seed, out, duration=duration, force=True,
+             overrides=job[4] if len(job) > 4 else None)
     return out

@@ -29,6 +29,31 @@ def test_simulate_and_ingest(tmp_path: Path):
     assert "opal: warning: tasks: its programme ended at" in r.output and "before --duration 60 s" in r.output
 
 
+def test_simulate_set_overrides_a_parameter_table(tmp_path: Path):
+    """--set TABLE.KEY=VALUE: the log is simulated with it and records it; a bad item is one line,
+    exit 2, and writes nothing."""
+    import json
+
+    from stages.mcap_io import opal_metadata
+
+    log = tmp_path / "t.mcap"
+    r = runner.invoke(app, ["simulate", "tasks", "--out", str(log), "--duration", "1", "--set",
+                            "localisation.trans_sigma=0", "--set", "localisation.heading_sigma=0.0"])
+    assert r.exit_code == 0, r.output
+    meta = opal_metadata(log)
+    assert json.loads(meta["overrides"]) == {"localisation": {"trans_sigma": 0, "heading_sigma": 0.0}}
+    assert json.loads(meta["params"])["localisation"]["trans_sigma"] == 0.0
+    for item, why in (("localisation.trans_sigma=abc", "'abc' is not a TOML value"),
+                      ("step.duration=1", "expected TABLE.KEY=VALUE with TABLE one of laser, robot, localisation"),
+                      ("trans_sigma=0", "expected TABLE.KEY=VALUE"),
+                      ("localisation.nosuch=1", "unknown parameter(s) nosuch for LocalisationParams"),
+                      ("localisation.trans_sigma=-1", "LocalisationParams.trans_sigma = -1.0 is below its minimum")):
+        out = tmp_path / "bad.mcap"
+        r = runner.invoke(app, ["simulate", "tasks", "--out", str(out), "--duration", "1", "--set", item])
+        assert r.exit_code == 2 and r.output.strip().count("\n") == 0 and why in r.output, (item, r.output)
+        assert not out.exists()
+
+
 def test_errors_are_one_line(tmp_path: Path):
     r = runner.invoke(app, ["ingest", str(tmp_path / "missing.mcap"), "--out", str(tmp_path / "o.parquet")])
     assert r.exit_code == 2

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from stages.discovery_params import DiscoveryParams
-from stages.errors import OutputError, ParameterError
+from stages.errors import InputError, OutputError, ParameterError
 from stages.evaluate import SECTIONS, run_section
 from stages.evaluate_classes import (CLASSIFY_ONLY, TARGETS, TRACK_SWEEP, ClassesEvalParams, sweep_items,
                                      target_status)
@@ -374,6 +374,21 @@ def test_a_lost_complete_model_is_classified_alike_in_memory_and_from_the_table(
     assert len(data.classes.classes[0].prototype.snapshots) == len(b.models[0].lost_complete)
 
 
+def test_an_exact_pairs_log_must_have_been_simulated_without_localisation_error(tmp_path: Path):
+    """The section's exact pairs logs are reused only if their metadata records EXACT's overrides."""
+    from stages import evaluate_classes as ec
+    from simulator.scenario import simulate
+
+    simulate("discovery_pairs", 1, tmp_path / f"{ec.EXACT_PREFIX}1.mcap", duration=25.0)
+    ev = ClassesEvalParams(seeds=(), twins_seed=None, pairs_seeds=(1,))
+    with pytest.raises(InputError, match="not simulated without localisation error"):
+        ec._logs(tmp_path, ev)
+    simulate("discovery_pairs", 1, tmp_path / f"{ec.EXACT_PREFIX}1.mcap", duration=25.0, force=True,
+             overrides=ec.EXACT)
+    assert [(n, j) for n, _, j in ec._logs(tmp_path, ev)] == [("discovery_pairs_seed1", True),
+                                                             (f"{ec.EXACT_PREFIX}1", False)]
+
+
 def test_aggregates_over_every_log_and_the_sweep_on_the_pairs_log(monkeypatch: pytest.MonkeyPatch, tmp_path: Path):
     """The section's figures over logs, each log's figures stubbed: class purity 0.95 and 0.8 on
     discovery seeds 1 and 2, 0.5 on the twins log and 0.9 on the pairs log: the min is over every
@@ -392,7 +407,10 @@ def test_aggregates_over_every_log_and_the_sweep_on_the_pairs_log(monkeypatch: p
                 "second_instances_nearest_distance_max": float("nan"), "trackers_joining_a_class": 1}
 
     figs = {"discovery_seed1": fig(0.95, 2, 2), "discovery_seed2": fig(0.8, 2, 1),
-            "discovery_twins_seed1": fig(0.5, 0, 0), "discovery_pairs_seed1": fig(0.9, 0, 0)}
+            "discovery_twins_seed1": fig(0.5, 0, 0), "discovery_pairs_seed1": fig(0.9, 0, 0),
+            # the diagnosis (not judged): its purity 0.2 and its three second instances stay out of the targets
+            "discovery_pairs_exact_seed1": {**fig(0.2, 0, 0), "second_instances": 3, "second_instances_recognised": 3,
+                                            "second_instances_nearest_distance_max": 0.2}}
     monkeypatch.setattr(ec, "_simulate_missing", lambda logs, ev, workers=1: None)
     def log_data(folder: Path) -> SimpleNamespace:
         return SimpleNamespace(truth=SimpleNamespace(seed=int(folder.name[-1]), scenario=folder.name[:-6]))
@@ -413,8 +431,11 @@ def test_aggregates_over_every_log_and_the_sweep_on_the_pairs_log(monkeypatch: p
     assert r["sweep_runs"] == 2 and r["sweep_purity_min"] == pytest.approx(0.7)
     assert swept == [tmp_path / "w" / "discovery_pairs_seed1"] and r["sweep_log"] == "discovery_pairs_seed1"
     assert r["trackers_joining_a_class_total"] == 4 and r["class_purity_unmeasured_logs"] == 0
+    assert r["second_instances_total"] == 0 and math.isnan(r["second_instances_recognised_share"])
+    assert r["exact_second_instances_recognised_share"] == 1.0 and r["exact_second_instances_total"] == 3
+    assert r["exact_class_purity_min"] == pytest.approx(0.2) and r["discovery_pairs_exact_seed1.class_purity"] == 0.2
     # one seed per log, not a null "seed" alone
-    assert r["seeds"] == "1,2,1,1" and r["discovery_seed2.seed"] == 2 and r["seed"] is None
+    assert r["seeds"] == "1,2,1,1,1" and r["discovery_seed2.seed"] == 2 and r["seed"] is None
     # a discovery seed, or a sweep run, that classified nothing has no purity: the minimum over all of
     # them is then not measured (it was the minimum of the others, so the target could be met)
     figs["discovery_seed2"] = fig(float("nan"), 2, 1)

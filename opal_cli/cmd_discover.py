@@ -21,8 +21,8 @@ def individuate(
     force: bool = typer.Option(False, "--force", help="overwrite existing artifacts"),
     overlay: Path = typer.Option(None, "--overlay", parser=output_file, metavar="<path>",
                                  help="also write an MCAP overlay for the Foxglove app"),
-    grid_period: float = typer.Option(None, "--grid-period", min=0.1, show_default="5.0",
-                                      help="seconds between grids in the overlay"),
+    grid_period: float = typer.Option(None, "--grid-period", show_default="5.0",
+                                      help="seconds between grids in the overlay (at least 0.1)"),
     figure_scan: int = typer.Option(None, "--figure-scan",
                                     help="also draw Fig. 4.1 for this scan (row of the scan table) into "
                                          "`OUT/fig_4_1_scan<N>.png`"),
@@ -32,10 +32,15 @@ def individuate(
     from stages.discovery_params import load_params
     from stages.individuate import GRID_FILE, SNAPSHOTS_FILE, individuate as run
 
-    if overlay is None and grid_period is not None:
+    if grid_period is not None:
+        import math
+
         from stages.errors import ParameterError
 
-        raise ParameterError("--grid-period sets the overlay's grids: give --overlay OUT.mcap too")
+        if not (math.isfinite(grid_period) and grid_period >= 0.1):   # NaN fails every comparison: said so
+            raise ParameterError(f"--grid-period {grid_period:g}: give a number of seconds, at least 0.1")
+        if overlay is None:
+            raise ParameterError("--grid-period sets the overlay's grids: give --overlay OUT.mcap too")
     p = load_params(params, {"hindsight": True} if hindsight else None)
     fig = out / f"fig_4_1_scan{figure_scan}.png" if figure_scan is not None else None
     if fig is not None:   # before the work: a scan the table lacks, or a figure there, fails here

@@ -623,6 +623,17 @@ def test_options_that_need_another_are_refused_without_it(tmp_path: Path):
     assert not any(tmp_path.iterdir())
 
 
+@pytest.mark.parametrize("value", ["nan", "inf", "0.05", "-1"])
+def test_a_grid_period_that_is_no_number_of_seconds_is_said_so(tmp_path: Path, value: str):
+    """--grid-period nan was refused as "Input should be greater than or equal to 0.1", and inf was
+    taken (one grid at the end at most); each is now said to need a number of seconds, at least 0.1."""
+    r = runner.invoke(app, ["individuate", "s.parquet", "--out", str(tmp_path / "o"), "--overlay",
+                            str(tmp_path / "o.mcap"), "--grid-period", value])
+    assert r.exit_code == 2 and r.output.count("\n") == 1, r.output
+    assert r.output.startswith(f"opal: error: --grid-period {float(value):g}: give a number of seconds, at least 0.1")
+    assert not any(tmp_path.iterdir())
+
+
 def test_running_out_of_memory_is_one_line(capsys):
     import typer
 

@@ -516,8 +516,9 @@ def stage_key(name: str, params_used: dict[str, Any], input_keys: dict[str, str]
 
 def changed_why(old: Any, new: Any, most: int = 3) -> str:
     """What differs between two keys' ``parts`` (a manifest's record and the key now), as the plan
-    says it: ``changed (gate_m 0.3 → 0.4; input snapshots)``, at most ``most`` reasons and a count of
-    the rest; plain ``changed`` when either record is missing (a manifest written before opal kept
+    says it: ``changed (input snapshots; gate_m 0.3 → 0.4)``, at most ``most`` reasons (the code, the
+    revision and the inputs first, so that the count of the rest is of parameters, said so, unless
+    more than ``most`` of those changed); plain ``changed`` when either record is missing (a manifest written before opal kept
     them) or no part differs that it names."""
     if not isinstance(old, dict) or not isinstance(new, dict):
         return "changed"
@@ -533,14 +534,18 @@ def changed_why(old: Any, new: Any, most: int = 3) -> str:
         why.append("opal's code")
     if old.get("revision") != new.get("revision"):
         why.append("stage revision")
-    po, pn = old.get("params") or {}, new.get("params") or {}
-    why += [f"{k} {short(po.get(k, _NONE))} → {short(pn.get(k, _NONE))}"
-            for k in sorted(set(po) | set(pn)) if po.get(k, _NONE) != pn.get(k, _NONE)]
+    # the inputs before the parameters: the count of the rest ("N more") then hides parameters only
     io, inew = old.get("inputs") or {}, new.get("inputs") or {}
     why += ["the log" if k == "log" else f"input {k}" for k in sorted(set(io) | set(inew)) if io.get(k) != inew.get(k)]
+    po, pn = old.get("params") or {}, new.get("params") or {}
+    params = [f"{k} {short(po.get(k, _NONE))} → {short(pn.get(k, _NONE))}"
+              for k in sorted(set(po) | set(pn)) if po.get(k, _NONE) != pn.get(k, _NONE)]
+    why += params
     if not why:
         return "changed"
-    more = f"; {len(why) - most} more" if len(why) > most else ""
+    rest = len(why) - most
+    noun = ("parameters" if rest > 1 else "parameter") if rest <= len(params) else ("reasons" if rest > 1 else "reason")
+    more = f"; {rest} more {noun}" if rest > 0 else ""
     return f"changed ({'; '.join(why[:most])}{more})"
 
 

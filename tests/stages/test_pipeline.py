@@ -959,6 +959,21 @@ def test_a_dry_run_writes_nothing_and_says_what_runs_downstream(tmp_path: Path):
         ("shapes", "upstream re-ran"), ("models", "upstream re-ran")]
 
 
+def test_changed_why_names_an_input_before_the_parameters_it_counts():
+    """With four parameters and an input changed, the input is named and the rest counted as
+    parameters (the input came last and was hidden in "2 more" before); more inputs than fit are
+    counted as reasons; the code comes first."""
+    old = {"version": "0.1.0", "code": "a", "revision": 0, "params": {"a": 1, "b": 1, "c": 1, "d": 1},
+           "inputs": {"tracks": "x"}}
+    new = {**old, "params": {"a": 2, "b": 2, "c": 2, "d": 2}, "inputs": {"tracks": "y"}}
+    assert pl.changed_why(old, new) == "changed (input tracks; a 1 → 2; b 1 → 2; 2 more parameters)"
+    assert pl.changed_why(old, {**new, "params": old["params"]}) == "changed (input tracks)"
+    many = {**old, "inputs": {"s": "1", "t": "1", "u": "1", "v": "1"}}
+    assert pl.changed_why(many, {**many, "code": "b", "inputs": {"s": "2", "t": "2", "u": "2", "v": "2"}}) == \
+        "changed (opal's code; input s; input t; 2 more reasons)"
+    assert pl.changed_why(None, new) == "changed"
+
+
 def test_find_logs_leaves_out_hidden_files(tmp_path: Path):
     (tmp_path / "a.mcap").write_bytes(b"a log")
     (tmp_path / "._a.mcap").write_bytes(b"a copier's resource fork")

@@ -518,8 +518,8 @@ def changed_why(old: Any, new: Any, most: int = 3) -> str:
     """What differs between two keys' ``parts`` (a manifest's record and the key now), as the plan
     says it: ``changed (input snapshots; gate_m 0.3 → 0.4)``, at most ``most`` reasons (the code, the
     revision and the inputs first, so that the count of the rest is of parameters, said so, unless
-    more than ``most`` of those changed); plain ``changed`` when either record is missing (a manifest written before opal kept
-    them) or no part differs that it names."""
+    more than ``most`` of those changed); plain ``changed`` when either record is missing (a manifest
+    written before opal kept them) or no part differs that it names."""
     if not isinstance(old, dict) or not isinstance(new, dict):
         return "changed"
 
@@ -544,7 +544,8 @@ def changed_why(old: Any, new: Any, most: int = 3) -> str:
     if not why:
         return "changed"
     rest = len(why) - most
-    noun = ("parameters" if rest > 1 else "parameter") if rest <= len(params) else ("reasons" if rest > 1 else "reason")
+    noun = "parameter" if rest <= len(params) else "reason"
+    noun += "s" if rest > 1 else ""
     more = f"; {rest} more {noun}" if rest > 0 else ""
     return f"changed ({'; '.join(why[:most])}{more})"
 

@@ -697,6 +697,17 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
     results["second_instances_total"], results["second_instances_recognised_total"] = int(s2), int(r2)
     results["second_instances_recognised_share"] = r2 / s2 if s2 else float("nan")
     results["second_instances_nearest_distance_max"] = agg("second_instances_nearest_distance_max", max, every)
+    # per kind, over the judged logs: which kinds a second instance of is recognised
+    by_kind: dict[str, list[int]] = {}
+    for n in every:
+        for r in tables[n].get("second", []):
+            c = by_kind.setdefault(str(r["kind"]), [0, 0])
+            c[0] += 1
+            c[1] += bool(r["recognised"])
+    for kind, (tot, ok) in sorted(by_kind.items()):
+        results[f"second_instances_by_kind.{kind}.total"] = tot
+        results[f"second_instances_by_kind.{kind}.recognised"] = ok
+        results[f"second_instances_by_kind.{kind}.recognised_share"] = ok / tot
     # the diagnosis: the pairs scene without localisation error
     exact = [n for n in per if n.startswith(EXACT_PREFIX)]
     if exact:
@@ -772,6 +783,13 @@ def write_report(sec_dir: Path, results: dict[str, Any], per: dict[str, dict[str
     L += ["", f"Trackers classified into a class another tracker founded: {results['trackers_joining_a_class_total']} "
           "over these logs; where there is none, each class holds its founder alone and its purity is 1 by "
           "construction.", ""]
+    kinds = sorted({k.split(".")[1] for k in results if k.startswith("second_instances_by_kind.")})
+    if kinds:
+        L += ["Second instances by kind, over the judged logs:", "", "| kind | second instances | recognised |",
+              "|---|---|---|"]
+        L += [f"| {k} | {results[f'second_instances_by_kind.{k}.total']} | "
+              f"{results[f'second_instances_by_kind.{k}.recognised']} |" for k in kinds]
+        L += [""]
     if "exact_second_instances_total" in results:
         L += ["Diagnosis, not judged by the targets: the pairs logs simulated again without localisation error "
               f"(`{EXACT_PREFIX}<N>`, scenario overrides {EXACT}): second instances recognised "

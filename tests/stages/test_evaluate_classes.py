@@ -415,7 +415,12 @@ def test_aggregates_over_every_log_and_the_sweep_on_the_pairs_log(monkeypatch: p
     def log_data(folder: Path) -> SimpleNamespace:
         return SimpleNamespace(truth=SimpleNamespace(seed=int(folder.name[-1]), scenario=folder.name[:-6]))
 
-    monkeypatch.setattr(ec, "evaluate_log", lambda log, folder, dp, sp, ev: (log_data(folder), figs[folder.name], {}))
+    tabs = {"discovery_twins_seed1": {"second": [{"kind": "recycle-bin", "recognised": True}]},
+            "discovery_pairs_seed1": {"second": [{"kind": "big-chair", "recognised": False},
+                                                 {"kind": "recycle-bin", "recognised": False}]},
+            "discovery_pairs_exact_seed1": {"second": [{"kind": "big-chair", "recognised": True}]}}
+    monkeypatch.setattr(ec, "evaluate_log", lambda log, folder, dp, sp, ev: (log_data(folder), figs[folder.name],
+                                                                             tabs.get(folder.name, {})))
     swept: list[Path] = []
 
     def sweep(base, dp, sp, ev, work, workers=1):
@@ -434,6 +439,10 @@ def test_aggregates_over_every_log_and_the_sweep_on_the_pairs_log(monkeypatch: p
     assert r["second_instances_total"] == 0 and math.isnan(r["second_instances_recognised_share"])
     assert r["exact_second_instances_recognised_share"] == 1.0 and r["exact_second_instances_total"] == 3
     assert r["exact_class_purity_min"] == pytest.approx(0.2) and r["discovery_pairs_exact_seed1.class_purity"] == 0.2
+    # second instances by kind, over the judged logs (the exact log's big-chair left out)
+    kind = {k[len("second_instances_by_kind."):]: v for k, v in r.items() if k.startswith("second_instances_by_kind.")}
+    assert kind == {"big-chair.total": 1, "big-chair.recognised": 0, "big-chair.recognised_share": 0.0,
+                    "recycle-bin.total": 2, "recycle-bin.recognised": 1, "recycle-bin.recognised_share": 0.5}
     # one seed per log, not a null "seed" alone
     assert r["seeds"] == "1,2,1,1,1" and r["discovery_seed2.seed"] == 2 and r["seed"] is None
     # a discovery seed, or a sweep run, that classified nothing has no purity: the minimum over all of

@@ -152,6 +152,17 @@ def check_distinct(outputs: Iterable[str | Path | None], inputs: Iterable[str | 
         seen[key] = "output"
 
 
+SIDE_SUFFIXES = (".tmp", ".earlier")
+"""The suffixes of the hidden names :func:`_free_name_beside` makes: a file being written
+(:func:`atomic_path`) and an earlier output moved aside (:func:`earlier_outputs_kept_on_failure`)."""
+
+
+def is_side_file(name: str) -> bool:
+    """Whether ``name`` is one :func:`_free_name_beside` makes (``.NAME.XXXX`` and a suffix of
+    :data:`SIDE_SUFFIXES`): what a run killed outright leaves beside its outputs."""
+    return name.startswith(".") and name.endswith(SIDE_SUFFIXES) and name.count(".") >= 3
+
+
 def _free_name_beside(p: Path, suffix: str) -> Path:
     """A fresh hidden name in ``p``'s folder (the file made to claim it is removed again); an
     :class:`OutputError` naming ``p`` when no file can be made there (missing, read-only, /proc)."""
@@ -248,7 +259,7 @@ def earlier_outputs_kept_on_failure(paths: Iterable[str | Path]) -> Iterator[Non
         try:
             for p in owned:
                 if p.exists() or p.is_symlink():
-                    q = _free_name_beside(p, ".earlier")
+                    q = _free_name_beside(p, SIDE_SUFFIXES[1])
                     os.replace(p, q)
                     aside.append((p, q))
         except BaseException:
@@ -273,7 +284,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it into place only if the block succeeds (inside
     :func:`renamed_together`: when that block ends, with the others)."""
     p = Path(path)
-    tmp_path = _free_name_beside(p, ".tmp")  # writers that refuse existing files (foxglove's MCAP writer)
+    tmp_path = _free_name_beside(p, SIDE_SUFFIXES[0])  # writers that refuse existing files (foxglove's MCAP writer)
     group = _GROUP.get()
     try:
         yield tmp_path

@@ -194,10 +194,11 @@ def _build(data: LogData, sparams: Any) -> None:
 
 
 def _images(data: LogData, sparams: Any) -> None:
-    from .perceive_shapes import lost_complete_images, standard_image
+    """The standard images (and those of lost complete states) as ``opal learn-shapes`` makes them."""
+    from .perceive_shapes import learn_shapes_core
 
-    data.images = [standard_image([s.points for s in m.snapshots], sparams) for m in data.models]
-    data.lost_images = lost_complete_images(data.models, sparams)
+    res = learn_shapes_core(data.models, [], sparams)
+    data.images, data.lost_images = res.images, res.lost_images
 
 
 def _classify(data: LogData, sparams: Any) -> None:
@@ -577,10 +578,13 @@ def _check_exact(log: Path) -> None:
 def _simulate_missing(logs: list[tuple[str, Path, bool]], ev: ClassesEvalParams, workers: int = 1) -> None:
     from .workers import simulate_job
 
-    jobs = [(int(name.rsplit("_seed", 1)[1]), p, ev.duration, "discovery_pairs", EXACT)
-            if name.startswith(EXACT_PREFIX) else (int(name.rsplit("_seed", 1)[1]), p, ev.duration,
-                                                   name.rsplit("_seed", 1)[0])
-            for name, p, _ in logs if not p.exists()]
+    def job(name: str, p: Path) -> tuple[Any, ...]:
+        """simulate_job's (seed, out, duration, scenario, overrides) of the log ``name``."""
+        scenario, seed = name.rsplit("_seed", 1)
+        exact = name.startswith(EXACT_PREFIX)
+        return int(seed), p, ev.duration, "discovery_pairs" if exact else scenario, EXACT if exact else None
+
+    jobs = [job(name, p) for name, p, _ in logs if not p.exists()]
     if workers > 1 and len(jobs) > 1:
         from .workers import pool
 
@@ -693,10 +697,16 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
     results["moves_total"], results["moves_spanned_total"], results["moves_rebuilt_total"] = int(mv), int(ms), int(mr)
     results["moves_in_view_total"] = int(sum(per[n].get("moves_in_view", 0) for n in every))
     results["moves_rebuilt_share"] = mr / mv if mv else float("nan")
-    s2, r2 = sum(per[n]["second_instances"] for n in every), sum(per[n]["second_instances_recognised"] for n in every)
-    results["second_instances_total"], results["second_instances_recognised_total"] = int(s2), int(r2)
-    results["second_instances_recognised_share"] = r2 / s2 if s2 else float("nan")
-    results["second_instances_nearest_distance_max"] = agg("second_instances_nearest_distance_max", max, every)
+    def second_instances(names: list[str], prefix: str = "") -> None:
+        """The second-instance figures over the logs ``names``, named ``prefix`` + the figure."""
+        s2, r2 = (sum(per[n][k] for n in names) for k in ("second_instances", "second_instances_recognised"))
+        results[f"{prefix}second_instances_total"] = int(s2)
+        results[f"{prefix}second_instances_recognised_total"] = int(r2)
+        results[f"{prefix}second_instances_recognised_share"] = r2 / s2 if s2 else float("nan")
+        results[f"{prefix}second_instances_nearest_distance_max"] = agg("second_instances_nearest_distance_max",
+                                                                        max, names)
+
+    second_instances(every)
     # per kind, over the judged logs: which kinds a second instance of is recognised
     by_kind: dict[str, list[int]] = {}
     for n in every:
@@ -711,11 +721,7 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
     # the diagnosis: the pairs scene without localisation error
     exact = [n for n in per if n.startswith(EXACT_PREFIX)]
     if exact:
-        s2, r2 = (sum(per[n][k] for n in exact) for k in ("second_instances", "second_instances_recognised"))
-        results["exact_second_instances_total"], results["exact_second_instances_recognised_total"] = int(s2), int(r2)
-        results["exact_second_instances_recognised_share"] = r2 / s2 if s2 else float("nan")
-        results["exact_second_instances_nearest_distance_max"] = agg("second_instances_nearest_distance_max", max,
-                                                                     exact)
+        second_instances(exact, "exact_")
         results["exact_classes_per_kind_mean"] = agg("classes_per_kind", np.mean, exact)
         results["exact_class_purity_min"] = _min_of_all([per[n].get("class_purity") for n in exact])
     sweep_rows: list[dict[str, Any]] = []

@@ -13,7 +13,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from .artifacts import count_text, describe, describe_json, render_description, size_text
+from .artifacts import count_text, describe, describe_json, is_side_file, render_description, size_text
 from .errors import InputError
 from .pipeline import LOG_SUFFIXES
 from .readers import is_rosbag2_folder
@@ -216,8 +216,7 @@ def _say_stray(folder: Path, entries: list[Path]) -> None:
     a power cut) leaves them, and no later run removes them (or a run is writing them now)."""
     import warnings
 
-    stray = [f for f in entries if f.name.startswith(".") and (f.name.endswith(".tmp") or ".earlier" in f.name)
-             and f.name.count(".") >= 3]
+    stray = [f for f in entries if is_side_file(f.name)]
     if stray:
         def size(f: Path) -> int:
             try:

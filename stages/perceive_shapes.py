@@ -651,8 +651,6 @@ class ShapeModelBuilder:
         p = self.params
         if not m.snapshots:
             return
-        was_complete = m.complete
-        before = list(m.snapshots)
         sizes = [len(s.points) for s in m.snapshots]
         bad = contradicted_points(m.points, obs.scan, p.incompat_lateral, p.incompat_depth)
         counts = np.add.reduceat(bad.astype(np.int64), np.r_[0, np.cumsum(sizes)[:-1]])
@@ -660,9 +658,10 @@ class ShapeModelBuilder:
         drop = (frac > p.incompat_fraction) & (counts >= p.incompat_min_points)
         if not drop.any():
             return
+        before, was_complete = m.snapshots, m.complete    # (only when something goes: this runs every step)
         keep = [s for s, d in zip(m.snapshots, drop) if not d]
         gone = [(s, f) for s, d, f in zip(m.snapshots, drop, frac) if d]
-        m.snapshots = keep
+        m.snapshots = keep                      # a new list: ``before`` stays as it was
         if was_complete and not m.complete:     # complete up to the previous observation (m.end_ns)
             m.lost_complete, m.lost_complete_ns = before, int(m.end_ns)
         for s, f in gone:

@@ -48,7 +48,8 @@ def _demo_steps(log: Path, table: Path, work: Path, out: Path, scenario: str, se
     from .cmd_track import track
 
     simulate(scenario=scenario, seed=seed, out=log, duration=duration, force=force, set_=[])
-    ingest(log=log, out=table, scan_topic="", pose="", pose_tolerance=0.2, force=force)
+    ingest(log=log, out=table, scan_topic="", pose="", pose_tolerance=0.2, bad_reading="no_return",
+           refine_poses="none", force=force)
     for line in summarise(table):
         typer.echo(line)
     # Fig. 4.1 at 75 s and Fig. 4.6 over 55-75 s show the two pedestrians passing each other

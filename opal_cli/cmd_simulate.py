@@ -71,17 +71,27 @@ def ingest(
     bad_reading: Annotated[str, typer.Option(
         help="a reading that is NaN, negative or below range_min (a laser's error codes): no_return (it clears "
              "its beam, as one beyond range_max) or no_reading (it clears nothing)")] = "no_return",
+    refine_poses: Annotated[str, typer.Option(
+        help="map: correct each scan's pose against a map of the log's own scans (the localiser's few cm of "
+             "error; a static pose is not refined); none: the source's pose as it is")] = "none",
     force: Annotated[bool, typer.Option(help="overwrite an existing table")] = False,
 ) -> None:
     """Read a log into the scan table every later stage reads."""
     from stages.ingest import IngestParams, ingest as run
 
     params = from_options(IngestParams, {"pose_tolerance": "--pose-tolerance", "bad_reading": "--bad-reading",
-                                         "pose": "--pose", "scan_topic": "--scan-topic"},
-                          scan_topic=scan_topic, pose=pose, pose_tolerance=pose_tolerance, bad_reading=bad_reading)
+                                         "pose": "--pose", "scan_topic": "--scan-topic",
+                                         "refine_poses": "--refine-poses"},
+                          scan_topic=scan_topic, pose=pose, pose_tolerance=pose_tolerance, bad_reading=bad_reading,
+                          refine_poses=refine_poses)
     report = run(log, out, params, force=force)      # its warnings are printed as it issues them
+    refined = ""
+    if report.refined:
+        r = report.refined
+        refined = (f"; poses refined against the map: median shift {100 * r['shift_median_m']:.1f} cm, "
+                   f"{r['kept']} of {r['scans']} kept")
     typer.echo(f"{out}: {report.scans} scans from {log} ({report.format}, {report.scan_topic}, "
-               f"pose {report.pose_source})")
+               f"pose {report.pose_source}{refined})")
 
 
 @app.command(rich_help_panel=LOGS)

@@ -280,6 +280,18 @@ _GROUP: contextvars.ContextVar[list[tuple[Path, Path]] | None] = contextvars.Con
 
 
 @contextlib.contextmanager
+def scratch_beside(path: str | Path) -> Iterator[Path]:
+    """A hidden scratch file's path beside ``path`` (a side-file name, so inspect passes it by),
+    removed when the block ends, however it ends."""
+    tmp = _free_name_beside(Path(path), SIDE_SUFFIXES[0])
+    try:
+        yield tmp
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+
+
+@contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it into place only if the block succeeds (inside
     :func:`renamed_together`: when that block ends, with the others)."""

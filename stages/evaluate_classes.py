@@ -78,7 +78,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .artifacts import artifact_file, atomic_path, make_folder, write_results_json
+from .artifacts import artifact_file, atomic_path, make_folder, read_metadata, write_results_json
 from .errors import InputError, ParameterError
 from .params import field, validate
 from .evaluate import (_fmt, check_simulated, check_targets, labelled_beams, prepare_discovery, read_ground_truth,
@@ -103,6 +103,9 @@ class ClassesEvalParams:
                                         "(discovery_pairs_exact_seed<N>: a diagnosis of what that error costs, "
                                         "reported as exact_* and not judged by the targets)")
     duration: float | None = field(None, unit="s", doc="simulated duration (None: the scenario's)")
+    refine_poses: str = field("map", doc="IngestParams.refine_poses of the logs' ingest: 'map' corrects each "
+                                         "scan's pose against a map of the log's scans (stages.localise), "
+                                         "'none' keeps the localiser's")
     sweep: bool = field(True, doc="run the ±20 % sweep (§4.3) on the discovery_pairs log, else on the first log")
     sweep_params: tuple[str, ...] | None = field(None, doc="only these parameters (None: all)")
     sweep_factors: tuple[float, ...] = field((0.8, 1.2), lo=0.0, hi=100.0,
@@ -110,7 +113,12 @@ class ClassesEvalParams:
                                                  "§4.3 varies every parameter")
 
     def __post_init__(self) -> None:
+        from .ingest import REFINE_POSES
+
         validate(self)
+        if self.refine_poses not in REFINE_POSES:
+            raise ParameterError(f"ClassesEvalParams.refine_poses = {self.refine_poses!r}; valid: "
+                                 f"{', '.join(REFINE_POSES)}")
 
 
 #: tracking parameters the sweep varies (DiscoveryParams fields)
@@ -603,8 +611,10 @@ def evaluate_log(log: Path, folder: Path, dparams: Any, sparams: Any, ev: Classe
     from .classify import classify
     from .perceive_shapes import learn_shapes
 
+    from .ingest import IngestParams
+
     make_folder(folder)
-    prepare_discovery(log, folder, dparams, True)
+    prepare_discovery(log, folder, dparams, True, ingest=IngestParams(refine_poses=ev.refine_poses))
     data = _read_folder(folder, log)
     data.tracks = pq.read_table(folder / artifact_file("tracks"), columns=["tracker_id", "snapshot_id", "scan_index",
                                                                            "time_ns"])
@@ -618,7 +628,21 @@ def evaluate_log(log: Path, folder: Path, dparams: Any, sparams: Any, ev: Classe
         _classify(data, sparams)
     truth = derived_truth(data, ev)
     fig, tables = log_figures(data, truth, sparams)
+    fig.update(pose_error_figures(folder / artifact_file("scans"), data.scans))
     return data, fig, tables
+
+
+def pose_error_figures(scans_file: Path, scans: pa.Table) -> dict[str, float]:
+    """The scan table's laser-pose error against the true pose (rms, m), and with ``refine_poses``
+    the source's error before the refinement (from the ingest's report)."""
+    tx, ty = (scans[c].to_numpy(zero_copy_only=False) for c in ("true_pose_x", "true_pose_y"))
+    px, py = (scans[c].to_numpy() for c in ("pose_x", "pose_y"))
+    e = np.hypot(px - tx, py - ty)
+    e = e[np.isfinite(e)]
+    out = {"pose_error_rms_m": float(np.sqrt(np.mean(e ** 2))) if len(e) else float("nan")}
+    refined = read_metadata(scans_file).get("report", {}).get("refined") or {}
+    out["source_pose_error_rms_m"] = float(refined.get("true_error_rms_source_m", out["pose_error_rms_m"]))
+    return out
 
 
 @section("classes")
@@ -707,6 +731,8 @@ def evaluate_classes(log_or_dir: str | Path, out: str | Path | None = None, *, w
                                                                         max, names)
 
     second_instances(every)
+    results["pose_error_rms_m_max"] = agg("pose_error_rms_m", max, every)
+    results["source_pose_error_rms_m_max"] = agg("source_pose_error_rms_m", max, every)
     # per kind, over the judged logs: which kinds a second instance of is recognised
     by_kind: dict[str, list[int]] = {}
     for n in every:
@@ -805,7 +831,19 @@ def write_report(sec_dir: Path, results: dict[str, Any], per: dict[str, dict[str
               f"distance to the nearest class {_fmt(results['exact_second_instances_nearest_distance_max'])} "
               f"(δ_C {_fmt(results.get('params.shapes.delta_C'))}), classes per kind "
               f"{_fmt(results['exact_classes_per_kind_mean'])}: what the localisation error costs (it offsets "
-              "the snapshots of one model from each other).", ""]
+              "the snapshots of one model from each other) when it is not taken out.", ""]
+    if _measured(results.get("pose_error_rms_m_max")):
+        refined = results.get("eval.refine_poses") == "map"
+        L += [("Poses: each scan's pose refined at ingest against a map of the log's own scans "
+               "(`refine_poses = \"map\"`, `stages.localise`): " if refined else
+               "Poses: the localiser's, as ingested (`refine_poses = \"none\"`): ")
+              + f"laser-pose error rms at most {_fmt(results['pose_error_rms_m_max'])} m on a judged log "
+              f"(`pose_error_rms_m_max`; the localiser's own at most {_fmt(results['source_pose_error_rms_m_max'])} m, "
+              "`source_pose_error_rms_m_max`; per log `NAME.pose_error_rms_m`, `NAME.source_pose_error_rms_m`)."
+              + (" On the exact logs, whose source poses are true, the refinement leaves "
+                 + ", ".join(sorted({_fmt(results[f"{n}.pose_error_rms_m"]) for n in per if n.startswith(EXACT_PREFIX)
+                                     and f"{n}.pose_error_rms_m" in results}))
+                 + " m rms: its own floor." if refined else ""), ""]
     L += [
           "The thesis reports no such figures: it shows four learned classes (Fig. 4.4) and says "
           "results were similar with every parameter varied by 20 % (§4.3).", "",

@@ -25,6 +25,7 @@ SHA-256 of its first MiB, and for simulated logs the scenario and seed) go into 
 from __future__ import annotations
 
 import hashlib
+import itertools
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field as dc_field
@@ -60,6 +61,11 @@ SCAN_SCHEMA = pa.schema([
 
 BAD_READINGS = ("no_return", "no_reading")
 """The choices of :attr:`IngestParams.bad_reading`."""
+
+REFINE_POSES = ("none", "map")
+"""The choices of :attr:`IngestParams.refine_poses`."""
+REFINE_CHUNK = 512
+"""Scans refined at once (:func:`_write_refined`): their readings and the work arrays stay ~20 MB."""
 
 
 @dataclass(frozen=True)
@@ -100,11 +106,25 @@ class IngestParams:
                                              "or 'no_reading' (NaN, it clears nothing; costmap_2d drops them)")
     batch_scans: int = field(4096, unit="scans", lo=1, hi=1_000_000,
                              doc="scans per Parquet row group (bounds the memory of a streaming ingest)")
+    refine_poses: str = field("none", doc="'map': correct each scan's pose against a map of the log's own "
+                                          "scans (:mod:`stages.localise`; ours: the SLAM pose's translation "
+                                          "is off by a few cm, §5.5.1); 'none': the source's pose as it is. "
+                                          "A static pose is never refined")
+    refine_trans_sigma: float = field(0.04, unit="m", lo=1e-4, hi=10.0,
+                                      doc="refine_poses: σ per axis of the source's translation error (the "
+                                          "prior; SPEC §0: 0.03–0.05 m)")
+    refine_heading_sigma: float = field(0.5, unit="deg", lo=1e-3, hi=45.0,
+                                        doc="refine_poses: σ of the source's heading error (the prior)")
+    refine_gate: float = field(0.12, unit="m", lo=0.005, hi=5.0,
+                               doc="refine_poses: a reading is matched to the map's surface within this")
 
     def __post_init__(self) -> None:
         validate(self)
         if self.bad_reading not in BAD_READINGS:
             raise ParameterError(f"IngestParams.bad_reading = {self.bad_reading!r}; valid: {', '.join(BAD_READINGS)}")
+        if self.refine_poses not in REFINE_POSES:
+            raise ParameterError(f"IngestParams.refine_poses = {self.refine_poses!r}; valid: "
+                                 f"{', '.join(REFINE_POSES)}")
         from .readers.tf import parse_pose_spec
 
         parse_pose_spec(self.pose)  # a ParameterError for a malformed spec
@@ -129,6 +149,7 @@ class IngestReport:
     format: str = ""  # sim_mcap, ros2, ros1, carmen
     scan_topic: str = ""  # the scan topic (CARMEN: message type) actually read
     pose_source: str = ""  # the pose spec actually used (tf:FRAME, a topic, static:x,y,theta, ...)
+    refined: dict[str, Any] = dc_field(default_factory=dict)  # refine_poses: what the refinement did
     notes: list[str] = dc_field(default_factory=list)  # further warnings, one line each
     source: dict[str, Any] = dc_field(default_factory=dict)
 
@@ -617,15 +638,99 @@ def _write(p: Path, out: str | Path, params: IngestParams, report: IngestReport,
     # the table records what was actually read: the scan topic and pose source chosen by default
     used["scan_topic"] = report.scan_topic or used["scan_topic"]
     used["pose"] = report.pose_source or used["pose"]
+    everything = itertools.chain([first] if first is not None else [], batches)
+    refine = params.refine_poses == "map" and not report.pose_source.startswith("static")
     with TableWriter(out, SCAN_SCHEMA, "scans", params=used, source=report.source, force=force) as w:
-        if first is not None:
-            w.write(first)
-        for cols in batches:
-            w.write(cols)
+        if refine:
+            _write_refined(Path(out), w, everything, params, report)
+        else:
+            for cols in everything:
+                w.write(cols)
         # known only once the whole log was read (the source gains a simulated log's scenario and seed;
         # the id, from the file's size and hash, already covers them)
         w.add_metadata({"report": {k: v for k, v in report.__dict__.items() if k != "source"},
                         "source": report.source})
+
+
+def refine_params(params: IngestParams) -> Any:
+    """The :class:`stages.localise.RefineParams` that ``params``' ``refine_*`` fields give."""
+    from .localise import RefineParams
+
+    return RefineParams(trans_sigma=params.refine_trans_sigma, heading_sigma=params.refine_heading_sigma,
+                        gate=params.refine_gate)
+
+
+def _points_of(cols: Any) -> tuple[np.ndarray, Any]:
+    """A batch's poses (n × 3) and its usable readings (:func:`stages.localise.scan_points`)."""
+    from .localise import scan_points
+
+    poses = np.c_[[np.asarray(cols[c], dtype=np.float64) for c in ("pose_x", "pose_y", "pose_theta")]].T
+    rg = cols["ranges"]
+    if isinstance(rg, pa.ChunkedArray):
+        rg = rg.combine_chunks()
+    offs = rg.offsets.to_numpy().astype(np.int64)
+    vals = rg.values.to_numpy(zero_copy_only=False)[offs[0]:offs[-1]]
+    pts = scan_points(poses[:, 0], poses[:, 1], poses[:, 2], np.asarray(cols["angle_min"]),
+                      np.asarray(cols["angle_increment"]), np.asarray(cols["range_max"]), offs - offs[0], vals)
+    return poses.reshape(-1, 3), pts
+
+
+def _write_refined(out: Path, w: TableWriter, batches: Iterator[dict[str, Any]], params: IngestParams,
+                   report: IngestReport) -> None:
+    """Two passes over the log's scans (:mod:`stages.localise`): the batches go to a scratch table beside
+    ``out`` while the map gathers their readings; then each batch is read back, its poses refined
+    against the map's surface and written to ``w``. Memory holds one batch and the map."""
+    import pyarrow.parquet as pq
+
+    from .artifacts import scratch_beside
+    from .localise import MapAccumulator, RefineResult, build_surface, refine_poses, to_map
+
+    rp = refine_params(params)
+    acc = MapAccumulator(rp.voxel)
+    with scratch_beside(out) as tmp:
+        with pq.ParquetWriter(tmp, SCAN_SCHEMA) as sw:
+            for cols in batches:
+                sw.write_batch(pa.RecordBatch.from_pydict(cols, schema=SCAN_SCHEMA))
+                poses, (scan, lx, ly) = _points_of(cols)
+                acc.add(*to_map(poses, scan, lx, ly))
+        surface = build_surface(*acc.points(rp.min_count), rp)
+        moved: list[np.ndarray] = []
+        turned: list[np.ndarray] = []
+        errors: list[tuple[np.ndarray, np.ndarray]] = []    # against the true pose (simulated logs)
+        kept = 0
+        for rb in pq.ParquetFile(tmp).iter_batches(batch_size=params.batch_scans):
+            cols = {name: rb.column(name) for name in SCAN_SCHEMA.names}
+            parts = []
+            for k in range(0, rb.num_rows, REFINE_CHUNK):      # bounds the readings held at once
+                poses, (scan, lx, ly) = _points_of({c: v.slice(k, REFINE_CHUNK) for c, v in cols.items()})
+                parts.append(refine_poses(poses, scan, lx, ly, surface, rp))
+            poses = _points_of(cols)[0]
+            res = RefineResult(np.concatenate([r.poses for r in parts]), np.concatenate([r.matched for r in parts]))
+            kept += int((res.matched == 0).sum())
+            moved.append(np.hypot(res.poses[:, 0] - poses[:, 0], res.poses[:, 1] - poses[:, 1]))
+            turned.append(np.abs(res.poses[:, 2] - poses[:, 2]))
+            tx, ty = (cols[c].to_numpy(zero_copy_only=False) for c in ("true_pose_x", "true_pose_y"))
+            known = np.isfinite(tx) & np.isfinite(ty)
+            errors.append((np.hypot(poses[known, 0] - tx[known], poses[known, 1] - ty[known]),
+                           np.hypot(res.poses[known, 0] - tx[known], res.poses[known, 1] - ty[known])))
+            for k, name in enumerate(("pose_x", "pose_y", "pose_theta")):
+                cols[name] = pa.array(res.poses[:, k])
+            w.write(cols)
+    d = np.concatenate(moved) if moved else np.zeros(0)
+    a = np.degrees(np.concatenate(turned)) if turned else np.zeros(0)
+    report.refined = {"scans": int(len(d)), "kept": kept, "map_points": int(len(surface.points)),
+                      "surface_points": surface.n_usable,
+                      "shift_median_m": float(np.median(d)) if len(d) else 0.0,
+                      "shift_max_m": float(d.max()) if len(d) else 0.0,
+                      "turn_median_deg": float(np.median(a)) if len(a) else 0.0}
+    before = np.concatenate([e[0] for e in errors]) if errors else np.zeros(0)
+    if len(before):
+        after = np.concatenate([e[1] for e in errors])
+        report.refined["true_error_rms_source_m"] = float(np.sqrt(np.mean(before ** 2)))
+        report.refined["true_error_rms_m"] = float(np.sqrt(np.mean(after ** 2)))
+    if len(d) and kept == len(d):
+        report.notes.append(f"refine_poses: no scan matched the map's surface ({surface.n_usable} surface points): "
+                            "every pose is the source's")
 
 
 def read_scans(path: str | Path, columns: list[str] | None = None) -> pa.Table:

@@ -963,7 +963,7 @@ def log_of_folder(folder: Path) -> Path:
 
 
 def prepare_discovery(log_or_dir: str | Path, work: str | Path | None = None, params: Any = None,
-                      force: bool = False) -> tuple[Path, Path]:
+                      force: bool = False, *, ingest: Any = None) -> tuple[Path, Path]:
     """A folder holding the scan table, the individuation artifacts and the trackers, and its log.
 
     Given a log: ingest → individuate → track into ``work`` (made if needed) through the stage
@@ -971,6 +971,7 @@ def prepare_discovery(log_or_dir: str | Path, work: str | Path | None = None, pa
     content with these parameters (``params``: the ``[discovery]`` parameters, default
     :class:`DiscoveryParams`); ``force`` re-runs every stage. Given a folder of artifacts beside its
     log: the stages whose outputs are missing run into it; its artifacts are never replaced.
+    ``ingest``: the ``[ingest]`` parameters (default :class:`IngestParams`).
     Raises :class:`OpalError` (nothing half-written) for a log a stage cannot read.
     """
     from .readers import is_log
@@ -989,6 +990,8 @@ def prepare_discovery(log_or_dir: str | Path, work: str | Path | None = None, pa
     rp = load_run_params()
     if params is not None:
         rp = RunParams({**rp.tables, "discovery": params})
+    if ingest is not None:
+        rp = RunParams({**rp.tables, "ingest": ingest})
     plan = plan_log(p, folder, rp, force, only=DISCOVERY_STAGES)
     if plan.error is not None:
         raise InputError(plan.error)

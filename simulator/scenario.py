@@ -333,12 +333,14 @@ def load_scenario(name_or_path: str, seed: int = 1, duration: float | None = Non
         if isinstance(err, ParameterError):
             raise
         raise InputError(f"{src}: malformed scenario ({type(err).__name__}: {err})") from err
-    if not math.isfinite(sc.duration) or not 0 < sc.duration <= MAX_DURATION_S:
-        where = "--duration" if duration is not None else f"{src}: duration"
-        raise ParameterError(f"{where} must be positive and at most {MAX_DURATION_S:g} s, got {sc.duration}")
-    own = float(head["duration"]) if "duration" in head else sc.duration    # the file's, checked under --duration too
-    for where, d in (("--duration" if duration is not None else f"{src}: duration", sc.duration),
-                     (f"{src}: duration", own)):
+    # the file's own duration was checked above (_scenario_duration); --duration is checked here
+    if duration is not None and (not math.isfinite(sc.duration) or not 0 < sc.duration <= MAX_DURATION_S):
+        raise ParameterError(f"--duration must be positive and at most {MAX_DURATION_S:g} s, got {sc.duration}")
+    # each duration in play must hold a scan: the one run, and the file's own under --duration too
+    durations = [("--duration" if duration is not None else f"{src}: duration", sc.duration)]
+    if duration is not None and "duration" in head:
+        durations.append((f"{src}: duration", float(head["duration"])))
+    for where, d in durations:
         if math.floor(d * sc.laser.rate_hz + 1e-9) < 1:     # Simulation.run's scan count
             raise ParameterError(f"{where} {d:g} s is shorter than one scan period "
                                  f"({1 / sc.laser.rate_hz:g} s at {sc.laser.rate_hz:g} Hz): the log would hold no scan")

@@ -64,6 +64,9 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 
+MAX_LOOKUP_CELLS = 2_000_000
+"""Cells of :class:`NearestGrid` at most (its build holds ~25 bytes a cell for a moment: ~50 MB)."""
+
 PAIRS_PER_CHUNK = 200_000
 """Neighbour pairs :func:`build_surface` handles at once: a chunk's neighbour lists are Python
 objects, ~10 MB (2,000,000 made the Freiburg CARMEN log's ingest peak at 577 MB, 200,000 at 350 MB)."""
@@ -181,11 +184,52 @@ class Surface:
     points: FloatArray
     normals: FloatArray
     usable: NDArray[np.bool_]
-    tree: cKDTree | None
+    lookup: NearestGrid | None
 
     @property
     def n_usable(self) -> int:
         return int(self.usable.sum())
+
+
+@dataclass
+class NearestGrid:
+    """For each cell of a grid over the surface, the index of the surface point nearest to the
+    cell's centre (−1 beyond ``reach``): a look-up in place of a k-d tree query per reading. On
+    discovery_pairs seed 1 (5,246 scans, 0.84 M readings) the refinement took 3.8 s with
+    ``cKDTree.query`` and takes 1.1 s so; with cells of half the map's ``voxel`` the error came out
+    1.08 cm rms against the tree's 1.13 (cells of a whole voxel: 1.27). Coarsened when the area would
+    need more than :data:`MAX_LOOKUP_CELLS` cells."""
+
+    x0: float
+    y0: float
+    cell: float
+    nearest: NDArray[np.int32]     # rows along y, columns along x
+
+    @classmethod
+    def build(cls, points: FloatArray, cell: float, reach: float) -> NearestGrid:
+        from scipy.ndimage import distance_transform_edt
+
+        lo, hi = points.min(axis=0) - reach, points.max(axis=0) + reach
+        cell = max(cell, math.sqrt(float(np.prod(hi - lo)) / MAX_LOOKUP_CELLS))
+        cols, rows = (int(v) + 1 for v in np.ceil((hi - lo) / cell))
+        c = np.clip(((points[:, 0] - lo[0]) / cell).astype(np.int64), 0, cols - 1)
+        r = np.clip(((points[:, 1] - lo[1]) / cell).astype(np.int64), 0, rows - 1)
+        owner = np.full((rows, cols), -1, dtype=np.int32)
+        owner[r, c] = np.arange(len(points), dtype=np.int32)
+        dist, (ri, ci) = distance_transform_edt(owner < 0, return_indices=True)
+        nearest = owner[ri, ci]
+        nearest[dist * cell > reach + cell] = -1
+        return cls(float(lo[0]), float(lo[1]), cell, nearest)
+
+    def query(self, x: FloatArray, y: FloatArray) -> IntArray:
+        """The surface point nearest to each (x, y)'s cell, −1 for none (or outside the grid)."""
+        rows, cols = self.nearest.shape
+        c = np.floor((x - self.x0) / self.cell)
+        r = np.floor((y - self.y0) / self.cell)
+        inside = (c >= 0) & (c < cols) & (r >= 0) & (r < rows)
+        out = np.full(len(x), -1, dtype=np.int64)
+        out[inside] = self.nearest[r[inside].astype(np.int64), c[inside].astype(np.int64)]
+        return out
 
 
 def build_surface(points: FloatArray, counts: FloatArray, params: RefineParams) -> Surface:
@@ -224,7 +268,7 @@ def build_surface(points: FloatArray, counts: FloatArray, params: RefineParams) 
     usable = (neighbours >= 4) & (hi > 0.0) & (lo < params.planarity * hi)
     off = (points[:, 0] - mx) * normals[:, 0] + (points[:, 1] - my) * normals[:, 1]
     centre = points - off[:, None] * normals
-    return Surface(centre, normals, usable, cKDTree(centre))
+    return Surface(centre, normals, usable, NearestGrid.build(centre, 0.5 * params.voxel, params.gate))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -248,7 +292,7 @@ def refine_poses(poses: FloatArray, scan: IntArray, lx: FloatArray, ly: FloatArr
     n = len(poses)
     est = poses.copy()
     matched = np.zeros(n, dtype=np.int64)
-    if n == 0 or surface.tree is None or surface.n_usable == 0:
+    if n == 0 or surface.lookup is None or surface.n_usable == 0:
         return RefineResult(est, matched)
     prior = np.array([params.trans_sigma, params.trans_sigma, math.radians(params.heading_sigma)]) ** -2.0
     active = np.ones(n, dtype=bool)
@@ -256,9 +300,10 @@ def refine_poses(poses: FloatArray, scan: IntArray, lx: FloatArray, ly: FloatArr
     for _ in range(params.iterations):
         sel = active[scan]
         s, qx, qy = scan[sel], *to_map(est, scan[sel], lx[sel], ly[sel])
-        d, j = surface.tree.query(np.c_[qx, qy], distance_upper_bound=params.gate)
-        hit = np.isfinite(d)
-        hit[hit] &= surface.usable[j[hit]]
+        j = surface.lookup.query(qx, qy)
+        hit = j >= 0
+        s, qx, qy, j = s[hit], qx[hit], qy[hit], j[hit]
+        hit = surface.usable[j] & (np.hypot(qx - surface.points[j, 0], qy - surface.points[j, 1]) <= params.gate)
         s, qx, qy, j = s[hit], qx[hit], qy[hit], j[hit]
         nx, ny = surface.normals[j, 0], surface.normals[j, 1]
         r = (qx - surface.points[j, 0]) * nx + (qy - surface.points[j, 1]) * ny

@@ -161,3 +161,28 @@ def test_refine_poses_is_checked():
         IngestParams(refine_poses="icp")
     with pytest.raises(ParameterError, match=r"refine_trans_sigma"):
         IngestParams(refine_trans_sigma=0.0)
+
+
+def test_the_nearest_grid_finds_the_nearest_surface_point_within_reach():
+    from stages.localise import MAX_LOOKUP_CELLS, NearestGrid
+
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(-2.0, 2.0, (400, 2))
+    grid = NearestGrid.build(pts, 0.01, 0.12)
+    q = rng.uniform(-2.2, 2.2, (3000, 2))
+    got = grid.query(q[:, 0], q[:, 1])
+    d = np.hypot(*(q[:, None, :] - pts[None, :, :]).transpose(2, 0, 1))
+    best = d.argmin(axis=1)
+    near = d.min(axis=1) < 0.1
+    # the point whose cell is nearest to the query's 1 cm cell: the true nearest, or one at most two
+    # cell diagonals farther (the query and each point lie within half a diagonal of their cells' centres)
+    found = got[near]
+    assert np.all(found >= 0)
+    slack = d[near, found] - d[near, best[near]]
+    assert np.all(slack <= 2 * 0.01 * math.sqrt(2) + 1e-9) and np.mean(found == best[near]) > 0.9, slack.max()
+    far = grid.query(np.array([50.0, -50.0]), np.array([0.0, 0.0]))
+    assert far.tolist() == [-1, -1]                                 # outside the grid
+    lonely = NearestGrid.build(np.array([[0.0, 0.0], [1.0, 0.0]]), 0.01, 0.12)
+    assert lonely.query(np.array([0.5]), np.array([0.0])).tolist() == [-1]   # beyond reach of both
+    huge = NearestGrid.build(np.array([[0.0, 0.0], [1000.0, 1000.0]]), 0.01, 0.12)
+    assert huge.nearest.size <= 1.01 * MAX_LOOKUP_CELLS and huge.cell > 0.4      # coarsened to fit

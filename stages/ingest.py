@@ -640,6 +640,9 @@ def _write(p: Path, out: str | Path, params: IngestParams, report: IngestReport,
     used["pose"] = report.pose_source or used["pose"]
     everything = itertools.chain([first] if first is not None else [], batches)
     refine = params.refine_poses == "map" and not report.pose_source.startswith("static")
+    if params.refine_poses == "map" and not refine:
+        report.notes.append(f"refine_poses: the laser's pose is fixed ({report.pose_source}): nothing to refine, "
+                            "the poses are the source's")
     with TableWriter(out, SCAN_SCHEMA, "scans", params=used, source=report.source, force=force) as w:
         if refine:
             _write_refined(Path(out), w, everything, params, report)
@@ -704,7 +707,7 @@ def _write_refined(out: Path, w: TableWriter, batches: Iterator[dict[str, Any]],
             for k in range(0, rb.num_rows, REFINE_CHUNK):      # bounds the readings held at once
                 poses, (scan, lx, ly) = _points_of({c: v.slice(k, REFINE_CHUNK) for c, v in cols.items()})
                 parts.append(refine_poses(poses, scan, lx, ly, surface, rp))
-            poses = _points_of(cols)[0]
+            poses = np.c_[[cols[c].to_numpy() for c in ("pose_x", "pose_y", "pose_theta")]].T.reshape(-1, 3)
             res = RefineResult(np.concatenate([r.poses for r in parts]), np.concatenate([r.matched for r in parts]))
             kept += int((res.matched == 0).sum())
             moved.append(np.hypot(res.poses[:, 0] - poses[:, 0], res.poses[:, 1] - poses[:, 1]))

@@ -14,8 +14,8 @@ A laser scan also sees the walls and the furniture, and those lie still. The err
 independent enough of the others' (it decorrelates within seconds) that the readings of the whole
 log, each put into the map through its own pose, pile up into a surface blurred by the error but
 centred on the truth. Matching each scan to that surface's centre line recovers most of its own
-pose error (on ``discovery_pairs`` seed 1: translation error rms 5.5 → 1.2 cm, heading σ 0.49° →
-0.1°).
+pose error (on ``discovery_pairs`` seed 1: translation error rms 5.5 → 1.1 cm, heading σ 0.49° →
+0.09°).
 
 How
 ---
@@ -34,13 +34,16 @@ How
    readings). Gauss–Newton on the maximum a posteriori pose: the point-to-plane residuals of the
    scan's readings within ``gate`` of a surface point (σ ``sigma_match``, Huber-weighted beyond
    ``huber`` so a reading of a passer-by or of a moved object counts little), and the source's pose
-   as the prior (σ ``trans_sigma`` per axis, ``heading_sigma``). Where the scan constrains a
+   as the prior (σ ``trans_sigma`` per axis, ``heading_sigma``). Where the scan barely constrains a
    direction (a corridor's long axis, a scan seeing one wall) the prior keeps the source's pose in
-   it. A scan with fewer than ``min_matches`` matched readings keeps its pose.
+   it (``degenerate_ratio``). A scan with fewer than ``min_matches`` matched readings keeps its
+   pose. The refined heading is wrapped into (−π, π].
 
-The refinement is a step of ingest (``IngestParams.refine_poses``, on by default); the scan table
-records the source's pose as ``source_pose_x/y/theta``. A fixed laser (``pose = "static:..."``) is not
-refined: it has no pose error.
+The refinement is a step of ingest (``IngestParams.refine_poses = "map"``; off by default). The
+scan table's ``pose_*`` columns then hold the refined poses (the source's are in the log); its
+metadata's ``report.refined`` records the shifts, and for a simulated log the error against the
+true pose before and after. A fixed laser (``pose = "static:..."``) is not refined: it has no pose
+error (a note says so when the refinement was asked for).
 
 References
 ----------
@@ -335,6 +338,7 @@ def refine_poses(poses: FloatArray, scan: IntArray, lx: FloatArray, ly: FloatArr
     keep = matched < params.min_matches
     est[keep] = poses[keep]
     matched[keep] = 0
+    est[:, 2] = np.angle(np.exp(1j * est[:, 2]))      # (−π, π], as the readers write headings
     return RefineResult(est, matched)
 
 

@@ -16,6 +16,7 @@ from stages.ingest import IngestParams, ingest, read_scans
 from stages.localise import MapAccumulator, RefineParams, build_surface, refine_poses, scan_points, to_map
 
 ROOM = (-3.0, 3.0, -2.0, 2.0)    # a 6 × 4 m room (x0, x1, y0, y1)
+REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
 
 
 def _ray_room(x: float, y: float, th: float, angles: np.ndarray, box=ROOM) -> np.ndarray:
@@ -87,6 +88,21 @@ def test_refinement_recovers_most_of_the_pose_error():
     turn_a = np.degrees(np.std(res.poses[:, 2] - true[:, 2]))
     assert turn_a < 0.5 * turn_b, (turn_b, turn_a)
     assert np.all(res.matched >= RefineParams().min_matches)
+    assert np.all((res.poses[:, 2] > -math.pi) & (res.poses[:, 2] <= math.pi))    # wrapped, as the readers write
+
+
+def test_the_refinement_wraps_the_heading():
+    n = 40
+    true = np.c_[np.linspace(-1, 1, n), np.zeros(n), np.full(n, -math.pi + 0.002)]     # just past +π
+    sign = np.where(np.arange(n) % 2 == 0, -1.0, 1.0)
+    believed = true + np.c_[np.zeros((n, 2)), 0.01 * sign]       # half believed at π − 0.008: across π
+    believed[:, 2] = np.angle(np.exp(1j * believed[:, 2]))
+    res, _ = _refine(believed, _scans(true), RefineParams(heading_sigma=2.0))
+    assert np.all((res.poses[:, 2] > -math.pi) & (res.poses[:, 2] <= math.pi))
+    err_b = np.abs(np.angle(np.exp(1j * (believed[:, 2] - true[:, 2]))))
+    err_a = np.abs(np.angle(np.exp(1j * (res.poses[:, 2] - true[:, 2]))))
+    crossed = sign < 0
+    assert np.all(res.poses[crossed, 2] < 0) and np.median(err_a[crossed]) < 0.3 * np.median(err_b[crossed])
 
 
 def test_a_direction_the_scans_do_not_constrain_keeps_the_source_pose():
@@ -156,6 +172,29 @@ def test_ingest_refines_a_simulated_log_and_says_how_much(tmp_path: Path, discov
     assert sorted(os.listdir(tmp_path)) == ["plain.parquet", "refined.parquet"]    # no scratch file left
 
 
+def test_chunks_and_batches_give_the_same_poses(tmp_path: Path, discovery_log: Path, monkeypatch):
+    """The second pass refines REFINE_CHUNK scans at a time, from sliced list arrays (non-zero offsets)."""
+    import stages.ingest as ingest_module
+
+    whole = tmp_path / "whole.parquet"
+    ingest(discovery_log, whole, IngestParams(refine_poses="map", batch_scans=100))
+    monkeypatch.setattr(ingest_module, "REFINE_CHUNK", 37)     # 100-scan batches in chunks of 37, 26
+    chunked = tmp_path / "chunked.parquet"
+    ingest(discovery_log, chunked, IngestParams(refine_poses="map", batch_scans=100))
+    a, b = read_scans(whole), read_scans(chunked)
+    for c in ("pose_x", "pose_y", "pose_theta"):
+        assert np.array_equal(a[c].to_numpy(), b[c].to_numpy()), c
+
+
+def test_a_fixed_laser_is_not_refined_and_a_note_says_so(tmp_path: Path):
+    bag = REAL / "leg_tracker" / "positive_1_sequence.bag"
+    with pytest.warns(UserWarning, match=r"refine_poses: the laser's pose is fixed \(static:0,0,0\): nothing to "
+                                         r"refine"):
+        rep = ingest(bag, tmp_path / "s.parquet", IngestParams(pose="static:0,0,0", refine_poses="map"))
+    t = read_scans(tmp_path / "s.parquet")
+    assert rep.refined == {} and np.all(t["pose_x"].to_numpy() == 0.0) and np.all(t["pose_theta"].to_numpy() == 0.0)
+
+
 def test_refine_poses_is_checked():
     with pytest.raises(ParameterError, match=r"IngestParams.refine_poses = 'icp'; valid: none, map"):
         IngestParams(refine_poses="icp")
@@ -186,3 +225,19 @@ def test_the_nearest_grid_finds_the_nearest_surface_point_within_reach():
     assert lonely.query(np.array([0.5]), np.array([0.0])).tolist() == [-1]   # beyond reach of both
     huge = NearestGrid.build(np.array([[0.0, 0.0], [1000.0, 1000.0]]), 0.01, 0.12)
     assert huge.nearest.size <= 1.01 * MAX_LOOKUP_CELLS and huge.cell > 0.4      # coarsened to fit
+
+
+def test_readings_off_the_surface_count_little():
+    """A fifth of each scan's readings fall 3-10 cm short of the wall (clutter, a passer-by's legs),
+    within the gate: the poses still come out within about a centimetre (7.2 mm rms; 7.8 mm without
+    the Huber weights, which this scene barely needs: the map's centre line shares the clutter)."""
+    true, believed = _tour(300, seed=5)
+    a0, inc, rmax, offs, vals = _scans(true)
+    rng = np.random.default_rng(6)
+    vals = vals.copy()
+    for i in range(len(true)):
+        k = rng.choice(np.arange(offs[i], offs[i + 1]), (offs[i + 1] - offs[i]) // 5, replace=False)
+        vals[k] -= rng.uniform(0.03, 0.10, len(k)).astype(np.float32)
+    res, _ = _refine(believed, (a0, inc, rmax, offs, vals))
+    rms = np.sqrt(np.mean(np.sum((res.poses[:, :2] - true[:, :2]) ** 2, axis=1)))
+    assert rms < 0.012, rms

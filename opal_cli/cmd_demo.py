@@ -61,5 +61,6 @@ def _demo_steps(log: Path, table: Path, work: Path, out: Path, scenario: str, se
                 grid_period=5.0, figure_scan=scan)
     track(folder=work, params=None, force=force, overlay=None, figure=work / "fig_4_6.png", t_from=t_from, t_to=t_to)
     if scenario == "discovery":
+        # every option given: a Typer command called as a function gets its OptionInfo defaults otherwise
         evaluate(section="discovery", log_or_dir=log, out=out / "report", work=out / "evaluation", params=None,
-                 quick=False, sections=None, force=force)
+                 refine_poses=None, quick=False, sections=None, force=force)

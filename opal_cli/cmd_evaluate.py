@@ -25,6 +25,9 @@ def evaluate(
                                                   "(default: REPORT_DIR/SECTION/work)"),
     params: Path = typer.Option(None, "--params", help="TOML file overriding the discovery parameters "
                                                        "(the discovery, classes, shapes and real sections)"),
+    refine_poses: str = typer.Option(None, "--refine-poses", help="the discovery and classes sections: ingest "
+                                                                  "the logs with --refine-poses none or map "
+                                                                  "(default: discovery none, classes map)"),
     quick: bool = typer.Option(False, "--quick", help="with no section: the quick reproduction (few seeds, "
                                                       "short logs, every section present)"),
     sections: str = typer.Option(None, "--sections", help="with no section: a comma-separated subset to run"),
@@ -38,7 +41,7 @@ def evaluate(
 
     if section is None:
         # the reproduction runs every section with the defaults: an option it would ignore is refused
-        for flag, given in (("--params", params), ("--work", work)):
+        for flag, given in (("--params", params), ("--work", work), ("--refine-poses", refine_poses)):
             if given is not None:
                 raise ParameterError(f"{flag} applies to one section (`opal evaluate SECTION LOG_OR_DIR {flag} "
                                      f"{given}`); the reproduction runs every section with the defaults")
@@ -61,6 +64,8 @@ def evaluate(
 
         check_section_params(section, params)
         options["params"] = load_params(params)
+    if refine_poses is not None:
+        options.update(_refine_option(section, refine_poses))
     res = run_section(section, log_or_dir, out, **options)
     typer.echo(f"{out / section}: report.md, results.json")
     if section == "discovery":
@@ -72,6 +77,24 @@ def evaluate(
     for what, v, ok in status:
         mark = "ok  " if ok else ("FAIL" if ok is False else "n/a ")
         typer.echo(f"  {mark} {what}: {v:.4f}" if isinstance(v, float) else f"  {mark} {what}: {v}")
+
+
+def _refine_option(section: str, value: str) -> dict[str, object]:
+    """The section's keyword for ``--refine-poses`` (a ParameterError for a section that ingests
+    nothing of its own, or a value that is not one)."""
+    from stages.errors import ParameterError
+    from stages.ingest import REFINE_POSES, IngestParams
+
+    if value not in REFINE_POSES:
+        raise ParameterError(f"--refine-poses {value!r}; valid: {', '.join(REFINE_POSES)}")
+    if section == "discovery":
+        return {"ingest": IngestParams(refine_poses=value)}
+    if section == "classes":
+        from stages.evaluate_classes import ClassesEvalParams
+
+        return {"ev": ClassesEvalParams(refine_poses=value)}
+    raise ParameterError(f"--refine-poses applies to the discovery and classes sections, not to the {section} "
+                         "section")
 
 
 def _reproduce(out: Path, profile: str, sections: str | None, force: bool) -> None:

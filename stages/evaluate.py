@@ -853,7 +853,8 @@ def _reading_dynamic(folder: Path, scans: pa.Table) -> np.ndarray | None:
 
 @section("discovery")
 def evaluate_discovery(log_or_dir: str | Path, out: str | Path | None = None, *, work: str | Path | None = None,
-                       params: Any = None, force: bool = False, ev: EvalParams | None = None) -> dict[str, Any]:
+                       params: Any = None, force: bool = False, ev: EvalParams | None = None,
+                       ingest: Any = None) -> dict[str, Any]:
     """Evaluate individuation and tracking against the ground truth of a simulated log.
 
     ``log_or_dir``: a simulated MCAP log (the stages run into ``work``, default
@@ -869,9 +870,10 @@ def evaluate_discovery(log_or_dir: str | Path, out: str | Path | None = None, *,
     check_simulated(log_or_dir, "the discovery section")
     sec_dir, work = section_folders("discovery", out, work, force, needs_work=is_log(log_or_dir),
                                     what="evaluating a log")
-    folder, log = prepare_discovery(log_or_dir, work, params, force)
+    folder, log = prepare_discovery(log_or_dir, work, params, force, ingest=ingest)
     # the parameters that made the tracks (a folder's artifacts may come from another run)
     used = read_metadata(folder / artifact_file("tracks")).get("params") or to_dict(params)
+    scan_params = read_metadata(folder / artifact_file("scans")).get("params") or {}
     ev = ev or EvalParams(delta_I=float(used.get("delta_I", 0.5)))
     inp = load_discovery_inputs(folder, log)
     inp.tracks_without_permanence = tracks_without_permanence(folder, used)
@@ -881,6 +883,8 @@ def evaluate_discovery(log_or_dir: str | Path, out: str | Path | None = None, *,
         results[f"params.{k}"] = v
     for k, v in ev.__dict__.items():
         results[f"eval.{k}"] = v
+    # how the scan table's poses were made (opal ingest --refine-poses; tables before it: none)
+    results["ingest.refine_poses"] = str(scan_params.get("refine_poses", "none"))
     if sec_dir is not None:
         results.update(discovery_plots(sec_dir, folder, tables, results))
         write_report(sec_dir, results, tables, log, folder)
@@ -1011,6 +1015,10 @@ def write_report(sec_dir: Path, results: dict[str, Any], tables: dict[str, Any],
     params = {k[7:]: v for k, v in results.items() if k.startswith("params.")}
     lines += ["", "## Parameters", "", "| parameter | value |", "|---|---|"]
     lines += [f"| `{k}` | {v} |" for k, v in params.items()]
+    if "ingest.refine_poses" in results:
+        lines += [f"| `ingest.refine_poses` | {results['ingest.refine_poses']} (the scan table's poses: "
+                  + ("refined against a map of the log's scans" if results["ingest.refine_poses"] == "map"
+                     else "the localiser's, as logged") + ") |"]
     with atomic_path(sec_dir / "report.md") as tmp:
         tmp.write_text("\n".join(lines) + "\n")
     write_results_json(sec_dir / "results.json", results)

@@ -191,6 +191,11 @@ def test_evaluate_refuses_params_a_section_does_not_take(tmp_path):
                                          "SECTION), not to the discovery section"),
     (["tasks", "--sections", "tasks"], "--sections applies only to the reproduction"),
     (["discovery"], "opal evaluate discovery needs a LOG_OR_DIR"),
+    (["--refine-poses", "map"], "--refine-poses applies to one section (`opal evaluate SECTION LOG_OR_DIR "
+                                "--refine-poses map`)"),
+    (["actions", "x.mcap", "--refine-poses", "map"], "--refine-poses applies to the discovery and classes "
+                                                     "sections, not to the actions section"),
+    (["discovery", "x.mcap", "--refine-poses", "icp"], "--refine-poses 'icp'; valid: none, map"),
 ])
 def test_evaluate_refuses_an_option_it_would_ignore(args, message, tmp_path, monkeypatch):
     """`opal evaluate --params FILE` ran the whole reproduction with the defaults, saying nothing."""

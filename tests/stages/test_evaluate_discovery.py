@@ -583,3 +583,20 @@ def test_figures_without_permanence_score_the_thesis_trackers_on_the_same_snapsh
     inp.tracks_without_permanence = None
     assert "idf1_without_permanence" not in discovery_figures(inp, EvalParams())[0]
     assert tracks_without_permanence(tmp_path, {"permanence": False}) is None
+
+
+def test_the_section_says_how_the_poses_were_ingested(discovery_log: Path, tmp_path: Path):
+    from stages.evaluate import evaluate_discovery
+    from stages.ingest import IngestParams
+
+    plain = evaluate_discovery(discovery_log, tmp_path / "a", work=tmp_path / "wa")
+    refined = evaluate_discovery(discovery_log, tmp_path / "b", work=tmp_path / "wb",
+                                 ingest=IngestParams(refine_poses="map"))
+    assert plain["ingest.refine_poses"] == "none" and refined["ingest.refine_poses"] == "map"
+    assert "| `ingest.refine_poses` | map (the scan table's poses: refined against a map of the log's scans) |" in (
+        tmp_path / "b" / "discovery" / "report.md").read_text()
+    import pyarrow.parquet as pq
+
+    xa, xb = (pq.read_table(tmp_path / w / "scans.parquet", columns=["pose_x"])["pose_x"].to_numpy()
+              for w in ("wa", "wb"))
+    assert np.median(np.abs(xa - xb)) > 0.005        # the section ran on the refined poses

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -37,6 +39,27 @@ def demo(
         _demo_steps(log, table, work, out, scenario, seed, duration, force)
 
 
+def call_command(command: Callable[..., Any], **given: Any) -> Any:
+    """Call a Typer command as a function. Typer fills a parameter it did not parse with its declared
+    default only when it parses the command line. Called as a function, an old-style
+    ``= typer.Option(...)`` parameter left out would arrive as the ``OptionInfo`` itself, which made
+    ``opal demo`` fail twice when a command gained an option. Here every option not given takes its
+    declared default."""
+    import inspect
+
+    from typer.models import ParameterInfo
+
+    kwargs: dict[str, Any] = {}
+    for name, p in inspect.signature(command).parameters.items():
+        if name in given:
+            kwargs[name] = given.pop(name)
+        elif isinstance(p.default, ParameterInfo):
+            kwargs[name] = p.default.default
+    if given:
+        raise TypeError(f"{command.__name__}() has no parameter {', '.join(sorted(given))}")
+    return command(**kwargs)
+
+
 def _demo_steps(log: Path, table: Path, work: Path, out: Path, scenario: str, seed: int, duration: float | None,
                 force: bool) -> None:
     from stages.errors import InputError
@@ -47,9 +70,8 @@ def _demo_steps(log: Path, table: Path, work: Path, out: Path, scenario: str, se
     from .cmd_simulate import ingest, simulate
     from .cmd_track import track
 
-    simulate(scenario=scenario, seed=seed, out=log, duration=duration, force=force, set_=[])
-    ingest(log=log, out=table, scan_topic="", pose="", pose_tolerance=0.2, bad_reading="no_return",
-           refine_poses="none", force=force)
+    call_command(simulate, scenario=scenario, seed=seed, out=log, duration=duration, force=force)
+    call_command(ingest, log=log, out=table, force=force)
     for line in summarise(table):
         typer.echo(line)
     # Fig. 4.1 at 75 s and Fig. 4.6 over 55-75 s show the two pedestrians passing each other
@@ -57,10 +79,9 @@ def _demo_steps(log: Path, table: Path, work: Path, out: Path, scenario: str, se
     if not t_to > t_from:
         raise InputError(f"{log}: {t_to:.1f} s of scans, too short for the demo's figures: give a longer --duration "
                          "(the default is the scenario's)")
-    individuate(scans=table, out=work, params=None, hindsight=False, force=force, overlay=work / "overlay.mcap",
-                grid_period=5.0, figure_scan=scan)
-    track(folder=work, params=None, force=force, overlay=None, figure=work / "fig_4_6.png", t_from=t_from, t_to=t_to)
+    call_command(individuate, scans=table, out=work, force=force, overlay=work / "overlay.mcap", grid_period=5.0,
+                 figure_scan=scan)
+    call_command(track, folder=work, force=force, figure=work / "fig_4_6.png", t_from=t_from, t_to=t_to)
     if scenario == "discovery":
-        # every option given: a Typer command called as a function gets its OptionInfo defaults otherwise
-        evaluate(section="discovery", log_or_dir=log, out=out / "report", work=out / "evaluation", params=None,
-                 refine_poses=None, quick=False, sections=None, force=force)
+        call_command(evaluate, section="discovery", log_or_dir=log, out=out / "report", work=out / "evaluation",
+                     force=force)

@@ -655,3 +655,18 @@ def test_running_out_of_memory_is_one_line(capsys):
     assert err.strip().splitlines() == ["opal: error: out of memory (Unable to allocate 327. MiB for an array with "
                                         "shape (42860, 1000) and data type float64): this machine has not enough "
                                         "for these inputs and parameters"]
+
+
+def test_a_command_called_as_a_function_gets_its_declared_defaults():
+    """opal demo calls commands as functions: an option it leaves out must arrive as its default, not
+    as Typer's OptionInfo (which failed the demo twice when a command gained an option)."""
+    import typer as _typer
+
+    from opal_cli.cmd_demo import call_command
+
+    def cmd(a: int = _typer.Option(3, "--a"), b: str = _typer.Option("x", "--b"), c: float = 1.5) -> tuple:
+        return a, b, c
+
+    assert call_command(cmd, b="y") == (3, "y", 1.5)
+    with pytest.raises(TypeError, match=r"cmd\(\) has no parameter zz"):
+        call_command(cmd, zz=1)

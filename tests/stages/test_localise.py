@@ -241,3 +241,23 @@ def test_readings_off_the_surface_count_little():
     res, _ = _refine(believed, (a0, inc, rmax, offs, vals))
     rms = np.sqrt(np.mean(np.sum((res.poses[:, :2] - true[:, :2]) ** 2, axis=1)))
     assert rms < 0.012, rms
+
+
+def test_a_heading_no_reading_constrains_stays_the_source_heading():
+    """At the centre of a round room a turn changes no reading: the heading is left to the prior
+    (which moves it only with the translation it is confounded with off the centre; without the
+    prior the normal equations are singular there)."""
+    n, radius = 60, 3.0
+    rng = np.random.default_rng(8)
+    true = np.c_[np.zeros((n, 2)), rng.uniform(-math.pi, math.pi, n)]
+    believed = true + np.c_[rng.normal(0, 0.04, (n, 2)), rng.normal(0, math.radians(0.5), n)]
+    angles = np.radians(np.arange(-90, 91, 1.0))
+    ranges = [np.full(len(angles), radius, dtype=np.float32) for _ in range(n)]
+    offsets = np.r_[0, np.cumsum([len(r) for r in ranges])].astype(np.int64)
+    scans = (np.full(n, -math.pi / 2), np.full(n, math.pi / 180), np.full(n, 8.0), offsets, np.concatenate(ranges))
+    res, _ = _refine(believed, scans)
+    turn = np.degrees(np.abs(res.poses[:, 2] - believed[:, 2]))
+    assert np.all(np.isfinite(res.poses)) and turn.max() < 1.0, turn.max()
+    before = np.sqrt(np.mean(np.sum((believed[:, :2] - true[:, :2]) ** 2, axis=1)))
+    after = np.sqrt(np.mean(np.sum((res.poses[:, :2] - true[:, :2]) ** 2, axis=1)))
+    assert after < 0.5 * before, (before, after)

@@ -81,18 +81,18 @@ def evaluate(
 
 def _refine_option(section: str, value: str) -> dict[str, object]:
     """The section's keyword for ``--refine-poses`` (a ParameterError for a section that ingests
-    nothing of its own, or a value that is not one)."""
+    nothing of its own; a value that is not one is refused by the parameters, named by the option)."""
     from stages.errors import ParameterError
-    from stages.ingest import REFINE_POSES, IngestParams
+    from stages.evaluate_classes import ClassesEvalParams
+    from stages.ingest import IngestParams
 
-    if value not in REFINE_POSES:
-        raise ParameterError(f"--refine-poses {value!r}; valid: {', '.join(REFINE_POSES)}")
+    from .app import from_options
+
+    option = {"refine_poses": "--refine-poses"}
     if section == "discovery":
-        return {"ingest": IngestParams(refine_poses=value)}
+        return {"ingest": from_options(IngestParams, option, refine_poses=value)}
     if section == "classes":
-        from stages.evaluate_classes import ClassesEvalParams
-
-        return {"ev": ClassesEvalParams(refine_poses=value)}
+        return {"ev": from_options(ClassesEvalParams, option, refine_poses=value)}
     raise ParameterError(f"--refine-poses applies to the discovery and classes sections, not to the {section} "
                          "section")
 

@@ -663,11 +663,16 @@ def refine_params(params: IngestParams) -> Any:
                         gate=params.refine_gate)
 
 
+def _poses_of(cols: Any) -> np.ndarray:
+    """A batch's laser poses (n × 3: x, y, θ)."""
+    return np.column_stack([np.asarray(cols[c], dtype=np.float64) for c in ("pose_x", "pose_y", "pose_theta")])
+
+
 def _points_of(cols: Any) -> tuple[np.ndarray, Any]:
     """A batch's poses (n × 3) and its usable readings (:func:`stages.localise.scan_points`)."""
     from .localise import scan_points
 
-    poses = np.c_[[np.asarray(cols[c], dtype=np.float64) for c in ("pose_x", "pose_y", "pose_theta")]].T
+    poses = _poses_of(cols)
     rg = cols["ranges"]
     if isinstance(rg, pa.ChunkedArray):
         rg = rg.combine_chunks()
@@ -675,7 +680,7 @@ def _points_of(cols: Any) -> tuple[np.ndarray, Any]:
     vals = rg.values.to_numpy(zero_copy_only=False)[offs[0]:offs[-1]]
     pts = scan_points(poses[:, 0], poses[:, 1], poses[:, 2], np.asarray(cols["angle_min"]),
                       np.asarray(cols["angle_increment"]), np.asarray(cols["range_max"]), offs - offs[0], vals)
-    return poses.reshape(-1, 3), pts
+    return poses, pts
 
 
 def _write_refined(out: Path, w: TableWriter, batches: Iterator[dict[str, Any]], params: IngestParams,
@@ -707,7 +712,7 @@ def _write_refined(out: Path, w: TableWriter, batches: Iterator[dict[str, Any]],
             for k in range(0, rb.num_rows, REFINE_CHUNK):      # bounds the readings held at once
                 poses, (scan, lx, ly) = _points_of({c: v.slice(k, REFINE_CHUNK) for c, v in cols.items()})
                 parts.append(refine_poses(poses, scan, lx, ly, surface, rp))
-            poses = np.c_[[cols[c].to_numpy() for c in ("pose_x", "pose_y", "pose_theta")]].T.reshape(-1, 3)
+            poses = _poses_of(cols)
             res = RefineResult(np.concatenate([r.poses for r in parts]), np.concatenate([r.matched for r in parts]))
             kept += int((res.matched == 0).sum())
             moved.append(np.hypot(res.poses[:, 0] - poses[:, 0], res.poses[:, 1] - poses[:, 1]))

@@ -71,8 +71,8 @@ MAX_LOOKUP_CELLS = 2_000_000
 """Cells of :class:`NearestGrid` at most (its build holds ~25 bytes a cell for a moment: ~50 MB)."""
 
 PAIRS_PER_CHUNK = 200_000
-"""Neighbour pairs :func:`build_surface` handles at once: a chunk's neighbour lists are Python
-objects, ~10 MB (2,000,000 made the Freiburg CARMEN log's ingest peak at 577 MB, 200,000 at 350 MB)."""
+"""Neighbour pairs :func:`build_surface` handles at once (2,000,000 Python neighbour lists made the
+Freiburg CARMEN log's ingest peak at 577 MB, 200,000 at 350 MB; the pairs are arrays now)."""
 
 
 @dataclass(frozen=True)
@@ -250,9 +250,9 @@ def build_surface(points: FloatArray, counts: FloatArray, params: RefineParams) 
     for lo_, hi_ in zip(np.r_[0, ends], np.r_[ends, k]):
         if hi_ <= lo_:
             continue
-        lists = tree.query_ball_point(points[lo_:hi_], params.normal_radius, return_sorted=False)
-        j = np.concatenate([np.asarray(x, dtype=np.int64) for x in lists])
-        i = np.repeat(np.arange(lo_, hi_), neighbours[lo_:hi_]) - lo_
+        # the chunk's neighbour pairs as arrays (query_ball_point's lists are a Python object per point)
+        pairs = cKDTree(points[lo_:hi_]).sparse_distance_matrix(tree, params.normal_radius, output_type="ndarray")
+        i, j = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
         w = counts[j]
         dx, dy = points[j, 0] - points[lo_ + i, 0], points[j, 1] - points[lo_ + i, 1]
         n_ = hi_ - lo_

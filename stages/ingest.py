@@ -716,7 +716,7 @@ def _write_refined(out: Path, w: TableWriter, batches: Iterator[dict[str, Any]],
             res = RefineResult(np.concatenate([r.poses for r in parts]), np.concatenate([r.matched for r in parts]))
             kept += int((res.matched == 0).sum())
             moved.append(np.hypot(res.poses[:, 0] - poses[:, 0], res.poses[:, 1] - poses[:, 1]))
-            turned.append(np.abs(res.poses[:, 2] - poses[:, 2]))
+            turned.append(np.abs(np.angle(np.exp(1j * (res.poses[:, 2] - poses[:, 2])))))   # across ±π too
             tx, ty = (cols[c].to_numpy(zero_copy_only=False) for c in ("true_pose_x", "true_pose_y"))
             known = np.isfinite(tx) & np.isfinite(ty)
             errors.append((np.hypot(poses[known, 0] - tx[known], poses[known, 1] - ty[known]),
